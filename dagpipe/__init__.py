@@ -1,0 +1,43 @@
+"""dagpipe: declarative, cached, composable graphs of typed stages.
+
+The public API is small::
+
+    graph = dagpipe.load_graph("graphs/v6.yaml", overrides={"guided_filter.radius": 6})
+    result = dagpipe.run(graph, cache="cache/")
+    result.status["disparity"]          # "ran" or "cached"
+    depth = numpy.asarray(result.output("depth"))
+
+Names are imported on first use, so ``import dagpipe`` stays cheap.
+"""
+
+from __future__ import annotations
+
+from importlib import import_module
+from typing import Any
+
+__version__ = "0.1.0"
+
+_EXPORTS = {
+    "load_graph": "dagpipe.loader",
+    "run": "dagpipe.runner",
+    "plan": "dagpipe.runner",
+    "RunResult": "dagpipe.runner",
+    "Graph": "dagpipe.graph",
+    "Node": "dagpipe.graph",
+    "stage": "dagpipe.primitives",
+    "Config": "dagpipe.primitives",
+    "FileRef": "dagpipe.primitives",
+    "Data": "dagpipe.data",
+    "open_store": "dagpipe.store",
+}
+
+__all__ = [*_EXPORTS, "__version__"]
+
+
+def __getattr__(name: str) -> Any:
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'dagpipe' has no attribute {name!r}")
+    value = getattr(import_module(module), name)
+    globals()[name] = value
+    return value

@@ -1,0 +1,338 @@
+"""The ``dagpipe`` command: a thin layer over the library.
+
+``main(argv) -> int`` parses arguments, calls the library and maps errors to
+exit statuses in one place: 0 success, 2 invalid graph/config/override/input,
+1 a failure while running. Human-readable output goes to stderr; ``--json``
+puts exactly one JSON object on stdout. Tracebacks only with ``--debug``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import re
+import sys
+import time
+import traceback
+from pathlib import Path
+from typing import Any, Sequence
+
+from .errors import DagpipeError
+
+__all__ = ["main"]
+
+
+def _emit_json(value: Any) -> None:
+    sys.stdout.write(json.dumps(value, indent=1, allow_nan=True) + "\n")
+
+
+def _err(text: str = "") -> None:
+    sys.stderr.write(text + "\n")
+
+
+def _load(args: argparse.Namespace):
+    from .loader import load_graph, parse_overrides
+
+    return load_graph(args.graph, parse_overrides(args.set or []))
+
+
+def _progress(quiet: bool):
+    if quiet:
+        return None
+
+    def report(node_report, index: int, total: int) -> None:
+        reason = f"  ({node_report.reason})" if node_report.status == "ran" and node_report.reason else ""
+        _err(
+            f"[{index:>{len(str(total))}}/{total}] {node_report.id:<20} {node_report.stage:<20} "
+            f"{node_report.status:<7} {node_report.seconds:8.3f} s{reason}"
+        )
+
+    return report
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from .runner import run
+
+    graph = _load(args)
+    out_dir = Path(args.out) if args.out else Path("out") / graph.name
+    start = time.perf_counter()
+    result = run(graph, cache=args.cache, targets=args.target, out_dir=out_dir, reporter=_progress(args.quiet))
+    ran = sum(1 for s in result.status.values() if s == "ran")
+    if not args.quiet:
+        _err(f"{graph.name}: {ran} ran, {len(result.status) - ran} cached in {time.perf_counter() - start:.2f} s; outputs in {out_dir}")
+    if args.json:
+        _emit_json(result.as_json())
+    return 0
+
+
+def _table(rows: list[dict[str, Any]], columns: list[str]) -> tuple[str, str]:
+    """The rows as an aligned text table and as a Markdown table."""
+
+    def cell(value: Any) -> str:
+        if value is None:
+            return "-"
+        if isinstance(value, float):
+            return f"{value:.4g}" if abs(value) < 1e4 else f"{value:.0f}"
+        return str(value)
+
+    cells = [[cell(r.get(c)) for c in columns] for r in rows]
+    widths = [max(len(c), *(len(row[i]) for row in cells)) if cells else len(c) for i, c in enumerate(columns)]
+    text = "\n".join(
+        ["  ".join(c.ljust(w) for c, w in zip(columns, widths))]
+        + ["  ".join(v.rjust(w) if i else v.ljust(w) for i, (v, w) in enumerate(zip(row, widths))) for row in cells]
+    )
+    markdown = "\n".join(
+        ["| " + " | ".join(columns) + " |", "|" + "|".join("---" if i == 0 else "---:" for i in range(len(columns))) + "|"]
+        + ["| " + " | ".join(row) + " |" for row in cells]
+    )
+    return text, markdown
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from .loader import load_graph, parse_overrides
+    from .runner import run
+
+    overrides = parse_overrides(args.set or [])
+    graphs = [load_graph(path, overrides) for path in args.graphs]  # validate all before running any
+    rows = []
+    for graph in graphs:
+        result = run(graph, cache=args.cache, reporter=_progress(args.quiet))
+        metrics = result.metrics or {}
+        scalars = {k: v for k, v in metrics.items() if isinstance(v, (int, float, str, type(None)))}
+        ran = sum(1 for s in result.status.values() if s == "ran")
+        rows.append({"graph": graph.name, **scalars, "ran": ran, "cached": len(result.status) - ran})
+    columns = args.columns.split(",") if args.columns else list(dict.fromkeys(k for r in rows for k in r))
+    if "graph" not in columns:
+        columns.insert(0, "graph")
+    text, markdown = _table(rows, columns)
+    if args.markdown:
+        Path(args.markdown).write_text(markdown + "\n")
+    if args.json:
+        _emit_json({"rows": rows})
+    else:
+        print(text)
+    return 0
+
+
+def cmd_plan(args: argparse.Namespace) -> int:
+    from .runner import plan
+
+    graph = _load(args)
+    reports = plan(graph, cache=args.cache, targets=args.target)
+    if args.json:
+        _emit_json({"graph": graph.name, "stages": [r.as_json() for r in reports]})
+        return 0
+    width = max((len(r.id) for r in reports), default=4)
+    for r in reports:
+        reason = f"  {r.reason}" if r.reason else ""
+        print(f"{r.id:<{width}}  {r.stage:<20} {r.status:<10}{reason}")
+    would = sum(1 for r in reports if r.status != "cached")
+    print(f"{graph.name}: {would} would run, {len(reports) - would} cached")
+    return 0
+
+
+def cmd_validate(args: argparse.Namespace) -> int:
+    from .errors import GraphError
+    from .loader import load_graph, parse_overrides
+
+    overrides = parse_overrides(args.set or [])
+    problems = []
+    for path in args.graphs:
+        try:
+            graph = load_graph(path, overrides)
+        except GraphError as exc:
+            problems.extend(exc.problems)
+            continue
+        _err(f"{path}: ok ({len(graph.nodes)} nodes)")
+    if problems:
+        raise GraphError(problems)
+    return 0
+
+
+def cmd_stages(args: argparse.Namespace) -> int:
+    from .describe import describe_stages
+
+    described = describe_stages()
+    if args.json:
+        _emit_json({"stages": described})
+        return 0
+    for info in described:
+        ins = ", ".join(f"{p['name']}: {p['type']}" for p in info["inputs"]) or "-"
+        outs = ", ".join(f"{p['name']}: {p['type']}" for p in info["outputs"])
+        print(f"{info['name']}  ({ins}) -> {outs}")
+        if info["summary"]:
+            print(f"    {info['summary']}")
+        for f in info["config"]:
+            bounds = f"  [{f['bounds']}]" if f["bounds"] else ""
+            desc = f"  {f['description']}" if f["description"] else ""
+            print(f"    {f['name']}: {f['type']} = {f['default']!r}{bounds}{desc}")
+    return 0
+
+
+def cmd_schema(args: argparse.Namespace) -> int:
+    from .describe import graph_schema
+
+    _emit_json(graph_schema())
+    return 0
+
+
+_SIZE = re.compile(r"^\s*(\d+(?:\.\d+)?)\s*([kmgt]?)i?b?\s*$", re.I)
+_AGE = re.compile(r"^\s*(\d+(?:\.\d+)?)\s*([smhdw]?)\s*$", re.I)
+
+
+def _parse_size(text: str) -> int:
+    match = _SIZE.match(text)
+    if not match:
+        raise argparse.ArgumentTypeError(f"expected a size such as 500M or 10G, got {text!r}")
+    return int(float(match.group(1)) * 1024 ** "bkmgt".index((match.group(2) or "b").lower()))
+
+
+def _parse_age(text: str) -> float:
+    match = _AGE.match(text)
+    if not match:
+        raise argparse.ArgumentTypeError(f"expected an age such as 12h or 7d, got {text!r}")
+    unit = {"s": 1, "m": 60, "h": 3600, "d": 86400, "w": 604800}[(match.group(2) or "s").lower()]
+    return float(match.group(1)) * unit
+
+
+def _human(n: float) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if n < 1024 or unit == "GiB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024
+    return f"{n:.1f} TiB"
+
+
+def cmd_cache(args: argparse.Namespace) -> int:
+    from .store import open_store
+
+    store = open_store(args.cache)
+    if args.action == "ls":
+        rows = [
+            {
+                "key": e.key,
+                "stage": e.provenance.get("stage"),
+                "node": e.provenance.get("node"),
+                "graph": e.provenance.get("graph"),
+                "bytes": e.nbytes,
+                "time": e.provenance.get("time"),
+                "seconds": e.provenance.get("seconds"),
+                "corrupt": bool(e.provenance.get("corrupt")),
+            }
+            for e in store.entries()
+        ]
+        if args.json:
+            _emit_json({"cache": str(store.root), "entries": rows})
+        else:
+            for r in rows:
+                state = "CORRUPT" if r["corrupt"] else f"{r['stage']} ({r['node']})"
+                print(f"{r['key']}  {_human(r['bytes']):>10}  {r['time'] or '':<24}  {state}")
+            _err(f"{len(rows)} entries in {store.root}")
+    elif args.action == "du":
+        per_stage: dict[str, list[int]] = {}
+        for e in store.entries():
+            bucket = per_stage.setdefault(str(e.provenance.get("stage", "?")), [0, 0])
+            bucket[0] += 1
+            bucket[1] += e.nbytes
+        total = sum(b for _, b in per_stage.values())
+        if args.json:
+            _emit_json({"cache": str(store.root), "bytes": total, "stages": {k: {"entries": v[0], "bytes": v[1]} for k, v in per_stage.items()}})
+        else:
+            for name, (count, size) in sorted(per_stage.items(), key=lambda kv: -kv[1][1]):
+                print(f"{name:<24} {count:>6} entries  {_human(size):>10}")
+            print(f"{'total':<24} {sum(c for c, _ in per_stage.values()):>6} entries  {_human(total):>10}  ({store.root})")
+    elif args.action == "gc":
+        if args.max_age is None and args.max_size is None:
+            raise DagpipeError("cache gc needs --max-age and/or --max-size (for example --max-age 30d --max-size 20G)")
+        removed, freed = store.gc(max_age_s=args.max_age, max_bytes=args.max_size)
+        if args.json:
+            _emit_json({"removed": [e.key for e in removed], "bytes_freed": freed})
+        else:
+            print(f"removed {len(removed)} entries, freed {_human(freed)}")
+    return 0
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="dagpipe", description="Declarative, cached, composable graphs of typed stages.")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    def graph_command(name: str, help_text: str) -> argparse.ArgumentParser:
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        p.add_argument("graph", help="graph file (YAML)")
+        p.add_argument("--set", action="append", metavar="NODE.FIELD=VALUE", help="override a config field (repeatable)")
+        p.add_argument("--target", action="append", metavar="NODE", help="run only what NODE needs (repeatable)")
+        p.add_argument("--cache", metavar="DIR", help="cache root (default: $DAGPIPE_CACHE or ./cache)")
+        p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+        p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show tracebacks")
+        return p
+
+    p = graph_command("run", "Run a graph; only stages whose inputs, config or code changed run.")
+    p.add_argument("--out", metavar="DIR", help="where final outputs go (default: out/<graph name>)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
+    p.set_defaults(func=cmd_run)
+    p = graph_command("plan", "Show which stages would run and why, without running anything.")
+    p.set_defaults(func=cmd_plan)
+
+    p = sub.add_parser("compare", help="Run several graphs through the cache and tabulate their metrics.")
+    p.add_argument("graphs", nargs="+", metavar="GRAPH")
+    p.add_argument("--set", action="append", metavar="NODE.FIELD=VALUE", help="override in every graph")
+    p.add_argument("--cache", metavar="DIR")
+    p.add_argument("--columns", metavar="A,B,...", help="metric columns to show (default: every scalar metric)")
+    p.add_argument("--markdown", metavar="FILE", help="also write the table as Markdown")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("-q", "--quiet", action="store_true")
+    p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS)
+    p.set_defaults(func=cmd_compare)
+
+    p = sub.add_parser("validate", help="Check graph files and report every problem.")
+    p.add_argument("graphs", nargs="+", metavar="GRAPH")
+    p.add_argument("--set", action="append", metavar="NODE.FIELD=VALUE")
+    p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS)
+    p.set_defaults(func=cmd_validate)
+
+    p = sub.add_parser("stages", help="List the registered stages with their ports and config fields.")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS)
+    p.set_defaults(func=cmd_stages)
+
+    p = sub.add_parser("schema", help="Print a JSON Schema of graph files, for editors.")
+    p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS)
+    p.set_defaults(func=cmd_schema)
+
+    p = sub.add_parser("cache", help="Inspect and clean the cache.")
+    p.add_argument("action", choices=["ls", "du", "gc"])
+    p.add_argument("--cache", metavar="DIR")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--max-age", type=_parse_age, metavar="AGE", help="gc: remove entries unused for AGE (e.g. 30d)")
+    p.add_argument("--max-size", type=_parse_size, metavar="SIZE", help="gc: then remove least recently used until under SIZE (e.g. 20G)")
+    p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS)
+    p.set_defaults(func=cmd_cache)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = _parser()
+    args = parser.parse_args(argv)
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("dagpipe: %(levelname)s: %(message)s"))
+    logger = logging.getLogger("dagpipe")
+    logger.handlers[:] = [handler]
+    logger.setLevel(logging.INFO)
+    logger.propagate = False
+    try:
+        return int(args.func(args))
+    except DagpipeError as exc:
+        if args.debug:
+            traceback.print_exc()
+        _err(f"error: {exc}")
+        return exc.exit_code
+    except KeyboardInterrupt:
+        _err("interrupted")
+        return 130
+    except Exception as exc:  # a bug in dagpipe or a stage module: say so plainly
+        if args.debug:
+            traceback.print_exc()
+        _err(f"internal error: {type(exc).__name__}: {exc} (run with --debug for the traceback)")
+        return 1

@@ -1,0 +1,120 @@
+"""Errors raised by dagpipe, rooted at :class:`DagpipeError`.
+
+Every error carries an ``exit_code``: 2 for problems in what the user gave
+(graph files, configs, overrides, input files), 1 for failures while work
+runs. The CLI maps them to exit statuses in one place and prints the
+message without a traceback.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+
+class DagpipeError(Exception):
+    """Base of every error dagpipe raises on purpose."""
+
+    exit_code: int = 1
+
+
+@dataclass(frozen=True, slots=True)
+class Problem:
+    """One thing wrong with a graph: where it is and what to do about it."""
+
+    message: str
+    file: str | None = None
+    node: str | None = None
+    field: str | None = None
+
+    def __str__(self) -> str:
+        where = []
+        if self.file:
+            where.append(str(self.file))
+        if self.node:
+            where.append(f"node '{self.node}'")
+        if self.field:
+            where.append(f"field '{self.field}'")
+        return f"{': '.join(where)}: {self.message}" if where else self.message
+
+
+class GraphError(DagpipeError, ValueError):
+    """A graph file, config or override is invalid; holds every problem found."""
+
+    exit_code = 2
+
+    def __init__(self, problems: Sequence[Problem] | Problem | str) -> None:
+        if isinstance(problems, str):
+            problems = [Problem(problems)]
+        elif isinstance(problems, Problem):
+            problems = [problems]
+        self.problems: tuple[Problem, ...] = tuple(problems)
+        count = len(self.problems)
+        head = "1 problem" if count == 1 else f"{count} problems"
+        super().__init__(f"{head}:\n" + "\n".join(f"  - {p}" for p in self.problems))
+
+
+class InputError(DagpipeError, ValueError):
+    """Data a stage was given is unusable (a missing file, a size mismatch...).
+
+    Stages raise it with the ``field`` and ``file`` they know of; the runner
+    fills in the node id and the graph file before it reaches the user.
+    """
+
+    exit_code = 2
+
+    def __init__(
+        self,
+        message: str,
+        *,
+        field: str | None = None,
+        file: str | None = None,
+        node: str | None = None,
+        graph: str | None = None,
+    ) -> None:
+        self.message = message
+        self.field = field
+        self.file = None if file is None else str(file)
+        self.node = node
+        self.graph = graph
+        super().__init__(self._render())
+
+    def located(self, *, node: str, graph: str | None) -> "InputError":
+        return InputError(self.message, field=self.field, file=self.file, node=node, graph=graph)
+
+    def _render(self) -> str:
+        where = []
+        if self.graph:
+            where.append(self.graph)
+        if self.node:
+            where.append(f"node '{self.node}'")
+        if self.field:
+            where.append(f"field '{self.field}'")
+        if self.file:
+            where.append(f"file '{self.file}'")
+        return f"{', '.join(where)}: {self.message}" if where else self.message
+
+
+class StageError(DagpipeError, RuntimeError):
+    """A stage failed while it ran: names the node and stage."""
+
+    exit_code = 1
+
+    def __init__(self, node: str, stage: str, cause: BaseException, graph: str | None = None) -> None:
+        self.node = node
+        self.stage = stage
+        self.cause = cause
+        where = f"{graph}: " if graph else ""
+        super().__init__(
+            f"{where}node '{node}' (stage '{stage}') failed: {type(cause).__name__}: {cause}"
+        )
+
+
+class CacheError(DagpipeError, OSError):
+    """The cache or out directory cannot be used (read-only, full, corrupt)."""
+
+    exit_code = 1
+
+    def __init__(self, message: str, *, path: str | None = None) -> None:
+        self.path = None if path is None else str(path)
+        super().__init__(f"{message}" + (f" (path: {self.path})" if self.path else ""))

@@ -1,0 +1,283 @@
+"""The graph model: frozen nodes and graphs, built and validated from raw specs.
+
+Users get a :class:`Graph` (frozen, with :class:`Node` values) from
+:func:`dagpipe.load_graph`. :class:`RawGraph` is the editable form that
+loading, composition and ablation work on; :func:`build_graph` turns it into
+a :class:`Graph`, reporting every problem at once.
+"""
+
+from __future__ import annotations
+
+import copy
+import difflib
+import graphlib
+import re
+from dataclasses import dataclass, field
+from types import MappingProxyType
+from typing import Any, Iterable, Mapping
+
+from pydantic import ValidationError
+
+from .errors import GraphError, Problem
+from .primitives import Config, Stage
+
+__all__ = ["Ref", "Node", "Graph", "RawNode", "RawGraph", "build_graph", "parse_ref", "did_you_mean"]
+
+NODE_ID = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
+
+
+def did_you_mean(name: str, choices: Iterable[str]) -> str:
+    close = difflib.get_close_matches(name, list(choices), n=1, cutoff=0.6)
+    return f" (did you mean '{close[0]}'?)" if close else ""
+
+
+@dataclass(frozen=True, slots=True)
+class Ref:
+    """An edge's source: output ``output`` of node ``node``."""
+
+    node: str
+    output: str | None = None
+
+    def __str__(self) -> str:
+        return self.node if self.output is None else f"{self.node}.{self.output}"
+
+
+def parse_ref(text: Any) -> Ref | None:
+    if not isinstance(text, str):
+        return None
+    parts = text.split(".")
+    if len(parts) == 1 and NODE_ID.match(parts[0]):
+        return Ref(parts[0])
+    if len(parts) == 2 and all(NODE_ID.match(p) for p in parts):
+        return Ref(parts[0], parts[1])
+    return None
+
+
+@dataclass
+class RawNode:
+    """A node as written: stage name, config dict, wiring, and where it came from."""
+
+    id: str
+    stage: str | None
+    config: dict[str, Any] = field(default_factory=dict)
+    inputs: dict[str, str] = field(default_factory=dict)
+    file: str | None = None
+    config_files: dict[str, str] = field(default_factory=dict)
+
+    def copy(self) -> "RawNode":
+        return copy.deepcopy(self)
+
+
+@dataclass
+class RawGraph:
+    name: str
+    file: str | None = None
+    description: str = ""
+    nodes: dict[str, RawNode] = field(default_factory=dict)
+    outputs: list[str] | None = None
+
+    def copy(self) -> "RawGraph":
+        return copy.deepcopy(self)
+
+
+@dataclass(frozen=True)
+class Node:
+    id: str
+    stage: Stage
+    config: Config
+    inputs: Mapping[str, Ref]
+    file: str | None = None
+
+    @property
+    def config_json(self) -> dict[str, Any]:
+        return self.config.model_dump(mode="json")
+
+
+@dataclass(frozen=True)
+class Graph:
+    """A validated graph: nodes in file order, edges as :class:`Ref` values."""
+
+    name: str
+    file: str | None
+    nodes: Mapping[str, Node]
+    outputs: tuple[str, ...]
+    description: str = ""
+    raw: RawGraph | None = field(default=None, repr=False, compare=False)
+
+    def digraph(self) -> "networkx.DiGraph":  # noqa: F821
+        """The graph as a networkx DiGraph (node ids, edges source -> consumer)."""
+        import networkx as nx
+
+        g = nx.DiGraph()
+        g.add_nodes_from(self.nodes)
+        for node in self.nodes.values():
+            for ref in node.inputs.values():
+                g.add_edge(ref.node, node.id)
+        return g
+
+    def ancestors(self, node_id: str) -> set[str]:
+        found: set[str] = set()
+        pending = [node_id]
+        while pending:
+            for ref in self.nodes[pending.pop()].inputs.values():
+                if ref.node not in found:
+                    found.add(ref.node)
+                    pending.append(ref.node)
+        return found
+
+    def order(self, targets: Iterable[str] | None = None) -> list[str]:
+        """Topological order of ``targets`` and what they need (all nodes by default).
+
+        Among nodes ready at the same time, file order decides, so the order
+        is stable from run to run.
+        """
+        needed: set[str] = set(self.nodes)
+        if targets is not None:
+            needed = set()
+            for target in targets:
+                needed |= self.ancestors(target) | {target}
+        return _topological([n for n in self.nodes if n in needed], {n: [r.node for r in self.nodes[n].inputs.values()] for n in needed})
+
+
+def _topological(names: list[str], parents: Mapping[str, list[str]]) -> list[str]:
+    """Stable topological order (stdlib graphlib); raises graphlib.CycleError."""
+    position = {name: i for i, name in enumerate(names)}
+    sorter = graphlib.TopologicalSorter({n: parents[n] for n in names})
+    sorter.prepare()
+    order: list[str] = []
+    while sorter.is_active():
+        ready = sorted(sorter.get_ready(), key=position.__getitem__)
+        order.extend(ready)
+        sorter.done(*ready)
+    return order
+
+
+def _config_problems(node: RawNode, stage: Stage, file: str | None) -> list[Problem]:
+    try:
+        stage.config.model_validate(node.config)
+    except ValidationError as exc:
+        problems = []
+        for error in exc.errors():
+            loc = ".".join(str(p) for p in error["loc"]) or None
+            where = node.config_files.get(str(error["loc"][0]) if error["loc"] else "", file)
+            if error["type"] == "extra_forbidden":
+                hint = did_you_mean(str(error["loc"][-1]), stage.config.model_fields)
+                message = f"unknown field for stage '{stage.name}'{hint}"
+            else:
+                message = f"invalid value {error.get('input')!r}: {error['msg']}"
+            problems.append(Problem(message, file=where, node=node.id, field=loc))
+        return problems
+    return []
+
+
+def resolve_output(ref: Ref, stage: Stage) -> str | None:
+    """The output name ``ref`` means on ``stage`` (None when it does not exist)."""
+    if ref.output is None:
+        return next(iter(stage.outputs)) if len(stage.outputs) == 1 else None
+    return ref.output if ref.output in stage.outputs else None
+
+
+def build_graph(raw: RawGraph, registry: Mapping[str, Stage]) -> Graph:
+    """Validate ``raw`` against ``registry``; raise :class:`GraphError` listing every problem."""
+    problems: list[Problem] = []
+    stages: dict[str, Stage] = {}
+    for node in raw.nodes.values():
+        file = node.file or raw.file
+        if not NODE_ID.match(node.id):
+            problems.append(Problem("node ids must be identifiers (letters, digits, '_')", file=file, node=node.id))
+        if node.stage is None:
+            problems.append(Problem("no stage given", file=file, node=node.id, field="stage"))
+        elif node.stage not in registry:
+            hint = did_you_mean(node.stage, registry)
+            problems.append(Problem(f"unknown stage '{node.stage}'{hint}", file=file, node=node.id, field="stage"))
+        else:
+            stages[node.id] = registry[node.stage]
+            problems += _config_problems(node, stages[node.id], file)
+
+    edges: dict[str, dict[str, Ref]] = {}
+    for node in raw.nodes.values():
+        file = node.file or raw.file
+        stage = stages.get(node.id)
+        wired: dict[str, Ref] = {}
+        for port, text in node.inputs.items():
+            where = f"inputs.{port}"
+            if stage is not None and port not in stage.inputs:
+                hint = did_you_mean(port, stage.inputs)
+                problems.append(Problem(f"unknown input port for stage '{stage.name}'{hint}", file=file, node=node.id, field=where))
+                continue
+            ref = parse_ref(text)
+            if ref is None:
+                problems.append(Problem(f"input must be 'node' or 'node.output', got {text!r}", file=file, node=node.id, field=where))
+                continue
+            if ref.node not in raw.nodes:
+                hint = did_you_mean(ref.node, raw.nodes)
+                problems.append(Problem(f"missing input: no node '{ref.node}'{hint}", file=file, node=node.id, field=where))
+                continue
+            source = stages.get(ref.node)
+            if source is not None:
+                output = resolve_output(ref, source)
+                if output is None:
+                    if ref.output is None:
+                        message = f"node '{ref.node}' has several outputs {sorted(source.outputs)}: name one as '{ref.node}.OUTPUT'"
+                    else:
+                        message = f"unknown port: node '{ref.node}' has no output '{ref.output}'{did_you_mean(ref.output, source.outputs)}"
+                    problems.append(Problem(message, file=file, node=node.id, field=where))
+                    continue
+                ref = Ref(ref.node, output)
+                if stage is not None:
+                    produced = source.outputs[output].type
+                    expected = stage.inputs[port].type
+                    if not issubclass(produced, expected):
+                        problems.append(
+                            Problem(
+                                f"type mismatch: '{ref}' gives {produced.type_name}, input '{port}' of stage "
+                                f"'{stage.name}' takes {expected.type_name}",
+                                file=file,
+                                node=node.id,
+                                field=where,
+                            )
+                        )
+            wired[port] = ref
+        if stage is not None:
+            for port, spec in stage.inputs.items():
+                if port not in node.inputs and not spec.optional:
+                    problems.append(
+                        Problem(f"missing input: port '{port}' ({spec.type_label}) is not connected", file=file, node=node.id, field=f"inputs.{port}")
+                    )
+        edges[node.id] = wired
+
+    try:
+        _topological(list(raw.nodes), {n: [r.node for r in wired.values()] for n, wired in edges.items()})
+    except graphlib.CycleError as exc:
+        cycle = list(reversed(exc.args[1]))
+        path = " -> ".join(cycle)
+        problems.append(Problem(f"cycle: {path}", file=raw.nodes[cycle[0]].file or raw.file, node=cycle[0], field="inputs"))
+
+    outputs = raw.outputs
+    if outputs is None:
+        consumed = {ref.node for wired in edges.values() for ref in wired.values()}
+        outputs = [n for n in raw.nodes if n not in consumed]
+    for name in outputs:
+        if name not in raw.nodes:
+            problems.append(Problem(f"unknown node in outputs{did_you_mean(name, raw.nodes)}", file=raw.file, node=name, field="outputs"))
+
+    if problems:
+        raise GraphError(problems)
+    nodes = {
+        raw_node.id: Node(
+            id=raw_node.id,
+            stage=stages[raw_node.id],
+            config=stages[raw_node.id].config.model_validate(raw_node.config),
+            inputs=MappingProxyType(edges[raw_node.id]),
+            file=raw_node.file or raw.file,
+        )
+        for raw_node in raw.nodes.values()
+    }
+    return Graph(
+        name=raw.name,
+        file=raw.file,
+        nodes=MappingProxyType(nodes),
+        outputs=tuple(outputs),
+        description=raw.description,
+        raw=raw.copy(),
+    )

@@ -1,0 +1,335 @@
+"""Graph files (YAML) and their composition.
+
+A graph file is data: it is read with YAML's safe loader (tags such as
+``!!python/object`` are rejected) and stages come only from the registry.
+Format::
+
+    name: v6                      # optional, default: the file name
+    description: ...
+    extends: v4.yaml              # optional, relative to this file
+    nodes:
+      guided_filter:              # a node id
+        stage: guided_filter      # a registered stage
+        after: local_mad          # insert: wire after that node, rewire its consumers
+        inputs: {depth: local_mad, stereo: stereo.pair}
+        config: {radius: 4}
+    drop: [median_smooth]         # remove nodes; consumers rewired to their input
+    outputs: [point_cloud, metrics]
+
+In a file that extends another, a node id that exists in the base updates
+that node: ``config`` is merged field by field (``stage:`` with another name
+replaces the stage and starts its config afresh), ``inputs`` are merged port
+by port.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any, Mapping
+
+import yaml
+
+from .errors import GraphError, Problem
+from .graph import Graph, RawGraph, RawNode, Ref, build_graph, did_you_mean, parse_ref, resolve_output
+from .registry import registry as default_registry
+from .primitives import Stage, file_fields
+
+__all__ = ["load_graph", "load_raw", "apply_overrides", "parse_overrides", "drop_node", "insert_after", "set_config"]
+
+TOP_KEYS = ("name", "description", "extends", "nodes", "drop", "outputs")
+NODE_KEYS = ("stage", "config", "inputs", "after")
+COMMAND_LINE = "--set"
+
+
+def _read_yaml(path: Path) -> dict[str, Any]:
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise GraphError(Problem("graph file not found", file=str(path))) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise GraphError(Problem(f"cannot read graph file: {exc}", file=str(path))) from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.constructor.ConstructorError as exc:
+        mark = exc.problem_mark
+        line = f" (line {mark.line + 1})" if mark else ""
+        raise GraphError(
+            Problem(f"YAML tags that construct objects are not allowed in graph files{line}: {exc.problem}", file=str(path))
+        ) from None
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        line = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        problem = getattr(exc, "problem", None) or str(exc)
+        raise GraphError(Problem(f"invalid YAML{line}: {problem}", file=str(path))) from None
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise GraphError(Problem("a graph file must be a mapping with a 'nodes' key", file=str(path)))
+    return data
+
+
+def _resolve_paths(node: RawNode, stage: Stage | None, values: Mapping[str, Any], base: Path) -> None:
+    if stage is None:
+        return
+    for name in file_fields(stage.config):
+        value = values.get(name)
+        if isinstance(value, str) and value and not os.path.isabs(value) and "://" not in value:
+            node.config[name] = str((base / value).resolve())
+
+
+def set_config(
+    raw: RawGraph,
+    node_id: str,
+    values: Mapping[str, Any],
+    *,
+    source: str,
+    base_dir: Path,
+    registry: Mapping[str, Stage],
+) -> None:
+    """Merge ``values`` into a node's config, resolving file fields from ``base_dir``."""
+    node = raw.nodes[node_id]
+    for key, value in values.items():
+        node.config[key] = value
+        node.config_files[key] = source
+    _resolve_paths(node, registry.get(node.stage or ""), values, base_dir)
+
+
+def _node_ports(raw: RawGraph, registry: Mapping[str, Stage], node_id: str) -> Stage | None:
+    return registry.get(raw.nodes[node_id].stage or "")
+
+
+def _consumers(raw: RawGraph, node_id: str) -> list[tuple[RawNode, str, Ref]]:
+    found = []
+    for node in raw.nodes.values():
+        for port, text in node.inputs.items():
+            ref = parse_ref(text)
+            if ref is not None and ref.node == node_id:
+                found.append((node, port, ref))
+    return found
+
+
+def drop_node(raw: RawGraph, node_id: str, registry: Mapping[str, Stage], *, file: str | None) -> list[Problem]:
+    """Remove a node; each consumer is rewired to the dropped node's input of the same type."""
+    if node_id not in raw.nodes:
+        return [Problem(f"cannot drop unknown node{did_you_mean(node_id, raw.nodes)}", file=file, node=node_id, field="drop")]
+    dropped = raw.nodes[node_id]
+    stage = _node_ports(raw, registry, node_id)
+    problems = []
+    for consumer, port, ref in _consumers(raw, node_id):
+        if stage is None:
+            problems.append(Problem(f"cannot drop: its stage '{dropped.stage}' is unknown", file=file, node=node_id, field="drop"))
+            break
+        output = resolve_output(ref, stage)
+        wanted = stage.outputs[output].type if output else None
+        replacement = None
+        for in_port, text in dropped.inputs.items():
+            source = parse_ref(text)
+            if wanted is not None and in_port in stage.inputs and issubclass(stage.inputs[in_port].type, wanted) and source:
+                replacement = text
+                break
+        if replacement is None:
+            label = wanted.type_name if wanted else "its output"
+            problems.append(
+                Problem(
+                    f"cannot drop: consumer '{consumer.id}' input '{port}' needs {label} and '{node_id}' has no input of that type to rewire to",
+                    file=file,
+                    node=node_id,
+                    field="drop",
+                )
+            )
+            continue
+        consumer.inputs[port] = replacement
+    del raw.nodes[node_id]
+    if raw.outputs is not None:
+        raw.outputs = [n for n in raw.outputs if n != node_id]
+    return problems
+
+
+def insert_after(raw: RawGraph, node_id: str, anchor: str, registry: Mapping[str, Stage], *, file: str | None) -> list[Problem]:
+    """Wire ``node_id`` after ``anchor``: it takes the anchor's output, the anchor's consumers take its output."""
+    if anchor not in raw.nodes:
+        return [Problem(f"'after' names an unknown node{did_you_mean(anchor, raw.nodes)}", file=file, node=node_id, field="after")]
+    new = raw.nodes[node_id]
+    stage = _node_ports(raw, registry, node_id)
+    anchor_stage = _node_ports(raw, registry, anchor)
+    if stage is None or anchor_stage is None or len(stage.outputs) != 1:
+        return [Problem("'after' needs known stages and a new node with exactly one output", file=file, node=node_id, field="after")]
+    out_type = next(iter(stage.outputs.values())).type
+    for name, port in anchor_stage.outputs.items():
+        free = [p for p, spec in stage.inputs.items() if p not in new.inputs and issubclass(port.type, spec.type)]
+        if free:
+            new.inputs[free[0]] = anchor if len(anchor_stage.outputs) == 1 else f"{anchor}.{name}"
+            break
+    else:
+        return [Problem(f"no input of stage '{stage.name}' takes an output of '{anchor}'", file=file, node=node_id, field="after")]
+    for consumer, port, ref in _consumers(raw, anchor):
+        if consumer.id == node_id:
+            continue
+        consumer_stage = registry.get(consumer.stage or "")
+        if consumer_stage is not None and port in consumer_stage.inputs and issubclass(out_type, consumer_stage.inputs[port].type):
+            output = resolve_output(ref, anchor_stage)
+            if output is not None and issubclass(anchor_stage.outputs[output].type, out_type):
+                consumer.inputs[port] = node_id
+    return []
+
+
+def _expect_mapping(value: Any, file: str, node: str | None, fieldname: str, problems: list[Problem]) -> dict[str, Any]:
+    if value is None:
+        return {}
+    if not isinstance(value, dict):
+        problems.append(Problem(f"must be a mapping, got {type(value).__name__}", file=file, node=node, field=fieldname))
+        return {}
+    return value
+
+
+def load_raw(path: str | os.PathLike[str], registry: Mapping[str, Stage] | None = None) -> RawGraph:
+    """Read a graph file and everything it extends into one :class:`RawGraph`."""
+    raw, problems = _load_raw(Path(path), default_registry() if registry is None else registry, ())
+    if problems:
+        raise GraphError(problems)
+    return raw
+
+
+def _load_raw(path: Path, registry: Mapping[str, Stage], _chain: tuple[Path, ...]) -> tuple[RawGraph, list[Problem]]:
+    path = path.resolve()
+    file = os.path.relpath(path) if not os.path.relpath(path).startswith("..") else str(path)
+    if path in _chain:
+        cycle = " -> ".join(os.path.relpath(p) for p in (*_chain, path))
+        raise GraphError(Problem(f"'extends' forms a cycle: {cycle}", file=file, field="extends"))
+    data = _read_yaml(path)
+    problems: list[Problem] = []
+    for key in data:
+        if key not in TOP_KEYS:
+            problems.append(Problem(f"unknown key '{key}'{did_you_mean(str(key), TOP_KEYS)}", file=file, field=str(key)))
+
+    extends = data.get("extends")
+    if extends is not None:
+        if not isinstance(extends, str):
+            raise GraphError(Problem("'extends' must be a file path", file=file, field="extends"))
+        base_path = (path.parent / extends).resolve()
+        if not base_path.is_file():
+            raise GraphError(Problem(f"'extends' file not found: {extends}", file=file, field="extends"))
+        raw, problems_base = _load_raw(base_path, registry, (*_chain, path))
+        problems = problems_base + problems
+    else:
+        raw = RawGraph(name=path.stem)
+    raw.file = file
+    name = data.get("name", path.stem)
+    raw.name = str(name)
+    raw.description = str(data.get("description", raw.description if extends else "") or "")
+
+    nodes = _expect_mapping(data.get("nodes"), file, None, "nodes", problems)
+    inserts: list[tuple[str, str]] = []
+    for node_id, spec in nodes.items():
+        node_id = str(node_id)
+        spec = _expect_mapping(spec, file, node_id, "node", problems)
+        for key in spec:
+            if key not in NODE_KEYS:
+                problems.append(Problem(f"unknown key '{key}'{did_you_mean(str(key), NODE_KEYS)}", file=file, node=node_id, field=str(key)))
+        stage_name = spec.get("stage")
+        if stage_name is not None and not isinstance(stage_name, str):
+            problems.append(Problem("must be a stage name", file=file, node=node_id, field="stage"))
+            stage_name = None
+        existing = raw.nodes.get(node_id)
+        if existing is None:
+            raw.nodes[node_id] = RawNode(node_id, stage_name, file=file)
+        elif stage_name is not None and stage_name != existing.stage:
+            existing.stage, existing.config, existing.config_files = stage_name, {}, {}
+            new_stage = registry.get(stage_name)
+            if new_stage is not None:
+                existing.inputs = {p: t for p, t in existing.inputs.items() if p in new_stage.inputs}
+        node = raw.nodes[node_id]
+        node.file = file
+        inputs = _expect_mapping(spec.get("inputs"), file, node_id, "inputs", problems)
+        node.inputs.update({str(k): v for k, v in inputs.items()})
+        config = _expect_mapping(spec.get("config"), file, node_id, "config", problems)
+        set_config(raw, node_id, config, source=file, base_dir=path.parent, registry=registry)
+        if spec.get("after") is not None:
+            inserts.append((node_id, str(spec["after"])))
+    for node_id, anchor in inserts:
+        problems += insert_after(raw, node_id, anchor, registry, file=file)
+
+    drops = data.get("drop") or []
+    if not isinstance(drops, list):
+        problems.append(Problem("'drop' must be a list of node ids", file=file, field="drop"))
+        drops = []
+    for node_id in drops:
+        problems += drop_node(raw, str(node_id), registry, file=file)
+
+    if "outputs" in data:
+        outputs = data["outputs"]
+        if not (isinstance(outputs, list) and all(isinstance(o, str) for o in outputs)):
+            problems.append(Problem("'outputs' must be a list of node ids", file=file, field="outputs"))
+        else:
+            raw.outputs = list(outputs)
+    return raw, problems
+
+
+def parse_overrides(items: list[str]) -> dict[str, Any]:
+    """``["node.field=value", ...]`` to a dict; values parsed as YAML scalars or lists."""
+    overrides: dict[str, Any] = {}
+    problems = []
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep or "." not in key:
+            problems.append(Problem(f"expected NODE.FIELD=VALUE, got {item!r}", file=COMMAND_LINE))
+            continue
+        try:
+            overrides[key.strip()] = yaml.safe_load(text) if text.strip() else ""
+        except yaml.YAMLError as exc:
+            problems.append(Problem(f"cannot parse value {text!r}: {exc}", file=COMMAND_LINE, field=key))
+    if problems:
+        raise GraphError(problems)
+    return overrides
+
+
+def apply_overrides(raw: RawGraph, overrides: Mapping[str, Any], registry: Mapping[str, Stage], *, source: str = COMMAND_LINE) -> None:
+    """Set ``{"node.field": value}`` (``node.field.sub`` sets inside a mapping field)."""
+    problems = []
+    for key, value in overrides.items():
+        node_id, _, path = key.partition(".")
+        if node_id not in raw.nodes:
+            problems.append(Problem(f"unknown node{did_you_mean(node_id, raw.nodes)}", file=source, node=node_id, field=path or None))
+            continue
+        if not path:
+            problems.append(Problem("name a field: NODE.FIELD=VALUE", file=source, node=node_id))
+            continue
+        head, *rest = path.split(".")
+        if rest:
+            container = dict(raw.nodes[node_id].config.get(head) or {})
+            cursor = container
+            for part in rest[:-1]:
+                cursor = cursor.setdefault(part, {})
+            cursor[rest[-1]] = value
+            value = container
+        set_config(raw, node_id, {head: value}, source=source, base_dir=Path.cwd(), registry=registry)
+    if problems:
+        raise GraphError(problems)
+
+
+def load_graph(
+    path: str | os.PathLike[str],
+    overrides: Mapping[str, Any] | None = None,
+    *,
+    registry: Mapping[str, Stage] | None = None,
+) -> Graph:
+    """Load, compose, override and validate a graph file.
+
+    ``overrides`` maps ``"node.field"`` to a value, as ``--set`` does.
+    Raises :class:`~dagpipe.errors.GraphError` listing every problem.
+    """
+    registry = default_registry() if registry is None else registry
+    raw, problems = _load_raw(Path(path), registry, ())
+    if overrides:
+        try:
+            apply_overrides(raw, overrides, registry)
+        except GraphError as exc:
+            problems += exc.problems
+    try:
+        graph = build_graph(raw, registry)
+    except GraphError as exc:
+        problems += exc.problems
+    if problems:
+        raise GraphError(problems)
+    return graph

@@ -1,0 +1,367 @@
+"""Running a graph through the cache, and planning a run without running it.
+
+Nodes run in topological order; a node whose key is in the cache is not
+run, and its outputs are read only if a node that does run needs them (or
+they are exported). A stored entry that fails verification is reported,
+discarded and recomputed.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import platform
+import time
+from dataclasses import dataclass, field
+from functools import lru_cache
+from importlib import metadata
+from pathlib import Path
+from typing import Any, Callable, Iterable, Mapping
+
+from .errors import DagpipeError, GraphError, InputError, Problem, StageError
+from .graph import Graph, Node
+from .keys import KeyParts, key_parts
+from .store import CorruptEntry, EntryInfo, LocalZarrStore, open_store
+
+__all__ = ["run", "plan", "RunResult", "NodeReport", "explain"]
+
+log = logging.getLogger("dagpipe")
+
+_PROVENANCE_PACKAGES = ("dagpipe", "numpy", "scipy", "zarr", "pydantic", "opencv-python-headless", "scikit-image")
+
+
+@lru_cache(maxsize=1)
+def _library_versions() -> dict[str, str]:
+    versions = {"python": platform.python_version()}
+    for name in _PROVENANCE_PACKAGES:
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            continue
+    return versions
+
+
+@dataclass
+class NodeReport:
+    """What happened (or would happen) to one node."""
+
+    id: str
+    stage: str
+    status: str  # "ran" | "cached" | "would run" | "would run?"
+    seconds: float = 0.0
+    key: str | None = None
+    reason: str = ""
+
+    def as_json(self) -> dict[str, Any]:
+        return {"id": self.id, "stage": self.stage, "status": self.status, "seconds": round(self.seconds, 6), "reason": self.reason}
+
+
+def explain(parts: KeyParts, record: Mapping[str, Any] | None, graph: Graph, node: Node) -> str:
+    """Why a node must run, compared with its last run in this cache."""
+    if record is None:
+        return "never run in this cache"
+    if record.get("key") == parts.key:
+        return "its output is no longer in the cache"
+    reasons = []
+    if record.get("stage") != parts.stage:
+        reasons.append(f"stage changed from '{record.get('stage')}' to '{parts.stage}'")
+    elif record.get("code") != parts.code:
+        reasons.append(f"code of stage '{parts.stage}' changed")
+    old_config = record.get("config", {})
+    for name in sorted(set(old_config) | set(parts.config)):
+        if old_config.get(name) != parts.config.get(name) and name not in parts.files:
+            reasons.append(f"config {name}: {old_config.get(name)!r} -> {parts.config.get(name)!r}")
+    for name in sorted(set(record.get("files", {})) | set(parts.files)):
+        if record.get("files", {}).get(name) != parts.files.get(name):
+            reasons.append(f"file in '{name}' changed")
+    for port in sorted(set(record.get("inputs", {})) | set(parts.inputs)):
+        if record.get("inputs", {}).get(port) != parts.inputs.get(port):
+            source = node.inputs.get(port)
+            reasons.append(f"input '{port}' changed" + (f" (from '{source.node}')" if source else ""))
+    return "; ".join(reasons) or "key changed"
+
+
+class RunResult:
+    """The outcome of :func:`run`: per-node status and seconds, and the outputs."""
+
+    def __init__(self, graph: Graph, reports: dict[str, NodeReport], execution: "_Execution", out_dir: Path | None) -> None:
+        self.graph = graph
+        self.reports = reports
+        self.out_dir = out_dir
+        self._execution = execution
+
+    @property
+    def status(self) -> dict[str, str]:
+        return {k: r.status for k, r in self.reports.items()}
+
+    @property
+    def seconds(self) -> dict[str, float]:
+        return {k: r.seconds for k, r in self.reports.items()}
+
+    @property
+    def keys(self) -> dict[str, str | None]:
+        return {k: r.key for k, r in self.reports.items()}
+
+    def output(self, node_id: str, port: str | None = None) -> Any:
+        """The value of a node's output (its only output when ``port`` is None)."""
+        node = self.graph.nodes[node_id]
+        if port is None:
+            if len(node.stage.outputs) != 1:
+                raise ValueError(f"node '{node_id}' has outputs {sorted(node.stage.outputs)}: name one")
+            port = next(iter(node.stage.outputs))
+        return self._execution.value(node_id, port)
+
+    @property
+    def metrics(self) -> Any:
+        if "metrics" not in self.reports:
+            return None
+        value = self.output("metrics")
+        summary = value.summary() if hasattr(value, "summary") else None
+        return summary
+
+    def as_json(self) -> dict[str, Any]:
+        return {
+            "graph": self.graph.name,
+            "stages": [r.as_json() for r in self.reports.values()],
+            "metrics": self.metrics,
+            "out_dir": None if self.out_dir is None else str(self.out_dir),
+        }
+
+
+Reporter = Callable[[NodeReport, int, int], None]
+
+
+class _Execution:
+    def __init__(self, graph: Graph, store: LocalZarrStore, reporter: Reporter | None, needed: list[str], keep: set[str]) -> None:
+        self.graph = graph
+        self.store = store
+        self.reporter = reporter
+        self.order = needed
+        self.keep = keep
+        self.infos: dict[str, EntryInfo] = {}
+        self.parts: dict[str, KeyParts] = {}
+        self.values: dict[tuple[str, str], Any] = {}
+        self.reports: dict[str, NodeReport] = {}
+        self.remaining = {n: 0 for n in needed}
+        for name in needed:
+            for ref in graph.nodes[name].inputs.values():
+                self.remaining[ref.node] += 1
+
+    def _located(self, node: Node, exc: InputError) -> InputError:
+        return exc.located(node=node.id, graph=node.file or self.graph.file)
+
+    def key_for(self, node: Node) -> KeyParts:
+        inputs = {port: self.infos[ref.node].digest(ref.output or "") for port, ref in node.inputs.items()}
+        try:
+            return key_parts(node.stage, node.config, inputs, self.store.files, self.store.root / "code")
+        except InputError as exc:
+            raise self._located(node, exc) from None
+
+    def _corrupt(self, node: Node, exc: CorruptEntry) -> None:
+        log.warning(
+            "cache entry %s of node '%s' (stage '%s') is corrupt: %s; discarded, recomputing",
+            exc.key, node.id, node.stage.name, exc.reason,
+        )
+        self.store.discard(exc.key)
+
+    def value(self, node_id: str, port: str) -> Any:
+        if (node_id, port) in self.values:
+            return self.values[(node_id, port)]
+        node = self.graph.nodes[node_id]
+        try:
+            value = self.store.load(self.infos[node_id], port)
+        except CorruptEntry as exc:
+            self._corrupt(node, exc)
+            self.compute(node, self.parts[node_id], "its cache entry was corrupt")
+            return self.values[(node_id, port)]
+        self.values[(node_id, port)] = value
+        return value
+
+    def compute(self, node: Node, parts: KeyParts, reason: str) -> None:
+        inputs = {port: self.value(ref.node, ref.output or "") for port, ref in node.inputs.items()}
+        for port, spec in node.stage.inputs.items():
+            inputs.setdefault(port, None)
+        start = time.perf_counter()
+        try:
+            outputs = node.stage(node.config, **inputs)
+        except InputError as exc:
+            raise self._located(node, exc) from None
+        except DagpipeError:
+            raise
+        except Exception as exc:
+            raise StageError(node.id, node.stage.name, exc, graph=node.file or self.graph.file) from exc
+        seconds = time.perf_counter() - start
+        provenance = {
+            "stage": node.stage.name,
+            "node": node.id,
+            "graph": self.graph.name,
+            "config": node.config_json,
+            "inputs": dict(parts.inputs),
+            "files": dict(parts.files),
+            "code": parts.code,
+            "versions": _library_versions(),
+            "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            "seconds": seconds,
+            "host": platform.node(),
+        }
+        self.infos[node.id] = self.store.put(parts.key, outputs, provenance)
+        for port, value in outputs.items():
+            self.values[(node.id, port)] = value
+        report = self.reports.get(node.id)
+        if report is not None:
+            report.status, report.seconds, report.reason = "ran", report.seconds + seconds, reason
+
+    def step(self, node_id: str, index: int) -> None:
+        node = self.graph.nodes[node_id]
+        start = time.perf_counter()
+        parts = self.key_for(node)
+        self.parts[node_id] = parts
+        key = parts.key
+        try:
+            info = self.store.lookup(key)
+        except CorruptEntry as exc:
+            self._corrupt(node, exc)
+            info = None
+        own = self.store.last_run(self.graph.name, node_id, any_graph=False)
+        record = own or self.store.last_run(self.graph.name, node_id)
+        report = NodeReport(node_id, node.stage.name, "cached", key=key)
+        self.reports[node_id] = report
+        if info is None:
+            reason = explain(parts, record, self.graph, node)
+            report.status = "running"
+            self.compute(node, parts, reason)
+        else:
+            self.infos[node_id] = info
+        report.seconds = time.perf_counter() - start
+        if own is None or own.get("key") != key:
+            self.store.record_run(self.graph.name, node_id, parts.as_record())
+        for ref in node.inputs.values():
+            self.remaining[ref.node] -= 1
+            if self.remaining[ref.node] == 0 and ref.node not in self.keep:
+                for k in [k for k in self.values if k[0] == ref.node]:
+                    del self.values[k]
+        if self.reporter is not None:
+            self.reporter(report, index, len(self.order))
+
+
+def _prepare(graph: Graph, targets: Iterable[str] | None) -> list[str]:
+    targets = list(targets) if targets is not None else None
+    if targets:
+        unknown = [t for t in targets if t not in graph.nodes]
+        if unknown:
+            from .graph import did_you_mean
+
+            raise GraphError(
+                [Problem(f"unknown target node{did_you_mean(t, graph.nodes)}", file="--target", node=t) for t in unknown]
+            )
+    return graph.order(targets or None)
+
+
+def _export(execution: _Execution, graph: Graph, names: Iterable[str], out_dir: Path) -> None:
+    from .errors import CacheError
+
+    index_path = out_dir / ".dagpipe-outputs.json"
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        try:
+            index = json.loads(index_path.read_text())
+        except (OSError, ValueError):
+            index = {}
+        changed = False
+        for node_id in names:
+            node = graph.nodes[node_id]
+            for port in node.stage.outputs:
+                name = node_id if len(node.stage.outputs) == 1 else f"{node_id}_{port}"
+                digest = execution.infos[node_id].digest(port)
+                previous = index.get(name)
+                if previous and previous["digest"] == digest and all((out_dir / f).is_file() for f in previous["files"]):
+                    continue
+                value = execution.value(node_id, port)
+                if value is None or not hasattr(value, "export"):
+                    continue
+                files = value.export(out_dir, name)
+                index[name] = {"digest": digest, "files": [os.path.relpath(f, out_dir) for f in files]}
+                changed = True
+        if changed:
+            tmp = index_path.with_name(f".{index_path.name}.{os.getpid()}.partial")
+            tmp.write_text(json.dumps(index, indent=1))
+            os.replace(tmp, index_path)
+    except OSError as exc:
+        raise CacheError(f"cannot write the outputs: {exc.strerror or exc}", path=str(out_dir)) from None
+
+
+def run(
+    graph: Graph,
+    cache: str | os.PathLike[str] | LocalZarrStore | None = None,
+    targets: Iterable[str] | None = None,
+    *,
+    out_dir: str | os.PathLike[str] | None = None,
+    reporter: Reporter | None = None,
+) -> RunResult:
+    """Run ``graph`` through the cache; only nodes whose keys miss are computed.
+
+    ``targets`` restricts the run to those nodes and what they need.
+    ``out_dir`` (when given) receives the exported final outputs: the
+    targets, or else the graph's ``outputs``.
+    """
+    store = cache if isinstance(cache, LocalZarrStore) else open_store(cache)
+    order = _prepare(graph, targets)
+    exports = list(targets) if targets else [n for n in graph.outputs if n in order]
+    execution = _Execution(graph, store, reporter, order, keep=set(exports))
+    for index, node_id in enumerate(order, start=1):
+        execution.step(node_id, index)
+    out = None
+    if out_dir is not None:
+        out = Path(out_dir)
+        _export(execution, graph, exports, out)
+    result = RunResult(graph, execution.reports, execution, out)
+    if out is not None:
+        summary = result.as_json()
+        try:
+            (out / "run.json").write_text(json.dumps(summary, indent=1, allow_nan=True))
+        except OSError as exc:
+            from .errors import CacheError
+
+            raise CacheError(f"cannot write run.json: {exc.strerror or exc}", path=str(out)) from None
+    return result
+
+
+def plan(
+    graph: Graph,
+    cache: str | os.PathLike[str] | LocalZarrStore | None = None,
+    targets: Iterable[str] | None = None,
+) -> list[NodeReport]:
+    """Which nodes a run would compute and why, without running anything.
+
+    A node downstream of one that would run cannot know its key yet (the
+    upstream output may come out bit-identical); it is reported as
+    ``would run?`` with the upstream node named.
+    """
+    store = cache if isinstance(cache, LocalZarrStore) else open_store(cache)
+    order = _prepare(graph, targets)
+    execution = _Execution(graph, store, None, order, keep=set())
+    reports = []
+    pending: set[str] = set()
+    for node_id in order:
+        node = graph.nodes[node_id]
+        unknown = [ref.node for ref in node.inputs.values() if ref.node in pending]
+        if unknown:
+            pending.add(node_id)
+            reports.append(NodeReport(node_id, node.stage.name, "would run?", reason=f"depends on '{unknown[0]}', which would run"))
+            continue
+        parts = execution.key_for(node)
+        try:
+            info = store.lookup(parts.key)
+        except CorruptEntry as exc:
+            info = None
+            reason = f"its cache entry is corrupt ({exc.reason})"
+        else:
+            reason = explain(parts, store.last_run(graph.name, node_id), graph, node)
+        if info is None:
+            pending.add(node_id)
+            reports.append(NodeReport(node_id, node.stage.name, "would run", key=parts.key, reason=reason))
+        else:
+            execution.infos[node_id] = info
+            reports.append(NodeReport(node_id, node.stage.name, "cached", key=parts.key))
+    return reports

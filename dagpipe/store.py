@@ -1,0 +1,355 @@
+"""The content-addressed cache: one zarr v3 group per stage computation.
+
+Layout under the cache root::
+
+    entries/<k[:2]>/<key>/    a zarr group: one array per stored array,
+                              attributes["dagpipe"] = outputs, digests,
+                              provenance and a manifest of file sizes
+    tmp/                      entries being written (``*.partial``)
+    nodes/<graph>/<node>.json the last run of each node (for ``plan``)
+    files/                    remembered digests of input files
+
+An entry is written under ``tmp/`` and renamed into place, so a process
+killed at any moment leaves either no entry or a complete one; a leftover
+``.partial`` directory is never read and is removed by ``gc``. Two writers of
+the same key both succeed: the second rename finds the entry present and
+throws its copy away. Reading checks the manifest (cheap) on lookup and the
+content digest of every output on load; a mismatch raises
+:class:`CorruptEntry`, and the runner discards the entry and recomputes.
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+import shutil
+import time
+import uuid
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterator, Mapping
+
+import numpy as np
+
+from .data import decode, encode
+from .errors import CacheError, DagpipeError
+from .hashing import FileDigests, canonical_json, digest_arrays, is_digest
+
+__all__ = ["Store", "LocalZarrStore", "EntryInfo", "CorruptEntry", "open_store"]
+
+FORMAT = 1
+_CHUNK_BYTES = 64 << 20
+_ANY_GRAPH = "@any"  # graph names are sanitised to [A-Za-z0-9_.-], so this cannot clash
+
+
+class CorruptEntry(DagpipeError):
+    """A stored entry failed a check; ``reason`` says which."""
+
+    def __init__(self, key: str, reason: str) -> None:
+        self.key = key
+        self.reason = reason
+        super().__init__(f"cache entry {key} is corrupt: {reason}")
+
+
+@dataclass(frozen=True)
+class EntryInfo:
+    """What an entry's metadata says, without reading its arrays."""
+
+    key: str
+    outputs: Mapping[str, Mapping[str, Any]]
+    provenance: Mapping[str, Any]
+    path: Path
+    nbytes: int
+
+    def digest(self, output: str) -> str:
+        return str(self.outputs[output]["digest"])
+
+
+class Store(ABC):
+    """What the runner needs of a cache. A miss is ``None``, never an exception."""
+
+    @property
+    @abstractmethod
+    def supports_writes(self) -> bool: ...
+
+    @abstractmethod
+    def lookup(self, key: str) -> EntryInfo | None:
+        """Metadata of ``key`` after a cheap check; raises :class:`CorruptEntry`."""
+
+    @abstractmethod
+    def load(self, info: EntryInfo, output: str) -> Any:
+        """One output's value, verified against its recorded digest."""
+
+    @abstractmethod
+    def put(self, key: str, outputs: Mapping[str, Any], provenance: Mapping[str, Any]) -> EntryInfo:
+        """Store ``outputs`` under ``key`` atomically and return the entry."""
+
+    @abstractmethod
+    def discard(self, key: str) -> None: ...
+
+    @abstractmethod
+    def entries(self) -> Iterator[EntryInfo]: ...
+
+
+def _entry_size(path: Path) -> int:
+    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file() and not p.is_symlink())
+
+
+def _os_error(exc: OSError, path: Path, doing: str) -> CacheError:
+    if exc.errno == errno.ENOSPC:
+        return CacheError(f"no space left on the device while {doing}; free space or point --cache elsewhere", path=str(path))
+    if exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
+        return CacheError(f"the cache is not writable while {doing}; fix its permissions or point --cache elsewhere", path=str(path))
+    return CacheError(f"{exc.strerror or exc} while {doing}", path=str(path))
+
+
+class LocalZarrStore(Store):
+    """A cache in a local directory (every worker of a cluster may share it)."""
+
+    def __init__(self, root: str | os.PathLike[str]) -> None:
+        self.root = Path(root).absolute()
+        self.files = FileDigests(self.root / "files")
+
+    @property
+    def supports_writes(self) -> bool:
+        return os.access(self.root if self.root.exists() else self.root.parent, os.W_OK)
+
+    def _entry_path(self, key: str) -> Path:
+        if not is_digest(key):
+            raise ValueError(f"not a cache key: {key!r}")
+        return self.root / "entries" / key[:2] / key
+
+    def lookup(self, key: str) -> EntryInfo | None:
+        info = self._read_info(key)
+        if info is not None:
+            try:
+                os.utime(info.path)  # last use, for gc by age
+            except OSError:
+                pass
+        return info
+
+    def _read_info(self, key: str) -> EntryInfo | None:
+        path = self._entry_path(key)
+        try:
+            text = (path / "zarr.json").read_text()
+        except FileNotFoundError:
+            if path.is_dir():
+                raise CorruptEntry(key, "its zarr.json metadata is missing") from None
+            return None
+        except OSError as exc:
+            raise CorruptEntry(key, f"metadata unreadable: {exc}") from None
+        try:
+            meta = json.loads(text)["attributes"]["dagpipe"]
+            outputs, provenance, manifest = meta["outputs"], meta["provenance"], meta["files"]
+            if meta["format"] != FORMAT or meta["key"] != key:
+                raise ValueError("format or key mismatch")
+        except (ValueError, KeyError, TypeError) as exc:
+            raise CorruptEntry(key, f"broken metadata ({exc})") from None
+        total = len(text)
+        for rel, size in manifest.items():
+            file = path / rel
+            try:
+                actual = file.lstat().st_size
+            except OSError:
+                raise CorruptEntry(key, f"file {rel} is missing") from None
+            if actual != size:
+                raise CorruptEntry(key, f"file {rel} has {actual} bytes, {size} were written")
+            total += actual
+        return EntryInfo(key, outputs, provenance, path, total)
+
+    def load(self, info: EntryInfo, output: str) -> Any:
+        record = info.outputs[output]
+        layout = record["layout"]
+        names = record["arrays"]
+        arrays: dict[str, np.ndarray] = {}
+        if names:  # values without arrays live wholly in the metadata
+            import zarr
+
+            try:
+                group = zarr.open_group(str(info.path), mode="r")
+                arrays = {name: np.asarray(group[name][...]) for name in names}
+            except Exception as exc:  # zarr and codecs raise many kinds on damaged chunks
+                raise CorruptEntry(info.key, f"output '{output}' cannot be read ({type(exc).__name__}: {exc})") from None
+        digest = digest_arrays(layout, arrays)
+        if digest != record["digest"]:
+            raise CorruptEntry(info.key, f"output '{output}' has digest {digest}, {record['digest']} was recorded")
+        return decode(layout, arrays)
+
+    def put(self, key: str, outputs: Mapping[str, Any], provenance: Mapping[str, Any]) -> EntryInfo:
+        import zarr
+        from zarr.codecs import BloscCodec
+
+        final = self._entry_path(key)
+        tmp_root = self.root / "tmp"
+        tmp = tmp_root / f"{key}.{os.getpid()}.{uuid.uuid4().hex[:8]}.partial"
+        try:
+            tmp_root.mkdir(parents=True, exist_ok=True)
+            group = zarr.open_group(str(tmp), mode="w")
+            records = {}
+            for port, value in outputs.items():
+                arrays, layout = encode(value, prefix=port)
+                for name, array in arrays.items():
+                    chunks = tuple(max(1, s) for s in array.shape)
+                    if array.nbytes > _CHUNK_BYTES and array.ndim:
+                        rows = max(1, int(array.shape[0] * _CHUNK_BYTES // array.nbytes))
+                        chunks = (rows, *chunks[1:])
+                    stored = group.create_array(
+                        name,
+                        shape=array.shape,
+                        dtype=array.dtype,
+                        chunks=chunks or (1,),
+                        compressors=BloscCodec(cname="lz4", clevel=5, shuffle="shuffle"),
+                        fill_value=0,
+                    )
+                    if array.size:
+                        stored[...] = array
+                records[port] = {
+                    "digest": digest_arrays(layout, arrays),
+                    "layout": layout,
+                    "arrays": sorted(arrays),
+                    "type": layout.get("type"),
+                }
+            manifest = {
+                p.relative_to(tmp).as_posix(): p.stat().st_size
+                for p in tmp.rglob("*")
+                if p.is_file() and p.relative_to(tmp).as_posix() != "zarr.json"
+            }
+            group.attrs["dagpipe"] = {
+                "format": FORMAT,
+                "key": key,
+                "outputs": records,
+                "provenance": dict(provenance),
+                "files": manifest,
+            }
+            final.parent.mkdir(parents=True, exist_ok=True)
+            try:
+                os.rename(tmp, final)
+            except OSError as exc:
+                if exc.errno not in (errno.EEXIST, errno.ENOTEMPTY):
+                    raise
+                shutil.rmtree(tmp, ignore_errors=True)  # another process stored it first
+        except OSError as exc:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise _os_error(exc, self.root, f"storing entry {key}") from None
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        info = self.lookup(key)
+        assert info is not None
+        return info
+
+    def discard(self, key: str) -> None:
+        path = self._entry_path(key)
+        if not path.exists():
+            return
+        trash = self.root / "tmp" / f"{key}.{os.getpid()}.{uuid.uuid4().hex[:8]}.discarded.partial"
+        try:
+            trash.parent.mkdir(parents=True, exist_ok=True)
+            os.rename(path, trash)
+        except FileNotFoundError:
+            return
+        except OSError as exc:
+            raise _os_error(exc, path, f"discarding entry {key}") from None
+        shutil.rmtree(trash, ignore_errors=True)
+
+    def entries(self) -> Iterator[EntryInfo]:
+        base = self.root / "entries"
+        if not base.is_dir():
+            return
+        for shard in sorted(base.iterdir()):
+            if shard.is_symlink() or not shard.is_dir():
+                continue
+            for path in sorted(shard.iterdir()):
+                if path.is_symlink() or not is_digest(path.name):
+                    continue
+                try:
+                    info = self._read_info(path.name)
+                except CorruptEntry:
+                    info = EntryInfo(path.name, {}, {"corrupt": True}, path, _entry_size(path))
+                if info is not None:
+                    yield info
+
+    # --- run records: the last run of each node, for explanations -------------
+
+    def _record_path(self, graph: str, node: str) -> Path:
+        safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in graph) or "_"
+        return self.root / "nodes" / safe / f"{node}.json"
+
+    def last_run(self, graph: str, node: str, *, any_graph: bool = True) -> dict[str, Any] | None:
+        """The last run of ``node`` in ``graph``, else (``any_graph``) of a node of that id in any graph."""
+        paths = [self._record_path(graph, node)]
+        if any_graph:
+            paths.append(self.root / "nodes" / _ANY_GRAPH / f"{node}.json")
+        for path in paths:
+            try:
+                return json.loads(path.read_text())
+            except (OSError, ValueError):
+                continue
+        return None
+
+    def record_run(self, graph: str, node: str, record: Mapping[str, Any]) -> None:
+        for path in (self._record_path(graph, node), self.root / "nodes" / _ANY_GRAPH / f"{node}.json"):
+            tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.partial")
+            try:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                tmp.write_text(canonical_json(record))
+                os.replace(tmp, path)
+            except OSError as exc:
+                tmp.unlink(missing_ok=True)
+                raise _os_error(exc, path, f"recording the run of node '{node}'") from None
+
+    # --- maintenance ---------------------------------------------------------------
+
+    def stale_partials(self, older_than_s: float = 0.0) -> list[Path]:
+        tmp = self.root / "tmp"
+        if not tmp.is_dir():
+            return []
+        now = time.time()
+        found = []
+        for path in tmp.iterdir():
+            if path.name.endswith(".partial") and not path.is_symlink():
+                try:
+                    if now - path.lstat().st_mtime >= older_than_s:
+                        found.append(path)
+                except FileNotFoundError:
+                    continue
+        return found
+
+    def gc(self, *, max_age_s: float | None = None, max_bytes: int | None = None, partial_age_s: float = 3600.0) -> tuple[list[EntryInfo], int]:
+        """Remove entries unused for ``max_age_s`` and then the least recently used
+        until the total fits ``max_bytes``; remove ``.partial`` leftovers older
+        than ``partial_age_s``. Never follows symbolic links. Returns the removed
+        entries and the bytes freed.
+        """
+        removed: list[EntryInfo] = []
+        freed = 0
+        for path in self.stale_partials(partial_age_s):
+            freed += _entry_size(path) if path.is_dir() else path.stat().st_size
+            shutil.rmtree(path, ignore_errors=True) if path.is_dir() else path.unlink(missing_ok=True)
+        entries = sorted(self.entries(), key=lambda e: e.path.lstat().st_mtime)
+        now = time.time()
+        keep = []
+        for info in entries:
+            if max_age_s is not None and now - info.path.lstat().st_mtime > max_age_s:
+                removed.append(info)
+            else:
+                keep.append(info)
+        if max_bytes is not None:
+            total = sum(e.nbytes for e in keep)
+            while keep and total > max_bytes:
+                oldest = keep.pop(0)
+                removed.append(oldest)
+                total -= oldest.nbytes
+        for info in removed:
+            self.discard(info.key)
+            freed += info.nbytes
+        return removed, freed
+
+
+def open_store(root: str | os.PathLike[str] | None) -> LocalZarrStore:
+    """The store at ``root``, ``$DAGPIPE_CACHE`` or ``./cache``."""
+    if root is None:
+        root = os.environ.get("DAGPIPE_CACHE") or "cache"
+    return LocalZarrStore(root)

@@ -1,0 +1,33 @@
+name: v1
+description: >
+  Version 1 (baseline): disparity -> depth -> masks with s_k > 0.7 ->
+  per-branch depth and point clouds, no refinement.
+nodes:
+  stereo:
+    stage: stereo
+    config: {sample: motorcycle}
+  disparity:
+    stage: sgbm
+    inputs: {stereo: stereo.pair}
+    config: {num_disparities: 128, block_size: 5, mode: sgbm_3way}
+  depth:
+    stage: depth
+    inputs: {disparity: disparity, stereo: stereo.pair}
+  segment:
+    stage: masks_from_file
+    inputs: {stereo: stereo.pair}
+    config: {sample: motorcycle}
+  score_filter:
+    stage: score_filter
+    inputs: {masks: segment}
+    config: {threshold: 0.7}
+  branch_depth:
+    stage: branch_depth
+    inputs: {depth: depth, masks: score_filter}
+  point_cloud:
+    stage: point_cloud
+    inputs: {branch_depths: branch_depth, stereo: stereo.pair}
+  metrics:
+    stage: metrics
+    inputs: {branch_depths: branch_depth}
+outputs: [depth, score_filter, point_cloud, metrics]

@@ -1,0 +1,1 @@
+"""Stereo and branch operations of the pipeline."""

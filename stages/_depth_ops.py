@@ -1,0 +1,948 @@
+"""Per-branch depth denoising: the statistical (V5) and robust (V6) pipelines.
+
+Every depth function works on one branch's bounding-box crop: ``depth`` is a
+2-D float array in millimetres with NaN where depth is invalid, ``mask`` a
+bool array of the same shape marking the branch's pixels. Statistics and
+windows use only *valid* pixels: in the mask and finite. Each function
+returns a new float32 array; pixels that are not valid come back unchanged,
+bit for bit, so NaN stays NaN and nothing outside the mask is touched or
+read. An empty mask, or one without valid depth, returns the input as
+float32. Where a statistic is degenerate (a zero MAD or standard deviation,
+a window with no other valid pixel) the affected pixels are left unchanged
+rather than divided by zero.
+
+V5 [Lin]_: :func:`iqr_outliers`, :func:`zscore_outliers`,
+:func:`local_outliers`, :func:`median_smooth`.
+V6 [Lin]_: :func:`mad_global`, :func:`spatial_consensus`, :func:`local_mad`,
+:func:`guided_filter` (with :func:`guidance_image`),
+:func:`adaptive_bilateral` (with :func:`branch_sigma_d`).
+
+Local medians and MADs of every stage come from one exact kernel,
+:func:`_local_stats`: the valid entries of each pixel's window are gathered,
+sorted, and the order statistics read off by vectorised binary search.
+
+References
+----------
+.. [Lin] Y. Lin, B. Xue, M. Zhang, S. Schofield, R. Green, "Progressive
+   Per-Branch Depth Optimization for DEFOM-Stereo and SAM3", sections
+   "Version 5" and "Version 6".
+.. [Leys13] C. Leys, C. Ley, O. Klein, P. Bernard, L. Licata, "Detecting
+   outliers: Do not use standard deviation around the mean, use absolute
+   deviation around the median", J. Exp. Soc. Psychol. 49(4), 2013.
+.. [IH93] B. Iglewicz, D. C. Hoaglin, "How to Detect and Handle Outliers",
+   ASQC Quality Press, 1993.
+.. [He13] K. He, J. Sun, X. Tang, "Guided Image Filtering", IEEE TPAMI
+   35(6), 2013.
+.. [TM98] C. Tomasi, R. Manduchi, "Bilateral Filtering for Gray and Color
+   Images", ICCV 1998.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from typing import Literal, NamedTuple
+
+import cv2
+import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
+from numpy.typing import ArrayLike, NDArray
+
+__all__ = [
+    "adaptive_bilateral",
+    "branch_sigma_d",
+    "guidance_image",
+    "guided_filter",
+    "iqr_outliers",
+    "local_mad",
+    "local_outliers",
+    "mad_global",
+    "median_smooth",
+    "spatial_consensus",
+    "zscore_outliers",
+]
+
+FloatImage = NDArray[np.float32]
+BoolImage = NDArray[np.bool_]
+
+# sigma = 1.4826 * MAD for normal data; 0.6745 is its reciprocal (paper's Eqs.).
+_MAD_TO_SIGMA = 1.4826
+_MODIFIED_Z = 0.6745
+# Size of one block of gathered windows in the local-statistics kernel: it
+# bounds the temporaries and keeps the per-row look-ups in cache.
+_BLOCK_BYTES = 2**22
+# Stand-in value of invalid pixels in the bilateral filter: its distance to
+# any valid (normalised) depth is so large that exp(-d^2) underflows to
+# exactly 0, while d^2 ~ 1e36 still fits in float32.
+_FAR = np.float32(1e18)
+
+
+# --------------------------------------------------------------- validation
+
+
+def _check_number(
+    name: str, value: float, *, minimum: float, inclusive: bool = False
+) -> float:
+    """Return ``value`` as float if it is a finite real above ``minimum``."""
+    ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(
+        value, bool
+    )
+    if ok:
+        number = float(value)
+        ok = math.isfinite(number) and (
+            number >= minimum if inclusive else number > minimum
+        )
+    if not ok:
+        bound = ">=" if inclusive else ">"
+        raise ValueError(f"{name} must be a finite number {bound} {minimum}, got {value!r}")
+    return number
+
+
+def _check_int(name: str, value: int, *, minimum: int, odd: bool = False) -> int:
+    """Return ``value`` if it is an integer >= ``minimum`` (and odd if asked)."""
+    ok = isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+    if not ok or value < minimum or (odd and value % 2 == 0):
+        kind = "an odd integer" if odd else "an integer"
+        raise ValueError(f"{name} must be {kind} >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def _prepare(depth: ArrayLike, mask: ArrayLike) -> tuple[FloatImage, BoolImage]:
+    """Validate a branch crop; return a float32 copy of it and its valid pixels."""
+    depth = np.asarray(depth)
+    mask = np.asarray(mask)
+    if depth.ndim != 2:
+        raise ValueError(f"depth must be a 2-D array, got shape {depth.shape}")
+    if not np.issubdtype(depth.dtype, np.floating):
+        raise ValueError(f"depth must be a floating-point array, got dtype {depth.dtype}")
+    if mask.dtype != np.bool_:
+        raise ValueError(f"mask must be a bool array, got dtype {mask.dtype}")
+    if mask.shape != depth.shape:
+        raise ValueError(
+            f"mask must have the shape of depth {depth.shape}, got {mask.shape}"
+        )
+    out = depth.astype(np.float32, copy=True)
+    return out, mask & np.isfinite(out)
+
+
+# ------------------------------------------------------- global statistics
+
+
+def _median_mad(values: NDArray[np.float64]) -> tuple[float, float]:
+    """Median and median absolute deviation of a 1-D array (Eq. mad)."""
+    median = float(np.median(values))
+    return median, float(np.median(np.abs(values - median)))
+
+
+Detector = Callable[[NDArray[np.float64]], tuple[NDArray[np.bool_], float]]
+
+
+def _replace_rounds(
+    depth: ArrayLike, mask: ArrayLike, detect: Detector, max_rounds: int
+) -> FloatImage:
+    """Replace flagged valid pixels, recomputing the statistics each round.
+
+    ``detect`` maps the current valid depths to (flags, replacement value);
+    rounds stop early once it flags nothing.
+    """
+    out, valid = _prepare(depth, mask)
+    if not valid.any():
+        return out
+    values = out[valid].astype(np.float64)
+    for _ in range(max_rounds):
+        flagged, replacement = detect(values)
+        if not flagged.any():
+            break
+        values[flagged] = replacement
+    out[valid] = values
+    return out
+
+
+def iqr_outliers(
+    depth: ArrayLike, mask: ArrayLike, *, alpha: float = 1.5, max_rounds: int = 3
+) -> FloatImage:
+    r"""V5 phase 1: multi-round interquartile-range outlier removal.
+
+    Parameters
+    ----------
+    depth : (M, N) ndarray of float
+        Branch crop of depth in mm, NaN where invalid.
+    mask : (M, N) ndarray of bool
+        The branch's pixels.
+    alpha : float, optional
+        Fence multiplier :math:`\alpha` (> 0).
+    max_rounds : int, optional
+        Maximum number of rounds :math:`T` (>= 1).
+
+    Returns
+    -------
+    (M, N) ndarray of float32
+        Depth with outliers replaced by the branch median.
+
+    Notes
+    -----
+    Over the branch's valid depths, Eq. (iqr) of [Lin]_ flags
+
+    .. math:: Z_i < Q_1 - \alpha\,\mathrm{IQR} \;\lor\; Z_i > Q_3 + \alpha\,\mathrm{IQR},
+              \qquad \mathrm{IQR} = Q_3 - Q_1
+
+    and replaces flagged pixels with the branch median :math:`\tilde Z`.
+    Quartiles use linear interpolation (``numpy.percentile``'s default).
+    Each round recomputes :math:`Q_1, Q_3, \tilde Z` on the values left by
+    the previous one; rounds stop when nothing is flagged. An IQR of 0 is
+    not degenerate here (the rule divides by nothing): values off the
+    plateau are then replaced.
+    """
+    alpha = _check_number("alpha", alpha, minimum=0.0)
+    max_rounds = _check_int("max_rounds", max_rounds, minimum=1)
+
+    def detect(values: NDArray[np.float64]) -> tuple[NDArray[np.bool_], float]:
+        q1, median, q3 = np.percentile(values, (25.0, 50.0, 75.0))
+        fence = alpha * (q3 - q1)
+        return (values < q1 - fence) | (values > q3 + fence), float(median)
+
+    return _replace_rounds(depth, mask, detect, max_rounds)
+
+
+def zscore_outliers(
+    depth: ArrayLike,
+    mask: ArrayLike,
+    *,
+    threshold: float = 2.0,
+    replace: Literal["median", "mean"] = "median",
+) -> FloatImage:
+    r"""V5 phase 2: z-score outlier replacement.
+
+    Parameters
+    ----------
+    depth : (M, N) ndarray of float
+        Branch crop of depth in mm, NaN where invalid.
+    mask : (M, N) ndarray of bool
+        The branch's pixels.
+    threshold : float, optional
+        z-score above which a pixel is an outlier (> 0).
+    replace : {"median", "mean"}, optional
+        Value written into outliers. The paper does not say; the default is
+        the branch median because the mean is pulled towards the very
+        outliers being replaced, while the median is not (50% breakdown).
+
+    Returns
+    -------
+    (M, N) ndarray of float32
+        Depth with outliers replaced.
+
+    Notes
+    -----
+    Eq. (zscore) of [Lin]_, one pass over the branch's valid depths:
+
+    .. math:: z_i = \frac{|Z_i - \bar Z|}{\sigma}, \qquad \text{outlier if } z_i > 2,
+
+    with the population standard deviation (ddof = 0). If
+    :math:`\sigma = 0` the branch is returned unchanged.
+    """
+    threshold = _check_number("threshold", threshold, minimum=0.0)
+    if replace not in ("median", "mean"):
+        raise ValueError(f"replace must be 'median' or 'mean', got {replace!r}")
+
+    def detect(values: NDArray[np.float64]) -> tuple[NDArray[np.bool_], float]:
+        mean = float(values.mean())
+        spread = threshold * float(values.std())
+        if not spread > 0:
+            return np.zeros(values.shape, dtype=bool), mean
+        value = float(np.median(values)) if replace == "median" else mean
+        return np.abs(values - mean) > spread, value
+
+    return _replace_rounds(depth, mask, detect, 1)
+
+
+def mad_global(
+    depth: ArrayLike, mask: ArrayLike, *, tau_mad: float = 3.5, max_rounds: int = 3
+) -> FloatImage:
+    r"""V6 stage 1: multi-round global MAD outlier removal.
+
+    Parameters
+    ----------
+    depth : (M, N) ndarray of float
+        Branch crop of depth in mm, NaN where invalid.
+    mask : (M, N) ndarray of bool
+        The branch's pixels.
+    tau_mad : float, optional
+        Modified z-score threshold :math:`\tau_\mathrm{MAD}` (> 0).
+    max_rounds : int, optional
+        Maximum number of rounds :math:`T` (>= 1).
+
+    Returns
+    -------
+    (M, N) ndarray of float32
+        Depth with outliers replaced by the branch median.
+
+    Notes
+    -----
+    Eqs. (mad) and (modified_z) of [Lin]_ ([Leys13]_, [IH93]_):
+
+    .. math:: \mathrm{MAD} = \operatorname{median}|Z_i - \tilde Z|, \qquad
+              m_i = \frac{0.6745\,|Z_i - \tilde Z|}{\mathrm{MAD}},
+
+    pixels with :math:`m_i > \tau_\mathrm{MAD}` get :math:`\tilde Z`;
+    statistics are recomputed each round until nothing is flagged. A round
+    that finds MAD = 0 (more than half the pixels share one value) stops
+    and leaves the remaining pixels unchanged.
+    """
+    tau_mad = _check_number("tau_mad", tau_mad, minimum=0.0)
+    max_rounds = _check_int("max_rounds", max_rounds, minimum=1)
+
+    def detect(values: NDArray[np.float64]) -> tuple[NDArray[np.bool_], float]:
+        median, mad = _median_mad(values)
+        if not mad > 0:
+            return np.zeros(values.shape, dtype=bool), median
+        return _MODIFIED_Z * np.abs(values - median) > tau_mad * mad, median
+
+    return _replace_rounds(depth, mask, detect, max_rounds)
+
+
+# ------------------------------------------------- local-statistics kernel
+
+
+class _LocalStats(NamedTuple):
+    """Window statistics at the valid pixels, in row-major (``nonzero``) order."""
+
+    median: NDArray[np.float32]
+    mad: NDArray[np.float32] | None
+    count: NDArray[np.intp]
+    in_band: NDArray[np.intp] | None
+
+
+def _search(
+    keep_going: Callable[[NDArray[np.intp]], NDArray[np.bool_]],
+    lo: NDArray[np.intp],
+    hi: NDArray[np.intp],
+) -> NDArray[np.intp]:
+    """Per row, the first ``j`` in ``[lo, hi)`` where ``keep_going(j)`` is False.
+
+    ``keep_going`` must be True on a prefix of each row's range and False
+    after it; rows where it never turns False get ``hi``. It is also called
+    with indices outside a row's range, whose answers are discarded.
+    """
+    found = lo.copy()
+    span = int((hi - lo).max(initial=0))
+    step = 1 << max(span.bit_length() - 1, 0)
+    while step:
+        candidate = found + step
+        found += step * ((candidate <= hi) & keep_going(candidate - 1))
+        step >>= 1
+    return found
+
+
+def _local_stats(
+    values: FloatImage,
+    valid: BoolImage,
+    window: int,
+    *,
+    with_mad: bool = True,
+    band: float | None = None,
+) -> _LocalStats:
+    r"""Exact median, MAD and band count over each valid pixel's window.
+
+    For every valid pixel :math:`i`, over the valid pixels :math:`j` of the
+    ``window`` x ``window`` square centred on it (the centre included):
+    :math:`\tilde Z_i = \operatorname{median} Z_j`,
+    :math:`\mathrm{MAD}_i = \operatorname{median}|Z_j - \tilde Z_i|` and, if
+    ``band`` is given, the number of :math:`j` with
+    :math:`|Z_j - \tilde Z_i| \le \mathrm{band}\cdot\mathrm{MAD}_i`. An even
+    number of entries takes the mean of the two middle ones, as
+    ``numpy.median`` does.
+
+    Windows are gathered with invalid entries set to +inf and sorted, so
+    each row holds its ``count`` valid values first. The median is read off
+    directly; the k-th smallest deviation is the smallest maximum deviation
+    over runs of k consecutive sorted values, found by binary search on the
+    run start, and band counts are binary searches too, so only one sort is
+    needed per window. Rows are processed in blocks of at most
+    ``_BLOCK_BYTES``.
+    """
+    radius = window // 2
+    size = window * window
+    ys, xs = np.nonzero(valid)
+    padded = np.pad(
+        np.where(valid, values, np.inf).astype(np.float32), radius, constant_values=np.inf
+    )
+    # columns[y, x] holds the window's column of pixels above-to-below padded
+    # pixel (y + radius, x), so a whole window is one contiguous run of
+    # columns[y, x:x + window] and gathering it is a plain row copy.
+    columns = np.ascontiguousarray(sliding_window_view(padded, window, axis=0)[:, :, :])
+    windows = np.lib.stride_tricks.as_strided(
+        columns,
+        shape=(*valid.shape, size),
+        strides=(columns.strides[0], columns.strides[1], columns.itemsize),
+        writeable=False,
+    )
+    count = np.rint(_box_sum(valid.astype(np.float64), window)[valid]).astype(np.intp)
+    n = ys.size
+    median = np.empty(n, dtype=np.float32)
+    mad = np.empty(n, dtype=np.float32) if with_mad else None
+    in_band = np.empty(n, dtype=np.intp) if band is not None else None
+    step = max(1, _BLOCK_BYTES // (4 * size))
+    for start in range(0, n, step):
+        block = slice(start, start + step)
+        ordered = windows[ys[block], xs[block]]
+        ordered.sort(axis=1)
+        flat = ordered.reshape(-1)
+        row_start = np.arange(0, flat.size, size)
+
+        def at(j: NDArray[np.intp]) -> NDArray[np.float32]:
+            # Indices just outside a row only come from rows whose answer
+            # is discarded; clipping keeps them inside the block.
+            return flat.take(row_start + j, mode="clip")
+
+        c = count[block]
+        zeros = np.zeros(c.size, dtype=np.intp)
+        med = np.float32(0.5) * (at((c - 1) // 2) + at(c // 2))
+        median[block] = med
+        if mad is None:
+            continue
+
+        # The h values nearest the median form a run of consecutive sorted
+        # values; along the run start, the start's deviation falls and the
+        # end's rises, so the best run is where they cross. h is the lower
+        # middle rank; even counts also need the next nearest value, which
+        # lies just outside that run.
+        h = (c + 1) // 2
+        last = c - h
+
+        def spread(j: NDArray[np.intp]) -> NDArray[np.float32]:
+            return np.maximum(med - at(j), at(j + h - 1) - med)
+
+        cross = _search(lambda j: at(j + h - 1) - med < med - at(j), zeros, last + 1)
+        before, after = np.maximum(cross - 1, 0), np.minimum(cross, last)
+        spread_before, spread_after = spread(before), spread(after)
+        run_start = np.where(spread_before <= spread_after, before, after)
+        mad_block = np.minimum(spread_before, spread_after)
+        even = c % 2 == 0
+        if even.any():
+            outside = np.minimum(
+                np.where(run_start > 0, med - at(run_start - 1), np.inf),
+                np.where(run_start + h < c, at(run_start + h) - med, np.inf),
+            )
+            mad_block = np.where(even, np.float32(0.5) * (mad_block + outside), mad_block)
+        mad[block] = mad_block
+        if in_band is not None:
+            limit = np.float32(band) * mad_block
+            below = _search(lambda j: med - at(j) > limit, zeros, c)
+            within = _search(lambda j: at(j) - med <= limit, zeros, c)
+            in_band[block] = within - below
+    return _LocalStats(median, mad, count, in_band)
+
+
+def _box_sum(image: NDArray[np.float64], window: int) -> NDArray[np.float64]:
+    """Sum over each pixel's ``window`` x ``window`` square, zero outside."""
+    return cv2.boxFilter(
+        image, -1, (window, window), normalize=False, borderType=cv2.BORDER_CONSTANT
+    )
+
+
+# ----------------------------------------------------------- local filters
+
+
+def local_outliers(
+    depth: ArrayLike, mask: ArrayLike, *, window: int = 7, beta: float = 2.0
+) -> FloatImage:
+    r"""V5 phase 3: local spatial outliers against the local median.
+
+    Parameters
+    ----------
+    depth : (M, N) ndarray of float
+        Branch crop of depth in mm, NaN where invalid.
+    mask : (M, N) ndarray of bool
+        The branch's pixels.
+    window : int, optional
+        Odd side of the square window (>= 1).
+    beta : float, optional
+        Multiplier :math:`\beta` of the local standard deviation (> 0).
+
+    Returns
+    -------
+    (M, N) ndarray of float32
+        Depth with local outliers replaced by their local median.
+
+    Notes
+    -----
+    Eq. (local_outlier) of [Lin]_:
+
+    .. math:: |Z_i - \tilde Z_i^\mathrm{loc}| > \beta\,\sigma_i^\mathrm{loc}.
+
+    :math:`\sigma^\mathrm{loc}` is the population standard deviation from
+    normalised box filters (sums of :math:`Z` and :math:`Z^2` over the
+    window's valid pixels divided by their count, centre included);
+    :math:`\tilde Z^\mathrm{loc}` is the exact median of the same pixels.
+    Statistics come from the input, so replacements do not cascade. Pixels
+    with :math:`\sigma^\mathrm{loc} = 0` are left unchanged.
+    """
+    window = _check_int("window", window, minimum=1, odd=True)
+    beta = _check_number("beta", beta, minimum=0.0)
+    out, valid = _prepare(depth, mask)
+    if not valid.any():
+        return out
+    values = out[valid]
+    # Centring on the branch median keeps E[Z^2] - E[Z]^2 well conditioned.
+    centred = np.where(valid, out.astype(np.float64) - float(np.median(values)), 0.0)
+    count = _box_sum(valid.astype(np.float64), window)[valid]
+    mean = _box_sum(centred, window)[valid] / count
+    mean_sq = _box_sum(centred * centred, window)[valid] / count
+    sigma = np.sqrt(np.maximum(mean_sq - mean * mean, 0.0))
+    median = _local_stats(out, valid, window, with_mad=False).median
+    flagged = (sigma > 0) & (np.abs(values - median) > beta * sigma)
+    values[flagged] = median[flagged]
+    out[valid] = values
+    return out
+
+
+def median_smooth(depth: ArrayLike, mask: ArrayLike, *, window: int = 5) -> FloatImage:
+    r"""V5 phase 4: median filter restricted to the branch.
+
+    Parameters
+    ----------
+    depth : (M, N) ndarray of float
+        Branch crop of depth in mm, NaN where invalid.
+    mask : (M, N) ndarray of bool
+        The branch's pixels.
+    window : int, optional
+        Odd side of the square window (>= 1).
+
+    Returns
+    -------
+    (M, N) ndarray of float32
+        Every valid pixel replaced by the exact median of the valid pixels
+        in its window (centre included; even counts average the two middle
+        values).
+    """
+    window = _check_int("window", window, minimum=1, odd=True)
+    out, valid = _prepare(depth, mask)
+    if valid.any():
+        out[valid] = _local_stats(out, valid, window, with_mad=False).median
+    return out
+
+
+def spatial_consensus(
+    depth: ArrayLike,
+    mask: ArrayLike,
+    *,
+    window: int = 11,
+    gamma: float = 2.0,
+    min_consensus: float = 0.3,
+    consensus: Literal["window", "neighbours"] = "window",
+) -> FloatImage:
+    r"""V6 stage 2: spatial density consensus.
+
+    Parameters
+    ----------
+    depth : (M, N) ndarray of float
+        Branch crop of depth in mm, NaN where invalid.
+    mask : (M, N) ndarray of bool
+        The branch's pixels.
+    window : int, optional
+        Odd side of the square window (>= 1).
+    gamma : float, optional
+        Consistency multiplier :math:`\gamma` (> 0).
+    min_consensus : float, optional
+        Consensus ratio :math:`\rho` needed to call an inconsistent pixel
+        an isolated outlier, in [0, 1].
+    consensus : {"window", "neighbours"}, optional
+        Which neighbours count towards :math:`\rho_i` (see Notes).
+
+    Returns
+    -------
+    (M, N) ndarray of float32
+        Depth with isolated outliers replaced by their local median.
+
+    Notes
+    -----
+    Eqs. (local_sigma) and (consistent) of [Lin]_: over the valid pixels of
+    the window centred on :math:`i`, :math:`\tilde Z_i^\mathrm{loc}` is the
+    median and :math:`\hat\sigma_i = 1.4826\,\mathrm{MAD}_i^\mathrm{loc}`;
+    :math:`i` is consistent if
+    :math:`|Z_i - \tilde Z_i^\mathrm{loc}| \le \gamma\,\hat\sigma_i`.
+    "The fraction of neighbours satisfying Eq. (consistent)" is read in one
+    of two ways:
+
+    * ``"window"`` (default): :math:`\rho_i` is the fraction of the valid
+      neighbours :math:`j \ne i` in :math:`i`'s window with
+      :math:`|Z_j - \tilde Z_i^\mathrm{loc}| \le \gamma\,\hat\sigma_i`,
+      i.e. that agree with the window's own robust model.
+    * ``"neighbours"``: :math:`\rho_i` is the fraction of those neighbours
+      that are consistent with *their own* windows.
+
+    :math:`i` is replaced by :math:`\tilde Z_i^\mathrm{loc}` if it is
+    inconsistent while :math:`\rho_i \ge` ``min_consensus``. Pixels whose
+    local MAD is 0, or with no valid neighbour, are left unchanged. A real
+    depth step survives because near it each side still holds the window
+    median and spread of its own plane.
+    """
+    window = _check_int("window", window, minimum=1, odd=True)
+    gamma = _check_number("gamma", gamma, minimum=0.0)
+    min_consensus = _check_number("min_consensus", min_consensus, minimum=0.0, inclusive=True)
+    if min_consensus > 1:
+        raise ValueError(f"min_consensus must be <= 1, got {min_consensus!r}")
+    if consensus not in ("window", "neighbours"):
+        raise ValueError(f"consensus must be 'window' or 'neighbours', got {consensus!r}")
+    out, valid = _prepare(depth, mask)
+    if not valid.any():
+        return out
+    band = gamma * _MAD_TO_SIGMA
+    stats = _local_stats(out, valid, window, band=band if consensus == "window" else None)
+    assert stats.mad is not None
+    values = out[valid]
+    consistent = np.abs(values - stats.median) <= np.float32(band) * stats.mad
+    neighbours = stats.count - 1
+    if consensus == "window":
+        assert stats.in_band is not None
+        agreeing = stats.in_band - consistent
+    else:
+        consistent_image = np.zeros(out.shape, dtype=np.float64)
+        consistent_image[valid] = consistent
+        agreeing = np.rint(_box_sum(consistent_image, window)[valid]).astype(np.intp)
+        agreeing -= consistent
+    flagged = (
+        ~consistent
+        & (stats.mad > 0)
+        & (neighbours > 0)
+        & (agreeing >= min_consensus * neighbours)
+    )
+    values[flagged] = stats.median[flagged]
+    out[valid] = values
+    return out
+
+
+def local_mad(
+    depth: ArrayLike, mask: ArrayLike, *, window: int = 7, tau_l: float = 3.0
+) -> FloatImage:
+    r"""V6 stage 3: local MAD outlier replacement.
+
+    Parameters
+    ----------
+    depth : (M, N) ndarray of float
+        Branch crop of depth in mm, NaN where invalid.
+    mask : (M, N) ndarray of bool
+        The branch's pixels.
+    window : int, optional
+        Odd side of the square window (>= 1).
+    tau_l : float, optional
+        Threshold :math:`\tau_L` in robust standard deviations (> 0).
+
+    Returns
+    -------
+    (M, N) ndarray of float32
+        Depth with local outliers replaced by their local median.
+
+    Notes
+    -----
+    Eq. (local_mad) of [Lin]_, statistics over the window's valid pixels
+    (centre included):
+
+    .. math:: |Z_i - \tilde Z_i^\mathrm{loc}| > \tau_L \cdot 1.4826 \cdot
+              \mathrm{MAD}_i^\mathrm{loc}.
+
+    Pixels whose local MAD is 0 are left unchanged.
+    """
+    window = _check_int("window", window, minimum=1, odd=True)
+    tau_l = _check_number("tau_l", tau_l, minimum=0.0)
+    out, valid = _prepare(depth, mask)
+    if not valid.any():
+        return out
+    stats = _local_stats(out, valid, window)
+    assert stats.mad is not None
+    values = out[valid]
+    limit = np.float32(tau_l * _MAD_TO_SIGMA) * stats.mad
+    flagged = (stats.mad > 0) & (np.abs(values - stats.median) > limit)
+    values[flagged] = stats.median[flagged]
+    out[valid] = values
+    return out
+
+
+# ----------------------------------------------------------- guided filter
+
+
+def guidance_image(
+    image: ArrayLike, *, weights: Sequence[float] = (0.4, 0.3, 0.15, 0.15)
+) -> FloatImage:
+    r"""Multi-channel guidance for :func:`guided_filter` (V6 stage 4).
+
+    Parameters
+    ----------
+    image : (H, W, 3) ndarray of uint8
+        RGB image.
+    weights : sequence of 4 float, optional
+        Weights of grayscale, CIELAB L, a and b; non-negative with a
+        positive sum.
+
+    Returns
+    -------
+    (H, W) ndarray of float32
+        Guidance in [0, 1].
+
+    Notes
+    -----
+    [Lin]_ combines grayscale intensity and CIELAB L, a, b with weights
+    [0.4, 0.3, 0.15, 0.15]. Each channel is first brought to [0, 1]
+    (gray/255, L/100, (a+128)/255, (b+128)/255) and the weights are divided
+    by their sum, so the guidance is always in [0, 1]: the guided filter's
+    :math:`\epsilon = 0.01` is only meaningful relative to such a guidance,
+    as in [He13]_. Gray is ITU-R BT.601 luma; Lab is OpenCV's sRGB (D65)
+    conversion.
+    """
+    image = np.asarray(image)
+    if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
+        raise ValueError(
+            f"image must be an (H, W, 3) uint8 RGB array, got shape {image.shape} "
+            f"and dtype {image.dtype}"
+        )
+    try:
+        w = np.asarray(weights, dtype=np.float64)
+    except (TypeError, ValueError):
+        w = np.full(1, np.nan)
+    if w.shape != (4,) or not np.all(np.isfinite(w)) or np.any(w < 0) or not w.sum() > 0:
+        raise ValueError(
+            f"weights must be 4 finite non-negative numbers with a positive sum, "
+            f"got {weights!r}"
+        )
+    rgb = image.astype(np.float32) / np.float32(255)
+    gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+    lab = cv2.cvtColor(rgb, cv2.COLOR_RGB2Lab)
+    channels = (
+        gray,
+        lab[..., 0] / np.float32(100),
+        (lab[..., 1] + np.float32(128)) / np.float32(255),
+        (lab[..., 2] + np.float32(128)) / np.float32(255),
+    )
+    w = w / w.sum()
+    guidance = sum(np.float32(wk) * ch for wk, ch in zip(w, channels))
+    return np.asarray(guidance, dtype=np.float32)
+
+
+def guided_filter(
+    depth: ArrayLike,
+    mask: ArrayLike,
+    guidance: ArrayLike,
+    *,
+    radius: int = 4,
+    eps: float = 0.01,
+) -> FloatImage:
+    r"""V6 stage 4: guided filter restricted to the branch.
+
+    Parameters
+    ----------
+    depth : (M, N) ndarray of float
+        Branch crop of depth in mm, NaN where invalid.
+    mask : (M, N) ndarray of bool
+        The branch's pixels.
+    guidance : (M, N) ndarray of float
+        Guidance crop, normally from :func:`guidance_image` (in [0, 1]).
+    radius : int, optional
+        Window radius :math:`r` (>= 1); windows are (2r+1) x (2r+1).
+    eps : float, optional
+        Regularisation :math:`\epsilon` (>= 0), in squared guidance units.
+
+    Returns
+    -------
+    (M, N) ndarray of float32
+        Filtered depth.
+
+    Notes
+    -----
+    Eqs. (guided_filter) and (guided_coeff) of [Lin]_, after [He13]_:
+
+    .. math:: a_k = \frac{\overline{Ip}_k - \bar I_k \bar p_k}{\sigma_k^2 + \epsilon},
+              \quad b_k = \bar p_k - a_k \bar I_k, \quad
+              q_i = \bar a_i I_i + \bar b_i.
+
+    Every mean is a masked box mean: over the valid pixels of the window
+    only (normalised convolution), and :math:`\bar a_i, \bar b_i` average
+    the coefficients of the windows centred on valid pixels. Depth is
+    centred on the branch median for conditioning (the filter is
+    shift-equivariant). With ``eps = 0`` a window of flat guidance
+    (:math:`\sigma_k^2 = 0`, hence zero covariance) takes :math:`a_k = 0`,
+    the :math:`\epsilon \to 0^+` limit.
+    """
+    radius = _check_int("radius", radius, minimum=1)
+    eps = _check_number("eps", eps, minimum=0.0, inclusive=True)
+    out, valid = _prepare(depth, mask)
+    guide = np.asarray(guidance, dtype=np.float64)
+    if guide.shape != out.shape:
+        raise ValueError(
+            f"guidance must have the shape of depth {out.shape}, got {guide.shape}"
+        )
+    if not np.all(np.isfinite(guide[valid])):
+        raise ValueError("guidance must be finite on the branch's valid pixels")
+    if not valid.any():
+        return out
+    size = 2 * radius + 1
+    weight = valid.astype(np.float64)
+    count = _box_sum(weight, size)
+    inside = count > 0
+
+    def masked_mean(image: NDArray[np.float64]) -> NDArray[np.float64]:
+        return np.divide(
+            _box_sum(image, size), count, out=np.zeros_like(count), where=inside
+        )
+
+    shift = float(np.median(out[valid]))
+    guide_v = np.where(valid, guide, 0.0)
+    depth_v = np.where(valid, out.astype(np.float64) - shift, 0.0)
+    mean_i = masked_mean(guide_v)
+    mean_p = masked_mean(depth_v)
+    covariance = masked_mean(guide_v * depth_v) - mean_i * mean_p
+    variance = np.maximum(masked_mean(guide_v * guide_v) - mean_i * mean_i, 0.0)
+    denominator = variance + eps
+    a = np.divide(
+        covariance, denominator, out=np.zeros_like(covariance), where=denominator > 0
+    )
+    b = mean_p - a * mean_i
+    mean_a = masked_mean(a * weight)[valid]
+    mean_b = masked_mean(b * weight)[valid]
+    out[valid] = mean_a * guide[valid] + mean_b + shift
+    return out
+
+
+# ------------------------------------------------------ adaptive bilateral
+
+
+def branch_sigma_d(depth: ArrayLike, mask: ArrayLike, *, alpha_d: float = 1.5) -> float:
+    r"""Depth-range bandwidth of :func:`adaptive_bilateral` for one branch.
+
+    Parameters
+    ----------
+    depth : (M, N) ndarray of float
+        Branch crop of depth in mm, NaN where invalid.
+    mask : (M, N) ndarray of bool
+        The branch's pixels.
+    alpha_d : float, optional
+        Multiplier :math:`\alpha_d` (> 0).
+
+    Returns
+    -------
+    float
+        :math:`\sigma_d = \alpha_d \cdot 1.4826 \cdot \mathrm{MAD}` in mm
+        (Eq. adaptive_sigma of [Lin]_) over the branch's valid depths; NaN
+        if it has none.
+    """
+    alpha_d = _check_number("alpha_d", alpha_d, minimum=0.0)
+    out, valid = _prepare(depth, mask)
+    return _sigma_d(out[valid], alpha_d)
+
+
+def _sigma_d(values: NDArray[np.float32], alpha_d: float) -> float:
+    if values.size == 0:
+        return math.nan
+    return alpha_d * _MAD_TO_SIGMA * _median_mad(values.astype(np.float64))[1]
+
+
+def adaptive_bilateral(
+    depth: ArrayLike,
+    mask: ArrayLike,
+    *,
+    alpha_d: float = 1.5,
+    sigma_s: float = 7.0,
+    radius: int | None = None,
+    footprint: Literal["disc", "square"] = "disc",
+) -> FloatImage:
+    r"""V6 stage 5: bilateral filter with a per-branch depth bandwidth.
+
+    Parameters
+    ----------
+    depth : (M, N) ndarray of float
+        Branch crop of depth in mm, NaN where invalid.
+    mask : (M, N) ndarray of bool
+        The branch's pixels.
+    alpha_d : float, optional
+        Multiplier :math:`\alpha_d` of the branch's robust sigma (> 0).
+    sigma_s : float, optional
+        Spatial bandwidth :math:`\sigma_s` in pixels (> 0).
+    radius : int or None, optional
+        Radius of the neighbourhood :math:`\mathcal N_i` in pixels (>= 1).
+        The paper gives none; ``None`` uses :math:`\lceil 2\sigma_s \rceil`
+        (14 px by default), where the spatial weight has fallen to
+        :math:`e^{-2}`.
+    footprint : {"disc", "square"}, optional
+        Shape of :math:`\mathcal N_i`, which the paper does not give either:
+        offsets with :math:`\|p_i - p_j\| \le r` (default; isotropic like
+        the Gaussian, as in OpenCV's ``bilateralFilter``, and about 27%
+        less work) or the full (2r+1) x (2r+1) square.
+
+    Returns
+    -------
+    (M, N) ndarray of float32
+        Filtered depth.
+
+    Notes
+    -----
+    Eqs. (bilateral) and (adaptive_sigma) of [Lin]_, after [TM98]_:
+
+    .. math:: q_i = \frac{\sum_j w_s(i,j)\,w_d(i,j)\,Z_j}{\sum_j w_s(i,j)\,w_d(i,j)},
+              \quad w_s = e^{-\|p_i - p_j\|^2 / 2\sigma_s^2},
+              \quad w_d = e^{-|Z_i - Z_j|^2 / 2\sigma_d^2},
+
+    with :math:`\sigma_d` from :func:`branch_sigma_d`. The sums run over
+    the valid pixels of the footprint, centre included, and are evaluated
+    exactly (no range look-up table), as
+    :math:`q_i = Z_i + \sum_j w (Z_j - Z_i) / \sum_j w` for float32
+    accuracy. Each pair's weight is computed once and added to both of its
+    pixels (:math:`w` is symmetric). If :math:`\sigma_d = 0` the branch is
+    returned unchanged.
+    """
+    alpha_d = _check_number("alpha_d", alpha_d, minimum=0.0)
+    sigma_s = _check_number("sigma_s", sigma_s, minimum=0.0)
+    if radius is None:
+        radius = math.ceil(2.0 * sigma_s)
+    radius = _check_int("radius", radius, minimum=1)
+    if footprint not in ("disc", "square"):
+        raise ValueError(f"footprint must be 'disc' or 'square', got {footprint!r}")
+    out, valid = _prepare(depth, mask)
+    values = out[valid]
+    sigma_d = _sigma_d(values, alpha_d)
+    if not sigma_d > 0:
+        return out
+    scale = math.sqrt(2.0) * sigma_d
+    unit = np.full(out.shape, _FAR, dtype=np.float32)
+    unit[valid] = (values - np.median(values)) / scale
+    numerator, denominator = _bilateral_sums(unit, radius, sigma_s, disc=footprint == "disc")
+    out[valid] = values + np.float32(scale) * (numerator[valid] / denominator[valid])
+    return out
+
+
+def _bilateral_sums(
+    unit: FloatImage, radius: int, sigma_s: float, *, disc: bool
+) -> tuple[FloatImage, FloatImage]:
+    r"""Sums :math:`\sum_j w\,(u_j - u_i)` and :math:`\sum_j w` over the footprint.
+
+    ``unit`` is depth divided by :math:`\sqrt 2\,\sigma_d`, so the range
+    weight is :math:`e^{-(u_i - u_j)^2}`; invalid pixels hold ``_FAR``,
+    which makes their weight to any valid pixel exactly 0. One offset of
+    each symmetric pair is visited and its weights are scattered to both
+    ends. OpenCV does the arithmetic on the overlapping views in place;
+    ``numpy.exp`` does the exponential because it underflows to 0 at full
+    speed where ``cv2.exp`` falls onto a slow path.
+    """
+    h, w = unit.shape
+    numerator = np.zeros((h, w), dtype=np.float32)
+    denominator = np.ones((h, w), dtype=np.float32)  # the centre's own weight
+    diff_buf = np.empty((h, w), dtype=np.float32)
+    weight_buf = np.empty((h, w), dtype=np.float32)
+    for dy in range(min(radius, h - 1) + 1):
+        for dx in range(-min(radius, w - 1), min(radius, w - 1) + 1):
+            if (dy == 0 and dx <= 0) or (disc and dy * dy + dx * dx > radius * radius):
+                continue
+            spatial = math.exp(-(dy * dy + dx * dx) / (2.0 * sigma_s * sigma_s))
+            rows, cols = h - dy, w - abs(dx)
+            # Pixel pairs (y, x) -> (y + dy, x + dx) for all in-crop pairs.
+            first = (slice(0, rows), slice(max(0, -dx), max(0, -dx) + cols))
+            second = (slice(dy, h), slice(max(0, dx), max(0, dx) + cols))
+            diff = diff_buf[:rows, :cols]
+            weight = weight_buf[:rows, :cols]
+            cv2.subtract(unit[second], unit[first], dst=diff)
+            cv2.multiply(diff, diff, dst=weight, scale=-1.0)
+            np.exp(weight, out=weight)
+            for side in (first, second):
+                cv2.scaleAdd(weight, spatial, denominator[side], dst=denominator[side])
+            cv2.multiply(weight, diff, dst=weight, scale=spatial)
+            cv2.add(numerator[first], weight, dst=numerator[first])
+            cv2.subtract(numerator[second], weight, dst=numerator[second])
+    return numerator, denominator

@@ -1,0 +1,509 @@
+"""Instance-mask sets read from and written to files.
+
+A mask set is ``(masks, scores)``: ``masks`` a ``(K, H, W)`` bool array, one
+instance per slice, and ``scores`` a ``(K,)`` float32 array of confidences
+in [0, 1]. Three file formats hold one:
+
+``.json``
+    COCO run-length encoding [Lin14]_: a list of annotations, or a COCO dict
+    with ``"annotations"`` (and optionally one ``"images"`` entry giving
+    ``height``/``width``, which fixes the size when there are no
+    annotations). Each annotation has ``segmentation = {"size": [h, w],
+    "counts": ...}`` with compressed (str) or uncompressed (list) counts and
+    an optional ``score``.
+``.png``
+    An instance-label image, 8- or 16-bit: 0 is background, every other
+    value one mask, in increasing value order. A label image cannot hold
+    overlapping masks. Scores come from an optional sidecar
+    ``<stem>.scores.json`` (a JSON list, one score per label in increasing
+    label order), else ``default_score``.
+``.npz``
+    Arrays ``masks`` (K, H, W) of bool or 0/1, and optional ``scores`` (K,).
+
+Errors in a file raise :class:`dagpipe.errors.InputError` with the file and,
+as ``field``, the part of the file at fault.
+
+References
+----------
+.. [Lin14] T.-Y. Lin et al., "Microsoft COCO: Common objects in context",
+   ECCV 2014; RLE as in the ``pycocotools`` ``mask`` API, which encodes here.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from pycocotools import mask as coco_mask
+
+from dagpipe.errors import InputError
+
+from ._stereo_io import _check_int, _check_readable_file
+
+__all__ = ["read_masks", "write_coco_rle", "write_label_png"]
+
+_SUFFIXES = (".json", ".png", ".npz")
+
+
+def _check_score_array(scores: np.ndarray, count: int) -> str | None:
+    """Describe what is wrong with ``scores`` for ``count`` masks, or None."""
+    if scores.shape != (count,):
+        return f"there must be one score per mask ({count}), got shape {scores.shape}"
+    if scores.dtype.kind not in "iuf":
+        return f"scores must be numbers, got dtype {scores.dtype}"
+    bad = np.flatnonzero(~((scores >= 0) & (scores <= 1)))
+    if bad.size:
+        return f"scores must lie in [0, 1], got {scores[bad[0]]!r} at index {bad[0]}"
+    return None
+
+
+def _scores_from(values: Any, count: int, *, file: Path, field: str) -> np.ndarray:
+    """Scores read from a file, as float32, or InputError."""
+    if not isinstance(values, (list, np.ndarray)) or any(
+        isinstance(v, (bool, str)) or v is None for v in values
+    ):
+        raise InputError(
+            f"scores must be a list of numbers in [0, 1], got {values!r:.80}.",
+            field=field,
+            file=str(file),
+        )
+    scores = np.asarray(values)
+    problem = _check_score_array(scores, count)
+    if problem:
+        raise InputError(f"{problem}; fix the scores.", field=field, file=str(file))
+    return scores.astype(np.float32)
+
+
+def _check_frame(
+    frame: tuple[int, int], image_shape: tuple[int, int] | None, *, file: Path
+) -> None:
+    if image_shape is not None and tuple(frame) != tuple(image_shape):
+        raise InputError(
+            f"the masks are {frame[0]}x{frame[1]} (HxW) but the image is "
+            f"{image_shape[0]}x{image_shape[1]}; give masks computed on this image.",
+            field="masks",
+            file=str(file),
+        )
+
+
+def _rle_counts(counts: str) -> list[int] | None:
+    """Run lengths of a compressed COCO RLE string, or None if malformed.
+
+    Each value is stored in 5-bit groups as characters ``48 + g`` (bit 5:
+    more groups follow; bit 4 of the last group: sign), and from the fourth
+    value on as the difference to the value two places before.
+    """
+    values: list[int] = []
+    value = shift = 0
+    for char in counts:
+        group = ord(char) - 48
+        if not 0 <= group < 64:
+            return None
+        value |= (group & 0x1F) << shift
+        shift += 5
+        if group & 0x20:
+            continue
+        if group & 0x10:
+            value -= 1 << shift
+        if len(values) > 2:
+            value += values[-2]
+        values.append(value)
+        value = shift = 0
+    return values if shift == 0 else None
+
+
+def _decode_rle(segmentation: Any, *, file: Path, field: str) -> np.ndarray:
+    """One COCO RLE segmentation as an (h, w) bool mask, or InputError.
+
+    The runs alternate background and foreground, starting with background,
+    down the columns (Fortran order). They are decoded here rather than by
+    ``pycocotools.mask.decode``, which does not check that the runs cover
+    the frame (short runs decode into uninitialised memory) and warns on
+    every call under NumPy 2; the runs have to be parsed to check them
+    anyway, and expanding them is one ``np.repeat``.
+    """
+    if not isinstance(segmentation, dict):
+        kind = "polygons" if isinstance(segmentation, list) else type(segmentation).__name__
+        raise InputError(
+            f"the segmentation must be an RLE dict {{'size': [h, w], 'counts': ...}}, got "
+            f"{kind}; export the masks as RLE.",
+            field=field,
+            file=str(file),
+        )
+    size, counts = segmentation.get("size"), segmentation.get("counts")
+    if (
+        not isinstance(size, list)
+        or len(size) != 2
+        or not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in size)
+    ):
+        raise InputError(
+            f"'size' must be [height, width] with positive integers, got {size!r}.",
+            field=field,
+            file=str(file),
+        )
+    height, width = size
+    if isinstance(counts, str):
+        runs = _rle_counts(counts)
+    elif isinstance(counts, list) and all(
+        isinstance(v, int) and not isinstance(v, bool) for v in counts
+    ):
+        runs = counts
+    else:
+        runs = None
+    if runs is None or any(v < 0 for v in runs) or sum(runs) != height * width:
+        covered = "" if runs is None else f" (the runs cover {sum(runs)} px)"
+        raise InputError(
+            f"the RLE 'counts' are broken: they must be run lengths covering the "
+            f"{height}x{width} frame ({height * width} px){covered}; re-export the masks.",
+            field=field,
+            file=str(file),
+        )
+    values = np.arange(len(runs)) % 2 == 1
+    return np.repeat(values, runs).reshape(width, height).T
+
+
+def _image_frame(image: Any, *, file: Path) -> tuple[int, int]:
+    """(H, W) of a COCO ``images`` entry, or InputError."""
+    size = (image.get("height"), image.get("width")) if isinstance(image, dict) else (None, None)
+    if not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in size):
+        raise InputError(
+            f"the image entry must have positive integer 'height' and 'width', got {image!r:.80}.",
+            field="images[0]",
+            file=str(file),
+        )
+    return size
+
+
+def _read_coco(path: Path, default_score: float) -> tuple[list[np.ndarray], list[float], Any]:
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        where = f" at line {exc.lineno} column {exc.colno}" if hasattr(exc, "lineno") else ""
+        raise InputError(
+            f"the file is not valid JSON{where}; fix it or re-export the masks.",
+            file=str(path),
+        ) from None
+    frame = None
+    if isinstance(data, dict) and isinstance(data.get("annotations"), list):
+        images = data.get("images", [])
+        if not isinstance(images, list) or len(images) > 1:
+            raise InputError(
+                "the COCO file must describe one image, got "
+                f"{len(images) if isinstance(images, list) else images!r} 'images'; give one "
+                "file per image.",
+                field="images",
+                file=str(path),
+            )
+        if images:
+            frame = _image_frame(images[0], file=path)
+        annotations = data["annotations"]
+    elif isinstance(data, list):
+        annotations = data
+    else:
+        raise InputError(
+            "the JSON must be a list of COCO annotations or a COCO dict with "
+            "'annotations'; re-export the masks as COCO RLE.",
+            file=str(path),
+        )
+    masks, scores = [], []
+    for index, annotation in enumerate(annotations):
+        field = f"annotations[{index}]"
+        if not isinstance(annotation, dict) or "segmentation" not in annotation:
+            raise InputError(
+                "each annotation must be a dict with a 'segmentation'.",
+                field=field,
+                file=str(path),
+            )
+        mask = _decode_rle(annotation["segmentation"], file=path, field=f"{field}.segmentation")
+        if frame is not None and mask.shape != tuple(frame):
+            raise InputError(
+                f"the mask is {mask.shape[0]}x{mask.shape[1]} (HxW) but the file's image "
+                f"is {frame[0]}x{frame[1]}; all masks must share the image's size.",
+                field=f"{field}.segmentation",
+                file=str(path),
+            )
+        frame = mask.shape
+        masks.append(mask)
+        scores.append(annotation.get("score", default_score))
+    return masks, scores, frame
+
+
+def _read_png(path: Path, default_score: float) -> tuple[np.ndarray, list[float], tuple[int, int]]:
+    labels = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if labels is None:
+        raise InputError(
+            "the file is not a PNG image OpenCV can decode; re-export the label image.",
+            file=str(path),
+        )
+    if labels.ndim != 2 or labels.dtype not in (np.uint8, np.uint16):
+        channels = 1 if labels.ndim == 2 else labels.shape[2]
+        raise InputError(
+            "a label image must be single-channel 8- or 16-bit, got "
+            f"{channels} channel(s) of {labels.dtype}; save one integer label per pixel "
+            "as a grayscale PNG (palette or colour PNGs are not label images).",
+            file=str(path),
+        )
+    values = np.unique(labels)
+    values = values[values != 0]
+    masks = labels[None] == values[:, None, None]
+    sidecar = path.with_suffix(".scores.json")
+    if not sidecar.exists():
+        return masks, [default_score] * len(values), labels.shape
+    try:
+        scores = json.loads(sidecar.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        raise InputError(
+            "the scores sidecar is not a readable JSON list; fix or delete it.",
+            file=str(sidecar),
+        ) from None
+    if not isinstance(scores, list) or len(scores) != len(values):
+        raise InputError(
+            f"the scores sidecar must be a list of {len(values)} scores, one per label of "
+            f"'{path.name}' in increasing label order; fix or delete it.",
+            file=str(sidecar),
+        )
+    return masks, _scores_from(scores, len(values), file=sidecar, field="scores"), labels.shape
+
+
+def _read_npz(path: Path, default_score: float) -> tuple[np.ndarray, Any, tuple[int, int]]:
+    try:
+        with np.load(path, allow_pickle=False) as archive:
+            arrays = {name: archive[name] for name in archive.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile):
+        raise InputError(
+            "the file is not a readable .npz archive of plain arrays; re-save it with "
+            "numpy.savez(path, masks=..., scores=...).",
+            file=str(path),
+        ) from None
+    if "masks" not in arrays:
+        raise InputError(
+            f"the archive has no 'masks' array (it has {sorted(arrays)}); save the masks "
+            "under the name 'masks'.",
+            field="masks",
+            file=str(path),
+        )
+    masks = arrays["masks"]
+    if masks.ndim != 3:
+        raise InputError(
+            f"'masks' must be a 3-D (K, H, W) array, got shape {masks.shape}.",
+            field="masks",
+            file=str(path),
+        )
+    if masks.dtype != bool:
+        numeric = np.issubdtype(masks.dtype, np.integer) or np.issubdtype(masks.dtype, np.floating)
+        if not numeric or not np.isin(masks, (0, 1)).all():
+            raise InputError(
+                f"'masks' must be bool or hold only 0 and 1, got {masks.dtype}; save "
+                "binary masks.",
+                field="masks",
+                file=str(path),
+            )
+        masks = masks.astype(bool)
+    scores = arrays.get("scores", [default_score] * masks.shape[0])
+    return masks, scores, masks.shape[1:]
+
+
+def read_masks(
+    path: str | os.PathLike[str],
+    *,
+    image_shape: tuple[int, int] | None = None,
+    default_score: float = 1.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Read a mask set from a COCO RLE ``.json``, label ``.png`` or ``.npz`` file.
+
+    Parameters
+    ----------
+    path : str or path-like
+        The file; its suffix picks the format (see the module docstring).
+    image_shape : (int, int), optional
+        ``(H, W)`` of the image the masks belong to; when given, the masks
+        must have this size, and an empty set is returned as ``(0, H, W)``.
+    default_score : float, optional
+        Score of masks whose file gives none, in [0, 1].
+
+    Returns
+    -------
+    masks : (K, H, W) ndarray of bool
+        The masks in file order (label order for a PNG); K may be 0.
+    scores : (K,) ndarray of float32
+        Their scores.
+
+    Raises
+    ------
+    InputError
+        If the file is missing or unreadable, has an unknown suffix, is
+        malformed (broken JSON or RLE, masks not 3-D or not binary), holds
+        scores outside [0, 1] or NaN, has masks of another size than
+        ``image_shape``, or holds no mask and no size when ``image_shape``
+        is not given.
+    """
+    if image_shape is not None:
+        if len(image_shape) != 2:
+            raise ValueError(f"image_shape must be (H, W), got {image_shape!r}")
+        image_shape = (
+            _check_int("image_shape[0]", image_shape[0], minimum=1),
+            _check_int("image_shape[1]", image_shape[1], minimum=1),
+        )
+    if not (isinstance(default_score, (int, float)) and 0 <= default_score <= 1):
+        raise ValueError(f"default_score must be a number in [0, 1], got {default_score!r}")
+    path = Path(path)
+    _check_readable_file(path, field=None, what="masks")
+    suffix = path.suffix.lower()
+    if suffix == ".json":
+        mask_list, scores, frame = _read_coco(path, default_score)
+        masks = np.stack(mask_list) if mask_list else None
+    elif suffix == ".png":
+        masks, scores, frame = _read_png(path, default_score)
+    elif suffix == ".npz":
+        masks, scores, frame = _read_npz(path, default_score)
+    else:
+        raise InputError(
+            f"unknown mask file type '{path.suffix}'; use one of {', '.join(_SUFFIXES)}.",
+            file=str(path),
+        )
+    if frame is None:
+        if image_shape is None:
+            raise InputError(
+                "the file holds no masks and no image size, so the size of the empty "
+                "mask set is unknown; give the image size or add an 'images' entry "
+                "with height and width.",
+                file=str(path),
+            )
+        frame = image_shape
+    _check_frame(tuple(frame), image_shape, file=path)
+    if masks is None:
+        masks = np.zeros((0, *frame), dtype=bool)
+    scores = _scores_from(scores, masks.shape[0], file=path, field="scores")
+    return np.ascontiguousarray(masks), scores
+
+
+def _check_mask_set(masks: np.ndarray, scores: np.ndarray | None) -> None:
+    if not isinstance(masks, np.ndarray) or masks.ndim != 3 or masks.dtype != bool:
+        raise ValueError(
+            "masks must be a (K, H, W) bool array, got "
+            f"{getattr(masks, 'dtype', type(masks).__name__)} of shape "
+            f"{getattr(masks, 'shape', None)}"
+        )
+    if scores is not None:
+        problem = _check_score_array(np.asarray(scores), masks.shape[0])
+        if problem:
+            raise ValueError(problem)
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file and a rename.
+
+    Readers see either the old file or the complete new one, never a
+    partial write. The temporary file is opened like any new file (not with
+    ``mkstemp``, whose 0600 mode would survive the rename) so the result
+    gets the usual umask permissions.
+    """
+    temporary = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.partial")
+    try:
+        with temporary.open("xb") as stream:
+            stream.write(data)
+        os.replace(temporary, path)
+    except BaseException:
+        temporary.unlink(missing_ok=True)
+        raise
+
+
+def write_coco_rle(path: str | os.PathLike[str], masks: np.ndarray, scores: np.ndarray) -> Path:
+    """Write a mask set as a COCO RLE JSON file.
+
+    Parameters
+    ----------
+    path : str or path-like
+        Target file; its directory must exist.
+    masks : (K, H, W) ndarray of bool
+        The masks; they may overlap.
+    scores : (K,) array_like of float
+        Their scores in [0, 1].
+
+    Returns
+    -------
+    path : Path
+        The file written.
+
+    Notes
+    -----
+    The file is a COCO dict with one ``images`` entry holding the size (so
+    an empty set keeps it) and one annotation per mask with compressed
+    string counts and its score. Scores are stored as the decimal form of
+    their float32 value, so :func:`read_masks` returns the same masks and
+    scores bit for bit.
+    """
+    _check_mask_set(masks, scores)
+    count, height, width = masks.shape
+    # pycocotools encodes an (H, W, K) Fortran-ordered uint8 stack.
+    encoded = (
+        coco_mask.encode(np.asfortranarray(masks.transpose(1, 2, 0).astype(np.uint8)))
+        if count
+        else []
+    )
+    annotations = [
+        {
+            "id": index,
+            "image_id": 0,
+            "segmentation": {"size": [height, width], "counts": rle["counts"].decode("ascii")},
+            "score": float(np.float32(score)),
+        }
+        for index, (rle, score) in enumerate(zip(encoded, np.asarray(scores)))
+    ]
+    document = {
+        "images": [{"id": 0, "height": height, "width": width}],
+        "annotations": annotations,
+    }
+    path = Path(path)
+    _write_atomic(path, (json.dumps(document, separators=(",", ":")) + "\n").encode("utf-8"))
+    return path
+
+
+def write_label_png(
+    path: str | os.PathLike[str], masks: np.ndarray, *, scores: np.ndarray | None = None
+) -> Path:
+    """Write a mask set as an instance-label PNG.
+
+    Parameters
+    ----------
+    path : str or path-like
+        Target ``.png`` file; its directory must exist.
+    masks : (K, H, W) ndarray of bool
+        The masks, K <= 65535. Mask ``k`` gets label ``k + 1``.
+    scores : (K,) array_like of float, optional
+        If given, also written to the sidecar ``<stem>.scores.json``.
+
+    Returns
+    -------
+    path : Path
+        The PNG written.
+
+    Notes
+    -----
+    The image is 8-bit when K <= 255, else 16-bit. A label image holds one
+    label per pixel, so it cannot represent overlaps: where masks overlap
+    the higher-index mask wins, and a mask covered entirely by later ones
+    (or empty) is lost. Disjoint non-empty masks read back exactly.
+    """
+    _check_mask_set(masks, scores)
+    count = masks.shape[0]
+    if count > 65535:
+        raise ValueError(f"masks must hold at most 65535 masks for a 16-bit PNG, got {count}")
+    dtype = np.uint8 if count <= 255 else np.uint16
+    labels = np.arange(1, count + 1, dtype=dtype)[:, None, None]
+    image = (masks * labels).max(axis=0, initial=0).astype(dtype)
+    ok, encoded = cv2.imencode(".png", image)
+    if not ok:
+        raise RuntimeError("OpenCV failed to encode the label image as PNG")
+    path = Path(path)
+    if scores is not None:
+        sidecar = [float(np.float32(s)) for s in np.asarray(scores)]
+        _write_atomic(path.with_suffix(".scores.json"), json.dumps(sidecar).encode("utf-8"))
+    _write_atomic(path, encoded.tobytes())
+    return path

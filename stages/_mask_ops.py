@@ -1,0 +1,699 @@
+"""Mask-refinement maths of the paper's Versions 2, 3 and 4.
+
+V2 erodes each branch mask with an elliptical element and a radius fallback,
+V3 replaces that with distance-transform erosion united with a widened Lee
+skeleton, and V4 adds a CIELAB Gaussian colour model (fitted on a deep core of
+the mask) that rejects off-colour pixels, removes small fragments and
+arbitrates pixels claimed by several branches.
+
+Conventions shared by every function here:
+
+* a mask is a 2-D ``bool`` array ``(H, W)``; a stack of masks is ``(K, H, W)``;
+  the image is RGB ``uint8`` ``(H, W, 3)``;
+* pixels outside the frame count as **background**: a mask that touches the
+  frame edge is eroded from that edge, and its distance transform measures
+  the distance to the edge too;
+* work is done on each mask's bounding-box crop (padded where an operation
+  needs it), so cost scales with the branch, not the frame; inputs are never
+  modified and new arrays are returned.
+
+References
+----------
+.. [Lin26] Y. Lin, B. Xue, M. Zhang, S. Schofield and R. Green, "Progressive
+   Per-Branch Depth Optimization for DEFOM-Stereo and SAM3 Joint Analysis in
+   UAV Forestry Applications", Sections "Version 2" to "Version 4".
+.. [Lee94] T.-C. Lee, R. L. Kashyap and C.-N. Chu, "Building skeleton models
+   via 3-D medial surface/axis thinning algorithms", CVGIP: Graphical Models
+   and Image Processing 56(6):462-478, 1994.
+.. [Fel12] P. F. Felzenszwalb and D. P. Huttenlocher, "Distance transforms of
+   sampled functions", Theory of Computing 8:415-428, 2012.
+.. [Mah36] P. C. Mahalanobis, "On the generalised distance in statistics",
+   Proceedings of the National Institute of Sciences of India 2:49-55, 1936.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from functools import lru_cache
+from numbers import Integral, Real
+
+import cv2
+import numpy as np
+
+__all__ = [
+    "ColorModel",
+    "color_validate",
+    "component_clean",
+    "core_region",
+    "erode",
+    "fit_color_model",
+    "mahalanobis",
+    "mask_bbox",
+    "overlap_resolve",
+    "rgb_to_lab",
+    "skeleton_erode",
+]
+
+Box = tuple[slice, slice]
+
+
+# --------------------------------------------------------------------------
+# validation helpers
+
+
+def _check_mask(mask: np.ndarray, name: str = "mask") -> None:
+    if not isinstance(mask, np.ndarray) or mask.dtype != np.bool_ or mask.ndim != 2:
+        raise ValueError(
+            f"{name} must be a 2-D bool ndarray, got "
+            f"{type(mask).__name__} dtype={getattr(mask, 'dtype', None)} "
+            f"shape={getattr(mask, 'shape', None)}"
+        )
+
+
+def _check_lab(lab: np.ndarray, shape: tuple[int, ...]) -> None:
+    if not isinstance(lab, np.ndarray) or lab.shape != (*shape, 3):
+        raise ValueError(
+            f"lab must be an ndarray of shape {(*shape, 3)} matching the mask, "
+            f"got shape={getattr(lab, 'shape', None)}"
+        )
+
+
+def _check_int(value: object, name: str, *, minimum: int) -> int:
+    # Integral floats (15.0, as YAML or arithmetic may produce) are accepted;
+    # bools are not, since True as a radius is almost surely a mistake.
+    ok = isinstance(value, Integral) or (isinstance(value, float) and value.is_integer())
+    if isinstance(value, bool) or not ok or value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def _check_real(
+    value: object, name: str, *, low: float, high: float = math.inf, low_open: bool = False
+) -> float:
+    ok = isinstance(value, Real) and not isinstance(value, bool) and not math.isnan(value)
+    if ok:
+        ok = (value > low if low_open else value >= low) and value <= high
+    if not ok:
+        bracket = "(" if low_open else "["
+        raise ValueError(f"{name} must lie in {bracket}{low}, {high}], got {value!r}")
+    return float(value)
+
+
+# --------------------------------------------------------------------------
+# crop helpers
+
+
+def mask_bbox(mask: np.ndarray, *, pad: int = 0) -> Box | None:
+    """Bounding box of a mask's True pixels, grown by `pad` and clipped.
+
+    Parameters
+    ----------
+    mask : (H, W) ndarray of bool
+        The mask.
+    pad : int, optional
+        Margin added on every side before clipping to the frame.
+
+    Returns
+    -------
+    box : tuple of two slices or None
+        ``(rows, cols)`` such that ``mask[box]`` holds every True pixel;
+        None when the mask is empty.
+
+    Examples
+    --------
+    >>> m = np.zeros((5, 6), bool); m[1:3, 2] = True
+    >>> mask_bbox(m, pad=1)
+    (slice(0, 4, None), slice(1, 4, None))
+    """
+    _check_mask(mask)
+    pad = _check_int(pad, "pad", minimum=0)
+    rows = np.flatnonzero(mask.any(axis=1))
+    if rows.size == 0:
+        return None
+    cols = np.flatnonzero(mask[rows[0] : rows[-1] + 1].any(axis=0))
+    height, width = mask.shape
+    return (
+        slice(max(int(rows[0]) - pad, 0), min(int(rows[-1]) + 1 + pad, height)),
+        slice(max(int(cols[0]) - pad, 0), min(int(cols[-1]) + 1 + pad, width)),
+    )
+
+
+def _paste(shape: tuple[int, int], box: Box, crop: np.ndarray) -> np.ndarray:
+    out = np.zeros(shape, dtype=bool)
+    out[box] = crop
+    return out
+
+
+@lru_cache(maxsize=64)
+def _ellipse(radius: int) -> np.ndarray:
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+
+
+def _distance(crop: np.ndarray) -> np.ndarray:
+    # OpenCV treats the image border as infinitely far foreground, so a one
+    # pixel background frame is added to make "outside is background" hold.
+    padded = np.pad(crop, 1).view(np.uint8)
+    dist = cv2.distanceTransform(padded, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    return dist[1:-1, 1:-1]
+
+
+# --------------------------------------------------------------------------
+# V2 and V3: geometric erosion
+
+
+def _erosion_schedule(radius: int, fallback: Sequence[object] | None) -> list[int]:
+    if fallback is not None:
+        return [radius] + [_check_int(r, "fallback", minimum=0) for r in fallback]
+    schedule = [radius]
+    for candidate in (radius // 2, radius // 4, 3, 1):
+        if 1 <= candidate < schedule[-1]:
+            schedule.append(candidate)
+    return schedule
+
+
+def erode(
+    mask: np.ndarray, *, radius: int = 15, fallback: Sequence[int] | None = None
+) -> tuple[np.ndarray, int]:
+    r"""Morphological erosion with a radius fallback (V2 of [Lin26]_).
+
+    Parameters
+    ----------
+    mask : (H, W) ndarray of bool
+        Branch mask :math:`M_k`.
+    radius : int, optional
+        Erosion radius :math:`r_e` in pixels (paper: 15).
+    fallback : sequence of int, optional
+        Radii tried in order, verbatim, whenever the previous erosion left no
+        pixel. None means the paper's :math:`\{r_e/2, r_e/4, 3, 1\}`, rounded
+        down, keeping only values >= 1 that are strictly smaller than the
+        previous radius kept (so 15 gives 15, 7, 3, 1 and 4 gives 4, 2, 1).
+
+    Returns
+    -------
+    eroded : (H, W) ndarray of bool
+        :math:`M_k \ominus \mathcal{E}_r`, a subset of `mask`.
+    used : int
+        The radius of the last erosion tried. When `eroded` is empty every
+        radius of the schedule emptied the mask (an empty input returns the
+        last radius of the schedule).
+
+    Notes
+    -----
+    .. math:: M_k^{\text{eroded}} = M_k \ominus \mathcal{E}_{r}
+
+    where :math:`\mathcal{E}_r` is OpenCV's elliptical structuring element of
+    size :math:`(2r+1) \times (2r+1)`. Pixels outside the frame are
+    background, so a mask touching the frame edge loses a band of width
+    :math:`r` along that edge.
+    """
+    _check_mask(mask)
+    radius = _check_int(radius, "radius", minimum=0)
+    schedule = _erosion_schedule(radius, fallback)
+    box = mask_bbox(mask)
+    if box is None:
+        return mask.copy(), schedule[-1]
+    crop = mask[box].astype(np.uint8)
+    for used in schedule:
+        eroded = cv2.erode(
+            crop, _ellipse(used), borderType=cv2.BORDER_CONSTANT, borderValue=0
+        )
+        if eroded.any():
+            break
+    return _paste(mask.shape, box, eroded.astype(bool)), used
+
+
+def skeleton_erode(
+    mask: np.ndarray, *, radius: int = 15, skeleton_radius: int | None = None
+) -> np.ndarray:
+    r"""Skeleton-preserving erosion (V3 of [Lin26]_, also V4 stage 1).
+
+    Parameters
+    ----------
+    mask : (H, W) ndarray of bool
+        Branch mask :math:`M_k`.
+    radius : int, optional
+        Erosion radius :math:`r_e` (paper: 15).
+    skeleton_radius : int, optional
+        Skeleton dilation radius :math:`r_s`; None means
+        :math:`\max(3, \lfloor r_e / 4 \rfloor)` (3 for the default
+        :math:`r_e = 15`).
+
+    Returns
+    -------
+    refined : (H, W) ndarray of bool
+        :math:`M_k^{\text{skel}}`, a subset of `mask`.
+
+    Notes
+    -----
+    .. math::
+
+        M_k^{\text{dist}} &= \{(x, y) : \mathcal{D}(x, y) \ge r_e\} \\
+        \mathcal{S}_k^{\text{wide}} &= \mathcal{S}(M_k) \oplus \mathcal{E}_{r_s} \\
+        M_k^{\text{skel}} &= (M_k^{\text{dist}} \cup \mathcal{S}_k^{\text{wide}}) \cap M_k
+
+    :math:`\mathcal{D}` is the exact Euclidean distance from each foreground
+    pixel to the nearest background pixel (OpenCV ``DIST_L2`` with
+    ``DIST_MASK_PRECISE``, the algorithm of [Fel12]_), so a pixel 4-adjacent
+    to background has :math:`\mathcal{D} = 1`; pixels outside the frame are
+    background. :math:`\mathcal{S}` is the Lee skeleton [Lee94]_ of the
+    original mask (``skimage.morphology.skeletonize(method="lee")``), and
+    :math:`\mathcal{E}_{r_s}` OpenCV's elliptical element. Because the
+    widened skeleton survives where :math:`M_k^{\text{dist}}` is empty, a
+    branch thinner than :math:`2 r_e` stays connected.
+    """
+    _check_mask(mask)
+    radius = _check_int(radius, "radius", minimum=0)
+    if skeleton_radius is None:
+        skeleton_radius = max(3, radius // 4)
+    skeleton_radius = _check_int(skeleton_radius, "skeleton_radius", minimum=0)
+    box = mask_bbox(mask)
+    if box is None:
+        return mask.copy()
+    from skimage.morphology import skeletonize  # here: skimage is slow to import
+
+    crop = mask[box]
+    # Lee thinning is run with the same background frame as the distance
+    # transform so that both see the frame edge as boundary.
+    skeleton = skeletonize(np.pad(crop, 1), method="lee")[1:-1, 1:-1]
+    wide = cv2.dilate(
+        skeleton.astype(np.uint8),
+        _ellipse(skeleton_radius),
+        borderType=cv2.BORDER_CONSTANT,
+        borderValue=0,
+    ).astype(bool)
+    refined = ((_distance(crop) >= radius) | wide) & crop
+    return _paste(mask.shape, box, refined)
+
+
+# --------------------------------------------------------------------------
+# V4: colour model
+
+
+def rgb_to_lab(image: np.ndarray) -> np.ndarray:
+    r"""Convert an RGB ``uint8`` image to CIELAB (D65 white, 2 degree observer).
+
+    Parameters
+    ----------
+    image : (H, W, 3) ndarray of uint8
+        RGB image (sRGB gamma).
+
+    Returns
+    -------
+    lab : (H, W, 3) ndarray of float32
+        :math:`[L, a, b]` with :math:`L \in [0, 100]` and :math:`a, b` in
+        about :math:`[-128, 127]` (OpenCV's float conversion of RGB in [0, 1]).
+    """
+    if (
+        not isinstance(image, np.ndarray)
+        or image.dtype != np.uint8
+        or image.ndim != 3
+        or image.shape[2] != 3
+    ):
+        raise ValueError(
+            "image must be an (H, W, 3) uint8 ndarray, got "
+            f"dtype={getattr(image, 'dtype', None)} shape={getattr(image, 'shape', None)}"
+        )
+    return cv2.cvtColor(image.astype(np.float32) * np.float32(1 / 255), cv2.COLOR_RGB2Lab)
+
+
+def core_region(
+    mask: np.ndarray, *, core_radius: int = 25, min_pixels: int = 100
+) -> tuple[np.ndarray, int]:
+    r"""Deep core of a mask, the support of its colour model (V4 stage 2).
+
+    Parameters
+    ----------
+    mask : (H, W) ndarray of bool
+        Branch mask :math:`M_k`.
+    core_radius : int, optional
+        Initial core radius :math:`r_c` (paper: 25).
+    min_pixels : int, optional
+        Smallest acceptable core size (paper: 100).
+
+    Returns
+    -------
+    core : (H, W) ndarray of bool
+        :math:`C_k`, a subset of `mask`.
+    used : int
+        The radius :math:`r` with ``core == mask & (D >= r)``; 0 for an empty
+        mask.
+
+    Notes
+    -----
+    .. math:: C_k = \{(x, y) : \mathcal{D}_{M_k}(x, y) \ge r\}
+
+    with :math:`\mathcal{D}` as in :func:`skeleton_erode`. The paper reduces
+    :math:`r_c` "progressively" while :math:`|C_k| < 100`; here the schedule
+    is :math:`r = r_c, r_c - 1, \dots, 1`, and the first radius that gives at
+    least `min_pixels` pixels is found in closed form from one distance
+    transform: it is :math:`\min(r_c, \lfloor d_{(m)} \rfloor)` where
+    :math:`d_{(m)}` is the `min_pixels`-th largest distance in the mask. Every
+    mask pixel has :math:`\mathcal{D} \ge 1`, so a mask with fewer than
+    `min_pixels` pixels gets itself as core, with :math:`r = \min(r_c, 1)`.
+    """
+    _check_mask(mask)
+    core_radius = _check_int(core_radius, "core_radius", minimum=0)
+    min_pixels = _check_int(min_pixels, "min_pixels", minimum=1)
+    box = mask_bbox(mask)
+    if box is None:
+        return mask.copy(), 0
+    crop = mask[box]
+    dist = _distance(crop)
+    inside = dist[crop]
+    if inside.size < min_pixels:
+        return mask.copy(), min(core_radius, 1)
+    kth = inside.size - min_pixels
+    used = min(core_radius, math.floor(float(np.partition(inside, kth)[kth])))
+    return _paste(mask.shape, box, crop & (dist >= used)), used
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class ColorModel:
+    r"""Gaussian colour model of one branch in CIELAB.
+
+    Parameters
+    ----------
+    mean : (3,) array_like
+        :math:`\boldsymbol{\mu}_k`.
+    covariance : (3, 3) array_like
+        :math:`\boldsymbol{\Sigma}_k + \epsilon I`, symmetric positive
+        definite.
+
+    Attributes
+    ----------
+    whitening : (3, 3) ndarray of float64
+        :math:`W = L^{-1}` for the Cholesky factor
+        :math:`\boldsymbol{\Sigma} = L L^T`, so that
+        :math:`d_M = \lVert W(\mathbf{x} - \boldsymbol{\mu}) \rVert`.
+        Derived; all arrays are read-only.
+    """
+
+    mean: np.ndarray
+    covariance: np.ndarray
+    whitening: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        mean = np.array(self.mean, dtype=np.float64)
+        cov = np.array(self.covariance, dtype=np.float64)
+        if mean.shape != (3,) or cov.shape != (3, 3):
+            raise ValueError(
+                f"mean must have shape (3,) and covariance (3, 3), got {mean.shape} "
+                f"and {cov.shape}"
+            )
+        if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(cov))):
+            raise ValueError("mean and covariance must be finite")
+        if not np.allclose(cov, cov.T):
+            raise ValueError(f"covariance must be symmetric, got {cov.tolist()}")
+        try:
+            chol = np.linalg.cholesky(cov)
+        except np.linalg.LinAlgError:
+            raise ValueError(
+                f"covariance must be symmetric positive definite, got {cov.tolist()}"
+            ) from None
+        whitening = np.linalg.inv(chol)
+        for name, value in (("mean", mean), ("covariance", cov), ("whitening", whitening)):
+            value.setflags(write=False)
+            object.__setattr__(self, name, value)
+
+
+def fit_color_model(lab: np.ndarray, core: np.ndarray, *, eps: float = 1e-3) -> ColorModel:
+    r"""Fit the Gaussian CIELAB model of a core region (V4 stage 2).
+
+    Parameters
+    ----------
+    lab : (H, W, 3) ndarray
+        CIELAB image, e.g. from :func:`rgb_to_lab`.
+    core : (H, W) ndarray of bool
+        Core region :math:`C_k`; must not be empty.
+    eps : float, optional
+        Regularisation :math:`\epsilon` added to the covariance diagonal
+        (paper: :math:`10^{-3}`).
+
+    Returns
+    -------
+    ColorModel
+
+    Notes
+    -----
+    .. math::
+
+        \boldsymbol{\mu}_k = \frac{1}{|C_k|} \sum_{C_k} \mathbf{L}(x, y), \qquad
+        \boldsymbol{\Sigma}_k = \frac{1}{\max(|C_k| - 1, 1)}
+            \sum_{C_k} (\mathbf{L} - \boldsymbol{\mu}_k)
+            (\mathbf{L} - \boldsymbol{\mu}_k)^T + \epsilon I
+
+    the unbiased sample covariance (as ``numpy.cov``); the ``max`` only
+    matters for a one-pixel core, whose scatter is zero.
+    """
+    _check_mask(core, "core")
+    _check_lab(lab, core.shape)
+    eps = _check_real(eps, "eps", low=0.0)
+    pixels = lab[core].astype(np.float64)
+    if pixels.shape[0] == 0:
+        raise ValueError("core is empty: a colour model needs at least one pixel")
+    mean = pixels.mean(axis=0)
+    centred = pixels - mean
+    cov = centred.T @ centred / max(pixels.shape[0] - 1, 1)
+    return ColorModel(mean, cov + eps * np.eye(3))
+
+
+def mahalanobis(lab: np.ndarray, model: ColorModel) -> np.ndarray:
+    r"""Mahalanobis distance of CIELAB vectors to a colour model [Mah36]_.
+
+    Parameters
+    ----------
+    lab : (..., 3) ndarray
+        CIELAB vectors.
+    model : ColorModel
+
+    Returns
+    -------
+    d : (...) ndarray of float64
+
+    Notes
+    -----
+    .. math::
+
+        d_M = \sqrt{(\mathbf{L} - \boldsymbol{\mu}_k)^T \boldsymbol{\Sigma}_k^{-1}
+              (\mathbf{L} - \boldsymbol{\mu}_k)}
+            = \lVert W (\mathbf{L} - \boldsymbol{\mu}_k) \rVert
+
+    computed through the whitening matrix, which keeps :math:`d_M \ge 0`
+    exactly.
+    """
+    lab = np.asarray(lab)
+    if lab.ndim < 1 or lab.shape[-1] != 3:
+        raise ValueError(f"lab must have a last axis of length 3, got shape={lab.shape}")
+    white = (lab.astype(np.float64) - model.mean) @ model.whitening.T
+    return np.sqrt(np.einsum("...i,...i->...", white, white))
+
+
+def color_validate(
+    mask: np.ndarray,
+    lab: np.ndarray,
+    *,
+    core_radius: int = 25,
+    min_core_pixels: int = 100,
+    tau_m: float = 3.5,
+    eps: float = 1e-3,
+    core_source: np.ndarray | None = None,
+) -> tuple[np.ndarray, ColorModel | None]:
+    r"""Reject mask pixels whose colour is far from the mask's core (V4 stage 2).
+
+    Parameters
+    ----------
+    mask : (H, W) ndarray of bool
+        Branch mask :math:`M_k`.
+    lab : (H, W, 3) ndarray
+        CIELAB image, e.g. from :func:`rgb_to_lab`.
+    core_radius, min_core_pixels : int, optional
+        See :func:`core_region` (paper: 25 and 100).
+    tau_m : float, optional
+        Rejection threshold :math:`\tau_M > 0` (paper: 3.5).
+    eps : float, optional
+        See :func:`fit_color_model` (paper: :math:`10^{-3}`).
+    core_source : (H, W) ndarray of bool, optional
+        The mask whose core :math:`C_k` the model is fitted on; default
+        `mask` itself. The paper computes the core from "the branch mask
+        :math:`M_k`", which after V4 stage 1 may mean the skeleton-eroded
+        mask or the segmenter's original one; this lets the caller choose.
+
+    Returns
+    -------
+    validated : (H, W) ndarray of bool
+        :math:`\{(x, y) \in M_k : d_M(x, y) \le \tau_M\}`, a subset of `mask`.
+    model : ColorModel or None
+        The model fitted on the core of `core_source`; None when `mask` or
+        `core_source` is empty (the validated mask is then empty or `mask`).
+    """
+    _check_mask(mask)
+    _check_lab(lab, mask.shape)
+    tau_m = _check_real(tau_m, "tau_m", low=0.0, low_open=True)
+    eps = _check_real(eps, "eps", low=0.0)
+    core_radius = _check_int(core_radius, "core_radius", minimum=0)
+    min_core_pixels = _check_int(min_core_pixels, "min_core_pixels", minimum=1)
+    if core_source is None:
+        core_source = mask
+    _check_mask(core_source, "core_source")
+    box = mask_bbox(mask)
+    if box is None:
+        return mask.copy(), None
+    if not core_source.any():
+        return mask.copy(), None
+    box = mask_bbox(mask | core_source)
+    crop = mask[box]
+    lab_crop = lab[box]
+    core, _ = core_region(core_source[box], core_radius=core_radius, min_pixels=min_core_pixels)
+    model = fit_color_model(lab_crop, core, eps=eps)
+    validated = np.zeros_like(crop)
+    validated[crop] = mahalanobis(lab_crop[crop], model) <= tau_m
+    return _paste(mask.shape, box, validated), model
+
+
+# --------------------------------------------------------------------------
+# V4: fragments and overlaps
+
+
+def component_clean(
+    mask: np.ndarray, *, min_fraction: float = 0.01, connectivity: int = 8
+) -> np.ndarray:
+    r"""Drop connected components much smaller than the largest (V4 stage 3).
+
+    Parameters
+    ----------
+    mask : (H, W) ndarray of bool
+        Mask after colour validation.
+    min_fraction : float, optional
+        Fraction of the largest component's area a component must reach to be
+        kept, in [0, 1] (paper: 0.01).
+    connectivity : {4, 8}, optional
+        Pixel connectivity of the components.
+
+    Returns
+    -------
+    clean : (H, W) ndarray of bool
+        A subset of `mask`.
+
+    Notes
+    -----
+    .. math::
+
+        M_k^{\text{clean}} = \bigcup_{\{j : |R_j| \ge f \max_j |R_j|\}} R_j
+
+    with :math:`f` = `min_fraction` and :math:`R_j` the connected regions.
+    """
+    _check_mask(mask)
+    min_fraction = _check_real(min_fraction, "min_fraction", low=0.0, high=1.0)
+    if connectivity not in (4, 8):
+        raise ValueError(f"connectivity must be 4 or 8, got {connectivity!r}")
+    box = mask_bbox(mask)
+    if box is None:
+        return mask.copy()
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(
+        mask[box].astype(np.uint8), connectivity=int(connectivity)
+    )
+    areas = stats[:, cv2.CC_STAT_AREA]
+    keep = np.zeros(count, dtype=bool)
+    keep[1:] = areas[1:] >= min_fraction * areas[1:].max()
+    return _paste(mask.shape, box, keep[labels])
+
+
+def _contested(masks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rows and columns of the pixels claimed by two or more masks."""
+    boxes = [mask_bbox(m) for m in masks]
+    spans = np.array(
+        [(b[0].start, b[0].stop, b[1].start, b[1].stop) for b in boxes if b is not None],
+        dtype=np.int64,
+    ).reshape(-1, 4)
+    top = np.maximum.outer(spans[:, 0], spans[:, 0])
+    bottom = np.minimum.outer(spans[:, 1], spans[:, 1])
+    left = np.maximum.outer(spans[:, 2], spans[:, 2])
+    right = np.minimum.outer(spans[:, 3], spans[:, 3])
+    pairs = (bottom > top) & (right > left) & np.triu(np.ones_like(top, dtype=bool), 1)
+    if not pairs.any():
+        empty = np.empty(0, dtype=np.intp)
+        return empty, empty
+    # Only the box enclosing every pairwise box overlap can hold contested
+    # pixels; counts are accumulated there, each mask over its own box only.
+    r0, r1 = int(top[pairs].min()), int(bottom[pairs].max())
+    c0, c1 = int(left[pairs].min()), int(right[pairs].max())
+    count = np.zeros((r1 - r0, c1 - c0), dtype=np.min_scalar_type(len(masks)))
+    for m, b in zip(masks, boxes):
+        if b is None:
+            continue
+        y0, y1 = max(b[0].start, r0), min(b[0].stop, r1)
+        x0, x1 = max(b[1].start, c0), min(b[1].stop, c1)
+        if y1 > y0 and x1 > x0:
+            count[y0 - r0 : y1 - r0, x0 - c0 : x1 - c0] += m[y0:y1, x0:x1]
+    rows, cols = np.nonzero(count >= 2)
+    return rows + r0, cols + c0
+
+
+def overlap_resolve(
+    masks: np.ndarray, lab: np.ndarray, models: Sequence[ColorModel | None]
+) -> np.ndarray:
+    r"""Give every pixel claimed by several masks to one of them (V4 stage 4).
+
+    Parameters
+    ----------
+    masks : (K, H, W) ndarray of bool
+        Branch masks, possibly overlapping.
+    lab : (H, W, 3) ndarray
+        CIELAB image, e.g. from :func:`rgb_to_lab`.
+    models : sequence of K ColorModel or None
+        Each mask's colour model (from :func:`color_validate`).
+
+    Returns
+    -------
+    resolved : (K, H, W) ndarray of bool
+        Pairwise disjoint masks, each a subset of its input, whose union is
+        the union of `masks`; uncontested pixels are unchanged.
+
+    Notes
+    -----
+    .. math:: k^*(x, y) = \arg\min_{k \in \mathcal{O}(x, y)} d_M^{(k)}(x, y)
+
+    where :math:`\mathcal{O}(x, y)` are the masks claiming the pixel. Ties go
+    to the lowest index. A claimant whose model is None never wins against
+    one with a model; when every claimant is None the lowest index wins.
+    :math:`d_M` is evaluated only at contested pixels, for their claimants.
+    """
+    if not isinstance(masks, np.ndarray) or masks.dtype != np.bool_ or masks.ndim != 3:
+        raise ValueError(
+            "masks must be a (K, H, W) bool ndarray, got "
+            f"dtype={getattr(masks, 'dtype', None)} shape={getattr(masks, 'shape', None)}"
+        )
+    _check_lab(lab, masks.shape[1:])
+    models = list(models)
+    if len(models) != masks.shape[0]:
+        raise ValueError(
+            f"models must hold one entry per mask ({masks.shape[0]}), got {len(models)}"
+        )
+    for k, model in enumerate(models):
+        if model is not None and not isinstance(model, ColorModel):
+            raise ValueError(
+                f"models[{k}] must be a ColorModel or None, got {type(model).__name__}"
+            )
+    resolved = masks.copy()
+    rows, cols = _contested(masks)
+    if rows.size == 0:
+        return resolved
+    claims = masks[:, rows, cols]
+    colours = lab[rows, cols]
+    # Ranking key per (claimant, pixel): d_M for modelled claimants, the
+    # largest float for model-less ones, +inf for masks not claiming at all;
+    # argmin's first-index rule then settles ties by index.
+    key = np.full(claims.shape, np.inf)
+    for k, model in enumerate(models):
+        claimed = claims[k]
+        if not claimed.any():
+            continue
+        key[k, claimed] = (
+            np.finfo(np.float64).max if model is None else mahalanobis(colours[claimed], model)
+        )
+    winner = np.argmin(key, axis=0)
+    resolved[:, rows, cols] = False
+    resolved[winner, rows, cols] = True
+    return resolved

@@ -1,0 +1,148 @@
+"""Per-branch depth denoising stages of V5 and V6 (wrappers over :mod:`stages._depth_ops`).
+
+Each stage applies one operation to every branch's bounding-box crop; the
+operations change only valid in-mask pixels and never spread NaN.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Literal
+
+import numpy as np
+from pydantic import Field
+
+from dagpipe import Config, stage
+
+from . import _depth_ops as ops
+from ._config import Fraction, OddWindow
+from .types import BranchDepths, StereoPair
+
+
+def map_branches(branches: BranchDepths, fn: Callable[[np.ndarray, np.ndarray, int], np.ndarray]) -> BranchDepths:
+    """Apply ``fn(depth_crop, mask_crop, k)`` to every non-empty branch."""
+    depths = [
+        fn(depth, mask, k) if mask.any() else depth
+        for k, (depth, mask) in enumerate(zip(branches.depths, branches.masks))
+    ]
+    return branches.with_depths([np.asarray(d, dtype=np.float32) for d in depths])
+
+
+# --- V5 ---------------------------------------------------------------------------
+
+
+class IqrConfig(Config):
+    alpha: float = Field(1.5, gt=0.0, description="alpha: outlier outside [Q1 - alpha*IQR, Q3 + alpha*IQR]")
+    max_rounds: int = Field(3, ge=1, le=100, description="T: rounds until no outlier is found")
+
+
+@stage("iqr_outliers", outputs={"branch_depths": BranchDepths})
+def iqr_outliers(config: IqrConfig, branch_depths: BranchDepths) -> BranchDepths:
+    """V5 phase 1: multi-round IQR outliers replaced by the branch median."""
+    return map_branches(branch_depths, lambda z, m, k: ops.iqr_outliers(z, m, alpha=config.alpha, max_rounds=config.max_rounds))
+
+
+class ZscoreConfig(Config):
+    threshold: float = Field(2.0, gt=0.0, description="outlier if |Z - mean| / sigma is above this")
+    replace: Literal["median", "mean"] = Field("median", description="value an outlier is replaced with")
+
+
+@stage("zscore_outliers", outputs={"branch_depths": BranchDepths})
+def zscore_outliers(config: ZscoreConfig, branch_depths: BranchDepths) -> BranchDepths:
+    """V5 phase 2: z = |Z - mean|/sigma > 2 outliers replaced (median by default)."""
+    return map_branches(branch_depths, lambda z, m, k: ops.zscore_outliers(z, m, threshold=config.threshold, replace=config.replace))
+
+
+class LocalOutlierConfig(Config):
+    window: OddWindow = Field(7, description="side of the sliding window (px)")
+    beta: float = Field(2.0, gt=0.0, description="beta: outlier if |Z - local median| > beta * local sigma")
+
+
+@stage("local_outliers", outputs={"branch_depths": BranchDepths})
+def local_outliers(config: LocalOutlierConfig, branch_depths: BranchDepths) -> BranchDepths:
+    """V5 phase 3: local spatial outliers (7x7) replaced by the local median."""
+    return map_branches(branch_depths, lambda z, m, k: ops.local_outliers(z, m, window=config.window, beta=config.beta))
+
+
+class MedianSmoothConfig(Config):
+    window: OddWindow = Field(5, description="side of the median window (px)")
+
+
+@stage("median_smooth", outputs={"branch_depths": BranchDepths})
+def median_smooth(config: MedianSmoothConfig, branch_depths: BranchDepths) -> BranchDepths:
+    """V5 phase 4: 5x5 median inside the mask."""
+    return map_branches(branch_depths, lambda z, m, k: ops.median_smooth(z, m, window=config.window))
+
+
+# --- V6 ---------------------------------------------------------------------------
+
+
+class MadGlobalConfig(Config):
+    tau_mad: float = Field(3.5, gt=0.0, description="tau_MAD: outlier if 0.6745|Z - median|/MAD is above this")
+    max_rounds: int = Field(3, ge=1, le=100, description="T: rounds until no outlier is found")
+
+
+@stage("mad_global", outputs={"branch_depths": BranchDepths})
+def mad_global(config: MadGlobalConfig, branch_depths: BranchDepths) -> BranchDepths:
+    """V6 stage 1: modified z-score > tau_MAD replaced by the branch median, up to T rounds."""
+    return map_branches(branch_depths, lambda z, m, k: ops.mad_global(z, m, tau_mad=config.tau_mad, max_rounds=config.max_rounds))
+
+
+class SpatialConsensusConfig(Config):
+    window: OddWindow = Field(11, description="side of the consensus window (px)")
+    gamma: float = Field(2.0, gt=0.0, description="gamma: consistent if |Z - local median| <= gamma * 1.4826 * local MAD")
+    min_consensus: Fraction = Field(0.3, description="rho: isolated if inconsistent while this fraction of neighbours agree")
+
+
+@stage("spatial_consensus", outputs={"branch_depths": BranchDepths})
+def spatial_consensus(config: SpatialConsensusConfig, branch_depths: BranchDepths) -> BranchDepths:
+    """V6 stage 2: isolated pixels in a consistent 11x11 neighbourhood get the local median."""
+    return map_branches(
+        branch_depths,
+        lambda z, m, k: ops.spatial_consensus(z, m, window=config.window, gamma=config.gamma, min_consensus=config.min_consensus),
+    )
+
+
+class LocalMadConfig(Config):
+    window: OddWindow = Field(7, description="side of the window (px)")
+    tau_l: float = Field(3.0, gt=0.0, description="tau_L: outlier if |Z - local median| > tau_L * 1.4826 * local MAD")
+
+
+@stage("local_mad", outputs={"branch_depths": BranchDepths})
+def local_mad(config: LocalMadConfig, branch_depths: BranchDepths) -> BranchDepths:
+    """V6 stage 3: local (7x7) MAD outliers replaced by the local median."""
+    return map_branches(branch_depths, lambda z, m, k: ops.local_mad(z, m, window=config.window, tau_l=config.tau_l))
+
+
+class GuidedFilterConfig(Config):
+    radius: int = Field(4, ge=1, le=50, description="r: window radius (px)")
+    eps: float = Field(0.01, gt=0.0, description="epsilon: regularisation of the linear coefficients")
+    weights: tuple[float, float, float, float] = Field(
+        (0.4, 0.3, 0.15, 0.15), description="guidance weights of gray, L, a, b (each scaled to [0, 1])"
+    )
+
+
+@stage("guided_filter", outputs={"branch_depths": BranchDepths})
+def guided_filter(config: GuidedFilterConfig, branch_depths: BranchDepths, stereo: StereoPair) -> BranchDepths:
+    """V6 stage 4: RGB-guided filter (He et al. 2013) with multi-channel guidance."""
+    guidance = ops.guidance_image(stereo.left, weights=config.weights)
+
+    def apply(z: np.ndarray, m: np.ndarray, k: int) -> np.ndarray:
+        y0, x0, y1, x1 = (int(v) for v in branch_depths.boxes[k])
+        return ops.guided_filter(z, m, guidance[y0:y1, x0:x1], radius=config.radius, eps=config.eps)
+
+    return map_branches(branch_depths, apply)
+
+
+class AdaptiveBilateralConfig(Config):
+    alpha_d: float = Field(1.5, gt=0.0, description="alpha_d: sigma_d = alpha_d * 1.4826 * MAD_k")
+    sigma_s: float = Field(7.0, gt=0.0, le=50.0, description="sigma_s: spatial bandwidth (px)")
+    radius: int | None = Field(None, ge=1, le=100, description="window radius (px); default ceil(2 * sigma_s)")
+
+
+@stage("adaptive_bilateral", outputs={"branch_depths": BranchDepths})
+def adaptive_bilateral(config: AdaptiveBilateralConfig, branch_depths: BranchDepths) -> BranchDepths:
+    """V6 stage 5: bilateral filter with sigma_d tuned per branch from its MAD."""
+    return map_branches(
+        branch_depths,
+        lambda z, m, k: ops.adaptive_bilateral(z, m, alpha_d=config.alpha_d, sigma_s=config.sigma_s, radius=config.radius),
+    )

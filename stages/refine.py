@@ -1,0 +1,135 @@
+"""Mask refinement stages of V2-V4 (thin wrappers over :mod:`stages._mask_ops`).
+
+Every stage keeps the mask count and ids: a mask that refinement empties
+stays as an empty mask, so versions can be compared branch by branch.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+from pydantic import Field
+
+from dagpipe import Config, stage
+from dagpipe.errors import InputError
+
+from . import _mask_ops as ops
+from ._config import Fraction
+from .types import MaskSet, StereoPair
+
+
+def _check_frame(masks: MaskSet, stereo: StereoPair) -> None:
+    if masks.masks.shape[1:] != stereo.shape:
+        raise InputError(
+            f"the masks are {masks.masks.shape[2]}x{masks.masks.shape[1]} px but the images are "
+            f"{stereo.shape[1]}x{stereo.shape[0]} px",
+            field="masks",
+        )
+
+
+def _per_mask(masks: MaskSet, fn) -> MaskSet:
+    refined = np.zeros_like(masks.masks)
+    for k, mask in enumerate(masks.masks):
+        refined[k] = fn(mask)
+    return masks.replace(refined)
+
+
+class ErodeConfig(Config):
+    radius: int = Field(15, ge=1, le=200, description="r_e: radius of the elliptical structuring element (px)")
+    fallback: list[int] | None = Field(
+        None, description="radii tried when erosion empties a mask; default r_e/2, r_e/4, 3, 1"
+    )
+
+
+@stage("erode", outputs={"masks": MaskSet})
+def erode(config: ErodeConfig, masks: MaskSet) -> MaskSet:
+    """V2: M ⊖ E_{r_e}, falling back to smaller radii when the mask would vanish."""
+    return _per_mask(masks, lambda m: ops.erode(m, radius=config.radius, fallback=config.fallback)[0])
+
+
+class SkeletonErodeConfig(Config):
+    radius: int = Field(15, ge=0, le=200, description="r_e: keep pixels with distance transform D >= r_e")
+    skeleton_radius: int | None = Field(None, ge=1, le=100, description="r_s; default max(3, r_e/4)")
+
+
+@stage("skeleton_erode", outputs={"masks": MaskSet})
+def skeleton_erode(config: SkeletonErodeConfig, masks: MaskSet) -> MaskSet:
+    """V3 / V4 stage 1: (M_dist ∪ dilate(skeleton_Lee(M), r_s)) ∩ M."""
+    return _per_mask(
+        masks, lambda m: ops.skeleton_erode(m, radius=config.radius, skeleton_radius=config.skeleton_radius)
+    )
+
+
+class ColorModelConfig(Config):
+    core_radius: int = Field(25, ge=0, le=500, description="r_c: core = pixels with distance transform D >= r_c")
+    min_core_pixels: int = Field(100, ge=1, description="r_c shrinks until the core has this many pixels")
+    eps: float = Field(1e-3, ge=0.0, description="epsilon: regularisation added to the colour covariance")
+
+
+class ColorValidateConfig(ColorModelConfig):
+    tau_m: float = Field(3.5, gt=0.0, description="tau_M: reject pixels with Mahalanobis distance above this")
+    core_from: Literal["input", "reference"] = Field(
+        "input",
+        description="mask whose core builds the colour model: the mask being validated, or the 'reference' input",
+    )
+
+
+@stage("color_validate", outputs={"masks": MaskSet})
+def color_validate(config: ColorValidateConfig, masks: MaskSet, stereo: StereoPair, reference: MaskSet | None = None) -> MaskSet:
+    """V4 stage 2: LAB Mahalanobis colour validation, d_M > tau_M rejected.
+
+    The colour model (mean and covariance + εI of CIELAB over the core
+    D >= r_c) comes by default from the mask being validated (the
+    skeleton-eroded mask in V4); with ``core_from: reference`` it comes from
+    the ``reference`` input's mask of the same id (e.g. the segmenter's
+    original mask, which the paper's notation M_k may mean).
+    """
+    _check_frame(masks, stereo)
+    lab = ops.rgb_to_lab(stereo.left)
+    sources = {}
+    if config.core_from == "reference":
+        if reference is None:
+            raise InputError("core_from is 'reference' but no 'reference' input is connected", field="core_from")
+        sources = {int(i): m for i, m in zip(reference.ids, reference.masks)}
+    kwargs = dict(core_radius=config.core_radius, min_core_pixels=config.min_core_pixels, tau_m=config.tau_m, eps=config.eps)
+    refined = np.zeros_like(masks.masks)
+    for k, (branch_id, mask) in enumerate(zip(masks.ids, masks.masks)):
+        refined[k] = ops.color_validate(mask, lab, core_source=sources.get(int(branch_id)), **kwargs)[0]
+    return masks.replace(refined)
+
+
+class ComponentCleanConfig(Config):
+    min_fraction: Fraction = Field(0.01, description="drop components smaller than this fraction of the largest")
+    connectivity: Literal[4, 8] = 8
+
+
+@stage("component_clean", outputs={"masks": MaskSet})
+def component_clean(config: ComponentCleanConfig, masks: MaskSet) -> MaskSet:
+    """V4 stage 3: keep connected components with |R_j| >= 1% of the largest."""
+    return _per_mask(
+        masks, lambda m: ops.component_clean(m, min_fraction=config.min_fraction, connectivity=config.connectivity)
+    )
+
+
+@stage("overlap_resolve", outputs={"masks": MaskSet})
+def overlap_resolve(config: ColorModelConfig, masks: MaskSet, stereo: StereoPair) -> MaskSet:
+    """V4 stage 4: a pixel claimed by several masks goes to the smallest d_M.
+
+    Each branch's colour model is fitted on the core of its mask as it
+    arrives here (after cleaning), with the same core and ε rules as
+    ``color_validate``.
+    """
+    _check_frame(masks, stereo)
+    if len(masks) < 2:
+        return masks
+    lab = ops.rgb_to_lab(stereo.left)
+    models = []
+    for mask in masks.masks:
+        box = ops.mask_bbox(mask)
+        if box is None:
+            models.append(None)
+            continue
+        core, _ = ops.core_region(mask[box], core_radius=config.core_radius, min_pixels=config.min_core_pixels)
+        models.append(ops.fit_color_model(lab[box], core, eps=config.eps))
+    return masks.replace(ops.overlap_resolve(masks.masks, lab, models))

@@ -1,0 +1,192 @@
+"""The data that flows between the pipeline's stages.
+
+Each type is a frozen dataclass on :class:`dagpipe.Data`, so dagpipe can
+hash it, store it in zarr and read it back. Conventions: images are RGB
+``uint8`` ``(H, W, 3)``; invalid disparity and depth are NaN; depth is in
+millimetres along the optical axis; a branch keeps the id (index in the
+segmenter's output) it was given, through every refinement, so versions can
+be compared branch by branch.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dagpipe import Data
+
+__all__ = [
+    "Calibration",
+    "StereoPair",
+    "Disparity",
+    "Depth",
+    "MaskSet",
+    "BranchDepths",
+    "PointClouds",
+    "Metrics",
+    "GroundTruth",
+]
+
+
+@dataclass(frozen=True, eq=False)
+class Calibration(Data):
+    """Pinhole intrinsics of the rectified left camera and the stereo baseline.
+
+    ``doffs`` is the x-difference of the principal points (Middlebury's
+    convention): Z = fx·B / (d + doffs).
+    """
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    baseline_mm: float
+    doffs: float = 0.0
+
+
+@dataclass(frozen=True, eq=False)
+class StereoPair(Data):
+    left: np.ndarray
+    right: np.ndarray
+    calibration: Calibration
+    name: str = ""
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.left.shape[:2]
+
+
+@dataclass(frozen=True, eq=False)
+class Disparity(Data):
+    """Left-view disparity in pixels, NaN where invalid."""
+
+    values: np.ndarray
+    array_field = "values"
+
+
+@dataclass(frozen=True, eq=False)
+class Depth(Data):
+    """Left-view depth Z in millimetres, NaN where invalid."""
+
+    values: np.ndarray
+    array_field = "values"
+
+
+@dataclass(frozen=True, eq=False)
+class MaskSet(Data):
+    """K branch masks at full image resolution, with scores and stable ids.
+
+    ``boxes`` are derived (x0, y0, x1, y1), end-exclusive, -1 for an empty mask.
+    """
+
+    masks: np.ndarray  # (K, H, W) bool
+    scores: np.ndarray  # (K,) float32
+    ids: np.ndarray  # (K,) int32
+    prompt: str = ""
+
+    def __len__(self) -> int:
+        return int(self.masks.shape[0])
+
+    @property
+    def boxes(self) -> np.ndarray:
+        boxes = np.full((len(self), 4), -1, dtype=np.int32)
+        for k, mask in enumerate(self.masks):
+            rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+            if rows.size:
+                boxes[k] = (cols[0], rows[0], cols[-1] + 1, rows[-1] + 1)
+        return boxes
+
+    def replace(self, masks: np.ndarray) -> "MaskSet":
+        return MaskSet(masks, self.scores, self.ids, self.prompt)
+
+    def export(self, directory: Path, name: str) -> list[Path]:
+        from ._mask_files import write_coco_rle, write_label_png
+
+        written = [write_coco_rle(directory / f"{name}.json", self.masks, self.scores)]
+        written.append(write_label_png(directory / f"{name}.png", self.masks))
+        return written
+
+
+@dataclass(frozen=True, eq=False)
+class BranchDepths(Data):
+    """Per-branch depth Z_k = Z ⊙ M_k, each on its mask's bounding-box crop.
+
+    ``boxes[k] = (y0, x0, y1, x1)`` (end-exclusive) locates crop k in the
+    frame; ``masks[k]`` is the branch's mask on the crop; ``depths[k]`` its
+    depth, NaN outside the mask and where depth is invalid. An empty branch
+    has a 0x0 crop.
+    """
+
+    ids: np.ndarray  # (K,) int32
+    boxes: np.ndarray  # (K, 4) int32
+    masks: tuple[np.ndarray, ...]
+    depths: tuple[np.ndarray, ...]
+    shape: tuple[int, int]
+
+    def __len__(self) -> int:
+        return int(self.ids.shape[0])
+
+    def with_depths(self, depths: list[np.ndarray]) -> "BranchDepths":
+        return BranchDepths(self.ids, self.boxes, self.masks, tuple(depths), self.shape)
+
+    def full(self, k: int) -> np.ndarray:
+        """Branch k's depth on the whole frame (NaN elsewhere)."""
+        out = np.full(self.shape, np.nan, dtype=np.float32)
+        y0, x0, y1, x1 = (int(v) for v in self.boxes[k])
+        out[y0:y1, x0:x1] = self.depths[k]
+        return out
+
+
+@dataclass(frozen=True, eq=False)
+class PointClouds(Data):
+    """Back-projected branch points (mm, left-camera frame) with RGB colours.
+
+    ``branch[i]`` is the id of the branch point i belongs to.
+    """
+
+    points: np.ndarray  # (N, 3) float32
+    colors: np.ndarray  # (N, 3) uint8
+    branch: np.ndarray  # (N,) int32
+    ids: np.ndarray  # (K,) int32
+
+    def export(self, directory: Path, name: str) -> list[Path]:
+        from ._ply import write_ply
+
+        written = [write_ply(directory / f"{name}.ply", self.points, self.colors)]
+        for branch_id in self.ids:
+            keep = self.branch == branch_id
+            written.append(write_ply(directory / f"{name}_branch{int(branch_id)}.ply", self.points[keep], self.colors[keep]))
+        return written
+
+
+@dataclass(frozen=True, eq=False)
+class Metrics(Data):
+    """JSON metrics (the paper's Table II quantities per branch and averaged)."""
+
+    values: dict[str, Any]
+
+    def summary(self) -> dict[str, Any]:
+        return self.values
+
+    def export(self, directory: Path, name: str) -> list[Path]:
+        path = directory / f"{name}.json"
+        path.write_text(json.dumps(self.values, indent=1, allow_nan=True))
+        return [path]
+
+
+@dataclass(frozen=True, eq=False)
+class GroundTruth(Data):
+    """What a synthetic or benchmark scene knows to be true (NaN = unknown).
+
+    ``instance_masks`` are the true branch pixels, aligned with the ids of the
+    scene's masks; ``branches`` holds per-branch geometry where known.
+    """
+
+    depth_mm: np.ndarray
+    disparity: np.ndarray
+    instance_masks: np.ndarray  # (K, H, W) bool
+    branches: list[dict[str, Any]] = field(default_factory=list)

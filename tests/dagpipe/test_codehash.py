@@ -1,0 +1,59 @@
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+BASE = '''
+import numpy as np
+from dagpipe import Config, stage
+from tests.toy_stages import Numbers
+
+
+def helper(x):
+    return x * 2
+
+
+class C(Config):
+    k: int = 1
+
+
+@stage("fp_probe", outputs={"numbers": Numbers})
+def probe(config: C, numbers: Numbers) -> Numbers:
+    """Docstring."""
+    return Numbers(helper(numbers.values) + config.k)
+'''
+
+VARIANTS = {
+    "base": BASE,
+    "comment": BASE.replace("return x * 2", "return x * 2  # doubled, see notes").replace('"""Docstring."""', '"""Other words."""\n    # a comment'),
+    "formatting": BASE.replace("helper(numbers.values) + config.k", "helper( numbers.values )+config.k"),
+    "body": BASE.replace("+ config.k", "- config.k"),
+    "helper_body": BASE.replace("return x * 2", "return x * 3"),
+}
+
+
+def _fingerprint(tmp: Path, source: str) -> str:
+    module = tmp / "fp_module.py"
+    module.write_text(textwrap.dedent(source))
+    code = (
+        "import sys; sys.path.insert(0, %r)\n"
+        "import fp_module\n"
+        "from dagpipe.primitives import registered_stages\n"
+        "from dagpipe.keys import stage_code\n"
+        "print(stage_code(registered_stages()['fp_probe']))\n" % str(tmp)
+    )
+    root = Path(__file__).resolve().parents[2]
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=root, check=True)
+    return out.stdout.strip()
+
+
+class TestCodeFingerprint:
+    def test_comments_and_formatting_do_not_count_code_does(self, tmp_path):
+        prints = {name: _fingerprint(tmp_path, source) for name, source in VARIANTS.items()}
+        assert prints["comment"] == prints["base"]
+        assert prints["formatting"] == prints["base"]
+        assert prints["body"] != prints["base"]
+        # project code the stage calls is part of its fingerprint
+        assert prints["helper_body"] != prints["base"]

@@ -1,0 +1,159 @@
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from dagpipe import load_graph
+from dagpipe.cli import main
+from dagpipe.errors import GraphError
+from tests.conftest import write
+
+CHAIN = """
+name: chain
+nodes:
+  make: {stage: toy_make, config: {n: 16}}
+  scale: {stage: toy_scale, inputs: {numbers: make}, config: {factor: 3}}
+  clip: {stage: toy_clip, inputs: {numbers: scale}}
+  summary: {stage: toy_summary, inputs: {numbers: clip}}
+"""
+
+
+@pytest.fixture
+def chain(tmp_path: Path) -> Path:
+    return write(tmp_path / "chain.yaml", CHAIN)
+
+
+def problems(path: Path, overrides=None) -> list[str]:
+    with pytest.raises(GraphError) as info:
+        load_graph(path, overrides)
+    return [str(p) for p in info.value.problems]
+
+
+class TestValidation:
+    def test_every_error_kind_reported_together(self, tmp_path):
+        path = write(
+            tmp_path / "bad.yaml",
+            """
+nodes:
+  make: {stage: toy_mak}
+  scale: {stage: toy_scale, inputs: {numberz: make}, config: {factr: 2}}
+  clip: {stage: toy_clip, inputs: {numbers: summary}, config: {limit: -1}}
+  summary: {stage: toy_summary, inputs: {numbers: clip}}
+  add: {stage: toy_add, inputs: {a: summary}}
+  lonely: {stage: toy_scale}
+""",
+        )
+        found = "\n".join(problems(path))
+        assert "node 'make': field 'stage': unknown stage 'toy_mak' (did you mean 'toy_make'?)" in found
+        assert "node 'scale': field 'inputs.numberz': unknown input port" in found and "did you mean 'numbers'" in found
+        assert "node 'scale': field 'factr': unknown field for stage 'toy_scale' (did you mean 'factor'?)" in found
+        assert "node 'clip': field 'limit': invalid value -1" in found
+        assert "type mismatch: 'summary.summary' gives Summary" in found
+        assert "cycle: " in found and "clip" in found and "summary" in found
+        assert "node 'lonely': field 'inputs.numbers': missing input" in found
+        assert all(line.startswith(str(path.name)) or str(path) in line or "bad.yaml" in line for line in found.splitlines())
+
+    def test_unknown_output_and_node(self, tmp_path):
+        path = write(
+            tmp_path / "g.yaml",
+            "nodes:\n  make: {stage: toy_make}\n  s: {stage: toy_scale, inputs: {numbers: make.nope}}\n  t: {stage: toy_scale, inputs: {numbers: mkae}}\n",
+        )
+        found = "\n".join(problems(path))
+        assert "unknown port: node 'make' has no output 'nope'" in found
+        assert "missing input: no node 'mkae' (did you mean 'make'?)" in found
+
+    def test_invalid_yaml_and_python_tags(self, tmp_path):
+        assert "invalid YAML at line 3" in problems(write(tmp_path / "a.yaml", "nodes:\n  a: [unclosed\n"))[0]
+        tagged = write(tmp_path / "b.yaml", "nodes: !!python/object/apply:os.system ['echo pwned']\n")
+        assert "YAML tags that construct objects are not allowed" in problems(tagged)[0]
+
+    def test_unknown_top_level_key(self, tmp_path):
+        found = problems(write(tmp_path / "c.yaml", "nodez: {}\n"))
+        assert "unknown key 'nodez' (did you mean 'nodes'?)" in found[0]
+
+    def test_missing_extends(self, tmp_path):
+        found = problems(write(tmp_path / "d.yaml", "extends: nowhere.yaml\n"))
+        assert "'extends' file not found: nowhere.yaml" in found[0]
+
+    def test_extends_cycle(self, tmp_path):
+        write(tmp_path / "a.yaml", "extends: b.yaml\n")
+        write(tmp_path / "b.yaml", "extends: a.yaml\n")
+        assert "'extends' forms a cycle" in problems(tmp_path / "a.yaml")[0]
+
+    def test_override_unknown_node_and_bad_value(self, chain):
+        found = "\n".join(problems(chain, {"scael.factor": 2, "clip.limit": "big"}))
+        assert "--set: node 'scael'" in found and "did you mean 'scale'" in found
+        assert "--set: node 'clip': field 'limit': invalid value 'big'" in found
+
+    def test_validate_command_exit_status(self, chain, tmp_path, capsys):
+        assert main(["validate", str(chain)]) == 0
+        bad = write(tmp_path / "bad.yaml", "nodes:\n  x: {stage: nope}\n")
+        assert main(["validate", str(bad)]) == 2
+        err = capsys.readouterr().err
+        assert "unknown stage 'nope'" in err and "Traceback" not in err
+
+
+class TestComposition:
+    def test_extends_override_replace_insert_drop(self, chain, tmp_path):
+        variant = write(
+            tmp_path / "variant.yaml",
+            """
+extends: chain.yaml
+name: variant
+nodes:
+  scale: {config: {factor: 5}}
+  clip: {stage: toy_scale, config: {factor: 0.5}}
+  extra: {stage: toy_scale, after: make, config: {factor: 10}}
+drop: [clip]
+""",
+        )
+        graph = load_graph(variant)
+        assert graph.name == "variant"
+        assert list(graph.nodes) == ["make", "scale", "summary", "extra"]
+        assert graph.nodes["scale"].config.factor == 5
+        assert str(graph.nodes["scale"].inputs["numbers"]) == "extra.numbers"
+        assert str(graph.nodes["extra"].inputs["numbers"]) == "make.numbers"
+        assert str(graph.nodes["summary"].inputs["numbers"]) == "scale.numbers"
+
+    def test_replacing_a_stage_starts_its_config_afresh(self, chain, tmp_path):
+        variant = write(tmp_path / "v.yaml", "extends: chain.yaml\nnodes:\n  scale: {stage: toy_clip}\n")
+        graph = load_graph(variant)
+        assert graph.nodes["scale"].stage.name == "toy_clip"
+        assert graph.nodes["scale"].config.limit == 100.0
+
+    def test_drop_that_cannot_rewire(self, tmp_path):
+        path = write(
+            tmp_path / "g.yaml",
+            "nodes:\n  make: {stage: toy_make}\n  summary: {stage: toy_summary, inputs: {numbers: make}}\n"
+            "  scale: {stage: toy_scale, inputs: {numbers: make}}\ndrop: [make]\n",
+        )
+        assert any("cannot drop" in p for p in problems(path))
+
+    def test_graph_is_frozen(self, chain):
+        graph = load_graph(chain)
+        with pytest.raises(TypeError):
+            graph.nodes["x"] = None  # type: ignore[index]
+        with pytest.raises(Exception):
+            graph.nodes["scale"].config.factor = 9
+
+
+class TestDescribe:
+    def test_stages_json(self, capsys):
+        assert main(["stages", "--json"]) == 0
+        stages = {s["name"]: s for s in json.loads(capsys.readouterr().out)["stages"]}
+        scale = stages["toy_scale"]
+        assert scale["inputs"] == [{"name": "numbers", "type": "Numbers"}]
+        factor = next(f for f in scale["config"] if f["name"] == "factor")
+        assert factor["default"] == 2.0 and factor["bounds"] == "> 0"
+
+    def test_schema_accepts_graph_files(self, capsys, chain):
+        jsonschema = pytest.importorskip("jsonschema")
+        import yaml
+
+        assert main(["schema"]) == 0
+        schema = json.loads(capsys.readouterr().out)
+        jsonschema.validate(yaml.safe_load(chain.read_text()), schema)
+        with pytest.raises(jsonschema.ValidationError):
+            jsonschema.validate({"nodes": {"a": {"stage": "toy_scale", "config": {"factr": 1}}}}, schema)

@@ -1,0 +1,63 @@
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from dagpipe.hashing import canonical_json, digest_json, digest_value, is_digest
+from tests.toy_stages import Numbers, Summary
+
+SNIPPET = """
+import numpy as np
+from dagpipe.hashing import digest_value, digest_json
+from tests.toy_stages import Numbers
+a = np.arange(12, dtype=np.float32).reshape(3, 4)
+print(digest_value(a), digest_value(Numbers(a)), digest_json({"b": 1, "a": [1.5, None]}))
+"""
+
+
+class TestDigests:
+    def test_same_across_processes(self):
+        runs = [
+            subprocess.run([sys.executable, "-c", SNIPPET], capture_output=True, text=True, check=True).stdout
+            for _ in range(2)
+        ]
+        assert runs[0] == runs[1]
+        a = np.arange(12, dtype=np.float32).reshape(3, 4)
+        assert runs[0].split() == [digest_value(a), digest_value(Numbers(a)), digest_json({"a": [1.5, None], "b": 1})]
+
+    def test_one_element_dtype_and_shape_change_the_digest(self):
+        a = np.arange(12, dtype=np.float32).reshape(3, 4)
+        b = a.copy()
+        b[2, 3] = np.nextafter(b[2, 3], np.float32(100))
+        digests = {
+            digest_value(a),
+            digest_value(b),
+            digest_value(a.astype(np.float64)),
+            digest_value(a.reshape(4, 3)),
+            digest_value(a.reshape(12)),
+        }
+        assert len(digests) == 5
+        assert all(is_digest(d) for d in digests)
+
+    def test_views_hash_like_copies(self):
+        a = np.arange(20, dtype=np.int16).reshape(4, 5)
+        view = a[:, 1:4]
+        assert not view.flags.c_contiguous
+        assert digest_value(view) == digest_value(view.copy())
+
+    def test_config_key_order_does_not_matter(self):
+        assert digest_json({"x": 1, "y": {"b": 2, "a": 3}}) == digest_json({"y": {"a": 3, "b": 2}, "x": 1})
+        assert canonical_json({"b": 1, "a": 2}) == '{"a":2,"b":1}'
+
+    def test_data_values(self):
+        a = np.ones(4, np.float32)
+        assert digest_value(Numbers(a)) == digest_value(Numbers(a.copy()))
+        assert digest_value(Numbers(a)) != digest_value(Numbers(a * 2))
+        assert digest_value(Summary({"x": 1})) != digest_value(Summary({"x": 2}))
+
+    @pytest.mark.parametrize("value", [np.zeros((0, 3), np.float32), np.array(True), np.zeros((2, 0, 5), bool)])
+    def test_empty_and_scalar_arrays(self, value):
+        assert is_digest(digest_value(value))

@@ -1,0 +1,168 @@
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import dagpipe
+from dagpipe.cli import main
+from tests.conftest import write
+from tests.dagpipe.test_graph_files import CHAIN
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture
+def chain(tmp_path: Path) -> Path:
+    return write(tmp_path / "chain.yaml", CHAIN)
+
+
+def run_json(capsys, *argv: str) -> dict:
+    assert main(["run", *argv, "--json", "-q"]) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+class TestRun:
+    def test_incremental_runs_and_reasons(self, chain, cache_dir, tmp_path, capsys):
+        out = str(tmp_path / "out")
+        first = run_json(capsys, str(chain), "--cache", str(cache_dir), "--out", out)
+        assert [s["status"] for s in first["stages"]] == ["ran"] * 4
+        assert first["graph"] == "chain" and first["out_dir"] == out
+        again = run_json(capsys, str(chain), "--cache", str(cache_dir), "--out", out)
+        assert [s["status"] for s in again["stages"]] == ["cached"] * 4
+        changed = run_json(capsys, str(chain), "--cache", str(cache_dir), "--out", out, "--set", "scale.factor=4")
+        status = {s["id"]: s for s in changed["stages"]}
+        assert [status[n]["status"] for n in ("make", "scale", "clip", "summary")] == ["cached", "ran", "ran", "ran"]
+        assert status["scale"]["reason"] == "config factor: 3.0 -> 4.0"
+        assert status["clip"]["reason"] == "input 'numbers' changed (from 'scale')"
+
+    def test_early_cutoff(self, chain, cache_dir, capsys):
+        run_json(capsys, str(chain), "--cache", str(cache_dir))
+        # the values are ~N(0, 3): a larger clip limit leaves them bit-identical
+        result = run_json(capsys, str(chain), "--cache", str(cache_dir), "--set", "clip.limit=1000")
+        assert {s["id"]: s["status"] for s in result["stages"]} == {
+            "make": "cached", "scale": "cached", "clip": "ran", "summary": "cached"
+        }
+
+    def test_python_api(self, chain, cache_dir):
+        graph = dagpipe.load_graph(chain, overrides={"make.n": 5})
+        result = dagpipe.run(graph, cache=cache_dir)
+        assert result.status == {"make": "ran", "scale": "ran", "clip": "ran", "summary": "ran"}
+        assert set(result.seconds) == set(result.status)
+        scaled = np.asarray(result.output("scale"))
+        np.testing.assert_allclose(scaled, np.asarray(result.output("make")) * 3)
+        assert result.output("summary").values["count"] == 5
+        cached = dagpipe.run(graph, cache=cache_dir)
+        assert set(cached.status.values()) == {"cached"}
+        np.testing.assert_array_equal(np.asarray(cached.output("scale")), scaled)
+
+    def test_targets(self, chain, cache_dir, capsys):
+        result = run_json(capsys, str(chain), "--cache", str(cache_dir), "--target", "scale")
+        assert [s["id"] for s in result["stages"]] == ["make", "scale"]
+
+    def test_outputs_written(self, chain, cache_dir, tmp_path, capsys):
+        out = tmp_path / "o"
+        run_json(capsys, str(chain), "--cache", str(cache_dir), "--out", str(out))
+        assert json.loads((out / "run.json").read_text())["graph"] == "chain"
+        assert (out / "summary.json").exists()
+
+    def test_stage_failure_exit_1(self, tmp_path, cache_dir, capsys):
+        path = write(tmp_path / "f.yaml", "nodes:\n  make: {stage: toy_make}\n  fail: {stage: toy_fail, inputs: {numbers: make}, config: {message: kaput}}\n")
+        assert main(["run", str(path), "--cache", str(cache_dir), "-q"]) == 1
+        err = capsys.readouterr().err
+        assert "node 'fail' (stage 'toy_fail') failed: RuntimeError: kaput" in err
+        assert "Traceback" not in err
+        # what ran before the failure is kept
+        assert main(["run", str(path), "--cache", str(cache_dir), "--target", "make", "--json", "-q"]) == 0
+        assert json.loads(capsys.readouterr().out)["stages"][0]["status"] == "cached"
+
+    def test_invalid_graph_exit_2_leaves_cache_untouched(self, tmp_path, cache_dir, chain, capsys):
+        run_json(capsys, str(chain), "--cache", str(cache_dir))
+        before = sorted((p.relative_to(cache_dir), p.stat().st_size) for p in cache_dir.rglob("*") if p.is_file())
+        assert main(["run", str(chain), "--cache", str(cache_dir), "--set", "scale.factor=-1"]) == 2
+        assert "field 'factor'" in capsys.readouterr().err
+        after = sorted((p.relative_to(cache_dir), p.stat().st_size) for p in cache_dir.rglob("*") if p.is_file())
+        assert before == after
+
+    def test_corrupt_entry_is_recomputed(self, chain, cache_dir, capsys):
+        first = dagpipe.run(dagpipe.load_graph(chain), cache=cache_dir)
+        expected = np.asarray(first.output("clip"))
+        entry = dagpipe.open_store(cache_dir).lookup(first.keys["scale"])
+        chunk = next(p for p in entry.path.rglob("c/*") if p.is_file())
+        data = bytearray(chunk.read_bytes())
+        data[len(data) // 2] ^= 0x55
+        chunk.write_bytes(bytes(data))
+        # scale's output is read only because clip must run again
+        result = dagpipe.run(dagpipe.load_graph(chain, {"clip.limit": 2.0}), cache=cache_dir)
+        assert result.status["scale"] == "ran"
+        assert "corrupt" in result.reports["scale"].reason
+        again = dagpipe.run(dagpipe.load_graph(chain), cache=cache_dir)
+        np.testing.assert_array_equal(np.asarray(again.output("clip")), expected)
+
+
+class TestPlan:
+    def test_plan_explains_without_running(self, chain, cache_dir, capsys):
+        assert main(["plan", str(chain), "--cache", str(cache_dir)]) == 0
+        assert "never run in this cache" in capsys.readouterr().out
+        run_json(capsys, str(chain), "--cache", str(cache_dir))
+        before = sorted(p for p in cache_dir.rglob("*") if p.is_file())
+        assert main(["plan", str(chain), "--cache", str(cache_dir), "--set", "scale.factor=7", "--json"]) == 0
+        stages = {s["id"]: s for s in json.loads(capsys.readouterr().out)["stages"]}
+        assert stages["make"]["status"] == "cached"
+        assert stages["scale"]["status"] == "would run" and stages["scale"]["reason"] == "config factor: 3.0 -> 7.0"
+        assert stages["clip"]["status"] == "would run?"
+        assert sorted(p for p in cache_dir.rglob("*") if p.is_file()) == before
+
+
+class TestCacheCommands:
+    def test_ls_du_gc(self, chain, cache_dir, capsys):
+        run_json(capsys, str(chain), "--cache", str(cache_dir))
+        assert main(["cache", "ls", "--cache", str(cache_dir), "--json"]) == 0
+        entries = json.loads(capsys.readouterr().out)["entries"]
+        assert sorted(e["node"] for e in entries) == ["clip", "make", "scale", "summary"]
+        assert main(["cache", "du", "--cache", str(cache_dir), "--json"]) == 0
+        assert json.loads(capsys.readouterr().out)["stages"]["toy_make"]["entries"] == 1
+        assert main(["cache", "gc", "--cache", str(cache_dir), "--max-size", "0", "--json"]) == 0
+        assert len(json.loads(capsys.readouterr().out)["removed"]) == 4
+        assert main(["cache", "gc", "--cache", str(cache_dir)]) == 1
+
+
+def _cli(*args: str, **kwargs) -> subprocess.Popen:
+    env = {**os.environ, "DAGPIPE_PLUGINS": "tests.toy_stages", "PYTHONPATH": str(ROOT)}
+    return subprocess.Popen([sys.executable, "-m", "dagpipe", *args], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kwargs)
+
+
+class TestProcesses:
+    def test_concurrent_runs_on_one_cache(self, chain, cache_dir, tmp_path):
+        slow = write(tmp_path / "slow.yaml", f"extends: {chain}\nnodes:\n  scale: {{config: {{delay_s: 0.3}}}}\n  make: {{config: {{n: 200000}}}}\n")
+        procs = [_cli("run", str(slow), "--cache", str(cache_dir), "--out", str(tmp_path / f"o{i}"), "--json", "-q") for i in range(3)]
+        results = [p.communicate(timeout=120) for p in procs]
+        assert all(p.returncode == 0 for p in procs), [r[1] for r in results]
+        metrics = [json.loads((tmp_path / f"o{i}" / "summary.json").read_text()) for i in range(3)]
+        assert metrics[0] == metrics[1] == metrics[2]
+        assert not list((cache_dir / "tmp").glob("*.partial"))
+
+    def test_killed_run_resumes_with_identical_outputs(self, chain, cache_dir, tmp_path):
+        slow = write(tmp_path / "slow.yaml", f"extends: {chain}\nnodes:\n  scale: {{config: {{delay_s: 2}}}}\n")
+        proc = _cli("run", str(slow), "--cache", str(cache_dir))
+        deadline = time.time() + 60
+        while time.time() < deadline and not list((cache_dir / "entries").glob("*/*")):
+            time.sleep(0.05)
+        time.sleep(0.3)
+        proc.send_signal(signal.SIGKILL)
+        proc.communicate()
+        resumed = _cli("run", str(slow), "--cache", str(cache_dir), "--json", "-q")
+        out, err = resumed.communicate(timeout=120)
+        assert resumed.returncode == 0, err
+        status = {s["id"]: s["status"] for s in json.loads(out)["stages"]}
+        assert status["make"] == "cached" and status["scale"] == "ran"
+        clean = dagpipe.run(dagpipe.load_graph(slow), cache=tmp_path / "clean")
+        resumed_result = dagpipe.run(dagpipe.load_graph(slow), cache=cache_dir)
+        np.testing.assert_array_equal(np.asarray(resumed_result.output("clip")), np.asarray(clean.output("clip")))

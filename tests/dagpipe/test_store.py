@@ -1,0 +1,157 @@
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dagpipe.hashing import digest_json
+from dagpipe.store import CorruptEntry, LocalZarrStore, Store
+from tests.toy_stages import Numbers, Summary
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def key(text: str) -> str:
+    return digest_json(text)
+
+
+class StoreTests:
+    """Conformance tests every Store implementation runs."""
+
+    def make_store(self, tmp_path: Path) -> Store:
+        raise NotImplementedError
+
+    def test_miss_is_none(self, tmp_path):
+        assert self.make_store(tmp_path).lookup(key("absent")) is None
+
+    def test_round_trip(self, tmp_path):
+        store = self.make_store(tmp_path)
+        values = {"numbers": Numbers(np.arange(10, dtype=np.float32)), "summary": Summary({"n": 10, "x": [1, None]})}
+        info = store.put(key("a"), values, {"stage": "t"})
+        again = store.lookup(key("a"))
+        assert again is not None and again.outputs == info.outputs
+        loaded = store.load(again, "numbers")
+        np.testing.assert_array_equal(loaded.values, values["numbers"].values)
+        assert loaded.values.dtype == np.float32
+        assert store.load(again, "summary").values == {"n": 10, "x": [1, None]}
+
+    def test_empty_and_bool_arrays(self, tmp_path):
+        store = self.make_store(tmp_path)
+        info = store.put(key("e"), {"a": Numbers(np.zeros((0, 4, 5), bool)), "b": Numbers(np.ones((3, 3), bool))}, {})
+        assert store.load(info, "a").values.shape == (0, 4, 5)
+        assert store.load(info, "b").values.all()
+
+    def test_second_writer_of_a_key_succeeds(self, tmp_path):
+        store = self.make_store(tmp_path)
+        first = store.put(key("dup"), {"n": Numbers(np.ones(3, np.float32))}, {})
+        second = store.put(key("dup"), {"n": Numbers(np.ones(3, np.float32))}, {})
+        assert first.outputs == second.outputs
+
+    def test_discard(self, tmp_path):
+        store = self.make_store(tmp_path)
+        store.put(key("d"), {"n": Numbers(np.ones(3, np.float32))}, {})
+        store.discard(key("d"))
+        assert store.lookup(key("d")) is None
+        store.discard(key("d"))  # twice is fine
+
+    def test_keys_must_be_digests(self, tmp_path):
+        store = self.make_store(tmp_path)
+        with pytest.raises(ValueError):
+            store.lookup("../../etc")
+
+
+class TestLocalZarrStore(StoreTests):
+    def make_store(self, tmp_path: Path) -> Store:
+        return LocalZarrStore(tmp_path / "cache")
+
+    def test_entry_is_a_zarr_group_with_provenance(self, tmp_path):
+        import zarr
+
+        store = self.make_store(tmp_path)
+        info = store.put(key("z"), {"n": Numbers(np.arange(6, dtype=np.int64).reshape(2, 3))}, {"stage": "toy", "seconds": 0.5})
+        group = zarr.open_group(str(info.path), mode="r")
+        assert group.attrs["dagpipe"]["provenance"]["stage"] == "toy"
+        np.testing.assert_array_equal(group["n.values"][...], np.arange(6).reshape(2, 3))
+
+    def test_altered_chunk_is_detected_on_load(self, tmp_path):
+        store = self.make_store(tmp_path)
+        info = store.put(key("c"), {"n": Numbers(np.random.default_rng(0).random(1000).astype(np.float32))}, {})
+        chunk = next(p for p in info.path.rglob("c/*") if p.is_file())
+        data = bytearray(chunk.read_bytes())
+        data[-5] ^= 0xFF
+        chunk.write_bytes(bytes(data))
+        info = store.lookup(key("c"))
+        with pytest.raises(CorruptEntry):
+            store.load(info, "n")
+
+    def test_truncated_chunk_and_missing_array_fail_the_cheap_check(self, tmp_path):
+        store = self.make_store(tmp_path)
+        info = store.put(key("t"), {"n": Numbers(np.ones(1000, np.float32)), "m": Numbers(np.zeros(5, np.float32))}, {})
+        chunk = next(p for p in (info.path / "n.values").rglob("c/*") if p.is_file())
+        chunk.write_bytes(chunk.read_bytes()[:-3])
+        with pytest.raises(CorruptEntry, match="bytes"):
+            store.lookup(key("t"))
+        for p in sorted((info.path / "m.values").rglob("*"), reverse=True):
+            p.unlink() if p.is_file() else p.rmdir()
+        (info.path / "m.values").rmdir()
+        with pytest.raises(CorruptEntry):
+            store.lookup(key("t"))
+
+    def test_broken_metadata(self, tmp_path):
+        store = self.make_store(tmp_path)
+        info = store.put(key("m"), {"n": Numbers(np.ones(3, np.float32))}, {})
+        (info.path / "zarr.json").write_text("{not json")
+        with pytest.raises(CorruptEntry, match="metadata"):
+            store.lookup(key("m"))
+
+    def test_writer_killed_mid_write_leaves_nothing_valid(self, tmp_path):
+        root = tmp_path / "cache"
+        code = (
+            "import numpy as np, sys\n"
+            "from dagpipe.store import LocalZarrStore\n"
+            "from tests.toy_stages import Numbers\n"
+            "s = LocalZarrStore(sys.argv[1])\n"
+            "big = {f'o{i}': Numbers(np.random.default_rng(i).random(3_000_000).astype(np.float32)) for i in range(8)}\n"
+            "print('ready', flush=True)\n"
+            "s.put(sys.argv[2], big, {})\n"
+        )
+        k = key("killed")
+        for delay in (0.05, 0.2, 0.5):
+            proc = subprocess.Popen([sys.executable, "-c", code, str(root), k], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+            assert proc.stdout.readline().strip() == "ready"
+            time.sleep(delay)
+            proc.send_signal(signal.SIGKILL)
+            proc.wait()
+            store = LocalZarrStore(root)
+            info = store.lookup(k)
+            if info is not None:  # the rename happened: the entry must be whole
+                for port in info.outputs:
+                    store.load(info, port)
+                store.discard(k)
+        assert LocalZarrStore(root).lookup(k) is None
+
+    def test_gc_by_size_and_age_and_never_follows_symlinks(self, tmp_path):
+        store = self.make_store(tmp_path)
+        outside = tmp_path / "outside"
+        outside.mkdir()
+        (outside / "precious.txt").write_text("keep me")
+        for i in range(4):
+            store.put(key(f"g{i}"), {"n": Numbers(np.random.default_rng(i).random(20_000).astype(np.float32))}, {})
+            os.utime(store.lookup(key(f"g{i}")).path, (time.time() - 100 * (4 - i),) * 2)
+        shard = store.root / "entries" / "zz"
+        shard.parent.mkdir(exist_ok=True)
+        os.symlink(outside, shard)
+        os.symlink(outside, store.root / "tmp" / f"{key('x')}.1.aa.partial")
+        removed, _ = store.gc(max_bytes=2 * 85_000, partial_age_s=0)
+        assert {e.key for e in removed} == {key("g0"), key("g1")}
+        removed, _ = store.gc(max_age_s=150)
+        assert {e.key for e in removed} == {key("g2")}
+        assert (outside / "precious.txt").read_text() == "keep me"
+        assert store.lookup(key("g3")) is not None

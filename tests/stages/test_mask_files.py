@@ -1,0 +1,330 @@
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from pycocotools import mask as coco_mask
+
+from dagpipe.errors import InputError
+from stages._mask_files import read_masks, write_coco_rle, write_label_png
+
+
+def _overlapping(count: int = 4, shape: tuple[int, int] = (20, 30), seed: int = 0) -> np.ndarray:
+    return np.random.default_rng(seed).random((count, *shape)) < 0.3
+
+
+def _disjoint(shape: tuple[int, int] = (20, 30)) -> np.ndarray:
+    masks = np.zeros((3, *shape), dtype=bool)
+    masks[0, :5] = True
+    masks[1, 6:9, 3:] = True
+    masks[2, 12:, :4] = True
+    return masks
+
+
+def _compressed(mask: np.ndarray) -> dict:
+    rle = coco_mask.encode(np.asfortranarray(mask.astype(np.uint8)))
+    return {"size": list(mask.shape), "counts": rle["counts"].decode("ascii")}
+
+
+def _write_json(path: Path, data: object) -> Path:
+    path.write_text(json.dumps(data))
+    return path
+
+
+def _no_partials(directory: Path) -> bool:
+    return not any(p.name.endswith(".partial") for p in directory.iterdir())
+
+
+class TestReadMasks:
+    def test_annotation_list_with_default_score(self, tmp_path: Path) -> None:
+        masks = _overlapping(2)
+        path = _write_json(
+            tmp_path / "m.json",
+            [
+                {"segmentation": _compressed(masks[0]), "score": 0.25},
+                {"segmentation": _compressed(masks[1])},
+            ],
+        )
+        read, scores = read_masks(path, default_score=0.5)
+        np.testing.assert_array_equal(read, masks)
+        np.testing.assert_array_equal(scores, np.float32([0.25, 0.5]))
+        assert read.dtype == bool and scores.dtype == np.float32
+
+    def test_uncompressed_counts_are_column_major(self, tmp_path: Path) -> None:
+        # Runs alternate background/foreground down the columns of a 2x3 frame.
+        segmentation = {"size": [2, 3], "counts": [1, 2, 3]}
+        path = _write_json(tmp_path / "m.json", [{"segmentation": segmentation}])
+        read, scores = read_masks(path)
+        np.testing.assert_array_equal(read[0], [[0, 1, 0], [1, 0, 0]])
+        assert scores.tolist() == [1.0]
+
+    def test_compressed_and_uncompressed_agree(self, tmp_path: Path) -> None:
+        mask = _overlapping(1, (23, 19), seed=5)[0]
+        flat = mask.ravel(order="F")
+        bounds = np.concatenate([[0], np.flatnonzero(flat[1:] != flat[:-1]) + 1, [flat.size]])
+        runs = ([0] if flat[0] else []) + np.diff(bounds).tolist()
+        uncompressed = {"size": [23, 19], "counts": runs}
+        path = _write_json(
+            tmp_path / "m.json",
+            [{"segmentation": uncompressed}, {"segmentation": _compressed(mask)}],
+        )
+        read, _ = read_masks(path)
+        np.testing.assert_array_equal(read[0], mask)
+        np.testing.assert_array_equal(read[1], mask)
+
+    @pytest.mark.filterwarnings("ignore::DeprecationWarning")
+    def test_matches_pycocotools_decode(self, tmp_path: Path) -> None:
+        rng = np.random.default_rng(7)
+        masks = rng.random((6, 64, 45)) < np.linspace(0.001, 0.9, 6)[:, None, None]
+        masks[0], masks[-1] = False, True
+        encoded = coco_mask.encode(np.asfortranarray(masks.transpose(1, 2, 0).astype(np.uint8)))
+        annotations = [
+            {"segmentation": {"size": r["size"], "counts": r["counts"].decode("ascii")}}
+            for r in encoded
+        ]
+        read, _ = read_masks(_write_json(tmp_path / "m.json", annotations))
+        reference = coco_mask.decode(encoded).transpose(2, 0, 1).astype(bool)
+        np.testing.assert_array_equal(read, reference)
+        np.testing.assert_array_equal(read, masks)
+
+    def test_npz_with_and_without_scores(self, tmp_path: Path) -> None:
+        masks = _overlapping()
+        np.savez(tmp_path / "a.npz", masks=masks.astype(np.uint8), scores=np.linspace(0, 1, 4))
+        np.savez(tmp_path / "b.npz", masks=masks)
+        read, scores = read_masks(tmp_path / "a.npz")
+        np.testing.assert_array_equal(read, masks)
+        np.testing.assert_allclose(scores, np.linspace(0, 1, 4))
+        default = read_masks(tmp_path / "b.npz", default_score=0.8)[1]
+        assert default.tolist() == pytest.approx([0.8] * 4)
+
+    def test_png_labels_in_increasing_order_with_gaps(self, tmp_path: Path) -> None:
+        labels = np.zeros((6, 7), np.uint16)
+        labels[0, 0], labels[1, :] = 900, 3
+        cv2.imwrite(str(tmp_path / "l.png"), labels)
+        read, scores = read_masks(tmp_path / "l.png", image_shape=(6, 7))
+        np.testing.assert_array_equal(read, [labels == 3, labels == 900])
+        assert scores.tolist() == [1.0, 1.0]
+
+    def test_png_sidecar_scores(self, tmp_path: Path) -> None:
+        cv2.imwrite(str(tmp_path / "l.png"), np.array([[0, 1], [2, 2]], np.uint8))
+        _write_json(tmp_path / "l.scores.json", [0.9, 0.1])
+        assert read_masks(tmp_path / "l.png")[1].tolist() == pytest.approx([0.9, 0.1])
+        broken = [("[0.9]", "2 scores"), ("[0.9, 1.1]", r"\[0, 1\]"), ("[0.9,", "JSON")]
+        for text, message in broken:
+            (tmp_path / "l.scores.json").write_text(text)
+            with pytest.raises(InputError, match=message) as info:
+                read_masks(tmp_path / "l.png")
+            assert info.value.file == str(tmp_path / "l.scores.json")
+
+    @pytest.mark.parametrize("kind", ["json-list", "npz", "png"])
+    def test_empty_set_with_known_size(self, tmp_path: Path, kind: str) -> None:
+        if kind == "json-list":
+            path = _write_json(tmp_path / "m.json", [])
+        elif kind == "npz":
+            path = tmp_path / "m.npz"
+            np.savez(path, masks=np.zeros((0, 5, 6), bool))
+        else:
+            path = tmp_path / "m.png"
+            cv2.imwrite(str(path), np.zeros((5, 6), np.uint8))
+        masks, scores = read_masks(path, image_shape=(5, 6))
+        assert masks.shape == (0, 5, 6) and masks.dtype == bool and scores.shape == (0,)
+
+    def test_empty_set_of_unknown_size(self, tmp_path: Path) -> None:
+        path = _write_json(tmp_path / "m.json", {"annotations": []})
+        with pytest.raises(InputError, match="size"):
+            read_masks(path)
+
+    def test_size_mismatch_names_both_sizes(self, tmp_path: Path) -> None:
+        np.savez(tmp_path / "m.npz", masks=np.zeros((1, 20, 30), bool))
+        with pytest.raises(InputError) as info:
+            read_masks(tmp_path / "m.npz", image_shape=(21, 30))
+        assert "20x30" in str(info.value) and "21x30" in str(info.value)
+
+    def test_annotations_of_different_sizes(self, tmp_path: Path) -> None:
+        path = _write_json(
+            tmp_path / "m.json",
+            [
+                {"segmentation": {"size": [2, 2], "counts": [4]}},
+                {"segmentation": {"size": [2, 3], "counts": [6]}},
+            ],
+        )
+        with pytest.raises(InputError, match="2x3") as info:
+            read_masks(path)
+        assert info.value.field == "annotations[1].segmentation"
+
+    @pytest.mark.parametrize(
+        "counts",
+        ["", "0", "o", "zz", "5220003extra", [1, 2], [3, -1, 4], [6, 1], "P1"],
+    )
+    def test_broken_rle(self, tmp_path: Path, counts: object) -> None:
+        segmentation = {"size": [2, 3], "counts": counts}
+        path = _write_json(tmp_path / "m.json", [{"segmentation": segmentation}])
+        with pytest.raises(InputError, match="RLE") as info:
+            read_masks(path)
+        assert info.value.file == str(path) and info.value.field == "annotations[0].segmentation"
+
+    @pytest.mark.parametrize(
+        "segmentation",
+        [
+            [[0, 0, 1, 0, 1, 1]],
+            {"size": [2], "counts": [2]},
+            {"size": [2, 0], "counts": []},
+            "abc",
+        ],
+    )
+    def test_not_rle(self, tmp_path: Path, segmentation: object) -> None:
+        path = _write_json(tmp_path / "m.json", [{"segmentation": segmentation}])
+        with pytest.raises(InputError):
+            read_masks(path)
+
+    @pytest.mark.parametrize("score", [1.5, -0.1, float("nan"), "high", None])
+    def test_bad_json_score(self, tmp_path: Path, score: object) -> None:
+        path = tmp_path / "m.json"
+        annotation = {"segmentation": {"size": [1, 1], "counts": [1]}, "score": score}
+        path.write_text(json.dumps([annotation]))
+        with pytest.raises(InputError, match="score") as info:
+            read_masks(path)
+        assert info.value.field == "scores"
+
+    @pytest.mark.parametrize("scores", [[0.5, np.nan], [0.5, 2.0], [0.5]])
+    def test_bad_npz_scores(self, tmp_path: Path, scores: list[float]) -> None:
+        np.savez(tmp_path / "m.npz", masks=np.zeros((2, 3, 3), bool), scores=np.array(scores))
+        with pytest.raises(InputError, match="score"):
+            read_masks(tmp_path / "m.npz")
+
+    @pytest.mark.parametrize(
+        ("arrays", "message"),
+        [
+            ({"masks": np.zeros((3, 3), bool)}, "3-D"),
+            ({"masks": np.full((1, 3, 3), 2, np.uint8)}, "0 and 1"),
+            ({"other": np.zeros((1, 3, 3), bool)}, "no 'masks'"),
+        ],
+    )
+    def test_bad_npz_masks(self, tmp_path: Path, arrays: dict, message: str) -> None:
+        np.savez(tmp_path / "m.npz", **arrays)
+        with pytest.raises(InputError, match=message) as info:
+            read_masks(tmp_path / "m.npz")
+        assert info.value.field == "masks"
+
+    @pytest.mark.parametrize(
+        ("name", "content", "message"),
+        [
+            ("m.json", "{broken", "not valid JSON"),
+            ("m.json", '{"images": []}', "list of COCO annotations"),
+            ("m.json", '{"images": [{}, {}], "annotations": []}', "one image"),
+            ("m.json", '{"images": [{"height": 2}], "annotations": []}', "height"),
+            ("m.npz", "not a zip", "npz"),
+            ("m.png", "not a png", "PNG"),
+            ("m.txt", "", "unknown mask file type"),
+        ],
+    )
+    def test_broken_files(self, tmp_path: Path, name: str, content: str, message: str) -> None:
+        (tmp_path / name).write_text(content)
+        with pytest.raises(InputError, match=message) as info:
+            read_masks(tmp_path / name)
+        assert info.value.file == str(tmp_path / name)
+
+    def test_colour_png_rejected(self, tmp_path: Path) -> None:
+        cv2.imwrite(str(tmp_path / "m.png"), np.zeros((3, 3, 3), np.uint8))
+        with pytest.raises(InputError, match="single-channel"):
+            read_masks(tmp_path / "m.png")
+
+    def test_missing_file(self, tmp_path: Path) -> None:
+        with pytest.raises(InputError, match="does not exist") as info:
+            read_masks(tmp_path / "none.json")
+        assert info.value.file == str(tmp_path / "none.json")
+
+    @pytest.mark.parametrize(
+        ("option", "value"),
+        [
+            ("default_score", 1.5),
+            ("default_score", float("nan")),
+            ("image_shape", (0, 5)),
+            ("image_shape", (5,)),
+        ],
+    )
+    def test_bad_option(self, tmp_path: Path, option: str, value: object) -> None:
+        path = _write_json(tmp_path / "m.json", [])
+        with pytest.raises(ValueError, match=option):
+            read_masks(path, **{option: value})
+
+
+class TestWriteCocoRle:
+    def test_round_trip_is_exact_with_overlaps(self, tmp_path: Path) -> None:
+        masks = _overlapping(5, (37, 41))
+        scores = np.float32([0.91, 0.7, 0.123456789, 1.0, 0.0])
+        before = masks.copy()
+        path = write_coco_rle(tmp_path / "m.json", masks, scores)
+        np.testing.assert_array_equal(masks, before)
+        read, read_scores = read_masks(path)
+        assert (masks.sum(axis=0) > 1).any()
+        np.testing.assert_array_equal(read, masks)
+        np.testing.assert_array_equal(read_scores, scores)
+        segmentation = json.loads(path.read_text())["annotations"][0]["segmentation"]
+        assert isinstance(segmentation["counts"], str)
+        assert _no_partials(tmp_path)
+
+    def test_empty_set_keeps_size(self, tmp_path: Path) -> None:
+        path = write_coco_rle(tmp_path / "m.json", np.zeros((0, 4, 9), bool), np.zeros(0))
+        masks, scores = read_masks(path)
+        assert masks.shape == (0, 4, 9) and scores.shape == (0,)
+
+    def test_overwrites_existing_file(self, tmp_path: Path) -> None:
+        path = tmp_path / "m.json"
+        path.write_text("old")
+        write_coco_rle(path, _overlapping(1), [0.5])
+        assert read_masks(path)[0].shape == (1, 20, 30)
+        assert _no_partials(tmp_path)
+
+    @pytest.mark.parametrize(
+        ("masks", "scores"),
+        [
+            (np.zeros((1, 3, 3), np.uint8), [0.5]),
+            (np.zeros((3, 3), bool), [0.5]),
+            (np.zeros((2, 3, 3), bool), [0.5]),
+            (np.zeros((1, 3, 3), bool), [1.5]),
+            (np.zeros((1, 3, 3), bool), [np.nan]),
+        ],
+    )
+    def test_bad_arguments(self, tmp_path: Path, masks: np.ndarray, scores: list[float]) -> None:
+        with pytest.raises(ValueError):
+            write_coco_rle(tmp_path / "m.json", masks, scores)
+        assert not any(tmp_path.iterdir())
+
+
+class TestWriteLabelPng:
+    def test_round_trip_exact_for_disjoint_masks(self, tmp_path: Path) -> None:
+        masks = _disjoint()
+        path = write_label_png(tmp_path / "m.png", masks)
+        assert cv2.imread(str(path), cv2.IMREAD_UNCHANGED).dtype == np.uint8
+        read, scores = read_masks(path)
+        np.testing.assert_array_equal(read, masks)
+        assert scores.tolist() == [1.0] * 3
+        assert _no_partials(tmp_path)
+
+    def test_scores_sidecar_round_trip(self, tmp_path: Path) -> None:
+        scores = np.float32([0.3, 0.75, 0.99])
+        path = write_label_png(tmp_path / "m.png", _disjoint(), scores=scores)
+        np.testing.assert_array_equal(read_masks(path)[1], scores)
+
+    def test_higher_index_wins_on_overlap(self, tmp_path: Path) -> None:
+        masks = np.zeros((2, 4, 4), bool)
+        masks[0, :3, :3] = True
+        masks[1, 2:, 2:] = True
+        read, _ = read_masks(write_label_png(tmp_path / "m.png", masks))
+        np.testing.assert_array_equal(read[0], masks[0] & ~masks[1])
+        np.testing.assert_array_equal(read[1], masks[1])
+
+    def test_sixteen_bit_for_many_masks(self, tmp_path: Path) -> None:
+        masks = np.zeros((300, 20, 20), bool)
+        masks[np.arange(300), np.arange(300) // 20, np.arange(300) % 20] = True
+        path = write_label_png(tmp_path / "m.png", masks)
+        assert cv2.imread(str(path), cv2.IMREAD_UNCHANGED).dtype == np.uint16
+        np.testing.assert_array_equal(read_masks(path)[0], masks)
+
+    def test_non_bool_masks_rejected(self, tmp_path: Path) -> None:
+        with pytest.raises(ValueError, match="bool"):
+            write_label_png(tmp_path / "m.png", np.zeros((1, 3, 3), np.int64))

@@ -1,0 +1,114 @@
+"""Small stages for testing the framework itself (no stereo, no heavy libraries)."""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from pydantic import Field
+
+from dagpipe import Config, Data, stage
+
+
+@dataclass(frozen=True, eq=False)
+class Numbers(Data):
+    values: np.ndarray
+    array_field = "values"
+
+
+@dataclass(frozen=True, eq=False)
+class Summary(Data):
+    values: dict[str, Any]
+
+    def summary(self) -> dict[str, Any]:
+        return self.values
+
+
+class MakeConfig(Config):
+    n: int = Field(8, ge=1, le=10_000_000)
+    seed: int = 0
+
+
+@stage("toy_make", outputs={"numbers": Numbers})
+def toy_make(config: MakeConfig) -> Numbers:
+    """Seeded random numbers."""
+    rng = np.random.default_rng(config.seed)
+    return Numbers(rng.standard_normal(config.n).astype(np.float32))
+
+
+class ScaleConfig(Config):
+    factor: float = Field(2.0, gt=0)
+    delay_s: float = Field(0.0, ge=0, description="sleep before returning (for kill tests)")
+
+
+@stage("toy_scale", outputs={"numbers": Numbers})
+def toy_scale(config: ScaleConfig, numbers: Numbers) -> Numbers:
+    """Multiply by a factor."""
+    if config.delay_s:
+        time.sleep(config.delay_s)
+    return Numbers(numbers.values * np.float32(config.factor))
+
+
+class ClipConfig(Config):
+    limit: float = Field(100.0, gt=0)
+
+
+@stage("toy_clip", outputs={"numbers": Numbers})
+def toy_clip(config: ClipConfig, numbers: Numbers) -> Numbers:
+    """Clip to +-limit: a large limit leaves the input bit-identical."""
+    return Numbers(np.clip(numbers.values, -config.limit, config.limit))
+
+
+class EmptyConfig(Config):
+    pass
+
+
+@stage("toy_add", outputs={"numbers": Numbers})
+def toy_add(config: EmptyConfig, a: Numbers, b: Numbers | None = None) -> Numbers:
+    """a + b (b optional)."""
+    return Numbers(a.values + (0 if b is None else b.values))
+
+
+@stage("toy_summary", outputs={"summary": Summary})
+def toy_summary(config: EmptyConfig, numbers: Numbers) -> Summary:
+    """Count, sum and mean."""
+    v = numbers.values.astype(np.float64)
+    return Summary({"count": int(v.size), "sum": float(v.sum()), "mean": float(v.mean())})
+
+
+class BigConfig(Config):
+    rows: int = Field(1080, ge=1)
+    cols: int = Field(1920, ge=1)
+
+
+@stage("toy_big", outputs={"image": Numbers})
+def toy_big(config: BigConfig) -> Numbers:
+    """A smooth float32 image (benchmark payload)."""
+    y, x = np.mgrid[0 : config.rows, 0 : config.cols].astype(np.float32)
+    return Numbers(np.sin(x / 50.0) * np.cos(y / 40.0) * 1000.0 + 1500.0)
+
+
+class FailConfig(Config):
+    message: str = "boom"
+
+
+@stage("toy_fail", outputs={"numbers": Numbers})
+def toy_fail(config: FailConfig, numbers: Numbers) -> Numbers:
+    """Always raises."""
+    raise RuntimeError(config.message)
+
+
+class DieConfig(Config):
+    marker: str = Field(description="a file; the stage exits the process abruptly if it does not exist yet")
+
+
+@stage("toy_die_once", outputs={"numbers": Numbers})
+def toy_die_once(config: DieConfig, numbers: Numbers) -> Numbers:
+    """Kill the process on its first attempt (the marker file records attempts)."""
+    if not os.path.exists(config.marker):
+        open(config.marker, "w").close()
+        os._exit(17)
+    return Numbers(numbers.values + 1)
