@@ -41,10 +41,17 @@ def _progress(quiet: bool):
     if quiet:
         return None
 
+    live = sys.stderr.isatty()
+
     def report(node_report, index: int, total: int) -> None:
+        if node_report.status == "running":
+            if live:  # a line that the finished line overwrites
+                sys.stderr.write(f"[{index}/{total}] {node_report.id} ({node_report.stage}) running...\r")
+                sys.stderr.flush()
+            return
         reason = f"  ({node_report.reason})" if node_report.status == "ran" and node_report.reason else ""
         _err(
-            f"[{index:>{len(str(total))}}/{total}] {node_report.id:<20} {node_report.stage:<20} "
+            ("\033[K" if live else "") + f"[{index:>{len(str(total))}}/{total}] {node_report.id:<20} {node_report.stage:<20} "
             f"{node_report.status:<7} {node_report.seconds:8.3f} s{reason}"
         )
 
@@ -166,7 +173,8 @@ def cmd_stages(args: argparse.Namespace) -> int:
         for f in info["config"]:
             bounds = f"  [{f['bounds']}]" if f["bounds"] else ""
             desc = f"  {f['description']}" if f["description"] else ""
-            print(f"    {f['name']}: {f['type']} = {f['default']!r}{bounds}{desc}")
+            default = "(required)" if f["required"] else f"= {f['default']!r}"
+            print(f"    {f['name']}: {f['type']} {default}{bounds}{desc}")
     return 0
 
 

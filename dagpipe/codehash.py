@@ -84,8 +84,18 @@ def _resolve(chain: list[str], namespace: dict[str, Any]) -> list[Any]:
     return found
 
 
+def _plain(obj: Any) -> Any:
+    """The Python function behind decorators and JIT wrappers (``__wrapped__``, ``py_func``)."""
+    if callable(obj):
+        obj = inspect.unwrap(obj)
+        inner = getattr(obj, "py_func", None)
+        if isinstance(inner, types.FunctionType):
+            obj = inner
+    return obj
+
+
 def _project_object(obj: Any, package: str) -> bool:
-    obj = inspect.unwrap(obj) if callable(obj) else obj
+    obj = _plain(obj)
     module = getattr(obj, "__module__", None)
     return (
         isinstance(obj, (types.FunctionType, type))
@@ -144,9 +154,7 @@ def _fingerprint(fn: Callable[..., Any], extra: tuple[Any, ...]) -> tuple[str, s
     seen: set[int] = set()
     pending: list[Any] = [fn, *extra]
     while pending:
-        obj = pending.pop()
-        if callable(obj):
-            obj = inspect.unwrap(obj)
+        obj = _plain(pending.pop())
         if id(obj) in seen:
             continue
         seen.add(id(obj))

@@ -12,6 +12,13 @@ from dataclasses import dataclass
 from typing import Sequence
 
 
+def _located(message: str, sep: str, head: str | None, **where: str | None) -> str:
+    """``message`` prefixed with where it happened: ``file: node 'x': field 'y': ...``."""
+    parts = [head] if head else []
+    parts += [f"{label} '{value}'" for label, value in where.items() if value]
+    return f"{sep.join(parts)}: {message}" if parts else message
+
+
 class DagpipeError(Exception):
     """Base of every error dagpipe raises on purpose."""
 
@@ -28,14 +35,7 @@ class Problem:
     field: str | None = None
 
     def __str__(self) -> str:
-        where = []
-        if self.file:
-            where.append(str(self.file))
-        if self.node:
-            where.append(f"node '{self.node}'")
-        if self.field:
-            where.append(f"field '{self.field}'")
-        return f"{': '.join(where)}: {self.message}" if where else self.message
+        return _located(self.message, ": ", self.file, node=self.node, field=self.field)
 
 
 class GraphError(DagpipeError, ValueError):
@@ -83,16 +83,7 @@ class InputError(DagpipeError, ValueError):
         return InputError(self.message, field=self.field, file=self.file, node=node, graph=graph)
 
     def _render(self) -> str:
-        where = []
-        if self.graph:
-            where.append(self.graph)
-        if self.node:
-            where.append(f"node '{self.node}'")
-        if self.field:
-            where.append(f"field '{self.field}'")
-        if self.file:
-            where.append(f"file '{self.file}'")
-        return f"{', '.join(where)}: {self.message}" if where else self.message
+        return _located(self.message, ", ", self.graph, node=self.node, field=self.field, file=self.file)
 
 
 class StageError(DagpipeError, RuntimeError):

@@ -229,7 +229,9 @@ class _Execution:
         self.reports[node_id] = report
         if info is None:
             reason = explain(parts, record, self.graph, node)
-            report.status = "running"
+            report.status, report.reason = "running", reason
+            if self.reporter is not None:
+                self.reporter(report, index, len(self.order))
             self.compute(node, parts, reason)
         else:
             self.infos[node_id] = info

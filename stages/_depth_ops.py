@@ -70,7 +70,7 @@ _MAD_TO_SIGMA = 1.4826
 _MODIFIED_Z = 0.6745
 # Size of one block of gathered windows in the local-statistics kernel: it
 # bounds the temporaries and keeps the per-row look-ups in cache.
-_BLOCK_BYTES = 2**22
+_BLOCK_BYTES = 2**20
 # Stand-in value of invalid pixels in the bilateral filter: its distance to
 # any valid (normalised) depth is so large that exp(-d^2) underflows to
 # exactly 0, while d^2 ~ 1e36 still fits in float32.
@@ -134,11 +134,11 @@ def _median_mad(values: NDArray[np.float64]) -> tuple[float, float]:
     return median, float(np.median(np.abs(values - median)))
 
 
-Detector = Callable[[NDArray[np.float64]], tuple[NDArray[np.bool_], float]]
+_Detector = Callable[[NDArray[np.float64]], tuple[NDArray[np.bool_], float]]
 
 
 def _replace_rounds(
-    depth: ArrayLike, mask: ArrayLike, detect: Detector, max_rounds: int
+    depth: ArrayLike, mask: ArrayLike, detect: _Detector, max_rounds: int
 ) -> FloatImage:
     """Replace flagged valid pixels, recomputing the statistics each round.
 
@@ -366,10 +366,10 @@ def _local_stats(
     padded = np.pad(
         np.where(valid, values, np.inf).astype(np.float32), radius, constant_values=np.inf
     )
-    # columns[y, x] holds the window's column of pixels above-to-below padded
-    # pixel (y + radius, x), so a whole window is one contiguous run of
-    # columns[y, x:x + window] and gathering it is a plain row copy.
-    columns = np.ascontiguousarray(sliding_window_view(padded, window, axis=0)[:, :, :])
+    # columns[y, x] is the vertical run padded[y:y + window, x], so the
+    # window of pixel (y, x) is the contiguous block columns[y, x:x + window]
+    # and gathering a window copies one row.
+    columns = np.ascontiguousarray(sliding_window_view(padded, window, axis=0))
     windows = np.lib.stride_tricks.as_strided(
         columns,
         shape=(*valid.shape, size),
@@ -474,8 +474,9 @@ def local_outliers(
     normalised box filters (sums of :math:`Z` and :math:`Z^2` over the
     window's valid pixels divided by their count, centre included);
     :math:`\tilde Z^\mathrm{loc}` is the exact median of the same pixels.
-    Statistics come from the input, so replacements do not cascade. Pixels
-    with :math:`\sigma^\mathrm{loc} = 0` are left unchanged.
+    Statistics come from the input, so replacements do not cascade. The
+    test divides by nothing; a window with :math:`\sigma^\mathrm{loc} = 0`
+    holds one value, which is its median, so it is left unchanged.
     """
     window = _check_int("window", window, minimum=1, odd=True)
     beta = _check_number("beta", beta, minimum=0.0)
@@ -490,7 +491,7 @@ def local_outliers(
     mean_sq = _box_sum(centred * centred, window)[valid] / count
     sigma = np.sqrt(np.maximum(mean_sq - mean * mean, 0.0))
     median = _local_stats(out, valid, window, with_mad=False).median
-    flagged = (sigma > 0) & (np.abs(values - median) > beta * sigma)
+    flagged = np.abs(values - median) > beta * sigma
     values[flagged] = median[flagged]
     out[valid] = values
     return out
@@ -592,19 +593,20 @@ def spatial_consensus(
     assert stats.mad is not None
     values = out[valid]
     consistent = np.abs(values - stats.median) <= np.float32(band) * stats.mad
+    # A positive MAD implies two distinct values, so neighbours >= 1. Only
+    # inconsistent centres can be flagged, and those never count themselves
+    # among the agreeing pixels of their window.
     neighbours = stats.count - 1
     if consensus == "window":
         assert stats.in_band is not None
-        agreeing = stats.in_band - consistent
+        agreeing = stats.in_band
     else:
         consistent_image = np.zeros(out.shape, dtype=np.float64)
         consistent_image[valid] = consistent
         agreeing = np.rint(_box_sum(consistent_image, window)[valid]).astype(np.intp)
-        agreeing -= consistent
     flagged = (
         ~consistent
         & (stats.mad > 0)
-        & (neighbours > 0)
         & (agreeing >= min_consensus * neighbours)
     )
     values[flagged] = stats.median[flagged]
@@ -917,15 +919,18 @@ def _bilateral_sums(
     weight is :math:`e^{-(u_i - u_j)^2}`; invalid pixels hold ``_FAR``,
     which makes their weight to any valid pixel exactly 0. One offset of
     each symmetric pair is visited and its weights are scattered to both
-    ends. OpenCV does the arithmetic on the overlapping views in place;
+    ends. OpenCV does the arithmetic in place on the overlapping views
+    (``dst`` is a view of the accumulator);
     ``numpy.exp`` does the exponential because it underflows to 0 at full
     speed where ``cv2.exp`` falls onto a slow path.
     """
     h, w = unit.shape
     numerator = np.zeros((h, w), dtype=np.float32)
     denominator = np.ones((h, w), dtype=np.float32)  # the centre's own weight
-    diff_buf = np.empty((h, w), dtype=np.float32)
-    weight_buf = np.empty((h, w), dtype=np.float32)
+    # Flat scratch buffers, reshaped per offset so each temporary is one
+    # contiguous run (faster than strided views of an (h, w) buffer).
+    diff_buf = np.empty(h * w, dtype=np.float32)
+    weight_buf = np.empty(h * w, dtype=np.float32)
     for dy in range(min(radius, h - 1) + 1):
         for dx in range(-min(radius, w - 1), min(radius, w - 1) + 1):
             if (dy == 0 and dx <= 0) or (disc and dy * dy + dx * dx > radius * radius):
@@ -935,11 +940,12 @@ def _bilateral_sums(
             # Pixel pairs (y, x) -> (y + dy, x + dx) for all in-crop pairs.
             first = (slice(0, rows), slice(max(0, -dx), max(0, -dx) + cols))
             second = (slice(dy, h), slice(max(0, dx), max(0, dx) + cols))
-            diff = diff_buf[:rows, :cols]
-            weight = weight_buf[:rows, :cols]
+            diff = diff_buf[: rows * cols].reshape(rows, cols)
+            weight = weight_buf[: rows * cols].reshape(rows, cols)
             cv2.subtract(unit[second], unit[first], dst=diff)
             cv2.multiply(diff, diff, dst=weight, scale=-1.0)
-            np.exp(weight, out=weight)
+            with np.errstate(under="ignore"):  # underflow to 0 is the point
+                np.exp(weight, out=weight)
             for side in (first, second):
                 cv2.scaleAdd(weight, spatial, denominator[side], dst=denominator[side])
             cv2.multiply(weight, diff, dst=weight, scale=spatial)

@@ -91,6 +91,10 @@ class SpatialConsensusConfig(Config):
     window: OddWindow = Field(11, description="side of the consensus window (px)")
     gamma: float = Field(2.0, gt=0.0, description="gamma: consistent if |Z - local median| <= gamma * 1.4826 * local MAD")
     min_consensus: Fraction = Field(0.3, description="rho: isolated if inconsistent while this fraction of neighbours agree")
+    consensus: Literal["window", "neighbours"] = Field(
+        "window",
+        description="a neighbour agrees when it is within gamma*sigma of the centre's window median ('window') or of its own ('neighbours')",
+    )
 
 
 @stage("spatial_consensus", outputs={"branch_depths": BranchDepths})
@@ -98,7 +102,9 @@ def spatial_consensus(config: SpatialConsensusConfig, branch_depths: BranchDepth
     """V6 stage 2: isolated pixels in a consistent 11x11 neighbourhood get the local median."""
     return map_branches(
         branch_depths,
-        lambda z, m, k: ops.spatial_consensus(z, m, window=config.window, gamma=config.gamma, min_consensus=config.min_consensus),
+        lambda z, m, k: ops.spatial_consensus(
+            z, m, window=config.window, gamma=config.gamma, min_consensus=config.min_consensus, consensus=config.consensus
+        ),
     )
 
 
@@ -137,6 +143,7 @@ class AdaptiveBilateralConfig(Config):
     alpha_d: float = Field(1.5, gt=0.0, description="alpha_d: sigma_d = alpha_d * 1.4826 * MAD_k")
     sigma_s: float = Field(7.0, gt=0.0, le=50.0, description="sigma_s: spatial bandwidth (px)")
     radius: int | None = Field(None, ge=1, le=100, description="window radius (px); default ceil(2 * sigma_s)")
+    footprint: Literal["disc", "square"] = Field("disc", description="neighbourhood shape within the radius")
 
 
 @stage("adaptive_bilateral", outputs={"branch_depths": BranchDepths})
@@ -144,5 +151,7 @@ def adaptive_bilateral(config: AdaptiveBilateralConfig, branch_depths: BranchDep
     """V6 stage 5: bilateral filter with sigma_d tuned per branch from its MAD."""
     return map_branches(
         branch_depths,
-        lambda z, m, k: ops.adaptive_bilateral(z, m, alpha_d=config.alpha_d, sigma_s=config.sigma_s, radius=config.radius),
+        lambda z, m, k: ops.adaptive_bilateral(
+            z, m, alpha_d=config.alpha_d, sigma_s=config.sigma_s, radius=config.radius, footprint=config.footprint
+        ),
     )

@@ -24,11 +24,11 @@ class StereoConfig(Config):
     calibration: InputFile = Field(
         None, description="calibration file: Middlebury calib.txt, or YAML/JSON with fx, fy, cx, cy, baseline_mm[, doffs]"
     )
-    fx: float | None = Field(None, description="focal length x (px), instead of a calibration file")
-    fy: float | None = Field(None, description="focal length y (px); default fx")
+    fx: float | None = Field(None, gt=0, description="focal length x (px), instead of a calibration file")
+    fy: float | None = Field(None, gt=0, description="focal length y (px); default fx")
     cx: float | None = Field(None, description="principal point x (px)")
     cy: float | None = Field(None, description="principal point y (px)")
-    baseline_mm: float | None = Field(None, description="stereo baseline (mm)")
+    baseline_mm: float | None = Field(None, gt=0, description="stereo baseline (mm)")
     doffs: float = Field(0.0, description="principal point x difference right - left (px)")
     allow_gray: bool = Field(False, description="accept grayscale images (as three equal channels)")
 

@@ -6,13 +6,19 @@ import textwrap
 from pathlib import Path
 
 BASE = '''
+import numba
 import numpy as np
 from dagpipe import Config, stage
 from tests.toy_stages import Numbers
 
 
+@numba.njit
+def kernel(x):
+    return x + 1
+
+
 def helper(x):
-    return x * 2
+    return kernel(x) * 2
 
 
 class C(Config):
@@ -27,10 +33,11 @@ def probe(config: C, numbers: Numbers) -> Numbers:
 
 VARIANTS = {
     "base": BASE,
-    "comment": BASE.replace("return x * 2", "return x * 2  # doubled, see notes").replace('"""Docstring."""', '"""Other words."""\n    # a comment'),
+    "comment": BASE.replace("return kernel(x) * 2", "return kernel(x) * 2  # doubled, see notes").replace('"""Docstring."""', '"""Other words."""\n    # a comment'),
     "formatting": BASE.replace("helper(numbers.values) + config.k", "helper( numbers.values )+config.k"),
     "body": BASE.replace("+ config.k", "- config.k"),
-    "helper_body": BASE.replace("return x * 2", "return x * 3"),
+    "helper_body": BASE.replace("return kernel(x) * 2", "return kernel(x) * 3"),
+    "jit_kernel_body": BASE.replace("return x + 1", "return x + 2"),
 }
 
 
@@ -57,3 +64,5 @@ class TestCodeFingerprint:
         assert prints["body"] != prints["base"]
         # project code the stage calls is part of its fingerprint
         assert prints["helper_body"] != prints["base"]
+        # including compiled kernels (numba dispatchers are followed to their Python function)
+        assert prints["jit_kernel_body"] != prints["base"]

@@ -1,0 +1,1 @@
+"""DEFOM-Stereo disparity network (torch), loaded only when a DEFOM node runs."""

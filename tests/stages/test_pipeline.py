@@ -1,0 +1,79 @@
+"""V1-V6 end to end on real data (the Middlebury Motorcycle pair), with the invariants."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import dagpipe
+
+GRAPHS = Path(__file__).resolve().parents[2] / "graphs"
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    cache = tmp_path_factory.mktemp("cache")
+    out = tmp_path_factory.mktemp("out")
+    results = {}
+    for v in range(1, 7):
+        graph = dagpipe.load_graph(GRAPHS / f"v{v}.yaml")
+        results[v] = dagpipe.run(graph, cache=cache, out_dir=out / f"v{v}")
+    return results, out
+
+
+def masks(result, node):
+    return result.output(node)
+
+
+class TestVersions:
+    def test_all_versions_ran_and_shared_stages_ran_once(self, runs):
+        results, out = runs
+        assert results[1].status["disparity"] == "ran"
+        for v in range(2, 7):
+            assert results[v].status["disparity"] == "cached"
+            assert results[v].status["stereo"] == "cached"
+        for v in (5, 6):
+            assert results[v].status["overlap_resolve"] == "cached"
+        for v in range(1, 7):
+            assert (out / f"v{v}" / "metrics.json").is_file()
+            assert (out / f"v{v}" / "point_cloud.ply").stat().st_size > 0
+
+    def test_refined_masks_are_subsets(self, runs):
+        results, _ = runs
+        sam = masks(results[4], "score_filter").masks
+        chain = [sam] + [masks(results[4], n).masks for n in ("skeleton_erode", "color_validate", "component_clean", "overlap_resolve")]
+        for before, after in zip(chain, chain[1:]):
+            assert not (after & ~before).any()
+        final = chain[-1]
+        assert (final.sum(axis=0) <= 1).all(), "V4 masks must not overlap"
+        assert not (masks(results[2], "erode").masks & ~sam).any()
+
+    def test_filters_act_inside_masks_and_never_spread_nan(self, runs):
+        results, _ = runs
+        for v, nodes in {5: ("iqr_outliers", "zscore_outliers", "local_outliers", "median_smooth"),
+                         6: ("mad_global", "spatial_consensus", "local_mad", "guided_filter", "adaptive_bilateral")}.items():
+            base = results[v].output("branch_depth")
+            for node in nodes:
+                after = results[v].output(node)
+                for k in range(len(base)):
+                    outside = ~base.masks[k]
+                    assert np.isnan(after.depths[k][outside]).all()
+                    np.testing.assert_array_equal(np.isnan(after.depths[k]), np.isnan(base.depths[k]))
+
+    def test_paper_shape_of_results(self, runs):
+        results, _ = runs
+        m = {v: results[v].metrics for v in results}
+        assert m[2]["total_pixels"] < m[3]["total_pixels"] < m[1]["total_pixels"]
+        assert m[1]["avg_sigma_z_mm"] > m[4]["avg_sigma_z_mm"]
+        assert m[6]["avg_sigma_z_mm"] < m[4]["avg_sigma_z_mm"]
+        assert m[5]["avg_sigma_z_mm"] < m[4]["avg_sigma_z_mm"]
+        assert m[5]["total_pixels"] == m[4]["total_pixels"] == m[6]["total_pixels"]
+
+    def test_second_run_is_fully_cached(self, runs, tmp_path):
+        results, _ = runs
+        cache = results[6]._execution.store.root
+        again = dagpipe.run(dagpipe.load_graph(GRAPHS / "v6.yaml"), cache=cache)
+        assert set(again.status.values()) == {"cached"}
+        assert again.metrics == results[6].metrics

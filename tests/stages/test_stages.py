@@ -1,0 +1,155 @@
+"""The stage wrappers: formulas, invariants and input errors."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from dagpipe.cli import main
+from dagpipe.errors import InputError
+from stages.depth import branch_crops, disparity_to_depth
+from stages.metrics import MetricsConfig, metrics
+from stages.pointcloud import PointCloudConfig, back_project, point_cloud
+from stages.segment import ScoreFilterConfig, score_filter
+from stages.types import BranchDepths, Calibration, MaskSet, StereoPair
+from tests.conftest import write
+
+CALIB = Calibration(fx=1000.0, fy=900.0, cx=50.0, cy=40.0, baseline_mm=60.0, doffs=2.0)
+
+
+class TestDepth:
+    def test_triangulation_and_invalid(self):
+        d = np.array([[10.0, 0.0, np.nan, -3.0, 0.5]], dtype=np.float32)
+        z = disparity_to_depth(d, CALIB, min_disparity=0.6)
+        assert z[0, 0] == pytest.approx(1000.0 * 60.0 / 12.0)
+        assert np.isnan(z[0, 1:]).all()
+
+
+class TestBackProjection:
+    def test_pinhole_formulas(self):
+        u, v, z = np.array([50.0, 150.0]), np.array([40.0, 0.0]), np.array([1000.0, 2000.0])
+        p = back_project(u, v, z, CALIB)
+        np.testing.assert_allclose(p[0], [0.0, 0.0, 1000.0])
+        np.testing.assert_allclose(p[1], [(150 - 50) * 2000 / 1000, (0 - 40) * 2000 / 900, 2000.0], rtol=1e-6)
+
+    def test_point_cloud_stage_uses_valid_mask_pixels_and_left_colours(self):
+        depth = np.full((20, 30), 1500.0, np.float32)
+        depth[5, 5] = np.nan
+        masks = np.zeros((2, 20, 30), bool)
+        masks[0, 2:8, 3:9] = True
+        masks[1, 10:12, 20:25] = True
+        left = np.random.default_rng(0).integers(0, 255, (20, 30, 3), dtype=np.uint8)
+        pair = StereoPair(left, left, CALIB)
+        bd = branch_crops(depth, MaskSet(masks, np.ones(2, np.float32), np.array([4, 9], np.int32)))
+        clouds = point_cloud(PointCloudConfig(), bd, pair)
+        assert clouds.points.shape == (36 - 1 + 10, 3)
+        assert set(np.unique(clouds.branch)) == {4, 9}
+        first = clouds.branch == 4
+        np.testing.assert_array_equal(np.sort(clouds.colors[first][:, 0]), np.sort(left[2:8, 3:9][..., 0][~np.isnan(depth[2:8, 3:9])]))
+
+
+class TestMetrics:
+    def test_hand_computation(self):
+        depth = np.full((10, 10), np.nan, np.float32)
+        masks = np.zeros((3, 10, 10), bool)
+        masks[0, 0:2, 0:2] = True
+        depth[0:2, 0:2] = [[1000, 1010], [1020, np.nan]]
+        masks[1, 5, 5] = masks[1, 8, 8] = True  # two components, no valid depth
+        bd = branch_crops(depth, MaskSet(masks, np.ones(3, np.float32), np.arange(3, dtype=np.int32)))
+        values = metrics(MetricsConfig(), bd).values
+        b0, b1, b2 = values["branches"]
+        assert b0["pixels"] == 3 and b0["mask_pixels"] == 4 and b0["components"] == 1
+        assert b0["sigma_z_mm"] == pytest.approx(np.std([1000, 1010, 1020]))
+        assert b0["range_mm"] == 20 and b0["median_z_mm"] == 1010
+        assert b1["pixels"] == 0 and b1["components"] == 2 and b1["sigma_z_mm"] is None
+        assert b2["pixels"] == 0 and b2["components"] == 0
+        assert values["total_pixels"] == 3 and values["branches_kept"] == 1
+        assert values["avg_sigma_z_mm"] == pytest.approx(b0["sigma_z_mm"])
+
+    def test_no_masks(self):
+        bd = branch_crops(np.zeros((4, 4), np.float32), MaskSet(np.zeros((0, 4, 4), bool), np.zeros(0, np.float32), np.zeros(0, np.int32)))
+        values = metrics(MetricsConfig(), bd).values
+        assert values["branches"] == [] and values["avg_sigma_z_mm"] is None and values["total_pixels"] == 0
+
+
+class TestScoreFilter:
+    def test_strictly_above_threshold_and_ids_kept(self):
+        masks = MaskSet(np.ones((3, 2, 2), bool), np.array([0.7, 0.71, 0.2], np.float32), np.array([0, 1, 2], np.int32))
+        kept = score_filter(ScoreFilterConfig(), masks)
+        assert kept.ids.tolist() == [1] and len(kept) == 1
+
+
+def _pair(tmp_path: Path, left_shape=(40, 60, 3), right_shape=(40, 60, 3)) -> tuple[Path, Path]:
+    rng = np.random.default_rng(1)
+    left, right = tmp_path / "left.png", tmp_path / "right.png"
+    cv2.imwrite(str(left), rng.integers(0, 255, left_shape, dtype=np.uint8))
+    cv2.imwrite(str(right), rng.integers(0, 255, right_shape, dtype=np.uint8))
+    return left, right
+
+
+def _files_graph(tmp_path: Path, extra: str = "") -> Path:
+    return write(
+        tmp_path / "files.yaml",
+        f"""
+extends: {Path(__file__).resolve().parents[2] / 'graphs' / 'v1.yaml'}
+nodes:
+  stereo: {{stage: stereo, config: {{sample: null, left: left.png, right: right.png, fx: 500, cx: 30, cy: 20, baseline_mm: 60}}}}
+  disparity: {{config: {{num_disparities: 16}}}}
+  segment: {{config: {{sample: null, path: masks.npz}}}}
+{extra}""",
+    )
+
+
+class TestInputErrors:
+    """Bad inputs exit with status 2, name node, field and file, and leave the cache as it was."""
+
+    def run(self, graph: Path, cache: Path, capsys, *sets: str) -> str:
+        args = ["run", str(graph), "--cache", str(cache), "-q"]
+        for s in sets:
+            args += ["--set", s]
+        assert main(args) == 2
+        err = capsys.readouterr().err
+        assert "Traceback" not in err
+        return err
+
+    def test_files_graph_runs(self, tmp_path, capsys):
+        _pair(tmp_path)
+        np.savez(tmp_path / "masks.npz", masks=np.ones((1, 40, 60), bool), scores=np.array([0.9]))
+        assert main(["run", str(_files_graph(tmp_path)), "--cache", str(tmp_path / "c"), "-q", "--out", str(tmp_path / "o")]) == 0
+        assert json.loads((tmp_path / "o" / "metrics.json").read_text())["branches_in"] == 1
+
+    def test_missing_image(self, tmp_path, capsys):
+        np.savez(tmp_path / "masks.npz", masks=np.ones((1, 40, 60), bool))
+        err = self.run(_files_graph(tmp_path), tmp_path / "c", capsys)
+        assert "node 'stereo'" in err and "field 'left'" in err and "left.png" in err
+
+    def test_size_mismatch(self, tmp_path, capsys):
+        _pair(tmp_path, right_shape=(41, 60, 3))
+        np.savez(tmp_path / "masks.npz", masks=np.ones((1, 40, 60), bool))
+        err = self.run(_files_graph(tmp_path), tmp_path / "c", capsys)
+        assert "node 'stereo'" in err and "differ" in err
+
+    def test_masks_of_wrong_size(self, tmp_path, capsys):
+        _pair(tmp_path)
+        np.savez(tmp_path / "masks.npz", masks=np.ones((1, 30, 60), bool))
+        err = self.run(_files_graph(tmp_path), tmp_path / "c", capsys)
+        assert "node 'segment'" in err and "masks.npz" in err
+
+    def test_non_positive_baseline_and_focal_length(self, tmp_path, capsys):
+        _pair(tmp_path)
+        np.savez(tmp_path / "masks.npz", masks=np.ones((1, 40, 60), bool))
+        graph = _files_graph(tmp_path)
+        err = self.run(graph, tmp_path / "c", capsys, "stereo.baseline_mm=0")
+        assert "node 'stereo'" in err and "field 'baseline_mm'" in err
+        err = self.run(graph, tmp_path / "c", capsys, "stereo.fx=-5")
+        assert "field 'fx'" in err
+
+    def test_input_error_is_an_input_error(self):
+        from stages.stereo import StereoConfig, stereo
+
+        with pytest.raises(InputError, match="left"):
+            stereo(StereoConfig())
