@@ -250,6 +250,23 @@ def cmd_cache(args: argparse.Namespace) -> int:
             for name, (count, size) in sorted(per_stage.items(), key=lambda kv: -kv[1][1]):
                 print(f"{name:<24} {count:>6} entries  {_human(size):>10}")
             print(f"{'total':<24} {sum(c for c, _ in per_stage.values()):>6} entries  {_human(total):>10}  ({store.root})")
+    elif args.action == "verify":
+        checked, bad = 0, []
+        for e in list(store.entries()):
+            checked += 1
+            problem = store.verify(e.key)
+            if problem is None:
+                continue
+            bad.append({"key": e.key, "node": e.provenance.get("node"), "stage": e.provenance.get("stage"), "problem": problem})
+            if not args.keep:
+                store.discard(e.key)
+        if args.json:
+            _emit_json({"checked": checked, "corrupt": bad, "discarded": not args.keep})
+        else:
+            for b in bad:
+                print(f"{b['key']}  node '{b['node']}' (stage '{b['stage']}'): {b['problem']}" + ("" if args.keep else "; discarded"))
+            print(f"checked {checked} entries: {len(bad)} corrupt")
+        return 1 if bad else 0
     elif args.action == "gc":
         if args.max_age is None and args.max_size is None:
             raise DagpipeError("cache gc needs --max-age and/or --max-size (for example --max-age 30d --max-size 20G)")
@@ -310,11 +327,12 @@ def _parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_schema)
 
     p = sub.add_parser("cache", help="Inspect and clean the cache.")
-    p.add_argument("action", choices=["ls", "du", "gc"])
+    p.add_argument("action", choices=["ls", "du", "gc", "verify"])
     p.add_argument("--cache", metavar="DIR")
     p.add_argument("--json", action="store_true")
     p.add_argument("--max-age", type=_parse_age, metavar="AGE", help="gc: remove entries unused for AGE (e.g. 30d)")
     p.add_argument("--max-size", type=_parse_size, metavar="SIZE", help="gc: then remove least recently used until under SIZE (e.g. 20G)")
+    p.add_argument("--keep", action="store_true", help="verify: report corrupt entries without discarding them")
     p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS)
     p.set_defaults(func=cmd_cache)
     return parser

@@ -22,7 +22,7 @@ from typing import Any, Callable, Iterable
 
 import xxhash
 
-__all__ = ["code_fingerprint"]
+__all__ = ["code_fingerprint", "CodeMemo"]
 
 _MEMO: dict[Any, str] = {}
 
@@ -112,19 +112,31 @@ def _file_stamp(path: str) -> list[int] | None:
     return [stat.st_mtime_ns, stat.st_size]
 
 
-def code_fingerprint(fn: Callable[..., Any], *extra: Any, memo_dir: Path | None = None) -> str:
-    """Digest of ``fn`` (and ``extra`` objects) and the project code they use.
-
-    With ``memo_dir`` the result is remembered on disk together with the
-    modification time and size of every source file it read, so a later
-    process skips parsing while those files are unchanged.
-    """
+def code_fingerprint(fn: Callable[..., Any], *extra: Any) -> str:
+    """Digest of ``fn`` (and ``extra`` objects) and the project code they use."""
     key = (fn, *extra)
-    if key in _MEMO:
-        return _MEMO[key]
-    name = "|".join(f"{getattr(o, '__module__', '')}.{getattr(o, '__qualname__', o)}" for o in key)
-    memo = None if memo_dir is None else memo_dir / f"{xxhash.xxh3_128_hexdigest(name.encode())}.json"
-    if memo is not None:
+    if key not in _MEMO:
+        _MEMO[key] = _fingerprint(fn, extra)[0]
+    return _MEMO[key]
+
+
+class CodeMemo:
+    """Fingerprints remembered on disk with the mtime and size of each source file read.
+
+    A later process skips parsing while those files are unchanged. New
+    records are written by :meth:`flush` (after a successful run).
+    """
+
+    def __init__(self, memo_dir: Path | None) -> None:
+        self._memo_dir = memo_dir
+        self._pending: dict[Path, dict[str, Any]] = {}
+
+    def fingerprint(self, fn: Callable[..., Any], *extra: Any) -> str:
+        key = (fn, *extra)
+        if key in _MEMO or self._memo_dir is None:
+            return code_fingerprint(fn, *extra)
+        name = "|".join(f"{getattr(o, '__module__', '')}.{getattr(o, '__qualname__', o)}" for o in key)
+        memo = self._memo_dir / f"{xxhash.xxh3_128_hexdigest(name.encode())}.json"
         try:
             record = json.loads(memo.read_text())
             if record["name"] == name and all(_file_stamp(f) == stamp for f, stamp in record["files"].items()):
@@ -132,19 +144,23 @@ def code_fingerprint(fn: Callable[..., Any], *extra: Any, memo_dir: Path | None 
                 return record["fingerprint"]
         except (OSError, ValueError, KeyError, TypeError):
             pass
-    digest, files = _fingerprint(fn, extra)
-    _MEMO[key] = digest
-    if memo is not None:
+        digest, files = _fingerprint(fn, extra)
+        _MEMO[key] = digest
         stamps = {f: _file_stamp(f) for f in files}
         if all(stamps.values()):
+            self._pending[memo] = {"name": name, "fingerprint": digest, "files": stamps}
+        return digest
+
+    def flush(self) -> None:
+        for memo, record in self._pending.items():
             try:
                 memo.parent.mkdir(parents=True, exist_ok=True)
                 tmp = memo.with_name(f".{memo.name}.{os.getpid()}.partial")
-                tmp.write_text(json.dumps({"name": name, "fingerprint": digest, "files": stamps}))
+                tmp.write_text(json.dumps(record))
                 os.replace(tmp, memo)
             except OSError:  # the memo only saves time
                 pass
-    return digest
+        self._pending.clear()
 
 
 def _fingerprint(fn: Callable[..., Any], extra: tuple[Any, ...]) -> tuple[str, set[str]]:

@@ -88,12 +88,14 @@ class FileDigests:
     A checkpoint of a few GB is read once; later runs reuse the recorded
     digest while the file's size and modification time are unchanged. The
     memo lives in ``memo_dir`` (inside the cache root) as one small JSON file
-    per path.
+    per path, written by :meth:`flush` once a run has succeeded, so a failed
+    run leaves the cache as it was.
     """
 
     def __init__(self, memo_dir: Path | None) -> None:
         self._memo_dir = memo_dir
         self._seen: dict[tuple[str, int, int], str] = {}
+        self._pending: dict[Path, tuple[tuple[str, int, int], str]] = {}
 
     def digest(self, path: Path) -> str:
         path = Path(path)
@@ -122,8 +124,13 @@ class FileDigests:
         digest = h.hexdigest()
         self._seen[ident] = digest
         if memo is not None:
-            self._remember(memo, ident, digest)
+            self._pending[memo] = (ident, digest)
         return digest
+
+    def flush(self) -> None:
+        for memo, (ident, digest) in self._pending.items():
+            self._remember(memo, ident, digest)
+        self._pending.clear()
 
     def _memo_path(self, resolved: str) -> Path | None:
         if self._memo_dir is None:

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
 
-from .codehash import code_fingerprint
+from .codehash import CodeMemo, code_fingerprint
 from .errors import InputError
 from .hashing import FileDigests, digest_json
 from .primitives import Config, Stage, file_fields
@@ -61,13 +61,13 @@ def cache_key(parts: KeyParts) -> str:
     )
 
 
-def stage_code(stage: Stage, memo_dir: Path | None = None) -> str:
-    fingerprint = code_fingerprint(stage.fn, stage.config, memo_dir=memo_dir)
+def stage_code(stage: Stage, memo: CodeMemo | None = None) -> str:
+    fingerprint = memo.fingerprint(stage.fn, stage.config) if memo else code_fingerprint(stage.fn, stage.config)
     return fingerprint if stage.version is None else f"{fingerprint}+{stage.version}"
 
 
 def key_parts(
-    stage: Stage, config: Config, inputs: Mapping[str, str], files: FileDigests, code_memo: Path | None = None
+    stage: Stage, config: Config, inputs: Mapping[str, str], files: FileDigests, code_memo: CodeMemo | None = None
 ) -> KeyParts:
     """The key parts of running ``stage`` with ``config`` on inputs with these digests.
 

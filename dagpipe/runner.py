@@ -143,6 +143,8 @@ class _Execution:
         self.parts: dict[str, KeyParts] = {}
         self.values: dict[tuple[str, str], Any] = {}
         self.reports: dict[str, NodeReport] = {}
+        self.created: list[str] = []
+        self.records: dict[str, dict[str, Any]] = {}
         self.remaining = {n: 0 for n in needed}
         for name in needed:
             for ref in graph.nodes[name].inputs.values():
@@ -154,7 +156,7 @@ class _Execution:
     def key_for(self, node: Node) -> KeyParts:
         inputs = {port: self.infos[ref.node].digest(ref.output or "") for port, ref in node.inputs.items()}
         try:
-            return key_parts(node.stage, node.config, inputs, self.store.files, self.store.root / "code")
+            return key_parts(node.stage, node.config, inputs, self.store.files, self.store.code)
         except InputError as exc:
             raise self._located(node, exc) from None
 
@@ -205,12 +207,29 @@ class _Execution:
             "seconds": seconds,
             "host": platform.node(),
         }
-        self.infos[node.id] = self.store.put(parts.key, outputs, provenance)
+        info = self.store.put(parts.key, outputs, provenance)
+        self.infos[node.id] = info
+        if info.created:
+            self.created.append(info.key)
         for port, value in outputs.items():
             self.values[(node.id, port)] = value
         report = self.reports.get(node.id)
         if report is not None:
             report.status, report.seconds, report.reason = "ran", report.seconds + seconds, reason
+
+    def commit(self) -> None:
+        """Keep this run's records of what ran (for ``plan``) and remembered digests."""
+        for node_id, record in self.records.items():
+            self.store.record_run(self.graph.name, node_id, record)
+        self.records.clear()
+        self.store.flush_memos()
+
+    def roll_back(self) -> None:
+        """Undo this run's writes: a run stopped by bad input leaves the cache as it was."""
+        for key in self.created:
+            self.store.discard(key)
+        self.created.clear()
+        self.records.clear()
 
     def step(self, node_id: str, index: int) -> None:
         node = self.graph.nodes[node_id]
@@ -237,7 +256,7 @@ class _Execution:
             self.infos[node_id] = info
         report.seconds = time.perf_counter() - start
         if own is None or own.get("key") != key:
-            self.store.record_run(self.graph.name, node_id, parts.as_record())
+            self.records[node_id] = parts.as_record()
         for ref in node.inputs.values():
             self.remaining[ref.node] -= 1
             if self.remaining[ref.node] == 0 and ref.node not in self.keep:
@@ -257,7 +276,21 @@ def _prepare(graph: Graph, targets: Iterable[str] | None) -> list[str]:
             raise GraphError(
                 [Problem(f"unknown target node{did_you_mean(t, graph.nodes)}", file="--target", node=t) for t in unknown]
             )
-    return graph.order(targets or None)
+    order = graph.order(targets or None)
+    _check_files(graph, order)
+    return order
+
+
+def _check_files(graph: Graph, order: list[str]) -> None:
+    """Fail before anything runs when a config names a file that is not there."""
+    from .primitives import file_fields
+
+    for node_id in order:
+        node = graph.nodes[node_id]
+        for name in file_fields(type(node.config)):
+            value = getattr(node.config, name)
+            if value not in (None, "") and not Path(value).exists():
+                raise InputError("file not found", field=name, file=str(value), node=node_id, graph=node.file or graph.file)
 
 
 def _export(execution: _Execution, graph: Graph, names: Iterable[str], out_dir: Path) -> None:
@@ -311,8 +344,16 @@ def run(
     order = _prepare(graph, targets)
     exports = list(targets) if targets else [n for n in graph.outputs if n in order]
     execution = _Execution(graph, store, reporter, order, keep=set(exports))
-    for index, node_id in enumerate(order, start=1):
-        execution.step(node_id, index)
+    try:
+        for index, node_id in enumerate(order, start=1):
+            execution.step(node_id, index)
+    except InputError:
+        execution.roll_back()
+        raise
+    except BaseException:
+        execution.commit()  # a failing stage keeps what the others computed
+        raise
+    execution.commit()
     out = None
     if out_dir is not None:
         out = Path(out_dir)

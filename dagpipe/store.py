@@ -20,6 +20,7 @@ content digest of every output on load; a mismatch raises
 
 from __future__ import annotations
 
+import dataclasses
 import errno
 import json
 import os
@@ -35,6 +36,7 @@ import numpy as np
 
 from .data import decode, encode
 from .errors import CacheError, DagpipeError
+from .codehash import CodeMemo
 from .hashing import FileDigests, canonical_json, digest_arrays, is_digest
 
 __all__ = ["Store", "LocalZarrStore", "EntryInfo", "CorruptEntry", "open_store"]
@@ -47,9 +49,10 @@ _ANY_GRAPH = "@any"  # graph names are sanitised to [A-Za-z0-9_.-], so this cann
 class CorruptEntry(DagpipeError):
     """A stored entry failed a check; ``reason`` says which."""
 
-    def __init__(self, key: str, reason: str) -> None:
+    def __init__(self, key: str, reason: str, provenance: Mapping[str, Any] | None = None) -> None:
         self.key = key
         self.reason = reason
+        self.provenance = dict(provenance or {})
         super().__init__(f"cache entry {key} is corrupt: {reason}")
 
 
@@ -62,6 +65,7 @@ class EntryInfo:
     provenance: Mapping[str, Any]
     path: Path
     nbytes: int
+    created: bool = False  # put() made this entry (rather than finding it stored by another process)
 
     def digest(self, output: str) -> str:
         return str(self.outputs[output]["digest"])
@@ -98,8 +102,8 @@ def _entry_size(path: Path) -> int:
 
 
 def _os_error(exc: OSError, path: Path, doing: str) -> CacheError:
-    if exc.errno == errno.ENOSPC:
-        return CacheError(f"no space left on the device while {doing}; free space or point --cache elsewhere", path=str(path))
+    if exc.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
+        return CacheError(f"no space left (disk full, quota or file size limit) while {doing}; free space or point --cache elsewhere", path=str(path))
     if exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
         return CacheError(f"the cache is not writable while {doing}; fix its permissions or point --cache elsewhere", path=str(path))
     return CacheError(f"{exc.strerror or exc} while {doing}", path=str(path))
@@ -111,6 +115,7 @@ class LocalZarrStore(Store):
     def __init__(self, root: str | os.PathLike[str]) -> None:
         self.root = Path(root).absolute()
         self.files = FileDigests(self.root / "files")
+        self.code = CodeMemo(self.root / "code")
 
     @property
     def supports_writes(self) -> bool:
@@ -153,13 +158,16 @@ class LocalZarrStore(Store):
             try:
                 actual = file.lstat().st_size
             except OSError:
-                raise CorruptEntry(key, f"file {rel} is missing") from None
+                raise CorruptEntry(key, f"file {rel} is missing", provenance) from None
             if actual != size:
-                raise CorruptEntry(key, f"file {rel} has {actual} bytes, {size} were written")
+                raise CorruptEntry(key, f"file {rel} has {actual} bytes, {size} were written", provenance)
             total += actual
         return EntryInfo(key, outputs, provenance, path, total)
 
     def load(self, info: EntryInfo, output: str) -> Any:
+        return decode(info.outputs[output]["layout"], self._verified_arrays(info, output))
+
+    def _verified_arrays(self, info: EntryInfo, output: str) -> dict[str, np.ndarray]:
         record = info.outputs[output]
         layout = record["layout"]
         names = record["arrays"]
@@ -175,7 +183,7 @@ class LocalZarrStore(Store):
         digest = digest_arrays(layout, arrays)
         if digest != record["digest"]:
             raise CorruptEntry(info.key, f"output '{output}' has digest {digest}, {record['digest']} was recorded")
-        return decode(layout, arrays)
+        return arrays
 
     def put(self, key: str, outputs: Mapping[str, Any], provenance: Mapping[str, Any]) -> EntryInfo:
         import zarr
@@ -224,11 +232,13 @@ class LocalZarrStore(Store):
                 "files": manifest,
             }
             final.parent.mkdir(parents=True, exist_ok=True)
+            created = True
             try:
                 os.rename(tmp, final)
             except OSError as exc:
                 if exc.errno not in (errno.EEXIST, errno.ENOTEMPTY):
                     raise
+                created = False
                 shutil.rmtree(tmp, ignore_errors=True)  # another process stored it first
         except OSError as exc:
             shutil.rmtree(tmp, ignore_errors=True)
@@ -236,9 +246,10 @@ class LocalZarrStore(Store):
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
-        info = self.lookup(key)
-        assert info is not None
-        return info
+        info = self._read_info(key)
+        if info is None:
+            raise CacheError(f"entry {key} vanished right after it was stored", path=str(final))
+        return dataclasses.replace(info, created=created)
 
     def discard(self, key: str) -> None:
         path = self._entry_path(key)
@@ -266,10 +277,27 @@ class LocalZarrStore(Store):
                     continue
                 try:
                     info = self._read_info(path.name)
-                except CorruptEntry:
-                    info = EntryInfo(path.name, {}, {"corrupt": True}, path, _entry_size(path))
+                except CorruptEntry as exc:
+                    info = EntryInfo(path.name, {}, {**exc.provenance, "corrupt": exc.reason}, path, _entry_size(path))
                 if info is not None:
                     yield info
+
+    def verify(self, key: str) -> str | None:
+        """Fully check one entry (metadata, files, every output's digest); the problem or None."""
+        try:
+            info = self._read_info(key)
+            if info is None:
+                return "missing"
+            for output in info.outputs:
+                self._verified_arrays(info, output)
+        except CorruptEntry as exc:
+            return exc.reason
+        return None
+
+    def flush_memos(self) -> None:
+        """Persist remembered file digests and code fingerprints (after a successful run)."""
+        self.files.flush()
+        self.code.flush()
 
     # --- run records: the last run of each node, for explanations -------------
 

@@ -5,7 +5,7 @@ description: >
 nodes:
   stereo:
     stage: stereo
-    config: {sample: motorcycle}
+    config: {sample: synthetic, seed: 0, scale: 1.0}
   disparity:
     stage: sgbm
     inputs: {stereo: stereo.pair}
@@ -14,9 +14,8 @@ nodes:
     stage: depth
     inputs: {disparity: disparity, stereo: stereo.pair}
   segment:
-    stage: masks_from_file
-    inputs: {stereo: stereo.pair}
-    config: {sample: motorcycle}
+    stage: scene_masks
+    inputs: {truth: stereo.truth}
   score_filter:
     stage: score_filter
     inputs: {masks: segment}
@@ -29,5 +28,5 @@ nodes:
     inputs: {branch_depths: branch_depth, stereo: stereo.pair}
   metrics:
     stage: metrics
-    inputs: {branch_depths: branch_depth}
+    inputs: {branch_depths: branch_depth, truth: stereo.truth}
 outputs: [depth, score_filter, point_cloud, metrics]

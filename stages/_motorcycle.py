@@ -111,7 +111,7 @@ def derive_motorcycle_masks(
     max_slope: float = 0.08,
     clean_px: int = 2,
     min_standout: float = 0.06,
-) -> tuple[np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """SAM-like instance masks with known defects, derived from ground truth.
 
     Parameters
@@ -147,6 +147,8 @@ def derive_motorcycle_masks(
         K <= n_masks masks, largest core first; grown masks may overlap.
     scores : (K,) ndarray of float32
         Confidences: exactly one below 0.7, the others in [0.75, 0.98].
+    truth : (K, H, W) ndarray of bool
+        The objects before growth: mask k's true pixels, for evaluation.
 
     Notes
     -----
@@ -214,6 +216,7 @@ def derive_motorcycle_masks(
     grow = disk(grow_px).astype(np.uint8)
     height, width = disparity.shape
     masks = np.zeros((n_masks, height, width), dtype=bool)
+    truth = np.zeros_like(masks)
     found = 0
     for _, value, label in sorted(candidates):
         if found == n_masks:
@@ -232,8 +235,9 @@ def derive_motorcycle_masks(
         far = np.abs(ring - np.nanmedian(local[piece])) > layer_px / 2
         if ring.size and far.mean() >= min_standout:
             masks[found][box] = grown
+            truth[found][box] = piece
             found += 1
-    masks = masks[:found]
+    masks, truth = masks[:found], truth[:found]
 
     lab = cv2.cvtColor(image.astype(np.float32) / 255, cv2.COLOR_RGB2Lab)
     spread = np.array([np.sqrt(lab[m].var(axis=0).sum()) for m in masks])
@@ -241,7 +245,7 @@ def derive_motorcycle_masks(
     scores = rng.uniform(*_HIGH_SCORES, size=len(masks))
     if len(masks):
         scores[np.argmax(spread)] = rng.uniform(*_LOW_SCORES)
-    return masks, scores.astype(np.float32)
+    return masks, scores.astype(np.float32), truth
 
 
 def write_motorcycle_masks(path: str | os.PathLike[str] = MOTORCYCLE_MASKS) -> Path:
@@ -258,7 +262,7 @@ def write_motorcycle_masks(path: str | os.PathLike[str] = MOTORCYCLE_MASKS) -> P
         The file written.
     """
     data = read_motorcycle()
-    masks, scores = derive_motorcycle_masks(data["gt_disparity"], data["left"])
+    masks, scores, _ = derive_motorcycle_masks(data["gt_disparity"], data["left"])
     return write_coco_rle(path, masks, scores)
 
 

@@ -34,8 +34,20 @@ class DepthConfig(Config):
 
 @stage("depth", outputs={"depth": Depth})
 def depth(config: DepthConfig, disparity: Disparity, stereo: StereoPair) -> Depth:
-    """Z = fx·B/(d + doffs) in mm; NaN where d is not above ``min_disparity``."""
-    return Depth(disparity_to_depth(disparity.values, stereo.calibration, min_disparity=config.min_disparity))
+    """Z = fx·B/(d + doffs) in mm; NaN where d is not above ``min_disparity``.
+
+    A disparity map without a single valid pixel is an input error: the
+    pair is not a rectified stereo pair of one scene (or left and right are
+    swapped, or ``num_disparities`` is far too small).
+    """
+    values = disparity_to_depth(disparity.values, stereo.calibration, min_disparity=config.min_disparity)
+    if values.size and not np.isfinite(values).any():
+        raise InputError(
+            "the disparity map has no valid pixel: check that left and right form a rectified pair of "
+            "one scene (not swapped) and that the disparity range covers the scene",
+            field="disparity",
+        )
+    return Depth(values)
 
 
 class BranchDepthConfig(Config):

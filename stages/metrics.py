@@ -1,4 +1,4 @@
-"""Per-branch depth metrics: the paper's Table II quantities."""
+"""Per-branch depth metrics: the paper's Table II, and errors against ground truth."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import numpy as np
 
 from dagpipe import Config, stage
 
-from .types import BranchDepths, Metrics
+from .types import BranchDepths, GroundTruth, Metrics
 
 log = logging.getLogger(__name__)
 
@@ -33,7 +33,74 @@ def branch_statistics(depth: np.ndarray, mask: np.ndarray) -> dict[str, Any]:
     return stats
 
 
-def _mean(values: list[float | None]) -> float | None:
+def _pieces(mask: np.ndarray, min_fraction: float = 0.01) -> int:
+    """Connected pieces of at least ``min_fraction`` of the largest (specks do not count)."""
+    if not mask.any():
+        return 0
+    _, _, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    areas = stats[1:, cv2.CC_STAT_AREA]
+    return int((areas >= min_fraction * areas.max()).sum())
+
+
+def skeleton_coverage(mask: np.ndarray, true_mask: np.ndarray, *, tolerance_px: int = 2) -> float | None:
+    """Fraction of the true mask's Lee skeleton within ``tolerance_px`` of ``mask``."""
+    from skimage.morphology import skeletonize
+
+    skeleton = skeletonize(true_mask, method="lee").astype(bool)
+    if not skeleton.any():
+        return None
+    size = 2 * tolerance_px + 1
+    near = cv2.dilate(mask.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size))).astype(bool)
+    return float((near & skeleton).sum() / skeleton.sum())
+
+
+def truth_statistics(depth: np.ndarray, mask: np.ndarray, box: np.ndarray, truth: GroundTruth, instance: int) -> dict[str, Any]:
+    """Errors of one branch against the ground truth.
+
+    ``gt_mae_mm`` / ``gt_rmse_mm``: |Z - Z_true| over the branch's valid
+    pixels where the true depth is known (a contaminating pixel of another
+    surface counts with that surface's true depth; sky has none and is
+    left out). ``contamination``: fraction of mask pixels that are not the
+    instance's true pixels. ``recall``: fraction of the instance's true
+    pixels in the mask. ``skeleton_coverage``: fraction of the true mask's
+    centreline (Lee skeleton) within 2 px of the mask. ``connected``: the
+    branch is kept whole: skeleton coverage >= 0.8 and no more pieces
+    (8-connected, specks under 1% of the largest ignored) than the true
+    mask has (one, unless an occluder cuts it).
+    """
+    y0, x0, y1, x1 = (int(v) for v in box)
+    true_depth = truth.depth_mm[y0:y1, x0:x1]
+    valid = mask & np.isfinite(depth) & np.isfinite(true_depth)
+    error = (depth[valid] - true_depth[valid]).astype(np.float64)
+    stats: dict[str, Any] = {
+        "instance": instance,
+        "gt_pixels": int(valid.sum()),
+        "gt_mae_mm": float(np.abs(error).mean()) if error.size else None,
+        "gt_rmse_mm": float(np.sqrt((error**2).mean())) if error.size else None,
+    }
+    true_mask = truth.instance_masks[instance] if instance >= 0 else np.zeros(truth.depth_mm.shape, bool)
+    inside = true_mask[y0:y1, x0:x1] & mask
+    pixels = int(mask.sum())
+    stats["contamination"] = float(1.0 - inside.sum() / pixels) if pixels else None
+    stats["recall"] = float(inside.sum() / true_mask.sum()) if true_mask.any() else None
+    coverage = None
+    if true_mask.any():
+        rows, cols = np.flatnonzero(true_mask.any(axis=1)), np.flatnonzero(true_mask.any(axis=0))
+        r0, r1 = min(rows[0], y0), max(rows[-1] + 1, y1)
+        c0, c1 = min(cols[0], x0), max(cols[-1] + 1, x1)
+        placed = np.zeros((r1 - r0, c1 - c0), bool)
+        placed[y0 - r0 : y1 - r0, x0 - c0 : x1 - c0] = mask
+        true_crop = true_mask[r0:r1, c0:c1]
+        coverage = skeleton_coverage(placed, true_crop)
+        connected = coverage is not None and coverage >= 0.8 and _pieces(placed) <= max(1, _pieces(true_crop))
+    else:
+        connected = False
+    stats["skeleton_coverage"] = coverage
+    stats["connected"] = bool(connected)
+    return stats
+
+
+def _mean(values: list[Any]) -> float | None:
     kept = [v for v in values if v is not None]
     return float(np.mean(kept)) if kept else None
 
@@ -43,24 +110,42 @@ class MetricsConfig(Config):
 
 
 @stage("metrics", outputs={"metrics": Metrics})
-def metrics(config: MetricsConfig, branch_depths: BranchDepths) -> Metrics:
+def metrics(config: MetricsConfig, branch_depths: BranchDepths, truth: GroundTruth | None = None) -> Metrics:
     """Per branch: id, pixels, sigma_z_mm, range_mm, median_z_mm, components; and averages.
 
     Averages run over branches with at least one valid depth pixel; a
-    branch with none is listed with null statistics.
+    branch with none is listed with null statistics. With ground truth,
+    each branch also gets gt_mae_mm, gt_rmse_mm, contamination, recall and
+    connected, averaged as avg_gt_mae_mm, avg_gt_rmse_mm, avg_contamination,
+    avg_recall, plus thin_branches_connected (thin true branches whose mask
+    is connected).
     """
     branches = []
     for k, (depth, mask) in enumerate(zip(branch_depths.depths, branch_depths.masks)):
-        branches.append({"id": int(branch_depths.ids[k]), **branch_statistics(depth, mask)})
+        branch = {"id": int(branch_depths.ids[k]), **branch_statistics(depth, mask)}
+        if truth is not None:
+            instance = truth.instance_of(branch["id"])
+            branch.update(truth_statistics(depth, mask, branch_depths.boxes[k], truth, instance))
+            branch["thin"] = bool(instance >= 0 and truth.branches[instance].get("thin", False))
+        branches.append(branch)
     kept = [b for b in branches if b["pixels"] > 0]
     if not kept:
         log.warning("no branch has valid depth: per-branch metrics are empty")
-    values = {
+    values: dict[str, Any] = {
         "branches_in": len(branches),
         "branches_kept": len(kept),
         "total_pixels": int(sum(b["pixels"] for b in branches)),
         "avg_sigma_z_mm": _mean([b["sigma_z_mm"] for b in branches]),
         "avg_range_mm": _mean([b["range_mm"] for b in branches]),
-        "branches": branches,
     }
+    if truth is not None:
+        values.update(
+            avg_gt_mae_mm=_mean([b["gt_mae_mm"] for b in branches]),
+            avg_gt_rmse_mm=_mean([b["gt_rmse_mm"] for b in branches]),
+            avg_contamination=_mean([b["contamination"] for b in branches]),
+            avg_recall=_mean([b["recall"] for b in branches]),
+            thin_branches=sum(1 for b in branches if b["thin"]),
+            thin_branches_connected=sum(1 for b in branches if b["thin"] and b["connected"]),
+        )
+    values["branches"] = branches
     return Metrics(values)

@@ -12,13 +12,19 @@ from dagpipe.errors import InputError
 
 from ._config import InputFile
 from ._stereo_io import CALIBRATION_KEYS, check_calibration, check_pair, read_calibration, read_image
-from .types import Calibration, GroundTruth, StereoPair
+from .types import Calibration, GroundTruth, MaskSet, StereoPair
 
 
 class StereoConfig(Config):
-    sample: Literal["motorcycle"] | None = Field(
-        None, description="a bundled sample instead of files: 'motorcycle' (Middlebury 2014, from scikit-image)"
+    sample: Literal["synthetic", "motorcycle"] | None = Field(
+        None,
+        description="a bundled sample instead of files: 'synthetic' (rendered forestry scene with ground truth) "
+        "or 'motorcycle' (Middlebury 2014, from scikit-image)",
     )
+    seed: int = Field(0, ge=0, description="synthetic: scene seed")
+    scale: float = Field(1.0, ge=0.05, le=1.0, description="synthetic: image size and intrinsics x scale (1 = 1920x1080, fx 1120)")
+    supersample: int = Field(3, ge=1, le=7, description="synthetic: odd sub-pixel rays per axis (anti-aliasing)")
+    noise_sigma: float = Field(2.0, ge=0.0, le=50.0, description="synthetic: sensor noise (8-bit levels)")
     left: InputFile = Field(None, description="left image file (rectified)")
     right: InputFile = Field(None, description="right image file (rectified)")
     calibration: InputFile = Field(
@@ -49,16 +55,45 @@ def _calibration(config: StereoConfig) -> Calibration:
 
 
 def _motorcycle() -> tuple[StereoPair, GroundTruth]:
-    from ._motorcycle import read_motorcycle
+    from ._motorcycle import derive_motorcycle_masks, read_motorcycle
+    from .depth import disparity_to_depth
 
     sample = read_motorcycle()
     calib = Calibration(**sample["calibration"])
     disparity = sample["gt_disparity"]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        depth = (calib.fx * calib.baseline_mm / (disparity + calib.doffs)).astype(np.float32)
-    h, w = disparity.shape
-    truth = GroundTruth(depth, disparity, np.zeros((0, h, w), dtype=bool), [])
+    masks, scores, truth_masks = derive_motorcycle_masks(disparity, sample["left"])
+    ids = np.arange(len(masks), dtype=np.int32)
+    truth = GroundTruth(
+        depth_mm=disparity_to_depth(disparity, calib),
+        disparity=disparity,
+        instance_masks=truth_masks,
+        branches=[{"id": int(i), "thin": False} for i in ids],
+        proposals=MaskSet(masks, scores, ids, "objects derived from ground truth"),
+        proposal_instance=ids,
+    )
     return StereoPair(sample["left"], sample["right"], calib, "motorcycle"), truth
+
+
+def _synthetic(config: StereoConfig) -> tuple[StereoPair, GroundTruth]:
+    from ._synthetic import render_forest_scene
+
+    try:
+        scene = render_forest_scene(
+            seed=config.seed, scale=config.scale, supersample=config.supersample, noise_sigma=config.noise_sigma
+        )
+    except ValueError as exc:
+        raise InputError(str(exc), field="supersample" if "supersample" in str(exc) else "scale") from None
+    calib = Calibration(**{k: float(scene.calibration[k]) for k in CALIBRATION_KEYS})
+    ids = np.arange(len(scene.sam_masks), dtype=np.int32)
+    truth = GroundTruth(
+        depth_mm=scene.depth_mm,
+        disparity=scene.disparity,
+        instance_masks=scene.instance_masks,
+        branches=scene.branches,
+        proposals=MaskSet(scene.sam_masks, scene.sam_scores.astype(np.float32), ids, "tree branch (simulated SAM)"),
+        proposal_instance=scene.sam_ids.astype(np.int32),
+    )
+    return StereoPair(scene.left, scene.right, calib, f"synthetic-{config.seed}"), truth
 
 
 @stage("stereo", outputs={"pair": StereoPair, "truth": GroundTruth | None})
@@ -66,11 +101,22 @@ def stereo(config: StereoConfig) -> dict[str, object]:
     """A rectified stereo pair with calibration (fx, fy, cx, cy, baseline_mm, doffs).
 
     From ``left``/``right`` image files plus a ``calibration`` file or the
-    calibration fields, or from a bundled ``sample``. The ``truth`` output
-    carries ground truth where the sample has it (None for user files).
+    calibration fields, or from a bundled ``sample``:
+
+    - ``synthetic``: a Radiata-pine-like scene ray-traced for the paper's
+      ZED Mini camera (1920x1080, fx = fy = 1120 px, B = 63 mm, times
+      ``scale``), deterministic from ``seed``: tapered, curved, textured
+      branches at 1-2 m (thick ones, thin ones under 30 px, crossings),
+      needle clumps, distant trees, bright sky, anti-aliased silhouettes
+      and sensor noise;
+    - ``motorcycle``: the Middlebury 2014 pair shipped with scikit-image.
+
+    The ``truth`` output carries the sample's ground truth (depth,
+    disparity, instance masks, branch geometry) and its SAM-like masks;
+    it is None for user files.
     """
-    if config.sample == "motorcycle":
-        pair, truth = _motorcycle()
+    if config.sample is not None:
+        pair, truth = _synthetic(config) if config.sample == "synthetic" else _motorcycle()
         return {"pair": pair, "truth": truth}
     if not config.left or not config.right:
         missing = "left" if not config.left else "right"

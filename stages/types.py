@@ -182,11 +182,23 @@ class Metrics(Data):
 class GroundTruth(Data):
     """What a synthetic or benchmark scene knows to be true (NaN = unknown).
 
-    ``instance_masks`` are the true branch pixels, aligned with the ids of the
-    scene's masks; ``branches`` holds per-branch geometry where known.
+    ``instance_masks[i]`` are instance i's true pixels in the left view and
+    ``branches[i]`` its geometry where known (``thin``, ``radius_mm``,
+    ``axis_points_mm``...). ``proposals`` are the scene's imitation of a
+    segmenter's output (imperfect masks with scores); ``proposal_instance[k]``
+    is the instance that proposal k imitates (-1: none, a spurious mask).
+    Proposal k becomes branch id k, so ``proposal_instance`` maps every
+    branch id to its truth.
     """
 
     depth_mm: np.ndarray
     disparity: np.ndarray
-    instance_masks: np.ndarray  # (K, H, W) bool
-    branches: list[dict[str, Any]] = field(default_factory=list)
+    instance_masks: np.ndarray  # (N, H, W) bool
+    branches: list[dict[str, Any]]
+    proposals: MaskSet
+    proposal_instance: np.ndarray  # (M,) int32
+
+    def instance_of(self, branch_id: int) -> int:
+        if 0 <= branch_id < len(self.proposal_instance):
+            return int(self.proposal_instance[branch_id])
+        return -1

@@ -24,7 +24,7 @@ def motorcycle() -> dict:
 
 @pytest.fixture(scope="module")
 def derived(motorcycle: dict) -> tuple[np.ndarray, np.ndarray]:
-    return derive_motorcycle_masks(motorcycle["gt_disparity"], motorcycle["left"])
+    return derive_motorcycle_masks(motorcycle["gt_disparity"], motorcycle["left"])[:2]
 
 
 def _scene() -> tuple[np.ndarray, np.ndarray]:
@@ -98,10 +98,10 @@ class TestDeriveMotorcycleMasks:
         assert (derived[0].sum(axis=0) > 1).any()
 
     def test_deterministic_for_a_seed(self, motorcycle: dict, derived: tuple) -> None:
-        again = derive_motorcycle_masks(motorcycle["gt_disparity"], motorcycle["left"])
+        again = derive_motorcycle_masks(motorcycle["gt_disparity"], motorcycle["left"])[:2]
         np.testing.assert_array_equal(again[0], derived[0])
         np.testing.assert_array_equal(again[1], derived[1])
-        other = derive_motorcycle_masks(motorcycle["gt_disparity"], motorcycle["left"], seed=1)
+        other = derive_motorcycle_masks(motorcycle["gt_disparity"], motorcycle["left"], seed=1)[:2]
         np.testing.assert_array_equal(other[0], derived[0])
         assert not np.array_equal(other[1], derived[1])
         assert np.argmin(other[1]) == np.argmin(derived[1])
@@ -109,7 +109,7 @@ class TestDeriveMotorcycleMasks:
     def test_box_in_front_of_wall(self) -> None:
         disparity, image = _scene()
         before = disparity.copy(), image.copy()
-        masks, scores = derive_motorcycle_masks(disparity, image, n_masks=3, grow_px=3)
+        masks, scores, _ = derive_motorcycle_masks(disparity, image, n_masks=3, grow_px=3)
         np.testing.assert_array_equal(disparity, before[0])
         np.testing.assert_array_equal(image, before[1])
         # The wall (largest) and the box: nothing else exists.
@@ -126,7 +126,7 @@ class TestDeriveMotorcycleMasks:
     def test_unknown_disparity_is_never_a_seed(self) -> None:
         disparity, image = _scene()
         disparity[55:75, 5:25] = np.nan
-        masks, _ = derive_motorcycle_masks(disparity, image, grow_px=3)
+        masks, _, _ = derive_motorcycle_masks(disparity, image, grow_px=3)
         assert masks.shape[0] == 2
         assert not masks[:, 59:71, 9:21].any()
 
@@ -164,3 +164,11 @@ class TestWriteMotorcycleMasks:
     def test_regenerates_identical_file(self, tmp_path: Path) -> None:
         path = write_motorcycle_masks(tmp_path / "masks.json")
         assert path.read_bytes() == MOTORCYCLE_MASKS.read_bytes()
+
+
+class TestTruth:
+    def test_truth_is_the_ungrown_object_inside_its_mask(self, motorcycle):
+        masks, _, truth = derive_motorcycle_masks(motorcycle["gt_disparity"], motorcycle["left"])
+        assert truth.shape == masks.shape
+        assert not (truth & ~masks).any()
+        assert all(0 < t.sum() < m.sum() for t, m in zip(truth, masks))

@@ -1,4 +1,5 @@
-"""V1-V6 end to end on real data (the Middlebury Motorcycle pair), with the invariants."""
+"""V1-V6 end to end on real data (the Middlebury Motorcycle pair) and on a small
+synthetic forestry scene, with the invariants every version must keep."""
 
 from __future__ import annotations
 
@@ -12,13 +13,19 @@ import dagpipe
 GRAPHS = Path(__file__).resolve().parents[2] / "graphs"
 
 
-@pytest.fixture(scope="module")
-def runs(tmp_path_factory):
+SAMPLES = {
+    "motorcycle": {"stereo.sample": "motorcycle"},
+    "synthetic": {"stereo.sample": "synthetic", "stereo.scale": 0.25, "disparity.num_disparities": 48},
+}
+
+
+@pytest.fixture(scope="module", params=sorted(SAMPLES))
+def runs(request, tmp_path_factory):
     cache = tmp_path_factory.mktemp("cache")
     out = tmp_path_factory.mktemp("out")
     results = {}
     for v in range(1, 7):
-        graph = dagpipe.load_graph(GRAPHS / f"v{v}.yaml")
+        graph = dagpipe.load_graph(GRAPHS / f"v{v}.yaml", SAMPLES[request.param])
         results[v] = dagpipe.run(graph, cache=cache, out_dir=out / f"v{v}")
     return results, out
 
@@ -70,6 +77,9 @@ class TestVersions:
         assert m[6]["avg_sigma_z_mm"] < m[4]["avg_sigma_z_mm"]
         assert m[5]["avg_sigma_z_mm"] < m[4]["avg_sigma_z_mm"]
         assert m[5]["total_pixels"] == m[4]["total_pixels"] == m[6]["total_pixels"]
+        # ground truth is present for both samples: refinement must remove contamination
+        assert m[4]["avg_contamination"] < m[1]["avg_contamination"]
+        assert m[1]["avg_recall"] == pytest.approx(1.0, abs=0.05)
 
     def test_second_run_is_fully_cached(self, runs, tmp_path):
         results, _ = runs

@@ -99,7 +99,7 @@ extends: {Path(__file__).resolve().parents[2] / 'graphs' / 'v1.yaml'}
 nodes:
   stereo: {{stage: stereo, config: {{sample: null, left: left.png, right: right.png, fx: 500, cx: 30, cy: 20, baseline_mm: 60}}}}
   disparity: {{config: {{num_disparities: 16}}}}
-  segment: {{config: {{sample: null, path: masks.npz}}}}
+  segment: {{stage: masks_from_file, inputs: {{stereo: stereo.pair}}, config: {{path: masks.npz}}}}
 {extra}""",
     )
 
@@ -153,3 +153,51 @@ class TestInputErrors:
 
         with pytest.raises(InputError, match="left"):
             stereo(StereoConfig())
+
+
+class TestTruthMetrics:
+    """Ground-truth metrics on a hand-built case whose answers are known."""
+
+    def build(self):
+        from stages.types import GroundTruth
+
+        h, w = 20, 20
+        true = np.zeros((1, h, w), bool)
+        true[0, 5:10, 2:18] = True  # 80 px bar at 1000 mm
+        gt_depth = np.full((h, w), 3000.0, np.float32)
+        gt_depth[0:3] = np.nan  # sky
+        gt_depth[true[0]] = 1000.0
+        depth = np.full((h, w), np.nan, np.float32)
+        depth[5:10, 2:18] = 1010.0
+        depth[4, 2:18] = 2990.0  # contamination by the background, true depth 3000
+        depth[2, 2:18] = 500.0  # contamination by sky, no true depth
+        masks = np.zeros((2, h, w), bool)
+        masks[0, 2, 2:18] = masks[0, 4:10, 2:18] = True
+        masks[1, 5:10, 2:18] = True
+        proposals = MaskSet(masks, np.ones(2, np.float32), np.arange(2, dtype=np.int32))
+        truth = GroundTruth(gt_depth, gt_depth, true, [{"id": 0, "thin": True}], proposals, np.array([0, 0], np.int32))
+        return branch_crops(depth, proposals), truth
+
+    def test_errors_contamination_recall_connected(self):
+        branches, truth = self.build()
+        values = metrics(MetricsConfig(), branches, truth).values
+        grown, exact = values["branches"]
+        assert grown["gt_pixels"] == 96
+        assert grown["gt_mae_mm"] == pytest.approx(10.0) and grown["gt_rmse_mm"] == pytest.approx(10.0)
+        assert grown["contamination"] == pytest.approx(32 / 112)
+        assert grown["recall"] == 1.0 and grown["skeleton_coverage"] == 1.0
+        assert grown["connected"] is False  # the sky row is a second piece
+        assert exact["contamination"] == 0.0 and exact["connected"] is True
+        assert values["avg_contamination"] == pytest.approx(16 / 112)
+        assert values["thin_branches"] == 2 and values["thin_branches_connected"] == 1
+
+    def test_a_broken_branch_is_not_connected(self):
+        from stages.types import GroundTruth
+
+        branches, truth = self.build()
+        half = np.zeros((1, 20, 20), bool)
+        half[0, 5:10, 2:8] = True
+        broken = branch_crops(np.full((20, 20), 1000.0, np.float32), MaskSet(half, np.ones(1, np.float32), np.zeros(1, np.int32)))
+        values = metrics(MetricsConfig(), broken, truth).values
+        assert values["branches"][0]["skeleton_coverage"] < 0.5
+        assert values["branches"][0]["connected"] is False

@@ -1,0 +1,282 @@
+"""Tests for stages._synthetic (the synthetic forestry stereo scene)."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from stages._synthetic import SEMANTIC_CLASSES, ForestScene, render_forest_scene
+
+SKY, BRANCH, FOLIAGE, FAR_TREE = (
+    SEMANTIC_CLASSES[k] for k in ("sky", "branch", "foliage", "far_tree")
+)
+ARRAYS = (
+    "left", "right", "depth_mm", "disparity", "depth_right_mm", "semantic", "branch_ids",
+    "instance_masks", "sam_masks", "sam_scores", "sam_ids",
+)
+
+
+@pytest.fixture(scope="module")
+def clean() -> ForestScene:
+    """Quarter-scale render without sensor noise."""
+    return render_forest_scene(scale=0.25, noise_sigma=0.0)
+
+
+@pytest.fixture(scope="module")
+def noisy() -> ForestScene:
+    """The same scene with the default sensor noise."""
+    return render_forest_scene(scale=0.25)
+
+
+@pytest.fixture(scope="module")
+def full_scale() -> ForestScene:
+    """Full-scale intrinsics, one ray per pixel (enough for widths)."""
+    return render_forest_scene(scale=1.0, supersample=1, noise_sigma=0.0)
+
+
+def _inner_branch_pixels(scene: ForestScene, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Rows and columns of branch k's pixels away from its silhouette."""
+    inner = cv2.erode(scene.instance_masks[k].astype(np.uint8), np.ones((3, 3), np.uint8))
+    return np.nonzero(inner.astype(bool) & (scene.branch_ids == k))
+
+
+def _backproject(scene: ForestScene, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    c = scene.calibration
+    z = scene.depth_mm[rows, cols].astype(np.float64)
+    return np.stack([(cols - c["cx"]) * z / c["fx"], (rows - c["cy"]) * z / c["fy"], z], axis=1)
+
+
+def _tube_sdf(points: np.ndarray, axis: np.ndarray, radii: np.ndarray) -> np.ndarray:
+    """Signed distance to the union of the tapered axis segments (0 on the surface)."""
+    best = np.full(len(points), np.inf)
+    for a, b, ra, rb in zip(axis[:-1], axis[1:], radii[:-1], radii[1:]):
+        ab = b - a
+        t = np.clip((points - a) @ ab / (ab @ ab), 0.0, 1.0)
+        dist = np.linalg.norm(points - (a + t[:, None] * ab), axis=1)
+        best = np.minimum(best, dist - (ra + t * (rb - ra)))
+    return best
+
+
+def _near(mask: np.ndarray, other: np.ndarray) -> np.ndarray:
+    """Pixels of ``mask`` within 3 px of ``other``."""
+    ring = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (7, 7))
+    return mask & cv2.dilate(other.astype(np.uint8), ring).astype(bool)
+
+
+def _sample_right(image: np.ndarray, rows: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Linear interpolation of a right-view array along rows at columns ``x``."""
+    x0 = np.floor(x).astype(int)
+    f = x - x0
+    if image.ndim == 3:
+        f = f[:, None]
+    return (1 - f) * image[rows, x0] + f * image[rows, x0 + 1]
+
+
+def _width_px(mask: np.ndarray) -> float:
+    """Diameter of the largest inscribed disc (the frame edge counts as background)."""
+    padded = np.pad(mask, 1).astype(np.uint8)
+    return 2.0 * float(cv2.distanceTransform(padded, cv2.DIST_L2, cv2.DIST_MASK_PRECISE).max())
+
+
+class TestRenderForestScene:
+    def test_shapes_dtypes_and_calibration(self, clean: ForestScene) -> None:
+        h, w = 270, 480
+        k = len(clean.branches)
+        assert clean.left.shape == clean.right.shape == (h, w, 3)
+        assert clean.left.dtype == clean.right.dtype == np.uint8
+        for name in ("depth_mm", "disparity", "depth_right_mm"):
+            assert getattr(clean, name).shape == (h, w)
+            assert getattr(clean, name).dtype == np.float32
+        assert clean.semantic.shape == clean.branch_ids.shape == (h, w)
+        assert clean.instance_masks.shape == (k, h, w) and clean.instance_masks.dtype == bool
+        m = len(clean.sam_scores)
+        assert clean.sam_masks.shape == (m, h, w) and clean.sam_masks.dtype == bool
+        assert clean.sam_scores.dtype == np.float32 and clean.sam_ids.shape == (m,)
+        assert clean.calibration == {
+            "fx": 280.0, "fy": 280.0, "cx": 240.0, "cy": 135.0, "baseline_mm": 63.0,
+            "doffs": 0.0, "width": w, "height": h,
+        }
+        assert [b["id"] for b in clean.branches] == list(range(k))
+        assert sum(b["thin"] for b in clean.branches) == 2 and k == 7
+
+    @pytest.mark.parametrize("scale", [0.1, 0.2])
+    def test_calibration_and_geometry_follow_scale(self, clean: ForestScene, scale: float) -> None:
+        scene = render_forest_scene(scale=scale, supersample=1)
+        c = scene.calibration
+        assert (c["width"], c["height"]) == (round(1920 * scale), round(1080 * scale))
+        assert scene.left.shape == (c["height"], c["width"], 3)
+        assert c["fx"] == c["fy"] == pytest.approx(1120 * scale)
+        assert (c["cx"], c["cy"]) == (pytest.approx(960 * scale), pytest.approx(540 * scale))
+        assert c["baseline_mm"] == 63.0 and c["doffs"] == 0.0
+        # The 3-D scene is the same at every scale; image widths scale.
+        for b, ref in zip(scene.branches, clean.branches):
+            np.testing.assert_array_equal(b["axis_points_mm"], ref["axis_points_mm"])
+            assert b["width_px"] == pytest.approx(ref["width_px"] * scale / 0.25)
+
+    def test_deterministic_for_a_seed(self) -> None:
+        first = render_forest_scene(seed=3, scale=0.15)
+        second = render_forest_scene(seed=3, scale=0.15)
+        other = render_forest_scene(seed=4, scale=0.15)
+        for name in ARRAYS:
+            np.testing.assert_array_equal(getattr(first, name), getattr(second, name), err_msg=name)
+        for b, c in zip(first.branches, second.branches):
+            np.testing.assert_array_equal(b["axis_points_mm"], c["axis_points_mm"])
+        assert not np.array_equal(first.left, other.left)
+        assert not np.array_equal(first.depth_mm, other.depth_mm, equal_nan=True)
+
+    def test_sky_is_nan_and_disparity_is_fb_over_z(self, clean: ForestScene) -> None:
+        sky = clean.semantic == SKY
+        assert 0.3 < sky.mean() < 0.9
+        np.testing.assert_array_equal(np.isnan(clean.depth_mm), sky)
+        np.testing.assert_array_equal(np.isnan(clean.disparity), sky)
+        c = clean.calibration
+        np.testing.assert_allclose(
+            clean.disparity[~sky], c["fx"] * c["baseline_mm"] / clean.depth_mm[~sky], rtol=1e-6
+        )
+        depth = clean.depth_mm[clean.semantic == BRANCH]
+        assert 900 < depth.min() and depth.max() < 2100
+        far = clean.depth_mm[clean.semantic == FAR_TREE]
+        assert len(far) and 3000 < far.min() and far.max() < 11000
+
+    def test_branch_depth_lies_on_the_described_surface(self, clean: ForestScene) -> None:
+        # Back-projected ground truth lands on the tube given in `branches`
+        # (axis polyline and radii): to float32 precision almost everywhere,
+        # within 0.1 mm where neighbouring cone segments overlap at a joint.
+        for k, branch in enumerate(clean.branches):
+            rows, cols = _inner_branch_pixels(clean, k)
+            assert len(rows) > 20
+            points = _backproject(clean, rows, cols)
+            sdf = np.abs(_tube_sdf(points, branch["axis_points_mm"], branch["radii_mm"]))
+            assert sdf.max() < 0.1 and np.percentile(sdf, 95) < 0.01, (k, sdf.max())
+
+    def test_reprojection_into_right_view(self, clean: ForestScene) -> None:
+        # A left branch point re-projects to x - d in the right view and has
+        # the same depth there, unless something occludes it.
+        c = clean.calibration
+        for k in range(len(clean.branches)):
+            rows, cols = _inner_branch_pixels(clean, k)
+            points = _backproject(clean, rows, cols)
+            x_right = c["fx"] * (points[:, 0] - c["baseline_mm"]) / points[:, 2] + c["cx"]
+            np.testing.assert_allclose(x_right, cols - clean.disparity[rows, cols], atol=1e-3)
+            inside = (x_right >= 0) & (x_right < clean.right.shape[1] - 1)
+            seen = _sample_right(clean.depth_right_mm, rows[inside], x_right[inside])
+            same = np.abs(seen - points[inside, 2]) < 0.5
+            assert same.mean() > 0.9, (k, same.mean())
+
+    def test_colour_matches_across_views(self, clean: ForestScene) -> None:
+        # Bark texture is fixed to the surface: without noise, left(x) matches
+        # right(x - d) at visible interior points, and a wrong disparity does not.
+        left, right = clean.left.astype(np.float64), clean.right.astype(np.float64)
+        errors, wrong = [], []
+        for k in range(len(clean.branches)):
+            rows, cols = _inner_branch_pixels(clean, k)
+            x_right = cols - clean.disparity[rows, cols].astype(np.float64)
+            inside = (x_right >= 2) & (x_right < right.shape[1] - 4)
+            rows, cols, x_right = rows[inside], cols[inside], x_right[inside]
+            seen = _sample_right(clean.depth_right_mm, rows, x_right)
+            visible = np.abs(seen - clean.depth_mm[rows, cols]) < 0.5
+            rows, cols, x_right = rows[visible], cols[visible], x_right[visible]
+            errors.append(np.abs(left[rows, cols] - _sample_right(right, rows, x_right)))
+            wrong.append(np.abs(left[rows, cols] - _sample_right(right, rows, x_right + 2)))
+        errors, wrong = np.concatenate(errors), np.concatenate(wrong)
+        assert np.median(errors) < 2.5 and np.percentile(errors, 90) < 8.0
+        assert np.median(wrong) > 2 * np.median(errors)
+
+    def test_sensor_noise_is_gaussian_and_independent_per_view(
+        self, clean: ForestScene, noisy: ForestScene
+    ) -> None:
+        for name in ("depth_mm", "instance_masks", "sam_masks"):
+            np.testing.assert_array_equal(getattr(clean, name), getattr(noisy, name))
+        inner = (clean.left > 8) & (clean.left < 247)
+        diff_left = (noisy.left.astype(float) - clean.left)[inner]
+        diff_right = (noisy.right.astype(float) - clean.right)[inner]
+        assert abs(diff_left.mean()) < 0.05
+        assert diff_left.std() == pytest.approx(np.sqrt(2.0**2 + 1 / 12), rel=0.1)
+        assert abs(np.corrcoef(diff_left, diff_right)[0, 1]) < 0.05
+
+    def test_instance_masks_are_visible_disjoint_and_cross(self, clean: ForestScene) -> None:
+        masks = clean.instance_masks
+        assert masks.sum(axis=0).max() == 1
+        assert all(m.sum() > 50 for m in masks)
+        # Where a mask's centre ray hits a branch it is that mask's branch.
+        for k, m in enumerate(masks):
+            hits = clean.branch_ids[m]
+            assert np.mean(hits == k) > 0.95
+        # Some branches cross: adjoining masks with a depth step between them.
+        steps = []
+        for j in range(len(masks)):
+            for k in range(j + 1, len(masks)):
+                side_j, side_k = _near(masks[j], masks[k]), _near(masks[k], masks[j])
+                if side_j.sum() > 5 and side_k.sum() > 5:
+                    depth_j = np.nanmedian(clean.depth_mm[side_j])
+                    steps.append(abs(depth_j - np.nanmedian(clean.depth_mm[side_k])))
+        assert len(steps) >= 3 and sorted(steps)[-2] > 100.0
+
+    def test_thin_branches_fall_below_erosion_diameter(self, full_scale: ForestScene) -> None:
+        # At the paper's intrinsics, V2's r_e = 15 px erosion deletes the thin
+        # branches (narrower than 2 r_e) and keeps the thick ones.
+        eroder = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (31, 31))
+        for branch, mask in zip(full_scale.branches, full_scale.instance_masks):
+            width = _width_px(mask)
+            eroded = cv2.erode(mask.astype(np.uint8), eroder, borderValue=0).sum()
+            if branch["thin"]:
+                assert width < 30.0 and branch["width_px_max"] < 30.0
+                assert eroded == 0
+            else:
+                assert width > 40.0 and 40.0 < branch["width_px"] < 120.0
+                assert eroded > 0
+            assert width == pytest.approx(branch["width_px_max"], rel=0.2)
+
+    def test_sam_masks_carry_the_defects(self, clean: ForestScene) -> None:
+        scores, ids, masks = clean.sam_scores, clean.sam_ids, clean.sam_masks
+        kept = scores > 0.7
+        assert 1 <= (~kept).sum() <= 2
+        assert np.all((scores[kept] >= 0.75) & (scores[kept] <= 0.98))
+        assert -1 in ids[~kept]
+        # One accepted mask per branch, each a superset of the truth with
+        # extra pixels (boundary contamination).
+        assert sorted(ids[kept]) == list(range(len(clean.branches)))
+        extras = []
+        for mask, k in zip(masks[kept], ids[kept]):
+            truth = clean.instance_masks[k]
+            assert np.all(mask[truth])
+            extras.append(mask & ~truth)
+            assert extras[-1].sum() > 0
+        extra = np.any(extras, axis=0)
+        assert np.any(extra & (clean.semantic == SKY))
+        assert np.any(extra & (clean.semantic == FOLIAGE))
+        # Crossing branches claim each other's pixels.
+        assert (masks[kept].sum(axis=0) > 1).sum() > 10
+        assert np.any(extra & np.any(clean.instance_masks, axis=0))
+
+    @pytest.mark.parametrize(
+        ("options", "name"),
+        [
+            ({"seed": -1}, "seed"),
+            ({"seed": 1.5}, "seed"),
+            ({"scale": 0.0}, "scale"),
+            ({"scale": 2.5}, "scale"),
+            ({"scale": float("nan")}, "scale"),
+            ({"scale": 0.001}, "scale"),
+            ({"n_thick": -1}, "n_thick"),
+            ({"n_thin": True}, "n_thin"),
+            ({"n_thick": 0, "n_thin": 0}, "n_thick"),
+            ({"noise_sigma": -1.0}, "noise_sigma"),
+            ({"supersample": 2}, "supersample"),
+            ({"supersample": 0}, "supersample"),
+            ({"n_foliage": -2}, "n_foliage"),
+            ({"n_far_trees": 0.5}, "n_far_trees"),
+        ],
+    )
+    def test_bad_parameter_raises_naming_it(self, options: dict, name: str) -> None:
+        with pytest.raises(ValueError, match=name):
+            render_forest_scene(**options)
+
+    def test_scene_content_options(self) -> None:
+        bare = render_forest_scene(
+            scale=0.1, supersample=1, n_thick=0, n_thin=2, n_foliage=0, n_far_trees=0
+        )
+        assert [b["thin"] for b in bare.branches] == [True, True]
+        assert not np.any(bare.semantic == FOLIAGE) and not np.any(bare.semantic == FAR_TREE)
+        assert -1 not in bare.sam_ids and (bare.sam_scores < 0.7).sum() == 1
