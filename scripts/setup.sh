@@ -19,4 +19,8 @@ fi
 
 python3 -m venv .venv
 .venv/bin/python -m pip install -q --upgrade pip
-.venv/bin/python -m pip install -q -e ".[all,test]"
+# torch first, pinned, so that the extras' open range (torch>=2.4) is already
+# satisfied and pip does not fetch a multi-GB CUDA build; override for a GPU
+# machine, e.g. TORCH_SPEC="torch>=2.4".
+.venv/bin/python -m pip install -q "${TORCH_SPEC:-torch==2.13.0}"
+.venv/bin/python -m pip install -q -e ".[all,defom,test]"
