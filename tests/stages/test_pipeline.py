@@ -27,6 +27,7 @@ def runs(request, tmp_path_factory):
     for v in range(1, 7):
         graph = dagpipe.load_graph(GRAPHS / f"v{v}.yaml", SAMPLES[request.param])
         results[v] = dagpipe.run(graph, cache=cache, out_dir=out / f"v{v}")
+    results["overrides"] = SAMPLES[request.param]
     return results, out
 
 
@@ -71,7 +72,7 @@ class TestVersions:
 
     def test_paper_shape_of_results(self, runs):
         results, _ = runs
-        m = {v: results[v].metrics for v in results}
+        m = {v: results[v].metrics for v in range(1, 7)}
         assert m[2]["total_pixels"] < m[3]["total_pixels"] < m[1]["total_pixels"]
         assert m[1]["avg_sigma_z_mm"] > m[4]["avg_sigma_z_mm"]
         assert m[6]["avg_sigma_z_mm"] < m[4]["avg_sigma_z_mm"]
@@ -84,6 +85,6 @@ class TestVersions:
     def test_second_run_is_fully_cached(self, runs, tmp_path):
         results, _ = runs
         cache = results[6]._execution.store.root
-        again = dagpipe.run(dagpipe.load_graph(GRAPHS / "v6.yaml"), cache=cache)
+        again = dagpipe.run(dagpipe.load_graph(GRAPHS / "v6.yaml", results["overrides"]), cache=cache)
         assert set(again.status.values()) == {"cached"}
         assert again.metrics == results[6].metrics
