@@ -6,7 +6,7 @@ sometimes wrapped as ``{"model": ...}``; they are read with
 
 The generated weights make every tensor a pure function of its key and
 shape, so a reference output computed by the official code can be
-reproduced without any weight file (``/work/shared/defom/README.md``):
+reproduced without any weight file (the project's shared ``defom/README.md``):
 
 .. math::
 

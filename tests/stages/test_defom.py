@@ -1,6 +1,6 @@
 """Tests of the DEFOM-Stereo implementation against the official model's outputs.
 
-The reference pair and outputs in ``/work/shared/defom`` were computed by the
+The reference pair and outputs in ``../shared/defom`` were computed by the
 official code with weights generated from the key names; loading the same
 generated weights must reproduce them to 1e-2 px.
 """
@@ -28,7 +28,7 @@ from stages.defom.encoders import depth_anything_size  # noqa: E402
 from stages.defom.model import build_defom, defom_disparity, imagenet_buffers  # noqa: E402
 from stages.defom.weights import generated_state_dict, load_checkpoint, load_into  # noqa: E402
 
-SHARED = Path("/work/shared/defom")
+SHARED = Path(__file__).resolve().parents[3] / "shared" / "defom"
 TOLERANCE_PX = 1e-2
 
 pytestmark = pytest.mark.skipif(not SHARED.is_dir(), reason="DEFOM reference material not present")
