@@ -1,4 +1,4 @@
-"""The ``disparity`` node's backends: OpenCV SGBM (any machine)."""
+"""The ``disparity`` node's backends: OpenCV SGBM (any machine) and DEFOM-Stereo (torch)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,9 @@ from typing import Literal
 from pydantic import Field, model_validator
 
 from dagpipe import Config, stage
+from dagpipe.errors import InputError
 
+from ._config import InputFile
 from ._stereo_io import sgbm_disparity
 from .types import Disparity, StereoPair
 
@@ -39,4 +41,92 @@ class SgbmConfig(Config):
 def sgbm(config: SgbmConfig, stereo: StereoPair) -> Disparity:
     """Semi-global block matching (OpenCV StereoSGBM, Hirschmuller 2008); invalid = NaN."""
     values = sgbm_disparity(stereo.left, stereo.right, **config.model_dump())
+    return Disparity(values)
+
+
+DEFOM_CHECKPOINTS = (
+    "defomstereo_vits_sceneflow.pth",
+    "defomstereo_vitl_sceneflow.pth",
+    "defomstereo_vitl_kitti.pth",
+    "defomstereo_vitl_middlebury.pth",
+    "defomstereo_vitl_eth3d.pth",
+    "defomstereo_vits_rvc.pth",
+)
+
+_PRECISION = {"fp32": "float32", "fp16": "float16", "bf16": "bfloat16"}
+
+
+class DefomConfig(Config):
+    checkpoint: InputFile = Field(
+        None, description="official DEFOM-Stereo weights (.pth, loaded with weights_only=True, or .safetensors)"
+    )
+    encoder: Literal["vits", "vitb", "vitl"] = Field("vitl", description="DINOv2 size the checkpoint was trained with")
+    iters: int = Field(32, ge=1, le=256, description="refinement iterations")
+    scale_iters: int = Field(8, ge=0, le=256, description="of which the first are scale updates")
+    device: Literal["auto", "cpu", "cuda"] = Field("auto", description="auto: cuda when available")
+    precision: Literal["fp32", "fp16", "bf16"] = Field("fp32", description="fp16/bf16 autocast needs a GPU")
+    max_size: int | None = Field(None, ge=32, description="shrink so the longer side is at most this (disparity rescaled)")
+
+
+_MODELS: dict[tuple[str, int, int, str, str], object] = {}
+
+
+def _defom_model(config: DefomConfig, device: str):
+    """Build and load the network once per checkpoint file and device in this process."""
+    import os
+
+    from .defom.model import build_defom
+    from .defom.weights import load_checkpoint, load_into
+
+    stat = os.stat(config.checkpoint)
+    ident = (os.path.realpath(config.checkpoint), stat.st_size, stat.st_mtime_ns, config.encoder, device)
+    if ident not in _MODELS:
+        try:
+            state = load_checkpoint(config.checkpoint)
+            model = load_into(build_defom(config.encoder), state).to(device)
+        except (ValueError, OSError) as exc:
+            raise InputError(
+                f"not a DEFOM-Stereo '{config.encoder}' checkpoint: {exc}", field="checkpoint", file=config.checkpoint
+            ) from None
+        _MODELS.clear()  # one large model at a time
+        _MODELS[ident] = model.eval()
+    return _MODELS[ident]
+
+
+@stage("defom", outputs={"disparity": Disparity})
+def defom(config: DefomConfig, stereo: StereoPair) -> Disparity:
+    """DEFOM-Stereo (Jiang et al. 2025): Depth Anything V2 + RAFT-style iterative stereo.
+
+    Runs the official checkpoints (the paper: ViT-L, 32 iterations, 8 scale
+    iterations); padding to a multiple of 32 and unpadding happen inside
+    the model, any image size works; NaN where the disparity is not positive.
+    torch is imported only when this stage runs.
+    """
+    if not config.checkpoint:
+        raise InputError(
+            "DEFOM-Stereo needs its weights: set 'checkpoint' to one of the official files "
+            f"({', '.join(DEFOM_CHECKPOINTS)}); graphs that run without weights use the 'sgbm' stage",
+            field="checkpoint",
+        )
+    import torch
+
+    from .defom.model import defom_disparity
+
+    device = ("cuda" if torch.cuda.is_available() else "cpu") if config.device == "auto" else config.device
+    if device == "cuda" and not torch.cuda.is_available():
+        raise InputError("device is 'cuda' but torch sees no GPU here; use 'auto' or 'cpu'", field="device")
+    if device == "cpu" and config.precision != "fp32":
+        raise InputError(f"precision '{config.precision}' needs a GPU; use 'fp32' on the CPU", field="precision")
+    model = _defom_model(config, device)
+    with torch.inference_mode():
+        values = defom_disparity(
+            model,
+            stereo.left,
+            stereo.right,
+            iters=config.iters,
+            scale_iters=config.scale_iters,
+            device=device,
+            precision=_PRECISION[config.precision],
+            max_size=config.max_size,
+        )
     return Disparity(values)
