@@ -18,8 +18,10 @@ V6 [Lin]_: :func:`mad_global`, :func:`spatial_consensus`, :func:`local_mad`,
 :func:`adaptive_bilateral` (with :func:`branch_sigma_d`).
 
 Local medians and MADs of every stage come from one exact kernel,
-:func:`_local_stats`: the valid entries of each pixel's window are gathered,
-sorted, and the order statistics read off by vectorised binary search.
+:func:`_local_stats`. It, the guided filter and the bilateral sums are
+compiled with numba (:mod:`stages._kernels`, imported on first use), work
+only on each row's span of valid pixels and run on numba's threads; their
+results do not depend on the number of threads.
 
 References
 ----------
@@ -41,11 +43,11 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
+from functools import lru_cache
 from typing import Literal, NamedTuple
 
 import cv2
 import numpy as np
-from numpy.lib.stride_tricks import sliding_window_view
 from numpy.typing import ArrayLike, NDArray
 
 __all__ = [
@@ -67,14 +69,18 @@ BoolImage = NDArray[np.bool_]
 
 # sigma = 1.4826 * MAD for normal data; 0.6745 is its reciprocal (paper's Eqs.).
 _MAD_TO_SIGMA = 1.4826
+# ITU-R BT.601 luma weights of R, G, B (OpenCV's RGB2GRAY).
+_LUMA = (0.299, 0.587, 0.114)
 _MODIFIED_Z = 0.6745
-# Size of one block of gathered windows in the local-statistics kernel: it
-# bounds the temporaries and keeps the per-row look-ups in cache.
-_BLOCK_BYTES = 2**20
 # Stand-in value of invalid pixels in the bilateral filter: its distance to
 # any valid (normalised) depth is so large that exp(-d^2) underflows to
 # exactly 0, while d^2 ~ 1e36 still fits in float32.
 _FAR = np.float32(1e18)
+# Rows per block of the bilateral kernel (at least its radius) and of the
+# guided filter: blocks are the unit of parallel work, and their size fixes
+# the order of additions, so results do not depend on the thread count.
+_BILATERAL_BLOCK = 16
+_GUIDED_BLOCK = 32
 
 
 # --------------------------------------------------------------- validation
@@ -128,10 +134,36 @@ def _prepare(depth: ArrayLike, mask: ArrayLike) -> tuple[FloatImage, BoolImage]:
 # ------------------------------------------------------- global statistics
 
 
-def _median_mad(values: NDArray[np.float64]) -> tuple[float, float]:
-    """Median and median absolute deviation of a 1-D array (Eq. mad)."""
-    median = float(np.median(values))
-    return median, float(np.median(np.abs(values - median)))
+def _sorted_median_mad(ordered: NDArray[np.float64]) -> tuple[float, float]:
+    """Median and median absolute deviation (Eq. mad) of a sorted 1-D array.
+
+    Both equal ``numpy.median`` of the values and of their absolute
+    deviations, without sorting again: the h = ceil(n / 2) values nearest
+    the median are a run of consecutive sorted values, and the MAD's lower
+    middle rank is the largest deviation in the run where the right end's
+    deviation overtakes the left end's (see ``stages._kernels._median_mad``,
+    the same rule per window); an even count also averages in the nearest
+    value outside that run.
+    """
+    n = ordered.size
+    median = 0.5 * (ordered[(n - 1) // 2] + ordered[n // 2])
+    h = (n + 1) // 2
+    last = n - h
+    left = median - ordered[: last + 1]  # deviation of each run's first value
+    right = ordered[h - 1 :] - median  # ... and of its last value
+    falls = right < left
+    cross = last + 1 if falls.all() else int(np.argmin(falls))
+    before, after = max(cross - 1, 0), min(cross, last)
+    spread_before = max(left[before], right[before])
+    spread_after = max(left[after], right[after])
+    run, mad = (before, spread_before) if spread_before <= spread_after else (after, spread_after)
+    if n % 2 == 0:
+        outside = min(
+            median - ordered[run - 1] if run > 0 else math.inf,
+            ordered[run + h] - median if run + h < n else math.inf,
+        )
+        mad = 0.5 * (mad + outside)
+    return float(median), float(mad)
 
 
 _Detector = Callable[[NDArray[np.float64]], tuple[NDArray[np.bool_], float]]
@@ -290,14 +322,31 @@ def mad_global(
     """
     tau_mad = _check_number("tau_mad", tau_mad, minimum=0.0)
     max_rounds = _check_int("max_rounds", max_rounds, minimum=1)
-
-    def detect(values: NDArray[np.float64]) -> tuple[NDArray[np.bool_], float]:
-        median, mad = _median_mad(values)
+    out, valid = _prepare(depth, mask)
+    if not valid.any():
+        return out
+    values = out[valid].astype(np.float64)
+    # The statistics come from a sorted copy kept up to date: a round's
+    # outliers are a prefix and a suffix of the sorted values (|Z - median|
+    # is monotone on either side), and their replacements are one block of
+    # median values at the median's place.
+    ordered = np.sort(values)
+    for _ in range(max_rounds):
+        median, mad = _sorted_median_mad(ordered)
         if not mad > 0:
-            return np.zeros(values.shape, dtype=bool), median
-        return _MODIFIED_Z * np.abs(values - median) > tau_mad * mad, median
-
-    return _replace_rounds(depth, mask, detect, max_rounds)
+            break
+        limit = tau_mad * mad
+        flagged = _MODIFIED_Z * np.abs(values - median) > limit
+        if not flagged.any():
+            break
+        values[flagged] = median
+        kept = ordered[~(_MODIFIED_Z * np.abs(ordered - median) > limit)]
+        at = int(np.searchsorted(kept, median))
+        ordered = np.concatenate(
+            (kept[:at], np.full(ordered.size - kept.size, median), kept[at:])
+        )
+    out[valid] = values
+    return out
 
 
 # ------------------------------------------------- local-statistics kernel
@@ -310,27 +359,6 @@ class _LocalStats(NamedTuple):
     mad: NDArray[np.float32] | None
     count: NDArray[np.intp]
     in_band: NDArray[np.intp] | None
-
-
-def _search(
-    keep_going: Callable[[NDArray[np.intp]], NDArray[np.bool_]],
-    lo: NDArray[np.intp],
-    hi: NDArray[np.intp],
-) -> NDArray[np.intp]:
-    """Per row, the first ``j`` in ``[lo, hi)`` where ``keep_going(j)`` is False.
-
-    ``keep_going`` must be True on a prefix of each row's range and False
-    after it; rows where it never turns False get ``hi``. It is also called
-    with indices outside a row's range, whose answers are discarded.
-    """
-    found = lo.copy()
-    span = int((hi - lo).max(initial=0))
-    step = 1 << max(span.bit_length() - 1, 0)
-    while step:
-        candidate = found + step
-        found += step * ((candidate <= hi) & keep_going(candidate - 1))
-        step >>= 1
-    return found
 
 
 def _local_stats(
@@ -350,87 +378,26 @@ def _local_stats(
     ``band`` is given, the number of :math:`j` with
     :math:`|Z_j - \tilde Z_i| \le \mathrm{band}\cdot\mathrm{MAD}_i`. An even
     number of entries takes the mean of the two middle ones, as
-    ``numpy.median`` does.
+    ``numpy.median`` does; all arithmetic is float32.
 
-    Windows are gathered with invalid entries set to +inf and sorted, so
-    each row holds its ``count`` valid values first. The median is read off
-    directly; the k-th smallest deviation is the smallest maximum deviation
-    over runs of k consecutive sorted values, found by binary search on the
-    run start, and band counts are binary searches too, so only one sort is
-    needed per window. Rows are processed in blocks of at most
-    ``_BLOCK_BYTES``.
+    The compiled kernel (:func:`stages._kernels.window_stats`) sorts every
+    window with a sorting network, many pixels of a row at once (one per
+    SIMD lane), invalid entries sorting last as +inf; the median is then
+    read off directly, the MAD comes from a binary search on the sorted
+    window and the band count from one comparison per entry. Rows run in
+    parallel.
     """
-    radius = window // 2
-    size = window * window
-    ys, xs = np.nonzero(valid)
-    padded = np.pad(
-        np.where(valid, values, np.inf).astype(np.float32), radius, constant_values=np.inf
+    from . import _kernels  # here: numba is slow to import
+
+    median, mad, count, in_band = _kernels.window_stats(
+        values, valid, window, with_mad=with_mad, band=band
     )
-    # columns[y, x] is the vertical run padded[y:y + window, x], so the
-    # window of pixel (y, x) is the contiguous block columns[y, x:x + window]
-    # and gathering a window copies one row.
-    columns = np.ascontiguousarray(sliding_window_view(padded, window, axis=0))
-    windows = np.lib.stride_tricks.as_strided(
-        columns,
-        shape=(*valid.shape, size),
-        strides=(columns.strides[0], columns.strides[1], columns.itemsize),
-        writeable=False,
+    return _LocalStats(
+        median,
+        mad if with_mad else None,
+        count,
+        in_band if with_mad and band is not None else None,
     )
-    count = np.rint(_box_sum(valid.astype(np.float64), window)[valid]).astype(np.intp)
-    n = ys.size
-    median = np.empty(n, dtype=np.float32)
-    mad = np.empty(n, dtype=np.float32) if with_mad else None
-    in_band = np.empty(n, dtype=np.intp) if band is not None else None
-    step = max(1, _BLOCK_BYTES // (4 * size))
-    for start in range(0, n, step):
-        block = slice(start, start + step)
-        ordered = windows[ys[block], xs[block]]
-        ordered.sort(axis=1)
-        flat = ordered.reshape(-1)
-        row_start = np.arange(0, flat.size, size)
-
-        def at(j: NDArray[np.intp]) -> NDArray[np.float32]:
-            # Indices just outside a row only come from rows whose answer
-            # is discarded; clipping keeps them inside the block.
-            return flat.take(row_start + j, mode="clip")
-
-        c = count[block]
-        zeros = np.zeros(c.size, dtype=np.intp)
-        med = np.float32(0.5) * (at((c - 1) // 2) + at(c // 2))
-        median[block] = med
-        if mad is None:
-            continue
-
-        # The h values nearest the median form a run of consecutive sorted
-        # values; along the run start, the start's deviation falls and the
-        # end's rises, so the best run is where they cross. h is the lower
-        # middle rank; even counts also need the next nearest value, which
-        # lies just outside that run.
-        h = (c + 1) // 2
-        last = c - h
-
-        def spread(j: NDArray[np.intp]) -> NDArray[np.float32]:
-            return np.maximum(med - at(j), at(j + h - 1) - med)
-
-        cross = _search(lambda j: at(j + h - 1) - med < med - at(j), zeros, last + 1)
-        before, after = np.maximum(cross - 1, 0), np.minimum(cross, last)
-        spread_before, spread_after = spread(before), spread(after)
-        run_start = np.where(spread_before <= spread_after, before, after)
-        mad_block = np.minimum(spread_before, spread_after)
-        even = c % 2 == 0
-        if even.any():
-            outside = np.minimum(
-                np.where(run_start > 0, med - at(run_start - 1), np.inf),
-                np.where(run_start + h < c, at(run_start + h) - med, np.inf),
-            )
-            mad_block = np.where(even, np.float32(0.5) * (mad_block + outside), mad_block)
-        mad[block] = mad_block
-        if in_band is not None:
-            limit = np.float32(band) * mad_block
-            below = _search(lambda j: med - at(j) > limit, zeros, c)
-            within = _search(lambda j: at(j) - med <= limit, zeros, c)
-            in_band[block] = within - below
-    return _LocalStats(median, mad, count, in_band)
 
 
 def _box_sum(image: NDArray[np.float64], window: int) -> NDArray[np.float64]:
@@ -707,17 +674,18 @@ def guidance_image(
             f"got {weights!r}"
         )
     rgb = image.astype(np.float32) / np.float32(255)
-    gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
     lab = cv2.cvtColor(rgb, cv2.COLOR_RGB2Lab)
-    channels = (
-        gray,
-        lab[..., 0] / np.float32(100),
-        (lab[..., 1] + np.float32(128)) / np.float32(255),
-        (lab[..., 2] + np.float32(128)) / np.float32(255),
-    )
     w = w / w.sum()
-    guidance = sum(np.float32(wk) * ch for wk, ch in zip(w, channels))
-    return np.asarray(guidance, dtype=np.float32)
+    # Both terms are affine maps of a 3-channel image, one pass each: the
+    # luma weights of RGB2GRAY, and the Lab channels' scalings and offsets.
+    gray_term = cv2.transform(rgb, (w[0] * np.array([_LUMA])).astype(np.float32))
+    lab_term = cv2.transform(
+        lab,
+        np.array(
+            [[w[1] / 100, w[2] / 255, w[3] / 255, (w[2] + w[3]) * 128 / 255]], dtype=np.float32
+        ),
+    )
+    return cv2.add(gray_term, lab_term)
 
 
 def guided_filter(
@@ -776,31 +744,17 @@ def guided_filter(
         raise ValueError("guidance must be finite on the branch's valid pixels")
     if not valid.any():
         return out
-    size = 2 * radius + 1
-    weight = valid.astype(np.float64)
-    count = _box_sum(weight, size)
-    inside = count > 0
+    from . import _kernels  # here: numba is slow to import
 
-    def masked_mean(image: NDArray[np.float64]) -> NDArray[np.float64]:
-        return np.divide(
-            _box_sum(image, size), count, out=np.zeros_like(count), where=inside
-        )
-
-    shift = float(np.median(out[valid]))
-    guide_v = np.where(valid, guide, 0.0)
-    depth_v = np.where(valid, out.astype(np.float64) - shift, 0.0)
-    mean_i = masked_mean(guide_v)
-    mean_p = masked_mean(depth_v)
-    covariance = masked_mean(guide_v * depth_v) - mean_i * mean_p
-    variance = np.maximum(masked_mean(guide_v * guide_v) - mean_i * mean_i, 0.0)
-    denominator = variance + eps
-    a = np.divide(
-        covariance, denominator, out=np.zeros_like(covariance), where=denominator > 0
+    values = out[valid]
+    shift = np.float64(np.median(values))
+    centred = np.zeros(out.shape)
+    centred[valid] = values - shift
+    filtered = np.empty(out.shape)
+    _kernels.guided_filter(
+        guide, centred, valid, *_row_spans(valid), radius, eps, _GUIDED_BLOCK, filtered
     )
-    b = mean_p - a * mean_i
-    mean_a = masked_mean(a * weight)[valid]
-    mean_b = masked_mean(b * weight)[valid]
-    out[valid] = mean_a * guide[valid] + mean_b + shift
+    out[valid] = filtered[valid] + shift
     return out
 
 
@@ -828,13 +782,15 @@ def branch_sigma_d(depth: ArrayLike, mask: ArrayLike, *, alpha_d: float = 1.5) -
     """
     alpha_d = _check_number("alpha_d", alpha_d, minimum=0.0)
     out, valid = _prepare(depth, mask)
-    return _sigma_d(out[valid], alpha_d)
+    return _median_sigma_d(out[valid], alpha_d)[1]
 
 
-def _sigma_d(values: NDArray[np.float32], alpha_d: float) -> float:
+def _median_sigma_d(values: NDArray[np.float32], alpha_d: float) -> tuple[float, float]:
+    """The branch median and sigma_d of :func:`branch_sigma_d`; NaN for no values."""
     if values.size == 0:
-        return math.nan
-    return alpha_d * _MAD_TO_SIGMA * _median_mad(values.astype(np.float64))[1]
+        return math.nan, math.nan
+    median, mad = _sorted_median_mad(np.sort(values.astype(np.float64)))
+    return median, alpha_d * _MAD_TO_SIGMA * mad
 
 
 def adaptive_bilateral(
@@ -899,56 +855,72 @@ def adaptive_bilateral(
         raise ValueError(f"footprint must be 'disc' or 'square', got {footprint!r}")
     out, valid = _prepare(depth, mask)
     values = out[valid]
-    sigma_d = _sigma_d(values, alpha_d)
+    median, sigma_d = _median_sigma_d(values, alpha_d)
     if not sigma_d > 0:
         return out
     scale = math.sqrt(2.0) * sigma_d
     unit = np.full(out.shape, _FAR, dtype=np.float32)
-    unit[valid] = (values - np.median(values)) / scale
-    numerator, denominator = _bilateral_sums(unit, radius, sigma_s, disc=footprint == "disc")
+    unit[valid] = (values - np.float32(median)) / np.float32(scale)
+    numerator, denominator = _bilateral_sums(
+        unit, valid, radius, sigma_s, disc=footprint == "disc"
+    )
     out[valid] = values + np.float32(scale) * (numerator[valid] / denominator[valid])
     return out
 
 
+@lru_cache(maxsize=16)
+def _footprint(
+    radius: int, sigma_s: float, disc: bool
+) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float32]]:
+    """One offset of each symmetric pair, by increasing dy, and its spatial weight."""
+    dys, dxs = [], []
+    for dy in range(radius + 1):
+        for dx in range(-radius, radius + 1):
+            if (dy == 0 and dx <= 0) or (disc and dy * dy + dx * dx > radius * radius):
+                continue
+            dys.append(dy)
+            dxs.append(dx)
+    dy_arr = np.array(dys, dtype=np.int64)
+    dx_arr = np.array(dxs, dtype=np.int64)
+    spatial = np.exp(-(dy_arr**2 + dx_arr**2) / (2.0 * sigma_s * sigma_s)).astype(np.float32)
+    for a in (dy_arr, dx_arr, spatial):
+        a.setflags(write=False)
+    return dy_arr, dx_arr, spatial
+
+
 def _bilateral_sums(
-    unit: FloatImage, radius: int, sigma_s: float, *, disc: bool
+    unit: FloatImage, valid: BoolImage, radius: int, sigma_s: float, *, disc: bool
 ) -> tuple[FloatImage, FloatImage]:
     r"""Sums :math:`\sum_j w\,(u_j - u_i)` and :math:`\sum_j w` over the footprint.
 
     ``unit`` is depth divided by :math:`\sqrt 2\,\sigma_d`, so the range
     weight is :math:`e^{-(u_i - u_j)^2}`; invalid pixels hold ``_FAR``,
-    which makes their weight to any valid pixel exactly 0. One offset of
-    each symmetric pair is visited and its weights are scattered to both
-    ends. OpenCV does the arithmetic in place on the overlapping views
-    (``dst`` is a view of the accumulator);
-    ``numpy.exp`` does the exponential because it underflows to 0 at full
-    speed where ``cv2.exp`` falls onto a slow path.
+    which makes their weight to any valid pixel exactly 0. The compiled
+    kernel (:func:`stages._kernels.bilateral_sums`) visits one offset of each
+    symmetric pair, only between the first and last valid pixel of each row,
+    and adds each pair's weight to both ends; the centre's own weight 1
+    starts the denominator.
     """
-    h, w = unit.shape
-    numerator = np.zeros((h, w), dtype=np.float32)
-    denominator = np.ones((h, w), dtype=np.float32)  # the centre's own weight
-    # Flat scratch buffers, reshaped per offset so each temporary is one
-    # contiguous run (faster than strided views of an (h, w) buffer).
-    diff_buf = np.empty(h * w, dtype=np.float32)
-    weight_buf = np.empty(h * w, dtype=np.float32)
-    for dy in range(min(radius, h - 1) + 1):
-        for dx in range(-min(radius, w - 1), min(radius, w - 1) + 1):
-            if (dy == 0 and dx <= 0) or (disc and dy * dy + dx * dx > radius * radius):
-                continue
-            spatial = math.exp(-(dy * dy + dx * dx) / (2.0 * sigma_s * sigma_s))
-            rows, cols = h - dy, w - abs(dx)
-            # Pixel pairs (y, x) -> (y + dy, x + dx) for all in-crop pairs.
-            first = (slice(0, rows), slice(max(0, -dx), max(0, -dx) + cols))
-            second = (slice(dy, h), slice(max(0, dx), max(0, dx) + cols))
-            diff = diff_buf[: rows * cols].reshape(rows, cols)
-            weight = weight_buf[: rows * cols].reshape(rows, cols)
-            cv2.subtract(unit[second], unit[first], dst=diff)
-            cv2.multiply(diff, diff, dst=weight, scale=-1.0)
-            with np.errstate(under="ignore"):  # underflow to 0 is the point
-                np.exp(weight, out=weight)
-            for side in (first, second):
-                cv2.scaleAdd(weight, spatial, denominator[side], dst=denominator[side])
-            cv2.multiply(weight, diff, dst=weight, scale=spatial)
-            cv2.add(numerator[first], weight, dst=numerator[first])
-            cv2.subtract(numerator[second], weight, dst=numerator[second])
+    from . import _kernels  # here: numba is slow to import
+
+    numerator = np.zeros(unit.shape, dtype=np.float32)
+    denominator = np.ones(unit.shape, dtype=np.float32)
+    block = max(radius, _BILATERAL_BLOCK)
+    _kernels.bilateral_sums(
+        unit,
+        *_row_spans(valid),
+        *_footprint(radius, float(sigma_s), disc),
+        block,
+        numerator,
+        denominator,
+    )
     return numerator, denominator
+
+
+def _row_spans(valid: BoolImage) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Columns of each row's first and last valid pixel; (W, -1) for an empty row."""
+    width = valid.shape[1]
+    has_valid = valid.any(axis=1)
+    first = np.where(has_valid, np.argmax(valid, axis=1), width)
+    last = np.where(has_valid, width - 1 - np.argmax(valid[:, ::-1], axis=1), -1)
+    return first.astype(np.int64), last.astype(np.int64)

@@ -25,8 +25,6 @@ References
 .. [Lee94] T.-C. Lee, R. L. Kashyap and C.-N. Chu, "Building skeleton models
    via 3-D medial surface/axis thinning algorithms", CVGIP: Graphical Models
    and Image Processing 56(6):462-478, 1994.
-.. [Fel12] P. F. Felzenszwalb and D. P. Huttenlocher, "Distance transforms of
-   sampled functions", Theory of Computing 8:415-428, 2012.
 .. [Mah36] P. C. Mahalanobis, "On the generalised distance in statistics",
    Proceedings of the National Institute of Sciences of India 2:49-55, 1936.
 """
@@ -151,12 +149,17 @@ def _ellipse(radius: int) -> np.ndarray:
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
 
 
-def _distance(crop: np.ndarray) -> np.ndarray:
-    # OpenCV treats the image border as infinitely far foreground, so a one
-    # pixel background frame is added to make "outside is background" hold.
-    padded = np.pad(crop, 1).view(np.uint8)
-    dist = cv2.distanceTransform(padded, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-    return dist[1:-1, 1:-1]
+def _squared_distance(crop: np.ndarray, limit: int) -> np.ndarray:
+    """``min(D^2, limit^2)`` (int32) at the crop's pixels, D as in :func:`skeleton_erode`.
+
+    Every caller compares D with a radius of at most `limit`, for which
+    the clipped squared distance is exact and much cheaper to compute.
+    """
+    from . import _kernels  # here: numba is slow to import
+
+    out = np.empty(crop.shape, dtype=np.int32)
+    _kernels.clipped_squared_distance(crop, limit, out)
+    return out
 
 
 # --------------------------------------------------------------------------
@@ -254,11 +257,14 @@ def skeleton_erode(
         M_k^{\text{skel}} &= (M_k^{\text{dist}} \cup \mathcal{S}_k^{\text{wide}}) \cap M_k
 
     :math:`\mathcal{D}` is the exact Euclidean distance from each foreground
-    pixel to the nearest background pixel (OpenCV ``DIST_L2`` with
-    ``DIST_MASK_PRECISE``, the algorithm of [Fel12]_), so a pixel 4-adjacent
-    to background has :math:`\mathcal{D} = 1`; pixels outside the frame are
-    background. :math:`\mathcal{S}` is the Lee skeleton [Lee94]_ of the
-    original mask (``skimage.morphology.skeletonize(method="lee")``), and
+    pixel to the nearest background pixel, so a pixel 4-adjacent to
+    background has :math:`\mathcal{D} = 1`; pixels outside the frame are
+    background. It is computed in integer arithmetic as
+    :math:`\min(\mathcal{D}^2, r_e^2)`, which settles
+    :math:`\mathcal{D} \ge r_e` exactly. :math:`\mathcal{S}` is the Lee
+    skeleton [Lee94]_ of the original mask, identical to
+    ``skimage.morphology.skeletonize(method="lee")`` but computed by a
+    compiled 2-D version of scikit-image's algorithm, and
     :math:`\mathcal{E}_{r_s}` OpenCV's elliptical element. Because the
     widened skeleton survives where :math:`M_k^{\text{dist}}` is empty, a
     branch thinner than :math:`2 r_e` stays connected.
@@ -271,20 +277,71 @@ def skeleton_erode(
     box = mask_bbox(mask)
     if box is None:
         return mask.copy()
-    from skimage.morphology import skeletonize  # here: skimage is slow to import
-
     crop = mask[box]
-    # Lee thinning is run with the same background frame as the distance
-    # transform so that both see the frame edge as boundary.
-    skeleton = skeletonize(np.pad(crop, 1), method="lee")[1:-1, 1:-1]
     wide = cv2.dilate(
-        skeleton.astype(np.uint8),
+        _lee_skeleton(crop),
         _ellipse(skeleton_radius),
         borderType=cv2.BORDER_CONSTANT,
         borderValue=0,
-    ).astype(bool)
-    refined = ((_distance(crop) >= radius) | wide) & crop
+    ).view(bool)
+    refined = ((_squared_distance(crop, radius) >= radius * radius) | wide) & crop
     return _paste(mask.shape, box, refined)
+
+
+def _lee_skeleton(crop: np.ndarray) -> np.ndarray:
+    """Lee skeleton of a crop as uint8 0/1, the crop's outside as background.
+
+    The result is that of ``skimage.morphology.skeletonize(np.pad(crop, 1),
+    method="lee")[1:-1, 1:-1]``, computed by a compiled 2-D kernel.
+    """
+    from . import _kernels  # here: numba is slow to import
+
+    # The background frame lets the kernel read every neighbour unchecked.
+    image = np.pad(crop, 1).view(np.uint8)
+    _kernels.lee_thin(image, *_lee_tables())
+    return image[1:-1, 1:-1]
+
+
+# Neighbour n of the 8-neighbour code used by the thinning kernel.
+_NEIGHBOURS = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))
+
+
+def _euler_number(patch: np.ndarray) -> int:
+    """Components (8-connected) minus holes (4-connected) of a framed patch."""
+    components = cv2.connectedComponents(patch, connectivity=8)[0] - 1
+    background = cv2.connectedComponents(1 - patch, connectivity=4)[0] - 1
+    return components - (background - 1)  # one background region is the outside
+
+
+@lru_cache(maxsize=1)
+def _lee_tables() -> tuple[np.ndarray, np.ndarray]:
+    r"""Lee's point tests for every 3x3 neighbourhood of a 2-D foreground pixel.
+
+    Lee et al. [Lee94]_ remove a border point :math:`p` if it is not an end
+    point (exactly one foreground neighbour), its removal keeps the Euler
+    characteristic (their Euler table :math:`\delta G_{26}`) and it is
+    simple (its foreground neighbours form one 26-connected set). For a
+    2-D image, a single slice of a 3-D volume, the 26-neighbourhood is the
+    3x3 one and the 3-D Euler characteristic is the planar one with 8- and
+    4-connectivity (components minus holes), which depends only on the
+    3x3 neighbourhood. Returns ``(deletable, simple)``, indexed by the
+    8-bit neighbour code; a point with no foreground neighbour counts as
+    simple, as in scikit-image.
+    """
+    deletable = np.zeros(256, dtype=bool)
+    simple = np.zeros(256, dtype=bool)
+    for code in range(256):
+        patch = np.zeros((5, 5), dtype=np.uint8)
+        for n, (dy, dx) in enumerate(_NEIGHBOURS):
+            patch[2 + dy, 2 + dx] = (code >> n) & 1
+        simple[code] = cv2.connectedComponents(patch, connectivity=8)[0] - 1 <= 1
+        with_centre = patch.copy()
+        with_centre[2, 2] = 1
+        keeps_euler = _euler_number(with_centre) == _euler_number(patch)
+        deletable[code] = code.bit_count() != 1 and keeps_euler and simple[code]
+    for table in (deletable, simple):
+        table.setflags(write=False)
+    return deletable, simple
 
 
 # --------------------------------------------------------------------------
@@ -360,13 +417,15 @@ def core_region(
     if box is None:
         return mask.copy(), 0
     crop = mask[box]
-    dist = _distance(crop)
-    inside = dist[crop]
+    # Squared distances clipped at r_c: exact below r_c, which is all the
+    # radius choice and the comparison need (floor(d) is isqrt(d^2)).
+    squared = _squared_distance(crop, core_radius)
+    inside = squared[crop]
     if inside.size < min_pixels:
         return mask.copy(), min(core_radius, 1)
     kth = inside.size - min_pixels
-    used = min(core_radius, math.floor(float(np.partition(inside, kth)[kth])))
-    return _paste(mask.shape, box, crop & (dist >= used)), used
+    used = min(core_radius, math.isqrt(int(np.partition(inside, kth)[kth])))
+    return _paste(mask.shape, box, crop & (squared >= used * used)), used
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -450,13 +509,14 @@ def fit_color_model(lab: np.ndarray, core: np.ndarray, *, eps: float = 1e-3) -> 
     _check_mask(core, "core")
     _check_lab(lab, core.shape)
     eps = _check_real(eps, "eps", low=0.0)
-    pixels = lab[core].astype(np.float64)
-    if pixels.shape[0] == 0:
+    from . import _kernels  # here: numba is slow to import
+
+    mean = np.empty(3)
+    scatter = np.empty((3, 3))
+    count = _kernels.color_moments(_as_float(lab), core, mean, scatter)
+    if count == 0:
         raise ValueError("core is empty: a colour model needs at least one pixel")
-    mean = pixels.mean(axis=0)
-    centred = pixels - mean
-    cov = centred.T @ centred / max(pixels.shape[0] - 1, 1)
-    return ColorModel(mean, cov + eps * np.eye(3))
+    return ColorModel(mean, scatter / max(count - 1, 1) + eps * np.eye(3))
 
 
 def mahalanobis(lab: np.ndarray, model: ColorModel) -> np.ndarray:
@@ -486,8 +546,25 @@ def mahalanobis(lab: np.ndarray, model: ColorModel) -> np.ndarray:
     lab = np.asarray(lab)
     if lab.ndim < 1 or lab.shape[-1] != 3:
         raise ValueError(f"lab must have a last axis of length 3, got shape={lab.shape}")
-    white = (lab.astype(np.float64) - model.mean) @ model.whitening.T
-    return np.sqrt(np.einsum("...i,...i->...", white, white))
+    pixels = _as_float(lab).reshape(-1, 1, 3)
+    return _mahalanobis_image(pixels, np.ones(pixels.shape[:2], dtype=bool), model).reshape(
+        lab.shape[:-1]
+    )
+
+
+def _as_float(lab: np.ndarray) -> np.ndarray:
+    # float32 and float64 go to the kernels as they are; anything else
+    # becomes float64 (one compiled variant fewer).
+    return lab if lab.dtype in (np.float32, np.float64) else lab.astype(np.float64)
+
+
+def _mahalanobis_image(lab: np.ndarray, region: np.ndarray, model: ColorModel) -> np.ndarray:
+    """:math:`d_M` at the pixels of `region` of an (H, W, 3) image, 0 elsewhere."""
+    from . import _kernels  # here: numba is slow to import
+
+    out = np.zeros(region.shape)
+    _kernels.mahalanobis(lab, region, model.mean, model.whitening, out)
+    return out
 
 
 def color_validate(
@@ -540,15 +617,15 @@ def color_validate(
     box = mask_bbox(mask)
     if box is None:
         return mask.copy(), None
-    if not core_source.any():
-        return mask.copy(), None
-    box = mask_bbox(mask | core_source)
+    if core_source is not mask:
+        if not core_source.any():
+            return mask.copy(), None
+        box = mask_bbox(mask | core_source)
     crop = mask[box]
     lab_crop = lab[box]
     core, _ = core_region(core_source[box], core_radius=core_radius, min_pixels=min_core_pixels)
     model = fit_color_model(lab_crop, core, eps=eps)
-    validated = np.zeros_like(crop)
-    validated[crop] = mahalanobis(lab_crop[crop], model) <= tau_m
+    validated = crop & (_mahalanobis_image(_as_float(lab_crop), crop, model) <= tau_m)
     return _paste(mask.shape, box, validated), model
 
 
@@ -591,13 +668,19 @@ def component_clean(
     box = mask_bbox(mask)
     if box is None:
         return mask.copy()
-    count, labels, stats, _ = cv2.connectedComponentsWithStats(
-        mask[box].astype(np.uint8), connectivity=int(connectivity)
+    crop = mask[box]
+    _, labels, stats, _ = cv2.connectedComponentsWithStats(
+        crop.view(np.uint8), connectivity=int(connectivity)
     )
-    areas = stats[:, cv2.CC_STAT_AREA]
-    keep = np.zeros(count, dtype=bool)
-    keep[1:] = areas[1:] >= min_fraction * areas[1:].max()
-    return _paste(mask.shape, box, keep[labels])
+    areas = stats[1:, cv2.CC_STAT_AREA]
+    clean = mask.copy()
+    # Dropped components are small: clear each within its own bounding box.
+    for label in np.flatnonzero(areas < min_fraction * areas.max()) + 1:
+        x, y, w, h = stats[label, :4]
+        rows = slice(box[0].start + y, box[0].start + y + h)
+        cols = slice(box[1].start + x, box[1].start + x + w)
+        clean[rows, cols] &= labels[y : y + h, x : x + w] != label
+    return clean
 
 
 def _contested(masks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

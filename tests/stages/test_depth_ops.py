@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
 import pytest
 from skimage.color import rgb2lab
@@ -71,6 +72,21 @@ def _window_values(depth: np.ndarray, mask: np.ndarray, y: int, x: int, window: 
 
 def _bits(a: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(a, dtype=np.float32).view(np.uint32)
+
+
+def _with_threads(count: int, func, *args, **kwargs):
+    """Call ``func`` with numba limited to ``count`` threads."""
+    before = numba.get_num_threads()
+    numba.set_num_threads(count)
+    try:
+        return func(*args, **kwargs)
+    finally:
+        numba.set_num_threads(before)
+
+
+needs_two_threads = pytest.mark.skipif(
+    numba.config.NUMBA_NUM_THREADS < 2, reason="numba has a single thread here"
+)
 
 
 DEPTH_FUNCTIONS = {
@@ -231,14 +247,44 @@ class TestLocalStats:
         np.testing.assert_array_equal(stats.median, [6.0] * 4)
         np.testing.assert_array_equal(stats.mad, [4.5] * 4)  # median of 5, 4, 4, 14
 
-    def test_blocks_do_not_change_the_answer(self, monkeypatch):
+    @pytest.mark.parametrize("window", [5, 11])
+    def test_matches_brute_force_on_long_rows(self, window):
+        # rows longer than one batch of lanes, valid runs starting late or
+        # ending early, empty rows
+        rng = np.random.default_rng(20 + window)
+        depth = rng.normal(1000, 5, (9, 230)).astype(np.float32)
+        mask = rng.random(depth.shape) < 0.8
+        mask[2] = False
+        mask[4, :150] = False
+        mask[6, 70:] = False
+        valid = mask & np.isfinite(depth)
+        stats = _depth_ops._local_stats(depth, valid, window, band=2.5)
+        for n, (y, x) in enumerate(zip(*np.nonzero(valid))):
+            values = _window_values(depth, mask, y, x, window)
+            median = np.median(values)
+            assert stats.count[n] == values.size
+            np.testing.assert_allclose(stats.median[n], median, rtol=1e-7)
+            np.testing.assert_allclose(
+                stats.mad[n], np.median(np.abs(values - median)), rtol=1e-6, atol=1e-4
+            )
+
+    @needs_two_threads
+    def test_thread_count_does_not_change_the_answer(self):
+        depth, mask = _scene(shape=(60, 150))
+        valid = mask & np.isfinite(depth)
+        one = _with_threads(1, _depth_ops._local_stats, depth, valid, 11, band=3.0)
+        two = _with_threads(2, _depth_ops._local_stats, depth, valid, 11, band=3.0)
+        for a, b in zip(one, two):
+            np.testing.assert_array_equal(a, b)
+
+    def test_median_only(self):
         depth, mask = _scene()
         valid = mask & np.isfinite(depth)
-        whole = _depth_ops._local_stats(depth, valid, 11, band=3.0)
-        monkeypatch.setattr(_depth_ops, "_BLOCK_BYTES", 4 * 121 * 37)
-        pieces = _depth_ops._local_stats(depth, valid, 11, band=3.0)
-        for a, b in zip(whole, pieces):
-            np.testing.assert_array_equal(a, b)
+        full = _depth_ops._local_stats(depth, valid, 7)
+        median_only = _depth_ops._local_stats(depth, valid, 7, with_mad=False)
+        assert median_only.mad is None and median_only.in_band is None
+        np.testing.assert_array_equal(median_only.median, full.median)
+        np.testing.assert_array_equal(median_only.count, full.count)
 
     def test_box_sum_is_zero_padded(self):
         image = np.arange(30, dtype=np.float64).reshape(5, 6)
@@ -618,6 +664,37 @@ class TestAdaptiveBilateral:
         sigma_d = branch_sigma_d(depth, mask)
         reference = _bilateral_reference(depth, mask, sigma_d, 2.0, 3, footprint == "disc")
         np.testing.assert_allclose(out[valid], reference[valid], rtol=0, atol=2e-3)
+
+    def test_matches_the_equation_across_row_blocks(self):
+        # taller than several of the kernel's row blocks
+        depth, mask = _scene(seed=11, shape=(3 * _depth_ops._BILATERAL_BLOCK + 5, 14))
+        valid = mask & np.isfinite(depth)
+        out = adaptive_bilateral(depth, mask, sigma_s=2.0, radius=3)
+        reference = _bilateral_reference(depth, mask, branch_sigma_d(depth, mask), 2.0, 3, True)
+        np.testing.assert_allclose(out[valid], reference[valid], rtol=0, atol=2e-3)
+
+    def test_float32_exponential_is_accurate(self):
+        from stages._kernels import _exp_nonpositive
+
+        @numba.njit
+        def exp_all(t, out):
+            for i in range(t.size):
+                out[i] = _exp_nonpositive(t[i])
+
+        t = -np.concatenate([np.linspace(0, 90, 200_001), [1e3, 1e36]]).astype(np.float32)
+        got = np.empty_like(t)
+        exp_all(t, got)
+        exact = np.exp(t.astype(np.float64))
+        normal = t >= -87
+        np.testing.assert_allclose(got[normal], exact[normal], rtol=2.5e-7, atol=0)
+        assert np.all(got[~normal] == 0) and got[0] == 1
+
+    @needs_two_threads
+    def test_thread_count_does_not_change_the_answer(self):
+        depth, mask = _scene(seed=12, shape=(120, 90))
+        one = _with_threads(1, adaptive_bilateral, depth, mask)
+        two = _with_threads(2, adaptive_bilateral, depth, mask)
+        np.testing.assert_array_equal(_bits(one), _bits(two))
 
     def test_default_radius_is_two_sigma(self):
         depth, mask = _scene(seed=8, shape=(30, 30))

@@ -11,6 +11,9 @@ from skimage.morphology import skeletonize
 
 from stages._mask_ops import (
     ColorModel,
+    _lee_skeleton,
+    _lee_tables,
+    _squared_distance,
     color_validate,
     component_clean,
     core_region,
@@ -203,6 +206,74 @@ class TestSkeletonErode:
         mask[-5:, 40:120] = True  # touches the frame edge
         got = _check_pure(skeleton_erode, mask, radius=15)
         np.testing.assert_array_equal(got, self._reference(mask, 15, 3))
+
+    @staticmethod
+    def _varied_mask(seed: int) -> np.ndarray:
+        """Masks of many kinds: noise, blobs with holes, thin and crossing
+        lines, bands with blobs, all touching the crop's edges."""
+        rng = np.random.default_rng(seed)
+        shape = tuple(int(v) for v in rng.integers(20, 140, 2))
+        kind = seed % 5
+        if kind == 0:
+            mask = rng.random(shape) < rng.uniform(0.4, 0.9)
+        elif kind == 1:
+            mask = _blob(shape, seed, sigma=rng.uniform(2, 8), level=0.45)
+            mask &= rng.random(shape) > 0.03  # pin holes
+        elif kind == 2:
+            canvas = np.zeros(shape, np.uint8)
+            for _ in range(6):
+                p, q = (tuple(int(v) for v in rng.integers(0, shape[::-1])) for _ in range(2))
+                cv2.line(canvas, p, q, 1, thickness=int(rng.integers(1, 4)))
+            mask = canvas.astype(bool)
+        elif kind == 3:
+            canvas = np.zeros(shape, np.uint8)
+            points = rng.integers(0, shape[::-1], (5, 2)).astype(np.int32)
+            cv2.polylines(canvas, [points], False, 1, thickness=int(rng.integers(8, 25)))
+            cv2.circle(canvas, tuple(int(v) for v in points[2]), 12, 1, -1)
+            mask = canvas.astype(bool)
+        else:
+            mask = ndi.binary_dilation(
+                rng.random(shape) < 0.01, iterations=int(rng.integers(1, 6))
+            )
+        mask[0, :] |= rng.random(shape[1]) < 0.5  # frame contact
+        return mask
+
+    @pytest.mark.parametrize("seed", range(20))
+    def test_skeleton_is_skimage_lee(self, seed):
+        mask = self._varied_mask(seed)
+        expected = skeletonize(np.pad(mask, 1), method="lee")[1:-1, 1:-1]
+        got = _lee_skeleton(mask)
+        assert got.dtype == np.uint8 and got.shape == mask.shape
+        np.testing.assert_array_equal(got.view(bool), expected)
+
+    @pytest.mark.parametrize(
+        "mask",
+        [np.ones((1, 1), bool), np.ones((1, 9), bool), np.ones((7, 1), bool),
+         np.eye(12, dtype=bool), np.ones((30, 40), bool), np.zeros((5, 5), bool)],
+        ids=["pixel", "row", "column", "diagonal", "rectangle", "empty"],
+    )
+    def test_skeleton_is_skimage_lee_on_simple_shapes(self, mask):
+        expected = skeletonize(np.pad(mask, 1), method="lee")[1:-1, 1:-1]
+        np.testing.assert_array_equal(_lee_skeleton(mask).view(bool), expected)
+
+    def test_point_tables(self):
+        deletable, simple = _lee_tables()
+        interior, isolated, end = 255, 0, 1 << 1  # end: only the pixel above
+        edge = 0b11111000  # background above: a straight border pixel
+        assert not deletable[interior] and simple[interior]  # removal would punch a hole
+        assert not deletable[isolated] and simple[isolated]  # removal would lose a component
+        assert not deletable[end] and simple[end]  # an end point is kept
+        assert deletable[edge] and simple[edge]
+        bridge = (1 << 1) | (1 << 6)  # above and below only: removal splits
+        assert not simple[bridge] and not deletable[bridge]
+
+    @pytest.mark.parametrize("seed", range(5))
+    @pytest.mark.parametrize("limit", [0, 1, 3, 15, 40])
+    def test_clipped_distance_matches_scipy(self, seed, limit):
+        mask = self._varied_mask(seed)[5:, 3:]  # a strided view, as crops are
+        got = _squared_distance(mask, limit)
+        assert got.dtype == np.int32
+        np.testing.assert_array_equal(got, np.minimum(np.rint(_edt(mask) ** 2), limit**2))
 
     @pytest.mark.parametrize("make", [_diagonal_branch, _curved_branch])
     def test_thin_branch_stays_one_component(self, make):
