@@ -35,10 +35,11 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
-from numbers import Integral, Real
 
 import cv2
 import numpy as np
+
+from ._validate import check_int, check_real
 
 __all__ = [
     "ColorModel",
@@ -78,25 +79,6 @@ def _check_lab(lab: np.ndarray, shape: tuple[int, ...]) -> None:
         )
 
 
-def _check_int(value: object, name: str, *, minimum: int) -> int:
-    # Integral floats (15.0, as YAML or arithmetic may produce) are accepted;
-    # bools are not, since True as a radius is almost surely a mistake.
-    ok = isinstance(value, Integral) or (isinstance(value, float) and value.is_integer())
-    if isinstance(value, bool) or not ok or value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    return int(value)
-
-
-def _check_real(
-    value: object, name: str, *, low: float, high: float = math.inf, low_open: bool = False
-) -> float:
-    ok = isinstance(value, Real) and not isinstance(value, bool) and not math.isnan(value)
-    if ok:
-        ok = (value > low if low_open else value >= low) and value <= high
-    if not ok:
-        bracket = "(" if low_open else "["
-        raise ValueError(f"{name} must lie in {bracket}{low}, {high}], got {value!r}")
-    return float(value)
 
 
 # --------------------------------------------------------------------------
@@ -126,7 +108,7 @@ def mask_bbox(mask: np.ndarray, *, pad: int = 0) -> Box | None:
     (slice(0, 4, None), slice(1, 4, None))
     """
     _check_mask(mask)
-    pad = _check_int(pad, "pad", minimum=0)
+    pad = check_int(pad, "pad", minimum=0)
     rows = np.flatnonzero(mask.any(axis=1))
     if rows.size == 0:
         return None
@@ -168,7 +150,7 @@ def _squared_distance(crop: np.ndarray, limit: int) -> np.ndarray:
 
 def _erosion_schedule(radius: int, fallback: Sequence[object] | None) -> list[int]:
     if fallback is not None:
-        return [radius] + [_check_int(r, "fallback", minimum=0) for r in fallback]
+        return [radius] + [check_int(r, "fallback", minimum=0) for r in fallback]
     schedule = [radius]
     for candidate in (radius // 2, radius // 4, 3, 1):
         if 1 <= candidate < schedule[-1]:
@@ -212,7 +194,7 @@ def erode(
     :math:`r` along that edge.
     """
     _check_mask(mask)
-    radius = _check_int(radius, "radius", minimum=0)
+    radius = check_int(radius, "radius", minimum=0)
     schedule = _erosion_schedule(radius, fallback)
     box = mask_bbox(mask)
     if box is None:
@@ -270,10 +252,10 @@ def skeleton_erode(
     branch thinner than :math:`2 r_e` stays connected.
     """
     _check_mask(mask)
-    radius = _check_int(radius, "radius", minimum=0)
+    radius = check_int(radius, "radius", minimum=0)
     if skeleton_radius is None:
         skeleton_radius = max(3, radius // 4)
-    skeleton_radius = _check_int(skeleton_radius, "skeleton_radius", minimum=0)
+    skeleton_radius = check_int(skeleton_radius, "skeleton_radius", minimum=0)
     box = mask_bbox(mask)
     if box is None:
         return mask.copy()
@@ -411,8 +393,8 @@ def core_region(
     `min_pixels` pixels gets itself as core, with :math:`r = \min(r_c, 1)`.
     """
     _check_mask(mask)
-    core_radius = _check_int(core_radius, "core_radius", minimum=0)
-    min_pixels = _check_int(min_pixels, "min_pixels", minimum=1)
+    core_radius = check_int(core_radius, "core_radius", minimum=0)
+    min_pixels = check_int(min_pixels, "min_pixels", minimum=1)
     box = mask_bbox(mask)
     if box is None:
         return mask.copy(), 0
@@ -508,7 +490,7 @@ def fit_color_model(lab: np.ndarray, core: np.ndarray, *, eps: float = 1e-3) -> 
     """
     _check_mask(core, "core")
     _check_lab(lab, core.shape)
-    eps = _check_real(eps, "eps", low=0.0)
+    eps = check_real(eps, "eps", low=0.0)
     from . import _kernels  # here: numba is slow to import
 
     mean = np.empty(3)
@@ -607,10 +589,10 @@ def color_validate(
     """
     _check_mask(mask)
     _check_lab(lab, mask.shape)
-    tau_m = _check_real(tau_m, "tau_m", low=0.0, low_open=True)
-    eps = _check_real(eps, "eps", low=0.0)
-    core_radius = _check_int(core_radius, "core_radius", minimum=0)
-    min_core_pixels = _check_int(min_core_pixels, "min_core_pixels", minimum=1)
+    tau_m = check_real(tau_m, "tau_m", low=0.0, low_open=True)
+    eps = check_real(eps, "eps", low=0.0)
+    core_radius = check_int(core_radius, "core_radius", minimum=0)
+    min_core_pixels = check_int(min_core_pixels, "min_core_pixels", minimum=1)
     if core_source is None:
         core_source = mask
     _check_mask(core_source, "core_source")
@@ -662,7 +644,7 @@ def component_clean(
     with :math:`f` = `min_fraction` and :math:`R_j` the connected regions.
     """
     _check_mask(mask)
-    min_fraction = _check_real(min_fraction, "min_fraction", low=0.0, high=1.0)
+    min_fraction = check_real(min_fraction, "min_fraction", low=0.0, high=1.0)
     if connectivity not in (4, 8):
         raise ValueError(f"connectivity must be 4 or 8, got {connectivity!r}")
     box = mask_bbox(mask)

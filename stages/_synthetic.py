@@ -39,11 +39,12 @@ import itertools
 import math
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from numbers import Integral, Real
 from typing import Any
 
 import cv2
 import numpy as np
+
+from ._validate import check_int, check_real
 
 __all__ = ["SEMANTIC_CLASSES", "ForestScene", "render_forest_scene"]
 
@@ -155,20 +156,6 @@ class ForestScene:
 # validation
 
 
-def _check_int(value: object, name: str, *, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, Integral) or value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    return int(value)
-
-
-def _check_real(value: object, name: str, *, low: float, high: float, low_open: bool) -> float:
-    ok = isinstance(value, Real) and not isinstance(value, bool) and math.isfinite(value)
-    if ok:
-        ok = (value > low if low_open else value >= low) and value <= high
-    if not ok:
-        bracket = "(" if low_open else "["
-        raise ValueError(f"{name} must lie in {bracket}{low}, {high}], got {value!r}")
-    return float(value)
 
 
 # --------------------------------------------------------------------------
@@ -1322,18 +1309,18 @@ def render_forest_scene(
     >>> scene.left.shape, len(scene.branches), bool(np.isnan(scene.depth_mm[0, -1]))
     ((108, 192, 3), 7, True)
     """
-    seed = _check_int(seed, "seed", minimum=0)
-    scale = _check_real(scale, "scale", low=0.0, high=2.0, low_open=True)
-    n_thick = _check_int(n_thick, "n_thick", minimum=0)
-    n_thin = _check_int(n_thin, "n_thin", minimum=0)
+    seed = check_int(seed, "seed", minimum=0)
+    scale = check_real(scale, "scale", low=0.0, high=2.0, low_open=True)
+    n_thick = check_int(n_thick, "n_thick", minimum=0)
+    n_thin = check_int(n_thin, "n_thin", minimum=0)
     if n_thick + n_thin < 1:
         raise ValueError(f"n_thick + n_thin must be >= 1, got n_thick={n_thick}, n_thin={n_thin}")
-    noise_sigma = _check_real(noise_sigma, "noise_sigma", low=0.0, high=50.0, low_open=False)
-    supersample = _check_int(supersample, "supersample", minimum=1)
+    noise_sigma = check_real(noise_sigma, "noise_sigma", low=0.0, high=50.0, low_open=False)
+    supersample = check_int(supersample, "supersample", minimum=1)
     if supersample % 2 == 0 or supersample > 7:
         raise ValueError(f"supersample must be an odd integer in [1, 7], got {supersample}")
-    n_foliage = _check_int(n_foliage, "n_foliage", minimum=0)
-    n_far_trees = _check_int(n_far_trees, "n_far_trees", minimum=0)
+    n_foliage = check_int(n_foliage, "n_foliage", minimum=0)
+    n_far_trees = check_int(n_far_trees, "n_far_trees", minimum=0)
     cam = _camera(scale)
     if min(cam.width, cam.height) < 8:
         raise ValueError(f"scale must give an image at least 8 px high, got scale={scale}")
