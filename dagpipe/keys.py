@@ -72,7 +72,7 @@ def key_parts(
     """The key parts of running ``stage`` with ``config`` on inputs with these digests.
 
     Raises :class:`InputError` (with the field) when a file field names a
-    file that does not exist.
+    file that cannot be read (the runner checks existence before it starts).
     """
     config_json = config.model_dump(mode="json")
     file_digests: dict[str, str] = {}
@@ -81,8 +81,6 @@ def key_parts(
         if value in (None, ""):
             continue
         path = Path(value)
-        if not path.exists():
-            raise InputError("file not found", field=name, file=str(path))
         try:
             file_digests[name] = files.digest(path)
         except OSError as exc:

@@ -28,6 +28,19 @@ def _check_frame(masks: MaskSet, stereo: StereoPair) -> None:
         )
 
 
+_LAST_LAB: list[tuple[np.ndarray, np.ndarray]] = []
+
+
+def _lab(image: np.ndarray) -> np.ndarray:
+    """CIELAB of the left image. Both V4 colour stages of a run receive the same
+    array, so the conversion (tens of ms at 1080p) is done once for both."""
+    if _LAST_LAB and _LAST_LAB[0][0] is image:
+        return _LAST_LAB[0][1]
+    lab = ops.rgb_to_lab(image)
+    _LAST_LAB[:] = [(image, lab)]
+    return lab
+
+
 def _per_mask(masks: MaskSet, fn) -> MaskSet:
     refined = np.zeros_like(masks.masks)
     for k, mask in enumerate(masks.masks):
@@ -86,7 +99,7 @@ def color_validate(config: ColorValidateConfig, masks: MaskSet, stereo: StereoPa
     original mask, which the paper's notation M_k may mean).
     """
     _check_frame(masks, stereo)
-    lab = ops.rgb_to_lab(stereo.left)
+    lab = _lab(stereo.left)
     sources = {}
     if config.core_from == "reference":
         if reference is None:
@@ -123,7 +136,7 @@ def overlap_resolve(config: ColorModelConfig, masks: MaskSet, stereo: StereoPair
     _check_frame(masks, stereo)
     if len(masks) < 2:
         return masks
-    lab = ops.rgb_to_lab(stereo.left)
+    lab = _lab(stereo.left)
     models = []
     for mask in masks.masks:
         box = ops.mask_bbox(mask)
