@@ -122,6 +122,61 @@ def cmd_compare(args: argparse.Namespace) -> int:
     return 0
 
 
+def _scalars(metrics: Any) -> dict[str, Any]:
+    return {k: v for k, v in (metrics or {}).items() if isinstance(v, (int, float, str, type(None)))}
+
+
+def cmd_ablate(args: argparse.Namespace) -> int:
+    import csv
+
+    from .ablate import expand, load_spec
+    from .registry import registry
+    from .runner import run
+
+    spec = load_spec(args.spec)
+    variants = expand(spec, registry())  # every variant is valid before anything runs
+    rows = []
+    for variant in variants:
+        start = time.perf_counter()
+        result = run(variant.graph, cache=args.cache, reporter=None)
+        ran = sum(1 for s in result.status.values() if s == "ran")
+        rows.append(
+            {
+                "name": variant.name,
+                "changes": list(variant.changes),
+                "metrics": result.metrics,
+                "ran": ran,
+                "cached": len(result.status) - ran,
+                "seconds": round(time.perf_counter() - start, 3),
+            }
+        )
+        if not args.quiet:
+            _err(f"{variant.name}: {ran} ran, {len(result.status) - ran} cached")
+    flat = [{"name": r["name"], "changes": "; ".join(r["changes"]) or "-", **_scalars(r["metrics"]), "ran": r["ran"], "cached": r["cached"], "seconds": r["seconds"]} for r in rows]
+    columns = args.columns.split(",") if args.columns else list(dict.fromkeys(k for r in flat for k in r))
+    for required in ("changes", "name"):
+        if required not in columns:
+            columns.insert(0, required)
+    text, markdown = _table(flat, columns)
+    out = Path(args.out) if args.out else Path("out") / spec.name
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "ablation.md").write_text(markdown + "\n")
+        with open(out / "ablation.csv", "w", newline="") as handle:
+            writer = csv.DictWriter(handle, fieldnames=list(dict.fromkeys(k for r in flat for k in r)))
+            writer.writeheader()
+            writer.writerows(flat)
+    except OSError as exc:
+        from .errors import CacheError
+
+        raise CacheError(f"cannot write the ablation tables: {exc.strerror or exc}", path=str(out)) from None
+    if args.json:
+        _emit_json({"variants": rows})
+    else:
+        print(text)
+    return 0
+
+
 def cmd_plan(args: argparse.Namespace) -> int:
     from .runner import plan
 
@@ -310,6 +365,16 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("-q", "--quiet", action="store_true")
     p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS)
     p.set_defaults(func=cmd_compare)
+
+    p = sub.add_parser("ablate", help="Expand an ablation spec into variants, validate them all, run them through the cache.")
+    p.add_argument("spec", metavar="SPEC", help="ablation spec (YAML)")
+    p.add_argument("--cache", metavar="DIR")
+    p.add_argument("--out", metavar="DIR", help="where ablation.csv and ablation.md go (default: out/<spec name>)")
+    p.add_argument("--columns", metavar="A,B,...", help="metric columns of the terminal and Markdown tables")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("-q", "--quiet", action="store_true")
+    p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS)
+    p.set_defaults(func=cmd_ablate)
 
     p = sub.add_parser("validate", help="Check graph files and report every problem.")
     p.add_argument("graphs", nargs="+", metavar="GRAPH")

@@ -1,0 +1,176 @@
+"""Ablation over graph definitions: expand a spec into variants, validate all, run all.
+
+A spec file (YAML, data only)::
+
+    name: ablation_v6
+    base: v6.yaml                  # relative to the spec
+    include: [v1.yaml, v2.yaml]    # whole graph files as variants
+    variants:                      # edits of the base
+      - {name: no_mad_global, drop: [mad_global]}
+      - {name: wide_guided, set: {guided_filter.radius: 8}}
+      - {replace: {disparity: {stage: defom, config: {encoder: vits}}}}
+    sweeps:                        # each a grid over its parameters
+      - {mad_global.tau_mad: [2.5, 3.0, 3.5, 4.0]}
+
+The base itself is the first variant (``base``). Every variant is built and
+validated before anything runs; then they run one after another through one
+cache, so every distinct stage computation runs once across all of them.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+from .errors import GraphError, Problem
+from .graph import Graph, RawGraph, build_graph, did_you_mean
+from .loader import _read_yaml, apply_overrides, drop_node, load_raw
+from .primitives import Stage
+
+__all__ = ["Variant", "expand", "load_spec"]
+
+SPEC_KEYS = ("name", "base", "include", "variants", "sweeps", "description")
+VARIANT_KEYS = ("name", "drop", "set", "replace")
+
+
+@dataclass(frozen=True)
+class Variant:
+    name: str
+    changes: tuple[str, ...]
+    graph: Graph
+
+
+@dataclass
+class Spec:
+    name: str
+    file: str
+    base: Path | None
+    include: list[Path] = field(default_factory=list)
+    variants: list[dict[str, Any]] = field(default_factory=list)
+    sweeps: list[dict[str, list[Any]]] = field(default_factory=list)
+
+
+def load_spec(path: str | os.PathLike[str]) -> Spec:
+    path = Path(path)
+    file = str(path)
+    data = _read_yaml(path)
+    problems = [
+        Problem(f"unknown key '{k}'{did_you_mean(str(k), SPEC_KEYS)}", file=file, field=str(k)) for k in data if k not in SPEC_KEYS
+    ]
+
+    def listed(key: str) -> list[Any]:
+        value = data.get(key) or []
+        if not isinstance(value, list):
+            problems.append(Problem("must be a list", file=file, field=key))
+            return []
+        return value
+
+    base = data.get("base")
+    spec = Spec(
+        name=str(data.get("name", path.stem)),
+        file=file,
+        base=(path.parent / base) if isinstance(base, str) else None,
+        include=[path.parent / str(p) for p in listed("include")],
+        variants=listed("variants"),
+        sweeps=listed("sweeps"),
+    )
+    if spec.base is None and (spec.variants or spec.sweeps):
+        problems.append(Problem("variants and sweeps need a 'base' graph file", file=file, field="base"))
+    if spec.base is None and not spec.include:
+        problems.append(Problem("give a 'base' graph file and/or graph files to 'include'", file=file))
+    if problems:
+        raise GraphError(problems)
+    return spec
+
+
+def _apply(raw: RawGraph, edits: Mapping[str, Any], registry: Mapping[str, Stage], where: str) -> list[str]:
+    """Apply one variant's edits to ``raw``; return what changed, in words."""
+    changes: list[str] = []
+    problems: list[Problem] = []
+    for key in edits:
+        if key not in VARIANT_KEYS:
+            problems.append(Problem(f"unknown key '{key}'{did_you_mean(str(key), VARIANT_KEYS)}", file=where, field=str(key)))
+    for node_id, spec in (edits.get("replace") or {}).items():
+        if node_id not in raw.nodes:
+            problems.append(Problem(f"cannot replace unknown node{did_you_mean(node_id, raw.nodes)}", file=where, node=node_id, field="replace"))
+            continue
+        if not isinstance(spec, Mapping) or "stage" not in spec:
+            problems.append(Problem("replace needs {stage: NAME, config: {...}}", file=where, node=node_id, field="replace"))
+            continue
+        node = raw.nodes[node_id]
+        node.stage, node.config, node.config_files = str(spec["stage"]), dict(spec.get("config") or {}), {}
+        new_stage = registry.get(node.stage)
+        if new_stage is not None:
+            node.inputs = {p: t for p, t in node.inputs.items() if p in new_stage.inputs}
+        node.inputs.update({str(k): v for k, v in (spec.get("inputs") or {}).items()})
+        changes.append(f"{node_id} -> {node.stage}")
+    for node_id in edits.get("drop") or []:
+        problems += drop_node(raw, str(node_id), registry, file=where)
+        changes.append(f"drop {node_id}")
+    settings = edits.get("set") or {}
+    if settings:
+        try:
+            apply_overrides(raw, settings, registry, source=where)
+        except GraphError as exc:
+            problems += exc.problems
+        changes += [f"{k}={v}" for k, v in settings.items()]
+    if problems:
+        raise GraphError(problems)
+    return changes
+
+
+def expand(spec: Spec, registry: Mapping[str, Stage]) -> list[Variant]:
+    """Every variant as a validated graph; raises one GraphError listing every problem."""
+    problems: list[Problem] = []
+    variants: list[Variant] = []
+
+    def add(name: str, raw: RawGraph, changes: list[str]) -> None:
+        raw.name = name
+        try:
+            variants.append(Variant(name, tuple(changes), build_graph(raw, registry)))
+        except GraphError as exc:
+            problems.extend(Problem(p.message, file=f"{spec.file}: variant '{name}'", node=p.node, field=p.field) for p in exc.problems)
+
+    for path in spec.include:
+        try:
+            raw = load_raw(path, registry)
+        except GraphError as exc:
+            problems.extend(exc.problems)
+            continue
+        add(raw.name, raw, [f"graph {path.name}"])
+    if spec.base is not None:
+        try:
+            base = load_raw(spec.base, registry)
+        except GraphError as exc:
+            raise GraphError([*problems, *exc.problems]) from None
+        add("base", base.copy(), [])
+        edits = list(spec.variants)
+        for sweep in spec.sweeps:
+            if not isinstance(sweep, Mapping) or not all(isinstance(v, list) for v in sweep.values()):
+                problems.append(Problem("a sweep maps NODE.FIELD to a list of values", file=spec.file, field="sweeps"))
+                continue
+            keys = list(sweep)
+            for values in itertools.product(*(sweep[k] for k in keys)):
+                setting = dict(zip(keys, values))
+                edits.append({"name": ",".join(f"{k.split('.')[-1]}={v}" for k, v in setting.items()), "set": setting})
+        for index, edit in enumerate(edits):
+            if not isinstance(edit, Mapping):
+                problems.append(Problem("a variant must be a mapping", file=spec.file, field=f"variants[{index}]"))
+                continue
+            raw = base.copy()
+            name = str(edit.get("name") or f"variant{index + 1}")
+            try:
+                changes = _apply(raw, edit, registry, f"{spec.file}: variant '{name}'")
+            except GraphError as exc:
+                problems.extend(exc.problems)
+                continue
+            add(name, raw, changes)
+    names = [v.name for v in variants]
+    for name in sorted({n for n in names if names.count(n) > 1}):
+        problems.append(Problem(f"two variants are called '{name}'", file=spec.file, field="name"))
+    if problems:
+        raise GraphError(problems)
+    return variants
