@@ -177,6 +177,23 @@ def cmd_ablate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_show(args: argparse.Namespace) -> int:
+    from .runner import plan
+    from .show import draw
+    from .store import open_store
+
+    graph = _load(args)
+    store = open_store(args.cache)
+    last = store.last_statuses(graph.name)
+    status = {}
+    for report in plan(graph, cache=store):
+        # a node the cache can serve is shown as it went in the last run of this graph
+        status[report.id] = last.get(report.id, "cached") if report.status == "cached" else report.status
+    path = draw(graph, status, args.output)
+    _err(f"wrote {path}")
+    return 0
+
+
 def cmd_plan(args: argparse.Namespace) -> int:
     from .runner import plan
 
@@ -354,6 +371,9 @@ def _parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_run)
     p = graph_command("plan", "Show which stages would run and why, without running anything.")
     p.set_defaults(func=cmd_plan)
+    p = graph_command("show", "Draw the DAG, coloured by status (ran in the last run, cached, would run).")
+    p.add_argument("-o", "--output", metavar="PNG", default="graph.png")
+    p.set_defaults(func=cmd_show)
 
     p = sub.add_parser("compare", help="Run several graphs through the cache and tabulate their metrics.")
     p.add_argument("graphs", nargs="+", metavar="GRAPH")

@@ -222,6 +222,9 @@ class _Execution:
         for node_id, record in self.records.items():
             self.store.record_run(self.graph.name, node_id, record)
         self.records.clear()
+        statuses = {k: r.status for k, r in self.reports.items()}
+        if self.store.last_statuses(self.graph.name) != statuses:
+            self.store.record_statuses(self.graph.name, statuses)
         self.store.flush_memos()
 
     def roll_back(self) -> None:

@@ -317,16 +317,35 @@ class LocalZarrStore(Store):
                 continue
         return None
 
-    def record_run(self, graph: str, node: str, record: Mapping[str, Any]) -> None:
-        for path in (self._record_path(graph, node), self.root / "nodes" / _ANY_GRAPH / f"{node}.json"):
+    def record_run(self, graph: str, node: str, record: Mapping[str, Any], *, any_graph: bool = True) -> None:
+        paths = [self._record_path(graph, node)]
+        if any_graph:
+            paths.append(self.root / "nodes" / _ANY_GRAPH / f"{node}.json")
+        for path in paths:
             tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.partial")
             try:
                 path.parent.mkdir(parents=True, exist_ok=True)
                 tmp.write_text(canonical_json(record))
                 os.replace(tmp, path)
             except OSError as exc:
-                tmp.unlink(missing_ok=True)
+                try:
+                    tmp.unlink(missing_ok=True)
+                except OSError:
+                    pass
                 raise _os_error(exc, path, f"recording the run of node '{node}'") from None
+
+    def record_statuses(self, graph: str, statuses: Mapping[str, str]) -> None:
+        """What each node did in the last run of ``graph`` (for ``dagpipe show``).
+
+        Best effort: a fully cached run on a read-only cache must still work.
+        """
+        try:
+            self.record_run(graph, "@statuses", dict(statuses), any_graph=False)
+        except CacheError:
+            pass
+
+    def last_statuses(self, graph: str) -> dict[str, str]:
+        return self.last_run(graph, "@statuses", any_graph=False) or {}
 
     # --- maintenance ---------------------------------------------------------------
 

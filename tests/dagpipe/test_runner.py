@@ -166,3 +166,15 @@ class TestProcesses:
         clean = dagpipe.run(dagpipe.load_graph(slow), cache=tmp_path / "clean")
         resumed_result = dagpipe.run(dagpipe.load_graph(slow), cache=cache_dir)
         np.testing.assert_array_equal(np.asarray(resumed_result.output("clip")), np.asarray(clean.output("clip")))
+
+
+class TestShow:
+    def test_draws_a_png_coloured_by_status(self, chain, cache_dir, tmp_path, capsys):
+        pytest.importorskip("matplotlib")
+        run_json(capsys, str(chain), "--cache", str(cache_dir))
+        png = tmp_path / "graph.png"
+        assert main(["show", str(chain), "--cache", str(cache_dir), "--set", "clip.limit=2", "-o", str(png)]) == 0
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        from dagpipe.store import open_store
+
+        assert open_store(cache_dir).last_statuses("chain") == {"make": "ran", "scale": "ran", "clip": "ran", "summary": "ran"}

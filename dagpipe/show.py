@@ -1,0 +1,46 @@
+"""Drawing a graph's DAG, coloured by what the cache says about each node."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Mapping
+
+from .graph import Graph
+
+__all__ = ["draw"]
+
+COLOURS = {"ran": "#4c9be8", "cached": "#6cc070", "would run": "#f0a030", "would run?": "#f5d08a"}
+
+
+def draw(graph: Graph, status: Mapping[str, str], path: str | os.PathLike[str]) -> Path:
+    """Write a PNG of ``graph`` with nodes coloured by ``status`` (see COLOURS)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import networkx as nx
+    from matplotlib.patches import Patch
+
+    g = graph.digraph()
+    layer: dict[str, int] = {}
+    for node_id in graph.order():
+        layer[node_id] = max((layer[r.node] + 1 for r in graph.nodes[node_id].inputs.values()), default=0)
+    nx.set_node_attributes(g, layer, "layer")
+    position = nx.multipartite_layout(g, subset_key="layer", align="vertical")
+    width = max(layer.values(), default=0) + 1
+    height = max(list(layer.values()).count(i) for i in set(layer.values())) if layer else 1
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.7 * width), max(4.0, 1.9 * height)))
+    colours = [COLOURS.get(status.get(n, ""), "#dddddd") for n in g.nodes]
+    nx.draw_networkx_edges(g, position, ax=ax, arrows=True, arrowsize=12, edge_color="#777777", node_size=2600)
+    nx.draw_networkx_nodes(g, position, ax=ax, node_color=colours, node_size=2600, node_shape="s", edgecolors="#333333")
+    labels = {n: f"{n}\n({graph.nodes[n].stage.name})" if graph.nodes[n].stage.name != n else n for n in g.nodes}
+    nx.draw_networkx_labels(g, position, labels, ax=ax, font_size=7)
+    ax.legend(handles=[Patch(color=c, label=s) for s, c in COLOURS.items()], loc="lower right", fontsize=7, frameon=False)
+    ax.set_title(f"{graph.name}", fontsize=10)
+    ax.axis("off")
+    out = Path(path)
+    fig.tight_layout()
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return out
