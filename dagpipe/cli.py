@@ -31,6 +31,13 @@ def _err(text: str = "") -> None:
     sys.stderr.write(text + "\n")
 
 
+def _out_root() -> Path:
+    """Where outputs go without --out: ``$DAGPIPE_OUT`` or ``./out``."""
+    import os
+
+    return Path(os.environ.get("DAGPIPE_OUT") or "out")
+
+
 def _load(args: argparse.Namespace):
     from .loader import load_graph, parse_overrides
 
@@ -62,7 +69,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from .runner import run
 
     graph = _load(args)
-    out_dir = Path(args.out) if args.out else Path("out") / graph.name
+    out_dir = Path(args.out) if args.out else _out_root() / graph.name
     start = time.perf_counter()
     result = run(graph, cache=args.cache, targets=args.target, out_dir=out_dir, reporter=_progress(args.quiet))
     ran = sum(1 for s in result.status.values() if s == "ran")
@@ -158,7 +165,7 @@ def cmd_ablate(args: argparse.Namespace) -> int:
         if required not in columns:
             columns.insert(0, required)
     text, markdown = _table(flat, columns)
-    out = Path(args.out) if args.out else Path("out") / spec.name
+    out = Path(args.out) if args.out else _out_root() / spec.name
     try:
         out.mkdir(parents=True, exist_ok=True)
         (out / "ablation.md").write_text(markdown + "\n")
@@ -366,7 +373,7 @@ def _parser() -> argparse.ArgumentParser:
         return p
 
     p = graph_command("run", "Run a graph; only stages whose inputs, config or code changed run.")
-    p.add_argument("--out", metavar="DIR", help="where final outputs go (default: out/<graph name>)")
+    p.add_argument("--out", metavar="DIR", help="where final outputs go (default: $DAGPIPE_OUT or out, then /<graph name>)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
     p.set_defaults(func=cmd_run)
     p = graph_command("plan", "Show which stages would run and why, without running anything.")
