@@ -112,10 +112,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
     rows = []
     for graph in graphs:
         result = run(graph, cache=args.cache, reporter=_progress(args.quiet))
-        metrics = result.metrics or {}
-        scalars = {k: v for k, v in metrics.items() if isinstance(v, (int, float, str, type(None)))}
         ran = sum(1 for s in result.status.values() if s == "ran")
-        rows.append({"graph": graph.name, **scalars, "ran": ran, "cached": len(result.status) - ran})
+        rows.append({"graph": graph.name, **_scalars(result.metrics), "ran": ran, "cached": len(result.status) - ran})
     columns = args.columns.split(",") if args.columns else list(dict.fromkeys(k for r in rows for k in r))
     if "graph" not in columns:
         columns.insert(0, "graph")
@@ -382,25 +380,24 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", metavar="PNG", default="graph.png")
     p.set_defaults(func=cmd_show)
 
-    p = sub.add_parser("compare", help="Run several graphs through the cache and tabulate their metrics.")
+    def table_command(name: str, help_text: str) -> argparse.ArgumentParser:
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        p.add_argument("--cache", metavar="DIR")
+        p.add_argument("--columns", metavar="A,B,...", help="metric columns to show (default: every scalar metric)")
+        p.add_argument("--json", action="store_true")
+        p.add_argument("-q", "--quiet", action="store_true")
+        p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS)
+        return p
+
+    p = table_command("compare", "Run several graphs through the cache and tabulate their metrics.")
     p.add_argument("graphs", nargs="+", metavar="GRAPH")
     p.add_argument("--set", action="append", metavar="NODE.FIELD=VALUE", help="override in every graph")
-    p.add_argument("--cache", metavar="DIR")
-    p.add_argument("--columns", metavar="A,B,...", help="metric columns to show (default: every scalar metric)")
     p.add_argument("--markdown", metavar="FILE", help="also write the table as Markdown")
-    p.add_argument("--json", action="store_true")
-    p.add_argument("-q", "--quiet", action="store_true")
-    p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS)
     p.set_defaults(func=cmd_compare)
 
-    p = sub.add_parser("ablate", help="Expand an ablation spec into variants, validate them all, run them through the cache.")
+    p = table_command("ablate", "Expand an ablation spec into variants, validate them all, run them through the cache.")
     p.add_argument("spec", metavar="SPEC", help="ablation spec (YAML)")
-    p.add_argument("--cache", metavar="DIR")
     p.add_argument("--out", metavar="DIR", help="where ablation.csv and ablation.md go (default: out/<spec name>)")
-    p.add_argument("--columns", metavar="A,B,...", help="metric columns of the terminal and Markdown tables")
-    p.add_argument("--json", action="store_true")
-    p.add_argument("-q", "--quiet", action="store_true")
-    p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS)
     p.set_defaults(func=cmd_ablate)
 
     p = sub.add_parser("validate", help="Check graph files and report every problem.")
