@@ -28,6 +28,7 @@ _EXPORTS = {
     "Config": "dagpipe.primitives",
     "FileRef": "dagpipe.primitives",
     "Data": "dagpipe.data",
+    "Figures": "dagpipe.data",
     "open_store": "dagpipe.store",
 }
 

@@ -83,14 +83,9 @@ def cmd_run(args: argparse.Namespace) -> int:
 def _table(rows: list[dict[str, Any]], columns: list[str]) -> tuple[str, str]:
     """The rows as an aligned text table and as a Markdown table."""
 
-    def cell(value: Any) -> str:
-        if value is None:
-            return "-"
-        if isinstance(value, float):
-            return f"{value:.4g}" if abs(value) < 1e4 else f"{value:.0f}"
-        return str(value)
+    from .report import format_cell
 
-    cells = [[cell(r.get(c)) for c in columns] for r in rows]
+    cells = [[format_cell(r.get(c)) for c in columns] for r in rows]
     widths = [max(len(c), *(len(row[i]) for row in cells)) if cells else len(c) for i, c in enumerate(columns)]
     text = "\n".join(
         ["  ".join(c.ljust(w) for c, w in zip(columns, widths))]
@@ -138,12 +133,17 @@ def cmd_ablate(args: argparse.Namespace) -> int:
     from .registry import registry
     from .runner import run
 
+    from .store import open_store, safe_component
+
     spec = load_spec(args.spec)
     variants = expand(spec, registry())  # every variant is valid before anything runs
+    out = Path(args.out) if args.out else _out_root() / spec.name
+    store = open_store(args.cache)
     rows = []
     for variant in variants:
         start = time.perf_counter()
-        result = run(variant.graph, cache=args.cache, reporter=None)
+        directory = safe_component(variant.name)
+        result = run(variant.graph, cache=store, reporter=None, out_dir=out / directory)
         ran = sum(1 for s in result.status.values() if s == "ran")
         rows.append(
             {
@@ -153,6 +153,7 @@ def cmd_ablate(args: argparse.Namespace) -> int:
                 "ran": ran,
                 "cached": len(result.status) - ran,
                 "seconds": round(time.perf_counter() - start, 3),
+                "dir": directory,
             }
         )
         if not args.quiet:
@@ -163,10 +164,10 @@ def cmd_ablate(args: argparse.Namespace) -> int:
         if required not in columns:
             columns.insert(0, required)
     text, markdown = _table(flat, columns)
-    out = Path(args.out) if args.out else _out_root() / spec.name
     try:
         out.mkdir(parents=True, exist_ok=True)
         (out / "ablation.md").write_text(markdown + "\n")
+        (out / "ablation.json").write_text(json.dumps({"variants": rows}, indent=1, allow_nan=True))
         with open(out / "ablation.csv", "w", newline="") as handle:
             writer = csv.DictWriter(handle, fieldnames=list(dict.fromkeys(k for r in flat for k in r)))
             writer.writeheader()
@@ -179,6 +180,15 @@ def cmd_ablate(args: argparse.Namespace) -> int:
         _emit_json({"variants": rows})
     else:
         print(text)
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from .report import write_report
+
+    metrics = args.metrics.split(",") if args.metrics else None
+    path = write_report(args.out_dir, args.output, metrics=metrics, title=args.title)
+    _err(f"wrote {path}")
     return 0
 
 
@@ -397,8 +407,16 @@ def _parser() -> argparse.ArgumentParser:
 
     p = table_command("ablate", "Expand an ablation spec into variants, validate them all, run them through the cache.")
     p.add_argument("spec", metavar="SPEC", help="ablation spec (YAML)")
-    p.add_argument("--out", metavar="DIR", help="where ablation.csv and ablation.md go (default: out/<spec name>)")
+    p.add_argument("--out", metavar="DIR", help="where ablation.csv/.md/.json and each variant's outputs (DIR/<variant>/) go (default: out/<spec name>)")
     p.set_defaults(func=cmd_ablate)
+
+    p = sub.add_parser("report", help="Assemble the figures and tables of runs into one self-contained HTML page.")
+    p.add_argument("out_dir", metavar="OUT_DIR", help="a run's out directory, or a directory of them (an ablation's out dir)")
+    p.add_argument("-o", "--output", metavar="HTML", help="where the page goes (default: OUT_DIR/report.html)")
+    p.add_argument("--metrics", metavar="A,B,...", help="scalar metrics to chart (default: all)")
+    p.add_argument("--title", help="page title")
+    p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS)
+    p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("validate", help="Check graph files and report every problem.")
     p.add_argument("graphs", nargs="+", metavar="GRAPH")

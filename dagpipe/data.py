@@ -19,7 +19,7 @@ from typing import Any, ClassVar, Mapping
 
 import numpy as np
 
-__all__ = ["Data", "data_type", "encode", "decode", "registered_types"]
+__all__ = ["Data", "Figures", "data_type", "encode", "decode", "registered_types"]
 
 _TYPES: dict[str, type["Data"]] = {}
 
@@ -71,6 +71,37 @@ class Data:
 
     def summary(self) -> Any:
         return None
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Figures(Data):
+    """Named figures as PNG files: ``png[i]`` holds the encoded bytes of ``names[i]``.
+
+    Stored encoded (a few hundred kB each) rather than as pixels, and
+    exported as ``<output>_<name>.png``; ``dagpipe report`` shows the
+    figures of every run it finds.
+    """
+
+    names: tuple[str, ...]
+    png: tuple[np.ndarray, ...]  # (n,) uint8 each
+
+    @classmethod
+    def from_matplotlib(cls, figures: Mapping[str, Any], dpi: int = 100) -> "Figures":
+        """Encode (and close) matplotlib figures, keeping their order."""
+        from ._plotting import png_bytes
+
+        return cls(tuple(figures), tuple(np.frombuffer(png_bytes(f, dpi), dtype=np.uint8).copy() for f in figures.values()))
+
+    def __getitem__(self, name: str) -> bytes:
+        return self.png[self.names.index(name)].tobytes()
+
+    def export(self, directory: Path, name: str) -> list[Path]:
+        written = []
+        for figure, data in zip(self.names, self.png):
+            path = directory / f"{name}_{figure}.png"
+            path.write_bytes(data.tobytes())
+            written.append(path)
+        return written
 
 
 def data_type(name: str) -> type[Data]:

@@ -11,6 +11,7 @@ Format::
       guided_filter:              # a node id
         stage: guided_filter      # a registered stage
         after: local_mad          # insert: wire after that node, rewire its consumers
+                                  # (except inputs this file writes explicitly)
         inputs: {depth: local_mad, stereo: stereo.pair}
         config: {radius: 4}
     drop: [median_smooth]         # remove nodes; consumers rewired to their input
@@ -146,8 +147,20 @@ def drop_node(raw: RawGraph, node_id: str, registry: Mapping[str, Stage], *, fil
     return problems
 
 
-def insert_after(raw: RawGraph, node_id: str, anchor: str, registry: Mapping[str, Stage], *, file: str | None) -> list[Problem]:
-    """Wire ``node_id`` after ``anchor``: it takes the anchor's output, the anchor's consumers take its output."""
+def insert_after(
+    raw: RawGraph,
+    node_id: str,
+    anchor: str,
+    registry: Mapping[str, Stage],
+    *,
+    file: str | None,
+    keep: frozenset[tuple[str, str]] = frozenset(),
+) -> list[Problem]:
+    """Wire ``node_id`` after ``anchor``: it takes the anchor's output, the anchor's consumers take its output.
+
+    Consumer inputs named in ``keep`` as ``(node, port)`` stay wired to the
+    anchor: a file that writes an input explicitly means that wiring.
+    """
     if anchor not in raw.nodes:
         return [Problem(f"'after' names an unknown node{did_you_mean(anchor, raw.nodes)}", file=file, node=node_id, field="after")]
     new = raw.nodes[node_id]
@@ -164,7 +177,7 @@ def insert_after(raw: RawGraph, node_id: str, anchor: str, registry: Mapping[str
     else:
         return [Problem(f"no input of stage '{stage.name}' takes an output of '{anchor}'", file=file, node=node_id, field="after")]
     for consumer, port, ref in _consumers(raw, anchor):
-        if consumer.id == node_id:
+        if consumer.id == node_id or (consumer.id, port) in keep:
             continue
         consumer_stage = registry.get(consumer.stage or "")
         if consumer_stage is not None and port in consumer_stage.inputs and issubclass(out_type, consumer_stage.inputs[port].type):
@@ -221,6 +234,7 @@ def _load_raw(path: Path, registry: Mapping[str, Stage], _chain: tuple[Path, ...
 
     nodes = _expect_mapping(data.get("nodes"), file, None, "nodes", problems)
     inserts: list[tuple[str, str]] = []
+    explicit: set[tuple[str, str]] = set()
     for node_id, spec in nodes.items():
         node_id = str(node_id)
         spec = _expect_mapping(spec, file, node_id, "node", problems)
@@ -243,12 +257,13 @@ def _load_raw(path: Path, registry: Mapping[str, Stage], _chain: tuple[Path, ...
         node.file = file
         inputs = _expect_mapping(spec.get("inputs"), file, node_id, "inputs", problems)
         node.inputs.update({str(k): v for k, v in inputs.items()})
+        explicit.update((node_id, str(k)) for k in inputs)
         config = _expect_mapping(spec.get("config"), file, node_id, "config", problems)
         set_config(raw, node_id, config, source=file, base_dir=path.parent, registry=registry)
         if spec.get("after") is not None:
             inserts.append((node_id, str(spec["after"])))
     for node_id, anchor in inserts:
-        problems += insert_after(raw, node_id, anchor, registry, file=file)
+        problems += insert_after(raw, node_id, anchor, registry, file=file, keep=frozenset(explicit))
 
     drops = data.get("drop") or []
     if not isinstance(drops, list):

@@ -319,7 +319,7 @@ def _export(execution: _Execution, graph: Graph, names: Iterable[str], out_dir: 
                 if value is None or not hasattr(value, "export"):
                     continue
                 files = value.export(out_dir, name)
-                index[name] = {"digest": digest, "files": [os.path.relpath(f, out_dir) for f in files]}
+                index[name] = {"digest": digest, "type": value.type_name, "files": [os.path.relpath(f, out_dir) for f in files]}
                 changed = True
         if changed:
             tmp = index_path.with_name(f".{index_path.name}.{os.getpid()}.partial")

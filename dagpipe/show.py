@@ -6,6 +6,7 @@ import os
 from pathlib import Path
 from typing import Mapping
 
+from ._plotting import pyplot
 from .graph import Graph
 
 __all__ = ["draw"]
@@ -15,11 +16,9 @@ COLOURS = {"ran": "#4c9be8", "cached": "#6cc070", "would run": "#f0a030", "would
 
 def draw(graph: Graph, status: Mapping[str, str], path: str | os.PathLike[str]) -> Path:
     """Write a PNG of ``graph`` with nodes coloured by ``status`` (see COLOURS)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     import networkx as nx
+
+    plt = pyplot()
     from matplotlib.patches import Patch
 
     g = graph.digraph()

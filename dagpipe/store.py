@@ -39,7 +39,7 @@ from .errors import CacheError, DagpipeError
 from .codehash import CodeMemo
 from .hashing import FileDigests, canonical_json, digest_arrays, is_digest
 
-__all__ = ["Store", "LocalZarrStore", "EntryInfo", "CorruptEntry", "open_store"]
+__all__ = ["Store", "LocalZarrStore", "EntryInfo", "CorruptEntry", "open_store", "safe_component"]
 
 FORMAT = 1
 _CHUNK_BYTES = 64 << 20
@@ -95,6 +95,12 @@ class Store(ABC):
 
     @abstractmethod
     def entries(self) -> Iterator[EntryInfo]: ...
+
+
+def safe_component(name: str) -> str:
+    """``name`` as one path component: characters other than letters, digits and ``-_.=,+`` become ``_``."""
+    safe = "".join(c if c.isalnum() or c in "-_.=,+" else "_" for c in name).lstrip(".")
+    return safe or "_"
 
 
 def _entry_size(path: Path) -> int:
@@ -302,8 +308,7 @@ class LocalZarrStore(Store):
     # --- run records: the last run of each node, for explanations -------------
 
     def _record_path(self, graph: str, node: str) -> Path:
-        safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in graph) or "_"
-        return self.root / "nodes" / safe / f"{node}.json"
+        return self.root / "nodes" / safe_component(graph) / f"{node}.json"
 
     def last_run(self, graph: str, node: str, *, any_graph: bool = True) -> dict[str, Any] | None:
         """The last run of ``node`` in ``graph``, else (``any_graph``) of a node of that id in any graph."""

@@ -29,4 +29,13 @@ nodes:
   metrics:
     stage: metrics
     inputs: {branch_depths: branch_depth, truth: stereo.truth}
-outputs: [depth, score_filter, point_cloud, metrics]
+  figures:
+    stage: figures
+    inputs:
+      stereo: stereo.pair
+      masks: score_filter
+      depth: depth
+      before: branch_depth
+      after: branch_depth
+      clouds: point_cloud
+outputs: [depth, score_filter, point_cloud, metrics, figures]

@@ -18,3 +18,5 @@ nodes:
     stage: median_smooth
     after: local_outliers
     config: {window: 5}
+  figures:
+    inputs: {before: branch_depth}  # histograms before the depth stages (kept by the inserts above)

@@ -25,3 +25,5 @@ nodes:
     stage: adaptive_bilateral
     after: guided_filter
     config: {alpha_d: 1.5, sigma_s: 7.0}
+  figures:
+    inputs: {before: branch_depth}  # histograms before the depth stages (kept by the inserts above)

@@ -202,3 +202,4 @@ class GroundTruth(Data):
         if 0 <= branch_id < len(self.proposal_instance):
             return int(self.proposal_instance[branch_id])
         return -1
+

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 from pydantic import Field
 
-from dagpipe import Config, Data, stage
+from dagpipe import Config, Data, Figures, stage
 
 
 @dataclass(frozen=True, eq=False)
@@ -112,3 +112,30 @@ def toy_die_once(config: DieConfig, numbers: Numbers) -> Numbers:
         open(config.marker, "w").close()
         os._exit(17)
     return Numbers(numbers.values + 1)
+
+
+class PlotConfig(Config):
+    bins: int = Field(10, ge=1)
+
+
+@stage("toy_plot", outputs={"figures": Figures})
+def toy_plot(config: PlotConfig, numbers: Numbers) -> Figures:
+    """A histogram of the numbers, and per-chunk box statistics beside it."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figure, axes = plt.subplots(figsize=(3, 2))
+    axes.hist(numbers.values, bins=config.bins)
+    return Figures.from_matplotlib({"hist": figure}, dpi=50)
+
+
+@stage("toy_boxes", outputs={"summary": Summary})
+def toy_boxes(config: EmptyConfig, numbers: Numbers) -> Summary:
+    """Mean, and quartile statistics of each half of the numbers as records."""
+    items = []
+    for i, half in enumerate(np.array_split(numbers.values.astype(np.float64), 2)):
+        q1, med, q3 = np.percentile(half, [25, 50, 75])
+        items.append({"id": i, "box": {"q1": q1, "med": med, "q3": q3, "whislo": half.min(), "whishi": half.max(), "outliers": 0}})
+    return Summary({"mean": float(numbers.values.mean()), "halves": items})

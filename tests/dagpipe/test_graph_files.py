@@ -117,6 +117,21 @@ drop: [clip]
         assert str(graph.nodes["extra"].inputs["numbers"]) == "make.numbers"
         assert str(graph.nodes["summary"].inputs["numbers"]) == "scale.numbers"
 
+    def test_insert_keeps_inputs_the_same_file_writes(self, tmp_path):
+        base = write(
+            tmp_path / "base.yaml",
+            "nodes:\n  make: {stage: toy_make}\n  summary: {stage: toy_summary, inputs: {numbers: make}}\n"
+            "  add: {stage: toy_add, inputs: {a: make, b: make}}\n",
+        )
+        variant = write(
+            tmp_path / "v.yaml",
+            f"extends: {base.name}\nnodes:\n  scale: {{stage: toy_scale, after: make}}\n  add: {{inputs: {{b: make}}}}\n",
+        )
+        graph = load_graph(variant)
+        assert str(graph.nodes["summary"].inputs["numbers"]) == "scale.numbers"
+        assert str(graph.nodes["add"].inputs["a"]) == "scale.numbers"
+        assert str(graph.nodes["add"].inputs["b"]) == "make.numbers"  # written here: kept
+
     def test_replacing_a_stage_starts_its_config_afresh(self, chain, tmp_path):
         variant = write(tmp_path / "v.yaml", "extends: chain.yaml\nnodes:\n  scale: {stage: toy_clip}\n")
         graph = load_graph(variant)

@@ -88,3 +88,22 @@ class TestVersions:
         again = dagpipe.run(dagpipe.load_graph(GRAPHS / "v6.yaml", results["overrides"]), cache=cache)
         assert set(again.status.values()) == {"cached"}
         assert again.metrics == results[6].metrics
+
+    def test_figures_and_report(self, runs):
+        from dagpipe.report import write_report
+        from tests.dagpipe.test_report import decode_png, parse
+
+        results, out = runs
+        names = {"masks", "depth", "histograms", "boxplot", "clouds"}
+        for v in range(1, 7):
+            assert set(results[v].output("figures").names) == names
+            for name in names:
+                decode_png({"src": "data:image/png;base64," + __import__("base64").b64encode((out / f"v{v}" / f"figures_{name}.png").read_bytes()).decode()})
+        page = parse(write_report(out))
+        captions = [image["alt"] for image in page.images]
+        # bars, one box-plot figure, then each figure of each version
+        assert captions[:2] == ["metrics across runs", "depth_box_mm box plots"]
+        assert captions[2:8] == [f"v{v}: figures_masks.png" for v in range(1, 7)]
+        assert len(captions) == 2 + 6 * len(names)
+        for image in page.images:
+            decode_png(image)

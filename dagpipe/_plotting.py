@@ -1,0 +1,22 @@
+"""matplotlib, imported on first use with the file-only Agg backend."""
+
+from __future__ import annotations
+
+import io
+
+
+def pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def png_bytes(figure, dpi: int = 100) -> bytes:
+    """The figure as PNG, without the Software metadata (so bytes depend on the drawing only); closes it."""
+    buffer = io.BytesIO()
+    figure.savefig(buffer, format="png", dpi=dpi, metadata={"Software": None})
+    pyplot().close(figure)
+    return buffer.getvalue()

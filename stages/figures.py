@@ -1,0 +1,64 @@
+"""The figures of one run: masks, depth, per-branch depth distributions, point clouds."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field
+
+from dagpipe import Config, Figures, stage
+
+from ._config import Fraction
+from .types import BranchDepths, Depth, MaskSet, PointClouds, StereoPair
+
+
+class FiguresConfig(Config):
+    dpi: int = Field(100, ge=30, le=600, description="resolution of the PNGs")
+    bins: int = Field(60, ge=5, le=1000, description="histogram bins per branch")
+    overlay_alpha: Fraction = Field(0.45, description="opacity of the mask colours over the left image")
+    cloud_renderer: Literal["open3d", "matplotlib"] = Field(
+        "open3d", description="open3d: offscreen Filament renderer (software Vulkan works); matplotlib: 3-D scatter"
+    )
+    cloud_size: tuple[int, int] = Field((960, 720), description="width and height of each point-cloud view (px)")
+    point_size: float = Field(2.0, gt=0, le=20, description="rendered point size (px)")
+    oblique_deg: float = Field(60.0, ge=-180, le=180, description="second view: the camera rotated about the vertical axis")
+
+
+@stage("figures", outputs={"figures": Figures})
+def figures(
+    config: FiguresConfig,
+    stereo: StereoPair,
+    masks: MaskSet,
+    depth: Depth,
+    before: BranchDepths,
+    after: BranchDepths,
+    clouds: PointClouds,
+) -> Figures:
+    """PNG figures of a run, as in [Lin26]_: ``masks`` (Fig. 4: masks over the left image),
+    ``depth`` (the depth map), ``histograms`` (Fig. 5: per-branch depth before
+    and after the depth stages), ``boxplot`` (Fig. 8 for one version) and
+    ``clouds`` (Fig. 6/7: per-branch point clouds coloured by branch, two
+    views).
+
+    ``before`` is the per-branch depth the depth stages start from
+    (``branch_depth``) and ``after`` the depth the run ends with; in a
+    version without depth stages they are the same node and each histogram
+    is drawn once. Figures comparing versions are drawn by ``dagpipe
+    report`` from the runs' metrics.
+    """
+    from . import _figures as draw
+
+    drawn = {
+        "masks": draw.mask_overlay_figure(stereo.left, masks, config.overlay_alpha),
+        "depth": draw.depth_map_figure(depth.values),
+        "histograms": draw.depth_histograms_figure(before, after, config.bins),
+        "boxplot": draw.depth_boxplot_figure(after),
+        "clouds": draw.cloud_views_figure(
+            clouds,
+            renderer=config.cloud_renderer,
+            size=tuple(config.cloud_size),
+            point_size=config.point_size,
+            oblique_deg=config.oblique_deg,
+        ),
+    }
+    return Figures.from_matplotlib(drawn, config.dpi)

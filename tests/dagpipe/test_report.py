@@ -1,0 +1,144 @@
+"""dagpipe report: one self-contained HTML page from runs' out directories."""
+
+from __future__ import annotations
+
+import base64
+import json
+import subprocess
+import sys
+from html.parser import HTMLParser
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from dagpipe.cli import main
+from tests.conftest import ROOT, write
+
+GRAPH = """
+name: plotted
+nodes:
+  make: {stage: toy_make, config: {n: 200}}
+  scale: {stage: toy_scale, inputs: {numbers: make}, config: {factor: 3}}
+  plot: {stage: toy_plot, inputs: {numbers: scale}}
+  metrics: {stage: toy_boxes, inputs: {numbers: scale}}
+outputs: [plot, metrics]
+"""
+
+SPEC = """
+name: plotted_ablation
+base: plotted.yaml
+sweeps:
+  - {scale.factor: [2, 5]}
+"""
+
+
+class Page(HTMLParser):
+    """The parts of the page the tests look at; fails on unbalanced tags."""
+
+    VOID = {"meta", "img", "br", "hr", "link", "input"}
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.stack: list[str] = []
+        self.images: list[dict[str, str]] = []
+        self.headings: list[str] = []
+        self.tables = 0
+        self._heading = False
+
+    def handle_starttag(self, tag, attrs):
+        if tag == "img":
+            self.images.append(dict(attrs))
+        if tag == "table":
+            self.tables += 1
+        if tag in ("h2", "h3"):
+            self._heading = True
+            self.headings.append("")
+        if tag not in self.VOID:
+            self.stack.append(tag)
+
+    def handle_endtag(self, tag):
+        assert self.stack and self.stack[-1] == tag, f"unbalanced </{tag}> after {self.stack[-3:]}"
+        self.stack.pop()
+        if tag in ("h2", "h3"):
+            self._heading = False
+
+    def handle_data(self, data):
+        if self._heading:
+            self.headings[-1] += data
+
+
+def parse(path: Path) -> Page:
+    text = path.read_text(encoding="utf-8")
+    assert text.startswith("<!DOCTYPE html>")
+    page = Page()
+    page.feed(text)
+    page.close()
+    assert page.stack == []
+    return page
+
+
+def decode_png(image: dict[str, str]) -> np.ndarray:
+    prefix = "data:image/png;base64,"
+    assert image["src"].startswith(prefix), "images are embedded, never linked"
+    data = base64.b64decode(image["src"][len(prefix):])
+    assert data[:8] == b"\x89PNG\r\n\x1a\n"
+    pixels = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    assert pixels is not None and pixels.shape[0] > 20 and pixels.shape[1] > 20
+    return pixels
+
+
+class TestReport:
+    def test_ablation_report(self, tmp_path, capsys):
+        write(tmp_path / "plotted.yaml", GRAPH)
+        spec = write(tmp_path / "spec.yaml", SPEC)
+        out = tmp_path / "out"
+        assert main(["ablate", str(spec), "--cache", str(tmp_path / "cache"), "--out", str(out), "-q"]) == 0
+        assert sorted(p.name for p in out.iterdir()) == ["ablation.csv", "ablation.json", "ablation.md", "base", "factor=2", "factor=5"]
+        assert (out / "factor=5" / "plot_hist.png").read_bytes()[:4] == b"\x89PNG"
+        assert main(["report", str(out)]) == 0
+        page = parse(out / "report.html")
+        # ablation.md, then the runs table
+        assert page.tables == 2 and page.headings[:3] == ["Tables", "ablation.md", "Runs"]
+        assert "Metrics across runs" in page.headings and "box (halves)" in page.headings and "plot_hist" in page.headings
+        alts = [image["alt"] for image in page.images]
+        # runs in the spec's order, each run's figure once
+        assert alts[2:] == ["base: plot_hist.png", "factor=2: plot_hist.png", "factor=5: plot_hist.png"]
+        for image in page.images:
+            decode_png(image)
+        # the embedded figure is the exported file
+        prefix = "data:image/png;base64,"
+        assert base64.b64decode(page.images[-1]["src"][len(prefix):]) == (out / "factor=5" / "plot_hist.png").read_bytes()
+
+    def test_single_run_and_custom_output(self, tmp_path):
+        graph = write(tmp_path / "plotted.yaml", GRAPH)
+        run_dir = tmp_path / "run"
+        assert main(["run", str(graph), "--cache", str(tmp_path / "cache"), "--out", str(run_dir), "-q"]) == 0
+        target = tmp_path / "pages" / "one.html"
+        assert main(["report", str(run_dir), "-o", str(target), "--metrics", "mean", "--title", "one run"]) == 0
+        page = parse(target)
+        assert page.tables == 1 and len(page.images) == 3  # bars, boxes, the figure
+        assert "<title>one run</title>" in target.read_text()
+
+    def test_runs_in_natural_order(self, tmp_path):
+        graph = write(tmp_path / "plotted.yaml", GRAPH)
+        for name in ("v10", "v2", "v1"):
+            assert main(["run", str(graph), "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "out" / name), "-q"]) == 0
+        assert main(["report", str(tmp_path / "out")]) == 0
+        alts = [i["alt"] for i in parse(tmp_path / "out" / "report.html").images]
+        assert [a.split(":")[0] for a in alts if a.endswith("plot_hist.png")] == ["v1", "v2", "v10"]
+
+    @pytest.mark.parametrize("case", ["missing", "empty", "broken"])
+    def test_bad_directory_is_one_clear_error(self, tmp_path, case):
+        target = tmp_path / "out"
+        if case != "missing":
+            target.mkdir()
+        if case == "broken":
+            (target / "run.json").write_text("{not json")
+        proc = subprocess.run(
+            [sys.executable, "-m", "dagpipe", "report", str(target)], capture_output=True, text=True, cwd=ROOT
+        )
+        assert proc.returncode != 0 and "Traceback" not in proc.stderr
+        assert str(target) in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+        assert not (target / "report.html").exists()
