@@ -66,10 +66,14 @@ def _progress(quiet: bool):
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    from .dataset import Frame, expand_frames
     from .runner import run
 
     graph = _load(args)
     out_dir = Path(args.out) if args.out else _out_root() / graph.name
+    frames = expand_frames(graph)
+    if frames is not None or args.executor != "local":
+        return _run_frames(args, graph, frames or [Frame("", graph)], out_dir)
     start = time.perf_counter()
     result = run(graph, cache=args.cache, targets=args.target, out_dir=out_dir, reporter=_progress(args.quiet))
     ran = sum(1 for s in result.status.values() if s == "ran")
@@ -78,6 +82,51 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.json:
         _emit_json(result.as_json())
     return 0
+
+
+def _run_frames(args: argparse.Namespace, graph, frames, out_dir: Path) -> int:
+    from .executors import run_frames
+
+    def started(dashboard: str | None) -> None:
+        if dashboard and not args.quiet:
+            _err(f"Dask dashboard: {dashboard}")
+
+    if not args.quiet:
+        workers = f", {args.workers} workers" if args.workers else ""
+        _err(f"{graph.name}: {len(frames)} frame{'s' * (len(frames) != 1)}, executor {args.executor}{workers}")
+    result = run_frames(
+        frames, args.cache, executor=args.executor, workers=args.workers, scheduler=args.scheduler,
+        targets=args.target, out_dir=out_dir, progress=not args.quiet, on_start=started,
+    )
+    summary = result.as_json()
+    rows = [{"frame": f["name"] or graph.name, "status": f["status"], "ran": f["ran"], "cached": f["cached"], **_scalars(f["metrics"])} for f in summary["frames"]]
+    columns = list(dict.fromkeys(k for r in rows for k in r))
+    text, markdown = _table(rows, columns)
+    aggregate = [{"metric": k, **v} for k, v in result.aggregate.items()]
+    aggregate_text, aggregate_markdown = _table(aggregate, ["metric", "mean", "median", "min", "max", "frames"])
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        if len(frames) > 1 or frames[0].name:
+            (out_dir / "dataset.json").write_text(json.dumps(summary, indent=1, allow_nan=True))
+            (out_dir / "frames.md").write_text(markdown + "\n\n" + aggregate_markdown + "\n")
+    except OSError as exc:
+        from .errors import CacheError
+
+        raise CacheError(f"cannot write the dataset summary: {exc.strerror or exc}", path=str(out_dir)) from None
+    if args.json:
+        _emit_json(summary)
+    elif not args.quiet:
+        _err(text)
+        if len(frames) > 1:
+            _err("")
+            _err(aggregate_text)
+    for frame in result.frames:
+        if not frame.ok:
+            _err(f"error: {frame.error}")
+    if not args.quiet:
+        failed = sum(not f.ok for f in result.frames)
+        _err(f"{graph.name}: {len(frames) - failed}/{len(frames)} frames done in {result.seconds:.2f} s; outputs in {out_dir}")
+    return result.exit_code
 
 
 def _table(rows: list[dict[str, Any]], columns: list[str]) -> tuple[str, str]:
@@ -276,6 +325,16 @@ _SIZE = re.compile(r"^\s*(\d+(?:\.\d+)?)\s*([kmgt]?)i?b?\s*$", re.I)
 _AGE = re.compile(r"^\s*(\d+(?:\.\d+)?)\s*([smhdw]?)\s*$", re.I)
 
 
+def _positive(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number of at least 1, got {text!r}")
+    return value
+
+
 def _parse_size(text: str) -> int:
     match = _SIZE.match(text)
     if not match:
@@ -383,6 +442,12 @@ def _parser() -> argparse.ArgumentParser:
     p = graph_command("run", "Run a graph; only stages whose inputs, config or code changed run.")
     p.add_argument("--out", metavar="DIR", help="where final outputs go (default: $DAGPIPE_OUT or out, then /<graph name>)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
+    p.add_argument(
+        "--executor", choices=["local", "processes", "dask"], default="local",
+        help="where cache misses run: in this process, a process pool, or Dask distributed (default: local)",
+    )
+    p.add_argument("--workers", type=_positive, metavar="N", help="processes/dask: number of worker processes (dask: a LocalCluster)")
+    p.add_argument("--scheduler", metavar="ADDRESS", help="dask: an existing cluster's scheduler (e.g. tcp://host:8786)")
     p.set_defaults(func=cmd_run)
     p = graph_command("plan", "Show which stages would run and why, without running anything.")
     p.set_defaults(func=cmd_plan)
@@ -454,6 +519,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     logger.handlers[:] = [handler]
     logger.setLevel(logging.INFO)
     logger.propagate = False
+    if getattr(args, "scheduler", None) and args.executor != "dask":
+        parser.error("--scheduler needs --executor dask")
+    if getattr(args, "workers", None) and args.executor == "local":
+        parser.error("--workers needs --executor processes or dask")
+    if getattr(args, "scheduler", None) and args.workers:
+        parser.error("give --workers (a new local cluster) or --scheduler (an existing one), not both")
     try:
         return int(args.func(args))
     except DagpipeError as exc:

@@ -92,6 +92,14 @@ class Node:
     def config_json(self) -> dict[str, Any]:
         return self.config.model_dump(mode="json")
 
+    def __reduce__(self):
+        # a read-only mapping does not pickle; nodes travel to worker processes
+        return (_node, (self.id, self.stage, self.config, dict(self.inputs), self.file))
+
+
+def _node(id: str, stage: Stage, config: Config, inputs: dict[str, Ref], file: str | None) -> Node:
+    return Node(id, stage, config, MappingProxyType(inputs), file)
+
 
 @dataclass(frozen=True)
 class Graph:

@@ -182,32 +182,7 @@ class _Execution:
 
     def compute(self, node: Node, parts: KeyParts, reason: str) -> None:
         inputs = {port: self.value(ref.node, ref.output or "") for port, ref in node.inputs.items()}
-        for port, spec in node.stage.inputs.items():
-            inputs.setdefault(port, None)
-        start = time.perf_counter()
-        try:
-            outputs = node.stage(node.config, **inputs)
-        except InputError as exc:
-            raise self._located(node, exc) from None
-        except DagpipeError:
-            raise
-        except Exception as exc:
-            raise StageError(node.id, node.stage.name, exc, graph=node.file or self.graph.file) from exc
-        seconds = time.perf_counter() - start
-        provenance = {
-            "stage": node.stage.name,
-            "node": node.id,
-            "graph": self.graph.name,
-            "config": node.config_json,
-            "inputs": dict(parts.inputs),
-            "files": dict(parts.files),
-            "code": parts.code,
-            "versions": _library_versions(),
-            "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-            "seconds": seconds,
-            "host": platform.node(),
-        }
-        info = self.store.put(parts.key, outputs, provenance)
+        info, outputs, seconds = compute_entry(self.store, node, parts, inputs, graph_name=self.graph.name, graph_file=self.graph.file)
         self.infos[node.id] = info
         if info.created:
             self.created.append(info.key)
@@ -216,6 +191,26 @@ class _Execution:
         report = self.reports.get(node.id)
         if report is not None:
             report.status, report.seconds, report.reason = "ran", report.seconds + seconds, reason
+
+    def note(self, node: Node, parts: KeyParts) -> tuple[EntryInfo | None, NodeReport]:
+        """Look the node's key up and start its report; a corrupt entry is discarded (a miss)."""
+        self.parts[node.id] = parts
+        try:
+            info = self.store.lookup(parts.key)
+        except CorruptEntry as exc:
+            self._corrupt(node, exc)
+            info = None
+        own = self.store.last_run(self.graph.name, node.id, any_graph=False)
+        if own is None or own.get("key") != parts.key:
+            self.records[node.id] = parts.as_record()
+        report = NodeReport(node.id, node.stage.name, "cached", key=parts.key)
+        if info is None:
+            report.status = "running"
+            report.reason = explain(parts, own or self.store.last_run(self.graph.name, node.id), self.graph, node)
+        else:
+            self.infos[node.id] = info
+        self.reports[node.id] = report
+        return info, report
 
     def commit(self) -> None:
         """Keep this run's records of what ran (for ``plan``) and remembered digests."""
@@ -238,28 +233,12 @@ class _Execution:
         node = self.graph.nodes[node_id]
         start = time.perf_counter()
         parts = self.key_for(node)
-        self.parts[node_id] = parts
-        key = parts.key
-        try:
-            info = self.store.lookup(key)
-        except CorruptEntry as exc:
-            self._corrupt(node, exc)
-            info = None
-        own = self.store.last_run(self.graph.name, node_id, any_graph=False)
-        record = own or self.store.last_run(self.graph.name, node_id)
-        report = NodeReport(node_id, node.stage.name, "cached", key=key)
-        self.reports[node_id] = report
+        info, report = self.note(node, parts)
         if info is None:
-            reason = explain(parts, record, self.graph, node)
-            report.status, report.reason = "running", reason
             if self.reporter is not None:
                 self.reporter(report, index, len(self.order))
-            self.compute(node, parts, reason)
-        else:
-            self.infos[node_id] = info
+            self.compute(node, parts, report.reason)
         report.seconds = time.perf_counter() - start
-        if own is None or own.get("key") != key:
-            self.records[node_id] = parts.as_record()
         for ref in node.inputs.values():
             self.remaining[ref.node] -= 1
             if self.remaining[ref.node] == 0 and ref.node not in self.keep:
@@ -267,6 +246,47 @@ class _Execution:
                     del self.values[k]
         if self.reporter is not None:
             self.reporter(report, index, len(self.order))
+
+
+def compute_entry(
+    store: LocalZarrStore,
+    node: Node,
+    parts: KeyParts,
+    inputs: Mapping[str, Any],
+    *,
+    graph_name: str,
+    graph_file: str | None,
+) -> tuple[EntryInfo, dict[str, Any], float]:
+    """Run one node's stage on its input values and store the outputs under ``parts.key``.
+
+    The one place a stage runs, in this process or on a worker; errors come
+    out as :class:`InputError` (located at the node) or :class:`StageError`.
+    """
+    arguments = {port: inputs.get(port) for port in node.stage.inputs}
+    start = time.perf_counter()
+    try:
+        outputs = node.stage(node.config, **arguments)
+    except InputError as exc:
+        raise exc.located(node=node.id, graph=node.file or graph_file) from None
+    except DagpipeError:
+        raise
+    except Exception as exc:
+        raise StageError(node.id, node.stage.name, exc, graph=node.file or graph_file) from exc
+    seconds = time.perf_counter() - start
+    provenance = {
+        "stage": node.stage.name,
+        "node": node.id,
+        "graph": graph_name,
+        "config": node.config_json,
+        "inputs": dict(parts.inputs),
+        "files": dict(parts.files),
+        "code": parts.code,
+        "versions": _library_versions(),
+        "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "seconds": seconds,
+        "host": platform.node(),
+    }
+    return store.put(parts.key, outputs, provenance), outputs, seconds
 
 
 def _prepare(graph: Graph, targets: Iterable[str] | None) -> list[str]:
@@ -356,6 +376,11 @@ def run(
     except BaseException:
         execution.commit()  # a failing stage keeps what the others computed
         raise
+    return finish(execution, graph, exports, out_dir)
+
+
+def finish(execution: _Execution, graph: Graph, exports: list[str], out_dir: str | os.PathLike[str] | None) -> RunResult:
+    """Commit a finished execution's records, export its outputs and write ``run.json``."""
     execution.commit()
     out = None
     if out_dir is not None:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import difflib
 import math
 import os
+import re
 from pathlib import Path
 from typing import Literal
 
@@ -24,6 +25,7 @@ __all__ = [
     "CALIBRATION_KEYS",
     "check_calibration",
     "check_pair",
+    "dataset_pairs",
     "read_calibration",
     "read_image",
     "sgbm_disparity",
@@ -87,6 +89,76 @@ def _check_readable_file(path: Path, *, field: str | None, what: str) -> None:
             field=field,
             file=str(path),
         ) from None
+
+
+def _natural_key(text: str) -> list[object]:
+    return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", text)]
+
+
+def dataset_pairs(dataset: str | os.PathLike[str], left_pattern: str, right_pattern: str, frame_glob: str = "*") -> list[tuple[str, Path, Path]]:
+    """The ``(frame name, left, right)`` image pairs of a dataset folder or list file.
+
+    A folder: every left image matching ``left_pattern`` (a path relative to
+    the folder with ``{frame}`` for the frame name, e.g. ``{frame}_left.png``
+    or ``left/{frame}.png``), whose frame name matches ``frame_glob``, pairs
+    with ``right_pattern`` formatted with the same name; frames come in
+    natural order of their names. A list file: one ``LEFT RIGHT [NAME]`` per
+    line (``#`` starts a comment; paths relative to the list file; the name
+    defaults to the left file's stem).
+    """
+    root = Path(dataset)
+    if not root.exists():
+        raise InputError("the dataset does not exist; give a folder of image pairs or a list file", field="dataset", file=str(root))
+    if root.is_file():
+        return _listed_pairs(root)
+    for name, pattern in (("left_pattern", left_pattern), ("right_pattern", right_pattern)):
+        if pattern.count("{frame}") != 1:
+            raise InputError(f"must contain '{{frame}}' once, got {pattern!r}", field=name)
+    head, tail = left_pattern.split("{frame}")
+    matcher = re.compile(re.escape(head) + r"(?P<frame>.+?)" + re.escape(tail) + r"\Z")
+    pairs = []
+    for left in root.glob(left_pattern.replace("{frame}", frame_glob)):
+        match = matcher.match(left.relative_to(root).as_posix())
+        if match is None or not left.is_file():
+            continue
+        name = match.group("frame")
+        right = root / right_pattern.format(frame=name)
+        if not right.is_file():
+            raise InputError(
+                f"frame '{name}' has a left image but no right image (right_pattern {right_pattern!r})",
+                field="right_pattern",
+                file=str(right),
+            )
+        pairs.append((name, left, right))
+    if not pairs:
+        raise InputError(
+            f"no left image matches {left_pattern.replace('{frame}', frame_glob)!r} in the dataset folder",
+            field="left_pattern",
+            file=str(root),
+        )
+    return sorted(pairs, key=lambda pair: _natural_key(pair[0]))
+
+
+def _listed_pairs(path: Path) -> list[tuple[str, Path, Path]]:
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"the list file cannot be read ({exc})", field="dataset", file=str(path)) from None
+    pairs = []
+    for number, line in enumerate(text.splitlines(), start=1):
+        words = line.split("#", 1)[0].split()
+        if not words:
+            continue
+        if len(words) not in (2, 3):
+            raise InputError(f"line {number}: expected 'LEFT RIGHT [NAME]', got {line.strip()!r}", field="dataset", file=str(path))
+        left, right = (path.parent / w for w in words[:2])
+        for image in (left, right):
+            if not image.is_file():
+                raise InputError(f"line {number}: no such image {image.name!r}", field="dataset", file=str(image))
+        pairs.append((words[2] if len(words) == 3 else left.stem, left, right))
+    if not pairs:
+        raise InputError("the list file names no image pairs", field="dataset", file=str(path))
+    return pairs
 
 
 def read_image(

@@ -11,7 +11,7 @@ from dagpipe import Config, stage
 from dagpipe.errors import InputError
 
 from ._config import InputFile
-from ._stereo_io import CALIBRATION_KEYS, check_calibration, check_pair, read_calibration, read_image
+from ._stereo_io import CALIBRATION_KEYS, check_calibration, check_pair, dataset_pairs, read_calibration, read_image
 from .types import Calibration, GroundTruth, MaskSet, StereoPair
 
 
@@ -37,6 +37,38 @@ class StereoConfig(Config):
     baseline_mm: float | None = Field(None, gt=0, description="stereo baseline (mm)")
     doffs: float = Field(0.0, description="principal point x difference right - left (px)")
     allow_gray: bool = Field(False, description="accept grayscale images (as three equal channels)")
+    dataset: InputFile = Field(
+        None,
+        description="many frames: a folder of image pairs named by left_pattern/right_pattern, or a list file "
+        "with 'LEFT RIGHT [NAME]' per line (paths relative to it); one calibration for all frames",
+    )
+    left_pattern: str = Field("{frame}_left.png", description="dataset folder: left image path, {frame} is the frame name")
+    right_pattern: str = Field("{frame}_right.png", description="dataset folder: right image path of the same frame")
+    frame_glob: str = Field("*", description="dataset folder: the frame names to take (a glob)")
+    frames: int | None = Field(
+        None, ge=1, le=100_000, description="synthetic: this many frames, seeds seed, seed+1, ...; dataset: at most this many"
+    )
+
+    def dataset_frames(self) -> list[tuple[str, dict[str, object]]] | None:
+        """One ``(name, config updates)`` per frame (see :mod:`dagpipe.dataset`), or None for one pair.
+
+        Folder frames are found by globbing ``left_pattern`` with ``{frame}``
+        replaced by ``frame_glob`` and taken in natural order of their names
+        (frame2 before frame10); every left image needs its right image.
+        """
+        if self.dataset is None:
+            if self.frames is None:
+                return None
+            if self.sample != "synthetic":
+                raise InputError("'frames' needs 'sample: synthetic' or a 'dataset'", field="frames")
+            return [(f"seed{self.seed + i}", {"frames": None, "seed": self.seed + i}) for i in range(self.frames)]
+        if self.sample is not None:
+            raise InputError("give either a 'sample' or a 'dataset', not both", field="dataset")
+        pairs = dataset_pairs(self.dataset, self.left_pattern, self.right_pattern, self.frame_glob)
+        return [
+            (name, {"dataset": None, "frames": None, "left": str(left), "right": str(right)})
+            for name, left, right in pairs[: self.frames]
+        ]
 
 
 def _calibration(config: StereoConfig) -> Calibration:

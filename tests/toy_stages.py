@@ -30,6 +30,12 @@ class Summary(Data):
 class MakeConfig(Config):
     n: int = Field(8, ge=1, le=10_000_000)
     seed: int = 0
+    sizes: list[int] | None = Field(None, description="a dataset: one frame per size")
+
+    def dataset_frames(self):
+        if self.sizes is None:
+            return None
+        return [(f"n{n}", {"sizes": None, "n": n}) for n in self.sizes]
 
 
 @stage("toy_make", outputs={"numbers": Numbers})
@@ -93,12 +99,15 @@ def toy_big(config: BigConfig) -> Numbers:
 
 class FailConfig(Config):
     message: str = "boom"
+    only_size: int | None = Field(None, description="raise only for inputs of this many numbers")
 
 
 @stage("toy_fail", outputs={"numbers": Numbers})
 def toy_fail(config: FailConfig, numbers: Numbers) -> Numbers:
-    """Always raises."""
-    raise RuntimeError(config.message)
+    """Raises (always, or for one input size); otherwise passes the numbers on."""
+    if config.only_size is None or numbers.values.size == config.only_size:
+        raise RuntimeError(config.message)
+    return numbers
 
 
 class DieConfig(Config):

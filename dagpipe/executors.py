@@ -1,0 +1,457 @@
+"""Running the frames of a dataset: in this process, in a process pool, or on Dask.
+
+The driver walks every frame's graph in topological order. A node whose
+inputs are known gets its cache key; a hit costs nothing, and only a miss
+becomes a task, named by its key (one task per distinct key, however many
+frames need it). A worker loads the task's inputs from the shared cache,
+runs the stage, writes the entry into the cache (atomically, as every
+write) and returns its key only: arrays never pass through the driver or a
+scheduler. When a task finishes, the nodes waiting on it learn their
+outputs' digests from the cache and their consumers can be keyed.
+
+Faults: a worker that dies mid-task leaves at most a temporary directory
+(never a readable entry) and the task is retried (``retries`` times; Dask
+reschedules it itself); a stage error fails that frame only, named in the
+result, and every other frame goes on. A re-run computes only what is
+missing.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+import platform
+import sys
+import time
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Literal, Mapping
+
+from .dataset import Frame, aggregate_metrics
+from .errors import DagpipeError, InputError
+from .graph import Graph, Node
+from .keys import KeyParts
+from .runner import NodeReport, RunResult, _Execution, _prepare, compute_entry, finish, run
+from .store import CorruptEntry, LocalZarrStore, open_store, safe_component
+
+__all__ = ["Task", "run_task", "run_frames", "FramesResult", "FrameOutcome"]
+
+log = logging.getLogger("dagpipe")
+
+ExecutorName = Literal["local", "processes", "dask"]
+
+
+@dataclass(frozen=True)
+class Task:
+    """What a worker needs to compute one cache entry (small: no arrays)."""
+
+    key: str
+    node: Node
+    parts: KeyParts
+    graph_name: str
+    graph_file: str | None
+    inputs: Mapping[str, tuple[str, str]]  # port -> (entry key, output name)
+
+
+_STORES: dict[str, LocalZarrStore] = {}
+
+
+def run_task(root: str, task: Task) -> dict[str, Any]:
+    """Compute ``task`` into the store at ``root`` unless it is there already (runs on a worker).
+
+    Returns ``{"key", "ran", "seconds", "host", "pid"}``, or ``{"key",
+    "error", "exit_code"}`` when the stage fails (errors travel as text, so
+    any executor can carry them).
+    """
+    store = _STORES.get(root)
+    if store is None:
+        store = _STORES[root] = open_store(root)
+    result: dict[str, Any] = {"key": task.key, "host": platform.node(), "pid": os.getpid(), "ran": False, "seconds": 0.0}
+    try:
+        try:
+            found = store.lookup(task.key)
+        except CorruptEntry:
+            store.discard(task.key)
+            found = None
+        if found is None:
+            values = {}
+            for port, (key, output) in task.inputs.items():
+                info = store.lookup(key)
+                if info is None:
+                    raise DagpipeError(f"input '{port}' (cache entry {key}) is missing from the cache")
+                values[port] = store.load(info, output)
+            _, _, seconds = compute_entry(
+                store, task.node, task.parts, values, graph_name=task.graph_name, graph_file=task.graph_file
+            )
+            store.flush_memos()
+            result.update(ran=True, seconds=seconds)
+    except DagpipeError as exc:
+        return {"key": task.key, "error": str(exc), "exit_code": exc.exit_code}
+    except Exception as exc:  # a bug, not a stage failure (compute_entry wraps those)
+        return {"key": task.key, "error": f"{type(exc).__name__}: {exc}", "exit_code": 1}
+    return result
+
+
+@dataclass
+class FrameOutcome:
+    name: str
+    result: RunResult | None = None
+    error: str | None = None
+    exit_code: int = 0
+    node: str | None = None
+
+    @property
+    def ok(self) -> bool:
+        return self.error is None
+
+    def as_json(self) -> dict[str, Any]:
+        status = self.result.status if self.result is not None else {}
+        ran = sum(1 for s in status.values() if s == "ran")
+        return {
+            "name": self.name,
+            "status": "ok" if self.ok else "failed",
+            "error": self.error,
+            "node": self.node,
+            "ran": ran,
+            "cached": len(status) - ran,
+            "metrics": self.result.metrics if self.result is not None else None,
+        }
+
+
+@dataclass
+class FramesResult:
+    graph: str
+    frames: list[FrameOutcome]
+    executor: str
+    seconds: float
+    out_dir: Path | None = None
+    dashboard: str | None = None
+
+    @property
+    def aggregate(self) -> dict[str, dict[str, float]]:
+        return aggregate_metrics([f.result.metrics for f in self.frames if f.result is not None])
+
+    @property
+    def exit_code(self) -> int:
+        return max((f.exit_code for f in self.frames), default=0)
+
+    def as_json(self) -> dict[str, Any]:
+        return {
+            "graph": self.graph,
+            "executor": self.executor,
+            "frames": [f.as_json() for f in self.frames],
+            "aggregate": self.aggregate,
+            "seconds": round(self.seconds, 3),
+            "out_dir": None if self.out_dir is None else str(self.out_dir),
+            "dashboard": self.dashboard,
+        }
+
+
+class Progress:
+    """A bar over frames x stages on stderr (one line per finished frame when not a terminal)."""
+
+    def __init__(self, frames: int, total: int, enabled: bool = True) -> None:
+        self.frames, self.total, self.enabled = frames, total, enabled
+        self.done = self.ran = self.finished = self.failed = 0
+        self.live = enabled and sys.stderr.isatty()
+
+    def node(self, status: str) -> None:
+        self.done += 1
+        self.ran += status == "ran"
+        self._draw()
+
+    def frame(self, outcome: FrameOutcome, remaining: int = 0) -> None:
+        self.done += remaining
+        self.finished += 1
+        self.failed += not outcome.ok
+        if self.enabled and not self.live:
+            state = "ok" if outcome.ok else f"FAILED at node '{outcome.node}'"
+            sys.stderr.write(f"frame {self.finished}/{self.frames} {outcome.name}: {state} ({self.done}/{self.total} stages)\n")
+        self._draw()
+
+    def _draw(self) -> None:
+        if not self.live:
+            return
+        width = 30
+        filled = int(width * self.done / max(self.total, 1))
+        sys.stderr.write(
+            f"\r[{'#' * filled}{'.' * (width - filled)}] {self.done}/{self.total} stages, "
+            f"frames {self.finished}/{self.frames} done ({self.failed} failed), {self.ran} ran\033[K"
+        )
+        if self.finished == self.frames:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+
+class _FrameState:
+    def __init__(self, frame: Frame, store: LocalZarrStore, targets: Iterable[str] | None) -> None:
+        self.frame = frame
+        self.targets = list(targets) if targets else None
+        self.order = _prepare(frame.graph, targets)
+        self.exports = list(targets) if targets else [n for n in frame.graph.outputs if n in self.order]
+        self.execution = _Execution(frame.graph, store, None, self.order, keep=set(self.exports))
+        self.pending = list(self.order)
+        self.waiting = 0
+        self.outcome: FrameOutcome | None = None
+
+
+class _PoolBackend:
+    """A process pool; a dead worker breaks the pool, which is rebuilt and the tasks in flight resubmitted."""
+
+    def __init__(self, workers: int) -> None:
+        import multiprocessing
+
+        self.workers = workers
+        self.context = multiprocessing.get_context("spawn")  # no fork of a process holding threads
+        self.pool = ProcessPoolExecutor(workers, mp_context=self.context)
+        self.dashboard = None
+
+    def submit(self, root: str, task: Task):
+        return self.pool.submit(run_task, root, task)
+
+    def wait(self, futures: set) -> list[tuple[Any, dict[str, Any] | None]]:
+        done, _ = wait(futures, return_when=FIRST_COMPLETED)
+        results = []
+        for future in done:
+            try:
+                results.append((future, future.result()))
+            except BrokenProcessPool:
+                results.append((future, None))  # a worker died: retry
+        if any(r is None for _, r in results):
+            self.pool.shutdown(wait=False, cancel_futures=True)
+            self.pool = ProcessPoolExecutor(self.workers, mp_context=self.context)
+        return results
+
+    def close(self) -> None:
+        self.pool.shutdown(wait=True, cancel_futures=True)
+
+
+class _DaskBackend:
+    """A Dask distributed client: a LocalCluster of ``workers`` processes, or an existing ``scheduler``."""
+
+    def __init__(self, workers: int | None, scheduler: str | None) -> None:
+        try:
+            from distributed import Client, LocalCluster, as_completed
+        except ImportError as exc:
+            raise DagpipeError(f"--executor dask needs Dask: pip install 'dagpipe[dask]' ({exc})") from None
+        self.cluster = None
+        if scheduler:
+            try:
+                self.client = Client(scheduler, timeout="10s")
+            except (OSError, TimeoutError) as exc:
+                raise DagpipeError(f"cannot reach the Dask scheduler at {scheduler}: {exc}") from None
+        else:
+            self.cluster = LocalCluster(
+                n_workers=workers or 1, threads_per_worker=1, processes=True, silence_logs=logging.ERROR, dashboard_address=":0"
+            )
+            self.client = Client(self.cluster)
+        self.dashboard = self.client.dashboard_link
+        self.completed = as_completed()
+
+    def submit(self, root: str, task: Task):
+        future = self.client.submit(run_task, root, task, key=f"{task.node.stage.name}-{task.key}", pure=False)
+        self.completed.add(future)
+        return future
+
+    def wait(self, futures: set) -> list[tuple[Any, dict[str, Any] | None]]:
+        future = next(self.completed)
+        try:
+            return [(future, future.result())]
+        except Exception as exc:  # KilledWorker after Dask's own retries, a lost connection...
+            return [(future, {"key": "", "error": f"the task failed on the cluster: {type(exc).__name__}: {exc}", "exit_code": 1})]
+
+    def close(self) -> None:
+        self.client.close()
+        if self.cluster is not None:
+            self.cluster.close()
+
+
+def _located(exc: DagpipeError, frame: str) -> str:
+    return f"frame '{frame}': {exc}"
+
+
+def run_frames(
+    frames: list[Frame],
+    cache: str | os.PathLike[str] | LocalZarrStore | None = None,
+    *,
+    executor: ExecutorName = "local",
+    workers: int | None = None,
+    scheduler: str | None = None,
+    targets: Iterable[str] | None = None,
+    out_dir: str | os.PathLike[str] | None = None,
+    progress: bool = True,
+    retries: int = 2,
+    on_start: Callable[[str | None], None] | None = None,
+) -> FramesResult:
+    """Run every frame; outputs of frame F go to ``out_dir/F``. Failing frames are reported, not raised.
+
+    ``on_start`` is called with the Dask dashboard address once a cluster is up.
+    """
+    store = cache if isinstance(cache, LocalZarrStore) else open_store(cache)
+    out = Path(out_dir) if out_dir is not None else None
+    name = frames[0].graph.name.rsplit(".", 1)[0] if frames else ""
+    targets = list(targets) if targets else None
+    states = [_FrameState(f, store, targets) for f in frames]  # every frame's files checked before anything runs
+    bar = Progress(len(frames), sum(len(s.order) for s in states), progress)
+    start = time.perf_counter()
+    if executor == "local":
+        outcomes = [_run_local(s, store, out, bar) for s in states]
+        return FramesResult(name, outcomes, executor, time.perf_counter() - start, out)
+    def start_backend():
+        backend = _PoolBackend(workers or os.cpu_count() or 1) if executor == "processes" else _DaskBackend(workers, scheduler)
+        if on_start is not None:
+            on_start(backend.dashboard)
+        return backend
+
+    backend = _LazyBackend(start_backend)
+    try:
+        _drive(states, store, backend, bar, retries, out)
+    finally:
+        backend.close()
+    outcomes = [s.outcome for s in states]
+    return FramesResult(name, outcomes, executor, time.perf_counter() - start, out, backend.dashboard)
+
+
+class _LazyBackend:
+    """Starts the pool or cluster on the first cache miss: a fully cached run starts nothing."""
+
+    def __init__(self, start: Callable[[], Any]) -> None:
+        self._start, self._backend = start, None
+
+    @property
+    def dashboard(self) -> str | None:
+        return None if self._backend is None else self._backend.dashboard
+
+    def submit(self, root: str, task: Task):
+        if self._backend is None:
+            self._backend = self._start()
+        return self._backend.submit(root, task)
+
+    def wait(self, futures: set):
+        return self._backend.wait(futures)
+
+    def close(self) -> None:
+        if self._backend is not None:
+            self._backend.close()
+
+
+def _frame_dir(out: Path | None, frame: Frame) -> Path | None:
+    """A frame's outputs go to ``out/<frame>``; a graph run as its own single frame (name "") to ``out``."""
+    if out is None:
+        return None
+    return out / safe_component(frame.name) if frame.name else out
+
+
+def _run_local(state: _FrameState, store: LocalZarrStore, out: Path | None, bar: Progress) -> FrameOutcome:
+    counted = []
+
+    def report(node_report: NodeReport, index: int, total: int) -> None:
+        if node_report.status != "running":
+            counted.append(node_report.id)
+            bar.node(node_report.status)
+
+    frame = state.frame
+    try:
+        result = run(frame.graph, store, targets=state.targets, out_dir=_frame_dir(out, frame), reporter=report)
+    except DagpipeError as exc:
+        outcome = FrameOutcome(frame.name, error=_located(exc, frame.name), exit_code=exc.exit_code, node=getattr(exc, "node", None))
+        bar.frame(outcome, remaining=len(state.order) - len(counted))
+        return outcome
+    outcome = FrameOutcome(frame.name, result=result)
+    bar.frame(outcome)
+    return outcome
+
+
+def _finish_frame(state: _FrameState, out: Path | None) -> FrameOutcome:
+    execution = state.execution
+    execution.reports = {n: execution.reports[n] for n in state.order if n in execution.reports}
+    result = finish(execution, state.frame.graph, state.exports, _frame_dir(out, state.frame))
+    return FrameOutcome(state.frame.name, result=result)
+
+
+def _drive(states: list[_FrameState], store: LocalZarrStore, backend, bar: Progress, retries: int, out: Path | None) -> None:
+    root = str(store.root)
+    waiters: dict[str, list[tuple[_FrameState, str]]] = {}
+    tasks: dict[str, Task] = {}
+    attempts: dict[str, int] = {}
+    futures: dict[Any, str] = {}
+
+    def fail(state: _FrameState, node_id: str, message: str, exit_code: int) -> None:
+        if state.outcome is not None:
+            return
+        state.outcome = FrameOutcome(state.frame.name, error=f"frame '{state.frame.name}': {message}", exit_code=exit_code, node=node_id)
+        state.pending.clear()
+        state.execution.commit()  # keep the records of what this frame did compute
+        bar.frame(state.outcome, remaining=len(state.order) - len(state.execution.infos))
+
+    def advance(state: _FrameState) -> None:
+        execution = state.execution
+        progressed = True
+        while progressed and state.outcome is None:
+            progressed = False
+            for node_id in list(state.pending):
+                node = state.frame.graph.nodes[node_id]
+                if any(ref.node not in execution.infos for ref in node.inputs.values()):
+                    continue
+                state.pending.remove(node_id)
+                progressed = True
+                try:
+                    parts = execution.key_for(node)
+                except InputError as exc:
+                    fail(state, node_id, str(exc), exc.exit_code)
+                    return
+                info, report = execution.note(node, parts)
+                if info is not None:
+                    bar.node("cached")
+                    continue
+                state.waiting += 1
+                if parts.key not in waiters:
+                    inputs = {port: (execution.infos[ref.node].key, ref.output or "") for port, ref in node.inputs.items()}
+                    graph = state.frame.graph
+                    tasks[parts.key] = Task(parts.key, node, parts, graph.name, graph.file, dict(inputs))
+                    futures[backend.submit(root, tasks[parts.key])] = parts.key
+                waiters.setdefault(parts.key, []).append((state, node_id))
+        if state.outcome is None and not state.pending and state.waiting == 0:
+            state.outcome = _finish_frame(state, out)
+            bar.frame(state.outcome)
+
+    for state in states:
+        advance(state)
+    while futures:
+        for future, result in backend.wait(set(futures)):
+            key = futures.pop(future)
+            if result is None:  # the worker died: try again, a few times
+                attempts[key] = attempts.get(key, 0) + 1
+                if attempts[key] <= retries:
+                    log.warning("a worker died while computing %s; retrying (%d/%d)", key, attempts[key], retries)
+                    futures[backend.submit(root, tasks[key])] = key
+                    continue
+                result = {"key": key, "error": f"the worker died {attempts[key]} times computing this node", "exit_code": 1}
+            first = True
+            for state, node_id in waiters.pop(key, []):
+                state.waiting -= 1
+                if state.outcome is not None:
+                    continue
+                if "error" in result:
+                    fail(state, node_id, result["error"], result["exit_code"])
+                    continue
+                try:
+                    info = store.lookup(key)
+                except CorruptEntry as exc:
+                    info = None
+                    log.warning("entry %s written by a worker is corrupt: %s", key, exc.reason)
+                if info is None:
+                    fail(state, node_id, f"the worker reported node '{node_id}' done but its entry {key} is not in the cache", 1)
+                    continue
+                execution = state.execution
+                execution.infos[node_id] = info
+                report = execution.reports[node_id]
+                # a computation several frames share ran once: the others read it
+                report.status = "ran" if result.get("ran") and first else "cached"
+                report.seconds = float(result.get("seconds") or 0.0) if report.status == "ran" else 0.0
+                first = False
+                bar.node(report.status)
+                advance(state)

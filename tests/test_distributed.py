@@ -1,0 +1,140 @@
+"""Datasets of many frames, and their execution in a process pool and on Dask distributed.
+
+Real Dask: a ``distributed.LocalCluster`` of worker processes, started by the
+runs themselves (``--executor dask --workers 2``).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+import dagpipe
+from dagpipe.cli import main
+from dagpipe.dataset import aggregate_metrics, expand_frames
+from dagpipe.executors import run_frames
+from dagpipe.store import open_store
+from tests.conftest import ROOT, write
+
+SMALL = [
+    "--set", "stereo.scale=0.25",
+    "--set", "disparity.num_disparities=48",
+    "--set", "figures.cloud_size=[320,240]",
+]
+
+TOY = """
+name: toy_frames
+nodes:
+  make: {stage: toy_make, config: {sizes: [8, 16, 24, 32]}}
+  scale: {stage: toy_scale, inputs: {numbers: make}, config: {factor: 2}}
+  step: {stage: toy_clip, inputs: {numbers: scale}}
+  metrics: {stage: toy_summary, inputs: {numbers: step}}
+"""
+
+
+def toy(tmp_path: Path, step: str = "{stage: toy_clip, inputs: {numbers: scale}}") -> Path:
+    return write(tmp_path / "toy.yaml", TOY.replace("{stage: toy_clip, inputs: {numbers: scale}}", step))
+
+
+def run_cli(*args: str, cwd: Path = ROOT) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "dagpipe", *args], capture_output=True, text=True, cwd=cwd, timeout=900)
+
+
+def frame_digests(out: Path) -> dict[str, dict[str, str]]:
+    return {
+        d.name: {k: v["digest"] for k, v in json.loads((d / ".dagpipe-outputs.json").read_text()).items()}
+        for d in sorted(out.iterdir())
+        if (d / ".dagpipe-outputs.json").is_file()
+    }
+
+
+class TestFrames:
+    def test_expansion_and_aggregation(self, tmp_path):
+        frames = expand_frames(dagpipe.load_graph(toy(tmp_path)))
+        assert [f.name for f in frames] == ["n8", "n16", "n24", "n32"]
+        assert [f.graph.nodes["make"].config.n for f in frames] == [8, 16, 24, 32]
+        assert frames[0].graph.name == "toy_frames.n8" and frames[0].graph.nodes["scale"] is frames[1].graph.nodes["scale"]
+        assert expand_frames(dagpipe.load_graph(ROOT / "graphs" / "v6.yaml")) is None
+        summary = aggregate_metrics([{"a": 1.0, "b": True, "c": "x"}, {"a": 3}, None, {"a": float("nan")}])
+        assert summary == {"a": {"mean": 2.0, "median": 2.0, "min": 1.0, "max": 3.0, "frames": 2}}
+
+    def test_local_frames_share_nothing_but_the_cache(self, tmp_path):
+        result = run_frames(expand_frames(dagpipe.load_graph(toy(tmp_path))), tmp_path / "cache", out_dir=tmp_path / "out", progress=False)
+        assert [f.result.metrics["count"] for f in result.frames] == [8, 16, 24, 32]
+        assert result.aggregate["count"]["mean"] == 20
+        again = run_frames(expand_frames(dagpipe.load_graph(toy(tmp_path))), tmp_path / "cache", progress=False)
+        assert all(set(f.result.status.values()) == {"cached"} for f in again.frames)
+
+    def test_failing_frame_is_reported_and_the_others_finish(self, tmp_path):
+        graph = toy(tmp_path, "{stage: toy_fail, inputs: {numbers: scale}, config: {only_size: 24, message: bad frame}}")
+        for executor in ("local", "processes"):
+            out = tmp_path / f"out_{executor}"
+            args = ["run", str(graph), "--cache", str(tmp_path / f"cache_{executor}"), "--out", str(out), "--executor", executor, "--json"]
+            proc = run_cli(*args, *(["--workers", "2"] if executor != "local" else []))
+            assert proc.returncode == 1, proc.stderr
+            assert "Traceback" not in proc.stderr
+            assert "frame 'n24'" in proc.stderr and "node 'step' (stage 'toy_fail')" in proc.stderr and "bad frame" in proc.stderr
+            frames = {f["name"]: f for f in json.loads(proc.stdout)["frames"]}
+            assert [frames[n]["status"] for n in ("n8", "n16", "n24", "n32")] == ["ok", "ok", "failed", "ok"]
+            assert frames["n24"]["node"] == "step"
+            assert sorted(frame_digests(out)) == ["n16", "n32", "n8"]
+            # what the failing frame computed before the failure is kept
+            rerun = run_cli(*args, *(["--workers", "2"] if executor != "local" else []))
+            frames = {f["name"]: f for f in json.loads(rerun.stdout)["frames"]}
+            assert frames["n24"]["status"] == "failed" and frames["n8"]["ran"] == 0
+
+    def test_bad_dataset_is_one_clear_error(self, tmp_path):
+        graph = write(tmp_path / "g.yaml", "extends: " + str(ROOT / "graphs" / "v1.yaml") + "\nnodes:\n  stereo: {config: {sample: null, dataset: frames, fx: 1000, cx: 10, cy: 10, baseline_mm: 60}}\n")
+        (tmp_path / "frames").mkdir()
+        (tmp_path / "frames" / "a_left.png").write_bytes(b"")
+        proc = run_cli("run", str(graph), "--cache", str(tmp_path / "cache"))
+        assert proc.returncode == 2 and "Traceback" not in proc.stderr
+        assert "frame 'a' has a left image but no right image" in proc.stderr
+        assert "node 'stereo'" in proc.stderr and "right_pattern" in proc.stderr and "a_right.png" in proc.stderr
+        assert not (tmp_path / "cache" / "entries").exists() or not any((tmp_path / "cache" / "entries").iterdir())
+
+
+class TestDask:
+    def test_flight_on_two_workers_equals_local(self, tmp_path):
+        graph = str(ROOT / "graphs" / "flight_demo.yaml")
+        local = run_cli("run", graph, *SMALL, "--cache", str(tmp_path / "c_local"), "--out", str(tmp_path / "local"), "--json")
+        assert local.returncode == 0, local.stderr
+        dask = run_cli("run", graph, *SMALL, "--cache", str(tmp_path / "c_dask"), "--out", str(tmp_path / "dask"), "--json",
+                       "--executor", "dask", "--workers", "2")
+        assert dask.returncode == 0, dask.stderr
+        assert "Dask dashboard: http" in dask.stderr
+        a, b = json.loads(local.stdout), json.loads(dask.stdout)
+        assert [f["name"] for f in b["frames"]] == ["seed0", "seed1", "seed2", "seed3"]
+        assert [f["metrics"] for f in a["frames"]] == [f["metrics"] for f in b["frames"]]
+        assert a["aggregate"] == b["aggregate"] and b["aggregate"]["avg_sigma_z_mm"]["frames"] == 4
+        assert frame_digests(tmp_path / "local") == frame_digests(tmp_path / "dask")
+        assert len(frame_digests(tmp_path / "dask")) == 4
+        # a re-run is fully cached and starts no cluster
+        again = run_cli("run", graph, *SMALL, "--cache", str(tmp_path / "c_dask"), "--out", str(tmp_path / "dask"), "--json",
+                        "--executor", "dask", "--workers", "2")
+        assert again.returncode == 0, again.stderr
+        assert all(f["ran"] == 0 for f in json.loads(again.stdout)["frames"]) and "dashboard" not in again.stderr
+        # the report reads the frames as runs
+        assert main(["report", str(tmp_path / "dask")]) == 0
+
+    @pytest.mark.parametrize("executor", ["dask", "processes"])
+    def test_worker_killed_mid_task_is_retried(self, tmp_path, executor):
+        marker = tmp_path / "attempted"
+        graph = toy(tmp_path, f"{{stage: toy_die_once, inputs: {{numbers: scale}}, config: {{marker: '{marker}'}}}}")
+        proc = run_cli("run", str(graph), "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "out"), "--json",
+                       "--executor", executor, "--workers", "2")
+        assert proc.returncode == 0, proc.stderr
+        assert marker.exists(), "the first attempt must have killed its worker"
+        frames = json.loads(proc.stdout)["frames"]
+        assert [f["status"] for f in frames] == ["ok"] * 4
+        assert [f["metrics"]["count"] for f in frames] == [8, 16, 24, 32]
+        store = open_store(tmp_path / "cache")
+        assert all(store.verify(e.key) is None for e in store.entries())
+        # the same results as a clean local run
+        local = run_frames(expand_frames(dagpipe.load_graph(graph)), tmp_path / "clean", out_dir=tmp_path / "local", progress=False)
+        assert all(f.ok for f in local.frames)
+        assert frame_digests(tmp_path / "out") == frame_digests(tmp_path / "local")
