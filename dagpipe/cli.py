@@ -259,19 +259,27 @@ def cmd_show(args: argparse.Namespace) -> int:
 
 
 def cmd_plan(args: argparse.Namespace) -> int:
+    from .dataset import expand_frames
     from .runner import plan
 
     graph = _load(args)
-    reports = plan(graph, cache=args.cache, targets=args.target)
+    frames = expand_frames(graph)
+    planned = [(f.name, plan(f.graph, cache=args.cache, targets=args.target)) for f in frames or []]
+    if frames is None:
+        planned = [("", plan(graph, cache=args.cache, targets=args.target))]
     if args.json:
-        _emit_json({"graph": graph.name, "stages": [r.as_json() for r in reports]})
+        stages = [{"name": name, "stages": [r.as_json() for r in reports]} for name, reports in planned]
+        _emit_json({"graph": graph.name, "frames": stages} if frames is not None else {"graph": graph.name, "stages": stages[0]["stages"]})
         return 0
-    width = max((len(r.id) for r in reports), default=4)
-    for r in reports:
-        reason = f"  {r.reason}" if r.reason else ""
-        print(f"{r.id:<{width}}  {r.stage:<20} {r.status:<10}{reason}")
-    would = sum(1 for r in reports if r.status != "cached")
-    print(f"{graph.name}: {would} would run, {len(reports) - would} cached")
+    for name, reports in planned:
+        width = max((len(r.id) for r in reports), default=4)
+        if name:
+            print(f"frame {name}:")
+        for r in reports:
+            reason = f"  {r.reason}" if r.reason else ""
+            print(f"{'  ' if name else ''}{r.id:<{width}}  {r.stage:<20} {r.status:<10}{reason}")
+        would = sum(1 for r in reports if r.status != "cached")
+        print(f"{graph.name}{f' frame {name}' if name else ''}: {would} would run, {len(reports) - would} cached")
     return 0
 
 

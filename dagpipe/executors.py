@@ -18,7 +18,6 @@ missing.
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import os
 import platform
@@ -26,13 +25,13 @@ import sys
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable, Literal, Mapping
 
 from .dataset import Frame, aggregate_metrics
 from .errors import DagpipeError, InputError
-from .graph import Graph, Node
+from .graph import Node
 from .keys import KeyParts
 from .runner import NodeReport, RunResult, _Execution, _prepare, compute_entry, finish, run
 from .store import CorruptEntry, LocalZarrStore, open_store, safe_component

@@ -290,6 +290,17 @@ def compute_entry(
 
 
 def _prepare(graph: Graph, targets: Iterable[str] | None) -> list[str]:
+    from .dataset import expand_frames
+
+    frames = expand_frames(graph)
+    if frames is not None:
+        raise GraphError(
+            Problem(
+                f"the graph is a dataset of {len(frames)} frames: run it with 'dagpipe run' or "
+                "dagpipe.executors.run_frames(dagpipe.dataset.expand_frames(graph)), one graph per frame",
+                file=graph.file,
+            )
+        )
     targets = list(targets) if targets is not None else None
     if targets:
         unknown = [t for t in targets if t not in graph.nodes]

@@ -29,6 +29,7 @@ __all__ = [
     "PointClouds",
     "Metrics",
     "GroundTruth",
+    "BranchGeometry",
 ]
 
 
@@ -203,3 +204,22 @@ class GroundTruth(Data):
             return int(self.proposal_instance[branch_id])
         return -1
 
+
+@dataclass(frozen=True, eq=False)
+class BranchGeometry(Data):
+    """Per-branch geometry for pruning (mm, left camera frame), one JSON record per branch.
+
+    Each record: ``id``, ``points``, ``distance_mm``, ``axis_distance_mm``,
+    ``diameter_mm`` (and ``diameter_fit_mm``, ``diameter_width_mm``),
+    ``length_mm``, ``axis_direction``, ``axis_endpoints_mm``, each estimate
+    with its ``*_uncertainty_*``; ``reason`` says why the fields are null
+    when the branch is too small to measure.
+    """
+
+    branches: list[dict[str, Any]]
+
+    def summary(self) -> list[dict[str, Any]]:
+        return self.branches
+
+    def record(self, branch_id: int) -> dict[str, Any] | None:
+        return next((b for b in self.branches if b["id"] == branch_id), None)

@@ -16,6 +16,7 @@ import pytest
 import dagpipe
 from dagpipe.cli import main
 from dagpipe.dataset import aggregate_metrics, expand_frames
+from dagpipe.errors import GraphError
 from dagpipe.executors import run_frames
 from dagpipe.store import open_store
 from tests.conftest import ROOT, write
@@ -68,6 +69,15 @@ class TestFrames:
         assert result.aggregate["count"]["mean"] == 20
         again = run_frames(expand_frames(dagpipe.load_graph(toy(tmp_path))), tmp_path / "cache", progress=False)
         assert all(set(f.result.status.values()) == {"cached"} for f in again.frames)
+
+    def test_plan_per_frame_and_run_refuses_a_dataset(self, tmp_path, capsys):
+        graph = toy(tmp_path)
+        assert main(["plan", str(graph), "--cache", str(tmp_path / "cache"), "--json"]) == 0
+        planned = json.loads(capsys.readouterr().out)["frames"]
+        assert [f["name"] for f in planned] == ["n8", "n16", "n24", "n32"]
+        assert {s["status"] for f in planned for s in f["stages"]} == {"would run", "would run?"}
+        with pytest.raises(GraphError, match="a dataset of 4 frames"):
+            dagpipe.run(dagpipe.load_graph(graph), cache=tmp_path / "cache")
 
     def test_failing_frame_is_reported_and_the_others_finish(self, tmp_path):
         graph = toy(tmp_path, "{stage: toy_fail, inputs: {numbers: scale}, config: {only_size: 24, message: bad frame}}")

@@ -1,0 +1,178 @@
+"""Per-branch geometry for pruning: axis, length, orientation, distance and diameter."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+from pydantic import Field
+
+from dagpipe import Config, stage
+
+from ._config import Fraction
+from .types import BranchDepths, BranchGeometry, Depth, MaskSet, PointClouds, StereoPair
+
+GEOMETRY_FIELDS = (
+    "distance_mm", "distance_uncertainty_mm", "axis_distance_mm", "axis_distance_uncertainty_mm",
+    "diameter_mm", "diameter_uncertainty_mm", "diameter_fit_mm", "diameter_fit_uncertainty_mm",
+    "diameter_width_mm", "diameter_width_uncertainty_mm", "length_mm", "length_uncertainty_mm",
+    "axis_direction", "axis_uncertainty_deg", "axis_endpoints_mm",
+)
+
+
+class BranchGeometryConfig(Config):
+    min_points: int = Field(200, ge=10, description="fewer points than this: the branch is not measured (null with a reason)")
+    max_points: int = Field(20000, ge=100, description="points used per branch (a seeded random subset beyond this)")
+    line_tolerance_mm: float = Field(100.0, gt=0, description="points further than this from the RANSAC axis line are outliers")
+    segment_mm: float = Field(80.0, gt=0, description="length of the pieces a branch is cut into for the cross-section fits")
+    fit_tolerance_mm: float = Field(3.0, gt=0, description="RANSAC inlier distance to a cross-section circle")
+    max_radius_mm: float = Field(300.0, gt=0, description="largest cross-section radius considered")
+    min_segment_points: int = Field(50, ge=3, description="fewest points for a cross-section fit")
+    depth_tolerance: Fraction = Field(
+        0.05, description="width silhouette: segmenter-mask pixels whose depth is within this fraction of the branch's"
+    )
+    diameter_from: str = Field("width", pattern="^(width|fit)$", description="which estimate is diameter_mm: width or fit")
+    bootstrap: int = Field(50, ge=2, le=1000, description="resamples for the axis and length uncertainties")
+    seed: int = Field(0, ge=0)
+
+
+def _width_silhouette(mask: np.ndarray, box: tuple[int, int, int, int], final: np.ndarray, raw: np.ndarray, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
+    """The segmenter mask's pixels whose raw depth agrees with the branch's final depth, and that depth.
+
+    ``final`` is the branch's refined depth on the mask's box (NaN where it
+    has none); each mask pixel is compared with the nearest pixel that has
+    one, so sky and the background behind a grown boundary drop out.
+    """
+    from scipy.ndimage import distance_transform_edt
+
+    y0, x0, y1, x1 = box
+    crop, raw = mask[y0:y1, x0:x1], raw[y0:y1, x0:x1]
+    known = np.isfinite(final)
+    if not known.any():
+        return np.zeros_like(crop), final
+    _, (rows, cols) = distance_transform_edt(~known, return_indices=True)
+    reference = final[rows, cols]
+    valid = crop & np.isfinite(raw) & (np.abs(raw - reference) <= tolerance * reference)
+    return valid, reference
+
+
+def _bootstrap_axis(points: np.ndarray, direction: np.ndarray, resamples: int, rng: np.random.Generator) -> tuple[float, float]:
+    """Spread (degrees) of the principal direction and standard deviation of the 1-99 % length over resamples."""
+    from ._geometry import axis_angle_deg
+
+    angles, lengths = [], []
+    for _ in range(resamples):
+        sample = points[rng.integers(0, points.shape[0], points.shape[0])]
+        centred = sample - sample.mean(axis=0)
+        d = np.linalg.svd(centred, full_matrices=False)[2][0]
+        angles.append(axis_angle_deg(d, direction))
+        t = centred @ direction
+        low, high = np.percentile(t, [1, 99])
+        lengths.append(high - low)
+    return float(np.sqrt(np.mean(np.square(angles)))), float(np.std(lengths))
+
+
+def measure_branch(
+    config: BranchGeometryConfig, branch_id: int, points: np.ndarray, silhouette: np.ndarray | None, surface_z: np.ndarray | None, fx: float
+) -> dict[str, Any]:
+    """One branch's record (see :class:`~stages.types.BranchGeometry`)."""
+    from . import _geometry as geo
+
+    record: dict[str, Any] = {"id": int(branch_id), "points": int(points.shape[0]), "reason": None, **dict.fromkeys(GEOMETRY_FIELDS)}
+    if points.shape[0] < config.min_points:
+        record["reason"] = f"{points.shape[0]} points, fewer than min_points = {config.min_points}"
+        return record
+    rng = np.random.default_rng([config.seed, int(branch_id)])
+    if points.shape[0] > config.max_points:
+        points = points[np.sort(rng.choice(points.shape[0], config.max_points, replace=False))]
+    points = points.astype(np.float64)
+    distance, distance_se = geo.surface_distance(points)
+    record.update(distance_mm=distance, distance_uncertainty_mm=distance_se)
+
+    width = geo.width_diameter(silhouette, surface_z, fx) if silhouette is not None else {"reason": "no segmenter mask for this branch"}
+    fit = geo.cylinder_fit(
+        points, line_tolerance_mm=config.line_tolerance_mm, segment_mm=config.segment_mm,
+        tolerance_mm=config.fit_tolerance_mm, max_radius_mm=config.max_radius_mm,
+        min_segment_points=config.min_segment_points, rng=rng,
+    )
+    record.update({k: width.get(k) for k in ("diameter_width_mm", "diameter_width_uncertainty_mm")})
+    record.update({k: fit.get(k) for k in ("diameter_fit_mm", "diameter_fit_uncertainty_mm")})
+    record["width_reason"], record["fit_reason"] = width.get("reason"), fit.get("reason")
+    chosen = width if config.diameter_from == "width" else fit
+    record["diameter_mm"] = chosen.get(f"diameter_{config.diameter_from}_mm")
+    record["diameter_uncertainty_mm"] = chosen.get(f"diameter_{config.diameter_from}_uncertainty_mm")
+
+    if "axis_direction" in fit:
+        # the axis lies a radius behind the surface the outlier tolerance was meant for
+        origin, direction, reach = fit["axis_origin"], fit["axis_direction"], config.line_tolerance_mm + fit["diameter_fit_mm"] / 2
+    else:
+        origin, direction, _ = geo.ransac_line(points, config.line_tolerance_mm, rng)
+        reach = config.line_tolerance_mm
+    near = np.linalg.norm((points - origin) - np.outer((points - origin) @ direction, direction), axis=1) <= reach
+    t = (points[near] - origin) @ direction
+    low, high = (float(v) for v in np.percentile(t, [1, 99]))
+    angle_se, length_se = _bootstrap_axis(points[near], direction, config.bootstrap, rng)
+    radius_se = 0.5 * (record["diameter_uncertainty_mm"] or 0.0)
+    record.update(
+        length_mm=high - low,
+        length_uncertainty_mm=length_se,
+        axis_direction=[float(v) for v in direction],
+        axis_uncertainty_deg=angle_se,
+        axis_endpoints_mm=[[float(v) for v in origin + low * direction], [float(v) for v in origin + high * direction]],
+        axis_distance_mm=geo.segment_distance(origin, direction, low, high),
+        axis_distance_uncertainty_mm=math.hypot(distance_se, radius_se),
+    )
+    return record
+
+
+@stage("branch_geometry", outputs={"geometry": BranchGeometry})
+def branch_geometry(
+    config: BranchGeometryConfig,
+    clouds: PointClouds,
+    branch_depths: BranchDepths,
+    width_masks: MaskSet,
+    depth: Depth,
+    stereo: StereoPair,
+) -> BranchGeometry:
+    """Per branch: a robust 3-D axis, its length and orientation, the distance from the camera and the diameter.
+
+    - Axis: a RANSAC line through the branch's points (``line_tolerance_mm``
+      rejects depth outliers), refined through the centres of cross-section
+      circles fitted piece by piece (:func:`stages._geometry.cylinder_fit`);
+      ``axis_direction`` is its unit vector, ``axis_endpoints_mm`` the 1st and
+      99th percentiles of the points along it, ``length_mm`` their distance
+      (the chord, for a curved branch).
+    - Distance: ``distance_mm``, the median distance from the camera to the
+      branch's surface points, and ``axis_distance_mm``, from the camera to
+      the axis segment.
+    - Diameter, two independent ways: ``diameter_fit_mm`` from the
+      cross-section circles of the point cloud, and ``diameter_width_mm``
+      from the silhouette's width across its skeleton times Z/f
+      (:func:`stages._geometry.width_diameter`). The silhouette is the
+      segmenter's mask (``width_masks``, wired to ``score_filter`` in V1-V6:
+      V2-V6 erode their masks by r_e on purpose, which would bias a width),
+      restricted to pixels whose raw depth agrees with the branch's refined
+      depth within ``depth_tolerance``, which removes the sky a SAM mask
+      grows into. ``diameter_from`` picks the one reported as
+      ``diameter_mm``.
+
+    Uncertainties: standard errors of medians (distance, diameters), a
+    bootstrap over points (axis angle as the RMS angle to the estimate,
+    length), and for ``axis_distance_mm`` the surface distance and radius
+    errors combined. A branch with fewer than ``min_points`` points gets
+    null fields and a ``reason``.
+    """
+    index = {int(i): k for k, i in enumerate(width_masks.ids)}
+    boxes = width_masks.boxes
+    records = []
+    for k, branch_id in enumerate(int(i) for i in branch_depths.ids):
+        points = clouds.points[clouds.branch == branch_id]
+        silhouette = surface = None
+        m = index.get(branch_id)
+        if m is not None and boxes[m][0] >= 0:
+            x0, y0, x1, y1 = (int(v) for v in boxes[m])
+            final = branch_depths.full(k)[y0:y1, x0:x1]
+            silhouette, surface = _width_silhouette(width_masks.masks[m], (y0, x0, y1, x1), final, depth.values, config.depth_tolerance)
+        records.append(measure_branch(config, branch_id, points, silhouette, surface, stereo.calibration.fx))
+    return BranchGeometry(records)
