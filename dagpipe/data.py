@@ -78,19 +78,28 @@ class Figures(Data):
     """Named figures as PNG files: ``png[i]`` holds the encoded bytes of ``names[i]``.
 
     Stored encoded (a few hundred kB each) rather than as pixels, and
-    exported as ``<output>_<name>.png``; ``dagpipe report`` shows the
-    figures of every run it finds.
+    exported as ``<output>_<name>.png``; interactive figures (plotly JSON)
+    as ``<output>_<view>.plotly.json``. ``dagpipe report`` shows the figures
+    of every run it finds.
     """
 
     names: tuple[str, ...]
     png: tuple[np.ndarray, ...]  # (n,) uint8 each
+    views: tuple[str, ...] = ()  # interactive figures: names ...
+    plotly: tuple[str, ...] = ()  # ... and their plotly figure JSON
 
     @classmethod
-    def from_matplotlib(cls, figures: Mapping[str, Any], dpi: int = 100) -> "Figures":
-        """Encode (and close) matplotlib figures, keeping their order."""
+    def from_matplotlib(cls, figures: Mapping[str, Any], dpi: int = 100, views: Mapping[str, Any] | None = None) -> "Figures":
+        """Encode (and close) matplotlib figures, keeping their order; ``views`` are plotly figures."""
         from ._plotting import png_bytes
 
-        return cls(tuple(figures), tuple(np.frombuffer(png_bytes(f, dpi), dtype=np.uint8).copy() for f in figures.values()))
+        views = views or {}
+        return cls(
+            tuple(figures),
+            tuple(np.frombuffer(png_bytes(f, dpi), dtype=np.uint8).copy() for f in figures.values()),
+            tuple(views),
+            tuple(v.to_json() for v in views.values()),
+        )
 
     def __getitem__(self, name: str) -> bytes:
         return self.png[self.names.index(name)].tobytes()
@@ -100,6 +109,10 @@ class Figures(Data):
         for figure, data in zip(self.names, self.png):
             path = directory / f"{name}_{figure}.png"
             path.write_bytes(data.tobytes())
+            written.append(path)
+        for view, spec in zip(self.views, self.plotly):
+            path = directory / f"{name}_{view}.plotly.json"
+            path.write_text(spec)
             written.append(path)
         return written
 

@@ -13,7 +13,8 @@ every image embedded so it reads offline:
   matplotlib's ``bxp`` keys (``q1, med, q3, whislo, whishi``), one panel per
   run and one box per record (labelled by its ``id``);
 - the figures each run exported (outputs of type :class:`~dagpipe.data.Figures`),
-  one section per figure, the runs side by side.
+  one section per figure, the runs side by side, then their interactive
+  plotly views (plotly.js is embedded once, so the page works offline).
 
 Runs appear in the order of ``ablation.json`` when OUT_DIR has one, else in
 natural order of their directory names (v1, v2, ..., v10).
@@ -48,6 +49,7 @@ class RunOutputs:
     path: Path
     summary: dict[str, Any]
     figures: list[Path] = field(default_factory=list)
+    views: list[Path] = field(default_factory=list)  # interactive plotly figures (JSON)
 
     @property
     def metrics(self) -> dict[str, Any]:
@@ -74,14 +76,16 @@ def _read_run(path: Path, name: str) -> RunOutputs:
         index = json.loads((path / ".dagpipe-outputs.json").read_text())
     except (OSError, ValueError):
         index = {}
-    figures = [
+    files = [
         path / f
         for entry in index.values()
         if entry.get("type") == "Figures"
         for f in entry.get("files", [])
         if (path / f).is_file()
     ]
-    return RunOutputs(name, path, summary, figures)
+    figures = [f for f in files if f.suffix == ".png"]
+    views = [f for f in files if f.name.endswith(".plotly.json")]
+    return RunOutputs(name, path, summary, figures, views)
 
 
 def find_runs(root: str | os.PathLike[str]) -> list[RunOutputs]:
@@ -200,6 +204,16 @@ def markdown_table(text: str) -> str | None:
     return _html_table(cells(lines[0]), [cells(line) for line in lines[2:]])
 
 
+def _script_json(path: Path) -> str:
+    """A JSON file's text, safe inside a <script> element (no '</' can end it early)."""
+    text = path.read_text()
+    try:
+        json.loads(text)  # a broken file is an error here, not a blank plot
+    except ValueError as exc:
+        raise DagpipeError(f"{path}: not a plotly figure (invalid JSON: {exc})") from None
+    return text.replace("</", "<\\/")
+
+
 def _image(data: bytes, alt: str) -> str:
     encoded = base64.b64encode(data).decode("ascii")
     return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{encoded}">'
@@ -265,6 +279,24 @@ def write_report(
             for run, path in shown
         )
         parts.append(f"<h2>{html.escape(Path(name).stem)}</h2><div class=\"runs\">{items}</div>")
+    views = [(run, path) for run in runs for path in run.views]
+    if views:
+        import plotly.offline
+
+        # plotly.js inline, once: the page works offline
+        parts.append(f"<script>{plotly.offline.get_plotlyjs()}</script>")
+        by_view: dict[str, list[tuple[RunOutputs, Path]]] = {}
+        for run, path in views:
+            by_view.setdefault(path.name, []).append((run, path))
+        for name, shown in by_view.items():
+            parts.append(f"<h2>{html.escape(name.removesuffix('.plotly.json'))} (interactive)</h2>")
+            for index, (run, path) in enumerate(shown):
+                element = f"view-{len(parts)}-{index}"
+                parts.append(
+                    f"<figure><figcaption>{html.escape(run.name)}</figcaption><div id=\"{element}\" class=\"view\"></div></figure>"
+                    f"<script>(function(){{var f={_script_json(path)};"
+                    f"Plotly.newPlot('{element}',f.data,f.layout,{{responsive:true}});}})();</script>"
+                )
     parts.append("</body></html>\n")
 
     tmp = output.with_name(f".{output.name}.{os.getpid()}.partial")

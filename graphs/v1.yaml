@@ -1,7 +1,7 @@
 name: v1
 description: >
   Version 1 (baseline): disparity -> depth -> masks with s_k > 0.7 ->
-  per-branch depth and point clouds, no refinement.
+  per-branch depth, point clouds and geometry, no refinement.
 nodes:
   stereo:
     stage: stereo
@@ -26,9 +26,17 @@ nodes:
   point_cloud:
     stage: point_cloud
     inputs: {branch_depths: branch_depth, stereo: stereo.pair}
+  branch_geometry:
+    stage: branch_geometry
+    inputs:
+      clouds: point_cloud
+      branch_depths: branch_depth
+      width_masks: score_filter  # the segmenter's masks: widths before any erosion
+      depth: depth
+      stereo: stereo.pair
   metrics:
     stage: metrics
-    inputs: {branch_depths: branch_depth, truth: stereo.truth}
+    inputs: {branch_depths: branch_depth, truth: stereo.truth, geometry: branch_geometry}
   figures:
     stage: figures
     inputs:
@@ -38,4 +46,5 @@ nodes:
       before: branch_depth
       after: branch_depth
       clouds: point_cloud
-outputs: [depth, score_filter, point_cloud, metrics, figures]
+      geometry: branch_geometry
+outputs: [depth, score_filter, point_cloud, branch_geometry, metrics, figures]

@@ -6,3 +6,5 @@ nodes:
     stage: skeleton_erode
     after: score_filter
     config: {radius: 15}
+  branch_geometry:
+    inputs: {width_masks: score_filter}  # kept by the insert above: widths before erosion

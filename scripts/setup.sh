@@ -2,10 +2,12 @@
 # Set up dagpipe on a fresh Debian/Ubuntu machine: the system libraries Open3D
 # needs (libusb, software Vulkan for headless rendering) and a virtualenv in
 # .venv with the project installed in editable mode. Safe to run again.
+# EXTRA_PACKAGES adds Debian packages (the tests add chromium, the headless
+# browser that checks the HTML report).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-packages=(libusb-1.0-0 libvulkan1 mesa-vulkan-drivers)
+packages=(libusb-1.0-0 libvulkan1 mesa-vulkan-drivers ${EXTRA_PACKAGES:-})
 missing=()
 for p in "${packages[@]}"; do dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p"); done
 if [ ${#missing[@]} -gt 0 ]; then

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# Set up, then run the whole test suite.
+# Set up (with Debian's chromium, for the headless-browser test of the HTML
+# report), then run the whole test suite.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-bash scripts/setup.sh
+EXTRA_PACKAGES=chromium bash scripts/setup.sh
 .venv/bin/python -m pytest -q "$@"

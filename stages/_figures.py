@@ -16,7 +16,7 @@ from typing import Iterator
 
 import numpy as np
 
-from .types import BranchDepths, MaskSet, PointClouds
+from .types import BranchDepths, BranchGeometry, MaskSet, PointClouds
 
 
 def _pyplot():
@@ -278,4 +278,45 @@ def cloud_views_figure(clouds: PointClouds, *, renderer: str, size: tuple[int, i
         axes[0].legend(loc="lower left", fontsize=7, framealpha=0.8)
     figure.suptitle(title or f"{points.shape[0]} points")
     figure.tight_layout()
+    return figure
+
+
+def cloud_view_3d(clouds: PointClouds, geometry: BranchGeometry | None, *, max_points: int, title: str = ""):
+    """An interactive plotly figure of the per-branch clouds and their fitted axes (rotate, zoom, toggle branches).
+
+    Each branch is one legend entry (clicking it hides the branch and its
+    axis); at most ``max_points`` points per branch, a seeded random subset,
+    keep the page light. Coordinates are the camera's (mm), shown with Y
+    down as the image is.
+    """
+    import plotly.graph_objects as go
+
+    def hex_colour(rgb: np.ndarray) -> str:
+        return "#" + "".join(f"{int(round(255 * c)):02x}" for c in rgb)
+
+    figure = go.Figure()
+    rng = np.random.default_rng(0)
+    for branch_id, colour in zip(clouds.ids, branch_colours(clouds.ids)):
+        points = clouds.points[clouds.branch == branch_id]
+        if points.shape[0] > max_points:
+            points = points[np.sort(rng.choice(points.shape[0], max_points, replace=False))]
+        group, name = f"branch{int(branch_id)}", f"branch {int(branch_id)}"
+        figure.add_trace(go.Scatter3d(
+            x=np.round(points[:, 0], 1), y=np.round(points[:, 2], 1), z=np.round(-points[:, 1], 1), mode="markers",
+            marker={"size": 1.5, "color": hex_colour(colour)}, name=name, legendgroup=group,
+        ))
+        record = geometry.record(int(branch_id)) if geometry is not None else None
+        if record and record.get("axis_endpoints_mm"):
+            (x0, y0, z0), (x1, y1, z1) = record["axis_endpoints_mm"]
+            diameter = record.get("diameter_mm")
+            label = f"{name} axis" + (f", Ø {diameter:.0f} mm" if diameter else "")
+            figure.add_trace(go.Scatter3d(
+                x=[x0, x1], y=[z0, z1], z=[-y0, -y1], mode="lines", line={"color": "black", "width": 5},
+                name=label, legendgroup=group, showlegend=False, hovertext=label, hoverinfo="text",
+            ))
+    figure.update_layout(
+        title=title or "per-branch point clouds and fitted axes (drag to rotate, scroll to zoom, click a branch to toggle)",
+        scene={"aspectmode": "data", "xaxis_title": "X (mm)", "yaxis_title": "Z (mm)", "zaxis_title": "-Y (mm)"},
+        margin={"l": 0, "r": 0, "t": 40, "b": 0}, height=640, legend={"itemsizing": "constant"},
+    )
     return figure

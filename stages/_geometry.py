@@ -128,51 +128,44 @@ def fit_arc(
 
 def cylinder_fit(
     points: np.ndarray,
+    centre: np.ndarray,
+    direction: np.ndarray,
     *,
-    line_tolerance_mm: float,
     segment_mm: float,
     tolerance_mm: float,
     max_radius_mm: float,
     min_segment_points: int,
     rng: np.random.Generator,
 ) -> dict[str, Any]:
-    """Axis and diameter of a branch from its surface points, segment by segment.
+    """Diameter of a branch from the cross-sections of its surface points.
 
-    Points further than ``line_tolerance_mm`` from a RANSAC line through the
-    cloud are dropped (depth outliers metres away); the rest are cut into
-    segments of ``segment_mm`` along the line's direction (so a curved
-    branch is followed piecewise); in each,
-    the points are projected on the plane perpendicular to the segment's own
-    direction, with the second plane axis pointing away from the camera,
-    and :func:`fit_arc` finds the cross-section circle. Its radius is at
-    least half the chord the points span (a visible chord cannot exceed the
-    diameter) and at most ``max_radius_mm``. The diameter is twice the median
-    segment radius, its uncertainty the standard error of that median over
-    segments (the residual scatter of the one circle when there is one
-    segment). The axis is the line through the segments' circle centres (or
-    the one centre along the direction); ``axis_points_mm`` holds them.
+    The points (outliers removed, with their axis line ``centre`` +
+    t·``direction``) are cut into segments of ``segment_mm`` along the line
+    (so a curved branch is followed piecewise); in each, they are projected
+    on the plane perpendicular to the segment's own direction, with the
+    second plane axis pointing away from the camera, and :func:`fit_arc`
+    finds the cross-section circle. Its radius is at least half the chord
+    the points span (a visible chord cannot exceed the diameter) and at most
+    ``max_radius_mm``. The diameter is twice the median segment radius, its
+    uncertainty the standard error of that median over segments (the
+    residual scatter of the one circle when there is one segment).
     """
-    centre, direction, near = ransac_line(points, line_tolerance_mm, rng)
-    points = points[near]
     t = (points - centre) @ direction
     low, high = np.percentile(t, [1, 99])
     count = max(1, int(round((high - low) / segment_mm)))
     edges = np.linspace(low, high, count + 1)
-    radii, centres, residuals = [], [], []
+    radii, residuals = [], []
     for k in range(count):
-        inside = (t >= edges[k]) & (t <= edges[k + 1])
-        segment = points[inside]
+        segment = points[(t >= edges[k]) & (t <= edges[k + 1])]
         if segment.shape[0] < min_segment_points:
             continue
         origin = segment.mean(axis=0)
-        local = _principal_direction(segment) if segment.shape[0] >= 3 else direction
+        local = _principal_direction(segment)
         if abs(local @ direction) < 0.7:  # a segment of noise, not of the branch
             local = direction
-        view = origin / np.linalg.norm(origin)
-        e2 = view - (view @ local) * local  # away from the camera, across the branch
-        if np.linalg.norm(e2) < 1e-6:
+        e2 = _across(origin, local)
+        if e2 is None:
             continue
-        e2 /= np.linalg.norm(e2)
         e1 = np.cross(local, e2)
         rel = segment - origin
         xy = np.column_stack([rel @ e1, rel @ e2])
@@ -182,58 +175,128 @@ def cylinder_fit(
             continue
         c, r, inliers = fitted
         radii.append(r)
-        centres.append(origin + c[0] * e1 + c[1] * e2)
         residuals.append(np.abs(np.linalg.norm(xy[inliers] - c, axis=1) - r))
     if not radii:
         return {"reason": "no segment gave a cross-section circle (too few points or a flat surface)"}
     radii_arr = np.asarray(radii)
-    diameter = 2.0 * float(np.median(radii_arr))
     if len(radii) >= 2:
         uncertainty = 2.0 * _median_se(radii_arr, len(radii))
     else:
         rms = float(np.sqrt(np.mean(residuals[0] ** 2))) if residuals[0].size else float("nan")
         uncertainty = 2.0 * rms / math.sqrt(max(residuals[0].size, 1))
-    centres_arr = np.asarray(centres)
-    axis_direction = _principal_direction(centres_arr) if len(centres) >= 2 else direction
-    if axis_direction @ direction < 0:
-        axis_direction = -axis_direction
-    axis_origin = centres_arr.mean(axis=0)
     return {
-        "diameter_fit_mm": diameter,
+        "diameter_fit_mm": 2.0 * float(np.median(radii_arr)),
         "diameter_fit_uncertainty_mm": float(uncertainty),
         "segments": len(radii),
-        "axis_origin": axis_origin,
-        "axis_direction": _oriented(axis_direction),
-        "axis_points_mm": centres_arr,
     }
+
+
+def _across(point: np.ndarray, direction: np.ndarray) -> np.ndarray | None:
+    """The unit vector perpendicular to ``direction`` that points away from the camera at ``point``."""
+    view = point / np.linalg.norm(point)
+    away = view - (view @ direction) * direction
+    norm = np.linalg.norm(away)
+    return None if norm < 1e-6 else away / norm
+
+
+def axis_behind_surface(
+    points: np.ndarray, centre: np.ndarray, direction: np.ndarray, diameter: float | None, segment_mm: float
+) -> np.ndarray:
+    """A point of the branch axis, a radius behind the front of the branch's surface.
+
+    The camera sees a cylinder's front; along the middle of its silhouette
+    the surface is a radius in front of the axis. The front is the 5th
+    percentile of the points' depth across the line (the direction away
+    from the camera), taken per ``segment_mm`` piece along the line (a
+    curved branch's pieces lie at different depths) and the median over
+    pieces; the axis runs half the diameter behind it.
+    """
+    away = _across(centre, direction)
+    if away is None or diameter is None:
+        return centre
+    rel = points - centre
+    t, depth = rel @ direction, rel @ away
+    pieces = np.floor((t - t.min()) / segment_mm).astype(int)
+    fronts = [np.percentile(depth[pieces == k], 5) for k in np.unique(pieces) if (pieces == k).sum() >= 10]
+    front = float(np.median(fronts)) if fronts else float(np.percentile(depth, 5))
+    return centre + (front + 0.5 * diameter) * away
+
+
+def skeleton_main_path(skeleton: np.ndarray) -> np.ndarray:
+    """The pixels (rows, cols as an (n, 2) array) of the longest geodesic path through a skeleton.
+
+    Spurs of a skeleton end at the boundary, where the distance transform is
+    small; the main path runs along the middle. Found with two Dijkstra
+    passes over the 8-connected pixel graph of the skeleton's largest
+    component (its diameter, exact on a tree).
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components, dijkstra
+
+    coords = np.argwhere(skeleton)
+    if coords.shape[0] < 2:
+        return coords
+    label = np.full(skeleton.shape, -1, dtype=np.int64)
+    label[coords[:, 0], coords[:, 1]] = np.arange(coords.shape[0])
+    padded = np.pad(label, 1, constant_values=-1)
+    rows, cols, weights = [], [], []
+    for dr, dc in ((0, 1), (1, -1), (1, 0), (1, 1)):
+        other = padded[coords[:, 0] + 1 + dr, coords[:, 1] + 1 + dc]
+        keep = other >= 0
+        rows.append(np.flatnonzero(keep))
+        cols.append(other[keep])
+        weights.append(np.full(int(keep.sum()), math.hypot(dr, dc)))
+    n = coords.shape[0]
+    graph = coo_matrix((np.concatenate(weights), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n)).tocsr()
+    _, component = connected_components(graph, directed=False)
+    largest = np.bincount(component).argmax()
+    start = int(np.flatnonzero(component == largest)[0])
+    far = dijkstra(graph, directed=False, indices=start)
+    a = int(np.nanargmax(np.where(np.isfinite(far), far, -1)))
+    distances, previous = dijkstra(graph, directed=False, indices=a, return_predecessors=True)
+    b = int(np.nanargmax(np.where(np.isfinite(distances), distances, -1)))
+    path = [b]
+    while path[-1] != a:
+        path.append(int(previous[path[-1]]))
+    return coords[path[::-1]]
 
 
 def width_diameter(valid: np.ndarray, surface_z: np.ndarray, fx: float) -> dict[str, Any]:
     """Diameter from the silhouette's width across its skeleton, times Z/f.
 
-    At a Lee-skeleton pixel of the silhouette ``valid`` the Euclidean
-    distance transform is half the width plus half a pixel, so the width is
-    w = 2·DT - 1 px. A cylinder of diameter D whose front surface is at
-    depth Z_s has its axis at Z_s + D/2 and projects w = f·D / (Z_s + D/2)
-    wide, hence D = w·Z_s / (f - w/2). The estimate is the median over
-    skeleton pixels with DT >= 1.5; its standard error counts one
-    independent sample per branch width of skeleton.
+    Along the main path of the silhouette's Lee skeleton
+    (:func:`skeleton_main_path`: spurs into boundary notches would read as
+    narrow places) the Euclidean distance transform is half the width plus
+    half a pixel, so the width is w = 2·DT - 1 px; the path's ends, within
+    one width of its end points, are left out (there DT measures the
+    distance to the branch's end). A cylinder of diameter D whose front
+    surface is at depth Z_s has its axis at Z_s + D/2 and projects
+    w = f·D / (Z_s + D/2) wide, hence D = w·Z_s / (f - w/2). The estimate is
+    the median over the path; its standard error counts one independent
+    sample per branch width of path.
     """
     from scipy.ndimage import distance_transform_edt
-    from skimage.morphology import skeletonize
+
+    from ._mask_ops import lee_skeleton
 
     if not valid.any():
         return {"reason": "no silhouette pixel with a depth"}
     dt = distance_transform_edt(np.pad(valid, 1))[1:-1, 1:-1]
-    skeleton = skeletonize(valid, method="lee").astype(bool) & (dt >= 1.5) & np.isfinite(surface_z)
-    if skeleton.sum() < 3:
+    path = skeleton_main_path(lee_skeleton(valid).astype(bool))
+    if path.shape[0] >= 3:
+        along = np.r_[0.0, np.cumsum(np.hypot(*np.diff(path, axis=0).T))]
+        half = dt[path[:, 0], path[:, 1]]
+        inner = (along >= 2 * half) & (along <= along[-1] - 2 * half)
+        path = path[inner] if inner.sum() >= 3 else path
+    path = path[np.isfinite(surface_z[path[:, 0], path[:, 1]]) & (dt[path[:, 0], path[:, 1]] >= 1.5)] if path.size else path
+    if path.shape[0] < 3:
         return {"reason": "the silhouette is too small for a skeleton"}
-    width = 2.0 * dt[skeleton] - 1.0
-    z = surface_z[skeleton].astype(np.float64)
+    width = 2.0 * dt[path[:, 0], path[:, 1]] - 1.0
+    z = surface_z[path[:, 0], path[:, 1]].astype(np.float64)
     diameters = width * z / (fx - width / 2.0)
     return {
         "diameter_width_mm": float(np.median(diameters)),
-        "diameter_width_uncertainty_mm": _median_se(diameters, skeleton.sum() / max(float(np.median(width)), 1.0)),
+        "diameter_width_uncertainty_mm": _median_se(diameters, path.shape[0] / max(float(np.median(width)), 1.0)),
         "width_px": float(np.median(width)),
     }
 

@@ -261,7 +261,7 @@ def skeleton_erode(
         return mask.copy()
     crop = mask[box]
     wide = cv2.dilate(
-        _lee_skeleton(crop),
+        lee_skeleton(crop),
         _ellipse(skeleton_radius),
         borderType=cv2.BORDER_CONSTANT,
         borderValue=0,
@@ -270,7 +270,7 @@ def skeleton_erode(
     return _paste(mask.shape, box, refined)
 
 
-def _lee_skeleton(crop: np.ndarray) -> np.ndarray:
+def lee_skeleton(crop: np.ndarray) -> np.ndarray:
     """Lee skeleton of a crop as uint8 0/1, the crop's outside as background.
 
     The result is that of ``skimage.morphology.skeletonize(np.pad(crop, 1),

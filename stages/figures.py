@@ -9,7 +9,7 @@ from pydantic import Field
 from dagpipe import Config, Figures, stage
 
 from ._config import Fraction
-from .types import BranchDepths, Depth, MaskSet, PointClouds, StereoPair
+from .types import BranchDepths, BranchGeometry, Depth, MaskSet, PointClouds, StereoPair
 
 
 class FiguresConfig(Config):
@@ -22,6 +22,7 @@ class FiguresConfig(Config):
     cloud_size: tuple[int, int] = Field((960, 720), description="width and height of each point-cloud view (px)")
     point_size: float = Field(2.0, gt=0, le=20, description="rendered point size (px)")
     oblique_deg: float = Field(60.0, ge=-180, le=180, description="second view: the camera rotated about the vertical axis")
+    view_points: int = Field(4000, ge=10, le=1_000_000, description="interactive 3-D view: points per branch at most")
 
 
 @stage("figures", outputs={"figures": Figures})
@@ -33,12 +34,14 @@ def figures(
     before: BranchDepths,
     after: BranchDepths,
     clouds: PointClouds,
+    geometry: BranchGeometry | None = None,
 ) -> Figures:
     """PNG figures of a run, as in [Lin26]_: ``masks`` (Fig. 4: masks over the left image),
     ``depth`` (the depth map), ``histograms`` (Fig. 5: per-branch depth before
     and after the depth stages), ``boxplot`` (Fig. 8 for one version) and
     ``clouds`` (Fig. 6/7: per-branch point clouds coloured by branch, two
-    views).
+    views), and the interactive view ``clouds_3d`` (plotly: the clouds and,
+    with ``geometry``, the fitted axes; rotate, zoom, toggle branches).
 
     ``before`` is the per-branch depth the depth stages start from
     (``branch_depth``) and ``after`` the depth the run ends with; in a
@@ -61,4 +64,5 @@ def figures(
             oblique_deg=config.oblique_deg,
         ),
     }
-    return Figures.from_matplotlib(drawn, config.dpi)
+    views = {"clouds_3d": draw.cloud_view_3d(clouds, geometry, max_points=config.view_points)}
+    return Figures.from_matplotlib(drawn, config.dpi, views)

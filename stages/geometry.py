@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import Field
@@ -32,7 +32,7 @@ class BranchGeometryConfig(Config):
     depth_tolerance: Fraction = Field(
         0.05, description="width silhouette: segmenter-mask pixels whose depth is within this fraction of the branch's"
     )
-    diameter_from: str = Field("width", pattern="^(width|fit)$", description="which estimate is diameter_mm: width or fit")
+    diameter_from: Literal["width", "fit"] = Field("width", description="which estimate is reported as diameter_mm")
     bootstrap: int = Field(50, ge=2, le=1000, description="resamples for the axis and length uncertainties")
     seed: int = Field(0, ge=0)
 
@@ -53,7 +53,7 @@ def _width_silhouette(mask: np.ndarray, box: tuple[int, int, int, int], final: n
         return np.zeros_like(crop), final
     _, (rows, cols) = distance_transform_edt(~known, return_indices=True)
     reference = final[rows, cols]
-    valid = crop & np.isfinite(raw) & (np.abs(raw - reference) <= tolerance * reference)
+    valid = crop & ~(np.abs(raw - reference) > tolerance * reference)
     return valid, reference
 
 
@@ -91,26 +91,20 @@ def measure_branch(
     record.update(distance_mm=distance, distance_uncertainty_mm=distance_se)
 
     width = geo.width_diameter(silhouette, surface_z, fx) if silhouette is not None else {"reason": "no segmenter mask for this branch"}
+    centre, direction, near = geo.ransac_line(points, config.line_tolerance_mm, rng)
     fit = geo.cylinder_fit(
-        points, line_tolerance_mm=config.line_tolerance_mm, segment_mm=config.segment_mm,
-        tolerance_mm=config.fit_tolerance_mm, max_radius_mm=config.max_radius_mm,
-        min_segment_points=config.min_segment_points, rng=rng,
+        points[near], centre, direction, segment_mm=config.segment_mm, tolerance_mm=config.fit_tolerance_mm,
+        max_radius_mm=config.max_radius_mm, min_segment_points=config.min_segment_points, rng=rng,
     )
-    record.update({k: width.get(k) for k in ("diameter_width_mm", "diameter_width_uncertainty_mm")})
+    record.update({k: width.get(k) for k in ("diameter_width_mm", "diameter_width_uncertainty_mm", "width_px")})
     record.update({k: fit.get(k) for k in ("diameter_fit_mm", "diameter_fit_uncertainty_mm")})
     record["width_reason"], record["fit_reason"] = width.get("reason"), fit.get("reason")
     chosen = width if config.diameter_from == "width" else fit
     record["diameter_mm"] = chosen.get(f"diameter_{config.diameter_from}_mm")
     record["diameter_uncertainty_mm"] = chosen.get(f"diameter_{config.diameter_from}_uncertainty_mm")
 
-    if "axis_direction" in fit:
-        # the axis lies a radius behind the surface the outlier tolerance was meant for
-        origin, direction, reach = fit["axis_origin"], fit["axis_direction"], config.line_tolerance_mm + fit["diameter_fit_mm"] / 2
-    else:
-        origin, direction, _ = geo.ransac_line(points, config.line_tolerance_mm, rng)
-        reach = config.line_tolerance_mm
-    near = np.linalg.norm((points - origin) - np.outer((points - origin) @ direction, direction), axis=1) <= reach
-    t = (points[near] - origin) @ direction
+    origin = geo.axis_behind_surface(points[near], centre, direction, record["diameter_mm"], config.segment_mm)
+    t = (points[near] - centre) @ direction
     low, high = (float(v) for v in np.percentile(t, [1, 99]))
     angle_se, length_se = _bootstrap_axis(points[near], direction, config.bootstrap, rng)
     radius_se = 0.5 * (record["diameter_uncertainty_mm"] or 0.0)
@@ -137,17 +131,18 @@ def branch_geometry(
 ) -> BranchGeometry:
     """Per branch: a robust 3-D axis, its length and orientation, the distance from the camera and the diameter.
 
-    - Axis: a RANSAC line through the branch's points (``line_tolerance_mm``
-      rejects depth outliers), refined through the centres of cross-section
-      circles fitted piece by piece (:func:`stages._geometry.cylinder_fit`);
-      ``axis_direction`` is its unit vector, ``axis_endpoints_mm`` the 1st and
-      99th percentiles of the points along it, ``length_mm`` their distance
-      (the chord, for a curved branch).
+    - Axis: a RANSAC line through the branch's surface points
+      (``line_tolerance_mm`` rejects depth outliers), refined by PCA of its
+      inliers, then placed half the diameter behind the surface's front
+      (:func:`stages._geometry.axis_behind_surface`); ``axis_direction`` is its unit vector,
+      ``axis_endpoints_mm`` the 1st and 99th percentiles of the points along
+      it, ``length_mm`` their distance (the chord, for a curved branch).
     - Distance: ``distance_mm``, the median distance from the camera to the
       branch's surface points, and ``axis_distance_mm``, from the camera to
       the axis segment.
     - Diameter, two independent ways: ``diameter_fit_mm`` from the
-      cross-section circles of the point cloud, and ``diameter_width_mm``
+      cross-section circles of the point cloud, piece by piece
+      (:func:`stages._geometry.cylinder_fit`), and ``diameter_width_mm``
       from the silhouette's width across its skeleton times Z/f
       (:func:`stages._geometry.width_diameter`). The silhouette is the
       segmenter's mask (``width_masks``, wired to ``score_filter`` in V1-V6:

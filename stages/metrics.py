@@ -8,9 +8,11 @@ from typing import Any
 import cv2
 import numpy as np
 
+from pydantic import Field
+
 from dagpipe import Config, stage
 
-from .types import BranchDepths, GroundTruth, Metrics
+from .types import BranchDepths, BranchGeometry, GroundTruth, Metrics
 
 log = logging.getLogger(__name__)
 
@@ -124,17 +126,68 @@ def truth_statistics(depth: np.ndarray, mask: np.ndarray, box: np.ndarray, truth
     return stats
 
 
+def geometry_errors(record: dict[str, Any], truth: GroundTruth, instance: int) -> dict[str, Any]:
+    """Errors of one branch's geometry against the truth (:func:`stages._geometry.true_geometry`).
+
+    ``gt_diameter_error_mm`` = |diameter - true|, likewise for the distance
+    (both as a fraction of the truth too, ``*_rel_error``) and for each
+    diameter estimate; ``gt_axis_angle_deg`` is the angle between the axes.
+    Null where the scene has no branch geometry or the branch was not
+    measured.
+    """
+    from . import _geometry as geo
+
+    keys = ("gt_diameter_error_mm", "gt_diameter_rel_error", "gt_diameter_fit_error_mm", "gt_diameter_width_error_mm",
+            "gt_distance_error_mm", "gt_distance_rel_error", "gt_axis_angle_deg", "gt_diameter_mm", "gt_distance_mm")
+    errors: dict[str, Any] = dict.fromkeys(keys)
+    branch = truth.branches[instance] if instance >= 0 else {}
+    if "axis_points_mm" not in branch or truth.calibration is None:
+        return errors
+    c = truth.calibration
+    true = geo.true_geometry(branch["axis_points_mm"], branch["radii_mm"], truth.instance_masks[instance], truth.depth_mm, c.fx, c.fy, c.cx, c.cy)
+    if true is None:
+        return errors
+    errors.update(gt_diameter_mm=true["diameter_mm"], gt_distance_mm=true["distance_mm"])
+
+    def off(value: Any, reference: float) -> float | None:
+        return None if value is None else abs(float(value) - reference)
+
+    errors["gt_diameter_error_mm"] = off(record.get("diameter_mm"), true["diameter_mm"])
+    errors["gt_diameter_fit_error_mm"] = off(record.get("diameter_fit_mm"), true["diameter_mm"])
+    errors["gt_diameter_width_error_mm"] = off(record.get("diameter_width_mm"), true["diameter_mm"])
+    errors["gt_distance_error_mm"] = off(record.get("distance_mm"), true["distance_mm"])
+    if errors["gt_diameter_error_mm"] is not None:
+        errors["gt_diameter_rel_error"] = errors["gt_diameter_error_mm"] / true["diameter_mm"]
+    if errors["gt_distance_error_mm"] is not None:
+        errors["gt_distance_rel_error"] = errors["gt_distance_error_mm"] / true["distance_mm"]
+    if record.get("axis_direction") is not None:
+        errors["gt_axis_angle_deg"] = geo.axis_angle_deg(np.asarray(record["axis_direction"]), true["axis_direction"])
+    return errors
+
+
+def _median(values: list[Any]) -> float | None:
+    kept = [v for v in values if v is not None]
+    return float(np.median(kept)) if kept else None
+
+
 def _mean(values: list[Any]) -> float | None:
     kept = [v for v in values if v is not None]
     return float(np.mean(kept)) if kept else None
 
 
 class MetricsConfig(Config):
-    pass
+    min_width_px: float = Field(
+        10.0, ge=0, description="geometry goals: median errors over branches whose true image width exceeds this"
+    )
 
 
 @stage("metrics", outputs={"metrics": Metrics})
-def metrics(config: MetricsConfig, branch_depths: BranchDepths, truth: GroundTruth | None = None) -> Metrics:
+def metrics(
+    config: MetricsConfig,
+    branch_depths: BranchDepths,
+    truth: GroundTruth | None = None,
+    geometry: BranchGeometry | None = None,
+) -> Metrics:
     """Per branch: id, pixels, sigma_z_mm, range_mm, median_z_mm, depth_box_mm, components; and averages.
 
     Averages run over branches with at least one valid depth pixel; a
@@ -144,13 +197,22 @@ def metrics(config: MetricsConfig, branch_depths: BranchDepths, truth: GroundTru
     avg_recall, plus thin_branches_connected (thin true branches whose mask
     is connected).
     """
+    from .geometry import GEOMETRY_FIELDS
+
     branches = []
     for k, (depth, mask) in enumerate(zip(branch_depths.depths, branch_depths.masks)):
         branch = {"id": int(branch_depths.ids[k]), **branch_statistics(depth, mask)}
+        record = geometry.record(branch["id"]) if geometry is not None else None
+        if geometry is not None:
+            branch.update({f: (record or {}).get(f) for f in GEOMETRY_FIELDS})
+            branch["geometry_reason"] = (record or {"reason": "not measured"}).get("reason")
         if truth is not None:
             instance = truth.instance_of(branch["id"])
             branch.update(truth_statistics(depth, mask, branch_depths.boxes[k], truth, instance))
             branch["thin"] = bool(instance >= 0 and truth.branches[instance].get("thin", False))
+            branch["gt_width_px"] = truth.branches[instance].get("width_px") if instance >= 0 else None
+            if geometry is not None:
+                branch.update(geometry_errors(record or {}, truth, instance))
         branches.append(branch)
     kept = [b for b in branches if b["pixels"] > 0]
     if not kept:
@@ -170,6 +232,18 @@ def metrics(config: MetricsConfig, branch_depths: BranchDepths, truth: GroundTru
             avg_recall=_mean([b["recall"] for b in branches]),
             thin_branches=sum(1 for b in branches if b["thin"]),
             thin_branches_connected=sum(1 for b in branches if b["thin"] and b["connected"]),
+        )
+    if truth is not None and geometry is not None:
+        wide = [b for b in branches if (b.get("gt_width_px") or 0) > config.min_width_px]
+        values.update(
+            avg_gt_diameter_error_mm=_mean([b["gt_diameter_error_mm"] for b in branches]),
+            avg_gt_distance_error_mm=_mean([b["gt_distance_error_mm"] for b in branches]),
+            avg_gt_axis_angle_deg=_mean([b["gt_axis_angle_deg"] for b in branches]),
+            median_gt_diameter_rel_error=_median([b["gt_diameter_rel_error"] for b in wide]),
+            median_gt_distance_rel_error=_median([b["gt_distance_rel_error"] for b in wide]),
+            median_gt_diameter_fit_rel_error=_median(
+                [b["gt_diameter_fit_error_mm"] / b["gt_diameter_mm"] for b in wide if b["gt_diameter_fit_error_mm"] is not None]
+            ),
         )
     values["branches"] = branches
     return Metrics(values)

@@ -102,6 +102,7 @@ def _motorcycle() -> tuple[StereoPair, GroundTruth]:
         branches=[{"id": int(i), "thin": False} for i in ids],
         proposals=MaskSet(masks, scores, ids, "objects derived from ground truth"),
         proposal_instance=ids,
+        calibration=calib,
     )
     return StereoPair(sample["left"], sample["right"], calib, "motorcycle"), truth
 
@@ -124,6 +125,7 @@ def _synthetic(config: StereoConfig) -> tuple[StereoPair, GroundTruth]:
         branches=scene.branches,
         proposals=MaskSet(scene.sam_masks, scene.sam_scores.astype(np.float32), ids, "tree branch (simulated SAM)"),
         proposal_instance=scene.sam_ids.astype(np.int32),
+        calibration=calib,
     )
     return StereoPair(scene.left, scene.right, calib, f"synthetic-{config.seed}"), truth
 

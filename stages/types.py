@@ -198,6 +198,7 @@ class GroundTruth(Data):
     branches: list[dict[str, Any]]
     proposals: MaskSet
     proposal_instance: np.ndarray  # (M,) int32
+    calibration: Calibration | None = None  # the camera the truth was rendered or measured for
 
     def instance_of(self, branch_id: int) -> int:
         if 0 <= branch_id < len(self.proposal_instance):

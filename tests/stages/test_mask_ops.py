@@ -11,7 +11,7 @@ from skimage.morphology import skeletonize
 
 from stages._mask_ops import (
     ColorModel,
-    _lee_skeleton,
+    lee_skeleton,
     _lee_tables,
     _squared_distance,
     color_validate,
@@ -242,7 +242,7 @@ class TestSkeletonErode:
     def test_skeleton_is_skimage_lee(self, seed):
         mask = self._varied_mask(seed)
         expected = skeletonize(np.pad(mask, 1), method="lee")[1:-1, 1:-1]
-        got = _lee_skeleton(mask)
+        got = lee_skeleton(mask)
         assert got.dtype == np.uint8 and got.shape == mask.shape
         np.testing.assert_array_equal(got.view(bool), expected)
 
@@ -254,7 +254,7 @@ class TestSkeletonErode:
     )
     def test_skeleton_is_skimage_lee_on_simple_shapes(self, mask):
         expected = skeletonize(np.pad(mask, 1), method="lee")[1:-1, 1:-1]
-        np.testing.assert_array_equal(_lee_skeleton(mask).view(bool), expected)
+        np.testing.assert_array_equal(lee_skeleton(mask).view(bool), expected)
 
     def test_point_tables(self):
         deletable, simple = _lee_tables()

@@ -107,3 +107,24 @@ class TestVersions:
         assert len(captions) == 2 + 6 * len(names)
         for image in page.images:
             decode_png(image)
+
+    def test_branch_geometry_in_every_version(self, runs):
+        results, _ = runs
+        for v in range(1, 7):
+            m = results[v].metrics
+            measured = [b for b in m["branches"] if b["geometry_reason"] is None]
+            assert measured, f"v{v}: no branch measured"
+            for b in measured:
+                assert b["distance_mm"] > 0 and b["length_mm"] > 0 and abs(np.linalg.norm(b["axis_direction"]) - 1) < 1e-6
+                assert b["axis_distance_mm"] > 0 and b["distance_uncertainty_mm"] >= 0
+            for b in m["branches"]:
+                if b["geometry_reason"] is not None:
+                    assert b["diameter_mm"] is None and b["distance_mm"] is None
+        if results["overrides"]["stereo.sample"] == "synthetic":  # the synthetic scene knows its geometry
+            m = results[6].metrics
+            # a quarter-scale scene: loose bounds (the default scene's figures are in the README)
+            assert m["median_gt_distance_rel_error"] < 0.05
+            assert m["median_gt_diameter_rel_error"] < 0.5
+            assert m["avg_gt_axis_angle_deg"] < 15
+        else:
+            assert all(b.get("gt_diameter_error_mm") is None for b in results[6].metrics["branches"])

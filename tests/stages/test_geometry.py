@@ -1,0 +1,114 @@
+"""Branch geometry: axes, diameters and distances of known cylinders, and the ground-truth errors."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from stages import _geometry as geo
+from stages.geometry import BranchGeometryConfig, measure_branch
+from stages.metrics import geometry_errors
+from stages.types import Calibration, GroundTruth, MaskSet
+
+
+def visible_cylinder(radius, direction, centre, length, *, noise, outliers, seed=0, count=6000):
+    """Points a camera at the origin sees of a cylinder: its front half, with noise and far outliers."""
+    rng = np.random.default_rng(seed)
+    d = np.asarray(direction, float) / np.linalg.norm(direction)
+    away = np.asarray(centre, float) / np.linalg.norm(centre)
+    e2 = away - (away @ d) * d
+    e2 /= np.linalg.norm(e2)
+    e1 = np.cross(d, e2)
+    t = rng.uniform(-length / 2, length / 2, count)
+    # the front half: the angle from -e2 (towards the camera) within +-80 degrees
+    phi = rng.uniform(-math.radians(80), math.radians(80), count)
+    normal = np.outer(-np.cos(phi), e2) + np.outer(np.sin(phi), e1)
+    points = centre + np.outer(t, d) + radius * normal + rng.normal(0, noise, (count, 3))
+    bad = rng.random(count) < outliers
+    points[bad] += np.outer(rng.uniform(500, 5000, bad.sum()), away)  # depth outliers far behind (sky)
+    return points, d
+
+
+class TestCylinders:
+    @pytest.mark.parametrize("radius, direction", [(40.0, (1, 0.2, 0.1)), (25.0, (0.3, 1, -0.2)), (60.0, (1, -0.5, 0.4))])
+    def test_axis_diameter_and_distance(self, radius, direction):
+        centre = np.array([100.0, -50.0, 1500.0])
+        points, d = visible_cylinder(radius, direction, centre, 800, noise=0.5, outliers=0.1)
+        rng = np.random.default_rng(1)
+        line_centre, line_direction, near = geo.ransac_line(points, 100.0, rng)
+        assert geo.axis_angle_deg(line_direction, d) < 2.0
+        assert near.mean() == pytest.approx(0.9, abs=0.03)  # the outliers, and only they, are out
+        fit = geo.cylinder_fit(points[near], line_centre, line_direction, segment_mm=80, tolerance_mm=3,
+                               max_radius_mm=300, min_segment_points=50, rng=rng)
+        assert fit["diameter_fit_mm"] == pytest.approx(2 * radius, rel=0.1)
+        assert 0 < fit["diameter_fit_uncertainty_mm"] < 0.1 * radius
+        # the axis found a radius behind the surface line passes near the true axis
+        axis_point = geo.axis_behind_surface(points[near], line_centre, line_direction, 2 * radius, 80.0)
+        offset = (axis_point - centre) - ((axis_point - centre) @ d) * d
+        assert np.linalg.norm(offset) < 0.1 * radius
+        distance, error = geo.surface_distance(points[near])
+        truth = np.median(np.linalg.norm(points[near], axis=1))
+        assert distance == pytest.approx(truth) and np.linalg.norm(centre) - radius < distance < np.linalg.norm(centre)
+        assert 0 < error < 5
+
+    def test_width_of_a_band_with_a_notch_and_a_spur(self):
+        mask = np.zeros((120, 400), bool)
+        mask[40:81, 20:380] = True  # 41 px wide
+        mask[40:50, 200:215] = False  # a notch
+        mask[20:40, 100:104] = True  # a spur (a twig)
+        z = np.full(mask.shape, 1500.0)
+        result = geo.width_diameter(mask, z, fx=1000.0)
+        assert result["width_px"] == pytest.approx(41, abs=1)
+        assert result["diameter_width_mm"] == pytest.approx(41 * 1500 / (1000 - 20.5), rel=0.03)
+        assert geo.width_diameter(np.zeros((10, 10), bool), z[:10, :10], 1000.0)["reason"]
+
+    def test_too_small_a_branch_is_null_with_a_reason(self):
+        points, _ = visible_cylinder(10, (1, 0, 0), np.array([0, 0, 1000.0]), 50, noise=0.5, outliers=0, count=40)
+        record = measure_branch(BranchGeometryConfig(), 3, points, None, None, 1000.0)
+        assert record["id"] == 3 and record["points"] == 40
+        assert "fewer than min_points" in record["reason"]
+        assert record["diameter_mm"] is None and record["axis_direction"] is None and record["distance_mm"] is None
+
+    def test_measured_branch_record(self):
+        centre = np.array([0.0, 0.0, 1200.0])
+        points, d = visible_cylinder(30, (1, 0.1, 0), centre, 600, noise=0.5, outliers=0.05)
+        record = measure_branch(BranchGeometryConfig(diameter_from="fit"), 1, points, None, None, 1000.0)
+        assert record["reason"] is None and record["width_reason"] == "no segmenter mask for this branch"
+        assert record["diameter_mm"] == record["diameter_fit_mm"] == pytest.approx(60, rel=0.1)
+        assert geo.axis_angle_deg(np.array(record["axis_direction"]), d) < 2
+        assert record["length_mm"] == pytest.approx(600 * 0.98, rel=0.05)
+        assert record["axis_distance_mm"] == pytest.approx(1200, rel=0.02)
+        for key in ("distance_uncertainty_mm", "axis_distance_uncertainty_mm", "length_uncertainty_mm", "axis_uncertainty_deg"):
+            assert 0 < record[key] < 50
+
+
+class TestTruthErrors:
+    def test_hand_built_branch(self):
+        # a branch of radius 10 mm along X at Z = 1000 mm, seen by a 200x200 camera with f = 1000 px
+        calib = Calibration(fx=1000.0, fy=1000.0, cx=100.0, cy=100.0, baseline_mm=60.0)
+        mask = np.zeros((200, 200), bool)
+        mask[90:111, :] = True
+        depth = np.where(mask, 990.0, np.nan).astype(np.float32)
+        rows, cols = np.nonzero(mask)
+        true_distance = float(np.median(np.linalg.norm(np.column_stack([(cols - 100) * 990 / 1000, (rows - 100) * 990 / 1000, np.full(rows.size, 990.0)]), axis=1)))
+        branch = {"id": 0, "thin": False, "axis_points_mm": np.array([[-150.0, 0, 1000], [0, 0, 1000], [150.0, 0, 1000]]),
+                  "radii_mm": np.array([12.0, 10.0, 8.0]), "width_px": 20.0}
+        proposals = MaskSet(mask[None], np.ones(1, np.float32), np.zeros(1, np.int32))
+        truth = GroundTruth(depth, depth, mask[None], [branch], proposals, np.zeros(1, np.int32), calibration=calib)
+        tilt = math.radians(10)
+        record = {"diameter_mm": 22.0, "diameter_fit_mm": 18.0, "diameter_width_mm": 22.0,
+                  "distance_mm": true_distance + 5.0, "axis_direction": [math.cos(tilt), math.sin(tilt), 0.0]}
+        errors = geometry_errors(record, truth, 0)
+        # visible axis: X in [-100, 100] mm (u in [0, 200) px), where the radius runs 11.33 -> 8.67, median 10
+        assert errors["gt_diameter_mm"] == pytest.approx(20.0, abs=0.05)
+        assert errors["gt_diameter_error_mm"] == pytest.approx(2.0, abs=0.05)
+        assert errors["gt_diameter_rel_error"] == pytest.approx(0.1, abs=0.003)
+        assert errors["gt_diameter_fit_error_mm"] == pytest.approx(2.0, abs=0.05)
+        assert errors["gt_distance_mm"] == pytest.approx(true_distance)
+        assert errors["gt_distance_error_mm"] == pytest.approx(5.0)
+        assert errors["gt_axis_angle_deg"] == pytest.approx(10.0, abs=1e-6)
+        # without branch geometry in the truth (Middlebury), every error is null
+        bare = GroundTruth(depth, depth, mask[None], [{"id": 0, "thin": False}], proposals, np.zeros(1, np.int32), calibration=calib)
+        assert set(geometry_errors(record, bare, 0).values()) == {None}
