@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # The main job: set up, run the paper's versions V1-V6 on the bundled synthetic
 # forestry scene (outputs in out/v1 ... out/v6), then print the paper's Table II
-# with the ground-truth errors beside it (also written to out/table.md), and
-# assemble every figure and table into out/report.html.
+# with the ground-truth errors beside it (also written to out/table.md), the
+# branch geometry's errors (out/geometry.md), and assemble every figure and
+# table into out/report.html.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
@@ -13,4 +14,8 @@ mkdir -p out
 .venv/bin/dagpipe compare graphs/v1.yaml graphs/v2.yaml graphs/v3.yaml graphs/v4.yaml graphs/v5.yaml graphs/v6.yaml "$@" \
   --quiet --markdown out/table.md \
   --columns avg_sigma_z_mm,avg_range_mm,total_pixels,branches_kept,thin_branches_connected,avg_gt_mae_mm,avg_gt_rmse_mm,avg_contamination,avg_recall
+# the pruning geometry against the truth (cached: nothing runs again)
+.venv/bin/dagpipe compare graphs/v1.yaml graphs/v2.yaml graphs/v3.yaml graphs/v4.yaml graphs/v5.yaml graphs/v6.yaml "$@" \
+  --quiet --markdown out/geometry.md \
+  --columns median_gt_diameter_rel_error,median_gt_diameter_fit_rel_error,median_gt_distance_rel_error,avg_gt_diameter_error_mm,avg_gt_distance_error_mm,avg_gt_axis_distance_error_mm,avg_gt_axis_angle_deg
 .venv/bin/dagpipe report out

@@ -327,7 +327,8 @@ def true_geometry(
     The axis polyline is sampled every ~1 mm (radii interpolated); samples
     that project inside the instance's visible pixels are the visible part.
     ``diameter_mm`` is the median of 2r over them, ``axis_direction`` their
-    principal direction; ``distance_mm`` is the median distance from the
+    principal direction, ``axis_distance_mm`` the distance from the camera
+    to the nearest of them; ``distance_mm`` is the median distance from the
     camera to the visible surface (true depth at the instance's pixels).
     """
     axis_points = np.asarray(axis_points, dtype=np.float64)
@@ -353,4 +354,5 @@ def true_geometry(
         "diameter_mm": float(np.median(2.0 * sample_radii[visible])),
         "axis_direction": _principal_direction(samples[visible]),
         "distance_mm": float(np.median(np.linalg.norm(surface, axis=1))),
+        "axis_distance_mm": float(np.linalg.norm(samples[visible], axis=1).min()),
     }

@@ -130,15 +130,18 @@ def geometry_errors(record: dict[str, Any], truth: GroundTruth, instance: int) -
     """Errors of one branch's geometry against the truth (:func:`stages._geometry.true_geometry`).
 
     ``gt_diameter_error_mm`` = |diameter - true|, likewise for the distance
-    (both as a fraction of the truth too, ``*_rel_error``) and for each
-    diameter estimate; ``gt_axis_angle_deg`` is the angle between the axes.
+    (both as a fraction of the truth too, ``*_rel_error``), for each
+    diameter estimate and for the distance to the axis (the true one: to the
+    nearest visible axis point); ``gt_axis_angle_deg`` is the angle between
+    the axes.
     Null where the scene has no branch geometry or the branch was not
     measured.
     """
     from . import _geometry as geo
 
     keys = ("gt_diameter_error_mm", "gt_diameter_rel_error", "gt_diameter_fit_error_mm", "gt_diameter_width_error_mm",
-            "gt_distance_error_mm", "gt_distance_rel_error", "gt_axis_angle_deg", "gt_diameter_mm", "gt_distance_mm")
+            "gt_distance_error_mm", "gt_distance_rel_error", "gt_axis_distance_error_mm", "gt_axis_angle_deg",
+            "gt_diameter_mm", "gt_distance_mm", "gt_axis_distance_mm")
     errors: dict[str, Any] = dict.fromkeys(keys)
     branch = truth.branches[instance] if instance >= 0 else {}
     if "axis_points_mm" not in branch or truth.calibration is None:
@@ -147,7 +150,7 @@ def geometry_errors(record: dict[str, Any], truth: GroundTruth, instance: int) -
     true = geo.true_geometry(branch["axis_points_mm"], branch["radii_mm"], truth.instance_masks[instance], truth.depth_mm, c.fx, c.fy, c.cx, c.cy)
     if true is None:
         return errors
-    errors.update(gt_diameter_mm=true["diameter_mm"], gt_distance_mm=true["distance_mm"])
+    errors.update(gt_diameter_mm=true["diameter_mm"], gt_distance_mm=true["distance_mm"], gt_axis_distance_mm=true["axis_distance_mm"])
 
     def off(value: Any, reference: float) -> float | None:
         return None if value is None else abs(float(value) - reference)
@@ -156,6 +159,7 @@ def geometry_errors(record: dict[str, Any], truth: GroundTruth, instance: int) -
     errors["gt_diameter_fit_error_mm"] = off(record.get("diameter_fit_mm"), true["diameter_mm"])
     errors["gt_diameter_width_error_mm"] = off(record.get("diameter_width_mm"), true["diameter_mm"])
     errors["gt_distance_error_mm"] = off(record.get("distance_mm"), true["distance_mm"])
+    errors["gt_axis_distance_error_mm"] = off(record.get("axis_distance_mm"), true["axis_distance_mm"])
     if errors["gt_diameter_error_mm"] is not None:
         errors["gt_diameter_rel_error"] = errors["gt_diameter_error_mm"] / true["diameter_mm"]
     if errors["gt_distance_error_mm"] is not None:
@@ -238,6 +242,7 @@ def metrics(
         values.update(
             avg_gt_diameter_error_mm=_mean([b["gt_diameter_error_mm"] for b in branches]),
             avg_gt_distance_error_mm=_mean([b["gt_distance_error_mm"] for b in branches]),
+            avg_gt_axis_distance_error_mm=_mean([b["gt_axis_distance_error_mm"] for b in branches]),
             avg_gt_axis_angle_deg=_mean([b["gt_axis_angle_deg"] for b in branches]),
             median_gt_diameter_rel_error=_median([b["gt_diameter_rel_error"] for b in wide]),
             median_gt_distance_rel_error=_median([b["gt_distance_rel_error"] for b in wide]),

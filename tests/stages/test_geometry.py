@@ -109,6 +109,8 @@ class TestTruthErrors:
         assert errors["gt_distance_mm"] == pytest.approx(true_distance)
         assert errors["gt_distance_error_mm"] == pytest.approx(5.0)
         assert errors["gt_axis_angle_deg"] == pytest.approx(10.0, abs=1e-6)
+        # the nearest visible axis point is (0, 0, 1000): a record without an axis distance has no error for it
+        assert errors["gt_axis_distance_mm"] == pytest.approx(1000.0, abs=0.5) and errors["gt_axis_distance_error_mm"] is None
         # without branch geometry in the truth (Middlebury), every error is null
         bare = GroundTruth(depth, depth, mask[None], [{"id": 0, "thin": False}], proposals, np.zeros(1, np.int32), calibration=calib)
         assert set(geometry_errors(record, bare, 0).values()) == {None}
