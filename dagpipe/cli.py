@@ -246,7 +246,12 @@ def cmd_show(args: argparse.Namespace) -> int:
     from .show import draw
     from .store import open_store
 
+    from .dataset import expand_frames
+
     graph = _load(args)
+    frames = expand_frames(graph)
+    if frames is not None:  # every frame has the same DAG: show the first one's statuses
+        graph = frames[0].graph
     store = open_store(args.cache)
     last = store.last_statuses(graph.name)
     status = {}

@@ -268,10 +268,6 @@ class _DaskBackend:
             self.cluster.close()
 
 
-def _located(exc: DagpipeError, frame: str) -> str:
-    return f"frame '{frame}': {exc}"
-
-
 def run_frames(
     frames: list[Frame],
     cache: str | os.PathLike[str] | LocalZarrStore | None = None,
@@ -291,7 +287,8 @@ def run_frames(
     """
     store = cache if isinstance(cache, LocalZarrStore) else open_store(cache)
     out = Path(out_dir) if out_dir is not None else None
-    name = frames[0].graph.name.rsplit(".", 1)[0] if frames else ""
+    # a frame's graph is called "<graph>.<frame>"; a graph run as one frame keeps its name
+    name = (frames[0].graph.name.removesuffix(f".{frames[0].name}") if frames[0].name else frames[0].graph.name) if frames else ""
     targets = list(targets) if targets else None
     states = [_FrameState(f, store, targets) for f in frames]  # every frame's files checked before anything runs
     bar = Progress(len(frames), sum(len(s.order) for s in states), progress)
@@ -299,6 +296,7 @@ def run_frames(
     if executor == "local":
         outcomes = [_run_local(s, store, out, bar) for s in states]
         return FramesResult(name, outcomes, executor, time.perf_counter() - start, out)
+
     def start_backend():
         backend = _PoolBackend(workers or os.cpu_count() or 1) if executor == "processes" else _DaskBackend(workers, scheduler)
         if on_start is not None:
@@ -356,7 +354,7 @@ def _run_local(state: _FrameState, store: LocalZarrStore, out: Path | None, bar:
     try:
         result = run(frame.graph, store, targets=state.targets, out_dir=_frame_dir(out, frame), reporter=report)
     except DagpipeError as exc:
-        outcome = FrameOutcome(frame.name, error=_located(exc, frame.name), exit_code=exc.exit_code, node=getattr(exc, "node", None))
+        outcome = FrameOutcome(frame.name, error=f"frame '{frame.name}': {exc}", exit_code=exc.exit_code, node=getattr(exc, "node", None))
         bar.frame(outcome, remaining=len(state.order) - len(counted))
         return outcome
     outcome = FrameOutcome(frame.name, result=result)

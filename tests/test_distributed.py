@@ -79,6 +79,11 @@ class TestFrames:
         with pytest.raises(GraphError, match="a dataset of 4 frames"):
             dagpipe.run(dagpipe.load_graph(graph), cache=tmp_path / "cache")
 
+    def test_show_draws_a_frame_of_a_dataset(self, tmp_path):
+        graph = toy(tmp_path)
+        assert main(["show", str(graph), "--cache", str(tmp_path / "cache"), "-o", str(tmp_path / "g.png")]) == 0
+        assert (tmp_path / "g.png").read_bytes()[:4] == b"\x89PNG"
+
     def test_failing_frame_is_reported_and_the_others_finish(self, tmp_path):
         graph = toy(tmp_path, "{stage: toy_fail, inputs: {numbers: scale}, config: {only_size: 24, message: bad frame}}")
         for executor in ("local", "processes"):
@@ -106,6 +111,26 @@ class TestFrames:
         assert "frame 'a' has a left image but no right image" in proc.stderr
         assert "node 'stereo'" in proc.stderr and "right_pattern" in proc.stderr and "a_right.png" in proc.stderr
         assert not (tmp_path / "cache" / "entries").exists() or not any((tmp_path / "cache" / "entries").iterdir())
+
+
+class TestCommandLine:
+    @pytest.mark.parametrize(
+        "args, message",
+        [
+            (["--executor", "local", "--workers", "2"], "--workers needs --executor processes or dask"),
+            (["--executor", "processes", "--scheduler", "tcp://h:1"], "--scheduler needs --executor dask"),
+            (["--executor", "dask", "--workers", "0"], "expected a whole number of at least 1"),
+            (["--executor", "dask", "--workers", "2", "--scheduler", "tcp://h:1"], "not both"),
+        ],
+    )
+    def test_misuse_is_exit_2(self, tmp_path, args, message):
+        proc = run_cli("run", str(toy(tmp_path)), *args)
+        assert proc.returncode == 2 and message in proc.stderr and "Traceback" not in proc.stderr
+
+    def test_unreachable_scheduler(self, tmp_path):
+        proc = run_cli("run", str(toy(tmp_path)), "--cache", str(tmp_path / "cache"), "--executor", "dask", "--scheduler", "tcp://127.0.0.1:9")
+        assert proc.returncode == 1 and "Traceback" not in proc.stderr
+        assert "cannot reach the Dask scheduler at tcp://127.0.0.1:9" in proc.stderr
 
 
 class TestDask:
