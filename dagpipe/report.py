@@ -7,11 +7,13 @@ every image embedded so it reads offline:
 
 - the Markdown tables found in OUT_DIR (``ablation.md``, a comparison table);
 - a table of the runs: stages ran and cached, and every scalar metric;
-- bar charts of the scalar metrics across runs;
+- bar charts of the scalar metrics across runs (also written beside the
+  page as ``report_metrics.png``);
 - box plots across runs of every per-item box statistic in the metrics: a
   list of records (``metrics["branches"]``) whose records hold a mapping with
   matplotlib's ``bxp`` keys (``q1, med, q3, whislo, whishi``), one panel per
-  run and one box per record (labelled by its ``id``);
+  run and one box per record (labelled by its ``id``), also written as
+  ``report_<list>_<field>.png``;
 - the figures each run exported (outputs of type :class:`~dagpipe.data.Figures`),
   one section per figure, the runs side by side, then their interactive
   plotly views (plotly.js is embedded once, so the page works offline).
@@ -35,6 +37,7 @@ from typing import Any, Sequence
 
 from ._plotting import png_bytes, pyplot
 from .errors import CacheError, DagpipeError
+from .store import safe_component
 
 __all__ = ["RunOutputs", "find_runs", "write_report", "format_cell"]
 
@@ -263,11 +266,14 @@ def write_report(
         rows.append([run.name, run.summary.get("graph", ""), ran, len(stages) - ran, round(seconds, 3), *(run.scalars().get(c) for c in columns)])
     parts.append("<h2>Runs</h2>" + _html_table(["run", "graph", "ran", "cached", "seconds", *columns], rows))
 
+    charts: dict[str, bytes] = {}  # the figures across runs, also written beside the page as PNGs
     bars = metric_bars(runs, metrics)
     if bars is not None:
+        charts["report_metrics.png"] = bars
         parts.append("<h2>Metrics across runs</h2>" + _image(bars, "metrics across runs"))
     for key, name in box_fields(runs):
-        parts.append(f"<h2>{html.escape(name)} ({html.escape(key)})</h2>" + _image(box_plots(runs, key, name), f"{name} box plots"))
+        charts[f"report_{safe_component(key)}_{safe_component(name)}.png"] = box = box_plots(runs, key, name)
+        parts.append(f"<h2>{html.escape(name)} ({html.escape(key)})</h2>" + _image(box, f"{name} box plots"))
 
     by_name: dict[str, list[tuple[RunOutputs, Path]]] = {}
     for run in runs:
@@ -302,6 +308,8 @@ def write_report(
     tmp = output.with_name(f".{output.name}.{os.getpid()}.partial")
     try:
         output.parent.mkdir(parents=True, exist_ok=True)
+        for chart, data in charts.items():
+            (output.parent / chart).write_bytes(data)
         tmp.write_text("".join(parts), encoding="utf-8")
         os.replace(tmp, output)
     except OSError as exc:

@@ -95,7 +95,7 @@ class TestReport:
         spec = write(tmp_path / "spec.yaml", SPEC)
         out = tmp_path / "out"
         assert main(["ablate", str(spec), "--cache", str(tmp_path / "cache"), "--out", str(out), "-q"]) == 0
-        assert sorted(p.name for p in out.iterdir()) == ["ablation.csv", "ablation.json", "ablation.md", "base", "factor=2", "factor=5"]
+        assert sorted(p.name for p in out.iterdir()) == ["ablation.csv", "ablation.json", "ablation.md", "base", "factor=2", "factor=5"]  # before the report
         assert (out / "factor=5" / "plot_hist.png").read_bytes()[:4] == b"\x89PNG"
         assert main(["report", str(out)]) == 0
         page = parse(out / "report.html")
@@ -107,6 +107,10 @@ class TestReport:
         assert alts[2:] == ["base: plot_hist.png", "factor=2: plot_hist.png", "factor=5: plot_hist.png"]
         for image in page.images:
             decode_png(image)
+        # the figures across runs are PNG files beside the page too
+        prefix = "data:image/png;base64,"
+        assert (out / "report_metrics.png").read_bytes() == base64.b64decode(page.images[0]["src"][len(prefix):])
+        assert (out / "report_halves_box.png").read_bytes()[:4] == b"\x89PNG"
         # the embedded figure is the exported file
         prefix = "data:image/png;base64,"
         assert base64.b64decode(page.images[-1]["src"][len(prefix):]) == (out / "factor=5" / "plot_hist.png").read_bytes()
