@@ -3,14 +3,20 @@
 The fingerprint of a function is the digest of its abstract syntax tree with
 docstrings removed (so comments, docstrings and formatting do not count),
 together with the fingerprints of every function and class of the same
-top-level package that it refers to by name, followed transitively. Code
-from other packages (numpy, OpenCV, dagpipe itself) is identified by the
-package versions recorded in an entry's provenance, not hashed.
+top-level package that it refers to by name, followed transitively. A
+module of the same package imported *inside* a function (stages import
+heavy modules lazily) counts whole: its source's syntax tree, and
+transitively the same-package modules it imports, read from disk without
+importing them, so the fingerprint is the same whether or not the module
+happens to be loaded. Code from other packages (numpy, OpenCV, dagpipe
+itself) is identified by the package versions recorded in an entry's
+provenance, not hashed.
 """
 
 from __future__ import annotations
 
 import ast
+import importlib.util
 import inspect
 import json
 import os
@@ -25,6 +31,7 @@ import xxhash
 __all__ = ["code_fingerprint", "CodeMemo"]
 
 _MEMO: dict[Any, str] = {}
+_SCHEME = "2"  # bump when what a fingerprint covers changes (2: modules imported inside functions)
 
 
 def _top_package(module_name: str) -> str:
@@ -135,7 +142,8 @@ class CodeMemo:
         key = (fn, *extra)
         if key in _MEMO or self._memo_dir is None:
             return code_fingerprint(fn, *extra)
-        name = "|".join(f"{getattr(o, '__module__', '')}.{getattr(o, '__qualname__', o)}" for o in key)
+        # the scheme's version first: a record made by an older way of fingerprinting is not reused
+        name = "|".join([_SCHEME, *(f"{getattr(o, '__module__', '')}.{getattr(o, '__qualname__', o)}" for o in key)])
         memo = self._memo_dir / f"{xxhash.xxh3_128_hexdigest(name.encode())}.json"
         try:
             record = json.loads(memo.read_text())
@@ -163,11 +171,72 @@ class CodeMemo:
         self._pending.clear()
 
 
+def _imported_modules(tree: ast.AST, importer: str, package: str, *, local_only: bool) -> Iterable[str]:
+    """Names of the modules of ``package`` that ``tree`` imports (inside functions only, if ``local_only``).
+
+    ``from . import x`` yields the submodule ``pkg.x`` when there is one,
+    else the package itself (``x`` is then a name defined in it).
+    """
+    scopes = [n for n in ast.walk(tree) if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef))] if local_only else [tree]
+    for scope in scopes:
+        for node in ast.walk(scope):
+            if isinstance(node, ast.ImportFrom):
+                try:
+                    base = importlib.util.resolve_name("." * node.level + (node.module or ""), importer) if node.level else node.module or ""
+                except (ImportError, ValueError):
+                    continue
+                if _top_package(base) != package:
+                    continue
+                for alias in node.names:
+                    submodule = f"{base}.{alias.name}"
+                    yield submodule if _module_file(submodule) else base
+            elif isinstance(node, ast.Import):
+                for alias in node.names:
+                    if _top_package(alias.name) == package:
+                        yield alias.name
+
+
+def _module_file(name: str) -> str | None:
+    """The source file of module ``name``, found without importing it (None if there is none)."""
+    module = sys.modules.get(name)
+    origin = getattr(module, "__file__", None) if module is not None else None
+    if origin is None:
+        try:
+            spec = importlib.util.find_spec(name)
+        except (ImportError, ValueError, AttributeError):
+            return None
+        origin = spec.origin if spec is not None else None
+    return origin if origin and origin.endswith(".py") else None
+
+
+def _module_fingerprints(names: Iterable[str], package: str, h: Any, files: set[str], seen: set[str]) -> None:
+    """Add whole modules (and the same-package modules they import) to ``h``."""
+    pending = list(names)
+    while pending:
+        name = pending.pop()
+        if name in seen:
+            continue
+        seen.add(name)
+        path = _module_file(name)
+        if path is None:
+            continue
+        try:
+            tree = _strip_docstrings(ast.parse(Path(path).read_text()))
+        except (OSError, SyntaxError, UnicodeDecodeError):
+            h.update(f"<unreadable module {name}>".encode())
+            continue
+        files.add(path)
+        h.update(f"module {name}\0{ast.dump(tree, annotate_fields=False, include_attributes=False)}\0".encode())
+        importer = name if path.endswith("__init__.py") else name.rpartition(".")[0]
+        pending.extend(_imported_modules(tree, importer, package, local_only=False))
+
+
 def _fingerprint(fn: Callable[..., Any], extra: tuple[Any, ...]) -> tuple[str, set[str]]:
     package = _top_package(fn.__module__)
     files: set[str] = set()
     h = xxhash.xxh3_128()
     seen: set[int] = set()
+    lazily_imported: set[str] = set()
     pending: list[Any] = [fn, *extra]
     while pending:
         obj = _plain(pending.pop())
@@ -194,4 +263,11 @@ def _fingerprint(fn: Callable[..., Any], extra: tuple[Any, ...]) -> tuple[str, s
             for target in _resolve(chain, namespace):
                 if _project_object(target, package) and id(target) not in seen:
                     pending.append(target)
+        if module is not None:
+            importer = module.__name__ if getattr(module, "__path__", None) else module.__name__.rpartition(".")[0]
+            lazily_imported.update(_imported_modules(tree, importer, package, local_only=True))
+    # sorted: the digest must not depend on the order in which functions were visited
+    module_hash = xxhash.xxh3_128()
+    _module_fingerprints(sorted(lazily_imported), package, module_hash, files, set())
+    h.update(module_hash.hexdigest().encode())
     return h.hexdigest(), files

@@ -23,6 +23,7 @@ from pydantic import ValidationError
 
 from .errors import GraphError, InputError, Problem
 from .graph import Graph
+from .store import safe_component
 
 __all__ = ["Frame", "expand_frames", "aggregate_metrics"]
 
@@ -55,10 +56,11 @@ def expand_frames(graph: Graph) -> list[Frame] | None:
     where = node.file or graph.file
     if not frames:
         raise InputError("the dataset has no frames", node=node.id, graph=where)
-    names = [name for name, _ in frames]
+    # frames are directories of the out dir: names that differ only in characters a path cannot hold collide
+    names = [safe_component(str(name)) for name, _ in frames]
     duplicate = next((n for n in names if names.count(n) > 1), None)
     if duplicate is not None:
-        raise InputError(f"two frames are called '{duplicate}'", node=node.id, graph=where)
+        raise InputError(f"two frames are called '{duplicate}' (as directory names)", node=node.id, graph=where)
     result = []
     base = node.config.model_dump()
     for name, updates in frames:

@@ -23,7 +23,8 @@ import os
 import platform
 import sys
 import time
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from collections import deque
+from concurrent.futures import FIRST_COMPLETED, CancelledError, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,7 +33,7 @@ from typing import Any, Callable, Iterable, Literal, Mapping
 from .dataset import Frame, aggregate_metrics
 from .errors import DagpipeError, InputError
 from .graph import Node
-from .keys import KeyParts
+from .keys import KeyParts, stage_code
 from .runner import NodeReport, RunResult, _Execution, _prepare, compute_entry, finish, run
 from .store import CorruptEntry, LocalZarrStore, open_store, safe_component
 
@@ -76,6 +77,13 @@ def run_task(root: str, task: Task) -> dict[str, Any]:
             store.discard(task.key)
             found = None
         if found is None:
+            if stage_code(task.node.stage) != task.parts.code:
+                # a long-lived worker imported the stage before its code changed: its output would
+                # be stored under a key that promises the new code
+                raise DagpipeError(
+                    f"the worker at {platform.node()} (pid {os.getpid()}) runs other code of stage "
+                    f"'{task.node.stage.name}' than this run; restart the cluster's workers"
+                )
             values = {}
             for port, (key, output) in task.inputs.items():
                 info = store.lookup(key)
@@ -87,6 +95,10 @@ def run_task(root: str, task: Task) -> dict[str, Any]:
             )
             store.flush_memos()
             result.update(ran=True, seconds=seconds)
+    except CorruptEntry as exc:
+        store.discard(exc.key)
+        message = f"an input's cache entry {exc.key} was corrupt ({exc.reason}); it is discarded: run again to recompute it"
+        return {"key": task.key, "error": message, "exit_code": 1}
     except DagpipeError as exc:
         return {"key": task.key, "error": str(exc), "exit_code": exc.exit_code}
     except Exception as exc:  # a bug, not a stage failure (compute_entry wraps those)
@@ -101,13 +113,14 @@ class FrameOutcome:
     error: str | None = None
     exit_code: int = 0
     node: str | None = None
+    status: dict[str, str] | None = None  # a failed frame's node statuses up to the failure
 
     @property
     def ok(self) -> bool:
         return self.error is None
 
     def as_json(self) -> dict[str, Any]:
-        status = self.result.status if self.result is not None else {}
+        status = self.result.status if self.result is not None else self.status or {}
         ran = sum(1 for s in status.values() if s == "ran")
         return {
             "name": self.name,
@@ -208,8 +221,16 @@ class _PoolBackend:
         self.pool = ProcessPoolExecutor(workers, mp_context=self.context)
         self.dashboard = None
 
+    def _rebuild(self) -> None:
+        self.pool.shutdown(wait=False, cancel_futures=True)
+        self.pool = ProcessPoolExecutor(self.workers, mp_context=self.context)
+
     def submit(self, root: str, task: Task):
-        return self.pool.submit(run_task, root, task)
+        try:
+            return self.pool.submit(run_task, root, task)
+        except BrokenProcessPool:  # broken since the last wait: its futures report it there
+            self._rebuild()
+            return self.pool.submit(run_task, root, task)
 
     def wait(self, futures: set) -> list[tuple[Any, dict[str, Any] | None]]:
         done, _ = wait(futures, return_when=FIRST_COMPLETED)
@@ -217,11 +238,10 @@ class _PoolBackend:
         for future in done:
             try:
                 results.append((future, future.result()))
-            except BrokenProcessPool:
-                results.append((future, None))  # a worker died: retry
-        if any(r is None for _, r in results):
-            self.pool.shutdown(wait=False, cancel_futures=True)
-            self.pool = ProcessPoolExecutor(self.workers, mp_context=self.context)
+            except (BrokenProcessPool, CancelledError):
+                results.append((future, None))  # a worker died (or its pool was replaced): retry
+        if any(r is None for _, r in results) and getattr(self.pool, "_broken", False):
+            self._rebuild()
         return results
 
     def close(self) -> None:
@@ -343,18 +363,20 @@ def _frame_dir(out: Path | None, frame: Frame) -> Path | None:
 
 
 def _run_local(state: _FrameState, store: LocalZarrStore, out: Path | None, bar: Progress) -> FrameOutcome:
-    counted = []
+    counted: dict[str, str] = {}
 
     def report(node_report: NodeReport, index: int, total: int) -> None:
         if node_report.status != "running":
-            counted.append(node_report.id)
+            counted[node_report.id] = node_report.status
             bar.node(node_report.status)
 
     frame = state.frame
     try:
         result = run(frame.graph, store, targets=state.targets, out_dir=_frame_dir(out, frame), reporter=report)
     except DagpipeError as exc:
-        outcome = FrameOutcome(frame.name, error=f"frame '{frame.name}': {exc}", exit_code=exc.exit_code, node=getattr(exc, "node", None))
+        outcome = FrameOutcome(
+            frame.name, error=f"frame '{frame.name}': {exc}", exit_code=exc.exit_code, node=getattr(exc, "node", None), status=counted
+        )
         bar.frame(outcome, remaining=len(state.order) - len(counted))
         return outcome
     outcome = FrameOutcome(frame.name, result=result)
@@ -375,11 +397,17 @@ def _drive(states: list[_FrameState], store: LocalZarrStore, backend, bar: Progr
     tasks: dict[str, Task] = {}
     attempts: dict[str, int] = {}
     futures: dict[Any, str] = {}
+    queue: deque[str] = deque()  # tasks to submit, in the order they became ready
+    suspects: set[str] = set()  # tasks in flight when a worker died
+    alone: set[str] = set()  # suspects running alone (their death is their own)
 
     def fail(state: _FrameState, node_id: str, message: str, exit_code: int) -> None:
         if state.outcome is not None:
             return
-        state.outcome = FrameOutcome(state.frame.name, error=f"frame '{state.frame.name}': {message}", exit_code=exit_code, node=node_id)
+        status = {n: r.status for n, r in state.execution.reports.items() if r.status in ("ran", "cached")}
+        state.outcome = FrameOutcome(
+            state.frame.name, error=f"frame '{state.frame.name}': {message}", exit_code=exit_code, node=node_id, status=status
+        )
         state.pending.clear()
         state.execution.commit()  # keep the records of what this frame did compute
         bar.frame(state.outcome, remaining=len(state.order) - len(state.execution.infos))
@@ -409,24 +437,49 @@ def _drive(states: list[_FrameState], store: LocalZarrStore, backend, bar: Progr
                     inputs = {port: (execution.infos[ref.node].key, ref.output or "") for port, ref in node.inputs.items()}
                     graph = state.frame.graph
                     tasks[parts.key] = Task(parts.key, node, parts, graph.name, graph.file, dict(inputs))
-                    futures[backend.submit(root, tasks[parts.key])] = parts.key
+                    queue.append(parts.key)
                 waiters.setdefault(parts.key, []).append((state, node_id))
         if state.outcome is None and not state.pending and state.waiting == 0:
-            state.outcome = _finish_frame(state, out)
+            try:
+                state.outcome = _finish_frame(state, out)
+            except DagpipeError as exc:  # its outputs cannot be written: this frame fails, the others go on
+                state.outcome = FrameOutcome(state.frame.name, error=f"frame '{state.frame.name}': {exc}", exit_code=exc.exit_code)
             bar.frame(state.outcome)
+
+    def pump() -> None:
+        """Submit queued tasks; while a worker death is unexplained, one suspect at a time."""
+        while queue:
+            if suspects:
+                if futures:
+                    return
+                key = next(k for k in queue if k in suspects)
+                queue.remove(key)
+                alone.add(key)
+                futures[backend.submit(root, tasks[key])] = key
+                return
+            key = queue.popleft()
+            futures[backend.submit(root, tasks[key])] = key
 
     for state in states:
         advance(state)
+    pump()
     while futures:
         for future, result in backend.wait(set(futures)):
             key = futures.pop(future)
-            if result is None:  # the worker died: try again, a few times
-                attempts[key] = attempts.get(key, 0) + 1
-                if attempts[key] <= retries:
-                    log.warning("a worker died while computing %s; retrying (%d/%d)", key, attempts[key], retries)
-                    futures[backend.submit(root, tasks[key])] = key
+            if result is None:
+                # A dead worker fails every task in flight in its pool, not only its own: those
+                # become suspects, rerun one at a time; only a task that dies alone is charged.
+                if key in alone:
+                    attempts[key] = attempts.get(key, 0) + 1
+                if attempts.get(key, 0) <= retries:
+                    log.warning("a worker died while computing %s; retrying (%d/%d)", key, attempts.get(key, 0), retries)
+                    suspects.add(key)
+                    alone.discard(key)
+                    queue.appendleft(key)
                     continue
                 result = {"key": key, "error": f"the worker died {attempts[key]} times computing this node", "exit_code": 1}
+            suspects.discard(key)
+            alone.discard(key)
             first = True
             for state, node_id in waiters.pop(key, []):
                 state.waiting -= 1
@@ -452,3 +505,4 @@ def _drive(states: list[_FrameState], store: LocalZarrStore, backend, bar: Progr
                 first = False
                 bar.node(report.status)
                 advance(state)
+        pump()

@@ -251,9 +251,10 @@ def write_report(
 
     tables = []
     for path in sorted(root.glob("*.md")):
-        converted = markdown_table(path.read_text(errors="replace"))
-        if converted:
-            tables.append(f"<h3>{html.escape(path.name)}</h3>{converted}")
+        # a file may hold several tables, blank lines between them
+        converted = [markdown_table(block) for block in re.split(r"\n\s*\n", path.read_text(errors="replace"))]
+        if any(converted):
+            tables.append(f"<h3>{html.escape(path.name)}</h3>" + "".join(c for c in converted if c))
     if tables:
         parts.append("<h2>Tables</h2>" + "".join(tables))
 

@@ -136,13 +136,15 @@ def cylinder_fit(
     max_radius_mm: float,
     min_segment_points: int,
     rng: np.random.Generator,
+    bend_deg: float = 10.0,
 ) -> dict[str, Any]:
     """Diameter of a branch from the cross-sections of its surface points.
 
     The points (outliers removed, with their axis line ``centre`` +
     t·``direction``) are cut into segments of ``segment_mm`` along the line
     (so a curved branch is followed piecewise); in each, they are projected
-    on the plane perpendicular to the segment's own direction, with the
+    on the plane perpendicular to the segment's own direction where it
+    differs from the line's by ``bend_deg`` or more (else the line's), with the
     second plane axis pointing away from the camera, and :func:`fit_arc`
     finds the cross-section circle. Its radius is at least half the chord
     the points span (a visible chord cannot exceed the diameter) and at most
@@ -160,8 +162,11 @@ def cylinder_fit(
         if segment.shape[0] < min_segment_points:
             continue
         origin = segment.mean(axis=0)
+        # A piece's own principal direction wobbles by degrees (a few hundred points of a half
+        # cylinder), and a tilted cut stretches the cross-section: follow it only where the
+        # branch really bends, and not where it is noise.
         local = _principal_direction(segment)
-        if abs(local @ direction) < 0.7:  # a segment of noise, not of the branch
+        if not bend_deg <= axis_angle_deg(local, direction) <= 45.0:
             local = direction
         e2 = _across(origin, local)
         if e2 is None:
@@ -261,13 +266,35 @@ def skeleton_main_path(skeleton: np.ndarray) -> np.ndarray:
     return coords[path[::-1]]
 
 
+def _path_widths(dt: np.ndarray, path: np.ndarray, span: int = 3) -> np.ndarray:
+    """Silhouette width (px) at each pixel of a skeleton path, from the distance transform across it.
+
+    Across a band the Euclidean distance to the background (pixel centres)
+    is a tent of slope 1 whose peak H gives the width 2H - 1. A path pixel
+    sits on the peak (odd widths) or half a pixel off it (even widths);
+    with b its distance and c the larger of the distances one pixel either
+    side along the path's normal, the tent's peak is (b + c + 1) / 2, so the
+    width is b + c, exact for both.
+    """
+    from scipy.ndimage import map_coordinates
+
+    ahead = path[np.minimum(np.arange(len(path)) + span, len(path) - 1)]
+    behind = path[np.maximum(np.arange(len(path)) - span, 0)]
+    tangent = (ahead - behind).astype(np.float64)
+    tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-9)
+    normal = np.column_stack([-tangent[:, 1], tangent[:, 0]])
+    centre = dt[path[:, 0], path[:, 1]]
+    sides = [map_coordinates(dt, (path + sign * normal).T, order=1, mode="constant") for sign in (1.0, -1.0)]
+    return centre + np.maximum(*sides)
+
+
 def width_diameter(valid: np.ndarray, surface_z: np.ndarray, fx: float) -> dict[str, Any]:
     """Diameter from the silhouette's width across its skeleton, times Z/f.
 
     Along the main path of the silhouette's Lee skeleton
     (:func:`skeleton_main_path`: spurs into boundary notches would read as
-    narrow places) the Euclidean distance transform is half the width plus
-    half a pixel, so the width is w = 2·DT - 1 px; the path's ends, within
+    narrow places) the Euclidean distance transform across the path gives
+    the width w in px (:func:`_path_widths`); the path's ends, within
     one width of its end points, are left out (there DT measures the
     distance to the branch's end). A cylinder of diameter D whose front
     surface is at depth Z_s has its axis at Z_s + D/2 and projects
@@ -288,10 +315,12 @@ def width_diameter(valid: np.ndarray, surface_z: np.ndarray, fx: float) -> dict[
         half = dt[path[:, 0], path[:, 1]]
         inner = (along >= 2 * half) & (along <= along[-1] - 2 * half)
         path = path[inner] if inner.sum() >= 3 else path
-    path = path[np.isfinite(surface_z[path[:, 0], path[:, 1]]) & (dt[path[:, 0], path[:, 1]] >= 1.5)] if path.size else path
+    if path.shape[0] >= 3:
+        width = _path_widths(dt, path)
+        keep = np.isfinite(surface_z[path[:, 0], path[:, 1]]) & (dt[path[:, 0], path[:, 1]] >= 1.5)
+        path, width = path[keep], width[keep]
     if path.shape[0] < 3:
         return {"reason": "the silhouette is too small for a skeleton"}
-    width = 2.0 * dt[path[:, 0], path[:, 1]] - 1.0
     z = surface_z[path[:, 0], path[:, 1]].astype(np.float64)
     diameters = width * z / (fx - width / 2.0)
     return {

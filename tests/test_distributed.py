@@ -113,6 +113,48 @@ class TestFrames:
         assert not (tmp_path / "cache" / "entries").exists() or not any((tmp_path / "cache" / "entries").iterdir())
 
 
+class TestFaults:
+    def test_a_stage_that_always_kills_its_worker_fails_its_frame_only(self, tmp_path):
+        graph = toy(tmp_path, "{stage: toy_die_if, inputs: {numbers: scale}, config: {only_size: 24}}")
+        graph.write_text(graph.read_text().replace("sizes: [8, 16, 24, 32]", "sizes: [8, 16, 24, 32, 40, 48, 56, 64]"))
+        proc = run_cli("run", str(graph), "--cache", str(tmp_path / "cache"), "--json", "--executor", "processes", "--workers", "2")
+        assert proc.returncode == 1 and "Traceback" not in proc.stderr
+        frames = {f["name"]: f for f in json.loads(proc.stdout)["frames"]}
+        assert [n for n, f in frames.items() if f["status"] == "failed"] == ["n24"]
+        assert "the worker died 3 times" in frames["n24"]["error"] and frames["n24"]["ran"] == 2
+
+    def test_a_corrupt_input_is_discarded_and_recomputed_on_the_next_run(self, tmp_path):
+        graph = toy(tmp_path)
+        cache = tmp_path / "cache"
+        assert run_cli("run", str(graph), "--cache", str(cache), "-q").returncode == 0
+        store = open_store(cache)
+        made = next(e for e in store.entries() if e.provenance.get("node") == "make" and e.provenance["config"]["n"] == 16)
+        chunk = max((p for p in (cache / "entries" / made.key[:2] / made.key).rglob("*") if p.is_file() and "c" in p.parts), key=lambda p: p.stat().st_size)
+        data = bytearray(chunk.read_bytes())
+        data[-1] ^= 0xFF
+        chunk.write_bytes(bytes(data))
+        args = ["run", str(graph), "--cache", str(cache), "--json", "--executor", "processes", "--workers", "2", "--set", "scale.factor=5"]
+        first = run_cli(*args)
+        frames = {f["name"]: f for f in json.loads(first.stdout)["frames"]}
+        assert first.returncode == 1 and frames["n16"]["status"] == "failed" and "corrupt" in frames["n16"]["error"]
+        assert all(frames[n]["status"] == "ok" for n in ("n8", "n24", "n32"))
+        again = run_cli(*args)
+        assert again.returncode == 0, again.stderr
+        assert {f["name"]: f["ran"] for f in json.loads(again.stdout)["frames"]}["n16"] > 0
+
+    def test_a_worker_with_other_code_refuses_the_task(self, tmp_path):
+        from dagpipe.executors import Task, run_task
+        from dagpipe.keys import KeyParts
+
+        graph = dagpipe.load_graph(toy(tmp_path))
+        frame = expand_frames(graph)[0].graph
+        node = frame.nodes["make"]
+        parts = KeyParts(node.stage.name, "0" * 32, node.config_json, {}, {})
+        result = run_task(str(tmp_path / "cache"), Task(parts.key, node, parts, frame.name, frame.file, {}))
+        assert "runs other code of stage 'toy_make'" in result["error"] and result["exit_code"] == 1
+        assert not list(open_store(tmp_path / "cache").entries())
+
+
 class TestCommandLine:
     @pytest.mark.parametrize(
         "args, message",

@@ -148,3 +148,15 @@ def toy_boxes(config: EmptyConfig, numbers: Numbers) -> Summary:
         q1, med, q3 = np.percentile(half, [25, 50, 75])
         items.append({"id": i, "box": {"q1": q1, "med": med, "q3": q3, "whislo": half.min(), "whishi": half.max(), "outliers": 0}})
     return Summary({"mean": float(numbers.values.mean()), "halves": items})
+
+
+class DieIfConfig(Config):
+    only_size: int = Field(description="exit the process abruptly for inputs of this many numbers, every time")
+
+
+@stage("toy_die_if", outputs={"numbers": Numbers})
+def toy_die_if(config: DieIfConfig, numbers: Numbers) -> Numbers:
+    """Kill the process for one input size (a stage that always crashes its worker on one frame)."""
+    if numbers.values.size == config.only_size:
+        os._exit(19)
+    return numbers

@@ -66,3 +66,62 @@ class TestCodeFingerprint:
         assert prints["helper_body"] != prints["base"]
         # including compiled kernels (numba dispatchers are followed to their Python function)
         assert prints["jit_kernel_body"] != prints["base"]
+
+
+LAZY_STAGE = '''
+from dagpipe import Config, stage
+from tests.toy_stages import Numbers
+
+
+class C(Config):
+    pass
+
+
+@stage("fp_lazy_probe", outputs={"numbers": Numbers})
+def probe(config: C, numbers: Numbers) -> Numbers:
+    from . import _maths as maths
+    from ._more import offset
+
+    return Numbers(maths.double(numbers.values) + offset())
+'''
+
+LAZY_MODULES = {
+    "_maths.py": "from ._deep import scale\n\n\ndef double(x):\n    return x * scale()\n",
+    "_more.py": "def offset():\n    return 1\n",
+    "_deep.py": "def scale():\n    return 2\n",
+}
+
+
+def _lazy_fingerprint(tmp: Path, changes: dict[str, str]) -> tuple[str, bool]:
+    package = tmp / "fp_pkg"
+    package.mkdir(parents=True, exist_ok=True)
+    (package / "__init__.py").write_text("")
+    (package / "stage_mod.py").write_text(LAZY_STAGE)
+    for name, text in {**LAZY_MODULES, **changes}.items():
+        (package / name).write_text(text)
+    code = (
+        "import sys; sys.path.insert(0, %r)\n"
+        "import fp_pkg.stage_mod\n"
+        "from dagpipe.primitives import registered_stages\n"
+        "from dagpipe.keys import stage_code\n"
+        "print(stage_code(registered_stages()['fp_lazy_probe']))\n"
+        "print('fp_pkg._maths' in sys.modules)\n" % str(tmp)
+    )
+    root = Path(__file__).resolve().parents[2]
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=root, check=True)
+    fingerprint, imported = out.stdout.split()
+    return fingerprint, imported == "True"
+
+
+class TestLazyImports:
+    def test_modules_imported_inside_a_stage_count_without_being_imported(self, tmp_path):
+        base, imported = _lazy_fingerprint(tmp_path / "a", {})
+        assert not imported, "fingerprinting must not import the stage's lazy modules"
+        comment = _lazy_fingerprint(tmp_path / "b", {"_more.py": "def offset():\n    # one\n    return 1\n"})[0]
+        assert comment == base
+        for name, text in {
+            "_more.py": "def offset():\n    return 2\n",
+            "_maths.py": LAZY_MODULES["_maths.py"].replace("x * scale()", "x * scale() + 0"),
+            "_deep.py": "def scale():\n    return 3\n",  # imported by a lazily imported module
+        }.items():
+            assert _lazy_fingerprint(tmp_path / name.strip("_.py"), {name: text})[0] != base, name

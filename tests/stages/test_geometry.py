@@ -42,7 +42,7 @@ class TestCylinders:
         assert near.mean() == pytest.approx(0.9, abs=0.03)  # the outliers, and only they, are out
         fit = geo.cylinder_fit(points[near], line_centre, line_direction, segment_mm=80, tolerance_mm=3,
                                max_radius_mm=300, min_segment_points=50, rng=rng)
-        assert fit["diameter_fit_mm"] == pytest.approx(2 * radius, rel=0.1)
+        assert fit["diameter_fit_mm"] == pytest.approx(2 * radius, rel=0.03)
         assert 0 < fit["diameter_fit_uncertainty_mm"] < 0.1 * radius
         # the axis found a radius behind the surface line passes near the true axis
         axis_point = geo.axis_behind_surface(points[near], line_centre, line_direction, 2 * radius, 80.0)
@@ -52,6 +52,13 @@ class TestCylinders:
         truth = np.median(np.linalg.norm(points[near], axis=1))
         assert distance == pytest.approx(truth) and np.linalg.norm(centre) - radius < distance < np.linalg.norm(centre)
         assert 0 < error < 5
+
+    @pytest.mark.parametrize("width", [3, 4, 7, 10, 12, 25])
+    def test_width_of_straight_bands_is_exact(self, width):
+        mask = np.zeros((80, 300), bool)
+        mask[20 : 20 + width, 10:290] = True
+        result = geo.width_diameter(mask, np.full(mask.shape, 1500.0), fx=1000.0)
+        assert result["width_px"] == pytest.approx(width, abs=1e-9)
 
     def test_width_of_a_band_with_a_notch_and_a_spur(self):
         mask = np.zeros((120, 400), bool)
