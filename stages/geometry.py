@@ -167,7 +167,7 @@ def branch_geometry(
         m = index.get(branch_id)
         if m is not None and boxes[m][0] >= 0:
             x0, y0, x1, y1 = (int(v) for v in boxes[m])
-            final = branch_depths.full(k)[y0:y1, x0:x1]
+            final = branch_depths.on_box(k, (y0, x0, y1, x1))
             silhouette, surface = _width_silhouette(width_masks.masks[m], (y0, x0, y1, x1), final, depth.values, config.depth_tolerance)
         records.append(measure_branch(config, branch_id, points, silhouette, surface, stereo.calibration.fx))
     return BranchGeometry(records)

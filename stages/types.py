@@ -136,9 +136,16 @@ class BranchDepths(Data):
 
     def full(self, k: int) -> np.ndarray:
         """Branch k's depth on the whole frame (NaN elsewhere)."""
-        out = np.full(self.shape, np.nan, dtype=np.float32)
+        return self.on_box(k, (0, 0, *self.shape))
+
+    def on_box(self, k: int, box: tuple[int, int, int, int]) -> np.ndarray:
+        """Branch k's depth on another box ``(y0, x0, y1, x1)`` of the frame (NaN where it has none)."""
+        b0, b1, b2, b3 = box
+        out = np.full((b2 - b0, b3 - b1), np.nan, dtype=np.float32)
         y0, x0, y1, x1 = (int(v) for v in self.boxes[k])
-        out[y0:y1, x0:x1] = self.depths[k]
+        r0, c0, r1, c1 = max(y0, b0), max(x0, b1), min(y1, b2), min(x1, b3)
+        if r0 < r1 and c0 < c1:
+            out[r0 - b0 : r1 - b0, c0 - b1 : c1 - b1] = self.depths[k][r0 - y0 : r1 - y0, c0 - x0 : c1 - x0]
         return out
 
 

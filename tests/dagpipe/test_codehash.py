@@ -41,19 +41,24 @@ VARIANTS = {
 }
 
 
-def _fingerprint(tmp: Path, source: str) -> str:
-    module = tmp / "fp_module.py"
-    module.write_text(textwrap.dedent(source))
+def _stage_code(path: Path, module: str, stage_name: str, *probes: str) -> list[str]:
+    """In a fresh interpreter: import ``module`` from ``path``, print the stage's code fingerprint and ``probes``."""
     code = (
-        "import sys; sys.path.insert(0, %r)\n"
-        "import fp_module\n"
+        f"import sys; sys.path.insert(0, {str(path)!r})\n"
+        f"import {module}\n"
         "from dagpipe.primitives import registered_stages\n"
         "from dagpipe.keys import stage_code\n"
-        "print(stage_code(registered_stages()['fp_probe']))\n" % str(tmp)
+        f"print(stage_code(registered_stages()[{stage_name!r}]))\n"
+        + "".join(f"print({probe})\n" for probe in probes)
     )
     root = Path(__file__).resolve().parents[2]
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=root, check=True)
-    return out.stdout.strip()
+    return out.stdout.split()
+
+
+def _fingerprint(tmp: Path, source: str) -> str:
+    (tmp / "fp_module.py").write_text(textwrap.dedent(source))
+    return _stage_code(tmp, "fp_module", "fp_probe")[0]
 
 
 class TestCodeFingerprint:
@@ -99,17 +104,7 @@ def _lazy_fingerprint(tmp: Path, changes: dict[str, str]) -> tuple[str, bool]:
     (package / "stage_mod.py").write_text(LAZY_STAGE)
     for name, text in {**LAZY_MODULES, **changes}.items():
         (package / name).write_text(text)
-    code = (
-        "import sys; sys.path.insert(0, %r)\n"
-        "import fp_pkg.stage_mod\n"
-        "from dagpipe.primitives import registered_stages\n"
-        "from dagpipe.keys import stage_code\n"
-        "print(stage_code(registered_stages()['fp_lazy_probe']))\n"
-        "print('fp_pkg._maths' in sys.modules)\n" % str(tmp)
-    )
-    root = Path(__file__).resolve().parents[2]
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=root, check=True)
-    fingerprint, imported = out.stdout.split()
+    fingerprint, imported = _stage_code(tmp, "fp_pkg.stage_mod", "fp_lazy_probe", "'fp_pkg._maths' in sys.modules")
     return fingerprint, imported == "True"
 
 
