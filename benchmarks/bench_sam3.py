@@ -24,7 +24,7 @@ def main() -> None:
     import torch
 
     from stages.sam3 import Sam3SegmentConfig, sam3
-    from stages.stereo import StereoConfig, stereo
+    from stages.stereo import SyntheticSceneConfig, synthetic_scene
 
     parser = argparse.ArgumentParser()
     parser.add_argument("--model-path")
@@ -32,7 +32,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    pair = stereo(StereoConfig(sample="synthetic", scale=0.5))["pair"]
+    pair = synthetic_scene(SyntheticSceneConfig(scale=0.5))["pair"]
     with tempfile.TemporaryDirectory() as tmp:
         if args.model_path:
             model, label = args.model_path, f"model at {args.model_path}"

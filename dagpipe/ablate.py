@@ -27,7 +27,7 @@ from typing import Any, Mapping
 
 from .errors import GraphError, Problem
 from .graph import Graph, RawGraph, build_graph, did_you_mean
-from .loader import _read_yaml, apply_overrides, drop_node, load_raw
+from .loader import _read_yaml, apply_overrides, drop_node, load_raw, replace_stage
 from .primitives import Stage
 
 __all__ = ["Variant", "expand", "load_spec"]
@@ -86,7 +86,7 @@ def load_spec(path: str | os.PathLike[str]) -> Spec:
     return spec
 
 
-def _apply(raw: RawGraph, edits: Mapping[str, Any], registry: Mapping[str, Stage], where: str) -> list[str]:
+def _apply(raw: RawGraph, edits: Mapping[str, Any], registry: Mapping[str, Stage], where: str, base_dir: Path) -> list[str]:
     """Apply one variant's edits to ``raw``; return what changed, in words."""
     changes: list[str] = []
     problems: list[Problem] = []
@@ -101,10 +101,7 @@ def _apply(raw: RawGraph, edits: Mapping[str, Any], registry: Mapping[str, Stage
             problems.append(Problem("replace needs {stage: NAME, config: {...}}", file=where, node=node_id, field="replace"))
             continue
         node = raw.nodes[node_id]
-        node.stage, node.config, node.config_files = str(spec["stage"]), dict(spec.get("config") or {}), {}
-        new_stage = registry.get(node.stage)
-        if new_stage is not None:
-            node.inputs = {p: t for p, t in node.inputs.items() if p in new_stage.inputs}
+        replace_stage(raw, node_id, str(spec["stage"]), registry, source=where, base_dir=base_dir, config=spec.get("config") or {})
         node.inputs.update({str(k): v for k, v in (spec.get("inputs") or {}).items()})
         changes.append(f"{node_id} -> {node.stage}")
     for node_id in edits.get("drop") or []:
@@ -163,7 +160,7 @@ def expand(spec: Spec, registry: Mapping[str, Stage]) -> list[Variant]:
             raw = base.copy()
             name = str(edit.get("name") or f"variant{index + 1}")
             try:
-                changes = _apply(raw, edit, registry, f"{spec.file}: variant '{name}'")
+                changes = _apply(raw, edit, registry, f"{spec.file}: variant '{name}'", Path(spec.file).parent)
             except GraphError as exc:
                 problems.extend(exc.problems)
                 continue

@@ -38,10 +38,16 @@ def _out_root() -> Path:
     return Path(os.environ.get("DAGPIPE_OUT") or "out")
 
 
-def _load(args: argparse.Namespace):
-    from .loader import load_graph, parse_overrides
+def _overrides(args: argparse.Namespace) -> dict[str, Any]:
+    from .loader import parse_overrides
 
-    return load_graph(args.graph, parse_overrides(args.set or []))
+    return parse_overrides(args.set or [], args.stage or [])
+
+
+def _load(args: argparse.Namespace):
+    from .loader import load_graph
+
+    return load_graph(args.graph, _overrides(args))
 
 
 def _progress(quiet: bool):
@@ -148,10 +154,10 @@ def _table(rows: list[dict[str, Any]], columns: list[str]) -> tuple[str, str]:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from .loader import load_graph, parse_overrides
+    from .loader import load_graph
     from .runner import run
 
-    overrides = parse_overrides(args.set or [])
+    overrides = _overrides(args)
     graphs = [load_graph(path, overrides) for path in args.graphs]  # validate all before running any
     rows = []
     for graph in graphs:
@@ -290,9 +296,9 @@ def cmd_plan(args: argparse.Namespace) -> int:
 
 def cmd_validate(args: argparse.Namespace) -> int:
     from .errors import GraphError
-    from .loader import load_graph, parse_overrides
+    from .loader import load_graph
 
-    overrides = parse_overrides(args.set or [])
+    overrides = _overrides(args)
     problems = []
     for path in args.graphs:
         try:
@@ -442,10 +448,17 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--debug", action="store_true", help="show tracebacks")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
+    def overrides(p: argparse.ArgumentParser, where: str = "") -> None:
+        p.add_argument("--set", action="append", metavar="NODE.FIELD=VALUE", help=f"override a config field{where} (repeatable)")
+        p.add_argument(
+            "--stage", action="append", metavar="NODE=STAGE",
+            help=f"give a node another stage{where}, its config afresh (repeatable; the same as --set NODE.stage=STAGE)",
+        )
+
     def graph_command(name: str, help_text: str) -> argparse.ArgumentParser:
         p = sub.add_parser(name, help=help_text, description=help_text)
         p.add_argument("graph", help="graph file (YAML)")
-        p.add_argument("--set", action="append", metavar="NODE.FIELD=VALUE", help="override a config field (repeatable)")
+        overrides(p)
         p.add_argument("--target", action="append", metavar="NODE", help="run only what NODE needs (repeatable)")
         p.add_argument("--cache", metavar="DIR", help="cache root (default: $DAGPIPE_CACHE or ./cache)")
         p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
@@ -479,7 +492,7 @@ def _parser() -> argparse.ArgumentParser:
 
     p = table_command("compare", "Run several graphs through the cache and tabulate their metrics.")
     p.add_argument("graphs", nargs="+", metavar="GRAPH")
-    p.add_argument("--set", action="append", metavar="NODE.FIELD=VALUE", help="override in every graph")
+    overrides(p, " in every graph")
     p.add_argument("--markdown", metavar="FILE", help="also write the table as Markdown")
     p.set_defaults(func=cmd_compare)
 
@@ -498,7 +511,7 @@ def _parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("validate", help="Check graph files and report every problem.")
     p.add_argument("graphs", nargs="+", metavar="GRAPH")
-    p.add_argument("--set", action="append", metavar="NODE.FIELD=VALUE")
+    overrides(p, " in every graph")
     p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS)
     p.set_defaults(func=cmd_validate)
 

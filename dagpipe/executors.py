@@ -497,7 +497,7 @@ def _drive(states: list[_FrameState], store: LocalZarrStore, backend, bar: Progr
                     fail(state, node_id, f"the worker reported node '{node_id}' done but its entry {key} is not in the cache", 1)
                     continue
                 execution = state.execution
-                execution.infos[node_id] = info
+                execution.found(state.frame.graph.nodes[node_id], info)
                 report = execution.reports[node_id]
                 # a computation several frames share ran once: the others read it
                 report.status = "ran" if result.get("ran") and first else "cached"

@@ -160,7 +160,44 @@ def _topological(names: list[str], parents: Mapping[str, list[str]]) -> list[str
     return order
 
 
-def _config_problems(node: RawNode, stage: Stage, file: str | None) -> list[Problem]:
+def alternatives(stage: Stage, registry: Mapping[str, Stage]) -> list[Stage]:
+    """Stages that could take ``stage``'s place: the same outputs (of related types), and like it
+    either transforming a value of an output's type or making one from other inputs."""
+
+    def related(a: type, b: type) -> bool:
+        return issubclass(a, b) or issubclass(b, a)
+
+    def transforms(candidate: Stage) -> bool:
+        return any(related(i.type, o.type) for i in candidate.inputs.values() for o in candidate.outputs.values())
+
+    return [
+        other
+        for other in registry.values()
+        if other.name != stage.name
+        and other.outputs.keys() == stage.outputs.keys()
+        and all(related(other.outputs[n].type, stage.outputs[n].type) for n in stage.outputs)
+        and transforms(other) == transforms(stage)
+    ]
+
+
+def outputs_of_type(stages: Mapping[str, Stage], wanted: type, exclude: Iterable[str] = ()) -> list[str]:
+    """Every ``node`` (or ``node.output`` of a node with several) whose output is a ``wanted``, in node order."""
+    excluded = set(exclude)
+    return [
+        node_id if len(stage.outputs) == 1 else f"{node_id}.{name}"
+        for node_id, stage in stages.items()
+        if node_id not in excluded
+        for name, port in stage.outputs.items()
+        if issubclass(port.type, wanted)
+    ]
+
+
+def _replace_hint(node_id: str, names: list[str]) -> str:
+    example = names[0] if len(names) == 1 else "STAGE"
+    return f"give node '{node_id}' another stage (--stage {node_id}={example}, or 'stage: {example}' in a graph file)"
+
+
+def _config_problems(node: RawNode, stage: Stage, file: str | None, registry: Mapping[str, Stage]) -> list[Problem]:
     try:
         stage.config.model_validate(node.config)
     except ValidationError as exc:
@@ -169,7 +206,11 @@ def _config_problems(node: RawNode, stage: Stage, file: str | None) -> list[Prob
             loc = ".".join(str(p) for p in error["loc"]) or None
             where = node.config_files.get(str(error["loc"][0]) if error["loc"] else "", file)
             if error["type"] == "extra_forbidden":
-                hint = did_you_mean(str(error["loc"][-1]), stage.config.model_fields)
+                name = str(error["loc"][-1])
+                hint = did_you_mean(name, stage.config.model_fields)
+                owners = [s.name for s in alternatives(stage, registry) if name in s.config.model_fields]
+                if not hint and owners:
+                    hint = f"; it is a field of stage {', '.join(repr(o) for o in owners)}: {_replace_hint(node.id, owners)}"
                 message = f"unknown field for stage '{stage.name}'{hint}"
             else:
                 message = f"invalid value {error.get('input')!r}: {error['msg']}"
@@ -200,7 +241,7 @@ def build_graph(raw: RawGraph, registry: Mapping[str, Stage]) -> Graph:
             problems.append(Problem(f"unknown stage '{node.stage}'{hint}", file=file, node=node.id, field="stage"))
         else:
             stages[node.id] = registry[node.stage]
-            problems += _config_problems(node, stages[node.id], file)
+            problems += _config_problems(node, stages[node.id], file, registry)
 
     edges: dict[str, dict[str, Ref]] = {}
     for node in raw.nodes.values():
@@ -236,10 +277,12 @@ def build_graph(raw: RawGraph, registry: Mapping[str, Stage]) -> Graph:
                     produced = source.outputs[output].type
                     expected = stage.inputs[port].type
                     if not issubclass(produced, expected):
+                        others = [s.name for s in alternatives(stage, registry) if s.inputs.get(port) is None or issubclass(produced, s.inputs[port].type)]
+                        hint = f"; stages that could take its place: {', '.join(others)}: {_replace_hint(node.id, others)}" if others else ""
                         problems.append(
                             Problem(
                                 f"type mismatch: '{ref}' gives {produced.type_name}, input '{port}' of stage "
-                                f"'{stage.name}' takes {expected.type_name}",
+                                f"'{stage.name}' takes {expected.type_name}{hint}",
                                 file=file,
                                 node=node.id,
                                 field=where,
@@ -249,8 +292,15 @@ def build_graph(raw: RawGraph, registry: Mapping[str, Stage]) -> Graph:
         if stage is not None:
             for port, spec in stage.inputs.items():
                 if port not in node.inputs and not spec.optional:
+                    offers = outputs_of_type(stages, spec.type, exclude=[node.id])
+                    hint = f"; connect one of {', '.join(offers)} (inputs: {{{port}: {offers[0]}}})" if offers else ""
                     problems.append(
-                        Problem(f"missing input: port '{port}' ({spec.type_label}) is not connected", file=file, node=node.id, field=f"inputs.{port}")
+                        Problem(
+                            f"missing input: port '{port}' ({spec.type_label}) is not connected{hint}",
+                            file=file,
+                            node=node.id,
+                            field=f"inputs.{port}",
+                        )
                     )
         edges[node.id] = wired
 

@@ -32,11 +32,20 @@ from typing import Any, Mapping
 import yaml
 
 from .errors import GraphError, Problem
-from .graph import Graph, RawGraph, RawNode, Ref, build_graph, did_you_mean, parse_ref, resolve_output
+from .graph import Graph, RawGraph, RawNode, Ref, build_graph, did_you_mean, outputs_of_type, parse_ref, resolve_output
 from .registry import registry as default_registry
 from .primitives import Stage, file_fields
 
-__all__ = ["load_graph", "load_raw", "apply_overrides", "parse_overrides", "drop_node", "insert_after", "set_config"]
+__all__ = [
+    "load_graph",
+    "load_raw",
+    "apply_overrides",
+    "parse_overrides",
+    "drop_node",
+    "insert_after",
+    "replace_stage",
+    "set_config",
+]
 
 TOP_KEYS = ("name", "description", "extends", "nodes", "drop", "outputs")
 NODE_KEYS = ("stage", "config", "inputs", "after")
@@ -88,8 +97,9 @@ def set_config(
     base_dir: Path,
     registry: Mapping[str, Stage],
 ) -> None:
-    """Merge ``values`` into a node's config, resolving file fields from ``base_dir``."""
+    """Merge ``values`` into a node's config, resolving file fields from ``base_dir`` (paths may be ``os.PathLike``)."""
     node = raw.nodes[node_id]
+    values = {key: os.fspath(value) if isinstance(value, os.PathLike) else value for key, value in values.items()}
     for key, value in values.items():
         node.config[key] = value
         node.config_files[key] = source
@@ -110,12 +120,76 @@ def _consumers(raw: RawGraph, node_id: str) -> list[tuple[RawNode, str, Ref]]:
     return found
 
 
+def _descendants(raw: RawGraph, node_id: str) -> set[str]:
+    found: set[str] = set()
+    pending = [node_id]
+    while pending:
+        for consumer, _, _ in _consumers(raw, pending.pop()):
+            if consumer.id not in found:
+                found.add(consumer.id)
+                pending.append(consumer.id)
+    return found
+
+
+def _sources_of(raw: RawGraph, registry: Mapping[str, Stage], node_id: str, port: str) -> list[str]:
+    """Every ``node`` or ``node.output`` that could feed ``port`` of ``node_id`` without a cycle."""
+    stage = _node_ports(raw, registry, node_id)
+    if stage is None or port not in stage.inputs:
+        return []
+    stages = {other: found for other in raw.nodes if (found := _node_ports(raw, registry, other)) is not None}
+    return outputs_of_type(stages, stage.inputs[port].type, exclude=_descendants(raw, node_id) | {node_id})
+
+
+def replace_stage(
+    raw: RawGraph,
+    node_id: str,
+    stage_name: str,
+    registry: Mapping[str, Stage],
+    *,
+    source: str,
+    base_dir: Path,
+    config: Mapping[str, Any] | None = None,
+) -> None:
+    """Give a node another stage.
+
+    Its config starts afresh (``config``, when given); the inputs whose
+    ports the new stage also has are kept, and a required input left
+    unconnected is wired to the one output in the graph of its type, when
+    there is exactly one (otherwise validation names the candidates).
+    """
+    node = raw.nodes[node_id]
+    node.stage, node.config, node.config_files = stage_name, {}, {}
+    stage = registry.get(stage_name)
+    if stage is None:
+        return  # validation reports the unknown stage, with a did-you-mean
+    node.inputs = {p: t for p, t in node.inputs.items() if p in stage.inputs}
+    for port, spec in stage.inputs.items():
+        if port not in node.inputs and not spec.optional:
+            candidates = _sources_of(raw, registry, node_id, port)
+            if len(candidates) == 1:
+                node.inputs[port] = candidates[0]
+    if config:
+        set_config(raw, node_id, config, source=source, base_dir=base_dir, registry=registry)
+
+
 def drop_node(raw: RawGraph, node_id: str, registry: Mapping[str, Stage], *, file: str | None) -> list[Problem]:
-    """Remove a node; each consumer is rewired to the dropped node's input of the same type."""
+    """Remove a node; each consumer is rewired to the dropped node's input of the same type.
+
+    A dropped output of the graph is replaced by the node its input came
+    from when that input has the type of its only output (dropping a
+    filter keeps its input as the output).
+    """
     if node_id not in raw.nodes:
         return [Problem(f"cannot drop unknown node{did_you_mean(node_id, raw.nodes)}", file=file, node=node_id, field="drop")]
     dropped = raw.nodes[node_id]
     stage = _node_ports(raw, registry, node_id)
+    successor = None
+    if stage is not None and len(stage.outputs) == 1:
+        out_type = next(iter(stage.outputs.values())).type
+        successor = next(
+            (parse_ref(t).node for p, t in dropped.inputs.items() if parse_ref(t) and p in stage.inputs and issubclass(stage.inputs[p].type, out_type)),
+            None,
+        )
     problems = []
     for consumer, port, ref in _consumers(raw, node_id):
         if stage is None:
@@ -143,7 +217,8 @@ def drop_node(raw: RawGraph, node_id: str, registry: Mapping[str, Stage], *, fil
         consumer.inputs[port] = replacement
     del raw.nodes[node_id]
     if raw.outputs is not None:
-        raw.outputs = [n for n in raw.outputs if n != node_id]
+        kept = [successor if n == node_id else n for n in raw.outputs]
+        raw.outputs = [n for i, n in enumerate(kept) if n is not None and n not in kept[:i]]
     return problems
 
 
@@ -249,10 +324,7 @@ def _load_raw(path: Path, registry: Mapping[str, Stage], _chain: tuple[Path, ...
         if existing is None:
             raw.nodes[node_id] = RawNode(node_id, stage_name, file=file)
         elif stage_name is not None and stage_name != existing.stage:
-            existing.stage, existing.config, existing.config_files = stage_name, {}, {}
-            new_stage = registry.get(stage_name)
-            if new_stage is not None:
-                existing.inputs = {p: t for p, t in existing.inputs.items() if p in new_stage.inputs}
+            replace_stage(raw, node_id, stage_name, registry, source=file, base_dir=path.parent)
         node = raw.nodes[node_id]
         node.file = file
         inputs = _expect_mapping(spec.get("inputs"), file, node_id, "inputs", problems)
@@ -281,10 +353,23 @@ def _load_raw(path: Path, registry: Mapping[str, Stage], _chain: tuple[Path, ...
     return raw, problems
 
 
-def parse_overrides(items: list[str]) -> dict[str, Any]:
-    """``["node.field=value", ...]`` to a dict; values parsed as YAML scalars or lists."""
+STAGE_FIELD = "stage"
+
+
+def parse_overrides(items: list[str], stages: list[str] | None = None) -> dict[str, Any]:
+    """``["node.field=value", ...]`` to a dict; values parsed as YAML scalars or lists.
+
+    ``stages`` are ``"node=stage"`` items (``--stage``): the same as
+    ``node.stage=stage``, which gives the node another stage.
+    """
     overrides: dict[str, Any] = {}
     problems = []
+    for item in stages or []:
+        node_id, sep, name = item.partition("=")
+        if not sep or not node_id.strip() or not name.strip():
+            problems.append(Problem(f"expected NODE=STAGE, got {item!r}", file="--stage"))
+            continue
+        overrides[f"{node_id.strip()}.{STAGE_FIELD}"] = name.strip()
     for item in items:
         key, sep, text = item.partition("=")
         if not sep or "." not in key:
@@ -300,15 +385,27 @@ def parse_overrides(items: list[str]) -> dict[str, Any]:
 
 
 def apply_overrides(raw: RawGraph, overrides: Mapping[str, Any], registry: Mapping[str, Stage], *, source: str = COMMAND_LINE) -> None:
-    """Set ``{"node.field": value}`` (``node.field.sub`` sets inside a mapping field)."""
+    """Set ``{"node.field": value}`` (``node.field.sub`` sets inside a mapping field).
+
+    ``{"node.stage": name}`` gives the node another stage (see
+    :func:`replace_stage`); stages are replaced before any field is set,
+    so the fields set belong to the new stage whatever the order.
+    """
     problems = []
-    for key, value in overrides.items():
+    items = sorted(overrides.items(), key=lambda item: item[0].partition(".")[2] != STAGE_FIELD)
+    for key, value in items:
         node_id, _, path = key.partition(".")
         if node_id not in raw.nodes:
             problems.append(Problem(f"unknown node{did_you_mean(node_id, raw.nodes)}", file=source, node=node_id, field=path or None))
             continue
         if not path:
             problems.append(Problem("name a field: NODE.FIELD=VALUE", file=source, node=node_id))
+            continue
+        if path == STAGE_FIELD:
+            if not isinstance(value, str) or not value:
+                problems.append(Problem(f"a stage name is expected, got {value!r}", file=source, node=node_id, field=STAGE_FIELD))
+            elif value != raw.nodes[node_id].stage:
+                replace_stage(raw, node_id, value, registry, source=source, base_dir=Path.cwd())
             continue
         head, *rest = path.split(".")
         if rest:
@@ -331,8 +428,9 @@ def load_graph(
 ) -> Graph:
     """Load, compose, override and validate a graph file.
 
-    ``overrides`` maps ``"node.field"`` to a value, as ``--set`` does.
-    Raises :class:`~dagpipe.errors.GraphError` listing every problem.
+    ``overrides`` maps ``"node.field"`` to a value, as ``--set`` does
+    (``"node.stage"`` to a stage name, as ``--stage`` does). Raises
+    :class:`~dagpipe.errors.GraphError` listing every problem.
     """
     registry = default_registry() if registry is None else registry
     raw, problems = _load_raw(Path(path), registry, ())

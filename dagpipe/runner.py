@@ -12,7 +12,9 @@ import json
 import logging
 import os
 import platform
+import threading
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from functools import lru_cache
 from importlib import metadata
@@ -52,9 +54,13 @@ class NodeReport:
     seconds: float = 0.0
     key: str | None = None
     reason: str = ""
+    warnings: tuple[str, ...] = ()  # what the stage warned of when it computed this output
 
     def as_json(self) -> dict[str, Any]:
-        return {"id": self.id, "stage": self.stage, "status": self.status, "seconds": round(self.seconds, 6), "reason": self.reason}
+        record = {"id": self.id, "stage": self.stage, "status": self.status, "seconds": round(self.seconds, 6), "reason": self.reason}
+        if self.warnings:
+            record["warnings"] = list(self.warnings)
+        return record
 
 
 def explain(parts: KeyParts, record: Mapping[str, Any] | None, graph: Graph, node: Node) -> str:
@@ -102,6 +108,11 @@ class RunResult:
     @property
     def keys(self) -> dict[str, str | None]:
         return {k: r.key for k, r in self.reports.items()}
+
+    @property
+    def warnings(self) -> dict[str, tuple[str, ...]]:
+        """The warnings of each node that has some (kept with its cache entry, so cached nodes have them too)."""
+        return {k: r.warnings for k, r in self.reports.items() if r.warnings}
 
     def output(self, node_id: str, port: str | None = None) -> Any:
         """The value of a node's output (its only output when ``port`` is None)."""
@@ -153,6 +164,16 @@ class _Execution:
     def _located(self, node: Node, exc: InputError) -> InputError:
         return exc.located(node=node.id, graph=node.file or self.graph.file)
 
+    def found(self, node: Node, info: EntryInfo) -> None:
+        """Take the node's entry, and repeat what its stage warned of when it computed it."""
+        self.infos[node.id] = info
+        report = self.reports.get(node.id)
+        warnings = tuple(info.provenance.get("warnings") or ())
+        if report is not None:
+            report.warnings = warnings
+        for message in warnings:
+            log.warning("%s: node '%s' (stage '%s'): %s", self.graph.name, node.id, node.stage.name, message)
+
     def key_for(self, node: Node) -> KeyParts:
         inputs = {port: self.infos[ref.node].digest(ref.output or "") for port, ref in node.inputs.items()}
         try:
@@ -183,7 +204,7 @@ class _Execution:
     def compute(self, node: Node, parts: KeyParts, reason: str) -> None:
         inputs = {port: self.value(ref.node, ref.output or "") for port, ref in node.inputs.items()}
         info, outputs, seconds = compute_entry(self.store, node, parts, inputs, graph_name=self.graph.name, graph_file=self.graph.file)
-        self.infos[node.id] = info
+        self.found(node, info)
         if info.created:
             self.created.append(info.key)
         for port, value in outputs.items():
@@ -204,12 +225,12 @@ class _Execution:
         if own is None or own.get("key") != parts.key:
             self.records[node.id] = parts.as_record()
         report = NodeReport(node.id, node.stage.name, "cached", key=parts.key)
+        self.reports[node.id] = report
         if info is None:
             report.status = "running"
             report.reason = explain(parts, own or self.store.last_run(self.graph.name, node.id), self.graph, node)
         else:
-            self.infos[node.id] = info
-        self.reports[node.id] = report
+            self.found(node, info)
         return info, report
 
     def commit(self) -> None:
@@ -265,7 +286,8 @@ def compute_entry(
     arguments = {port: inputs.get(port) for port in node.stage.inputs}
     start = time.perf_counter()
     try:
-        outputs = node.stage(node.config, **arguments)
+        with _stage_warnings() as warnings:
+            outputs = node.stage(node.config, **arguments)
     except InputError as exc:
         raise exc.located(node=node.id, graph=node.file or graph_file) from None
     except DagpipeError:
@@ -285,8 +307,36 @@ def compute_entry(
         "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "seconds": seconds,
         "host": platform.node(),
+        "warnings": warnings,
     }
     return store.put(parts.key, outputs, provenance), outputs, seconds
+
+
+class _Collector(logging.Handler):
+    def __init__(self) -> None:
+        super().__init__(logging.WARNING)
+        self.thread = threading.get_ident()
+        self.messages: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        if record.thread == self.thread and not record.name.startswith("dagpipe"):
+            self.messages.append(record.getMessage())
+
+
+@contextmanager
+def _stage_warnings():
+    """The warnings a stage logs while it runs (on any logger but dagpipe's, in this thread).
+
+    They are kept with the entry, so that a cached result repeats them,
+    and reported located at the node instead of bare.
+    """
+    collector = _Collector()
+    root = logging.getLogger()
+    root.addHandler(collector)
+    try:
+        yield collector.messages
+    finally:
+        root.removeHandler(collector)
 
 
 def _prepare(graph: Graph, targets: Iterable[str] | None) -> list[str]:

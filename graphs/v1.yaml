@@ -4,17 +4,17 @@ description: >
   per-branch depth, point clouds and geometry, no refinement.
 nodes:
   stereo:
-    stage: stereo
-    config: {sample: synthetic, seed: 0, scale: 1.0}
+    stage: synthetic_scene  # your own pair: --stage stereo=stereo_files (see graphs/examples/own_data.yaml)
+    config: {seed: 0, scale: 1.0}
   disparity:
     stage: sgbm
     inputs: {stereo: stereo.pair}
-    config: {num_disparities: 128, block_size: 5, mode: sgbm_3way}
+    config: {num_disparities: auto, block_size: 5, mode: sgbm_3way}
   depth:
     stage: depth
     inputs: {disparity: disparity, stereo: stereo.pair}
   segment:
-    stage: scene_masks
+    stage: scene_masks  # your own masks: --stage segment=masks_from_file --set segment.path=FILE
     inputs: {truth: stereo.truth}
   score_filter:
     stage: score_filter
@@ -36,7 +36,12 @@ nodes:
       stereo: stereo.pair
   metrics:
     stage: metrics
-    inputs: {branch_depths: branch_depth, truth: stereo.truth, geometry: branch_geometry}
+    inputs:
+      branch_depths: branch_depth
+      truth: stereo.truth
+      geometry: branch_geometry
+      disparity: disparity
+      segments: segment  # the segmenter's masks: each branch's true instance is judged on them
   figures:
     stage: figures
     inputs:
@@ -47,4 +52,4 @@ nodes:
       after: branch_depth
       clouds: point_cloud
       geometry: branch_geometry
-outputs: [depth, score_filter, point_cloud, branch_geometry, metrics, figures]
+outputs: [disparity, depth, score_filter, branch_depth, point_cloud, branch_geometry, metrics, figures]

@@ -17,4 +17,4 @@ nodes:
     stage: overlap_resolve
     after: component_clean
     inputs: {stereo: stereo.pair}
-outputs: [depth, overlap_resolve, point_cloud, branch_geometry, metrics, figures]
+outputs: [disparity, depth, overlap_resolve, branch_depth, point_cloud, branch_geometry, metrics, figures]

@@ -20,3 +20,4 @@ nodes:
     config: {window: 5}
   figures:
     inputs: {before: branch_depth}  # histograms before the depth stages (kept by the inserts above)
+outputs: [disparity, depth, overlap_resolve, median_smooth, point_cloud, branch_geometry, metrics, figures]

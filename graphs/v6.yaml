@@ -27,3 +27,4 @@ nodes:
     config: {alpha_d: 1.5, sigma_s: 7.0}
   figures:
     inputs: {before: branch_depth}  # histograms before the depth stages (kept by the inserts above)
+outputs: [disparity, depth, overlap_resolve, adaptive_bilateral, point_cloud, branch_geometry, metrics, figures]

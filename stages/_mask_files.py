@@ -1,24 +1,33 @@
 """Instance-mask sets read from and written to files.
 
-A mask set is ``(masks, scores)``: ``masks`` a ``(K, H, W)`` bool array, one
-instance per slice, and ``scores`` a ``(K,)`` float32 array of confidences
-in [0, 1]. Three file formats hold one:
+A mask set is ``(masks, scores, ids)``: ``masks`` a ``(K, H, W)`` bool
+array, one instance per slice, ``scores`` a ``(K,)`` float32 array of
+confidences in [0, 1], and ``ids`` a ``(K,)`` int32 array of the instance
+ids the file gives them (kept through the pipeline, so a branch keeps its
+number in metrics, point-cloud files and figures). Three file formats hold
+one:
 
 ``.json``
-    COCO run-length encoding [Lin14]_: a list of annotations, or a COCO dict
-    with ``"annotations"`` (and optionally one ``"images"`` entry giving
+    COCO [Lin14]_: a list of annotations, or a COCO dict with
+    ``"annotations"`` (and optionally one ``"images"`` entry giving
     ``height``/``width``, which fixes the size when there are no
-    annotations). Each annotation has ``segmentation = {"size": [h, w],
-    "counts": ...}`` with compressed (str) or uncompressed (list) counts and
-    an optional ``score``.
+    annotations and is needed for polygons). Each annotation's
+    ``segmentation`` is run-length encoded, ``{"size": [h, w], "counts":
+    ...}`` with compressed (str) or uncompressed (list) counts, or a list of
+    polygons ``[[x0, y0, x1, y1, ...], ...]`` rasterised as COCO does; an
+    optional ``score``; and an optional ``id`` (every annotation has one, or
+    none has and they are numbered 1, 2, ...).
 ``.png``
-    An instance-label image, 8- or 16-bit: 0 is background, every other
-    value one mask, in increasing value order. A label image cannot hold
-    overlapping masks. Scores come from an optional sidecar
-    ``<stem>.scores.json`` (a JSON list, one score per label in increasing
-    label order), else ``default_score``.
+    An instance-label image: 8- or 16-bit grayscale, or a palette
+    (indexed-colour) PNG whose indices are the labels. Every label not in
+    ``ignore_labels`` (0, the background, by default; Pascal VOC's void
+    border is 255) is one mask whose id is the label, in increasing order.
+    A label image cannot hold overlapping masks. Scores come from an
+    optional sidecar ``<stem>.scores.json`` (a JSON list, one score per
+    label in increasing label order), else ``default_score``.
 ``.npz``
-    Arrays ``masks`` (K, H, W) of bool or 0/1, and optional ``scores`` (K,).
+    Arrays ``masks`` (K, H, W) of bool or 0/1, optional ``scores`` (K,) and
+    optional ``ids`` (K,) of distinct non-negative integers.
 
 Errors in a file raise :class:`dagpipe.errors.InputError` with the file and,
 as ``field``, the part of the file at fault.
@@ -32,6 +41,7 @@ References
 from __future__ import annotations
 
 import json
+import logging
 import os
 import secrets
 import zipfile
@@ -49,6 +59,9 @@ from ._stereo_io import _check_int, _check_readable_file
 __all__ = ["read_masks", "write_coco_rle", "write_label_png"]
 
 _SUFFIXES = (".json", ".png", ".npz")
+_MAX_ID = 2**31 - 1
+
+log = logging.getLogger(__name__)
 
 
 def _check_score_array(scores: np.ndarray, count: int) -> str | None:
@@ -118,6 +131,37 @@ def _rle_counts(counts: str) -> list[int] | None:
     return values if shift == 0 else None
 
 
+def _decode_polygons(polygons: list[Any], frame: tuple[int, int] | None, *, file: Path, field: str) -> np.ndarray:
+    """COCO polygons ``[[x0, y0, x1, y1, ...], ...]`` as an (h, w) bool mask, rasterised as COCO does.
+
+    pycocotools turns them into one RLE (``frPyObjects`` and ``merge``),
+    which is then decoded and checked like any RLE.
+    """
+    if frame is None:
+        raise InputError(
+            "polygon segmentations need the image size: add an 'images' entry with height "
+            "and width (a COCO dict), or read the file for a known image.",
+            field=field,
+            file=str(file),
+        )
+    if not polygons or not all(
+        isinstance(polygon, list)
+        and len(polygon) >= 6
+        and len(polygon) % 2 == 0
+        and all(isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) for v in polygon)
+        for polygon in polygons
+    ):
+        raise InputError(
+            "polygons must be lists of at least three x, y pairs of finite numbers, "
+            f"[[x0, y0, x1, y1, x2, y2, ...], ...]; got {polygons!r:.80}.",
+            field=field,
+            file=str(file),
+        )
+    height, width = frame
+    rle = coco_mask.merge(coco_mask.frPyObjects([list(map(float, p)) for p in polygons], height, width))
+    return _decode_rle({"size": [height, width], "counts": rle["counts"].decode("ascii")}, file=file, field=field)
+
+
 def _decode_rle(segmentation: Any, *, file: Path, field: str) -> np.ndarray:
     """One COCO RLE segmentation as an (h, w) bool mask, or InputError.
 
@@ -129,10 +173,9 @@ def _decode_rle(segmentation: Any, *, file: Path, field: str) -> np.ndarray:
     anyway, and expanding them is one ``np.repeat``.
     """
     if not isinstance(segmentation, dict):
-        kind = "polygons" if isinstance(segmentation, list) else type(segmentation).__name__
         raise InputError(
-            f"the segmentation must be an RLE dict {{'size': [h, w], 'counts': ...}}, got "
-            f"{kind}; export the masks as RLE.",
+            "the segmentation must be an RLE dict {'size': [h, w], 'counts': ...} or a list of "
+            f"polygons, got {type(segmentation).__name__}.",
             field=field,
             file=str(file),
         )
@@ -180,7 +223,40 @@ def _image_frame(image: Any, *, file: Path) -> tuple[int, int]:
     return size
 
 
-def _read_coco(path: Path, default_score: float) -> tuple[list[np.ndarray], list[float], Any]:
+def _annotation_ids(annotations: list[dict[str, Any]], *, file: Path) -> np.ndarray:
+    """The annotations' ``id`` values (all or none given; none: 1, 2, ...), checked distinct."""
+    given = ["id" in a for a in annotations]
+    if not any(given):
+        return np.arange(1, len(annotations) + 1, dtype=np.int32)
+    if not all(given):
+        missing = given.index(False)
+        raise InputError(
+            "some annotations have an 'id' and some do not; give every annotation an id, or none "
+            "(then they are numbered 1, 2, ...).",
+            field=f"annotations[{missing}].id",
+            file=str(file),
+        )
+    return _checked_ids([a["id"] for a in annotations], len(annotations), file=file, field="annotations.id")
+
+
+def _checked_ids(values: Any, count: int, *, file: Path, field: str) -> np.ndarray:
+    """Instance ids as int32: ``count`` distinct integers in [0, 2^31)."""
+    if not isinstance(values, (list, np.ndarray)) or any(isinstance(v, (bool, str, float)) or v is None for v in list(values)):
+        raise InputError(f"ids must be integers, got {values!r:.80}.", field=field, file=str(file))
+    ids = np.asarray(values)
+    if ids.shape != (count,) or (ids.size and (ids.dtype.kind not in "iu" or ids.min() < 0 or ids.max() > _MAX_ID)):
+        raise InputError(
+            f"there must be one non-negative integer id per mask ({count}), got {values!r:.80}.",
+            field=field,
+            file=str(file),
+        )
+    unique, counts = np.unique(ids, return_counts=True)
+    if (counts > 1).any():
+        raise InputError(f"id {int(unique[counts > 1][0])} is given to two masks; ids must be distinct.", field=field, file=str(file))
+    return ids.astype(np.int32)
+
+
+def _read_coco(path: Path, default_score: float, image_shape: tuple[int, int] | None) -> tuple[list[np.ndarray], list[float], np.ndarray, Any]:
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
@@ -208,53 +284,80 @@ def _read_coco(path: Path, default_score: float) -> tuple[list[np.ndarray], list
     else:
         raise InputError(
             "the JSON must be a list of COCO annotations or a COCO dict with "
-            "'annotations'; re-export the masks as COCO RLE.",
+            "'annotations'; re-export the masks.",
             file=str(path),
         )
-    masks, scores = [], []
     for index, annotation in enumerate(annotations):
-        field = f"annotations[{index}]"
         if not isinstance(annotation, dict) or "segmentation" not in annotation:
             raise InputError(
                 "each annotation must be a dict with a 'segmentation'.",
-                field=field,
+                field=f"annotations[{index}]",
                 file=str(path),
             )
-        mask = _decode_rle(annotation["segmentation"], file=path, field=f"{field}.segmentation")
+    ids = _annotation_ids(annotations, file=path)
+    masks, scores = [], []
+    for index, annotation in enumerate(annotations):
+        field = f"annotations[{index}].segmentation"
+        segmentation = annotation["segmentation"]
+        if isinstance(segmentation, list):
+            mask = _decode_polygons(segmentation, frame or image_shape, file=path, field=field)
+        else:
+            mask = _decode_rle(segmentation, file=path, field=field)
         if frame is not None and mask.shape != tuple(frame):
             raise InputError(
                 f"the mask is {mask.shape[0]}x{mask.shape[1]} (HxW) but the file's image "
                 f"is {frame[0]}x{frame[1]}; all masks must share the image's size.",
-                field=f"{field}.segmentation",
+                field=field,
                 file=str(path),
             )
         frame = mask.shape
         masks.append(mask)
         scores.append(annotation.get("score", default_score))
-    return masks, scores, frame
+    return masks, scores, ids, frame
 
 
-def _read_png(path: Path, default_score: float) -> tuple[np.ndarray, list[float], tuple[int, int]]:
-    labels = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if labels is None:
+def _png_labels(path: Path) -> np.ndarray:
+    """The integer labels of a grayscale or palette PNG (a palette PNG's indices, not its colours)."""
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as image:
+            mode = image.mode
+            if mode not in ("1", "L", "P", "I", "I;16", "I;16B", "I;16L"):
+                raise InputError(
+                    f"a label image must be grayscale (8- or 16-bit) or a palette PNG of label indices, "
+                    f"got a {mode} image with {len(image.getbands())} channel(s); save one integer label "
+                    "per pixel (colour-coded masks are not label images).",
+                    file=str(path),
+                )
+            labels = np.asarray(image)
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
         raise InputError(
-            "the file is not a PNG image OpenCV can decode; re-export the label image.",
+            f"the file is not a PNG image that can be decoded ({exc}); re-export the label image.",
             file=str(path),
+        ) from None
+    if labels.dtype == bool:
+        labels = labels.astype(np.uint8)
+    if labels.ndim != 2 or labels.dtype.kind not in "iu" or (labels.size and labels.min() < 0):
+        raise InputError(f"the label image holds no non-negative integer labels ({labels.dtype}).", file=str(path))
+    if mode == "P" and (labels == 255).any():
+        log.warning(
+            "%s: label 255 of the palette image is read as a mask; if it is a void border "
+            "(Pascal VOC), add 255 to the masks' ignore_labels",
+            path.name,
         )
-    if labels.ndim != 2 or labels.dtype not in (np.uint8, np.uint16):
-        channels = 1 if labels.ndim == 2 else labels.shape[2]
-        raise InputError(
-            "a label image must be single-channel 8- or 16-bit, got "
-            f"{channels} channel(s) of {labels.dtype}; save one integer label per pixel "
-            "as a grayscale PNG (palette or colour PNGs are not label images).",
-            file=str(path),
-        )
+    return labels
+
+
+def _read_png(path: Path, default_score: float, ignore_labels: tuple[int, ...]) -> tuple[np.ndarray, list[float], np.ndarray, tuple[int, int]]:
+    labels = _png_labels(path)
     values = np.unique(labels)
-    values = values[values != 0]
+    values = values[~np.isin(values, ignore_labels)]
     masks = labels[None] == values[:, None, None]
+    ids = _checked_ids(values, len(values), file=path, field="labels")
     sidecar = path.with_suffix(".scores.json")
     if not sidecar.exists():
-        return masks, [default_score] * len(values), labels.shape
+        return masks, [default_score] * len(values), ids, labels.shape
     try:
         scores = json.loads(sidecar.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError):
@@ -268,10 +371,10 @@ def _read_png(path: Path, default_score: float) -> tuple[np.ndarray, list[float]
             f"'{path.name}' in increasing label order; fix or delete it.",
             file=str(sidecar),
         )
-    return masks, _scores_from(scores, len(values), file=sidecar, field="scores"), labels.shape
+    return masks, _scores_from(scores, len(values), file=sidecar, field="scores"), ids, labels.shape
 
 
-def _read_npz(path: Path, default_score: float) -> tuple[np.ndarray, Any, tuple[int, int]]:
+def _read_npz(path: Path, default_score: float) -> tuple[np.ndarray, Any, np.ndarray, tuple[int, int]]:
     try:
         with np.load(path, allow_pickle=False) as archive:
             arrays = {name: archive[name] for name in archive.files}
@@ -306,7 +409,11 @@ def _read_npz(path: Path, default_score: float) -> tuple[np.ndarray, Any, tuple[
             )
         masks = masks.astype(bool)
     scores = arrays.get("scores", [default_score] * masks.shape[0])
-    return masks, scores, masks.shape[1:]
+    if "ids" in arrays:
+        ids = _checked_ids(arrays["ids"], masks.shape[0], file=path, field="ids")
+    else:
+        ids = np.arange(1, masks.shape[0] + 1, dtype=np.int32)
+    return masks, scores, ids, masks.shape[1:]
 
 
 def read_masks(
@@ -314,8 +421,9 @@ def read_masks(
     *,
     image_shape: tuple[int, int] | None = None,
     default_score: float = 1.0,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Read a mask set from a COCO RLE ``.json``, label ``.png`` or ``.npz`` file.
+    ignore_labels: tuple[int, ...] = (0,),
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Read a mask set from a COCO ``.json``, label ``.png`` or ``.npz`` file.
 
     Parameters
     ----------
@@ -326,6 +434,8 @@ def read_masks(
         must have this size, and an empty set is returned as ``(0, H, W)``.
     default_score : float, optional
         Score of masks whose file gives none, in [0, 1].
+    ignore_labels : tuple of int, optional
+        Label values of a PNG that are not masks (background, void).
 
     Returns
     -------
@@ -333,6 +443,9 @@ def read_masks(
         The masks in file order (label order for a PNG); K may be 0.
     scores : (K,) ndarray of float32
         Their scores.
+    ids : (K,) ndarray of int32
+        Their ids: COCO annotation ids, PNG labels, the ``.npz``'s ``ids``,
+        else 1, 2, ... in file order.
 
     Raises
     ------
@@ -356,12 +469,12 @@ def read_masks(
     _check_readable_file(path, field=None, what="masks")
     suffix = path.suffix.lower()
     if suffix == ".json":
-        mask_list, scores, frame = _read_coco(path, default_score)
+        mask_list, scores, ids, frame = _read_coco(path, default_score, image_shape)
         masks = np.stack(mask_list) if mask_list else None
     elif suffix == ".png":
-        masks, scores, frame = _read_png(path, default_score)
+        masks, scores, ids, frame = _read_png(path, default_score, tuple(ignore_labels))
     elif suffix == ".npz":
-        masks, scores, frame = _read_npz(path, default_score)
+        masks, scores, ids, frame = _read_npz(path, default_score)
     else:
         raise InputError(
             f"unknown mask file type '{path.suffix}'; use one of {', '.join(_SUFFIXES)}.",
@@ -380,10 +493,11 @@ def read_masks(
     if masks is None:
         masks = np.zeros((0, *frame), dtype=bool)
     scores = _scores_from(scores, masks.shape[0], file=path, field="scores")
-    return np.ascontiguousarray(masks), scores
+    return np.ascontiguousarray(masks), scores, ids
 
 
-def _check_mask_set(masks: np.ndarray, scores: np.ndarray | None) -> None:
+def _check_mask_set(masks: np.ndarray, scores: np.ndarray | None, ids: np.ndarray | None, *, min_id: int = 0) -> np.ndarray:
+    """Check a mask set to write; return its ids (1, 2, ... when None)."""
     if not isinstance(masks, np.ndarray) or masks.ndim != 3 or masks.dtype != bool:
         raise ValueError(
             "masks must be a (K, H, W) bool array, got "
@@ -394,6 +508,12 @@ def _check_mask_set(masks: np.ndarray, scores: np.ndarray | None) -> None:
         problem = _check_score_array(np.asarray(scores), masks.shape[0])
         if problem:
             raise ValueError(problem)
+    if ids is None:
+        return np.arange(1, masks.shape[0] + 1)
+    ids = np.asarray(ids)
+    if ids.shape != (masks.shape[0],) or ids.dtype.kind not in "iu" or (ids.size and ids.min() < min_id) or np.unique(ids).size != ids.size:
+        raise ValueError(f"ids must be {masks.shape[0]} distinct integers >= {min_id}, got {ids!r}")
+    return ids
 
 
 def _write_atomic(path: Path, data: bytes) -> None:
@@ -414,7 +534,7 @@ def _write_atomic(path: Path, data: bytes) -> None:
         raise
 
 
-def write_coco_rle(path: str | os.PathLike[str], masks: np.ndarray, scores: np.ndarray) -> Path:
+def write_coco_rle(path: str | os.PathLike[str], masks: np.ndarray, scores: np.ndarray, ids: np.ndarray | None = None) -> Path:
     """Write a mask set as a COCO RLE JSON file.
 
     Parameters
@@ -425,6 +545,8 @@ def write_coco_rle(path: str | os.PathLike[str], masks: np.ndarray, scores: np.n
         The masks; they may overlap.
     scores : (K,) array_like of float
         Their scores in [0, 1].
+    ids : (K,) array_like of int, optional
+        Their distinct ids, written as the annotations' ``id`` (default 1, 2, ...).
 
     Returns
     -------
@@ -437,9 +559,9 @@ def write_coco_rle(path: str | os.PathLike[str], masks: np.ndarray, scores: np.n
     an empty set keeps it) and one annotation per mask with compressed
     string counts and its score. Scores are stored as the decimal form of
     their float32 value, so :func:`read_masks` returns the same masks and
-    scores bit for bit.
+    scores bit for bit, with the same ids.
     """
-    _check_mask_set(masks, scores)
+    ids = _check_mask_set(masks, scores, ids)
     count, height, width = masks.shape
     # pycocotools encodes an (H, W, K) Fortran-ordered uint8 stack.
     encoded = (
@@ -449,12 +571,12 @@ def write_coco_rle(path: str | os.PathLike[str], masks: np.ndarray, scores: np.n
     )
     annotations = [
         {
-            "id": index,
+            "id": int(mask_id),
             "image_id": 0,
             "segmentation": {"size": [height, width], "counts": rle["counts"].decode("ascii")},
             "score": float(np.float32(score)),
         }
-        for index, (rle, score) in enumerate(zip(encoded, np.asarray(scores)))
+        for mask_id, rle, score in zip(ids, encoded, np.asarray(scores))
     ]
     document = {
         "images": [{"id": 0, "height": height, "width": width}],
@@ -466,7 +588,7 @@ def write_coco_rle(path: str | os.PathLike[str], masks: np.ndarray, scores: np.n
 
 
 def write_label_png(
-    path: str | os.PathLike[str], masks: np.ndarray, *, scores: np.ndarray | None = None
+    path: str | os.PathLike[str], masks: np.ndarray, *, ids: np.ndarray | None = None, scores: np.ndarray | None = None
 ) -> Path:
     """Write a mask set as an instance-label PNG.
 
@@ -475,9 +597,13 @@ def write_label_png(
     path : str or path-like
         Target ``.png`` file; its directory must exist.
     masks : (K, H, W) ndarray of bool
-        The masks, K <= 65535. Mask ``k`` gets label ``k + 1``.
+        The masks.
+    ids : (K,) array_like of int, optional
+        Their distinct ids in [1, 65535], the labels written (default 1, 2, ...;
+        0 is the background).
     scores : (K,) array_like of float, optional
-        If given, also written to the sidecar ``<stem>.scores.json``.
+        If given, also written to the sidecar ``<stem>.scores.json`` (in
+        increasing label order).
 
     Returns
     -------
@@ -486,24 +612,24 @@ def write_label_png(
 
     Notes
     -----
-    The image is 8-bit when K <= 255, else 16-bit. A label image holds one
-    label per pixel, so it cannot represent overlaps: where masks overlap
-    the higher-index mask wins, and a mask covered entirely by later ones
-    (or empty) is lost. Disjoint non-empty masks read back exactly.
+    The image is 8-bit when every id is at most 255, else 16-bit. A label
+    image holds one label per pixel, so it cannot represent overlaps: where
+    masks overlap the higher id wins, and a mask covered entirely by others
+    (or empty) is lost. Disjoint non-empty masks read back exactly, with
+    their ids.
     """
-    _check_mask_set(masks, scores)
-    count = masks.shape[0]
-    if count > 65535:
-        raise ValueError(f"masks must hold at most 65535 masks for a 16-bit PNG, got {count}")
-    dtype = np.uint8 if count <= 255 else np.uint16
-    labels = np.arange(1, count + 1, dtype=dtype)[:, None, None]
+    ids = _check_mask_set(masks, scores, ids, min_id=1)
+    if ids.size and ids.max() > 65535:
+        raise ValueError(f"ids must be at most 65535 for a 16-bit PNG, got {int(ids.max())}")
+    dtype = np.uint8 if not ids.size or ids.max() <= 255 else np.uint16
+    labels = ids.astype(dtype)[:, None, None]
     image = (masks * labels).max(axis=0, initial=0).astype(dtype)
     ok, encoded = cv2.imencode(".png", image)
     if not ok:
         raise RuntimeError("OpenCV failed to encode the label image as PNG")
     path = Path(path)
     if scores is not None:
-        sidecar = [float(np.float32(s)) for s in np.asarray(scores)]
+        sidecar = [float(np.float32(s)) for s in np.asarray(scores)[np.argsort(ids)]]
         _write_atomic(path.with_suffix(".scores.json"), json.dumps(sidecar).encode("utf-8"))
     _write_atomic(path, encoded.tobytes())
     return path

@@ -1,4 +1,4 @@
-"""Stereo inputs: images, calibration and a classical SGBM disparity.
+"""Stereo images, a classical SGBM disparity, and checks of what a matcher found.
 
 The readers turn user files into plain arrays and dicts and raise
 :class:`dagpipe.errors.InputError` naming the field and file when a file is
@@ -8,32 +8,28 @@ when the programmer passes a bad option.
 
 from __future__ import annotations
 
-import difflib
 import math
 import os
-import re
 from pathlib import Path
 from typing import Literal
 
 import cv2
 import numpy as np
-import yaml
 
 from dagpipe.errors import InputError
 
 __all__ = [
-    "CALIBRATION_KEYS",
-    "check_calibration",
     "check_pair",
-    "dataset_pairs",
-    "read_calibration",
+    "disparity_warnings",
+    "disparity_signs",
     "read_image",
+    "resize_image",
+    "scaled_size",
     "sgbm_disparity",
 ]
 
 SgbmMode = Literal["sgbm", "hh", "sgbm_3way", "hh4"]
 
-CALIBRATION_KEYS = ("fx", "fy", "cx", "cy", "baseline_mm", "doffs")
 
 _SGBM_MODES = {
     "sgbm": cv2.STEREO_SGBM_MODE_SGBM,
@@ -42,7 +38,6 @@ _SGBM_MODES = {
     "hh4": cv2.STEREO_SGBM_MODE_HH4,
 }
 _DOWNSCALES = (1, 2, 4)
-_MAPPING_SUFFIXES = (".yaml", ".yml", ".json")
 
 
 def _check_int(name: str, value: object, *, minimum: int | None = None) -> int:
@@ -89,76 +84,6 @@ def _check_readable_file(path: Path, *, field: str | None, what: str) -> None:
             field=field,
             file=str(path),
         ) from None
-
-
-def _natural_key(text: str) -> list[object]:
-    return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", text)]
-
-
-def dataset_pairs(dataset: str | os.PathLike[str], left_pattern: str, right_pattern: str, frame_glob: str = "*") -> list[tuple[str, Path, Path]]:
-    """The ``(frame name, left, right)`` image pairs of a dataset folder or list file.
-
-    A folder: every left image matching ``left_pattern`` (a path relative to
-    the folder with ``{frame}`` for the frame name, e.g. ``{frame}_left.png``
-    or ``left/{frame}.png``), whose frame name matches ``frame_glob``, pairs
-    with ``right_pattern`` formatted with the same name; frames come in
-    natural order of their names. A list file: one ``LEFT RIGHT [NAME]`` per
-    line (``#`` starts a comment; paths relative to the list file; the name
-    defaults to the left file's stem).
-    """
-    root = Path(dataset)
-    if not root.exists():
-        raise InputError("the dataset does not exist; give a folder of image pairs or a list file", field="dataset", file=str(root))
-    if root.is_file():
-        return _listed_pairs(root)
-    for name, pattern in (("left_pattern", left_pattern), ("right_pattern", right_pattern)):
-        if pattern.count("{frame}") != 1:
-            raise InputError(f"must contain '{{frame}}' once, got {pattern!r}", field=name)
-    head, tail = left_pattern.split("{frame}")
-    matcher = re.compile(re.escape(head) + r"(?P<frame>.+?)" + re.escape(tail) + r"\Z")
-    pairs = []
-    for left in root.glob(left_pattern.replace("{frame}", frame_glob)):
-        match = matcher.match(left.relative_to(root).as_posix())
-        if match is None or not left.is_file():
-            continue
-        name = match.group("frame")
-        right = root / right_pattern.format(frame=name)
-        if not right.is_file():
-            raise InputError(
-                f"frame '{name}' has a left image but no right image (right_pattern {right_pattern!r})",
-                field="right_pattern",
-                file=str(right),
-            )
-        pairs.append((name, left, right))
-    if not pairs:
-        raise InputError(
-            f"no left image matches {left_pattern.replace('{frame}', frame_glob)!r} in the dataset folder",
-            field="left_pattern",
-            file=str(root),
-        )
-    return sorted(pairs, key=lambda pair: _natural_key(pair[0]))
-
-
-def _listed_pairs(path: Path) -> list[tuple[str, Path, Path]]:
-    try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"the list file cannot be read ({exc})", field="dataset", file=str(path)) from None
-    pairs = []
-    for number, line in enumerate(text.splitlines(), start=1):
-        words = line.split("#", 1)[0].split()
-        if not words:
-            continue
-        if len(words) not in (2, 3):
-            raise InputError(f"line {number}: expected 'LEFT RIGHT [NAME]', got {line.strip()!r}", field="dataset", file=str(path))
-        left, right = (path.parent / w for w in words[:2])
-        for image in (left, right):
-            if not image.is_file():
-                raise InputError(f"line {number}: no such image {image.name!r}", field="dataset", file=str(image))
-        pairs.append((words[2] if len(words) == 3 else left.stem, left, right))
-    if not pairs:
-        raise InputError("the list file names no image pairs", field="dataset", file=str(path))
-    return pairs
 
 
 def read_image(
@@ -231,198 +156,6 @@ def read_image(
     return cv2.cvtColor(image, code)
 
 
-def _middlebury_number(entries: dict[str, str], key: str, path: Path) -> float:
-    try:
-        return float(entries[key])
-    except ValueError:
-        raise InputError(
-            f"'{key}' must be a number, got {entries[key]!r}.", field=key, file=str(path)
-        ) from None
-
-
-def _middlebury_matrix(entries: dict[str, str], key: str, path: Path) -> np.ndarray:
-    rows = entries[key].strip("[] ").split(";")
-    try:
-        matrix = np.array([[float(v) for v in row.split()] for row in rows])
-    except ValueError:
-        matrix = np.empty(0)
-    if matrix.shape != (3, 3):
-        raise InputError(
-            f"'{key}' must be a 3x3 matrix written '[f 0 cx; 0 f cy; 0 0 1]', "
-            f"got {entries[key]!r}.",
-            field=key,
-            file=str(path),
-        )
-    return matrix
-
-
-def _parse_middlebury(text: str, path: Path) -> dict[str, float]:
-    """Calibration from Middlebury 2014 ``calib.txt`` lines ``key=value``."""
-    entries: dict[str, str] = {}
-    for number, line in enumerate(text.splitlines(), start=1):
-        if not line.strip():
-            continue
-        key, sep, value = line.partition("=")
-        if not sep:
-            raise InputError(
-                f"line {number} ({line.strip()!r}) is not a 'key=value' line of a "
-                "Middlebury calib.txt; YAML or JSON calibration files must end in "
-                ".yaml, .yml or .json.",
-                file=str(path),
-            )
-        entries[key.strip()] = value.strip()
-    for key in ("cam0", "baseline"):
-        if key not in entries:
-            raise InputError(
-                f"the Middlebury calib.txt has no '{key}=' line; add it.",
-                field=key,
-                file=str(path),
-            )
-    cam0 = _middlebury_matrix(entries, "cam0", path)
-    if "doffs" in entries:
-        doffs = _middlebury_number(entries, "doffs", path)
-    elif "cam1" in entries:
-        # doffs is by definition the principal-point offset of the right camera.
-        doffs = float(_middlebury_matrix(entries, "cam1", path)[0, 2] - cam0[0, 2])
-    else:
-        doffs = 0.0
-    return {
-        "fx": float(cam0[0, 0]),
-        "fy": float(cam0[1, 1]),
-        "cx": float(cam0[0, 2]),
-        "cy": float(cam0[1, 2]),
-        "baseline_mm": _middlebury_number(entries, "baseline", path),
-        "doffs": doffs,
-    }
-
-
-def _parse_mapping(text: str, path: Path) -> dict[str, float]:
-    """Calibration from a YAML or JSON mapping with the six keys."""
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise InputError(
-            f"the calibration file is not valid YAML/JSON ({exc}); fix its syntax.",
-            file=str(path),
-        ) from None
-    if not isinstance(data, dict):
-        raise InputError(
-            "the calibration file must hold a mapping with keys "
-            f"{', '.join(CALIBRATION_KEYS)}; got a {type(data).__name__}.",
-            file=str(path),
-        )
-    for key in data:
-        if key not in CALIBRATION_KEYS:
-            close = difflib.get_close_matches(str(key), CALIBRATION_KEYS, n=1)
-            hint = f" Did you mean '{close[0]}'?" if close else ""
-            raise InputError(
-                f"unknown calibration key '{key}'; the keys are "
-                f"{', '.join(CALIBRATION_KEYS)}.{hint}",
-                field=str(key),
-                file=str(path),
-            )
-    calib = {"doffs": 0.0, **data}
-    for key in CALIBRATION_KEYS:
-        if key not in calib:
-            raise InputError(
-                f"the calibration has no '{key}'; add it (doffs alone is optional).",
-                field=key,
-                file=str(path),
-            )
-    return {key: calib[key] for key in CALIBRATION_KEYS}
-
-
-def read_calibration(path: str | os.PathLike[str]) -> dict[str, float]:
-    """Read pinhole stereo calibration from a file.
-
-    Parameters
-    ----------
-    path : str or path-like
-        Either a Middlebury 2014 ``calib.txt`` [Sch14]_ (any suffix but the
-        ones below): ``cam0=[f 0 cx; 0 f cy; 0 0 1]``, ``baseline=`` in mm,
-        optional ``doffs=`` and ``cam1=``, other keys (``width``, ``ndisp``,
-        ...) ignored; or a ``.yaml``/``.yml``/``.json`` mapping with keys
-        ``fx, fy, cx, cy, baseline_mm`` and optional ``doffs``.
-
-    Returns
-    -------
-    calibration : dict of str to float
-        Keys ``fx, fy, cx, cy`` (px), ``baseline_mm`` (mm) and ``doffs``
-        (px), checked by :func:`check_calibration`.
-
-    Raises
-    ------
-    InputError
-        If the file is missing or unreadable, malformed, lacks a key, has an
-        unknown key (with a did-you-mean hint), or holds a bad value.
-
-    Notes
-    -----
-    ``doffs`` is the x-difference of the principal points,
-    :math:`c_{x,1} - c_{x,0}`; with it the Middlebury depth is
-    :math:`Z = f B / (d + d_\\mathrm{offs})`. A Middlebury file without
-    ``doffs=`` takes it from ``cam1`` when present, else 0; a mapping without
-    it takes 0, which reduces to the paper's :math:`Z = f_x B / D`.
-
-    References
-    ----------
-    .. [Sch14] D. Scharstein et al., "High-resolution stereo datasets with
-       subpixel-accurate ground truth", GCPR 2014.
-    """
-    path = Path(path)
-    _check_readable_file(path, field=None, what="calibration")
-    try:
-        text = path.read_text(encoding="utf-8")
-    except UnicodeDecodeError:
-        raise InputError(
-            "the calibration file is not UTF-8 text; give a Middlebury calib.txt or "
-            "a YAML/JSON file.",
-            file=str(path),
-        ) from None
-    if path.suffix.lower() in _MAPPING_SUFFIXES:
-        calib = _parse_mapping(text, path)
-    else:
-        calib = _parse_middlebury(text, path)
-    check_calibration(calib, file=str(path))
-    return {key: float(value) for key, value in calib.items()}
-
-
-def check_calibration(calib: dict[str, float], *, file: str | None = None) -> None:
-    """Check that a calibration dict is usable for triangulation.
-
-    Parameters
-    ----------
-    calib : dict
-        Keys ``fx, fy, cx, cy, baseline_mm, doffs``.
-    file : str, optional
-        The file the values came from, named in errors.
-
-    Raises
-    ------
-    InputError
-        If a key is missing, a value is not a finite real number, or one of
-        ``fx``, ``fy``, ``baseline_mm`` is not strictly positive (Eq. (1) of
-        the paper, :math:`Z = f_x B / D`, needs :math:`f_x B > 0`).
-    """
-    for key in CALIBRATION_KEYS:
-        if key not in calib:
-            raise InputError(f"the calibration has no '{key}'; add it.", field=key, file=file)
-        value = calib[key]
-        if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-            raise InputError(
-                f"'{key}' must be a number, got {value!r}.", field=key, file=file
-            )
-        if not math.isfinite(value):
-            raise InputError(f"'{key}' must be finite, got {value!r}.", field=key, file=file)
-        if key in ("fx", "fy", "baseline_mm") and value <= 0:
-            unit = "mm" if key == "baseline_mm" else "px"
-            raise InputError(
-                f"'{key}' must be > 0 ({unit}), got {value!r}; check the calibration.",
-                field=key,
-                file=file,
-            )
-
-
 def check_pair(
     left: np.ndarray,
     right: np.ndarray,
@@ -450,6 +183,106 @@ def check_pair(
             f"the left and right images{names} differ: left is {_describe(left)}, right "
             f"is {_describe(right)}; give a rectified pair of the same size and format."
         )
+
+
+def scaled_size(shape: tuple[int, int], scale: float) -> tuple[int, int]:
+    """``(H, W)`` of an image of ``shape`` resized by ``scale`` (rounded, at least 1 px)."""
+    return max(1, round(shape[0] * scale)), max(1, round(shape[1] * scale))
+
+
+def resize_image(image: np.ndarray, shape: tuple[int, int], *, labels: bool = False) -> np.ndarray:
+    """``image`` resized to ``shape`` (H, W).
+
+    Pixel values are averaged over each new pixel's area (``cv2.INTER_AREA``);
+    ``labels`` (masks, disparities, ids) take the value of the nearest source
+    pixel instead (``cv2.INTER_NEAREST``), which never mixes two objects or
+    a value with an unknown (NaN) one.
+    """
+    if image.shape[:2] == tuple(shape):
+        return image
+    source = image.view(np.uint8) if image.dtype == bool else image
+    resized = cv2.resize(source, (shape[1], shape[0]), interpolation=cv2.INTER_NEAREST if labels else cv2.INTER_AREA)
+    return resized.astype(bool) if image.dtype == bool else resized
+
+
+def disparity_signs(left: np.ndarray, right: np.ndarray, *, max_disparity: float, width: int = 320) -> tuple[float, float]:
+    """Shares of positive and negative disparities a small, quick SGBM match of ``left`` against ``right`` finds.
+
+    Both images are shrunk to about ``width`` px across and matched over
+    ``[-D, D)`` with :math:`D` the shrunk ``max_disparity`` (with the
+    left-right check). In a rectified pair given in the right order a
+    point's image in the right view lies to the left, :math:`d = x_l - x_r > 0`;
+    given swapped, the disparities come out negative. (A rig whose right
+    principal point lies to the right, ``doffs`` > 0, sees points beyond
+    :math:`f B / d_\\mathrm{offs}` at negative disparities too.)
+    """
+    height, full_width = left.shape[:2]
+    factor = max(1, full_width // width)
+    small = (max(1, height // factor), max(1, full_width // factor))
+    count = 16 * math.ceil((max_disparity / factor + 2) / 16)
+    count = min(count, 16 * max(1, (small[1] // 4) // 16))
+    disparity = sgbm_disparity(resize_image(left, small), resize_image(right, small), min_disparity=-count, num_disparities=2 * count)
+    matched = disparity[np.isfinite(disparity)]
+    if not matched.size:
+        return 0.0, 0.0
+    return float((matched > 0.5).mean()), float((matched < -0.5).mean())
+
+
+def disparity_warnings(
+    disparity: np.ndarray, *, search: tuple[float, float] | None = None, at_limit_share: float = 0.02, min_density: float = 0.3
+) -> list[str]:
+    """What is suspicious in a disparity map, each with its likely fix (empty when nothing is).
+
+    Parameters
+    ----------
+    disparity : (H, W) ndarray of float
+        Disparity in px, NaN where invalid.
+    search : (float, float), optional
+        The range ``[low, high)`` the matcher searched, when it had one.
+    at_limit_share : float, optional
+        Warn when more than this share of the valid pixels lies within 1 px
+        of the top of the range: a scene nearer than the range covers piles
+        its nearest pixels there (or leaves them unmatched).
+    min_density : float, optional
+        Warn when fewer than this share of the pixels (of the columns a
+        range leaves searchable) have a disparity.
+
+    Notes
+    -----
+    With a search range a block matcher cannot match the left ``high``
+    columns at all (their candidates would lie outside the right image):
+    a warning says so when that band is over a quarter of the image.
+    """
+    height, width = disparity.shape
+    messages = []
+    valid = np.isfinite(disparity)
+    columns = slice(0, width)
+    if search is not None:
+        low, high = search
+        band = int(min(width, max(0, math.ceil(high))))
+        if band > width / 4:
+            messages.append(
+                f"the left {band} px ({band / width:.0%}) of the image get no disparity: the search range "
+                f"up to {high:g} px needs that much of the right image; lower num_disparities (or give the "
+                "scene's real nearest depth, min_depth_mm) if the scene allows"
+            )
+        columns = slice(min(band, width - 1), width)
+        matched = disparity[valid]
+        if matched.size:
+            share = float((matched >= high - 1.0).mean())
+            if share > at_limit_share:
+                messages.append(
+                    f"{share:.0%} of the matched pixels sit at the top of the search range ({high:g} px): the "
+                    f"scene is nearer than the range covers, so those pixels are wrong; raise num_disparities "
+                    f"(e.g. to {16 * math.ceil(2 * high / 16)}) or lower the source's min_depth_mm"
+                )
+    density = float(valid[:, columns].mean()) if valid.size else 0.0
+    if density < min_density:
+        messages.append(
+            f"only {density:.0%} of the pixels have a disparity: check that left and right form a rectified "
+            "pair given in that order, and that the search range covers the scene"
+        )
+    return messages
 
 
 def _matching_range(min_disparity: int, num_disparities: int, scale: int) -> tuple[int, int]:

@@ -1,7 +1,14 @@
-"""The ``disparity`` node's backends: OpenCV SGBM (any machine) and DEFOM-Stereo (torch)."""
+"""The ``disparity`` node's backends: OpenCV SGBM (any machine) and DEFOM-Stereo (torch).
+
+Both warn (the warnings are kept with the cached result and repeated when
+it is reused) when the disparity map looks wrong for the scene: a search
+range the scene does not fit, or too few matched pixels.
+"""
 
 from __future__ import annotations
 
+import logging
+import math
 from typing import Literal
 
 from pydantic import Field, model_validator
@@ -10,13 +17,19 @@ from dagpipe import Config, stage
 from dagpipe.errors import InputError
 
 from ._config import InputFile
-from ._stereo_io import sgbm_disparity
+from ._stereo_io import disparity_warnings, sgbm_disparity
 from .types import Disparity, StereoPair
+
+log = logging.getLogger(__name__)
 
 
 class SgbmConfig(Config):
     min_disparity: int = Field(0, ge=-1024, le=1024, description="smallest disparity searched (px)")
-    num_disparities: int = Field(128, ge=16, le=2048, multiple_of=16, description="width of the search range (px)")
+    num_disparities: int | Literal["auto"] = Field(
+        "auto",
+        description="width of the search range (px, a multiple of 16), or 'auto': up to the largest disparity the "
+        "source expects (its nearest depth)",
+    )
     block_size: int = Field(5, ge=1, le=51, description="odd matching window side (px)")
     mode: Literal["sgbm", "hh", "sgbm_3way", "hh4"] = Field("sgbm_3way", description="OpenCV SGBM variant")
     p1: int | None = Field(None, ge=0, description="penalty for disparity changes of 1 (default 8*c*b^2)")
@@ -32,15 +45,39 @@ class SgbmConfig(Config):
     def _check(self) -> "SgbmConfig":
         if self.block_size % 2 != 1:
             raise ValueError(f"block_size must be odd, got {self.block_size}")
+        if self.num_disparities != "auto" and not (16 <= self.num_disparities <= 2048 and self.num_disparities % 16 == 0):
+            raise ValueError(f"num_disparities must be 'auto' or a multiple of 16 in [16, 2048], got {self.num_disparities}")
         if self.p1 is not None and self.p2 is not None and self.p1 >= self.p2:
             raise ValueError(f"p1 must be smaller than p2, got p1={self.p1}, p2={self.p2}")
         return self
 
 
+def search_width(config: SgbmConfig, stereo: StereoPair) -> int:
+    """``num_disparities``, or for 'auto' the multiple of 16 that reaches the source's largest disparity.
+
+    .. math:: n_d = 16 \\left\\lceil \\frac{\\max(d_{max} + 1 - d_{min}, 16)}{16} \\right\\rceil
+    """
+    if config.num_disparities != "auto":
+        return config.num_disparities
+    if stereo.max_disparity is None:
+        raise InputError("the stereo source gives no disparity bound: set num_disparities", field="num_disparities")
+    return 16 * math.ceil(max(stereo.max_disparity + 1 - config.min_disparity, 16) / 16)
+
+
 @stage("sgbm", outputs={"disparity": Disparity})
 def sgbm(config: SgbmConfig, stereo: StereoPair) -> Disparity:
-    """Semi-global block matching (OpenCV StereoSGBM, Hirschmuller 2008); invalid = NaN."""
-    values = sgbm_disparity(stereo.left, stereo.right, **config.model_dump())
+    """Semi-global block matching (OpenCV StereoSGBM, Hirschmuller 2008); invalid = NaN.
+
+    The search covers ``[min_disparity, min_disparity + num_disparities)``;
+    with ``num_disparities: auto`` it reaches the largest disparity the
+    source expects (:attr:`StereoPair.max_disparity`, from its nearest
+    depth). Warns when many matches sit at the top of the range, when the
+    unmatched left band is wide, or when few pixels match.
+    """
+    width = search_width(config, stereo)
+    values = sgbm_disparity(stereo.left, stereo.right, **{**config.model_dump(), "num_disparities": width})
+    for message in disparity_warnings(values, search=(config.min_disparity, config.min_disparity + width)):
+        log.warning("%s", message)
     return Disparity(values)
 
 
@@ -129,4 +166,6 @@ def defom(config: DefomConfig, stereo: StereoPair) -> Disparity:
             precision=_PRECISION[config.precision],
             max_size=config.max_size,
         )
+    for message in disparity_warnings(values):
+        log.warning("%s", message)
     return Disparity(values)

@@ -12,7 +12,8 @@ from pydantic import Field
 
 from dagpipe import Config, stage
 
-from .types import BranchDepths, BranchGeometry, GroundTruth, Metrics
+from ._mask_ops import mask_bbox
+from .types import BranchDepths, BranchGeometry, Disparity, GroundTruth, MaskSet, Metrics, SceneTruth
 
 log = logging.getLogger(__name__)
 
@@ -80,13 +81,86 @@ def skeleton_coverage(mask: np.ndarray, true_mask: np.ndarray, *, tolerance_px: 
     return float((near & skeleton).sum() / skeleton.sum())
 
 
+def true_instance(
+    truth: GroundTruth, branch_id: int, mask: np.ndarray, box: np.ndarray, *, segments: MaskSet | None = None, min_share: float
+) -> int:
+    """The true instance a branch shows (-1: none, a spurious mask).
+
+    The branch is judged by its mask as the segmenter gave it (the mask of
+    its id in ``segments``, when given), since refinement may leave too
+    little of it to judge. A scene's own proposal is the instance it
+    imitates. Any other mask (a user's, SAM's, or any mask against truth
+    read from files) is matched by overlap: it shows the instance holding
+    the largest part of it, when that part is at least ``min_share`` of it.
+    """
+    where = np.flatnonzero(segments.ids == branch_id) if segments is not None else np.zeros(0, int)
+    if where.size:
+        found = mask_bbox(segments.masks[where[0]])
+        if found is None:
+            return -1
+        rows, cols = found
+        mask = segments.masks[where[0]][rows, cols]
+        y0, x0, y1, x1 = rows.start, cols.start, rows.stop, cols.stop
+    else:
+        y0, x0, y1, x1 = (int(v) for v in box)
+    if not mask.any():
+        return -1
+    if isinstance(truth, SceneTruth):
+        own = np.flatnonzero(truth.proposals.ids == branch_id)
+        if own.size and not (mask & ~truth.proposals.masks[own[0], y0:y1, x0:x1]).any():
+            return int(truth.proposal_instance[own[0]])
+    if not len(truth.instance_masks):
+        return -1
+    overlap = truth.instance_masks[:, y0:y1, x0:x1][:, mask].sum(axis=1)
+    best = int(overlap.argmax())
+    return best if overlap[best] > 0 and overlap[best] >= min_share * mask.sum() else -1
+
+
+def disparity_errors(disparity: np.ndarray, truth: np.ndarray, where: np.ndarray | None = None) -> dict[str, float | int | None]:
+    """The standard disparity errors against a ground truth, over the pixels it knows (within ``where``).
+
+    ``pixels``: truth pixels counted; ``density``: the share of them with an
+    estimate; over those: ``epe_px``, the mean end-point error
+    :math:`|d - d^*|`; ``bad1``/``bad2``/``bad3``, the shares with an error
+    above 1, 2, 3 px (Middlebury's bad-δ); and ``d1``, KITTI 2015's outlier
+    rate, errors above both 3 px and 5 % of :math:`d^*` [Men15]_. Pixels
+    without an estimate are not counted as errors (``density`` says how
+    many there are), as Middlebury counts a sparse result.
+
+    References
+    ----------
+    .. [Men15] M. Menze and A. Geiger, "Object scene flow for autonomous
+       vehicles", CVPR 2015.
+    """
+    known = np.isfinite(truth)
+    if where is not None:
+        known &= where
+    pixels = int(known.sum())
+    both = known & np.isfinite(disparity)
+    error = np.abs(disparity[both].astype(np.float64) - truth[both])
+    result: dict[str, float | int | None] = {"pixels": pixels, "density": float(both.sum() / pixels) if pixels else None}
+    if error.size:
+        result.update(
+            epe_px=float(error.mean()),
+            bad1=float((error > 1).mean()),
+            bad2=float((error > 2).mean()),
+            bad3=float((error > 3).mean()),
+            d1=float(((error > 3) & (error > 0.05 * truth[both])).mean()),
+        )
+    else:
+        result.update(dict.fromkeys(("epe_px", "bad1", "bad2", "bad3", "d1")))
+    return result
+
+
 def truth_statistics(depth: np.ndarray, mask: np.ndarray, box: np.ndarray, truth: GroundTruth, instance: int) -> dict[str, Any]:
     """Errors of one branch against the ground truth.
 
     ``gt_mae_mm`` / ``gt_rmse_mm``: |Z - Z_true| over the branch's valid
     pixels where the true depth is known (a contaminating pixel of another
     surface counts with that surface's true depth; sky has none and is
-    left out). ``contamination``: fraction of mask pixels that are not the
+    left out); ``gt_median_error_mm``: the median of Z - Z_true (a bias:
+    positive is too far); ``gt_rel_mae`` and ``gt_median_rel_error`` the
+    same as fractions of Z_true. ``contamination``: fraction of mask pixels that are not the
     instance's true pixels. ``recall``: fraction of the instance's true
     pixels in the mask. ``skeleton_coverage``: fraction of the true mask's
     centreline (Lee skeleton) within 2 px of the mask. ``connected``: the
@@ -98,11 +172,15 @@ def truth_statistics(depth: np.ndarray, mask: np.ndarray, box: np.ndarray, truth
     true_depth = truth.depth_mm[y0:y1, x0:x1]
     valid = mask & np.isfinite(depth) & np.isfinite(true_depth)
     error = (depth[valid] - true_depth[valid]).astype(np.float64)
+    relative = error / true_depth[valid]
     stats: dict[str, Any] = {
         "instance": instance,
         "gt_pixels": int(valid.sum()),
         "gt_mae_mm": float(np.abs(error).mean()) if error.size else None,
         "gt_rmse_mm": float(np.sqrt((error**2).mean())) if error.size else None,
+        "gt_median_error_mm": float(np.median(error)) if error.size else None,
+        "gt_rel_mae": float(np.abs(relative).mean()) if error.size else None,
+        "gt_median_rel_error": float(np.median(relative)) if error.size else None,
     }
     true_mask = truth.instance_masks[instance] if instance >= 0 else np.zeros(truth.depth_mm.shape, bool)
     inside = true_mask[y0:y1, x0:x1] & mask
@@ -183,6 +261,20 @@ class MetricsConfig(Config):
     min_width_px: float = Field(
         10.0, ge=0, description="geometry goals: median errors over branches whose true image width exceeds this"
     )
+    min_truth_share: float = Field(
+        0.25, gt=0, le=1, description="a mask that is not the scene's own is the true instance holding at least this share of it"
+    )
+
+
+def _disparity_metrics(disparity: Disparity, truth: GroundTruth) -> dict[str, Any]:
+    values: dict[str, Any] = {}
+    regions = {"": None, "_noc": truth.nonocc}
+    for suffix, where in regions.items():
+        if suffix and where is None:
+            continue
+        for name, value in disparity_errors(disparity.values, truth.disparity, where).items():
+            values[f"disparity_{name}{suffix}"] = value
+    return values
 
 
 @stage("metrics", outputs={"metrics": Metrics})
@@ -191,15 +283,22 @@ def metrics(
     branch_depths: BranchDepths,
     truth: GroundTruth | None = None,
     geometry: BranchGeometry | None = None,
+    disparity: Disparity | None = None,
+    segments: MaskSet | None = None,
 ) -> Metrics:
     """Per branch: id, pixels, sigma_z_mm, range_mm, median_z_mm, depth_box_mm, components; and averages.
 
     Averages run over branches with at least one valid depth pixel; a
     branch with none is listed with null statistics. With ground truth,
-    each branch also gets gt_mae_mm, gt_rmse_mm, contamination, recall and
-    connected, averaged as avg_gt_mae_mm, avg_gt_rmse_mm, avg_contamination,
-    avg_recall, plus thin_branches_connected (thin true branches whose mask
-    is connected).
+    each branch also gets its true ``instance`` (:func:`true_instance`,
+    judged on the ``segments``, the segmenter's masks, when given),
+    gt_mae_mm, gt_rmse_mm, gt_median_error_mm, gt_rel_mae,
+    gt_median_rel_error, contamination, recall and connected, averaged as
+    avg_gt_*, avg_contamination, avg_recall, plus thin_branches_connected
+    (thin true branches whose mask is connected). With ground truth and
+    the ``disparity``, the whole map's disparity errors
+    (:func:`disparity_errors`) as ``disparity_*``, and ``disparity_*_noc``
+    on the non-occluded pixels when the truth knows them.
     """
     from .geometry import GEOMETRY_FIELDS
 
@@ -211,7 +310,9 @@ def metrics(
             branch.update({f: (record or {}).get(f) for f in GEOMETRY_FIELDS})
             branch["geometry_reason"] = (record or {"reason": "not measured"}).get("reason")
         if truth is not None:
-            instance = truth.instance_of(branch["id"])
+            instance = true_instance(
+                truth, branch["id"], mask, branch_depths.boxes[k], segments=segments, min_share=config.min_truth_share
+            )
             branch.update(truth_statistics(depth, mask, branch_depths.boxes[k], truth, instance))
             branch["thin"] = bool(instance >= 0 and truth.branches[instance].get("thin", False))
             branch["gt_width_px"] = truth.branches[instance].get("width_px") if instance >= 0 else None
@@ -232,6 +333,9 @@ def metrics(
         values.update(
             avg_gt_mae_mm=_mean([b["gt_mae_mm"] for b in branches]),
             avg_gt_rmse_mm=_mean([b["gt_rmse_mm"] for b in branches]),
+            avg_gt_median_error_mm=_mean([b["gt_median_error_mm"] for b in branches]),
+            avg_gt_rel_mae=_mean([b["gt_rel_mae"] for b in branches]),
+            avg_gt_median_rel_error=_mean([b["gt_median_rel_error"] for b in branches]),
             avg_contamination=_mean([b["contamination"] for b in branches]),
             avg_recall=_mean([b["recall"] for b in branches]),
             thin_branches=sum(1 for b in branches if b["thin"]),
@@ -250,5 +354,7 @@ def metrics(
                 [b["gt_diameter_fit_error_mm"] / b["gt_diameter_mm"] for b in wide if b["gt_diameter_fit_error_mm"] is not None]
             ),
         )
+    if truth is not None and disparity is not None and np.isfinite(truth.disparity).any():
+        values.update(_disparity_metrics(disparity, truth))
     values["branches"] = branches
     return Metrics(values)

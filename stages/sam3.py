@@ -139,7 +139,7 @@ def sam3(config: Sam3SegmentConfig, stereo: StereoPair) -> MaskSet:
     s_k > ``score_threshold`` are kept. Mask logits, predicted at a fraction
     of the model's input size, become probabilities, are resized bilinearly
     to the full image and thresholded at ``mask_threshold``. The masks of
-    all prompts are concatenated; ids are 0..K-1. K = 0 is a normal result.
+    all prompts are concatenated; ids are 1..K. K = 0 is a normal result.
     torch and transformers are imported only when this stage runs.
     """
     if not config.model_path:
@@ -182,6 +182,6 @@ def sam3(config: Sam3SegmentConfig, stereo: StereoPair) -> MaskSet:
     return MaskSet(
         masks=np.ascontiguousarray(stacked, dtype=bool),
         scores=np.concatenate(scores).astype(np.float32) if scores else np.zeros(0, dtype=np.float32),
-        ids=np.arange(stacked.shape[0], dtype=np.int32),
+        ids=np.arange(1, stacked.shape[0] + 1, dtype=np.int32),
         prompt=", ".join(prompts),
     )

@@ -2,46 +2,51 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated
 
 import numpy as np
 from pydantic import Field
 
-from dagpipe import Config, stage
+from dagpipe import Config, FileRef, stage
 from dagpipe.errors import InputError
 
-from ._config import Fraction, InputFile
+from ._config import Fraction
 from ._mask_files import read_masks
-from .types import GroundTruth, MaskSet, StereoPair
+from ._stereo_io import resize_image
+from .types import MaskSet, SceneTruth, StereoPair
 
 
 class MasksFromFileConfig(Config):
-    path: InputFile = Field(None, description="masks file: COCO RLE .json, instance-label .png or .npz (masks, scores)")
-    sample: Literal["motorcycle"] | None = Field(None, description="the masks bundled with a sample instead of a file")
+    path: Annotated[str, FileRef()] = Field(
+        description="masks file: COCO .json (RLE or polygons), instance-label .png (grayscale or palette) or .npz (masks, scores, ids)"
+    )
     default_score: Fraction = Field(1.0, description="score of masks whose file has none (label PNGs)")
+    ignore_labels: list[int] = Field([0], description="label PNG values that are not masks (background; Pascal VOC's void is 255)")
     prompt: str = Field("", description="what the masks show, kept with them")
     allow_empty: bool = Field(False, description="accept a file with no masks (otherwise an error: usually a wrong file)")
 
 
-def _bundled(sample: str) -> str:
-    from ._motorcycle import MOTORCYCLE_MASKS
-
-    return str(MOTORCYCLE_MASKS)
-
-
 @stage("masks_from_file", outputs={"masks": MaskSet})
 def masks_from_file(config: MasksFromFileConfig, stereo: StereoPair) -> MaskSet:
-    """Branch masks with scores from a file, checked against the image size."""
-    if config.path is None and config.sample is None:
-        raise InputError("give a masks file in 'path' (or a bundled 'sample')", field="path")
-    path = config.path or _bundled(config.sample)
-    masks, scores = read_masks(path, image_shape=stereo.shape, default_score=config.default_score)
+    """Branch masks with scores and ids from a file, checked against the image size.
+
+    The masks keep the ids the file gives them (COCO ``id``, PNG label,
+    the ``.npz``'s ``ids``). Masks made for the image files are resized
+    with the pair when its source resized the images (``scale``), by
+    nearest pixel; masks of any other size are refused.
+    """
+    expected = stereo.source_shape or stereo.shape
+    masks, scores, ids = read_masks(
+        config.path, image_shape=tuple(expected), default_score=config.default_score, ignore_labels=tuple(config.ignore_labels)
+    )
     if masks.shape[0] == 0 and not config.allow_empty:
-        raise InputError("the masks file holds no mask; give the right file or set allow_empty: true", field="path", file=str(path))
+        raise InputError("the masks file holds no mask; give the right file or set allow_empty: true", field="path", file=str(config.path))
+    if tuple(expected) != tuple(stereo.shape):
+        masks = np.stack([resize_image(m, stereo.shape, labels=True) for m in masks]) if len(masks) else np.zeros((0, *stereo.shape), bool)
     return MaskSet(
         masks=np.ascontiguousarray(masks, dtype=bool),
         scores=np.asarray(scores, dtype=np.float32),
-        ids=np.arange(masks.shape[0], dtype=np.int32),
+        ids=ids,
         prompt=config.prompt,
     )
 
@@ -62,16 +67,11 @@ class SceneMasksConfig(Config):
 
 
 @stage("scene_masks", outputs={"masks": MaskSet})
-def scene_masks(config: SceneMasksConfig, truth: GroundTruth) -> MaskSet:
-    """The segmenter imitation a sample scene ships with (SAM-like masks with scores).
+def scene_masks(config: SceneMasksConfig, truth: SceneTruth) -> MaskSet:
+    """The segmenter imitation a bundled scene ships with (SAM-like masks with scores, ids 1..M).
 
-    Synthetic and benchmark scenes know their objects, and derive masks with
-    a segmenter's typical defects from them (see the ``stereo`` samples).
+    The synthetic scene and the Motorcycle sample know their objects and
+    derive masks with a segmenter's typical defects from them; other
+    sources have none (use ``masks_from_file`` or ``sam3``).
     """
-    if truth is None:
-        raise InputError(
-            "this stereo input has no scene masks (only bundled samples do); "
-            "use the 'masks_from_file' stage for the segment node",
-            field="truth",
-        )
     return truth.proposals

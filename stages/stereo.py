@@ -1,8 +1,18 @@
-"""The ``stereo`` input: a rectified pair with calibration, from files or a bundled sample."""
+"""Sources of a rectified stereo pair: your own files, the Middlebury Motorcycle pair, the synthetic scene.
+
+Each source is its own stage with the same outputs (``pair``, ``truth``),
+so a graph's ``stereo`` node names exactly one of them: ``stereo_files``,
+``motorcycle`` or ``synthetic_scene`` (``--stage stereo=stereo_files`` on
+the command line). A source also says which disparities its scene can hold
+(:attr:`StereoPair.max_disparity`, from a working depth range), which sizes
+the matcher's search.
+"""
 
 from __future__ import annotations
 
-from typing import Literal
+import logging
+import math
+from pathlib import Path
 
 import numpy as np
 from pydantic import Field
@@ -10,104 +20,91 @@ from pydantic import Field
 from dagpipe import Config, stage
 from dagpipe.errors import InputError
 
+from ._calibration import CALIBRATION_KEYS, check_calibration, fit_calibration, read_calibration, scale_calibration
 from ._config import InputFile
-from ._stereo_io import CALIBRATION_KEYS, check_calibration, check_pair, dataset_pairs, read_calibration, read_image
-from .types import Calibration, GroundTruth, MaskSet, StereoPair
+from ._stereo_io import check_pair, disparity_signs, read_image, resize_image, scaled_size
+from .types import Calibration, GroundTruth, MaskSet, SceneTruth, StereoPair
+
+log = logging.getLogger(__name__)
+
+Scale = Field(1.0, ge=0.05, le=1.0, description="resize the images by this factor (the calibration and truth with them)")
+MinDepth = Field(
+    None,
+    gt=0,
+    description="the nearest depth in the scene (mm), which bounds the disparities the matcher searches; "
+    "default: the calibration's ndisp (Middlebury), else 800 mm (the paper's flights are at 1-2 m)",
+)
+_DEFAULT_MIN_DEPTH_MM = 800.0
 
 
-class StereoConfig(Config):
-    sample: Literal["synthetic", "motorcycle"] | None = Field(
-        None,
-        description="a bundled sample instead of files: 'synthetic' (rendered forestry scene with ground truth) "
-        "or 'motorcycle' (Middlebury 2014, from scikit-image)",
+def _max_disparity(calib: Calibration, min_depth_mm: float) -> float:
+    """The disparity of the nearest point, :math:`d = f_x B / Z_{min} - d_\\mathrm{offs}`."""
+    return calib.fx * calib.baseline_mm / min_depth_mm - calib.doffs
+
+
+def _scaled(pair: StereoPair, truth: GroundTruth | None, scale: float) -> tuple[StereoPair, GroundTruth | None]:
+    """The pair, its calibration and truth resized by ``scale`` (images by area, truth by nearest pixel)."""
+    if scale == 1.0:
+        return pair, truth
+    shape = scaled_size(pair.shape, scale)
+    sy, sx = shape[0] / pair.shape[0], shape[1] / pair.shape[1]
+    calib = Calibration(**scale_calibration({k: getattr(pair.calibration, k) for k in CALIBRATION_KEYS}, sx, sy))
+    resized = StereoPair(
+        resize_image(pair.left, shape),
+        resize_image(pair.right, shape),
+        calib,
+        pair.name,
+        None if pair.max_disparity is None else pair.max_disparity * sx,
+        pair.shape,
     )
-    seed: int = Field(0, ge=0, description="synthetic: scene seed")
-    scale: float = Field(1.0, ge=0.05, le=1.0, description="synthetic: image size and intrinsics x scale (1 = 1920x1080, fx 1120)")
-    supersample: int = Field(3, ge=1, le=7, description="synthetic: odd sub-pixel rays per axis (anti-aliasing)")
-    noise_sigma: float = Field(2.0, ge=0.0, le=50.0, description="synthetic: sensor noise (8-bit levels)")
-    left: InputFile = Field(None, description="left image file (rectified)")
-    right: InputFile = Field(None, description="right image file (rectified)")
-    calibration: InputFile = Field(
-        None, description="calibration file: Middlebury calib.txt, or YAML/JSON with fx, fy, cx, cy, baseline_mm[, doffs]"
-    )
-    fx: float | None = Field(None, gt=0, description="focal length x (px), instead of a calibration file")
-    fy: float | None = Field(None, gt=0, description="focal length y (px); default fx")
-    cx: float | None = Field(None, description="principal point x (px)")
-    cy: float | None = Field(None, description="principal point y (px)")
-    baseline_mm: float | None = Field(None, gt=0, description="stereo baseline (mm)")
-    doffs: float = Field(0.0, description="principal point x difference right - left (px)")
-    allow_gray: bool = Field(False, description="accept grayscale images (as three equal channels)")
-    dataset: InputFile = Field(
-        None,
-        description="many frames: a folder of image pairs named by left_pattern/right_pattern, or a list file "
-        "with 'LEFT RIGHT [NAME]' per line (paths relative to it); one calibration for all frames",
-    )
-    left_pattern: str = Field("{frame}_left.png", description="dataset folder: left image path, {frame} is the frame name")
-    right_pattern: str = Field("{frame}_right.png", description="dataset folder: right image path of the same frame")
-    frame_glob: str = Field("*", description="dataset folder: the frame names to take (a glob)")
-    frames: int | None = Field(
-        None, ge=1, le=100_000, description="synthetic: this many frames, seeds seed, seed+1, ...; dataset: at most this many"
-    )
-
-    def dataset_frames(self) -> list[tuple[str, dict[str, object]]] | None:
-        """One ``(name, config updates)`` per frame (see :mod:`dagpipe.dataset`), or None for one pair.
-
-        Folder frames are found by globbing ``left_pattern`` with ``{frame}``
-        replaced by ``frame_glob`` and taken in natural order of their names
-        (frame2 before frame10); every left image needs its right image.
-        """
-        if self.dataset is None:
-            if self.frames is None:
-                return None
-            if self.sample != "synthetic":
-                raise InputError("'frames' needs 'sample: synthetic' or a 'dataset'", field="frames")
-            return [(f"seed{self.seed + i}", {"frames": None, "seed": self.seed + i}) for i in range(self.frames)]
-        if self.sample is not None:
-            raise InputError("give either a 'sample' or a 'dataset', not both", field="dataset")
-        pairs = dataset_pairs(self.dataset, self.left_pattern, self.right_pattern, self.frame_glob)
-        return [
-            (name, {"dataset": None, "frames": None, "left": str(left), "right": str(right)})
-            for name, left, right in pairs[: self.frames]
-        ]
-
-
-def _calibration(config: StereoConfig) -> Calibration:
-    if config.calibration:
-        values = read_calibration(config.calibration)
-        file = config.calibration
-    else:
-        values = {"fx": config.fx, "fy": config.fy if config.fy is not None else config.fx, "cx": config.cx,
-                  "cy": config.cy, "baseline_mm": config.baseline_mm, "doffs": config.doffs}
-        for key in CALIBRATION_KEYS:
-            if values[key] is None:
-                raise InputError(f"give '{key}' (or a 'calibration' file)", field=key)
-        file = None
-    check_calibration(values, file=file)
-    return Calibration(**{k: float(values[k]) for k in CALIBRATION_KEYS})
-
-
-def _motorcycle() -> tuple[StereoPair, GroundTruth]:
-    from ._motorcycle import derive_motorcycle_masks, read_motorcycle
+    if truth is None:
+        return resized, None
     from .depth import disparity_to_depth
 
-    sample = read_motorcycle()
-    calib = Calibration(**sample["calibration"])
-    disparity = sample["gt_disparity"]
-    masks, scores, truth_masks = derive_motorcycle_masks(disparity, sample["left"])
-    ids = np.arange(len(masks), dtype=np.int32)
-    truth = GroundTruth(
+    disparity = resize_image(truth.disparity, shape, labels=True) * np.float32(sx)
+    fields = dict(
         depth_mm=disparity_to_depth(disparity, calib),
         disparity=disparity,
-        instance_masks=truth_masks,
-        branches=[{"id": int(i), "thin": False} for i in ids],
-        proposals=MaskSet(masks, scores, ids, "objects derived from ground truth"),
-        proposal_instance=ids,
+        instance_masks=np.stack([resize_image(m, shape, labels=True) for m in truth.instance_masks])
+        if len(truth.instance_masks)
+        else np.zeros((0, *shape), bool),
+        branches=truth.branches,
         calibration=calib,
+        nonocc=None if truth.nonocc is None else resize_image(truth.nonocc, shape, labels=True),
     )
-    return StereoPair(sample["left"], sample["right"], calib, "motorcycle"), truth
+    if isinstance(truth, SceneTruth):
+        proposals = truth.proposals
+        masks = np.stack([resize_image(m, shape, labels=True) for m in proposals.masks]) if len(proposals) else np.zeros((0, *shape), bool)
+        return resized, SceneTruth(**fields, proposals=proposals.replace(masks), proposal_instance=truth.proposal_instance)
+    return resized, GroundTruth(**fields)
 
 
-def _synthetic(config: StereoConfig) -> tuple[StereoPair, GroundTruth]:
+class SyntheticSceneConfig(Config):
+    seed: int = Field(0, ge=0, description="scene seed")
+    scale: float = Field(1.0, ge=0.05, le=1.0, description="image size and intrinsics x scale (1 = 1920x1080, fx 1120)")
+    supersample: int = Field(3, ge=1, le=7, description="odd sub-pixel rays per axis (anti-aliasing)")
+    noise_sigma: float = Field(2.0, ge=0.0, le=50.0, description="sensor noise (8-bit levels)")
+    min_depth_mm: float = Field(_DEFAULT_MIN_DEPTH_MM, gt=0, description="the nearest depth the matcher searches for (mm)")
+    frames: int | None = Field(None, ge=1, le=100_000, description="this many frames, seeds seed, seed+1, ...")
+
+    def dataset_frames(self) -> list[tuple[str, dict[str, object]]] | None:
+        """One frame per seed (see :mod:`dagpipe.dataset`), or None for one scene."""
+        if self.frames is None:
+            return None
+        return [(f"seed{self.seed + i}", {"frames": None, "seed": self.seed + i}) for i in range(self.frames)]
+
+
+@stage("synthetic_scene", outputs={"pair": StereoPair, "truth": SceneTruth})
+def synthetic_scene(config: SyntheticSceneConfig) -> dict[str, object]:
+    """A Radiata-pine-like forestry scene ray-traced for the paper's ZED Mini camera, with exact truth.
+
+    1920x1080, fx = fy = 1120 px, B = 63 mm (times ``scale``),
+    deterministic from ``seed``: tapered, curved, textured branches at 1-2 m
+    (thick ones, thin ones under 30 px, crossings), needle clumps, distant
+    trees, bright sky, anti-aliased silhouettes and sensor noise. The
+    ``truth`` holds depth, disparity, instance masks, branch geometry and
+    the scene's SAM-like masks (for the ``scene_masks`` stage).
+    """
     from ._synthetic import render_forest_scene
 
     try:
@@ -117,45 +114,233 @@ def _synthetic(config: StereoConfig) -> tuple[StereoPair, GroundTruth]:
     except ValueError as exc:
         raise InputError(str(exc), field="supersample" if "supersample" in str(exc) else "scale") from None
     calib = Calibration(**{k: float(scene.calibration[k]) for k in CALIBRATION_KEYS})
-    ids = np.arange(len(scene.sam_masks), dtype=np.int32)
-    truth = GroundTruth(
+    ids = np.arange(1, len(scene.sam_masks) + 1, dtype=np.int32)
+    truth = SceneTruth(
         depth_mm=scene.depth_mm,
         disparity=scene.disparity,
         instance_masks=scene.instance_masks,
         branches=scene.branches,
+        calibration=calib,
         proposals=MaskSet(scene.sam_masks, scene.sam_scores.astype(np.float32), ids, "tree branch (simulated SAM)"),
         proposal_instance=scene.sam_ids.astype(np.int32),
-        calibration=calib,
     )
-    return StereoPair(scene.left, scene.right, calib, f"synthetic-{config.seed}"), truth
+    pair = StereoPair(scene.left, scene.right, calib, f"synthetic-{config.seed}", _max_disparity(calib, config.min_depth_mm))
+    return {"pair": pair, "truth": truth}
 
 
-@stage("stereo", outputs={"pair": StereoPair, "truth": GroundTruth | None})
-def stereo(config: StereoConfig) -> dict[str, object]:
-    """A rectified stereo pair with calibration (fx, fy, cx, cy, baseline_mm, doffs).
+class MotorcycleConfig(Config):
+    scale: float = Scale
 
-    From ``left``/``right`` image files plus a ``calibration`` file or the
-    calibration fields, or from a bundled ``sample``:
 
-    - ``synthetic``: a Radiata-pine-like scene ray-traced for the paper's
-      ZED Mini camera (1920x1080, fx = fy = 1120 px, B = 63 mm, times
-      ``scale``), deterministic from ``seed``: tapered, curved, textured
-      branches at 1-2 m (thick ones, thin ones under 30 px, crossings),
-      needle clumps, distant trees, bright sky, anti-aliased silhouettes
-      and sensor noise;
-    - ``motorcycle``: the Middlebury 2014 pair shipped with scikit-image.
+@stage("motorcycle", outputs={"pair": StereoPair, "truth": SceneTruth})
+def motorcycle(config: MotorcycleConfig) -> dict[str, object]:
+    """The Middlebury 2014 Motorcycle pair shipped with scikit-image (741x500), with its calibration and truth.
 
-    The ``truth`` output carries the sample's ground truth (depth,
-    disparity, instance masks, branch geometry) and its SAM-like masks;
-    it is None for user files.
+    The truth is the ground-truth disparity (and depth from it) and
+    objects derived from it, whose SAM-like masks (grown at their
+    boundaries) are what ``scene_masks`` gives. Disparities are bounded by
+    the ground truth's largest (rounded up), as Middlebury's ``ndisp``
+    bounds them for its scenes.
     """
-    if config.sample is not None:
-        pair, truth = _synthetic(config) if config.sample == "synthetic" else _motorcycle()
-        return {"pair": pair, "truth": truth}
+    from ._motorcycle import derive_motorcycle_masks, read_motorcycle
+    from .depth import disparity_to_depth
+
+    sample = read_motorcycle()
+    calib = Calibration(**sample["calibration"])
+    disparity = sample["gt_disparity"]
+    masks, scores, truth_masks = derive_motorcycle_masks(disparity, sample["left"])
+    ids = np.arange(1, len(masks) + 1, dtype=np.int32)
+    truth = SceneTruth(
+        depth_mm=disparity_to_depth(disparity, calib),
+        disparity=disparity,
+        instance_masks=truth_masks,
+        branches=[{"id": int(i), "thin": False} for i in ids],
+        calibration=calib,
+        proposals=MaskSet(masks, scores, ids, "objects derived from ground truth"),
+        proposal_instance=np.arange(len(masks), dtype=np.int32),
+    )
+    pair = StereoPair(sample["left"], sample["right"], calib, "motorcycle", float(math.ceil(np.nanmax(disparity))))
+    pair, truth = _scaled(pair, truth, config.scale)
+    return {"pair": pair, "truth": truth}
+
+
+class StereoFilesConfig(Config):
+    left: InputFile = Field(None, description="left image file (rectified)")
+    right: InputFile = Field(None, description="right image file (rectified)")
+    calibration: InputFile = Field(
+        None,
+        description="calibration file: Middlebury calib.txt, KITTI calib_cam_to_cam.txt, or YAML/JSON with "
+        "fx, fy, cx, cy, baseline_mm[, doffs, width, height]",
+    )
+    fx: float | None = Field(None, gt=0, description="focal length x (px), instead of a calibration file")
+    fy: float | None = Field(None, gt=0, description="focal length y (px); default fx")
+    cx: float | None = Field(None, description="principal point x (px)")
+    cy: float | None = Field(None, description="principal point y (px)")
+    baseline_mm: float | None = Field(None, gt=0, description="stereo baseline (mm)")
+    doffs: float = Field(0.0, description="principal point x difference right - left (px)")
+    scale_calibration: bool = Field(
+        False, description="a calibration for other-sized images (its width/height): scale it to these images instead of refusing"
+    )
+    scale: float = Scale
+    min_depth_mm: float | None = MinDepth
+    allow_gray: bool = Field(False, description="accept grayscale images (as three equal channels)")
+    check_order: bool = Field(True, description="refuse a pair whose left and right images look swapped")
+    truth_disparity: InputFile = Field(
+        None, description="ground-truth disparity of the left image: Middlebury .pfm, KITTI 16-bit .png, float .tif/.tiff or .npy"
+    )
+    truth_nonocc: InputFile = Field(
+        None, description="its non-occluded pixels: Middlebury mask0nocc.png (255) or a KITTI disp_noc 16-bit .png"
+    )
+    truth_masks: InputFile = Field(None, description="true instance masks (any masks file), for contamination and recall")
+    dataset: InputFile = Field(
+        None,
+        description="many frames: a Middlebury scene folder (or a folder of them), a KITTI 2015 folder, a folder of "
+        "pairs named by left_pattern/right_pattern, or a list file with 'LEFT RIGHT [NAME]' per line",
+    )
+    left_pattern: str = Field("{frame}_left.png", description="dataset folder: left image path, {frame} is the frame name")
+    right_pattern: str = Field("{frame}_right.png", description="dataset folder: right image path of the same frame")
+    frame_glob: str = Field("*", description="dataset folder: the frame names to take (a glob)")
+    frames: int | None = Field(None, ge=1, le=100_000, description="at most this many frames of the dataset")
+
+    def dataset_frames(self) -> list[tuple[str, dict[str, object]]] | None:
+        """One ``(name, config updates)`` per frame of ``dataset`` (see :mod:`dagpipe.dataset`), or None.
+
+        Folder frames are found by globbing ``left_pattern`` with ``{frame}``
+        replaced by ``frame_glob`` and taken in natural order of their names
+        (frame2 before frame10); every left image needs its right image.
+        Middlebury and KITTI folders are recognised when the patterns are
+        the defaults; their frames bring their own calibration and truth,
+        which the config then must not set as well.
+        """
+        if self.dataset is None:
+            if self.frames is not None:
+                raise InputError("'frames' caps a 'dataset'; give the dataset", field="frames")
+            return None
+        from ._datasets import dataset_frames
+
+        if self.left or self.right:
+            raise InputError("give a 'dataset' or 'left'/'right' images, not both", field="dataset")
+        patterns = {"left_pattern", "right_pattern"} & self.model_fields_set
+        frames = dataset_frames(self.dataset, self.left_pattern, self.right_pattern, self.frame_glob, layouts=not patterns)
+        result = []
+        for frame in frames[: self.frames]:
+            updates: dict[str, object] = {"dataset": None, "frames": None, "left": str(frame.left), "right": str(frame.right)}
+            for name in ("calibration", "truth_disparity", "truth_nonocc"):
+                found = getattr(frame, name)
+                if found is None:
+                    continue
+                if getattr(self, name) is not None:
+                    raise InputError(
+                        f"the dataset's frames bring their own '{found.name}' (frame '{frame.name}'); remove '{name}'",
+                        field=name,
+                        file=str(found),
+                    )
+                updates[name] = str(found)
+            result.append((frame.name, updates))
+        return result
+
+
+def _file_calibration(config: StereoFilesConfig, image_size: tuple[int, int]) -> tuple[Calibration, float | None]:
+    """The calibration for images of ``image_size`` (W, H), and Middlebury's ndisp when the file has it."""
+    if config.calibration:
+        values = read_calibration(config.calibration)
+        values = fit_calibration(values, image_size, rescale=config.scale_calibration, file=config.calibration, field="calibration")
+    else:
+        values = {"fx": config.fx, "fy": config.fy if config.fy is not None else config.fx, "cx": config.cx,
+                  "cy": config.cy, "baseline_mm": config.baseline_mm, "doffs": config.doffs}
+        for key in CALIBRATION_KEYS:
+            if values[key] is None:
+                raise InputError(f"give '{key}' (or a 'calibration' file)", field=key)
+        check_calibration(values)
+        values = fit_calibration(values, image_size)
+    return Calibration(**{k: float(values[k]) for k in CALIBRATION_KEYS}), values.get("ndisp")
+
+
+def _check_size(what: np.ndarray, shape: tuple[int, int], *, field: str, file: str) -> None:
+    if what.shape[-2:] != tuple(shape):
+        raise InputError(
+            f"the file is {what.shape[-1]}x{what.shape[-2]} px but the images are {shape[1]}x{shape[0]} px; "
+            "give the truth of these images",
+            field=field,
+            file=file,
+        )
+
+
+def _file_truth(config: StereoFilesConfig, calib: Calibration, shape: tuple[int, int]) -> GroundTruth | None:
+    """The ground truth the config's truth files give, at the images' size (None without any)."""
+    from ._disparity_files import read_disparity_file, read_nonocc
+    from ._mask_files import read_masks
+    from .depth import disparity_to_depth
+
+    if config.truth_disparity is None:
+        if config.truth_nonocc is not None:
+            raise InputError("a non-occlusion mask needs the truth disparity it belongs to (truth_disparity)", field="truth_nonocc")
+        if config.truth_masks is None:
+            return None
+        disparity = np.full(shape, np.nan, np.float32)
+    else:
+        disparity = read_disparity_file(config.truth_disparity, field="truth_disparity")
+        _check_size(disparity, shape, field="truth_disparity", file=config.truth_disparity)
+    nonocc = None
+    if config.truth_nonocc is not None:
+        nonocc = read_nonocc(config.truth_nonocc, field="truth_nonocc")
+        _check_size(nonocc, shape, field="truth_nonocc", file=config.truth_nonocc)
+    instances, ids = np.zeros((0, *shape), bool), np.zeros(0, np.int32)
+    if config.truth_masks is not None:
+        instances, _, ids = read_masks(config.truth_masks, image_shape=shape)
+    return GroundTruth(
+        depth_mm=disparity_to_depth(disparity, calib),
+        disparity=disparity,
+        instance_masks=instances,
+        branches=[{"id": int(i), "thin": False} for i in ids],
+        calibration=calib,
+        nonocc=nonocc,
+    )
+
+
+def _check_order(pair: StereoPair, config: StereoFilesConfig) -> None:
+    """Refuse a pair whose disparities come out mostly negative (see :func:`disparity_signs`): swapped images."""
+    positive, negative = disparity_signs(pair.left, pair.right, max_disparity=max(16.0, pair.max_disparity or 0.0))
+    if negative >= 0.5 and negative > 2.0 * positive:
+        raise InputError(
+            f"the left and right images look swapped: {negative:.0%} of the matched pixels have negative "
+            f"disparities (the right view's point lies to the right), {positive:.0%} positive. Exchange "
+            "'left' and 'right' (or set check_order: false if the pair is right as it is)",
+            field="left",
+            file=config.left,
+        )
+
+
+@stage("stereo_files", outputs={"pair": StereoPair, "truth": GroundTruth | None})
+def stereo_files(config: StereoFilesConfig) -> dict[str, object]:
+    """A rectified pair from image files, with its calibration and, when given, its ground truth.
+
+    The calibration comes from ``calibration`` or the ``fx, fy, cx, cy,
+    baseline_mm, doffs`` fields and is checked against the images' size
+    when it states one. ``scale`` resizes the images, the calibration and
+    the truth together. The disparities the scene can hold are bounded by
+    ``min_depth_mm`` if given, else by a Middlebury calibration's ``ndisp``,
+    else by the paper's working range (nothing nearer than 800 mm):
+    :math:`d_{max} = f_x B / Z_{min} - d_\\mathrm{offs}`. The pair is
+    refused when it looks swapped (``check_order``). ``truth`` is None
+    unless truth files are given (``truth_disparity``, ``truth_nonocc``,
+    ``truth_masks``).
+    """
     if not config.left or not config.right:
         missing = "left" if not config.left else "right"
-        raise InputError("give both 'left' and 'right' image files, or a 'sample'", field=missing)
+        raise InputError("give both 'left' and 'right' image files (or a 'dataset')", field=missing)
     left = read_image(config.left, field="left", allow_gray=config.allow_gray)
     right = read_image(config.right, field="right", allow_gray=config.allow_gray)
     check_pair(left, right, left_file=config.left, right_file=config.right)
-    return {"pair": StereoPair(left, right, _calibration(config), config.left), "truth": None}
+    shape = left.shape[:2]
+    calib, ndisp = _file_calibration(config, (shape[1], shape[0]))
+    if config.min_depth_mm is not None or ndisp is None:
+        max_disparity = _max_disparity(calib, config.min_depth_mm or _DEFAULT_MIN_DEPTH_MM)
+    else:
+        max_disparity = float(ndisp)
+    pair = StereoPair(left, right, calib, Path(config.left).name, max_disparity)
+    truth = _file_truth(config, calib, shape)
+    pair, truth = _scaled(pair, truth, config.scale)
+    if config.check_order:
+        _check_order(pair, config)
+    return {"pair": pair, "truth": truth}

@@ -3,9 +3,9 @@
 Each type is a frozen dataclass on :class:`dagpipe.Data`, so dagpipe can
 hash it, store it in zarr and read it back. Conventions: images are RGB
 ``uint8`` ``(H, W, 3)``; invalid disparity and depth are NaN; depth is in
-millimetres along the optical axis; a branch keeps the id (index in the
-segmenter's output) it was given, through every refinement, so versions can
-be compared branch by branch.
+millimetres along the optical axis; a branch keeps the id the segmenter
+(or the masks file) gave it through every refinement and into every output,
+so versions can be compared branch by branch.
 """
 
 from __future__ import annotations
@@ -29,6 +29,7 @@ __all__ = [
     "PointClouds",
     "Metrics",
     "GroundTruth",
+    "SceneTruth",
     "BranchGeometry",
 ]
 
@@ -51,10 +52,21 @@ class Calibration(Data):
 
 @dataclass(frozen=True, eq=False)
 class StereoPair(Data):
+    """A rectified pair and its calibration, as the pipeline sees them.
+
+    ``max_disparity`` is the largest disparity (px) the source expects in
+    the scene, from its working depth range; a matcher can size its search
+    by it. ``source_shape`` is the (H, W) of the files before the source
+    resized them (None: not resized), so that inputs made for the files,
+    such as masks, can be brought to this size.
+    """
+
     left: np.ndarray
     right: np.ndarray
     calibration: Calibration
     name: str = ""
+    max_disparity: float | None = None
+    source_shape: tuple[int, int] | None = None
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -63,18 +75,40 @@ class StereoPair(Data):
 
 @dataclass(frozen=True, eq=False)
 class Disparity(Data):
-    """Left-view disparity in pixels, NaN where invalid."""
+    """Left-view disparity in pixels, NaN where invalid.
+
+    Exported as ``<name>.pfm`` (float32, Middlebury's format: invalid is
+    +inf, rows bottom to top as PFM stores them) and ``<name>.png`` (KITTI's
+    16-bit format: d x 256, 0 invalid, disparities beyond 255.99 px clipped).
+    """
 
     values: np.ndarray
     array_field = "values"
+
+    def export(self, directory: Path, name: str) -> list[Path]:
+        from ._disparity_files import write_kitti_png, write_pfm
+
+        return [write_pfm(directory / f"{name}.pfm", self.values), write_kitti_png(directory / f"{name}.png", self.values)]
 
 
 @dataclass(frozen=True, eq=False)
 class Depth(Data):
-    """Left-view depth Z in millimetres, NaN where invalid."""
+    """Left-view depth Z in millimetres, NaN where invalid.
+
+    Exported as ``<name>.npy`` (float32 mm, NaN invalid), ``<name>.tiff``
+    (the same as a float32 TIFF) and ``<name>.png`` (16-bit, whole mm
+    rounded, 0 invalid, depths beyond 65535 mm clipped).
+    """
 
     values: np.ndarray
     array_field = "values"
+
+    def export(self, directory: Path, name: str) -> list[Path]:
+        from ._disparity_files import write_depth_png, write_float_tiff
+
+        npy = directory / f"{name}.npy"
+        np.save(npy, np.asarray(self.values, dtype=np.float32))
+        return [npy, write_float_tiff(directory / f"{name}.tiff", self.values), write_depth_png(directory / f"{name}.png", self.values)]
 
 
 @dataclass(frozen=True, eq=False)
@@ -105,10 +139,12 @@ class MaskSet(Data):
         return MaskSet(masks, self.scores, self.ids, self.prompt)
 
     def export(self, directory: Path, name: str) -> list[Path]:
+        """``<name>.json`` (COCO RLE with ids and scores) and ``<name>.png`` (label = id; overlaps: the higher id)."""
         from ._mask_files import write_coco_rle, write_label_png
 
-        written = [write_coco_rle(directory / f"{name}.json", self.masks, self.scores)]
-        written.append(write_label_png(directory / f"{name}.png", self.masks))
+        written = [write_coco_rle(directory / f"{name}.json", self.masks, self.scores, self.ids)]
+        if self.ids.size == 0 or (self.ids.min() >= 1 and self.ids.max() <= 65535):
+            written.append(write_label_png(directory / f"{name}.png", self.masks, ids=self.ids))
         return written
 
 
@@ -137,6 +173,17 @@ class BranchDepths(Data):
     def full(self, k: int) -> np.ndarray:
         """Branch k's depth on the whole frame (NaN elsewhere)."""
         return self.on_box(k, (0, 0, *self.shape))
+
+    def export(self, directory: Path, name: str) -> list[Path]:
+        """``<name>.npz``: ``ids`` (K,), ``depth`` (K, H, W) float32 mm on the whole frame (NaN off the branch)
+        and ``mask`` (K, H, W) bool, branch k's refined mask."""
+        path = directory / f"{name}.npz"
+        depth = np.stack([self.full(k) for k in range(len(self))]) if len(self) else np.zeros((0, *self.shape), np.float32)
+        mask = np.zeros((len(self), *self.shape), dtype=bool)
+        for k, (y0, x0, y1, x1) in enumerate(self.boxes):
+            mask[k, y0:y1, x0:x1] = self.masks[k]
+        np.savez_compressed(path, ids=self.ids, depth=depth, mask=mask)
+        return [path]
 
     def on_box(self, k: int, box: tuple[int, int, int, int]) -> np.ndarray:
         """Branch k's depth on another box ``(y0, x0, y1, x1)`` of the frame (NaN where it has none)."""
@@ -188,29 +235,35 @@ class Metrics(Data):
 
 @dataclass(frozen=True, eq=False)
 class GroundTruth(Data):
-    """What a synthetic or benchmark scene knows to be true (NaN = unknown).
+    """What a benchmark or a synthetic scene knows to be true (NaN = unknown).
 
-    ``instance_masks[i]`` are instance i's true pixels in the left view and
-    ``branches[i]`` its geometry where known (``thin``, ``radius_mm``,
-    ``axis_points_mm``...). ``proposals`` are the scene's imitation of a
-    segmenter's output (imperfect masks with scores); ``proposal_instance[k]``
-    is the instance that proposal k imitates (-1: none, a spurious mask).
-    Proposal k becomes branch id k, so ``proposal_instance`` maps every
-    branch id to its truth.
+    ``depth_mm`` and ``disparity`` of the left view; ``nonocc`` the pixels
+    visible in both views (None: not known); ``instance_masks[i]`` the true
+    pixels of instance i in the left view ((0, H, W) when none are known)
+    and ``branches[i]`` its geometry where known (``thin``, ``radius_mm``,
+    ``axis_points_mm``...); ``calibration`` the camera the truth was
+    rendered or measured for.
     """
 
     depth_mm: np.ndarray
     disparity: np.ndarray
     instance_masks: np.ndarray  # (N, H, W) bool
     branches: list[dict[str, Any]]
+    calibration: Calibration | None = None
+    nonocc: np.ndarray | None = None
+
+
+@dataclass(frozen=True, eq=False, kw_only=True)
+class SceneTruth(GroundTruth):
+    """The truth of a bundled scene, with the scene's imitation of a segmenter.
+
+    ``proposals`` are imperfect masks with scores (what the ``scene_masks``
+    stage gives); ``proposal_instance[k]`` is the instance that proposal k
+    imitates (-1: none, a spurious mask).
+    """
+
     proposals: MaskSet
     proposal_instance: np.ndarray  # (M,) int32
-    calibration: Calibration | None = None  # the camera the truth was rendered or measured for
-
-    def instance_of(self, branch_id: int) -> int:
-        if 0 <= branch_id < len(self.proposal_instance):
-            return int(self.proposal_instance[branch_id])
-        return -1
 
 
 @dataclass(frozen=True, eq=False)

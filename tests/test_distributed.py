@@ -103,7 +103,8 @@ class TestFrames:
             assert frames["n24"]["status"] == "failed" and frames["n8"]["ran"] == 0
 
     def test_bad_dataset_is_one_clear_error(self, tmp_path):
-        graph = write(tmp_path / "g.yaml", "extends: " + str(ROOT / "graphs" / "v1.yaml") + "\nnodes:\n  stereo: {config: {sample: null, dataset: frames, fx: 1000, cx: 10, cy: 10, baseline_mm: 60}}\n")
+        graph = write(tmp_path / "g.yaml", "extends: " + str(ROOT / "graphs" / "v1.yaml") + "\nnodes:\n  stereo: {stage: stereo_files, config: {dataset: frames, fx: 1000, cx: 10, cy: 10, baseline_mm: 60}}\n"
+                                             "  segment: {stage: masks_from_file, config: {path: masks.npz}}\n")
         (tmp_path / "frames").mkdir()
         (tmp_path / "frames" / "a_left.png").write_bytes(b"")
         proc = run_cli("run", str(graph), "--cache", str(tmp_path / "cache"))

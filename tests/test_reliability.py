@@ -30,7 +30,7 @@ GRAPH = f"""
 extends: {V1}
 name: files
 nodes:
-  stereo: {{stage: stereo, config: {{sample: null, left: left.png, right: right.png, calibration: calib.yaml}}}}
+  stereo: {{stage: stereo_files, config: {{left: left.png, right: right.png, calibration: calib.yaml}}}}
   disparity: {{config: {{num_disparities: 16, speckle_window_size: 0}}}}
   segment: {{stage: masks_from_file, inputs: {{stereo: stereo.pair}}, config: {{path: masks.npz}}}}
 """

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import os
 import time
 from dataclasses import dataclass
@@ -159,4 +160,26 @@ def toy_die_if(config: DieIfConfig, numbers: Numbers) -> Numbers:
     """Kill the process for one input size (a stage that always crashes its worker on one frame)."""
     if numbers.values.size == config.only_size:
         os._exit(19)
+    return numbers
+
+
+class RangeConfig(Config):
+    start: float = 0.0
+    stop: float = Field(8.0, description="numbers start, start + 1, ... below stop")
+
+
+@stage("toy_range", outputs={"numbers": Numbers})
+def toy_range(config: RangeConfig) -> Numbers:
+    """Numbers start, start + 1, ... (another source of the same outputs as toy_make)."""
+    return Numbers(np.arange(config.start, config.stop, dtype=np.float32))
+
+
+class WarnConfig(Config):
+    message: str = "look out"
+
+
+@stage("toy_warn", outputs={"numbers": Numbers})
+def toy_warn(config: WarnConfig, numbers: Numbers) -> Numbers:
+    """Passes the numbers on and logs a warning, as a stage does of a suspicious input."""
+    logging.getLogger(__name__).warning("%s (%d numbers)", config.message, numbers.values.size)
     return numbers

@@ -4,7 +4,7 @@ description: >
   V6 on the Middlebury Motorcycle pair with its masks read from a file
   (COCO RLE; a PNG label image or an .npz with masks and scores works the same).
 nodes:
-  stereo: {config: {sample: motorcycle}}
+  stereo: {stage: motorcycle}
   segment:
     stage: masks_from_file
     inputs: {stereo: stereo.pair}

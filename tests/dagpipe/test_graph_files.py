@@ -138,6 +138,15 @@ drop: [clip]
         assert graph.nodes["scale"].stage.name == "toy_clip"
         assert graph.nodes["scale"].config.limit == 100.0
 
+    def test_dropping_an_output_keeps_its_input_as_the_output(self, tmp_path):
+        path = write(
+            tmp_path / "g.yaml",
+            "nodes:\n  make: {stage: toy_make}\n  clip: {stage: toy_clip, inputs: {numbers: make}}\n"
+            "  summary: {stage: toy_summary, inputs: {numbers: clip}}\noutputs: [clip, summary]\n",
+        )
+        dropped = write(tmp_path / "d.yaml", "extends: g.yaml\ndrop: [clip]\n")
+        assert load_graph(dropped).outputs == ("make", "summary")
+
     def test_drop_that_cannot_rewire(self, tmp_path):
         path = write(
             tmp_path / "g.yaml",
@@ -152,6 +161,50 @@ drop: [clip]
             graph.nodes["x"] = None  # type: ignore[index]
         with pytest.raises(Exception):
             graph.nodes["scale"].config.factor = 9
+
+
+class TestStageOverrides:
+    """--stage NODE=STAGE (and --set NODE.stage=STAGE) give a node another stage, validated like any override."""
+
+    def test_stage_override_starts_config_afresh_and_sets_apply_to_the_new_stage(self, chain):
+        # the field belongs to the new stage whatever the order of the overrides
+        graph = load_graph(chain, {"make.stop": 5.0, "make.stage": "toy_range"})
+        assert graph.nodes["make"].stage.name == "toy_range" and graph.nodes["make"].config.stop == 5.0
+        assert graph.nodes["scale"].inputs["numbers"].node == "make"
+
+    def test_cli_stage_and_set_stage_are_the_same(self, chain, capsys):
+        from dagpipe.loader import parse_overrides
+
+        assert parse_overrides([], ["make=toy_range"]) == parse_overrides(["make.stage=toy_range"]) == {"make.stage": "toy_range"}
+        assert main(["validate", str(chain), "--stage", "make=toy_range", "--set", "make.stop=3"]) == 0
+        assert main(["validate", str(chain), "--stage", "make"]) == 2
+        assert "expected NODE=STAGE" in capsys.readouterr().err
+
+    def test_unknown_stage_and_node(self, chain):
+        found = problems(chain, {"make.stage": "toy_rang", "nope.stage": "toy_range"})
+        assert any("node 'make': field 'stage': unknown stage 'toy_rang' (did you mean 'toy_range'?)" in p for p in found)
+        assert any("node 'nope'" in p and "unknown node" in p for p in found)
+
+    def test_a_field_of_another_source_names_the_stage_to_use(self, chain):
+        (found,) = problems(chain, {"make.stop": 5.0})
+        assert "unknown field for stage 'toy_make'" in found and "it is a field of stage 'toy_range'" in found
+        assert "--stage make=toy_range" in found and "'stage: toy_range' in a graph file" in found
+
+    def test_an_unconnected_input_is_wired_to_the_one_output_of_its_type(self, tmp_path):
+        path = write(tmp_path / "g.yaml", "nodes:\n  make: {stage: toy_make}\n  summary: {stage: toy_summary, inputs: {numbers: make}}\n")
+        graph = load_graph(path, {"summary.stage": "toy_add"})
+        assert str(graph.nodes["summary"].inputs["a"]) == "make.numbers" and "b" not in graph.nodes["summary"].inputs
+
+    def test_several_candidates_are_named_not_guessed(self, chain):
+        (found,) = problems(chain, {"summary.stage": "toy_add"})
+        assert "missing input: port 'a'" in found and "connect one of make, scale, clip" in found
+
+    def test_type_mismatch_suggests_only_stages_that_fit(self, tmp_path):
+        # no stage gives a Summary from Figures: nothing is suggested (the stereo sources' case is in tests/stages)
+        path = write(tmp_path / "g.yaml", "nodes:\n  make: {stage: toy_make}\n  plot: {stage: toy_plot, inputs: {numbers: make}}\n"
+                     "  summary: {stage: toy_summary, inputs: {numbers: plot}}\n")
+        (found,) = problems(path)
+        assert "type mismatch" in found and "could take its place" not in found
 
 
 class TestDescribe:

@@ -107,6 +107,28 @@ class TestRun:
         np.testing.assert_array_equal(np.asarray(again.output("clip")), expected)
 
 
+class TestStageWarnings:
+    """What a stage logs as a warning is kept with its entry: reported located, in run.json, and again when cached."""
+
+    GRAPH = "name: warned\nnodes:\n  make: {stage: toy_make}\n  warn: {stage: toy_warn, inputs: {numbers: make}, config: {message: suspicious}}\n"
+
+    def test_reported_at_the_node_and_repeated_from_the_cache(self, tmp_path, cache_dir, capsys):
+        graph = write(tmp_path / "g.yaml", self.GRAPH)
+        for status in ("ran", "cached"):
+            assert main(["run", str(graph), "--cache", str(cache_dir), "--out", str(tmp_path / "out"), "--json", "-q"]) == 0
+            captured = capsys.readouterr()
+            stages = {s["id"]: s for s in json.loads(captured.out)["stages"]}
+            assert stages["warn"]["status"] == status and stages["warn"]["warnings"] == ["suspicious (8 numbers)"]
+            assert "warnings" not in stages["make"]
+            assert captured.err.count("warned: node 'warn' (stage 'toy_warn'): suspicious (8 numbers)") == 1
+        recorded = json.loads((tmp_path / "out" / "run.json").read_text())
+        assert [s.get("warnings") for s in recorded["stages"]] == [None, ["suspicious (8 numbers)"]]
+
+    def test_python_api(self, tmp_path, cache_dir):
+        result = dagpipe.run(dagpipe.load_graph(write(tmp_path / "g.yaml", self.GRAPH)), cache=cache_dir)
+        assert result.warnings == {"warn": ("suspicious (8 numbers)",)}
+
+
 class TestPlan:
     def test_plan_explains_without_running(self, chain, cache_dir, capsys):
         assert main(["plan", str(chain), "--cache", str(cache_dir)]) == 0

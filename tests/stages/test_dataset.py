@@ -13,8 +13,8 @@ import pytest
 import dagpipe
 from dagpipe.dataset import expand_frames
 from dagpipe.errors import InputError
-from stages._stereo_io import dataset_pairs
-from stages.stereo import StereoConfig
+from stages._datasets import dataset_pairs
+from stages.stereo import StereoFilesConfig, SyntheticSceneConfig
 from tests.conftest import ROOT, write
 
 
@@ -82,11 +82,11 @@ class TestDatasetPairs:
 
 class TestStereoFrames:
     def test_synthetic_seeds_and_conflicts(self):
-        frames = StereoConfig(sample="synthetic", seed=5, frames=3).dataset_frames()
+        frames = SyntheticSceneConfig(seed=5, frames=3).dataset_frames()
         assert frames == [("seed5", {"frames": None, "seed": 5}), ("seed6", {"frames": None, "seed": 6}), ("seed7", {"frames": None, "seed": 7})]
-        assert StereoConfig(sample="synthetic").dataset_frames() is None
-        with pytest.raises(InputError, match="needs 'sample: synthetic'"):
-            StereoConfig(sample="motorcycle", frames=2).dataset_frames()
+        assert SyntheticSceneConfig().dataset_frames() is None
+        with pytest.raises(InputError, match="caps a 'dataset'"):
+            StereoFilesConfig(frames=2).dataset_frames()
 
     def test_folder_dataset_runs_per_frame(self, tmp_path):
         for i in range(3):
@@ -95,8 +95,9 @@ class TestStereoFrames:
         graph = write(
             tmp_path / "g.yaml",
             f"extends: {ROOT / 'graphs' / 'v1.yaml'}\nname: flight\nnodes:\n"
-            f"  stereo: {{config: {{sample: null, dataset: flight, calibration: {calib.name}, frames: 2}}}}\n"
-            "  disparity: {config: {num_disparities: 16}}\n",
+            f"  stereo: {{stage: stereo_files, config: {{dataset: flight, calibration: {calib.name}, frames: 2}}}}\n"
+            "  disparity: {config: {num_disparities: 16}}\n"
+            "  segment: {stage: masks_from_file, config: {path: masks.npz}}\n",
         )
         frames = expand_frames(dagpipe.load_graph(graph))
         assert [f.name for f in frames] == ["0", "1"]  # 'frames' caps the dataset
@@ -109,8 +110,7 @@ class TestStereoFrames:
         summary = json.loads(proc.stdout)
         assert [f["status"] for f in summary["frames"]] == ["ok", "ok"]
         for name in ("0", "1"):
-            depth = np.load(tmp_path / "out" / name / "depth.npz")
-            values = depth[next(iter(depth.files))]
+            values = np.load(tmp_path / "out" / name / "depth.npy")
             # the right image is the left shifted by 4 px: Z = f B / d = 500 * 60 / 4
             assert np.nanmedian(values) == pytest.approx(7500, rel=0.05)
         assert (tmp_path / "out" / "dataset.json").is_file() and (tmp_path / "out" / "frames.md").is_file()

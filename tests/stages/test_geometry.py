@@ -102,8 +102,7 @@ class TestTruthErrors:
         true_distance = float(np.median(np.linalg.norm(np.column_stack([(cols - 100) * 990 / 1000, (rows - 100) * 990 / 1000, np.full(rows.size, 990.0)]), axis=1)))
         branch = {"id": 0, "thin": False, "axis_points_mm": np.array([[-150.0, 0, 1000], [0, 0, 1000], [150.0, 0, 1000]]),
                   "radii_mm": np.array([12.0, 10.0, 8.0]), "width_px": 20.0}
-        proposals = MaskSet(mask[None], np.ones(1, np.float32), np.zeros(1, np.int32))
-        truth = GroundTruth(depth, depth, mask[None], [branch], proposals, np.zeros(1, np.int32), calibration=calib)
+        truth = GroundTruth(depth, depth, mask[None], [branch], calibration=calib)
         tilt = math.radians(10)
         record = {"diameter_mm": 22.0, "diameter_fit_mm": 18.0, "diameter_width_mm": 22.0,
                   "distance_mm": true_distance + 5.0, "axis_direction": [math.cos(tilt), math.sin(tilt), 0.0]}
@@ -119,5 +118,5 @@ class TestTruthErrors:
         # the nearest visible axis point is (0, 0, 1000): a record without an axis distance has no error for it
         assert errors["gt_axis_distance_mm"] == pytest.approx(1000.0, abs=0.5) and errors["gt_axis_distance_error_mm"] is None
         # without branch geometry in the truth (Middlebury), every error is null
-        bare = GroundTruth(depth, depth, mask[None], [{"id": 0, "thin": False}], proposals, np.zeros(1, np.int32), calibration=calib)
+        bare = GroundTruth(depth, depth, mask[None], [{"id": 0, "thin": False}], calibration=calib)
         assert set(geometry_errors(record, bare, 0).values()) == {None}

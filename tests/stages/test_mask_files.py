@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 
 import cv2
@@ -48,7 +49,7 @@ class TestReadMasks:
                 {"segmentation": _compressed(masks[1])},
             ],
         )
-        read, scores = read_masks(path, default_score=0.5)
+        read, scores, _ = read_masks(path, default_score=0.5)
         np.testing.assert_array_equal(read, masks)
         np.testing.assert_array_equal(scores, np.float32([0.25, 0.5]))
         assert read.dtype == bool and scores.dtype == np.float32
@@ -57,7 +58,7 @@ class TestReadMasks:
         # Runs alternate background/foreground down the columns of a 2x3 frame.
         segmentation = {"size": [2, 3], "counts": [1, 2, 3]}
         path = _write_json(tmp_path / "m.json", [{"segmentation": segmentation}])
-        read, scores = read_masks(path)
+        read, scores, _ = read_masks(path)
         np.testing.assert_array_equal(read[0], [[0, 1, 0], [1, 0, 0]])
         assert scores.tolist() == [1.0]
 
@@ -71,7 +72,7 @@ class TestReadMasks:
             tmp_path / "m.json",
             [{"segmentation": uncompressed}, {"segmentation": _compressed(mask)}],
         )
-        read, _ = read_masks(path)
+        read, _, _ = read_masks(path)
         np.testing.assert_array_equal(read[0], mask)
         np.testing.assert_array_equal(read[1], mask)
 
@@ -85,7 +86,7 @@ class TestReadMasks:
             {"segmentation": {"size": r["size"], "counts": r["counts"].decode("ascii")}}
             for r in encoded
         ]
-        read, _ = read_masks(_write_json(tmp_path / "m.json", annotations))
+        read, _, _ = read_masks(_write_json(tmp_path / "m.json", annotations))
         reference = coco_mask.decode(encoded).transpose(2, 0, 1).astype(bool)
         np.testing.assert_array_equal(read, reference)
         np.testing.assert_array_equal(read, masks)
@@ -94,7 +95,7 @@ class TestReadMasks:
         masks = _overlapping()
         np.savez(tmp_path / "a.npz", masks=masks.astype(np.uint8), scores=np.linspace(0, 1, 4))
         np.savez(tmp_path / "b.npz", masks=masks)
-        read, scores = read_masks(tmp_path / "a.npz")
+        read, scores, _ = read_masks(tmp_path / "a.npz")
         np.testing.assert_array_equal(read, masks)
         np.testing.assert_allclose(scores, np.linspace(0, 1, 4))
         default = read_masks(tmp_path / "b.npz", default_score=0.8)[1]
@@ -104,7 +105,7 @@ class TestReadMasks:
         labels = np.zeros((6, 7), np.uint16)
         labels[0, 0], labels[1, :] = 900, 3
         cv2.imwrite(str(tmp_path / "l.png"), labels)
-        read, scores = read_masks(tmp_path / "l.png", image_shape=(6, 7))
+        read, scores, _ = read_masks(tmp_path / "l.png", image_shape=(6, 7))
         np.testing.assert_array_equal(read, [labels == 3, labels == 900])
         assert scores.tolist() == [1.0, 1.0]
 
@@ -129,7 +130,7 @@ class TestReadMasks:
         else:
             path = tmp_path / "m.png"
             cv2.imwrite(str(path), np.zeros((5, 6), np.uint8))
-        masks, scores = read_masks(path, image_shape=(5, 6))
+        masks, scores, _ = read_masks(path, image_shape=(5, 6))
         assert masks.shape == (0, 5, 6) and masks.dtype == bool and scores.shape == (0,)
 
     def test_empty_set_of_unknown_size(self, tmp_path: Path) -> None:
@@ -229,7 +230,7 @@ class TestReadMasks:
 
     def test_colour_png_rejected(self, tmp_path: Path) -> None:
         cv2.imwrite(str(tmp_path / "m.png"), np.zeros((3, 3, 3), np.uint8))
-        with pytest.raises(InputError, match="single-channel"):
+        with pytest.raises(InputError, match="grayscale .* or a palette PNG"):
             read_masks(tmp_path / "m.png")
 
     def test_missing_file(self, tmp_path: Path) -> None:
@@ -259,7 +260,7 @@ class TestWriteCocoRle:
         before = masks.copy()
         path = write_coco_rle(tmp_path / "m.json", masks, scores)
         np.testing.assert_array_equal(masks, before)
-        read, read_scores = read_masks(path)
+        read, read_scores, _ = read_masks(path)
         assert (masks.sum(axis=0) > 1).any()
         np.testing.assert_array_equal(read, masks)
         np.testing.assert_array_equal(read_scores, scores)
@@ -269,7 +270,7 @@ class TestWriteCocoRle:
 
     def test_empty_set_keeps_size(self, tmp_path: Path) -> None:
         path = write_coco_rle(tmp_path / "m.json", np.zeros((0, 4, 9), bool), np.zeros(0))
-        masks, scores = read_masks(path)
+        masks, scores, _ = read_masks(path)
         assert masks.shape == (0, 4, 9) and scores.shape == (0,)
 
     def test_overwrites_existing_file(self, tmp_path: Path) -> None:
@@ -300,7 +301,7 @@ class TestWriteLabelPng:
         masks = _disjoint()
         path = write_label_png(tmp_path / "m.png", masks)
         assert cv2.imread(str(path), cv2.IMREAD_UNCHANGED).dtype == np.uint8
-        read, scores = read_masks(path)
+        read, scores, _ = read_masks(path)
         np.testing.assert_array_equal(read, masks)
         assert scores.tolist() == [1.0] * 3
         assert _no_partials(tmp_path)
@@ -314,7 +315,7 @@ class TestWriteLabelPng:
         masks = np.zeros((2, 4, 4), bool)
         masks[0, :3, :3] = True
         masks[1, 2:, 2:] = True
-        read, _ = read_masks(write_label_png(tmp_path / "m.png", masks))
+        read, _, _ = read_masks(write_label_png(tmp_path / "m.png", masks))
         np.testing.assert_array_equal(read[0], masks[0] & ~masks[1])
         np.testing.assert_array_equal(read[1], masks[1])
 
@@ -328,3 +329,70 @@ class TestWriteLabelPng:
     def test_non_bool_masks_rejected(self, tmp_path: Path) -> None:
         with pytest.raises(ValueError, match="bool"):
             write_label_png(tmp_path / "m.png", np.zeros((1, 3, 3), np.int64))
+
+
+class TestIdsPolygonsPalettes:
+    def test_coco_ids_are_read_and_checked(self, tmp_path: Path) -> None:
+        masks = _disjoint()
+        annotations = [{"id": i, "segmentation": _compressed(m)} for i, m in zip((30, 4, 17), masks)]
+        _, _, ids = read_masks(_write_json(tmp_path / "m.json", annotations))
+        assert ids.tolist() == [30, 4, 17] and ids.dtype == np.int32
+        for bad, message in (([4, 4, 5], "given to two masks"), ([1, "x", 2], "integers"), ([1, -2, 3], "non-negative")):
+            for a, i in zip(annotations, bad):
+                a["id"] = i
+            with pytest.raises(InputError, match=message):
+                read_masks(_write_json(tmp_path / "m.json", annotations))
+        del annotations[1]["id"]
+        with pytest.raises(InputError, match="some annotations have an 'id'") as info:
+            read_masks(_write_json(tmp_path / "m.json", annotations))
+        assert info.value.field == "annotations[1].id"
+
+    def test_without_ids_masks_are_numbered_from_one(self, tmp_path: Path) -> None:
+        np.savez(tmp_path / "m.npz", masks=_disjoint())
+        assert read_masks(tmp_path / "m.npz")[2].tolist() == [1, 2, 3]
+        np.savez(tmp_path / "m.npz", masks=_disjoint(), ids=np.array([9, 8, 7]))
+        assert read_masks(tmp_path / "m.npz")[2].tolist() == [9, 8, 7]
+
+    def test_polygons_are_rasterised_as_coco_does(self, tmp_path: Path) -> None:
+        square = [[2.0, 2.0, 12.0, 2.0, 12.0, 8.0, 2.0, 8.0]]
+        data = {"images": [{"height": 20, "width": 30}], "annotations": [{"segmentation": square, "id": 5}]}
+        masks, _, ids = read_masks(_write_json(tmp_path / "m.json", data))
+        with warnings.catch_warnings():  # pycocotools' decode warns under NumPy 2
+            warnings.simplefilter("ignore", DeprecationWarning)
+            reference = coco_mask.decode(coco_mask.merge(coco_mask.frPyObjects(square, 20, 30))).astype(bool)
+        np.testing.assert_array_equal(masks[0], reference)
+        assert ids.tolist() == [5] and masks[0].sum() == 60
+
+    def test_polygons_need_a_size_and_numbers(self, tmp_path: Path) -> None:
+        square = [[2, 2, 12, 2, 12, 8]]
+        with pytest.raises(InputError, match="need the image size"):
+            read_masks(_write_json(tmp_path / "m.json", [{"segmentation": square}]))
+        assert read_masks(_write_json(tmp_path / "m.json", [{"segmentation": square}]), image_shape=(20, 30))[0].shape == (1, 20, 30)
+        with pytest.raises(InputError, match="at least three x, y pairs"):
+            read_masks(_write_json(tmp_path / "m.json", [{"segmentation": [[1, 2, 3]]}]), image_shape=(20, 30))
+
+    def test_palette_png_labels_are_its_indices(self, tmp_path: Path, caplog) -> None:
+        from PIL import Image
+
+        labels = np.zeros((6, 8), np.uint8)
+        labels[1:3, 1:4], labels[4:, 5:], labels[0, 7] = 3, 9, 255
+        image = Image.fromarray(labels)
+        image.putpalette([c for k in range(256) for c in (k, 255 - k, (7 * k) % 256)])
+        image.save(tmp_path / "p.png")
+        with caplog.at_level("WARNING"):
+            masks, _, ids = read_masks(tmp_path / "p.png")
+        assert ids.tolist() == [3, 9, 255] and "void border" in caplog.text
+        masks, _, ids = read_masks(tmp_path / "p.png", ignore_labels=(0, 255))
+        assert ids.tolist() == [3, 9]
+        np.testing.assert_array_equal(masks, [labels == 3, labels == 9])
+
+    def test_writers_keep_ids(self, tmp_path: Path) -> None:
+        masks = _disjoint()
+        write_coco_rle(tmp_path / "m.json", masks, np.float32([0.9, 0.8, 0.7]), np.array([12, 300, 4]))
+        assert read_masks(tmp_path / "m.json")[2].tolist() == [12, 300, 4]
+        write_label_png(tmp_path / "m.png", masks, ids=np.array([12, 300, 4]), scores=np.float32([0.9, 0.8, 0.7]))
+        read, scores, ids = read_masks(tmp_path / "m.png")
+        assert ids.tolist() == [4, 12, 300] and scores.tolist() == pytest.approx([0.7, 0.9, 0.8])
+        np.testing.assert_array_equal(read, masks[[2, 0, 1]])
+        with pytest.raises(ValueError, match=">= 1"):
+            write_label_png(tmp_path / "z.png", masks, ids=np.array([0, 1, 2]))

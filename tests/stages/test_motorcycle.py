@@ -14,7 +14,7 @@ from stages._motorcycle import (
     read_motorcycle,
     write_motorcycle_masks,
 )
-from stages._stereo_io import check_calibration
+from stages._calibration import check_calibration
 
 
 @pytest.fixture(scope="module")
@@ -156,7 +156,8 @@ class TestDeriveMotorcycleMasks:
 
 class TestWriteMotorcycleMasks:
     def test_shipped_file_matches_recipe(self, derived: tuple[np.ndarray, np.ndarray]) -> None:
-        masks, scores = read_masks(MOTORCYCLE_MASKS, image_shape=(500, 741))
+        masks, scores, ids = read_masks(MOTORCYCLE_MASKS, image_shape=(500, 741))
+        assert ids.tolist() == list(range(1, len(masks) + 1))  # the ids the motorcycle sample gives its masks
         np.testing.assert_array_equal(masks, derived[0])
         np.testing.assert_array_equal(scores, derived[1])
         assert MOTORCYCLE_MASKS.stat().st_size < 300_000

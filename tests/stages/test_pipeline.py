@@ -14,8 +14,8 @@ GRAPHS = Path(__file__).resolve().parents[2] / "graphs"
 
 
 SAMPLES = {
-    "motorcycle": {"stereo.sample": "motorcycle"},
-    "synthetic": {"stereo.sample": "synthetic", "stereo.scale": 0.25, "disparity.num_disparities": 48},
+    "motorcycle": {"stereo.stage": "motorcycle"},
+    "synthetic": {"stereo.scale": 0.25},
 }
 
 
@@ -120,7 +120,7 @@ class TestVersions:
             for b in m["branches"]:
                 if b["geometry_reason"] is not None:
                     assert b["diameter_mm"] is None and b["distance_mm"] is None
-        if results["overrides"]["stereo.sample"] == "synthetic":  # the synthetic scene knows its geometry
+        if "stereo.stage" not in results["overrides"]:  # the synthetic scene knows its geometry
             m = results[6].metrics
             # a quarter-scale scene: loose bounds (the default scene's figures are in the README)
             assert m["median_gt_distance_rel_error"] < 0.05

@@ -115,7 +115,7 @@ class TestSam3Stage:
         assert result.masks.shape == (QUERIES, 45, 70) and result.masks.dtype == bool
         assert result.scores.dtype == np.float32 and result.ids.dtype == np.int32
         np.testing.assert_allclose(result.scores, SCORE_YES, rtol=1e-6)
-        np.testing.assert_array_equal(result.ids, np.arange(QUERIES))
+        np.testing.assert_array_equal(result.ids, np.arange(1, QUERIES + 1))
         assert result.prompt == "tree branch"
         assert result.masks.any(axis=(1, 2)).all() and not result.masks.all(axis=(1, 2)).any()
         np.testing.assert_array_equal(stereo.left, left)
@@ -140,7 +140,7 @@ class TestSam3Stage:
         one = sam3(Sam3SegmentConfig(model_path=str(models["yes"]), prompt="twig"), stereo)
         both = sam3(Sam3SegmentConfig(model_path=str(models["yes"]), prompt=["tree branch", "twig"]), stereo)
         assert len(both) == 2 * QUERIES and both.prompt == "tree branch, twig"
-        np.testing.assert_array_equal(both.ids, np.arange(2 * QUERIES))
+        np.testing.assert_array_equal(both.ids, np.arange(1, 2 * QUERIES + 1))
         np.testing.assert_array_equal(both.masks[QUERIES:], one.masks)
 
     @pytest.mark.parametrize("name", ["empty", "not_sam3"])
@@ -165,7 +165,7 @@ class TestSam3Stage:
     def test_masks_round_trip_through_files(self, models, stereo, tmp_path):
         result = sam3(Sam3SegmentConfig(model_path=str(models["yes"])), stereo)
         write_coco_rle(tmp_path / "m.json", result.masks, result.scores)
-        masks, scores = read_masks(tmp_path / "m.json", image_shape=stereo.shape)
+        masks, scores, _ = read_masks(tmp_path / "m.json", image_shape=stereo.shape)
         np.testing.assert_array_equal(masks, result.masks)
         np.testing.assert_array_equal(scores, result.scores)
         # A label image holds one mask per pixel: give each pixel to its first mask.
@@ -173,7 +173,7 @@ class TestSam3Stage:
         disjoint = result.masks & (np.arange(len(result))[:, None, None] == first)
         disjoint = disjoint[disjoint.any(axis=(1, 2))]
         write_label_png(tmp_path / "m.png", disjoint)
-        masks, _ = read_masks(tmp_path / "m.png", image_shape=stereo.shape)
+        masks, _, _ = read_masks(tmp_path / "m.png", image_shape=stereo.shape)
         np.testing.assert_array_equal(masks, disjoint)
 
 

@@ -97,7 +97,7 @@ def _files_graph(tmp_path: Path, extra: str = "") -> Path:
         f"""
 extends: {Path(__file__).resolve().parents[2] / 'graphs' / 'v1.yaml'}
 nodes:
-  stereo: {{stage: stereo, config: {{sample: null, left: left.png, right: right.png, fx: 500, cx: 30, cy: 20, baseline_mm: 60}}}}
+  stereo: {{stage: stereo_files, config: {{left: left.png, right: right.png, fx: 500, cx: 30, cy: 20, baseline_mm: 60}}}}
   disparity: {{config: {{num_disparities: 16}}}}
   segment: {{stage: masks_from_file, inputs: {{stereo: stereo.pair}}, config: {{path: masks.npz}}}}
 {extra}""",
@@ -149,17 +149,17 @@ class TestInputErrors:
         assert "field 'fx'" in err
 
     def test_input_error_is_an_input_error(self):
-        from stages.stereo import StereoConfig, stereo
+        from stages.stereo import StereoFilesConfig, stereo_files
 
         with pytest.raises(InputError, match="left"):
-            stereo(StereoConfig())
+            stereo_files(StereoFilesConfig())
 
 
 class TestTruthMetrics:
     """Ground-truth metrics on a hand-built case whose answers are known."""
 
     def build(self):
-        from stages.types import GroundTruth
+        from stages.types import SceneTruth
 
         h, w = 20, 20
         true = np.zeros((1, h, w), bool)
@@ -175,7 +175,10 @@ class TestTruthMetrics:
         masks[0, 2, 2:18] = masks[0, 4:10, 2:18] = True
         masks[1, 5:10, 2:18] = True
         proposals = MaskSet(masks, np.ones(2, np.float32), np.arange(2, dtype=np.int32))
-        truth = GroundTruth(gt_depth, gt_depth, true, [{"id": 0, "thin": True}], proposals, np.array([0, 0], np.int32))
+        truth = SceneTruth(
+            depth_mm=gt_depth, disparity=gt_depth, instance_masks=true, branches=[{"id": 0, "thin": True}],
+            proposals=proposals, proposal_instance=np.array([0, 0], np.int32),
+        )
         return branch_crops(depth, proposals), truth
 
     def test_errors_contamination_recall_connected(self):
@@ -201,3 +204,59 @@ class TestTruthMetrics:
         values = metrics(MetricsConfig(), broken, truth).values
         assert values["branches"][0]["skeleton_coverage"] <= 0.6
         assert values["branches"][0]["connected"] is False
+
+
+class TestDisparityErrors:
+    """EPE, bad-1/2/3, KITTI's D1 and density against hand-computed values."""
+
+    def test_hand_computed(self):
+        from stages.metrics import disparity_errors
+
+        truth = np.array([[10.0, 10.0, 100.0, 100.0, np.nan], [10.0, 10.0, 100.0, 100.0, 50.0]], np.float32)
+        estimate = np.array([[10.5, 11.5, 104.0, 106.0, 3.0], [12.5, np.nan, 100.0, 100.0, np.nan]], np.float32)
+        errors = disparity_errors(estimate, truth)
+        # known: 9 pixels, of which 7 have an estimate; errors 0.5, 1.5, 4, 6, 2.5, 0, 0
+        assert errors["pixels"] == 9 and errors["density"] == pytest.approx(7 / 9)
+        assert errors["epe_px"] == pytest.approx(14.5 / 7)
+        assert errors["bad1"] == pytest.approx(4 / 7) and errors["bad2"] == pytest.approx(3 / 7) and errors["bad3"] == pytest.approx(2 / 7)
+        # D1: above 3 px AND above 5 % of the truth: 4 px of 100 is 4 % (not an outlier), 6 px is 6 %
+        assert errors["d1"] == pytest.approx(1 / 7)
+        noc = disparity_errors(estimate, truth, np.array([[True] * 5, [False] * 5]))
+        assert noc["pixels"] == 4 and noc["epe_px"] == pytest.approx(12 / 4) and noc["d1"] == pytest.approx(1 / 4)
+
+    def test_nothing_known(self):
+        from stages.metrics import disparity_errors
+
+        errors = disparity_errors(np.ones((2, 2), np.float32), np.full((2, 2), np.nan, np.float32))
+        assert errors == {"pixels": 0, "density": None, "epe_px": None, "bad1": None, "bad2": None, "bad3": None, "d1": None}
+
+
+class TestTrueInstance:
+    def truth(self):
+        from stages.types import GroundTruth
+
+        instances = np.zeros((2, 10, 10), bool)
+        instances[0, :, :5] = instances[1, :, 5:] = True
+        depth = np.full((10, 10), 1000.0, np.float32)
+        return GroundTruth(depth, depth, instances, [{"id": 1}, {"id": 2}])
+
+    def test_matched_by_overlap_share(self):
+        from stages.metrics import true_instance
+
+        truth = self.truth()
+        mask = np.zeros((10, 10), bool)
+        mask[:, 3:10] = True  # 20 px on instance 0, 50 on instance 1
+        assert true_instance(truth, 7, mask, np.array([0, 0, 10, 10]), min_share=0.25) == 1
+        assert true_instance(truth, 7, mask, np.array([0, 0, 10, 10]), min_share=0.8) == -1
+        assert true_instance(truth, 7, np.zeros((0, 0), bool), np.array([0, 0, 0, 0]), min_share=0.25) == -1
+
+    def test_judged_on_the_segmenters_mask(self):
+        from stages.metrics import true_instance
+
+        truth = self.truth()
+        segment = np.zeros((1, 10, 10), bool)
+        segment[0, :, 4:] = True  # mostly instance 1
+        refined = np.ones((1, 1), bool)  # what is left of it after refinement: one pixel on instance 0
+        segments = MaskSet(segment, np.ones(1, np.float32), np.array([7], np.int32))
+        assert true_instance(truth, 7, refined, np.array([0, 4, 1, 5]), min_share=0.25) == 0
+        assert true_instance(truth, 7, refined, np.array([0, 4, 1, 5]), segments=segments, min_share=0.25) == 1

@@ -10,13 +10,8 @@ import pytest
 
 from dagpipe.errors import InputError
 from stages._motorcycle import read_motorcycle
-from stages._stereo_io import (
-    check_calibration,
-    check_pair,
-    read_calibration,
-    read_image,
-    sgbm_disparity,
-)
+from stages._calibration import check_calibration, read_calibration
+from stages._stereo_io import check_pair, read_image, sgbm_disparity
 
 MIDDLEBURY_CALIB = """cam0=[3979.911 0 1244.772; 0 3979.911 1019.507; 0 0 1]
 cam1=[3979.911 0 1369.115; 0 3979.911 1019.507; 0 0 1]
@@ -101,6 +96,9 @@ class TestReadCalibration:
             "cy": 1019.507,
             "baseline_mm": 193.001,
             "doffs": 124.343,
+            "width": 2964.0,
+            "height": 1988.0,
+            "ndisp": 270.0,
         }
 
     def test_middlebury_doffs_from_cam1(self, tmp_path: Path) -> None:
@@ -311,3 +309,107 @@ class TestSgbmDisparity:
         left, right = _shifted_pair(10)
         with pytest.raises(ValueError, match="left"):
             sgbm_disparity(left.astype(np.float32), right)
+
+
+KITTI_CALIB = """calib_time: 09-Jan-2012 13:57:47
+S_rect_02: 1.242000e+03 3.750000e+02
+P_rect_02: 7.215377e+02 0.000000e+00 6.095593e+02 4.485728e+01 0.000000e+00 7.215377e+02 1.728540e+02 2.163791e-01 0.000000e+00 0.000000e+00 1.000000e+00 2.745884e-03
+S_rect_03: 1.242000e+03 3.750000e+02
+P_rect_03: 7.215377e+02 0.000000e+00 6.095593e+02 -3.395242e+02 0.000000e+00 7.215377e+02 1.728540e+02 2.199936e+00 0.000000e+00 0.000000e+00 1.000000e+00 2.729905e-03
+"""
+
+
+class TestCalibrationFormatsAndSizes:
+    def test_kitti_cam_to_cam(self, tmp_path: Path) -> None:
+        path = tmp_path / "000000.txt"
+        path.write_text(KITTI_CALIB)
+        calib = read_calibration(path)
+        assert calib["fx"] == pytest.approx(721.5377) and calib["cx"] == pytest.approx(609.5593) and calib["doffs"] == 0.0
+        # t_x = P[0, 3] / f: 0.0622 m for camera 2, -0.4706 m for camera 3
+        assert calib["baseline_mm"] == pytest.approx((44.85728 + 339.5242) / 721.5377 * 1000)
+        assert (calib["width"], calib["height"]) == (1242.0, 375.0)
+
+    def test_kitti_per_frame_p2_p3(self, tmp_path: Path) -> None:
+        lines = [line.replace("P_rect_02", "P2").replace("P_rect_03", "P3") for line in KITTI_CALIB.splitlines() if line.startswith("P_rect")]
+        path = tmp_path / "calib.txt"
+        path.write_text("P0: 1 0 0 0 0 1 0 0 0 0 1 0\n" + "\n".join(lines) + "\n")
+        calib = read_calibration(path)
+        assert calib["baseline_mm"] == pytest.approx(532.7, abs=0.1) and "width" not in calib
+
+    def test_kitti_bad_matrix(self, tmp_path: Path) -> None:
+        path = tmp_path / "calib.txt"
+        path.write_text("P_rect_02: 1 2 3\nP_rect_03: 1 2 3\n")
+        with pytest.raises(InputError, match="12 numbers") as info:
+            read_calibration(path)
+        assert info.value.field == "P_rect_02"
+
+    def test_mapping_with_size(self, tmp_path: Path) -> None:
+        path = tmp_path / "calib.yaml"
+        path.write_text(json.dumps({**GOOD, "width": 1920, "height": 1080}))
+        assert read_calibration(path)["width"] == 1920.0
+        path.write_text(json.dumps({**GOOD, "width": 1920}))
+        with pytest.raises(InputError, match="both 'width' and 'height'"):
+            read_calibration(path)
+
+    def test_fit_refuses_another_size_and_scales_on_request(self) -> None:
+        from stages._calibration import fit_calibration
+
+        full = {**GOOD, "width": 1920.0, "height": 1080.0, "ndisp": 128.0}
+        assert fit_calibration(full, (1920, 1080)) == {**GOOD, "ndisp": 128.0}
+        with pytest.raises(InputError, match="1920x1080 px images but the images are 960x540 px") as info:
+            fit_calibration(full, (960, 540), file="c.txt", field="calibration")
+        assert info.value.file == "c.txt" and info.value.field == "calibration"
+        half = fit_calibration(full, (960, 540), rescale=True)
+        assert half["fx"] == GOOD["fx"] / 2 and half["cy"] == GOOD["cy"] / 2 and half["ndisp"] == 64.0
+        assert half["baseline_mm"] == GOOD["baseline_mm"]
+        with pytest.raises(InputError, match="aspect ratio"):
+            fit_calibration(full, (960, 720), rescale=True)
+        with pytest.raises(InputError, match="needs the size"):
+            fit_calibration(dict(GOOD), (960, 540), rescale=True)
+
+    def test_principal_point_outside_the_image_warns(self, caplog) -> None:
+        from stages._calibration import fit_calibration
+
+        with caplog.at_level("WARNING"):
+            fit_calibration(dict(GOOD), (480, 270))
+        assert "principal point" in caplog.text and "outside the 480x270 images" in caplog.text
+
+
+class TestPairChecks:
+    def test_swapped_pair_has_negative_disparities(self) -> None:
+        from stages._stereo_io import disparity_signs
+
+        data = read_motorcycle()
+        positive, negative = disparity_signs(data["left"], data["right"], max_disparity=60)
+        assert positive > 0.9 and negative < 0.05
+        positive, negative = disparity_signs(data["right"], data["left"], max_disparity=60)
+        assert negative > 0.9 and positive < 0.05
+
+    def test_disparity_warnings(self) -> None:
+        from stages._stereo_io import disparity_warnings
+
+        good = np.full((50, 200), 10.0, np.float32)
+        good[:, :32] = np.nan
+        assert disparity_warnings(good, search=(0, 32)) == []
+        piled = good.copy()
+        piled[:, 100:] = 31.5
+        (message,) = disparity_warnings(piled, search=(0, 32))
+        assert "top of the search range (32 px)" in message and "e.g. to 64" in message
+        wide = np.full((50, 200), 10.0, np.float32)
+        wide[:, :96] = np.nan
+        (message,) = disparity_warnings(wide, search=(0, 96))
+        assert "the left 96 px (48%)" in message
+        sparse = np.full((50, 200), np.nan, np.float32)
+        sparse[:5] = 10.0
+        assert any("only 10% of the pixels" in m for m in disparity_warnings(sparse))
+
+    def test_resize_keeps_labels_unmixed(self) -> None:
+        from stages._stereo_io import resize_image, scaled_size
+
+        labels = np.zeros((10, 10), bool)
+        labels[:, 5:] = True
+        assert scaled_size((500, 741), 0.5) == (250, 370)
+        small = resize_image(labels, (5, 5), labels=True)
+        assert small.dtype == bool and small[:, 3:].all() and not small[:, :2].any()
+        values = np.where(labels, np.float32(np.nan), np.float32(3.0))
+        assert set(np.unique(resize_image(values, (5, 5), labels=True)[:, :2])) == {3.0}
