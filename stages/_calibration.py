@@ -338,7 +338,10 @@ def fit_calibration(
     -----
     A calibration without a size cannot be checked; its principal point
     should still lie in the image, and a warning says so when it does not
-    (the mark of a calibration made for larger images).
+    (the mark of a calibration made for larger images). A baseline under
+    5 mm or a focal length under a tenth of the image width is warned of
+    too: the marks of metres or millimetres where millimetres and pixels
+    are expected.
     """
     width, height = image_size
     fitted = {k: v for k, v in calib.items() if k not in SIZE_KEYS}
@@ -367,6 +370,18 @@ def fit_calibration(
             "scale_calibration needs the size of the images the calibration is for: add width and height to it.",
             field=field,
             file=file,
+        )
+    if fitted["baseline_mm"] < 5.0:
+        log.warning(
+            "the baseline is %.4g mm, smaller than any stereo rig's: if it is in metres, give it in millimetres "
+            "(depths scale with it)",
+            fitted["baseline_mm"],
+        )
+    if fitted["fx"] < width / 10:
+        log.warning(
+            "the focal length fx is %.4g px for %d px wide images (a field of view near 180 degrees): if it is in "
+            "millimetres, give it in pixels (depths scale with it)",
+            fitted["fx"], width,
         )
     if not (0 <= fitted["cx"] <= width and 0 <= fitted["cy"] <= height):
         log.warning(

@@ -374,6 +374,14 @@ class TestCalibrationFormatsAndSizes:
             fit_calibration(dict(GOOD), (480, 270))
         assert "principal point" in caplog.text and "outside the 480x270 images" in caplog.text
 
+    @pytest.mark.parametrize(("key", "value", "message"), [("baseline_mm", 0.063, "in metres"), ("fx", 3.6, "in millimetres")])
+    def test_units_mistakes_warn(self, caplog, key: str, value: float, message: str) -> None:
+        from stages._calibration import fit_calibration
+
+        with caplog.at_level("WARNING"):
+            fit_calibration({**GOOD, key: value}, (1920, 1080))
+        assert message in caplog.text
+
 
 class TestPairChecks:
     def test_swapped_pair_has_negative_disparities(self) -> None:
