@@ -87,6 +87,14 @@ def cmd_run(args: argparse.Namespace) -> int:
         _err(f"{graph.name}: {ran} ran, {len(result.status) - ran} cached in {time.perf_counter() - start:.2f} s; outputs in {out_dir}")
     if args.json:
         _emit_json(result.as_json())
+    return _strict(args, sum(len(w) for w in result.warnings.values()))
+
+
+def _strict(args: argparse.Namespace, warnings: int) -> int:
+    """With --strict, a run whose stages warned exits 2 (its outputs are written all the same)."""
+    if args.strict and warnings:
+        _err(f"error: --strict: the stages warned {warnings} time{'s' * (warnings != 1)} (see above); fix the inputs or drop --strict")
+        return 2
     return 0
 
 
@@ -132,7 +140,8 @@ def _run_frames(args: argparse.Namespace, graph, frames, out_dir: Path) -> int:
     if not args.quiet:
         failed = sum(not f.ok for f in result.frames)
         _err(f"{graph.name}: {len(frames) - failed}/{len(frames)} frames done in {result.seconds:.2f} s; outputs in {out_dir}")
-    return result.exit_code
+    warned = sum(len(w) for f in result.frames if f.result is not None for w in f.result.warnings.values())
+    return result.exit_code or _strict(args, warned)
 
 
 def _table(rows: list[dict[str, Any]], columns: list[str]) -> tuple[str, str]:
@@ -468,6 +477,7 @@ def _parser() -> argparse.ArgumentParser:
     p = graph_command("run", "Run a graph; only stages whose inputs, config or code changed run.")
     p.add_argument("--out", metavar="DIR", help="where final outputs go (default: $DAGPIPE_OUT or out, then /<graph name>)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
+    p.add_argument("--strict", action="store_true", help="exit 2 when a stage warned (a suspicious input), after writing the outputs")
     p.add_argument(
         "--executor", choices=["local", "processes", "dask"], default="local",
         help="where cache misses run: in this process, a process pool, or Dask distributed (default: local)",

@@ -3,9 +3,12 @@
 A stage's config class may define ``dataset_frames(self)``, returning None (the
 config is one frame) or a list of ``(name, updates)``: one frame per item,
 in which the node's config is the original updated with ``updates`` (and
-validated again). A graph with such a node expands into one graph per frame,
-identical except for that node; everything downstream gets its own cache
-keys per frame, and frames that share a computation share its cache entry.
+validated again). A graph with such a node expands into one graph per frame;
+in every node's file fields ``{frame}`` stands for the frame's name
+(``masks/{frame}.json``), and a file field marked per frame
+(``FileRef(per_frame=True)``) must name a different file in each frame.
+Everything downstream gets its own cache keys per frame, and frames that
+share a computation share its cache entry.
 dagpipe knows nothing of what a frame is: the stage package decides (a
 folder of image pairs, a list file, seeds of a synthetic scene).
 """
@@ -22,8 +25,11 @@ from typing import Any, Mapping, Sequence
 from pydantic import ValidationError
 
 from .errors import GraphError, InputError, Problem
-from .graph import Graph
+from .graph import Graph, Node
+from .primitives import file_fields
 from .store import safe_component
+
+FRAME = "{frame}"
 
 __all__ = ["Frame", "expand_frames", "aggregate_metrics"]
 
@@ -62,18 +68,48 @@ def expand_frames(graph: Graph) -> list[Frame] | None:
     if duplicate is not None:
         raise InputError(f"two frames are called '{duplicate}' (as directory names)", node=node.id, graph=where)
     result = []
-    base = node.config.model_dump()
     for name, updates in frames:
-        try:
-            config = type(node.config).model_validate({**base, **updates})
-        except ValidationError as exc:
-            first = exc.errors()[0]
-            field = ".".join(str(p) for p in first["loc"]) or None
-            raise InputError(f"frame '{name}': {first['msg']}", field=field, node=node.id, graph=where) from None
-        nodes = dict(graph.nodes)
-        nodes[node.id] = dataclasses.replace(node, config=config)
+        nodes = {
+            other.id: _frame_node(other, str(name), updates if other.id == node.id else {}, graph.file) for other in graph.nodes.values()
+        }
         result.append(Frame(str(name), dataclasses.replace(graph, name=f"{graph.name}.{name}", nodes=MappingProxyType(nodes))))
+    if len(result) > 1:
+        _check_per_frame_files(result, graph.file)
     return result
+
+
+def _frame_node(node: Node, name: str, updates: dict[str, Any], graph_file: str | None) -> Node:
+    """``node`` in frame ``name``: its config updated and ``{frame}`` in its file fields replaced."""
+    values = {**node.config.model_dump(), **updates}
+    for field in file_fields(type(node.config)):
+        if isinstance(values.get(field), str) and FRAME in values[field]:
+            values[field] = values[field].replace(FRAME, name)
+    if not updates and values == node.config.model_dump():
+        return node
+    try:
+        config = type(node.config).model_validate(values)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        field = ".".join(str(p) for p in first["loc"]) or None
+        raise InputError(f"frame '{name}': {first['msg']}", field=field, node=node.id, graph=node.file or graph_file) from None
+    return dataclasses.replace(node, config=config)
+
+
+def _check_per_frame_files(frames: list[Frame], graph_file: str | None) -> None:
+    """Refuse a per-frame file that every frame would read: masks of one image used for all."""
+    first = frames[0].graph
+    for node_id, node in first.nodes.items():
+        for field in file_fields(type(node.config), per_frame=True):
+            values = {getattr(f.graph.nodes[node_id].config, field) for f in frames}
+            if len(values) == 1 and None not in values:
+                raise InputError(
+                    f"every frame of the dataset would read this same file, which belongs to one frame: give a path "
+                    f"with {FRAME} for the frame's name (e.g. masks/{FRAME}.json)",
+                    field=field,
+                    file=str(next(iter(values))),
+                    node=node_id,
+                    graph=node.file or graph_file,
+                )
 
 
 def aggregate_metrics(per_frame: Sequence[Mapping[str, Any] | None]) -> dict[str, dict[str, float]]:

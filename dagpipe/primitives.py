@@ -40,19 +40,25 @@ class FileRef:
     Use as ``Annotated[str | None, FileRef()]``. A relative path in a graph
     file is taken relative to that file; the key uses the content digest in
     place of the path, so moving a file does not re-run anything and editing
-    it does.
+    it does. In a dataset graph (see :mod:`dagpipe.dataset`) ``{frame}`` in
+    the path stands for the frame's name; ``per_frame=True`` marks a file
+    that belongs to one frame (masks of its image), which the frames of a
+    dataset must not share.
     """
 
+    def __init__(self, *, per_frame: bool = False) -> None:
+        self.per_frame = per_frame
+
     def __repr__(self) -> str:
-        return "FileRef()"
+        return "FileRef(per_frame=True)" if self.per_frame else "FileRef()"
 
 
-def file_fields(config_type: type[BaseModel]) -> list[str]:
-    """Names of the config fields marked with :class:`FileRef`."""
+def file_fields(config_type: type[BaseModel], *, per_frame: bool = False) -> list[str]:
+    """Names of the config fields marked with :class:`FileRef` (only the per-frame ones with ``per_frame``)."""
     return [
         name
         for name, info in config_type.model_fields.items()
-        if any(isinstance(m, FileRef) for m in info.metadata)
+        if any(isinstance(m, FileRef) and (m.per_frame or not per_frame) for m in info.metadata)
     ]
 
 

@@ -319,7 +319,7 @@ class _Collector(logging.Handler):
         self.messages: list[str] = []
 
     def emit(self, record: logging.LogRecord) -> None:
-        if record.thread == self.thread and not record.name.startswith("dagpipe"):
+        if record.thread == self.thread and record.name != "dagpipe" and not record.name.startswith("dagpipe."):
             self.messages.append(record.getMessage())
 
 

@@ -2,7 +2,8 @@
 
 Three file formats hold the calibration of a rectified pair (see
 :func:`read_calibration`): Middlebury's ``calib.txt``, KITTI's
-``calib_cam_to_cam.txt`` (or the per-frame ``P2:``/``P3:`` files), and a
+``calib_cam_to_cam.txt`` (or the per-frame ``P2:``/``P3:`` files; ``ndisp``
+is then KITTI's bound, 256 px, the most its disparity files hold), and a
 YAML/JSON mapping. A calibration belongs to one image size: when the file
 states it (Middlebury ``width``/``height``, KITTI ``S_rect_02``, the
 mapping's optional ``width``/``height``), :func:`fit_calibration` checks it
@@ -23,7 +24,7 @@ import yaml
 
 from dagpipe.errors import InputError
 
-from ._stereo_io import _check_readable_file
+from ._files import check_readable_file
 
 __all__ = ["CALIBRATION_KEYS", "check_calibration", "fit_calibration", "read_calibration", "scale_calibration"]
 
@@ -145,6 +146,8 @@ def _parse_kitti(text: str, path: Path) -> dict[str, float]:
             calib["width"], calib["height"] = (float(v) for v in size)
         except ValueError:
             raise InputError(f"'S_rect_02' must be the image width and height, got {entries['S_rect_02']!r}.", field="S_rect_02", file=str(path)) from None
+    # KITTI's disparity PNGs hold at most 256 px: the bound a search needs, as Middlebury's ndisp
+    calib["ndisp"] = 256.0
     return calib
 
 
@@ -233,7 +236,7 @@ def read_calibration(path: str | os.PathLike[str]) -> dict[str, float]:
        autonomous driving? The KITTI vision benchmark suite", CVPR 2012.
     """
     path = Path(path)
-    _check_readable_file(path, field=None, what="calibration")
+    check_readable_file(path, field=None, what="calibration")
     try:
         text = path.read_text(encoding="utf-8")
     except UnicodeDecodeError:
@@ -312,7 +315,13 @@ def scale_calibration(calib: dict[str, float], sx: float, sy: float) -> dict[str
 
 
 def fit_calibration(
-    calib: dict[str, float], image_size: tuple[int, int], *, rescale: bool = False, file: str | None = None, field: str | None = None
+    calib: dict[str, float],
+    image_size: tuple[int, int],
+    *,
+    rescale: bool = False,
+    check_units: bool = True,
+    file: str | None = None,
+    field: str | None = None,
 ) -> dict[str, float]:
     """Check a calibration against the size of its images; return it for them (without size keys).
 
@@ -326,22 +335,26 @@ def fit_calibration(
     rescale : bool, optional
         When the sizes differ, scale the intrinsics to the images (both
         sides by the same factor, within a pixel) instead of refusing.
+    check_units : bool, optional
+        Refuse a baseline under 5 mm and a focal length under a tenth of
+        the image width (a field of view near 180 degrees): the marks of
+        metres where millimetres, or millimetres where pixels, are meant.
 
     Raises
     ------
     InputError
         If the calibration is for another image size and ``rescale`` is
         False, or the two sizes differ in aspect, or ``rescale`` is asked
-        for a calibration that does not state its size.
+        for a calibration that does not state its size, or (``check_units``)
+        its baseline or focal length is implausible.
 
     Notes
     -----
     A calibration without a size cannot be checked; its principal point
-    should still lie in the image, and a warning says so when it does not
-    (the mark of a calibration made for larger images). A baseline under
-    5 mm or a focal length under a tenth of the image width is warned of
-    too: the marks of metres or millimetres where millimetres and pixels
-    are expected.
+    should still lie near the image centre (within 20 % of the image's
+    width and height of it), and a warning says so when it does not: the
+    mark of a calibration made for other-sized images (a 1080p one used at
+    720p puts it a quarter of the width off).
     """
     width, height = image_size
     fitted = {k: v for k, v in calib.items() if k not in SIZE_KEYS}
@@ -371,22 +384,24 @@ def fit_calibration(
             field=field,
             file=file,
         )
-    if fitted["baseline_mm"] < 5.0:
-        log.warning(
-            "the baseline is %.4g mm, smaller than any stereo rig's: if it is in metres, give it in millimetres "
-            "(depths scale with it)",
-            fitted["baseline_mm"],
+    if check_units and fitted["baseline_mm"] < 5.0:
+        raise InputError(
+            f"the baseline is {fitted['baseline_mm']:.4g} mm, smaller than any stereo rig's: give it in millimetres "
+            "(depths scale with it), or set check_units: false if it is right.",
+            field=field or "baseline_mm",
+            file=file,
         )
-    if fitted["fx"] < width / 10:
-        log.warning(
-            "the focal length fx is %.4g px for %d px wide images (a field of view near 180 degrees): if it is in "
-            "millimetres, give it in pixels (depths scale with it)",
-            fitted["fx"], width,
+    if check_units and fitted["fx"] < width / 10:
+        raise InputError(
+            f"the focal length fx is {fitted['fx']:.4g} px for {width} px wide images (a field of view near 180 "
+            "degrees): give it in pixels (depths scale with it), or set check_units: false if it is right.",
+            field=field or "fx",
+            file=file,
         )
-    if not (0 <= fitted["cx"] <= width and 0 <= fitted["cy"] <= height):
+    if abs(fitted["cx"] - width / 2) > 0.2 * width or abs(fitted["cy"] - height / 2) > 0.2 * height:
         log.warning(
-            "the principal point (%.1f, %.1f) lies outside the %dx%d images: a calibration made for "
-            "other images gives wrong depths; check it (add width and height to the calibration to have it checked)",
+            "the principal point (%.1f, %.1f) lies far from the centre of the %dx%d images: a calibration made for "
+            "other-sized images gives wrong depths; check it (add width and height to the calibration to have it checked)",
             fitted["cx"], fitted["cy"], width, height,
         )
     return fitted

@@ -21,4 +21,7 @@ OddWindow = Annotated[int, Field(ge=1, le=101), AfterValidator(_odd)]
 InputFile = Annotated[str | None, FileRef()]
 """A path whose content is part of the cache key; relative to the graph file."""
 
+FrameFile = Annotated[str | None, FileRef(per_frame=True)]
+"""An :data:`InputFile` that belongs to one frame: in a dataset, ``{frame}`` in it names each frame's file."""
+
 Fraction = Annotated[float, Field(ge=0.0, le=1.0)]

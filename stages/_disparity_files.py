@@ -28,6 +28,8 @@ References
 
 from __future__ import annotations
 
+import io
+import logging
 import os
 import re
 from pathlib import Path
@@ -37,7 +39,7 @@ import numpy as np
 
 from dagpipe.errors import InputError
 
-from ._stereo_io import _check_readable_file
+from ._files import check_readable_file, write_atomic
 
 __all__ = [
     "read_disparity_file",
@@ -46,22 +48,14 @@ __all__ = [
     "write_depth_png",
     "write_float_tiff",
     "write_kitti_png",
+    "write_npy",
     "write_pfm",
 ]
 
+log = logging.getLogger(__name__)
+
 _PFM_HEADER = re.compile(rb"\A(P[fF])\s+(\d+)\s+(\d+)\s+(\S+)\s")
 _KITTI_SCALE = 256.0
-
-
-def _write_bytes(path: Path, data: bytes) -> Path:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.partial")
-    try:
-        tmp.write_bytes(data)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    return path
 
 
 def read_pfm(path: str | os.PathLike[str], *, field: str | None = None) -> np.ndarray:
@@ -71,7 +65,7 @@ def read_pfm(path: str | os.PathLike[str], *, field: str | None = None) -> np.nd
     turns unknown values into NaN.
     """
     path = Path(path)
-    _check_readable_file(path, field=field, what="PFM")
+    check_readable_file(path, field=field, what="PFM")
     data = path.read_bytes()
     match = _PFM_HEADER.match(data)
     if match is None:
@@ -105,33 +99,50 @@ def write_pfm(path: str | os.PathLike[str], disparity: np.ndarray) -> Path:
         raise ValueError(f"disparity must be (H, W), got shape {values.shape}")
     stored = np.where(np.isfinite(values), values, np.float32(np.inf)).astype("<f4")[::-1]
     header = f"Pf\n{values.shape[1]} {values.shape[0]}\n-1\n".encode("ascii")
-    return _write_bytes(Path(path), header + stored.tobytes())
+    return write_atomic(Path(path), header + stored.tobytes())
 
 
 def _encode_png(path: Path, image: np.ndarray) -> Path:
     ok, encoded = cv2.imencode(".png", image)
     if not ok:
         raise RuntimeError(f"OpenCV failed to encode {path.name}")
-    return _write_bytes(path, encoded.tobytes())
+    return write_atomic(path, encoded.tobytes())
+
+
+def _uint16_png(path: Path, values: np.ndarray, scale: float, what: str) -> Path:
+    """``round(scale * v)`` as a 16-bit PNG, 0 where invalid; values it cannot hold become 0 (invalid) too, with a warning."""
+    values = np.asarray(values, dtype=np.float64)
+    valid = np.isfinite(values) & (values > 0)
+    scaled = np.rint(np.where(valid, values, 0.0) * scale)
+    beyond = valid & (scaled > 65535)
+    if beyond.any():
+        log.warning(
+            "%s: %d pixels have %s beyond %.6g, more than a 16-bit PNG holds; they are written as 0 (invalid) "
+            "there (the .pfm/.npy/.tiff files hold them)",
+            path.name, int(beyond.sum()), what, 65535 / scale,
+        )
+    stored = np.zeros(values.shape, dtype=np.uint16)
+    keep = valid & ~beyond
+    # the smallest positive values would round to 0, which means 'none': keep them at the smallest step
+    stored[keep] = np.maximum(scaled[keep], 1).astype(np.uint16)
+    return _encode_png(path, stored)
 
 
 def write_kitti_png(path: str | os.PathLike[str], disparity: np.ndarray) -> Path:
-    """Write a disparity map in KITTI's 16-bit PNG format: round(256 d), 0 where invalid or not positive."""
-    values = np.asarray(disparity, dtype=np.float64)
-    valid = np.isfinite(values) & (values > 0)
-    stored = np.zeros(values.shape, dtype=np.uint16)
-    # the smallest positive disparities would round to 0, which means 'none': keep them at 1/256
-    stored[valid] = np.clip(np.rint(values[valid] * _KITTI_SCALE), 1, 65535).astype(np.uint16)
-    return _encode_png(Path(path), stored)
+    """Write a disparity map in KITTI's 16-bit PNG format: round(256 d), 0 where invalid, not positive or beyond 255.99 px."""
+    return _uint16_png(Path(path), disparity, _KITTI_SCALE, "disparities")
 
 
 def write_depth_png(path: str | os.PathLike[str], depth_mm: np.ndarray) -> Path:
-    """Write depth as a 16-bit PNG of whole millimetres: 0 where invalid, at most 65535 mm."""
-    values = np.asarray(depth_mm, dtype=np.float64)
-    valid = np.isfinite(values) & (values > 0)
-    stored = np.zeros(values.shape, dtype=np.uint16)
-    stored[valid] = np.clip(np.rint(values[valid]), 1, 65535).astype(np.uint16)
-    return _encode_png(Path(path), stored)
+    """Write depth as a 16-bit PNG of whole millimetres: 0 where invalid or beyond 65535 mm."""
+    return _uint16_png(Path(path), depth_mm, 1.0, "depths (mm)")
+
+
+def write_npy(path: str | os.PathLike[str], values: np.ndarray) -> Path:
+    """Write an array as ``.npy`` (float32), atomically."""
+    buffer = io.BytesIO()
+    np.save(buffer, np.asarray(values, dtype=np.float32))
+    return write_atomic(Path(path), buffer.getvalue())
 
 
 def write_float_tiff(path: str | os.PathLike[str], values: np.ndarray) -> Path:
@@ -140,7 +151,7 @@ def write_float_tiff(path: str | os.PathLike[str], values: np.ndarray) -> Path:
     ok, encoded = cv2.imencode(".tiff", np.asarray(values, dtype=np.float32))
     if not ok:
         raise RuntimeError(f"OpenCV failed to encode {path.name}")
-    return _write_bytes(path, encoded.tobytes())
+    return write_atomic(path, encoded.tobytes())
 
 
 def read_disparity_file(path: str | os.PathLike[str], *, field: str) -> np.ndarray:
@@ -154,7 +165,7 @@ def read_disparity_file(path: str | os.PathLike[str], *, field: str) -> np.ndarr
         often a visualisation, not the data.
     """
     path = Path(path)
-    _check_readable_file(path, field=field, what="disparity")
+    check_readable_file(path, field=field, what="disparity")
     suffix = path.suffix.lower()
     if suffix == ".pfm":
         values = read_pfm(path, field=field)
@@ -198,7 +209,7 @@ def read_nonocc(path: str | os.PathLike[str], *, field: str) -> np.ndarray:
     ``disp_noc`` map: the pixels it has a disparity for.
     """
     path = Path(path)
-    _check_readable_file(path, field=field, what="non-occlusion mask")
+    check_readable_file(path, field=field, what="non-occlusion mask")
     image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if image is None or image.ndim != 2 or image.dtype not in (np.uint8, np.uint16):
         raise InputError(

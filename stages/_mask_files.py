@@ -43,7 +43,6 @@ from __future__ import annotations
 import json
 import logging
 import os
-import secrets
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -54,7 +53,8 @@ from pycocotools import mask as coco_mask
 
 from dagpipe.errors import InputError
 
-from ._stereo_io import _check_int, _check_readable_file
+from ._files import check_readable_file, write_atomic
+from ._stereo_io import _check_int
 
 __all__ = ["read_masks", "write_coco_rle", "write_label_png"]
 
@@ -466,7 +466,7 @@ def read_masks(
     if not (isinstance(default_score, (int, float)) and 0 <= default_score <= 1):
         raise ValueError(f"default_score must be a number in [0, 1], got {default_score!r}")
     path = Path(path)
-    _check_readable_file(path, field=None, what="masks")
+    check_readable_file(path, field=None, what="masks")
     suffix = path.suffix.lower()
     if suffix == ".json":
         mask_list, scores, ids, frame = _read_coco(path, default_score, image_shape)
@@ -514,24 +514,6 @@ def _check_mask_set(masks: np.ndarray, scores: np.ndarray | None, ids: np.ndarra
     if ids.shape != (masks.shape[0],) or ids.dtype.kind not in "iu" or (ids.size and ids.min() < min_id) or np.unique(ids).size != ids.size:
         raise ValueError(f"ids must be {masks.shape[0]} distinct integers >= {min_id}, got {ids!r}")
     return ids
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file and a rename.
-
-    Readers see either the old file or the complete new one, never a
-    partial write. The temporary file is opened like any new file (not with
-    ``mkstemp``, whose 0600 mode would survive the rename) so the result
-    gets the usual umask permissions.
-    """
-    temporary = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.partial")
-    try:
-        with temporary.open("xb") as stream:
-            stream.write(data)
-        os.replace(temporary, path)
-    except BaseException:
-        temporary.unlink(missing_ok=True)
-        raise
 
 
 def write_coco_rle(path: str | os.PathLike[str], masks: np.ndarray, scores: np.ndarray, ids: np.ndarray | None = None) -> Path:
@@ -583,7 +565,7 @@ def write_coco_rle(path: str | os.PathLike[str], masks: np.ndarray, scores: np.n
         "annotations": annotations,
     }
     path = Path(path)
-    _write_atomic(path, (json.dumps(document, separators=(",", ":")) + "\n").encode("utf-8"))
+    write_atomic(path, (json.dumps(document, separators=(",", ":")) + "\n").encode("utf-8"))
     return path
 
 
@@ -630,6 +612,6 @@ def write_label_png(
     path = Path(path)
     if scores is not None:
         sidecar = [float(np.float32(s)) for s in np.asarray(scores)[np.argsort(ids)]]
-        _write_atomic(path.with_suffix(".scores.json"), json.dumps(sidecar).encode("utf-8"))
-    _write_atomic(path, encoded.tobytes())
+        write_atomic(path.with_suffix(".scores.json"), json.dumps(sidecar).encode("utf-8"))
+    write_atomic(path, encoded.tobytes())
     return path

@@ -18,12 +18,15 @@ import numpy as np
 
 from dagpipe.errors import InputError
 
+from ._files import check_readable_file
+
 __all__ = [
     "check_pair",
     "disparity_warnings",
     "disparity_signs",
     "read_image",
     "resize_image",
+    "resize_masks",
     "scaled_size",
     "sgbm_disparity",
 ]
@@ -58,32 +61,6 @@ def _channels(image: np.ndarray) -> int:
 
 def _describe(image: np.ndarray) -> str:
     return f"{image.shape[1]}x{image.shape[0]} px with {_channels(image)} channel(s)"
-
-
-def _check_readable_file(path: Path, *, field: str | None, what: str) -> None:
-    """Raise InputError unless ``path`` is an existing, readable regular file."""
-    if not path.exists():
-        raise InputError(
-            f"the {what} file does not exist; check the path (relative paths are "
-            "resolved from the working directory).",
-            field=field,
-            file=str(path),
-        )
-    if path.is_dir():
-        raise InputError(
-            f"the path is a directory, not a {what} file; give the path of the file itself.",
-            field=field,
-            file=str(path),
-        )
-    try:
-        with path.open("rb") as handle:
-            handle.read(1)
-    except OSError as exc:
-        raise InputError(
-            f"the {what} file cannot be read ({exc.strerror}); check its permissions.",
-            field=field,
-            file=str(path),
-        ) from None
 
 
 def read_image(
@@ -124,7 +101,7 @@ def read_image(
     converts them with the scaling that suits the data.
     """
     path = Path(path)
-    _check_readable_file(path, field=field, what="image")
+    check_readable_file(path, field=field, what="image")
     image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if image is None:
         raise InputError(
@@ -203,6 +180,15 @@ def resize_image(image: np.ndarray, shape: tuple[int, int], *, labels: bool = Fa
     source = image.view(np.uint8) if image.dtype == bool else image
     resized = cv2.resize(source, (shape[1], shape[0]), interpolation=cv2.INTER_NEAREST if labels else cv2.INTER_AREA)
     return resized.astype(bool) if image.dtype == bool else resized
+
+
+def resize_masks(masks: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """A (K, H, W) stack of masks resized to ``shape`` (H, W) by nearest pixel, as :func:`resize_image` resizes labels."""
+    if masks.shape[1:] == tuple(shape):
+        return masks
+    if not len(masks):
+        return np.zeros((0, *shape), dtype=bool)
+    return np.stack([resize_image(mask, shape, labels=True) for mask in masks])
 
 
 def disparity_signs(left: np.ndarray, right: np.ndarray, *, max_disparity: float, width: int = 320) -> tuple[float, float]:

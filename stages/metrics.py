@@ -116,16 +116,46 @@ def true_instance(
     return best if overlap[best] > 0 and overlap[best] >= min_share * mask.sum() else -1
 
 
+def _fill_rows(values: np.ndarray) -> np.ndarray:
+    """Each run of NaN in a row: the smaller of its two neighbours, or the one it has at a row's end."""
+    valid = np.isfinite(values)
+    height, width = values.shape
+    columns = np.arange(width)
+    before = np.maximum.accumulate(np.where(valid, columns, -1), axis=1)
+    after = np.minimum.accumulate(np.where(valid, columns, width)[:, ::-1], axis=1)[:, ::-1]
+    rows = np.arange(height)[:, None]
+    left = np.where(before >= 0, values[rows, np.clip(before, 0, width - 1)], np.nan)
+    right = np.where(after < width, values[rows, np.clip(after, 0, width - 1)], np.nan)
+    return np.where(valid, values, np.fmin(left, right))  # fmin ignores the side a row's end lacks
+
+
+def fill_background(disparity: np.ndarray) -> np.ndarray:
+    """Fill the holes of a disparity map as KITTI's evaluation does before it scores a sparse result.
+
+    Row by row, a run of missing pixels between two estimates takes the
+    smaller of them (the background's disparity), and the runs at the two
+    ends of a row take the nearest estimate (the KITTI 2015 development
+    kit's background interpolation [Men15]_); rows without any estimate are
+    then filled the same way down the columns. A map without a single
+    estimate is returned as it is.
+    """
+    values = np.asarray(disparity, dtype=np.float32)
+    if not np.isfinite(values).any():
+        return values.copy()
+    filled = _fill_rows(values)
+    return _fill_rows(filled.T).T if np.isnan(filled).any() else filled
+
+
 def disparity_errors(disparity: np.ndarray, truth: np.ndarray, where: np.ndarray | None = None) -> dict[str, float | int | None]:
     """The standard disparity errors against a ground truth, over the pixels it knows (within ``where``).
 
-    ``pixels``: truth pixels counted; ``density``: the share of them with an
-    estimate; over those: ``epe_px``, the mean end-point error
-    :math:`|d - d^*|`; ``bad1``/``bad2``/``bad3``, the shares with an error
-    above 1, 2, 3 px (Middlebury's bad-δ); and ``d1``, KITTI 2015's outlier
-    rate, errors above both 3 px and 5 % of :math:`d^*` [Men15]_. Pixels
-    without an estimate are not counted as errors (``density`` says how
-    many there are), as Middlebury counts a sparse result.
+    As KITTI scores a sparse result, the estimate's holes are first filled
+    (:func:`fill_background`) and every pixel the truth knows is counted:
+    ``epe_px``, the mean end-point error :math:`|d - d^*|`;
+    ``bad1``/``bad2``/``bad3``, the shares with an error above 1, 2, 3 px
+    (Middlebury's bad-δ); ``d1``, KITTI 2015's outlier rate, errors above
+    both 3 px and 5 % of :math:`d^*` [Men15]_. ``density`` is the share of
+    those pixels the matcher did estimate, ``pixels`` their number.
 
     References
     ----------
@@ -136,20 +166,20 @@ def disparity_errors(disparity: np.ndarray, truth: np.ndarray, where: np.ndarray
     if where is not None:
         known &= where
     pixels = int(known.sum())
-    both = known & np.isfinite(disparity)
-    error = np.abs(disparity[both].astype(np.float64) - truth[both])
-    result: dict[str, float | int | None] = {"pixels": pixels, "density": float(both.sum() / pixels) if pixels else None}
-    if error.size:
-        result.update(
-            epe_px=float(error.mean()),
-            bad1=float((error > 1).mean()),
-            bad2=float((error > 2).mean()),
-            bad3=float((error > 3).mean()),
-            d1=float(((error > 3) & (error > 0.05 * truth[both])).mean()),
-        )
-    else:
-        result.update(dict.fromkeys(("epe_px", "bad1", "bad2", "bad3", "d1")))
-    return result
+    result: dict[str, float | int | None] = {"pixels": pixels, "density": float((known & np.isfinite(disparity)).sum() / pixels) if pixels else None}
+    filled = fill_background(disparity)
+    scored = known & np.isfinite(filled)
+    if not pixels or not scored.any():
+        return {**result, **dict.fromkeys(("epe_px", "bad1", "bad2", "bad3", "d1"))}
+    error = np.abs(filled[known].astype(np.float64) - truth[known])
+    return {
+        **result,
+        "epe_px": float(error.mean()),
+        "bad1": float((error > 1).mean()),
+        "bad2": float((error > 2).mean()),
+        "bad3": float((error > 3).mean()),
+        "d1": float(((error > 3) & (error > 0.05 * truth[known])).mean()),
+    }
 
 
 def truth_statistics(depth: np.ndarray, mask: np.ndarray, box: np.ndarray, truth: GroundTruth, instance: int) -> dict[str, Any]:
@@ -166,7 +196,9 @@ def truth_statistics(depth: np.ndarray, mask: np.ndarray, box: np.ndarray, truth
     centreline (Lee skeleton) within 2 px of the mask. ``connected``: the
     branch is kept whole: skeleton coverage >= 0.8 and no more pieces
     (8-connected, specks under 1% of the largest ignored) than the true
-    mask has (one, unless an occluder cuts it).
+    mask has (one, unless an occluder cuts it). Without true instance
+    masks (a depth truth only) these four are null; ``truth_id`` is the
+    id of the matched true instance (null: none).
     """
     y0, x0, y1, x1 = (int(v) for v in box)
     true_depth = truth.depth_mm[y0:y1, x0:x1]
@@ -174,7 +206,7 @@ def truth_statistics(depth: np.ndarray, mask: np.ndarray, box: np.ndarray, truth
     error = (depth[valid] - true_depth[valid]).astype(np.float64)
     relative = error / true_depth[valid]
     stats: dict[str, Any] = {
-        "instance": instance,
+        "truth_id": truth.branches[instance].get("id", instance) if instance >= 0 else None,
         "gt_pixels": int(valid.sum()),
         "gt_mae_mm": float(np.abs(error).mean()) if error.size else None,
         "gt_rmse_mm": float(np.sqrt((error**2).mean())) if error.size else None,
@@ -182,6 +214,8 @@ def truth_statistics(depth: np.ndarray, mask: np.ndarray, box: np.ndarray, truth
         "gt_rel_mae": float(np.abs(relative).mean()) if error.size else None,
         "gt_median_rel_error": float(np.median(relative)) if error.size else None,
     }
+    if not len(truth.instance_masks):
+        return {**stats, **dict.fromkeys(("contamination", "recall", "skeleton_coverage", "connected"))}
     true_mask = truth.instance_masks[instance] if instance >= 0 else np.zeros(truth.depth_mm.shape, bool)
     inside = true_mask[y0:y1, x0:x1] & mask
     pixels = int(mask.sum())
@@ -267,6 +301,15 @@ class MetricsConfig(Config):
 
 
 def _disparity_metrics(disparity: Disparity, truth: GroundTruth) -> dict[str, Any]:
+    both = np.isfinite(disparity.values) & np.isfinite(truth.disparity)
+    if both.any():
+        relative = float(np.median(np.abs(disparity.values[both] - truth.disparity[both]) / truth.disparity[both]))
+        if relative > 0.25:
+            log.warning(
+                "the disparity and its truth disagree on most pixels (median error %.0f%% of the truth): check that "
+                "the truth holds this pair's left-view disparities at this scale (not depths, not the right view's)",
+                100 * relative,
+            )
     values: dict[str, Any] = {}
     regions = {"": None, "_noc": truth.nonocc}
     for suffix, where in regions.items():

@@ -12,13 +12,14 @@ from dagpipe.errors import InputError
 
 from ._config import Fraction
 from ._mask_files import read_masks
-from ._stereo_io import resize_image
+from ._stereo_io import resize_masks
 from .types import MaskSet, SceneTruth, StereoPair
 
 
 class MasksFromFileConfig(Config):
-    path: Annotated[str, FileRef()] = Field(
-        description="masks file: COCO .json (RLE or polygons), instance-label .png (grayscale or palette) or .npz (masks, scores, ids)"
+    path: Annotated[str, FileRef(per_frame=True)] = Field(
+        description="masks file: COCO .json (RLE or polygons), instance-label .png (grayscale or palette) or .npz (masks, scores, "
+        "ids); in a dataset, {frame} in the path is the frame's name (masks/{frame}.json)"
     )
     default_score: Fraction = Field(1.0, description="score of masks whose file has none (label PNGs)")
     ignore_labels: list[int] = Field([0], description="label PNG values that are not masks (background; Pascal VOC's void is 255)")
@@ -41,10 +42,8 @@ def masks_from_file(config: MasksFromFileConfig, stereo: StereoPair) -> MaskSet:
     )
     if masks.shape[0] == 0 and not config.allow_empty:
         raise InputError("the masks file holds no mask; give the right file or set allow_empty: true", field="path", file=str(config.path))
-    if tuple(expected) != tuple(stereo.shape):
-        masks = np.stack([resize_image(m, stereo.shape, labels=True) for m in masks]) if len(masks) else np.zeros((0, *stereo.shape), bool)
     return MaskSet(
-        masks=np.ascontiguousarray(masks, dtype=bool),
+        masks=np.ascontiguousarray(resize_masks(masks, stereo.shape), dtype=bool),
         scores=np.asarray(scores, dtype=np.float32),
         ids=ids,
         prompt=config.prompt,

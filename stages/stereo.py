@@ -21,8 +21,8 @@ from dagpipe import Config, stage
 from dagpipe.errors import InputError
 
 from ._calibration import CALIBRATION_KEYS, check_calibration, fit_calibration, read_calibration, scale_calibration
-from ._config import InputFile
-from ._stereo_io import check_pair, disparity_signs, read_image, resize_image, scaled_size
+from ._config import FrameFile, InputFile
+from ._stereo_io import check_pair, disparity_signs, read_image, resize_image, resize_masks, scaled_size
 from .types import Calibration, GroundTruth, MaskSet, SceneTruth, StereoPair
 
 log = logging.getLogger(__name__)
@@ -65,17 +65,14 @@ def _scaled(pair: StereoPair, truth: GroundTruth | None, scale: float) -> tuple[
     fields = dict(
         depth_mm=disparity_to_depth(disparity, calib),
         disparity=disparity,
-        instance_masks=np.stack([resize_image(m, shape, labels=True) for m in truth.instance_masks])
-        if len(truth.instance_masks)
-        else np.zeros((0, *shape), bool),
+        instance_masks=resize_masks(truth.instance_masks, shape),
         branches=truth.branches,
         calibration=calib,
         nonocc=None if truth.nonocc is None else resize_image(truth.nonocc, shape, labels=True),
     )
     if isinstance(truth, SceneTruth):
-        proposals = truth.proposals
-        masks = np.stack([resize_image(m, shape, labels=True) for m in proposals.masks]) if len(proposals) else np.zeros((0, *shape), bool)
-        return resized, SceneTruth(**fields, proposals=proposals.replace(masks), proposal_instance=truth.proposal_instance)
+        proposals = truth.proposals.replace(resize_masks(truth.proposals.masks, shape))
+        return resized, SceneTruth(**fields, proposals=proposals, proposal_instance=truth.proposal_instance)
     return resized, GroundTruth(**fields)
 
 
@@ -181,17 +178,22 @@ class StereoFilesConfig(Config):
     scale_calibration: bool = Field(
         False, description="a calibration for other-sized images (its width/height): scale it to these images instead of refusing"
     )
+    check_units: bool = Field(
+        True, description="refuse a baseline under 5 mm or a focal length under a tenth of the image width (metres or mm where mm or px are meant)"
+    )
     scale: float = Scale
     min_depth_mm: float | None = MinDepth
     allow_gray: bool = Field(False, description="accept grayscale images (as three equal channels)")
     check_order: bool = Field(True, description="refuse a pair whose left and right images look swapped")
-    truth_disparity: InputFile = Field(
+    truth_disparity: FrameFile = Field(
         None, description="ground-truth disparity of the left image: Middlebury .pfm, KITTI 16-bit .png, float .tif/.tiff or .npy"
     )
-    truth_nonocc: InputFile = Field(
+    truth_nonocc: FrameFile = Field(
         None, description="its non-occluded pixels: Middlebury mask0nocc.png (255) or a KITTI disp_noc 16-bit .png"
     )
-    truth_masks: InputFile = Field(None, description="true instance masks (any masks file), for contamination and recall")
+    truth_masks: FrameFile = Field(
+        None, description="true instance masks (any masks file), for contamination and recall; in a dataset: a path with {frame}"
+    )
     dataset: InputFile = Field(
         None,
         description="many frames: a Middlebury scene folder (or a folder of them), a KITTI 2015 folder, a folder of "
@@ -244,7 +246,9 @@ def _file_calibration(config: StereoFilesConfig, image_size: tuple[int, int]) ->
     """The calibration for images of ``image_size`` (W, H), and Middlebury's ndisp when the file has it."""
     if config.calibration:
         values = read_calibration(config.calibration)
-        values = fit_calibration(values, image_size, rescale=config.scale_calibration, file=config.calibration, field="calibration")
+        values = fit_calibration(
+            values, image_size, rescale=config.scale_calibration, check_units=config.check_units, file=config.calibration, field="calibration"
+        )
     else:
         values = {"fx": config.fx, "fy": config.fy if config.fy is not None else config.fx, "cx": config.cx,
                   "cy": config.cy, "baseline_mm": config.baseline_mm, "doffs": config.doffs}
@@ -252,7 +256,7 @@ def _file_calibration(config: StereoFilesConfig, image_size: tuple[int, int]) ->
             if values[key] is None:
                 raise InputError(f"give '{key}' (or a 'calibration' file)", field=key)
         check_calibration(values)
-        values = fit_calibration(values, image_size)
+        values = fit_calibration(values, image_size, check_units=config.check_units)
     return Calibration(**{k: float(values[k]) for k in CALIBRATION_KEYS}), values.get("ndisp")
 
 
@@ -281,6 +285,14 @@ def _file_truth(config: StereoFilesConfig, calib: Calibration, shape: tuple[int,
     else:
         disparity = read_disparity_file(config.truth_disparity, field="truth_disparity")
         _check_size(disparity, shape, field="truth_disparity", file=config.truth_disparity)
+        largest = float(np.nanmax(disparity)) if np.isfinite(disparity).any() else 0.0
+        if largest >= shape[1]:
+            raise InputError(
+                f"the truth holds disparities up to {largest:.6g} px, beyond the images' width ({shape[1]} px): "
+                "is it a depth map? give the disparity map (px) of the left image",
+                field="truth_disparity",
+                file=config.truth_disparity,
+            )
     nonocc = None
     if config.truth_nonocc is not None:
         nonocc = read_nonocc(config.truth_nonocc, field="truth_nonocc")

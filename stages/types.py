@@ -79,7 +79,7 @@ class Disparity(Data):
 
     Exported as ``<name>.pfm`` (float32, Middlebury's format: invalid is
     +inf, rows bottom to top as PFM stores them) and ``<name>.png`` (KITTI's
-    16-bit format: d x 256, 0 invalid, disparities beyond 255.99 px clipped).
+    16-bit format: d x 256, 0 invalid or beyond 255.99 px).
     """
 
     values: np.ndarray
@@ -97,18 +97,20 @@ class Depth(Data):
 
     Exported as ``<name>.npy`` (float32 mm, NaN invalid), ``<name>.tiff``
     (the same as a float32 TIFF) and ``<name>.png`` (16-bit, whole mm
-    rounded, 0 invalid, depths beyond 65535 mm clipped).
+    rounded, 0 invalid or beyond 65535 mm).
     """
 
     values: np.ndarray
     array_field = "values"
 
     def export(self, directory: Path, name: str) -> list[Path]:
-        from ._disparity_files import write_depth_png, write_float_tiff
+        from ._disparity_files import write_depth_png, write_float_tiff, write_npy
 
-        npy = directory / f"{name}.npy"
-        np.save(npy, np.asarray(self.values, dtype=np.float32))
-        return [npy, write_float_tiff(directory / f"{name}.tiff", self.values), write_depth_png(directory / f"{name}.png", self.values)]
+        return [
+            write_npy(directory / f"{name}.npy", self.values),
+            write_float_tiff(directory / f"{name}.tiff", self.values),
+            write_depth_png(directory / f"{name}.png", self.values),
+        ]
 
 
 @dataclass(frozen=True, eq=False)

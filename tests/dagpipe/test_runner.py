@@ -128,6 +128,14 @@ class TestStageWarnings:
         result = dagpipe.run(dagpipe.load_graph(write(tmp_path / "g.yaml", self.GRAPH)), cache=cache_dir)
         assert result.warnings == {"warn": ("suspicious (8 numbers)",)}
 
+    def test_strict_makes_a_warning_an_error(self, tmp_path, cache_dir, capsys):
+        graph = write(tmp_path / "g.yaml", self.GRAPH)
+        assert main(["run", str(graph), "--cache", str(cache_dir), "--out", str(tmp_path / "out"), "-q", "--strict"]) == 2
+        assert "--strict: the stages warned 1 time" in capsys.readouterr().err
+        assert (tmp_path / "out" / "run.json").is_file()  # the outputs are written all the same
+        quiet = write(tmp_path / "q.yaml", "nodes:\n  make: {stage: toy_make}\n")
+        assert main(["run", str(quiet), "--cache", str(cache_dir), "-q", "--strict"]) == 0
+
 
 class TestPlan:
     def test_plan_explains_without_running(self, chain, cache_dir, capsys):

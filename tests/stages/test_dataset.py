@@ -97,7 +97,7 @@ class TestStereoFrames:
             f"extends: {ROOT / 'graphs' / 'v1.yaml'}\nname: flight\nnodes:\n"
             f"  stereo: {{stage: stereo_files, config: {{dataset: flight, calibration: {calib.name}, frames: 2}}}}\n"
             "  disparity: {config: {num_disparities: 16}}\n"
-            "  segment: {stage: masks_from_file, config: {path: masks.npz}}\n",
+            "  segment: {stage: masks_from_file, config: {path: 'masks/{frame}.npz'}}\n",
         )
         frames = expand_frames(dagpipe.load_graph(graph))
         assert [f.name for f in frames] == ["0", "1"]  # 'frames' caps the dataset

@@ -84,10 +84,18 @@ class TestOtherFiles:
         for name in ("d.tiff", "d.npy"):
             np.testing.assert_array_equal(read_disparity_file(tmp_path / name, field="d"), values)
 
-    def test_depth_png_in_whole_millimetres(self, tmp_path: Path) -> None:
+    def test_depth_png_in_whole_millimetres(self, tmp_path: Path, caplog) -> None:
         depth = np.array([[1234.4, np.nan], [70000.0, 0.2]], np.float32)
-        stored = cv2.imread(str(write_depth_png(tmp_path / "z.png", depth)), cv2.IMREAD_UNCHANGED)
-        assert stored.dtype == np.uint16 and stored.tolist() == [[1234, 0], [65535, 1]]
+        with caplog.at_level("WARNING"):
+            stored = cv2.imread(str(write_depth_png(tmp_path / "z.png", depth)), cv2.IMREAD_UNCHANGED)
+        # beyond 65535 mm is written as invalid, not as a valid-looking 65535
+        assert stored.dtype == np.uint16 and stored.tolist() == [[1234, 0], [0, 1]]
+        assert "1 pixels have depths (mm) beyond 65535" in caplog.text
+
+    def test_kitti_png_refuses_to_clip(self, tmp_path: Path, caplog) -> None:
+        with caplog.at_level("WARNING"):
+            write_kitti_png(tmp_path / "d.png", np.array([[300.0, 10.0]], np.float32))
+        assert cv2.imread(str(tmp_path / "d.png"), cv2.IMREAD_UNCHANGED).tolist() == [[0, 2560]] and "beyond 255.996" in caplog.text
 
     def test_nonocc_masks(self, tmp_path: Path) -> None:
         cv2.imwrite(str(tmp_path / "mask0nocc.png"), np.array([[255, 128, 0]], np.uint8))

@@ -262,18 +262,24 @@ class TestDatasets:
         config = frame.graph.nodes["stereo"].config
         assert frame.name == "Motorcycle" and Path(config.calibration) == moto["calib.txt"] and Path(config.truth_disparity) == moto["disp0.pfm"]
 
-    def test_a_folder_of_middlebury_scenes_and_calibration_conflicts(self, moto, tmp_path, capsys):
+    def test_a_folder_of_middlebury_scenes_with_masks_per_frame(self, moto, tmp_path, capsys):
         root = tmp_path / "MiddEval3"
         for name in ("Scene10", "Scene2"):
             scene = root / name
             scene.mkdir(parents=True)
-            for file in ("im0.png", "im1.png", "calib.txt"):
+            for file in ("im0.png", "im1.png", "calib.txt", "masks.json"):
                 (scene / file).write_bytes(moto[file].read_bytes())
             (scene / "disp0GT.pfm").write_bytes(moto["disp0.pfm"].read_bytes())
-        overrides = {"stereo.stage": "stereo_files", "stereo.dataset": root, "segment.stage": "masks_from_file", "segment.path": moto["masks.json"]}
+        overrides = {"stereo.stage": "stereo_files", "stereo.dataset": root, "segment.stage": "masks_from_file",
+                     "segment.path": str(root / "{frame}" / "masks.json")}
         frames = expand_frames(dagpipe.load_graph(GRAPHS / "v1.yaml", overrides))
         assert [f.name for f in frames] == ["Scene2", "Scene10"]
-        assert frames[0].graph.nodes["stereo"].config.truth_disparity.endswith("disp0GT.pfm")
+        assert frames[0].graph.nodes["stereo"].config.truth_disparity.endswith("Scene2/disp0GT.pfm")
+        assert [f.graph.nodes["segment"].config.path for f in frames] == [str(root / n / "masks.json") for n in ("Scene2", "Scene10")]
+        # one masks file for every frame is refused, with the fix
+        code, _, err = run_cli(capsys, GRAPHS / "v1.yaml", {**overrides, "segment.path": moto["masks.json"]}, "-q")
+        assert code == 2 and "node 'segment', field 'path'" in err and "every frame of the dataset would read this same file" in err
+        assert "{frame}" in err
         code, _, err = run_cli(capsys, GRAPHS / "v1.yaml", {**overrides, "stereo.calibration": moto["calib.txt"]}, "-q")
         assert code == 2 and "bring their own 'calib.txt'" in err and "remove 'calibration'" in err
 
@@ -302,3 +308,40 @@ class TestDatasets:
         assert frame["name"] == "000000" and metrics["disparity_pixels"] == np.isfinite(truth).sum()
         assert metrics["disparity_pixels_noc"] == metrics["disparity_pixels"] and 0.8 < metrics["disparity_density"] <= 1
         assert metrics["disparity_bad3"] < 0.1
+
+
+class TestTruthFromFiles:
+    def test_without_true_masks_there_is_no_contamination_to_report(self, moto, tmp_path):
+        overrides = {k: v for k, v in files(moto).items() if k != "stereo.truth_masks"}
+        m = dagpipe.run(dagpipe.load_graph(GRAPHS / "v4.yaml", overrides), cache=tmp_path / "c", targets=["metrics"]).metrics
+        assert m["avg_gt_mae_mm"] > 0 and m["avg_contamination"] is None and m["avg_recall"] is None
+        assert all(b["contamination"] is None and b["truth_id"] is None for b in m["branches"])
+
+    def test_branches_name_the_true_instance_by_its_id(self, moto, tmp_path):
+        masks, scores, ids = read_masks(moto["truth.json"])
+        write_coco_rle(tmp_path / "truth.json", masks, scores, ids + 100)
+        overrides = files(moto, **{"stereo.truth_masks": tmp_path / "truth.json"})
+        m = dagpipe.run(dagpipe.load_graph(GRAPHS / "v1.yaml", overrides), cache=tmp_path / "c", targets=["metrics"]).metrics
+        assert [(b["id"], b["truth_id"]) for b in m["branches"]] == [(i, i + 100) for i in (2, 3, 4, 5, 6)]
+
+    def test_a_depth_map_given_as_truth_is_refused_or_loud(self, moto, tmp_path, capsys):
+        out = tmp_path / "out"
+        assert run_cli(capsys, GRAPHS / "v1.yaml", files(moto), "-q", "--target", "depth", "--out", str(out), "--cache", str(tmp_path / "c"))[0] == 0
+        code, _, err = run_cli(capsys, GRAPHS / "v1.yaml", files(moto, **{"stereo.truth_disparity": out / "depth.tiff"}), "-q",
+                               "--cache", str(tmp_path / "c"))
+        assert code == 2 and "beyond the images' width" in err and "is it a depth map?" in err
+        # the 16-bit depth PNG reads as a plausible KITTI disparity: the disagreement is loud
+        code, _, err = run_cli(capsys, GRAPHS / "v1.yaml", files(moto, **{"stereo.truth_disparity": out / "depth.png"}), "-q",
+                               "--target", "metrics", "--cache", str(tmp_path / "c"))
+        assert code == 0 and "disagree on most pixels" in err and "not depths" in err
+
+    def test_a_branch_without_points_is_a_normal_result(self, moto, tmp_path):
+        masks, scores, ids = read_masks(moto["masks.json"])
+        band = np.zeros((1, *masks.shape[1:]), bool)
+        band[0, 200:300, 5:40] = True  # in the left band the 64-disparity search cannot match
+        write_coco_rle(tmp_path / "masks.json", np.concatenate([masks, band]), np.append(scores, 0.9), np.append(ids, 77))
+        graph = dagpipe.load_graph(GRAPHS / "v1.yaml", files(moto, **{"segment.path": tmp_path / "masks.json"}))
+        result = dagpipe.run(graph, cache=tmp_path / "c", out_dir=tmp_path / "out")
+        branch = next(b for b in result.metrics["branches"] if b["id"] == 77)
+        assert branch["pixels"] == 0 and branch["sigma_z_mm"] is None
+        assert (tmp_path / "out" / "point_cloud_branch77.ply").read_bytes().startswith(b"ply\n")

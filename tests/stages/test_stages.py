@@ -215,14 +215,22 @@ class TestDisparityErrors:
         truth = np.array([[10.0, 10.0, 100.0, 100.0, np.nan], [10.0, 10.0, 100.0, 100.0, 50.0]], np.float32)
         estimate = np.array([[10.5, 11.5, 104.0, 106.0, 3.0], [12.5, np.nan, 100.0, 100.0, np.nan]], np.float32)
         errors = disparity_errors(estimate, truth)
-        # known: 9 pixels, of which 7 have an estimate; errors 0.5, 1.5, 4, 6, 2.5, 0, 0
+        # the holes are filled as KITTI does (12.5, the smaller neighbour; 100, the row's last estimate), then
+        # every known pixel counts: errors 0.5, 1.5, 4, 6 and 2.5, 2.5, 0, 0, 50
         assert errors["pixels"] == 9 and errors["density"] == pytest.approx(7 / 9)
-        assert errors["epe_px"] == pytest.approx(14.5 / 7)
-        assert errors["bad1"] == pytest.approx(4 / 7) and errors["bad2"] == pytest.approx(3 / 7) and errors["bad3"] == pytest.approx(2 / 7)
-        # D1: above 3 px AND above 5 % of the truth: 4 px of 100 is 4 % (not an outlier), 6 px is 6 %
-        assert errors["d1"] == pytest.approx(1 / 7)
+        assert errors["epe_px"] == pytest.approx(67 / 9)
+        assert errors["bad1"] == pytest.approx(6 / 9) and errors["bad2"] == pytest.approx(5 / 9) and errors["bad3"] == pytest.approx(3 / 9)
+        # D1: above 3 px AND above 5 % of the truth: 4 px of 100 is 4 % (not an outlier), 6 px is 6 %, 50 of 50 is 100 %
+        assert errors["d1"] == pytest.approx(2 / 9)
         noc = disparity_errors(estimate, truth, np.array([[True] * 5, [False] * 5]))
-        assert noc["pixels"] == 4 and noc["epe_px"] == pytest.approx(12 / 4) and noc["d1"] == pytest.approx(1 / 4)
+        assert noc["pixels"] == 4 and noc["density"] == 1.0 and noc["epe_px"] == pytest.approx(12 / 4) and noc["d1"] == pytest.approx(1 / 4)
+
+    def test_background_fill(self):
+        from stages.metrics import fill_background
+
+        holes = np.array([[np.nan, 5, np.nan, np.nan, 9, np.nan], [np.nan] * 6, [1, np.nan, 3, np.nan, np.nan, np.nan]], np.float32)
+        np.testing.assert_array_equal(fill_background(holes), [[5, 5, 5, 5, 9, 9], [1, 1, 3, 3, 3, 3], [1, 1, 3, 3, 3, 3]])
+        assert np.isnan(fill_background(np.full((2, 2), np.nan, np.float32))).all()
 
     def test_nothing_known(self):
         from stages.metrics import disparity_errors

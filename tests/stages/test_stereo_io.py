@@ -327,7 +327,7 @@ class TestCalibrationFormatsAndSizes:
         assert calib["fx"] == pytest.approx(721.5377) and calib["cx"] == pytest.approx(609.5593) and calib["doffs"] == 0.0
         # t_x = P[0, 3] / f: 0.0622 m for camera 2, -0.4706 m for camera 3
         assert calib["baseline_mm"] == pytest.approx((44.85728 + 339.5242) / 721.5377 * 1000)
-        assert (calib["width"], calib["height"]) == (1242.0, 375.0)
+        assert (calib["width"], calib["height"]) == (1242.0, 375.0) and calib["ndisp"] == 256.0  # the most KITTI's PNGs hold
 
     def test_kitti_per_frame_p2_p3(self, tmp_path: Path) -> None:
         lines = [line.replace("P_rect_02", "P2").replace("P_rect_03", "P3") for line in KITTI_CALIB.splitlines() if line.startswith("P_rect")]
@@ -367,20 +367,22 @@ class TestCalibrationFormatsAndSizes:
         with pytest.raises(InputError, match="needs the size"):
             fit_calibration(dict(GOOD), (960, 540), rescale=True)
 
-    def test_principal_point_outside_the_image_warns(self, caplog) -> None:
+    @pytest.mark.parametrize("size", [(480, 270), (1280, 720)])  # a 1080p calibration at half size and at 720p
+    def test_principal_point_far_from_the_centre_warns(self, caplog, size) -> None:
         from stages._calibration import fit_calibration
 
         with caplog.at_level("WARNING"):
-            fit_calibration(dict(GOOD), (480, 270))
-        assert "principal point" in caplog.text and "outside the 480x270 images" in caplog.text
+            fit_calibration(dict(GOOD), size)
+        assert "principal point" in caplog.text and f"far from the centre of the {size[0]}x{size[1]} images" in caplog.text
 
-    @pytest.mark.parametrize(("key", "value", "message"), [("baseline_mm", 0.063, "in metres"), ("fx", 3.6, "in millimetres")])
-    def test_units_mistakes_warn(self, caplog, key: str, value: float, message: str) -> None:
+    @pytest.mark.parametrize(("key", "value", "message"), [("baseline_mm", 0.063, "give it in millimetres"), ("fx", 3.6, "give it in pixels")])
+    def test_unit_mistakes_are_refused(self, key: str, value: float, message: str) -> None:
         from stages._calibration import fit_calibration
 
-        with caplog.at_level("WARNING"):
+        with pytest.raises(InputError, match=message) as info:
             fit_calibration({**GOOD, key: value}, (1920, 1080))
-        assert message in caplog.text
+        assert info.value.field == key and "check_units: false" in str(info.value)
+        fit_calibration({**GOOD, key: value}, (1920, 1080), check_units=False)
 
 
 class TestPairChecks:
