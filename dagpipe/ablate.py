@@ -5,6 +5,7 @@ A spec file (YAML, data only)::
     name: ablation_v6
     base: v6.yaml                  # relative to the spec
     include: [v1.yaml, v2.yaml]    # whole graph files as variants
+    skip: [figures]                # nodes every variant leaves out (with what needs them)
     variants:                      # edits of the base
       - {name: no_mad_global, drop: [mad_global]}
       - {name: wide_guided, set: {guided_filter.radius: 8}}
@@ -32,7 +33,7 @@ from .primitives import Stage
 
 __all__ = ["Variant", "expand", "load_spec"]
 
-SPEC_KEYS = ("name", "base", "include", "variants", "sweeps", "description")
+SPEC_KEYS = ("name", "base", "include", "variants", "sweeps", "description", "skip")
 VARIANT_KEYS = ("name", "drop", "set", "replace")
 
 
@@ -51,6 +52,7 @@ class Spec:
     include: list[Path] = field(default_factory=list)
     variants: list[dict[str, Any]] = field(default_factory=list)
     sweeps: list[dict[str, list[Any]]] = field(default_factory=list)
+    skip: list[str] = field(default_factory=list)
 
 
 def load_spec(path: str | os.PathLike[str]) -> Spec:
@@ -76,6 +78,7 @@ def load_spec(path: str | os.PathLike[str]) -> Spec:
         include=[path.parent / str(p) for p in listed("include")],
         variants=listed("variants"),
         sweeps=listed("sweeps"),
+        skip=[str(n) for n in listed("skip")],
     )
     if spec.base is None and (spec.variants or spec.sweeps):
         problems.append(Problem("variants and sweeps need a 'base' graph file", file=file, field="base"))
@@ -119,15 +122,17 @@ def _apply(raw: RawGraph, edits: Mapping[str, Any], registry: Mapping[str, Stage
     return changes
 
 
-def expand(spec: Spec, registry: Mapping[str, Stage]) -> list[Variant]:
-    """Every variant as a validated graph; raises one GraphError listing every problem."""
+def expand(spec: Spec, registry: Mapping[str, Stage], *, skip: list[str] | None = None) -> list[Variant]:
+    """Every variant as a validated graph, less the nodes skipped (the spec's and ``skip``); raises one
+    GraphError listing every problem."""
     problems: list[Problem] = []
     variants: list[Variant] = []
+    skipped = [*spec.skip, *(skip or [])]
 
     def add(name: str, raw: RawGraph, changes: list[str]) -> None:
         raw.name = name
         try:
-            variants.append(Variant(name, tuple(changes), build_graph(raw, registry)))
+            variants.append(Variant(name, tuple(changes), build_graph(raw, registry).without(skipped)))
         except GraphError as exc:
             problems.extend(Problem(p.message, file=f"{spec.file}: variant '{name}'", node=p.node, field=p.field) for p in exc.problems)
 

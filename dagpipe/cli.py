@@ -47,7 +47,7 @@ def _overrides(args: argparse.Namespace) -> dict[str, Any]:
 def _load(args: argparse.Namespace):
     from .loader import load_graph
 
-    return load_graph(args.graph, _overrides(args))
+    return load_graph(args.graph, _overrides(args)).without(getattr(args, "skip", None) or [])
 
 
 def _progress(quiet: bool):
@@ -167,7 +167,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     from .runner import run
 
     overrides = _overrides(args)
-    graphs = [load_graph(path, overrides) for path in args.graphs]  # validate all before running any
+    graphs = [load_graph(path, overrides).without(args.skip or []) for path in args.graphs]  # validate all before running any
     rows = []
     for graph in graphs:
         result = run(graph, cache=args.cache, reporter=_progress(args.quiet))
@@ -200,7 +200,7 @@ def cmd_ablate(args: argparse.Namespace) -> int:
     from .store import open_store, safe_component
 
     spec = load_spec(args.spec)
-    variants = expand(spec, registry())  # every variant is valid before anything runs
+    variants = expand(spec, registry(), skip=args.skip or [])  # every variant is valid before anything runs
     out = Path(args.out) if args.out else _out_root() / spec.name
     store = open_store(args.cache)
     rows = []
@@ -464,10 +464,14 @@ def _parser() -> argparse.ArgumentParser:
             help=f"give a node another stage{where}, its config afresh (repeatable; the same as --set NODE.stage=STAGE)",
         )
 
+    def skips(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--skip", action="append", metavar="NODE", help="leave NODE and what needs it out of the run, e.g. figures (repeatable)")
+
     def graph_command(name: str, help_text: str) -> argparse.ArgumentParser:
         p = sub.add_parser(name, help=help_text, description=help_text)
         p.add_argument("graph", help="graph file (YAML)")
         overrides(p)
+        skips(p)
         p.add_argument("--target", action="append", metavar="NODE", help="run only what NODE needs (repeatable)")
         p.add_argument("--cache", metavar="DIR", help="cache root (default: $DAGPIPE_CACHE or ./cache)")
         p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
@@ -502,12 +506,14 @@ def _parser() -> argparse.ArgumentParser:
 
     p = table_command("compare", "Run several graphs through the cache and tabulate their metrics.")
     p.add_argument("graphs", nargs="+", metavar="GRAPH")
+    skips(p)
     overrides(p, " in every graph")
     p.add_argument("--markdown", metavar="FILE", help="also write the table as Markdown")
     p.set_defaults(func=cmd_compare)
 
     p = table_command("ablate", "Expand an ablation spec into variants, validate them all, run them through the cache.")
     p.add_argument("spec", metavar="SPEC", help="ablation spec (YAML)")
+    skips(p)
     p.add_argument("--out", metavar="DIR", help="where ablation.csv/.md/.json and each variant's outputs (DIR/<variant>/) go (default: out/<spec name>)")
     p.set_defaults(func=cmd_ablate)
 

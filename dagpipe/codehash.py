@@ -31,7 +31,9 @@ import xxhash
 __all__ = ["code_fingerprint", "CodeMemo"]
 
 _MEMO: dict[Any, str] = {}
-_SCHEME = "2"  # bump when what a fingerprint covers changes (2: modules imported inside functions)
+_SOURCES: dict[Any, tuple[str, ast.AST] | None] = {}  # parsed functions and classes, once per process
+_MODULES: dict[str, tuple[list[int] | None, str, list[str]]] = {}  # module file -> (stamp, digest, imported modules)
+_SCHEME = "3"  # bump when what a fingerprint covers changes (2: modules imported inside functions; 3: module digests combined sorted)
 
 
 def _top_package(module_name: str) -> str:
@@ -49,12 +51,21 @@ def _strip_docstrings(tree: ast.AST) -> ast.AST:
 
 
 def _normalised_source(obj: Any) -> tuple[str, ast.AST] | None:
+    """The docstring-free syntax tree of a function or class, and its dump (parsed once per process)."""
+    if obj in _SOURCES:
+        return _SOURCES[obj]
     try:
         source = inspect.getsource(obj)
     except (OSError, TypeError):
-        return None
-    tree = _strip_docstrings(ast.parse(textwrap.dedent(source)))
-    return ast.dump(tree, annotate_fields=False, include_attributes=False), tree
+        parsed = None
+    else:
+        tree = _strip_docstrings(ast.parse(textwrap.dedent(source)))
+        parsed = ast.dump(tree, annotate_fields=False, include_attributes=False), tree
+    try:
+        _SOURCES[obj] = parsed
+    except TypeError:  # an unhashable object: not remembered
+        pass
+    return parsed
 
 
 def _referenced_names(tree: ast.AST) -> Iterable[list[str]]:
@@ -209,8 +220,26 @@ def _module_file(name: str) -> str | None:
     return origin if origin and origin.endswith(".py") else None
 
 
+def _module_digest(name: str, path: str, package: str) -> tuple[str, list[str]]:
+    """Digest of a module's docstring-free syntax tree and the same-package modules it imports (parsed once per file version)."""
+    stamp = _file_stamp(path)
+    known = _MODULES.get(path)
+    if known is not None and known[0] == stamp:
+        return known[1], known[2]
+    try:
+        tree = _strip_docstrings(ast.parse(Path(path).read_text()))
+    except (OSError, SyntaxError, UnicodeDecodeError):
+        return xxhash.xxh3_128_hexdigest(f"<unreadable module {name}>".encode()), []
+    importer = name if path.endswith("__init__.py") else name.rpartition(".")[0]
+    digest = xxhash.xxh3_128_hexdigest(ast.dump(tree, annotate_fields=False, include_attributes=False).encode())
+    imports = sorted(set(_imported_modules(tree, importer, package, local_only=False)))
+    _MODULES[path] = (stamp, digest, imports)
+    return digest, imports
+
+
 def _module_fingerprints(names: Iterable[str], package: str, h: Any, files: set[str], seen: set[str]) -> None:
-    """Add whole modules (and the same-package modules they import) to ``h``."""
+    """Add whole modules (and the same-package modules they import), in name order, to ``h``."""
+    digests: dict[str, str] = {}
     pending = list(names)
     while pending:
         name = pending.pop()
@@ -220,15 +249,11 @@ def _module_fingerprints(names: Iterable[str], package: str, h: Any, files: set[
         path = _module_file(name)
         if path is None:
             continue
-        try:
-            tree = _strip_docstrings(ast.parse(Path(path).read_text()))
-        except (OSError, SyntaxError, UnicodeDecodeError):
-            h.update(f"<unreadable module {name}>".encode())
-            continue
         files.add(path)
-        h.update(f"module {name}\0{ast.dump(tree, annotate_fields=False, include_attributes=False)}\0".encode())
-        importer = name if path.endswith("__init__.py") else name.rpartition(".")[0]
-        pending.extend(_imported_modules(tree, importer, package, local_only=False))
+        digests[name], imports = _module_digest(name, path, package)
+        pending.extend(imports)
+    for name in sorted(digests):
+        h.update(f"module {name}\0{digests[name]}\0".encode())
 
 
 def _fingerprint(fn: Callable[..., Any], extra: tuple[Any, ...]) -> tuple[str, set[str]]:

@@ -89,17 +89,22 @@ class Figures(Data):
     plotly: tuple[str, ...] = ()  # ... and their plotly figure JSON
 
     @classmethod
+    def from_png(cls, figures: Mapping[str, bytes], views: Mapping[str, Any] | None = None) -> "Figures":
+        """Figures from their PNG bytes, keeping their order; ``views`` are plotly figures."""
+        views = views or {}
+        return cls(
+            tuple(figures),
+            tuple(np.frombuffer(png, dtype=np.uint8).copy() for png in figures.values()),
+            tuple(views),
+            tuple(v.to_json() for v in views.values()),
+        )
+
+    @classmethod
     def from_matplotlib(cls, figures: Mapping[str, Any], dpi: int = 100, views: Mapping[str, Any] | None = None) -> "Figures":
         """Encode (and close) matplotlib figures, keeping their order; ``views`` are plotly figures."""
         from ._plotting import png_bytes
 
-        views = views or {}
-        return cls(
-            tuple(figures),
-            tuple(np.frombuffer(png_bytes(f, dpi), dtype=np.uint8).copy() for f in figures.values()),
-            tuple(views),
-            tuple(v.to_json() for v in views.values()),
-        )
+        return cls.from_png({name: png_bytes(f, dpi) for name, f in figures.items()}, views)
 
     def __getitem__(self, name: str) -> bytes:
         return self.png[self.names.index(name)].tobytes()

@@ -43,6 +43,9 @@ log = logging.getLogger("dagpipe")
 
 ExecutorName = Literal["local", "processes", "dask"]
 
+# the thread pools of OpenMP, BLAS and numba read these when they start
+_THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")
+
 
 @dataclass(frozen=True)
 class Task:
@@ -90,11 +93,11 @@ def run_task(root: str, task: Task) -> dict[str, Any]:
                 if info is None:
                     raise DagpipeError(f"input '{port}' (cache entry {key}) is missing from the cache")
                 values[port] = store.load(info, output)
-            _, _, seconds = compute_entry(
+            _, _, timings = compute_entry(
                 store, task.node, task.parts, values, graph_name=task.graph_name, graph_file=task.graph_file
             )
             store.flush_memos()
-            result.update(ran=True, seconds=seconds)
+            result.update(ran=True, seconds=timings["compute"], timings=timings)
     except CorruptEntry as exc:
         store.discard(exc.key)
         message = f"an input's cache entry {exc.key} was corrupt ({exc.reason}); it is discarded: run again to recompute it"
@@ -220,6 +223,11 @@ class _PoolBackend:
         self.context = multiprocessing.get_context("spawn")  # no fork of a process holding threads
         self.pool = ProcessPoolExecutor(workers, mp_context=self.context)
         self.dashboard = None
+        # Workers inherit the environment when they start: each gets its share of the cores for the
+        # thread pools of the libraries it loads, instead of every worker starting one thread per core.
+        share = str(max(1, (os.cpu_count() or 1) // workers))
+        self._saved = {name: os.environ.get(name) for name in _THREAD_VARIABLES}
+        os.environ.update(dict.fromkeys(_THREAD_VARIABLES, share))
 
     def _rebuild(self) -> None:
         self.pool.shutdown(wait=False, cancel_futures=True)
@@ -246,6 +254,11 @@ class _PoolBackend:
 
     def close(self) -> None:
         self.pool.shutdown(wait=True, cancel_futures=True)
+        for name, value in self._saved.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
 
 
 class _DaskBackend:
@@ -502,6 +515,9 @@ def _drive(states: list[_FrameState], store: LocalZarrStore, backend, bar: Progr
                 # a computation several frames share ran once: the others read it
                 report.status = "ran" if result.get("ran") and first else "cached"
                 report.seconds = float(result.get("seconds") or 0.0) if report.status == "ran" else 0.0
+                if report.status == "ran":
+                    for part, seconds in (result.get("timings") or {}).items():
+                        report.add(part, seconds)
                 first = False
                 bar.node(report.status)
                 advance(state)

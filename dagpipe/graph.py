@@ -9,6 +9,7 @@ a :class:`Graph`, reporting every problem at once.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import difflib
 import graphlib
 import re
@@ -132,6 +133,24 @@ class Graph:
                     found.add(ref.node)
                     pending.append(ref.node)
         return found
+
+    def without(self, nodes: Iterable[str]) -> "Graph":
+        """The graph less ``nodes`` and every node that needs them (a run that leaves figures out).
+
+        Raises :class:`GraphError` for a name that is no node of the graph.
+        """
+        nodes = list(nodes)
+        unknown = [n for n in nodes if n not in self.nodes]
+        if unknown:
+            raise GraphError([Problem(f"unknown node to skip{did_you_mean(n, self.nodes)}", file="--skip", node=n) for n in unknown])
+        removed = set(nodes)
+        for node_id in self.order():
+            if any(ref.node in removed for ref in self.nodes[node_id].inputs.values()):
+                removed.add(node_id)
+        if not removed:
+            return self
+        kept = {k: v for k, v in self.nodes.items() if k not in removed}
+        return dataclasses.replace(self, nodes=MappingProxyType(kept), outputs=tuple(o for o in self.outputs if o not in removed))
 
     def order(self, targets: Iterable[str] | None = None) -> list[str]:
         """Topological order of ``targets`` and what they need (all nodes by default).

@@ -20,7 +20,7 @@ from .primitives import Config, Stage, file_fields
 
 __all__ = ["KeyParts", "cache_key", "key_parts"]
 
-KEY_FORMAT = 1
+KEY_FORMAT = 2  # 2: entries are in store format 2 (packed arrays); old entries are simply misses
 
 
 @dataclass(frozen=True)

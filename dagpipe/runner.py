@@ -55,11 +55,18 @@ class NodeReport:
     key: str | None = None
     reason: str = ""
     warnings: tuple[str, ...] = ()  # what the stage warned of when it computed this output
+    # where the seconds went: "key" (hashing, lookup), "load" (reading inputs), "compute" (the stage), "store"
+    timings: dict[str, float] = field(default_factory=dict)
+
+    def add(self, part: str, seconds: float) -> None:
+        self.timings[part] = self.timings.get(part, 0.0) + seconds
 
     def as_json(self) -> dict[str, Any]:
         record = {"id": self.id, "stage": self.stage, "status": self.status, "seconds": round(self.seconds, 6), "reason": self.reason}
         if self.warnings:
             record["warnings"] = list(self.warnings)
+        if self.timings:
+            record["timings"] = {k: round(v, 6) for k, v in self.timings.items()}
         return record
 
 
@@ -188,12 +195,16 @@ class _Execution:
         )
         self.store.discard(exc.key)
 
-    def value(self, node_id: str, port: str) -> Any:
+    def value(self, node_id: str, port: str, loader: str | None = None) -> Any:
+        """An output's value, loaded from the cache (the seconds counted to the node ``loader`` that needs it)."""
         if (node_id, port) in self.values:
             return self.values[(node_id, port)]
         node = self.graph.nodes[node_id]
+        start = time.perf_counter()
         try:
             value = self.store.load(self.infos[node_id], port)
+            if loader in self.reports:
+                self.reports[loader].add("load", time.perf_counter() - start)
         except CorruptEntry as exc:
             self._corrupt(node, exc)
             self.compute(node, self.parts[node_id], "its cache entry was corrupt")
@@ -202,8 +213,8 @@ class _Execution:
         return value
 
     def compute(self, node: Node, parts: KeyParts, reason: str) -> None:
-        inputs = {port: self.value(ref.node, ref.output or "") for port, ref in node.inputs.items()}
-        info, outputs, seconds = compute_entry(self.store, node, parts, inputs, graph_name=self.graph.name, graph_file=self.graph.file)
+        inputs = {port: self.value(ref.node, ref.output or "", loader=node.id) for port, ref in node.inputs.items()}
+        info, outputs, timings = compute_entry(self.store, node, parts, inputs, graph_name=self.graph.name, graph_file=self.graph.file)
         self.found(node, info)
         if info.created:
             self.created.append(info.key)
@@ -211,7 +222,9 @@ class _Execution:
             self.values[(node.id, port)] = value
         report = self.reports.get(node.id)
         if report is not None:
-            report.status, report.seconds, report.reason = "ran", report.seconds + seconds, reason
+            report.status, report.reason = "ran", reason
+            for part, seconds in timings.items():
+                report.add(part, seconds)
 
     def note(self, node: Node, parts: KeyParts) -> tuple[EntryInfo | None, NodeReport]:
         """Look the node's key up and start its report; a corrupt entry is discarded (a miss)."""
@@ -255,6 +268,7 @@ class _Execution:
         start = time.perf_counter()
         parts = self.key_for(node)
         info, report = self.note(node, parts)
+        report.add("key", time.perf_counter() - start)
         if info is None:
             if self.reporter is not None:
                 self.reporter(report, index, len(self.order))
@@ -277,11 +291,12 @@ def compute_entry(
     *,
     graph_name: str,
     graph_file: str | None,
-) -> tuple[EntryInfo, dict[str, Any], float]:
+) -> tuple[EntryInfo, dict[str, Any], dict[str, float]]:
     """Run one node's stage on its input values and store the outputs under ``parts.key``.
 
     The one place a stage runs, in this process or on a worker; errors come
     out as :class:`InputError` (located at the node) or :class:`StageError`.
+    Returns the entry, the outputs and the seconds of ``compute`` and ``store``.
     """
     arguments = {port: inputs.get(port) for port in node.stage.inputs}
     start = time.perf_counter()
@@ -309,7 +324,9 @@ def compute_entry(
         "host": platform.node(),
         "warnings": warnings,
     }
-    return store.put(parts.key, outputs, provenance), outputs, seconds
+    start = time.perf_counter()
+    info = store.put(parts.key, outputs, provenance)
+    return info, outputs, {"compute": seconds, "store": time.perf_counter() - start}
 
 
 class _Collector(logging.Handler):

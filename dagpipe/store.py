@@ -2,9 +2,12 @@
 
 Layout under the cache root::
 
-    entries/<k[:2]>/<key>/    a zarr group: one array per stored array,
-                              attributes["dagpipe"] = outputs, digests,
-                              provenance and a manifest of file sizes
+    entries/<k[:2]>/<key>/    a zarr group: one uint8 array per output, in
+                              which the output's arrays lie packed (bool
+                              arrays bit-packed), compressed with LZ4;
+                              attributes["dagpipe"] = outputs (layout, digest,
+                              where each array lies), provenance and a
+                              manifest of file sizes
     tmp/                      entries being written (``*.partial``)
     nodes/<graph>/<node>.json the last run of each node (for ``plan``)
     files/                    remembered digests of input files
@@ -41,8 +44,9 @@ from .hashing import FileDigests, canonical_json, digest_arrays, is_digest
 
 __all__ = ["Store", "LocalZarrStore", "EntryInfo", "CorruptEntry", "open_store", "safe_component"]
 
-FORMAT = 1
+FORMAT = 2  # 1: one zarr array per stored array
 _CHUNK_BYTES = 64 << 20
+_ALIGN = 16  # packed arrays start on 16-byte boundaries, so their views are aligned
 _ANY_GRAPH = "@any"  # graph names are sanitised to [A-Za-z0-9_.-], so this cannot clash
 
 
@@ -95,6 +99,44 @@ class Store(ABC):
 
     @abstractmethod
     def entries(self) -> Iterator[EntryInfo]: ...
+
+
+def _pack(arrays: Mapping[str, np.ndarray]) -> tuple[np.ndarray, list[list[Any]]]:
+    """One output's arrays as one uint8 buffer, and where each lies in it.
+
+    Each row of the table is ``[name, dtype, shape, offset, nbytes, bits]``;
+    bool arrays are stored as bits (``numpy.packbits``), every other array
+    as its C-order bytes, each from an offset aligned to 16 bytes. Few
+    large writes, not one small array per crop, are what keeps the cache
+    cheaper than the stages it saves.
+    """
+    parts, table, offset = [], [], 0
+    for name in sorted(arrays):
+        array = np.ascontiguousarray(arrays[name])
+        bits = array.dtype == bool
+        data = np.packbits(array.reshape(-1)) if bits else array.reshape(-1).view(np.uint8)
+        padding = -offset % _ALIGN
+        if padding:
+            parts.append(np.zeros(padding, np.uint8))
+            offset += padding
+        table.append([name, array.dtype.str, list(array.shape), offset, int(data.size), bits])
+        parts.append(data)
+        offset += data.size
+    packed = np.concatenate(parts) if parts else np.zeros(0, np.uint8)
+    return packed, table
+
+
+def _unpack(packed: np.ndarray, table: list[list[Any]]) -> dict[str, np.ndarray]:
+    """The arrays :func:`_pack` packed (numeric ones as views of ``packed``)."""
+    arrays = {}
+    for name, dtype, shape, offset, nbytes, bits in table:
+        data = packed[offset : offset + nbytes]
+        count = int(np.prod(shape, dtype=np.int64))
+        if bits:
+            arrays[name] = np.unpackbits(data, count=count).view(bool).reshape(shape)
+        else:
+            arrays[name] = data.view(np.dtype(dtype)).reshape(shape)
+    return arrays
 
 
 def safe_component(name: str) -> str:
@@ -153,9 +195,11 @@ class LocalZarrStore(Store):
             raise CorruptEntry(key, f"metadata unreadable: {exc}") from None
         try:
             meta = json.loads(text)["attributes"]["dagpipe"]
+            if meta["format"] != FORMAT:
+                raise CorruptEntry(key, f"it is in store format {meta['format']} of an older dagpipe; 'dagpipe cache gc' removes it")
             outputs, provenance, manifest = meta["outputs"], meta["provenance"], meta["files"]
-            if meta["format"] != FORMAT or meta["key"] != key:
-                raise ValueError("format or key mismatch")
+            if meta["key"] != key:
+                raise ValueError("key mismatch")
         except (ValueError, KeyError, TypeError) as exc:
             raise CorruptEntry(key, f"broken metadata ({exc})") from None
         total = len(text)
@@ -176,14 +220,13 @@ class LocalZarrStore(Store):
     def _verified_arrays(self, info: EntryInfo, output: str) -> dict[str, np.ndarray]:
         record = info.outputs[output]
         layout = record["layout"]
-        names = record["arrays"]
         arrays: dict[str, np.ndarray] = {}
-        if names:  # values without arrays live wholly in the metadata
+        if record["arrays"]:  # values without arrays live wholly in the metadata
             import zarr
 
             try:
-                group = zarr.open_group(str(info.path), mode="r")
-                arrays = {name: np.asarray(group[name][...]) for name in names}
+                packed = np.asarray(zarr.open_array(str(info.path / output), mode="r")[...])
+                arrays = _unpack(packed, record["arrays"])
             except Exception as exc:  # zarr and codecs raise many kinds on damaged chunks
                 raise CorruptEntry(info.key, f"output '{output}' cannot be read ({type(exc).__name__}: {exc})") from None
         digest = digest_arrays(layout, arrays)
@@ -204,25 +247,24 @@ class LocalZarrStore(Store):
             records = {}
             for port, value in outputs.items():
                 arrays, layout = encode(value, prefix=port)
-                for name, array in arrays.items():
-                    chunks = tuple(max(1, s) for s in array.shape)
-                    if array.nbytes > _CHUNK_BYTES and array.ndim:
-                        rows = max(1, int(array.shape[0] * _CHUNK_BYTES // array.nbytes))
-                        chunks = (rows, *chunks[1:])
+                packed, table = _pack(arrays)
+                if table:
                     stored = group.create_array(
-                        name,
-                        shape=array.shape,
-                        dtype=array.dtype,
-                        chunks=chunks or (1,),
-                        compressors=BloscCodec(cname="lz4", clevel=5, shuffle="shuffle"),
+                        port,
+                        shape=packed.shape,
+                        dtype=np.uint8,
+                        chunks=(min(max(1, packed.size), _CHUNK_BYTES),),
+                        compressors=BloscCodec(cname="lz4", clevel=1, shuffle="noshuffle"),
                         fill_value=0,
+                        # zarr would otherwise scan every chunk for fill values: 6x the write itself
+                        config={"write_empty_chunks": True},
                     )
-                    if array.size:
-                        stored[...] = array
+                    if packed.size:
+                        stored[...] = packed
                 records[port] = {
                     "digest": digest_arrays(layout, arrays),
                     "layout": layout,
-                    "arrays": sorted(arrays),
+                    "arrays": table,
                     "type": layout.get("type"),
                 }
             manifest = {

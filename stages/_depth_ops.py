@@ -80,7 +80,6 @@ _FAR = np.float32(1e18)
 # guided filter: blocks are the unit of parallel work, and their size fixes
 # the order of additions, so results do not depend on the thread count.
 _BILATERAL_BLOCK = 16
-_GUIDED_BLOCK = 32
 
 
 # --------------------------------------------------------------- validation
@@ -726,7 +725,8 @@ def guided_filter(
 
     Every mean is a masked box mean: over the valid pixels of the window
     only (normalised convolution), and :math:`\bar a_i, \bar b_i` average
-    the coefficients of the windows centred on valid pixels. Depth is
+    the coefficients of the windows centred on valid pixels; the window
+    sums are OpenCV box filters (float64), so no kernel needs compiling. Depth is
     centred on the branch median for conditioning (the filter is
     shift-equivariant). With ``eps = 0`` a window of flat guidance
     (:math:`\sigma_k^2 = 0`, hence zero covariance) takes :math:`a_k = 0`,
@@ -744,16 +744,25 @@ def guided_filter(
         raise ValueError("guidance must be finite on the branch's valid pixels")
     if not valid.any():
         return out
-    from . import _kernels  # here: numba is slow to import
-
     values = out[valid]
     shift = np.float64(np.median(values))
-    centred = np.zeros(out.shape)
-    centred[valid] = values - shift
-    filtered = np.empty(out.shape)
-    _kernels.guided_filter(
-        guide, centred, valid, *_row_spans(valid), radius, eps, _GUIDED_BLOCK, filtered
-    )
+    weight = valid.astype(np.float64)
+    p = np.where(valid, out.astype(np.float64) - shift, 0.0)
+    i = np.where(valid, guide, 0.0)
+
+    def window_sum(image: np.ndarray) -> np.ndarray:
+        # the window clipped to the crop: zeros beyond it add nothing
+        side = 2 * radius + 1
+        return cv2.boxFilter(image, cv2.CV_64F, (side, side), normalize=False, borderType=cv2.BORDER_CONSTANT)
+
+    n = np.maximum(window_sum(weight), 1.0)  # >= 1 at every valid pixel: it counts itself
+    mean_i, mean_p = window_sum(i) / n, window_sum(p) / n
+    covariance = window_sum(i * p) / n - mean_i * mean_p
+    variance = np.maximum(window_sum(i * i) / n - mean_i * mean_i, 0.0)
+    denominator = variance + eps
+    a = np.divide(covariance, denominator, out=np.zeros_like(covariance), where=denominator > 0) * weight
+    b = (mean_p - a * mean_i) * weight
+    filtered = window_sum(a) / n * guide + window_sum(b) / n
     out[valid] = filtered[valid] + shift
     return out
 

@@ -110,12 +110,14 @@ def _encode_png(path: Path, image: np.ndarray) -> Path:
 
 
 def _uint16_png(path: Path, values: np.ndarray, scale: float, what: str) -> Path:
-    """``round(scale * v)`` as a 16-bit PNG, 0 where invalid; values it cannot hold become 0 (invalid) too, with a warning."""
+    """``round(scale * v)`` as a 16-bit PNG, 0 where invalid; values it cannot hold become 0 (invalid) too,
+    with a warning when they are more than 1 % of the valid pixels."""
     values = np.asarray(values, dtype=np.float64)
     valid = np.isfinite(values) & (values > 0)
     scaled = np.rint(np.where(valid, values, 0.0) * scale)
     beyond = valid & (scaled > 65535)
-    if beyond.any():
+    # a few far pixels (distant trees in a depth map) are expected; a share of them is data lost from this file
+    if beyond.sum() > 0.01 * valid.sum():
         log.warning(
             "%s: %d pixels have %s beyond %.6g, more than a 16-bit PNG holds; they are written as 0 (invalid) "
             "there (the .pfm/.npy/.tiff files hold them)",

@@ -1,9 +1,11 @@
-"""Figures of one pipeline run, drawn with matplotlib and Open3D.
+"""Figures of one pipeline run, drawn into pixels at the size a report shows them.
 
-Each ``*_figure`` function returns a matplotlib figure
-(:meth:`dagpipe.Figures.from_matplotlib` encodes them). Branch colours come from the branch id (``tab20``), so a
-branch has the same colour in every figure and in every version. matplotlib
-and Open3D are imported here only, when a figure is drawn.
+Each ``*_figure`` function returns PNG bytes, drawn with OpenCV
+(:mod:`stages._raster`) in milliseconds; point clouds are splatted with a
+z-buffer, or rendered by Open3D's offscreen renderer on request. Branch
+colours come from the branch id (``tab20``), so a branch has the same colour
+in every figure and in every version. The interactive 3-D view is a plotly
+figure. plotly and Open3D are imported here only, when a figure is drawn.
 """
 
 from __future__ import annotations
@@ -14,142 +16,184 @@ import sys
 from contextlib import contextmanager
 from typing import Iterator
 
+import cv2
 import numpy as np
 
+from . import _raster as raster
 from .types import BranchDepths, BranchGeometry, MaskSet, PointClouds
 
 
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg")  # files only: never a window, also without a display
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def branch_colours(ids: np.ndarray) -> np.ndarray:
-    """RGB colours in [0, 1], one per branch id, stable across figures and versions."""
-    from matplotlib import colormaps
+    """RGB colours in [0, 1], one per branch id, stable across figures and versions.
 
-    table = np.asarray(colormaps["tab20"].colors)
-    # the saturated half of tab20 first; no greys, which mean "before" and "invalid"
-    order = np.array([i for i in (*range(0, 20, 2), *range(1, 20, 2)) if i not in (14, 15)])
-    return table[order[np.asarray(ids, dtype=np.int64) % order.size]]
+    Hues step by the golden angle (0.618 of a turn) from id to id, so any
+    few consecutive ids are far apart on the colour wheel; saturation and
+    value are fixed high, so no branch is grey ("before", "invalid").
+    """
+    hues = (np.asarray(ids, dtype=np.float64).reshape(-1) * 0.6180339887498949) % 1.0
+    if not hues.size:
+        return np.zeros((0, 3))
+    hsv = np.stack([hues * 180.0, np.full(hues.shape, 200.0), np.full(hues.shape, 215.0)], axis=-1)
+    rgb = cv2.cvtColor(np.rint(hsv).astype(np.uint8).reshape(-1, 1, 3), cv2.COLOR_HSV2RGB).reshape(-1, 3)
+    return rgb.astype(np.float64) / 255.0
 
 
-def mask_overlay_figure(left: np.ndarray, masks: MaskSet, alpha: float, title: str = ""):
-    """The left image with each mask blended in its branch colour and outlined (paper Fig. 4)."""
-    import cv2
+def _shown_size(shape: tuple[int, int], width: int) -> tuple[int, int]:
+    """(H, W) of an image of ``shape`` drawn ``width`` px wide (never enlarged)."""
+    scale = min(1.0, width / shape[1])
+    return max(1, round(shape[0] * scale)), max(1, round(shape[1] * scale))
 
-    plt = _pyplot()
+
+_TITLE = 30  # px above an image for its title
+
+
+def mask_overlay_figure(left: np.ndarray, masks: MaskSet, alpha: float, *, width: int, title: str = "") -> bytes:
+    """The left image with each mask blended in its branch colour and outlined (paper Fig. 4), ``width`` px wide."""
+    from ._stereo_io import resize_image, resize_masks
+
+    shape = _shown_size(left.shape[:2], width)
+    image = resize_image(left, shape).astype(np.float32)
+    shown = resize_masks(masks.masks, shape)
     colours = branch_colours(masks.ids)
-    image = left.astype(np.float32) / 255.0
-    outline = np.zeros(left.shape[:2], dtype=bool)
-    for mask, colour in zip(masks.masks, colours):
-        image[mask] = (1 - alpha) * image[mask] + alpha * colour
-        edge = mask.astype(np.uint8) - cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8))
-        image[edge.astype(bool)] = colour
-        outline |= edge.astype(bool)
-    height, width = left.shape[:2]
-    figure, axes = plt.subplots(figsize=(10, 10 * height / width + 0.6))
-    axes.imshow(np.clip(image, 0, 1), interpolation="antialiased")
-    axes.set_axis_off()
-    for branch_id, mask, colour in zip(masks.ids, masks.masks, colours):
-        axes.plot([], [], "s", color=colour, label=f"branch {int(branch_id)}: {int(mask.sum())} px")
-    if len(masks):
-        axes.legend(loc="upper right", fontsize=7, framealpha=0.8)
-    axes.set_title(title or f"{len(masks)} masks, {int(np.any(masks.masks, axis=0).sum()) if len(masks) else 0} px")
-    figure.tight_layout()
-    return figure
+    kernel = np.ones((3, 3), np.uint8)
+    for mask, colour in zip(shown, colours):
+        rgb = 255.0 * colour
+        image[mask] = (1 - alpha) * image[mask] + alpha * rgb
+        image[mask & ~cv2.erode(mask.view(np.uint8), kernel).astype(bool)] = rgb
+    canvas = raster.Canvas(shape[1], shape[0] + _TITLE)
+    canvas.paste(np.clip(np.rint(image), 0, 255).astype(np.uint8), 0, _TITLE)
+    covered = int(np.any(masks.masks, axis=0).sum()) if len(masks) else 0
+    canvas.title(title or f"{len(masks)} masks, {covered} px")
+    canvas.legend(
+        [(raster.to_rgb(c), f"branch {int(i)}: {int(m.sum())} px") for i, m, c in zip(masks.ids, masks.masks, colours)],
+        shape[1] - 8, _TITLE + 8,
+    )
+    return canvas.png()
 
 
-def depth_map_figure(depth: np.ndarray, title: str = "depth"):
-    """The depth map in mm (2nd–98th percentile colour range), invalid pixels grey."""
-    plt = _pyplot()
+def depth_map_figure(depth: np.ndarray, *, width: int, title: str = "depth") -> bytes:
+    """The depth map in mm (2nd-98th percentile colour range, turbo), invalid pixels grey, with a colour bar."""
+    from ._stereo_io import resize_image
+
     finite = depth[np.isfinite(depth)]
-    low, high = (np.percentile(finite, [2, 98]) if finite.size else (0.0, 1.0))
-    height, width = depth.shape
-    figure, axes = plt.subplots(figsize=(10, 10 * height / width + 0.6))
-    cmap = plt.get_cmap("turbo").with_extremes(bad="0.5")
-    shown = axes.imshow(np.ma.masked_invalid(depth), cmap=cmap, vmin=low, vmax=max(high, low + 1e-6))
-    figure.colorbar(shown, ax=axes, label="Z (mm)", fraction=0.03, pad=0.01)
-    axes.set_axis_off()
-    axes.set_title(f"{title} ({finite.size / depth.size:.0%} valid)")
-    figure.tight_layout()
-    return figure
+    low, high = (float(v) for v in np.percentile(finite, [2, 98])) if finite.size else (0.0, 1.0)
+    high = max(high, low + 1e-6)
+    shape = _shown_size(depth.shape, width - 90)
+    shown = resize_image(depth, shape, labels=True)
+    lut = cv2.applyColorMap(np.arange(256, dtype=np.uint8).reshape(-1, 1), cv2.COLORMAP_TURBO)[:, 0, ::-1].copy()  # BGR -> RGB
+    level = np.clip((shown - low) / (high - low) * 255, 0, 255)
+    image = lut[np.nan_to_num(level, nan=0).astype(np.uint8)]
+    image[~np.isfinite(shown)] = 128
+    canvas = raster.Canvas(shape[1] + 90, shape[0] + _TITLE)
+    canvas.paste(image, 0, _TITLE)
+    # the colour bar: the LUT as a vertical strip, high values at the top
+    top, bottom, x = _TITLE + 10, _TITLE + shape[0] - 10, shape[1] + 10
+    strip = lut[np.linspace(255, 0, max(bottom - top, 1)).astype(int)]
+    canvas.paste(np.repeat(strip[:, None, :], 16, axis=1), x, top)
+    bar = raster.Axes(canvas, (x, top, x + 16, bottom), (0.0, 1.0), (low, high))
+    for value in raster.nice_ticks(low, high, 5):
+        v = float(bar.py(value))
+        canvas.line(x + 16, v, x + 20, v)
+        canvas.text(raster.format_number(value), x + 22, v, scale=0.35, middle=True)
+    canvas.text("Z (mm)", x, top - 2, scale=0.35)
+    canvas.title(f"{title} ({finite.size / depth.size:.0%} valid)")
+    return canvas.png()
 
 
 def _valid_depths(branches: BranchDepths) -> list[np.ndarray]:
     return [d[m & np.isfinite(d)].astype(np.float64) for d, m in zip(branches.depths, branches.masks)]
 
 
-def _panels(count: int, columns: int = 4, size: tuple[float, float] = (3.2, 2.4)):
-    plt = _pyplot()
-    columns = max(1, min(columns, count))
-    rows = max(1, -(-count // columns))
-    figure, axes = plt.subplots(rows, columns, figsize=(size[0] * columns, size[1] * rows), squeeze=False)
-    for extra in axes.flat[count:]:
-        extra.set_axis_off()
-    return figure, axes.flat
+def _same_depths(before: BranchDepths, after: BranchDepths) -> bool:
+    return before is after or (
+        len(before) == len(after)
+        and all(a.shape == b.shape and np.array_equal(a, b, equal_nan=True) for a, b in zip(before.depths, after.depths))
+    )
 
 
-def depth_histograms_figure(before: BranchDepths, after: BranchDepths, bins: int, title: str = ""):
+_PANEL = (300, 230)  # one small-multiple panel, px
+_PAD = (52, 34, 12, 44)  # plot area inset in a panel: left, top, right, bottom
+
+
+def _panel_box(k: int, columns: int) -> tuple[float, float, float, float]:
+    px, py = (k % columns) * _PANEL[0], _TITLE + (k // columns) * _PANEL[1]
+    return px + _PAD[0], py + _PAD[1], px + _PANEL[0] - _PAD[2], py + _PANEL[1] - _PAD[3]
+
+
+def depth_histograms_figure(before: BranchDepths, after: BranchDepths, bins: int, title: str = "") -> bytes:
     """Per-branch depth histograms before (grey) and after (branch colour) the depth stages (paper Fig. 5).
 
     Both histograms of a branch share one set of bins spanning both
-    distributions, so the narrowing is visible on one axis. When the two
-    inputs are the same (a version without depth optimisation) one
-    histogram is drawn.
+    distributions and a log count axis, so the narrowing is visible on one
+    axis. When the two inputs are the same (a version without depth
+    optimisation) one histogram is drawn.
     """
-    same = before is after or all(
-        a.shape == b.shape and np.array_equal(a, b, equal_nan=True) for a, b in zip(before.depths, after.depths)
-    )
+    same = _same_depths(before, after)
     before_of = dict(zip((int(i) for i in before.ids), _valid_depths(before)))
     colours = branch_colours(after.ids)
-    figure, panels = _panels(max(1, len(after)))
-    for k, (axes, z_after) in enumerate(zip(panels, _valid_depths(after))):
-        z_before = before_of.get(int(after.ids[k]), np.zeros(0))
+    count = max(1, len(after))
+    columns = min(4, count)
+    canvas = raster.Canvas(columns * _PANEL[0], _TITLE + -(-count // columns) * _PANEL[1])
+    canvas.title(title or "per-branch depth")
+    for k, z_after in enumerate(_valid_depths(after)):
+        branch = int(after.ids[k])
+        z_before = np.zeros(0) if same else before_of.get(branch, np.zeros(0))
+        box = _panel_box(k, columns)
         both = np.concatenate([z_before, z_after])
         if both.size == 0:
-            axes.set_title(f"branch {int(after.ids[k])}: no valid depth", fontsize=9)
+            canvas.text(f"branch {branch}: no valid depth", (box[0] + box[2]) / 2, (box[1] + box[3]) / 2, scale=0.42, align="centre")
             continue
         edges = np.histogram_bin_edges(both, bins=bins)
-        if not same and z_before.size:
-            axes.hist(z_before, bins=edges, histtype="stepfilled", color="0.6", label=f"before σ={z_before.std():.1f}")
+        counts = [np.histogram(z, bins=edges)[0] for z in (z_before, z_after)]
+        axes = raster.Axes(canvas, box, (float(edges[0]), float(edges[-1])), (0.8, 1.5 * max(int(c.max(initial=0)) for c in counts)), log_y=True)
+        legend = []
+        if z_before.size:
+            axes.bars(edges, counts[0], raster.GREY)
+            legend.append((raster.GREY, f"before sd={z_before.std():.1f}"))
         if z_after.size:
-            label = f"σ={z_after.std():.1f}" if same else f"after σ={z_after.std():.1f}"
-            axes.hist(z_after, bins=edges, histtype="stepfilled", color=colours[k], alpha=0.85, label=label)
-        axes.set_yscale("log")
-        axes.set_title(f"branch {int(after.ids[k])} (N={z_after.size})", fontsize=9)
-        axes.set_xlabel("Z (mm)", fontsize=8)
-        axes.tick_params(labelsize=7)
-        axes.legend(fontsize=7)
-    figure.suptitle(title or "per-branch depth")
-    figure.tight_layout()
-    return figure
+            colour = raster.to_rgb(colours[k])
+            axes.bars(edges, counts[1], colour, alpha=0.85)
+            legend.append((colour, f"{'' if same else 'after '}sd={z_after.std():.1f}"))
+        axes.frame(title=f"branch {branch} (N={z_after.size})", x_label="Z (mm)")
+        canvas.legend(legend, box[2] - 2, box[1] + 2)
+    return canvas.png()
 
 
-def depth_boxplot_figure(branches: BranchDepths, title: str = ""):
-    """Per-branch depth box plots (quartiles, Tukey whiskers; outliers as dots) (paper Fig. 8, one version)."""
-    plt = _pyplot()
-    depths = _valid_depths(branches)
-    figure, axes = plt.subplots(figsize=(1.0 + 0.8 * max(1, len(depths)), 4))
-    keep = [k for k, z in enumerate(depths) if z.size]
-    if keep:
-        parts = axes.boxplot(
-            [depths[k] for k in keep],
-            tick_labels=[str(int(branches.ids[k])) for k in keep],
-            patch_artist=True,
-            flierprops={"markersize": 1.5, "alpha": 0.4},
-        )
-        for patch, colour in zip(parts["boxes"], branch_colours(branches.ids[keep])):
-            patch.set_facecolor(colour)
-    axes.set_xlabel("branch")
-    axes.set_ylabel("Z (mm)")
-    axes.set_title(title or "per-branch depth")
-    figure.tight_layout()
-    return figure
+def depth_boxplot_figure(branches: BranchDepths, title: str = "") -> bytes:
+    """Per-branch depth box plots: quartiles, Tukey whiskers, outliers as dots (paper Fig. 8, one version)."""
+    from .metrics import depth_box
+
+    keep = [(k, z) for k, z in enumerate(_valid_depths(branches)) if z.size]
+    width = 110 + 70 * max(1, len(keep))
+    canvas = raster.Canvas(width, 380)
+    canvas.title(title or "per-branch depth")
+    if not keep:
+        canvas.text("no valid depth", width / 2, 200, align="centre")
+        return canvas.png()
+    low = min(float(z.min()) for _, z in keep)
+    high = max(float(z.max()) for _, z in keep)
+    margin = 0.05 * max(high - low, 1.0)
+    axes = raster.Axes(canvas, (70, 50, width - 20, 330), (0.0, float(len(keep))), (low - margin, high + margin))
+    colours = branch_colours(branches.ids)
+    rng = np.random.default_rng(0)
+    for slot, (k, z) in enumerate(keep):
+        stats = depth_box(z)
+        x0, x1 = float(axes.px(slot + 0.25)), float(axes.px(slot + 0.75))
+        middle = (x0 + x1) / 2
+        outside = z[(z < stats["whislo"]) | (z > stats["whishi"])]
+        if outside.size > 400:  # dots beyond this add nothing visible
+            outside = rng.choice(outside, 400, replace=False)
+        for value in outside:
+            cv2.circle(canvas.image, (int(round(middle)), int(round(float(axes.py(value))))), 1, raster.GREY, -1)
+        canvas.line(middle, float(axes.py(stats["whislo"])), middle, float(axes.py(stats["whishi"])))
+        for end in ("whislo", "whishi"):
+            y = float(axes.py(stats[end]))
+            canvas.line(middle - 8, y, middle + 8, y)
+        canvas.rect(x0, float(axes.py(stats["q3"])), x1, float(axes.py(stats["q1"])), raster.to_rgb(colours[k]))
+        canvas.rect(x0, float(axes.py(stats["q3"])), x1, float(axes.py(stats["q1"])), raster.BLACK, fill=False)
+        canvas.line(x0, float(axes.py(stats["med"])), x1, float(axes.py(stats["med"])), thickness=2)
+    axes.frame(x_label="branch", y_label="Z (mm)", x_ticks=[(slot + 0.5, str(int(branches.ids[k]))) for slot, (k, _) in enumerate(keep)])
+    return canvas.png()
 
 
 @contextmanager
@@ -219,40 +263,34 @@ def _open3d_views(points: np.ndarray, colours: np.ndarray, eyes: list[np.ndarray
     return images
 
 
-def _matplotlib_views(points: np.ndarray, colours: np.ndarray, eyes: list[np.ndarray], centre: np.ndarray,
-                      size: tuple[int, int], point_size: float) -> list[np.ndarray]:
-    plt = _pyplot()
-    step = max(1, points.shape[0] // 30000)  # a scatter of more points adds nothing visible
-    images = []
-    for eye in eyes:
-        direction = centre - eye
-        figure = plt.figure(figsize=(size[0] / 100, size[1] / 100), dpi=100)
-        axes = figure.add_subplot(projection="3d")
-        # matplotlib's z is up: plot (X, Z, -Y) so the camera's down axis points down
-        axes.scatter(points[::step, 0], points[::step, 2], -points[::step, 1], c=colours[::step], s=point_size, depthshade=False)
-        axes.view_init(elev=0, azim=float(np.degrees(np.arctan2(-direction[2], -direction[0]))))
-        axes.set_axis_off()
-        figure.canvas.draw()
-        images.append(np.asarray(figure.canvas.buffer_rgba())[..., :3].copy())
-        plt.close(figure)
-    return images
+def _point_colours(clouds: PointClouds) -> np.ndarray:
+    """Each point's branch colour, (N, 3) in [0, 1]."""
+    if not clouds.points.size:
+        return np.zeros((0, 3))
+    order = np.argsort(clouds.ids)
+    slot = order[np.searchsorted(clouds.ids[order], clouds.branch)]
+    return branch_colours(clouds.ids)[slot]
 
 
 def cloud_views_figure(clouds: PointClouds, *, renderer: str, size: tuple[int, int], point_size: float,
-                       oblique_deg: float, fov_deg: float = 40.0, title: str = ""):
+                       oblique_deg: float, fov_deg: float = 40.0, title: str = "") -> bytes:
     """Per-branch point clouds coloured by branch, from the camera and from an oblique view (paper Fig. 6/7).
 
-    Both views look at the median point; the distance frames the 1st–99th
+    Both views look at the median point; the distance frames the 1st-99th
     percentile extent of the cloud, so a few far outliers (sky pixels) do
     not shrink the branches to a dot, while scatter around them stays in
     view. The oblique eye is the camera's eye rotated by ``oblique_deg``
-    about the vertical axis through the median point.
+    about the vertical axis through the median point. ``renderer``
+    ``points`` splats the points with a z-buffer here
+    (:func:`stages._raster.render_points`); ``open3d`` renders them with
+    Open3D's offscreen Filament renderer.
     """
-    plt = _pyplot()
     points = clouds.points.astype(np.float64)
-    index = {int(i): k for k, i in enumerate(clouds.ids)}
-    colours = branch_colours(clouds.ids)[[index[int(b)] for b in clouds.branch]] if points.size else np.zeros((0, 3))
-    figure, axes = plt.subplots(1, 2, figsize=(12, 12 * size[1] / size[0] / 2 + 0.7))
+    colours = _point_colours(clouds)
+    width, height = size
+    canvas = raster.Canvas(2 * width + 10, height + _TITLE + 22)
+    canvas.title(title or f"{points.shape[0]} points")
+    names = ("camera view", f"rotated {oblique_deg:g} degrees")
     if points.shape[0]:
         centre = np.median(points, axis=0)
         low, high = np.percentile(points, [1, 99], axis=0)
@@ -262,23 +300,25 @@ def cloud_views_figure(clouds: PointClouds, *, renderer: str, size: tuple[int, i
         towards = np.array([0.0, 0.0, -1.0])  # from the centre back to the camera
         rotated = np.array([np.sin(theta), 0.0, -np.cos(theta)])
         eyes = [centre + distance * towards, centre + distance * rotated]
+        up = np.array([0.0, -1.0, 0.0])
         if renderer == "open3d":
             images = _open3d_views(points, colours, eyes, centre, size, point_size, fov_deg)
         else:
-            images = _matplotlib_views(points, colours, eyes, centre, size, point_size)
-        for ax, image, name in zip(axes, images, ("camera view", f"rotated {oblique_deg:g}°")):
-            ax.imshow(image)
-            ax.set_title(name, fontsize=10)
-    for ax in axes:
-        ax.set_axis_off()
-    for branch_id, colour in zip(clouds.ids, branch_colours(clouds.ids)):
-        count = int((clouds.branch == branch_id).sum())
-        axes[0].plot([], [], "s", color=colour, label=f"branch {int(branch_id)}: {count} points")
-    if len(clouds.ids):
-        axes[0].legend(loc="lower left", fontsize=7, framealpha=0.8)
-    figure.suptitle(title or f"{points.shape[0]} points")
-    figure.tight_layout()
-    return figure
+            # more points than a quarter of the view's pixels cover nothing more: a seeded subset draws the same picture
+            shown = np.random.default_rng(0).permutation(points.shape[0])[: width * height // 4]
+            images = [raster.render_points(points[shown], colours[shown], eye=e, centre=centre, up=up, fov_deg=fov_deg, size=size,
+                                           point_size=point_size) for e in eyes]
+        for k, image in enumerate(images):
+            canvas.paste(image[:height, :width], k * (width + 10), _TITLE + 22)
+            canvas.rect(k * (width + 10), _TITLE + 22, k * (width + 10) + width - 1, _TITLE + 21 + height, raster.GREY, fill=False)
+    for k, name in enumerate(names):
+        canvas.text(name, k * (width + 10) + width / 2, _TITLE + 16, scale=0.42, align="centre")
+    counts = {int(b): int(n) for b, n in zip(*np.unique(clouds.branch, return_counts=True))}
+    canvas.legend(
+        [(raster.to_rgb(c), f"branch {int(i)}: {counts.get(int(i), 0)} points") for i, c in zip(clouds.ids, branch_colours(clouds.ids))],
+        8, _TITLE + 30, align="left",
+    )
+    return canvas.png()
 
 
 def cloud_view_3d(clouds: PointClouds, geometry: BranchGeometry | None, *, max_points: int, title: str = ""):

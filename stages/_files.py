@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import io
 import os
 import secrets
+import zipfile
 from pathlib import Path
+
+import numpy as np
 
 from dagpipe.errors import InputError
 
-__all__ = ["check_readable_file", "write_atomic"]
+__all__ = ["check_readable_file", "write_atomic", "write_npz"]
 
 
 def check_readable_file(path: Path, *, field: str | None, what: str) -> None:
@@ -54,3 +58,17 @@ def write_atomic(path: Path, data: bytes) -> Path:
         temporary.unlink(missing_ok=True)
         raise
     return path
+
+
+def write_npz(path: Path, arrays: dict[str, np.ndarray]) -> Path:
+    """Write arrays as a compressed ``.npz`` (what ``numpy.load`` reads), atomically.
+
+    Deflate at level 1, not ``numpy.savez_compressed``'s 6: full-frame
+    arrays that are mostly NaN compress about as well in a third of the time.
+    """
+    buffer = io.BytesIO()
+    with zipfile.ZipFile(buffer, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as archive:
+        for name, array in arrays.items():
+            with archive.open(f"{name}.npy", "w", force_zip64=True) as member:
+                np.lib.format.write_array(member, np.asanyarray(array), allow_pickle=False)
+    return write_atomic(path, buffer.getvalue())

@@ -40,9 +40,14 @@ def _oriented(direction: np.ndarray) -> np.ndarray:
     return direction if direction[lead] >= 0 else -direction
 
 
-def ransac_line(points: np.ndarray, tolerance: float, rng: np.random.Generator, iterations: int = 256) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def ransac_line(
+    points: np.ndarray, tolerance: float, rng: np.random.Generator, iterations: int = 256, score_points: int = 2000
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Robust 3-D line: RANSAC over point pairs, refined by PCA of the inliers.
 
+    Hypotheses are counted on a random subset of at most ``score_points``
+    points (the share of inliers of a line is estimated to within about
+    1 % by 2000 points); the best one's inliers are found among all.
     Returns ``(centre, direction, inliers)``: a point on the line (the
     inliers' mean), a unit direction and the inlier mask (distance to the
     line at most ``tolerance``).
@@ -56,22 +61,22 @@ def ransac_line(points: np.ndarray, tolerance: float, rng: np.random.Generator, 
     a, d = a[keep], d[keep] / length[keep, None]
     best = np.ones(n, dtype=bool)
     if a.shape[0]:
-        # distance of every point to every candidate line, in chunks to bound memory
-        best_count = -1
-        for start in range(0, a.shape[0], 32):
-            rel = points[None, :, :] - a[start : start + 32, None, :]
-            along = np.einsum("lnk,lk->ln", rel, d[start : start + 32])
-            dist2 = np.einsum("lnk,lnk->ln", rel, rel) - along**2
-            counts = (dist2 <= tolerance**2).sum(axis=1)
-            top = int(np.argmax(counts))
-            if counts[top] > best_count:
-                best_count = int(counts[top])
-                best = dist2[top] <= tolerance**2
+        scored = points[rng.choice(n, score_points, replace=False)] if n > score_points else points
+        counts = (_line_dist2(scored, a, d) <= tolerance**2).sum(axis=0)
+        top = int(np.argmax(counts))
+        best = _line_dist2(points, a[top : top + 1], d[top : top + 1])[:, 0] <= tolerance**2
     centre = points[best].mean(axis=0)
     direction = _principal_direction(points[best]) if best.sum() >= 2 else _oriented(np.array([1.0, 0.0, 0.0]))
     rel = points - centre
     dist = np.linalg.norm(rel - np.outer(rel @ direction, direction), axis=1)
     return centre, direction, dist <= tolerance
+
+
+def _line_dist2(points: np.ndarray, a: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """(n, m) squared distances of n points to m lines through ``a`` with unit directions ``d``:
+    :math:`|p - a|^2 - ((p - a) \\cdot d)^2`, as matrix products."""
+    along = points @ d.T - (a * d).sum(axis=1)
+    return (points**2).sum(axis=1)[:, None] - 2.0 * (points @ a.T) + (a**2).sum(axis=1) - along**2
 
 
 def _circles_through(p: np.ndarray, q: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -109,7 +114,8 @@ def fit_arc(
     if not ok.any():
         return None
     centres, radii = centres[ok], radii[ok]
-    residual = np.abs(np.linalg.norm(xy[None, :, :] - centres[:, None, :], axis=2) - radii[:, None])
+    distance2 = (xy**2).sum(axis=1) - 2.0 * (centres @ xy.T) + (centres**2).sum(axis=1)[:, None]
+    residual = np.abs(np.sqrt(np.maximum(distance2, 0.0)) - radii[:, None])
     counts = (residual <= tolerance).sum(axis=1)
     top = int(np.argmax(counts))
     inliers = residual[top] <= tolerance
@@ -302,13 +308,15 @@ def width_diameter(valid: np.ndarray, surface_z: np.ndarray, fx: float) -> dict[
     the median over the path; its standard error counts one independent
     sample per branch width of path.
     """
-    from scipy.ndimage import distance_transform_edt
-
     from ._mask_ops import lee_skeleton
 
     if not valid.any():
         return {"reason": "no silhouette pixel with a depth"}
-    dt = distance_transform_edt(np.pad(valid, 1))[1:-1, 1:-1]
+    from ._mask_ops import squared_distance
+
+    # the exact Euclidean distance transform, the box's outside as background (sqrt of exact integer squares:
+    # the same bits whatever OpenCV's threads and vector units did)
+    dt = np.sqrt(squared_distance(valid).astype(np.float64))
     path = skeleton_main_path(lee_skeleton(valid).astype(bool))
     if path.shape[0] >= 3:
         along = np.r_[0.0, np.cumsum(np.hypot(*np.diff(path, axis=0).T))]

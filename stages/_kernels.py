@@ -30,9 +30,7 @@ from numba.extending import intrinsic
 
 __all__ = [
     "bilateral_sums",
-    "clipped_squared_distance",
     "color_moments",
-    "guided_filter",
     "lee_thin",
     "mahalanobis",
     "window_stats",
@@ -510,101 +508,6 @@ def lee_thin(image, deletable, simple):
                 unchanged += 1
 
 
-# ------------------------------------------------------------ guided filter
-
-
-def guided_filter(guide, depth, valid, first, last, radius, eps, block, out):
-    r"""Masked guided filter: ``out[y, x] = mean(a) I + mean(b)`` at valid pixels.
-
-    ``guide`` and ``depth`` are float64, ``valid`` bool, all (H, W); row y's
-    valid pixels lie in columns ``first[y]..last[y]`` (none if
-    ``first > last``). Every mean is over the valid pixels of the
-    (2r+1)-square window, clipped to the array. The coefficients
-    :math:`a_k, b_k` of He et al. are computed at valid pixels; ``eps`` is
-    :math:`\epsilon`, and a zero denominator gives :math:`a_k = 0`.
-
-    Window sums come from column sums over the window's rows, slid down one
-    row at a time, and their prefix sums along the row; all loops stay
-    within the rows' valid spans. Rows are taken in blocks of ``block``,
-    each starting its own column sums, so blocks run in parallel (first
-    for the coefficients, then for their means) and the result does not
-    depend on the thread count.
-    """
-    h, w = valid.shape
-    coefficients = np.zeros((2, h, w))
-    counts = np.zeros((h, w))
-    with numba.parallel_chunksize(1):
-        for means in (False, True):
-            _guided_pass(
-                guide, depth, valid, first, last, radius, eps, block, means, coefficients, counts, out
-            )
-
-
-@_jit_parallel
-def _guided_pass(
-    guide, depth, valid, first, last, radius, eps, block, means, coefficients, counts, out
-):
-    """A pass of `guided_filter`: the coefficients and window counts, or
-    (``means``) the window means of the coefficients and the output."""
-    h, w = valid.shape
-    channels = 2 if means else 5
-    for b in prange((h + block - 1) // block):
-        sums = np.zeros((channels, w))
-        prefix = np.zeros((channels, w + 1))
-        top = b * block
-        # Rows top - r .. top + r enter before the block's first output row.
-        for step in range(top - 2 * radius, min(h, top + block)):
-            enter = step + radius
-            leave = step - radius - 1
-            for row, sign in ((enter, 1.0), (leave, -1.0)):
-                if row < max(0, top - radius) or row >= h or first[row] > last[row]:
-                    continue
-                for x in range(first[row], last[row] + 1):
-                    if not valid[row, x]:
-                        continue
-                    if means:
-                        sums[0, x] += sign * coefficients[0, row, x]
-                        sums[1, x] += sign * coefficients[1, row, x]
-                    else:
-                        i = guide[row, x]
-                        p = depth[row, x]
-                        sums[0, x] += sign
-                        sums[1, x] += sign * i
-                        sums[2, x] += sign * p
-                        sums[3, x] += sign * (i * p)
-                        sums[4, x] += sign * (i * i)
-            y = step
-            if y < top or first[y] > last[y]:
-                continue
-            lo = max(0, first[y] - radius)
-            hi = min(w, last[y] + radius + 1)
-            for c in range(channels):
-                prefix[c, lo] = 0.0
-                for x in range(lo, hi):
-                    prefix[c, x + 1] = prefix[c, x] + sums[c, x]
-            for x in range(first[y], last[y] + 1):
-                if not valid[y, x]:
-                    continue
-                x0 = max(lo, x - radius)
-                x1 = min(hi, x + radius + 1)
-                if means:
-                    n = counts[y, x]
-                    mean_a = (prefix[0, x1] - prefix[0, x0]) / n
-                    mean_b = (prefix[1, x1] - prefix[1, x0]) / n
-                    out[y, x] = mean_a * guide[y, x] + mean_b
-                else:
-                    n = prefix[0, x1] - prefix[0, x0]
-                    mean_i = (prefix[1, x1] - prefix[1, x0]) / n
-                    mean_p = (prefix[2, x1] - prefix[2, x0]) / n
-                    covariance = (prefix[3, x1] - prefix[3, x0]) / n - mean_i * mean_p
-                    variance = max((prefix[4, x1] - prefix[4, x0]) / n - mean_i * mean_i, 0.0)
-                    denominator = variance + eps
-                    a = covariance / denominator if denominator > 0 else 0.0
-                    coefficients[0, y, x] = a
-                    coefficients[1, y, x] = mean_p - a * mean_i
-                    counts[y, x] = n
-
-
 # ------------------------------------------------------------ colour model
 
 
@@ -664,65 +567,3 @@ def mahalanobis(lab, region, mean, whitening, out):
                     white = whitening[i, 0] * d0 + whitening[i, 1] * d1 + whitening[i, 2] * d2
                     total += white * white
                 out[y, x] = math.sqrt(total)
-
-
-# ---------------------------------------------------- distance transform
-
-
-@_jit
-def clipped_squared_distance(mask, limit, out):
-    r"""``min(D^2, limit^2)`` at foreground pixels, D the exact Euclidean distance.
-
-    ``mask`` is a 2-D bool array whose outside counts as background; ``out``
-    (int32, same shape) receives the clipped squared distance to the
-    nearest background pixel at foreground pixels and 0 elsewhere.
-
-    With g the distance to the nearest background pixel of the same column,
-    :math:`D^2 = \min_c (x - c)^2 + g_c^2` over the columns c of the row;
-    columns with :math:`|x - c| \ge` ``limit`` cannot bring it below
-    ``limit^2``, and none beyond :math:`\max g` can be nearest, so the
-    minimum runs over a window of ``min(limit - 1, max g)`` columns either
-    side, one vectorised pass per column offset.
-    """
-    h, w = mask.shape
-    cap = limit * limit
-    # g^2 per row, zero-padded by `limit` columns: outside is background.
-    g2 = np.zeros((h, w + 2 * limit), dtype=np.int32)
-    run = np.zeros(w, dtype=np.int32)
-    for y in range(h):
-        for x in range(w):
-            run[x] = min(run[x] + 1, limit) if mask[y, x] else 0
-            g2[y, limit + x] = run[x]
-    run[:] = 0
-    deepest = 0
-    for y in range(h - 1, -1, -1):
-        for x in range(w):
-            run[x] = min(run[x] + 1, limit) if mask[y, x] else 0
-            g = min(g2[y, limit + x], run[x])
-            g2[y, limit + x] = g * g
-            deepest = max(deepest, g)
-    reach = min(limit - 1, deepest)
-    best = np.empty(w, dtype=np.int32)
-    for y in range(h):
-        out[y, :] = 0
-        a = 0
-        while a < w and not mask[y, a]:
-            a += 1
-        if a == w:
-            continue
-        b = w
-        while not mask[y, b - 1]:
-            b -= 1
-        uy = np.uint64(y)
-        best[a:b] = cap
-        for dx in range(-reach, reach + 1):
-            step = np.int32(dx * dx)
-            shift = np.uint64(limit + dx)
-            # unsigned indices: numba's negative-index handling would keep
-            # this loop from vectorising
-            for x in range(np.uint64(a), np.uint64(b)):
-                best[x] = min(best[x], step + g2[uy, x + shift])
-        for x in range(a, b):
-            if mask[y, x]:
-                out[y, x] = best[x]
-

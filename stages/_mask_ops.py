@@ -131,17 +131,24 @@ def _ellipse(radius: int) -> np.ndarray:
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
 
 
-def _squared_distance(crop: np.ndarray, limit: int) -> np.ndarray:
-    """``min(D^2, limit^2)`` (int32) at the crop's pixels, D as in :func:`skeleton_erode`.
+def squared_distance(crop: np.ndarray) -> np.ndarray:
+    """D^2 (int64) at the crop's pixels, 0 elsewhere: D the exact Euclidean distance to the nearest background
+    pixel, the crop's outside counting as background.
 
-    Every caller compares D with a radius of at most `limit`, for which
-    the clipped squared distance is exact and much cheaper to compute.
+    OpenCV's precise distance transform (Felzenszwalb and Huttenlocher's
+    algorithm) gives D in float32; D^2 is an integer below 2^24 for any crop
+    of an image, which rounding the square of that float gives back exactly,
+    whatever rounding OpenCV's vector code did.
     """
-    from . import _kernels  # here: numba is slow to import
+    framed = cv2.copyMakeBorder(crop.view(np.uint8), 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
+    distance = cv2.distanceTransform(framed, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1].astype(np.float64)
+    return np.rint(distance * distance).astype(np.int64)
 
-    out = np.empty(crop.shape, dtype=np.int32)
-    _kernels.clipped_squared_distance(crop, limit, out)
-    return out
+
+def _squared_distance(crop: np.ndarray, limit: int) -> np.ndarray:
+    """``min(D^2, limit^2)`` (int32) at the crop's pixels (see :func:`squared_distance`); every caller compares D
+    with a radius of at most ``limit``."""
+    return np.minimum(squared_distance(crop), limit * limit).astype(np.int32)
 
 
 # --------------------------------------------------------------------------

@@ -1,47 +1,36 @@
-"""Writing point clouds as PLY files with Open3D (imported only when writing)."""
+"""Point clouds as binary PLY files, the format Open3D, MeshLab and CloudCompare read."""
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
 
-from dagpipe.errors import DagpipeError
+from ._files import write_atomic
 
+__all__ = ["write_ply"]
 
-_EMPTY_PLY = (
-    "ply\nformat binary_little_endian 1.0\ncomment no points\nelement vertex 0\n"
-    "property double x\nproperty double y\nproperty double z\n"
-    "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
-).encode("ascii")
+# What Open3D writes for a coloured cloud: double coordinates, 8-bit colours.
+_VERTEX = np.dtype([("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("red", "u1"), ("green", "u1"), ("blue", "u1")])
 
 
 def write_ply(path: Path, points: np.ndarray, colors: np.ndarray) -> Path:
-    """Write ``points`` (N, 3) in mm with ``colors`` (N, 3) uint8 as binary PLY.
+    """Write ``points`` (N, 3) in mm with ``colors`` (N, 3) uint8 as a binary little-endian PLY.
 
-    The file appears atomically: Open3D writes a temporary name that is then
-    renamed, so a reader never sees half a cloud. A cloud without points (a
-    branch with no valid depth, a normal result) is a valid PLY with the
-    same properties and no vertex, written here since Open3D refuses it.
+    The file appears atomically (a temporary name, then a rename), so a
+    reader never sees half a cloud. A cloud without points (a branch with
+    no valid depth, a normal result) is a valid PLY with no vertex.
     """
-    if not len(points):
-        from ._files import write_atomic
-
-        return write_atomic(path, _EMPTY_PLY)
-    try:
-        import open3d as o3d
-    except ImportError as exc:
-        raise DagpipeError(
-            f"writing {path.name} needs Open3D: pip install 'dagpipe[pointcloud]' "
-            f"(on Debian also apt-get install libusb-1.0-0) ({exc})"
-        ) from None
-    cloud = o3d.geometry.PointCloud()
-    cloud.points = o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64).reshape(-1, 3))
-    cloud.colors = o3d.utility.Vector3dVector(np.asarray(colors, dtype=np.float64).reshape(-1, 3) / 255.0)
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.partial.ply")
-    if not o3d.io.write_point_cloud(str(tmp), cloud, write_ascii=False, print_progress=False):
-        tmp.unlink(missing_ok=True)
-        raise OSError(f"Open3D could not write {path}")
-    os.replace(tmp, path)
-    return path
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    colors = np.asarray(colors, dtype=np.uint8).reshape(-1, 3)
+    vertices = np.empty(points.shape[0], dtype=_VERTEX)
+    for k, axis in enumerate("xyz"):
+        vertices[axis] = points[:, k]
+    for k, channel in enumerate(("red", "green", "blue")):
+        vertices[channel] = colors[:, k]
+    header = (
+        f"ply\nformat binary_little_endian 1.0\ncomment dagpipe\nelement vertex {points.shape[0]}\n"
+        + "".join(f"property {'double' if name in 'xyz' else 'uchar'} {name}\n" for name in _VERTEX.names)
+        + "end_header\n"
+    )
+    return write_atomic(path, header.encode("ascii") + vertices.tobytes())

@@ -1333,12 +1333,23 @@ def render_forest_scene(
     )
     n_targets = len(layout.tubes)
     sky = _sky(cam)
-    left = _render_view(layout.geometry, cam, 0.0, supersample, sky, n_targets)
-    right = _render_view(layout.geometry, cam, _BASELINE_MM, supersample, sky, 0)
 
     def sensor(view: _View, rng: np.random.Generator) -> np.ndarray:
         noise = rng.normal(0.0, noise_sigma, view.colour.shape) if noise_sigma else 0.0
         return np.clip(np.rint(view.colour + noise), 0, 255).astype(np.uint8)
+
+    def view(baseline: float, labelled: int, rng: np.random.Generator) -> tuple[_View, np.ndarray]:
+        rendered = _render_view(layout.geometry, cam, baseline, supersample, sky, labelled)
+        return rendered, sensor(rendered, rng)
+
+    # the two views share nothing but read-only geometry, and NumPy releases the GIL in its large
+    # loops: rendered side by side, the pair takes little more than one view on two cores
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(2) as pool:
+        right_job = pool.submit(view, _BASELINE_MM, 0, right_rng)
+        left, left_image = view(0.0, n_targets, left_rng)
+        right, right_image = right_job.result()
 
     def nan_for_sky(depth: np.ndarray) -> np.ndarray:
         return np.where(np.isfinite(depth), depth, np.nan).astype(np.float32)
@@ -1378,8 +1389,8 @@ def render_forest_scene(
         "height": cam.height,
     }
     return ForestScene(
-        left=sensor(left, left_rng),
-        right=sensor(right, right_rng),
+        left=left_image,
+        right=right_image,
         calibration=calibration,
         depth_mm=depth,
         disparity=(cam.fx * _BASELINE_MM / depth).astype(np.float32),

@@ -13,13 +13,13 @@ from .types import BranchDepths, BranchGeometry, Depth, MaskSet, PointClouds, St
 
 
 class FiguresConfig(Config):
-    dpi: int = Field(100, ge=30, le=600, description="resolution of the PNGs")
+    width: int = Field(1200, ge=200, le=8000, description="width of the image figures (masks, depth) in px, as a report shows them")
     bins: int = Field(60, ge=5, le=1000, description="histogram bins per branch")
     overlay_alpha: Fraction = Field(0.45, description="opacity of the mask colours over the left image")
-    cloud_renderer: Literal["open3d", "matplotlib"] = Field(
-        "open3d", description="open3d: offscreen Filament renderer (software Vulkan works); matplotlib: 3-D scatter"
+    cloud_renderer: Literal["points", "open3d"] = Field(
+        "points", description="points: z-buffered point splats drawn here; open3d: offscreen Filament renderer (software Vulkan works)"
     )
-    cloud_size: tuple[int, int] = Field((960, 720), description="width and height of each point-cloud view (px)")
+    cloud_size: tuple[int, int] = Field((640, 480), description="width and height of each point-cloud view (px)")
     point_size: float = Field(2.0, gt=0, le=20, description="rendered point size (px)")
     oblique_deg: float = Field(60.0, ge=-180, le=180, description="second view: the camera rotated about the vertical axis")
     view_points: int = Field(4000, ge=10, le=1_000_000, description="interactive 3-D view: points per branch at most")
@@ -52,8 +52,8 @@ def figures(
     from . import _figures as draw
 
     drawn = {
-        "masks": draw.mask_overlay_figure(stereo.left, masks, config.overlay_alpha),
-        "depth": draw.depth_map_figure(depth.values),
+        "masks": draw.mask_overlay_figure(stereo.left, masks, config.overlay_alpha, width=config.width),
+        "depth": draw.depth_map_figure(depth.values, width=config.width),
         "histograms": draw.depth_histograms_figure(before, after, config.bins),
         "boxplot": draw.depth_boxplot_figure(after),
         "clouds": draw.cloud_views_figure(
@@ -65,4 +65,4 @@ def figures(
         ),
     }
     views = {"clouds_3d": draw.cloud_view_3d(clouds, geometry, max_points=config.view_points)}
-    return Figures.from_matplotlib(drawn, config.dpi, views)
+    return Figures.from_png(drawn, views)

@@ -42,35 +42,45 @@ def _width_silhouette(mask: np.ndarray, box: tuple[int, int, int, int], final: n
 
     ``final`` is the branch's refined depth on the mask's box (NaN where it
     has none); each mask pixel is compared with the nearest pixel that has
-    one, so sky and the background behind a grown boundary drop out.
+    one (OpenCV's labelled 5x5 chamfer distance transform: the nearest to
+    within a fraction of a pixel), so sky and the background behind a grown
+    boundary drop out.
     """
-    from scipy.ndimage import distance_transform_edt
+    import cv2
 
     y0, x0, y1, x1 = box
     crop, raw = mask[y0:y1, x0:x1], raw[y0:y1, x0:x1]
     known = np.isfinite(final)
     if not known.any():
         return np.zeros_like(crop), final
-    _, (rows, cols) = distance_transform_edt(~known, return_indices=True)
-    reference = final[rows, cols]
+    # each pixel's label is that of its nearest known pixel, and known pixels are labelled 1, 2, ... in raster order
+    _, labels = cv2.distanceTransformWithLabels((~known).view(np.uint8), cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL)
+    reference = final[known][labels - 1]
     valid = crop & ~(np.abs(raw - reference) > tolerance * reference)
     return valid, reference
 
 
-def _bootstrap_axis(points: np.ndarray, direction: np.ndarray, resamples: int, rng: np.random.Generator) -> tuple[float, float]:
-    """Spread (degrees) of the principal direction and standard deviation of the 1-99 % length over resamples."""
-    from ._geometry import axis_angle_deg
+def _bootstrap_axis(
+    points: np.ndarray, direction: np.ndarray, resamples: int, rng: np.random.Generator, subset: int = 2000
+) -> tuple[float, float]:
+    """Spread (degrees) of the principal direction and standard deviation of the 1-99 % length over resamples.
 
-    angles, lengths = [], []
-    for _ in range(resamples):
-        sample = points[rng.integers(0, points.shape[0], points.shape[0])]
-        centred = sample - sample.mean(axis=0)
-        d = np.linalg.svd(centred, full_matrices=False)[2][0]
-        angles.append(axis_angle_deg(d, direction))
-        t = centred @ direction
-        low, high = np.percentile(t, [1, 99])
-        lengths.append(high - low)
-    return float(np.sqrt(np.mean(np.square(angles)))), float(np.std(lengths))
+    Resampling ``m`` = at most ``subset`` points and scaling both spreads
+    by :math:`\\sqrt{m / n}` gives the spread of all ``n`` (both shrink as
+    :math:`1/\\sqrt{n}`) at a cost that does not grow with the branch.
+    """
+    n = points.shape[0]
+    if n > subset:
+        points = points[rng.choice(n, subset, replace=False)]
+    shrink = math.sqrt(points.shape[0] / n)
+    samples = points[rng.integers(0, points.shape[0], (resamples, points.shape[0]))]
+    centred = samples - samples.mean(axis=1, keepdims=True)
+    # each resample's principal direction: the top eigenvector of its scatter matrix (its first singular vector)
+    principal = np.linalg.eigh(np.einsum("rni,rnj->rij", centred, centred))[1][:, :, -1]
+    cosine = np.abs(principal @ direction) / np.linalg.norm(principal, axis=1)
+    angles = np.degrees(np.arccos(np.minimum(cosine, 1.0)))
+    low, high = np.percentile(centred @ direction, [1, 99], axis=1)
+    return shrink * float(np.sqrt(np.mean(np.square(angles)))), shrink * float(np.std(high - low))
 
 
 def measure_branch(

@@ -71,9 +71,9 @@ def _pieces(mask: np.ndarray, min_fraction: float = 0.01) -> int:
 
 def skeleton_coverage(mask: np.ndarray, true_mask: np.ndarray, *, tolerance_px: int = 2) -> float | None:
     """Fraction of the true mask's Lee skeleton within ``tolerance_px`` of ``mask``."""
-    from skimage.morphology import skeletonize
+    from ._mask_ops import lee_skeleton
 
-    skeleton = skeletonize(true_mask, method="lee").astype(bool)
+    skeleton = lee_skeleton(true_mask).astype(bool)
     if not skeleton.any():
         return None
     size = 2 * tolerance_px + 1

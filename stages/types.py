@@ -179,13 +179,13 @@ class BranchDepths(Data):
     def export(self, directory: Path, name: str) -> list[Path]:
         """``<name>.npz``: ``ids`` (K,), ``depth`` (K, H, W) float32 mm on the whole frame (NaN off the branch)
         and ``mask`` (K, H, W) bool, branch k's refined mask."""
-        path = directory / f"{name}.npz"
+        from ._files import write_npz
+
         depth = np.stack([self.full(k) for k in range(len(self))]) if len(self) else np.zeros((0, *self.shape), np.float32)
         mask = np.zeros((len(self), *self.shape), dtype=bool)
         for k, (y0, x0, y1, x1) in enumerate(self.boxes):
             mask[k, y0:y1, x0:x1] = self.masks[k]
-        np.savez_compressed(path, ids=self.ids, depth=depth, mask=mask)
-        return [path]
+        return [write_npz(directory / f"{name}.npz", {"ids": self.ids, "depth": depth, "mask": mask})]
 
     def on_box(self, k: int, box: tuple[int, int, int, int]) -> np.ndarray:
         """Branch k's depth on another box ``(y0, x0, y1, x1)`` of the frame (NaN where it has none)."""

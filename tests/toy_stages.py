@@ -21,6 +21,14 @@ class Numbers(Data):
 
 
 @dataclass(frozen=True, eq=False)
+class Crops(Data):
+    """Many small arrays, as per-branch outputs are."""
+
+    masks: tuple[np.ndarray, ...]
+    depths: tuple[np.ndarray, ...]
+
+
+@dataclass(frozen=True, eq=False)
 class Summary(Data):
     values: dict[str, Any]
 

@@ -77,8 +77,29 @@ class TestLocalZarrStore(StoreTests):
         store = self.make_store(tmp_path)
         info = store.put(key("z"), {"n": Numbers(np.arange(6, dtype=np.int64).reshape(2, 3))}, {"stage": "toy", "seconds": 0.5})
         group = zarr.open_group(str(info.path), mode="r")
-        assert group.attrs["dagpipe"]["provenance"]["stage"] == "toy"
-        np.testing.assert_array_equal(group["n.values"][...], np.arange(6).reshape(2, 3))
+        meta = group.attrs["dagpipe"]
+        assert meta["provenance"]["stage"] == "toy" and meta["format"] == 2
+        # one uint8 array per output; the record says where each of its arrays lies
+        ((name, dtype, shape, offset, nbytes, bits),) = meta["outputs"]["n"]["arrays"]
+        packed = group["n"][...]
+        assert (name, shape, bits) == ("n.values", [2, 3], False) and packed.dtype == np.uint8
+        values = np.frombuffer(packed[offset : offset + nbytes].tobytes(), dtype=dtype).reshape(shape)
+        np.testing.assert_array_equal(values, np.arange(6).reshape(2, 3))
+
+    def test_many_arrays_of_an_output_pack_into_one_with_bools_as_bits(self, tmp_path):
+        from dagpipe.data import Data
+        from tests.toy_stages import Crops
+
+        rng = np.random.default_rng(3)
+        crops = Crops(tuple(rng.random((7, 5 + k)) < 0.3 for k in range(9)), tuple(rng.random((3, k + 1)).astype(np.float32) for k in range(9)))
+        store = self.make_store(tmp_path)
+        info = store.put(key("p"), {"crops": crops}, {})
+        table = info.outputs["crops"]["arrays"]
+        assert len(table) == 18 and all(row[3] % 16 == 0 for row in table)
+        assert sum(row[4] for row in table if row[5]) < sum(m.size for m in crops.masks) / 4  # bits, not bytes
+        back = store.load(info, "crops")
+        assert isinstance(back, Data) and all(np.array_equal(a, b) for a, b in zip(back.masks, crops.masks))
+        assert all(a.dtype == np.float32 and np.array_equal(a, b) for a, b in zip(back.depths, crops.depths))
 
     def test_altered_chunk_is_detected_on_load(self, tmp_path):
         store = self.make_store(tmp_path)
@@ -94,13 +115,13 @@ class TestLocalZarrStore(StoreTests):
     def test_truncated_chunk_and_missing_array_fail_the_cheap_check(self, tmp_path):
         store = self.make_store(tmp_path)
         info = store.put(key("t"), {"n": Numbers(np.ones(1000, np.float32)), "m": Numbers(np.zeros(5, np.float32))}, {})
-        chunk = next(p for p in (info.path / "n.values").rglob("c/*") if p.is_file())
+        chunk = next(p for p in (info.path / "n").rglob("c/*") if p.is_file())
         chunk.write_bytes(chunk.read_bytes()[:-3])
         with pytest.raises(CorruptEntry, match="bytes"):
             store.lookup(key("t"))
-        for p in sorted((info.path / "m.values").rglob("*"), reverse=True):
+        for p in sorted((info.path / "m").rglob("*"), reverse=True):
             p.unlink() if p.is_file() else p.rmdir()
-        (info.path / "m.values").rmdir()
+        (info.path / "m").rmdir()
         with pytest.raises(CorruptEntry):
             store.lookup(key("t"))
 

@@ -91,6 +91,12 @@ class TestOtherFiles:
         # beyond 65535 mm is written as invalid, not as a valid-looking 65535
         assert stored.dtype == np.uint16 and stored.tolist() == [[1234, 0], [0, 1]]
         assert "1 pixels have depths (mm) beyond 65535" in caplog.text
+        caplog.clear()
+        many = np.full((20, 20), 1500.0, np.float32)
+        many[0, 0] = 70000.0  # one far pixel in 400: written invalid without a warning
+        with caplog.at_level("WARNING"):
+            write_depth_png(tmp_path / "z.png", many)
+        assert caplog.text == ""
 
     def test_kitti_png_refuses_to_clip(self, tmp_path: Path, caplog) -> None:
         with caplog.at_level("WARNING"):

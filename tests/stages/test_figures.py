@@ -35,8 +35,10 @@ def branches(depths: list[np.ndarray]) -> BranchDepths:
 class TestFigureFunctions:
     def test_branch_colours_are_stable_and_never_grey(self):
         colours = _figures.branch_colours(np.arange(40))
-        assert np.array_equal(colours[:18], colours[18:36])
-        assert len({tuple(c) for c in colours[:18]}) == 18
+        assert np.array_equal(colours[5], _figures.branch_colours(np.array([5]))[0])
+        assert len({tuple(c) for c in colours}) == 40
+        # consecutive ids are far apart
+        assert np.abs(np.diff(colours, axis=0)).sum(axis=1).min() > 0.3
         spread = colours.max(axis=1) - colours.min(axis=1)
         assert spread.min() > 0.1, "grey would read as 'before' or 'invalid'"
 
@@ -44,25 +46,36 @@ class TestFigureFunctions:
         rng = np.random.default_rng(0)
         noisy = [rng.normal(1500, 50, (20, 20)).astype(np.float32), rng.normal(1800, 80, (10, 30)).astype(np.float32)]
         clean = [np.clip(d, 1450, 1550) for d in noisy]
-        figure = _figures.depth_histograms_figure(branches(noisy), branches(clean), bins=20)
-        assert [len(a.patches) for a in figure.axes[:2]] == [2, 2]
-        same = _figures.depth_histograms_figure(branches(noisy), branches(noisy), bins=20)
-        assert [len(a.patches) for a in same.axes[:2]] == [1, 1]
-        _figures._pyplot().close("all")
+
+        def grey_share(png: bytes) -> float:
+            # the share of pixels in the grey of the bars drawn for 'before'
+            return float((decoded(png) == 150).all(axis=2).mean())
+
+        assert grey_share(_figures.depth_histograms_figure(branches(noisy), branches(clean), bins=20)) > 0.01
+        assert grey_share(_figures.depth_histograms_figure(branches(noisy), branches(noisy), bins=20)) < 0.005
 
     def test_empty_inputs_still_draw(self):
         empty = BranchDepths(np.zeros(0, np.int32), np.zeros((0, 4), np.int32), (), (), (8, 8))
         clouds = PointClouds(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8), np.zeros(0, np.int32), np.zeros(0, np.int32))
-        figures = dagpipe.Figures.from_matplotlib(
-            {
-                "h": _figures.depth_histograms_figure(empty, empty, bins=10),
-                "b": _figures.depth_boxplot_figure(empty),
-                "c": _figures.cloud_views_figure(clouds, renderer="open3d", size=(64, 48), point_size=1, oblique_deg=30),
-                "d": _figures.depth_map_figure(np.full((8, 8), np.nan, np.float32)),
-            }
-        )
-        for name in figures.names:
-            decoded(figures[name])
+        for png in (
+            _figures.depth_histograms_figure(empty, empty, bins=10),
+            _figures.depth_boxplot_figure(empty),
+            _figures.cloud_views_figure(clouds, renderer="points", size=(64, 48), point_size=1, oblique_deg=30),
+            _figures.cloud_views_figure(clouds, renderer="open3d", size=(64, 48), point_size=1, oblique_deg=30),
+            _figures.depth_map_figure(np.full((8, 8), np.nan, np.float32), width=300),
+        ):
+            decoded(png)
+
+    def test_point_renderer_keeps_the_nearest_point(self):
+        from stages._raster import render_points
+
+        # two points on the camera's axis: the near red one hides the far blue one, in either order
+        points = np.array([[0.0, 0.0, 2000.0], [0.0, 0.0, 1000.0]])
+        colours = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
+        for order in ([0, 1], [1, 0]):
+            image = render_points(points[order], colours[order], eye=np.zeros(3), centre=np.array([0.0, 0.0, 1.0]),
+                                  up=np.array([0.0, -1.0, 0.0]), fov_deg=40, size=(9, 9), point_size=3)
+            assert image[4, 4].tolist() == [255, 0, 0] and (image == 255).all(axis=2).sum() == 81 - 9
 
 
 class TestDepthBox:
@@ -76,7 +89,7 @@ class TestDepthBox:
 
 
 class TestFiguresStage:
-    @pytest.mark.parametrize("renderer", ["open3d", "matplotlib"])
+    @pytest.mark.parametrize("renderer", ["points", "open3d"])
     def test_v6_figures(self, renderer, tmp_path):
         graph = dagpipe.load_graph(ROOT / "graphs" / "v6.yaml", {**SMALL, "figures.cloud_renderer": renderer})
         result = dagpipe.run(graph, cache=tmp_path / "cache", targets=["figures"], out_dir=tmp_path / "out")

@@ -268,3 +268,27 @@ class TestTrueInstance:
         segments = MaskSet(segment, np.ones(1, np.float32), np.array([7], np.int32))
         assert true_instance(truth, 7, refined, np.array([0, 4, 1, 5]), min_share=0.25) == 0
         assert true_instance(truth, 7, refined, np.array([0, 4, 1, 5]), segments=segments, min_share=0.25) == 1
+
+
+class TestExportFiles:
+    def test_ply_reads_back_in_open3d(self, tmp_path):
+        import open3d as o3d
+
+        from stages._ply import write_ply
+
+        rng = np.random.default_rng(2)
+        points, colours = rng.random((50, 3)) * 1000, rng.integers(0, 256, (50, 3)).astype(np.uint8)
+        cloud = o3d.io.read_point_cloud(str(write_ply(tmp_path / "c.ply", points, colours)))
+        np.testing.assert_allclose(np.asarray(cloud.points), points)
+        np.testing.assert_allclose(np.asarray(cloud.colors) * 255, colours, atol=1e-6)
+        assert b"element vertex 0\n" in write_ply(tmp_path / "e.ply", np.zeros((0, 3)), np.zeros((0, 3))).read_bytes()
+
+    def test_npz_reads_back_in_numpy(self, tmp_path):
+        from stages._files import write_npz
+
+        arrays = {"ids": np.arange(3, dtype=np.int32), "depth": np.full((3, 4, 5), np.nan, np.float32), "mask": np.ones((3, 4, 5), bool)}
+        with np.load(write_npz(tmp_path / "b.npz", arrays)) as back:
+            assert sorted(back.files) == ["depth", "ids", "mask"]
+            for name, array in arrays.items():
+                np.testing.assert_array_equal(back[name], array)
+                assert back[name].dtype == array.dtype
