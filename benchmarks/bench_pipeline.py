@@ -162,6 +162,14 @@ def main() -> None:
             (local, lw), (pool, pw) = results.values()
             same = [f["metrics"] for f in local["frames"]] == [f["metrics"] for f in pool["frames"]]
             print(f"speed-up {lw / pw:.2f}x; outputs identical: {same}")
+            # in one process, frame after frame: what a frame costs once the process is warm
+            runs = [json.loads((tmp / "of-local" / f["name"] / "run.json").read_text()) for f in local["frames"]]
+            steady = runs[1:] or runs
+            frame = sum(sum(s["seconds"] for s in r["stages"] if s["id"] in AFTER_DISPARITY) for r in steady) / len(steady)
+            sgbm = sum(next(s["timings"]["compute"] for s in r["stages"] if s["id"] == "disparity") for r in steady) / len(steady)
+            figures = sum(next(s["seconds"] for s in r["stages"] if s["id"] == "figures") for r in steady) / len(steady)
+            print(f"a warm process (frames 2-{len(runs)}): one frame after disparity {frame:.3f} s = {frame / sgbm:.2f} x its SGBM "
+                  f"({sgbm:.3f} s); figures {figures:.3f} s = {figures / sgbm:.2f} x SGBM")
 
 
 if __name__ == "__main__":

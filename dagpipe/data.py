@@ -90,13 +90,13 @@ class Figures(Data):
 
     @classmethod
     def from_png(cls, figures: Mapping[str, bytes], views: Mapping[str, Any] | None = None) -> "Figures":
-        """Figures from their PNG bytes, keeping their order; ``views`` are plotly figures."""
+        """Figures from their PNG bytes, keeping their order; ``views`` are plotly figures or their JSON."""
         views = views or {}
         return cls(
             tuple(figures),
             tuple(np.frombuffer(png, dtype=np.uint8).copy() for png in figures.values()),
             tuple(views),
-            tuple(v.to_json() for v in views.values()),
+            tuple(v if isinstance(v, str) else v.to_json() for v in views.values()),
         )
 
     @classmethod

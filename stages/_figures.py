@@ -321,42 +321,49 @@ def cloud_views_figure(clouds: PointClouds, *, renderer: str, size: tuple[int, i
     return canvas.png()
 
 
-def cloud_view_3d(clouds: PointClouds, geometry: BranchGeometry | None, *, max_points: int, title: str = ""):
-    """An interactive plotly figure of the per-branch clouds and their fitted axes (rotate, zoom, toggle branches).
+def cloud_view_3d(clouds: PointClouds, geometry: BranchGeometry | None, *, max_points: int, title: str = "") -> str:
+    """An interactive plotly figure (its JSON) of the per-branch clouds and their fitted axes.
 
-    Each branch is one legend entry (clicking it hides the branch and its
-    axis); at most ``max_points`` points per branch, a seeded random subset,
-    keep the page light. Coordinates are the camera's (mm), shown with Y
-    down as the image is.
+    Rotate, zoom, toggle branches: each branch is one legend entry
+    (clicking it hides the branch and its axis); at most ``max_points``
+    points per branch, a seeded random subset, keep the page light.
+    Coordinates are the camera's (mm), shown with Y down as the image is.
+    The figure is written as plotly.js reads it, without importing plotly.
     """
-    import plotly.graph_objects as go
+    import json
 
     def hex_colour(rgb: np.ndarray) -> str:
         return "#" + "".join(f"{int(round(255 * c)):02x}" for c in rgb)
 
-    figure = go.Figure()
+    def rounded(values: np.ndarray) -> list[float]:
+        return np.round(values.astype(np.float64), 1).tolist()
+
+    traces: list[dict[str, object]] = []
     rng = np.random.default_rng(0)
     for branch_id, colour in zip(clouds.ids, branch_colours(clouds.ids)):
         points = clouds.points[clouds.branch == branch_id]
         if points.shape[0] > max_points:
             points = points[np.sort(rng.choice(points.shape[0], max_points, replace=False))]
         group, name = f"branch{int(branch_id)}", f"branch {int(branch_id)}"
-        figure.add_trace(go.Scatter3d(
-            x=np.round(points[:, 0], 1), y=np.round(points[:, 2], 1), z=np.round(-points[:, 1], 1), mode="markers",
-            marker={"size": 1.5, "color": hex_colour(colour)}, name=name, legendgroup=group,
-        ))
+        traces.append({
+            "type": "scatter3d", "mode": "markers", "name": name, "legendgroup": group,
+            "x": rounded(points[:, 0]), "y": rounded(points[:, 2]), "z": rounded(-points[:, 1]),
+            "marker": {"size": 1.5, "color": hex_colour(colour)},
+        })
         record = geometry.record(int(branch_id)) if geometry is not None else None
         if record and record.get("axis_endpoints_mm"):
             (x0, y0, z0), (x1, y1, z1) = record["axis_endpoints_mm"]
             diameter = record.get("diameter_mm")
             label = f"{name} axis" + (f", Ø {diameter:.0f} mm" if diameter else "")
-            figure.add_trace(go.Scatter3d(
-                x=[x0, x1], y=[z0, z1], z=[-y0, -y1], mode="lines", line={"color": "black", "width": 5},
-                name=label, legendgroup=group, showlegend=False, hovertext=label, hoverinfo="text",
-            ))
-    figure.update_layout(
-        title=title or "per-branch point clouds and fitted axes (drag to rotate, scroll to zoom, click a branch to toggle)",
-        scene={"aspectmode": "data", "xaxis_title": "X (mm)", "yaxis_title": "Z (mm)", "zaxis_title": "-Y (mm)"},
-        margin={"l": 0, "r": 0, "t": 40, "b": 0}, height=640, legend={"itemsizing": "constant"},
-    )
-    return figure
+            traces.append({
+                "type": "scatter3d", "mode": "lines", "name": label, "legendgroup": group, "showlegend": False,
+                "x": [x0, x1], "y": [z0, z1], "z": [-y0, -y1], "line": {"color": "black", "width": 5},
+                "hovertext": label, "hoverinfo": "text",
+            })
+    layout = {
+        "title": {"text": title or "per-branch point clouds and fitted axes (drag to rotate, scroll to zoom, click a branch to toggle)"},
+        "scene": {"aspectmode": "data", "xaxis": {"title": {"text": "X (mm)"}}, "yaxis": {"title": {"text": "Z (mm)"}},
+                  "zaxis": {"title": {"text": "-Y (mm)"}}},
+        "margin": {"l": 0, "r": 0, "t": 40, "b": 0}, "height": 640, "legend": {"itemsizing": "constant"},
+    }
+    return json.dumps({"data": traces, "layout": layout}, separators=(",", ":"))

@@ -13,7 +13,7 @@ from .types import BranchDepths, BranchGeometry, Depth, MaskSet, PointClouds, St
 
 
 class FiguresConfig(Config):
-    width: int = Field(1200, ge=200, le=8000, description="width of the image figures (masks, depth) in px, as a report shows them")
+    width: int = Field(960, ge=200, le=8000, description="width of the image figures (masks, depth) in px, as a report shows them")
     bins: int = Field(60, ge=5, le=1000, description="histogram bins per branch")
     overlay_alpha: Fraction = Field(0.45, description="opacity of the mask colours over the left image")
     cloud_renderer: Literal["points", "open3d"] = Field(
