@@ -20,7 +20,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -48,7 +47,7 @@ def wall(cmd: list[str], repeat: int = 5, env: dict | None = None) -> float:
 def overhead() -> None:
     from dagpipe.hashing import digest_value
     from dagpipe.store import LocalZarrStore
-    from tests.toy_stages import BigConfig, Numbers, toy_big
+    from tests.toy_stages import BigConfig, toy_big
 
     with tempfile.TemporaryDirectory() as tmp:
         store = LocalZarrStore(tmp)

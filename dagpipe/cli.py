@@ -9,6 +9,7 @@ puts exactly one JSON object on stdout. Tracebacks only with ``--debug``.
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import logging
 import re
@@ -19,6 +20,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from .errors import DagpipeError
+from .fileio import write_text
 
 __all__ = ["main"]
 
@@ -121,8 +123,8 @@ def _run_frames(args: argparse.Namespace, graph, frames, out_dir: Path) -> int:
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
         if len(frames) > 1 or frames[0].name:
-            (out_dir / "dataset.json").write_text(json.dumps(summary, indent=1, allow_nan=True))
-            (out_dir / "frames.md").write_text(markdown + "\n\n" + aggregate_markdown + "\n")
+            write_text(out_dir / "dataset.json", json.dumps(summary, indent=1, allow_nan=True))
+            write_text(out_dir / "frames.md", markdown + "\n\n" + aggregate_markdown + "\n")
     except OSError as exc:
         from .errors import CacheError
 
@@ -178,7 +180,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
         columns.insert(0, "graph")
     text, markdown = _table(rows, columns)
     if args.markdown:
-        Path(args.markdown).write_text(markdown + "\n")
+        write_text(Path(args.markdown), markdown + "\n")
     if args.json:
         _emit_json({"rows": rows})
     else:
@@ -230,12 +232,13 @@ def cmd_ablate(args: argparse.Namespace) -> int:
     text, markdown = _table(flat, columns)
     try:
         out.mkdir(parents=True, exist_ok=True)
-        (out / "ablation.md").write_text(markdown + "\n")
-        (out / "ablation.json").write_text(json.dumps({"variants": rows}, indent=1, allow_nan=True))
-        with open(out / "ablation.csv", "w", newline="") as handle:
-            writer = csv.DictWriter(handle, fieldnames=list(dict.fromkeys(k for r in flat for k in r)))
-            writer.writeheader()
-            writer.writerows(flat)
+        write_text(out / "ablation.md", markdown + "\n")
+        write_text(out / "ablation.json", json.dumps({"variants": rows}, indent=1, allow_nan=True))
+        table = io.StringIO()
+        writer = csv.DictWriter(table, fieldnames=list(dict.fromkeys(k for r in flat for k in r)))
+        writer.writeheader()
+        writer.writerows(flat)
+        write_text(out / "ablation.csv", table.getvalue())
     except OSError as exc:
         from .errors import CacheError
 

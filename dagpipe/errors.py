@@ -8,8 +8,18 @@ message without a traceback.
 
 from __future__ import annotations
 
+import reprlib
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Any, Sequence
+
+_QUOTE = reprlib.Repr()
+_QUOTE.maxlevel, _QUOTE.maxstring, _QUOTE.maxlong, _QUOTE.maxother = 3, 80, 40, 80
+_QUOTE.maxtuple = _QUOTE.maxlist = _QUOTE.maxarray = _QUOTE.maxdict = _QUOTE.maxset = _QUOTE.maxfrozenset = _QUOTE.maxdeque = 6
+
+
+def quote(value: Any) -> str:
+    """``repr(value)`` cut short: a message quotes what was given, never an unbounded expansion of it."""
+    return _QUOTE.repr(value)
 
 
 def _located(message: str, sep: str, head: str | None, **where: str | None) -> str:

@@ -34,7 +34,7 @@ from .dataset import Frame, aggregate_metrics
 from .errors import DagpipeError, InputError
 from .graph import Node
 from .keys import KeyParts, stage_code
-from .runner import NodeReport, RunResult, _Execution, _prepare, compute_entry, finish, run
+from .runner import NodeReport, RunResult, _Execution, _prepare, check_out_dir, compute_entry, finish, run
 from .store import CorruptEntry, LocalZarrStore, open_store, safe_component
 
 __all__ = ["Task", "run_task", "run_frames", "FramesResult", "FrameOutcome"]
@@ -319,6 +319,7 @@ def run_frames(
     ``on_start`` is called with the Dask dashboard address once a cluster is up.
     """
     store = cache if isinstance(cache, LocalZarrStore) else open_store(cache)
+    check_out_dir(out_dir, store)
     out = Path(out_dir) if out_dir is not None else None
     # a frame's graph is called "<graph>.<frame>"; a graph run as one frame keeps its name
     name = (frames[0].graph.name.removesuffix(f".{frames[0].name}") if frames[0].name else frames[0].graph.name) if frames else ""

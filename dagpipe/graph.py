@@ -19,12 +19,12 @@ from typing import Any, Iterable, Mapping
 
 from pydantic import ValidationError
 
-from .errors import GraphError, Problem
+from .errors import GraphError, Problem, quote
 from .primitives import Config, Stage
 
 __all__ = ["Ref", "Node", "Graph", "RawNode", "RawGraph", "build_graph", "parse_ref", "did_you_mean"]
 
-NODE_ID = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
+NODE_ID = re.compile(r"^[A-Za-z_][A-Za-z0-9_]{0,63}$")  # ids name files: short and safe
 
 
 def did_you_mean(name: str, choices: Iterable[str]) -> str:
@@ -232,7 +232,7 @@ def _config_problems(node: RawNode, stage: Stage, file: str | None, registry: Ma
                     hint = f"; it is a field of stage {', '.join(repr(o) for o in owners)}: {_replace_hint(node.id, owners)}"
                 message = f"unknown field for stage '{stage.name}'{hint}"
             else:
-                message = f"invalid value {error.get('input')!r}: {error['msg']}"
+                message = f"invalid value {quote(error.get('input'))}: {error['msg']}"
             problems.append(Problem(message, file=where, node=node.id, field=loc))
         return problems
     return []
@@ -252,7 +252,7 @@ def build_graph(raw: RawGraph, registry: Mapping[str, Stage]) -> Graph:
     for node in raw.nodes.values():
         file = node.file or raw.file
         if not NODE_ID.match(node.id):
-            problems.append(Problem("node ids must be identifiers (letters, digits, '_')", file=file, node=node.id))
+            problems.append(Problem("node ids must be identifiers (letters, digits, '_') of at most 64 characters", file=file, node=quote(node.id)[:70]))
         if node.stage is None:
             problems.append(Problem("no stage given", file=file, node=node.id, field="stage"))
         elif node.stage not in registry:
@@ -275,7 +275,7 @@ def build_graph(raw: RawGraph, registry: Mapping[str, Stage]) -> Graph:
                 continue
             ref = parse_ref(text)
             if ref is None:
-                problems.append(Problem(f"input must be 'node' or 'node.output', got {text!r}", file=file, node=node.id, field=where))
+                problems.append(Problem(f"input must be 'node' or 'node.output', got {quote(text)}", file=file, node=node.id, field=where))
                 continue
             if ref.node not in raw.nodes:
                 hint = did_you_mean(ref.node, raw.nodes)

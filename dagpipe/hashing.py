@@ -7,10 +7,12 @@ order), shape and bytes without a copy when they are C-contiguous.
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import re
 from functools import singledispatch
+from stat import S_ISDIR, S_ISREG
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -98,13 +100,16 @@ class FileDigests:
         self._pending: dict[Path, tuple[tuple[str, int, int], str]] = {}
 
     def digest(self, path: Path) -> str:
+        """The file's (or directory's) content digest; a device, FIFO or socket is refused (reading it may not end)."""
         path = Path(path)
-        if path.is_dir():
+        stat = path.stat()
+        if S_ISDIR(stat.st_mode):
             h = xxhash.xxh3_128()
-            for child in sorted(p for p in path.rglob("*") if p.is_file() and not p.is_symlink()):
+            for child in sorted(p for p in path.rglob("*") if not p.is_symlink() and S_ISREG(p.stat().st_mode)):
                 h.update(canonical_json([child.relative_to(path).as_posix(), self.digest(child)]).encode())
             return h.hexdigest()
-        stat = path.stat()
+        if not S_ISREG(stat.st_mode):
+            raise OSError(errno.EINVAL, "not a regular file (a device, FIFO or socket)", str(path))
         ident = (str(path.resolve()), stat.st_size, stat.st_mtime_ns)
         if ident in self._seen:
             return self._seen[ident]

@@ -25,13 +25,13 @@ by port.
 
 from __future__ import annotations
 
+import copy
 import os
 from pathlib import Path
 from typing import Any, Mapping
 
-import yaml
-
-from .errors import GraphError, Problem
+from .errors import GraphError, Problem, quote
+from .yamlsafe import YamlProblem, safe_load
 from .graph import Graph, RawGraph, RawNode, Ref, build_graph, did_you_mean, outputs_of_type, parse_ref, resolve_output
 from .registry import registry as default_registry
 from .primitives import Stage, file_fields
@@ -52,28 +52,29 @@ NODE_KEYS = ("stage", "config", "inputs", "after")
 COMMAND_LINE = "--set"
 
 
+MAX_GRAPH_FILE_BYTES = 1 << 20  # a graph file is a page of YAML; anything larger is not one
+
+
 def _read_yaml(path: Path) -> dict[str, Any]:
+    import stat
+
     try:
+        info = path.stat()
+        if not stat.S_ISREG(info.st_mode):
+            raise GraphError(Problem("not a regular file: a graph file is a YAML file", file=str(path)))
+        if info.st_size > MAX_GRAPH_FILE_BYTES:
+            raise GraphError(Problem(f"the file is {info.st_size:,} bytes, more than a graph file's {MAX_GRAPH_FILE_BYTES:,}", file=str(path)))
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise GraphError(Problem("graph file not found", file=str(path))) from None
     except (OSError, UnicodeDecodeError) as exc:
         raise GraphError(Problem(f"cannot read graph file: {exc}", file=str(path))) from None
     try:
-        data = yaml.safe_load(text)
-    except yaml.constructor.ConstructorError as exc:
-        mark = exc.problem_mark
-        line = f" (line {mark.line + 1})" if mark else ""
-        raise GraphError(
-            Problem(f"YAML tags that construct objects are not allowed in graph files{line}: {exc.problem}", file=str(path))
-        ) from None
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        line = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
-        problem = getattr(exc, "problem", None) or str(exc)
-        raise GraphError(Problem(f"invalid YAML{line}: {problem}", file=str(path))) from None
-    if data is None:
-        data = {}
+        data = safe_load(text)
+    except YamlProblem as exc:
+        raise GraphError(Problem(str(exc), file=str(path))) from None
+    if data is None or data == {}:
+        raise GraphError(Problem("the file is empty: a graph needs 'nodes' (or 'extends'), an ablation spec 'base' or 'include'", file=str(path)))
     if not isinstance(data, dict):
         raise GraphError(Problem("a graph file must be a mapping with a 'nodes' key", file=str(path)))
     return data
@@ -367,18 +368,18 @@ def parse_overrides(items: list[str], stages: list[str] | None = None) -> dict[s
     for item in stages or []:
         node_id, sep, name = item.partition("=")
         if not sep or not node_id.strip() or not name.strip():
-            problems.append(Problem(f"expected NODE=STAGE, got {item!r}", file="--stage"))
+            problems.append(Problem(f"expected NODE=STAGE, got {quote(item)}", file="--stage"))
             continue
         overrides[f"{node_id.strip()}.{STAGE_FIELD}"] = name.strip()
     for item in items:
         key, sep, text = item.partition("=")
         if not sep or "." not in key:
-            problems.append(Problem(f"expected NODE.FIELD=VALUE, got {item!r}", file=COMMAND_LINE))
+            problems.append(Problem(f"expected NODE.FIELD=VALUE, got {quote(item)}", file=COMMAND_LINE))
             continue
         try:
-            overrides[key.strip()] = yaml.safe_load(text) if text.strip() else ""
-        except yaml.YAMLError as exc:
-            problems.append(Problem(f"cannot parse value {text!r}: {exc}", file=COMMAND_LINE, field=key))
+            overrides[key.strip()] = safe_load(text) if text.strip() else ""
+        except YamlProblem as exc:
+            problems.append(Problem(f"cannot parse value {quote(text)}: {exc}", file=COMMAND_LINE, field=key))
     if problems:
         raise GraphError(problems)
     return overrides
@@ -403,21 +404,48 @@ def apply_overrides(raw: RawGraph, overrides: Mapping[str, Any], registry: Mappi
             continue
         if path == STAGE_FIELD:
             if not isinstance(value, str) or not value:
-                problems.append(Problem(f"a stage name is expected, got {value!r}", file=source, node=node_id, field=STAGE_FIELD))
+                problems.append(Problem(f"a stage name is expected, got {quote(value)}", file=source, node=node_id, field=STAGE_FIELD))
             elif value != raw.nodes[node_id].stage:
                 replace_stage(raw, node_id, value, registry, source=source, base_dir=Path.cwd())
             continue
         head, *rest = path.split(".")
         if rest:
-            container = dict(raw.nodes[node_id].config.get(head) or {})
-            cursor = container
-            for part in rest[:-1]:
-                cursor = cursor.setdefault(part, {})
-            cursor[rest[-1]] = value
-            value = container
+            node = raw.nodes[node_id]
+            current = node.config.get(head)
+            if current is None:
+                stage = registry.get(node.stage or "")
+                field_info = stage.config.model_fields.get(head) if stage is not None else None
+                current = field_info.get_default(call_default_factory=True) if field_info is not None else None
+            try:
+                value = _set_within(copy.deepcopy(current), rest, value)
+            except (KeyError, IndexError, TypeError) as exc:
+                problems.append(Problem(str(exc.args[0]) if exc.args else str(exc), file=source, node=node_id, field=path))
+                continue
         set_config(raw, node_id, {head: value}, source=source, base_dir=Path.cwd(), registry=registry)
     if problems:
         raise GraphError(problems)
+
+
+def _set_within(container: Any, parts: list[str], value: Any) -> Any:
+    """``container`` with the item at ``parts`` (mapping keys or list indices) set to ``value``.
+
+    Raises TypeError, KeyError or IndexError with a message for a part that
+    does not name an item: a scalar has none, a list takes indices in range.
+    """
+    if container is None:
+        container = {}
+    head, *rest = parts
+    if isinstance(container, dict):
+        container[head] = _set_within(container.get(head), rest, value) if rest else value
+        return container
+    if isinstance(container, (list, tuple)):
+        items = list(container)
+        if not head.lstrip("-").isdigit() or not -len(items) <= int(head) < len(items):
+            raise IndexError(f"'{head}' is not an index of this list of {len(items)} items (0 to {len(items) - 1})")
+        index = int(head)
+        items[index] = _set_within(items[index], rest, value) if rest else value
+        return items
+    raise TypeError(f"the field holds a {type(container).__name__}, which has no item '{head}': set the whole field")
 
 
 def load_graph(

@@ -21,17 +21,37 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping
 
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, ConfigDict, ValidationInfo, field_validator
 
 from .data import Data
 
 __all__ = ["Config", "FileRef", "Port", "Stage", "stage", "file_fields"]
 
 
-class Config(BaseModel):
-    """Base of stage configs: unknown fields are errors; values are frozen."""
+def _numeric(annotation: Any) -> bool:
+    """True for ``int``, ``float`` and unions of them with other types that are not ``bool``."""
+    if annotation in (int, float):
+        return True
+    args = typing.get_args(annotation)
+    return typing.get_origin(annotation) in (typing.Union, types.UnionType) and bool not in args and any(a in (int, float) for a in args)
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+
+class Config(BaseModel):
+    """Base of stage configs: unknown fields are errors; values are frozen.
+
+    Numbers are finite (NaN and infinity are refused where a stage would
+    reject them only once it runs), and ``true``/``false`` are not numbers:
+    pydantic would otherwise read ``--set n=true`` as 1.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _no_booleans_for_numbers(cls, value: Any, info: ValidationInfo) -> Any:
+        if isinstance(value, bool) and _numeric(cls.model_fields[info.field_name].annotation):
+            raise ValueError(f"a number is expected, got {str(value).lower()}")
+        return value
 
 
 class FileRef:

@@ -25,7 +25,6 @@ natural order of their directory names (v1, v2, ..., v10).
 from __future__ import annotations
 
 import base64
-import contextlib
 import html
 import json
 import math
@@ -306,15 +305,13 @@ def write_report(
                 )
     parts.append("</body></html>\n")
 
-    tmp = output.with_name(f".{output.name}.{os.getpid()}.partial")
+    from .fileio import write_atomic, write_text
+
     try:
         output.parent.mkdir(parents=True, exist_ok=True)
         for chart, data in charts.items():
-            (output.parent / chart).write_bytes(data)
-        tmp.write_text("".join(parts), encoding="utf-8")
-        os.replace(tmp, output)
+            write_atomic(output.parent / chart, data)
+        write_text(output, "".join(parts))
     except OSError as exc:
-        with contextlib.suppress(OSError):
-            tmp.unlink(missing_ok=True)
         raise CacheError(f"cannot write the report: {exc.strerror or exc}", path=str(output)) from None
     return output

@@ -21,7 +21,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping
 
-from .errors import DagpipeError, GraphError, InputError, Problem, StageError
+from .errors import DagpipeError, GraphError, InputError, Problem, StageError, quote
 from .graph import Graph, Node
 from .keys import KeyParts, key_parts
 from .store import CorruptEntry, EntryInfo, LocalZarrStore, open_store
@@ -84,7 +84,7 @@ def explain(parts: KeyParts, record: Mapping[str, Any] | None, graph: Graph, nod
     old_config = record.get("config", {})
     for name in sorted(set(old_config) | set(parts.config)):
         if old_config.get(name) != parts.config.get(name) and name not in parts.files:
-            reasons.append(f"config {name}: {old_config.get(name)!r} -> {parts.config.get(name)!r}")
+            reasons.append(f"config {name}: {quote(old_config.get(name))} -> {quote(parts.config.get(name))}")
     for name in sorted(set(record.get("files", {})) | set(parts.files)):
         if record.get("files", {}).get(name) != parts.files.get(name):
             reasons.append(f"file in '{name}' changed")
@@ -394,35 +394,56 @@ def _check_files(graph: Graph, order: list[str]) -> None:
                 raise InputError("file not found", field=name, file=str(value), node=node_id, graph=node.file or graph.file)
 
 
-def _export(execution: _Execution, graph: Graph, names: Iterable[str], out_dir: Path) -> None:
-    from .errors import CacheError
+def check_out_dir(out_dir: str | os.PathLike[str] | None, store: LocalZarrStore) -> None:
+    """Refuse, before anything runs, an out directory outputs must not go to: ``/``, the cache or inside it."""
+    if out_dir is None:
+        return
+    out, root = Path(out_dir).resolve(), store.root.resolve()
+    if out == Path(out.anchor) or out == root or root in out.parents:
+        raise InputError(
+            "the out directory must not be the file system's root, the cache or a directory inside the cache; "
+            "give another --out",
+            field="out",
+            file=str(out_dir),
+        )
+    if out.exists() and not out.is_dir():
+        raise InputError("the out directory is a file; give a directory (it is created if missing)", field="out", file=str(out_dir))
 
+
+def _write_outputs(execution: _Execution, result: "RunResult", names: Iterable[str], out_dir: Path) -> None:
+    """Export the outputs (those whose content changed since the last export here) and ``run.json``, all or nothing.
+
+    Everything is written into a staging directory and moved into
+    ``out_dir`` only once all of it is written (:func:`dagpipe.fileio.staged`):
+    a failing export leaves the out directory as it was, and a link planted
+    there is replaced, never written through.
+    """
+    from .errors import CacheError
+    from .fileio import staged
+
+    graph = result.graph
     index_path = out_dir / ".dagpipe-outputs.json"
     try:
-        out_dir.mkdir(parents=True, exist_ok=True)
         try:
-            index = json.loads(index_path.read_text())
+            index = json.loads(index_path.read_text()) if index_path.is_file() and not index_path.is_symlink() else {}
         except (OSError, ValueError):
             index = {}
-        changed = False
-        for node_id in names:
-            node = graph.nodes[node_id]
-            for port in node.stage.outputs:
-                name = node_id if len(node.stage.outputs) == 1 else f"{node_id}_{port}"
-                digest = execution.infos[node_id].digest(port)
-                previous = index.get(name)
-                if previous and previous["digest"] == digest and all((out_dir / f).is_file() for f in previous["files"]):
-                    continue
-                value = execution.value(node_id, port)
-                if value is None or not hasattr(value, "export"):
-                    continue
-                files = value.export(out_dir, name)
-                index[name] = {"digest": digest, "type": value.type_name, "files": [os.path.relpath(f, out_dir) for f in files]}
-                changed = True
-        if changed:
-            tmp = index_path.with_name(f".{index_path.name}.{os.getpid()}.partial")
-            tmp.write_text(json.dumps(index, indent=1))
-            os.replace(tmp, index_path)
+        with staged(out_dir) as stage:
+            for node_id in names:
+                node = graph.nodes[node_id]
+                for port in node.stage.outputs:
+                    name = node_id if len(node.stage.outputs) == 1 else f"{node_id}_{port}"
+                    digest = execution.infos[node_id].digest(port)
+                    previous = index.get(name)
+                    if previous and previous["digest"] == digest and all((out_dir / f).is_file() for f in previous["files"]):
+                        continue
+                    value = execution.value(node_id, port)
+                    if value is None or not hasattr(value, "export"):
+                        continue
+                    files = value.export(stage, name)
+                    index[name] = {"digest": digest, "type": value.type_name, "files": [os.path.relpath(f, stage) for f in files]}
+            (stage / index_path.name).write_text(json.dumps(index, indent=1))
+            (stage / "run.json").write_text(json.dumps(result.as_json(), indent=1, allow_nan=True))
     except OSError as exc:
         raise CacheError(f"cannot write the outputs: {exc.strerror or exc}", path=str(out_dir)) from None
 
@@ -442,6 +463,7 @@ def run(
     targets, or else the graph's ``outputs``.
     """
     store = cache if isinstance(cache, LocalZarrStore) else open_store(cache)
+    check_out_dir(out_dir, store)
     order = _prepare(graph, targets)
     exports = list(targets) if targets else [n for n in graph.outputs if n in order]
     execution = _Execution(graph, store, reporter, order, keep=set(exports))
@@ -460,19 +482,10 @@ def run(
 def finish(execution: _Execution, graph: Graph, exports: list[str], out_dir: str | os.PathLike[str] | None) -> RunResult:
     """Commit a finished execution's records, export its outputs and write ``run.json``."""
     execution.commit()
-    out = None
-    if out_dir is not None:
-        out = Path(out_dir)
-        _export(execution, graph, exports, out)
+    out = None if out_dir is None else Path(out_dir)
     result = RunResult(graph, execution.reports, execution, out)
     if out is not None:
-        summary = result.as_json()
-        try:
-            (out / "run.json").write_text(json.dumps(summary, indent=1, allow_nan=True))
-        except OSError as exc:
-            from .errors import CacheError
-
-            raise CacheError(f"cannot write run.json: {exc.strerror or exc}", path=str(out)) from None
+        _write_outputs(execution, result, exports, out)
     return result
 
 

@@ -31,6 +31,7 @@ import shutil
 import time
 import uuid
 from abc import ABC, abstractmethod
+from stat import S_ISREG
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator, Mapping
@@ -45,6 +46,7 @@ from .hashing import FileDigests, canonical_json, digest_arrays, is_digest
 __all__ = ["Store", "LocalZarrStore", "EntryInfo", "CorruptEntry", "open_store", "safe_component"]
 
 FORMAT = 2  # 1: one zarr array per stored array
+_MAX_METADATA_BYTES = 256 << 20
 _CHUNK_BYTES = 64 << 20
 _ALIGN = 16  # packed arrays start on 16-byte boundaries, so their views are aligned
 _ANY_GRAPH = "@any"  # graph names are sanitised to [A-Za-z0-9_.-], so this cannot clash
@@ -139,14 +141,32 @@ def _unpack(packed: np.ndarray, table: list[list[Any]]) -> dict[str, np.ndarray]
     return arrays
 
 
+_MAX_COMPONENT = 100
+
+
 def safe_component(name: str) -> str:
-    """``name`` as one path component: characters other than letters, digits and ``-_.=,+`` become ``_``."""
-    safe = "".join(c if c.isalnum() or c in "-_.=,+" else "_" for c in name).lstrip(".")
-    return safe or "_"
+    """``name`` as one path component: characters other than letters, digits and ``-_.=,+`` become ``_``;
+    a name longer than 100 characters keeps its first 80 and a digest of the whole (file systems take 255 bytes)."""
+    safe = "".join(c if c.isascii() and (c.isalnum() or c in "-_.=,+") else "_" for c in name).lstrip(".") or "_"
+    if len(safe) > _MAX_COMPONENT:
+        import xxhash
+
+        safe = f"{safe[:80]}-{xxhash.xxh3_64_hexdigest(name.encode())}"
+    return safe
 
 
 def _entry_size(path: Path) -> int:
-    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file() and not p.is_symlink())
+    if path.is_symlink():
+        return 0
+    return sum(p.lstat().st_size for p in path.rglob("*") if not p.is_symlink() and p.is_file())
+
+
+def _remove(path: Path) -> None:
+    """Remove a file, a directory tree or a link (the link itself, never what it points to)."""
+    if path.is_symlink() or not path.is_dir():
+        path.unlink(missing_ok=True)
+    else:
+        shutil.rmtree(path, ignore_errors=True)
 
 
 def _os_error(exc: OSError, path: Path, doing: str) -> CacheError:
@@ -162,6 +182,10 @@ class LocalZarrStore(Store):
 
     def __init__(self, root: str | os.PathLike[str]) -> None:
         self.root = Path(root).absolute()
+        if self.root.exists() and not self.root.is_dir():
+            from .errors import InputError
+
+            raise InputError("the cache root is not a directory: give a directory (it is created if missing)", field="cache", file=str(root))
         self.files = FileDigests(self.root / "files")
         self.code = CodeMemo(self.root / "code")
 
@@ -185,7 +209,12 @@ class LocalZarrStore(Store):
 
     def _read_info(self, key: str) -> EntryInfo | None:
         path = self._entry_path(key)
+        if path.is_symlink():
+            raise CorruptEntry(key, "the entry is a symbolic link, not a directory the cache wrote")
         try:
+            meta_stat = (path / "zarr.json").lstat()
+            if not S_ISREG(meta_stat.st_mode) or meta_stat.st_size > _MAX_METADATA_BYTES:
+                raise CorruptEntry(key, "its zarr.json is not a regular file of metadata (a link, device or huge file)")
             text = (path / "zarr.json").read_text()
         except FileNotFoundError:
             if path.is_dir():
@@ -206,9 +235,13 @@ class LocalZarrStore(Store):
         for rel, size in manifest.items():
             file = path / rel
             try:
-                actual = file.lstat().st_size
+                info = file.lstat()
             except OSError:
                 raise CorruptEntry(key, f"file {rel} is missing", provenance) from None
+            actual = info.st_size
+            # a link or device in its place would be read through: never the file the cache wrote
+            if not S_ISREG(info.st_mode):
+                raise CorruptEntry(key, f"file {rel} is not a regular file (a link, device or FIFO)", provenance)
             if actual != size:
                 raise CorruptEntry(key, f"file {rel} has {actual} bytes, {size} were written", provenance)
             total += actual
@@ -301,7 +334,7 @@ class LocalZarrStore(Store):
 
     def discard(self, key: str) -> None:
         path = self._entry_path(key)
-        if not path.exists():
+        if not os.path.lexists(path):
             return
         trash = self.root / "tmp" / f"{key}.{os.getpid()}.{uuid.uuid4().hex[:8]}.discarded.partial"
         try:
@@ -311,7 +344,7 @@ class LocalZarrStore(Store):
             return
         except OSError as exc:
             raise _os_error(exc, path, f"discarding entry {key}") from None
-        shutil.rmtree(trash, ignore_errors=True)
+        _remove(trash)
 
     def entries(self) -> Iterator[EntryInfo]:
         base = self.root / "entries"
@@ -321,10 +354,10 @@ class LocalZarrStore(Store):
             if shard.is_symlink() or not shard.is_dir():
                 continue
             for path in sorted(shard.iterdir()):
-                if path.is_symlink() or not is_digest(path.name):
+                if not is_digest(path.name):
                     continue
                 try:
-                    info = self._read_info(path.name)
+                    info = self._read_info(path.name)  # a link in the entries is reported corrupt, never followed
                 except CorruptEntry as exc:
                     info = EntryInfo(path.name, {}, {**exc.provenance, "corrupt": exc.reason}, path, _entry_size(path))
                 if info is not None:
@@ -397,18 +430,21 @@ class LocalZarrStore(Store):
     # --- maintenance ---------------------------------------------------------------
 
     def stale_partials(self, older_than_s: float = 0.0) -> list[Path]:
+        """Leftovers in ``tmp/``: writes older than ``older_than_s`` (a writer may still be busy with a newer
+        one), and every discarded entry (nothing uses one once it is renamed away)."""
         tmp = self.root / "tmp"
         if not tmp.is_dir():
             return []
         now = time.time()
         found = []
         for path in tmp.iterdir():
-            if path.name.endswith(".partial") and not path.is_symlink():
-                try:
-                    if now - path.lstat().st_mtime >= older_than_s:
-                        found.append(path)
-                except FileNotFoundError:
-                    continue
+            if not path.name.endswith(".partial"):
+                continue
+            try:
+                if path.name.endswith(".discarded.partial") or now - path.lstat().st_mtime >= older_than_s:
+                    found.append(path)
+            except FileNotFoundError:
+                continue
         return found
 
     def gc(self, *, max_age_s: float | None = None, max_bytes: int | None = None, partial_age_s: float = 3600.0) -> tuple[list[EntryInfo], int]:
@@ -420,8 +456,8 @@ class LocalZarrStore(Store):
         removed: list[EntryInfo] = []
         freed = 0
         for path in self.stale_partials(partial_age_s):
-            freed += _entry_size(path) if path.is_dir() else path.stat().st_size
-            shutil.rmtree(path, ignore_errors=True) if path.is_dir() else path.unlink(missing_ok=True)
+            freed += _entry_size(path) if path.is_dir() and not path.is_symlink() else path.lstat().st_size
+            _remove(path)
         entries = sorted(self.entries(), key=lambda e: e.path.lstat().st_mtime)
         now = time.time()
         keep = []

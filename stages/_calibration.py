@@ -20,9 +20,9 @@ import os
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 from dagpipe.errors import InputError
+from dagpipe.yamlsafe import YamlProblem, safe_load
 
 from ._files import check_readable_file
 
@@ -154,8 +154,8 @@ def _parse_kitti(text: str, path: Path) -> dict[str, float]:
 def _parse_mapping(text: str, path: Path) -> dict[str, float]:
     """Calibration from a YAML or JSON mapping with the six keys."""
     try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
+        data = safe_load(text)
+    except YamlProblem as exc:
         raise InputError(
             f"the calibration file is not valid YAML/JSON ({exc}); fix its syntax.",
             file=str(path),

@@ -3,30 +3,50 @@
 from __future__ import annotations
 
 import io
-import os
-import secrets
+import stat
 import zipfile
 from pathlib import Path
 
 import numpy as np
 
 from dagpipe.errors import InputError
+from dagpipe.fileio import write_atomic
 
 __all__ = ["check_readable_file", "write_atomic", "write_npz"]
 
 
-def check_readable_file(path: Path, *, field: str | None, what: str) -> None:
-    """Raise InputError unless ``path`` is an existing, readable regular file."""
-    if not path.exists():
+def check_readable_file(path: Path, *, field: str | None, what: str, max_bytes: int | None = None) -> None:
+    """Raise InputError unless ``path`` is an existing, readable regular file (of at most ``max_bytes``).
+
+    A device, FIFO or socket (or a link to one, ``/dev/zero``) is refused
+    before anything reads it: reading one may never end.
+    """
+    try:
+        info = path.stat()
+    except FileNotFoundError:
         raise InputError(
             f"the {what} file does not exist; check the path (relative paths are "
             "resolved from the working directory).",
             field=field,
             file=str(path),
-        )
-    if path.is_dir():
+        ) from None
+    except OSError as exc:
+        raise InputError(f"the {what} file cannot be read ({exc.strerror}).", field=field, file=str(path)) from None
+    if stat.S_ISDIR(info.st_mode):
         raise InputError(
             f"the path is a directory, not a {what} file; give the path of the file itself.",
+            field=field,
+            file=str(path),
+        )
+    if not stat.S_ISREG(info.st_mode):
+        raise InputError(
+            f"the path is not a regular file (a device, FIFO or socket); give the {what} file itself.",
+            field=field,
+            file=str(path),
+        )
+    if max_bytes is not None and info.st_size > max_bytes:
+        raise InputError(
+            f"the {what} file is {info.st_size:,} bytes, more than the {max_bytes:,} such a file can be.",
             field=field,
             file=str(path),
         )
@@ -39,25 +59,6 @@ def check_readable_file(path: Path, *, field: str | None, what: str) -> None:
             field=field,
             file=str(path),
         ) from None
-
-
-def write_atomic(path: Path, data: bytes) -> Path:
-    """Write ``data`` to ``path`` through a temporary file and a rename.
-
-    Readers see either the old file or the complete new one, never a
-    partial write. The temporary file is opened like any new file (not with
-    ``mkstemp``, whose 0600 mode would survive the rename) so the result
-    gets the usual umask permissions.
-    """
-    temporary = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.partial")
-    try:
-        with temporary.open("xb") as stream:
-            stream.write(data)
-        os.replace(temporary, path)
-    except BaseException:
-        temporary.unlink(missing_ok=True)
-        raise
-    return path
 
 
 def write_npz(path: Path, arrays: dict[str, np.ndarray]) -> Path:

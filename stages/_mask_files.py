@@ -259,6 +259,8 @@ def _checked_ids(values: Any, count: int, *, file: Path, field: str) -> np.ndarr
 def _read_coco(path: Path, default_score: float, image_shape: tuple[int, int] | None) -> tuple[list[np.ndarray], list[float], np.ndarray, Any]:
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
+    except RecursionError:
+        raise InputError("the JSON nests too deeply to be a masks file; re-export the masks.", file=str(path)) from None
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         where = f" at line {exc.lineno} column {exc.colno}" if hasattr(exc, "lineno") else ""
         raise InputError(
@@ -360,7 +362,7 @@ def _read_png(path: Path, default_score: float, ignore_labels: tuple[int, ...]) 
         return masks, [default_score] * len(values), ids, labels.shape
     try:
         scores = json.loads(sidecar.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError):
         raise InputError(
             "the scores sidecar is not a readable JSON list; fix or delete it.",
             file=str(sidecar),

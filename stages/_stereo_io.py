@@ -102,7 +102,11 @@ def read_image(
     """
     path = Path(path)
     check_readable_file(path, field=field, what="image")
-    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    _check_image_size(path, field=field)
+    try:
+        image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    except cv2.error as exc:
+        raise InputError(f"OpenCV cannot decode the image ({str(exc).strip().splitlines()[-1][:120]}).", field=field, file=str(path)) from None
     if image is None:
         raise InputError(
             "the file is not an image OpenCV can decode (PNG, JPEG, TIFF, BMP, ...); "
@@ -269,6 +273,27 @@ def disparity_warnings(
             "pair given in that order, and that the search range covers the scene"
         )
     return messages
+
+
+MAX_IMAGE_PIXELS = 200_000_000  # a 14k x 14k image; a larger header is a bomb, not a photograph
+
+
+def _check_image_size(path: Path, *, field: str) -> None:
+    """Refuse an image whose header declares more than :data:`MAX_IMAGE_PIXELS` pixels, before decoding it."""
+    from PIL import Image, UnidentifiedImageError
+
+    Image.MAX_IMAGE_PIXELS = None  # the limit is ours, checked below without Pillow's warning
+    try:
+        with Image.open(path) as image:
+            width, height = image.size
+    except (UnidentifiedImageError, OSError, ValueError, SyntaxError):
+        return  # not a format Pillow reads the header of: OpenCV's own limit applies
+    if width * height > MAX_IMAGE_PIXELS:
+        raise InputError(
+            f"the image is {width}x{height} px, more than the {MAX_IMAGE_PIXELS:,} pixels an input image may have.",
+            field=field,
+            file=str(path),
+        )
 
 
 def _matching_range(min_disparity: int, num_disparities: int, scale: int) -> tuple[int, int]:

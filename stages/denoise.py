@@ -9,7 +9,7 @@ from __future__ import annotations
 from typing import Callable, Literal
 
 import numpy as np
-from pydantic import Field
+from pydantic import Field, field_validator
 
 from dagpipe import Config, stage
 
@@ -123,8 +123,15 @@ class GuidedFilterConfig(Config):
     radius: int = Field(4, ge=1, le=50, description="r: window radius (px)")
     eps: float = Field(0.01, gt=0.0, description="epsilon: regularisation of the linear coefficients")
     weights: tuple[float, float, float, float] = Field(
-        (0.4, 0.3, 0.15, 0.15), description="guidance weights of gray, L, a, b (each scaled to [0, 1])"
+        (0.4, 0.3, 0.15, 0.15), description="guidance weights of gray, L, a, b (each scaled to [0, 1]); non-negative, not all 0"
     )
+
+    @field_validator("weights")
+    @classmethod
+    def _weights(cls, weights: tuple[float, float, float, float]) -> tuple[float, float, float, float]:
+        if any(w < 0 for w in weights) or not sum(weights) > 0:
+            raise ValueError(f"the weights must be non-negative with a positive sum, got {list(weights)}")
+        return weights
 
 
 @stage("guided_filter", outputs={"branch_depths": BranchDepths})

@@ -21,7 +21,7 @@ from dagpipe import Config, stage
 from dagpipe.errors import InputError
 
 from ._calibration import CALIBRATION_KEYS, check_calibration, fit_calibration, read_calibration, scale_calibration
-from ._config import FrameFile, InputFile
+from ._config import FrameFile, InputFile, OddWindow
 from ._stereo_io import check_pair, disparity_signs, read_image, resize_image, resize_masks, scaled_size
 from .types import Calibration, GroundTruth, MaskSet, SceneTruth, StereoPair
 
@@ -79,7 +79,7 @@ def _scaled(pair: StereoPair, truth: GroundTruth | None, scale: float) -> tuple[
 class SyntheticSceneConfig(Config):
     seed: int = Field(0, ge=0, description="scene seed")
     scale: float = Field(1.0, ge=0.05, le=1.0, description="image size and intrinsics x scale (1 = 1920x1080, fx 1120)")
-    supersample: int = Field(3, ge=1, le=7, description="odd sub-pixel rays per axis (anti-aliasing)")
+    supersample: OddWindow = Field(3, le=7, description="odd sub-pixel rays per axis (anti-aliasing)")
     noise_sigma: float = Field(2.0, ge=0.0, le=50.0, description="sensor noise (8-bit levels)")
     min_depth_mm: float = Field(_DEFAULT_MIN_DEPTH_MM, gt=0, description="the nearest depth the matcher searches for (mm)")
     frames: int | None = Field(None, ge=1, le=100_000, description="this many frames, seeds seed, seed+1, ...")

@@ -139,7 +139,7 @@ drop: [clip]
         assert graph.nodes["scale"].config.limit == 100.0
 
     def test_dropping_an_output_keeps_its_input_as_the_output(self, tmp_path):
-        path = write(
+        write(
             tmp_path / "g.yaml",
             "nodes:\n  make: {stage: toy_make}\n  clip: {stage: toy_clip, inputs: {numbers: make}}\n"
             "  summary: {stage: toy_summary, inputs: {numbers: clip}}\noutputs: [clip, summary]\n",

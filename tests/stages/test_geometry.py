@@ -10,7 +10,7 @@ import pytest
 from stages import _geometry as geo
 from stages.geometry import BranchGeometryConfig, measure_branch
 from stages.metrics import geometry_errors
-from stages.types import Calibration, GroundTruth, MaskSet
+from stages.types import Calibration, GroundTruth
 
 
 def visible_cylinder(radius, direction, centre, length, *, noise, outliers, seed=0, count=6000):

@@ -15,7 +15,7 @@ from stages.depth import branch_crops, disparity_to_depth
 from stages.metrics import MetricsConfig, metrics
 from stages.pointcloud import PointCloudConfig, back_project, point_cloud
 from stages.segment import ScoreFilterConfig, score_filter
-from stages.types import BranchDepths, Calibration, MaskSet, StereoPair
+from stages.types import Calibration, MaskSet, StereoPair
 from tests.conftest import write
 
 CALIB = Calibration(fx=1000.0, fy=900.0, cx=50.0, cy=40.0, baseline_mm=60.0, doffs=2.0)
@@ -195,7 +195,6 @@ class TestTruthMetrics:
         assert values["thin_branches"] == 2 and values["thin_branches_connected"] == 1
 
     def test_a_broken_branch_is_not_connected(self):
-        from stages.types import GroundTruth
 
         branches, truth = self.build()
         half = np.zeros((1, 20, 20), bool)
