@@ -55,6 +55,13 @@ class Spec:
     skip: list[str] = field(default_factory=list)
 
 
+def is_spec(path: str | os.PathLike[str]) -> bool:
+    """Whether the file is an ablation spec rather than a graph file (it names a base or includes
+    graphs, and has no nodes of its own)."""
+    data = _read_yaml(Path(path))
+    return not {"nodes", "extends"} & data.keys() and bool({"base", "include", "variants", "sweeps"} & data.keys())
+
+
 def load_spec(path: str | os.PathLike[str]) -> Spec:
     path = Path(path)
     file = str(path)
@@ -122,10 +129,32 @@ def _apply(raw: RawGraph, edits: Mapping[str, Any], registry: Mapping[str, Stage
     return changes
 
 
-def expand(spec: Spec, registry: Mapping[str, Stage], *, skip: list[str] | None = None) -> list[Variant]:
+def expand(
+    spec: Spec,
+    registry: Mapping[str, Stage],
+    *,
+    skip: list[str] | None = None,
+    overrides: Mapping[str, Any] | None = None,
+) -> list[Variant]:
     """Every variant as a validated graph, less the nodes skipped (the spec's and ``skip``); raises one
-    GraphError listing every problem."""
+    GraphError listing every problem.
+
+    ``overrides`` (``{"node.field": value}``, as ``--set`` gives them) change
+    the base and every included graph before the variants' own edits, so a
+    variant that sets the same field (a sweep) still varies it.
+    """
     problems: list[Problem] = []
+
+    def overridden(raw: RawGraph, label: str) -> bool:
+        if not overrides:
+            return True
+        try:
+            apply_overrides(raw, overrides, registry)
+        except GraphError as exc:
+            problems.extend(Problem(p.message, file=f"{p.file} (in {label})", node=p.node, field=p.field) for p in exc.problems)
+            return False
+        return True
+
     variants: list[Variant] = []
     skipped = [*spec.skip, *(skip or [])]
 
@@ -142,12 +171,15 @@ def expand(spec: Spec, registry: Mapping[str, Stage], *, skip: list[str] | None 
         except GraphError as exc:
             problems.extend(exc.problems)
             continue
-        add(raw.name, raw, [f"graph {path.name}"])
+        if overridden(raw, str(path)):
+            add(raw.name, raw, [f"graph {path.name}"])
     if spec.base is not None:
         try:
             base = load_raw(spec.base, registry)
         except GraphError as exc:
             raise GraphError([*problems, *exc.problems]) from None
+        if not overridden(base, str(spec.base)):
+            raise GraphError(problems)
         add("base", base.copy(), [])
         edits = list(spec.variants)
         for sweep in spec.sweeps:

@@ -3,7 +3,10 @@
 ``main(argv) -> int`` parses arguments, calls the library and maps errors to
 exit statuses in one place: 0 success, 2 invalid graph/config/override/input,
 1 a failure while running. Human-readable output goes to stderr; ``--json``
-puts exactly one JSON object on stdout. Tracebacks only with ``--debug``.
+puts exactly one JSON object on stdout, an error included
+(``{"error": {"kind", "message", "file", "node", "field"}}``). Tracebacks
+only with ``--debug``. Output piped into a reader that stops early (``head``)
+ends the command quietly.
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ import traceback
 from pathlib import Path
 from typing import Any, Sequence
 
-from .errors import DagpipeError
+from .errors import CacheError, DagpipeError, GraphError, InputError, StageError
 from .fileio import write_text
 
 __all__ = ["main"]
@@ -202,7 +205,8 @@ def cmd_ablate(args: argparse.Namespace) -> int:
     from .store import open_store, safe_component
 
     spec = load_spec(args.spec)
-    variants = expand(spec, registry(), skip=args.skip or [])  # every variant is valid before anything runs
+    # every variant is valid before anything runs
+    variants = expand(spec, registry(), skip=args.skip or [], overrides=_overrides(args))
     out = Path(args.out) if args.out else _out_root() / spec.name
     store = open_store(args.cache)
     rows = []
@@ -260,11 +264,10 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def cmd_show(args: argparse.Namespace) -> int:
-    from .runner import plan
-    from .show import draw
-    from .store import open_store
-
     from .dataset import expand_frames
+    from .runner import plan
+    from .show import draw, render_text
+    from .store import open_store
 
     graph = _load(args)
     frames = expand_frames(graph)
@@ -276,8 +279,22 @@ def cmd_show(args: argparse.Namespace) -> int:
     for report in plan(graph, cache=store):
         # a node the cache can serve is shown as it went in the last run of this graph
         status[report.id] = last.get(report.id, "cached") if report.status == "cached" else report.status
-    path = draw(graph, status, args.output)
-    _err(f"wrote {path}")
+    if args.json:
+        described = graph.as_json()
+        for node in described["nodes"]:
+            node["status"] = status.get(node["id"])
+        _emit_json(described)
+        return 0
+    if args.format == "png":
+        path = draw(graph, status, args.output or "graph.png")
+        _err(f"wrote {path}")
+        return 0
+    text = render_text(graph, status, args.format)
+    if args.output:
+        write_text(Path(args.output), text)
+        _err(f"wrote {args.output}")
+    else:
+        sys.stdout.write(text)
     return 0
 
 
@@ -307,13 +324,18 @@ def cmd_plan(args: argparse.Namespace) -> int:
 
 
 def cmd_validate(args: argparse.Namespace) -> int:
-    from .errors import GraphError
+    from .ablate import expand, is_spec, load_spec
     from .loader import load_graph
+    from .registry import registry
 
     overrides = _overrides(args)
     problems = []
     for path in args.graphs:
         try:
+            if is_spec(path):  # an ablation spec: every variant it expands into
+                variants = expand(load_spec(path), registry(), overrides=overrides)
+                _err(f"{path}: ok (ablation spec, {len(variants)} variants)")
+                continue
             graph = load_graph(path, overrides)
         except GraphError as exc:
             problems.extend(exc.problems)
@@ -455,8 +477,24 @@ def cmd_cache(args: argparse.Namespace) -> int:
     return 0
 
 
+class _UsageError(Exception):
+    """A command line argparse refuses; ``main`` reports it (exit 2), as JSON too under ``--json``."""
+
+    def __init__(self, parser: argparse.ArgumentParser, message: str) -> None:
+        super().__init__(message)
+        self.parser = parser
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # noqa: D102 - argparse would print and exit here
+        raise _UsageError(self, message)
+
+
 def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="dagpipe", description="Declarative, cached, composable graphs of typed stages.")
+    from . import __version__
+
+    parser = _Parser(prog="dagpipe", description="Declarative, cached, composable graphs of typed stages.")
+    parser.add_argument("--version", action="version", version=f"dagpipe {__version__}")
     parser.add_argument("--debug", action="store_true", help="show tracebacks")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
@@ -495,7 +533,11 @@ def _parser() -> argparse.ArgumentParser:
     p = graph_command("plan", "Show which stages would run and why, without running anything.")
     p.set_defaults(func=cmd_plan)
     p = graph_command("show", "Draw the DAG, coloured by status (ran in the last run, cached, would run).")
-    p.add_argument("-o", "--output", metavar="PNG", default="graph.png")
+    p.add_argument(
+        "--format", choices=["png", "mermaid", "dot"], default="png",
+        help="png: a drawing (default ./graph.png); mermaid, dot: text on stdout (or -o FILE)",
+    )
+    p.add_argument("-o", "--output", metavar="FILE", help="where the drawing or text goes")
     p.set_defaults(func=cmd_show)
 
     def table_command(name: str, help_text: str) -> argparse.ArgumentParser:
@@ -517,6 +559,7 @@ def _parser() -> argparse.ArgumentParser:
     p = table_command("ablate", "Expand an ablation spec into variants, validate them all, run them through the cache.")
     p.add_argument("spec", metavar="SPEC", help="ablation spec (YAML)")
     skips(p)
+    overrides(p, " in the base and every included graph, before the variants' own edits")
     p.add_argument("--out", metavar="DIR", help="where ablation.csv/.md/.json and each variant's outputs (DIR/<variant>/) go (default: out/<spec name>)")
     p.set_defaults(func=cmd_ablate)
 
@@ -555,33 +598,102 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _error_json(exc: BaseException) -> dict[str, Any]:
+    """The error as ``{"kind", "message", "file", "node", "field"}`` (and every problem of a graph)."""
+    where: dict[str, Any] = {"file": None, "node": None, "field": None}
+    if isinstance(exc, GraphError):
+        kind = "graph"
+        first = exc.problems[0] if exc.problems else None
+        if first is not None:
+            where = {"file": first.file, "node": first.node, "field": first.field}
+        where["problems"] = [{"message": p.message, "file": p.file, "node": p.node, "field": p.field} for p in exc.problems]
+    elif isinstance(exc, InputError):
+        kind = "input"
+        where = {"file": exc.file or exc.graph, "node": exc.node, "field": exc.field, "graph": exc.graph}
+    elif isinstance(exc, StageError):
+        kind, where["node"], where["stage"] = "stage", exc.node, exc.stage
+    elif isinstance(exc, CacheError):
+        kind, where["file"] = "cache", exc.path
+    elif isinstance(exc, _UsageError):
+        kind = "usage"
+    else:
+        kind = "error" if isinstance(exc, DagpipeError) else "internal"
+    message = str(exc) if kind != "internal" else f"{type(exc).__name__}: {exc}"
+    return {"error": {"kind": kind, "message": message, **where}}
+
+
+def _quiet_broken_pipe() -> int:
+    """The reader of our output has gone (``dagpipe stages | head``): stop without a word.
+
+    What is still buffered for the closed pipe goes to /dev/null, so that
+    the interpreter's final flush does not complain either.
+    """
+    import os
+
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            os.dup2(devnull, stream.fileno())
+        except (OSError, ValueError):
+            pass
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = _parser()
-    args = parser.parse_args(argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    # known before parsing, so that a command line argparse refuses is answered in JSON too
+    wants_json, debug = "--json" in argv, "--debug" in argv
+    try:
+        try:
+            parser = _parser()
+            args = parser.parse_args(argv)
+            _check_executor_options(parser, args)
+            return _dispatch(args)
+        except _UsageError as exc:
+            if wants_json:
+                _emit_json(_error_json(exc))
+            exc.parser.print_usage(sys.stderr)
+            _err(f"{exc.parser.prog}: error: {exc}")
+            return 2
+        except DagpipeError as exc:
+            if debug:
+                traceback.print_exc()
+            if wants_json:
+                _emit_json(_error_json(exc))
+            _err(f"error: {exc}")
+            return exc.exit_code
+        except KeyboardInterrupt:
+            _err("interrupted")
+            return 130
+        except BrokenPipeError:
+            raise
+        except Exception as exc:  # a bug in dagpipe or a stage module: say so plainly
+            if debug:
+                traceback.print_exc()
+            if wants_json:
+                _emit_json(_error_json(exc))
+            _err(f"internal error: {type(exc).__name__}: {exc} (run with --debug for the traceback)")
+            return 1
+    except BrokenPipeError:
+        return _quiet_broken_pipe()
+
+
+def _check_executor_options(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    if getattr(args, "scheduler", None) and args.executor != "dask":
+        raise _UsageError(parser, "--scheduler needs --executor dask")
+    if getattr(args, "workers", None) and args.executor == "local":
+        raise _UsageError(parser, "--workers needs --executor processes or dask")
+    if getattr(args, "scheduler", None) and args.workers:
+        raise _UsageError(parser, "give --workers (a new local cluster) or --scheduler (an existing one), not both")
+
+
+def _dispatch(args: argparse.Namespace) -> int:
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(logging.Formatter("dagpipe: %(levelname)s: %(message)s"))
     logger = logging.getLogger("dagpipe")
     logger.handlers[:] = [handler]
     logger.setLevel(logging.INFO)
     logger.propagate = False
-    if getattr(args, "scheduler", None) and args.executor != "dask":
-        parser.error("--scheduler needs --executor dask")
-    if getattr(args, "workers", None) and args.executor == "local":
-        parser.error("--workers needs --executor processes or dask")
-    if getattr(args, "scheduler", None) and args.workers:
-        parser.error("give --workers (a new local cluster) or --scheduler (an existing one), not both")
-    try:
-        return int(args.func(args))
-    except DagpipeError as exc:
-        if args.debug:
-            traceback.print_exc()
-        _err(f"error: {exc}")
-        return exc.exit_code
-    except KeyboardInterrupt:
-        _err("interrupted")
-        return 130
-    except Exception as exc:  # a bug in dagpipe or a stage module: say so plainly
-        if args.debug:
-            traceback.print_exc()
-        _err(f"internal error: {type(exc).__name__}: {exc} (run with --debug for the traceback)")
-        return 1
+    code = int(args.func(args))
+    sys.stdout.flush()  # here, where a reader gone away is handled, not at interpreter exit
+    return code

@@ -50,7 +50,7 @@ def expand_frames(graph: Graph) -> list[Frame] | None:
         try:
             frames = frames_of()
         except InputError as exc:
-            raise exc.located(node=node.id, graph=node.file or graph.file) from None
+            raise node.locate(exc, graph.file) from None
         if frames is not None:
             expanding.append((node, list(frames)))
     if not expanding:

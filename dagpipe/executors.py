@@ -213,6 +213,17 @@ class _FrameState:
         self.outcome: FrameOutcome | None = None
 
 
+# A worker killed mid-task leaves its semaphores to multiprocessing's resource tracker, which removes
+# them and says so on stderr at exit: the clean-up working, not a fault. The tracker is a process of
+# its own, started with this interpreter's -W options, so the filter goes there.
+_TRACKER_FILTER = "ignore:resource_tracker:UserWarning"
+
+
+def _quiet_resource_tracker() -> None:
+    if _TRACKER_FILTER not in sys.warnoptions:
+        sys.warnoptions.append(_TRACKER_FILTER)
+
+
 class _PoolBackend:
     """A process pool; a dead worker breaks the pool, which is rebuilt and the tasks in flight resubmitted."""
 
@@ -220,6 +231,7 @@ class _PoolBackend:
         import multiprocessing
 
         self.workers = workers
+        _quiet_resource_tracker()
         self.context = multiprocessing.get_context("spawn")  # no fork of a process holding threads
         self.pool = ProcessPoolExecutor(workers, mp_context=self.context)
         self.dashboard = None
@@ -276,9 +288,7 @@ class _DaskBackend:
             except (OSError, TimeoutError) as exc:
                 raise DagpipeError(f"cannot reach the Dask scheduler at {scheduler}: {exc}") from None
         else:
-            self.cluster = LocalCluster(
-                n_workers=workers or 1, threads_per_worker=1, processes=True, silence_logs=logging.ERROR, dashboard_address=":0"
-            )
+            self.cluster = _start_cluster(LocalCluster, workers or 1)
             self.client = Client(self.cluster)
         self.dashboard = self.client.dashboard_link
         self.completed = as_completed()
@@ -299,6 +309,35 @@ class _DaskBackend:
         self.client.close()
         if self.cluster is not None:
             self.cluster.close()
+
+
+CLUSTER_START_ATTEMPTS = 3
+def _start_cluster(cluster_type: type, workers: int):
+    """A LocalCluster of ``workers`` processes, everything it opens bound to loopback.
+
+    A worker that dies while the cluster starts (``Nanny failed to
+    start``, a start-up timeout) fails the start, not the run: it is tried
+    again, and after :data:`CLUSTER_START_ATTEMPTS` failures reported as
+    an error that names the cause.
+    """
+    _quiet_resource_tracker()
+    failure: Exception | None = None
+    for attempt in range(1, CLUSTER_START_ATTEMPTS + 1):
+        try:
+            # the dashboard binds every interface with ":0"; it shows task names, keys and paths
+            return cluster_type(
+                n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                dashboard_address="127.0.0.1:0", silence_logs=logging.CRITICAL,
+            )
+        except Exception as exc:  # noqa: BLE001 - distributed raises RuntimeError, TimeoutError, OSError...
+            failure = exc
+            log.warning("the local Dask cluster failed to start (attempt %d of %d): %s: %s", attempt, CLUSTER_START_ATTEMPTS, type(exc).__name__, exc)
+    raise DagpipeError(
+        f"cannot start a local Dask cluster of {workers} worker{'s' * (workers != 1)} "
+        f"({CLUSTER_START_ATTEMPTS} attempts): {type(failure).__name__}: {str(failure).rstrip('.')}. "
+        "Check that worker processes can start here (memory, process limits, a Dask preload), "
+        "or run with --executor processes or on an existing cluster (--scheduler)"
+    )
 
 
 def run_frames(

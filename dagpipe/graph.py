@@ -15,11 +15,11 @@ import graphlib
 import re
 from dataclasses import dataclass, field
 from types import MappingProxyType
-from typing import Any, Iterable, Mapping
+from typing import Any, Callable, Iterable, Mapping
 
 from pydantic import ValidationError
 
-from .errors import GraphError, Problem, quote
+from .errors import GraphError, InputError, Problem, quote
 from .primitives import Config, Stage
 
 __all__ = ["Ref", "Node", "Graph", "RawNode", "RawGraph", "build_graph", "parse_ref", "did_you_mean"]
@@ -88,18 +88,35 @@ class Node:
     config: Config
     inputs: Mapping[str, Ref]
     file: str | None = None
+    sources: Mapping[str, str] = field(default_factory=dict)  # config field -> the file (or --set) that gave it
 
     @property
     def config_json(self) -> dict[str, Any]:
         return self.config.model_dump(mode="json")
 
+    def source_of(self, field_name: str | None, file: str | None = None) -> str | None:
+        """Where the config value an error is about came from: the field's source, else the source
+        of the field whose value is ``file``, else the file that defines the node."""
+        head = (field_name or "").split(".")[0]
+        if head in self.sources:
+            return self.sources[head]
+        if file is not None:
+            for name, value in self.config:
+                if isinstance(value, str) and value == file and name in self.sources:
+                    return self.sources[name]
+        return self.file
+
+    def locate(self, exc: InputError, graph_file: str | None) -> InputError:
+        """``exc`` located at this node and the source of what it is about (see :meth:`source_of`)."""
+        return exc.located(node=self.id, graph=self.source_of(exc.field, exc.file) or graph_file)
+
     def __reduce__(self):
         # a read-only mapping does not pickle; nodes travel to worker processes
-        return (_node, (self.id, self.stage, self.config, dict(self.inputs), self.file))
+        return (_node, (self.id, self.stage, self.config, dict(self.inputs), self.file, dict(self.sources)))
 
 
-def _node(id: str, stage: Stage, config: Config, inputs: dict[str, Ref], file: str | None) -> Node:
-    return Node(id, stage, config, MappingProxyType(inputs), file)
+def _node(id: str, stage: Stage, config: Config, inputs: dict[str, Ref], file: str | None, sources: dict[str, str]) -> Node:
+    return Node(id, stage, config, MappingProxyType(inputs), file, MappingProxyType(sources))
 
 
 @dataclass(frozen=True)
@@ -112,6 +129,25 @@ class Graph:
     outputs: tuple[str, ...]
     description: str = ""
     raw: RawGraph | None = field(default=None, repr=False, compare=False)
+
+    def as_json(self) -> dict[str, Any]:
+        """The graph as data: its nodes (stage, inputs, full config, defining file) and outputs."""
+        return {
+            "name": self.name,
+            "file": self.file,
+            "description": self.description,
+            "outputs": list(self.outputs),
+            "nodes": [
+                {
+                    "id": node.id,
+                    "stage": node.stage.name,
+                    "inputs": {port: str(ref) for port, ref in node.inputs.items()},
+                    "config": node.config_json,
+                    "file": node.file,
+                }
+                for node in self.nodes.values()
+            ],
+        }
 
     def digraph(self) -> "networkx.DiGraph":  # noqa: F821
         """The graph as a networkx DiGraph (node ids, edges source -> consumer)."""
@@ -150,7 +186,91 @@ class Graph:
         if not removed:
             return self
         kept = {k: v for k, v in self.nodes.items() if k not in removed}
-        return dataclasses.replace(self, nodes=MappingProxyType(kept), outputs=tuple(o for o in self.outputs if o not in removed))
+        raw = None
+        if self.raw is not None:  # the editable form follows, so later edits do not bring the nodes back
+            raw = self.raw.copy()
+            raw.nodes = {k: v for k, v in raw.nodes.items() if k not in removed}
+            if raw.outputs is not None:
+                raw.outputs = [o for o in raw.outputs if o not in removed]
+        return dataclasses.replace(self, nodes=MappingProxyType(kept), outputs=tuple(o for o in self.outputs if o not in removed), raw=raw)
+
+    # Editing without files, for notebooks: each returns a new, validated graph.
+
+    def with_set(self, overrides: Mapping[str, Any], *, registry: Mapping[str, Stage] | None = None) -> "Graph":
+        """The graph with ``{"node.field": value}`` set, as ``--set`` does (``"node.stage"`` gives a
+        node another stage, as ``--stage`` does)."""
+        from .loader import apply_overrides
+
+        return self._edited(lambda raw, stages: apply_overrides(raw, overrides, stages, source="with_set"), registry)
+
+    def drop(self, *nodes: str, registry: Mapping[str, Stage] | None = None) -> "Graph":
+        """The graph less ``nodes``, their consumers rewired to their inputs (as ``drop:`` in a file;
+        compare :meth:`without`, which leaves out what needs them)."""
+        from .loader import drop_node
+
+        def edit(raw: RawGraph, stages: Mapping[str, Stage]) -> None:
+            problems = [p for n in nodes for p in drop_node(raw, n, stages, file="drop")]
+            if problems:
+                raise GraphError(problems)
+
+        return self._edited(edit, registry)
+
+    def insert(
+        self,
+        node_id: str,
+        stage: str,
+        *,
+        after: str,
+        config: Mapping[str, Any] | None = None,
+        registry: Mapping[str, Stage] | None = None,
+    ) -> "Graph":
+        """The graph with a new node of ``stage`` wired after ``after`` (as ``after:`` in a file): it
+        takes that node's output and that node's consumers take its output."""
+        from pathlib import Path
+
+        from .loader import insert_after, set_config
+
+        def edit(raw: RawGraph, stages: Mapping[str, Stage]) -> None:
+            if node_id in raw.nodes:
+                raise GraphError(Problem("the graph already has a node of this id", file="insert", node=node_id))
+            raw.nodes[node_id] = RawNode(node_id, stage, file="insert")
+            set_config(raw, node_id, config or {}, source="insert", base_dir=Path.cwd(), registry=stages)
+            problems = insert_after(raw, node_id, after, stages, file="insert")
+            if problems:
+                raise GraphError(problems)
+
+        return self._edited(edit, registry)
+
+    def _edited(self, edit: Callable[[RawGraph, Mapping[str, Stage]], None], registry: Mapping[str, Stage] | None) -> "Graph":
+        if self.raw is None:
+            raise GraphError(Problem("this graph was built without its editable form; load it with dagpipe.load_graph", file=self.file))
+        if registry is None:
+            from .registry import registry as default_registry
+
+            registry = default_registry()
+        raw = self.raw.copy()
+        edit(raw, registry)
+        return build_graph(raw, registry)
+
+    def __repr__(self) -> str:
+        width = max((len(n) for n in self.nodes), default=0)
+        lines = [f"<Graph '{self.name}'{f' from {self.file}' if self.file else ''}: {len(self.nodes)} nodes, outputs {', '.join(self.outputs)}>"]
+        for node in self.nodes.values():
+            inputs = ", ".join(f"{p}={r}" for p, r in node.inputs.items())
+            lines.append(f"  {node.id:<{width}}  {node.stage.name}({inputs})")
+        return "\n".join(lines)
+
+    def _repr_html_(self) -> str:
+        from html import escape
+
+        rows = "".join(
+            f"<tr><td><b>{escape(n.id)}</b></td><td>{escape(n.stage.name)}</td>"
+            f"<td>{escape(', '.join(f'{p} ← {r}' for p, r in n.inputs.items()))}</td>"
+            f"<td><code>{escape(', '.join(f'{k}={v!r}' for k, v in n.config if k in n.sources))}</code></td></tr>"
+            for n in self.nodes.values()
+        )
+        head = f"<p><b>Graph '{escape(self.name)}'</b>{escape(f' from {self.file}' if self.file else '')}: {len(self.nodes)} nodes</p>"
+        return f"{head}<table><tr><th>node</th><th>stage</th><th>inputs</th><th>config set</th></tr>{rows}</table>"
 
     def order(self, targets: Iterable[str] | None = None) -> list[str]:
         """Topological order of ``targets`` and what they need (all nodes by default).
@@ -252,7 +372,7 @@ def build_graph(raw: RawGraph, registry: Mapping[str, Stage]) -> Graph:
     for node in raw.nodes.values():
         file = node.file or raw.file
         if not NODE_ID.match(node.id):
-            problems.append(Problem("node ids must be identifiers (letters, digits, '_') of at most 64 characters", file=file, node=quote(node.id)[:70]))
+            problems.append(Problem("node ids must be identifiers (letters, digits, '_') of at most 64 characters", file=file, node=node.id))
         if node.stage is None:
             problems.append(Problem("no stage given", file=file, node=node.id, field="stage"))
         elif node.stage not in registry:
@@ -347,6 +467,7 @@ def build_graph(raw: RawGraph, registry: Mapping[str, Stage]) -> Graph:
             config=stages[raw_node.id].config.model_validate(raw_node.config),
             inputs=MappingProxyType(edges[raw_node.id]),
             file=raw_node.file or raw.file,
+            sources=MappingProxyType(dict(raw_node.config_files)),
         )
         for raw_node in raw.nodes.values()
     }

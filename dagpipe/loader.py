@@ -55,28 +55,36 @@ COMMAND_LINE = "--set"
 MAX_GRAPH_FILE_BYTES = 1 << 20  # a graph file is a page of YAML; anything larger is not one
 
 
-def _read_yaml(path: Path) -> dict[str, Any]:
+def _read_yaml(path: Path, file: str | None = None) -> dict[str, Any]:
+    """The mapping a graph or spec file holds; ``file`` is how messages name it (default: the path)."""
     import stat
 
+    file = str(path) if file is None else file
     try:
         info = path.stat()
         if not stat.S_ISREG(info.st_mode):
-            raise GraphError(Problem("not a regular file: a graph file is a YAML file", file=str(path)))
+            raise GraphError(Problem("not a regular file: a graph file is a YAML file", file=file))
         if info.st_size > MAX_GRAPH_FILE_BYTES:
-            raise GraphError(Problem(f"the file is {info.st_size:,} bytes, more than a graph file's {MAX_GRAPH_FILE_BYTES:,}", file=str(path)))
+            raise GraphError(Problem(f"the file is {info.st_size:,} bytes, more than a graph file's {MAX_GRAPH_FILE_BYTES:,}", file=file))
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
-        raise GraphError(Problem("graph file not found", file=str(path))) from None
+        raise GraphError(Problem("graph file not found", file=file)) from None
     except (OSError, UnicodeDecodeError) as exc:
-        raise GraphError(Problem(f"cannot read graph file: {exc}", file=str(path))) from None
+        raise GraphError(Problem(f"cannot read graph file: {exc}", file=file)) from None
+    return _parse_yaml(text, file)
+
+
+def _parse_yaml(text: str, file: str) -> dict[str, Any]:
+    if len(text) > MAX_GRAPH_FILE_BYTES:
+        raise GraphError(Problem(f"the text is {len(text):,} characters, more than a graph file's {MAX_GRAPH_FILE_BYTES:,}", file=file))
     try:
         data = safe_load(text)
     except YamlProblem as exc:
-        raise GraphError(Problem(str(exc), file=str(path))) from None
+        raise GraphError(Problem(str(exc), file=file)) from None
     if data is None or data == {}:
-        raise GraphError(Problem("the file is empty: a graph needs 'nodes' (or 'extends'), an ablation spec 'base' or 'include'", file=str(path)))
+        raise GraphError(Problem("the file is empty: a graph needs 'nodes' (or 'extends'), an ablation spec 'base' or 'include'", file=file))
     if not isinstance(data, dict):
-        raise GraphError(Problem("a graph file must be a mapping with a 'nodes' key", file=str(path)))
+        raise GraphError(Problem("a graph file must be a mapping with a 'nodes' key", file=file))
     return data
 
 
@@ -86,7 +94,7 @@ def _resolve_paths(node: RawNode, stage: Stage | None, values: Mapping[str, Any]
     for name in file_fields(stage.config):
         value = values.get(name)
         if isinstance(value, str) and value and not os.path.isabs(value) and "://" not in value:
-            node.config[name] = str((base / value).resolve())
+            node.config[name] = os.path.abspath(base / value)  # the path as given: a link is not resolved away from messages
 
 
 def set_config(
@@ -286,7 +294,13 @@ def _load_raw(path: Path, registry: Mapping[str, Stage], _chain: tuple[Path, ...
     if path in _chain:
         cycle = " -> ".join(os.path.relpath(p) for p in (*_chain, path))
         raise GraphError(Problem(f"'extends' forms a cycle: {cycle}", file=file, field="extends"))
-    data = _read_yaml(path)
+    return _compose(_read_yaml(path, file), file=file, base_dir=path.parent, stem=path.stem, registry=registry, chain=(*_chain, path))
+
+
+def _compose(
+    data: Mapping[str, Any], *, file: str, base_dir: Path, stem: str, registry: Mapping[str, Stage], chain: tuple[Path, ...]
+) -> tuple[RawGraph, list[Problem]]:
+    """The graph ``data`` (read from ``file``) describes, on top of what it extends (relative to ``base_dir``)."""
     problems: list[Problem] = []
     for key in data:
         if key not in TOP_KEYS:
@@ -296,15 +310,15 @@ def _load_raw(path: Path, registry: Mapping[str, Stage], _chain: tuple[Path, ...
     if extends is not None:
         if not isinstance(extends, str):
             raise GraphError(Problem("'extends' must be a file path", file=file, field="extends"))
-        base_path = (path.parent / extends).resolve()
+        base_path = (base_dir / extends).resolve()
         if not base_path.is_file():
             raise GraphError(Problem(f"'extends' file not found: {extends}", file=file, field="extends"))
-        raw, problems_base = _load_raw(base_path, registry, (*_chain, path))
+        raw, problems_base = _load_raw(base_path, registry, chain)
         problems = problems_base + problems
     else:
-        raw = RawGraph(name=path.stem)
+        raw = RawGraph(name=stem)
     raw.file = file
-    name = data.get("name", path.stem)
+    name = data.get("name", stem)
     raw.name = str(name)
     raw.description = str(data.get("description", raw.description if extends else "") or "")
 
@@ -325,14 +339,14 @@ def _load_raw(path: Path, registry: Mapping[str, Stage], _chain: tuple[Path, ...
         if existing is None:
             raw.nodes[node_id] = RawNode(node_id, stage_name, file=file)
         elif stage_name is not None and stage_name != existing.stage:
-            replace_stage(raw, node_id, stage_name, registry, source=file, base_dir=path.parent)
+            replace_stage(raw, node_id, stage_name, registry, source=file, base_dir=base_dir)
         node = raw.nodes[node_id]
         node.file = file
         inputs = _expect_mapping(spec.get("inputs"), file, node_id, "inputs", problems)
         node.inputs.update({str(k): v for k, v in inputs.items()})
         explicit.update((node_id, str(k)) for k in inputs)
         config = _expect_mapping(spec.get("config"), file, node_id, "config", problems)
-        set_config(raw, node_id, config, source=file, base_dir=path.parent, registry=registry)
+        set_config(raw, node_id, config, source=file, base_dir=base_dir, registry=registry)
         if spec.get("after") is not None:
             inserts.append((node_id, str(spec["after"])))
     for node_id, anchor in inserts:
@@ -449,19 +463,24 @@ def _set_within(container: Any, parts: list[str], value: Any) -> Any:
 
 
 def load_graph(
-    path: str | os.PathLike[str],
+    source: str | os.PathLike[str] | Mapping[str, Any],
     overrides: Mapping[str, Any] | None = None,
     *,
     registry: Mapping[str, Stage] | None = None,
+    base_dir: str | os.PathLike[str] | None = None,
 ) -> Graph:
-    """Load, compose, override and validate a graph file.
+    """Load, compose, override and validate a graph.
 
-    ``overrides`` maps ``"node.field"`` to a value, as ``--set`` does
-    (``"node.stage"`` to a stage name, as ``--stage`` does). Raises
+    ``source`` is a graph file's path, the graph as data (a mapping, as a
+    file would hold it) or its YAML text (a string with a line break or
+    that starts with ``{``); relative paths in data or text (``extends``,
+    input files) are taken from ``base_dir``, the working directory by
+    default. ``overrides`` maps ``"node.field"`` to a value, as ``--set``
+    does (``"node.stage"`` to a stage name, as ``--stage`` does). Raises
     :class:`~dagpipe.errors.GraphError` listing every problem.
     """
     registry = default_registry() if registry is None else registry
-    raw, problems = _load_raw(Path(path), registry, ())
+    raw, problems = _load_source(source, registry, Path(base_dir) if base_dir is not None else Path.cwd())
     if overrides:
         try:
             apply_overrides(raw, overrides, registry)
@@ -474,3 +493,20 @@ def load_graph(
     if problems:
         raise GraphError(problems)
     return graph
+
+
+def _load_source(source: Any, registry: Mapping[str, Stage], base_dir: Path) -> tuple[RawGraph, list[Problem]]:
+    if isinstance(source, Mapping):
+        data, file = dict(source), "<graph data>"
+        if not data:
+            raise GraphError(Problem("the graph is empty: it needs 'nodes' (or 'extends')", file=file))
+    elif isinstance(source, str) and ("\n" in source or source.lstrip().startswith("{")):
+        file = "<graph text>"
+        data = _parse_yaml(source, file)
+    elif isinstance(source, (str, os.PathLike)):
+        return _load_raw(Path(source), registry, ())
+    else:
+        raise GraphError(Problem(f"a graph is a file path, a mapping or YAML text, got {type(source).__name__}"))
+    if not all(isinstance(key, str) for key in data):
+        raise GraphError(Problem("the keys of a graph are strings", file=file))
+    return _compose(data, file=file, base_dir=base_dir.resolve(), stem=str(data.get("name") or "graph"), registry=registry, chain=())

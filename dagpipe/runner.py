@@ -14,6 +14,7 @@ import os
 import platform
 import threading
 import time
+import warnings
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -146,6 +147,34 @@ class RunResult:
             "out_dir": None if self.out_dir is None else str(self.out_dir),
         }
 
+    def __repr__(self) -> str:
+        ran = sum(1 for r in self.reports.values() if r.status == "ran")
+        width = max((len(n) for n in self.reports), default=0)
+        lines = [
+            f"<RunResult '{self.graph.name}': {ran} ran, {len(self.reports) - ran} cached in {sum(self.seconds.values()):.2f} s"
+            + (f", outputs in {self.out_dir}>" if self.out_dir is not None else ">")
+        ]
+        for r in self.reports.values():
+            warned = f"  ({len(r.warnings)} warning{'s' * (len(r.warnings) != 1)})" if r.warnings else ""
+            lines.append(f"  {r.id:<{width}}  {r.status:<6} {r.seconds:8.3f} s{warned}")
+        return "\n".join(lines)
+
+    def _repr_html_(self) -> str:
+        from html import escape
+
+        rows = "".join(
+            f"<tr><td><b>{escape(r.id)}</b></td><td>{escape(r.stage)}</td><td>{escape(r.status)}</td>"
+            f"<td style='text-align:right'>{r.seconds:.3f} s</td><td>{escape('; '.join(r.warnings))}</td></tr>"
+            for r in self.reports.values()
+        )
+        scalars = {k: v for k, v in (self.metrics or {}).items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
+        metrics = "".join(f"<tr><td>{escape(k)}</td><td style='text-align:right'>{v:.4g}</td></tr>" for k, v in scalars.items())
+        return (
+            f"<p><b>Run of '{escape(self.graph.name)}'</b></p>"
+            f"<table><tr><th>node</th><th>stage</th><th>status</th><th>time</th><th>warnings</th></tr>{rows}</table>"
+            + (f"<table><tr><th>metric</th><th>value</th></tr>{metrics}</table>" if metrics else "")
+        )
+
 
 Reporter = Callable[[NodeReport, int, int], None]
 
@@ -168,9 +197,6 @@ class _Execution:
             for ref in graph.nodes[name].inputs.values():
                 self.remaining[ref.node] += 1
 
-    def _located(self, node: Node, exc: InputError) -> InputError:
-        return exc.located(node=node.id, graph=node.file or self.graph.file)
-
     def found(self, node: Node, info: EntryInfo) -> None:
         """Take the node's entry, and repeat what its stage warned of when it computed it."""
         self.infos[node.id] = info
@@ -186,7 +212,7 @@ class _Execution:
         try:
             return key_parts(node.stage, node.config, inputs, self.store.files, self.store.code)
         except InputError as exc:
-            raise self._located(node, exc) from None
+            raise node.locate(exc, self.graph.file) from None
 
     def _corrupt(self, node: Node, exc: CorruptEntry) -> None:
         log.warning(
@@ -304,7 +330,7 @@ def compute_entry(
         with _stage_warnings() as warnings:
             outputs = node.stage(node.config, **arguments)
     except InputError as exc:
-        raise exc.located(node=node.id, graph=node.file or graph_file) from None
+        raise node.locate(exc, graph_file) from None
     except DagpipeError:
         raise
     except Exception as exc:
@@ -340,20 +366,44 @@ class _Collector(logging.Handler):
             self.messages.append(record.getMessage())
 
 
+_COLLECTING: dict[int, _Collector] = {}  # thread -> the collector of the stage running in it
+_COLLECTING_LOCK = threading.Lock()
+_SHOWWARNING: list[Callable[..., None]] = []  # warnings.showwarning as it was before stages ran
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    collector = _COLLECTING.get(threading.get_ident())
+    if collector is None:
+        _SHOWWARNING[0](message, category, filename, lineno, file, line)
+    else:
+        collector.messages.append(f"{category.__name__}: {message}")
+
+
 @contextmanager
 def _stage_warnings():
-    """The warnings a stage logs while it runs (on any logger but dagpipe's, in this thread).
+    """The warnings a stage gives while it runs, in this thread: what it logs (on any logger but
+    dagpipe's) and what it or a library raises with :func:`warnings.warn`.
 
     They are kept with the entry, so that a cached result repeats them,
-    and reported located at the node instead of bare.
+    and reported located at the node instead of bare (a torch
+    ``UserWarning`` does not reach stderr on its own).
     """
     collector = _Collector()
     root = logging.getLogger()
     root.addHandler(collector)
+    with _COLLECTING_LOCK:
+        if not _COLLECTING:
+            _SHOWWARNING[:] = [warnings.showwarning]
+            warnings.showwarning = _show_warning
+        _COLLECTING[collector.thread] = collector
     try:
         yield collector.messages
     finally:
         root.removeHandler(collector)
+        with _COLLECTING_LOCK:
+            del _COLLECTING[collector.thread]
+            if not _COLLECTING:
+                warnings.showwarning = _SHOWWARNING[0]
 
 
 def _prepare(graph: Graph, targets: Iterable[str] | None) -> list[str]:
@@ -391,7 +441,7 @@ def _check_files(graph: Graph, order: list[str]) -> None:
         for name in file_fields(type(node.config)):
             value = getattr(node.config, name)
             if value not in (None, "") and not Path(value).exists():
-                raise InputError("file not found", field=name, file=str(value), node=node_id, graph=node.file or graph.file)
+                raise InputError("file not found", field=name, file=str(value), node=node_id, graph=node.source_of(name) or graph.file)
 
 
 def check_out_dir(out_dir: str | os.PathLike[str] | None, store: LocalZarrStore) -> None:
@@ -408,6 +458,11 @@ def check_out_dir(out_dir: str | os.PathLike[str] | None, store: LocalZarrStore)
         )
     if out.exists() and not out.is_dir():
         raise InputError("the out directory is a file; give a directory (it is created if missing)", field="out", file=str(out_dir))
+
+
+def _intact(path: Path) -> bool:
+    """A file an earlier export wrote is still there as itself (a link planted in its place is not)."""
+    return path.is_file() and not path.is_symlink()
 
 
 def _write_outputs(execution: _Execution, result: "RunResult", names: Iterable[str], out_dir: Path) -> None:
@@ -435,7 +490,7 @@ def _write_outputs(execution: _Execution, result: "RunResult", names: Iterable[s
                     name = node_id if len(node.stage.outputs) == 1 else f"{node_id}_{port}"
                     digest = execution.infos[node_id].digest(port)
                     previous = index.get(name)
-                    if previous and previous["digest"] == digest and all((out_dir / f).is_file() for f in previous["files"]):
+                    if previous and previous["digest"] == digest and all(_intact(out_dir / f) for f in previous["files"]):
                         continue
                     value = execution.value(node_id, port)
                     if value is None or not hasattr(value, "export"):

@@ -1,4 +1,4 @@
-"""Drawing a graph's DAG, coloured by what the cache says about each node."""
+"""Drawing a graph's DAG, coloured by what the cache says about each node: a PNG, or Mermaid or DOT text."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from typing import Mapping
 from ._plotting import pyplot
 from .graph import Graph
 
-__all__ = ["draw"]
+__all__ = ["draw", "render_text"]
 
 COLOURS = {"ran": "#4c9be8", "cached": "#6cc070", "would run": "#f0a030", "would run?": "#f5d08a"}
 
@@ -43,3 +43,36 @@ def draw(graph: Graph, status: Mapping[str, str], path: str | os.PathLike[str]) 
     fig.savefig(out, dpi=120)
     plt.close(fig)
     return out
+
+
+def _label(graph: Graph, node_id: str) -> str:
+    stage = graph.nodes[node_id].stage.name
+    return node_id if stage == node_id else f"{node_id} ({stage})"
+
+
+def render_text(graph: Graph, status: Mapping[str, str], format: str) -> str:
+    """The DAG as Mermaid (``flowchart LR``) or Graphviz DOT text, nodes coloured by ``status``.
+
+    Node ids are identifiers (see :data:`dagpipe.graph.NODE_ID`), so they
+    serve as DOT ids as they are; Mermaid's get a prefix, since a node
+    called ``end`` would end its flowchart.
+    """
+    order = graph.order()
+    edges = [(ref.node, node_id, port) for node_id in order for port, ref in graph.nodes[node_id].inputs.items()]
+    styles = {name: f"state{i}" for i, name in enumerate(COLOURS)}
+    if format == "mermaid":
+        lines = ["flowchart LR"]
+        lines += [f'    n_{n}["{_label(graph, n)}"]' for n in order]
+        lines += [f"    n_{a} -->|{port}| n_{b}" for a, b, port in edges]
+        lines += [f"    classDef {styles[name]} fill:{colour},stroke:#333333" for name, colour in COLOURS.items()]
+        for name in COLOURS:
+            members = [n for n in order if status.get(n) == name]
+            if members:
+                lines.append(f"    class {','.join('n_' + n for n in members)} {styles[name]}")
+        return "\n".join(lines) + "\n"
+    if format == "dot":
+        lines = [f'digraph "{graph.name}" {{', "    rankdir=LR;", '    node [shape=box, style=filled, fillcolor="#dddddd"];']
+        lines += [f'    {n} [label="{_label(graph, n)}", fillcolor="{COLOURS.get(status.get(n, ""), "#dddddd")}"];' for n in order]
+        lines += [f'    {a} -> {b} [label="{port}"];' for a, b, port in edges]
+        return "\n".join([*lines, "}"]) + "\n"
+    raise ValueError(f"unknown format {format!r}: mermaid or dot")

@@ -282,12 +282,15 @@ def _check_image_size(path: Path, *, field: str) -> None:
     """Refuse an image whose header declares more than :data:`MAX_IMAGE_PIXELS` pixels, before decoding it."""
     from PIL import Image, UnidentifiedImageError
 
-    Image.MAX_IMAGE_PIXELS = None  # the limit is ours, checked below without Pillow's warning
+    # the limit is ours, checked below; Pillow's (a warning, then an error at twice it) is lifted for the header only
+    pillow_limit, Image.MAX_IMAGE_PIXELS = Image.MAX_IMAGE_PIXELS, None
     try:
         with Image.open(path) as image:
             width, height = image.size
     except (UnidentifiedImageError, OSError, ValueError, SyntaxError):
         return  # not a format Pillow reads the header of: OpenCV's own limit applies
+    finally:
+        Image.MAX_IMAGE_PIXELS = pillow_limit
     if width * height > MAX_IMAGE_PIXELS:
         raise InputError(
             f"the image is {width}x{height} px, more than the {MAX_IMAGE_PIXELS:,} pixels an input image may have.",

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import math
+from pathlib import Path
 from typing import Literal
 
 from pydantic import Field, model_validator
@@ -17,6 +18,7 @@ from dagpipe import Config, stage
 from dagpipe.errors import InputError
 
 from ._config import InputFile
+from ._files import check_readable_file
 from ._stereo_io import disparity_warnings, sgbm_disparity
 from .types import Disparity, StereoPair
 
@@ -115,6 +117,7 @@ def _defom_model(config: DefomConfig, device: str):
     from .defom.model import build_defom
     from .defom.weights import load_checkpoint, load_into
 
+    check_readable_file(Path(config.checkpoint), field="checkpoint", what="checkpoint")
     stat = os.stat(config.checkpoint)
     ident = (os.path.realpath(config.checkpoint), stat.st_size, stat.st_mtime_ns, config.encoder, device)
     if ident not in _MODELS:

@@ -7,6 +7,7 @@ runs themselves (``--executor dask --workers 2``).
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -41,8 +42,11 @@ def toy(tmp_path: Path, step: str = "{stage: toy_clip, inputs: {numbers: scale}}
     return write(tmp_path / "toy.yaml", TOY.replace("{stage: toy_clip, inputs: {numbers: scale}}", step))
 
 
-def run_cli(*args: str, cwd: Path = ROOT) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "dagpipe", *args], capture_output=True, text=True, cwd=cwd, timeout=900)
+def run_cli(*args: str, cwd: Path = ROOT, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "dagpipe", *args], capture_output=True, text=True, cwd=cwd, timeout=900,
+        env=None if env is None else {**os.environ, **env},
+    )
 
 
 def frame_digests(out: Path) -> dict[str, dict[str, str]]:
@@ -207,6 +211,8 @@ class TestDask:
                        "--executor", executor, "--workers", "2")
         assert proc.returncode == 0, proc.stderr
         assert marker.exists(), "the first attempt must have killed its worker"
+        # what the libraries say of the dead worker (leaked semaphores, lost keys) is not for the user
+        assert "resource_tracker" not in proc.stderr and "distributed." not in proc.stderr, proc.stderr
         frames = json.loads(proc.stdout)["frames"]
         assert [f["status"] for f in frames] == ["ok"] * 4
         assert [f["metrics"]["count"] for f in frames] == [8, 16, 24, 32]
@@ -216,3 +222,65 @@ class TestDask:
         local = run_frames(expand_frames(dagpipe.load_graph(graph)), tmp_path / "clean", out_dir=tmp_path / "local", progress=False)
         assert all(f.ok for f in local.frames)
         assert frame_digests(tmp_path / "out") == frame_digests(tmp_path / "local")
+
+
+# A Dask preload runs in each worker before it serves: this one kills the worker (while the cluster
+# starts), always or only the first time when given a marker file.
+DYING_PRELOAD = """
+import os
+marker = os.environ.get("DAGPIPE_TEST_MARKER")
+if not marker or not os.path.exists(marker):
+    if marker:
+        open(marker, "w").close()
+    os._exit(3)
+"""
+
+
+class TestDaskClusterStart:
+    def preload_env(self, tmp_path: Path, marker: Path | None) -> dict[str, str]:
+        (tmp_path / "dying_preload.py").write_text(DYING_PRELOAD)
+        env = {
+            "PYTHONPATH": os.pathsep.join([str(tmp_path), str(ROOT)]),
+            "DASK_DISTRIBUTED__WORKER__PRELOAD": '["dying_preload"]',
+        }
+        if marker is not None:
+            env["DAGPIPE_TEST_MARKER"] = str(marker)
+        return env
+
+    def test_a_worker_killed_while_the_cluster_starts_is_retried(self, tmp_path):
+        marker = tmp_path / "died"
+        proc = run_cli("run", str(toy(tmp_path)), "--cache", str(tmp_path / "cache"), "--json", "-q",
+                       "--executor", "dask", "--workers", "1", env=self.preload_env(tmp_path, marker))
+        assert marker.exists(), "the first start must have lost its worker"
+        assert proc.returncode == 0, proc.stderr
+        assert "failed to start (attempt 1 of 3)" in proc.stderr
+        assert [f["status"] for f in json.loads(proc.stdout)["frames"]] == ["ok"] * 4
+
+    def test_a_cluster_that_never_starts_is_a_clear_error(self, tmp_path):
+        proc = run_cli("run", str(toy(tmp_path)), "--cache", str(tmp_path / "cache"), "--json", "-q",
+                       "--executor", "dask", "--workers", "1", env=self.preload_env(tmp_path, None))
+        assert proc.returncode == 1, proc.stderr
+        assert "internal error" not in proc.stderr and "Traceback" not in proc.stderr
+        assert "cannot start a local Dask cluster of 1 worker (3 attempts)" in proc.stderr
+        assert json.loads(proc.stdout)["error"]["kind"] == "error"
+
+    def test_nothing_a_run_opens_listens_beyond_loopback(self, tmp_path):
+        import ipaddress
+
+        import psutil
+
+        listening: list[tuple[int, str]] = []
+
+        def started(dashboard: str | None) -> None:
+            me = psutil.Process()
+            for process in [me, *me.children(recursive=True)]:
+                for connection in process.net_connections(kind="inet"):
+                    if connection.status == psutil.CONN_LISTEN:
+                        listening.append((process.pid, connection.laddr.ip))
+
+        graph = dagpipe.load_graph(toy(tmp_path))
+        result = run_frames(expand_frames(graph), tmp_path / "cache", executor="dask", workers=2, progress=False, on_start=started)
+        assert all(f.ok for f in result.frames)
+        assert result.dashboard and result.dashboard.startswith("http://127.0.0.1:")
+        assert len({pid for pid, _ in listening}) >= 3, listening  # the scheduler here, and two workers and their nannies
+        assert all(ipaddress.ip_address(ip).is_loopback for _, ip in listening), listening

@@ -16,11 +16,13 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
 import pytest
 
+import dagpipe
 from dagpipe.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -67,6 +69,14 @@ def warm(tmp_path_factory):
     cache = base / "cache"
     assert main(["run", str(graph), "--cache", str(cache), "-q", "--out", str(base / "out")]) == 0
     return base / "inputs", cache
+
+
+def fresh_inputs(warm, tmp_path: Path) -> tuple[Path, Path]:
+    """A copy of the warm inputs to change, and the warm cache (which a bad run must leave as it was)."""
+    inputs, cache = warm
+    folder = tmp_path / "inputs"
+    shutil.copytree(inputs, folder)
+    return folder, cache
 
 
 def _write_gray(folder: Path) -> list[str]:
@@ -165,9 +175,7 @@ BAD = {
 class TestBadInput:
     @pytest.mark.parametrize("case", sorted(BAD))
     def test_bad_input(self, case, warm, tmp_path, capsys):
-        inputs, cache = warm
-        folder = tmp_path / "inputs"
-        shutil.copytree(inputs, folder)
+        folder, cache = fresh_inputs(warm, tmp_path)
         mutate, code, expected = BAD[case]
         extra = mutate(folder)
         before = snapshot(cache)
@@ -180,9 +188,7 @@ class TestBadInput:
         assert snapshot(cache) == before
 
     def test_debug_shows_a_traceback(self, warm, tmp_path, capsys):
-        inputs, cache = warm
-        folder = tmp_path / "inputs"
-        shutil.copytree(inputs, folder)
+        folder, cache = fresh_inputs(warm, tmp_path)
         (folder / "left.png").write_text("hello")
         assert main(["--debug", "run", str(folder / "graph.yaml"), "--cache", str(cache), "-q"]) == 2
         assert "Traceback" in capsys.readouterr().err
@@ -378,3 +384,285 @@ class TestSecurity:
 
         with pytest.raises(ValueError):
             LocalZarrStore(tmp_path).lookup("../../../etc/passwd")
+
+
+# --- Hostile input: each case below broke a promise once (issue 16) --------------------------------
+
+V6 = ROOT / "graphs" / "v6.yaml"
+MEMORY_CAP = 8 << 30  # a value that grows without bound fails fast instead of swapping the machine
+
+
+def dagpipe_cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    """``python -m dagpipe ARGS`` under a memory cap and a timeout: a hang or a bomb fails the test."""
+    import resource
+
+    def cap() -> None:
+        resource.setrlimit(resource.RLIMIT_AS, (MEMORY_CAP, MEMORY_CAP))
+
+    env = {**os.environ, "DAGPIPE_PLUGINS": "tests.toy_stages", "PYTHONPATH": str(ROOT)}
+    return subprocess.run(
+        [sys.executable, "-m", "dagpipe", *args], cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout, preexec_fn=cap
+    )
+
+
+def _billion_laughs(where: str) -> str:
+    levels = ["a0: &a0 [lol, lol, lol, lol, lol, lol, lol, lol, lol]"]
+    levels += [f"a{i}: &a{i} [{', '.join([f'*a{i - 1}'] * 9)}]" for i in range(1, 10)]
+    anchors = "\n".join(f"        {line}" for line in levels)
+    if where == "description":
+        return f"extends: graph.yaml\nnodes:\n  score_filter:\n    config:\n      _anchors:\n{anchors}\ndescription: *a9\n"
+    return f"extends: graph.yaml\nnodes:\n  figures:\n    config:\n      _anchors:\n{anchors}\n      cloud_size: *a9\n"
+
+
+def _write(name: str, text: str):
+    def case(folder: Path) -> list[str]:
+        (folder / name).write_text(text)
+        return ["run", str(folder / name)]
+
+    return case
+
+
+def _special(name: str, make) -> Any:
+    def case(folder: Path) -> list[str]:
+        (folder / name).unlink(missing_ok=True)
+        make(folder / name)
+        return ["run", str(folder / ("graph.yaml" if name != "graph.yaml" else name))]
+
+    return case
+
+
+def _huge_png(path: Path) -> None:
+    """A PNG header that declares 60000x60000 pixels (the data is a few bytes)."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+    header = struct.pack(">IIBBBBB", 60000, 60000, 8, 2, 0, 0, 0)
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(b"\0" * 64)) + chunk(b"IEND", b""))
+
+
+def _args(*extra: str):
+    return lambda folder: ["run", str(folder / "graph.yaml"), *extra]
+
+
+HOSTILE = {
+    "alias bomb in a config value": (_write("bomb.yaml", _billion_laughs("config")), 2, ["bomb.yaml", "aliases"]),
+    "alias bomb in the description": (_write("bomb.yaml", _billion_laughs("description")), 2, ["bomb.yaml", "aliases"]),
+    "100000 nested lists": (_write("deep.yaml", "nodes: " + "[" * 100_000 + "]" * 100_000 + "\n"), 2, ["deep.yaml", "nest"]),
+    "5000 nested maps": (_write("deep.yaml", "nodes: " + "{a: " * 5000 + "1" + "}" * 5000 + "\n"), 2, ["deep.yaml", "nest"]),
+    "empty graph file": (_write("empty.yaml", ""), 2, ["empty.yaml", "empty"]),
+    "duplicate YAML keys": (_write("twice.yaml", "extends: graph.yaml\nnodes:\n  depth: {config: {min_disparity: 1}}\n  depth: {config: {min_disparity: 2}}\n"), 2, ["twice.yaml", "duplicate key 'depth'", "line 4"]),
+    "300-character node id": (_write("long.yaml", f"extends: graph.yaml\nnodes:\n  {'n' * 300}: {{stage: depth}}\n"), 2, ["long.yaml", "at most 64 characters", "(300 characters)"]),
+    "left image is a FIFO": (_special("left.png", os.mkfifo), 2, ["node 'stereo'", "field 'left'", "not a regular file"]),
+    "left image links to /dev/zero": (_special("left.png", lambda p: p.symlink_to("/dev/zero")), 2, ["node 'stereo'", "field 'left'", "not a regular file"]),
+    "calibration is a FIFO": (_special("calib.yaml", os.mkfifo), 2, ["node 'stereo'", "field 'calibration'", "not a regular file"]),
+    "masks file links to /dev/zero": (_special("masks.npz", lambda p: p.symlink_to("/dev/zero")), 2, ["node 'segment'", "masks.npz", "not a regular file"]),
+    "graph file is a FIFO": (_special("graph.yaml", os.mkfifo), 2, ["graph.yaml", "not a regular file"]),
+    "60000x60000 PNG header": (_special("left.png", _huge_png), 2, ["field 'left'", "left.png", "60000x60000", "200,000,000 pixels"]),
+    "nested --set into a scalar": (_args("--set", "disparity.num_disparities.x=1"), 2, ["--set", "node 'disparity'", "no item 'x'", "set the whole field"]),
+    "--set list index out of range": (_args("--set", "figures.cloud_size.5=1"), 2, ["--set", "field 'cloud_size.5'", "not an index", "0 to 1"]),
+    "infinite number": (_args("--set", "depth.min_disparity=1e400"), 2, ["--set", "node 'depth'", "finite"]),
+    "boolean for a number": (_args("--set", "figures.bins=true"), 2, ["--set", "field 'bins'", "a number is expected, got true"]),
+    "--cache is a regular file": (lambda f: ["run", str(f / "graph.yaml"), "--cache", str(f / "left.png")], 2, ["field 'cache'", "left.png"]),
+    "--out is the root directory": (_args("--out", "/"), 2, ["field 'out'", "root"]),
+}
+
+
+class TestHostileInput:
+    """Exit 2 with a message naming the file, node and field; no hang, no bomb, the cache unchanged."""
+
+    @pytest.mark.parametrize("case", sorted(HOSTILE))
+    def test_hostile_input(self, case, warm, tmp_path):
+        folder, cache = fresh_inputs(warm, tmp_path)
+        make, code, expected = HOSTILE[case]
+        args = make(folder)
+        before = snapshot(cache)
+        if "--cache" not in args:
+            args += ["--cache", str(cache)]
+        if "--out" not in args:
+            args += ["--out", str(tmp_path / "out")]
+        proc = dagpipe_cli(*args, "-q")
+        assert proc.returncode == code, proc.stderr
+        assert "Traceback" not in proc.stderr and "internal error" not in proc.stderr
+        for text in expected:
+            assert text in proc.stderr, f"{text!r} not in {proc.stderr!r}"
+        assert len(proc.stderr) < 4000, "a message quotes what was given, never an expansion of it"
+        assert snapshot(cache) == before
+        assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())
+
+    def test_an_out_dir_inside_the_cache_is_refused(self, warm, tmp_path):
+        inputs, cache = warm
+        before = snapshot(cache)
+        for out in (cache, cache / "entries" / "mine"):
+            proc = dagpipe_cli("run", str(inputs / "graph.yaml"), "--cache", str(cache), "--out", str(out), "-q")
+            assert proc.returncode == 2 and "inside the cache" in proc.stderr, proc.stderr
+        assert snapshot(cache) == before
+
+    def test_validate_catches_what_a_stage_would_reject(self, capsys):
+        """Values the schema took and the stage then refused (exit 1 after the work) now fail validation."""
+        cases = {
+            "mad_global.tau_mad=1e400": "finite",
+            "guided_filter.weights=[.nan, 0.3, 0.15, 0.15]": "finite",
+            "guided_filter.weights=[-1, 1, 1, 1]": "non-negative",
+            "guided_filter.weights=[0, 0, 0, 0]": "positive sum",
+            "mad_global.max_rounds=true": "a number is expected, got true",
+            "stereo.supersample=2": "odd window",
+            "stereo.scale.x=1": "set the whole field",
+        }
+        for setting, message in cases.items():
+            assert main(["validate", str(V6), "--set", setting]) == 2, setting
+            err = capsys.readouterr().err
+            assert message in err and "--set" in err, (setting, err)
+            assert "graphs/v6.yaml" not in err and "v1.yaml" not in err, "the value came from --set, not the graph file"
+        assert main(["validate", str(V6), "--set", "guided_filter.weights.0=0.5"]) == 0  # a list item can be set
+        graph = dagpipe.load_graph(V6, {"guided_filter.weights.0": 0.5})
+        assert graph.nodes["guided_filter"].config.weights == (0.5, 0.3, 0.15, 0.15)
+
+    def test_a_bad_after_blames_the_file_that_wrote_it(self, tmp_path, capsys):
+        base = tmp_path / "base.yaml"
+        base.write_text(f"extends: {V6}\nname: base\n")
+        child = tmp_path / "child.yaml"
+        child.write_text("extends: base.yaml\nnodes:\n  extra: {stage: mad_global, after: nosuch_node}\n")
+        assert main(["validate", str(child)]) == 2
+        err = capsys.readouterr().err
+        problems = [line for line in err.splitlines() if line.startswith("  - ")]
+        assert problems and all("child.yaml" in line for line in problems), err
+        assert "'after' names an unknown node" in err and "base.yaml" not in err
+
+
+
+class TestHostileCache:
+    """The cache is read bounded and never through a link; outputs replace links, never follow them."""
+
+    def test_a_chunk_replaced_by_a_link_to_dev_zero(self, toy, tmp_path):
+        cache = tmp_path / "cache"
+        small = {"make.n": 200}  # a chunk of ~1 kB: a link's target can be that long
+        key = dagpipe.run(dagpipe.load_graph(toy, small), cache=cache).keys["make"]
+        entry = dagpipe.open_store(cache).lookup(key).path
+        chunk = next(p for p in sorted(entry.rglob("c/*")) if p.is_file())
+        size = chunk.stat().st_size
+        chunk.unlink()
+        # the link's own size (its target's length) equals the chunk's, so a size check alone passes
+        assert len("/dev/zero") < size < 4000
+        chunk.symlink_to("/" * (size - len("dev/zero")) + "dev/zero")
+        assert chunk.lstat().st_size == size
+        proc = dagpipe_cli("cache", "verify", "--cache", str(cache), "--json", timeout=60)
+        assert proc.returncode == 1, proc.stderr
+        [bad] = json.loads(proc.stdout)["corrupt"]
+        assert bad["key"] == key and "not a regular file" in bad["problem"]
+        assert not os.path.lexists(entry)  # discarded: the link, not /dev/zero
+        again = dagpipe.run(dagpipe.load_graph(toy, small), cache=cache)
+        assert again.status["make"] == "ran"
+
+    def test_an_entry_that_is_a_link_is_reported_and_only_the_link_removed(self, toy, tmp_path):
+        cache = tmp_path / "cache"
+        key = dagpipe.run(dagpipe.load_graph(toy), cache=cache).keys["scale"]
+        entry = dagpipe.open_store(cache).lookup(key).path
+        elsewhere = tmp_path / "elsewhere"
+        shutil.move(entry, elsewhere)
+        entry.symlink_to(elsewhere, target_is_directory=True)
+        proc = dagpipe_cli("cache", "verify", "--cache", str(cache), "--json")
+        assert proc.returncode == 1
+        assert [b["key"] for b in json.loads(proc.stdout)["corrupt"]] == [key]
+        assert not os.path.lexists(entry) and (elsewhere / "zarr.json").is_file()
+        entry.symlink_to(elsewhere, target_is_directory=True)
+        proc = dagpipe_cli("cache", "gc", "--cache", str(cache), "--max-age", "0s", "--json")
+        assert proc.returncode == 0, proc.stderr
+        assert not os.path.lexists(entry) and (elsewhere / "zarr.json").is_file()
+
+    def test_leftovers_of_a_killed_gc_go_at_the_next_gc(self, toy, tmp_path):
+        cache = tmp_path / "cache"
+        keys = dagpipe.run(dagpipe.load_graph(toy), cache=cache).keys
+        store = dagpipe.open_store(cache)
+        # what a gc killed between its rename and its removal leaves
+        trash = cache / "tmp" / f"{keys['clip']}.4242.deadbeef.discarded.partial"
+        os.rename(store.lookup(keys["clip"]).path, trash)
+        assert main(["cache", "gc", "--cache", str(cache), "--max-size", "10G"]) == 0
+        assert not trash.exists()
+
+    def test_a_link_planted_in_the_out_dir_is_replaced_not_written_through(self, toy, tmp_path):
+        cache, out = tmp_path / "cache", tmp_path / "out"
+        victim = tmp_path / "victim.txt"
+        victim.write_text("precious")
+        out.mkdir()
+        (out / "run.json").symlink_to(victim)
+        assert main(["run", str(toy), "--cache", str(cache), "--out", str(out), "-q"]) == 0
+        assert victim.read_text() == "precious"
+        assert not (out / "run.json").is_symlink() and json.loads((out / "run.json").read_text())["graph"] == "toy"
+        # an output file an earlier run exported, swapped for a link: the cached re-run writes it again
+        summary = next(out.glob("summary.json"))
+        expected = summary.read_bytes()
+        summary.unlink()
+        summary.symlink_to(victim)
+        assert main(["run", str(toy), "--cache", str(cache), "--out", str(out), "-q"]) == 0
+        assert victim.read_text() == "precious" and not summary.is_symlink() and summary.read_bytes() == expected
+
+    def test_outputs_are_all_or_nothing(self, toy, tmp_path):
+        import resource
+
+        cache, out = tmp_path / "cache", tmp_path / "out"
+        toy = tmp_path / "exports.yaml"  # the numbers (1.6 MB) are an output too
+        toy.write_text(TOY + "outputs: [make, summary]\n")
+        assert main(["run", str(toy), "--cache", str(cache), "--out", str(out), "-q"]) == 0
+        before = {p.name: p.read_bytes() for p in out.iterdir()}
+        dagpipe.run(dagpipe.load_graph(toy, {"make.seed": 5}), cache=cache)  # cached: the next run only exports
+
+        def limit() -> None:  # the large export fails, the small files would fit
+            resource.setrlimit(resource.RLIMIT_FSIZE, (100_000, 100_000))
+
+        proc = cli("run", str(toy), "--cache", str(cache), "--out", str(out), "-q", "--set", "make.seed=5", preexec=limit)
+        _, err = proc.communicate(timeout=120)
+        assert proc.returncode == 1 and "cannot write the outputs" in err and "Traceback" not in err, err
+        assert {p.name: p.read_bytes() for p in out.iterdir()} == before  # as it was: no half-written out dir
+
+
+class TestEmptyBranches:
+    """A branch with no pixels, or no branch at all, is a normal result of every stage, export and report."""
+
+    GRAPH6 = f"""
+extends: {V6}
+name: files6
+nodes:
+  stereo: {{stage: stereo_files, config: {{left: left.png, right: right.png, calibration: calib.yaml}}}}
+  disparity: {{config: {{num_disparities: 16, speckle_window_size: 0}}}}
+  segment: {{stage: masks_from_file, inputs: {{stereo: stereo.pair}}, config: {{path: masks.npz, allow_empty: true}}}}
+"""
+
+    @pytest.fixture
+    def folder(self, warm, tmp_path):
+        folder, _ = fresh_inputs(warm, tmp_path)
+        (folder / "v6.yaml").write_text(self.GRAPH6)
+        return folder
+
+    @pytest.mark.parametrize("masks", ["all zero", "none", "one vanishes"])
+    def test_v6_runs_and_exports_everything(self, folder, warm, tmp_path, masks):
+        stack = np.zeros((0 if masks == "none" else 2, 120, 160), bool)
+        if masks == "one vanishes":  # a 2-pixel sliver no erosion, colour model or filter keeps
+            stack[0, 30:60, 40:120] = True
+            stack[1, 100, 10:12] = True
+        np.savez(folder / "masks.npz", masks=stack, scores=np.full(len(stack), 0.9))
+        out = tmp_path / "out"
+        assert main(["run", str(folder / "v6.yaml"), "--cache", str(warm[1]), "--out", str(out), "-q"]) == 0
+        metrics = json.loads((out / "metrics.json").read_text())
+        assert json.loads((out / "run.json").read_text())["graph"] == "files6"
+        assert metrics["branches_in"] == len(stack)
+        for ply in out.glob("*.ply"):
+            header = ply.read_bytes().split(b"end_header")[0].decode()
+            assert header.startswith("ply") and "element vertex" in header
+        empty = [p for p in out.glob("point_cloud_branch*.ply") if b"element vertex 0\n" in p.read_bytes()]
+        assert len(empty) == (2 if masks == "all zero" else 1 if masks == "one vanishes" else 0)
+        assert list(out.glob("figures_*.png")) and (out / "branch_geometry.json").is_file()
+        assert main(["report", str(out)]) == 0 and (out / "report.html").stat().st_size > 0
+
+    def test_ablation_goes_on_past_an_empty_variant(self, folder, warm, tmp_path, capsys):
+        np.savez(folder / "masks.npz", masks=np.zeros((2, 120, 160), bool), scores=np.array([0.9, 0.8]))
+        spec = folder / "spec.yaml"
+        spec.write_text("name: empty\nbase: v6.yaml\nvariants:\n  - {name: no_mad, drop: [mad_global]}\n")
+        out = tmp_path / "ablation"
+        assert main(["ablate", str(spec), "--cache", str(warm[1]), "--out", str(out), "--json", "-q"]) == 0
+        rows = json.loads(capsys.readouterr().out)["variants"]
+        assert [r["name"] for r in rows] == ["base", "no_mad"]
+        assert all((out / r["dir"] / "metrics.json").is_file() for r in rows)
+        assert main(["report", str(out)]) == 0

@@ -5,8 +5,9 @@ from __future__ import annotations
 import logging
 import os
 import time
+import warnings
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import Field
@@ -184,10 +185,15 @@ def toy_range(config: RangeConfig) -> Numbers:
 
 class WarnConfig(Config):
     message: str = "look out"
+    via: Literal["logging", "warnings"] = "logging"
 
 
 @stage("toy_warn", outputs={"numbers": Numbers})
 def toy_warn(config: WarnConfig, numbers: Numbers) -> Numbers:
-    """Passes the numbers on and logs a warning, as a stage does of a suspicious input."""
-    logging.getLogger(__name__).warning("%s (%d numbers)", config.message, numbers.values.size)
+    """Passes the numbers on and warns, as a stage does of a suspicious input (``via: warnings``: as a
+    library does, with ``warnings.warn``)."""
+    if config.via == "warnings":
+        warnings.warn(f"{config.message} ({numbers.values.size} numbers)", UserWarning, stacklevel=1)
+    else:
+        logging.getLogger(__name__).warning("%s (%d numbers)", config.message, numbers.values.size)
     return numbers

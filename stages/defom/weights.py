@@ -26,6 +26,8 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import pickle
+import re
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -126,9 +128,26 @@ def _unwrap(obj: object, path: Path) -> dict[str, torch.Tensor]:
     return state
 
 
-def _first_line(exc: Exception) -> str:
+def _first_sentence(exc: Exception) -> str:
+    """The gist of a loader's error; torch's run on for a paragraph."""
     text = str(exc).strip()
-    return text.splitlines()[0] if text else type(exc).__name__
+    if not text:
+        return type(exc).__name__
+    line = text.splitlines()[0]
+    head, sep, _ = line.partition(". ")
+    return head + "." if sep else line
+
+
+def _pickled_objects_message(path: Path, exc: Exception) -> str:
+    # torch's own message suggests weights_only=False, i.e. running code from the file: say how to convert instead
+    found = re.search(r"GLOBAL (\S+)", str(exc))
+    what = f" (such as {found.group(1)})" if found else ""
+    return (
+        f"{path} holds pickled Python objects{what} besides tensors, which are never loaded: unpickling them would "
+        "run code from the file. Save the weights alone where the file is trusted, as a state dict "
+        "(torch.save(model.state_dict(), 'defom.pth')) or as safetensors "
+        "(safetensors.torch.save_file(model.state_dict(), 'defom.safetensors')), and give that file"
+    )
 
 
 def load_checkpoint(path: str | Path) -> dict[str, torch.Tensor]:
@@ -161,8 +180,12 @@ def load_checkpoint(path: str | Path) -> dict[str, torch.Tensor]:
             obj = load_file(str(path), device="cpu")
         else:
             obj = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        if "weights only" not in str(exc).lower():
+            raise ValueError(f"{path} is not a readable checkpoint: {_first_sentence(exc)}") from None
+        raise ValueError(_pickled_objects_message(path, exc)) from None
     except Exception as exc:  # noqa: BLE001
-        raise ValueError(f"{path} is not a readable checkpoint (weights only): {_first_line(exc)}") from None
+        raise ValueError(f"{path} is not a readable checkpoint: {_first_sentence(exc)}") from None
     return _unwrap(obj, path)
 
 

@@ -128,6 +128,19 @@ class TestStageWarnings:
         result = dagpipe.run(dagpipe.load_graph(write(tmp_path / "g.yaml", self.GRAPH)), cache=cache_dir)
         assert result.warnings == {"warn": ("suspicious (8 numbers)",)}
 
+    def test_a_library_warning_is_the_node_s_not_raw_stderr(self, tmp_path, cache_dir, capsys):
+        """``warnings.warn`` in a stage (torch's UserWarning) is reported as the node's, never bare."""
+        import warnings
+
+        graph = write(tmp_path / "g.yaml", self.GRAPH.replace("message: suspicious", "message: from a library, via: warnings"))
+        assert main(["run", str(graph), "--cache", str(cache_dir), "-q"]) == 0
+        err = capsys.readouterr().err
+        assert err.count("warned: node 'warn' (stage 'toy_warn'): UserWarning: from a library (8 numbers)") == 1, err
+        assert "toy_stages.py" not in err  # not Python's own "file:line: UserWarning" form
+        assert warnings.showwarning is not None and warnings.showwarning.__module__ == "warnings"  # put back
+        result = dagpipe.run(dagpipe.load_graph(graph), cache=cache_dir)
+        assert result.warnings == {"warn": ("UserWarning: from a library (8 numbers)",)}
+
     def test_strict_makes_a_warning_an_error(self, tmp_path, cache_dir, capsys):
         graph = write(tmp_path / "g.yaml", self.GRAPH)
         assert main(["run", str(graph), "--cache", str(cache_dir), "--out", str(tmp_path / "out"), "-q", "--strict"]) == 2

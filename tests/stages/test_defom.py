@@ -297,8 +297,12 @@ class TestLoadCheckpoint:
     def test_arbitrary_objects_are_not_unpickled(self, tmp_path):
         path = tmp_path / "evil.pth"
         torch.save({"w": _NotATensor()}, path)
-        with pytest.raises(ValueError, match="evil.pth"):
+        with pytest.raises(ValueError, match="evil.pth") as caught:
             load_checkpoint(path)
+        # what to convert to, never torch's advice to load with weights_only=False (running the file's code)
+        message = str(caught.value)
+        assert "weights_only" not in message and "trust the source" not in message
+        assert "_NotATensor" in message and "state_dict()" in message and "safetensors" in message
 
     def test_non_tensor_values_and_bad_suffix(self, tmp_path):
         path = tmp_path / "list.pth"

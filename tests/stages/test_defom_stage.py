@@ -66,6 +66,10 @@ class TestDefomStage:
         assert code == 2 and "nope.pth" in err and "file not found" in err
         code, _, err = run(capsys, tmp_path / "cache", "--set", f"disparity.checkpoint={weights['wrong']}")
         assert code == 2 and "wrong.safetensors" in err and "missing" in err and "unexpected" in err
+        # the checkpoint came from --set: the message says so, not the graph file that defines the node
+        assert err.startswith("error: --set, node 'disparity', field 'checkpoint'") and "v6_defom.yaml" not in err, err
+        code, _, err = run(capsys, tmp_path / "cache", "--set", f"disparity.checkpoint={tmp_path}")
+        assert code == 2 and "is a directory, not a checkpoint file" in err and "not found" not in err, err
 
     def test_cpu_half_precision_is_refused(self, weights, tmp_path, capsys):
         code, _, err = run(capsys, tmp_path / "cache", "--set", f"disparity.checkpoint={weights['a']}", "--set", "disparity.device=cpu", "--set", "disparity.precision=bf16")

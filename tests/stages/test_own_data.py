@@ -114,7 +114,7 @@ class TestSourcesAreStages:
     def test_files_set_on_the_sample_source_are_refused_with_the_fix(self, moto, capsys, tmp_path):
         overrides = {"stereo.left": moto["im0.png"], "stereo.right": moto["im1.png"], "stereo.calibration": moto["calib.txt"]}
         code, out, err = run_cli(capsys, GRAPHS / "v1.yaml", overrides, "--json", "--cache", str(tmp_path / "c"))
-        assert code == 2 and out == ""
+        assert code == 2 and json.loads(out)["error"]["kind"] == "graph"
         assert "node 'stereo': field 'left': unknown field for stage 'synthetic_scene'" in err
         assert "--stage stereo=stereo_files" in err
         assert not (tmp_path / "c" / "entries").exists()

@@ -1,0 +1,95 @@
+"""The Python API for notebooks: graphs from data or text, edited without files, readable reprs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import dagpipe
+from dagpipe.errors import GraphError
+from tests.conftest import write
+from tests.dagpipe.test_graph_files import CHAIN
+
+DATA = {
+    "name": "notebook",
+    "nodes": {
+        "make": {"stage": "toy_make", "config": {"n": 16}},
+        "scale": {"stage": "toy_scale", "inputs": {"numbers": "make"}, "config": {"factor": 3}},
+        "summary": {"stage": "toy_summary", "inputs": {"numbers": "scale"}},
+    },
+}
+
+
+class TestLoadGraph:
+    def test_from_data_text_and_file_alike(self, tmp_path, cache_dir):
+        path = write(tmp_path / "chain.yaml", CHAIN)
+        from_file = dagpipe.load_graph(path)
+        from_text = dagpipe.load_graph(CHAIN)
+        from_data = dagpipe.load_graph({"name": "chain", "nodes": {k: dict(v) for k, v in _chain_nodes().items()}})
+        assert from_text.file == "<graph text>" and from_data.file == "<graph data>"
+        keys = [dagpipe.run(g, cache=cache_dir).keys for g in (from_file, from_text, from_data)]
+        assert keys[0] == keys[1] == keys[2]  # the same graph, whatever it was read from
+
+    def test_relative_paths_from_base_dir(self, tmp_path):
+        write(tmp_path / "sub" / "chain.yaml", CHAIN)
+        graph = dagpipe.load_graph("extends: chain.yaml\nnodes:\n  scale: {config: {factor: 5}}\n", base_dir=tmp_path / "sub")
+        assert graph.nodes["scale"].config.factor == 5 and list(graph.nodes) == ["make", "scale", "clip", "summary"]
+
+    def test_problems_name_the_source(self):
+        with pytest.raises(GraphError) as caught:
+            dagpipe.load_graph({"nodes": {"make": {"stage": "toy_makee"}}})
+        assert "<graph data>: node 'make': field 'stage': unknown stage 'toy_makee' (did you mean 'toy_make'?)" in str(caught.value)
+        with pytest.raises(GraphError, match="<graph text>: invalid YAML"):
+            dagpipe.load_graph("nodes: [unclosed\n")
+        with pytest.raises(GraphError, match="a graph is a file path, a mapping or YAML text"):
+            dagpipe.load_graph(42)
+
+
+def _chain_nodes() -> dict:
+    import yaml
+
+    return yaml.safe_load(CHAIN)["nodes"]
+
+
+class TestEditing:
+    def test_with_set_drop_insert(self, cache_dir):
+        graph = dagpipe.load_graph(DATA)
+        wider = graph.with_set({"scale.factor": 4, "make.n": 8})
+        assert wider.nodes["scale"].config.factor == 4 and graph.nodes["scale"].config.factor == 3  # a new graph
+        clipped = wider.insert("clip", "toy_clip", after="scale", config={"limit": 1.0})
+        assert str(clipped.nodes["clip"].inputs["numbers"]) == "scale.numbers"
+        assert str(clipped.nodes["summary"].inputs["numbers"]) == "clip.numbers"
+        back = clipped.drop("clip")
+        assert "clip" not in back.nodes and str(back.nodes["summary"].inputs["numbers"]) == "scale.numbers"
+        runs = [dagpipe.run(g, cache=cache_dir) for g in (wider, clipped, back)]
+        assert runs[2].status == {"make": "cached", "scale": "cached", "summary": "cached"}
+        values = np.asarray(runs[1].output("clip").values)
+        assert values.max() <= 1.0
+
+    def test_edits_are_validated(self):
+        graph = dagpipe.load_graph(DATA)
+        with pytest.raises(GraphError, match="with_set: node 'scale': field 'factr'"):
+            graph.with_set({"scale.factr": 2})
+        with pytest.raises(GraphError, match="cannot drop unknown node"):
+            graph.drop("nosuch")
+        with pytest.raises(GraphError, match="'after' names an unknown node"):
+            graph.insert("clip", "toy_clip", after="nosuch")
+        with pytest.raises(GraphError, match="already has a node"):
+            graph.insert("scale", "toy_clip", after="make")
+
+    def test_without_then_edit_keeps_the_nodes_out(self):
+        graph = dagpipe.load_graph(DATA).without(["summary"]).with_set({"scale.factor": 2})
+        assert list(graph.nodes) == ["make", "scale"]
+
+
+def test_reprs(cache_dir):
+    graph = dagpipe.load_graph(DATA)
+    text = repr(graph)
+    assert text.splitlines()[0] == "<Graph 'notebook' from <graph data>: 3 nodes, outputs summary>"
+    assert "scale    toy_scale(numbers=make.numbers)" in text
+    html = graph._repr_html_()
+    assert "<table>" in html and "<b>scale</b>" in html and "factor=3" in html
+    result = dagpipe.run(graph, cache=cache_dir)
+    text = repr(result)
+    assert text.startswith("<RunResult 'notebook': 3 ran, 0 cached") and "  summary  ran" in text
+    assert "<td>toy_summary</td><td>ran</td>" in result._repr_html_()

@@ -1,0 +1,1 @@
+"""Example dagpipe plugin: its public modules are imported and their stages registered."""
