@@ -26,9 +26,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
-from .errors import GraphError, Problem
+from .errors import GraphError, Problem, quote
 from .graph import Graph, RawGraph, build_graph, did_you_mean
-from .loader import _read_yaml, apply_overrides, drop_node, load_raw, replace_stage
+from .loader import _good_name, _read_yaml, apply_overrides, drop_node, load_raw, replace_stage
 from .primitives import Stage
 
 __all__ = ["Variant", "expand", "load_spec"]
@@ -78,6 +78,8 @@ def load_spec(path: str | os.PathLike[str]) -> Spec:
         return value
 
     base = data.get("base")
+    if not _good_name(data.get("name", path.stem)):
+        problems.append(Problem(f"a spec name is a word of at most 100 characters without '/' (it names the out directory), got {quote(data.get('name'))}", file=file, field="name"))
     spec = Spec(
         name=str(data.get("name", path.stem)),
         file=file,
@@ -180,6 +182,11 @@ def expand(
             raise GraphError([*problems, *exc.problems]) from None
         if not overridden(base, str(spec.base)):
             raise GraphError(problems)
+        if overrides:  # a value --set gave that the base refuses is one problem, not one per variant
+            try:
+                build_graph(base.copy(), registry)
+            except GraphError as exc:
+                raise GraphError([*problems, *exc.problems]) from None
         add("base", base.copy(), [])
         edits = list(spec.variants)
         for sweep in spec.sweeps:

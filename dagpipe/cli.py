@@ -6,7 +6,7 @@ exit statuses in one place: 0 success, 2 invalid graph/config/override/input,
 puts exactly one JSON object on stdout, an error included
 (``{"error": {"kind", "message", "file", "node", "field"}}``). Tracebacks
 only with ``--debug``. Output piped into a reader that stops early (``head``)
-ends the command quietly.
+ends the command quietly (status 141).
 """
 
 from __future__ import annotations
@@ -79,9 +79,10 @@ def _progress(quiet: bool):
 def cmd_run(args: argparse.Namespace) -> int:
     from .dataset import Frame, expand_frames
     from .runner import run
+    from .store import safe_component
 
     graph = _load(args)
-    out_dir = Path(args.out) if args.out else _out_root() / graph.name
+    out_dir = Path(args.out) if args.out else _out_root() / safe_component(graph.name)
     frames = expand_frames(graph)
     if frames is not None or args.executor != "local":
         return _run_frames(args, graph, frames or [Frame("", graph)], out_dir)
@@ -183,7 +184,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
         columns.insert(0, "graph")
     text, markdown = _table(rows, columns)
     if args.markdown:
-        write_text(Path(args.markdown), markdown + "\n")
+        _write_output(Path(args.markdown), markdown + "\n", "--markdown")
     if args.json:
         _emit_json({"rows": rows})
     else:
@@ -207,7 +208,7 @@ def cmd_ablate(args: argparse.Namespace) -> int:
     spec = load_spec(args.spec)
     # every variant is valid before anything runs
     variants = expand(spec, registry(), skip=args.skip or [], overrides=_overrides(args))
-    out = Path(args.out) if args.out else _out_root() / spec.name
+    out = Path(args.out) if args.out else _out_root() / safe_component(spec.name)
     store = open_store(args.cache)
     rows = []
     for variant in variants:
@@ -286,16 +287,25 @@ def cmd_show(args: argparse.Namespace) -> int:
         _emit_json(described)
         return 0
     if args.format == "png":
-        path = draw(graph, status, args.output or "graph.png")
+        path = _write_output(Path(args.output or "graph.png"), draw(graph, status), "--output")
         _err(f"wrote {path}")
         return 0
     text = render_text(graph, status, args.format)
     if args.output:
-        write_text(Path(args.output), text)
-        _err(f"wrote {args.output}")
+        _err(f"wrote {_write_output(Path(args.output), text, '--output')}")
     else:
         sys.stdout.write(text)
     return 0
+
+
+def _write_output(path: Path, data: bytes | str, option: str) -> Path:
+    """A file named on the command line, written atomically (a link there is replaced, not written through)."""
+    from .fileio import write_atomic
+
+    try:
+        return write_atomic(path, data.encode("utf-8") if isinstance(data, str) else data)
+    except OSError as exc:
+        raise InputError(f"cannot write it ({exc.strerror or exc})", field=option, file=str(path)) from None
 
 
 def cmd_plan(args: argparse.Namespace) -> int:
@@ -330,19 +340,24 @@ def cmd_validate(args: argparse.Namespace) -> int:
 
     overrides = _overrides(args)
     problems = []
+    checked = []
     for path in args.graphs:
         try:
             if is_spec(path):  # an ablation spec: every variant it expands into
                 variants = expand(load_spec(path), registry(), overrides=overrides)
+                checked.append({"file": path, "kind": "ablation spec", "variants": len(variants)})
                 _err(f"{path}: ok (ablation spec, {len(variants)} variants)")
                 continue
             graph = load_graph(path, overrides)
         except GraphError as exc:
             problems.extend(exc.problems)
             continue
+        checked.append({"file": path, "kind": "graph", "nodes": len(graph.nodes)})
         _err(f"{path}: ok ({len(graph.nodes)} nodes)")
     if problems:
         raise GraphError(problems)
+    if args.json:
+        _emit_json({"valid": checked})
     return 0
 
 
@@ -486,6 +501,10 @@ class _UsageError(Exception):
 
 
 class _Parser(argparse.ArgumentParser):
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("allow_abbrev", False)  # --js is not --json: an option is spelled out
+        super().__init__(*args, **kwargs)
+
     def error(self, message: str):  # noqa: D102 - argparse would print and exit here
         raise _UsageError(self, message)
 
@@ -571,9 +590,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS)
     p.set_defaults(func=cmd_report)
 
-    p = sub.add_parser("validate", help="Check graph files and report every problem.")
+    p = sub.add_parser("validate", help="Check graph files and ablation specs and report every problem.")
     p.add_argument("graphs", nargs="+", metavar="GRAPH")
     overrides(p, " in every graph")
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS)
     p.set_defaults(func=cmd_validate)
 
@@ -623,7 +643,8 @@ def _error_json(exc: BaseException) -> dict[str, Any]:
 
 
 def _quiet_broken_pipe() -> int:
-    """The reader of our output has gone (``dagpipe stages | head``): stop without a word.
+    """The reader of our output has gone (``dagpipe stages | head``): stop without a word, with the
+    status of a process SIGPIPE ended (141), since what the command was to do is not all done.
 
     What is still buffered for the closed pipe goes to /dev/null, so that
     the interpreter's final flush does not complain either.
@@ -636,7 +657,7 @@ def _quiet_broken_pipe() -> int:
             os.dup2(devnull, stream.fileno())
         except (OSError, ValueError):
             pass
-    return 0
+    return 128 + 13
 
 
 def main(argv: Sequence[str] | None = None) -> int:

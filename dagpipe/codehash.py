@@ -28,6 +28,8 @@ from typing import Any, Callable, Iterable
 
 import xxhash
 
+from .fileio import read_json
+
 __all__ = ["code_fingerprint", "CodeMemo"]
 
 _MEMO: dict[Any, str] = {}
@@ -157,7 +159,7 @@ class CodeMemo:
         name = "|".join([_SCHEME, *(f"{getattr(o, '__module__', '')}.{getattr(o, '__qualname__', o)}" for o in key)])
         memo = self._memo_dir / f"{xxhash.xxh3_128_hexdigest(name.encode())}.json"
         try:
-            record = json.loads(memo.read_text())
+            record = read_json(memo)
             if record["name"] == name and all(_file_stamp(f) == stamp for f, stamp in record["files"].items()):
                 _MEMO[key] = record["fingerprint"]
                 return record["fingerprint"]

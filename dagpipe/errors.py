@@ -22,14 +22,15 @@ def quote(value: Any) -> str:
     return _QUOTE.repr(value)
 
 
-def _cut(text: str, limit: int = 100) -> str:
+def shorten(text: str, limit: int = 100) -> str:
+    """``text`` as is, or cut short with its length said: a message never repeats an unbounded input."""
     return text if len(text) <= limit else f"{text[: limit - 20]}...({len(text)} characters)"
 
 
 def _located(message: str, sep: str, head: str | None, **where: str | None) -> str:
     """``message`` prefixed with where it happened: ``file: node 'x': field 'y': ...``."""
-    parts = [_cut(head)] if head else []
-    parts += [f"{label} '{_cut(value)}'" for label, value in where.items() if value]
+    parts = [shorten(head)] if head else []
+    parts += [f"{label} '{shorten(value)}'" for label, value in where.items() if value]
     return f"{sep.join(parts)}: {message}" if parts else message
 
 

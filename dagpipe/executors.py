@@ -312,6 +312,8 @@ class _DaskBackend:
 
 
 CLUSTER_START_ATTEMPTS = 3
+
+
 def _start_cluster(cluster_type: type, workers: int):
     """A LocalCluster of ``workers`` processes, everything it opens bound to loopback.
 

@@ -1,22 +1,57 @@
-"""Writing files that people read: atomically, and never through a link someone planted.
+"""Files dagpipe writes and reads back: atomically, bounded, and never through a link someone planted.
 
 :func:`write_atomic` writes a temporary file beside the target and renames
 it over the target: a reader sees the old file or the whole new one, and a
 symbolic link at the target is replaced, never followed. :func:`staged`
 writes a whole set of files that way (an out directory): into a staging
 directory first, moved into place only once every file is written.
+:func:`read_json` reads back what dagpipe wrote (records, memos, summaries)
+as a regular file of bounded size, refusing a link, device or FIFO in its
+place before reading anything.
 """
 
 from __future__ import annotations
 
+import errno
+import json
 import os
 import secrets
 import shutil
+import stat
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator
+from typing import Any, Iterator
 
-__all__ = ["staged", "write_atomic", "write_text"]
+__all__ = ["read_json", "staged", "write_atomic", "write_text"]
+
+MAX_JSON_BYTES = 64 << 20  # records and summaries are kilobytes; metrics of thousands of branches a few MB
+
+
+def read_json(path: Path, *, max_bytes: int = MAX_JSON_BYTES) -> Any:
+    """The JSON value in ``path``, a regular file of at most ``max_bytes``.
+
+    Raises FileNotFoundError when there is none, ValueError when something
+    else is in its place (a link, a device, a FIFO: opened without following
+    and without blocking), when it is larger, or when it is not JSON (nesting
+    too deep for the parser included).
+    """
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise ValueError(f"{path} is a symbolic link, not a file dagpipe wrote") from None
+        raise
+    with os.fdopen(fd, "rb") as stream:
+        info = os.fstat(stream.fileno())
+        if not stat.S_ISREG(info.st_mode):
+            raise ValueError(f"{path} is not a regular file (a device, FIFO or socket)")
+        if info.st_size > max_bytes:
+            raise ValueError(f"{path} has {info.st_size:,} bytes, more than the {max_bytes:,} expected")
+        data = stream.read(max_bytes + 1)
+    try:
+        return json.loads(data)
+    except RecursionError:
+        raise ValueError(f"{path} nests too deeply to be a file dagpipe wrote") from None
 
 
 def write_atomic(path: Path, data: bytes) -> Path:
@@ -43,19 +78,26 @@ def write_text(path: Path, text: str) -> Path:
 
 
 @contextmanager
-def staged(directory: Path) -> Iterator[Path]:
+def staged(directory: Path, *, last: tuple[str, ...] = ()) -> Iterator[Path]:
     """A staging directory inside ``directory`` whose files are moved into ``directory`` on success.
 
     Nothing in ``directory`` changes if the block raises (the staging
-    directory is removed); each file moves by a rename, which replaces a
-    link in ``directory`` rather than writing through it.
+    directory is removed), nor when a directory stands where a file is to
+    go: every target is checked before the first move. Each file moves by
+    a rename, which replaces a link in ``directory`` rather than writing
+    through it; the names in ``last`` (an index of the others) move last.
     """
     directory.mkdir(parents=True, exist_ok=True)
     stage = directory / f".dagpipe-staging.{os.getpid()}.{secrets.token_hex(4)}.partial"
     stage.mkdir()
     try:
         yield stage
-        for item in sorted(stage.iterdir()):
+        items = sorted(stage.iterdir(), key=lambda p: (p.name in last, p.name))
+        for item in items:
+            target = directory / item.name
+            if target.is_dir() and not target.is_symlink() and not item.is_dir():
+                raise IsADirectoryError(errno.EISDIR, "a directory stands where an output file goes", str(target))
+        for item in items:
             target = directory / item.name
             if target.is_dir() and not target.is_symlink() and item.is_dir():
                 shutil.rmtree(target)

@@ -64,6 +64,7 @@ class RawNode:
     inputs: dict[str, str] = field(default_factory=dict)
     file: str | None = None
     config_files: dict[str, str] = field(default_factory=dict)
+    stage_file: str | None = None  # the file (or --stage) that chose the stage, when not ``file``
 
     def copy(self) -> "RawNode":
         return copy.deepcopy(self)
@@ -201,12 +202,18 @@ class Graph:
         node another stage, as ``--stage`` does)."""
         from .loader import apply_overrides
 
+        _expect(overrides, Mapping, "with_set", "a mapping of 'node.field' to values")
+        if not all(isinstance(k, str) for k in overrides):
+            raise GraphError(Problem("the keys are 'node.field' strings", file="with_set"))
         return self._edited(lambda raw, stages: apply_overrides(raw, overrides, stages, source="with_set"), registry)
 
     def drop(self, *nodes: str, registry: Mapping[str, Stage] | None = None) -> "Graph":
         """The graph less ``nodes``, their consumers rewired to their inputs (as ``drop:`` in a file;
         compare :meth:`without`, which leaves out what needs them)."""
         from .loader import drop_node
+
+        for node_id in nodes:
+            _expect(node_id, str, "drop", "node ids, each a string")
 
         def edit(raw: RawGraph, stages: Mapping[str, Stage]) -> None:
             problems = [p for n in nodes for p in drop_node(raw, n, stages, file="drop")]
@@ -222,18 +229,25 @@ class Graph:
         *,
         after: str,
         config: Mapping[str, Any] | None = None,
+        inputs: Mapping[str, str] | None = None,
         registry: Mapping[str, Stage] | None = None,
     ) -> "Graph":
         """The graph with a new node of ``stage`` wired after ``after`` (as ``after:`` in a file): it
-        takes that node's output and that node's consumers take its output."""
+        takes that node's output and that node's consumers take its output. ``inputs`` wires its
+        other ports (``{"stereo": "stereo.pair"}``), as ``inputs:`` beside ``after:`` in a file."""
         from pathlib import Path
 
         from .loader import insert_after, set_config
 
+        for value, what in ((node_id, "node_id"), (stage, "stage"), (after, "after")):
+            _expect(value, str, "insert", f"{what} as a string")
+        _expect(config or {}, Mapping, "insert", "config as a mapping of field to value")
+        _expect(inputs or {}, Mapping, "insert", "inputs as a mapping of port to 'node' or 'node.output'")
+
         def edit(raw: RawGraph, stages: Mapping[str, Stage]) -> None:
             if node_id in raw.nodes:
                 raise GraphError(Problem("the graph already has a node of this id", file="insert", node=node_id))
-            raw.nodes[node_id] = RawNode(node_id, stage, file="insert")
+            raw.nodes[node_id] = RawNode(node_id, stage, inputs={str(k): v for k, v in (inputs or {}).items()}, file="insert")
             set_config(raw, node_id, config or {}, source="insert", base_dir=Path.cwd(), registry=stages)
             problems = insert_after(raw, node_id, after, stages, file="insert")
             if problems:
@@ -284,6 +298,11 @@ class Graph:
             for target in targets:
                 needed |= self.ancestors(target) | {target}
         return _topological([n for n in self.nodes if n in needed], {n: [r.node for r in self.nodes[n].inputs.values()] for n in needed})
+
+
+def _expect(value: Any, kind: type, where: str, what: str) -> None:
+    if not isinstance(value, kind):
+        raise GraphError(Problem(f"expected {what}, got {type(value).__name__} {quote(value)}", file=where))
 
 
 def _topological(names: list[str], parents: Mapping[str, list[str]]) -> list[str]:
@@ -351,6 +370,11 @@ def _config_problems(node: RawNode, stage: Stage, file: str | None, registry: Ma
                 if not hint and owners:
                     hint = f"; it is a field of stage {', '.join(repr(o) for o in owners)}: {_replace_hint(node.id, owners)}"
                 message = f"unknown field for stage '{stage.name}'{hint}"
+            elif not error["loc"]:  # a check across fields: the command line if it set one, else the one other source
+                others = sorted(set(node.config_files.values()) - {file})
+                command_line = [o for o in others if o.startswith("--")]
+                where = command_line[0] if command_line else others[0] if len(others) == 1 else file
+                message = error["msg"]
             else:
                 message = f"invalid value {quote(error.get('input'))}: {error['msg']}"
             problems.append(Problem(message, file=where, node=node.id, field=loc))
@@ -369,18 +393,21 @@ def build_graph(raw: RawGraph, registry: Mapping[str, Stage]) -> Graph:
     """Validate ``raw`` against ``registry``; raise :class:`GraphError` listing every problem."""
     problems: list[Problem] = []
     stages: dict[str, Stage] = {}
+    if not raw.nodes:
+        problems.append(Problem("the graph has no nodes: give 'nodes' (or 'extends' a graph file that has some)", file=raw.file, field="nodes"))
     for node in raw.nodes.values():
         file = node.file or raw.file
+        stage_file = node.stage_file or file  # also where a required field the stage needs was not given
         if not NODE_ID.match(node.id):
             problems.append(Problem("node ids must be identifiers (letters, digits, '_') of at most 64 characters", file=file, node=node.id))
         if node.stage is None:
             problems.append(Problem("no stage given", file=file, node=node.id, field="stage"))
         elif node.stage not in registry:
             hint = did_you_mean(node.stage, registry)
-            problems.append(Problem(f"unknown stage '{node.stage}'{hint}", file=file, node=node.id, field="stage"))
+            problems.append(Problem(f"unknown stage {quote(node.stage)}{hint}", file=stage_file, node=node.id, field="stage"))
         else:
             stages[node.id] = registry[node.stage]
-            problems += _config_problems(node, stages[node.id], file, registry)
+            problems += _config_problems(node, stages[node.id], stage_file, registry)
 
     edges: dict[str, dict[str, Ref]] = {}
     for node in raw.nodes.values():

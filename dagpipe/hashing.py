@@ -20,6 +20,7 @@ import numpy as np
 import xxhash
 
 from .data import Data, encode
+from .fileio import read_json
 
 __all__ = [
     "canonical_json",
@@ -116,7 +117,7 @@ class FileDigests:
         memo = self._memo_path(ident[0])
         if memo is not None:
             try:
-                record = json.loads(memo.read_text())
+                record = read_json(memo)
                 if [record["path"], record["size"], record["mtime_ns"]] == list(ident):
                     self._seen[ident] = record["digest"]
                     return record["digest"]

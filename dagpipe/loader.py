@@ -30,7 +30,7 @@ import os
 from pathlib import Path
 from typing import Any, Mapping
 
-from .errors import GraphError, Problem, quote
+from .errors import GraphError, Problem, quote, shorten
 from .yamlsafe import YamlProblem, safe_load
 from .graph import Graph, RawGraph, RawNode, Ref, build_graph, did_you_mean, outputs_of_type, parse_ref, resolve_output
 from .registry import registry as default_registry
@@ -167,7 +167,7 @@ def replace_stage(
     there is exactly one (otherwise validation names the candidates).
     """
     node = raw.nodes[node_id]
-    node.stage, node.config, node.config_files = stage_name, {}, {}
+    node.stage, node.config, node.config_files, node.stage_file = stage_name, {}, {}, source
     stage = registry.get(stage_name)
     if stage is None:
         return  # validation reports the unknown stage, with a did-you-mean
@@ -271,6 +271,10 @@ def insert_after(
     return []
 
 
+def _good_name(name: Any) -> bool:
+    return isinstance(name, (str, int)) and 0 < len(str(name)) <= 100 and not {"/", "\\", "\0"} & set(str(name)) and str(name) not in (".", "..")
+
+
 def _expect_mapping(value: Any, file: str, node: str | None, fieldname: str, problems: list[Problem]) -> dict[str, Any]:
     if value is None:
         return {}
@@ -310,15 +314,22 @@ def _compose(
     if extends is not None:
         if not isinstance(extends, str):
             raise GraphError(Problem("'extends' must be a file path", file=file, field="extends"))
-        base_path = (base_dir / extends).resolve()
-        if not base_path.is_file():
-            raise GraphError(Problem(f"'extends' file not found: {extends}", file=file, field="extends"))
+        try:
+            base_path = (base_dir / extends).resolve()
+            found = base_path.is_file()
+        except OSError as exc:  # a name too long for the file system, a loop of links...
+            raise GraphError(Problem(f"'extends' names no readable file ({exc.strerror}): {shorten(extends)}", file=file, field="extends")) from None
+        if not found:
+            raise GraphError(Problem(f"'extends' file not found: {shorten(extends)}", file=file, field="extends"))
         raw, problems_base = _load_raw(base_path, registry, chain)
         problems = problems_base + problems
     else:
         raw = RawGraph(name=stem)
     raw.file = file
     name = data.get("name", stem)
+    if not _good_name(name):
+        problems.append(Problem(f"a graph name is a word of at most 100 characters without '/' (it names the out directory), got {quote(name)}", file=file, field="name"))
+        name = stem
     raw.name = str(name)
     raw.description = str(data.get("description", raw.description if extends else "") or "")
 
@@ -420,7 +431,8 @@ def apply_overrides(raw: RawGraph, overrides: Mapping[str, Any], registry: Mappi
             if not isinstance(value, str) or not value:
                 problems.append(Problem(f"a stage name is expected, got {quote(value)}", file=source, node=node_id, field=STAGE_FIELD))
             elif value != raw.nodes[node_id].stage:
-                replace_stage(raw, node_id, value, registry, source=source, base_dir=Path.cwd())
+                chosen_by = "--stage" if source == COMMAND_LINE else source
+                replace_stage(raw, node_id, value, registry, source=chosen_by, base_dir=Path.cwd())
             continue
         head, *rest = path.split(".")
         if rest:
@@ -455,11 +467,11 @@ def _set_within(container: Any, parts: list[str], value: Any) -> Any:
     if isinstance(container, (list, tuple)):
         items = list(container)
         if not head.lstrip("-").isdigit() or not -len(items) <= int(head) < len(items):
-            raise IndexError(f"'{head}' is not an index of this list of {len(items)} items (0 to {len(items) - 1})")
+            raise IndexError(f"{quote(head)} is not an index of this list of {len(items)} items (0 to {len(items) - 1})")
         index = int(head)
         items[index] = _set_within(items[index], rest, value) if rest else value
         return items
-    raise TypeError(f"the field holds a {type(container).__name__}, which has no item '{head}': set the whole field")
+    raise TypeError(f"the field holds a {type(container).__name__}, which has no item {quote(head)}: set the whole field")
 
 
 def load_graph(
@@ -472,8 +484,8 @@ def load_graph(
     """Load, compose, override and validate a graph.
 
     ``source`` is a graph file's path, the graph as data (a mapping, as a
-    file would hold it) or its YAML text (a string with a line break or
-    that starts with ``{``); relative paths in data or text (``extends``,
+    file would hold it) or its YAML text (a string with a line break, that
+    starts with ``{``, or has ``": "`` and names no file); relative paths in data or text (``extends``,
     input files) are taken from ``base_dir``, the working directory by
     default. ``overrides`` maps ``"node.field"`` to a value, as ``--set``
     does (``"node.stage"`` to a stage name, as ``--stage`` does). Raises
@@ -489,7 +501,9 @@ def load_graph(
     try:
         graph = build_graph(raw, registry)
     except GraphError as exc:
-        problems += exc.problems
+        # a node whose 'after' failed is unwired: its missing inputs are that problem, not more
+        unwired = {p.node for p in problems if p.field == "after"}
+        problems += [p for p in exc.problems if not (p.node in unwired and (p.field or "").startswith("inputs."))]
     if problems:
         raise GraphError(problems)
     return graph
@@ -500,7 +514,7 @@ def _load_source(source: Any, registry: Mapping[str, Stage], base_dir: Path) -> 
         data, file = dict(source), "<graph data>"
         if not data:
             raise GraphError(Problem("the graph is empty: it needs 'nodes' (or 'extends')", file=file))
-    elif isinstance(source, str) and ("\n" in source or source.lstrip().startswith("{")):
+    elif isinstance(source, str) and ("\n" in source or source.lstrip().startswith("{") or (": " in source and not os.path.exists(source))):
         file = "<graph text>"
         data = _parse_yaml(source, file)
     elif isinstance(source, (str, os.PathLike)):

@@ -29,11 +29,18 @@ __all__ = ["Config", "FileRef", "Port", "Stage", "stage", "file_fields"]
 
 
 def _numeric(annotation: Any) -> bool:
-    """True for ``int``, ``float`` and unions of them with other types that are not ``bool``."""
+    """True for ``int``, ``float``, unions of them with other types that are not ``bool``, and lists
+    or tuples of such numbers."""
     if annotation in (int, float):
         return True
-    args = typing.get_args(annotation)
-    return typing.get_origin(annotation) in (typing.Union, types.UnionType) and bool not in args and any(a in (int, float) for a in args)
+    origin, args = typing.get_origin(annotation), typing.get_args(annotation)
+    if origin in (list, tuple):
+        return bool(args) and all(a is Ellipsis or _numeric(a) for a in args)
+    return origin in (typing.Union, types.UnionType) and bool not in args and any(_numeric(a) for a in args)
+
+
+def _has_boolean(value: Any) -> bool:
+    return isinstance(value, bool) or (isinstance(value, (list, tuple)) and any(isinstance(v, bool) for v in value))
 
 
 class Config(BaseModel):
@@ -49,7 +56,7 @@ class Config(BaseModel):
     @field_validator("*", mode="before")
     @classmethod
     def _no_booleans_for_numbers(cls, value: Any, info: ValidationInfo) -> Any:
-        if isinstance(value, bool) and _numeric(cls.model_fields[info.field_name].annotation):
+        if _has_boolean(value) and _numeric(cls.model_fields[info.field_name].annotation):
             raise ValueError(f"a number is expected, got {str(value).lower()}")
         return value
 

@@ -36,6 +36,7 @@ from typing import Any, Sequence
 
 from ._plotting import png_bytes, pyplot
 from .errors import CacheError, DagpipeError
+from .fileio import read_json
 from .store import safe_component
 
 __all__ = ["RunOutputs", "find_runs", "write_report", "format_cell"]
@@ -71,11 +72,11 @@ def _natural(text: str) -> list[Any]:
 
 def _read_run(path: Path, name: str) -> RunOutputs:
     try:
-        summary = json.loads((path / "run.json").read_text())
+        summary = read_json(path / "run.json")
     except (OSError, ValueError) as exc:
         raise DagpipeError(f"{path / 'run.json'}: not a readable run summary ({exc})") from None
     try:
-        index = json.loads((path / ".dagpipe-outputs.json").read_text())
+        index = read_json(path / ".dagpipe-outputs.json")
     except (OSError, ValueError):
         index = {}
     files = [
@@ -100,7 +101,7 @@ def find_runs(root: str | os.PathLike[str]) -> list[RunOutputs]:
     dirs = {p.name: p for p in root.iterdir() if p.is_dir() and (p / "run.json").is_file()}
     order = sorted(dirs, key=_natural)
     try:
-        listed = [v.get("dir") for v in json.loads((root / "ablation.json").read_text())["variants"]]
+        listed = [v.get("dir") for v in read_json(root / "ablation.json")["variants"]]
         order = [d for d in listed if d in dirs] + [d for d in order if d not in listed]
     except (OSError, ValueError, KeyError, TypeError, AttributeError):
         pass

@@ -327,7 +327,7 @@ def compute_entry(
     arguments = {port: inputs.get(port) for port in node.stage.inputs}
     start = time.perf_counter()
     try:
-        with _stage_warnings() as warnings:
+        with _stage_warnings() as warned:
             outputs = node.stage(node.config, **arguments)
     except InputError as exc:
         raise node.locate(exc, graph_file) from None
@@ -348,7 +348,7 @@ def compute_entry(
         "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "seconds": seconds,
         "host": platform.node(),
-        "warnings": warnings,
+        "warnings": warned,
     }
     start = time.perf_counter()
     info = store.put(parts.key, outputs, provenance)
@@ -375,8 +375,21 @@ def _show_warning(message, category, filename, lineno, file=None, line=None) -> 
     collector = _COLLECTING.get(threading.get_ident())
     if collector is None:
         _SHOWWARNING[0](message, category, filename, lineno, file, line)
-    else:
-        collector.messages.append(f"{category.__name__}: {message}")
+    elif (text := f"{category.__name__}: {message}") not in collector.messages:
+        collector.messages.append(text)
+
+
+def _reset_once_registries() -> None:
+    """Forget which warnings were shown, so that each stage computation warns as a first one would.
+
+    Python shows a warning once per code location and process; without
+    this, only the first of many entries computed in one process (an
+    ablation, a worker) would record it. The registries are cleared
+    whenever the filters change: a filter that matches nothing is added
+    and removed.
+    """
+    warnings.filterwarnings("ignore", message="\x00dagpipe: matches no warning")
+    warnings.filters.remove(warnings.filters[0])
 
 
 @contextmanager
@@ -392,17 +405,18 @@ def _stage_warnings():
     root = logging.getLogger()
     root.addHandler(collector)
     with _COLLECTING_LOCK:
-        if not _COLLECTING:
+        if not _COLLECTING and warnings.showwarning is not _show_warning:
             _SHOWWARNING[:] = [warnings.showwarning]
             warnings.showwarning = _show_warning
         _COLLECTING[collector.thread] = collector
+        _reset_once_registries()
     try:
         yield collector.messages
     finally:
         root.removeHandler(collector)
         with _COLLECTING_LOCK:
             del _COLLECTING[collector.thread]
-            if not _COLLECTING:
+            if not _COLLECTING and warnings.showwarning is _show_warning:
                 warnings.showwarning = _SHOWWARNING[0]
 
 
@@ -440,8 +454,14 @@ def _check_files(graph: Graph, order: list[str]) -> None:
         node = graph.nodes[node_id]
         for name in file_fields(type(node.config)):
             value = getattr(node.config, name)
-            if value not in (None, "") and not Path(value).exists():
-                raise InputError("file not found", field=name, file=str(value), node=node_id, graph=node.source_of(name) or graph.file)
+            if value in (None, ""):
+                continue
+            try:
+                os.stat(value)
+            except FileNotFoundError:
+                raise InputError("file not found", field=name, file=str(value), node=node_id, graph=node.source_of(name) or graph.file) from None
+            except OSError as exc:  # a name too long for the file system, a loop of links, no permission
+                raise InputError(f"cannot read it ({exc.strerror})", field=name, file=str(value), node=node_id, graph=node.source_of(name) or graph.file) from None
 
 
 def check_out_dir(out_dir: str | os.PathLike[str] | None, store: LocalZarrStore) -> None:
@@ -483,7 +503,7 @@ def _write_outputs(execution: _Execution, result: "RunResult", names: Iterable[s
             index = json.loads(index_path.read_text()) if index_path.is_file() and not index_path.is_symlink() else {}
         except (OSError, ValueError):
             index = {}
-        with staged(out_dir) as stage:
+        with staged(out_dir, last=(index_path.name, "run.json")) as stage:
             for node_id in names:
                 node = graph.nodes[node_id]
                 for port in node.stage.outputs:
@@ -500,7 +520,8 @@ def _write_outputs(execution: _Execution, result: "RunResult", names: Iterable[s
             (stage / index_path.name).write_text(json.dumps(index, indent=1))
             (stage / "run.json").write_text(json.dumps(result.as_json(), indent=1, allow_nan=True))
     except OSError as exc:
-        raise CacheError(f"cannot write the outputs: {exc.strerror or exc}", path=str(out_dir)) from None
+        where = f" ({exc.filename})" if exc.filename else ""
+        raise CacheError(f"cannot write the outputs, the out directory is as it was: {exc.strerror or exc}{where}", path=str(out_dir)) from None
 
 
 def run(

@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-import os
-from pathlib import Path
 from typing import Mapping
 
-from ._plotting import pyplot
+from ._plotting import png_bytes, pyplot
 from .graph import Graph
 
 __all__ = ["draw", "render_text"]
@@ -14,8 +12,8 @@ __all__ = ["draw", "render_text"]
 COLOURS = {"ran": "#4c9be8", "cached": "#6cc070", "would run": "#f0a030", "would run?": "#f5d08a"}
 
 
-def draw(graph: Graph, status: Mapping[str, str], path: str | os.PathLike[str]) -> Path:
-    """Write a PNG of ``graph`` with nodes coloured by ``status`` (see COLOURS)."""
+def draw(graph: Graph, status: Mapping[str, str]) -> bytes:
+    """A PNG of ``graph`` with nodes coloured by ``status`` (see COLOURS)."""
     import networkx as nx
 
     plt = pyplot()
@@ -38,11 +36,8 @@ def draw(graph: Graph, status: Mapping[str, str], path: str | os.PathLike[str]) 
     ax.legend(handles=[Patch(color=c, label=s) for s, c in COLOURS.items()], loc="lower right", fontsize=7, frameon=False)
     ax.set_title(f"{graph.name}", fontsize=10)
     ax.axis("off")
-    out = Path(path)
     fig.tight_layout()
-    fig.savefig(out, dpi=120)
-    plt.close(fig)
-    return out
+    return png_bytes(fig, dpi=120)
 
 
 def _label(graph: Graph, node_id: str) -> str:
@@ -50,12 +45,15 @@ def _label(graph: Graph, node_id: str) -> str:
     return node_id if stage == node_id else f"{node_id} ({stage})"
 
 
+def _dot(text: str) -> str:
+    return '"' + text.replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
 def render_text(graph: Graph, status: Mapping[str, str], format: str) -> str:
     """The DAG as Mermaid (``flowchart LR``) or Graphviz DOT text, nodes coloured by ``status``.
 
-    Node ids are identifiers (see :data:`dagpipe.graph.NODE_ID`), so they
-    serve as DOT ids as they are; Mermaid's get a prefix, since a node
-    called ``end`` would end its flowchart.
+    DOT ids are quoted (``node`` and ``edge`` are keywords there); Mermaid
+    ids get a prefix, since a node called ``end`` would end its flowchart.
     """
     order = graph.order()
     edges = [(ref.node, node_id, port) for node_id in order for port, ref in graph.nodes[node_id].inputs.items()]
@@ -71,8 +69,8 @@ def render_text(graph: Graph, status: Mapping[str, str], format: str) -> str:
                 lines.append(f"    class {','.join('n_' + n for n in members)} {styles[name]}")
         return "\n".join(lines) + "\n"
     if format == "dot":
-        lines = [f'digraph "{graph.name}" {{', "    rankdir=LR;", '    node [shape=box, style=filled, fillcolor="#dddddd"];']
-        lines += [f'    {n} [label="{_label(graph, n)}", fillcolor="{COLOURS.get(status.get(n, ""), "#dddddd")}"];' for n in order]
-        lines += [f'    {a} -> {b} [label="{port}"];' for a, b, port in edges]
+        lines = [f"digraph {_dot(graph.name)} {{", "    rankdir=LR;", '    node [shape=box, style=filled, fillcolor="#dddddd"];']
+        lines += [f'    {_dot(n)} [label={_dot(_label(graph, n))}, fillcolor="{COLOURS.get(status.get(n, ""), "#dddddd")}"];' for n in order]
+        lines += [f"    {_dot(a)} -> {_dot(b)} [label={_dot(port)}];" for a, b, port in edges]
         return "\n".join([*lines, "}"]) + "\n"
     raise ValueError(f"unknown format {format!r}: mermaid or dot")

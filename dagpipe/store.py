@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import dataclasses
 import errno
-import json
 import os
 import shutil
 import time
@@ -40,6 +39,7 @@ import numpy as np
 
 from .data import decode, encode
 from .errors import CacheError, DagpipeError
+from .fileio import read_json
 from .codehash import CodeMemo
 from .hashing import FileDigests, canonical_json, digest_arrays, is_digest
 
@@ -156,7 +156,7 @@ def safe_component(name: str) -> str:
 
 
 def _entry_size(path: Path) -> int:
-    if path.is_symlink():
+    if path.is_symlink() or path.parent.is_symlink():
         return 0
     return sum(p.lstat().st_size for p in path.rglob("*") if not p.is_symlink() and p.is_file())
 
@@ -211,19 +211,20 @@ class LocalZarrStore(Store):
         path = self._entry_path(key)
         if path.is_symlink():
             raise CorruptEntry(key, "the entry is a symbolic link, not a directory the cache wrote")
+        if path.parent.is_symlink():
+            raise CorruptEntry(key, f"its shard directory {path.parent.name} is a symbolic link, not a directory the cache wrote")
         try:
-            meta_stat = (path / "zarr.json").lstat()
-            if not S_ISREG(meta_stat.st_mode) or meta_stat.st_size > _MAX_METADATA_BYTES:
-                raise CorruptEntry(key, "its zarr.json is not a regular file of metadata (a link, device or huge file)")
-            text = (path / "zarr.json").read_text()
+            document = read_json(path / "zarr.json", max_bytes=_MAX_METADATA_BYTES)
         except FileNotFoundError:
             if path.is_dir():
                 raise CorruptEntry(key, "its zarr.json metadata is missing") from None
             return None
+        except ValueError as exc:
+            raise CorruptEntry(key, f"its zarr.json is not metadata the cache wrote ({exc})") from None
         except OSError as exc:
             raise CorruptEntry(key, f"metadata unreadable: {exc}") from None
         try:
-            meta = json.loads(text)["attributes"]["dagpipe"]
+            meta = document["attributes"]["dagpipe"]
             if meta["format"] != FORMAT:
                 raise CorruptEntry(key, f"it is in store format {meta['format']} of an older dagpipe; 'dagpipe cache gc' removes it")
             outputs, provenance, manifest = meta["outputs"], meta["provenance"], meta["files"]
@@ -231,7 +232,14 @@ class LocalZarrStore(Store):
                 raise ValueError("key mismatch")
         except (ValueError, KeyError, TypeError) as exc:
             raise CorruptEntry(key, f"broken metadata ({exc})") from None
-        total = len(text)
+        try:
+            total = (path / "zarr.json").lstat().st_size
+        except OSError as exc:
+            raise CorruptEntry(key, f"metadata unreadable: {exc}") from None
+        # a directory of the entry swapped for a link would be read through like the files in it
+        for folder in sorted({parent for rel in manifest for parent in Path(rel).parents if parent != Path(".")}):
+            if (path / folder).is_symlink():
+                raise CorruptEntry(key, f"directory {folder} is a symbolic link, not a directory the cache wrote", provenance)
         for rel, size in manifest.items():
             file = path / rel
             try:
@@ -334,6 +342,9 @@ class LocalZarrStore(Store):
 
     def discard(self, key: str) -> None:
         path = self._entry_path(key)
+        if path.parent.is_symlink():  # the link goes, never what it points to
+            _remove(path.parent)
+            return
         if not os.path.lexists(path):
             return
         trash = self.root / "tmp" / f"{key}.{os.getpid()}.{uuid.uuid4().hex[:8]}.discarded.partial"
@@ -351,8 +362,9 @@ class LocalZarrStore(Store):
         if not base.is_dir():
             return
         for shard in sorted(base.iterdir()):
-            if shard.is_symlink() or not shard.is_dir():
+            if not shard.is_dir():
                 continue
+            # a shard that is a link is listed (its entries reported corrupt), never read through
             for path in sorted(shard.iterdir()):
                 if not is_digest(path.name):
                     continue
@@ -392,7 +404,7 @@ class LocalZarrStore(Store):
             paths.append(self.root / "nodes" / _ANY_GRAPH / f"{node}.json")
         for path in paths:
             try:
-                return json.loads(path.read_text())
+                return read_json(path)
             except (OSError, ValueError):
                 continue
         return None

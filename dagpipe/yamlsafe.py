@@ -17,6 +17,7 @@ import yaml
 __all__ = ["MAX_VALUES", "YamlProblem", "safe_load"]
 
 MAX_VALUES = 1_000_000  # scalars and collections in the value as if every alias were written out
+MAX_CHARACTERS = 10_000_000  # characters of its scalars, likewise: one long string repeated is a bomb too
 MAX_DEPTH = 200
 
 
@@ -54,8 +55,9 @@ class _Loader(yaml.SafeLoader):
 
 
 def _check_size(root: yaml.Node) -> None:
-    """Refuse a document that expands beyond :data:`MAX_VALUES` values or nests beyond :data:`MAX_DEPTH`."""
-    sizes: dict[int, int] = {}
+    """Refuse a document that expands beyond :data:`MAX_VALUES` values or :data:`MAX_CHARACTERS`
+    characters, or nests beyond :data:`MAX_DEPTH`."""
+    sizes: dict[int, tuple[int, int]] = {}  # node -> (values, characters) once expanded
     # iterative post-order walk: shared (aliased) nodes are measured once, their size counted each time used
     stack: list[tuple[yaml.Node, int, bool]] = [(root, 1, False)]
     while stack:
@@ -69,14 +71,15 @@ def _check_size(root: yaml.Node) -> None:
             stack.append((node, depth, True))
             stack.extend((child, depth + 1, False) for child in children if id(child) not in sizes)
             continue
-        total = 1 + sum(sizes.get(id(child), 1) for child in children)
-        if total > MAX_VALUES:
+        values = 1 + sum(sizes.get(id(child), (1, 0))[0] for child in children)
+        characters = sum(sizes.get(id(child), (1, 0))[1] for child in children) if children else len(str(node.value))
+        if values > MAX_VALUES or characters > MAX_CHARACTERS:
             raise YamlProblem(
-                f"the value expands to more than {MAX_VALUES:,} values through YAML aliases (&anchor/*alias); "
-                "write it out instead",
+                f"the value expands to more than {MAX_VALUES:,} values or {MAX_CHARACTERS:,} characters through "
+                "YAML aliases (&anchor/*alias); write it out instead",
                 _line(node),
             )
-        sizes[id(node)] = total
+        sizes[id(node)] = (values, characters)
 
 
 def _children(node: yaml.Node) -> list[yaml.Node]:

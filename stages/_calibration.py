@@ -24,7 +24,7 @@ import numpy as np
 from dagpipe.errors import InputError
 from dagpipe.yamlsafe import YamlProblem, safe_load
 
-from ._files import check_readable_file
+from ._files import SMALL_FILE_BYTES, check_readable_file
 
 __all__ = ["CALIBRATION_KEYS", "check_calibration", "fit_calibration", "read_calibration", "scale_calibration"]
 
@@ -236,7 +236,7 @@ def read_calibration(path: str | os.PathLike[str]) -> dict[str, float]:
        autonomous driving? The KITTI vision benchmark suite", CVPR 2012.
     """
     path = Path(path)
-    check_readable_file(path, field=None, what="calibration")
+    check_readable_file(path, field=None, what="calibration", max_bytes=SMALL_FILE_BYTES)
     try:
         text = path.read_text(encoding="utf-8")
     except UnicodeDecodeError:

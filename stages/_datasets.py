@@ -25,6 +25,8 @@ from pathlib import Path
 
 from dagpipe.errors import InputError
 
+from ._files import SMALL_FILE_BYTES, check_readable_file
+
 __all__ = ["DatasetFrame", "dataset_frames", "dataset_pairs"]
 
 _MIDDLEBURY_TRUTH = ("disp0.pfm", "disp0GT.pfm")
@@ -156,6 +158,7 @@ def dataset_pairs(dataset: str | os.PathLike[str], left_pattern: str, right_patt
 
 
 def _listed_pairs(path: Path) -> list[tuple[str, Path, Path]]:
+    check_readable_file(path, field="dataset", what="list", max_bytes=SMALL_FILE_BYTES)
     try:
         text = path.read_text()
     except (OSError, UnicodeDecodeError) as exc:

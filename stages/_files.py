@@ -15,6 +15,9 @@ from dagpipe.fileio import write_atomic
 __all__ = ["check_readable_file", "write_atomic", "write_npz"]
 
 
+SMALL_FILE_BYTES = 16 << 20  # calibration, score and list files are text of a few kB
+
+
 def check_readable_file(path: Path, *, field: str | None, what: str, max_bytes: int | None = None) -> None:
     """Raise InputError unless ``path`` is an existing, readable regular file (of at most ``max_bytes``).
 

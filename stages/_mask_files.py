@@ -53,7 +53,7 @@ from pycocotools import mask as coco_mask
 
 from dagpipe.errors import InputError
 
-from ._files import check_readable_file, write_atomic
+from ._files import SMALL_FILE_BYTES, check_readable_file, write_atomic
 from ._stereo_io import _check_int
 
 __all__ = ["read_masks", "write_coco_rle", "write_label_png"]
@@ -358,8 +358,9 @@ def _read_png(path: Path, default_score: float, ignore_labels: tuple[int, ...]) 
     masks = labels[None] == values[:, None, None]
     ids = _checked_ids(values, len(values), file=path, field="labels")
     sidecar = path.with_suffix(".scores.json")
-    if not sidecar.exists():
+    if not os.path.lexists(sidecar):
         return masks, [default_score] * len(values), ids, labels.shape
+    check_readable_file(sidecar, field=None, what="scores", max_bytes=SMALL_FILE_BYTES)
     try:
         scores = json.loads(sidecar.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError):

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import os
+import threading
 from pathlib import Path
 from typing import Literal
 
@@ -276,21 +277,24 @@ def disparity_warnings(
 
 
 MAX_IMAGE_PIXELS = 200_000_000  # a 14k x 14k image; a larger header is a bomb, not a photograph
+_PILLOW_LIMIT = threading.Lock()
 
 
 def _check_image_size(path: Path, *, field: str) -> None:
     """Refuse an image whose header declares more than :data:`MAX_IMAGE_PIXELS` pixels, before decoding it."""
     from PIL import Image, UnidentifiedImageError
 
-    # the limit is ours, checked below; Pillow's (a warning, then an error at twice it) is lifted for the header only
-    pillow_limit, Image.MAX_IMAGE_PIXELS = Image.MAX_IMAGE_PIXELS, None
-    try:
-        with Image.open(path) as image:
-            width, height = image.size
-    except (UnidentifiedImageError, OSError, ValueError, SyntaxError):
-        return  # not a format Pillow reads the header of: OpenCV's own limit applies
-    finally:
-        Image.MAX_IMAGE_PIXELS = pillow_limit
+    # the limit is ours, checked below; Pillow's (a warning, then an error at twice it) is lifted while the
+    # header is read, under a lock so that two readers do not leave it lifted
+    with _PILLOW_LIMIT:
+        pillow_limit, Image.MAX_IMAGE_PIXELS = Image.MAX_IMAGE_PIXELS, None
+        try:
+            with Image.open(path) as image:
+                width, height = image.size
+        except (UnidentifiedImageError, OSError, ValueError, SyntaxError):
+            return  # not a format Pillow reads the header of: OpenCV's own limit applies
+        finally:
+            Image.MAX_IMAGE_PIXELS = pillow_limit
     if width * height > MAX_IMAGE_PIXELS:
         raise InputError(
             f"the image is {width}x{height} px, more than the {MAX_IMAGE_PIXELS:,} pixels an input image may have.",

@@ -25,6 +25,9 @@ from .types import Disparity, StereoPair
 log = logging.getLogger(__name__)
 
 
+_C_INT = 2**31 - 1  # OpenCV takes these as C ints
+
+
 class SgbmConfig(Config):
     min_disparity: int = Field(0, ge=-1024, le=1024, description="smallest disparity searched (px)")
     num_disparities: int | Literal["auto"] = Field(
@@ -34,13 +37,13 @@ class SgbmConfig(Config):
     )
     block_size: int = Field(5, ge=1, le=51, description="odd matching window side (px)")
     mode: Literal["sgbm", "hh", "sgbm_3way", "hh4"] = Field("sgbm_3way", description="OpenCV SGBM variant")
-    p1: int | None = Field(None, ge=0, description="penalty for disparity changes of 1 (default 8*c*b^2)")
-    p2: int | None = Field(None, ge=0, description="penalty for larger changes (default 32*c*b^2)")
-    disp12_max_diff: int = Field(1, description="left-right check tolerance (px); <= 0 disables")
+    p1: int | None = Field(None, ge=0, le=_C_INT, description="penalty for disparity changes of 1 (default 8*c*b^2)")
+    p2: int | None = Field(None, ge=0, le=_C_INT, description="penalty for larger changes (default 32*c*b^2)")
+    disp12_max_diff: int = Field(1, ge=-1, le=4096, description="left-right check tolerance (px); <= 0 disables")
     pre_filter_cap: int = Field(63, ge=1, le=63)
     uniqueness_ratio: int = Field(10, ge=0, le=100, description="margin (%) the best cost must win by")
-    speckle_window_size: int = Field(100, ge=0, description="largest speckle region invalidated; 0 disables")
-    speckle_range: int = Field(2, ge=0, description="disparity variation within a speckle region")
+    speckle_window_size: int = Field(100, ge=0, le=100_000_000, description="largest speckle region invalidated (px); 0 disables")
+    speckle_range: int = Field(2, ge=0, le=4096, description="disparity variation within a speckle region")
     downscale: Literal[1, 2, 4] = Field(1, description="match at 1/downscale resolution, disparity rescaled")
 
     @model_validator(mode="after")
@@ -51,6 +54,9 @@ class SgbmConfig(Config):
             raise ValueError(f"num_disparities must be 'auto' or a multiple of 16 in [16, 2048], got {self.num_disparities}")
         if self.p1 is not None and self.p2 is not None and self.p1 >= self.p2:
             raise ValueError(f"p1 must be smaller than p2, got p1={self.p1}, p2={self.p2}")
+        if self.p1 is not None and self.p2 is None and self.p1 >= 32 * self.block_size**2:
+            # the default p2 is 32*c*b^2: for a grey image (c = 1) it would not exceed this p1
+            raise ValueError(f"p1={self.p1} is not below the default p2 (32*c*block_size^2); set p2 above p1 too")
         return self
 
 

@@ -467,6 +467,12 @@ HOSTILE = {
     "boolean for a number": (_args("--set", "figures.bins=true"), 2, ["--set", "field 'bins'", "a number is expected, got true"]),
     "--cache is a regular file": (lambda f: ["run", str(f / "graph.yaml"), "--cache", str(f / "left.png")], 2, ["field 'cache'", "left.png"]),
     "--out is the root directory": (_args("--out", "/"), 2, ["field 'out'", "root"]),
+    "a long string repeated by aliases": (_write("bomb.yaml", "extends: graph.yaml\ndescription: [&s " + "x" * 400_000 + ", " + ", ".join(["*s"] * 100) + "]\n"), 2, ["bomb.yaml", "10,000,000 characters"]),
+    "a graph with no nodes": (_write("none.yaml", "name: none\nnodes:\n"), 2, ["none.yaml", "the graph has no nodes"]),
+    "a graph name that is a path": (_write("escape.yaml", "extends: graph.yaml\nname: ../../escaped\n"), 2, ["escape.yaml", "field 'name'", "without '/'"]),
+    "a file path too long for the file system": (_args("--set", f"stereo.left=/tmp/{'a' * 300}"), 2, ["--set", "field 'left'", "File name too long"]),
+    "p1 above the default p2": (_args("--set", "disparity.p1=99999"), 2, ["--set", "node 'disparity'", "set p2 above p1"]),
+    "a number OpenCV cannot take": (_args("--set", "disparity.speckle_window_size=99999999999"), 2, ["--set", "field 'speckle_window_size'"]),
 }
 
 
@@ -503,6 +509,7 @@ class TestHostileInput:
     def test_validate_catches_what_a_stage_would_reject(self, capsys):
         """Values the schema took and the stage then refused (exit 1 after the work) now fail validation."""
         cases = {
+            "stereo.stage=nostage": "--stage: node 'stereo': field 'stage': unknown stage 'nostage'",
             "mad_global.tau_mad=1e400": "finite",
             "guided_filter.weights=[.nan, 0.3, 0.15, 0.15]": "finite",
             "guided_filter.weights=[-1, 1, 1, 1]": "non-negative",
@@ -510,11 +517,12 @@ class TestHostileInput:
             "mad_global.max_rounds=true": "a number is expected, got true",
             "stereo.supersample=2": "odd window",
             "stereo.scale.x=1": "set the whole field",
+            "guided_filter.weights=[true, true, false, false]": "a number is expected",
         }
         for setting, message in cases.items():
             assert main(["validate", str(V6), "--set", setting]) == 2, setting
             err = capsys.readouterr().err
-            assert message in err and "--set" in err, (setting, err)
+            assert message in err and ("--set" in err or "--stage" in err), (setting, err)
             assert "graphs/v6.yaml" not in err and "v1.yaml" not in err, "the value came from --set, not the graph file"
         assert main(["validate", str(V6), "--set", "guided_filter.weights.0=0.5"]) == 0  # a list item can be set
         graph = dagpipe.load_graph(V6, {"guided_filter.weights.0": 0.5})
@@ -528,8 +536,30 @@ class TestHostileInput:
         assert main(["validate", str(child)]) == 2
         err = capsys.readouterr().err
         problems = [line for line in err.splitlines() if line.startswith("  - ")]
-        assert problems and all("child.yaml" in line for line in problems), err
+        assert len(problems) == 1 and "child.yaml" in problems[0], err  # its unwired ports are that problem, not more
         assert "'after' names an unknown node" in err and "base.yaml" not in err
+
+    def test_an_override_an_ablation_base_refuses_is_one_problem(self, capsys):
+        assert main(["validate", str(ROOT / "graphs" / "ablation_v6.yaml"), "--set", "adaptive_bilateral.alpha_d=-1"]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("error: 1 problem:") and "--set: node 'adaptive_bilateral': field 'alpha_d'" in err, err
+
+    def test_command_line_files_that_cannot_be_written(self, warm, tmp_path):
+        inputs, cache = warm
+        victim = tmp_path / "victim.png"
+        victim.write_text("precious")
+        (tmp_path / "graph.png").symlink_to(victim)
+        cases = [
+            (["show", str(inputs / "graph.yaml"), "-o", str(tmp_path / "no" / "such" / "g.png")], "field '--output'"),
+            (["show", str(inputs / "graph.yaml"), "--format", "dot", "-o", str(tmp_path)], "field '--output'"),
+            (["compare", str(inputs / "graph.yaml"), "--markdown", str(tmp_path)], "field '--markdown'"),
+        ]
+        for args, message in cases:
+            proc = dagpipe_cli(*args, "--cache", str(cache))
+            assert proc.returncode == 2 and message in proc.stderr and "internal error" not in proc.stderr, proc.stderr
+        proc = dagpipe_cli("show", str(inputs / "graph.yaml"), "--cache", str(cache), "-o", str(tmp_path / "graph.png"))
+        assert proc.returncode == 0, proc.stderr
+        assert victim.read_text() == "precious" and not (tmp_path / "graph.png").is_symlink()
 
 
 
@@ -555,6 +585,53 @@ class TestHostileCache:
         assert not os.path.lexists(entry)  # discarded: the link, not /dev/zero
         again = dagpipe.run(dagpipe.load_graph(toy, small), cache=cache)
         assert again.status["make"] == "ran"
+
+    @pytest.mark.parametrize("where", ["run record", "file digest memo", "code memo", "entry metadata"])
+    @pytest.mark.parametrize("what", ["FIFO", "link to /dev/zero", "deep JSON"])
+    def test_files_the_cache_reads_back_are_bounded(self, toy, tmp_path, where, what):
+        cache = tmp_path / "cache"
+        assert dagpipe_cli("run", str(toy), "--cache", str(cache), "-q").returncode == 0  # a fresh process writes the memos
+        keys = dagpipe.run(dagpipe.load_graph(toy), cache=cache).keys
+        target = {
+            "run record": lambda: cache / "nodes" / "toy" / "scale.json",
+            "file digest memo": lambda: next((cache / "files").glob("*.json"), cache / "files" / "0.json"),
+            "code memo": lambda: next((cache / "code").glob("*.json")),
+            "entry metadata": lambda: dagpipe.open_store(cache).lookup(keys["scale"]).path / "zarr.json",
+        }[where]()
+        target.parent.mkdir(parents=True, exist_ok=True)
+        target.unlink(missing_ok=True)
+        if what == "FIFO":
+            os.mkfifo(target)
+        elif what == "link to /dev/zero":
+            target.symlink_to("/dev/zero")
+        else:
+            target.write_text("[" * 100_000 + "]" * 100_000)
+        for args in (["plan", str(toy)], ["run", str(toy), "--set", "clip.limit=1.5", "-q"], ["cache", "verify", "--keep"]):
+            proc = dagpipe_cli(*args, "--cache", str(cache), timeout=90)
+            assert proc.returncode in (0, 1) and "internal error" not in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
+            assert proc.returncode == 0 or (args[0] == "cache" and where == "entry metadata"), proc.stderr
+
+    def test_links_above_the_files_of_an_entry_are_not_followed(self, toy, tmp_path):
+        cache = tmp_path / "cache"
+        keys = dagpipe.run(dagpipe.load_graph(toy), cache=cache).keys
+        store = dagpipe.open_store(cache)
+        entry = store.lookup(keys["make"]).path
+        # a directory inside the entry swapped for a link to a copy of itself
+        elsewhere = tmp_path / "copy_of_numbers"
+        shutil.move(entry / "numbers", elsewhere)
+        (entry / "numbers").symlink_to(elsewhere, target_is_directory=True)
+        assert "symbolic link" in store.verify(keys["make"])
+        # a whole shard swapped for a link
+        shard = store.lookup(keys["scale"]).path.parent
+        moved = tmp_path / "shard"
+        shutil.move(shard, moved)
+        shard.symlink_to(moved, target_is_directory=True)
+        proc = dagpipe_cli("cache", "verify", "--cache", str(cache), "--json")
+        found = {b["key"]: b["problem"] for b in json.loads(proc.stdout)["corrupt"]}
+        assert proc.returncode == 1 and keys["scale"] in found and "shard" in found[keys["scale"]], proc.stdout
+        assert not os.path.lexists(shard) and any(moved.iterdir())  # the link went, not what it pointed to
+        again = dagpipe.run(dagpipe.load_graph(toy), cache=cache)
+        assert again.status["make"] == "ran" and again.status["scale"] == "ran"
 
     def test_an_entry_that_is_a_link_is_reported_and_only_the_link_removed(self, toy, tmp_path):
         cache = tmp_path / "cache"
@@ -616,6 +693,25 @@ class TestHostileCache:
         _, err = proc.communicate(timeout=120)
         assert proc.returncode == 1 and "cannot write the outputs" in err and "Traceback" not in err, err
         assert {p.name: p.read_bytes() for p in out.iterdir()} == before  # as it was: no half-written out dir
+
+    def test_a_directory_in_the_way_of_an_output_leaves_the_out_dir_as_it_was(self, toy, tmp_path):
+        cache, out = tmp_path / "cache", tmp_path / "out"
+        toy = tmp_path / "exports.yaml"
+        toy.write_text(TOY + "outputs: [make, summary]\n")
+        assert main(["run", str(toy), "--cache", str(cache), "--out", str(out), "-q"]) == 0
+        (out / "make.npz").unlink()
+        (out / "make.npz").mkdir()
+        before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+        proc = cli("run", str(toy), "--cache", str(cache), "--out", str(out), "-q", "--set", "make.seed=9")
+        _, err = proc.communicate(timeout=120)
+        assert proc.returncode == 1 and "make.npz" in err and "as it was" in err, err
+        assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
+        (out / "make.npz").rmdir()
+        assert main(["run", str(toy), "--cache", str(cache), "--out", str(out), "-q", "--set", "make.seed=9"]) == 0
+        fresh = tmp_path / "fresh"
+        assert main(["run", str(toy), "--cache", str(cache), "--out", str(fresh), "-q", "--set", "make.seed=9"]) == 0
+        exported = {p.name: p.read_bytes() for p in out.iterdir() if p.name != "run.json"}  # run.json names its out dir
+        assert exported == {p.name: p.read_bytes() for p in fresh.iterdir() if p.name != "run.json"}
 
 
 class TestEmptyBranches:

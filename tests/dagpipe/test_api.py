@@ -77,6 +77,24 @@ class TestEditing:
         with pytest.raises(GraphError, match="already has a node"):
             graph.insert("scale", "toy_clip", after="make")
 
+    def test_insert_wires_other_inputs_and_wrong_types_are_clear(self):
+        graph = dagpipe.load_graph(DATA)
+        added = graph.insert("both", "toy_add", after="scale", inputs={"b": "make"})
+        assert {p: str(r) for p, r in added.nodes["both"].inputs.items()} == {"b": "make.numbers", "a": "scale.numbers"}
+        for call, message in [
+            (lambda: graph.drop(["scale"]), "expected node ids, each a string, got list"),
+            (lambda: graph.with_set("scale.factor=2"), "expected a mapping"),
+            (lambda: graph.with_set({1: 2}), "'node.field' strings"),
+            (lambda: graph.insert("x", "toy_clip", after="scale", config=5), "config as a mapping"),
+        ]:
+            with pytest.raises(GraphError, match=message):
+                call()
+
+    def test_one_line_yaml_text(self):
+        assert dagpipe.load_graph("{name: one, nodes: {make: {stage: toy_make}}}").name == "one"
+        with pytest.raises(GraphError, match="<graph text>: field 'extends': 'extends' file not found"):
+            dagpipe.load_graph("extends: no_such_base.yaml")
+
     def test_without_then_edit_keeps_the_nodes_out(self):
         graph = dagpipe.load_graph(DATA).without(["summary"]).with_set({"scale.factor": 2})
         assert list(graph.nodes) == ["make", "scale"]

@@ -67,7 +67,7 @@ def test_a_reader_that_stops_early_ends_the_command_quietly():
     proc = cli("stages")
     proc.stdout.close()  # as `dagpipe stages | head -0` does, before anything is written
     _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 0 and err == "", err
+    assert proc.returncode == 141 and err == "", err  # as a process SIGPIPE ended: not all was written
 
 
 class TestShow:
@@ -79,7 +79,7 @@ class TestShow:
         assert scale["stage"] == "toy_scale" and scale["inputs"] == {"numbers": "make.numbers"} and scale["config"]["factor"] == 3
         assert {n["status"] for n in shown["nodes"]} == {"would run", "would run?"}
 
-    @pytest.mark.parametrize("format, first, edge", [("mermaid", "flowchart LR", "n_make -->|numbers| n_scale"), ("dot", 'digraph "chain" {', "make -> scale")])
+    @pytest.mark.parametrize("format, first, edge", [("mermaid", "flowchart LR", "n_make -->|numbers| n_scale"), ("dot", 'digraph "chain" {', '"make" -> "scale"')])
     def test_text_goes_to_stdout(self, chain, tmp_path, capsys, format, first, edge, monkeypatch):
         monkeypatch.chdir(tmp_path)
         dagpipe.run(dagpipe.load_graph(chain), cache=tmp_path / "c")
@@ -88,6 +88,13 @@ class TestShow:
         assert text.splitlines()[0] == first and edge in text
         assert "#4c9be8" in text  # coloured: every node ran in the last run
         assert not (tmp_path / "graph.png").exists()
+
+
+def test_options_are_spelled_out(chain, capsys):
+    assert main(["validate", str(chain), "--js"]) == 2  # not taken for --json
+    assert "unrecognized arguments: --js" in capsys.readouterr().err
+    assert main(["validate", str(chain), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out) == {"valid": [{"file": str(chain), "kind": "graph", "nodes": 4}]}
 
 
 def test_validate_takes_the_readme_glob(capsys):

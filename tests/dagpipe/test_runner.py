@@ -140,6 +140,10 @@ class TestStageWarnings:
         assert warnings.showwarning is not None and warnings.showwarning.__module__ == "warnings"  # put back
         result = dagpipe.run(dagpipe.load_graph(graph), cache=cache_dir)
         assert result.warnings == {"warn": ("UserWarning: from a library (8 numbers)",)}
+        # Python shows a warning once per place and process: each entry computed here must still record it
+        for seed in (1, 2, 3):
+            again = dagpipe.run(dagpipe.load_graph(graph, {"make.seed": seed}), cache=cache_dir)
+            assert again.status["warn"] == "ran" and again.warnings == {"warn": ("UserWarning: from a library (8 numbers)",)}
 
     def test_strict_makes_a_warning_an_error(self, tmp_path, cache_dir, capsys):
         graph = write(tmp_path / "g.yaml", self.GRAPH)
