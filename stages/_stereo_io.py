@@ -104,10 +104,20 @@ def read_image(
     path = Path(path)
     check_readable_file(path, field=field, what="image")
     _check_image_size(path, field=field)
+    # OpenCV logs its decoder's complaints to stderr itself; the InputError below says what went wrong
+    level = cv2.utils.logging.getLogLevel()
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
     try:
         image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     except cv2.error as exc:
-        raise InputError(f"OpenCV cannot decode the image ({str(exc).strip().splitlines()[-1][:120]}).", field=field, file=str(path)) from None
+        text = str(exc)
+        if "Insufficient memory" in text or "allocate" in text:
+            reason = f"it declares more pixels than memory holds, more than the {MAX_IMAGE_PIXELS:,} an input image may have"
+        else:
+            reason = text.strip().splitlines()[-1][:120]
+        raise InputError(f"OpenCV cannot decode the image: {reason}.", field=field, file=str(path)) from None
+    finally:
+        cv2.utils.logging.setLogLevel(level)
     if image is None:
         raise InputError(
             "the file is not an image OpenCV can decode (PNG, JPEG, TIFF, BMP, ...); "

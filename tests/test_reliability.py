@@ -468,6 +468,7 @@ HOSTILE = {
     "--cache is a regular file": (lambda f: ["run", str(f / "graph.yaml"), "--cache", str(f / "left.png")], 2, ["field 'cache'", "left.png"]),
     "--out is the root directory": (_args("--out", "/"), 2, ["field 'out'", "root"]),
     "a long string repeated by aliases": (_write("bomb.yaml", "extends: graph.yaml\ndescription: [&s " + "x" * 400_000 + ", " + ", ".join(["*s"] * 100) + "]\n"), 2, ["bomb.yaml", "10,000,000 characters"]),
+    "a 30000x30000 Radiance header": (_special("left.png", lambda p: p.write_bytes(b"#?RADIANCE\nFORMAT=32-bit_rle_rgbe\n\n-Y 30000 +X 30000\n" + bytes(64))), 2, ["field 'left'", "cannot decode"]),
     "a graph with no nodes": (_write("none.yaml", "name: none\nnodes:\n"), 2, ["none.yaml", "the graph has no nodes"]),
     "a graph name that is a path": (_write("escape.yaml", "extends: graph.yaml\nname: ../../escaped\n"), 2, ["escape.yaml", "field 'name'", "without '/'"]),
     "a file path too long for the file system": (_args("--set", f"stereo.left=/tmp/{'a' * 300}"), 2, ["--set", "field 'left'", "File name too long"]),
@@ -491,7 +492,7 @@ class TestHostileInput:
             args += ["--out", str(tmp_path / "out")]
         proc = dagpipe_cli(*args, "-q")
         assert proc.returncode == code, proc.stderr
-        assert "Traceback" not in proc.stderr and "internal error" not in proc.stderr
+        assert "Traceback" not in proc.stderr and "internal error" not in proc.stderr and "[ERROR" not in proc.stderr
         for text in expected:
             assert text in proc.stderr, f"{text!r} not in {proc.stderr!r}"
         assert len(proc.stderr) < 4000, "a message quotes what was given, never an expansion of it"
