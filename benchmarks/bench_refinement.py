@@ -157,19 +157,20 @@ def run_chain(
         times[name] = (time.perf_counter() - start, time.process_time() - cpu)
         return out
 
-    m = timed("score_filter", segment.score_filter, segment.ScoreFilterConfig(threshold=0.7), masks)
-    m = timed("skeleton_erode", refine.skeleton_erode, refine.SkeletonErodeConfig(radius=15), m)
+    kept = timed("score_filter", segment.score_filter, segment.ScoreFilterConfig(threshold=0.7), masks)
+    m = timed("skeleton_erode", refine.skeleton_erode, refine.SkeletonErodeConfig(radius=15), kept)
     m = timed(
         "color_validate",
         refine.color_validate,
         refine.ColorValidateConfig(core_radius=25, tau_m=3.5, eps=0.001),
         m,
         stereo,
+        kept,
     )
     m = timed("component_clean", refine.component_clean, refine.ComponentCleanConfig(min_fraction=0.01), m)
     m = timed("overlap_resolve", refine.overlap_resolve, refine.ColorModelConfig(), m, stereo)
-    b = timed("branch_depth", branch_depth, BranchDepthConfig(), depth, m)
-    b = timed("mad_global", denoise.mad_global, denoise.MadGlobalConfig(tau_mad=3.5, max_rounds=3), b)
+    entering = timed("branch_depth", branch_depth, BranchDepthConfig(), depth, m)
+    b = timed("mad_global", denoise.mad_global, denoise.MadGlobalConfig(tau_mad=3.5, max_rounds=3), entering)
     b = timed(
         "spatial_consensus",
         denoise.spatial_consensus,
@@ -189,6 +190,7 @@ def run_chain(
         denoise.adaptive_bilateral,
         denoise.AdaptiveBilateralConfig(alpha_d=1.5, sigma_s=7.0),
         b,
+        entering,
     )
     return times
 

@@ -12,8 +12,13 @@ A spec file (YAML, data only)::
       - {replace: {disparity: {stage: defom, config: {encoder: vits}}}}
     sweeps:                        # each a grid over its parameters
       - {mad_global.tau_mad: [2.5, 3.0, 3.5, 4.0]}
+    across:                        # every variant above once per edit: NAME+EDIT
+      - {name: sgbm}               # no change
+      - {name: defom, replace: {disparity: {stage: defom}}}
 
-The base itself is the first variant (``base``). Every variant is built and
+The base itself is the first variant (``base``). ``across`` edits have
+the keys of a variant and a name each; they multiply, so V1–V6 × two
+front ends is six included graphs and two ``across`` edits. Every variant is built and
 validated before anything runs; then they run one after another through one
 cache, so every distinct stage computation runs once across all of them.
 """
@@ -33,7 +38,7 @@ from .primitives import Stage
 
 __all__ = ["Variant", "expand", "load_spec"]
 
-SPEC_KEYS = ("name", "base", "include", "variants", "sweeps", "description", "skip")
+SPEC_KEYS = ("name", "base", "include", "variants", "sweeps", "across", "description", "skip")
 VARIANT_KEYS = ("name", "drop", "set", "replace")
 
 
@@ -53,13 +58,14 @@ class Spec:
     variants: list[dict[str, Any]] = field(default_factory=list)
     sweeps: list[dict[str, list[Any]]] = field(default_factory=list)
     skip: list[str] = field(default_factory=list)
+    across: list[dict[str, Any]] = field(default_factory=list)
 
 
 def is_spec(path: str | os.PathLike[str]) -> bool:
     """Whether the file is an ablation spec rather than a graph file (it names a base or includes
     graphs, and has no nodes of its own)."""
     data = _read_yaml(Path(path))
-    return not {"nodes", "extends"} & data.keys() and bool({"base", "include", "variants", "sweeps"} & data.keys())
+    return not {"nodes", "extends"} & data.keys() and bool({"base", "include", "variants", "sweeps", "across"} & data.keys())
 
 
 def load_spec(path: str | os.PathLike[str]) -> Spec:
@@ -88,7 +94,17 @@ def load_spec(path: str | os.PathLike[str]) -> Spec:
         variants=listed("variants"),
         sweeps=listed("sweeps"),
         skip=[str(n) for n in listed("skip")],
+        across=listed("across"),
     )
+    for index, edit in enumerate(spec.across):
+        if not isinstance(edit, Mapping) or not _good_name(edit.get("name")):
+            problems.append(Problem(
+                "an 'across' edit is a mapping with a 'name' (a word without '/'; it is appended to each variant's name)",
+                file=file, field=f"across[{index}]",
+            ))
+    across_names = [str(e.get("name")) for e in spec.across if isinstance(e, Mapping)]
+    for name in sorted({n for n in across_names if across_names.count(n) > 1}):
+        problems.append(Problem(f"two 'across' edits are called '{name}'", file=file, field="across"))
     if spec.base is None and (spec.variants or spec.sweeps):
         problems.append(Problem("variants and sweeps need a 'base' graph file", file=file, field="base"))
     if spec.base is None and not spec.include:
@@ -159,13 +175,26 @@ def expand(
 
     variants: list[Variant] = []
     skipped = [*spec.skip, *(skip or [])]
+    base_dir = Path(spec.file).parent
 
-    def add(name: str, raw: RawGraph, changes: list[str]) -> None:
+    def build(name: str, raw: RawGraph, changes: list[str]) -> None:
         raw.name = name
         try:
             variants.append(Variant(name, tuple(changes), build_graph(raw, registry).without(skipped)))
         except GraphError as exc:
             problems.extend(Problem(p.message, file=f"{spec.file}: variant '{name}'", node=p.node, field=p.field) for p in exc.problems)
+
+    def add(name: str, raw: RawGraph, changes: list[str]) -> None:
+        if not spec.across:
+            build(name, raw, changes)
+        for edit in spec.across:
+            combined, label = raw.copy(), f"{name}+{edit['name']}"
+            try:
+                more = _apply(combined, {k: v for k, v in edit.items() if k != "name"}, registry, f"{spec.file}: variant '{label}'", base_dir)
+            except GraphError as exc:
+                problems.extend(exc.problems)
+                continue
+            build(label, combined, [*changes, *more])
 
     for path in spec.include:
         try:
@@ -204,7 +233,7 @@ def expand(
             raw = base.copy()
             name = str(edit.get("name") or f"variant{index + 1}")
             try:
-                changes = _apply(raw, edit, registry, f"{spec.file}: variant '{name}'", Path(spec.file).parent)
+                changes = _apply(raw, edit, registry, f"{spec.file}: variant '{name}'", base_dir)
             except GraphError as exc:
                 problems.extend(exc.problems)
                 continue

@@ -201,13 +201,15 @@ def cmd_ablate(args: argparse.Namespace) -> int:
 
     from .ablate import expand, load_spec
     from .registry import registry
-    from .runner import run
+    from .runner import check_files, run
 
     from .store import open_store, safe_component
 
     spec = load_spec(args.spec)
-    # every variant is valid before anything runs
+    # every variant is valid, and every file it names is there, before anything runs
     variants = expand(spec, registry(), skip=args.skip or [], overrides=_overrides(args))
+    for variant in variants:
+        check_files(variant.graph)
     out = Path(args.out) if args.out else _out_root() / safe_component(spec.name)
     store = open_store(args.cache)
     rows = []

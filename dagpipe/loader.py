@@ -194,11 +194,8 @@ def drop_node(raw: RawGraph, node_id: str, registry: Mapping[str, Stage], *, fil
     stage = _node_ports(raw, registry, node_id)
     successor = None
     if stage is not None and len(stage.outputs) == 1:
-        out_type = next(iter(stage.outputs.values())).type
-        successor = next(
-            (parse_ref(t).node for p, t in dropped.inputs.items() if parse_ref(t) and p in stage.inputs and issubclass(stage.inputs[p].type, out_type)),
-            None,
-        )
+        port = _through_port(stage, dropped.inputs, next(iter(stage.outputs.values())).type)
+        successor = parse_ref(dropped.inputs[port]).node if port else None
     problems = []
     for consumer, port, ref in _consumers(raw, node_id):
         if stage is None:
@@ -206,12 +203,8 @@ def drop_node(raw: RawGraph, node_id: str, registry: Mapping[str, Stage], *, fil
             break
         output = resolve_output(ref, stage)
         wanted = stage.outputs[output].type if output else None
-        replacement = None
-        for in_port, text in dropped.inputs.items():
-            source = parse_ref(text)
-            if wanted is not None and in_port in stage.inputs and issubclass(stage.inputs[in_port].type, wanted) and source:
-                replacement = text
-                break
+        through = _through_port(stage, dropped.inputs, wanted) if wanted is not None else None
+        replacement = dropped.inputs[through] if through else None
         if replacement is None:
             label = wanted.type_name if wanted else "its output"
             problems.append(
@@ -229,6 +222,19 @@ def drop_node(raw: RawGraph, node_id: str, registry: Mapping[str, Stage], *, fil
         kept = [successor if n == node_id else n for n in raw.outputs]
         raw.outputs = [n for i, n in enumerate(kept) if n is not None and n not in kept[:i]]
     return problems
+
+
+def _through_port(stage: Stage, inputs: Mapping[str, str], wanted: type) -> str | None:
+    """The connected input of ``stage`` that data of type ``wanted`` flows through: of the ports of
+    that type, the first required one in the stage's signature, else the first optional one.
+
+    A filter's side inputs (an optional reference of the same type, as
+    adaptive_bilateral's ``entering``) must never be taken for the data it
+    filters, whatever order a graph file writes its inputs in.
+    """
+    ports = [p for p, spec in stage.inputs.items() if p in inputs and parse_ref(inputs[p]) and issubclass(spec.type, wanted)]
+    ports.sort(key=lambda p: stage.inputs[p].optional)
+    return ports[0] if ports else None
 
 
 def insert_after(
@@ -255,6 +261,7 @@ def insert_after(
     out_type = next(iter(stage.outputs.values())).type
     for name, port in anchor_stage.outputs.items():
         free = [p for p, spec in stage.inputs.items() if p not in new.inputs and issubclass(port.type, spec.type)]
+        free.sort(key=lambda p: stage.inputs[p].optional)  # the filtered data, not a side input (see _through_port)
         if free:
             new.inputs[free[0]] = anchor if len(anchor_stage.outputs) == 1 else f"{anchor}.{name}"
             break

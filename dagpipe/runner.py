@@ -446,6 +446,11 @@ def _prepare(graph: Graph, targets: Iterable[str] | None) -> list[str]:
     return order
 
 
+def check_files(graph: Graph) -> None:
+    """Raise InputError when a config of ``graph`` names a file that is not there (what every run checks first)."""
+    _check_files(graph, graph.order())
+
+
 def _check_files(graph: Graph, order: list[str]) -> None:
     """Fail before anything runs when a config names a file that is not there."""
     from .primitives import file_fields
@@ -459,7 +464,12 @@ def _check_files(graph: Graph, order: list[str]) -> None:
             try:
                 os.stat(value)
             except FileNotFoundError:
-                raise InputError("file not found", field=name, file=str(value), node=node_id, graph=node.source_of(name) or graph.file) from None
+                # A default that names a file came from the environment or the stage: say so, or the
+                # user searches their graph files for a path none of them holds.
+                origin = "" if name in node.sources else (
+                    f" (not set by a graph file or --set: the stage's default; {type(node.config).model_fields[name].description})"
+                )
+                raise InputError(f"file not found{origin}", field=name, file=str(value), node=node_id, graph=node.source_of(name) or graph.file) from None
             except OSError as exc:  # a name too long for the file system, a loop of links, no permission
                 raise InputError(f"cannot read it ({exc.strerror})", field=name, file=str(value), node=node_id, graph=node.source_of(name) or graph.file) from None
 

@@ -7,8 +7,8 @@ nodes:
   color_validate:
     stage: color_validate
     after: skeleton_erode
-    inputs: {stereo: stereo.pair}
-    config: {core_radius: 25, tau_m: 3.5, eps: 0.001}
+    inputs: {stereo: stereo.pair, original: score_filter}  # the core D >= r_c of the segmenter's mask M_k
+    config: {core_radius: 25, tau_m: 3.5, eps: 0.001, core_from: original}
   component_clean:
     stage: component_clean
     after: color_validate

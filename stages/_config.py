@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from typing import Annotated
 
 from pydantic import AfterValidator, Field
@@ -25,3 +26,19 @@ FrameFile = Annotated[str | None, FileRef(per_frame=True)]
 """An :data:`InputFile` that belongs to one frame: in a dataset, ``{frame}`` in it names each frame's file."""
 
 Fraction = Annotated[float, Field(ge=0.0, le=1.0)]
+
+
+def path_from_env(variable: str):
+    """A default factory: the absolute path in environment ``variable``, or None when it is unset.
+
+    Model weights live outside the project and every graph that uses them
+    would otherwise need its own ``--set``; the value still lands in the
+    node's config, so run.json and the cache key show which file ran.
+    """
+
+    def factory() -> str | None:
+        value = os.environ.get(variable, "").strip()
+        return os.path.abspath(os.path.expanduser(value)) if value else None
+
+    factory.__name__ = f"from_{variable}"
+    return factory

@@ -496,7 +496,7 @@ def spatial_consensus(
     window: int = 11,
     gamma: float = 2.0,
     min_consensus: float = 0.3,
-    consensus: Literal["window", "neighbours"] = "window",
+    consensus: Literal["density", "window", "neighbours"] = "density",
 ) -> FloatImage:
     r"""V6 stage 2: spatial density consensus.
 
@@ -513,7 +513,7 @@ def spatial_consensus(
     min_consensus : float, optional
         Consensus ratio :math:`\rho` needed to call an inconsistent pixel
         an isolated outlier, in [0, 1].
-    consensus : {"window", "neighbours"}, optional
+    consensus : {"density", "window", "neighbours"}, optional
         Which neighbours count towards :math:`\rho_i` (see Notes).
 
     Returns
@@ -527,16 +527,34 @@ def spatial_consensus(
     the window centred on :math:`i`, :math:`\tilde Z_i^\mathrm{loc}` is the
     median and :math:`\hat\sigma_i = 1.4826\,\mathrm{MAD}_i^\mathrm{loc}`;
     :math:`i` is consistent if
-    :math:`|Z_i - \tilde Z_i^\mathrm{loc}| \le \gamma\,\hat\sigma_i`.
-    "The fraction of neighbours satisfying Eq. (consistent)" is read in one
-    of two ways:
+    :math:`|Z_i - \tilde Z_i^\mathrm{loc}| \le \gamma\,\hat\sigma_i`. The
+    paper then calls :math:`i` "an isolated outlier if it is itself
+    inconsistent, yet its neighborhood has high consensus
+    (:math:`\rho_i \ge 0.3`)", :math:`\rho_i` being "the fraction of
+    neighbors satisfying Eq. (consistent)". That sentence is read in one of
+    three ways:
 
-    * ``"window"`` (default): :math:`\rho_i` is the fraction of the valid
-      neighbours :math:`j \ne i` in :math:`i`'s window with
-      :math:`|Z_j - \tilde Z_i^\mathrm{loc}| \le \gamma\,\hat\sigma_i`,
-      i.e. that agree with the window's own robust model.
-    * ``"neighbours"``: :math:`\rho_i` is the fraction of those neighbours
-      that are consistent with *their own* windows.
+    * ``"density"`` (default): :math:`\rho_i` is the density of the
+      neighbours :math:`j \ne i` that satisfy Eq. (consistent) in
+      :math:`i`'s window *and* disagree with :math:`i`,
+
+      .. math:: \rho_i = \frac{|\{j : |Z_j - \tilde Z_i^\mathrm{loc}| \le \gamma\hat\sigma_i,\;
+                |Z_j - Z_i| > \gamma\hat\sigma_i\}|}{|\{j\}|}
+
+      the neighbourhood's consensus against :math:`i`'s own depth. A lone
+      flying pixel, or one of a small cluster, has nearly every neighbour
+      against it; a pixel only just outside the band still shares its
+      depth with many neighbours and is kept unless :math:`\rho` is low.
+      Both :math:`\gamma` and :math:`\rho` change the result.
+    * ``"window"``: :math:`\rho_i` counts the neighbours with
+      :math:`|Z_j - \tilde Z_i^\mathrm{loc}| \le \gamma\,\hat\sigma_i`
+      alone. At least half of a window lies within one MAD of its median,
+      so for :math:`\gamma \ge 0.675` this :math:`\rho_i \ge 0.5` always
+      and the paper's :math:`\rho \ge 0.3` never decides anything: the
+      stage is then a local MAD test at :math:`\gamma`.
+    * ``"neighbours"``: :math:`\rho_i` is the fraction of those
+      neighbours that are consistent with *their own* windows (nearly all
+      are, on a smooth branch).
 
     :math:`i` is replaced by :math:`\tilde Z_i^\mathrm{loc}` if it is
     inconsistent while :math:`\rho_i \ge` ``min_consensus``. Pixels whose
@@ -549,8 +567,8 @@ def spatial_consensus(
     min_consensus = _check_number("min_consensus", min_consensus, minimum=0.0, inclusive=True)
     if min_consensus > 1:
         raise ValueError(f"min_consensus must be <= 1, got {min_consensus!r}")
-    if consensus not in ("window", "neighbours"):
-        raise ValueError(f"consensus must be 'window' or 'neighbours', got {consensus!r}")
+    if consensus not in ("density", "window", "neighbours"):
+        raise ValueError(f"consensus must be 'density', 'window' or 'neighbours', got {consensus!r}")
     out, valid = _prepare(depth, mask)
     if not valid.any():
         return out
@@ -558,26 +576,59 @@ def spatial_consensus(
     stats = _local_stats(out, valid, window, band=band if consensus == "window" else None)
     assert stats.mad is not None
     values = out[valid]
-    consistent = np.abs(values - stats.median) <= np.float32(band) * stats.mad
+    tolerance = np.float32(band) * stats.mad
+    consistent = np.abs(values - stats.median) <= tolerance
     # A positive MAD implies two distinct values, so neighbours >= 1. Only
     # inconsistent centres can be flagged, and those never count themselves
     # among the agreeing pixels of their window.
     neighbours = stats.count - 1
-    if consensus == "window":
+    candidates = ~consistent & (stats.mad > 0)
+    if consensus == "density":
+        agreeing = np.zeros(values.shape, dtype=np.intp)
+        agreeing[candidates] = _against(out, valid, window, candidates, stats.median[candidates], tolerance[candidates])
+    elif consensus == "window":
         assert stats.in_band is not None
         agreeing = stats.in_band
     else:
         consistent_image = np.zeros(out.shape, dtype=np.float64)
         consistent_image[valid] = consistent
         agreeing = np.rint(_box_sum(consistent_image, window)[valid]).astype(np.intp)
-    flagged = (
-        ~consistent
-        & (stats.mad > 0)
-        & (agreeing >= min_consensus * neighbours)
-    )
+    flagged = candidates & (agreeing >= min_consensus * neighbours)
     values[flagged] = stats.median[flagged]
     out[valid] = values
     return out
+
+
+# Window values gathered at once by _against: 4 M float32, 16 MB.
+_GATHER_VALUES = 1 << 22
+
+
+def _against(
+    out: FloatImage, valid: BoolImage, window: int, chosen: BoolImage, median: np.ndarray, tolerance: np.ndarray
+) -> np.ndarray:
+    """For the ``chosen`` valid pixels (in ``out[valid]`` order): how many of their window's valid neighbours are
+    within ``tolerance`` of the window ``median`` and further than ``tolerance`` from the pixel itself.
+
+    Only the inconsistent pixels, a few percent of a branch, are gathered,
+    as (n, window, window) blocks of their windows, a bounded number at a
+    time so that a branch of nothing but outliers cannot exhaust memory.
+    """
+    radius = window // 2
+    padded = np.pad(np.where(valid, out, np.float32(np.nan)), radius, constant_values=np.nan)
+    windows = np.lib.stride_tricks.sliding_window_view(padded, (window, window))
+    rows, cols = np.nonzero(valid)
+    rows, cols = rows[chosen], cols[chosen]
+    counts = np.empty(rows.size, dtype=np.intp)
+    step = max(1, _GATHER_VALUES // (window * window))
+    for start in range(0, rows.size, step):
+        part = slice(start, start + step)
+        patches = windows[rows[part], cols[part]]
+        centre = out[rows[part], cols[part]][:, None, None]
+        band = tolerance[part, None, None]
+        with np.errstate(invalid="ignore"):  # NaN (invalid) neighbours compare False
+            against = (np.abs(patches - median[part, None, None]) <= band) & (np.abs(patches - centre) > band)
+        counts[part] = against.sum(axis=(1, 2))
+    return counts
 
 
 def local_mad(
@@ -810,6 +861,7 @@ def adaptive_bilateral(
     sigma_s: float = 7.0,
     radius: int | None = None,
     footprint: Literal["disc", "square"] = "disc",
+    sigma_d: float | None = None,
 ) -> FloatImage:
     r"""V6 stage 5: bilateral filter with a per-branch depth bandwidth.
 
@@ -833,6 +885,11 @@ def adaptive_bilateral(
         offsets with :math:`\|p_i - p_j\| \le r` (default; isotropic like
         the Gaussian, as in OpenCV's ``bilateralFilter``, and about 27%
         less work) or the full (2r+1) x (2r+1) square.
+    sigma_d : float or None, optional
+        The depth bandwidth in mm, when it comes from another depth of the
+        branch (Eq. mad's :math:`\mathrm{MAD}_k` is that of the depth
+        entering V6: :func:`branch_sigma_d` of it); None computes it from
+        `depth` (then `alpha_d` applies).
 
     Returns
     -------
@@ -847,7 +904,8 @@ def adaptive_bilateral(
               \quad w_s = e^{-\|p_i - p_j\|^2 / 2\sigma_s^2},
               \quad w_d = e^{-|Z_i - Z_j|^2 / 2\sigma_d^2},
 
-    with :math:`\sigma_d` from :func:`branch_sigma_d`. The sums run over
+    with :math:`\sigma_d` from :func:`branch_sigma_d` (of `depth`, unless
+    given). The sums run over
     the valid pixels of the footprint, centre included, and are evaluated
     exactly (no range look-up table), as
     :math:`q_i = Z_i + \sum_j w (Z_j - Z_i) / \sum_j w` for float32
@@ -864,7 +922,11 @@ def adaptive_bilateral(
         raise ValueError(f"footprint must be 'disc' or 'square', got {footprint!r}")
     out, valid = _prepare(depth, mask)
     values = out[valid]
-    median, sigma_d = _median_sigma_d(values, alpha_d)
+    median, own_sigma_d = _median_sigma_d(values, alpha_d)
+    if sigma_d is None:
+        sigma_d = own_sigma_d
+    elif math.isinf(sigma_d) or sigma_d < 0:
+        raise ValueError(f"sigma_d must be a finite number >= 0, got {sigma_d!r}")
     if not sigma_d > 0:
         return out
     scale = math.sqrt(2.0) * sigma_d

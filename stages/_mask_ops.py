@@ -10,9 +10,12 @@ Conventions shared by every function here:
 
 * a mask is a 2-D ``bool`` array ``(H, W)``; a stack of masks is ``(K, H, W)``;
   the image is RGB ``uint8`` ``(H, W, 3)``;
-* pixels outside the frame count as **background**: a mask that touches the
-  frame edge is eroded from that edge, and its distance transform measures
-  the distance to the edge too;
+* what lies beyond the image is ``frame_edge``: ``"open"`` (default) takes a
+  mask that touches the frame edge to go on beyond it, so it is not eroded
+  from that edge and its distance transform ignores it, as OpenCV's erosion
+  (its default border value) and scipy's ``distance_transform_edt`` do;
+  ``"background"`` counts the outside as background, which strips an extra
+  band off every branch that leaves the picture;
 * work is done on each mask's bounding-box crop (padded where an operation
   needs it), so cost scales with the branch, not the frame; inputs are never
   modified and new arrays are returned.
@@ -35,6 +38,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
+from typing import Literal
 
 import cv2
 import numpy as np
@@ -56,6 +60,7 @@ __all__ = [
 ]
 
 Box = tuple[slice, slice]
+FrameEdge = Literal["open", "background"]
 
 
 # --------------------------------------------------------------------------
@@ -145,10 +150,28 @@ def squared_distance(crop: np.ndarray) -> np.ndarray:
     return np.rint(distance * distance).astype(np.int64)
 
 
-def _squared_distance(crop: np.ndarray, limit: int) -> np.ndarray:
-    """``min(D^2, limit^2)`` (int32) at the crop's pixels (see :func:`squared_distance`); every caller compares D
-    with a radius of at most ``limit``."""
-    return np.minimum(squared_distance(crop), limit * limit).astype(np.int32)
+def _squared_distance(crop: np.ndarray, limit: int, box: Box, shape: tuple[int, int], frame_edge: FrameEdge) -> np.ndarray:
+    """``min(D^2, limit^2)`` (int32) at the pixels of the crop ``box`` of a frame of ``shape`` (see
+    :func:`squared_distance`), what lies beyond the frame being ``frame_edge``; every caller compares D with a
+    radius of at most ``limit``."""
+    framed, inner = _framed(crop, box, shape, limit, frame_edge)
+    return np.minimum(squared_distance(framed)[inner], limit * limit).astype(np.int32)
+
+
+
+def _framed(crop: np.ndarray, box: Box, shape: tuple[int, int], margin: int, frame_edge: FrameEdge) -> tuple[np.ndarray, Box]:
+    """The crop as uint8 with a ``margin`` of foreground on the sides where it meets the frame's edge, when
+    ``frame_edge`` is ``"open"``, and the slices of the crop within it; the crop itself when nothing is open."""
+    if frame_edge not in ("open", "background"):
+        raise ValueError(f"frame_edge must be 'open' or 'background', got {frame_edge!r}")
+    rows, cols = box
+    at_edge = ((rows.start == 0, rows.stop == shape[0]), (cols.start == 0, cols.stop == shape[1]))
+    image = crop.astype(np.uint8)
+    if frame_edge == "background" or margin == 0 or not any(any(pair) for pair in at_edge):
+        return image, (slice(None), slice(None))
+    fill = tuple(tuple(int(edge) for edge in pair) for pair in at_edge)
+    padded = np.pad(image, margin, constant_values=fill)
+    return padded, (slice(margin, margin + crop.shape[0]), slice(margin, margin + crop.shape[1]))
 
 
 # --------------------------------------------------------------------------
@@ -166,7 +189,7 @@ def _erosion_schedule(radius: int, fallback: Sequence[object] | None) -> list[in
 
 
 def erode(
-    mask: np.ndarray, *, radius: int = 15, fallback: Sequence[int] | None = None
+    mask: np.ndarray, *, radius: int = 15, fallback: Sequence[int] | None = None, frame_edge: FrameEdge = "open"
 ) -> tuple[np.ndarray, int]:
     r"""Morphological erosion with a radius fallback (V2 of [Lin26]_).
 
@@ -181,6 +204,8 @@ def erode(
         pixel. None means the paper's :math:`\{r_e/2, r_e/4, 3, 1\}`, rounded
         down, keeping only values >= 1 that are strictly smaller than the
         previous radius kept (so 15 gives 15, 7, 3, 1 and 4 gives 4, 2, 1).
+    frame_edge : {"open", "background"}, optional
+        What lies beyond the image (see the module's conventions).
 
     Returns
     -------
@@ -196,9 +221,9 @@ def erode(
     .. math:: M_k^{\text{eroded}} = M_k \ominus \mathcal{E}_{r}
 
     where :math:`\mathcal{E}_r` is OpenCV's elliptical structuring element of
-    size :math:`(2r+1) \times (2r+1)`. Pixels outside the frame are
-    background, so a mask touching the frame edge loses a band of width
-    :math:`r` along that edge.
+    size :math:`(2r+1) \times (2r+1)`. With ``frame_edge="background"`` a
+    mask touching the frame edge also loses a band of width :math:`r` along
+    that edge; ``"open"`` (OpenCV's own default border) does not.
     """
     _check_mask(mask)
     radius = check_int(radius, "radius", minimum=0)
@@ -206,18 +231,18 @@ def erode(
     box = mask_bbox(mask)
     if box is None:
         return mask.copy(), schedule[-1]
-    crop = mask[box].astype(np.uint8)
+    framed, inner = _framed(mask[box], box, mask.shape, max(schedule) + 1, frame_edge)
     for used in schedule:
         eroded = cv2.erode(
-            crop, _ellipse(used), borderType=cv2.BORDER_CONSTANT, borderValue=0
-        )
+            framed, _ellipse(used), borderType=cv2.BORDER_CONSTANT, borderValue=0
+        )[inner]
         if eroded.any():
             break
     return _paste(mask.shape, box, eroded.astype(bool)), used
 
 
 def skeleton_erode(
-    mask: np.ndarray, *, radius: int = 15, skeleton_radius: int | None = None
+    mask: np.ndarray, *, radius: int = 15, skeleton_radius: int | None = None, frame_edge: FrameEdge = "open"
 ) -> np.ndarray:
     r"""Skeleton-preserving erosion (V3 of [Lin26]_, also V4 stage 1).
 
@@ -231,6 +256,9 @@ def skeleton_erode(
         Skeleton dilation radius :math:`r_s`; None means
         :math:`\max(3, \lfloor r_e / 4 \rfloor)` (3 for the default
         :math:`r_e = 15`).
+    frame_edge : {"open", "background"}, optional
+        What lies beyond the image, for :math:`\mathcal{D}` (see the
+        module's conventions).
 
     Returns
     -------
@@ -247,8 +275,8 @@ def skeleton_erode(
 
     :math:`\mathcal{D}` is the exact Euclidean distance from each foreground
     pixel to the nearest background pixel, so a pixel 4-adjacent to
-    background has :math:`\mathcal{D} = 1`; pixels outside the frame are
-    background. It is computed in integer arithmetic as
+    background has :math:`\mathcal{D} = 1`; pixels beyond the frame are
+    background only with ``frame_edge="background"``. It is computed in integer arithmetic as
     :math:`\min(\mathcal{D}^2, r_e^2)`, which settles
     :math:`\mathcal{D} \ge r_e` exactly. :math:`\mathcal{S}` is the Lee
     skeleton [Lee94]_ of the original mask, identical to
@@ -273,7 +301,7 @@ def skeleton_erode(
         borderType=cv2.BORDER_CONSTANT,
         borderValue=0,
     ).view(bool)
-    refined = ((_squared_distance(crop, radius) >= radius * radius) | wide) & crop
+    refined = ((_squared_distance(crop, radius, box, mask.shape, frame_edge) >= radius * radius) | wide) & crop
     return _paste(mask.shape, box, refined)
 
 
@@ -365,7 +393,7 @@ def rgb_to_lab(image: np.ndarray) -> np.ndarray:
 
 
 def core_region(
-    mask: np.ndarray, *, core_radius: int = 25, min_pixels: int = 100
+    mask: np.ndarray, *, core_radius: int = 25, min_pixels: int = 100, frame_edge: FrameEdge = "open"
 ) -> tuple[np.ndarray, int]:
     r"""Deep core of a mask, the support of its colour model (V4 stage 2).
 
@@ -377,6 +405,8 @@ def core_region(
         Initial core radius :math:`r_c` (paper: 25).
     min_pixels : int, optional
         Smallest acceptable core size (paper: 100).
+    frame_edge : {"open", "background"}, optional
+        What lies beyond the image (see the module's conventions).
 
     Returns
     -------
@@ -408,7 +438,7 @@ def core_region(
     crop = mask[box]
     # Squared distances clipped at r_c: exact below r_c, which is all the
     # radius choice and the comparison need (floor(d) is isqrt(d^2)).
-    squared = _squared_distance(crop, core_radius)
+    squared = _squared_distance(crop, core_radius, box, mask.shape, frame_edge)
     inside = squared[crop]
     if inside.size < min_pixels:
         return mask.copy(), min(core_radius, 1)
@@ -565,6 +595,7 @@ def color_validate(
     tau_m: float = 3.5,
     eps: float = 1e-3,
     core_source: np.ndarray | None = None,
+    frame_edge: FrameEdge = "open",
 ) -> tuple[np.ndarray, ColorModel | None]:
     r"""Reject mask pixels whose colour is far from the mask's core (V4 stage 2).
 
@@ -585,6 +616,9 @@ def color_validate(
         `mask` itself. The paper computes the core from "the branch mask
         :math:`M_k`", which after V4 stage 1 may mean the skeleton-eroded
         mask or the segmenter's original one; this lets the caller choose.
+    frame_edge : {"open", "background"}, optional
+        What lies beyond the image, for the core (see the module's
+        conventions).
 
     Returns
     -------
@@ -612,7 +646,7 @@ def color_validate(
         box = mask_bbox(mask | core_source)
     crop = mask[box]
     lab_crop = lab[box]
-    core, _ = core_region(core_source[box], core_radius=core_radius, min_pixels=min_core_pixels)
+    core = core_region(core_source, core_radius=core_radius, min_pixels=min_core_pixels, frame_edge=frame_edge)[0][box]
     model = fit_color_model(lab_crop, core, eps=eps)
     validated = crop & (_mahalanobis_image(_as_float(lab_crop), crop, model) <= tau_m)
     return _paste(mask.shape, box, validated), model

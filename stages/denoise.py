@@ -12,6 +12,7 @@ import numpy as np
 from pydantic import Field, field_validator
 
 from dagpipe import Config, stage
+from dagpipe.errors import InputError
 
 from . import _depth_ops as ops
 from ._config import Fraction, OddWindow
@@ -91,15 +92,21 @@ class SpatialConsensusConfig(Config):
     window: OddWindow = Field(11, description="side of the consensus window (px)")
     gamma: float = Field(2.0, gt=0.0, description="gamma: consistent if |Z - local median| <= gamma * 1.4826 * local MAD")
     min_consensus: Fraction = Field(0.3, description="rho: isolated if inconsistent while this fraction of neighbours agree")
-    consensus: Literal["window", "neighbours"] = Field(
-        "window",
-        description="a neighbour agrees when it is within gamma*sigma of the centre's window median ('window') or of its own ('neighbours')",
+    consensus: Literal["density", "window", "neighbours"] = Field(
+        "density",
+        description="which neighbours make rho: consistent with the window and against the centre's depth ('density'), "
+        "consistent with the window alone ('window', then rho >= 0.5 always), or with their own windows ('neighbours')",
     )
 
 
 @stage("spatial_consensus", outputs={"branch_depths": BranchDepths})
 def spatial_consensus(config: SpatialConsensusConfig, branch_depths: BranchDepths) -> BranchDepths:
-    """V6 stage 2: isolated pixels in a consistent 11x11 neighbourhood get the local median."""
+    """V6 stage 2: isolated pixels in a consistent 11x11 neighbourhood get the local median.
+
+    rho is read as the density of neighbours that agree with the window and
+    not with the pixel (``consensus: density``); the other readings of the
+    paper's sentence are switches (see ``stages._depth_ops.spatial_consensus``).
+    """
     return map_branches(
         branch_depths,
         lambda z, m, k: ops.spatial_consensus(
@@ -151,14 +158,46 @@ class AdaptiveBilateralConfig(Config):
     sigma_s: float = Field(7.0, gt=0.0, le=50.0, description="sigma_s: spatial bandwidth (px)")
     radius: int | None = Field(None, ge=1, le=100, description="window radius (px); default ceil(2 * sigma_s)")
     footprint: Literal["disc", "square"] = Field("disc", description="neighbourhood shape within the radius")
+    sigma_d_from: Literal["entering", "input"] = Field(
+        "entering",
+        description="whose MAD_k sets sigma_d: the 'entering' input (the branch depth entering V6, Eq. mad) or the depth "
+        "this stage filters ('input', after stages 1-4)",
+    )
+    sigma_d_mm: float | None = Field(
+        None, gt=0.0, description="one fixed sigma_d (mm) for every branch instead of the adaptive one, for ablation; "
+        "sigma_d_from and alpha_d are then unused",
+    )
 
 
 @stage("adaptive_bilateral", outputs={"branch_depths": BranchDepths})
-def adaptive_bilateral(config: AdaptiveBilateralConfig, branch_depths: BranchDepths) -> BranchDepths:
-    """V6 stage 5: bilateral filter with sigma_d tuned per branch from its MAD."""
+def adaptive_bilateral(config: AdaptiveBilateralConfig, branch_depths: BranchDepths, entering: BranchDepths | None = None) -> BranchDepths:
+    """V6 stage 5: bilateral filter with sigma_d tuned per branch from its MAD.
+
+    sigma_d = alpha_d * 1.4826 * MAD_k, MAD_k of Eq. (mad): the MAD of the
+    branch's depth as it entered V6 (the ``entering`` input, wired to
+    ``branch_depth``), which the paper names the branch's own MAD. After
+    stages 1-4 the spread is smaller (outliers replaced, guided smoothing),
+    so ``sigma_d_from: input`` gives a narrower range kernel. ``sigma_d_mm``
+    fixes one sigma_d for all branches, the non-adaptive filter the paper's
+    claim ("matches smoothing to each branch") is measured against.
+    """
+    sigmas: dict[int, float] = {}
+    if config.sigma_d_mm is not None:
+        sigmas = dict.fromkeys(range(len(branch_depths)), config.sigma_d_mm)
+    elif config.sigma_d_from == "entering":
+        if entering is None:
+            raise InputError(
+                "sigma_d_from is 'entering' but no 'entering' input is connected: wire the depth entering V6 "
+                "(inputs: {entering: branch_depth}) or set sigma_d_from: input",
+                field="sigma_d_from",
+            )
+        if not np.array_equal(entering.ids, branch_depths.ids):
+            raise InputError("the 'entering' branches are not the branches filtered here (their ids differ)", field="sigma_d_from")
+        sigmas = {k: ops.branch_sigma_d(z, m, alpha_d=config.alpha_d) for k, (z, m) in enumerate(zip(entering.depths, entering.masks)) if m.any()}
     return map_branches(
         branch_depths,
         lambda z, m, k: ops.adaptive_bilateral(
-            z, m, alpha_d=config.alpha_d, sigma_s=config.sigma_s, radius=config.radius, footprint=config.footprint
+            z, m, alpha_d=config.alpha_d, sigma_s=config.sigma_s, radius=config.radius, footprint=config.footprint,
+            sigma_d=sigmas.get(k),
         ),
     )

@@ -17,7 +17,7 @@ from pydantic import Field, model_validator
 from dagpipe import Config, stage
 from dagpipe.errors import InputError
 
-from ._config import InputFile
+from ._config import InputFile, path_from_env
 from ._files import check_readable_file
 from ._stereo_io import disparity_warnings, sgbm_disparity
 from .types import Disparity, StereoPair
@@ -98,12 +98,16 @@ DEFOM_CHECKPOINTS = (
     "defomstereo_vits_rvc.pth",
 )
 
+DEFOM_CHECKPOINT_ENV = "DAGPIPE_DEFOM_CHECKPOINT"
+
 _PRECISION = {"fp32": "float32", "fp16": "float16", "bf16": "bfloat16"}
 
 
 class DefomConfig(Config):
     checkpoint: InputFile = Field(
-        None, description="official DEFOM-Stereo weights (.pth, loaded with weights_only=True, or .safetensors)"
+        default_factory=path_from_env(DEFOM_CHECKPOINT_ENV),
+        description=f"official DEFOM-Stereo weights (.pth, loaded with weights_only=True, or .safetensors); "
+        f"default: ${DEFOM_CHECKPOINT_ENV}",
     )
     encoder: Literal["vits", "vitb", "vitl"] = Field("vitl", description="DINOv2 size the checkpoint was trained with")
     iters: int = Field(32, ge=1, le=256, description="refinement iterations")
@@ -151,7 +155,8 @@ def defom(config: DefomConfig, stereo: StereoPair) -> Disparity:
     if not config.checkpoint:
         raise InputError(
             "DEFOM-Stereo needs its weights: set 'checkpoint' to one of the official files "
-            f"({', '.join(DEFOM_CHECKPOINTS)}); graphs that run without weights use the 'sgbm' stage",
+            f"({', '.join(DEFOM_CHECKPOINTS)}), or export {DEFOM_CHECKPOINT_ENV}=PATH for every graph; "
+            "graphs that run without weights use the 'sgbm' stage",
             field="checkpoint",
         )
     import torch

@@ -6,7 +6,8 @@ stays as an empty mask, so versions can be compared branch by branch.
 
 from __future__ import annotations
 
-from typing import Literal
+import logging
+from typing import Annotated, Literal
 
 import numpy as np
 from pydantic import Field
@@ -17,6 +18,19 @@ from dagpipe.errors import InputError
 from . import _mask_ops as ops
 from ._config import Fraction
 from .types import MaskSet, StereoPair
+
+log = logging.getLogger(__name__)
+
+# The paper does not say what lies beyond the image; its tools (OpenCV's erosion, scipy's distance
+# transform) take a mask that touches the edge to go on beyond it. "background" strips an r_e band
+# off every branch that leaves the picture.
+FrameEdge = Annotated[
+    Literal["open", "background"],
+    Field(
+        description="beyond the image: 'open' (the branch goes on, as OpenCV and scipy assume) or 'background' "
+        "(a branch leaving the picture is eroded from the frame edge too)"
+    ),
+]
 
 
 def _check_frame(masks: MaskSet, stereo: StereoPair) -> None:
@@ -53,24 +67,26 @@ class ErodeConfig(Config):
     fallback: list[int] | None = Field(
         None, description="radii tried when erosion empties a mask; default r_e/2, r_e/4, 3, 1"
     )
+    frame_edge: FrameEdge = "open"
 
 
 @stage("erode", outputs={"masks": MaskSet})
 def erode(config: ErodeConfig, masks: MaskSet) -> MaskSet:
     """V2: M ⊖ E_{r_e}, falling back to smaller radii when the mask would vanish."""
-    return _per_mask(masks, lambda m: ops.erode(m, radius=config.radius, fallback=config.fallback)[0])
+    return _per_mask(masks, lambda m: ops.erode(m, radius=config.radius, fallback=config.fallback, frame_edge=config.frame_edge)[0])
 
 
 class SkeletonErodeConfig(Config):
     radius: int = Field(15, ge=0, le=200, description="r_e: keep pixels with distance transform D >= r_e")
     skeleton_radius: int | None = Field(None, ge=1, le=100, description="r_s; default max(3, r_e/4)")
+    frame_edge: FrameEdge = "open"
 
 
 @stage("skeleton_erode", outputs={"masks": MaskSet})
 def skeleton_erode(config: SkeletonErodeConfig, masks: MaskSet) -> MaskSet:
     """V3 / V4 stage 1: (M_dist ∪ dilate(skeleton_Lee(M), r_s)) ∩ M."""
     return _per_mask(
-        masks, lambda m: ops.skeleton_erode(m, radius=config.radius, skeleton_radius=config.skeleton_radius)
+        masks, lambda m: ops.skeleton_erode(m, radius=config.radius, skeleton_radius=config.skeleton_radius, frame_edge=config.frame_edge)
     )
 
 
@@ -78,37 +94,63 @@ class ColorModelConfig(Config):
     core_radius: int = Field(25, ge=0, le=500, description="r_c: core = pixels with distance transform D >= r_c")
     min_core_pixels: int = Field(100, ge=1, description="r_c shrinks until the core has this many pixels")
     eps: float = Field(1e-3, ge=0.0, description="epsilon: regularisation added to the colour covariance")
+    frame_edge: FrameEdge = "open"
 
 
 class ColorValidateConfig(ColorModelConfig):
     tau_m: float = Field(3.5, gt=0.0, description="tau_M: reject pixels with Mahalanobis distance above this")
-    core_from: Literal["input", "reference"] = Field(
-        "input",
-        description="mask whose core builds the colour model: the mask being validated, or the 'reference' input",
+    core_from: Literal["original", "input"] = Field(
+        "original",
+        description="mask whose core D >= r_c builds the colour model: the 'original' input (the segmenter's M_k, "
+        "the paper's reading) or the mask being validated ('input', the skeleton-eroded one in V4)",
+    )
+    warn_rejected: Fraction = Field(
+        0.5, description="warn when colour validation rejects more than this fraction of a mask: its core has "
+        "likely modelled another object",
     )
 
 
 @stage("color_validate", outputs={"masks": MaskSet})
-def color_validate(config: ColorValidateConfig, masks: MaskSet, stereo: StereoPair, reference: MaskSet | None = None) -> MaskSet:
+def color_validate(config: ColorValidateConfig, masks: MaskSet, stereo: StereoPair, original: MaskSet | None = None) -> MaskSet:
     """V4 stage 2: LAB Mahalanobis colour validation, d_M > tau_M rejected.
 
     The colour model (mean and covariance + εI of CIELAB over the core
-    D >= r_c) comes by default from the mask being validated (the
-    skeleton-eroded mask in V4); with ``core_from: reference`` it comes from
-    the ``reference`` input's mask of the same id (e.g. the segmenter's
-    original mask, which the paper's notation M_k may mean).
+    D >= r_c) comes by default from the ``original`` input's mask of the
+    same id: the paper computes "the distance transform of M_k", and M_k is
+    its name for the segmenter's mask (Eqs. dist_erosion-skel_union erode
+    M_k into M_k^skel). ``core_from: input`` takes the core from the mask
+    being validated instead; after a 15 px erosion its core lies about
+    40 px inside the real edge, so the model sees only the centre of the
+    branch and rejects more of a shaded one.
     """
     _check_frame(masks, stereo)
     lab = _lab(stereo.left)
     sources = {}
-    if config.core_from == "reference":
-        if reference is None:
-            raise InputError("core_from is 'reference' but no 'reference' input is connected", field="core_from")
-        sources = {int(i): m for i, m in zip(reference.ids, reference.masks)}
-    kwargs = dict(core_radius=config.core_radius, min_core_pixels=config.min_core_pixels, tau_m=config.tau_m, eps=config.eps)
+    if config.core_from == "original":
+        if original is None:
+            raise InputError(
+                "core_from is 'original' but no 'original' input is connected: wire the segmenter's masks "
+                "(inputs: {original: score_filter}) or set core_from: input",
+                field="core_from",
+            )
+        sources = {int(i): m for i, m in zip(original.ids, original.masks)}
+        missing = sorted(set(masks.ids.tolist()) - set(sources))
+        if missing:
+            raise InputError(f"the 'original' masks have no mask with id {', '.join(map(str, missing))}: wire the masks these were refined from", field="core_from")
+    kwargs = dict(core_radius=config.core_radius, min_core_pixels=config.min_core_pixels, tau_m=config.tau_m, eps=config.eps, frame_edge=config.frame_edge)
     refined = np.zeros_like(masks.masks)
     for k, (branch_id, mask) in enumerate(zip(masks.ids, masks.masks)):
         refined[k] = ops.color_validate(mask, lab, core_source=sources.get(int(branch_id)), **kwargs)[0]
+        before = int(mask.sum())
+        if before and 1 - refined[k].sum() / before > config.warn_rejected:
+            # A mask that is mostly another object (leaves, sky) gives that object's colours to the core,
+            # and the branch itself is what gets rejected: the numbers that follow describe the wrong thing.
+            log.warning(
+                "colour validation rejected %.0f%% of mask %d (%d of %d px): its core (from the '%s' mask) may model "
+                "another object than the branch; check the mask, or try core_from: %s",
+                100 * (1 - refined[k].sum() / before), int(branch_id), before - int(refined[k].sum()), before,
+                config.core_from, "input" if config.core_from == "original" else "original",
+            )
     return masks.replace(refined)
 
 
@@ -143,6 +185,6 @@ def overlap_resolve(config: ColorModelConfig, masks: MaskSet, stereo: StereoPair
         if box is None:
             models.append(None)
             continue
-        core, _ = ops.core_region(mask[box], core_radius=config.core_radius, min_pixels=config.min_core_pixels)
+        core = ops.core_region(mask, core_radius=config.core_radius, min_pixels=config.min_core_pixels, frame_edge=config.frame_edge)[0][box]
         models.append(ops.fit_color_model(lab[box], core, eps=config.eps))
     return masks.replace(ops.overlap_resolve(masks.masks, lab, models))

@@ -13,7 +13,7 @@ from pydantic import Field, field_validator
 from dagpipe import Config, stage
 from dagpipe.errors import InputError
 
-from ._config import Fraction, InputFile
+from ._config import Fraction, InputFile, path_from_env
 from .types import MaskSet, StereoPair
 
 log = logging.getLogger(__name__)
@@ -23,14 +23,16 @@ _DEFAULT_MEAN = (0.5, 0.5, 0.5)
 _DEFAULT_STD = (0.5, 0.5, 0.5)
 # Sam3Processor pads every prompt to this many tokens.
 _TEXT_LENGTH = 32
+SAM3_MODEL_ENV = "DAGPIPE_SAM3_MODEL"
 # Sam3Model also loads the detector part of a video checkpoint.
 _MODEL_TYPES = ("sam3", "sam3_video")
 
 
 class Sam3SegmentConfig(Config):
     model_path: InputFile = Field(
-        None,
-        description="local directory of a transformers SAM3 model (config.json, weights, tokenizer files); never downloaded",
+        default_factory=path_from_env(SAM3_MODEL_ENV),
+        description="local directory of a transformers SAM3 model (config.json, weights, tokenizer files); "
+        f"never downloaded; default: ${SAM3_MODEL_ENV}",
     )
     prompt: str | list[str] = Field(
         "tree branch", description="text prompt, or several whose masks are merged into one set"
@@ -145,7 +147,8 @@ def sam3(config: Sam3SegmentConfig, stereo: StereoPair) -> MaskSet:
     if not config.model_path:
         raise InputError(
             "SAM3 needs a local model directory in 'model_path' (a transformers SAM3 checkpoint with its "
-            "tokenizer); graphs that run without one use the 'masks_from_file' stage",
+            f"tokenizer), or export {SAM3_MODEL_ENV}=DIR for every graph; graphs that run without one use "
+            "the 'masks_from_file' stage",
             field="model_path",
         )
     import torch

@@ -147,6 +147,19 @@ drop: [clip]
         dropped = write(tmp_path / "d.yaml", "extends: g.yaml\ndrop: [clip]\n")
         assert load_graph(dropped).outputs == ("make", "summary")
 
+    def test_drop_rewires_through_the_filtered_input_not_a_side_input(self, tmp_path):
+        # toy_add's 'b' is optional: written first, it must still not be taken for the data 'a'
+        write(
+            tmp_path / "g.yaml",
+            "nodes:\n  make: {stage: toy_make}\n  side: {stage: toy_scale, inputs: {numbers: make}}\n"
+            "  main: {stage: toy_clip, inputs: {numbers: make}}\n  add: {stage: toy_add, inputs: {b: side, a: main}}\n"
+            "  summary: {stage: toy_summary, inputs: {numbers: add}}\noutputs: [add, summary]\n",
+        )
+        graph = load_graph(write(tmp_path / "d.yaml", "extends: g.yaml\ndrop: [add]\n"))
+        assert str(graph.nodes["summary"].inputs["numbers"]).startswith("main") and graph.outputs == ("main", "summary")
+        inserted = load_graph(write(tmp_path / "i.yaml", "extends: g.yaml\nnodes:\n  late: {stage: toy_add, after: main}\n"))
+        assert str(inserted.nodes["late"].inputs["a"]).startswith("main") and "b" not in inserted.nodes["late"].inputs
+
     def test_drop_that_cannot_rewire(self, tmp_path):
         path = write(
             tmp_path / "g.yaml",

@@ -455,8 +455,20 @@ def _two_planes(seed: int) -> tuple[np.ndarray, np.ndarray]:
     return depth, np.ones(depth.shape, dtype=bool)
 
 
+def _flying_cluster() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A noisy plane at 1 m with a 5x5 patch of flying pixels 300 mm behind it."""
+    depth = _plane((40, 60), seed=1, noise=2.0)
+    cluster = np.zeros(depth.shape, dtype=bool)
+    cluster[18:23, 28:33] = True
+    depth[cluster] += 300.0
+    return depth, np.ones(depth.shape, dtype=bool), cluster
+
+
+READINGS = ["density", "window", "neighbours"]
+
+
 class TestSpatialConsensus:
-    @pytest.mark.parametrize("consensus", ["window", "neighbours"])
+    @pytest.mark.parametrize("consensus", READINGS)
     def test_isolated_spike_replaced(self, consensus):
         depth = _plane((30, 40), seed=2, noise=2.0)
         mask = np.ones(depth.shape, dtype=bool)
@@ -464,7 +476,7 @@ class TestSpatialConsensus:
         out = spatial_consensus(depth, mask, consensus=consensus)
         assert out[15, 20] == np.median(_window_values(depth, mask, 15, 20, 11))
 
-    @pytest.mark.parametrize("consensus", ["window", "neighbours"])
+    @pytest.mark.parametrize("consensus", READINGS)
     def test_real_depth_step_kept(self, consensus):
         depth, mask = _two_planes(seed=3)
         out = spatial_consensus(depth, mask, consensus=consensus)
@@ -492,6 +504,48 @@ class TestSpatialConsensus:
             sigma = 1.4826 * np.median(np.abs(values - median))
             assert abs(depth[y, x] - median) > 2.0 * sigma
             assert out[y, x] == median
+
+    def test_cluster_removed_that_local_mad_keeps(self):
+        depth, mask, cluster = _flying_cluster()
+        out = spatial_consensus(depth, mask)
+        assert np.all(np.abs(out[cluster] - 1000.0) < 10.0), "a flying pixel of the cluster survived"
+        kept = local_mad(depth, mask)[cluster] == depth[cluster]
+        assert kept.sum() >= 5, "local MAD (7x7) alone removes a 5x5 cluster: the toy shows nothing"
+
+    def test_density_rho_and_gamma_change_the_output(self):
+        depth, mask, _ = _flying_cluster()
+        by_rho = [spatial_consensus(depth, mask, min_consensus=r) for r in (0.3, 0.5, 0.7, 0.9)]
+        changed = [int((out != depth).sum()) for out in by_rho]
+        assert changed == sorted(changed, reverse=True) and len(set(changed)) == 4, changed
+        by_gamma = [int((spatial_consensus(depth, mask, gamma=g) != depth).sum()) for g in (1.5, 2.0, 3.0)]
+        assert len(set(by_gamma)) == 3, by_gamma
+
+    def test_density_counts_neighbours_against_the_pixel(self):
+        # Eq. (consistent) in i's window and farther than gamma*sigma from Z_i, over all neighbours
+        depth, mask, _ = _flying_cluster()
+        rho = 0.7
+        out = spatial_consensus(depth, mask, min_consensus=rho)
+        for y, x in [(20, 30), (18, 28), (5, 5), (19, 31)]:
+            values = _window_values(depth, mask, y, x, 11)
+            median = np.median(values)
+            sigma = 1.4826 * np.median(np.abs(values - median))
+            others = np.delete(values, np.flatnonzero(values == depth[y, x])[:1])
+            agree = (np.abs(others - median) <= 2.0 * sigma) & (np.abs(others - depth[y, x]) > 2.0 * sigma)
+            outlier = abs(depth[y, x] - median) > 2.0 * sigma and agree.mean() >= rho
+            assert (out[y, x] != depth[y, x]) == outlier, (y, x)
+
+    def test_density_in_bounded_chunks_is_the_same(self, monkeypatch):
+        depth, mask = _scene(seed=7)
+        whole = spatial_consensus(depth, mask)
+        monkeypatch.setattr(_depth_ops, "_GATHER_VALUES", 121 * 3)  # three windows at a time
+        np.testing.assert_array_equal(spatial_consensus(depth, mask), whole)
+
+    def test_window_reading_is_vacuous(self):
+        # the reading the issue found: rho_i >= 0.5 always, so min_consensus up to 0.5 decides nothing
+        depth, mask, _ = _flying_cluster()
+        outs = [spatial_consensus(depth, mask, min_consensus=r, consensus="window") for r in (0.0, 0.3, 0.5)]
+        np.testing.assert_array_equal(outs[0], outs[1])
+        np.testing.assert_array_equal(outs[0], outs[2])
 
     def test_bad_consensus(self):
         depth, mask = _two_planes(seed=3)

@@ -62,8 +62,10 @@ def _curved_branch() -> np.ndarray:
     return (np.abs(radius - 90) <= 3) & (angle >= 0) & (angle <= 130)
 
 
-def _edt(mask: np.ndarray) -> np.ndarray:
-    """Reference distance transform, outside the frame as background."""
+def _edt(mask: np.ndarray, frame_edge: str = "background") -> np.ndarray:
+    """Reference distance transform: outside the frame as background, or (``"open"``) ignored, as scipy does."""
+    if frame_edge == "open":
+        return ndi.distance_transform_edt(mask)
     return ndi.distance_transform_edt(np.pad(mask, 1))[1:-1, 1:-1]
 
 
@@ -129,13 +131,14 @@ class TestMaskBbox:
 
 
 class TestErode:
+    @pytest.mark.parametrize("frame_edge, border_value", [("open", 1), ("background", 0)])
     @pytest.mark.parametrize("radius", [2, 5, 15])
-    def test_matches_scipy_reference(self, radius):
+    def test_matches_scipy_reference(self, radius, frame_edge, border_value):
         mask = _blob((140, 160), seed=1, level=0.4)
         mask[:, :3] = True  # touches the frame edge
-        expected = ndi.binary_erosion(mask, structure=_ellipse(radius), border_value=0)
+        expected = ndi.binary_erosion(mask, structure=_ellipse(radius), border_value=border_value)
         assert expected.any()
-        eroded, used = _check_pure(erode, mask, radius=radius)
+        eroded, used = _check_pure(erode, mask, radius=radius, frame_edge=frame_edge)
         assert used == radius
         np.testing.assert_array_equal(eroded, expected)
 
@@ -169,10 +172,12 @@ class TestErode:
         mask = _band((60, 200), slice(10, 22), slice(20, 180))  # 12 px
         assert erode(mask, radius=15, fallback=(10, 5, 2))[1] == 5
 
-    def test_frame_edge_counts_as_background(self):
+    def test_frame_edge(self):
         mask = _band((100, 100), slice(0, 40), slice(0, 100))
-        eroded, _ = erode(mask, radius=5)
+        eroded, _ = erode(mask, radius=5, frame_edge="background")
         np.testing.assert_array_equal(eroded, _band((100, 100), slice(5, 35), slice(5, 95)))
+        # open (the default): the band goes on beyond the top, left and right edges; only its bottom erodes
+        np.testing.assert_array_equal(erode(mask, radius=5)[0], _band((100, 100), slice(0, 35), slice(0, 100)))
 
     @pytest.mark.parametrize(("radius", "used"), [(15, 1), (2, 1), (0, 0)])
     def test_empty_mask(self, radius, used):
@@ -195,17 +200,18 @@ class TestErode:
 
 class TestSkeletonErode:
     @staticmethod
-    def _reference(mask: np.ndarray, radius: int, skeleton_radius: int) -> np.ndarray:
+    def _reference(mask: np.ndarray, radius: int, skeleton_radius: int, frame_edge: str) -> np.ndarray:
         skeleton = skeletonize(np.pad(mask, 1), method="lee")[1:-1, 1:-1]
         wide = ndi.binary_dilation(skeleton, structure=_ellipse(skeleton_radius))
-        return ((_edt(mask) >= radius) | wide) & mask
+        return ((_edt(mask, frame_edge) >= radius) | wide) & mask
 
+    @pytest.mark.parametrize("frame_edge", ["open", "background"])
     @pytest.mark.parametrize("seed", [3, 4])
-    def test_matches_reference_composition(self, seed):
+    def test_matches_reference_composition(self, seed, frame_edge):
         mask = _blob((150, 170), seed=seed, level=0.45)
         mask[-5:, 40:120] = True  # touches the frame edge
-        got = _check_pure(skeleton_erode, mask, radius=15)
-        np.testing.assert_array_equal(got, self._reference(mask, 15, 3))
+        got = _check_pure(skeleton_erode, mask, radius=15, frame_edge=frame_edge)
+        np.testing.assert_array_equal(got, self._reference(mask, 15, 3, frame_edge))
 
     @staticmethod
     def _varied_mask(seed: int) -> np.ndarray:
@@ -267,13 +273,18 @@ class TestSkeletonErode:
         bridge = (1 << 1) | (1 << 6)  # above and below only: removal splits
         assert not simple[bridge] and not deletable[bridge]
 
+    @pytest.mark.parametrize("frame_edge", ["open", "background"])
     @pytest.mark.parametrize("seed", range(5))
     @pytest.mark.parametrize("limit", [0, 1, 3, 15, 40])
-    def test_clipped_distance_matches_scipy(self, seed, limit):
+    def test_clipped_distance_matches_scipy(self, seed, limit, frame_edge):
         mask = self._varied_mask(seed)[5:, 3:]  # a strided view, as crops are
-        got = _squared_distance(mask, limit)
+        whole = (slice(0, mask.shape[0]), slice(0, mask.shape[1]))  # the crop is the whole frame
+        got = _squared_distance(mask, limit, whole, mask.shape, frame_edge)
         assert got.dtype == np.int32
-        np.testing.assert_array_equal(got, np.minimum(np.rint(_edt(mask) ** 2), limit**2))
+        expected = np.minimum(np.rint(_edt(mask, frame_edge) ** 2), limit**2) if mask.any() else 0
+        if frame_edge == "open" and mask.all():
+            expected = np.full(mask.shape, limit**2)  # no background anywhere: every distance is beyond the limit
+        np.testing.assert_array_equal(got, expected)
 
     @pytest.mark.parametrize("make", [_diagonal_branch, _curved_branch])
     def test_thin_branch_stays_one_component(self, make):
@@ -314,7 +325,7 @@ class TestSkeletonErode:
 
     def test_frame_edge_counts_as_background(self):
         mask = _band((60, 120), slice(0, 50), slice(10, 110))
-        refined = skeleton_erode(mask, radius=15)
+        refined = skeleton_erode(mask, radius=15, frame_edge="background")
         # rows near the top edge are near "background" too, so they go unless
         # they are close to the skeleton (which runs along row 24 or 25)
         assert not refined[:10].any()
@@ -393,11 +404,15 @@ class TestCoreRegion:
         np.testing.assert_array_equal(core, mask)
         assert used == 1
 
-    def test_frame_edge_counts_as_background(self):
+    def test_frame_edge(self):
         mask = _band((60, 60), slice(0, 30), slice(10, 40))
-        core, used = core_region(mask)
+        core, used = core_region(mask, frame_edge="background")
         assert used == 11
         np.testing.assert_array_equal(core, _band((60, 60), slice(10, 20), slice(20, 30)))
+        # open: the top edge is no boundary, so the core reaches it and a deeper radius still keeps 100 pixels
+        core, used = core_region(mask)
+        assert used == 13 and core[0].sum() == 6 and core.sum() == 6 * 18
+        np.testing.assert_array_equal(core, mask & (_edt(mask, "open") >= 13))
 
     def test_empty_mask(self):
         core, used = core_region(np.zeros((10, 10), dtype=bool))
