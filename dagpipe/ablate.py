@@ -33,10 +33,10 @@ from typing import Any, Mapping
 
 from .errors import GraphError, Problem, quote
 from .graph import Graph, RawGraph, build_graph, did_you_mean
-from .loader import _good_name, _read_yaml, apply_overrides, drop_node, load_raw, replace_stage
+from .loader import good_name, read_yaml, apply_overrides, drop_node, load_raw, replace_stage
 from .primitives import Stage
 
-__all__ = ["Variant", "expand", "load_spec"]
+__all__ = ["Variant", "expand", "load_spec", "run_ablation", "AblationResult"]
 
 SPEC_KEYS = ("name", "base", "include", "variants", "sweeps", "across", "description", "skip")
 VARIANT_KEYS = ("name", "drop", "set", "replace")
@@ -64,14 +64,14 @@ class Spec:
 def is_spec(path: str | os.PathLike[str]) -> bool:
     """Whether the file is an ablation spec rather than a graph file (it names a base or includes
     graphs, and has no nodes of its own)."""
-    data = _read_yaml(Path(path))
+    data = read_yaml(Path(path))
     return not {"nodes", "extends"} & data.keys() and bool({"base", "include", "variants", "sweeps", "across"} & data.keys())
 
 
 def load_spec(path: str | os.PathLike[str]) -> Spec:
     path = Path(path)
     file = str(path)
-    data = _read_yaml(path)
+    data = read_yaml(path)
     problems = [
         Problem(f"unknown key '{k}'{did_you_mean(str(k), SPEC_KEYS)}", file=file, field=str(k)) for k in data if k not in SPEC_KEYS
     ]
@@ -84,7 +84,7 @@ def load_spec(path: str | os.PathLike[str]) -> Spec:
         return value
 
     base = data.get("base")
-    if not _good_name(data.get("name", path.stem)):
+    if not good_name(data.get("name", path.stem)):
         problems.append(Problem(f"a spec name is a word of at most 100 characters without '/' (it names the out directory), got {quote(data.get('name'))}", file=file, field="name"))
     spec = Spec(
         name=str(data.get("name", path.stem)),
@@ -97,7 +97,7 @@ def load_spec(path: str | os.PathLike[str]) -> Spec:
         across=listed("across"),
     )
     for index, edit in enumerate(spec.across):
-        if not isinstance(edit, Mapping) or not _good_name(edit.get("name")):
+        if not isinstance(edit, Mapping) or not good_name(edit.get("name")):
             problems.append(Problem(
                 "an 'across' edit is a mapping with a 'name' (a word without '/'; it is appended to each variant's name)",
                 file=file, field=f"across[{index}]",
@@ -244,3 +244,78 @@ def expand(
     if problems:
         raise GraphError(problems)
     return variants
+
+
+@dataclass
+class AblationResult:
+    """What :func:`run_ablation` did: one row per variant (``name``, ``changes``, ``metrics``, ``ran``,
+    ``cached``, ``seconds``, ``dir``)."""
+
+    rows: list[dict[str, Any]]
+
+    def flat(self) -> list[dict[str, Any]]:
+        """One table row per variant: its changes in words, its scalar metrics, what ran."""
+        from .tables import scalars
+
+        return [
+            {"name": r["name"], "changes": "; ".join(r["changes"]) or "-", **scalars(r["metrics"]), "ran": r["ran"], "cached": r["cached"], "seconds": r["seconds"]}
+            for r in self.rows
+        ]
+
+    def table(self, columns: list[str] | None = None) -> tuple[str, str]:
+        """The text and Markdown tables of ``columns`` (default: every one), name and changes first."""
+        from .tables import columns_of, render
+
+        flat = self.flat()
+        columns = list(columns) if columns else columns_of(flat)
+        for required in ("changes", "name"):
+            if required not in columns:
+                columns.insert(0, required)
+        return render(flat, columns)
+
+    def as_json(self) -> dict[str, Any]:
+        return {"variants": self.rows}
+
+    def write(self, out: Path, columns: list[str] | None = None) -> None:
+        """``ablation.md`` (of ``columns``), ``ablation.json`` and ``ablation.csv`` (every column) in ``out``."""
+        import json
+
+        from .errors import OutputError
+        from .fileio import write_text
+        from .tables import csv_text
+
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+            write_text(out / "ablation.md", self.table(columns)[1] + "\n")
+            write_text(out / "ablation.json", json.dumps(self.as_json(), indent=1, allow_nan=True))
+            write_text(out / "ablation.csv", csv_text(self.flat()))
+        except OSError as exc:
+            raise OutputError(f"cannot write the ablation tables: {exc.strerror or exc}", path=str(out)) from None
+
+
+def run_ablation(variants: list[Variant], store: Any, out: Path, *, on_variant: Any = None) -> AblationResult:
+    """Run every variant through ``store``, its outputs to ``out/<variant>``, after checking every
+    variant's files (so a missing file stops the ablation before anything runs).
+
+    ``on_variant(row)`` is called after each variant.
+    """
+    import time
+
+    from .runner import check_files, run
+    from .store import safe_component
+
+    for variant in variants:
+        check_files(variant.graph)
+    rows = []
+    for variant in variants:
+        start = time.perf_counter()
+        directory = safe_component(variant.name)
+        result = run(variant.graph, cache=store, reporter=None, out_dir=out / directory)
+        ran = sum(1 for s in result.status.values() if s == "ran")
+        rows.append({
+            "name": variant.name, "changes": list(variant.changes), "metrics": result.metrics, "ran": ran,
+            "cached": len(result.status) - ran, "seconds": round(time.perf_counter() - start, 3), "dir": directory,
+        })
+        if on_variant is not None:
+            on_variant(rows[-1])
+    return AblationResult(rows)

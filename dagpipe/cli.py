@@ -22,7 +22,7 @@ import traceback
 from pathlib import Path
 from typing import Any, Sequence
 
-from .errors import CacheError, DagpipeError, GraphError, InputError, StageError
+from .errors import CacheError, DagpipeError, GraphError, InputError, OutputError, StageError
 from .fileio import write_text
 
 __all__ = ["main"]
@@ -119,20 +119,8 @@ def _run_frames(args: argparse.Namespace, graph, frames, out_dir: Path) -> int:
         targets=args.target, out_dir=out_dir, progress=not args.quiet, on_start=started,
     )
     summary = result.as_json()
-    rows = [{"frame": f["name"] or graph.name, "status": f["status"], "ran": f["ran"], "cached": f["cached"], **_scalars(f["metrics"])} for f in summary["frames"]]
-    columns = list(dict.fromkeys(k for r in rows for k in r))
-    text, markdown = _table(rows, columns)
-    aggregate = [{"metric": k, **v} for k, v in result.aggregate.items()]
-    aggregate_text, aggregate_markdown = _table(aggregate, ["metric", "mean", "median", "min", "max", "frames"])
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        if len(frames) > 1 or frames[0].name:
-            write_text(out_dir / "dataset.json", json.dumps(summary, indent=1, allow_nan=True))
-            write_text(out_dir / "frames.md", markdown + "\n\n" + aggregate_markdown + "\n")
-    except OSError as exc:
-        from .errors import CacheError
-
-        raise CacheError(f"cannot write the dataset summary: {exc.strerror or exc}", path=str(out_dir)) from None
+    text, aggregate_text = result.tables()
+    result.write(out_dir)
     if args.json:
         _emit_json(summary)
     elif not args.quiet:
@@ -150,27 +138,10 @@ def _run_frames(args: argparse.Namespace, graph, frames, out_dir: Path) -> int:
     return result.exit_code or _strict(args, warned)
 
 
-def _table(rows: list[dict[str, Any]], columns: list[str]) -> tuple[str, str]:
-    """The rows as an aligned text table and as a Markdown table."""
-
-    from .report import format_cell
-
-    cells = [[format_cell(r.get(c)) for c in columns] for r in rows]
-    widths = [max(len(c), *(len(row[i]) for row in cells)) if cells else len(c) for i, c in enumerate(columns)]
-    text = "\n".join(
-        ["  ".join(c.ljust(w) for c, w in zip(columns, widths))]
-        + ["  ".join(v.rjust(w) if i else v.ljust(w) for i, (v, w) in enumerate(zip(row, widths))) for row in cells]
-    )
-    markdown = "\n".join(
-        ["| " + " | ".join(columns) + " |", "|" + "|".join("---" if i == 0 else "---:" for i in range(len(columns))) + "|"]
-        + ["| " + " | ".join(row) + " |" for row in cells]
-    )
-    return text, markdown
-
-
 def cmd_compare(args: argparse.Namespace) -> int:
     from .loader import load_graph
     from .runner import run
+    from .tables import columns_of, render, scalars
 
     overrides = _overrides(args)
     graphs = [load_graph(path, overrides).without(args.skip or []) for path in args.graphs]  # validate all before running any
@@ -178,11 +149,11 @@ def cmd_compare(args: argparse.Namespace) -> int:
     for graph in graphs:
         result = run(graph, cache=args.cache, reporter=_progress(args.quiet))
         ran = sum(1 for s in result.status.values() if s == "ran")
-        rows.append({"graph": graph.name, **_scalars(result.metrics), "ran": ran, "cached": len(result.status) - ran})
-    columns = args.columns.split(",") if args.columns else list(dict.fromkeys(k for r in rows for k in r))
+        rows.append({"graph": graph.name, **scalars(result.metrics), "ran": ran, "cached": len(result.status) - ran})
+    columns = args.columns.split(",") if args.columns else columns_of(rows)
     if "graph" not in columns:
         columns.insert(0, "graph")
-    text, markdown = _table(rows, columns)
+    text, markdown = render(rows, columns)
     if args.markdown:
         _write_output(Path(args.markdown), markdown + "\n", "--markdown")
     if args.json:
@@ -192,68 +163,27 @@ def cmd_compare(args: argparse.Namespace) -> int:
     return 0
 
 
-def _scalars(metrics: Any) -> dict[str, Any]:
-    return {k: v for k, v in (metrics or {}).items() if isinstance(v, (int, float, str, type(None)))}
-
-
 def cmd_ablate(args: argparse.Namespace) -> int:
-    import csv
-
-    from .ablate import expand, load_spec
+    from .ablate import expand, load_spec, run_ablation
     from .registry import registry
-    from .runner import check_files, run
-
     from .store import open_store, safe_component
 
     spec = load_spec(args.spec)
     # every variant is valid, and every file it names is there, before anything runs
     variants = expand(spec, registry(), skip=args.skip or [], overrides=_overrides(args))
-    for variant in variants:
-        check_files(variant.graph)
     out = Path(args.out) if args.out else _out_root() / safe_component(spec.name)
-    store = open_store(args.cache)
-    rows = []
-    for variant in variants:
-        start = time.perf_counter()
-        directory = safe_component(variant.name)
-        result = run(variant.graph, cache=store, reporter=None, out_dir=out / directory)
-        ran = sum(1 for s in result.status.values() if s == "ran")
-        rows.append(
-            {
-                "name": variant.name,
-                "changes": list(variant.changes),
-                "metrics": result.metrics,
-                "ran": ran,
-                "cached": len(result.status) - ran,
-                "seconds": round(time.perf_counter() - start, 3),
-                "dir": directory,
-            }
-        )
-        if not args.quiet:
-            _err(f"{variant.name}: {ran} ran, {len(result.status) - ran} cached")
-    flat = [{"name": r["name"], "changes": "; ".join(r["changes"]) or "-", **_scalars(r["metrics"]), "ran": r["ran"], "cached": r["cached"], "seconds": r["seconds"]} for r in rows]
-    columns = args.columns.split(",") if args.columns else list(dict.fromkeys(k for r in flat for k in r))
-    for required in ("changes", "name"):
-        if required not in columns:
-            columns.insert(0, required)
-    text, markdown = _table(flat, columns)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        write_text(out / "ablation.md", markdown + "\n")
-        write_text(out / "ablation.json", json.dumps({"variants": rows}, indent=1, allow_nan=True))
-        table = io.StringIO()
-        writer = csv.DictWriter(table, fieldnames=list(dict.fromkeys(k for r in flat for k in r)))
-        writer.writeheader()
-        writer.writerows(flat)
-        write_text(out / "ablation.csv", table.getvalue())
-    except OSError as exc:
-        from .errors import CacheError
 
-        raise CacheError(f"cannot write the ablation tables: {exc.strerror or exc}", path=str(out)) from None
+    def progress(row: dict[str, Any]) -> None:
+        if not args.quiet:
+            _err(f"{row['name']}: {row['ran']} ran, {row['cached']} cached")
+
+    result = run_ablation(variants, open_store(args.cache), out, on_variant=progress)
+    columns = args.columns.split(",") if args.columns else None
+    result.write(out, columns)
     if args.json:
-        _emit_json({"variants": rows})
+        _emit_json(result.as_json())
     else:
-        print(text)
+        print(result.table(columns)[0])
     return 0
 
 
@@ -636,6 +566,8 @@ def _error_json(exc: BaseException) -> dict[str, Any]:
         kind, where["node"], where["stage"] = "stage", exc.node, exc.stage
     elif isinstance(exc, CacheError):
         kind, where["file"] = "cache", exc.path
+    elif isinstance(exc, OutputError):
+        kind, where["file"] = "output", exc.path
     elif isinstance(exc, _UsageError):
         kind = "usage"
     else:

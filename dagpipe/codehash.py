@@ -28,7 +28,7 @@ from typing import Any, Callable, Iterable
 
 import xxhash
 
-from .fileio import read_json
+from .fileio import read_json, write_text
 
 __all__ = ["code_fingerprint", "CodeMemo"]
 
@@ -176,9 +176,7 @@ class CodeMemo:
         for memo, record in self._pending.items():
             try:
                 memo.parent.mkdir(parents=True, exist_ok=True)
-                tmp = memo.with_name(f".{memo.name}.{os.getpid()}.partial")
-                tmp.write_text(json.dumps(record))
-                os.replace(tmp, memo)
+                write_text(memo, json.dumps(record))
             except OSError:  # the memo only saves time
                 pass
         self._pending.clear()

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import reprlib
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 _QUOTE = reprlib.Repr()
 _QUOTE.maxlevel, _QUOTE.maxstring, _QUOTE.maxlong, _QUOTE.maxother = 3, 80, 40, 80
@@ -27,9 +27,16 @@ def shorten(text: str, limit: int = 100) -> str:
     return text if len(text) <= limit else f"{text[: limit - 20]}...({len(text)} characters)"
 
 
+def _shorten_middle(text: str, limit: int = 160) -> str:
+    """A location cut in its middle: the end of a path (the file, the variant) is what tells it apart."""
+    if len(text) <= limit:
+        return text
+    return f"{text[:40]}...({len(text)} characters)...{text[-(limit - 70):]}"
+
+
 def _located(message: str, sep: str, head: str | None, **where: str | None) -> str:
     """``message`` prefixed with where it happened: ``file: node 'x': field 'y': ...``."""
-    parts = [shorten(head)] if head else []
+    parts = [_shorten_middle(head)] if head else []
     parts += [f"{label} '{shorten(value)}'" for label, value in where.items() if value]
     return f"{sep.join(parts)}: {message}" if parts else message
 
@@ -116,11 +123,27 @@ class StageError(DagpipeError, RuntimeError):
         )
 
 
-class CacheError(DagpipeError, OSError):
-    """The cache or out directory cannot be used (read-only, full, corrupt)."""
-
+class _PathError(DagpipeError, OSError):
     exit_code = 1
 
     def __init__(self, message: str, *, path: str | None = None) -> None:
         self.path = None if path is None else str(path)
         super().__init__(f"{message}" + (f" (path: {self.path})" if self.path else ""))
+
+
+class CacheError(_PathError):
+    """The cache cannot be used (read-only, full, corrupt)."""
+
+
+class OutputError(_PathError):
+    """What a command writes outside the cache (outputs, tables, a report) cannot be written."""
+
+
+class CorruptEntry(DagpipeError):
+    """A stored entry failed a check; ``reason`` says which."""
+
+    def __init__(self, key: str, reason: str, provenance: Mapping[str, Any] | None = None) -> None:
+        self.key = key
+        self.reason = reason
+        self.provenance = dict(provenance or {})
+        super().__init__(f"cache entry {key} is corrupt: {reason}")

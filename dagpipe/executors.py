@@ -31,11 +31,11 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Literal, Mapping
 
 from .dataset import Frame, aggregate_metrics
-from .errors import DagpipeError, InputError
+from .errors import CorruptEntry, DagpipeError, InputError
 from .graph import Node
 from .keys import KeyParts, stage_code
 from .runner import NodeReport, RunResult, _Execution, _prepare, check_out_dir, compute_entry, finish, run
-from .store import CorruptEntry, LocalZarrStore, open_store, safe_component
+from .store import LocalZarrStore, open_store, safe_component
 
 __all__ = ["Task", "run_task", "run_frames", "FramesResult", "FrameOutcome"]
 
@@ -152,6 +152,37 @@ class FramesResult:
     @property
     def exit_code(self) -> int:
         return max((f.exit_code for f in self.frames), default=0)
+
+    def _rows(self) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+        from .tables import scalars
+
+        frames = [f.as_json() for f in self.frames]
+        rows = [{"frame": f["name"] or self.graph, "status": f["status"], "ran": f["ran"], "cached": f["cached"], **scalars(f["metrics"])} for f in frames]
+        return rows, [{"metric": k, **v} for k, v in self.aggregate.items()]
+
+    def tables(self, markdown: bool = False) -> tuple[str, str]:
+        """The per-frame table and the table of metrics aggregated over frames, as text (or Markdown)."""
+        from .tables import columns_of, render
+
+        rows, aggregate = self._rows()
+        form = 1 if markdown else 0
+        return render(rows, columns_of(rows))[form], render(aggregate, ["metric", "mean", "median", "min", "max", "frames"])[form]
+
+    def write(self, out_dir: Path) -> None:
+        """``dataset.json`` and ``frames.md`` in ``out_dir``, for a dataset (a single graph's run writes neither)."""
+        import json
+
+        from .errors import OutputError
+        from .fileio import write_text
+
+        try:
+            out_dir.mkdir(parents=True, exist_ok=True)
+            if len(self.frames) > 1 or self.frames[0].name:
+                frames, aggregate = self.tables(markdown=True)
+                write_text(out_dir / "dataset.json", json.dumps(self.as_json(), indent=1, allow_nan=True))
+                write_text(out_dir / "frames.md", frames + "\n\n" + aggregate + "\n")
+        except OSError as exc:
+            raise OutputError(f"cannot write the dataset summary: {exc.strerror or exc}", path=str(out_dir)) from None
 
     def as_json(self) -> dict[str, Any]:
         return {

@@ -390,7 +390,11 @@ def resolve_output(ref: Ref, stage: Stage) -> str | None:
 
 
 def build_graph(raw: RawGraph, registry: Mapping[str, Stage]) -> Graph:
-    """Validate ``raw`` against ``registry``; raise :class:`GraphError` listing every problem."""
+    """Validate ``raw`` against ``registry``; raise :class:`GraphError` listing every problem.
+
+    The graph keeps ``raw`` as its editable form (the Python API's edits
+    copy it first): the caller hands it over and must not change it after.
+    """
     problems: list[Problem] = []
     stages: dict[str, Stage] = {}
     if not raw.nodes:
@@ -504,5 +508,5 @@ def build_graph(raw: RawGraph, registry: Mapping[str, Stage]) -> Graph:
         nodes=MappingProxyType(nodes),
         outputs=tuple(outputs),
         description=raw.description,
-        raw=raw.copy(),
+        raw=raw,
     )

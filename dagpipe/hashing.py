@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import errno
 import json
-import os
 import re
 from functools import singledispatch
 from stat import S_ISDIR, S_ISREG
@@ -20,7 +19,7 @@ import numpy as np
 import xxhash
 
 from .data import Data, encode
-from .fileio import read_json
+from .fileio import read_json, write_text
 
 __all__ = [
     "canonical_json",
@@ -148,8 +147,6 @@ class FileDigests:
         # The memo is an optimisation: a read-only or full cache must not fail the run.
         try:
             memo.parent.mkdir(parents=True, exist_ok=True)
-            tmp = memo.with_name(f".{memo.name}.{os.getpid()}.partial")
-            tmp.write_text(canonical_json({"path": ident[0], "size": ident[1], "mtime_ns": ident[2], "digest": digest}))
-            os.replace(tmp, memo)
+            write_text(memo, canonical_json({"path": ident[0], "size": ident[1], "mtime_ns": ident[2], "digest": digest}))
         except OSError:
             pass

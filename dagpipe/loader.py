@@ -55,7 +55,7 @@ COMMAND_LINE = "--set"
 MAX_GRAPH_FILE_BYTES = 1 << 20  # a graph file is a page of YAML; anything larger is not one
 
 
-def _read_yaml(path: Path, file: str | None = None) -> dict[str, Any]:
+def read_yaml(path: Path, file: str | None = None) -> dict[str, Any]:
     """The mapping a graph or spec file holds; ``file`` is how messages name it (default: the path)."""
     import stat
 
@@ -278,7 +278,7 @@ def insert_after(
     return []
 
 
-def _good_name(name: Any) -> bool:
+def good_name(name: Any) -> bool:
     return isinstance(name, (str, int)) and 0 < len(str(name)) <= 100 and not {"/", "\\", "\0"} & set(str(name)) and str(name) not in (".", "..")
 
 
@@ -305,7 +305,7 @@ def _load_raw(path: Path, registry: Mapping[str, Stage], _chain: tuple[Path, ...
     if path in _chain:
         cycle = " -> ".join(os.path.relpath(p) for p in (*_chain, path))
         raise GraphError(Problem(f"'extends' forms a cycle: {cycle}", file=file, field="extends"))
-    return _compose(_read_yaml(path, file), file=file, base_dir=path.parent, stem=path.stem, registry=registry, chain=(*_chain, path))
+    return _compose(read_yaml(path, file), file=file, base_dir=path.parent, stem=path.stem, registry=registry, chain=(*_chain, path))
 
 
 def _compose(
@@ -334,7 +334,7 @@ def _compose(
         raw = RawGraph(name=stem)
     raw.file = file
     name = data.get("name", stem)
-    if not _good_name(name):
+    if not good_name(name):
         problems.append(Problem(f"a graph name is a word of at most 100 characters without '/' (it names the out directory), got {quote(name)}", file=file, field="name"))
         name = stem
     raw.name = str(name)

@@ -39,9 +39,10 @@ def registry() -> Mapping[str, Stage]:
     """Every known stage by name, importing stage modules on first use."""
     global _loaded
     if not _loaded:
-        _loaded = True
         names = [ep.value.split(":")[0] for ep in entry_points(group=ENTRY_POINT_GROUP)]
         names += [m.strip() for m in os.environ.get("DAGPIPE_PLUGINS", "").split(",") if m.strip()]
         for name in dict.fromkeys(names):
             _import_stage_module(name)
+        # only now: a module that fails to import fails every call, never leaves a registry half-filled
+        _loaded = True
     return registered_stages()

@@ -35,11 +35,12 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from ._plotting import png_bytes, pyplot
-from .errors import CacheError, DagpipeError
+from .errors import DagpipeError, OutputError
 from .fileio import read_json
 from .store import safe_component
+from .tables import format_cell
 
-__all__ = ["RunOutputs", "find_runs", "write_report", "format_cell"]
+__all__ = ["RunOutputs", "find_runs", "write_report"]
 
 BOX_KEYS = frozenset({"q1", "med", "q3", "whislo", "whishi"})
 
@@ -178,15 +179,6 @@ def box_plots(runs: Sequence[RunOutputs], key: str, name: str) -> bytes:
     return png_bytes(figure)
 
 
-def format_cell(value: Any) -> str:
-    """A table cell: 4 significant digits, large numbers whole, None as ``-``."""
-    if value is None:
-        return "-"
-    if isinstance(value, float):
-        return f"{value:.4g}" if abs(value) < 1e4 else f"{value:.0f}"
-    return str(value)
-
-
 def _html_table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
     head = "".join(f"<th>{html.escape(str(h))}</th>" for h in header)
     body = "".join("<tr>" + "".join(f"<td>{html.escape(format_cell(v))}</td>" for v in row) + "</tr>" for row in rows)
@@ -314,5 +306,5 @@ def write_report(
             write_atomic(output.parent / chart, data)
         write_text(output, "".join(parts))
     except OSError as exc:
-        raise CacheError(f"cannot write the report: {exc.strerror or exc}", path=str(output)) from None
+        raise OutputError(f"cannot write the report: {exc.strerror or exc}", path=str(output)) from None
     return output

@@ -22,10 +22,10 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping
 
-from .errors import DagpipeError, GraphError, InputError, Problem, StageError, quote
+from .errors import CorruptEntry, DagpipeError, GraphError, InputError, OutputError, Problem, StageError, quote
 from .graph import Graph, Node
 from .keys import KeyParts, key_parts
-from .store import CorruptEntry, EntryInfo, LocalZarrStore, open_store
+from .store import EntryInfo, LocalZarrStore, open_store
 
 __all__ = ["run", "plan", "RunResult", "NodeReport", "explain"]
 
@@ -503,7 +503,6 @@ def _write_outputs(execution: _Execution, result: "RunResult", names: Iterable[s
     a failing export leaves the out directory as it was, and a link planted
     there is replaced, never written through.
     """
-    from .errors import CacheError
     from .fileio import staged
 
     graph = result.graph
@@ -531,7 +530,7 @@ def _write_outputs(execution: _Execution, result: "RunResult", names: Iterable[s
             (stage / "run.json").write_text(json.dumps(result.as_json(), indent=1, allow_nan=True))
     except OSError as exc:
         where = f" ({exc.filename})" if exc.filename else ""
-        raise CacheError(f"cannot write the outputs, the out directory is as it was: {exc.strerror or exc}{where}", path=str(out_dir)) from None
+        raise OutputError(f"cannot write the outputs, the out directory is as it was: {exc.strerror or exc}{where}", path=str(out_dir)) from None
 
 
 def run(

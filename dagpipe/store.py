@@ -38,8 +38,8 @@ from typing import Any, Iterator, Mapping
 import numpy as np
 
 from .data import decode, encode
-from .errors import CacheError, DagpipeError
-from .fileio import read_json
+from .errors import CacheError, CorruptEntry, DagpipeError
+from .fileio import read_json, write_text
 from .codehash import CodeMemo
 from .hashing import FileDigests, canonical_json, digest_arrays, is_digest
 
@@ -50,16 +50,6 @@ _MAX_METADATA_BYTES = 256 << 20
 _CHUNK_BYTES = 64 << 20
 _ALIGN = 16  # packed arrays start on 16-byte boundaries, so their views are aligned
 _ANY_GRAPH = "@any"  # graph names are sanitised to [A-Za-z0-9_.-], so this cannot clash
-
-
-class CorruptEntry(DagpipeError):
-    """A stored entry failed a check; ``reason`` says which."""
-
-    def __init__(self, key: str, reason: str, provenance: Mapping[str, Any] | None = None) -> None:
-        self.key = key
-        self.reason = reason
-        self.provenance = dict(provenance or {})
-        super().__init__(f"cache entry {key} is corrupt: {reason}")
 
 
 @dataclass(frozen=True)
@@ -414,16 +404,10 @@ class LocalZarrStore(Store):
         if any_graph:
             paths.append(self.root / "nodes" / _ANY_GRAPH / f"{node}.json")
         for path in paths:
-            tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.partial")
             try:
                 path.parent.mkdir(parents=True, exist_ok=True)
-                tmp.write_text(canonical_json(record))
-                os.replace(tmp, path)
+                write_text(path, canonical_json(record))
             except OSError as exc:
-                try:
-                    tmp.unlink(missing_ok=True)
-                except OSError:
-                    pass
                 raise _os_error(exc, path, f"recording the run of node '{node}'") from None
 
     def record_statuses(self, graph: str, statuses: Mapping[str, str]) -> None:

@@ -11,9 +11,9 @@ float32. Where a statistic is degenerate (a zero MAD or standard deviation,
 a window with no other valid pixel) the affected pixels are left unchanged
 rather than divided by zero.
 
-V5 [Lin]_: :func:`iqr_outliers`, :func:`zscore_outliers`,
+V5 [Lin26]_: :func:`iqr_outliers`, :func:`zscore_outliers`,
 :func:`local_outliers`, :func:`median_smooth`.
-V6 [Lin]_: :func:`mad_global`, :func:`spatial_consensus`, :func:`local_mad`,
+V6 [Lin26]_: :func:`mad_global`, :func:`spatial_consensus`, :func:`local_mad`,
 :func:`guided_filter` (with :func:`guidance_image`),
 :func:`adaptive_bilateral` (with :func:`branch_sigma_d`).
 
@@ -25,9 +25,9 @@ results do not depend on the number of threads.
 
 References
 ----------
-.. [Lin] Y. Lin, B. Xue, M. Zhang, S. Schofield, R. Green, "Progressive
-   Per-Branch Depth Optimization for DEFOM-Stereo and SAM3", sections
-   "Version 5" and "Version 6".
+.. [Lin26] Y. Lin, B. Xue, M. Zhang, S. Schofield and R. Green, "Progressive
+   Per-Branch Depth Optimization for DEFOM-Stereo and SAM3 Joint Analysis in
+   UAV Forestry Applications", Sections "Version 5" and "Version 6".
 .. [Leys13] C. Leys, C. Ley, O. Klein, P. Bernard, L. Licata, "Detecting
    outliers: Do not use standard deviation around the mean, use absolute
    deviation around the median", J. Exp. Soc. Psychol. 49(4), 2013.
@@ -212,7 +212,7 @@ def iqr_outliers(
 
     Notes
     -----
-    Over the branch's valid depths, Eq. (iqr) of [Lin]_ flags
+    Over the branch's valid depths, Eq. (iqr) of [Lin26]_ flags
 
     .. math:: Z_i < Q_1 - \alpha\,\mathrm{IQR} \;\lor\; Z_i > Q_3 + \alpha\,\mathrm{IQR},
               \qquad \mathrm{IQR} = Q_3 - Q_1
@@ -264,7 +264,7 @@ def zscore_outliers(
 
     Notes
     -----
-    Eq. (zscore) of [Lin]_, one pass over the branch's valid depths:
+    Eq. (zscore) of [Lin26]_, one pass over the branch's valid depths:
 
     .. math:: z_i = \frac{|Z_i - \bar Z|}{\sigma}, \qquad \text{outlier if } z_i > 2,
 
@@ -309,7 +309,7 @@ def mad_global(
 
     Notes
     -----
-    Eqs. (mad) and (modified_z) of [Lin]_ ([Leys13]_, [IH93]_):
+    Eqs. (mad) and (modified_z) of [Lin26]_ ([Leys13]_, [IH93]_):
 
     .. math:: \mathrm{MAD} = \operatorname{median}|Z_i - \tilde Z|, \qquad
               m_i = \frac{0.6745\,|Z_i - \tilde Z|}{\mathrm{MAD}},
@@ -432,7 +432,7 @@ def local_outliers(
 
     Notes
     -----
-    Eq. (local_outlier) of [Lin]_:
+    Eq. (local_outlier) of [Lin26]_:
 
     .. math:: |Z_i - \tilde Z_i^\mathrm{loc}| > \beta\,\sigma_i^\mathrm{loc}.
 
@@ -523,7 +523,7 @@ def spatial_consensus(
 
     Notes
     -----
-    Eqs. (local_sigma) and (consistent) of [Lin]_: over the valid pixels of
+    Eqs. (local_sigma) and (consistent) of [Lin26]_: over the valid pixels of
     the window centred on :math:`i`, :math:`\tilde Z_i^\mathrm{loc}` is the
     median and :math:`\hat\sigma_i = 1.4826\,\mathrm{MAD}_i^\mathrm{loc}`;
     :math:`i` is consistent if
@@ -654,7 +654,7 @@ def local_mad(
 
     Notes
     -----
-    Eq. (local_mad) of [Lin]_, statistics over the window's valid pixels
+    Eq. (local_mad) of [Lin26]_, statistics over the window's valid pixels
     (centre included):
 
     .. math:: |Z_i - \tilde Z_i^\mathrm{loc}| > \tau_L \cdot 1.4826 \cdot
@@ -700,7 +700,7 @@ def guidance_image(
 
     Notes
     -----
-    [Lin]_ combines grayscale intensity and CIELAB L, a, b with weights
+    [Lin26]_ combines grayscale intensity and CIELAB L, a, b with weights
     [0.4, 0.3, 0.15, 0.15]. Each channel is first brought to [0, 1]
     (gray/255, L/100, (a+128)/255, (b+128)/255) and the weights are divided
     by their sum, so the guidance is always in [0, 1]: the guided filter's
@@ -768,7 +768,7 @@ def guided_filter(
 
     Notes
     -----
-    Eqs. (guided_filter) and (guided_coeff) of [Lin]_, after [He13]_:
+    Eqs. (guided_filter) and (guided_coeff) of [Lin26]_, after [He13]_:
 
     .. math:: a_k = \frac{\overline{Ip}_k - \bar I_k \bar p_k}{\sigma_k^2 + \epsilon},
               \quad b_k = \bar p_k - a_k \bar I_k, \quad
@@ -837,7 +837,7 @@ def branch_sigma_d(depth: ArrayLike, mask: ArrayLike, *, alpha_d: float = 1.5) -
     -------
     float
         :math:`\sigma_d = \alpha_d \cdot 1.4826 \cdot \mathrm{MAD}` in mm
-        (Eq. adaptive_sigma of [Lin]_) over the branch's valid depths; NaN
+        (Eq. adaptive_sigma of [Lin26]_) over the branch's valid depths; NaN
         if it has none.
     """
     alpha_d = _check_number("alpha_d", alpha_d, minimum=0.0)
@@ -898,7 +898,7 @@ def adaptive_bilateral(
 
     Notes
     -----
-    Eqs. (bilateral) and (adaptive_sigma) of [Lin]_, after [TM98]_:
+    Eqs. (bilateral) and (adaptive_sigma) of [Lin26]_, after [TM98]_:
 
     .. math:: q_i = \frac{\sum_j w_s(i,j)\,w_d(i,j)\,Z_j}{\sum_j w_s(i,j)\,w_d(i,j)},
               \quad w_s = e^{-\|p_i - p_j\|^2 / 2\sigma_s^2},

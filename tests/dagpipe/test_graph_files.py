@@ -32,6 +32,14 @@ def problems(path: Path, overrides=None) -> list[str]:
 
 
 class TestValidation:
+    def test_a_long_location_keeps_its_end(self):
+        from dagpipe.errors import Problem
+
+        where = "/deep" * 60 + "/spec.yaml: variant 'limit=-1'"
+        text = str(Problem("bad", file=where, node="clip"))
+        assert text.endswith("/spec.yaml: variant 'limit=-1': node 'clip': bad") and f"({len(where)} characters)" in text
+        assert len(text) < 200
+
     def test_every_error_kind_reported_together(self, tmp_path):
         path = write(
             tmp_path / "bad.yaml",

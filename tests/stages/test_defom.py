@@ -1,6 +1,6 @@
 """Tests of the DEFOM-Stereo implementation against the official model's outputs.
 
-The reference pair and outputs in ``../shared/defom`` were computed by the
+The reference pair and outputs in ``tests/data/defom`` were computed by the
 official code with weights generated from the key names; loading the same
 generated weights must reproduce them to 1e-2 px.
 """
@@ -28,10 +28,8 @@ from stages.defom.encoders import depth_anything_size  # noqa: E402
 from stages.defom.model import build_defom, defom_disparity, imagenet_buffers  # noqa: E402
 from stages.defom.weights import generated_state_dict, load_checkpoint, load_into  # noqa: E402
 
-SHARED = Path(__file__).resolve().parents[3] / "shared" / "defom"
+REFERENCE = Path(__file__).resolve().parents[1] / "data" / "defom"  # see its README.md
 TOLERANCE_PX = 1e-2
-
-pytestmark = pytest.mark.skipif(not SHARED.is_dir(), reason="DEFOM reference material not present")
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -44,7 +42,7 @@ def _threads():
 
 @pytest.fixture(scope="module")
 def reference():
-    return safetensors_torch.load_file(str(SHARED / "reference_vits_io.safetensors"))
+    return safetensors_torch.load_file(str(REFERENCE / "reference_vits_io.safetensors"))
 
 
 @pytest.fixture(scope="module")
@@ -60,7 +58,7 @@ def reference_context(vits, reference):
 
 
 def _manifest(encoder):
-    return json.loads((SHARED / f"manifest_{encoder}.json").read_text())
+    return json.loads((REFERENCE / f"manifest_{encoder}.json").read_text())
 
 
 def _hwc(image_nchw):

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 PLUGIN = ROOT / "tests" / "plugin_example"
 
 
@@ -63,3 +63,16 @@ def test_an_installed_plugin_is_a_stage_like_any_other(site, tmp_path):
     # the plugin's code is part of the key, as a built-in stage's is
     again = dagpipe_cli(site, "run", str(graph), *small, "--cache", str(tmp_path / "cache"), "--json", "-q")
     assert {s["id"]: s["status"] for s in json.loads(again.stdout)["stages"]}["clamp"] == "cached"
+
+
+def test_a_plugin_that_fails_to_import_fails_every_lookup(monkeypatch):
+    from dagpipe import registry as registry_module
+    from dagpipe.errors import DagpipeError
+
+    monkeypatch.setattr(registry_module, "_loaded", False)
+    monkeypatch.setenv("DAGPIPE_PLUGINS", "tests.toy_stages,tests.no_such_stage_module")
+    for _ in range(2):  # not marked loaded after the first failure: the registry is never half-filled in silence
+        with pytest.raises(DagpipeError, match="no_such_stage_module"):
+            registry_module.registry()
+    monkeypatch.setenv("DAGPIPE_PLUGINS", "tests.toy_stages")
+    assert "toy_make" in registry_module.registry() and registry_module._loaded
