@@ -102,6 +102,7 @@ def graph_schema() -> dict[str, Any]:
             "nodes": {"type": "object", "propertyNames": {"pattern": r"^[A-Za-z_]\w*$"}, "additionalProperties": node},
             "drop": {"type": "array", "items": {"type": "string"}},
             "outputs": {"type": "array", "items": {"type": "string"}},
+            "metrics": {"type": "string", "description": "the node whose output summarises a run (default: the node called 'metrics')"},
         },
         "$defs": defs,
     }

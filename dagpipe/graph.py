@@ -77,6 +77,7 @@ class RawGraph:
     description: str = ""
     nodes: dict[str, RawNode] = field(default_factory=dict)
     outputs: list[str] | None = None
+    metrics: str | None = None  # the node whose output summarises a run; None: the node called "metrics"
 
     def copy(self) -> "RawGraph":
         return copy.deepcopy(self)
@@ -130,6 +131,7 @@ class Graph:
     outputs: tuple[str, ...]
     description: str = ""
     raw: RawGraph | None = field(default=None, repr=False, compare=False)
+    metrics: str | None = None  # the node whose output's summary() is the run's metrics (None: no such node)
 
     def as_json(self) -> dict[str, Any]:
         """The graph as data: its nodes (stage, inputs, full config, defining file) and outputs."""
@@ -138,6 +140,7 @@ class Graph:
             "file": self.file,
             "description": self.description,
             "outputs": list(self.outputs),
+            "metrics": self.metrics,
             "nodes": [
                 {
                     "id": node.id,
@@ -193,7 +196,12 @@ class Graph:
             raw.nodes = {k: v for k, v in raw.nodes.items() if k not in removed}
             if raw.outputs is not None:
                 raw.outputs = [o for o in raw.outputs if o not in removed]
-        return dataclasses.replace(self, nodes=MappingProxyType(kept), outputs=tuple(o for o in self.outputs if o not in removed), raw=raw)
+            if raw.metrics in removed:
+                raw.metrics = None
+        return dataclasses.replace(
+            self, nodes=MappingProxyType(kept), outputs=tuple(o for o in self.outputs if o not in removed), raw=raw,
+            metrics=None if self.metrics in removed else self.metrics,
+        )
 
     # Editing without files, for notebooks: each returns a new, validated graph.
 
@@ -488,6 +496,9 @@ def build_graph(raw: RawGraph, registry: Mapping[str, Stage]) -> Graph:
     for name in outputs:
         if name not in raw.nodes:
             problems.append(Problem(f"unknown node in outputs{did_you_mean(name, raw.nodes)}", file=raw.file, node=name, field="outputs"))
+    metrics = raw.metrics if raw.metrics is not None else ("metrics" if "metrics" in raw.nodes else None)
+    if metrics is not None and metrics not in raw.nodes:
+        problems.append(Problem(f"'metrics' names an unknown node{did_you_mean(metrics, raw.nodes)}", file=raw.file, node=metrics, field="metrics"))
 
     if problems:
         raise GraphError(problems)
@@ -509,4 +520,5 @@ def build_graph(raw: RawGraph, registry: Mapping[str, Stage]) -> Graph:
         outputs=tuple(outputs),
         description=raw.description,
         raw=raw,
+        metrics=metrics,
     )

@@ -47,7 +47,7 @@ __all__ = [
     "set_config",
 ]
 
-TOP_KEYS = ("name", "description", "extends", "nodes", "drop", "outputs")
+TOP_KEYS = ("name", "description", "extends", "nodes", "drop", "outputs", "metrics")
 NODE_KEYS = ("stage", "config", "inputs", "after")
 COMMAND_LINE = "--set"
 
@@ -218,6 +218,8 @@ def drop_node(raw: RawGraph, node_id: str, registry: Mapping[str, Stage], *, fil
             continue
         consumer.inputs[port] = replacement
     del raw.nodes[node_id]
+    if raw.metrics == node_id:
+        raw.metrics = None
     if raw.outputs is not None:
         kept = [successor if n == node_id else n for n in raw.outputs]
         raw.outputs = [n for i, n in enumerate(kept) if n is not None and n not in kept[:i]]
@@ -383,6 +385,11 @@ def _compose(
             problems.append(Problem("'outputs' must be a list of node ids", file=file, field="outputs"))
         else:
             raw.outputs = list(outputs)
+    if "metrics" in data:
+        if isinstance(data["metrics"], str):
+            raw.metrics = data["metrics"]
+        else:
+            problems.append(Problem("'metrics' must be the id of the node whose output summarises a run", file=file, field="metrics"))
     return raw, problems
 
 

@@ -133,9 +133,11 @@ class RunResult:
 
     @property
     def metrics(self) -> Any:
-        if "metrics" not in self.reports:
+        """The summary of the graph's metrics node (its ``metrics:`` key, by default the node called
+        ``metrics``), or None when the graph has none or this run left it out."""
+        if self.graph.metrics is None or self.graph.metrics not in self.reports:
             return None
-        value = self.output("metrics")
+        value = self.output(self.graph.metrics)
         summary = value.summary() if hasattr(value, "summary") else None
         return summary
 

@@ -246,3 +246,22 @@ class TestDescribe:
         jsonschema.validate(yaml.safe_load(chain.read_text()), schema)
         with pytest.raises(jsonschema.ValidationError):
             jsonschema.validate({"nodes": {"a": {"stage": "toy_scale", "config": {"factr": 1}}}}, schema)
+
+
+class TestMetricsKey:
+    GRAPH = "nodes:\n  make: {stage: toy_make, config: {n: 4}}\n  summary: {stage: toy_summary, inputs: {numbers: make}}\n"
+
+    def test_the_named_node_summarises_the_run(self, tmp_path, cache_dir):
+        from dagpipe import run
+
+        named = load_graph(write(tmp_path / "g.yaml", self.GRAPH + "metrics: summary\n"))
+        assert named.metrics == "summary" and run(named, cache=cache_dir).metrics["count"] == 4
+        plain = load_graph(write(tmp_path / "p.yaml", self.GRAPH))
+        assert plain.metrics is None and run(plain, cache=cache_dir).metrics is None  # no node called 'metrics'
+        assert load_graph(write(tmp_path / "d.yaml", "extends: g.yaml\ndrop: [summary]\n")).metrics is None
+        assert named.without(["summary"]).metrics is None
+
+    def test_an_unknown_metrics_node_is_a_graph_error(self, tmp_path):
+        found = problems(write(tmp_path / "g.yaml", self.GRAPH + "metrics: sumary\n"))
+        assert any("'metrics' names an unknown node" in p and "did you mean 'summary'" in p for p in found), found
+        assert any("must be the id" in p for p in problems(write(tmp_path / "h.yaml", self.GRAPH + "metrics: [summary]\n")))
