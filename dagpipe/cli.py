@@ -12,7 +12,6 @@ ends the command quietly (status 141).
 from __future__ import annotations
 
 import argparse
-import io
 import json
 import logging
 import re
@@ -23,7 +22,6 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from .errors import CacheError, DagpipeError, GraphError, InputError, OutputError, StageError
-from .fileio import write_text
 
 __all__ = ["main"]
 

@@ -1,13 +1,12 @@
 """Running the frames of a dataset: in this process, in a process pool, or on Dask.
 
-The driver walks every frame's graph in topological order. A node whose
-inputs are known gets its cache key; a hit costs nothing, and only a miss
-becomes a task, named by its key (one task per distinct key, however many
-frames need it). A worker loads the task's inputs from the shared cache,
-runs the stage, writes the entry into the cache (atomically, as every
-write) and returns its key only: arrays never pass through the driver or a
-scheduler. When a task finishes, the nodes waiting on it learn their
-outputs' digests from the cache and their consumers can be keyed.
+:func:`run_frames` hands every frame to the one scheduling loop
+(:class:`dagpipe.scheduler.Scheduler`) with an executor: in this process
+(``local``), a process pool (``processes``) or Dask distributed (``dask``).
+A pool or Dask worker loads the task's inputs from the shared cache, runs
+the stage, writes the entry into the cache (atomically, as every write)
+and returns its key only: arrays never pass through the driver or a
+scheduler.
 
 Faults: a worker that dies mid-task leaves at most a temporary directory
 (never a readable entry) and the task is retried (``retries`` times; Dask
@@ -23,21 +22,20 @@ import os
 import platform
 import sys
 import time
-from collections import deque
 from concurrent.futures import FIRST_COMPLETED, CancelledError, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterable, Literal, Mapping
+from typing import Any, Callable, Collection, Hashable, Iterable, Literal, Mapping
 
 from .dataset import Frame, aggregate_metrics
-from .errors import CorruptEntry, DagpipeError, InputError
-from .graph import Node
-from .keys import KeyParts, stage_code
-from .runner import NodeReport, RunResult, _Execution, _prepare, check_out_dir, compute_entry, finish, run
-from .store import LocalZarrStore, open_store, safe_component
+from .errors import CorruptEntry, DagpipeError
+from .keys import stage_code
+from .runner import NodeReport, check_out_dir, compute_entry
+from .scheduler import Executor, FrameOutcome, FrameRun, InlineExecutor, Scheduler, Task, TaskResult
+from .store import LocalZarrStore, open_store
 
-__all__ = ["Task", "run_task", "run_frames", "FramesResult", "FrameOutcome"]
+__all__ = ["Task", "run_task", "run_frames", "FramesResult", "FrameOutcome", "PoolExecutor", "DaskExecutor"]
 
 log = logging.getLogger("dagpipe")
 
@@ -45,18 +43,6 @@ ExecutorName = Literal["local", "processes", "dask"]
 
 # the thread pools of OpenMP, BLAS and numba read these when they start
 _THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")
-
-
-@dataclass(frozen=True)
-class Task:
-    """What a worker needs to compute one cache entry (small: no arrays)."""
-
-    key: str
-    node: Node
-    parts: KeyParts
-    graph_name: str
-    graph_file: str | None
-    inputs: Mapping[str, tuple[str, str]]  # port -> (entry key, output name)
 
 
 _STORES: dict[str, LocalZarrStore] = {}
@@ -107,33 +93,6 @@ def run_task(root: str, task: Task) -> dict[str, Any]:
     except Exception as exc:  # a bug, not a stage failure (compute_entry wraps those)
         return {"key": task.key, "error": f"{type(exc).__name__}: {exc}", "exit_code": 1}
     return result
-
-
-@dataclass
-class FrameOutcome:
-    name: str
-    result: RunResult | None = None
-    error: str | None = None
-    exit_code: int = 0
-    node: str | None = None
-    status: dict[str, str] | None = None  # a failed frame's node statuses up to the failure
-
-    @property
-    def ok(self) -> bool:
-        return self.error is None
-
-    def as_json(self) -> dict[str, Any]:
-        status = self.result.status if self.result is not None else self.status or {}
-        ran = sum(1 for s in status.values() if s == "ran")
-        return {
-            "name": self.name,
-            "status": "ok" if self.ok else "failed",
-            "error": self.error,
-            "node": self.node,
-            "ran": ran,
-            "cached": len(status) - ran,
-            "metrics": self.result.metrics if self.result is not None else None,
-        }
 
 
 @dataclass
@@ -232,18 +191,6 @@ class Progress:
         sys.stderr.flush()
 
 
-class _FrameState:
-    def __init__(self, frame: Frame, store: LocalZarrStore, targets: Iterable[str] | None) -> None:
-        self.frame = frame
-        self.targets = list(targets) if targets else None
-        self.order = _prepare(frame.graph, targets)
-        self.exports = list(targets) if targets else [n for n in frame.graph.outputs if n in self.order]
-        self.execution = _Execution(frame.graph, store, None, self.order, keep=set(self.exports))
-        self.pending = list(self.order)
-        self.waiting = 0
-        self.outcome: FrameOutcome | None = None
-
-
 # A worker killed mid-task leaves its semaphores to multiprocessing's resource tracker, which removes
 # them and says so on stderr at exit: the clean-up working, not a fault. The tracker is a process of
 # its own, started with this interpreter's -W options, so the filter goes there.
@@ -255,17 +202,17 @@ def _quiet_resource_tracker() -> None:
         sys.warnoptions.append(_TRACKER_FILTER)
 
 
-class _PoolBackend:
+class PoolExecutor(Executor):
     """A process pool; a dead worker breaks the pool, which is rebuilt and the tasks in flight resubmitted."""
 
-    def __init__(self, workers: int) -> None:
+    def __init__(self, root: str, workers: int) -> None:
         import multiprocessing
 
+        self.root = root
         self.workers = workers
         _quiet_resource_tracker()
         self.context = multiprocessing.get_context("spawn")  # no fork of a process holding threads
         self.pool = ProcessPoolExecutor(workers, mp_context=self.context)
-        self.dashboard = None
         # Workers inherit the environment when they start: each gets its share of the cores for the
         # thread pools of the libraries it loads, instead of every worker starting one thread per core.
         share = str(max(1, (os.cpu_count() or 1) // workers))
@@ -276,14 +223,14 @@ class _PoolBackend:
         self.pool.shutdown(wait=False, cancel_futures=True)
         self.pool = ProcessPoolExecutor(self.workers, mp_context=self.context)
 
-    def submit(self, root: str, task: Task):
+    def submit(self, task: Task, inputs: Callable[[], Mapping[str, Any]]) -> Hashable:
         try:
-            return self.pool.submit(run_task, root, task)
+            return self.pool.submit(run_task, self.root, task)
         except BrokenProcessPool:  # broken since the last wait: its futures report it there
             self._rebuild()
-            return self.pool.submit(run_task, root, task)
+            return self.pool.submit(run_task, self.root, task)
 
-    def wait(self, futures: set) -> list[tuple[Any, dict[str, Any] | None]]:
+    def wait(self, futures: Collection[Hashable]) -> list[tuple[Hashable, TaskResult | None]]:
         done, _ = wait(futures, return_when=FIRST_COMPLETED)
         results = []
         for future in done:
@@ -304,14 +251,15 @@ class _PoolBackend:
                 os.environ[name] = value
 
 
-class _DaskBackend:
+class DaskExecutor(Executor):
     """A Dask distributed client: a LocalCluster of ``workers`` processes, or an existing ``scheduler``."""
 
-    def __init__(self, workers: int | None, scheduler: str | None) -> None:
+    def __init__(self, root: str, workers: int | None, scheduler: str | None) -> None:
         try:
             from distributed import Client, LocalCluster, as_completed
         except ImportError as exc:
             raise DagpipeError(f"--executor dask needs Dask: pip install 'dagpipe[dask]' ({exc})") from None
+        self.root = root
         self.cluster = None
         if scheduler:
             try:
@@ -324,12 +272,12 @@ class _DaskBackend:
         self.dashboard = self.client.dashboard_link
         self.completed = as_completed()
 
-    def submit(self, root: str, task: Task):
-        future = self.client.submit(run_task, root, task, key=f"{task.node.stage.name}-{task.key}", pure=False)
+    def submit(self, task: Task, inputs: Callable[[], Mapping[str, Any]]) -> Hashable:
+        future = self.client.submit(run_task, self.root, task, key=f"{task.node.stage.name}-{task.key}", pure=False)
         self.completed.add(future)
         return future
 
-    def wait(self, futures: set) -> list[tuple[Any, dict[str, Any] | None]]:
+    def wait(self, futures: Collection[Hashable]) -> list[tuple[Hashable, TaskResult | None]]:
         future = next(self.completed)
         try:
             return [(future, future.result())]
@@ -396,202 +344,51 @@ def run_frames(
     # a frame's graph is called "<graph>.<frame>"; a graph run as one frame keeps its name
     name = (frames[0].graph.name.removesuffix(f".{frames[0].name}") if frames[0].name else frames[0].graph.name) if frames else ""
     targets = list(targets) if targets else None
-    states = [_FrameState(f, store, targets) for f in frames]  # every frame's files checked before anything runs
-    bar = Progress(len(frames), sum(len(s.order) for s in states), progress)
+    runs = [FrameRun(f, store, targets) for f in frames]  # every frame's files checked before anything runs
+    bar = Progress(len(frames), sum(len(r.order) for r in runs), progress)
     start = time.perf_counter()
-    if executor == "local":
-        outcomes = [_run_local(s, store, out, bar) for s in states]
-        return FramesResult(name, outcomes, executor, time.perf_counter() - start, out)
 
-    def start_backend():
-        backend = _PoolBackend(workers or os.cpu_count() or 1) if executor == "processes" else _DaskBackend(workers, scheduler)
+    def start_executor() -> Executor:
+        root = str(store.root)
+        started = PoolExecutor(root, workers or os.cpu_count() or 1) if executor == "processes" else DaskExecutor(root, workers, scheduler)
         if on_start is not None:
-            on_start(backend.dashboard)
-        return backend
+            on_start(started.dashboard)
+        return started
 
-    backend = _LazyBackend(start_backend)
+    def node_done(run: FrameRun, report: NodeReport) -> None:
+        if report.status != "running":
+            bar.node(report.status)
+
+    def frame_done(run: FrameRun) -> None:
+        bar.frame(run.outcome, remaining=len(run.order) - run.settled)
+
+    chosen: Executor = InlineExecutor(store) if executor == "local" else _LazyExecutor(start_executor)
     try:
-        _drive(states, store, backend, bar, retries, out)
+        Scheduler(store, chosen, retries=retries, out=out, on_node=node_done, on_frame=frame_done).run(runs)
     finally:
-        backend.close()
-    outcomes = [s.outcome for s in states]
-    return FramesResult(name, outcomes, executor, time.perf_counter() - start, out, backend.dashboard)
+        chosen.close()
+    return FramesResult(name, [r.outcome for r in runs], executor, time.perf_counter() - start, out, chosen.dashboard)
 
 
-class _LazyBackend:
+class _LazyExecutor(Executor):
     """Starts the pool or cluster on the first cache miss: a fully cached run starts nothing."""
 
-    def __init__(self, start: Callable[[], Any]) -> None:
-        self._start, self._backend = start, None
+    def __init__(self, start: Callable[[], Executor]) -> None:
+        self._start, self._executor = start, None
 
     @property
     def dashboard(self) -> str | None:
-        return None if self._backend is None else self._backend.dashboard
+        return None if self._executor is None else self._executor.dashboard
 
-    def submit(self, root: str, task: Task):
-        if self._backend is None:
-            self._backend = self._start()
-        return self._backend.submit(root, task)
+    def submit(self, task: Task, inputs: Callable[[], Mapping[str, Any]]) -> Hashable:
+        if self._executor is None:
+            self._executor = self._start()
+        return self._executor.submit(task, inputs)
 
-    def wait(self, futures: set):
-        return self._backend.wait(futures)
+    def wait(self, handles: Collection[Hashable]) -> list[tuple[Hashable, TaskResult | None]]:
+        assert self._executor is not None
+        return self._executor.wait(handles)
 
     def close(self) -> None:
-        if self._backend is not None:
-            self._backend.close()
-
-
-def _frame_dir(out: Path | None, frame: Frame) -> Path | None:
-    """A frame's outputs go to ``out/<frame>``; a graph run as its own single frame (name "") to ``out``."""
-    if out is None:
-        return None
-    return out / safe_component(frame.name) if frame.name else out
-
-
-def _run_local(state: _FrameState, store: LocalZarrStore, out: Path | None, bar: Progress) -> FrameOutcome:
-    counted: dict[str, str] = {}
-
-    def report(node_report: NodeReport, index: int, total: int) -> None:
-        if node_report.status != "running":
-            counted[node_report.id] = node_report.status
-            bar.node(node_report.status)
-
-    frame = state.frame
-    try:
-        result = run(frame.graph, store, targets=state.targets, out_dir=_frame_dir(out, frame), reporter=report)
-    except DagpipeError as exc:
-        outcome = FrameOutcome(
-            frame.name, error=f"frame '{frame.name}': {exc}", exit_code=exc.exit_code, node=getattr(exc, "node", None), status=counted
-        )
-        bar.frame(outcome, remaining=len(state.order) - len(counted))
-        return outcome
-    outcome = FrameOutcome(frame.name, result=result)
-    bar.frame(outcome)
-    return outcome
-
-
-def _finish_frame(state: _FrameState, out: Path | None) -> FrameOutcome:
-    execution = state.execution
-    execution.reports = {n: execution.reports[n] for n in state.order if n in execution.reports}
-    result = finish(execution, state.frame.graph, state.exports, _frame_dir(out, state.frame))
-    return FrameOutcome(state.frame.name, result=result)
-
-
-def _drive(states: list[_FrameState], store: LocalZarrStore, backend, bar: Progress, retries: int, out: Path | None) -> None:
-    root = str(store.root)
-    waiters: dict[str, list[tuple[_FrameState, str]]] = {}
-    tasks: dict[str, Task] = {}
-    attempts: dict[str, int] = {}
-    futures: dict[Any, str] = {}
-    queue: deque[str] = deque()  # tasks to submit, in the order they became ready
-    suspects: set[str] = set()  # tasks in flight when a worker died
-    alone: set[str] = set()  # suspects running alone (their death is their own)
-
-    def fail(state: _FrameState, node_id: str, message: str, exit_code: int) -> None:
-        if state.outcome is not None:
-            return
-        status = {n: r.status for n, r in state.execution.reports.items() if r.status in ("ran", "cached")}
-        state.outcome = FrameOutcome(
-            state.frame.name, error=f"frame '{state.frame.name}': {message}", exit_code=exit_code, node=node_id, status=status
-        )
-        state.pending.clear()
-        state.execution.commit()  # keep the records of what this frame did compute
-        bar.frame(state.outcome, remaining=len(state.order) - len(state.execution.infos))
-
-    def advance(state: _FrameState) -> None:
-        execution = state.execution
-        progressed = True
-        while progressed and state.outcome is None:
-            progressed = False
-            for node_id in list(state.pending):
-                node = state.frame.graph.nodes[node_id]
-                if any(ref.node not in execution.infos for ref in node.inputs.values()):
-                    continue
-                state.pending.remove(node_id)
-                progressed = True
-                try:
-                    parts = execution.key_for(node)
-                except InputError as exc:
-                    fail(state, node_id, str(exc), exc.exit_code)
-                    return
-                info, report = execution.note(node, parts)
-                if info is not None:
-                    bar.node("cached")
-                    continue
-                state.waiting += 1
-                if parts.key not in waiters:
-                    inputs = {port: (execution.infos[ref.node].key, ref.output or "") for port, ref in node.inputs.items()}
-                    graph = state.frame.graph
-                    tasks[parts.key] = Task(parts.key, node, parts, graph.name, graph.file, dict(inputs))
-                    queue.append(parts.key)
-                waiters.setdefault(parts.key, []).append((state, node_id))
-        if state.outcome is None and not state.pending and state.waiting == 0:
-            try:
-                state.outcome = _finish_frame(state, out)
-            except DagpipeError as exc:  # its outputs cannot be written: this frame fails, the others go on
-                state.outcome = FrameOutcome(state.frame.name, error=f"frame '{state.frame.name}': {exc}", exit_code=exc.exit_code)
-            bar.frame(state.outcome)
-
-    def pump() -> None:
-        """Submit queued tasks; while a worker death is unexplained, one suspect at a time."""
-        while queue:
-            if suspects:
-                if futures:
-                    return
-                key = next(k for k in queue if k in suspects)
-                queue.remove(key)
-                alone.add(key)
-                futures[backend.submit(root, tasks[key])] = key
-                return
-            key = queue.popleft()
-            futures[backend.submit(root, tasks[key])] = key
-
-    for state in states:
-        advance(state)
-    pump()
-    while futures:
-        for future, result in backend.wait(set(futures)):
-            key = futures.pop(future)
-            if result is None:
-                # A dead worker fails every task in flight in its pool, not only its own: those
-                # become suspects, rerun one at a time; only a task that dies alone is charged.
-                if key in alone:
-                    attempts[key] = attempts.get(key, 0) + 1
-                if attempts.get(key, 0) <= retries:
-                    log.warning("a worker died while computing %s; retrying (%d/%d)", key, attempts.get(key, 0), retries)
-                    suspects.add(key)
-                    alone.discard(key)
-                    queue.appendleft(key)
-                    continue
-                result = {"key": key, "error": f"the worker died {attempts[key]} times computing this node", "exit_code": 1}
-            suspects.discard(key)
-            alone.discard(key)
-            first = True
-            for state, node_id in waiters.pop(key, []):
-                state.waiting -= 1
-                if state.outcome is not None:
-                    continue
-                if "error" in result:
-                    fail(state, node_id, result["error"], result["exit_code"])
-                    continue
-                try:
-                    info = store.lookup(key)
-                except CorruptEntry as exc:
-                    info = None
-                    log.warning("entry %s written by a worker is corrupt: %s", key, exc.reason)
-                if info is None:
-                    fail(state, node_id, f"the worker reported node '{node_id}' done but its entry {key} is not in the cache", 1)
-                    continue
-                execution = state.execution
-                execution.found(state.frame.graph.nodes[node_id], info)
-                report = execution.reports[node_id]
-                # a computation several frames share ran once: the others read it
-                report.status = "ran" if result.get("ran") and first else "cached"
-                report.seconds = float(result.get("seconds") or 0.0) if report.status == "ran" else 0.0
-                if report.status == "ran":
-                    for part, seconds in (result.get("timings") or {}).items():
-                        report.add(part, seconds)
-                first = False
-                bar.node(report.status)
-                advance(state)
-        pump()
+        if self._executor is not None:
+            self._executor.close()

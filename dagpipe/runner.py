@@ -20,14 +20,14 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 from importlib import metadata
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping
+from typing import Any, Callable, Iterable, Literal, Mapping
 
 from .errors import CorruptEntry, DagpipeError, GraphError, InputError, OutputError, Problem, StageError, quote
 from .graph import Graph, Node
 from .keys import KeyParts, key_parts
 from .store import EntryInfo, LocalZarrStore, open_store
 
-__all__ = ["run", "plan", "RunResult", "NodeReport", "explain"]
+__all__ = ["run", "plan", "RunResult", "NodeReport", "Status", "explain"]
 
 log = logging.getLogger("dagpipe")
 
@@ -45,13 +45,19 @@ def _library_versions() -> dict[str, str]:
     return versions
 
 
+Status = Literal["running", "ran", "cached", "would run", "would run?"]
+"""A node's state: ``running`` while its stage computes; then ``ran`` (this run computed it) or
+``cached`` (its entry was there, or another frame computed it); ``plan`` reports ``would run``,
+and ``would run?`` below a node that would run (its key depends on that output)."""
+
+
 @dataclass
 class NodeReport:
     """What happened (or would happen) to one node."""
 
     id: str
     stage: str
-    status: str  # "ran" | "cached" | "would run" | "would run?"
+    status: Status
     seconds: float = 0.0
     key: str | None = None
     reason: str = ""
@@ -99,7 +105,7 @@ def explain(parts: KeyParts, record: Mapping[str, Any] | None, graph: Graph, nod
 class RunResult:
     """The outcome of :func:`run`: per-node status and seconds, and the outputs."""
 
-    def __init__(self, graph: Graph, reports: dict[str, NodeReport], execution: "_Execution", out_dir: Path | None) -> None:
+    def __init__(self, graph: Graph, reports: dict[str, NodeReport], execution: "Execution", out_dir: Path | None) -> None:
         self.graph = graph
         self.reports = reports
         self.out_dir = out_dir
@@ -181,11 +187,13 @@ class RunResult:
 Reporter = Callable[[NodeReport, int, int], None]
 
 
-class _Execution:
-    def __init__(self, graph: Graph, store: LocalZarrStore, reporter: Reporter | None, needed: list[str], keep: set[str]) -> None:
+class Execution:
+    """What one run of one graph knows: its nodes' entries and keys, the values it holds in memory
+    (until no node needs them), its reports, and the entries and records it wrote."""
+
+    def __init__(self, graph: Graph, store: LocalZarrStore, needed: list[str], keep: set[str]) -> None:
         self.graph = graph
         self.store = store
-        self.reporter = reporter
         self.order = needed
         self.keep = keep
         self.infos: dict[str, EntryInfo] = {}
@@ -241,18 +249,52 @@ class _Execution:
         return value
 
     def compute(self, node: Node, parts: KeyParts, reason: str) -> None:
-        inputs = {port: self.value(ref.node, ref.output or "", loader=node.id) for port, ref in node.inputs.items()}
+        """Run the node's stage here, on its input values (from memory or the cache)."""
+        inputs = self.inputs_of(node)()
         info, outputs, timings = compute_entry(self.store, node, parts, inputs, graph_name=self.graph.name, graph_file=self.graph.file)
+        self.completed(node, info, ran=True, timings=timings, outputs=outputs, reason=reason)
+
+    def inputs_of(self, node: Node) -> Callable[[], dict[str, Any]]:
+        """A function giving the node's input values, for computing it in this process."""
+        return lambda: {port: self.value(ref.node, ref.output or "", loader=node.id) for port, ref in node.inputs.items()}
+
+    def completed(
+        self,
+        node: Node,
+        info: EntryInfo,
+        *,
+        ran: bool,
+        timings: Mapping[str, float] | None = None,
+        outputs: Mapping[str, Any] | None = None,
+        reason: str | None = None,
+        seconds: float | None = None,
+    ) -> None:
+        """The node's entry is in the cache: ``ran`` if this run computed it (``outputs`` when it is
+        in memory here, ``seconds`` of computing when it ran elsewhere)."""
         self.found(node, info)
         if info.created:
             self.created.append(info.key)
-        for port, value in outputs.items():
+        for port, value in (outputs or {}).items():
             self.values[(node.id, port)] = value
         report = self.reports.get(node.id)
-        if report is not None:
-            report.status, report.reason = "ran", reason
-            for part, seconds in timings.items():
-                report.add(part, seconds)
+        if report is None:
+            return
+        report.status = "ran" if ran else "cached"
+        if reason is not None:
+            report.reason = reason
+        if seconds is not None:
+            report.seconds = seconds
+        if ran:
+            for part, spent in (timings or {}).items():
+                report.add(part, spent)
+
+    def release_inputs(self, node: Node) -> None:
+        """The node is done with its inputs: drop the values no other node of the run needs."""
+        for ref in node.inputs.values():
+            self.remaining[ref.node] -= 1
+            if self.remaining[ref.node] == 0 and ref.node not in self.keep:
+                for k in [k for k in self.values if k[0] == ref.node]:
+                    del self.values[k]
 
     def note(self, node: Node, parts: KeyParts) -> tuple[EntryInfo | None, NodeReport]:
         """Look the node's key up and start its report; a corrupt entry is discarded (a miss)."""
@@ -290,26 +332,6 @@ class _Execution:
             self.store.discard(key)
         self.created.clear()
         self.records.clear()
-
-    def step(self, node_id: str, index: int) -> None:
-        node = self.graph.nodes[node_id]
-        start = time.perf_counter()
-        parts = self.key_for(node)
-        info, report = self.note(node, parts)
-        report.add("key", time.perf_counter() - start)
-        if info is None:
-            if self.reporter is not None:
-                self.reporter(report, index, len(self.order))
-            self.compute(node, parts, report.reason)
-        report.seconds = time.perf_counter() - start
-        for ref in node.inputs.values():
-            self.remaining[ref.node] -= 1
-            if self.remaining[ref.node] == 0 and ref.node not in self.keep:
-                for k in [k for k in self.values if k[0] == ref.node]:
-                    del self.values[k]
-        if self.reporter is not None:
-            self.reporter(report, index, len(self.order))
-
 
 def compute_entry(
     store: LocalZarrStore,
@@ -422,7 +444,7 @@ def _stage_warnings():
                 warnings.showwarning = _SHOWWARNING[0]
 
 
-def _prepare(graph: Graph, targets: Iterable[str] | None) -> list[str]:
+def prepare(graph: Graph, targets: Iterable[str] | None) -> list[str]:
     from .dataset import expand_frames
 
     frames = expand_frames(graph)
@@ -497,7 +519,7 @@ def _intact(path: Path) -> bool:
     return path.is_file() and not path.is_symlink()
 
 
-def _write_outputs(execution: _Execution, result: "RunResult", names: Iterable[str], out_dir: Path) -> None:
+def _write_outputs(execution: Execution, result: "RunResult", names: Iterable[str], out_dir: Path) -> None:
     """Export the outputs (those whose content changed since the last export here) and ``run.json``, all or nothing.
 
     Everything is written into a staging directory and moved into
@@ -549,24 +571,26 @@ def run(
     ``out_dir`` (when given) receives the exported final outputs: the
     targets, or else the graph's ``outputs``.
     """
+    from .dataset import Frame
+    from .scheduler import FrameRun, InlineExecutor, Scheduler
+
     store = cache if isinstance(cache, LocalZarrStore) else open_store(cache)
     check_out_dir(out_dir, store)
-    order = _prepare(graph, targets)
-    exports = list(targets) if targets else [n for n in graph.outputs if n in order]
-    execution = _Execution(graph, store, reporter, order, keep=set(exports))
-    try:
-        for index, node_id in enumerate(order, start=1):
-            execution.step(node_id, index)
-    except InputError:
-        execution.roll_back()
-        raise
-    except BaseException:
-        execution.commit()  # a failing stage keeps what the others computed
-        raise
-    return finish(execution, graph, exports, out_dir)
+    frame = FrameRun(Frame("", graph), store, targets)
+    Scheduler(store, InlineExecutor(store), on_node=_reporting(reporter), out=None if out_dir is None else Path(out_dir)).run([frame])
+    if frame.exception is not None:
+        raise frame.exception
+    assert frame.outcome is not None and frame.outcome.result is not None
+    return frame.outcome.result
 
 
-def finish(execution: _Execution, graph: Graph, exports: list[str], out_dir: str | os.PathLike[str] | None) -> RunResult:
+def _reporting(reporter: Reporter | None) -> Callable[[Any, NodeReport], None] | None:
+    if reporter is None:
+        return None
+    return lambda frame, report: reporter(report, frame.index[report.id], len(frame.order))
+
+
+def finish(execution: Execution, graph: Graph, exports: list[str], out_dir: str | os.PathLike[str] | None) -> RunResult:
     """Commit a finished execution's records, export its outputs and write ``run.json``."""
     execution.commit()
     out = None if out_dir is None else Path(out_dir)
@@ -588,8 +612,8 @@ def plan(
     ``would run?`` with the upstream node named.
     """
     store = cache if isinstance(cache, LocalZarrStore) else open_store(cache)
-    order = _prepare(graph, targets)
-    execution = _Execution(graph, store, None, order, keep=set())
+    order = prepare(graph, targets)
+    execution = Execution(graph, store, order, keep=set())
     reports = []
     pending: set[str] = set()
     for node_id in order:

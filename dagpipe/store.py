@@ -38,7 +38,7 @@ from typing import Any, Iterator, Mapping
 import numpy as np
 
 from .data import decode, encode
-from .errors import CacheError, CorruptEntry, DagpipeError
+from .errors import CacheError, CorruptEntry
 from .fileio import read_json, write_text
 from .codehash import CodeMemo
 from .hashing import FileDigests, canonical_json, digest_arrays, is_digest
