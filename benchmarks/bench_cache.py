@@ -58,7 +58,7 @@ def overhead() -> None:
 
         def put():
             key = f"{next(counter):032x}"
-            store.put(key, {"image": value}, {})
+            store.save(key, {"image": value}, {})
             return key
 
         put_s, _ = best(put)

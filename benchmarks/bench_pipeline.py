@@ -90,7 +90,7 @@ def joblib_comparison(cache: Path) -> None:
             size = sum(a.nbytes for v in outputs.values() if v is not None for a in encode(v)[0].values()) / 1e6
             key = f"{index:032x}"
             start = time.perf_counter()
-            info = store.put(key, outputs, {})
+            info = store.save(key, outputs, {})
             put = time.perf_counter() - start
             start = time.perf_counter()
             for port in outputs:

@@ -30,6 +30,9 @@ _EXPORTS = {
     "Data": "dagpipe.data",
     "Figures": "dagpipe.data",
     "open_store": "dagpipe.store",
+    "open_cache": "dagpipe.cache",
+    "Cache": "dagpipe.cache",
+    "Store": "dagpipe.store",
 }
 
 __all__ = [*_EXPORTS, "__version__"]

@@ -164,7 +164,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
 def cmd_ablate(args: argparse.Namespace) -> int:
     from .ablate import expand, load_spec, run_ablation
     from .registry import registry
-    from .store import open_store, safe_component
+    from .cache import open_cache
+    from .store import safe_component
 
     spec = load_spec(args.spec)
     # every variant is valid, and every file it names is there, before anything runs
@@ -175,7 +176,7 @@ def cmd_ablate(args: argparse.Namespace) -> int:
         if not args.quiet:
             _err(f"{row['name']}: {row['ran']} ran, {row['cached']} cached")
 
-    result = run_ablation(variants, open_store(args.cache), out, on_variant=progress)
+    result = run_ablation(variants, open_cache(args.cache), out, on_variant=progress)
     columns = args.columns.split(",") if args.columns else None
     result.write(out, columns)
     if args.json:
@@ -197,17 +198,17 @@ def cmd_report(args: argparse.Namespace) -> int:
 def cmd_show(args: argparse.Namespace) -> int:
     from .dataset import expand_frames
     from .runner import plan
+    from .cache import open_cache
     from .show import draw, render_text
-    from .store import open_store
 
     graph = _load(args)
     frames = expand_frames(graph)
     if frames is not None:  # every frame has the same DAG: show the first one's statuses
         graph = frames[0].graph
-    store = open_store(args.cache)
-    last = store.last_statuses(graph.name)
+    cache = open_cache(args.cache)
+    last = cache.history.last_statuses(graph.name)
     status = {}
-    for report in plan(graph, cache=store):
+    for report in plan(graph, cache=cache):
         # a node the cache can serve is shown as it went in the last run of this graph
         status[report.id] = last.get(report.id, "cached") if report.status == "cached" else report.status
     if args.json:
@@ -403,7 +404,7 @@ def cmd_cache(args: argparse.Namespace) -> int:
                 continue
             bad.append({"key": e.key, "node": e.provenance.get("node"), "stage": e.provenance.get("stage"), "problem": problem})
             if not args.keep:
-                store.discard(e.key)
+                store.delete(e.key)
         if args.json:
             _emit_json({"checked": checked, "corrupt": bad, "discarded": not args.keep})
         else:

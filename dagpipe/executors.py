@@ -33,7 +33,7 @@ from .errors import CorruptEntry, DagpipeError
 from .keys import stage_code
 from .runner import NodeReport, check_out_dir, compute_entry
 from .scheduler import Executor, FrameOutcome, FrameRun, InlineExecutor, Scheduler, Task, TaskResult
-from .store import LocalZarrStore, open_store
+from .cache import Cache, open_cache
 
 __all__ = ["Task", "run_task", "run_frames", "FramesResult", "FrameOutcome", "PoolExecutor", "DaskExecutor"]
 
@@ -45,25 +45,24 @@ ExecutorName = Literal["local", "processes", "dask"]
 _THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")
 
 
-_STORES: dict[str, LocalZarrStore] = {}
+_CACHES: dict[str, Cache] = {}  # a worker's caches by directory: their memos serve every task
 
 
-def run_task(root: str, task: Task) -> dict[str, Any]:
-    """Compute ``task`` into the store at ``root`` unless it is there already (runs on a worker).
+def run_task(cache: Cache, task: Task) -> dict[str, Any]:
+    """Compute ``task`` into ``cache`` unless it is there already (runs on a worker).
 
     Returns ``{"key", "ran", "seconds", "host", "pid"}``, or ``{"key",
     "error", "exit_code"}`` when the stage fails (errors travel as text, so
     any executor can carry them).
     """
-    store = _STORES.get(root)
-    if store is None:
-        store = _STORES[root] = open_store(root)
+    cache = _CACHES.setdefault(str(cache.root), cache)
+    store = cache.store
     result: dict[str, Any] = {"key": task.key, "host": platform.node(), "pid": os.getpid(), "ran": False, "seconds": 0.0}
     try:
         try:
             found = store.lookup(task.key)
         except CorruptEntry:
-            store.discard(task.key)
+            store.delete(task.key)
             found = None
         if found is None:
             if stage_code(task.node.stage) != task.parts.code:
@@ -82,10 +81,10 @@ def run_task(root: str, task: Task) -> dict[str, Any]:
             _, _, timings = compute_entry(
                 store, task.node, task.parts, values, graph_name=task.graph_name, graph_file=task.graph_file
             )
-            store.flush_memos()
+            cache.flush_memos()
             result.update(ran=True, seconds=timings["compute"], timings=timings)
     except CorruptEntry as exc:
-        store.discard(exc.key)
+        store.delete(exc.key)
         message = f"an input's cache entry {exc.key} was corrupt ({exc.reason}); it is discarded: run again to recompute it"
         return {"key": task.key, "error": message, "exit_code": 1}
     except DagpipeError as exc:
@@ -205,10 +204,10 @@ def _quiet_resource_tracker() -> None:
 class PoolExecutor(Executor):
     """A process pool; a dead worker breaks the pool, which is rebuilt and the tasks in flight resubmitted."""
 
-    def __init__(self, root: str, workers: int) -> None:
+    def __init__(self, cache: Cache, workers: int) -> None:
         import multiprocessing
 
-        self.root = root
+        self.cache = cache
         self.workers = workers
         _quiet_resource_tracker()
         self.context = multiprocessing.get_context("spawn")  # no fork of a process holding threads
@@ -225,10 +224,10 @@ class PoolExecutor(Executor):
 
     def submit(self, task: Task, inputs: Callable[[], Mapping[str, Any]]) -> Hashable:
         try:
-            return self.pool.submit(run_task, self.root, task)
+            return self.pool.submit(run_task, self.cache, task)
         except BrokenProcessPool:  # broken since the last wait: its futures report it there
             self._rebuild()
-            return self.pool.submit(run_task, self.root, task)
+            return self.pool.submit(run_task, self.cache, task)
 
     def wait(self, futures: Collection[Hashable]) -> list[tuple[Hashable, TaskResult | None]]:
         done, _ = wait(futures, return_when=FIRST_COMPLETED)
@@ -254,12 +253,12 @@ class PoolExecutor(Executor):
 class DaskExecutor(Executor):
     """A Dask distributed client: a LocalCluster of ``workers`` processes, or an existing ``scheduler``."""
 
-    def __init__(self, root: str, workers: int | None, scheduler: str | None) -> None:
+    def __init__(self, cache: Cache, workers: int | None, scheduler: str | None) -> None:
         try:
             from distributed import Client, LocalCluster, as_completed
         except ImportError as exc:
             raise DagpipeError(f"--executor dask needs Dask: pip install 'dagpipe[dask]' ({exc})") from None
-        self.root = root
+        self.cache = cache
         self.cluster = None
         if scheduler:
             try:
@@ -273,7 +272,7 @@ class DaskExecutor(Executor):
         self.completed = as_completed()
 
     def submit(self, task: Task, inputs: Callable[[], Mapping[str, Any]]) -> Hashable:
-        future = self.client.submit(run_task, self.root, task, key=f"{task.node.stage.name}-{task.key}", pure=False)
+        future = self.client.submit(run_task, self.cache, task, key=f"{task.node.stage.name}-{task.key}", pure=False)
         self.completed.add(future)
         return future
 
@@ -323,7 +322,7 @@ def _start_cluster(cluster_type: type, workers: int):
 
 def run_frames(
     frames: list[Frame],
-    cache: str | os.PathLike[str] | LocalZarrStore | None = None,
+    cache: str | os.PathLike[str] | Cache | None = None,
     *,
     executor: ExecutorName = "local",
     workers: int | None = None,
@@ -338,19 +337,20 @@ def run_frames(
 
     ``on_start`` is called with the Dask dashboard address once a cluster is up.
     """
-    store = cache if isinstance(cache, LocalZarrStore) else open_store(cache)
-    check_out_dir(out_dir, store)
+    cache = open_cache(cache)
+    if executor != "local" and not cache.shared:
+        raise DagpipeError(f"--executor {executor} needs a cache directory its workers can open; this cache lives in memory")
+    check_out_dir(out_dir, cache)
     out = Path(out_dir) if out_dir is not None else None
     # a frame's graph is called "<graph>.<frame>"; a graph run as one frame keeps its name
     name = (frames[0].graph.name.removesuffix(f".{frames[0].name}") if frames[0].name else frames[0].graph.name) if frames else ""
     targets = list(targets) if targets else None
-    runs = [FrameRun(f, store, targets) for f in frames]  # every frame's files checked before anything runs
+    runs = [FrameRun(f, cache, targets) for f in frames]  # every frame's files checked before anything runs
     bar = Progress(len(frames), sum(len(r.order) for r in runs), progress)
     start = time.perf_counter()
 
     def start_executor() -> Executor:
-        root = str(store.root)
-        started = PoolExecutor(root, workers or os.cpu_count() or 1) if executor == "processes" else DaskExecutor(root, workers, scheduler)
+        started = PoolExecutor(cache, workers or os.cpu_count() or 1) if executor == "processes" else DaskExecutor(cache, workers, scheduler)
         if on_start is not None:
             on_start(started.dashboard)
         return started
@@ -362,9 +362,9 @@ def run_frames(
     def frame_done(run: FrameRun) -> None:
         bar.frame(run.outcome, remaining=len(run.order) - run.settled)
 
-    chosen: Executor = InlineExecutor(store) if executor == "local" else _LazyExecutor(start_executor)
+    chosen: Executor = InlineExecutor(cache) if executor == "local" else _LazyExecutor(start_executor)
     try:
-        Scheduler(store, chosen, retries=retries, out=out, on_node=node_done, on_frame=frame_done).run(runs)
+        Scheduler(cache, chosen, retries=retries, out=out, on_node=node_done, on_frame=frame_done).run(runs)
     finally:
         chosen.close()
     return FramesResult(name, [r.outcome for r in runs], executor, time.perf_counter() - start, out, chosen.dashboard)

@@ -25,7 +25,8 @@ from typing import Any, Callable, Iterable, Literal, Mapping
 from .errors import CorruptEntry, DagpipeError, GraphError, InputError, OutputError, Problem, StageError, quote
 from .graph import Graph, Node
 from .keys import KeyParts, key_parts
-from .store import EntryInfo, LocalZarrStore, open_store
+from .cache import Cache, open_cache
+from .store import EntryInfo, Store
 
 __all__ = ["run", "plan", "RunResult", "NodeReport", "Status", "explain"]
 
@@ -191,9 +192,9 @@ class Execution:
     """What one run of one graph knows: its nodes' entries and keys, the values it holds in memory
     (until no node needs them), its reports, and the entries and records it wrote."""
 
-    def __init__(self, graph: Graph, store: LocalZarrStore, needed: list[str], keep: set[str]) -> None:
+    def __init__(self, graph: Graph, cache: Cache, needed: list[str], keep: set[str]) -> None:
         self.graph = graph
-        self.store = store
+        self.cache = cache
         self.order = needed
         self.keep = keep
         self.infos: dict[str, EntryInfo] = {}
@@ -220,7 +221,7 @@ class Execution:
     def key_for(self, node: Node) -> KeyParts:
         inputs = {port: self.infos[ref.node].digest(ref.output or "") for port, ref in node.inputs.items()}
         try:
-            return key_parts(node.stage, node.config, inputs, self.store.files, self.store.code)
+            return key_parts(node.stage, node.config, inputs, self.cache.files, self.cache.code)
         except InputError as exc:
             raise node.locate(exc, self.graph.file) from None
 
@@ -229,7 +230,7 @@ class Execution:
             "cache entry %s of node '%s' (stage '%s') is corrupt: %s; discarded, recomputing",
             exc.key, node.id, node.stage.name, exc.reason,
         )
-        self.store.discard(exc.key)
+        self.cache.store.delete(exc.key)
 
     def value(self, node_id: str, port: str, loader: str | None = None) -> Any:
         """An output's value, loaded from the cache (the seconds counted to the node ``loader`` that needs it)."""
@@ -238,7 +239,7 @@ class Execution:
         node = self.graph.nodes[node_id]
         start = time.perf_counter()
         try:
-            value = self.store.load(self.infos[node_id], port)
+            value = self.cache.store.load(self.infos[node_id], port)
             if loader in self.reports:
                 self.reports[loader].add("load", time.perf_counter() - start)
         except CorruptEntry as exc:
@@ -251,7 +252,7 @@ class Execution:
     def compute(self, node: Node, parts: KeyParts, reason: str) -> None:
         """Run the node's stage here, on its input values (from memory or the cache)."""
         inputs = self.inputs_of(node)()
-        info, outputs, timings = compute_entry(self.store, node, parts, inputs, graph_name=self.graph.name, graph_file=self.graph.file)
+        info, outputs, timings = compute_entry(self.cache.store, node, parts, inputs, graph_name=self.graph.name, graph_file=self.graph.file)
         self.completed(node, info, ran=True, timings=timings, outputs=outputs, reason=reason)
 
     def inputs_of(self, node: Node) -> Callable[[], dict[str, Any]]:
@@ -300,18 +301,18 @@ class Execution:
         """Look the node's key up and start its report; a corrupt entry is discarded (a miss)."""
         self.parts[node.id] = parts
         try:
-            info = self.store.lookup(parts.key)
+            info = self.cache.store.lookup(parts.key)
         except CorruptEntry as exc:
             self._corrupt(node, exc)
             info = None
-        own = self.store.last_run(self.graph.name, node.id, any_graph=False)
+        own = self.cache.history.last_run(self.graph.name, node.id, any_graph=False)
         if own is None or own.get("key") != parts.key:
             self.records[node.id] = parts.as_record()
         report = NodeReport(node.id, node.stage.name, "cached", key=parts.key)
         self.reports[node.id] = report
         if info is None:
             report.status = "running"
-            report.reason = explain(parts, own or self.store.last_run(self.graph.name, node.id), self.graph, node)
+            report.reason = explain(parts, own or self.cache.history.last_run(self.graph.name, node.id), self.graph, node)
         else:
             self.found(node, info)
         return info, report
@@ -319,22 +320,22 @@ class Execution:
     def commit(self) -> None:
         """Keep this run's records of what ran (for ``plan``) and remembered digests."""
         for node_id, record in self.records.items():
-            self.store.record_run(self.graph.name, node_id, record)
+            self.cache.history.record_run(self.graph.name, node_id, record)
         self.records.clear()
         statuses = {k: r.status for k, r in self.reports.items()}
-        if self.store.last_statuses(self.graph.name) != statuses:
-            self.store.record_statuses(self.graph.name, statuses)
-        self.store.flush_memos()
+        if self.cache.history.last_statuses(self.graph.name) != statuses:
+            self.cache.history.record_statuses(self.graph.name, statuses)
+        self.cache.flush_memos()
 
     def roll_back(self) -> None:
         """Undo this run's writes: a run stopped by bad input leaves the cache as it was."""
         for key in self.created:
-            self.store.discard(key)
+            self.cache.store.delete(key)
         self.created.clear()
         self.records.clear()
 
 def compute_entry(
-    store: LocalZarrStore,
+    store: Store,
     node: Node,
     parts: KeyParts,
     inputs: Mapping[str, Any],
@@ -375,7 +376,7 @@ def compute_entry(
         "warnings": warned,
     }
     start = time.perf_counter()
-    info = store.put(parts.key, outputs, provenance)
+    info = store.save(parts.key, outputs, provenance)
     return info, outputs, {"compute": seconds, "store": time.perf_counter() - start}
 
 
@@ -498,12 +499,13 @@ def _check_files(graph: Graph, order: list[str]) -> None:
                 raise InputError(f"cannot read it ({exc.strerror})", field=name, file=str(value), node=node_id, graph=node.source_of(name) or graph.file) from None
 
 
-def check_out_dir(out_dir: str | os.PathLike[str] | None, store: LocalZarrStore) -> None:
+def check_out_dir(out_dir: str | os.PathLike[str] | None, cache: Cache) -> None:
     """Refuse, before anything runs, an out directory outputs must not go to: ``/``, the cache or inside it."""
     if out_dir is None:
         return
-    out, root = Path(out_dir).resolve(), store.root.resolve()
-    if out == Path(out.anchor) or out == root or root in out.parents:
+    out = Path(out_dir).resolve()
+    root = cache.root.resolve() if cache.root is not None else None
+    if out == Path(out.anchor) or (root is not None and (out == root or root in out.parents)):
         raise InputError(
             "the out directory must not be the file system's root, the cache or a directory inside the cache; "
             "give another --out",
@@ -559,7 +561,7 @@ def _write_outputs(execution: Execution, result: "RunResult", names: Iterable[st
 
 def run(
     graph: Graph,
-    cache: str | os.PathLike[str] | LocalZarrStore | None = None,
+    cache: str | os.PathLike[str] | Cache | None = None,
     targets: Iterable[str] | None = None,
     *,
     out_dir: str | os.PathLike[str] | None = None,
@@ -574,10 +576,10 @@ def run(
     from .dataset import Frame
     from .scheduler import FrameRun, InlineExecutor, Scheduler
 
-    store = cache if isinstance(cache, LocalZarrStore) else open_store(cache)
-    check_out_dir(out_dir, store)
-    frame = FrameRun(Frame("", graph), store, targets)
-    Scheduler(store, InlineExecutor(store), on_node=_reporting(reporter), out=None if out_dir is None else Path(out_dir)).run([frame])
+    cache = open_cache(cache)
+    check_out_dir(out_dir, cache)
+    frame = FrameRun(Frame("", graph), cache, targets)
+    Scheduler(cache, InlineExecutor(cache), on_node=_reporting(reporter), out=None if out_dir is None else Path(out_dir)).run([frame])
     if frame.exception is not None:
         raise frame.exception
     assert frame.outcome is not None and frame.outcome.result is not None
@@ -602,7 +604,7 @@ def finish(execution: Execution, graph: Graph, exports: list[str], out_dir: str 
 
 def plan(
     graph: Graph,
-    cache: str | os.PathLike[str] | LocalZarrStore | None = None,
+    cache: str | os.PathLike[str] | Cache | None = None,
     targets: Iterable[str] | None = None,
 ) -> list[NodeReport]:
     """Which nodes a run would compute and why, without running anything.
@@ -611,9 +613,9 @@ def plan(
     upstream output may come out bit-identical); it is reported as
     ``would run?`` with the upstream node named.
     """
-    store = cache if isinstance(cache, LocalZarrStore) else open_store(cache)
+    cache = open_cache(cache)
     order = prepare(graph, targets)
-    execution = Execution(graph, store, order, keep=set())
+    execution = Execution(graph, cache, order, keep=set())
     reports = []
     pending: set[str] = set()
     for node_id in order:
@@ -625,12 +627,12 @@ def plan(
             continue
         parts = execution.key_for(node)
         try:
-            info = store.lookup(parts.key)
+            info = cache.store.lookup(parts.key)
         except CorruptEntry as exc:
             info = None
             reason = f"its cache entry is corrupt ({exc.reason})"
         else:
-            reason = explain(parts, store.last_run(graph.name, node_id), graph, node)
+            reason = explain(parts, cache.history.last_run(graph.name, node_id), graph, node)
         if info is None:
             pending.add(node_id)
             reports.append(NodeReport(node_id, node.stage.name, "would run", key=parts.key, reason=reason))

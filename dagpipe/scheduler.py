@@ -35,8 +35,9 @@ from .dataset import Frame
 from .errors import CorruptEntry, DagpipeError, InputError
 from .graph import Node
 from .keys import KeyParts
+from .cache import Cache
 from .runner import Execution, NodeReport, RunResult, compute_entry, finish, prepare
-from .store import LocalZarrStore, safe_component
+from .store import safe_component
 
 __all__ = ["Task", "TaskResult", "Executor", "InlineExecutor", "FrameRun", "FrameOutcome", "Scheduler"]
 
@@ -90,8 +91,8 @@ class InlineExecutor(Executor):
 
     synchronous = True
 
-    def __init__(self, store: LocalZarrStore) -> None:
-        self.store = store
+    def __init__(self, cache: Cache) -> None:
+        self.cache = cache
         self._done: dict[int, TaskResult] = {}
         self._count = 0
 
@@ -99,7 +100,7 @@ class InlineExecutor(Executor):
         self._count += 1
         try:
             info, outputs, timings = compute_entry(
-                self.store, task.node, task.parts, inputs(), graph_name=task.graph_name, graph_file=task.graph_file
+                self.cache.store, task.node, task.parts, inputs(), graph_name=task.graph_name, graph_file=task.graph_file
             )
         except DagpipeError as exc:
             self._done[self._count] = {"key": task.key, "error": str(exc), "exit_code": exc.exit_code, "exception": exc}
@@ -143,12 +144,12 @@ class FrameOutcome:
 class FrameRun:
     """One frame's part of a run: its nodes still to key, how many wait on tasks, its outcome."""
 
-    def __init__(self, frame: Frame, store: LocalZarrStore, targets: Iterable[str] | None) -> None:
+    def __init__(self, frame: Frame, cache: Cache, targets: Iterable[str] | None) -> None:
         self.frame = frame
         self.order = prepare(frame.graph, targets)  # its files are checked here, before anything runs
         self.index = {node_id: i for i, node_id in enumerate(self.order, start=1)}
         self.exports = list(targets) if targets else [n for n in frame.graph.outputs if n in self.order]
-        self.execution = Execution(frame.graph, store, self.order, keep=set(self.exports))
+        self.execution = Execution(frame.graph, cache, self.order, keep=set(self.exports))
         self.pending = list(self.order)
         self.waiting = 0
         self.settled = 0  # nodes with a final status
@@ -173,7 +174,7 @@ class Scheduler:
 
     def __init__(
         self,
-        store: LocalZarrStore,
+        cache: Cache,
         executor: Executor,
         *,
         on_node: Callable[[FrameRun, NodeReport], None] | None = None,
@@ -181,7 +182,7 @@ class Scheduler:
         retries: int = 2,
         out: Path | None = None,
     ) -> None:
-        self.store, self.executor, self.retries, self.out = store, executor, retries, out
+        self.cache, self.executor, self.retries, self.out = cache, executor, retries, out
         self.on_node = on_node or (lambda frame, report: None)
         self.on_frame = on_frame or (lambda frame: None)
         self.waiters: dict[str, list[tuple[FrameRun, str]]] = {}  # task key -> the nodes waiting on it
@@ -310,7 +311,7 @@ class Scheduler:
 
     def _written(self, key: str):
         try:
-            return self.store.lookup(key)
+            return self.cache.store.lookup(key)
         except CorruptEntry as exc:
             log.warning("entry %s written by a worker is corrupt: %s", key, exc.reason)
             return None

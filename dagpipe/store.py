@@ -9,8 +9,9 @@ Layout under the cache root::
                               where each array lies), provenance and a
                               manifest of file sizes
     tmp/                      entries being written (``*.partial``)
-    nodes/<graph>/<node>.json the last run of each node (for ``plan``)
-    files/                    remembered digests of input files
+
+(:class:`dagpipe.cache.Cache` keeps the run history and the digest memos
+beside them, in ``nodes/``, ``files/`` and ``code/``.)
 
 An entry is written under ``tmp/`` and renamed into place, so a process
 killed at any moment leaves either no entry or a complete one; a leftover
@@ -39,17 +40,15 @@ import numpy as np
 
 from .data import decode, encode
 from .errors import CacheError, CorruptEntry
-from .fileio import read_json, write_text
-from .codehash import CodeMemo
-from .hashing import FileDigests, canonical_json, digest_arrays, is_digest
+from .fileio import read_json
+from .hashing import digest_arrays, is_digest
 
-__all__ = ["Store", "LocalZarrStore", "EntryInfo", "CorruptEntry", "open_store", "safe_component"]
+__all__ = ["Store", "LocalZarrStore", "MemoryStore", "EntryInfo", "CorruptEntry", "open_store", "safe_component"]
 
 FORMAT = 2  # 1: one zarr array per stored array
 _MAX_METADATA_BYTES = 256 << 20
 _CHUNK_BYTES = 64 << 20
 _ALIGN = 16  # packed arrays start on 16-byte boundaries, so their views are aligned
-_ANY_GRAPH = "@any"  # graph names are sanitised to [A-Za-z0-9_.-], so this cannot clash
 
 
 @dataclass(frozen=True)
@@ -59,20 +58,22 @@ class EntryInfo:
     key: str
     outputs: Mapping[str, Mapping[str, Any]]
     provenance: Mapping[str, Any]
-    path: Path
+    path: Path | None  # where it lies, for a store in files
     nbytes: int
-    created: bool = False  # put() made this entry (rather than finding it stored by another process)
+    created: bool = False  # save() made this entry (rather than finding it stored by another process)
 
     def digest(self, output: str) -> str:
         return str(self.outputs[output]["digest"])
 
 
 class Store(ABC):
-    """What the runner needs of a cache. A miss is ``None``, never an exception."""
+    """Entries by key: what the runner needs of a cache's storage. A miss is ``None``, never an
+    exception; a damaged entry raises :class:`CorruptEntry`. ``read_only`` stores refuse
+    :meth:`save` and :meth:`delete`. The conformance tests every implementation must pass are in
+    :mod:`dagpipe.testing`.
+    """
 
-    @property
-    @abstractmethod
-    def supports_writes(self) -> bool: ...
+    read_only: bool = False
 
     @abstractmethod
     def lookup(self, key: str) -> EntryInfo | None:
@@ -83,14 +84,73 @@ class Store(ABC):
         """One output's value, verified against its recorded digest."""
 
     @abstractmethod
-    def put(self, key: str, outputs: Mapping[str, Any], provenance: Mapping[str, Any]) -> EntryInfo:
-        """Store ``outputs`` under ``key`` atomically and return the entry."""
+    def save(self, key: str, outputs: Mapping[str, Any], provenance: Mapping[str, Any]) -> EntryInfo:
+        """Store ``outputs`` under ``key`` atomically and return the entry (a second writer of a key succeeds)."""
 
     @abstractmethod
-    def discard(self, key: str) -> None: ...
+    def delete(self, key: str) -> None:
+        """Remove the entry of ``key``, if there is one."""
 
     @abstractmethod
-    def entries(self) -> Iterator[EntryInfo]: ...
+    def entries(self) -> Iterator[EntryInfo]:
+        """Every entry; a damaged one with ``provenance["corrupt"]`` saying why."""
+
+    def _check_writable(self, doing: str) -> None:
+        if self.read_only:
+            raise CacheError(f"the cache was opened read-only; cannot {doing}")
+
+
+def _check_key(key: str) -> None:
+    if not is_digest(key):
+        raise ValueError(f"not a cache key: {key!r}")
+
+
+class MemoryStore(Store):
+    """Entries in this process's memory, for tests and notebooks: nothing is written to disk, and
+    worker processes cannot share it. Values are encoded as in a file store, so what comes back
+    is what a file store would give."""
+
+    def __init__(self, *, read_only: bool = False) -> None:
+        self.read_only = read_only
+        self._entries: dict[str, tuple[EntryInfo, dict[str, dict[str, np.ndarray]]]] = {}
+
+    def lookup(self, key: str) -> EntryInfo | None:
+        _check_key(key)
+        found = self._entries.get(key)
+        return None if found is None else found[0]
+
+    def load(self, info: EntryInfo, output: str) -> Any:
+        found = self._entries.get(info.key)
+        if found is None:
+            raise CorruptEntry(info.key, "the entry was deleted")
+        record, arrays = info.outputs[output], found[1][output]
+        digest = digest_arrays(record["layout"], arrays)
+        if digest != record["digest"]:
+            raise CorruptEntry(info.key, f"output '{output}' has digest {digest}, {record['digest']} was recorded")
+        return decode(record["layout"], arrays)
+
+    def save(self, key: str, outputs: Mapping[str, Any], provenance: Mapping[str, Any]) -> EntryInfo:
+        self._check_writable(f"store entry {key}")
+        _check_key(key)
+        if key in self._entries:
+            return dataclasses.replace(self._entries[key][0], created=False)
+        records, stored, nbytes = {}, {}, 0
+        for port, value in outputs.items():
+            arrays, layout = encode(value, prefix=port)
+            arrays = {name: np.array(a, copy=True) for name, a in arrays.items()}  # the caller's arrays may change
+            records[port] = {"digest": digest_arrays(layout, arrays), "layout": layout, "type": layout.get("type")}
+            stored[port] = arrays
+            nbytes += sum(a.nbytes for a in arrays.values())
+        info = EntryInfo(key, records, dict(provenance), None, nbytes)
+        self._entries[key] = (info, stored)
+        return dataclasses.replace(info, created=True)
+
+    def delete(self, key: str) -> None:
+        self._check_writable(f"delete entry {key}")
+        self._entries.pop(key, None)
+
+    def entries(self) -> Iterator[EntryInfo]:
+        return iter([info for info, _ in self._entries.values()])
 
 
 def _pack(arrays: Mapping[str, np.ndarray]) -> tuple[np.ndarray, list[list[Any]]]:
@@ -159,7 +219,7 @@ def _remove(path: Path) -> None:
         shutil.rmtree(path, ignore_errors=True)
 
 
-def _os_error(exc: OSError, path: Path, doing: str) -> CacheError:
+def os_error(exc: OSError, path: Path, doing: str) -> CacheError:
     if exc.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
         return CacheError(f"no space left (disk full, quota or file size limit) while {doing}; free space or point --cache elsewhere", path=str(path))
     if exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
@@ -170,22 +230,16 @@ def _os_error(exc: OSError, path: Path, doing: str) -> CacheError:
 class LocalZarrStore(Store):
     """A cache in a local directory (every worker of a cluster may share it)."""
 
-    def __init__(self, root: str | os.PathLike[str]) -> None:
+    def __init__(self, root: str | os.PathLike[str], *, read_only: bool = False) -> None:
         self.root = Path(root).absolute()
+        self.read_only = read_only
         if self.root.exists() and not self.root.is_dir():
             from .errors import InputError
 
             raise InputError("the cache root is not a directory: give a directory (it is created if missing)", field="cache", file=str(root))
-        self.files = FileDigests(self.root / "files")
-        self.code = CodeMemo(self.root / "code")
-
-    @property
-    def supports_writes(self) -> bool:
-        return os.access(self.root if self.root.exists() else self.root.parent, os.W_OK)
 
     def _entry_path(self, key: str) -> Path:
-        if not is_digest(key):
-            raise ValueError(f"not a cache key: {key!r}")
+        _check_key(key)
         return self.root / "entries" / key[:2] / key
 
     def lookup(self, key: str) -> EntryInfo | None:
@@ -265,10 +319,11 @@ class LocalZarrStore(Store):
             raise CorruptEntry(info.key, f"output '{output}' has digest {digest}, {record['digest']} was recorded")
         return arrays
 
-    def put(self, key: str, outputs: Mapping[str, Any], provenance: Mapping[str, Any]) -> EntryInfo:
+    def save(self, key: str, outputs: Mapping[str, Any], provenance: Mapping[str, Any]) -> EntryInfo:
         import zarr
         from zarr.codecs import BloscCodec
 
+        self._check_writable(f"store entry {key}")
         final = self._entry_path(key)
         tmp_root = self.root / "tmp"
         tmp = tmp_root / f"{key}.{os.getpid()}.{uuid.uuid4().hex[:8]}.partial"
@@ -321,7 +376,7 @@ class LocalZarrStore(Store):
                 shutil.rmtree(tmp, ignore_errors=True)  # another process stored it first
         except OSError as exc:
             shutil.rmtree(tmp, ignore_errors=True)
-            raise _os_error(exc, self.root, f"storing entry {key}") from None
+            raise os_error(exc, self.root, f"storing entry {key}") from None
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
@@ -330,7 +385,8 @@ class LocalZarrStore(Store):
             raise CacheError(f"entry {key} vanished right after it was stored", path=str(final))
         return dataclasses.replace(info, created=created)
 
-    def discard(self, key: str) -> None:
+    def delete(self, key: str) -> None:
+        self._check_writable(f"delete entry {key}")
         path = self._entry_path(key)
         if path.parent.is_symlink():  # the link goes, never what it points to
             _remove(path.parent)
@@ -344,7 +400,7 @@ class LocalZarrStore(Store):
         except FileNotFoundError:
             return
         except OSError as exc:
-            raise _os_error(exc, path, f"discarding entry {key}") from None
+            raise os_error(exc, path, f"discarding entry {key}") from None
         _remove(trash)
 
     def entries(self) -> Iterator[EntryInfo]:
@@ -377,52 +433,6 @@ class LocalZarrStore(Store):
             return exc.reason
         return None
 
-    def flush_memos(self) -> None:
-        """Persist remembered file digests and code fingerprints (after a successful run)."""
-        self.files.flush()
-        self.code.flush()
-
-    # --- run records: the last run of each node, for explanations -------------
-
-    def _record_path(self, graph: str, node: str) -> Path:
-        return self.root / "nodes" / safe_component(graph) / f"{node}.json"
-
-    def last_run(self, graph: str, node: str, *, any_graph: bool = True) -> dict[str, Any] | None:
-        """The last run of ``node`` in ``graph``, else (``any_graph``) of a node of that id in any graph."""
-        paths = [self._record_path(graph, node)]
-        if any_graph:
-            paths.append(self.root / "nodes" / _ANY_GRAPH / f"{node}.json")
-        for path in paths:
-            try:
-                return read_json(path)
-            except (OSError, ValueError):
-                continue
-        return None
-
-    def record_run(self, graph: str, node: str, record: Mapping[str, Any], *, any_graph: bool = True) -> None:
-        paths = [self._record_path(graph, node)]
-        if any_graph:
-            paths.append(self.root / "nodes" / _ANY_GRAPH / f"{node}.json")
-        for path in paths:
-            try:
-                path.parent.mkdir(parents=True, exist_ok=True)
-                write_text(path, canonical_json(record))
-            except OSError as exc:
-                raise _os_error(exc, path, f"recording the run of node '{node}'") from None
-
-    def record_statuses(self, graph: str, statuses: Mapping[str, str]) -> None:
-        """What each node did in the last run of ``graph`` (for ``dagpipe show``).
-
-        Best effort: a fully cached run on a read-only cache must still work.
-        """
-        try:
-            self.record_run(graph, "@statuses", dict(statuses), any_graph=False)
-        except CacheError:
-            pass
-
-    def last_statuses(self, graph: str) -> dict[str, str]:
-        return self.last_run(graph, "@statuses", any_graph=False) or {}
-
     # --- maintenance ---------------------------------------------------------------
 
     def stale_partials(self, older_than_s: float = 0.0) -> list[Path]:
@@ -454,7 +464,7 @@ class LocalZarrStore(Store):
         for path in self.stale_partials(partial_age_s):
             freed += _entry_size(path) if path.is_dir() and not path.is_symlink() else path.lstat().st_size
             _remove(path)
-        entries = sorted(self.entries(), key=lambda e: e.path.lstat().st_mtime)
+        entries = sorted(self.entries(), key=lambda e: e.path.lstat().st_mtime)  # type: ignore[union-attr]
         now = time.time()
         keep = []
         for info in entries:
@@ -469,7 +479,7 @@ class LocalZarrStore(Store):
                 removed.append(oldest)
                 total -= oldest.nbytes
         for info in removed:
-            self.discard(info.key)
+            self.delete(info.key)
             freed += info.nbytes
         return removed, freed
 

@@ -19,6 +19,7 @@ from dagpipe.cli import main
 from dagpipe.dataset import aggregate_metrics, expand_frames
 from dagpipe.errors import GraphError
 from dagpipe.executors import run_frames
+from dagpipe.cache import open_cache
 from dagpipe.store import open_store
 from tests.conftest import ROOT, write
 
@@ -155,7 +156,7 @@ class TestFaults:
         frame = expand_frames(graph)[0].graph
         node = frame.nodes["make"]
         parts = KeyParts(node.stage.name, "0" * 32, node.config_json, {}, {})
-        result = run_task(str(tmp_path / "cache"), Task(parts.key, node, parts, frame.name, frame.file, {}))
+        result = run_task(open_cache(tmp_path / "cache"), Task(parts.key, node, parts, frame.name, frame.file, {}))
         assert "runs other code of stage 'toy_make'" in result["error"] and result["exit_code"] == 1
         assert not list(open_store(tmp_path / "cache").entries())
 

@@ -222,6 +222,6 @@ class TestShow:
         png = tmp_path / "graph.png"
         assert main(["show", str(chain), "--cache", str(cache_dir), "--set", "clip.limit=2", "-o", str(png)]) == 0
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-        from dagpipe.store import open_store
+        from dagpipe.cache import open_cache
 
-        assert open_store(cache_dir).last_statuses("chain") == {"make": "ran", "scale": "ran", "clip": "ran", "summary": "ran"}
+        assert open_cache(cache_dir).history.last_statuses("chain") == {"make": "ran", "scale": "ran", "clip": "ran", "summary": "ran"}

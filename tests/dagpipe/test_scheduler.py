@@ -10,7 +10,7 @@ import dagpipe
 from dagpipe.dataset import Frame
 from dagpipe.executors import run_task
 from dagpipe.scheduler import Executor, FrameRun, InlineExecutor, Scheduler, Task, TaskResult
-from dagpipe.store import open_store
+from dagpipe.cache import open_cache
 from tests.conftest import write
 
 # two branches off one source, so two tasks are ready at once
@@ -29,8 +29,8 @@ class ReversedExecutor(Executor):
     """Holds every submitted task and, on wait, computes the newest first (as a worker on the cache
     would), and dies once on the task named in ``dies_on``: the loop must not depend on order."""
 
-    def __init__(self, root: str, dies_on: str | None = None) -> None:
-        self.root, self.dies_on = root, dies_on
+    def __init__(self, cache, dies_on: str | None = None) -> None:
+        self.cache, self.dies_on = cache, dies_on
         self.held: dict[int, Task] = {}
         self.submitted: list[str] = []
 
@@ -45,7 +45,7 @@ class ReversedExecutor(Executor):
         if task.node.id == self.dies_on:
             self.dies_on = None
             return [(handle, None)]
-        return [(handle, run_task(self.root, task))]
+        return [(handle, run_task(self.cache, task))]
 
 
 def _frames(graph, store, names=("a", "b")):
@@ -55,8 +55,8 @@ def _frames(graph, store, names=("a", "b")):
 def test_another_executor_gives_the_inline_results(tmp_path):
     graph = dagpipe.load_graph(write(tmp_path / "fork.yaml", FORK))
     inline = dagpipe.run(graph, cache=tmp_path / "inline")
-    store = open_store(tmp_path / "cache")
-    executor = ReversedExecutor(str(store.root), dies_on="left")
+    store = open_cache(tmp_path / "cache")
+    executor = ReversedExecutor(store, dies_on="left")
     frames = _frames(graph, store)
     Scheduler(store, executor, retries=1).run(frames)
     # one task per distinct key over both frames; the death of 'left' retried it once
@@ -71,16 +71,16 @@ def test_another_executor_gives_the_inline_results(tmp_path):
 
 def test_a_task_that_always_kills_its_worker_fails_its_frames_only(tmp_path):
     graph = dagpipe.load_graph(write(tmp_path / "fork.yaml", FORK))
-    store = open_store(tmp_path / "cache")
+    store = open_cache(tmp_path / "cache")
 
     class Dying(ReversedExecutor):
         def wait(self, handles):
             handle = max(h for h in handles if h in self.held)
             task = self.held.pop(handle)
-            return [(handle, None if task.node.id == "right" else run_task(self.root, task))]
+            return [(handle, None if task.node.id == "right" else run_task(self.cache, task))]
 
     frames = _frames(graph, store, names=("a",))
-    Scheduler(store, Dying(str(store.root)), retries=2).run(frames)
+    Scheduler(store, Dying(store), retries=2).run(frames)
     outcome = frames[0].outcome
     assert not outcome.ok and outcome.node == "right" and "died 3 times" in outcome.error
     assert outcome.status["make"] == "ran"
@@ -88,7 +88,7 @@ def test_a_task_that_always_kills_its_worker_fails_its_frames_only(tmp_path):
 
 def test_inline_runs_the_nodes_in_order(tmp_path):
     graph = dagpipe.load_graph(write(tmp_path / "fork.yaml", FORK))
-    store = open_store(tmp_path / "cache")
+    store = open_cache(tmp_path / "cache")
     seen: list[tuple[str, str]] = []
     frame = FrameRun(Frame("", graph), store, None)
     Scheduler(store, InlineExecutor(store), on_node=lambda f, r: seen.append((r.id, r.status))).run([frame])

@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 
 from dagpipe.hashing import digest_json
-from dagpipe.store import CorruptEntry, LocalZarrStore, Store
-from tests.toy_stages import Numbers, Summary
+from dagpipe.store import CorruptEntry, LocalZarrStore, MemoryStore, Store
+from dagpipe.testing import StoreConformance
+from tests.toy_stages import Numbers
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -21,60 +22,15 @@ def key(text: str) -> str:
     return digest_json(text)
 
 
-class StoreTests:
-    """Conformance tests every Store implementation runs."""
-
-    def make_store(self, tmp_path: Path) -> Store:
-        raise NotImplementedError
-
-    def test_miss_is_none(self, tmp_path):
-        assert self.make_store(tmp_path).lookup(key("absent")) is None
-
-    def test_round_trip(self, tmp_path):
-        store = self.make_store(tmp_path)
-        values = {"numbers": Numbers(np.arange(10, dtype=np.float32)), "summary": Summary({"n": 10, "x": [1, None]})}
-        info = store.put(key("a"), values, {"stage": "t"})
-        again = store.lookup(key("a"))
-        assert again is not None and again.outputs == info.outputs
-        loaded = store.load(again, "numbers")
-        np.testing.assert_array_equal(loaded.values, values["numbers"].values)
-        assert loaded.values.dtype == np.float32
-        assert store.load(again, "summary").values == {"n": 10, "x": [1, None]}
-
-    def test_empty_and_bool_arrays(self, tmp_path):
-        store = self.make_store(tmp_path)
-        info = store.put(key("e"), {"a": Numbers(np.zeros((0, 4, 5), bool)), "b": Numbers(np.ones((3, 3), bool))}, {})
-        assert store.load(info, "a").values.shape == (0, 4, 5)
-        assert store.load(info, "b").values.all()
-
-    def test_second_writer_of_a_key_succeeds(self, tmp_path):
-        store = self.make_store(tmp_path)
-        first = store.put(key("dup"), {"n": Numbers(np.ones(3, np.float32))}, {})
-        second = store.put(key("dup"), {"n": Numbers(np.ones(3, np.float32))}, {})
-        assert first.outputs == second.outputs
-
-    def test_discard(self, tmp_path):
-        store = self.make_store(tmp_path)
-        store.put(key("d"), {"n": Numbers(np.ones(3, np.float32))}, {})
-        store.discard(key("d"))
-        assert store.lookup(key("d")) is None
-        store.discard(key("d"))  # twice is fine
-
-    def test_keys_must_be_digests(self, tmp_path):
-        store = self.make_store(tmp_path)
-        with pytest.raises(ValueError):
-            store.lookup("../../etc")
-
-
-class TestLocalZarrStore(StoreTests):
-    def make_store(self, tmp_path: Path) -> Store:
-        return LocalZarrStore(tmp_path / "cache")
+class TestLocalZarrStore(StoreConformance):
+    def make_store(self, tmp_path: Path, *, read_only: bool = False) -> Store:
+        return LocalZarrStore(tmp_path / "cache", read_only=read_only)
 
     def test_entry_is_a_zarr_group_with_provenance(self, tmp_path):
         import zarr
 
         store = self.make_store(tmp_path)
-        info = store.put(key("z"), {"n": Numbers(np.arange(6, dtype=np.int64).reshape(2, 3))}, {"stage": "toy", "seconds": 0.5})
+        info = store.save(key("z"), {"n": Numbers(np.arange(6, dtype=np.int64).reshape(2, 3))}, {"stage": "toy", "seconds": 0.5})
         group = zarr.open_group(str(info.path), mode="r")
         meta = group.attrs["dagpipe"]
         assert meta["provenance"]["stage"] == "toy" and meta["format"] == 2
@@ -92,7 +48,7 @@ class TestLocalZarrStore(StoreTests):
         rng = np.random.default_rng(3)
         crops = Crops(tuple(rng.random((7, 5 + k)) < 0.3 for k in range(9)), tuple(rng.random((3, k + 1)).astype(np.float32) for k in range(9)))
         store = self.make_store(tmp_path)
-        info = store.put(key("p"), {"crops": crops}, {})
+        info = store.save(key("p"), {"crops": crops}, {})
         table = info.outputs["crops"]["arrays"]
         assert len(table) == 18 and all(row[3] % 16 == 0 for row in table)
         assert sum(row[4] for row in table if row[5]) < sum(m.size for m in crops.masks) / 4  # bits, not bytes
@@ -102,7 +58,7 @@ class TestLocalZarrStore(StoreTests):
 
     def test_altered_chunk_is_detected_on_load(self, tmp_path):
         store = self.make_store(tmp_path)
-        info = store.put(key("c"), {"n": Numbers(np.random.default_rng(0).random(1000).astype(np.float32))}, {})
+        info = store.save(key("c"), {"n": Numbers(np.random.default_rng(0).random(1000).astype(np.float32))}, {})
         chunk = next(p for p in info.path.rglob("c/*") if p.is_file())
         data = bytearray(chunk.read_bytes())
         data[-5] ^= 0xFF
@@ -113,7 +69,7 @@ class TestLocalZarrStore(StoreTests):
 
     def test_truncated_chunk_and_missing_array_fail_the_cheap_check(self, tmp_path):
         store = self.make_store(tmp_path)
-        info = store.put(key("t"), {"n": Numbers(np.ones(1000, np.float32)), "m": Numbers(np.zeros(5, np.float32))}, {})
+        info = store.save(key("t"), {"n": Numbers(np.ones(1000, np.float32)), "m": Numbers(np.zeros(5, np.float32))}, {})
         chunk = next(p for p in (info.path / "n").rglob("c/*") if p.is_file())
         chunk.write_bytes(chunk.read_bytes()[:-3])
         with pytest.raises(CorruptEntry, match="bytes"):
@@ -126,7 +82,7 @@ class TestLocalZarrStore(StoreTests):
 
     def test_broken_metadata(self, tmp_path):
         store = self.make_store(tmp_path)
-        info = store.put(key("m"), {"n": Numbers(np.ones(3, np.float32))}, {})
+        info = store.save(key("m"), {"n": Numbers(np.ones(3, np.float32))}, {})
         (info.path / "zarr.json").write_text("{not json")
         with pytest.raises(CorruptEntry, match="metadata"):
             store.lookup(key("m"))
@@ -140,7 +96,7 @@ class TestLocalZarrStore(StoreTests):
             "s = LocalZarrStore(sys.argv[1])\n"
             "big = {f'o{i}': Numbers(np.random.default_rng(i).random(3_000_000).astype(np.float32)) for i in range(8)}\n"
             "print('ready', flush=True)\n"
-            "s.put(sys.argv[2], big, {})\n"
+            "s.save(sys.argv[2], big, {})\n"
         )
         k = key("killed")
         for delay in (0.05, 0.2, 0.5):
@@ -154,7 +110,7 @@ class TestLocalZarrStore(StoreTests):
             if info is not None:  # the rename happened: the entry must be whole
                 for port in info.outputs:
                     store.load(info, port)
-                store.discard(k)
+                store.delete(k)
         assert LocalZarrStore(root).lookup(k) is None
 
     def test_gc_by_size_and_age_and_never_follows_symlinks(self, tmp_path):
@@ -163,7 +119,7 @@ class TestLocalZarrStore(StoreTests):
         outside.mkdir()
         (outside / "precious.txt").write_text("keep me")
         for i in range(4):
-            store.put(key(f"g{i}"), {"n": Numbers(np.random.default_rng(i).random(20_000).astype(np.float32))}, {})
+            store.save(key(f"g{i}"), {"n": Numbers(np.random.default_rng(i).random(20_000).astype(np.float32))}, {})
             os.utime(store.lookup(key(f"g{i}")).path, (time.time() - 100 * (4 - i),) * 2)
         shard = store.root / "entries" / "zz"
         shard.parent.mkdir(exist_ok=True)
@@ -175,3 +131,54 @@ class TestLocalZarrStore(StoreTests):
         assert {e.key for e in removed} == {key("g2")}
         assert (outside / "precious.txt").read_text() == "keep me"
         assert store.lookup(key("g3")) is not None
+
+
+class TestMemoryStore(StoreConformance):
+    shared = False  # it lives in one process
+
+    def make_store(self, tmp_path: Path, *, read_only: bool = False) -> Store:
+        return MemoryStore(read_only=read_only)
+
+
+class TestCache:
+    def test_a_graph_runs_on_the_memory_cache_and_writes_nothing(self, tmp_path, monkeypatch):
+        import dagpipe
+        from dagpipe.cache import Cache
+        from tests.dagpipe.test_graph_files import CHAIN
+        from tests.conftest import write
+
+        monkeypatch.chdir(tmp_path)
+        graph = dagpipe.load_graph(write(tmp_path / "chain.yaml", CHAIN))
+        cache = Cache.memory()
+        first = dagpipe.run(graph, cache=cache)
+        again = dagpipe.run(graph.with_set({"scale.factor": 4}), cache=cache)
+        assert set(first.status.values()) == {"ran"}
+        assert again.status == {"make": "cached", "scale": "ran", "clip": "ran", "summary": "ran"}
+        assert again.reports["scale"].reason == "config factor: 3.0 -> 4.0"  # the history is kept in memory too
+        on_disk = dagpipe.run(graph, cache=tmp_path / "disk")
+        assert first.keys == on_disk.keys and first.metrics == on_disk.metrics
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["chain.yaml", "disk"]
+
+    def test_the_local_cache_pickles_as_its_directory(self, tmp_path):
+        import pickle
+
+        from dagpipe.cache import Cache
+
+        cache = Cache.local(tmp_path / "c", read_only=True)
+        copy = pickle.loads(pickle.dumps(cache))
+        assert copy.root == cache.root and copy.store.read_only and copy.history.root == cache.history.root
+        with pytest.raises(TypeError, match="in-memory"):
+            pickle.dumps(Cache.memory())
+
+    def test_processes_refuse_a_memory_cache(self, tmp_path):
+        import dagpipe
+        from dagpipe.cache import Cache
+        from dagpipe.dataset import Frame
+        from dagpipe.errors import DagpipeError
+        from dagpipe.executors import run_frames
+        from tests.dagpipe.test_graph_files import CHAIN
+        from tests.conftest import write
+
+        graph = dagpipe.load_graph(write(tmp_path / "chain.yaml", CHAIN))
+        with pytest.raises(DagpipeError, match="in memory"):
+            run_frames([Frame("", graph)], Cache.memory(), executor="processes", progress=False)

@@ -84,7 +84,7 @@ class TestVersions:
 
     def test_second_run_is_fully_cached(self, runs, tmp_path):
         results, _ = runs
-        cache = results[6]._execution.store.root
+        cache = results[6]._execution.cache.root
         again = dagpipe.run(dagpipe.load_graph(GRAPHS / "v6.yaml", results["overrides"]), cache=cache)
         assert set(again.status.values()) == {"cached"}
         assert again.metrics == results[6].metrics

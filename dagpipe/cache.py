@@ -1,0 +1,72 @@
+"""A cache as the runner uses it: the entry store, the run history and the digest memos.
+
+:func:`open_cache` opens the local one (a directory); :meth:`Cache.memory`
+makes one that lives in this process, for tests and notebooks. The parts
+are separate objects with separate jobs: a :class:`~dagpipe.store.Store`
+holds entries by key, a :class:`~dagpipe.history.RunHistory` the records
+of past runs, and the memos remember file digests and code fingerprints
+so that they are not recomputed.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+from .codehash import CodeMemo
+from .hashing import FileDigests
+from .history import RunHistory
+from .store import LocalZarrStore, MemoryStore, Store
+
+__all__ = ["Cache", "open_cache"]
+
+
+@dataclass
+class Cache:
+    store: Store
+    history: RunHistory
+    files: FileDigests
+    code: CodeMemo
+    root: Path | None = None  # the local directory, when there is one
+
+    @classmethod
+    def local(cls, root: str | os.PathLike[str], *, read_only: bool = False) -> "Cache":
+        """The cache in directory ``root``: ``entries/`` and ``tmp/`` (the store), ``nodes/`` (the
+        history), ``files/`` and ``code/`` (the memos)."""
+        store = LocalZarrStore(root, read_only=read_only)
+        return cls(store, RunHistory(store.root / "nodes"), FileDigests(store.root / "files"), CodeMemo(store.root / "code"), store.root)
+
+    @classmethod
+    def memory(cls) -> "Cache":
+        """A cache that lives in this process only (nothing is written to disk)."""
+        return cls(MemoryStore(), RunHistory(None), FileDigests(None), CodeMemo(None))
+
+    @property
+    def shared(self) -> bool:
+        """Whether worker processes can use it (they reopen it by its directory)."""
+        return self.root is not None
+
+    def flush_memos(self) -> None:
+        """Persist remembered file digests and code fingerprints (after a successful run)."""
+        self.files.flush()
+        self.code.flush()
+
+    def __reduce__(self):
+        # a worker reopens the directory: its memos are its own, not copies of this process's
+        if self.root is None:
+            raise TypeError("an in-memory cache cannot travel to another process; give a cache directory")
+        return (_reopen, (str(self.root), self.store.read_only))
+
+
+def _reopen(root: str, read_only: bool) -> Cache:
+    return Cache.local(root, read_only=read_only)
+
+
+def open_cache(cache: "str | os.PathLike[str] | Cache | None" = None) -> Cache:
+    """``cache`` itself, or the local cache in that directory, ``$DAGPIPE_CACHE`` or ``./cache``."""
+    if isinstance(cache, Cache):
+        return cache
+    if cache is None:
+        cache = os.environ.get("DAGPIPE_CACHE") or "cache"
+    return Cache.local(cache)
