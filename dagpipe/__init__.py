@@ -13,7 +13,7 @@ Names are imported on first use, so ``import dagpipe`` stays cheap.
 from __future__ import annotations
 
 from importlib import import_module
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 __version__ = "0.1.0"
 
@@ -34,6 +34,15 @@ _EXPORTS = {
     "Cache": "dagpipe.cache",
     "Store": "dagpipe.store",
 }
+
+if TYPE_CHECKING:  # what the lazy exports are, for type checkers and IDEs
+    from .loader import load_graph
+    from .runner import RunResult, plan, run
+    from .graph import Graph, Node
+    from .primitives import Config, FileRef, stage
+    from .data import Data, Figures
+    from .store import Store, open_store
+    from .cache import Cache, open_cache
 
 __all__ = [*_EXPORTS, "__version__"]
 

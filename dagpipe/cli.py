@@ -270,7 +270,7 @@ def cmd_validate(args: argparse.Namespace) -> int:
     from .registry import registry
 
     overrides = _overrides(args)
-    problems = []
+    problems: list[Any] = []
     checked = []
     for path in args.graphs:
         try:
@@ -362,7 +362,7 @@ def cmd_cache(args: argparse.Namespace) -> int:
 
     store = open_store(args.cache)
     if args.action == "ls":
-        rows = [
+        rows: list[dict[str, Any]] = [
             {
                 "key": e.key,
                 "stage": e.provenance.get("stage"),

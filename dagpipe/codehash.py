@@ -46,9 +46,9 @@ def _strip_docstrings(tree: ast.AST) -> ast.AST:
     for node in ast.walk(tree):
         if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef, ast.Module)):
             body = node.body
-            if body and isinstance(body[0], ast.Expr) and isinstance(getattr(body[0], "value", None), ast.Constant):
-                if isinstance(body[0].value.value, str):
-                    node.body = body[1:] or [ast.Pass()]
+            first = body[0] if body else None
+            if isinstance(first, ast.Expr) and isinstance(first.value, ast.Constant) and isinstance(first.value.value, str):
+                node.body = body[1:] or [ast.Pass()]
     return tree
 
 
@@ -88,7 +88,7 @@ def _referenced_names(tree: ast.AST) -> Iterable[list[str]]:
 
 def _resolve(chain: list[str], namespace: dict[str, Any]) -> list[Any]:
     """Objects reached along ``chain``: each prefix that resolves."""
-    found = []
+    found: list[Any] = []
     if chain[0] not in namespace:
         return found
     obj = namespace[chain[0]]
@@ -275,8 +275,9 @@ def _fingerprint(fn: Callable[..., Any], extra: tuple[Any, ...]) -> tuple[str, s
         text, tree = parsed
         h.update(f"{getattr(obj, '__module__', '')}.{getattr(obj, '__qualname__', '')}\0{text}\0".encode())
         module = sys.modules.get(getattr(obj, "__module__", ""), None)
-        if getattr(module, "__file__", None):
-            files.add(module.__file__)
+        source_file = getattr(module, "__file__", None)
+        if source_file:
+            files.add(source_file)
         namespace = dict(vars(module)) if module is not None else {}
         if isinstance(obj, types.FunctionType) and obj.__closure__:
             for name, cell in zip(obj.__code__.co_freevars, obj.__closure__):

@@ -61,7 +61,7 @@ class Data:
         written = []
         if arrays:
             path = directory / f"{name}.npz"
-            np.savez_compressed(path, **arrays)
+            np.savez_compressed(path, allow_pickle=False, **arrays)
             written.append(path)
         path = directory / f"{name}.json"
         path.write_text(json.dumps(layout, indent=1, allow_nan=True))
@@ -214,7 +214,7 @@ def layout_arrays(layout: Layout) -> list[str]:
             for child in node["fields"].values():
                 walk(child)
         elif "list" in node or "tuple" in node:
-            for child in node.get("list", node.get("tuple", [])):
+            for child in node.get("list") or node.get("tuple") or []:
                 walk(child)
         elif "dict" in node:
             for child in node["dict"].values():

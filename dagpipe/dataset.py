@@ -56,8 +56,8 @@ def expand_frames(graph: Graph) -> list[Frame] | None:
     if not expanding:
         return None
     if len(expanding) > 1:
-        names = ", ".join(f"'{n.id}'" for n, _ in expanding)
-        raise GraphError(Problem(f"only one node may define the frames of a dataset, but {names} do", file=graph.file))
+        owners = ", ".join(f"'{n.id}'" for n, _ in expanding)
+        raise GraphError(Problem(f"only one node may define the frames of a dataset, but {owners} do", file=graph.file))
     node, frames = expanding[0]
     where = node.file or graph.file
     if not frames:
@@ -90,8 +90,8 @@ def _frame_node(node: Node, name: str, updates: dict[str, Any], graph_file: str 
         config = type(node.config).model_validate(values)
     except ValidationError as exc:
         first = exc.errors()[0]
-        field = ".".join(str(p) for p in first["loc"]) or None
-        raise InputError(f"frame '{name}': {first['msg']}", field=field, node=node.id, graph=node.file or graph_file) from None
+        where: str | None = ".".join(str(p) for p in first["loc"]) or None
+        raise InputError(f"frame '{name}': {first['msg']}", field=where, node=node.id, graph=node.file or graph_file) from None
     return dataclasses.replace(node, config=config)
 
 

@@ -22,11 +22,11 @@ import os
 import platform
 import sys
 import time
-from concurrent.futures import FIRST_COMPLETED, CancelledError, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, CancelledError, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Collection, Hashable, Iterable, Literal, Mapping
+from typing import Any, Callable, Collection, Hashable, Iterable, Literal, Mapping, cast
 
 from .dataset import Frame, aggregate_metrics
 from .errors import CorruptEntry, DagpipeError
@@ -230,8 +230,8 @@ class PoolExecutor(Executor):
             return self.pool.submit(run_task, self.cache, task)
 
     def wait(self, futures: Collection[Hashable]) -> list[tuple[Hashable, TaskResult | None]]:
-        done, _ = wait(futures, return_when=FIRST_COMPLETED)
-        results = []
+        done, _ = wait(cast("Collection[Future[TaskResult]]", futures), return_when=FIRST_COMPLETED)
+        results: list[tuple[Hashable, TaskResult | None]] = []
         for future in done:
             try:
                 results.append((future, future.result()))
@@ -268,8 +268,11 @@ class DaskExecutor(Executor):
         else:
             self.cluster = _start_cluster(LocalCluster, workers or 1)
             self.client = Client(self.cluster)
-        self.dashboard = self.client.dashboard_link
         self.completed = as_completed()
+
+    @property
+    def dashboard(self) -> str | None:
+        return self.client.dashboard_link
 
     def submit(self, task: Task, inputs: Callable[[], Mapping[str, Any]]) -> Hashable:
         future = self.client.submit(run_task, self.cache, task, key=f"{task.node.stage.name}-{task.key}", pure=False)
@@ -360,6 +363,7 @@ def run_frames(
             bar.node(report.status)
 
     def frame_done(run: FrameRun) -> None:
+        assert run.outcome is not None
         bar.frame(run.outcome, remaining=len(run.order) - run.settled)
 
     chosen: Executor = InlineExecutor(cache) if executor == "local" else _LazyExecutor(start_executor)
@@ -367,14 +371,17 @@ def run_frames(
         Scheduler(cache, chosen, retries=retries, out=out, on_node=node_done, on_frame=frame_done).run(runs)
     finally:
         chosen.close()
-    return FramesResult(name, [r.outcome for r in runs], executor, time.perf_counter() - start, out, chosen.dashboard)
+    outcomes = [r.outcome for r in runs]
+    assert all(o is not None for o in outcomes), "the scheduler left a frame without an outcome"
+    return FramesResult(name, cast("list[FrameOutcome]", outcomes), executor, time.perf_counter() - start, out, chosen.dashboard)
 
 
 class _LazyExecutor(Executor):
     """Starts the pool or cluster on the first cache miss: a fully cached run starts nothing."""
 
     def __init__(self, start: Callable[[], Executor]) -> None:
-        self._start, self._executor = start, None
+        self._start = start
+        self._executor: Executor | None = None
 
     @property
     def dashboard(self) -> str | None:

@@ -15,9 +15,12 @@ import graphlib
 import re
 from dataclasses import dataclass, field
 from types import MappingProxyType
-from typing import Any, Callable, Iterable, Mapping
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Mapping
 
 from pydantic import ValidationError
+
+if TYPE_CHECKING:
+    import networkx
 
 from .errors import GraphError, InputError, Problem, quote
 from .primitives import Config, Stage
@@ -153,7 +156,7 @@ class Graph:
             ],
         }
 
-    def digraph(self) -> "networkx.DiGraph":  # noqa: F821
+    def digraph(self) -> "networkx.DiGraph":
         """The graph as a networkx DiGraph (node ids, edges source -> consumer)."""
         import networkx as nx
 

@@ -52,7 +52,7 @@ def _update_array(h: "xxhash.xxh3_128", name: str, array: np.ndarray) -> None:
     h.update(header.encode("utf-8"))
     if array.size:
         buffer = array if array.flags.c_contiguous else np.ascontiguousarray(array)
-        h.update(memoryview(buffer).cast("B"))
+        h.update(buffer.data.cast("B"))
 
 
 def digest_arrays(layout: Mapping[str, Any], arrays: Mapping[str, np.ndarray]) -> str:

@@ -194,8 +194,9 @@ def drop_node(raw: RawGraph, node_id: str, registry: Mapping[str, Stage], *, fil
     stage = _node_ports(raw, registry, node_id)
     successor = None
     if stage is not None and len(stage.outputs) == 1:
-        port = _through_port(stage, dropped.inputs, next(iter(stage.outputs.values())).type)
-        successor = parse_ref(dropped.inputs[port]).node if port else None
+        main = _through_port(stage, dropped.inputs, next(iter(stage.outputs.values())).type)
+        source = parse_ref(dropped.inputs[main]) if main else None
+        successor = source.node if source else None
     problems = []
     for consumer, port, ref in _consumers(raw, node_id):
         if stage is None:
@@ -261,8 +262,8 @@ def insert_after(
     if stage is None or anchor_stage is None or len(stage.outputs) != 1:
         return [Problem("'after' needs known stages and a new node with exactly one output", file=file, node=node_id, field="after")]
     out_type = next(iter(stage.outputs.values())).type
-    for name, port in anchor_stage.outputs.items():
-        free = [p for p, spec in stage.inputs.items() if p not in new.inputs and issubclass(port.type, spec.type)]
+    for name, offered in anchor_stage.outputs.items():
+        free = [p for p, spec in stage.inputs.items() if p not in new.inputs and issubclass(offered.type, spec.type)]
         free.sort(key=lambda p: stage.inputs[p].optional)  # the filtered data, not a side input (see _through_port)
         if free:
             new.inputs[free[0]] = anchor if len(anchor_stage.outputs) == 1 else f"{anchor}.{name}"

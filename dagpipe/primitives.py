@@ -56,7 +56,7 @@ class Config(BaseModel):
     @field_validator("*", mode="before")
     @classmethod
     def _no_booleans_for_numbers(cls, value: Any, info: ValidationInfo) -> Any:
-        if _has_boolean(value) and _numeric(cls.model_fields[info.field_name].annotation):
+        if info.field_name is not None and _has_boolean(value) and _numeric(cls.model_fields[info.field_name].annotation):
             raise ValueError(f"a number is expected, got {str(value).lower()}")
         return value
 

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 from importlib import metadata
 from pathlib import Path
-from typing import Any, Callable, Iterable, Literal, Mapping
+from typing import Any, Callable, Iterable, Literal, Mapping, cast
 
 from .errors import CorruptEntry, DagpipeError, GraphError, InputError, OutputError, Problem, StageError, quote
 from .graph import Graph, Node
@@ -414,7 +414,7 @@ def _reset_once_registries() -> None:
     and removed.
     """
     warnings.filterwarnings("ignore", message="\x00dagpipe: matches no warning")
-    warnings.filters.remove(warnings.filters[0])
+    cast(list, warnings.filters).pop(0)
 
 
 @contextmanager

@@ -74,7 +74,11 @@ class Executor(ABC):
     """
 
     synchronous = False  # True: a task is done when submit returns
-    dashboard: str | None = None
+
+    @property
+    def dashboard(self) -> str | None:
+        """Where to watch the workers (Dask's dashboard), if anywhere."""
+        return None
 
     @abstractmethod
     def submit(self, task: Task, inputs: Callable[[], Mapping[str, Any]]) -> Hashable: ...
@@ -325,7 +329,7 @@ class Scheduler:
         if frame.outcome is not None:
             return
         execution = frame.execution
-        status = {n: r.status for n, r in execution.reports.items() if r.status in ("ran", "cached")}
+        status: dict[str, str] = {n: r.status for n, r in execution.reports.items() if r.status in ("ran", "cached")}
         code = error.exit_code if isinstance(error, DagpipeError) else exit_code or 1
         name = frame.frame.name
         frame.outcome = FrameOutcome(name, error=f"frame '{name}': {error}", exit_code=code, node=node_id, status=status)

@@ -246,7 +246,7 @@ class LocalZarrStore(Store):
         info = self._read_info(key)
         if info is not None:
             try:
-                os.utime(info.path)  # last use, for gc by age
+                os.utime(self._entry_path(key))  # last use, for gc by age
             except OSError:
                 pass
         return info
@@ -310,7 +310,7 @@ class LocalZarrStore(Store):
             import zarr
 
             try:
-                packed = np.asarray(zarr.open_array(str(info.path / output), mode="r")[...])
+                packed = np.asarray(zarr.open_array(str(self._entry_path(info.key) / output), mode="r")[...])
                 arrays = _unpack(packed, record["arrays"])
             except Exception as exc:  # zarr and codecs raise many kinds on damaged chunks
                 raise CorruptEntry(info.key, f"output '{output}' cannot be read ({type(exc).__name__}: {exc})") from None
@@ -464,11 +464,13 @@ class LocalZarrStore(Store):
         for path in self.stale_partials(partial_age_s):
             freed += _entry_size(path) if path.is_dir() and not path.is_symlink() else path.lstat().st_size
             _remove(path)
-        entries = sorted(self.entries(), key=lambda e: e.path.lstat().st_mtime)  # type: ignore[union-attr]
+        entries = list(self.entries())
+        used = {e.key: self._entry_path(e.key).lstat().st_mtime for e in entries}
+        entries.sort(key=lambda e: used[e.key])
         now = time.time()
         keep = []
         for info in entries:
-            if max_age_s is not None and now - info.path.lstat().st_mtime > max_age_s:
+            if max_age_s is not None and now - used[info.key] > max_age_s:
                 removed.append(info)
             else:
                 keep.append(info)

@@ -5,4 +5,5 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 EXTRA_PACKAGES=chromium bash scripts/setup.sh
+.venv/bin/mypy  # the framework's types ([tool.mypy] in pyproject.toml)
 .venv/bin/python -m pytest -q -n auto "$@"  # one worker per core (pytest-xdist)

@@ -111,3 +111,16 @@ def test_reprs(cache_dir):
     text = repr(result)
     assert text.startswith("<RunResult 'notebook': 3 ran, 0 cached") and "  summary  ran" in text
     assert "<td>toy_summary</td><td>ran</td>" in result._repr_html_()
+
+
+def test_the_lazy_exports_are_declared_for_type_checkers():
+    import ast
+
+    import dagpipe
+
+    tree = ast.parse(open(dagpipe.__file__).read())
+    block = next(n for n in tree.body if isinstance(n, ast.If) and getattr(n.test, "id", "") == "TYPE_CHECKING")
+    declared = {(f"dagpipe.{i.module}", a.name) for i in block.body if isinstance(i, ast.ImportFrom) for a in i.names}
+    assert declared == {(module, name) for name, module in dagpipe._EXPORTS.items()}
+    for name in dagpipe._EXPORTS:
+        assert getattr(dagpipe, name) is not None
