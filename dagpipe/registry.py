@@ -1,7 +1,7 @@
 """Finding stages: the ``dagpipe.stages`` entry-point group and plugin modules.
 
-An entry point names a module or a package; a package's public top-level
-modules (names not starting with ``_``) are imported, and the
+An entry point names a module or a package; a package's public modules and
+subpackages (names not starting with ``_``) are imported, recursively, and the
 :func:`~dagpipe.stage.stage` decorators in them register their stages.
 ``DAGPIPE_PLUGINS`` (comma-separated module names) adds modules without
 packaging them, which is handy for experiments and tests.
@@ -30,8 +30,9 @@ def _import_stage_module(name: str) -> None:
     except Exception as exc:
         raise DagpipeError(f"cannot import stage module '{name}': {type(exc).__name__}: {exc}") from exc
     if hasattr(module, "__path__"):
+        # private modules and packages (the maths, heavy models) are imported by the stages that use them
         for info in sorted(pkgutil.iter_modules(module.__path__), key=lambda i: i.name):
-            if not info.name.startswith("_") and not info.ispkg:
+            if not info.name.startswith("_"):
                 _import_stage_module(f"{name}.{info.name}")
 
 

@@ -50,6 +50,8 @@ import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from ._validate import check_int, check_real
+
 __all__ = [
     "adaptive_bilateral",
     "branch_sigma_d",
@@ -83,33 +85,6 @@ _BILATERAL_BLOCK = 16
 
 
 # --------------------------------------------------------------- validation
-
-
-def _check_number(
-    name: str, value: float, *, minimum: float, inclusive: bool = False
-) -> float:
-    """Return ``value`` as float if it is a finite real above ``minimum``."""
-    ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(
-        value, bool
-    )
-    if ok:
-        number = float(value)
-        ok = math.isfinite(number) and (
-            number >= minimum if inclusive else number > minimum
-        )
-    if not ok:
-        bound = ">=" if inclusive else ">"
-        raise ValueError(f"{name} must be a finite number {bound} {minimum}, got {value!r}")
-    return number
-
-
-def _check_int(name: str, value: int, *, minimum: int, odd: bool = False) -> int:
-    """Return ``value`` if it is an integer >= ``minimum`` (and odd if asked)."""
-    ok = isinstance(value, (int, np.integer)) and not isinstance(value, bool)
-    if not ok or value < minimum or (odd and value % 2 == 0):
-        kind = "an odd integer" if odd else "an integer"
-        raise ValueError(f"{name} must be {kind} >= {minimum}, got {value!r}")
-    return int(value)
 
 
 def _prepare(depth: ArrayLike, mask: ArrayLike) -> tuple[FloatImage, BoolImage]:
@@ -224,8 +199,8 @@ def iqr_outliers(
     not degenerate here (the rule divides by nothing): values off the
     plateau are then replaced.
     """
-    alpha = _check_number("alpha", alpha, minimum=0.0)
-    max_rounds = _check_int("max_rounds", max_rounds, minimum=1)
+    alpha = check_real(alpha, "alpha", low=0.0, low_open=True)
+    max_rounds = check_int(max_rounds, "max_rounds", minimum=1)
 
     def detect(values: NDArray[np.float64]) -> tuple[NDArray[np.bool_], float]:
         q1, median, q3 = np.percentile(values, (25.0, 50.0, 75.0))
@@ -271,7 +246,7 @@ def zscore_outliers(
     with the population standard deviation (ddof = 0). If
     :math:`\sigma = 0` the branch is returned unchanged.
     """
-    threshold = _check_number("threshold", threshold, minimum=0.0)
+    threshold = check_real(threshold, "threshold", low=0.0, low_open=True)
     if replace not in ("median", "mean"):
         raise ValueError(f"replace must be 'median' or 'mean', got {replace!r}")
 
@@ -319,8 +294,8 @@ def mad_global(
     that finds MAD = 0 (more than half the pixels share one value) stops
     and leaves the remaining pixels unchanged.
     """
-    tau_mad = _check_number("tau_mad", tau_mad, minimum=0.0)
-    max_rounds = _check_int("max_rounds", max_rounds, minimum=1)
+    tau_mad = check_real(tau_mad, "tau_mad", low=0.0, low_open=True)
+    max_rounds = check_int(max_rounds, "max_rounds", minimum=1)
     out, valid = _prepare(depth, mask)
     if not valid.any():
         return out
@@ -444,8 +419,8 @@ def local_outliers(
     test divides by nothing; a window with :math:`\sigma^\mathrm{loc} = 0`
     holds one value, which is its median, so it is left unchanged.
     """
-    window = _check_int("window", window, minimum=1, odd=True)
-    beta = _check_number("beta", beta, minimum=0.0)
+    window = check_int(window, "window", minimum=1, odd=True)
+    beta = check_real(beta, "beta", low=0.0, low_open=True)
     out, valid = _prepare(depth, mask)
     if not valid.any():
         return out
@@ -482,7 +457,7 @@ def median_smooth(depth: ArrayLike, mask: ArrayLike, *, window: int = 5) -> Floa
         in its window (centre included; even counts average the two middle
         values).
     """
-    window = _check_int("window", window, minimum=1, odd=True)
+    window = check_int(window, "window", minimum=1, odd=True)
     out, valid = _prepare(depth, mask)
     if valid.any():
         out[valid] = _local_stats(out, valid, window, with_mad=False).median
@@ -562,9 +537,9 @@ def spatial_consensus(
     depth step survives because near it each side still holds the window
     median and spread of its own plane.
     """
-    window = _check_int("window", window, minimum=1, odd=True)
-    gamma = _check_number("gamma", gamma, minimum=0.0)
-    min_consensus = _check_number("min_consensus", min_consensus, minimum=0.0, inclusive=True)
+    window = check_int(window, "window", minimum=1, odd=True)
+    gamma = check_real(gamma, "gamma", low=0.0, low_open=True)
+    min_consensus = check_real(min_consensus, "min_consensus", low=0.0)
     if min_consensus > 1:
         raise ValueError(f"min_consensus must be <= 1, got {min_consensus!r}")
     if consensus not in ("density", "window", "neighbours"):
@@ -662,8 +637,8 @@ def local_mad(
 
     Pixels whose local MAD is 0 are left unchanged.
     """
-    window = _check_int("window", window, minimum=1, odd=True)
-    tau_l = _check_number("tau_l", tau_l, minimum=0.0)
+    window = check_int(window, "window", minimum=1, odd=True)
+    tau_l = check_real(tau_l, "tau_l", low=0.0, low_open=True)
     out, valid = _prepare(depth, mask)
     if not valid.any():
         return out
@@ -783,8 +758,8 @@ def guided_filter(
     (:math:`\sigma_k^2 = 0`, hence zero covariance) takes :math:`a_k = 0`,
     the :math:`\epsilon \to 0^+` limit.
     """
-    radius = _check_int("radius", radius, minimum=1)
-    eps = _check_number("eps", eps, minimum=0.0, inclusive=True)
+    radius = check_int(radius, "radius", minimum=1)
+    eps = check_real(eps, "eps", low=0.0)
     out, valid = _prepare(depth, mask)
     guide = np.asarray(guidance, dtype=np.float64)
     if guide.shape != out.shape:
@@ -840,7 +815,7 @@ def branch_sigma_d(depth: ArrayLike, mask: ArrayLike, *, alpha_d: float = 1.5) -
         (Eq. adaptive_sigma of [Lin26]_) over the branch's valid depths; NaN
         if it has none.
     """
-    alpha_d = _check_number("alpha_d", alpha_d, minimum=0.0)
+    alpha_d = check_real(alpha_d, "alpha_d", low=0.0, low_open=True)
     out, valid = _prepare(depth, mask)
     return _median_sigma_d(out[valid], alpha_d)[1]
 
@@ -913,11 +888,11 @@ def adaptive_bilateral(
     pixels (:math:`w` is symmetric). If :math:`\sigma_d = 0` the branch is
     returned unchanged.
     """
-    alpha_d = _check_number("alpha_d", alpha_d, minimum=0.0)
-    sigma_s = _check_number("sigma_s", sigma_s, minimum=0.0)
+    alpha_d = check_real(alpha_d, "alpha_d", low=0.0, low_open=True)
+    sigma_s = check_real(sigma_s, "sigma_s", low=0.0, low_open=True)
     if radius is None:
         radius = math.ceil(2.0 * sigma_s)
-    radius = _check_int("radius", radius, minimum=1)
+    radius = check_int(radius, "radius", minimum=1)
     if footprint not in ("disc", "square"):
         raise ValueError(f"footprint must be 'disc' or 'square', got {footprint!r}")
     out, valid = _prepare(depth, mask)

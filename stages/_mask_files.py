@@ -54,7 +54,7 @@ from pycocotools import mask as coco_mask
 from dagpipe.errors import InputError
 
 from ._files import SMALL_FILE_BYTES, check_readable_file, write_atomic
-from ._stereo_io import _check_int
+from ._validate import check_int
 
 __all__ = ["read_masks", "write_coco_rle", "write_label_png"]
 
@@ -463,8 +463,8 @@ def read_masks(
         if len(image_shape) != 2:
             raise ValueError(f"image_shape must be (H, W), got {image_shape!r}")
         image_shape = (
-            _check_int("image_shape[0]", image_shape[0], minimum=1),
-            _check_int("image_shape[1]", image_shape[1], minimum=1),
+            check_int(image_shape[0], "image_shape[0]", minimum=1),
+            check_int(image_shape[1], "image_shape[1]", minimum=1),
         )
     if not (isinstance(default_score, (int, float)) and 0 <= default_score <= 1):
         raise ValueError(f"default_score must be a number in [0, 1], got {default_score!r}")

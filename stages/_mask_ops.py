@@ -43,7 +43,7 @@ from typing import Literal
 import cv2
 import numpy as np
 
-from ._validate import check_int, check_real
+from ._validate import check_int, check_mask, check_real
 
 __all__ = [
     "ColorModel",
@@ -65,15 +65,6 @@ FrameEdge = Literal["open", "background"]
 
 # --------------------------------------------------------------------------
 # validation helpers
-
-
-def _check_mask(mask: np.ndarray, name: str = "mask") -> None:
-    if not isinstance(mask, np.ndarray) or mask.dtype != np.bool_ or mask.ndim != 2:
-        raise ValueError(
-            f"{name} must be a 2-D bool ndarray, got "
-            f"{type(mask).__name__} dtype={getattr(mask, 'dtype', None)} "
-            f"shape={getattr(mask, 'shape', None)}"
-        )
 
 
 def _check_lab(lab: np.ndarray, shape: tuple[int, ...]) -> None:
@@ -112,7 +103,7 @@ def mask_bbox(mask: np.ndarray, *, pad: int = 0) -> Box | None:
     >>> mask_bbox(m, pad=1)
     (slice(0, 4, None), slice(1, 4, None))
     """
-    _check_mask(mask)
+    check_mask(mask)
     pad = check_int(pad, "pad", minimum=0)
     rows = np.flatnonzero(mask.any(axis=1))
     if rows.size == 0:
@@ -225,7 +216,7 @@ def erode(
     mask touching the frame edge also loses a band of width :math:`r` along
     that edge; ``"open"`` (OpenCV's own default border) does not.
     """
-    _check_mask(mask)
+    check_mask(mask)
     radius = check_int(radius, "radius", minimum=0)
     schedule = _erosion_schedule(radius, fallback)
     box = mask_bbox(mask)
@@ -286,7 +277,7 @@ def skeleton_erode(
     widened skeleton survives where :math:`M_k^{\text{dist}}` is empty, a
     branch thinner than :math:`2 r_e` stays connected.
     """
-    _check_mask(mask)
+    check_mask(mask)
     radius = check_int(radius, "radius", minimum=0)
     if skeleton_radius is None:
         skeleton_radius = max(3, radius // 4)
@@ -429,7 +420,7 @@ def core_region(
     mask pixel has :math:`\mathcal{D} \ge 1`, so a mask with fewer than
     `min_pixels` pixels gets itself as core, with :math:`r = \min(r_c, 1)`.
     """
-    _check_mask(mask)
+    check_mask(mask)
     core_radius = check_int(core_radius, "core_radius", minimum=0)
     min_pixels = check_int(min_pixels, "min_pixels", minimum=1)
     box = mask_bbox(mask)
@@ -525,7 +516,7 @@ def fit_color_model(lab: np.ndarray, core: np.ndarray, *, eps: float = 1e-3) -> 
     the unbiased sample covariance (as ``numpy.cov``); the ``max`` only
     matters for a one-pixel core, whose scatter is zero.
     """
-    _check_mask(core, "core")
+    check_mask(core, "core")
     _check_lab(lab, core.shape)
     eps = check_real(eps, "eps", low=0.0)
     from . import _kernels  # here: numba is slow to import
@@ -628,7 +619,7 @@ def color_validate(
         The model fitted on the core of `core_source`; None when `mask` or
         `core_source` is empty (the validated mask is then empty or `mask`).
     """
-    _check_mask(mask)
+    check_mask(mask)
     _check_lab(lab, mask.shape)
     tau_m = check_real(tau_m, "tau_m", low=0.0, low_open=True)
     eps = check_real(eps, "eps", low=0.0)
@@ -636,7 +627,7 @@ def color_validate(
     min_core_pixels = check_int(min_core_pixels, "min_core_pixels", minimum=1)
     if core_source is None:
         core_source = mask
-    _check_mask(core_source, "core_source")
+    check_mask(core_source, "core_source")
     box = mask_bbox(mask)
     if box is None:
         return mask.copy(), None
@@ -684,7 +675,7 @@ def component_clean(
 
     with :math:`f` = `min_fraction` and :math:`R_j` the connected regions.
     """
-    _check_mask(mask)
+    check_mask(mask)
     min_fraction = check_real(min_fraction, "min_fraction", low=0.0, high=1.0)
     if connectivity not in (4, 8):
         raise ValueError(f"connectivity must be 4 or 8, got {connectivity!r}")

@@ -18,7 +18,7 @@ import skimage.data
 from skimage.morphology import disk
 
 from ._mask_files import write_coco_rle
-from ._stereo_io import _check_int
+from ._validate import check_int
 
 __all__ = [
     "MOTORCYCLE_CALIBRATION",
@@ -186,10 +186,10 @@ def derive_motorcycle_masks(
             f"image must be an (H, W, 3) uint8 array matching gt_disparity "
             f"{gt_disparity.shape}, got {image.dtype} of shape {image.shape}"
         )
-    n_masks = _check_int("n_masks", n_masks, minimum=1)
-    grow_px = _check_int("grow_px", grow_px, minimum=1)
-    seed = _check_int("seed", seed, minimum=0)
-    clean_px = _check_int("clean_px", clean_px, minimum=0)
+    n_masks = check_int(n_masks, "n_masks", minimum=1)
+    grow_px = check_int(grow_px, "grow_px", minimum=1)
+    seed = check_int(seed, "seed", minimum=0)
+    clean_px = check_int(clean_px, "clean_px", minimum=0)
     for name, value in (("layer_px", layer_px), ("jump_px", jump_px), ("max_slope", max_slope)):
         if not (isinstance(value, (int, float)) and np.isfinite(value) and value > 0):
             raise ValueError(f"{name} must be a finite number > 0, got {value!r}")

@@ -20,6 +20,7 @@ import numpy as np
 from dagpipe.errors import InputError
 
 from ._files import check_readable_file
+from ._validate import check_int
 
 __all__ = [
     "check_pair",
@@ -42,18 +43,6 @@ _SGBM_MODES = {
     "hh4": cv2.STEREO_SGBM_MODE_HH4,
 }
 _DOWNSCALES = (1, 2, 4)
-
-
-def _check_int(name: str, value: object, *, minimum: int | None = None) -> int:
-    """Return ``value`` as an int, or raise ValueError naming ``name``."""
-    if (
-        isinstance(value, bool)
-        or not isinstance(value, (int, np.integer))
-        or (minimum is not None and value < minimum)
-    ):
-        expected = "an integer" if minimum is None else f"an integer >= {minimum}"
-        raise ValueError(f"{name} must be {expected}, got {value!r}")
-    return int(value)
 
 
 def _channels(image: np.ndarray) -> int:
@@ -416,11 +405,11 @@ def sgbm_disparity(
                 f"{image.dtype} of shape {image.shape}"
             )
     check_pair(left, right)
-    min_disparity = _check_int("min_disparity", min_disparity)
-    num_disparities = _check_int("num_disparities", num_disparities, minimum=16)
+    min_disparity = check_int(min_disparity, "min_disparity")
+    num_disparities = check_int(num_disparities, "num_disparities", minimum=16)
     if num_disparities % 16:
         raise ValueError(f"num_disparities must be a multiple of 16, got {num_disparities}")
-    block_size = _check_int("block_size", block_size, minimum=1)
+    block_size = check_int(block_size, "block_size", minimum=1)
     if block_size % 2 == 0:
         raise ValueError(f"block_size must be odd, got {block_size}")
     if mode not in _SGBM_MODES:
@@ -428,15 +417,15 @@ def sgbm_disparity(
     if downscale not in _DOWNSCALES:
         raise ValueError(f"downscale must be one of {_DOWNSCALES}, got {downscale!r}")
     channels = _channels(left)
-    p1 = 8 * channels * block_size**2 if p1 is None else _check_int("p1", p1, minimum=0)
-    p2 = 32 * channels * block_size**2 if p2 is None else _check_int("p2", p2, minimum=0)
+    p1 = 8 * channels * block_size**2 if p1 is None else check_int(p1, "p1", minimum=0)
+    p2 = 32 * channels * block_size**2 if p2 is None else check_int(p2, "p2", minimum=0)
     if p2 <= p1:
         raise ValueError(f"p2 must be greater than p1, got p1={p1}, p2={p2}")
-    disp12_max_diff = _check_int("disp12_max_diff", disp12_max_diff)
-    pre_filter_cap = _check_int("pre_filter_cap", pre_filter_cap, minimum=1)
-    uniqueness_ratio = _check_int("uniqueness_ratio", uniqueness_ratio, minimum=0)
-    speckle_window_size = _check_int("speckle_window_size", speckle_window_size, minimum=0)
-    speckle_range = _check_int("speckle_range", speckle_range, minimum=0)
+    disp12_max_diff = check_int(disp12_max_diff, "disp12_max_diff")
+    pre_filter_cap = check_int(pre_filter_cap, "pre_filter_cap", minimum=1)
+    uniqueness_ratio = check_int(uniqueness_ratio, "uniqueness_ratio", minimum=0)
+    speckle_window_size = check_int(speckle_window_size, "speckle_window_size", minimum=0)
+    speckle_range = check_int(speckle_range, "speckle_range", minimum=0)
 
     height, width = left.shape[:2]
     low, count = _matching_range(min_disparity, num_disparities, downscale)

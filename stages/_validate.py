@@ -5,25 +5,45 @@ from __future__ import annotations
 import math
 from numbers import Integral, Real
 
+import numpy as np
 
-def check_int(value: object, name: str, *, minimum: int) -> int:
-    """``value`` as an int >= ``minimum``, or ValueError naming ``name``.
+__all__ = ["check_int", "check_real", "check_mask"]
 
-    Integral floats (15.0, as YAML or arithmetic may produce) are accepted;
-    bools are not, since True as a radius or a seed is almost surely a mistake.
+
+def check_int(value: object, name: str, *, minimum: int | None = None, odd: bool = False) -> int:
+    """``value`` as an int (>= ``minimum``, odd if asked), or ValueError naming ``name``.
+
+    Python and numpy integers only: a bool (True as a radius is almost
+    surely a mistake) and a float (a window of 5.0) are refused; configs
+    hand integers over already.
     """
-    ok = isinstance(value, Integral) or (isinstance(value, float) and value.is_integer())
-    if isinstance(value, bool) or not ok or value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    ok = isinstance(value, Integral) and not isinstance(value, bool)
+    if not ok or (minimum is not None and value < minimum) or (odd and value % 2 == 0):
+        kind = "an odd integer" if odd else "an integer"
+        bound = f" >= {minimum}" if minimum is not None else ""
+        raise ValueError(f"{name} must be {kind}{bound}, got {value!r}")
     return int(value)
 
 
-def check_real(value: object, name: str, *, low: float, high: float = math.inf, low_open: bool = False) -> float:
-    """``value`` as a float in [low, high] (or (low, high]), or ValueError naming ``name``."""
-    ok = isinstance(value, Real) and not isinstance(value, bool) and not math.isnan(value)
+def check_real(value: object, name: str, *, low: float = -math.inf, high: float = math.inf, low_open: bool = False) -> float:
+    """``value`` as a finite float in [low, high] (or (low, high]), or ValueError naming ``name``."""
+    ok = isinstance(value, Real) and not isinstance(value, bool) and math.isfinite(value)
     if ok:
         ok = (value > low if low_open else value >= low) and value <= high
     if not ok:
-        bracket = "(" if low_open else "["
-        raise ValueError(f"{name} must lie in {bracket}{low}, {high}], got {value!r}")
+        if high == math.inf:
+            where = f"{'>' if low_open else '>='} {low}"
+        else:
+            where = f"in {'(' if low_open else '['}{low}, {high}]"
+        raise ValueError(f"{name} must be a finite number {where}, got {value!r}")
     return float(value)
+
+
+def check_mask(mask: object, name: str = "mask") -> None:
+    """ValueError naming ``name`` unless ``mask`` is a 2-D bool ndarray."""
+    if not isinstance(mask, np.ndarray) or mask.dtype != np.bool_ or mask.ndim != 2:
+        raise ValueError(
+            f"{name} must be a 2-D bool ndarray, got "
+            f"{type(mask).__name__} dtype={getattr(mask, 'dtype', None)} "
+            f"shape={getattr(mask, 'shape', None)}"
+        )

@@ -124,8 +124,8 @@ def _defom_model(config: DefomConfig, device: str):
     """Build and load the network once per checkpoint file and device in this process."""
     import os
 
-    from .defom.model import build_defom
-    from .defom.weights import load_checkpoint, load_into
+    from ._defom.model import build_defom
+    from ._defom.weights import load_checkpoint, load_into
 
     check_readable_file(Path(config.checkpoint), field="checkpoint", what="checkpoint")
     stat = os.stat(config.checkpoint)
@@ -161,7 +161,7 @@ def defom(config: DefomConfig, stereo: StereoPair) -> Disparity:
         )
     import torch
 
-    from .defom.model import defom_disparity
+    from ._defom.model import defom_disparity
 
     device = ("cuda" if torch.cuda.is_available() else "cpu") if config.device == "auto" else config.device
     if device == "cuda" and not torch.cuda.is_available():

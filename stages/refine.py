@@ -42,17 +42,23 @@ def _check_frame(masks: MaskSet, stereo: StereoPair) -> None:
         )
 
 
-_LAST_LAB: list[tuple[np.ndarray, np.ndarray]] = []
+_LAB_MEMO: dict[str, np.ndarray] = {}
 
 
 def _lab(image: np.ndarray) -> np.ndarray:
-    """CIELAB of the left image. Both V4 colour stages of a run receive the same
-    array, so the conversion (tens of ms at 1080p) is done once for both."""
-    if _LAST_LAB and _LAST_LAB[0][0] is image:
-        return _LAST_LAB[0][1]
-    lab = ops.rgb_to_lab(image)
-    _LAST_LAB[:] = [(image, lab)]
-    return lab
+    """CIELAB of the left image, read-only. Both V4 colour stages of a run convert the same
+    image; the conversion (tens of ms at 1080p) is remembered by a digest of the image's
+    bytes (about 1 ms), so the memo holds whatever array object carries that content."""
+    import xxhash
+
+    data = np.ascontiguousarray(image)
+    key = f"{data.shape}|{data.dtype.str}|{xxhash.xxh3_128_hexdigest(data.data)}"
+    if key not in _LAB_MEMO:
+        lab = ops.rgb_to_lab(data)
+        lab.flags.writeable = False
+        _LAB_MEMO.clear()  # one image at a time: a run goes frame by frame
+        _LAB_MEMO[key] = lab
+    return _LAB_MEMO[key]
 
 
 def _per_mask(masks: MaskSet, fn) -> MaskSet:

@@ -76,3 +76,24 @@ def test_a_plugin_that_fails_to_import_fails_every_lookup(monkeypatch):
             registry_module.registry()
     monkeypatch.setenv("DAGPIPE_PLUGINS", "tests.toy_stages")
     assert "toy_make" in registry_module.registry() and registry_module._loaded
+
+
+def test_stages_in_public_subpackages_are_found_private_ones_never_imported(tmp_path, monkeypatch):
+    from dagpipe import registry as registry_module
+
+    package = tmp_path / "nested_plugin"
+    (package / "steps").mkdir(parents=True)
+    (package / "_heavy").mkdir()
+    (package / "__init__.py").write_text("")
+    (package / "steps" / "__init__.py").write_text("")
+    (package / "steps" / "double.py").write_text(
+        "from dagpipe import Config, stage\nfrom tests.toy_stages import Numbers\n\n"
+        "@stage('nested_double', outputs={'numbers': Numbers})\n"
+        "def nested_double(config: Config, numbers: Numbers) -> Numbers:\n"
+        "    '''Twice the numbers.'''\n    return Numbers(numbers.values * 2)\n"
+    )
+    (package / "_heavy" / "__init__.py").write_text("raise ImportError('a private package must not be imported by the registry')\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setattr(registry_module, "_loaded", False)
+    monkeypatch.setenv("DAGPIPE_PLUGINS", "tests.toy_stages,nested_plugin")
+    assert "nested_double" in registry_module.registry()

@@ -223,8 +223,8 @@ class TestFrontEnds:
         safetensors_torch = pytest.importorskip("safetensors.torch")
         pytest.importorskip("transformers")
         from dagpipe.yamlsafe import safe_load
-        from stages.defom.model import build_defom
-        from stages.defom.weights import generated_state_dict
+        from stages._defom.model import build_defom
+        from stages._defom.weights import generated_state_dict
         from tests.stages.test_sam3 import _tiny_sam3
 
         torch.set_num_threads(2)
