@@ -147,8 +147,7 @@ def guided_filter(config: GuidedFilterConfig, branch_depths: BranchDepths, stere
     guidance = ops.guidance_image(stereo.left, weights=config.weights)
 
     def apply(z: np.ndarray, m: np.ndarray, k: int) -> np.ndarray:
-        y0, x0, y1, x1 = (int(v) for v in branch_depths.boxes[k])
-        return ops.guided_filter(z, m, guidance[y0:y1, x0:x1], radius=config.radius, eps=config.eps)
+        return ops.guided_filter(z, m, guidance[branch_depths.box(k).slices], radius=config.radius, eps=config.eps)
 
     return map_branches(branch_depths, apply)
 

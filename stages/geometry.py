@@ -11,7 +11,7 @@ from pydantic import Field
 from dagpipe import Config, stage
 
 from ._config import Fraction
-from .types import BranchDepths, BranchGeometry, Depth, MaskSet, PointClouds, StereoPair
+from .types import Box, BranchDepths, BranchGeometry, Depth, MaskSet, PointClouds, StereoPair
 
 GEOMETRY_FIELDS = (
     "distance_mm", "distance_uncertainty_mm", "axis_distance_mm", "axis_distance_uncertainty_mm",
@@ -37,7 +37,7 @@ class BranchGeometryConfig(Config):
     seed: int = Field(0, ge=0)
 
 
-def _width_silhouette(mask: np.ndarray, box: tuple[int, int, int, int], final: np.ndarray, raw: np.ndarray, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
+def _width_silhouette(mask: np.ndarray, box: Box, final: np.ndarray, raw: np.ndarray, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
     """The segmenter mask's pixels whose raw depth agrees with the branch's final depth, and that depth.
 
     ``final`` is the branch's refined depth on the mask's box (NaN where it
@@ -48,8 +48,7 @@ def _width_silhouette(mask: np.ndarray, box: tuple[int, int, int, int], final: n
     """
     import cv2
 
-    y0, x0, y1, x1 = box
-    crop, raw = mask[y0:y1, x0:x1], raw[y0:y1, x0:x1]
+    crop, raw = mask[box.slices], raw[box.slices]
     known = np.isfinite(final)
     if not known.any():
         return np.zeros_like(crop), final
@@ -169,15 +168,14 @@ def branch_geometry(
     null fields and a ``reason``.
     """
     index = {int(i): k for k, i in enumerate(width_masks.ids)}
-    boxes = width_masks.boxes
     records = []
     for k, branch_id in enumerate(int(i) for i in branch_depths.ids):
         points = clouds.points[clouds.branch == branch_id]
         silhouette = surface = None
         m = index.get(branch_id)
-        if m is not None and boxes[m][0] >= 0:
-            x0, y0, x1, y1 = (int(v) for v in boxes[m])
-            final = branch_depths.on_box(k, (y0, x0, y1, x1))
-            silhouette, surface = _width_silhouette(width_masks.masks[m], (y0, x0, y1, x1), final, depth.values, config.depth_tolerance)
+        box = width_masks.box(m) if m is not None else None
+        if m is not None and box is not None:
+            final = branch_depths.on_box(k, box)
+            silhouette, surface = _width_silhouette(width_masks.masks[m], box, final, depth.values, config.depth_tolerance)
         records.append(measure_branch(config, branch_id, points, silhouette, surface, stereo.calibration.fx))
     return BranchGeometry(records)

@@ -12,8 +12,7 @@ from pydantic import Field
 
 from dagpipe import Config, stage
 
-from ._mask_ops import mask_bbox
-from .types import BranchDepths, BranchGeometry, Disparity, GroundTruth, MaskSet, Metrics, SceneTruth
+from .types import Box, BranchDepths, BranchGeometry, Disparity, GroundTruth, MaskSet, Metrics, SceneTruth
 
 log = logging.getLogger(__name__)
 
@@ -82,7 +81,7 @@ def skeleton_coverage(mask: np.ndarray, true_mask: np.ndarray, *, tolerance_px: 
 
 
 def true_instance(
-    truth: GroundTruth, branch_id: int, mask: np.ndarray, box: np.ndarray, *, segments: MaskSet | None = None, min_share: float
+    truth: GroundTruth, branch_id: int, mask: np.ndarray, box: Box, *, segments: MaskSet | None = None, min_share: float
 ) -> int:
     """The true instance a branch shows (-1: none, a spurious mask).
 
@@ -95,23 +94,20 @@ def true_instance(
     """
     where = np.flatnonzero(segments.ids == branch_id) if segments is not None else np.zeros(0, int)
     if where.size:
-        found = mask_bbox(segments.masks[where[0]])
+        found = segments.box(int(where[0]))
         if found is None:
             return -1
-        rows, cols = found
-        mask = segments.masks[where[0]][rows, cols]
-        y0, x0, y1, x1 = rows.start, cols.start, rows.stop, cols.stop
-    else:
-        y0, x0, y1, x1 = (int(v) for v in box)
+        box = found
+        mask = segments.masks[where[0]][box.slices]
     if not mask.any():
         return -1
     if isinstance(truth, SceneTruth):
         own = np.flatnonzero(truth.proposals.ids == branch_id)
-        if own.size and not (mask & ~truth.proposals.masks[own[0], y0:y1, x0:x1]).any():
+        if own.size and not (mask & ~truth.proposals.masks[own[0]][box.slices]).any():
             return int(truth.proposal_instance[own[0]])
     if not len(truth.instance_masks):
         return -1
-    overlap = truth.instance_masks[:, y0:y1, x0:x1][:, mask].sum(axis=1)
+    overlap = truth.instance_masks[(slice(None), *box.slices)][:, mask].sum(axis=1)
     best = int(overlap.argmax())
     return best if overlap[best] > 0 and overlap[best] >= min_share * mask.sum() else -1
 
@@ -182,7 +178,7 @@ def disparity_errors(disparity: np.ndarray, truth: np.ndarray, where: np.ndarray
     }
 
 
-def truth_statistics(depth: np.ndarray, mask: np.ndarray, box: np.ndarray, truth: GroundTruth, instance: int) -> dict[str, Any]:
+def truth_statistics(depth: np.ndarray, mask: np.ndarray, box: Box, truth: GroundTruth, instance: int) -> dict[str, Any]:
     """Errors of one branch against the ground truth.
 
     ``gt_mae_mm`` / ``gt_rmse_mm``: |Z - Z_true| over the branch's valid
@@ -200,8 +196,8 @@ def truth_statistics(depth: np.ndarray, mask: np.ndarray, box: np.ndarray, truth
     masks (a depth truth only) these four are null; ``truth_id`` is the
     id of the matched true instance (null: none).
     """
-    y0, x0, y1, x1 = (int(v) for v in box)
-    true_depth = truth.depth_mm[y0:y1, x0:x1]
+    y0, x0, y1, x1 = box.y0, box.x0, box.y1, box.x1
+    true_depth = truth.depth_mm[box.slices]
     valid = mask & np.isfinite(depth) & np.isfinite(true_depth)
     error = (depth[valid] - true_depth[valid]).astype(np.float64)
     relative = error / true_depth[valid]
@@ -217,7 +213,7 @@ def truth_statistics(depth: np.ndarray, mask: np.ndarray, box: np.ndarray, truth
     if not len(truth.instance_masks):
         return {**stats, **dict.fromkeys(("contamination", "recall", "skeleton_coverage", "connected"))}
     true_mask = truth.instance_masks[instance] if instance >= 0 else np.zeros(truth.depth_mm.shape, bool)
-    inside = true_mask[y0:y1, x0:x1] & mask
+    inside = true_mask[box.slices] & mask
     pixels = int(mask.sum())
     stats["contamination"] = float(1.0 - inside.sum() / pixels) if pixels else None
     stats["recall"] = float(inside.sum() / true_mask.sum()) if true_mask.any() else None
@@ -354,9 +350,9 @@ def metrics(
             branch["geometry_reason"] = (record or {"reason": "not measured"}).get("reason")
         if truth is not None:
             instance = true_instance(
-                truth, branch["id"], mask, branch_depths.boxes[k], segments=segments, min_share=config.min_truth_share
+                truth, branch["id"], mask, branch_depths.box(k), segments=segments, min_share=config.min_truth_share
             )
-            branch.update(truth_statistics(depth, mask, branch_depths.boxes[k], truth, instance))
+            branch.update(truth_statistics(depth, mask, branch_depths.box(k), truth, instance))
             branch["thin"] = bool(instance >= 0 and truth.branches[instance].get("thin", False))
             branch["gt_width_px"] = truth.branches[instance].get("width_px") if instance >= 0 else None
             if geometry is not None:

@@ -34,9 +34,9 @@ def point_cloud(config: PointCloudConfig, branch_depths: BranchDepths, stereo: S
         valid = mask & np.isfinite(depth)
         if not valid.any():
             continue
-        y0, x0 = int(branch_depths.boxes[k][0]), int(branch_depths.boxes[k][1])
+        box = branch_depths.box(k)
         rows, cols = np.nonzero(valid)
-        v, u = rows + y0, cols + x0
+        v, u = rows + box.y0, cols + box.x0
         points.append(back_project(u, v, depth[rows, cols], stereo.calibration))
         colors.append(stereo.left[v, u])
         owners.append(np.full(rows.size, branch_depths.ids[k], dtype=np.int32))

@@ -19,7 +19,34 @@ import numpy as np
 
 from dagpipe import Data
 
+
+@dataclass(frozen=True, slots=True)
+class Box:
+    """A rectangle of the frame, end-exclusive: rows ``y0 .. y1-1``, columns ``x0 .. x1-1``.
+
+    The one way a box is passed around: ``image[box.slices]`` cuts it out
+    (a Box is no tuple, so it can never be taken for fancy indexing).
+    """
+
+    y0: int
+    x0: int
+    y1: int
+    x1: int
+
+    @classmethod
+    def of_slices(cls, rows: slice, cols: slice) -> "Box":
+        return cls(int(rows.start), int(cols.start), int(rows.stop), int(cols.stop))
+
+    @property
+    def slices(self) -> tuple[slice, slice]:
+        return slice(self.y0, self.y1), slice(self.x0, self.x1)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.y1 - self.y0, self.x1 - self.x0
+
 __all__ = [
+    "Box",
     "Calibration",
     "StereoPair",
     "Disparity",
@@ -137,6 +164,11 @@ class MaskSet(Data):
                 boxes[k] = (cols[0], rows[0], cols[-1] + 1, rows[-1] + 1)
         return boxes
 
+    def box(self, k: int) -> Box | None:
+        """Mask k's bounding box (None for an empty mask)."""
+        x0, y0, x1, y1 = (int(v) for v in self.boxes[k])
+        return None if x0 < 0 else Box(y0, x0, y1, x1)
+
     def replace(self, masks: np.ndarray) -> "MaskSet":
         return MaskSet(masks, self.scores, self.ids, self.prompt)
 
@@ -172,9 +204,13 @@ class BranchDepths(Data):
     def with_depths(self, depths: list[np.ndarray]) -> "BranchDepths":
         return BranchDepths(self.ids, self.boxes, self.masks, tuple(depths), self.shape)
 
+    def box(self, k: int) -> Box:
+        """Where crop k lies in the frame."""
+        return Box(*(int(v) for v in self.boxes[k]))
+
     def full(self, k: int) -> np.ndarray:
         """Branch k's depth on the whole frame (NaN elsewhere)."""
-        return self.on_box(k, (0, 0, *self.shape))
+        return self.on_box(k, Box(0, 0, *self.shape))
 
     def export(self, directory: Path, name: str) -> list[Path]:
         """``<name>.npz``: ``ids`` (K,), ``depth`` (K, H, W) float32 mm on the whole frame (NaN off the branch)
@@ -183,18 +219,17 @@ class BranchDepths(Data):
 
         depth = np.stack([self.full(k) for k in range(len(self))]) if len(self) else np.zeros((0, *self.shape), np.float32)
         mask = np.zeros((len(self), *self.shape), dtype=bool)
-        for k, (y0, x0, y1, x1) in enumerate(self.boxes):
-            mask[k, y0:y1, x0:x1] = self.masks[k]
+        for k in range(len(self)):
+            mask[k][self.box(k).slices] = self.masks[k]
         return [write_npz(directory / f"{name}.npz", {"ids": self.ids, "depth": depth, "mask": mask})]
 
-    def on_box(self, k: int, box: tuple[int, int, int, int]) -> np.ndarray:
-        """Branch k's depth on another box ``(y0, x0, y1, x1)`` of the frame (NaN where it has none)."""
-        b0, b1, b2, b3 = box
-        out = np.full((b2 - b0, b3 - b1), np.nan, dtype=np.float32)
-        y0, x0, y1, x1 = (int(v) for v in self.boxes[k])
-        r0, c0, r1, c1 = max(y0, b0), max(x0, b1), min(y1, b2), min(x1, b3)
+    def on_box(self, k: int, box: Box) -> np.ndarray:
+        """Branch k's depth on another box of the frame (NaN where it has none)."""
+        out = np.full(box.shape, np.nan, dtype=np.float32)
+        own = self.box(k)
+        r0, c0, r1, c1 = max(own.y0, box.y0), max(own.x0, box.x0), min(own.y1, box.y1), min(own.x1, box.x1)
         if r0 < r1 and c0 < c1:
-            out[r0 - b0 : r1 - b0, c0 - b1 : c1 - b1] = self.depths[k][r0 - y0 : r1 - y0, c0 - x0 : c1 - x0]
+            out[r0 - box.y0 : r1 - box.y0, c0 - box.x0 : c1 - box.x0] = self.depths[k][r0 - own.y0 : r1 - own.y0, c0 - own.x0 : c1 - own.x0]
         return out
 
 

@@ -238,6 +238,22 @@ class TestDisparityErrors:
         assert errors == {"pixels": 0, "density": None, "epe_px": None, "bad1": None, "bad2": None, "bad3": None, "d1": None}
 
 
+class TestBox:
+    def test_one_convention_for_every_box(self):
+        from stages.depth import branch_crops
+        from stages.types import Box
+
+        masks = np.zeros((2, 8, 12), bool)
+        masks[0, 2:5, 3:10] = True
+        found = MaskSet(masks, np.ones(2, np.float32), np.array([1, 2], np.int32))
+        assert found.box(0) == Box(2, 3, 5, 10) and found.box(1) is None
+        crops = branch_crops(np.ones((8, 12), np.float32), found)
+        assert crops.box(0) == found.box(0) and crops.box(0).shape == crops.masks[0].shape
+        assert (masks[0][found.box(0).slices]).all()
+        with pytest.raises(IndexError):
+            masks[0][found.box(0)]  # never taken for fancy indexing
+
+
 class TestTrueInstance:
     def truth(self):
         from stages.types import GroundTruth
@@ -249,24 +265,26 @@ class TestTrueInstance:
 
     def test_matched_by_overlap_share(self):
         from stages.metrics import true_instance
+        from stages.types import Box
 
         truth = self.truth()
         mask = np.zeros((10, 10), bool)
         mask[:, 3:10] = True  # 20 px on instance 0, 50 on instance 1
-        assert true_instance(truth, 7, mask, np.array([0, 0, 10, 10]), min_share=0.25) == 1
-        assert true_instance(truth, 7, mask, np.array([0, 0, 10, 10]), min_share=0.8) == -1
-        assert true_instance(truth, 7, np.zeros((0, 0), bool), np.array([0, 0, 0, 0]), min_share=0.25) == -1
+        assert true_instance(truth, 7, mask, Box(0, 0, 10, 10), min_share=0.25) == 1
+        assert true_instance(truth, 7, mask, Box(0, 0, 10, 10), min_share=0.8) == -1
+        assert true_instance(truth, 7, np.zeros((0, 0), bool), Box(0, 0, 0, 0), min_share=0.25) == -1
 
     def test_judged_on_the_segmenters_mask(self):
         from stages.metrics import true_instance
+        from stages.types import Box
 
         truth = self.truth()
         segment = np.zeros((1, 10, 10), bool)
         segment[0, :, 4:] = True  # mostly instance 1
         refined = np.ones((1, 1), bool)  # what is left of it after refinement: one pixel on instance 0
         segments = MaskSet(segment, np.ones(1, np.float32), np.array([7], np.int32))
-        assert true_instance(truth, 7, refined, np.array([0, 4, 1, 5]), min_share=0.25) == 0
-        assert true_instance(truth, 7, refined, np.array([0, 4, 1, 5]), segments=segments, min_share=0.25) == 1
+        assert true_instance(truth, 7, refined, Box(0, 4, 1, 5), min_share=0.25) == 0
+        assert true_instance(truth, 7, refined, Box(0, 4, 1, 5), segments=segments, min_share=0.25) == 1
 
 
 class TestExportFiles:
