@@ -16,8 +16,8 @@ import time
 import numpy as np
 import torch
 
-from stages._defom.model import build_defom, defom_disparity
-from stages._defom.weights import generated_state_dict, load_into
+from stages.disparity._defom.model import build_defom, defom_disparity
+from stages.disparity._defom.weights import generated_state_dict, load_into
 
 
 def pair(height: int, width: int) -> tuple[np.ndarray, np.ndarray]:

@@ -37,8 +37,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from stages import denoise, refine, segment  # noqa: E402
-from stages.depth import BranchDepthConfig, branch_depth  # noqa: E402
+from stages.depth import denoise  # noqa: E402
+from stages.masks import refine, segment  # noqa: E402
+from stages.depth.conversion import BranchDepthConfig, branch_depth  # noqa: E402
 from stages.types import Calibration, Depth, MaskSet, StereoPair  # noqa: E402
 
 HEIGHT, WIDTH = 1080, 1920

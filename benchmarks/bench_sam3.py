@@ -23,8 +23,8 @@ sys.path.insert(0, str(ROOT))
 def main() -> None:
     import torch
 
-    from stages.sam3 import Sam3SegmentConfig, sam3
-    from stages.stereo import SyntheticSceneConfig, synthetic_scene
+    from stages.masks.sam3 import Sam3SegmentConfig, sam3
+    from stages.io.sources import SyntheticSceneConfig, synthetic_scene
 
     parser = argparse.ArgumentParser()
     parser.add_argument("--model-path")

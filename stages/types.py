@@ -113,7 +113,7 @@ class Disparity(Data):
     array_field = "values"
 
     def export(self, directory: Path, name: str) -> list[Path]:
-        from ._disparity_files import write_kitti_png, write_pfm
+        from stages.io._disparity_files import write_kitti_png, write_pfm
 
         return [write_pfm(directory / f"{name}.pfm", self.values), write_kitti_png(directory / f"{name}.png", self.values)]
 
@@ -131,7 +131,11 @@ class Depth(Data):
     array_field = "values"
 
     def export(self, directory: Path, name: str) -> list[Path]:
-        from ._disparity_files import write_depth_png, write_float_tiff, write_npy
+        from stages.io._disparity_files import (
+            write_depth_png,
+            write_float_tiff,
+            write_npy,
+        )
 
         return [
             write_npy(directory / f"{name}.npy", self.values),
@@ -174,7 +178,7 @@ class MaskSet(Data):
 
     def export(self, directory: Path, name: str) -> list[Path]:
         """``<name>.json`` (COCO RLE with ids and scores) and ``<name>.png`` (label = id; overlaps: the higher id)."""
-        from ._mask_files import write_coco_rle, write_label_png
+        from stages.io._mask_files import write_coco_rle, write_label_png
 
         written = [write_coco_rle(directory / f"{name}.json", self.masks, self.scores, self.ids)]
         if self.ids.size == 0 or (self.ids.min() >= 1 and self.ids.max() <= 65535):
@@ -215,7 +219,7 @@ class BranchDepths(Data):
     def export(self, directory: Path, name: str) -> list[Path]:
         """``<name>.npz``: ``ids`` (K,), ``depth`` (K, H, W) float32 mm on the whole frame (NaN off the branch)
         and ``mask`` (K, H, W) bool, branch k's refined mask."""
-        from ._files import write_npz
+        from stages._files import write_npz
 
         depth = np.stack([self.full(k) for k in range(len(self))]) if len(self) else np.zeros((0, *self.shape), np.float32)
         mask = np.zeros((len(self), *self.shape), dtype=bool)
@@ -246,7 +250,7 @@ class PointClouds(Data):
     ids: np.ndarray  # (K,) int32
 
     def export(self, directory: Path, name: str) -> list[Path]:
-        from ._ply import write_ply
+        from stages.io._ply import write_ply
 
         written = [write_ply(directory / f"{name}.ply", self.points, self.colors)]
         for branch_id in self.ids:

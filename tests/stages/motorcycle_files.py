@@ -17,9 +17,9 @@ import cv2
 import numpy as np
 from PIL import Image
 
-from stages._disparity_files import write_pfm
-from stages._mask_files import write_coco_rle
-from stages._motorcycle import MOTORCYCLE_CALIBRATION, derive_motorcycle_masks, read_motorcycle
+from stages.io._disparity_files import write_pfm
+from stages.io._mask_files import write_coco_rle
+from stages.samples._motorcycle import MOTORCYCLE_CALIBRATION, derive_motorcycle_masks, read_motorcycle
 
 
 def calib_text(calib: dict[str, float], width: int, height: int, ndisp: float) -> str:

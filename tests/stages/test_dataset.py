@@ -13,8 +13,8 @@ import pytest
 import dagpipe
 from dagpipe.dataset import expand_frames
 from dagpipe.errors import InputError
-from stages._datasets import dataset_pairs
-from stages.stereo import StereoFilesConfig, SyntheticSceneConfig
+from stages.io._datasets import dataset_pairs
+from stages.io.sources import StereoFilesConfig, SyntheticSceneConfig
 from tests.conftest import ROOT, write
 
 

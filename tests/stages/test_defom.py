@@ -23,10 +23,10 @@ safetensors_torch = pytest.importorskip("safetensors.torch")
 import torch.nn.functional as F  # noqa: E402
 from torch import nn  # noqa: E402
 
-from stages._defom.corr import CorrelationVolume  # noqa: E402
-from stages._defom.encoders import depth_anything_size  # noqa: E402
-from stages._defom.model import build_defom, defom_disparity, imagenet_buffers  # noqa: E402
-from stages._defom.weights import generated_state_dict, load_checkpoint, load_into  # noqa: E402
+from stages.disparity._defom.corr import CorrelationVolume  # noqa: E402
+from stages.disparity._defom.encoders import depth_anything_size  # noqa: E402
+from stages.disparity._defom.model import build_defom, defom_disparity, imagenet_buffers  # noqa: E402
+from stages.disparity._defom.weights import generated_state_dict, load_checkpoint, load_into  # noqa: E402
 
 REFERENCE = Path(__file__).resolve().parents[1] / "data" / "defom"  # see its README.md
 TOLERANCE_PX = 1e-2

@@ -21,8 +21,8 @@ SMALL = ["--set", "stereo.scale=0.1", "--set", "disparity.encoder=vits", "--set"
 
 @pytest.fixture(scope="module")
 def weights(tmp_path_factory) -> dict[str, Path]:
-    from stages._defom.model import build_defom
-    from stages._defom.weights import generated_state_dict
+    from stages.disparity._defom.model import build_defom
+    from stages.disparity._defom.weights import generated_state_dict
 
     torch.set_num_threads(2)
     folder = tmp_path_factory.mktemp("weights")

@@ -1,4 +1,4 @@
-"""Tests for stages._depth_ops (the paper's V5 and V6 depth denoising)."""
+"""Tests for stages.depth._depth_ops (the paper's V5 and V6 depth denoising)."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from skimage.color import rgb2lab
 
-from stages import _depth_ops
-from stages._depth_ops import (
+from stages.depth import _depth_ops
+from stages.depth._depth_ops import (
     adaptive_bilateral,
     branch_sigma_d,
     guidance_image,

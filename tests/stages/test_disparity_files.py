@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from dagpipe.errors import InputError
-from stages._disparity_files import (
+from stages.io._disparity_files import (
     read_disparity_file,
     read_nonocc,
     read_pfm,

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 import dagpipe
-from stages import _figures
-from stages.metrics import depth_box
+from stages.metrics import _figures
+from stages.metrics.scores import depth_box
 from stages.types import BranchDepths, PointClouds
 from tests.conftest import ROOT
 
@@ -67,7 +67,7 @@ class TestFigureFunctions:
             decoded(png)
 
     def test_point_renderer_keeps_the_nearest_point(self):
-        from stages._raster import render_points
+        from stages.metrics._raster import render_points
 
         # two points on the camera's axis: the near red one hides the far blue one, in either order
         points = np.array([[0.0, 0.0, 2000.0], [0.0, 0.0, 1000.0]])

@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from stages import _geometry as geo
-from stages.geometry import BranchGeometryConfig, measure_branch
-from stages.metrics import geometry_errors
+from stages.geometry import _geometry as geo
+from stages.geometry.branches import BranchGeometryConfig, measure_branch
+from stages.metrics.scores import geometry_errors
 from stages.types import Calibration, GroundTruth
 
 

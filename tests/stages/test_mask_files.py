@@ -10,7 +10,7 @@ import pytest
 from pycocotools import mask as coco_mask
 
 from dagpipe.errors import InputError
-from stages._mask_files import read_masks, write_coco_rle, write_label_png
+from stages.io._mask_files import read_masks, write_coco_rle, write_label_png
 
 
 def _overlapping(count: int = 4, shape: tuple[int, int] = (20, 30), seed: int = 0) -> np.ndarray:

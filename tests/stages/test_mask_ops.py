@@ -1,4 +1,4 @@
-"""Tests for stages._mask_ops (the paper's V2-V4 mask refinement)."""
+"""Tests for stages.masks._mask_ops (the paper's V2-V4 mask refinement)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from scipy import ndimage as ndi
 from skimage.color import rgb2lab
 from skimage.morphology import skeletonize
 
-from stages._mask_ops import (
+from stages.masks._mask_ops import (
     ColorModel,
     lee_skeleton,
     _lee_tables,

@@ -6,15 +6,15 @@ import numpy as np
 import pytest
 import skimage.data
 
-from stages._mask_files import read_masks
-from stages._motorcycle import (
+from stages.io._mask_files import read_masks
+from stages.samples._motorcycle import (
     MOTORCYCLE_CALIBRATION,
     MOTORCYCLE_MASKS,
     derive_motorcycle_masks,
     read_motorcycle,
     write_motorcycle_masks,
 )
-from stages._calibration import check_calibration
+from stages.io._calibration import check_calibration
 
 
 @pytest.fixture(scope="module")

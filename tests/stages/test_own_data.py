@@ -17,8 +17,8 @@ import pytest
 import dagpipe
 from dagpipe.cli import main
 from dagpipe.dataset import expand_frames
-from stages._disparity_files import read_pfm
-from stages._mask_files import read_masks, write_coco_rle
+from stages.io._disparity_files import read_pfm
+from stages.io._mask_files import read_masks, write_coco_rle
 from tests.conftest import ROOT, write
 from tests.stages.motorcycle_files import write_motorcycle_files
 
@@ -284,8 +284,8 @@ class TestDatasets:
         assert code == 2 and "bring their own 'calib.txt'" in err and "remove 'calibration'" in err
 
     def test_a_kitti_2015_folder(self, moto, versions, tmp_path, capsys):
-        from stages._disparity_files import write_kitti_png
-        from stages._motorcycle import MOTORCYCLE_CALIBRATION as C
+        from stages.io._disparity_files import write_kitti_png
+        from stages.samples._motorcycle import MOTORCYCLE_CALIBRATION as C
 
         root = tmp_path / "kitti" / "training"
         truth = read_pfm(moto["disp0.pfm"])

@@ -18,11 +18,11 @@ import pytest
 import dagpipe
 from dagpipe.cli import main
 from dagpipe.errors import InputError
-from stages import _depth_ops as ops
-from stages._mask_files import read_masks
-from stages.denoise import AdaptiveBilateralConfig, adaptive_bilateral
-from stages.depth import branch_crops
-from stages.refine import ColorValidateConfig, ErodeConfig, color_validate, erode
+from stages.depth import _depth_ops as ops
+from stages.io._mask_files import read_masks
+from stages.depth.denoise import AdaptiveBilateralConfig, adaptive_bilateral
+from stages.depth.conversion import branch_crops
+from stages.masks.refine import ColorValidateConfig, ErodeConfig, color_validate, erode
 from stages.types import MaskSet
 from tests.conftest import ROOT
 
@@ -55,8 +55,8 @@ class TestColourCore:
             np.testing.assert_array_equal(result.output("color_validate").masks, masks[core])
 
     def test_core_comes_from_the_chosen_mask(self):
-        from stages._mask_ops import color_validate as validate
-        from stages.refine import _lab
+        from stages.masks._mask_ops import color_validate as validate
+        from stages.masks.refine import _lab
 
         refined, segmenter, stereo = _shaded_branches()
         lab = _lab(stereo.left)
@@ -223,8 +223,8 @@ class TestFrontEnds:
         safetensors_torch = pytest.importorskip("safetensors.torch")
         pytest.importorskip("transformers")
         from dagpipe.yamlsafe import safe_load
-        from stages._defom.model import build_defom
-        from stages._defom.weights import generated_state_dict
+        from stages.disparity._defom.model import build_defom
+        from stages.disparity._defom.weights import generated_state_dict
         from tests.stages.test_sam3 import _tiny_sam3
 
         torch.set_num_threads(2)

@@ -15,8 +15,8 @@ transformers = pytest.importorskip("transformers")
 
 import dagpipe  # noqa: E402
 from dagpipe.errors import InputError  # noqa: E402
-from stages._mask_files import read_masks, write_coco_rle, write_label_png  # noqa: E402
-from stages.sam3 import Sam3SegmentConfig, _pixel_values, _preprocessing, sam3  # noqa: E402
+from stages.io._mask_files import read_masks, write_coco_rle, write_label_png  # noqa: E402
+from stages.masks.sam3 import Sam3SegmentConfig, _pixel_values, _preprocessing, sam3  # noqa: E402
 from stages.types import Calibration, StereoPair  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -126,7 +126,7 @@ class TestSam3Stage:
         assert (strict.masks <= loose.masks).all() and strict.masks.sum() < loose.masks.sum()
 
     def test_absent_concept_gives_an_empty_set_with_a_warning(self, models, stereo, caplog):
-        with caplog.at_level("WARNING", logger="stages.sam3"):
+        with caplog.at_level("WARNING", logger="stages.masks.sam3"):
             result = sam3(Sam3SegmentConfig(model_path=str(models["none"])), stereo)
         assert result.masks.shape == (0, 45, 70) and result.scores.shape == (0,) and result.ids.shape == (0,)
         assert "no mask" in caplog.text
@@ -218,5 +218,5 @@ class TestGraph:
 
 
 def test_importing_the_stage_does_not_import_torch():
-    code = "import sys, stages.sam3; assert 'torch' not in sys.modules and 'transformers' not in sys.modules"
+    code = "import sys, stages.masks.sam3; assert 'torch' not in sys.modules and 'transformers' not in sys.modules"
     subprocess.run([sys.executable, "-c", code], check=True, cwd=ROOT)

@@ -11,10 +11,10 @@ import pytest
 
 from dagpipe.cli import main
 from dagpipe.errors import InputError
-from stages.depth import branch_crops, disparity_to_depth
-from stages.metrics import MetricsConfig, metrics
-from stages.pointcloud import PointCloudConfig, back_project, point_cloud
-from stages.segment import ScoreFilterConfig, score_filter
+from stages.depth.conversion import branch_crops, disparity_to_depth
+from stages.metrics.scores import MetricsConfig, metrics
+from stages.geometry.pointcloud import PointCloudConfig, back_project, point_cloud
+from stages.masks.segment import ScoreFilterConfig, score_filter
 from stages.types import Calibration, MaskSet, StereoPair
 from tests.conftest import write
 
@@ -149,7 +149,7 @@ class TestInputErrors:
         assert "field 'fx'" in err
 
     def test_input_error_is_an_input_error(self):
-        from stages.stereo import StereoFilesConfig, stereo_files
+        from stages.io.sources import StereoFilesConfig, stereo_files
 
         with pytest.raises(InputError, match="left"):
             stereo_files(StereoFilesConfig())
@@ -209,7 +209,7 @@ class TestDisparityErrors:
     """EPE, bad-1/2/3, KITTI's D1 and density against hand-computed values."""
 
     def test_hand_computed(self):
-        from stages.metrics import disparity_errors
+        from stages.metrics.scores import disparity_errors
 
         truth = np.array([[10.0, 10.0, 100.0, 100.0, np.nan], [10.0, 10.0, 100.0, 100.0, 50.0]], np.float32)
         estimate = np.array([[10.5, 11.5, 104.0, 106.0, 3.0], [12.5, np.nan, 100.0, 100.0, np.nan]], np.float32)
@@ -225,14 +225,14 @@ class TestDisparityErrors:
         assert noc["pixels"] == 4 and noc["density"] == 1.0 and noc["epe_px"] == pytest.approx(12 / 4) and noc["d1"] == pytest.approx(1 / 4)
 
     def test_background_fill(self):
-        from stages.metrics import fill_background
+        from stages.metrics.scores import fill_background
 
         holes = np.array([[np.nan, 5, np.nan, np.nan, 9, np.nan], [np.nan] * 6, [1, np.nan, 3, np.nan, np.nan, np.nan]], np.float32)
         np.testing.assert_array_equal(fill_background(holes), [[5, 5, 5, 5, 9, 9], [1, 1, 3, 3, 3, 3], [1, 1, 3, 3, 3, 3]])
         assert np.isnan(fill_background(np.full((2, 2), np.nan, np.float32))).all()
 
     def test_nothing_known(self):
-        from stages.metrics import disparity_errors
+        from stages.metrics.scores import disparity_errors
 
         errors = disparity_errors(np.ones((2, 2), np.float32), np.full((2, 2), np.nan, np.float32))
         assert errors == {"pixels": 0, "density": None, "epe_px": None, "bad1": None, "bad2": None, "bad3": None, "d1": None}
@@ -240,7 +240,7 @@ class TestDisparityErrors:
 
 class TestBox:
     def test_one_convention_for_every_box(self):
-        from stages.depth import branch_crops
+        from stages.depth.conversion import branch_crops
         from stages.types import Box
 
         masks = np.zeros((2, 8, 12), bool)
@@ -264,7 +264,7 @@ class TestTrueInstance:
         return GroundTruth(depth, depth, instances, [{"id": 1}, {"id": 2}])
 
     def test_matched_by_overlap_share(self):
-        from stages.metrics import true_instance
+        from stages.metrics.scores import true_instance
         from stages.types import Box
 
         truth = self.truth()
@@ -275,7 +275,7 @@ class TestTrueInstance:
         assert true_instance(truth, 7, np.zeros((0, 0), bool), Box(0, 0, 0, 0), min_share=0.25) == -1
 
     def test_judged_on_the_segmenters_mask(self):
-        from stages.metrics import true_instance
+        from stages.metrics.scores import true_instance
         from stages.types import Box
 
         truth = self.truth()
@@ -291,7 +291,7 @@ class TestExportFiles:
     def test_ply_reads_back_in_open3d(self, tmp_path):
         import open3d as o3d
 
-        from stages._ply import write_ply
+        from stages.io._ply import write_ply
 
         rng = np.random.default_rng(2)
         points, colours = rng.random((50, 3)) * 1000, rng.integers(0, 256, (50, 3)).astype(np.uint8)

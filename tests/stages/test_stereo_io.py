@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 
 from dagpipe.errors import InputError
-from stages._motorcycle import read_motorcycle
-from stages._calibration import check_calibration, read_calibration
-from stages._stereo_io import check_pair, read_image, sgbm_disparity
+from stages.samples._motorcycle import read_motorcycle
+from stages.io._calibration import check_calibration, read_calibration
+from stages.disparity._sgbm import sgbm_disparity
+from stages.io._images import check_pair, read_image
 
 MIDDLEBURY_CALIB = """cam0=[3979.911 0 1244.772; 0 3979.911 1019.507; 0 0 1]
 cam1=[3979.911 0 1369.115; 0 3979.911 1019.507; 0 0 1]
@@ -352,7 +353,7 @@ class TestCalibrationFormatsAndSizes:
             read_calibration(path)
 
     def test_fit_refuses_another_size_and_scales_on_request(self) -> None:
-        from stages._calibration import fit_calibration
+        from stages.io._calibration import fit_calibration
 
         full = {**GOOD, "width": 1920.0, "height": 1080.0, "ndisp": 128.0}
         assert fit_calibration(full, (1920, 1080)) == {**GOOD, "ndisp": 128.0}
@@ -369,7 +370,7 @@ class TestCalibrationFormatsAndSizes:
 
     @pytest.mark.parametrize("size", [(480, 270), (1280, 720)])  # a 1080p calibration at half size and at 720p
     def test_principal_point_far_from_the_centre_warns(self, caplog, size) -> None:
-        from stages._calibration import fit_calibration
+        from stages.io._calibration import fit_calibration
 
         with caplog.at_level("WARNING"):
             fit_calibration(dict(GOOD), size)
@@ -377,7 +378,7 @@ class TestCalibrationFormatsAndSizes:
 
     @pytest.mark.parametrize(("key", "value", "message"), [("baseline_mm", 0.063, "give it in millimetres"), ("fx", 3.6, "give it in pixels")])
     def test_unit_mistakes_are_refused(self, key: str, value: float, message: str) -> None:
-        from stages._calibration import fit_calibration
+        from stages.io._calibration import fit_calibration
 
         with pytest.raises(InputError, match=message) as info:
             fit_calibration({**GOOD, key: value}, (1920, 1080))
@@ -387,7 +388,7 @@ class TestCalibrationFormatsAndSizes:
 
 class TestPairChecks:
     def test_swapped_pair_has_negative_disparities(self) -> None:
-        from stages._stereo_io import disparity_signs
+        from stages.disparity._sgbm import disparity_signs
 
         data = read_motorcycle()
         positive, negative = disparity_signs(data["left"], data["right"], max_disparity=60)
@@ -396,7 +397,7 @@ class TestPairChecks:
         assert negative > 0.9 and positive < 0.05
 
     def test_disparity_warnings(self) -> None:
-        from stages._stereo_io import disparity_warnings
+        from stages.disparity._sgbm import disparity_warnings
 
         good = np.full((50, 200), 10.0, np.float32)
         good[:, :32] = np.nan
@@ -414,7 +415,7 @@ class TestPairChecks:
         assert any("only 10% of the pixels" in m for m in disparity_warnings(sparse))
 
     def test_resize_keeps_labels_unmixed(self) -> None:
-        from stages._stereo_io import resize_image, scaled_size
+        from stages.io._images import resize_image, scaled_size
 
         labels = np.zeros((10, 10), bool)
         labels[:, 5:] = True

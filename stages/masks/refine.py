@@ -1,4 +1,4 @@
-"""Mask refinement stages of V2-V4 (thin wrappers over :mod:`stages._mask_ops`).
+"""Mask refinement stages of V2-V4 (thin wrappers over :mod:`stages.masks._mask_ops`).
 
 Every stage keeps the mask count and ids: a mask that refinement empties
 stays as an empty mask, so versions can be compared branch by branch.
@@ -14,10 +14,9 @@ from pydantic import Field
 
 from dagpipe import Config, stage
 from dagpipe.errors import InputError
-
-from . import _mask_ops as ops
-from ._config import Fraction
-from .types import MaskSet, StereoPair
+from stages._config import Fraction
+from stages.masks import _mask_ops as ops
+from stages.types import MaskSet, StereoPair
 
 log = logging.getLogger(__name__)
 

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._files import write_atomic
+from stages._files import write_atomic
 
 __all__ = ["write_ply"]
 

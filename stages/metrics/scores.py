@@ -7,12 +7,19 @@ from typing import Any
 
 import cv2
 import numpy as np
-
 from pydantic import Field
 
 from dagpipe import Config, stage
-
-from .types import Box, BranchDepths, BranchGeometry, Disparity, GroundTruth, MaskSet, Metrics, SceneTruth
+from stages.types import (
+    Box,
+    BranchDepths,
+    BranchGeometry,
+    Disparity,
+    GroundTruth,
+    MaskSet,
+    Metrics,
+    SceneTruth,
+)
 
 log = logging.getLogger(__name__)
 
@@ -70,7 +77,7 @@ def _pieces(mask: np.ndarray, min_fraction: float = 0.01) -> int:
 
 def skeleton_coverage(mask: np.ndarray, true_mask: np.ndarray, *, tolerance_px: int = 2) -> float | None:
     """Fraction of the true mask's Lee skeleton within ``tolerance_px`` of ``mask``."""
-    from ._mask_ops import lee_skeleton
+    from stages.masks._mask_ops import lee_skeleton
 
     skeleton = lee_skeleton(true_mask).astype(bool)
     if not skeleton.any():
@@ -235,7 +242,7 @@ def truth_statistics(depth: np.ndarray, mask: np.ndarray, box: Box, truth: Groun
 
 
 def geometry_errors(record: dict[str, Any], truth: GroundTruth, instance: int) -> dict[str, Any]:
-    """Errors of one branch's geometry against the truth (:func:`stages._geometry.true_geometry`).
+    """Errors of one branch's geometry against the truth (:func:`stages.geometry._geometry.true_geometry`).
 
     ``gt_diameter_error_mm`` = |diameter - true|, likewise for the distance
     (both as a fraction of the truth too, ``*_rel_error``), for each
@@ -245,7 +252,7 @@ def geometry_errors(record: dict[str, Any], truth: GroundTruth, instance: int) -
     Null where the scene has no branch geometry or the branch was not
     measured.
     """
-    from . import _geometry as geo
+    from stages.geometry import _geometry as geo
 
     keys = ("gt_diameter_error_mm", "gt_diameter_rel_error", "gt_diameter_fit_error_mm", "gt_diameter_width_error_mm",
             "gt_distance_error_mm", "gt_distance_rel_error", "gt_axis_distance_error_mm", "gt_axis_angle_deg",
@@ -339,7 +346,7 @@ def metrics(
     (:func:`disparity_errors`) as ``disparity_*``, and ``disparity_*_noc``
     on the non-occluded pixels when the truth knows them.
     """
-    from .geometry import GEOMETRY_FIELDS
+    from stages.geometry.branches import GEOMETRY_FIELDS
 
     branches = []
     for k, (depth, mask) in enumerate(zip(branch_depths.depths, branch_depths.masks)):

@@ -5,8 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from dagpipe import Config, stage
-
-from .types import BranchDepths, Calibration, PointClouds, StereoPair
+from stages.types import BranchDepths, Calibration, PointClouds, StereoPair
 
 
 def back_project(u: np.ndarray, v: np.ndarray, z: np.ndarray, calibration: Calibration) -> np.ndarray:

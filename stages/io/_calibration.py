@@ -23,8 +23,7 @@ import numpy as np
 
 from dagpipe.errors import InputError
 from dagpipe.yamlsafe import YamlProblem, safe_load
-
-from ._files import SMALL_FILE_BYTES, check_readable_file
+from stages._files import SMALL_FILE_BYTES, check_readable_file
 
 __all__ = ["CALIBRATION_KEYS", "check_calibration", "fit_calibration", "read_calibration", "scale_calibration"]
 

@@ -7,9 +7,15 @@ from typing import Literal
 from pydantic import Field
 
 from dagpipe import Config, Figures, stage
-
-from ._config import Fraction
-from .types import BranchDepths, BranchGeometry, Depth, MaskSet, PointClouds, StereoPair
+from stages._config import Fraction
+from stages.types import (
+    BranchDepths,
+    BranchGeometry,
+    Depth,
+    MaskSet,
+    PointClouds,
+    StereoPair,
+)
 
 
 class FiguresConfig(Config):
@@ -49,7 +55,7 @@ def figures(
     is drawn once. Figures comparing versions are drawn by ``dagpipe
     report`` from the runs' metrics.
     """
-    from . import _figures as draw
+    from stages.metrics import _figures as draw
 
     drawn = {
         "masks": draw.mask_overlay_figure(stereo.left, masks, config.overlay_alpha, width=config.width),

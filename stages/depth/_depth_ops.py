@@ -50,7 +50,7 @@ import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ._validate import check_int, check_real
+from stages._validate import check_int, check_real
 
 __all__ = [
     "adaptive_bilateral",
@@ -361,7 +361,7 @@ def _local_stats(
     window and the band count from one comparison per entry. Rows run in
     parallel.
     """
-    from . import _kernels  # here: numba is slow to import
+    from stages import _kernels  # here: numba is slow to import
 
     median, mad, count, in_band = _kernels.window_stats(
         values, valid, window, with_mad=with_mad, band=band
@@ -947,7 +947,7 @@ def _bilateral_sums(
     and adds each pair's weight to both ends; the centre's own weight 1
     starts the denominator.
     """
-    from . import _kernels  # here: numba is slow to import
+    from stages import _kernels  # here: numba is slow to import
 
     numerator = np.zeros(unit.shape, dtype=np.float32)
     denominator = np.ones(unit.shape, dtype=np.float32)

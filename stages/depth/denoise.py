@@ -1,4 +1,4 @@
-"""Per-branch depth denoising stages of V5 and V6 (wrappers over :mod:`stages._depth_ops`).
+"""Per-branch depth denoising stages of V5 and V6 (wrappers over :mod:`stages.depth._depth_ops`).
 
 Each stage applies one operation to every branch's bounding-box crop; the
 operations change only valid in-mask pixels and never spread NaN.
@@ -13,10 +13,9 @@ from pydantic import Field, field_validator
 
 from dagpipe import Config, stage
 from dagpipe.errors import InputError
-
-from . import _depth_ops as ops
-from ._config import Fraction, OddWindow
-from .types import BranchDepths, StereoPair
+from stages._config import Fraction, OddWindow
+from stages.depth import _depth_ops as ops
+from stages.types import BranchDepths, StereoPair
 
 
 def map_branches(branches: BranchDepths, fn: Callable[[np.ndarray, np.ndarray, int], np.ndarray]) -> BranchDepths:
@@ -105,7 +104,7 @@ def spatial_consensus(config: SpatialConsensusConfig, branch_depths: BranchDepth
 
     rho is read as the density of neighbours that agree with the window and
     not with the pixel (``consensus: density``); the other readings of the
-    paper's sentence are switches (see ``stages._depth_ops.spatial_consensus``).
+    paper's sentence are switches (see ``stages.depth._depth_ops.spatial_consensus``).
     """
     return map_branches(
         branch_depths,

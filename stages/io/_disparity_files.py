@@ -38,8 +38,7 @@ import cv2
 import numpy as np
 
 from dagpipe.errors import InputError
-
-from ._files import check_readable_file, write_atomic
+from stages._files import check_readable_file, write_atomic
 
 __all__ = [
     "read_disparity_file",

@@ -9,9 +9,16 @@ import numpy as np
 from pydantic import Field
 
 from dagpipe import Config, stage
-
-from ._config import Fraction
-from .types import Box, BranchDepths, BranchGeometry, Depth, MaskSet, PointClouds, StereoPair
+from stages._config import Fraction
+from stages.types import (
+    Box,
+    BranchDepths,
+    BranchGeometry,
+    Depth,
+    MaskSet,
+    PointClouds,
+    StereoPair,
+)
 
 GEOMETRY_FIELDS = (
     "distance_mm", "distance_uncertainty_mm", "axis_distance_mm", "axis_distance_uncertainty_mm",
@@ -86,7 +93,7 @@ def measure_branch(
     config: BranchGeometryConfig, branch_id: int, points: np.ndarray, silhouette: np.ndarray | None, surface_z: np.ndarray | None, fx: float
 ) -> dict[str, Any]:
     """One branch's record (see :class:`~stages.types.BranchGeometry`)."""
-    from . import _geometry as geo
+    from stages.geometry import _geometry as geo
 
     record: dict[str, Any] = {"id": int(branch_id), "points": int(points.shape[0]), "reason": None, **dict.fromkeys(GEOMETRY_FIELDS)}
     if points.shape[0] < config.min_points:
@@ -143,7 +150,7 @@ def branch_geometry(
     - Axis: a RANSAC line through the branch's surface points
       (``line_tolerance_mm`` rejects depth outliers), refined by PCA of its
       inliers, then placed half the diameter behind the surface's front
-      (:func:`stages._geometry.axis_behind_surface`); ``axis_direction`` is its unit vector,
+      (:func:`stages.geometry._geometry.axis_behind_surface`); ``axis_direction`` is its unit vector,
       ``axis_endpoints_mm`` the 1st and 99th percentiles of the points along
       it, ``length_mm`` their distance (the chord, for a curved branch).
     - Distance: ``distance_mm``, the median distance from the camera to the
@@ -151,9 +158,9 @@ def branch_geometry(
       the axis segment.
     - Diameter, two independent ways: ``diameter_fit_mm`` from the
       cross-section circles of the point cloud, piece by piece
-      (:func:`stages._geometry.cylinder_fit`), and ``diameter_width_mm``
+      (:func:`stages.geometry._geometry.cylinder_fit`), and ``diameter_width_mm``
       from the silhouette's width across its skeleton times Z/f
-      (:func:`stages._geometry.width_diameter`). The silhouette is the
+      (:func:`stages.geometry._geometry.width_diameter`). The silhouette is the
       segmenter's mask (``width_masks``, wired to ``score_filter`` in V1-V6:
       V2-V6 erode their masks by r_e on purpose, which would bias a width),
       restricted to pixels whose raw depth agrees with the branch's refined

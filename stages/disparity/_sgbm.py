@@ -1,37 +1,23 @@
-"""Stereo images, a classical SGBM disparity, and checks of what a matcher found.
+"""Semi-global block matching (OpenCV's StereoSGBM) and the checks of the disparity it gives.
 
-The readers turn user files into plain arrays and dicts and raise
-:class:`dagpipe.errors.InputError` naming the field and file when a file is
-unusable; the array functions raise :class:`ValueError` naming the parameter
-when the programmer passes a bad option.
+:func:`sgbm_disparity` is the V1-V6 disparity without a GPU;
+:func:`disparity_signs` uses a small, quick match to tell a swapped pair,
+and :func:`disparity_warnings` says when a disparity map looks wrong.
 """
 
 from __future__ import annotations
 
 import math
-import os
-import threading
-from pathlib import Path
 from typing import Literal
 
 import cv2
 import numpy as np
 
 from dagpipe.errors import InputError
+from stages._validate import check_int
+from stages.io._images import _channels, check_pair, resize_image
 
-from ._files import check_readable_file
-from ._validate import check_int
-
-__all__ = [
-    "check_pair",
-    "disparity_warnings",
-    "disparity_signs",
-    "read_image",
-    "resize_image",
-    "resize_masks",
-    "scaled_size",
-    "sgbm_disparity",
-]
+__all__ = ["SgbmMode", "disparity_signs", "disparity_warnings", "sgbm_disparity"]
 
 SgbmMode = Literal["sgbm", "hh", "sgbm_3way", "hh4"]
 
@@ -42,157 +28,9 @@ _SGBM_MODES = {
     "sgbm_3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY,
     "hh4": cv2.STEREO_SGBM_MODE_HH4,
 }
+
+
 _DOWNSCALES = (1, 2, 4)
-
-
-def _channels(image: np.ndarray) -> int:
-    return 1 if image.ndim == 2 else image.shape[2]
-
-
-def _describe(image: np.ndarray) -> str:
-    return f"{image.shape[1]}x{image.shape[0]} px with {_channels(image)} channel(s)"
-
-
-def read_image(
-    path: str | os.PathLike[str], *, field: str, allow_gray: bool = False
-) -> np.ndarray:
-    """Read an 8-bit image file as an RGB array.
-
-    Parameters
-    ----------
-    path : str or path-like
-        Image file in any format OpenCV decodes (PNG, JPEG, TIFF, BMP, ...).
-    field : str
-        Name of the configuration field the path came from, used in errors.
-    allow_gray : bool, optional
-        Accept single-channel images and return them as three equal channels.
-        Off by default because the colour stages (LAB validation, coloured
-        point clouds) need real colour, and a grayscale file given where a
-        colour image was expected is usually a mistake.
-
-    Returns
-    -------
-    image : (H, W, 3) ndarray of uint8
-        The pixels in RGB order. An alpha channel is dropped.
-
-    Raises
-    ------
-    InputError
-        If the file is missing, a directory, unreadable, not an image, not
-        8-bit, or grayscale while ``allow_gray`` is False.
-
-    Notes
-    -----
-    The file is read with ``cv2.IMREAD_UNCHANGED``, so the EXIF orientation
-    tag is ignored: a rectified stereo pair must keep the pixel order its
-    calibration refers to. 16-bit (and floating-point) images are rejected
-    rather than scaled, because no scaling is right for every camera (a
-    12-bit sensor stored in 16 bits would come out nearly black); the user
-    converts them with the scaling that suits the data.
-    """
-    path = Path(path)
-    check_readable_file(path, field=field, what="image")
-    _check_image_size(path, field=field)
-    # OpenCV logs its decoder's complaints to stderr itself; the InputError below says what went wrong
-    level = cv2.utils.logging.getLogLevel()
-    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
-    try:
-        image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    except cv2.error as exc:
-        text = str(exc)
-        if "Insufficient memory" in text or "allocate" in text:
-            reason = f"it declares more pixels than memory holds, more than the {MAX_IMAGE_PIXELS:,} an input image may have"
-        else:
-            reason = text.strip().splitlines()[-1][:120]
-        raise InputError(f"OpenCV cannot decode the image: {reason}.", field=field, file=str(path)) from None
-    finally:
-        cv2.utils.logging.setLogLevel(level)
-    if image is None:
-        raise InputError(
-            "the file is not an image OpenCV can decode (PNG, JPEG, TIFF, BMP, ...); "
-            "check that it is an image and not truncated.",
-            field=field,
-            file=str(path),
-        )
-    if image.dtype != np.uint8:
-        bits = "a 16-bit" if image.dtype == np.uint16 else f"a {image.dtype}"
-        raise InputError(
-            f"the image is {bits} image; stereo matching needs 8-bit images, so "
-            "convert it to 8 bits per channel with the scaling that suits the camera.",
-            field=field,
-            file=str(path),
-        )
-    channels = _channels(image)
-    if channels <= 2:
-        if not allow_gray:
-            raise InputError(
-                "the image is grayscale but a colour (RGB) image is expected; give the "
-                "colour image, or allow grayscale input for this field.",
-                field=field,
-                file=str(path),
-            )
-        gray = image if image.ndim == 2 else image[..., 0]
-        return np.repeat(gray[..., None], 3, axis=2)
-    code = cv2.COLOR_BGR2RGB if channels == 3 else cv2.COLOR_BGRA2RGB
-    return cv2.cvtColor(image, code)
-
-
-def check_pair(
-    left: np.ndarray,
-    right: np.ndarray,
-    *,
-    left_file: str | None = None,
-    right_file: str | None = None,
-) -> None:
-    """Check that two images form a stereo pair of one size.
-
-    Parameters
-    ----------
-    left, right : (H, W) or (H, W, C) ndarray
-        The rectified left and right images.
-    left_file, right_file : str, optional
-        Their files, named in the error.
-
-    Raises
-    ------
-    InputError
-        If the heights, widths or channel counts differ.
-    """
-    if left.shape[:2] != right.shape[:2] or _channels(left) != _channels(right):
-        names = f" ('{left_file or 'left'}' and '{right_file or 'right'}')"
-        raise InputError(
-            f"the left and right images{names} differ: left is {_describe(left)}, right "
-            f"is {_describe(right)}; give a rectified pair of the same size and format."
-        )
-
-
-def scaled_size(shape: tuple[int, int], scale: float) -> tuple[int, int]:
-    """``(H, W)`` of an image of ``shape`` resized by ``scale`` (rounded, at least 1 px)."""
-    return max(1, round(shape[0] * scale)), max(1, round(shape[1] * scale))
-
-
-def resize_image(image: np.ndarray, shape: tuple[int, int], *, labels: bool = False) -> np.ndarray:
-    """``image`` resized to ``shape`` (H, W).
-
-    Pixel values are averaged over each new pixel's area (``cv2.INTER_AREA``);
-    ``labels`` (masks, disparities, ids) take the value of the nearest source
-    pixel instead (``cv2.INTER_NEAREST``), which never mixes two objects or
-    a value with an unknown (NaN) one.
-    """
-    if image.shape[:2] == tuple(shape):
-        return image
-    source = image.view(np.uint8) if image.dtype == bool else image
-    resized = cv2.resize(source, (shape[1], shape[0]), interpolation=cv2.INTER_NEAREST if labels else cv2.INTER_AREA)
-    return resized.astype(bool) if image.dtype == bool else resized
-
-
-def resize_masks(masks: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    """A (K, H, W) stack of masks resized to ``shape`` (H, W) by nearest pixel, as :func:`resize_image` resizes labels."""
-    if masks.shape[1:] == tuple(shape):
-        return masks
-    if not len(masks):
-        return np.zeros((0, *shape), dtype=bool)
-    return np.stack([resize_image(mask, shape, labels=True) for mask in masks])
 
 
 def disparity_signs(left: np.ndarray, right: np.ndarray, *, max_disparity: float, width: int = 320) -> tuple[float, float]:
@@ -273,33 +111,6 @@ def disparity_warnings(
             "pair given in that order, and that the search range covers the scene"
         )
     return messages
-
-
-MAX_IMAGE_PIXELS = 200_000_000  # a 14k x 14k image; a larger header is a bomb, not a photograph
-_PILLOW_LIMIT = threading.Lock()
-
-
-def _check_image_size(path: Path, *, field: str) -> None:
-    """Refuse an image whose header declares more than :data:`MAX_IMAGE_PIXELS` pixels, before decoding it."""
-    from PIL import Image, UnidentifiedImageError
-
-    # the limit is ours, checked below; Pillow's (a warning, then an error at twice it) is lifted while the
-    # header is read, under a lock so that two readers do not leave it lifted
-    with _PILLOW_LIMIT:
-        pillow_limit, Image.MAX_IMAGE_PIXELS = Image.MAX_IMAGE_PIXELS, None
-        try:
-            with Image.open(path) as image:
-                width, height = image.size
-        except (UnidentifiedImageError, OSError, ValueError, SyntaxError):
-            return  # not a format Pillow reads the header of: OpenCV's own limit applies
-        finally:
-            Image.MAX_IMAGE_PIXELS = pillow_limit
-    if width * height > MAX_IMAGE_PIXELS:
-        raise InputError(
-            f"the image is {width}x{height} px, more than the {MAX_IMAGE_PIXELS:,} pixels an input image may have.",
-            field=field,
-            file=str(path),
-        )
 
 
 def _matching_range(min_disparity: int, num_disparities: int, scale: int) -> tuple[int, int]:

@@ -43,7 +43,7 @@ from typing import Literal
 import cv2
 import numpy as np
 
-from ._validate import check_int, check_mask, check_real
+from stages._validate import check_int, check_mask, check_real
 
 __all__ = [
     "ColorModel",
@@ -302,7 +302,7 @@ def lee_skeleton(crop: np.ndarray) -> np.ndarray:
     The result is that of ``skimage.morphology.skeletonize(np.pad(crop, 1),
     method="lee")[1:-1, 1:-1]``, computed by a compiled 2-D kernel.
     """
-    from . import _kernels  # here: numba is slow to import
+    from stages import _kernels  # here: numba is slow to import
 
     # The background frame lets the kernel read every neighbour unchecked.
     image = np.pad(crop, 1).view(np.uint8)
@@ -519,7 +519,7 @@ def fit_color_model(lab: np.ndarray, core: np.ndarray, *, eps: float = 1e-3) -> 
     check_mask(core, "core")
     _check_lab(lab, core.shape)
     eps = check_real(eps, "eps", low=0.0)
-    from . import _kernels  # here: numba is slow to import
+    from stages import _kernels  # here: numba is slow to import
 
     mean = np.empty(3)
     scatter = np.empty((3, 3))
@@ -570,7 +570,7 @@ def _as_float(lab: np.ndarray) -> np.ndarray:
 
 def _mahalanobis_image(lab: np.ndarray, region: np.ndarray, model: ColorModel) -> np.ndarray:
     """:math:`d_M` at the pixels of `region` of an (H, W, 3) image, 0 elsewhere."""
-    from . import _kernels  # here: numba is slow to import
+    from stages import _kernels  # here: numba is slow to import
 
     out = np.zeros(region.shape)
     _kernels.mahalanobis(lab, region, model.mean, model.whitening, out)

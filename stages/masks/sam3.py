@@ -12,9 +12,8 @@ from pydantic import Field, field_validator
 
 from dagpipe import Config, stage
 from dagpipe.errors import InputError
-
-from ._config import Fraction, InputFile, path_from_env
-from .types import MaskSet, StereoPair
+from stages._config import Fraction, InputFile, path_from_env
+from stages.types import MaskSet, StereoPair
 
 log = logging.getLogger(__name__)
 

@@ -44,7 +44,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from ._validate import check_int, check_real
+from stages._validate import check_int, check_real
 
 __all__ = ["SEMANTIC_CLASSES", "ForestScene", "render_forest_scene"]
 

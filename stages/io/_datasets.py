@@ -24,8 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from dagpipe.errors import InputError
-
-from ._files import SMALL_FILE_BYTES, check_readable_file
+from stages._files import SMALL_FILE_BYTES, check_readable_file
 
 __all__ = ["DatasetFrame", "dataset_frames", "dataset_pairs"]
 

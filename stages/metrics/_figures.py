@@ -1,7 +1,7 @@
 """Figures of one pipeline run, drawn into pixels at the size a report shows them.
 
 Each ``*_figure`` function returns PNG bytes, drawn with OpenCV
-(:mod:`stages._raster`) in milliseconds; point clouds are splatted with a
+(:mod:`stages.metrics._raster`) in milliseconds; point clouds are splatted with a
 z-buffer, or rendered by Open3D's offscreen renderer on request. Branch
 colours come from the branch id (``tab20``), so a branch has the same colour
 in every figure and in every version. The interactive 3-D view is a plotly
@@ -19,8 +19,8 @@ from typing import Iterator
 import cv2
 import numpy as np
 
-from . import _raster as raster
-from .types import BranchDepths, BranchGeometry, MaskSet, PointClouds
+from stages.metrics import _raster as raster
+from stages.types import BranchDepths, BranchGeometry, MaskSet, PointClouds
 
 
 def branch_colours(ids: np.ndarray) -> np.ndarray:
@@ -49,7 +49,7 @@ _TITLE = 30  # px above an image for its title
 
 def mask_overlay_figure(left: np.ndarray, masks: MaskSet, alpha: float, *, width: int, title: str = "") -> bytes:
     """The left image with each mask blended in its branch colour and outlined (paper Fig. 4), ``width`` px wide."""
-    from ._stereo_io import resize_image, resize_masks
+    from stages.io._images import resize_image, resize_masks
 
     shape = _shown_size(left.shape[:2], width)
     image = resize_image(left, shape).astype(np.float32)
@@ -73,7 +73,7 @@ def mask_overlay_figure(left: np.ndarray, masks: MaskSet, alpha: float, *, width
 
 def depth_map_figure(depth: np.ndarray, *, width: int, title: str = "depth") -> bytes:
     """The depth map in mm (2nd-98th percentile colour range, turbo), invalid pixels grey, with a colour bar."""
-    from ._stereo_io import resize_image
+    from stages.io._images import resize_image
 
     finite = depth[np.isfinite(depth)]
     low, high = (float(v) for v in np.percentile(finite, [2, 98])) if finite.size else (0.0, 1.0)
@@ -161,7 +161,7 @@ def depth_histograms_figure(before: BranchDepths, after: BranchDepths, bins: int
 
 def depth_boxplot_figure(branches: BranchDepths, title: str = "") -> bytes:
     """Per-branch depth box plots: quartiles, Tukey whiskers, outliers as dots (paper Fig. 8, one version)."""
-    from .metrics import depth_box
+    from stages.metrics.scores import depth_box
 
     keep = [(k, z) for k, z in enumerate(_valid_depths(branches)) if z.size]
     width = 110 + 70 * max(1, len(keep))
@@ -282,7 +282,7 @@ def cloud_views_figure(clouds: PointClouds, *, renderer: str, size: tuple[int, i
     view. The oblique eye is the camera's eye rotated by ``oblique_deg``
     about the vertical axis through the median point. ``renderer``
     ``points`` splats the points with a z-buffer here
-    (:func:`stages._raster.render_points`); ``open3d`` renders them with
+    (:func:`stages.metrics._raster.render_points`); ``open3d`` renders them with
     Open3D's offscreen Filament renderer.
     """
     points = clouds.points.astype(np.float64)

@@ -19,11 +19,23 @@ from pydantic import Field
 
 from dagpipe import Config, stage
 from dagpipe.errors import InputError
-
-from ._calibration import CALIBRATION_KEYS, check_calibration, fit_calibration, read_calibration, scale_calibration
-from ._config import FrameFile, InputFile, OddWindow
-from ._stereo_io import check_pair, disparity_signs, read_image, resize_image, resize_masks, scaled_size
-from .types import Calibration, GroundTruth, MaskSet, SceneTruth, StereoPair
+from stages._config import FrameFile, InputFile, OddWindow
+from stages.disparity._sgbm import disparity_signs
+from stages.io._calibration import (
+    CALIBRATION_KEYS,
+    check_calibration,
+    fit_calibration,
+    read_calibration,
+    scale_calibration,
+)
+from stages.io._images import (
+    check_pair,
+    read_image,
+    resize_image,
+    resize_masks,
+    scaled_size,
+)
+from stages.types import Calibration, GroundTruth, MaskSet, SceneTruth, StereoPair
 
 log = logging.getLogger(__name__)
 
@@ -59,7 +71,7 @@ def _scaled(pair: StereoPair, truth: GroundTruth | None, scale: float) -> tuple[
     )
     if truth is None:
         return resized, None
-    from .depth import disparity_to_depth
+    from stages.depth.conversion import disparity_to_depth
 
     disparity = resize_image(truth.disparity, shape, labels=True) * np.float32(sx)
     fields = dict(
@@ -102,7 +114,7 @@ def synthetic_scene(config: SyntheticSceneConfig) -> dict[str, object]:
     ``truth`` holds depth, disparity, instance masks, branch geometry and
     the scene's SAM-like masks (for the ``scene_masks`` stage).
     """
-    from ._synthetic import render_forest_scene
+    from stages.samples._synthetic import render_forest_scene
 
     try:
         scene = render_forest_scene(
@@ -139,8 +151,8 @@ def motorcycle(config: MotorcycleConfig) -> dict[str, object]:
     the ground truth's largest (rounded up), as Middlebury's ``ndisp``
     bounds them for its scenes.
     """
-    from ._motorcycle import derive_motorcycle_masks, read_motorcycle
-    from .depth import disparity_to_depth
+    from stages.depth.conversion import disparity_to_depth
+    from stages.samples._motorcycle import derive_motorcycle_masks, read_motorcycle
 
     sample = read_motorcycle()
     calib = Calibration(**sample["calibration"])
@@ -218,7 +230,7 @@ class StereoFilesConfig(Config):
             if self.frames is not None:
                 raise InputError("'frames' caps a 'dataset'; give the dataset", field="frames")
             return None
-        from ._datasets import dataset_frames
+        from stages.io._datasets import dataset_frames
 
         if self.left or self.right:
             raise InputError("give a 'dataset' or 'left'/'right' images, not both", field="dataset")
@@ -272,9 +284,9 @@ def _check_size(what: np.ndarray, shape: tuple[int, int], *, field: str, file: s
 
 def _file_truth(config: StereoFilesConfig, calib: Calibration, shape: tuple[int, int]) -> GroundTruth | None:
     """The ground truth the config's truth files give, at the images' size (None without any)."""
-    from ._disparity_files import read_disparity_file, read_nonocc
-    from ._mask_files import read_masks
-    from .depth import disparity_to_depth
+    from stages.depth.conversion import disparity_to_depth
+    from stages.io._disparity_files import read_disparity_file, read_nonocc
+    from stages.io._mask_files import read_masks
 
     if config.truth_disparity is None:
         if config.truth_nonocc is not None:

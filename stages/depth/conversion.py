@@ -7,9 +7,15 @@ from pydantic import Field
 
 from dagpipe import Config, stage
 from dagpipe.errors import InputError
-
-from ._mask_ops import mask_bbox
-from .types import BranchDepths, Calibration, Depth, Disparity, MaskSet, StereoPair
+from stages.masks._mask_ops import mask_bbox
+from stages.types import (
+    BranchDepths,
+    Calibration,
+    Depth,
+    Disparity,
+    MaskSet,
+    StereoPair,
+)
 
 
 def disparity_to_depth(disparity: np.ndarray, calibration: Calibration, *, min_disparity: float = 0.0) -> np.ndarray:

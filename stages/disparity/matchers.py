@@ -16,11 +16,10 @@ from pydantic import Field, model_validator
 
 from dagpipe import Config, stage
 from dagpipe.errors import InputError
-
-from ._config import InputFile, path_from_env
-from ._files import check_readable_file
-from ._stereo_io import disparity_warnings, sgbm_disparity
-from .types import Disparity, StereoPair
+from stages._config import InputFile, path_from_env
+from stages._files import check_readable_file
+from stages.disparity._sgbm import disparity_warnings, sgbm_disparity
+from stages.types import Disparity, StereoPair
 
 log = logging.getLogger(__name__)
 
@@ -124,8 +123,8 @@ def _defom_model(config: DefomConfig, device: str):
     """Build and load the network once per checkpoint file and device in this process."""
     import os
 
-    from ._defom.model import build_defom
-    from ._defom.weights import load_checkpoint, load_into
+    from stages.disparity._defom.model import build_defom
+    from stages.disparity._defom.weights import load_checkpoint, load_into
 
     check_readable_file(Path(config.checkpoint), field="checkpoint", what="checkpoint")
     stat = os.stat(config.checkpoint)
@@ -161,7 +160,7 @@ def defom(config: DefomConfig, stereo: StereoPair) -> Disparity:
         )
     import torch
 
-    from ._defom.model import defom_disparity
+    from stages.disparity._defom.model import defom_disparity
 
     device = ("cuda" if torch.cuda.is_available() else "cpu") if config.device == "auto" else config.device
     if device == "cuda" and not torch.cuda.is_available():

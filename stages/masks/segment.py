@@ -9,11 +9,10 @@ from pydantic import Field
 
 from dagpipe import Config, FileRef, stage
 from dagpipe.errors import InputError
-
-from ._config import Fraction
-from ._mask_files import read_masks
-from ._stereo_io import resize_masks
-from .types import MaskSet, SceneTruth, StereoPair
+from stages._config import Fraction
+from stages.io._images import resize_masks
+from stages.io._mask_files import read_masks
+from stages.types import MaskSet, SceneTruth, StereoPair
 
 
 class MasksFromFileConfig(Config):

@@ -52,9 +52,8 @@ import numpy as np
 from pycocotools import mask as coco_mask
 
 from dagpipe.errors import InputError
-
-from ._files import SMALL_FILE_BYTES, check_readable_file, write_atomic
-from ._validate import check_int
+from stages._files import SMALL_FILE_BYTES, check_readable_file, write_atomic
+from stages._validate import check_int
 
 __all__ = ["read_masks", "write_coco_rle", "write_label_png"]
 

@@ -3,7 +3,7 @@
 A small real stereo pair with ground-truth disparity and calibration, plus
 SAM-like instance masks derived from the ground truth, so the whole
 pipeline can run and be checked without a camera, a GPU or model weights.
-Regenerate the shipped masks with ``python -m stages._motorcycle``.
+Regenerate the shipped masks with ``python -m stages.samples._motorcycle``.
 """
 
 from __future__ import annotations
@@ -17,8 +17,8 @@ import scipy.ndimage as ndi
 import skimage.data
 from skimage.morphology import disk
 
-from ._mask_files import write_coco_rle
-from ._validate import check_int
+from stages._validate import check_int
+from stages.io._mask_files import write_coco_rle
 
 __all__ = [
     "MOTORCYCLE_CALIBRATION",
@@ -28,7 +28,7 @@ __all__ = [
     "write_motorcycle_masks",
 ]
 
-MOTORCYCLE_MASKS = Path(__file__).with_name("data") / "motorcycle_masks.json"
+MOTORCYCLE_MASKS = Path(__file__).parents[1] / "data" / "motorcycle_masks.json"
 
 # From the docstring of skimage.data.stereo_motorcycle: the Middlebury
 # calibration divided by 4 to match the 4x downsampled images. The

@@ -1,0 +1,1 @@
+"""Disparity: OpenCV's semi-global matching, DEFOM-Stereo, and disparity from files."""

@@ -1,0 +1,1 @@
+"""Point clouds and the pruning geometry of each branch."""
