@@ -1,4 +1,4 @@
-"""Compiled kernels behind :mod:`stages.depth._depth_ops` and :mod:`stages.masks._mask_ops`.
+"""Compiled kernels behind the maths of :mod:`stages.depth` and :mod:`stages.masks`.
 
 numba is imported here, and this module is imported only inside the
 functions that need it, so importing the stage modules (and starting the
@@ -140,7 +140,7 @@ def window_stats(
     Returns float32 ``median`` and ``mad`` and integer ``count`` and
     ``in_band`` at the valid pixels in row-major order (``mad`` empty
     unless `with_mad`, ``in_band`` empty unless `with_mad` and `band` is
-    given). See :func:`stages.depth._depth_ops._local_stats` for the definitions.
+    given). See :func:`stages.depth._statistics._local_stats` for the definitions.
     """
     h, w = valid.shape
     radius = window // 2

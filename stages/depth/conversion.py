@@ -7,7 +7,7 @@ from pydantic import Field
 
 from dagpipe import Config, stage
 from dagpipe.errors import InputError
-from stages.masks._mask_ops import mask_bbox
+from stages.masks._crops import mask_bbox
 from stages.types import (
     BranchDepths,
     Calibration,

@@ -1,4 +1,4 @@
-"""Per-branch depth denoising stages of V5 and V6 (wrappers over :mod:`stages.depth._depth_ops`).
+"""Per-branch depth denoising stages of V5 and V6 (wrappers over the maths of :mod:`stages.depth`: global, local, guided, bilateral).
 
 Each stage applies one operation to every branch's bounding-box crop; the
 operations change only valid in-mask pixels and never spread NaN.
@@ -14,7 +14,7 @@ from pydantic import Field, field_validator
 from dagpipe import Config, stage
 from dagpipe.errors import InputError
 from stages._config import Fraction, OddWindow
-from stages.depth import _depth_ops as ops
+from stages.depth import _bilateral, _global, _guided, _local
 from stages.types import BranchDepths, StereoPair
 
 
@@ -38,7 +38,7 @@ class IqrConfig(Config):
 @stage("iqr_outliers", outputs={"branch_depths": BranchDepths})
 def iqr_outliers(config: IqrConfig, branch_depths: BranchDepths) -> BranchDepths:
     """V5 phase 1: multi-round IQR outliers replaced by the branch median."""
-    return map_branches(branch_depths, lambda z, m, k: ops.iqr_outliers(z, m, alpha=config.alpha, max_rounds=config.max_rounds))
+    return map_branches(branch_depths, lambda z, m, k: _global.iqr_outliers(z, m, alpha=config.alpha, max_rounds=config.max_rounds))
 
 
 class ZscoreConfig(Config):
@@ -49,7 +49,7 @@ class ZscoreConfig(Config):
 @stage("zscore_outliers", outputs={"branch_depths": BranchDepths})
 def zscore_outliers(config: ZscoreConfig, branch_depths: BranchDepths) -> BranchDepths:
     """V5 phase 2: z = |Z - mean|/sigma > 2 outliers replaced (median by default)."""
-    return map_branches(branch_depths, lambda z, m, k: ops.zscore_outliers(z, m, threshold=config.threshold, replace=config.replace))
+    return map_branches(branch_depths, lambda z, m, k: _global.zscore_outliers(z, m, threshold=config.threshold, replace=config.replace))
 
 
 class LocalOutlierConfig(Config):
@@ -60,7 +60,7 @@ class LocalOutlierConfig(Config):
 @stage("local_outliers", outputs={"branch_depths": BranchDepths})
 def local_outliers(config: LocalOutlierConfig, branch_depths: BranchDepths) -> BranchDepths:
     """V5 phase 3: local spatial outliers (7x7) replaced by the local median."""
-    return map_branches(branch_depths, lambda z, m, k: ops.local_outliers(z, m, window=config.window, beta=config.beta))
+    return map_branches(branch_depths, lambda z, m, k: _local.local_outliers(z, m, window=config.window, beta=config.beta))
 
 
 class MedianSmoothConfig(Config):
@@ -70,7 +70,7 @@ class MedianSmoothConfig(Config):
 @stage("median_smooth", outputs={"branch_depths": BranchDepths})
 def median_smooth(config: MedianSmoothConfig, branch_depths: BranchDepths) -> BranchDepths:
     """V5 phase 4: 5x5 median inside the mask."""
-    return map_branches(branch_depths, lambda z, m, k: ops.median_smooth(z, m, window=config.window))
+    return map_branches(branch_depths, lambda z, m, k: _local.median_smooth(z, m, window=config.window))
 
 
 # --- V6 ---------------------------------------------------------------------------
@@ -84,7 +84,7 @@ class MadGlobalConfig(Config):
 @stage("mad_global", outputs={"branch_depths": BranchDepths})
 def mad_global(config: MadGlobalConfig, branch_depths: BranchDepths) -> BranchDepths:
     """V6 stage 1: modified z-score > tau_MAD replaced by the branch median, up to T rounds."""
-    return map_branches(branch_depths, lambda z, m, k: ops.mad_global(z, m, tau_mad=config.tau_mad, max_rounds=config.max_rounds))
+    return map_branches(branch_depths, lambda z, m, k: _global.mad_global(z, m, tau_mad=config.tau_mad, max_rounds=config.max_rounds))
 
 
 class SpatialConsensusConfig(Config):
@@ -104,11 +104,11 @@ def spatial_consensus(config: SpatialConsensusConfig, branch_depths: BranchDepth
 
     rho is read as the density of neighbours that agree with the window and
     not with the pixel (``consensus: density``); the other readings of the
-    paper's sentence are switches (see ``stages.depth._depth_ops.spatial_consensus``).
+    paper's sentence are switches (see ``stages.depth._local.spatial_consensus``).
     """
     return map_branches(
         branch_depths,
-        lambda z, m, k: ops.spatial_consensus(
+        lambda z, m, k: _local.spatial_consensus(
             z, m, window=config.window, gamma=config.gamma, min_consensus=config.min_consensus, consensus=config.consensus
         ),
     )
@@ -122,7 +122,7 @@ class LocalMadConfig(Config):
 @stage("local_mad", outputs={"branch_depths": BranchDepths})
 def local_mad(config: LocalMadConfig, branch_depths: BranchDepths) -> BranchDepths:
     """V6 stage 3: local (7x7) MAD outliers replaced by the local median."""
-    return map_branches(branch_depths, lambda z, m, k: ops.local_mad(z, m, window=config.window, tau_l=config.tau_l))
+    return map_branches(branch_depths, lambda z, m, k: _local.local_mad(z, m, window=config.window, tau_l=config.tau_l))
 
 
 class GuidedFilterConfig(Config):
@@ -143,10 +143,10 @@ class GuidedFilterConfig(Config):
 @stage("guided_filter", outputs={"branch_depths": BranchDepths})
 def guided_filter(config: GuidedFilterConfig, branch_depths: BranchDepths, stereo: StereoPair) -> BranchDepths:
     """V6 stage 4: RGB-guided filter (He et al. 2013) with multi-channel guidance."""
-    guidance = ops.guidance_image(stereo.left, weights=config.weights)
+    guidance = _guided.guidance_image(stereo.left, weights=config.weights)
 
     def apply(z: np.ndarray, m: np.ndarray, k: int) -> np.ndarray:
-        return ops.guided_filter(z, m, guidance[branch_depths.box(k).slices], radius=config.radius, eps=config.eps)
+        return _guided.guided_filter(z, m, guidance[branch_depths.box(k).slices], radius=config.radius, eps=config.eps)
 
     return map_branches(branch_depths, apply)
 
@@ -191,10 +191,10 @@ def adaptive_bilateral(config: AdaptiveBilateralConfig, branch_depths: BranchDep
             )
         if not np.array_equal(entering.ids, branch_depths.ids):
             raise InputError("the 'entering' branches are not the branches filtered here (their ids differ)", field="sigma_d_from")
-        sigmas = {k: ops.branch_sigma_d(z, m, alpha_d=config.alpha_d) for k, (z, m) in enumerate(zip(entering.depths, entering.masks)) if m.any()}
+        sigmas = {k: _bilateral.branch_sigma_d(z, m, alpha_d=config.alpha_d) for k, (z, m) in enumerate(zip(entering.depths, entering.masks)) if m.any()}
     return map_branches(
         branch_depths,
-        lambda z, m, k: ops.adaptive_bilateral(
+        lambda z, m, k: _bilateral.adaptive_bilateral(
             z, m, alpha_d=config.alpha_d, sigma_s=config.sigma_s, radius=config.radius, footprint=config.footprint,
             sigma_d=sigmas.get(k),
         ),

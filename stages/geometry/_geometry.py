@@ -308,11 +308,11 @@ def width_diameter(valid: np.ndarray, surface_z: np.ndarray, fx: float) -> dict[
     the median over the path; its standard error counts one independent
     sample per branch width of path.
     """
-    from stages.masks._mask_ops import lee_skeleton
+    from stages.masks._erosion import lee_skeleton
 
     if not valid.any():
         return {"reason": "no silhouette pixel with a depth"}
-    from stages.masks._mask_ops import squared_distance
+    from stages.masks._crops import squared_distance
 
     # the exact Euclidean distance transform, the box's outside as background (sqrt of exact integer squares:
     # the same bits whatever OpenCV's threads and vector units did)

@@ -114,7 +114,7 @@ def synthetic_scene(config: SyntheticSceneConfig) -> dict[str, object]:
     ``truth`` holds depth, disparity, instance masks, branch geometry and
     the scene's SAM-like masks (for the ``scene_masks`` stage).
     """
-    from stages.samples._synthetic import render_forest_scene
+    from stages.samples._scene import render_forest_scene
 
     try:
         scene = render_forest_scene(

@@ -1,4 +1,4 @@
-"""Mask refinement stages of V2-V4 (thin wrappers over :mod:`stages.masks._mask_ops`).
+"""Mask refinement stages of V2-V4 (thin wrappers over the maths of :mod:`stages.masks`: erosion, colour, components, overlap).
 
 Every stage keeps the mask count and ids: a mask that refinement empties
 stays as an empty mask, so versions can be compared branch by branch.
@@ -15,7 +15,7 @@ from pydantic import Field
 from dagpipe import Config, stage
 from dagpipe.errors import InputError
 from stages._config import Fraction
-from stages.masks import _mask_ops as ops
+from stages.masks import _colour, _components, _crops, _erosion, _overlap
 from stages.types import MaskSet, StereoPair
 
 log = logging.getLogger(__name__)
@@ -53,7 +53,7 @@ def _lab(image: np.ndarray) -> np.ndarray:
     data = np.ascontiguousarray(image)
     key = f"{data.shape}|{data.dtype.str}|{xxhash.xxh3_128_hexdigest(data.data)}"
     if key not in _LAB_MEMO:
-        lab = ops.rgb_to_lab(data)
+        lab = _colour.rgb_to_lab(data)
         lab.flags.writeable = False
         _LAB_MEMO.clear()  # one image at a time: a run goes frame by frame
         _LAB_MEMO[key] = lab
@@ -78,7 +78,7 @@ class ErodeConfig(Config):
 @stage("erode", outputs={"masks": MaskSet})
 def erode(config: ErodeConfig, masks: MaskSet) -> MaskSet:
     """V2: M ⊖ E_{r_e}, falling back to smaller radii when the mask would vanish."""
-    return _per_mask(masks, lambda m: ops.erode(m, radius=config.radius, fallback=config.fallback, frame_edge=config.frame_edge)[0])
+    return _per_mask(masks, lambda m: _erosion.erode(m, radius=config.radius, fallback=config.fallback, frame_edge=config.frame_edge)[0])
 
 
 class SkeletonErodeConfig(Config):
@@ -91,7 +91,7 @@ class SkeletonErodeConfig(Config):
 def skeleton_erode(config: SkeletonErodeConfig, masks: MaskSet) -> MaskSet:
     """V3 / V4 stage 1: (M_dist ∪ dilate(skeleton_Lee(M), r_s)) ∩ M."""
     return _per_mask(
-        masks, lambda m: ops.skeleton_erode(m, radius=config.radius, skeleton_radius=config.skeleton_radius, frame_edge=config.frame_edge)
+        masks, lambda m: _erosion.skeleton_erode(m, radius=config.radius, skeleton_radius=config.skeleton_radius, frame_edge=config.frame_edge)
     )
 
 
@@ -145,7 +145,7 @@ def color_validate(config: ColorValidateConfig, masks: MaskSet, stereo: StereoPa
     kwargs = dict(core_radius=config.core_radius, min_core_pixels=config.min_core_pixels, tau_m=config.tau_m, eps=config.eps, frame_edge=config.frame_edge)
     refined = np.zeros_like(masks.masks)
     for k, (branch_id, mask) in enumerate(zip(masks.ids, masks.masks)):
-        refined[k] = ops.color_validate(mask, lab, core_source=sources.get(int(branch_id)), **kwargs)[0]
+        refined[k] = _colour.color_validate(mask, lab, core_source=sources.get(int(branch_id)), **kwargs)[0]
         before = int(mask.sum())
         if before and 1 - refined[k].sum() / before > config.warn_rejected:
             # A mask that is mostly another object (leaves, sky) gives that object's colours to the core,
@@ -168,7 +168,7 @@ class ComponentCleanConfig(Config):
 def component_clean(config: ComponentCleanConfig, masks: MaskSet) -> MaskSet:
     """V4 stage 3: keep connected components with |R_j| >= 1% of the largest."""
     return _per_mask(
-        masks, lambda m: ops.component_clean(m, min_fraction=config.min_fraction, connectivity=config.connectivity)
+        masks, lambda m: _components.component_clean(m, min_fraction=config.min_fraction, connectivity=config.connectivity)
     )
 
 
@@ -186,10 +186,10 @@ def overlap_resolve(config: ColorModelConfig, masks: MaskSet, stereo: StereoPair
     lab = _lab(stereo.left)
     models = []
     for mask in masks.masks:
-        box = ops.mask_bbox(mask)
+        box = _crops.mask_bbox(mask)
         if box is None:
             models.append(None)
             continue
-        core = ops.core_region(mask, core_radius=config.core_radius, min_pixels=config.min_core_pixels, frame_edge=config.frame_edge)[0][box]
-        models.append(ops.fit_color_model(lab[box], core, eps=config.eps))
-    return masks.replace(ops.overlap_resolve(masks.masks, lab, models))
+        core = _colour.core_region(mask, core_radius=config.core_radius, min_pixels=config.min_core_pixels, frame_edge=config.frame_edge)[0][box]
+        models.append(_colour.fit_color_model(lab[box], core, eps=config.eps))
+    return masks.replace(_overlap.overlap_resolve(masks.masks, lab, models))

@@ -77,7 +77,7 @@ def _pieces(mask: np.ndarray, min_fraction: float = 0.01) -> int:
 
 def skeleton_coverage(mask: np.ndarray, true_mask: np.ndarray, *, tolerance_px: int = 2) -> float | None:
     """Fraction of the true mask's Lee skeleton within ``tolerance_px`` of ``mask``."""
-    from stages.masks._mask_ops import lee_skeleton
+    from stages.masks._erosion import lee_skeleton
 
     skeleton = lee_skeleton(true_mask).astype(bool)
     if not skeleton.any():

@@ -1,4 +1,4 @@
-"""Tests for stages.depth._depth_ops (the paper's V5 and V6 depth denoising)."""
+"""Tests for the maths of stages.depth (the paper's V5 and V6 depth denoising)."""
 
 from __future__ import annotations
 
@@ -9,20 +9,11 @@ import numpy as np
 import pytest
 from skimage.color import rgb2lab
 
-from stages.depth import _depth_ops
-from stages.depth._depth_ops import (
-    adaptive_bilateral,
-    branch_sigma_d,
-    guidance_image,
-    guided_filter,
-    iqr_outliers,
-    local_mad,
-    local_outliers,
-    mad_global,
-    median_smooth,
-    spatial_consensus,
-    zscore_outliers,
-)
+from stages.depth import _bilateral, _local, _statistics
+from stages.depth._bilateral import adaptive_bilateral, branch_sigma_d
+from stages.depth._global import iqr_outliers, mad_global, zscore_outliers
+from stages.depth._guided import guidance_image, guided_filter
+from stages.depth._local import local_mad, local_outliers, median_smooth, spatial_consensus
 
 # --------------------------------------------------------------------------
 # shared data and references
@@ -230,7 +221,7 @@ class TestLocalStats:
         mask = rng.random(depth.shape) < 0.75
         valid = mask & np.isfinite(depth)
         band = 2 * 1.4826
-        stats = _depth_ops._local_stats(depth, valid, window, band=band)
+        stats = _statistics._local_stats(depth, valid, window, band=band)
         for n, (y, x) in enumerate(zip(*np.nonzero(valid))):
             values = _window_values(depth, mask, y, x, window)
             median = np.median(values)
@@ -243,7 +234,7 @@ class TestLocalStats:
 
     def test_even_count_averages_the_middle_values(self):
         depth = np.array([[1.0, 2.0, 10.0, 20.0]], dtype=np.float32)
-        stats = _depth_ops._local_stats(depth, np.ones(depth.shape, bool), 7)
+        stats = _statistics._local_stats(depth, np.ones(depth.shape, bool), 7)
         np.testing.assert_array_equal(stats.median, [6.0] * 4)
         np.testing.assert_array_equal(stats.mad, [4.5] * 4)  # median of 5, 4, 4, 14
 
@@ -258,7 +249,7 @@ class TestLocalStats:
         mask[4, :150] = False
         mask[6, 70:] = False
         valid = mask & np.isfinite(depth)
-        stats = _depth_ops._local_stats(depth, valid, window, band=2.5)
+        stats = _statistics._local_stats(depth, valid, window, band=2.5)
         for n, (y, x) in enumerate(zip(*np.nonzero(valid))):
             values = _window_values(depth, mask, y, x, window)
             median = np.median(values)
@@ -272,16 +263,16 @@ class TestLocalStats:
     def test_thread_count_does_not_change_the_answer(self):
         depth, mask = _scene(shape=(60, 150))
         valid = mask & np.isfinite(depth)
-        one = _with_threads(1, _depth_ops._local_stats, depth, valid, 11, band=3.0)
-        two = _with_threads(2, _depth_ops._local_stats, depth, valid, 11, band=3.0)
+        one = _with_threads(1, _statistics._local_stats, depth, valid, 11, band=3.0)
+        two = _with_threads(2, _statistics._local_stats, depth, valid, 11, band=3.0)
         for a, b in zip(one, two):
             np.testing.assert_array_equal(a, b)
 
     def test_median_only(self):
         depth, mask = _scene()
         valid = mask & np.isfinite(depth)
-        full = _depth_ops._local_stats(depth, valid, 7)
-        median_only = _depth_ops._local_stats(depth, valid, 7, with_mad=False)
+        full = _statistics._local_stats(depth, valid, 7)
+        median_only = _statistics._local_stats(depth, valid, 7, with_mad=False)
         assert median_only.mad is None and median_only.in_band is None
         np.testing.assert_array_equal(median_only.median, full.median)
         np.testing.assert_array_equal(median_only.count, full.count)
@@ -290,7 +281,7 @@ class TestLocalStats:
         image = np.arange(30, dtype=np.float64).reshape(5, 6)
         padded = np.pad(image, 1)
         expected = sum(padded[i : i + 5, j : j + 6] for i in range(3) for j in range(3))
-        np.testing.assert_array_equal(_depth_ops._box_sum(image, 3), expected)
+        np.testing.assert_array_equal(_statistics._box_sum(image, 3), expected)
 
 
 # --------------------------------------------------------------------------
@@ -537,7 +528,7 @@ class TestSpatialConsensus:
     def test_density_in_bounded_chunks_is_the_same(self, monkeypatch):
         depth, mask = _scene(seed=7)
         whole = spatial_consensus(depth, mask)
-        monkeypatch.setattr(_depth_ops, "_GATHER_VALUES", 121 * 3)  # three windows at a time
+        monkeypatch.setattr(_local, "_GATHER_VALUES", 121 * 3)  # three windows at a time
         np.testing.assert_array_equal(spatial_consensus(depth, mask), whole)
 
     def test_window_reading_is_vacuous(self):
@@ -721,7 +712,7 @@ class TestAdaptiveBilateral:
 
     def test_matches_the_equation_across_row_blocks(self):
         # taller than several of the kernel's row blocks
-        depth, mask = _scene(seed=11, shape=(3 * _depth_ops._BILATERAL_BLOCK + 5, 14))
+        depth, mask = _scene(seed=11, shape=(3 * _bilateral._BILATERAL_BLOCK + 5, 14))
         valid = mask & np.isfinite(depth)
         out = adaptive_bilateral(depth, mask, sigma_s=2.0, radius=3)
         reference = _bilateral_reference(depth, mask, branch_sigma_d(depth, mask), 2.0, 3, True)

@@ -1,4 +1,4 @@
-"""Tests for stages.masks._mask_ops (the paper's V2-V4 mask refinement)."""
+"""Tests for the maths of stages.masks (the paper's V2-V4 mask refinement)."""
 
 from __future__ import annotations
 
@@ -9,22 +9,15 @@ from scipy import ndimage as ndi
 from skimage.color import rgb2lab
 from skimage.morphology import skeletonize
 
-from stages.masks._mask_ops import (
-    ColorModel,
-    lee_skeleton,
-    _lee_tables,
-    _squared_distance,
-    color_validate,
-    component_clean,
-    core_region,
-    erode,
-    fit_color_model,
-    mahalanobis,
-    mask_bbox,
-    overlap_resolve,
-    rgb_to_lab,
-    skeleton_erode,
-)
+from stages.masks._colour import ColorModel, color_validate, core_region, fit_color_model, mahalanobis, rgb_to_lab
+
+from stages.masks._components import component_clean
+
+from stages.masks._crops import _squared_distance, mask_bbox
+
+from stages.masks._erosion import _lee_tables, erode, lee_skeleton, skeleton_erode
+
+from stages.masks._overlap import overlap_resolve
 
 # --------------------------------------------------------------------------
 # shared fixtures and checks

@@ -18,7 +18,7 @@ import pytest
 import dagpipe
 from dagpipe.cli import main
 from dagpipe.errors import InputError
-from stages.depth import _depth_ops as ops
+from stages.depth import _bilateral, _local
 from stages.io._mask_files import read_masks
 from stages.depth.denoise import AdaptiveBilateralConfig, adaptive_bilateral
 from stages.depth.conversion import branch_crops
@@ -55,7 +55,7 @@ class TestColourCore:
             np.testing.assert_array_equal(result.output("color_validate").masks, masks[core])
 
     def test_core_comes_from_the_chosen_mask(self):
-        from stages.masks._mask_ops import color_validate as validate
+        from stages.masks._colour import color_validate as validate
         from stages.masks.refine import _lab
 
         refined, segmenter, stereo = _shaded_branches()
@@ -123,7 +123,7 @@ def _branches(seed: int):
     masks[0, 5:30, 5:70] = True
     masks[1, 35:55, 10:50] = True
     entering = branch_crops(depth, MaskSet(masks, np.ones(2, np.float32), np.array([3, 7], np.int32)))
-    smoothed = entering.with_depths([ops.local_mad(z, m) for z, m in zip(entering.depths, entering.masks)])
+    smoothed = entering.with_depths([_local.local_mad(z, m) for z, m in zip(entering.depths, entering.masks)])
     return entering, smoothed
 
 
@@ -132,9 +132,9 @@ class TestSigmaD:
         entering, smoothed = _branches(0)
         out = adaptive_bilateral(AdaptiveBilateralConfig(), smoothed, entering)
         for k in range(len(smoothed)):
-            sigma_d = ops.branch_sigma_d(entering.depths[k], entering.masks[k], alpha_d=1.5)
-            assert sigma_d > ops.branch_sigma_d(smoothed.depths[k], smoothed.masks[k], alpha_d=1.5)
-            expected = ops.adaptive_bilateral(smoothed.depths[k], smoothed.masks[k], sigma_d=sigma_d)
+            sigma_d = _bilateral.branch_sigma_d(entering.depths[k], entering.masks[k], alpha_d=1.5)
+            assert sigma_d > _bilateral.branch_sigma_d(smoothed.depths[k], smoothed.masks[k], alpha_d=1.5)
+            expected = _bilateral.adaptive_bilateral(smoothed.depths[k], smoothed.masks[k], sigma_d=sigma_d)
             np.testing.assert_array_equal(out.depths[k], expected)
 
     def test_input_mad_when_chosen(self):
@@ -142,14 +142,14 @@ class TestSigmaD:
         chosen = adaptive_bilateral(AdaptiveBilateralConfig(sigma_d_from="input"), smoothed, entering)
         default = adaptive_bilateral(AdaptiveBilateralConfig(), smoothed, entering)
         for k in range(len(smoothed)):
-            np.testing.assert_array_equal(chosen.depths[k], ops.adaptive_bilateral(smoothed.depths[k], smoothed.masks[k]))
+            np.testing.assert_array_equal(chosen.depths[k], _bilateral.adaptive_bilateral(smoothed.depths[k], smoothed.masks[k]))
             assert not np.array_equal(chosen.depths[k], default.depths[k], equal_nan=True)
 
     def test_fixed_sigma_d_for_the_non_adaptive_ablation(self):
         entering, smoothed = _branches(3)
         out = adaptive_bilateral(AdaptiveBilateralConfig(sigma_d_mm=40.0), smoothed, entering)
         for k in range(len(smoothed)):
-            np.testing.assert_array_equal(out.depths[k], ops.adaptive_bilateral(smoothed.depths[k], smoothed.masks[k], sigma_d=40.0))
+            np.testing.assert_array_equal(out.depths[k], _bilateral.adaptive_bilateral(smoothed.depths[k], smoothed.masks[k], sigma_d=40.0))
 
     def test_v6_wires_the_depth_entering_v6(self):
         node = dagpipe.load_graph(GRAPHS / "v6.yaml").nodes["adaptive_bilateral"]

@@ -1,4 +1,4 @@
-"""Tests for stages.samples._synthetic (the synthetic forestry stereo scene)."""
+"""Tests for the synthetic forestry stereo scene (stages.samples)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,9 @@ import cv2
 import numpy as np
 import pytest
 
-from stages.samples._synthetic import SEMANTIC_CLASSES, ForestScene, render_forest_scene
+from stages.samples._layout import SEMANTIC_CLASSES
+
+from stages.samples._scene import ForestScene, render_forest_scene
 
 SKY, BRANCH, FOLIAGE, FAR_TREE = (
     SEMANTIC_CLASSES[k] for k in ("sky", "branch", "foliage", "far_tree")
