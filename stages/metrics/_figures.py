@@ -161,7 +161,7 @@ def depth_histograms_figure(before: BranchDepths, after: BranchDepths, bins: int
 
 def depth_boxplot_figure(branches: BranchDepths, title: str = "") -> bytes:
     """Per-branch depth box plots: quartiles, Tukey whiskers, outliers as dots (paper Fig. 8, one version)."""
-    from stages.metrics.scores import depth_box
+    from stages.metrics._statistics import depth_box
 
     keep = [(k, z) for k, z in enumerate(_valid_depths(branches)) if z.size]
     width = 110 + 70 * max(1, len(keep))

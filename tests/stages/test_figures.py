@@ -12,7 +12,7 @@ import pytest
 
 import dagpipe
 from stages.metrics import _figures
-from stages.metrics.scores import depth_box
+from stages.metrics._statistics import depth_box
 from stages.types import BranchDepths, PointClouds
 from tests.conftest import ROOT
 

@@ -9,7 +9,7 @@ import pytest
 
 from stages.geometry import _geometry as geo
 from stages.geometry.branches import BranchGeometryConfig, measure_branch
-from stages.metrics.scores import geometry_errors
+from stages.metrics._truth import geometry_errors
 from stages.types import Calibration, GroundTruth
 
 

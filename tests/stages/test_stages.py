@@ -209,7 +209,7 @@ class TestDisparityErrors:
     """EPE, bad-1/2/3, KITTI's D1 and density against hand-computed values."""
 
     def test_hand_computed(self):
-        from stages.metrics.scores import disparity_errors
+        from stages.metrics._truth import disparity_errors
 
         truth = np.array([[10.0, 10.0, 100.0, 100.0, np.nan], [10.0, 10.0, 100.0, 100.0, 50.0]], np.float32)
         estimate = np.array([[10.5, 11.5, 104.0, 106.0, 3.0], [12.5, np.nan, 100.0, 100.0, np.nan]], np.float32)
@@ -225,14 +225,14 @@ class TestDisparityErrors:
         assert noc["pixels"] == 4 and noc["density"] == 1.0 and noc["epe_px"] == pytest.approx(12 / 4) and noc["d1"] == pytest.approx(1 / 4)
 
     def test_background_fill(self):
-        from stages.metrics.scores import fill_background
+        from stages.metrics._truth import fill_background
 
         holes = np.array([[np.nan, 5, np.nan, np.nan, 9, np.nan], [np.nan] * 6, [1, np.nan, 3, np.nan, np.nan, np.nan]], np.float32)
         np.testing.assert_array_equal(fill_background(holes), [[5, 5, 5, 5, 9, 9], [1, 1, 3, 3, 3, 3], [1, 1, 3, 3, 3, 3]])
         assert np.isnan(fill_background(np.full((2, 2), np.nan, np.float32))).all()
 
     def test_nothing_known(self):
-        from stages.metrics.scores import disparity_errors
+        from stages.metrics._truth import disparity_errors
 
         errors = disparity_errors(np.ones((2, 2), np.float32), np.full((2, 2), np.nan, np.float32))
         assert errors == {"pixels": 0, "density": None, "epe_px": None, "bad1": None, "bad2": None, "bad3": None, "d1": None}
@@ -264,7 +264,7 @@ class TestTrueInstance:
         return GroundTruth(depth, depth, instances, [{"id": 1}, {"id": 2}])
 
     def test_matched_by_overlap_share(self):
-        from stages.metrics.scores import true_instance
+        from stages.metrics._truth import true_instance
         from stages.types import Box
 
         truth = self.truth()
@@ -275,7 +275,7 @@ class TestTrueInstance:
         assert true_instance(truth, 7, np.zeros((0, 0), bool), Box(0, 0, 0, 0), min_share=0.25) == -1
 
     def test_judged_on_the_segmenters_mask(self):
-        from stages.metrics.scores import true_instance
+        from stages.metrics._truth import true_instance
         from stages.types import Box
 
         truth = self.truth()
