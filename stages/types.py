@@ -11,9 +11,9 @@ so versions can be compared branch by branch.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -47,6 +47,7 @@ class Box:
 
 __all__ = [
     "Box",
+    "BranchRecord",
     "Calibration",
     "StereoPair",
     "Disparity",
@@ -308,20 +309,63 @@ class SceneTruth(GroundTruth):
 
 
 @dataclass(frozen=True, eq=False)
-class BranchGeometry(Data):
-    """Per-branch geometry for pruning (mm, left camera frame), one JSON record per branch.
+class BranchRecord(Data):
+    """One branch's pruning geometry (mm, left camera frame; see ``branch_geometry``).
 
-    Each record: ``id``, ``points``, ``distance_mm``, ``axis_distance_mm``,
-    ``diameter_mm`` (and ``diameter_fit_mm``, ``diameter_width_mm``),
-    ``length_mm``, ``axis_direction``, ``axis_endpoints_mm``, each estimate
-    with its ``*_uncertainty_*``; ``reason`` says why the fields are null
-    when the branch is too small to measure.
+    Each estimate comes with its ``*_uncertainty_*``; a field is None where
+    it could not be made: ``reason`` says why for a branch too small to
+    measure, ``width_reason`` and ``fit_reason`` for one diameter estimate.
     """
 
-    branches: list[dict[str, Any]]
+    id: int
+    points: int
+    reason: str | None = None
+    distance_mm: float | None = None
+    distance_uncertainty_mm: float | None = None
+    axis_distance_mm: float | None = None
+    axis_distance_uncertainty_mm: float | None = None
+    diameter_mm: float | None = None
+    diameter_uncertainty_mm: float | None = None
+    diameter_fit_mm: float | None = None
+    diameter_fit_uncertainty_mm: float | None = None
+    diameter_width_mm: float | None = None
+    diameter_width_uncertainty_mm: float | None = None
+    length_mm: float | None = None
+    length_uncertainty_mm: float | None = None
+    axis_direction: list[float] | None = None
+    axis_uncertainty_deg: float | None = None
+    axis_endpoints_mm: list[list[float]] | None = None
+    width_px: float | None = None
+    width_reason: str | None = None
+    fit_reason: str | None = None
+
+    MEASURES: ClassVar[tuple[str, ...]] = (
+        "distance_mm", "distance_uncertainty_mm", "axis_distance_mm", "axis_distance_uncertainty_mm",
+        "diameter_mm", "diameter_uncertainty_mm", "diameter_fit_mm", "diameter_fit_uncertainty_mm",
+        "diameter_width_mm", "diameter_width_uncertainty_mm", "length_mm", "length_uncertainty_mm",
+        "axis_direction", "axis_uncertainty_deg", "axis_endpoints_mm",
+    )
+    """The measurements, as ``metrics`` carries them into each branch's record."""
+
+    def as_json(self) -> dict[str, Any]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+@dataclass(frozen=True, eq=False)
+class BranchGeometry(Data):
+    """Per-branch geometry for pruning, one :class:`BranchRecord` per branch."""
+
+    branches: tuple[BranchRecord, ...]
 
     def summary(self) -> list[dict[str, Any]]:
-        return self.branches
+        return [b.as_json() for b in self.branches]
 
-    def record(self, branch_id: int) -> dict[str, Any] | None:
-        return next((b for b in self.branches if b["id"] == branch_id), None)
+    def record(self, branch_id: int) -> BranchRecord | None:
+        return next((b for b in self.branches if b.id == branch_id), None)
+
+    def export(self, directory: Path, name: str) -> list[Path]:
+        """``<name>.json``: the records, as ``{"type": "BranchGeometry", "fields": {"branches": {"value": [...]}}}``."""
+        from stages._files import write_atomic
+
+        document = {"type": self.type_name, "fields": {"branches": {"value": self.summary()}}}
+        return [write_atomic(directory / f"{name}.json", json.dumps(document, indent=1, allow_nan=True).encode("utf-8"))]

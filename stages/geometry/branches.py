@@ -14,19 +14,12 @@ from stages.types import (
     Box,
     BranchDepths,
     BranchGeometry,
+    BranchRecord,
     Depth,
     MaskSet,
     PointClouds,
     StereoPair,
 )
-
-GEOMETRY_FIELDS = (
-    "distance_mm", "distance_uncertainty_mm", "axis_distance_mm", "axis_distance_uncertainty_mm",
-    "diameter_mm", "diameter_uncertainty_mm", "diameter_fit_mm", "diameter_fit_uncertainty_mm",
-    "diameter_width_mm", "diameter_width_uncertainty_mm", "length_mm", "length_uncertainty_mm",
-    "axis_direction", "axis_uncertainty_deg", "axis_endpoints_mm",
-)
-
 
 class BranchGeometryConfig(Config):
     min_points: int = Field(200, ge=10, description="fewer points than this: the branch is not measured (null with a reason)")
@@ -91,14 +84,13 @@ def _bootstrap_axis(
 
 def measure_branch(
     config: BranchGeometryConfig, branch_id: int, points: np.ndarray, silhouette: np.ndarray | None, surface_z: np.ndarray | None, fx: float
-) -> dict[str, Any]:
-    """One branch's record (see :class:`~stages.types.BranchGeometry`)."""
+) -> BranchRecord:
+    """One branch's record."""
     from stages.geometry import _geometry as geo
 
-    record: dict[str, Any] = {"id": int(branch_id), "points": int(points.shape[0]), "reason": None, **dict.fromkeys(GEOMETRY_FIELDS)}
+    record: dict[str, Any] = {"id": int(branch_id), "points": int(points.shape[0])}
     if points.shape[0] < config.min_points:
-        record["reason"] = f"{points.shape[0]} points, fewer than min_points = {config.min_points}"
-        return record
+        return BranchRecord(**record, reason=f"{points.shape[0]} points, fewer than min_points = {config.min_points}")
     rng = np.random.default_rng([config.seed, int(branch_id)])
     if points.shape[0] > config.max_points:
         points = points[np.sort(rng.choice(points.shape[0], config.max_points, replace=False))]
@@ -133,7 +125,7 @@ def measure_branch(
         axis_distance_mm=geo.segment_distance(origin, direction, low, high),
         axis_distance_uncertainty_mm=math.hypot(distance_se, radius_se),
     )
-    return record
+    return BranchRecord(**record)
 
 
 @stage("branch_geometry", outputs={"geometry": BranchGeometry})
@@ -185,4 +177,4 @@ def branch_geometry(
             final = branch_depths.on_box(k, box)
             silhouette, surface = _width_silhouette(width_masks.masks[m], box, final, depth.values, config.depth_tolerance)
         records.append(measure_branch(config, branch_id, points, silhouette, surface, stereo.calibration.fx))
-    return BranchGeometry(records)
+    return BranchGeometry(tuple(records))

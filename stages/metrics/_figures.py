@@ -351,9 +351,9 @@ def cloud_view_3d(clouds: PointClouds, geometry: BranchGeometry | None, *, max_p
             "marker": {"size": 1.5, "color": hex_colour(colour)},
         })
         record = geometry.record(int(branch_id)) if geometry is not None else None
-        if record and record.get("axis_endpoints_mm"):
-            (x0, y0, z0), (x1, y1, z1) = record["axis_endpoints_mm"]
-            diameter = record.get("diameter_mm")
+        if record and record.axis_endpoints_mm:
+            (x0, y0, z0), (x1, y1, z1) = record.axis_endpoints_mm
+            diameter = record.diameter_mm
             label = f"{name} axis" + (f", Ø {diameter:.0f} mm" if diameter else "")
             traces.append({
                 "type": "scatter3d", "mode": "lines", "name": label, "legendgroup": group, "showlegend": False,

@@ -11,6 +11,7 @@ import numpy as np
 
 from stages.types import (
     Box,
+    BranchRecord,
     GroundTruth,
     MaskSet,
     SceneTruth,
@@ -194,7 +195,7 @@ def truth_statistics(depth: np.ndarray, mask: np.ndarray, box: Box, truth: Groun
     return stats
 
 
-def geometry_errors(record: dict[str, Any], truth: GroundTruth, instance: int) -> dict[str, Any]:
+def geometry_errors(record: BranchRecord | None, truth: GroundTruth, instance: int) -> dict[str, Any]:
     """Errors of one branch's geometry against the truth (:func:`stages.geometry._geometry.true_geometry`).
 
     ``gt_diameter_error_mm`` = |diameter - true|, likewise for the distance
@@ -212,7 +213,7 @@ def geometry_errors(record: dict[str, Any], truth: GroundTruth, instance: int) -
             "gt_diameter_mm", "gt_distance_mm", "gt_axis_distance_mm")
     errors: dict[str, Any] = dict.fromkeys(keys)
     branch = truth.branches[instance] if instance >= 0 else {}
-    if "axis_points_mm" not in branch or truth.calibration is None:
+    if record is None or "axis_points_mm" not in branch or truth.calibration is None:
         return errors
     c = truth.calibration
     true = geo.true_geometry(branch["axis_points_mm"], branch["radii_mm"], truth.instance_masks[instance], truth.depth_mm, c.fx, c.fy, c.cx, c.cy)
@@ -223,15 +224,15 @@ def geometry_errors(record: dict[str, Any], truth: GroundTruth, instance: int) -
     def off(value: Any, reference: float) -> float | None:
         return None if value is None else abs(float(value) - reference)
 
-    errors["gt_diameter_error_mm"] = off(record.get("diameter_mm"), true["diameter_mm"])
-    errors["gt_diameter_fit_error_mm"] = off(record.get("diameter_fit_mm"), true["diameter_mm"])
-    errors["gt_diameter_width_error_mm"] = off(record.get("diameter_width_mm"), true["diameter_mm"])
-    errors["gt_distance_error_mm"] = off(record.get("distance_mm"), true["distance_mm"])
-    errors["gt_axis_distance_error_mm"] = off(record.get("axis_distance_mm"), true["axis_distance_mm"])
+    errors["gt_diameter_error_mm"] = off(record.diameter_mm, true["diameter_mm"])
+    errors["gt_diameter_fit_error_mm"] = off(record.diameter_fit_mm, true["diameter_mm"])
+    errors["gt_diameter_width_error_mm"] = off(record.diameter_width_mm, true["diameter_mm"])
+    errors["gt_distance_error_mm"] = off(record.distance_mm, true["distance_mm"])
+    errors["gt_axis_distance_error_mm"] = off(record.axis_distance_mm, true["axis_distance_mm"])
     if errors["gt_diameter_error_mm"] is not None:
         errors["gt_diameter_rel_error"] = errors["gt_diameter_error_mm"] / true["diameter_mm"]
     if errors["gt_distance_error_mm"] is not None:
         errors["gt_distance_rel_error"] = errors["gt_distance_error_mm"] / true["distance_mm"]
-    if record.get("axis_direction") is not None:
-        errors["gt_axis_angle_deg"] = geo.axis_angle_deg(np.asarray(record["axis_direction"]), true["axis_direction"])
+    if record.axis_direction is not None:
+        errors["gt_axis_angle_deg"] = geo.axis_angle_deg(np.asarray(record.axis_direction), true["axis_direction"])
     return errors

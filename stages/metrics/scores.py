@@ -19,6 +19,7 @@ from stages.metrics._truth import (
 from stages.types import (
     BranchDepths,
     BranchGeometry,
+    BranchRecord,
     Disparity,
     GroundTruth,
     MaskSet,
@@ -93,15 +94,13 @@ def metrics(
     (:func:`disparity_errors`) as ``disparity_*``, and ``disparity_*_noc``
     on the non-occluded pixels when the truth knows them.
     """
-    from stages.geometry.branches import GEOMETRY_FIELDS
-
     branches = []
     for k, (depth, mask) in enumerate(zip(branch_depths.depths, branch_depths.masks)):
         branch = {"id": int(branch_depths.ids[k]), **branch_statistics(depth, mask)}
         record = geometry.record(branch["id"]) if geometry is not None else None
         if geometry is not None:
-            branch.update({f: (record or {}).get(f) for f in GEOMETRY_FIELDS})
-            branch["geometry_reason"] = (record or {"reason": "not measured"}).get("reason")
+            branch.update({f: getattr(record, f) if record else None for f in BranchRecord.MEASURES})
+            branch["geometry_reason"] = record.reason if record else "not measured"
         if truth is not None:
             instance = true_instance(
                 truth, branch["id"], mask, branch_depths.box(k), segments=segments, min_share=config.min_truth_share
@@ -110,7 +109,7 @@ def metrics(
             branch["thin"] = bool(instance >= 0 and truth.branches[instance].get("thin", False))
             branch["gt_width_px"] = truth.branches[instance].get("width_px") if instance >= 0 else None
             if geometry is not None:
-                branch.update(geometry_errors(record or {}, truth, instance))
+                branch.update(geometry_errors(record, truth, instance))
         branches.append(branch)
     kept = [b for b in branches if b["pixels"] > 0]
     if not kept:

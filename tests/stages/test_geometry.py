@@ -10,7 +10,7 @@ import pytest
 from stages.geometry import _geometry as geo
 from stages.geometry.branches import BranchGeometryConfig, measure_branch
 from stages.metrics._truth import geometry_errors
-from stages.types import Calibration, GroundTruth
+from stages.types import BranchRecord, Calibration, GroundTruth
 
 
 def visible_cylinder(radius, direction, centre, length, *, noise, outliers, seed=0, count=6000):
@@ -74,21 +74,21 @@ class TestCylinders:
     def test_too_small_a_branch_is_null_with_a_reason(self):
         points, _ = visible_cylinder(10, (1, 0, 0), np.array([0, 0, 1000.0]), 50, noise=0.5, outliers=0, count=40)
         record = measure_branch(BranchGeometryConfig(), 3, points, None, None, 1000.0)
-        assert record["id"] == 3 and record["points"] == 40
-        assert "fewer than min_points" in record["reason"]
-        assert record["diameter_mm"] is None and record["axis_direction"] is None and record["distance_mm"] is None
+        assert record.id == 3 and record.points == 40
+        assert "fewer than min_points" in record.reason
+        assert record.diameter_mm is None and record.axis_direction is None and record.distance_mm is None
 
     def test_measured_branch_record(self):
         centre = np.array([0.0, 0.0, 1200.0])
         points, d = visible_cylinder(30, (1, 0.1, 0), centre, 600, noise=0.5, outliers=0.05)
         record = measure_branch(BranchGeometryConfig(diameter_from="fit"), 1, points, None, None, 1000.0)
-        assert record["reason"] is None and record["width_reason"] == "no segmenter mask for this branch"
-        assert record["diameter_mm"] == record["diameter_fit_mm"] == pytest.approx(60, rel=0.1)
-        assert geo.axis_angle_deg(np.array(record["axis_direction"]), d) < 2
-        assert record["length_mm"] == pytest.approx(600 * 0.98, rel=0.05)
-        assert record["axis_distance_mm"] == pytest.approx(1200, rel=0.02)
+        assert record.reason is None and record.width_reason == "no segmenter mask for this branch"
+        assert record.diameter_mm == record.diameter_fit_mm == pytest.approx(60, rel=0.1)
+        assert geo.axis_angle_deg(np.array(record.axis_direction), d) < 2
+        assert record.length_mm == pytest.approx(600 * 0.98, rel=0.05)
+        assert record.axis_distance_mm == pytest.approx(1200, rel=0.02)
         for key in ("distance_uncertainty_mm", "axis_distance_uncertainty_mm", "length_uncertainty_mm", "axis_uncertainty_deg"):
-            assert 0 < record[key] < 50
+            assert 0 < getattr(record, key) < 50
 
 
 class TestTruthErrors:
@@ -104,8 +104,8 @@ class TestTruthErrors:
                   "radii_mm": np.array([12.0, 10.0, 8.0]), "width_px": 20.0}
         truth = GroundTruth(depth, depth, mask[None], [branch], calibration=calib)
         tilt = math.radians(10)
-        record = {"diameter_mm": 22.0, "diameter_fit_mm": 18.0, "diameter_width_mm": 22.0,
-                  "distance_mm": true_distance + 5.0, "axis_direction": [math.cos(tilt), math.sin(tilt), 0.0]}
+        record = BranchRecord(0, 500, diameter_mm=22.0, diameter_fit_mm=18.0, diameter_width_mm=22.0,
+                              distance_mm=true_distance + 5.0, axis_direction=[math.cos(tilt), math.sin(tilt), 0.0])
         errors = geometry_errors(record, truth, 0)
         # visible axis: X in [-100, 100] mm (u in [0, 200) px), where the radius runs 11.33 -> 8.67, median 10
         assert errors["gt_diameter_mm"] == pytest.approx(20.0, abs=0.05)
@@ -120,3 +120,27 @@ class TestTruthErrors:
         # without branch geometry in the truth (Middlebury), every error is null
         bare = GroundTruth(depth, depth, mask[None], [{"id": 0, "thin": False}], calibration=calib)
         assert set(geometry_errors(record, bare, 0).values()) == {None}
+        assert set(geometry_errors(None, truth, 0).values()) == {None}  # a branch not measured
+
+
+class TestBranchRecord:
+    def test_records_round_trip_and_export_as_before(self, tmp_path):
+        import json
+
+        from dagpipe.hashing import digest_json
+        from dagpipe.store import MemoryStore
+        from stages.types import BranchGeometry
+
+        geometry = BranchGeometry((
+            BranchRecord(3, 40, reason="40 points, fewer than min_points = 200"),
+            BranchRecord(5, 900, distance_mm=1200.5, axis_direction=[1.0, 0.0, 0.0], axis_endpoints_mm=[[0.0, 0, 1], [1.0, 0, 1]]),
+        ))
+        store = MemoryStore()
+        info = store.save(digest_json("g"), {"geometry": geometry}, {})
+        back = store.load(info, "geometry")
+        assert back.record(5).as_json() == geometry.record(5).as_json() and back.record(3).reason.startswith("40 points") and back.record(7) is None
+        (path,) = geometry.export(tmp_path, "branch_geometry")
+        document = json.loads(path.read_text())
+        assert document["type"] == "BranchGeometry" and document["fields"]["branches"]["value"] == geometry.summary()
+        assert list(geometry.summary()[1])[:4] == ["id", "points", "reason", "distance_mm"]
+        assert set(BranchRecord.MEASURES) < set(geometry.summary()[0])
