@@ -7,7 +7,7 @@ from numbers import Integral, Real
 
 import numpy as np
 
-__all__ = ["check_int", "check_real", "check_mask"]
+__all__ = ["check_int", "check_real", "check_mask", "check_image"]
 
 
 def check_int(value: object, name: str, *, minimum: int | None = None, odd: bool = False) -> int:
@@ -46,4 +46,15 @@ def check_mask(mask: object, name: str = "mask") -> None:
             f"{name} must be a 2-D bool ndarray, got "
             f"{type(mask).__name__} dtype={getattr(mask, 'dtype', None)} "
             f"shape={getattr(mask, 'shape', None)}"
+        )
+
+
+def check_image(image: object, name: str = "image", *, shape: tuple[int, int] | None = None) -> None:
+    """ValueError naming ``name`` unless ``image`` is an RGB ``uint8`` ``(H, W, 3)`` ndarray (of ``shape`` (H, W), if given)."""
+    ok = isinstance(image, np.ndarray) and image.dtype == np.uint8 and image.ndim == 3 and image.shape[2] == 3
+    if not ok or (shape is not None and image.shape[:2] != tuple(shape)):  # type: ignore[union-attr]
+        size = "" if shape is None else f" of {shape[0]}x{shape[1]} px (H x W)"
+        raise ValueError(
+            f"{name} must be an RGB uint8 (H, W, 3) ndarray{size}, got {type(image).__name__} "
+            f"dtype={getattr(image, 'dtype', None)} shape={getattr(image, 'shape', None)}"
         )

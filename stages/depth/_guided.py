@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 from numpy.typing import ArrayLike
 
-from stages._validate import check_int, check_real
+from stages._validate import check_image, check_int, check_real
 from stages.depth._statistics import FloatImage, _prepare
 
 __all__ = ["guidance_image", "guided_filter"]
@@ -56,11 +56,7 @@ def guidance_image(
     conversion.
     """
     image = np.asarray(image)
-    if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
-        raise ValueError(
-            f"image must be an (H, W, 3) uint8 RGB array, got shape {image.shape} "
-            f"and dtype {image.dtype}"
-        )
+    check_image(image)
     try:
         w = np.asarray(weights, dtype=np.float64)
     except (TypeError, ValueError):

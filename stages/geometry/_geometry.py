@@ -18,6 +18,8 @@ from typing import Any
 
 import numpy as np
 
+from stages.types import Box
+
 _MEDIAN_SE = 1.2533 * 1.4826
 
 
@@ -393,3 +395,48 @@ def true_geometry(
         "distance_mm": float(np.median(np.linalg.norm(surface, axis=1))),
         "axis_distance_mm": float(np.linalg.norm(samples[visible], axis=1).min()),
     }
+
+
+def width_silhouette(mask: np.ndarray, box: Box, final: np.ndarray, raw: np.ndarray, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
+    """The segmenter mask's pixels whose raw depth agrees with the branch's final depth, and that depth.
+
+    ``final`` is the branch's refined depth on the mask's box (NaN where it
+    has none); each mask pixel is compared with the nearest pixel that has
+    one (OpenCV's labelled 5x5 chamfer distance transform: the nearest to
+    within a fraction of a pixel), so sky and the background behind a grown
+    boundary drop out.
+    """
+    import cv2
+
+    crop, raw = mask[box.slices], raw[box.slices]
+    known = np.isfinite(final)
+    if not known.any():
+        return np.zeros_like(crop), final
+    # each pixel's label is that of its nearest known pixel, and known pixels are labelled 1, 2, ... in raster order
+    _, labels = cv2.distanceTransformWithLabels((~known).view(np.uint8), cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL)
+    reference = final[known][labels - 1]
+    valid = crop & ~(np.abs(raw - reference) > tolerance * reference)
+    return valid, reference
+
+
+def bootstrap_axis(
+    points: np.ndarray, direction: np.ndarray, resamples: int, rng: np.random.Generator, subset: int = 2000
+) -> tuple[float, float]:
+    """Spread (degrees) of the principal direction and standard deviation of the 1-99 % length over resamples.
+
+    Resampling ``m`` = at most ``subset`` points and scaling both spreads
+    by :math:`\\sqrt{m / n}` gives the spread of all ``n`` (both shrink as
+    :math:`1/\\sqrt{n}`) at a cost that does not grow with the branch.
+    """
+    n = points.shape[0]
+    if n > subset:
+        points = points[rng.choice(n, subset, replace=False)]
+    shrink = math.sqrt(points.shape[0] / n)
+    samples = points[rng.integers(0, points.shape[0], (resamples, points.shape[0]))]
+    centred = samples - samples.mean(axis=1, keepdims=True)
+    # each resample's principal direction: the top eigenvector of its scatter matrix (its first singular vector)
+    principal = np.linalg.eigh(np.einsum("rni,rnj->rij", centred, centred))[1][:, :, -1]
+    cosine = np.abs(principal @ direction) / np.linalg.norm(principal, axis=1)
+    angles = np.degrees(np.arccos(np.minimum(cosine, 1.0)))
+    low, high = np.percentile(centred @ direction, [1, 99], axis=1)
+    return shrink * float(np.sqrt(np.mean(np.square(angles)))), shrink * float(np.std(high - low))

@@ -10,8 +10,8 @@ from pydantic import Field
 
 from dagpipe import Config, stage
 from stages._config import Fraction
+from stages.geometry import _geometry as geo
 from stages.types import (
-    Box,
     BranchDepths,
     BranchGeometry,
     BranchRecord,
@@ -20,6 +20,7 @@ from stages.types import (
     PointClouds,
     StereoPair,
 )
+
 
 class BranchGeometryConfig(Config):
     min_points: int = Field(200, ge=10, description="fewer points than this: the branch is not measured (null with a reason)")
@@ -37,57 +38,10 @@ class BranchGeometryConfig(Config):
     seed: int = Field(0, ge=0)
 
 
-def _width_silhouette(mask: np.ndarray, box: Box, final: np.ndarray, raw: np.ndarray, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
-    """The segmenter mask's pixels whose raw depth agrees with the branch's final depth, and that depth.
-
-    ``final`` is the branch's refined depth on the mask's box (NaN where it
-    has none); each mask pixel is compared with the nearest pixel that has
-    one (OpenCV's labelled 5x5 chamfer distance transform: the nearest to
-    within a fraction of a pixel), so sky and the background behind a grown
-    boundary drop out.
-    """
-    import cv2
-
-    crop, raw = mask[box.slices], raw[box.slices]
-    known = np.isfinite(final)
-    if not known.any():
-        return np.zeros_like(crop), final
-    # each pixel's label is that of its nearest known pixel, and known pixels are labelled 1, 2, ... in raster order
-    _, labels = cv2.distanceTransformWithLabels((~known).view(np.uint8), cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL)
-    reference = final[known][labels - 1]
-    valid = crop & ~(np.abs(raw - reference) > tolerance * reference)
-    return valid, reference
-
-
-def _bootstrap_axis(
-    points: np.ndarray, direction: np.ndarray, resamples: int, rng: np.random.Generator, subset: int = 2000
-) -> tuple[float, float]:
-    """Spread (degrees) of the principal direction and standard deviation of the 1-99 % length over resamples.
-
-    Resampling ``m`` = at most ``subset`` points and scaling both spreads
-    by :math:`\\sqrt{m / n}` gives the spread of all ``n`` (both shrink as
-    :math:`1/\\sqrt{n}`) at a cost that does not grow with the branch.
-    """
-    n = points.shape[0]
-    if n > subset:
-        points = points[rng.choice(n, subset, replace=False)]
-    shrink = math.sqrt(points.shape[0] / n)
-    samples = points[rng.integers(0, points.shape[0], (resamples, points.shape[0]))]
-    centred = samples - samples.mean(axis=1, keepdims=True)
-    # each resample's principal direction: the top eigenvector of its scatter matrix (its first singular vector)
-    principal = np.linalg.eigh(np.einsum("rni,rnj->rij", centred, centred))[1][:, :, -1]
-    cosine = np.abs(principal @ direction) / np.linalg.norm(principal, axis=1)
-    angles = np.degrees(np.arccos(np.minimum(cosine, 1.0)))
-    low, high = np.percentile(centred @ direction, [1, 99], axis=1)
-    return shrink * float(np.sqrt(np.mean(np.square(angles)))), shrink * float(np.std(high - low))
-
-
 def measure_branch(
     config: BranchGeometryConfig, branch_id: int, points: np.ndarray, silhouette: np.ndarray | None, surface_z: np.ndarray | None, fx: float
 ) -> BranchRecord:
     """One branch's record."""
-    from stages.geometry import _geometry as geo
-
     record: dict[str, Any] = {"id": int(branch_id), "points": int(points.shape[0])}
     if points.shape[0] < config.min_points:
         return BranchRecord(**record, reason=f"{points.shape[0]} points, fewer than min_points = {config.min_points}")
@@ -114,7 +68,7 @@ def measure_branch(
     origin = geo.axis_behind_surface(points[near], centre, direction, record["diameter_mm"], config.segment_mm)
     t = (points[near] - centre) @ direction
     low, high = (float(v) for v in np.percentile(t, [1, 99]))
-    angle_se, length_se = _bootstrap_axis(points[near], direction, config.bootstrap, rng)
+    angle_se, length_se = geo.bootstrap_axis(points[near], direction, config.bootstrap, rng)
     radius_se = 0.5 * (record["diameter_uncertainty_mm"] or 0.0)
     record.update(
         length_mm=high - low,
@@ -175,6 +129,6 @@ def branch_geometry(
         box = width_masks.box(m) if m is not None else None
         if m is not None and box is not None:
             final = branch_depths.on_box(k, box)
-            silhouette, surface = _width_silhouette(width_masks.masks[m], box, final, depth.values, config.depth_tolerance)
+            silhouette, surface = geo.width_silhouette(width_masks.masks[m], box, final, depth.values, config.depth_tolerance)
         records.append(measure_branch(config, branch_id, points, silhouette, surface, stereo.calibration.fx))
     return BranchGeometry(tuple(records))

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from stages._validate import check_int, check_mask, check_real
+from stages._validate import check_image, check_int, check_mask, check_real
 from stages.masks._crops import FrameEdge, _paste, _squared_distance, mask_bbox
 
 __all__ = ["ColorModel", "color_validate", "core_region", "fit_color_model", "mahalanobis", "rgb_to_lab"]
@@ -46,16 +46,7 @@ def rgb_to_lab(image: np.ndarray) -> np.ndarray:
         :math:`[L, a, b]` with :math:`L \in [0, 100]` and :math:`a, b` in
         about :math:`[-128, 127]` (OpenCV's float conversion of RGB in [0, 1]).
     """
-    if (
-        not isinstance(image, np.ndarray)
-        or image.dtype != np.uint8
-        or image.ndim != 3
-        or image.shape[2] != 3
-    ):
-        raise ValueError(
-            "image must be an (H, W, 3) uint8 ndarray, got "
-            f"dtype={getattr(image, 'dtype', None)} shape={getattr(image, 'shape', None)}"
-        )
+    check_image(image)
     return cv2.cvtColor(image.astype(np.float32) * np.float32(1 / 255), cv2.COLOR_RGB2Lab)
 
 

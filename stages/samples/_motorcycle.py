@@ -17,7 +17,7 @@ import scipy.ndimage as ndi
 import skimage.data
 from skimage.morphology import disk
 
-from stages._validate import check_int
+from stages._validate import check_image, check_int
 from stages.io._mask_files import write_coco_rle
 
 __all__ = [
@@ -181,11 +181,7 @@ def derive_motorcycle_masks(
     """
     if gt_disparity.ndim != 2:
         raise ValueError(f"gt_disparity must be an (H, W) array, got shape {gt_disparity.shape}")
-    if image.shape != (*gt_disparity.shape, 3) or image.dtype != np.uint8:
-        raise ValueError(
-            f"image must be an (H, W, 3) uint8 array matching gt_disparity "
-            f"{gt_disparity.shape}, got {image.dtype} of shape {image.shape}"
-        )
+    check_image(image, shape=gt_disparity.shape)
     n_masks = check_int(n_masks, "n_masks", minimum=1)
     grow_px = check_int(grow_px, "grow_px", minimum=1)
     seed = check_int(seed, "seed", minimum=0)

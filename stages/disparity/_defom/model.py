@@ -46,6 +46,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from stages._validate import check_image
+
 from .corr import CorrelationVolume
 from .encoders import ContextEncoder, DefomEncoder, FeatureEncoder
 from .update import UpdateBlock
@@ -222,14 +224,6 @@ def build_defom(encoder: Encoder, device: str | torch.device = "cpu") -> DefomSt
     return model.eval()
 
 
-def _check_image(name: str, image: np.ndarray) -> None:
-    if not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
-        raise ValueError(
-            f"{name} must be a uint8 (H, W, 3) ndarray, got {type(image).__name__} "
-            f"dtype={getattr(image, 'dtype', None)} shape={getattr(image, 'shape', None)}"
-        )
-
-
 def _to_tensor(image: np.ndarray, device: torch.device) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)[None].to(device, torch.float32)
 
@@ -272,8 +266,8 @@ def defom_disparity(
         Disparity in pixels of the input resolution, ``left(x) = right(x - d)``;
         NaN where the prediction is ``<= 0`` or not finite.
     """
-    _check_image("left_uint8_hwc", left_uint8_hwc)
-    _check_image("right_uint8_hwc", right_uint8_hwc)
+    check_image(left_uint8_hwc, "left_uint8_hwc")
+    check_image(right_uint8_hwc, "right_uint8_hwc")
     if left_uint8_hwc.shape != right_uint8_hwc.shape:
         raise ValueError(
             f"right_uint8_hwc must have the shape of left_uint8_hwc {left_uint8_hwc.shape}, "
