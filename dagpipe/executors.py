@@ -32,7 +32,7 @@ from .dataset import Frame, aggregate_metrics
 from .errors import CorruptEntry, DagpipeError
 from .keys import stage_code
 from .runner import NodeReport, check_out_dir, compute_entry
-from .scheduler import Executor, FrameOutcome, FrameRun, InlineExecutor, Scheduler, Task, TaskResult
+from .scheduler import Executor, FrameOutcome, FrameRun, InlineExecutor, Scheduler, Task, TaskResult, frame_dir
 from .cache import Cache, open_cache
 
 __all__ = ["Task", "run_task", "run_frames", "FramesResult", "FrameOutcome", "PoolExecutor", "DaskExecutor"]
@@ -349,6 +349,8 @@ def run_frames(
     name = (frames[0].graph.name.removesuffix(f".{frames[0].name}") if frames[0].name else frames[0].graph.name) if frames else ""
     targets = list(targets) if targets else None
     runs = [FrameRun(f, cache, targets) for f in frames]  # every frame's files checked before anything runs
+    for run in runs:  # and where its outputs go: never into the cache, not through a link into it
+        check_out_dir(frame_dir(out, run.frame), cache)
     bar = Progress(len(frames), sum(len(r.order) for r in runs), progress)
     start = time.perf_counter()
 
@@ -369,11 +371,12 @@ def run_frames(
     chosen: Executor = InlineExecutor(cache) if executor == "local" else _LazyExecutor(start_executor)
     try:
         Scheduler(cache, chosen, retries=retries, out=out, on_node=node_done, on_frame=frame_done).run(runs)
+        dashboard = chosen.dashboard  # read while the client is open: a closed one no longer knows
     finally:
         chosen.close()
     outcomes = [r.outcome for r in runs]
     assert all(o is not None for o in outcomes), "the scheduler left a frame without an outcome"
-    return FramesResult(name, cast("list[FrameOutcome]", outcomes), executor, time.perf_counter() - start, out, chosen.dashboard)
+    return FramesResult(name, cast("list[FrameOutcome]", outcomes), executor, time.perf_counter() - start, out, dashboard)
 
 
 class _LazyExecutor(Executor):

@@ -318,11 +318,18 @@ class Execution:
         return info, report
 
     def commit(self) -> None:
-        """Keep this run's records of what ran (for ``plan``) and remembered digests."""
+        """Keep this run's records of what ran (for ``plan``) and remembered digests.
+
+        A node still ``running`` (the run was interrupted while it computed)
+        has no entry: it is not recorded, so the next run explains itself as
+        this one would have.
+        """
+        running = {k for k, r in self.reports.items() if r.status == "running"}
         for node_id, record in self.records.items():
-            self.cache.history.record_run(self.graph.name, node_id, record)
+            if node_id not in running:
+                self.cache.history.record_run(self.graph.name, node_id, record)
         self.records.clear()
-        statuses = {k: r.status for k, r in self.reports.items()}
+        statuses = {k: r.status for k, r in self.reports.items() if k not in running}
         if self.cache.history.last_statuses(self.graph.name) != statuses:
             self.cache.history.record_statuses(self.graph.name, statuses)
         self.cache.flush_memos()

@@ -162,7 +162,7 @@ class FrameRun:
         self.exception: DagpipeError | None = None  # what stopped it, for a caller that raises it
 
 
-def _frame_dir(out: Path | None, frame: Frame) -> Path | None:
+def frame_dir(out: Path | None, frame: Frame) -> Path | None:
     """A frame's outputs go to ``out/<frame>``; a graph run as its own single frame (name "") to ``out``."""
     if out is None:
         return None
@@ -211,8 +211,8 @@ class Scheduler:
                 self.pump()
         except BaseException:
             for frame in frames:
-                if frame.outcome is None:
-                    frame.execution.commit()  # an interrupted run keeps what it computed
+                if frame.outcome is None and frame.execution.reports:
+                    frame.execution.commit()  # an interrupted run keeps what its started frames computed
             raise
 
     def advance(self, frame: FrameRun) -> None:
@@ -233,10 +233,10 @@ class Scheduler:
                 start = time.perf_counter()
                 try:
                     parts = execution.key_for(node)
-                except InputError as exc:
+                    info, report = execution.note(node, parts)
+                except DagpipeError as exc:  # a file that cannot be hashed, a cache that cannot be read
                     self.fail(frame, node_id, exc)
                     return
-                info, report = execution.note(node, parts)
                 report.add("key", time.perf_counter() - start)
                 if info is not None:
                     report.seconds = time.perf_counter() - start
@@ -335,10 +335,14 @@ class Scheduler:
         frame.outcome = FrameOutcome(name, error=f"frame '{name}': {error}", exit_code=code, node=node_id, status=status)
         frame.exception = error if isinstance(error, DagpipeError) else None
         frame.pending.clear()
-        if isinstance(error, InputError):
-            execution.roll_back()  # a frame stopped by bad input leaves the cache as it was
-        else:
-            execution.commit()  # keep the records of what this frame did compute
+        execution.values.clear()  # a failed frame's values serve nothing: the other frames go on without them
+        try:
+            if isinstance(error, InputError):
+                execution.roll_back()  # a frame stopped by bad input leaves the cache as it was
+            else:
+                execution.commit()  # keep the records of what this frame did compute
+        except DagpipeError as exc:  # the failure reported is the frame's own, not this one
+            log.warning("frame '%s': its records could not be kept: %s", name, exc)
         self.on_frame(frame)
 
     def finish(self, frame: FrameRun) -> None:
@@ -346,9 +350,10 @@ class Scheduler:
         execution.reports = {n: execution.reports[n] for n in frame.order if n in execution.reports}
         name = frame.frame.name
         try:
-            result = finish(execution, frame.frame.graph, frame.exports, _frame_dir(self.out, frame.frame))
+            result = finish(execution, frame.frame.graph, frame.exports, frame_dir(self.out, frame.frame))
         except DagpipeError as exc:  # its outputs cannot be written: this frame fails, the others go on
-            frame.outcome = FrameOutcome(name, error=f"frame '{name}': {exc}", exit_code=exc.exit_code)
+            status: dict[str, str] = {n: r.status for n, r in execution.reports.items()}
+            frame.outcome = FrameOutcome(name, error=f"frame '{name}': {exc}", exit_code=exc.exit_code, status=status)
             frame.exception = exc
         else:
             frame.outcome = FrameOutcome(name, result=result)

@@ -95,3 +95,104 @@ def test_inline_runs_the_nodes_in_order(tmp_path):
     order = ["make", "left", "right", "both", "summary"]
     assert seen == [(n, s) for n in order for s in ("running", "ran")]
     assert list(frame.outcome.result.status) == order
+
+
+# --- what the review of the one loop found: frames fail alone, and an interrupt keeps the others' records
+
+from dagpipe import Config, stage  # noqa: E402
+from tests.toy_stages import Numbers  # noqa: E402
+
+
+class InterruptConfig(Config):
+    at_size: int = 0  # 0: never
+
+
+@stage("toy_interrupt", outputs={"numbers": Numbers})
+def toy_interrupt(config: InterruptConfig, numbers: Numbers) -> Numbers:
+    """Raise KeyboardInterrupt (a user's Ctrl-C) for inputs of one size."""
+    if numbers.values.size == config.at_size:
+        raise KeyboardInterrupt
+    return numbers
+
+
+DATASET = """
+name: ds
+nodes:
+  make: {stage: toy_make, config: {sizes: [8, 16, 24]}}
+  intr: {stage: toy_interrupt, inputs: {numbers: make}}
+  summary: {stage: toy_summary, inputs: {numbers: intr}}
+"""
+
+
+def _dataset(tmp_path, **overrides):
+    from dagpipe.dataset import expand_frames
+
+    return expand_frames(dagpipe.load_graph(write(tmp_path / "ds.yaml", DATASET), overrides))
+
+
+def test_an_interrupt_keeps_the_records_of_frames_it_never_reached(tmp_path):
+    import pytest
+
+    from dagpipe.executors import run_frames
+
+    cache = open_cache(tmp_path / "cache")
+    run_frames(_dataset(tmp_path), cache, progress=False)
+    before = cache.history.last_statuses("ds.n24")
+    with pytest.raises(KeyboardInterrupt):
+        run_frames(_dataset(tmp_path, **{"intr.at_size": 16, "make.seed": 1}), cache, progress=False)
+    assert cache.history.last_statuses("ds.n24") == before  # never started: as it was
+    interrupted = cache.history.last_statuses("ds.n16")
+    assert interrupted == {"make": "ran"}  # the node that was running is not recorded as if it had run
+    again = dagpipe.plan(_dataset(tmp_path, **{"make.seed": 1})[1].graph, cache=cache)
+    assert {r.id: r.reason for r in again}["intr"] != "its output is no longer in the cache"
+
+
+def test_a_frame_that_cannot_be_read_or_exported_fails_alone(tmp_path):
+    import shutil
+
+    from dagpipe.executors import run_frames
+
+    cache = open_cache(tmp_path / "cache")
+    first = run_frames(_dataset(tmp_path), cache, out_dir=tmp_path / "out", progress=False)
+    made = next(e for e in cache.store.entries() if e.provenance.get("node") == "make" and e.provenance["config"]["n"] == 8)
+    (made.path / "zarr.json").unlink()  # a corrupt entry, whose removal then fails: tmp/ is a file
+    shutil.rmtree(tmp_path / "cache" / "tmp", ignore_errors=True)
+    (tmp_path / "cache" / "tmp").write_text("")
+    (tmp_path / "out" / "n16" / "run.json").unlink()
+    (tmp_path / "out" / "n16" / "run.json").mkdir()  # frame n16's outputs cannot be written
+    result = run_frames(_dataset(tmp_path), cache, out_dir=tmp_path / "out", progress=False)
+    outcomes = {f.name: f for f in result.frames}
+    assert not outcomes["n8"].ok and "tmp" in outcomes["n8"].error
+    assert not outcomes["n16"].ok and outcomes["n16"].status == {"make": "cached", "intr": "cached", "summary": "cached"}
+    assert outcomes["n24"].ok and all(f.ok for f in first.frames)
+
+
+def test_every_frames_out_dir_is_checked_before_anything_runs(tmp_path):
+    import pytest
+
+    from dagpipe.errors import InputError
+    from dagpipe.executors import run_frames
+
+    cache = open_cache(tmp_path / "cache")
+    (tmp_path / "cache").mkdir()
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "n8").symlink_to(tmp_path / "cache")
+    with pytest.raises(InputError, match="inside the cache"):
+        run_frames(_dataset(tmp_path), cache, out_dir=tmp_path / "out", progress=False)
+    assert not list(cache.store.entries())
+
+
+def test_a_failed_frame_lets_go_of_its_values(tmp_path):
+    cache = open_cache(tmp_path / "cache")
+    graph = dagpipe.load_graph(write(tmp_path / "chain.yaml", CHAIN_FAILING))
+    frames = [FrameRun(Frame(name, graph), cache, None) for name in ("a", "b")]
+    Scheduler(cache, InlineExecutor(cache)).run(frames)
+    assert all(not f.outcome.ok for f in frames) and all(not f.execution.values for f in frames)
+
+
+CHAIN_FAILING = """
+name: failing
+nodes:
+  make: {stage: toy_make, config: {n: 100000}}
+  fail: {stage: toy_fail, inputs: {numbers: make}}
+"""
