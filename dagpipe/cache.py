@@ -17,7 +17,8 @@ from pathlib import Path
 from .codehash import CodeMemo
 from .hashing import FileDigests
 from .history import RunHistory
-from .store import LocalZarrStore, MemoryStore, Store
+from ._zarr_store import LocalZarrStore
+from .store import MemoryStore, Store
 
 __all__ = ["Cache", "open_cache"]
 

@@ -380,7 +380,7 @@ class TestSecurity:
         assert main(["validate", str(path)]) == 2
 
     def test_keys_must_be_hex_digests(self, tmp_path):
-        from dagpipe.store import LocalZarrStore
+        from dagpipe._zarr_store import LocalZarrStore
 
         with pytest.raises(ValueError):
             LocalZarrStore(tmp_path).lookup("../../../etc/passwd")

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from dagpipe.hashing import digest_json
-from dagpipe.store import CorruptEntry, LocalZarrStore, MemoryStore, Store
+from dagpipe._zarr_store import LocalZarrStore
+from dagpipe.store import CorruptEntry, MemoryStore, Store
 from dagpipe.testing import StoreConformance
 from tests.toy_stages import Numbers
 
@@ -91,7 +92,7 @@ class TestLocalZarrStore(StoreConformance):
         root = tmp_path / "cache"
         code = (
             "import numpy as np, sys\n"
-            "from dagpipe.store import LocalZarrStore\n"
+            "from dagpipe._zarr_store import LocalZarrStore\n"
             "from tests.toy_stages import Numbers\n"
             "s = LocalZarrStore(sys.argv[1])\n"
             "big = {f'o{i}': Numbers(np.random.default_rng(i).random(3_000_000).astype(np.float32)) for i in range(8)}\n"
