@@ -131,6 +131,7 @@ def _apply(raw: RawGraph, edits: Mapping[str, Any], registry: Mapping[str, Stage
         node = raw.nodes[node_id]
         replace_stage(raw, node_id, str(spec["stage"]), registry, source=where, base_dir=base_dir, config=spec.get("config") or {})
         node.inputs.update({str(k): v for k, v in (spec.get("inputs") or {}).items()})
+        node.file = where  # the node as it now stands (stage, config afresh) is the variant's: errors point there
         changes.append(f"{node_id} -> {node.stage}")
     for node_id in edits.get("drop") or []:
         problems += drop_node(raw, str(node_id), registry, file=where)

@@ -252,3 +252,12 @@ class TestFrontEnds:
             assert by_front["sam3"]["disparity_epe_px"] == by_front["sgbm"]["disparity_epe_px"]
             assert by_front["sam3"]["branches"] != by_front["sgbm"]["branches"]
         assert rows["v6+defom_sam3"]["ran"] > 0 and rows["v1+defom"]["cached"] > 0
+
+    def test_without_weights_the_first_defom_variant_names_itself(self, tmp_path, monkeypatch, capsys):
+        monkeypatch.delenv("DAGPIPE_DEFOM_CHECKPOINT", raising=False)
+        monkeypatch.delenv("DAGPIPE_SAM3_MODEL", raising=False)
+        code = main(["ablate", str(self.SPEC), "--set", "stereo.scale=0.1", "--skip", "figures", "--cache", str(tmp_path / "c"),
+                     "--out", str(tmp_path / "o"), "-q"])
+        err = capsys.readouterr().err
+        assert code == 2 and "ablation_front_ends.yaml: variant 'v1+defom', node 'disparity', field 'checkpoint'" in err, err
+        assert "DAGPIPE_DEFOM_CHECKPOINT" in err and "Traceback" not in err
