@@ -23,6 +23,7 @@ if TYPE_CHECKING:
     import networkx
 
 from .errors import GraphError, InputError, Problem, quote
+from .data import Data
 from .primitives import Config, Stage
 
 __all__ = ["Ref", "Node", "Graph", "RawNode", "RawGraph", "build_graph", "parse_ref", "did_you_mean"]
@@ -502,6 +503,13 @@ def build_graph(raw: RawGraph, registry: Mapping[str, Stage]) -> Graph:
     metrics = raw.metrics if raw.metrics is not None else ("metrics" if "metrics" in raw.nodes else None)
     if metrics is not None and metrics not in raw.nodes:
         problems.append(Problem(f"'metrics' names an unknown node{did_you_mean(metrics, raw.nodes)}", file=raw.file, node=metrics, field="metrics"))
+    elif metrics is not None and raw.metrics is not None and metrics in stages:
+        kinds = [p.type for p in stages[metrics].outputs.values()]
+        if len(kinds) != 1 or kinds[0].summary is Data.summary:
+            problems.append(Problem(
+                f"'metrics' names node '{metrics}', whose output has no summary (its type defines no summary()): "
+                "name the node whose output summarises a run", file=raw.file, node=metrics, field="metrics",
+            ))
 
     if problems:
         raise GraphError(problems)

@@ -191,6 +191,15 @@ def adaptive_bilateral(config: AdaptiveBilateralConfig, branch_depths: BranchDep
             )
         if not np.array_equal(entering.ids, branch_depths.ids):
             raise InputError("the 'entering' branches are not the branches filtered here (their ids differ)", field="sigma_d_from")
+        if not np.array_equal(entering.boxes, branch_depths.boxes) or any(
+            not np.array_equal(a, b) for a, b in zip(entering.masks, branch_depths.masks)
+        ):
+            # the same ids on other masks would give each branch the spread of other pixels
+            raise InputError(
+                "the 'entering' branches have other masks than the branches filtered here: wire the per-branch depth "
+                "these were denoised from (inputs: {entering: branch_depth})",
+                field="sigma_d_from",
+            )
         sigmas = {k: _bilateral.branch_sigma_d(z, m, alpha_d=config.alpha_d) for k, (z, m) in enumerate(zip(entering.depths, entering.masks)) if m.any()}
     return map_branches(
         branch_depths,

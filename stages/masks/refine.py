@@ -138,10 +138,25 @@ def color_validate(config: ColorValidateConfig, masks: MaskSet, stereo: StereoPa
                 "(inputs: {original: score_filter}) or set core_from: input",
                 field="core_from",
             )
+        if original.masks.shape[1:] != masks.masks.shape[1:]:
+            raise InputError(
+                f"the 'original' masks are {original.masks.shape[2]}x{original.masks.shape[1]} px but the masks validated are "
+                f"{masks.masks.shape[2]}x{masks.masks.shape[1]} px",
+                field="core_from",
+            )
         sources = {int(i): m for i, m in zip(original.ids, original.masks)}
         missing = sorted(set(masks.ids.tolist()) - set(sources))
         if missing:
             raise InputError(f"the 'original' masks have no mask with id {', '.join(map(str, missing))}: wire the masks these were refined from", field="core_from")
+        # refinement only removes pixels: a mask reaching outside its 'original' was not refined from it, and its
+        # colour model would come from another object
+        outside = [int(i) for i, m in zip(masks.ids, masks.masks) if (m & ~sources[int(i)]).any()]
+        if outside:
+            raise InputError(
+                f"mask {', '.join(map(str, outside))} has pixels outside the 'original' mask of its id: wire the masks "
+                "these were refined from (inputs: {original: score_filter}), or set core_from: input",
+                field="core_from",
+            )
     kwargs = dict(core_radius=config.core_radius, min_core_pixels=config.min_core_pixels, tau_m=config.tau_m, eps=config.eps, frame_edge=config.frame_edge)
     refined = np.zeros_like(masks.masks)
     for k, (branch_id, mask) in enumerate(zip(masks.ids, masks.masks)):

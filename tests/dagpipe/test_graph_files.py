@@ -265,3 +265,5 @@ class TestMetricsKey:
         found = problems(write(tmp_path / "g.yaml", self.GRAPH + "metrics: sumary\n"))
         assert any("'metrics' names an unknown node" in p and "did you mean 'summary'" in p for p in found), found
         assert any("must be the id" in p for p in problems(write(tmp_path / "h.yaml", self.GRAPH + "metrics: [summary]\n")))
+        # a node whose output has no summary would leave every table without metrics, in silence
+        assert any("has no summary" in p for p in problems(write(tmp_path / "m.yaml", self.GRAPH + "metrics: make\n")))

@@ -68,6 +68,11 @@ class TestColourCore:
                 np.testing.assert_array_equal(outs[core][k], validate(refined.masks[k], lab, core_radius=3, core_source=source)[0])
         # the eroded core has lost the shaded side, so the shaded pixels left in the mask are rejected
         assert outs["original"][0, 5:55, 12:14].all() and not outs["input"][0, 5:55, 12:14].any()
+        other = segmenter.replace(np.roll(segmenter.masks, 20, axis=2))  # same ids, other masks
+        with pytest.raises(InputError, match="outside the 'original' mask"):
+            color_validate(ColorValidateConfig(), refined, stereo, other)
+        with pytest.raises(InputError, match="px but the masks validated"):
+            color_validate(ColorValidateConfig(), refined, stereo, MaskSet(np.zeros((2, 30, 30), bool), np.ones(2, np.float32), np.array([4, 9], np.int32)))
         with pytest.raises(InputError, match="no mask with id 9"):
             color_validate(ColorValidateConfig(), refined, stereo, MaskSet(segmenter.masks[:1], np.ones(1, np.float32), np.array([4], np.int32)))
 
@@ -167,6 +172,11 @@ class TestSigmaD:
         other = type(entering)(np.array([3, 8], np.int32), entering.boxes, entering.masks, entering.depths, entering.shape)
         with pytest.raises(InputError, match="ids differ"):
             adaptive_bilateral(AdaptiveBilateralConfig(), smoothed, other)
+        fewer = [m.copy() for m in entering.masks]
+        fewer[0][0, 0] = False  # the same ids and boxes, one pixel less: other masks
+        shifted = type(entering)(entering.ids, entering.boxes, tuple(fewer), entering.depths, entering.shape)
+        with pytest.raises(InputError, match="other masks"):
+            adaptive_bilateral(AdaptiveBilateralConfig(), smoothed, shifted)
 
 
 class TestFrameEdge:
