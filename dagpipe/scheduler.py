@@ -204,8 +204,7 @@ class Scheduler:
                 self.advance(frame)
             self.pump()
             while self.in_flight:
-                for handle, result in self.executor.wait(set(self.in_flight)):
-                    self.finished(self.in_flight.pop(handle), result)
+                self.collect()
                 while self.to_advance:
                     self.advance(next(iter(self.to_advance)))
                 self.pump()
@@ -253,10 +252,14 @@ class Scheduler:
                 self.waiters.setdefault(parts.key, []).append((frame, node_id))
                 if self.executor.synchronous:  # done now: the next node in order may need it
                     self.pump()
-                    for handle, result in self.executor.wait(set(self.in_flight)):
-                        self.finished(self.in_flight.pop(handle), result)
+                    self.collect()
         if frame.outcome is None and not frame.pending and frame.waiting == 0:
             self.finish(frame)
+
+    def collect(self) -> None:
+        """Take the results of the tasks that are done (waiting until one is)."""
+        for handle, result in self.executor.wait(set(self.in_flight)):
+            self.finished(self.in_flight.pop(handle), result)
 
     def pump(self) -> None:
         """Submit queued tasks; while a worker death is unexplained, one suspect at a time."""
