@@ -11,7 +11,9 @@ Side by side in one run, on this machine:
    loading each V6 stage's outputs (joblib: a cached function returning
    them, keyed by a small argument, so only its storage is timed).
 3. The incremental re-run after ``--set adaptive_bilateral.alpha_d=2.0``
-   (wall time of the process, figures included).
+   (wall time of the process, figures included), into the same out
+   directory as a user's re-run (outputs whose content did not change are
+   not exported again).
 4. The first run after install: the refinement stages with an empty numba
    cache against a warm one (``NUMBA_CACHE_DIR``).
 5. Frames: ``graphs/flight_demo.yaml`` with ``--frames`` frames, the local
@@ -140,7 +142,7 @@ def main() -> None:
         print("\n2. the cache against joblib.Memory, the same outputs")
         joblib_comparison(tmp / "cache")
         print("\n3. incremental re-run: --set adaptive_bilateral.alpha_d=2.0")
-        again, wall = dagpipe_run("graphs/v6.yaml", *scale, "--set", "adaptive_bilateral.alpha_d=2.0", cache=tmp / "cache", out=tmp / "out2")
+        again, wall = dagpipe_run("graphs/v6.yaml", *scale, "--set", "adaptive_bilateral.alpha_d=2.0", cache=tmp / "cache", out=tmp / "out")
         ran = [s["id"] for s in again["stages"] if s["status"] == "ran"]
         print(f"{wall:.2f} s wall, {len(ran)} stages ran ({', '.join(ran)})")
         if not args.skip_cold:

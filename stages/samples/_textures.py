@@ -10,8 +10,6 @@ References
 
 from __future__ import annotations
 
-import itertools
-
 import numpy as np
 
 from stages.samples._camera import _FULL_FOCAL_PX, _FULL_HEIGHT, _Camera
@@ -44,31 +42,17 @@ def _value_noise(
     coordinate must lie in ``[0, period]`` and its lattice index wraps, so a
     coordinate running once around a tube closes up.
     """
-    cells, weights = [], []
+    from stages._kernels import value_noise
+
+    shape = np.broadcast_shapes(*(np.shape(x) for x in coords), np.shape(seed))
+    points = np.empty((len(coords), int(np.prod(shape))), np.float64)
     for i, x in enumerate(coords):
-        floor = np.floor(x)
-        f = (x - floor).astype(np.float32)
-        w = f * f * (3.0 - 2.0 * f)
-        lo = floor.astype(np.int32)
-        hi = lo + 1
-        if period is not None and i == len(coords) - 1:
-            lo = np.where(lo >= period, lo - period, lo)
-            hi = np.where(hi >= period, hi - period, hi)
-        mult = np.uint32(_HASH_MULTIPLIERS[i])
-        cells.append((lo.view(np.uint32) * mult, hi.view(np.uint32) * mult))
-        weights.append((1.0 - w, w))
-    out = np.zeros(f.shape, np.float32)
-    for corner in itertools.product((0, 1), repeat=len(coords)):
-        h = seed
-        weight = None
-        for i, bit in enumerate(corner):
-            h = h ^ cells[i][bit]
-            weight = weights[i][bit] if weight is None else weight * weights[i][bit]
-        h = (h ^ (h >> np.uint32(16))) * np.uint32(0x7FEB352D)
-        h = (h ^ (h >> np.uint32(15))) * np.uint32(0x846CA68B)
-        h ^= h >> np.uint32(16)
-        out += weight * (h >> np.uint32(8)).astype(np.float32)
-    return out * np.float32(2.0**-24)
+        points[i] = np.broadcast_to(x, shape).reshape(-1)
+    wrap = np.zeros(points.shape[1], np.int32) if period is None else np.broadcast_to(period, shape).reshape(-1).astype(np.int32)
+    multipliers = np.array(_HASH_MULTIPLIERS[: len(coords)], np.uint32)
+    out = np.empty(points.shape[1], np.float32)
+    value_noise(points, multipliers, wrap, np.broadcast_to(seed, shape).reshape(-1).astype(np.uint32), out)
+    return out.reshape(shape) * np.float32(2.0**-24)
 
 
 def _albedo(look: np.ndarray, seed: np.ndarray, w: list[np.ndarray], *, bark: bool) -> np.ndarray:

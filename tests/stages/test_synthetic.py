@@ -282,3 +282,51 @@ class TestRenderForestScene:
         assert [b["thin"] for b in bare.branches] == [True, True]
         assert not np.any(bare.semantic == FOLIAGE) and not np.any(bare.semantic == FAR_TREE)
         assert -1 not in bare.sam_ids and (bare.sam_scores < 0.7).sum() == 1
+
+
+def _value_noise_reference(coords: list[np.ndarray], seed: np.ndarray, period: np.ndarray | None = None) -> np.ndarray:
+    """Lattice value noise in plain numpy: the definition the compiled kernel must reproduce bit for bit."""
+    import itertools
+
+    from stages.samples._textures import _HASH_MULTIPLIERS
+
+    cells, weights = [], []
+    for i, x in enumerate(coords):
+        floor = np.floor(x)
+        f = (x - floor).astype(np.float32)
+        w = f * f * (3.0 - 2.0 * f)
+        lo = floor.astype(np.int32)
+        hi = lo + 1
+        if period is not None and i == len(coords) - 1:
+            lo = np.where(lo >= period, lo - period, lo)
+            hi = np.where(hi >= period, hi - period, hi)
+        mult = np.uint32(_HASH_MULTIPLIERS[i])
+        cells.append((lo.view(np.uint32) * mult, hi.view(np.uint32) * mult))
+        weights.append((1.0 - w, w))
+    out = np.zeros(np.broadcast_shapes(*(np.shape(x) for x in coords), np.shape(seed)), np.float32)
+    for corner in itertools.product((0, 1), repeat=len(coords)):
+        h = seed
+        weight = None
+        for i, bit in enumerate(corner):
+            h = h ^ cells[i][bit]
+            weight = weights[i][bit] if weight is None else weight * weights[i][bit]
+        h = (h ^ (h >> np.uint32(16))) * np.uint32(0x7FEB352D)
+        h = (h ^ (h >> np.uint32(15))) * np.uint32(0x846CA68B)
+        h ^= h >> np.uint32(16)
+        out += weight * (h >> np.uint32(8)).astype(np.float32)
+    return out * np.float32(2.0**-24)
+
+
+@pytest.mark.parametrize("dims", [2, 3])
+def test_value_noise_kernel_equals_numpy_definition(dims: int) -> None:
+    from stages.samples._textures import _value_noise
+
+    rng = np.random.default_rng(dims)
+    # float32 and float64 axes, negative coordinates, and (2-D) a wrapped last axis as bark uses
+    coords = [(rng.normal(size=(40, 50)) * 30).astype(np.float32 if i % 2 else np.float64) for i in range(dims)]
+    seed = rng.integers(0, 2**32, size=(40, 50), dtype=np.uint32)
+    period = None
+    if dims == 2:
+        period = rng.integers(3, 12, size=(40, 50)).astype(np.int32)
+        coords[-1] = rng.random((40, 50)) * period
+    np.testing.assert_array_equal(_value_noise(coords, seed, period), _value_noise_reference(coords, seed, period))
