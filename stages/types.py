@@ -47,6 +47,7 @@ class Box:
 
 __all__ = [
     "Box",
+    "JsonRecord",
     "BranchRecord",
     "Calibration",
     "StereoPair",
@@ -308,8 +309,15 @@ class SceneTruth(GroundTruth):
     proposal_instance: np.ndarray  # (M,) int32
 
 
+class JsonRecord:
+    """A frozen dataclass whose JSON form is its fields, in the order they are declared."""
+
+    def as_json(self) -> dict[str, Any]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}  # type: ignore[arg-type]
+
+
 @dataclass(frozen=True, eq=False)
-class BranchRecord(Data):
+class BranchRecord(JsonRecord, Data):
     """One branch's pruning geometry (mm, left camera frame; see ``branch_geometry``).
 
     Each estimate comes with its ``*_uncertainty_*``; a field is None where
@@ -346,9 +354,6 @@ class BranchRecord(Data):
         "axis_direction", "axis_uncertainty_deg", "axis_endpoints_mm",
     )
     """The measurements, as ``metrics`` carries them into each branch's record."""
-
-    def as_json(self) -> dict[str, Any]:
-        return {f.name: getattr(self, f.name) for f in fields(self)}
 
 
 @dataclass(frozen=True, eq=False)

@@ -3,12 +3,27 @@ median, pieces, and the box-plot statistics of its Fig. 8."""
 
 from __future__ import annotations
 
-from typing import Any
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
-__all__ = ["branch_statistics", "depth_box"]
+from stages.types import JsonRecord
+
+__all__ = ["DepthStatistics", "branch_statistics", "depth_box"]
+
+
+@dataclass(frozen=True)
+class DepthStatistics(JsonRecord):
+    """A branch's valid depth as Table II reports it (mm; the depth figures None when no pixel is valid)."""
+
+    pixels: int
+    mask_pixels: int
+    components: int
+    sigma_z_mm: float | None
+    range_mm: float | None
+    median_z_mm: float | None
+    depth_box_mm: dict[str, float] | None
 
 
 def _components(mask: np.ndarray) -> int:
@@ -36,7 +51,7 @@ def depth_box(z: np.ndarray, whisker: float = 1.5) -> dict[str, float] | None:
     }
 
 
-def branch_statistics(depth: np.ndarray, mask: np.ndarray) -> dict[str, Any]:
+def branch_statistics(depth: np.ndarray, mask: np.ndarray) -> DepthStatistics:
     """Pixels, σ_Z (population standard deviation), range, median and box statistics of valid depth.
 
     ``depth_box_mm`` holds matplotlib's ``bxp`` statistics (q1, med, q3,
@@ -44,10 +59,5 @@ def branch_statistics(depth: np.ndarray, mask: np.ndarray) -> dict[str, Any]:
     report can draw the paper's box plots (Fig. 8) from the metrics alone.
     """
     z = depth[mask & np.isfinite(depth)].astype(np.float64)
-    stats: dict[str, Any] = {"pixels": int(z.size), "mask_pixels": int(mask.sum()), "components": _components(mask)}
-    if z.size:
-        stats.update(sigma_z_mm=float(z.std()), range_mm=float(z.max() - z.min()), median_z_mm=float(np.median(z)))
-    else:
-        stats.update(sigma_z_mm=None, range_mm=None, median_z_mm=None)
-    stats["depth_box_mm"] = depth_box(z)
-    return stats
+    spread = (float(z.std()), float(z.max() - z.min()), float(np.median(z))) if z.size else (None, None, None)
+    return DepthStatistics(int(z.size), int(mask.sum()), _components(mask), *spread, depth_box(z))

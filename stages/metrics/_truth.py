@@ -4,6 +4,7 @@ connectivity, and the errors of its pruning geometry."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass, replace
 from typing import Any
 
 import cv2
@@ -13,11 +14,57 @@ from stages.types import (
     Box,
     BranchRecord,
     GroundTruth,
+    JsonRecord,
     MaskSet,
     SceneTruth,
 )
 
-__all__ = ["disparity_errors", "fill_background", "geometry_errors", "skeleton_coverage", "true_instance", "truth_statistics"]
+__all__ = [
+    "GeometryErrors",
+    "TruthStatistics",
+    "disparity_errors",
+    "fill_background",
+    "geometry_errors",
+    "skeleton_coverage",
+    "true_instance",
+    "truth_statistics",
+]
+
+
+@dataclass(frozen=True)
+class TruthStatistics(JsonRecord):
+    """One branch against the ground truth (see :func:`truth_statistics`); None where it cannot be told."""
+
+    truth_id: Any
+    gt_pixels: int
+    gt_mae_mm: float | None
+    gt_rmse_mm: float | None
+    gt_median_error_mm: float | None
+    gt_rel_mae: float | None
+    gt_median_rel_error: float | None
+    contamination: float | None = None
+    recall: float | None = None
+    skeleton_coverage: float | None = None
+    connected: bool | None = None
+    thin: bool = False
+    gt_width_px: float | None = None
+
+
+@dataclass(frozen=True)
+class GeometryErrors(JsonRecord):
+    """Errors of one branch's geometry against the truth (see :func:`geometry_errors`), and the true values."""
+
+    gt_diameter_error_mm: float | None = None
+    gt_diameter_rel_error: float | None = None
+    gt_diameter_fit_error_mm: float | None = None
+    gt_diameter_width_error_mm: float | None = None
+    gt_distance_error_mm: float | None = None
+    gt_distance_rel_error: float | None = None
+    gt_axis_distance_error_mm: float | None = None
+    gt_axis_angle_deg: float | None = None
+    gt_diameter_mm: float | None = None
+    gt_distance_mm: float | None = None
+    gt_axis_distance_mm: float | None = None
 
 
 def _pieces(mask: np.ndarray, min_fraction: float = 0.01) -> int:
@@ -75,15 +122,18 @@ def true_instance(
 
 def _fill_rows(values: np.ndarray) -> np.ndarray:
     """Each run of NaN in a row: the smaller of its two neighbours, or the one it has at a row's end."""
-    valid = np.isfinite(values)
     height, width = values.shape
-    columns = np.arange(width)
-    before = np.maximum.accumulate(np.where(valid, columns, -1), axis=1)
-    after = np.minimum.accumulate(np.where(valid, columns, width)[:, ::-1], axis=1)[:, ::-1]
-    rows = np.arange(height)[:, None]
-    left = np.where(before >= 0, values[rows, np.clip(before, 0, width - 1)], np.nan)
-    right = np.where(after < width, values[rows, np.clip(after, 0, width - 1)], np.nan)
-    return np.where(valid, values, np.fmin(left, right))  # fmin ignores the side a row's end lacks
+    flat = values.reshape(-1)
+    valid = np.isfinite(flat)
+    size = flat.size
+    # one pass over the flattened frame: numpy accumulates along a row's axis element by element, ten times slower
+    position = np.arange(size, dtype=np.int32 if size < 2**31 - 1 else np.int64)
+    before = np.maximum.accumulate(np.where(valid, position, -1))
+    after = np.minimum.accumulate(np.where(valid, position, size)[::-1])[::-1]
+    row_start = position - position % width
+    left = np.where(before >= row_start, flat[np.maximum(before, 0)], np.nan)
+    right = np.where(after < row_start + width, flat[np.minimum(after, size - 1)], np.nan)
+    return np.where(valid, flat, np.fmin(left, right)).reshape(height, width)  # fmin ignores the side a row's end lacks
 
 
 def fill_background(disparity: np.ndarray) -> np.ndarray:
@@ -139,7 +189,7 @@ def disparity_errors(disparity: np.ndarray, truth: np.ndarray, where: np.ndarray
     }
 
 
-def truth_statistics(depth: np.ndarray, mask: np.ndarray, box: Box, truth: GroundTruth, instance: int) -> dict[str, Any]:
+def truth_statistics(depth: np.ndarray, mask: np.ndarray, box: Box, truth: GroundTruth, instance: int) -> TruthStatistics:
     """Errors of one branch against the ground truth.
 
     ``gt_mae_mm`` / ``gt_rmse_mm``: |Z - Z_true| over the branch's valid
@@ -155,29 +205,31 @@ def truth_statistics(depth: np.ndarray, mask: np.ndarray, box: Box, truth: Groun
     (8-connected, specks under 1% of the largest ignored) than the true
     mask has (one, unless an occluder cuts it). Without true instance
     masks (a depth truth only) these four are null; ``truth_id`` is the
-    id of the matched true instance (null: none).
+    id of the matched true instance (null: none). ``thin`` and
+    ``gt_width_px`` are the instance's, as the truth gives them.
     """
     y0, x0, y1, x1 = box.y0, box.x0, box.y1, box.x1
     true_depth = truth.depth_mm[box.slices]
     valid = mask & np.isfinite(depth) & np.isfinite(true_depth)
     error = (depth[valid] - true_depth[valid]).astype(np.float64)
     relative = error / true_depth[valid]
-    stats: dict[str, Any] = {
-        "truth_id": truth.branches[instance].get("id", instance) if instance >= 0 else None,
-        "gt_pixels": int(valid.sum()),
-        "gt_mae_mm": float(np.abs(error).mean()) if error.size else None,
-        "gt_rmse_mm": float(np.sqrt((error**2).mean())) if error.size else None,
-        "gt_median_error_mm": float(np.median(error)) if error.size else None,
-        "gt_rel_mae": float(np.abs(relative).mean()) if error.size else None,
-        "gt_median_rel_error": float(np.median(relative)) if error.size else None,
-    }
+    branch = truth.branches[instance] if instance >= 0 else {}
+    stats = TruthStatistics(
+        truth_id=branch.get("id", instance) if instance >= 0 else None,
+        gt_pixels=int(valid.sum()),
+        gt_mae_mm=float(np.abs(error).mean()) if error.size else None,
+        gt_rmse_mm=float(np.sqrt((error**2).mean())) if error.size else None,
+        gt_median_error_mm=float(np.median(error)) if error.size else None,
+        gt_rel_mae=float(np.abs(relative).mean()) if error.size else None,
+        gt_median_rel_error=float(np.median(relative)) if error.size else None,
+        thin=bool(branch.get("thin", False)),
+        gt_width_px=branch.get("width_px"),
+    )
     if not len(truth.instance_masks):
-        return {**stats, **dict.fromkeys(("contamination", "recall", "skeleton_coverage", "connected"))}
+        return stats
     true_mask = truth.instance_masks[instance] if instance >= 0 else np.zeros(truth.depth_mm.shape, bool)
     inside = true_mask[box.slices] & mask
     pixels = int(mask.sum())
-    stats["contamination"] = float(1.0 - inside.sum() / pixels) if pixels else None
-    stats["recall"] = float(inside.sum() / true_mask.sum()) if true_mask.any() else None
     coverage = None
     if true_mask.any():
         rows, cols = np.flatnonzero(true_mask.any(axis=1)), np.flatnonzero(true_mask.any(axis=0))
@@ -190,12 +242,16 @@ def truth_statistics(depth: np.ndarray, mask: np.ndarray, box: Box, truth: Groun
         connected = coverage is not None and coverage >= 0.8 and _pieces(placed) <= max(1, _pieces(true_crop))
     else:
         connected = False
-    stats["skeleton_coverage"] = coverage
-    stats["connected"] = bool(connected)
-    return stats
+    return replace(
+        stats,
+        contamination=float(1.0 - inside.sum() / pixels) if pixels else None,
+        recall=float(inside.sum() / true_mask.sum()) if true_mask.any() else None,
+        skeleton_coverage=coverage,
+        connected=bool(connected),
+    )
 
 
-def geometry_errors(record: BranchRecord | None, truth: GroundTruth, instance: int) -> dict[str, Any]:
+def geometry_errors(record: BranchRecord | None, truth: GroundTruth, instance: int) -> GeometryErrors:
     """Errors of one branch's geometry against the truth (:func:`stages.geometry._geometry.true_geometry`).
 
     ``gt_diameter_error_mm`` = |diameter - true|, likewise for the distance
@@ -208,31 +264,31 @@ def geometry_errors(record: BranchRecord | None, truth: GroundTruth, instance: i
     """
     from stages.geometry import _geometry as geo
 
-    keys = ("gt_diameter_error_mm", "gt_diameter_rel_error", "gt_diameter_fit_error_mm", "gt_diameter_width_error_mm",
-            "gt_distance_error_mm", "gt_distance_rel_error", "gt_axis_distance_error_mm", "gt_axis_angle_deg",
-            "gt_diameter_mm", "gt_distance_mm", "gt_axis_distance_mm")
-    errors: dict[str, Any] = dict.fromkeys(keys)
     branch = truth.branches[instance] if instance >= 0 else {}
     if record is None or "axis_points_mm" not in branch or truth.calibration is None:
-        return errors
+        return GeometryErrors()
     c = truth.calibration
     true = geo.true_geometry(branch["axis_points_mm"], branch["radii_mm"], truth.instance_masks[instance], truth.depth_mm, c.fx, c.fy, c.cx, c.cy)
     if true is None:
-        return errors
-    errors.update(gt_diameter_mm=true["diameter_mm"], gt_distance_mm=true["distance_mm"], gt_axis_distance_mm=true["axis_distance_mm"])
+        return GeometryErrors()
 
     def off(value: Any, reference: float) -> float | None:
         return None if value is None else abs(float(value) - reference)
 
-    errors["gt_diameter_error_mm"] = off(record.diameter_mm, true["diameter_mm"])
-    errors["gt_diameter_fit_error_mm"] = off(record.diameter_fit_mm, true["diameter_mm"])
-    errors["gt_diameter_width_error_mm"] = off(record.diameter_width_mm, true["diameter_mm"])
-    errors["gt_distance_error_mm"] = off(record.distance_mm, true["distance_mm"])
-    errors["gt_axis_distance_error_mm"] = off(record.axis_distance_mm, true["axis_distance_mm"])
-    if errors["gt_diameter_error_mm"] is not None:
-        errors["gt_diameter_rel_error"] = errors["gt_diameter_error_mm"] / true["diameter_mm"]
-    if errors["gt_distance_error_mm"] is not None:
-        errors["gt_distance_rel_error"] = errors["gt_distance_error_mm"] / true["distance_mm"]
-    if record.axis_direction is not None:
-        errors["gt_axis_angle_deg"] = geo.axis_angle_deg(np.asarray(record.axis_direction), true["axis_direction"])
-    return errors
+    diameter = off(record.diameter_mm, true["diameter_mm"])
+    distance = off(record.distance_mm, true["distance_mm"])
+    return GeometryErrors(
+        gt_diameter_error_mm=diameter,
+        gt_diameter_rel_error=None if diameter is None else diameter / true["diameter_mm"],
+        gt_diameter_fit_error_mm=off(record.diameter_fit_mm, true["diameter_mm"]),
+        gt_diameter_width_error_mm=off(record.diameter_width_mm, true["diameter_mm"]),
+        gt_distance_error_mm=distance,
+        gt_distance_rel_error=None if distance is None else distance / true["distance_mm"],
+        gt_axis_distance_error_mm=off(record.axis_distance_mm, true["axis_distance_mm"]),
+        gt_axis_angle_deg=(
+            None if record.axis_direction is None else geo.axis_angle_deg(np.asarray(record.axis_direction), true["axis_direction"])
+        ),
+        gt_diameter_mm=true["diameter_mm"],
+        gt_distance_mm=true["distance_mm"],
+        gt_axis_distance_mm=true["axis_distance_mm"],
+    )

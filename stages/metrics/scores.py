@@ -3,14 +3,17 @@
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from pydantic import Field
 
 from dagpipe import Config, stage
-from stages.metrics._statistics import branch_statistics
+from stages.metrics._statistics import DepthStatistics, branch_statistics
 from stages.metrics._truth import (
+    GeometryErrors,
+    TruthStatistics,
     disparity_errors,
     geometry_errors,
     true_instance,
@@ -26,7 +29,7 @@ from stages.types import (
     Metrics,
 )
 
-__all__ = ["MetricsConfig", "metrics"]
+__all__ = ["BranchMetrics", "MetricsConfig", "metrics"]
 
 
 log = logging.getLogger(__name__)
@@ -40,6 +43,38 @@ def _median(values: list[Any]) -> float | None:
 def _mean(values: list[Any]) -> float | None:
     kept = [v for v in values if v is not None]
     return float(np.mean(kept)) if kept else None
+
+
+def _averages(records: list[Any], *fields: str) -> dict[str, float | None]:
+    """``avg_<field>``: the mean of each field over the records that have a value for it."""
+    return {f"avg_{name}": _mean([getattr(r, name) for r in records]) for name in fields}
+
+
+@dataclass(frozen=True)
+class BranchMetrics:
+    """One branch's metrics: its depth statistics, and what the graph gives beside them.
+
+    ``geometry`` is the branch's record when the graph measures geometry (a
+    record without measurements, its reason "not measured", for a branch
+    the geometry stage did not see); ``truth`` and ``errors`` its scores
+    against a ground truth, of its depth and of its geometry.
+    """
+
+    id: int
+    depth: DepthStatistics
+    geometry: BranchRecord | None = None
+    truth: TruthStatistics | None = None
+    errors: GeometryErrors | None = None
+
+    def as_json(self) -> dict[str, Any]:
+        """The flat record of ``metrics.json``: id, statistics, measurements and their reason, truth, errors."""
+        record: dict[str, Any] = {"id": self.id, **self.depth.as_json()}
+        if self.geometry is not None:
+            record.update({f: getattr(self.geometry, f) for f in BranchRecord.MEASURES}, geometry_reason=self.geometry.reason)
+        for group in (self.truth, self.errors):
+            if group is not None:
+                record.update(group.as_json())
+        return record
 
 
 class MetricsConfig(Config):
@@ -92,61 +127,48 @@ def metrics(
     (thin true branches whose mask is connected). With ground truth and
     the ``disparity``, the whole map's disparity errors
     (:func:`disparity_errors`) as ``disparity_*``, and ``disparity_*_noc``
-    on the non-occluded pixels when the truth knows them.
+    on the non-occluded pixels when the truth knows them. Each branch's
+    record is a :class:`BranchMetrics`, written flat
+    (:meth:`BranchMetrics.as_json`).
     """
     branches = []
     for k, (depth, mask) in enumerate(zip(branch_depths.depths, branch_depths.masks)):
-        branch = {"id": int(branch_depths.ids[k]), **branch_statistics(depth, mask)}
-        record = geometry.record(branch["id"]) if geometry is not None else None
-        if geometry is not None:
-            branch.update({f: getattr(record, f) if record else None for f in BranchRecord.MEASURES})
-            branch["geometry_reason"] = record.reason if record else "not measured"
+        branch_id = int(branch_depths.ids[k])
+        record = geometry.record(branch_id) if geometry is not None else None
+        measured = None if geometry is None else record or BranchRecord(branch_id, 0, reason="not measured")
+        truth_stats = errors = None
         if truth is not None:
-            instance = true_instance(
-                truth, branch["id"], mask, branch_depths.box(k), segments=segments, min_share=config.min_truth_share
-            )
-            branch.update(truth_statistics(depth, mask, branch_depths.box(k), truth, instance))
-            branch["thin"] = bool(instance >= 0 and truth.branches[instance].get("thin", False))
-            branch["gt_width_px"] = truth.branches[instance].get("width_px") if instance >= 0 else None
-            if geometry is not None:
-                branch.update(geometry_errors(record, truth, instance))
-        branches.append(branch)
-    kept = [b for b in branches if b["pixels"] > 0]
-    if not kept:
+            instance = true_instance(truth, branch_id, mask, branch_depths.box(k), segments=segments, min_share=config.min_truth_share)
+            truth_stats = truth_statistics(depth, mask, branch_depths.box(k), truth, instance)
+            errors = geometry_errors(record, truth, instance) if geometry is not None else None
+        branches.append(BranchMetrics(branch_id, branch_statistics(depth, mask), measured, truth_stats, errors))
+    if not any(b.depth.pixels > 0 for b in branches):
         log.warning("no branch has valid depth: per-branch metrics are empty")
     values: dict[str, Any] = {
         "branches_in": len(branches),
-        "branches_kept": len(kept),
-        "total_pixels": int(sum(b["pixels"] for b in branches)),
-        "avg_sigma_z_mm": _mean([b["sigma_z_mm"] for b in branches]),
-        "avg_range_mm": _mean([b["range_mm"] for b in branches]),
+        "branches_kept": sum(b.depth.pixels > 0 for b in branches),
+        "total_pixels": int(sum(b.depth.pixels for b in branches)),
+        **_averages([b.depth for b in branches], "sigma_z_mm", "range_mm"),
     }
+    scored = [b.truth for b in branches if b.truth is not None]
     if truth is not None:
         values.update(
-            avg_gt_mae_mm=_mean([b["gt_mae_mm"] for b in branches]),
-            avg_gt_rmse_mm=_mean([b["gt_rmse_mm"] for b in branches]),
-            avg_gt_median_error_mm=_mean([b["gt_median_error_mm"] for b in branches]),
-            avg_gt_rel_mae=_mean([b["gt_rel_mae"] for b in branches]),
-            avg_gt_median_rel_error=_mean([b["gt_median_rel_error"] for b in branches]),
-            avg_contamination=_mean([b["contamination"] for b in branches]),
-            avg_recall=_mean([b["recall"] for b in branches]),
-            thin_branches=sum(1 for b in branches if b["thin"]),
-            thin_branches_connected=sum(1 for b in branches if b["thin"] and b["connected"]),
+            _averages(scored, "gt_mae_mm", "gt_rmse_mm", "gt_median_error_mm", "gt_rel_mae", "gt_median_rel_error", "contamination", "recall"),
+            thin_branches=sum(1 for t in scored if t.thin),
+            thin_branches_connected=sum(1 for t in scored if t.thin and t.connected),
         )
+    judged = [b.errors for b in branches if b.errors is not None]
     if truth is not None and geometry is not None:
-        wide = [b for b in branches if (b.get("gt_width_px") or 0) > config.min_width_px]
+        wide = [b.errors for b in branches if b.errors is not None and b.truth is not None and (b.truth.gt_width_px or 0) > config.min_width_px]
         values.update(
-            avg_gt_diameter_error_mm=_mean([b["gt_diameter_error_mm"] for b in branches]),
-            avg_gt_distance_error_mm=_mean([b["gt_distance_error_mm"] for b in branches]),
-            avg_gt_axis_distance_error_mm=_mean([b["gt_axis_distance_error_mm"] for b in branches]),
-            avg_gt_axis_angle_deg=_mean([b["gt_axis_angle_deg"] for b in branches]),
-            median_gt_diameter_rel_error=_median([b["gt_diameter_rel_error"] for b in wide]),
-            median_gt_distance_rel_error=_median([b["gt_distance_rel_error"] for b in wide]),
+            _averages(judged, "gt_diameter_error_mm", "gt_distance_error_mm", "gt_axis_distance_error_mm", "gt_axis_angle_deg"),
+            median_gt_diameter_rel_error=_median([e.gt_diameter_rel_error for e in wide]),
+            median_gt_distance_rel_error=_median([e.gt_distance_rel_error for e in wide]),
             median_gt_diameter_fit_rel_error=_median(
-                [b["gt_diameter_fit_error_mm"] / b["gt_diameter_mm"] for b in wide if b["gt_diameter_fit_error_mm"] is not None]
+                [e.gt_diameter_fit_error_mm / e.gt_diameter_mm for e in wide if e.gt_diameter_fit_error_mm is not None and e.gt_diameter_mm]
             ),
         )
     if truth is not None and disparity is not None and np.isfinite(truth.disparity).any():
         values.update(_disparity_metrics(disparity, truth))
-    values["branches"] = branches
+    values["branches"] = [b.as_json() for b in branches]
     return Metrics(values)

@@ -108,19 +108,19 @@ class TestTruthErrors:
                               distance_mm=true_distance + 5.0, axis_direction=[math.cos(tilt), math.sin(tilt), 0.0])
         errors = geometry_errors(record, truth, 0)
         # visible axis: X in [-100, 100] mm (u in [0, 200) px), where the radius runs 11.33 -> 8.67, median 10
-        assert errors["gt_diameter_mm"] == pytest.approx(20.0, abs=0.05)
-        assert errors["gt_diameter_error_mm"] == pytest.approx(2.0, abs=0.05)
-        assert errors["gt_diameter_rel_error"] == pytest.approx(0.1, abs=0.003)
-        assert errors["gt_diameter_fit_error_mm"] == pytest.approx(2.0, abs=0.05)
-        assert errors["gt_distance_mm"] == pytest.approx(true_distance)
-        assert errors["gt_distance_error_mm"] == pytest.approx(5.0)
-        assert errors["gt_axis_angle_deg"] == pytest.approx(10.0, abs=1e-6)
+        assert errors.gt_diameter_mm == pytest.approx(20.0, abs=0.05)
+        assert errors.gt_diameter_error_mm == pytest.approx(2.0, abs=0.05)
+        assert errors.gt_diameter_rel_error == pytest.approx(0.1, abs=0.003)
+        assert errors.gt_diameter_fit_error_mm == pytest.approx(2.0, abs=0.05)
+        assert errors.gt_distance_mm == pytest.approx(true_distance)
+        assert errors.gt_distance_error_mm == pytest.approx(5.0)
+        assert errors.gt_axis_angle_deg == pytest.approx(10.0, abs=1e-6)
         # the nearest visible axis point is (0, 0, 1000): a record without an axis distance has no error for it
-        assert errors["gt_axis_distance_mm"] == pytest.approx(1000.0, abs=0.5) and errors["gt_axis_distance_error_mm"] is None
+        assert errors.gt_axis_distance_mm == pytest.approx(1000.0, abs=0.5) and errors.gt_axis_distance_error_mm is None
         # without branch geometry in the truth (Middlebury), every error is null
         bare = GroundTruth(depth, depth, mask[None], [{"id": 0, "thin": False}], calibration=calib)
-        assert set(geometry_errors(record, bare, 0).values()) == {None}
-        assert set(geometry_errors(None, truth, 0).values()) == {None}  # a branch not measured
+        assert set(geometry_errors(record, bare, 0).as_json().values()) == {None}
+        assert set(geometry_errors(None, truth, 0).as_json().values()) == {None}  # a branch not measured
 
 
 class TestBranchRecord:

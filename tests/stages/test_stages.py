@@ -76,6 +76,22 @@ class TestMetrics:
         assert values["branches"] == [] and values["avg_sigma_z_mm"] is None and values["total_pixels"] == 0
 
 
+    def test_record_groups_appear_with_their_inputs(self):
+        from stages.types import BranchGeometry, BranchRecord
+
+        depth = np.full((10, 10), 1000.0, np.float32)
+        masks = np.zeros((2, 10, 10), bool)
+        masks[0, 0:3, 0:3] = masks[1, 6:9, 6:9] = True
+        bd = branch_crops(depth, MaskSet(masks, np.ones(2, np.float32), np.arange(2, dtype=np.int32)))
+        statistics = ["id", "pixels", "mask_pixels", "components", "sigma_z_mm", "range_mm", "median_z_mm", "depth_box_mm"]
+        assert [list(b) for b in metrics(MetricsConfig(), bd).values["branches"]] == [statistics] * 2
+        # with geometry: the measurements and their reason follow; a branch the geometry did not see is "not measured"
+        geometry = BranchGeometry((BranchRecord(0, 9, distance_mm=1000.0),))
+        measured, unseen = metrics(MetricsConfig(), bd, geometry=geometry).values["branches"]
+        assert list(measured) == statistics + list(BranchRecord.MEASURES) + ["geometry_reason"]
+        assert measured["distance_mm"] == 1000.0 and measured["geometry_reason"] is None
+        assert unseen["geometry_reason"] == "not measured" and unseen["distance_mm"] is None
+
 class TestScoreFilter:
     def test_strictly_above_threshold_and_ids_kept(self):
         masks = MaskSet(np.ones((3, 2, 2), bool), np.array([0.7, 0.71, 0.2], np.float32), np.array([0, 1, 2], np.int32))
