@@ -249,17 +249,20 @@ def expand(
 
 @dataclass
 class AblationResult:
-    """What :func:`run_ablation` did: one row per variant (``name``, ``changes``, ``metrics``, ``ran``,
-    ``cached``, ``seconds``, ``dir``)."""
+    """What :func:`run_ablation` did: one row per variant (``name``, ``changes`` (the spec's edits),
+    ``what_changed`` (the graph's differences from the first variant, :mod:`dagpipe.diff`), ``metrics``,
+    ``ran``, ``cached``, ``seconds``, ``dir``)."""
 
     rows: list[dict[str, Any]]
 
     def flat(self) -> list[dict[str, Any]]:
-        """One table row per variant: its changes in words, its scalar metrics, what ran."""
+        """One table row per variant: what changed against the first (as ``dagpipe diff`` says it), its
+        scalar metrics, what ran."""
         from .tables import scalars
 
         return [
-            {"name": r["name"], "changes": "; ".join(r["changes"]) or "-", **scalars(r["metrics"]), "ran": r["ran"], "cached": r["cached"], "seconds": r["seconds"]}
+            {"name": r["name"], "changes": r.get("what_changed") or "; ".join(r["changes"]) or "-", **scalars(r["metrics"]),
+             "ran": r["ran"], "cached": r["cached"], "seconds": r["seconds"]}
             for r in self.rows
         ]
 
@@ -302,19 +305,23 @@ def run_ablation(variants: list[Variant], store: Any, out: Path, *, on_variant: 
     """
     import time
 
+    from .diff import diff, side_of_graph
     from .runner import check_files, run
     from .store import safe_component
 
     for variant in variants:
         check_files(variant.graph)
     rows = []
+    first = side_of_graph(variants[0].graph, variants[0].name) if variants else None
     for variant in variants:
         start = time.perf_counter()
         directory = safe_component(variant.name)
         result = run(variant.graph, cache=store, reporter=None, out_dir=out / directory)
         ran = sum(1 for s in result.status.values() if s == "ran")
+        assert first is not None
+        what = "the first variant" if variant is variants[0] else diff(first, side_of_graph(variant.graph, variant.name)).summary()
         rows.append({
-            "name": variant.name, "changes": list(variant.changes), "metrics": result.metrics, "ran": ran,
+            "name": variant.name, "changes": list(variant.changes), "what_changed": what, "metrics": result.metrics, "ran": ran,
             "cached": len(result.status) - ran, "seconds": round(time.perf_counter() - start, 3), "dir": directory,
         })
         if on_variant is not None:

@@ -186,6 +186,20 @@ def cmd_ablate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_diff(args: argparse.Namespace) -> int:
+    from .diff import diff, load_side
+
+    overrides = _overrides(args)
+    result = diff(load_side(args.a, args.cache, overrides), load_side(args.b, args.cache, overrides))
+    if args.markdown:
+        _write_output(Path(args.markdown), result.markdown() + "\n", "--markdown")
+    if args.json:
+        _emit_json(result.as_json())
+    else:
+        print(result.text())
+    return 0
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     from .report import write_report
 
@@ -512,6 +526,18 @@ def _parser() -> argparse.ArgumentParser:
     overrides(p, " in the base and every included graph, before the variants' own edits")
     p.add_argument("--out", metavar="DIR", help="where ablation.csv/.md/.json and each variant's outputs (DIR/<variant>/) go (default: out/<spec name>)")
     p.set_defaults(func=cmd_ablate)
+
+    p = sub.add_parser(
+        "diff", help="What differs between two runs: stages added, dropped or replaced, rewired inputs, config fields, metrics that moved.",
+    )
+    for name in ("a", "b"):
+        p.add_argument(name, metavar=name.upper(), help="a graph file, a run's out directory, or SPEC.yaml@VARIANT (@base: the spec's base)")
+    overrides(p, " on both sides (graph files and variants)")
+    p.add_argument("--cache", metavar="DIR", help="where a graph's metrics are looked up (nothing runs; default: $DAGPIPE_CACHE or ./cache)")
+    p.add_argument("--markdown", metavar="FILE", help="also write the difference as Markdown")
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS)
+    p.set_defaults(func=cmd_diff)
 
     p = sub.add_parser("report", help="Assemble the figures and tables of runs into one self-contained HTML page.")
     p.add_argument("out_dir", metavar="OUT_DIR", help="a run's out directory, or a directory of them (an ablation's out dir)")

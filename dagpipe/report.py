@@ -1,30 +1,43 @@
-"""One self-contained HTML page from the outputs of runs.
+"""An HTML report of runs, read as a scientist reads it: what differs between the runs, and what it did.
 
 ``dagpipe report OUT_DIR`` reads what runs wrote: OUT_DIR is one run's out
 directory (it holds ``run.json``) or a directory of them (an ablation's out
-directory, or ``out/`` after several ``dagpipe run``). The page holds, with
-every image embedded so it reads offline:
+directory, or ``out/`` after several ``dagpipe run``). The page
+(``report.html``), with every image embedded so it reads offline, holds:
 
-- the Markdown tables found in OUT_DIR (``ablation.md``, a comparison table);
-- a table of the runs: stages ran and cached, and every scalar metric;
-- bar charts of the scalar metrics across runs (also written beside the
-  page as ``report_metrics.png``);
-- box plots across runs of every per-item box statistic in the metrics: a
-  list of records (``metrics["branches"]``) whose records hold a mapping with
-  matplotlib's ``bxp`` keys (``q1, med, q3, whislo, whishi``), one panel per
-  run and one box per record (labelled by its ``id``), also written as
-  ``report_<list>_<field>.png``;
+- a table of contents;
+- the runs: a sortable table (sticky header, scrolling inside the page)
+  with what changed against the first run (:mod:`dagpipe.diff`), stages ran
+  and cached, and every scalar metric; each run links to its figures;
+- what changed, run by run: the graph's differences and the metrics that
+  moved;
+- the Markdown tables found in OUT_DIR (``ablation.md`` is left out when
+  ``ablation.json`` is there: the runs table holds the same rows);
+- one chart per scalar metric that differs between runs (a bar per run,
+  the unit on the axis, a line at the first run's value); metrics equal in
+  every run are listed once;
+- box plots of every per-item box statistic in the metrics (a list of
+  records, ``metrics["branches"]``, whose records hold a mapping with
+  matplotlib's ``bxp`` keys ``q1, med, q3, whislo, whishi``): a panel per
+  run on one shared axis;
 - the figures each run exported (outputs of type :class:`~dagpipe.data.Figures`),
-  one section per figure, the runs side by side, then their interactive
-  plotly views (plotly.js is embedded once, so the page works offline).
+  one section per figure, the runs side by side at the size they were
+  drawn; a figure identical to an earlier run's is shown once ("same as").
 
-Runs appear in the order of ``ablation.json`` when OUT_DIR has one, else in
-natural order of their directory names (v1, v2, ..., v10).
+The charts are also written beside the page as PNGs. Interactive views
+(plotly) go to a second page, ``report_3d.html``, with plotly.js embedded
+once, so the main page stays small.
+
+Units are read from a metric's name: ``_mm``, ``_px``, ``_deg``, ``_s``,
+``_m`` suffixes; otherwise integers are counts and values within [0, 1]
+fractions. Runs appear in the order of ``ablation.json`` when OUT_DIR has
+one, else in natural order of their directory names (v1, v2, ..., v10).
 """
 
 from __future__ import annotations
 
 import base64
+import hashlib
 import html
 import json
 import math
@@ -43,6 +56,8 @@ from .tables import format_cell
 __all__ = ["RunOutputs", "find_runs", "write_report"]
 
 BOX_KEYS = frozenset({"q1", "med", "q3", "whislo", "whishi"})
+
+_UNITS = {"_mm": "mm", "_px": "px", "_deg": "degrees", "_s": "s", "_m": "m"}
 
 
 @dataclass
@@ -111,32 +126,34 @@ def find_runs(root: str | os.PathLike[str]) -> list[RunOutputs]:
     return [_read_run(dirs[d], d) for d in order]
 
 
-def _grid(count: int, columns: int, size: tuple[float, float], **kwargs: Any):
+def unit_of(name: str, values: Sequence[float]) -> str:
+    """A metric's unit from its name's suffix; else ``count`` for integers, ``fraction`` within [0, 1]."""
+    for suffix, unit in _UNITS.items():
+        if name.endswith(suffix):
+            return unit
+    if values and all(isinstance(v, int) for v in values):
+        return "count"
+    if values and all(0.0 <= v <= 1.0 for v in values):
+        return "fraction"
+    return ""
+
+
+def metric_chart(metric: str, names: Sequence[str], values: Sequence[float]) -> bytes:
+    """One metric across runs: a horizontal bar per run, the unit on the axis, a dashed line at the first run."""
     plt = pyplot()
-    columns = max(1, min(columns, count))
-    rows = -(-count // columns)
-    figure, axes = plt.subplots(rows, columns, figsize=(size[0] * columns, size[1] * rows), squeeze=False, **kwargs)
-    for extra in axes.flat[count:]:
-        extra.set_axis_off()
-    return figure, list(axes.flat)
-
-
-def metric_bars(runs: Sequence[RunOutputs], metrics: Sequence[str] | None = None) -> bytes | None:
-    """One bar chart per scalar metric, a bar per run (PNG), or None when no run has one."""
-    names = list(metrics) if metrics else list(dict.fromkeys(k for r in runs for k in r.scalars()))
-    names = [m for m in names if any(m in r.scalars() for r in runs)]
-    if not names:
-        return None
-    figure, panels = _grid(len(names), 3, (max(3.5, 0.55 * len(runs) + 1.5), 2.8))
-    labels = [r.name for r in runs]
-    for axes, metric in zip(panels, names):
-        values = [r.scalars().get(metric, math.nan) for r in runs]
-        bars = axes.bar(range(len(runs)), values, color="#4c9be8")
-        axes.bar_label(bars, labels=[f"{v:.4g}" if math.isfinite(v) else "" for v in values], fontsize=7)
-        axes.set_xticks(range(len(runs)), labels, rotation=45 if len(runs) > 4 else 0, ha="right" if len(runs) > 4 else "center", fontsize=8)
-        axes.set_title(metric, fontsize=10)
-        axes.tick_params(axis="y", labelsize=8)
-        axes.margins(y=0.15)
+    figure, axes = plt.subplots(figsize=(3.9, 0.75 + 0.24 * len(names)))
+    rows = range(len(names))
+    finite = [v if math.isfinite(v) else 0.0 for v in values]
+    axes.barh(rows, finite, color=["#1f5f9e"] + ["#8ab8e6"] * (len(names) - 1), height=0.7)
+    axes.axvline(finite[0], color="#333333", linestyle="--", linewidth=1)
+    for row, value in zip(rows, values):
+        axes.text(finite[row], row, f" {format_cell(value)}" if math.isfinite(value) else " -", va="center", fontsize=7)
+    axes.set_yticks(list(rows), list(names), fontsize=7)
+    axes.invert_yaxis()  # the first run on top, as in the table
+    axes.set_title(metric, fontsize=9)
+    axes.set_xlabel(unit_of(metric, [v for v in values if math.isfinite(v)]) or "value", fontsize=8)
+    axes.tick_params(axis="x", labelsize=7)
+    axes.margins(x=0.22)
     figure.tight_layout()
     return png_bytes(figure)
 
@@ -156,10 +173,33 @@ def box_fields(runs: Sequence[RunOutputs]) -> list[tuple[str, str]]:
     return list(found)
 
 
+def _singular(word: str) -> str:
+    if word.endswith("ies"):
+        return word[:-3] + "y"
+    if word.endswith(("ches", "shes", "sses", "xes")):
+        return word[:-2]
+    return word[:-1] if word.endswith("s") and not word.endswith("ss") else word
+
+
+def box_title(key: str, name: str) -> str:
+    """``depth_box_mm`` of ``branches`` reads "depth per branch (mm)"."""
+    unit = next((u for s, u in _UNITS.items() if name.endswith(s)), "")
+    quantity = name.removesuffix(next((s for s in _UNITS if name.endswith(s)), "")).replace("_box", "").replace("_", " ").strip()
+    return f"{quantity or name} per {_singular(key).replace('_', ' ')}" + (f" ({unit})" if unit else "")
+
+
 def box_plots(runs: Sequence[RunOutputs], key: str, name: str) -> bytes:
-    """Box plots of ``metrics[key][i][name]`` across runs: a panel per run, a box per record (PNG)."""
+    """Box plots of ``metrics[key][i][name]`` across runs: a panel per run, a box per record, one shared axis (PNG)."""
     widest = max(len(r.metrics.get(key) or []) for r in runs)
-    figure, panels = _grid(len(runs), 3, (max(3.0, 0.45 * widest + 1.2), 3.0), sharey=True)
+    panel = max(2.6, 0.4 * widest + 1.0)
+    columns = max(1, min(len(runs), int(12.5 // panel)))  # the figure stays within a 1400 px page
+    plt = pyplot()
+    rows = -(-len(runs) // columns)
+    figure, grid = plt.subplots(rows, columns, figsize=(panel * columns, 2.8 * rows + 0.5), squeeze=False, sharey=True)
+    panels = list(grid.flat)
+    for extra in panels[len(runs):]:
+        extra.set_axis_off()
+    unit = next((u for s, u in _UNITS.items() if name.endswith(s)), "")
     for axes, run in zip(panels, runs):
         stats = []
         for i, record in enumerate(run.metrics.get(key) or []):
@@ -171,18 +211,15 @@ def box_plots(runs: Sequence[RunOutputs], key: str, name: str) -> bytes:
                 stats.append({**{k: box[k] for k in BOX_KEYS}, "label": label})
         if stats:
             axes.bxp(stats, showfliers=False, patch_artist=True, boxprops={"facecolor": "#a8cbee"})
-        axes.set_title(run.name, fontsize=10)
-        axes.tick_params(labelsize=8)
-    panels[0].set_ylabel(name, fontsize=9)
-    figure.suptitle(f"{name}, one box per item of '{key}'", fontsize=11)
+        else:
+            axes.text(0.5, 0.5, "no values", ha="center", va="center", transform=axes.transAxes, fontsize=9)
+        axes.set_title(run.name, fontsize=9)
+        axes.tick_params(labelsize=7)
+    for row in range(rows):
+        panels[row * columns].set_ylabel(unit or name, fontsize=8)
+    figure.suptitle(box_title(key, name) + ", one shared axis", fontsize=10)
     figure.tight_layout()
     return png_bytes(figure)
-
-
-def _html_table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
-    head = "".join(f"<th>{html.escape(str(h))}</th>" for h in header)
-    body = "".join("<tr>" + "".join(f"<td>{html.escape(format_cell(v))}</td>" for v in row) + "</tr>" for row in rows)
-    return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
 
 
 def markdown_table(text: str) -> str | None:
@@ -196,7 +233,32 @@ def markdown_table(text: str) -> str | None:
     def cells(line: str) -> list[str]:
         return [c.strip() for c in line[1:-1].split("|")]
 
-    return _html_table(cells(lines[0]), [cells(line) for line in lines[2:]])
+    return _table(cells(lines[0]), [[(c, c) for c in cells(line)] for line in lines[2:]])
+
+
+def _header(text: str) -> str:
+    # long metric names may break after an underscore, so a column is no wider than its values
+    return html.escape(str(text)).replace("_", "_<wbr>")
+
+
+def _table(header: Sequence[str], rows: Sequence[Sequence[tuple[Any, ...]]]) -> str:
+    """A sortable table in a scrolling box; each cell is ``(value, html)`` or ``(value, html, class)``, the
+    value what it sorts by."""
+    head = "".join(f"<th scope=\"col\">{_header(h)}</th>" for h in header)
+    body = []
+    for row in rows:
+        cells = []
+        for value, content, *css in row:
+            number = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+            sort = f' data-value="{value!r}"' if number else ""
+            kind = f' class="{css[0]}"' if css else ""
+            cells.append(f"<td{sort}{kind}>{content}</td>")
+        body.append("<tr>" + "".join(cells) + "</tr>")
+    return f'<div class="scroll"><table class="sortable"><thead><tr>{head}</tr></thead><tbody>{"".join(body)}</tbody></table></div>'
+
+
+def _cell(value: Any) -> tuple[Any, str]:
+    return value, html.escape(format_cell(value))
 
 
 def _script_json(path: Path) -> str:
@@ -214,16 +276,123 @@ def _image(data: bytes, alt: str) -> str:
     return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{encoded}">'
 
 
+def anchor(*parts: str) -> str:
+    """An element id from names (letters, digits, '-' and '_' only), the same for the same names."""
+    return "-".join(re.sub(r"[^A-Za-z0-9_-]", "_", p) for p in parts)
+
+
 _STYLE = """
-body{font-family:system-ui,sans-serif;margin:2em;color:#222;max-width:1600px}
-h1{font-size:1.6em}h2{font-size:1.25em;border-bottom:1px solid #ddd;padding-bottom:.2em;margin-top:2em}
-table{border-collapse:collapse;font-size:.85em;margin:1em 0}
-th,td{border:1px solid #ccc;padding:.25em .6em;text-align:right}th{background:#f3f3f3}
-td:first-child,th:first-child{text-align:left}
+*{box-sizing:border-box}
+body{font-family:system-ui,sans-serif;margin:0 auto;padding:1.2em 2em;color:#222;max-width:1400px}
+h1{font-size:1.5em}h2{font-size:1.2em;border-bottom:1px solid #ddd;padding-bottom:.2em;margin-top:1.8em}
+h3{font-size:1em}
+nav.toc{background:#f7f7f7;border:1px solid #ddd;padding:.5em 1em;columns:3 14em;font-size:.9em}
+nav.toc a{display:block;padding:.1em 0}
+.scroll{overflow:auto;max-height:75vh;max-width:100%;border:1px solid #ccc;margin:.8em 0}
+table{border-collapse:separate;border-spacing:0;font-size:.8em}
+th,td{border-bottom:1px solid #ddd;border-right:1px solid #eee;padding:.25em .5em;text-align:right;white-space:nowrap}
+thead th{position:sticky;top:0;z-index:1;background:#eef2f6;cursor:pointer;white-space:normal;min-width:5em;max-width:9em;
+  vertical-align:bottom}
+thead th[aria-sort=ascending]::after{content:" \\25B2"}thead th[aria-sort=descending]::after{content:" \\25BC"}
+td:first-child,th:first-child{text-align:left;position:sticky;left:0;background:#fff}
+thead th:first-child{background:#eef2f6;z-index:2}
+td.changes{white-space:normal;text-align:left;min-width:16em;max-width:30em}
 img{max-width:100%;height:auto}
-.runs{display:grid;grid-template-columns:repeat(auto-fill,minmax(520px,1fr));gap:1em}
-figure{margin:0}figcaption{font-weight:600;margin:.3em 0}
+.runs,.charts{display:flex;flex-wrap:wrap;gap:1em;align-items:flex-start}
+figure{margin:0;max-width:100%}figcaption{font-weight:600;margin:.3em 0}
+.same{color:#555;font-style:italic;border:1px dashed #bbb;padding:.6em 1em}
+ul.changes{margin:.3em 0 1em}details{margin:.2em 0 1em}
 """
+
+_SORT_SCRIPT = """
+document.querySelectorAll('table.sortable').forEach(function(table){
+  var heads=table.tHead.rows[0].cells;
+  Array.prototype.forEach.call(heads,function(th,column){
+    th.addEventListener('click',function(){
+      var ascending=th.getAttribute('aria-sort')!=='ascending';
+      Array.prototype.forEach.call(heads,function(other){other.removeAttribute('aria-sort');});
+      th.setAttribute('aria-sort',ascending?'ascending':'descending');
+      var body=table.tBodies[0],rows=Array.prototype.slice.call(body.rows);
+      function key(row){var cell=row.cells[column];var v=cell.getAttribute('data-value');
+        if(v!==null)return parseFloat(v);var t=cell.textContent.trim();return t==='-'?null:t;}
+      rows.sort(function(a,b){var x=key(a),y=key(b);
+        if(x===null||y===null)return (x===null)-(y===null);
+        if(typeof x!==typeof y)return typeof x==='number'?-1:1;
+        return (x<y?-1:x>y?1:0)*(ascending?1:-1);});
+      rows.forEach(function(row){body.appendChild(row);});
+    });
+  });
+});
+"""
+
+
+def _changes(runs: Sequence[RunOutputs], root: Path) -> list[tuple[list[str], list[str], Any]]:
+    """Per run: what changed against the first run (every phrase, and the few a table cell shows), and
+    the diff (None for the first)."""
+    from .diff import diff, side_of_run
+
+    try:
+        spec_changes = {v.get("dir"): v.get("changes") or [] for v in read_json(root / "ablation.json")["variants"]}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        spec_changes = {}
+    base = side_of_run(runs[0].path, runs[0].summary)
+    first = ["the first run: the others are compared with it"]
+    found: list[tuple[list[str], list[str], Any]] = [(first, first, None)]
+    for run in runs[1:]:
+        result = diff(base, side_of_run(run.path, run.summary))
+        if result.configs_known:
+            phrases, brief = result.changes() or ["the same graph"], result.changes(wiring=False) or ["the same graph"]
+        else:
+            phrases = brief = list(spec_changes.get(run.path.name) or ["(no configs in run.json)"])
+        found.append((phrases, brief, result))
+    return found
+
+
+def _views_page(runs: Sequence[RunOutputs], output: Path, title: str) -> Path | None:
+    """``report_3d.html``: every distinct interactive view, plotly.js embedded once; None when no run has one."""
+    views = [(run, path) for run in runs for path in run.views]
+    if not views:
+        return None
+    import plotly.offline
+
+    parts = [f"<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\"><title>{html.escape(title)}: 3-D views</title>",
+             f"<style>{_STYLE}</style></head><body><h1>{html.escape(title)}: interactive 3-D views</h1>",
+             f"<script>{plotly.offline.get_plotlyjs()}</script>"]
+    seen: dict[str, str] = {}
+    by_view: dict[str, list[tuple[RunOutputs, Path]]] = {}
+    for run, path in views:
+        by_view.setdefault(path.name, []).append((run, path))
+    for name, shown in by_view.items():
+        parts.append(f"<h2>{html.escape(name.removesuffix('.plotly.json'))}</h2>")
+        for index, (run, path) in enumerate(shown):
+            text = _script_json(path)
+            digest = hashlib.sha256(text.encode()).hexdigest()
+            if digest in seen:
+                parts.append(f"<p class=\"same\">{html.escape(run.name)}: same as {html.escape(seen[digest])}</p>")
+                continue
+            seen[digest] = run.name
+            element = anchor("view", name, run.name)
+            parts.append(
+                f"<figure><figcaption>{html.escape(run.name)}</figcaption><div id=\"{element}\" class=\"view\"></div></figure>"
+                f"<script>(function(){{var f={text};"
+                f"Plotly.newPlot('{element}',f.data,f.layout,{{responsive:true}});}})();</script>"
+            )
+    parts.append("</body></html>\n")
+    page = output.parent / f"{output.stem}_3d.html"
+    return _write_page(page, "".join(parts))
+
+
+def _write_page(page: Path, text: str, charts: dict[str, bytes] | None = None) -> Path:
+    from .fileio import write_atomic, write_text
+
+    try:
+        page.parent.mkdir(parents=True, exist_ok=True)
+        for chart, data in (charts or {}).items():
+            write_atomic(page.parent / chart, data)
+        write_text(page, text)
+    except OSError as exc:
+        raise OutputError(f"cannot write the report: {exc.strerror or exc}", path=str(page)) from None
+    return page
 
 
 def write_report(
@@ -238,73 +407,100 @@ def write_report(
     runs = find_runs(root)
     output = Path(output) if output is not None else root / "report.html"
     title = title or f"dagpipe report: {root.resolve().name}"
-    parts = [f"<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\"><title>{html.escape(title)}</title>",
-             f"<style>{_STYLE}</style></head><body><h1>{html.escape(title)}</h1>"]
-
-    tables = []
-    for path in sorted(root.glob("*.md")):
-        # a file may hold several tables, blank lines between them
-        converted = [markdown_table(block) for block in re.split(r"\n\s*\n", path.read_text(errors="replace"))]
-        if any(converted):
-            tables.append(f"<h3>{html.escape(path.name)}</h3>" + "".join(c for c in converted if c))
-    if tables:
-        parts.append("<h2>Tables</h2>" + "".join(tables))
-
-    columns = list(dict.fromkeys(k for r in runs for k in r.scalars()))
-    rows = []
-    for run in runs:
-        stages = run.summary.get("stages") or []
-        ran = sum(1 for s in stages if s.get("status") == "ran")
-        seconds = sum(float(s.get("seconds") or 0) for s in stages)
-        rows.append([run.name, run.summary.get("graph", ""), ran, len(stages) - ran, round(seconds, 3), *(run.scalars().get(c) for c in columns)])
-    parts.append("<h2>Runs</h2>" + _html_table(["run", "graph", "ran", "cached", "seconds", *columns], rows))
-
-    charts: dict[str, bytes] = {}  # the figures across runs, also written beside the page as PNGs
-    bars = metric_bars(runs, metrics)
-    if bars is not None:
-        charts["report_metrics.png"] = bars
-        parts.append("<h2>Metrics across runs</h2>" + _image(bars, "metrics across runs"))
-    for key, name in box_fields(runs):
-        charts[f"report_{safe_component(key)}_{safe_component(name)}.png"] = box = box_plots(runs, key, name)
-        parts.append(f"<h2>{html.escape(name)} ({html.escape(key)})</h2>" + _image(box, f"{name} box plots"))
+    sections: list[tuple[str, str, str]] = []  # (id, heading, html)
+    changes = _changes(runs, root)
 
     by_name: dict[str, list[tuple[RunOutputs, Path]]] = {}
     for run in runs:
         for path in run.figures:
             by_name.setdefault(path.name, []).append((run, path))
-    for name, shown in by_name.items():
-        items = "".join(
-            f"<figure><figcaption>{html.escape(run.name)}</figcaption>{_image(path.read_bytes(), f'{run.name}: {name}')}</figure>"
-            for run, path in shown
-        )
-        parts.append(f"<h2>{html.escape(Path(name).stem)}</h2><div class=\"runs\">{items}</div>")
-    views = [(run, path) for run in runs for path in run.views]
-    if views:
-        import plotly.offline
+    first_figure = {run.name: anchor(run.name, Path(paths[0].name).stem) for run in runs if (paths := run.figures)}
 
-        # plotly.js inline, once: the page works offline
-        parts.append(f"<script>{plotly.offline.get_plotlyjs()}</script>")
-        by_view: dict[str, list[tuple[RunOutputs, Path]]] = {}
-        for run, path in views:
-            by_view.setdefault(path.name, []).append((run, path))
-        for name, shown in by_view.items():
-            parts.append(f"<h2>{html.escape(name.removesuffix('.plotly.json'))} (interactive)</h2>")
-            for index, (run, path) in enumerate(shown):
-                element = f"view-{len(parts)}-{index}"
-                parts.append(
-                    f"<figure><figcaption>{html.escape(run.name)}</figcaption><div id=\"{element}\" class=\"view\"></div></figure>"
-                    f"<script>(function(){{var f={_script_json(path)};"
-                    f"Plotly.newPlot('{element}',f.data,f.layout,{{responsive:true}});}})();</script>"
+    columns = list(dict.fromkeys(k for r in runs for k in r.scalars()))
+    rows = []
+    for run, (_, short, _) in zip(runs, changes):
+        stages = run.summary.get("stages") or []
+        ran = sum(1 for s in stages if s.get("status") == "ran")
+        seconds = round(sum(float(s.get("seconds") or 0) for s in stages), 3)
+        label = html.escape(run.name)
+        link = f'<a href="#{first_figure[run.name]}">{label}</a>' if run.name in first_figure else label
+        brief = "; ".join(short[:3]) + (f"; … {len(short) - 3} more" if len(short) > 3 else "")
+        what = f'<a href="#{anchor("changes", run.name)}">{html.escape(brief)}</a>'
+        rows.append([(run.name, link), (brief, what, "changes"), (run.summary.get("graph", ""), html.escape(str(run.summary.get("graph", "")))),
+                     (ran, str(ran)), (len(stages) - ran, str(len(stages) - ran)), _cell(seconds),
+                     *(_cell(run.scalars().get(c)) for c in columns)])
+    runs_table = _table(["run", "what changed", "graph", "ran", "cached", "seconds", *columns], rows)
+    sections.append(("runs", "Runs", f"<p>{len(runs)} run{'s' * (len(runs) != 1)}; click a column to sort, a run for its figures.</p>" + runs_table))
+
+    if len(runs) > 1:
+        items = []
+        for run, (phrases, _, result) in zip(runs, changes):
+            moved = ""
+            if result is not None and result.metrics:
+                lines = "".join(
+                    f"<li>{html.escape(m)}: {html.escape(format_cell(a))} → {html.escape(format_cell(b))}</li>" for m, a, b in result.metrics
                 )
-    parts.append("</body></html>\n")
+                moved = f"<details><summary>{len(result.metrics)} metrics moved, {result.unchanged_metrics} unchanged</summary><ul>{lines}</ul></details>"
+            listed = "".join(f"<li>{html.escape(p)}</li>" for p in phrases)
+            items.append(f"<h3 id=\"{anchor('changes', run.name)}\">{html.escape(run.name)}</h3><ul class=\"changes\">{listed}</ul>{moved}")
+        sections.append(("changes", f"What changed (against {runs[0].name})", "".join(items)))
 
-    from .fileio import write_atomic, write_text
+    skip_ablation_md = (root / "ablation.json").is_file()
+    for path in sorted(root.glob("*.md")):
+        if skip_ablation_md and path.name == "ablation.md":
+            continue
+        # a file may hold several tables, blank lines between them
+        converted = [markdown_table(block) for block in re.split(r"\n\s*\n", path.read_text(errors="replace"))]
+        if any(converted):
+            sections.append((anchor("table", path.stem), path.name, "".join(c for c in converted if c)))
 
-    try:
-        output.parent.mkdir(parents=True, exist_ok=True)
-        for chart, data in charts.items():
-            write_atomic(output.parent / chart, data)
-        write_text(output, "".join(parts))
-    except OSError as exc:
-        raise OutputError(f"cannot write the report: {exc.strerror or exc}", path=str(output)) from None
-    return output
+    charts: dict[str, bytes] = {}  # the figures across runs, also written beside the page as PNGs
+    names = [m for m in (list(metrics) if metrics else columns) if any(m in r.scalars() for r in runs)]
+    changing: list[tuple[str, list[float]]] = []
+    constant: list[tuple[str, list[float]]] = []
+    for metric in names:
+        values = [r.scalars().get(metric, math.nan) for r in runs]
+        finite = [v for v in values if math.isfinite(v)]
+        (changing if len(runs) > 1 and (len(finite) < len(values) or len(set(finite)) > 1) else constant).append((metric, values))
+    if names:
+        images = []
+        for metric, values in changing:
+            charts[f"report_metric_{safe_component(metric)}.png"] = chart = metric_chart(metric, [r.name for r in runs], values)
+            images.append(f"<figure id=\"{anchor('metric', metric)}\">{_image(chart, metric)}</figure>")
+        same = ", ".join(f"{html.escape(m)} = {html.escape(format_cell(v[0]))}" for m, v in constant)
+        text = f"<div class=\"charts\">{''.join(images)}</div>" if images else ""
+        if same:
+            text += f"<p>{'The same in every run' if len(runs) > 1 else 'Values'}: {same}.</p>"
+        sections.append(("metrics", "Metrics across runs", text))
+    for key, name in box_fields(runs):
+        charts[f"report_{safe_component(key)}_{safe_component(name)}.png"] = box = box_plots(runs, key, name)
+        sections.append((anchor("box", key, name), box_title(key, name), _image(box, box_title(key, name))))
+
+    for name, shown in by_name.items():
+        seen: dict[str, str] = {}
+        items = []
+        for run, path in shown:
+            data = path.read_bytes()
+            digest = hashlib.sha256(data).hexdigest()
+            element = anchor(run.name, Path(name).stem)
+            if digest in seen:
+                first = seen[digest]
+                items.append(f"<figure id=\"{element}\" class=\"same\"><figcaption>{html.escape(run.name)}</figcaption>"
+                             f"same as <a href=\"#{anchor(first, Path(name).stem)}\">{html.escape(first)}</a></figure>")
+                continue
+            seen[digest] = run.name
+            items.append(f"<figure id=\"{element}\"><figcaption>{html.escape(run.name)}</figcaption>{_image(data, f'{run.name}: {name}')}</figure>")
+        sections.append((anchor("figure", Path(name).stem), Path(name).stem, f"<div class=\"runs\">{''.join(items)}</div>"))
+
+    views = _views_page(runs, output, title)
+    if views is not None:
+        link = os.path.relpath(views, output.parent)
+        sections.append(("views", "Interactive 3-D views",
+                         f"<p>On their own page (plotly.js is 5 MB): <a href=\"{html.escape(link)}\">{html.escape(link)}</a>.</p>"))
+
+    toc = "".join(f"<a href=\"#{sid}\">{html.escape(heading)}</a>" for sid, heading, _ in sections)
+    parts = [f"<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\"><title>{html.escape(title)}</title>",
+             f"<style>{_STYLE}</style></head><body><h1>{html.escape(title)}</h1><nav class=\"toc\">{toc}</nav>"]
+    parts += [f"<section id=\"{sid}\"><h2>{html.escape(heading)}</h2>{body}</section>" for sid, heading, body in sections]
+    parts.append(f"<script>{_SORT_SCRIPT}</script></body></html>\n")
+    return _write_page(output, "".join(parts), charts)

@@ -149,9 +149,13 @@ class RunResult:
         return summary
 
     def as_json(self) -> dict[str, Any]:
+        from .diff import node_records
+
+        # each node's config and inputs beside its status: what `dagpipe diff` and the report compare
+        records = node_records(self.graph)
         return {
             "graph": self.graph.name,
-            "stages": [r.as_json() for r in self.reports.values()],
+            "stages": [{**r.as_json(), **records.get(r.id, {})} for r in self.reports.values()],
             "metrics": self.metrics,
             "out_dir": None if self.out_dir is None else str(self.out_dir),
         }

@@ -152,12 +152,12 @@ def toy_plot(config: PlotConfig, numbers: Numbers) -> Figures:
 
 @stage("toy_boxes", outputs={"summary": Summary})
 def toy_boxes(config: EmptyConfig, numbers: Numbers) -> Summary:
-    """Mean, and quartile statistics of each half of the numbers as records."""
+    """Mean, and quartile statistics of each half of the numbers as records ("parts")."""
     items = []
     for i, half in enumerate(np.array_split(numbers.values.astype(np.float64), 2)):
         q1, med, q3 = np.percentile(half, [25, 50, 75])
         items.append({"id": i, "box": {"q1": q1, "med": med, "q3": q3, "whislo": half.min(), "whishi": half.max(), "outliers": 0}})
-    return Summary({"mean": float(numbers.values.mean()), "halves": items})
+    return Summary({"mean": float(numbers.values.mean()), "parts": items})
 
 
 class DieIfConfig(Config):

@@ -71,23 +71,33 @@ def mask_overlay_figure(left: np.ndarray, masks: MaskSet, alpha: float, *, width
     return canvas.png()
 
 
-def depth_map_figure(depth: np.ndarray, *, width: int, title: str = "depth") -> bytes:
-    """The depth map in mm (2nd-98th percentile colour range, turbo), invalid pixels grey, with a colour bar."""
+def depth_map_figure(depth: np.ndarray, *, width: int, branches: BranchDepths | None = None, title: str = "depth") -> bytes:
+    """The depth map in mm (turbo), invalid pixels grey, with a labelled colour bar.
+
+    The colour range is the 2nd-98th percentile of the ``branches``' valid
+    depths (of every valid pixel without them, or when they have none),
+    widened by 5 %: sky and background far beyond the branches would
+    otherwise take the whole scale and paint every branch one colour.
+    Depths beyond the range take its end colours.
+    """
     from stages.io._images import resize_image
 
     finite = depth[np.isfinite(depth)]
-    low, high = (float(v) for v in np.percentile(finite, [2, 98])) if finite.size else (0.0, 1.0)
-    high = max(high, low + 1e-6)
-    shape = _shown_size(depth.shape, width - 90)
+    of_branches = np.concatenate(_valid_depths(branches)) if branches is not None and len(branches) else np.zeros(0)
+    reference = of_branches if of_branches.size else finite
+    low, high = (float(v) for v in np.percentile(reference, [2, 98])) if reference.size else (0.0, 1.0)
+    margin = 0.05 * max(high - low, 1.0)
+    low, high = low - margin, high + margin
+    shape = _shown_size(depth.shape, width - 110)
     shown = resize_image(depth, shape, labels=True)
     lut = cv2.applyColorMap(np.arange(256, dtype=np.uint8).reshape(-1, 1), cv2.COLORMAP_TURBO)[:, 0, ::-1].copy()  # BGR -> RGB
     level = np.clip((shown - low) / (high - low) * 255, 0, 255)
     image = lut[np.nan_to_num(level, nan=0).astype(np.uint8)]
     image[~np.isfinite(shown)] = 128
-    canvas = raster.Canvas(shape[1] + 90, shape[0] + _TITLE)
+    canvas = raster.Canvas(shape[1] + 110, shape[0] + _TITLE)
     canvas.paste(image, 0, _TITLE)
     # the colour bar: the LUT as a vertical strip, high values at the top
-    top, bottom, x = _TITLE + 10, _TITLE + shape[0] - 10, shape[1] + 10
+    top, bottom, x = _TITLE + 18, _TITLE + shape[0] - 10, shape[1] + 10
     strip = lut[np.linspace(255, 0, max(bottom - top, 1)).astype(int)]
     canvas.paste(np.repeat(strip[:, None, :], 16, axis=1), x, top)
     bar = raster.Axes(canvas, (x, top, x + 16, bottom), (0.0, 1.0), (low, high))
@@ -95,8 +105,9 @@ def depth_map_figure(depth: np.ndarray, *, width: int, title: str = "depth") -> 
         v = float(bar.py(value))
         canvas.line(x + 16, v, x + 20, v)
         canvas.text(raster.format_number(value), x + 22, v, scale=0.35, middle=True)
-    canvas.text("Z (mm)", x, top - 2, scale=0.35)
-    canvas.title(f"{title} ({finite.size / depth.size:.0%} valid)")
+    canvas.text("depth Z (mm)", x, top - 6, scale=0.35)
+    basis = "the branches' depths" if of_branches.size else "all depths"
+    canvas.title(f"{title} ({finite.size / max(depth.size, 1):.0%} valid; colours span {basis}, 2nd-98th percentile)")
     return canvas.png()
 
 
@@ -156,43 +167,6 @@ def depth_histograms_figure(before: BranchDepths, after: BranchDepths, bins: int
             legend.append((colour, f"{'' if same else 'after '}sd={z_after.std():.1f}"))
         axes.frame(title=f"branch {branch} (N={z_after.size})", x_label="Z (mm)")
         canvas.legend(legend, box[2] - 2, box[1] + 2)
-    return canvas.png()
-
-
-def depth_boxplot_figure(branches: BranchDepths, title: str = "") -> bytes:
-    """Per-branch depth box plots: quartiles, Tukey whiskers, outliers as dots (paper Fig. 8, one version)."""
-    from stages.metrics._statistics import depth_box
-
-    keep = [(k, z) for k, z in enumerate(_valid_depths(branches)) if z.size]
-    width = 110 + 70 * max(1, len(keep))
-    canvas = raster.Canvas(width, 380)
-    canvas.title(title or "per-branch depth")
-    if not keep:
-        canvas.text("no valid depth", width / 2, 200, align="centre")
-        return canvas.png()
-    low = min(float(z.min()) for _, z in keep)
-    high = max(float(z.max()) for _, z in keep)
-    margin = 0.05 * max(high - low, 1.0)
-    axes = raster.Axes(canvas, (70, 50, width - 20, 330), (0.0, float(len(keep))), (low - margin, high + margin))
-    colours = branch_colours(branches.ids)
-    rng = np.random.default_rng(0)
-    for slot, (k, z) in enumerate(keep):
-        stats = depth_box(z)
-        x0, x1 = float(axes.px(slot + 0.25)), float(axes.px(slot + 0.75))
-        middle = (x0 + x1) / 2
-        outside = z[(z < stats["whislo"]) | (z > stats["whishi"])]
-        if outside.size > 400:  # dots beyond this add nothing visible
-            outside = rng.choice(outside, 400, replace=False)
-        for value in outside:
-            cv2.circle(canvas.image, (int(round(middle)), int(round(float(axes.py(value))))), 1, raster.GREY, -1)
-        canvas.line(middle, float(axes.py(stats["whislo"])), middle, float(axes.py(stats["whishi"])))
-        for end in ("whislo", "whishi"):
-            y = float(axes.py(stats[end]))
-            canvas.line(middle - 8, y, middle + 8, y)
-        canvas.rect(x0, float(axes.py(stats["q3"])), x1, float(axes.py(stats["q1"])), raster.to_rgb(colours[k]))
-        canvas.rect(x0, float(axes.py(stats["q3"])), x1, float(axes.py(stats["q1"])), raster.BLACK, fill=False)
-        canvas.line(x0, float(axes.py(stats["med"])), x1, float(axes.py(stats["med"])), thickness=2)
-    axes.frame(x_label="branch", y_label="Z (mm)", x_ticks=[(slot + 0.5, str(int(branches.ids[k]))) for slot, (k, _) in enumerate(keep)])
     return canvas.png()
 
 
@@ -272,6 +246,40 @@ def _point_colours(clouds: PointClouds) -> np.ndarray:
     return branch_colours(clouds.ids)[slot]
 
 
+def _nice_length(target: float) -> float:
+    """The 1, 2 or 5 times a power of ten nearest below ``target`` (> 0)."""
+    power = 10.0 ** np.floor(np.log10(target))
+    return float(max(m * power for m in (1.0, 2.0, 5.0) if m * power <= target))
+
+
+def _view_guides(canvas: raster.Canvas, view: tuple[int, int, int, int], eye: np.ndarray, centre: np.ndarray,
+                 up: np.ndarray, fov_deg: float) -> None:
+    """A scale bar (true at the depth of the view's centre) and the camera's X, Y, Z axes as this view sees them."""
+    left, top, width, height = view
+    forward = (centre - eye) / np.linalg.norm(centre - eye)
+    right = np.cross(forward, up)
+    right /= np.linalg.norm(right)
+    upward = np.cross(right, forward)
+    focal = 0.5 * height / np.tan(np.radians(fov_deg) / 2)
+    mm_per_px = float(np.linalg.norm(centre - eye)) / focal
+    length = _nice_length(0.2 * width * mm_per_px)
+    x0, y = left + 12, top + height - 12
+    x1 = x0 + length / mm_per_px
+    canvas.line(x0, y, x1, y, thickness=2)
+    for x in (x0, x1):
+        canvas.line(x, y - 4, x, y + 4)
+    canvas.text(f"{raster.format_number(length)} mm", (x0 + x1) / 2, y - 7, scale=0.38, align="centre")
+    origin = np.array([left + width - 46.0, top + height - 44.0])
+    for axis, name in zip(np.eye(3), "XYZ"):
+        tip = origin + 28.0 * np.array([axis @ right, -(axis @ upward)])
+        if np.linalg.norm(tip - origin) < 4:  # along the line of sight: drawn as a cross in a circle
+            cv2.circle(canvas.image, (int(origin[0]), int(origin[1])), 4, raster.BLACK, 1, cv2.LINE_AA)
+            canvas.text(name, origin[0] + 6, origin[1] + 12, scale=0.35)
+            continue
+        canvas.line(*origin, *tip)
+        canvas.text(name, *(tip + 7 * (tip - origin) / np.linalg.norm(tip - origin)), scale=0.35, align="centre", middle=True)
+
+
 def cloud_views_figure(clouds: PointClouds, *, renderer: str, size: tuple[int, int], point_size: float,
                        oblique_deg: float, fov_deg: float = 40.0, title: str = "") -> bytes:
     """Per-branch point clouds coloured by branch, from the camera and from an oblique view (paper Fig. 6/7).
@@ -283,7 +291,9 @@ def cloud_views_figure(clouds: PointClouds, *, renderer: str, size: tuple[int, i
     about the vertical axis through the median point. ``renderer``
     ``points`` splats the points with a z-buffer here
     (:func:`stages.metrics._raster.render_points`); ``open3d`` renders them with
-    Open3D's offscreen Filament renderer.
+    Open3D's offscreen Filament renderer. Each view has a scale bar, true
+    at the depth of the median point, and the camera's X, Y, Z axes as the
+    view sees them.
     """
     points = clouds.points.astype(np.float64)
     colours = _point_colours(clouds)
@@ -308,9 +318,11 @@ def cloud_views_figure(clouds: PointClouds, *, renderer: str, size: tuple[int, i
             shown = np.random.default_rng(0).permutation(points.shape[0])[: width * height // 4]
             images = [raster.render_points(points[shown], colours[shown], eye=e, centre=centre, up=up, fov_deg=fov_deg, size=size,
                                            point_size=point_size) for e in eyes]
-        for k, image in enumerate(images):
-            canvas.paste(image[:height, :width], k * (width + 10), _TITLE + 22)
-            canvas.rect(k * (width + 10), _TITLE + 22, k * (width + 10) + width - 1, _TITLE + 21 + height, raster.GREY, fill=False)
+        for k, (image, eye) in enumerate(zip(images, eyes)):
+            left = k * (width + 10)
+            canvas.paste(image[:height, :width], left, _TITLE + 22)
+            canvas.rect(left, _TITLE + 22, left + width - 1, _TITLE + 21 + height, raster.GREY, fill=False)
+            _view_guides(canvas, (left, _TITLE + 22, width, height), eye, centre, up, fov_deg)
     for k, name in enumerate(names):
         canvas.text(name, k * (width + 10) + width / 2, _TITLE + 16, scale=0.42, align="centre")
     counts = {int(b): int(n) for b, n in zip(*np.unique(clouds.branch, return_counts=True))}

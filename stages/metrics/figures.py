@@ -43,11 +43,15 @@ def figures(
     geometry: BranchGeometry | None = None,
 ) -> Figures:
     """PNG figures of a run, as in [Lin26]_: ``masks`` (Fig. 4: masks over the left image),
-    ``depth`` (the depth map), ``histograms`` (Fig. 5: per-branch depth before
-    and after the depth stages), ``boxplot`` (Fig. 8 for one version) and
-    ``clouds`` (Fig. 6/7: per-branch point clouds coloured by branch, two
-    views), and the interactive view ``clouds_3d`` (plotly: the clouds and,
-    with ``geometry``, the fitted axes; rotate, zoom, toggle branches).
+    ``depth`` (the depth map, coloured over the range of the branches'
+    depths as they enter the depth stages, so variants of those stages
+    share one depth figure), ``histograms`` (Fig. 5: per-branch depth before and after the
+    depth stages) and ``clouds`` (Fig. 6/7: per-branch point clouds coloured
+    by branch, two views, with a scale bar and the camera axes), and the
+    interactive view ``clouds_3d`` (plotly: the clouds and, with
+    ``geometry``, the fitted axes; rotate, zoom, toggle branches). The box
+    plots of Fig. 8 are drawn by ``dagpipe report`` from the metrics'
+    ``depth_box_mm``, one panel per run on one shared depth axis.
 
     ``before`` is the per-branch depth the depth stages start from
     (``branch_depth``) and ``after`` the depth the run ends with; in a
@@ -59,9 +63,8 @@ def figures(
 
     drawn = {
         "masks": draw.mask_overlay_figure(stereo.left, masks, config.overlay_alpha, width=config.width),
-        "depth": draw.depth_map_figure(depth.values, width=config.width),
+        "depth": draw.depth_map_figure(depth.values, width=config.width, branches=before),
         "histograms": draw.depth_histograms_figure(before, after, config.bins),
-        "boxplot": draw.depth_boxplot_figure(after),
         "clouds": draw.cloud_views_figure(
             clouds,
             renderer=config.cloud_renderer,

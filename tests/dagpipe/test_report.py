@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import base64
+import re
 import subprocess
 import sys
 from html.parser import HTMLParser
@@ -36,7 +37,7 @@ sweeps:
 class Page(HTMLParser):
     """The parts of the page the tests look at; fails on unbalanced tags."""
 
-    VOID = {"meta", "img", "br", "hr", "link", "input"}
+    VOID = {"meta", "img", "br", "hr", "link", "input", "wbr"}
 
     def __init__(self) -> None:
         super().__init__()
@@ -96,22 +97,31 @@ class TestReport:
         assert main(["ablate", str(spec), "--cache", str(tmp_path / "cache"), "--out", str(out), "-q"]) == 0
         assert sorted(p.name for p in out.iterdir()) == ["ablation.csv", "ablation.json", "ablation.md", "base", "factor=2", "factor=5"]  # before the report
         assert (out / "factor=5" / "plot_hist.png").read_bytes()[:4] == b"\x89PNG"
+        # ablation.md says what changed as `dagpipe diff` says it
+        assert "| scale.factor: 3 -> 2 |" in (out / "ablation.md").read_text()
         assert main(["report", str(out)]) == 0
+        text = (out / "report.html").read_text()
         page = parse(out / "report.html")
-        # ablation.md, then the runs table
-        assert page.tables == 2 and page.headings[:3] == ["Tables", "ablation.md", "Runs"]
-        assert "Metrics across runs" in page.headings and "box (halves)" in page.headings and "plot_hist" in page.headings
+        # the runs table holds ablation.md's rows: one table, not two
+        assert page.tables == 1
+        assert page.headings[:2] == ["Runs", "What changed (against base)"]
+        assert "Metrics across runs" in page.headings and "plot_hist" in page.headings
+        assert "box per part" in page.headings  # the box statistic's title in words: field "box" of "parts"
+        # what changed, in the table and run by run: the config field with both values
+        assert text.count("scale.factor: 3 -&gt; 2") == 2 and text.count("scale.factor: 3 -&gt; 5") == 2
+        # every link of the table of contents lands on an element of the page
+        ids = set(re.findall(r'id="([^"]+)"', text))
+        assert all(target in ids for target in re.findall(r'href="#([^"]+)"', text))
         alts = [image["alt"] for image in page.images]
-        # runs in the spec's order, each run's figure once
-        assert alts[2:] == ["base: plot_hist.png", "factor=2: plot_hist.png", "factor=5: plot_hist.png"]
+        # one chart per metric that differs ('mean'), the box plots, then each run's figure in the spec's order
+        assert alts == ["mean", "box per part", "base: plot_hist.png", "factor=2: plot_hist.png", "factor=5: plot_hist.png"]
         for image in page.images:
             decode_png(image)
-        # the figures across runs are PNG files beside the page too
+        # the charts are PNG files beside the page too
         prefix = "data:image/png;base64,"
-        assert (out / "report_metrics.png").read_bytes() == base64.b64decode(page.images[0]["src"][len(prefix):])
-        assert (out / "report_halves_box.png").read_bytes()[:4] == b"\x89PNG"
+        assert (out / "report_metric_mean.png").read_bytes() == base64.b64decode(page.images[0]["src"][len(prefix):])
+        assert (out / "report_parts_box.png").read_bytes()[:4] == b"\x89PNG"
         # the embedded figure is the exported file
-        prefix = "data:image/png;base64,"
         assert base64.b64decode(page.images[-1]["src"][len(prefix):]) == (out / "factor=5" / "plot_hist.png").read_bytes()
 
     def test_single_run_and_custom_output(self, tmp_path):
@@ -121,16 +131,38 @@ class TestReport:
         target = tmp_path / "pages" / "one.html"
         assert main(["report", str(run_dir), "-o", str(target), "--metrics", "mean", "--title", "one run"]) == 0
         page = parse(target)
-        assert page.tables == 1 and len(page.images) == 3  # bars, boxes, the figure
-        assert "<title>one run</title>" in target.read_text()
+        # one run: its values listed, not charted; the box plots and the figure
+        assert page.tables == 1 and len(page.images) == 2
+        assert "<title>one run</title>" in target.read_text() and "Values: mean = " in target.read_text()
+
+    def test_identical_figures_are_shown_once(self, tmp_path):
+        graph = write(tmp_path / "plotted.yaml", GRAPH)
+        for name, factor in (("a", 3), ("b", 3), ("c", 4)):
+            assert main(["run", str(graph), "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "out" / name), "-q",
+                         "--set", f"scale.factor={factor}"]) == 0
+        assert main(["report", str(tmp_path / "out")]) == 0
+        text = (tmp_path / "out" / "report.html").read_text()
+        alts = [i["alt"] for i in parse(tmp_path / "out" / "report.html").images]
+        assert [a for a in alts if a.endswith("plot_hist.png")] == ["a: plot_hist.png", "c: plot_hist.png"]
+        assert 'id="b-plot_hist" class="same"' in text and 'same as <a href="#a-plot_hist">a</a>' in text
+        assert "the same graph" in text  # b against a
+
+    def test_units_and_titles_from_names(self):
+        from dagpipe.report import box_title, unit_of
+
+        assert unit_of("avg_range_mm", [1.5]) == "mm" and unit_of("width_px", [3.0]) == "px"
+        assert unit_of("thin_branches", [0, 2]) == "count" and unit_of("avg_recall", [0.5, 1.0]) == "fraction"
+        assert unit_of("score", [0.5, 3.0]) == ""
+        assert box_title("branches", "depth_box_mm") == "depth per branch (mm)"
 
     def test_runs_in_natural_order(self, tmp_path):
         graph = write(tmp_path / "plotted.yaml", GRAPH)
         for name in ("v10", "v2", "v1"):
             assert main(["run", str(graph), "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "out" / name), "-q"]) == 0
         assert main(["report", str(tmp_path / "out")]) == 0
-        alts = [i["alt"] for i in parse(tmp_path / "out" / "report.html").images]
-        assert [a.split(":")[0] for a in alts if a.endswith("plot_hist.png")] == ["v1", "v2", "v10"]
+        text = (tmp_path / "out" / "report.html").read_text()
+        order = [text.index(f'id="{name}-plot_hist"') for name in ("v1", "v2", "v10")]
+        assert order == sorted(order)
 
     @pytest.mark.parametrize("case", ["missing", "empty", "broken"])
     def test_bad_directory_is_one_clear_error(self, tmp_path, case):

@@ -59,7 +59,6 @@ class TestFigureFunctions:
         clouds = PointClouds(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8), np.zeros(0, np.int32), np.zeros(0, np.int32))
         for png in (
             _figures.depth_histograms_figure(empty, empty, bins=10),
-            _figures.depth_boxplot_figure(empty),
             _figures.cloud_views_figure(clouds, renderer="points", size=(64, 48), point_size=1, oblique_deg=30),
             _figures.cloud_views_figure(clouds, renderer="open3d", size=(64, 48), point_size=1, oblique_deg=30),
             _figures.depth_map_figure(np.full((8, 8), np.nan, np.float32), width=300),
@@ -94,7 +93,7 @@ class TestFiguresStage:
         graph = dagpipe.load_graph(ROOT / "graphs" / "v6.yaml", {**SMALL, "figures.cloud_renderer": renderer})
         result = dagpipe.run(graph, cache=tmp_path / "cache", targets=["figures"], out_dir=tmp_path / "out")
         figures = result.output("figures")
-        assert figures.names == ("masks", "depth", "histograms", "boxplot", "clouds")
+        assert figures.names == ("masks", "depth", "histograms", "clouds")
         for name in figures.names:
             image = decoded((tmp_path / "out" / f"figures_{name}.png").read_bytes())
             assert image.shape[0] > 100 and image.shape[1] > 200

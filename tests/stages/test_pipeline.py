@@ -94,17 +94,21 @@ class TestVersions:
         from tests.dagpipe.test_report import decode_png, parse
 
         results, out = runs
-        names = {"masks", "depth", "histograms", "boxplot", "clouds"}
+        names = {"masks", "depth", "histograms", "clouds"}
         for v in range(1, 7):
             assert set(results[v].output("figures").names) == names
             for name in names:
                 decode_png({"src": "data:image/png;base64," + __import__("base64").b64encode((out / f"v{v}" / f"figures_{name}.png").read_bytes()).decode()})
         page = parse(write_report(out))
         captions = [image["alt"] for image in page.images]
-        # bars, one box-plot figure, then each figure of each version
-        assert captions[:2] == ["metrics across runs", "depth_box_mm box plots"]
-        assert captions[2:8] == [f"v{v}: figures_masks.png" for v in range(1, 7)]
-        assert len(captions) == 2 + 6 * len(names)
+        # a chart per metric that differs, the box plots of Fig. 8 on one axis, then the figures: V4-V6 share
+        # V4's masks and so its depth map (coloured over the masks' depths), drawn once
+        charts = captions.index("depth per branch (mm)")
+        assert charts > 5 and "avg_sigma_z_mm" in captions[:charts]
+        figures = captions[charts + 1 :]
+        masks = [c for c in figures if c.endswith("figures_masks.png")]
+        assert masks == ["v1: figures_masks.png", "v2: figures_masks.png", "v3: figures_masks.png", "v4: figures_masks.png"]
+        assert [c for c in figures if c.endswith("figures_depth.png")] == [m.replace("masks", "depth") for m in masks]
         for image in page.images:
             decode_png(image)
 
