@@ -38,7 +38,7 @@ from .primitives import Stage
 
 __all__ = ["Variant", "expand", "load_spec", "run_ablation", "AblationResult"]
 
-SPEC_KEYS = ("name", "base", "include", "variants", "sweeps", "across", "description", "skip")
+SPEC_KEYS = ("name", "base", "include", "variants", "sweeps", "across", "description", "skip", "scenes", "statistics")
 VARIANT_KEYS = ("name", "drop", "set", "replace")
 
 
@@ -59,6 +59,7 @@ class Spec:
     sweeps: list[dict[str, list[Any]]] = field(default_factory=list)
     skip: list[str] = field(default_factory=list)
     across: list[dict[str, Any]] = field(default_factory=list)
+    statistics: Any = None  # a benchmark's StatisticsSpec (dagpipe.benchmark)
 
 
 def is_spec(path: str | os.PathLike[str]) -> bool:
@@ -83,6 +84,10 @@ def load_spec(path: str | os.PathLike[str]) -> Spec:
             return []
         return value
 
+    from .benchmark import parse_scenes, parse_statistics, scene_edits
+
+    scenes = parse_scenes(data.get("scenes"), file, problems)
+    statistics = parse_statistics(data.get("statistics"), file, problems)
     base = data.get("base")
     if not good_name(data.get("name", path.stem)):
         problems.append(Problem(f"a spec name is a word of at most 100 characters without '/' (it names the out directory), got {quote(data.get('name'))}", file=file, field="name"))
@@ -94,7 +99,8 @@ def load_spec(path: str | os.PathLike[str]) -> Spec:
         variants=listed("variants"),
         sweeps=listed("sweeps"),
         skip=[str(n) for n in listed("skip")],
-        across=listed("across"),
+        across=listed("across") + (scene_edits(scenes) if scenes is not None else []),
+        statistics=statistics,
     )
     for index, edit in enumerate(spec.across):
         if not isinstance(edit, Mapping) or not good_name(edit.get("name")):

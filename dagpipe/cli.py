@@ -179,8 +179,18 @@ def cmd_ablate(args: argparse.Namespace) -> int:
     result = run_ablation(variants, open_cache(args.cache), out, on_variant=progress)
     columns = args.columns.split(",") if args.columns else None
     result.write(out, columns)
+    statistics = None
+    if spec.statistics is not None:  # a benchmark: the paired statistics over its scenes
+        from .benchmark import benchmark_statistics
+
+        statistics = benchmark_statistics(result.rows, spec.statistics)
+        statistics.write(out)
     if args.json:
-        _emit_json(result.as_json())
+        _emit_json({**result.as_json(), **({"statistics": statistics.as_json()} if statistics else {})})
+    elif statistics is not None:
+        versions, pairs = statistics.tables()
+        print(versions + ("\n\n" + pairs if pairs else ""))
+        _err(f"the {len(result.rows)} runs: {out / 'ablation.md'}; the statistics: {out / 'statistics.md'}")
     else:
         print(result.table(columns)[0])
     return 0

@@ -119,8 +119,10 @@ def load_side(reference: str, cache: Any = None, overrides: Mapping[str, Any] | 
 def _moved(a: Any, b: Any) -> bool:
     if isinstance(a, bool) or isinstance(b, bool) or not isinstance(a, (int, float)) or not isinstance(b, (int, float)):
         return a != b
-    if math.isnan(a) and math.isnan(b):
-        return False
+    if math.isnan(a) or math.isnan(b):  # a number that became NaN moved; NaN on both sides did not
+        return math.isnan(a) != math.isnan(b)
+    if math.isinf(a) or math.isinf(b):
+        return a != b
     return abs(a - b) > _SAME * max(abs(a), abs(b), 1e-300)
 
 
@@ -177,7 +179,7 @@ class GraphDiff:
             width = max(len(m) for m, _, _ in self.metrics)
             lines.append(f"metrics that moved ({len(self.metrics)}; {self.unchanged_metrics} unchanged):")
             for name, a, b in self.metrics:
-                lines.append(f"  {name:<{width}}  {format_cell(a):>10} -> {format_cell(b):<10}{_change(a, b)}")
+                lines.append(f"  {name:<{width}}  {format_cell(a):>10} -> {format_cell(b):<10}{change_text(a, b)}")
         else:
             lines.append(f"metrics: none moved ({self.unchanged_metrics} compared)")
         return "\n".join(lines)
@@ -187,7 +189,7 @@ class GraphDiff:
         rows += [f"- {c}" for c in self.changes()] or ["- the same graph"]
         if not self.metrics_unknown and self.metrics:
             rows += ["", "| metric | " + self.a + " | " + self.b + " | change |", "|---|---:|---:|---:|"]
-            rows += [f"| {m} | {format_cell(a)} | {format_cell(b)} | {_change(a, b).strip()} |" for m, a, b in self.metrics]
+            rows += [f"| {m} | {format_cell(a)} | {format_cell(b)} | {change_text(a, b).strip()} |" for m, a, b in self.metrics]
         return "\n".join(rows)
 
     def as_json(self) -> dict[str, Any]:
@@ -212,12 +214,24 @@ def _value(value: Any) -> str:
     return format_cell(value) if isinstance(value, float) else str(value)
 
 
-def _change(a: Any, b: Any) -> str:
-    if isinstance(a, (int, float)) and isinstance(b, (int, float)) and not isinstance(a, bool) and not isinstance(b, bool):
-        delta = b - a
-        relative = f" ({100 * delta / abs(a):+.1f} %)" if a else ""
-        return f"  {'+' if delta >= 0 else ''}{format_cell(delta)}{relative}"
-    return ""
+def _finite_numbers(a: Any, b: Any) -> bool:
+    return all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in (a, b))
+
+
+def change_text(a: Any, b: Any) -> str:
+    """``  +0.5 (+2.0 %)``: the change from ``a`` to ``b``, when both are finite numbers."""
+    if not _finite_numbers(a, b):
+        return ""
+    delta = b - a
+    relative = f" ({100 * delta / abs(a):+.1f} %)" if a else ""
+    return f"  {'+' if delta >= 0 else ''}{format_cell(delta)}{relative}"
+
+
+def relative_change(a: Any, b: Any) -> float:
+    """|b - a| / |a| (infinite from zero, or when either is not a finite number): how far a metric moved."""
+    if not _finite_numbers(a, b):
+        return math.inf
+    return abs(b - a) / abs(a) if a else math.inf
 
 
 def diff(a: Side, b: Side) -> GraphDiff:

@@ -51,6 +51,7 @@ from ._plotting import png_bytes, pyplot
 from .errors import DagpipeError, OutputError
 from .fileio import read_json
 from .store import safe_component
+from .diff import change_text, relative_change
 from .tables import format_cell
 
 __all__ = ["RunOutputs", "find_runs", "write_report"]
@@ -75,11 +76,8 @@ class RunOutputs:
         return self.summary.get("metrics") or {}
 
     def scalars(self) -> dict[str, float]:
-        return {
-            k: v
-            for k, v in self.metrics.items()
-            if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-        }
+        """The numeric metrics (NaN and infinities kept: a metric that went NaN is shown so, not dropped)."""
+        return {k: v for k, v in self.metrics.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
 
 
 def _natural(text: str) -> list[Any]:
@@ -139,21 +137,64 @@ def unit_of(name: str, values: Sequence[float]) -> str:
 
 
 def metric_chart(metric: str, names: Sequence[str], values: Sequence[float]) -> bytes:
-    """One metric across runs: a horizontal bar per run, the unit on the axis, a dashed line at the first run."""
+    """One metric across runs: a dot per run on a line from the first run's value (dashed), the unit on the
+    axis. Dots, not bars: an ablation's effects are small against the values, and a bar axis would
+    have to start at zero; NaN is written where a run's value is not a number."""
+    from matplotlib.ticker import MaxNLocator
+
     plt = pyplot()
-    figure, axes = plt.subplots(figsize=(3.9, 0.75 + 0.24 * len(names)))
-    rows = range(len(names))
-    finite = [v if math.isfinite(v) else 0.0 for v in values]
-    axes.barh(rows, finite, color=["#1f5f9e"] + ["#8ab8e6"] * (len(names) - 1), height=0.7)
-    axes.axvline(finite[0], color="#333333", linestyle="--", linewidth=1)
+    figure, axes = plt.subplots(figsize=(4.2, 0.8 + 0.24 * len(names)))
+    rows = list(range(len(names)))
+    base = values[0] if values and math.isfinite(values[0]) else None
+    finite = [v for v in values if math.isfinite(v)]
+    low, high = (min(finite), max(finite)) if finite else (0.0, 1.0)
+    pad = 0.08 * (high - low) or 0.05 * max(abs(high), 1e-12)
+    if base is not None:
+        axes.axvline(base, color="#555555", linestyle="--", linewidth=0.8)
     for row, value in zip(rows, values):
-        axes.text(finite[row], row, f" {format_cell(value)}" if math.isfinite(value) else " -", va="center", fontsize=7)
-    axes.set_yticks(list(rows), list(names), fontsize=7)
-    axes.invert_yaxis()  # the first run on top, as in the table
+        if not math.isfinite(value):
+            axes.text(low, row, "NaN" if math.isnan(value) else format_cell(value), va="center", fontsize=7, color="#b00020")
+            continue
+        if base is not None:
+            axes.plot([base, value], [row, row], color="#8ab8e6", linewidth=2, solid_capstyle="butt")
+        axes.plot([value], [row], "o", color="#1f5f9e" if row == 0 else "#2b7bd0", markersize=4)
+        right = value >= (base if base is not None else low)
+        axes.annotate(format_cell(value), (value, row), xytext=(5 if right else -5, 0), textcoords="offset points",
+                      ha="left" if right else "right", va="center", fontsize=7)
+    axes.set_xlim(low - 3 * pad, high + 3 * pad)
+    axes.set_ylim(len(names) - 0.5, -0.5)  # the first run on top, as in the table
+    axes.set_yticks(rows, list(names), fontsize=7)
+    axes.xaxis.set_major_locator(MaxNLocator(4))
     axes.set_title(metric, fontsize=9)
-    axes.set_xlabel(unit_of(metric, [v for v in values if math.isfinite(v)]) or "value", fontsize=8)
+    axes.set_xlabel(unit_of(metric, finite) or "value", fontsize=8)
     axes.tick_params(axis="x", labelsize=7)
-    axes.margins(x=0.22)
+    axes.grid(axis="x", color="#eeeeee", linewidth=0.6)
+    figure.tight_layout()
+    return png_bytes(figure)
+
+
+def interval_chart(metric: str, rows: Sequence[dict[str, Any]]) -> bytes:
+    """A benchmark's metric per variant: the mean and its 95 % interval, one series per condition (all pooled in black)."""
+    plt = pyplot()
+    variants = list(dict.fromkeys(r["variant"] for r in rows))
+    conditions = list(dict.fromkeys(r["condition"] for r in rows))
+    conditions = ["all", *[c for c in conditions if c != "all"]]
+    figure, axes = plt.subplots(figsize=(max(3.9, 0.55 * len(variants) + 2.2), 2.9))
+    width = 0.7 / max(len(conditions), 1)
+    colours = plt.get_cmap("tab10")
+    for k, condition in enumerate(conditions):
+        mine = {r["variant"]: r for r in rows if r["condition"] == condition and math.isfinite(r["mean"])}
+        xs = [i - 0.35 + width * (k + 0.5) for i, v in enumerate(variants) if v in mine]
+        means = [mine[v]["mean"] for v in variants if v in mine]
+        errors = [[mine[v]["mean"] - mine[v]["low"] for v in variants if v in mine], [mine[v]["high"] - mine[v]["mean"] for v in variants if v in mine]]
+        colour = "black" if condition == "all" else colours(k % 10)
+        axes.errorbar(xs, means, yerr=errors, fmt="o", markersize=3, capsize=2, color=colour, label=condition, linewidth=1)
+    axes.set_xticks(range(len(variants)), variants, fontsize=7)
+    axes.set_title(f"{metric}: mean and 95 % interval", fontsize=9)
+    axes.set_ylabel(unit_of(metric.split("@")[0], [r["mean"] for r in rows if math.isfinite(r["mean"])]) or "value", fontsize=8)
+    axes.tick_params(axis="y", labelsize=7)
+    if len(conditions) > 1:
+        axes.legend(fontsize=6, ncol=2, frameon=False)
     figure.tight_layout()
     return png_bytes(figure)
 
@@ -217,7 +258,7 @@ def box_plots(runs: Sequence[RunOutputs], key: str, name: str) -> bytes:
         axes.tick_params(labelsize=7)
     for row in range(rows):
         panels[row * columns].set_ylabel(unit or name, fontsize=8)
-    figure.suptitle(box_title(key, name) + ", one shared axis", fontsize=10)
+    figure.suptitle(box_title(key, name), fontsize=10)
     figure.tight_layout()
     return png_bytes(figure)
 
@@ -231,9 +272,16 @@ def markdown_table(text: str) -> str | None:
         return None
 
     def cells(line: str) -> list[str]:
-        return [c.strip() for c in line[1:-1].split("|")]
+        # a pipe inside a cell is written \\| (tables.render does so)
+        return [c.strip().replace("\\|", "|") for c in re.split(r"(?<!\\)\|", line[1:-1])]
 
-    return _table(cells(lines[0]), [[(c, c) for c in cells(line)] for line in lines[2:]])
+    def value(text: str) -> Any:
+        try:
+            return float(text)
+        except ValueError:
+            return text
+
+    return _table(cells(lines[0]), [[(value(c), html.escape(c)) for c in cells(line)] for line in lines[2:]])
 
 
 def _header(text: str) -> str:
@@ -277,8 +325,13 @@ def _image(data: bytes, alt: str) -> str:
 
 
 def anchor(*parts: str) -> str:
-    """An element id from names (letters, digits, '-' and '_' only), the same for the same names."""
-    return "-".join(re.sub(r"[^A-Za-z0-9_-]", "_", p) for p in parts)
+    """An element id from names: letters and digits kept, ``_`` doubled, any other character ``_x<hex>_``,
+    the parts joined by ``-``; different names never give the same id."""
+
+    def encode(part: str) -> str:
+        return "".join(c if c.isascii() and c.isalnum() else "__" if c == "_" else f"_x{ord(c):x}_" for c in part)
+
+    return "-".join(encode(p) for p in parts)
 
 
 _STYLE = """
@@ -340,10 +393,12 @@ def _changes(runs: Sequence[RunOutputs], root: Path) -> list[tuple[list[str], li
     found: list[tuple[list[str], list[str], Any]] = [(first, first, None)]
     for run in runs[1:]:
         result = diff(base, side_of_run(run.path, run.summary))
-        if result.configs_known:
-            phrases, brief = result.changes() or ["the same graph"], result.changes(wiring=False) or ["the same graph"]
-        else:
-            phrases = brief = list(spec_changes.get(run.path.name) or ["(no configs in run.json)"])
+        phrases, brief = result.changes() or ["the same stages"], result.changes(wiring=False) or ["the same stages"]
+        if not result.configs_known:  # a run.json of an older dagpipe: stages only, and the spec's words if an ablation has them
+            note = ["(configs and inputs not recorded in an older run.json)", *spec_changes.get(run.path.name, [])]
+            phrases, brief = [*phrases, *note], [*brief, *note]
+        elif result.same_graph:
+            phrases = brief = ["the same graph"]
         found.append((phrases, brief, result))
     return found
 
@@ -395,6 +450,29 @@ def _write_page(page: Path, text: str, charts: dict[str, bytes] | None = None) -
     return page
 
 
+def _metric_sections(runs: Sequence[RunOutputs], columns: Sequence[str], metrics: Sequence[str] | None,
+                     charts: dict[str, bytes], sections: list[tuple[str, str, str]]) -> None:
+    """One chart per metric that differs between runs, and the metrics equal in every run listed once."""
+    names = [m for m in (list(metrics) if metrics else columns) if any(m in r.scalars() for r in runs)]
+    if not names:
+        return
+    changing: list[tuple[str, list[float]]] = []
+    constant: list[tuple[str, list[float]]] = []
+    for metric in names:
+        values = [r.scalars().get(metric, math.nan) for r in runs]
+        finite = [v for v in values if math.isfinite(v)]
+        (changing if len(runs) > 1 and (len(finite) < len(values) or len(set(finite)) > 1) else constant).append((metric, values))
+    images = []
+    for metric, values in changing:
+        charts[f"report_metric_{safe_component(metric)}.png"] = chart = metric_chart(metric, [r.name for r in runs], values)
+        images.append(f"<figure id=\"{anchor('metric', metric)}\">{_image(chart, metric)}</figure>")
+    same = ", ".join(f"{html.escape(m)} = {html.escape(format_cell(v[0]))}" for m, v in constant)
+    text = f"<div class=\"charts\">{''.join(images)}</div>" if images else ""
+    if same:
+        text += f"<p>{'The same in every run' if len(runs) > 1 else 'Values'}: {same}.</p>"
+    sections.append(("metrics", "Metrics across runs", text))
+
+
 def write_report(
     root: str | os.PathLike[str],
     output: str | os.PathLike[str] | None = None,
@@ -438,7 +516,8 @@ def write_report(
             moved = ""
             if result is not None and result.metrics:
                 lines = "".join(
-                    f"<li>{html.escape(m)}: {html.escape(format_cell(a))} → {html.escape(format_cell(b))}</li>" for m, a, b in result.metrics
+                    f"<li>{html.escape(m)}: {html.escape(format_cell(a))} → {html.escape(format_cell(b))}{html.escape(change_text(a, b))}</li>"
+                    for m, a, b in sorted(result.metrics, key=lambda r: -relative_change(r[1], r[2]))
                 )
                 moved = f"<details><summary>{len(result.metrics)} metrics moved, {result.unchanged_metrics} unchanged</summary><ul>{lines}</ul></details>"
             listed = "".join(f"<li>{html.escape(p)}</li>" for p in phrases)
@@ -447,7 +526,7 @@ def write_report(
 
     skip_ablation_md = (root / "ablation.json").is_file()
     for path in sorted(root.glob("*.md")):
-        if skip_ablation_md and path.name == "ablation.md":
+        if (skip_ablation_md and path.name == "ablation.md") or path.name == "statistics.md":
             continue
         # a file may hold several tables, blank lines between them
         converted = [markdown_table(block) for block in re.split(r"\n\s*\n", path.read_text(errors="replace"))]
@@ -455,26 +534,26 @@ def write_report(
             sections.append((anchor("table", path.stem), path.name, "".join(c for c in converted if c)))
 
     charts: dict[str, bytes] = {}  # the figures across runs, also written beside the page as PNGs
-    names = [m for m in (list(metrics) if metrics else columns) if any(m in r.scalars() for r in runs)]
-    changing: list[tuple[str, list[float]]] = []
-    constant: list[tuple[str, list[float]]] = []
-    for metric in names:
-        values = [r.scalars().get(metric, math.nan) for r in runs]
-        finite = [v for v in values if math.isfinite(v)]
-        (changing if len(runs) > 1 and (len(finite) < len(values) or len(set(finite)) > 1) else constant).append((metric, values))
-    if names:
+    try:
+        benchmark = read_json(root / "statistics.json")
+    except (OSError, ValueError):
+        benchmark = None
+    if isinstance(benchmark, dict) and benchmark.get("summary"):
+        # a benchmark's hundreds of runs are read through their statistics, not a bar or a box per run
         images = []
-        for metric, values in changing:
-            charts[f"report_metric_{safe_component(metric)}.png"] = chart = metric_chart(metric, [r.name for r in runs], values)
-            images.append(f"<figure id=\"{anchor('metric', metric)}\">{_image(chart, metric)}</figure>")
-        same = ", ".join(f"{html.escape(m)} = {html.escape(format_cell(v[0]))}" for m, v in constant)
-        text = f"<div class=\"charts\">{''.join(images)}</div>" if images else ""
-        if same:
-            text += f"<p>{'The same in every run' if len(runs) > 1 else 'Values'}: {same}.</p>"
-        sections.append(("metrics", "Metrics across runs", text))
-    for key, name in box_fields(runs):
-        charts[f"report_{safe_component(key)}_{safe_component(name)}.png"] = box = box_plots(runs, key, name)
-        sections.append((anchor("box", key, name), box_title(key, name), _image(box, box_title(key, name))))
+        for metric in benchmark.get("metrics") or []:
+            chart = interval_chart(metric, [r for r in benchmark["summary"] if r.get("metric") == metric])
+            charts[f"report_interval_{safe_component(metric)}.png"] = chart
+            images.append(f"<figure id=\"{anchor('interval', metric)}\">{_image(chart, f'{metric} intervals')}</figure>")
+        statistics_md = root / "statistics.md"
+        converted = [markdown_table(b) for b in re.split(r"\n\s*\n", statistics_md.read_text(errors="replace"))] if statistics_md.is_file() else []
+        sections.insert(1, ("statistics", "Benchmark: means and 95 % intervals over scenes",
+                            f"<div class=\"charts\">{''.join(images)}</div>" + "".join(c for c in converted if c)))
+    else:
+        _metric_sections(runs, columns, metrics, charts, sections)
+        for key, name in box_fields(runs):
+            charts[f"report_{safe_component(key)}_{safe_component(name)}.png"] = box = box_plots(runs, key, name)
+            sections.append((anchor("box", key, name), box_title(key, name), _image(box, box_title(key, name))))
 
     for name, shown in by_name.items():
         seen: dict[str, str] = {}

@@ -15,6 +15,8 @@ import math
 from pathlib import Path
 
 import numpy as np
+from typing import Literal
+
 from pydantic import Field
 
 from dagpipe import Config, stage
@@ -93,7 +95,18 @@ class SyntheticSceneConfig(Config):
     scale: float = Field(1.0, ge=0.05, le=1.0, description="image size and intrinsics x scale (1 = 1920x1080, fx 1120)")
     supersample: OddWindow = Field(3, le=7, description="odd sub-pixel rays per axis (anti-aliasing)")
     noise_sigma: float = Field(2.0, ge=0.0, le=50.0, description="sensor noise (8-bit levels)")
-    min_depth_mm: float = Field(_DEFAULT_MIN_DEPTH_MM, gt=0, description="the nearest depth the matcher searches for (mm)")
+    lighting: Literal["sun", "overcast", "low_sun", "backlit"] = Field(
+        "sun", description="sun behind the camera; overcast; a low sun from the side; the sun behind the branches (no cast shadows)"
+    )
+    distance_scale: float = Field(
+        1.0, ge=0.25, le=8.0, description="the scene moved away by this factor (1: branches at 1-2 m; 2: at 2-4 m), same images"
+    )
+    n_thick: int = Field(5, ge=0, le=12, description="thick target branches")
+    n_thin: int = Field(2, ge=0, le=12, description="thin target branches (under 30 px wide at full scale)")
+    n_foliage: int = Field(4, ge=0, le=40, description="needle clumps touching target branches")
+    min_depth_mm: float | None = Field(
+        None, gt=0, description="the nearest depth the matcher searches for (mm); default 800 mm x distance_scale"
+    )
     frames: int | None = Field(None, ge=1, le=100_000, description="this many frames, seeds seed, seed+1, ...")
 
     def dataset_frames(self) -> list[tuple[str, dict[str, object]]] | None:
@@ -111,6 +124,10 @@ def synthetic_scene(config: SyntheticSceneConfig) -> dict[str, object]:
     deterministic from ``seed``: tapered, curved, textured branches at 1-2 m
     (thick ones, thin ones under 30 px, crossings), needle clumps, distant
     trees, bright sky, anti-aliased silhouettes and sensor noise. The
+    conditions a benchmark varies are fields: ``lighting``,
+    ``distance_scale`` (the distance band), ``n_thick``/``n_thin`` (density
+    and thickness mix), ``n_foliage`` and ``noise_sigma``; each has its own
+    exact truth, and ``seed`` varies the layout within a condition. The
     ``truth`` holds depth, disparity, instance masks, branch geometry and
     the scene's SAM-like masks (for the ``scene_masks`` stage).
     """
@@ -118,10 +135,13 @@ def synthetic_scene(config: SyntheticSceneConfig) -> dict[str, object]:
 
     try:
         scene = render_forest_scene(
-            seed=config.seed, scale=config.scale, supersample=config.supersample, noise_sigma=config.noise_sigma
+            seed=config.seed, scale=config.scale, supersample=config.supersample, noise_sigma=config.noise_sigma,
+            n_thick=config.n_thick, n_thin=config.n_thin, n_foliage=config.n_foliage, lighting=config.lighting,
+            distance_scale=config.distance_scale,
         )
     except ValueError as exc:
-        raise InputError(str(exc), field="supersample" if "supersample" in str(exc) else "scale") from None
+        field = next((f for f in ("supersample", "n_thick") if f in str(exc)), "scale")
+        raise InputError(str(exc), field=field) from None
     calib = Calibration(**{k: float(scene.calibration[k]) for k in CALIBRATION_KEYS})
     ids = np.arange(1, len(scene.sam_masks) + 1, dtype=np.int32)
     truth = SceneTruth(
@@ -133,7 +153,8 @@ def synthetic_scene(config: SyntheticSceneConfig) -> dict[str, object]:
         proposals=MaskSet(scene.sam_masks, scene.sam_scores.astype(np.float32), ids, "tree branch (simulated SAM)"),
         proposal_instance=scene.sam_ids.astype(np.int32),
     )
-    pair = StereoPair(scene.left, scene.right, calib, f"synthetic-{config.seed}", _max_disparity(calib, config.min_depth_mm))
+    min_depth = config.min_depth_mm if config.min_depth_mm is not None else _DEFAULT_MIN_DEPTH_MM * config.distance_scale
+    pair = StereoPair(scene.left, scene.right, calib, f"synthetic-{config.seed}", _max_disparity(calib, min_depth))
     return {"pair": pair, "truth": truth}
 
 

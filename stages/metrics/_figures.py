@@ -86,7 +86,7 @@ def depth_map_figure(depth: np.ndarray, *, width: int, branches: BranchDepths | 
     of_branches = np.concatenate(_valid_depths(branches)) if branches is not None and len(branches) else np.zeros(0)
     reference = of_branches if of_branches.size else finite
     low, high = (float(v) for v in np.percentile(reference, [2, 98])) if reference.size else (0.0, 1.0)
-    margin = 0.05 * max(high - low, 1.0)
+    margin = max(0.05 * (high - low), 1.0)  # 1 mm at least, so a flat depth still gets a readable bar
     low, high = low - margin, high + margin
     shape = _shown_size(depth.shape, width - 110)
     shown = resize_image(depth, shape, labels=True)
@@ -97,7 +97,7 @@ def depth_map_figure(depth: np.ndarray, *, width: int, branches: BranchDepths | 
     canvas = raster.Canvas(shape[1] + 110, shape[0] + _TITLE)
     canvas.paste(image, 0, _TITLE)
     # the colour bar: the LUT as a vertical strip, high values at the top
-    top, bottom, x = _TITLE + 18, _TITLE + shape[0] - 10, shape[1] + 10
+    top, bottom, x = _TITLE + 30, _TITLE + shape[0] - 10, shape[1] + 10
     strip = lut[np.linspace(255, 0, max(bottom - top, 1)).astype(int)]
     canvas.paste(np.repeat(strip[:, None, :], 16, axis=1), x, top)
     bar = raster.Axes(canvas, (x, top, x + 16, bottom), (0.0, 1.0), (low, high))
@@ -105,7 +105,8 @@ def depth_map_figure(depth: np.ndarray, *, width: int, branches: BranchDepths | 
         v = float(bar.py(value))
         canvas.line(x + 16, v, x + 20, v)
         canvas.text(raster.format_number(value), x + 22, v, scale=0.35, middle=True)
-    canvas.text("depth Z (mm)", x, top - 6, scale=0.35)
+    canvas.text("depth Z (mm)", x, top - 18, scale=0.35)
+    canvas.text("ends: and beyond", x, top - 6, scale=0.3)  # depths beyond the range take the end colours
     basis = "the branches' depths" if of_branches.size else "all depths"
     canvas.title(f"{title} ({finite.size / max(depth.size, 1):.0%} valid; colours span {basis}, 2nd-98th percentile)")
     return canvas.png()
@@ -146,6 +147,8 @@ def depth_histograms_figure(before: BranchDepths, after: BranchDepths, bins: int
     columns = min(4, count)
     canvas = raster.Canvas(columns * _PANEL[0], _TITLE + -(-count // columns) * _PANEL[1])
     canvas.title(title or "per-branch depth")
+    if not len(after):
+        canvas.text("no branches", _PANEL[0] / 2, _TITLE + _PANEL[1] / 2, scale=0.5, align="centre")
     for k, z_after in enumerate(_valid_depths(after)):
         branch = int(after.ids[k])
         z_before = np.zeros(0) if same else before_of.get(branch, np.zeros(0))
@@ -272,8 +275,13 @@ def _view_guides(canvas: raster.Canvas, view: tuple[int, int, int, int], eye: np
     origin = np.array([left + width - 46.0, top + height - 44.0])
     for axis, name in zip(np.eye(3), "XYZ"):
         tip = origin + 28.0 * np.array([axis @ right, -(axis @ upward)])
-        if np.linalg.norm(tip - origin) < 4:  # along the line of sight: drawn as a cross in a circle
+        if np.linalg.norm(tip - origin) < 4:  # along the line of sight: a circle, crossed when it points into the view
             cv2.circle(canvas.image, (int(origin[0]), int(origin[1])), 4, raster.BLACK, 1, cv2.LINE_AA)
+            if axis @ forward > 0:
+                canvas.line(origin[0] - 3, origin[1] - 3, origin[0] + 3, origin[1] + 3)
+                canvas.line(origin[0] - 3, origin[1] + 3, origin[0] + 3, origin[1] - 3)
+            else:
+                cv2.circle(canvas.image, (int(origin[0]), int(origin[1])), 1, raster.BLACK, -1)
             canvas.text(name, origin[0] + 6, origin[1] + 12, scale=0.35)
             continue
         canvas.line(*origin, *tip)
@@ -325,6 +333,8 @@ def cloud_views_figure(clouds: PointClouds, *, renderer: str, size: tuple[int, i
             _view_guides(canvas, (left, _TITLE + 22, width, height), eye, centre, up, fov_deg)
     for k, name in enumerate(names):
         canvas.text(name, k * (width + 10) + width / 2, _TITLE + 16, scale=0.42, align="centre")
+        if not points.shape[0]:
+            canvas.text("no points", k * (width + 10) + width / 2, _TITLE + 22 + height / 2, scale=0.5, align="centre")
     counts = {int(b): int(n) for b, n in zip(*np.unique(clouds.branch, return_counts=True))}
     canvas.legend(
         [(raster.to_rgb(c), f"branch {int(i)}: {counts.get(int(i), 0)} points") for i, c in zip(clouds.ids, branch_colours(clouds.ids))],

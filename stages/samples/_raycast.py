@@ -29,12 +29,31 @@ from stages.samples._textures import _albedo
 __all__ = []
 
 
-# Sun above, left and behind the camera; the ambient term keeps shadowed
-# bark dark grey rather than black, as sky light does.
-_LIGHT = (np.array([-0.35, -0.8, -0.5]) / np.linalg.norm([-0.35, -0.8, -0.5])).astype(np.float32)
+@dataclass(frozen=True)
+class Lighting:
+    """A directional light (unit vector towards it, camera frame: X right, Y down, Z ahead) and how much
+    of the colour is ambient (sky light) and how much diffuse (the light itself). Surfaces facing away
+    from the light get the ambient term only; the renderer casts no shadows onto other surfaces."""
+
+    towards: np.ndarray
+    ambient: float
+    diffuse: float
 
 
-_AMBIENT, _DIFFUSE = 0.38, 0.72
+def _towards(x: float, y: float, z: float) -> np.ndarray:
+    return (np.array([x, y, z]) / np.linalg.norm([x, y, z])).astype(np.float32)
+
+
+LIGHTING = {
+    # sun above, left and behind the camera; the ambient term keeps shadowed bark dark grey, as sky light does
+    "sun": Lighting(_towards(-0.35, -0.8, -0.5), 0.38, 0.72),
+    # an overcast sky: light from everywhere above, little contrast between the lit and the turned-away side
+    "overcast": Lighting(_towards(0.0, -1.0, -0.2), 0.78, 0.28),
+    # a low sun from the side: a hard terminator along every branch, the far side nearly black
+    "low_sun": Lighting(_towards(-0.95, -0.15, -0.27), 0.16, 1.0),
+    # the sun behind the branches, facing the camera: the surfaces the camera sees are in shade
+    "backlit": Lighting(_towards(0.25, -0.45, 0.86), 0.3, 0.85),
+}
 
 
 # Overlap of neighbouring cone segments past their shared mitre plane, as a
@@ -259,6 +278,7 @@ def _expand_runs(table: np.ndarray, prim: np.ndarray) -> np.ndarray:
 
 def _shade(
     g: _Geometry,
+    lighting: Lighting,
     cls: int,
     origin_x: float,
     prim: np.ndarray,
@@ -294,10 +314,11 @@ def _shade(
             q = look[_LOOK_ROWS["q"]]
             local = [q[3 * i] * w[0] + q[3 * i + 1] * w[1] + q[3 * i + 2] * w[2] for i in range(3)]
             normal = [q[i] * local[0] + q[3 + i] * local[1] + q[6 + i] * local[2] for i in range(3)]
-        cos = (_LIGHT[0] * normal[0] + _LIGHT[1] * normal[1] + _LIGHT[2] * normal[2]) / np.sqrt(
+        towards = lighting.towards
+        cos = (towards[0] * normal[0] + towards[1] * normal[1] + towards[2] * normal[2]) / np.sqrt(
             normal[0] ** 2 + normal[1] ** 2 + normal[2] ** 2
         )
-        light = _AMBIENT + _DIFFUSE * np.maximum(cos, 0.0)
+        light = lighting.ambient + lighting.diffuse * np.maximum(cos, 0.0)
         seed = _expand_runs(g.seed[None], p)[0]
         out[part] = (_albedo(look, seed, w, bark=cls != _SOLID_ELLIPSOID) * light).T
     return out
@@ -312,7 +333,7 @@ class _View:
 
 
 def _render_view(
-    g: _Geometry, cam: _Camera, origin_x: float, s: int, sky: np.ndarray, n_targets: int
+    g: _Geometry, cam: _Camera, origin_x: float, s: int, sky: np.ndarray, n_targets: int, lighting: Lighting = LIGHTING["sun"]
 ) -> _View:
     """Ray cast one view with s x s sub-samples per pixel, in row bands.
 
@@ -351,7 +372,7 @@ def _render_view(
         for kind in (_CONE_BARK, _CAP_BARK, _SOLID_ELLIPSOID):
             mine = hit[cls == kind]
             sub[mine] = _shade(
-                g, kind, origin_x, zid[mine], zbuf[mine], xt[mine % ws], yt[r0 * s + mine // ws]
+                g, lighting, kind, origin_x, zid[mine], zbuf[mine], xt[mine % ws], yt[r0 * s + mine // ws]
             )
         # INTER_AREA at an integer factor is the exact s x s block mean.
         colour[r0:r1] = cv2.resize(

@@ -38,7 +38,7 @@ import numpy as np
 from stages._validate import check_int, check_real
 from stages.samples._camera import _camera
 from stages.samples._layout import _SKY, _image_widths, _layout
-from stages.samples._raycast import _render_view, _View
+from stages.samples._raycast import LIGHTING, _render_view, _View
 from stages.samples._sam_masks import _imitate_sam
 from stages.samples._textures import _sky
 
@@ -118,6 +118,8 @@ def render_forest_scene(
     supersample: int = 3,
     n_foliage: int = 4,
     n_far_trees: int = 3,
+    lighting: str = "sun",
+    distance_scale: float = 1.0,
 ) -> ForestScene:
     """Render a synthetic Radiata-pine stereo pair with exact ground truth.
 
@@ -149,6 +151,21 @@ def render_forest_scene(
         Needle clumps, each touching a target branch.
     n_far_trees : int, >= 0
         Darker trees 4-10 m behind.
+    lighting : {"sun", "overcast", "low_sun", "backlit"}
+        The light (:data:`stages.samples._raycast.LIGHTING`) and the sky
+        with it: a sun above, left and behind the camera under a blue sky;
+        an overcast grey sky and soft light; a low sun from the side, the
+        far side of every branch nearly black; the sun behind the branches
+        (the sides the camera sees in shade) in a bright hazy sky. No
+        shadows are cast onto other surfaces (the renderer traces no
+        shadow rays).
+    distance_scale : float in [0.25, 8]
+        The scene moved away from the camera by this factor, every length
+        with it (the branches at 1-2 m times the factor, their diameters
+        too): the images are the same, the disparities divided by the
+        factor. Rendered as the same scene seen with the baseline divided
+        by the factor, which is the same picture; the truth (depths, axes,
+        radii) is in the scaled scene's millimetres.
 
     Returns
     -------
@@ -210,6 +227,9 @@ def render_forest_scene(
         raise ValueError(f"supersample must be an odd integer in [1, 7], got {supersample}")
     n_foliage = check_int(n_foliage, "n_foliage", minimum=0)
     n_far_trees = check_int(n_far_trees, "n_far_trees", minimum=0)
+    if lighting not in LIGHTING:
+        raise ValueError(f"lighting must be one of {', '.join(LIGHTING)}, got {lighting!r}")
+    distance_scale = check_real(distance_scale, "distance_scale", low=0.25, high=8.0, low_open=False)
     cam = _camera(scale)
     if min(cam.width, cam.height) < 8:
         raise ValueError(f"scale must give an image at least 8 px high, got scale={scale}")
@@ -221,14 +241,14 @@ def render_forest_scene(
         scene_rng, n_thick=n_thick, n_thin=n_thin, n_foliage=n_foliage, n_far_trees=n_far_trees
     )
     n_targets = len(layout.tubes)
-    sky = _sky(cam)
+    sky = _sky(cam, {"overcast": "overcast", "backlit": "bright"}.get(lighting, "blue"))
 
     def sensor(view: _View, rng: np.random.Generator) -> np.ndarray:
         noise = rng.normal(0.0, noise_sigma, view.colour.shape) if noise_sigma else 0.0
         return np.clip(np.rint(view.colour + noise), 0, 255).astype(np.uint8)
 
     def view(baseline: float, labelled: int, rng: np.random.Generator) -> tuple[_View, np.ndarray]:
-        rendered = _render_view(layout.geometry, cam, baseline, supersample, sky, labelled)
+        rendered = _render_view(layout.geometry, cam, baseline, supersample, sky, labelled, LIGHTING[lighting])
         return rendered, sensor(rendered, rng)
 
     # the two views share nothing but read-only geometry, and NumPy releases the GIL in its large
@@ -236,12 +256,12 @@ def render_forest_scene(
     from concurrent.futures import ThreadPoolExecutor
 
     with ThreadPoolExecutor(2) as pool:
-        right_job = pool.submit(view, _BASELINE_MM, 0, right_rng)
+        right_job = pool.submit(view, _BASELINE_MM / distance_scale, 0, right_rng)
         left, left_image = view(0.0, n_targets, left_rng)
         right, right_image = right_job.result()
 
     def nan_for_sky(depth: np.ndarray) -> np.ndarray:
-        return np.where(np.isfinite(depth), depth, np.nan).astype(np.float32)
+        return np.where(np.isfinite(depth), depth * distance_scale if distance_scale != 1.0 else depth, np.nan).astype(np.float32)
 
     depth = nan_for_sky(left.depth)
     assert left.labels is not None
@@ -254,6 +274,7 @@ def render_forest_scene(
     for k, (pts, radii, thin) in enumerate(layout.tubes):
         widths, inside = _image_widths(pts, radii, cam)
         widths = widths[inside] if inside.any() else widths
+        pts, radii = pts * distance_scale, radii * distance_scale
         branches.append(
             {
                 "id": k,

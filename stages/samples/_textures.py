@@ -91,14 +91,25 @@ def _albedo(look: np.ndarray, seed: np.ndarray, w: list[np.ndarray], *, bark: bo
     return look[_LOOK_ROWS["rgb"]] * factor
 
 
-def _sky(cam: _Camera) -> np.ndarray:
+_SKY_COLOURS = {
+    # (horizon colour, zenith colour, cloud colour), RGB: a blue sky; a grey overcast one; for a backlit
+    # scene, the bright hazy sky around the sun
+    "blue": ((158.0, 193.0, 236.0), (222.0, 233.0, 246.0), (248.0, 249.0, 251.0)),
+    "overcast": ((196.0, 200.0, 206.0), (226.0, 228.0, 232.0), (238.0, 239.0, 241.0)),
+    "bright": ((214.0, 228.0, 246.0), (246.0, 248.0, 252.0), (253.0, 253.0, 254.0)),
+}
+
+
+def _sky(cam: _Camera, colours: str = "blue") -> np.ndarray:
     """Sky colour (H, W, 3) float32 as a function of the ray direction only.
 
     Both cameras look the same way, so the sky is identical in the two views
-    (zero disparity, as at infinity). A blue-white vertical gradient plus
-    faint clouds from stretched value noise; smooth enough that one sample
-    per pixel suffices.
+    (zero disparity, as at infinity). A vertical gradient between two
+    colours plus faint clouds from stretched value noise; smooth enough that
+    one sample per pixel suffices. ``colours`` picks the palette of
+    ``_SKY_COLOURS``.
     """
+    low, high, cloud_colour = (np.array(c) for c in _SKY_COLOURS[colours])
     xt = ((np.arange(cam.width) - cam.cx) / cam.fx).astype(np.float32)
     yt = ((np.arange(cam.height) - cam.cy) / cam.fy).astype(np.float32)
     gx, gy = np.meshgrid(xt, yt)
@@ -107,5 +118,5 @@ def _sky(cam: _Camera) -> np.ndarray:
     n += 0.35 * _value_noise([gx * 9.9, gy * 20.0], seed + np.uint32(1))
     cloud = np.clip((n - 0.5) / 0.3, 0.0, 1.0)[..., None]
     g = np.clip(0.5 + gy * (_FULL_FOCAL_PX / _FULL_HEIGHT), 0.0, 1.0)[..., None]
-    base = (1 - g) * np.array([158.0, 193.0, 236.0]) + g * np.array([222.0, 233.0, 246.0])
-    return (base + 0.45 * cloud * (np.array([248.0, 249.0, 251.0]) - base)).astype(np.float32)
+    base = (1 - g) * low + g * high
+    return (base + 0.45 * cloud * (cloud_colour - base)).astype(np.float32)

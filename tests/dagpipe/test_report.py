@@ -144,8 +144,59 @@ class TestReport:
         text = (tmp_path / "out" / "report.html").read_text()
         alts = [i["alt"] for i in parse(tmp_path / "out" / "report.html").images]
         assert [a for a in alts if a.endswith("plot_hist.png")] == ["a: plot_hist.png", "c: plot_hist.png"]
-        assert 'id="b-plot_hist" class="same"' in text and 'same as <a href="#a-plot_hist">a</a>' in text
+        assert 'id="b-plot__hist" class="same"' in text and 'same as <a href="#a-plot__hist">a</a>' in text
         assert "the same graph" in text  # b against a
+
+    def test_markdown_is_escaped_and_numbers_sort_as_numbers(self, tmp_path):
+        graph = write(tmp_path / "plotted.yaml", GRAPH)
+        out = tmp_path / "out"
+        assert main(["run", str(graph), "--cache", str(tmp_path / "cache"), "--out", str(out / "a"), "-q"]) == 0
+        (out / "notes.md").write_text("| what | n |\n|---|---:|\n| <img src=x onerror=alert(1)> | 10 |\n| a \\| b | 9 |\n")
+        assert main(["report", str(out)]) == 0
+        text = (out / "report.html").read_text()
+        assert "<img src=x" not in text and "&lt;img src=x onerror=alert(1)&gt;" in text
+        assert '<td data-value="10.0">10</td>' in text and "<td>a | b</td>" in text
+
+    def test_anchors_never_collide(self):
+        from dagpipe.report import anchor
+
+        names = [("a.b",), ("a_b",), ("a-b", "c"), ("a", "b-c"), ("a b",), ("ab",)]
+        ids = [anchor(*n) for n in names]
+        assert len(set(ids)) == len(ids) and all(__import__("re").fullmatch(r"[A-Za-z0-9_-]+", i) for i in ids)
+
+    def test_a_metric_that_became_nan_is_a_change(self, tmp_path):
+        import json
+
+        from dagpipe.diff import diff, side_of_run
+
+        graph = write(tmp_path / "plotted.yaml", GRAPH)
+        out = tmp_path / "out"
+        for name in ("a", "b"):
+            assert main(["run", str(graph), "--cache", str(tmp_path / "cache"), "--out", str(out / name), "-q"]) == 0
+        summary = json.loads((out / "b" / "run.json").read_text())
+        summary["metrics"]["mean"] = float("nan")
+        (out / "b" / "run.json").write_text(json.dumps(summary, allow_nan=True))
+        moved = diff(side_of_run(out / "a"), side_of_run(out / "b")).metrics
+        assert [m for m, _, _ in moved] == ["mean"]
+        assert main(["report", str(out)]) == 0
+        text = (out / "report.html").read_text()
+        assert ">nan</td>" in text and 'alt="mean"' in text  # in the table and charted, not dropped
+
+    def test_an_older_run_json_keeps_its_stage_differences(self, tmp_path):
+        import json
+
+        other = GRAPH.replace("  metrics: {stage: toy_boxes, inputs: {numbers: scale}}", "  again: {stage: toy_scale, inputs: {numbers: scale}}\n  metrics: {stage: toy_boxes, inputs: {numbers: again}}")
+        out = tmp_path / "out"
+        for name, text in (("a", GRAPH), ("b", other)):
+            graph = write(tmp_path / f"{name}.yaml", text)
+            assert main(["run", str(graph), "--cache", str(tmp_path / "cache"), "--out", str(out / name), "-q"]) == 0
+            summary = json.loads((out / name / "run.json").read_text())
+            for stage in summary["stages"]:  # as dagpipe wrote it before configs were recorded
+                stage.pop("config"), stage.pop("inputs")
+            (out / name / "run.json").write_text(json.dumps(summary))
+        assert main(["report", str(out)]) == 0
+        text = (out / "report.html").read_text()
+        assert "added again (toy_scale)" in text and "not recorded in an older run.json" in text
 
     def test_units_and_titles_from_names(self):
         from dagpipe.report import box_title, unit_of
@@ -161,7 +212,7 @@ class TestReport:
             assert main(["run", str(graph), "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "out" / name), "-q"]) == 0
         assert main(["report", str(tmp_path / "out")]) == 0
         text = (tmp_path / "out" / "report.html").read_text()
-        order = [text.index(f'id="{name}-plot_hist"') for name in ("v1", "v2", "v10")]
+        order = [text.index(f'id="{name}-plot__hist"') for name in ("v1", "v2", "v10")]
         assert order == sorted(order)
 
     @pytest.mark.parametrize("case", ["missing", "empty", "broken"])

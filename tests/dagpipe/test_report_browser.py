@@ -25,7 +25,7 @@ CHECKS = """
 <script>
 window.addEventListener('load', function(){
   var found = {};
-  found.overflow = document.documentElement.scrollWidth - window.innerWidth;
+  found.overflow = document.documentElement.scrollWidth - document.documentElement.clientWidth;
   found.dangling = Array.prototype.filter.call(document.querySelectorAll('a[href^="#"]'), function(a){
     return !document.getElementById(a.getAttribute('href').slice(1));}).length;
   var table = document.querySelector('#runs table'), heads = table.tHead.rows[0].cells, column = -1;
@@ -35,6 +35,10 @@ window.addEventListener('load', function(){
   found.before = values();
   heads[column].click(); found.ascending = values(); found.sort = heads[column].getAttribute('aria-sort');
   heads[column].click(); found.descending = values();
+  // a Markdown table's numbers sort as numbers, not as text (10 after 9)
+  var md = document.querySelector('#table-table table');
+  if (md) { var mh = md.tHead.rows[0].cells; mh[1].click();
+    found.markdown = Array.prototype.map.call(md.tBodies[0].rows, function(r){ return parseFloat(r.cells[1].textContent); }); }
   document.body.setAttribute('data-checks', JSON.stringify(found));
 });
 </script>
@@ -56,6 +60,8 @@ def ablation(tmp_path_factory):
     out = tmp_path_factory.mktemp("ablation") / "out"
     cache = out.parent / "cache"
     assert main(["ablate", str(ROOT / "graphs" / "ablation_v6.yaml"), *SMALL, "--cache", str(cache), "--out", str(out), "-q"]) == 0
+    # a Markdown table beside the runs, numbers that sort wrongly as text
+    (out / "table.md").write_text("| run | n |\n|---|---:|\n| a | 10 |\n| b | 9 |\n| c | 100 |\n")
     assert main(["report", str(out)]) == 0
     return out
 
@@ -70,6 +76,7 @@ def test_ablation_page_fits_links_and_sorts(ablation):
     assert found["dangling"] == 0, "a link of the page lands nowhere"
     assert found["sort"] == "ascending" and found["ascending"] == sorted(found["before"])
     assert found["descending"] == sorted(found["before"], reverse=True)
+    assert found["markdown"] == [9, 10, 100]
 
 
 def test_ablation_page_shows_shared_figures_once_within_budget(ablation):
@@ -79,7 +86,8 @@ def test_ablation_page_shows_shared_figures_once_within_budget(ablation):
     # the depth stages' variants share their masks and depth map: drawn once, "same as" for the other 12
     for figure in ("figures_masks", "figures_depth"):
         assert len(re.findall(rf'alt="[^"]*: {figure}.png"', text)) == 1
-        assert len(re.findall(rf'id="[^"]*-{figure}" class="same"', text)) == variants - 1
+        assert len(re.findall(rf'id="[^"]*-{figure.replace("_", "__")}" class="same"', text)) == variants - 1
+    # at a quarter of the scene's size (the suite's budget of time): 2.1 MB here, 3.5 MB at full size (README)
     assert (ablation / "report.html").stat().st_size < 5_000_000
     assert "plotly" not in text.lower().split("interactive 3-d views")[0], "plotly.js belongs to the 3-D page"
 

@@ -330,3 +330,45 @@ def test_value_noise_kernel_equals_numpy_definition(dims: int) -> None:
         period = rng.integers(3, 12, size=(40, 50)).astype(np.int32)
         coords[-1] = rng.random((40, 50)) * period
     np.testing.assert_array_equal(_value_noise(coords, seed, period), _value_noise_reference(coords, seed, period))
+
+
+class TestConditions:
+    def test_distance_scale_moves_the_scene_away_with_the_same_pictures(self, clean):
+        far = render_forest_scene(scale=0.25, noise_sigma=0.0, distance_scale=2.0)
+        # the left view is the same picture; the right one is the same scene seen from half the baseline
+        np.testing.assert_array_equal(far.left, clean.left)
+        np.testing.assert_allclose(far.depth_mm, 2 * clean.depth_mm, rtol=1e-6)
+        np.testing.assert_allclose(far.disparity, clean.disparity / 2, rtol=1e-5)
+        fx, baseline = far.calibration["fx"], far.calibration["baseline_mm"]
+        np.testing.assert_allclose(far.disparity, fx * baseline / far.depth_mm, rtol=1e-6)
+        for near_branch, far_branch in zip(clean.branches, far.branches):
+            assert far_branch["radius_mm"] == pytest.approx(2 * near_branch["radius_mm"])
+            assert far_branch["width_px"] == pytest.approx(near_branch["width_px"])
+        # a matched pixel in the right view sits half as far from its left position
+        assert np.nanmedian(far.disparity) == pytest.approx(np.nanmedian(clean.disparity) / 2, rel=1e-5)
+
+    @pytest.mark.parametrize("lighting", ["overcast", "low_sun", "backlit"])
+    def test_lighting_changes_the_pictures_not_the_truth(self, clean, lighting):
+        lit = render_forest_scene(scale=0.25, noise_sigma=0.0, lighting=lighting)
+        assert np.abs(lit.left.astype(int) - clean.left.astype(int)).mean() > 3
+        for name in ("depth_mm", "disparity", "instance_masks", "sam_masks"):
+            np.testing.assert_array_equal(getattr(lit, name), getattr(clean, name))
+
+    def test_low_sun_is_harder_light_than_overcast_and_backlit_branches_are_dark(self):
+        def branches(lighting: str) -> tuple[float, float]:
+            """Mean contrast across a branch (90th over 10th percentile of its brightness) and mean brightness."""
+            scene = render_forest_scene(scale=0.25, noise_sigma=0.0, lighting=lighting, supersample=1)
+            grey = scene.left.mean(axis=2)
+            kept = [grey[m] for m in scene.instance_masks if m.sum() > 50]
+            return float(np.mean([np.percentile(g, 90) / max(np.percentile(g, 10), 1) for g in kept])), float(np.mean([g.mean() for g in kept]))
+
+        (low_contrast, low_level), (soft_contrast, soft_level) = branches("low_sun"), branches("overcast")
+        back_contrast, back_level = branches("backlit")
+        assert low_contrast > 1.5 * soft_contrast and soft_level > 2 * low_level
+        assert back_level < 0.6 * soft_level and back_contrast < low_contrast  # in shade: dark and flat
+
+    def test_bad_conditions_are_refused(self):
+        with pytest.raises(ValueError, match="lighting must be one of sun, overcast, low_sun, backlit"):
+            render_forest_scene(scale=0.1, lighting="night")
+        with pytest.raises(ValueError, match="distance_scale"):
+            render_forest_scene(scale=0.1, distance_scale=0.1)

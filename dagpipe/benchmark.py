@@ -1,0 +1,275 @@
+"""Benchmarks with confidence intervals: graphs over many scenes, and paired statistics per record.
+
+An ablation spec becomes a benchmark with two keys::
+
+    scenes:                       # each variant once per scene: NAME+CONDITION-sSEED
+      node: stereo                # the node whose config makes the scene
+      seeds: 10                   # seeds 0..9 (or a list)
+      set: {scale: 0.5}           # fields every scene sets
+      conditions:                 # named presets of that node's fields
+        paper: {}
+        overcast: {lighting: overcast}
+    statistics:
+      records: branches           # the list of per-item records in each run's metrics
+      metrics: [sigma_z_mm, gt_mae_mm, connected@thin]   # FIELD, or FIELD@FLAG: records whose FLAG is true
+      pairs: [[v5, v6]]           # variants compared record by record
+      resamples: 2000
+      seed: 0
+
+Every record of every scene is a unit (a branch of one scene); a metric's
+value of a variant is the mean over its units with a 95 % percentile
+bootstrap interval that resamples *scenes* (all of a scene's records
+together: records of one scene share its light, layout and noise, so they
+are not independent). A pair of variants is compared on the units both
+measured (same scene, same record ``id``): the mean paired difference
+(second minus first) with its scene-bootstrap interval, the two-sided
+Wilcoxon signed-rank test and the sign test on the differences
+(:mod:`scipy.stats`; these two count every unit as independent, so they
+are the optimistic side of the evidence, the interval the conservative
+one). Booleans count as 0/1, so their mean is a share.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from .errors import GraphError, OutputError, Problem
+from .tables import format_cell, render
+
+__all__ = ["ScenesSpec", "StatisticsSpec", "scene_edits", "bootstrap_mean", "paired_tests", "Statistics", "benchmark_statistics"]
+
+
+@dataclass(frozen=True)
+class ScenesSpec:
+    node: str
+    seeds: tuple[int, ...]
+    conditions: Mapping[str, Mapping[str, Any]]
+    common: Mapping[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class StatisticsSpec:
+    records: str
+    metrics: tuple[str, ...]
+    pairs: tuple[tuple[str, str], ...]
+    resamples: int = 2000
+    seed: int = 0
+
+
+def _mapping(value: Any, where: str, problems: list[Problem], file: str) -> Mapping[str, Any]:
+    if value is None:
+        return {}
+    if not isinstance(value, Mapping):
+        problems.append(Problem("must be a mapping", file=file, field=where))
+        return {}
+    return value
+
+
+def parse_scenes(data: Any, file: str, problems: list[Problem]) -> ScenesSpec | None:
+    if data is None:
+        return None
+    data = _mapping(data, "scenes", problems, file)
+    node = data.get("node")
+    if not isinstance(node, str) or not node:
+        problems.append(Problem("scenes needs the 'node' whose config makes a scene (e.g. stereo)", file=file, field="scenes.node"))
+    seeds = data.get("seeds", 1)
+    if isinstance(seeds, bool) or not (isinstance(seeds, int) and seeds >= 1 or isinstance(seeds, list) and seeds and all(isinstance(s, int) and not isinstance(s, bool) for s in seeds)):
+        problems.append(Problem(f"seeds is a count (>= 1) or a list of integers, got {seeds!r}", file=file, field="scenes.seeds"))
+        seeds = 1
+    conditions = _mapping(data.get("conditions") or {"default": {}}, "scenes.conditions", problems, file)
+    for name, preset in conditions.items():
+        _mapping(preset, f"scenes.conditions.{name}", problems, file)
+    unknown = set(data) - {"node", "seeds", "conditions", "set"}
+    for key in sorted(unknown):
+        problems.append(Problem(f"unknown key '{key}' (node, seeds, set, conditions)", file=file, field=f"scenes.{key}"))
+    return ScenesSpec(str(node), tuple(range(seeds)) if isinstance(seeds, int) else tuple(seeds),
+                      {str(k): dict(v or {}) for k, v in conditions.items()}, dict(_mapping(data.get("set"), "scenes.set", problems, file)))
+
+
+def scene_edits(scenes: ScenesSpec) -> list[dict[str, Any]]:
+    """The ``across`` edits a scenes spec stands for: one per condition and seed, ``CONDITION-sSEED``."""
+    edits = []
+    for condition, preset in scenes.conditions.items():
+        for seed in scenes.seeds:
+            values = {**scenes.common, **preset, "seed": seed}
+            edits.append({"name": f"{condition}-s{seed}", "set": {f"{scenes.node}.{k}": v for k, v in values.items()}})
+    return edits
+
+
+def parse_statistics(data: Any, file: str, problems: list[Problem]) -> StatisticsSpec | None:
+    if data is None:
+        return None
+    data = _mapping(data, "statistics", problems, file)
+    metrics = data.get("metrics") or []
+    if not isinstance(metrics, list) or not metrics or not all(isinstance(m, str) for m in metrics):
+        problems.append(Problem("statistics.metrics is a list of record fields (FIELD or FIELD@FLAG)", file=file, field="statistics.metrics"))
+        metrics = []
+    pairs = data.get("pairs") or []
+    if not isinstance(pairs, list) or not all(isinstance(p, list) and len(p) == 2 for p in pairs):
+        problems.append(Problem("statistics.pairs is a list of [FIRST, SECOND] variant names", file=file, field="statistics.pairs"))
+        pairs = []
+    resamples = data.get("resamples", 2000)
+    if not isinstance(resamples, int) or isinstance(resamples, bool) or not 100 <= resamples <= 100_000:
+        problems.append(Problem(f"statistics.resamples is an integer in [100, 100000], got {resamples!r}", file=file, field="statistics.resamples"))
+        resamples = 2000
+    unknown = set(data) - {"records", "metrics", "pairs", "resamples", "seed"}
+    for key in sorted(unknown):
+        problems.append(Problem(f"unknown key '{key}' (records, metrics, pairs, resamples, seed)", file=file, field=f"statistics.{key}"))
+    return StatisticsSpec(str(data.get("records", "branches")), tuple(metrics), tuple((str(a), str(b)) for a, b in pairs),
+                          resamples, int(data.get("seed", 0)))
+
+
+# --------------------------------------------------------------------------------- statistics
+
+
+def bootstrap_mean(values: Sequence[Sequence[float]], resamples: int, rng: np.random.Generator) -> tuple[float, float, float]:
+    """Mean of every value, and the 95 % percentile interval of resampling the clusters (lists) with replacement.
+
+    Each resample draws as many clusters as there are, with replacement,
+    and takes the mean of all their values together (a cluster weighs as
+    many values as it has). NaN when there is no value.
+    """
+    clusters = [np.asarray(c, np.float64) for c in values if len(c)]
+    if not clusters:
+        return math.nan, math.nan, math.nan
+    sums = np.array([c.sum() for c in clusters])
+    counts = np.array([c.size for c in clusters], np.float64)
+    mean = float(sums.sum() / counts.sum())
+    picks = rng.integers(0, len(clusters), size=(resamples, len(clusters)))
+    means = sums[picks].sum(axis=1) / counts[picks].sum(axis=1)
+    low, high = np.percentile(means, [2.5, 97.5])
+    return mean, float(low), float(high)
+
+
+def paired_tests(differences: Sequence[float]) -> tuple[float, float]:
+    """Two-sided p-values of the Wilcoxon signed-rank test and of the sign test (zeros left out); NaN without
+    a nonzero difference."""
+    from scipy import stats
+
+    d = np.asarray(differences, np.float64)
+    nonzero = d[d != 0]
+    if nonzero.size == 0:
+        return math.nan, math.nan
+    wilcoxon = float(stats.wilcoxon(nonzero).pvalue)
+    sign = float(stats.binomtest(int((nonzero > 0).sum()), int(nonzero.size), 0.5).pvalue)
+    return wilcoxon, sign
+
+
+def _metric_value(record: Mapping[str, Any], metric: str) -> float | None:
+    """A record's value of ``FIELD`` or ``FIELD@FLAG`` (None: not measured, or the flag is false)."""
+    name, _, flag = metric.partition("@")
+    if flag and not record.get(flag):
+        return None
+    value = record.get(name)
+    if isinstance(value, bool):
+        return float(value)
+    if isinstance(value, (int, float)) and math.isfinite(value):
+        return float(value)
+    return None
+
+
+@dataclass
+class Statistics:
+    """Per variant (pooled and per condition) and per pair of variants, each metric's mean and interval."""
+
+    metrics: tuple[str, ...]
+    summary: list[dict[str, Any]]  # {"variant", "condition", "metric", "mean", "low", "high", "units", "scenes"}
+    pairs: list[dict[str, Any]]  # {"first", "second", "condition", "metric", "mean", "low", "high", "units", "wilcoxon_p", "sign_p"}
+
+    def as_json(self) -> dict[str, Any]:
+        return {"metrics": list(self.metrics), "summary": self.summary, "pairs": self.pairs}
+
+    def tables(self) -> tuple[str, str]:
+        """Markdown: every variant's metrics as mean [95 % interval] over all conditions, then the pairs."""
+        pooled = [s for s in self.summary if s["condition"] == "all"]
+        rows: dict[str, dict[str, Any]] = {}
+        for s in pooled:
+            row = rows.setdefault(s["variant"], {"variant": s["variant"], "scenes": s["scenes"]})
+            row[s["metric"]] = _interval(s)
+            row["units"] = max(row.get("units", 0), s["units"])
+        versions = render(list(rows.values()), ["variant", "scenes", "units", *self.metrics])[1]
+        pair_rows = []
+        for p in (p for p in self.pairs if p["condition"] == "all"):
+            pair_rows.append({
+                "pair": f"{p['first']} → {p['second']}", "metric": p["metric"], "difference": _interval(p), "units": p["units"],
+                "wilcoxon p": _p(p["wilcoxon_p"]), "sign p": _p(p["sign_p"]),
+            })
+        pairs = render(pair_rows, ["pair", "metric", "difference", "units", "wilcoxon p", "sign p"])[1] if pair_rows else ""
+        return versions, pairs
+
+    def write(self, out: Path) -> None:
+        from .fileio import write_text
+
+        versions, pairs = self.tables()
+        try:
+            write_text(out / "statistics.json", json.dumps(self.as_json(), indent=1, allow_nan=True))
+            write_text(out / "statistics.md", versions + "\n\n" + (pairs + "\n" if pairs else ""))
+        except OSError as exc:
+            raise OutputError(f"cannot write the statistics: {exc.strerror or exc}", path=str(out)) from None
+
+
+def _interval(row: Mapping[str, Any]) -> str:
+    if not math.isfinite(row["mean"]):
+        return "-"
+    return f"{format_cell(row['mean'])} [{format_cell(row['low'])}, {format_cell(row['high'])}]"
+
+
+def _p(value: float) -> str:
+    return "-" if not math.isfinite(value) else f"{value:.2g}"
+
+
+def benchmark_statistics(rows: Sequence[Mapping[str, Any]], spec: StatisticsSpec) -> Statistics:
+    """The statistics of an ablation's rows whose names are ``VARIANT+CONDITION-sSEED``."""
+    # variant -> condition -> scene -> record id -> record
+    runs: dict[str, dict[str, dict[str, dict[Any, Mapping[str, Any]]]]] = {}
+    for row in rows:
+        variant, _, scene = str(row["name"]).partition("+")
+        condition = scene.rsplit("-s", 1)[0] if scene else "all"
+        records = (row.get("metrics") or {}).get(spec.records) or []
+        by_id = {r.get("id", i): r for i, r in enumerate(records) if isinstance(r, Mapping)}
+        runs.setdefault(variant, {}).setdefault(condition, {})[scene] = by_id
+    missing = [name for pair in spec.pairs for name in pair if name not in runs]
+    if missing:
+        raise GraphError([Problem(f"statistics.pairs names '{m}', which is not a variant; the variants: {', '.join(runs)}", field="statistics.pairs") for m in dict.fromkeys(missing)])
+    rng = np.random.default_rng(spec.seed)
+
+    def groups(variant: str) -> dict[str, dict[str, dict[Any, Mapping[str, Any]]]]:
+        by_condition = runs[variant]
+        pooled = {scene: records for scenes in by_condition.values() for scene, records in scenes.items()}
+        return {"all": pooled, **by_condition} if len(by_condition) > 1 else {"all": pooled}
+
+    summary = []
+    for variant in runs:
+        for condition, scenes in groups(variant).items():
+            for metric in spec.metrics:
+                values = [[v for r in records.values() if (v := _metric_value(r, metric)) is not None] for records in scenes.values()]
+                mean, low, high = bootstrap_mean(values, spec.resamples, rng)
+                summary.append({"variant": variant, "condition": condition, "metric": metric, "mean": mean, "low": low, "high": high,
+                                "units": sum(len(v) for v in values), "scenes": len(scenes)})
+    pairs = []
+    for first, second in spec.pairs:
+        a_groups, b_groups = groups(first), groups(second)
+        for condition, scenes in a_groups.items():
+            others = b_groups.get(condition, {})
+            for metric in spec.metrics:
+                differences: list[list[float]] = []
+                for scene, records in scenes.items():
+                    theirs = others.get(scene, {})
+                    d = []
+                    for key, record in records.items():
+                        a = _metric_value(record, metric)
+                        b = _metric_value(theirs[key], metric) if key in theirs else None
+                        if a is not None and b is not None:
+                            d.append(b - a)
+                    differences.append(d)
+                mean, low, high = bootstrap_mean(differences, spec.resamples, rng)
+                wilcoxon, sign = paired_tests([x for d in differences for x in d])
+                pairs.append({"first": first, "second": second, "condition": condition, "metric": metric, "mean": mean, "low": low,
+                              "high": high, "units": sum(len(d) for d in differences), "wilcoxon_p": wilcoxon, "sign_p": sign})
+    return Statistics(spec.metrics, summary, pairs)

@@ -1,0 +1,111 @@
+"""Benchmarks: scenes x conditions, the statistics against hand-computed values, a small benchmark run."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from dagpipe.benchmark import StatisticsSpec, benchmark_statistics, bootstrap_mean, paired_tests, scene_edits, ScenesSpec
+from dagpipe.cli import main
+from dagpipe.errors import GraphError
+from tests.conftest import ROOT, write
+
+
+def test_bootstrap_resamples_scenes_not_records():
+    # one scene of three records at 1, one of one record at 5: the mean weighs records, the resamples scenes
+    rng = np.random.default_rng(0)
+    mean, low, high = bootstrap_mean([[1.0, 1.0, 1.0], [5.0]], 4000, rng)
+    assert mean == 2.0
+    # a resample is either scene twice (means 1 and 5) or both (mean 2): the 95 % interval spans 1 to 5
+    assert (low, high) == (1.0, 5.0)
+    assert bootstrap_mean([[3.0, 3.0], [3.0]], 500, rng) == (3.0, 3.0, 3.0)
+    assert all(math.isnan(v) for v in bootstrap_mean([[], []], 500, rng))
+
+
+def test_paired_tests_against_hand_computed_p_values():
+    # five differences, all positive: the exact sign test gives 2 / 2^5, Wilcoxon's exact test the same
+    wilcoxon, sign = paired_tests([0.5, 1.0, 2.0, 3.0, 4.0])
+    assert sign == pytest.approx(2 / 32) and wilcoxon == pytest.approx(2 / 32)
+    # zeros are left out; none left: no test
+    assert paired_tests([0.0, 0.0]) == (pytest.approx(math.nan, nan_ok=True),) * 2
+    assert paired_tests([0.0, 1.0, 2.0, 3.0, 4.0, 5.0])[1] == pytest.approx(2 / 32)
+
+
+def test_statistics_pair_records_by_scene_and_id():
+    def run(name, records):
+        return {"name": name, "metrics": {"branches": records}}
+
+    rows = [
+        run("a+c-s0", [{"id": 1, "z": 10.0, "thin": True, "ok": True}, {"id": 2, "z": 20.0, "thin": False, "ok": False}]),
+        run("a+c-s1", [{"id": 1, "z": 30.0, "thin": True, "ok": False}]),
+        run("b+c-s0", [{"id": 2, "z": 26.0, "thin": False, "ok": True}, {"id": 1, "z": 11.0, "thin": True, "ok": True}]),
+        run("b+c-s1", [{"id": 1, "z": None, "thin": True, "ok": True}]),
+    ]
+    stats = benchmark_statistics(rows, StatisticsSpec("branches", ("z", "ok@thin"), (("a", "b"),), 500, 0))
+    pooled = {(s["variant"], s["metric"]): s for s in stats.summary if s["condition"] == "all"}
+    assert pooled[("a", "z")]["mean"] == 20.0 and pooled[("a", "z")]["units"] == 3 and pooled[("a", "z")]["scenes"] == 2
+    assert pooled[("b", "z")]["mean"] == 18.5  # a record without a value does not count
+    assert pooled[("a", "ok@thin")]["mean"] == 0.5 and pooled[("b", "ok@thin")]["units"] == 2  # thin records only, booleans as shares
+    pair = next(p for p in stats.pairs if p["metric"] == "z" and p["condition"] == "all")
+    # paired by (scene, id): +1 (id 1) and +6 (id 2) in scene 0; scene 1 has no pair
+    assert pair["mean"] == 3.5 and pair["units"] == 2
+    with pytest.raises(GraphError, match="'c', which is not a variant"):
+        benchmark_statistics(rows, StatisticsSpec("branches", ("z",), (("a", "c"),), 500, 0))
+
+
+def test_scene_edits_name_every_condition_and_seed():
+    edits = scene_edits(ScenesSpec("stereo", (0, 1), {"paper": {}, "far": {"distance_scale": 2.0}}, {"scale": 0.5}))
+    assert [e["name"] for e in edits] == ["paper-s0", "paper-s1", "far-s0", "far-s1"]
+    assert edits[2]["set"] == {"stereo.scale": 0.5, "stereo.distance_scale": 2.0, "stereo.seed": 0}
+
+
+SPEC = f"""
+name: small_benchmark
+include: [{ROOT}/graphs/v5.yaml, {ROOT}/graphs/v6.yaml]
+skip: [figures]
+scenes:
+  node: stereo
+  seeds: 2
+  set: {{scale: 0.2, supersample: 1}}
+  conditions:
+    paper: {{}}
+    far: {{distance_scale: 2.0}}
+statistics:
+  records: branches
+  metrics: [sigma_z_mm, gt_mae_mm, connected@thin]
+  pairs: [[v5, v6]]
+  resamples: 500
+"""
+
+
+def test_small_benchmark_runs_and_reports(tmp_path, capsys):
+    spec = write(tmp_path / "bench.yaml", SPEC)
+    out = tmp_path / "out"
+    assert main(["ablate", str(spec), "--set", "disparity.num_disparities=32", "--cache", str(tmp_path / "cache"), "--out", str(out), "-q"]) == 0
+    printed = capsys.readouterr().out
+    assert "| v5 → v6 | gt_mae_mm |" in printed
+    found = json.loads((out / "statistics.json").read_text())
+    summary = {(s["variant"], s["condition"], s["metric"]): s for s in found["summary"]}
+    # 2 versions x (2 conditions + pooled) x 3 metrics, each over its scenes
+    assert len(summary) == 18 and summary[("v6", "all", "gt_mae_mm")]["scenes"] == 4 and summary[("v6", "far", "gt_mae_mm")]["scenes"] == 2
+    for s in found["summary"]:
+        assert s["low"] <= s["mean"] <= s["high"]
+    # the far scenes are the same pictures with half the disparity: their depth errors are larger
+    assert summary[("v6", "far", "gt_mae_mm")]["mean"] > summary[("v6", "paper", "gt_mae_mm")]["mean"]
+    assert main(["report", str(out)]) == 0
+    page = (out / "report.html").read_text()
+    assert "Benchmark: means and 95 % intervals over scenes" in page and 'alt="gt_mae_mm intervals"' in page
+    assert "report_metric_" not in "".join(p.name for p in out.iterdir())  # no bar per run for a benchmark
+
+
+def test_spec_errors_are_named(tmp_path):
+    spec = write(tmp_path / "bad.yaml", f"include: [{ROOT}/graphs/v6.yaml]\nscenes: {{seeds: 0}}\nstatistics: {{metrics: [], resamples: 5}}\n")
+    with pytest.raises(GraphError) as caught:
+        from dagpipe.ablate import load_spec
+
+        load_spec(spec)
+    text = str(caught.value)
+    assert "scenes.node" in text and "scenes.seeds" in text and "statistics.metrics" in text and "statistics.resamples" in text
