@@ -196,6 +196,26 @@ def cmd_ablate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_tune(args: argparse.Namespace) -> int:
+    from .store import safe_component
+    from .tune import load_tune_spec, tune
+
+    spec = load_tune_spec(args.spec)
+    out = Path(args.out) if args.out else _out_root() / safe_component(spec.name)
+
+    def progress(number: int, value: float, best: float) -> None:
+        if not args.quiet:
+            _err(f"trial {number}: {value:.6g} (best {best:.6g})")
+
+    result = tune(spec, args.cache, out, trials=args.trials, on_trial=progress)
+    if args.json:
+        _emit_json(result.as_json())
+    else:
+        print(result.markdown())
+    _err(f"wrote {out / 'tuning.md'}, {out / 'tuning.json'} and {result.graph_file}")
+    return 0
+
+
 def cmd_diff(args: argparse.Namespace) -> int:
     from .diff import diff, load_side
 
@@ -292,12 +312,19 @@ def cmd_validate(args: argparse.Namespace) -> int:
     from .ablate import expand, is_spec, load_spec
     from .loader import load_graph
     from .registry import registry
+    from .tune import check_space, is_tune_spec, load_tune_spec
 
     overrides = _overrides(args)
     problems: list[Any] = []
     checked = []
     for path in args.graphs:
         try:
+            if is_tune_spec(path):  # a tuning spec: its base with every end of every parameter
+                spec = load_tune_spec(path)
+                check_space(spec, registry())
+                checked.append({"file": path, "kind": "tuning spec", "parameters": len(spec.space)})
+                _err(f"{path}: ok (tuning spec, {len(spec.space)} parameters)")
+                continue
             if is_spec(path):  # an ablation spec: every variant it expands into
                 variants = expand(load_spec(path), registry(), overrides=overrides)
                 checked.append({"file": path, "kind": "ablation spec", "variants": len(variants)})
@@ -536,6 +563,16 @@ def _parser() -> argparse.ArgumentParser:
     overrides(p, " in the base and every included graph, before the variants' own edits")
     p.add_argument("--out", metavar="DIR", help="where ablation.csv/.md/.json and each variant's outputs (DIR/<variant>/) go (default: out/<spec name>)")
     p.set_defaults(func=cmd_ablate)
+
+    p = sub.add_parser("tune", help="Tune a graph's parameters over scenes with Optuna (a study that resumes), held-out scenes beside.")
+    p.add_argument("spec", metavar="SPEC", help="tuning spec (YAML): base, space, objective, scenes, held_out")
+    p.add_argument("--trials", type=_positive, metavar="N", help="trials in all, those already in the study included (default: the spec's)")
+    p.add_argument("--cache", metavar="DIR", help="cache root, where the study lives too (default: $DAGPIPE_CACHE or ./cache)")
+    p.add_argument("--out", metavar="DIR", help="where tuning.md/.json and the best graph go (default: out/<spec name>)")
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
+    p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS)
+    p.set_defaults(func=cmd_tune)
 
     p = sub.add_parser(
         "diff", help="What differs between two runs: stages added, dropped or replaced, rewired inputs, config fields, metrics that moved.",

@@ -473,6 +473,60 @@ def _metric_sections(runs: Sequence[RunOutputs], columns: Sequence[str], metrics
     sections.append(("metrics", "Metrics across runs", text))
 
 
+def tuning_charts(tuning: dict[str, Any]) -> list[tuple[str, bytes]]:
+    """A tuning's parameter importances (bars) and its 1-D slices through the optimum (one chart each)."""
+    plt = pyplot()
+    charts = []
+    importances = tuning.get("importances") or {}
+    if importances:
+        names = list(importances)
+        figure, axes = plt.subplots(figsize=(4.2, 0.8 + 0.28 * len(names)))
+        axes.barh(range(len(names)), [importances[n] for n in names], color="#2b7bd0", height=0.6)
+        axes.set_yticks(range(len(names)), names, fontsize=7)
+        axes.invert_yaxis()
+        axes.set_xlabel("importance (fANOVA, fraction of the objective's variance)", fontsize=7)
+        axes.set_title("which parameters matter", fontsize=9)
+        axes.tick_params(axis="x", labelsize=7)
+        figure.tight_layout()
+        charts.append(("importances", png_bytes(figure)))
+    best = tuning.get("best") or {}
+    for name, points in (tuning.get("slices") or {}).items():
+        xs = [p["value"] for p in points]
+        ys = [p["objective"] for p in points]
+        figure, axes = plt.subplots(figsize=(3.4, 2.4))
+        numeric = all(isinstance(x, (int, float)) for x in xs)
+        positions = xs if numeric else list(range(len(xs)))
+        axes.plot(positions, ys, "o-", color="#1f5f9e", markersize=3, linewidth=1)
+        if name in best:
+            at = best[name] if numeric else xs.index(best[name]) if best[name] in xs else None
+            if at is not None:
+                axes.axvline(at, color="#555555", linestyle="--", linewidth=0.8)
+        if not numeric:
+            axes.set_xticks(positions, [str(x) for x in xs], fontsize=7)
+        axes.set_title(f"objective along {name}", fontsize=8)
+        axes.set_xlabel(name, fontsize=7)
+        axes.tick_params(labelsize=7)
+        figure.tight_layout()
+        charts.append((f"slice {name}", png_bytes(figure)))
+    return charts
+
+
+def _tuning_section(root: Path, charts: dict[str, bytes]) -> tuple[str, str, str] | None:
+    try:
+        tuning = read_json(root / "tuning.json")
+    except (OSError, ValueError):
+        return None
+    if not isinstance(tuning, dict):
+        return None
+    images = []
+    for label, chart in tuning_charts(tuning):
+        charts[f"report_tuning_{safe_component(label.replace(' ', '_'))}.png"] = chart
+        images.append(f"<figure>{_image(chart, label)}</figure>")
+    tables = [markdown_table(b) for b in re.split(r"\n\s*\n", (root / "tuning.md").read_text(errors="replace"))] if (root / "tuning.md").is_file() else []
+    return ("tuning", "Tuning: best against base, importances and slices",
+            "".join(t for t in tables if t) + f"<div class=\"charts\">{''.join(images)}</div>")
+
+
 def write_report(
     root: str | os.PathLike[str],
     output: str | os.PathLike[str] | None = None,
@@ -482,10 +536,15 @@ def write_report(
 ) -> Path:
     """Write the HTML report of the runs under ``root``; returns its path (default ``root/report.html``)."""
     root = Path(root)
-    runs = find_runs(root)
     output = Path(output) if output is not None else root / "report.html"
     title = title or f"dagpipe report: {root.resolve().name}"
     sections: list[tuple[str, str, str]] = []  # (id, heading, html)
+    if (root / "tuning.json").is_file() and not any(p.is_dir() and (p / "run.json").is_file() for p in root.iterdir()):
+        found: dict[str, bytes] = {}
+        tuning = _tuning_section(root, found)
+        if tuning is not None:  # a tuning's out directory: its results, no runs of its own
+            return _page(output, title, [tuning], found)
+    runs = find_runs(root)
     changes = _changes(runs, root)
 
     by_name: dict[str, list[tuple[RunOutputs, Path]]] = {}
@@ -577,6 +636,10 @@ def write_report(
         sections.append(("views", "Interactive 3-D views",
                          f"<p>On their own page (plotly.js is 5 MB): <a href=\"{html.escape(link)}\">{html.escape(link)}</a>.</p>"))
 
+    return _page(output, title, sections, charts)
+
+
+def _page(output: Path, title: str, sections: list[tuple[str, str, str]], charts: dict[str, bytes]) -> Path:
     toc = "".join(f"<a href=\"#{sid}\">{html.escape(heading)}</a>" for sid, heading, _ in sections)
     parts = [f"<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\"><title>{html.escape(title)}</title>",
              f"<style>{_STYLE}</style></head><body><h1>{html.escape(title)}</h1><nav class=\"toc\">{toc}</nav>"]

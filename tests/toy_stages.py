@@ -197,3 +197,18 @@ def toy_warn(config: WarnConfig, numbers: Numbers) -> Numbers:
     else:
         logging.getLogger(__name__).warning("%s (%d numbers)", config.message, numbers.values.size)
     return numbers
+
+
+class BowlConfig(Config):
+    x: float = 0.0
+    y: float = 0.0
+    width: int = Field(1, ge=1, le=9)
+    gain: float = Field(0.0, description="the minimum in x moves by gain x the numbers' mean (a scene-dependent optimum)")
+
+
+@stage("toy_bowl", outputs={"summary": Summary})
+def toy_bowl(config: BowlConfig, numbers: Numbers) -> Summary:
+    """A loss with a known minimum: (x - 1.5 - gain m)^2 + (y + 0.5)^2 + (width - 3)^2 / 10, m the numbers' mean."""
+    mean = float(numbers.values.mean())
+    loss = (config.x - 1.5 - config.gain * mean) ** 2 + (config.y + 0.5) ** 2 + (config.width - 3) ** 2 / 10
+    return Summary({"loss": loss, "mean": mean})

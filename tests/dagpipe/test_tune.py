@@ -1,0 +1,134 @@
+"""dagpipe tune: a known optimum found, a study that resumes, held-out scenes kept apart, a best graph that runs."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from dagpipe.cli import main
+from dagpipe.errors import DagpipeError, GraphError
+from dagpipe.tune import load_tune_spec, tune
+from tests.conftest import write
+
+BOWL = """
+name: bowl
+nodes:
+  make: {stage: toy_make, config: {n: 50}}
+  bowl: {stage: toy_bowl, inputs: {numbers: make}, config: {gain: GAIN}}
+metrics: bowl
+outputs: [bowl]
+"""
+
+SPEC = """
+name: bowl
+base: bowl.yaml
+space:
+  bowl.x: {low: -2.0, high: 4.0}
+  bowl.y: {low: -3.0, high: 2.0}
+  bowl.width: {low: 1, high: 9}
+objective: {minimize: loss}
+scenes: {node: make, seeds: [0, 1, 2]}
+held_out: {seeds: [7]}
+trials: 40
+seed: 0
+slices: 3
+"""
+
+
+def _spec(tmp_path, gain=0.0, **replace):
+    write(tmp_path / "bowl.yaml", BOWL.replace("GAIN", str(gain)))
+    text = SPEC
+    for old, new in replace.items():
+        text = text.replace(old, new)
+    return load_tune_spec(write(tmp_path / "tune.yaml", text))
+
+
+def _mean(seed: int, n: int = 50) -> float:
+    return float(np.random.default_rng(seed).standard_normal(n).astype(np.float32).mean())
+
+
+def test_finds_the_known_optimum_and_writes_a_graph_that_runs(tmp_path, capsys):
+    result = tune(_spec(tmp_path), tmp_path / "cache", tmp_path / "out")
+    assert result.best["bowl.x"] == pytest.approx(1.5, abs=0.35) and result.best["bowl.y"] == pytest.approx(-0.5, abs=0.35)
+    assert result.best["bowl.width"] == 3
+    assert result.tuned_value["train"] < 0.1 < result.base_value["train"] == pytest.approx(1.5**2 + 0.5**2 + 0.4)
+    # the upstream node ran once per scene for all trials: most stage runs came from the cache
+    assert result.stage_runs_cached > 0.45 * result.stage_runs
+    # each slice passes through the optimum, and rises towards the ends of the range
+    for name, points in result.slices.items():
+        values = dict(points)
+        assert values[result.best[name]] == pytest.approx(result.tuned_value["train"])
+        assert points[0][1] > result.tuned_value["train"] and points[-1][1] > result.tuned_value["train"]
+    assert main(["run", str(result.graph_file), "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "best"), "--json", "-q"]) == 0
+    assert json.loads(capsys.readouterr().out)["metrics"]["loss"] == pytest.approx(result.tuned_value["train"])
+    found = json.loads((tmp_path / "out" / "tuning.json").read_text())
+    assert found["trials"] == 40 and set(found["importances"]) == {"bowl.x", "bowl.y", "bowl.width"}
+    # the report of a tuning: best against base, the importances and a slice per parameter
+    assert main(["report", str(tmp_path / "out")]) == 0
+    page = (tmp_path / "out" / "report.html").read_text()
+    assert "Tuning: best against base" in page and page.count('alt="slice ') == 3 and 'alt="importances"' in page
+
+
+def test_the_same_seed_gives_the_same_tuning(tmp_path):
+    first = tune(_spec(tmp_path / "a"), tmp_path / "a" / "cache", tmp_path / "a" / "out", trials=8)
+    second = tune(_spec(tmp_path / "b"), tmp_path / "b" / "cache", tmp_path / "b" / "out", trials=8)
+    assert first.best == second.best
+
+
+def test_a_resumed_study_continues_its_trial_numbers(tmp_path):
+    spec = _spec(tmp_path, **{"slices: 3": "slices: 0"})
+    numbers = []
+    tune(spec, tmp_path / "cache", tmp_path / "out", trials=5, on_trial=lambda n, v, b: numbers.append(n))
+    again = tune(spec, tmp_path / "cache", tmp_path / "out", trials=8, on_trial=lambda n, v, b: numbers.append(n))
+    assert numbers == list(range(8)) and again.trials == 8
+    # a changed space is another study, not a resumed one
+    changed = _spec(tmp_path, **{"slices: 3": "slices: 0", "high: 4.0": "high: 5.0"})
+    assert tune(changed, tmp_path / "cache", tmp_path / "out", trials=2).trials == 2
+
+
+def test_held_out_scenes_are_never_tuned_on(tmp_path):
+    # the optimum in x moves with each scene's numbers: tuned on seeds 0-2, it sits at their average
+    gain = 10.0
+    result = tune(_spec(tmp_path, gain=gain), tmp_path / "cache", tmp_path / "out")
+    train = [_mean(s) for s in (0, 1, 2)]
+    assert result.best["bowl.x"] == pytest.approx(1.5 + gain * np.mean(train), abs=0.35)
+    x, y, width = result.best["bowl.x"], result.best["bowl.y"], result.best["bowl.width"]
+    held = (x - 1.5 - gain * _mean(7)) ** 2 + (y + 0.5) ** 2 + (width - 3) ** 2 / 10
+    assert result.tuned_value["held_out"] == pytest.approx(held, rel=1e-5)
+
+
+def test_spec_problems_are_named(tmp_path):
+    with pytest.raises(GraphError) as caught:
+        _spec(tmp_path, **{"held_out: {seeds: [7]}": "held_out: {seeds: [1, 7]}", "{low: 1, high: 9}": "{low: 9, high: 1}",
+                           "{minimize: loss}": "{lower: loss}"})
+    text = str(caught.value)
+    assert "held-out seeds [1] are training seeds too" in text and "space.bowl.width" in text and "objective" in text
+    wrong_metric = _spec(tmp_path, **{"{minimize: loss}": "{minimize: los}"})
+    with pytest.raises(DagpipeError, match=r"metric 'los' is not a number in its metrics \(did you mean 'loss'\?\)"):
+        tune(wrong_metric, tmp_path / "cache", tmp_path / "out", trials=1)
+    wrong_field = _spec(tmp_path, **{"bowl.y:": "bowl.z:"})
+    with pytest.raises(GraphError, match="bowl"):
+        tune(wrong_field, tmp_path / "cache", tmp_path / "out", trials=1)
+
+
+def test_two_processes_share_one_study(tmp_path):
+    import subprocess
+    import sys
+
+    import optuna
+
+    from tests.conftest import ROOT
+
+    spec = _spec(tmp_path, **{"slices: 3": "slices: 0"})
+    command = [sys.executable, "-m", "dagpipe", "tune", spec.file, "--trials", "12", "--json", "-q", "--cache", str(tmp_path / "cache")]
+    procs = [subprocess.Popen([*command, "--out", str(tmp_path / f"out{k}")], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for k in range(2)]
+    outputs = [p.communicate(timeout=300) for p in procs]
+    assert all(p.returncode == 0 for p in procs), [e[-2000:] for _, e in outputs]
+    study = json.loads(outputs[0][0])["study"].split("(study ")[1].rstrip(")")
+    trials = optuna.load_study(study_name=study, storage=f"sqlite:///{tmp_path / 'cache' / 'tune' / 'bowl.db'}").trials
+    numbers = [t.number for t in trials if t.state == optuna.trial.TrialState.COMPLETE]
+    # together they stop at the study's 12 trials (one more when both finish a trial at once), numbered once each
+    assert 12 <= len(numbers) <= 13 and sorted(numbers) == list(range(len(numbers)))
