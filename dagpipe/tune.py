@@ -207,7 +207,7 @@ class TuningResult:
     best: dict[str, Any]
     best_value: float
     trials: int
-    base_value: dict[str, float]  # "train", "held_out" -> the base graph's objective
+    base_value: dict[str, float]  # "train", "held_out" (all held-out scenes), "held_out_seeds", "other_conditions"
     tuned_value: dict[str, float]
     importances: dict[str, float]
     slices: dict[str, list[tuple[Any, float]]]
@@ -221,7 +221,8 @@ class TuningResult:
             "name": self.spec.name, "direction": self.spec.direction, "objective": self.spec.objective,
             "trials": self.trials, "best": self.best, "best_value": self.best_value,
             "train": {"base": self.base_value.get("train"), "tuned": self.tuned_value.get("train")},
-            "held_out": {"base": self.base_value.get("held_out"), "tuned": self.tuned_value.get("held_out")},
+            **{part: {"base": self.base_value.get(part), "tuned": self.tuned_value.get(part)}
+               for part in ("held_out", "held_out_seeds", "other_conditions")},
             "importances": self.importances,
             "slices": {k: [{"value": v, "objective": o} for v, o in points] for k, points in self.slices.items()},
             "stage_runs": self.stage_runs, "stage_runs_cached": self.stage_runs_cached, "study": self.study,
@@ -236,7 +237,8 @@ class TuningResult:
                  f"{self.trials} trials; the cache served {self.stage_runs_cached} of {self.stage_runs} stage runs "
                  f"({_share(self.stage_runs_cached, self.stage_runs)})."
                  + (f" Best configuration: `{self.graph_file.name}`." if self.graph_file else ""), ""]
-        rows = [{"scenes": part, "base": self.base_value.get(part), "tuned": self.tuned_value.get(part)} for part in ("train", "held_out")]
+        parts = [p for p in ("train", "held_out_seeds", "other_conditions", "held_out") if p in self.base_value]
+        rows = [{"scenes": part.replace("_", " "), "base": self.base_value[part], "tuned": self.tuned_value[part]} for part in parts]
         lines += [render(rows, ["scenes", "base", "tuned"])[1], ""]
         lines += [render([{"parameter": k, "best": v} for k, v in self.best.items()], ["parameter", "best"])[1], ""]
         if self.importances:
@@ -401,7 +403,12 @@ def tune(spec: TuneSpec, cache: Any, out: Path, *, trials: int | None = None, on
     complete = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
     best = dict(study.best_params)
     tuned_value = {"train": evaluate(best, train)}
-    if spec.held_out:
+    groups = {"held_out_seeds": [e for e in spec.held_out if e["name"].startswith("held-")],
+              "other_conditions": [e for e in spec.held_out if e["name"].startswith("other-")]}
+    for part, scenes in groups.items():
+        if scenes:
+            base_value[part], tuned_value[part] = evaluate({}, scenes), evaluate(best, scenes)
+    if spec.held_out:  # every held-out scene together: the mean of the two groups weighted by their scenes
         base_value["held_out"] = evaluate({}, spec.held_out)
         tuned_value["held_out"] = evaluate(best, spec.held_out)
     importances: dict[str, float] = {}
