@@ -42,7 +42,7 @@ from .fileio import read_json
 from .hashing import digest_arrays, is_digest
 from .store import EntryInfo, Store, check_key, os_error
 
-__all__ = ["FORMAT", "LocalZarrStore"]
+__all__ = ["FORMAT", "LocalZarrStore", "PackedZarrStore"]
 
 
 FORMAT = 2  # 1: one zarr array per stored array
@@ -109,7 +109,77 @@ def _remove(path: Path) -> None:
         shutil.rmtree(path, ignore_errors=True)
 
 
-class LocalZarrStore(Store):
+class PackedZarrStore(Store):
+    """What the zarr-backed stores share: each output one packed uint8 array of a zarr group (bools as
+    bits, LZ4), read back verified against its content digest. A subclass says where an output's
+    array lies (:meth:`_array_store`) and reads an entry's metadata without side effects
+    (:meth:`_read_info`)."""
+
+    def _array_store(self, info: EntryInfo, output: str) -> Any:
+        raise NotImplementedError
+
+    def _read_info(self, key: str) -> EntryInfo | None:
+        raise NotImplementedError
+
+    def load(self, info: EntryInfo, output: str) -> Any:
+        return decode(info.outputs[output]["layout"], self._verified_arrays(info, output))
+
+    def _verified_arrays(self, info: EntryInfo, output: str) -> dict[str, np.ndarray]:
+        record = info.outputs[output]
+        layout = record["layout"]
+        arrays: dict[str, np.ndarray] = {}
+        if record["arrays"]:  # values without arrays live wholly in the metadata
+            import zarr
+
+            try:
+                packed = np.asarray(zarr.open_array(self._array_store(info, output), mode="r", zarr_format=3)[...])
+                arrays = _unpack(packed, record["arrays"])
+            except Exception as exc:  # zarr and codecs raise many kinds on damaged or missing chunks
+                raise CorruptEntry(info.key, f"output '{output}' cannot be read ({type(exc).__name__}: {exc})") from None
+        digest = digest_arrays(layout, arrays)
+        if digest != record["digest"]:
+            raise CorruptEntry(info.key, f"output '{output}' has digest {digest}, {record['digest']} was recorded")
+        return arrays
+
+    @staticmethod
+    def _write_outputs(group: Any, outputs: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
+        """Each output as one packed array of ``group``; the records the entry's metadata keeps."""
+        from zarr.codecs import BloscCodec
+
+        records = {}
+        for port, value in outputs.items():
+            arrays, layout = encode(value, prefix=port)
+            packed, table = _pack(arrays)
+            if table:
+                stored = group.create_array(
+                    port,
+                    shape=packed.shape,
+                    dtype=np.uint8,
+                    chunks=(min(max(1, packed.size), _CHUNK_BYTES),),
+                    compressors=BloscCodec(cname="lz4", clevel=1, shuffle="noshuffle"),
+                    fill_value=0,
+                    # zarr would otherwise scan every chunk for fill values: 6x the write itself
+                    config={"write_empty_chunks": True},
+                )
+                if packed.size:
+                    stored[...] = packed
+            records[port] = {"digest": digest_arrays(layout, arrays), "layout": layout, "arrays": table, "type": layout.get("type")}
+        return records
+
+    def verify(self, key: str) -> str | None:
+        """Fully check one entry (metadata, files, every output's digest); the problem or None."""
+        try:
+            info = self._read_info(key)
+            if info is None:
+                return "missing"
+            for output in info.outputs:
+                self._verified_arrays(info, output)
+        except CorruptEntry as exc:
+            return exc.reason
+        return None
+
+
+class LocalZarrStore(PackedZarrStore):
     """A cache in a local directory (every worker of a cluster may share it)."""
 
     def __init__(self, root: str | os.PathLike[str], *, read_only: bool = False) -> None:
@@ -181,29 +251,11 @@ class LocalZarrStore(Store):
             total += actual
         return EntryInfo(key, outputs, provenance, path, total)
 
-    def load(self, info: EntryInfo, output: str) -> Any:
-        return decode(info.outputs[output]["layout"], self._verified_arrays(info, output))
-
-    def _verified_arrays(self, info: EntryInfo, output: str) -> dict[str, np.ndarray]:
-        record = info.outputs[output]
-        layout = record["layout"]
-        arrays: dict[str, np.ndarray] = {}
-        if record["arrays"]:  # values without arrays live wholly in the metadata
-            import zarr
-
-            try:
-                packed = np.asarray(zarr.open_array(str(self._entry_path(info.key) / output), mode="r")[...])
-                arrays = _unpack(packed, record["arrays"])
-            except Exception as exc:  # zarr and codecs raise many kinds on damaged chunks
-                raise CorruptEntry(info.key, f"output '{output}' cannot be read ({type(exc).__name__}: {exc})") from None
-        digest = digest_arrays(layout, arrays)
-        if digest != record["digest"]:
-            raise CorruptEntry(info.key, f"output '{output}' has digest {digest}, {record['digest']} was recorded")
-        return arrays
+    def _array_store(self, info: EntryInfo, output: str) -> Any:
+        return str(self._entry_path(info.key) / output)
 
     def save(self, key: str, outputs: Mapping[str, Any], provenance: Mapping[str, Any]) -> EntryInfo:
         import zarr
-        from zarr.codecs import BloscCodec
 
         self._check_writable(f"store entry {key}")
         final = self._entry_path(key)
@@ -212,29 +264,7 @@ class LocalZarrStore(Store):
         try:
             tmp_root.mkdir(parents=True, exist_ok=True)
             group = zarr.open_group(str(tmp), mode="w")
-            records = {}
-            for port, value in outputs.items():
-                arrays, layout = encode(value, prefix=port)
-                packed, table = _pack(arrays)
-                if table:
-                    stored = group.create_array(
-                        port,
-                        shape=packed.shape,
-                        dtype=np.uint8,
-                        chunks=(min(max(1, packed.size), _CHUNK_BYTES),),
-                        compressors=BloscCodec(cname="lz4", clevel=1, shuffle="noshuffle"),
-                        fill_value=0,
-                        # zarr would otherwise scan every chunk for fill values: 6x the write itself
-                        config={"write_empty_chunks": True},
-                    )
-                    if packed.size:
-                        stored[...] = packed
-                records[port] = {
-                    "digest": digest_arrays(layout, arrays),
-                    "layout": layout,
-                    "arrays": table,
-                    "type": layout.get("type"),
-                }
+            records = self._write_outputs(group, outputs)
             manifest = {
                 p.relative_to(tmp).as_posix(): p.stat().st_size
                 for p in tmp.rglob("*")
@@ -302,18 +332,6 @@ class LocalZarrStore(Store):
                     info = EntryInfo(path.name, {}, {**exc.provenance, "corrupt": exc.reason}, path, _entry_size(path))
                 if info is not None:
                     yield info
-
-    def verify(self, key: str) -> str | None:
-        """Fully check one entry (metadata, files, every output's digest); the problem or None."""
-        try:
-            info = self._read_info(key)
-            if info is None:
-                return "missing"
-            for output in info.outputs:
-                self._verified_arrays(info, output)
-        except CorruptEntry as exc:
-            return exc.reason
-        return None
 
     # --- maintenance ---------------------------------------------------------------
 

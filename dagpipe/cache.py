@@ -29,7 +29,8 @@ class Cache:
     history: RunHistory
     files: FileDigests
     code: CodeMemo
-    root: Path | None = None  # the local directory, when there is one
+    root: Path | None = None  # the local directory: the cache's own, or a remote cache's records
+    url: str | None = None  # a cache on object storage
 
     @classmethod
     def local(cls, root: str | os.PathLike[str], *, read_only: bool = False) -> "Cache":
@@ -37,6 +38,20 @@ class Cache:
         history), ``files/`` and ``code/`` (the memos)."""
         store = LocalZarrStore(root, read_only=read_only)
         return cls(store, RunHistory(store.root / "nodes"), FileDigests(store.root / "files"), CodeMemo(store.root / "code"), store.root)
+
+    @classmethod
+    def remote(cls, url: str, *, read_only: bool = False) -> "Cache":
+        """The cache at an object-store URL (``s3://bucket/prefix``, ``memory://name``): its entries
+        there, its run history and memos in a local directory of this machine
+        (``$DAGPIPE_STATE`` or ``~/.cache/dagpipe``, one per URL)."""
+        import xxhash
+
+        from ._object_store import ObjectStore
+
+        store = ObjectStore(url, read_only=read_only)
+        base = Path(os.environ.get("DAGPIPE_STATE") or Path.home() / ".cache" / "dagpipe")
+        local = base / f"remote-{xxhash.xxh3_64_hexdigest(store.url.encode())}"
+        return cls(store, RunHistory(local / "nodes"), FileDigests(local / "files"), CodeMemo(local / "code"), local, store.url)
 
     @classmethod
     def memory(cls) -> "Cache":
@@ -55,6 +70,8 @@ class Cache:
 
     def __reduce__(self):
         # a worker reopens the directory: its memos are its own, not copies of this process's
+        if self.url is not None:
+            return (_reopen_url, (self.url, self.store.read_only))
         if self.root is None:
             raise TypeError("an in-memory cache cannot travel to another process; give a cache directory")
         return (_reopen, (str(self.root), self.store.read_only))
@@ -64,10 +81,24 @@ def _reopen(root: str, read_only: bool) -> Cache:
     return Cache.local(root, read_only=read_only)
 
 
+def _reopen_url(url: str, read_only: bool) -> Cache:
+    return Cache.remote(url, read_only=read_only)
+
+
 def open_cache(cache: "str | os.PathLike[str] | Cache | None" = None) -> Cache:
-    """``cache`` itself, or the local cache in that directory, ``$DAGPIPE_CACHE`` or ``./cache``."""
+    """``cache`` itself, or the cache at that directory or URL (``s3://...``, ``memory://...``,
+    ``file://...``), ``$DAGPIPE_CACHE`` or ``./cache``."""
+    from ._object_store import is_url
+
     if isinstance(cache, Cache):
         return cache
     if cache is None:
         cache = os.environ.get("DAGPIPE_CACHE") or "cache"
+    text = os.fspath(cache)
+    if is_url(text):
+        return Cache.remote(text)
+    if text.startswith("file://"):
+        from urllib.parse import unquote, urlsplit
+
+        return Cache.local(unquote(urlsplit(text).path))
     return Cache.local(cache)

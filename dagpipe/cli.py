@@ -412,6 +412,7 @@ def cmd_cache(args: argparse.Namespace) -> int:
     from .store import open_store
 
     store = open_store(args.cache)
+    where = getattr(store, "url", None) or str(getattr(store, "root", ""))
     if args.action == "ls":
         rows: list[dict[str, Any]] = [
             {
@@ -427,12 +428,12 @@ def cmd_cache(args: argparse.Namespace) -> int:
             for e in store.entries()
         ]
         if args.json:
-            _emit_json({"cache": str(store.root), "entries": rows})
+            _emit_json({"cache": str(where), "entries": rows})
         else:
             for r in rows:
                 state = "CORRUPT" if r["corrupt"] else f"{r['stage']} ({r['node']})"
                 print(f"{r['key']}  {_human(r['bytes']):>10}  {r['time'] or '':<24}  {state}")
-            _err(f"{len(rows)} entries in {store.root}")
+            _err(f"{len(rows)} entries in {where}")
     elif args.action == "du":
         per_stage: dict[str, list[int]] = {}
         for e in store.entries():
@@ -441,11 +442,11 @@ def cmd_cache(args: argparse.Namespace) -> int:
             bucket[1] += e.nbytes
         total = sum(b for _, b in per_stage.values())
         if args.json:
-            _emit_json({"cache": str(store.root), "bytes": total, "stages": {k: {"entries": v[0], "bytes": v[1]} for k, v in per_stage.items()}})
+            _emit_json({"cache": str(where), "bytes": total, "stages": {k: {"entries": v[0], "bytes": v[1]} for k, v in per_stage.items()}})
         else:
             for name, (count, size) in sorted(per_stage.items(), key=lambda kv: -kv[1][1]):
                 print(f"{name:<24} {count:>6} entries  {_human(size):>10}")
-            print(f"{'total':<24} {sum(c for c, _ in per_stage.values()):>6} entries  {_human(total):>10}  ({store.root})")
+            print(f"{'total':<24} {sum(c for c, _ in per_stage.values()):>6} entries  {_human(total):>10}  ({where})")
     elif args.action == "verify":
         checked, bad = 0, []
         for e in list(store.entries()):

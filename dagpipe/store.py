@@ -23,6 +23,7 @@ from .errors import CacheError, CorruptEntry
 from .hashing import digest_arrays, is_digest
 
 if TYPE_CHECKING:
+    from ._object_store import ObjectStore
     from ._zarr_store import LocalZarrStore
 
 __all__ = ["EntryInfo", "MemoryStore", "Store", "open_store", "os_error", "safe_component", "CorruptEntry"]
@@ -152,10 +153,19 @@ def os_error(exc: OSError, path: Path, doing: str) -> CacheError:
     return CacheError(f"{exc.strerror or exc} while {doing}", path=str(path))
 
 
-def open_store(root: str | os.PathLike[str] | None) -> LocalZarrStore:
-    """The local store at ``root``, ``$DAGPIPE_CACHE`` or ``./cache`` (for maintenance: ``gc``, ``verify``)."""
+def open_store(root: str | os.PathLike[str] | None) -> "LocalZarrStore | ObjectStore":
+    """The store at ``root`` (a directory or an object-store URL), ``$DAGPIPE_CACHE`` or ``./cache``
+    (for maintenance: ``ls``, ``du``, ``gc``, ``verify``)."""
+    from ._object_store import ObjectStore, is_url
     from ._zarr_store import LocalZarrStore
 
     if root is None:
         root = os.environ.get("DAGPIPE_CACHE") or "cache"
+    text = os.fspath(root)
+    if is_url(text):
+        return ObjectStore(text)
+    if text.startswith("file://"):
+        from urllib.parse import unquote, urlsplit
+
+        return LocalZarrStore(unquote(urlsplit(text).path))
     return LocalZarrStore(root)
