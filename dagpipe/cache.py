@@ -30,7 +30,7 @@ class Cache:
     files: FileDigests
     code: CodeMemo
     root: Path | None = None  # the local directory: the cache's own, or a remote cache's records
-    url: str | None = None  # a cache on object storage
+    url: str | None = None  # a cache on object storage (behind the local directory, when both are given)
 
     @classmethod
     def local(cls, root: str | os.PathLike[str], *, read_only: bool = False) -> "Cache":
@@ -54,6 +54,17 @@ class Cache:
         return cls(store, RunHistory(local / "nodes"), FileDigests(local / "files"), CodeMemo(local / "code"), local, store.url)
 
     @classmethod
+    def layered(cls, root: str | os.PathLike[str], remote: str, *, read_only: bool = False) -> "Cache":
+        """The local cache in ``root`` in front of the one at URL ``remote``: reads fall through to the
+        remote and are kept locally, writes go to both."""
+        from ._object_store import ObjectStore
+        from .store import LayeredStore
+
+        local = cls.local(root, read_only=read_only)
+        upstream = ObjectStore(remote, read_only=read_only)
+        return cls(LayeredStore(local.store, upstream, read_only=read_only), local.history, local.files, local.code, local.root, upstream.url)
+
+    @classmethod
     def memory(cls) -> "Cache":
         """A cache that lives in this process only (nothing is written to disk)."""
         return cls(MemoryStore(), RunHistory(None), FileDigests(None), CodeMemo(None))
@@ -70,6 +81,10 @@ class Cache:
 
     def __reduce__(self):
         # a worker reopens the directory: its memos are its own, not copies of this process's
+        from .store import LayeredStore
+
+        if isinstance(self.store, LayeredStore):
+            return (_reopen_layered, (str(self.root), self.url, self.store.read_only))
         if self.url is not None:
             return (_reopen_url, (self.url, self.store.read_only))
         if self.root is None:
@@ -85,20 +100,30 @@ def _reopen_url(url: str, read_only: bool) -> Cache:
     return Cache.remote(url, read_only=read_only)
 
 
-def open_cache(cache: "str | os.PathLike[str] | Cache | None" = None) -> Cache:
+def _reopen_layered(root: str, url: str, read_only: bool) -> Cache:
+    return Cache.layered(root, url, read_only=read_only)
+
+
+def open_cache(cache: "str | os.PathLike[str] | Cache | None" = None, *, remote: str | None = None) -> Cache:
     """``cache`` itself, or the cache at that directory or URL (``s3://...``, ``memory://...``,
-    ``file://...``), ``$DAGPIPE_CACHE`` or ``./cache``."""
+    ``file://...``), ``$DAGPIPE_CACHE`` or ``./cache``; with ``remote`` (or ``$DAGPIPE_REMOTE``), that
+    local directory in front of the cache at the remote URL."""
     from ._object_store import is_url
 
     if isinstance(cache, Cache):
         return cache
     if cache is None:
         cache = os.environ.get("DAGPIPE_CACHE") or "cache"
+    remote = remote or os.environ.get("DAGPIPE_REMOTE") or None
     text = os.fspath(cache)
     if is_url(text):
+        if remote:
+            from .errors import InputError
+
+            raise InputError("--remote puts a local cache in front of a remote one: give --cache a directory", field="cache", file=text)
         return Cache.remote(text)
     if text.startswith("file://"):
         from urllib.parse import unquote, urlsplit
 
-        return Cache.local(unquote(urlsplit(text).path))
-    return Cache.local(cache)
+        text = unquote(urlsplit(text).path)
+    return Cache.layered(text, remote) if remote else Cache.local(text)

@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import re
 import sys
 import time
@@ -112,9 +113,12 @@ def _run_frames(args: argparse.Namespace, graph, frames, out_dir: Path) -> int:
     if not args.quiet:
         workers = f", {args.workers} workers" if args.workers else ""
         _err(f"{graph.name}: {len(frames)} frame{'s' * (len(frames) != 1)}, executor {args.executor}{workers}")
+    from .executors import TLSFiles
+
+    tls = TLSFiles(args.tls_ca_file, args.tls_cert, args.tls_key) if args.tls_ca_file or args.tls_cert or args.tls_key else None
     result = run_frames(
         frames, args.cache, executor=args.executor, workers=args.workers, scheduler=args.scheduler,
-        targets=args.target, out_dir=out_dir, progress=not args.quiet, on_start=started,
+        targets=args.target, out_dir=out_dir, progress=not args.quiet, on_start=started, tls=tls,
     )
     summary = result.as_json()
     text, aggregate_text = result.tables()
@@ -408,8 +412,52 @@ def _human(n: float) -> str:
     return f"{n:.1f} TiB"
 
 
+def _sync(args: argparse.Namespace) -> int:
+    """``cache push`` / ``cache pull``: copy the entries a graph needs (or all) between the local and remote caches."""
+    from ._object_store import ObjectStore
+    from .cache import open_cache
+    from .registry import registry
+    from .runner import plan
+    from .store import copy_entry
+
+    remote_url = args.remote or os.environ.get("DAGPIPE_REMOTE")
+    if not remote_url:
+        raise InputError("push and pull need the remote cache: give --remote URL (or set DAGPIPE_REMOTE)", field="remote")
+    registry()  # the stages' data types, to read the entries
+    local = open_cache(args.cache)
+    remote = ObjectStore(remote_url)
+    source, target = (local.store, remote) if args.action == "push" else (remote, local.store)
+    present = {e.key for e in target.entries()}  # what the target held before: a pull's plan copies as it goes
+    if args.graph:
+        from .loader import load_graph
+
+        keys = []
+        for path in args.graph:
+            graph = load_graph(path)
+            # pull plans through the layered cache, so an entry found remotely makes its consumers' keys known
+            planning = open_cache(args.cache, remote=remote_url) if args.action == "pull" else local
+            keys += [r.key for r in plan(graph, planning, targets=args.target) if r.status == "cached" and r.key]
+    else:
+        keys = [e.key for e in source.entries() if not e.provenance.get("corrupt")]
+    copied = skipped = 0
+    for key in dict.fromkeys(keys):
+        if key in present:
+            skipped += 1
+        elif target.lookup(key) is not None or copy_entry(source, target, key) is not None:
+            copied += 1
+    where = remote.url if args.action == "push" else str(local.root)
+    if args.json:
+        _emit_json({"action": args.action, "copied": copied, "present": skipped, "to": where})
+    else:
+        _err(f"{args.action}: {copied} entries copied to {where}, {skipped} already there")
+    return 0
+
+
 def cmd_cache(args: argparse.Namespace) -> int:
     from .store import open_store
+
+    if args.action in ("push", "pull"):
+        return _sync(args)
 
     store = open_store(args.cache)
     where = getattr(store, "url", None) or str(getattr(store, "root", ""))
@@ -517,6 +565,7 @@ def _parser() -> argparse.ArgumentParser:
         skips(p)
         p.add_argument("--target", action="append", metavar="NODE", help="run only what NODE needs (repeatable)")
         p.add_argument("--cache", metavar="DIR", help="cache root (default: $DAGPIPE_CACHE or ./cache)")
+        p.add_argument("--remote", metavar="URL", help="a remote cache behind --cache (s3://...): reads fall through to it, writes go to both (default: $DAGPIPE_REMOTE)")
         p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
         p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show tracebacks")
         return p
@@ -530,7 +579,10 @@ def _parser() -> argparse.ArgumentParser:
         help="where cache misses run: in this process, a process pool, or Dask distributed (default: local)",
     )
     p.add_argument("--workers", type=_positive, metavar="N", help="processes/dask: number of worker processes (dask: a LocalCluster)")
-    p.add_argument("--scheduler", metavar="ADDRESS", help="dask: an existing cluster's scheduler (e.g. tcp://host:8786)")
+    p.add_argument("--scheduler", metavar="ADDRESS", help="dask: an existing cluster's scheduler (tls://host:8786; tcp:// only on a trusted network)")
+    p.add_argument("--tls-ca-file", metavar="PEM", help="dask, tls:// scheduler: the certificate authority's certificate")
+    p.add_argument("--tls-cert", metavar="PEM", help="dask, tls:// scheduler: this client's certificate")
+    p.add_argument("--tls-key", metavar="PEM", help="dask, tls:// scheduler: this client's private key")
     p.set_defaults(func=cmd_run)
     p = graph_command("plan", "Show which stages would run and why, without running anything.")
     p.set_defaults(func=cmd_plan)
@@ -545,6 +597,7 @@ def _parser() -> argparse.ArgumentParser:
     def table_command(name: str, help_text: str) -> argparse.ArgumentParser:
         p = sub.add_parser(name, help=help_text, description=help_text)
         p.add_argument("--cache", metavar="DIR")
+        p.add_argument("--remote", metavar="URL", help="a remote cache behind --cache (s3://...): reads fall through to it, writes go to both (default: $DAGPIPE_REMOTE)")
         p.add_argument("--columns", metavar="A,B,...", help="metric columns to show (default: every scalar metric)")
         p.add_argument("--json", action="store_true")
         p.add_argument("-q", "--quiet", action="store_true")
@@ -569,6 +622,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("spec", metavar="SPEC", help="tuning spec (YAML): base, space, objective, scenes, held_out")
     p.add_argument("--trials", type=_positive, metavar="N", help="trials in all, those already in the study included (default: the spec's)")
     p.add_argument("--cache", metavar="DIR", help="cache root, where the study lives too (default: $DAGPIPE_CACHE or ./cache)")
+    p.add_argument("--remote", metavar="URL", help="a remote cache behind --cache (default: $DAGPIPE_REMOTE)")
     p.add_argument("--out", metavar="DIR", help="where tuning.md/.json and the best graph go (default: out/<spec name>)")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
@@ -611,9 +665,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS)
     p.set_defaults(func=cmd_schema)
 
-    p = sub.add_parser("cache", help="Inspect and clean the cache.")
-    p.add_argument("action", choices=["ls", "du", "gc", "verify"])
-    p.add_argument("--cache", metavar="DIR")
+    p = sub.add_parser("cache", help="Inspect and clean the cache; push and pull entries to and from a remote one.")
+    p.add_argument("action", choices=["ls", "du", "gc", "verify", "push", "pull"])
+    p.add_argument("--cache", metavar="DIR", help="a cache directory or URL (default: $DAGPIPE_CACHE or ./cache)")
+    p.add_argument("--remote", metavar="URL", help="push, pull: the remote cache (default: $DAGPIPE_REMOTE)")
+    p.add_argument("--graph", action="append", metavar="GRAPH", help="push, pull: only the entries this graph needs (repeatable)")
+    p.add_argument("--target", action="append", metavar="NODE", help="push, pull with --graph: only what NODE needs")
     p.add_argument("--json", action="store_true")
     p.add_argument("--max-age", type=_parse_age, metavar="AGE", help="gc: remove entries unused for AGE (e.g. 30d)")
     p.add_argument("--max-size", type=_parse_size, metavar="SIZE", help="gc: then remove least recently used until under SIZE (e.g. 20G)")
@@ -713,6 +770,11 @@ def _check_executor_options(parser: argparse.ArgumentParser, args: argparse.Name
         raise _UsageError(parser, "--workers needs --executor processes or dask")
     if getattr(args, "scheduler", None) and args.workers:
         raise _UsageError(parser, "give --workers (a new local cluster) or --scheduler (an existing one), not both")
+    tls_given = [getattr(args, f"tls_{n}", None) for n in ("ca_file", "cert", "key")]
+    if any(tls_given) and not all(tls_given):
+        raise _UsageError(parser, "TLS needs all three of --tls-ca-file, --tls-cert and --tls-key")
+    if any(tls_given) and not getattr(args, "scheduler", None):
+        raise _UsageError(parser, "--tls-* files are for an existing cluster's tls:// --scheduler")
 
 
 def _dispatch(args: argparse.Namespace) -> int:
@@ -722,6 +784,10 @@ def _dispatch(args: argparse.Namespace) -> int:
     logger.handlers[:] = [handler]
     logger.setLevel(logging.INFO)
     logger.propagate = False
+    if getattr(args, "remote", None) and args.func is not cmd_cache:
+        from .cache import open_cache
+
+        args.cache = open_cache(args.cache, remote=args.remote)  # runs and plans read through the layered cache
     code = int(args.func(args))
     sys.stdout.flush()  # here, where a reader gone away is handled, not at interpreter exit
     return code

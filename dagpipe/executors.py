@@ -35,7 +35,7 @@ from .runner import NodeReport, check_out_dir, compute_entry
 from .scheduler import Executor, FrameOutcome, FrameRun, InlineExecutor, Scheduler, Task, TaskResult, frame_dir
 from .cache import Cache, open_cache
 
-__all__ = ["Task", "run_task", "run_frames", "FramesResult", "FrameOutcome", "PoolExecutor", "DaskExecutor"]
+__all__ = ["Task", "run_task", "run_frames", "FramesResult", "FrameOutcome", "PoolExecutor", "DaskExecutor", "TLSFiles"]
 
 log = logging.getLogger("dagpipe")
 
@@ -253,7 +253,7 @@ class PoolExecutor(Executor):
 class DaskExecutor(Executor):
     """A Dask distributed client: a LocalCluster of ``workers`` processes, or an existing ``scheduler``."""
 
-    def __init__(self, cache: Cache, workers: int | None, scheduler: str | None) -> None:
+    def __init__(self, cache: Cache, workers: int | None, scheduler: str | None, tls: "TLSFiles | None" = None) -> None:
         try:
             from distributed import Client, LocalCluster, as_completed
         except ImportError as exc:
@@ -261,8 +261,11 @@ class DaskExecutor(Executor):
         self.cache = cache
         self.cluster = None
         if scheduler:
+            security = tls.security() if tls is not None else None
+            if scheduler.startswith("tls://") and security is None:
+                raise DagpipeError(f"the scheduler {scheduler} speaks TLS: give --tls-ca-file, --tls-cert and --tls-key")
             try:
-                self.client = Client(scheduler, timeout="10s")
+                self.client = Client(scheduler, timeout="10s", security=security)
             except (OSError, TimeoutError) as exc:
                 raise DagpipeError(f"cannot reach the Dask scheduler at {scheduler}: {exc}") from None
         else:
@@ -290,6 +293,26 @@ class DaskExecutor(Executor):
         self.client.close()
         if self.cluster is not None:
             self.cluster.close()
+
+
+@dataclass(frozen=True)
+class TLSFiles:
+    """The files of a TLS connection to a Dask scheduler: the certificate authority's certificate, and this
+    client's certificate and private key (PEM). Only their paths are kept; distributed reads them."""
+
+    ca_file: str
+    cert: str
+    key: str
+
+    def security(self):
+        from distributed import Security
+
+        for label, path in (("--tls-ca-file", self.ca_file), ("--tls-cert", self.cert), ("--tls-key", self.key)):
+            if not Path(path).is_file():
+                from .errors import InputError
+
+                raise InputError("file not found", field=label, file=path)
+        return Security(tls_ca_file=self.ca_file, tls_client_cert=self.cert, tls_client_key=self.key, require_encryption=True)
 
 
 CLUSTER_START_ATTEMPTS = 3
@@ -335,6 +358,7 @@ def run_frames(
     progress: bool = True,
     retries: int = 2,
     on_start: Callable[[str | None], None] | None = None,
+    tls: TLSFiles | None = None,
 ) -> FramesResult:
     """Run every frame; outputs of frame F go to ``out_dir/F``. Failing frames are reported, not raised.
 
@@ -355,7 +379,7 @@ def run_frames(
     start = time.perf_counter()
 
     def start_executor() -> Executor:
-        started = PoolExecutor(cache, workers or os.cpu_count() or 1) if executor == "processes" else DaskExecutor(cache, workers, scheduler)
+        started = PoolExecutor(cache, workers or os.cpu_count() or 1) if executor == "processes" else DaskExecutor(cache, workers, scheduler, tls)
         if on_start is not None:
             on_start(started.dashboard)
         return started

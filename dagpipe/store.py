@@ -26,7 +26,7 @@ if TYPE_CHECKING:
     from ._object_store import ObjectStore
     from ._zarr_store import LocalZarrStore
 
-__all__ = ["EntryInfo", "MemoryStore", "Store", "open_store", "os_error", "safe_component", "CorruptEntry"]
+__all__ = ["EntryInfo", "LayeredStore", "MemoryStore", "Store", "copy_entry", "open_store", "os_error", "safe_component", "CorruptEntry"]
 
 
 @dataclass(frozen=True)
@@ -129,6 +129,57 @@ class MemoryStore(Store):
 
     def entries(self) -> Iterator[EntryInfo]:
         return iter([info for info, _ in self._entries.values()])
+
+
+def copy_entry(source: Store, target: Store, key: str) -> EntryInfo | None:
+    """Copy one entry from ``source`` into ``target`` (outputs verified on the way); None when ``source``
+    has no entry of ``key``. The provenance goes with it, less what a store adds of its own."""
+    info = source.lookup(key)
+    if info is None:
+        return None
+    outputs = {port: source.load(info, port) for port in info.outputs}
+    provenance = {k: v for k, v in info.provenance.items() if k != "writer"}
+    return target.save(key, outputs, provenance)
+
+
+class LayeredStore(Store):
+    """A local store in front of a remote one: a lookup the local store misses falls through to the
+    remote and the entry is kept locally; a save goes to both (to the local one only with
+    ``write_remote=False``, for ``dagpipe cache push`` later)."""
+
+    def __init__(self, local: Store, remote: Store, *, write_remote: bool = True, read_only: bool = False) -> None:
+        self.local, self.remote, self.write_remote = local, remote, write_remote
+        self.read_only = read_only or local.read_only
+
+    def lookup(self, key: str) -> EntryInfo | None:
+        found = self.local.lookup(key)
+        if found is not None or self.local.read_only:
+            return found
+        try:
+            return copy_entry(self.remote, self.local, key)
+        except CorruptEntry as exc:  # a damaged remote entry is a miss here: it is recomputed and stored again
+            if not self.remote.read_only:
+                self.remote.delete(exc.key)
+            return None
+
+    def load(self, info: EntryInfo, output: str) -> Any:
+        return self.local.load(info, output)
+
+    def save(self, key: str, outputs: Mapping[str, Any], provenance: Mapping[str, Any]) -> EntryInfo:
+        self._check_writable(f"store entry {key}")
+        info = self.local.save(key, outputs, provenance)
+        if self.write_remote and not self.remote.read_only and self.remote.lookup(key) is None:
+            self.remote.save(key, outputs, provenance)
+        return info
+
+    def delete(self, key: str) -> None:
+        self._check_writable(f"delete entry {key}")
+        self.local.delete(key)
+        if not self.remote.read_only:
+            self.remote.delete(key)
+
+    def entries(self) -> Iterator[EntryInfo]:
+        return self.local.entries()
 
 
 _MAX_COMPONENT = 100

@@ -285,3 +285,34 @@ class TestDaskClusterStart:
         assert result.dashboard and result.dashboard.startswith("http://127.0.0.1:")
         assert len({pid for pid, _ in listening}) >= 3, listening  # the scheduler here, and two workers and their nannies
         assert all(ipaddress.ip_address(ip).is_loopback for _, ip in listening), listening
+
+
+class TestTLS:
+    def test_a_tls_cluster_with_generated_certificates(self, tmp_path):
+        pytest.importorskip("cryptography")
+        from distributed import LocalCluster, Security
+
+        security = Security.temporary()  # a certificate authority and certificates made here, with cryptography
+        files = {}
+        for name, text in (("ca", security.tls_ca_file), ("cert", security.tls_client_cert), ("key", security.tls_client_key)):
+            files[name] = tmp_path / f"{name}.pem"
+            files[name].write_text(text)
+        graph = toy(tmp_path)
+        with LocalCluster(n_workers=1, processes=False, threads_per_worker=1, protocol="tls", security=security,
+                          host="127.0.0.1", dashboard_address=None) as cluster:
+            address = cluster.scheduler_address
+            assert address.startswith("tls://")
+            tls = ["--tls-ca-file", str(files["ca"]), "--tls-cert", str(files["cert"]), "--tls-key", str(files["key"])]
+            proc = run_cli("run", str(graph), "--cache", str(tmp_path / "cache"), "--executor", "dask", "--scheduler", address, *tls,
+                           "--out", str(tmp_path / "out"), "--json", "-q")
+            assert proc.returncode == 0, proc.stderr[-2000:]
+            assert all(f["status"] == "ok" for f in json.loads(proc.stdout)["frames"])
+            # without the certificates: one clear error, nothing run
+            bare = run_cli("run", str(graph), "--cache", str(tmp_path / "c2"), "--executor", "dask", "--scheduler", address, "-q")
+            assert bare.returncode != 0 and "give --tls-ca-file" in bare.stderr and "Traceback" not in bare.stderr
+            # a plain tcp:// client cannot talk to it
+            plain = run_cli("run", str(graph), "--cache", str(tmp_path / "c3"), "--executor", "dask",
+                            "--scheduler", address.replace("tls://", "tcp://"), "-q")
+            assert plain.returncode != 0 and "Traceback" not in plain.stderr
+        incomplete = run_cli("run", str(graph), "--executor", "dask", "--scheduler", "tls://127.0.0.1:9", "--tls-cert", str(files["cert"]))
+        assert incomplete.returncode == 2 and "all three" in incomplete.stderr

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from dagpipe._object_store import MANIFEST, ObjectStore
+from dagpipe.cli import main
 from dagpipe.errors import CorruptEntry, InputError
 from dagpipe.testing import ConformanceValue, StoreConformance, key
 from tests.conftest import ROOT, write
@@ -149,3 +150,159 @@ def test_runs_through_an_s3_cache_from_fresh_processes(s3, tmp_path):
 
     fs = s3fs.S3FileSystem()
     assert all(s3["AWS_SECRET_ACCESS_KEY"].encode() not in fs.cat_file(p) for p in fs.find("dagpipe-test/runs") if p.endswith(".json"))
+
+
+class TestLayeredCache:
+    def test_reads_fall_through_and_are_kept_writes_go_to_both(self, tmp_path):
+        import dagpipe
+        from dagpipe.cache import Cache
+
+        graph = dagpipe.load_graph(write(tmp_path / "g.yaml", GRAPH))
+        remote = f"memory://{tmp_path.name}/remote"
+        first = dagpipe.run(graph, cache=Cache.layered(tmp_path / "one", remote))
+        assert set(first.status.values()) == {"ran"}
+        assert len(list(ObjectStore(remote).entries())) == 3  # written to the remote too
+        # another machine: its own empty directory, the same remote
+        other = Cache.layered(tmp_path / "two", remote)
+        again = dagpipe.run(graph, cache=other)
+        assert set(again.status.values()) == {"cached"} and again.metrics == first.metrics
+        assert len(list(other.store.local.entries())) == 3  # kept locally: the next run reads no remote
+        # a remote entry damaged: a miss there, recomputed and stored again
+        broken = next(p for p in ObjectStore(remote).fs.find(ObjectStore(remote).root) if p.endswith(MANIFEST))
+        ObjectStore(remote).fs.pipe_file(broken, b"{}")
+        third = dagpipe.run(graph, cache=Cache.layered(tmp_path / "three", remote))
+        assert "ran" in third.status.values() and third.metrics == first.metrics
+
+    def test_push_and_pull_what_a_graph_needs(self, s3, tmp_path, capsys):
+        graph = write(tmp_path / "g.yaml", GRAPH)
+        other = write(tmp_path / "other.yaml", GRAPH.replace("factor: 3", "factor: 5").replace("name: remote", "name: other"))
+        remote = "s3://dagpipe-test/pushed"
+        for g in (graph, other):
+            assert main(["run", str(g), "--cache", str(tmp_path / "here"), "--out", str(tmp_path / "out"), "-q"]) == 0
+        assert main(["cache", "push", "--cache", str(tmp_path / "here"), "--remote", remote, "--graph", str(graph), "--json"]) == 0
+        assert json.loads(capsys.readouterr().out)["copied"] == 3
+        assert len(list(ObjectStore(remote).entries())) == 3  # the other graph's own entries stayed here
+        assert main(["cache", "pull", "--cache", str(tmp_path / "there"), "--remote", remote, "--graph", str(graph), "--json"]) == 0
+        assert json.loads(capsys.readouterr().out)["copied"] == 3
+        assert main(["run", str(graph), "--cache", str(tmp_path / "there"), "--out", str(tmp_path / "out2"), "--json", "-q"]) == 0
+        assert {s["status"] for s in json.loads(capsys.readouterr().out)["stages"]} == {"cached"}
+        # pushing again copies nothing; all of the local cache goes without --graph
+        assert main(["cache", "push", "--cache", str(tmp_path / "here"), "--remote", remote, "--json"]) == 0
+        assert json.loads(capsys.readouterr().out) == {"action": "push", "copied": 2, "present": 3, "to": remote}
+
+
+FRAMES = """
+name: shared_nothing
+nodes:
+  make: {stage: toy_make, config: {sizes: [8, 16, 24, 32, 40, 48]}}
+  scale: {stage: toy_scale, inputs: {numbers: make}, config: {factor: 2, delay_s: 0.2}}
+  metrics: {stage: toy_summary, inputs: {numbers: scale}}
+"""
+
+
+def test_dask_workers_that_share_only_the_object_store(s3, tmp_path):
+    """Two workers, each in its own empty directory with its own state directory: the object store is the
+    only thing they and the driver have in common."""
+    pytest.importorskip("distributed")
+    from distributed import LocalCluster
+
+    graph = write(tmp_path / "frames.yaml", FRAMES)
+    base_env = {**os.environ, **s3, "PYTHONPATH": str(ROOT), "DAGPIPE_PLUGINS": "tests.toy_stages"}
+    with LocalCluster(n_workers=0, host="127.0.0.1", dashboard_address=None) as cluster:
+        workers = []
+        for k in range(2):
+            home = tmp_path / f"worker{k}"
+            (home / "cwd").mkdir(parents=True)
+            env = {**base_env, "DAGPIPE_STATE": str(home / "state"), "DAGPIPE_CACHE": str(home / "never")}
+            workers.append(subprocess.Popen(
+                [sys.executable, "-m", "distributed.cli.dask_worker", cluster.scheduler_address, "--nthreads", "1",
+                 "--no-dashboard", "--name", f"w{k}"], cwd=home / "cwd", env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+            ))
+        try:
+            from distributed import Client
+
+            with Client(cluster.scheduler_address) as client:
+                client.wait_for_workers(2, timeout=60)
+            driver = {**base_env, "DAGPIPE_STATE": str(tmp_path / "driver-state")}
+            proc = subprocess.run(
+                [sys.executable, "-m", "dagpipe", "run", str(graph), "--executor", "dask", "--scheduler", cluster.scheduler_address,
+                 "--cache", "s3://dagpipe-test/shared", "--out", str(tmp_path / "out"), "--json", "-q"],
+                capture_output=True, text=True, cwd=tmp_path, env=driver, timeout=300,
+            )
+        finally:
+            for worker in workers:
+                worker.terminate()
+                worker.wait(timeout=30)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    frames = json.loads(proc.stdout)["frames"]
+    assert len(frames) == 6 and all(f["status"] == "ok" for f in frames)
+    for k in range(2):
+        home = tmp_path / f"worker{k}"
+        assert list((home / "cwd").iterdir()) == [] and not (home / "never").exists()  # no cache of their own anywhere
+    # a worker reads and writes entries in the object store only: it keeps nothing of its own on disk
+    assert not any((tmp_path / f"worker{k}" / "state").exists() for k in range(2))
+    # the same outputs, bit for bit, as the local executor's
+    local = subprocess.run([sys.executable, "-m", "dagpipe", "run", str(graph), "--cache", str(tmp_path / "local-cache"), "-q",
+                            "--out", str(tmp_path / "out-local")], capture_output=True, text=True, cwd=tmp_path, env=driver, timeout=300)
+    assert local.returncode == 0, local.stderr
+    from tests.dagpipe.test_executors import frame_digests
+
+    assert frame_digests(tmp_path / "out") == frame_digests(tmp_path / "out-local") != {}
+    # the entries are in the object store, and a local run finds every one of them there
+    again = subprocess.run([sys.executable, "-m", "dagpipe", "run", str(graph), "--cache", "s3://dagpipe-test/shared", "--json", "-q",
+                            "--out", str(tmp_path / "out2")], capture_output=True, text=True, cwd=tmp_path, env=driver, timeout=300)
+    assert again.returncode == 0 and all(f["cached"] == 3 and f["ran"] == 0 for f in json.loads(again.stdout)["frames"])
+
+
+BIG = """
+name: big
+nodes:
+  make: {stage: toy_make, config: {n: 10000000}}
+  scale: {stage: toy_scale, inputs: {numbers: make}, config: {factor: 3}}
+  metrics: {stage: toy_boxes, inputs: {numbers: scale}}
+outputs: [metrics]
+"""
+
+
+def test_a_writer_killed_mid_entry_on_s3_leaves_nothing_accepted(s3, tmp_path):
+    import signal
+    import time
+
+    import s3fs
+
+    graph = write(tmp_path / "big.yaml", BIG)
+    url = "s3://dagpipe-test/killed"
+    env = {**os.environ, **s3, "DAGPIPE_STATE": str(tmp_path / "state")}
+    command = [sys.executable, "-m", "dagpipe", "run", str(graph), "--cache", url, "-q", "--out", str(tmp_path / "out")]
+    writer = subprocess.Popen(command, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    fs = s3fs.S3FileSystem()
+    deadline = time.time() + 120
+    try:
+        while time.time() < deadline and writer.poll() is None:  # the first objects of an entry, before its manifest: kill -9 there
+            fs.invalidate_cache()
+            found = fs.find("dagpipe-test/killed") if fs.exists("dagpipe-test/killed") else []
+            if any("/w-" in p for p in found):
+                break
+            time.sleep(0.02)
+        writer.send_signal(signal.SIGKILL)
+    finally:
+        writer.wait(timeout=60)
+    assert writer.returncode == -signal.SIGKILL
+    store = ObjectStore(url)
+    assert all(store.verify(e.key) is None for e in store.entries())  # whatever is visible is whole
+    again = subprocess.run([*command, "--json"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0, again.stderr
+    assert json.loads(again.stdout)["metrics"]["mean"] == pytest.approx(3 * float(np.random.default_rng(0).standard_normal(10_000_000).astype(np.float32).mean()), rel=1e-3)
+
+
+def test_two_concurrent_runs_on_one_remote(s3, tmp_path):
+    graph = write(tmp_path / "g.yaml", GRAPH)
+    command = [sys.executable, "-m", "dagpipe", "run", str(graph), "--cache", "s3://dagpipe-test/concurrent", "--json", "-q"]
+    procs = [subprocess.Popen([*command, "--out", str(tmp_path / f"out{k}")], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              text=True, env={**os.environ, **s3, "DAGPIPE_STATE": str(tmp_path / f"state{k}")}) for k in range(2)]
+    results = [p.communicate(timeout=300) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], [e for _, e in results]
+    metrics = [json.loads(out)["metrics"] for out, _ in results]
+    assert metrics[0] == metrics[1]
+    store = ObjectStore("s3://dagpipe-test/concurrent")
+    assert len(list(store.entries())) == 3 and all(store.verify(e.key) is None for e in store.entries())
