@@ -9,15 +9,20 @@ committed by the one object written last::
                                                    outputs (layout, digest, where each array lies),
                                                    provenance, the size of every object, the time
 
-An entry exists when its manifest does; a reader reads the manifest (one
-request), then only the objects it names, and checks their sizes and each
-output's content digest, so a writer killed at any point leaves nothing a
-reader accepts (objects without a manifest are invisible, and removed by
-``gc`` once older than a grace period, in case their writer is still
-busy). Two writers of a key write two directories (``<writer>`` is unique
-per write) and each its manifest; the last manifest wins and names a
-complete directory, so both succeed and a reader never mixes them. A
-deleted entry loses its manifest first, then its objects.
+An entry exists when its manifest does; a lookup reads the manifest and
+the group metadata of the directory it names (two small requests), a load
+only the objects it names, and checks each output's content digest, so a
+writer killed at any point leaves nothing a reader accepts (objects
+without a manifest are invisible, and removed by ``gc`` once older than a
+grace period, in case their writer is still busy). Two writers of a key
+write two directories (``<writer>`` is unique per write) and each its
+manifest; the last manifest wins and names a complete directory, so both
+succeed and a reader never mixes them. A deleted entry is retired: its
+manifest goes and a dated marker names its objects, which ``gc`` removes
+only after the grace period, so a run that found the entry before can
+still read it. A failure of the storage itself (a network, a throttled
+service) is an error to retry, never read as damage: nothing is deleted
+because of it.
 
 Credentials come only from the filesystem library's standard sources
 (environment, its config files, instance roles): a URL with a user or a
@@ -34,7 +39,7 @@ from typing import Any, Iterator, Mapping
 from urllib.parse import urlsplit
 
 
-from ._zarr_store import PackedZarrStore
+from ._zarr_store import PackedZarrStore, is_transient
 from .errors import CacheError, CorruptEntry, InputError
 from .hashing import is_digest
 from .store import EntryInfo, check_key
@@ -49,19 +54,36 @@ _GRACE_S = 3600.0  # objects without a manifest younger than this may belong to 
 def is_url(cache: str) -> bool:
     """Whether ``cache`` names an object store (``scheme://...``) rather than a local directory
     (a path, or a ``file://`` URL of one)."""
-    return "://" in cache and not cache.startswith("file://")
+    return "://" in cache and not cache.lower().startswith("file://")
+
+
+def local_path(url: str) -> str:
+    """The directory of a ``file://`` URL: ``file:///abs/path`` or ``file://localhost/abs/path`` only."""
+    from urllib.parse import unquote
+
+    parts = urlsplit(url)
+    if parts.netloc not in ("", "localhost") or not parts.path.startswith("/") or parts.query or parts.fragment:
+        raise InputError("a file:// cache URL names an absolute directory: file:///path/to/cache", field="cache", file=url)
+    return unquote(parts.path)
 
 
 def check_url(url: str) -> str:
-    """The URL without a trailing slash; refuses one that carries credentials."""
+    """The URL as the store keeps it (the scheme in lower case, no trailing slash); refuses one that carries
+    credentials, a query or a fragment, or has no bucket (or name, for memory://)."""
     parts = urlsplit(url)
+    shown = f"{parts.scheme}://{parts.hostname or ''}{parts.path}"
     if parts.username or parts.password:
         raise InputError(
             "a cache URL must not hold credentials: give them the way the storage library reads them "
             "(environment variables, its config file, an instance role)",
-            field="cache", file=f"{parts.scheme}://{parts.hostname or ''}{parts.path}",
+            field="cache", file=shown,
         )
-    return url.rstrip("/")
+    if parts.query or parts.fragment:
+        raise InputError("a cache URL is scheme://bucket/prefix, without '?' or '#'", field="cache", file=shown)
+    if not (parts.netloc or parts.path.strip("/")):
+        raise InputError(f"the cache URL names no {'name' if parts.scheme.lower() == 'memory' else 'bucket'} (an empty variable?)",
+                         field="cache", file=url)
+    return f"{parts.scheme.lower()}://{parts.netloc}{parts.path.rstrip('/')}"
 
 
 class ObjectStore(PackedZarrStore):
@@ -72,6 +94,7 @@ class ObjectStore(PackedZarrStore):
 
         self.url = check_url(url)
         self.read_only = read_only
+        self._bucket_checked = urlsplit(self.url).scheme in ("memory",)  # buckets are made by their owners, not here
         try:
             self.fs, self.root = fsspec.core.url_to_fs(self.url)
         except (ImportError, ValueError) as exc:
@@ -83,6 +106,27 @@ class ObjectStore(PackedZarrStore):
     def __setstate__(self, state: Mapping[str, Any]) -> None:
         self.read_only = bool(state.get("read_only"))
 
+    def _call(self, doing: str, fn: Any, *args: Any, **kwargs: Any) -> Any:
+        """A filesystem call; a missing bucket, a network or a service that fails becomes one clear error
+        (a missing object stays FileNotFoundError, for the caller to read as a miss)."""
+        if not self._bucket_checked:
+            bucket = self.root.split("/", 1)[0]
+            try:
+                found = self.fs.exists(bucket)
+            except Exception as exc:  # noqa: BLE001 - botocore, aiohttp and OSError all mean the same here
+                raise self._error(exc, f"opening the cache at {self.url}") from None
+            if not found:
+                raise CacheError(f"the bucket '{bucket}' does not exist (or these credentials cannot see it)", path=self.url)
+            self._bucket_checked = True
+        try:
+            return fn(*args, **kwargs)
+        except FileNotFoundError:
+            raise
+        except Exception as exc:  # noqa: BLE001
+            if is_transient(exc) or isinstance(exc, PermissionError):
+                raise self._error(exc, doing) from None
+            raise
+
     def _entry(self, key: str) -> str:
         check_key(key)
         return f"{self.root}/entries/{key[:2]}/{key}"
@@ -93,7 +137,8 @@ class ObjectStore(PackedZarrStore):
         return FsspecStore.from_url(f"{self.fs.unstrip_protocol(path)}", read_only=read_only)
 
     def _error(self, exc: Exception, doing: str) -> CacheError:
-        return CacheError(f"{type(exc).__name__} while {doing}: {exc}", path=self.url)
+        # the library's message, not a signed request: botocore's errors name the operation, never the keys
+        return CacheError(f"{type(exc).__name__} while {doing}: {str(exc).splitlines()[0][:300]}", path=self.url)
 
     def lookup(self, key: str) -> EntryInfo | None:
         return self._read_info(key)
@@ -101,11 +146,9 @@ class ObjectStore(PackedZarrStore):
     def _read_info(self, key: str) -> EntryInfo | None:
         path = f"{self._entry(key)}/{MANIFEST}"
         try:
-            text = self.fs.cat_file(path)
+            text = self._call(f"reading entry {key}", self.fs.cat_file, path)
         except FileNotFoundError:
             return None
-        except OSError as exc:
-            raise self._error(exc, f"reading entry {key}") from None
         try:
             meta = json.loads(text)
             if meta.get("format") != FORMAT:
@@ -116,6 +159,12 @@ class ObjectStore(PackedZarrStore):
             str(meta["writer"])
         except (ValueError, KeyError, TypeError) as exc:
             raise CorruptEntry(key, f"broken manifest ({exc})") from None
+        # the objects the manifest names are there: one small GET of the writer's group metadata (never a
+        # listing or an existence check, which a filesystem may answer from a stale cache)
+        try:
+            self._call(f"reading entry {key}", self.fs.cat_file, f"{self._entry(key)}/{meta['writer']}/zarr.json")
+        except FileNotFoundError:
+            raise CorruptEntry(key, "its manifest names objects that are missing", provenance) from None
         return EntryInfo(key, outputs, {**provenance, "writer": meta["writer"]}, None, int(sum(files.values())))
 
     def _array_store(self, info: EntryInfo, output: str) -> Any:
@@ -126,7 +175,10 @@ class ObjectStore(PackedZarrStore):
 
         self._check_writable(f"store entry {key}")
         entry = self._entry(key)
-        created = self.lookup(key) is None
+        try:
+            created = self.lookup(key) is None
+        except CorruptEntry:
+            created = True  # the new manifest replaces the damaged one
         writer = f"w-{uuid.uuid4().hex}"
         try:
             group = zarr.open_group(store=self._zarr(f"{entry}/{writer}", read_only=False), mode="w")
@@ -134,31 +186,41 @@ class ObjectStore(PackedZarrStore):
             files = {info["name"].removeprefix(f"{entry}/"): int(info["size"]) for info in self.fs.find(f"{entry}/{writer}", detail=True).values()}
             manifest = {"format": FORMAT, "key": key, "writer": writer, "outputs": records, "provenance": dict(provenance),
                         "files": files, "written_at": time.time()}
-            self.fs.pipe_file(f"{entry}/{MANIFEST}", json.dumps(manifest).encode())  # the commit
-        except OSError as exc:
-            raise self._error(exc, f"storing entry {key}") from None
+            self._call(f"storing entry {key}", self.fs.pipe_file, f"{entry}/{MANIFEST}", json.dumps(manifest).encode())  # the commit
+        except Exception as exc:  # noqa: BLE001
+            if isinstance(exc, (CacheError, InputError)):
+                raise
+            if is_transient(exc) or isinstance(exc, (OSError, PermissionError)):
+                raise self._error(exc, f"storing entry {key}") from None
+            raise
         info = self.lookup(key)
         if info is None:
             raise CacheError(f"entry {key} vanished right after it was stored", path=self.url)
         return EntryInfo(info.key, info.outputs, info.provenance, None, info.nbytes, created)
 
     def delete(self, key: str) -> None:
+        """Retire the entry: its manifest goes (no new reader finds it) and a dated marker names its objects,
+        which ``gc`` removes once the grace period has passed: a run that read the manifest before can
+        still read them."""
         self._check_writable(f"delete entry {key}")
         entry = self._entry(key)
         try:
-            self.fs.rm_file(f"{entry}/{MANIFEST}")  # invisible first
+            meta = json.loads(self._call(f"deleting entry {key}", self.fs.cat_file, f"{entry}/{MANIFEST}"))
+            writer = str(meta["writer"])
         except FileNotFoundError:
-            pass
-        except OSError as exc:
-            raise self._error(exc, f"deleting entry {key}") from None
+            return
+        except (ValueError, KeyError, TypeError):
+            writer = ""
+        if writer:
+            self._call(f"deleting entry {key}", self.fs.pipe_file, f"{entry}/retired-{writer}.json", json.dumps({"retired_at": time.time()}).encode())
         try:
-            self.fs.rm(entry, recursive=True)
+            self._call(f"deleting entry {key}", self.fs.rm_file, f"{entry}/{MANIFEST}")
         except FileNotFoundError:
             pass
 
     def entries(self) -> Iterator[EntryInfo]:
         try:
-            manifests = [p for p in self.fs.find(f"{self.root}/entries") if p.endswith(f"/{MANIFEST}")]
+            manifests = [p for p in self._call("listing the cache", self.fs.find, f"{self.root}/entries") if p.endswith(f"/{MANIFEST}")]
         except FileNotFoundError:
             return
         for path in sorted(manifests):
@@ -173,32 +235,44 @@ class ObjectStore(PackedZarrStore):
                 yield info
 
     def stale_writes(self, older_than_s: float = _GRACE_S) -> list[str]:
-        """Writer directories no manifest names, older than ``older_than_s`` (their writer died or lost the race)."""
+        """Writer directories no manifest names (their writer died, lost the race, or the entry was retired),
+        unchanged for ``older_than_s`` (a retired one counted from its retirement). An entry whose
+        manifest cannot be read is left whole."""
         now, stale = time.time(), []
         try:
-            listed = self.fs.find(f"{self.root}/entries", detail=True)
+            listed = self._call("listing the cache", self.fs.find, f"{self.root}/entries", detail=True)
         except FileNotFoundError:
             return []
         named: dict[str, str] = {}
+        unreadable: set[str] = set()
+        retired: dict[str, float] = {}
         for path in listed:
-            if path.endswith(f"/{MANIFEST}"):
+            entry, _, name = path.rpartition("/")
+            if name == MANIFEST:
                 try:
-                    named[path.rsplit("/", 1)[0]] = json.loads(self.fs.cat_file(path))["writer"]
-                except (OSError, ValueError, KeyError, TypeError):
+                    named[entry] = json.loads(self._call("listing the cache", self.fs.cat_file, path))["writer"]
+                except FileNotFoundError:
                     pass
-        seen: set[str] = set()
+                except (ValueError, KeyError, TypeError, CacheError):
+                    unreadable.add(entry)
+            elif name.startswith("retired-") and name.endswith(".json"):
+                try:
+                    retired[f"{entry}/{name[len('retired-'):-len('.json')]}"] = float(json.loads(self._call("listing the cache", self.fs.cat_file, path))["retired_at"])
+                except (FileNotFoundError, ValueError, KeyError, TypeError, CacheError):
+                    retired[f"{entry}/{name[len('retired-'):-len('.json')]}"] = now  # unreadable marker: wait a whole grace period
+        newest: dict[str, float] = {}
         for path, info in listed.items():
             parts = path.removeprefix(f"{self.root}/entries/").split("/")
             if len(parts) < 4 or not parts[2].startswith("w-"):
                 continue
             entry, writer = f"{self.root}/entries/{parts[0]}/{parts[1]}", parts[2]
-            if named.get(entry) == writer or f"{entry}/{writer}" in seen:
+            if entry in unreadable or named.get(entry) == writer:
                 continue
             modified = info.get("LastModified") or info.get("mtime") or info.get("created")
-            age = now - (modified.timestamp() if hasattr(modified, "timestamp") else float(modified or now))
-            if age >= older_than_s:
-                seen.add(f"{entry}/{writer}")
-                stale.append(f"{entry}/{writer}")
+            stamp = modified.timestamp() if hasattr(modified, "timestamp") else float(modified or now)
+            key = f"{entry}/{writer}"
+            newest[key] = max(newest.get(key, 0.0), retired.get(key, stamp), stamp)
+        stale = [path for path, stamp in sorted(newest.items()) if now - stamp >= older_than_s]
         return stale
 
     def gc(self, *, max_age_s: float | None = None, max_bytes: int | None = None, partial_age_s: float = _GRACE_S) -> tuple[list[EntryInfo], int]:
@@ -210,9 +284,11 @@ class ObjectStore(PackedZarrStore):
         self._check_writable("collect garbage")
         freed = 0
         for path in self.stale_writes(partial_age_s):
+            entry, _, writer = path.rpartition("/")
             try:
-                freed += sum(int(i["size"]) for i in self.fs.find(path, detail=True).values())
-                self.fs.rm(path, recursive=True)
+                freed += sum(int(i["size"]) for i in self._call("collecting garbage", self.fs.find, path, detail=True).values())
+                self._call("collecting garbage", self.fs.rm, path, recursive=True)
+                self._call("collecting garbage", self.fs.rm_file, f"{entry}/retired-{writer}.json")
             except FileNotFoundError:
                 pass
         now = time.time()
@@ -244,6 +320,6 @@ class ObjectStore(PackedZarrStore):
                 removed.append(info)
                 total -= info.nbytes
         for info in removed:
-            self.delete(info.key)
+            self.delete(info.key)  # retired now, its objects collected by a gc after the grace period
             freed += info.nbytes
         return removed, freed

@@ -42,7 +42,7 @@ from .fileio import read_json
 from .hashing import digest_arrays, is_digest
 from .store import EntryInfo, Store, check_key, os_error
 
-__all__ = ["FORMAT", "LocalZarrStore", "PackedZarrStore"]
+__all__ = ["FORMAT", "LocalZarrStore", "PackedZarrStore", "is_transient"]
 
 
 FORMAT = 2  # 1: one zarr array per stored array
@@ -95,6 +95,16 @@ def _unpack(packed: np.ndarray, table: list[list[Any]]) -> dict[str, np.ndarray]
     return arrays
 
 
+def is_transient(exc: BaseException) -> bool:
+    """Whether a failure to read is the storage's (a network, a disk, a service that did not answer), not
+    damage of what was stored: a missing object is damage, a connection reset is not."""
+    if isinstance(exc, FileNotFoundError):
+        return False
+    if isinstance(exc, (OSError, TimeoutError)):
+        return True
+    return type(exc).__module__.split(".")[0] in {"botocore", "aiobotocore", "aiohttp", "urllib3", "requests", "google", "azure"}
+
+
 def _entry_size(path: Path) -> int:
     if path.is_symlink() or path.parent.is_symlink():
         return 0
@@ -135,6 +145,8 @@ class PackedZarrStore(Store):
                 packed = np.asarray(zarr.open_array(self._array_store(info, output), mode="r", zarr_format=3)[...])
                 arrays = _unpack(packed, record["arrays"])
             except Exception as exc:  # zarr and codecs raise many kinds on damaged or missing chunks
+                if is_transient(exc):  # the storage failed to answer: the entry may well be whole
+                    raise CacheError(f"reading entry {info.key} failed: {type(exc).__name__}: {exc}; run again") from None
                 raise CorruptEntry(info.key, f"output '{output}' cannot be read ({type(exc).__name__}: {exc})") from None
         digest = digest_arrays(layout, arrays)
         if digest != record["digest"]:

@@ -122,8 +122,8 @@ def open_cache(cache: "str | os.PathLike[str] | Cache | None" = None, *, remote:
 
             raise InputError("--remote puts a local cache in front of a remote one: give --cache a directory", field="cache", file=text)
         return Cache.remote(text)
-    if text.startswith("file://"):
-        from urllib.parse import unquote, urlsplit
+    if text.lower().startswith("file://"):
+        from ._object_store import local_path
 
-        text = unquote(urlsplit(text).path)
+        text = local_path(text)
     return Cache.layered(text, remote) if remote else Cache.local(text)

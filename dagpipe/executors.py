@@ -45,7 +45,7 @@ ExecutorName = Literal["local", "processes", "dask"]
 _THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")
 
 
-_CACHES: dict[str, Cache] = {}  # a worker's caches by directory: their memos serve every task
+_CACHES: dict[tuple[Any, ...], Cache] = {}  # a worker's caches, by what they are: their memos serve every task
 
 
 def run_task(cache: Cache, task: Task) -> dict[str, Any]:
@@ -55,7 +55,7 @@ def run_task(cache: Cache, task: Task) -> dict[str, Any]:
     "error", "exit_code"}`` when the stage fails (errors travel as text, so
     any executor can carry them).
     """
-    cache = _CACHES.setdefault(str(cache.root), cache)
+    cache = _CACHES.setdefault((type(cache.store).__name__, str(cache.root), cache.url, cache.store.read_only), cache)
     store = cache.store
     result: dict[str, Any] = {"key": task.key, "host": platform.node(), "pid": os.getpid(), "ran": False, "seconds": 0.0}
     try:

@@ -143,40 +143,64 @@ def copy_entry(source: Store, target: Store, key: str) -> EntryInfo | None:
 
 
 class LayeredStore(Store):
-    """A local store in front of a remote one: a lookup the local store misses falls through to the
-    remote and the entry is kept locally; a save goes to both (to the local one only with
-    ``write_remote=False``, for ``dagpipe cache push`` later)."""
+    """A local store in front of a remote one. A lookup the local store misses asks the remote for the
+    entry's metadata only; the entry is copied locally when its outputs are first loaded (so ``plan``
+    copies nothing). A save goes to both (to the local one only with ``write_remote=False``, for
+    ``dagpipe cache push`` later). A delete, as the runner makes of a damaged entry, is the local
+    store's only: a damaged local copy must not cost the team's remote one, and a remote entry is
+    never deleted from inside a lookup. Read-only, the remote is still read (nothing is copied)."""
 
     def __init__(self, local: Store, remote: Store, *, write_remote: bool = True, read_only: bool = False) -> None:
         self.local, self.remote, self.write_remote = local, remote, write_remote
         self.read_only = read_only or local.read_only
+        self._remote_hits: set[str] = set()
+        self._remote_damaged: set[str] = set()
 
     def lookup(self, key: str) -> EntryInfo | None:
         found = self.local.lookup(key)
-        if found is not None or self.local.read_only:
+        if found is not None:
             return found
         try:
-            return copy_entry(self.remote, self.local, key)
-        except CorruptEntry as exc:  # a damaged remote entry is a miss here: it is recomputed and stored again
-            if not self.remote.read_only:
-                self.remote.delete(exc.key)
+            found = self.remote.lookup(key)
+        except CorruptEntry:  # a damaged remote entry is a miss here: recomputed, then stored again (save repairs it)
             return None
+        if found is not None:
+            self._remote_hits.add(key)
+        return found
 
     def load(self, info: EntryInfo, output: str) -> Any:
-        return self.local.load(info, output)
+        if info.key not in self._remote_hits:
+            return self.local.load(info, output)
+        if self.read_only:
+            return self.remote.load(info, output)
+        try:
+            local = self.local.lookup(info.key) or copy_entry(self.remote, self.local, info.key)
+        except CorruptEntry:
+            self._remote_damaged.add(info.key)  # recomputed by the runner, then saved over the damaged remote entry
+            raise
+        finally:
+            self._remote_hits.discard(info.key)
+        if local is None:
+            raise CorruptEntry(info.key, "the remote entry vanished while it was being read")
+        return self.local.load(local, output)
 
     def save(self, key: str, outputs: Mapping[str, Any], provenance: Mapping[str, Any]) -> EntryInfo:
         self._check_writable(f"store entry {key}")
         info = self.local.save(key, outputs, provenance)
-        if self.write_remote and not self.remote.read_only and self.remote.lookup(key) is None:
-            self.remote.save(key, outputs, provenance)
+        if self.write_remote and not self.remote.read_only:
+            try:
+                present = key not in self._remote_damaged and self.remote.lookup(key) is not None
+            except CorruptEntry:
+                present = False  # a new manifest replaces the damaged one
+            self._remote_damaged.discard(key)
+            if not present:
+                self.remote.save(key, outputs, provenance)
         return info
 
     def delete(self, key: str) -> None:
         self._check_writable(f"delete entry {key}")
         self.local.delete(key)
-        if not self.remote.read_only:
-            self.remote.delete(key)
+        self._remote_hits.discard(key)
 
     def entries(self) -> Iterator[EntryInfo]:
         return self.local.entries()
@@ -215,8 +239,8 @@ def open_store(root: str | os.PathLike[str] | None) -> "LocalZarrStore | ObjectS
     text = os.fspath(root)
     if is_url(text):
         return ObjectStore(text)
-    if text.startswith("file://"):
-        from urllib.parse import unquote, urlsplit
+    if text.lower().startswith("file://"):
+        from ._object_store import local_path
 
-        return LocalZarrStore(unquote(urlsplit(text).path))
+        return LocalZarrStore(local_path(text))
     return LocalZarrStore(root)

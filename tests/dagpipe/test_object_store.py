@@ -166,7 +166,10 @@ class TestLayeredCache:
         other = Cache.layered(tmp_path / "two", remote)
         again = dagpipe.run(graph, cache=other)
         assert set(again.status.values()) == {"cached"} and again.metrics == first.metrics
-        assert len(list(other.store.local.entries())) == 3  # kept locally: the next run reads no remote
+        # what the run read (the metrics it exports) is kept locally; a plan copies nothing
+        assert len(list(other.store.local.entries())) == 1
+        planner = Cache.layered(tmp_path / "four", remote)
+        assert {r.status for r in dagpipe.plan(graph, planner)} == {"cached"} and list(planner.store.local.entries()) == []
         # a remote entry damaged: a miss there, recomputed and stored again
         broken = next(p for p in ObjectStore(remote).fs.find(ObjectStore(remote).root) if p.endswith(MANIFEST))
         ObjectStore(remote).fs.pipe_file(broken, b"{}")
@@ -306,3 +309,96 @@ def test_two_concurrent_runs_on_one_remote(s3, tmp_path):
     assert metrics[0] == metrics[1]
     store = ObjectStore("s3://dagpipe-test/concurrent")
     assert len(list(store.entries())) == 3 and all(store.verify(e.key) is None for e in store.entries())
+
+
+class TestFailuresOfTheStorage:
+    def test_a_network_error_is_an_error_to_retry_not_damage(self, tmp_path, monkeypatch):
+        from dagpipe.errors import CacheError
+        from dagpipe.store import LayeredStore
+        from dagpipe._zarr_store import LocalZarrStore
+
+        remote = ObjectStore(f"memory://{tmp_path.name}/r")
+        remote.save(key("k"), _value(100), {})
+        layered = LayeredStore(LocalZarrStore(tmp_path / "local"), remote)
+        info = layered.lookup(key("k"))
+        from zarr.storage import FsspecStore
+
+        real = FsspecStore.get
+
+        async def flaky(self, key, *args, **kwargs):  # the service drops the connection while a chunk is read
+            if key.endswith("c/0"):
+                raise ConnectionResetError("connection reset by peer")
+            return await real(self, key, *args, **kwargs)
+
+        monkeypatch.setattr(FsspecStore, "get", flaky)
+        with pytest.raises(CacheError, match="ConnectionResetError"):
+            layered.load(info, "v")
+        with pytest.raises(CacheError):
+            remote.verify(key("k"))
+        monkeypatch.undo()
+        assert remote.verify(key("k")) is None  # still whole, nothing deleted
+
+    def test_a_damaged_local_copy_never_costs_the_remote_one(self, tmp_path):
+        import dagpipe
+        from dagpipe.cache import Cache
+
+        graph = dagpipe.load_graph(write(tmp_path / "g.yaml", GRAPH))
+        remote = f"memory://{tmp_path.name}/r"
+        cache = Cache.layered(tmp_path / "local", remote)
+        first = dagpipe.run(graph, cache=cache)
+        for chunk in (tmp_path / "local" / "entries").rglob("c/0"):
+            chunk.write_bytes(chunk.read_bytes()[:-3])
+        again = dagpipe.run(graph, cache=Cache.layered(tmp_path / "local", remote))
+        assert again.metrics == first.metrics
+        assert len(list(ObjectStore(remote).entries())) == 3 and all(ObjectStore(remote).verify(e.key) is None for e in ObjectStore(remote).entries())
+
+    def test_gc_retires_and_a_reader_that_found_the_entry_still_reads_it(self, tmp_path):
+        store = ObjectStore(f"memory://{tmp_path.name}/c")
+        store.save(key("k"), _value(), {})
+        manifest = f"{store._entry(key('k'))}/{MANIFEST}"
+        record = json.loads(store.fs.cat_file(manifest))
+        store.fs.pipe_file(manifest, json.dumps({**record, "written_at": record["written_at"] - 7200}).encode())
+        found = store.lookup(key("k"))  # a run found it ...
+        removed, _ = store.gc(max_age_s=60)  # ... and another process collects
+        assert [e.key for e in removed] == [key("k")] and store.lookup(key("k")) is None
+        np.testing.assert_array_equal(store.load(found, "v").values, np.arange(4))  # the objects outlive the grace period
+        store.gc(partial_age_s=3600)
+        np.testing.assert_array_equal(store.load(found, "v").values, np.arange(4))
+        store.gc(partial_age_s=0)  # after it: gone
+        with pytest.raises(CorruptEntry):
+            store.load(found, "v")
+
+    def test_an_unreadable_manifest_keeps_its_entry_whole(self, tmp_path):
+        store = ObjectStore(f"memory://{tmp_path.name}/c")
+        store.save(key("k"), _value(), {})
+        store.fs.pipe_file(f"{store._entry(key('k'))}/{MANIFEST}", b"{not json")
+        assert store.stale_writes(older_than_s=0) == []
+
+    def test_a_manifest_whose_objects_are_gone_is_corrupt(self, tmp_path):
+        store = ObjectStore(f"memory://{tmp_path.name}/c")
+        info = store.save(key("k"), _value(), {})
+        store.fs.rm(f"{store._entry(key('k'))}/{info.provenance['writer']}", recursive=True)
+        with pytest.raises(CorruptEntry, match="objects that are missing"):
+            store.lookup(key("k"))
+
+    @pytest.mark.parametrize("url, message", [
+        ("file://mycache", "absolute directory"),
+        ("s3://", "no bucket"),
+        ("memory://", "no name"),
+        ("s3://bucket/prefix?versionId=1", "without '?'"),
+    ])
+    def test_urls_that_would_put_the_cache_elsewhere_are_refused(self, url, message):
+        from dagpipe.cache import open_cache
+
+        with pytest.raises(InputError, match=message):
+            open_cache(url)
+
+    def test_file_urls_name_the_local_store(self, tmp_path):
+        from dagpipe.cache import open_cache
+
+        assert open_cache(f"FILE://{tmp_path}/c").root == (tmp_path / "c").absolute()
+
+    def test_a_missing_bucket_is_one_clear_error(self, s3, capsys):
+        assert main(["cache", "ls", "--cache", "s3://no-such-bucket-here/x"]) != 0
+        error = capsys.readouterr().err
+        assert "the bucket 'no-such-bucket-here' does not exist" in error and "Traceback" not in error
