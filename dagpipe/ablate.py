@@ -303,11 +303,12 @@ class AblationResult:
             raise OutputError(f"cannot write the ablation tables: {exc.strerror or exc}", path=str(out)) from None
 
 
-def run_ablation(variants: list[Variant], store: Any, out: Path, *, on_variant: Any = None) -> AblationResult:
+def run_ablation(variants: list[Variant], store: Any, out: Path, *, on_variant: Any = None, metrics_only: bool = False) -> AblationResult:
     """Run every variant through ``store``, its outputs to ``out/<variant>``, after checking every
     variant's files (so a missing file stops the ablation before anything runs).
 
-    ``on_variant(row)`` is called after each variant.
+    ``on_variant(row)`` is called after each variant. With ``metrics_only`` (a benchmark's hundreds of
+    runs) each variant runs what its metrics need and exports only them.
     """
     import time
 
@@ -322,7 +323,8 @@ def run_ablation(variants: list[Variant], store: Any, out: Path, *, on_variant: 
     for variant in variants:
         start = time.perf_counter()
         directory = safe_component(variant.name)
-        result = run(variant.graph, cache=store, reporter=None, out_dir=out / directory)
+        targets = [variant.graph.metrics] if metrics_only and variant.graph.metrics else None
+        result = run(variant.graph, cache=store, reporter=None, out_dir=out / directory, targets=targets)
         ran = sum(1 for s in result.status.values() if s == "ran")
         assert first is not None
         what = "the first variant" if variant is variants[0] else diff(first, side_of_graph(variant.graph, variant.name)).summary()

@@ -180,7 +180,8 @@ def cmd_ablate(args: argparse.Namespace) -> int:
         if not args.quiet:
             _err(f"{row['name']}: {row['ran']} ran, {row['cached']} cached")
 
-    result = run_ablation(variants, open_cache(args.cache), out, on_variant=progress)
+    # a benchmark exports each run's metrics only: its hundreds of runs would write gigabytes of maps and clouds
+    result = run_ablation(variants, open_cache(args.cache), out, on_variant=progress, metrics_only=spec.statistics is not None)
     columns = args.columns.split(",") if args.columns else None
     result.write(out, columns)
     statistics = None

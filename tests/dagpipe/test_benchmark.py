@@ -87,6 +87,9 @@ def test_small_benchmark_runs_and_reports(tmp_path, capsys):
     assert main(["ablate", str(spec), "--set", "disparity.num_disparities=32", "--cache", str(tmp_path / "cache"), "--out", str(out), "-q"]) == 0
     printed = capsys.readouterr().out
     assert "| v5 → v6 | gt_mae_mm |" in printed
+    # each run exported its metrics only, not its maps and clouds
+    run_dir = out / "v6+far-s1"
+    assert sorted(p.name for p in run_dir.iterdir() if not p.name.startswith(".")) == ["metrics.json", "run.json"]
     found = json.loads((out / "statistics.json").read_text())
     summary = {(s["variant"], s["condition"], s["metric"]): s for s in found["summary"]}
     # 2 versions x (2 conditions + pooled) x 3 metrics, each over its scenes
