@@ -60,6 +60,7 @@ class Spec:
     skip: list[str] = field(default_factory=list)
     across: list[dict[str, Any]] = field(default_factory=list)
     statistics: Any = None  # a benchmark's StatisticsSpec (dagpipe.benchmark)
+    scenes: Any = None  # its ScenesSpec
 
 
 def is_spec(path: str | os.PathLike[str]) -> bool:
@@ -101,7 +102,11 @@ def load_spec(path: str | os.PathLike[str]) -> Spec:
         skip=[str(n) for n in listed("skip")],
         across=listed("across") + (scene_edits(scenes) if scenes is not None else []),
         statistics=statistics,
+        scenes=scenes,
     )
+    if scenes is not None and data.get("across"):
+        problems.append(Problem("scenes multiply every variant already: give the front ends as variants or includes, not 'across'",
+                                file=file, field="across"))
     for index, edit in enumerate(spec.across):
         if not isinstance(edit, Mapping) or not good_name(edit.get("name")):
             problems.append(Problem(

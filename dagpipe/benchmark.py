@@ -40,9 +40,10 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from .errors import GraphError, OutputError, Problem
+from .loader import good_name
 from .tables import format_cell, render
 
-__all__ = ["ScenesSpec", "StatisticsSpec", "scene_edits", "bootstrap_mean", "paired_tests", "Statistics", "benchmark_statistics"]
+__all__ = ["ScenesSpec", "StatisticsSpec", "scene_edits", "scene_conditions", "split_name", "check_pairs", "bootstrap_mean", "paired_tests", "Statistics", "benchmark_statistics"]
 
 
 @dataclass(frozen=True)
@@ -83,13 +84,45 @@ def parse_scenes(data: Any, file: str, problems: list[Problem]) -> ScenesSpec | 
         problems.append(Problem(f"seeds is a count (>= 1) or a list of integers, got {seeds!r}", file=file, field="scenes.seeds"))
         seeds = 1
     conditions = _mapping(data.get("conditions") or {"default": {}}, "scenes.conditions", problems, file)
-    for name, preset in conditions.items():
-        _mapping(preset, f"scenes.conditions.{name}", problems, file)
+    for name, preset in list(conditions.items()):
+        if preset is not None and not isinstance(preset, Mapping):
+            problems.append(Problem("a condition is a mapping of the node's fields", file=file, field=f"scenes.conditions.{name}"))
+            conditions = {k: v for k, v in conditions.items() if k != name}
+        # the pooled group is called "all", and a scene's name is CONDITION-sSEED: a name must not be mistaken
+        elif str(name) == "all" or "+" in str(name) or not good_name(str(name)):
+            problems.append(Problem(f"a condition's name is a word without '+' or '/', and not 'all', got {name!r}", file=file, field=f"scenes.conditions.{name}"))
     unknown = set(data) - {"node", "seeds", "conditions", "set"}
     for key in sorted(unknown):
         problems.append(Problem(f"unknown key '{key}' (node, seeds, set, conditions)", file=file, field=f"scenes.{key}"))
     return ScenesSpec(str(node), tuple(range(seeds)) if isinstance(seeds, int) else tuple(seeds),
                       {str(k): dict(v or {}) for k, v in conditions.items()}, dict(_mapping(data.get("set"), "scenes.set", problems, file)))
+
+
+def scene_conditions(scenes: ScenesSpec | None) -> dict[str, str]:
+    """Each scene's name (``CONDITION-sSEED``) and its condition."""
+    if scenes is None:
+        return {}
+    return {f"{condition}-s{seed}": condition for condition in scenes.conditions for seed in scenes.seeds}
+
+
+def split_name(name: str, scenes: Mapping[str, str]) -> tuple[str, str, str]:
+    """``(variant, scene, condition)`` of a run called ``VARIANT+SCENE``, the scene one of ``scenes`` (a
+    variant's own name may hold '+'); a run of no scene is ``(name, "", "all")``."""
+    for scene in sorted(scenes, key=len, reverse=True):
+        if name.endswith(f"+{scene}"):
+            return name[: -len(scene) - 1], scene, scenes[scene]
+    return name, "", "all"
+
+
+def check_pairs(spec: StatisticsSpec, names: list[str], scenes: Mapping[str, str]) -> None:
+    """Every variant the pairs name is one of the runs' (checked before anything runs)."""
+    variants = list(dict.fromkeys(split_name(n, scenes)[0] for n in names))
+    missing = [name for pair in spec.pairs for name in pair if name not in variants]
+    if missing:
+        from .graph import did_you_mean
+
+        raise GraphError([Problem(f"statistics.pairs names '{m}', which is not a variant{did_you_mean(m, variants)}; the variants: "
+                                  f"{', '.join(variants)}", field="statistics.pairs") for m in dict.fromkeys(missing)])
 
 
 def scene_edits(scenes: ScenesSpec) -> list[dict[str, Any]]:
@@ -121,8 +154,13 @@ def parse_statistics(data: Any, file: str, problems: list[Problem]) -> Statistic
     unknown = set(data) - {"records", "metrics", "pairs", "resamples", "seed"}
     for key in sorted(unknown):
         problems.append(Problem(f"unknown key '{key}' (records, metrics, pairs, resamples, seed)", file=file, field=f"statistics.{key}"))
-    return StatisticsSpec(str(data.get("records", "branches")), tuple(metrics), tuple((str(a), str(b)) for a, b in pairs),
-                          resamples, int(data.get("seed", 0)))
+    records, seed = data.get("records", "branches"), data.get("seed", 0)
+    if not isinstance(records, str):
+        problems.append(Problem(f"statistics.records names one list of the metrics, got {records!r}", file=file, field="statistics.records"))
+    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
+        problems.append(Problem(f"statistics.seed is a whole number, got {seed!r}", file=file, field="statistics.seed"))
+        seed = 0
+    return StatisticsSpec(str(records), tuple(metrics), tuple((str(a), str(b)) for a, b in pairs), resamples, int(seed))
 
 
 # --------------------------------------------------------------------------------- statistics
@@ -141,6 +179,8 @@ def bootstrap_mean(values: Sequence[Sequence[float]], resamples: int, rng: np.ra
     sums = np.array([c.sum() for c in clusters])
     counts = np.array([c.size for c in clusters], np.float64)
     mean = float(sums.sum() / counts.sum())
+    if len(clusters) < 2:  # one scene says nothing of how another would come out
+        return mean, math.nan, math.nan
     picks = rng.integers(0, len(clusters), size=(resamples, len(clusters)))
     means = sums[picks].sum(axis=1) / counts[picks].sum(axis=1)
     low, high = np.percentile(means, [2.5, 97.5])
@@ -217,6 +257,8 @@ class Statistics:
 def _interval(row: Mapping[str, Any]) -> str:
     if not math.isfinite(row["mean"]):
         return "-"
+    if not math.isfinite(row["low"]):
+        return f"{format_cell(row['mean'])} [one scene]"
     return f"{format_cell(row['mean'])} [{format_cell(row['low'])}, {format_cell(row['high'])}]"
 
 
@@ -224,47 +266,61 @@ def _p(value: float) -> str:
     return "-" if not math.isfinite(value) else f"{value:.2g}"
 
 
-def benchmark_statistics(rows: Sequence[Mapping[str, Any]], spec: StatisticsSpec) -> Statistics:
-    """The statistics of an ablation's rows whose names are ``VARIANT+CONDITION-sSEED``."""
-    # variant -> condition -> scene -> record id -> record
-    runs: dict[str, dict[str, dict[str, dict[Any, Mapping[str, Any]]]]] = {}
+def benchmark_statistics(rows: Sequence[Mapping[str, Any]], spec: StatisticsSpec, scenes: Mapping[str, str] | None = None) -> Statistics:
+    """The statistics of an ablation's rows, runs called ``VARIANT+SCENE`` (``scenes``: each scene's
+    condition, :func:`scene_conditions`). Means count every record; pairs match records by their ``id``
+    (a record without one is left out of the pairs; two with one id in a run is an error)."""
+    import logging
+
+    scenes = dict(scenes or {})
+    check_pairs(spec, [str(r["name"]) for r in rows], scenes)
+    # variant -> condition -> scene -> records
+    runs: dict[str, dict[str, dict[str, list[Mapping[str, Any]]]]] = {}
     for row in rows:
-        variant, _, scene = str(row["name"]).partition("+")
-        condition = scene.rsplit("-s", 1)[0] if scene else "all"
-        records = (row.get("metrics") or {}).get(spec.records) or []
-        by_id = {r.get("id", i): r for i, r in enumerate(records) if isinstance(r, Mapping)}
-        runs.setdefault(variant, {}).setdefault(condition, {})[scene] = by_id
-    missing = [name for pair in spec.pairs for name in pair if name not in runs]
-    if missing:
-        raise GraphError([Problem(f"statistics.pairs names '{m}', which is not a variant; the variants: {', '.join(runs)}", field="statistics.pairs") for m in dict.fromkeys(missing)])
+        variant, scene, condition = split_name(str(row["name"]), scenes)
+        records = [r for r in (row.get("metrics") or {}).get(spec.records) or [] if isinstance(r, Mapping)]
+        ids = [r["id"] for r in records if "id" in r]
+        repeated = sorted({str(i) for i in ids if ids.count(i) > 1})
+        if repeated and spec.pairs:
+            raise GraphError([Problem(f"run '{row['name']}': records {', '.join(repeated)} of '{spec.records}' share an id; "
+                                      "pairs need one record per id", field="statistics.pairs")])
+        runs.setdefault(variant, {}).setdefault(condition, {})[scene] = records
     rng = np.random.default_rng(spec.seed)
 
-    def groups(variant: str) -> dict[str, dict[str, dict[Any, Mapping[str, Any]]]]:
+    def groups(variant: str) -> dict[str, dict[str, list[Mapping[str, Any]]]]:
         by_condition = runs[variant]
-        pooled = {scene: records for scenes in by_condition.values() for scene, records in scenes.items()}
+        pooled = {scene: records for scenes_ in by_condition.values() for scene, records in scenes_.items()}
         return {"all": pooled, **by_condition} if len(by_condition) > 1 else {"all": pooled}
 
     summary = []
     for variant in runs:
-        for condition, scenes in groups(variant).items():
+        for condition, scenes_of in groups(variant).items():
             for metric in spec.metrics:
-                values = [[v for r in records.values() if (v := _metric_value(r, metric)) is not None] for records in scenes.values()]
+                values = [[v for r in records if (v := _metric_value(r, metric)) is not None] for records in scenes_of.values()]
                 mean, low, high = bootstrap_mean(values, spec.resamples, rng)
                 summary.append({"variant": variant, "condition": condition, "metric": metric, "mean": mean, "low": low, "high": high,
-                                "units": sum(len(v) for v in values), "scenes": len(scenes)})
+                                "units": sum(len(v) for v in values), "scenes": sum(1 for v in values if v)})
+    for metric in spec.metrics:
+        if not any(s["units"] for s in summary if s["metric"] == metric):
+            fields = sorted({k for v in runs.values() for c in v.values() for recs in c.values() for r in recs for k in r})
+            from .graph import did_you_mean
+
+            logging.getLogger("dagpipe").warning("statistics: no record of '%s' has a value for '%s'%s", spec.records, metric,
+                                                 did_you_mean(metric.split("@")[0], fields))
     pairs = []
     for first, second in spec.pairs:
         a_groups, b_groups = groups(first), groups(second)
-        for condition, scenes in a_groups.items():
+        for condition, scenes_of in a_groups.items():
             others = b_groups.get(condition, {})
             for metric in spec.metrics:
                 differences: list[list[float]] = []
-                for scene, records in scenes.items():
-                    theirs = others.get(scene, {})
+                for scene, records in scenes_of.items():
+                    theirs = {r["id"]: r for r in others.get(scene, []) if "id" in r}
                     d = []
-                    for key, record in records.items():
-                        a = _metric_value(record, metric)
-                        b = _metric_value(theirs[key], metric) if key in theirs else None
+                    for record in records:
+                        if "id" not in record or record["id"] not in theirs:
+                            continue
+                        a, b = _metric_value(record, metric), _metric_value(theirs[record["id"]], metric)
                         if a is not None and b is not None:
                             d.append(b - a)
                     differences.append(d)

@@ -174,6 +174,10 @@ def cmd_ablate(args: argparse.Namespace) -> int:
     spec = load_spec(args.spec)
     # every variant is valid, and every file it names is there, before anything runs
     variants = expand(spec, registry(), skip=args.skip or [], overrides=_overrides(args))
+    if spec.statistics is not None:  # the pairs name variants there are, before hundreds of runs
+        from .benchmark import check_pairs, scene_conditions
+
+        check_pairs(spec.statistics, [v.name for v in variants], scene_conditions(spec.scenes))
     out = Path(args.out) if args.out else _out_root() / safe_component(spec.name)
 
     def progress(row: dict[str, Any]) -> None:
@@ -188,7 +192,9 @@ def cmd_ablate(args: argparse.Namespace) -> int:
     if spec.statistics is not None:  # a benchmark: the paired statistics over its scenes
         from .benchmark import benchmark_statistics
 
-        statistics = benchmark_statistics(result.rows, spec.statistics)
+        from .benchmark import scene_conditions
+
+        statistics = benchmark_statistics(result.rows, spec.statistics, scene_conditions(spec.scenes))
         statistics.write(out)
     if args.json:
         _emit_json({**result.as_json(), **({"statistics": statistics.as_json()} if statistics else {})})
@@ -331,7 +337,12 @@ def cmd_validate(args: argparse.Namespace) -> int:
                 _err(f"{path}: ok (tuning spec, {len(spec.space)} parameters)")
                 continue
             if is_spec(path):  # an ablation spec: every variant it expands into
-                variants = expand(load_spec(path), registry(), overrides=overrides)
+                ablation = load_spec(path)
+                variants = expand(ablation, registry(), overrides=overrides)
+                if ablation.statistics is not None:
+                    from .benchmark import check_pairs, scene_conditions
+
+                    check_pairs(ablation.statistics, [v.name for v in variants], scene_conditions(ablation.scenes))
                 checked.append({"file": path, "kind": "ablation spec", "variants": len(variants)})
                 _err(f"{path}: ok (ablation spec, {len(variants)} variants)")
                 continue

@@ -131,6 +131,11 @@ def _dimension(name: str, value: Any, file: str, problems: list[Problem]) -> Dim
     log, step = bool(value.get("log", False)), value.get("step")
     if log and low <= 0:
         problems.append(Problem("a log range needs low > 0", file=file, field=where))
+    if log and step is not None:
+        problems.append(Problem("a range is either log or stepped, not both", file=file, field=where))
+    if step is not None and (not isinstance(step, (int, float)) or isinstance(step, bool) or step <= 0):
+        problems.append(Problem(f"step is a positive number, got {step!r}", file=file, field=f"{where}.step"))
+        step = None
     unknown = set(value) - {"low", "high", "log", "step"}
     for key in sorted(unknown):
         problems.append(Problem(f"unknown key '{key}' (low, high, log, step, choices, drop)", file=file, field=f"{where}.{key}"))
@@ -155,6 +160,11 @@ def load_tune_spec(path: str | os.PathLike[str]) -> TuneSpec:
         problems.append(Problem("space maps NODE.FIELD (or NODE, for a drop) to its range or choices", file=file, field="space"))
         space_data = {}
     space = [d for k, v in space_data.items() if (d := _dimension(str(k), v, file, problems)) is not None]
+    dropped = {d.name for d in space if d.kind == "drop"}
+    for d in space:  # a trial that drops the node could not set its fields
+        if d.kind != "drop" and d.name.split(".", 1)[0] in dropped:
+            problems.append(Problem(f"node '{d.name.split('.', 1)[0]}' may be dropped by the tuning: it cannot also have tuned fields",
+                                    file=file, field=f"space.{d.name}"))
     objective_data = data.get("objective")
     direction, objective = "minimize", {}
     if not isinstance(objective_data, Mapping) or len(objective_data) != 1 or next(iter(objective_data)) not in ("minimize", "maximize"):
@@ -176,16 +186,22 @@ def load_tune_spec(path: str | os.PathLike[str]) -> TuneSpec:
         problems.append(Problem("held_out is {seeds: [...], conditions: {...}}", file=file, field="held_out"))
     elif scenes is not None:
         seeds = held.get("seeds") or []
-        overlap = sorted(set(seeds) & set(scenes.seeds)) if isinstance(seeds, list) else []
+        if not isinstance(seeds, list) or not all(isinstance(x, int) and not isinstance(x, bool) for x in seeds):
+            problems.append(Problem(f"held_out.seeds is a list of integers, got {seeds!r}", file=file, field="held_out.seeds"))
+            seeds = []
+        overlap = sorted(set(seeds) & set(scenes.seeds))
         if overlap:
             problems.append(Problem(f"held-out seeds {overlap} are training seeds too: a held-out scene is one the tuning never saw", file=file, field="held_out.seeds"))
         if seeds:
             held_out += [{**e, "name": f"held-{e['name']}"} for e in scene_edits(ScenesSpec(scenes.node, tuple(seeds), scenes.conditions, scenes.common))]
         others = held.get("conditions") or {}
-        if not isinstance(others, Mapping):
-            problems.append(Problem("held_out.conditions maps a name to a preset", file=file, field="held_out.conditions"))
+        if not isinstance(others, Mapping) or not all(isinstance(v, Mapping) or v is None for v in others.values()):
+            problems.append(Problem("held_out.conditions maps a name to a preset (a mapping of fields)", file=file, field="held_out.conditions"))
         elif others:
             held_out += [{**e, "name": f"other-{e['name']}"} for e in scene_edits(ScenesSpec(scenes.node, scenes.seeds, dict(others), scenes.common))]
+    skip = data.get("skip") or []
+    if not isinstance(skip, list) or not all(isinstance(n, str) for n in skip):
+        problems.append(Problem(f"skip is a list of node names, got {skip!r}", file=file, field="skip"))
     checks = {"trials": (1, 100_000), "seed": (0, 2**32 - 1), "slices": (0, 50)}
     numbers = {}
     for key, (low, high) in checks.items():
@@ -269,6 +285,8 @@ def _objective(metrics: Mapping[str, Any] | None, weights: Mapping[str, float], 
         if not isinstance(value, (int, float)) or isinstance(value, bool):
             known = [k for k, v in (metrics or {}).items() if isinstance(v, (int, float)) and not isinstance(v, bool)]
             raise DagpipeError(f"variant '{variant}': the objective's metric '{name}' is not a number in its metrics{did_you_mean(name, known)}")
+        if not math.isfinite(float(value)):
+            raise DagpipeError(f"variant '{variant}': the objective's metric '{name}' is {value}: a trial's objective must be a number")
         total += weight * float(value)
     return total
 
@@ -292,9 +310,7 @@ class _Evaluator:
         for scene in scenes:
             raw = self.base.copy()
             where = f"{self.spec.file}: trial"
-            for dimension in self.spec.space:
-                if dimension.name in params:
-                    _apply(raw, dimension.edit(params[dimension.name]), self.registry, where, Path(self.spec.file).parent)
+            apply_params(raw, self.spec, params, self.registry, where)
             _apply(raw, {k: v for k, v in scene.items() if k != "name"}, self.registry, where, Path(self.spec.file).parent)
             raw.name = f"{self.spec.name}.{scene['name']}"
             graph = build_graph(raw, self.registry).without(self.spec.skip)
@@ -304,6 +320,22 @@ class _Evaluator:
             self.cached += sum(1 for s in result.status.values() if s == "cached")
             values.append(_objective(result.metrics, self.spec.objective, raw.name))
         return sum(values) / len(values)
+
+
+def apply_params(raw: Any, spec: TuneSpec, params: Mapping[str, Any], registry: Mapping[str, Any], where: str) -> None:
+    """Edit ``raw`` to a parameter set: stage choices first (a new stage's config starts afresh, so the
+    node's fields come after it), a choice of the node's own stage left as it is (as the best graph
+    file, which ``extends`` the base, reads it), then drops and fields."""
+    from .ablate import _apply
+
+    ordered = sorted(spec.space, key=lambda d: 0 if d.name.endswith(".stage") else 1)
+    for dimension in ordered:
+        if dimension.name not in params:
+            continue
+        node = dimension.name.split(".", 1)[0]
+        if dimension.name.endswith(".stage") and node in raw.nodes and raw.nodes[node].stage == params[dimension.name]:
+            continue
+        _apply(raw, dimension.edit(params[dimension.name]), registry, where, Path(spec.file).parent)
 
 
 @contextmanager
@@ -346,8 +378,11 @@ def _slice_points(dimension: Dimension, best: Any, count: int) -> list[Any]:
         points = [math.exp(math.log(dimension.low) + (math.log(dimension.high) - math.log(dimension.low)) * i / (count - 1)) for i in range(count)]
     else:
         points = [dimension.low + (dimension.high - dimension.low) * i / (count - 1) for i in range(count)]
+    if dimension.step:  # on the grid the sampler draws from
+        points = [dimension.low + round((p - dimension.low) / dimension.step) * dimension.step for p in points]
+        points = [p for p in points if p <= dimension.high + 1e-12]
     if dimension.kind == "int":
-        points = sorted({int(round(p)) for p in points})
+        points = [int(round(p)) for p in points]
     return sorted({*points, best})
 
 
@@ -371,8 +406,15 @@ def tune(spec: TuneSpec, cache: Any, out: Path, *, trials: int | None = None, on
     base_value = {"train": evaluate({}, train)}
     (cache.root / "tune").mkdir(parents=True, exist_ok=True)
     storage = f"sqlite:///{cache.root / 'tune' / f'{spec.name}.db'}"
-    name = f"{spec.name}-{spec.digest}"
-    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    # the base's content too: a study of an edited base graph is another study, never resumed
+    from .diff import node_records
+    from .graph import build_graph
+    from .loader import load_raw
+
+    base_graph = build_graph(load_raw(spec.base, stages), stages)
+    base_content = {n: {"stage": base_graph.nodes[n].stage.name, **r} for n, r in node_records(base_graph).items()}
+    name = f"{spec.name}-{spec.digest}-{hashlib.sha256(json.dumps(base_content, sort_keys=True, default=str).encode()).hexdigest()[:8]}"
+    optuna.logging.set_verbosity(optuna.logging.ERROR)  # a failed trial is dagpipe's error to report, not Optuna's traceback
     import fcntl
 
     # two processes starting at once would both create the database's tables: one at a time, under a lock;
@@ -394,13 +436,17 @@ def tune(spec: TuneSpec, cache: Any, out: Path, *, trials: int | None = None, on
         params = {d.name: _suggest(trial, d) for d in spec.space}
         value = evaluate(params, train)
         if on_trial is not None:
-            on_trial(trial.number, value, study.best_value if study.best_trials else value)
+            done = [t.value for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE and t.value is not None]
+            best_so_far = min([*done, value]) if spec.direction == "minimize" else max([*done, value])
+            on_trial(trial.number, value, best_so_far)
         return value
 
     if remaining:
         with _each_warning_once():  # a cached stage repeats its warnings in every trial that reads it
             study.optimize(objective, n_trials=remaining, catch=(), callbacks=[enough])
     complete = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
+    if not complete:
+        raise DagpipeError(f"the study {name} has no completed trial: every trial failed (see the errors above)")
     best = dict(study.best_params)
     tuned_value = {"train": evaluate(best, train)}
     groups = {"held_out_seeds": [e for e in spec.held_out if e["name"].startswith("held-")],
@@ -450,9 +496,7 @@ def _check(spec: TuneSpec, stages: Mapping[str, Any], params: Mapping[str, Any],
     from .loader import load_raw
 
     raw = load_raw(spec.base, stages)
-    for dimension in spec.space:
-        if dimension.name in params:
-            _apply(raw, dimension.edit(params[dimension.name]), stages, f"{spec.file}: space.{dimension.name}", Path(spec.file).parent)
+    apply_params(raw, spec, params, stages, f"{spec.file}: space")
     _apply(raw, {k: v for k, v in scene.items() if k != "name"}, stages, f"{spec.file}: scenes", Path(spec.file).parent)
     build_graph(raw, stages)
 

@@ -44,7 +44,8 @@ def test_statistics_pair_records_by_scene_and_id():
         run("b+c-s0", [{"id": 2, "z": 26.0, "thin": False, "ok": True}, {"id": 1, "z": 11.0, "thin": True, "ok": True}]),
         run("b+c-s1", [{"id": 1, "z": None, "thin": True, "ok": True}]),
     ]
-    stats = benchmark_statistics(rows, StatisticsSpec("branches", ("z", "ok@thin"), (("a", "b"),), 500, 0))
+    scenes = {"c-s0": "c", "c-s1": "c"}
+    stats = benchmark_statistics(rows, StatisticsSpec("branches", ("z", "ok@thin"), (("a", "b"),), 500, 0), scenes)
     pooled = {(s["variant"], s["metric"]): s for s in stats.summary if s["condition"] == "all"}
     assert pooled[("a", "z")]["mean"] == 20.0 and pooled[("a", "z")]["units"] == 3 and pooled[("a", "z")]["scenes"] == 2
     assert pooled[("b", "z")]["mean"] == 18.5  # a record without a value does not count
@@ -53,7 +54,23 @@ def test_statistics_pair_records_by_scene_and_id():
     # paired by (scene, id): +1 (id 1) and +6 (id 2) in scene 0; scene 1 has no pair
     assert pair["mean"] == 3.5 and pair["units"] == 2
     with pytest.raises(GraphError, match="'c', which is not a variant"):
-        benchmark_statistics(rows, StatisticsSpec("branches", ("z",), (("a", "c"),), 500, 0))
+        benchmark_statistics(rows, StatisticsSpec("branches", ("z",), (("a", "c"),), 500, 0), scenes)
+    # records pair by id: one without an id counts in the means, not in the pairs; two with one id are an error
+    rows[2]["metrics"]["branches"].append({"z": 100.0})
+    again = benchmark_statistics(rows, StatisticsSpec("branches", ("z",), (("a", "b"),), 500, 0), scenes)
+    assert next(p for p in again.pairs if p["condition"] == "all")["units"] == 2
+    assert next(s for s in again.summary if s["variant"] == "b" and s["condition"] == "all")["units"] == 3
+    rows[2]["metrics"]["branches"].append({"id": 2, "z": 1.0})
+    with pytest.raises(GraphError, match="share an id"):
+        benchmark_statistics(rows, StatisticsSpec("branches", ("z",), (("a", "b"),), 500, 0), scenes)
+
+
+def test_variant_names_with_a_plus_and_a_single_scene():
+    rows = [{"name": "gf+bil+c-s0", "metrics": {"branches": [{"id": 1, "z": 4.0}]}}]
+    stats = benchmark_statistics(rows, StatisticsSpec("branches", ("z",), (), 500, 0), {"c-s0": "c"})
+    row = stats.summary[0]
+    assert row["variant"] == "gf+bil" and row["mean"] == 4.0 and math.isnan(row["low"])  # one scene: no interval
+    assert "4 [one scene]" in stats.tables()[0]
 
 
 def test_scene_edits_name_every_condition_and_seed():
@@ -105,10 +122,12 @@ def test_small_benchmark_runs_and_reports(tmp_path, capsys):
 
 
 def test_spec_errors_are_named(tmp_path):
-    spec = write(tmp_path / "bad.yaml", f"include: [{ROOT}/graphs/v6.yaml]\nscenes: {{seeds: 0}}\nstatistics: {{metrics: [], resamples: 5}}\n")
+    spec = write(tmp_path / "bad.yaml", f"include: [{ROOT}/graphs/v6.yaml]\nscenes: {{seeds: 0, conditions: {{all: {{}}, big: 5}}}}\n"
+                 "across: [{name: x}]\nstatistics: {metrics: [], resamples: 5, seed: abc}\n")
     with pytest.raises(GraphError) as caught:
         from dagpipe.ablate import load_spec
 
         load_spec(spec)
     text = str(caught.value)
     assert "scenes.node" in text and "scenes.seeds" in text and "statistics.metrics" in text and "statistics.resamples" in text
+    assert "scenes.conditions.all" in text and "scenes.conditions.big" in text and "statistics.seed" in text and "not 'across'" in text

@@ -132,3 +132,24 @@ def test_two_processes_share_one_study(tmp_path):
     numbers = [t.number for t in trials if t.state == optuna.trial.TrialState.COMPLETE]
     # together they stop at the study's 12 trials (one more when both finish a trial at once), numbered once each
     assert 12 <= len(numbers) <= 13 and sorted(numbers) == list(range(len(numbers)))
+
+
+def test_a_stage_choice_of_the_nodes_own_stage_keeps_its_config(tmp_path):
+    from dagpipe.loader import load_raw
+    from dagpipe.registry import registry
+    from dagpipe.tune import apply_params
+
+    spec = _spec(tmp_path, gain=2.0, **{"  bowl.width: {low: 1, high: 9}": "  bowl.width: {low: 1, high: 9}\n  bowl.stage: {choices: [toy_bowl, toy_bowl]}"})
+    raw = load_raw(spec.base, registry())
+    # the field is listed before the stage choice: the choice comes first, and the node's own stage changes nothing
+    apply_params(raw, spec, {"bowl.x": 1.25, "bowl.stage": "toy_bowl"}, registry(), "test")
+    assert raw.nodes["bowl"].config["gain"] == 2.0 and raw.nodes["bowl"].config["x"] == 1.25
+
+
+def test_an_edited_base_is_another_study(tmp_path):
+    spec = _spec(tmp_path, **{"slices: 3": "slices: 0"})
+    numbers = []
+    tune(spec, tmp_path / "cache", tmp_path / "out", trials=3, on_trial=lambda n, v, b: numbers.append(n))
+    edited = _spec(tmp_path, gain=5.0, **{"slices: 3": "slices: 0"})  # same spec file, the base graph changed
+    tune(edited, tmp_path / "cache", tmp_path / "out", trials=3, on_trial=lambda n, v, b: numbers.append(n))
+    assert numbers == [0, 1, 2, 0, 1, 2]
