@@ -33,6 +33,7 @@ printed.
 from __future__ import annotations
 
 import json
+import os
 import time
 import uuid
 from typing import Any, Iterator, Mapping
@@ -55,6 +56,15 @@ def is_url(cache: str) -> bool:
     """Whether ``cache`` names an object store (``scheme://...``) rather than a local directory
     (a path, or a ``file://`` URL of one)."""
     return "://" in cache and not cache.lower().startswith("file://")
+
+
+def cache_location(cache: "str | os.PathLike[str] | None") -> tuple[str | None, str | None]:
+    """``(url, None)`` for an object store, ``(None, directory)`` for a local cache: ``cache``, else
+    ``$DAGPIPE_CACHE``, else ``./cache``; a ``file://`` URL is its directory."""
+    text = os.fspath(cache) if cache is not None else os.environ.get("DAGPIPE_CACHE") or "cache"
+    if is_url(text):
+        return text, None
+    return None, local_path(text) if text.lower().startswith("file://") else text
 
 
 def local_path(url: str) -> str:

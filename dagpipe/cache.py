@@ -108,22 +108,17 @@ def open_cache(cache: "str | os.PathLike[str] | Cache | None" = None, *, remote:
     """``cache`` itself, or the cache at that directory or URL (``s3://...``, ``memory://...``,
     ``file://...``), ``$DAGPIPE_CACHE`` or ``./cache``; with ``remote`` (or ``$DAGPIPE_REMOTE``), that
     local directory in front of the cache at the remote URL."""
-    from ._object_store import is_url
+    from ._object_store import cache_location
 
     if isinstance(cache, Cache):
         return cache
-    if cache is None:
-        cache = os.environ.get("DAGPIPE_CACHE") or "cache"
     remote = remote or os.environ.get("DAGPIPE_REMOTE") or None
-    text = os.fspath(cache)
-    if is_url(text):
+    url, text = cache_location(cache)
+    if url is not None:
         if remote:
             from .errors import InputError
 
-            raise InputError("--remote puts a local cache in front of a remote one: give --cache a directory", field="cache", file=text)
-        return Cache.remote(text)
-    if text.lower().startswith("file://"):
-        from ._object_store import local_path
-
-        text = local_path(text)
+            raise InputError("--remote puts a local cache in front of a remote one: give --cache a directory", field="cache", file=url)
+        return Cache.remote(url)
+    assert text is not None
     return Cache.layered(text, remote) if remote else Cache.local(text)

@@ -18,7 +18,7 @@ from typing import Any, Mapping
 
 from .errors import InputError
 from .graph import Graph
-from .tables import format_cell
+from .tables import format_cell, scalars
 
 __all__ = ["Side", "GraphDiff", "diff", "side_of_graph", "side_of_run", "load_side"]
 
@@ -124,10 +124,6 @@ def _moved(a: Any, b: Any) -> bool:
     if math.isinf(a) or math.isinf(b):
         return a != b
     return abs(a - b) > _SAME * max(abs(a), abs(b), 1e-300)
-
-
-def _scalar_metrics(metrics: Mapping[str, Any] | None) -> dict[str, Any]:
-    return {k: v for k, v in (metrics or {}).items() if isinstance(v, (int, float, str, type(None)))}
 
 
 @dataclass
@@ -256,7 +252,7 @@ def diff(a: Side, b: Side) -> GraphDiff:
     result.metrics_unknown = [side.label for side in (a, b) if side.metrics is None]
     if result.metrics_unknown:
         return result
-    old_m, new_m = _scalar_metrics(a.metrics), _scalar_metrics(b.metrics)
+    old_m, new_m = scalars(a.metrics), scalars(b.metrics)
     for name in dict.fromkeys([*old_m, *new_m]):
         if _moved(old_m.get(name), new_m.get(name)):
             result.metrics.append((name, old_m.get(name), new_m.get(name)))

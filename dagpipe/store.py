@@ -231,16 +231,8 @@ def os_error(exc: OSError, path: Path, doing: str) -> CacheError:
 def open_store(root: str | os.PathLike[str] | None) -> "LocalZarrStore | ObjectStore":
     """The store at ``root`` (a directory or an object-store URL), ``$DAGPIPE_CACHE`` or ``./cache``
     (for maintenance: ``ls``, ``du``, ``gc``, ``verify``)."""
-    from ._object_store import ObjectStore, is_url
+    from ._object_store import ObjectStore, cache_location
     from ._zarr_store import LocalZarrStore
 
-    if root is None:
-        root = os.environ.get("DAGPIPE_CACHE") or "cache"
-    text = os.fspath(root)
-    if is_url(text):
-        return ObjectStore(text)
-    if text.lower().startswith("file://"):
-        from ._object_store import local_path
-
-        return LocalZarrStore(local_path(text))
-    return LocalZarrStore(root)
+    url, directory = cache_location(root)
+    return ObjectStore(url) if url is not None else LocalZarrStore(str(directory))

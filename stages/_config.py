@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import os
-from typing import Annotated
+from typing import Annotated, Literal
 
 from pydantic import AfterValidator, Field
 
@@ -26,6 +26,21 @@ FrameFile = Annotated[str | None, FileRef(per_frame=True)]
 """An :data:`InputFile` that belongs to one frame: in a dataset, ``{frame}`` in it names each frame's file."""
 
 Fraction = Annotated[float, Field(ge=0.0, le=1.0)]
+
+TorchDevice = Annotated[Literal["auto", "cpu", "cuda"], Field(description="auto: cuda when available")]
+"""Where a torch model runs."""
+
+
+def torch_device(choice: str) -> str:
+    """The torch device a :data:`TorchDevice` choice names here; refuses 'cuda' on a machine without a GPU."""
+    import torch
+
+    from dagpipe.errors import InputError
+
+    device = ("cuda" if torch.cuda.is_available() else "cpu") if choice == "auto" else choice
+    if device == "cuda" and not torch.cuda.is_available():
+        raise InputError("device is 'cuda' but torch sees no GPU here; use 'auto' or 'cpu'", field="device")
+    return device
 
 
 def path_from_env(variable: str):

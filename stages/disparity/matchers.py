@@ -16,7 +16,7 @@ from pydantic import Field, model_validator
 
 from dagpipe import Config, stage
 from dagpipe.errors import InputError
-from stages._config import InputFile, path_from_env
+from stages._config import InputFile, TorchDevice, path_from_env, torch_device
 from stages._files import check_readable_file
 from stages.disparity._sgbm import disparity_warnings, sgbm_disparity
 from stages.types import Disparity, StereoPair
@@ -111,7 +111,7 @@ class DefomConfig(Config):
     encoder: Literal["vits", "vitb", "vitl"] = Field("vitl", description="DINOv2 size the checkpoint was trained with")
     iters: int = Field(32, ge=1, le=256, description="refinement iterations")
     scale_iters: int = Field(8, ge=0, le=256, description="of which the first are scale updates")
-    device: Literal["auto", "cpu", "cuda"] = Field("auto", description="auto: cuda when available")
+    device: TorchDevice = "auto"
     precision: Literal["fp32", "fp16", "bf16"] = Field("fp32", description="fp16/bf16 autocast needs a GPU")
     max_size: int | None = Field(None, ge=32, description="shrink so the longer side is at most this (disparity rescaled)")
 
@@ -162,9 +162,7 @@ def defom(config: DefomConfig, stereo: StereoPair) -> Disparity:
 
     from stages.disparity._defom.model import defom_disparity
 
-    device = ("cuda" if torch.cuda.is_available() else "cpu") if config.device == "auto" else config.device
-    if device == "cuda" and not torch.cuda.is_available():
-        raise InputError("device is 'cuda' but torch sees no GPU here; use 'auto' or 'cpu'", field="device")
+    device = torch_device(config.device)
     if device == "cpu" and config.precision != "fp32":
         raise InputError(f"precision '{config.precision}' needs a GPU; use 'fp32' on the CPU", field="precision")
     model = _defom_model(config, device)

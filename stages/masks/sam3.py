@@ -5,14 +5,13 @@ from __future__ import annotations
 import json
 import logging
 import os
-from typing import Literal
 
 import numpy as np
 from pydantic import Field, field_validator
 
 from dagpipe import Config, stage
 from dagpipe.errors import InputError
-from stages._config import Fraction, InputFile, path_from_env
+from stages._config import Fraction, InputFile, TorchDevice, path_from_env, torch_device
 from stages.types import MaskSet, StereoPair
 
 log = logging.getLogger(__name__)
@@ -42,7 +41,7 @@ class Sam3SegmentConfig(Config):
         "at 0 filtering is left to score_filter",
     )
     mask_threshold: Fraction = Field(0.5, description="binarise the mask probability sigmoid(logit) above this")
-    device: Literal["auto", "cpu", "cuda"] = Field("auto", description="auto: cuda when available")
+    device: TorchDevice = "auto"
 
     @field_validator("prompt")
     @classmethod
@@ -153,9 +152,7 @@ def sam3(config: Sam3SegmentConfig, stereo: StereoPair) -> MaskSet:
     import torch
     import torch.nn.functional as F
 
-    device = ("cuda" if torch.cuda.is_available() else "cpu") if config.device == "auto" else config.device
-    if device == "cuda" and not torch.cuda.is_available():
-        raise InputError("device is 'cuda' but torch sees no GPU here; use 'auto' or 'cpu'", field="device")
+    device = torch_device(config.device)
     model, tokenizer, (size, mean, std) = _sam3_model(str(config.model_path), device)
     prompts = [config.prompt] if isinstance(config.prompt, str) else list(config.prompt)
     height, width = stereo.shape

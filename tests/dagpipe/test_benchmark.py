@@ -131,3 +131,14 @@ def test_spec_errors_are_named(tmp_path):
     text = str(caught.value)
     assert "scenes.node" in text and "scenes.seeds" in text and "statistics.metrics" in text and "statistics.resamples" in text
     assert "scenes.conditions.all" in text and "scenes.conditions.big" in text and "statistics.seed" in text and "not 'across'" in text
+
+
+def test_a_metric_no_record_has_is_said(caplog):
+    import logging
+
+    rows = [{"name": "a+c-s0", "metrics": {"branches": [{"id": 1, "sigma_z_mm": 3.0}]}},
+            {"name": "a+c-s1", "metrics": {"branches": [{"id": 1, "sigma_z_mm": 4.0}]}}]
+    with caplog.at_level(logging.WARNING, logger="dagpipe"):
+        stats = benchmark_statistics(rows, StatisticsSpec("branches", ("sigma_zmm",), (), 500, 0), {"c-s0": "c", "c-s1": "c"})
+    assert stats.summary[0]["units"] == 0
+    assert "no record of 'branches' has a value for 'sigma_zmm'" in caplog.text and "sigma_z_mm" in caplog.text

@@ -402,3 +402,10 @@ class TestFailuresOfTheStorage:
         assert main(["cache", "ls", "--cache", "s3://no-such-bucket-here/x"]) != 0
         error = capsys.readouterr().err
         assert "the bucket 'no-such-bucket-here' does not exist" in error and "Traceback" not in error
+
+
+def test_a_remote_behind_a_remote_is_refused(tmp_path):
+    from dagpipe.cache import open_cache
+
+    with pytest.raises(InputError, match="give --cache a directory"):
+        open_cache(f"memory://{tmp_path.name}/a", remote=f"memory://{tmp_path.name}/b")
