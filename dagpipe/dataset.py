@@ -11,6 +11,11 @@ Everything downstream gets its own cache keys per frame, and frames that
 share a computation share its cache entry.
 dagpipe knows nothing of what a frame is: the stage package decides (a
 folder of image pairs, a list file, seeds of a synthetic scene).
+
+A config that can read its frames from a folder as they appear (a live
+run, ``dagpipe run GRAPH --follow DIR``) also defines
+``dataset_follow(self, directory)``, returning the config updates that
+make it list ``directory``'s frames (:func:`follow_dataset`).
 """
 
 from __future__ import annotations
@@ -31,7 +36,7 @@ from .store import safe_component
 
 FRAME = "{frame}"
 
-__all__ = ["Frame", "expand_frames", "aggregate_metrics"]
+__all__ = ["Frame", "expand_frames", "follow_dataset", "aggregate_metrics"]
 
 
 @dataclass(frozen=True)
@@ -76,6 +81,31 @@ def expand_frames(graph: Graph) -> list[Frame] | None:
     if len(result) > 1:
         _check_per_frame_files(result, graph.file)
     return result
+
+
+def follow_dataset(graph: Graph, directory: str) -> Graph:
+    """``graph`` with its dataset node reading the frames of ``directory`` (see the module's notes).
+
+    Raises :class:`GraphError` when no node of the graph can follow a folder.
+    """
+    for node in graph.nodes.values():
+        follow = getattr(node.config, "dataset_follow", None)
+        if not callable(follow):
+            continue
+        values = {**node.config.model_dump(), **follow(directory)}
+        try:
+            config = type(node.config).model_validate(values)
+        except ValidationError as exc:
+            first = exc.errors()[0]
+            raise InputError(f"--follow: {first['msg']}", field=".".join(str(p) for p in first["loc"]) or None, node=node.id, graph=node.file or graph.file) from None
+        nodes = {**graph.nodes, node.id: dataclasses.replace(node, config=config)}
+        return dataclasses.replace(graph, nodes=MappingProxyType(nodes))
+    sources = ", ".join(f"'{n.id}' ({n.stage.name})" for n in graph.nodes.values() if not n.inputs) or "none"
+    raise GraphError(Problem(
+        f"--follow needs a node that reads its frames from a folder, and no node of this graph can (its sources: {sources}); "
+        "give the source node a stage that reads folders of image pairs (for instance --stage stereo=stereo_files "
+        "with its calibration)", file=graph.file,
+    ))
 
 
 def _frame_node(node: Node, name: str, updates: dict[str, Any], graph_file: str | None) -> Node:

@@ -31,7 +31,7 @@ from typing import Any, Callable, Collection, Hashable, Iterable, Literal, Mappi
 from .dataset import Frame, aggregate_metrics
 from .errors import CorruptEntry, DagpipeError
 from .keys import stage_code
-from .runner import NodeReport, check_out_dir, compute_entry
+from .runner import NodeReport, RunResult, check_out_dir, compute_entry
 from .scheduler import Executor, FrameOutcome, FrameRun, InlineExecutor, Scheduler, Task, TaskResult, frame_dir
 from .cache import Cache, open_cache
 
@@ -359,10 +359,13 @@ def run_frames(
     retries: int = 2,
     on_start: Callable[[str | None], None] | None = None,
     tls: TLSFiles | None = None,
+    after: RunResult | None = None,
 ) -> FramesResult:
     """Run every frame; outputs of frame F go to ``out_dir/F``. Failing frames are reported, not raised.
 
     ``on_start`` is called with the Dask dashboard address once a cluster is up.
+    ``after`` is the run of the frame just before ``frames[0]`` (an earlier
+    call's), for the nodes wired to the previous frame (``previous:``).
     """
     cache = open_cache(cache)
     if executor != "local" and not cache.shared:
@@ -394,7 +397,9 @@ def run_frames(
 
     chosen: Executor = InlineExecutor(cache) if executor == "local" else _LazyExecutor(start_executor)
     try:
-        Scheduler(cache, chosen, retries=retries, out=out, on_node=node_done, on_frame=frame_done).run(runs)
+        Scheduler(cache, chosen, retries=retries, out=out, on_node=node_done, on_frame=frame_done).run(
+            runs, after=None if after is None else after.execution
+        )
         dashboard = chosen.dashboard  # read while the client is open: a closed one no longer knows
     finally:
         chosen.close()

@@ -69,6 +69,7 @@ class RawNode:
     file: str | None = None
     config_files: dict[str, str] = field(default_factory=dict)
     stage_file: str | None = None  # the file (or --stage) that chose the stage, when not ``file``
+    previous: dict[str, str] = field(default_factory=dict)  # port -> 'node' or 'node.output' of the previous frame
 
     def copy(self) -> "RawNode":
         return copy.deepcopy(self)
@@ -95,6 +96,8 @@ class Node:
     inputs: Mapping[str, Ref]
     file: str | None = None
     sources: Mapping[str, str] = field(default_factory=dict)  # config field -> the file (or --set) that gave it
+    # port -> an output of the previous frame of a dataset (None in the first frame, and in a graph of one frame)
+    previous: Mapping[str, Ref] = field(default_factory=dict)
 
     @property
     def config_json(self) -> dict[str, Any]:
@@ -118,11 +121,13 @@ class Node:
 
     def __reduce__(self):
         # a read-only mapping does not pickle; nodes travel to worker processes
-        return (_node, (self.id, self.stage, self.config, dict(self.inputs), self.file, dict(self.sources)))
+        return (_node, (self.id, self.stage, self.config, dict(self.inputs), self.file, dict(self.sources), dict(self.previous)))
 
 
-def _node(id: str, stage: Stage, config: Config, inputs: dict[str, Ref], file: str | None, sources: dict[str, str]) -> Node:
-    return Node(id, stage, config, MappingProxyType(inputs), file, MappingProxyType(sources))
+def _node(
+    id: str, stage: Stage, config: Config, inputs: dict[str, Ref], file: str | None, sources: dict[str, str], previous: dict[str, Ref]
+) -> Node:
+    return Node(id, stage, config, MappingProxyType(inputs), file, MappingProxyType(sources), MappingProxyType(previous))
 
 
 @dataclass(frozen=True)
@@ -150,6 +155,7 @@ class Graph:
                     "id": node.id,
                     "stage": node.stage.name,
                     "inputs": {port: str(ref) for port, ref in node.inputs.items()},
+                    **({"previous": {port: str(ref) for port, ref in node.previous.items()}} if node.previous else {}),
                     "config": node.config_json,
                     "file": node.file,
                 }
@@ -169,10 +175,12 @@ class Graph:
         return g
 
     def ancestors(self, node_id: str) -> set[str]:
+        """The nodes ``node_id`` needs, in its frame and (through ``previous``) in the frame before."""
         found: set[str] = set()
         pending = [node_id]
         while pending:
-            for ref in self.nodes[pending.pop()].inputs.values():
+            node = self.nodes[pending.pop()]
+            for ref in (*node.inputs.values(), *node.previous.values()):
                 if ref.node not in found:
                     found.add(ref.node)
                     pending.append(ref.node)
@@ -188,9 +196,14 @@ class Graph:
         if unknown:
             raise GraphError([Problem(f"unknown node to skip{did_you_mean(n, self.nodes)}", file="--skip", node=n) for n in unknown])
         removed = set(nodes)
-        for node_id in self.order():
-            if any(ref.node in removed for ref in self.nodes[node_id].inputs.values()):
-                removed.add(node_id)
+        grew = True
+        while grew:  # to a fixed point: a 'previous' edge may point to a node later in the order
+            grew = False
+            for node_id in self.order():
+                node = self.nodes[node_id]
+                if node_id not in removed and any(ref.node in removed for ref in (*node.inputs.values(), *node.previous.values())):
+                    removed.add(node_id)
+                    grew = True
         if not removed:
             return self
         kept = {k: v for k, v in self.nodes.items() if k not in removed}
@@ -331,7 +344,7 @@ def _topological(names: list[str], parents: Mapping[str, list[str]]) -> list[str
 
 
 def alternatives(stage: Stage, registry: Mapping[str, Stage]) -> list[Stage]:
-    """Stages that could take ``stage``'s place: the same outputs (of related types), and like it
+    """Stages that could take ``stage``'s place: its outputs (of related types; more are fine), and like it
     either transforming a value of an output's type or making one from other inputs."""
 
     def related(a: type, b: type) -> bool:
@@ -344,7 +357,7 @@ def alternatives(stage: Stage, registry: Mapping[str, Stage]) -> list[Stage]:
         other
         for other in registry.values()
         if other.name != stage.name
-        and other.outputs.keys() == stage.outputs.keys()
+        and stage.outputs.keys() <= other.outputs.keys()
         and all(related(other.outputs[n].type, stage.outputs[n].type) for n in stage.outputs)
         and transforms(other) == transforms(stage)
     ]
@@ -401,6 +414,61 @@ def resolve_output(ref: Ref, stage: Stage) -> str | None:
     return ref.output if ref.output in stage.outputs else None
 
 
+def _wire(
+    node: RawNode,
+    stage: Stage | None,
+    port: str,
+    text: Any,
+    where: str,
+    file: str | None,
+    raw: RawGraph,
+    stages: Mapping[str, Stage],
+    registry: Mapping[str, Stage],
+    problems: list[Problem],
+) -> Ref | None:
+    """The edge ``text`` wires into ``port``, checked (None, with the problem added, when it is wrong)."""
+    if stage is not None and port not in stage.inputs:
+        hint = did_you_mean(port, stage.inputs)
+        problems.append(Problem(f"unknown input port for stage '{stage.name}'{hint}", file=file, node=node.id, field=where))
+        return None
+    ref = parse_ref(text)
+    if ref is None:
+        problems.append(Problem(f"input must be 'node' or 'node.output', got {quote(text)}", file=file, node=node.id, field=where))
+        return None
+    if ref.node not in raw.nodes:
+        hint = did_you_mean(ref.node, raw.nodes)
+        problems.append(Problem(f"missing input: no node '{ref.node}'{hint}", file=file, node=node.id, field=where))
+        return None
+    source = stages.get(ref.node)
+    if source is None:
+        return ref
+    output = resolve_output(ref, source)
+    if output is None:
+        if ref.output is None:
+            message = f"node '{ref.node}' has several outputs {sorted(source.outputs)}: name one as '{ref.node}.OUTPUT'"
+        else:
+            message = f"unknown port: node '{ref.node}' has no output '{ref.output}'{did_you_mean(ref.output, source.outputs)}"
+        problems.append(Problem(message, file=file, node=node.id, field=where))
+        return None
+    ref = Ref(ref.node, output)
+    if stage is not None:
+        produced = source.outputs[output].type
+        expected = stage.inputs[port].type
+        if not issubclass(produced, expected):
+            others = [s.name for s in alternatives(stage, registry) if s.inputs.get(port) is None or issubclass(produced, s.inputs[port].type)]
+            hint = f"; stages that could take its place: {', '.join(others)}: {_replace_hint(node.id, others)}" if others else ""
+            problems.append(
+                Problem(
+                    f"type mismatch: '{ref}' gives {produced.type_name}, input '{port}' of stage "
+                    f"'{stage.name}' takes {expected.type_name}{hint}",
+                    file=file,
+                    node=node.id,
+                    field=where,
+                )
+            )
+    return ref
+
+
 def build_graph(raw: RawGraph, registry: Mapping[str, Stage]) -> Graph:
     """Validate ``raw`` against ``registry``; raise :class:`GraphError` listing every problem.
 
@@ -426,54 +494,33 @@ def build_graph(raw: RawGraph, registry: Mapping[str, Stage]) -> Graph:
             problems += _config_problems(node, stages[node.id], stage_file, registry)
 
     edges: dict[str, dict[str, Ref]] = {}
+    carried: dict[str, dict[str, Ref]] = {}
     for node in raw.nodes.values():
         file = node.file or raw.file
         stage = stages.get(node.id)
         wired: dict[str, Ref] = {}
         for port, text in node.inputs.items():
-            where = f"inputs.{port}"
-            if stage is not None and port not in stage.inputs:
-                hint = did_you_mean(port, stage.inputs)
-                problems.append(Problem(f"unknown input port for stage '{stage.name}'{hint}", file=file, node=node.id, field=where))
+            ref = _wire(node, stage, port, text, f"inputs.{port}", file, raw, stages, registry, problems)
+            if ref is not None:
+                wired[port] = ref
+        carried[node.id] = {}
+        for port, text in node.previous.items():
+            where = f"previous.{port}"
+            if stage is not None and port in stage.inputs and not stage.inputs[port].optional:
+                problems.append(Problem(
+                    f"input '{port}' of stage '{stage.name}' is required, but the first frame has no previous frame: "
+                    "only an optional port can take an output of the previous frame", file=file, node=node.id, field=where,
+                ))
                 continue
-            ref = parse_ref(text)
-            if ref is None:
-                problems.append(Problem(f"input must be 'node' or 'node.output', got {quote(text)}", file=file, node=node.id, field=where))
+            if port in node.inputs:
+                problems.append(Problem("this port is wired in 'inputs' too: a port takes one output", file=file, node=node.id, field=where))
                 continue
-            if ref.node not in raw.nodes:
-                hint = did_you_mean(ref.node, raw.nodes)
-                problems.append(Problem(f"missing input: no node '{ref.node}'{hint}", file=file, node=node.id, field=where))
-                continue
-            source = stages.get(ref.node)
-            if source is not None:
-                output = resolve_output(ref, source)
-                if output is None:
-                    if ref.output is None:
-                        message = f"node '{ref.node}' has several outputs {sorted(source.outputs)}: name one as '{ref.node}.OUTPUT'"
-                    else:
-                        message = f"unknown port: node '{ref.node}' has no output '{ref.output}'{did_you_mean(ref.output, source.outputs)}"
-                    problems.append(Problem(message, file=file, node=node.id, field=where))
-                    continue
-                ref = Ref(ref.node, output)
-                if stage is not None:
-                    produced = source.outputs[output].type
-                    expected = stage.inputs[port].type
-                    if not issubclass(produced, expected):
-                        others = [s.name for s in alternatives(stage, registry) if s.inputs.get(port) is None or issubclass(produced, s.inputs[port].type)]
-                        hint = f"; stages that could take its place: {', '.join(others)}: {_replace_hint(node.id, others)}" if others else ""
-                        problems.append(
-                            Problem(
-                                f"type mismatch: '{ref}' gives {produced.type_name}, input '{port}' of stage "
-                                f"'{stage.name}' takes {expected.type_name}{hint}",
-                                file=file,
-                                node=node.id,
-                                field=where,
-                            )
-                        )
-            wired[port] = ref
+            ref = _wire(node, stage, port, text, where, file, raw, stages, registry, problems)
+            if ref is not None:
+                carried[node.id][port] = ref
         if stage is not None:
             for port, spec in stage.inputs.items():
-                if port not in node.inputs and not spec.optional:
+                if port not in node.inputs and port not in node.previous and not spec.optional:
                     offers = outputs_of_type(stages, spec.type, exclude=[node.id])
                     hint = f"; connect one of {', '.join(offers)} (inputs: {{{port}: {offers[0]}}})" if offers else ""
                     problems.append(
@@ -521,6 +568,7 @@ def build_graph(raw: RawGraph, registry: Mapping[str, Stage]) -> Graph:
             inputs=MappingProxyType(edges[raw_node.id]),
             file=raw_node.file or raw.file,
             sources=MappingProxyType(dict(raw_node.config_files)),
+            previous=MappingProxyType(carried[raw_node.id]),
         )
         for raw_node in raw.nodes.values()
     }

@@ -14,6 +14,10 @@ Format::
                                   # (except inputs this file writes explicitly)
         inputs: {depth: local_mad, stereo: stereo.pair}
         config: {radius: 4}
+      track_fusion:
+        stage: track_fusion
+        inputs: {tracks: branch_tracks}
+        previous: {state: track_fusion}   # a port fed by the previous frame of a dataset
     drop: [median_smooth]         # remove nodes; consumers rewired to their input
     outputs: [point_cloud, metrics]
 
@@ -21,6 +25,13 @@ In a file that extends another, a node id that exists in the base updates
 that node: ``config`` is merged field by field (``stage:`` with another name
 replaces the stage and starts its config afresh), ``inputs`` are merged port
 by port.
+
+``previous`` wires an optional port to an output of the *previous frame* of
+a dataset (:mod:`dagpipe.dataset`): a state that a sequence carries from
+frame to frame, such as a tracker's or a filter's. In the first frame (and
+in a graph of one frame) the port gets None. The node's cache key holds the
+previous output's digest, so frame ``k``'s entry is keyed by frame ``k-1``'s
+state and frame ``k``'s own inputs.
 """
 
 from __future__ import annotations
@@ -48,7 +59,7 @@ __all__ = [
 ]
 
 TOP_KEYS = ("name", "description", "extends", "nodes", "drop", "outputs", "metrics")
-NODE_KEYS = ("stage", "config", "inputs", "after")
+NODE_KEYS = ("stage", "config", "inputs", "previous", "after")
 COMMAND_LINE = "--set"
 
 
@@ -172,6 +183,7 @@ def replace_stage(
     if stage is None:
         return  # validation reports the unknown stage, with a did-you-mean
     node.inputs = {p: t for p, t in node.inputs.items() if p in stage.inputs}
+    node.previous = {p: t for p, t in node.previous.items() if p in stage.inputs}
     for port, spec in stage.inputs.items():
         if port not in node.inputs and not spec.optional:
             candidates = _sources_of(raw, registry, node_id, port)
@@ -366,6 +378,8 @@ def _compose(
         inputs = _expect_mapping(spec.get("inputs"), file, node_id, "inputs", problems)
         node.inputs.update({str(k): v for k, v in inputs.items()})
         explicit.update((node_id, str(k)) for k in inputs)
+        previous = _expect_mapping(spec.get("previous"), file, node_id, "previous", problems)
+        node.previous.update({str(k): v for k, v in previous.items()})
         config = _expect_mapping(spec.get("config"), file, node_id, "config", problems)
         set_config(raw, node_id, config, source=file, base_dir=base_dir, registry=registry)
         if spec.get("after") is not None:

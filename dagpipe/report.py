@@ -24,6 +24,14 @@ directory, or ``out/`` after several ``dagpipe run``). The page
   one section per figure, the runs side by side at the size they were
   drawn; a figure identical to an earlier run's is shown once ("same as").
 
+For the frames of a dataset (OUT_DIR holds ``dataset.json``), box plots give
+way to series over the frames: every quantity ``q`` whose records in
+``metrics["branches"]`` also hold ``fused_q`` is drawn per ``track`` (a
+record's ``track`` value) against the frames' ``time_s``: measured ``q``
+as dots, ``fused_q`` as a line, ``gt_q`` (the truth) dashed. Only the
+figures of six evenly spaced frames are shown (each frame's folder holds
+its own).
+
 The charts are also written beside the page as PNGs. Interactive views
 (plotly) go to a second page, ``report_3d.html``, with plotly.js embedded
 once, so the main page stays small.
@@ -57,6 +65,8 @@ from .tables import format_cell
 __all__ = ["RunOutputs", "find_runs", "write_report"]
 
 BOX_KEYS = frozenset({"q1", "med", "q3", "whislo", "whishi"})
+
+_DATASET_FIGURES = 6  # a dataset's report shows the figures of this many frames (each frame's folder has all)
 
 _UNITS = {"_mm": "mm", "_px": "px", "_deg": "degrees", "_s": "s", "_m": "m"}
 
@@ -259,6 +269,66 @@ def box_plots(runs: Sequence[RunOutputs], key: str, name: str) -> bytes:
     for row in range(rows):
         panels[row * columns].set_ylabel(unit or name, fontsize=8)
     figure.suptitle(box_title(key, name), fontsize=10)
+    figure.tight_layout()
+    return png_bytes(figure)
+
+
+SERIES_KEY = "track"
+SERIES_VARIANTS = (("", "measured"), ("fused_", "fused"), ("gt_", "truth"))
+
+
+def series_fields(runs: Sequence[RunOutputs]) -> list[str]:
+    """The quantities a dataset's records hold in a fused variant (``q`` beside ``fused_q``), in record order."""
+    found: dict[str, None] = {}
+    for run in runs:
+        for record in run.metrics.get("branches") or []:
+            if isinstance(record, dict) and record.get(SERIES_KEY) is not None:
+                for name in record:
+                    if name.startswith("fused_") and not name.endswith("sigma_mm") and name[len("fused_"):] in record:
+                        found.setdefault(name[len("fused_"):])
+    return list(found)
+
+
+def series_chart(runs: Sequence[RunOutputs], quantity: str) -> bytes:
+    """A quantity over a dataset's frames, a colour per track: measured (dots), fused (line), truth (dashed).
+
+    The x axis is the frames' ``time_s`` when every frame has one, else the frame's position.
+    """
+    times = [r.metrics.get("time_s") for r in runs]
+    timed = all(isinstance(t, (int, float)) and math.isfinite(t) for t in times)
+    xs = [float(t) for t in times] if timed else [float(i) for i in range(len(runs))]
+    series: dict[Any, dict[str, list[tuple[float, float]]]] = {}
+    for x, run in zip(xs, runs):
+        for record in run.metrics.get("branches") or []:
+            track = record.get(SERIES_KEY) if isinstance(record, dict) else None
+            if track is None:
+                continue
+            for prefix, variant in SERIES_VARIANTS:
+                value = record.get(prefix + quantity)
+                if isinstance(value, (int, float)) and math.isfinite(value):
+                    series.setdefault(track, {}).setdefault(variant, []).append((x, float(value)))
+    plt = pyplot()
+    figure, axes = plt.subplots(figsize=(7.0, 3.4))
+    colours = plt.get_cmap("tab10")
+    for i, (track, variants) in enumerate(sorted(series.items(), key=lambda item: str(item[0]))):
+        colour = colours(i % 10)
+        for variant, style in (("truth", {"linestyle": "--", "linewidth": 1.0}), ("fused", {"linewidth": 1.8}),
+                               ("measured", {"linestyle": "none", "marker": "o", "markersize": 3})):
+            points = sorted(variants.get(variant, []))
+            if points:
+                axes.plot(*zip(*points), color=colour, label=f"{SERIES_KEY} {track}" if variant == "fused" else None, **style)
+    handles, labels = axes.get_legend_handles_labels()
+    from matplotlib.lines import Line2D
+
+    kinds = [Line2D([], [], color="#555555", linestyle="none", marker="o", markersize=3, label="measured"),
+             Line2D([], [], color="#555555", linewidth=1.8, label="fused"),
+             Line2D([], [], color="#555555", linestyle="--", linewidth=1.0, label="truth")]
+    axes.legend(handles=kinds + handles[:10], fontsize=7, ncol=2, loc="best")
+    axes.set_xlabel("time (s)" if timed else "frame", fontsize=8)
+    axes.set_ylabel(unit_of(quantity, []) or quantity, fontsize=8)
+    axes.set_title(f"{quantity} per {SERIES_KEY} over the frames", fontsize=9)
+    axes.tick_params(labelsize=7)
+    axes.grid(color="#eeeeee", linewidth=0.6)
     figure.tight_layout()
     return png_bytes(figure)
 
@@ -547,11 +617,16 @@ def write_report(
     runs = find_runs(root)
     changes = _changes(runs, root)
 
+    dataset = (root / "dataset.json").is_file() and len(runs) > 1
+    shown_runs = runs
+    if dataset and len(runs) > _DATASET_FIGURES:  # a long flight: the figures of evenly spaced frames, first and last among them
+        picks = sorted({round(i * (len(runs) - 1) / (_DATASET_FIGURES - 1)) for i in range(_DATASET_FIGURES)})
+        shown_runs = [runs[i] for i in picks]
     by_name: dict[str, list[tuple[RunOutputs, Path]]] = {}
-    for run in runs:
+    for run in shown_runs:
         for path in run.figures:
             by_name.setdefault(path.name, []).append((run, path))
-    first_figure = {run.name: anchor(run.name, Path(paths[0].name).stem) for run in runs if (paths := run.figures)}
+    first_figure = {run.name: anchor(run.name, Path(paths[0].name).stem) for run in shown_runs if (paths := run.figures)}
 
     columns = list(dict.fromkeys(k for r in runs for k in r.scalars()))
     rows = []
@@ -608,6 +683,15 @@ def write_report(
         converted = [markdown_table(b) for b in re.split(r"\n\s*\n", statistics_md.read_text(errors="replace"))] if statistics_md.is_file() else []
         sections.insert(1, ("statistics", "Benchmark: means and 95 % intervals over scenes",
                             f"<div class=\"charts\">{''.join(images)}</div>" + "".join(c for c in converted if c)))
+    elif dataset:
+        # a dataset's frames: its metrics over time, and each track's measured, fused and true values
+        _metric_sections(runs, columns, metrics, charts, sections)
+        images = []
+        for quantity in series_fields(runs):
+            charts[f"report_series_{safe_component(quantity)}.png"] = chart = series_chart(runs, quantity)
+            images.append(f"<figure id=\"{anchor('series', quantity)}\">{_image(chart, quantity + ' over the frames')}</figure>")
+        if images:
+            sections.insert(1, ("series", f"Per {SERIES_KEY} over the frames", f"<div class=\"charts\">{''.join(images)}</div>"))
     else:
         _metric_sections(runs, columns, metrics, charts, sections)
         for key, name in box_fields(runs):

@@ -28,9 +28,12 @@ from .keys import KeyParts, key_parts
 from .cache import Cache, open_cache
 from .store import EntryInfo, Store
 
-__all__ = ["run", "plan", "RunResult", "NodeReport", "Status", "explain"]
+__all__ = ["run", "plan", "plan_frames", "RunResult", "NodeReport", "Status", "explain"]
 
 log = logging.getLogger("dagpipe")
+
+FIRST_FRAME = "first frame"
+"""The digest a ``previous`` port has in a dataset's first frame (its value is None)."""
 
 _PROVENANCE_PACKAGES = ("dagpipe", "numpy", "scipy", "zarr", "pydantic", "opencv-python-headless", "scikit-image")
 
@@ -115,6 +118,11 @@ class RunResult:
     @property
     def status(self) -> dict[str, str]:
         return {k: r.status for k, r in self.reports.items()}
+
+    @property
+    def execution(self) -> "Execution":
+        """What the run knows of its nodes' entries (for the next frame of a dataset, see ``previous:``)."""
+        return self._execution
 
     @property
     def seconds(self) -> dict[str, float]:
@@ -208,6 +216,8 @@ class Execution:
         self.created: list[str] = []
         self.records: dict[str, dict[str, Any]] = {}
         self.remaining = {n: 0 for n in needed}
+        # the previous frame's run, for the nodes wired to its outputs (None: the first frame, or no dataset)
+        self.previous: Execution | None = None
         for name in needed:
             for ref in graph.nodes[name].inputs.values():
                 self.remaining[ref.node] += 1
@@ -224,6 +234,8 @@ class Execution:
 
     def key_for(self, node: Node) -> KeyParts:
         inputs = {port: self.infos[ref.node].digest(ref.output or "") for port, ref in node.inputs.items()}
+        for port, ref in node.previous.items():
+            inputs[port] = FIRST_FRAME if self.previous is None else self.previous.infos[ref.node].digest(ref.output or "")
         try:
             return key_parts(node.stage, node.config, inputs, self.cache.files, self.cache.code)
         except InputError as exc:
@@ -261,7 +273,17 @@ class Execution:
 
     def inputs_of(self, node: Node) -> Callable[[], dict[str, Any]]:
         """A function giving the node's input values, for computing it in this process."""
-        return lambda: {port: self.value(ref.node, ref.output or "", loader=node.id) for port, ref in node.inputs.items()}
+        def values() -> dict[str, Any]:
+            found = {port: self.value(ref.node, ref.output or "", loader=node.id) for port, ref in node.inputs.items()}
+            if self.previous is not None:
+                found.update({port: self.previous.value(ref.node, ref.output or "") for port, ref in node.previous.items()})
+            return found
+
+        return values
+
+    def previous_ready(self, node: Node) -> bool:
+        """Whether the outputs of the previous frame that ``node`` takes are in the cache."""
+        return self.previous is None or all(ref.node in self.previous.infos for ref in node.previous.values())
 
     def completed(
         self,
@@ -624,17 +646,38 @@ def plan(
     upstream output may come out bit-identical); it is reported as
     ``would run?`` with the upstream node named.
     """
+    return _plan(graph, open_cache(cache), targets, None, set())[0]
+
+
+def plan_frames(frames: Iterable[Any], cache: str | os.PathLike[str] | Cache | None = None, targets: Iterable[str] | None = None) -> list[tuple[str, list[NodeReport]]]:
+    """:func:`plan` for each frame of a dataset (:class:`dagpipe.dataset.Frame`), in order: a node
+    wired to the previous frame is keyed by that frame's entry, or is ``would run?`` when it would run."""
     cache = open_cache(cache)
+    planned = []
+    previous: tuple[Execution | None, set[str]] = (None, set())
+    for frame in frames:
+        reports, execution, pending = _plan(frame.graph, cache, targets, *previous)
+        planned.append((frame.name, reports))
+        previous = (execution, pending)
+    return planned
+
+
+def _plan(
+    graph: Graph, cache: Cache, targets: Iterable[str] | None, before: Execution | None, before_pending: set[str]
+) -> tuple[list[NodeReport], Execution, set[str]]:
     order = prepare(graph, targets)
     execution = Execution(graph, cache, order, keep=set())
+    execution.previous = before
     reports = []
     pending: set[str] = set()
     for node_id in order:
         node = graph.nodes[node_id]
         unknown = [ref.node for ref in node.inputs.values() if ref.node in pending]
-        if unknown:
+        earlier = [ref.node for ref in node.previous.values() if ref.node in before_pending] if before is not None else []
+        if unknown or earlier:
             pending.add(node_id)
-            reports.append(NodeReport(node_id, node.stage.name, "would run?", reason=f"depends on '{unknown[0]}', which would run"))
+            reason = f"depends on '{unknown[0]}', which would run" if unknown else f"depends on '{earlier[0]}' of the previous frame, which would run"
+            reports.append(NodeReport(node_id, node.stage.name, "would run?", reason=reason))
             continue
         parts = execution.key_for(node)
         try:
@@ -650,4 +693,4 @@ def plan(
         else:
             execution.infos[node_id] = info
             reports.append(NodeReport(node_id, node.stage.name, "cached", key=parts.key))
-    return reports
+    return reports, execution, pending

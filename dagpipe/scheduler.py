@@ -160,6 +160,8 @@ class FrameRun:
         self.started: dict[str, float] = {}
         self.outcome: FrameOutcome | None = None
         self.exception: DagpipeError | None = None  # what stopped it, for a caller that raises it
+        self.before: FrameRun | None = None  # the previous frame, where a node takes its outputs ('previous')
+        self.after: FrameRun | None = None
 
 
 def frame_dir(out: Path | None, frame: Frame) -> Path | None:
@@ -198,16 +200,23 @@ class Scheduler:
         self.alone: set[str] = set()  # suspects running alone (their death is their own)
         self.to_advance: dict[FrameRun, None] = {}
 
-    def run(self, frames: list[FrameRun]) -> None:
+    def run(self, frames: list[FrameRun], after: Execution | None = None) -> None:
+        """Run ``frames`` in order; ``after`` is the finished run of the frame before the first (none: it is the first)."""
+        if any(node.previous for node in frames[0].frame.graph.nodes.values()) if frames else False:
+            frames[0].execution.previous = after
+            for before, later in zip(frames, frames[1:]):
+                later.before, before.after = before, later
+                later.execution.previous = before.execution
         try:
             for frame in frames:
                 self.advance(frame)
-            self.pump()
-            while self.in_flight:
-                self.collect()
+            while True:
                 while self.to_advance:
                     self.advance(next(iter(self.to_advance)))
                 self.pump()
+                if not self.in_flight:
+                    break
+                self.collect()
         except BaseException:
             for frame in frames:
                 if frame.outcome is None and frame.execution.reports:
@@ -226,6 +235,14 @@ class Scheduler:
                     return
                 node = graph.nodes[node_id]
                 if any(ref.node not in execution.infos for ref in node.inputs.values()):
+                    continue
+                if not execution.previous_ready(node):
+                    before = frame.before
+                    assert before is not None
+                    if before.outcome is not None:  # it ended without the output this node takes
+                        ref = next(r for r in node.previous.values() if r.node not in before.execution.infos)
+                        self.fail(frame, node_id, f"node '{node_id}' takes '{ref}' of the previous frame '{before.frame.name}', which failed", 1)
+                        return
                     continue
                 frame.pending.remove(node_id)
                 progressed = True
@@ -246,6 +263,8 @@ class Scheduler:
                 frame.waiting += 1
                 if parts.key not in self.waiters:
                     inputs = {port: (execution.infos[ref.node].key, ref.output or "") for port, ref in node.inputs.items()}
+                    if execution.previous is not None:
+                        inputs.update({port: (execution.previous.infos[ref.node].key, ref.output or "") for port, ref in node.previous.items()})
                     task = Task(parts.key, node, parts, graph.name, graph.file, inputs)
                     self.tasks[parts.key] = (task, execution.inputs_of(node))
                     self.queue.append(parts.key)
@@ -327,6 +346,8 @@ class Scheduler:
         frame.execution.release_inputs(node)
         frame.settled += 1
         self.on_node(frame, report)
+        if frame.after is not None:  # a node of the next frame may wait on this one
+            self.to_advance[frame.after] = None
 
     def fail(self, frame: FrameRun, node_id: str, error: DagpipeError | str, exit_code: int | None = None) -> None:
         if frame.outcome is not None:
@@ -338,6 +359,8 @@ class Scheduler:
         frame.outcome = FrameOutcome(name, error=f"frame '{name}': {error}", exit_code=code, node=node_id, status=status)
         frame.exception = error if isinstance(error, DagpipeError) else None
         frame.pending.clear()
+        if frame.after is not None:
+            self.to_advance[frame.after] = None
         execution.values.clear()  # a failed frame's values serve nothing: the other frames go on without them
         try:
             if isinstance(error, InputError):

@@ -60,6 +60,12 @@ __all__ = [
     "GroundTruth",
     "SceneTruth",
     "BranchGeometry",
+    "CameraPose",
+    "Track",
+    "BranchTracks",
+    "FusedTrack",
+    "TrackFusion",
+    "RerunLog",
 ]
 
 
@@ -374,3 +380,207 @@ class BranchGeometry(Data):
 
         document = {"type": self.type_name, "fields": {"branches": {"value": self.summary()}}}
         return [write_atomic(directory / f"{name}.json", json.dumps(document, indent=1, allow_nan=True).encode("utf-8"))]
+
+
+@dataclass(frozen=True, eq=False)
+class CameraPose(Data):
+    """Where the left camera was when a frame was taken: ``X_world = rotation @ X_camera + centre``.
+
+    ``rotation`` (3, 3) turns left-camera coordinates (mm, X right, Y down,
+    Z ahead) into the world's; ``centre`` (3,) is the camera centre in the
+    world (mm); ``time_s`` the frame's time stamp (s; None: not known).
+    Exported as ``<name>.json``.
+    """
+
+    time_s: float | None
+    rotation: np.ndarray
+    centre: np.ndarray
+    frame: str = ""
+
+    def to_camera(self, points: np.ndarray) -> np.ndarray:
+        """World points (N, 3) in this camera's coordinates."""
+        return (np.asarray(points, np.float64) - self.centre) @ self.rotation
+
+    def to_world(self, points: np.ndarray) -> np.ndarray:
+        """This camera's points (N, 3) in world coordinates."""
+        return np.asarray(points, np.float64) @ self.rotation.T + self.centre
+
+    def summary(self) -> dict[str, Any]:
+        return {"frame": self.frame, "time_s": self.time_s, "rotation": self.rotation.tolist(), "centre_mm": self.centre.tolist()}
+
+    def export(self, directory: Path, name: str) -> list[Path]:
+        from stages._files import write_atomic
+
+        return [write_atomic(directory / f"{name}.json", json.dumps(self.summary(), indent=1).encode("utf-8"))]
+
+
+@dataclass(frozen=True, eq=False)
+class Track(Data):
+    """One branch track's memory (see ``branch_tracks``): where and what the branch was when last seen.
+
+    ``points`` (N, 3) and ``axis`` (2, 3, the axis end points) are in the
+    world frame of the poses (the camera's own frame when the frames have
+    no poses); ``lab`` the branch's mean CIELAB colour; ``pixels_per_point``
+    the mask pixels each kept point stands for (they are an even subset).
+    """
+
+    id: int
+    first_frame: int
+    last_frame: int
+    hits: int
+    points: np.ndarray
+    axis: np.ndarray
+    lab: np.ndarray
+    pixels_per_point: float
+
+
+@dataclass(frozen=True, eq=False)
+class BranchTracks(Data):
+    """Branch ids of one frame tied to tracks that live across frames.
+
+    ``branch_ids[k]`` (this frame's segmenter id) belongs to track
+    ``track_ids[k]`` (-1: not tracked, too small to measure) with
+    ``events[k]`` one of ``new``, ``matched``, ``refound`` (matched after
+    frames unseen); ``tracks`` are the live tracks after this frame,
+    ``lost`` the ids dropped at it; ``frame_index`` counts the frames from
+    the first (0).
+    """
+
+    frame_index: int
+    time_s: float | None
+    branch_ids: np.ndarray
+    track_ids: np.ndarray
+    events: tuple[str, ...]
+    tracks: tuple[Track, ...]
+    lost: tuple[int, ...]
+    next_id: int
+    posed: bool
+
+    def track_of(self, branch_id: int) -> int | None:
+        hit = np.flatnonzero(self.branch_ids == branch_id)
+        return None if hit.size == 0 or self.track_ids[hit[0]] < 0 else int(self.track_ids[hit[0]])
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "frame_index": self.frame_index,
+            "time_s": self.time_s,
+            "branches": [
+                {"branch": int(b), "track": int(t) if t >= 0 else None, "event": e}
+                for b, t, e in zip(self.branch_ids, self.track_ids, self.events)
+            ],
+            "live_tracks": [t.id for t in self.tracks],
+            "lost": list(self.lost),
+        }
+
+    def export(self, directory: Path, name: str) -> list[Path]:
+        """``<name>.json`` (the summary) and ``<name>_track<id>.ply`` per track seen in this frame: the points
+        it keeps of its branch (an even subset), in the world frame of the poses, so that a track's files of
+        all frames line up."""
+        from stages._files import write_atomic
+        from stages.io._ply import write_ply
+        from stages.metrics._figures import branch_colours
+
+        written = [write_atomic(directory / f"{name}.json", json.dumps(self.summary(), indent=1).encode("utf-8"))]
+        for track in self.tracks:
+            if track.last_frame == self.frame_index:  # coloured as the figures colour the track
+                colour = np.rint(255 * branch_colours(np.array([track.id]))[0]).astype(np.uint8)
+                written.append(write_ply(directory / f"{name}_track{track.id}.ply", track.points, np.tile(colour, (len(track.points), 1))))
+        return written
+
+
+@dataclass(frozen=True, eq=False)
+class FusedTrack(JsonRecord, Data):
+    """One track's raw and filtered measurements at one frame (mm, this frame's camera; see ``track_fusion``).
+
+    ``*_sigma_*`` are standard deviations: of the measurement as the
+    filter weighs it (``raw_*``) and of the filtered estimate (``fused_*``).
+    ``branch`` is this frame's branch id (None: the track was not seen, its
+    fused values are the prediction); ``rejected`` marks a measurement the
+    filter's innovation gate turned away. ``state`` holds the filters'
+    means and covariances for the next frame.
+    """
+
+    track: int
+    branch: int | None
+    updates: int
+    rejected: bool
+    raw_distance_mm: float | None
+    raw_distance_sigma_mm: float | None
+    fused_distance_mm: float
+    fused_distance_sigma_mm: float
+    closing_speed_mm_s: float
+    raw_axis_distance_mm: float | None
+    raw_axis_distance_sigma_mm: float | None
+    fused_axis_distance_mm: float | None
+    fused_axis_distance_sigma_mm: float | None
+    raw_diameter_mm: float | None
+    raw_diameter_sigma_mm: float | None
+    fused_diameter_mm: float | None
+    fused_diameter_sigma_mm: float | None
+    raw_axis_direction: list[float] | None
+    fused_axis_direction: list[float] | None
+    fused_axis_sigma_deg: float | None
+    state: dict[str, Any]
+
+    def as_json(self) -> dict[str, Any]:
+        return {k: v for k, v in super().as_json().items() if k != "state"}
+
+
+@dataclass(frozen=True, eq=False)
+class TrackFusion(Data):
+    """Every live track's fused measurements at one frame, and the target branch's time to contact."""
+
+    frame_index: int
+    time_s: float | None
+    tracks: tuple[FusedTrack, ...]
+    target_track: int | None
+    time_to_contact_s: float | None
+    reference: dict[str, Any]  # per track: the world point its distance refers to and the last camera centre
+
+    def track(self, track_id: int | None) -> FusedTrack | None:
+        return next((t for t in self.tracks if t.track == track_id), None)
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "frame_index": self.frame_index,
+            "time_s": self.time_s,
+            "target_track": self.target_track,
+            "time_to_contact_s": self.time_to_contact_s,
+            "tracks": [t.as_json() for t in self.tracks],
+        }
+
+    def headline(self) -> str:
+        """One line for a live run: the target's fused distance."""
+        target = self.track(self.target_track)
+        if target is None:
+            return "no target track yet"
+        raw = f"raw {target.raw_distance_mm:.0f} mm" if target.raw_distance_mm is not None else "not seen"
+        ttc = f", time to contact {self.time_to_contact_s:.1f} s" if self.time_to_contact_s is not None else ""
+        return (
+            f"target track {target.track}: {target.fused_distance_mm:.0f} ± {target.fused_distance_sigma_mm:.0f} mm "
+            f"({raw}){ttc}"
+        )
+
+    def export(self, directory: Path, name: str) -> list[Path]:
+        from stages._files import write_atomic
+
+        return [write_atomic(directory / f"{name}.json", json.dumps(self.summary(), indent=1, allow_nan=True).encode("utf-8"))]
+
+
+@dataclass(frozen=True, eq=False)
+class RerunLog(Data):
+    """One frame's part of a Rerun recording (``.rrd`` bytes; see ``flight_recording``).
+
+    Every frame of a flight logs into the same recording id, so the
+    viewer merges the frames' files into one recording:
+    ``rerun out/<graph>/*/<name>.rrd``.
+    """
+
+    rrd: np.ndarray  # (n,) uint8
+    recording_id: str
+    array_field = "rrd"
+
+    def export(self, directory: Path, name: str) -> list[Path]:
+        from stages._files import write_atomic
+
+        return [write_atomic(directory / f"{name}.rrd", self.rrd.tobytes())]

@@ -212,3 +212,14 @@ def toy_bowl(config: BowlConfig, numbers: Numbers) -> Summary:
     mean = float(numbers.values.mean())
     loss = (config.x - 1.5 - config.gain * mean) ** 2 + (config.y + 0.5) ** 2 + (config.width - 3) ** 2 / 10
     return Summary({"loss": loss, "mean": mean})
+
+
+class RunningSumConfig(Config):
+    decay: float = Field(1.0, ge=0, le=1, description="the previous sum's weight")
+
+
+@stage("toy_running_sum", outputs={"numbers": Numbers})
+def toy_running_sum(config: RunningSumConfig, numbers: Numbers, previous: Numbers | None = None) -> Numbers:
+    """A state carried from frame to frame: ``[decay * previous + sum(numbers), frames seen]``."""
+    total, seen = (float(previous.values[0]), float(previous.values[1])) if previous is not None else (0.0, 0.0)
+    return Numbers(np.array([config.decay * total + float(numbers.values.sum()), seen + 1], dtype=np.float64))

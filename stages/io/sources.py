@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from dagpipe import Config, stage
 from dagpipe.errors import InputError
@@ -37,7 +37,7 @@ from stages.io._images import (
     resize_masks,
     scaled_size,
 )
-from stages.types import Calibration, GroundTruth, MaskSet, SceneTruth, StereoPair
+from stages.types import Calibration, CameraPose, GroundTruth, MaskSet, SceneTruth, StereoPair
 
 log = logging.getLogger(__name__)
 
@@ -142,6 +142,12 @@ def synthetic_scene(config: SyntheticSceneConfig) -> dict[str, object]:
     except ValueError as exc:
         field = next((f for f in ("supersample", "n_thick") if f in str(exc)), "scale")
         raise InputError(str(exc), field=field) from None
+    min_depth = config.min_depth_mm if config.min_depth_mm is not None else _DEFAULT_MIN_DEPTH_MM * config.distance_scale
+    return _scene_outputs(scene, f"synthetic-{config.seed}", min_depth)
+
+
+def _scene_outputs(scene, name: str, min_depth_mm: float) -> dict[str, object]:
+    """A rendered :class:`~stages.samples._scene.ForestScene` as the pipeline's pair and truth."""
     calib = Calibration(**{k: float(scene.calibration[k]) for k in CALIBRATION_KEYS})
     ids = np.arange(1, len(scene.sam_masks) + 1, dtype=np.int32)
     truth = SceneTruth(
@@ -153,9 +159,93 @@ def synthetic_scene(config: SyntheticSceneConfig) -> dict[str, object]:
         proposals=MaskSet(scene.sam_masks, scene.sam_scores.astype(np.float32), ids, "tree branch (simulated SAM)"),
         proposal_instance=scene.sam_ids.astype(np.int32),
     )
-    min_depth = config.min_depth_mm if config.min_depth_mm is not None else _DEFAULT_MIN_DEPTH_MM * config.distance_scale
-    pair = StereoPair(scene.left, scene.right, calib, f"synthetic-{config.seed}", _max_disparity(calib, min_depth))
+    pair = StereoPair(scene.left, scene.right, calib, name, _max_disparity(calib, min_depth_mm))
     return {"pair": pair, "truth": truth}
+
+
+class ApproachFlightConfig(Config):
+    seed: int = Field(0, ge=0, description="scene seed (the same tree in every frame)")
+    scale: float = Field(0.5, ge=0.05, le=1.0, description="image size and intrinsics x scale (1 = 1920x1080, fx 1120)")
+    supersample: OddWindow = Field(3, le=7, description="odd sub-pixel rays per axis (anti-aliasing)")
+    noise_sigma: float = Field(2.0, ge=0.0, le=50.0, description="sensor noise (8-bit levels), drawn anew each frame")
+    lighting: Literal["sun", "overcast", "low_sun", "backlit"] = Field("sun", description="as synthetic_scene's")
+    n_thick: int = Field(5, ge=1, le=12, description="thick target branches")
+    n_thin: int = Field(2, ge=0, le=12, description="thin target branches")
+    n_foliage: int = Field(4, ge=0, le=40, description="needle clumps touching target branches")
+    start_mm: float = Field(3000.0, gt=0, le=20000, description="distance to the target's aim point at the first frame")
+    end_mm: float = Field(800.0, gt=200, description="distance at the last frame (or just beyond it)")
+    speed_mm_s: float = Field(500.0, gt=0, le=20000, description="approach speed")
+    rate_hz: float = Field(10.0, gt=0, le=240, description="camera frame rate")
+    jitter_mm: float = Field(15.0, ge=0, le=500, description="RMS position wobble per axis (smooth, 0.3-2.5 Hz)")
+    jitter_deg: float = Field(1.0, ge=0, le=20, description="RMS attitude wobble per axis")
+    target: int | None = Field(None, ge=0, description="the branch flown toward (truth id); None: the nearest thick one")
+    min_depth_mm: float | None = Field(None, gt=0, description="nearest depth the matcher searches for; default 0.6 x end_mm")
+    frame: int | None = Field(None, ge=0, description="one frame of the flight; None: the whole flight, a frame each")
+
+    @model_validator(mode="after")
+    def _approach(self) -> "ApproachFlightConfig":
+        if self.end_mm >= self.start_mm:
+            raise ValueError(f"end_mm ({self.end_mm}) must be less than start_mm ({self.start_mm}): the flight approaches")
+        return self
+
+    @property
+    def plan(self):
+        from stages.samples._flight import ApproachPlan
+
+        return ApproachPlan(
+            self.start_mm, self.end_mm, self.speed_mm_s, self.rate_hz, self.jitter_mm, self.jitter_deg, self.target, self.seed
+        )
+
+    def dataset_frames(self) -> list[tuple[str, dict[str, object]]] | None:
+        """One frame per camera frame of the flight (``t000``, ``t001``, ...), or None for one ``frame``."""
+        if self.frame is not None:
+            return None
+        from stages.samples._flight import frame_count
+
+        count = frame_count(self.plan)
+        width = max(3, len(str(count - 1)))
+        return [(f"t{i:0{width}d}", {"frame": i}) for i in range(count)]
+
+
+@stage("approach_flight", outputs={"pair": StereoPair, "truth": SceneTruth, "pose": CameraPose})
+def approach_flight(config: ApproachFlightConfig) -> dict[str, object]:
+    """A UAV's approach to a target branch of the synthetic scene, a frame per camera frame, with exact truth and poses.
+
+    The tree is the ``synthetic_scene`` of ``seed`` (the same in every
+    frame); the camera flies from ``start_mm`` to ``end_mm`` from the
+    target branch's aim point at ``speed_mm_s``, looking at it, at
+    ``rate_hz``, with smooth position and attitude jitter
+    (:mod:`stages.samples._flight`). Each frame has its own sensor noise and
+    SAM-like masks (ids shuffled anew, as a segmenter run per frame gives
+    them), exact depth and instance masks in that frame's camera, the
+    branches' axes in that camera (``truth.branches[k]["target"]`` marks the
+    target), and the camera's pose in the world (the unmoved camera's
+    frame of the scene).
+    """
+    from stages.samples._flight import flight_poses, frame_count
+    from stages.samples._scene import forest_layout, render_forest_scene
+
+    plan = config.plan
+    if config.frame is None or config.frame >= frame_count(plan):
+        raise InputError(f"the flight has {frame_count(plan)} frames (0 to {frame_count(plan) - 1}), got frame {config.frame}", field="frame")
+    counts = dict(n_thick=config.n_thick, n_thin=config.n_thin, n_foliage=config.n_foliage)
+    try:
+        target, _, poses = flight_poses(forest_layout(config.seed, **counts), plan)
+    except ValueError as exc:
+        raise InputError(str(exc), field="target") from None
+    pose = poses[config.frame]
+    scene = render_forest_scene(
+        seed=config.seed, scale=config.scale, supersample=config.supersample, noise_sigma=config.noise_sigma,
+        lighting=config.lighting, pose=(pose.rotation, pose.centre), frame=config.frame, **counts,
+    )
+    for k, branch in enumerate(scene.branches):
+        branch["target"] = k == target
+    min_depth = config.min_depth_mm if config.min_depth_mm is not None else 0.6 * config.end_mm
+    name = f"approach-{config.seed}-{config.frame}"
+    return {
+        **_scene_outputs(scene, name, min_depth),
+        "pose": CameraPose(pose.time_s, pose.rotation, pose.centre, frame=str(config.frame)),
+    }
 
 
 class MotorcycleConfig(Config):
@@ -236,6 +326,18 @@ class StereoFilesConfig(Config):
     right_pattern: str = Field("{frame}_right.png", description="dataset folder: right image path of the same frame")
     frame_glob: str = Field("*", description="dataset folder: the frame names to take (a glob)")
     frames: int | None = Field(None, ge=1, le=100_000, description="at most this many frames of the dataset")
+    settle_s: float = Field(
+        0.0, ge=0, description="dataset folder: leave out frames whose images changed less than this long ago (a writer may not be done)"
+    )
+    pose: FrameFile = Field(
+        None,
+        description="the frame's camera pose: a text file of 'tx ty tz qx qy qz qw' (TUM order: metres, the world-from-camera "
+        "rotation as a quaternion), optionally a time stamp (s) first; in a dataset a path with {frame}",
+    )
+
+    def dataset_follow(self, directory: str) -> dict[str, object]:
+        """Read the frames of ``directory`` as a camera writes them: a frame counts once its images are half a second old."""
+        return {"dataset": directory, "settle_s": max(self.settle_s, 0.5)}
 
     def dataset_frames(self) -> list[tuple[str, dict[str, object]]] | None:
         """One ``(name, config updates)`` per frame of ``dataset`` (see :mod:`dagpipe.dataset`), or None.
@@ -257,6 +359,14 @@ class StereoFilesConfig(Config):
             raise InputError("give a 'dataset' or 'left'/'right' images, not both", field="dataset")
         patterns = {"left_pattern", "right_pattern"} & self.model_fields_set
         frames = dataset_frames(self.dataset, self.left_pattern, self.right_pattern, self.frame_glob, layouts=not patterns)
+        if self.settle_s:
+            import time
+
+            now = time.time()
+            young = next((i for i, f in enumerate(frames) if now - max(f.left.stat().st_mtime, f.right.stat().st_mtime) < self.settle_s), None)
+            frames = frames[:young]
+            if not frames:
+                raise InputError("the dataset has no frames yet", field="dataset", file=str(self.dataset))
         result = []
         for frame in frames[: self.frames]:
             updates: dict[str, object] = {"dataset": None, "frames": None, "left": str(frame.left), "right": str(frame.right)}
@@ -356,7 +466,37 @@ def _check_order(pair: StereoPair, config: StereoFilesConfig) -> None:
         )
 
 
-@stage("stereo_files", outputs={"pair": StereoPair, "truth": GroundTruth | None})
+def read_pose(path: str, frame: str) -> CameraPose:
+    """A camera pose file: ``[time] tx ty tz qx qy qz qw`` (TUM's order and units: metres, Hamilton quaternion).
+
+    The quaternion is the world-from-camera rotation; it is normalised, and
+    one far from unit length (beyond 10 %) is refused as a file in another
+    layout. Translations become millimetres.
+    """
+    try:
+        values = [float(v) for v in Path(path).read_text().replace(",", " ").split()]
+    except (OSError, ValueError) as exc:
+        raise InputError(f"cannot read a pose ('[time] tx ty tz qx qy qz qw' numbers): {exc}", field="pose", file=path) from None
+    if len(values) not in (7, 8) or not all(math.isfinite(v) for v in values):
+        raise InputError(f"a pose is 7 numbers 'tx ty tz qx qy qz qw' (or 8, a time stamp first), got {len(values)}", field="pose", file=path)
+    time_s = values[0] if len(values) == 8 else None
+    tx, ty, tz, qx, qy, qz, qw = values[-7:]
+    norm = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
+    if not 0.9 <= norm <= 1.1:
+        raise InputError(
+            f"the quaternion (qx qy qz qw = {qx:g} {qy:g} {qz:g} {qw:g}) has length {norm:.3g}, not 1: is the file in "
+            "TUM's order 'tx ty tz qx qy qz qw' (metres)?", field="pose", file=path,
+        )
+    x, y, z, w = qx / norm, qy / norm, qz / norm, qw / norm
+    rotation = np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+    return CameraPose(time_s, rotation, np.array([tx, ty, tz]) * 1000.0, frame=frame)
+
+
+@stage("stereo_files", outputs={"pair": StereoPair, "truth": GroundTruth | None, "pose": CameraPose | None})
 def stereo_files(config: StereoFilesConfig) -> dict[str, object]:
     """A rectified pair from image files, with its calibration and, when given, its ground truth.
 
@@ -369,7 +509,8 @@ def stereo_files(config: StereoFilesConfig) -> dict[str, object]:
     :math:`d_{max} = f_x B / Z_{min} - d_\\mathrm{offs}`. The pair is
     refused when it looks swapped (``check_order``). ``truth`` is None
     unless truth files are given (``truth_disparity``, ``truth_nonocc``,
-    ``truth_masks``).
+    ``truth_masks``). ``pose`` is the camera's pose when a ``pose`` file is
+    given (:func:`read_pose`), else None.
     """
     if not config.left or not config.right:
         missing = "left" if not config.left else "right"
@@ -388,4 +529,5 @@ def stereo_files(config: StereoFilesConfig) -> dict[str, object]:
     pair, truth = _scaled(pair, truth, config.scale)
     if config.check_order:
         _check_order(pair, config)
-    return {"pair": pair, "truth": truth}
+    pose = None if config.pose is None else read_pose(config.pose, Path(config.left).name)
+    return {"pair": pair, "truth": truth, "pose": pose}

@@ -14,7 +14,8 @@ import atexit
 import os
 import sys
 from contextlib import contextmanager
-from typing import Iterator
+from dataclasses import dataclass, field
+from typing import Any, Iterator, Mapping
 
 import cv2
 import numpy as np
@@ -38,6 +39,27 @@ def branch_colours(ids: np.ndarray) -> np.ndarray:
     return rgb.astype(np.float64) / 255.0
 
 
+@dataclass(frozen=True)
+class Names:
+    """How the figures name and colour a branch: by its id, or by its track over a flight's frames.
+
+    A tracked branch is called and coloured by its track (the same colour
+    in every frame); one without a track keeps its id.
+    """
+
+    tracks: Mapping[int, int] = field(default_factory=dict)  # branch id -> track id
+
+    def label(self, branch_id: Any) -> str:
+        track = self.tracks.get(int(branch_id))
+        return f"branch {int(branch_id)}" if track is None else f"track {track}"
+
+    def colours(self, ids: np.ndarray) -> np.ndarray:
+        return branch_colours(np.array([self.tracks.get(int(i), int(i)) for i in np.asarray(ids).reshape(-1)], dtype=np.int64))
+
+
+BY_ID = Names()
+
+
 def _shown_size(shape: tuple[int, int], width: int) -> tuple[int, int]:
     """(H, W) of an image of ``shape`` drawn ``width`` px wide (never enlarged)."""
     scale = min(1.0, width / shape[1])
@@ -47,14 +69,14 @@ def _shown_size(shape: tuple[int, int], width: int) -> tuple[int, int]:
 _TITLE = 30  # px above an image for its title
 
 
-def mask_overlay_figure(left: np.ndarray, masks: MaskSet, alpha: float, *, width: int, title: str = "") -> bytes:
+def mask_overlay_figure(left: np.ndarray, masks: MaskSet, alpha: float, *, width: int, title: str = "", names: Names = BY_ID) -> bytes:
     """The left image with each mask blended in its branch colour and outlined (paper Fig. 4), ``width`` px wide."""
     from stages.io._images import resize_image, resize_masks
 
     shape = _shown_size(left.shape[:2], width)
     image = resize_image(left, shape).astype(np.float32)
     shown = resize_masks(masks.masks, shape)
-    colours = branch_colours(masks.ids)
+    colours = names.colours(masks.ids)
     kernel = np.ones((3, 3), np.uint8)
     for mask, colour in zip(shown, colours):
         rgb = 255.0 * colour
@@ -65,7 +87,7 @@ def mask_overlay_figure(left: np.ndarray, masks: MaskSet, alpha: float, *, width
     covered = int(np.any(masks.masks, axis=0).sum()) if len(masks) else 0
     canvas.title(title or f"{len(masks)} masks, {covered} px")
     canvas.legend(
-        [(raster.to_rgb(c), f"branch {int(i)}: {int(m.sum())} px") for i, m, c in zip(masks.ids, masks.masks, colours)],
+        [(raster.to_rgb(c), f"{names.label(i)}: {int(m.sum())} px") for i, m, c in zip(masks.ids, masks.masks, colours)],
         shape[1] - 8, _TITLE + 8,
     )
     return canvas.png()
@@ -132,7 +154,7 @@ def _panel_box(k: int, columns: int) -> tuple[float, float, float, float]:
     return px + _PAD[0], py + _PAD[1], px + _PANEL[0] - _PAD[2], py + _PANEL[1] - _PAD[3]
 
 
-def depth_histograms_figure(before: BranchDepths, after: BranchDepths, bins: int, title: str = "") -> bytes:
+def depth_histograms_figure(before: BranchDepths, after: BranchDepths, bins: int, title: str = "", names: Names = BY_ID) -> bytes:
     """Per-branch depth histograms before (grey) and after (branch colour) the depth stages (paper Fig. 5).
 
     Both histograms of a branch share one set of bins spanning both
@@ -142,7 +164,7 @@ def depth_histograms_figure(before: BranchDepths, after: BranchDepths, bins: int
     """
     same = _same_depths(before, after)
     before_of = dict(zip((int(i) for i in before.ids), _valid_depths(before)))
-    colours = branch_colours(after.ids)
+    colours = names.colours(after.ids)
     count = max(1, len(after))
     columns = min(4, count)
     canvas = raster.Canvas(columns * _PANEL[0], _TITLE + -(-count // columns) * _PANEL[1])
@@ -155,7 +177,7 @@ def depth_histograms_figure(before: BranchDepths, after: BranchDepths, bins: int
         box = _panel_box(k, columns)
         both = np.concatenate([z_before, z_after])
         if both.size == 0:
-            canvas.text(f"branch {branch}: no valid depth", (box[0] + box[2]) / 2, (box[1] + box[3]) / 2, scale=0.42, align="centre")
+            canvas.text(f"{names.label(branch)}: no valid depth", (box[0] + box[2]) / 2, (box[1] + box[3]) / 2, scale=0.42, align="centre")
             continue
         edges = np.histogram_bin_edges(both, bins=bins)
         counts = [np.histogram(z, bins=edges)[0] for z in (z_before, z_after)]
@@ -168,7 +190,7 @@ def depth_histograms_figure(before: BranchDepths, after: BranchDepths, bins: int
             colour = raster.to_rgb(colours[k])
             axes.bars(edges, counts[1], colour, alpha=0.85)
             legend.append((colour, f"{'' if same else 'after '}sd={z_after.std():.1f}"))
-        axes.frame(title=f"branch {branch} (N={z_after.size})", x_label="Z (mm)")
+        axes.frame(title=f"{names.label(branch)} (N={z_after.size})", x_label="Z (mm)")
         canvas.legend(legend, box[2] - 2, box[1] + 2)
     return canvas.png()
 
@@ -240,13 +262,13 @@ def _open3d_views(points: np.ndarray, colours: np.ndarray, eyes: list[np.ndarray
     return images
 
 
-def _point_colours(clouds: PointClouds) -> np.ndarray:
+def _point_colours(clouds: PointClouds, names: Names = BY_ID) -> np.ndarray:
     """Each point's branch colour, (N, 3) in [0, 1]."""
     if not clouds.points.size:
         return np.zeros((0, 3))
     order = np.argsort(clouds.ids)
     slot = order[np.searchsorted(clouds.ids[order], clouds.branch)]
-    return branch_colours(clouds.ids)[slot]
+    return names.colours(clouds.ids)[slot]
 
 
 def _nice_length(target: float) -> float:
@@ -289,7 +311,7 @@ def _view_guides(canvas: raster.Canvas, view: tuple[int, int, int, int], eye: np
 
 
 def cloud_views_figure(clouds: PointClouds, *, renderer: str, size: tuple[int, int], point_size: float,
-                       oblique_deg: float, fov_deg: float = 40.0, title: str = "") -> bytes:
+                       oblique_deg: float, fov_deg: float = 40.0, title: str = "", names: Names = BY_ID) -> bytes:
     """Per-branch point clouds coloured by branch, from the camera and from an oblique view (paper Fig. 6/7).
 
     Both views look at the median point; the distance frames the 1st-99th
@@ -304,11 +326,11 @@ def cloud_views_figure(clouds: PointClouds, *, renderer: str, size: tuple[int, i
     view sees them.
     """
     points = clouds.points.astype(np.float64)
-    colours = _point_colours(clouds)
+    colours = _point_colours(clouds, names)
     width, height = size
     canvas = raster.Canvas(2 * width + 10, height + _TITLE + 22)
     canvas.title(title or f"{points.shape[0]} points")
-    names = ("camera view", f"rotated {oblique_deg:g} degrees")
+    views = ("camera view", f"rotated {oblique_deg:g} degrees")
     if points.shape[0]:
         centre = np.median(points, axis=0)
         low, high = np.percentile(points, [1, 99], axis=0)
@@ -331,19 +353,19 @@ def cloud_views_figure(clouds: PointClouds, *, renderer: str, size: tuple[int, i
             canvas.paste(image[:height, :width], left, _TITLE + 22)
             canvas.rect(left, _TITLE + 22, left + width - 1, _TITLE + 21 + height, raster.GREY, fill=False)
             _view_guides(canvas, (left, _TITLE + 22, width, height), eye, centre, up, fov_deg)
-    for k, name in enumerate(names):
+    for k, name in enumerate(views):
         canvas.text(name, k * (width + 10) + width / 2, _TITLE + 16, scale=0.42, align="centre")
         if not points.shape[0]:
             canvas.text("no points", k * (width + 10) + width / 2, _TITLE + 22 + height / 2, scale=0.5, align="centre")
     counts = {int(b): int(n) for b, n in zip(*np.unique(clouds.branch, return_counts=True))}
     canvas.legend(
-        [(raster.to_rgb(c), f"branch {int(i)}: {counts.get(int(i), 0)} points") for i, c in zip(clouds.ids, branch_colours(clouds.ids))],
+        [(raster.to_rgb(c), f"{names.label(i)}: {counts.get(int(i), 0)} points") for i, c in zip(clouds.ids, names.colours(clouds.ids))],
         8, _TITLE + 30, align="left",
     )
     return canvas.png()
 
 
-def cloud_view_3d(clouds: PointClouds, geometry: BranchGeometry | None, *, max_points: int, title: str = "") -> str:
+def cloud_view_3d(clouds: PointClouds, geometry: BranchGeometry | None, *, max_points: int, title: str = "", names: Names = BY_ID) -> str:
     """An interactive plotly figure (its JSON) of the per-branch clouds and their fitted axes.
 
     Rotate, zoom, toggle branches: each branch is one legend entry
@@ -362,11 +384,11 @@ def cloud_view_3d(clouds: PointClouds, geometry: BranchGeometry | None, *, max_p
 
     traces: list[dict[str, object]] = []
     rng = np.random.default_rng(0)
-    for branch_id, colour in zip(clouds.ids, branch_colours(clouds.ids)):
+    for branch_id, colour in zip(clouds.ids, names.colours(clouds.ids)):
         points = clouds.points[clouds.branch == branch_id]
         if points.shape[0] > max_points:
             points = points[np.sort(rng.choice(points.shape[0], max_points, replace=False))]
-        group, name = f"branch{int(branch_id)}", f"branch {int(branch_id)}"
+        group, name = f"branch{int(branch_id)}", names.label(branch_id)
         traces.append({
             "type": "scatter3d", "mode": "markers", "name": name, "legendgroup": group,
             "x": rounded(points[:, 0]), "y": rounded(points[:, 2]), "z": rounded(-points[:, 1]),

@@ -10,6 +10,7 @@ from dagpipe import Config, Figures, stage
 from stages._config import Fraction
 from stages.types import (
     BranchDepths,
+    BranchTracks,
     BranchGeometry,
     Depth,
     MaskSet,
@@ -41,6 +42,7 @@ def figures(
     after: BranchDepths,
     clouds: PointClouds,
     geometry: BranchGeometry | None = None,
+    tracks: BranchTracks | None = None,
 ) -> Figures:
     """PNG figures of a run, as in [Lin26]_: ``masks`` (Fig. 4: masks over the left image),
     ``depth`` (the depth map, coloured over the range of the branches'
@@ -57,21 +59,25 @@ def figures(
     (``branch_depth``) and ``after`` the depth the run ends with; in a
     version without depth stages they are the same node and each histogram
     is drawn once. Figures comparing versions are drawn by ``dagpipe
-    report`` from the runs' metrics.
+    report`` from the runs' metrics. With ``tracks`` (a flight's
+    ``branch_tracks``), branches are named and coloured by their track, the
+    same in every frame.
     """
     from stages.metrics import _figures as draw
 
+    names = draw.BY_ID if tracks is None else draw.Names({int(b): int(t) for b, t in zip(tracks.branch_ids, tracks.track_ids) if t >= 0})
     drawn = {
-        "masks": draw.mask_overlay_figure(stereo.left, masks, config.overlay_alpha, width=config.width),
+        "masks": draw.mask_overlay_figure(stereo.left, masks, config.overlay_alpha, width=config.width, names=names),
         "depth": draw.depth_map_figure(depth.values, width=config.width, branches=before),
-        "histograms": draw.depth_histograms_figure(before, after, config.bins),
+        "histograms": draw.depth_histograms_figure(before, after, config.bins, names=names),
         "clouds": draw.cloud_views_figure(
             clouds,
             renderer=config.cloud_renderer,
             size=tuple(config.cloud_size),
             point_size=config.point_size,
             oblique_deg=config.oblique_deg,
+            names=names,
         ),
     }
-    views = {"clouds_3d": draw.cloud_view_3d(clouds, geometry, max_points=config.view_points)}
+    views = {"clouds_3d": draw.cloud_view_3d(clouds, geometry, max_points=config.view_points, names=names)}
     return Figures.from_png(drawn, views)

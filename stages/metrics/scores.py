@@ -20,6 +20,7 @@ from stages.metrics._truth import (
     truth_statistics,
 )
 from stages.types import (
+    TrackFusion,
     BranchDepths,
     BranchGeometry,
     BranchRecord,
@@ -114,6 +115,7 @@ def metrics(
     geometry: BranchGeometry | None = None,
     disparity: Disparity | None = None,
     segments: MaskSet | None = None,
+    fusion: TrackFusion | None = None,
 ) -> Metrics:
     """Per branch: id, pixels, sigma_z_mm, range_mm, median_z_mm, depth_box_mm, components; and averages.
 
@@ -129,7 +131,11 @@ def metrics(
     (:func:`disparity_errors`) as ``disparity_*``, and ``disparity_*_noc``
     on the non-occluded pixels when the truth knows them. Each branch's
     record is a :class:`BranchMetrics`, written flat
-    (:meth:`BranchMetrics.as_json`).
+    (:meth:`BranchMetrics.as_json`). With ``fusion`` (a flight's
+    ``track_fusion``), each record also has its ``track`` and fused
+    distance and diameter (with errors against the truth), and the frame
+    its time, target track, time to contact and the truth target's raw and
+    fused errors (:func:`stages.tracking._evaluation.fused_fields`).
     """
     branches = []
     for k, (depth, mask) in enumerate(zip(branch_depths.depths, branch_depths.masks)):
@@ -171,4 +177,8 @@ def metrics(
     if truth is not None and disparity is not None and np.isfinite(truth.disparity).any():
         values.update(_disparity_metrics(disparity, truth))
     values["branches"] = [b.as_json() for b in branches]
+    if fusion is not None:
+        from stages.tracking._evaluation import fused_fields
+
+        values.update(fused_fields(values["branches"], fusion, truth.branches if truth is not None else None))
     return Metrics(values)

@@ -77,7 +77,7 @@ def _image_widths(
     ua, va = cam.project(points + radii[:, None] * n)
     ub, vb = cam.project(points - radii[:, None] * n)
     u, v = cam.project(points)
-    inside = (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
+    inside = (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height) & (points[:, 2] > 0)
     return np.hypot(ua - ub, va - vb), inside
 
 
@@ -143,6 +143,9 @@ class _Geometry:
     shade_class: np.ndarray
     seed: np.ndarray
     look: np.ndarray
+    # world-from-camera rotation of a scene seen from a moved camera (see `stages.samples._flight`): the
+    # solid texture is a lattice of world coordinates, so that it stays fixed to the surface
+    texture_rotation: np.ndarray | None = None
 
 
 _LOOK_ROWS = {

@@ -320,6 +320,9 @@ def _shade(
         )
         light = lighting.ambient + lighting.diffuse * np.maximum(cos, 0.0)
         seed = _expand_runs(g.seed[None], p)[0]
+        if cls == _SOLID_ELLIPSOID and g.texture_rotation is not None:
+            r = g.texture_rotation.astype(np.float32)
+            w = [r[i, 0] * w[0] + r[i, 1] * w[1] + r[i, 2] * w[2] for i in range(3)]
         out[part] = (_albedo(look, seed, w, bark=cls != _SOLID_ELLIPSOID) * light).T
     return out
 

@@ -37,12 +37,20 @@ import numpy as np
 
 from stages._validate import check_int, check_real
 from stages.samples._camera import _camera
-from stages.samples._layout import _SKY, _image_widths, _layout
+from stages.samples._layout import _SKY, _image_widths, _layout, _Layout
 from stages.samples._raycast import LIGHTING, _render_view, _View
 from stages.samples._sam_masks import _imitate_sam
 from stages.samples._textures import _sky
 
-__all__ = ["ForestScene", "render_forest_scene"]
+__all__ = ["ForestScene", "render_forest_scene", "forest_layout"]
+
+
+def forest_layout(seed: int, *, n_thick: int = 5, n_thin: int = 2, n_foliage: int = 4, n_far_trees: int = 3) -> _Layout:
+    """The 3-D scene :func:`render_forest_scene` renders for these arguments (mm, the unmoved left camera's frame)."""
+    return _layout(
+        np.random.default_rng(np.random.SeedSequence(seed).spawn(4)[0]),
+        n_thick=n_thick, n_thin=n_thin, n_foliage=n_foliage, n_far_trees=n_far_trees,
+    )
 
 
 _BASELINE_MM = 63.0
@@ -120,6 +128,8 @@ def render_forest_scene(
     n_far_trees: int = 3,
     lighting: str = "sun",
     distance_scale: float = 1.0,
+    pose: tuple[np.ndarray, np.ndarray] | None = None,
+    frame: int | None = None,
 ) -> ForestScene:
     """Render a synthetic Radiata-pine stereo pair with exact ground truth.
 
@@ -234,21 +244,29 @@ def render_forest_scene(
     if min(cam.width, cam.height) < 8:
         raise ValueError(f"scale must give an image at least 8 px high, got scale={scale}")
 
-    scene_rng, left_rng, right_rng, sam_rng = (
-        np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(4)
-    )
+    if pose is not None and distance_scale != 1.0:
+        raise ValueError("a moved camera (pose) needs distance_scale = 1: move the camera instead")
+    streams = np.random.SeedSequence(seed).spawn(4)
+    if frame is not None:
+        streams[1:] = np.random.SeedSequence([seed, check_int(frame, "frame", minimum=0)]).spawn(3)
+    scene_rng, left_rng, right_rng, sam_rng = (np.random.default_rng(s) for s in streams)
     layout = _layout(
         scene_rng, n_thick=n_thick, n_thin=n_thin, n_foliage=n_foliage, n_far_trees=n_far_trees
     )
     n_targets = len(layout.tubes)
     sky = _sky(cam, {"overcast": "overcast", "backlit": "bright"}.get(lighting, "blue"))
+    geometry, light, tubes = layout.geometry, LIGHTING[lighting], layout.tubes
+    if pose is not None:
+        from stages.samples._flight import seen_from
+
+        geometry, light, tubes = seen_from(layout, light, *pose)
 
     def sensor(view: _View, rng: np.random.Generator) -> np.ndarray:
         noise = rng.normal(0.0, noise_sigma, view.colour.shape) if noise_sigma else 0.0
         return np.clip(np.rint(view.colour + noise), 0, 255).astype(np.uint8)
 
     def view(baseline: float, labelled: int, rng: np.random.Generator) -> tuple[_View, np.ndarray]:
-        rendered = _render_view(layout.geometry, cam, baseline, supersample, sky, labelled, LIGHTING[lighting])
+        rendered = _render_view(geometry, cam, baseline, supersample, sky, labelled, light)
         return rendered, sensor(rendered, rng)
 
     # the two views share nothing but read-only geometry, and NumPy releases the GIL in its large
@@ -271,7 +289,7 @@ def render_forest_scene(
         instance, left.obj, semantic, layout.touching, scale=scale, rng=sam_rng
     )
     branches = []
-    for k, (pts, radii, thin) in enumerate(layout.tubes):
+    for k, (pts, radii, thin) in enumerate(tubes):
         widths, inside = _image_widths(pts, radii, cam)
         widths = widths[inside] if inside.any() else widths
         pts, radii = pts * distance_scale, radii * distance_scale

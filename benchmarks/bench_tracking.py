@@ -1,0 +1,89 @@
+"""Tracking and fusion on the approach flight, judged against its ground truth, as a user runs it.
+
+1. ``dagpipe run graphs/approach_demo.yaml`` in a fresh process on a fresh
+   cache: per frame, the seconds of ``branch_tracks`` and ``track_fusion``
+   against the frame's stage time after the source (disparity to metrics;
+   the synthetic renderer stands in for a camera and is left out).
+2. Over the flight's ``metrics.json``: identity switches (all true
+   branches and the target), identity consistency, and the raw against the
+   fused distance and diameter errors (median, 95th percentile), from
+   :func:`stages.tracking._evaluation.flight_summary`.
+3. The re-run after a filter parameter changes (``--set
+   track_fusion.motion_sigma_mm=12``): which stages ran, and its wall time.
+
+Run: .venv/bin/python benchmarks/bench_tracking.py [--set NODE.FIELD=VALUE ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from stages.tracking._evaluation import flight_summary  # noqa: E402
+
+GRAPH = ROOT / "graphs" / "approach_demo.yaml"
+SOURCE, LEFT_OUT = "stereo", ("figures",)
+
+
+def _run(cache: Path, out: Path, sets: list[str]) -> float:
+    command = [sys.executable, "-m", "dagpipe", "run", str(GRAPH), "--cache", str(cache), "--out", str(out), "-q"]
+    for item in sets:
+        command += ["--set", item]
+    start = time.perf_counter()
+    subprocess.run(command, check=True, cwd=ROOT)
+    return time.perf_counter() - start
+
+
+def _frames(out: Path) -> list[Path]:
+    return sorted((p for p in out.iterdir() if (p / "run.json").is_file()), key=lambda p: p.name)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--set", action="append", default=[], metavar="NODE.FIELD=VALUE", help="passed to every run")
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory(prefix="bench-tracking-") as tmp:
+        cache, out = Path(tmp) / "cache", Path(tmp) / "out"
+        wall = _run(cache, out, args.set)
+        frames = _frames(out)
+        shares, latency = [], []
+        for frame in frames[1:]:  # the first frame has no track to associate with
+            seconds = {s["id"]: s["seconds"] for s in json.loads((frame / "run.json").read_text())["stages"]}
+            spent = seconds["branch_tracks"] + seconds["track_fusion"]
+            stages = sum(v for k, v in seconds.items() if k != SOURCE and k not in LEFT_OUT)
+            latency.append(spent * 1000)
+            shares.append(spent / stages)
+        summary = flight_summary(json.loads((f / "metrics.json").read_text()) for f in frames)
+        rerun_wall = _run(cache, out, [*args.set, "track_fusion.motion_sigma_mm=12"])
+        ran = sorted({s["id"] for f in _frames(out) for s in json.loads((f / "run.json").read_text())["stages"] if s["status"] == "ran"})
+    print(f"approach_demo: {len(frames)} frames in {wall:.1f} s (fresh process, fresh cache)\n")
+    print("| measure | raw | fused |")
+    print("|---|---|---|")
+    for label, key in (("distance error, all branches", "distance"), ("diameter error, all branches", "diameter")):
+        for stat in ("median", "p95"):
+            raw, fused = summary[f"raw_{key}_error_{stat}_mm"], summary[f"fused_{key}_error_{stat}_mm"]
+            print(f"| {label}, {stat} (mm) | {raw:.1f} | {fused:.1f} |")
+    for label, key in (("distance error, target", "distance"), ("diameter error, target", "diameter")):
+        for stat in ("median", "p95"):
+            raw, fused = summary[f"target_raw_{key}_error_{stat}_mm"], summary[f"target_fused_{key}_error_{stat}_mm"]
+            print(f"| {label}, {stat} (mm) | {raw:.1f} | {fused:.1f} |")
+    print()
+    print(f"- identity switches: {summary['id_switches']} over {summary['true_branches_tracked']} true branches; "
+          f"on the target: {summary['target_id_switches']} in {summary['target_frames_tracked']} frames")
+    print(f"- identity consistency: {summary['identity_consistency']:.3f}")
+    print(f"- tracking + fusion per frame: median {statistics.median(latency):.1f} ms, "
+          f"{100 * statistics.median(shares):.1f} % of the frame's stages after the source (max {100 * max(shares):.1f} %)")
+    print(f"- re-run after --set track_fusion.motion_sigma_mm=12: {rerun_wall:.1f} s, stages that ran: {', '.join(ran)}")
+
+
+if __name__ == "__main__":
+    main()

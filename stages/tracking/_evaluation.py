@@ -1,0 +1,124 @@
+"""Tracks and fused measurements against the ground truth: per frame (in ``metrics``) and over a flight.
+
+Per frame, each branch's record gains its ``track`` and the fused distance
+and diameter with their errors against the truth; the frame gets the
+target's (the truth's ``target`` branch) raw and fused errors. Over a
+flight (:func:`flight_summary`, from the frames' ``metrics.json`` records),
+identity is judged per true branch: an *identity switch* is a frame whose
+track differs from the last track the branch had ([Ber08]_'s IDSW), and
+*identity consistency* is the share of (frame, branch) matches that carry
+the branch's most frequent track (an IDF1-like recall, [Ris16]_).
+
+References
+----------
+.. [Ber08] K. Bernardin and R. Stiefelhagen, "Evaluating Multiple Object
+   Tracking Performance: The CLEAR MOT Metrics", EURASIP JIVP, 2008.
+.. [Ris16] E. Ristani, F. Solera, R. Zou, R. Cucchiara and C. Tomasi,
+   "Performance Measures and a Data Set for Multi-Target, Multi-Camera
+   Tracking", ECCV Workshops, 2016.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from typing import Any, Iterable, Mapping
+
+import numpy as np
+
+from stages.types import TrackFusion
+
+__all__ = ["fused_fields", "flight_summary", "QUANTITIES"]
+
+QUANTITIES = ("distance", "axis_distance", "diameter")
+"""What fusion filters and the summary judges: ``<q>_mm`` raw, ``fused_<q>_mm``, the truth ``gt_<q>_mm``, and
+the errors ``gt_<q>_error_mm`` (raw, from ``metrics``) and ``gt_fused_<q>_error_mm``."""
+
+
+def _error(value: float | None, truth: float | None) -> float | None:
+    if value is None or truth is None or not (math.isfinite(value) and math.isfinite(truth)):
+        return None
+    return abs(value - truth)
+
+
+def fused_fields(records: list[dict[str, Any]], fusion: TrackFusion, truth_branches: list[dict[str, Any]] | None) -> dict[str, Any]:
+    """Add each branch's track and fused values (and their errors) to its metrics record; the frame's fields."""
+    by_branch = {f.branch: f for f in fusion.tracks if f.branch is not None}
+    target_truth = next((b["id"] for b in truth_branches or [] if b.get("target")), None)
+    frame: dict[str, Any] = {
+        "time_s": fusion.time_s,
+        "target_track": fusion.target_track,
+        "time_to_contact_s": fusion.time_to_contact_s,
+        "tracks_live": len(fusion.tracks),
+    }
+    for record in records:
+        fused = by_branch.get(record["id"])
+        record["track"] = None if fused is None else fused.track
+        for q in QUANTITIES:
+            for suffix in ("mm", "sigma_mm"):
+                record[f"fused_{q}_{suffix}"] = None if fused is None else getattr(fused, f"fused_{q}_{suffix}")
+            record[f"gt_fused_{q}_error_mm"] = _error(record[f"fused_{q}_mm"], record.get(f"gt_{q}_mm"))
+        if target_truth is not None and record.get("truth_id") == target_truth and record.get("gt_distance_mm") is not None:
+            if frame.get("target_branch") is None or (record.get("gt_pixels") or 0) > frame.get("_pixels", 0):
+                frame.update(
+                    target_branch=record["id"],
+                    target_branch_track=record["track"],
+                    target_gt_distance_mm=record["gt_distance_mm"],
+                    **{f"target_{kind}_{q}_error_mm": record.get(f"gt_{q}_error_mm" if kind == "raw" else f"gt_fused_{q}_error_mm")
+                       for q in QUANTITIES for kind in ("raw", "fused")},
+                    _pixels=record.get("gt_pixels") or 0,
+                )
+    frame.pop("_pixels", None)
+    return frame
+
+
+def _percentile(values: list[float], q: float) -> float | None:
+    return float(np.percentile(values, q)) if values else None
+
+
+def flight_summary(frames: Iterable[Mapping[str, Any]]) -> dict[str, Any]:
+    """Identity switches and consistency per true branch, and raw vs fused errors, over a flight's frame metrics.
+
+    ``frames`` are the frames' metrics (``metrics.json``) in time order.
+    The errors of a quantity run over every (frame, branch) with a truth
+    and both a raw and a fused value (so that both are judged on the same
+    pairs); the target's over the truth's target branch.
+    """
+    history: dict[Any, list[int]] = {}
+    errors: dict[str, list[float]] = {f"{kind}_{q}": [] for q in QUANTITIES for kind in ("raw", "fused")}
+    target: dict[str, list[float]] = {k: [] for k in errors}
+    target_tracks: list[int] = []
+    n_frames = 0
+    for metrics in frames:
+        n_frames += 1
+        target_branch = metrics.get("target_branch")
+        for record in metrics.get("branches", []):
+            truth_id, track = record.get("truth_id"), record.get("track")
+            if truth_id is None or track is None:
+                continue
+            history.setdefault(truth_id, []).append(track)
+            for q in QUANTITIES:
+                raw, fused = record.get(f"gt_{q}_error_mm"), record.get(f"gt_fused_{q}_error_mm")
+                if raw is None or fused is None:
+                    continue
+                for table in (errors, target) if record.get("id") == target_branch else (errors,):
+                    table[f"raw_{q}"].append(float(raw))
+                    table[f"fused_{q}"].append(float(fused))
+        if metrics.get("target_branch_track") is not None:
+            target_tracks.append(int(metrics["target_branch_track"]))
+    switches = sum(sum(1 for a, b in zip(tracks, tracks[1:]) if a != b) for tracks in history.values())
+    matched = sum(len(t) for t in history.values())
+    consistent = sum(Counter(t).most_common(1)[0][1] for t in history.values() if t)
+    summary: dict[str, Any] = {
+        "frames": n_frames,
+        "true_branches_tracked": len(history),
+        "id_switches": switches,
+        "identity_consistency": consistent / matched if matched else None,
+        "target_id_switches": sum(1 for a, b in zip(target_tracks, target_tracks[1:]) if a != b),
+        "target_frames_tracked": len(target_tracks),
+    }
+    for scope, table in (("", errors), ("target_", target)):
+        for name, values in table.items():
+            summary[f"{scope}{name}_error_median_mm"] = _percentile(values, 50)
+            summary[f"{scope}{name}_error_p95_mm"] = _percentile(values, 95)
+    return summary

@@ -1,0 +1,220 @@
+"""Temporal fusion of each track's distance, diameter and axis over the frames of a flight."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+from pydantic import Field
+
+from dagpipe import Config, stage
+from stages.tracking._kalman import constant_velocity, update
+from stages.types import BranchGeometry, BranchTracks, CameraPose, FusedTrack, StereoPair, TrackFusion
+
+
+class TrackFusionConfig(Config):
+    disparity_sigma_px: float = Field(
+        0.15, ge=0, description="disparity error that does not average out over a branch (px): sigma_Z = Z^2 sigma_d / (f B)"
+    )
+    width_sigma_px: float = Field(1.0, ge=0, description="error of a branch's image width (px): sigma_D = Z sigma_w / f")
+    acceleration_mm_s2: float = Field(800.0, gt=0, description="without poses: the approach's white acceleration (std)")
+    motion_sigma_mm: float = Field(
+        8.0, gt=0, description="with poses: the change of a branch's measured distance per frame the camera motion does not explain"
+    )
+    diameter_drift_mm: float = Field(0.3, ge=0, description="per-frame random walk of a diameter (std)")
+    axis_drift_deg: float = Field(1.0, ge=0, description="per-frame random walk of an axis direction (std)")
+    gate: float = Field(3.0, gt=0, description="a measurement whose innovation exceeds this many sigma is rejected")
+    max_rejections: int = Field(3, ge=1, description="after this many rejections in a row the filter restarts from the measurement")
+    frame_interval_s: float = Field(0.1, gt=0, description="time between frames when they have no time stamps (no poses)")
+    target_track: int | None = Field(None, ge=1, description="the target's track; None: the track nearest the image centre, kept while it lives")
+    start_speed_mm_s: float = Field(2000.0, gt=0, description="prior std of a new track's closing speed (no poses)")
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v)
+
+
+@stage("track_fusion", outputs={"fusion": TrackFusion})
+def track_fusion(
+    config: TrackFusionConfig,
+    tracks: BranchTracks,
+    geometry: BranchGeometry,
+    stereo: StereoPair,
+    pose: CameraPose | None = None,
+    previous: TrackFusion | None = None,
+) -> TrackFusion:
+    """Per track, Kalman-filter the distance, diameter and axis over the frames (wire ``previous`` to this node's output).
+
+    Distances (to the surface, ``distance_mm``, and to the axis,
+    ``axis_distance_mm``, each its own filter): state ``[d, v]`` (mm,
+    mm/s). With ``pose``, the prediction
+    moves ``d`` by what the camera's own motion changes it, ``|P - c_k| -
+    |P - c_{k-1}|`` for the branch's reference point ``P`` (the fused
+    distance along the direction of its axis mid-point, in the world), with
+    variance ``motion_sigma_mm^2``; without, a constant-velocity model with
+    white acceleration ``acceleration_mm_s2``. Diameter and axis direction
+    (world frame) are constants with a small random walk. Each measurement
+    enters with its variance: the geometry's standard error squared plus the
+    stereo error that does not average over a branch's pixels,
+    ``(Z^2 sigma_d / (f B))^2`` for the distance and ``(Z sigma_w / f)^2 +
+    (D sigma_Z / Z)^2`` for the diameter. An innovation beyond ``gate``
+    sigma is rejected (a mismatched mask, a partial view);
+    ``max_rejections`` in a row restart the filter at the measurement. A
+    track unseen this frame carries its prediction. Time to contact is the
+    target's fused distance over its closing speed, when it closes.
+    """
+    calib = stereo.calibration
+    time_s = tracks.time_s if tracks.time_s is not None else (
+        0.0 if previous is None else (previous.time_s or 0.0) + config.frame_interval_s
+    )
+    dt = max(time_s - (previous.time_s or 0.0), 1e-6) if previous is not None else config.frame_interval_s
+    rotation = pose.rotation if pose is not None else np.eye(3)
+    centre = pose.centre if pose is not None else np.zeros(3)
+    before_centre = np.asarray(previous.reference.get("centre", centre)) if previous is not None else centre
+    by_track = {int(t): int(b) for b, t in zip(tracks.branch_ids, tracks.track_ids) if t >= 0}
+    fused: list[FusedTrack] = []
+    for track in tracks.tracks:
+        old = previous.track(track.id) if previous is not None else None
+        branch = by_track.get(track.id) if track.last_frame == tracks.frame_index else None
+        record = geometry.record(branch) if branch is not None else None
+        fused.append(_fuse(config, track.id, branch, record, old, dt, calib, rotation, centre, before_centre, pose is not None))
+    target = _target(config, fused, geometry, calib, previous)
+    chosen = next((f for f in fused if f.track == target), None)
+    ttc = None
+    if chosen is not None and chosen.closing_speed_mm_s > 1.0:
+        ttc = chosen.fused_distance_mm / chosen.closing_speed_mm_s
+    return TrackFusion(tracks.frame_index, time_s, tuple(fused), target, ttc, {"centre": [float(v) for v in centre]})
+
+
+def _distance(config: TrackFusionConfig, state: dict[str, Any], key: str, raw: float | None, raw_sigma: float | None,
+              dt: float, change: float | None) -> tuple[np.ndarray, np.ndarray, bool] | None:
+    """Filter one distance of a track (``state[key]``: mean ``[d, v]`` and covariance), this frame's ``raw`` measurement
+    in; ``change`` is the camera motion's change of it (None: no poses). Returns the mean, covariance and whether
+    the measurement was rejected, or None before the first measurement."""
+    held = state.get(key)
+    if held is None:
+        if raw is None or raw_sigma is None:
+            return None
+        x = np.array([raw, 0.0])
+        p = np.diag([raw_sigma**2, 0.0 if change is not None else config.start_speed_mm_s**2])
+        state[key] = {"x": x.tolist(), "P": p.tolist(), "rejections": 0}
+        return x, p, False
+    x, p = np.asarray(held["x"]), np.asarray(held["P"])
+    if change is not None:
+        x = np.array([x[0] + change, change / dt])
+        p = np.diag([p[0, 0] + config.motion_sigma_mm**2, 0.0])
+    else:
+        x, p = constant_velocity(x, p, dt, config.acceleration_mm_s2)
+    rejected = False
+    rejections = held["rejections"]
+    if raw is not None and raw_sigma is not None:
+        x, p, rejected = update(x, p, raw, raw_sigma**2, config.gate)
+        rejections = rejections + 1 if rejected else 0
+        if rejections >= config.max_rejections:  # the model lost the branch: start again where it is measured
+            x, p, rejected, rejections = np.array([raw, x[1]]), np.diag([raw_sigma**2, p[1, 1]]), False, 0
+    state[key] = {"x": x.tolist(), "P": p.tolist(), "rejections": rejections}
+    return x, p, rejected
+
+
+def _fuse(config, track_id, branch, record, old, dt, calib, rotation, centre, before_centre, posed) -> FusedTrack:
+    state: dict[str, Any] = dict(old.state) if old is not None else {}
+    measured = record is not None and record.distance_mm is not None
+    raw_d = raw_d_sigma = raw_axis_d = raw_axis_sigma = raw_diameter = raw_diameter_sigma = raw_axis = None
+    if measured:
+        raw_d = float(record.distance_mm)
+        sigma_z = raw_d**2 * config.disparity_sigma_px / (calib.fx * calib.baseline_mm)
+        raw_d_sigma = math.hypot(record.distance_uncertainty_mm or 0.0, sigma_z)
+        if record.axis_distance_mm is not None:
+            raw_axis_d = float(record.axis_distance_mm)
+            raw_axis_sigma = math.hypot(record.axis_distance_uncertainty_mm or 0.0, sigma_z)
+        if record.diameter_mm is not None:
+            raw_diameter = float(record.diameter_mm)
+            raw_diameter_sigma = math.sqrt(
+                (record.diameter_uncertainty_mm or 0.0) ** 2 + (raw_d * config.width_sigma_px / calib.fx) ** 2 + (raw_diameter * sigma_z / raw_d) ** 2
+            )
+        if record.axis_direction is not None:
+            raw_axis = np.asarray(record.axis_direction, np.float64)
+    change = None
+    if posed and state.get("ref") is not None:
+        ref = np.asarray(state["ref"])
+        change = float(np.linalg.norm(ref - centre) - np.linalg.norm(ref - before_centre))
+    elif posed:
+        change = 0.0
+    surface = _distance(config, state, "surface", raw_d, raw_d_sigma, dt, change)
+    if surface is None:  # a track whose branch has no distance yet: nothing to filter
+        return FusedTrack(track_id, branch, 0, False, None, None, math.nan, math.nan, 0.0, None, None, None, None, None, None, None,
+                          None, None, None, None, {})
+    x, p, rejected = surface
+    axis_distance = _distance(config, state, "axis_distance", raw_axis_d, raw_axis_sigma, dt, change)
+    state["updates"] = state.get("updates", 0) + (measured and not rejected)
+    diameter, diameter_var = state.get("diameter", (None, None))
+    if diameter is not None:
+        diameter_var += config.diameter_drift_mm**2
+    if raw_diameter is not None and raw_diameter_sigma is not None:
+        if diameter is None:
+            diameter, diameter_var = raw_diameter, raw_diameter_sigma**2
+        else:
+            d, dv, _ = update(np.array([diameter]), np.array([[diameter_var]]), raw_diameter, raw_diameter_sigma**2, config.gate)
+            diameter, diameter_var = float(d[0]), float(dv[0, 0])
+    axis_world, axis_var = state.get("axis", (None, None))
+    if axis_world is not None:
+        axis_world, axis_var = np.asarray(axis_world), axis_var + config.axis_drift_deg**2
+    if raw_axis is not None:
+        seen = _unit(rotation @ raw_axis)
+        seen_var = max(record.axis_uncertainty_deg or 0.0, 0.5) ** 2
+        if axis_world is None:
+            axis_world, axis_var = seen, seen_var
+        else:
+            seen = seen if float(seen @ axis_world) >= 0 else -seen  # an axis has no sign
+            weight = axis_var / (axis_var + seen_var)
+            axis_world, axis_var = _unit(axis_world + weight * (seen - axis_world)), axis_var * seen_var / (axis_var + seen_var)
+    if measured and record.axis_endpoints_mm is not None:
+        middle = _unit(np.mean(np.asarray(record.axis_endpoints_mm), axis=0))
+        state["ref"] = [float(v) for v in centre + x[0] * (rotation @ middle)]
+    state.update(diameter=(diameter, diameter_var), axis=(None if axis_world is None else [float(v) for v in axis_world], axis_var))
+    return FusedTrack(
+        track=track_id,
+        branch=branch,
+        updates=int(state["updates"]),
+        rejected=rejected,
+        raw_distance_mm=raw_d,
+        raw_distance_sigma_mm=raw_d_sigma,
+        fused_distance_mm=float(x[0]),
+        fused_distance_sigma_mm=float(math.sqrt(max(p[0, 0], 0.0))),
+        closing_speed_mm_s=float(-x[1]),
+        raw_axis_distance_mm=raw_axis_d,
+        raw_axis_distance_sigma_mm=raw_axis_sigma,
+        fused_axis_distance_mm=None if axis_distance is None else float(axis_distance[0][0]),
+        fused_axis_distance_sigma_mm=None if axis_distance is None else float(math.sqrt(max(axis_distance[1][0, 0], 0.0))),
+        raw_diameter_mm=raw_diameter,
+        raw_diameter_sigma_mm=raw_diameter_sigma,
+        fused_diameter_mm=diameter,
+        fused_diameter_sigma_mm=None if diameter_var is None else math.sqrt(diameter_var),
+        raw_axis_direction=None if raw_axis is None else [float(v) for v in raw_axis],
+        fused_axis_direction=None if axis_world is None else [float(v) for v in rotation.T @ axis_world],
+        fused_axis_sigma_deg=None if axis_var is None else math.sqrt(axis_var),
+        state=state,
+    )
+
+
+def _target(config: TrackFusionConfig, fused: list[FusedTrack], geometry: BranchGeometry, calib, previous: TrackFusion | None) -> int | None:
+    """The target's track: the configured one; else the previous frame's while it lives; else the seen track
+    whose axis mid-point is nearest the image centre."""
+    live = {f.track for f in fused if math.isfinite(f.fused_distance_mm)}
+    if config.target_track is not None:
+        return config.target_track if config.target_track in live else None
+    if previous is not None and previous.target_track in live:
+        return previous.target_track
+    best, nearest = None, math.inf
+    for f in fused:
+        record = geometry.record(f.branch) if f.branch is not None else None
+        if record is None or record.axis_endpoints_mm is None:
+            continue
+        mid = np.mean(np.asarray(record.axis_endpoints_mm), axis=0)
+        if mid[2] <= 0:
+            continue
+        off = math.hypot(calib.fx * mid[0] / mid[2], calib.fy * mid[1] / mid[2])  # pixels from the principal point
+        if off < nearest:
+            best, nearest = f.track, off
+    return best

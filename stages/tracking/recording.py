@@ -1,0 +1,77 @@
+"""A Rerun recording of a flight ([Rerun]_): poses, branch clouds by track, fused axes and distances over time.
+
+References
+----------
+.. [Rerun] Rerun: a visualisation toolkit for multimodal data that changes
+   over time, https://rerun.io (the ``rerun-sdk`` package; its ``.rrd``
+   files open in its viewer).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pydantic import Field
+
+from dagpipe import Config, stage
+from dagpipe.errors import DagpipeError
+from stages.types import BranchTracks, CameraPose, RerunLog, StereoPair, TrackFusion
+
+
+class FlightRecordingConfig(Config):
+    recording_id: str = Field("dagpipe-approach", min_length=1, description="the recording every frame logs into (the viewer merges the frames' files)")
+    max_points: int = Field(2000, ge=10, description="points logged per track and frame (an even subset)")
+
+
+@stage("flight_recording", outputs={"recording": RerunLog})
+def flight_recording(
+    config: FlightRecordingConfig, tracks: BranchTracks, fusion: TrackFusion, stereo: StereoPair, pose: CameraPose | None = None
+) -> RerunLog:
+    """This frame of the flight as Rerun entities, on the timelines ``flight_time`` (s) and ``frame``.
+
+    ``world/camera`` the left camera's pose (with its pinhole) and
+    ``world/camera/image/left`` the left image (JPEG); ``world/tracks/<id>/cloud`` the
+    branch points of each track seen in this frame, coloured by track;
+    ``world/tracks/<id>/axis`` its axis; ``distance/<id>/raw`` and
+    ``distance/<id>/fused`` (mm) and ``time_to_contact`` (s) the series.
+    The world is the poses' frame (this camera's when there are none).
+    Open the frames' files together: ``rerun out/<graph>/*/recording.rrd``.
+    """
+    try:
+        import rerun as rr
+    except ImportError as exc:
+        raise DagpipeError(f"stage 'flight_recording' needs the Rerun SDK: pip install 'dagpipe[rerun]' ({exc})") from None
+    rec = rr.RecordingStream("dagpipe", recording_id=config.recording_id)
+    stream = rec.binary_stream()
+    rec.set_time("frame", sequence=fusion.frame_index)
+    if fusion.time_s is not None:
+        rec.set_time("flight_time", duration=float(fusion.time_s))
+    rotation = pose.rotation if pose is not None else np.eye(3)
+    centre = pose.centre if pose is not None else np.zeros(3)
+    calib = stereo.calibration
+    height, width = stereo.shape
+    rec.log("world/camera", rr.Transform3D(translation=centre, mat3x3=rotation))
+    rec.log("world/camera/image", rr.Pinhole(focal_length=[calib.fx, calib.fy], principal_point=[calib.cx, calib.cy], width=width, height=height))
+    import cv2
+
+    # JPEG: a frame's image would otherwise be most of its file (1.5 MB at 960x540)
+    ok, jpeg = cv2.imencode(".jpg", cv2.cvtColor(stereo.left, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 85])
+    rec.log("world/camera/image/left", rr.EncodedImage(contents=jpeg.tobytes(), media_type="image/jpeg"))
+    from stages.metrics._figures import branch_colours
+
+    for track in tracks.tracks:
+        if track.last_frame != tracks.frame_index:
+            continue
+        colour = np.rint(255 * branch_colours(np.array([track.id]))[0]).astype(np.uint8)  # as the figures colour it
+        points = track.points[np.linspace(0, len(track.points) - 1, min(len(track.points), config.max_points)).astype(np.int64)]
+        rec.log(f"world/tracks/{track.id}/cloud", rr.Points3D(points, colors=colour, radii=2.0))
+        rec.log(f"world/tracks/{track.id}/axis", rr.LineStrips3D([np.asarray(track.axis)], colors=colour, radii=4.0))
+    for fused in fusion.tracks:
+        if fused.raw_distance_mm is not None:
+            rec.log(f"distance/{fused.track}/raw", rr.Scalars(fused.raw_distance_mm))
+        if np.isfinite(fused.fused_distance_mm):
+            rec.log(f"distance/{fused.track}/fused", rr.Scalars(fused.fused_distance_mm))
+    if fusion.time_to_contact_s is not None:
+        rec.log("time_to_contact", rr.Scalars(fusion.time_to_contact_s))
+    rec.flush()
+    data = stream.read(flush=True) or b""
+    return RerunLog(np.frombuffer(data, dtype=np.uint8).copy(), config.recording_id)

@@ -1,0 +1,280 @@
+"""The approach flight, branch tracking, temporal fusion, the Rerun recording and the live mode."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dagpipe import load_graph
+from dagpipe.dataset import expand_frames
+from dagpipe.executors import run_frames
+from stages.samples._flight import ApproachPlan, flight_poses, frame_count
+from stages.samples._scene import forest_layout, render_forest_scene
+from stages.tracking._association import assign, footprint_overlap
+from stages.tracking._evaluation import flight_summary
+from stages.tracking._kalman import constant_velocity, update
+
+ROOT = Path(__file__).resolve().parents[2]
+DEMO = ROOT / "graphs" / "approach_demo.yaml"
+SMALL = {"stereo.scale": 0.25, "stereo.rate_hz": 1.0, "stereo.supersample": 1}  # 3 frames: t = 0, 1, 2 s
+
+
+@pytest.fixture(scope="module")
+def flight(tmp_path_factory):
+    """The approach demo at a quarter scale, 3 frames, run once for the tests that read it."""
+    tmp = tmp_path_factory.mktemp("flight")
+    graph = load_graph(DEMO, SMALL)
+    result = run_frames(expand_frames(graph), tmp / "cache", out_dir=tmp / "out", progress=False)
+    assert all(f.ok for f in result.frames), [f.error for f in result.frames]
+    return tmp, result
+
+
+def test_an_unmoved_camera_renders_the_static_scene_bit_for_bit():
+    still = render_forest_scene(seed=3, scale=0.1, supersample=1)
+    posed = render_forest_scene(seed=3, scale=0.1, supersample=1, pose=(np.eye(3), np.zeros(3)))
+    assert np.array_equal(still.left, posed.left) and np.array_equal(still.depth_mm, posed.depth_mm, equal_nan=True)
+
+
+def test_the_flight_approaches_its_target_from_start_to_end():
+    plan = ApproachPlan(start_mm=3000, end_mm=800, speed_mm_s=500, rate_hz=10, jitter_mm=15, jitter_deg=1)
+    target, aim, poses = flight_poses(forest_layout(0), plan)
+    assert len(poses) == frame_count(plan) == 45
+    distances = [float(np.linalg.norm(aim - p.centre)) for p in poses]
+    assert distances[0] == pytest.approx(3000, abs=60) and distances[-1] == pytest.approx(800, abs=60)
+    steps = np.diff(distances)
+    assert (steps < 0).all() and np.mean(steps) == pytest.approx(-50, abs=2) and np.abs(steps + 50).max() < 45  # jitter on top
+    for pose in poses:  # rotations stay rotations, the aim point stays in view
+        assert np.allclose(pose.rotation.T @ pose.rotation, np.eye(3), atol=1e-9)
+        ahead = (aim - pose.centre) @ pose.rotation
+        assert ahead[2] > 0 and math.degrees(math.atan2(math.hypot(ahead[0], ahead[1]), ahead[2])) < 5
+
+
+def test_each_frame_has_its_own_truth_and_segmenter_ids(flight):
+    tmp, result = flight
+    ids = []
+    for frame in result.frames:
+        truth = frame.result.output("stereo", "truth")
+        assert sum(b["target"] for b in truth.branches) == 1
+        ids.append(tuple(truth.proposal_instance))
+        pose = frame.result.output("stereo", "pose")
+        assert pose.time_s == pytest.approx(int(frame.name[1:]))
+    assert len(set(ids)) > 1  # the segmenter's order (and so its ids) changes from frame to frame
+
+
+def test_tracks_keep_the_target_and_carry_into_metrics(flight):
+    tmp, result = flight
+    frames = [json.loads((tmp / "out" / f.name / "metrics.json").read_text()) for f in result.frames]
+    summary = flight_summary(frames)
+    assert summary["target_id_switches"] == 0 and summary["target_frames_tracked"] == 3
+    assert summary["identity_consistency"] > 0.8
+    for metrics in frames:
+        assert metrics["target_track"] == frames[0]["target_track"]
+        tracked = [b for b in metrics["branches"] if b["track"] is not None]
+        assert tracked and all(b["fused_distance_mm"] > 0 for b in tracked)
+    fusion = json.loads((tmp / "out" / result.frames[-1].name / "track_fusion.json").read_text())
+    assert fusion["time_to_contact_s"] > 0
+    assert (tmp / "out" / result.frames[0].name / "branch_tracks.json").is_file()
+
+
+def test_a_changed_filter_parameter_reruns_only_what_follows_the_filter(flight):
+    tmp, _ = flight
+    graph = load_graph(DEMO, {**SMALL, "track_fusion.disparity_sigma_px": 0.5})
+    result = run_frames(expand_frames(graph), tmp / "cache", progress=False)
+    for frame in result.frames:
+        ran = {k for k, v in frame.result.status.items() if v == "ran"}
+        assert ran == {"track_fusion", "metrics", "recording"}
+
+
+def test_the_rerun_recording_opens_with_the_flights_entities(flight):
+    from rerun.chunk import RrdReader
+
+    tmp, result = flight
+    for frame in result.frames:
+        path = tmp / "out" / frame.name / "recording.rrd"
+        reader = RrdReader(path)
+        assert [r.recording_id for r in reader.recordings()] == ["dagpipe-approach"]
+        summary = reader.stream().collect().summary()
+        for entity in ("/world/camera ", "/world/camera/image ", "/world/camera/image/left ", "/distance/"):
+            assert entity in summary
+        tracks = json.loads((tmp / "out" / frame.name / "branch_tracks.json").read_text())
+        seen = {b["track"] for b in tracks["branches"] if b["track"] is not None}
+        for track in seen:
+            assert f"/world/tracks/{track}/cloud " in summary and f"/world/tracks/{track}/axis " in summary
+
+
+def test_the_footprint_of_a_branchs_own_points_overlaps_its_mask():
+    mask = np.zeros((40, 60), bool)
+    mask[10:20, 5:55] = True
+    rows, cols = np.nonzero(mask)
+    z = np.full(rows.size, 1000.0)
+    points = np.column_stack([(cols - 30) * z / 500, (rows - 20) * z / 500, z])[::7]
+    same = footprint_overlap(points, mask, (0, 0, 40, 60), 500, 500, 30, 20, radius_px=2)
+    shifted = footprint_overlap(points + [0, 40, 0], mask, (0, 0, 40, 60), 500, 500, 30, 20, radius_px=2)
+    assert same > 0.7 and shifted < 0.05  # the discs reach 2 px past the mask's edge
+
+
+def test_assignment_takes_the_cheapest_admissible_pairs():
+    cost = np.array([[0.1, 0.9], [0.2, 0.3]])
+    assert assign(cost, np.ones((2, 2), bool)) == [(0, 0), (1, 1)]
+    assert assign(cost, np.array([[False, True], [False, False]])) == [(0, 1)]
+
+
+def test_the_filter_rejects_an_outlier_and_averages_noise():
+    rng = np.random.default_rng(0)
+    x, p = np.array([2000.0, 0.0]), np.diag([30.0**2, 500.0**2])
+    errors = []
+    for k in range(40):
+        truth = 2000.0 - 50.0 * (k + 1)
+        x, p = constant_velocity(x, p, 0.1, 50.0)
+        x, p, rejected = update(x, p, truth + rng.normal(0, 30), 30.0**2, 3.0)
+        assert not rejected
+        errors.append(abs(x[0] - truth))
+    assert np.median(errors[20:]) < 0.6 * 30 * 0.674  # well below a raw measurement's median error
+    _, _, rejected = update(x, p, x[0] + 2000.0, 30.0**2, 3.0)
+    assert rejected
+
+
+def _write_frame(camera: Path, name: str, frame, pose: bool = True) -> None:
+    """One frame of a finished run as a camera would write it: masks, pose (TUM order), then the images."""
+    import cv2
+
+    frame.result.output("segment").export(camera, f"{name}_masks")
+    if pose:
+        _write_pose(camera / f"{name}_pose.txt", frame.result.output("stereo", "pose"))
+    pair = frame.result.output("stereo", "pair")
+    for side, image in (("left", pair.left), ("right", pair.right)):
+        cv2.imwrite(str(camera / f"{name}_{side}.png"), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+
+
+def _write_pose(path: Path, pose) -> None:
+    """A pose as TUM writes it: time, translation (m), quaternion qx qy qz qw."""
+    w = math.sqrt(1 + np.trace(pose.rotation)) / 2
+    r = pose.rotation
+    q = [(r[2, 1] - r[1, 2]) / (4 * w), (r[0, 2] - r[2, 0]) / (4 * w), (r[1, 0] - r[0, 1]) / (4 * w), w]
+    path.write_text(" ".join(str(v) for v in [pose.time_s, *(pose.centre / 1000), *q]))
+
+
+def _camera_folder(tmp_path: Path, result) -> Path:
+    calib = result.frames[0].result.output("stereo", "pair").calibration
+    camera = tmp_path / "camera"
+    camera.mkdir()
+    (camera / "calib.yaml").write_text(
+        f"fx: {calib.fx}\nfy: {calib.fy}\ncx: {calib.cx}\ncy: {calib.cy}\nbaseline_mm: {calib.baseline_mm}\n"
+    )
+    return camera
+
+
+def _files_command(tmp_path: Path, camera: Path, *extra: str) -> list[str]:
+    """``dagpipe run`` of the example graph for one's own flight, reading ``camera``."""
+    return [
+        sys.executable, "-m", "dagpipe", "run", str(ROOT / "graphs" / "examples" / "approach_files.yaml"),
+        "--cache", str(tmp_path / "cache2"), "--out", str(tmp_path / "live"), "--skip", "figures", "--skip", "recording",
+        "--set", f"stereo.calibration={camera / 'calib.yaml'}", "--set", f"stereo.pose={camera}/{{frame}}_pose.txt",
+        "--set", f"segment.path={camera}/{{frame}}_masks.json", "--set", "stereo.min_depth_mm=480", *extra,
+    ]
+
+
+def _read_until(process, prefix: str, lines: list[str]) -> str:
+    while True:
+        line = process.stderr.readline()
+        assert line, f"the live run ended before '{prefix}': {''.join(lines)}"
+        lines.append(line)
+        if line.startswith(prefix):
+            return line
+
+
+def test_follow_runs_frames_as_they_appear_stops_on_ctrl_c_and_resumes(tmp_path, flight):
+    _, result = flight
+    camera = _camera_folder(tmp_path, result)
+    command = _files_command(tmp_path, camera, "--follow", str(camera), "--poll", "0.2")
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    names = [f.name for f in result.frames]
+    live = subprocess.Popen(command, cwd=ROOT, stderr=subprocess.PIPE, text=True, env=env)
+    lines = []
+    try:
+        for frame in result.frames[:2]:
+            _write_frame(camera, frame.name, frame)
+            _read_until(live, f"frame {frame.name}:", lines)
+        assert "target track" in lines[-1] and "mm" in lines[-1]
+        live.send_signal(signal.SIGINT)
+        rest = live.communicate(timeout=60)[1]
+    finally:
+        if live.poll() is None:
+            live.kill()
+    assert live.returncode == 0, rest
+    assert "stopped: 2 frames done" in rest and "Traceback" not in rest
+    _write_frame(camera, names[2], result.frames[2])
+    again = subprocess.Popen(command, cwd=ROOT, stderr=subprocess.PIPE, text=True, env=env)
+    lines = []
+    try:
+        _read_until(again, f"frame {names[2]}:", lines)
+        again.send_signal(signal.SIGINT)
+        again.communicate(timeout=60)
+    finally:
+        if again.poll() is None:
+            again.kill()
+    text = "".join(lines)
+    assert "2 frames already done (cached)" in text and f"frame {names[0]}:" not in text
+    dataset = json.loads((tmp_path / "live" / "dataset.json").read_text())
+    assert [f["name"] for f in dataset["frames"]] == names
+    # stopped and resumed, the live run fused what the batch run fused: nothing was lost on the way
+    for name in names:
+        live_fusion = json.loads((tmp_path / "live" / name / "track_fusion.json").read_text())
+        batch = json.loads((flight[0] / "out" / name / "track_fusion.json").read_text())
+        assert [(t["track"], t["branch"]) for t in live_fusion["tracks"]] == [(t["track"], t["branch"]) for t in batch["tracks"]]
+        # the pose went through a quaternion file: equal to rounding
+        assert [t["fused_distance_mm"] for t in live_fusion["tracks"]] == pytest.approx([t["fused_distance_mm"] for t in batch["tracks"]], rel=1e-9)
+
+
+def test_follow_waits_for_a_bad_frame_to_be_rewritten(tmp_path, flight):
+    _, result = flight
+    camera = _camera_folder(tmp_path, result)
+    first = result.frames[0]
+    _write_frame(camera, first.name, first)
+    (camera / f"{first.name}_pose.txt").write_text("0.0 1 2 3")
+    live = subprocess.Popen(_files_command(tmp_path, camera, "--follow", str(camera), "--poll", "0.2"), cwd=ROOT,
+                            stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    lines: list[str] = []
+    try:
+        error = _read_until(live, "error:", lines)
+        assert "a pose is 7 numbers" in error and f"{first.name}_pose.txt" in error
+        time.sleep(1.0)  # looked at again and again: said once, not retried on the same files
+        _write_pose(camera / f"{first.name}_pose.txt", first.result.output("stereo", "pose"))
+        _read_until(live, f"frame {first.name}:", lines)
+        live.send_signal(signal.SIGINT)
+        live.communicate(timeout=60)
+    finally:
+        if live.poll() is None:
+            live.kill()
+    assert sum(line.startswith("error:") for line in lines) == 1
+
+
+def test_a_flight_without_poses_is_tracked_in_the_cameras_frame(tmp_path):
+    """No pose files: tracking warps by the identity (frames 0.1 s apart), fusion runs its constant-velocity model."""
+    graph = load_graph(DEMO, {**SMALL, "stereo.rate_hz": 10.0, "stereo.speed_mm_s": 1000.0, "stereo.end_mm": 2750.0})
+    result = run_frames(expand_frames(graph), tmp_path / "cache", progress=False)
+    assert len(result.frames) == 3 and all(f.ok for f in result.frames)
+    camera = _camera_folder(tmp_path, result)
+    for frame in result.frames:
+        _write_frame(camera, frame.name, frame, pose=False)
+    done = subprocess.run(_files_command(tmp_path, camera, "--set", "stereo.pose=null", "--set", f"stereo.dataset={camera}", "-q"),
+                          cwd=ROOT, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    frames = [json.loads((tmp_path / "live" / f.name / "track_fusion.json").read_text()) for f in result.frames]
+    posed = [json.loads((tmp_path / "live" / f.name / "branch_tracks.json").read_text()) for f in result.frames]
+    assert frames[1]["time_s"] == pytest.approx(0.1) and frames[0]["target_track"] == frames[2]["target_track"] is not None
+    # the branches keep their tracks from frame to frame: all of the first frame's tracks are matched in the next
+    first = {b["track"] for b in posed[0]["branches"] if b["track"]}
+    second = {b["track"]: b["event"] for b in posed[1]["branches"] if b["track"]}
+    assert first <= set(second) and all(second[t] == "matched" for t in first)
+    target = next(t for t in frames[2]["tracks"] if t["track"] == frames[2]["target_track"])
+    assert target["closing_speed_mm_s"] > 0 and frames[2]["time_to_contact_s"] > 0
