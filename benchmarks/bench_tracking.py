@@ -28,7 +28,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from stages.tracking._evaluation import flight_summary  # noqa: E402
+from stages.tracking._evaluation import QUANTITIES, flight_summary  # noqa: E402
 
 GRAPH = ROOT / "graphs" / "approach_demo.yaml"
 SOURCE, LEFT_OUT = "stereo", ("figures",)
@@ -39,7 +39,9 @@ def _run(cache: Path, out: Path, sets: list[str]) -> float:
     for item in sets:
         command += ["--set", item]
     start = time.perf_counter()
-    subprocess.run(command, check=True, cwd=ROOT)
+    done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True)  # the stages' warnings are the demo's own
+    if done.returncode:
+        sys.exit(f"{' '.join(command)} failed:\n{done.stderr}")
     return time.perf_counter() - start
 
 
@@ -66,16 +68,12 @@ def main() -> None:
         rerun_wall = _run(cache, out, [*args.set, "track_fusion.motion_sigma_mm=12"])
         ran = sorted({s["id"] for f in _frames(out) for s in json.loads((f / "run.json").read_text())["stages"] if s["status"] == "ran"})
     print(f"approach_demo: {len(frames)} frames in {wall:.1f} s (fresh process, fresh cache)\n")
-    print("| measure | raw | fused |")
-    print("|---|---|---|")
-    for label, key in (("distance error, all branches", "distance"), ("diameter error, all branches", "diameter")):
-        for stat in ("median", "p95"):
-            raw, fused = summary[f"raw_{key}_error_{stat}_mm"], summary[f"fused_{key}_error_{stat}_mm"]
-            print(f"| {label}, {stat} (mm) | {raw:.1f} | {fused:.1f} |")
-    for label, key in (("distance error, target", "distance"), ("diameter error, target", "diameter")):
-        for stat in ("median", "p95"):
-            raw, fused = summary[f"target_raw_{key}_error_{stat}_mm"], summary[f"target_fused_{key}_error_{stat}_mm"]
-            print(f"| {label}, {stat} (mm) | {raw:.1f} | {fused:.1f} |")
+    print("| error against the truth (mm) | raw median | fused median | raw p95 | fused p95 |")
+    print("|---|---:|---:|---:|---:|")
+    for scope, label in (("", "all branches"), ("target_", "target")):
+        for q in QUANTITIES:
+            cells = [summary[f"{scope}{kind}_{q}_error_{stat}_mm"] for stat in ("median", "p95") for kind in ("raw", "fused")]
+            print(f"| {q.replace('_', ' ')}, {label} | " + " | ".join(f"{v:.1f}" for v in cells) + " |")
     print()
     print(f"- identity switches: {summary['id_switches']} over {summary['true_branches_tracked']} true branches; "
           f"on the target: {summary['target_id_switches']} in {summary['target_frames_tracked']} frames")

@@ -105,102 +105,38 @@ def _strict(args: argparse.Namespace, warnings: int) -> int:
     return 0
 
 
-def _headlines(outcome) -> list[str]:
-    """What a frame's outputs say in one line each (a value's ``headline()``), for a live run."""
-    result = outcome.result
-    lines = []
-    for node_id in result.graph.outputs:
-        node = result.graph.nodes[node_id]
-        for port, spec in node.stage.outputs.items():
-            if callable(getattr(spec.type, "headline", None)) and node_id in result.reports:
-                value = result.output(node_id, port)
-                if value is not None:
-                    lines.append(value.headline())
-    return lines
-
-
-def _files_state(frame) -> tuple:
-    """The files a frame's configs name, with their sizes and modification times (what a retry waits to change)."""
-    from .primitives import file_fields
-
-    state = []
-    for node in frame.graph.nodes.values():
-        for name in file_fields(type(node.config)):
-            path = getattr(node.config, name)
-            try:
-                info = os.stat(path) if path else None
-            except OSError:
-                info = None
-            state.append((node.id, name, path, None if info is None else (info.st_size, info.st_mtime_ns)))
-    return tuple(state)
-
-
-def _resumed(args: argparse.Namespace, count: int, last: str | None) -> int:
-    """Say how many frames a resumed run found done (once, before the first new one); the count starts again."""
-    if count and not args.quiet:
-        _err(f"{count} frame{'s' * (count != 1)} already done (cached), up to frame {last}")
-    return 0
-
-
 def _follow(args: argparse.Namespace, graph, out_dir: Path) -> int:
-    """Run the frames of a folder as they appear, in order, each after the one before; Ctrl-C stops, a rerun resumes."""
-    from .dataset import expand_frames, follow_dataset
+    """Run the frames of a folder as they arrive (:mod:`dagpipe.follow`) until Ctrl-C; a rerun resumes."""
     from .errors import InputError
-    from .executors import FramesResult, run_frames
+    from .follow import Follower
 
     if args.executor != "local":
-        raise InputError("--follow runs the frames here as they come (--executor local)", field="executor", file="--follow")
-    directory = str(args.follow)
-    if not os.path.isdir(directory):
-        raise InputError("--follow needs a folder the frames are written to", field="follow", file=directory)
-    graph = follow_dataset(graph, directory)
-    done: list[Any] = []
-    last = None
-    failed: dict[str, tuple] = {}  # frame -> the state of its files when it failed
-    resumed = 0
+        raise InputError("--follow runs each frame here as it arrives (--executor local)", field="executor", file="--follow")
+    follower = Follower(graph, str(args.follow), args.cache, out_dir, targets=args.target)
     if not args.quiet:
-        _err(f"{graph.name}: following {directory} every {args.poll:g} s (Ctrl-C stops; the same command resumes)")
-    start = time.perf_counter()
+        _err(f"{graph.name}: following {args.follow} every {args.poll:g} s (Ctrl-C stops; the same command resumes)")
     try:
         while True:
-            try:
-                frames = expand_frames(graph) or []
-            except InputError as exc:
-                if "has no frames" not in str(exc):
-                    raise
-                frames = []
-            names = [f.name for f in frames]
-            if names[: len(done)] != [o.name for o in done]:
-                raise InputError(
-                    "a frame appeared before frames already processed (its name sorts earlier): a flight's frames must "
-                    "arrive in the order of their names", field="follow", file=directory,
-                )
-            new = frames[len(done):]
-            if new and failed.get(new[0].name) == _files_state(new[0]):
-                new = []  # it failed on these very files: wait for them to change
-            if new:
-                result = run_frames(new, args.cache, targets=args.target, out_dir=out_dir, progress=False, after=last)
-                for frame, outcome in zip(new, result.frames):
-                    if not outcome.ok:  # a frame still being written, or a bad one: tried again once its files change
-                        failed[frame.name] = _files_state(frame)
-                        _err(f"error: {outcome.error} (tried again when its files change)")
-                        break
-                    done.append(outcome)
-                    last = outcome.result
-                    assert last is not None
-                    FramesResult(graph.name, done, "local", time.perf_counter() - start, out_dir).write(out_dir)
-                    if all(s == "cached" for s in last.status.values()):
-                        resumed += 1
-                        continue
-                    resumed = _resumed(args, resumed, done[-2].name if len(done) > 1 else None)
-                    if not args.quiet:
-                        _err(f"frame {outcome.name}: " + ("; ".join(_headlines(outcome)) or "done"))
-                resumed = _resumed(args, resumed, done[-1].name if done else None)
+            for event in follower.look():
+                if event.kind == "failed":
+                    _err(f"error: {event.text} (tried again when its files change; the frames after it wait)")
+                elif args.quiet:
+                    continue
+                elif event.kind == "done":
+                    _err(f"frame {event.frame}: " + ("; ".join(event.lines) or "done"))
+                elif event.kind == "cached":
+                    _err(f"{event.text} already done (cached), up to frame {event.frame}")
+                else:
+                    _err(f"frame {event.frame} {event.text}")
             time.sleep(args.poll)
     except KeyboardInterrupt:
+        done = len(follower.records)
         if not args.quiet:
-            _err(f"stopped: {len(done)} frame{'s' * (len(done) != 1)} done, outputs in {out_dir}; the same command goes on from here")
-        return 0
+            _err(f"stopped: {done} frame{'s' * (done != 1)} done, outputs in {out_dir}; the same command goes on from here")
+        if follower.failing is not None:
+            _err(f"error: stopped while frame '{follower.failing}' fails (see above)")
+            return 1
+        return _strict(args, follower.warnings)
 
 
 def _run_frames(args: argparse.Namespace, graph, frames, out_dir: Path) -> int:
@@ -688,8 +624,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--strict", action="store_true", help="exit 2 when a stage warned (a suspicious input), after writing the outputs")
     p.add_argument(
         "--follow", metavar="DIR",
-        help="live: run the frames a camera writes into DIR as they appear, each after the one before, printing each "
-        "frame's headline (a tracked target's fused distance); Ctrl-C stops, the same command resumes",
+        help="live: run the frames written into DIR as they arrive, each after the one before, printing each frame's "
+        "headline; Ctrl-C stops, the same command resumes",
     )
     p.add_argument("--poll", type=float, default=0.5, metavar="S", help="--follow: seconds between looks at DIR (default 0.5)")
     p.add_argument(

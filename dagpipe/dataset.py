@@ -45,8 +45,12 @@ class Frame:
     graph: Graph
 
 
-def expand_frames(graph: Graph) -> list[Frame] | None:
-    """The graph's frames, or None when no node expands (a single-frame graph)."""
+def expand_frames(graph: Graph, *, allow_empty: bool = False) -> list[Frame] | None:
+    """The graph's frames, or None when no node expands (a single-frame graph).
+
+    A dataset without frames is an error, unless ``allow_empty`` (a folder
+    followed as it fills: ``[]``).
+    """
     expanding = []
     for node in graph.nodes.values():
         frames_of = getattr(node.config, "dataset_frames", None)
@@ -66,6 +70,8 @@ def expand_frames(graph: Graph) -> list[Frame] | None:
     node, frames = expanding[0]
     where = node.file or graph.file
     if not frames:
+        if allow_empty:
+            return []
         raise InputError("the dataset has no frames", node=node.id, graph=where)
     # frames are directories of the out dir: names that differ only in characters a path cannot hold collide
     names = [safe_component(str(name)) for name, _ in frames]
@@ -103,8 +109,7 @@ def follow_dataset(graph: Graph, directory: str) -> Graph:
     sources = ", ".join(f"'{n.id}' ({n.stage.name})" for n in graph.nodes.values() if not n.inputs) or "none"
     raise GraphError(Problem(
         f"--follow needs a node that reads its frames from a folder, and no node of this graph can (its sources: {sources}); "
-        "give the source node a stage that reads folders of image pairs (for instance --stage stereo=stereo_files "
-        "with its calibration)", file=graph.file,
+        "give the source node a stage whose config follows a folder (one that defines dataset_follow)", file=graph.file,
     ))
 
 

@@ -75,6 +75,11 @@ def graph_schema() -> dict[str, Any]:
                             "propertyNames": {"enum": list(stage.inputs)},
                             "additionalProperties": {"type": "string"},
                         },
+                        "previous": {
+                            "type": "object",
+                            "propertyNames": {"enum": [p for p, spec in stage.inputs.items() if spec.optional]},
+                            "additionalProperties": {"type": "string"},
+                        },
                     }
                 },
             }
@@ -86,6 +91,7 @@ def graph_schema() -> dict[str, Any]:
             "stage": {"enum": sorted(stages)},
             "config": {"type": "object"},
             "inputs": {"type": "object", "additionalProperties": {"type": "string", "pattern": r"^[A-Za-z_]\w*(\.[A-Za-z_]\w*)?$"}},
+            "previous": {"type": "object", "additionalProperties": {"type": "string", "pattern": r"^[A-Za-z_]\w*(\.[A-Za-z_]\w*)?$"}},
             "after": {"type": "string"},
         },
         "allOf": branches,

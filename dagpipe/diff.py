@@ -37,7 +37,10 @@ class Side:
 
 
 def _inputs(graph: Graph, node_id: str) -> dict[str, str]:
-    return {port: ref.node + (f".{ref.output}" if ref.output else "") for port, ref in graph.nodes[node_id].inputs.items()}
+    node = graph.nodes[node_id]
+    wired = {port: ref.node + (f".{ref.output}" if ref.output else "") for port, ref in node.inputs.items()}
+    wired.update({port: f"{ref} of the previous frame" for port, ref in node.previous.items()})
+    return wired
 
 
 def side_of_graph(graph: Graph, label: str | None = None, metrics: Mapping[str, Any] | None = None) -> Side:
@@ -68,9 +71,10 @@ def side_of_run(directory: str | os.PathLike[str], summary: Mapping[str, Any] | 
 
 def _cached_metrics(graph: Graph, cache: Any) -> Mapping[str, Any] | None:
     """The metrics node's summary when it is in the cache (nothing runs), else None."""
+    from .dataset import expand_frames
     from .runner import plan
 
-    if graph.metrics is None:
+    if graph.metrics is None or expand_frames(graph) is not None:  # a dataset's metrics are per frame
         return None
     reports = plan(graph, cache, targets=[graph.metrics])
     last = reports[-1]

@@ -102,10 +102,15 @@ class FramesResult:
     seconds: float
     out_dir: Path | None = None
     dashboard: str | None = None
+    # the frames' JSON records, when they are all that is kept of them (a live run keeps no frame's values)
+    records: list[dict[str, Any]] | None = None
+
+    def frame_records(self) -> list[dict[str, Any]]:
+        return self.records if self.records is not None else [f.as_json() for f in self.frames]
 
     @property
     def aggregate(self) -> dict[str, dict[str, float]]:
-        return aggregate_metrics([f.result.metrics for f in self.frames if f.result is not None])
+        return aggregate_metrics([f["metrics"] for f in self.frame_records() if f["status"] == "ok"])
 
     @property
     def exit_code(self) -> int:
@@ -114,7 +119,7 @@ class FramesResult:
     def _rows(self) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
         from .tables import scalars
 
-        frames = [f.as_json() for f in self.frames]
+        frames = self.frame_records()
         rows = [{"frame": f["name"] or self.graph, "status": f["status"], "ran": f["ran"], "cached": f["cached"], **scalars(f["metrics"])} for f in frames]
         return rows, [{"metric": k, **v} for k, v in self.aggregate.items()]
 
@@ -135,7 +140,8 @@ class FramesResult:
 
         try:
             out_dir.mkdir(parents=True, exist_ok=True)
-            if len(self.frames) > 1 or self.frames[0].name:
+            records = self.frame_records()
+            if len(records) > 1 or records[0]["name"]:
                 frames, aggregate = self.tables(markdown=True)
                 write_text(out_dir / "dataset.json", json.dumps(self.as_json(), indent=1, allow_nan=True))
                 write_text(out_dir / "frames.md", frames + "\n\n" + aggregate + "\n")
@@ -146,7 +152,7 @@ class FramesResult:
         return {
             "graph": self.graph,
             "executor": self.executor,
-            "frames": [f.as_json() for f in self.frames],
+            "frames": self.frame_records(),
             "aggregate": self.aggregate,
             "seconds": round(self.seconds, 3),
             "out_dir": None if self.out_dir is None else str(self.out_dir),

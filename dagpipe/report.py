@@ -129,6 +129,11 @@ def find_runs(root: str | os.PathLike[str]) -> list[RunOutputs]:
         order = [d for d in listed if d in dirs] + [d for d in order if d not in listed]
     except (OSError, ValueError, KeyError, TypeError, AttributeError):
         pass
+    try:  # a dataset's frames are those of its last run: older frames left in the folder are not part of it
+        frames = [safe_component(str(f["name"])) for f in read_json(root / "dataset.json")["frames"]]
+        order = [d for d in frames if d in dirs] or order
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        pass
     if not order:
         raise DagpipeError(f"{root}: no run outputs here (a run's out directory holds run.json)")
     return [_read_run(dirs[d], d) for d in order]
@@ -284,7 +289,7 @@ def series_fields(runs: Sequence[RunOutputs]) -> list[str]:
         for record in run.metrics.get("branches") or []:
             if isinstance(record, dict) and record.get(SERIES_KEY) is not None:
                 for name in record:
-                    if name.startswith("fused_") and not name.endswith("sigma_mm") and name[len("fused_"):] in record:
+                    if name.startswith("fused_") and name[len("fused_"):] in record:
                         found.setdefault(name[len("fused_"):])
     return list(found)
 
@@ -296,7 +301,7 @@ def series_chart(runs: Sequence[RunOutputs], quantity: str) -> bytes:
     """
     times = [r.metrics.get("time_s") for r in runs]
     timed = all(isinstance(t, (int, float)) and math.isfinite(t) for t in times)
-    xs = [float(t) for t in times] if timed else [float(i) for i in range(len(runs))]
+    xs = [float(t) for t in times if t is not None] if timed else [float(i) for i in range(len(runs))]
     series: dict[Any, dict[str, list[tuple[float, float]]]] = {}
     for x, run in zip(xs, runs):
         for record in run.metrics.get("branches") or []:

@@ -101,8 +101,9 @@ def explain(parts: KeyParts, record: Mapping[str, Any] | None, graph: Graph, nod
             reasons.append(f"file in '{name}' changed")
     for port in sorted(set(record.get("inputs", {})) | set(parts.inputs)):
         if record.get("inputs", {}).get(port) != parts.inputs.get(port):
-            source = node.inputs.get(port)
-            reasons.append(f"input '{port}' changed" + (f" (from '{source.node}')" if source else ""))
+            source, earlier = node.inputs.get(port), node.previous.get(port)
+            where = f" (from '{source.node}')" if source else f" (from '{earlier.node}' of the previous frame)" if earlier else ""
+            reasons.append(f"input '{port}' changed{where}")
     return "; ".join(reasons) or "key changed"
 
 
@@ -218,6 +219,7 @@ class Execution:
         self.remaining = {n: 0 for n in needed}
         # the previous frame's run, for the nodes wired to its outputs (None: the first frame, or no dataset)
         self.previous: Execution | None = None
+        self._previous_released = False
         for name in needed:
             for ref in graph.nodes[name].inputs.values():
                 self.remaining[ref.node] += 1
@@ -232,7 +234,19 @@ class Execution:
         for message in warnings:
             log.warning("%s: node '%s' (stage '%s'): %s", self.graph.name, node.id, node.stage.name, message)
 
+    def release_previous(self) -> None:
+        """This frame is done: let go of the frame before (a long sequence keeps no chain of runs in memory)."""
+        self.previous, self._previous_released = None, True
+
+    def _check_previous(self, node: Node) -> None:
+        if node.previous and self._previous_released:
+            raise DagpipeError(
+                f"node '{node.id}' of a finished frame takes the previous frame's outputs, which this run no longer holds: "
+                "run the dataset again to recompute it"
+            )
+
     def key_for(self, node: Node) -> KeyParts:
+        self._check_previous(node)
         inputs = {port: self.infos[ref.node].digest(ref.output or "") for port, ref in node.inputs.items()}
         for port, ref in node.previous.items():
             inputs[port] = FIRST_FRAME if self.previous is None else self.previous.infos[ref.node].digest(ref.output or "")
@@ -274,6 +288,7 @@ class Execution:
     def inputs_of(self, node: Node) -> Callable[[], dict[str, Any]]:
         """A function giving the node's input values, for computing it in this process."""
         def values() -> dict[str, Any]:
+            self._check_previous(node)
             found = {port: self.value(ref.node, ref.output or "", loader=node.id) for port, ref in node.inputs.items()}
             if self.previous is not None:
                 found.update({port: self.previous.value(ref.node, ref.output or "") for port, ref in node.previous.items()})
@@ -361,8 +376,17 @@ class Execution:
         self.cache.flush_memos()
 
     def roll_back(self) -> None:
-        """Undo this run's writes: a run stopped by bad input leaves the cache as it was."""
+        """Undo this run's writes: a run stopped by bad input leaves the cache as it was.
+
+        Except the states the next frame of a dataset takes (``previous:``):
+        computed before the bad input was met, they are right, and the next
+        frame may already be using them.
+        """
+        carried = {ref.node for node in self.graph.nodes.values() for ref in node.previous.values()}
+        kept = {self.infos[n].key for n in carried if n in self.infos}
         for key in self.created:
+            if key in kept:
+                continue
             self.cache.store.delete(key)
         self.created.clear()
         self.records.clear()

@@ -238,7 +238,10 @@ class Scheduler:
                     continue
                 if not execution.previous_ready(node):
                     before = frame.before
-                    assert before is not None
+                    if before is None:  # the run it continues (run_frames(after=...)) does not hold that output
+                        missing = next(str(r) for r in node.previous.values())
+                        self.fail(frame, node_id, f"node '{node_id}' takes '{missing}' of the frame before, which the run it continues does not hold", 1)
+                        return
                     if before.outcome is not None:  # it ended without the output this node takes
                         ref = next(r for r in node.previous.values() if r.node not in before.execution.infos)
                         self.fail(frame, node_id, f"node '{node_id}' takes '{ref}' of the previous frame '{before.frame.name}', which failed", 1)
@@ -361,6 +364,7 @@ class Scheduler:
         frame.pending.clear()
         if frame.after is not None:
             self.to_advance[frame.after] = None
+        execution.release_previous()
         execution.values.clear()  # a failed frame's values serve nothing: the other frames go on without them
         try:
             if isinstance(error, InputError):
@@ -373,6 +377,7 @@ class Scheduler:
 
     def finish(self, frame: FrameRun) -> None:
         execution = frame.execution
+        execution.release_previous()
         execution.reports = {n: execution.reports[n] for n in frame.order if n in execution.reports}
         name = frame.frame.name
         try:

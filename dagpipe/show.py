@@ -140,14 +140,18 @@ def render_text(graph: Graph, status: Mapping[str, str], format: str) -> str:
 
     DOT ids are quoted (``node`` and ``edge`` are keywords there); Mermaid
     ids get a prefix, since a node called ``end`` would end its flowchart.
+    A port fed by the previous frame (``previous:``) is a dashed edge.
     """
     order = graph.order()
     edges = [(ref.node, node_id, port) for node_id in order for port, ref in graph.nodes[node_id].inputs.items()]
+    # a port fed by the frame before: a dashed edge, labelled so
+    carried = [(ref.node, node_id, f"{port} (previous frame)") for node_id in order for port, ref in graph.nodes[node_id].previous.items()]
     styles = {name: f"state{i}" for i, name in enumerate(COLOURS)}
     if format == "mermaid":
         lines = ["flowchart LR"]
         lines += [f'    n_{n}["{_label(graph, n, " ")}"]' for n in order]
         lines += [f"    n_{a} -->|{port}| n_{b}" for a, b, port in edges]
+        lines += [f"    n_{a} -.->|{port}| n_{b}" for a, b, port in carried]
         lines += [f"    classDef {styles[name]} fill:{colour},stroke:#333333" for name, colour in COLOURS.items()]
         for name in COLOURS:
             members = [n for n in order if status.get(n) == name]
@@ -158,5 +162,6 @@ def render_text(graph: Graph, status: Mapping[str, str], format: str) -> str:
         lines = [f"digraph {_dot(graph.name)} {{", "    rankdir=LR;", '    node [shape=box, style=filled, fillcolor="#dddddd"];']
         lines += [f'    {_dot(n)} [label={_dot(_label(graph, n, " "))}, fillcolor="{COLOURS.get(status.get(n, ""), "#dddddd")}"];' for n in order]
         lines += [f"    {_dot(a)} -> {_dot(b)} [label={_dot(port)}];" for a, b, port in edges]
+        lines += [f"    {_dot(a)} -> {_dot(b)} [label={_dot(port)}, style=dashed];" for a, b, port in carried]
         return "\n".join([*lines, "}"]) + "\n"
     raise ValueError(f"unknown format {format!r}: mermaid or dot")

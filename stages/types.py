@@ -478,13 +478,13 @@ class BranchTracks(Data):
         all frames line up."""
         from stages._files import write_atomic
         from stages.io._ply import write_ply
-        from stages.metrics._figures import branch_colours
+        from stages.metrics._figures import track_rgb
 
         written = [write_atomic(directory / f"{name}.json", json.dumps(self.summary(), indent=1).encode("utf-8"))]
         for track in self.tracks:
             if track.last_frame == self.frame_index:  # coloured as the figures colour the track
-                colour = np.rint(255 * branch_colours(np.array([track.id]))[0]).astype(np.uint8)
-                written.append(write_ply(directory / f"{name}_track{track.id}.ply", track.points, np.tile(colour, (len(track.points), 1))))
+                colours = np.tile(track_rgb(track.id), (len(track.points), 1))
+                written.append(write_ply(directory / f"{name}_track{track.id}.ply", track.points, colours))
         return written
 
 
@@ -535,7 +535,8 @@ class TrackFusion(Data):
     tracks: tuple[FusedTrack, ...]
     target_track: int | None
     time_to_contact_s: float | None
-    reference: dict[str, Any]  # per track: the world point its distance refers to and the last camera centre
+    reference: dict[str, Any]  # the camera centre of this frame (the next frame's motion is measured from it)
+    stamped: bool = False  # the time comes from the poses' time stamps (else from the frame interval)
 
     def track(self, track_id: int | None) -> FusedTrack | None:
         return next((t for t in self.tracks if t.track == track_id), None)

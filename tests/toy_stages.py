@@ -223,3 +223,17 @@ def toy_running_sum(config: RunningSumConfig, numbers: Numbers, previous: Number
     """A state carried from frame to frame: ``[decay * previous + sum(numbers), frames seen]``."""
     total, seen = (float(previous.values[0]), float(previous.values[1])) if previous is not None else (0.0, 0.0)
     return Numbers(np.array([config.decay * total + float(numbers.values.sum()), seen + 1], dtype=np.float64))
+
+
+class CheckConfig(Config):
+    refuse: float = Field(description="an input whose last number equals this is refused as bad input")
+
+
+@stage("toy_check", outputs={"numbers": Numbers})
+def toy_check(config: CheckConfig, numbers: Numbers) -> Numbers:
+    """Passes the numbers on, or refuses them as bad input (an InputError, as a stage does for a bad file)."""
+    from dagpipe.errors import InputError
+
+    if float(numbers.values[-1]) == config.refuse:
+        raise InputError("refused", field="refuse")
+    return numbers

@@ -86,14 +86,16 @@ def _kitti_frames(root: Path, frame_glob: str) -> list[DatasetFrame]:
 
 
 def dataset_frames(
-    dataset: str | os.PathLike[str], left_pattern: str, right_pattern: str, frame_glob: str = "*", *, layouts: bool = True
+    dataset: str | os.PathLike[str], left_pattern: str, right_pattern: str, frame_glob: str = "*", *, layouts: bool = True,
+    arriving: bool = False,
 ) -> list[DatasetFrame]:
     """The frames of a dataset path, in natural order of their names.
 
     With ``layouts`` (the patterns are the defaults) a Middlebury scene
     folder, a folder of Middlebury scene folders or a KITTI 2015 folder is
     recognised by its files; otherwise, or when it is none of them, the
-    path is a folder of pairs or a list file (:func:`dataset_pairs`).
+    path is a folder of pairs or a list file (:func:`dataset_pairs`;
+    ``arriving`` as there).
     """
     root = Path(dataset)
     if layouts and root.is_dir():
@@ -105,14 +107,17 @@ def dataset_frames(
         kitti = _kitti_root(root)
         if kitti is not None:
             return _kitti_frames(kitti, frame_glob)
-    return [DatasetFrame(name, left, right) for name, left, right in dataset_pairs(root, left_pattern, right_pattern, frame_glob)]
+    pairs = dataset_pairs(root, left_pattern, right_pattern, frame_glob, arriving=arriving)
+    return [DatasetFrame(name, left, right) for name, left, right in pairs]
 
 
 def _natural_key(text: str) -> list[object]:
     return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", text)]
 
 
-def dataset_pairs(dataset: str | os.PathLike[str], left_pattern: str, right_pattern: str, frame_glob: str = "*") -> list[tuple[str, Path, Path]]:
+def dataset_pairs(
+    dataset: str | os.PathLike[str], left_pattern: str, right_pattern: str, frame_glob: str = "*", *, arriving: bool = False
+) -> list[tuple[str, Path, Path]]:
     """The ``(frame name, left, right)`` image pairs of a dataset folder or list file.
 
     A folder: every left image matching ``left_pattern`` (a path relative to
@@ -122,6 +127,10 @@ def dataset_pairs(dataset: str | os.PathLike[str], left_pattern: str, right_patt
     natural order of their names. A list file: one ``LEFT RIGHT [NAME]`` per
     line (``#`` starts a comment; paths relative to the list file; the name
     defaults to the left file's stem).
+
+    ``arriving``: the folder is being written (a live run): a frame whose
+    right image is not there yet ends the list (it and the frames after it
+    come later), and no frame at all is an empty list, not an error.
     """
     root = Path(dataset)
     if not root.exists():
@@ -140,20 +149,24 @@ def dataset_pairs(dataset: str | os.PathLike[str], left_pattern: str, right_patt
             continue
         name = match.group("frame")
         right = root / right_pattern.format(frame=name)
-        if not right.is_file():
+        if not right.is_file() and not arriving:
             raise InputError(
                 f"frame '{name}' has a left image but no right image (right_pattern {right_pattern!r})",
                 field="right_pattern",
                 file=str(right),
             )
         pairs.append((name, left, right))
+    pairs.sort(key=lambda pair: _natural_key(pair[0]))
+    if arriving:
+        complete = next((i for i, (_, _, right) in enumerate(pairs) if not right.is_file()), len(pairs))
+        return pairs[:complete]
     if not pairs:
         raise InputError(
             f"no left image matches {left_pattern.replace('{frame}', frame_glob)!r} in the dataset folder",
             field="left_pattern",
             file=str(root),
         )
-    return sorted(pairs, key=lambda pair: _natural_key(pair[0]))
+    return pairs
 
 
 def _listed_pairs(path: Path) -> list[tuple[str, Path, Path]]:

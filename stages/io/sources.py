@@ -326,8 +326,8 @@ class StereoFilesConfig(Config):
     right_pattern: str = Field("{frame}_right.png", description="dataset folder: right image path of the same frame")
     frame_glob: str = Field("*", description="dataset folder: the frame names to take (a glob)")
     frames: int | None = Field(None, ge=1, le=100_000, description="at most this many frames of the dataset")
-    settle_s: float = Field(
-        0.0, ge=0, description="dataset folder: leave out frames whose images changed less than this long ago (a writer may not be done)"
+    arriving: bool = Field(
+        False, description="dataset folder: being written as it is read (--follow): a frame without its right image yet ends the list"
     )
     pose: FrameFile = Field(
         None,
@@ -336,8 +336,8 @@ class StereoFilesConfig(Config):
     )
 
     def dataset_follow(self, directory: str) -> dict[str, object]:
-        """Read the frames of ``directory`` as a camera writes them: a frame counts once its images are half a second old."""
-        return {"dataset": directory, "settle_s": max(self.settle_s, 0.5)}
+        """Read the frames of ``directory`` as a camera writes them (see ``arriving``)."""
+        return {"dataset": directory, "arriving": True}
 
     def dataset_frames(self) -> list[tuple[str, dict[str, object]]] | None:
         """One ``(name, config updates)`` per frame of ``dataset`` (see :mod:`dagpipe.dataset`), or None.
@@ -358,18 +358,14 @@ class StereoFilesConfig(Config):
         if self.left or self.right:
             raise InputError("give a 'dataset' or 'left'/'right' images, not both", field="dataset")
         patterns = {"left_pattern", "right_pattern"} & self.model_fields_set
-        frames = dataset_frames(self.dataset, self.left_pattern, self.right_pattern, self.frame_glob, layouts=not patterns)
-        if self.settle_s:
-            import time
-
-            now = time.time()
-            young = next((i for i, f in enumerate(frames) if now - max(f.left.stat().st_mtime, f.right.stat().st_mtime) < self.settle_s), None)
-            frames = frames[:young]
-            if not frames:
-                raise InputError("the dataset has no frames yet", field="dataset", file=str(self.dataset))
+        frames = dataset_frames(
+            self.dataset, self.left_pattern, self.right_pattern, self.frame_glob, layouts=not patterns, arriving=self.arriving
+        )
         result = []
         for frame in frames[: self.frames]:
-            updates: dict[str, object] = {"dataset": None, "frames": None, "left": str(frame.left), "right": str(frame.right)}
+            updates: dict[str, object] = {
+                "dataset": None, "frames": None, "arriving": False, "left": str(frame.left), "right": str(frame.right),
+            }
             for name in ("calibration", "truth_disparity", "truth_nonocc"):
                 found = getattr(frame, name)
                 if found is None:

@@ -60,6 +60,11 @@ class Names:
 BY_ID = Names()
 
 
+def track_rgb(track_id: int) -> np.ndarray:
+    """A track's colour as uint8 RGB, as the figures draw it (for files and viewers beside them)."""
+    return np.rint(255 * branch_colours(np.array([track_id]))[0]).astype(np.uint8)
+
+
 def _shown_size(shape: tuple[int, int], width: int) -> tuple[int, int]:
     """(H, W) of an image of ``shape`` drawn ``width`` px wide (never enlarged)."""
     scale = min(1.0, width / shape[1])

@@ -246,13 +246,13 @@ def render_forest_scene(
 
     if pose is not None and distance_scale != 1.0:
         raise ValueError("a moved camera (pose) needs distance_scale = 1: move the camera instead")
-    streams = np.random.SeedSequence(seed).spawn(4)
+    # the layout's stream is the first child of the seed (forest_layout); noise and masks draw from the others,
+    # or from the frame's own when the scene is one frame of a sequence
+    streams = np.random.SeedSequence(seed).spawn(4)[1:]
     if frame is not None:
-        streams[1:] = np.random.SeedSequence([seed, check_int(frame, "frame", minimum=0)]).spawn(3)
-    scene_rng, left_rng, right_rng, sam_rng = (np.random.default_rng(s) for s in streams)
-    layout = _layout(
-        scene_rng, n_thick=n_thick, n_thin=n_thin, n_foliage=n_foliage, n_far_trees=n_far_trees
-    )
+        streams = np.random.SeedSequence([seed, check_int(frame, "frame", minimum=0)]).spawn(3)
+    left_rng, right_rng, sam_rng = (np.random.default_rng(s) for s in streams)
+    layout = forest_layout(seed, n_thick=n_thick, n_thin=n_thin, n_foliage=n_foliage, n_far_trees=n_far_trees)
     n_targets = len(layout.tubes)
     sky = _sky(cam, {"overcast": "overcast", "backlit": "bright"}.get(lighting, "blue"))
     geometry, light, tubes = layout.geometry, LIGHTING[lighting], layout.tubes

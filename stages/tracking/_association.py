@@ -25,44 +25,69 @@ References
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
-__all__ = ["footprint_overlap", "axis_gap", "assign"]
+__all__ = ["Footprint", "footprint", "axis_gap", "assign", "even_subset"]
 
 
-def footprint_overlap(
-    points_camera: np.ndarray, mask: np.ndarray, box: tuple[int, int, int, int], fx: float, fy: float, cx: float, cy: float, radius_px: int
-) -> float:
-    """IoU of the projected points' footprint (each point a disc of ``radius_px``) with a mask.
+def even_subset(points: np.ndarray, count: int) -> np.ndarray:
+    """At most ``count`` rows of ``points``, evenly spaced in their order (first and last kept)."""
+    if points.shape[0] <= count:
+        return points
+    return points[np.linspace(0, points.shape[0] - 1, count).astype(np.int64)]
 
-    ``mask`` is the branch's mask on its box ``(y0, x0, y1, x1)`` of the frame.
-    """
+
+@dataclass(frozen=True)
+class Footprint:
+    """Where a track's points land in this frame: a raster of discs at rows ``r0..``, columns ``c0..``."""
+
+    drawn: np.ndarray  # (h, w) bool
+    r0: int
+    c0: int
+    area: int
+
+    def iou(self, mask: np.ndarray, box: tuple[int, int, int, int]) -> float:
+        """Intersection over union with a mask given on its box ``(y0, x0, y1, x1)`` of the frame."""
+        y0, x0, y1, x1 = box
+        h, w = self.drawn.shape
+        top, left = max(y0, self.r0), max(x0, self.c0)
+        bottom, right = min(y1, self.r0 + h), min(x1, self.c0 + w)
+        common = 0
+        if top < bottom and left < right:
+            common = int(np.count_nonzero(
+                self.drawn[top - self.r0 : bottom - self.r0, left - self.c0 : right - self.c0] & mask[top - y0 : bottom - y0, left - x0 : right - x0]
+            ))
+        union = self.area + int(np.count_nonzero(mask)) - common
+        return common / union if union else 0.0
+
+
+def footprint(points_camera: np.ndarray, fx: float, fy: float, cx: float, cy: float, radius_px: int, shape: tuple[int, int]) -> Footprint | None:
+    """The projected points (camera coordinates, mm), each a disc of ``radius_px``, within a frame of ``shape``
+    (a footprint's part outside the frame cannot meet a mask); None when no point lands in the frame."""
     import cv2
 
     z = points_camera[:, 2]
     front = z > 1.0
-    if not front.any() or mask.size == 0:
-        return 0.0
     u = fx * points_camera[front, 0] / z[front] + cx
     v = fy * points_camera[front, 1] / z[front] + cy
-    y0, x0, y1, x1 = box
-    # the union of both regions, so that IoU sees the footprint's part outside the mask's box too
-    r0, c0 = int(min(y0, np.floor(v.min()) - radius_px)), int(min(x0, np.floor(u.min()) - radius_px))
-    r1, c1 = int(max(y1, np.ceil(v.max()) + radius_px + 1)), int(max(x1, np.ceil(u.max()) + radius_px + 1))
-    if (r1 - r0) * (c1 - c0) > 64 * mask.size + 4_000_000:  # points flung far off by a wrong pose: no overlap worth a raster
-        return 0.0
+    inside = (u > -radius_px - 1) & (u < shape[1] + radius_px) & (v > -radius_px - 1) & (v < shape[0] + radius_px)
+    u, v = u[inside], v[inside]
+    if u.size == 0:
+        return None
+    r0, c0 = max(0, int(np.floor(v.min())) - radius_px), max(0, int(np.floor(u.min())) - radius_px)
+    r1, c1 = min(shape[0], int(np.ceil(v.max())) + radius_px + 1), min(shape[1], int(np.ceil(u.max())) + radius_px + 1)
+    if r1 <= r0 or c1 <= c0:
+        return None
     drawn = np.zeros((r1 - r0, c1 - c0), np.uint8)
-    rows = np.clip(np.rint(v - r0).astype(np.int64), 0, r1 - r0 - 1)
-    cols = np.clip(np.rint(u - c0).astype(np.int64), 0, c1 - c0 - 1)
-    drawn[rows, cols] = 1
+    rows, cols = np.rint(v - r0).astype(np.int64), np.rint(u - c0).astype(np.int64)
+    keep = (rows >= 0) & (rows < r1 - r0) & (cols >= 0) & (cols < c1 - c0)
+    drawn[rows[keep], cols[keep]] = 1
     if radius_px > 0:
-        disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius_px + 1, 2 * radius_px + 1))
-        drawn = cv2.dilate(drawn, disc)
-    region = np.zeros_like(drawn, dtype=bool)
-    region[y0 - r0 : y1 - r0, x0 - c0 : x1 - c0] = mask
-    footprint = drawn.astype(bool)
-    union = np.count_nonzero(footprint | region)
-    return float(np.count_nonzero(footprint & region) / union) if union else 0.0
+        drawn = cv2.dilate(drawn, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius_px + 1, 2 * radius_px + 1)))
+    raster = drawn.astype(bool)
+    return Footprint(raster, r0, c0, int(np.count_nonzero(raster)))
 
 
 def axis_gap(axis_a: np.ndarray, axis_b: np.ndarray) -> tuple[float, float]:

@@ -7,7 +7,8 @@ flight (:func:`flight_summary`, from the frames' ``metrics.json`` records),
 identity is judged per true branch: an *identity switch* is a frame whose
 track differs from the last track the branch had ([Ber08]_'s IDSW), and
 *identity consistency* is the share of (frame, branch) matches that carry
-the branch's most frequent track (an IDF1-like recall, [Ris16]_).
+its own track, tracks and true branches paired one to one (IDF1's pairing,
+[Ris16]_).
 
 References
 ----------
@@ -76,27 +77,53 @@ def _percentile(values: list[float], q: float) -> float | None:
     return float(np.percentile(values, q)) if values else None
 
 
+def _identity_consistency(history: Mapping[Any, list[int]]) -> float | None:
+    """The share of (frame, true branch) matches whose track is the branch's own, tracks and true branches
+    paired one to one so that the most matches agree (IDF1's pairing, [Ris16]_)."""
+    from scipy.optimize import linear_sum_assignment
+
+    matched = sum(len(t) for t in history.values())
+    if not matched:
+        return None
+    truths = list(history)
+    tracks = sorted({t for seen in history.values() for t in seen})
+    counts = np.zeros((len(truths), len(tracks)))
+    for i, truth in enumerate(truths):
+        for track, n in Counter(history[truth]).items():
+            counts[i, tracks.index(track)] = n
+    rows, cols = linear_sum_assignment(-counts)
+    return float(counts[rows, cols].sum() / matched)
+
+
 def flight_summary(frames: Iterable[Mapping[str, Any]]) -> dict[str, Any]:
     """Identity switches and consistency per true branch, and raw vs fused errors, over a flight's frame metrics.
 
     ``frames`` are the frames' metrics (``metrics.json``) in time order.
-    The errors of a quantity run over every (frame, branch) with a truth
-    and both a raw and a fused value (so that both are judged on the same
-    pairs); the target's over the truth's target branch.
+    Each true branch counts once per frame, by the record holding most of
+    its pixels (a branch split into two masks is not two identities). The
+    errors of a quantity run over every such (frame, branch) with both a
+    raw and a fused value (so that both are judged on the same pairs); the
+    target's over the truth's target branch. ``target_choice`` is the share
+    of frames whose target track (the one the time to contact is of) is the
+    true target's.
     """
     history: dict[Any, list[int]] = {}
     errors: dict[str, list[float]] = {f"{kind}_{q}": [] for q in QUANTITIES for kind in ("raw", "fused")}
     target: dict[str, list[float]] = {k: [] for k in errors}
     target_tracks: list[int] = []
+    chosen = agreed = 0
     n_frames = 0
     for metrics in frames:
         n_frames += 1
         target_branch = metrics.get("target_branch")
+        best: dict[Any, Mapping[str, Any]] = {}
         for record in metrics.get("branches", []):
-            truth_id, track = record.get("truth_id"), record.get("track")
-            if truth_id is None or track is None:
-                continue
-            history.setdefault(truth_id, []).append(track)
+            truth_id = record.get("truth_id")
+            if truth_id is not None and record.get("track") is not None:
+                if truth_id not in best or (record.get("gt_pixels") or 0) > (best[truth_id].get("gt_pixels") or 0):
+                    best[truth_id] = record
+        for truth_id, record in best.items():
+            history.setdefault(truth_id, []).append(int(record["track"]))
             for q in QUANTITIES:
                 raw, fused = record.get(f"gt_{q}_error_mm"), record.get(f"gt_fused_{q}_error_mm")
                 if raw is None or fused is None:
@@ -106,16 +133,16 @@ def flight_summary(frames: Iterable[Mapping[str, Any]]) -> dict[str, Any]:
                     table[f"fused_{q}"].append(float(fused))
         if metrics.get("target_branch_track") is not None:
             target_tracks.append(int(metrics["target_branch_track"]))
-    switches = sum(sum(1 for a, b in zip(tracks, tracks[1:]) if a != b) for tracks in history.values())
-    matched = sum(len(t) for t in history.values())
-    consistent = sum(Counter(t).most_common(1)[0][1] for t in history.values() if t)
+            chosen += 1
+            agreed += metrics.get("target_track") == metrics["target_branch_track"]
     summary: dict[str, Any] = {
         "frames": n_frames,
         "true_branches_tracked": len(history),
-        "id_switches": switches,
-        "identity_consistency": consistent / matched if matched else None,
+        "id_switches": sum(sum(1 for a, b in zip(tracks, tracks[1:]) if a != b) for tracks in history.values()),
+        "identity_consistency": _identity_consistency(history),
         "target_id_switches": sum(1 for a, b in zip(target_tracks, target_tracks[1:]) if a != b),
         "target_frames_tracked": len(target_tracks),
+        "target_choice": agreed / chosen if chosen else None,
     }
     for scope, table in (("", errors), ("target_", target)):
         for name, values in table.items():

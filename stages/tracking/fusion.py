@@ -9,6 +9,7 @@ import numpy as np
 from pydantic import Field
 
 from dagpipe import Config, stage
+from dagpipe.errors import InputError
 from stages.tracking._kalman import constant_velocity, update
 from stages.types import BranchGeometry, BranchTracks, CameraPose, FusedTrack, StereoPair, TrackFusion
 
@@ -29,6 +30,35 @@ class TrackFusionConfig(Config):
     frame_interval_s: float = Field(0.1, gt=0, description="time between frames when they have no time stamps (no poses)")
     target_track: int | None = Field(None, ge=1, description="the target's track; None: the track nearest the image centre, kept while it lives")
     start_speed_mm_s: float = Field(2000.0, gt=0, description="prior std of a new track's closing speed (no poses)")
+    max_speed_mm_s: float = Field(
+        20000.0, gt=0, description="a camera faster than this between frames is refused (poses in the wrong unit or convention)"
+    )
+
+
+def _clock(config: TrackFusionConfig, pose: CameraPose | None, previous: TrackFusion | None) -> tuple[float, float]:
+    """This frame's time and the time since the frame before: the poses' time stamps, which must increase, or
+    ``frame_interval_s`` a frame when there are none (poses without time stamps too)."""
+    stamped = pose is not None and pose.time_s is not None
+    if previous is not None and stamped != previous.stamped:
+        raise InputError(
+            "the frames' poses must all have a time stamp or none: the frame before had "
+            + ("one" if previous.stamped else "none") + " and this one " + ("has one" if stamped else "has none"),
+            field="pose",
+        )
+    if not stamped:
+        time_s = 0.0 if previous is None else (previous.time_s or 0.0) + config.frame_interval_s
+        return time_s, config.frame_interval_s
+    assert pose is not None and pose.time_s is not None
+    if previous is None:
+        return pose.time_s, config.frame_interval_s
+    dt = pose.time_s - (previous.time_s or 0.0)
+    if not dt > 0:
+        raise InputError(
+            f"the pose's time stamp {pose.time_s:.6f} s is not after the frame before's ({previous.time_s:.6f} s): "
+            "the frames of a flight must come in the order they were taken, each with its own time",
+            field="pose",
+        )
+    return pose.time_s, dt
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -65,13 +95,25 @@ def track_fusion(
     target's fused distance over its closing speed, when it closes.
     """
     calib = stereo.calibration
-    time_s = tracks.time_s if tracks.time_s is not None else (
-        0.0 if previous is None else (previous.time_s or 0.0) + config.frame_interval_s
-    )
-    dt = max(time_s - (previous.time_s or 0.0), 1e-6) if previous is not None else config.frame_interval_s
+    if tracks.posed != (pose is not None):
+        raise InputError(
+            "the tracks were made " + ("with" if tracks.posed else "without") + " camera poses and this node gets "
+            + ("none" if pose is None else "one") + ": wire the same pose (or none) into branch_tracks and track_fusion",
+            field="pose",
+        )
+    time_s, dt = _clock(config, pose, previous)
     rotation = pose.rotation if pose is not None else np.eye(3)
     centre = pose.centre if pose is not None else np.zeros(3)
     before_centre = np.asarray(previous.reference.get("centre", centre)) if previous is not None else centre
+    if previous is not None and pose is not None:
+        speed = float(np.linalg.norm(centre - before_centre)) / dt
+        if speed > config.max_speed_mm_s:
+            raise InputError(
+                f"the camera moved {np.linalg.norm(centre - before_centre) / 1000:.3g} m in {dt:.3g} s since the frame before "
+                f"({speed / 1000:.3g} m/s, more than max_speed_mm_s = {config.max_speed_mm_s / 1000:g} m/s): are the poses "
+                "in metres, world-from-camera (TUM's convention), and the frames in order?",
+                field="pose",
+            )
     by_track = {int(t): int(b) for b, t in zip(tracks.branch_ids, tracks.track_ids) if t >= 0}
     fused: list[FusedTrack] = []
     for track in tracks.tracks:
@@ -84,7 +126,8 @@ def track_fusion(
     ttc = None
     if chosen is not None and chosen.closing_speed_mm_s > 1.0:
         ttc = chosen.fused_distance_mm / chosen.closing_speed_mm_s
-    return TrackFusion(tracks.frame_index, time_s, tuple(fused), target, ttc, {"centre": [float(v) for v in centre]})
+    stamped = pose is not None and pose.time_s is not None
+    return TrackFusion(tracks.frame_index, time_s, tuple(fused), target, ttc, {"centre": [float(v) for v in centre]}, stamped)
 
 
 def _distance(config: TrackFusionConfig, state: dict[str, Any], key: str, raw: float | None, raw_sigma: float | None,

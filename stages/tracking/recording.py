@@ -56,13 +56,14 @@ def flight_recording(
     # JPEG: a frame's image would otherwise be most of its file (1.5 MB at 960x540)
     ok, jpeg = cv2.imencode(".jpg", cv2.cvtColor(stereo.left, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 85])
     rec.log("world/camera/image/left", rr.EncodedImage(contents=jpeg.tobytes(), media_type="image/jpeg"))
-    from stages.metrics._figures import branch_colours
+    from stages.metrics._figures import track_rgb
+    from stages.tracking._association import even_subset
 
     for track in tracks.tracks:
         if track.last_frame != tracks.frame_index:
             continue
-        colour = np.rint(255 * branch_colours(np.array([track.id]))[0]).astype(np.uint8)  # as the figures colour it
-        points = track.points[np.linspace(0, len(track.points) - 1, min(len(track.points), config.max_points)).astype(np.int64)]
+        colour = track_rgb(track.id)  # as the figures colour it
+        points = even_subset(track.points, config.max_points)
         rec.log(f"world/tracks/{track.id}/cloud", rr.Points3D(points, colors=colour, radii=2.0))
         rec.log(f"world/tracks/{track.id}/axis", rr.LineStrips3D([np.asarray(track.axis)], colors=colour, radii=4.0))
     for fused in fusion.tracks:

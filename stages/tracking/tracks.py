@@ -9,8 +9,8 @@ from pydantic import Field
 
 from dagpipe import Config, stage
 from stages._config import Fraction
-from stages.tracking._association import assign, axis_gap, footprint_overlap
-from stages.types import BranchGeometry, BranchTracks, CameraPose, MaskSet, PointClouds, StereoPair, Track
+from stages.tracking._association import assign, axis_gap, even_subset, footprint
+from stages.types import Box, BranchGeometry, BranchTracks, CameraPose, MaskSet, PointClouds, StereoPair, Track
 
 
 class BranchTracksConfig(Config):
@@ -20,21 +20,18 @@ class BranchTracksConfig(Config):
     colour_weight: float = Field(0.1, ge=0, description="weight of the LAB colour distance (per colour_scale) in the cost")
     colour_scale: float = Field(20.0, gt=0, description="LAB distance (Delta E) that costs colour_weight")
     max_missed: int = Field(10, ge=0, description="frames a track may go unseen before it is dropped")
-    max_points: int = Field(3000, ge=50, description="3-D points a track keeps of its branch for warping (an even subset)")
+    max_points: int = Field(1500, ge=50, description="3-D points a track keeps of its branch for warping (an even subset)")
 
 
-def _lab_mean(left: np.ndarray, mask: np.ndarray, box) -> np.ndarray:
+def _lab_mean(left: np.ndarray, mask: np.ndarray, box: Box) -> np.ndarray:
+    """Mean CIELAB colour of the mask's pixels (only they are converted)."""
     import cv2
 
-    crop = left[box.slices]
-    lab = cv2.cvtColor(crop.astype(np.float32) / 255.0, cv2.COLOR_RGB2LAB)
-    return lab[mask].mean(axis=0).astype(np.float64) if mask.any() else np.full(3, np.nan)
-
-
-def _even_subset(points: np.ndarray, count: int) -> np.ndarray:
-    if points.shape[0] <= count:
-        return points
-    return points[np.linspace(0, points.shape[0] - 1, count).astype(np.int64)]
+    pixels = left[box.slices][mask]
+    if not pixels.size:
+        return np.full(3, np.nan)
+    lab = cv2.cvtColor(pixels.reshape(-1, 1, 3).astype(np.float32) / 255.0, cv2.COLOR_RGB2LAB)
+    return lab.reshape(-1, 3).mean(axis=0).astype(np.float64)
 
 
 @stage("branch_tracks", outputs={"tracks": BranchTracks})
@@ -84,18 +81,20 @@ def branch_tracks(
 
     ids = [int(i) for i in masks.ids]
     measured = []  # (branch id, mask crop, box, world points, world axis, lab, pixels)
+    boxes = masks.boxes
     for k, branch_id in enumerate(ids):
         record = geometry.record(branch_id)
-        box = masks.box(k)
-        if record is None or record.axis_endpoints_mm is None or box is None:
+        x0, y0, x1, y1 = (int(v) for v in boxes[k])
+        if record is None or record.axis_endpoints_mm is None or x0 < 0:
             continue
+        box = Box(y0, x0, y1, x1)
         crop = masks.masks[k][box.slices]
         points = clouds.points[clouds.branch == branch_id]
         if points.shape[0] == 0:
             continue
         measured.append(
             (
-                branch_id, crop, box, to_world(_even_subset(points, config.max_points)),
+                branch_id, crop, box, to_world(even_subset(points, config.max_points)),
                 to_world(np.asarray(record.axis_endpoints_mm)), _lab_mean(stereo.left, crop, box), int(crop.sum()),
             )
         )
@@ -103,11 +102,11 @@ def branch_tracks(
     cost = np.zeros((len(live), len(measured)))
     admissible = np.zeros(cost.shape, dtype=bool)
     for i, track in enumerate(live):
-        seen = to_camera(track.points)
         # each kept point stands for pixels_per_point mask pixels: discs of that area cover the footprint
         radius = int(np.clip(math.ceil(1.2 * math.sqrt(track.pixels_per_point / math.pi)), 1, 25))
+        seen = footprint(to_camera(track.points), calib.fx, calib.fy, calib.cx, calib.cy, radius, stereo.shape)
         for j, (_, crop, box, _, axis, lab, _) in enumerate(measured):
-            overlap = footprint_overlap(seen, crop, (box.y0, box.x0, box.y1, box.x1), calib.fx, calib.fy, calib.cx, calib.cy, radius)
+            overlap = 0.0 if seen is None else seen.iou(crop, (box.y0, box.x0, box.y1, box.x1))
             gap, angle = axis_gap(track.axis, axis)
             colour = float(np.linalg.norm(track.lab - lab)) if np.isfinite(lab).all() and np.isfinite(track.lab).all() else config.colour_scale
             cost[i, j] = (1.0 - overlap) + gap / config.gate_mm + angle / config.gate_deg + config.colour_weight * colour / config.colour_scale
@@ -124,7 +123,8 @@ def branch_tracks(
         else:
             track_id, first, hits, event = next_id, frame_index, 1, "new"
             next_id += 1
-        updated[track_id] = Track(track_id, first, frame_index, hits, points.astype(np.float32), axis, lab, pixels / max(points.shape[0], 1))
+        # float64: world coordinates of geo-referenced poses (millions of mm) keep their millimetres
+        updated[track_id] = Track(track_id, first, frame_index, hits, points.astype(np.float64), axis, lab, pixels / max(points.shape[0], 1))
         branch_track[branch_id] = (track_id, event)
     lost = []
     for track in live:

@@ -246,6 +246,10 @@ class TestDescribe:
         jsonschema.validate(yaml.safe_load(chain.read_text()), schema)
         with pytest.raises(jsonschema.ValidationError):
             jsonschema.validate({"nodes": {"a": {"stage": "toy_scale", "config": {"factr": 1}}}}, schema)
+        carried = {"nodes": {"t": {"stage": "toy_running_sum", "inputs": {"numbers": "t"}, "previous": {"previous": "t"}}}}
+        jsonschema.validate(carried, schema)
+        with pytest.raises(jsonschema.ValidationError):  # only an optional port can take the frame before's output
+            jsonschema.validate({"nodes": {"t": {"stage": "toy_running_sum", "previous": {"numbers": "t"}}}}, schema)
 
 
 class TestMetricsKey:

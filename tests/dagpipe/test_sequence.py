@@ -140,3 +140,43 @@ def test_skipping_a_node_leaves_out_what_takes_its_previous_output(tmp_path):
     assert "total" not in graph.without(["total"]).nodes
     assert graph.nodes["total"].previous["previous"].node == "total"
     assert graph.as_json()["nodes"][2]["previous"] == {"previous": "total.numbers"}
+
+
+def test_a_dask_cluster_carries_the_same_state(tmp_path):
+    _, inline = _totals(_graph(tmp_path), tmp_path / "a")
+    _, clustered = _totals(_graph(tmp_path), tmp_path / "b", executor="dask", workers=2)
+    assert clustered == inline
+
+
+def test_diff_compares_datasets_and_their_previous_wiring(tmp_path, capsys):
+    from dagpipe.cli import main
+
+    plain = tmp_path / "plain.yaml"
+    plain.write_text(SEQUENCE.replace("    previous: {previous: total}\n", ""))
+    carried = tmp_path / "sequence.yaml"
+    carried.write_text(SEQUENCE)
+    assert main(["diff", str(plain), str(carried), "--cache", str(tmp_path / "cache")]) == 0
+    out = capsys.readouterr().out
+    assert "total.previous <- total.numbers of the previous frame" in out
+
+
+def test_bad_input_late_in_a_frame_keeps_the_state_the_next_frame_takes(tmp_path, caplog):
+    # frame n16 is refused after its state was computed: its other entries are rolled back, the state stays for n24
+    text = SEQUENCE.replace(
+        "outputs: [total]", "  check: {stage: toy_check, inputs: {numbers: total}, config: {refuse: 2}}\noutputs: [total, check]"
+    )
+    graph = _graph(tmp_path, text)
+    frames = expand_frames(graph)
+    result = run_frames(frames, tmp_path / "cache", progress=False)
+    assert [f.ok for f in result.frames] == [True, False, True]
+    assert "refused" in result.frames[1].error
+    assert result.frames[2].result.output("total").values.tolist() == pytest.approx(_expected()[4:])
+    assert "corrupt" not in caplog.text
+
+
+def test_show_draws_the_edge_from_the_previous_frame_dashed(tmp_path):
+    from dagpipe.show import render_text
+
+    graph = expand_frames(_graph(tmp_path))[0].graph
+    assert "n_total -.->|previous (previous frame)| n_total" in render_text(graph, {}, "mermaid")
+    assert 'style=dashed' in render_text(graph, {}, "dot")

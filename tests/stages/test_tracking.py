@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import json
 import math
+from contextlib import contextmanager
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -19,7 +21,7 @@ from dagpipe.dataset import expand_frames
 from dagpipe.executors import run_frames
 from stages.samples._flight import ApproachPlan, flight_poses, frame_count
 from stages.samples._scene import forest_layout, render_forest_scene
-from stages.tracking._association import assign, footprint_overlap
+from stages.tracking._association import assign, footprint
 from stages.tracking._evaluation import flight_summary
 from stages.tracking._kalman import constant_velocity, update
 
@@ -35,6 +37,7 @@ def flight(tmp_path_factory):
     graph = load_graph(DEMO, SMALL)
     result = run_frames(expand_frames(graph), tmp / "cache", out_dir=tmp / "out", progress=False)
     assert all(f.ok for f in result.frames), [f.error for f in result.frames]
+    result.write(tmp / "out")  # dataset.json, as dagpipe run writes it
     return tmp, result
 
 
@@ -117,9 +120,12 @@ def test_the_footprint_of_a_branchs_own_points_overlaps_its_mask():
     rows, cols = np.nonzero(mask)
     z = np.full(rows.size, 1000.0)
     points = np.column_stack([(cols - 30) * z / 500, (rows - 20) * z / 500, z])[::7]
-    same = footprint_overlap(points, mask, (0, 0, 40, 60), 500, 500, 30, 20, radius_px=2)
-    shifted = footprint_overlap(points + [0, 40, 0], mask, (0, 0, 40, 60), 500, 500, 30, 20, radius_px=2)
-    assert same > 0.7 and shifted < 0.05  # the discs reach 2 px past the mask's edge
+    same = footprint(points, 500, 500, 30, 20, 2, (40, 60))
+    assert same.iou(mask[10:20, 5:55], (10, 5, 20, 55)) > 0.7  # the discs reach 2 px past the mask's edge
+    assert same.iou(mask, (0, 0, 40, 60)) == same.iou(mask[10:20, 5:55], (10, 5, 20, 55))  # the same mask on another box
+    shifted = footprint(points + [0, 40, 0], 500, 500, 30, 20, 2, (40, 60))  # 20 px down: below the mask
+    assert shifted.iou(mask, (0, 0, 40, 60)) == 0.0
+    assert footprint(points + [0, 0, -2000], 500, 500, 30, 20, 2, (40, 60)) is None  # behind the camera
 
 
 def test_assignment_takes_the_cheapest_admissible_pairs():
@@ -183,6 +189,24 @@ def _files_command(tmp_path: Path, camera: Path, *extra: str) -> list[str]:
     ]
 
 
+@contextmanager
+def _live(command: list[str]):
+    """A live run (``--follow``) in its own process; killed if the test leaves it running."""
+    process = subprocess.Popen(command, cwd=ROOT, stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    try:
+        yield process
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+
+
+def _stop(process) -> str:
+    """Ctrl-C, and what the run said after it."""
+    process.send_signal(signal.SIGINT)
+    return process.communicate(timeout=60)[1]
+
+
 def _read_until(process, prefix: str, lines: list[str]) -> str:
     while True:
         line = process.stderr.readline()
@@ -196,32 +220,21 @@ def test_follow_runs_frames_as_they_appear_stops_on_ctrl_c_and_resumes(tmp_path,
     _, result = flight
     camera = _camera_folder(tmp_path, result)
     command = _files_command(tmp_path, camera, "--follow", str(camera), "--poll", "0.2")
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     names = [f.name for f in result.frames]
-    live = subprocess.Popen(command, cwd=ROOT, stderr=subprocess.PIPE, text=True, env=env)
-    lines = []
-    try:
+    lines: list[str] = []
+    with _live(command) as live:
         for frame in result.frames[:2]:
             _write_frame(camera, frame.name, frame)
             _read_until(live, f"frame {frame.name}:", lines)
         assert "target track" in lines[-1] and "mm" in lines[-1]
-        live.send_signal(signal.SIGINT)
-        rest = live.communicate(timeout=60)[1]
-    finally:
-        if live.poll() is None:
-            live.kill()
+        rest = _stop(live)
     assert live.returncode == 0, rest
     assert "stopped: 2 frames done" in rest and "Traceback" not in rest
     _write_frame(camera, names[2], result.frames[2])
-    again = subprocess.Popen(command, cwd=ROOT, stderr=subprocess.PIPE, text=True, env=env)
     lines = []
-    try:
+    with _live(command) as again:
         _read_until(again, f"frame {names[2]}:", lines)
-        again.send_signal(signal.SIGINT)
-        again.communicate(timeout=60)
-    finally:
-        if again.poll() is None:
-            again.kill()
+        _stop(again)
     text = "".join(lines)
     assert "2 frames already done (cached)" in text and f"frame {names[0]}:" not in text
     dataset = json.loads((tmp_path / "live" / "dataset.json").read_text())
@@ -241,20 +254,14 @@ def test_follow_waits_for_a_bad_frame_to_be_rewritten(tmp_path, flight):
     first = result.frames[0]
     _write_frame(camera, first.name, first)
     (camera / f"{first.name}_pose.txt").write_text("0.0 1 2 3")
-    live = subprocess.Popen(_files_command(tmp_path, camera, "--follow", str(camera), "--poll", "0.2"), cwd=ROOT,
-                            stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
     lines: list[str] = []
-    try:
+    with _live(_files_command(tmp_path, camera, "--follow", str(camera), "--poll", "0.2")) as live:
         error = _read_until(live, "error:", lines)
         assert "a pose is 7 numbers" in error and f"{first.name}_pose.txt" in error
         time.sleep(1.0)  # looked at again and again: said once, not retried on the same files
         _write_pose(camera / f"{first.name}_pose.txt", first.result.output("stereo", "pose"))
         _read_until(live, f"frame {first.name}:", lines)
-        live.send_signal(signal.SIGINT)
-        live.communicate(timeout=60)
-    finally:
-        if live.poll() is None:
-            live.kill()
+        _stop(live)
     assert sum(line.startswith("error:") for line in lines) == 1
 
 
@@ -278,3 +285,60 @@ def test_a_flight_without_poses_is_tracked_in_the_cameras_frame(tmp_path):
     assert first <= set(second) and all(second[t] == "matched" for t in first)
     target = next(t for t in frames[2]["tracks"] if t["track"] == frames[2]["target_track"])
     assert target["closing_speed_mm_s"] > 0 and frames[2]["time_to_contact_s"] > 0
+
+
+def test_the_flight_summary_counts_switches_pairs_one_to_one_and_judges_the_target_choice():
+    def frame(*records, target_track=None, target_branch=None, target_branch_track=None):
+        branches = [{"id": i, "truth_id": truth, "track": track, "gt_pixels": pixels,
+                     "gt_distance_error_mm": raw, "gt_fused_distance_error_mm": fused}
+                    for i, (truth, track, pixels, raw, fused) in enumerate(records)]
+        return {"branches": branches, "target_track": target_track, "target_branch": target_branch, "target_branch_track": target_branch_track}
+
+    frames = [
+        frame((0, 1, 100, 10.0, 8.0), (1, 2, 100, 4.0, 2.0), target_track=1, target_branch=0, target_branch_track=1),
+        # true branch 0 split into two masks: the bigger one (track 1) speaks for it, no switch
+        frame((0, 1, 90, 12.0, 6.0), (0, 3, 10, 50.0, 50.0), (1, 2, 100, 4.0, 2.0), target_track=2, target_branch=0, target_branch_track=1),
+        # track 1 now follows true branch 1: a switch for branch 1, and track 1 cannot be both branches' own
+        frame((0, 1, 100, 9.0, 7.0), (1, 1, 100, 5.0, 3.0), target_track=1, target_branch=0, target_branch_track=1),
+    ]
+    summary = flight_summary(frames)
+    assert summary["id_switches"] == 1 and summary["target_id_switches"] == 0
+    assert summary["identity_consistency"] == pytest.approx(5 / 6)  # 0->1 (3 frames) and 1->2 (2 of 3)
+    assert summary["target_choice"] == pytest.approx(2 / 3)
+    assert summary["target_raw_distance_error_median_mm"] == pytest.approx(10.0)
+    assert summary["fused_distance_error_median_mm"] == pytest.approx(4.5)  # 8 2 6 2 7 3: the split-off mask is not counted
+
+
+def test_the_report_draws_each_tracks_series_over_the_flights_frames(flight, tmp_path):
+    from dagpipe.report import write_report
+
+    tmp, result = flight
+    out = tmp_path / "out"
+    shutil.copytree(tmp / "out", out)
+    shutil.copytree(out / result.frames[0].name, out / "t099")  # a frame of an earlier, longer flight
+    page = write_report(out).read_text()
+    assert "Per track over the frames" in page
+    assert (out / "report_series_distance_mm.png").is_file() and (out / "report_series_diameter_mm.png").is_file()
+    assert (out / "report_series_axis_distance_mm.png").is_file()
+    assert "t099" not in page
+
+
+def test_follow_waits_for_a_frame_still_being_written(tmp_path, flight):
+    import cv2
+
+    _, result = flight
+    camera = _camera_folder(tmp_path, result)
+    first = result.frames[0]
+    pair = first.result.output("stereo", "pair")
+    cv2.imwrite(str(camera / f"{first.name}_left.png"), cv2.cvtColor(pair.left, cv2.COLOR_RGB2BGR))  # the right one not yet
+    lines: list[str] = []
+    with _live(_files_command(tmp_path, camera, "--follow", str(camera), "--poll", "0.2")) as live:
+        time.sleep(1.5)
+        assert live.poll() is None  # a half-written pair is no error: the run waits
+        cv2.imwrite(str(camera / f"{first.name}_right.png"), cv2.cvtColor(pair.right, cv2.COLOR_RGB2BGR))
+        waiting = _read_until(live, f"frame {first.name} waits for", lines)  # its pose and masks are not there yet
+        assert f"{first.name}_pose.txt (node 'stereo', field 'pose')" in waiting
+        _write_frame(camera, first.name, first)
+        _read_until(live, f"frame {first.name}:", lines)
+        rest = _stop(live)
+    assert live.returncode == 0 and "error" not in "".join(lines) + rest

@@ -1,0 +1,194 @@
+"""Following a dataset's folder as it fills: each frame runs once it is complete, after the one before.
+
+``dagpipe run GRAPH --follow DIR`` (a camera, or a UAV's companion
+computer, writing frames into ``DIR``) is a loop of :meth:`Follower.look`.
+The graph's dataset node lists ``DIR``'s frames (its config's
+``dataset_follow``, see :mod:`dagpipe.dataset`); the frames run in the
+order of that list, one at a time, each continuing the state of the frame
+before (``previous:`` wiring). A frame runs when every file its configs
+name exists and was unchanged since the previous look, so a file still
+being written is not read (files older than ``settle_s`` need no second
+look, so a resumed run goes through its done frames at once). A frame that fails is reported once and tried
+again when its files change (or after ``retry_s``); the frames after it
+wait. Only the last frame's run is kept in memory: of the others, their
+JSON records (for ``dataset.json``).
+
+Stopping (Ctrl-C) between or inside frames loses nothing: what a frame
+computed is in the cache, and the same command resumes, the frames done
+coming from the cache.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable
+
+from .dataset import Frame, expand_frames, follow_dataset
+from .errors import DagpipeError, InputError
+from .graph import Graph
+from .primitives import file_fields
+from .runner import RunResult
+
+__all__ = ["Follower", "Event"]
+
+
+@dataclass(frozen=True)
+class Event:
+    """What a look at the folder did: ``kind`` is ``done`` (a frame ran; ``lines`` are its outputs'
+    headlines), ``cached`` (frames a resumed run found done), ``waiting`` (a file is missing) or ``failed``."""
+
+    kind: str
+    frame: str
+    text: str = ""
+    lines: tuple[str, ...] = ()
+
+
+def files_state(frame: Frame) -> tuple[tuple[str, str, str, tuple[int, int] | None], ...]:
+    """Every file the frame's configs name, with its size and modification time (None: not there)."""
+    state: list[tuple[str, str, str, tuple[int, int] | None]] = []
+    for node in frame.graph.nodes.values():
+        for name in file_fields(type(node.config)):
+            path = getattr(node.config, name)
+            if not path:
+                continue
+            try:
+                info = os.stat(path)
+            except OSError:
+                state.append((node.id, name, str(path), None))
+            else:
+                state.append((node.id, name, str(path), (info.st_size, info.st_mtime_ns)))
+    return tuple(state)
+
+
+def headlines(result: RunResult) -> list[str]:
+    """One line per exported output whose type has ``headline()`` (what a live run prints per frame)."""
+    lines = []
+    for node_id in result.graph.outputs:
+        node = result.graph.nodes[node_id]
+        for port, spec in node.stage.outputs.items():
+            if callable(getattr(spec.type, "headline", None)) and node_id in result.reports:
+                value = result.output(node_id, port)
+                if value is not None:
+                    lines.append(value.headline())
+    return lines
+
+
+@dataclass
+class Follower:
+    """The frames of ``directory`` run as they arrive (see the module's notes)."""
+
+    graph: Graph
+    directory: str
+    cache: Any
+    out_dir: Path
+    targets: list[str] | None = None
+    retry_s: float = 60.0
+    settle_s: float = 1.0
+    records: list[dict[str, Any]] = field(default_factory=list)  # the done frames', as dataset.json holds them
+    warnings: int = 0
+    failing: str | None = None  # the frame that failed and waits for its files to change
+    _last: RunResult | None = None
+    _done: set[str] = field(default_factory=set)
+    _seen: dict[str, tuple] = field(default_factory=dict)  # frame -> its files' state at the last look
+    _failed: dict[str, tuple[tuple, float]] = field(default_factory=dict)
+    _said: set[tuple[str, str]] = field(default_factory=set)
+    _cached: list[str] = field(default_factory=list)  # frames found done since the last event
+    _start: float = field(default_factory=time.perf_counter)
+
+    def __post_init__(self) -> None:
+        if not os.path.isdir(self.directory):
+            raise InputError("--follow needs the folder the frames are written to", field="follow", file=self.directory)
+        self.graph = follow_dataset(self.graph, self.directory)
+
+    def look(self) -> list[Event]:
+        """List the folder once and run the frames that are ready, in order."""
+        frames = expand_frames(self.graph, allow_empty=True) or []
+        listed = [f.name for f in frames]
+        done_at = [i for i, name in enumerate(listed) if name in self._done]
+        after = max(done_at, default=-1)
+        early = next((name for name in listed[: max(after, 0)] if name not in self._done), None)
+        if early is not None:
+            raise InputError(
+                f"frame '{early}' appeared before frames already processed (its name sorts earlier): a flight's frames "
+                "must arrive in the order of their names", field="follow", file=self.directory,
+            )
+        events: list[Event] = []
+        waiting = False
+        for frame in frames[after + 1:]:
+            event = self._try(frame)
+            if event is None:
+                waiting = True
+                break
+            if event.kind == "cached":
+                self._cached.append(frame.name)
+                continue
+            events += self._cached_event()
+            events.append(event)
+            if event.kind != "done":
+                waiting = True
+                break
+        if not waiting:  # every listed frame is done: say what came from the cache
+            events += self._cached_event()
+        return events
+
+    def _cached_event(self) -> list[Event]:
+        if not self._cached:
+            return []
+        count, last = len(self._cached), self._cached[-1]
+        self._cached.clear()
+        return [Event("cached", last, f"{count} frame{'s' * (count != 1)}")]
+
+    def _try(self, frame: Frame) -> Event | None:
+        """Run ``frame`` if it is ready; None when it is not (yet), or an event."""
+        state = files_state(frame)
+        missing = [(node, name, path) for node, name, path, info in state if info is None]
+        if missing:
+            node, name, path = missing[0]
+            if (frame.name, path) in self._said:
+                return None
+            self._said.add((frame.name, path))
+            return Event("waiting", frame.name, f"waits for {path} (node '{node}', field '{name}')")
+        settled = time.time_ns() - int(self.settle_s * 1e9)
+        if self._seen.get(frame.name) != state and any(info[1] > settled for *_, info in state if info is not None):
+            # written moments ago and not seen standing still yet: perhaps still being written
+            self._seen[frame.name] = state
+            return None
+        failed = self._failed.get(frame.name)
+        if failed is not None and failed[0] == state and time.monotonic() - failed[1] < self.retry_s:
+            return None
+        from .executors import run_frames
+
+        try:
+            result = run_frames([frame], self.cache, targets=self.targets, out_dir=self.out_dir, progress=False, after=self._last)
+            outcome = result.frames[0]
+            error = outcome.error
+        except DagpipeError as exc:  # a file that went away between the look and the run, an unreadable input
+            outcome, error = None, f"frame '{frame.name}': {exc}"
+        if outcome is None or not outcome.ok or outcome.result is None:
+            self._failed[frame.name] = (state, time.monotonic())
+            self.failing = frame.name
+            return Event("failed", frame.name, error or "failed")
+        self._failed.pop(frame.name, None)
+        self._seen.pop(frame.name, None)
+        self.failing = None
+        run = outcome.result
+        self.records.append(outcome.as_json())
+        self.warnings += sum(len(w) for w in run.warnings.values())
+        self._done.add(frame.name)
+        self._last = run  # the only run kept: the next frame continues its state
+        self._write()
+        if all(s == "cached" for s in run.status.values()):
+            return Event("cached", frame.name)
+        return Event("done", frame.name, lines=tuple(headlines(run)))
+
+    def _write(self) -> None:
+        from .executors import FramesResult
+
+        FramesResult(self.graph.name, [], "local", time.perf_counter() - self._start, self.out_dir, records=self.records).write(self.out_dir)
+
+    @property
+    def frames_done(self) -> Iterable[str]:
+        return [r["name"] for r in self.records]
