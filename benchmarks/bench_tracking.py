@@ -77,7 +77,8 @@ def main() -> None:
     print()
     print(f"- identity switches: {summary['id_switches']} over {summary['true_branches_tracked']} true branches; "
           f"on the target: {summary['target_id_switches']} in {summary['target_frames_tracked']} frames")
-    print(f"- identity consistency: {summary['identity_consistency']:.3f}")
+    print(f"- identity consistency (tracks and true branches paired one to one): {summary['identity_consistency']:.3f}; "
+          f"the target track is the true target's in {100 * summary['target_choice']:.0f} % of the frames")
     print(f"- tracking + fusion per frame: median {statistics.median(latency):.1f} ms, "
           f"{100 * statistics.median(shares):.1f} % of the frame's stages after the source (max {100 * max(shares):.1f} %)")
     print(f"- re-run after --set track_fusion.motion_sigma_mm=12: {rerun_wall:.1f} s, stages that ran: {', '.join(ran)}")

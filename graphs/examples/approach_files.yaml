@@ -4,9 +4,11 @@ description: >
   The approach demo's tracking and fusion on your own flight: a folder of
   rectified pairs <frame>_left.png / <frame>_right.png with, per frame, its
   branch masks (<frame>_masks.json) and, when the UAV knows it, its camera
-  pose (<frame>_pose.txt: '[time] tx ty tz qx qy qz qw', TUM's order, metres).
-  Without pose files, leave 'pose' out: tracking then assumes small motion
-  between frames and fusion a constant approach speed. Live, as a companion
+  pose (<frame>_pose.txt: '[time] tx ty tz qx qy qz qw', TUM's order, metres;
+  or one TUM trajectory for all frames: trajectory: flight/groundtruth.txt,
+  the frames named by their time stamps). Without poses, set pose: null:
+  tracking then assumes small motion between frames and fusion a constant
+  approach speed. Live, as a companion
   computer writes the frames:
   dagpipe run graphs/examples/approach_files.yaml --follow flight/
     --set stereo.calibration=flight/calib.yaml

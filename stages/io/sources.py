@@ -334,6 +334,15 @@ class StereoFilesConfig(Config):
         description="the frame's camera pose: a text file of 'tx ty tz qx qy qz qw' (TUM order: metres, the world-from-camera "
         "rotation as a quaternion), optionally a time stamp (s) first; in a dataset a path with {frame}",
     )
+    trajectory: InputFile = Field(
+        None,
+        description="dataset: the flight's poses in one TUM trajectory file ('time tx ty tz qx qy qz qw' per line), each "
+        "frame's found by its name as its time stamp; it may grow as frames arrive",
+    )
+    trajectory_tolerance_s: float = Field(0.02, gt=0, description="a frame's pose is the trajectory's nearest within this")
+    pose_values: list[float] | None = Field(
+        None, description="the frame's pose as numbers '[time] tx ty tz qx qy qz qw' (a dataset sets it from 'trajectory')"
+    )
 
     def dataset_follow(self, directory: str) -> dict[str, object]:
         """Read the frames of ``directory`` as a camera writes them (see ``arriving``)."""
@@ -349,9 +358,13 @@ class StereoFilesConfig(Config):
         the defaults; their frames bring their own calibration and truth,
         which the config then must not set as well.
         """
+        if self.pose is not None and (self.trajectory is not None or self.pose_values is not None):
+            raise InputError("give a frame's pose once: a 'pose' file, a 'trajectory' or 'pose_values'", field="pose")
         if self.dataset is None:
             if self.frames is not None:
                 raise InputError("'frames' caps a 'dataset'; give the dataset", field="frames")
+            if self.trajectory is not None:
+                raise InputError("a 'trajectory' holds a dataset's poses; give the dataset (one pair: 'pose' or 'pose_values')", field="trajectory")
             return None
         from stages.io._datasets import dataset_frames
 
@@ -360,11 +373,22 @@ class StereoFilesConfig(Config):
         patterns = {"left_pattern", "right_pattern"} & self.model_fields_set
         frames = dataset_frames(
             self.dataset, self.left_pattern, self.right_pattern, self.frame_glob, layouts=not patterns, arriving=self.arriving
-        )
+        )[: self.frames]
+        poses: list[list[float] | None] = [None] * len(frames)
+        if self.trajectory is not None:
+            from stages.io._poses import read_trajectory, trajectory_poses
+
+            # each frame's own pose goes into its config: its key is its pose, not the whole (growing) file
+            found = trajectory_poses(
+                read_trajectory(self.trajectory, arriving=self.arriving), [f.name for f in frames], self.trajectory_tolerance_s,
+                path=self.trajectory, arriving=self.arriving,
+            )
+            frames, poses = frames[: len(found)], list(found)
         result = []
-        for frame in frames[: self.frames]:
+        for frame, pose in zip(frames, poses):
             updates: dict[str, object] = {
                 "dataset": None, "frames": None, "arriving": False, "left": str(frame.left), "right": str(frame.right),
+                "trajectory": None, "pose_values": pose,
             }
             for name in ("calibration", "truth_disparity", "truth_nonocc"):
                 found = getattr(frame, name)
@@ -462,36 +486,6 @@ def _check_order(pair: StereoPair, config: StereoFilesConfig) -> None:
         )
 
 
-def read_pose(path: str, frame: str) -> CameraPose:
-    """A camera pose file: ``[time] tx ty tz qx qy qz qw`` (TUM's order and units: metres, Hamilton quaternion).
-
-    The quaternion is the world-from-camera rotation; it is normalised, and
-    one far from unit length (beyond 10 %) is refused as a file in another
-    layout. Translations become millimetres.
-    """
-    try:
-        values = [float(v) for v in Path(path).read_text().replace(",", " ").split()]
-    except (OSError, ValueError) as exc:
-        raise InputError(f"cannot read a pose ('[time] tx ty tz qx qy qz qw' numbers): {exc}", field="pose", file=path) from None
-    if len(values) not in (7, 8) or not all(math.isfinite(v) for v in values):
-        raise InputError(f"a pose is 7 numbers 'tx ty tz qx qy qz qw' (or 8, a time stamp first), got {len(values)}", field="pose", file=path)
-    time_s = values[0] if len(values) == 8 else None
-    tx, ty, tz, qx, qy, qz, qw = values[-7:]
-    norm = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
-    if not 0.9 <= norm <= 1.1:
-        raise InputError(
-            f"the quaternion (qx qy qz qw = {qx:g} {qy:g} {qz:g} {qw:g}) has length {norm:.3g}, not 1: is the file in "
-            "TUM's order 'tx ty tz qx qy qz qw' (metres)?", field="pose", file=path,
-        )
-    x, y, z, w = qx / norm, qy / norm, qz / norm, qw / norm
-    rotation = np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
-    return CameraPose(time_s, rotation, np.array([tx, ty, tz]) * 1000.0, frame=frame)
-
-
 @stage("stereo_files", outputs={"pair": StereoPair, "truth": GroundTruth | None, "pose": CameraPose | None})
 def stereo_files(config: StereoFilesConfig) -> dict[str, object]:
     """A rectified pair from image files, with its calibration and, when given, its ground truth.
@@ -505,8 +499,9 @@ def stereo_files(config: StereoFilesConfig) -> dict[str, object]:
     :math:`d_{max} = f_x B / Z_{min} - d_\\mathrm{offs}`. The pair is
     refused when it looks swapped (``check_order``). ``truth`` is None
     unless truth files are given (``truth_disparity``, ``truth_nonocc``,
-    ``truth_masks``). ``pose`` is the camera's pose when a ``pose`` file is
-    given (:func:`read_pose`), else None.
+    ``truth_masks``). ``pose`` is the camera's pose when a ``pose`` file,
+    ``pose_values`` or (in a dataset) a ``trajectory`` give it
+    (:mod:`stages.io._poses`), else None.
     """
     if not config.left or not config.right:
         missing = "left" if not config.left else "right"
@@ -525,5 +520,8 @@ def stereo_files(config: StereoFilesConfig) -> dict[str, object]:
     pair, truth = _scaled(pair, truth, config.scale)
     if config.check_order:
         _check_order(pair, config)
-    pose = None if config.pose is None else read_pose(config.pose, Path(config.left).name)
+    from stages.io._poses import pose_of, read_pose
+
+    name = Path(config.left).name
+    pose = read_pose(config.pose, name) if config.pose else pose_of(config.pose_values, name, field="pose_values") if config.pose_values else None
     return {"pair": pair, "truth": truth, "pose": pose}

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Literal
 
 import numpy as np
 from pydantic import Field
@@ -61,7 +61,11 @@ def score_filter(config: ScoreFilterConfig, masks: MaskSet) -> MaskSet:
 
 
 class SceneMasksConfig(Config):
-    pass
+    ids: Literal["per_frame", "video"] = Field(
+        "per_frame",
+        description="per_frame: ids 1..M in the segmenter's order, new in every frame; video: the imitated object's "
+        "index in the truth + 1 (spurious masks after the last), kept across frames as a video segmenter keeps them",
+    )
 
 
 @stage("scene_masks", outputs={"masks": MaskSet})
@@ -70,6 +74,24 @@ def scene_masks(config: SceneMasksConfig, truth: SceneTruth) -> MaskSet:
 
     The synthetic scene and the Motorcycle sample know their objects and
     derive masks with a segmenter's typical defects from them; other
-    sources have none (use ``masks_from_file`` or ``sam3``).
+    sources have none (use ``masks_from_file`` or ``sam3``). With ``ids:
+    video`` each mask carries the id of the object it imitates (its index
+    in the truth + 1), the same in every frame of a sequence, as a video segmenter (SAM3's
+    video model) gives its object ids; spurious masks (no object) and a
+    second mask of one object take ids after the objects'.
     """
-    return truth.proposals
+    proposals = truth.proposals
+    if config.ids == "per_frame":
+        return proposals
+    instance = truth.proposal_instance
+    spare = iter(range(len(truth.branches) + 1, len(truth.branches) + 1 + len(instance)))
+    seen: set[int] = set()
+    ids = []
+    for k in np.argsort(-proposals.scores, kind="stable"):  # an object's best-scored mask keeps its id
+        own = int(instance[k])
+        ids.append((k, own + 1 if own >= 0 and own not in seen else next(spare)))
+        seen.add(own)
+    stable = np.zeros(len(proposals), np.int32)
+    for k, value in ids:
+        stable[k] = value
+    return MaskSet(proposals.masks, proposals.scores, stable, proposals.prompt)

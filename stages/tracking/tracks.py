@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import math
+from typing import Literal
 
 import numpy as np
 from pydantic import Field
 
 from dagpipe import Config, stage
+from dagpipe.errors import InputError
 from stages._config import Fraction
 from stages.tracking._association import assign, axis_gap, even_subset, footprint
 from stages.types import Box, BranchGeometry, BranchTracks, CameraPose, MaskSet, PointClouds, StereoPair, Track
@@ -21,6 +23,11 @@ class BranchTracksConfig(Config):
     colour_scale: float = Field(20.0, gt=0, description="LAB distance (Delta E) that costs colour_weight")
     max_missed: int = Field(10, ge=0, description="frames a track may go unseen before it is dropped")
     max_points: int = Field(1500, ge=50, description="3-D points a track keeps of its branch for warping (an even subset)")
+    segmenter_ids: Literal["per_frame", "stable"] = Field(
+        "per_frame",
+        description="per_frame: the segmenter's ids mean nothing across frames, tracks are found by association; stable: they "
+        "are already tracks (a video segmenter's object ids), taken as given",
+    )
 
 
 def _lab_mean(left: np.ndarray, mask: np.ndarray, box: Box) -> np.ndarray:
@@ -32,6 +39,24 @@ def _lab_mean(left: np.ndarray, mask: np.ndarray, box: Box) -> np.ndarray:
         return np.full(3, np.nan)
     lab = cv2.cvtColor(pixels.reshape(-1, 1, 3).astype(np.float32) / 255.0, cv2.COLOR_RGB2LAB)
     return lab.reshape(-1, 3).mean(axis=0).astype(np.float64)
+
+
+def _associate(config: BranchTracksConfig, live: list[Track], measured: list, stereo: StereoPair, to_camera) -> dict[int, int]:
+    """Which live track (its index) each measured branch (its index) continues: least total cost over admissible pairs."""
+    calib = stereo.calibration
+    cost = np.zeros((len(live), len(measured)))
+    admissible = np.zeros(cost.shape, dtype=bool)
+    for i, track in enumerate(live):
+        # each kept point stands for pixels_per_point mask pixels: discs of that area cover the footprint
+        radius = int(np.clip(math.ceil(1.2 * math.sqrt(track.pixels_per_point / math.pi)), 1, 25))
+        seen = footprint(to_camera(track.points), calib.fx, calib.fy, calib.cx, calib.cy, radius, stereo.shape)
+        for j, (_, crop, box, _, axis, lab, _) in enumerate(measured):
+            overlap = 0.0 if seen is None else seen.iou(crop, (box.y0, box.x0, box.y1, box.x1))
+            gap, angle = axis_gap(track.axis, axis)
+            colour = float(np.linalg.norm(track.lab - lab)) if np.isfinite(lab).all() and np.isfinite(track.lab).all() else config.colour_scale
+            cost[i, j] = (1.0 - overlap) + gap / config.gate_mm + angle / config.gate_deg + config.colour_weight * colour / config.colour_scale
+            admissible[i, j] = overlap >= config.min_overlap or (gap <= config.gate_mm and angle <= config.gate_deg)
+    return {j: i for i, j in assign(cost, admissible)}
 
 
 @stage("branch_tracks", outputs={"tracks": BranchTracks})
@@ -57,16 +82,14 @@ def branch_tracks(
     in a world frame), tracks live in world coordinates and the previous
     points are warped by the relative pose; without, in the camera's
     coordinates, assuming little motion between frames. Branches too
-    small to measure get no track (-1). The segmenter's own ids are kept
-    beside the tracks (a video segmenter's object ids would already be
-    stable: the tracks then follow them one to one).
+    small to measure get no track (-1). With ``segmenter_ids: stable``
+    (a video segmenter, such as SAM3's video model, whose object ids are
+    the same in every frame) the ids are taken as given: a branch is the
+    track of its id, and nothing is associated.
     """
-    calib = stereo.calibration
     frame_index = 0 if previous is None else previous.frame_index + 1
     posed = pose is not None
     if previous is not None and previous.posed != posed:
-        from dagpipe.errors import InputError
-
         raise InputError(
             "the frames of one flight must all have a camera pose or none: the previous frame "
             f"{'had' if previous.posed else 'had no'} pose and this one {'has' if posed else 'has none'}",
@@ -99,19 +122,11 @@ def branch_tracks(
             )
         )
     live = list(previous.tracks) if previous is not None else []
-    cost = np.zeros((len(live), len(measured)))
-    admissible = np.zeros(cost.shape, dtype=bool)
-    for i, track in enumerate(live):
-        # each kept point stands for pixels_per_point mask pixels: discs of that area cover the footprint
-        radius = int(np.clip(math.ceil(1.2 * math.sqrt(track.pixels_per_point / math.pi)), 1, 25))
-        seen = footprint(to_camera(track.points), calib.fx, calib.fy, calib.cx, calib.cy, radius, stereo.shape)
-        for j, (_, crop, box, _, axis, lab, _) in enumerate(measured):
-            overlap = 0.0 if seen is None else seen.iou(crop, (box.y0, box.x0, box.y1, box.x1))
-            gap, angle = axis_gap(track.axis, axis)
-            colour = float(np.linalg.norm(track.lab - lab)) if np.isfinite(lab).all() and np.isfinite(track.lab).all() else config.colour_scale
-            cost[i, j] = (1.0 - overlap) + gap / config.gate_mm + angle / config.gate_deg + config.colour_weight * colour / config.colour_scale
-            admissible[i, j] = overlap >= config.min_overlap or (gap <= config.gate_mm and angle <= config.gate_deg)
-    pairs = dict((j, i) for i, j in assign(cost, admissible))
+    if config.segmenter_ids == "stable":  # the segmenter tracked them: a branch is the track of its id
+        index = {track.id: i for i, track in enumerate(live)}
+        pairs = {j: index[m[0]] for j, m in enumerate(measured) if m[0] in index}
+    else:
+        pairs = _associate(config, live, measured, stereo, to_camera)
     next_id = previous.next_id if previous is not None else 1
     updated: dict[int, Track] = {}
     branch_track: dict[int, tuple[int, str]] = {}
@@ -121,8 +136,9 @@ def branch_tracks(
             track_id, first, hits = old.id, old.first_frame, old.hits + 1
             event = "matched" if old.last_frame == frame_index - 1 else "refound"
         else:
-            track_id, first, hits, event = next_id, frame_index, 1, "new"
-            next_id += 1
+            track_id = branch_id if config.segmenter_ids == "stable" else next_id
+            first, hits, event = frame_index, 1, "new"
+            next_id = max(next_id, track_id) + 1
         # float64: world coordinates of geo-referenced poses (millions of mm) keep their millimetres
         updated[track_id] = Track(track_id, first, frame_index, hits, points.astype(np.float64), axis, lab, pixels / max(points.shape[0], 1))
         branch_track[branch_id] = (track_id, event)

@@ -342,3 +342,47 @@ def test_follow_waits_for_a_frame_still_being_written(tmp_path, flight):
         _read_until(live, f"frame {first.name}:", lines)
         rest = _stop(live)
     assert live.returncode == 0 and "error" not in "".join(lines) + rest
+
+
+def test_a_video_segmenters_stable_ids_are_taken_as_the_tracks(tmp_path):
+    graph = load_graph(DEMO, {**SMALL, "segment.ids": "video", "branch_tracks.segmenter_ids": "stable"})
+    result = run_frames(expand_frames(graph), tmp_path / "cache", out_dir=tmp_path / "out", progress=False)
+    assert all(f.ok for f in result.frames)
+    frames = []
+    for frame in result.frames:
+        tracks = frame.result.output("branch_tracks")
+        kept = tracks.track_ids >= 0
+        assert np.array_equal(tracks.track_ids[kept], tracks.branch_ids[kept])  # a branch is the track of its id
+        frames.append(json.loads((tmp_path / "out" / frame.name / "metrics.json").read_text()))
+    summary = flight_summary(frames)
+    assert summary["id_switches"] == 0 and summary["identity_consistency"] == 1.0
+
+
+def test_a_trajectory_file_gives_each_frame_its_pose_by_its_time_stamp(tmp_path, flight):
+    import cv2
+
+    tmp, result = flight
+    camera = _camera_folder(tmp_path, result)
+    lines = []
+    for frame in result.frames:
+        pose = frame.result.output("stereo", "pose")
+        name = f"{pose.time_s:.6f}"
+        _write_frame(camera, name, frame, pose=False)
+        _write_pose(tmp_path / "one.txt", pose)
+        lines.append((tmp_path / "one.txt").read_text())
+    (camera / "trajectory.txt").write_text("# time tx ty tz qx qy qz qw\n" + "\n".join(lines) + "\n")
+    command = _files_command(tmp_path, camera, "--set", "stereo.pose=null", "--set", f"stereo.dataset={camera}",
+                             "--set", f"stereo.trajectory={camera / 'trajectory.txt'}", "-q")
+    done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    for frame in result.frames:
+        name = f"{frame.result.output('stereo', 'pose').time_s:.6f}"
+        fused = json.loads((tmp_path / "live" / name / "track_fusion.json").read_text())
+        batch = json.loads((tmp / "out" / frame.name / "track_fusion.json").read_text())
+        assert [t["fused_distance_mm"] for t in fused["tracks"]] == pytest.approx([t["fused_distance_mm"] for t in batch["tracks"]], rel=1e-9)
+    # a frame the trajectory has no pose for is refused, naming it
+    cv2.imwrite(str(camera / "5.000000_left.png"), np.zeros((8, 8, 3), np.uint8))
+    cv2.imwrite(str(camera / "5.000000_right.png"), np.zeros((8, 8, 3), np.uint8))
+    refused = subprocess.run(command, cwd=ROOT, capture_output=True, text=True)
+    assert refused.returncode == 2 and "frame '5.000000' has no pose within 0.02 s" in refused.stderr
+    assert "trajectory.txt" in refused.stderr and "Traceback" not in refused.stderr
