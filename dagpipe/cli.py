@@ -112,9 +112,16 @@ def _follow(args: argparse.Namespace, graph, out_dir: Path) -> int:
 
     if args.executor != "local":
         raise InputError("--follow runs each frame here as it arrives (--executor local)", field="executor", file="--follow")
+    import signal
+
     follower = Follower(graph, str(args.follow), args.cache, out_dir, targets=args.target)
     if not args.quiet:
         _err(f"{graph.name}: following {args.follow} every {args.poll:g} s (Ctrl-C stops; the same command resumes)")
+
+    def stop(signum, frame):  # a service manager's SIGTERM stops the run as Ctrl-C does
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, stop)
     try:
         while True:
             for event in follower.look():
@@ -126,10 +133,13 @@ def _follow(args: argparse.Namespace, graph, out_dir: Path) -> int:
                     _err(f"frame {event.frame}: " + ("; ".join(event.lines) or "done"))
                 elif event.kind == "cached":
                     _err(f"{event.text} already done (cached), up to frame {event.frame}")
+                elif event.kind == "idle":
+                    _err(f"still following {args.follow}: {event.text}")
                 else:
                     _err(f"frame {event.frame} {event.text}")
             time.sleep(args.poll)
     except KeyboardInterrupt:
+        follower.flush()
         done = len(follower.records)
         if not args.quiet:
             _err(f"stopped: {done} frame{'s' * (done != 1)} done, outputs in {out_dir}; the same command goes on from here")

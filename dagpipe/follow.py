@@ -6,12 +6,16 @@ The graph's dataset node lists ``DIR``'s frames (its config's
 ``dataset_follow``, see :mod:`dagpipe.dataset`); the frames run in the
 order of that list, one at a time, each continuing the state of the frame
 before (``previous:`` wiring). A frame runs when every file its configs
-name exists and was unchanged since the previous look, so a file still
-being written is not read (files older than ``settle_s`` need no second
-look, so a resumed run goes through its done frames at once). A frame that fails is reported once and tried
+name exists and has not changed for ``settle_s``, so a file still being
+written is not read (a frame's clock starts at the first look that
+sees its files as they are; ``settle_s`` later it runs, so a resumed run
+goes through its backlog after one wait). A frame that fails is reported once and tried
 again when its files change (or after ``retry_s``); the frames after it
-wait. Only the last frame's run is kept in memory: of the others, their
-JSON records (for ``dataset.json``).
+wait; when nothing is done for ``quiet_s`` the run says where it stands.
+Only the last frame's run is kept in memory: of the others, their JSON
+records (for ``dataset.json``, written at most every ``write_s`` while
+frames keep coming, and when the run stops). Mistakes of the whole run (an
+out directory inside the cache, an unknown target) end it before any frame.
 
 Stopping (Ctrl-C) between or inside frames loses nothing: what a frame
 computed is in the cache, and the same command resumes, the frames done
@@ -27,7 +31,7 @@ from pathlib import Path
 from typing import Any, Iterable
 
 from .dataset import Frame, expand_frames, follow_dataset
-from .errors import DagpipeError, InputError
+from .errors import InputError
 from .graph import Graph
 from .primitives import file_fields
 from .runner import RunResult
@@ -38,7 +42,8 @@ __all__ = ["Follower", "Event"]
 @dataclass(frozen=True)
 class Event:
     """What a look at the folder did: ``kind`` is ``done`` (a frame ran; ``lines`` are its outputs'
-    headlines), ``cached`` (frames a resumed run found done), ``waiting`` (a file is missing) or ``failed``."""
+    headlines), ``cached`` (frames a resumed run found done), ``waiting`` (a file is missing), ``failed``
+    or ``idle`` (nothing done for a while)."""
 
     kind: str
     frame: str
@@ -87,24 +92,37 @@ class Follower:
     targets: list[str] | None = None
     retry_s: float = 60.0
     settle_s: float = 1.0
+    write_s: float = 10.0
+    quiet_s: float = 60.0
     records: list[dict[str, Any]] = field(default_factory=list)  # the done frames', as dataset.json holds them
     warnings: int = 0
     failing: str | None = None  # the frame that failed and waits for its files to change
     _last: RunResult | None = None
     _done: set[str] = field(default_factory=set)
-    _seen: dict[str, tuple] = field(default_factory=dict)  # frame -> its files' state at the last look
+    _seen: dict[str, tuple[tuple, float]] = field(default_factory=dict)  # frame -> its files' state, and since when
     _failed: dict[str, tuple[tuple, float]] = field(default_factory=dict)
     _said: set[tuple[str, str]] = field(default_factory=set)
     _cached: list[str] = field(default_factory=list)  # frames found done since the last event
     _start: float = field(default_factory=time.perf_counter)
+    _written: float = 0.0  # when dataset.json was last written
+    _progress: float = field(default_factory=time.monotonic)  # when a frame was last done (or the run started)
+    _unwritten: bool = False
 
     def __post_init__(self) -> None:
+        from .cache import open_cache
+        from .runner import check_out_dir
+
         if not os.path.isdir(self.directory):
             raise InputError("--follow needs the folder the frames are written to", field="follow", file=self.directory)
+        self.cache = open_cache(self.cache)
+        check_out_dir(self.out_dir, self.cache)  # mistakes of the whole run end it, before any frame
+        if self.targets:
+            self.graph.order(self.targets)  # GraphError for an unknown target
         self.graph = follow_dataset(self.graph, self.directory)
 
     def look(self) -> list[Event]:
         """List the folder once and run the frames that are ready, in order."""
+        now = time.monotonic()
         frames = expand_frames(self.graph, allow_empty=True) or []
         listed = [f.name for f in frames]
         done_at = [i for i, name in enumerate(listed) if name in self._done]
@@ -115,10 +133,17 @@ class Follower:
                 f"frame '{early}' appeared before frames already processed (its name sorts earlier): a flight's frames "
                 "must arrive in the order of their names", field="follow", file=self.directory,
             )
+        pending = frames[after + 1:]
+        states = {}
+        for frame in pending:  # every waiting frame's clock starts at the first look that sees its files as they are
+            state = files_state(frame)
+            states[frame.name] = state
+            if self._seen.get(frame.name, ((), 0.0))[0] != state:
+                self._seen[frame.name] = (state, now)
         events: list[Event] = []
         waiting = False
-        for frame in frames[after + 1:]:
-            event = self._try(frame)
+        for frame in pending:
+            event = self._try(frame, states[frame.name], now)
             if event is None:
                 waiting = True
                 break
@@ -132,6 +157,13 @@ class Follower:
                 break
         if not waiting:  # every listed frame is done: say what came from the cache
             events += self._cached_event()
+        if self._unwritten and (not waiting or now - self._written >= self.write_s):
+            self.flush()
+        if now - self._progress >= self.quiet_s:  # no silent stall: say where the run stands
+            self._progress = now
+            last = self.records[-1]["name"] if self.records else None
+            events.append(Event("idle", last or "", f"{len(pending)} frame{'s' * (len(pending) != 1)} listed after "
+                                + (f"frame {last}" if last else "the start") + f", none done for {self.quiet_s:g} s"))
         return events
 
     def _cached_event(self) -> list[Event]:
@@ -141,9 +173,8 @@ class Follower:
         self._cached.clear()
         return [Event("cached", last, f"{count} frame{'s' * (count != 1)}")]
 
-    def _try(self, frame: Frame) -> Event | None:
+    def _try(self, frame: Frame, state: tuple, now: float) -> Event | None:
         """Run ``frame`` if it is ready; None when it is not (yet), or an event."""
-        state = files_state(frame)
         missing = [(node, name, path) for node, name, path, info in state if info is None]
         if missing:
             node, name, path = missing[0]
@@ -151,13 +182,10 @@ class Follower:
                 return None
             self._said.add((frame.name, path))
             return Event("waiting", frame.name, f"waits for {path} (node '{node}', field '{name}')")
-        settled = time.time_ns() - int(self.settle_s * 1e9)
-        if self._seen.get(frame.name) != state and any(info[1] > settled for *_, info in state if info is not None):
-            # written moments ago and not seen standing still yet: perhaps still being written
-            self._seen[frame.name] = state
+        if now - self._seen[frame.name][1] < self.settle_s:  # its files changed less than settle_s ago: perhaps still being written
             return None
         failed = self._failed.get(frame.name)
-        if failed is not None and failed[0] == state and time.monotonic() - failed[1] < self.retry_s:
+        if failed is not None and failed[0] == state and now - failed[1] < self.retry_s:
             return None
         from .executors import run_frames
 
@@ -165,10 +193,10 @@ class Follower:
             result = run_frames([frame], self.cache, targets=self.targets, out_dir=self.out_dir, progress=False, after=self._last)
             outcome = result.frames[0]
             error = outcome.error
-        except DagpipeError as exc:  # a file that went away between the look and the run, an unreadable input
+        except InputError as exc:  # a file that went away between the look and the run, an unreadable input
             outcome, error = None, f"frame '{frame.name}': {exc}"
         if outcome is None or not outcome.ok or outcome.result is None:
-            self._failed[frame.name] = (state, time.monotonic())
+            self._failed[frame.name] = (state, now)
             self.failing = frame.name
             return Event("failed", frame.name, error or "failed")
         self._failed.pop(frame.name, None)
@@ -179,15 +207,19 @@ class Follower:
         self.warnings += sum(len(w) for w in run.warnings.values())
         self._done.add(frame.name)
         self._last = run  # the only run kept: the next frame continues its state
-        self._write()
+        self._progress = now
+        self._unwritten = True
         if all(s == "cached" for s in run.status.values()):
             return Event("cached", frame.name)
         return Event("done", frame.name, lines=tuple(headlines(run)))
 
-    def _write(self) -> None:
+    def flush(self) -> None:
+        """Write ``dataset.json`` and ``frames.md`` of the frames done (at most every ``write_s`` while frames keep coming)."""
         from .executors import FramesResult
 
-        FramesResult(self.graph.name, [], "local", time.perf_counter() - self._start, self.out_dir, records=self.records).write(self.out_dir)
+        if self.records:
+            FramesResult(self.graph.name, [], "local", time.perf_counter() - self._start, self.out_dir, records=self.records).write(self.out_dir)
+        self._written, self._unwritten = time.monotonic(), False
 
     @property
     def frames_done(self) -> Iterable[str]:

@@ -364,7 +364,6 @@ class Scheduler:
         frame.pending.clear()
         if frame.after is not None:
             self.to_advance[frame.after] = None
-        execution.release_previous()
         execution.values.clear()  # a failed frame's values serve nothing: the other frames go on without them
         try:
             if isinstance(error, InputError):
@@ -373,11 +372,11 @@ class Scheduler:
                 execution.commit()  # keep the records of what this frame did compute
         except DagpipeError as exc:  # the failure reported is the frame's own, not this one
             log.warning("frame '%s': its records could not be kept: %s", name, exc)
+        execution.release_previous()
         self.on_frame(frame)
 
     def finish(self, frame: FrameRun) -> None:
         execution = frame.execution
-        execution.release_previous()
         execution.reports = {n: execution.reports[n] for n in frame.order if n in execution.reports}
         name = frame.frame.name
         try:
@@ -388,4 +387,5 @@ class Scheduler:
             frame.exception = exc
         else:
             frame.outcome = FrameOutcome(name, result=result)
+        execution.release_previous()  # exported (a corrupt entry healed on the way): the frame before is no longer needed
         self.on_frame(frame)

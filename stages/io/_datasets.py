@@ -18,6 +18,7 @@ References
 
 from __future__ import annotations
 
+import math
 import os
 import re
 from dataclasses import dataclass
@@ -111,6 +112,13 @@ def dataset_frames(
     return [DatasetFrame(name, left, right) for name, left, right in pairs]
 
 
+def _is_number(text: str) -> bool:
+    try:
+        return math.isfinite(float(text))
+    except ValueError:
+        return False
+
+
 def _natural_key(text: str) -> list[object]:
     return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", text)]
 
@@ -128,9 +136,10 @@ def dataset_pairs(
     line (``#`` starts a comment; paths relative to the list file; the name
     defaults to the left file's stem).
 
-    ``arriving``: the folder is being written (a live run): a frame whose
-    right image is not there yet ends the list (it and the frames after it
-    come later), and no frame at all is an empty list, not an error.
+    ``arriving``: the folder is being written (a live run): a frame with
+    either image is listed (its other path may not exist yet: the run waits
+    for it), and no frame at all is an empty list, not an error. Names that
+    are all numbers (time stamps) are in numeric order.
     """
     root = Path(dataset)
     if not root.exists():
@@ -140,14 +149,16 @@ def dataset_pairs(
     for name, pattern in (("left_pattern", left_pattern), ("right_pattern", right_pattern)):
         if pattern.count("{frame}") != 1:
             raise InputError(f"must contain '{{frame}}' once, got {pattern!r}", field=name)
-    head, tail = left_pattern.split("{frame}")
-    matcher = re.compile(re.escape(head) + r"(?P<frame>.+?)" + re.escape(tail) + r"\Z")
+    names: dict[str, None] = {}
+    for pattern in (left_pattern, right_pattern) if arriving else (left_pattern,):
+        head, tail = pattern.split("{frame}")
+        matcher = re.compile(re.escape(head) + r"(?P<frame>.+?)" + re.escape(tail) + r"\Z")
+        for path in root.glob(pattern.replace("{frame}", frame_glob)):
+            match = matcher.match(path.relative_to(root).as_posix())
+            if match is not None and path.is_file():
+                names.setdefault(match.group("frame"))
     pairs = []
-    for left in root.glob(left_pattern.replace("{frame}", frame_glob)):
-        match = matcher.match(left.relative_to(root).as_posix())
-        if match is None or not left.is_file():
-            continue
-        name = match.group("frame")
+    for name in names:
         right = root / right_pattern.format(frame=name)
         if not right.is_file() and not arriving:
             raise InputError(
@@ -155,11 +166,12 @@ def dataset_pairs(
                 field="right_pattern",
                 file=str(right),
             )
-        pairs.append((name, left, right))
-    pairs.sort(key=lambda pair: _natural_key(pair[0]))
-    if arriving:
-        complete = next((i for i, (_, _, right) in enumerate(pairs) if not right.is_file()), len(pairs))
-        return pairs[:complete]
+        pairs.append((name, root / left_pattern.format(frame=name), right))
+    # time stamps (1305031102.2, 1305031102.175304) sort as numbers; other names naturally (frame2 before frame10)
+    numeric = all(_is_number(name) for name, _, _ in pairs)
+    pairs.sort(key=lambda pair: (float(pair[0]), pair[0]) if numeric else _natural_key(pair[0]))
+    if arriving:  # a frame with one image yet is listed: whoever runs the frames waits for the other
+        return pairs
     if not pairs:
         raise InputError(
             f"no left image matches {left_pattern.replace('{frame}', frame_glob)!r} in the dataset folder",

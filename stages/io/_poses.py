@@ -68,8 +68,12 @@ def read_trajectory(path: str, *, arriving: bool = False) -> np.ndarray:
     rows = []
     try:
         text = Path(path).read_text()
-    except OSError as exc:
-        raise InputError(f"cannot read the trajectory: {exc.strerror or exc}", field="trajectory", file=path) from None
+    except FileNotFoundError:
+        if arriving:  # not written yet: no frame has its pose
+            return np.zeros((0, 8))
+        raise InputError("the trajectory file is not there", field="trajectory", file=path) from None
+    except (OSError, ValueError) as exc:  # ValueError: not text (UnicodeDecodeError)
+        raise InputError(f"cannot read the trajectory as text: {getattr(exc, 'strerror', None) or exc}", field="trajectory", file=path) from None
     lines = text.splitlines()
     if arriving and lines and not text.endswith("\n"):
         lines.pop()
@@ -91,14 +95,30 @@ def read_trajectory(path: str, *, arriving: bool = False) -> np.ndarray:
     return table
 
 
-def trajectory_poses(table: np.ndarray, names: list[str], tolerance_s: float, *, path: str, arriving: bool) -> list[list[float]]:
-    """Each frame's pose row, found by the frame's name as its time stamp (the nearest within ``tolerance_s``).
+def _slerp(a: np.ndarray, b: np.ndarray, w: float) -> np.ndarray:
+    """Unit quaternion a fraction ``w`` of the way from ``a`` to ``b`` along the shorter arc."""
+    a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
+    if float(a @ b) < 0:
+        b = -b
+    angle = math.acos(min(1.0, float(a @ b)))
+    if angle < 1e-9:
+        return a
+    return (math.sin((1 - w) * angle) * a + math.sin(w * angle) * b) / math.sin(angle)
 
-    While frames are ``arriving``, a frame later than the trajectory's last
-    pose ends the list (its pose is not written yet); otherwise a frame
-    without a pose is an error.
+
+def trajectory_poses(table: np.ndarray, names: list[str], tolerance_s: float, *, path: str, arriving: bool) -> list[list[float]]:
+    """Each frame's pose ``[time tx ty tz qx qy qz qw]`` at its name's time stamp.
+
+    The pose is interpolated between the trajectory's poses around that
+    time (position linearly, rotation by slerp) when they are at most
+    ``2 tolerance_s`` apart, or is the nearest within ``tolerance_s`` at
+    the ends; the time is the frame's own. While frames are ``arriving``, a
+    frame after the trajectory's last pose ends the list (its pose is not
+    final until a later one is written); otherwise a frame without a pose
+    is an error.
     """
     poses = []
+    times = table[:, 0]
     for name in names:
         try:
             time_s = float(name)
@@ -108,14 +128,23 @@ def trajectory_poses(table: np.ndarray, names: list[str], tolerance_s: float, *,
                 "(1305031102.175304_left.png); give per-frame pose files instead ('pose' with {frame})",
                 field="trajectory", file=path,
             ) from None
-        nearest = int(np.argmin(np.abs(table[:, 0] - time_s))) if len(table) else -1
-        if nearest < 0 or abs(table[nearest, 0] - time_s) > tolerance_s:
-            if arriving and (nearest < 0 or time_s > table[-1, 0]):
-                break
+        if arriving and (not len(times) or time_s > times[-1]):
+            break
+        after = int(np.searchsorted(times, time_s))
+        if 0 < after < len(times) and times[after] - times[after - 1] <= 2 * tolerance_s:
+            w = (time_s - times[after - 1]) / (times[after] - times[after - 1])
+            row = table[after - 1]
+            nxt = table[after]
+            position = (1 - w) * row[1:4] + w * nxt[1:4]
+            quaternion = _slerp(row[4:8], nxt[4:8], w)
+            poses.append([time_s, *(float(v) for v in position), *(float(v) for v in quaternion)])
+            continue
+        nearest = min((i for i in (after - 1, after) if 0 <= i < len(times)), key=lambda i: abs(times[i] - time_s), default=None)
+        if nearest is None or abs(times[nearest] - time_s) > tolerance_s:
             raise InputError(
                 f"frame '{name}' has no pose within {tolerance_s:g} s in the trajectory"
-                + (f" (the nearest is at {table[nearest, 0]:.6f} s)" if nearest >= 0 else " (it is empty)"),
+                + (f" (the nearest is at {times[nearest]:.6f} s)" if nearest is not None else " (it is empty)"),
                 field="trajectory", file=path,
             )
-        poses.append([float(v) for v in table[nearest]])
+        poses.append([time_s, *(float(v) for v in table[nearest, 1:])])
     return poses

@@ -339,7 +339,9 @@ class StereoFilesConfig(Config):
         description="dataset: the flight's poses in one TUM trajectory file ('time tx ty tz qx qy qz qw' per line), each "
         "frame's found by its name as its time stamp; it may grow as frames arrive",
     )
-    trajectory_tolerance_s: float = Field(0.02, gt=0, description="a frame's pose is the trajectory's nearest within this")
+    trajectory_tolerance_s: float = Field(
+        0.02, gt=0, description="a frame's pose is interpolated between poses at most twice this apart, or is the nearest within this"
+    )
     pose_values: list[float] | None = Field(
         None, description="the frame's pose as numbers '[time] tx ty tz qx qy qz qw' (a dataset sets it from 'trajectory')"
     )
@@ -360,6 +362,8 @@ class StereoFilesConfig(Config):
         """
         if self.pose is not None and (self.trajectory is not None or self.pose_values is not None):
             raise InputError("give a frame's pose once: a 'pose' file, a 'trajectory' or 'pose_values'", field="pose")
+        if self.dataset is not None and self.pose_values is not None:
+            raise InputError("'pose_values' is one frame's pose: a dataset's come from a 'trajectory' or 'pose' files with {frame}", field="pose_values")
         if self.dataset is None:
             if self.frames is not None:
                 raise InputError("'frames' caps a 'dataset'; give the dataset", field="frames")
@@ -388,7 +392,8 @@ class StereoFilesConfig(Config):
         for frame, pose in zip(frames, poses):
             updates: dict[str, object] = {
                 "dataset": None, "frames": None, "arriving": False, "left": str(frame.left), "right": str(frame.right),
-                "trajectory": None, "pose_values": pose,
+                # the per-frame config holds the frame's pose, not how it was found in the file
+                "trajectory": None, "trajectory_tolerance_s": type(self).model_fields["trajectory_tolerance_s"].default, "pose_values": pose,
             }
             for name in ("calibration", "truth_disparity", "truth_nonocc"):
                 found = getattr(frame, name)

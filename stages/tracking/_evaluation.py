@@ -95,6 +95,15 @@ def _identity_consistency(history: Mapping[Any, list[int]]) -> float | None:
     return float(counts[rows, cols].sum() / matched)
 
 
+def _errors(table: dict[str, list[float]], record: Mapping[str, Any]) -> None:
+    """Add a record's raw and fused errors of each quantity that has both."""
+    for q in QUANTITIES:
+        raw, fused = record.get(f"gt_{q}_error_mm"), record.get(f"gt_fused_{q}_error_mm")
+        if raw is not None and fused is not None:
+            table[f"raw_{q}"].append(float(raw))
+            table[f"fused_{q}"].append(float(fused))
+
+
 def flight_summary(frames: Iterable[Mapping[str, Any]]) -> dict[str, Any]:
     """Identity switches and consistency per true branch, and raw vs fused errors, over a flight's frame metrics.
 
@@ -103,9 +112,10 @@ def flight_summary(frames: Iterable[Mapping[str, Any]]) -> dict[str, Any]:
     its pixels (a branch split into two masks is not two identities). The
     errors of a quantity run over every such (frame, branch) with both a
     raw and a fused value (so that both are judged on the same pairs); the
-    target's over the truth's target branch. ``target_choice`` is the share
-    of frames whose target track (the one the time to contact is of) is the
-    true target's.
+    target's over the record ``metrics`` chose for the truth's target
+    branch. ``target_choice`` is the share of the frames that see the true
+    target whose target track (the one the time to contact is of) is the
+    true target's (an untracked target counts as a miss).
     """
     history: dict[Any, list[int]] = {}
     errors: dict[str, list[float]] = {f"{kind}_{q}": [] for q in QUANTITIES for kind in ("raw", "fused")}
@@ -124,17 +134,15 @@ def flight_summary(frames: Iterable[Mapping[str, Any]]) -> dict[str, Any]:
                     best[truth_id] = record
         for truth_id, record in best.items():
             history.setdefault(truth_id, []).append(int(record["track"]))
-            for q in QUANTITIES:
-                raw, fused = record.get(f"gt_{q}_error_mm"), record.get(f"gt_fused_{q}_error_mm")
-                if raw is None or fused is None:
-                    continue
-                for table in (errors, target) if record.get("id") == target_branch else (errors,):
-                    table[f"raw_{q}"].append(float(raw))
-                    table[f"fused_{q}"].append(float(fused))
+            _errors(errors, record)
+        # the target: the record metrics chose for it (the true target's largest), tracked or not
+        chosen_record = next((r for r in metrics.get("branches", []) if target_branch is not None and r.get("id") == target_branch), None)
+        if chosen_record is not None:
+            _errors(target, chosen_record)
+            chosen += 1
+            agreed += metrics.get("target_track") is not None and metrics.get("target_track") == metrics.get("target_branch_track")
         if metrics.get("target_branch_track") is not None:
             target_tracks.append(int(metrics["target_branch_track"]))
-            chosen += 1
-            agreed += metrics.get("target_track") == metrics["target_branch_track"]
     summary: dict[str, Any] = {
         "frames": n_frames,
         "true_branches_tracked": len(history),

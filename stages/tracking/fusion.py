@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import math
 from typing import Any
 
@@ -12,6 +13,8 @@ from dagpipe import Config, stage
 from dagpipe.errors import InputError
 from stages.tracking._kalman import constant_velocity, update
 from stages.types import BranchGeometry, BranchTracks, CameraPose, FusedTrack, StereoPair, TrackFusion
+
+log = logging.getLogger(__name__)
 
 
 class TrackFusionConfig(Config):
@@ -31,7 +34,9 @@ class TrackFusionConfig(Config):
     target_track: int | None = Field(None, ge=1, description="the target's track; None: the track nearest the image centre, kept while it lives")
     start_speed_mm_s: float = Field(2000.0, gt=0, description="prior std of a new track's closing speed (no poses)")
     max_speed_mm_s: float = Field(
-        20000.0, gt=0, description="a camera faster than this between frames is refused (poses in the wrong unit or convention)"
+        50000.0, gt=0,
+        description="a camera faster than this between frames: refused at the first motion (poses in another unit or "
+        "convention), later a warning and the filters start again (a relocalisation)",
     )
 
 
@@ -105,19 +110,20 @@ def track_fusion(
     rotation = pose.rotation if pose is not None else np.eye(3)
     centre = pose.centre if pose is not None else np.zeros(3)
     before_centre = np.asarray(previous.reference.get("centre", centre)) if previous is not None else centre
+    restart = False
     if previous is not None and pose is not None:
         speed = float(np.linalg.norm(centre - before_centre)) / dt
         if speed > config.max_speed_mm_s:
-            raise InputError(
-                f"the camera moved {np.linalg.norm(centre - before_centre) / 1000:.3g} m in {dt:.3g} s since the frame before "
-                f"({speed / 1000:.3g} m/s, more than max_speed_mm_s = {config.max_speed_mm_s / 1000:g} m/s): are the poses "
-                "in metres, world-from-camera (TUM's convention), and the frames in order?",
-                field="pose",
-            )
+            jump = (f"the camera moved {np.linalg.norm(centre - before_centre) / 1000:.3g} m in {dt:.3g} s since the frame before "
+                    f"({speed / 1000:.3g} m/s, more than max_speed_mm_s = {config.max_speed_mm_s / 1000:g} m/s)")
+            if tracks.frame_index == 1:  # the flight's first motion: poses in another unit or convention
+                raise InputError(f"{jump}: are the poses in metres, world-from-camera (TUM's convention), and the frames in order?", field="pose")
+            log.warning("%s: a jump of the poses (a relocalisation?); the filters start again from this frame's measurements", jump)
+            restart = True
     by_track = {int(t): int(b) for b, t in zip(tracks.branch_ids, tracks.track_ids) if t >= 0}
     fused: list[FusedTrack] = []
     for track in tracks.tracks:
-        old = previous.track(track.id) if previous is not None else None
+        old = previous.track(track.id) if previous is not None and not restart else None
         branch = by_track.get(track.id) if track.last_frame == tracks.frame_index else None
         record = geometry.record(branch) if branch is not None else None
         fused.append(_fuse(config, track.id, branch, record, old, dt, calib, rotation, centre, before_centre, pose is not None))

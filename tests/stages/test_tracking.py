@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from dagpipe import load_graph
+from dagpipe.errors import InputError
 from dagpipe.dataset import expand_frames
 from dagpipe.executors import run_frames
 from stages.samples._flight import ApproachPlan, flight_poses, frame_count
@@ -189,10 +190,16 @@ def _files_command(tmp_path: Path, camera: Path, *extra: str) -> list[str]:
     ]
 
 
+def _interruptible() -> None:
+    # a test runner started in the background ignores SIGINT, and a child inherits that: Ctrl-C must reach this one
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 @contextmanager
 def _live(command: list[str]):
     """A live run (``--follow``) in its own process; killed if the test leaves it running."""
-    process = subprocess.Popen(command, cwd=ROOT, stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    process = subprocess.Popen(command, cwd=ROOT, stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"},
+                               preexec_fn=_interruptible)
     try:
         yield process
     finally:
@@ -201,9 +208,9 @@ def _live(command: list[str]):
             process.wait()
 
 
-def _stop(process) -> str:
-    """Ctrl-C, and what the run said after it."""
-    process.send_signal(signal.SIGINT)
+def _stop(process, how: int = signal.SIGINT) -> str:
+    """Ctrl-C (or a service manager's SIGTERM), and what the run said after it."""
+    process.send_signal(how)
     return process.communicate(timeout=60)[1]
 
 
@@ -261,7 +268,8 @@ def test_follow_waits_for_a_bad_frame_to_be_rewritten(tmp_path, flight):
         time.sleep(1.0)  # looked at again and again: said once, not retried on the same files
         _write_pose(camera / f"{first.name}_pose.txt", first.result.output("stereo", "pose"))
         _read_until(live, f"frame {first.name}:", lines)
-        _stop(live)
+        rest = _stop(live, signal.SIGTERM)  # a service stopped by its manager stops as cleanly as by Ctrl-C
+    assert live.returncode == 0 and "stopped: 1 frame done" in rest
     assert sum(line.startswith("error:") for line in lines) == 1
 
 
@@ -333,11 +341,12 @@ def test_follow_waits_for_a_frame_still_being_written(tmp_path, flight):
     cv2.imwrite(str(camera / f"{first.name}_left.png"), cv2.cvtColor(pair.left, cv2.COLOR_RGB2BGR))  # the right one not yet
     lines: list[str] = []
     with _live(_files_command(tmp_path, camera, "--follow", str(camera), "--poll", "0.2")) as live:
-        time.sleep(1.5)
-        assert live.poll() is None  # a half-written pair is no error: the run waits
+        waiting = _read_until(live, f"frame {first.name} waits for", lines)  # a half-written pair: no error, the run waits
+        assert f"{first.name}_right.png (node 'stereo', field 'right')" in waiting
         cv2.imwrite(str(camera / f"{first.name}_right.png"), cv2.cvtColor(pair.right, cv2.COLOR_RGB2BGR))
         waiting = _read_until(live, f"frame {first.name} waits for", lines)  # its pose and masks are not there yet
         assert f"{first.name}_pose.txt (node 'stereo', field 'pose')" in waiting
+        assert live.poll() is None
         _write_frame(camera, first.name, first)
         _read_until(live, f"frame {first.name}:", lines)
         rest = _stop(live)
@@ -386,3 +395,62 @@ def test_a_trajectory_file_gives_each_frame_its_pose_by_its_time_stamp(tmp_path,
     refused = subprocess.run(command, cwd=ROOT, capture_output=True, text=True)
     assert refused.returncode == 2 and "frame '5.000000' has no pose within 0.02 s" in refused.stderr
     assert "trajectory.txt" in refused.stderr and "Traceback" not in refused.stderr
+
+
+def test_trajectory_poses_are_interpolated_at_each_frames_own_time(tmp_path):
+    from stages.io._poses import read_trajectory, trajectory_poses
+
+    quarter = [0.0, 0.0, math.sin(math.pi / 8), math.cos(math.pi / 8)]  # 45 degrees about z
+    path = tmp_path / "groundtruth.txt"
+    path.write_text("# time tx ty tz qx qy qz qw\n10.00 0 0 0 0 0 0 1\n10.02 2 0 0 " + " ".join(map(str, quarter)) + "\n")
+    table = read_trajectory(str(path))
+    (pose,) = trajectory_poses(table, ["10.01"], 0.02, path=str(path), arriving=False)
+    assert pose[0] == 10.01 and pose[1:4] == pytest.approx([1.0, 0.0, 0.0])
+    assert pose[4:] == pytest.approx([0.0, 0.0, math.sin(math.pi / 16), math.cos(math.pi / 16)])  # half the turn
+    # live: a frame after the last pose waits (its pose is not final), one far from any pose is refused
+    assert trajectory_poses(table, ["10.01", "10.03"], 0.02, path=str(path), arriving=True) == [pose]
+    with pytest.raises(InputError, match="frame '10.5' has no pose within 0.02 s"):
+        trajectory_poses(table, ["10.5"], 0.02, path=str(path), arriving=False)
+    path.write_text("10.00 0 0 0 0 0 0 1\n10.02 2 0 0 0 0 0 1\n10.04 3 0")  # a last line still being written
+    assert len(read_trajectory(str(path), arriving=True)) == 2
+    with pytest.raises(InputError, match="line 3"):
+        read_trajectory(str(path))
+    path.write_bytes(b"\xff\xfe\x00binary")
+    with pytest.raises(InputError, match="cannot read the trajectory as text"):
+        read_trajectory(str(path))
+
+
+def test_time_stamp_frame_names_sort_as_numbers_and_a_half_written_pair_is_listed_live(tmp_path):
+    from stages.io._datasets import dataset_pairs
+
+    for name in ("1305031102.2", "1305031102.175304", "1305031102.18"):
+        for side in ("left", "right"):
+            (tmp_path / f"{name}_{side}.png").write_bytes(b"x")
+    (tmp_path / "1305031102.3_right.png").write_bytes(b"x")  # its left image not yet written
+    names = [n for n, _, _ in dataset_pairs(tmp_path, "{frame}_left.png", "{frame}_right.png")]
+    assert names == ["1305031102.175304", "1305031102.18", "1305031102.2"]
+    live = dataset_pairs(tmp_path, "{frame}_left.png", "{frame}_right.png", arriving=True)
+    assert [n for n, _, _ in live] == [*names, "1305031102.3"] and not live[-1][1].exists()
+
+
+def test_an_implausible_camera_motion_is_refused_first_and_restarts_the_filters_later(flight, caplog):
+    from stages.tracking.fusion import TrackFusionConfig, track_fusion
+    from stages.types import CameraPose
+
+    _, result = flight
+    frames = [f.result for f in result.frames]
+
+    def fuse(k: int, shift_mm: float):
+        pose = frames[k].output("stereo", "pose")
+        moved = CameraPose(pose.time_s, pose.rotation, pose.centre + [shift_mm, 0, 0], pose.frame)
+        inputs = {"tracks": frames[k].output("branch_tracks"), "geometry": frames[k].output("branch_geometry"),
+                  "stereo": frames[k].output("stereo", "pair"), "pose": moved, "previous": frames[k - 1].output("track_fusion")}
+        return track_fusion(TrackFusionConfig(), **inputs)
+
+    with pytest.raises(InputError, match="are the poses in metres"):
+        fuse(1, 1e6)  # a pose file in millimetres reads 1000 times too far
+    restarted = fuse(2, 1e6)  # later: a relocalisation, said, and every filter starts from its measurement
+    assert "a jump of the poses" in caplog.text
+    for fused in restarted.tracks:
+        if fused.raw_distance_mm is not None:
+            assert fused.fused_distance_mm == fused.raw_distance_mm and fused.updates == 1
