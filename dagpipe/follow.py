@@ -28,7 +28,7 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 from .dataset import Frame, expand_frames, follow_dataset
 from .errors import InputError
@@ -110,14 +110,13 @@ class Follower:
 
     def __post_init__(self) -> None:
         from .cache import open_cache
-        from .runner import check_out_dir
+        from .runner import check_out_dir, check_targets
 
         if not os.path.isdir(self.directory):
             raise InputError("--follow needs the folder the frames are written to", field="follow", file=self.directory)
         self.cache = open_cache(self.cache)
         check_out_dir(self.out_dir, self.cache)  # mistakes of the whole run end it, before any frame
-        if self.targets:
-            self.graph.order(self.targets)  # GraphError for an unknown target
+        check_targets(self.graph, self.targets)
         self.graph = follow_dataset(self.graph, self.directory)
 
     def look(self) -> list[Event]:
@@ -220,7 +219,3 @@ class Follower:
         if self.records:
             FramesResult(self.graph.name, [], "local", time.perf_counter() - self._start, self.out_dir, records=self.records).write(self.out_dir)
         self._written, self._unwritten = time.monotonic(), False
-
-    @property
-    def frames_done(self) -> Iterable[str]:
-        return [r["name"] for r in self.records]

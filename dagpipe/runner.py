@@ -515,17 +515,19 @@ def prepare(graph: Graph, targets: Iterable[str] | None) -> list[str]:
             )
         )
     targets = list(targets) if targets is not None else None
-    if targets:
-        unknown = [t for t in targets if t not in graph.nodes]
-        if unknown:
-            from .graph import did_you_mean
-
-            raise GraphError(
-                [Problem(f"unknown target node{did_you_mean(t, graph.nodes)}", file="--target", node=t) for t in unknown]
-            )
+    check_targets(graph, targets)
     order = graph.order(targets or None)
     _check_files(graph, order)
     return order
+
+
+def check_targets(graph: Graph, targets: Iterable[str] | None) -> None:
+    """Raise GraphError naming each target that is no node of ``graph``."""
+    unknown = [t for t in targets or [] if t not in graph.nodes]
+    if unknown:
+        from .graph import did_you_mean
+
+        raise GraphError([Problem(f"unknown target node{did_you_mean(t, graph.nodes)}", file="--target", node=t) for t in unknown])
 
 
 def check_files(graph: Graph) -> None:

@@ -7,12 +7,13 @@ import os
 import time
 import warnings
 from dataclasses import dataclass
-from typing import Any, Literal
+from pathlib import Path
+from typing import Annotated, Any, Literal
 
 import numpy as np
 from pydantic import Field
 
-from dagpipe import Config, Data, Figures, stage
+from dagpipe import Config, Data, FileRef, Figures, stage
 
 
 @dataclass(frozen=True, eq=False)
@@ -237,3 +238,28 @@ def toy_check(config: CheckConfig, numbers: Numbers) -> Numbers:
     if float(numbers.values[-1]) == config.refuse:
         raise InputError("refused", field="refuse")
     return numbers
+
+
+class FolderConfig(Config):
+    folder: str | None = Field(None, description="a dataset: one frame per NAME.txt in the folder, in name order")
+    path: Annotated[str | None, FileRef(per_frame=True)] = Field(None, description="the frame's file: numbers, whitespace-separated")
+
+    def dataset_frames(self):
+        if self.folder is None:
+            return None
+        return [(p.stem, {"folder": None, "path": str(p)}) for p in sorted(Path(self.folder).glob("*.txt"))]
+
+    def dataset_follow(self, directory: str):
+        return {"folder": directory}
+
+
+@stage("toy_folder", outputs={"numbers": Numbers})
+def toy_folder(config: FolderConfig) -> Numbers:
+    """The numbers of a frame's file (bad input: a file that holds anything else)."""
+    from dagpipe.errors import InputError
+
+    try:
+        values = [float(v) for v in Path(config.path or "").read_text().split()]
+    except (OSError, ValueError) as exc:
+        raise InputError(f"not numbers: {exc}", field="path", file=config.path) from None
+    return Numbers(np.array(values, dtype=np.float64))

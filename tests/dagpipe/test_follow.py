@@ -1,0 +1,129 @@
+"""The live mode's loop (dagpipe.follow.Follower) on a toy folder dataset: order, stillness, failures, memory."""
+
+from __future__ import annotations
+
+import os
+import time
+
+import pytest
+
+from dagpipe import load_graph
+from dagpipe.errors import GraphError, InputError
+from dagpipe.follow import Follower
+
+GRAPH = """
+name: live
+nodes:
+  source: {stage: toy_folder}
+  total:
+    stage: toy_running_sum
+    inputs: {numbers: source}
+    previous: {previous: total}
+outputs: [total]
+"""
+
+
+def _follower(tmp_path, **options):
+    (tmp_path / "live.yaml").write_text(GRAPH)
+    folder = tmp_path / "camera"
+    folder.mkdir(exist_ok=True)
+    graph = load_graph(tmp_path / "live.yaml")
+    return folder, Follower(graph, str(folder), tmp_path / "cache", tmp_path / "out", **{"settle_s": 0.0, **options})
+
+
+def _write(folder, name, text, age_s=0.0):
+    path = folder / f"{name}.txt"
+    path.write_text(text)
+    if age_s:
+        then = time.time() - age_s
+        os.utime(path, (then, then))
+
+
+def _kinds(events):
+    return [(e.kind, e.frame) for e in events]
+
+
+def test_frames_run_in_order_each_on_the_state_before(tmp_path):
+    folder, follower = _follower(tmp_path)
+    _write(folder, "f1", "1 2")
+    _write(folder, "f2", "10")
+    assert _kinds(follower.look()) == [("done", "f1"), ("done", "f2")]
+    assert follower._last.output("total").values.tolist() == [13.0, 2.0]
+    _write(folder, "f3", "100")
+    assert _kinds(follower.look()) == [("done", "f3")]
+    assert follower._last.output("total").values.tolist() == [113.0, 3.0]
+    follower.flush()
+    assert (tmp_path / "out" / "dataset.json").is_file()
+
+
+def test_a_frame_runs_only_once_its_files_stood_still(tmp_path):
+    folder, follower = _follower(tmp_path, settle_s=0.3)
+    _write(folder, "f1", "1")
+    assert follower.look() == []  # just written: it may still be growing
+    _write(folder, "f1", "1 2")  # it was: the clock starts again
+    time.sleep(0.2)
+    assert follower.look() == []
+    time.sleep(0.35)
+    assert _kinds(follower.look()) == [("done", "f1")]
+    assert follower._last.output("total").values.tolist() == [3.0, 1.0]
+
+
+def test_a_bad_frame_is_said_once_and_tried_again_when_rewritten(tmp_path):
+    folder, follower = _follower(tmp_path)
+    _write(folder, "f1", "one")
+    _write(folder, "f2", "2")
+    events = follower.look()
+    assert _kinds(events) == [("failed", "f1")] and "not numbers" in events[0].text
+    assert follower.look() == [] and follower.failing == "f1"  # the same files: not retried, the frames after wait
+    _write(folder, "f1", "1")
+    assert _kinds(follower.look()) == [("done", "f1"), ("done", "f2")] and follower.failing is None
+
+
+def test_frames_out_of_order_are_refused_and_deleted_ones_are_not_missed(tmp_path):
+    folder, follower = _follower(tmp_path)
+    _write(folder, "f2", "2")
+    follower.look()
+    (folder / "f2.txt").unlink()  # a camera clearing what was processed
+    _write(folder, "f3", "3")
+    assert _kinds(follower.look()) == [("done", "f3")]
+    _write(folder, "f1", "1")
+    with pytest.raises(InputError, match="frame 'f1' appeared before frames already processed"):
+        follower.look()
+
+
+def test_a_resumed_run_takes_the_frames_done_from_the_cache(tmp_path):
+    folder, follower = _follower(tmp_path)
+    for name in ("f1", "f2"):
+        _write(folder, name, "1")
+    follower.look()
+    _, again = _follower(tmp_path)
+    _write(folder, "f3", "1")
+    assert _kinds(again.look()) == [("cached", "f2"), ("done", "f3")]
+    assert again._last.output("total").values.tolist() == [3.0, 3.0]
+
+
+def test_only_the_last_frames_run_is_held(tmp_path):
+    folder, follower = _follower(tmp_path)
+    for name in ("f1", "f2", "f3"):
+        _write(folder, name, "1")
+    follower.look()
+    assert follower._last.execution.previous is None  # the frame before was let go once this one was done
+    assert [r["name"] for r in follower.records] == ["f1", "f2", "f3"]
+
+
+def test_a_quiet_run_says_where_it_stands(tmp_path):
+    folder, follower = _follower(tmp_path, quiet_s=0.0)
+    events = follower.look()
+    assert _kinds(events) == [("idle", "")] and "0 frames listed after the start" in events[0].text
+
+
+def test_mistakes_of_the_whole_run_end_it_before_any_frame(tmp_path):
+    (tmp_path / "live.yaml").write_text(GRAPH)
+    graph = load_graph(tmp_path / "live.yaml")
+    (tmp_path / "camera").mkdir()
+    with pytest.raises(InputError, match="inside the cache"):
+        Follower(graph, str(tmp_path / "camera"), tmp_path / "cache", tmp_path / "cache" / "out")
+    with pytest.raises(GraphError, match="unknown target"):
+        Follower(graph, str(tmp_path / "camera"), tmp_path / "cache", tmp_path / "out", targets=["totl"])
+    with pytest.raises(InputError, match="the folder the frames are written to"):
+        Follower(graph, str(tmp_path / "nowhere"), tmp_path / "cache", tmp_path / "out")
