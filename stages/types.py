@@ -535,7 +535,7 @@ class TrackFusion(Data):
     tracks: tuple[FusedTrack, ...]
     target_track: int | None
     time_to_contact_s: float | None
-    reference: dict[str, Any]  # the camera centre of this frame (the next frame's motion is measured from it)
+    centre: list[float]  # the camera centre of this frame (mm, world): the next frame's motion is measured from it
     stamped: bool = False  # the time comes from the poses' time stamps (else from the frame interval)
 
     def track(self, track_id: int | None) -> FusedTrack | None:

@@ -59,18 +59,23 @@ def fused_fields(records: list[dict[str, Any]], fusion: TrackFusion, truth_branc
             for suffix in ("mm", "sigma_mm"):
                 record[f"fused_{q}_{suffix}"] = None if fused is None else getattr(fused, f"fused_{q}_{suffix}")
             record[f"gt_fused_{q}_error_mm"] = _error(record[f"fused_{q}_mm"], record.get(f"gt_{q}_mm"))
-        if target_truth is not None and record.get("truth_id") == target_truth and record.get("gt_distance_mm") is not None:
-            if frame.get("target_branch") is None or (record.get("gt_pixels") or 0) > frame.get("_pixels", 0):
-                frame.update(
-                    target_branch=record["id"],
-                    target_branch_track=record["track"],
-                    target_gt_distance_mm=record["gt_distance_mm"],
-                    **{f"target_{kind}_{q}_error_mm": record.get(f"gt_{q}_error_mm" if kind == "raw" else f"gt_fused_{q}_error_mm")
-                       for q in QUANTITIES for kind in ("raw", "fused")},
-                    _pixels=record.get("gt_pixels") or 0,
-                )
-    frame.pop("_pixels", None)
+    # the target's record: the largest of those showing the true target
+    shown = [r for r in records if target_truth is not None and r.get("truth_id") == target_truth and r.get("gt_distance_mm") is not None]
+    if shown:
+        record = _largest(shown)
+        frame.update(
+            target_branch=record["id"],
+            target_branch_track=record["track"],
+            target_gt_distance_mm=record["gt_distance_mm"],
+            **{f"target_{kind}_{q}_error_mm": record.get(f"gt_{q}_error_mm" if kind == "raw" else f"gt_fused_{q}_error_mm")
+               for q in QUANTITIES for kind in ("raw", "fused")},
+        )
     return frame
+
+
+def _largest(records: list[Any]) -> Any:
+    """Of the records showing one true branch, the one holding most of its pixels (the first of equals)."""
+    return max(records, key=lambda r: r.get("gt_pixels") or 0)
 
 
 def _percentile(values: list[float], q: float) -> float | None:
@@ -126,13 +131,12 @@ def flight_summary(frames: Iterable[Mapping[str, Any]]) -> dict[str, Any]:
     for metrics in frames:
         n_frames += 1
         target_branch = metrics.get("target_branch")
-        best: dict[Any, Mapping[str, Any]] = {}
+        shown: dict[Any, list[Mapping[str, Any]]] = {}
         for record in metrics.get("branches", []):
-            truth_id = record.get("truth_id")
-            if truth_id is not None and record.get("track") is not None:
-                if truth_id not in best or (record.get("gt_pixels") or 0) > (best[truth_id].get("gt_pixels") or 0):
-                    best[truth_id] = record
-        for truth_id, record in best.items():
+            if record.get("truth_id") is not None and record.get("track") is not None:
+                shown.setdefault(record["truth_id"], []).append(record)
+        for truth_id, records in shown.items():
+            record = _largest(records)
             history.setdefault(truth_id, []).append(int(record["track"]))
             _errors(errors, record)
         # the target: the record metrics chose for it (the true target's largest), tracked or not

@@ -109,7 +109,7 @@ def track_fusion(
     time_s, dt = _clock(config, pose, previous)
     rotation = pose.rotation if pose is not None else np.eye(3)
     centre = pose.centre if pose is not None else np.zeros(3)
-    before_centre = np.asarray(previous.reference.get("centre", centre)) if previous is not None else centre
+    before_centre = np.asarray(previous.centre) if previous is not None else centre
     restart = False
     if previous is not None and pose is not None:
         speed = float(np.linalg.norm(centre - before_centre)) / dt
@@ -133,7 +133,7 @@ def track_fusion(
     if chosen is not None and chosen.closing_speed_mm_s > 1.0:
         ttc = chosen.fused_distance_mm / chosen.closing_speed_mm_s
     stamped = pose is not None and pose.time_s is not None
-    return TrackFusion(tracks.frame_index, time_s, tuple(fused), target, ttc, {"centre": [float(v) for v in centre]}, stamped)
+    return TrackFusion(tracks.frame_index, time_s, tuple(fused), target, ttc, [float(v) for v in centre], stamped)
 
 
 def _distance(config: TrackFusionConfig, state: dict[str, Any], key: str, raw: float | None, raw_sigma: float | None,

@@ -257,14 +257,7 @@ def test_dask_workers_that_share_only_the_object_store(s3, tmp_path):
     assert again.returncode == 0 and all(f["cached"] == 3 and f["ran"] == 0 for f in json.loads(again.stdout)["frames"])
 
 
-BIG = """
-name: big
-nodes:
-  make: {stage: toy_make, config: {n: 10000000}}
-  scale: {stage: toy_scale, inputs: {numbers: make}, config: {factor: 3}}
-  metrics: {stage: toy_boxes, inputs: {numbers: scale}}
-outputs: [metrics]
-"""
+BIG = GRAPH.replace("name: remote", "name: big").replace("n: 1000}", "n: 10000000}")
 
 
 def test_a_writer_killed_mid_entry_on_s3_leaves_nothing_accepted(s3, tmp_path):
