@@ -51,6 +51,11 @@ def _clock(config: TrackFusionConfig, pose: CameraPose | None, previous: TrackFu
             field="pose",
         )
     if not stamped:
+        if previous is None and "frame_interval_s" not in config.model_fields_set:
+            log.warning(
+                "the frames have no time stamps: closing speed and time to contact assume frame_interval_s = %g s; "
+                "set it to the camera's frame interval (or give poses with time stamps)", config.frame_interval_s,
+            )
         time_s = 0.0 if previous is None else (previous.time_s or 0.0) + config.frame_interval_s
         return time_s, config.frame_interval_s
     assert pose is not None and pose.time_s is not None

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import math
 from typing import Literal
 
@@ -13,6 +14,9 @@ from dagpipe.errors import InputError
 from stages._config import Fraction
 from stages.tracking._association import assign, axis_gap, even_subset, footprint
 from stages.types import Box, BranchGeometry, BranchTracks, CameraPose, MaskSet, PointClouds, StereoPair, Track
+
+
+log = logging.getLogger(__name__)
 
 
 class BranchTracksConfig(Config):
@@ -41,8 +45,8 @@ def _lab_mean(left: np.ndarray, mask: np.ndarray, box: Box) -> np.ndarray:
     return lab.reshape(-1, 3).mean(axis=0).astype(np.float64)
 
 
-def _associate(config: BranchTracksConfig, live: list[Track], measured: list, stereo: StereoPair, to_camera) -> dict[int, int]:
-    """Which live track (its index) each measured branch (its index) continues: least total cost over admissible pairs."""
+def _cues(config: BranchTracksConfig, live: list[Track], measured: list, stereo: StereoPair, to_camera) -> tuple[np.ndarray, np.ndarray]:
+    """The cost of each (live track, measured branch) pair and whether the pair is admissible at all."""
     calib = stereo.calibration
     cost = np.zeros((len(live), len(measured)))
     admissible = np.zeros(cost.shape, dtype=bool)
@@ -56,7 +60,7 @@ def _associate(config: BranchTracksConfig, live: list[Track], measured: list, st
             colour = float(np.linalg.norm(track.lab - lab)) if np.isfinite(lab).all() and np.isfinite(track.lab).all() else config.colour_scale
             cost[i, j] = (1.0 - overlap) + gap / config.gate_mm + angle / config.gate_deg + config.colour_weight * colour / config.colour_scale
             admissible[i, j] = overlap >= config.min_overlap or (gap <= config.gate_mm and angle <= config.gate_deg)
-    return {j: i for i, j in assign(cost, admissible)}
+    return cost, admissible
 
 
 @stage("branch_tracks", outputs={"tracks": BranchTracks})
@@ -122,11 +126,19 @@ def branch_tracks(
             )
         )
     live = list(previous.tracks) if previous is not None else []
+    cost, admissible = _cues(config, live, measured, stereo, to_camera)
     if config.segmenter_ids == "stable":  # the segmenter tracked them: a branch is the track of its id
         index = {track.id: i for i, track in enumerate(live)}
         pairs = {j: index[m[0]] for j, m in enumerate(measured) if m[0] in index}
+        jumped = sorted(measured[j][0] for j, i in pairs.items() if not admissible[i, j])
+        if jumped:  # ids a segmenter gives anew in every frame would pass for tracks: say so
+            log.warning(
+                "segmenter_ids: stable, but branch%s %s moved too far since the frame before to be the same branch (no "
+                "footprint overlap, axes beyond gate_mm/gate_deg): if the segmenter's ids are not kept across frames, "
+                "use segmenter_ids: per_frame", "es" if len(jumped) > 1 else "", ", ".join(map(str, jumped)),
+            )
     else:
-        pairs = _associate(config, live, measured, stereo, to_camera)
+        pairs = {j: i for i, j in assign(cost, admissible)}
     next_id = previous.next_id if previous is not None else 1
     updated: dict[int, Track] = {}
     branch_track: dict[int, tuple[int, str]] = {}

@@ -284,6 +284,7 @@ def test_a_flight_without_poses_is_tracked_in_the_cameras_frame(tmp_path):
     done = subprocess.run(_files_command(tmp_path, camera, "--set", "stereo.pose=null", "--set", f"stereo.dataset={camera}", "-q"),
                           cwd=ROOT, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
+    assert "assume frame_interval_s = 0.1 s" in done.stderr  # no time stamps: the assumed interval is said
     frames = [json.loads((tmp_path / "live" / f.name / "track_fusion.json").read_text()) for f in result.frames]
     posed = [json.loads((tmp_path / "live" / f.name / "branch_tracks.json").read_text()) for f in result.frames]
     assert frames[1]["time_s"] == pytest.approx(0.1) and frames[0]["target_track"] == frames[2]["target_track"] is not None
@@ -293,6 +294,9 @@ def test_a_flight_without_poses_is_tracked_in_the_cameras_frame(tmp_path):
     assert first <= set(second) and all(second[t] == "matched" for t in first)
     target = next(t for t in frames[2]["tracks"] if t["track"] == frames[2]["target_track"])
     assert target["closing_speed_mm_s"] > 0 and frames[2]["time_to_contact_s"] > 0
+    told = subprocess.run(_files_command(tmp_path, camera, "--set", "stereo.pose=null", "--set", f"stereo.dataset={camera}", "-q",
+                                         "--set", "track_fusion.frame_interval_s=0.2"), cwd=ROOT, capture_output=True, text=True)
+    assert told.returncode == 0 and "frame_interval_s" not in told.stderr  # set: nothing to say
 
 
 def test_the_flight_summary_counts_switches_pairs_one_to_one_and_judges_the_target_choice():
@@ -365,6 +369,15 @@ def test_a_video_segmenters_stable_ids_are_taken_as_the_tracks(tmp_path):
         frames.append(json.loads((tmp_path / "out" / frame.name / "metrics.json").read_text()))
     summary = flight_summary(frames)
     assert summary["id_switches"] == 0 and summary["identity_consistency"] == 1.0
+    assert not any("segmenter_ids: stable" in w for f in result.frames for ws in f.result.warnings.values() for w in ws)
+
+
+def test_stable_ids_that_are_not_kept_across_frames_are_said(tmp_path):
+    # a segmenter run frame by frame (ids shuffled each frame) taken as a video segmenter
+    graph = load_graph(DEMO, {**SMALL, "branch_tracks.segmenter_ids": "stable"})
+    result = run_frames(expand_frames(graph), tmp_path / "cache", progress=False)
+    said = [w for f in result.frames for w in f.result.warnings.get("branch_tracks", ())]
+    assert any("moved too far since the frame before" in w and "segmenter_ids: per_frame" in w for w in said)
 
 
 def test_a_trajectory_file_gives_each_frame_its_pose_by_its_time_stamp(tmp_path, flight):
