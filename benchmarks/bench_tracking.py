@@ -3,7 +3,8 @@
 1. ``dagpipe run graphs/approach_demo.yaml`` in a fresh process on a fresh
    cache: per frame, the seconds of ``branch_tracks`` and ``track_fusion``
    against the frame's stage time after the source (disparity to metrics;
-   the synthetic renderer stands in for a camera and is left out).
+   the synthetic renderer stands in for a camera and is left out), and
+   side by side with the same run's disparity stage (SGBM).
 2. Over the flight's ``metrics.json``: identity switches (all true
    branches and the target), identity consistency, and the raw against the
    fused distance and diameter errors (median, 95th percentile), from
@@ -57,13 +58,15 @@ def main() -> None:
         cache, out = Path(tmp) / "cache", Path(tmp) / "out"
         wall = _run(cache, out, args.set)
         frames = _frames(out)
-        shares, latency = [], []
+        shares, latency, disparity, stage_time = [], [], [], []
         for frame in frames[1:]:  # the first frame has no track to associate with
             seconds = {s["id"]: s["seconds"] for s in json.loads((frame / "run.json").read_text())["stages"]}
             spent = seconds["branch_tracks"] + seconds["track_fusion"]
             stages = sum(v for k, v in seconds.items() if k != SOURCE and k not in LEFT_OUT)
             latency.append(spent * 1000)
             shares.append(spent / stages)
+            disparity.append(seconds["disparity"] * 1000)
+            stage_time.append(stages * 1000)
         summary = flight_summary(json.loads((f / "metrics.json").read_text()) for f in frames)
         rerun_wall = _run(cache, out, [*args.set, "track_fusion.motion_sigma_mm=12"])
         ran = sorted({s["id"] for f in _frames(out) for s in json.loads((f / "run.json").read_text())["stages"] if s["status"] == "ran"})
@@ -81,6 +84,9 @@ def main() -> None:
           f"the target track is the true target's in {100 * summary['target_choice']:.0f} % of the frames")
     print(f"- tracking + fusion per frame: median {statistics.median(latency):.1f} ms, "
           f"{100 * statistics.median(shares):.1f} % of the frame's stages after the source (max {100 * max(shares):.1f} %)")
+    print(f"- side by side, per frame (median): disparity (SGBM) {statistics.median(disparity):.1f} ms, all stages after the "
+          f"source {statistics.median(stage_time):.0f} ms, tracking + fusion {statistics.median(latency):.1f} ms = "
+          f"{statistics.median(latency) / statistics.median(disparity):.2f}x the disparity")
     print(f"- re-run after --set track_fusion.motion_sigma_mm=12: {rerun_wall:.1f} s, stages that ran: {', '.join(ran)}")
 
 

@@ -37,8 +37,6 @@ def _err(text: str = "") -> None:
 
 def _out_root() -> Path:
     """Where outputs go without --out: ``$DAGPIPE_OUT`` or ``./out``."""
-    import os
-
     return Path(os.environ.get("DAGPIPE_OUT") or "out")
 
 
@@ -107,13 +105,13 @@ def _strict(args: argparse.Namespace, warnings: int) -> int:
 
 def _follow(args: argparse.Namespace, graph, out_dir: Path) -> int:
     """Run the frames of a folder as they arrive (:mod:`dagpipe.follow`) until Ctrl-C; a rerun resumes."""
+    import signal
+
     from .errors import InputError
     from .follow import Follower
 
     if args.executor != "local":
         raise InputError("--follow runs each frame here as it arrives (--executor local)", field="executor", file="--follow")
-    import signal
-
     follower = Follower(graph, str(args.follow), args.cache, out_dir, targets=args.target)
     if not args.quiet:
         _err(f"{graph.name}: following {args.follow} every {args.poll:g} s (Ctrl-C stops; the same command resumes)")

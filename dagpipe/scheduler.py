@@ -202,7 +202,7 @@ class Scheduler:
 
     def run(self, frames: list[FrameRun], after: Execution | None = None) -> None:
         """Run ``frames`` in order; ``after`` is the finished run of the frame before the first (none: it is the first)."""
-        if any(node.previous for node in frames[0].frame.graph.nodes.values()) if frames else False:
+        if frames and any(node.previous for node in frames[0].frame.graph.nodes.values()):
             frames[0].execution.previous = after
             for before, later in zip(frames, frames[1:]):
                 later.before, before.after = before, later
