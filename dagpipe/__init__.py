@@ -27,6 +27,7 @@ _EXPORTS = {
     "stage": "dagpipe.primitives",
     "Config": "dagpipe.primitives",
     "FileRef": "dagpipe.primitives",
+    "Scaled": "dagpipe.units",
     "Data": "dagpipe.data",
     "Figures": "dagpipe.data",
     "open_store": "dagpipe.store",
@@ -40,6 +41,7 @@ if TYPE_CHECKING:  # what the lazy exports are, for type checkers and IDEs
     from .runner import RunResult, plan, run
     from .graph import Graph, Node
     from .primitives import Config, FileRef, stage
+    from .units import Scaled
     from .data import Data, Figures
     from .store import Store, open_store
     from .cache import Cache, open_cache

@@ -11,22 +11,36 @@ An ablation spec becomes a benchmark with two keys::
         overcast: {lighting: overcast}
     statistics:
       records: branches           # the list of per-item records in each run's metrics
-      metrics: [sigma_z_mm, gt_mae_mm, connected@thin]   # FIELD, or FIELD@FLAG: records whose FLAG is true
+      metrics: [sigma_z_mm, gt_branch_mae_mm, branch_connected@thin]   # FIELD, or FIELD@FLAG: records whose FLAG is true
       pairs: [[v5, v6]]           # variants compared record by record
+      primary:                    # the claims the benchmark is for, adjusted together
+        - {pair: [v5, v6], metric: gt_branch_mae_mm, expect: decrease, claim: "V6 is more accurate than V5"}
+      adjust: holm                # holm (default) or bh (Benjamini-Hochberg)
+      alpha: 0.05
       resamples: 2000
       seed: 0
 
-Every record of every scene is a unit (a branch of one scene); a metric's
-value of a variant is the mean over its units with a 95 % percentile
-bootstrap interval that resamples *scenes* (all of a scene's records
-together: records of one scene share its light, layout and noise, so they
-are not independent). A pair of variants is compared on the units both
-measured (same scene, same record ``id``): the mean paired difference
-(second minus first) with its scene-bootstrap interval, the two-sided
-Wilcoxon signed-rank test and the sign test on the differences
-(:mod:`scipy.stats`; these two count every unit as independent, so they
-are the optimistic side of the evidence, the interval the conservative
-one). Booleans count as 0/1, so their mean is a share.
+The independent unit is the *seed*: the conditions of one seed vary one
+draw (its layout, its masks, its noise), so the scenes of a seed are not
+independent of each other, and the records of one scene (branches sharing
+its light, layout and noise) even less. A metric's value of a variant is
+the mean over its records with a 95 % percentile bootstrap interval that
+resamples seeds, each drawn seed bringing every record of every condition
+it has (so each condition keeps its share: the resampling is stratified by
+condition). A pair of variants is compared on the records both measured
+(same scene, same record ``id``): the mean paired difference (second minus
+first) with its seed-bootstrap interval, and the two-sided Wilcoxon
+signed-rank and sign tests on the *seeds'* mean differences (one value per
+independent unit; :mod:`scipy.stats`). Booleans count as 0/1, so their
+mean is a share.
+
+The ``primary`` endpoints are the comparisons the benchmark is run to
+judge, one per claim; their p-values are adjusted together (Holm's
+step-down, or Benjamini and Hochberg's false discovery rate), and each is
+judged: it *holds* when the adjusted p is below ``alpha`` and the
+difference goes the expected way, goes *against* when it is below
+``alpha`` the other way, and is *not shown* otherwise. Every other pair
+and metric is exploratory: its interval is reported, not judged.
 """
 
 from __future__ import annotations
@@ -35,7 +49,7 @@ import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Literal, Mapping, Sequence
 
 import numpy as np
 
@@ -43,7 +57,10 @@ from .errors import GraphError, OutputError, Problem
 from .loader import good_name
 from .tables import format_cell, render
 
-__all__ = ["ScenesSpec", "StatisticsSpec", "scene_edits", "scene_conditions", "split_name", "check_pairs", "bootstrap_mean", "paired_tests", "Statistics", "benchmark_statistics"]
+__all__ = [
+    "ScenesSpec", "StatisticsSpec", "Endpoint", "scene_edits", "scene_conditions", "scene_seeds", "split_name", "check_pairs",
+    "bootstrap_mean", "paired_tests", "adjust_p", "Statistics", "benchmark_statistics",
+]
 
 
 @dataclass(frozen=True)
@@ -55,12 +72,26 @@ class ScenesSpec:
 
 
 @dataclass(frozen=True)
+class Endpoint:
+    """A primary comparison: ``metric`` from variant ``first`` to ``second``, expected to ``expect``."""
+
+    first: str
+    second: str
+    metric: str
+    expect: Literal["decrease", "increase"]
+    claim: str = ""
+
+
+@dataclass(frozen=True)
 class StatisticsSpec:
     records: str
     metrics: tuple[str, ...]
     pairs: tuple[tuple[str, str], ...]
     resamples: int = 2000
     seed: int = 0
+    primary: tuple[Endpoint, ...] = ()
+    adjust: Literal["holm", "bh"] = "holm"
+    alpha: float = 0.05
 
 
 def _mapping(value: Any, where: str, problems: list[Problem], file: str) -> Mapping[str, Any]:
@@ -105,6 +136,13 @@ def scene_conditions(scenes: ScenesSpec | None) -> dict[str, str]:
     return {f"{condition}-s{seed}": condition for condition in scenes.conditions for seed in scenes.seeds}
 
 
+def scene_seeds(scenes: ScenesSpec | None) -> dict[str, str]:
+    """Each scene's name and its independent unit, its seed (``sSEED``: every condition of a seed shares it)."""
+    if scenes is None:
+        return {}
+    return {f"{condition}-s{seed}": f"s{seed}" for condition in scenes.conditions for seed in scenes.seeds}
+
+
 def split_name(name: str, scenes: Mapping[str, str]) -> tuple[str, str, str]:
     """``(variant, scene, condition)`` of a run called ``VARIANT+SCENE``, the scene one of ``scenes`` (a
     variant's own name may hold '+'); a run of no scene is ``(name, "", "all")``."""
@@ -115,9 +153,10 @@ def split_name(name: str, scenes: Mapping[str, str]) -> tuple[str, str, str]:
 
 
 def check_pairs(spec: StatisticsSpec, names: list[str], scenes: Mapping[str, str]) -> None:
-    """Every variant the pairs name is one of the runs' (checked before anything runs)."""
+    """Every variant the pairs and the primary endpoints name is one of the runs' (checked before anything runs)."""
     variants = list(dict.fromkeys(split_name(n, scenes)[0] for n in names))
-    missing = [name for pair in spec.pairs for name in pair if name not in variants]
+    named = [*spec.pairs, *((e.first, e.second) for e in spec.primary)]
+    missing = [name for pair in named for name in pair if name not in variants]
     if missing:
         from .graph import did_you_mean
 
@@ -151,16 +190,54 @@ def parse_statistics(data: Any, file: str, problems: list[Problem]) -> Statistic
     if not isinstance(resamples, int) or isinstance(resamples, bool) or not 100 <= resamples <= 100_000:
         problems.append(Problem(f"statistics.resamples is an integer in [100, 100000], got {resamples!r}", file=file, field="statistics.resamples"))
         resamples = 2000
-    unknown = set(data) - {"records", "metrics", "pairs", "resamples", "seed"}
+    keys = ("records", "metrics", "pairs", "primary", "adjust", "alpha", "resamples", "seed")
+    unknown = set(data) - set(keys)
     for key in sorted(unknown):
-        problems.append(Problem(f"unknown key '{key}' (records, metrics, pairs, resamples, seed)", file=file, field=f"statistics.{key}"))
+        problems.append(Problem(f"unknown key '{key}' ({', '.join(keys)})", file=file, field=f"statistics.{key}"))
+    primary = _endpoints(data.get("primary") or [], file, problems)
+    adjust = data.get("adjust", "holm")
+    if adjust not in ("holm", "bh"):
+        problems.append(Problem(f"statistics.adjust is holm or bh, got {adjust!r}", file=file, field="statistics.adjust"))
+        adjust = "holm"
+    alpha = data.get("alpha", 0.05)
+    if isinstance(alpha, bool) or not isinstance(alpha, (int, float)) or not 0 < alpha < 1:
+        problems.append(Problem(f"statistics.alpha is a level between 0 and 1, got {alpha!r}", file=file, field="statistics.alpha"))
+        alpha = 0.05
     records, seed = data.get("records", "branches"), data.get("seed", 0)
     if not isinstance(records, str):
         problems.append(Problem(f"statistics.records names one list of the metrics, got {records!r}", file=file, field="statistics.records"))
     if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
         problems.append(Problem(f"statistics.seed is a whole number, got {seed!r}", file=file, field="statistics.seed"))
         seed = 0
-    return StatisticsSpec(str(records), tuple(metrics), tuple((str(a), str(b)) for a, b in pairs), resamples, int(seed))
+    return StatisticsSpec(str(records), tuple(metrics), tuple((str(a), str(b)) for a, b in pairs), resamples, int(seed), primary, adjust, float(alpha))
+
+
+def _endpoints(data: Any, file: str, problems: list[Problem]) -> tuple[Endpoint, ...]:
+    if not isinstance(data, list):
+        problems.append(Problem("statistics.primary is a list of {pair: [FIRST, SECOND], metric: M, expect: decrease|increase, claim: TEXT}",
+                                file=file, field="statistics.primary"))
+        return ()
+    found = []
+    for i, item in enumerate(data):
+        where = f"statistics.primary.{i}"
+        if not isinstance(item, Mapping):
+            problems.append(Problem("an endpoint is {pair: [FIRST, SECOND], metric: M, expect: decrease|increase, claim: TEXT}", file=file, field=where))
+            continue
+        pair, metric, expect, claim = item.get("pair"), item.get("metric"), item.get("expect"), item.get("claim", "")
+        unknown = set(item) - {"pair", "metric", "expect", "claim"}
+        for key in sorted(unknown):
+            problems.append(Problem(f"unknown key '{key}' (pair, metric, expect, claim)", file=file, field=f"{where}.{key}"))
+        if not (isinstance(pair, list) and len(pair) == 2 and all(isinstance(p, str) for p in pair)):
+            problems.append(Problem(f"pair is [FIRST, SECOND] variant names, got {pair!r}", file=file, field=f"{where}.pair"))
+        elif not isinstance(metric, str) or not metric:
+            problems.append(Problem(f"metric is a record field (FIELD or FIELD@FLAG), got {metric!r}", file=file, field=f"{where}.metric"))
+        elif expect not in ("decrease", "increase"):
+            problems.append(Problem(f"expect is decrease or increase (from the first to the second), got {expect!r}", file=file, field=f"{where}.expect"))
+        elif not isinstance(claim, str):
+            problems.append(Problem("claim is the text of the claim", file=file, field=f"{where}.claim"))
+        else:
+            found.append(Endpoint(pair[0], pair[1], metric, expect, claim))
+    return tuple(found)
 
 
 # --------------------------------------------------------------------------------- statistics
@@ -189,7 +266,7 @@ def bootstrap_mean(values: Sequence[Sequence[float]], resamples: int, rng: np.ra
 
 def paired_tests(differences: Sequence[float]) -> tuple[float, float]:
     """Two-sided p-values of the Wilcoxon signed-rank test and of the sign test (zeros left out); NaN without
-    a nonzero difference."""
+    a nonzero difference. Give one difference per independent unit."""
     from scipy import stats
 
     d = np.asarray(differences, np.float64)
@@ -199,6 +276,25 @@ def paired_tests(differences: Sequence[float]) -> tuple[float, float]:
     wilcoxon = float(stats.wilcoxon(nonzero).pvalue)
     sign = float(stats.binomtest(int((nonzero > 0).sum()), int(nonzero.size), 0.5).pvalue)
     return wilcoxon, sign
+
+
+def adjust_p(p_values: Sequence[float], method: Literal["holm", "bh"]) -> list[float]:
+    """p-values adjusted for testing them together: Holm's step-down (family-wise error) or Benjamini and
+    Hochberg's (false discovery rate). NaN stays NaN and does not count as a test."""
+    p = np.asarray(p_values, np.float64)
+    adjusted = np.full(p.shape, math.nan)
+    tested = np.flatnonzero(np.isfinite(p))
+    m = tested.size
+    if m == 0:
+        return adjusted.tolist()
+    order = tested[np.argsort(p[tested], kind="stable")]
+    ranked = p[order]
+    if method == "holm":
+        steps = np.maximum.accumulate(ranked * (m - np.arange(m)))
+    else:
+        steps = np.minimum.accumulate((ranked * m / np.arange(1, m + 1))[::-1])[::-1]
+    adjusted[order] = np.minimum(steps, 1.0)
+    return adjusted.tolist()
 
 
 def _metric_value(record: Mapping[str, Any], metric: str) -> float | None:
@@ -216,40 +312,53 @@ def _metric_value(record: Mapping[str, Any], metric: str) -> float | None:
 
 @dataclass
 class Statistics:
-    """Per variant (pooled and per condition) and per pair of variants, each metric's mean and interval."""
+    """Per variant (pooled and per condition) and per pair of variants, each metric's mean and interval, and the
+    primary endpoints judged."""
 
     metrics: tuple[str, ...]
-    summary: list[dict[str, Any]]  # {"variant", "condition", "metric", "mean", "low", "high", "units", "scenes"}
-    pairs: list[dict[str, Any]]  # {"first", "second", "condition", "metric", "mean", "low", "high", "units", "wilcoxon_p", "sign_p"}
+    summary: list[dict[str, Any]]  # {"variant", "condition", "metric", "mean", "low", "high", "units", "scenes", "seeds"}
+    pairs: list[dict[str, Any]]  # {"first", "second", "condition", "metric", "mean", "low", "high", "units", "seeds", "wilcoxon_p", "sign_p"}
+    primary: list[dict[str, Any]] = field(default_factory=list)  # a pooled pair row with "claim", "expect", "p_adjusted", "verdict"
+    adjust: str = "holm"
 
     def as_json(self) -> dict[str, Any]:
-        return {"metrics": list(self.metrics), "summary": self.summary, "pairs": self.pairs}
+        return {"metrics": list(self.metrics), "summary": self.summary, "pairs": self.pairs, "primary": self.primary, "adjust": self.adjust}
 
-    def tables(self) -> tuple[str, str]:
-        """Markdown: every variant's metrics as mean [95 % interval] over all conditions, then the pairs."""
+    def tables(self) -> list[str]:
+        """Markdown: the primary endpoints (when there are), every variant's metrics as mean [95 % interval]
+        over all conditions, then the pairs."""
+        sections = []
+        if self.primary:
+            method = {"holm": "Holm", "bh": "Benjamini-Hochberg"}[self.adjust]
+            rows = [{
+                "claim": e["claim"], "pair": f"{e['first']} → {e['second']}", "metric": e["metric"], "expected": e["expect"],
+                "difference": _interval(e), "seeds": e["seeds"], "p (seeds)": _p(e["wilcoxon_p"]), f"p {method}": _p(e["p_adjusted"]),
+                "verdict": e["verdict"],
+            } for e in self.primary]
+            sections.append(render(rows, list(rows[0]))[1])
         pooled = [s for s in self.summary if s["condition"] == "all"]
-        rows: dict[str, dict[str, Any]] = {}
+        rows_by: dict[str, dict[str, Any]] = {}
         for s in pooled:
-            row = rows.setdefault(s["variant"], {"variant": s["variant"], "scenes": s["scenes"]})
+            row = rows_by.setdefault(s["variant"], {"variant": s["variant"], "scenes": s["scenes"], "seeds": s["seeds"]})
             row[s["metric"]] = _interval(s)
             row["units"] = max(row.get("units", 0), s["units"])
-        versions = render(list(rows.values()), ["variant", "scenes", "units", *self.metrics])[1]
+        sections.append(render(list(rows_by.values()), ["variant", "scenes", "seeds", "units", *self.metrics])[1])
         pair_rows = []
         for p in (p for p in self.pairs if p["condition"] == "all"):
             pair_rows.append({
                 "pair": f"{p['first']} → {p['second']}", "metric": p["metric"], "difference": _interval(p), "units": p["units"],
-                "wilcoxon p": _p(p["wilcoxon_p"]), "sign p": _p(p["sign_p"]),
+                "seeds": p["seeds"], "wilcoxon p (seeds)": _p(p["wilcoxon_p"]), "sign p (seeds)": _p(p["sign_p"]),
             })
-        pairs = render(pair_rows, ["pair", "metric", "difference", "units", "wilcoxon p", "sign p"])[1] if pair_rows else ""
-        return versions, pairs
+        if pair_rows:
+            sections.append(render(pair_rows, list(pair_rows[0]))[1])
+        return sections
 
     def write(self, out: Path) -> None:
         from .fileio import write_text
 
-        versions, pairs = self.tables()
         try:
             write_text(out / "statistics.json", json.dumps(self.as_json(), indent=1, allow_nan=True))
-            write_text(out / "statistics.md", versions + "\n\n" + (pairs + "\n" if pairs else ""))
+            write_text(out / "statistics.md", "\n\n".join(self.tables()) + "\n")
         except OSError as exc:
             raise OutputError(f"cannot write the statistics: {exc.strerror or exc}", path=str(out)) from None
 
@@ -258,7 +367,7 @@ def _interval(row: Mapping[str, Any]) -> str:
     if not math.isfinite(row["mean"]):
         return "-"
     if not math.isfinite(row["low"]):
-        return f"{format_cell(row['mean'])} [one scene]"
+        return f"{format_cell(row['mean'])} [one seed]"
     return f"{format_cell(row['mean'])} [{format_cell(row['low'])}, {format_cell(row['high'])}]"
 
 
@@ -266,13 +375,23 @@ def _p(value: float) -> str:
     return "-" if not math.isfinite(value) else f"{value:.2g}"
 
 
-def benchmark_statistics(rows: Sequence[Mapping[str, Any]], spec: StatisticsSpec, scenes: Mapping[str, str] | None = None) -> Statistics:
+def _verdict(row: Mapping[str, Any], alpha: float) -> str:
+    if not (math.isfinite(row["p_adjusted"]) and row["p_adjusted"] < alpha):
+        return "not shown"
+    return "holds" if (row["mean"] < 0) == (row["expect"] == "decrease") else "against"
+
+
+def benchmark_statistics(
+    rows: Sequence[Mapping[str, Any]], spec: StatisticsSpec, scenes: Mapping[str, str] | None = None, seeds: Mapping[str, str] | None = None
+) -> Statistics:
     """The statistics of an ablation's rows, runs called ``VARIANT+SCENE`` (``scenes``: each scene's
-    condition, :func:`scene_conditions`). Means count every record; pairs match records by their ``id``
-    (a record without one is left out of the pairs; two with one id in a run is an error)."""
+    condition, :func:`scene_conditions`; ``seeds``: each scene's independent unit, :func:`scene_seeds`, by
+    default the scene itself). Means count every record; pairs match records by their ``id`` (a record
+    without one is left out of the pairs; two with one id in a run is an error)."""
     import logging
 
     scenes = dict(scenes or {})
+    unit_of = dict(seeds or {})
     check_pairs(spec, [str(r["name"]) for r in rows], scenes)
     # variant -> condition -> scene -> records
     runs: dict[str, dict[str, dict[str, list[Mapping[str, Any]]]]] = {}
@@ -281,10 +400,10 @@ def benchmark_statistics(rows: Sequence[Mapping[str, Any]], spec: StatisticsSpec
         records = [r for r in (row.get("metrics") or {}).get(spec.records) or [] if isinstance(r, Mapping)]
         ids = [r["id"] for r in records if "id" in r]
         repeated = sorted({str(i) for i in ids if ids.count(i) > 1})
-        if repeated and spec.pairs:
+        if repeated and (spec.pairs or spec.primary):
             raise GraphError([Problem(f"run '{row['name']}': records {', '.join(repeated)} of '{spec.records}' share an id; "
                                       "pairs need one record per id", field="statistics.pairs")])
-        runs.setdefault(variant, {}).setdefault(condition, {})[scene] = records
+        runs.setdefault(variant, {}).setdefault(condition, {})[scene or str(row["name"])] = records
     rng = np.random.default_rng(spec.seed)
 
     def groups(variant: str) -> dict[str, dict[str, list[Mapping[str, Any]]]]:
@@ -292,14 +411,23 @@ def benchmark_statistics(rows: Sequence[Mapping[str, Any]], spec: StatisticsSpec
         pooled = {scene: records for scenes_ in by_condition.values() for scene, records in scenes_.items()}
         return {"all": pooled, **by_condition} if len(by_condition) > 1 else {"all": pooled}
 
+    def by_unit(per_scene: Mapping[str, list[float]]) -> list[list[float]]:
+        """The values of each independent unit together (every condition of a seed)."""
+        units: dict[str, list[float]] = {}
+        for scene, values in per_scene.items():
+            units.setdefault(unit_of.get(scene, scene), []).extend(values)
+        return list(units.values())
+
     summary = []
     for variant in runs:
         for condition, scenes_of in groups(variant).items():
             for metric in spec.metrics:
-                values = [[v for r in records if (v := _metric_value(r, metric)) is not None] for records in scenes_of.values()]
-                mean, low, high = bootstrap_mean(values, spec.resamples, rng)
+                per_scene = {scene: [v for r in records if (v := _metric_value(r, metric)) is not None] for scene, records in scenes_of.items()}
+                clusters = by_unit(per_scene)
+                mean, low, high = bootstrap_mean(clusters, spec.resamples, rng)
                 summary.append({"variant": variant, "condition": condition, "metric": metric, "mean": mean, "low": low, "high": high,
-                                "units": sum(len(v) for v in values), "scenes": sum(1 for v in values if v)})
+                                "units": sum(len(v) for v in clusters), "scenes": sum(1 for v in per_scene.values() if v),
+                                "seeds": sum(1 for v in clusters if v)})
     for metric in spec.metrics:
         if not any(s["units"] for s in summary if s["metric"] == metric):
             fields = sorted({k for v in runs.values() for c in v.values() for recs in c.values() for r in recs for k in r})
@@ -307,25 +435,31 @@ def benchmark_statistics(rows: Sequence[Mapping[str, Any]], spec: StatisticsSpec
 
             logging.getLogger("dagpipe").warning("statistics: no record of '%s' has a value for '%s'%s", spec.records, metric,
                                                  did_you_mean(metric.split("@")[0], fields))
-    pairs = []
-    for first, second in spec.pairs:
-        a_groups, b_groups = groups(first), groups(second)
-        for condition, scenes_of in a_groups.items():
-            others = b_groups.get(condition, {})
-            for metric in spec.metrics:
-                differences: list[list[float]] = []
-                for scene, records in scenes_of.items():
-                    theirs = {r["id"]: r for r in others.get(scene, []) if "id" in r}
-                    d = []
-                    for record in records:
-                        if "id" not in record or record["id"] not in theirs:
-                            continue
-                        a, b = _metric_value(record, metric), _metric_value(theirs[record["id"]], metric)
-                        if a is not None and b is not None:
-                            d.append(b - a)
-                    differences.append(d)
-                mean, low, high = bootstrap_mean(differences, spec.resamples, rng)
-                wilcoxon, sign = paired_tests([x for d in differences for x in d])
-                pairs.append({"first": first, "second": second, "condition": condition, "metric": metric, "mean": mean, "low": low,
-                              "high": high, "units": sum(len(d) for d in differences), "wilcoxon_p": wilcoxon, "sign_p": sign})
-    return Statistics(spec.metrics, summary, pairs)
+
+    def compare(first: str, second: str, condition: str, metric: str) -> dict[str, Any]:
+        scenes_of, others = groups(first).get(condition, {}), groups(second).get(condition, {})
+        per_scene: dict[str, list[float]] = {}
+        for scene, records in scenes_of.items():
+            theirs = {r["id"]: r for r in others.get(scene, []) if "id" in r}
+            d = []
+            for record in records:
+                if "id" not in record or record["id"] not in theirs:
+                    continue
+                a, b = _metric_value(record, metric), _metric_value(theirs[record["id"]], metric)
+                if a is not None and b is not None:
+                    d.append(b - a)
+            per_scene[scene] = d
+        clusters = by_unit(per_scene)
+        mean, low, high = bootstrap_mean(clusters, spec.resamples, rng)
+        # the tests see one value per independent unit: its mean difference
+        wilcoxon, sign = paired_tests([float(np.mean(c)) for c in clusters if c])
+        return {"first": first, "second": second, "condition": condition, "metric": metric, "mean": mean, "low": low, "high": high,
+                "units": sum(len(c) for c in clusters), "seeds": sum(1 for c in clusters if c), "wilcoxon_p": wilcoxon, "sign_p": sign}
+
+    pairs = [compare(first, second, condition, metric)
+             for first, second in spec.pairs for condition in groups(first) for metric in spec.metrics]
+    primary = [{**compare(e.first, e.second, "all", e.metric), "claim": e.claim, "expect": e.expect} for e in spec.primary]
+    for row, adjusted in zip(primary, adjust_p([r["wilcoxon_p"] for r in primary], spec.adjust)):
+        row["p_adjusted"] = adjusted
+        row["verdict"] = _verdict(row, spec.alpha)
+    return Statistics(spec.metrics, summary, pairs, primary, spec.adjust)

@@ -234,17 +234,14 @@ def cmd_ablate(args: argparse.Namespace) -> int:
     result.write(out, columns)
     statistics = None
     if spec.statistics is not None:  # a benchmark: the paired statistics over its scenes
-        from .benchmark import benchmark_statistics
+        from .benchmark import benchmark_statistics, scene_conditions, scene_seeds
 
-        from .benchmark import scene_conditions
-
-        statistics = benchmark_statistics(result.rows, spec.statistics, scene_conditions(spec.scenes))
+        statistics = benchmark_statistics(result.rows, spec.statistics, scene_conditions(spec.scenes), scene_seeds(spec.scenes))
         statistics.write(out)
     if args.json:
         _emit_json({**result.as_json(), **({"statistics": statistics.as_json()} if statistics else {})})
     elif statistics is not None:
-        versions, pairs = statistics.tables()
-        print(versions + ("\n\n" + pairs if pairs else ""))
+        print("\n\n".join(statistics.tables()))
         _err(f"the {len(result.rows)} runs: {out / 'ablation.md'}; the statistics: {out / 'statistics.md'}")
     else:
         print(result.table(columns)[0])

@@ -33,6 +33,7 @@ from .errors import GraphError, InputError, Problem
 from .graph import Graph, Node
 from .primitives import file_fields
 from .store import safe_component
+from .units import resolve_units
 
 FRAME = "{frame}"
 
@@ -83,6 +84,8 @@ def expand_frames(graph: Graph, *, allow_empty: bool = False) -> list[Frame] | N
         nodes = {
             other.id: _frame_node(other, str(name), updates if other.id == node.id else {}, graph.file) for other in graph.nodes.values()
         }
+        # each frame's source knows its own size: its units convert anew
+        nodes = resolve_units(nodes, graph.file)
         result.append(Frame(str(name), dataclasses.replace(graph, name=f"{graph.name}.{name}", nodes=MappingProxyType(nodes))))
     if len(result) > 1:
         _check_per_frame_files(result, graph.file)
@@ -98,14 +101,14 @@ def follow_dataset(graph: Graph, directory: str) -> Graph:
         follow = getattr(node.config, "dataset_follow", None)
         if not callable(follow):
             continue
-        values = {**node.config.model_dump(), **follow(directory)}
+        values = {**_declared(node).model_dump(), **follow(directory)}
         try:
             config = type(node.config).model_validate(values)
         except ValidationError as exc:
             first = exc.errors()[0]
             raise InputError(f"--follow: {first['msg']}", field=".".join(str(p) for p in first["loc"]) or None, node=node.id, graph=node.file or graph.file) from None
-        nodes = {**graph.nodes, node.id: dataclasses.replace(node, config=config)}
-        return dataclasses.replace(graph, nodes=MappingProxyType(nodes))
+        nodes = {**graph.nodes, node.id: dataclasses.replace(node, config=config, declared=None)}
+        return dataclasses.replace(graph, nodes=MappingProxyType(resolve_units(nodes, graph.file)))
     sources = ", ".join(f"'{n.id}' ({n.stage.name})" for n in graph.nodes.values() if not n.inputs) or "none"
     raise GraphError(Problem(
         f"--follow needs a node that reads its frames from a folder, and no node of this graph can (its sources: {sources}); "
@@ -113,21 +116,28 @@ def follow_dataset(graph: Graph, directory: str) -> Graph:
     ))
 
 
+def _declared(node: Node) -> Any:
+    """The node's config as written (before unit conversion, :mod:`dagpipe.units`)."""
+    return node.declared if node.declared is not None else node.config
+
+
 def _frame_node(node: Node, name: str, updates: dict[str, Any], graph_file: str | None) -> Node:
-    """``node`` in frame ``name``: its config updated and ``{frame}`` in its file fields replaced."""
-    values = {**node.config.model_dump(), **updates}
-    for field in file_fields(type(node.config)):
+    """``node`` in frame ``name``: its declared config updated and ``{frame}`` in its file fields replaced
+    (units are converted for the frame afterwards)."""
+    declared = _declared(node)
+    values = {**declared.model_dump(), **updates}
+    for field in file_fields(type(declared)):
         if isinstance(values.get(field), str) and FRAME in values[field]:
             values[field] = values[field].replace(FRAME, name)
-    if not updates and values == node.config.model_dump():
+    if not updates and values == declared.model_dump():
         return node
     try:
-        config = type(node.config).model_validate(values)
+        config = type(declared).model_validate(values)
     except ValidationError as exc:
         first = exc.errors()[0]
         where: str | None = ".".join(str(p) for p in first["loc"]) or None
         raise InputError(f"frame '{name}': {first['msg']}", field=where, node=node.id, graph=node.file or graph_file) from None
-    return dataclasses.replace(node, config=config)
+    return dataclasses.replace(node, config=config, declared=None)
 
 
 def _check_per_frame_files(frames: list[Frame], graph_file: str | None) -> None:

@@ -8,6 +8,7 @@ from pydantic.fields import FieldInfo
 
 from .registry import registry
 from .primitives import Stage, file_fields
+from .units import Scaled, scaled_fields
 
 __all__ = ["describe_stages", "graph_schema"]
 
@@ -28,8 +29,13 @@ def _type_label(info: FieldInfo) -> str:
     return text or str(annotation).replace("typing.", "")
 
 
+def _unit_label(spec: Scaled) -> str:
+    return f" (reference {spec.unit}{'²' if spec.power == 2 else ''}; '{spec.unit}' after a value: this data's own)"
+
+
 def describe_stage(stage: Stage) -> dict[str, Any]:
     files = set(file_fields(stage.config))
+    units = scaled_fields(stage.config)
     return {
         "name": stage.name,
         "summary": stage.summary,
@@ -40,7 +46,7 @@ def describe_stage(stage: Stage) -> dict[str, Any]:
         "config": [
             {
                 "name": name,
-                "type": _type_label(info) + (" (file)" if name in files else ""),
+                "type": _type_label(info) + (" (file)" if name in files else "") + (_unit_label(units[name]) if name in units else ""),
                 "default": None if info.is_required() else info.get_default(call_default_factory=True),
                 "required": info.is_required(),
                 "bounds": _bounds(info),
@@ -63,6 +69,12 @@ def graph_schema() -> dict[str, Any]:
     for name, stage in sorted(stages.items()):
         schema = stage.config.model_json_schema(ref_template="#/$defs/{model}")
         defs.update(schema.pop("$defs", {}))
+        for field, spec in scaled_fields(stage.config).items():  # a value pinned in the data's own unit: "8px"
+            pinned: dict[str, Any] = {"type": "string", "pattern": rf"^\s*[-+]?(\d+(\.\d*)?|\.\d+)([eE][-+]?\d+)?\s*{spec.unit}\s*$"}
+            declared = schema["properties"][field]
+            if declared.get("type") == "array" or any(o.get("type") == "array" for o in declared.get("anyOf", [])):
+                pinned = {"type": "array", "items": pinned}
+            schema["properties"][field] = {"anyOf": [declared, pinned], "description": declared.get("description", "")}
         schema["additionalProperties"] = False
         branches.append(
             {

@@ -19,6 +19,7 @@ from typing import Any, Mapping
 from .errors import InputError
 from .graph import Graph
 from .tables import format_cell, scalars
+from .units import declared_changes
 
 __all__ = ["Side", "GraphDiff", "diff", "side_of_graph", "side_of_run", "load_side"]
 
@@ -49,8 +50,19 @@ def side_of_graph(graph: Graph, label: str | None = None, metrics: Mapping[str, 
 
 
 def node_records(graph: Graph) -> dict[str, dict[str, Any]]:
-    """Each node's config and inputs, as ``run.json`` records them beside its status."""
-    return {n: {"config": graph.nodes[n].config_json, "inputs": _inputs(graph, n)} for n in graph.nodes}
+    """Each node's config and inputs, as ``run.json`` records them beside its status: the config the stage
+    got, and where a unit conversion changed fields (:mod:`dagpipe.units`), those fields as written
+    (``declared``) and the factors (``scales``)."""
+    records = {}
+    for n, node in graph.nodes.items():
+        record: dict[str, Any] = {"config": node.config_json, "inputs": _inputs(graph, n)}
+        declared = declared_changes(node)
+        if declared:
+            record.update(declared=declared, scales=dict(node.scales))
+        if node.pinned:
+            record["pinned"] = sorted(node.pinned)
+        records[n] = record
+    return records
 
 
 def side_of_run(directory: str | os.PathLike[str], summary: Mapping[str, Any] | None = None) -> Side:

@@ -25,6 +25,7 @@ if TYPE_CHECKING:
 from .errors import GraphError, InputError, Problem, quote
 from .data import Data
 from .primitives import Config, Stage
+from .units import resolve_units, split_pinned
 
 __all__ = ["Ref", "Node", "Graph", "RawNode", "RawGraph", "build_graph", "parse_ref", "did_you_mean"]
 
@@ -98,6 +99,13 @@ class Node:
     sources: Mapping[str, str] = field(default_factory=dict)  # config field -> the file (or --set) that gave it
     # port -> an output of the previous frame of a dataset (None in the first frame, and in a graph of one frame)
     previous: Mapping[str, Ref] = field(default_factory=dict)
+    # unit conversion (dagpipe.units): the config as written where a conversion changed it (``config`` holds the
+    # values the stage gets), the fields written in the data's own unit, the factors used, and why a
+    # conversion is not known yet (the node must not run then)
+    declared: Config | None = None
+    pinned: frozenset[str] = frozenset()
+    scales: Mapping[str, float] = field(default_factory=dict)
+    unresolved: str | None = None
 
     @property
     def config_json(self) -> dict[str, Any]:
@@ -121,13 +129,20 @@ class Node:
 
     def __reduce__(self):
         # a read-only mapping does not pickle; nodes travel to worker processes
-        return (_node, (self.id, self.stage, self.config, dict(self.inputs), self.file, dict(self.sources), dict(self.previous)))
+        return (_node, (
+            self.id, self.stage, self.config, dict(self.inputs), self.file, dict(self.sources), dict(self.previous),
+            self.declared, self.pinned, dict(self.scales), self.unresolved,
+        ))
 
 
 def _node(
-    id: str, stage: Stage, config: Config, inputs: dict[str, Ref], file: str | None, sources: dict[str, str], previous: dict[str, Ref]
+    id: str, stage: Stage, config: Config, inputs: dict[str, Ref], file: str | None, sources: dict[str, str], previous: dict[str, Ref],
+    declared: Config | None, pinned: frozenset[str], scales: dict[str, float], unresolved: str | None,
 ) -> Node:
-    return Node(id, stage, config, MappingProxyType(inputs), file, MappingProxyType(sources), MappingProxyType(previous))
+    return Node(
+        id, stage, config, MappingProxyType(inputs), file, MappingProxyType(sources), MappingProxyType(previous),
+        declared, pinned, MappingProxyType(scales), unresolved,
+    )
 
 
 @dataclass(frozen=True)
@@ -382,7 +397,7 @@ def _replace_hint(node_id: str, names: list[str]) -> str:
 
 def _config_problems(node: RawNode, stage: Stage, file: str | None, registry: Mapping[str, Stage]) -> list[Problem]:
     try:
-        stage.config.model_validate(node.config)
+        stage.config.model_validate(split_pinned(stage.config, node.config)[0])
     except ValidationError as exc:
         problems = []
         for error in exc.errors():
@@ -560,22 +575,23 @@ def build_graph(raw: RawGraph, registry: Mapping[str, Stage]) -> Graph:
 
     if problems:
         raise GraphError(problems)
-    nodes = {
-        raw_node.id: Node(
+    nodes = {}
+    for raw_node in raw.nodes.values():
+        values, pinned = split_pinned(stages[raw_node.id].config, raw_node.config)
+        nodes[raw_node.id] = Node(
             id=raw_node.id,
             stage=stages[raw_node.id],
-            config=stages[raw_node.id].config.model_validate(raw_node.config),
+            config=stages[raw_node.id].config.model_validate(values),
             inputs=MappingProxyType(edges[raw_node.id]),
             file=raw_node.file or raw.file,
             sources=MappingProxyType(dict(raw_node.config_files)),
             previous=MappingProxyType(carried[raw_node.id]),
+            pinned=pinned,
         )
-        for raw_node in raw.nodes.values()
-    }
     return Graph(
         name=raw.name,
         file=raw.file,
-        nodes=MappingProxyType(nodes),
+        nodes=MappingProxyType(resolve_units(nodes, raw.file)),
         outputs=tuple(outputs),
         description=raw.description,
         raw=raw,

@@ -27,6 +27,7 @@ from .graph import Graph, Node
 from .keys import KeyParts, key_parts
 from .cache import Cache, open_cache
 from .store import EntryInfo, Store
+from .units import check_resolved
 
 __all__ = ["run", "plan", "plan_frames", "RunResult", "NodeReport", "Status", "explain"]
 
@@ -247,6 +248,7 @@ class Execution:
 
     def key_for(self, node: Node) -> KeyParts:
         self._check_previous(node)
+        check_resolved(node, self.graph.file)
         inputs = {port: self.infos[ref.node].digest(ref.output or "") for port, ref in node.inputs.items()}
         for port, ref in node.previous.items():
             inputs[port] = FIRST_FRAME if self.previous is None else self.previous.infos[ref.node].digest(ref.output or "")

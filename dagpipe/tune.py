@@ -13,8 +13,8 @@ A tuning spec (YAML, data only)::
       guided_filter: {drop: [false, true]}           # keep the node or drop it
       disparity.stage: {choices: [sgbm, defom]}      # a choice between stages
     objective:
-      minimize: avg_gt_mae_mm                        # or maximize: ..., or
-      # minimize: {avg_gt_mae_mm: 1.0, avg_contamination: 50.0}   (a weighted sum)
+      minimize: avg_gt_branch_mae_mm                       # or maximize: ..., or
+      # minimize: {avg_gt_branch_mae_mm: 1.0, avg_contamination: 50.0}   (a weighted sum)
     scenes:                          # the training scenes: as a benchmark's (dagpipe.benchmark)
       node: stereo
       seeds: [0, 1, 2, 3]
@@ -22,7 +22,7 @@ A tuning spec (YAML, data only)::
       conditions: {paper: {}}
     held_out:                        # scenes the tuning never sees, reported beside the training ones
       seeds: [10, 11]                # of the training conditions
-      conditions: {overcast: {lighting: overcast}}   # and other conditions (the training seeds)
+      conditions: {overcast: {lighting: overcast}}   # and other conditions (the held-out seeds: never a training layout)
     trials: 40
     seed: 0                          # the sampler's: a tuning is reproducible
     slices: 5                        # points per parameter of the 1-D slices through the optimum (0: none)
@@ -197,8 +197,14 @@ def load_tune_spec(path: str | os.PathLike[str]) -> TuneSpec:
         others = held.get("conditions") or {}
         if not isinstance(others, Mapping) or not all(isinstance(v, Mapping) or v is None for v in others.values()):
             problems.append(Problem("held_out.conditions maps a name to a preset (a mapping of fields)", file=file, field="held_out.conditions"))
+        elif others and not seeds:
+            # the training seeds in another light are the training layouts again: not held out
+            problems.append(Problem(
+                "held_out.conditions run on the held-out seeds (a condition of a training seed shares its layout, masks "
+                "and noise); give held_out.seeds too", file=file, field="held_out.conditions",
+            ))
         elif others:
-            held_out += [{**e, "name": f"other-{e['name']}"} for e in scene_edits(ScenesSpec(scenes.node, scenes.seeds, dict(others), scenes.common))]
+            held_out += [{**e, "name": f"other-{e['name']}"} for e in scene_edits(ScenesSpec(scenes.node, tuple(seeds), dict(others), scenes.common))]
     skip = data.get("skip") or []
     if not isinstance(skip, list) or not all(isinstance(n, str) for n in skip):
         problems.append(Problem(f"skip is a list of node names, got {skip!r}", file=file, field="skip"))

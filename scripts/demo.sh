@@ -13,9 +13,9 @@ done
 mkdir -p out
 .venv/bin/dagpipe compare graphs/v1.yaml graphs/v2.yaml graphs/v3.yaml graphs/v4.yaml graphs/v5.yaml graphs/v6.yaml "$@" \
   --quiet --markdown out/table.md \
-  --columns avg_sigma_z_mm,avg_range_mm,total_pixels,branches_kept,thin_branches_connected,avg_gt_mae_mm,avg_gt_rmse_mm,avg_contamination,avg_recall
+  --columns avg_sigma_z_mm,avg_range_mm,total_pixels,branches_kept,thin_branches_connected,avg_gt_branch_mae_mm,avg_gt_branch_error_sd_mm,avg_gt_mask_mae_mm,avg_contamination,avg_recall
 # the pruning geometry against the truth (cached: nothing runs again)
 .venv/bin/dagpipe compare graphs/v1.yaml graphs/v2.yaml graphs/v3.yaml graphs/v4.yaml graphs/v5.yaml graphs/v6.yaml "$@" \
   --quiet --markdown out/geometry.md \
-  --columns median_gt_diameter_rel_error,median_gt_diameter_fit_rel_error,median_gt_distance_rel_error,avg_gt_diameter_error_mm,avg_gt_distance_error_mm,avg_gt_axis_distance_error_mm,avg_gt_axis_angle_deg
+  --columns median_gt_diameter_rel_error,median_gt_diameter_fit_rel_error,median_gt_support_distance_rel_error,avg_gt_diameter_error_mm,avg_gt_support_distance_error_mm,avg_gt_silhouette_distance_error_mm,avg_gt_axis_distance_error_mm,avg_gt_axis_angle_deg,avg_gt_cut_point_error_mm
 .venv/bin/dagpipe report out

@@ -7,7 +7,7 @@ from typing import Annotated, Literal
 
 from pydantic import AfterValidator, Field
 
-from dagpipe import FileRef
+from dagpipe import FileRef, Scaled
 
 
 def _odd(value: int) -> int:
@@ -18,6 +18,52 @@ def _odd(value: int) -> int:
 
 OddWindow = Annotated[int, Field(ge=1, le=101), AfterValidator(_odd)]
 """Side of a square window centred on a pixel."""
+
+# Pixel fields are given in pixels of the reference frame a source declares (``reference_width``, the
+# paper's 1920-px ZED Mini frames by default) and converted to the frame's own by dagpipe.units: a value
+# written with its unit, ``8px``, is the frame's own pixels. Each kind says how it rounds.
+
+PX_WINDOW = Scaled("px", rounding="odd", minimum=3)
+"""A window side: converted to the nearest odd side, at least 3 (the smallest window with neighbours)."""
+
+PX_RADIUS = Scaled("px", rounding="int", minimum=1)
+"""A radius or distance in whole pixels (of a structuring element, a window 2r + 1 px across, a
+distance-transform threshold): converted to the nearest whole pixel, halves up (r_e = 15 is 8 at half size),
+at least 1 when positive (0 stays 0); also each value of a list."""
+
+PX_LENGTH = Scaled("px")
+"""A length (a bandwidth, a width): converted without rounding."""
+
+PX_AREA = Scaled("px", power=2, rounding="int", minimum=1)
+"""A count of pixels (an area): converted by the square of the scale, to the nearest whole pixel, at least 1."""
+
+PixelWindow = Annotated[int, Field(ge=1, le=101), AfterValidator(_odd), PX_WINDOW]
+"""Side of a square window centred on a pixel, in reference pixels (:data:`PX_WINDOW`)."""
+
+PixelRadius = Annotated[int, PX_RADIUS]
+PixelLength = Annotated[float, PX_LENGTH]
+PixelArea = Annotated[int, PX_AREA]
+
+REFERENCE_WIDTH = 1920
+"""The width of the frames the paper's pixel parameters are given for: its ZED Mini's 1920x1080."""
+
+ReferenceWidth = Field(
+    REFERENCE_WIDTH,
+    ge=16,
+    le=100_000,
+    description="the frame width (px) the graph's pixel fields are given for (the paper's 1920-px ZED Mini frames): "
+    "r_e, r_c, windows, radii, sigma_s... scale by this frame's width / reference_width; null: they are this "
+    "frame's own pixels",
+)
+
+
+def pixel_scales(width: int | None, reference_width: int | None) -> dict[str, float] | None:
+    """A source's ``unit_scales()``: this frame's pixels per reference pixel (None: the width is not known yet)."""
+    if reference_width is None:
+        return {"px": 1.0}
+    if width is None:
+        return None
+    return {"px": width / reference_width}
 
 InputFile = Annotated[str | None, FileRef()]
 """A path whose content is part of the cache key; relative to the graph file."""

@@ -13,7 +13,7 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from pydantic import Field
 
-from dagpipe import Config, Data, FileRef, Figures, stage
+from dagpipe import Config, Data, FileRef, Figures, Scaled, stage
 
 
 @dataclass(frozen=True, eq=False)
@@ -263,3 +263,44 @@ def toy_folder(config: FolderConfig) -> Numbers:
     except (OSError, ValueError) as exc:
         raise InputError(f"not numbers: {exc}", field="path", file=config.path) from None
     return Numbers(np.array(values, dtype=np.float64))
+
+
+# Units: a source that knows its frame's width against a reference, and a stage with fields in its pixels.
+
+
+class GridConfig(Config):
+    width: int = Field(64, ge=1, le=10_000)
+    reference_width: int | None = Field(64, ge=1)
+    widths: list[int] | None = Field(None, description="a dataset: one frame per width")
+    unknown: bool = Field(False, description="the width cannot be told before the stage runs")
+
+    def unit_scales(self):
+        if self.reference_width is None:
+            return {"px": 1.0}
+        return None if self.unknown or self.widths is not None else {"px": self.width / self.reference_width}
+
+    def dataset_frames(self):
+        if self.widths is None:
+            return None
+        return [(f"w{w}", {"widths": None, "width": w}) for w in self.widths]
+
+
+@stage("toy_grid", outputs={"numbers": Numbers})
+def toy_grid(config: GridConfig) -> Numbers:
+    """A row of ``width`` numbers."""
+    return Numbers(np.arange(config.width, dtype=np.float64))
+
+
+class WindowsConfig(Config):
+    window: Annotated[int, Scaled("px", rounding="odd", minimum=3)] = Field(7, ge=1, le=101)
+    radius: Annotated[int, Scaled("px", rounding="int", minimum=1)] = Field(4, ge=0, le=50)
+    area: Annotated[int, Scaled("px", power=2, rounding="int", minimum=1)] = Field(100, ge=2)
+    bandwidth: Annotated[float, Scaled("px")] = 7.0
+    radii: Annotated[list[int] | None, Scaled("px", rounding="int", minimum=1)] = None
+    plain: int = 5
+
+
+@stage("toy_windows", outputs={"summary": Summary})
+def toy_windows(config: WindowsConfig, numbers: Numbers) -> Summary:
+    """What the stage sees of its pixel fields."""
+    return Summary({**config.model_dump(), "n": int(numbers.values.size)})

@@ -12,7 +12,7 @@ space:
   local_mad.tau_l: {low: 1.5, high: 6.0}                    # the paper: 3
   guided_filter.eps: {low: 0.0005, high: 0.2, log: true}    # the paper: 0.01
   adaptive_bilateral.alpha_d: {low: 0.5, high: 4.0}         # the paper: 1.5
-objective: {minimize: avg_gt_mae_mm}
+objective: {minimize: avg_gt_branch_mae_mm}
 scenes:
   node: stereo
   seeds: [0, 1, 2, 3]

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 from pydantic import Field
 
 from dagpipe import Config, stage
 from dagpipe.errors import InputError
+from stages._config import Fraction
 from stages.masks._crops import mask_bbox
 from stages.types import (
     BranchDepths,
@@ -16,6 +19,8 @@ from stages.types import (
     MaskSet,
     StereoPair,
 )
+
+log = logging.getLogger(__name__)
 
 
 def disparity_to_depth(disparity: np.ndarray, calibration: Calibration, *, min_disparity: float = 0.0) -> np.ndarray:
@@ -57,7 +62,9 @@ def depth(config: DepthConfig, disparity: Disparity, stereo: StereoPair) -> Dept
 
 
 class BranchDepthConfig(Config):
-    pass
+    warn_no_depth: Fraction = Field(
+        0.5, description="warn when more than this share of a mask has no depth (its statistics rest on the rest, or are null)"
+    )
 
 
 def branch_crops(depth: np.ndarray, masks: MaskSet) -> BranchDepths:
@@ -84,13 +91,47 @@ def branch_crops(depth: np.ndarray, masks: MaskSet) -> BranchDepths:
     )
 
 
+def _left_band(depth: np.ndarray) -> int:
+    """Columns at the frame's left without a single depth: where a block matcher's search leaves no match."""
+    valid_columns = np.flatnonzero(np.isfinite(depth).any(axis=0))
+    return int(valid_columns[0]) if valid_columns.size else depth.shape[1]
+
+
+def _warn_missing_depth(branches: BranchDepths, depth: np.ndarray, share: float) -> None:
+    """Say which masks lie mostly where there is no depth, and why: their metrics would be null or thin silently."""
+    band = None
+    for k, (mask, values) in enumerate(zip(branches.masks, branches.depths)):
+        pixels = int(mask.sum())
+        valid = int(np.isfinite(values[mask]).sum()) if pixels else 0
+        if not pixels or 1 - valid / pixels <= share:
+            continue
+        band = _left_band(depth) if band is None else band
+        box = branches.box(k)
+        cols = np.nonzero(mask)[1] + box.x0
+        in_band = int((cols < band).sum())
+        if in_band > 0.5 * (pixels - valid):
+            cause = (f"it lies in the left {band} px, where the matcher found no match (a block matcher searching "
+                     "that many disparities cannot match there); lower num_disparities (or give the scene's nearest "
+                     "depth, min_depth_mm), or leave that band out")
+        else:
+            cause = "the matcher found no match there (occlusion, sky, or a search range the scene does not fit); check the disparity map"
+        then = "its statistics and geometry are null" if valid == 0 else f"its statistics rest on {valid} px"
+        log.warning("mask %d: %.0f%% of its %d px have no depth: %s; %s", int(branches.ids[k]), 100 * (1 - valid / pixels), pixels, then, cause)
+
+
 @stage("branch_depth", outputs={"branch_depths": BranchDepths})
 def branch_depth(config: BranchDepthConfig, depth: Depth, masks: MaskSet) -> BranchDepths:
-    """Per-branch depth maps Z_k = Z ⊙ M_k on each mask's bounding-box crop."""
+    """Per-branch depth maps Z_k = Z ⊙ M_k on each mask's bounding-box crop.
+
+    Warns of every mask with no depth on more than ``warn_no_depth`` of its
+    pixels, saying whether they lie in the matcher's unmatched left band.
+    """
     if masks.masks.shape[1:] != depth.values.shape:
         raise InputError(
             f"the masks are {masks.masks.shape[2]}x{masks.masks.shape[1]} px but the depth map is "
             f"{depth.values.shape[1]}x{depth.values.shape[0]} px; masks must be at the image resolution",
             field="masks",
         )
-    return branch_crops(depth.values, masks)
+    branches = branch_crops(depth.values, masks)
+    _warn_missing_depth(branches, depth.values, config.warn_no_depth)
+    return branches

@@ -1,21 +1,28 @@
 """Per-branch depth denoising stages of V5 and V6 (wrappers over the maths of :mod:`stages.depth`: global, local, guided, bilateral).
 
 Each stage applies one operation to every branch's bounding-box crop; the
-operations change only valid in-mask pixels and never spread NaN.
+operations change only valid in-mask pixels and never spread NaN. Windows,
+radii and sigma_s are reference pixels (``reference_width`` of the source,
+the paper's 1920-px frames): at half size the 7x7 window is 3x3 (3.5 to
+the nearest odd side), the 11x11 one 5x5, r = 4 is 2 px and sigma_s = 7
+is 3.5 px.
 """
 
 from __future__ import annotations
 
-from typing import Callable, Literal
+import logging
+from typing import Annotated, Callable, Literal
 
 import numpy as np
 from pydantic import Field, field_validator
 
 from dagpipe import Config, stage
 from dagpipe.errors import InputError
-from stages._config import Fraction, OddWindow
+from stages._config import PX_RADIUS, Fraction, PixelLength, PixelRadius, PixelWindow
 from stages.depth import _bilateral, _global, _guided, _local
 from stages.types import BranchDepths, StereoPair
+
+log = logging.getLogger(__name__)
 
 
 def map_branches(branches: BranchDepths, fn: Callable[[np.ndarray, np.ndarray, int], np.ndarray]) -> BranchDepths:
@@ -27,10 +34,44 @@ def map_branches(branches: BranchDepths, fn: Callable[[np.ndarray, np.ndarray, i
     return branches.with_depths([np.asarray(d, dtype=np.float32) for d in depths])
 
 
+class ReplacingConfig(Config):
+    """A stage that replaces outliers: it says when it replaced more of a branch than outliers can be."""
+
+    warn_replaced: Fraction = Field(
+        0.3, description="warn when the stage replaces more than this share of a branch's depth pixels: they are not "
+        "outliers then, the branch's depths hold two surfaces",
+    )
+
+
+def replace_outliers(
+    config: ReplacingConfig, branches: BranchDepths, fn: Callable[[np.ndarray, np.ndarray, int], np.ndarray], *, stage: str, fix: str
+) -> BranchDepths:
+    """:func:`map_branches` for an outlier-replacing stage, warning of every branch it replaced more than
+    ``warn_replaced`` of: the paper's rule is kept, but the branch's numbers then describe the replacement
+    values, not its depth (a mask over two surfaces makes robust statistics replace one of them, round after
+    round)."""
+    result = map_branches(branches, fn)
+    for k, (before, after, mask) in enumerate(zip(branches.depths, result.depths, branches.masks)):
+        valid = mask & np.isfinite(before)
+        count = int(valid.sum())
+        if not count:
+            continue
+        changed = int((after[valid] != before[valid]).sum())
+        if changed > config.warn_replaced * count:
+            log.warning(
+                "%s replaced %.0f%% of branch %d's depth pixels (%d of %d), more than warn_replaced = %.0f%%: they are "
+                "not outliers; the branch's depths hold two surfaces (its mask covers another object as well) and its "
+                "numbers now describe the replacement values; check the mask (V4's colour validation removes what is "
+                "another colour), or %s",
+                stage, 100 * changed / count, int(branches.ids[k]), changed, count, 100 * config.warn_replaced, fix,
+            )
+    return result
+
+
 # --- V5 ---------------------------------------------------------------------------
 
 
-class IqrConfig(Config):
+class IqrConfig(ReplacingConfig):
     alpha: float = Field(1.5, gt=0.0, description="alpha: outlier outside [Q1 - alpha*IQR, Q3 + alpha*IQR]")
     max_rounds: int = Field(3, ge=1, le=100, description="T: rounds until no outlier is found")
 
@@ -38,10 +79,13 @@ class IqrConfig(Config):
 @stage("iqr_outliers", outputs={"branch_depths": BranchDepths})
 def iqr_outliers(config: IqrConfig, branch_depths: BranchDepths) -> BranchDepths:
     """V5 phase 1: multi-round IQR outliers replaced by the branch median."""
-    return map_branches(branch_depths, lambda z, m, k: _global.iqr_outliers(z, m, alpha=config.alpha, max_rounds=config.max_rounds))
+    return replace_outliers(
+        config, branch_depths, lambda z, m, k: _global.iqr_outliers(z, m, alpha=config.alpha, max_rounds=config.max_rounds),
+        stage="iqr_outliers", fix="raise alpha or lower max_rounds",
+    )
 
 
-class ZscoreConfig(Config):
+class ZscoreConfig(ReplacingConfig):
     threshold: float = Field(2.0, gt=0.0, description="outlier if |Z - mean| / sigma is above this")
     replace: Literal["median", "mean"] = Field("median", description="value an outlier is replaced with")
 
@@ -49,22 +93,28 @@ class ZscoreConfig(Config):
 @stage("zscore_outliers", outputs={"branch_depths": BranchDepths})
 def zscore_outliers(config: ZscoreConfig, branch_depths: BranchDepths) -> BranchDepths:
     """V5 phase 2: z = |Z - mean|/sigma > 2 outliers replaced (median by default)."""
-    return map_branches(branch_depths, lambda z, m, k: _global.zscore_outliers(z, m, threshold=config.threshold, replace=config.replace))
+    return replace_outliers(
+        config, branch_depths, lambda z, m, k: _global.zscore_outliers(z, m, threshold=config.threshold, replace=config.replace),
+        stage="zscore_outliers", fix="raise threshold",
+    )
 
 
-class LocalOutlierConfig(Config):
-    window: OddWindow = Field(7, description="side of the sliding window (px)")
+class LocalOutlierConfig(ReplacingConfig):
+    window: PixelWindow = Field(7, description="side of the sliding window (px)")
     beta: float = Field(2.0, gt=0.0, description="beta: outlier if |Z - local median| > beta * local sigma")
 
 
 @stage("local_outliers", outputs={"branch_depths": BranchDepths})
 def local_outliers(config: LocalOutlierConfig, branch_depths: BranchDepths) -> BranchDepths:
     """V5 phase 3: local spatial outliers (7x7) replaced by the local median."""
-    return map_branches(branch_depths, lambda z, m, k: _local.local_outliers(z, m, window=config.window, beta=config.beta))
+    return replace_outliers(
+        config, branch_depths, lambda z, m, k: _local.local_outliers(z, m, window=config.window, beta=config.beta),
+        stage="local_outliers", fix="raise beta",
+    )
 
 
 class MedianSmoothConfig(Config):
-    window: OddWindow = Field(5, description="side of the median window (px)")
+    window: PixelWindow = Field(5, description="side of the median window (px)")
 
 
 @stage("median_smooth", outputs={"branch_depths": BranchDepths})
@@ -76,7 +126,7 @@ def median_smooth(config: MedianSmoothConfig, branch_depths: BranchDepths) -> Br
 # --- V6 ---------------------------------------------------------------------------
 
 
-class MadGlobalConfig(Config):
+class MadGlobalConfig(ReplacingConfig):
     tau_mad: float = Field(3.5, gt=0.0, description="tau_MAD: outlier if 0.6745|Z - median|/MAD is above this")
     max_rounds: int = Field(3, ge=1, le=100, description="T: rounds until no outlier is found")
 
@@ -84,11 +134,14 @@ class MadGlobalConfig(Config):
 @stage("mad_global", outputs={"branch_depths": BranchDepths})
 def mad_global(config: MadGlobalConfig, branch_depths: BranchDepths) -> BranchDepths:
     """V6 stage 1: modified z-score > tau_MAD replaced by the branch median, up to T rounds."""
-    return map_branches(branch_depths, lambda z, m, k: _global.mad_global(z, m, tau_mad=config.tau_mad, max_rounds=config.max_rounds))
+    return replace_outliers(
+        config, branch_depths, lambda z, m, k: _global.mad_global(z, m, tau_mad=config.tau_mad, max_rounds=config.max_rounds),
+        stage="mad_global", fix="raise tau_mad or lower max_rounds (each round's smaller MAD flags more)",
+    )
 
 
-class SpatialConsensusConfig(Config):
-    window: OddWindow = Field(11, description="side of the consensus window (px)")
+class SpatialConsensusConfig(ReplacingConfig):
+    window: PixelWindow = Field(11, description="side of the consensus window (px)")
     gamma: float = Field(2.0, gt=0.0, description="gamma: consistent if |Z - local median| <= gamma * 1.4826 * local MAD")
     min_consensus: Fraction = Field(0.3, description="rho: isolated if inconsistent while this fraction of neighbours agree")
     consensus: Literal["density", "window", "neighbours"] = Field(
@@ -106,27 +159,32 @@ def spatial_consensus(config: SpatialConsensusConfig, branch_depths: BranchDepth
     not with the pixel (``consensus: density``); the other readings of the
     paper's sentence are switches (see ``stages.depth._local.spatial_consensus``).
     """
-    return map_branches(
+    return replace_outliers(
+        config,
         branch_depths,
         lambda z, m, k: _local.spatial_consensus(
             z, m, window=config.window, gamma=config.gamma, min_consensus=config.min_consensus, consensus=config.consensus
         ),
+        stage="spatial_consensus", fix="raise gamma",
     )
 
 
-class LocalMadConfig(Config):
-    window: OddWindow = Field(7, description="side of the window (px)")
+class LocalMadConfig(ReplacingConfig):
+    window: PixelWindow = Field(7, description="side of the window (px)")
     tau_l: float = Field(3.0, gt=0.0, description="tau_L: outlier if |Z - local median| > tau_L * 1.4826 * local MAD")
 
 
 @stage("local_mad", outputs={"branch_depths": BranchDepths})
 def local_mad(config: LocalMadConfig, branch_depths: BranchDepths) -> BranchDepths:
     """V6 stage 3: local (7x7) MAD outliers replaced by the local median."""
-    return map_branches(branch_depths, lambda z, m, k: _local.local_mad(z, m, window=config.window, tau_l=config.tau_l))
+    return replace_outliers(
+        config, branch_depths, lambda z, m, k: _local.local_mad(z, m, window=config.window, tau_l=config.tau_l),
+        stage="local_mad", fix="raise tau_l",
+    )
 
 
 class GuidedFilterConfig(Config):
-    radius: int = Field(4, ge=1, le=50, description="r: window radius (px)")
+    radius: PixelRadius = Field(4, ge=1, le=50, description="r: window radius (px)")
     eps: float = Field(0.01, gt=0.0, description="epsilon: regularisation of the linear coefficients")
     weights: tuple[float, float, float, float] = Field(
         (0.4, 0.3, 0.15, 0.15), description="guidance weights of gray, L, a, b (each scaled to [0, 1]); non-negative, not all 0"
@@ -153,8 +211,8 @@ def guided_filter(config: GuidedFilterConfig, branch_depths: BranchDepths, stere
 
 class AdaptiveBilateralConfig(Config):
     alpha_d: float = Field(1.5, gt=0.0, description="alpha_d: sigma_d = alpha_d * 1.4826 * MAD_k")
-    sigma_s: float = Field(7.0, gt=0.0, le=50.0, description="sigma_s: spatial bandwidth (px)")
-    radius: int | None = Field(None, ge=1, le=100, description="window radius (px); default ceil(2 * sigma_s)")
+    sigma_s: PixelLength = Field(7.0, gt=0.0, le=50.0, description="sigma_s: spatial bandwidth (px)")
+    radius: Annotated[int | None, PX_RADIUS] = Field(None, ge=1, le=100, description="window radius (px); default ceil(2 * sigma_s)")
     footprint: Literal["disc", "square"] = Field("disc", description="neighbourhood shape within the radius")
     sigma_d_from: Literal["entering", "input"] = Field(
         "entering",

@@ -56,8 +56,37 @@ def disparity_signs(left: np.ndarray, right: np.ndarray, *, max_disparity: float
     return float((matched > 0.5).mean()), float((matched < -0.5).mean())
 
 
+def _brightness_mismatch(left: np.ndarray, right: np.ndarray, tolerance: float = 0.1) -> str | None:
+    """How the two views' brightness differs, when their grey levels' mean or spread differ by more than
+    ``tolerance`` (relative); None when they agree. The two views of one scene show nearly the same
+    surfaces, so these statistics agree unless the cameras' exposure or gain differ."""
+    grey = [np.asarray(v, np.float64).mean(axis=-1) if v.ndim == 3 else np.asarray(v, np.float64) for v in (left, right)]
+    means = [float(g.mean()) for g in grey]
+    spreads = [float(g.std()) for g in grey]
+    if min(means) <= 0 or min(spreads) <= 0:
+        return None
+    mean_ratio, spread_ratio = means[1] / means[0], spreads[1] / spreads[0]
+    if abs(mean_ratio - 1) <= tolerance and abs(spread_ratio - 1) <= tolerance:
+        return None
+    return f"the right view's mean brightness is {mean_ratio:.2f}x the left's, its contrast {spread_ratio:.2f}x"
+
+
+def _coherent_share(mask: np.ndarray, min_region: int = 64) -> float:
+    """The share of ``mask``'s pixels in 8-connected regions of at least ``min_region`` pixels: a near object
+    piles its pixels at the top of the range in regions, mismatches scatter them."""
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    areas = stats[1:, cv2.CC_STAT_AREA]
+    return float(areas[areas >= min_region].sum() / max(int(mask.sum()), 1))
+
+
 def disparity_warnings(
-    disparity: np.ndarray, *, search: tuple[float, float] | None = None, at_limit_share: float = 0.02, min_density: float = 0.3
+    disparity: np.ndarray,
+    *,
+    search: tuple[float, float] | None = None,
+    at_limit_share: float = 0.02,
+    min_density: float = 0.3,
+    left: np.ndarray | None = None,
+    right: np.ndarray | None = None,
 ) -> list[str]:
     """What is suspicious in a disparity map, each with its likely fix (empty when nothing is).
 
@@ -74,17 +103,27 @@ def disparity_warnings(
     min_density : float, optional
         Warn when fewer than this share of the pixels (of the columns a
         range leaves searchable) have a disparity.
+    left, right : (H, W, 3) ndarray, optional
+        The pair, to check what a warning's advice assumes.
 
     Notes
     -----
     With a search range a block matcher cannot match the left ``high``
     columns at all (their candidates would lie outside the right image):
     a warning says so when that band is over a quarter of the image.
+
+    Pixels at the top of the range are taken for a scene nearer than the
+    range (and a wider range advised) only when that explains them: when
+    the views' brightness differs (:func:`_brightness_mismatch`, a matcher
+    comparing raw intensities then mismatches everywhere) the advice is to
+    equalise the pair, and when those pixels are scattered rather than
+    forming regions (a near object is a region) it is to check the pair.
     """
     height, width = disparity.shape
     messages = []
     valid = np.isfinite(disparity)
     columns = slice(0, width)
+    mismatch = _brightness_mismatch(left, right) if left is not None and right is not None else None
     if search is not None:
         low, high = search
         band = int(min(width, max(0, math.ceil(high))))
@@ -95,19 +134,32 @@ def disparity_warnings(
                 "scene's real nearest depth, min_depth_mm) if the scene allows"
             )
         columns = slice(min(band, width - 1), width)
-        matched = disparity[valid]
-        if matched.size:
-            share = float((matched >= high - 1.0).mean())
-            if share > at_limit_share:
+        at_top = valid & (disparity >= high - 1.0)
+        share = float(at_top.sum() / valid.sum()) if valid.any() else 0.0
+        if share > at_limit_share:
+            head = f"{share:.0%} of the matched pixels sit at the top of the search range ({high:g} px)"
+            if mismatch is not None:
                 messages.append(
-                    f"{share:.0%} of the matched pixels sit at the top of the search range ({high:g} px): the "
-                    f"scene is nearer than the range covers, so those pixels are wrong; raise num_disparities "
-                    f"(e.g. to {16 * math.ceil(2 * high / 16)}) or lower the source's min_depth_mm"
+                    f"{head}, and {mismatch}: a matcher comparing raw intensities mismatches such a pair, and a wider "
+                    "range would not help; equalise the views' exposure (the same gain and white balance, or match "
+                    "the right image's histogram to the left's) first"
+                )
+            elif _coherent_share(at_top) < 0.5:
+                messages.append(
+                    f"{head}, scattered rather than in regions as a near object's would be: they look like "
+                    "mismatches (little texture, repeated patterns, views that do not match), which a wider range "
+                    "would not fix; check that the pair is rectified and shows the same scene"
+                )
+            else:
+                messages.append(
+                    f"{head}: the scene is nearer than the range covers, so those pixels are wrong; raise "
+                    f"num_disparities (e.g. to {16 * math.ceil(2 * high / 16)}) or lower the source's min_depth_mm"
                 )
     density = float(valid[:, columns].mean()) if valid.size else 0.0
     if density < min_density:
+        cause = f"the views' brightness differs ({mismatch}): equalise their exposure; then check" if mismatch else "check"
         messages.append(
-            f"only {density:.0%} of the pixels have a disparity: check that left and right form a rectified "
+            f"only {density:.0%} of the pixels have a disparity: {cause} that left and right form a rectified "
             "pair given in that order, and that the search range covers the scene"
         )
     return messages

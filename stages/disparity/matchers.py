@@ -83,7 +83,7 @@ def sgbm(config: SgbmConfig, stereo: StereoPair) -> Disparity:
     """
     width = search_width(config, stereo)
     values = sgbm_disparity(stereo.left, stereo.right, **{**config.model_dump(), "num_disparities": width})
-    for message in disparity_warnings(values, search=(config.min_disparity, config.min_disparity + width)):
+    for message in disparity_warnings(values, search=(config.min_disparity, config.min_disparity + width), left=stereo.left, right=stereo.right):
         log.warning("%s", message)
     return Disparity(values)
 
@@ -177,6 +177,6 @@ def defom(config: DefomConfig, stereo: StereoPair) -> Disparity:
             precision=_PRECISION[config.precision],
             max_size=config.max_size,
         )
-    for message in disparity_warnings(values):
+    for message in disparity_warnings(values, left=stereo.left, right=stereo.right):
         log.warning("%s", message)
     return Disparity(values)

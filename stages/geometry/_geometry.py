@@ -368,7 +368,9 @@ def true_geometry(
     ``diameter_mm`` is the median of 2r over them, ``axis_direction`` their
     principal direction, ``axis_distance_mm`` the distance from the camera
     to the nearest of them; ``distance_mm`` is the median distance from the
-    camera to the visible surface (true depth at the instance's pixels).
+    camera to the visible surface (true depth at the instance's pixels);
+    ``cut_point_mm`` the visible axis point nearest the axis's first point,
+    the branch's base at the trunk, where a pruner cuts.
     """
     axis_points = np.asarray(axis_points, dtype=np.float64)
     radii = np.asarray(radii, dtype=np.float64)
@@ -394,6 +396,7 @@ def true_geometry(
         "axis_direction": _principal_direction(samples[visible]),
         "distance_mm": float(np.median(np.linalg.norm(surface, axis=1))),
         "axis_distance_mm": float(np.linalg.norm(samples[visible], axis=1).min()),
+        "cut_point_mm": samples[np.flatnonzero(visible)[0]],
     }
 
 

@@ -23,6 +23,8 @@ from stages.types import (
 
 
 class BranchGeometryConfig(Config):
+    # min_points and min_segment_points are sample sizes of the fits, not extents in the scene: they are this
+    # frame's points at any scale (pixel fields of other stages convert with reference_width)
     min_points: int = Field(200, ge=10, description="fewer points than this: the branch is not measured (null with a reason)")
     max_points: int = Field(20000, ge=100, description="points used per branch (a seeded random subset beyond this)")
     line_tolerance_mm: float = Field(100.0, gt=0, description="points further than this from the RANSAC axis line are outliers")

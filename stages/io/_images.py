@@ -181,21 +181,37 @@ MAX_IMAGE_PIXELS = 200_000_000  # a 14k x 14k image; a larger header is a bomb, 
 _PILLOW_LIMIT = threading.Lock()
 
 
-def _check_image_size(path: Path, *, field: str) -> None:
-    """Refuse an image whose header declares more than :data:`MAX_IMAGE_PIXELS` pixels, before decoding it."""
+def image_header_size(path: str | os.PathLike[str]) -> tuple[int, int] | None:
+    """``(W, H)`` an image file's header declares, without decoding its pixels (None: not a format whose
+    header Pillow reads, or no readable image there)."""
+    import stat
+
     from PIL import Image, UnidentifiedImageError
 
-    # the limit is ours, checked below; Pillow's (a warning, then an error at twice it) is lifted while the
-    # header is read, under a lock so that two readers do not leave it lifted
+    try:
+        if not stat.S_ISREG(os.stat(path).st_mode):
+            return None  # a FIFO or a device would block or never end: the reader refuses those itself
+    except OSError:
+        return None
+    # Pillow's own limit (a warning, then an error at twice it) is lifted while the header is read, under a
+    # lock so that two readers do not leave it lifted; callers apply the project's limit
     with _PILLOW_LIMIT:
         pillow_limit, Image.MAX_IMAGE_PIXELS = Image.MAX_IMAGE_PIXELS, None
         try:
             with Image.open(path) as image:
-                width, height = image.size
+                return int(image.size[0]), int(image.size[1])
         except (UnidentifiedImageError, OSError, ValueError, SyntaxError):
-            return  # not a format Pillow reads the header of: OpenCV's own limit applies
+            return None
         finally:
             Image.MAX_IMAGE_PIXELS = pillow_limit
+
+
+def _check_image_size(path: Path, *, field: str) -> None:
+    """Refuse an image whose header declares more than :data:`MAX_IMAGE_PIXELS` pixels, before decoding it."""
+    size = image_header_size(path)
+    if size is None:
+        return  # not a format Pillow reads the header of: OpenCV's own limit applies
+    width, height = size
     if width * height > MAX_IMAGE_PIXELS:
         raise InputError(
             f"the image is {width}x{height} px, more than the {MAX_IMAGE_PIXELS:,} pixels an input image may have.",

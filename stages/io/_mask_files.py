@@ -20,8 +20,10 @@ one:
 ``.png``
     An instance-label image: 8- or 16-bit grayscale, or a palette
     (indexed-colour) PNG whose indices are the labels. Every label not in
-    ``ignore_labels`` (0, the background, by default; Pascal VOC's void
-    border is 255) is one mask whose id is the label, in increasing order.
+    ``ignore_labels`` (0, the background, by default) is one mask whose id
+    is the label, in increasing order; an 8-bit image holding 255 (Pascal
+    VOC's void border, or a mask) is refused unless ``ignore_labels`` says
+    which.
     A label image cannot hold overlapping masks. Scores come from an
     optional sidecar ``<stem>.scores.json`` (a JSON list, one score per
     label in increasing label order), else ``default_score``.
@@ -341,17 +343,25 @@ def _png_labels(path: Path) -> np.ndarray:
         labels = labels.astype(np.uint8)
     if labels.ndim != 2 or labels.dtype.kind not in "iu" or (labels.size and labels.min() < 0):
         raise InputError(f"the label image holds no non-negative integer labels ({labels.dtype}).", file=str(path))
-    if mode == "P" and (labels == 255).any():
-        log.warning(
-            "%s: label 255 of the palette image is read as a mask; if it is a void border "
-            "(Pascal VOC), add 255 to the masks' ignore_labels",
-            path.name,
-        )
     return labels
 
 
-def _read_png(path: Path, default_score: float, ignore_labels: tuple[int, ...]) -> tuple[np.ndarray, list[float], np.ndarray, tuple[int, int]]:
+def _read_png(
+    path: Path, default_score: float, ignore_labels: tuple[int, ...] | None
+) -> tuple[np.ndarray, list[float], np.ndarray, tuple[int, int]]:
     labels = _png_labels(path)
+    if ignore_labels is None:
+        # 255 of an 8-bit label image is Pascal VOC's void (object borders) as often as a mask: read either way,
+        # it would be a silent extra branch or a silently lost one, so the user says which
+        if labels.dtype == np.uint8 and (labels == 255).any():
+            raise InputError(
+                f"the 8-bit label image holds label 255 ({int((labels == 255).sum())} px): Pascal VOC's void (the "
+                "borders between objects) or a mask? Set the masks' ignore_labels: [0, 255] to leave it out, or [0] "
+                "to read it as a mask.",
+                field="ignore_labels",
+                file=str(path),
+            )
+        ignore_labels = (0,)
     values = np.unique(labels)
     values = values[~np.isin(values, ignore_labels)]
     masks = labels[None] == values[:, None, None]
@@ -423,7 +433,7 @@ def read_masks(
     *,
     image_shape: tuple[int, int] | None = None,
     default_score: float = 1.0,
-    ignore_labels: tuple[int, ...] = (0,),
+    ignore_labels: tuple[int, ...] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Read a mask set from a COCO ``.json``, label ``.png`` or ``.npz`` file.
 
@@ -437,7 +447,9 @@ def read_masks(
     default_score : float, optional
         Score of masks whose file gives none, in [0, 1].
     ignore_labels : tuple of int, optional
-        Label values of a PNG that are not masks (background, void).
+        Label values of a PNG that are not masks (background, void). None:
+        0 (the background), and an 8-bit image holding 255 is refused, since
+        255 is Pascal VOC's void as often as a mask.
 
     Returns
     -------
@@ -474,7 +486,7 @@ def read_masks(
         mask_list, scores, ids, frame = _read_coco(path, default_score, image_shape)
         masks = np.stack(mask_list) if mask_list else None
     elif suffix == ".png":
-        masks, scores, ids, frame = _read_png(path, default_score, tuple(ignore_labels))
+        masks, scores, ids, frame = _read_png(path, default_score, None if ignore_labels is None else tuple(ignore_labels))
     elif suffix == ".npz":
         masks, scores, ids, frame = _read_npz(path, default_score)
     else:
@@ -605,7 +617,8 @@ def write_label_png(
     ids = _check_mask_set(masks, scores, ids, min_id=1)
     if ids.size and ids.max() > 65535:
         raise ValueError(f"ids must be at most 65535 for a 16-bit PNG, got {int(ids.max())}")
-    dtype = np.uint8 if not ids.size or ids.max() <= 255 else np.uint16
+    # 8 bits up to id 254: an 8-bit 255 reads as Pascal VOC's void as often as a mask (see _read_png)
+    dtype = np.uint8 if not ids.size or ids.max() < 255 else np.uint16
     labels = ids.astype(dtype)[:, None, None]
     image = (masks * labels).max(axis=0, initial=0).astype(dtype)
     ok, encoded = cv2.imencode(".png", image)

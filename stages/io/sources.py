@@ -21,7 +21,7 @@ from pydantic import Field, model_validator
 
 from dagpipe import Config, stage
 from dagpipe.errors import InputError
-from stages._config import FrameFile, InputFile, OddWindow
+from stages._config import FrameFile, InputFile, OddWindow, ReferenceWidth, pixel_scales
 from stages.disparity._sgbm import disparity_signs
 from stages.io._calibration import (
     CALIBRATION_KEYS,
@@ -90,24 +90,36 @@ def _scaled(pair: StereoPair, truth: GroundTruth | None, scale: float) -> tuple[
     return resized, GroundTruth(**fields)
 
 
+def _scene_width(scale: float) -> int:
+    """The synthetic camera's image width at ``scale`` (:func:`stages.samples._camera._camera`)."""
+    return round(1920 * scale)
+
+
 class SyntheticSceneConfig(Config):
     seed: int = Field(0, ge=0, description="scene seed")
     scale: float = Field(1.0, ge=0.05, le=1.0, description="image size and intrinsics x scale (1 = 1920x1080, fx 1120)")
+    reference_width: int | None = ReferenceWidth
     supersample: OddWindow = Field(3, le=7, description="odd sub-pixel rays per axis (anti-aliasing)")
     noise_sigma: float = Field(2.0, ge=0.0, le=50.0, description="sensor noise (8-bit levels)")
     lighting: Literal["sun", "overcast", "low_sun", "backlit"] = Field(
         "sun", description="sun behind the camera; overcast; a low sun from the side; the sun behind the branches (no cast shadows)"
     )
-    distance_scale: float = Field(
-        1.0, ge=0.25, le=8.0, description="the scene moved away by this factor (1: branches at 1-2 m; 2: at 2-4 m), same images"
+    distance_factor: float = Field(
+        1.0, ge=0.25, le=8.0,
+        description="the camera moved back along its axis until the branches' median depth is this factor times the "
+        "layout's (1: branches at 1-2 m; 2: twice as deep, about 3-3.6 m), the same branches seen smaller",
     )
     n_thick: int = Field(5, ge=0, le=12, description="thick target branches")
     n_thin: int = Field(2, ge=0, le=12, description="thin target branches (under 30 px wide at full scale)")
     n_foliage: int = Field(4, ge=0, le=40, description="needle clumps touching target branches")
     min_depth_mm: float | None = Field(
-        None, gt=0, description="the nearest depth the matcher searches for (mm); default 800 mm x distance_scale"
+        None, gt=0, description="the nearest depth the matcher searches for (mm); default 800 mm plus the camera's move back"
     )
     frames: int | None = Field(None, ge=1, le=100_000, description="this many frames, seeds seed, seed+1, ...")
+
+    def unit_scales(self) -> dict[str, float] | None:
+        """This frame's pixels per reference pixel (see :mod:`dagpipe.units`)."""
+        return pixel_scales(_scene_width(self.scale), self.reference_width)
 
     def dataset_frames(self) -> list[tuple[str, dict[str, object]]] | None:
         """One frame per seed (see :mod:`dagpipe.dataset`), or None for one scene."""
@@ -125,7 +137,7 @@ def synthetic_scene(config: SyntheticSceneConfig) -> dict[str, object]:
     (thick ones, thin ones under 30 px, crossings), needle clumps, distant
     trees, bright sky, anti-aliased silhouettes and sensor noise. The
     conditions a benchmark varies are fields: ``lighting``,
-    ``distance_scale`` (the distance band), ``n_thick``/``n_thin`` (density
+    ``distance_factor`` (the camera moved back: the distance band), ``n_thick``/``n_thin`` (density
     and thickness mix), ``n_foliage`` and ``noise_sigma``; each has its own
     exact truth, and ``seed`` varies the layout within a condition. The
     ``truth`` holds depth, disparity, instance masks, branch geometry and
@@ -137,12 +149,19 @@ def synthetic_scene(config: SyntheticSceneConfig) -> dict[str, object]:
         scene = render_forest_scene(
             seed=config.seed, scale=config.scale, supersample=config.supersample, noise_sigma=config.noise_sigma,
             n_thick=config.n_thick, n_thin=config.n_thin, n_foliage=config.n_foliage, lighting=config.lighting,
-            distance_scale=config.distance_scale,
+            distance_factor=config.distance_factor,
         )
     except ValueError as exc:
         field = next((f for f in ("supersample", "n_thick") if f in str(exc)), "scale")
         raise InputError(str(exc), field=field) from None
-    min_depth = config.min_depth_mm if config.min_depth_mm is not None else _DEFAULT_MIN_DEPTH_MM * config.distance_scale
+    min_depth = config.min_depth_mm
+    if min_depth is None:
+        min_depth = _DEFAULT_MIN_DEPTH_MM
+        if config.distance_factor != 1.0:  # every depth moves with the camera
+            from stages.samples._scene import camera_shift_mm, forest_layout
+
+            layout = forest_layout(config.seed, n_thick=config.n_thick, n_thin=config.n_thin, n_foliage=config.n_foliage)
+            min_depth += camera_shift_mm(layout, config.distance_factor)
     return _scene_outputs(scene, f"synthetic-{config.seed}", min_depth)
 
 
@@ -166,6 +185,7 @@ def _scene_outputs(scene, name: str, min_depth_mm: float) -> dict[str, object]:
 class ApproachFlightConfig(Config):
     seed: int = Field(0, ge=0, description="scene seed (the same tree in every frame)")
     scale: float = Field(0.5, ge=0.05, le=1.0, description="image size and intrinsics x scale (1 = 1920x1080, fx 1120)")
+    reference_width: int | None = ReferenceWidth
     supersample: OddWindow = Field(3, le=7, description="odd sub-pixel rays per axis (anti-aliasing)")
     noise_sigma: float = Field(2.0, ge=0.0, le=50.0, description="sensor noise (8-bit levels), drawn anew each frame")
     lighting: Literal["sun", "overcast", "low_sun", "backlit"] = Field("sun", description="as synthetic_scene's")
@@ -187,6 +207,10 @@ class ApproachFlightConfig(Config):
         if self.end_mm >= self.start_mm:
             raise ValueError(f"end_mm ({self.end_mm}) must be less than start_mm ({self.start_mm}): the flight approaches")
         return self
+
+    def unit_scales(self) -> dict[str, float] | None:
+        """This frame's pixels per reference pixel (see :mod:`dagpipe.units`)."""
+        return pixel_scales(_scene_width(self.scale), self.reference_width)
 
     @property
     def plan(self):
@@ -248,8 +272,18 @@ def approach_flight(config: ApproachFlightConfig) -> dict[str, object]:
     }
 
 
+# (H, W) of skimage.data.stereo_motorcycle(), Middlebury's pair downsampled 4x: known before it is read, for
+# the units its graph's pixel fields convert to (the stage checks the data still has it)
+_MOTORCYCLE_SHAPE = (500, 741)
+
+
 class MotorcycleConfig(Config):
     scale: float = Scale
+    reference_width: int | None = ReferenceWidth
+
+    def unit_scales(self) -> dict[str, float] | None:
+        """This frame's pixels per reference pixel (see :mod:`dagpipe.units`): 741 px wide at scale 1."""
+        return pixel_scales(scaled_size(_MOTORCYCLE_SHAPE, self.scale)[1], self.reference_width)
 
 
 @stage("motorcycle", outputs={"pair": StereoPair, "truth": SceneTruth})
@@ -266,6 +300,11 @@ def motorcycle(config: MotorcycleConfig) -> dict[str, object]:
     from stages.samples._motorcycle import derive_motorcycle_masks, read_motorcycle
 
     sample = read_motorcycle()
+    if sample["left"].shape[:2] != _MOTORCYCLE_SHAPE:
+        raise InputError(
+            f"scikit-image's Motorcycle pair is {sample['left'].shape[1]}x{sample['left'].shape[0]} px, not the "
+            f"{_MOTORCYCLE_SHAPE[1]}x{_MOTORCYCLE_SHAPE[0]} px its pixel fields were converted for", field="scale",
+        )
     calib = Calibration(**sample["calibration"])
     disparity = sample["gt_disparity"]
     masks, scores, truth_masks = derive_motorcycle_masks(disparity, sample["left"])
@@ -305,6 +344,7 @@ class StereoFilesConfig(Config):
         True, description="refuse a baseline under 5 mm or a focal length under a tenth of the image width (metres or mm where mm or px are meant)"
     )
     scale: float = Scale
+    reference_width: int | None = ReferenceWidth
     min_depth_mm: float | None = MinDepth
     allow_gray: bool = Field(False, description="accept grayscale images (as three equal channels)")
     check_order: bool = Field(True, description="refuse a pair whose left and right images look swapped")
@@ -345,6 +385,20 @@ class StereoFilesConfig(Config):
     pose_values: list[float] | None = Field(
         None, description="the frame's pose as numbers '[time] tx ty tz qx qy qz qw' (a dataset sets it from 'trajectory')"
     )
+
+    def unit_scales(self) -> dict[str, float] | None:
+        """This frame's pixels per reference pixel (see :mod:`dagpipe.units`), from the left image's header:
+        None for a dataset (each frame tells its own) or an image whose size its header does not give."""
+        if self.reference_width is None:
+            return pixel_scales(None, None)
+        if not self.left or self.dataset is not None:
+            return None
+        from stages.io._images import MAX_IMAGE_PIXELS, image_header_size
+
+        size = image_header_size(self.left)
+        if size is None or size[0] * size[1] > MAX_IMAGE_PIXELS:
+            return None  # the image reader says what is wrong with the file when the stage runs
+        return pixel_scales(scaled_size((size[1], size[0]), self.scale)[1], self.reference_width)
 
     def dataset_follow(self, directory: str) -> dict[str, object]:
         """Read the frames of ``directory`` as a camera writes them (see ``arriving``)."""

@@ -10,11 +10,11 @@ import logging
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from dagpipe import Config, stage
 from dagpipe.errors import InputError
-from stages._config import Fraction
+from stages._config import PX_RADIUS, Fraction, PixelArea, PixelRadius
 from stages.masks import _colour, _components, _crops, _erosion, _overlap
 from stages.types import MaskSet, StereoPair
 
@@ -68,36 +68,62 @@ def _per_mask(masks: MaskSet, fn) -> MaskSet:
 
 
 class ErodeConfig(Config):
-    radius: int = Field(15, ge=1, le=200, description="r_e: radius of the elliptical structuring element (px)")
-    fallback: list[int] | None = Field(
-        None, description="radii tried when erosion empties a mask; default r_e/2, r_e/4, 3, 1"
+    radius: PixelRadius = Field(15, ge=1, le=200, description="r_e: radius of the elliptical structuring element (px)")
+    fallback: Annotated[list[int] | None, PX_RADIUS] = Field(
+        None, description="radii tried when erosion empties a mask (px); default r_e/2, r_e/4, 3, 1 of the frame's r_e"
     )
     frame_edge: FrameEdge = "open"
 
 
 @stage("erode", outputs={"masks": MaskSet})
 def erode(config: ErodeConfig, masks: MaskSet) -> MaskSet:
-    """V2: M ⊖ E_{r_e}, falling back to smaller radii when the mask would vanish."""
+    """V2: M ⊖ E_{r_e}, falling back to smaller radii when the mask would vanish.
+
+    Pixel fields are reference pixels (see ``reference_width`` of the
+    source), rounded to whole pixels, halves up: r_e = 15 erodes 8 px of a
+    half-size frame. The default fallback is computed from that converted
+    r_e, with the paper's floors 3 and 1 as they are (a radius under 1 px
+    erodes nothing).
+    """
     return _per_mask(masks, lambda m: _erosion.erode(m, radius=config.radius, fallback=config.fallback, frame_edge=config.frame_edge)[0])
 
 
 class SkeletonErodeConfig(Config):
-    radius: int = Field(15, ge=0, le=200, description="r_e: keep pixels with distance transform D >= r_e")
-    skeleton_radius: int | None = Field(None, ge=1, le=100, description="r_s; default max(3, r_e/4)")
+    radius: PixelRadius = Field(15, ge=0, le=200, description="r_e: keep pixels with distance transform D >= r_e (px)")
+    skeleton_radius: Annotated[int | None, PX_RADIUS] = Field(
+        None, ge=1, le=100, description="r_s: radius of the skeleton's elliptical dilation (px); default max(3, r_e/4)"
+    )
     frame_edge: FrameEdge = "open"
+
+    @model_validator(mode="after")
+    def _default_skeleton_radius(self) -> "SkeletonErodeConfig":
+        # the paper's r_s = max(3, r_e/4) is a rule in its pixels: it is taken where r_e is given (the reference
+        # frame's pixels), and then converted with the other pixel fields
+        if self.skeleton_radius is None and self.radius:
+            object.__setattr__(self, "skeleton_radius", max(3, self.radius // 4))
+        return self
 
 
 @stage("skeleton_erode", outputs={"masks": MaskSet})
 def skeleton_erode(config: SkeletonErodeConfig, masks: MaskSet) -> MaskSet:
-    """V3 / V4 stage 1: (M_dist ∪ dilate(skeleton_Lee(M), r_s)) ∩ M."""
+    """V3 / V4 stage 1: (M_dist ∪ dilate(skeleton_Lee(M), r_s)) ∩ M.
+
+    Pixel fields are reference pixels (see ``reference_width`` of the
+    source), rounded to whole pixels, halves up: at half size r_e = 15 is
+    8 px, and r_s, whose default max(3, r_e/4) = 3 is taken in the
+    reference's pixels, is 2 px (1.5), so the widened skeleton keeps its
+    width relative to the branch.
+    """
     return _per_mask(
         masks, lambda m: _erosion.skeleton_erode(m, radius=config.radius, skeleton_radius=config.skeleton_radius, frame_edge=config.frame_edge)
     )
 
 
 class ColorModelConfig(Config):
-    core_radius: int = Field(25, ge=0, le=500, description="r_c: core = pixels with distance transform D >= r_c")
-    min_core_pixels: int = Field(100, ge=1, description="r_c shrinks until the core has this many pixels")
+    core_radius: PixelRadius = Field(25, ge=0, le=500, description="r_c: core = pixels with distance transform D >= r_c (px)")
+    min_core_pixels: PixelArea = Field(
+        100, ge=1, description="r_c shrinks until the core has this many pixels (an area: x scale^2 at another size)"
+    )
     eps: float = Field(1e-3, ge=0.0, description="epsilon: regularisation added to the colour covariance")
     frame_edge: FrameEdge = "open"
 

@@ -26,6 +26,7 @@ __all__ = [
     "fill_background",
     "geometry_errors",
     "skeleton_coverage",
+    "support_distance",
     "true_instance",
     "truth_statistics",
 ]
@@ -37,15 +38,21 @@ class TruthStatistics(JsonRecord):
 
     truth_id: Any
     gt_pixels: int
-    gt_mae_mm: float | None
-    gt_rmse_mm: float | None
-    gt_median_error_mm: float | None
-    gt_rel_mae: float | None
-    gt_median_rel_error: float | None
+    gt_branch_pixels: int | None
+    gt_branch_mae_mm: float | None
+    gt_branch_rmse_mm: float | None
+    gt_branch_median_error_mm: float | None
+    gt_branch_error_sd_mm: float | None
+    gt_mask_mae_mm: float | None
+    gt_mask_rmse_mm: float | None
+    gt_mask_median_error_mm: float | None
+    gt_mask_rel_mae: float | None
+    gt_mask_median_rel_error: float | None
     contamination: float | None = None
     recall: float | None = None
     skeleton_coverage: float | None = None
-    connected: bool | None = None
+    branch_connected: bool | None = None
+    mask_connected: bool | None = None
     thin: bool = False
     gt_width_px: float | None = None
 
@@ -58,22 +65,32 @@ class GeometryErrors(JsonRecord):
     gt_diameter_rel_error: float | None = None
     gt_diameter_fit_error_mm: float | None = None
     gt_diameter_width_error_mm: float | None = None
-    gt_distance_error_mm: float | None = None
-    gt_distance_rel_error: float | None = None
+    gt_support_distance_error_mm: float | None = None
+    gt_support_distance_offset_mm: float | None = None
+    gt_support_distance_rel_error: float | None = None
+    gt_silhouette_distance_error_mm: float | None = None
+    gt_silhouette_distance_rel_error: float | None = None
     gt_axis_distance_error_mm: float | None = None
     gt_axis_angle_deg: float | None = None
+    gt_cut_point_error_mm: float | None = None
     gt_diameter_mm: float | None = None
-    gt_distance_mm: float | None = None
+    gt_support_distance_mm: float | None = None
+    gt_silhouette_distance_mm: float | None = None
     gt_axis_distance_mm: float | None = None
 
 
-def _pieces(mask: np.ndarray, min_fraction: float = 0.01) -> int:
-    """Connected pieces of at least ``min_fraction`` of the largest (specks do not count)."""
+def _pieces(mask: np.ndarray, min_fraction: float = 0.01, *, on: np.ndarray | None = None) -> int:
+    """Connected pieces (8-connected) of at least ``min_fraction`` of the largest (specks do not count); with
+    ``on``, only the pieces that hold at least that many pixels of ``on`` (the true branch's)."""
     if not mask.any():
         return 0
-    _, _, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    _, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
     areas = stats[1:, cv2.CC_STAT_AREA]
-    return int((areas >= min_fraction * areas.max()).sum())
+    least = min_fraction * areas.max()
+    big = areas >= least
+    if on is not None:
+        big &= np.bincount(labels[on & mask], minlength=areas.size + 1)[1:] >= least
+    return int(big.sum())
 
 
 def skeleton_coverage(mask: np.ndarray, true_mask: np.ndarray, *, tolerance_px: int = 2) -> float | None:
@@ -153,60 +170,95 @@ def fill_background(disparity: np.ndarray) -> np.ndarray:
     return _fill_rows(filled.T).T if np.isnan(filled).any() else filled
 
 
+def _disparity_scores(error: np.ndarray, truth: np.ndarray) -> dict[str, float]:
+    return {
+        "epe_px": float(error.mean()),
+        "bad1": float((error > 1).mean()),
+        "bad2": float((error > 2).mean()),
+        "bad3": float((error > 3).mean()),
+        "d1": float(((error > 3) & (error > 0.05 * truth)).mean()),
+    }
+
+
 def disparity_errors(disparity: np.ndarray, truth: np.ndarray, where: np.ndarray | None = None) -> dict[str, float | int | None]:
     """The standard disparity errors against a ground truth, over the pixels it knows (within ``where``).
 
-    As KITTI scores a sparse result, the estimate's holes are first filled
-    (:func:`fill_background`) and every pixel the truth knows is counted:
-    ``epe_px``, the mean end-point error :math:`|d - d^*|`;
-    ``bad1``/``bad2``/``bad3``, the shares with an error above 1, 2, 3 px
-    (Middlebury's bad-δ); ``d1``, KITTI 2015's outlier rate, errors above
-    both 3 px and 5 % of :math:`d^*` [Men15]_. ``density`` is the share of
-    those pixels the matcher did estimate, ``pixels`` their number.
+    Two ways, as the benchmarks publish them. As KITTI scores a sparse
+    result, the estimate's holes are first filled (:func:`fill_background`)
+    and every pixel the truth knows is counted: ``epe_px``, the mean
+    end-point error :math:`|d - d^*|`; ``bad1``/``bad2``/``bad3``, the
+    shares with an error above 1, 2, 3 px (Middlebury's bad-δ); ``d1``,
+    KITTI 2015's outlier rate, errors above both 3 px and 5 % of :math:`d^*`
+    [Men15]_. The same with ``valid_`` in front count only the pixels the
+    matcher estimated (a sparse evaluation, as Middlebury's tables of
+    non-dense results), which a matcher that leaves its hard pixels
+    unmatched looks better on. ``density`` is the share of the known
+    pixels the matcher did estimate, ``pixels`` their number.
 
     References
     ----------
     .. [Men15] M. Menze and A. Geiger, "Object scene flow for autonomous
        vehicles", CVPR 2015.
     """
+    names = ("epe_px", "bad1", "bad2", "bad3", "d1")
     known = np.isfinite(truth)
     if where is not None:
         known &= where
     pixels = int(known.sum())
-    result: dict[str, float | int | None] = {"pixels": pixels, "density": float((known & np.isfinite(disparity)).sum() / pixels) if pixels else None}
+    estimated = known & np.isfinite(disparity)
+    result: dict[str, float | int | None] = {"pixels": pixels, "density": float(estimated.sum() / pixels) if pixels else None}
     filled = fill_background(disparity)
     scored = known & np.isfinite(filled)
     if not pixels or not scored.any():
-        return {**result, **dict.fromkeys(("epe_px", "bad1", "bad2", "bad3", "d1"))}
-    error = np.abs(filled[known].astype(np.float64) - truth[known])
-    return {
-        **result,
-        "epe_px": float(error.mean()),
-        "bad1": float((error > 1).mean()),
-        "bad2": float((error > 2).mean()),
-        "bad3": float((error > 3).mean()),
-        "d1": float(((error > 3) & (error > 0.05 * truth[known])).mean()),
-    }
+        return {**result, **dict.fromkeys(names), **dict.fromkeys(f"valid_{n}" for n in names)}
+    result.update(_disparity_scores(np.abs(filled[known].astype(np.float64) - truth[known]), truth[known]))
+    if estimated.any():
+        valid = _disparity_scores(np.abs(disparity[estimated].astype(np.float64) - truth[estimated]), truth[estimated])
+        result.update({f"valid_{n}": v for n, v in valid.items()})
+    else:
+        result.update(dict.fromkeys(f"valid_{n}" for n in names))
+    return result
 
 
-def truth_statistics(depth: np.ndarray, mask: np.ndarray, box: Box, truth: GroundTruth, instance: int) -> TruthStatistics:
+def _errors(error: np.ndarray) -> tuple[float | None, float | None, float | None, float | None]:
+    """Mean absolute, root mean square, median and standard deviation of ``error`` (None without any)."""
+    if not error.size:
+        return None, None, None, None
+    return float(np.abs(error).mean()), float(np.sqrt((error**2).mean())), float(np.median(error)), float(error.std())
+
+
+def truth_statistics(
+    depth: np.ndarray, mask: np.ndarray, box: Box, truth: GroundTruth, instance: int, *, coverage_tolerance_px: int = 2
+) -> TruthStatistics:
     """Errors of one branch against the ground truth.
 
-    ``gt_mae_mm`` / ``gt_rmse_mm``: |Z - Z_true| over the branch's valid
-    pixels where the true depth is known (a contaminating pixel of another
-    surface counts with that surface's true depth; sky has none and is
-    left out); ``gt_median_error_mm``: the median of Z - Z_true (a bias:
-    positive is too far); ``gt_rel_mae`` and ``gt_median_rel_error`` the
-    same as fractions of Z_true. ``contamination``: fraction of mask pixels that are not the
-    instance's true pixels. ``recall``: fraction of the instance's true
-    pixels in the mask. ``skeleton_coverage``: fraction of the true mask's
-    centreline (Lee skeleton) within 2 px of the mask. ``connected``: the
-    branch is kept whole: skeleton coverage >= 0.8 and no more pieces
-    (8-connected, specks under 1% of the largest ignored) than the true
-    mask has (one, unless an occluder cuts it). Without true instance
-    masks (a depth truth only) these four are null; ``truth_id`` is the
-    id of the matched true instance (null: none). ``thin`` and
-    ``gt_width_px`` are the instance's, as the truth gives them.
+    Depth, on the branch's valid pixels where the true depth is known
+    (``gt_pixels``), two ways:
+
+    - ``gt_branch_*``, on those of them that are the true branch's
+      (``gt_branch_pixels``; needs true instance masks): ``mae``, ``rmse``,
+      ``median_error`` (a bias, Z - Z*: positive is too far) and
+      ``error_sd``, the spread σ(Z - Z*) of the error: the depth's noise,
+      which σ_Z is not (σ_Z holds the branch's own depth extent, its
+      obliqueness, as well). These measure depth quality alone.
+    - ``gt_mask_*`` on all of them: a contaminating pixel counts with the
+      true depth of the other surface it shows (sky has none and is left
+      out), so these measure which pixels were kept as much as their depth;
+      also as fractions of Z* (``rel_mae``, ``median_rel_error``).
+
+    Masks: ``contamination``, the fraction of mask pixels that are not the
+    instance's true pixels; ``recall``, the fraction of the instance's true
+    pixels in the mask; ``skeleton_coverage``, the fraction of the true
+    mask's centreline (Lee skeleton) within ``coverage_tolerance_px`` of the
+    mask. ``branch_connected``: the branch is kept whole: skeleton coverage
+    >= 0.8 and the mask's pieces on the branch (8-connected pieces holding
+    true-branch pixels; specks under 1% of the largest ignored) no more
+    than the true mask has (one, unless an occluder cuts it); islands off
+    the branch are contamination, not a break. ``mask_connected``: the same
+    with every piece of the mask counted, islands too. Without true
+    instance masks (a depth truth only) the branch and mask figures are
+    null; ``truth_id`` is the id of the matched true instance (null: none).
+    ``thin`` and ``gt_width_px`` are the instance's, as the truth gives them.
     """
     y0, x0, y1, x1 = box.y0, box.x0, box.y1, box.x1
     true_depth = truth.depth_mm[box.slices]
@@ -214,14 +266,16 @@ def truth_statistics(depth: np.ndarray, mask: np.ndarray, box: Box, truth: Groun
     error = (depth[valid] - true_depth[valid]).astype(np.float64)
     relative = error / true_depth[valid]
     branch = truth.branches[instance] if instance >= 0 else {}
+    mask_mae, mask_rmse, mask_median, _ = _errors(error)
     stats = TruthStatistics(
         truth_id=branch.get("id", instance) if instance >= 0 else None,
         gt_pixels=int(valid.sum()),
-        gt_mae_mm=float(np.abs(error).mean()) if error.size else None,
-        gt_rmse_mm=float(np.sqrt((error**2).mean())) if error.size else None,
-        gt_median_error_mm=float(np.median(error)) if error.size else None,
-        gt_rel_mae=float(np.abs(relative).mean()) if error.size else None,
-        gt_median_rel_error=float(np.median(relative)) if error.size else None,
+        gt_branch_pixels=None, gt_branch_mae_mm=None, gt_branch_rmse_mm=None, gt_branch_median_error_mm=None, gt_branch_error_sd_mm=None,
+        gt_mask_mae_mm=mask_mae,
+        gt_mask_rmse_mm=mask_rmse,
+        gt_mask_median_error_mm=mask_median,
+        gt_mask_rel_mae=float(np.abs(relative).mean()) if error.size else None,
+        gt_mask_median_rel_error=float(np.median(relative)) if error.size else None,
         thin=bool(branch.get("thin", False)),
         gt_width_px=branch.get("width_px"),
     )
@@ -229,8 +283,11 @@ def truth_statistics(depth: np.ndarray, mask: np.ndarray, box: Box, truth: Groun
         return stats
     true_mask = truth.instance_masks[instance] if instance >= 0 else np.zeros(truth.depth_mm.shape, bool)
     inside = true_mask[box.slices] & mask
+    on_branch = inside[valid]
+    branch_mae, branch_rmse, branch_median, branch_sd = _errors(error[on_branch])
     pixels = int(mask.sum())
     coverage = None
+    whole = kept = False
     if true_mask.any():
         rows, cols = np.flatnonzero(true_mask.any(axis=1)), np.flatnonzero(true_mask.any(axis=0))
         r0, r1 = min(rows[0], y0), max(rows[-1] + 1, y1)
@@ -238,27 +295,69 @@ def truth_statistics(depth: np.ndarray, mask: np.ndarray, box: Box, truth: Groun
         placed = np.zeros((r1 - r0, c1 - c0), bool)
         placed[y0 - r0 : y1 - r0, x0 - c0 : x1 - c0] = mask
         true_crop = true_mask[r0:r1, c0:c1]
-        coverage = skeleton_coverage(placed, true_crop)
-        connected = coverage is not None and coverage >= 0.8 and _pieces(placed) <= max(1, _pieces(true_crop))
-    else:
-        connected = False
+        coverage = skeleton_coverage(placed, true_crop, tolerance_px=coverage_tolerance_px)
+        if coverage is not None and coverage >= 0.8:
+            allowed = max(1, _pieces(true_crop))
+            kept = _pieces(placed, on=true_crop) <= allowed
+            whole = _pieces(placed) <= allowed
     return replace(
         stats,
+        gt_branch_pixels=int(on_branch.sum()),
+        gt_branch_mae_mm=branch_mae,
+        gt_branch_rmse_mm=branch_rmse,
+        gt_branch_median_error_mm=branch_median,
+        gt_branch_error_sd_mm=branch_sd,
         contamination=float(1.0 - inside.sum() / pixels) if pixels else None,
         recall=float(inside.sum() / true_mask.sum()) if true_mask.any() else None,
         skeleton_coverage=coverage,
-        connected=bool(connected),
+        branch_connected=bool(kept),
+        mask_connected=bool(whole),
     )
 
 
-def geometry_errors(record: BranchRecord | None, truth: GroundTruth, instance: int) -> GeometryErrors:
+def support_distance(depth: np.ndarray, mask: np.ndarray, box: Box, truth: GroundTruth) -> float | None:
+    """The true distance from the camera over a branch's own support: the median of |P*| over the mask's
+    pixels with a valid depth estimate and a known true depth, P* each pixel's true point (None: no such
+    pixel, or no calibration)."""
+    c = truth.calibration
+    if c is None:
+        return None
+    true_depth = truth.depth_mm[box.slices]
+    rows, cols = np.nonzero(mask & np.isfinite(depth) & np.isfinite(true_depth))
+    if rows.size == 0:
+        return None
+    z = true_depth[rows, cols].astype(np.float64)
+    u, v = cols + box.x0, rows + box.y0
+    return float(np.median(np.sqrt(((u - c.cx) * z / c.fx) ** 2 + ((v - c.cy) * z / c.fy) ** 2 + z**2)))
+
+
+def _line_distance(point: np.ndarray, ends: Any) -> float:
+    """Distance from ``point`` to the line through the two points ``ends``."""
+    a, b = (np.asarray(e, np.float64) for e in ends)
+    direction = (b - a) / max(float(np.linalg.norm(b - a)), 1e-12)
+    return float(np.linalg.norm(np.cross(point - a, direction)))
+
+
+def geometry_errors(
+    record: BranchRecord | None, truth: GroundTruth, instance: int, *, support: tuple[np.ndarray, np.ndarray, Box] | None = None
+) -> GeometryErrors:
     """Errors of one branch's geometry against the truth (:func:`stages.geometry._geometry.true_geometry`).
 
-    ``gt_diameter_error_mm`` = |diameter - true|, likewise for the distance
-    (both as a fraction of the truth too, ``*_rel_error``), for each
-    diameter estimate and for the distance to the axis (the true one: to the
-    nearest visible axis point); ``gt_axis_angle_deg`` is the angle between
-    the axes.
+    ``gt_diameter_error_mm`` = |diameter - true|, likewise for each
+    diameter estimate, with ``*_rel_error`` as fractions of the truth.
+    Distance, two truths: ``gt_support_distance_*`` against the true
+    distance over the estimate's own pixels (``support``: the branch's depth
+    crop, mask crop and box; :func:`support_distance`), which judges the
+    measurement of the pixels kept (``offset``: estimate - truth, signed);
+    ``gt_silhouette_distance_*`` against the median over the branch's whole
+    visible silhouette, which a mask that keeps the branch's core (nearer
+    or farther than its average) misses by the difference however well it
+    measures. ``gt_axis_distance_error_mm``: the distance to the axis
+    against the true one (to the nearest visible axis point);
+    ``gt_axis_angle_deg``: the angle between the axes;
+    ``gt_cut_point_error_mm``: how far the fitted axis line passes from
+    the true axis where a pruner cuts, its visible point nearest the
+    trunk end (the branch's base), a 3-D target no mask choice moves.
     Null where the scene has no branch geometry or the branch was not
     measured.
     """
@@ -272,23 +371,33 @@ def geometry_errors(record: BranchRecord | None, truth: GroundTruth, instance: i
     if true is None:
         return GeometryErrors()
 
-    def off(value: Any, reference: float) -> float | None:
-        return None if value is None else abs(float(value) - reference)
+    def off(value: Any, reference: float | None) -> float | None:
+        return None if value is None or reference is None else abs(float(value) - reference)
+
+    def relative(error: float | None, reference: float | None) -> float | None:
+        return None if error is None or not reference else error / reference
 
     diameter = off(record.diameter_mm, true["diameter_mm"])
-    distance = off(record.distance_mm, true["distance_mm"])
+    silhouette = off(record.distance_mm, true["distance_mm"])
+    own = support_distance(*support, truth) if support is not None else None
+    supported = off(record.distance_mm, own)
     return GeometryErrors(
         gt_diameter_error_mm=diameter,
-        gt_diameter_rel_error=None if diameter is None else diameter / true["diameter_mm"],
+        gt_diameter_rel_error=relative(diameter, true["diameter_mm"]),
         gt_diameter_fit_error_mm=off(record.diameter_fit_mm, true["diameter_mm"]),
         gt_diameter_width_error_mm=off(record.diameter_width_mm, true["diameter_mm"]),
-        gt_distance_error_mm=distance,
-        gt_distance_rel_error=None if distance is None else distance / true["distance_mm"],
+        gt_support_distance_error_mm=supported,
+        gt_support_distance_offset_mm=None if supported is None else float(record.distance_mm) - own,
+        gt_support_distance_rel_error=relative(supported, own),
+        gt_silhouette_distance_error_mm=silhouette,
+        gt_silhouette_distance_rel_error=relative(silhouette, true["distance_mm"]),
         gt_axis_distance_error_mm=off(record.axis_distance_mm, true["axis_distance_mm"]),
         gt_axis_angle_deg=(
             None if record.axis_direction is None else geo.axis_angle_deg(np.asarray(record.axis_direction), true["axis_direction"])
         ),
+        gt_cut_point_error_mm=None if record.axis_endpoints_mm is None else _line_distance(true["cut_point_mm"], record.axis_endpoints_mm),
         gt_diameter_mm=true["diameter_mm"],
-        gt_distance_mm=true["distance_mm"],
+        gt_support_distance_mm=own,
+        gt_silhouette_distance_mm=true["distance_mm"],
         gt_axis_distance_mm=true["axis_distance_mm"],
     )

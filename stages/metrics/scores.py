@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -10,6 +11,7 @@ import numpy as np
 from pydantic import Field
 
 from dagpipe import Config, stage
+from stages._config import PixelLength, PixelRadius
 from stages.metrics._statistics import DepthStatistics, branch_statistics
 from stages.metrics._truth import (
     GeometryErrors,
@@ -79,12 +81,48 @@ class BranchMetrics:
 
 
 class MetricsConfig(Config):
-    min_width_px: float = Field(
-        10.0, ge=0, description="geometry goals: median errors over branches whose true image width exceeds this"
+    min_width_px: PixelLength = Field(
+        10.0, ge=0, description="geometry goals: median errors over branches whose true image width exceeds this (px)"
     )
     min_truth_share: float = Field(
         0.25, gt=0, le=1, description="a mask that is not the scene's own is the true instance holding at least this share of it"
     )
+    coverage_tolerance_px: PixelRadius = Field(
+        2, ge=1, le=50, description="a true centreline pixel is covered when the mask is within this distance (px)"
+    )
+
+
+def right_view(disparity: np.ndarray) -> np.ndarray:
+    """A left-view disparity map seen from the right camera: each pixel moved to ``x - d`` on its row, the
+    nearer (larger d) winning where two land on one pixel, NaN where none does (what the left view hides)."""
+    height, width = disparity.shape
+    rows, cols = np.nonzero(np.isfinite(disparity))
+    d = disparity[rows, cols].astype(np.float64)
+    target = np.rint(cols - d).astype(np.int64)
+    inside = (target >= 0) & (target < width)
+    out = np.full(height * width, -np.inf)
+    np.maximum.at(out, rows[inside] * width + target[inside], d[inside])
+    return np.where(np.isfinite(out), out, np.nan).reshape(height, width).astype(np.float32)
+
+
+def _mean_error(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, int]:
+    both = np.isfinite(estimate) & np.isfinite(truth)
+    return (float(np.abs(estimate[both] - truth[both]).mean()) if both.any() else math.nan), int(both.sum())
+
+
+def _check_truth_view(disparity: np.ndarray, truth: np.ndarray) -> None:
+    """Warn when the truth agrees far better with the estimate seen from the right camera than with the
+    estimate itself: the right view's truth (Middlebury's disp1) given as the left's. Away from depth edges the
+    two views' disparities nearly agree, so the errors part where the occlusion bands lie on the other side."""
+    left, count = _mean_error(disparity, truth)
+    right, _ = _mean_error(right_view(disparity), truth)
+    if count >= 100 and left > 0.5 and right < 0.7 * left:
+        log.warning(
+            "the truth agrees with this disparity seen from the right camera (mean error %.2f px) far better than "
+            "with the left view's (%.2f px): it looks like the right image's disparity (Middlebury's disp1); give "
+            "the left view's truth (disp0), or every error against it is wrong",
+            right, left,
+        )
 
 
 def _disparity_metrics(disparity: Disparity, truth: GroundTruth) -> dict[str, Any]:
@@ -97,6 +135,8 @@ def _disparity_metrics(disparity: Disparity, truth: GroundTruth) -> dict[str, An
                 "the truth holds this pair's left-view disparities at this scale (not depths, not the right view's)",
                 100 * relative,
             )
+        else:
+            _check_truth_view(disparity.values, truth.disparity)
     values: dict[str, Any] = {}
     regions = {"": None, "_noc": truth.nonocc}
     for suffix, where in regions.items():
@@ -122,11 +162,21 @@ def metrics(
     Averages run over branches with at least one valid depth pixel; a
     branch with none is listed with null statistics. With ground truth,
     each branch also gets its true ``instance`` (:func:`true_instance`,
-    judged on the ``segments``, the segmenter's masks, when given),
-    gt_mae_mm, gt_rmse_mm, gt_median_error_mm, gt_rel_mae,
-    gt_median_rel_error, contamination, recall and connected, averaged as
-    avg_gt_*, avg_contamination, avg_recall, plus thin_branches_connected
-    (thin true branches whose mask is connected). With ground truth and
+    judged on the ``segments``, the segmenter's masks, when given) and its
+    errors (:func:`stages.metrics._truth.truth_statistics`): the depth
+    error on its true-branch pixels (``gt_branch_mae_mm``, the headline of
+    depth quality, ``gt_branch_rmse_mm``, the bias
+    ``gt_branch_median_error_mm`` and the noise ``gt_branch_error_sd_mm``),
+    the same over every mask pixel (``gt_mask_*``, which scores the
+    selection of pixels too), contamination, recall, branch_connected and
+    mask_connected, averaged as avg_*, plus thin_branches_connected (thin
+    true branches kept whole) and thin_masks_connected (whose whole mask,
+    islands too, is in as many pieces as the truth). With geometry, its
+    errors (:func:`stages.metrics._truth.geometry_errors`): diameter,
+    distance against the truth over the estimate's own pixels
+    (``gt_support_distance_*``) and over the whole silhouette
+    (``gt_silhouette_distance_*``), axis distance and angle, and the
+    fitted axis at the cut point (``gt_cut_point_error_mm``). With ground truth and
     the ``disparity``, the whole map's disparity errors
     (:func:`disparity_errors`) as ``disparity_*``, and ``disparity_*_noc``
     on the non-occluded pixels when the truth knows them. Each branch's
@@ -145,8 +195,9 @@ def metrics(
         truth_stats = errors = None
         if truth is not None:
             instance = true_instance(truth, branch_id, mask, branch_depths.box(k), segments=segments, min_share=config.min_truth_share)
-            truth_stats = truth_statistics(depth, mask, branch_depths.box(k), truth, instance)
-            errors = geometry_errors(record, truth, instance) if geometry is not None else None
+            box = branch_depths.box(k)
+            truth_stats = truth_statistics(depth, mask, box, truth, instance, coverage_tolerance_px=config.coverage_tolerance_px)
+            errors = geometry_errors(record, truth, instance, support=(depth, mask, box)) if geometry is not None else None
         branches.append(BranchMetrics(branch_id, branch_statistics(depth, mask), measured, truth_stats, errors))
     if not any(b.depth.pixels > 0 for b in branches):
         log.warning("no branch has valid depth: per-branch metrics are empty")
@@ -159,17 +210,26 @@ def metrics(
     scored = [b.truth for b in branches if b.truth is not None]
     if truth is not None:
         values.update(
-            _averages(scored, "gt_mae_mm", "gt_rmse_mm", "gt_median_error_mm", "gt_rel_mae", "gt_median_rel_error", "contamination", "recall"),
+            _averages(
+                scored, "gt_branch_mae_mm", "gt_branch_rmse_mm", "gt_branch_median_error_mm", "gt_branch_error_sd_mm",
+                "gt_mask_mae_mm", "gt_mask_rmse_mm", "gt_mask_median_error_mm", "gt_mask_rel_mae", "gt_mask_median_rel_error",
+                "contamination", "recall",
+            ),
             thin_branches=sum(1 for t in scored if t.thin),
-            thin_branches_connected=sum(1 for t in scored if t.thin and t.connected),
+            thin_branches_connected=sum(1 for t in scored if t.thin and t.branch_connected),
+            thin_masks_connected=sum(1 for t in scored if t.thin and t.mask_connected),
         )
     judged = [b.errors for b in branches if b.errors is not None]
     if truth is not None and geometry is not None:
         wide = [b.errors for b in branches if b.errors is not None and b.truth is not None and (b.truth.gt_width_px or 0) > config.min_width_px]
         values.update(
-            _averages(judged, "gt_diameter_error_mm", "gt_distance_error_mm", "gt_axis_distance_error_mm", "gt_axis_angle_deg"),
+            _averages(
+                judged, "gt_diameter_error_mm", "gt_support_distance_error_mm", "gt_support_distance_offset_mm",
+                "gt_silhouette_distance_error_mm", "gt_axis_distance_error_mm", "gt_axis_angle_deg", "gt_cut_point_error_mm",
+            ),
             median_gt_diameter_rel_error=_median([e.gt_diameter_rel_error for e in wide]),
-            median_gt_distance_rel_error=_median([e.gt_distance_rel_error for e in wide]),
+            median_gt_support_distance_rel_error=_median([e.gt_support_distance_rel_error for e in wide]),
+            median_gt_silhouette_distance_rel_error=_median([e.gt_silhouette_distance_rel_error for e in wide]),
             median_gt_diameter_fit_rel_error=_median(
                 [e.gt_diameter_fit_error_mm / e.gt_diameter_mm for e in wide if e.gt_diameter_fit_error_mm is not None and e.gt_diameter_mm]
             ),

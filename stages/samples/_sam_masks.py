@@ -66,7 +66,9 @@ def _imitate_sam(
     drop: the most visible foliage clump (id -1) and a duplicate of half of
     one branch's mask (its id), scores 0.35-0.68. Distances are full-scale
     pixels times ``scale``, at least one pixel, so they keep their ratio to
-    the paper's r_e = 15 px at any scale.
+    the paper's r_e = 15 px at any scale: the pipeline's pixel fields are
+    given for the 1920-px frame and converted by the same ``scale``
+    (``reference_width`` of the source, :mod:`dagpipe.units`).
     """
     height, width = semantic.shape
 

@@ -42,7 +42,7 @@ from stages.samples._raycast import LIGHTING, _render_view, _View
 from stages.samples._sam_masks import _imitate_sam
 from stages.samples._textures import _sky
 
-__all__ = ["ForestScene", "render_forest_scene", "forest_layout"]
+__all__ = ["ForestScene", "render_forest_scene", "forest_layout", "camera_shift_mm"]
 
 
 def forest_layout(seed: int, *, n_thick: int = 5, n_thin: int = 2, n_foliage: int = 4, n_far_trees: int = 3) -> _Layout:
@@ -54,6 +54,13 @@ def forest_layout(seed: int, *, n_thick: int = 5, n_thin: int = 2, n_foliage: in
 
 
 _BASELINE_MM = 63.0
+
+
+def camera_shift_mm(layout: _Layout, distance_factor: float) -> float:
+    """How far back (mm, along the optical axis) the camera moves so that the target branches' median
+    depth is ``distance_factor`` times the layout's: ``(factor - 1)`` times that median (forward below 1)."""
+    depths = np.concatenate([pts[:, 2] for pts, _, _ in layout.tubes])
+    return float((distance_factor - 1.0) * np.median(depths))
 
 
 @dataclass(frozen=True)
@@ -127,7 +134,7 @@ def render_forest_scene(
     n_foliage: int = 4,
     n_far_trees: int = 3,
     lighting: str = "sun",
-    distance_scale: float = 1.0,
+    distance_factor: float = 1.0,
     pose: tuple[np.ndarray, np.ndarray] | None = None,
     frame: int | None = None,
 ) -> ForestScene:
@@ -169,13 +176,12 @@ def render_forest_scene(
         (the sides the camera sees in shade) in a bright hazy sky. No
         shadows are cast onto other surfaces (the renderer traces no
         shadow rays).
-    distance_scale : float in [0.25, 8]
-        The scene moved away from the camera by this factor, every length
-        with it (the branches at 1-2 m times the factor, their diameters
-        too): the images are the same, the disparities divided by the
-        factor. Rendered as the same scene seen with the baseline divided
-        by the factor, which is the same picture; the truth (depths, axes,
-        radii) is in the scaled scene's millimetres.
+    distance_factor : float in [0.25, 8]
+        The camera moved back along its optical axis (forward, below 1)
+        until the target branches' median depth is this factor times the
+        layout's (:func:`camera_shift_mm`): the same branches, seen farther
+        and so smaller, with more of their surroundings in the frame, as a
+        camera's far frames are. The truth is in the moved camera's frame.
 
     Returns
     -------
@@ -217,7 +223,7 @@ def render_forest_scene(
     scored 0.75-0.98; then a needle-clump mask (id -1) and a duplicate of
     half of one branch's mask, scored 0.35-0.68. Distances are full-scale
     pixels times ``scale`` (at least 1 px), keeping their ratio to the
-    paper's r_e = 15 px.
+    paper's r_e = 15 px, which the pipeline converts by the same scale.
 
     Examples
     --------
@@ -239,13 +245,13 @@ def render_forest_scene(
     n_far_trees = check_int(n_far_trees, "n_far_trees", minimum=0)
     if lighting not in LIGHTING:
         raise ValueError(f"lighting must be one of {', '.join(LIGHTING)}, got {lighting!r}")
-    distance_scale = check_real(distance_scale, "distance_scale", low=0.25, high=8.0, low_open=False)
+    distance_factor = check_real(distance_factor, "distance_factor", low=0.25, high=8.0, low_open=False)
     cam = _camera(scale)
     if min(cam.width, cam.height) < 8:
         raise ValueError(f"scale must give an image at least 8 px high, got scale={scale}")
 
-    if pose is not None and distance_scale != 1.0:
-        raise ValueError("a moved camera (pose) needs distance_scale = 1: move the camera instead")
+    if pose is not None and distance_factor != 1.0:
+        raise ValueError("a moved camera (pose) needs distance_factor = 1: move the camera with the pose instead")
     # the layout's stream is the first child of the seed (forest_layout); noise and masks draw from the others,
     # or from the frame's own when the scene is one frame of a sequence
     streams = np.random.SeedSequence(seed).spawn(4)[1:]
@@ -254,6 +260,8 @@ def render_forest_scene(
     left_rng, right_rng, sam_rng = (np.random.default_rng(s) for s in streams)
     layout = forest_layout(seed, n_thick=n_thick, n_thin=n_thin, n_foliage=n_foliage, n_far_trees=n_far_trees)
     n_targets = len(layout.tubes)
+    if distance_factor != 1.0:
+        pose = (np.eye(3), np.array([0.0, 0.0, -camera_shift_mm(layout, distance_factor)]))
     sky = _sky(cam, {"overcast": "overcast", "backlit": "bright"}.get(lighting, "blue"))
     geometry, light, tubes = layout.geometry, LIGHTING[lighting], layout.tubes
     if pose is not None:
@@ -274,12 +282,12 @@ def render_forest_scene(
     from concurrent.futures import ThreadPoolExecutor
 
     with ThreadPoolExecutor(2) as pool:
-        right_job = pool.submit(view, _BASELINE_MM / distance_scale, 0, right_rng)
+        right_job = pool.submit(view, _BASELINE_MM, 0, right_rng)
         left, left_image = view(0.0, n_targets, left_rng)
         right, right_image = right_job.result()
 
     def nan_for_sky(depth: np.ndarray) -> np.ndarray:
-        return np.where(np.isfinite(depth), depth * distance_scale if distance_scale != 1.0 else depth, np.nan).astype(np.float32)
+        return np.where(np.isfinite(depth), depth, np.nan).astype(np.float32)
 
     depth = nan_for_sky(left.depth)
     assert left.labels is not None
@@ -292,7 +300,6 @@ def render_forest_scene(
     for k, (pts, radii, thin) in enumerate(tubes):
         widths, inside = _image_widths(pts, radii, cam)
         widths = widths[inside] if inside.any() else widths
-        pts, radii = pts * distance_scale, radii * distance_scale
         branches.append(
             {
                 "id": k,

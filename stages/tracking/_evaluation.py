@@ -32,8 +32,13 @@ from stages.types import TrackFusion
 __all__ = ["fused_fields", "flight_summary", "QUANTITIES"]
 
 QUANTITIES = ("distance", "axis_distance", "diameter")
-"""What fusion filters and the summary judges: ``<q>_mm`` raw, ``fused_<q>_mm``, the truth ``gt_<q>_mm``, and
-the errors ``gt_<q>_error_mm`` (raw, from ``metrics``) and ``gt_fused_<q>_error_mm``."""
+"""What fusion filters and the summary judges: ``<q>_mm`` raw, ``fused_<q>_mm``, the truth ``gt_<t>_mm``, and
+the errors ``gt_<t>_error_mm`` (raw, from ``metrics``) and ``gt_fused_<q>_error_mm``, ``t`` the truth of
+:data:`TRUTH`."""
+
+TRUTH = {"distance": "support_distance", "axis_distance": "axis_distance", "diameter": "diameter"}
+"""Which truth judges each quantity: the surface distance against the true distance over the pixels it was
+measured on (a refined mask keeps part of a branch; the whole silhouette's median is another distance)."""
 
 
 def _error(value: float | None, truth: float | None) -> float | None:
@@ -58,16 +63,17 @@ def fused_fields(records: list[dict[str, Any]], fusion: TrackFusion, truth_branc
         for q in QUANTITIES:
             for suffix in ("mm", "sigma_mm"):
                 record[f"fused_{q}_{suffix}"] = None if fused is None else getattr(fused, f"fused_{q}_{suffix}")
-            record[f"gt_fused_{q}_error_mm"] = _error(record[f"fused_{q}_mm"], record.get(f"gt_{q}_mm"))
+            record[f"gt_fused_{q}_error_mm"] = _error(record[f"fused_{q}_mm"], record.get(f"gt_{TRUTH[q]}_mm"))
     # the target's record: the largest of those showing the true target
-    shown = [r for r in records if target_truth is not None and r.get("truth_id") == target_truth and r.get("gt_distance_mm") is not None]
+    distance = f"gt_{TRUTH['distance']}_mm"
+    shown = [r for r in records if target_truth is not None and r.get("truth_id") == target_truth and r.get(distance) is not None]
     if shown:
         record = _largest(shown)
         frame.update(
             target_branch=record["id"],
             target_branch_track=record["track"],
-            target_gt_distance_mm=record["gt_distance_mm"],
-            **{f"target_{kind}_{q}_error_mm": record.get(f"gt_{q}_error_mm" if kind == "raw" else f"gt_fused_{q}_error_mm")
+            target_gt_distance_mm=record[distance],
+            **{f"target_{kind}_{q}_error_mm": record.get(f"gt_{TRUTH[q]}_error_mm" if kind == "raw" else f"gt_fused_{q}_error_mm")
                for q in QUANTITIES for kind in ("raw", "fused")},
         )
     return frame
@@ -103,7 +109,7 @@ def _identity_consistency(history: Mapping[Any, list[int]]) -> float | None:
 def _errors(table: dict[str, list[float]], record: Mapping[str, Any]) -> None:
     """Add a record's raw and fused errors of each quantity that has both."""
     for q in QUANTITIES:
-        raw, fused = record.get(f"gt_{q}_error_mm"), record.get(f"gt_fused_{q}_error_mm")
+        raw, fused = record.get(f"gt_{TRUTH[q]}_error_mm"), record.get(f"gt_fused_{q}_error_mm")
         if raw is not None and fused is not None:
             table[f"raw_{q}"].append(float(raw))
             table[f"fused_{q}"].append(float(fused))

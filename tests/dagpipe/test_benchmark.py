@@ -8,7 +8,17 @@ import math
 import numpy as np
 import pytest
 
-from dagpipe.benchmark import StatisticsSpec, benchmark_statistics, bootstrap_mean, paired_tests, scene_edits, ScenesSpec
+from dagpipe.benchmark import (
+    Endpoint,
+    ScenesSpec,
+    StatisticsSpec,
+    adjust_p,
+    benchmark_statistics,
+    bootstrap_mean,
+    paired_tests,
+    scene_edits,
+    scene_seeds,
+)
 from dagpipe.cli import main
 from dagpipe.errors import GraphError
 from tests.conftest import ROOT, write
@@ -32,6 +42,55 @@ def test_paired_tests_against_hand_computed_p_values():
     # zeros are left out; none left: no test
     assert paired_tests([0.0, 0.0]) == (pytest.approx(math.nan, nan_ok=True),) * 2
     assert paired_tests([0.0, 1.0, 2.0, 3.0, 4.0, 5.0])[1] == pytest.approx(2 / 32)
+
+
+def test_p_values_adjusted_by_holm_and_by_benjamini_hochberg():
+    p = [0.01, 0.04, 0.03, 0.005, math.nan]
+    # Holm: sorted 0.005, 0.01, 0.03, 0.04 times 4, 3, 2, 1, kept non-decreasing
+    assert adjust_p(p, "holm")[:4] == pytest.approx([0.03, 0.06, 0.06, 0.02]) and math.isnan(adjust_p(p, "holm")[4])
+    # BH: times 4/rank, kept non-increasing from the largest down
+    assert adjust_p(p, "bh")[:4] == pytest.approx([0.02, 0.04, 0.04, 0.02])
+
+
+def test_conditions_of_one_seed_are_one_unit():
+    """Two conditions of two seeds: the seeds differ, the conditions of a seed agree; resampling scenes as
+    if independent would narrow the interval, resampling seeds does not."""
+    rows = [{"name": f"a+{c}-s{seed}", "metrics": {"branches": [{"id": 1, "z": float(10 * seed + (c == "c2"))}]}}
+            for c in ("c1", "c2") for seed in (0, 1)]
+    rows += [{"name": f"b+{c}-s{seed}", "metrics": {"branches": [{"id": 1, "z": float(10 * seed + (c == "c2") + (1 if seed else 3))}]}}
+             for c in ("c1", "c2") for seed in (0, 1)]
+    scenes = ScenesSpec("make", (0, 1), {"c1": {}, "c2": {}})
+    from dagpipe.benchmark import scene_conditions
+
+    spec = StatisticsSpec("branches", ("z",), (("a", "b"),), 2000, 0)
+    by_seed = benchmark_statistics(rows, spec, scene_conditions(scenes), scene_seeds(scenes))
+    pooled = next(r for r in by_seed.summary if r["variant"] == "a" and r["condition"] == "all")
+    assert pooled["scenes"] == 4 and pooled["seeds"] == 2 and pooled["units"] == 4
+    # resampling seeds: a resample is seed 0 twice (mean 0.5), seed 1 twice (10.5) or both (5.5)
+    assert (pooled["low"], pooled["high"]) == (0.5, 10.5)
+    pair = next(r for r in by_seed.pairs if r["condition"] == "all")
+    # +3 in both scenes of seed 0, +1 in both of seed 1: two units for the tests, four records for the mean
+    assert pair["mean"] == 2.0 and pair["units"] == 4 and pair["seeds"] == 2 and (pair["low"], pair["high"]) == (1.0, 3.0)
+    assert paired_tests([3.0, 1.0]) == (pair["wilcoxon_p"], pair["sign_p"])
+
+
+def test_primary_endpoints_are_adjusted_together_and_judged():
+    rows = []
+    for seed in range(8):
+        rows.append({"name": f"a+c-s{seed}", "metrics": {"branches": [{"id": 1, "z": 10.0, "w": 5.0, "v": 1.0}]}})
+        rows.append({"name": f"b+c-s{seed}", "metrics": {"branches": [{"id": 1, "z": 9.0 - seed / 10, "w": 5.0 + (-1) ** seed * 0.1, "v": 2.0 + seed}]}})
+    primary = (Endpoint("a", "b", "z", "decrease", "b lowers z"), Endpoint("a", "b", "w", "decrease", "b lowers w"),
+               Endpoint("a", "b", "v", "decrease", "b lowers v"))
+    scenes = {f"c-s{seed}": "c" for seed in range(8)}
+    stats = benchmark_statistics(rows, StatisticsSpec("branches", ("z",), (), 500, 0, primary, "holm", 0.05), scenes)
+    verdicts = {e["metric"]: e for e in stats.primary}
+    # all eight seeds lower z: exact Wilcoxon p = 2/256, Holm times 2 (two tests with a p)
+    assert verdicts["z"]["wilcoxon_p"] == pytest.approx(2 / 256) and verdicts["z"]["verdict"] == "holds"
+    assert verdicts["w"]["verdict"] == "not shown"  # half up, half down
+    assert verdicts["v"]["verdict"] == "against"  # significant, the other way
+    assert verdicts["z"]["p_adjusted"] == pytest.approx(min(1.0, 3 * 2 / 256))
+    table = stats.tables()[0]
+    assert "| b lowers z | a → b | z | decrease |" in table and "p Holm" in table and "holds" in table
 
 
 def test_statistics_pair_records_by_scene_and_id():
@@ -70,13 +129,15 @@ def test_variant_names_with_a_plus_and_a_single_scene():
     stats = benchmark_statistics(rows, StatisticsSpec("branches", ("z",), (), 500, 0), {"c-s0": "c"})
     row = stats.summary[0]
     assert row["variant"] == "gf+bil" and row["mean"] == 4.0 and math.isnan(row["low"])  # one scene: no interval
-    assert "4 [one scene]" in stats.tables()[0]
+    assert "4 [one seed]" in stats.tables()[0]
 
 
 def test_scene_edits_name_every_condition_and_seed():
-    edits = scene_edits(ScenesSpec("stereo", (0, 1), {"paper": {}, "far": {"distance_scale": 2.0}}, {"scale": 0.5}))
+    scenes = ScenesSpec("stereo", (0, 1), {"paper": {}, "far": {"distance_factor": 2.0}}, {"scale": 0.5})
+    edits = scene_edits(scenes)
     assert [e["name"] for e in edits] == ["paper-s0", "paper-s1", "far-s0", "far-s1"]
-    assert edits[2]["set"] == {"stereo.scale": 0.5, "stereo.distance_scale": 2.0, "stereo.seed": 0}
+    assert edits[2]["set"] == {"stereo.scale": 0.5, "stereo.distance_factor": 2.0, "stereo.seed": 0}
+    assert scene_seeds(scenes) == {"paper-s0": "s0", "paper-s1": "s1", "far-s0": "s0", "far-s1": "s1"}
 
 
 SPEC = f"""
@@ -89,10 +150,10 @@ scenes:
   set: {{scale: 0.2, supersample: 1}}
   conditions:
     paper: {{}}
-    far: {{distance_scale: 2.0}}
+    far: {{distance_factor: 2.0}}
 statistics:
   records: branches
-  metrics: [sigma_z_mm, gt_mae_mm, connected@thin]
+  metrics: [sigma_z_mm, gt_branch_mae_mm, branch_connected@thin]
   pairs: [[v5, v6]]
   resamples: 500
 """
@@ -103,21 +164,21 @@ def test_small_benchmark_runs_and_reports(tmp_path, capsys):
     out = tmp_path / "out"
     assert main(["ablate", str(spec), "--set", "disparity.num_disparities=32", "--cache", str(tmp_path / "cache"), "--out", str(out), "-q"]) == 0
     printed = capsys.readouterr().out
-    assert "| v5 → v6 | gt_mae_mm |" in printed
+    assert "| v5 → v6 | gt_branch_mae_mm |" in printed
     # each run exported its metrics only, not its maps and clouds
     run_dir = out / "v6+far-s1"
     assert sorted(p.name for p in run_dir.iterdir() if not p.name.startswith(".")) == ["metrics.json", "run.json"]
     found = json.loads((out / "statistics.json").read_text())
     summary = {(s["variant"], s["condition"], s["metric"]): s for s in found["summary"]}
     # 2 versions x (2 conditions + pooled) x 3 metrics, each over its scenes
-    assert len(summary) == 18 and summary[("v6", "all", "gt_mae_mm")]["scenes"] == 4 and summary[("v6", "far", "gt_mae_mm")]["scenes"] == 2
+    assert len(summary) == 18 and summary[("v6", "all", "gt_branch_mae_mm")]["scenes"] == 4 and summary[("v6", "far", "gt_branch_mae_mm")]["scenes"] == 2
     for s in found["summary"]:
         assert s["low"] <= s["mean"] <= s["high"]
     # the far scenes are the same pictures with half the disparity: their depth errors are larger
-    assert summary[("v6", "far", "gt_mae_mm")]["mean"] > summary[("v6", "paper", "gt_mae_mm")]["mean"]
+    assert summary[("v6", "far", "gt_branch_mae_mm")]["mean"] > summary[("v6", "paper", "gt_branch_mae_mm")]["mean"]
     assert main(["report", str(out)]) == 0
     page = (out / "report.html").read_text()
-    assert "Benchmark: means and 95 % intervals over scenes" in page and 'alt="gt_mae_mm intervals"' in page
+    assert "Benchmark: means and 95 % intervals over scenes" in page and 'alt="gt_branch_mae_mm intervals"' in page
     assert "report_metric_" not in "".join(p.name for p in out.iterdir())  # no bar per run for a benchmark
 
 

@@ -105,6 +105,11 @@ def test_spec_problems_are_named(tmp_path):
                            "{minimize: loss}": "{lower: loss}"})
     text = str(caught.value)
     assert "held-out seeds [1] are training seeds too" in text and "space.bowl.width" in text and "objective" in text
+    # another condition of the training seeds shares their layouts: it is no held-out scene
+    with pytest.raises(GraphError, match="held_out.conditions run on the held-out seeds"):
+        _spec(tmp_path, **{"held_out: {seeds: [7]}": "held_out: {conditions: {big: {n: 80}}}"})
+    both = _spec(tmp_path, **{"held_out: {seeds: [7]}": "held_out: {seeds: [7, 8], conditions: {big: {n: 80}}}"})
+    assert sorted(e["name"] for e in both.held_out) == ["held-default-s7", "held-default-s8", "other-big-s7", "other-big-s8"]
     wrong_metric = _spec(tmp_path, **{"{minimize: loss}": "{minimize: los}"})
     with pytest.raises(DagpipeError, match=r"metric 'los' is not a number in its metrics \(did you mean 'loss'\?\)"):
         tune(wrong_metric, tmp_path / "cache", tmp_path / "out", trials=1)

@@ -111,3 +111,15 @@ class TestOtherFiles:
         cv2.imwrite(str(tmp_path / "rgb.png"), np.zeros((2, 2, 3), np.uint8))
         with pytest.raises(InputError, match="one-channel PNG"):
             read_nonocc(tmp_path / "rgb.png", field="truth_nonocc")
+
+    def test_nonocc_palette_and_one_bit_masks_read_as_the_masks_reader_reads_them(self, tmp_path: Path) -> None:
+        from PIL import Image
+
+        truth = np.array([[1, 0, 1], [0, 1, 1]], np.uint8)
+        palette = Image.fromarray(truth, mode="P")
+        palette.putpalette([0, 0, 0, 255, 255, 255])
+        palette.save(tmp_path / "palette.png", bits=1)
+        Image.fromarray(truth.astype(bool)).save(tmp_path / "one_bit.png")
+        cv2.imwrite(str(tmp_path / "ones.png"), truth)
+        for name in ("palette.png", "one_bit.png", "ones.png"):
+            assert read_nonocc(tmp_path / name, field="truth_nonocc").tolist() == truth.astype(bool).tolist(), name

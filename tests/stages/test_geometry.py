@@ -10,7 +10,7 @@ import pytest
 from stages.geometry import _geometry as geo
 from stages.geometry.branches import BranchGeometryConfig, measure_branch
 from stages.metrics._truth import geometry_errors
-from stages.types import BranchRecord, Calibration, GroundTruth
+from stages.types import Box, BranchRecord, Calibration, GroundTruth
 
 
 def visible_cylinder(radius, direction, centre, length, *, noise, outliers, seed=0, count=6000):
@@ -106,14 +106,31 @@ class TestTruthErrors:
         tilt = math.radians(10)
         record = BranchRecord(0, 500, diameter_mm=22.0, diameter_fit_mm=18.0, diameter_width_mm=22.0,
                               distance_mm=true_distance + 5.0, axis_direction=[math.cos(tilt), math.sin(tilt), 0.0])
-        errors = geometry_errors(record, truth, 0)
+        errors = geometry_errors(record, truth, 0, support=(depth, mask, Box(0, 0, 200, 200)))
         # visible axis: X in [-100, 100] mm (u in [0, 200) px), where the radius runs 11.33 -> 8.67, median 10
         assert errors.gt_diameter_mm == pytest.approx(20.0, abs=0.05)
         assert errors.gt_diameter_error_mm == pytest.approx(2.0, abs=0.05)
         assert errors.gt_diameter_rel_error == pytest.approx(0.1, abs=0.003)
         assert errors.gt_diameter_fit_error_mm == pytest.approx(2.0, abs=0.05)
-        assert errors.gt_distance_mm == pytest.approx(true_distance)
-        assert errors.gt_distance_error_mm == pytest.approx(5.0)
+        # the silhouette and the support are the same pixels here: both truths are the median over them
+        assert errors.gt_silhouette_distance_mm == pytest.approx(true_distance)
+        assert errors.gt_silhouette_distance_error_mm == pytest.approx(5.0)
+        assert errors.gt_support_distance_mm == pytest.approx(true_distance)
+        assert errors.gt_support_distance_error_mm == pytest.approx(5.0) and errors.gt_support_distance_offset_mm == pytest.approx(5.0)
+        # the cut point is the visible axis point nearest the base (X = -100 mm), off the fitted line by its tilt
+        assert errors.gt_cut_point_error_mm is None  # the record has no axis end points
+        # a refined mask that kept the frame's left end only: its own truth is farther than the silhouette's
+        part = np.zeros_like(mask)
+        part[90:111, :40] = True
+        rows, cols = np.nonzero(part)
+        own = float(np.median(np.linalg.norm(np.column_stack([(cols - 100) * 0.99, (rows - 100) * 0.99, np.full(rows.size, 990.0)]), axis=1)))
+        kept = BranchRecord(0, 500, distance_mm=own - 2.0, axis_endpoints_mm=[[-100.0, 5.0, 1000.0], [100.0, 5.0, 1000.0]])
+        partial = geometry_errors(kept, truth, 0, support=(depth, part, Box(0, 0, 200, 200)))
+        assert own > true_distance + 1
+        assert partial.gt_support_distance_error_mm == pytest.approx(2.0) and partial.gt_support_distance_offset_mm == pytest.approx(-2.0)
+        assert partial.gt_silhouette_distance_error_mm == pytest.approx(abs(own - 2.0 - true_distance))
+        # the fitted axis runs 5 mm beside the true one: 5 mm off at the cut point (the base end, X = -100 mm)
+        assert partial.gt_cut_point_error_mm == pytest.approx(5.0, abs=1e-6)
         assert errors.gt_axis_angle_deg == pytest.approx(10.0, abs=1e-6)
         # the nearest visible axis point is (0, 0, 1000): a record without an axis distance has no error for it
         assert errors.gt_axis_distance_mm == pytest.approx(1000.0, abs=0.5) and errors.gt_axis_distance_error_mm is None

@@ -379,12 +379,27 @@ class TestIdsPolygonsPalettes:
         image = Image.fromarray(labels)
         image.putpalette([c for k in range(256) for c in (k, 255 - k, (7 * k) % 256)])
         image.save(tmp_path / "p.png")
-        with caplog.at_level("WARNING"):
-            masks, _, ids = read_masks(tmp_path / "p.png")
-        assert ids.tolist() == [3, 9, 255] and "void border" in caplog.text
+        # 255 in an 8-bit label image is Pascal VOC's void as often as a mask: refused until the user says which
+        with pytest.raises(InputError, match=r"label 255 \(1 px\).*ignore_labels: \[0, 255\] to leave it out, or \[0\]"):
+            read_masks(tmp_path / "p.png")
+        assert read_masks(tmp_path / "p.png", ignore_labels=(0,))[2].tolist() == [3, 9, 255]
         masks, _, ids = read_masks(tmp_path / "p.png", ignore_labels=(0, 255))
         assert ids.tolist() == [3, 9]
         np.testing.assert_array_equal(masks, [labels == 3, labels == 9])
+
+    def test_a_grey_label_image_with_a_void_border_is_not_read_as_a_branch(self, tmp_path: Path) -> None:
+        """Pascal VOC's convention in a grayscale PNG: 0 background, objects 1.., 255 around them."""
+        labels = np.zeros((20, 30), np.uint8)
+        labels[4:10, 4:20] = 255
+        labels[5:9, 5:19] = 1
+        cv2.imwrite(str(tmp_path / "voc.png"), labels)
+        with pytest.raises(InputError, match="Pascal VOC's void") as caught:
+            read_masks(tmp_path / "voc.png")
+        assert caught.value.field == "ignore_labels" and caught.value.file.endswith("voc.png")
+        assert read_masks(tmp_path / "voc.png", ignore_labels=(0, 255))[2].tolist() == [1]
+        # the project's own label PNGs never hold an 8-bit 255: id 255 is written in 16 bits
+        write_label_png(tmp_path / "own.png", labels[None] == 1, ids=np.array([255]))
+        assert read_masks(tmp_path / "own.png")[2].tolist() == [255]
 
     def test_writers_keep_ids(self, tmp_path: Path) -> None:
         masks = _disjoint()

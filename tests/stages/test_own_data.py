@@ -78,7 +78,7 @@ class TestMotorcycleThroughFiles:
             sample, own = versions["sample"][v].metrics, versions["files"][v].metrics
             assert own == sample, f"v{v}"
         m = versions["files"][6].metrics
-        assert m["avg_gt_mae_mm"] > 0 and 0 < m["disparity_density"] <= 1 and m["disparity_epe_px"] > 0
+        assert m["avg_gt_branch_mae_mm"] > 0 and 0 < m["disparity_density"] <= 1 and m["disparity_epe_px"] > 0
         assert [b["id"] for b in m["branches"]] == [2, 3, 4, 5, 6]  # the file's ids (mask 1 fails s_k > 0.7)
 
     def test_out_dir_holds_what_other_tools_open(self, moto, tmp_path):
@@ -138,7 +138,7 @@ class TestOneCommand:
     def test_any_version_runs_from_the_command_line(self, moto, capsys, tmp_path, version):
         code, out, _ = run_cli(capsys, GRAPHS / f"v{version}.yaml", files(moto), "--json", "-q", "--target", "metrics",
                                "--cache", str(tmp_path / "c"))
-        assert code == 0 and json.loads(out)["metrics"]["avg_gt_mae_mm"] > 0
+        assert code == 0 and json.loads(out)["metrics"]["avg_gt_branch_mae_mm"] > 0
 
     def test_the_own_data_template_validates_with_the_files_given(self, moto, capsys):
         sets = ["--set", f"stereo.left={moto['im0.png']}", "--set", f"stereo.right={moto['im1.png']}",
@@ -314,7 +314,9 @@ class TestTruthFromFiles:
     def test_without_true_masks_there_is_no_contamination_to_report(self, moto, tmp_path):
         overrides = {k: v for k, v in files(moto).items() if k != "stereo.truth_masks"}
         m = dagpipe.run(dagpipe.load_graph(GRAPHS / "v4.yaml", overrides), cache=tmp_path / "c", targets=["metrics"]).metrics
-        assert m["avg_gt_mae_mm"] > 0 and m["avg_contamination"] is None and m["avg_recall"] is None
+        # a depth truth alone cannot tell which pixels are the branch: the depth error is the mask's
+        assert m["avg_gt_mask_mae_mm"] > 0 and m["avg_gt_branch_mae_mm"] is None
+        assert m["avg_contamination"] is None and m["avg_recall"] is None
         assert all(b["contamination"] is None and b["truth_id"] is None for b in m["branches"])
 
     def test_branches_name_the_true_instance_by_its_id(self, moto, tmp_path):

@@ -108,7 +108,10 @@ class TestVersions:
         figures = captions[charts + 1 :]
         masks = [c for c in figures if c.endswith("figures_masks.png")]
         assert masks == ["v1: figures_masks.png", "v2: figures_masks.png", "v3: figures_masks.png", "v4: figures_masks.png"]
-        assert [c for c in figures if c.endswith("figures_depth.png")] == [m.replace("masks", "depth") for m in masks]
+        # a depth map is drawn only where the masks differ (two versions' maps may still coincide, when their
+        # masks' depths span the same range)
+        depths = [c for c in figures if c.endswith("figures_depth.png")]
+        assert depths[0] == "v1: figures_depth.png" and set(depths) <= {m.replace("masks", "depth") for m in masks}
         for image in page.images:
             decode_png(image)
 
@@ -127,7 +130,7 @@ class TestVersions:
         if "stereo.stage" not in results["overrides"]:  # the synthetic scene knows its geometry
             m = results[6].metrics
             # a quarter-scale scene: loose bounds (the default scene's figures are in the README)
-            assert m["median_gt_distance_rel_error"] < 0.05
+            assert m["median_gt_support_distance_rel_error"] < 0.05
             assert m["median_gt_diameter_rel_error"] < 0.5
             assert m["avg_gt_axis_angle_deg"] < 15
         else:

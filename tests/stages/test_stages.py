@@ -201,14 +201,38 @@ class TestTruthMetrics:
         branches, truth = self.build()
         values = metrics(MetricsConfig(), branches, truth).values
         grown, exact = values["branches"]
-        assert grown["gt_pixels"] == 96
-        assert grown["gt_mae_mm"] == pytest.approx(10.0) and grown["gt_rmse_mm"] == pytest.approx(10.0)
+        assert grown["gt_pixels"] == 96 and grown["gt_branch_pixels"] == 80
+        # over the mask: the background row counts at the background's true depth (2990 against 3000)
+        assert grown["gt_mask_mae_mm"] == pytest.approx(10.0) and grown["gt_mask_rmse_mm"] == pytest.approx(10.0)
+        assert grown["gt_mask_median_error_mm"] == pytest.approx(10.0)
+        # over the true branch's pixels: 10 mm too far on every one, so no spread
+        assert grown["gt_branch_mae_mm"] == pytest.approx(10.0) and grown["gt_branch_median_error_mm"] == pytest.approx(10.0)
+        assert grown["gt_branch_error_sd_mm"] == pytest.approx(0.0, abs=1e-9)
         assert grown["contamination"] == pytest.approx(32 / 112)
         assert grown["recall"] == 1.0 and grown["skeleton_coverage"] == 1.0
-        assert grown["connected"] is False  # the sky row is a second piece
-        assert exact["contamination"] == 0.0 and exact["connected"] is True
+        # the sky row is a second piece of the mask, but an island off the branch: the branch is whole
+        assert grown["mask_connected"] is False and grown["branch_connected"] is True
+        assert exact["contamination"] == 0.0 and exact["branch_connected"] is exact["mask_connected"] is True
         assert values["avg_contamination"] == pytest.approx(16 / 112)
-        assert values["thin_branches"] == 2 and values["thin_branches_connected"] == 1
+        assert values["thin_branches"] == 2 and values["thin_branches_connected"] == 2 and values["thin_masks_connected"] == 1
+
+    def test_the_branch_and_the_mask_errors_part_where_pixels_show_another_surface(self):
+        """A mask that keeps the background scores its selection in gt_mask_*, not in gt_branch_*."""
+        branches, truth = self.build()
+        depth = np.full((20, 20), np.nan, np.float32)
+        depth[5:10, 2:18] = 1000.0  # the branch measured exactly
+        depth[4, 2:18] = 1000.0  # the background row given the branch's depth, as a matcher fattens an edge
+        values = metrics(MetricsConfig(), branch_crops(depth, truth.proposals), truth).values
+        grown = values["branches"][0]
+        assert grown["gt_branch_mae_mm"] == 0.0 and grown["gt_mask_mae_mm"] == pytest.approx(16 * 2000 / 96)
+
+    def test_a_branch_cut_in_two_is_not_connected(self):
+        branches, truth = self.build()
+        cut = np.zeros((1, 20, 20), bool)
+        cut[0, 5:10, 2:9] = cut[0, 5:10, 11:18] = True  # a gap of 2 px: more than the coverage tolerance misses
+        values = metrics(MetricsConfig(coverage_tolerance_px=1), branch_crops(np.full((20, 20), 1000.0, np.float32), MaskSet(cut, np.ones(1, np.float32), np.zeros(1, np.int32))), truth).values
+        assert values["branches"][0]["skeleton_coverage"] >= 0.8
+        assert values["branches"][0]["branch_connected"] is False and values["branches"][0]["mask_connected"] is False
 
     def test_a_broken_branch_is_not_connected(self):
 
@@ -218,7 +242,7 @@ class TestTruthMetrics:
         broken = branch_crops(np.full((20, 20), 1000.0, np.float32), MaskSet(half, np.ones(1, np.float32), np.zeros(1, np.int32)))
         values = metrics(MetricsConfig(), broken, truth).values
         assert values["branches"][0]["skeleton_coverage"] <= 0.6
-        assert values["branches"][0]["connected"] is False
+        assert values["branches"][0]["branch_connected"] is False
 
 
 class TestDisparityErrors:
@@ -237,6 +261,9 @@ class TestDisparityErrors:
         assert errors["bad1"] == pytest.approx(6 / 9) and errors["bad2"] == pytest.approx(5 / 9) and errors["bad3"] == pytest.approx(3 / 9)
         # D1: above 3 px AND above 5 % of the truth: 4 px of 100 is 4 % (not an outlier), 6 px is 6 %, 50 of 50 is 100 %
         assert errors["d1"] == pytest.approx(2 / 9)
+        # over the 7 pixels the matcher estimated, unfilled: 0.5, 1.5, 4, 6, 2.5, 0, 0
+        assert errors["valid_epe_px"] == pytest.approx(14.5 / 7) and errors["valid_bad3"] == pytest.approx(2 / 7)
+        assert errors["valid_d1"] == pytest.approx(1 / 7)
         noc = disparity_errors(estimate, truth, np.array([[True] * 5, [False] * 5]))
         assert noc["pixels"] == 4 and noc["density"] == 1.0 and noc["epe_px"] == pytest.approx(12 / 4) and noc["d1"] == pytest.approx(1 / 4)
 
@@ -251,7 +278,8 @@ class TestDisparityErrors:
         from stages.metrics._truth import disparity_errors
 
         errors = disparity_errors(np.ones((2, 2), np.float32), np.full((2, 2), np.nan, np.float32))
-        assert errors == {"pixels": 0, "density": None, "epe_px": None, "bad1": None, "bad2": None, "bad3": None, "d1": None}
+        assert errors == {"pixels": 0, "density": None, **dict.fromkeys(["epe_px", "bad1", "bad2", "bad3", "d1"]),
+                          **dict.fromkeys(["valid_epe_px", "valid_bad1", "valid_bad2", "valid_bad3", "valid_d1"])}
 
 
 class TestBox:

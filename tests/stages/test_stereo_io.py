@@ -414,6 +414,27 @@ class TestPairChecks:
         sparse[:5] = 10.0
         assert any("only 10% of the pixels" in m for m in disparity_warnings(sparse))
 
+    def test_the_advice_to_widen_the_range_is_given_only_where_it_helps(self) -> None:
+        """Pixels at the top of the range from a pair whose exposures differ, or scattered ones, are not a near
+        object: the warning says what would help instead of a wider range."""
+        from stages.disparity._sgbm import disparity_warnings
+
+        rng = np.random.default_rng(0)
+        left = rng.integers(40, 200, (50, 200, 3)).astype(np.uint8)
+        piled = np.full((50, 200), 10.0, np.float32)
+        piled[:, :32] = np.nan
+        piled[:, 100:] = 31.5
+        (message,) = disparity_warnings(piled, search=(0, 32), left=left, right=left)
+        assert "raise num_disparities" in message  # same exposure, a region at the top: a near object
+        darker = (left * 0.6).astype(np.uint8)
+        (message,) = disparity_warnings(piled, search=(0, 32), left=left, right=darker)
+        assert "0.60x the left's" in message and "equalise the views' exposure" in message and "raise num_disparities" not in message
+        scattered = np.full((50, 200), 10.0, np.float32)
+        scattered[:, :32] = np.nan
+        scattered[rng.random((50, 200)) < 0.1] = 31.5
+        (message,) = disparity_warnings(scattered, search=(0, 32), left=left, right=left)
+        assert "scattered" in message and "raise num_disparities" not in message
+
     def test_resize_keeps_labels_unmixed(self) -> None:
         from stages.io._images import resize_image, scaled_size
 

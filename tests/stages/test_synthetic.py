@@ -333,19 +333,24 @@ def test_value_noise_kernel_equals_numpy_definition(dims: int) -> None:
 
 
 class TestConditions:
-    def test_distance_scale_moves_the_scene_away_with_the_same_pictures(self, clean):
-        far = render_forest_scene(scale=0.25, noise_sigma=0.0, distance_scale=2.0)
-        # the left view is the same picture; the right one is the same scene seen from half the baseline
-        np.testing.assert_array_equal(far.left, clean.left)
-        np.testing.assert_allclose(far.depth_mm, 2 * clean.depth_mm, rtol=1e-6)
-        np.testing.assert_allclose(far.disparity, clean.disparity / 2, rtol=1e-5)
+    def test_distance_factor_moves_the_camera_back_so_branches_look_smaller(self, clean):
+        from stages.samples._scene import camera_shift_mm, forest_layout
+
+        far = render_forest_scene(scale=0.25, noise_sigma=0.0, distance_factor=2.0)
+        shift = camera_shift_mm(forest_layout(0), 2.0)
+        # the same branches, seen from a camera moved back along its axis: a branch's true depth doubles on
+        # its median, its radius does not change, and it is about half as wide in the picture
+        depths = [np.median(b["axis_points_mm"][:, 2]) for b in clean.branches]
+        assert shift == pytest.approx(np.median(np.concatenate([b["axis_points_mm"][:, 2] for b in clean.branches])))
+        for near, far_branch, z in zip(clean.branches, far.branches, depths):
+            np.testing.assert_allclose(far_branch["axis_points_mm"], near["axis_points_mm"] + [0.0, 0.0, shift], atol=1e-9)
+            assert far_branch["radius_mm"] == pytest.approx(near["radius_mm"])
+            assert far_branch["width_px"] == pytest.approx(near["width_px"] * z / (z + shift), rel=0.1)
+        # more of the surroundings are in view: the branches cover fewer pixels, the sky more
+        assert far.instance_masks.sum() < 0.4 * clean.instance_masks.sum()
+        assert np.isnan(far.depth_mm).mean() > np.isnan(clean.depth_mm).mean()
         fx, baseline = far.calibration["fx"], far.calibration["baseline_mm"]
         np.testing.assert_allclose(far.disparity, fx * baseline / far.depth_mm, rtol=1e-6)
-        for near_branch, far_branch in zip(clean.branches, far.branches):
-            assert far_branch["radius_mm"] == pytest.approx(2 * near_branch["radius_mm"])
-            assert far_branch["width_px"] == pytest.approx(near_branch["width_px"])
-        # a matched pixel in the right view sits half as far from its left position
-        assert np.nanmedian(far.disparity) == pytest.approx(np.nanmedian(clean.disparity) / 2, rel=1e-5)
 
     @pytest.mark.parametrize("lighting", ["overcast", "low_sun", "backlit"])
     def test_lighting_changes_the_pictures_not_the_truth(self, clean, lighting):
@@ -370,5 +375,5 @@ class TestConditions:
     def test_bad_conditions_are_refused(self):
         with pytest.raises(ValueError, match="lighting must be one of sun, overcast, low_sun, backlit"):
             render_forest_scene(scale=0.1, lighting="night")
-        with pytest.raises(ValueError, match="distance_scale"):
-            render_forest_scene(scale=0.1, distance_scale=0.1)
+        with pytest.raises(ValueError, match="distance_factor"):
+            render_forest_scene(scale=0.1, distance_factor=0.1)
