@@ -280,21 +280,22 @@ def paired_tests(differences: Sequence[float]) -> tuple[float, float]:
 
 def adjust_p(p_values: Sequence[float], method: Literal["holm", "bh"]) -> list[float]:
     """p-values adjusted for testing them together: Holm's step-down (family-wise error) or Benjamini and
-    Hochberg's (false discovery rate). NaN stays NaN and does not count as a test."""
-    p = np.asarray(p_values, np.float64)
-    adjusted = np.full(p.shape, math.nan)
-    tested = np.flatnonzero(np.isfinite(p))
-    m = tested.size
+    Hochberg's (false discovery rate). A NaN (a comparison that could not be tested) stays NaN but counts in
+    the family as p = 1: leaving it out would make the others easier to pass."""
+    raw = np.asarray(p_values, np.float64)
+    p = np.where(np.isfinite(raw), raw, 1.0)
+    m = p.size
     if m == 0:
-        return adjusted.tolist()
-    order = tested[np.argsort(p[tested], kind="stable")]
+        return []
+    order = np.argsort(p, kind="stable")
+    adjusted = np.empty(m)
     ranked = p[order]
     if method == "holm":
         steps = np.maximum.accumulate(ranked * (m - np.arange(m)))
     else:
         steps = np.minimum.accumulate((ranked * m / np.arange(1, m + 1))[::-1])[::-1]
     adjusted[order] = np.minimum(steps, 1.0)
-    return adjusted.tolist()
+    return np.where(np.isfinite(raw), adjusted, math.nan).tolist()
 
 
 def _metric_value(record: Mapping[str, Any], metric: str) -> float | None:
@@ -376,9 +377,16 @@ def _p(value: float) -> str:
 
 
 def _verdict(row: Mapping[str, Any], alpha: float) -> str:
-    if not (math.isfinite(row["p_adjusted"]) and row["p_adjusted"] < alpha):
+    """holds / against when the adjusted test is below ``alpha``, its direction (the seeds' median difference,
+    what the test on seed means is about) is the expected one / the other, and the mean's interval does not
+    point the other way; otherwise not shown."""
+    if not (math.isfinite(row["p_adjusted"]) and row["p_adjusted"] < alpha) or not row["seed_median"]:
         return "not shown"
-    return "holds" if (row["mean"] < 0) == (row["expect"] == "decrease") else "against"
+    down = row["seed_median"] < 0
+    interval_up, interval_down = row["low"] > 0, row["high"] < 0
+    if down == (row["expect"] == "decrease"):
+        return "not shown" if (interval_up if down else interval_down) else "holds"
+    return "not shown" if (interval_down if not down else interval_up) else "against"
 
 
 def benchmark_statistics(
@@ -403,7 +411,7 @@ def benchmark_statistics(
         if repeated and (spec.pairs or spec.primary):
             raise GraphError([Problem(f"run '{row['name']}': records {', '.join(repeated)} of '{spec.records}' share an id; "
                                       "pairs need one record per id", field="statistics.pairs")])
-        runs.setdefault(variant, {}).setdefault(condition, {})[scene or str(row["name"])] = records
+        runs.setdefault(variant, {}).setdefault(condition, {})[scene] = records
     rng = np.random.default_rng(spec.seed)
 
     def groups(variant: str) -> dict[str, dict[str, list[Mapping[str, Any]]]]:
@@ -452,9 +460,11 @@ def benchmark_statistics(
         clusters = by_unit(per_scene)
         mean, low, high = bootstrap_mean(clusters, spec.resamples, rng)
         # the tests see one value per independent unit: its mean difference
-        wilcoxon, sign = paired_tests([float(np.mean(c)) for c in clusters if c])
+        seed_means = [float(np.mean(c)) for c in clusters if c]
+        wilcoxon, sign = paired_tests(seed_means)
         return {"first": first, "second": second, "condition": condition, "metric": metric, "mean": mean, "low": low, "high": high,
-                "units": sum(len(c) for c in clusters), "seeds": sum(1 for c in clusters if c), "wilcoxon_p": wilcoxon, "sign_p": sign}
+                "units": sum(len(c) for c in clusters), "seeds": len(seed_means), "seed_median": float(np.median(seed_means)) if seed_means else math.nan,
+                "wilcoxon_p": wilcoxon, "sign_p": sign}
 
     pairs = [compare(first, second, condition, metric)
              for first, second in spec.pairs for condition in groups(first) for metric in spec.metrics]

@@ -106,6 +106,7 @@ class Node:
     pinned: frozenset[str] = frozenset()
     scales: Mapping[str, float] = field(default_factory=dict)
     unresolved: str | None = None
+    provides: Mapping[str, float] = field(default_factory=dict)  # the factors this node gave the graph
 
     @property
     def config_json(self) -> dict[str, Any]:
@@ -131,17 +132,17 @@ class Node:
         # a read-only mapping does not pickle; nodes travel to worker processes
         return (_node, (
             self.id, self.stage, self.config, dict(self.inputs), self.file, dict(self.sources), dict(self.previous),
-            self.declared, self.pinned, dict(self.scales), self.unresolved,
+            self.declared, self.pinned, dict(self.scales), self.unresolved, dict(self.provides),
         ))
 
 
 def _node(
     id: str, stage: Stage, config: Config, inputs: dict[str, Ref], file: str | None, sources: dict[str, str], previous: dict[str, Ref],
-    declared: Config | None, pinned: frozenset[str], scales: dict[str, float], unresolved: str | None,
+    declared: Config | None, pinned: frozenset[str], scales: dict[str, float], unresolved: str | None, provides: dict[str, float],
 ) -> Node:
     return Node(
         id, stage, config, MappingProxyType(inputs), file, MappingProxyType(sources), MappingProxyType(previous),
-        declared, pinned, MappingProxyType(scales), unresolved,
+        declared, pinned, MappingProxyType(scales), unresolved, MappingProxyType(provides),
     )
 
 

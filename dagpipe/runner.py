@@ -558,6 +558,8 @@ def _check_files(graph: Graph, order: list[str]) -> None:
                 raise InputError(f"file not found{origin}", field=name, file=str(value), node=node_id, graph=node.source_of(name) or graph.file) from None
             except OSError as exc:  # a name too long for the file system, a loop of links, no permission
                 raise InputError(f"cannot read it ({exc.strerror})", field=name, file=str(value), node=node_id, graph=node.source_of(name) or graph.file) from None
+            except ValueError:  # a NUL character, which no file name can hold
+                raise InputError("not a file name: it holds a NUL character", field=name, file=str(value).replace("\0", "\\0"), node=node_id, graph=node.source_of(name) or graph.file) from None
 
 
 def check_out_dir(out_dir: str | os.PathLike[str] | None, cache: Cache) -> None:

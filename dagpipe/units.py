@@ -109,19 +109,21 @@ def convert(value: float, factor: float, spec: Scaled) -> float | int:
     """``value`` reference units in the data's own: ``value * factor ** power``, rounded by ``spec``.
 
     ``int`` rounds half up; ``odd`` takes the nearest odd integer (halfway
-    between two, the larger); a positive value never goes below
+    between two, the larger); a positive value never converts below
     ``spec.minimum`` (nor, in :func:`resolve_units`, below the field's own
-    ``ge`` bound), and 0 stays 0.
+    ``ge`` bound), or below itself when it is given smaller than that; 0
+    stays 0, and a factor of 1 changes nothing.
     """
-    if value == 0:
-        return type(value)(0)
+    if value == 0 or factor == 1:
+        return value
     x = value * factor**spec.power
     if spec.rounding == "int":
         x = math.floor(x + 0.5)
     elif spec.rounding == "odd":
         x = 2 * math.floor((x - 1) / 2 + 0.5) + 1
-    if value > 0 and x < spec.minimum:
-        x = spec.minimum
+    least = min(spec.minimum, value)
+    if value > 0 and x < least:
+        x = least
     return int(x) if spec.rounding != "none" else float(x)
 
 
@@ -133,8 +135,8 @@ def _lower_bound(config_type: type[BaseModel], name: str, spec: Scaled) -> Scale
     return spec if floor is None or floor <= spec.minimum else dataclasses.replace(spec, minimum=float(floor))
 
 
-def _unit_scales(nodes: Mapping[str, "Node"], file: str | None) -> tuple[dict[str, float], list[str]]:
-    """Each unit's factor, and the nodes that give units but cannot tell them yet."""
+def _unit_scales(nodes: Mapping[str, "Node"], file: str | None) -> tuple[dict[str, float], list[str], dict[str, str]]:
+    """Each unit's factor, the nodes that give units but cannot tell them yet, and each unit's node."""
     factors: dict[str, tuple[float, str]] = {}
     unknown: list[str] = []
     for node in nodes.values():
@@ -156,7 +158,7 @@ def _unit_scales(nodes: Mapping[str, "Node"], file: str | None) -> tuple[dict[st
                     f"the data's {unit} per reference {unit}): one node of a graph gives a unit's scale", file=file,
                 ))
             factors[unit] = (float(factor), node.id)
-    return {u: f for u, (f, _) in factors.items()}, unknown
+    return {u: f for u, (f, _) in factors.items()}, unknown, {u: n for u, (_, n) in factors.items()}
 
 
 def resolve_units(nodes: Mapping[str, "Node"], file: str | None) -> dict[str, "Node"]:
@@ -166,9 +168,12 @@ def resolve_units(nodes: Mapping[str, "Node"], file: str | None) -> dict[str, "N
     keeps its declared values and is marked ``unresolved``; it must not run
     (:func:`check_resolved`).
     """
-    factors, unknown = _unit_scales(nodes, file)
+    factors, unknown, providers = _unit_scales(nodes, file)
     resolved = {}
     for node_id, node in nodes.items():
+        given = {u: f for u, f in factors.items() if providers[u] == node_id}
+        if given != dict(node.provides):
+            node = dataclasses.replace(node, provides=MappingProxyType(given))
         declared = node.declared if node.declared is not None else node.config
         fields = scaled_fields(type(declared))
         if not fields:
@@ -222,9 +227,24 @@ def resolve_units(nodes: Mapping[str, "Node"], file: str | None) -> dict[str, "N
 
 
 def check_resolved(node: "Node", file: str | None) -> None:
-    """Raise :class:`InputError` for a node whose unit conversion is not known (see :func:`resolve_units`)."""
+    """Raise :class:`InputError` for a node whose unit conversion is not known (see :func:`resolve_units`), or
+    for a node that gave the graph's factors and now tells others: its data changed since the graph was built
+    (a file rewritten with another size), and the other nodes' fields were converted for the old."""
     if node.unresolved is not None:
         raise InputError(node.unresolved, node=node.id, graph=node.file or file)
+    if node.provides:
+        hook = getattr(node.config, "unit_scales", None)
+        try:
+            now = hook() if callable(hook) else None
+        except InputError as exc:
+            raise node.locate(exc, file) from None
+        if now is not None and any(not math.isclose(now.get(u, math.nan), f, rel_tol=1e-12) for u, f in node.provides.items()):
+            told = ", ".join(f"{u} x{f:g}" for u, f in node.provides.items())
+            raise InputError(
+                f"its data changed since the graph was built: the other nodes' fields were converted for {told}, and it "
+                f"now gives {', '.join(f'{u} x{f:g}' for u, f in now.items())}; load the graph again",
+                node=node.id, graph=node.file or file,
+            )
 
 
 def declared_changes(node: "Node") -> dict[str, Any]:

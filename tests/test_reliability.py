@@ -473,6 +473,7 @@ HOSTILE = {
     "a graph name that is a path": (_write("escape.yaml", "extends: graph.yaml\nname: ../../escaped\n"), 2, ["escape.yaml", "field 'name'", "without '/'"]),
     "a file path too long for the file system": (_args("--set", f"stereo.left=/tmp/{'a' * 300}"), 2, ["--set", "field 'left'", "File name too long"]),
     "p1 above the default p2": (_args("--set", "disparity.p1=99999"), 2, ["--set", "node 'disparity'", "set p2 above p1"]),
+    "a NUL character in a file name": (_write("nul.yaml", 'extends: graph.yaml\nnodes:\n  stereo: {config: {left: "le\\0ft.png"}}\n'), 2, ["nul.yaml", "field 'left'", "NUL character"]),
     "a number OpenCV cannot take": (_args("--set", "disparity.speckle_window_size=99999999999"), 2, ["--set", "field 'speckle_window_size'"]),
 }
 

@@ -270,14 +270,19 @@ def toy_folder(config: FolderConfig) -> Numbers:
 
 class GridConfig(Config):
     width: int = Field(64, ge=1, le=10_000)
+    width_file: Annotated[str | None, FileRef()] = Field(None, description="the width, read from this file")
     reference_width: int | None = Field(64, ge=1)
     widths: list[int] | None = Field(None, description="a dataset: one frame per width")
     unknown: bool = Field(False, description="the width cannot be told before the stage runs")
 
+    @property
+    def frame_width(self) -> int:
+        return int(Path(self.width_file).read_text()) if self.width_file else self.width
+
     def unit_scales(self):
         if self.reference_width is None:
             return {"px": 1.0}
-        return None if self.unknown or self.widths is not None else {"px": self.width / self.reference_width}
+        return None if self.unknown or self.widths is not None else {"px": self.frame_width / self.reference_width}
 
     def dataset_frames(self):
         if self.widths is None:
@@ -287,8 +292,8 @@ class GridConfig(Config):
 
 @stage("toy_grid", outputs={"numbers": Numbers})
 def toy_grid(config: GridConfig) -> Numbers:
-    """A row of ``width`` numbers."""
-    return Numbers(np.arange(config.width, dtype=np.float64))
+    """A row of ``width`` numbers (or the width its file gives)."""
+    return Numbers(np.arange(config.frame_width, dtype=np.float64))
 
 
 class WindowsConfig(Config):

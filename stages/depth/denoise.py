@@ -49,7 +49,7 @@ def replace_outliers(
     """:func:`map_branches` for an outlier-replacing stage, warning of every branch it replaced more than
     ``warn_replaced`` of: the paper's rule is kept, but the branch's numbers then describe the replacement
     values, not its depth (a mask over two surfaces makes robust statistics replace one of them, round after
-    round)."""
+    round; a disparity wrong on much of the branch does the same)."""
     result = map_branches(branches, fn)
     for k, (before, after, mask) in enumerate(zip(branches.depths, result.depths, branches.masks)):
         valid = mask & np.isfinite(before)
@@ -59,10 +59,11 @@ def replace_outliers(
         changed = int((after[valid] != before[valid]).sum())
         if changed > config.warn_replaced * count:
             log.warning(
-                "%s replaced %.0f%% of branch %d's depth pixels (%d of %d), more than warn_replaced = %.0f%%: they are "
-                "not outliers; the branch's depths hold two surfaces (its mask covers another object as well) and its "
-                "numbers now describe the replacement values; check the mask (V4's colour validation removes what is "
-                "another colour), or %s",
+                "%s replaced %.0f%% of branch %d's depth pixels (%d of %d), more than warn_replaced = %.0f%%: a share "
+                "that large is not a few outliers of one surface, and the branch's numbers now describe the replacement "
+                "values; either its depths hold two surfaces (a mask over another object too: V4's colour validation "
+                "removes what is another colour) or the disparity is wrong on much of the branch; check the mask and "
+                "the disparity, or %s",
                 stage, 100 * changed / count, int(branches.ids[k]), changed, count, 100 * config.warn_replaced, fix,
             )
     return result

@@ -113,11 +113,11 @@ def disparity_warnings(
     a warning says so when that band is over a quarter of the image.
 
     Pixels at the top of the range are taken for a scene nearer than the
-    range (and a wider range advised) only when that explains them: when
-    the views' brightness differs (:func:`_brightness_mismatch`, a matcher
-    comparing raw intensities then mismatches everywhere) the advice is to
-    equalise the pair, and when those pixels are scattered rather than
-    forming regions (a near object is a region) it is to check the pair.
+    range (and a wider range advised) when they form regions, as a near
+    object does; scattered, they are mismatches, and the advice is to
+    equalise the pair when the views' brightness differs
+    (:func:`_brightness_mismatch`: a matcher comparing raw intensities then
+    mismatches everywhere), else to check the pair.
     """
     height, width = disparity.shape
     messages = []
@@ -138,22 +138,25 @@ def disparity_warnings(
         share = float(at_top.sum() / valid.sum()) if valid.any() else 0.0
         if share > at_limit_share:
             head = f"{share:.0%} of the matched pixels sit at the top of the search range ({high:g} px)"
-            if mismatch is not None:
+            equalise = ("equalise the views' exposure (the same gain and white balance, or match the right image's "
+                        "histogram to the left's)")
+            if _coherent_share(at_top) >= 0.5:
+                also = f"; {mismatch} as well, which makes a matcher comparing raw intensities mismatch: {equalise}" if mismatch else ""
                 messages.append(
-                    f"{head}, and {mismatch}: a matcher comparing raw intensities mismatches such a pair, and a wider "
-                    "range would not help; equalise the views' exposure (the same gain and white balance, or match "
-                    "the right image's histogram to the left's) first"
+                    f"{head}, in regions as a near object's are: the scene is nearer than the range covers, so those pixels "
+                    f"are wrong; raise num_disparities (e.g. to {16 * math.ceil(2 * high / 16)}) or lower the source's "
+                    f"min_depth_mm{also}"
                 )
-            elif _coherent_share(at_top) < 0.5:
+            elif mismatch is not None:
+                messages.append(
+                    f"{head}, scattered, and {mismatch}: a matcher comparing raw intensities mismatches such a pair, and a "
+                    f"wider range would not help; {equalise} first"
+                )
+            else:
                 messages.append(
                     f"{head}, scattered rather than in regions as a near object's would be: they look like "
                     "mismatches (little texture, repeated patterns, views that do not match), which a wider range "
                     "would not fix; check that the pair is rectified and shows the same scene"
-                )
-            else:
-                messages.append(
-                    f"{head}: the scene is nearer than the range covers, so those pixels are wrong; raise "
-                    f"num_disparities (e.g. to {16 * math.ceil(2 * high / 16)}) or lower the source's min_depth_mm"
                 )
     density = float(valid[:, columns].mean()) if valid.size else 0.0
     if density < min_density:

@@ -206,23 +206,26 @@ def read_nonocc(path: str | os.PathLike[str], *, field: str) -> np.ndarray:
     """The non-occluded pixels of the left view, as an (H, W) bool mask.
 
     An 8-bit image follows Middlebury's ``mask0nocc.png``: 255 marks
-    non-occluded pixels (128 occluded, 0 no truth), also as a palette PNG's
-    indices; a 1-bit image (or one of 0s and 1s) marks them with 1. A 16-bit
+    non-occluded pixels (128 occluded, 0 no truth), also in a palette PNG's
+    colours (a 1-bit palette: white); an 8-bit image of 0s and 1s marks them
+    with 1. A 16-bit
     PNG is a KITTI ``disp_noc`` map: the pixels it has a disparity for.
     """
     path = Path(path)
     check_readable_file(path, field=field, what="non-occlusion mask")
     image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if image is not None and image.ndim == 3:
-        # OpenCV expands a palette (or a 1-bit) PNG to colour: its indices are the mask, as the masks reader takes them
-        from stages.io._mask_files import _png_labels
+        # OpenCV expands a palette PNG to colour; its grey palette colours (not its indices: a mask's meaning is
+        # its grey level, 255 non-occluded) are what Middlebury's rule reads
+        from PIL import Image, UnidentifiedImageError
 
         try:
-            labels = _png_labels(path)
-        except InputError:
-            labels = None
-        if labels is not None and labels.max(initial=0) <= 255:
-            image = labels.astype(np.uint8)
+            with Image.open(path) as opened:
+                grey = np.asarray(opened.convert("L")) if opened.mode == "P" else None
+        except (UnidentifiedImageError, OSError, SyntaxError, ValueError):
+            grey = None
+        if grey is not None:
+            image = grey
     if image is None or image.ndim != 2 or image.dtype not in (np.uint8, np.uint16):
         raise InputError(
             "the non-occlusion mask must be a one-channel PNG: 8-bit with 255 for non-occluded pixels "

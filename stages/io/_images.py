@@ -186,13 +186,28 @@ def image_header_size(path: str | os.PathLike[str]) -> tuple[int, int] | None:
     header Pillow reads, or no readable image there)."""
     import stat
 
+    try:
+        info = os.stat(path)
+    except (OSError, ValueError):  # missing, unreadable, a NUL in the name: the reader says what is wrong
+        return None
+    if not stat.S_ISREG(info.st_mode):
+        return None  # a FIFO or a device would block or never end: the reader refuses those itself
+    # remembered by what a rewrite changes (ctime and the inode cannot be set back as an mtime can): a dataset's
+    # frames are listed on every look of a live run
+    key = (os.fspath(path), info.st_size, info.st_mtime_ns, info.st_ctime_ns, info.st_ino)
+    if key not in _HEADER_SIZES:
+        if len(_HEADER_SIZES) > 100_000:
+            _HEADER_SIZES.clear()
+        _HEADER_SIZES[key] = _read_header_size(path)
+    return _HEADER_SIZES[key]
+
+
+_HEADER_SIZES: dict[tuple[str, int, int, int, int], tuple[int, int] | None] = {}
+
+
+def _read_header_size(path: str | os.PathLike[str]) -> tuple[int, int] | None:
     from PIL import Image, UnidentifiedImageError
 
-    try:
-        if not stat.S_ISREG(os.stat(path).st_mode):
-            return None  # a FIFO or a device would block or never end: the reader refuses those itself
-    except OSError:
-        return None
     # Pillow's own limit (a warning, then an error at twice it) is lifted while the header is read, under a
     # lock so that two readers do not leave it lifted; callers apply the project's limit
     with _PILLOW_LIMIT:

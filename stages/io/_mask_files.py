@@ -21,9 +21,9 @@ one:
     An instance-label image: 8- or 16-bit grayscale, or a palette
     (indexed-colour) PNG whose indices are the labels. Every label not in
     ``ignore_labels`` (0, the background, by default) is one mask whose id
-    is the label, in increasing order; an 8-bit image holding 255 (Pascal
-    VOC's void border, or a mask) is refused unless ``ignore_labels`` says
-    which.
+    is the label, in increasing order; an 8-bit image holding 255 beside
+    other labels (Pascal VOC's void border, or a mask) is refused unless
+    ``ignore_labels`` says which.
     A label image cannot hold overlapping masks. Scores come from an
     optional sidecar ``<stem>.scores.json`` (a JSON list, one score per
     label in increasing label order), else ``default_score``.
@@ -347,18 +347,19 @@ def _png_labels(path: Path) -> np.ndarray:
 
 
 def _read_png(
-    path: Path, default_score: float, ignore_labels: tuple[int, ...] | None
+    path: Path, default_score: float, ignore_labels: tuple[int, ...] | None, labels_field: str
 ) -> tuple[np.ndarray, list[float], np.ndarray, tuple[int, int]]:
     labels = _png_labels(path)
     if ignore_labels is None:
-        # 255 of an 8-bit label image is Pascal VOC's void (object borders) as often as a mask: read either way,
-        # it would be a silent extra branch or a silently lost one, so the user says which
-        if labels.dtype == np.uint8 and (labels == 255).any():
+        # beside other labels, 255 of an 8-bit label image is Pascal VOC's void (object borders) as often as a
+        # mask: read either way, it would be a silent extra branch or a silently lost one, so the user says
+        # which (alone with 0 it is a binary mask's object)
+        if labels.dtype == np.uint8 and (labels == 255).any() and ((labels != 0) & (labels != 255)).any():
             raise InputError(
-                f"the 8-bit label image holds label 255 ({int((labels == 255).sum())} px): Pascal VOC's void (the "
-                "borders between objects) or a mask? Set the masks' ignore_labels: [0, 255] to leave it out, or [0] "
-                "to read it as a mask.",
-                field="ignore_labels",
+                f"the 8-bit label image holds label 255 ({int((labels == 255).sum())} px) beside other labels: Pascal "
+                f"VOC's void (the borders between objects) or a mask? Set {labels_field}: [0, 255] to leave it out, "
+                "or [0] to read it as a mask.",
+                field=labels_field,
                 file=str(path),
             )
         ignore_labels = (0,)
@@ -434,6 +435,7 @@ def read_masks(
     image_shape: tuple[int, int] | None = None,
     default_score: float = 1.0,
     ignore_labels: tuple[int, ...] | None = None,
+    labels_field: str = "ignore_labels",
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Read a mask set from a COCO ``.json``, label ``.png`` or ``.npz`` file.
 
@@ -448,8 +450,11 @@ def read_masks(
         Score of masks whose file gives none, in [0, 1].
     ignore_labels : tuple of int, optional
         Label values of a PNG that are not masks (background, void). None:
-        0 (the background), and an 8-bit image holding 255 is refused, since
-        255 is Pascal VOC's void as often as a mask.
+        0 (the background), and an 8-bit image holding 255 beside other
+        labels is refused, since 255 is then Pascal VOC's void as often as a
+        mask (alone with 0 it is a binary mask's object).
+    labels_field : str, optional
+        The config field that gives ``ignore_labels``, named in that refusal.
 
     Returns
     -------
@@ -486,7 +491,7 @@ def read_masks(
         mask_list, scores, ids, frame = _read_coco(path, default_score, image_shape)
         masks = np.stack(mask_list) if mask_list else None
     elif suffix == ".png":
-        masks, scores, ids, frame = _read_png(path, default_score, None if ignore_labels is None else tuple(ignore_labels))
+        masks, scores, ids, frame = _read_png(path, default_score, None if ignore_labels is None else tuple(ignore_labels), labels_field)
     elif suffix == ".npz":
         masks, scores, ids, frame = _read_npz(path, default_score)
     else:

@@ -113,7 +113,8 @@ class SyntheticSceneConfig(Config):
     n_thin: int = Field(2, ge=0, le=12, description="thin target branches (under 30 px wide at full scale)")
     n_foliage: int = Field(4, ge=0, le=40, description="needle clumps touching target branches")
     min_depth_mm: float | None = Field(
-        None, gt=0, description="the nearest depth the matcher searches for (mm); default 800 mm plus the camera's move back"
+        None, gt=0, description="the nearest depth the matcher searches for (mm); default 800 mm, moved in proportion to the "
+        "scene's nearest surface with distance_factor"
     )
     frames: int | None = Field(None, ge=1, le=100_000, description="this many frames, seeds seed, seed+1, ...")
 
@@ -152,16 +153,17 @@ def synthetic_scene(config: SyntheticSceneConfig) -> dict[str, object]:
             distance_factor=config.distance_factor,
         )
     except ValueError as exc:
-        field = next((f for f in ("supersample", "n_thick") if f in str(exc)), "scale")
+        field = next((f for f in ("supersample", "n_thick", "distance_factor") if f in str(exc)), "scale")
         raise InputError(str(exc), field=field) from None
     min_depth = config.min_depth_mm
     if min_depth is None:
         min_depth = _DEFAULT_MIN_DEPTH_MM
-        if config.distance_factor != 1.0:  # every depth moves with the camera
-            from stages.samples._scene import camera_shift_mm, forest_layout
+        if config.distance_factor != 1.0:  # every depth moves with the camera: the bound in proportion to the nearest
+            from stages.samples._scene import camera_shift_mm, forest_layout, nearest_depth_mm
 
             layout = forest_layout(config.seed, n_thick=config.n_thick, n_thin=config.n_thin, n_foliage=config.n_foliage)
-            min_depth += camera_shift_mm(layout, config.distance_factor)
+            nearest = nearest_depth_mm(layout)
+            min_depth *= (nearest + camera_shift_mm(layout, config.distance_factor)) / nearest
     return _scene_outputs(scene, f"synthetic-{config.seed}", min_depth)
 
 
@@ -357,6 +359,9 @@ class StereoFilesConfig(Config):
     truth_masks: FrameFile = Field(
         None, description="true instance masks (any masks file), for contamination and recall; in a dataset: a path with {frame}"
     )
+    truth_ignore_labels: list[int] | None = Field(
+        None, description="label PNG values of truth_masks that are not instances (as masks_from_file's ignore_labels)"
+    )
     dataset: InputFile = Field(
         None,
         description="many frames: a Middlebury scene folder (or a folder of them), a KITTI 2015 folder, a folder of "
@@ -521,7 +526,8 @@ def _file_truth(config: StereoFilesConfig, calib: Calibration, shape: tuple[int,
         _check_size(nonocc, shape, field="truth_nonocc", file=config.truth_nonocc)
     instances, ids = np.zeros((0, *shape), bool), np.zeros(0, np.int32)
     if config.truth_masks is not None:
-        instances, _, ids = read_masks(config.truth_masks, image_shape=shape)
+        ignore = None if config.truth_ignore_labels is None else tuple(config.truth_ignore_labels)
+        instances, _, ids = read_masks(config.truth_masks, image_shape=shape, ignore_labels=ignore, labels_field="truth_ignore_labels")
     return GroundTruth(
         depth_mm=disparity_to_depth(disparity, calib),
         disparity=disparity,

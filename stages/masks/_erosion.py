@@ -99,7 +99,12 @@ def erode(
 
 
 def skeleton_erode(
-    mask: np.ndarray, *, radius: int = 15, skeleton_radius: int | None = None, frame_edge: FrameEdge = "open"
+    mask: np.ndarray,
+    *,
+    radius: int = 15,
+    skeleton_radius: int | None = None,
+    min_skeleton_radius: int = 3,
+    frame_edge: FrameEdge = "open",
 ) -> np.ndarray:
     r"""Skeleton-preserving erosion (V3 of [Lin26]_, also V4 stage 1).
 
@@ -111,8 +116,10 @@ def skeleton_erode(
         Erosion radius :math:`r_e` (paper: 15).
     skeleton_radius : int, optional
         Skeleton dilation radius :math:`r_s`; None means
-        :math:`\max(3, \lfloor r_e / 4 \rfloor)` (3 for the default
+        :math:`\max(r_{s,min}, \lfloor r_e / 4 \rfloor)` (3 for the default
         :math:`r_e = 15`).
+    min_skeleton_radius : int, optional
+        :math:`r_{s,min}`, the paper's 3 px in :math:`r_s = \max(3, r_e/4)`.
     frame_edge : {"open", "background"}, optional
         What lies beyond the image, for :math:`\mathcal{D}` (see the
         module's conventions).
@@ -146,7 +153,7 @@ def skeleton_erode(
     check_mask(mask)
     radius = check_int(radius, "radius", minimum=0)
     if skeleton_radius is None:
-        skeleton_radius = max(3, radius // 4)
+        skeleton_radius = max(check_int(min_skeleton_radius, "min_skeleton_radius", minimum=0), radius // 4)
     skeleton_radius = check_int(skeleton_radius, "skeleton_radius", minimum=0)
     box = mask_bbox(mask)
     if box is None:

@@ -10,7 +10,7 @@ import logging
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import Field, model_validator
+from pydantic import Field
 
 from dagpipe import Config, stage
 from dagpipe.errors import InputError
@@ -91,17 +91,10 @@ def erode(config: ErodeConfig, masks: MaskSet) -> MaskSet:
 class SkeletonErodeConfig(Config):
     radius: PixelRadius = Field(15, ge=0, le=200, description="r_e: keep pixels with distance transform D >= r_e (px)")
     skeleton_radius: Annotated[int | None, PX_RADIUS] = Field(
-        None, ge=1, le=100, description="r_s: radius of the skeleton's elliptical dilation (px); default max(3, r_e/4)"
+        None, ge=1, le=100, description="r_s: radius of the skeleton's elliptical dilation (px); default max(min_skeleton_radius, r_e/4)"
     )
+    min_skeleton_radius: PixelRadius = Field(3, ge=1, le=100, description="the paper's 3 px in r_s = max(3, r_e/4) (px)")
     frame_edge: FrameEdge = "open"
-
-    @model_validator(mode="after")
-    def _default_skeleton_radius(self) -> "SkeletonErodeConfig":
-        # the paper's r_s = max(3, r_e/4) is a rule in its pixels: it is taken where r_e is given (the reference
-        # frame's pixels), and then converted with the other pixel fields
-        if self.skeleton_radius is None and self.radius:
-            object.__setattr__(self, "skeleton_radius", max(3, self.radius // 4))
-        return self
 
 
 @stage("skeleton_erode", outputs={"masks": MaskSet})
@@ -110,12 +103,16 @@ def skeleton_erode(config: SkeletonErodeConfig, masks: MaskSet) -> MaskSet:
 
     Pixel fields are reference pixels (see ``reference_width`` of the
     source), rounded to whole pixels, halves up: at half size r_e = 15 is
-    8 px, and r_s, whose default max(3, r_e/4) = 3 is taken in the
-    reference's pixels, is 2 px (1.5), so the widened skeleton keeps its
-    width relative to the branch.
+    8 px and the paper's floor of r_s = max(3, r_e/4) is 2 px (1.5), so r_s
+    is 2 px and the widened skeleton keeps its width relative to the
+    branch. The floor is a field of its own, converted as a pixel field:
+    with r_e pinned in the frame's pixels (``radius: 8px``), r_s follows it.
     """
     return _per_mask(
-        masks, lambda m: _erosion.skeleton_erode(m, radius=config.radius, skeleton_radius=config.skeleton_radius, frame_edge=config.frame_edge)
+        masks, lambda m: _erosion.skeleton_erode(
+            m, radius=config.radius, skeleton_radius=config.skeleton_radius, min_skeleton_radius=config.min_skeleton_radius,
+            frame_edge=config.frame_edge,
+        )
     )
 
 

@@ -22,8 +22,8 @@ class MasksFromFileConfig(Config):
     )
     default_score: Fraction = Field(1.0, description="score of masks whose file has none (label PNGs)")
     ignore_labels: list[int] | None = Field(
-        None, description="label PNG values that are not masks; default 0 (background), and an 8-bit image holding 255 "
-        "(Pascal VOC's void, or a mask) is refused until you say: [0, 255] or [0]",
+        None, description="label PNG values that are not masks; default 0 (background), and an 8-bit image holding 255 beside "
+        "other labels (Pascal VOC's void, or a mask) is refused until you say: [0, 255] or [0]",
     )
     prompt: str = Field("", description="what the masks show, kept with them")
     allow_empty: bool = Field(False, description="accept a file with no masks (otherwise an error: usually a wrong file)")

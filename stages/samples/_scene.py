@@ -30,6 +30,7 @@ and its SAM-like masks made in :mod:`stages.samples._sam_masks`.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -42,7 +43,7 @@ from stages.samples._raycast import LIGHTING, _render_view, _View
 from stages.samples._sam_masks import _imitate_sam
 from stages.samples._textures import _sky
 
-__all__ = ["ForestScene", "render_forest_scene", "forest_layout", "camera_shift_mm"]
+__all__ = ["ForestScene", "render_forest_scene", "forest_layout", "camera_shift_mm", "nearest_depth_mm"]
 
 
 def forest_layout(seed: int, *, n_thick: int = 5, n_thin: int = 2, n_foliage: int = 4, n_far_trees: int = 3) -> _Layout:
@@ -56,11 +57,35 @@ def forest_layout(seed: int, *, n_thick: int = 5, n_thin: int = 2, n_foliage: in
 _BASELINE_MM = 63.0
 
 
+_NEAREST_MM = 300.0  # a camera moved in no nearer than this to any surface: the scene is not built for closer
+
+
 def camera_shift_mm(layout: _Layout, distance_factor: float) -> float:
     """How far back (mm, along the optical axis) the camera moves so that the target branches' median
-    depth is ``distance_factor`` times the layout's: ``(factor - 1)`` times that median (forward below 1)."""
-    depths = np.concatenate([pts[:, 2] for pts, _, _ in layout.tubes])
-    return float((distance_factor - 1.0) * np.median(depths))
+    depth is ``distance_factor`` times the layout's: ``(factor - 1)`` times that median (forward below 1).
+
+    Raises ValueError when the move brings the camera nearer than 300 mm to the scene's nearest surface
+    (:func:`nearest_depth_mm`), naming the least factor the layout takes.
+    """
+    median = float(np.median(np.concatenate([pts[:, 2] for pts, _, _ in layout.tubes])))
+    shift = (distance_factor - 1.0) * median
+    nearest = nearest_depth_mm(layout)
+    if nearest + shift < _NEAREST_MM:
+        least = 1.0 - (nearest - _NEAREST_MM) / median
+        raise ValueError(
+            f"distance_factor {distance_factor:g} brings the camera within {max(nearest + shift, 0.0):.0f} mm of the scene's nearest "
+            f"surface; this layout takes distance_factor >= {math.ceil(least * 100) / 100:g}"
+        )
+    return float(shift)
+
+
+def nearest_depth_mm(layout: _Layout) -> float:
+    """The depth of the layout's nearest surface from the unmoved camera (mm): the cones' rims and the
+    ellipsoids' bounding capsules."""
+    g = layout.geometry
+    cones = float(g.cone_rim[..., 2].min()) if g.n_cones else math.inf
+    ellipsoids = float((np.minimum(g.cap_a[:, 2], g.cap_b[:, 2]) - g.cap_r).min()) if len(g.cap_r) else math.inf
+    return min(cones, ellipsoids)
 
 
 @dataclass(frozen=True)

@@ -45,11 +45,14 @@ def test_paired_tests_against_hand_computed_p_values():
 
 
 def test_p_values_adjusted_by_holm_and_by_benjamini_hochberg():
-    p = [0.01, 0.04, 0.03, 0.005, math.nan]
+    p = [0.01, 0.04, 0.03, 0.005]
     # Holm: sorted 0.005, 0.01, 0.03, 0.04 times 4, 3, 2, 1, kept non-decreasing
-    assert adjust_p(p, "holm")[:4] == pytest.approx([0.03, 0.06, 0.06, 0.02]) and math.isnan(adjust_p(p, "holm")[4])
+    assert adjust_p(p, "holm") == pytest.approx([0.03, 0.06, 0.06, 0.02])
     # BH: times 4/rank, kept non-increasing from the largest down
-    assert adjust_p(p, "bh")[:4] == pytest.approx([0.02, 0.04, 0.04, 0.02])
+    assert adjust_p(p, "bh") == pytest.approx([0.02, 0.04, 0.04, 0.02])
+    # an endpoint that could not be tested stays NaN and counts as p = 1: five in the family
+    with_nan = adjust_p([*p, math.nan], "holm")
+    assert with_nan[:4] == pytest.approx([0.04, 0.09, 0.09, 0.025]) and math.isnan(with_nan[4])
 
 
 def test_conditions_of_one_seed_are_one_unit():
@@ -91,6 +94,39 @@ def test_primary_endpoints_are_adjusted_together_and_judged():
     assert verdicts["z"]["p_adjusted"] == pytest.approx(min(1.0, 3 * 2 / 256))
     table = stats.tables()[0]
     assert "| b lowers z | a → b | z | decrease |" in table and "p Holm" in table and "holds" in table
+
+
+def test_a_verdict_needs_the_test_and_the_mean_to_agree():
+    """Most seeds a little lower, a few heavy ones a little higher: the test on seed means says lower; when the
+    record-weighted mean's interval says higher, neither way is shown."""
+    def verdict(heavy_records: int) -> dict:
+        rows = []
+        for seed in range(20):
+            heavy = seed < 4
+            records = [{"id": i, "z": 10.0} for i in range(heavy_records if heavy else 1)]
+            change = 0.05 if heavy else -0.1 - seed / 100
+            rows.append({"name": f"a+c-s{seed}", "metrics": {"branches": records}})
+            rows.append({"name": f"b+c-s{seed}", "metrics": {"branches": [{"id": r["id"], "z": 10.0 + change} for r in records]}})
+        scenes = {f"c-s{seed}": "c" for seed in range(20)}
+        primary = (Endpoint("a", "b", "z", "decrease", "b lowers z"),)
+        (row,) = benchmark_statistics(rows, StatisticsSpec("branches", ("z",), (), 2000, 0, primary), scenes).primary
+        return row
+
+    light = verdict(1)
+    assert light["seed_median"] < 0 and light["high"] < 0 and light["verdict"] == "holds"
+    heavy = verdict(1000)  # the mean's interval is all above 0
+    assert heavy["seed_median"] < 0 and heavy["p_adjusted"] < 0.05 and heavy["low"] > 0 and heavy["verdict"] == "not shown"
+
+
+def test_runs_without_scenes_pair_by_id():
+    rows = [{"name": "v5", "metrics": {"branches": [{"id": 1, "z": 3.0}, {"id": 2, "z": 5.0}]}},
+            {"name": "v6", "metrics": {"branches": [{"id": 1, "z": 2.0}, {"id": 2, "z": 4.0}]}}]
+    (pair,) = [p for p in benchmark_statistics(rows, StatisticsSpec("branches", ("z",), (("v5", "v6"),), 500, 0)).pairs]
+    assert pair["units"] == 2 and pair["mean"] == -1.0 and pair["seeds"] == 1
+
+
+def test_an_untested_endpoint_still_counts_in_the_family():
+    assert adjust_p([0.02, math.nan], "holm") == pytest.approx([0.04, math.nan], nan_ok=True)
 
 
 def test_statistics_pair_records_by_scene_and_id():

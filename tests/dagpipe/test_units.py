@@ -108,6 +108,23 @@ class TestGraphs:
         err = capsys.readouterr().err
         assert "node 'windows'" in err and "field 'radius'" in err and "40 becomes 160" in err and "Traceback" not in err
 
+    def test_data_that_changed_since_the_graph_was_built_is_refused(self, tmp_path, cache_dir):
+        """A notebook keeps a graph while the source's file is rewritten at another size: the other nodes'
+        fields were converted for the old one."""
+        width = write(tmp_path / "width.txt", "32")
+        graph = load_graph(write(tmp_path / "g.yaml", GRID), {"grid.width_file": str(width)})
+        assert dagpipe.run(graph, cache=cache_dir).output("windows").values["radius"] == 2
+        width.write_text("64")
+        with pytest.raises(InputError) as info:
+            dagpipe.run(graph, cache=cache_dir)
+        assert "node 'grid'" in str(info.value) and "data changed since the graph was built" in str(info.value)
+        assert dagpipe.run(load_graph(graph.file, {"grid.width_file": str(width)}), cache=cache_dir).output("windows").values["radius"] == 4
+
+    def test_a_value_given_below_the_minimum_stays(self, tmp_path):
+        """A 1x1 window is below the converted windows' least (3) but the user's to give: not raised."""
+        for width in (64, 32):
+            assert load_graph(write(tmp_path / "g.yaml", GRID), {"grid.width": width, "windows.window": 1}).nodes["windows"].config.window == 1
+
     def test_a_small_frame_converts_to_the_fields_least_value(self, tmp_path):
         node = load_graph(write(tmp_path / "g.yaml", GRID), {"grid.width": 4}).nodes["windows"]
         assert node.config.area == 2 and node.config.window == 3 and node.config.radius == 1

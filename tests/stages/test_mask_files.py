@@ -379,8 +379,8 @@ class TestIdsPolygonsPalettes:
         image = Image.fromarray(labels)
         image.putpalette([c for k in range(256) for c in (k, 255 - k, (7 * k) % 256)])
         image.save(tmp_path / "p.png")
-        # 255 in an 8-bit label image is Pascal VOC's void as often as a mask: refused until the user says which
-        with pytest.raises(InputError, match=r"label 255 \(1 px\).*ignore_labels: \[0, 255\] to leave it out, or \[0\]"):
+        # 255 beside other labels of an 8-bit image is Pascal VOC's void as often as a mask: refused until the user says which
+        with pytest.raises(InputError, match=r"label 255 \(1 px\) beside other labels.*ignore_labels: \[0, 255\] to leave it out, or \[0\]"):
             read_masks(tmp_path / "p.png")
         assert read_masks(tmp_path / "p.png", ignore_labels=(0,))[2].tolist() == [3, 9, 255]
         masks, _, ids = read_masks(tmp_path / "p.png", ignore_labels=(0, 255))
@@ -400,6 +400,13 @@ class TestIdsPolygonsPalettes:
         # the project's own label PNGs never hold an 8-bit 255: id 255 is written in 16 bits
         write_label_png(tmp_path / "own.png", labels[None] == 1, ids=np.array([255]))
         assert read_masks(tmp_path / "own.png")[2].tolist() == [255]
+        # a binary mask, 0 and 255 alone, is one object
+        cv2.imwrite(str(tmp_path / "binary.png"), np.where(labels == 1, 255, 0).astype(np.uint8))
+        assert read_masks(tmp_path / "binary.png")[2].tolist() == [255]
+        # named by the field of the config that reads the file
+        with pytest.raises(InputError) as caught:
+            read_masks(tmp_path / "voc.png", labels_field="truth_ignore_labels")
+        assert caught.value.field == "truth_ignore_labels" and "Set truth_ignore_labels: [0, 255]" in str(caught.value)
 
     def test_writers_keep_ids(self, tmp_path: Path) -> None:
         masks = _disjoint()

@@ -33,7 +33,7 @@ class TestReplacementShare:
         replaced = float((out.depths[0] != branches.depths[0]).mean())
         assert replaced > 0.3
         assert f"mad_global replaced {100 * replaced:.0f}% of branch 3's depth pixels" in caplog.text
-        assert "raise tau_mad or lower max_rounds" in caplog.text
+        assert "raise tau_mad or lower max_rounds" in caplog.text and "check the mask and the disparity" in caplog.text
 
     def test_a_branch_with_a_few_outliers_is_not_warned_of(self, caplog):
         rng = np.random.default_rng(1)
@@ -96,14 +96,17 @@ def test_a_void_border_in_a_label_png_stops_the_run(tmp_path, capsys):
     assert main([*argv, "--set", "segment.ignore_labels=[0, 255]"]) == 0
 
 
-@pytest.mark.parametrize("bits", [1, 8])
-def test_a_palette_nonocc_mask_is_read(tmp_path, bits):
+@pytest.mark.parametrize("palette, indices", [
+    ([0, 0, 0, 255, 255, 255], np.eye(4, dtype=np.uint8)),  # 1-bit: black, white
+    ([255, 255, 255, 0, 0, 0], 1 - np.eye(4, dtype=np.uint8)),  # white first: the index is not the meaning
+    ([0, 0, 0, 128, 128, 128, 255, 255, 255], np.eye(4, dtype=np.uint8) * 2 + np.fliplr(np.eye(4, dtype=np.uint8))),  # Middlebury's grey levels
+])
+def test_a_palette_nonocc_mask_is_read_by_its_colours(tmp_path, palette, indices):
     from PIL import Image
 
     from stages.io._disparity_files import read_nonocc
 
-    truth = np.eye(4, dtype=np.uint8) * (1 if bits == 1 else 255)
-    image = Image.fromarray(truth, mode="P")
-    image.putpalette([0, 0, 0] + [255, 255, 255] * 255)
-    image.save(tmp_path / "nocc.png", bits=bits)
+    image = Image.fromarray(indices, mode="P")
+    image.putpalette(palette)
+    image.save(tmp_path / "nocc.png", bits=1 if len(palette) == 6 else 8)
     assert read_nonocc(tmp_path / "nocc.png", field="truth_nonocc").tolist() == np.eye(4, dtype=bool).tolist()

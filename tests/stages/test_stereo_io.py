@@ -428,12 +428,15 @@ class TestPairChecks:
         assert "raise num_disparities" in message  # same exposure, a region at the top: a near object
         darker = (left * 0.6).astype(np.uint8)
         (message,) = disparity_warnings(piled, search=(0, 32), left=left, right=darker)
-        assert "0.60x the left's" in message and "equalise the views' exposure" in message and "raise num_disparities" not in message
+        # a region at the top is a near object whatever the exposure: both are said
+        assert "raise num_disparities" in message and "0.60x the left's" in message and "equalise the views' exposure" in message
         scattered = np.full((50, 200), 10.0, np.float32)
         scattered[:, :32] = np.nan
         scattered[rng.random((50, 200)) < 0.1] = 31.5
         (message,) = disparity_warnings(scattered, search=(0, 32), left=left, right=left)
         assert "scattered" in message and "raise num_disparities" not in message
+        (message,) = disparity_warnings(scattered, search=(0, 32), left=left, right=darker)
+        assert "0.60x the left's" in message and "wider range would not help" in message and "raise num_disparities" not in message
 
     def test_resize_keeps_labels_unmixed(self) -> None:
         from stages.io._images import resize_image, scaled_size

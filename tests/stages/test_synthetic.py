@@ -377,3 +377,18 @@ class TestConditions:
             render_forest_scene(scale=0.1, lighting="night")
         with pytest.raises(ValueError, match="distance_factor"):
             render_forest_scene(scale=0.1, distance_factor=0.1)
+        # moved in so far that the camera would sit in the branches: refused with the least factor the layout takes
+        with pytest.raises(ValueError, match=r"brings the camera within \d+ mm .* takes distance_factor >= 0\.54"):
+            render_forest_scene(scale=0.1, distance_factor=0.5)
+
+    def test_the_search_range_follows_a_camera_moved_in(self):
+        from stages.io.sources import SyntheticSceneConfig, synthetic_scene
+        from stages.samples._scene import camera_shift_mm, forest_layout, nearest_depth_mm
+
+        pair = synthetic_scene(SyntheticSceneConfig(scale=0.1, supersample=1, distance_factor=0.8))["pair"]
+        layout = forest_layout(0)
+        nearest = nearest_depth_mm(layout) + camera_shift_mm(layout, 0.8)
+        assert pair.max_disparity == pytest.approx(pair.calibration.fx * 63.0 / (800.0 * nearest / nearest_depth_mm(layout)))
+        # the nearest true depth is within the range searched
+        truth = synthetic_scene(SyntheticSceneConfig(scale=0.1, supersample=1, distance_factor=0.8))["truth"]
+        assert np.nanmax(truth.disparity) < pair.max_disparity
