@@ -308,11 +308,15 @@ class SceneTruth(GroundTruth):
 
     ``proposals`` are imperfect masks with scores (what the ``scene_masks``
     stage gives); ``proposal_instance[k]`` is the instance that proposal k
-    imitates (-1: none, a spurious mask).
+    imitates (-1: none, a spurious mask; a merged mask: the instance holding
+    the most of it); ``proposal_errors[k]`` names the segmenter's errors it
+    carries (``+``-joined, see :class:`stages.samples._scene.ForestScene`;
+    empty where the source does not say).
     """
 
     proposals: MaskSet
     proposal_instance: np.ndarray  # (M,) int32
+    proposal_errors: tuple[str, ...] = ()
 
 
 class JsonRecord:
@@ -329,6 +333,9 @@ class BranchRecord(JsonRecord, Data):
     Each estimate comes with its ``*_uncertainty_*``; a field is None where
     it could not be made: ``reason`` says why for a branch too small to
     measure, ``width_reason`` and ``fit_reason`` for one diameter estimate.
+    ``width_occluded_share`` is the share of the silhouette's path where a
+    nearer surface or the frame hides an edge; ``width_occluded`` says the
+    width estimate had to use those (a lower bound, uncertainty half of it).
     """
 
     id: int
@@ -350,6 +357,8 @@ class BranchRecord(JsonRecord, Data):
     axis_uncertainty_deg: float | None = None
     axis_endpoints_mm: list[list[float]] | None = None
     width_px: float | None = None
+    width_occluded_share: float | None = None
+    width_occluded: bool | None = None
     width_reason: str | None = None
     fit_reason: str | None = None
 
@@ -357,7 +366,7 @@ class BranchRecord(JsonRecord, Data):
         "distance_mm", "distance_uncertainty_mm", "axis_distance_mm", "axis_distance_uncertainty_mm",
         "diameter_mm", "diameter_uncertainty_mm", "diameter_fit_mm", "diameter_fit_uncertainty_mm",
         "diameter_width_mm", "diameter_width_uncertainty_mm", "length_mm", "length_uncertainty_mm",
-        "axis_direction", "axis_uncertainty_deg", "axis_endpoints_mm",
+        "axis_direction", "axis_uncertainty_deg", "axis_endpoints_mm", "width_occluded_share", "width_occluded",
     )
     """The measurements, as ``metrics`` carries them into each branch's record."""
 

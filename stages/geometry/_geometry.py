@@ -14,11 +14,12 @@ width) ``n`` counts independent samples only, as documented per function.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from stages.types import Box
+from stages.types import Box, Calibration
 
 _MEDIAN_SE = 1.2533 * 1.4826
 
@@ -145,6 +146,7 @@ def cylinder_fit(
     min_segment_points: int,
     rng: np.random.Generator,
     bend_deg: float = 10.0,
+    radius_bounds: tuple[float, float] | None = None,
 ) -> dict[str, Any]:
     """Diameter of a branch from the cross-sections of its surface points.
 
@@ -156,7 +158,7 @@ def cylinder_fit(
     second plane axis pointing away from the camera, and :func:`fit_arc`
     finds the cross-section circle. Its radius is at least half the chord
     the points span (a visible chord cannot exceed the diameter) and at most
-    ``max_radius_mm``. The diameter is twice the median segment radius, its
+    ``max_radius_mm``, or within ``radius_bounds`` (mm) where given. The diameter is twice the median segment radius, its
     uncertainty the standard error of that median over segments (the
     residual scatter of the one circle when there is one segment).
     """
@@ -183,7 +185,8 @@ def cylinder_fit(
         rel = segment - origin
         xy = np.column_stack([rel @ e1, rel @ e2])
         chord = float(np.percentile(xy[:, 0], 98) - np.percentile(xy[:, 0], 2))
-        fitted = fit_arc(xy, tolerance_mm, max(chord / 2.0, 0.5), max_radius_mm, rng)
+        low, high = radius_bounds if radius_bounds is not None else (max(chord / 2.0, 0.5), max_radius_mm)
+        fitted = fit_arc(xy, tolerance_mm, low, high, rng)
         if fitted is None:
             continue
         c, r, inliers = fitted
@@ -274,7 +277,16 @@ def skeleton_main_path(skeleton: np.ndarray) -> np.ndarray:
     return coords[path[::-1]]
 
 
-def _path_widths(dt: np.ndarray, path: np.ndarray, span: int = 3) -> np.ndarray:
+def _path_normals(path: np.ndarray, span: int = 3) -> np.ndarray:
+    """Unit normals (n, 2; row, column) of a skeleton path, from its tangent over ``span`` pixels either side."""
+    ahead = path[np.minimum(np.arange(len(path)) + span, len(path) - 1)]
+    behind = path[np.maximum(np.arange(len(path)) - span, 0)]
+    tangent = (ahead - behind).astype(np.float64)
+    tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-9)
+    return np.column_stack([-tangent[:, 1], tangent[:, 0]])
+
+
+def _path_widths(dt: np.ndarray, path: np.ndarray, normal: np.ndarray) -> np.ndarray:
     """Silhouette width (px) at each pixel of a skeleton path, from the distance transform across it.
 
     Across a band the Euclidean distance to the background (pixel centres)
@@ -286,58 +298,264 @@ def _path_widths(dt: np.ndarray, path: np.ndarray, span: int = 3) -> np.ndarray:
     """
     from scipy.ndimage import map_coordinates
 
-    ahead = path[np.minimum(np.arange(len(path)) + span, len(path) - 1)]
-    behind = path[np.maximum(np.arange(len(path)) - span, 0)]
-    tangent = (ahead - behind).astype(np.float64)
-    tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-9)
-    normal = np.column_stack([-tangent[:, 1], tangent[:, 0]])
     centre = dt[path[:, 0], path[:, 1]]
     sides = [map_coordinates(dt, (path + sign * normal).T, order=1, mode="constant") for sign in (1.0, -1.0)]
     return centre + np.maximum(*sides)
 
 
-def width_diameter(valid: np.ndarray, surface_z: np.ndarray, fx: float) -> dict[str, Any]:
-    """Diameter from the silhouette's width across its skeleton, times Z/f.
+@dataclass(frozen=True)
+class EdgeSearch:
+    """How :func:`silhouette_edges` finds a branch's edges in the image (lengths in this frame's pixels).
 
-    Along the main path of the silhouette's Lee skeleton
-    (:func:`skeleton_main_path`: spurs into boundary notches would read as
-    narrow places) the Euclidean distance transform across the path gives
-    the width w in px (:func:`_path_widths`); the path's ends, within
-    one width of its end points, are left out (there DT measures the
-    distance to the branch's end). A cylinder of diameter D whose front
-    surface is at depth Z_s has its axis at Z_s + D/2 and projects
-    w = f·D / (Z_s + D/2) wide, hence D = w·Z_s / (f - w/2). The estimate is
-    the median over the path; its standard error counts one independent
-    sample per branch width of path.
+    ``reach_px``: how far beyond the mask's edge the profile runs (the
+    background's colour is read on its outer half); ``band_px``: the
+    half-length along the path averaged into one profile; ``min_contrast``:
+    the RGB distance between branch and background below which a side's
+    edge is the mask's (8-bit levels); ``tolerance``: a surface beyond an edge nearer than
+    the branch by this fraction of its depth occludes it.
     """
+
+    reach_px: float
+    band_px: float
+    min_contrast: float
+    tolerance: float
+
+
+_STEP_PX = 0.5
+
+
+_NARROWED = 0.7  # a place of a silhouette narrower than this share of the widths around it is hidden
+
+
+def _change_point(q: np.ndarray, s: np.ndarray, inside: np.ndarray, window_px: float = 2.0) -> np.ndarray:
+    """Per row, the position where a profile ``q`` (0 on the branch, 1 beyond it) steps from 0 to 1.
+
+    The step minimises the two-level squared error over the positions
+    ``inside`` allows, i.e. the suffix sum of (1 - 2q) (texture on either
+    side cannot move it far). It is refined by the area under the branch's
+    share 1 - q within ``window_px`` of it: a sensor's pixel on the edge
+    mixes the two colours by its coverage, so that area, counted from a
+    pixel wholly on the branch, is the distance to the edge to a fraction of
+    a pixel (exact for an edge along the pixel grid).
+    """
+    g = np.where(inside, 1.0 - 2.0 * np.nan_to_num(q, nan=0.5), 0.0)
+    suffix = np.cumsum(g[:, ::-1], axis=1)[:, ::-1]
+    suffix = np.where(inside, suffix, np.inf)
+    k = np.argmin(suffix, axis=1)
+    step = s[1] - s[0]
+    half = int(round(window_px / step))
+    lo, hi = np.clip(k - half, 0, len(s) - 1), np.clip(k + half, 0, len(s) - 1)
+    share = 1.0 - np.clip(np.nan_to_num(q, nan=0.5), 0.0, 1.0)
+    area = np.concatenate([np.zeros((len(q), 1)), np.cumsum(0.5 * (share[:, 1:] + share[:, :-1]) * step, axis=1)], axis=1)
+    rows = np.arange(len(q))
+    return s[lo] + area[rows, hi] - area[rows, lo]
+
+
+def silhouette_edges(
+    image: np.ndarray, silhouette: np.ndarray, raw: np.ndarray, path: np.ndarray, normal: np.ndarray,
+    half: np.ndarray, z: np.ndarray, search: EdgeSearch,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The branch's width at each path pixel from its two edges in the image, and whether an edge is occluded.
+
+    Across the path pixel (along ``normal``) the colour profile, averaged
+    over ``band_px`` along the path, runs ``half + reach_px`` to each side
+    (``half``: the silhouette's distance transform at the pixel). Each
+    side's branch colour is the profile's median from ``half - 1.5 reach``
+    to ``half - reach`` (the inner half of a thin silhouette): shading
+    changes a cylinder's colour towards its edge, so the colour to step from
+    is the one near it; its background the median over the outer half of
+    the reach; the side's edge is where the profile steps from one to the
+    other (:func:`_change_point` on the profile projected onto their
+    difference; in the image's RGB, where a silhouette pixel is the mixture
+    of the two colours by coverage, so the 0.5 crossing is the edge to a
+    fraction of a pixel), so neither the mask's growth nor a stereo matcher's
+    fattening moves it. A side whose two colours differ by less than
+    ``min_contrast`` takes the silhouette's own edge (the same step on the
+    mask). A side is occluded where the raw depth just beyond its edge is
+    nearer than the branch (``tolerance``) or the profile leaves the frame:
+    the width there is a part of the branch's.
+
+    Returns ``(edges, occluded, located)``: per path pixel the distances (px)
+    to its edge on the normal's side and on the other (n, 2), whether a side
+    is occluded, and how many of its sides the image located.
+    """
+    from scipy.ndimage import map_coordinates
+
+    reach = float(search.reach_px)
+    s = np.arange(0.0, float(half.max()) + reach + _STEP_PX, _STEP_PX)
+    tangent = np.column_stack([normal[:, 1], -normal[:, 0]])
+    along = np.arange(-math.floor(search.band_px), math.floor(search.band_px) + 1, dtype=np.float64)
+    colour = image.astype(np.float64)
+    edges = np.zeros((len(path), 2))
+    occluded = np.zeros(len(path), dtype=bool)
+    located = np.zeros(len(path), dtype=np.int64)
+    for sign in (1.0, -1.0):
+        # (n, positions, band) coordinates of the profile on this side
+        coords = path[:, None, None, :] + sign * s[None, :, None, None] * normal[:, None, None, :] + along[None, None, :, None] * tangent[:, None, None, :]
+        flat = coords.reshape(-1, 2).T
+        in_frame = (flat[0] >= -0.5) & (flat[0] <= image.shape[0] - 0.5) & (flat[1] >= -0.5) & (flat[1] <= image.shape[1] - 0.5)
+        shape = coords.shape[:3]
+        profile = np.stack([map_coordinates(colour[..., c], flat, order=1, mode="nearest").reshape(shape).mean(axis=2) for c in range(3)], axis=2)
+        mask_profile = map_coordinates(silhouette.astype(np.float64), flat, order=1, mode="constant").reshape(shape).mean(axis=2)
+        outside_frame = ~in_frame.reshape(shape).all(axis=2)
+        # the branch's colour on this side's part of it, short of the mask's edge (shading darkens or brightens a
+        # cylinder towards its silhouette, and the mask may have grown by up to about half the reach)
+        inner_high = np.maximum(half - reach, 0.5 * half)
+        inner_low = np.minimum(np.maximum(half - 1.5 * reach, 0.0), 0.5 * half)
+        inner = (s[None, :] >= inner_low[:, None]) & (s[None, :] <= np.maximum(inner_high, 1.0)[:, None])
+        centre_colour = np.stack([np.nanmedian(np.where(inner, profile[..., c], np.nan), axis=1) for c in range(3)], axis=1)
+        outer = (s[None, :] >= (half + 0.5 * reach)[:, None]) & (s[None, :] <= (half + reach)[:, None])
+        background = np.stack([np.nanmedian(np.where(outer, profile[..., c], np.nan), axis=1) for c in range(3)], axis=1)
+        contrast = background - centre_colour
+        norm2 = np.sum(contrast**2, axis=1)
+        q = np.einsum("nkc,nc->nk", profile - centre_colour[:, None, :], contrast) / np.maximum(norm2, 1e-12)[:, None]
+        searchable = s[None, :] <= (half + 0.5 * reach)[:, None]
+        image_edge = _change_point(q, s, searchable)
+        mask_edge = _change_point(1.0 - mask_profile, s, searchable)
+        clear = norm2 >= search.min_contrast**2
+        edge = np.where(clear, image_edge, mask_edge)
+        located += clear
+        edges[:, 0 if sign > 0 else 1] = edge
+        # the surface just beyond the edge, by the nearest pixel (a NaN would spread through an interpolation)
+        beyond = path[:, None, :] + sign * (edge[:, None, None] + np.array([1.5, 2.5, 3.5])[None, :, None]) * normal[:, None, :]
+        rows = np.clip(np.rint(beyond[..., 0]).astype(int), 0, raw.shape[0] - 1)
+        cols = np.clip(np.rint(beyond[..., 1]).astype(int), 0, raw.shape[1] - 1)
+        with np.errstate(invalid="ignore"):
+            nearer = np.nanmin(np.where(np.isfinite(raw[rows, cols]), raw[rows, cols], np.inf), axis=1) < z * (1.0 - search.tolerance)
+        leaves = (outside_frame & (s[None, :] <= edge[:, None] + 3.5)).any(axis=1)
+        occluded |= nearer | leaves
+    return edges, occluded, located
+
+
+def _piece_paths(valid: np.ndarray, dt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The main skeleton path of each piece of a silhouette, less its ends, and the path's normals.
+
+    A branch that a nearer one crosses shows as pieces; each is measured
+    (the largest alone would be the base's or the tip's width of a tapering
+    branch). A path's ends, within twice the distance transform of its end
+    points, are left out, and with them pieces too short to have a middle;
+    when no piece has one, the largest piece's whole path is the sample.
+    """
+    from scipy.ndimage import label
+
     from stages.masks._erosion import lee_skeleton
 
+    skeleton = lee_skeleton(valid).astype(bool)
+    pieces, count = label(valid, structure=np.ones((3, 3), dtype=bool))
+    paths, normals, whole = [], [], np.zeros((0, 2), dtype=np.int64)
+    for piece in range(1, count + 1):
+        path = skeleton_main_path(skeleton & (pieces == piece))
+        if path.shape[0] > whole.shape[0]:
+            whole = path
+        if path.shape[0] < 3:
+            continue
+        along = np.r_[0.0, np.cumsum(np.hypot(*np.diff(path, axis=0).T))]
+        half = dt[path[:, 0], path[:, 1]]
+        inner = (along >= 2 * half) & (along <= along[-1] - 2 * half)
+        if inner.sum() >= 3:
+            normal = _path_normals(path)
+            paths.append(path[inner])
+            normals.append(normal[inner])
+    if not paths:
+        return whole, _path_normals(whole) if whole.shape[0] else np.zeros((0, 2))
+    return np.concatenate(paths), np.concatenate(normals)
+
+
+def width_diameter(
+    valid: np.ndarray, surface_z: np.ndarray, calibration: Calibration, origin: tuple[int, int] = (0, 0), *,
+    image: np.ndarray | None = None, raw: np.ndarray | None = None, search: EdgeSearch | None = None, max_samples: int = 400,
+) -> dict[str, Any]:
+    """Diameter from the silhouette's two edges across its skeleton and the rays through them.
+
+    Along the main path of the Lee skeleton of each piece of the silhouette
+    (:func:`_piece_paths`, :func:`skeleton_main_path`: spurs into boundary
+    notches would read as narrow places) the edges on either side come from
+    the image where ``image`` (the left image on the same crop), ``raw``
+    (the unrefined depth) and ``search`` are given (:func:`silhouette_edges`),
+    else from the Euclidean distance transform across the path
+    (:func:`_path_widths`: exact for the mask, with its errors, half the
+    width to each side); the paths' ends are left out (there DT measures the
+    distance to the branch's end). The two rays tangent to a cylinder of
+    radius r whose axis is ρ from the camera meet at the angle θ with
+    sin(θ/2) = r/ρ, and ρ = ρ_s + r with ρ_s the distance to the surface
+    between them (the front surface's depth ``surface_z`` at the path pixel
+    along its ray), hence D = 2 ρ_s sin(θ/2) / (1 - sin(θ/2)) with θ the
+    angle between the rays through the two edges (``calibration``;
+    ``origin``: the crop's top-left pixel in the frame). Off the optical
+    axis the image stretches a silhouette (by 22 % at a 1920-px frame's
+    edge); the rays' angle does not; on the axis it is D = w·Z_s/(f - w/2).
+    The estimate is the median over the path pixels whose edges no nearer
+    surface, frame edge or narrowing (something in front, or a notch:
+    under 70 % of the widths around it) hides; its standard error counts
+    one independent sample per branch width of path. A branch hidden along
+    most of its path (or with fewer than 3 clear pixels) is flagged
+    ``width_occluded``, with an uncertainty of at least half the estimate.
+    """
     if not valid.any():
         return {"reason": "no silhouette pixel with a depth"}
+    from scipy.ndimage import percentile_filter
+
     from stages.masks._crops import squared_distance
 
     # the exact Euclidean distance transform, the box's outside as background (sqrt of exact integer squares:
     # the same bits whatever OpenCV's threads and vector units did)
     dt = np.sqrt(squared_distance(valid).astype(np.float64))
-    path = skeleton_main_path(lee_skeleton(valid).astype(bool))
-    if path.shape[0] >= 3:
-        along = np.r_[0.0, np.cumsum(np.hypot(*np.diff(path, axis=0).T))]
-        half = dt[path[:, 0], path[:, 1]]
-        inner = (along >= 2 * half) & (along <= along[-1] - 2 * half)
-        path = path[inner] if inner.sum() >= 3 else path
-    if path.shape[0] >= 3:
-        width = _path_widths(dt, path)
-        keep = np.isfinite(surface_z[path[:, 0], path[:, 1]]) & (dt[path[:, 0], path[:, 1]] >= 1.5)
-        path, width = path[keep], width[keep]
+    path, normal = _piece_paths(valid, dt)
+    keep = np.isfinite(surface_z[path[:, 0], path[:, 1]]) & (dt[path[:, 0], path[:, 1]] >= 1.5)
+    path, normal = path[keep], normal[keep]
     if path.shape[0] < 3:
         return {"reason": "the silhouette is too small for a skeleton"}
+    path_px = path.shape[0]
+    if path_px > max_samples:
+        # evenly spaced along the path: the median and its error need no more, and the edge search costs per sample
+        pick = np.linspace(0, path.shape[0] - 1, max_samples).round().astype(int)
+        path, normal = path[pick], normal[pick]
     z = surface_z[path[:, 0], path[:, 1]].astype(np.float64)
-    diameters = width * z / (fx - width / 2.0)
+    occluded = np.zeros(path.shape[0], dtype=bool)
+    if image is not None and raw is not None and search is not None:
+        edges, occluded, located = silhouette_edges(image, valid, raw, path, normal, dt[path[:, 0], path[:, 1]], z, search)
+        from_image = float(located.sum()) / (2 * path.shape[0])
+    else:
+        edges, from_image = np.repeat(0.5 * _path_widths(dt, path, normal)[:, None], 2, axis=1), 0.0
+    width = edges.sum(axis=1)
+    # something in front (a needle, a twig, a branch too near in depth to tell) or a notch of the mask only ever
+    # narrows a silhouette: a place much narrower than the branch around it is hidden too
+    window = 2 * max(3, math.ceil(2.0 * float(np.median(width)) * path.shape[0] / path_px)) + 1
+    occluded |= width < _NARROWED * percentile_filter(width, 80, size=window, mode="nearest")
+    diameters = _ray_diameters(path + np.asarray(origin), normal, edges, z, calibration)
+    clear = ~occluded
+    share = float(occluded.mean())
+    hidden = bool(share > 0.5 or clear.sum() < 3)
+    if clear.sum() < 3:
+        clear[:] = True
+    chosen = diameters[clear]
+    estimate = float(np.median(chosen))
+    # one independent sample per branch width of the (clear part of the) path
+    uncertainty = _median_se(chosen, path_px * chosen.size / len(diameters) / max(float(np.median(width)), 1.0))
     return {
-        "diameter_width_mm": float(np.median(diameters)),
-        "diameter_width_uncertainty_mm": _median_se(diameters, path.shape[0] / max(float(np.median(width)), 1.0)),
-        "width_px": float(np.median(width)),
+        "diameter_width_mm": estimate,
+        "diameter_width_uncertainty_mm": max(uncertainty, 0.5 * estimate) if hidden else uncertainty,
+        "width_px": float(np.median(width[clear])),
+        "width_occluded_share": share,
+        "width_occluded": hidden,
+        "width_edges_from_image": from_image,
     }
+
+
+def _ray_diameters(path: np.ndarray, normal: np.ndarray, edges: np.ndarray, z: np.ndarray, c: Calibration) -> np.ndarray:
+    """D = 2 ρ_s sin(θ/2) / (1 - sin(θ/2)) per path pixel (frame coordinates; see :func:`width_diameter`)."""
+
+    def rays(rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        d = np.stack([(cols - c.cx) / c.fx, (rows - c.cy) / c.fy, np.ones_like(rows)], axis=1)
+        return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+    a = path + edges[:, :1] * normal
+    b = path - edges[:, 1:] * normal
+    cosine = np.clip(np.sum(rays(a[:, 0], a[:, 1]) * rays(b[:, 0], b[:, 1]), axis=1), -1.0, 1.0)
+    half_sine = np.sin(0.5 * np.arccos(cosine))
+    centre = path.astype(np.float64)
+    rho = z * np.sqrt(((centre[:, 1] - c.cx) / c.fx) ** 2 + ((centre[:, 0] - c.cy) / c.fy) ** 2 + 1.0)
+    return 2.0 * rho * half_sine / (1.0 - half_sine)
 
 
 def surface_distance(points: np.ndarray) -> tuple[float, float]:

@@ -9,9 +9,10 @@ import numpy as np
 from pydantic import Field
 
 from dagpipe import Config, stage
-from stages._config import Fraction
+from stages._config import Fraction, PixelLength
 from stages.geometry import _geometry as geo
 from stages.types import (
+    Box,
     BranchDepths,
     BranchGeometry,
     BranchRecord,
@@ -36,14 +37,40 @@ class BranchGeometryConfig(Config):
         0.05, description="width silhouette: segmenter-mask pixels whose depth is within this fraction of the branch's"
     )
     diameter_from: Literal["width", "fit"] = Field("width", description="which estimate is reported as diameter_mm")
+    width_edges: Literal["image", "mask"] = Field(
+        "image", description="width estimate: the branch's edges found in the left image across the silhouette, or the mask's own"
+    )
+    edge_reach: PixelLength = Field(
+        10.0, gt=0.0, le=100.0, description="width edges: how far beyond the mask's edge to look (px; background on the outer half)"
+    )
+    edge_band: PixelLength = Field(2.0, ge=0.0, le=20.0, description="width edges: half-length along the branch averaged into one profile (px)")
+    edge_min_contrast: float = Field(
+        20.0, ge=0.0, description="width edges: RGB distance (8-bit levels) of branch and background below which a side keeps the mask's edge"
+    )
+    fit_chord_bound: Fraction | None = Field(
+        0.25,
+        description="cylinder fit: its radius kept within this fraction of half the silhouette's width estimate (the "
+        "visible chord); a depth too noisy for a thin branch's sag reads its arc as any circle; null: free",
+    )
+    fit_depth: Literal["raw", "refined"] = Field(
+        "raw", description="cylinder fit: the depth before the depth stages (their smoothing flattens the cross-section) or after"
+    )
     bootstrap: int = Field(50, ge=2, le=1000, description="resamples for the axis and length uncertainties")
     seed: int = Field(0, ge=0)
 
 
 def measure_branch(
-    config: BranchGeometryConfig, branch_id: int, points: np.ndarray, silhouette: np.ndarray | None, surface_z: np.ndarray | None, fx: float
+    config: BranchGeometryConfig,
+    branch_id: int,
+    points: np.ndarray,
+    fx: float,
+    width: dict[str, Any] | None = None,
+    fit_points: np.ndarray | None = None,
 ) -> BranchRecord:
-    """One branch's record."""
+    """One branch's record: ``points`` its refined surface, ``width`` the silhouette's estimate
+    (:func:`stages.geometry._geometry.width_diameter`; None: the branch has no segmenter mask),
+    ``fit_points`` the surface the cylinder fit takes (None: ``points``)."""
+    width = width if width is not None else {"reason": "no segmenter mask for this branch"}
     record: dict[str, Any] = {"id": int(branch_id), "points": int(points.shape[0])}
     if points.shape[0] < config.min_points:
         return BranchRecord(**record, reason=f"{points.shape[0]} points, fewer than min_points = {config.min_points}")
@@ -54,13 +81,26 @@ def measure_branch(
     distance, distance_se = geo.surface_distance(points)
     record.update(distance_mm=distance, distance_uncertainty_mm=distance_se)
 
-    width = geo.width_diameter(silhouette, surface_z, fx) if silhouette is not None else {"reason": "no segmenter mask for this branch"}
     centre, direction, near = geo.ransac_line(points, config.line_tolerance_mm, rng)
+    if fit_points is None:
+        fit_points = points[near]
+    else:
+        if fit_points.shape[0] > config.max_points:
+            fit_points = fit_points[np.sort(rng.choice(fit_points.shape[0], config.max_points, replace=False))]
+        fit_points = fit_points.astype(np.float64)
+        rel = fit_points - centre
+        fit_points = fit_points[np.linalg.norm(rel - np.outer(rel @ direction, direction), axis=1) <= config.line_tolerance_mm]
+    chord = width.get("diameter_width_mm")
+    bounds = None
+    if config.fit_chord_bound is not None and chord is not None:
+        # an occluded silhouette's width is a lower bound: it bounds the radius from below only
+        high = config.max_radius_mm if width.get("width_occluded") else 0.5 * chord * (1.0 + config.fit_chord_bound)
+        bounds = (0.5 * chord * (1.0 - config.fit_chord_bound), high)
     fit = geo.cylinder_fit(
-        points[near], centre, direction, segment_mm=config.segment_mm, tolerance_mm=config.fit_tolerance_mm,
-        max_radius_mm=config.max_radius_mm, min_segment_points=config.min_segment_points, rng=rng,
-    )
-    record.update({k: width.get(k) for k in ("diameter_width_mm", "diameter_width_uncertainty_mm", "width_px")})
+        fit_points, centre, direction, segment_mm=config.segment_mm, tolerance_mm=config.fit_tolerance_mm,
+        max_radius_mm=config.max_radius_mm, min_segment_points=config.min_segment_points, rng=rng, radius_bounds=bounds,
+    ) if fit_points.shape[0] >= config.min_segment_points else {"reason": f"{fit_points.shape[0]} points with a raw depth near the axis"}
+    record.update({k: width.get(k) for k in ("diameter_width_mm", "diameter_width_uncertainty_mm", "width_px", "width_occluded_share", "width_occluded")})
     record.update({k: fit.get(k) for k in ("diameter_fit_mm", "diameter_fit_uncertainty_mm")})
     record["width_reason"], record["fit_reason"] = width.get("reason"), fit.get("reason")
     chosen = width if config.diameter_from == "width" else fit
@@ -105,15 +145,29 @@ def branch_geometry(
       branch's surface points, and ``axis_distance_mm``, from the camera to
       the axis segment.
     - Diameter, two independent ways: ``diameter_fit_mm`` from the
-      cross-section circles of the point cloud, piece by piece
-      (:func:`stages.geometry._geometry.cylinder_fit`), and ``diameter_width_mm``
-      from the silhouette's width across its skeleton times Z/f
-      (:func:`stages.geometry._geometry.width_diameter`). The silhouette is the
-      segmenter's mask (``width_masks``, wired to ``score_filter`` in V1-V6:
-      V2-V6 erode their masks by r_e on purpose, which would bias a width),
-      restricted to pixels whose raw depth agrees with the branch's refined
-      depth within ``depth_tolerance``, which removes the sky a SAM mask
-      grows into. ``diameter_from`` picks the one reported as
+      cross-section circles of the surface points, piece by piece
+      (:func:`stages.geometry._geometry.cylinder_fit`), on the depth before
+      the depth stages by default (``fit_depth: raw``; the refined branch
+      mask's pixels): V5's median and V6's guided and bilateral filters
+      flatten a cross-section whose visible sag is a few mm, and a circle's
+      radius grows as chord²/sag; and ``diameter_width_mm`` from the
+      silhouette's width across its skeleton times Z/f
+      (:func:`stages.geometry._geometry.width_diameter`). The silhouette is
+      the segmenter's mask (``width_masks``, wired to ``score_filter`` in
+      V1-V6: V2-V6 erode their masks by r_e on purpose, which would bias a
+      width; so the width estimate is the same in every version by
+      construction, and what the versions' depth changes is only its Z),
+      less pixels whose raw depth disagrees with the branch's refined depth
+      by more than ``depth_tolerance`` (a surface behind a grown boundary).
+      Its width is measured between the branch's edges in the left image
+      (``width_edges: image``, :func:`stages.geometry._geometry.silhouette_edges`):
+      a mask grown into the sky, and a matcher that gives those pixels the
+      branch's depth (SGBM's fattening), leave the image's edge where it is;
+      ``mask`` takes the mask's own edges. Where a nearer surface or the
+      frame bounds the silhouette (a crossing branch in front) those places
+      are left out, and a branch hidden along most of its path is flagged
+      ``width_occluded`` with a wider uncertainty, never a silent part of
+      its diameter. ``diameter_from`` picks the one reported as
       ``diameter_mm``.
 
     Uncertainties: standard errors of medians (distance, diameters), a
@@ -122,15 +176,30 @@ def branch_geometry(
     errors combined. A branch with fewer than ``min_points`` points gets
     null fields and a ``reason``.
     """
+    from stages.geometry.pointcloud import back_project
+
+    search = geo.EdgeSearch(config.edge_reach, config.edge_band, config.edge_min_contrast, config.depth_tolerance)
+    pad = math.ceil(config.edge_reach + config.edge_band) + 4 if config.width_edges == "image" else 0
+    height, width_px = depth.values.shape
     index = {int(i): k for k, i in enumerate(width_masks.ids)}
     records = []
     for k, branch_id in enumerate(int(i) for i in branch_depths.ids):
         points = clouds.points[clouds.branch == branch_id]
-        silhouette = surface = None
+        width: dict[str, Any] | None = None
         m = index.get(branch_id)
         box = width_masks.box(m) if m is not None else None
         if m is not None and box is not None:
+            # the profiles across the silhouette reach past the mask: its box grown by their length
+            box = Box(max(box.y0 - pad, 0), max(box.x0 - pad, 0), min(box.y1 + pad, height), min(box.x1 + pad, width_px))
             final = branch_depths.on_box(k, box)
             silhouette, surface = geo.width_silhouette(width_masks.masks[m], box, final, depth.values, config.depth_tolerance)
-        records.append(measure_branch(config, branch_id, points, silhouette, surface, stereo.calibration.fx))
+            edges = {} if config.width_edges == "mask" else {"image": stereo.left[box.slices], "raw": depth.values[box.slices], "search": search}
+            width = geo.width_diameter(silhouette, surface, stereo.calibration, (box.y0, box.x0), **edges)
+        fit_points = None
+        if config.fit_depth == "raw" and len(branch_depths.masks[k]):
+            own = branch_depths.box(k)
+            rows, cols = np.nonzero(branch_depths.masks[k] & np.isfinite(depth.values[own.slices]))
+            z = depth.values[own.slices][rows, cols]
+            fit_points = back_project(cols + own.x0, rows + own.y0, z, stereo.calibration)
+        records.append(measure_branch(config, branch_id, points, stereo.calibration.fx, width, fit_points))
     return BranchGeometry(tuple(records))

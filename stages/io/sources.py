@@ -86,7 +86,7 @@ def _scaled(pair: StereoPair, truth: GroundTruth | None, scale: float) -> tuple[
     )
     if isinstance(truth, SceneTruth):
         proposals = truth.proposals.replace(resize_masks(truth.proposals.masks, shape))
-        return resized, SceneTruth(**fields, proposals=proposals, proposal_instance=truth.proposal_instance)
+        return resized, SceneTruth(**fields, proposals=proposals, proposal_instance=truth.proposal_instance, proposal_errors=truth.proposal_errors)
     return resized, GroundTruth(**fields)
 
 
@@ -97,6 +97,12 @@ def _scene_width(scale: float) -> int:
 
 class SyntheticSceneConfig(Config):
     seed: int = Field(0, ge=0, description="scene seed")
+    layout: Literal["pruner", "classic"] = Field(
+        "pruner",
+        description="pruner: branches of 10-50 mm (a few thicker) before other stems and foliage, cast shadows, needles "
+        "covering branches, masks with a segmenter's errors both ways; classic: the scene before it (thick 94-117 mm "
+        "branches against the sky, masks grown outward only), to reproduce earlier numbers",
+    )
     scale: float = Field(1.0, ge=0.05, le=1.0, description="image size and intrinsics x scale (1 = 1920x1080, fx 1120)")
     reference_width: int | None = ReferenceWidth
     supersample: OddWindow = Field(3, le=7, description="odd sub-pixel rays per axis (anti-aliasing)")
@@ -135,8 +141,17 @@ def synthetic_scene(config: SyntheticSceneConfig) -> dict[str, object]:
 
     1920x1080, fx = fy = 1120 px, B = 63 mm (times ``scale``),
     deterministic from ``seed``: tapered, curved, textured branches at 1-2 m
-    (thick ones, thin ones under 30 px, crossings), needle clumps, distant
-    trees, bright sky, anti-aliased silhouettes and sensor noise. The
+    crossing each other, needle clumps, other trees' stems and distant
+    trees, sky, anti-aliased silhouettes and sensor noise. ``layout:
+    pruner`` (the default) is a pruner's view: branches of the pruning
+    range (20-50 mm, one in five 55-90 mm; twigs 10-18 mm), "thin" those
+    under 30 px (what V2's erosion deletes), needle clumps that cover parts
+    of them, needle masses behind, cast shadows, and segmenter masks with
+    errors both ways, each mapped to its truth (a twig missed, two crossing
+    branches merged, a tip missing, a branch split, a shadow and a trunk
+    patch as confident false positives, beside the outward growth);
+    ``classic`` is the scene before it (thick branches 94-117 mm against the
+    sky, masks grown outward only), to reproduce earlier numbers. The
     conditions a benchmark varies are fields: ``lighting``,
     ``distance_factor`` (the camera moved back: the distance band), ``n_thick``/``n_thin`` (density
     and thickness mix), ``n_foliage`` and ``noise_sigma``; each has its own
@@ -150,7 +165,7 @@ def synthetic_scene(config: SyntheticSceneConfig) -> dict[str, object]:
         scene = render_forest_scene(
             seed=config.seed, scale=config.scale, supersample=config.supersample, noise_sigma=config.noise_sigma,
             n_thick=config.n_thick, n_thin=config.n_thin, n_foliage=config.n_foliage, lighting=config.lighting,
-            distance_factor=config.distance_factor,
+            distance_factor=config.distance_factor, layout=config.layout,
         )
     except ValueError as exc:
         field = next((f for f in ("supersample", "n_thick", "distance_factor") if f in str(exc)), "scale")
@@ -161,7 +176,7 @@ def synthetic_scene(config: SyntheticSceneConfig) -> dict[str, object]:
         if config.distance_factor != 1.0:  # every depth moves with the camera: the bound in proportion to the nearest
             from stages.samples._scene import camera_shift_mm, forest_layout, nearest_depth_mm
 
-            layout = forest_layout(config.seed, n_thick=config.n_thick, n_thin=config.n_thin, n_foliage=config.n_foliage)
+            layout = forest_layout(config.seed, layout=config.layout, n_thick=config.n_thick, n_thin=config.n_thin, n_foliage=config.n_foliage)
             nearest = nearest_depth_mm(layout)
             min_depth *= (nearest + camera_shift_mm(layout, config.distance_factor)) / nearest
     return _scene_outputs(scene, f"synthetic-{config.seed}", min_depth)
@@ -179,6 +194,7 @@ def _scene_outputs(scene, name: str, min_depth_mm: float) -> dict[str, object]:
         calibration=calib,
         proposals=MaskSet(scene.sam_masks, scene.sam_scores.astype(np.float32), ids, "tree branch (simulated SAM)"),
         proposal_instance=scene.sam_ids.astype(np.int32),
+        proposal_errors=tuple(scene.sam_errors),
     )
     pair = StereoPair(scene.left, scene.right, calib, name, _max_disparity(calib, min_depth_mm))
     return {"pair": pair, "truth": truth}
@@ -186,6 +202,12 @@ def _scene_outputs(scene, name: str, min_depth_mm: float) -> dict[str, object]:
 
 class ApproachFlightConfig(Config):
     seed: int = Field(0, ge=0, description="scene seed (the same tree in every frame)")
+    layout: Literal["pruner", "classic"] = Field(
+        "pruner",
+        description="as synthetic_scene's; pruner: branches of 10-50 mm (a few thicker) before other stems and foliage, cast shadows, needles "
+        "covering branches, masks with a segmenter's errors both ways; classic: the scene before it (thick 94-117 mm "
+        "branches against the sky, masks grown outward only), to reproduce earlier numbers",
+    )
     scale: float = Field(0.5, ge=0.05, le=1.0, description="image size and intrinsics x scale (1 = 1920x1080, fx 1120)")
     reference_width: int | None = ReferenceWidth
     supersample: OddWindow = Field(3, le=7, description="odd sub-pixel rays per axis (anti-aliasing)")
@@ -254,7 +276,7 @@ def approach_flight(config: ApproachFlightConfig) -> dict[str, object]:
     plan = config.plan
     if config.frame is None or config.frame >= frame_count(plan):
         raise InputError(f"the flight has {frame_count(plan)} frames (0 to {frame_count(plan) - 1}), got frame {config.frame}", field="frame")
-    counts = dict(n_thick=config.n_thick, n_thin=config.n_thin, n_foliage=config.n_foliage)
+    counts = dict(n_thick=config.n_thick, n_thin=config.n_thin, n_foliage=config.n_foliage, layout=config.layout)
     try:
         target, _, poses = flight_poses(forest_layout(config.seed, **counts), plan)
     except ValueError as exc:

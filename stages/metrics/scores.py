@@ -171,7 +171,10 @@ def metrics(
     selection of pixels too), contamination, recall, branch_connected and
     mask_connected, averaged as avg_*, plus thin_branches_connected (thin
     true branches kept whole) and thin_masks_connected (whose whole mask,
-    islands too, is in as many pieces as the truth). With geometry, its
+    islands too, is in as many pieces as the truth), and the detection:
+    ``true_branches`` (instances with a visible pixel),
+    ``true_branches_found`` (those some kept branch shows) and
+    ``false_branches`` (kept branches that show none). With geometry, its
     errors (:func:`stages.metrics._truth.geometry_errors`): diameter,
     distance against the truth over the estimate's own pixels
     (``gt_support_distance_*``) and over the whole silhouette
@@ -218,6 +221,10 @@ def metrics(
             thin_branches=sum(1 for t in scored if t.thin),
             thin_branches_connected=sum(1 for t in scored if t.thin and t.branch_connected),
             thin_masks_connected=sum(1 for t in scored if t.thin and t.mask_connected),
+            # detection, which per-branch scores cannot show: a true branch no kept mask shows, a kept mask of nothing
+            true_branches=int(sum(bool(m.any()) for m in truth.instance_masks)),
+            true_branches_found=len({b.truth.truth_id for b in branches if b.truth is not None and b.truth.truth_id is not None and b.depth.pixels}),
+            false_branches=sum(1 for b in branches if b.truth is not None and b.truth.truth_id is None and b.depth.pixels > 0),
         )
     judged = [b.errors for b in branches if b.errors is not None]
     if truth is not None and geometry is not None:

@@ -114,53 +114,13 @@ def seen_from(layout: _Layout, lighting: Lighting, rotation: np.ndarray, centre:
     """The scene's primitives, light and branch axes in the coordinates of a camera at this pose.
 
     Points map as ``(X - centre) @ rotation`` (that is ``rotation^T (X - centre)``),
-    directions as ``d @ rotation``; an ellipsoid's ``q`` (offset to unit
-    sphere) becomes ``q @ rotation``. Primitives with a point nearer than
-    60 mm to the camera plane are left out (the camera never flies that
-    close to a branch it sees; what it would clip is beside or behind it).
+    directions as ``d @ rotation`` (:meth:`_Geometry.moved`). Primitives
+    with a point nearer than 60 mm to the camera plane are left out (the
+    camera never flies that close to a branch it sees; what it would clip
+    is beside or behind it).
     """
-    g = layout.geometry
     rotation = np.asarray(rotation, np.float64)
-
-    def point(x: np.ndarray) -> np.ndarray:
-        return (x - centre) @ rotation
-
-    def direction(d: np.ndarray) -> np.ndarray:
-        return d @ rotation
-
-    p0, p1, rim = point(g.cone_p0), point(g.cone_p1), point(g.cone_rim)
-    cap_a, cap_b = point(g.cap_a), point(g.cap_b)
-    keep_cones = (p0[:, 2] > _NEAR_MM) & (p1[:, 2] > _NEAR_MM) & (rim[..., 2] > _NEAR_MM).all(axis=1)
-    keep_ells = (np.minimum(cap_a[:, 2], cap_b[:, 2]) - g.cap_r) > _NEAR_MM
-    keep = np.concatenate([keep_cones, keep_ells])
-    look = g.look.astype(np.float64)
-    look[0:3] = point(look[0:3].T).T  # rows as in `_layout._LOOK_ROWS`
-    for start in (3, 6, 9):  # axis, u, v
-        look[start : start + 3] = direction(look[start : start + 3].T).T
-    q_look = look[21:30].T.reshape(-1, 3, 3) @ rotation
-    look[21:30] = q_look.reshape(-1, 9).T
-    moved = _Geometry(
-        n_cones=int(keep_cones.sum()),
-        cone_p0=p0[keep_cones],
-        cone_p1=p1[keep_cones],
-        cone_axis=direction(g.cone_axis)[keep_cones],
-        cone_r0=g.cone_r0[keep_cones],
-        cone_r1=g.cone_r1[keep_cones],
-        cone_slope=g.cone_slope[keep_cones],
-        cone_n0=direction(g.cone_n0)[keep_cones],
-        cone_n1=direction(g.cone_n1)[keep_cones],
-        cone_rim=rim[keep_cones],
-        ell_centre=point(g.ell_centre)[keep_ells],
-        ell_q=(g.ell_q @ rotation)[keep_ells],
-        cap_a=cap_a[keep_ells],
-        cap_b=cap_b[keep_ells],
-        cap_r=g.cap_r[keep_ells],
-        obj=g.obj[keep],
-        shade_class=g.shade_class[keep],
-        seed=g.seed[keep],
-        look=look[:, keep].astype(np.float32),
-        texture_rotation=rotation,
-    )
-    light = Lighting(direction(lighting.towards.astype(np.float64)).astype(np.float32), lighting.ambient, lighting.diffuse)
-    tubes = [(point(pts), radii, thin) for pts, radii, thin in layout.tubes]
+    moved = layout.geometry.moved(rotation, centre, near_mm=_NEAR_MM)
+    light = Lighting((lighting.towards.astype(np.float64) @ rotation).astype(np.float32), lighting.ambient, lighting.diffuse)
+    tubes = [((pts - centre) @ rotation, radii, thin) for pts, radii, thin in layout.tubes]
     return moved, light, tubes

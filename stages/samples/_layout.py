@@ -148,6 +148,55 @@ class _Geometry:
     texture_rotation: np.ndarray | None = None
 
 
+    def moved(self, rotation: np.ndarray, centre: np.ndarray, *, near_mm: float) -> "_Geometry":
+        """These primitives in the coordinates of a camera at ``centre`` whose axes are ``rotation``'s columns.
+
+        Points map as ``(X - centre) @ rotation``, directions as ``d @
+        rotation``; an ellipsoid's ``q`` (offset to unit sphere) becomes ``q
+        @ rotation``. Primitives with a point nearer than ``near_mm`` to the
+        camera plane are left out (the renderer's image bounds assume every
+        primitive in front of the camera).
+        """
+        rotation = np.asarray(rotation, np.float64)
+
+        def point(x: np.ndarray) -> np.ndarray:
+            return (x - centre) @ rotation
+
+        p0, p1, rim = point(self.cone_p0), point(self.cone_p1), point(self.cone_rim)
+        cap_a, cap_b = point(self.cap_a), point(self.cap_b)
+        keep_cones = (p0[:, 2] > near_mm) & (p1[:, 2] > near_mm) & (rim[..., 2] > near_mm).all(axis=1)
+        keep_ells = (np.minimum(cap_a[:, 2], cap_b[:, 2]) - self.cap_r) > near_mm
+        keep = np.concatenate([keep_cones, keep_ells])
+        look = self.look.astype(np.float64)
+        look[0:3] = point(look[0:3].T).T  # rows as in `_LOOK_ROWS`
+        for start in (3, 6, 9):  # axis, u, v
+            look[start : start + 3] = (look[start : start + 3].T @ rotation).T
+        look[21:30] = (look[21:30].T.reshape(-1, 3, 3) @ rotation).reshape(-1, 9).T
+        texture = rotation if self.texture_rotation is None else self.texture_rotation @ rotation
+        return _Geometry(
+            n_cones=int(keep_cones.sum()),
+            cone_p0=p0[keep_cones],
+            cone_p1=p1[keep_cones],
+            cone_axis=(self.cone_axis @ rotation)[keep_cones],
+            cone_r0=self.cone_r0[keep_cones],
+            cone_r1=self.cone_r1[keep_cones],
+            cone_slope=self.cone_slope[keep_cones],
+            cone_n0=(self.cone_n0 @ rotation)[keep_cones],
+            cone_n1=(self.cone_n1 @ rotation)[keep_cones],
+            cone_rim=rim[keep_cones],
+            ell_centre=point(self.ell_centre)[keep_ells],
+            ell_q=(self.ell_q @ rotation)[keep_ells],
+            cap_a=cap_a[keep_ells],
+            cap_b=cap_b[keep_ells],
+            cap_r=self.cap_r[keep_ells],
+            obj=self.obj[keep],
+            shade_class=self.shade_class[keep],
+            seed=self.seed[keep],
+            look=look[:, keep].astype(np.float32),
+            texture_rotation=texture,
+        )
+
+
 _LOOK_ROWS = {
     "origin": slice(0, 3), "axis": slice(3, 6), "u": slice(6, 9), "v": slice(9, 12),
     "s0": 12, "r_ref": 13, "tex": slice(14, 17), "rgb": slice(17, 20), "slope": 20,
@@ -365,8 +414,10 @@ def _thick_branches(
     trunk: tuple[np.ndarray, np.ndarray],
     side: float,
     n: int,
+    diameters_mm: np.ndarray | None = None,
 ) -> list[_Tube]:
-    """Thick branches from the trunk axis towards ``side``, 50-95 px wide on average.
+    """Thick branches from the trunk axis towards ``side``, 50-95 px wide on average
+    (or of mean diameter ``diameters_mm``, one per branch).
 
     Bases spread evenly up the trunk; the image slope alternates between
     shallow (0-12 deg) and steep (28-40 deg), the steep ones coming
@@ -397,12 +448,14 @@ def _thick_branches(
             base, (base + tip) / 2 + sag, tip, cam, taper=(1.3, 0.7),
             width_px=rng.uniform(50.0, 95.0), fit="mean",
         )
+        if diameters_mm is not None:
+            radii = radii * (0.5 * diameters_mm[i] / radii.mean())
         tubes.append((pts, radii * min(1.0, base_cap / radii[0]), False))
     return tubes
 
 
 def _thin_branches(
-    rng: np.random.Generator, cam: _Camera, parents: list[np.ndarray], n: int
+    rng: np.random.Generator, cam: _Camera, parents: list[np.ndarray], n: int, diameters_mm: np.ndarray | None = None
 ) -> list[_Tube]:
     """Thin branches leaving ``parents`` at 35-65 deg in the image, 280-480 px long.
 
@@ -433,19 +486,23 @@ def _thin_branches(
             base, (base + tip) / 2 + sag, tip, cam, taper=(1.2, 0.8),
             width_px=rng.uniform(14.0, 22.0), fit="max",
         )
+        if diameters_mm is not None:
+            radii = radii * (0.5 * diameters_mm[j] / radii.mean())
         tubes.append((pts, radii, True))
     return tubes
 
 
 def _add_foliage(
-    b: _SceneBuilder, rng: np.random.Generator, cam: _Camera, tubes: list[_Tube], n: int
+    b: _SceneBuilder, rng: np.random.Generator, cam: _Camera, tubes: list[_Tube], n: int,
+    *, covering: bool = False, needles: tuple[int, int] = (150, 260),
 ) -> list[tuple[int, int]]:
     """Needle clumps touching target branches; returns (clump object, branch id) pairs.
 
     Each clump is a dark green core ellipsoid (45-75 mm) whose surface
     reaches into the host branch near its outer end, beside or behind it so
-    it touches without hiding it, and 150-260 needles (thin ellipsoids,
-    90-150 mm long) radiating from it.
+    it touches without hiding it (``covering``: on any side, in front
+    included, so its needles cover part of the branch), and ``needles``
+    needles (thin ellipsoids, 90-150 mm long) radiating from it.
     """
     touching = []
     hosts = rng.permutation(len(tubes))
@@ -457,7 +514,7 @@ def _add_foliage(
         frame = _frames(_unit(step), _perpendicular(step))[0]
         phi = rng.uniform(0.0, 2 * math.pi)
         offset = math.cos(phi) * frame[:, 1] + math.sin(phi) * frame[:, 2]
-        offset = -offset if offset[2] < -0.3 else offset
+        offset = -offset if offset[2] < -0.3 and not covering else offset
         core_r = rng.uniform(45.0, 75.0)
         centre = pts[k] + offset * (radii[k] + 0.6 * core_r)
         obj = b.new_object(_FOLIAGE)
@@ -467,7 +524,7 @@ def _add_foliage(
             obj, centre[None], _random_rotations(rng, 1), core_axes,
             rgb=(58.0, 88.0, 42.0), seed=_seed(rng), tex=(9.0, 9.0, 0.45),
         )
-        m = int(rng.integers(150, 260))
+        m = int(rng.integers(*needles))
         dirs = _unit(rng.normal(size=(m, 3)))
         starts = centre + dirs * core_r * rng.uniform(0.2, 0.9, (m, 1))
         needle = _unit(dirs + 0.35 * rng.normal(size=(m, 3)))
@@ -506,6 +563,79 @@ def _add_far_trees(b: _SceneBuilder, rng: np.random.Generator, cam: _Camera, n: 
             crown_r * rng.uniform(0.3, 0.5, (m, 3)), rgb=_tint(rng, (34.0, 52.0, 40.0)),
             seed=_seed(rng), tex=(60.0, 60.0, 0.45),
         )
+
+
+def _add_stems(b: _SceneBuilder, rng: np.random.Generator, cam: _Camera, n: int) -> None:
+    """Other trees' stems 2.6-4.5 m away, 150-300 mm across, bark like the trunk's: background a branch is seen
+    against, as in a plantation's rows (their class is ``far_tree``, the background)."""
+    for _ in range(n):
+        z = rng.uniform(2600.0, 4500.0)
+        u = rng.uniform(0.05, 0.95) * cam.width
+        obj = b.new_object(_FAR_TREE)
+        top = cam.backproject(u, -120.0, z)
+        bottom = cam.backproject(u + rng.uniform(-60.0, 60.0), cam.height + 120.0, z)
+        pts, radii = _tube_axis(
+            top, (top + bottom) / 2, bottom, cam, taper=(0.95, 1.05),
+            width_px=rng.uniform(150.0, 300.0) * _FULL_FOCAL_PX / z, fit="mean",
+        )
+        b.add_tube(obj, pts, radii, rgb=_tint(rng, (104.0, 96.0, 88.0)), seed=_seed(rng), tex=(40.0, 8.0, 0.5))
+
+
+def _add_backdrop(b: _SceneBuilder, rng: np.random.Generator, cam: _Camera, n: int) -> None:
+    """Needle masses of the neighbouring trees 2.4-4 m away, behind the branches, touching none."""
+    for _ in range(n):
+        z = rng.uniform(2400.0, 4000.0)
+        centre = cam.backproject(rng.uniform(0.0, 1.0) * cam.width, rng.uniform(0.0, 1.0) * cam.height, z)
+        obj = b.new_object(_FOLIAGE)
+        core_r = rng.uniform(120.0, 260.0)
+        axes = core_r * np.array([[1.0, rng.uniform(0.6, 0.9), rng.uniform(0.6, 0.9)]])
+        b.add_ellipsoids(obj, centre[None], _random_rotations(rng, 1), axes, rgb=(50.0, 78.0, 38.0), seed=_seed(rng), tex=(12.0, 12.0, 0.5))
+        m = int(rng.integers(300, 450))
+        dirs = _unit(rng.normal(size=(m, 3)))
+        starts = centre + dirs * core_r * rng.uniform(0.4, 0.95, (m, 1))
+        needle = _unit(dirs + 0.4 * rng.normal(size=(m, 3)))
+        half = rng.uniform(50.0, 80.0, m)
+        thick = rng.uniform(1.5, 2.5, m)
+        rgb = rng.uniform([50.0, 90.0, 32.0], [85.0, 130.0, 55.0], (m, 3))
+        b.add_ellipsoids(
+            obj, starts + 0.9 * half[:, None] * needle, _frames(needle, _perpendicular(needle)),
+            np.stack([half, thick, thick], 1), rgb=rgb, seed=_seed(rng), tex=(6.0, 6.0, 0.15),
+        )
+
+
+#: Full-scale image width below which a branch is thin: V2's erosion by r_e = 15 px deletes it.
+_THIN_WIDTH_PX = 30.0
+
+
+def _pruner_diameters(rng: np.random.Generator, n_thick: int, n_thin: int) -> tuple[np.ndarray, np.ndarray]:
+    """Branch diameters (mm) of a pruning job: branches from the trunk mostly 20-50 mm (log-uniform), one in
+    five 55-90 mm; twigs from them 10-18 mm."""
+    thick = np.where(rng.random(n_thick) < 0.2, rng.uniform(55.0, 90.0, n_thick), np.exp(rng.uniform(np.log(20.0), np.log(50.0), n_thick)))
+    thin = np.exp(rng.uniform(np.log(10.0), np.log(18.0), n_thin))
+    return thick, thin
+
+
+def _pruner_layout(rng: np.random.Generator, *, n_thick: int, n_thin: int, n_foliage: int, n_far_trees: int) -> _Layout:
+    """A pruner's view: the classic layout's trunk and crossing branches with diameters from the pruning range
+    (:func:`_pruner_diameters`), needle clumps that may cover them, other trees' stems and needle masses
+    behind them, and "thin" meaning what V2's erosion deletes (under 30 px at full scale)."""
+    cam = _camera(1.0)
+    side = 1.0 if rng.random() < 0.5 else -1.0
+    trunk = _trunk_axis(rng, cam, side)
+    thick_d, thin_d = _pruner_diameters(rng, n_thick, n_thin)
+    tubes = _thick_branches(rng, cam, trunk, side, n_thick, thick_d)
+    parents = [pts for pts, _, _ in tubes] or [trunk[0]]
+    tubes += _thin_branches(rng, cam, parents, n_thin, thin_d)
+    tubes = [(pts, radii, bool(_image_widths(pts, radii, cam)[0].max() < _THIN_WIDTH_PX)) for pts, radii, _ in tubes]
+    b = _SceneBuilder()
+    for pts, radii, _ in tubes:
+        b.add_tube(b.new_object(_BRANCH), pts, radii, rgb=_tint(rng, (122.0, 104.0, 88.0)), seed=_seed(rng), tex=(16.0, 4.5, 0.3))
+    b.add_tube(b.new_object(_TRUNK), *trunk, rgb=_tint(rng, (112.0, 104.0, 96.0)), seed=_seed(rng), tex=(40.0, 8.0, 0.5))
+    touching = _add_foliage(b, rng, cam, tubes, n_foliage, covering=True, needles=(260, 420))
+    _add_stems(b, rng, cam, 3)
+    _add_backdrop(b, rng, cam, 6)
+    _add_far_trees(b, rng, cam, n_far_trees)
+    return _Layout(b.build(), np.asarray(b.semantic, dtype=np.uint8), tubes, touching)
 
 
 def _layout(

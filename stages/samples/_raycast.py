@@ -33,7 +33,8 @@ __all__ = []
 class Lighting:
     """A directional light (unit vector towards it, camera frame: X right, Y down, Z ahead) and how much
     of the colour is ambient (sky light) and how much diffuse (the light itself). Surfaces facing away
-    from the light get the ambient term only; the renderer casts no shadows onto other surfaces."""
+    from the light get the ambient term only, and so do those another surface hides from it where the
+    renderer is given a :class:`_ShadowMap`."""
 
     towards: np.ndarray
     ambient: float
@@ -285,15 +286,18 @@ def _shade(
     t: np.ndarray,
     dx: np.ndarray,
     dy: np.ndarray,
-) -> np.ndarray:
-    """Lambertian colour (n, 3) of hits on primitives of one shading class.
+    shadow: _ShadowMap | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Lambertian colour (n, 3) of hits on primitives of one shading class, and whether each is in a cast shadow.
 
-    ``albedo (ambient + diffuse max(0, n . L))``. The cone normal tilts
+    ``albedo (ambient + diffuse max(0, n . L) lit)``, ``lit`` 0 where
+    ``shadow`` says another surface hides the point from the light. The cone normal tilts
     against the taper, ``n ~ r_hat - k a``; the ellipsoid normal is the
     gradient ``q^T q (X - c)``. Works in batches of `_BATCH_PAIRS` hits so
     the float32 temporaries stay in cache.
     """
     out = np.empty((len(prim), 3), np.float32)
+    shadowed = np.zeros(len(prim), bool)
     for start in range(0, len(prim), _BATCH_PAIRS):
         part = slice(start, start + _BATCH_PAIRS)
         p, tp = prim[part], t[part]
@@ -318,13 +322,98 @@ def _shade(
         cos = (towards[0] * normal[0] + towards[1] * normal[1] + towards[2] * normal[2]) / np.sqrt(
             normal[0] ** 2 + normal[1] ** 2 + normal[2] ** 2
         )
-        light = lighting.ambient + lighting.diffuse * np.maximum(cos, 0.0)
+        lit = np.maximum(cos, 0.0)
+        if shadow is not None:
+            point = [(origin_x + tp * dx[part]).astype(np.float32), (tp * dy[part]).astype(np.float32), tp.astype(np.float32)]
+            hidden = shadow.lit(point, cos)
+            shadowed[part] = (hidden < 0.5) & (cos > 0.0)
+            lit = lit * hidden
+        light = lighting.ambient + lighting.diffuse * lit
         seed = _expand_runs(g.seed[None], p)[0]
         if cls == _SOLID_ELLIPSOID and g.texture_rotation is not None:
             r = g.texture_rotation.astype(np.float32)
             w = [r[i, 0] * w[0] + r[i, 1] * w[1] + r[i, 2] * w[2] for i in range(3)]
         out[part] = (_albedo(look, seed, w, bark=cls != _SOLID_ELLIPSOID) * light).T
-    return out
+    return out, shadowed
+
+
+# The light's camera stands this far from the scene: the sun's rays across a few metres are parallel to
+# within a few milliradians.
+_LIGHT_DISTANCE_MM = 50_000.0
+
+
+@dataclass(frozen=True)
+class _ShadowMap:
+    """The depth of the nearest surface along the light, seen from a camera far towards it ([Wil78]_).
+
+    A point X (the scene's frame) is in shadow when its depth from the
+    light's camera exceeds the map's at its projection by more than the
+    bias: a texel plus the surface's slope to the light across it (a
+    surface at a grazing angle to the light spans depths within one texel).
+
+    .. [Wil78] L. Williams, "Casting curved shadows on curved surfaces",
+       SIGGRAPH 1978.
+    """
+
+    rotation: np.ndarray
+    centre: np.ndarray
+    cam: _Camera
+    depth: np.ndarray
+    texel_mm: float
+
+    def lit(self, x: list[np.ndarray], cos: np.ndarray) -> np.ndarray:
+        """1 where the points ``x`` (three float32 arrays) see the light, 0 where a surface hides them."""
+        r, c = self.rotation.astype(np.float32), self.centre.astype(np.float32)
+        rel = [x[i] - c[i] for i in range(3)]
+        local = [rel[0] * r[0, j] + rel[1] * r[1, j] + rel[2] * r[2, j] for j in range(3)]
+        u = np.rint(self.cam.fx * local[0] / local[2] + self.cam.cx).astype(np.int64)
+        v = np.rint(self.cam.fy * local[1] / local[2] + self.cam.cy).astype(np.int64)
+        inside = (u >= 0) & (u < self.cam.width) & (v >= 0) & (v < self.cam.height)
+        nearest = np.full(u.shape, np.inf, np.float32)
+        nearest[inside] = self.depth[v[inside], u[inside]]
+        slope = np.sqrt(np.maximum(1.0 - cos * cos, 0.0)) / np.maximum(cos, 0.05)
+        bias = self.texel_mm * (1.5 + np.minimum(slope, 4.0))
+        return (local[2] <= nearest + bias).astype(np.float32)
+
+
+def _shadow_map(g: _Geometry, lighting: Lighting, bounds: np.ndarray, texel_mm: float = 2.0, max_side: int = 3000) -> _ShadowMap:
+    """The shadow map of ``g`` under ``lighting`` over the region spanned by the points ``bounds`` (n, 3).
+
+    Texels are ``texel_mm`` at the region (coarser where the region would
+    need more than ``max_side`` texels a side); what lies outside the region
+    is taken as lit.
+    """
+    towards = lighting.towards.astype(np.float64)
+    forward = -towards / np.linalg.norm(towards)
+    up = np.array([0.0, 1.0, 0.0]) if abs(forward[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    right = np.cross(up, forward)
+    right /= np.linalg.norm(right)
+    rotation = np.column_stack([right, np.cross(forward, right), forward])
+    middle = 0.5 * (bounds.min(axis=0) + bounds.max(axis=0))
+    centre = middle - forward * _LIGHT_DISTANCE_MM
+    local = (bounds - centre) @ rotation
+    plane = local[:, :2] / local[:, 2:3]  # the bounds on the light camera's plane at unit depth
+    low, high = plane.min(axis=0), plane.max(axis=0)
+    focal = min(_LIGHT_DISTANCE_MM / texel_mm, (max_side - 2) / max(float((high - low).max()), 1e-9))
+    width, height = (int(np.ceil((high - low)[i] * focal)) + 2 for i in range(2))
+    cam = _Camera(width, height, focal, focal, -low[0] * focal + 1.0, -low[1] * focal + 1.0)
+    moved = g.moved(rotation, centre, near_mm=1.0)
+    xt = (np.arange(width) - cam.cx) / cam.fx
+    yt = (np.arange(height) - cam.cy) / cam.fy
+    rect = _rectangles(moved, cam, 0.0, 1)
+    nc = moved.n_cones
+    origin = np.zeros(3)
+    kinds = [
+        (_hit_cones, _cone_table(moved, origin), rect[:, :nc], 0),
+        (_hit_ellipsoids, _ellipsoid_table(moved, origin), rect[:, nc:], nc),
+    ]
+    depth = np.empty((height, width), np.float32)
+    band = max(1, _BAND_RAYS // width)
+    for r0 in range(0, height, band):
+        r1 = min(height, r0 + band)
+        zbuf, _ = _cast_band(kinds, (r0, r1), xt, yt)
+        depth[r0:r1] = zbuf.reshape(r1 - r0, width)
+    return _ShadowMap(rotation, centre, cam, depth, _LIGHT_DISTANCE_MM / focal)
 
 
 @dataclass(frozen=True)
@@ -333,10 +422,12 @@ class _View:
     depth: np.ndarray
     obj: np.ndarray
     labels: np.ndarray | None
+    shadow: np.ndarray | None = None  # the central sub-sample's surface faces the light but lies in a cast shadow
 
 
 def _render_view(
-    g: _Geometry, cam: _Camera, origin_x: float, s: int, sky: np.ndarray, n_targets: int, lighting: Lighting = LIGHTING["sun"]
+    g: _Geometry, cam: _Camera, origin_x: float, s: int, sky: np.ndarray, n_targets: int, lighting: Lighting = LIGHTING["sun"],
+    shadow: _ShadowMap | None = None,
 ) -> _View:
     """Ray cast one view with s x s sub-samples per pixel, in row bands.
 
@@ -362,6 +453,7 @@ def _render_view(
     depth = np.empty((height, width))
     obj = np.empty((height, width), np.int32)
     labels = np.full((height, width), -1, np.int32) if n_targets else None
+    shadows = np.zeros((height, width), bool) if shadow is not None else None
     need = (s * s + 1) // 2
     band = max(1, _BAND_RAYS // (ws * s))
     mid = s // 2
@@ -372,10 +464,11 @@ def _render_view(
         sub = np.repeat(np.repeat(sky[r0:r1], s, axis=0), s, axis=1).reshape(-1, 3)
         (hit,) = np.nonzero(zid >= 0)
         cls = g.shade_class[zid[hit]]
+        dark = np.zeros(zid.shape, bool)
         for kind in (_CONE_BARK, _CAP_BARK, _SOLID_ELLIPSOID):
             mine = hit[cls == kind]
-            sub[mine] = _shade(
-                g, lighting, kind, origin_x, zid[mine], zbuf[mine], xt[mine % ws], yt[r0 * s + mine // ws]
+            sub[mine], dark[mine] = _shade(
+                g, lighting, kind, origin_x, zid[mine], zbuf[mine], xt[mine % ws], yt[r0 * s + mine // ws], shadow
             )
         # INTER_AREA at an integer factor is the exact s x s block mean.
         colour[r0:r1] = cv2.resize(
@@ -384,6 +477,8 @@ def _render_view(
         zbuf, zid = zbuf.reshape(h * s, ws), zid.reshape(h * s, ws)
         obj_sub = np.where(zid >= 0, g.obj[zid], -1)
         depth[r0:r1] = zbuf[mid::s, mid::s]
+        if shadows is not None:
+            shadows[r0:r1] = dark.reshape(h * s, ws)[mid::s, mid::s]
         obj[r0:r1] = obj_sub[mid::s, mid::s]
         if labels is not None:
             lab = np.where((obj_sub >= 0) & (obj_sub < n_targets), obj_sub, n_targets)
@@ -394,4 +489,4 @@ def _render_view(
             best = np.argmax(counts, axis=1)
             ok = counts[np.arange(h * width), best] >= need
             labels[r0:r1] = np.where(ok, best, -1).reshape(h, width)
-    return _View(colour, depth, obj, labels)
+    return _View(colour, depth, obj, labels, shadows)

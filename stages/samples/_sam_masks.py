@@ -14,7 +14,7 @@ import math
 import cv2
 import numpy as np
 
-from stages.samples._layout import _FAR_TREE, _SKY
+from stages.samples._layout import _FAR_TREE, _SKY, _TRUNK
 
 __all__ = []
 
@@ -54,8 +54,13 @@ def _imitate_sam(
     *,
     scale: float,
     rng: np.random.Generator,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Imperfect masks with the error families of [Lin26]_'s Introduction.
+    errors: bool = False,
+    shadow: np.ndarray | None = None,
+    thin: list[bool] | None = None,
+    tips: list[tuple[float, float]] | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[str, ...], set[int]]:
+    """Imperfect masks with the error families of [Lin26]_'s Introduction, and with ``errors`` a segmenter's
+    errors both ways (:func:`_segmenter_errors`).
 
     Each visible branch k gets ``M_k`` = its true mask, plus background (sky
     or far-tree) pixels within a growth distance that wanders smoothly
@@ -69,6 +74,9 @@ def _imitate_sam(
     the paper's r_e = 15 px at any scale: the pipeline's pixel fields are
     given for the 1920-px frame and converted by the same ``scale``
     (``reference_width`` of the source, :mod:`dagpipe.units`).
+
+    Returns the masks, scores, the branch each imitates (-1: none), each
+    mask's errors (``+``-joined) and the branches left without a mask.
     """
     height, width = semantic.shape
 
@@ -105,6 +113,12 @@ def _imitate_sam(
         scores.append(rng.uniform(*_SAM_HIGH_SCORES))
         ids.append(k)
 
+    labels = ["grown"] * len(masks)
+    missed: set[int] = set()
+    if errors and masks:
+        missed = _segmenter_errors(
+            masks, scores, ids, labels, instance_masks, semantic, shadow, thin or [False] * len(instance_masks), tips, px, rng
+        )
     if masks:
         pick = int(rng.integers(len(masks)))
         rows, cols = np.nonzero(masks[pick])
@@ -116,13 +130,107 @@ def _imitate_sam(
         masks.append(half)
         scores.append(rng.uniform(*_SAM_LOW_SCORES))
         ids.append(ids[pick])
+        labels.append("duplicate")
     sizes = [np.count_nonzero(obj == clump) for clump, _ in touching]
     if sizes and max(sizes):
         blob = (obj == touching[int(np.argmax(sizes))][0]).astype(np.uint8)
         masks.append(cv2.dilate(blob, np.ones((3, 3), np.uint8)).astype(bool))
         scores.append(rng.uniform(*_SAM_LOW_SCORES))
         ids.append(-1)
+        labels.append("foliage")
 
     order = rng.permutation(len(masks))
     stack = np.stack(masks)[order] if masks else np.zeros((0, height, width), bool)
-    return stack, np.asarray(scores, np.float32)[order], np.asarray(ids, np.int64)[order]
+    return (
+        stack, np.asarray(scores, np.float32)[order], np.asarray(ids, np.int64)[order],
+        tuple(labels[i] for i in order), missed,
+    )
+
+
+def _principal(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The pixels of a mask (rows, cols) and their coordinate along its principal image direction."""
+    rows, cols = np.nonzero(mask)
+    centred = np.stack([rows, cols], 1) - np.array([rows.mean(), cols.mean()])
+    major = np.linalg.eigh(centred.T @ centred)[1][:, -1]
+    return np.stack([rows, cols], 1), centred @ major
+
+
+def _segmenter_errors(
+    masks: list[np.ndarray], scores: list[float], ids: list[int], labels: list[str], instance_masks: np.ndarray,
+    semantic: np.ndarray, shadow: np.ndarray | None, thin: list[bool], tips: list[tuple[float, float]] | None,
+    px, rng: np.random.Generator,
+) -> set[int]:
+    """A segmenter's errors in both directions, applied to the branch masks in place; returns the branches missed.
+
+    Each with its truth kept: a twig missed (a thin branch's mask dropped,
+    in half of the scenes that have one); two crossing branches merged
+    into one mask (imitating the branch holding more of it); a tip missing
+    (the mask's pixels within 25-45 % of its length of the branch's tip
+    end removed); a branch split into two masks at 35-65 % of its length
+    (both imitating it); and two confident false positives (scores
+    0.72-0.88, above s_k > 0.7): the largest cast shadow on the trunk, and
+    a patch of the trunk 40-80 px across.
+    """
+    height, width = semantic.shape
+    missed: set[int] = set()
+    twigs = [i for i in range(len(masks)) if thin[ids[i]]]
+    if twigs and rng.random() < 0.5:
+        drop = twigs[int(rng.integers(len(twigs)))]
+        missed.add(ids[drop])
+        for seq in (masks, scores, ids, labels):
+            del seq[drop]
+    crossing = [(i, j) for i in range(len(masks)) for j in range(i + 1, len(masks)) if (masks[i] & masks[j]).any()]
+    if crossing:
+        i, j = crossing[int(rng.integers(len(crossing)))]
+        union = masks[i] | masks[j]
+        keep, other = (i, j) if (union & instance_masks[ids[i]]).sum() >= (union & instance_masks[ids[j]]).sum() else (j, i)
+        masks[keep], labels[keep] = union, "grown+merged"
+        for seq in (masks, scores, ids, labels):
+            del seq[other]
+    candidates = [i for i in range(len(masks)) if labels[i] == "grown"]
+    if candidates and tips is not None:
+        k = candidates[int(rng.integers(len(candidates)))]
+        pixels, along = _principal(masks[k])
+        cut = rng.uniform(0.25, 0.45) * (along.max() - along.min())
+        tip_v, tip_u = tips[ids[k]][1], tips[ids[k]][0]
+        near_tip = np.hypot(pixels[:, 0] - tip_v, pixels[:, 1] - tip_u) < cut
+        if 0 < near_tip.sum() < len(pixels):
+            masks[k][pixels[near_tip, 0], pixels[near_tip, 1]] = False
+            labels[k] = "grown+tip_missing"
+    candidates = [i for i in range(len(masks)) if labels[i] == "grown" and not thin[ids[i]]]
+    if candidates:
+        k = candidates[int(rng.integers(len(candidates)))]
+        pixels, along = _principal(masks[k])
+        second = along > np.quantile(along, rng.uniform(0.35, 0.65))
+        part = np.zeros((height, width), bool)
+        part[pixels[second, 0], pixels[second, 1]] = True
+        masks[k] = masks[k] & ~part
+        labels[k] = "grown+split"
+        masks.append(part)
+        scores.append(rng.uniform(*_SAM_HIGH_SCORES))
+        ids.append(ids[k])
+        labels.append("grown+split")
+    if shadow is not None:
+        cast = (shadow & (semantic == _TRUNK)).astype(np.uint8)
+        cast = cv2.morphologyEx(cast, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+        count, label, stats, _ = cv2.connectedComponentsWithStats(cast, connectivity=8)
+        if count > 1:
+            biggest = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+            if stats[biggest, cv2.CC_STAT_AREA] >= px(20.0) ** 2:
+                masks.append(label == biggest)
+                scores.append(rng.uniform(0.72, 0.88))
+                ids.append(-1)
+                labels.append("shadow")
+    trunk = (semantic == _TRUNK).astype(np.uint8)
+    if trunk.any():
+        radius = px(rng.uniform(20.0, 40.0))
+        inside = cv2.distanceTransform(trunk, cv2.DIST_L2, 5) >= radius
+        if inside.any():
+            rows, cols = np.nonzero(inside)
+            pick = int(rng.integers(len(rows)))
+            yy, xx = np.ogrid[:height, :width]
+            masks.append(((yy - rows[pick]) ** 2 + (xx - cols[pick]) ** 2 <= radius**2) & trunk.astype(bool))
+            scores.append(rng.uniform(0.72, 0.88))
+            ids.append(-1)
+            labels.append("trunk")
+    return missed

@@ -38,17 +38,27 @@ import numpy as np
 
 from stages._validate import check_int, check_real
 from stages.samples._camera import _camera
-from stages.samples._layout import _SKY, _image_widths, _layout, _Layout
-from stages.samples._raycast import LIGHTING, _render_view, _View
+from stages.samples._layout import _FAR_TREE, _SKY, _Geometry, _image_widths, _layout, _Layout, _pruner_layout
+from stages.samples._raycast import LIGHTING, _render_view, _shadow_map, _View
 from stages.samples._sam_masks import _imitate_sam
 from stages.samples._textures import _sky
 
 __all__ = ["ForestScene", "render_forest_scene", "forest_layout", "camera_shift_mm", "nearest_depth_mm"]
 
 
-def forest_layout(seed: int, *, n_thick: int = 5, n_thin: int = 2, n_foliage: int = 4, n_far_trees: int = 3) -> _Layout:
+#: The scene layouts by name: ``pruner`` (the default) and ``classic`` (the scene before it, to reproduce
+#: earlier numbers).
+LAYOUTS = ("pruner", "classic")
+
+
+def forest_layout(
+    seed: int, *, layout: str = "pruner", n_thick: int = 5, n_thin: int = 2, n_foliage: int = 4, n_far_trees: int = 3
+) -> _Layout:
     """The 3-D scene :func:`render_forest_scene` renders for these arguments (mm, the unmoved left camera's frame)."""
-    return _layout(
+    if layout not in LAYOUTS:
+        raise ValueError(f"layout must be one of {', '.join(LAYOUTS)}, got {layout!r}")
+    build = _pruner_layout if layout == "pruner" else _layout
+    return build(
         np.random.default_rng(np.random.SeedSequence(seed).spawn(4)[0]),
         n_thick=n_thick, n_thin=n_thin, n_foliage=n_foliage, n_far_trees=n_far_trees,
     )
@@ -86,6 +96,13 @@ def nearest_depth_mm(layout: _Layout) -> float:
     cones = float(g.cone_rim[..., 2].min()) if g.n_cones else math.inf
     ellipsoids = float((np.minimum(g.cap_a[:, 2], g.cap_b[:, 2]) - g.cap_r).min()) if len(g.cap_r) else math.inf
     return min(cones, ellipsoids)
+
+
+def _shadow_bounds(g: _Geometry, semantic: np.ndarray) -> np.ndarray:
+    """Points spanning what can be shadowed that a camera sees near: every primitive but the far trees'."""
+    near = semantic[g.obj] != _FAR_TREE
+    cones, ells = near[: g.n_cones], near[g.n_cones :]
+    return np.concatenate([g.cone_rim[cones].reshape(-1, 3), g.cap_a[ells], g.cap_b[ells]])
 
 
 @dataclass(frozen=True)
@@ -130,7 +147,15 @@ class ForestScene:
     sam_scores : (M,) ndarray of float32
         Their confidence scores.
     sam_ids : (M,) ndarray of int64
-        The branch id each SAM-like mask imitates, -1 for a spurious one.
+        The branch id each SAM-like mask imitates, -1 for a spurious one
+        (a merged mask: the branch holding the most of it).
+    sam_errors : tuple of str
+        Per mask, the segmenter's errors it carries, ``+``-joined: ``grown``
+        (outward into the background, foliage and a crossing branch),
+        ``tip_missing``, ``split`` (one of two masks of one branch),
+        ``merged`` (two crossing branches in one mask), ``duplicate`` (half
+        of a branch again, low score), ``foliage``, ``shadow`` and ``trunk``
+        (false positives); ``missed`` is not a mask: see ``branches``.
     """
 
     left: np.ndarray
@@ -146,6 +171,7 @@ class ForestScene:
     sam_masks: np.ndarray
     sam_scores: np.ndarray
     sam_ids: np.ndarray
+    sam_errors: tuple[str, ...] = ()
 
 
 def render_forest_scene(
@@ -160,6 +186,7 @@ def render_forest_scene(
     n_far_trees: int = 3,
     lighting: str = "sun",
     distance_factor: float = 1.0,
+    layout: str = "pruner",
     pose: tuple[np.ndarray, np.ndarray] | None = None,
     frame: int | None = None,
 ) -> ForestScene:
@@ -198,15 +225,26 @@ def render_forest_scene(
         with it: a sun above, left and behind the camera under a blue sky;
         an overcast grey sky and soft light; a low sun from the side, the
         far side of every branch nearly black; the sun behind the branches
-        (the sides the camera sees in shade) in a bright hazy sky. No
-        shadows are cast onto other surfaces (the renderer traces no
-        shadow rays).
+        (the sides the camera sees in shade) in a bright hazy sky. The
+        ``pruner`` layout casts shadows (a shadow map along the light,
+        [Wil78]_ in :mod:`stages.samples._raycast`, over everything but the
+        far trees); ``classic`` casts none.
     distance_factor : float in [0.25, 8]
         The camera moved back along its optical axis (forward, below 1)
         until the target branches' median depth is this factor times the
         layout's (:func:`camera_shift_mm`): the same branches, seen farther
         and so smaller, with more of their surroundings in the frame, as a
         camera's far frames are. The truth is in the moved camera's frame.
+    layout : {"pruner", "classic"}
+        ``pruner``: a pruner's view (:func:`stages.samples._layout._pruner_layout`):
+        branches of 20-50 mm from the trunk (one in five 55-90 mm), twigs of
+        10-18 mm from them, ``thin`` those under 30 px at full scale (what
+        V2's erosion deletes), needle clumps that may cover them, other
+        trees' stems and needle masses behind, cast shadows, and SAM-like
+        masks with a segmenter's errors both ways (below). ``classic``: the
+        scene before it (thick branches 50-95 px wide, thin ones under
+        22 px, the sky behind, no shadows, masks grown outward only), bit
+        for bit, to reproduce earlier numbers.
 
     Returns
     -------
@@ -249,6 +287,12 @@ def render_forest_scene(
     half of one branch's mask, scored 0.35-0.68. Distances are full-scale
     pixels times ``scale`` (at least 1 px), keeping their ratio to the
     paper's r_e = 15 px, which the pipeline converts by the same scale.
+    With the ``pruner`` layout the masks also err the other way and beyond
+    the boundary (:func:`stages.samples._sam_masks._segmenter_errors`): a
+    twig missed (``branches[k]["segmented"]`` is False), two crossing
+    branches merged, a tip missing, a branch split in two, and a cast shadow
+    and a trunk patch as confident false positives; ``sam_errors`` names
+    each mask's.
 
     Examples
     --------
@@ -283,7 +327,9 @@ def render_forest_scene(
     if frame is not None:
         streams = np.random.SeedSequence([seed, check_int(frame, "frame", minimum=0)]).spawn(3)
     left_rng, right_rng, sam_rng = (np.random.default_rng(s) for s in streams)
-    layout = forest_layout(seed, n_thick=n_thick, n_thin=n_thin, n_foliage=n_foliage, n_far_trees=n_far_trees)
+    name = layout
+    layout = forest_layout(seed, layout=name, n_thick=n_thick, n_thin=n_thin, n_foliage=n_foliage, n_far_trees=n_far_trees)
+    shadows = name == "pruner"
     n_targets = len(layout.tubes)
     if distance_factor != 1.0:
         pose = (np.eye(3), np.array([0.0, 0.0, -camera_shift_mm(layout, distance_factor)]))
@@ -294,12 +340,14 @@ def render_forest_scene(
 
         geometry, light, tubes = seen_from(layout, light, *pose)
 
+    shadow = _shadow_map(geometry, light, _shadow_bounds(geometry, layout.semantic)) if shadows else None
+
     def sensor(view: _View, rng: np.random.Generator) -> np.ndarray:
         noise = rng.normal(0.0, noise_sigma, view.colour.shape) if noise_sigma else 0.0
         return np.clip(np.rint(view.colour + noise), 0, 255).astype(np.uint8)
 
     def view(baseline: float, labelled: int, rng: np.random.Generator) -> tuple[_View, np.ndarray]:
-        rendered = _render_view(geometry, cam, baseline, supersample, sky, labelled, light)
+        rendered = _render_view(geometry, cam, baseline, supersample, sky, labelled, light, shadow)
         return rendered, sensor(rendered, rng)
 
     # the two views share nothing but read-only geometry, and NumPy releases the GIL in its large
@@ -318,8 +366,10 @@ def render_forest_scene(
     assert left.labels is not None
     instance = left.labels[None] == np.arange(n_targets)[:, None, None]
     semantic = np.where(left.obj >= 0, layout.semantic[left.obj], _SKY).astype(np.uint8)
-    sam_masks, sam_scores, sam_ids = _imitate_sam(
-        instance, left.obj, semantic, layout.touching, scale=scale, rng=sam_rng
+    tips = [tuple(float(c) for c in cam.project(pts[-1])) for pts, _, _ in tubes]
+    sam_masks, sam_scores, sam_ids, sam_errors, missed = _imitate_sam(
+        instance, left.obj, semantic, layout.touching, scale=scale, rng=sam_rng,
+        errors=name == "pruner", shadow=left.shadow, thin=[thin for _, _, thin in tubes], tips=tips,
     )
     branches = []
     for k, (pts, radii, thin) in enumerate(tubes):
@@ -336,6 +386,7 @@ def render_forest_scene(
                 "radii_mm": radii.copy(),
                 "width_px": float(widths.mean()),
                 "width_px_max": float(widths.max()),
+                "segmented": k not in missed,
             }
         )
     calibration = {
@@ -362,4 +413,5 @@ def render_forest_scene(
         sam_masks=sam_masks,
         sam_scores=sam_scores,
         sam_ids=sam_ids,
+        sam_errors=sam_errors,
     )

@@ -12,6 +12,9 @@ from stages.geometry.branches import BranchGeometryConfig, measure_branch
 from stages.metrics._truth import geometry_errors
 from stages.types import Box, BranchRecord, Calibration, GroundTruth
 
+# a camera whose optical axis meets the test crops' middle
+CAMERA = Calibration(fx=1000.0, fy=1000.0, cx=200.0, cy=60.0, baseline_mm=60.0)
+
 
 def visible_cylinder(radius, direction, centre, length, *, noise, outliers, seed=0, count=6000):
     """Points a camera at the origin sees of a cylinder: its front half, with noise and far outliers."""
@@ -57,7 +60,7 @@ class TestCylinders:
     def test_width_of_straight_bands_is_exact(self, width):
         mask = np.zeros((80, 300), bool)
         mask[20 : 20 + width, 10:290] = True
-        result = geo.width_diameter(mask, np.full(mask.shape, 1500.0), fx=1000.0)
+        result = geo.width_diameter(mask, np.full(mask.shape, 1500.0), CAMERA)
         assert result["width_px"] == pytest.approx(width, abs=1e-9)
 
     def test_width_of_a_band_with_a_notch_and_a_spur(self):
@@ -66,14 +69,77 @@ class TestCylinders:
         mask[40:50, 200:215] = False  # a notch
         mask[20:40, 100:104] = True  # a spur (a twig)
         z = np.full(mask.shape, 1500.0)
-        result = geo.width_diameter(mask, z, fx=1000.0)
+        result = geo.width_diameter(mask, z, CAMERA)
         assert result["width_px"] == pytest.approx(41, abs=1)
         assert result["diameter_width_mm"] == pytest.approx(41 * 1500 / (1000 - 20.5), rel=0.03)
-        assert geo.width_diameter(np.zeros((10, 10), bool), z[:10, :10], 1000.0)["reason"]
+        assert geo.width_diameter(np.zeros((10, 10), bool), z[:10, :10], CAMERA)["reason"]
+
+    @staticmethod
+    def band_scene(top, bottom, *, shape=(120, 400), grow=5, occluder=None):
+        """A horizontal branch between rows ``top`` and ``bottom`` (continuous edges, pixels mixed by coverage)
+        at 1500 mm before the sky, its segmenter mask grown ``grow`` px into the sky and the raw depth fattened
+        over that growth (SGBM's way); ``occluder``: (columns, top, bottom) of a nearer band at 1000 mm in front."""
+        rows = np.arange(shape[0])[:, None] + np.zeros(shape)
+
+        def cover(a, b):
+            return np.clip(np.minimum(rows + 0.5, b) - np.maximum(rows - 0.5, a), 0.0, 1.0)
+
+        bark, sky, near = np.array([120.0, 100.0, 85.0]), np.array([150.0, 190.0, 235.0]), np.array([70.0, 60.0, 50.0])
+        branch = cover(top, bottom)
+        front = np.zeros(shape)
+        if occluder is not None:
+            cols, a, b = occluder
+            front[:, cols] = cover(a, b)[:, cols]
+        branch = branch * (1 - front)
+        image = branch[..., None] * bark + front[..., None] * near + (1 - branch - front)[..., None] * sky
+        true_mask = branch >= 0.5
+        mask = np.zeros(shape, bool)
+        rr = np.arange(shape[0])[:, None]
+        lo, hi = math.floor(top + 0.5), math.ceil(bottom - 0.5)
+        mask[(rr >= lo - grow) & (rr < hi + grow) & np.ones(shape, bool)] = True
+        mask &= front < 0.5
+        raw = np.where(mask, 1500.0, np.nan)
+        raw[front >= 0.5] = 1000.0
+        return np.rint(image).astype(np.uint8), true_mask, mask, raw
+
+    @pytest.mark.parametrize("top, bottom", [(40.0, 81.0), (50.3, 62.8), (55.0, 61.0)])
+    def test_width_from_the_image_ignores_the_masks_growth_and_fattening(self, top, bottom):
+        image, _, mask, raw = self.band_scene(top, bottom)
+        search = geo.EdgeSearch(reach_px=10.0, band_px=2.0, min_contrast=20.0, tolerance=0.05)
+        z = np.full(mask.shape, 1500.0)
+        edges = geo.width_diameter(mask, z, CAMERA, image=image, raw=raw, search=search)
+        assert edges["width_px"] == pytest.approx(bottom - top, abs=0.15)
+        assert edges["width_edges_from_image"] == 1.0 and edges["width_occluded_share"] == 0.0 and not edges["width_occluded"]
+        # the mask's own edges measure its growth: 2 x 5 px too wide
+        assert geo.width_diameter(mask, z, CAMERA)["width_px"] > bottom - top + 8
+
+    def test_a_side_without_contrast_keeps_the_masks_edge(self):
+        image, true_mask, _, raw = self.band_scene(40.0, 81.0, grow=0)
+        image[:] = 120  # no edge in the image at all
+        search = geo.EdgeSearch(reach_px=10.0, band_px=2.0, min_contrast=20.0, tolerance=0.05)
+        z = np.full(true_mask.shape, 1500.0)
+        result = geo.width_diameter(true_mask, z, CAMERA, image=image, raw=raw, search=search)
+        assert result["width_edges_from_image"] == 0.0
+        # the mask's edges: its 42 rows (row 81, half covered, is in it)
+        assert result["width_px"] == pytest.approx(true_mask[:, 200].sum(), abs=0.05) == 42
+
+    @pytest.mark.parametrize("hidden_cols, flagged", [(slice(0, 100), False), (slice(0, 300), True)])
+    def test_a_nearer_branch_in_front_is_left_out_or_flagged(self, hidden_cols, flagged):
+        # the nearer band hides the branch's lower half over some columns
+        image, true_mask, _, raw = self.band_scene(40.0, 81.0, grow=0, occluder=(hidden_cols, 60.0, 110.0))
+        search = geo.EdgeSearch(reach_px=10.0, band_px=2.0, min_contrast=20.0, tolerance=0.05)
+        result = geo.width_diameter(true_mask, np.full(true_mask.shape, 1500.0), CAMERA, image=image, raw=raw, search=search)
+        assert result["width_occluded"] is flagged
+        if flagged:
+            assert result["width_occluded_share"] > 0.5
+            assert result["diameter_width_uncertainty_mm"] >= 0.5 * result["diameter_width_mm"]
+        else:
+            assert 0.1 < result["width_occluded_share"] < 0.5
+            assert result["width_px"] == pytest.approx(41, abs=0.3)
 
     def test_too_small_a_branch_is_null_with_a_reason(self):
         points, _ = visible_cylinder(10, (1, 0, 0), np.array([0, 0, 1000.0]), 50, noise=0.5, outliers=0, count=40)
-        record = measure_branch(BranchGeometryConfig(), 3, points, None, None, 1000.0)
+        record = measure_branch(BranchGeometryConfig(), 3, points, 1000.0)
         assert record.id == 3 and record.points == 40
         assert "fewer than min_points" in record.reason
         assert record.diameter_mm is None and record.axis_direction is None and record.distance_mm is None
@@ -81,7 +147,7 @@ class TestCylinders:
     def test_measured_branch_record(self):
         centre = np.array([0.0, 0.0, 1200.0])
         points, d = visible_cylinder(30, (1, 0.1, 0), centre, 600, noise=0.5, outliers=0.05)
-        record = measure_branch(BranchGeometryConfig(diameter_from="fit"), 1, points, None, None, 1000.0)
+        record = measure_branch(BranchGeometryConfig(diameter_from="fit"), 1, points, 1000.0)
         assert record.reason is None and record.width_reason == "no segmenter mask for this branch"
         assert record.diameter_mm == record.diameter_fit_mm == pytest.approx(60, rel=0.1)
         assert geo.axis_angle_deg(np.array(record.axis_direction), d) < 2

@@ -19,22 +19,27 @@ ARRAYS = (
 )
 
 
+# The renderer's tests run on the classic layout, whose branches are wide enough at quarter scale to have an
+# inside; the pruner layout's own properties are TestPrunerLayout's.
+CLASSIC = "classic"
+
+
 @pytest.fixture(scope="module")
 def clean() -> ForestScene:
     """Quarter-scale render without sensor noise."""
-    return render_forest_scene(scale=0.25, noise_sigma=0.0)
+    return render_forest_scene(scale=0.25, noise_sigma=0.0, layout=CLASSIC)
 
 
 @pytest.fixture(scope="module")
 def noisy() -> ForestScene:
     """The same scene with the default sensor noise."""
-    return render_forest_scene(scale=0.25)
+    return render_forest_scene(scale=0.25, layout=CLASSIC)
 
 
 @pytest.fixture(scope="module")
 def full_scale() -> ForestScene:
     """Full-scale intrinsics, one ray per pixel (enough for widths)."""
-    return render_forest_scene(scale=1.0, supersample=1, noise_sigma=0.0)
+    return render_forest_scene(scale=1.0, supersample=1, noise_sigma=0.0, layout=CLASSIC)
 
 
 def _inner_branch_pixels(scene: ForestScene, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -104,7 +109,7 @@ class TestRenderForestScene:
 
     @pytest.mark.parametrize("scale", [0.1, 0.2])
     def test_calibration_and_geometry_follow_scale(self, clean: ForestScene, scale: float) -> None:
-        scene = render_forest_scene(scale=scale, supersample=1)
+        scene = render_forest_scene(scale=scale, supersample=1, layout=CLASSIC)
         c = scene.calibration
         assert (c["width"], c["height"]) == (round(1920 * scale), round(1080 * scale))
         assert scene.left.shape == (c["height"], c["width"], 3)
@@ -277,7 +282,7 @@ class TestRenderForestScene:
 
     def test_scene_content_options(self) -> None:
         bare = render_forest_scene(
-            scale=0.1, supersample=1, n_thick=0, n_thin=2, n_foliage=0, n_far_trees=0
+            scale=0.1, supersample=1, n_thick=0, n_thin=2, n_foliage=0, n_far_trees=0, layout=CLASSIC
         )
         assert [b["thin"] for b in bare.branches] == [True, True]
         assert not np.any(bare.semantic == FOLIAGE) and not np.any(bare.semantic == FAR_TREE)
@@ -336,8 +341,8 @@ class TestConditions:
     def test_distance_factor_moves_the_camera_back_so_branches_look_smaller(self, clean):
         from stages.samples._scene import camera_shift_mm, forest_layout
 
-        far = render_forest_scene(scale=0.25, noise_sigma=0.0, distance_factor=2.0)
-        shift = camera_shift_mm(forest_layout(0), 2.0)
+        far = render_forest_scene(scale=0.25, noise_sigma=0.0, distance_factor=2.0, layout=CLASSIC)
+        shift = camera_shift_mm(forest_layout(0, layout=CLASSIC), 2.0)
         # the same branches, seen from a camera moved back along its axis: a branch's true depth doubles on
         # its median, its radius does not change, and it is about half as wide in the picture
         depths = [np.median(b["axis_points_mm"][:, 2]) for b in clean.branches]
@@ -354,7 +359,7 @@ class TestConditions:
 
     @pytest.mark.parametrize("lighting", ["overcast", "low_sun", "backlit"])
     def test_lighting_changes_the_pictures_not_the_truth(self, clean, lighting):
-        lit = render_forest_scene(scale=0.25, noise_sigma=0.0, lighting=lighting)
+        lit = render_forest_scene(scale=0.25, noise_sigma=0.0, lighting=lighting, layout=CLASSIC)
         assert np.abs(lit.left.astype(int) - clean.left.astype(int)).mean() > 3
         for name in ("depth_mm", "disparity", "instance_masks", "sam_masks"):
             np.testing.assert_array_equal(getattr(lit, name), getattr(clean, name))
@@ -362,7 +367,7 @@ class TestConditions:
     def test_low_sun_is_harder_light_than_overcast_and_backlit_branches_are_dark(self):
         def branches(lighting: str) -> tuple[float, float]:
             """Mean contrast across a branch (90th over 10th percentile of its brightness) and mean brightness."""
-            scene = render_forest_scene(scale=0.25, noise_sigma=0.0, lighting=lighting, supersample=1)
+            scene = render_forest_scene(scale=0.25, noise_sigma=0.0, lighting=lighting, supersample=1, layout=CLASSIC)
             grey = scene.left.mean(axis=2)
             kept = [grey[m] for m in scene.instance_masks if m.sum() > 50]
             return float(np.mean([np.percentile(g, 90) / max(np.percentile(g, 10), 1) for g in kept])), float(np.mean([g.mean() for g in kept]))
@@ -379,7 +384,9 @@ class TestConditions:
             render_forest_scene(scale=0.1, distance_factor=0.1)
         # moved in so far that the camera would sit in the branches: refused with the least factor the layout takes
         with pytest.raises(ValueError, match=r"brings the camera within \d+ mm .* takes distance_factor >= 0\.54"):
-            render_forest_scene(scale=0.1, distance_factor=0.5)
+            render_forest_scene(scale=0.1, distance_factor=0.5, layout=CLASSIC)
+        with pytest.raises(ValueError, match="layout must be one of pruner, classic"):
+            render_forest_scene(scale=0.1, layout="orchard")
 
     def test_the_search_range_follows_a_camera_moved_in(self):
         from stages.io.sources import SyntheticSceneConfig, synthetic_scene
@@ -392,3 +399,103 @@ class TestConditions:
         # the nearest true depth is within the range searched
         truth = synthetic_scene(SyntheticSceneConfig(scale=0.1, supersample=1, distance_factor=0.8))["truth"]
         assert np.nanmax(truth.disparity) < pair.max_disparity
+
+
+class TestPrunerLayout:
+    """The default layout: a pruner's branches, shadows, and a segmenter that errs both ways."""
+
+    @pytest.fixture(scope="class")
+    def pruner(self) -> ForestScene:
+        return render_forest_scene(scale=0.25, noise_sigma=0.0)
+
+    def test_branches_are_of_the_pruning_range_and_thin_is_what_erosion_deletes(self):
+        from stages.samples._camera import _camera
+        from stages.samples._layout import _image_widths
+        from stages.samples._scene import forest_layout
+
+        diameters, twigs = [], []
+        for seed in range(6):
+            layout = forest_layout(seed)
+            for pts, radii, thin in layout.tubes:
+                widths, inside = _image_widths(pts, radii, _camera(1.0))
+                assert thin == (widths.max() < 30.0)  # V2's 2 r_e at full scale
+            diameters += [2 * r.mean() for r, in [(t[1],) for t in layout.tubes[:5]]]
+            twigs += [2 * t[1].mean() for t in layout.tubes[5:]]
+        diameters, twigs = np.array(diameters), np.array(twigs)
+        assert diameters.min() >= 19.0 and diameters.max() <= 91.0
+        assert 0.6 < np.mean(diameters <= 50.0) < 1.0  # mostly the pruning range, a few thicker
+        assert twigs.min() >= 9.9 and twigs.max() <= 18.1
+
+    def test_other_stems_stand_behind_the_branches(self, pruner):
+        stems = pruner.depth_mm[pruner.semantic == FAR_TREE]
+        assert np.nanmin(stems) < 4600 and (pruner.semantic == FAR_TREE).mean() > 0.05
+        assert (pruner.semantic == SKY).mean() < (render_forest_scene(scale=0.25, layout=CLASSIC).semantic == SKY).mean()
+
+    def test_cast_shadows_darken_only_what_a_surface_hides_from_the_sun(self):
+        from stages.samples._camera import _camera
+        from stages.samples._raycast import LIGHTING, _render_view, _shadow_map
+        from stages.samples._scene import _shadow_bounds, forest_layout
+        from stages.samples._textures import _sky
+
+        layout, cam = forest_layout(0), _camera(0.2)
+        sky = _sky(cam, "blue")
+        shadow = _shadow_map(layout.geometry, LIGHTING["sun"], _shadow_bounds(layout.geometry, layout.semantic))
+        lit = _render_view(layout.geometry, cam, 0.0, 1, sky, 0, LIGHTING["sun"])
+        cast = _render_view(layout.geometry, cam, 0.0, 1, sky, 0, LIGHTING["sun"], shadow)
+        assert cast.shadow is not None and 0.005 < cast.shadow.mean() < 0.5
+        darker = cast.colour.sum(axis=2) < lit.colour.sum(axis=2) - 1e-3
+        np.testing.assert_array_equal(darker, cast.shadow)  # dimmer exactly where the sun is hidden
+        np.testing.assert_array_equal(cast.depth, lit.depth)
+
+    def test_a_sphere_shadows_the_ground_under_it(self):
+        from stages.samples._layout import _SceneBuilder
+        from stages.samples._raycast import Lighting, _shadow_map
+
+        b = _SceneBuilder()
+        ground, ball = b.new_object(0), b.new_object(1)
+        b.add_ellipsoids(ground, np.array([[0.0, 500.0, 2000.0]]), np.eye(3)[None], np.array([[1000.0, 10.0, 1000.0]]), rgb=(1, 1, 1), seed=1, tex=(1, 1, 0))
+        b.add_ellipsoids(ball, np.array([[0.0, 300.0, 2000.0]]), np.eye(3)[None], np.array([[50.0, 50.0, 50.0]]), rgb=(1, 1, 1), seed=2, tex=(1, 1, 0))
+        # a tube far beside them (a scene has cones)
+        b.add_tube(b.new_object(2), np.array([[5000.0, 0.0, 2000.0], [5000.0, 100.0, 2000.0]]), np.array([5.0, 5.0]), rgb=(1, 1, 1), seed=3, tex=(1, 1, 0))
+        g = b.build()
+        up = Lighting(np.array([0.0, -1.0, 0.0], np.float32), 0.3, 0.7)  # Y points down: the sun straight above
+        shadow = _shadow_map(g, up, np.array([[-1000.0, 280.0, 1000.0], [1000.0, 510.0, 3000.0]]))
+        # three points on the ground's top (y = 490): under the ball's centre, 30 mm beside it, 500 mm away
+        points = [np.array([0.0, 30.0, 500.0], np.float32), np.full(3, 490.0, np.float32), np.full(3, 2000.0, np.float32)]
+        lit = shadow.lit(points, np.ones(3, np.float32))
+        assert lit.tolist() == [0.0, 0.0, 1.0]  # under the ball (and 30 mm beside its centre) dark, 500 mm away lit
+
+    def test_the_segmenter_errs_both_ways_each_error_mapped_to_its_truth(self, pruner):
+        from stages.samples._scene import render_forest_scene as render
+
+        errors, ids, masks, scores = pruner.sam_errors, pruner.sam_ids, pruner.sam_masks, pruner.sam_scores
+        assert len(errors) == len(ids) == len(masks)
+        seen = set("+".join(errors).split("+"))
+        assert {"grown", "split", "shadow", "trunk", "duplicate"} <= seen
+        for error, k, mask, score in zip(errors, ids, masks, scores):
+            if error in ("shadow", "trunk"):  # confident false positives: no branch's
+                assert k == -1 and score > 0.7 and not (mask & pruner.instance_masks.any(axis=0)).sum() > 0.5 * mask.sum()
+            if "split" in error:  # two masks of one branch, disjoint, each missing the other's part
+                halves = [m for e, j, m in zip(errors, ids, masks) if "split" in e and j == k]
+                assert len(halves) == 2 and not (halves[0] & halves[1]).any()
+                truth = pruner.instance_masks[k]
+                assert (halves[0] & truth).sum() < truth.sum() and ((halves[0] | halves[1]) & truth).sum() > 0.95 * truth.sum()
+            if "merged" in error:  # two branches in one mask, imitating the one holding more of it
+                holding = (pruner.instance_masks[:, mask]).sum(axis=1)
+                assert (holding > 0.5 * pruner.instance_masks.sum(axis=(1, 2))).sum() >= 2 and holding.argmax() == k
+            if "tip_missing" in error:
+                assert (mask & pruner.instance_masks[k]).sum() < 0.9 * pruner.instance_masks[k].sum()
+        # a twig missed: no mask of it, and the truth says so
+        missed = [b["id"] for b in pruner.branches if not b["segmented"]]
+        assert all(k not in ids for k in missed) and all(pruner.branches[k]["thin"] for k in missed)
+        # over seeds every error occurs
+        kinds = set()
+        for seed in range(1, 5):
+            scene = render(seed=seed, scale=0.15, supersample=1)
+            kinds |= set("+".join(scene.sam_errors).split("+"))
+            kinds |= {"missed"} if not all(b["segmented"] for b in scene.branches) else set()
+        assert {"tip_missing", "merged", "missed"} <= kinds | seen
+
+    def test_the_classic_layout_keeps_its_masks_grown_outward_only(self, clean):
+        assert set(clean.sam_errors) == {"grown", "duplicate", "foliage"}
+        assert all(b["segmented"] for b in clean.branches)
