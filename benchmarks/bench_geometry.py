@@ -24,15 +24,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
-import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
+from _ablate import ROOT, ablate_fresh
 
-ROOT = Path(__file__).resolve().parents[1]
 SPEC = ROOT / "benchmarks" / "specs" / "geometry.yaml"
 WIDE_PX = 20.0
 VERSIONS = {"base": "v6", "v1": "v1", "v2": "v2", "before": "v6 as before"}
@@ -62,14 +59,8 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=5)
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="bench-geometry-") as tmp:
-        out, spec = Path(tmp) / "out", Path(tmp) / "geometry.yaml"
-        spec.write_text(SPEC.read_text().replace("seeds: 5", f"seeds: {args.seeds}").replace("../../graphs/", f"{ROOT}/graphs/"))
-        command = [sys.executable, "-m", "dagpipe", "ablate", str(spec), "--cache", str(Path(tmp) / "cache"), "--out", str(out), "-q"]
-        start = time.perf_counter()
-        done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True)
-        if done.returncode:
-            sys.exit(done.stderr)
-        print(f"dagpipe ablate geometry.yaml ({args.seeds} seeds x 2 conditions x V6, V1, V2, V6 as before; full size): {time.perf_counter() - start:.0f} s")
+        out, seconds = ablate_fresh(SPEC, Path(tmp), args.seeds)
+        print(f"dagpipe ablate geometry.yaml ({args.seeds} seeds x 2 conditions x V6, V1, V2, V6 as before; full size): {seconds:.0f} s")
         print()
         print("Diameter |relative error| in %, median / 95th percentile (branches):")
         print("| version | reported, >= 20 px | reported, < 20 px | silhouette width, >= 20 px | < 20 px | cylinder fit, >= 20 px | < 20 px | flagged occluded (their median) |")

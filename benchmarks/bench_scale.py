@@ -18,15 +18,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
-import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
+from _ablate import ROOT, ablate_fresh
 
-ROOT = Path(__file__).resolve().parents[1]
 SPEC = ROOT / "benchmarks" / "specs" / "scale.yaml"
 GOALS = (("v2", "recall", None), ("v6", "branch_connected", "thin"))
 
@@ -55,15 +52,8 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=10)
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="bench-scale-") as tmp:
-        out, spec = Path(tmp) / "out", Path(tmp) / "scale.yaml"
-        # the committed spec with its seed count and its graphs' paths from here
-        spec.write_text(SPEC.read_text().replace("seeds: 10", f"seeds: {args.seeds}").replace("../../graphs/", f"{ROOT}/graphs/"))
-        command = [sys.executable, "-m", "dagpipe", "ablate", str(spec), "--cache", str(Path(tmp) / "cache"), "--out", str(out), "-q"]
-        start = time.perf_counter()
-        done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True)
-        if done.returncode:
-            sys.exit(done.stderr)
-        print(f"dagpipe ablate scale.yaml ({args.seeds} seeds x 6 conditions x V2, V6): {time.perf_counter() - start:.0f} s")
+        out, seconds = ablate_fresh(SPEC, Path(tmp), args.seeds)
+        print(f"dagpipe ablate scale.yaml ({args.seeds} seeds x 6 conditions x V2, V6): {seconds:.0f} s")
         rng = np.random.default_rng(0)
         print("| version | metric | full size | half, converted (default) | vs full | half, raw pixels | vs full |")
         print("|---|---|---:|---:|---:|---:|---:|")

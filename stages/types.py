@@ -506,7 +506,9 @@ class FusedTrack(JsonRecord, Data):
     ``branch`` is this frame's branch id (None: the track was not seen, its
     fused values are the prediction); ``rejected`` marks a measurement the
     filter's innovation gate turned away. ``state`` holds the filters'
-    means and covariances for the next frame.
+    means and covariances for the next frame. ``smoothed_*`` are the
+    distances of the frame ``smoother_lag`` before this one, smoothed with
+    the measurements since (None: no smoother, or too few frames yet).
     """
 
     track: int
@@ -530,6 +532,10 @@ class FusedTrack(JsonRecord, Data):
     fused_axis_direction: list[float] | None
     fused_axis_sigma_deg: float | None
     state: dict[str, Any]
+    fused_axis_point_mm: list[float] | None = None
+    smoothed_distance_mm: float | None = None
+    smoothed_axis_distance_mm: float | None = None
+    smoother_lag: int = 0
 
     def as_json(self) -> dict[str, Any]:
         return {k: v for k, v in super().as_json().items() if k != "state"}

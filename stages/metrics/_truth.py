@@ -73,6 +73,7 @@ class GeometryErrors(JsonRecord):
     gt_axis_distance_error_mm: float | None = None
     gt_axis_angle_deg: float | None = None
     gt_cut_point_error_mm: float | None = None
+    gt_cut_point_mm: list[float] | None = None
     gt_diameter_mm: float | None = None
     gt_support_distance_mm: float | None = None
     gt_silhouette_distance_mm: float | None = None
@@ -331,7 +332,7 @@ def support_distance(depth: np.ndarray, mask: np.ndarray, box: Box, truth: Groun
     return float(np.median(np.sqrt(((u - c.cx) * z / c.fx) ** 2 + ((v - c.cy) * z / c.fy) ** 2 + z**2)))
 
 
-def _line_distance(point: np.ndarray, ends: Any) -> float:
+def line_distance(point: np.ndarray, ends: Any) -> float:
     """Distance from ``point`` to the line through the two points ``ends``."""
     a, b = (np.asarray(e, np.float64) for e in ends)
     direction = (b - a) / max(float(np.linalg.norm(b - a)), 1e-12)
@@ -395,9 +396,10 @@ def geometry_errors(
         gt_axis_angle_deg=(
             None if record.axis_direction is None else geo.axis_angle_deg(np.asarray(record.axis_direction), true["axis_direction"])
         ),
-        gt_cut_point_error_mm=None if record.axis_endpoints_mm is None else _line_distance(true["cut_point_mm"], record.axis_endpoints_mm),
+        gt_cut_point_error_mm=None if record.axis_endpoints_mm is None else line_distance(true["cut_point_mm"], record.axis_endpoints_mm),
         gt_diameter_mm=true["diameter_mm"],
         gt_support_distance_mm=own,
         gt_silhouette_distance_mm=true["distance_mm"],
         gt_axis_distance_mm=true["axis_distance_mm"],
+        gt_cut_point_mm=[float(v) for v in true["cut_point_mm"]],
     )

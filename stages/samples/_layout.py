@@ -524,18 +524,43 @@ def _add_foliage(
             obj, centre[None], _random_rotations(rng, 1), core_axes,
             rgb=(58.0, 88.0, 42.0), seed=_seed(rng), tex=(9.0, 9.0, 0.45),
         )
-        m = int(rng.integers(*needles))
-        dirs = _unit(rng.normal(size=(m, 3)))
-        starts = centre + dirs * core_r * rng.uniform(0.2, 0.9, (m, 1))
-        needle = _unit(dirs + 0.35 * rng.normal(size=(m, 3)))
-        half = rng.uniform(45.0, 75.0, m)
-        thick = rng.uniform(1.5, 2.5, m)
-        rgb = rng.uniform([55.0, 100.0, 35.0], [90.0, 140.0, 60.0], (m, 3))
-        b.add_ellipsoids(
-            obj, starts + 0.9 * half[:, None] * needle, _frames(needle, _perpendicular(needle)),
-            np.stack([half, thick, thick], 1), rgb=rgb, seed=_seed(rng), tex=(6.0, 6.0, 0.15),
-        )
+        _add_needles(b, rng, obj, centre, core_r, count=needles, start=(0.2, 0.9), spread=0.35, half_mm=(45.0, 75.0),
+                     rgb=([55.0, 100.0, 35.0], [90.0, 140.0, 60.0]))
     return touching
+
+
+def _add_stem(
+    b: _SceneBuilder, rng: np.random.Generator, cam: _Camera, obj: int, u: float, z: float, *, reach_px: float,
+    lean_px: float, width_mm: tuple[float, float], taper: tuple[float, float], rgb: tuple[float, float, float],
+    tex: tuple[float, float, float],
+) -> None:
+    """A near-vertical stem at image column ``u`` and depth ``z`` through the whole frame (``reach_px`` beyond it),
+    leaning up to ``lean_px``, its diameter drawn from ``width_mm``."""
+    top = cam.backproject(u, -reach_px, z)
+    bottom = cam.backproject(u + rng.uniform(-lean_px, lean_px), cam.height + reach_px, z)
+    pts, radii = _tube_axis(
+        top, (top + bottom) / 2, bottom, cam, taper=taper, width_px=rng.uniform(*width_mm) * _FULL_FOCAL_PX / z, fit="mean",
+    )
+    b.add_tube(obj, pts, radii, rgb=_tint(rng, rgb), seed=_seed(rng), tex=tex)
+
+
+def _add_needles(
+    b: _SceneBuilder, rng: np.random.Generator, obj: int, centre: np.ndarray, core_r: float, *, count: tuple[int, int],
+    start: tuple[float, float], spread: float, half_mm: tuple[float, float], rgb: tuple[list[float], list[float]],
+) -> None:
+    """Needles (thin ellipsoids 1.5-2.5 mm thick) radiating from a clump's core: each starts at ``start`` times the
+    core's radius along a random direction and points along it, ``spread`` off."""
+    m = int(rng.integers(*count))
+    dirs = _unit(rng.normal(size=(m, 3)))
+    starts = centre + dirs * core_r * rng.uniform(*start, (m, 1))
+    needle = _unit(dirs + spread * rng.normal(size=(m, 3)))
+    half = rng.uniform(*half_mm, m)
+    thick = rng.uniform(1.5, 2.5, m)
+    colours = rng.uniform(rgb[0], rgb[1], (m, 3))
+    b.add_ellipsoids(
+        obj, starts + 0.9 * half[:, None] * needle, _frames(needle, _perpendicular(needle)),
+        np.stack([half, thick, thick], 1), rgb=colours, seed=_seed(rng), tex=(6.0, 6.0, 0.15),
+    )
 
 
 def _add_far_trees(b: _SceneBuilder, rng: np.random.Generator, cam: _Camera, n: int) -> None:
@@ -544,14 +569,8 @@ def _add_far_trees(b: _SceneBuilder, rng: np.random.Generator, cam: _Camera, n: 
         z = rng.uniform(4000.0, 10000.0)
         u = rng.uniform(0.04, 0.96) * cam.width
         obj = b.new_object(_FAR_TREE)
-        top = cam.backproject(u, -100.0, z)
-        bottom = cam.backproject(u + rng.uniform(-30.0, 30.0), cam.height + 100.0, z)
-        pts, radii = _tube_axis(
-            top, (top + bottom) / 2, bottom, cam, taper=(0.9, 1.1),
-            width_px=rng.uniform(220.0, 400.0) * _FULL_FOCAL_PX / z, fit="mean",
-        )
-        rgb = _tint(rng, (70.0, 62.0, 56.0))
-        b.add_tube(obj, pts, radii, rgb=rgb, seed=_seed(rng), tex=(60.0, 15.0, 0.4))
+        _add_stem(b, rng, cam, obj, u, z, reach_px=100.0, lean_px=30.0, width_mm=(220.0, 400.0), taper=(0.9, 1.1),
+                  rgb=(70.0, 62.0, 56.0), tex=(60.0, 15.0, 0.4))
         # The crown spans 140-280 px in the full-scale image.
         crown_r = rng.uniform(70.0, 140.0) * z / _FULL_FOCAL_PX
         crown_v = rng.uniform(0.05, 0.45) * cam.height
@@ -572,13 +591,8 @@ def _add_stems(b: _SceneBuilder, rng: np.random.Generator, cam: _Camera, n: int)
         z = rng.uniform(2600.0, 4500.0)
         u = rng.uniform(0.05, 0.95) * cam.width
         obj = b.new_object(_FAR_TREE)
-        top = cam.backproject(u, -120.0, z)
-        bottom = cam.backproject(u + rng.uniform(-60.0, 60.0), cam.height + 120.0, z)
-        pts, radii = _tube_axis(
-            top, (top + bottom) / 2, bottom, cam, taper=(0.95, 1.05),
-            width_px=rng.uniform(150.0, 300.0) * _FULL_FOCAL_PX / z, fit="mean",
-        )
-        b.add_tube(obj, pts, radii, rgb=_tint(rng, (104.0, 96.0, 88.0)), seed=_seed(rng), tex=(40.0, 8.0, 0.5))
+        _add_stem(b, rng, cam, obj, u, z, reach_px=120.0, lean_px=60.0, width_mm=(150.0, 300.0), taper=(0.95, 1.05),
+                  rgb=(104.0, 96.0, 88.0), tex=(40.0, 8.0, 0.5))
 
 
 def _add_backdrop(b: _SceneBuilder, rng: np.random.Generator, cam: _Camera, n: int) -> None:
@@ -590,17 +604,8 @@ def _add_backdrop(b: _SceneBuilder, rng: np.random.Generator, cam: _Camera, n: i
         core_r = rng.uniform(120.0, 260.0)
         axes = core_r * np.array([[1.0, rng.uniform(0.6, 0.9), rng.uniform(0.6, 0.9)]])
         b.add_ellipsoids(obj, centre[None], _random_rotations(rng, 1), axes, rgb=(50.0, 78.0, 38.0), seed=_seed(rng), tex=(12.0, 12.0, 0.5))
-        m = int(rng.integers(300, 450))
-        dirs = _unit(rng.normal(size=(m, 3)))
-        starts = centre + dirs * core_r * rng.uniform(0.4, 0.95, (m, 1))
-        needle = _unit(dirs + 0.4 * rng.normal(size=(m, 3)))
-        half = rng.uniform(50.0, 80.0, m)
-        thick = rng.uniform(1.5, 2.5, m)
-        rgb = rng.uniform([50.0, 90.0, 32.0], [85.0, 130.0, 55.0], (m, 3))
-        b.add_ellipsoids(
-            obj, starts + 0.9 * half[:, None] * needle, _frames(needle, _perpendicular(needle)),
-            np.stack([half, thick, thick], 1), rgb=rgb, seed=_seed(rng), tex=(6.0, 6.0, 0.15),
-        )
+        _add_needles(b, rng, obj, centre, core_r, count=(300, 450), start=(0.4, 0.95), spread=0.4, half_mm=(50.0, 80.0),
+                     rgb=([50.0, 90.0, 32.0], [85.0, 130.0, 55.0]))
 
 
 #: Full-scale image width below which a branch is thin: V2's erosion by r_e = 15 px deletes it.

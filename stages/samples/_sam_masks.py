@@ -55,12 +55,13 @@ def _imitate_sam(
     scale: float,
     rng: np.random.Generator,
     errors: bool = False,
+    error_rng: np.random.Generator | None = None,
     shadow: np.ndarray | None = None,
     thin: list[bool] | None = None,
     tips: list[tuple[float, float]] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[str, ...], set[int]]:
     """Imperfect masks with the error families of [Lin26]_'s Introduction, and with ``errors`` a segmenter's
-    errors both ways (:func:`_segmenter_errors`).
+    errors both ways (:func:`_segmenter_errors`, drawn from ``error_rng`` where given, else ``rng``).
 
     Each visible branch k gets ``M_k`` = its true mask, plus background (sky
     or far-tree) pixels within a growth distance that wanders smoothly
@@ -117,7 +118,8 @@ def _imitate_sam(
     missed: set[int] = set()
     if errors and masks:
         missed = _segmenter_errors(
-            masks, scores, ids, labels, instance_masks, semantic, shadow, thin or [False] * len(instance_masks), tips, px, rng
+            masks, scores, ids, labels, instance_masks, semantic, shadow, thin or [False] * len(instance_masks), tips, px,
+            rng if error_rng is None else error_rng,
         )
     if masks:
         pick = int(rng.integers(len(masks)))

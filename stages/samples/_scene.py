@@ -367,8 +367,11 @@ def render_forest_scene(
     instance = left.labels[None] == np.arange(n_targets)[:, None, None]
     semantic = np.where(left.obj >= 0, layout.semantic[left.obj], _SKY).astype(np.uint8)
     tips = [tuple(float(c) for c in cam.project(pts[-1])) for pts, _, _ in tubes]
+    # in a sequence the segmenter's errors follow the branches (a branch hard to segment stays so from frame to
+    # frame: the same twig missed, the same pair merged), drawn from the scene's seed; the growth is each frame's
+    error_rng = None if frame is None else np.random.default_rng(np.random.SeedSequence([seed, 0x5E6]))
     sam_masks, sam_scores, sam_ids, sam_errors, missed = _imitate_sam(
-        instance, left.obj, semantic, layout.touching, scale=scale, rng=sam_rng,
+        instance, left.obj, semantic, layout.touching, scale=scale, rng=sam_rng, error_rng=error_rng,
         errors=name == "pruner", shadow=left.shadow, thin=[thin for _, _, thin in tubes], tips=tips,
     )
     branches = []

@@ -11,7 +11,7 @@ from pydantic import Field
 
 from dagpipe import Config, stage
 from dagpipe.errors import InputError
-from stages.tracking._kalman import constant_velocity, update
+from stages.tracking._kalman import constant_velocity, smooth_oldest, update
 from stages.types import BranchGeometry, BranchTracks, CameraPose, FusedTrack, StereoPair, TrackFusion
 
 log = logging.getLogger(__name__)
@@ -28,10 +28,18 @@ class TrackFusionConfig(Config):
     )
     diameter_drift_mm: float = Field(0.3, ge=0, description="per-frame random walk of a diameter (std)")
     axis_drift_deg: float = Field(1.0, ge=0, description="per-frame random walk of an axis direction (std)")
+    axis_point_drift_mm: float = Field(
+        3.0, ge=0, description="per-frame random walk of a point of the axis in the world (std): with the direction, the axis line"
+    )
     gate: float = Field(3.0, gt=0, description="a measurement whose innovation exceeds this many sigma is rejected")
+    smoother_lag: int = Field(
+        0, ge=0, le=30,
+        description="frames of fixed-lag smoothing: each frame also gives the distances of the frame this many before, "
+        "smoothed with the measurements since (0: off; the fused values stay the filter's)",
+    )
     max_rejections: int = Field(3, ge=1, description="after this many rejections in a row the filter restarts from the measurement")
     frame_interval_s: float = Field(0.1, gt=0, description="time between frames when they have no time stamps (no poses)")
-    target_track: int | None = Field(None, ge=1, description="the target's track; None: the track nearest the image centre, kept while it lives")
+    target_track: int | None = Field(None, ge=1, description="the target's track; None: the track whose axis passes nearest the image centre, kept while it lives")
     start_speed_mm_s: float = Field(2000.0, gt=0, description="prior std of a new track's closing speed (no poses)")
     max_speed_mm_s: float = Field(
         50000.0, gt=0,
@@ -94,14 +102,22 @@ def track_fusion(
     distance along the direction of its axis mid-point, in the world), with
     variance ``motion_sigma_mm^2``; without, a constant-velocity model with
     white acceleration ``acceleration_mm_s2``. Diameter and axis direction
-    (world frame) are constants with a small random walk. Each measurement
+    (world frame) are constants with a small random walk, and so is a
+    point of the axis (its mid-point, world frame; ``fused_axis_point_mm``
+    in this frame's camera), which with the direction is the fused axis
+    line a cut point is judged against. Each measurement
     enters with its variance: the geometry's standard error squared plus the
     stereo error that does not average over a branch's pixels,
     ``(Z^2 sigma_d / (f B))^2`` for the distance and ``(Z sigma_w / f)^2 +
     (D sigma_Z / Z)^2`` for the diameter. An innovation beyond ``gate``
     sigma is rejected (a mismatched mask, a partial view);
     ``max_rejections`` in a row restart the filter at the measurement. A
-    track unseen this frame carries its prediction. Time to contact is the
+    track unseen this frame carries its prediction. With ``smoother_lag``
+    L > 0 each track also gives ``smoothed_distance_mm`` and
+    ``smoothed_axis_distance_mm`` of the frame L before this one, a
+    Rauch-Tung-Striebel pass over the last L + 1 frames
+    (:func:`stages.tracking._kalman.smooth_oldest`): a better estimate of
+    where the branch was, L frames late; the fused values stay the filter's. Time to contact is the
     target's fused distance over its closing speed, when it closes.
     """
     calib = stereo.calibration
@@ -153,22 +169,41 @@ def _distance(config: TrackFusionConfig, state: dict[str, Any], key: str, raw: f
         x = np.array([raw, 0.0])
         p = np.diag([raw_sigma**2, 0.0 if change is not None else config.start_speed_mm_s**2])
         state[key] = {"x": x.tolist(), "P": p.tolist(), "rejections": 0}
+        if config.smoother_lag:
+            state[key]["window"] = [{"x": x.tolist(), "P": p.tolist(), "x_pred": x.tolist(), "P_pred": p.tolist(), "F": np.eye(2).tolist()}]
         return x, p, False
     x, p = np.asarray(held["x"]), np.asarray(held["P"])
     if change is not None:
+        # the camera's motion moves the distance; the velocity is what that motion says, not a state
+        f = np.array([[1.0, 0.0], [0.0, 0.0]])
         x = np.array([x[0] + change, change / dt])
         p = np.diag([p[0, 0] + config.motion_sigma_mm**2, 0.0])
     else:
+        f = np.array([[1.0, dt], [0.0, 1.0]])
         x, p = constant_velocity(x, p, dt, config.acceleration_mm_s2)
+    x_pred, p_pred = x, p
     rejected = False
     rejections = held["rejections"]
+    window = list(held.get("window", []))
     if raw is not None and raw_sigma is not None:
         x, p, rejected = update(x, p, raw, raw_sigma**2, config.gate)
         rejections = rejections + 1 if rejected else 0
         if rejections >= config.max_rejections:  # the model lost the branch: start again where it is measured
             x, p, rejected, rejections = np.array([raw, x[1]]), np.diag([raw_sigma**2, p[1, 1]]), False, 0
+            window = []  # nothing before the restart belongs to the new start
     state[key] = {"x": x.tolist(), "P": p.tolist(), "rejections": rejections}
+    if config.smoother_lag:
+        step = {"x": x.tolist(), "P": p.tolist(), "x_pred": x_pred.tolist(), "P_pred": p_pred.tolist(), "F": f.tolist()}
+        state[key]["window"] = (window + [step])[-(config.smoother_lag + 1):]
     return x, p, rejected
+
+
+def _smoothed(config: TrackFusionConfig, state: dict[str, Any], key: str) -> float | None:
+    """The distance ``smoother_lag`` frames ago, smoothed with the measurements since (None until the window is full)."""
+    window = (state.get(key) or {}).get("window", [])
+    if not config.smoother_lag or len(window) <= config.smoother_lag:
+        return None
+    return float(smooth_oldest(window)[0][0])
 
 
 def _fuse(config, track_id, branch, record, old, dt, calib, rotation, centre, before_centre, posed) -> FusedTrack:
@@ -223,9 +258,21 @@ def _fuse(config, track_id, branch, record, old, dt, calib, rotation, centre, be
             seen = seen if float(seen @ axis_world) >= 0 else -seen  # an axis has no sign
             weight = axis_var / (axis_var + seen_var)
             axis_world, axis_var = _unit(axis_world + weight * (seen - axis_world)), axis_var * seen_var / (axis_var + seen_var)
+    point_world, point_var = state.get("axis_point", (None, None))
+    if point_world is not None:
+        point_world, point_var = np.asarray(point_world), point_var + config.axis_point_drift_mm**2
     if measured and record.axis_endpoints_mm is not None:
-        middle = _unit(np.mean(np.asarray(record.axis_endpoints_mm), axis=0))
-        state["ref"] = [float(v) for v in centre + x[0] * (rotation @ middle)]
+        middle = np.mean(np.asarray(record.axis_endpoints_mm), axis=0)
+        state["ref"] = [float(v) for v in centre + x[0] * (rotation @ _unit(middle))]
+        # the axis line's point: its mid-point in the world, each coordinate filtered as a constant (the tree
+        # stands still; a shift along the axis as more or less of the branch is seen does not move the line)
+        seen, seen_var = centre + rotation @ middle, (raw_axis_sigma or raw_d_sigma or 1.0) ** 2
+        if point_world is None:
+            point_world, point_var = seen, seen_var
+        else:
+            weight = point_var / (point_var + seen_var)
+            point_world, point_var = point_world + weight * (seen - point_world), point_var * seen_var / (point_var + seen_var)
+    state["axis_point"] = (None if point_world is None else [float(v) for v in point_world], point_var)
     state.update(diameter=(diameter, diameter_var), axis=(None if axis_world is None else [float(v) for v in axis_world], axis_var))
     return FusedTrack(
         track=track_id,
@@ -249,12 +296,16 @@ def _fuse(config, track_id, branch, record, old, dt, calib, rotation, centre, be
         fused_axis_direction=None if axis_world is None else [float(v) for v in rotation.T @ axis_world],
         fused_axis_sigma_deg=None if axis_var is None else math.sqrt(axis_var),
         state=state,
+        fused_axis_point_mm=None if point_world is None else [float(v) for v in rotation.T @ (point_world - centre)],
+        smoothed_distance_mm=_smoothed(config, state, "surface"),
+        smoothed_axis_distance_mm=_smoothed(config, state, "axis_distance"),
+        smoother_lag=config.smoother_lag,
     )
 
 
 def _target(config: TrackFusionConfig, fused: list[FusedTrack], geometry: BranchGeometry, calib, previous: TrackFusion | None) -> int | None:
     """The target's track: the configured one; else the previous frame's while it lives; else the seen track
-    whose axis mid-point is nearest the image centre."""
+    whose axis (its image between the axis end points) passes nearest the image centre."""
     live = {f.track for f in fused if math.isfinite(f.fused_distance_mm)}
     if config.target_track is not None:
         return config.target_track if config.target_track in live else None
@@ -265,10 +316,14 @@ def _target(config: TrackFusionConfig, fused: list[FusedTrack], geometry: Branch
         record = geometry.record(f.branch) if f.branch is not None else None
         if record is None or record.axis_endpoints_mm is None:
             continue
-        mid = np.mean(np.asarray(record.axis_endpoints_mm), axis=0)
-        if mid[2] <= 0:
+        ends = np.asarray(record.axis_endpoints_mm, np.float64)
+        if (ends[:, 2] <= 0).any():
             continue
-        off = math.hypot(calib.fx * mid[0] / mid[2], calib.fy * mid[1] / mid[2])  # pixels from the principal point
+        # the image of the axis segment (pixels from the principal point); a camera aimed at a branch sees its
+        # axis through the centre, wherever the mask's piece of it ends
+        a, b = (np.array([calib.fx * e[0] / e[2], calib.fy * e[1] / e[2]]) for e in ends)
+        t = float(np.clip(-(a @ (b - a)) / max(float((b - a) @ (b - a)), 1e-12), 0.0, 1.0))
+        off = float(np.linalg.norm(a + t * (b - a)))
         if off < nearest:
             best, nearest = f.track, off
     return best

@@ -401,12 +401,14 @@ class TestConditions:
         assert np.nanmax(truth.disparity) < pair.max_disparity
 
 
+@pytest.fixture(scope="module")
+def pruner() -> ForestScene:
+    """The default layout at quarter scale, without sensor noise."""
+    return render_forest_scene(scale=0.25, noise_sigma=0.0)
+
+
 class TestPrunerLayout:
     """The default layout: a pruner's branches, shadows, and a segmenter that errs both ways."""
-
-    @pytest.fixture(scope="class")
-    def pruner(self) -> ForestScene:
-        return render_forest_scene(scale=0.25, noise_sigma=0.0)
 
     def test_branches_are_of_the_pruning_range_and_thin_is_what_erosion_deletes(self):
         from stages.samples._camera import _camera
@@ -417,10 +419,11 @@ class TestPrunerLayout:
         for seed in range(6):
             layout = forest_layout(seed)
             for pts, radii, thin in layout.tubes:
-                widths, inside = _image_widths(pts, radii, _camera(1.0))
+                widths, _ = _image_widths(pts, radii, _camera(1.0))
                 assert thin == (widths.max() < 30.0)  # V2's 2 r_e at full scale
-            diameters += [2 * r.mean() for r, in [(t[1],) for t in layout.tubes[:5]]]
-            twigs += [2 * t[1].mean() for t in layout.tubes[5:]]
+            # the first five are the branches from the trunk (n_thick), the rest the twigs on them (n_thin)
+            diameters += [2 * radii.mean() for _, radii, _ in layout.tubes[:5]]
+            twigs += [2 * radii.mean() for _, radii, _ in layout.tubes[5:]]
         diameters, twigs = np.array(diameters), np.array(twigs)
         assert diameters.min() >= 19.0 and diameters.max() <= 91.0
         assert 0.6 < np.mean(diameters <= 50.0) < 1.0  # mostly the pruning range, a few thicker

@@ -471,3 +471,78 @@ def test_an_implausible_camera_motion_is_refused_first_and_restarts_the_filters_
     for fused in restarted.tracks:
         if fused.raw_distance_mm is not None:
             assert fused.fused_distance_mm == fused.raw_distance_mm and fused.updates == 1
+
+
+def test_the_fixed_lag_smoother_gives_the_conditional_mean_of_the_frame_lag_before():
+    # a constant-velocity distance filter (no poses): the smoothed estimate of frame k - L from frames 0..k must be
+    # E[x_{k-L} | z_1..z_k] of the model's joint Gaussian, computed here directly (independent of the RTS recursion)
+    from stages.tracking.fusion import TrackFusionConfig, _distance, _smoothed
+
+    lag, dt, r = 3, 0.1, 25.0
+    config = TrackFusionConfig(smoother_lag=lag, gate=1e9, acceleration_mm_s2=800.0, start_speed_mm_s=2000.0)
+    rng = np.random.default_rng(4)
+    z = 1500.0 - 500.0 * dt * np.arange(12) + rng.normal(0.0, 5.0, 12)
+    state: dict = {}
+    got = {}
+    for k, value in enumerate(z):
+        _distance(config, state, "surface", float(value), 5.0, dt, None)
+        if k >= lag:
+            got[k - lag] = _smoothed(config, state, "surface")
+    assert _smoothed(TrackFusionConfig(), state, "surface") is None  # no smoother, no value
+
+    f = np.array([[1.0, dt], [0.0, 1.0]])
+    q = config.acceleration_mm_s2**2 * np.array([[dt**4 / 4, dt**3 / 2], [dt**3 / 2, dt**2]])
+    n = len(z)
+    # the states' joint covariance: x_0 ~ N([z_0, 0], diag(r, s^2)), x_i = F x_{i-1} + w_i
+    transfer = [np.linalg.matrix_power(f, i) for i in range(n)]
+    cov = np.zeros((2 * n, 2 * n))
+    p0 = np.diag([r, config.start_speed_mm_s**2])
+    for i in range(n):
+        for j in range(n):
+            block = transfer[i] @ p0 @ transfer[j].T
+            for m in range(1, min(i, j) + 1):
+                block += transfer[i - m] @ q @ transfer[j - m].T
+            cov[2 * i : 2 * i + 2, 2 * j : 2 * j + 2] = block
+    mean = np.concatenate([transfer[i] @ np.array([z[0], 0.0]) for i in range(n)])
+    for frame, value in got.items():
+        k = frame + lag
+        seen = [2 * i for i in range(1, k + 1)]  # z_i measures x_i's distance, i = 1..k (z_0 made the prior)
+        szz = cov[np.ix_(seen, seen)] + r * np.eye(k)
+        sxz = cov[2 * frame, seen]
+        expected = mean[2 * frame] + sxz @ np.linalg.solve(szz, z[1 : k + 1] - mean[seen])
+        assert value == pytest.approx(expected, abs=1e-6)
+
+
+def test_the_flight_summary_judges_smoothed_distances_at_the_frame_they_are_of():
+    def record(track, truth, raw, fused, smoothed=None):
+        return {"id": track, "truth_id": 0, "track": track, "gt_pixels": 100, "gt_support_distance_mm": truth,
+                "gt_support_distance_error_mm": raw, "gt_fused_distance_error_mm": fused,
+                "smoothed_distance_mm": smoothed, "smoother_lag": 1}
+
+    frames = [
+        {"branches": [record(1, 1000.0, 9.0, 8.0)], "target_branch": 1},
+        {"branches": [record(1, 990.0, 7.0, 6.0, smoothed=1003.0)], "target_branch": 1},  # of frame 0: 3 mm off
+        {"branches": [record(1, 980.0, 5.0, 4.0, smoothed=989.0)], "target_branch": 1},  # of frame 1: 1 mm off
+    ]
+    summary = flight_summary(frames, skip=1)
+    assert summary["skipped_frames"] == 1
+    assert summary["raw_distance_error_median_mm"] == pytest.approx(6.0)  # frames 1 and 2 only
+    # frame 1 is the one judged frame whose smoothed value exists (frame 2's comes after the flight)
+    assert summary["smoothed_distance_error_median_mm"] == pytest.approx(1.0)
+    assert summary["lagged_raw_distance_error_median_mm"] == pytest.approx(7.0)
+    assert summary["target_smoothed_distance_error_p95_mm"] == pytest.approx(1.0)
+
+
+def test_the_fused_axis_line_is_judged_at_the_true_cut_point():
+    from stages.tracking._evaluation import fused_fields
+    from stages.types import FusedTrack, TrackFusion
+
+    nan = float("nan")
+    fused = FusedTrack(7, 3, 4, False, None, None, nan, nan, 0.0, None, None, None, None, None, None, None, None, None,
+                       [1.0, 0.0, 0.0], None, {}, fused_axis_point_mm=[0.0, 10.0, 1000.0])
+    fusion = TrackFusion(4, 0.4, (fused,), 7, None, [0.0, 0.0, 0.0])
+    # the true cut point 5 mm below the fused line (which runs along X through (0, 10, 1000)), 200 mm along it
+    records = [{"id": 3, "gt_cut_point_mm": [200.0, 15.0, 1000.0]}, {"id": 4, "gt_cut_point_mm": None}]
+    fused_fields(records, fusion, None)
+    assert records[0]["track"] == 7 and records[0]["gt_fused_cut_point_error_mm"] == pytest.approx(5.0)
+    assert records[1]["gt_fused_cut_point_error_mm"] is None

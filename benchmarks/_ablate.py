@@ -1,0 +1,27 @@
+"""A committed benchmark spec run as a user runs it: ``dagpipe ablate`` in a fresh process on a fresh cache."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def ablate_fresh(spec: Path, tmp: Path, seeds: int) -> tuple[Path, float]:
+    """Run ``spec`` with ``seeds`` seeds (its graphs' paths taken from here) into ``tmp``; the out dir and the seconds.
+
+    Exits with ``dagpipe``'s own message when the run fails.
+    """
+    copy = tmp / spec.name
+    copy.write_text(re.sub(r"seeds: \d+", f"seeds: {seeds}", spec.read_text()).replace("../../graphs/", f"{ROOT}/graphs/"))
+    out = tmp / "out"
+    command = [sys.executable, "-m", "dagpipe", "ablate", str(copy), "--cache", str(tmp / "cache"), "--out", str(out), "-q"]
+    start = time.perf_counter()
+    done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True)
+    if done.returncode:
+        sys.exit(done.stderr)
+    return out, time.perf_counter() - start
