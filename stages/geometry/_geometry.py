@@ -577,13 +577,18 @@ def axis_angle_deg(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def true_geometry(
-    axis_points: np.ndarray, radii: np.ndarray, instance_mask: np.ndarray, depth_mm: np.ndarray, fx: float, fy: float, cx: float, cy: float
+    axis_points: np.ndarray, radii: np.ndarray, instance_mask: np.ndarray, depth_mm: np.ndarray, fx: float, fy: float, cx: float, cy: float,
+    shown: tuple[np.ndarray, Box] | None = None,
 ) -> dict[str, Any] | None:
     """The ground truth of what a camera sees of one branch.
 
     The axis polyline is sampled every ~1 mm (radii interpolated); samples
     that project inside the instance's visible pixels are the visible part.
-    ``diameter_mm`` is the median of 2r over them, ``axis_direction`` their
+    ``diameter_mm`` is the median of 2r over them, or over those inside
+    ``shown`` (a mask crop and its box: the part of the branch a measurement
+    saw, e.g. one of two masks a segmenter split it into; a tapering
+    branch's halves differ by a third) where at least two are;
+    ``axis_direction`` their
     principal direction, ``axis_distance_mm`` the distance from the camera
     to the nearest of them; ``distance_mm`` is the median distance from the
     camera to the visible surface (true depth at the instance's pixels);
@@ -607,10 +612,17 @@ def true_geometry(
     rows, cols = np.nonzero(instance_mask & np.isfinite(depth_mm))
     if visible.sum() < 2 or rows.size == 0:
         return None
+    measured = visible
+    if shown is not None:
+        crop, box = shown
+        r, c = v.astype(np.int64, copy=False) - box.y0, u.astype(np.int64, copy=False) - box.x0
+        within = visible & (r >= 0) & (r < crop.shape[0]) & (c >= 0) & (c < crop.shape[1])
+        within[within] = crop[r[within], c[within]]
+        measured = within if within.sum() >= 2 else visible
     z = depth_mm[rows, cols].astype(np.float64)
     surface = np.column_stack([(cols - cx) * z / fx, (rows - cy) * z / fy, z])
     return {
-        "diameter_mm": float(np.median(2.0 * sample_radii[visible])),
+        "diameter_mm": float(np.median(2.0 * sample_radii[measured])),
         "axis_direction": _principal_direction(samples[visible]),
         "distance_mm": float(np.median(np.linalg.norm(surface, axis=1))),
         "axis_distance_mm": float(np.linalg.norm(samples[visible], axis=1).min()),

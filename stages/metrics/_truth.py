@@ -340,12 +340,15 @@ def line_distance(point: np.ndarray, ends: Any) -> float:
 
 
 def geometry_errors(
-    record: BranchRecord | None, truth: GroundTruth, instance: int, *, support: tuple[np.ndarray, np.ndarray, Box] | None = None
+    record: BranchRecord | None, truth: GroundTruth, instance: int, *, support: tuple[np.ndarray, np.ndarray, Box] | None = None,
+    shown: tuple[np.ndarray, Box] | None = None,
 ) -> GeometryErrors:
     """Errors of one branch's geometry against the truth (:func:`stages.geometry._geometry.true_geometry`).
 
     ``gt_diameter_error_mm`` = |diameter - true|, likewise for each
-    diameter estimate, with ``*_rel_error`` as fractions of the truth.
+    diameter estimate, with ``*_rel_error`` as fractions of the truth; the
+    true diameter is over the part of the branch ``shown`` (the mask the
+    width was measured on) shows.
     Distance, two truths: ``gt_support_distance_*`` against the true
     distance over the estimate's own pixels (``support``: the branch's depth
     crop, mask crop and box; :func:`support_distance`), which judges the
@@ -368,7 +371,9 @@ def geometry_errors(
     if record is None or "axis_points_mm" not in branch or truth.calibration is None:
         return GeometryErrors()
     c = truth.calibration
-    true = geo.true_geometry(branch["axis_points_mm"], branch["radii_mm"], truth.instance_masks[instance], truth.depth_mm, c.fx, c.fy, c.cx, c.cy)
+    true = geo.true_geometry(
+        branch["axis_points_mm"], branch["radii_mm"], truth.instance_masks[instance], truth.depth_mm, c.fx, c.fy, c.cx, c.cy, shown=shown
+    )
     if true is None:
         return GeometryErrors()
 

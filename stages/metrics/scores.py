@@ -22,6 +22,7 @@ from stages.metrics._truth import (
     truth_statistics,
 )
 from stages.types import (
+    Box,
     TrackFusion,
     BranchDepths,
     BranchGeometry,
@@ -36,6 +37,15 @@ __all__ = ["BranchMetrics", "MetricsConfig", "metrics"]
 
 
 log = logging.getLogger(__name__)
+
+
+def _shown(segments: MaskSet | None, branch_id: int, mask: np.ndarray, box: Box) -> tuple[np.ndarray, Box]:
+    """The mask a branch's width is measured on, as a crop and its box: the segmenter's (``segments``), else its own."""
+    where = np.flatnonzero(segments.ids == branch_id) if segments is not None else np.zeros(0, int)
+    found = segments.box(int(where[0])) if where.size and segments is not None else None
+    if found is None or segments is None:
+        return mask, box
+    return segments.masks[int(where[0])][found.slices], found
 
 
 def _median(values: list[Any]) -> float | None:
@@ -200,7 +210,7 @@ def metrics(
             instance = true_instance(truth, branch_id, mask, branch_depths.box(k), segments=segments, min_share=config.min_truth_share)
             box = branch_depths.box(k)
             truth_stats = truth_statistics(depth, mask, box, truth, instance, coverage_tolerance_px=config.coverage_tolerance_px)
-            errors = geometry_errors(record, truth, instance, support=(depth, mask, box)) if geometry is not None else None
+            errors = geometry_errors(record, truth, instance, support=(depth, mask, box), shown=_shown(segments, branch_id, mask, box)) if geometry is not None else None
         branches.append(BranchMetrics(branch_id, branch_statistics(depth, mask), measured, truth_stats, errors))
     if not any(b.depth.pixels > 0 for b in branches):
         log.warning("no branch has valid depth: per-branch metrics are empty")

@@ -200,6 +200,12 @@ class TestTruthErrors:
         assert errors.gt_axis_angle_deg == pytest.approx(10.0, abs=1e-6)
         # the nearest visible axis point is (0, 0, 1000): a record without an axis distance has no error for it
         assert errors.gt_axis_distance_mm == pytest.approx(1000.0, abs=0.5) and errors.gt_axis_distance_error_mm is None
+        # a mask that shows the left half only (a segmenter's split): the truth is that half's diameter, whose
+        # radii run 11.33 -> 10 (median 21.33 mm), not the whole visible branch's 20 mm
+        left = mask[:, :100]
+        half = geometry_errors(record, truth, 0, shown=(left, Box(0, 0, 200, 100)))
+        assert half.gt_diameter_mm == pytest.approx(21.33, abs=0.05)
+        assert geometry_errors(record, truth, 0, shown=(np.zeros((5, 5), bool), Box(0, 0, 5, 5))).gt_diameter_mm == pytest.approx(20.0, abs=0.05)
         # without branch geometry in the truth (Middlebury), every error is null
         bare = GroundTruth(depth, depth, mask[None], [{"id": 0, "thin": False}], calibration=calib)
         assert set(geometry_errors(record, bare, 0).as_json().values()) == {None}
