@@ -34,8 +34,10 @@ from __future__ import annotations
 
 import json
 import os
+import stat
 import time
 import uuid
+from pathlib import Path
 from typing import Any, Iterator, Mapping
 from urllib.parse import urlsplit
 
@@ -64,7 +66,26 @@ def cache_location(cache: "str | os.PathLike[str] | None") -> tuple[str | None, 
     text = os.fspath(cache) if cache is not None else os.environ.get("DAGPIPE_CACHE") or "cache"
     if is_url(text):
         return text, None
-    return None, local_path(text) if text.lower().startswith("file://") else text
+    directory = local_path(text) if text.lower().startswith("file://") else text
+    _check_under_folders(directory)
+    return None, directory
+
+
+def _check_under_folders(directory: str) -> None:
+    """Refuse a cache directory whose nearest existing ancestor (or itself) is not a folder, before anything
+    runs: every write would fail, and only after the first stage had computed."""
+    path = Path(directory)
+    for place in (path, *path.parents):
+        try:
+            info = place.stat()
+        except (FileNotFoundError, NotADirectoryError):  # not there, or under a file: look further up
+            continue
+        except OSError:
+            return  # unreadable or a NUL in the name: the store says what is wrong when it opens
+        if not stat.S_ISDIR(info.st_mode):
+            where = "is" if place == path else f"lies under {place}, which is"
+            raise InputError(f"the cache directory {where} a file, not a folder: point --cache at a folder", field="cache", file=directory)
+        return
 
 
 def local_path(url: str) -> str:
@@ -72,6 +93,10 @@ def local_path(url: str) -> str:
     from urllib.parse import unquote
 
     parts = urlsplit(url)
+    if parts.username or parts.password:
+        shown = f"file://***@{parts.hostname or ''}{parts.path}"
+        raise InputError("a cache URL must not hold credentials, and a file:// URL names a local directory: file:///path/to/cache",
+                         field="cache", file=shown)
     if parts.netloc not in ("", "localhost") or not parts.path.startswith("/") or parts.query or parts.fragment:
         raise InputError("a file:// cache URL names an absolute directory: file:///path/to/cache", field="cache", file=url)
     return unquote(parts.path)

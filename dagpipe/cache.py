@@ -71,7 +71,10 @@ class Cache:
 
     @property
     def shared(self) -> bool:
-        """Whether worker processes can use it (they reopen it by its directory)."""
+        """Whether worker processes can use it (they reopen it by its directory or URL; a ``memory://`` store
+        is one process's own, whatever its URL says)."""
+        if self.url is not None and self.url.lower().startswith("memory://"):
+            return False
         return self.root is not None
 
     def flush_memos(self) -> None:

@@ -829,6 +829,13 @@ def _check_executor_options(parser: argparse.ArgumentParser, args: argparse.Name
         raise _UsageError(parser, "--workers needs --executor processes or dask")
     if getattr(args, "scheduler", None) and args.workers:
         raise _UsageError(parser, "give --workers (a new local cluster) or --scheduler (an existing one), not both")
+    if getattr(args, "scheduler", None):
+        from .executors import check_scheduler_address
+
+        try:
+            check_scheduler_address(args.scheduler)
+        except ValueError as exc:
+            raise _UsageError(parser, str(exc)) from None
     tls_given = [getattr(args, f"tls_{n}", None) for n in ("ca_file", "cert", "key")]
     if any(tls_given) and not all(tls_given):
         raise _UsageError(parser, "TLS needs all three of --tls-ca-file, --tls-cert and --tls-key")

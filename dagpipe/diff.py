@@ -75,10 +75,29 @@ def side_of_run(directory: str | os.PathLike[str], summary: Mapping[str, Any] | 
             summary = read_json(path / "run.json")
         except (OSError, ValueError) as exc:
             raise InputError(f"not a run's out directory: its run.json cannot be read ({exc})", file=str(path)) from None
+    problem = _run_record_problem(summary)
+    if problem:
+        raise InputError(f"not a run's record: its run.json {problem}", file=str(path / "run.json"))
     stages = summary.get("stages") or []
     nodes = {s["id"]: {"stage": s.get("stage"), "config": s.get("config") or {}, "inputs": s.get("inputs") or {}} for s in stages if "id" in s}
     known = all("config" in s for s in stages)
     return Side(path.name or str(path), nodes, summary.get("metrics") or {}, configs_known=known)
+
+
+def _run_record_problem(summary: Any) -> str | None:
+    """What keeps ``summary`` from being a run's record as ``dagpipe run`` writes it (None: nothing)."""
+    if not isinstance(summary, dict):
+        return f"holds {type(summary).__name__ if summary is not None else 'null'}, not a run's record (an object)"
+    stages = summary.get("stages")
+    if stages is not None and not (isinstance(stages, list) and all(isinstance(s, dict) for s in stages)):
+        return "has 'stages' that are not a list of the stages' records"
+    for s in stages or []:
+        for key in ("config", "inputs"):
+            if s.get(key) is not None and not isinstance(s[key], dict):
+                return f"has a stage whose '{key}' is not an object"
+    if summary.get("metrics") is not None and not isinstance(summary["metrics"], dict):
+        return "has 'metrics' that are not an object"
+    return None
 
 
 def _cached_metrics(graph: Graph, cache: Any) -> Mapping[str, Any] | None:

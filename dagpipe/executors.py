@@ -256,6 +256,76 @@ class PoolExecutor(Executor):
                 os.environ[name] = value
 
 
+def check_scheduler_address(address: str) -> str:
+    """``address`` if it is a Dask scheduler's ``tcp://HOST:PORT`` or ``tls://HOST:PORT``; else ValueError saying why.
+
+    A user and password in it are refused without being repeated (a scheduler takes certificates, not
+    passwords); a web address is taken for the dashboard it probably is.
+    """
+    from urllib.parse import urlsplit
+
+    try:
+        parts = urlsplit(address)
+        port = parts.port
+    except ValueError as exc:
+        raise ValueError(f"--scheduler {address!r} is not an address ({exc}): give tcp://HOST:PORT or tls://HOST:PORT") from None
+    if "@" in parts.netloc:
+        shown = f"{parts.scheme}://***@{parts.netloc.rpartition('@')[2]}"
+        raise ValueError(f"--scheduler {shown}: a scheduler address holds no user or password; use --tls-* certificates")
+    if parts.scheme in ("http", "https"):
+        raise ValueError(
+            f"--scheduler {address} is a web address (a dashboard's, by default port 8787): the scheduler itself "
+            "listens on tcp://HOST:8786 (or tls://)"
+        )
+    if parts.scheme not in ("tcp", "tls"):
+        what = f"the {parts.scheme}:// protocol" if parts.scheme else "no protocol"
+        raise ValueError(f"--scheduler {address!r} has {what}: give tcp://HOST:PORT or tls://HOST:PORT")
+    if not parts.hostname or port is None:
+        raise ValueError(f"--scheduler {address!r} needs a host and a port: tcp://HOST:PORT (8786 by default)")
+    return address
+
+
+_PROBE_S = 5.0
+
+
+_MAX_FIRST_MESSAGE = 1 << 26  # a scheduler's handshake is a few hundred bytes
+
+
+def probe_scheduler(address: str, timeout_s: float = _PROBE_S) -> None:
+    """Raise DagpipeError unless something at ``tcp://`` ``address`` greets as a Dask scheduler does.
+
+    A scheduler writes its handshake as soon as a connection is accepted, a message whose first 8 bytes
+    are its length; a web server waits for a request, another service greets otherwise (the length it
+    would read could be exabytes). Connects and reads with ``timeout_s`` each, so nothing hangs.
+    """
+    import socket
+    import struct
+    from urllib.parse import urlsplit
+
+    parts = urlsplit(address)
+    try:
+        with socket.create_connection((parts.hostname, parts.port), timeout=timeout_s) as sock:
+            greeting = b""
+            while len(greeting) < 8:
+                chunk = sock.recv(8 - len(greeting))
+                if not chunk:
+                    break
+                greeting += chunk
+    except TimeoutError:
+        raise DagpipeError(
+            f"{address} accepted a connection but sent nothing in {timeout_s:g} s, as a Dask scheduler does at once: "
+            "is it a web server (the dashboard is http://…:8787) or another service?"
+        ) from None
+    except OSError as exc:
+        raise DagpipeError(f"cannot reach the Dask scheduler at {address}: {exc.strerror or exc}") from None
+    if len(greeting) < 8:
+        raise DagpipeError(f"{address} closed the connection without the greeting a Dask scheduler sends")
+    (length,) = struct.unpack("<Q", greeting)
+    if not 0 < length <= _MAX_FIRST_MESSAGE:
+        shown = greeting.decode("ascii", "replace").encode("unicode_escape").decode()
+        raise DagpipeError(f"{address} is not a Dask scheduler: it greets with {shown!r}, not a scheduler's handshake")
+
+
 class DaskExecutor(Executor):
     """A Dask distributed client: a LocalCluster of ``workers`` processes, or an existing ``scheduler``."""
 
@@ -267,9 +337,12 @@ class DaskExecutor(Executor):
         self.cache = cache
         self.cluster = None
         if scheduler:
+            scheduler = check_scheduler_address(scheduler)
             security = tls.security() if tls is not None else None
             if scheduler.startswith("tls://") and security is None:
                 raise DagpipeError(f"the scheduler {scheduler} speaks TLS: give --tls-ca-file, --tls-cert and --tls-key")
+            if scheduler.startswith("tcp://"):
+                probe_scheduler(scheduler)
             try:
                 self.client = Client(scheduler, timeout="10s", security=security)
             except (OSError, TimeoutError) as exc:
@@ -375,7 +448,10 @@ def run_frames(
     """
     cache = open_cache(cache)
     if executor != "local" and not cache.shared:
-        raise DagpipeError(f"--executor {executor} needs a cache directory its workers can open; this cache lives in memory")
+        raise DagpipeError(
+            f"--executor {executor} needs a cache its workers can open (a directory, or an object store such as s3://); "
+            "this cache lives in this process's memory"
+        )
     check_out_dir(out_dir, cache)
     out = Path(out_dir) if out_dir is not None else None
     # a frame's graph is called "<graph>.<frame>"; a graph run as one frame keeps its name

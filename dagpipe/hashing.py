@@ -84,11 +84,19 @@ def _(value: Data) -> str:
     return digest_arrays(layout, arrays)
 
 
+# What identifies a file's content in the digest memo (a memo of an earlier form lacks some: it is read again).
+_MEMO_FIELDS = ("path", "size", "mtime_ns", "ctime_ns", "inode", "device")
+
+
 class FileDigests:
     """Content digests of files and directories, remembered by path, size and mtime.
 
     A checkpoint of a few GB is read once; later runs reuse the recorded
-    digest while the file's size and modification time are unchanged. The
+    digest while the file is the same file, unchanged: its size,
+    modification time, change time, inode and device. The change time is
+    what a user cannot set back: an edit that keeps the size and restores
+    the modification time (``touch -r``) still moves it, and a file
+    replaced by another has another inode. The
     memo lives in ``memo_dir`` (inside the cache root) as one small JSON file
     per path, written by :meth:`flush` once a run has succeeded, so a failed
     run leaves the cache as it was.
@@ -96,8 +104,8 @@ class FileDigests:
 
     def __init__(self, memo_dir: Path | None) -> None:
         self._memo_dir = memo_dir
-        self._seen: dict[tuple[str, int, int], str] = {}
-        self._pending: dict[Path, tuple[tuple[str, int, int], str]] = {}
+        self._seen: dict[tuple[str, int, int, int, int, int], str] = {}
+        self._pending: dict[Path, tuple[tuple[str, int, int, int, int, int], str]] = {}
 
     def digest(self, path: Path) -> str:
         """The file's (or directory's) content digest; a device, FIFO or socket is refused (reading it may not end)."""
@@ -110,14 +118,14 @@ class FileDigests:
             return h.hexdigest()
         if not S_ISREG(stat.st_mode):
             raise OSError(errno.EINVAL, "not a regular file (a device, FIFO or socket)", str(path))
-        ident = (str(path.resolve()), stat.st_size, stat.st_mtime_ns)
+        ident = (str(path.resolve()), stat.st_size, stat.st_mtime_ns, stat.st_ctime_ns, stat.st_ino, stat.st_dev)
         if ident in self._seen:
             return self._seen[ident]
         memo = self._memo_path(ident[0])
         if memo is not None:
             try:
                 record = read_json(memo)
-                if [record["path"], record["size"], record["mtime_ns"]] == list(ident):
+                if [record.get(k) for k in _MEMO_FIELDS] == list(ident):
                     self._seen[ident] = record["digest"]
                     return record["digest"]
             except (OSError, ValueError, KeyError, TypeError):
@@ -143,10 +151,10 @@ class FileDigests:
         return self._memo_dir / f"{xxhash.xxh3_128_hexdigest(resolved.encode())}.json"
 
     @staticmethod
-    def _remember(memo: Path, ident: tuple[str, int, int], digest: str) -> None:
+    def _remember(memo: Path, ident: tuple[str, int, int, int, int, int], digest: str) -> None:
         # The memo is an optimisation: a read-only or full cache must not fail the run.
         try:
             memo.parent.mkdir(parents=True, exist_ok=True)
-            write_text(memo, canonical_json({"path": ident[0], "size": ident[1], "mtime_ns": ident[2], "digest": digest}))
+            write_text(memo, canonical_json({**dict(zip(_MEMO_FIELDS, ident)), "digest": digest}))
         except OSError:
             pass

@@ -392,6 +392,68 @@ def _slice_points(dimension: Dimension, best: Any, count: int) -> list[Any]:
     return sorted({*points, best})
 
 
+def _unusable(database: Path, why: str) -> str:
+    return (
+        f"the tuning study {database} cannot be used ({why}): move it aside (or delete it) to start the study "
+        "anew; its trials are lost, the stage results in the cache are not"
+    )
+
+
+_SQLITE_HEADER = b"SQLite format 3\x00"
+
+
+def _study_files(root: Path, name: str) -> tuple[Path, Path]:
+    """The study's folder and database, checked as the cache checks its own files: no links, regular files.
+
+    A link at either would send the study's writes outside the cache, a FIFO would hang the run; a file
+    that is not SQLite's (corrupt, truncated, something else) is said with its path before Optuna opens it.
+    """
+    import stat
+
+    folder = root / "tune"
+    try:
+        info = folder.lstat()
+    except FileNotFoundError:
+        folder.mkdir(parents=True, exist_ok=True)
+        info = folder.lstat()
+    if not stat.S_ISDIR(info.st_mode):
+        kind = "a symbolic link" if stat.S_ISLNK(info.st_mode) else "not a folder"
+        raise DagpipeError(f"{folder} is {kind}: the cache keeps its tuning studies in a folder of its own there; move it aside")
+    database = folder / f"{name}.db"
+    try:
+        info = database.lstat()
+    except FileNotFoundError:
+        return folder, database
+    if stat.S_ISLNK(info.st_mode):
+        raise DagpipeError(_unusable(database, "it is a symbolic link, and the study is written only into the cache"))
+    if not stat.S_ISREG(info.st_mode):
+        raise DagpipeError(_unusable(database, "it is not a regular file"))
+    if info.st_size:
+        with open(database, "rb") as stream:
+            if stream.read(len(_SQLITE_HEADER)) != _SQLITE_HEADER:
+                raise DagpipeError(_unusable(database, "it is not an SQLite database: corrupt, truncated or another file"))
+    return folder, database
+
+
+@contextmanager
+def _lock_file(path: Path) -> Iterator[Any]:
+    """The study's lock file, opened without following a link or blocking on a FIFO, and only if regular."""
+    import errno
+    import stat
+
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK, 0o644)
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise DagpipeError(f"{path} is a symbolic link: the study's lock is a file of the cache's own; move it aside") from None
+        raise DagpipeError(f"cannot open the study's lock {path}: {exc.strerror or exc}") from None
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise DagpipeError(f"{path} is not a regular file (a FIFO, device or socket): the study's lock is a file; move it aside")
+    with os.fdopen(fd, "r+b") as stream:
+        yield stream
+
+
 def tune(spec: TuneSpec, cache: Any, out: Path, *, trials: int | None = None, on_trial: Callable[[int, float, float], None] | None = None) -> TuningResult:
     """Run (or resume) the spec's study, evaluate base and best on the training and held-out scenes."""
     try:
@@ -410,8 +472,8 @@ def tune(spec: TuneSpec, cache: Any, out: Path, *, trials: int | None = None, on
     check_space(spec, stages)
     # the base's objective first: a metric the runs do not give fails here, before the study records a trial
     base_value = {"train": evaluate({}, train)}
-    (cache.root / "tune").mkdir(parents=True, exist_ok=True)
-    storage = f"sqlite:///{cache.root / 'tune' / f'{spec.name}.db'}"
+    folder, database = _study_files(cache.root, spec.name)
+    storage = f"sqlite:///{database}"
     # the base's content too: a study of an edited base graph is another study, never resumed
     from .diff import node_records
     from .graph import build_graph
@@ -425,13 +487,18 @@ def tune(spec: TuneSpec, cache: Any, out: Path, *, trials: int | None = None, on
 
     # two processes starting at once would both create the database's tables: one at a time, under a lock;
     # after that SQLite's own locking serialises their writes (waiting up to a minute for each other)
-    with open(cache.root / "tune" / f"{spec.name}.lock", "w") as lock:
+    with _lock_file(folder / f"{spec.name}.lock") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
-        rdb = optuna.storages.RDBStorage(storage, engine_kwargs={"connect_args": {"timeout": 60}})
-        study = optuna.create_study(
-            study_name=name, storage=rdb, load_if_exists=True, direction=spec.direction,
-            sampler=optuna.samplers.TPESampler(seed=spec.seed),
-        )
+        try:
+            rdb = optuna.storages.RDBStorage(storage, engine_kwargs={"connect_args": {"timeout": 60}})
+            study = optuna.create_study(
+                study_name=name, storage=rdb, load_if_exists=True, direction=spec.direction,
+                sampler=optuna.samplers.TPESampler(seed=spec.seed),
+            )
+        except Exception as exc:  # SQLAlchemy's and sqlite3's errors: a database Optuna cannot use
+            if type(exc).__module__.split(".")[0] not in ("sqlalchemy", "sqlite3", "optuna"):
+                raise
+            raise DagpipeError(_unusable(database, f"{type(exc).__name__}: {str(exc).splitlines()[0]}")) from None
     total = trials if trials is not None else spec.trials
     finished = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
     remaining = max(0, total - len(finished))

@@ -74,7 +74,7 @@ def read_image(
     """
     path = Path(path)
     check_readable_file(path, field=field, what="image")
-    _check_image_size(path, field=field)
+    check_image_size(path, field=field)
     # OpenCV logs its decoder's complaints to stderr itself; the InputError below says what went wrong
     level = cv2.utils.logging.getLogLevel()
     cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
@@ -221,7 +221,7 @@ def _read_header_size(path: str | os.PathLike[str]) -> tuple[int, int] | None:
             Image.MAX_IMAGE_PIXELS = pillow_limit
 
 
-def _check_image_size(path: Path, *, field: str) -> None:
+def check_image_size(path: Path, *, field: str | None) -> None:
     """Refuse an image whose header declares more than :data:`MAX_IMAGE_PIXELS` pixels, before decoding it."""
     size = image_header_size(path)
     if size is None:

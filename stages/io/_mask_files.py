@@ -56,6 +56,7 @@ from pycocotools import mask as coco_mask
 from dagpipe.errors import InputError
 from stages._files import SMALL_FILE_BYTES, check_readable_file, write_atomic
 from stages._validate import check_int
+from stages.io._images import MAX_IMAGE_PIXELS, check_image_size
 
 __all__ = ["read_masks", "write_coco_rle", "write_label_png"]
 
@@ -221,6 +222,13 @@ def _image_frame(image: Any, *, file: Path) -> tuple[int, int]:
             field="images[0]",
             file=str(file),
         )
+    if size[0] * size[1] > MAX_IMAGE_PIXELS:
+        raise InputError(
+            f"the image entry declares {size[1]}x{size[0]} px, more than the {MAX_IMAGE_PIXELS:,} pixels an input "
+            "image may have; nothing was decoded.",
+            field="images[0]",
+            file=str(file),
+        )
     return size
 
 
@@ -323,6 +331,7 @@ def _png_labels(path: Path) -> np.ndarray:
     """The integer labels of a grayscale or palette PNG (a palette PNG's indices, not its colours)."""
     from PIL import Image, UnidentifiedImageError
 
+    check_image_size(path, field=None)  # from the header, before a pixel is decoded
     try:
         with Image.open(path) as image:
             mode = image.mode
@@ -387,7 +396,45 @@ def _read_png(
     return masks, _scores_from(scores, len(values), file=sidecar, field="scores"), ids, labels.shape
 
 
+_MAX_NPZ_BYTES = 4 << 30  # what a mask set's arrays may hold in memory: 4 GiB of declared array data
+
+
+def _check_npz_members(path: Path) -> None:
+    """Refuse a ``.npz`` whose members declare more than a mask set holds, from their headers alone.
+
+    A zip member can expand a thousandfold (17 MB to 4 GB); each ``.npy`` member's header states its shape
+    and type, read here before any data is.
+    """
+    from numpy.lib import format as npy
+
+    total = 0
+    try:
+        with zipfile.ZipFile(path) as archive:
+            for member in archive.infolist():
+                with archive.open(member) as stream:
+                    version = npy.read_magic(stream)
+                    header = {(1, 0): npy.read_array_header_1_0, (2, 0): npy.read_array_header_2_0}.get(version)
+                    if header is None:  # 3.0 is for structured types' unicode field names: no mask set's
+                        raise InputError(f"the archive's '{member.filename}' is a .npy of format {version}, not a mask array.", file=str(path))
+                    shape, _, dtype = header(stream)
+                count = int(np.prod(shape, dtype=np.int64)) if shape else 1
+                total += count * dtype.itemsize
+                frame = int(np.prod(shape[-2:], dtype=np.int64)) if len(shape) >= 2 else 0
+                if frame > MAX_IMAGE_PIXELS or total > _MAX_NPZ_BYTES:
+                    raise InputError(
+                        f"the archive's '{member.filename}' declares shape {tuple(shape)} of {dtype}: "
+                        f"{'more pixels per mask than an input image may have' if frame > MAX_IMAGE_PIXELS else 'more than a mask set holds'} "
+                        f"({MAX_IMAGE_PIXELS:,} pixels, {_MAX_NPZ_BYTES >> 30} GiB in all); nothing was read.",
+                        file=str(path),
+                    )
+    except InputError:
+        raise
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile):
+        return  # not a readable archive of .npy members: np.load below says so
+
+
 def _read_npz(path: Path, default_score: float) -> tuple[np.ndarray, Any, np.ndarray, tuple[int, int]]:
+    _check_npz_members(path)
     try:
         with np.load(path, allow_pickle=False) as archive:
             arrays = {name: archive[name] for name in archive.files}

@@ -88,3 +88,14 @@ def test_missing_side_is_a_clear_error(tmp_path, capsys):
     assert main(["diff", str(tmp_path / "nothing.yaml"), str(tmp_path / "nothing.yaml")]) != 0
     error = capsys.readouterr().err
     assert "nothing.yaml" in error and "Traceback" not in error
+
+
+@pytest.mark.parametrize("content", ["[]", '"str"', "null", '{"stages": [1]}', '{"metrics": "x"}', '{"stages": [{"id": "a", "config": 3}]}'])
+def test_a_run_json_that_is_not_a_record_is_named(tmp_path, capsys, content):
+    for side in ("a", "b"):
+        (tmp_path / side).mkdir()
+        (tmp_path / side / "run.json").write_text(content if side == "a" else '{"stages": [], "metrics": {}}')
+    code = main(["diff", str(tmp_path / "a"), str(tmp_path / "b")])
+    err = capsys.readouterr().err
+    assert code == 2 and "not a run's record" in err and "run.json" in err
+    assert "internal error" not in err and "Traceback" not in err

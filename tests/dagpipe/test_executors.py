@@ -7,6 +7,7 @@ runs themselves (``--executor dask --workers 2``).
 from __future__ import annotations
 
 import json
+import time
 import os
 import subprocess
 import sys
@@ -179,6 +180,75 @@ class TestCommandLine:
         proc = run_cli("run", str(toy(tmp_path)), "--cache", str(tmp_path / "cache"), "--executor", "dask", "--scheduler", "tcp://127.0.0.1:9")
         assert proc.returncode == 1 and "Traceback" not in proc.stderr
         assert "cannot reach the Dask scheduler at tcp://127.0.0.1:9" in proc.stderr
+
+
+class TestSchedulerAddresses:
+    @pytest.mark.parametrize(
+        "address, message",
+        [
+            ("garbage", "has no protocol"),
+            ("http://127.0.0.1:8787/status", "is a web address"),
+            ("tcp://[::1", "is not an address"),
+            ("inproc://x", "the inproc:// protocol"),
+            ("tcp://127.0.0.1", "needs a host and a port"),
+        ],
+    )
+    def test_what_is_not_a_scheduler_address_is_exit_2(self, tmp_path, address, message):
+        proc = run_cli("run", str(toy(tmp_path)), "--executor", "dask", "--scheduler", address)
+        assert proc.returncode == 2 and message in proc.stderr and "Traceback" not in proc.stderr and "internal error" not in proc.stderr
+
+    def test_a_password_in_the_address_is_refused_and_never_echoed(self, tmp_path):
+        proc = run_cli("run", str(toy(tmp_path)), "--executor", "dask", "--scheduler", "tcp://user:PASS@127.0.0.1:1", "--json")
+        assert proc.returncode == 2 and "no user or password" in proc.stderr
+        assert "PASS" not in proc.stderr + proc.stdout and "user" not in proc.stderr.split("--scheduler")[1].split(":")[1]
+
+    @staticmethod
+    def _server(greeting: bytes | None):
+        """A loopback TCP server that greets with ``greeting`` (None: waits for a request, as a web server does)."""
+        import socket
+        import threading
+
+        listener = socket.socket()
+        listener.bind(("127.0.0.1", 0))
+        listener.listen()
+        stop = threading.Event()
+
+        def serve() -> None:
+            listener.settimeout(0.2)
+            while not stop.is_set():
+                try:
+                    conn, _ = listener.accept()
+                except OSError:
+                    continue
+                if greeting is not None:
+                    conn.sendall(greeting)
+                stop.wait(10)
+                conn.close()
+
+        threading.Thread(target=serve, daemon=True).start()
+        return listener, stop
+
+    @pytest.mark.parametrize("greeting, message", [(None, "sent nothing in 5 s"), (b"SSH-2.0-OpenSSH_9.2\r\n", "greets with 'SSH-2.0-'")])
+    def test_something_else_on_the_port_is_said_in_seconds(self, tmp_path, greeting, message):
+        listener, stop = self._server(greeting)
+        try:
+            start = time.monotonic()
+            proc = run_cli("run", str(toy(tmp_path)), "--cache", str(tmp_path / "cache"), "--executor", "dask",
+                           "--scheduler", f"tcp://127.0.0.1:{listener.getsockname()[1]}")
+            assert time.monotonic() - start < 60
+        finally:
+            stop.set()
+            listener.close()
+        assert proc.returncode == 1 and message in proc.stderr and "Traceback" not in proc.stderr
+
+    def test_a_real_scheduler_passes_the_probe(self, tmp_path):
+        from distributed import LocalCluster
+
+        with LocalCluster(n_workers=1, processes=False, threads_per_worker=1, protocol="tcp", host="127.0.0.1", dashboard_address=None) as cluster:
+            proc = run_cli("run", str(toy(tmp_path)), "--cache", str(tmp_path / "cache"), "--executor", "dask",
+                           "--scheduler", cluster.scheduler_address, "--json", "-q")
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        assert all(f["status"] == "ok" for f in json.loads(proc.stdout)["frames"])
 
 
 class TestDask:

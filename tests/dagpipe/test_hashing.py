@@ -61,3 +61,61 @@ class TestDigests:
     @pytest.mark.parametrize("value", [np.zeros((0, 3), np.float32), np.array(True), np.zeros((2, 0, 5), bool)])
     def test_empty_and_scalar_arrays(self, value):
         assert is_digest(digest_value(value))
+
+
+class TestFileDigestMemo:
+    """The digest memo of input files never gives the digest of content the file no longer has."""
+
+    def test_an_edit_of_the_same_size_with_its_mtime_restored_is_read_again(self, tmp_path):
+        import os
+        import time
+
+        from dagpipe.hashing import FileDigests
+
+        memo = tmp_path / "memo"
+        data = tmp_path / "masks.json"
+        data.write_bytes(b'{"ids": [1, 2, 3]}')
+        first = FileDigests(memo)
+        before = first.digest(data)
+        first.flush()
+        assert FileDigests(memo).digest(data) == before  # remembered: the same file, unchanged
+        stamp = data.stat()
+        time.sleep(0.01)  # a change time the edit moves, whatever the clock's resolution
+        data.write_bytes(b'{"ids": [1, 2, 4]}')  # the same size
+        os.utime(data, ns=(stamp.st_atime_ns, stamp.st_mtime_ns))  # touch -r: the old modification time
+        assert data.stat().st_size == stamp.st_size and data.stat().st_mtime_ns == stamp.st_mtime_ns
+        after = FileDigests(memo).digest(data)
+        assert after != before and after == FileDigests(None).digest(data)
+
+    def test_a_file_replaced_by_another_is_read_again(self, tmp_path):
+        import os
+
+        from dagpipe.hashing import FileDigests
+
+        memo = tmp_path / "memo"
+        data, other = tmp_path / "calib.txt", tmp_path / "other.txt"
+        data.write_bytes(b"fx=1120")
+        other.write_bytes(b"fx=1121")
+        digests = FileDigests(memo)
+        before = digests.digest(data)
+        digests.flush()
+        stamp = data.stat()
+        os.utime(other, ns=(stamp.st_atime_ns, stamp.st_mtime_ns))
+        os.replace(other, data)  # same path, size and mtime; another inode
+        assert FileDigests(memo).digest(data) != before
+
+    def test_a_memo_of_the_earlier_form_is_not_trusted(self, tmp_path):
+        import json
+
+        from dagpipe.hashing import FileDigests
+
+        memo = tmp_path / "memo"
+        data = tmp_path / "weights.bin"
+        data.write_bytes(b"abc")
+        digests = FileDigests(memo)
+        true = digests.digest(data)
+        digests.flush()
+        (entry,) = memo.iterdir()
+        record = json.loads(entry.read_text())
+        entry.write_text(json.dumps({"path": record["path"], "size": record["size"], "mtime_ns": record["mtime_ns"], "digest": "0" * 32}))
+        assert FileDigests(memo).digest(data) == true

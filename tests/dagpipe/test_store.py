@@ -181,5 +181,38 @@ class TestCache:
         from tests.conftest import write
 
         graph = dagpipe.load_graph(write(tmp_path / "chain.yaml", CHAIN))
-        with pytest.raises(DagpipeError, match="in memory"):
+        with pytest.raises(DagpipeError, match="in this process.s memory"):
             run_frames([Frame("", graph)], Cache.memory(), executor="processes", progress=False)
+
+
+class TestCacheLocation:
+    def test_a_cache_under_a_file_is_refused_before_anything_runs(self, tmp_path, capsys):
+        from dagpipe.cli import main
+
+        afile = tmp_path / "notes.txt"
+        afile.write_text("x")
+        graph = tmp_path / "g.yaml"
+        graph.write_text("name: g\nnodes:\n  make: {stage: toy_make, config: {n: 5}}\noutputs: [make]\n")
+        for cache in (afile / "sub", afile):
+            code = main(["run", str(graph), "--cache", str(cache), "--out", str(tmp_path / "out")])
+            captured = capsys.readouterr()
+            assert code == 2 and "a file, not a folder" in captured.err and "Traceback" not in captured.err
+            assert " ran " not in captured.out + captured.err
+        assert afile.read_text() == "x" and not (tmp_path / "out").exists()
+
+    def test_credentials_in_a_file_url_are_never_echoed(self, tmp_path, capsys):
+        from dagpipe.cli import main
+
+        code = main(["cache", "ls", "--cache", f"file://u:SECRET@h{tmp_path}/x", "--json"])
+        captured = capsys.readouterr()
+        assert code == 2 and "SECRET" not in captured.out + captured.err and "must not hold credentials" in captured.err + captured.out
+
+
+def test_a_memory_url_cache_is_refused_for_worker_processes_up_front(tmp_path, capsys):
+    from dagpipe.cli import main
+
+    graph = tmp_path / "g.yaml"
+    graph.write_text("name: g\nnodes:\n  make: {stage: toy_make, config: {n: 5}}\noutputs: [make]\n")
+    code = main(["run", str(graph), "--cache", "memory://m", "--executor", "processes", "--workers", "2"])
+    err = capsys.readouterr().err
+    assert code != 0 and "lives in this process's memory" in err and "worker reported" not in err and "Traceback" not in err

@@ -158,3 +158,58 @@ def test_an_edited_base_is_another_study(tmp_path):
     edited = _spec(tmp_path, gain=5.0, **{"slices: 3": "slices: 0"})  # same spec file, the base graph changed
     tune(edited, tmp_path / "cache", tmp_path / "out", trials=3, on_trial=lambda n, v, b: numbers.append(n))
     assert numbers == [0, 1, 2, 0, 1, 2]
+
+
+class TestStudyFiles:
+    """The study's files in <cache>/tune are opened as the cache opens its own: no links, regular files only."""
+
+    @staticmethod
+    def _tune(tmp_path, capsys):
+        spec = write(tmp_path / "bowl.yaml", BOWL.replace("GAIN", "0"))
+        write(tmp_path / "tune.yaml", SPEC.replace("slices: 3", "slices: 0"))
+        code = main(["tune", str(tmp_path / "tune.yaml"), "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "out"), "--trials", "2", "-q"])
+        captured = capsys.readouterr()
+        assert "Traceback" not in captured.err and "internal error" not in captured.err
+        return code, captured.err
+
+    def test_a_link_at_the_lock_truncates_nothing(self, tmp_path, capsys):
+        precious = write(tmp_path / "precious.txt", "keep me")
+        (tmp_path / "cache" / "tune").mkdir(parents=True)
+        (tmp_path / "cache" / "tune" / "bowl.lock").symlink_to(precious)
+        code, err = self._tune(tmp_path, capsys)
+        assert code == 1 and "bowl.lock is a symbolic link" in err
+        assert precious.read_text() == "keep me"
+
+    def test_a_fifo_at_the_lock_is_refused_not_waited_on(self, tmp_path, capsys):
+        import os
+
+        (tmp_path / "cache" / "tune").mkdir(parents=True)
+        os.mkfifo(tmp_path / "cache" / "tune" / "bowl.lock")
+        code, err = self._tune(tmp_path, capsys)
+        assert code == 1 and "bowl.lock is not a regular file" in err
+
+    def test_a_link_at_the_database_writes_nothing_outside_the_cache(self, tmp_path, capsys):
+        outside = tmp_path / "elsewhere.db"
+        (tmp_path / "cache" / "tune").mkdir(parents=True)
+        (tmp_path / "cache" / "tune" / "bowl.db").symlink_to(outside)
+        code, err = self._tune(tmp_path, capsys)
+        assert code == 1 and "bowl.db cannot be used (it is a symbolic link" in err and not outside.exists()
+
+    @pytest.mark.parametrize("content", [b"not a database at all", b"SQLite format 3\x00" + b"\x00" * 80])
+    def test_a_corrupt_or_truncated_database_is_named_with_what_to_do(self, tmp_path, capsys, content):
+        (tmp_path / "cache" / "tune").mkdir(parents=True)
+        (tmp_path / "cache" / "tune" / "bowl.db").write_bytes(content)
+        code, err = self._tune(tmp_path, capsys)
+        assert code == 1 and "bowl.db cannot be used" in err and "move it aside" in err
+
+    def test_a_folder_in_place_of_the_database_or_a_linked_study_folder(self, tmp_path, capsys):
+        (tmp_path / "cache" / "tune" / "bowl.db").mkdir(parents=True)
+        code, err = self._tune(tmp_path, capsys)
+        assert code == 1 and "not a regular file" in err
+        import shutil
+
+        shutil.rmtree(tmp_path / "cache" / "tune")
+        (tmp_path / "elsewhere").mkdir()
+        (tmp_path / "cache" / "tune").symlink_to(tmp_path / "elsewhere")
+        code, err = self._tune(tmp_path, capsys)
+        assert code == 1 and "tune is a symbolic link" in err and not any((tmp_path / "elsewhere").iterdir())

@@ -418,3 +418,62 @@ class TestIdsPolygonsPalettes:
         np.testing.assert_array_equal(read, masks[[2, 0, 1]])
         with pytest.raises(ValueError, match=">= 1"):
             write_label_png(tmp_path / "z.png", masks, ids=np.array([0, 1, 2]))
+
+
+def _png_declaring(path: Path, width: int, height: int, bit_depth: int = 8) -> Path:
+    """A PNG whose header declares ``width`` x ``height`` grey pixels, with a few bytes of data (a bomb's shape)."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+    header = struct.pack(">IIBBBBB", width, height, bit_depth, 0, 0, 0, 0)
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(b"\x00" * 64)) + chunk(b"IEND", b""))
+    return path
+
+
+class TestSizeBombs:
+    """A file whose header declares a huge image is refused from the header, before anything is allocated."""
+
+    def test_a_label_png(self, tmp_path: Path) -> None:
+        with pytest.raises(InputError, match=r"60000x60000 px, more than the 200,000,000 pixels") as err:
+            read_masks(_png_declaring(tmp_path / "labels.png", 60000, 60000))
+        assert err.value.file == str(tmp_path / "labels.png")
+
+    def test_truth_disparity_and_nonocclusion_pngs(self, tmp_path: Path) -> None:
+        from stages.io._disparity_files import read_disparity_file, read_nonocc
+
+        with pytest.raises(InputError, match="60000x60000 px") as err:
+            read_disparity_file(_png_declaring(tmp_path / "disp.png", 60000, 60000, 16), field="truth_disparity")
+        assert err.value.field == "truth_disparity"
+        with pytest.raises(InputError, match="60000x60000 px"):
+            read_nonocc(_png_declaring(tmp_path / "nocc.png", 60000, 60000), field="truth_nonocc")
+
+    def test_a_coco_file_declaring_a_huge_image(self, tmp_path: Path) -> None:
+        rle = {"size": [60000, 60000], "counts": "0"}
+        path = tmp_path / "masks.json"
+        path.write_text(json.dumps({"images": [{"height": 60000, "width": 60000}], "annotations": [{"segmentation": rle}]}))
+        with pytest.raises(InputError, match="declares 60000x60000 px") as err:
+            read_masks(path)
+        assert err.value.field == "images[0]"
+
+    def test_an_npz_whose_members_declare_gigabytes(self, tmp_path: Path) -> None:
+        import io
+        import zipfile
+
+        member = io.BytesIO()
+        np.lib.format.write_array_header_1_0(member, {"descr": "|b1", "fortran_order": False, "shape": (2000, 60000, 70)})
+        member.write(b"\x00" * 1024)  # the data a reader would go on to expand
+        path = tmp_path / "masks.npz"
+        with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as archive:
+            archive.writestr("masks.npy", member.getvalue())
+        with pytest.raises(InputError, match=r"declares shape \(2000, 60000, 70\) of bool: more than a mask set holds"):
+            read_masks(path)
+        # a mask of more pixels than an image may have, however few masks
+        one = io.BytesIO()
+        np.lib.format.write_array_header_1_0(one, {"descr": "|b1", "fortran_order": False, "shape": (1, 60000, 60000)})
+        with zipfile.ZipFile(path, "w") as archive:
+            archive.writestr("masks.npy", one.getvalue())
+        with pytest.raises(InputError, match="more pixels per mask than an input image may have"):
+            read_masks(path)
