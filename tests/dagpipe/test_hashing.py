@@ -63,6 +63,18 @@ class TestDigests:
         assert is_digest(digest_value(value))
 
 
+def _remembered(tmp_path, name: str, content: bytes):
+    """A file, a memo folder, and the file's digest as a run that succeeded leaves it remembered there."""
+    from dagpipe.hashing import FileDigests
+
+    memo, data = tmp_path / "memo", tmp_path / name
+    data.write_bytes(content)
+    digests = FileDigests(memo)
+    digest = digests.digest(data)
+    digests.flush()
+    return memo, data, digest
+
+
 class TestFileDigestMemo:
     """The digest memo of input files never gives the digest of content the file no longer has."""
 
@@ -72,12 +84,7 @@ class TestFileDigestMemo:
 
         from dagpipe.hashing import FileDigests
 
-        memo = tmp_path / "memo"
-        data = tmp_path / "masks.json"
-        data.write_bytes(b'{"ids": [1, 2, 3]}')
-        first = FileDigests(memo)
-        before = first.digest(data)
-        first.flush()
+        memo, data, before = _remembered(tmp_path, "masks.json", b'{"ids": [1, 2, 3]}')
         assert FileDigests(memo).digest(data) == before  # remembered: the same file, unchanged
         stamp = data.stat()
         time.sleep(0.01)  # a change time the edit moves, whatever the clock's resolution
@@ -92,13 +99,9 @@ class TestFileDigestMemo:
 
         from dagpipe.hashing import FileDigests
 
-        memo = tmp_path / "memo"
-        data, other = tmp_path / "calib.txt", tmp_path / "other.txt"
-        data.write_bytes(b"fx=1120")
+        memo, data, before = _remembered(tmp_path, "calib.txt", b"fx=1120")
+        other = tmp_path / "other.txt"
         other.write_bytes(b"fx=1121")
-        digests = FileDigests(memo)
-        before = digests.digest(data)
-        digests.flush()
         stamp = data.stat()
         os.utime(other, ns=(stamp.st_atime_ns, stamp.st_mtime_ns))
         os.replace(other, data)  # same path, size and mtime; another inode
@@ -109,12 +112,7 @@ class TestFileDigestMemo:
 
         from dagpipe.hashing import FileDigests
 
-        memo = tmp_path / "memo"
-        data = tmp_path / "weights.bin"
-        data.write_bytes(b"abc")
-        digests = FileDigests(memo)
-        true = digests.digest(data)
-        digests.flush()
+        memo, data, true = _remembered(tmp_path, "weights.bin", b"abc")
         (entry,) = memo.iterdir()
         record = json.loads(entry.read_text())
         entry.write_text(json.dumps({"path": record["path"], "size": record["size"], "mtime_ns": record["mtime_ns"], "digest": "0" * 32}))
