@@ -118,7 +118,13 @@ def check_url(url: str) -> str:
     if not (parts.netloc or parts.path.strip("/")):
         raise InputError(f"the cache URL names no {'name' if parts.scheme.lower() == 'memory' else 'bucket'} (an empty variable?)",
                          field="cache", file=url)
+    if not parts.netloc and parts.scheme.lower() != "memory":
+        raise InputError(f"the cache URL has no bucket right after {parts.scheme}:// (a third '/'?): {parts.scheme}://BUCKET/prefix",
+                         field="cache", file=url)
     return f"{parts.scheme.lower()}://{parts.netloc}{parts.path.rstrip('/')}"
+
+
+_ENDPOINT_TIMEOUT_S = 3.0
 
 
 class ObjectStore(PackedZarrStore):
@@ -145,6 +151,7 @@ class ObjectStore(PackedZarrStore):
         """A filesystem call; a missing bucket, a network or a service that fails becomes one clear error
         (a missing object stays FileNotFoundError, for the caller to read as a miss)."""
         if not self._bucket_checked:
+            self._check_endpoint()
             bucket = self.root.split("/", 1)[0]
             try:
                 found = self.fs.exists(bucket)
@@ -161,6 +168,29 @@ class ObjectStore(PackedZarrStore):
             if is_transient(exc) or isinstance(exc, PermissionError):
                 raise self._error(exc, doing) from None
             raise
+
+    def _check_endpoint(self) -> None:
+        """An S3 endpoint given by the environment (a MinIO or test server) that does not answer is said at once:
+        the client would retry for seconds and then report the bucket missing."""
+        import socket
+
+        endpoint = os.environ.get("AWS_ENDPOINT_URL_S3") or os.environ.get("AWS_ENDPOINT_URL")
+        if urlsplit(self.url).scheme.lower() not in ("s3", "s3a") or not endpoint:
+            return
+        parts = urlsplit(endpoint)
+        try:
+            port = parts.port or (443 if parts.scheme == "https" else 80)
+        except ValueError:
+            return  # the client says what is wrong with it
+        if not parts.hostname:
+            return
+        try:
+            socket.create_connection((parts.hostname, port), timeout=_ENDPOINT_TIMEOUT_S).close()
+        except OSError as exc:
+            raise CacheError(
+                f"the object store's endpoint {parts.scheme}://{parts.hostname}:{port} (AWS_ENDPOINT_URL) does not answer "
+                f"({exc.strerror or exc}): is the service running, and is the address right?", path=self.url,
+            ) from None
 
     def _entry(self, key: str) -> str:
         check_key(key)

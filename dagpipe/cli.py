@@ -562,7 +562,8 @@ def cmd_cache(args: argparse.Namespace) -> int:
             _emit_json({"checked": checked, "corrupt": bad, "discarded": not args.keep})
         else:
             for b in bad:
-                print(f"{b['key']}  node '{b['node']}' (stage '{b['stage']}'): {b['problem']}" + ("" if args.keep else "; discarded"))
+                owner = f"node '{b['node']}' (stage '{b['stage']}')" if b.get("node") else "its node unknown (metadata unreadable)"
+                print(f"{b['key']}  {owner}: {b['problem']}" + ("" if args.keep else "; discarded"))
             print(f"checked {checked} entries: {len(bad)} corrupt")
         return 1 if bad else 0
     elif args.action == "gc":

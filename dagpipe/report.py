@@ -528,6 +528,17 @@ def _write_page(page: Path, text: str, charts: dict[str, bytes] | None = None) -
 def _metric_sections(runs: Sequence[RunOutputs], columns: Sequence[str], metrics: Sequence[str] | None,
                      charts: dict[str, bytes], sections: list[tuple[str, str, str]]) -> None:
     """One chart per metric that differs between runs, and the metrics equal in every run listed once."""
+    if metrics:
+        known = sorted({k for r in runs for k in r.scalars()})
+        unknown = [m for m in metrics if m not in known]
+        if unknown:
+            from .errors import InputError
+            from .graph import did_you_mean
+
+            raise InputError(
+                f"no run reports the metric '{unknown[0]}'{did_you_mean(unknown[0], known)}"
+                + (f" (nor {', '.join(unknown[1:])})" if unknown[1:] else ""), field="metrics",
+            )
     names = [m for m in (list(metrics) if metrics else columns) if any(m in r.scalars() for r in runs)]
     if not names:
         return

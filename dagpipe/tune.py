@@ -119,6 +119,8 @@ def _dimension(name: str, value: Any, file: str, problems: list[Problem]) -> Dim
             problems.append(Problem("drop takes a node's name, not NODE.FIELD", file=file, field=where))
         return Dimension(name, "drop", choices=(False, True))
     if "choices" in value:
+        for key in sorted(set(value) - {"choices"}):
+            problems.append(Problem(f"'{key}' goes with a range (low, high), not with choices: give one or the other", file=file, field=f"{where}.{key}"))
         choices = value["choices"]
         if not isinstance(choices, list) or len(choices) < 2:
             problems.append(Problem("choices is a list of at least two values", file=file, field=where))
@@ -133,9 +135,12 @@ def _dimension(name: str, value: Any, file: str, problems: list[Problem]) -> Dim
         problems.append(Problem("a log range needs low > 0", file=file, field=where))
     if log and step is not None:
         problems.append(Problem("a range is either log or stepped, not both", file=file, field=where))
-    if step is not None and (not isinstance(step, (int, float)) or isinstance(step, bool) or step <= 0):
+    if step is not None and (not isinstance(step, (int, float)) or isinstance(step, bool) or not 0 < step < math.inf):
         problems.append(Problem(f"step is a positive number, got {step!r}", file=file, field=f"{where}.step"))
         step = None
+    if step is not None and step > high - low:
+        problems.append(Problem(f"step {step:g} is larger than the range [{low:g}, {high:g}]: the range would collapse to {low:g}",
+                                file=file, field=f"{where}.step"))
     unknown = set(value) - {"low", "high", "log", "step"}
     for key in sorted(unknown):
         problems.append(Problem(f"unknown key '{key}' (low, high, log, step, choices, drop)", file=file, field=f"{where}.{key}"))
@@ -175,6 +180,9 @@ def load_tune_spec(path: str | os.PathLike[str]) -> TuneSpec:
             objective = {target: 1.0}
         elif isinstance(target, Mapping) and target and all(isinstance(w, (int, float)) and not isinstance(w, bool) for w in target.values()):
             objective = {str(k): float(w) for k, w in target.items()}
+            for k, w in objective.items():
+                if not math.isfinite(w):
+                    problems.append(Problem(f"a weight is a finite number, got {w}", file=file, field=f"objective.{direction}.{k}"))
         else:
             problems.append(Problem("the objective is a metric's name or a mapping of metric names to weights", file=file, field=f"objective.{direction}"))
     scenes = parse_scenes(data.get("scenes"), file, problems)
@@ -284,10 +292,16 @@ def _share(part: int, whole: int) -> str:
     return f"{100 * part / whole:.0f} %" if whole else "-"
 
 
+class EmptyObjective(DagpipeError):
+    """A run whose objective metric is null: nothing to average (every branch empty), a normal result."""
+
+
 def _objective(metrics: Mapping[str, Any] | None, weights: Mapping[str, float], variant: str) -> float:
     total = 0.0
     for name, weight in weights.items():
         value = (metrics or {}).get(name)
+        if value is None and name in (metrics or {}):
+            raise EmptyObjective(f"variant '{variant}': the objective's metric '{name}' is null (no branch kept to average over)")
         if not isinstance(value, (int, float)) or isinstance(value, bool):
             known = [k for k, v in (metrics or {}).items() if isinstance(v, (int, float)) and not isinstance(v, bool)]
             raise DagpipeError(f"variant '{variant}': the objective's metric '{name}' is not a number in its metrics{did_you_mean(name, known)}")
@@ -507,7 +521,12 @@ def tune(spec: TuneSpec, cache: Any, out: Path, *, trials: int | None = None, on
 
     def objective(trial: Any) -> float:
         params = {d.name: _suggest(trial, d) for d in spec.space}
-        value = evaluate(params, train)
+        try:
+            value = evaluate(params, train)
+        except EmptyObjective as exc:
+            # an empty result is a result: this trial has nothing to score, the study goes on
+            logging.getLogger("dagpipe").warning("trial %d is pruned: %s", trial.number, exc)
+            raise optuna.TrialPruned(str(exc)) from None
         if on_trial is not None:
             done = [t.value for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE and t.value is not None]
             best_so_far = min([*done, value]) if spec.direction == "minimize" else max([*done, value])
@@ -519,7 +538,9 @@ def tune(spec: TuneSpec, cache: Any, out: Path, *, trials: int | None = None, on
             study.optimize(objective, n_trials=remaining, catch=(), callbacks=[enough])
     complete = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
     if not complete:
-        raise DagpipeError(f"the study {name} has no completed trial: every trial failed (see the errors above)")
+        pruned = sum(1 for t in study.trials if t.state == optuna.trial.TrialState.PRUNED)
+        why = f"all {pruned} were pruned, their objective null (no branch kept)" if pruned else "every trial failed (see the errors above)"
+        raise DagpipeError(f"the study {name} has no completed trial: {why}")
     best = dict(study.best_params)
     tuned_value = {"train": evaluate(best, train)}
     groups = {"held_out_seeds": [e for e in spec.held_out if e["name"].startswith("held-")],

@@ -312,6 +312,17 @@ class TestCorruption:
         assert sorted(b["node"] for b in report["corrupt"]) == ["clip", "make"]
         assert main(["cache", "verify", "--cache", str(cache)]) == 0
 
+    def test_cache_verify_names_an_entry_whose_node_it_cannot_read(self, toy, tmp_path, capsys):
+        import dagpipe
+
+        cache = tmp_path / "cache"
+        keys = dagpipe.run(dagpipe.load_graph(toy), cache=cache).keys
+        self.damage(dagpipe.open_store(cache).lookup(keys["make"]).path, "broken metadata")
+        capsys.readouterr()
+        assert main(["cache", "verify", "--cache", str(cache)]) == 1
+        out = capsys.readouterr().out
+        assert keys["make"] in out and "its node unknown (metadata unreadable)" in out and "'None'" not in out
+
 
 import contextlib
 

@@ -205,6 +205,7 @@ class BowlConfig(Config):
     y: float = 0.0
     width: int = Field(1, ge=1, le=9)
     gain: float = Field(0.0, description="the minimum in x moves by gain x the numbers' mean (a scene-dependent optimum)")
+    empty_above: float | None = Field(None, description="x above this: no loss (null), as a run that keeps no branch has none")
 
 
 @stage("toy_bowl", outputs={"summary": Summary})
@@ -212,6 +213,8 @@ def toy_bowl(config: BowlConfig, numbers: Numbers) -> Summary:
     """A loss with a known minimum: (x - 1.5 - gain m)^2 + (y + 0.5)^2 + (width - 3)^2 / 10, m the numbers' mean."""
     mean = float(numbers.values.mean())
     loss = (config.x - 1.5 - config.gain * mean) ** 2 + (config.y + 0.5) ** 2 + (config.width - 3) ** 2 / 10
+    if config.empty_above is not None and config.x > config.empty_above:
+        return Summary({"loss": None, "mean": mean})
     return Summary({"loss": loss, "mean": mean})
 
 

@@ -12,7 +12,7 @@ import math
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, model_validator
+from pydantic import Field, field_validator, model_validator
 
 from dagpipe import Config, stage
 from dagpipe.errors import InputError
@@ -114,6 +114,45 @@ class DefomConfig(Config):
     device: TorchDevice = "auto"
     precision: Literal["fp32", "fp16", "bf16"] = Field("fp32", description="fp16/bf16 autocast needs a GPU")
     max_size: int | None = Field(None, ge=32, description="shrink so the longer side is at most this (disparity rescaled)")
+
+    @field_validator("checkpoint")
+    @classmethod
+    def _checkpoint_format(cls, value: str) -> str:
+        # from a few bytes, before the run hashes the file (a mistaken 100 GB file would take a minute)
+        problem = checkpoint_format_problem(value)
+        if problem:
+            raise ValueError(problem)
+        return value
+
+
+def checkpoint_format_problem(path: str) -> str | None:
+    """Why the file at ``path`` is no checkpoint, from its first bytes (None: it may be one, or is not there).
+
+    A ``.pth``/``.pt`` is torch's zip archive (``PK``) or an old pickle (protocol 2 to 5, ``0x80``); a
+    ``.safetensors`` starts with its JSON header's length (8 bytes, little-endian, less than the file)
+    and the header's ``{``.
+    """
+    import os
+    import stat
+
+    try:
+        info = os.stat(path)
+    except (OSError, ValueError):
+        return None  # missing or unreadable: the run says so, naming the field
+    if not stat.S_ISREG(info.st_mode):
+        return None
+    suffix = Path(path).suffix.lower()
+    with open(path, "rb") as stream:
+        head = stream.read(9)
+    if suffix in (".pth", ".pt"):
+        if head[:2] == b"PK" or (len(head) >= 2 and head[0] == 0x80 and 2 <= head[1] <= 5):
+            return None
+        return f"{path} is not a torch checkpoint (neither torch.save's zip archive nor a pickle): its first bytes are {head[:8]!r}"
+    if suffix == ".safetensors":
+        if len(head) == 9 and 0 < int.from_bytes(head[:8], "little") < info.st_size and head[8:9] == b"{":
+            return None
+        return f"{path} is not a safetensors file (no header length and JSON header at its start)"
+    return f"a checkpoint ends in .pth, .pt or .safetensors, got {path}"
 
 
 _MODELS: dict[tuple[str, int, int, str, str], object] = {}

@@ -39,7 +39,7 @@ import numpy as np
 
 from dagpipe.errors import InputError
 from stages._files import check_readable_file, write_atomic
-from stages.io._images import check_image_size
+from stages.io._images import check_image_size, decode_image
 
 __all__ = [
     "read_disparity_file",
@@ -178,7 +178,7 @@ def read_disparity_file(path: str | os.PathLike[str], *, field: str) -> np.ndarr
             raise InputError(f"not a readable .npy array ({exc}).", field=field, file=str(path)) from None
     elif suffix in (".png", ".tif", ".tiff"):
         check_image_size(path, field=field)  # from the header, before a pixel is decoded
-        values = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        values = decode_image(path, field=field)
         if values is None:
             raise InputError("the file is not an image OpenCV can decode.", field=field, file=str(path))
         if suffix == ".png":
@@ -216,7 +216,7 @@ def read_nonocc(path: str | os.PathLike[str], *, field: str) -> np.ndarray:
     path = Path(path)
     check_readable_file(path, field=field, what="non-occlusion mask")
     check_image_size(path, field=field)
-    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    image = decode_image(path, field=field)
     if image is not None and image.ndim == 3:
         # OpenCV expands a palette PNG to colour; its grey palette colours (not its indices: a mask's meaning is
         # its grey level, 255 non-occluded) are what Middlebury's rule reads

@@ -75,20 +75,7 @@ def read_image(
     path = Path(path)
     check_readable_file(path, field=field, what="image")
     check_image_size(path, field=field)
-    # OpenCV logs its decoder's complaints to stderr itself; the InputError below says what went wrong
-    level = cv2.utils.logging.getLogLevel()
-    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
-    try:
-        image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    except cv2.error as exc:
-        text = str(exc)
-        if "Insufficient memory" in text or "allocate" in text:
-            reason = f"it declares more pixels than memory holds, more than the {MAX_IMAGE_PIXELS:,} an input image may have"
-        else:
-            reason = text.strip().splitlines()[-1][:120]
-        raise InputError(f"OpenCV cannot decode the image: {reason}.", field=field, file=str(path)) from None
-    finally:
-        cv2.utils.logging.setLogLevel(level)
+    image = decode_image(path, field=field)
     if image is None:
         raise InputError(
             "the file is not an image OpenCV can decode (PNG, JPEG, TIFF, BMP, ...); "
@@ -117,6 +104,49 @@ def read_image(
         return np.repeat(gray[..., None], 3, axis=2)
     code = cv2.COLOR_BGR2RGB if channels == 3 else cv2.COLOR_BGRA2RGB
     return cv2.cvtColor(image, code)
+
+
+_NATIVE_STDERR = threading.Lock()
+
+
+def decode_image(path: Path, *, field: str | None) -> np.ndarray | None:
+    """``cv2.imread(path, IMREAD_UNCHANGED)``, its codec's own complaints kept off the terminal.
+
+    OpenCV logs through its logger (silenced here) and libpng writes to the process's stderr itself
+    ("libpng error: Read Error"): that is captured while the file decodes. A file that fails is None or
+    an InputError naming the codec's words; a file that decodes with a codec warning gets it logged as a
+    warning (of the node that reads it).
+    """
+    import logging
+    import sys
+    import tempfile
+
+    level = cv2.utils.logging.getLogLevel()
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+    with _NATIVE_STDERR, tempfile.TemporaryFile() as capture:
+        sys.stderr.flush()
+        saved = os.dup(2)
+        os.dup2(capture.fileno(), 2)
+        try:
+            image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        except cv2.error as exc:
+            text = str(exc)
+            if "Insufficient memory" in text or "allocate" in text:
+                reason = f"it declares more pixels than memory holds, more than the {MAX_IMAGE_PIXELS:,} an input image may have"
+            else:
+                reason = text.strip().splitlines()[-1][:120]
+            raise InputError(f"OpenCV cannot decode the image: {reason}.", field=field, file=str(path)) from None
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            cv2.utils.logging.setLogLevel(level)
+            capture.seek(0)
+            said = " ".join(capture.read(2000).decode("utf-8", "replace").split())
+    if said and image is None:
+        raise InputError(f"the image cannot be decoded ({said}); check that it is an image and not truncated.", field=field, file=str(path))
+    if said:
+        logging.getLogger(__name__).warning("%s: the image decoder says: %s", path, said)
+    return image
 
 
 def check_pair(

@@ -25,16 +25,31 @@ from stages.types import CameraPose
 __all__ = ["pose_of", "read_pose", "read_trajectory", "trajectory_poses"]
 
 
+# A camera centre farther than this from the world's origin is not a flight's (a flight spans metres to
+# kilometres; 1e308 would overflow every distance computed from it)
+_MAX_POSITION_M = 1.0e6
+
+
 def pose_of(values: list[float], frame: str, *, field: str, file: str | None = None) -> CameraPose:
     """The pose ``[time] tx ty tz qx qy qz qw`` (7 or 8 numbers).
 
     The quaternion is normalised; one far from unit length (beyond 10 %) is
     refused as numbers in another layout.
     """
-    if len(values) not in (7, 8) or not all(math.isfinite(v) for v in values):
+    if len(values) not in (7, 8):
         raise InputError(f"a pose is 7 numbers 'tx ty tz qx qy qz qw' (or 8, a time stamp first), got {len(values)}", field=field, file=file)
+    names = (["time"] if len(values) == 8 else []) + ["tx", "ty", "tz", "qx", "qy", "qz", "qw"]
+    for name, value in zip(names, values):
+        if not math.isfinite(value):
+            raise InputError(f"the pose's {name} is {value}: a pose is finite numbers", field=field, file=file)
     time_s = values[0] if len(values) == 8 else None
     tx, ty, tz, qx, qy, qz, qw = values[-7:]
+    far = next((n for n, v in zip(("tx", "ty", "tz"), (tx, ty, tz)) if abs(v) > _MAX_POSITION_M), None)
+    if far is not None:
+        raise InputError(
+            f"the pose's {far} is {dict(zip(('tx', 'ty', 'tz'), (tx, ty, tz)))[far]:g} m, more than {_MAX_POSITION_M:g} m "
+            "from the world's origin: a pose in metres (TUM's convention), of one flight?", field=field, file=file,
+        )
     norm = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
     if not 0.9 <= norm <= 1.1:
         raise InputError(

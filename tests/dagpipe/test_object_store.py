@@ -377,6 +377,7 @@ class TestFailuresOfTheStorage:
     @pytest.mark.parametrize("url, message", [
         ("file://mycache", "absolute directory"),
         ("s3://", "no bucket"),
+        ("s3:///nobucket", "no bucket right after s3://"),
         ("memory://", "no name"),
         ("s3://bucket/prefix?versionId=1", "without '?'"),
     ])
@@ -395,6 +396,19 @@ class TestFailuresOfTheStorage:
         assert main(["cache", "ls", "--cache", "s3://no-such-bucket-here/x"]) != 0
         error = capsys.readouterr().err
         assert "the bucket 'no-such-bucket-here' does not exist" in error and "Traceback" not in error
+
+
+def test_an_endpoint_that_does_not_answer_is_said_at_once(monkeypatch, capsys):
+    import time
+
+    monkeypatch.setenv("AWS_ENDPOINT_URL", "http://127.0.0.1:1")
+    monkeypatch.setenv("AWS_ACCESS_KEY_ID", "test")
+    monkeypatch.setenv("AWS_SECRET_ACCESS_KEY", "test")
+    start = time.monotonic()
+    assert main(["cache", "ls", "--cache", "s3://some-bucket/x"]) != 0
+    error = capsys.readouterr().err
+    assert time.monotonic() - start < 5
+    assert "endpoint http://127.0.0.1:1 (AWS_ENDPOINT_URL) does not answer" in error and "bucket" not in error.split("answer")[0]
 
 
 def test_a_remote_behind_a_remote_is_refused(tmp_path):

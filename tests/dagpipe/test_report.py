@@ -135,6 +135,15 @@ class TestReport:
         assert page.tables == 1 and len(page.images) == 2
         assert "<title>one run</title>" in target.read_text() and "Values: mean = " in target.read_text()
 
+    def test_a_metric_no_run_reports_is_named(self, tmp_path, capsys):
+        graph = write(tmp_path / "plotted.yaml", GRAPH)
+        run_dir = tmp_path / "run"
+        assert main(["run", str(graph), "--cache", str(tmp_path / "cache"), "--out", str(run_dir), "-q"]) == 0
+        capsys.readouterr()
+        assert main(["report", str(run_dir), "-o", str(tmp_path / "r.html"), "--metrics", "maen"]) == 2
+        err = capsys.readouterr().err
+        assert "no run reports the metric 'maen'" in err and "mean" in err and not (tmp_path / "r.html").exists()
+
     def test_identical_figures_are_shown_once(self, tmp_path):
         graph = write(tmp_path / "plotted.yaml", GRAPH)
         for name, factor in (("a", 3), ("b", 3), ("c", 4)):

@@ -213,3 +213,24 @@ class TestStudyFiles:
         (tmp_path / "cache" / "tune").symlink_to(tmp_path / "elsewhere")
         code, err = self._tune(tmp_path, capsys)
         assert code == 1 and "tune is a symbolic link" in err and not any((tmp_path / "elsewhere").iterdir())
+
+
+@pytest.mark.parametrize(
+    "old, new, message",
+    [
+        ("bowl.width: {low: 1, high: 9}", "bowl.width: {low: 1, high: 9, step: 100}", "step 100 is larger than the range [1, 9]"),
+        ("bowl.width: {low: 1, high: 9}", "bowl.width: {low: 1, high: 9, step: 2, choices: [1, 3]}", "'high' goes with a range"),
+        ("objective: {minimize: loss}", "objective: {minimize: {loss: .nan}}", "a weight is a finite number, got nan"),
+    ],
+)
+def test_a_space_or_objective_that_would_mislead_is_refused(tmp_path, old, new, message):
+    with pytest.raises(GraphError, match=message.replace("[", r"\[").replace("]", r"\]")):
+        _spec(tmp_path, **{old: new})
+
+
+def test_a_trial_with_an_empty_result_is_pruned_and_the_study_goes_on(tmp_path, caplog):
+    write(tmp_path / "bowl.yaml", BOWL.replace("GAIN", "0").replace("config: {gain: 0}", "config: {gain: 0, empty_above: 3.0}"))
+    write(tmp_path / "tune.yaml", SPEC.replace("slices: 3", "slices: 0"))
+    result = tune(load_tune_spec(tmp_path / "tune.yaml"), tmp_path / "cache", tmp_path / "out", trials=12)
+    assert result.trials >= 1 and result.best["bowl.x"] <= 3.0
+    assert any("is pruned" in r.getMessage() and "null" in r.getMessage() for r in caplog.records)

@@ -71,6 +71,18 @@ class TestDefomStage:
         code, _, err = run(capsys, tmp_path / "cache", "--set", f"disparity.checkpoint={tmp_path}")
         assert code == 2 and "is a directory, not a checkpoint file" in err and "not found" not in err, err
 
+    @pytest.mark.parametrize("name, content", [("big.pth", b"\x00" * 64), ("big.safetensors", b"not json at all")])
+    def test_a_file_that_is_no_checkpoint_is_refused_before_it_is_hashed(self, tmp_path, capsys, name, content):
+        import os
+
+        path = tmp_path / name
+        path.write_bytes(content)
+        os.truncate(path, 100 << 30)  # 100 GB, sparse: hashing it would take a minute
+        code, _, err = run(capsys, tmp_path / "cache", "--set", f"disparity.checkpoint={path}")
+        assert code == 2 and name in err and "field 'checkpoint'" in err and "Traceback" not in err
+        assert "not a torch checkpoint" in err or "not a safetensors file" in err
+        assert not (tmp_path / "cache" / "files").exists()  # nothing was hashed
+
     def test_cpu_half_precision_is_refused(self, weights, tmp_path, capsys):
         code, _, err = run(capsys, tmp_path / "cache", "--set", f"disparity.checkpoint={weights['a']}", "--set", "disparity.device=cpu", "--set", "disparity.precision=bf16")
         assert code == 2 and "field 'precision'" in err

@@ -448,3 +448,24 @@ class TestPairChecks:
         assert small.dtype == bool and small[:, 3:].all() and not small[:, :2].any()
         values = np.where(labels, np.float32(np.nan), np.float32(3.0))
         assert set(np.unique(resize_image(values, (5, 5), labels=True)[:, :2])) == {3.0}
+
+
+def test_a_corrupt_png_is_named_with_the_decoders_words_and_nothing_bare_on_stderr(tmp_path, capfd):
+    import cv2
+    import numpy as np
+
+    from dagpipe.errors import InputError
+    from stages.io._images import read_image
+
+    good = tmp_path / "good.png"
+    cv2.imwrite(str(good), np.random.default_rng(0).integers(0, 255, (64, 64, 3), dtype=np.uint8))
+    broken = tmp_path / "left.png"
+    data = bytearray(good.read_bytes())
+    for i in range(60, 120):  # inside the image data: libpng's CRC check fails, and libpng says so on stderr itself
+        data[i] ^= 0x55
+    broken.write_bytes(bytes(data))
+    capfd.readouterr()
+    with pytest.raises(InputError, match="libpng error: IDAT: CRC error") as err:
+        read_image(broken, field="left")
+    assert err.value.file == str(broken) and err.value.field == "left"
+    assert "libpng" not in capfd.readouterr().err  # said in the error, not printed bare

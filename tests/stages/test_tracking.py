@@ -546,3 +546,23 @@ def test_the_fused_axis_line_is_judged_at_the_true_cut_point():
     fused_fields(records, fusion, None)
     assert records[0]["track"] == 7 and records[0]["gt_fused_cut_point_error_mm"] == pytest.approx(5.0)
     assert records[1]["gt_fused_cut_point_error_mm"] is None
+
+
+@pytest.mark.parametrize(
+    "numbers, message",
+    [
+        ("1e308 0 0 0 0 0 1", "the pose's tx is 1e+308 m, more than 1e+06 m"),
+        ("0 nan 0 0 0 0 1", "the pose's ty is nan"),
+        ("0.5 0 0 inf 0 0 0 1", "the pose's tz is inf"),
+        ("0 0 0 0 0 1", "got 6"),
+    ],
+)
+def test_a_pose_of_numbers_no_flight_has_is_refused_naming_the_number(tmp_path, numbers, message):
+    from dagpipe.errors import InputError
+    from stages.io._poses import read_pose
+
+    path = tmp_path / "t000_pose.txt"
+    path.write_text(numbers)
+    with pytest.raises(InputError, match=message.replace("+", r"\+")) as err:
+        read_pose(str(path), "t000")
+    assert err.value.file == str(path) and err.value.field == "pose"
