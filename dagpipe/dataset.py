@@ -25,7 +25,7 @@ import math
 import statistics
 from dataclasses import dataclass
 from types import MappingProxyType
-from typing import Any, Mapping, Sequence
+from typing import Any, Container, Mapping, Sequence
 
 from pydantic import ValidationError
 
@@ -46,11 +46,14 @@ class Frame:
     graph: Graph
 
 
-def expand_frames(graph: Graph, *, allow_empty: bool = False) -> list[Frame] | None:
+def expand_frames(graph: Graph, *, allow_empty: bool = False, listed_only: Container[str] = ()) -> list[Frame] | None:
     """The graph's frames, or None when no node expands (a single-frame graph).
 
     A dataset without frames is an error, unless ``allow_empty`` (a folder
-    followed as it fills: ``[]``).
+    followed as it fills: ``[]``). A frame named in ``listed_only`` is
+    listed by its name only, its graph the dataset's own, not built (a live
+    run's frames already done: building hundreds of frames' graphs on every
+    look of the folder would cost a core).
     """
     expanding = []
     for node in graph.nodes.values():
@@ -81,14 +84,18 @@ def expand_frames(graph: Graph, *, allow_empty: bool = False) -> list[Frame] | N
         raise InputError(f"two frames are called '{duplicate}' (as directory names)", node=node.id, graph=where)
     result = []
     for name, updates in frames:
+        if str(name) in listed_only:
+            result.append(Frame(str(name), graph))
+            continue
         nodes = {
             other.id: _frame_node(other, str(name), updates if other.id == node.id else {}, graph.file) for other in graph.nodes.values()
         }
         # each frame's source knows its own size: its units convert anew
         nodes = resolve_units(nodes, graph.file)
         result.append(Frame(str(name), dataclasses.replace(graph, name=f"{graph.name}.{name}", nodes=MappingProxyType(nodes))))
-    if len(result) > 1:
-        _check_per_frame_files(result, graph.file)
+    built = [f for f in result if f.name not in listed_only]
+    if len(built) > 1:
+        _check_per_frame_files(built, graph.file)
     return result
 
 

@@ -122,7 +122,7 @@ class Follower:
     def look(self) -> list[Event]:
         """List the folder once and run the frames that are ready, in order."""
         now = time.monotonic()
-        frames = expand_frames(self.graph, allow_empty=True) or []
+        frames = expand_frames(self.graph, allow_empty=True, listed_only=self._done) or []
         listed = [f.name for f in frames]
         done_at = [i for i, name in enumerate(listed) if name in self._done]
         after = max(done_at, default=-1)

@@ -127,3 +127,21 @@ def test_mistakes_of_the_whole_run_end_it_before_any_frame(tmp_path):
         Follower(graph, str(tmp_path / "camera"), tmp_path / "cache", tmp_path / "out", targets=["totl"])
     with pytest.raises(InputError, match="the folder the frames are written to"):
         Follower(graph, str(tmp_path / "nowhere"), tmp_path / "cache", tmp_path / "out")
+
+
+def test_frames_already_done_are_listed_not_built_on_each_look(tmp_path):
+    from dagpipe.dataset import expand_frames
+
+    folder, follower = _follower(tmp_path)
+    for i in range(1, 6):
+        _write(folder, f"f{i}", str(i))
+    assert [e.frame for e in follower.look()] == ["f1", "f2", "f3", "f4", "f5"]
+    frames = expand_frames(follower.graph, allow_empty=True, listed_only=follower._done)
+    # the done frames come back by name with the dataset's own graph; none was built for its frame
+    assert [f.name for f in frames] == ["f1", "f2", "f3", "f4", "f5"]
+    assert all(f.graph is follower.graph for f in frames)
+    _write(folder, "f6", "6")
+    assert _kinds(follower.look()) == [("done", "f6")]
+    assert follower._last.output("total").values.tolist() == [21.0, 6.0]
+    built = expand_frames(follower.graph, allow_empty=True, listed_only={"f1"})
+    assert built[0].graph is follower.graph and built[1].graph is not follower.graph and built[1].graph.name.endswith(".f2")
