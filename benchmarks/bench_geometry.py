@@ -81,7 +81,7 @@ def main() -> None:
             print(f"| {label} | " + " | ".join(cells) + " |")
         print()
         print("Distance and cut point (branches with measured geometry):")
-        print("| version | distance |error| / distance, % (median / p95) | axis at the cut point, mm (median / p90 / p95) |")
+        print("| version | distance error / distance, % (median / p95) | axis at the cut point, mm (median / p90 / p95) |")
         print("|---|---:|---:|")
         for variant, records in rows.items():
             distance = [100 * b["gt_support_distance_rel_error"] for b in records if b.get("gt_support_distance_rel_error") is not None]

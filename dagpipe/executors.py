@@ -264,14 +264,15 @@ def check_scheduler_address(address: str) -> str:
     """
     from urllib.parse import urlsplit
 
+    scheme, _, rest = address.partition("://")
+    if "@" in rest.split("/", 1)[0]:  # before anything else is parsed, so that no message repeats the password
+        shown = f"{scheme}://***@{rest.split('/', 1)[0].rpartition('@')[2]}"
+        raise ValueError(f"--scheduler {shown}: a scheduler address holds no user or password; use --tls-* certificates")
     try:
         parts = urlsplit(address)
         port = parts.port
     except ValueError as exc:
         raise ValueError(f"--scheduler {address!r} is not an address ({exc}): give tcp://HOST:PORT or tls://HOST:PORT") from None
-    if "@" in parts.netloc:
-        shown = f"{parts.scheme}://***@{parts.netloc.rpartition('@')[2]}"
-        raise ValueError(f"--scheduler {shown}: a scheduler address holds no user or password; use --tls-* certificates")
     if parts.scheme in ("http", "https"):
         raise ValueError(
             f"--scheduler {address} is a web address (a dashboard's, by default port 8787): the scheduler itself "
@@ -304,20 +305,24 @@ def probe_scheduler(address: str, timeout_s: float = _PROBE_S) -> None:
 
     parts = urlsplit(address)
     try:
-        with socket.create_connection((parts.hostname, parts.port), timeout=timeout_s) as sock:
-            greeting = b""
+        sock = socket.create_connection((parts.hostname, parts.port), timeout=timeout_s)
+    except OSError as exc:  # refused, unreachable, or no answer to the connection itself in time
+        raise DagpipeError(f"cannot reach the Dask scheduler at {address}: {exc.strerror or exc}") from None
+    greeting = b""
+    with sock:
+        try:
             while len(greeting) < 8:
                 chunk = sock.recv(8 - len(greeting))
                 if not chunk:
                     break
                 greeting += chunk
-    except TimeoutError:
-        raise DagpipeError(
-            f"{address} accepted a connection but sent nothing in {timeout_s:g} s, as a Dask scheduler does at once: "
-            "is it a web server (the dashboard is http://…:8787) or another service?"
-        ) from None
-    except OSError as exc:
-        raise DagpipeError(f"cannot reach the Dask scheduler at {address}: {exc.strerror or exc}") from None
+        except TimeoutError:
+            raise DagpipeError(
+                f"{address} accepted a connection but sent nothing in {timeout_s:g} s, as a Dask scheduler does at once: "
+                "is it a web server (the dashboard is http://…:8787) or another service?"
+            ) from None
+        except OSError as exc:
+            raise DagpipeError(f"the connection to {address} failed: {exc.strerror or exc}") from None
     if len(greeting) < 8:
         raise DagpipeError(f"{address} closed the connection without the greeting a Dask scheduler sends")
     (length,) = struct.unpack("<Q", greeting)

@@ -545,12 +545,20 @@ def tune(spec: TuneSpec, cache: Any, out: Path, *, trials: int | None = None, on
     tuned_value = {"train": evaluate(best, train)}
     groups = {"held_out_seeds": [e for e in spec.held_out if e["name"].startswith("held-")],
               "other_conditions": [e for e in spec.held_out if e["name"].startswith("other-")]}
+    def scored(params: Mapping[str, Any], scenes: list[dict[str, Any]]) -> float:
+        """The objective after the study, NaN (said) where a run kept nothing to score: a result, not a failure."""
+        try:
+            return evaluate(params, scenes)
+        except EmptyObjective as exc:
+            logging.getLogger("dagpipe").warning("%s: recorded as NaN", exc)
+            return math.nan
+
     for part, scenes in groups.items():
         if scenes:
-            base_value[part], tuned_value[part] = evaluate({}, scenes), evaluate(best, scenes)
+            base_value[part], tuned_value[part] = scored({}, scenes), scored(best, scenes)
     if spec.held_out:  # every held-out scene together: the mean of the two groups weighted by their scenes
-        base_value["held_out"] = evaluate({}, spec.held_out)
-        tuned_value["held_out"] = evaluate(best, spec.held_out)
+        base_value["held_out"] = scored({}, spec.held_out)
+        tuned_value["held_out"] = scored(best, spec.held_out)
     importances: dict[str, float] = {}
     if len(spec.space) > 1 and len(complete) >= 4:
         importances = {k: float(v) for k, v in optuna.importance.get_param_importances(study).items()}
@@ -558,7 +566,7 @@ def tune(spec: TuneSpec, cache: Any, out: Path, *, trials: int | None = None, on
     if spec.slices:
         for dimension in spec.space:
             points = _slice_points(dimension, best[dimension.name], max(spec.slices, 2))
-            slices[dimension.name] = [(p, evaluate({**best, dimension.name: p}, train)) for p in points]
+            slices[dimension.name] = [(p, scored({**best, dimension.name: p}, train)) for p in points]
     result = TuningResult(spec, best, float(study.best_value), len(complete), base_value, tuned_value, importances, slices,
                           evaluate.runs, evaluate.cached, f"{storage} (study {name})")
     result.graph_file = write_best_graph(spec, best, out)

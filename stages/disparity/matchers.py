@@ -117,9 +117,9 @@ class DefomConfig(Config):
 
     @field_validator("checkpoint")
     @classmethod
-    def _checkpoint_format(cls, value: str) -> str:
+    def _checkpoint_format(cls, value: str | None) -> str | None:
         # from a few bytes, before the run hashes the file (a mistaken 100 GB file would take a minute)
-        problem = checkpoint_format_problem(value)
+        problem = checkpoint_format_problem(value) if value else None
         if problem:
             raise ValueError(problem)
         return value

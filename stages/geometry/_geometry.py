@@ -501,10 +501,12 @@ def width_diameter(
     # the same bits whatever OpenCV's threads and vector units did)
     dt = np.sqrt(squared_distance(valid).astype(np.float64))
     path, normal = _piece_paths(valid, dt)
-    keep = np.isfinite(surface_z[path[:, 0], path[:, 1]]) & (dt[path[:, 0], path[:, 1]] >= 1.5)
+    deep = dt[path[:, 0], path[:, 1]] >= 1.5
+    keep = np.isfinite(surface_z[path[:, 0], path[:, 1]]) & deep
     path, normal = path[keep], normal[keep]
     if path.shape[0] < 3:
-        return {"reason": "the silhouette is too small for a skeleton"}
+        small = deep.sum() < 3
+        return {"reason": "the silhouette is too small for a skeleton" if small else "the silhouette's skeleton has no refined depth"}
     path_px = path.shape[0]
     if path_px > max_samples:
         # evenly spaced along the path: the median and its error need no more, and the edge search costs per sample

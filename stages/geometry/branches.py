@@ -144,13 +144,16 @@ def branch_geometry(
     - Distance: ``distance_mm``, the median distance from the camera to the
       branch's surface points, and ``axis_distance_mm``, from the camera to
       the axis segment.
-    - Diameter, two independent ways: ``diameter_fit_mm`` from the
+    - Diameter, two ways: ``diameter_fit_mm`` from the
       cross-section circles of the surface points, piece by piece
       (:func:`stages.geometry._geometry.cylinder_fit`), on the depth before
       the depth stages by default (``fit_depth: raw``; the refined branch
       mask's pixels): V5's median and V6's guided and bilateral filters
       flatten a cross-section whose visible sag is a few mm, and a circle's
-      radius grows as chord²/sag; and ``diameter_width_mm`` from the
+      radius grows as chord²/sag; by default its radius is kept within
+      ``fit_chord_bound`` of half the width estimate, so the two are not
+      independent (``fit_chord_bound: null`` frees it); and
+      ``diameter_width_mm`` from the
       silhouette's width across its skeleton times Z/f
       (:func:`stages.geometry._geometry.width_diameter`). The silhouette is
       the segmenter's mask (``width_masks``, wired to ``score_filter`` in

@@ -106,29 +106,34 @@ def read_image(
     return cv2.cvtColor(image, code)
 
 
-_NATIVE_STDERR = threading.Lock()
+_OPENCV_LOG = threading.Lock()
 
 
 def decode_image(path: Path, *, field: str | None) -> np.ndarray | None:
-    """``cv2.imread(path, IMREAD_UNCHANGED)``, its codec's own complaints kept off the terminal.
+    """``cv2.imread(path, IMREAD_UNCHANGED)``, a broken PNG refused first with what is wrong with it.
 
-    OpenCV logs through its logger (silenced here) and libpng writes to the process's stderr itself
-    ("libpng error: Read Error"): that is captured while the file decodes. A file that fails is None or
-    an InputError naming the codec's words; a file that decodes with a codec warning gets it logged as a
-    warning (of the node that reads it).
+    libpng writes a corrupt file's complaint ("IDAT: CRC error") to the process's stderr itself, bare; so
+    a PNG's chunks are checked with Pillow (``verify``: their checksums, no decoding) before OpenCV reads
+    it, and the complaint is the error's, naming the file. OpenCV's own log is silenced while it reads
+    (under a lock: the level saved and restored by one reader at a time).
     """
-    import logging
-    import sys
-    import tempfile
+    if Path(path).suffix.lower() == ".png":
+        from PIL import Image, UnidentifiedImageError
 
-    level = cv2.utils.logging.getLogLevel()
-    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
-    with _NATIVE_STDERR, tempfile.TemporaryFile() as capture:
-        sys.stderr.flush()
-        saved = os.dup(2)
-        os.dup2(capture.fileno(), 2)
         try:
-            image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+            with Image.open(path) as image:
+                image.verify()
+        except UnidentifiedImageError:
+            pass  # no PNG at all (no libpng error to come): the reader below says it is not an image
+        except (OSError, SyntaxError, ValueError) as exc:
+            raise InputError(
+                f"cannot decode the PNG: it is broken ({exc}); check that it is an image and not truncated.", field=field, file=str(path)
+            ) from None
+    with _OPENCV_LOG:
+        level = cv2.utils.logging.getLogLevel()
+        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+        try:
+            return cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
         except cv2.error as exc:
             text = str(exc)
             if "Insufficient memory" in text or "allocate" in text:
@@ -137,16 +142,7 @@ def decode_image(path: Path, *, field: str | None) -> np.ndarray | None:
                 reason = text.strip().splitlines()[-1][:120]
             raise InputError(f"OpenCV cannot decode the image: {reason}.", field=field, file=str(path)) from None
         finally:
-            os.dup2(saved, 2)
-            os.close(saved)
             cv2.utils.logging.setLogLevel(level)
-            capture.seek(0)
-            said = " ".join(capture.read(2000).decode("utf-8", "replace").split())
-    if said and image is None:
-        raise InputError(f"the image cannot be decoded ({said}); check that it is an image and not truncated.", field=field, file=str(path))
-    if said:
-        logging.getLogger(__name__).warning("%s: the image decoder says: %s", path, said)
-    return image
 
 
 def check_pair(

@@ -411,8 +411,13 @@ def _check_npz_members(path: Path) -> None:
     try:
         with zipfile.ZipFile(path) as archive:
             for member in archive.infolist():
+                if not member.filename.endswith(".npy"):
+                    continue  # not an array numpy reads: nothing _read_npz takes from it
                 with archive.open(member) as stream:
-                    version = npy.read_magic(stream)
+                    try:
+                        version = npy.read_magic(stream)
+                    except ValueError:
+                        raise InputError(f"the archive's '{member.filename}' is not a .npy array.", file=str(path)) from None
                     header = {(1, 0): npy.read_array_header_1_0, (2, 0): npy.read_array_header_2_0}.get(version)
                     if header is None:  # 3.0 is for structured types' unicode field names: no mask set's
                         raise InputError(f"the archive's '{member.filename}' is a .npy of format {version}, not a mask array.", file=str(path))

@@ -10,6 +10,7 @@ References
 from __future__ import annotations
 
 import math
+from typing import Any, Callable
 
 import cv2
 import numpy as np
@@ -61,7 +62,8 @@ def _imitate_sam(
     tips: list[tuple[float, float]] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[str, ...], set[int]]:
     """Imperfect masks with the error families of [Lin26]_'s Introduction, and with ``errors`` a segmenter's
-    errors both ways (:func:`_segmenter_errors`, drawn from ``error_rng`` where given, else ``rng``).
+    errors both ways (:func:`_segmenter_errors`; ``error_rng``: a sequence's, whose errors follow the
+    branches, :class:`_Choices`).
 
     Each visible branch k gets ``M_k`` = its true mask, plus background (sky
     or far-tree) pixels within a growth distance that wanders smoothly
@@ -119,7 +121,7 @@ def _imitate_sam(
     if errors and masks:
         missed = _segmenter_errors(
             masks, scores, ids, labels, instance_masks, semantic, shadow, thin or [False] * len(instance_masks), tips, px,
-            rng if error_rng is None else error_rng,
+            rng, _Choices(rng, error_rng, len(instance_masks)),
         )
     if masks:
         pick = int(rng.integers(len(masks)))
@@ -157,10 +159,42 @@ def _principal(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.stack([rows, cols], 1), centred @ major
 
 
+class _Choices:
+    """How :func:`_segmenter_errors` chooses what errs and by how much.
+
+    For one scene, by the stream's next draws. For a sequence (``keys``, a stream of the scene's seed),
+    by values drawn once per branch and kind of error, so that the same branch errs the same way in every
+    frame whatever else is in view (a branch hard to segment stays so); the scores and the false
+    positives' places still come from each frame's stream.
+    """
+
+    _KINDS = 4  # twig missed, merge, tip, split
+
+    def __init__(self, rng: np.random.Generator, keys: np.random.Generator | None, n_branches: int) -> None:
+        self.rng = rng
+        self.keyed = keys is not None
+        if keys is not None:
+            self.order = keys.random((self._KINDS, max(n_branches, 1)))
+            self.amount = keys.random((self._KINDS, max(n_branches, 1)))
+            self.coins = keys.random(self._KINDS)
+
+    def coin(self, kind: int) -> float:
+        return float(self.coins[kind]) if self.keyed else float(self.rng.random())
+
+    def pick(self, kind: int, candidates: list, branches: Callable[[Any], list[int]]) -> Any:
+        """One of ``candidates`` (each standing for the branches ``branches`` gives)."""
+        if not self.keyed:
+            return candidates[int(self.rng.integers(len(candidates)))]
+        return min(candidates, key=lambda c: sum(float(self.order[kind, b]) for b in branches(c)))
+
+    def uniform(self, kind: int, low: float, high: float, branch: int) -> float:
+        return low + (high - low) * float(self.amount[kind, branch]) if self.keyed else float(self.rng.uniform(low, high))
+
+
 def _segmenter_errors(
     masks: list[np.ndarray], scores: list[float], ids: list[int], labels: list[str], instance_masks: np.ndarray,
     semantic: np.ndarray, shadow: np.ndarray | None, thin: list[bool], tips: list[tuple[float, float]] | None,
-    px, rng: np.random.Generator,
+    px, rng: np.random.Generator, choose: _Choices,
 ) -> set[int]:
     """A segmenter's errors in both directions, applied to the branch masks in place; returns the branches missed.
 
@@ -176,14 +210,14 @@ def _segmenter_errors(
     height, width = semantic.shape
     missed: set[int] = set()
     twigs = [i for i in range(len(masks)) if thin[ids[i]]]
-    if twigs and rng.random() < 0.5:
-        drop = twigs[int(rng.integers(len(twigs)))]
+    if twigs and choose.coin(0) < 0.5:
+        drop = choose.pick(0, twigs, lambda i: [ids[i]])
         missed.add(ids[drop])
         for seq in (masks, scores, ids, labels):
             del seq[drop]
     crossing = [(i, j) for i in range(len(masks)) for j in range(i + 1, len(masks)) if (masks[i] & masks[j]).any()]
     if crossing:
-        i, j = crossing[int(rng.integers(len(crossing)))]
+        i, j = choose.pick(1, crossing, lambda pair: [ids[pair[0]], ids[pair[1]]])
         union = masks[i] | masks[j]
         keep, other = (i, j) if (union & instance_masks[ids[i]]).sum() >= (union & instance_masks[ids[j]]).sum() else (j, i)
         masks[keep], labels[keep] = union, "grown+merged"
@@ -191,9 +225,9 @@ def _segmenter_errors(
             del seq[other]
     candidates = [i for i in range(len(masks)) if labels[i] == "grown"]
     if candidates and tips is not None:
-        k = candidates[int(rng.integers(len(candidates)))]
+        k = choose.pick(2, candidates, lambda i: [ids[i]])
         pixels, along = _principal(masks[k])
-        cut = rng.uniform(0.25, 0.45) * (along.max() - along.min())
+        cut = choose.uniform(2, 0.25, 0.45, ids[k]) * (along.max() - along.min())
         tip_v, tip_u = tips[ids[k]][1], tips[ids[k]][0]
         near_tip = np.hypot(pixels[:, 0] - tip_v, pixels[:, 1] - tip_u) < cut
         if 0 < near_tip.sum() < len(pixels):
@@ -201,9 +235,9 @@ def _segmenter_errors(
             labels[k] = "grown+tip_missing"
     candidates = [i for i in range(len(masks)) if labels[i] == "grown" and not thin[ids[i]]]
     if candidates:
-        k = candidates[int(rng.integers(len(candidates)))]
+        k = choose.pick(3, candidates, lambda i: [ids[i]])
         pixels, along = _principal(masks[k])
-        second = along > np.quantile(along, rng.uniform(0.35, 0.65))
+        second = along > np.quantile(along, choose.uniform(3, 0.35, 0.65, ids[k]))
         part = np.zeros((height, width), bool)
         part[pixels[second, 0], pixels[second, 1]] = True
         masks[k] = masks[k] & ~part

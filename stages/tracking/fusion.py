@@ -116,9 +116,10 @@ def track_fusion(
     L > 0 each track also gives ``smoothed_distance_mm`` and
     ``smoothed_axis_distance_mm`` of the frame L before this one, a
     Rauch-Tung-Striebel pass over the last L + 1 frames
-    (:func:`stages.tracking._kalman.smooth_oldest`): a better estimate of
-    where the branch was, L frames late; the fused values stay the filter's. Time to contact is the
-    target's fused distance over its closing speed, when it closes.
+    (:func:`stages.tracking._kalman.smooth_oldest`): an estimate of where
+    the branch was, L frames late, that uses the measurements after it too;
+    the fused values stay the filter's. Time to contact is the target's
+    fused distance over its closing speed, when it closes.
     """
     calib = stereo.calibration
     if tracks.posed != (pose is not None):

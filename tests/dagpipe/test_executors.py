@@ -197,10 +197,11 @@ class TestSchedulerAddresses:
         proc = run_cli("run", str(toy(tmp_path)), "--executor", "dask", "--scheduler", address)
         assert proc.returncode == 2 and message in proc.stderr and "Traceback" not in proc.stderr and "internal error" not in proc.stderr
 
-    def test_a_password_in_the_address_is_refused_and_never_echoed(self, tmp_path):
-        proc = run_cli("run", str(toy(tmp_path)), "--executor", "dask", "--scheduler", "tcp://user:PASS@127.0.0.1:1", "--json")
+    @pytest.mark.parametrize("address", ["tcp://user:PASS@127.0.0.1:1", "tcp://bob:PASS@host:99999", "tls://PASS@[::1"])
+    def test_a_password_in_the_address_is_refused_and_never_echoed(self, tmp_path, address):
+        proc = run_cli("run", str(toy(tmp_path)), "--executor", "dask", "--scheduler", address, "--json")
         assert proc.returncode == 2 and "no user or password" in proc.stderr
-        assert "PASS" not in proc.stderr + proc.stdout and "user" not in proc.stderr.split("--scheduler")[1].split(":")[1]
+        assert "PASS" not in proc.stderr + proc.stdout
 
     @staticmethod
     def _server(greeting: bytes | None):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -230,7 +231,11 @@ def test_a_space_or_objective_that_would_mislead_is_refused(tmp_path, old, new, 
 
 def test_a_trial_with_an_empty_result_is_pruned_and_the_study_goes_on(tmp_path, caplog):
     write(tmp_path / "bowl.yaml", BOWL.replace("GAIN", "0").replace("config: {gain: 0}", "config: {gain: 0, empty_above: 3.0}"))
-    write(tmp_path / "tune.yaml", SPEC.replace("slices: 3", "slices: 0"))
+    write(tmp_path / "tune.yaml", SPEC.replace("slices: 3", "slices: 5"))
     result = tune(load_tune_spec(tmp_path / "tune.yaml"), tmp_path / "cache", tmp_path / "out", trials=12)
     assert result.trials >= 1 and result.best["bowl.x"] <= 3.0
+    # the slice through x reaches the empty region: its points there are NaN, the others numbers, and the result is written
+    values = [v for _, v in result.slices["bowl.x"]]
+    assert any(math.isnan(v) for v in values) and any(math.isfinite(v) for v in values)
+    assert (tmp_path / "out" / "tuning.json").is_file() and result.graph_file.is_file()
     assert any("is pruned" in r.getMessage() and "null" in r.getMessage() for r in caplog.records)

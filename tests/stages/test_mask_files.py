@@ -477,3 +477,9 @@ class TestSizeBombs:
             archive.writestr("masks.npy", one.getvalue())
         with pytest.raises(InputError, match="more pixels per mask than an input image may have"):
             read_masks(path)
+        # a member of another kind first does not hide the bomb after it
+        with zipfile.ZipFile(path, "w") as archive:
+            archive.writestr("readme.txt", "hello")
+            archive.writestr("masks.npy", one.getvalue())
+        with pytest.raises(InputError, match="more pixels per mask than an input image may have"):
+            read_masks(path)

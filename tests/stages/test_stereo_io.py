@@ -465,7 +465,12 @@ def test_a_corrupt_png_is_named_with_the_decoders_words_and_nothing_bare_on_stde
         data[i] ^= 0x55
     broken.write_bytes(bytes(data))
     capfd.readouterr()
-    with pytest.raises(InputError, match="libpng error: IDAT: CRC error") as err:
+    with pytest.raises(InputError, match=r"cannot decode the PNG: it is broken \(broken PNG file \(bad header checksum in b'IDAT'\)\)") as err:
         read_image(broken, field="left")
     assert err.value.file == str(broken) and err.value.field == "left"
     assert "libpng" not in capfd.readouterr().err  # said in the error, not printed bare
+    # a truncated one too
+    broken.write_bytes(good.read_bytes()[: len(good.read_bytes()) // 2])
+    with pytest.raises(InputError, match="cannot decode the PNG: it is broken"):
+        read_image(broken, field="left")
+    assert "libpng" not in capfd.readouterr().err

@@ -502,3 +502,24 @@ class TestPrunerLayout:
     def test_the_classic_layout_keeps_its_masks_grown_outward_only(self, clean):
         assert set(clean.sam_errors) == {"grown", "duplicate", "foliage"}
         assert all(b["segmented"] for b in clean.branches)
+
+
+def test_in_a_sequence_the_segmenters_errors_follow_the_branches():
+    from stages.samples._flight import ApproachPlan, flight_poses
+    from stages.samples._scene import forest_layout
+
+    _, _, poses = flight_poses(forest_layout(0), ApproachPlan(start_mm=3000.0, end_mm=2000.0, speed_mm_s=1000.0, rate_hz=2.0))
+    by_frame = []
+    for frame, pose in enumerate(poses[:3]):
+        scene = render_forest_scene(scale=0.15, supersample=1, pose=(pose.rotation, pose.centre), frame=frame)
+        errs = {}
+        for error, k in zip(scene.sam_errors, scene.sam_ids):
+            for kind in ("split", "merged", "tip_missing"):
+                if kind in error:
+                    errs.setdefault(kind, set()).add(int(k))
+        errs["missed"] = {b["id"] for b in scene.branches if not b["segmented"]}
+        by_frame.append(errs)
+    # the same branch errs the same way in every frame (its masks move with the camera, its errors do not)
+    for kind in ("merged", "tip_missing", "split", "missed"):
+        assert by_frame[0].get(kind) == by_frame[1].get(kind) == by_frame[2].get(kind), (kind, by_frame)
+    assert by_frame[0].get("merged") and by_frame[0].get("tip_missing")

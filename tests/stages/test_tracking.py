@@ -295,7 +295,9 @@ def test_a_flight_without_poses_is_tracked_in_the_cameras_frame(tmp_path):
     # the constant-velocity filter follows the target's measured distances: closing while they fall (SGBM at
     # quarter size barely resolves the 100 mm a frame at 3 m, so the trend, not the truth, is what it sees)
     target = [next(t for t in f["tracks"] if t["track"] == frames[2]["target_track"]) for f in frames]
-    trend = target[0]["raw_distance_mm"] - target[2]["raw_distance_mm"]
+    seen = [t for t in target if t["raw_distance_mm"] is not None]  # a frame may carry the track unseen (its prediction)
+    assert len(seen) >= 2
+    trend = seen[0]["raw_distance_mm"] - seen[-1]["raw_distance_mm"]
     assert target[2]["closing_speed_mm_s"] * trend > 0
     assert (frames[2]["time_to_contact_s"] is not None) == (target[2]["closing_speed_mm_s"] > 0)
     told = subprocess.run(_files_command(tmp_path, camera, "--set", "stereo.pose=null", "--set", f"stereo.dataset={camera}", "-q",
