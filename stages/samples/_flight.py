@@ -60,9 +60,9 @@ def frame_count(plan: ApproachPlan) -> int:
 def approach_target(layout: _Layout, target: int | None = None) -> tuple[int, np.ndarray]:
     """The target branch and the point of its axis the flight heads for.
 
-    By default the thick branch whose middle joint is nearest to the
-    unmoved camera: nothing of the tree stands between it and a camera
-    that approaches it. The point is that middle joint.
+    By default the branch that is not thin (the layout's ``thin`` flag) whose
+    middle joint is nearest to the unmoved camera: nothing of the tree stands
+    between it and a camera that approaches it. The point is that middle joint.
     """
     if target is None:
         thick = [k for k, (_, _, thin) in enumerate(layout.tubes) if not thin] or list(range(len(layout.tubes)))
