@@ -22,7 +22,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Iterator
 
-__all__ = ["read_json", "staged", "write_atomic", "write_text"]
+__all__ = ["open_regular", "read_json", "staged", "write_atomic", "write_text"]
 
 MAX_JSON_BYTES = 64 << 20  # records and summaries are kilobytes; metrics of thousands of branches a few MB
 
@@ -35,16 +35,9 @@ def read_json(path: Path, *, max_bytes: int = MAX_JSON_BYTES) -> Any:
     and without blocking), when it is larger, or when it is not JSON (nesting
     too deep for the parser included).
     """
-    try:
-        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
-    except OSError as exc:
-        if exc.errno == errno.ELOOP:
-            raise ValueError(f"{path} is a symbolic link, not a file dagpipe wrote") from None
-        raise
+    fd = open_regular(path, os.O_RDONLY)
     with os.fdopen(fd, "rb") as stream:
         info = os.fstat(stream.fileno())
-        if not stat.S_ISREG(info.st_mode):
-            raise ValueError(f"{path} is not a regular file (a device, FIFO or socket)")
         if info.st_size > max_bytes:
             raise ValueError(f"{path} has {info.st_size:,} bytes, more than the {max_bytes:,} expected")
         data = stream.read(max_bytes + 1)
@@ -52,6 +45,22 @@ def read_json(path: Path, *, max_bytes: int = MAX_JSON_BYTES) -> Any:
         return json.loads(data)
     except RecursionError:
         raise ValueError(f"{path} nests too deeply to be a file dagpipe wrote") from None
+
+
+def open_regular(path: Path, flags: int, mode: int = 0o644) -> int:
+    """A descriptor of the regular file at ``path`` (``os.open`` with ``flags``), never through a link and never
+    waiting on a FIFO; ValueError when a link or something other than a regular file is in its place (OSError
+    as ``os.open`` raises it otherwise)."""
+    try:
+        fd = os.open(path, flags | os.O_NOFOLLOW | os.O_NONBLOCK, mode)
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise ValueError(f"{path} is a symbolic link, not a file dagpipe wrote") from None
+        raise
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise ValueError(f"{path} is not a regular file (a device, FIFO or socket)")
+    return fd
 
 
 def write_atomic(path: Path, data: bytes) -> Path:

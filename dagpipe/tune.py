@@ -293,7 +293,7 @@ def _share(part: int, whole: int) -> str:
 
 
 class EmptyObjective(DagpipeError):
-    """A run whose objective metric is null: nothing to average (every branch empty), a normal result."""
+    """A run whose objective metric is null: its stages kept nothing to score, a normal result."""
 
 
 def _objective(metrics: Mapping[str, Any] | None, weights: Mapping[str, float], variant: str) -> float:
@@ -301,7 +301,7 @@ def _objective(metrics: Mapping[str, Any] | None, weights: Mapping[str, float], 
     for name, weight in weights.items():
         value = (metrics or {}).get(name)
         if value is None and name in (metrics or {}):
-            raise EmptyObjective(f"variant '{variant}': the objective's metric '{name}' is null (no branch kept to average over)")
+            raise EmptyObjective(f"variant '{variant}': the objective's metric '{name}' is null (the run kept nothing to score)")
         if not isinstance(value, (int, float)) or isinstance(value, bool):
             known = [k for k, v in (metrics or {}).items() if isinstance(v, (int, float)) and not isinstance(v, bool)]
             raise DagpipeError(f"variant '{variant}': the objective's metric '{name}' is not a number in its metrics{did_you_mean(name, known)}")
@@ -452,18 +452,14 @@ def _study_files(root: Path, name: str) -> tuple[Path, Path]:
 @contextmanager
 def _lock_file(path: Path) -> Iterator[Any]:
     """The study's lock file, opened without following a link or blocking on a FIFO, and only if regular."""
-    import errno
-    import stat
+    from .fileio import open_regular
 
     try:
-        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK, 0o644)
+        fd = open_regular(path, os.O_RDWR | os.O_CREAT)
+    except ValueError as exc:
+        raise DagpipeError(f"{exc}: the study's lock is a file of the cache's own; move it aside") from None
     except OSError as exc:
-        if exc.errno == errno.ELOOP:
-            raise DagpipeError(f"{path} is a symbolic link: the study's lock is a file of the cache's own; move it aside") from None
         raise DagpipeError(f"cannot open the study's lock {path}: {exc.strerror or exc}") from None
-    if not stat.S_ISREG(os.fstat(fd).st_mode):
-        os.close(fd)
-        raise DagpipeError(f"{path} is not a regular file (a FIFO, device or socket): the study's lock is a file; move it aside")
     with os.fdopen(fd, "r+b") as stream:
         yield stream
 
@@ -539,7 +535,7 @@ def tune(spec: TuneSpec, cache: Any, out: Path, *, trials: int | None = None, on
     complete = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
     if not complete:
         pruned = sum(1 for t in study.trials if t.state == optuna.trial.TrialState.PRUNED)
-        why = f"all {pruned} were pruned, their objective null (no branch kept)" if pruned else "every trial failed (see the errors above)"
+        why = f"all {pruned} were pruned, their objective null (nothing kept to score)" if pruned else "every trial failed (see the errors above)"
         raise DagpipeError(f"the study {name} has no completed trial: {why}")
     best = dict(study.best_params)
     tuned_value = {"train": evaluate(best, train)}

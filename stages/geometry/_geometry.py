@@ -436,15 +436,18 @@ def _piece_paths(valid: np.ndarray, dt: np.ndarray) -> tuple[np.ndarray, np.ndar
     points, are left out, and with them pieces too short to have a middle;
     when no piece has one, the largest piece's whole path is the sample.
     """
-    from scipy.ndimage import label
+    from scipy.ndimage import find_objects, label
 
     from stages.masks._erosion import lee_skeleton
 
     skeleton = lee_skeleton(valid).astype(bool)
     pieces, count = label(valid, structure=np.ones((3, 3), dtype=bool))
     paths, normals, whole = [], [], np.zeros((0, 2), dtype=np.int64)
-    for piece in range(1, count + 1):
-        path = skeleton_main_path(skeleton & (pieces == piece))
+    # each piece on its own bounding box: a silhouette of many small pieces (needles) costs their pixels, not
+    # the crop once per piece
+    for piece, box in enumerate(find_objects(pieces), start=1):
+        origin = np.array([box[0].start, box[1].start])
+        path = skeleton_main_path(skeleton[box] & (pieces[box] == piece)) + origin
         if path.shape[0] > whole.shape[0]:
             whole = path
         if path.shape[0] < 3:

@@ -39,7 +39,7 @@ import numpy as np
 
 from dagpipe.errors import InputError
 from stages._files import check_readable_file, write_atomic
-from stages.io._images import check_image_size, decode_image
+from stages.io._images import decode_image
 
 __all__ = [
     "read_disparity_file",
@@ -177,8 +177,7 @@ def read_disparity_file(path: str | os.PathLike[str], *, field: str) -> np.ndarr
         except (OSError, ValueError) as exc:
             raise InputError(f"not a readable .npy array ({exc}).", field=field, file=str(path)) from None
     elif suffix in (".png", ".tif", ".tiff"):
-        check_image_size(path, field=field)  # from the header, before a pixel is decoded
-        values = decode_image(path, field=field)
+        values = decode_image(path, field=field)  # its header's size checked first
         if values is None:
             raise InputError("the file is not an image OpenCV can decode.", field=field, file=str(path))
         if suffix == ".png":
@@ -215,7 +214,6 @@ def read_nonocc(path: str | os.PathLike[str], *, field: str) -> np.ndarray:
     """
     path = Path(path)
     check_readable_file(path, field=field, what="non-occlusion mask")
-    check_image_size(path, field=field)
     image = decode_image(path, field=field)
     if image is not None and image.ndim == 3:
         # OpenCV expands a palette PNG to colour; its grey palette colours (not its indices: a mask's meaning is

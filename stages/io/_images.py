@@ -74,7 +74,6 @@ def read_image(
     """
     path = Path(path)
     check_readable_file(path, field=field, what="image")
-    check_image_size(path, field=field)
     image = decode_image(path, field=field)
     if image is None:
         raise InputError(
@@ -110,13 +109,15 @@ _OPENCV_LOG = threading.Lock()
 
 
 def decode_image(path: Path, *, field: str | None) -> np.ndarray | None:
-    """``cv2.imread(path, IMREAD_UNCHANGED)``, a broken PNG refused first with what is wrong with it.
+    """``cv2.imread(path, IMREAD_UNCHANGED)``: an image declaring more than :data:`MAX_IMAGE_PIXELS` refused from
+    its header, and a broken PNG refused with what is wrong with it, before a pixel is decoded.
 
     libpng writes a corrupt file's complaint ("IDAT: CRC error") to the process's stderr itself, bare; so
     a PNG's chunks are checked with Pillow (``verify``: their checksums, no decoding) before OpenCV reads
     it, and the complaint is the error's, naming the file. OpenCV's own log is silenced while it reads
     (under a lock: the level saved and restored by one reader at a time).
     """
+    check_image_size(path, field=field)
     if Path(path).suffix.lower() == ".png":
         from PIL import Image, UnidentifiedImageError
 
