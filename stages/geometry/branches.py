@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import math
 from typing import Any, Literal
 
@@ -21,6 +22,9 @@ from stages.types import (
     PointClouds,
     StereoPair,
 )
+
+
+log = logging.getLogger(__name__)
 
 
 class BranchGeometryConfig(Config):
@@ -101,6 +105,12 @@ def measure_branch(
         max_radius_mm=config.max_radius_mm, min_segment_points=config.min_segment_points, rng=rng, radius_bounds=bounds,
     ) if fit_points.shape[0] >= config.min_segment_points else {"reason": f"{fit_points.shape[0]} points with a raw depth near the axis"}
     record.update({k: width.get(k) for k in ("diameter_width_mm", "diameter_width_uncertainty_mm", "width_px", "width_occluded_share", "width_occluded")})
+    if width.get("width_occluded") and config.diameter_from == "width":
+        log.warning(
+            "branch %d: a nearer surface or the frame hides its silhouette along %.0f %% of it: its diameter (%.1f mm) "
+            "is a lower bound, reported with an uncertainty of half of it (width_occluded); diameter_from: fit measures "
+            "it from the depth instead", branch_id, 100 * width["width_occluded_share"], width["diameter_width_mm"],
+        )
     record.update({k: fit.get(k) for k in ("diameter_fit_mm", "diameter_fit_uncertainty_mm")})
     record["width_reason"], record["fit_reason"] = width.get("reason"), fit.get("reason")
     chosen = width if config.diameter_from == "width" else fit

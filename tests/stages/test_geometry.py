@@ -137,6 +137,15 @@ class TestCylinders:
             assert 0.1 < result["width_occluded_share"] < 0.5
             assert result["width_px"] == pytest.approx(41, abs=0.3)
 
+    def test_a_hidden_silhouettes_lower_bound_is_said(self, caplog):
+        points, _ = visible_cylinder(30, (1, 0.1, 0), np.array([0.0, 0.0, 1200.0]), 600, noise=0.5, outliers=0.0)
+        hidden = {"diameter_width_mm": 31.0, "diameter_width_uncertainty_mm": 15.5, "width_px": 25.0,
+                  "width_occluded_share": 0.7, "width_occluded": True}
+        with caplog.at_level("WARNING"):
+            record = measure_branch(BranchGeometryConfig(), 4, points, 1000.0, hidden)
+        assert record.width_occluded and record.diameter_mm == 31.0
+        assert any("branch 4" in r.getMessage() and "lower bound" in r.getMessage() and "70 %" in r.getMessage() for r in caplog.records)
+
     def test_too_small_a_branch_is_null_with_a_reason(self):
         points, _ = visible_cylinder(10, (1, 0, 0), np.array([0, 0, 1000.0]), 50, noise=0.5, outliers=0, count=40)
         record = measure_branch(BranchGeometryConfig(), 3, points, 1000.0)
