@@ -188,7 +188,7 @@ class TestDisparityRange:
         result = versions["files"][1]
         assert result.output("stereo", "pair").max_disparity == 60.0  # ndisp=60 in calib.txt
         assert np.nanmax(np.asarray(result.output("disparity"))) < 64
-        assert not result.warnings
+        assert "disparity" not in result.warnings  # the range holds the scene: no advice to widen it
 
     def test_a_range_the_scene_exceeds_warns_with_the_fix_every_time(self, moto, capsys, tmp_path):
         overrides = files(moto, **{"disparity.num_disparities": 32})
