@@ -15,7 +15,9 @@ own edges, the fit on the smoothed depth), then, from the runs'
 - the surface distance's |error| against the truth over the same pixels,
   as a share of the distance (goal: median <= 0.5 %);
 - the fitted axis's distance from the true axis at the cut point
-  (median, 90th and 95th percentiles, mm).
+  (median, 90th and 95th percentiles, mm);
+- V6 with its cylinder fit unbounded (``fit_chord_bound: null``): what the
+  raw depth's cross-sections alone say of a diameter.
 
 Run: .venv/bin/python benchmarks/bench_geometry.py [--seeds N]
 """
@@ -32,7 +34,7 @@ from _ablate import ROOT, ablate_fresh
 
 SPEC = ROOT / "benchmarks" / "specs" / "geometry.yaml"
 WIDE_PX = 20.0
-VERSIONS = {"base": "v6", "v1": "v1", "v2": "v2", "before": "v6 as before"}
+VERSIONS = {"base": "v6", "v1": "v1", "v2": "v2", "before": "v6 as before", "free": "v6, fit unbounded"}
 
 
 def _branches(out: Path, variant: str, seeds: int) -> list[dict]:
@@ -60,7 +62,7 @@ def main() -> None:
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="bench-geometry-") as tmp:
         out, seconds = ablate_fresh(SPEC, Path(tmp), args.seeds)
-        print(f"dagpipe ablate geometry.yaml ({args.seeds} seeds x 2 conditions x V6, V1, V2, V6 as before; full size): {seconds:.0f} s")
+        print(f"dagpipe ablate geometry.yaml ({args.seeds} seeds x 2 conditions x V6, V1, V2, V6 as before, V6 fit unbounded; full size): {seconds:.0f} s")
         print()
         print("Diameter |relative error| in %, median / 95th percentile (branches):")
         print("| version | reported, >= 20 px | reported, < 20 px | silhouette width, >= 20 px | < 20 px | cylinder fit, >= 20 px | < 20 px | flagged occluded (their median) |")

@@ -9,7 +9,10 @@ before (``previous:`` wiring). A frame runs when every file its configs
 name exists and has not changed for ``settle_s``, so a file still being
 written is not read (a frame's clock starts at the first look that
 sees its files as they are; ``settle_s`` later it runs, so a resumed run
-goes through its backlog after one wait). A frame that fails is reported once and tried
+goes through its backlog after one wait). The folder is listed again only
+when what the listing reads has changed (:class:`_ListingMemo`), so an idle
+run on a folder of thousands of other files costs a few stat calls a look.
+A frame that fails is reported once and tried
 again when its files change (or after ``retry_s``); the frames after it
 wait; when nothing is done for ``quiet_s`` the run says where it stands.
 Only the last frame's run is kept in memory: of the others, their JSON
@@ -25,6 +28,7 @@ coming from the cache.
 from __future__ import annotations
 
 import os
+import stat
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -68,6 +72,75 @@ def files_state(frame: Frame) -> tuple[tuple[str, str, str, tuple[int, int] | No
     return tuple(state)
 
 
+class _ListingMemo:
+    """The last listing of the dataset's frames, and the state of everything it read.
+
+    A listing reads the dataset node's files (its folder, a trajectory it
+    appends to) and, through patterns such as ``left/{frame}.png``, the
+    folders under them: their status (modification and change time, inode,
+    size) is the listing's key, and a folder's subfolders are only read
+    again when its own status changes. Like git's "racy clean" entries, a
+    status younger than ``racy_s`` at the time of the listing proves
+    nothing (a file added within the same clock tick leaves a folder's
+    time as it was), so such a listing is not reused.
+    """
+
+    racy_s = 2.0
+
+    def __init__(self) -> None:
+        self.frames: list[Frame] | None = None
+        self.state: tuple = ()
+        self.listed_ns = 0
+        self._subfolders: dict[str, tuple[tuple, list[str]]] = {}
+
+    def lookup(self, graph: Graph) -> tuple[list[Frame] | None, tuple]:
+        """The listing if nothing it read has changed (else None), and the state now.
+
+        A dataset node that names no file of its listing (no file field) is listed on every look."""
+        state = self._state(graph)
+        if not state:
+            return None, state
+        newest = max((entry[1][0] for entry in state if entry[1] is not None), default=0)
+        fresh = self.frames is not None and state == self.state and newest + self.racy_s * 1e9 < self.listed_ns
+        return (self.frames if fresh else None), state
+
+    def store(self, frames: list[Frame], state: tuple, listed_ns: int) -> None:
+        self.frames, self.state, self.listed_ns = frames, state, listed_ns
+
+    def _state(self, graph: Graph) -> tuple:
+        roots = [
+            str(getattr(node.config, name))
+            for node in graph.nodes.values() if callable(getattr(node.config, "dataset_frames", None))
+            for name in file_fields(type(node.config)) if getattr(node.config, name)
+        ]
+        state: list[tuple[str, tuple | None]] = []
+        seen: set[tuple[int, int]] = set()
+        while roots:
+            path = roots.pop()
+            try:
+                info = os.stat(path)
+            except OSError:
+                state.append((path, None))
+                continue
+            if (info.st_dev, info.st_ino) in seen:  # a link back up the tree
+                continue
+            seen.add((info.st_dev, info.st_ino))
+            key = (max(info.st_mtime_ns, info.st_ctime_ns), info.st_mtime_ns, info.st_ino, info.st_size)
+            state.append((path, key))
+            if not stat.S_ISDIR(info.st_mode):
+                continue
+            known = self._subfolders.get(path)
+            if known is None or known[0] != key:
+                try:
+                    with os.scandir(path) as entries:
+                        known = (key, [e.path for e in entries if e.is_dir()])
+                except OSError:
+                    known = (key, [])
+                self._subfolders[path] = known
+            roots += known[1]
+        return tuple(sorted(state, key=lambda entry: entry[0]))
+
+
 def headlines(result: RunResult) -> list[str]:
     """One line per exported output whose type has ``headline()`` (what a live run prints per frame)."""
     lines = []
@@ -107,6 +180,7 @@ class Follower:
     _written: float = 0.0  # when dataset.json was last written
     _progress: float = field(default_factory=time.monotonic)  # when a frame was last done (or the run started)
     _unwritten: bool = False
+    _listing: _ListingMemo = field(default_factory=_ListingMemo)
 
     def __post_init__(self) -> None:
         from .cache import open_cache
@@ -122,7 +196,11 @@ class Follower:
     def look(self) -> list[Event]:
         """List the folder once and run the frames that are ready, in order."""
         now = time.monotonic()
-        frames = expand_frames(self.graph, allow_empty=True, listed_only=self._done) or []
+        frames, listing_state = self._listing.lookup(self.graph)
+        if frames is None:
+            listed_ns = time.time_ns()
+            frames = expand_frames(self.graph, allow_empty=True, listed_only=self._done) or []
+            self._listing.store(frames, listing_state, listed_ns)
         listed = [f.name for f in frames]
         done_at = [i for i, name in enumerate(listed) if name in self._done]
         after = max(done_at, default=-1)

@@ -244,7 +244,7 @@ def toy_check(config: CheckConfig, numbers: Numbers) -> Numbers:
 
 
 class FolderConfig(Config):
-    folder: str | None = Field(None, description="a dataset: one frame per NAME.txt in the folder, in name order")
+    folder: Annotated[str | None, FileRef()] = Field(None, description="a dataset: one frame per NAME.txt in the folder, in name order")
     path: Annotated[str | None, FileRef(per_frame=True)] = Field(None, description="the frame's file: numbers, whitespace-separated")
 
     def dataset_frames(self):

@@ -145,3 +145,31 @@ def test_frames_already_done_are_listed_not_built_on_each_look(tmp_path):
     assert follower._last.output("total").values.tolist() == [21.0, 6.0]
     built = expand_frames(follower.graph, allow_empty=True, listed_only={"f1"})
     assert built[0].graph is follower.graph and built[1].graph is not follower.graph and built[1].graph.name.endswith(".f2")
+
+
+def test_an_idle_look_lists_the_folder_again_only_when_it_changed(tmp_path):
+    folder, follower = _follower(tmp_path)
+    follower._listing.racy_s = 0.0  # this filesystem's clock has nanoseconds: no tick to wait out
+    for i in range(200):
+        (folder / f"other{i}.dat").write_text("")
+    _write(folder, "f1", "1", age_s=5)
+    assert _kinds(follower.look()) == [("done", "f1")]
+    listed = follower._listing.listed_ns
+    assert follower.look() == [] and follower._listing.listed_ns == listed  # nothing changed: not listed again
+    _write(folder, "f2", "2")
+    assert _kinds(follower.look()) == [("done", "f2")] and follower._listing.listed_ns > listed
+    # a file deeper down (a pattern like left/{frame}.png) changes the listing as well
+    (folder / "left").mkdir()
+    follower.look()
+    frames, state = follower._listing.lookup(follower.graph)
+    assert frames is not None
+    (folder / "left" / "f3.png").write_bytes(b"")
+    assert follower._listing.lookup(follower.graph)[0] is None
+
+
+def test_a_listing_younger_than_the_clock_tick_is_not_reused(tmp_path):
+    folder, follower = _follower(tmp_path)
+    _write(folder, "f1", "1")
+    assert _kinds(follower.look()) == [("done", "f1")]
+    # the folder changed just now: a file written within the same tick would leave its time as it is
+    assert follower._listing.lookup(follower.graph)[0] is None
