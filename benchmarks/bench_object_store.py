@@ -6,8 +6,8 @@ network. Side by side in one run:
 1. Per entry: store, look up and load one 1920x1080 float32 frame and one
    per-branch output (nine 300x800 float32 crops and their masks), local
    directory against ``s3://``; the ratios.
-2. The two S3 clients on the same objects: s3fs (fsspec, what the store
-   uses) against obstore, PUT and GET of 8 MB and of 4 KB.
+2. The client's floor: obstore's own PUT and GET of 8 MB and of 4 KB,
+   what one request of an entry costs at least.
 3. A fully cached ``dagpipe run graphs/v6.yaml`` (scale 0.5) in a fresh
    process from the S3 cache against the local one.
 
@@ -49,10 +49,9 @@ def main() -> None:
     env = {"AWS_ACCESS_KEY_ID": "bench", "AWS_SECRET_ACCESS_KEY": "bench", "AWS_DEFAULT_REGION": "us-east-1",
            "AWS_ENDPOINT_URL": f"http://{host}:{port}"}
     os.environ.update(env)
-    import s3fs
+    import boto3  # moto's dependency: the bucket is made by its owner
 
-    fs = s3fs.S3FileSystem()
-    fs.mkdir("bench")
+    boto3.client("s3").create_bucket(Bucket="bench")
     from dagpipe._object_store import ObjectStore
     from dagpipe._zarr_store import LocalZarrStore
     from dagpipe.testing import ConformanceValue, key
@@ -79,19 +78,15 @@ def main() -> None:
             (s0, l0, d0), (s1, l1, d1) = figures[(label, "local")], figures[(label, "s3")]
             print(f"{'':<22}{'s3/local':<7}{s1 / s0:8.2f}{l1 / l0:9.1f}{d1 / d0:8.2f}")
 
-        print("\n2. the S3 clients, same objects (best of 5, ms)")
+        print("\n2. the client's own requests (best of 5, ms)")
         import obstore
-        from obstore.store import S3Store
 
-        ob = S3Store("bench", endpoint=env["AWS_ENDPOINT_URL"], access_key_id="bench", secret_access_key="bench",
-                     region="us-east-1", client_options={"allow_http": True})
+        ob = stores["s3"].store
         for size in (8 << 20, 4 << 10):
             data = os.urandom(size)
-            put_fs = best(lambda: fs.pipe_file(f"bench/raw/fs-{size}", data))
-            get_fs = best(lambda: fs.cat_file(f"bench/raw/fs-{size}"))
-            put_ob = best(lambda: obstore.put(ob, f"raw/ob-{size}", data))
-            get_ob = best(lambda: bytes(obstore.get(ob, f"raw/ob-{size}").bytes()))
-            print(f"{size:>9} B  s3fs PUT {put_fs * 1e3:7.1f} GET {get_fs * 1e3:7.1f}   obstore PUT {put_ob * 1e3:7.1f} GET {get_ob * 1e3:7.1f}")
+            put = best(lambda: obstore.put(ob, f"raw/{size}", data))
+            get = best(lambda: bytes(obstore.get(ob, f"raw/{size}").bytes()))
+            print(f"{size:>9} B  PUT {put * 1e3:7.1f}  GET {get * 1e3:7.1f}")
 
         print("\n3. a fully cached dagpipe run graphs/v6.yaml (scale 0.5), fresh process")
         walls = {}

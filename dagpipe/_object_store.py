@@ -1,4 +1,4 @@
-"""The cache on object storage (S3, GCS, Azure, MinIO, ``memory://``, ``file://``): zarr v3 through fsspec.
+"""The cache on object storage (S3, GCS, Azure, MinIO, ``memory://``): zarr v3 through obstore.
 
 Object stores have no rename and no listing worth relying on, so an entry is
 committed by the one object written last::
@@ -16,16 +16,21 @@ writer killed at any point leaves nothing a reader accepts (objects
 without a manifest are invisible, and removed by ``gc`` once older than a
 grace period, in case their writer is still busy). Two writers of a key
 write two directories (``<writer>`` is unique per write) and each its
-manifest; the last manifest wins and names a complete directory, so both
-succeed and a reader never mixes them. A deleted entry is retired: its
+manifest; the last manifest wins and names a complete directory, so the
+manifest is written create-if-absent (a conditional PUT, ``If-None-Match``),
+so the first writer's entry stands, one a reader may already hold is never
+replaced under it, and the loser removes its own objects; where the service
+has no conditional PUT the last manifest wins (it names a complete
+directory). Either way both writers succeed and a reader never mixes them. A deleted entry is retired: its
 manifest goes and a dated marker names its objects, which ``gc`` removes
 only after the grace period, so a run that found the entry before can
 still read it. A failure of the storage itself (a network, a throttled
 service) is an error to retry, never read as damage: nothing is deleted
 because of it.
 
-Credentials come only from the filesystem library's standard sources
-(environment, its config files, instance roles): a URL with a user or a
+The client is obstore (Rust's ``object_store``: no botocore, its own
+retries and connection pool). Credentials come only from its standard
+sources (environment, config files, instance roles): a URL with a user or a
 password in it is refused, and nothing but the URL is kept, pickled or
 printed.
 """
@@ -42,7 +47,7 @@ from typing import Any, Iterator, Mapping
 from urllib.parse import urlsplit
 
 
-from ._zarr_store import PackedZarrStore, is_transient
+from ._zarr_store import PackedZarrStore
 from .errors import CacheError, CorruptEntry, InputError
 from .hashing import is_digest
 from .store import EntryInfo, check_key
@@ -125,21 +130,40 @@ def check_url(url: str) -> str:
 
 
 _ENDPOINT_TIMEOUT_S = 3.0
+_UPLOADS = 8  # objects of one entry sent at once
+_MEMORY: dict[str, Any] = {}  # memory:// stores by URL: one per process, shared by every ObjectStore of it
+
+
+def _client(url: str) -> Any:
+    """The obstore store of a cache URL (its prefix the URL's path)."""
+    from datetime import timedelta
+
+    from obstore.store import MemoryStore, from_url
+
+    scheme = urlsplit(url).scheme
+    if scheme == "memory":
+        return _MEMORY.setdefault(url, MemoryStore())
+    options: dict[str, Any] = {"connect_timeout": timedelta(seconds=_ENDPOINT_TIMEOUT_S)}
+    endpoint = os.environ.get("AWS_ENDPOINT_URL_S3") or os.environ.get("AWS_ENDPOINT_URL") or ""
+    if scheme in ("s3", "s3a") and endpoint.lower().startswith("http://"):
+        options["allow_http"] = True  # the user named a plain-HTTP endpoint (a MinIO or test server) on purpose
+    retries: Any = {"max_retries": 4, "retry_timeout": timedelta(seconds=30)}
+    return from_url(url, client_options=options, retry_config=retries)  # type: ignore[call-overload]  # one call for every scheme
 
 
 class ObjectStore(PackedZarrStore):
-    """A cache at a URL fsspec opens (``s3://bucket/prefix``, ``memory://name``...)."""
+    """A cache at a URL obstore opens (``s3://bucket/prefix``, ``gs://``, ``az://``, ``memory://name``)."""
 
     def __init__(self, url: str, *, read_only: bool = False) -> None:
-        import fsspec
-
         self.url = check_url(url)
         self.read_only = read_only
         self._bucket_checked = urlsplit(self.url).scheme in ("memory",)  # buckets are made by their owners, not here
+        self._conditional = True  # until the service says it has no conditional PUT
+        self._reader: Any = None
         try:
-            self.fs, self.root = fsspec.core.url_to_fs(self.url)
-        except (ImportError, ValueError) as exc:
-            raise InputError(f"cannot open the cache URL: {exc}", field="cache", file=self.url) from None
+            self.store = _client(self.url)
+        except Exception as exc:  # noqa: BLE001 - obstore says ValueError or its own error for a URL it cannot open
+            raise InputError(f"cannot open the cache URL: {str(exc).splitlines()[0][:300]}", field="cache", file=self.url) from None
 
     def __reduce__(self):
         return (ObjectStore, (self.url,), {"read_only": self.read_only})
@@ -148,26 +172,32 @@ class ObjectStore(PackedZarrStore):
         self.read_only = bool(state.get("read_only"))
 
     def _call(self, doing: str, fn: Any, *args: Any, **kwargs: Any) -> Any:
-        """A filesystem call; a missing bucket, a network or a service that fails becomes one clear error
-        (a missing object stays FileNotFoundError, for the caller to read as a miss)."""
+        """A storage call; a missing bucket, a network or a service that fails becomes one clear error
+        (a missing object stays FileNotFoundError, for the caller to read as a miss; a conditional PUT
+        that finds the object, or a service without one, stays as obstore says it)."""
+        from obstore.exceptions import AlreadyExistsError, BaseError, NotSupportedError
+
         if not self._bucket_checked:
-            self._check_endpoint()
-            bucket = self.root.split("/", 1)[0]
-            try:
-                found = self.fs.exists(bucket)
-            except Exception as exc:  # noqa: BLE001 - botocore, aiohttp and OSError all mean the same here
-                raise self._error(exc, f"opening the cache at {self.url}") from None
-            if not found:
-                raise CacheError(f"the bucket '{bucket}' does not exist (or these credentials cannot see it)", path=self.url)
-            self._bucket_checked = True
+            self._check_bucket()
         try:
             return fn(*args, **kwargs)
-        except FileNotFoundError:
+        except (FileNotFoundError, AlreadyExistsError, NotSupportedError, NotImplementedError):
             raise
-        except Exception as exc:  # noqa: BLE001
-            if is_transient(exc) or isinstance(exc, PermissionError):
-                raise self._error(exc, doing) from None
-            raise
+        except (BaseError, OSError) as exc:
+            raise self._error(exc, doing) from None
+
+    def _check_bucket(self) -> None:
+        import obstore
+
+        self._check_endpoint()
+        bucket = urlsplit(self.url).netloc
+        try:
+            next(iter(obstore.list(self.store, "entries/", chunk_size=1)), None)
+        except Exception as exc:  # noqa: BLE001 - obstore's errors, a reset connection: all mean the cache cannot be opened
+            if "NoSuchBucket" in str(exc) or "ContainerNotFound" in str(exc) or isinstance(exc, FileNotFoundError):
+                raise CacheError(f"the bucket '{bucket}' does not exist (or these credentials cannot see it)", path=self.url) from None
+            raise self._error(exc, f"opening the cache at {self.url}") from None
+        self._bucket_checked = True
 
     def _check_endpoint(self) -> None:
         """An S3 endpoint given by the environment (a MinIO or test server) that does not answer is said at once:
@@ -192,103 +222,157 @@ class ObjectStore(PackedZarrStore):
                 f"({exc.strerror or exc}): is the service running, and is the address right?", path=self.url,
             ) from None
 
+    def _error(self, exc: Exception, doing: str) -> CacheError:
+        # the library's first line, not a signed request: obstore's errors name the operation and the path, never the keys
+        return CacheError(f"{type(exc).__name__} while {doing}: {str(exc).splitlines()[0][:300]}", path=self.url)
+
+    # the few requests the protocol makes, each through _call
+    def _get(self, doing: str, path: str) -> bytes:
+        import obstore
+
+        return bytes(self._call(doing, lambda: obstore.get(self.store, path).bytes()))
+
+    def _put(self, doing: str, path: str, data: bytes, *, create: bool = False) -> None:
+        import obstore
+
+        self._call(doing, obstore.put, self.store, path, data, mode="create" if create else "overwrite", use_multipart=False)
+
+    def _list(self, doing: str, prefix: str) -> list[dict[str, Any]]:
+        import obstore
+
+        return [meta for batch in self._call(doing, obstore.list, self.store, prefix) for meta in batch]
+
+    def _remove(self, doing: str, paths: list[str]) -> None:
+        import obstore
+
+        if paths:
+            self._call(doing, obstore.delete, self.store, paths)
+
     def _entry(self, key: str) -> str:
         check_key(key)
-        return f"{self.root}/entries/{key[:2]}/{key}"
-
-    def _zarr(self, path: str, *, read_only: bool):
-        from zarr.storage import FsspecStore
-
-        return FsspecStore.from_url(f"{self.fs.unstrip_protocol(path)}", read_only=read_only)
-
-    def _error(self, exc: Exception, doing: str) -> CacheError:
-        # the library's message, not a signed request: botocore's errors name the operation, never the keys
-        return CacheError(f"{type(exc).__name__} while {doing}: {str(exc).splitlines()[0][:300]}", path=self.url)
+        return f"entries/{key[:2]}/{key}"
 
     def lookup(self, key: str) -> EntryInfo | None:
         return self._read_info(key)
 
     def _read_info(self, key: str) -> EntryInfo | None:
-        path = f"{self._entry(key)}/{MANIFEST}"
         try:
-            text = self._call(f"reading entry {key}", self.fs.cat_file, path)
+            text = self._get(f"reading entry {key}", f"{self._entry(key)}/{MANIFEST}")
         except FileNotFoundError:
             return None
+        meta = self._parse_manifest(key, text)
+        # the objects the manifest names are there: one small GET of the writer's group metadata (never a
+        # listing, which a service may answer from a stale index)
+        try:
+            self._get(f"reading entry {key}", f"{self._entry(key)}/{meta['writer']}/zarr.json")
+        except FileNotFoundError:
+            raise CorruptEntry(key, "its manifest names objects that are missing", meta["provenance"]) from None
+        return self._info(meta)
+
+    @staticmethod
+    def _parse_manifest(key: str, text: bytes) -> dict[str, Any]:
         try:
             meta = json.loads(text)
             if meta.get("format") != FORMAT:
                 raise CorruptEntry(key, f"it is in object-store format {meta.get('format')} of another dagpipe; 'dagpipe cache gc' removes it")
             if meta["key"] != key:
                 raise ValueError("key mismatch")
-            outputs, provenance, files = meta["outputs"], meta["provenance"], meta["files"]
+            meta["outputs"], meta["provenance"], meta["files"]  # noqa: B018 - present, or the manifest is broken
             str(meta["writer"])
-        except (ValueError, KeyError, TypeError) as exc:
+        except (ValueError, KeyError, TypeError, AttributeError) as exc:
             raise CorruptEntry(key, f"broken manifest ({exc})") from None
-        # the objects the manifest names are there: one small GET of the writer's group metadata (never a
-        # listing or an existence check, which a filesystem may answer from a stale cache)
-        try:
-            self._call(f"reading entry {key}", self.fs.cat_file, f"{self._entry(key)}/{meta['writer']}/zarr.json")
-        except FileNotFoundError:
-            raise CorruptEntry(key, "its manifest names objects that are missing", provenance) from None
-        return EntryInfo(key, outputs, {**provenance, "writer": meta["writer"]}, None, int(sum(files.values())))
+        return meta
+
+    @staticmethod
+    def _info(meta: Mapping[str, Any], created: bool = False) -> EntryInfo:
+        provenance = {**meta["provenance"], "writer": meta["writer"]}
+        return EntryInfo(meta["key"], meta["outputs"], provenance, None, int(sum(meta["files"].values())), created)
 
     def _array_store(self, info: EntryInfo, output: str) -> Any:
-        return self._zarr(f"{self._entry(info.key)}/{info.provenance['writer']}/{output}", read_only=True)
+        from zarr.storage import ObjectStore as ZarrObjectStore, StorePath
+
+        if self._reader is None:
+            self._reader = ZarrObjectStore(self.store, read_only=True)
+        return StorePath(self._reader, f"{self._entry(info.key)}/{info.provenance['writer']}/{output}")
 
     def save(self, key: str, outputs: Mapping[str, Any], provenance: Mapping[str, Any]) -> EntryInfo:
+        import obstore
         import zarr
+        from obstore.store import MemoryStore
+        from zarr.storage import ObjectStore as ZarrObjectStore
 
         self._check_writable(f"store entry {key}")
-        entry = self._entry(key)
-        try:
-            created = self.lookup(key) is None
-        except CorruptEntry:
-            created = True  # the new manifest replaces the damaged one
-        writer = f"w-{uuid.uuid4().hex}"
-        try:
-            group = zarr.open_group(store=self._zarr(f"{entry}/{writer}", read_only=False), mode="w")
-            records = self._write_outputs(group, outputs)
-            files = {info["name"].removeprefix(f"{entry}/"): int(info["size"]) for info in self.fs.find(f"{entry}/{writer}", detail=True).values()}
-            manifest = {"format": FORMAT, "key": key, "writer": writer, "outputs": records, "provenance": dict(provenance),
-                        "files": files, "written_at": time.time()}
-            self._call(f"storing entry {key}", self.fs.pipe_file, f"{entry}/{MANIFEST}", json.dumps(manifest).encode())  # the commit
-        except Exception as exc:  # noqa: BLE001
-            if isinstance(exc, (CacheError, InputError)):
-                raise
-            if is_transient(exc) or isinstance(exc, (OSError, PermissionError)):
-                raise self._error(exc, f"storing entry {key}") from None
-            raise
-        info = self.lookup(key)
-        if info is None:
-            raise CacheError(f"entry {key} vanished right after it was stored", path=self.url)
-        return EntryInfo(info.key, info.outputs, info.provenance, None, info.nbytes, created)
+        entry, writer = self._entry(key), f"w-{uuid.uuid4().hex}"
+        # zarr encodes the group in memory, rooted at the writer's directory (zarr writes metadata for every
+        # ancestor of a group's path: here there are none), and its objects are sent as they are
+        staging = MemoryStore()
+        records = self._write_outputs(zarr.open_group(store=ZarrObjectStore(staging), mode="w"), outputs)
+
+        objects = {meta["path"]: bytes(obstore.get(staging, meta["path"]).bytes()) for batch in obstore.list(staging) for meta in batch}
+        files = {f"{writer}/{path}": len(data) for path, data in objects.items()}
+        self._upload(key, {f"{entry}/{writer}/{path}": data for path, data in objects.items()})
+        manifest = {"format": FORMAT, "key": key, "writer": writer, "outputs": records, "provenance": dict(provenance),
+                    "files": files, "written_at": time.time()}
+        return self._commit(key, manifest)
+
+    def _upload(self, key: str, objects: Mapping[str, bytes]) -> None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        if len(objects) <= 1:
+            for path, data in objects.items():
+                self._put(f"storing entry {key}", path, data)
+            return
+        with ThreadPoolExecutor(min(_UPLOADS, len(objects))) as pool:  # obstore lets go of the GIL while a request is out
+            for done in [pool.submit(self._put, f"storing entry {key}", path, data) for path, data in objects.items()]:
+                done.result()
+
+    def _commit(self, key: str, manifest: dict[str, Any]) -> EntryInfo:
+        """Write the manifest: create-if-absent where the service can, else last writer wins."""
+        from obstore.exceptions import AlreadyExistsError, NotSupportedError
+
+        path, data, doing = f"{self._entry(key)}/{MANIFEST}", json.dumps(manifest).encode(), f"storing entry {key}"
+        if self._conditional:
+            try:
+                self._put(doing, path, data, create=True)
+                return self._info(manifest, created=True)
+            except AlreadyExistsError:
+                try:
+                    standing = self.lookup(key)
+                except CorruptEntry:
+                    standing = None  # a damaged manifest: ours replaces it
+                if standing is not None:  # another writer committed first: its entry stands, our objects go
+                    self._remove(doing, [f"{self._entry(key)}/{p}" for p in manifest["files"]])
+                    return EntryInfo(standing.key, standing.outputs, standing.provenance, None, standing.nbytes, False)
+                created = True
+            except (NotSupportedError, NotImplementedError):
+                self._conditional = False  # the service has no conditional PUT: today's protocol, for this store
+        if not self._conditional:
+            try:
+                created = self.lookup(key) is None
+            except CorruptEntry:
+                created = True
+        self._put(doing, path, data)
+        return self._info(manifest, created=created)
 
     def delete(self, key: str) -> None:
         """Retire the entry: its manifest goes (no new reader finds it) and a dated marker names its objects,
         which ``gc`` removes once the grace period has passed: a run that read the manifest before can
         still read them."""
         self._check_writable(f"delete entry {key}")
-        entry = self._entry(key)
+        entry, doing = self._entry(key), f"deleting entry {key}"
         try:
-            meta = json.loads(self._call(f"deleting entry {key}", self.fs.cat_file, f"{entry}/{MANIFEST}"))
-            writer = str(meta["writer"])
+            writer = str(json.loads(self._get(doing, f"{entry}/{MANIFEST}"))["writer"])
         except FileNotFoundError:
             return
         except (ValueError, KeyError, TypeError):
             writer = ""
         if writer:
-            self._call(f"deleting entry {key}", self.fs.pipe_file, f"{entry}/retired-{writer}.json", json.dumps({"retired_at": time.time()}).encode())
-        try:
-            self._call(f"deleting entry {key}", self.fs.rm_file, f"{entry}/{MANIFEST}")
-        except FileNotFoundError:
-            pass
+            self._put(doing, f"{entry}/retired-{writer}.json", json.dumps({"retired_at": time.time()}).encode())
+        self._remove(doing, [f"{entry}/{MANIFEST}"])
 
     def entries(self) -> Iterator[EntryInfo]:
-        try:
-            manifests = [p for p in self._call("listing the cache", self.fs.find, f"{self.root}/entries") if p.endswith(f"/{MANIFEST}")]
-        except FileNotFoundError:
-            return
-        for path in sorted(manifests):
+        manifests = sorted(m["path"] for m in self._list("listing the cache", "entries") if m["path"].endswith(f"/{MANIFEST}"))
+        for path in manifests:
             key = path.rsplit("/", 2)[-2]
             if not is_digest(key):
                 continue
@@ -303,42 +387,38 @@ class ObjectStore(PackedZarrStore):
         """Writer directories no manifest names (their writer died, lost the race, or the entry was retired),
         unchanged for ``older_than_s`` (a retired one counted from its retirement). An entry whose
         manifest cannot be read is left whole."""
-        now, stale = time.time(), []
-        try:
-            listed = self._call("listing the cache", self.fs.find, f"{self.root}/entries", detail=True)
-        except FileNotFoundError:
-            return []
+        now = time.time()
+        listed = self._list("listing the cache", "entries")
         named: dict[str, str] = {}
         unreadable: set[str] = set()
         retired: dict[str, float] = {}
-        for path in listed:
-            entry, _, name = path.rpartition("/")
+        for meta in listed:
+            entry, _, name = meta["path"].rpartition("/")
             if name == MANIFEST:
                 try:
-                    named[entry] = json.loads(self._call("listing the cache", self.fs.cat_file, path))["writer"]
+                    named[entry] = json.loads(self._get("listing the cache", meta["path"]))["writer"]
                 except FileNotFoundError:
                     pass
                 except (ValueError, KeyError, TypeError, CacheError):
                     unreadable.add(entry)
             elif name.startswith("retired-") and name.endswith(".json"):
+                writer_dir = f"{entry}/{name[len('retired-'):-len('.json')]}"
                 try:
-                    retired[f"{entry}/{name[len('retired-'):-len('.json')]}"] = float(json.loads(self._call("listing the cache", self.fs.cat_file, path))["retired_at"])
+                    retired[writer_dir] = float(json.loads(self._get("listing the cache", meta["path"]))["retired_at"])
                 except (FileNotFoundError, ValueError, KeyError, TypeError, CacheError):
-                    retired[f"{entry}/{name[len('retired-'):-len('.json')]}"] = now  # unreadable marker: wait a whole grace period
+                    retired[writer_dir] = now  # unreadable marker: wait a whole grace period
         newest: dict[str, float] = {}
-        for path, info in listed.items():
-            parts = path.removeprefix(f"{self.root}/entries/").split("/")
-            if len(parts) < 4 or not parts[2].startswith("w-"):
+        for meta in listed:
+            parts = meta["path"].split("/")
+            if len(parts) < 5 or not parts[3].startswith("w-"):
                 continue
-            entry, writer = f"{self.root}/entries/{parts[0]}/{parts[1]}", parts[2]
+            entry, writer = "/".join(parts[:3]), parts[3]
             if entry in unreadable or named.get(entry) == writer:
                 continue
-            modified = info.get("LastModified") or info.get("mtime") or info.get("created")
-            stamp = modified.timestamp() if hasattr(modified, "timestamp") else float(modified or now)
-            key = f"{entry}/{writer}"
-            newest[key] = max(newest.get(key, 0.0), retired.get(key, stamp), stamp)
-        stale = [path for path, stamp in sorted(newest.items()) if now - stamp >= older_than_s]
-        return stale
+            stamp = meta["last_modified"].timestamp()
+            place = f"{entry}/{writer}"
+            newest[place] = max(newest.get(place, 0.0), retired.get(place, stamp), stamp)
+        return [path for path, stamp in sorted(newest.items()) if now - stamp >= older_than_s]
 
     def gc(self, *, max_age_s: float | None = None, max_bytes: int | None = None, partial_age_s: float = _GRACE_S) -> tuple[list[EntryInfo], int]:
         """Remove the writes no manifest names once older than ``partial_age_s``, entries written more than
@@ -350,18 +430,15 @@ class ObjectStore(PackedZarrStore):
         freed = 0
         for path in self.stale_writes(partial_age_s):
             entry, _, writer = path.rpartition("/")
-            try:
-                freed += sum(int(i["size"]) for i in self._call("collecting garbage", self.fs.find, path, detail=True).values())
-                self._call("collecting garbage", self.fs.rm, path, recursive=True)
-                self._call("collecting garbage", self.fs.rm_file, f"{entry}/retired-{writer}.json")
-            except FileNotFoundError:
-                pass
+            objects = self._list("collecting garbage", path)
+            freed += sum(int(m["size"]) for m in objects)
+            self._remove("collecting garbage", [m["path"] for m in objects] + [f"{entry}/retired-{writer}.json"])
         now = time.time()
         dated = []
         for info in self.entries():
             try:
-                written = float(json.loads(self.fs.cat_file(f"{self._entry(info.key)}/{MANIFEST}"))["written_at"])
-            except (OSError, ValueError, KeyError, TypeError):
+                written = float(json.loads(self._get("collecting garbage", f"{self._entry(info.key)}/{MANIFEST}"))["written_at"])
+            except (FileNotFoundError, ValueError, KeyError, TypeError):  # a storage failure stops gc: never read as age
                 written = 0.0  # a manifest without its time: as old as can be
             dated.append((written, info))
         dated.sort(key=lambda pair: pair[0])

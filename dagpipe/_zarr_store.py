@@ -102,7 +102,7 @@ def is_transient(exc: BaseException) -> bool:
         return False
     if isinstance(exc, (OSError, TimeoutError)):
         return True
-    return type(exc).__module__.split(".")[0] in {"botocore", "aiobotocore", "aiohttp", "urllib3", "requests", "google", "azure"}
+    return type(exc).__module__.split(".")[0] == "obstore"  # the object store's client: any error but a missing object
 
 
 def _entry_size(path: Path) -> int:

@@ -23,7 +23,6 @@ from tests.conftest import ROOT, write
 def s3():
     """An S3 endpoint on loopback (moto's server: the S3 protocol over HTTP), its credentials in the environment."""
     moto_server = pytest.importorskip("moto.server")
-    pytest.importorskip("s3fs")
     logging.getLogger("werkzeug").setLevel(logging.ERROR)
     server = moto_server.ThreadedMotoServer(ip_address="127.0.0.1", port=0)
     server.start()
@@ -32,10 +31,9 @@ def s3():
            "AWS_ENDPOINT_URL": f"http://{host}:{port}"}
     saved = {k: os.environ.get(k) for k in env}
     os.environ.update(env)
-    import s3fs
+    import boto3  # moto's own dependency: buckets are made by their owners, not by dagpipe
 
-    s3fs.S3FileSystem.clear_instance_cache()
-    s3fs.S3FileSystem().mkdir("dagpipe-test")
+    boto3.client("s3").create_bucket(Bucket="dagpipe-test")
     yield env
     for k, v in saved.items():
         if v is None:
@@ -63,14 +61,32 @@ def _value(n=4):
     return {"v": ConformanceValue(np.arange(n, dtype=np.float32))}
 
 
+def _paths(store, prefix=""):
+    import obstore
+
+    return [meta["path"] for batch in obstore.list(store.store, prefix) for meta in batch]
+
+
+def _read(store, path):
+    import obstore
+
+    return bytes(obstore.get(store.store, path).bytes())
+
+
+def _put(store, path, data):
+    import obstore
+
+    obstore.put(store.store, path, data)
+
+
 class TestCommitProtocol:
     def test_a_writer_killed_before_its_manifest_leaves_nothing_a_reader_accepts(self, tmp_path, monkeypatch):
         store = ObjectStore(f"memory://{tmp_path.name}/c")
 
-        def killed(path, value, **kwargs):
+        def killed(key, manifest):
             raise KeyboardInterrupt  # the process dies between its objects and its manifest
 
-        monkeypatch.setattr(store.fs, "pipe_file", killed)
+        monkeypatch.setattr(store, "_commit", killed)
         with pytest.raises(KeyboardInterrupt):
             store.save(key("k"), _value(), {})
         monkeypatch.undo()
@@ -80,8 +96,20 @@ class TestCommitProtocol:
         store.gc(partial_age_s=0)
         assert store.stale_writes(older_than_s=0) == []
 
-    def test_two_writers_of_a_key_both_succeed_and_never_mix(self, tmp_path):
+    def test_two_writers_of_a_key_both_succeed_and_the_first_entry_stands(self, tmp_path):
         store = ObjectStore(f"memory://{tmp_path.name}/c")
+        first = store.save(key("k"), _value(), {"run": 1})
+        second = store.save(key("k"), _value(), {"run": 2})
+        assert first.created and not second.created
+        # the manifest is created if absent: the entry a reader may already hold is never replaced under it
+        info = store.lookup(key("k"))
+        assert info.provenance["run"] == 1 and info.provenance["writer"] == first.provenance["writer"] == second.provenance["writer"]
+        np.testing.assert_array_equal(store.load(info, "v").values, np.arange(4))
+        assert store.stale_writes(older_than_s=0) == []  # the second writer removed its own objects
+
+    def test_without_conditional_writes_the_last_writer_wins_and_never_mixes(self, tmp_path):
+        store = ObjectStore(f"memory://{tmp_path.name}/c")
+        store._conditional = False  # a service without If-None-Match: the protocol before it
         first = store.save(key("k"), _value(), {"run": 1})
         second = store.save(key("k"), _value(), {"run": 2})
         assert first.created and not second.created
@@ -90,16 +118,23 @@ class TestCommitProtocol:
         np.testing.assert_array_equal(store.load(info, "v").values, np.arange(4))
         assert len(store.stale_writes(older_than_s=0)) == 1  # the first writer's objects, now unnamed
 
+    def test_a_damaged_manifest_is_replaced_by_the_next_writer(self, tmp_path):
+        store = ObjectStore(f"memory://{tmp_path.name}/c")
+        store.save(key("k"), _value(), {"run": 1})
+        _put(store, f"{store._entry(key('k'))}/{MANIFEST}", b"{not json")
+        again = store.save(key("k"), _value(), {"run": 2})
+        assert again.created and store.lookup(key("k")).provenance["run"] == 2
+
     def test_damaged_objects_are_corrupt_not_wrong(self, tmp_path):
         store = ObjectStore(f"memory://{tmp_path.name}/c")
         info = store.save(key("k"), _value(1000), {})
-        chunk = next(p for p in store.fs.find(store.root) if p.endswith("/c/0"))
-        store.fs.pipe_file(chunk, store.fs.cat_file(chunk)[:-7])
+        chunk = next(p for p in _paths(store) if p.endswith("/c/0"))
+        _put(store, chunk, _read(store, chunk)[:-7])
         with pytest.raises(CorruptEntry):
             store.load(store.lookup(key("k")), "v")
         assert store.verify(key("k")) is not None
-        manifest = next(p for p in store.fs.find(store.root) if p.endswith(MANIFEST))
-        store.fs.pipe_file(manifest, b"{not json")
+        manifest = next(p for p in _paths(store) if p.endswith(MANIFEST))
+        _put(store, manifest, b"{not json")
         with pytest.raises(CorruptEntry, match="broken manifest"):
             store.lookup(info.key)
 
@@ -107,11 +142,28 @@ class TestCommitProtocol:
         store = ObjectStore(f"memory://{tmp_path.name}/c")
         store.save(key("old"), _value(), {})
         manifest = f"{store._entry(key('old'))}/{MANIFEST}"
-        record = json.loads(store.fs.cat_file(manifest))
-        store.fs.pipe_file(manifest, json.dumps({**record, "written_at": record["written_at"] - 7200}).encode())
+        record = json.loads(_read(store, manifest))
+        _put(store, manifest, json.dumps({**record, "written_at": record["written_at"] - 7200}).encode())
         store.save(key("new"), _value(), {})
         removed, _ = store.gc(max_age_s=60, max_bytes=0)
         assert [e.key for e in removed] == [key("old")] and store.lookup(key("new")) is not None
+
+
+@pytest.mark.parametrize("conditional", ["etag", "disabled"])
+def test_two_writers_on_s3_with_and_without_conditional_writes(s3, tmp_path, monkeypatch, conditional):
+    """The loopback S3 server honours If-None-Match: the first manifest stands; told the service has no
+    conditional PUT (AWS_CONDITIONAL_PUT=disabled), the store finds out on its first commit and goes on
+    with the last writer winning."""
+    monkeypatch.setenv("AWS_CONDITIONAL_PUT", conditional)
+    store = ObjectStore(f"s3://dagpipe-test/{tmp_path.name}-{conditional}")
+    first = store.save(key("k"), _value(), {"run": 1})
+    second = store.save(key("k"), _value(), {"run": 2})
+    assert first.created and not second.created
+    info = store.lookup(key("k"))
+    assert info.provenance["run"] == (1 if conditional == "etag" else 2)
+    assert store._conditional == (conditional == "etag")
+    np.testing.assert_array_equal(store.load(info, "v").values, np.arange(4))
+    assert len(store.stale_writes(older_than_s=0)) == (0 if conditional == "etag" else 1)
 
 
 def test_a_url_with_credentials_is_refused_without_repeating_them(capsys):
@@ -146,10 +198,8 @@ def test_runs_through_an_s3_cache_from_fresh_processes(s3, tmp_path):
                             capture_output=True, text=True, cwd=ROOT, env=env)
     assert listed.returncode == 0, listed.stderr
     # nothing of the credentials in what the cache holds
-    import s3fs
-
-    fs = s3fs.S3FileSystem()
-    assert all(s3["AWS_SECRET_ACCESS_KEY"].encode() not in fs.cat_file(p) for p in fs.find("dagpipe-test/runs") if p.endswith(".json"))
+    store = ObjectStore("s3://dagpipe-test/runs")
+    assert all(s3["AWS_SECRET_ACCESS_KEY"].encode() not in _read(store, p) for p in _paths(store) if p.endswith(".json"))
 
 
 class TestLayeredCache:
@@ -171,8 +221,8 @@ class TestLayeredCache:
         planner = Cache.layered(tmp_path / "four", remote)
         assert {r.status for r in dagpipe.plan(graph, planner)} == {"cached"} and list(planner.store.local.entries()) == []
         # a remote entry damaged: a miss there, recomputed and stored again
-        broken = next(p for p in ObjectStore(remote).fs.find(ObjectStore(remote).root) if p.endswith(MANIFEST))
-        ObjectStore(remote).fs.pipe_file(broken, b"{}")
+        broken = next(p for p in _paths(ObjectStore(remote)) if p.endswith(MANIFEST))
+        _put(ObjectStore(remote), broken, b"{}")
         third = dagpipe.run(graph, cache=Cache.layered(tmp_path / "three", remote))
         assert "ran" in third.status.values() and third.metrics == first.metrics
 
@@ -264,20 +314,16 @@ def test_a_writer_killed_mid_entry_on_s3_leaves_nothing_accepted(s3, tmp_path):
     import signal
     import time
 
-    import s3fs
-
     graph = write(tmp_path / "big.yaml", BIG)
     url = "s3://dagpipe-test/killed"
     env = {**os.environ, **s3, "DAGPIPE_STATE": str(tmp_path / "state")}
     command = [sys.executable, "-m", "dagpipe", "run", str(graph), "--cache", url, "-q", "--out", str(tmp_path / "out")]
     writer = subprocess.Popen(command, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    fs = s3fs.S3FileSystem()
+    watcher = ObjectStore(url)
     deadline = time.time() + 120
     try:
         while time.time() < deadline and writer.poll() is None:  # the first objects of an entry, before its manifest: kill -9 there
-            fs.invalidate_cache()
-            found = fs.find("dagpipe-test/killed") if fs.exists("dagpipe-test/killed") else []
-            if any("/w-" in p for p in found):
+            if any("/w-" in p for p in _paths(watcher)):
                 break
             time.sleep(0.02)
         writer.send_signal(signal.SIGKILL)
@@ -314,16 +360,16 @@ class TestFailuresOfTheStorage:
         remote.save(key("k"), _value(100), {})
         layered = LayeredStore(LocalZarrStore(tmp_path / "local"), remote)
         info = layered.lookup(key("k"))
-        from zarr.storage import FsspecStore
+        from zarr.storage import ObjectStore as ZarrObjectStore
 
-        real = FsspecStore.get
+        real = ZarrObjectStore.get
 
         async def flaky(self, key, *args, **kwargs):  # the service drops the connection while a chunk is read
             if key.endswith("c/0"):
                 raise ConnectionResetError("connection reset by peer")
             return await real(self, key, *args, **kwargs)
 
-        monkeypatch.setattr(FsspecStore, "get", flaky)
+        monkeypatch.setattr(ZarrObjectStore, "get", flaky)
         with pytest.raises(CacheError, match="ConnectionResetError"):
             layered.load(info, "v")
         with pytest.raises(CacheError):
@@ -349,8 +395,8 @@ class TestFailuresOfTheStorage:
         store = ObjectStore(f"memory://{tmp_path.name}/c")
         store.save(key("k"), _value(), {})
         manifest = f"{store._entry(key('k'))}/{MANIFEST}"
-        record = json.loads(store.fs.cat_file(manifest))
-        store.fs.pipe_file(manifest, json.dumps({**record, "written_at": record["written_at"] - 7200}).encode())
+        record = json.loads(_read(store, manifest))
+        _put(store, manifest, json.dumps({**record, "written_at": record["written_at"] - 7200}).encode())
         found = store.lookup(key("k"))  # a run found it ...
         removed, _ = store.gc(max_age_s=60)  # ... and another process collects
         assert [e.key for e in removed] == [key("k")] and store.lookup(key("k")) is None
@@ -364,13 +410,13 @@ class TestFailuresOfTheStorage:
     def test_an_unreadable_manifest_keeps_its_entry_whole(self, tmp_path):
         store = ObjectStore(f"memory://{tmp_path.name}/c")
         store.save(key("k"), _value(), {})
-        store.fs.pipe_file(f"{store._entry(key('k'))}/{MANIFEST}", b"{not json")
+        _put(store, f"{store._entry(key('k'))}/{MANIFEST}", b"{not json")
         assert store.stale_writes(older_than_s=0) == []
 
     def test_a_manifest_whose_objects_are_gone_is_corrupt(self, tmp_path):
         store = ObjectStore(f"memory://{tmp_path.name}/c")
         info = store.save(key("k"), _value(), {})
-        store.fs.rm(f"{store._entry(key('k'))}/{info.provenance['writer']}", recursive=True)
+        store._remove("removing", _paths(store, f"{store._entry(key('k'))}/{info.provenance['writer']}"))
         with pytest.raises(CorruptEntry, match="objects that are missing"):
             store.lookup(key("k"))
 
