@@ -23,8 +23,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 RUN_ONE = """
 import sys, dagpipe
-from dagpipe.ablate import expand, load_spec
-from dagpipe.registry import registry
+from dagpipe.studies.ablate import expand, load_spec
+from dagpipe.model.registry import registry
 variant = expand(load_spec(sys.argv[1]), registry())[int(sys.argv[2])]
 result = dagpipe.run(variant.graph, cache=sys.argv[3], out_dir=sys.argv[4])
 print(sum(s == "ran" for s in result.status.values()))

@@ -45,8 +45,8 @@ def wall(cmd: list[str], repeat: int = 5, env: dict | None = None) -> float:
 
 
 def overhead() -> None:
-    from dagpipe.hashing import digest_value
-    from dagpipe._zarr_store import LocalZarrStore
+    from dagpipe.model.hashing import digest_value
+    from dagpipe.cache.local import LocalZarrStore
     from tests.toy_stages import BigConfig, toy_big
 
     with tempfile.TemporaryDirectory() as tmp:

@@ -52,9 +52,9 @@ def main() -> None:
     import boto3  # moto's dependency: the bucket is made by its owner
 
     boto3.client("s3").create_bucket(Bucket="bench")
-    from dagpipe._object_store import ObjectStore
-    from dagpipe._zarr_store import LocalZarrStore
-    from dagpipe.testing import ConformanceValue, key
+    from dagpipe.cache.objects import ObjectStore
+    from dagpipe.cache.local import LocalZarrStore
+    from dagpipe.cache.testing import ConformanceValue, key
 
     rng = np.random.default_rng(0)
     frame = {"depth": ConformanceValue((1000 + 50 * rng.standard_normal((1080, 1920))).astype(np.float32))}

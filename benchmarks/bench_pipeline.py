@@ -74,7 +74,7 @@ def joblib_comparison(cache: Path) -> None:
     import joblib
 
     import dagpipe
-    from dagpipe.store import open_store
+    from dagpipe.cache import open_store
 
     graph = dagpipe.load_graph(ROOT / "graphs" / "v6.yaml", {"stereo.scale": SCALE})
     result = dagpipe.run(graph, cache=cache)
@@ -87,7 +87,7 @@ def joblib_comparison(cache: Path) -> None:
             if node_id in ("stereo", "figures"):
                 continue
             outputs = {port: result.output(node_id, port) for port in node.stage.outputs}
-            from dagpipe.data import encode
+            from dagpipe.model.data import encode
 
             size = sum(a.nbytes for v in outputs.values() if v is not None for a in encode(v)[0].values()) / 1e6
             key = f"{index:032x}"

@@ -51,12 +51,12 @@ def main() -> None:
         import optuna
 
         from dagpipe.cache import Cache
-        from dagpipe.tune import _Evaluator, load_tune_spec, scene_edits
+        from dagpipe.studies.tune import _Evaluator, load_tune_spec, scene_edits
 
         spec = load_tune_spec(SPEC)
         study_name = result["study"].split("(study ")[1].rstrip(")")
         study = optuna.load_study(study_name=study_name, storage=f"sqlite:///{tmp / 'cache' / 'tune' / 'tune_v6.db'}")
-        from dagpipe.registry import registry
+        from dagpipe.model.registry import registry
 
         start = time.perf_counter()
         for trial in study.trials:

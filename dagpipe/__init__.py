@@ -15,38 +15,42 @@ from __future__ import annotations
 from importlib import import_module
 from typing import TYPE_CHECKING, Any
 
+from dagpipe import _compat
+
 __version__ = "0.1.0"
 
 _EXPORTS = {
-    "load_graph": "dagpipe.loader",
-    "run": "dagpipe.runner",
-    "plan": "dagpipe.runner",
-    "RunResult": "dagpipe.runner",
-    "Graph": "dagpipe.graph",
-    "Node": "dagpipe.graph",
-    "stage": "dagpipe.primitives",
-    "Config": "dagpipe.primitives",
-    "FileRef": "dagpipe.primitives",
-    "Scaled": "dagpipe.units",
-    "Data": "dagpipe.data",
-    "Figures": "dagpipe.data",
-    "open_store": "dagpipe.store",
+    "load_graph": "dagpipe.model.loader",
+    "run": "dagpipe.execution.runner",
+    "plan": "dagpipe.execution.runner",
+    "RunResult": "dagpipe.execution.runner",
+    "Graph": "dagpipe.model.graph",
+    "Node": "dagpipe.model.graph",
+    "stage": "dagpipe.model.primitives",
+    "Config": "dagpipe.model.primitives",
+    "FileRef": "dagpipe.model.primitives",
+    "Scaled": "dagpipe.model.units",
+    "Data": "dagpipe.model.data",
+    "Figures": "dagpipe.model.data",
+    "open_store": "dagpipe.cache",
     "open_cache": "dagpipe.cache",
     "Cache": "dagpipe.cache",
-    "Store": "dagpipe.store",
+    "Store": "dagpipe.cache.store",
 }
 
 if TYPE_CHECKING:  # what the lazy exports are, for type checkers and IDEs
-    from .loader import load_graph
-    from .runner import RunResult, plan, run
-    from .graph import Graph, Node
-    from .primitives import Config, FileRef, stage
-    from .units import Scaled
-    from .data import Data, Figures
-    from .store import Store, open_store
-    from .cache import Cache, open_cache
+    from dagpipe.model.loader import load_graph
+    from dagpipe.execution.runner import RunResult, plan, run
+    from dagpipe.model.graph import Graph, Node
+    from dagpipe.model.primitives import Config, FileRef, stage
+    from dagpipe.model.units import Scaled
+    from dagpipe.model.data import Data, Figures
+    from dagpipe.cache import Cache, open_cache, open_store
+    from dagpipe.cache.store import Store
 
 __all__ = [*_EXPORTS, "__version__"]
+
+_compat.install()
 
 
 def __getattr__(name: str) -> Any:

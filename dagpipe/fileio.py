@@ -22,7 +22,9 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Iterator
 
-__all__ = ["open_regular", "read_json", "staged", "write_atomic", "write_text"]
+from dagpipe.errors import CacheError
+
+__all__ = ["open_regular", "os_error", "read_json", "safe_component", "staged", "write_atomic", "write_text"]
 
 MAX_JSON_BYTES = 64 << 20  # records and summaries are kilobytes; metrics of thousands of branches a few MB
 
@@ -113,3 +115,25 @@ def staged(directory: Path, *, last: tuple[str, ...] = ()) -> Iterator[Path]:
             os.replace(item, target)
     finally:
         shutil.rmtree(stage, ignore_errors=True)
+
+
+_MAX_COMPONENT = 100
+
+
+def safe_component(name: str) -> str:
+    """``name`` as one path component: characters other than letters, digits and ``-_.=,+`` become ``_``;
+    a name longer than 100 characters keeps its first 80 and a digest of the whole (file systems take 255 bytes)."""
+    safe = "".join(c if c.isascii() and (c.isalnum() or c in "-_.=,+") else "_" for c in name).lstrip(".") or "_"
+    if len(safe) > _MAX_COMPONENT:
+        import xxhash
+
+        safe = f"{safe[:80]}-{xxhash.xxh3_64_hexdigest(name.encode())}"
+    return safe
+
+
+def os_error(exc: OSError, path: Path, doing: str) -> CacheError:
+    if exc.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
+        return CacheError(f"no space left (disk full, quota or file size limit) while {doing}; free space or point --cache elsewhere", path=str(path))
+    if exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
+        return CacheError(f"the cache is not writable while {doing}; fix its permissions or point --cache elsewhere", path=str(path))
+    return CacheError(f"{exc.strerror or exc} while {doing}", path=str(path))

@@ -20,7 +20,7 @@ OddWindow = Annotated[int, Field(ge=1, le=101), AfterValidator(_odd)]
 """Side of a square window centred on a pixel."""
 
 # Pixel fields are given in pixels of the reference frame a source declares (``reference_width``, the
-# paper's 1920-px ZED Mini frames by default) and converted to the frame's own by dagpipe.units: a value
+# paper's 1920-px ZED Mini frames by default) and converted to the frame's own by dagpipe.model.units: a value
 # written with its unit, ``8px``, is the frame's own pixels. Each kind says how it rounds.
 
 PX_WINDOW = Scaled("px", rounding="odd", minimum=3)

@@ -221,7 +221,7 @@ def toy(tmp_path) -> Path:
 
 def outputs(graph: Path, cache: Path) -> dict[str, str]:
     import dagpipe
-    from dagpipe.hashing import digest_value
+    from dagpipe.model.hashing import digest_value
 
     result = dagpipe.run(dagpipe.load_graph(graph), cache=cache)
     return {node: digest_value(result.output(node)) for node in result.status}
@@ -391,7 +391,7 @@ class TestSecurity:
         assert main(["validate", str(path)]) == 2
 
     def test_keys_must_be_hex_digests(self, tmp_path):
-        from dagpipe._zarr_store import LocalZarrStore
+        from dagpipe.cache.local import LocalZarrStore
 
         with pytest.raises(ValueError):
             LocalZarrStore(tmp_path).lookup("../../../etc/passwd")

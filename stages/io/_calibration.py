@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from dagpipe.errors import InputError
-from dagpipe.yamlsafe import YamlProblem, safe_load
+from dagpipe.model.yamlsafe import YamlProblem, safe_load
 from stages._files import SMALL_FILE_BYTES, check_readable_file
 
 __all__ = ["CALIBRATION_KEYS", "check_calibration", "fit_calibration", "read_calibration", "scale_calibration"]

@@ -125,11 +125,11 @@ class SyntheticSceneConfig(Config):
     frames: int | None = Field(None, ge=1, le=100_000, description="this many frames, seeds seed, seed+1, ...")
 
     def unit_scales(self) -> dict[str, float] | None:
-        """This frame's pixels per reference pixel (see :mod:`dagpipe.units`)."""
+        """This frame's pixels per reference pixel (see :mod:`dagpipe.model.units`)."""
         return pixel_scales(_scene_width(self.scale), self.reference_width)
 
     def dataset_frames(self) -> list[tuple[str, dict[str, object]]] | None:
-        """One frame per seed (see :mod:`dagpipe.dataset`), or None for one scene."""
+        """One frame per seed (see :mod:`dagpipe.model.dataset`), or None for one scene."""
         if self.frames is None:
             return None
         return [(f"seed{self.seed + i}", {"frames": None, "seed": self.seed + i}) for i in range(self.frames)]
@@ -233,7 +233,7 @@ class ApproachFlightConfig(Config):
         return self
 
     def unit_scales(self) -> dict[str, float] | None:
-        """This frame's pixels per reference pixel (see :mod:`dagpipe.units`)."""
+        """This frame's pixels per reference pixel (see :mod:`dagpipe.model.units`)."""
         return pixel_scales(_scene_width(self.scale), self.reference_width)
 
     @property
@@ -306,7 +306,7 @@ class MotorcycleConfig(Config):
     reference_width: int | None = ReferenceWidth
 
     def unit_scales(self) -> dict[str, float] | None:
-        """This frame's pixels per reference pixel (see :mod:`dagpipe.units`): 741 px wide at scale 1."""
+        """This frame's pixels per reference pixel (see :mod:`dagpipe.model.units`): 741 px wide at scale 1."""
         return pixel_scales(scaled_size(_MOTORCYCLE_SHAPE, self.scale)[1], self.reference_width)
 
 
@@ -414,7 +414,7 @@ class StereoFilesConfig(Config):
     )
 
     def unit_scales(self) -> dict[str, float] | None:
-        """This frame's pixels per reference pixel (see :mod:`dagpipe.units`), from the left image's header:
+        """This frame's pixels per reference pixel (see :mod:`dagpipe.model.units`), from the left image's header:
         None for a dataset (each frame tells its own) or an image whose size its header does not give."""
         if self.reference_width is None:
             return pixel_scales(None, None)
@@ -432,7 +432,7 @@ class StereoFilesConfig(Config):
         return {"dataset": directory, "arriving": True}
 
     def dataset_frames(self) -> list[tuple[str, dict[str, object]]] | None:
-        """One ``(name, config updates)`` per frame of ``dataset`` (see :mod:`dagpipe.dataset`), or None.
+        """One ``(name, config updates)`` per frame of ``dataset`` (see :mod:`dagpipe.model.dataset`), or None.
 
         Folder frames are found by globbing ``left_pattern`` with ``{frame}``
         replaced by ``frame_glob`` and taken in natural order of their names

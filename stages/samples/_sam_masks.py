@@ -76,7 +76,7 @@ def _imitate_sam(
     pixels times ``scale``, at least one pixel, so they keep their ratio to
     the paper's r_e = 15 px at any scale: the pipeline's pixel fields are
     given for the 1920-px frame and converted by the same ``scale``
-    (``reference_width`` of the source, :mod:`dagpipe.units`).
+    (``reference_width`` of the source, :mod:`dagpipe.model.units`).
 
     Returns the masks, scores, the branch each imitates (-1: none), each
     mask's errors (``+``-joined) and the branches left without a mask.

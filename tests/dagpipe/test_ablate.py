@@ -5,10 +5,10 @@ from pathlib import Path
 
 import pytest
 
-from dagpipe.ablate import expand, load_spec
+from dagpipe.studies.ablate import expand, load_spec
 from dagpipe.cli import main
 from dagpipe.errors import GraphError
-from dagpipe.registry import registry
+from dagpipe.model.registry import registry
 from tests.conftest import write
 from tests.dagpipe.test_graph_files import CHAIN
 

@@ -120,7 +120,7 @@ def test_the_lazy_exports_are_declared_for_type_checkers():
 
     tree = ast.parse(open(dagpipe.__file__).read())
     block = next(n for n in tree.body if isinstance(n, ast.If) and getattr(n.test, "id", "") == "TYPE_CHECKING")
-    declared = {(f"dagpipe.{i.module}", a.name) for i in block.body if isinstance(i, ast.ImportFrom) for a in i.names}
+    declared = {(i.module, a.name) for i in block.body if isinstance(i, ast.ImportFrom) for a in i.names}
     assert declared == {(module, name) for name, module in dagpipe._EXPORTS.items()}
     for name in dagpipe._EXPORTS:
         assert getattr(dagpipe, name) is not None

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from dagpipe.benchmark import (
+from dagpipe.studies.benchmark import (
     Endpoint,
     ScenesSpec,
     StatisticsSpec,
@@ -63,7 +63,7 @@ def test_conditions_of_one_seed_are_one_unit():
     rows += [{"name": f"b+{c}-s{seed}", "metrics": {"branches": [{"id": 1, "z": float(10 * seed + (c == "c2") + (1 if seed else 3))}]}}
              for c in ("c1", "c2") for seed in (0, 1)]
     scenes = ScenesSpec("make", (0, 1), {"c1": {}, "c2": {}})
-    from dagpipe.benchmark import scene_conditions
+    from dagpipe.studies.benchmark import scene_conditions
 
     spec = StatisticsSpec("branches", ("z",), (("a", "b"),), 2000, 0)
     by_seed = benchmark_statistics(rows, spec, scene_conditions(scenes), scene_seeds(scenes))
@@ -222,7 +222,7 @@ def test_spec_errors_are_named(tmp_path):
     spec = write(tmp_path / "bad.yaml", f"include: [{ROOT}/graphs/v6.yaml]\nscenes: {{seeds: 0, conditions: {{all: {{}}, big: 5}}}}\n"
                  "across: [{name: x}]\nstatistics: {metrics: [], resamples: 5, seed: abc}\n")
     with pytest.raises(GraphError) as caught:
-        from dagpipe.ablate import load_spec
+        from dagpipe.studies.ablate import load_spec
 
         load_spec(spec)
     text = str(caught.value)

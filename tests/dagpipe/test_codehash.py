@@ -46,8 +46,8 @@ def _stage_code(path: Path, module: str, stage_name: str, *probes: str) -> list[
     code = (
         f"import sys; sys.path.insert(0, {str(path)!r})\n"
         f"import {module}\n"
-        "from dagpipe.primitives import registered_stages\n"
-        "from dagpipe.keys import stage_code\n"
+        "from dagpipe.model.primitives import registered_stages\n"
+        "from dagpipe.model.keys import stage_code\n"
         f"print(stage_code(registered_stages()[{stage_name!r}]))\n"
         + "".join(f"print({probe})\n" for probe in probes)
     )

@@ -7,7 +7,7 @@ import json
 import pytest
 
 from dagpipe.cli import main
-from dagpipe.diff import diff, load_side
+from dagpipe.studies.diff import diff, load_side
 from tests.conftest import write
 
 BASE = """

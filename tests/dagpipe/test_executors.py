@@ -17,11 +17,11 @@ import pytest
 
 import dagpipe
 from dagpipe.cli import main
-from dagpipe.dataset import aggregate_metrics, expand_frames
+from dagpipe.model.dataset import aggregate_metrics, expand_frames
 from dagpipe.errors import GraphError
-from dagpipe.executors import run_frames
+from dagpipe.execution.executors import run_frames
 from dagpipe.cache import open_cache
-from dagpipe.store import open_store
+from dagpipe.cache import open_store
 from tests.conftest import ROOT, write
 
 SMALL = [
@@ -150,8 +150,8 @@ class TestFaults:
         assert {f["name"]: f["ran"] for f in json.loads(again.stdout)["frames"]}["n16"] > 0
 
     def test_a_worker_with_other_code_refuses_the_task(self, tmp_path):
-        from dagpipe.executors import Task, run_task
-        from dagpipe.keys import KeyParts
+        from dagpipe.execution.executors import Task, run_task
+        from dagpipe.model.keys import KeyParts
 
         graph = dagpipe.load_graph(toy(tmp_path))
         frame = expand_frames(graph)[0].graph

@@ -1,4 +1,4 @@
-"""The live mode's loop (dagpipe.follow.Follower) on a toy folder dataset: order, stillness, failures, memory."""
+"""The live mode's loop (dagpipe.execution.follow.Follower) on a toy folder dataset: order, stillness, failures, memory."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import pytest
 
 from dagpipe import load_graph
 from dagpipe.errors import GraphError, InputError
-from dagpipe.follow import Follower
+from dagpipe.execution.follow import Follower
 
 GRAPH = """
 name: live
@@ -130,7 +130,7 @@ def test_mistakes_of_the_whole_run_end_it_before_any_frame(tmp_path):
 
 
 def test_frames_already_done_are_listed_not_built_on_each_look(tmp_path):
-    from dagpipe.dataset import expand_frames
+    from dagpipe.model.dataset import expand_frames
 
     folder, follower = _follower(tmp_path)
     for i in range(1, 6):

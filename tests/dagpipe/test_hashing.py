@@ -6,12 +6,12 @@ import sys
 import numpy as np
 import pytest
 
-from dagpipe.hashing import canonical_json, digest_json, digest_value, is_digest
+from dagpipe.model.hashing import canonical_json, digest_json, digest_value, is_digest
 from tests.toy_stages import Numbers, Summary
 
 SNIPPET = """
 import numpy as np
-from dagpipe.hashing import digest_value, digest_json
+from dagpipe.model.hashing import digest_value, digest_json
 from tests.toy_stages import Numbers
 a = np.arange(12, dtype=np.float32).reshape(3, 4)
 print(digest_value(a), digest_value(Numbers(a)), digest_json({"b": 1, "a": [1.5, None]}))
@@ -65,7 +65,7 @@ class TestDigests:
 
 def _remembered(tmp_path, name: str, content: bytes):
     """A file, a memo folder, and the file's digest as a run that succeeded leaves it remembered there."""
-    from dagpipe.hashing import FileDigests
+    from dagpipe.model.hashing import FileDigests
 
     memo, data = tmp_path / "memo", tmp_path / name
     data.write_bytes(content)
@@ -82,7 +82,7 @@ class TestFileDigestMemo:
         import os
         import time
 
-        from dagpipe.hashing import FileDigests
+        from dagpipe.model.hashing import FileDigests
 
         memo, data, before = _remembered(tmp_path, "masks.json", b'{"ids": [1, 2, 3]}')
         assert FileDigests(memo).digest(data) == before  # remembered: the same file, unchanged
@@ -97,7 +97,7 @@ class TestFileDigestMemo:
     def test_a_file_replaced_by_another_is_read_again(self, tmp_path):
         import os
 
-        from dagpipe.hashing import FileDigests
+        from dagpipe.model.hashing import FileDigests
 
         memo, data, before = _remembered(tmp_path, "calib.txt", b"fx=1120")
         other = tmp_path / "other.txt"
@@ -110,7 +110,7 @@ class TestFileDigestMemo:
     def test_a_memo_of_the_earlier_form_is_not_trusted(self, tmp_path):
         import json
 
-        from dagpipe.hashing import FileDigests
+        from dagpipe.model.hashing import FileDigests
 
         memo, data, true = _remembered(tmp_path, "weights.bin", b"abc")
         (entry,) = memo.iterdir()

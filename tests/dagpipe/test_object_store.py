@@ -12,10 +12,10 @@ import sys
 import numpy as np
 import pytest
 
-from dagpipe._object_store import MANIFEST, ObjectStore
+from dagpipe.cache.objects import MANIFEST, ObjectStore
 from dagpipe.cli import main
 from dagpipe.errors import CorruptEntry, InputError
-from dagpipe.testing import ConformanceValue, StoreConformance, key
+from dagpipe.cache.testing import ConformanceValue, StoreConformance, key
 from tests.conftest import ROOT, write
 
 
@@ -353,8 +353,8 @@ def test_two_concurrent_runs_on_one_remote(s3, tmp_path):
 class TestFailuresOfTheStorage:
     def test_a_network_error_is_an_error_to_retry_not_damage(self, tmp_path, monkeypatch):
         from dagpipe.errors import CacheError
-        from dagpipe.store import LayeredStore
-        from dagpipe._zarr_store import LocalZarrStore
+        from dagpipe.cache.layered import LayeredStore
+        from dagpipe.cache.local import LocalZarrStore
 
         remote = ObjectStore(f"memory://{tmp_path.name}/r")
         remote.save(key("k"), _value(100), {})

@@ -66,7 +66,7 @@ def test_an_installed_plugin_is_a_stage_like_any_other(site, tmp_path):
 
 
 def test_a_plugin_that_fails_to_import_fails_every_lookup(monkeypatch):
-    from dagpipe import registry as registry_module
+    from dagpipe.model import registry as registry_module
     from dagpipe.errors import DagpipeError
 
     monkeypatch.setattr(registry_module, "_loaded", False)
@@ -79,7 +79,7 @@ def test_a_plugin_that_fails_to_import_fails_every_lookup(monkeypatch):
 
 
 def test_stages_in_public_subpackages_are_found_private_ones_never_imported(tmp_path, monkeypatch):
-    from dagpipe import registry as registry_module
+    from dagpipe.model import registry as registry_module
 
     package = tmp_path / "nested_plugin"
     (package / "steps").mkdir(parents=True)

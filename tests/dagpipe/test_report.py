@@ -167,7 +167,7 @@ class TestReport:
         assert '<td data-value="10.0">10</td>' in text and "<td>a | b</td>" in text
 
     def test_anchors_never_collide(self):
-        from dagpipe.report import anchor
+        from dagpipe.presentation.report import anchor
 
         names = [("a.b",), ("a_b",), ("a-b", "c"), ("a", "b-c"), ("a b",), ("ab",)]
         ids = [anchor(*n) for n in names]
@@ -176,7 +176,7 @@ class TestReport:
     def test_a_metric_that_became_nan_is_a_change(self, tmp_path):
         import json
 
-        from dagpipe.diff import diff, side_of_run
+        from dagpipe.studies.diff import diff, side_of_run
 
         graph = write(tmp_path / "plotted.yaml", GRAPH)
         out = tmp_path / "out"
@@ -208,7 +208,7 @@ class TestReport:
         assert "added again (toy_scale)" in text and "not recorded in an older run.json" in text
 
     def test_units_and_titles_from_names(self):
-        from dagpipe.report import box_title, unit_of
+        from dagpipe.presentation.report import box_title, unit_of
 
         assert unit_of("avg_range_mm", [1.5]) == "mm" and unit_of("width_px", [3.0]) == "px"
         assert unit_of("thin_branches", [0, 2]) == "count" and unit_of("avg_recall", [0.5, 1.0]) == "fraction"

@@ -12,7 +12,7 @@ import pytest
 
 import dagpipe
 from dagpipe.cli import main
-from dagpipe.report import write_report
+from dagpipe.presentation.report import write_report
 from tests.conftest import ROOT
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")

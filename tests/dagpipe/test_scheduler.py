@@ -7,9 +7,9 @@ from typing import Any, Callable, Collection, Hashable, Mapping
 import numpy as np
 
 import dagpipe
-from dagpipe.dataset import Frame
-from dagpipe.executors import run_task
-from dagpipe.scheduler import Executor, FrameRun, InlineExecutor, Scheduler, Task, TaskResult
+from dagpipe.model.dataset import Frame
+from dagpipe.execution.executors import run_task
+from dagpipe.execution.scheduler import Executor, FrameRun, InlineExecutor, Scheduler, Task, TaskResult
 from dagpipe.cache import open_cache
 from tests.conftest import write
 
@@ -125,7 +125,7 @@ nodes:
 
 
 def _dataset(tmp_path, **overrides):
-    from dagpipe.dataset import expand_frames
+    from dagpipe.model.dataset import expand_frames
 
     return expand_frames(dagpipe.load_graph(write(tmp_path / "ds.yaml", DATASET), overrides))
 
@@ -133,7 +133,7 @@ def _dataset(tmp_path, **overrides):
 def test_an_interrupt_keeps_the_records_of_frames_it_never_reached(tmp_path):
     import pytest
 
-    from dagpipe.executors import run_frames
+    from dagpipe.execution.executors import run_frames
 
     cache = open_cache(tmp_path / "cache")
     run_frames(_dataset(tmp_path), cache, progress=False)
@@ -150,7 +150,7 @@ def test_an_interrupt_keeps_the_records_of_frames_it_never_reached(tmp_path):
 def test_a_frame_that_cannot_be_read_or_exported_fails_alone(tmp_path):
     import shutil
 
-    from dagpipe.executors import run_frames
+    from dagpipe.execution.executors import run_frames
 
     cache = open_cache(tmp_path / "cache")
     first = run_frames(_dataset(tmp_path), cache, out_dir=tmp_path / "out", progress=False)
@@ -171,7 +171,7 @@ def test_every_frames_out_dir_is_checked_before_anything_runs(tmp_path):
     import pytest
 
     from dagpipe.errors import InputError
-    from dagpipe.executors import run_frames
+    from dagpipe.execution.executors import run_frames
 
     cache = open_cache(tmp_path / "cache")
     (tmp_path / "cache").mkdir()

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from dagpipe import load_graph
-from dagpipe.dataset import expand_frames
+from dagpipe.model.dataset import expand_frames
 from dagpipe.errors import GraphError
-from dagpipe.executors import run_frames
-from dagpipe.runner import plan_frames
+from dagpipe.execution.executors import run_frames
+from dagpipe.execution.runner import plan_frames
 
 SEQUENCE = """
 name: sequence
@@ -175,7 +175,7 @@ def test_bad_input_late_in_a_frame_keeps_the_state_the_next_frame_takes(tmp_path
 
 
 def test_show_draws_the_edge_from_the_previous_frame_dashed(tmp_path):
-    from dagpipe.show import render_text
+    from dagpipe.presentation.show import render_text
 
     graph = expand_frames(_graph(tmp_path))[0].graph
     assert "n_total -.->|previous (previous frame)| n_total" in render_text(graph, {}, "mermaid")

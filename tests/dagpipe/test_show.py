@@ -5,7 +5,7 @@ from __future__ import annotations
 import itertools
 
 import dagpipe
-from dagpipe.show import _CHAR_PX, _label, layout
+from dagpipe.presentation.show import _CHAR_PX, _label, layout
 from tests.conftest import ROOT
 
 

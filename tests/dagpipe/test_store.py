@@ -10,10 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dagpipe.hashing import digest_json
-from dagpipe._zarr_store import LocalZarrStore
-from dagpipe.store import CorruptEntry, MemoryStore, Store
-from dagpipe.testing import StoreConformance
+from dagpipe.model.hashing import digest_json
+from dagpipe.cache.local import LocalZarrStore
+from dagpipe.cache.memory import MemoryStore
+from dagpipe.cache.store import CorruptEntry, Store
+from dagpipe.cache.testing import StoreConformance
 from tests.toy_stages import Numbers
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -43,7 +44,7 @@ class TestLocalZarrStore(StoreConformance):
         np.testing.assert_array_equal(values, np.arange(6).reshape(2, 3))
 
     def test_many_arrays_of_an_output_pack_into_one_with_bools_as_bits(self, tmp_path):
-        from dagpipe.data import Data
+        from dagpipe.model.data import Data
         from tests.toy_stages import Crops
 
         rng = np.random.default_rng(3)
@@ -92,7 +93,7 @@ class TestLocalZarrStore(StoreConformance):
         root = tmp_path / "cache"
         code = (
             "import numpy as np, sys\n"
-            "from dagpipe._zarr_store import LocalZarrStore\n"
+            "from dagpipe.cache.local import LocalZarrStore\n"
             "from tests.toy_stages import Numbers\n"
             "s = LocalZarrStore(sys.argv[1])\n"
             "big = {f'o{i}': Numbers(np.random.default_rng(i).random(3_000_000).astype(np.float32)) for i in range(8)}\n"
@@ -174,9 +175,9 @@ class TestCache:
     def test_processes_refuse_a_memory_cache(self, tmp_path):
         import dagpipe
         from dagpipe.cache import Cache
-        from dagpipe.dataset import Frame
+        from dagpipe.model.dataset import Frame
         from dagpipe.errors import DagpipeError
-        from dagpipe.executors import run_frames
+        from dagpipe.execution.executors import run_frames
         from tests.dagpipe.test_graph_files import CHAIN
         from tests.conftest import write
 

@@ -10,7 +10,7 @@ import pytest
 
 from dagpipe.cli import main
 from dagpipe.errors import DagpipeError, GraphError
-from dagpipe.tune import load_tune_spec, tune
+from dagpipe.studies.tune import load_tune_spec, tune
 from tests.conftest import write
 
 BOWL = """
@@ -141,9 +141,9 @@ def test_two_processes_share_one_study(tmp_path):
 
 
 def test_a_stage_choice_of_the_nodes_own_stage_keeps_its_config(tmp_path):
-    from dagpipe.loader import load_raw
-    from dagpipe.registry import registry
-    from dagpipe.tune import apply_params
+    from dagpipe.model.loader import load_raw
+    from dagpipe.model.registry import registry
+    from dagpipe.studies.tune import apply_params
 
     spec = _spec(tmp_path, gain=2.0, **{"  bowl.width: {low: 1, high: 9}": "  bowl.width: {low: 1, high: 9}\n  bowl.stage: {choices: [toy_bowl, toy_bowl]}"})
     raw = load_raw(spec.base, registry())

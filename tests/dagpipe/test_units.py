@@ -1,4 +1,4 @@
-"""Config fields in reference units that a graph converts to its data's own (dagpipe.units)."""
+"""Config fields in reference units that a graph converts to its data's own (dagpipe.model.units)."""
 
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ import pytest
 import dagpipe
 from dagpipe import load_graph
 from dagpipe.cli import main
-from dagpipe.dataset import expand_frames
+from dagpipe.model.dataset import expand_frames
 from dagpipe.errors import GraphError, InputError
-from dagpipe.units import Scaled, convert, split_pinned
+from dagpipe.model.units import Scaled, convert, split_pinned
 from tests.conftest import write
 from tests.toy_stages import WindowsConfig
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import dagpipe
-from dagpipe.dataset import expand_frames
+from dagpipe.model.dataset import expand_frames
 from dagpipe.errors import InputError
 from stages.io._datasets import dataset_pairs
 from stages.io.sources import StereoFilesConfig, SyntheticSceneConfig

@@ -225,8 +225,8 @@ class TestBranchRecord:
     def test_records_round_trip_and_export_as_before(self, tmp_path):
         import json
 
-        from dagpipe.hashing import digest_json
-        from dagpipe.store import MemoryStore
+        from dagpipe.model.hashing import digest_json
+        from dagpipe.cache.memory import MemoryStore
         from stages.types import BranchGeometry
 
         geometry = BranchGeometry((

@@ -16,7 +16,7 @@ import pytest
 
 import dagpipe
 from dagpipe.cli import main
-from dagpipe.dataset import expand_frames
+from dagpipe.model.dataset import expand_frames
 from stages.io._disparity_files import read_pfm
 from stages.io._mask_files import read_masks, write_coco_rle
 from tests.conftest import ROOT, write

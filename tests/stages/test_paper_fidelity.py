@@ -215,8 +215,8 @@ class TestFrontEnds:
         assert json.loads(capsys.readouterr().out)["valid"][0]["variants"] == 24
 
     def test_every_version_gets_every_front_end(self):
-        from dagpipe.ablate import expand, load_spec
-        from dagpipe.registry import registry
+        from dagpipe.studies.ablate import expand, load_spec
+        from dagpipe.model.registry import registry
 
         variants = {v.name: v.graph for v in expand(load_spec(self.SPEC), registry())}
         assert sorted(variants) == sorted(f"v{n}+{f}" for n in range(1, 7) for f in ("sgbm", "defom", "sam3", "defom_sam3"))
@@ -232,7 +232,7 @@ class TestFrontEnds:
         torch = pytest.importorskip("torch")
         safetensors_torch = pytest.importorskip("safetensors.torch")
         pytest.importorskip("transformers")
-        from dagpipe.yamlsafe import safe_load
+        from dagpipe.model.yamlsafe import safe_load
         from stages.disparity._defom.model import build_defom
         from stages.disparity._defom.weights import generated_state_dict
         from tests.stages.test_sam3 import _tiny_sam3

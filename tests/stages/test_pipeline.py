@@ -93,7 +93,7 @@ class TestVersions:
         assert again.metrics == results[6].metrics
 
     def test_figures_and_report(self, runs):
-        from dagpipe.report import write_report
+        from dagpipe.presentation.report import write_report
         from tests.dagpipe.test_report import decode_png, parse
 
         results, out = runs

@@ -18,8 +18,8 @@ import pytest
 
 from dagpipe import load_graph
 from dagpipe.errors import InputError
-from dagpipe.dataset import expand_frames
-from dagpipe.executors import run_frames
+from dagpipe.model.dataset import expand_frames
+from dagpipe.execution.executors import run_frames
 from stages.samples._flight import ApproachPlan, flight_poses, frame_count
 from stages.samples._scene import forest_layout, render_forest_scene
 from stages.tracking._association import assign, footprint
@@ -328,7 +328,7 @@ def test_the_flight_summary_counts_switches_pairs_one_to_one_and_judges_the_targ
 
 
 def test_the_report_draws_each_tracks_series_over_the_flights_frames(flight, tmp_path):
-    from dagpipe.report import write_report
+    from dagpipe.presentation.report import write_report
 
     tmp, result = flight
     out = tmp_path / "out"

@@ -1,0 +1,391 @@
+"""One scheduling loop for every run, and the executors it hands cache misses to.
+
+A run is one or more frames, each a graph. The loop walks every frame's
+nodes in topological order: a node whose inputs are known gets its cache
+key; a hit costs nothing, a miss becomes a :class:`Task` named by its key
+(one task per distinct key, however many frames need it), which an
+:class:`Executor` computes into the cache. When a task finishes, the nodes
+waiting on it learn their outputs' digests and their consumers can be
+keyed; a frame whose nodes are all done is finished (its records committed,
+its outputs exported).
+
+:class:`InlineExecutor` computes each task in this process as soon as it
+is submitted, on the input values the run holds in memory, so a run on it
+goes through the nodes in order, one at a time: that is
+:func:`dagpipe.run`. The process-pool and Dask executors
+(:mod:`dagpipe.execution.executors`) run tasks on workers that read their inputs
+from the cache and return only keys.
+
+A worker that dies fails every task in flight in its pool, not only its
+own: those become suspects and run again one at a time, and only a task
+that dies alone counts against its ``retries``.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from abc import ABC, abstractmethod
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Collection, Hashable, Iterable, Mapping
+
+from dagpipe.model.dataset import Frame
+from dagpipe.errors import CorruptEntry, DagpipeError, InputError
+from dagpipe.model.graph import Node
+from dagpipe.model.keys import KeyParts
+from dagpipe.cache import Cache
+from dagpipe.execution.runner import Execution, NodeReport, RunResult, compute_entry, finish, prepare
+from dagpipe.fileio import safe_component
+
+__all__ = ["Task", "TaskResult", "Executor", "InlineExecutor", "FrameRun", "FrameOutcome", "Scheduler"]
+
+log = logging.getLogger("dagpipe")
+
+
+@dataclass(frozen=True)
+class Task:
+    """What a worker needs to compute one cache entry (small: no arrays)."""
+
+    key: str
+    node: Node
+    parts: KeyParts
+    graph_name: str
+    graph_file: str | None
+    inputs: Mapping[str, tuple[str, str]]  # port -> (entry key, output name)
+
+
+TaskResult = dict[str, Any]
+"""``{"key", "ran", "seconds", "timings", ...}`` when the entry is in the cache, ``{"key", "error",
+"exit_code"}`` when computing it failed. :class:`InlineExecutor` adds the entry (``info``), the
+values (``outputs``) and the error itself (``exception``)."""
+
+
+class Executor(ABC):
+    """Where cache misses are computed.
+
+    ``submit`` starts a task and returns a handle; ``wait`` blocks until at
+    least one of ``handles`` is done and returns ``(handle, result)`` pairs,
+    the result None when the worker died (the task is retried); ``close``
+    releases the workers. ``inputs`` gives the task's input values in this
+    process, for an executor that computes here; workers elsewhere read
+    them from the cache.
+    """
+
+    synchronous = False  # True: a task is done when submit returns
+
+    @property
+    def dashboard(self) -> str | None:
+        """Where to watch the workers (Dask's dashboard), if anywhere."""
+        return None
+
+    @abstractmethod
+    def submit(self, task: Task, inputs: Callable[[], Mapping[str, Any]]) -> Hashable: ...
+
+    @abstractmethod
+    def wait(self, handles: Collection[Hashable]) -> list[tuple[Hashable, TaskResult | None]]: ...
+
+    def close(self) -> None:
+        return None
+
+
+class InlineExecutor(Executor):
+    """Computes each task in this process as it is submitted."""
+
+    synchronous = True
+
+    def __init__(self, cache: Cache) -> None:
+        self.cache = cache
+        self._done: dict[int, TaskResult] = {}
+        self._count = 0
+
+    def submit(self, task: Task, inputs: Callable[[], Mapping[str, Any]]) -> Hashable:
+        self._count += 1
+        try:
+            info, outputs, timings = compute_entry(
+                self.cache.store, task.node, task.parts, inputs(), graph_name=task.graph_name, graph_file=task.graph_file
+            )
+        except DagpipeError as exc:
+            self._done[self._count] = {"key": task.key, "error": str(exc), "exit_code": exc.exit_code, "exception": exc}
+        else:
+            self._done[self._count] = {
+                "key": task.key, "ran": True, "seconds": timings["compute"], "timings": timings, "info": info, "outputs": outputs,
+            }
+        return self._count
+
+    def wait(self, handles: Collection[Hashable]) -> list[tuple[Hashable, TaskResult | None]]:
+        return [(h, self._done.pop(h)) for h in list(handles) if h in self._done]
+
+
+@dataclass
+class FrameOutcome:
+    name: str
+    result: RunResult | None = None
+    error: str | None = None
+    exit_code: int = 0
+    node: str | None = None
+    status: dict[str, str] | None = None  # a failed frame's node statuses up to the failure
+
+    @property
+    def ok(self) -> bool:
+        return self.error is None
+
+    def as_json(self) -> dict[str, Any]:
+        status = self.result.status if self.result is not None else self.status or {}
+        ran = sum(1 for s in status.values() if s == "ran")
+        return {
+            "name": self.name,
+            "status": "ok" if self.ok else "failed",
+            "error": self.error,
+            "node": self.node,
+            "ran": ran,
+            "cached": len(status) - ran,
+            "metrics": self.result.metrics if self.result is not None else None,
+        }
+
+
+class FrameRun:
+    """One frame's part of a run: its nodes still to key, how many wait on tasks, its outcome."""
+
+    def __init__(self, frame: Frame, cache: Cache, targets: Iterable[str] | None) -> None:
+        self.frame = frame
+        self.order = prepare(frame.graph, targets)  # its files are checked here, before anything runs
+        self.index = {node_id: i for i, node_id in enumerate(self.order, start=1)}
+        self.exports = list(targets) if targets else [n for n in frame.graph.outputs if n in self.order]
+        self.execution = Execution(frame.graph, cache, self.order, keep=set(self.exports))
+        self.pending = list(self.order)
+        self.waiting = 0
+        self.settled = 0  # nodes with a final status
+        self.started: dict[str, float] = {}
+        self.outcome: FrameOutcome | None = None
+        self.exception: DagpipeError | None = None  # what stopped it, for a caller that raises it
+        self.before: FrameRun | None = None  # the previous frame, where a node takes its outputs ('previous')
+        self.after: FrameRun | None = None
+
+
+def frame_dir(out: Path | None, frame: Frame) -> Path | None:
+    """A frame's outputs go to ``out/<frame>``; a graph run as its own single frame (name "") to ``out``."""
+    if out is None:
+        return None
+    return out / safe_component(frame.name) if frame.name else out
+
+
+class Scheduler:
+    """The loop: key → lookup → ready queue → submit → store → the consumers' keys.
+
+    ``on_node(frame, report)`` is called when a node starts running and when
+    it is done; ``on_frame(frame)`` when a frame is finished or failed.
+    """
+
+    def __init__(
+        self,
+        cache: Cache,
+        executor: Executor,
+        *,
+        on_node: Callable[[FrameRun, NodeReport], None] | None = None,
+        on_frame: Callable[[FrameRun], None] | None = None,
+        retries: int = 2,
+        out: Path | None = None,
+    ) -> None:
+        self.cache, self.executor, self.retries, self.out = cache, executor, retries, out
+        self.on_node = on_node or (lambda frame, report: None)
+        self.on_frame = on_frame or (lambda frame: None)
+        self.waiters: dict[str, list[tuple[FrameRun, str]]] = {}  # task key -> the nodes waiting on it
+        self.tasks: dict[str, tuple[Task, Callable[[], Mapping[str, Any]]]] = {}
+        self.queue: deque[str] = deque()  # tasks to submit, in the order they became ready
+        self.in_flight: dict[Hashable, str] = {}
+        self.attempts: dict[str, int] = {}
+        self.suspects: set[str] = set()  # tasks in flight when a worker died
+        self.alone: set[str] = set()  # suspects running alone (their death is their own)
+        self.to_advance: dict[FrameRun, None] = {}
+
+    def run(self, frames: list[FrameRun], after: Execution | None = None) -> None:
+        """Run ``frames`` in order; ``after`` is the finished run of the frame before the first (none: it is the first)."""
+        if frames and any(node.previous for node in frames[0].frame.graph.nodes.values()):
+            frames[0].execution.previous = after
+            for before, later in zip(frames, frames[1:]):
+                later.before, before.after = before, later
+                later.execution.previous = before.execution
+        try:
+            for frame in frames:
+                self.advance(frame)
+            while True:
+                while self.to_advance:
+                    self.advance(next(iter(self.to_advance)))
+                self.pump()
+                if not self.in_flight:
+                    break
+                self.collect()
+        except BaseException:
+            for frame in frames:
+                if frame.outcome is None and frame.execution.reports:
+                    frame.execution.commit()  # an interrupted run keeps what its started frames computed
+            raise
+
+    def advance(self, frame: FrameRun) -> None:
+        """Key every node of ``frame`` whose inputs are known, in order; queue the misses."""
+        self.to_advance.pop(frame, None)
+        execution, graph = frame.execution, frame.frame.graph
+        progressed = True
+        while progressed and frame.outcome is None:
+            progressed = False
+            for node_id in list(frame.pending):
+                if frame.outcome is not None:
+                    return
+                node = graph.nodes[node_id]
+                if any(ref.node not in execution.infos for ref in node.inputs.values()):
+                    continue
+                if not execution.previous_ready(node):
+                    before = frame.before
+                    if before is None:  # the run it continues (run_frames(after=...)) does not hold that output
+                        missing = next(str(r) for r in node.previous.values())
+                        self.fail(frame, node_id, f"node '{node_id}' takes '{missing}' of the frame before, which the run it continues does not hold", 1)
+                        return
+                    if before.outcome is not None:  # it ended without the output this node takes
+                        ref = next(r for r in node.previous.values() if r.node not in before.execution.infos)
+                        self.fail(frame, node_id, f"node '{node_id}' takes '{ref}' of the previous frame '{before.frame.name}', which failed", 1)
+                        return
+                    continue
+                frame.pending.remove(node_id)
+                progressed = True
+                start = time.perf_counter()
+                try:
+                    parts = execution.key_for(node)
+                    info, report = execution.note(node, parts)
+                except DagpipeError as exc:  # a file that cannot be hashed, a cache that cannot be read
+                    self.fail(frame, node_id, exc)
+                    return
+                report.add("key", time.perf_counter() - start)
+                if info is not None:
+                    report.seconds = time.perf_counter() - start
+                    self.settle(frame, node, report)
+                    continue
+                frame.started[node_id] = start
+                self.on_node(frame, report)
+                frame.waiting += 1
+                if parts.key not in self.waiters:
+                    inputs = {port: (execution.infos[ref.node].key, ref.output or "") for port, ref in node.inputs.items()}
+                    if execution.previous is not None:
+                        inputs.update({port: (execution.previous.infos[ref.node].key, ref.output or "") for port, ref in node.previous.items()})
+                    task = Task(parts.key, node, parts, graph.name, graph.file, inputs)
+                    self.tasks[parts.key] = (task, execution.inputs_of(node))
+                    self.queue.append(parts.key)
+                self.waiters.setdefault(parts.key, []).append((frame, node_id))
+                if self.executor.synchronous:  # done now: the next node in order may need it
+                    self.pump()
+                    self.collect()
+        if frame.outcome is None and not frame.pending and frame.waiting == 0:
+            self.finish(frame)
+
+    def collect(self) -> None:
+        """Take the results of the tasks that are done (waiting until one is)."""
+        for handle, result in self.executor.wait(set(self.in_flight)):
+            self.finished(self.in_flight.pop(handle), result)
+
+    def pump(self) -> None:
+        """Submit queued tasks; while a worker death is unexplained, one suspect at a time."""
+        while self.queue:
+            if self.suspects:
+                if self.in_flight:
+                    return
+                key = next(k for k in self.queue if k in self.suspects)
+                self.queue.remove(key)
+                self.alone.add(key)
+            else:
+                key = self.queue.popleft()
+            task, inputs = self.tasks[key]
+            self.in_flight[self.executor.submit(task, inputs)] = key
+            if self.suspects:
+                return
+
+    def finished(self, key: str, result: TaskResult | None) -> None:
+        """A task is done (``result``), or its worker died (None: retried while it may be)."""
+        if result is None:
+            if key in self.alone:
+                self.attempts[key] = self.attempts.get(key, 0) + 1
+            if self.attempts.get(key, 0) <= self.retries:
+                log.warning("a worker died while computing %s; retrying (%d/%d)", key, self.attempts.get(key, 0), self.retries)
+                self.suspects.add(key)
+                self.alone.discard(key)
+                self.queue.appendleft(key)
+                return
+            result = {"key": key, "error": f"the worker died {self.attempts[key]} times computing this node", "exit_code": 1}
+        self.suspects.discard(key)
+        self.alone.discard(key)
+        self.tasks.pop(key, None)
+        first = True
+        for frame, node_id in self.waiters.pop(key, []):
+            frame.waiting -= 1
+            if frame.outcome is not None:
+                continue
+            if "error" in result:
+                self.fail(frame, node_id, result.get("exception") or result["error"], result["exit_code"])
+                continue
+            info = result.get("info") or self._written(key)
+            if info is None:
+                self.fail(frame, node_id, f"the worker reported node '{node_id}' done but its entry {key} is not in the cache", 1)
+                continue
+            node = frame.frame.graph.nodes[node_id]
+            # a computation several frames share ran once: the others read it
+            ran = bool(result.get("ran")) and first
+            here = "outputs" in result  # computed in this process: its time is the whole node's
+            seconds = (time.perf_counter() - frame.started.pop(node_id)) if here else float(result.get("seconds") or 0.0) if ran else 0.0
+            frame.execution.completed(
+                node, info, ran=ran, timings=result.get("timings"), outputs=result.get("outputs") if first else None, seconds=seconds,
+            )
+            first = False
+            self.settle(frame, node, frame.execution.reports[node_id])
+            self.to_advance[frame] = None
+
+    def _written(self, key: str):
+        try:
+            return self.cache.store.lookup(key)
+        except CorruptEntry as exc:
+            log.warning("entry %s written by a worker is corrupt: %s", key, exc.reason)
+            return None
+
+    def settle(self, frame: FrameRun, node: Node, report: NodeReport) -> None:
+        frame.execution.release_inputs(node)
+        frame.settled += 1
+        self.on_node(frame, report)
+        if frame.after is not None:  # a node of the next frame may wait on this one
+            self.to_advance[frame.after] = None
+
+    def fail(self, frame: FrameRun, node_id: str, error: DagpipeError | str, exit_code: int | None = None) -> None:
+        if frame.outcome is not None:
+            return
+        execution = frame.execution
+        status: dict[str, str] = {n: r.status for n, r in execution.reports.items() if r.status in ("ran", "cached")}
+        code = error.exit_code if isinstance(error, DagpipeError) else exit_code or 1
+        name = frame.frame.name
+        frame.outcome = FrameOutcome(name, error=f"frame '{name}': {error}", exit_code=code, node=node_id, status=status)
+        frame.exception = error if isinstance(error, DagpipeError) else None
+        frame.pending.clear()
+        if frame.after is not None:
+            self.to_advance[frame.after] = None
+        execution.values.clear()  # a failed frame's values serve nothing: the other frames go on without them
+        try:
+            if isinstance(error, InputError):
+                execution.roll_back()  # a frame stopped by bad input leaves the cache as it was
+            else:
+                execution.commit()  # keep the records of what this frame did compute
+        except DagpipeError as exc:  # the failure reported is the frame's own, not this one
+            log.warning("frame '%s': its records could not be kept: %s", name, exc)
+        execution.release_previous()
+        self.on_frame(frame)
+
+    def finish(self, frame: FrameRun) -> None:
+        execution = frame.execution
+        execution.reports = {n: execution.reports[n] for n in frame.order if n in execution.reports}
+        name = frame.frame.name
+        try:
+            result = finish(execution, frame.frame.graph, frame.exports, frame_dir(self.out, frame.frame))
+        except DagpipeError as exc:  # its outputs cannot be written: this frame fails, the others go on
+            status: dict[str, str] = {n: r.status for n, r in execution.reports.items()}
+            frame.outcome = FrameOutcome(name, error=f"frame '{name}': {exc}", exit_code=exc.exit_code, status=status)
+            frame.exception = exc
+        else:
+            frame.outcome = FrameOutcome(name, result=result)
+        execution.release_previous()  # exported (a corrupt entry healed on the way): the frame before is no longer needed
+        self.on_frame(frame)

@@ -1,0 +1,299 @@
+"""Code fingerprints: a stage's key changes when its code does, not its comments.
+
+The fingerprint of a function is the digest of its abstract syntax tree with
+docstrings removed (so comments, docstrings and formatting do not count),
+together with the fingerprints of every function and class of the same
+top-level package that it refers to by name, followed transitively. A
+module of the same package imported *inside* a function (stages import
+heavy modules lazily) counts whole: its source's syntax tree, and
+transitively the same-package modules it imports, read from disk without
+importing them, so the fingerprint is the same whether or not the module
+happens to be loaded. Code from other packages (numpy, OpenCV, dagpipe
+itself) is identified by the package versions recorded in an entry's
+provenance, not hashed.
+"""
+
+from __future__ import annotations
+
+import ast
+import importlib.util
+import inspect
+import json
+import os
+import sys
+import textwrap
+import types
+from pathlib import Path
+from typing import Any, Callable, Iterable
+
+import xxhash
+
+from dagpipe.fileio import read_json, write_text
+
+__all__ = ["code_fingerprint", "CodeMemo"]
+
+_MEMO: dict[Any, str] = {}
+_SOURCES: dict[Any, tuple[str, ast.AST] | None] = {}  # parsed functions and classes, once per process
+_MODULES: dict[str, tuple[list[int] | None, str, list[str]]] = {}  # module file -> (stamp, digest, imported modules)
+_SCHEME = "3"  # bump when what a fingerprint covers changes (2: modules imported inside functions; 3: module digests combined sorted)
+
+
+def _top_package(module_name: str) -> str:
+    return module_name.split(".")[0]
+
+
+def _strip_docstrings(tree: ast.AST) -> ast.AST:
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef, ast.Module)):
+            body = node.body
+            first = body[0] if body else None
+            if isinstance(first, ast.Expr) and isinstance(first.value, ast.Constant) and isinstance(first.value.value, str):
+                node.body = body[1:] or [ast.Pass()]
+    return tree
+
+
+def _normalised_source(obj: Any) -> tuple[str, ast.AST] | None:
+    """The docstring-free syntax tree of a function or class, and its dump (parsed once per process)."""
+    if obj in _SOURCES:
+        return _SOURCES[obj]
+    try:
+        source = inspect.getsource(obj)
+    except (OSError, TypeError):
+        parsed = None
+    else:
+        tree = _strip_docstrings(ast.parse(textwrap.dedent(source)))
+        parsed = ast.dump(tree, annotate_fields=False, include_attributes=False), tree
+    try:
+        _SOURCES[obj] = parsed
+    except TypeError:  # an unhashable object: not remembered
+        pass
+    return parsed
+
+
+def _referenced_names(tree: ast.AST) -> Iterable[list[str]]:
+    """Dotted name chains used in ``tree`` (``np.linalg.inv`` -> [np, linalg, inv])."""
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Attribute):
+            chain: list[str] = []
+            current: ast.AST = node
+            while isinstance(current, ast.Attribute):
+                chain.append(current.attr)
+                current = current.value
+            if isinstance(current, ast.Name):
+                chain.append(current.id)
+                yield chain[::-1]
+        elif isinstance(node, ast.Name):
+            yield [node.id]
+
+
+def _resolve(chain: list[str], namespace: dict[str, Any]) -> list[Any]:
+    """Objects reached along ``chain``: each prefix that resolves."""
+    found: list[Any] = []
+    if chain[0] not in namespace:
+        return found
+    obj = namespace[chain[0]]
+    found.append(obj)
+    for attr in chain[1:]:
+        if not isinstance(obj, (types.ModuleType, type)):
+            break
+        try:
+            obj = getattr(obj, attr)
+        except AttributeError:
+            break
+        found.append(obj)
+    return found
+
+
+def _plain(obj: Any) -> Any:
+    """The Python function behind decorators and JIT wrappers (``__wrapped__``, ``py_func``)."""
+    if callable(obj):
+        obj = inspect.unwrap(obj)
+        inner = getattr(obj, "py_func", None)
+        if isinstance(inner, types.FunctionType):
+            obj = inner
+    return obj
+
+
+def _project_object(obj: Any, package: str) -> bool:
+    obj = _plain(obj)
+    module = getattr(obj, "__module__", None)
+    return (
+        isinstance(obj, (types.FunctionType, type))
+        and isinstance(module, str)
+        and _top_package(module) == package
+    )
+
+
+def _file_stamp(path: str) -> list[int] | None:
+    try:
+        stat = os.stat(path)
+    except OSError:
+        return None
+    return [stat.st_mtime_ns, stat.st_size]
+
+
+def code_fingerprint(fn: Callable[..., Any], *extra: Any) -> str:
+    """Digest of ``fn`` (and ``extra`` objects) and the project code they use."""
+    key = (fn, *extra)
+    if key not in _MEMO:
+        _MEMO[key] = _fingerprint(fn, extra)[0]
+    return _MEMO[key]
+
+
+class CodeMemo:
+    """Fingerprints remembered on disk with the mtime and size of each source file read.
+
+    A later process skips parsing while those files are unchanged. New
+    records are written by :meth:`flush` (after a successful run).
+    """
+
+    def __init__(self, memo_dir: Path | None) -> None:
+        self._memo_dir = memo_dir
+        self._pending: dict[Path, dict[str, Any]] = {}
+
+    def fingerprint(self, fn: Callable[..., Any], *extra: Any) -> str:
+        key = (fn, *extra)
+        if key in _MEMO or self._memo_dir is None:
+            return code_fingerprint(fn, *extra)
+        # the scheme's version first: a record made by an older way of fingerprinting is not reused
+        name = "|".join([_SCHEME, *(f"{getattr(o, '__module__', '')}.{getattr(o, '__qualname__', o)}" for o in key)])
+        memo = self._memo_dir / f"{xxhash.xxh3_128_hexdigest(name.encode())}.json"
+        try:
+            record = read_json(memo)
+            if record["name"] == name and all(_file_stamp(f) == stamp for f, stamp in record["files"].items()):
+                _MEMO[key] = record["fingerprint"]
+                return record["fingerprint"]
+        except (OSError, ValueError, KeyError, TypeError):
+            pass
+        digest, files = _fingerprint(fn, extra)
+        _MEMO[key] = digest
+        stamps = {f: _file_stamp(f) for f in files}
+        if all(stamps.values()):
+            self._pending[memo] = {"name": name, "fingerprint": digest, "files": stamps}
+        return digest
+
+    def flush(self) -> None:
+        for memo, record in self._pending.items():
+            try:
+                memo.parent.mkdir(parents=True, exist_ok=True)
+                write_text(memo, json.dumps(record))
+            except OSError:  # the memo only saves time
+                pass
+        self._pending.clear()
+
+
+def _imported_modules(tree: ast.AST, importer: str, package: str, *, local_only: bool) -> Iterable[str]:
+    """Names of the modules of ``package`` that ``tree`` imports (inside functions only, if ``local_only``).
+
+    ``from . import x`` yields the submodule ``pkg.x`` when there is one,
+    else the package itself (``x`` is then a name defined in it).
+    """
+    scopes = [n for n in ast.walk(tree) if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef))] if local_only else [tree]
+    for scope in scopes:
+        for node in ast.walk(scope):
+            if isinstance(node, ast.ImportFrom):
+                try:
+                    base = importlib.util.resolve_name("." * node.level + (node.module or ""), importer) if node.level else node.module or ""
+                except (ImportError, ValueError):
+                    continue
+                if _top_package(base) != package:
+                    continue
+                for alias in node.names:
+                    submodule = f"{base}.{alias.name}"
+                    yield submodule if _module_file(submodule) else base
+            elif isinstance(node, ast.Import):
+                for alias in node.names:
+                    if _top_package(alias.name) == package:
+                        yield alias.name
+
+
+def _module_file(name: str) -> str | None:
+    """The source file of module ``name``, found without importing it (None if there is none)."""
+    module = sys.modules.get(name)
+    origin = getattr(module, "__file__", None) if module is not None else None
+    if origin is None:
+        try:
+            spec = importlib.util.find_spec(name)
+        except (ImportError, ValueError, AttributeError):
+            return None
+        origin = spec.origin if spec is not None else None
+    return origin if origin and origin.endswith(".py") else None
+
+
+def _module_digest(name: str, path: str, package: str) -> tuple[str, list[str]]:
+    """Digest of a module's docstring-free syntax tree and the same-package modules it imports (parsed once per file version)."""
+    stamp = _file_stamp(path)
+    known = _MODULES.get(path)
+    if known is not None and known[0] == stamp:
+        return known[1], known[2]
+    try:
+        tree = _strip_docstrings(ast.parse(Path(path).read_text()))
+    except (OSError, SyntaxError, UnicodeDecodeError):
+        return xxhash.xxh3_128_hexdigest(f"<unreadable module {name}>".encode()), []
+    importer = name if path.endswith("__init__.py") else name.rpartition(".")[0]
+    digest = xxhash.xxh3_128_hexdigest(ast.dump(tree, annotate_fields=False, include_attributes=False).encode())
+    imports = sorted(set(_imported_modules(tree, importer, package, local_only=False)))
+    _MODULES[path] = (stamp, digest, imports)
+    return digest, imports
+
+
+def _module_fingerprints(names: Iterable[str], package: str, h: Any, files: set[str], seen: set[str]) -> None:
+    """Add whole modules (and the same-package modules they import), in name order, to ``h``."""
+    digests: dict[str, str] = {}
+    pending = list(names)
+    while pending:
+        name = pending.pop()
+        if name in seen:
+            continue
+        seen.add(name)
+        path = _module_file(name)
+        if path is None:
+            continue
+        files.add(path)
+        digests[name], imports = _module_digest(name, path, package)
+        pending.extend(imports)
+    for name in sorted(digests):
+        h.update(f"module {name}\0{digests[name]}\0".encode())
+
+
+def _fingerprint(fn: Callable[..., Any], extra: tuple[Any, ...]) -> tuple[str, set[str]]:
+    package = _top_package(fn.__module__)
+    files: set[str] = set()
+    h = xxhash.xxh3_128()
+    seen: set[int] = set()
+    lazily_imported: set[str] = set()
+    pending: list[Any] = [fn, *extra]
+    while pending:
+        obj = _plain(pending.pop())
+        if id(obj) in seen:
+            continue
+        seen.add(id(obj))
+        parsed = _normalised_source(obj)
+        if parsed is None:
+            h.update(f"<unavailable {getattr(obj, '__qualname__', obj)!r}>".encode())
+            continue
+        text, tree = parsed
+        h.update(f"{getattr(obj, '__module__', '')}.{getattr(obj, '__qualname__', '')}\0{text}\0".encode())
+        module = sys.modules.get(getattr(obj, "__module__", ""), None)
+        source_file = getattr(module, "__file__", None)
+        if source_file:
+            files.add(source_file)
+        namespace = dict(vars(module)) if module is not None else {}
+        if isinstance(obj, types.FunctionType) and obj.__closure__:
+            for name, cell in zip(obj.__code__.co_freevars, obj.__closure__):
+                try:
+                    namespace[name] = cell.cell_contents
+                except ValueError:  # a cell not yet filled
+                    pass
+        for chain in _referenced_names(tree):
+            for target in _resolve(chain, namespace):
+                if _project_object(target, package) and id(target) not in seen:
+                    pending.append(target)
+        if module is not None:
+            importer = module.__name__ if getattr(module, "__path__", None) else module.__name__.rpartition(".")[0]
+            lazily_imported.update(_imported_modules(tree, importer, package, local_only=True))
+    # sorted: the digest must not depend on the order in which functions were visited
+    module_hash = xxhash.xxh3_128()
+    _module_fingerprints(sorted(lazily_imported), package, module_hash, files, set())
+    h.update(module_hash.hexdigest().encode())
+    return h.hexdigest(), files

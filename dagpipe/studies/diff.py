@@ -1,0 +1,296 @@
+"""What differs between two runs: stages added, dropped or replaced, rewired inputs, config fields, and
+the metrics that moved.
+
+A side of a comparison is a graph file, a run's out directory (its
+``run.json`` records every node's stage, config and inputs) or a variant of
+an ablation spec (``SPEC.yaml@VARIANT``, ``@base`` for its base). A graph
+file's or a variant's metrics come from the cache when its metrics node is
+there; nothing is computed.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+from dagpipe.errors import InputError
+from dagpipe.model.graph import Graph
+from dagpipe.tables import format_cell, scalars
+from dagpipe.model.units import declared_changes
+
+__all__ = ["Side", "GraphDiff", "diff", "side_of_graph", "side_of_run", "load_side"]
+
+# Two float metrics closer than this (relative) are the same number printed twice, not a change.
+_SAME = 1e-9
+
+
+@dataclass(frozen=True)
+class Side:
+    """One side of a comparison: its nodes (stage, config, inputs) and, when known, its metrics."""
+
+    label: str
+    nodes: Mapping[str, Mapping[str, Any]]
+    metrics: Mapping[str, Any] | None = None
+    configs_known: bool = True  # False: a run.json from before configs were recorded
+
+
+def _inputs(graph: Graph, node_id: str) -> dict[str, str]:
+    node = graph.nodes[node_id]
+    wired = {port: ref.node + (f".{ref.output}" if ref.output else "") for port, ref in node.inputs.items()}
+    wired.update({port: f"{ref} of the previous frame" for port, ref in node.previous.items()})
+    return wired
+
+
+def side_of_graph(graph: Graph, label: str | None = None, metrics: Mapping[str, Any] | None = None) -> Side:
+    nodes = {n: {"stage": graph.nodes[n].stage.name, "config": graph.nodes[n].config_json, "inputs": _inputs(graph, n)} for n in graph.order()}
+    return Side(label or graph.name, nodes, metrics)
+
+
+def node_records(graph: Graph) -> dict[str, dict[str, Any]]:
+    """Each node's config and inputs, as ``run.json`` records them beside its status: the config the stage
+    got, and where a unit conversion changed fields (:mod:`dagpipe.model.units`), those fields as written
+    (``declared``) and the factors (``scales``)."""
+    records = {}
+    for n, node in graph.nodes.items():
+        record: dict[str, Any] = {"config": node.config_json, "inputs": _inputs(graph, n)}
+        declared = declared_changes(node)
+        if declared:
+            record.update(declared=declared, scales=dict(node.scales))
+        if node.pinned:
+            record["pinned"] = sorted(node.pinned)
+        records[n] = record
+    return records
+
+
+def side_of_run(directory: str | os.PathLike[str], summary: Mapping[str, Any] | None = None) -> Side:
+    """A run's out directory (or its ``run.json`` already read, as ``summary``)."""
+    path = Path(directory)
+    if summary is None:
+        from dagpipe.fileio import read_json
+
+        try:
+            summary = read_json(path / "run.json")
+        except (OSError, ValueError) as exc:
+            raise InputError(f"not a run's out directory: its run.json cannot be read ({exc})", file=str(path)) from None
+    problem = _run_record_problem(summary)
+    if problem:
+        raise InputError(f"not a run's record: its run.json {problem}", file=str(path / "run.json"))
+    stages = summary.get("stages") or []
+    nodes = {s["id"]: {"stage": s.get("stage"), "config": s.get("config") or {}, "inputs": s.get("inputs") or {}} for s in stages if "id" in s}
+    known = all("config" in s for s in stages)
+    return Side(path.name or str(path), nodes, summary.get("metrics") or {}, configs_known=known)
+
+
+def _run_record_problem(summary: Any) -> str | None:
+    """What keeps ``summary`` from being a run's record as ``dagpipe run`` writes it (None: nothing)."""
+    if not isinstance(summary, dict):
+        return f"holds {type(summary).__name__ if summary is not None else 'null'}, not a run's record (an object)"
+    stages = summary.get("stages")
+    if stages is not None and not (isinstance(stages, list) and all(isinstance(s, dict) for s in stages)):
+        return "has 'stages' that are not a list of the stages' records"
+    for s in stages or []:
+        for key in ("config", "inputs"):
+            if s.get(key) is not None and not isinstance(s[key], dict):
+                return f"has a stage whose '{key}' is not an object"
+    if summary.get("metrics") is not None and not isinstance(summary["metrics"], dict):
+        return "has 'metrics' that are not an object"
+    return None
+
+
+def _cached_metrics(graph: Graph, cache: Any) -> Mapping[str, Any] | None:
+    """The metrics node's summary when it is in the cache (nothing runs), else None."""
+    from dagpipe.model.dataset import expand_frames
+    from dagpipe.execution.runner import plan
+
+    if graph.metrics is None or expand_frames(graph) is not None:  # a dataset's metrics are per frame
+        return None
+    reports = plan(graph, cache, targets=[graph.metrics])
+    last = reports[-1]
+    if any(r.status != "cached" for r in reports) or last.key is None:
+        return None
+    store = cache.store
+    info = store.lookup(last.key)
+    if info is None:
+        return None
+    value = store.load(info, next(iter(graph.nodes[graph.metrics].stage.outputs)))
+    return value.summary() if hasattr(value, "summary") else None
+
+
+def load_side(reference: str, cache: Any = None, overrides: Mapping[str, Any] | None = None) -> Side:
+    """A side from what the command line names: a run directory, a graph file or ``SPEC.yaml@VARIANT``."""
+    from dagpipe.cache import open_cache
+
+    path = Path(reference)
+    if path.is_dir():
+        return side_of_run(path)
+    spec_file, _, variant = reference.rpartition("@") if "@" in reference and not path.exists() else ("", "", "")
+    if spec_file:
+        from dagpipe.studies.ablate import expand, is_spec, load_spec
+        from dagpipe.model.registry import registry
+
+        if not Path(spec_file).is_file() or not is_spec(spec_file):
+            raise InputError("not an ablation spec (SPEC.yaml@VARIANT names a variant of one)", file=spec_file)
+        variants = {v.name: v for v in expand(load_spec(spec_file), registry(), overrides=overrides)}
+        if variant not in variants:
+            from dagpipe.model.graph import did_you_mean
+
+            raise InputError(
+                f"the spec has no variant '{variant}'{did_you_mean(variant, list(variants))}; its variants: {', '.join(variants)}",
+                file=spec_file, field="variant",
+            )
+        graph = variants[variant].graph
+        return side_of_graph(graph, f"{Path(spec_file).stem}@{variant}", _cached_metrics(graph, open_cache(cache)))
+    if not path.exists():
+        raise InputError("no such graph file, run directory or SPEC.yaml@VARIANT", file=reference)
+    from dagpipe.model.loader import load_graph
+
+    graph = load_graph(path, overrides)
+    return side_of_graph(graph, path.stem, _cached_metrics(graph, open_cache(cache)))
+
+
+def _moved(a: Any, b: Any) -> bool:
+    if isinstance(a, bool) or isinstance(b, bool) or not isinstance(a, (int, float)) or not isinstance(b, (int, float)):
+        return a != b
+    if math.isnan(a) or math.isnan(b):  # a number that became NaN moved; NaN on both sides did not
+        return math.isnan(a) != math.isnan(b)
+    if math.isinf(a) or math.isinf(b):
+        return a != b
+    return abs(a - b) > _SAME * max(abs(a), abs(b), 1e-300)
+
+
+@dataclass
+class GraphDiff:
+    """What differs from side ``a`` to side ``b``."""
+
+    a: str
+    b: str
+    added: list[tuple[str, str]] = field(default_factory=list)  # (node, stage)
+    dropped: list[tuple[str, str]] = field(default_factory=list)
+    replaced: list[tuple[str, str, str]] = field(default_factory=list)  # (node, stage in a, stage in b)
+    rewired: list[tuple[str, str, str | None, str | None]] = field(default_factory=list)  # (node, port, a, b)
+    config: list[tuple[str, str, Any, Any]] = field(default_factory=list)  # (node, field, a, b)
+    metrics: list[tuple[str, Any, Any]] = field(default_factory=list)  # (metric, a, b), the ones that moved
+    unchanged_metrics: int = 0
+    metrics_unknown: list[str] = field(default_factory=list)  # the sides whose metrics are not known
+    configs_known: bool = True
+
+    @property
+    def same_graph(self) -> bool:
+        return not (self.added or self.dropped or self.replaced or self.rewired or self.config)
+
+    def changes(self, wiring: bool = True) -> list[str]:
+        """The graph's differences, one phrase each, in the order a reader needs them; without
+        ``wiring``, the inputs a drop or an insert rewired are left out (they follow from it)."""
+        words = [f"dropped {n} ({s})" if n != s else f"dropped {n}" for n, s in self.dropped]
+        words += [f"added {n} ({s})" if n != s else f"added {n}" for n, s in self.added]
+        words += [f"{n}: {a} -> {b}" for n, a, b in self.replaced]
+        words += [f"{n}.{f}: {_value(a)} -> {_value(b)}" for n, f, a, b in self.config]
+        if wiring or not words:
+            words += [f"{n}.{p} <- {b or '(none)'} (was {a or '(none)'})" for n, p, a, b in self.rewired]
+        return words
+
+    def summary(self) -> str:
+        """One line: the changes (the rewiring a drop or an insert implies left out), or "the same graph"."""
+        return "; ".join(self.changes(wiring=False)) or "the same graph"
+
+    def text(self) -> str:
+        lines = [f"{self.a} -> {self.b}"]
+        if not self.configs_known:
+            lines.append("  (a run.json from an older dagpipe records no configs: only stages are compared)")
+        lines += [f"  {c}" for c in self.changes()] or ["  the same graph: same stages, inputs and config"]
+        if self.metrics_unknown:
+            lines.append(
+                f"metrics: not known for {' and '.join(self.metrics_unknown)} "
+                "(a graph's metrics are read from the cache once it has run; nothing runs here)"
+            )
+        elif self.metrics:
+            width = max(len(m) for m, _, _ in self.metrics)
+            lines.append(f"metrics that moved ({len(self.metrics)}; {self.unchanged_metrics} unchanged):")
+            for name, a, b in self.metrics:
+                lines.append(f"  {name:<{width}}  {format_cell(a):>10} -> {format_cell(b):<10}{change_text(a, b)}")
+        else:
+            lines.append(f"metrics: none moved ({self.unchanged_metrics} compared)")
+        return "\n".join(lines)
+
+    def markdown(self) -> str:
+        rows = [f"**{self.a} → {self.b}**", ""]
+        rows += [f"- {c}" for c in self.changes()] or ["- the same graph"]
+        if not self.metrics_unknown and self.metrics:
+            rows += ["", "| metric | " + self.a + " | " + self.b + " | change |", "|---|---:|---:|---:|"]
+            rows += [f"| {m} | {format_cell(a)} | {format_cell(b)} | {change_text(a, b).strip()} |" for m, a, b in self.metrics]
+        return "\n".join(rows)
+
+    def as_json(self) -> dict[str, Any]:
+        return {
+            "a": self.a, "b": self.b,
+            "added": [{"node": n, "stage": s} for n, s in self.added],
+            "dropped": [{"node": n, "stage": s} for n, s in self.dropped],
+            "replaced": [{"node": n, "a": a, "b": b} for n, a, b in self.replaced],
+            "rewired": [{"node": n, "port": p, "a": a, "b": b} for n, p, a, b in self.rewired],
+            "config": [{"node": n, "field": f, "a": a, "b": b} for n, f, a, b in self.config],
+            "metrics": [{"metric": m, "a": a, "b": b} for m, a, b in self.metrics],
+            "unchanged_metrics": self.unchanged_metrics,
+            "metrics_unknown": self.metrics_unknown,
+            "configs_known": self.configs_known,
+            "summary": self.summary(),
+        }
+
+
+def _value(value: Any) -> str:
+    if isinstance(value, str):
+        return repr(value)
+    return format_cell(value) if isinstance(value, float) else str(value)
+
+
+def _finite_numbers(a: Any, b: Any) -> bool:
+    return all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in (a, b))
+
+
+def change_text(a: Any, b: Any) -> str:
+    """``  +0.5 (+2.0 %)``: the change from ``a`` to ``b``, when both are finite numbers."""
+    if not _finite_numbers(a, b):
+        return ""
+    delta = b - a
+    relative = f" ({100 * delta / abs(a):+.1f} %)" if a else ""
+    return f"  {'+' if delta >= 0 else ''}{format_cell(delta)}{relative}"
+
+
+def relative_change(a: Any, b: Any) -> float:
+    """|b - a| / |a| (infinite from zero, or when either is not a finite number): how far a metric moved."""
+    if not _finite_numbers(a, b):
+        return math.inf
+    return abs(b - a) / abs(a) if a else math.inf
+
+
+def diff(a: Side, b: Side) -> GraphDiff:
+    """What differs from ``a`` to ``b``."""
+    result = GraphDiff(a.label, b.label, configs_known=a.configs_known and b.configs_known)
+    for node_id, record in a.nodes.items():
+        if node_id not in b.nodes:
+            result.dropped.append((node_id, str(record["stage"])))
+    for node_id, record in b.nodes.items():
+        if node_id not in a.nodes:
+            result.added.append((node_id, str(record["stage"])))
+            continue
+        before = a.nodes[node_id]
+        if before["stage"] != record["stage"]:
+            result.replaced.append((node_id, str(before["stage"]), str(record["stage"])))
+        elif result.configs_known:
+            old, new = before.get("config") or {}, record.get("config") or {}
+            result.config += [(node_id, f, old.get(f), new.get(f)) for f in dict.fromkeys([*old, *new]) if old.get(f) != new.get(f)]
+        if result.configs_known:
+            old_in, new_in = before.get("inputs") or {}, record.get("inputs") or {}
+            result.rewired += [(node_id, p, old_in.get(p), new_in.get(p)) for p in dict.fromkeys([*old_in, *new_in]) if old_in.get(p) != new_in.get(p)]
+    result.metrics_unknown = [side.label for side in (a, b) if side.metrics is None]
+    if result.metrics_unknown:
+        return result
+    old_m, new_m = scalars(a.metrics), scalars(b.metrics)
+    for name in dict.fromkeys([*old_m, *new_m]):
+        if _moved(old_m.get(name), new_m.get(name)):
+            result.metrics.append((name, old_m.get(name), new_m.get(name)))
+        else:
+            result.unchanged_metrics += 1
+    return result
