@@ -487,7 +487,7 @@ class BranchTracks(Data):
         all frames line up."""
         from stages._files import write_atomic
         from stages.io._ply import write_ply
-        from stages.metrics._figures import track_rgb
+        from stages.metrics._colours import track_rgb  # lazy for start-up cost: OpenCV
 
         written = [write_atomic(directory / f"{name}.json", json.dumps(self.summary(), indent=1).encode("utf-8"))]
         for track in self.tracks:

@@ -186,14 +186,25 @@ def toy_range(config: RangeConfig) -> Numbers:
 
 class WarnConfig(Config):
     message: str = "look out"
-    via: Literal["logging", "warnings"] = "logging"
+    via: Literal["logging", "warnings", "thread"] = "logging"
 
 
 @stage("toy_warn", outputs={"numbers": Numbers})
 def toy_warn(config: WarnConfig, numbers: Numbers) -> Numbers:
     """Passes the numbers on and warns, as a stage does of a suspicious input (``via: warnings``: as a
-    library does, with ``warnings.warn``)."""
-    if config.via == "warnings":
+    library does, with ``warnings.warn``; ``thread``: both, from a thread the stage starts, as a library's
+    worker threads do)."""
+    if config.via == "thread":
+        import threading
+
+        def work() -> None:
+            warnings.warn(f"{config.message} in a thread", RuntimeWarning, stacklevel=1)
+            logging.getLogger(__name__).warning("%s logged in a thread", config.message)
+
+        worker = threading.Thread(target=work)
+        worker.start()
+        worker.join()
+    elif config.via == "warnings":
         warnings.warn(f"{config.message} ({numbers.values.size} numbers)", UserWarning, stacklevel=1)
     else:
         logging.getLogger(__name__).warning("%s (%d numbers)", config.message, numbers.values.size)

@@ -31,7 +31,7 @@ from typing import Any, Callable, Collection, Hashable, Iterable, Literal, Mappi
 from dagpipe.model.dataset import Frame, aggregate_metrics
 from dagpipe.errors import CorruptEntry, DagpipeError
 from dagpipe.model.keys import stage_code
-from dagpipe.execution.runner import NodeReport, RunResult, check_out_dir, compute_entry
+from dagpipe.execution.compute import NodeReport, RunResult, check_out_dir, compute_entry
 from dagpipe.execution.scheduler import Executor, FrameOutcome, FrameRun, InlineExecutor, Scheduler, Task, TaskResult, frame_dir
 from dagpipe.cache import Cache, open_cache
 

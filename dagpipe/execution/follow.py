@@ -38,7 +38,7 @@ from dagpipe.model.dataset import Frame, expand_frames, follow_dataset
 from dagpipe.errors import InputError
 from dagpipe.model.graph import Graph
 from dagpipe.model.primitives import file_fields
-from dagpipe.execution.runner import RunResult
+from dagpipe.execution.compute import RunResult, check_out_dir, check_targets
 
 __all__ = ["Follower", "Event"]
 
@@ -184,7 +184,6 @@ class Follower:
 
     def __post_init__(self) -> None:
         from dagpipe.cache import open_cache
-        from dagpipe.execution.runner import check_out_dir, check_targets
 
         if not os.path.isdir(self.directory):
             raise InputError("--follow needs the folder the frames are written to", field="follow", file=self.directory)

@@ -36,7 +36,7 @@ from dagpipe.errors import CorruptEntry, DagpipeError, InputError
 from dagpipe.model.graph import Node
 from dagpipe.model.keys import KeyParts
 from dagpipe.cache import Cache
-from dagpipe.execution.runner import Execution, NodeReport, RunResult, compute_entry, finish, prepare
+from dagpipe.execution.compute import Execution, NodeReport, RunResult, compute_entry, finish, prepare
 from dagpipe.fileio import safe_component
 
 __all__ = ["Task", "TaskResult", "Executor", "InlineExecutor", "FrameRun", "FrameOutcome", "Scheduler"]

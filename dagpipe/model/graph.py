@@ -8,11 +8,8 @@ a :class:`Graph`, reporting every problem at once.
 
 from __future__ import annotations
 
-import copy
 import dataclasses
-import difflib
 import graphlib
-import re
 from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import TYPE_CHECKING, Any, Callable, Iterable, Mapping
@@ -25,68 +22,13 @@ if TYPE_CHECKING:
 from dagpipe.errors import GraphError, InputError, Problem, quote
 from dagpipe.model.data import Data
 from dagpipe.model.primitives import Config, Stage
-from dagpipe.model.units import resolve_units, split_pinned
+from dagpipe.model.units import declared_changes, resolve_units, split_pinned
 
-__all__ = ["Ref", "Node", "Graph", "RawNode", "RawGraph", "build_graph", "parse_ref", "did_you_mean"]
+from dagpipe.model.edits import apply_overrides, drop_node, insert_after, set_config
+from dagpipe.model.raw import NODE_ID, RawGraph, RawNode, Ref, did_you_mean, outputs_of_type, parse_ref, resolve_output
 
-NODE_ID = re.compile(r"^[A-Za-z_][A-Za-z0-9_]{0,63}$")  # ids name files: short and safe
+__all__ = ["Ref", "Node", "Graph", "RawNode", "RawGraph", "build_graph", "node_inputs", "node_records", "outputs_of_type", "parse_ref", "resolve_output", "did_you_mean"]
 
-
-def did_you_mean(name: str, choices: Iterable[str]) -> str:
-    close = difflib.get_close_matches(name, list(choices), n=1, cutoff=0.6)
-    return f" (did you mean '{close[0]}'?)" if close else ""
-
-
-@dataclass(frozen=True, slots=True)
-class Ref:
-    """An edge's source: output ``output`` of node ``node``."""
-
-    node: str
-    output: str | None = None
-
-    def __str__(self) -> str:
-        return self.node if self.output is None else f"{self.node}.{self.output}"
-
-
-def parse_ref(text: Any) -> Ref | None:
-    if not isinstance(text, str):
-        return None
-    parts = text.split(".")
-    if len(parts) == 1 and NODE_ID.match(parts[0]):
-        return Ref(parts[0])
-    if len(parts) == 2 and all(NODE_ID.match(p) for p in parts):
-        return Ref(parts[0], parts[1])
-    return None
-
-
-@dataclass
-class RawNode:
-    """A node as written: stage name, config dict, wiring, and where it came from."""
-
-    id: str
-    stage: str | None
-    config: dict[str, Any] = field(default_factory=dict)
-    inputs: dict[str, str] = field(default_factory=dict)
-    file: str | None = None
-    config_files: dict[str, str] = field(default_factory=dict)
-    stage_file: str | None = None  # the file (or --stage) that chose the stage, when not ``file``
-    previous: dict[str, str] = field(default_factory=dict)  # port -> 'node' or 'node.output' of the previous frame
-
-    def copy(self) -> "RawNode":
-        return copy.deepcopy(self)
-
-
-@dataclass
-class RawGraph:
-    name: str
-    file: str | None = None
-    description: str = ""
-    nodes: dict[str, RawNode] = field(default_factory=dict)
-    outputs: list[str] | None = None
-    metrics: str | None = None  # the node whose output summarises a run; None: the node called "metrics"
-
-    def copy(self) -> "RawGraph":
-        return copy.deepcopy(self)
 
 
 @dataclass(frozen=True)
@@ -241,8 +183,6 @@ class Graph:
     def with_set(self, overrides: Mapping[str, Any], *, registry: Mapping[str, Stage] | None = None) -> "Graph":
         """The graph with ``{"node.field": value}`` set, as ``--set`` does (``"node.stage"`` gives a
         node another stage, as ``--stage`` does)."""
-        from dagpipe.model.loader import apply_overrides
-
         _expect(overrides, Mapping, "with_set", "a mapping of 'node.field' to values")
         if not all(isinstance(k, str) for k in overrides):
             raise GraphError(Problem("the keys are 'node.field' strings", file="with_set"))
@@ -251,8 +191,6 @@ class Graph:
     def drop(self, *nodes: str, registry: Mapping[str, Stage] | None = None) -> "Graph":
         """The graph less ``nodes``, their consumers rewired to their inputs (as ``drop:`` in a file;
         compare :meth:`without`, which leaves out what needs them)."""
-        from dagpipe.model.loader import drop_node
-
         for node_id in nodes:
             _expect(node_id, str, "drop", "node ids, each a string")
 
@@ -277,8 +215,6 @@ class Graph:
         takes that node's output and that node's consumers take its output. ``inputs`` wires its
         other ports (``{"stereo": "stereo.pair"}``), as ``inputs:`` beside ``after:`` in a file."""
         from pathlib import Path
-
-        from dagpipe.model.loader import insert_after, set_config
 
         for value, what in ((node_id, "node_id"), (stage, "stage"), (after, "after")):
             _expect(value, str, "insert", f"{what} as a string")
@@ -379,18 +315,6 @@ def alternatives(stage: Stage, registry: Mapping[str, Stage]) -> list[Stage]:
     ]
 
 
-def outputs_of_type(stages: Mapping[str, Stage], wanted: type, exclude: Iterable[str] = ()) -> list[str]:
-    """Every ``node`` (or ``node.output`` of a node with several) whose output is a ``wanted``, in node order."""
-    excluded = set(exclude)
-    return [
-        node_id if len(stage.outputs) == 1 else f"{node_id}.{name}"
-        for node_id, stage in stages.items()
-        if node_id not in excluded
-        for name, port in stage.outputs.items()
-        if issubclass(port.type, wanted)
-    ]
-
-
 def _replace_hint(node_id: str, names: list[str]) -> str:
     example = names[0] if len(names) == 1 else "STAGE"
     return f"give node '{node_id}' another stage (--stage {node_id}={example}, or 'stage: {example}' in a graph file)"
@@ -421,13 +345,6 @@ def _config_problems(node: RawNode, stage: Stage, file: str | None, registry: Ma
             problems.append(Problem(message, file=where, node=node.id, field=loc))
         return problems
     return []
-
-
-def resolve_output(ref: Ref, stage: Stage) -> str | None:
-    """The output name ``ref`` means on ``stage`` (None when it does not exist)."""
-    if ref.output is None:
-        return next(iter(stage.outputs)) if len(stage.outputs) == 1 else None
-    return ref.output if ref.output in stage.outputs else None
 
 
 def _wire(
@@ -598,3 +515,27 @@ def build_graph(raw: RawGraph, registry: Mapping[str, Stage]) -> Graph:
         raw=raw,
         metrics=metrics,
     )
+
+
+def node_inputs(graph: Graph, node_id: str) -> dict[str, str]:
+    """Where each input port of the node comes from: ``node`` or ``node.output``, or that of the previous frame."""
+    node = graph.nodes[node_id]
+    wired = {port: ref.node + (f".{ref.output}" if ref.output else "") for port, ref in node.inputs.items()}
+    wired.update({port: f"{ref} of the previous frame" for port, ref in node.previous.items()})
+    return wired
+
+
+def node_records(graph: Graph) -> dict[str, dict[str, Any]]:
+    """Each node's config and inputs, as ``run.json`` records them beside its status: the config the stage
+    got, and where a unit conversion changed fields (:mod:`dagpipe.model.units`), those fields as written
+    (``declared``) and the factors (``scales``)."""
+    records = {}
+    for n, node in graph.nodes.items():
+        record: dict[str, Any] = {"config": node.config_json, "inputs": node_inputs(graph, n)}
+        declared = declared_changes(node)
+        if declared:
+            record.update(declared=declared, scales=dict(node.scales))
+        if node.pinned:
+            record["pinned"] = sorted(node.pinned)
+        records[n] = record
+    return records

@@ -54,7 +54,7 @@ from typing import Any, Literal, Mapping, Sequence
 import numpy as np
 
 from dagpipe.errors import GraphError, OutputError, Problem
-from dagpipe.model.loader import good_name
+from dagpipe.model.raw import good_name
 from dagpipe.tables import format_cell, render
 
 __all__ = [

@@ -17,9 +17,8 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from dagpipe.errors import InputError
-from dagpipe.model.graph import Graph
+from dagpipe.model.graph import Graph, node_inputs
 from dagpipe.tables import format_cell, scalars
-from dagpipe.model.units import declared_changes
 
 __all__ = ["Side", "GraphDiff", "diff", "side_of_graph", "side_of_run", "load_side"]
 
@@ -37,32 +36,9 @@ class Side:
     configs_known: bool = True  # False: a run.json from before configs were recorded
 
 
-def _inputs(graph: Graph, node_id: str) -> dict[str, str]:
-    node = graph.nodes[node_id]
-    wired = {port: ref.node + (f".{ref.output}" if ref.output else "") for port, ref in node.inputs.items()}
-    wired.update({port: f"{ref} of the previous frame" for port, ref in node.previous.items()})
-    return wired
-
-
 def side_of_graph(graph: Graph, label: str | None = None, metrics: Mapping[str, Any] | None = None) -> Side:
-    nodes = {n: {"stage": graph.nodes[n].stage.name, "config": graph.nodes[n].config_json, "inputs": _inputs(graph, n)} for n in graph.order()}
+    nodes = {n: {"stage": graph.nodes[n].stage.name, "config": graph.nodes[n].config_json, "inputs": node_inputs(graph, n)} for n in graph.order()}
     return Side(label or graph.name, nodes, metrics)
-
-
-def node_records(graph: Graph) -> dict[str, dict[str, Any]]:
-    """Each node's config and inputs, as ``run.json`` records them beside its status: the config the stage
-    got, and where a unit conversion changed fields (:mod:`dagpipe.model.units`), those fields as written
-    (``declared``) and the factors (``scales``)."""
-    records = {}
-    for n, node in graph.nodes.items():
-        record: dict[str, Any] = {"config": node.config_json, "inputs": _inputs(graph, n)}
-        declared = declared_changes(node)
-        if declared:
-            record.update(declared=declared, scales=dict(node.scales))
-        if node.pinned:
-            record["pinned"] = sorted(node.pinned)
-        records[n] = record
-    return records
 
 
 def side_of_run(directory: str | os.PathLike[str], summary: Mapping[str, Any] | None = None) -> Side:
@@ -128,7 +104,7 @@ def load_side(reference: str, cache: Any = None, overrides: Mapping[str, Any] | 
         return side_of_run(path)
     spec_file, _, variant = reference.rpartition("@") if "@" in reference and not path.exists() else ("", "", "")
     if spec_file:
-        from dagpipe.studies.ablate import expand, is_spec, load_spec
+        from dagpipe.studies.spec import expand, is_spec, load_spec
         from dagpipe.model.registry import registry
 
         if not Path(spec_file).is_file() or not is_spec(spec_file):

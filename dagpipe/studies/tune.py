@@ -56,7 +56,8 @@ from typing import Any, Callable, Iterator, Literal, Mapping, cast
 from dagpipe.studies.benchmark import ScenesSpec, parse_scenes, scene_edits
 from dagpipe.errors import DagpipeError, GraphError, OutputError, Problem
 from dagpipe.model.graph import did_you_mean
-from dagpipe.model.loader import good_name, read_yaml
+from dagpipe.model.loader import read_yaml
+from dagpipe.model.raw import good_name
 
 __all__ = ["TuneSpec", "Dimension", "load_tune_spec", "is_tune_spec", "check_space", "tune", "TuningResult"]
 
@@ -322,7 +323,7 @@ class _Evaluator:
         self.runs = self.cached = 0
 
     def __call__(self, params: Mapping[str, Any], scenes: list[dict[str, Any]]) -> float:
-        from dagpipe.studies.ablate import _apply
+        from dagpipe.studies.spec import apply_edits
         from dagpipe.model.graph import build_graph
         from dagpipe.execution.runner import run
 
@@ -331,7 +332,7 @@ class _Evaluator:
             raw = self.base.copy()
             where = f"{self.spec.file}: trial"
             apply_params(raw, self.spec, params, self.registry, where)
-            _apply(raw, {k: v for k, v in scene.items() if k != "name"}, self.registry, where, Path(self.spec.file).parent)
+            apply_edits(raw, {k: v for k, v in scene.items() if k != "name"}, self.registry, where, Path(self.spec.file).parent)
             raw.name = f"{self.spec.name}.{scene['name']}"
             graph = build_graph(raw, self.registry).without(self.spec.skip)
             targets = [graph.metrics] if graph.metrics else None
@@ -346,7 +347,7 @@ def apply_params(raw: Any, spec: TuneSpec, params: Mapping[str, Any], registry: 
     """Edit ``raw`` to a parameter set: stage choices first (a new stage's config starts afresh, so the
     node's fields come after it), a choice of the node's own stage left as it is (as the best graph
     file, which ``extends`` the base, reads it), then drops and fields."""
-    from dagpipe.studies.ablate import _apply
+    from dagpipe.studies.spec import apply_edits
 
     ordered = sorted(spec.space, key=lambda d: 0 if d.name.endswith(".stage") else 1)
     for dimension in ordered:
@@ -355,7 +356,7 @@ def apply_params(raw: Any, spec: TuneSpec, params: Mapping[str, Any], registry: 
         node = dimension.name.split(".", 1)[0]
         if dimension.name.endswith(".stage") and node in raw.nodes and raw.nodes[node].stage == params[dimension.name]:
             continue
-        _apply(raw, dimension.edit(params[dimension.name]), registry, where, Path(spec.file).parent)
+        apply_edits(raw, dimension.edit(params[dimension.name]), registry, where, Path(spec.file).parent)
 
 
 @contextmanager
@@ -485,7 +486,7 @@ def tune(spec: TuneSpec, cache: Any, out: Path, *, trials: int | None = None, on
     folder, database = _study_files(cache.root, spec.name)
     storage = f"sqlite:///{database}"
     # the base's content too: a study of an edited base graph is another study, never resumed
-    from dagpipe.studies.diff import node_records
+    from dagpipe.model.graph import node_records
     from dagpipe.model.graph import build_graph
     from dagpipe.model.loader import load_raw
 
@@ -589,13 +590,13 @@ def check_space(spec: TuneSpec, stages: Mapping[str, Any]) -> None:
 
 
 def _check(spec: TuneSpec, stages: Mapping[str, Any], params: Mapping[str, Any], scene: Mapping[str, Any]) -> None:
-    from dagpipe.studies.ablate import _apply
+    from dagpipe.studies.spec import apply_edits
     from dagpipe.model.graph import build_graph
     from dagpipe.model.loader import load_raw
 
     raw = load_raw(spec.base, stages)
     apply_params(raw, spec, params, stages, f"{spec.file}: space")
-    _apply(raw, {k: v for k, v in scene.items() if k != "name"}, stages, f"{spec.file}: scenes", Path(spec.file).parent)
+    apply_edits(raw, {k: v for k, v in scene.items() if k != "name"}, stages, f"{spec.file}: scenes", Path(spec.file).parent)
     build_graph(raw, stages)
 
 

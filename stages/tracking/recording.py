@@ -53,7 +53,7 @@ def flight_recording(
         raise DagpipeError(f"stage 'flight_recording' needs the Rerun SDK: pip install 'dagpipe[rerun]' ({exc})") from None
     import cv2
 
-    from stages.metrics._figures import track_rgb
+    from stages.metrics._colours import track_rgb  # lazy for start-up cost: OpenCV
     from stages.tracking._association import even_subset
 
     rec = rr.RecordingStream("dagpipe", recording_id=config.recording_id)

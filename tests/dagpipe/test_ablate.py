@@ -5,7 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from dagpipe.studies.ablate import expand, load_spec
+from dagpipe.studies.spec import expand, load_spec
 from dagpipe.cli import main
 from dagpipe.errors import GraphError
 from dagpipe.model.registry import registry

@@ -194,7 +194,7 @@ class TestStageOverrides:
         assert graph.nodes["scale"].inputs["numbers"].node == "make"
 
     def test_cli_stage_and_set_stage_are_the_same(self, chain, capsys):
-        from dagpipe.model.loader import parse_overrides
+        from dagpipe.model.edits import parse_overrides
 
         assert parse_overrides([], ["make=toy_range"]) == parse_overrides(["make.stage=toy_range"]) == {"make.stage": "toy_range"}
         assert main(["validate", str(chain), "--stage", "make=toy_range", "--set", "make.stop=3"]) == 0

@@ -13,6 +13,7 @@ import pytest
 
 import dagpipe
 from dagpipe.cli import main
+from dagpipe.errors import StageError
 from tests.conftest import write
 from tests.dagpipe.test_graph_files import CHAIN
 
@@ -144,6 +145,23 @@ class TestStageWarnings:
         for seed in (1, 2, 3):
             again = dagpipe.run(dagpipe.load_graph(graph, {"make.seed": seed}), cache=cache_dir)
             assert again.status["warn"] == "ran" and again.warnings == {"warn": ("UserWarning: from a library (8 numbers)",)}
+
+    def test_warnings_from_threads_the_stage_starts_are_its_own(self, tmp_path, cache_dir):
+        graph = write(tmp_path / "g.yaml", self.GRAPH.replace("message: suspicious", "message: odd, via: thread"))
+        result = dagpipe.run(dagpipe.load_graph(graph), cache=cache_dir)
+        assert sorted(result.warnings["warn"]) == ["RuntimeWarning: odd in a thread", "odd logged in a thread"]
+
+    def test_the_users_filters_still_hold_inside_a_stage(self, tmp_path, cache_dir):
+        import warnings
+
+        graph = write(tmp_path / "g.yaml", self.GRAPH.replace("message: suspicious", "message: from a library, via: warnings"))
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message="from a library", category=UserWarning)
+            result = dagpipe.run(dagpipe.load_graph(graph), cache=cache_dir)
+            assert result.warnings == {}
+            warnings.filterwarnings("error", message="from a library", category=UserWarning)
+            with pytest.raises(StageError, match="from a library"):
+                dagpipe.run(dagpipe.load_graph(graph, {"make.seed": 5}), cache=cache_dir)
 
     def test_strict_makes_a_warning_an_error(self, tmp_path, cache_dir, capsys):
         graph = write(tmp_path / "g.yaml", self.GRAPH)

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import dagpipe
-from stages.metrics import _figures
+from stages.metrics import _colours, _figures
 from stages.metrics._statistics import depth_box
 from stages.types import BranchDepths, PointClouds
 from tests.conftest import ROOT
@@ -34,8 +34,8 @@ def branches(depths: list[np.ndarray]) -> BranchDepths:
 
 class TestFigureFunctions:
     def test_branch_colours_are_stable_and_never_grey(self):
-        colours = _figures.branch_colours(np.arange(40))
-        assert np.array_equal(colours[5], _figures.branch_colours(np.array([5]))[0])
+        colours = _colours.branch_colours(np.arange(40))
+        assert np.array_equal(colours[5], _colours.branch_colours(np.array([5]))[0])
         assert len({tuple(c) for c in colours}) == 40
         # consecutive ids are far apart
         assert np.abs(np.diff(colours, axis=0)).sum(axis=1).min() > 0.3

@@ -1,0 +1,178 @@
+"""What the command groups share: a parser that raises instead of exiting, parent parsers for the
+options several commands take (declared once here), printing, and loading a graph from the
+command line's arguments."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import sys
+from pathlib import Path
+from typing import Any, Callable
+
+from dagpipe.errors import InputError
+
+REMOTE_HELP = "a remote cache behind --cache (s3://...): reads fall through to it, writes go to both (default: $DAGPIPE_REMOTE)"
+
+
+class UsageError(Exception):
+    """A command line argparse refuses; ``main`` reports it (exit 2), as JSON too under ``--json``."""
+
+    def __init__(self, parser: argparse.ArgumentParser, message: str) -> None:
+        super().__init__(message)
+        self.parser = parser
+
+
+class Parser(argparse.ArgumentParser):
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("allow_abbrev", False)  # --js is not --json: an option is spelled out
+        super().__init__(*args, **kwargs)
+
+    def error(self, message: str):  # noqa: D102 - argparse would print and exit here
+        raise UsageError(self, message)
+
+
+def parent(*declare: Callable[[argparse.ArgumentParser], Any]) -> argparse.ArgumentParser:
+    """A parent parser (``parents=[...]`` of a command) holding the options ``declare`` add."""
+    parser = Parser(add_help=False)
+    for add in declare:
+        add(parser)
+    return parser
+
+
+def json_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+
+
+def debug_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show tracebacks")
+
+
+def quiet_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
+
+
+def skip_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--skip", action="append", metavar="NODE", help="leave NODE and what needs it out of the run, e.g. figures (repeatable)")
+
+
+def cache_options(cache_help: str | None = "cache root (default: $DAGPIPE_CACHE or ./cache)", remote_help: str | None = REMOTE_HELP):
+    def add(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--cache", metavar="DIR", help=cache_help)
+        if remote_help is not None:
+            p.add_argument("--remote", metavar="URL", help=remote_help)
+    return add
+
+
+def override_options(where: str = ""):
+    def add(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--set", action="append", metavar="NODE.FIELD=VALUE", help=f"override a config field{where} (repeatable)")
+        p.add_argument(
+            "--stage", action="append", metavar="NODE=STAGE",
+            help=f"give a node another stage{where}, its config afresh (repeatable; the same as --set NODE.stage=STAGE)",
+        )
+    return add
+
+
+def emit_json(value: Any) -> None:
+    sys.stdout.write(json.dumps(value, indent=1, allow_nan=True) + "\n")
+
+
+def err(text: str = "") -> None:
+    sys.stderr.write(text + "\n")
+
+
+def out_root() -> Path:
+    """Where outputs go without --out: ``$DAGPIPE_OUT`` or ``./out``."""
+    return Path(os.environ.get("DAGPIPE_OUT") or "out")
+
+
+def overrides(args: argparse.Namespace) -> dict[str, Any]:
+    from dagpipe.model.edits import parse_overrides
+
+    return parse_overrides(args.set or [], args.stage or [])
+
+
+def load(args: argparse.Namespace) -> Any:
+    from dagpipe.model.loader import load_graph
+
+    return load_graph(args.graph, overrides(args)).without(getattr(args, "skip", None) or [])
+
+
+def progress(quiet: bool) -> Any:
+    """The reporter a run calls per node: a line per node on stderr (None when ``quiet``)."""
+    if quiet:
+        return None
+
+    live = sys.stderr.isatty()
+
+    def report(node_report: Any, index: int, total: int) -> None:
+        if node_report.status == "running":
+            if live:  # a line that the finished line overwrites
+                sys.stderr.write(f"[{index}/{total}] {node_report.id} ({node_report.stage}) running...\r")
+                sys.stderr.flush()
+            return
+        reason = f"  ({node_report.reason})" if node_report.status == "ran" and node_report.reason else ""
+        err(
+            ("\033[K" if live else "") + f"[{index:>{len(str(total))}}/{total}] {node_report.id:<20} {node_report.stage:<20} "
+            f"{node_report.status:<7} {node_report.seconds:8.3f} s{reason}"
+        )
+
+    return report
+
+
+def strict(args: argparse.Namespace, warnings: int) -> int:
+    """With --strict, a run whose stages warned exits 2 (its outputs are written all the same)."""
+    if args.strict and warnings:
+        err(f"error: --strict: the stages warned {warnings} time{'s' * (warnings != 1)} (see above); fix the inputs or drop --strict")
+        return 2
+    return 0
+
+
+def write_output(path: Path, data: bytes | str, option: str) -> Path:
+    """A file named on the command line, written atomically (a link there is replaced, not written through)."""
+    from dagpipe.fileio import write_atomic
+
+    try:
+        return write_atomic(path, data.encode("utf-8") if isinstance(data, str) else data)
+    except OSError as exc:
+        raise InputError(f"cannot write it ({exc.strerror or exc})", field=option, file=str(path)) from None
+
+
+_SIZE = re.compile(r"^\s*(\d+(?:\.\d+)?)\s*([kmgt]?)i?b?\s*$", re.I)
+_AGE = re.compile(r"^\s*(\d+(?:\.\d+)?)\s*([smhdw]?)\s*$", re.I)
+
+
+def positive(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number of at least 1, got {text!r}")
+    return value
+
+
+def parse_size(text: str) -> int:
+    match = _SIZE.match(text)
+    if not match:
+        raise argparse.ArgumentTypeError(f"expected a size such as 500M or 10G, got {text!r}")
+    return int(float(match.group(1)) * 1024 ** "bkmgt".index((match.group(2) or "b").lower()))
+
+
+def parse_age(text: str) -> float:
+    match = _AGE.match(text)
+    if not match:
+        raise argparse.ArgumentTypeError(f"expected an age such as 12h or 7d, got {text!r}")
+    unit = {"s": 1, "m": 60, "h": 3600, "d": 86400, "w": 604800}[(match.group(2) or "s").lower()]
+    return float(match.group(1)) * unit
+
+
+def human(n: float) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if n < 1024 or unit == "GiB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024
+    return f"{n:.1f} TiB"

@@ -1,0 +1,230 @@
+"""The commands on one graph: ``run`` (frames, executors and live mode included), ``plan`` and ``show``."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from dagpipe.cli._common import (
+    cache_options,
+    debug_option,
+    emit_json,
+    err,
+    json_option,
+    load,
+    out_root,
+    override_options,
+    parent,
+    positive,
+    progress,
+    quiet_option,
+    skip_option,
+    strict,
+    write_output,
+)
+
+
+def add_commands(sub: Any) -> None:
+    graph_command = parent(
+        lambda p: p.add_argument("graph", help="graph file (YAML)"), override_options(), skip_option,
+        lambda p: p.add_argument("--target", action="append", metavar="NODE", help="run only what NODE needs (repeatable)"),
+        cache_options(), json_option, debug_option,
+    )
+
+    def command(name: str, help_text: str, *more: argparse.ArgumentParser) -> argparse.ArgumentParser:
+        return sub.add_parser(name, help=help_text, description=help_text, parents=[graph_command, *more])
+
+    p = command("run", "Run a graph; only stages whose inputs, config or code changed run.", parent(quiet_option))
+    p.add_argument("--out", metavar="DIR", help="where final outputs go (default: $DAGPIPE_OUT or out, then /<graph name>)")
+    p.add_argument("--strict", action="store_true", help="exit 2 when a stage warned (a suspicious input), after writing the outputs")
+    p.add_argument(
+        "--follow", metavar="DIR",
+        help="live: run the frames written into DIR as they arrive, each after the one before, printing each frame's "
+        "headline; Ctrl-C stops, the same command resumes",
+    )
+    p.add_argument("--poll", type=float, default=0.5, metavar="S", help="--follow: seconds between looks at DIR (default 0.5)")
+    p.add_argument(
+        "--executor", choices=["local", "processes", "dask"], default="local",
+        help="where cache misses run: in this process, a process pool, or Dask distributed (default: local)",
+    )
+    p.add_argument("--workers", type=positive, metavar="N", help="processes/dask: number of worker processes (dask: a LocalCluster)")
+    p.add_argument("--scheduler", metavar="ADDRESS", help="dask: an existing cluster's scheduler (tls://host:8786; tcp:// only on a trusted network)")
+    p.add_argument("--tls-ca-file", metavar="PEM", help="dask, tls:// scheduler: the certificate authority's certificate")
+    p.add_argument("--tls-cert", metavar="PEM", help="dask, tls:// scheduler: this client's certificate")
+    p.add_argument("--tls-key", metavar="PEM", help="dask, tls:// scheduler: this client's private key")
+    p.set_defaults(func=cmd_run)
+    command("plan", "Show which stages would run and why, without running anything.").set_defaults(func=cmd_plan)
+    p = command("show", "Draw the DAG, coloured by status (ran in the last run, cached, would run).")
+    p.add_argument(
+        "--format", choices=["png", "mermaid", "dot"], default="png",
+        help="png: a drawing (default ./graph.png); mermaid, dot: text on stdout (or -o FILE)",
+    )
+    p.add_argument("-o", "--output", metavar="FILE", help="where the drawing or text goes")
+    p.set_defaults(func=cmd_show)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from dagpipe.model.dataset import Frame, expand_frames
+    from dagpipe.execution.runner import run
+    from dagpipe.fileio import safe_component
+
+    graph = load(args)
+    out_dir = Path(args.out) if args.out else out_root() / safe_component(graph.name)
+    if args.follow is not None:
+        return _follow(args, graph, out_dir)
+    frames = expand_frames(graph)
+    if frames is not None or args.executor != "local":
+        return _run_frames(args, graph, frames or [Frame("", graph)], out_dir)
+    start = time.perf_counter()
+    result = run(graph, cache=args.cache, targets=args.target, out_dir=out_dir, reporter=progress(args.quiet))
+    ran = sum(1 for s in result.status.values() if s == "ran")
+    if not args.quiet:
+        err(f"{graph.name}: {ran} ran, {len(result.status) - ran} cached in {time.perf_counter() - start:.2f} s; outputs in {out_dir}")
+    if args.json:
+        emit_json(result.as_json())
+    return strict(args, sum(len(w) for w in result.warnings.values()))
+
+
+def _follow(args: argparse.Namespace, graph, out_dir: Path) -> int:
+    """Run the frames of a folder as they arrive (:mod:`dagpipe.execution.follow`) until Ctrl-C; a rerun resumes."""
+    import signal
+
+    from dagpipe.errors import InputError
+    from dagpipe.execution.follow import Follower
+
+    if args.executor != "local":
+        raise InputError("--follow runs each frame here as it arrives (--executor local)", field="executor", file="--follow")
+    follower = Follower(graph, str(args.follow), args.cache, out_dir, targets=args.target)
+    if not args.quiet:
+        err(f"{graph.name}: following {args.follow} every {args.poll:g} s (Ctrl-C stops; the same command resumes)")
+
+    def stop(signum, frame):  # a service manager's SIGTERM stops the run as Ctrl-C does
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, stop)
+    try:
+        while True:
+            for event in follower.look():
+                if event.kind == "failed":
+                    err(f"error: {event.text} (tried again when its files change; the frames after it wait)")
+                elif args.quiet:
+                    continue
+                elif event.kind == "done":
+                    err(f"frame {event.frame}: " + ("; ".join(event.lines) or "done"))
+                elif event.kind == "cached":
+                    err(f"{event.text} already done (cached), up to frame {event.frame}")
+                elif event.kind == "idle":
+                    err(f"still following {args.follow}: {event.text}")
+                else:
+                    err(f"frame {event.frame} {event.text}")
+            time.sleep(args.poll)
+    except KeyboardInterrupt:
+        follower.flush()
+        done = len(follower.records)
+        if not args.quiet:
+            err(f"stopped: {done} frame{'s' * (done != 1)} done, outputs in {out_dir}; the same command goes on from here")
+        if follower.failing is not None:
+            err(f"error: stopped while frame '{follower.failing}' fails (see above)")
+            return 1
+        return strict(args, follower.warnings)
+
+
+def _run_frames(args: argparse.Namespace, graph, frames, out_dir: Path) -> int:
+    from dagpipe.execution.executors import run_frames
+
+    def started(dashboard: str | None) -> None:
+        if dashboard and not args.quiet:
+            err(f"Dask dashboard: {dashboard}")
+
+    if not args.quiet:
+        workers = f", {args.workers} workers" if args.workers else ""
+        err(f"{graph.name}: {len(frames)} frame{'s' * (len(frames) != 1)}, executor {args.executor}{workers}")
+    from dagpipe.execution.executors import TLSFiles
+
+    tls = TLSFiles(args.tls_ca_file, args.tls_cert, args.tls_key) if args.tls_ca_file or args.tls_cert or args.tls_key else None
+    result = run_frames(
+        frames, args.cache, executor=args.executor, workers=args.workers, scheduler=args.scheduler,
+        targets=args.target, out_dir=out_dir, progress=not args.quiet, on_start=started, tls=tls,
+    )
+    summary = result.as_json()
+    text, aggregate_text = result.tables()
+    result.write(out_dir)
+    if args.json:
+        emit_json(summary)
+    elif not args.quiet:
+        err(text)
+        if len(frames) > 1:
+            err("")
+            err(aggregate_text)
+    for frame in result.frames:
+        if not frame.ok:
+            err(f"error: {frame.error}")
+    if not args.quiet:
+        failed = sum(not f.ok for f in result.frames)
+        err(f"{graph.name}: {len(frames) - failed}/{len(frames)} frames done in {result.seconds:.2f} s; outputs in {out_dir}")
+    warned = sum(len(w) for f in result.frames if f.result is not None for w in f.result.warnings.values())
+    return result.exit_code or strict(args, warned)
+
+
+def cmd_plan(args: argparse.Namespace) -> int:
+    from dagpipe.model.dataset import expand_frames
+    from dagpipe.execution.runner import plan, plan_frames
+
+    graph = load(args)
+    frames = expand_frames(graph)
+    planned = plan_frames(frames or [], cache=args.cache, targets=args.target)
+    if frames is None:
+        planned = [("", plan(graph, cache=args.cache, targets=args.target))]
+    if args.json:
+        stages = [{"name": name, "stages": [r.as_json() for r in reports]} for name, reports in planned]
+        emit_json({"graph": graph.name, "frames": stages} if frames is not None else {"graph": graph.name, "stages": stages[0]["stages"]})
+        return 0
+    for name, reports in planned:
+        width = max((len(r.id) for r in reports), default=4)
+        if name:
+            print(f"frame {name}:")
+        for r in reports:
+            reason = f"  {r.reason}" if r.reason else ""
+            print(f"{'  ' if name else ''}{r.id:<{width}}  {r.stage:<20} {r.status:<10}{reason}")
+        would = sum(1 for r in reports if r.status != "cached")
+        print(f"{graph.name}{f' frame {name}' if name else ''}: {would} would run, {len(reports) - would} cached")
+    return 0
+
+
+def cmd_show(args: argparse.Namespace) -> int:
+    from dagpipe.model.dataset import expand_frames
+    from dagpipe.execution.runner import plan
+    from dagpipe.cache import open_cache
+    from dagpipe.presentation.show import draw, render_text
+
+    graph = load(args)
+    frames = expand_frames(graph)
+    if frames is not None:  # every frame has the same DAG: show the first one's statuses
+        graph = frames[0].graph
+    cache = open_cache(args.cache)
+    last = cache.history.last_statuses(graph.name)
+    status = {}
+    for report in plan(graph, cache=cache):
+        # a node the cache can serve is shown as it went in the last run of this graph
+        status[report.id] = last.get(report.id, "cached") if report.status == "cached" else report.status
+    if args.json:
+        described = graph.as_json()
+        for node in described["nodes"]:
+            node["status"] = status.get(node["id"])
+        emit_json(described)
+        return 0
+    if args.format == "png":
+        path = write_output(Path(args.output or "graph.png"), draw(graph, status), "--output")
+        err(f"wrote {path}")
+        return 0
+    text = render_text(graph, status, args.format)
+    if args.output:
+        err(f"wrote {write_output(Path(args.output), text, '--output')}")
+    else:
+        sys.stdout.write(text)
+    return 0
+
+

@@ -1,0 +1,166 @@
+"""The commands over many runs: ``compare``, ``ablate``, ``tune`` and ``diff``."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from dagpipe.cli._common import (
+    cache_options,
+    debug_option,
+    emit_json,
+    err,
+    json_option,
+    out_root,
+    overrides,
+    override_options,
+    parent,
+    positive,
+    progress,
+    quiet_option,
+    skip_option,
+    write_output,
+)
+
+
+def add_commands(sub: Any) -> None:
+    table_command = parent(
+        cache_options(cache_help=None),
+        lambda p: p.add_argument("--columns", metavar="A,B,...", help="metric columns to show (default: every scalar metric)"),
+        json_option, quiet_option, debug_option,
+    )
+
+    help_text = "Run several graphs through the cache and tabulate their metrics."
+    p = sub.add_parser("compare", help=help_text, description=help_text, parents=[table_command, parent(skip_option, override_options(" in every graph"))])
+    p.add_argument("graphs", nargs="+", metavar="GRAPH")
+    p.add_argument("--markdown", metavar="FILE", help="also write the table as Markdown")
+    p.set_defaults(func=cmd_compare)
+
+    help_text = "Expand an ablation spec into variants, validate them all, run them through the cache."
+    where = " in the base and every included graph, before the variants' own edits"
+    p = sub.add_parser("ablate", help=help_text, description=help_text, parents=[table_command, parent(skip_option, override_options(where))])
+    p.add_argument("spec", metavar="SPEC", help="ablation spec (YAML)")
+    p.add_argument("--out", metavar="DIR", help="where ablation.csv/.md/.json and each variant's outputs (DIR/<variant>/) go (default: out/<spec name>)")
+    p.set_defaults(func=cmd_ablate)
+
+    p = sub.add_parser(
+        "tune", help="Tune a graph's parameters over scenes with Optuna (a study that resumes), held-out scenes beside.",
+        parents=[parent(cache_options("cache root, where the study lives too (default: $DAGPIPE_CACHE or ./cache)",
+                                      "a remote cache behind --cache (default: $DAGPIPE_REMOTE)"), json_option, quiet_option, debug_option)],
+    )
+    p.add_argument("spec", metavar="SPEC", help="tuning spec (YAML): base, space, objective, scenes, held_out")
+    p.add_argument("--trials", type=positive, metavar="N", help="trials in all, those already in the study included (default: the spec's)")
+    p.add_argument("--out", metavar="DIR", help="where tuning.md/.json and the best graph go (default: out/<spec name>)")
+    p.set_defaults(func=cmd_tune)
+
+    p = sub.add_parser(
+        "diff", help="What differs between two runs: stages added, dropped or replaced, rewired inputs, config fields, metrics that moved.",
+        parents=[parent(override_options(" on both sides (graph files and variants)"),
+                        cache_options("where a graph's metrics are looked up (nothing runs; default: $DAGPIPE_CACHE or ./cache)", None),
+                        json_option, debug_option)],
+    )
+    for name in ("a", "b"):
+        p.add_argument(name, metavar=name.upper(), help="a graph file, a run's out directory, or SPEC.yaml@VARIANT (@base: the spec's base)")
+    p.add_argument("--markdown", metavar="FILE", help="also write the difference as Markdown")
+    p.set_defaults(func=cmd_diff)
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from dagpipe.model.loader import load_graph
+    from dagpipe.execution.runner import run
+    from dagpipe.tables import columns_of, render, scalars
+
+    edits = overrides(args)
+    graphs = [load_graph(path, edits).without(args.skip or []) for path in args.graphs]  # validate all before running any
+    rows = []
+    for graph in graphs:
+        result = run(graph, cache=args.cache, reporter=progress(args.quiet))
+        ran = sum(1 for s in result.status.values() if s == "ran")
+        rows.append({"graph": graph.name, **scalars(result.metrics), "ran": ran, "cached": len(result.status) - ran})
+    columns = args.columns.split(",") if args.columns else columns_of(rows)
+    if "graph" not in columns:
+        columns.insert(0, "graph")
+    text, markdown = render(rows, columns)
+    if args.markdown:
+        write_output(Path(args.markdown), markdown + "\n", "--markdown")
+    if args.json:
+        emit_json({"rows": rows})
+    else:
+        print(text)
+    return 0
+
+
+def cmd_ablate(args: argparse.Namespace) -> int:
+    from dagpipe.studies.ablate import expand, load_spec, run_ablation
+    from dagpipe.model.registry import registry
+    from dagpipe.cache import open_cache
+    from dagpipe.fileio import safe_component
+
+    spec = load_spec(args.spec)
+    # every variant is valid, and every file it names is there, before anything runs
+    variants = expand(spec, registry(), skip=args.skip or [], overrides=overrides(args))
+    if spec.statistics is not None:  # the pairs name variants there are, before hundreds of runs
+        from dagpipe.studies.benchmark import check_pairs, scene_conditions
+
+        check_pairs(spec.statistics, [v.name for v in variants], scene_conditions(spec.scenes))
+    out = Path(args.out) if args.out else out_root() / safe_component(spec.name)
+
+    def progress(row: dict[str, Any]) -> None:
+        if not args.quiet:
+            err(f"{row['name']}: {row['ran']} ran, {row['cached']} cached")
+
+    # a benchmark exports each run's metrics only: its hundreds of runs would write gigabytes of maps and clouds
+    result = run_ablation(variants, open_cache(args.cache), out, on_variant=progress, metrics_only=spec.statistics is not None)
+    columns = args.columns.split(",") if args.columns else None
+    result.write(out, columns)
+    statistics = None
+    if spec.statistics is not None:  # a benchmark: the paired statistics over its scenes
+        from dagpipe.studies.benchmark import benchmark_statistics, scene_conditions, scene_seeds
+
+        statistics = benchmark_statistics(result.rows, spec.statistics, scene_conditions(spec.scenes), scene_seeds(spec.scenes))
+        statistics.write(out)
+    if args.json:
+        emit_json({**result.as_json(), **({"statistics": statistics.as_json()} if statistics else {})})
+    elif statistics is not None:
+        print("\n\n".join(statistics.tables()))
+        err(f"the {len(result.rows)} runs: {out / 'ablation.md'}; the statistics: {out / 'statistics.md'}")
+    else:
+        print(result.table(columns)[0])
+    return 0
+
+
+def cmd_tune(args: argparse.Namespace) -> int:
+    from dagpipe.fileio import safe_component
+    from dagpipe.studies.tune import load_tune_spec, tune
+
+    spec = load_tune_spec(args.spec)
+    out = Path(args.out) if args.out else out_root() / safe_component(spec.name)
+
+    def progress(number: int, value: float, best: float) -> None:
+        if not args.quiet:
+            err(f"trial {number}: {value:.6g} (best {best:.6g})")
+
+    result = tune(spec, args.cache, out, trials=args.trials, on_trial=progress)
+    if args.json:
+        emit_json(result.as_json())
+    else:
+        print(result.markdown())
+    err(f"wrote {out / 'tuning.md'}, {out / 'tuning.json'} and {result.graph_file}")
+    return 0
+
+
+def cmd_diff(args: argparse.Namespace) -> int:
+    from dagpipe.studies.diff import diff, load_side
+
+    edits = overrides(args)
+    result = diff(load_side(args.a, args.cache, edits), load_side(args.b, args.cache, edits))
+    if args.markdown:
+        write_output(Path(args.markdown), result.markdown() + "\n", "--markdown")
+    if args.json:
+        emit_json(result.as_json())
+    else:
+        print(result.text())
+    return 0
+
+

@@ -1,0 +1,76 @@
+"""The framework's layout: subpackages in layers, each importing only those below it, and no module
+importing one that imports it back (lazy imports inside functions counted: they are for start-up
+cost, never a way around a circle)."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import networkx as nx
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+PACKAGE = ROOT / "dagpipe"
+# bottom to top; the modules at the package's top level besides __init__ are the base every layer uses
+LAYERS = ["base", "model", "cache", "execution", "studies", "presentation", "cli"]
+
+
+def _module_name(path: Path, package: Path = PACKAGE) -> str:
+    parts = (package.name, *path.relative_to(package).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _imports(path: Path, modules: set[str], package: Path = PACKAGE) -> set[str]:
+    tree = ast.parse(path.read_text())
+    typing_only = {id(n) for block in ast.walk(tree) if isinstance(block, ast.If) and "TYPE_CHECKING" in ast.dump(block.test)
+                   for n in ast.walk(block)}
+    name, found, top = _module_name(path, package), set(), package.name
+    for node in ast.walk(tree):
+        if id(node) in typing_only:
+            continue
+        if isinstance(node, ast.ImportFrom):
+            if node.level and top == "dagpipe":
+                raise AssertionError(f"{name}: relative import of {node.module}; dagpipe imports absolutely")
+            base = name if path.name == "__init__.py" else name.rpartition(".")[0]
+            module = ".".join([*base.split(".")[: len(base.split(".")) - node.level + 1], *([node.module] if node.module else [])]) \
+                if node.level else node.module
+            if module and module.split(".")[0] == top:
+                for alias in node.names:
+                    sub = f"{module}.{alias.name}"
+                    found.add(sub if sub in modules else module)
+        elif isinstance(node, ast.Import):
+            found |= {a.name for a in node.names if a.name.split(".")[0] == top}
+    return {m for m in found if m != name}
+
+
+def _graph(package: Path = PACKAGE) -> nx.DiGraph:
+    files = {_module_name(p, package): p for p in package.rglob("*.py")}
+    graph = nx.DiGraph()
+    for name, path in files.items():
+        graph.add_node(name)
+        for target in _imports(path, set(files), package):
+            graph.add_edge(name, target)
+    return graph
+
+
+def _layer(module: str) -> int:
+    parts = module.split(".")
+    return LAYERS.index(parts[1]) if len(parts) > 2 or parts[-1] in LAYERS else 0
+
+
+@pytest.mark.parametrize("package", ["dagpipe", "stages"])
+def test_no_module_imports_one_that_imports_it_back(package):
+    graph = _graph(ROOT / package)
+    if package == "dagpipe":
+        graph.remove_node("dagpipe")  # the facade's lazy exports reach everything, and nothing imports it back but by name
+    cycles = list(nx.simple_cycles(graph))
+    assert cycles == [], "import circles:\n" + "\n".join(" -> ".join(c + [c[0]]) for c in sorted(cycles, key=len)[:20])
+
+
+def test_each_layer_imports_only_those_below_it():
+    graph = _graph()
+    entry = {"dagpipe", "dagpipe.__main__"}  # the lazy facade and `python -m dagpipe` stand above every layer
+    upward = sorted(f"{a} ({LAYERS[_layer(a)]}) imports {b} ({LAYERS[_layer(b)]})"
+                    for a, b in graph.edges if a not in entry and b != "dagpipe" and _layer(b) > _layer(a))
+    assert upward == []
