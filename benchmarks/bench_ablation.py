@@ -38,8 +38,9 @@ def scaled_spec(spec: Path, scale: float, work: Path) -> Path:
     data = yaml.safe_load(spec.read_text())
     base = work / "base.yaml"
     base.write_text(
-        yaml.safe_dump({"extends": str((spec.parent / data["base"]).resolve()), "name": "base",
-                        "nodes": {"stereo": {"config": {"scale": scale}}}})
+        yaml.safe_dump(
+            {"extends": str((spec.parent / data["base"]).resolve()), "name": "base", "nodes": {"stereo": {"config": {"scale": scale}}}}
+        )
     )
     data["base"] = base.name
     data["include"] = [str((spec.parent / p).resolve()) for p in data.get("include") or []]
@@ -60,8 +61,23 @@ def main() -> None:
 
         start = time.perf_counter()
         proc = subprocess.run(
-            [python, "-m", "dagpipe", "ablate", str(spec), "--json", "-q", "--cache", str(work / "c_ablate"), "--out", str(work / "o_ablate")],
-            capture_output=True, text=True, check=True, cwd=ROOT,
+            [
+                python,
+                "-m",
+                "dagpipe",
+                "ablate",
+                str(spec),
+                "--json",
+                "-q",
+                "--cache",
+                str(work / "c_ablate"),
+                "--out",
+                str(work / "o_ablate"),
+            ],
+            capture_output=True,
+            text=True,
+            check=True,
+            cwd=ROOT,
         )
         ablate_s = time.perf_counter() - start
         rows = json.loads(proc.stdout)["variants"]
@@ -71,7 +87,10 @@ def main() -> None:
             start = time.perf_counter()
             proc = subprocess.run(
                 [python, "-c", RUN_ONE, str(spec), str(index), str(work / f"c_{index}"), str(work / f"o_{index}")],
-                capture_output=True, text=True, check=True, cwd=ROOT,
+                capture_output=True,
+                text=True,
+                check=True,
+                cwd=ROOT,
             )
             separate_s += time.perf_counter() - start
             separate_ran += int(proc.stdout.split()[-1])

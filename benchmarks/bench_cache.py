@@ -20,7 +20,6 @@ import tempfile
 import time
 from pathlib import Path
 
-
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 os.environ["DAGPIPE_PLUGINS"] = "tests.toy_stages"
@@ -45,8 +44,8 @@ def wall(cmd: list[str], repeat: int = 5, env: dict | None = None) -> float:
 
 
 def overhead() -> None:
-    from dagpipe.model.hashing import digest_value
     from dagpipe.cache.local import LocalZarrStore
+    from dagpipe.model.hashing import digest_value
     from tests.toy_stages import BigConfig, toy_big
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -78,7 +77,7 @@ def overhead() -> None:
 GRAPH = """name: bench15
 nodes:
   n0: {stage: toy_big}
-""" + "".join(f"  n{i}: {{stage: toy_scale, inputs: {{numbers: n{i-1}}}, config: {{factor: 1.0001}}}}\n" for i in range(1, 15))
+""" + "".join(f"  n{i}: {{stage: toy_scale, inputs: {{numbers: n{i - 1}}}, config: {{factor: 1.0001}}}}\n" for i in range(1, 15))
 
 
 def cached_rerun() -> None:
@@ -93,8 +92,13 @@ def cached_rerun() -> None:
         cold = time.perf_counter() - start
         warm, _ = best(lambda: dagpipe.run(graph, cache=Path(tmp) / "c"))
         env = {**os.environ, "PYTHONPATH": str(ROOT)}
-        cli = wall([sys.executable, "-m", "dagpipe", "run", str(path), "--cache", str(Path(tmp) / "c"), "-q", "--out", str(Path(tmp) / "o")], env=env)
-    print(f"15-stage graph of 1920x1080 float32 outputs: cold run {cold:.2f} s, fully cached re-run {warm * 1e3:.1f} ms in-process, {cli:.2f} s as a CLI process")
+        cli = wall(
+            [sys.executable, "-m", "dagpipe", "run", str(path), "--cache", str(Path(tmp) / "c"), "-q", "--out", str(Path(tmp) / "o")],
+            env=env,
+        )
+    print(
+        f"15-stage graph of 1920x1080 float32 outputs: cold run {cold:.2f} s, fully cached re-run {warm * 1e3:.1f} ms in-process, {cli:.2f} s as a CLI process"
+    )
 
 
 def startup() -> None:

@@ -26,15 +26,35 @@ def main() -> None:
     parser.add_argument("--scale", type=float, default=0.5, help="scene scale (1.0: 1920x1080)")
     args = parser.parse_args()
     sets = ["--set", f"stereo.frames={args.frames}", "--set", f"stereo.scale={args.scale}"]
-    runs = [("local", []), ("dask, 1 worker", ["--executor", "dask", "--workers", "1"]), ("dask, 2 workers", ["--executor", "dask", "--workers", "2"])]
+    runs = [
+        ("local", []),
+        ("dask, 1 worker", ["--executor", "dask", "--workers", "1"]),
+        ("dask, 2 workers", ["--executor", "dask", "--workers", "2"]),
+    ]
     with tempfile.TemporaryDirectory(prefix="bench-frames-") as tmp:
         figures = {}
         for index, (name, extra) in enumerate(runs):
             start = time.perf_counter()
             proc = subprocess.run(
-                [sys.executable, "-m", "dagpipe", "run", "graphs/flight_demo.yaml", *sets, *extra, "--json", "-q",
-                 "--cache", f"{tmp}/cache{index}", "--out", f"{tmp}/out{index}"],
-                capture_output=True, text=True, cwd=ROOT, check=True,
+                [
+                    sys.executable,
+                    "-m",
+                    "dagpipe",
+                    "run",
+                    "graphs/flight_demo.yaml",
+                    *sets,
+                    *extra,
+                    "--json",
+                    "-q",
+                    "--cache",
+                    f"{tmp}/cache{index}",
+                    "--out",
+                    f"{tmp}/out{index}",
+                ],
+                capture_output=True,
+                text=True,
+                cwd=ROOT,
+                check=True,
             )
             seconds = time.perf_counter() - start
             frames = json.loads(proc.stdout)["frames"]
@@ -42,8 +62,10 @@ def main() -> None:
             figures[name] = seconds
             print(f"{name:<16} {seconds:7.1f} s  {args.frames / seconds:.3f} frames/s", flush=True)
     base = figures["local"]
-    print(f"{args.frames} frames at scale {args.scale}; speed-up over local: "
-          + ", ".join(f"{n} {base / s:.2f}x" for n, s in figures.items() if n != "local"))
+    print(
+        f"{args.frames} frames at scale {args.scale}; speed-up over local: "
+        + ", ".join(f"{n} {base / s:.2f}x" for n, s in figures.items() if n != "local")
+    )
 
 
 if __name__ == "__main__":

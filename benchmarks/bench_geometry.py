@@ -62,10 +62,14 @@ def main() -> None:
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="bench-geometry-") as tmp:
         out, seconds = ablate_fresh(SPEC, Path(tmp), args.seeds)
-        print(f"dagpipe ablate geometry.yaml ({args.seeds} seeds x 2 conditions x V6, V1, V2, V6 as before, V6 fit unbounded; full size): {seconds:.0f} s")
+        print(
+            f"dagpipe ablate geometry.yaml ({args.seeds} seeds x 2 conditions x V6, V1, V2, V6 as before, V6 fit unbounded; full size): {seconds:.0f} s"
+        )
         print()
         print("Diameter |relative error| in %, median / 95th percentile (branches):")
-        print("| version | reported, >= 20 px | reported, < 20 px | silhouette width, >= 20 px | < 20 px | cylinder fit, >= 20 px | < 20 px | flagged occluded (their median) |")
+        print(
+            "| version | reported, >= 20 px | reported, < 20 px | silhouette width, >= 20 px | < 20 px | cylinder fit, >= 20 px | < 20 px | flagged occluded (their median) |"
+        )
         print("|---|---:|---:|---:|---:|---:|---:|---:|")
         rows = {}
         for variant, label in VERSIONS.items():

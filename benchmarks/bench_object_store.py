@@ -46,14 +46,18 @@ def main() -> None:
     server = ThreadedMotoServer(ip_address="127.0.0.1", port=0)
     server.start()
     host, port = server.get_host_and_port()
-    env = {"AWS_ACCESS_KEY_ID": "bench", "AWS_SECRET_ACCESS_KEY": "bench", "AWS_DEFAULT_REGION": "us-east-1",
-           "AWS_ENDPOINT_URL": f"http://{host}:{port}"}
+    env = {
+        "AWS_ACCESS_KEY_ID": "bench",
+        "AWS_SECRET_ACCESS_KEY": "bench",
+        "AWS_DEFAULT_REGION": "us-east-1",
+        "AWS_ENDPOINT_URL": f"http://{host}:{port}",
+    }
     os.environ.update(env)
     import boto3  # moto's dependency: the bucket is made by its owner
 
     boto3.client("s3").create_bucket(Bucket="bench")
-    from dagpipe.cache.objects import ObjectStore
     from dagpipe.cache.local import LocalZarrStore
+    from dagpipe.cache.objects import ObjectStore
     from dagpipe.cache.testing import ConformanceValue, key
 
     rng = np.random.default_rng(0)
@@ -68,11 +72,15 @@ def main() -> None:
         for label, outputs in (("1080p frame", frame), ("per-branch crops", branches)):
             for name, store in stores.items():
                 counter = iter(range(10**6))
-                save = best(lambda: store.save(key(f"{label}{next(counter)}"), outputs, {}))
+                save = best(
+                    lambda store=store, label=label, counter=counter, outputs=outputs: store.save(
+                        key(f"{label}{next(counter)}"), outputs, {}
+                    )
+                )
                 k = key(f"{label}0")
-                lookup = best(lambda: store.lookup(k))
+                lookup = best(lambda store=store, k=k: store.lookup(k))
                 info = store.lookup(k)
-                load = best(lambda: [store.load(info, port) for port in outputs])
+                load = best(lambda store=store, info=info, outputs=outputs: [store.load(info, port) for port in outputs])
                 figures[(label, name)] = (save, lookup, load)
                 print(f"{label:<22}{name:<7}{save * 1e3:8.1f}{lookup * 1e3:9.2f}{load * 1e3:8.1f}")
             (s0, l0, d0), (s1, l1, d1) = figures[(label, "local")], figures[(label, "s3")]
@@ -84,15 +92,27 @@ def main() -> None:
         ob = stores["s3"].store
         for size in (8 << 20, 4 << 10):
             data = os.urandom(size)
-            put = best(lambda: obstore.put(ob, f"raw/{size}", data))
-            get = best(lambda: bytes(obstore.get(ob, f"raw/{size}").bytes()))
+            put = best(lambda size=size, data=data: obstore.put(ob, f"raw/{size}", data))
+            get = best(lambda size=size: bytes(obstore.get(ob, f"raw/{size}").bytes()))
             print(f"{size:>9} B  PUT {put * 1e3:7.1f}  GET {get * 1e3:7.1f}")
 
         print("\n3. a fully cached dagpipe run graphs/v6.yaml (scale 0.5), fresh process")
         walls = {}
         for name, cache in (("local", str(Path(tmp) / "cache")), ("s3", "s3://bench/v6")):
-            command = [sys.executable, "-m", "dagpipe", "run", "graphs/v6.yaml", "--set", "stereo.scale=0.5", "--cache", cache, "-q",
-                       "--out", str(Path(tmp) / f"out-{name}")]
+            command = [
+                sys.executable,
+                "-m",
+                "dagpipe",
+                "run",
+                "graphs/v6.yaml",
+                "--set",
+                "stereo.scale=0.5",
+                "--cache",
+                cache,
+                "-q",
+                "--out",
+                str(Path(tmp) / f"out-{name}"),
+            ]
             run_env = {**os.environ, "DAGPIPE_STATE": str(Path(tmp) / f"state-{name}")}
             subprocess.run(command, check=True, cwd=ROOT, env=run_env, capture_output=True)  # fills the cache
             start = time.perf_counter()

@@ -37,16 +37,34 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-AFTER_DISPARITY = ("depth", "segment", "score_filter", "skeleton_erode", "color_validate", "component_clean", "overlap_resolve",
-                   "branch_depth", "mad_global", "spatial_consensus", "local_mad", "guided_filter", "adaptive_bilateral",
-                   "point_cloud", "branch_geometry", "metrics")
+AFTER_DISPARITY = (
+    "depth",
+    "segment",
+    "score_filter",
+    "skeleton_erode",
+    "color_validate",
+    "component_clean",
+    "overlap_resolve",
+    "branch_depth",
+    "mad_global",
+    "spatial_consensus",
+    "local_mad",
+    "guided_filter",
+    "adaptive_bilateral",
+    "point_cloud",
+    "branch_geometry",
+    "metrics",
+)
 
 
 def dagpipe_run(graph: str, *args: str, cache: Path, out: Path, env: dict[str, str] | None = None) -> tuple[dict, float]:
     start = time.perf_counter()
     proc = subprocess.run(
         [sys.executable, "-m", "dagpipe", "run", graph, *args, "--json", "-q", "--cache", str(cache), "--out", str(out)],
-        capture_output=True, text=True, cwd=ROOT, env={**os.environ, **(env or {})},
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        env={**os.environ, **(env or {})},
     )
     wall = time.perf_counter() - start
     if proc.returncode != 0:
@@ -112,8 +130,10 @@ def joblib_comparison(cache: Path) -> None:
             for k, v in enumerate((put, load, jstore, jload)):
                 totals[k] += v
             print(f"{node_id:<20} {size:6.1f} {put * 1e3:11.1f} ms {load * 1e3:4.1f} ms {jstore * 1e3:10.1f} ms {jload * 1e3:4.1f} ms")
-    print(f"{'all':<20} {'':>6} {totals[0] * 1e3:11.1f} ms {totals[1] * 1e3:4.1f} ms {totals[2] * 1e3:10.1f} ms {totals[3] * 1e3:4.1f} ms"
-          f"   (dagpipe / joblib: store {totals[0] / totals[2]:.2f}, load {totals[1] / totals[3]:.2f})")
+    print(
+        f"{'all':<20} {'':>6} {totals[0] * 1e3:11.1f} ms {totals[1] * 1e3:4.1f} ms {totals[2] * 1e3:10.1f} ms {totals[3] * 1e3:4.1f} ms"
+        f"   (dagpipe / joblib: store {totals[0] / totals[2]:.2f}, load {totals[1] / totals[3]:.2f})"
+    )
 
 
 SCALE = 1.0
@@ -137,8 +157,10 @@ def main() -> None:
         stages, sgbm = stage_table(summary)
         frame = sum(stages[n]["seconds"] for n in AFTER_DISPARITY if n in stages)
         figures = stages["figures"]["seconds"]
-        print(f"\nSGBM {sgbm:.3f} s; one frame after disparity {frame:.3f} s = {frame / sgbm:.2f} x SGBM; "
-              f"figures {figures:.3f} s = {figures / sgbm:.2f} x SGBM; the whole process {wall:.2f} s")
+        print(
+            f"\nSGBM {sgbm:.3f} s; one frame after disparity {frame:.3f} s = {frame / sgbm:.2f} x SGBM; "
+            f"figures {figures:.3f} s = {figures / sgbm:.2f} x SGBM; the whole process {wall:.2f} s"
+        )
         print("\n2. the cache against joblib.Memory, the same outputs")
         joblib_comparison(tmp / "cache")
         print("\n3. incremental re-run: --set adaptive_bilateral.alpha_d=2.0")
@@ -148,17 +170,33 @@ def main() -> None:
         if not args.skip_cold:
             print("\n4. first run after install: V6 from an empty cache, the numba cache empty and warm")
             cold_dir = tmp / "numba-cold"
-            _, cold = dagpipe_run("graphs/v6.yaml", *scale, "--skip", "figures", cache=tmp / "c-cold", out=tmp / "o-cold",
-                                  env={"NUMBA_CACHE_DIR": str(cold_dir)})
-            _, warm = dagpipe_run("graphs/v6.yaml", *scale, "--skip", "figures", cache=tmp / "c-warm", out=tmp / "o-warm",
-                                  env={"NUMBA_CACHE_DIR": str(cold_dir)})
+            _, cold = dagpipe_run(
+                "graphs/v6.yaml",
+                *scale,
+                "--skip",
+                "figures",
+                cache=tmp / "c-cold",
+                out=tmp / "o-cold",
+                env={"NUMBA_CACHE_DIR": str(cold_dir)},
+            )
+            _, warm = dagpipe_run(
+                "graphs/v6.yaml",
+                *scale,
+                "--skip",
+                "figures",
+                cache=tmp / "c-warm",
+                out=tmp / "o-warm",
+                env={"NUMBA_CACHE_DIR": str(cold_dir)},
+            )
             print(f"numba cache empty {cold:.2f} s, warm {warm:.2f} s: compilation costs {cold - warm:.2f} s")
         if args.frames:
             print(f"\n5. frames: flight_demo, {args.frames} frames at scale {args.frames_scale}")
             sets = ["--set", f"stereo.frames={args.frames}", "--set", f"stereo.scale={args.frames_scale}"]
             results = {}
             for name, extra in (("local", []), ("processes, 2 workers", ["--executor", "processes", "--workers", "2"])):
-                summary, wall = dagpipe_run("graphs/flight_demo.yaml", *sets, *extra, cache=tmp / f"frames-{name[:5]}", out=tmp / f"of-{name[:5]}")
+                summary, wall = dagpipe_run(
+                    "graphs/flight_demo.yaml", *sets, *extra, cache=tmp / f"frames-{name[:5]}", out=tmp / f"of-{name[:5]}"
+                )
                 results[name] = (summary, wall)
                 print(f"{name:<22} {wall:7.2f} s  {args.frames / wall:.3f} frames/s")
             (local, lw), (pool, pw) = results.values()
@@ -170,8 +208,10 @@ def main() -> None:
             frame = sum(sum(s["seconds"] for s in r["stages"] if s["id"] in AFTER_DISPARITY) for r in steady) / len(steady)
             sgbm = sum(next(s["timings"]["compute"] for s in r["stages"] if s["id"] == "disparity") for r in steady) / len(steady)
             figures = sum(next(s["seconds"] for s in r["stages"] if s["id"] == "figures") for r in steady) / len(steady)
-            print(f"a warm process (frames 2-{len(runs)}): one frame after disparity {frame:.3f} s = {frame / sgbm:.2f} x its SGBM "
-                  f"({sgbm:.3f} s); figures {figures:.3f} s = {figures / sgbm:.2f} x SGBM")
+            print(
+                f"a warm process (frames 2-{len(runs)}): one frame after disparity {frame:.3f} s = {frame / sgbm:.2f} x its SGBM "
+                f"({sgbm:.3f} s); figures {figures:.3f} s = {figures / sgbm:.2f} x SGBM"
+            )
 
 
 if __name__ == "__main__":

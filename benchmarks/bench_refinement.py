@@ -38,8 +38,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from stages.depth import denoise  # noqa: E402
-from stages.masks import refine, segment  # noqa: E402
 from stages.depth.conversion import BranchDepthConfig, branch_depth  # noqa: E402
+from stages.masks import refine, segment  # noqa: E402
 from stages.types import Calibration, Depth, MaskSet, StereoPair  # noqa: E402
 
 HEIGHT, WIDTH = 1080, 1920
@@ -74,9 +74,7 @@ def _centreline(rng: np.random.Generator, k: int) -> np.ndarray:
     bend = rng.uniform(-0.8, 0.8) / length  # curvature, radians per px
     steps = np.linspace(0, length, 80)
     heading = angle + bend * steps
-    return start + np.cumsum(
-        np.stack([np.cos(heading), np.sin(heading)], 1) * (steps[1] - steps[0]), 0
-    )
+    return start + np.cumsum(np.stack([np.cos(heading), np.sin(heading)], 1) * (steps[1] - steps[0]), 0)
 
 
 def build_scene(seed: int = 0):
@@ -146,9 +144,7 @@ def build_scene(seed: int = 0):
 # the chain, stage by stage
 
 
-def run_chain(
-    stereo: StereoPair, depth: Depth, masks: MaskSet
-) -> dict[str, tuple[float, float]]:
+def run_chain(stereo: StereoPair, depth: Depth, masks: MaskSet) -> dict[str, tuple[float, float]]:
     """Run V6's refinement once; (wall, CPU) seconds per stage, in graph order."""
     times: dict[str, tuple[float, float]] = {}
 
@@ -247,10 +243,7 @@ def measure(label: str, threads: int | None, scene, repeat: int) -> None:
         matcher = [min(a, b) for a, b in zip(matcher, sgbm_s)]
         ratios.append(sum(wall for wall, _ in chain.values()) / sgbm_s[0])
     total = [sum(t[i] for t in best.values()) for i in range(2)]
-    print(
-        f"\n{label} (OpenCV {cv2.getNumThreads()}, numba {numba.get_num_threads()}), "
-        f"best of {repeat}, wall ms (CPU ms, all threads):"
-    )
+    print(f"\n{label} (OpenCV {cv2.getNumThreads()}, numba {numba.get_num_threads()}), best of {repeat}, wall ms (CPU ms, all threads):")
     for name, (wall, cpu) in best.items():
         print(f"  {name:<20s} {1e3 * wall:8.1f}  ({1e3 * cpu:7.1f})")
     print(f"  {'refinement total':<20s} {1e3 * total[0]:8.1f}  ({1e3 * total[1]:7.1f})")

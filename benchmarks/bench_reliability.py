@@ -30,11 +30,18 @@ ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
 
 
 def cli(*args: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "dagpipe", *args], cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(
+        [sys.executable, "-m", "dagpipe", *args], cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
+    )
 
 
 def verified(cache: Path) -> bool:
-    return subprocess.run([sys.executable, "-m", "dagpipe", "cache", "verify", "--cache", str(cache)], cwd=ROOT, env=ENV, capture_output=True).returncode == 0
+    return (
+        subprocess.run(
+            [sys.executable, "-m", "dagpipe", "cache", "verify", "--cache", str(cache)], cwd=ROOT, env=ENV, capture_output=True
+        ).returncode
+        == 0
+    )
 
 
 def kills(n: int, graph: Path, clean: dict, work: Path) -> int:

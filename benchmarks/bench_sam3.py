@@ -23,8 +23,8 @@ sys.path.insert(0, str(ROOT))
 def main() -> None:
     import torch
 
-    from stages.masks.sam3 import Sam3SegmentConfig, sam3
     from stages.io.sources import SyntheticSceneConfig, synthetic_scene
+    from stages.masks.sam3 import Sam3SegmentConfig, sam3
 
     parser = argparse.ArgumentParser()
     parser.add_argument("--model-path")
@@ -49,8 +49,10 @@ def main() -> None:
             start = time.perf_counter()
             masks = sam3(config, pair)
             times.append(time.perf_counter() - start)
-    print(f"{label}, {pair.shape[1]}x{pair.shape[0]} image, {args.threads} threads: first call {first:.2f} s "
-          f"(loads the model), then {statistics.median(times) * 1e3:.0f} ms median, {len(masks)} masks")
+    print(
+        f"{label}, {pair.shape[1]}x{pair.shape[0]} image, {args.threads} threads: first call {first:.2f} s "
+        f"(loads the model), then {statistics.median(times) * 1e3:.0f} ms median, {len(masks)} masks"
+    )
 
 
 if __name__ == "__main__":

@@ -33,8 +33,11 @@ def _values(out: Path, variant: str, condition: str, seed: int, metric: str, fla
     return [float(b[metric]) for b in metrics["branches"] if b.get(metric) is not None and (flag is None or b.get(flag))]
 
 
-def _relative(full: list[list[float]], half: list[list[float]], rng: np.random.Generator, resamples: int = 4000) -> tuple[float, float, float]:
+def _relative(
+    full: list[list[float]], half: list[list[float]], rng: np.random.Generator, resamples: int = 4000
+) -> tuple[float, float, float]:
     """half / full - 1 of the pooled means, and its interval from resampling seeds (both sizes of a seed together)."""
+
     def ratio(picks: np.ndarray) -> float:
         a = np.concatenate([full[i] for i in picks]) if len(picks) else np.zeros(0)
         b = np.concatenate([half[i] for i in picks])
@@ -61,8 +64,10 @@ def main() -> None:
             cells = []
             per_seed = {}
             for size in ("full", "half", "half_raw_pixels"):
-                per_seed[size] = [_values(out, variant, size, s, metric, flag) + _values(out, variant, f"{size}_dense", s, metric, flag)
-                                  for s in range(args.seeds)]
+                per_seed[size] = [
+                    _values(out, variant, size, s, metric, flag) + _values(out, variant, f"{size}_dense", s, metric, flag)
+                    for s in range(args.seeds)
+                ]
             full = np.concatenate(per_seed["full"])
             cells.append(f"{full.mean():.3f} ({full.size})")
             for size in ("half", "half_raw_pixels"):

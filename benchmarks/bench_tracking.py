@@ -88,25 +88,41 @@ def main() -> None:
         for scope, label in (("", "all branches"), ("target_", "target")):
             for q in JUDGED:
                 cells = [table[f"{scope}{kind}_{q}_error_{stat}_mm"] for stat in ("median", "p95") for kind in ("raw", "fused")]
-                print(f"| {LABELS.get(q, q.replace('_', ' '))}, {label} | " + " | ".join("—" if v is None else f"{v:.1f}" for v in cells) + " |")
+                print(
+                    f"| {LABELS.get(q, q.replace('_', ' '))}, {label} | "
+                    + " | ".join("—" if v is None else f"{v:.1f}" for v in cells)
+                    + " |"
+                )
         print()
     print(f"Fixed-lag smoother ({args.lag} frames late), after the first {SETTLE} frames, on the same (frame, track) pairs (mm):\n")
     print("| error against the truth (mm) | raw median | fused median | smoothed median | raw p95 | fused p95 | smoothed p95 |")
     print("|---|---:|---:|---:|---:|---:|---:|")
     for scope, label in (("", "all branches"), ("target_", "target")):
         for q in SMOOTHED:
-            cells = [settled.get(f"{scope}{kind}_{q}_error_{stat}_mm") for stat in ("median", "p95") for kind in ("lagged_raw", "lagged_fused", "smoothed")]
+            cells = [
+                settled.get(f"{scope}{kind}_{q}_error_{stat}_mm")
+                for stat in ("median", "p95")
+                for kind in ("lagged_raw", "lagged_fused", "smoothed")
+            ]
             print(f"| {q.replace('_', ' ')}, {label} | " + " | ".join("—" if v is None else f"{v:.1f}" for v in cells) + " |")
     print()
-    print(f"- identity switches: {summary['id_switches']} over {summary['true_branches_tracked']} true branches; "
-          f"on the target: {summary['target_id_switches']} in {summary['target_frames_tracked']} frames")
-    print(f"- identity consistency (tracks and true branches paired one to one): {summary['identity_consistency']:.3f}; "
-          f"the target track is the true target's in {100 * summary['target_choice']:.0f} % of the frames")
-    print(f"- tracking + fusion per frame: median {statistics.median(latency):.1f} ms, "
-          f"{100 * statistics.median(shares):.1f} % of the frame's stages after the source (max {100 * max(shares):.1f} %)")
-    print(f"- side by side, per frame (median): disparity (SGBM) {statistics.median(disparity):.1f} ms, all stages after the "
-          f"source {statistics.median(stage_time):.0f} ms, tracking + fusion {statistics.median(latency):.1f} ms = "
-          f"{statistics.median(latency) / statistics.median(disparity):.2f}x the disparity")
+    print(
+        f"- identity switches: {summary['id_switches']} over {summary['true_branches_tracked']} true branches; "
+        f"on the target: {summary['target_id_switches']} in {summary['target_frames_tracked']} frames"
+    )
+    print(
+        f"- identity consistency (tracks and true branches paired one to one): {summary['identity_consistency']:.3f}; "
+        f"the target track is the true target's in {100 * summary['target_choice']:.0f} % of the frames"
+    )
+    print(
+        f"- tracking + fusion per frame: median {statistics.median(latency):.1f} ms, "
+        f"{100 * statistics.median(shares):.1f} % of the frame's stages after the source (max {100 * max(shares):.1f} %)"
+    )
+    print(
+        f"- side by side, per frame (median): disparity (SGBM) {statistics.median(disparity):.1f} ms, all stages after the "
+        f"source {statistics.median(stage_time):.0f} ms, tracking + fusion {statistics.median(latency):.1f} ms = "
+        f"{statistics.median(latency) / statistics.median(disparity):.2f}x the disparity"
+    )
     print(f"- re-run after --set track_fusion.motion_sigma_mm=12: {rerun_wall:.1f} s, stages that ran: {', '.join(ran)}")
 
 

@@ -36,17 +36,34 @@ def main() -> None:
         tmp = Path(tmp)
         start = time.perf_counter()
         proc = subprocess.run(
-            [sys.executable, "-m", "dagpipe", "tune", str(SPEC), "--trials", str(args.trials), "--json", "-q",
-             "--cache", str(tmp / "cache"), "--out", str(tmp / "out")],
-            capture_output=True, text=True, cwd=ROOT,
+            [
+                sys.executable,
+                "-m",
+                "dagpipe",
+                "tune",
+                str(SPEC),
+                "--trials",
+                str(args.trials),
+                "--json",
+                "-q",
+                "--cache",
+                str(tmp / "cache"),
+                "--out",
+                str(tmp / "out"),
+            ],
+            capture_output=True,
+            text=True,
+            cwd=ROOT,
         )
         tuned_wall = time.perf_counter() - start
         if proc.returncode:
             raise SystemExit(proc.stderr)
         result = json.loads(proc.stdout)
-        print(f"1. dagpipe tune, {result['trials']} trials: {tuned_wall:.1f} s wall; the cache served "
-              f"{result['stage_runs_cached']} of {result['stage_runs']} stage runs "
-              f"({100 * result['stage_runs_cached'] / result['stage_runs']:.0f} %)")
+        print(
+            f"1. dagpipe tune, {result['trials']} trials: {tuned_wall:.1f} s wall; the cache served "
+            f"{result['stage_runs_cached']} of {result['stage_runs']} stage runs "
+            f"({100 * result['stage_runs_cached'] / result['stage_runs']:.0f} %)"
+        )
 
         import optuna
 
@@ -65,12 +82,16 @@ def main() -> None:
             for scene in scene_edits(spec.scenes):
                 evaluate(trial.params, [scene])
         alone = time.perf_counter() - start
-        print(f"2. the same {len(study.trials)} trials x {len(spec.scenes.seeds)} scenes run alone: {alone:.1f} s "
-              f"(the tuning, its held-out runs and slices included, took {tuned_wall / alone:.2f} of that)")
+        print(
+            f"2. the same {len(study.trials)} trials x {len(spec.scenes.seeds)} scenes run alone: {alone:.1f} s "
+            f"(the tuning, its held-out runs and slices included, took {tuned_wall / alone:.2f} of that)"
+        )
         held = result["held_out"]
         train = result["train"]
-        print(f"3. {' + '.join(spec.objective)}: training scenes {train['base']:.3f} (paper's defaults) -> {train['tuned']:.3f} "
-              f"(tuned); held out {held['base']:.3f} -> {held['tuned']:.3f} ({100 * (held['tuned'] - held['base']) / held['base']:+.1f} %)")
+        print(
+            f"3. {' + '.join(spec.objective)}: training scenes {train['base']:.3f} (paper's defaults) -> {train['tuned']:.3f} "
+            f"(tuned); held out {held['base']:.3f} -> {held['tuned']:.3f} ({100 * (held['tuned'] - held['base']) / held['base']:+.1f} %)"
+        )
         print("best:", ", ".join(f"{k} = {v:.4g}" for k, v in result["best"].items()))
         print("importances:", ", ".join(f"{k} {v:.2f}" for k, v in result["importances"].items()))
 

@@ -39,16 +39,34 @@ _EXPORTS = {
 }
 
 if TYPE_CHECKING:  # what the lazy exports are, for type checkers and IDEs
-    from dagpipe.model.loader import load_graph
-    from dagpipe.execution.runner import RunResult, plan, run
-    from dagpipe.model.graph import Graph, Node
-    from dagpipe.model.primitives import Config, FileRef, stage
-    from dagpipe.model.units import Scaled
-    from dagpipe.model.data import Data, Figures
     from dagpipe.cache import Cache, open_cache, open_store
     from dagpipe.cache.store import Store
+    from dagpipe.execution.runner import RunResult, plan, run
+    from dagpipe.model.data import Data, Figures
+    from dagpipe.model.graph import Graph, Node
+    from dagpipe.model.loader import load_graph
+    from dagpipe.model.primitives import Config, FileRef, stage
+    from dagpipe.model.units import Scaled
 
-__all__ = [*_EXPORTS, "__version__"]
+__all__ = [
+    "Cache",
+    "Config",
+    "Data",
+    "FileRef",
+    "Figures",
+    "Graph",
+    "Node",
+    "RunResult",
+    "Scaled",
+    "Store",
+    "__version__",
+    "load_graph",
+    "open_cache",
+    "open_store",
+    "plan",
+    "run",
+    "stage",
+]
 
 _compat.install()
 

@@ -14,15 +14,33 @@ from types import ModuleType
 MOVED = {
     f"dagpipe.{old}": f"dagpipe.{new}"
     for old, new in {
-        "data": "model.data", "primitives": "model.primitives", "units": "model.units", "registry": "model.registry",
-        "yamlsafe": "model.yamlsafe", "graph": "model.graph", "loader": "model.loader", "hashing": "model.hashing",
-        "codehash": "model.codehash", "keys": "model.keys", "dataset": "model.dataset",
-        "store": "cache.store", "_zarr_store": "cache.local", "_object_store": "cache.objects", "history": "cache.history",
+        "data": "model.data",
+        "primitives": "model.primitives",
+        "units": "model.units",
+        "registry": "model.registry",
+        "yamlsafe": "model.yamlsafe",
+        "graph": "model.graph",
+        "loader": "model.loader",
+        "hashing": "model.hashing",
+        "codehash": "model.codehash",
+        "keys": "model.keys",
+        "dataset": "model.dataset",
+        "store": "cache.store",
+        "_zarr_store": "cache.local",
+        "_object_store": "cache.objects",
+        "history": "cache.history",
         "testing": "cache.testing",
-        "runner": "execution.runner", "scheduler": "execution.scheduler", "executors": "execution.executors",
+        "runner": "execution.runner",
+        "scheduler": "execution.scheduler",
+        "executors": "execution.executors",
         "follow": "execution.follow",
-        "diff": "studies.diff", "ablate": "studies.ablate", "benchmark": "studies.benchmark", "tune": "studies.tune",
-        "report": "presentation.report", "show": "presentation.show", "describe": "presentation.describe",
+        "diff": "studies.diff",
+        "ablate": "studies.ablate",
+        "benchmark": "studies.benchmark",
+        "tune": "studies.tune",
+        "report": "presentation.report",
+        "show": "presentation.show",
+        "describe": "presentation.describe",
     }.items()
 }
 
@@ -33,8 +51,9 @@ class _MovedModules(importlib.abc.MetaPathFinder, importlib.abc.Loader):
 
     def create_module(self, spec: importlib.machinery.ModuleSpec) -> ModuleType:
         new = MOVED[spec.name]
-        warnings.warn(f"{spec.name} is now {new}: import it from there (the old path goes in the next release)",
-                      DeprecationWarning, stacklevel=2)
+        warnings.warn(
+            f"{spec.name} is now {new}: import it from there (the old path goes in the next release)", DeprecationWarning, stacklevel=2
+        )
         return importlib.import_module(new)
 
     def exec_module(self, module: ModuleType) -> None:

@@ -31,7 +31,7 @@ def _shorten_middle(text: str, limit: int = 160) -> str:
     """A location cut in its middle: the end of a path (the file, the variant) is what tells it apart."""
     if len(text) <= limit:
         return text
-    return f"{text[:40]}...({len(text)} characters)...{text[-(limit - 70):]}"
+    return f"{text[:40]}...({len(text)} characters)...{text[-(limit - 70) :]}"
 
 
 def _located(message: str, sep: str, head: str | None, **where: str | None) -> str:
@@ -118,9 +118,7 @@ class StageError(DagpipeError, RuntimeError):
         self.stage = stage
         self.cause = cause
         where = f"{graph}: " if graph else ""
-        super().__init__(
-            f"{where}node '{node}' (stage '{stage}') failed: {type(cause).__name__}: {cause}"
-        )
+        super().__init__(f"{where}node '{node}' (stage '{stage}') failed: {type(cause).__name__}: {cause}")
 
 
 class _PathError(DagpipeError, OSError):

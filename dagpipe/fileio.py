@@ -133,7 +133,9 @@ def safe_component(name: str) -> str:
 
 def os_error(exc: OSError, path: Path, doing: str) -> CacheError:
     if exc.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
-        return CacheError(f"no space left (disk full, quota or file size limit) while {doing}; free space or point --cache elsewhere", path=str(path))
+        return CacheError(
+            f"no space left (disk full, quota or file size limit) while {doing}; free space or point --cache elsewhere", path=str(path)
+        )
     if exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
         return CacheError(f"the cache is not writable while {doing}; fix its permissions or point --cache elsewhere", path=str(path))
     return CacheError(f"{exc.strerror or exc} while {doing}", path=str(path))

@@ -36,12 +36,12 @@ def render(rows: Sequence[Mapping[str, Any]], columns: Sequence[str]) -> tuple[s
         ["  ".join(c.ljust(w) for c, w in zip(columns, widths))]
         + ["  ".join(v.rjust(w) if i else v.ljust(w) for i, (v, w) in enumerate(zip(row, widths))) for row in cells]
     )
+
     def escaped(cells: Sequence[str]) -> str:  # a pipe inside a cell would end it
         return "| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |"
 
     markdown = "\n".join(
-        [escaped(columns), "|" + "|".join("---" if i == 0 else "---:" for i in range(len(columns))) + "|"]
-        + [escaped(row) for row in cells]
+        [escaped(columns), "|" + "|".join("---" if i == 0 else "---:" for i in range(len(columns))) + "|"] + [escaped(row) for row in cells]
     )
     return text, markdown
 

@@ -65,6 +65,7 @@ def pixel_scales(width: int | None, reference_width: int | None) -> dict[str, fl
         return None
     return {"px": width / reference_width}
 
+
 InputFile = Annotated[str | None, FileRef()]
 """A path whose content is part of the cache key; relative to the graph file."""
 

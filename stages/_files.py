@@ -28,8 +28,7 @@ def check_readable_file(path: Path, *, field: str | None, what: str, max_bytes: 
         info = path.stat()
     except FileNotFoundError:
         raise InputError(
-            f"the {what} file does not exist; check the path (relative paths are "
-            "resolved from the working directory).",
+            f"the {what} file does not exist; check the path (relative paths are resolved from the working directory).",
             field=field,
             file=str(path),
         ) from None

@@ -161,8 +161,18 @@ def window_stats(
     first, second = _sorting_network(n)
     with numba.parallel_chunksize(_ROWS_PER_TASK):
         _window_stats(
-            padded, valid, window, lanes, first, second, _F32(-1.0 if band is None else band),
-            row_start, median, mad, count, in_band,
+            padded,
+            valid,
+            window,
+            lanes,
+            first,
+            second,
+            _F32(-1.0 if band is None else band),
+            row_start,
+            median,
+            mad,
+            count,
+            in_band,
         )
     return median, mad, count, in_band
 
@@ -219,9 +229,7 @@ def _median_mad(s, lane, c):
 
 
 @_jit_parallel
-def _window_stats(
-    padded, valid, window, lanes, first, second, band, row_start, median, mad, count, in_band
-):
+def _window_stats(padded, valid, window, lanes, first, second, band, row_start, median, mad, count, in_band):
     """Kernel of :func:`window_stats`; ``band < 0`` means no band count.
 
     Each row's pixels are taken ``lanes`` at a time, from its first valid

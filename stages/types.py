@@ -45,6 +45,7 @@ class Box:
     def shape(self) -> tuple[int, int]:
         return self.y1 - self.y0, self.x1 - self.x0
 
+
 __all__ = [
     "Box",
     "JsonRecord",
@@ -363,10 +364,23 @@ class BranchRecord(JsonRecord, Data):
     fit_reason: str | None = None
 
     MEASURES: ClassVar[tuple[str, ...]] = (
-        "distance_mm", "distance_uncertainty_mm", "axis_distance_mm", "axis_distance_uncertainty_mm",
-        "diameter_mm", "diameter_uncertainty_mm", "diameter_fit_mm", "diameter_fit_uncertainty_mm",
-        "diameter_width_mm", "diameter_width_uncertainty_mm", "length_mm", "length_uncertainty_mm",
-        "axis_direction", "axis_uncertainty_deg", "axis_endpoints_mm", "width_occluded_share", "width_occluded",
+        "distance_mm",
+        "distance_uncertainty_mm",
+        "axis_distance_mm",
+        "axis_distance_uncertainty_mm",
+        "diameter_mm",
+        "diameter_uncertainty_mm",
+        "diameter_fit_mm",
+        "diameter_fit_uncertainty_mm",
+        "diameter_width_mm",
+        "diameter_width_uncertainty_mm",
+        "length_mm",
+        "length_uncertainty_mm",
+        "axis_direction",
+        "axis_uncertainty_deg",
+        "axis_endpoints_mm",
+        "width_occluded_share",
+        "width_occluded",
     )
     """The measurements, as ``metrics`` carries them into each branch's record."""
 
@@ -572,10 +586,7 @@ class TrackFusion(Data):
             return "no target track yet"
         raw = f"raw {target.raw_distance_mm:.0f} mm" if target.raw_distance_mm is not None else "not seen"
         ttc = f", time to contact {self.time_to_contact_s:.1f} s" if self.time_to_contact_s is not None else ""
-        return (
-            f"target track {target.track}: {target.fused_distance_mm:.0f} ± {target.fused_distance_sigma_mm:.0f} mm "
-            f"({raw}){ttc}"
-        )
+        return f"target track {target.track}: {target.fused_distance_mm:.0f} ± {target.fused_distance_sigma_mm:.0f} mm ({raw}){ttc}"
 
     def export(self, directory: Path, name: str) -> list[Path]:
         from stages._files import write_atomic

@@ -7,6 +7,7 @@ byte as it was.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -55,11 +56,7 @@ def make_inputs(folder: Path) -> Path:
 
 
 def snapshot(cache: Path) -> dict[str, str]:
-    return {
-        str(p.relative_to(cache)): hashlib.sha256(p.read_bytes()).hexdigest()
-        for p in sorted(cache.rglob("*"))
-        if p.is_file()
-    }
+    return {str(p.relative_to(cache)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(cache.rglob("*")) if p.is_file()}
 
 
 @pytest.fixture(scope="module")
@@ -145,8 +142,16 @@ BAD = {
     "left is not an image": (_replace("left.png", "hello"), 2, ["field 'left'", "not an image"]),
     "left/right size mismatch": (_right_size, 2, ["node 'stereo'", "differ"]),
     "grayscale vs colour": (_write_gray, 2, ["field 'left'", "grayscale"]),
-    "non-positive focal length": (_replace("calib.yaml", "fx: 0\nfy: 500\ncx: 80\ncy: 60\nbaseline_mm: 60\n"), 2, ["node 'stereo'", "'fx'", "calib.yaml"]),
-    "non-positive baseline": (_sets("stereo.calibration=null", "stereo.fx=500", "stereo.cx=80", "stereo.cy=60", "stereo.baseline_mm=0"), 2, ["node 'stereo'", "field 'baseline_mm'"]),
+    "non-positive focal length": (
+        _replace("calib.yaml", "fx: 0\nfy: 500\ncx: 80\ncy: 60\nbaseline_mm: 60\n"),
+        2,
+        ["node 'stereo'", "'fx'", "calib.yaml"],
+    ),
+    "non-positive baseline": (
+        _sets("stereo.calibration=null", "stereo.fx=500", "stereo.cx=80", "stereo.cy=60", "stereo.baseline_mm=0"),
+        2,
+        ["node 'stereo'", "field 'baseline_mm'"],
+    ),
     "NaN calibration": (_replace("calib.yaml", "fx: .nan\nfy: 500\ncx: 80\ncy: 60\nbaseline_mm: 60\n"), 2, ["'fx'", "finite"]),
     "calibration missing a key": (_replace("calib.yaml", "fx: 500\nfy: 500\ncx: 80\nbaseline_mm: 60\n"), 2, ["'cy'", "calib.yaml"]),
     "disparity all invalid": (_flat_pair, 2, ["node 'depth'", "no valid pixel"]),
@@ -154,14 +159,26 @@ BAD = {
     "empty mask set": (_npz(masks=np.zeros((0, 120, 160), bool)), 2, ["node 'segment'", "no mask"]),
     "masks not 3-D": (_npz(masks=np.ones((120, 160), bool)), 2, ["node 'segment'", "masks.npz"]),
     "scores out of [0, 1]": (_npz(masks=np.ones((1, 120, 160), bool), scores=np.array([1.5])), 2, ["node 'segment'", "score"]),
-    "broken RLE": (_masks_json('[{"segmentation": {"size": [120, 160], "counts": "!!garbage"}, "score": 0.9}]'), 2, ["node 'segment'", "masks.json"]),
+    "broken RLE": (
+        _masks_json('[{"segmentation": {"size": [120, 160], "counts": "!!garbage"}, "score": 0.9}]'),
+        2,
+        ["node 'segment'", "masks.json"],
+    ),
     "broken masks JSON": (_masks_json("{not json"), 2, ["node 'segment'", "masks.json"]),
     "missing masks file": (_sets("segment.path=nowhere.npz"), 2, ["node 'segment'", "field 'path'", "nowhere.npz"]),
     "invalid YAML": (_graph("nodes:\n  a: [unclosed\n"), 2, ["graph.yaml", "invalid YAML"]),
     "python tag in YAML": (_graph("nodes: !!python/object/apply:os.system ['echo hi']\n"), 2, ["graph.yaml", "tags"]),
     "unknown stage": (_graph(GRAPH + "  extra: {stage: no_such_stage}\n"), 2, ["node 'extra'", "unknown stage"]),
-    "unknown port": (_graph(GRAPH + "  depth: {inputs: {disparty: disparity}}\n"), 2, ["node 'depth'", "inputs.disparty", "did you mean 'disparity'"]),
-    "misspelled config field": (_graph(GRAPH + "  score_filter: {config: {treshold: 0.5}}\n"), 2, ["node 'score_filter'", "field 'treshold'", "did you mean 'threshold'"]),
+    "unknown port": (
+        _graph(GRAPH + "  depth: {inputs: {disparty: disparity}}\n"),
+        2,
+        ["node 'depth'", "inputs.disparty", "did you mean 'disparity'"],
+    ),
+    "misspelled config field": (
+        _graph(GRAPH + "  score_filter: {config: {treshold: 0.5}}\n"),
+        2,
+        ["node 'score_filter'", "field 'treshold'", "did you mean 'threshold'"],
+    ),
     "value out of bounds": (_sets("score_filter.threshold=1.5"), 2, ["node 'score_filter'", "field 'threshold'"]),
     "type mismatch on an edge": (_graph(GRAPH + "  metrics: {inputs: {branch_depths: depth}}\n"), 2, ["node 'metrics'", "type mismatch"]),
     "cycle": (_graph(GRAPH + "  score_filter: {inputs: {masks: score_filter}}\n"), 2, ["cycle"]),
@@ -207,8 +224,13 @@ nodes:
 def cli(*args: str, preexec=None) -> subprocess.Popen:
     env = {**os.environ, "DAGPIPE_PLUGINS": "tests.toy_stages", "PYTHONPATH": str(ROOT)}
     return subprocess.Popen(
-        [sys.executable, "-m", "dagpipe", *args], cwd=ROOT, env=env, stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE, text=True, preexec_fn=preexec,
+        [sys.executable, "-m", "dagpipe", *args],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=preexec,
     )
 
 
@@ -322,9 +344,6 @@ class TestCorruption:
         assert main(["cache", "verify", "--cache", str(cache)]) == 1
         out = capsys.readouterr().out
         assert keys["make"] in out and "its node unknown (metadata unreadable)" in out and "'None'" not in out
-
-
-import contextlib
 
 
 @contextlib.contextmanager
@@ -464,28 +483,80 @@ HOSTILE = {
     "100000 nested lists": (_write("deep.yaml", "nodes: " + "[" * 100_000 + "]" * 100_000 + "\n"), 2, ["deep.yaml", "nest"]),
     "5000 nested maps": (_write("deep.yaml", "nodes: " + "{a: " * 5000 + "1" + "}" * 5000 + "\n"), 2, ["deep.yaml", "nest"]),
     "empty graph file": (_write("empty.yaml", ""), 2, ["empty.yaml", "empty"]),
-    "duplicate YAML keys": (_write("twice.yaml", "extends: graph.yaml\nnodes:\n  depth: {config: {min_disparity: 1}}\n  depth: {config: {min_disparity: 2}}\n"), 2, ["twice.yaml", "duplicate key 'depth'", "line 4"]),
-    "300-character node id": (_write("long.yaml", f"extends: graph.yaml\nnodes:\n  {'n' * 300}: {{stage: depth}}\n"), 2, ["long.yaml", "at most 64 characters", "(300 characters)"]),
+    "duplicate YAML keys": (
+        _write("twice.yaml", "extends: graph.yaml\nnodes:\n  depth: {config: {min_disparity: 1}}\n  depth: {config: {min_disparity: 2}}\n"),
+        2,
+        ["twice.yaml", "duplicate key 'depth'", "line 4"],
+    ),
+    "300-character node id": (
+        _write("long.yaml", f"extends: graph.yaml\nnodes:\n  {'n' * 300}: {{stage: depth}}\n"),
+        2,
+        ["long.yaml", "at most 64 characters", "(300 characters)"],
+    ),
     "left image is a FIFO": (_special("left.png", os.mkfifo), 2, ["node 'stereo'", "field 'left'", "not a regular file"]),
-    "left image links to /dev/zero": (_special("left.png", lambda p: p.symlink_to("/dev/zero")), 2, ["node 'stereo'", "field 'left'", "not a regular file"]),
+    "left image links to /dev/zero": (
+        _special("left.png", lambda p: p.symlink_to("/dev/zero")),
+        2,
+        ["node 'stereo'", "field 'left'", "not a regular file"],
+    ),
     "calibration is a FIFO": (_special("calib.yaml", os.mkfifo), 2, ["node 'stereo'", "field 'calibration'", "not a regular file"]),
-    "masks file links to /dev/zero": (_special("masks.npz", lambda p: p.symlink_to("/dev/zero")), 2, ["node 'segment'", "masks.npz", "not a regular file"]),
+    "masks file links to /dev/zero": (
+        _special("masks.npz", lambda p: p.symlink_to("/dev/zero")),
+        2,
+        ["node 'segment'", "masks.npz", "not a regular file"],
+    ),
     "graph file is a FIFO": (_special("graph.yaml", os.mkfifo), 2, ["graph.yaml", "not a regular file"]),
     "60000x60000 PNG header": (_special("left.png", _huge_png), 2, ["field 'left'", "left.png", "60000x60000", "200,000,000 pixels"]),
-    "nested --set into a scalar": (_args("--set", "disparity.num_disparities.x=1"), 2, ["--set", "node 'disparity'", "no item 'x'", "set the whole field"]),
-    "--set list index out of range": (_args("--set", "figures.cloud_size.5=1"), 2, ["--set", "field 'cloud_size.5'", "not an index", "0 to 1"]),
+    "nested --set into a scalar": (
+        _args("--set", "disparity.num_disparities.x=1"),
+        2,
+        ["--set", "node 'disparity'", "no item 'x'", "set the whole field"],
+    ),
+    "--set list index out of range": (
+        _args("--set", "figures.cloud_size.5=1"),
+        2,
+        ["--set", "field 'cloud_size.5'", "not an index", "0 to 1"],
+    ),
     "infinite number": (_args("--set", "depth.min_disparity=1e400"), 2, ["--set", "node 'depth'", "finite"]),
     "boolean for a number": (_args("--set", "figures.bins=true"), 2, ["--set", "field 'bins'", "a number is expected, got true"]),
-    "--cache is a regular file": (lambda f: ["run", str(f / "graph.yaml"), "--cache", str(f / "left.png")], 2, ["field 'cache'", "left.png"]),
+    "--cache is a regular file": (
+        lambda f: ["run", str(f / "graph.yaml"), "--cache", str(f / "left.png")],
+        2,
+        ["field 'cache'", "left.png"],
+    ),
     "--out is the root directory": (_args("--out", "/"), 2, ["field 'out'", "root"]),
-    "a long string repeated by aliases": (_write("bomb.yaml", "extends: graph.yaml\ndescription: [&s " + "x" * 400_000 + ", " + ", ".join(["*s"] * 100) + "]\n"), 2, ["bomb.yaml", "10,000,000 characters"]),
-    "a 30000x30000 Radiance header": (_special("left.png", lambda p: p.write_bytes(b"#?RADIANCE\nFORMAT=32-bit_rle_rgbe\n\n-Y 30000 +X 30000\n" + bytes(64))), 2, ["field 'left'", "cannot decode"]),
+    "a long string repeated by aliases": (
+        _write("bomb.yaml", "extends: graph.yaml\ndescription: [&s " + "x" * 400_000 + ", " + ", ".join(["*s"] * 100) + "]\n"),
+        2,
+        ["bomb.yaml", "10,000,000 characters"],
+    ),
+    "a 30000x30000 Radiance header": (
+        _special("left.png", lambda p: p.write_bytes(b"#?RADIANCE\nFORMAT=32-bit_rle_rgbe\n\n-Y 30000 +X 30000\n" + bytes(64))),
+        2,
+        ["field 'left'", "cannot decode"],
+    ),
     "a graph with no nodes": (_write("none.yaml", "name: none\nnodes:\n"), 2, ["none.yaml", "the graph has no nodes"]),
-    "a graph name that is a path": (_write("escape.yaml", "extends: graph.yaml\nname: ../../escaped\n"), 2, ["escape.yaml", "field 'name'", "without '/'"]),
-    "a file path too long for the file system": (_args("--set", f"stereo.left=/tmp/{'a' * 300}"), 2, ["--set", "field 'left'", "File name too long"]),
+    "a graph name that is a path": (
+        _write("escape.yaml", "extends: graph.yaml\nname: ../../escaped\n"),
+        2,
+        ["escape.yaml", "field 'name'", "without '/'"],
+    ),
+    "a file path too long for the file system": (
+        _args("--set", f"stereo.left=/tmp/{'a' * 300}"),
+        2,
+        ["--set", "field 'left'", "File name too long"],
+    ),
     "p1 above the default p2": (_args("--set", "disparity.p1=99999"), 2, ["--set", "node 'disparity'", "set p2 above p1"]),
-    "a NUL character in a file name": (_write("nul.yaml", 'extends: graph.yaml\nnodes:\n  stereo: {config: {left: "le\\0ft.png"}}\n'), 2, ["nul.yaml", "field 'left'", "NUL character"]),
-    "a number OpenCV cannot take": (_args("--set", "disparity.speckle_window_size=99999999999"), 2, ["--set", "field 'speckle_window_size'"]),
+    "a NUL character in a file name": (
+        _write("nul.yaml", 'extends: graph.yaml\nnodes:\n  stereo: {config: {left: "le\\0ft.png"}}\n'),
+        2,
+        ["nul.yaml", "field 'left'", "NUL character"],
+    ),
+    "a number OpenCV cannot take": (
+        _args("--set", "disparity.speckle_window_size=99999999999"),
+        2,
+        ["--set", "field 'speckle_window_size'"],
+    ),
 }
 
 
@@ -573,7 +644,6 @@ class TestHostileInput:
         proc = dagpipe_cli("show", str(inputs / "graph.yaml"), "--cache", str(cache), "-o", str(tmp_path / "graph.png"))
         assert proc.returncode == 0, proc.stderr
         assert victim.read_text() == "precious" and not (tmp_path / "graph.png").is_symlink()
-
 
 
 class TestHostileCache:

@@ -13,7 +13,7 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from pydantic import Field
 
-from dagpipe import Config, Data, FileRef, Figures, Scaled, stage
+from dagpipe import Config, Data, Figures, FileRef, Scaled, stage
 
 
 @dataclass(frozen=True, eq=False)

@@ -112,7 +112,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 130
         except BrokenPipeError:
             raise
-        except Exception as exc:  # a bug in dagpipe or a stage module: say so plainly
+        except Exception as exc:  # noqa: BLE001 - a bug in dagpipe or a stage module: say so plainly
             if debug:
                 traceback.print_exc()
             if wants_json:

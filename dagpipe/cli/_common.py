@@ -30,7 +30,7 @@ class Parser(argparse.ArgumentParser):
         kwargs.setdefault("allow_abbrev", False)  # --js is not --json: an option is spelled out
         super().__init__(*args, **kwargs)
 
-    def error(self, message: str):  # noqa: D102 - argparse would print and exit here
+    def error(self, message: str):
         raise UsageError(self, message)
 
 
@@ -63,6 +63,7 @@ def cache_options(cache_help: str | None = "cache root (default: $DAGPIPE_CACHE 
         p.add_argument("--cache", metavar="DIR", help=cache_help)
         if remote_help is not None:
             p.add_argument("--remote", metavar="URL", help=remote_help)
+
     return add
 
 
@@ -70,9 +71,12 @@ def override_options(where: str = ""):
     def add(p: argparse.ArgumentParser) -> None:
         p.add_argument("--set", action="append", metavar="NODE.FIELD=VALUE", help=f"override a config field{where} (repeatable)")
         p.add_argument(
-            "--stage", action="append", metavar="NODE=STAGE",
+            "--stage",
+            action="append",
+            metavar="NODE=STAGE",
             help=f"give a node another stage{where}, its config afresh (repeatable; the same as --set NODE.stage=STAGE)",
         )
+
     return add
 
 

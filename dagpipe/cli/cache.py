@@ -20,8 +20,11 @@ from dagpipe.errors import DagpipeError, InputError
 
 
 def add_commands(sub: Any) -> None:
-    p = sub.add_parser("cache", help="Inspect and clean the cache; push and pull entries to and from a remote one.",
-                       parents=[parent(json_option, debug_option)])
+    p = sub.add_parser(
+        "cache",
+        help="Inspect and clean the cache; push and pull entries to and from a remote one.",
+        parents=[parent(json_option, debug_option)],
+    )
     p.add_argument("action", choices=["ls", "du", "gc", "verify", "push", "pull"])
     p.add_argument("--cache", metavar="DIR", help="a cache directory or URL (default: $DAGPIPE_CACHE or ./cache)")
     p.add_argument("--remote", metavar="URL", help="push, pull: the remote cache (default: $DAGPIPE_REMOTE)")
@@ -35,11 +38,11 @@ def add_commands(sub: Any) -> None:
 
 def _sync(args: argparse.Namespace) -> int:
     """``cache push`` / ``cache pull``: copy the entries a graph needs (or all) between the local and remote caches."""
-    from dagpipe.cache.objects import ObjectStore
     from dagpipe.cache import open_cache
-    from dagpipe.model.registry import registry
-    from dagpipe.execution.runner import plan
     from dagpipe.cache.layered import copy_entry
+    from dagpipe.cache.objects import ObjectStore
+    from dagpipe.execution.runner import plan
+    from dagpipe.model.registry import registry
 
     remote_url = args.remote or os.environ.get("DAGPIPE_REMOTE")
     if not remote_url:

@@ -10,27 +10,34 @@ from dagpipe.cli._common import (
     emit_json,
     err,
     json_option,
-    overrides,
     override_options,
+    overrides,
     parent,
 )
 from dagpipe.errors import GraphError
 
 
 def add_commands(sub: Any) -> None:
-    p = sub.add_parser("report", help="Assemble the figures and tables of runs into one self-contained HTML page.", parents=[parent(debug_option)])
+    p = sub.add_parser(
+        "report", help="Assemble the figures and tables of runs into one self-contained HTML page.", parents=[parent(debug_option)]
+    )
     p.add_argument("out_dir", metavar="OUT_DIR", help="a run's out directory, or a directory of them (an ablation's out dir)")
     p.add_argument("-o", "--output", metavar="HTML", help="where the page goes (default: OUT_DIR/report.html)")
     p.add_argument("--metrics", metavar="A,B,...", help="scalar metrics to chart (default: all)")
     p.add_argument("--title", help="page title")
     p.set_defaults(func=cmd_report)
 
-    p = sub.add_parser("validate", help="Check graph files and ablation specs and report every problem.",
-                       parents=[parent(override_options(" in every graph"), json_option, debug_option)])
+    p = sub.add_parser(
+        "validate",
+        help="Check graph files and ablation specs and report every problem.",
+        parents=[parent(override_options(" in every graph"), json_option, debug_option)],
+    )
     p.add_argument("graphs", nargs="+", metavar="GRAPH")
     p.set_defaults(func=cmd_validate)
 
-    p = sub.add_parser("stages", help="List the registered stages with their ports and config fields.", parents=[parent(json_option, debug_option)])
+    p = sub.add_parser(
+        "stages", help="List the registered stages with their ports and config fields.", parents=[parent(json_option, debug_option)]
+    )
     p.set_defaults(func=cmd_stages)
 
     p = sub.add_parser("schema", help="Print a JSON Schema of graph files, for editors.", parents=[parent(debug_option)])
@@ -47,9 +54,9 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def cmd_validate(args: argparse.Namespace) -> int:
-    from dagpipe.studies.spec import expand, is_spec, load_spec
     from dagpipe.model.loader import load_graph
     from dagpipe.model.registry import registry
+    from dagpipe.studies.spec import expand, is_spec, load_spec
     from dagpipe.studies.tune import check_space, is_tune_spec, load_tune_spec
 
     edits = overrides(args)
@@ -112,5 +119,3 @@ def cmd_schema(args: argparse.Namespace) -> int:
 
     emit_json(graph_schema())
     return 0
-
-

@@ -29,9 +29,13 @@ from dagpipe.cli._common import (
 
 def add_commands(sub: Any) -> None:
     graph_command = parent(
-        lambda p: p.add_argument("graph", help="graph file (YAML)"), override_options(), skip_option,
+        lambda p: p.add_argument("graph", help="graph file (YAML)"),
+        override_options(),
+        skip_option,
         lambda p: p.add_argument("--target", action="append", metavar="NODE", help="run only what NODE needs (repeatable)"),
-        cache_options(), json_option, debug_option,
+        cache_options(),
+        json_option,
+        debug_option,
     )
 
     def command(name: str, help_text: str, *more: argparse.ArgumentParser) -> argparse.ArgumentParser:
@@ -41,17 +45,22 @@ def add_commands(sub: Any) -> None:
     p.add_argument("--out", metavar="DIR", help="where final outputs go (default: $DAGPIPE_OUT or out, then /<graph name>)")
     p.add_argument("--strict", action="store_true", help="exit 2 when a stage warned (a suspicious input), after writing the outputs")
     p.add_argument(
-        "--follow", metavar="DIR",
+        "--follow",
+        metavar="DIR",
         help="live: run the frames written into DIR as they arrive, each after the one before, printing each frame's "
         "headline; Ctrl-C stops, the same command resumes",
     )
     p.add_argument("--poll", type=float, default=0.5, metavar="S", help="--follow: seconds between looks at DIR (default 0.5)")
     p.add_argument(
-        "--executor", choices=["local", "processes", "dask"], default="local",
+        "--executor",
+        choices=["local", "processes", "dask"],
+        default="local",
         help="where cache misses run: in this process, a process pool, or Dask distributed (default: local)",
     )
     p.add_argument("--workers", type=positive, metavar="N", help="processes/dask: number of worker processes (dask: a LocalCluster)")
-    p.add_argument("--scheduler", metavar="ADDRESS", help="dask: an existing cluster's scheduler (tls://host:8786; tcp:// only on a trusted network)")
+    p.add_argument(
+        "--scheduler", metavar="ADDRESS", help="dask: an existing cluster's scheduler (tls://host:8786; tcp:// only on a trusted network)"
+    )
     p.add_argument("--tls-ca-file", metavar="PEM", help="dask, tls:// scheduler: the certificate authority's certificate")
     p.add_argument("--tls-cert", metavar="PEM", help="dask, tls:// scheduler: this client's certificate")
     p.add_argument("--tls-key", metavar="PEM", help="dask, tls:// scheduler: this client's private key")
@@ -59,7 +68,9 @@ def add_commands(sub: Any) -> None:
     command("plan", "Show which stages would run and why, without running anything.").set_defaults(func=cmd_plan)
     p = command("show", "Draw the DAG, coloured by status (ran in the last run, cached, would run).")
     p.add_argument(
-        "--format", choices=["png", "mermaid", "dot"], default="png",
+        "--format",
+        choices=["png", "mermaid", "dot"],
+        default="png",
         help="png: a drawing (default ./graph.png); mermaid, dot: text on stdout (or -o FILE)",
     )
     p.add_argument("-o", "--output", metavar="FILE", help="where the drawing or text goes")
@@ -67,9 +78,9 @@ def add_commands(sub: Any) -> None:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from dagpipe.model.dataset import Frame, expand_frames
     from dagpipe.execution.runner import run
     from dagpipe.fileio import safe_component
+    from dagpipe.model.dataset import Frame, expand_frames
 
     graph = load(args)
     out_dir = Path(args.out) if args.out else out_root() / safe_component(graph.name)
@@ -146,8 +157,16 @@ def _run_frames(args: argparse.Namespace, graph, frames, out_dir: Path) -> int:
 
     tls = TLSFiles(args.tls_ca_file, args.tls_cert, args.tls_key) if args.tls_ca_file or args.tls_cert or args.tls_key else None
     result = run_frames(
-        frames, args.cache, executor=args.executor, workers=args.workers, scheduler=args.scheduler,
-        targets=args.target, out_dir=out_dir, progress=not args.quiet, on_start=started, tls=tls,
+        frames,
+        args.cache,
+        executor=args.executor,
+        workers=args.workers,
+        scheduler=args.scheduler,
+        targets=args.target,
+        out_dir=out_dir,
+        progress=not args.quiet,
+        on_start=started,
+        tls=tls,
     )
     summary = result.as_json()
     text, aggregate_text = result.tables()
@@ -170,8 +189,8 @@ def _run_frames(args: argparse.Namespace, graph, frames, out_dir: Path) -> int:
 
 
 def cmd_plan(args: argparse.Namespace) -> int:
-    from dagpipe.model.dataset import expand_frames
     from dagpipe.execution.runner import plan, plan_frames
+    from dagpipe.model.dataset import expand_frames
 
     graph = load(args)
     frames = expand_frames(graph)
@@ -195,9 +214,9 @@ def cmd_plan(args: argparse.Namespace) -> int:
 
 
 def cmd_show(args: argparse.Namespace) -> int:
-    from dagpipe.model.dataset import expand_frames
-    from dagpipe.execution.runner import plan
     from dagpipe.cache import open_cache
+    from dagpipe.execution.runner import plan
+    from dagpipe.model.dataset import expand_frames
     from dagpipe.presentation.show import draw, render_text
 
     graph = load(args)
@@ -226,5 +245,3 @@ def cmd_show(args: argparse.Namespace) -> int:
     else:
         sys.stdout.write(text)
     return 0
-
-

@@ -13,8 +13,8 @@ from dagpipe.cli._common import (
     err,
     json_option,
     out_root,
-    overrides,
     override_options,
+    overrides,
     parent,
     positive,
     progress,
@@ -28,26 +28,46 @@ def add_commands(sub: Any) -> None:
     table_command = parent(
         cache_options(cache_help=None),
         lambda p: p.add_argument("--columns", metavar="A,B,...", help="metric columns to show (default: every scalar metric)"),
-        json_option, quiet_option, debug_option,
+        json_option,
+        quiet_option,
+        debug_option,
     )
 
     help_text = "Run several graphs through the cache and tabulate their metrics."
-    p = sub.add_parser("compare", help=help_text, description=help_text, parents=[table_command, parent(skip_option, override_options(" in every graph"))])
+    p = sub.add_parser(
+        "compare", help=help_text, description=help_text, parents=[table_command, parent(skip_option, override_options(" in every graph"))]
+    )
     p.add_argument("graphs", nargs="+", metavar="GRAPH")
     p.add_argument("--markdown", metavar="FILE", help="also write the table as Markdown")
     p.set_defaults(func=cmd_compare)
 
     help_text = "Expand an ablation spec into variants, validate them all, run them through the cache."
     where = " in the base and every included graph, before the variants' own edits"
-    p = sub.add_parser("ablate", help=help_text, description=help_text, parents=[table_command, parent(skip_option, override_options(where))])
+    p = sub.add_parser(
+        "ablate", help=help_text, description=help_text, parents=[table_command, parent(skip_option, override_options(where))]
+    )
     p.add_argument("spec", metavar="SPEC", help="ablation spec (YAML)")
-    p.add_argument("--out", metavar="DIR", help="where ablation.csv/.md/.json and each variant's outputs (DIR/<variant>/) go (default: out/<spec name>)")
+    p.add_argument(
+        "--out",
+        metavar="DIR",
+        help="where ablation.csv/.md/.json and each variant's outputs (DIR/<variant>/) go (default: out/<spec name>)",
+    )
     p.set_defaults(func=cmd_ablate)
 
     p = sub.add_parser(
-        "tune", help="Tune a graph's parameters over scenes with Optuna (a study that resumes), held-out scenes beside.",
-        parents=[parent(cache_options("cache root, where the study lives too (default: $DAGPIPE_CACHE or ./cache)",
-                                      "a remote cache behind --cache (default: $DAGPIPE_REMOTE)"), json_option, quiet_option, debug_option)],
+        "tune",
+        help="Tune a graph's parameters over scenes with Optuna (a study that resumes), held-out scenes beside.",
+        parents=[
+            parent(
+                cache_options(
+                    "cache root, where the study lives too (default: $DAGPIPE_CACHE or ./cache)",
+                    "a remote cache behind --cache (default: $DAGPIPE_REMOTE)",
+                ),
+                json_option,
+                quiet_option,
+                debug_option,
+            )
+        ],
     )
     p.add_argument("spec", metavar="SPEC", help="tuning spec (YAML): base, space, objective, scenes, held_out")
     p.add_argument("--trials", type=positive, metavar="N", help="trials in all, those already in the study included (default: the spec's)")
@@ -55,20 +75,28 @@ def add_commands(sub: Any) -> None:
     p.set_defaults(func=cmd_tune)
 
     p = sub.add_parser(
-        "diff", help="What differs between two runs: stages added, dropped or replaced, rewired inputs, config fields, metrics that moved.",
-        parents=[parent(override_options(" on both sides (graph files and variants)"),
-                        cache_options("where a graph's metrics are looked up (nothing runs; default: $DAGPIPE_CACHE or ./cache)", None),
-                        json_option, debug_option)],
+        "diff",
+        help="What differs between two runs: stages added, dropped or replaced, rewired inputs, config fields, metrics that moved.",
+        parents=[
+            parent(
+                override_options(" on both sides (graph files and variants)"),
+                cache_options("where a graph's metrics are looked up (nothing runs; default: $DAGPIPE_CACHE or ./cache)", None),
+                json_option,
+                debug_option,
+            )
+        ],
     )
     for name in ("a", "b"):
-        p.add_argument(name, metavar=name.upper(), help="a graph file, a run's out directory, or SPEC.yaml@VARIANT (@base: the spec's base)")
+        p.add_argument(
+            name, metavar=name.upper(), help="a graph file, a run's out directory, or SPEC.yaml@VARIANT (@base: the spec's base)"
+        )
     p.add_argument("--markdown", metavar="FILE", help="also write the difference as Markdown")
     p.set_defaults(func=cmd_diff)
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from dagpipe.model.loader import load_graph
     from dagpipe.execution.runner import run
+    from dagpipe.model.loader import load_graph
     from dagpipe.tables import columns_of, render, scalars
 
     edits = overrides(args)
@@ -92,10 +120,10 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 
 def cmd_ablate(args: argparse.Namespace) -> int:
-    from dagpipe.studies.ablate import expand, load_spec, run_ablation
-    from dagpipe.model.registry import registry
     from dagpipe.cache import open_cache
     from dagpipe.fileio import safe_component
+    from dagpipe.model.registry import registry
+    from dagpipe.studies.ablate import expand, load_spec, run_ablation
 
     spec = load_spec(args.spec)
     # every variant is valid, and every file it names is there, before anything runs
@@ -162,5 +190,3 @@ def cmd_diff(args: argparse.Namespace) -> int:
     else:
         print(result.text())
     return 0
-
-

@@ -22,14 +22,26 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, Literal, Mapping
 
+from dagpipe.cache import Cache
+from dagpipe.cache.store import EntryInfo, Store
 from dagpipe.errors import CorruptEntry, DagpipeError, GraphError, InputError, OutputError, Problem, StageError, quote
 from dagpipe.model.graph import Graph, Node, node_records
 from dagpipe.model.keys import KeyParts, key_parts
-from dagpipe.cache import Cache
-from dagpipe.cache.store import EntryInfo, Store
 from dagpipe.model.units import check_resolved
 
-__all__ = ["Execution", "NodeReport", "RunResult", "Status", "check_files", "check_out_dir", "check_targets", "compute_entry", "explain", "finish", "prepare"]
+__all__ = [
+    "Execution",
+    "NodeReport",
+    "RunResult",
+    "Status",
+    "check_files",
+    "check_out_dir",
+    "check_targets",
+    "compute_entry",
+    "explain",
+    "finish",
+    "prepare",
+]
 
 log = logging.getLogger("dagpipe")
 
@@ -258,7 +270,10 @@ class Execution:
     def _corrupt(self, node: Node, exc: CorruptEntry) -> None:
         log.warning(
             "cache entry %s of node '%s' (stage '%s') is corrupt: %s; discarded, recomputing",
-            exc.key, node.id, node.stage.name, exc.reason,
+            exc.key,
+            node.id,
+            node.stage.name,
+            exc.reason,
         )
         self.cache.store.delete(exc.key)
 
@@ -282,11 +297,14 @@ class Execution:
     def compute(self, node: Node, parts: KeyParts, reason: str) -> None:
         """Run the node's stage here, on its input values (from memory or the cache)."""
         inputs = self.inputs_of(node)()
-        info, outputs, timings = compute_entry(self.cache.store, node, parts, inputs, graph_name=self.graph.name, graph_file=self.graph.file)
+        info, outputs, timings = compute_entry(
+            self.cache.store, node, parts, inputs, graph_name=self.graph.name, graph_file=self.graph.file
+        )
         self.completed(node, info, ran=True, timings=timings, outputs=outputs, reason=reason)
 
     def inputs_of(self, node: Node) -> Callable[[], dict[str, Any]]:
         """A function giving the node's input values, for computing it in this process."""
+
         def values() -> dict[str, Any]:
             self._check_previous(node)
             found = {port: self.value(ref.node, ref.output or "", loader=node.id) for port, ref in node.inputs.items()}
@@ -391,6 +409,7 @@ class Execution:
         self.created.clear()
         self.records.clear()
 
+
 def compute_entry(
     store: Store,
     node: Node,
@@ -469,7 +488,9 @@ def _recording_filters() -> None:
         warnings.filterwarnings(
             action if action in ("ignore", "error") else "always",
             message=getattr(message, "pattern", message) or "",
-            category=category, module=getattr(module, "pattern", module) or "", lineno=lineno,
+            category=category,
+            module=getattr(module, "pattern", module) or "",
+            lineno=lineno,
         )
     warnings.filterwarnings("always", append=True)
 
@@ -546,14 +567,26 @@ def _check_files(graph: Graph, order: list[str]) -> None:
             except FileNotFoundError:
                 # A default that names a file came from the environment or the stage: say so, or the
                 # user searches their graph files for a path none of them holds.
-                origin = "" if name in node.sources else (
-                    f" (not set by a graph file or --set: the stage's default; {type(node.config).model_fields[name].description})"
+                origin = (
+                    ""
+                    if name in node.sources
+                    else (f" (not set by a graph file or --set: the stage's default; {type(node.config).model_fields[name].description})")
                 )
-                raise InputError(f"file not found{origin}", field=name, file=str(value), node=node_id, graph=node.source_of(name) or graph.file) from None
+                raise InputError(
+                    f"file not found{origin}", field=name, file=str(value), node=node_id, graph=node.source_of(name) or graph.file
+                ) from None
             except OSError as exc:  # a name too long for the file system, a loop of links, no permission
-                raise InputError(f"cannot read it ({exc.strerror})", field=name, file=str(value), node=node_id, graph=node.source_of(name) or graph.file) from None
+                raise InputError(
+                    f"cannot read it ({exc.strerror})", field=name, file=str(value), node=node_id, graph=node.source_of(name) or graph.file
+                ) from None
             except ValueError:  # a NUL character, which no file name can hold
-                raise InputError("not a file name: it holds a NUL character", field=name, file=str(value).replace("\0", "\\0"), node=node_id, graph=node.source_of(name) or graph.file) from None
+                raise InputError(
+                    "not a file name: it holds a NUL character",
+                    field=name,
+                    file=str(value).replace("\0", "\\0"),
+                    node=node_id,
+                    graph=node.source_of(name) or graph.file,
+                ) from None
 
 
 def check_out_dir(out_dir: str | os.PathLike[str] | None, cache: Cache) -> None:
@@ -564,8 +597,7 @@ def check_out_dir(out_dir: str | os.PathLike[str] | None, cache: Cache) -> None:
     root = cache.root.resolve() if cache.root is not None else None
     if out == Path(out.anchor) or (root is not None and (out == root or root in out.parents)):
         raise InputError(
-            "the out directory must not be the file system's root, the cache or a directory inside the cache; "
-            "give another --out",
+            "the out directory must not be the file system's root, the cache or a directory inside the cache; give another --out",
             field="out",
             file=str(out_dir),
         )
@@ -613,7 +645,9 @@ def _write_outputs(execution: Execution, result: "RunResult", names: Iterable[st
             (stage / "run.json").write_text(json.dumps(result.as_json(), indent=1, allow_nan=True))
     except OSError as exc:
         where = f" ({exc.filename})" if exc.filename else ""
-        raise OutputError(f"cannot write the outputs, the out directory is as it was: {exc.strerror or exc}{where}", path=str(out_dir)) from None
+        raise OutputError(
+            f"cannot write the outputs, the out directory is as it was: {exc.strerror or exc}{where}", path=str(out_dir)
+        ) from None
 
 
 def finish(execution: Execution, graph: Graph, exports: list[str], out_dir: str | os.PathLike[str] | None) -> RunResult:

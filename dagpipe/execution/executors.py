@@ -28,12 +28,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Collection, Hashable, Iterable, Literal, Mapping, cast
 
-from dagpipe.model.dataset import Frame, aggregate_metrics
+from dagpipe.cache import Cache, open_cache
 from dagpipe.errors import CorruptEntry, DagpipeError
-from dagpipe.model.keys import stage_code
 from dagpipe.execution.compute import NodeReport, RunResult, check_out_dir, compute_entry
 from dagpipe.execution.scheduler import Executor, FrameOutcome, FrameRun, InlineExecutor, Scheduler, Task, TaskResult, frame_dir
-from dagpipe.cache import Cache, open_cache
+from dagpipe.model.dataset import Frame, aggregate_metrics
+from dagpipe.model.keys import stage_code
 
 __all__ = ["Task", "run_task", "run_frames", "FramesResult", "FrameOutcome", "PoolExecutor", "DaskExecutor", "TLSFiles"]
 
@@ -78,9 +78,7 @@ def run_task(cache: Cache, task: Task) -> dict[str, Any]:
                 if info is None:
                     raise DagpipeError(f"input '{port}' (cache entry {key}) is missing from the cache")
                 values[port] = store.load(info, output)
-            _, _, timings = compute_entry(
-                store, task.node, task.parts, values, graph_name=task.graph_name, graph_file=task.graph_file
-            )
+            _, _, timings = compute_entry(store, task.node, task.parts, values, graph_name=task.graph_name, graph_file=task.graph_file)
             cache.flush_memos()
             result.update(ran=True, seconds=timings["compute"], timings=timings)
     except CorruptEntry as exc:
@@ -89,7 +87,7 @@ def run_task(cache: Cache, task: Task) -> dict[str, Any]:
         return {"key": task.key, "error": message, "exit_code": 1}
     except DagpipeError as exc:
         return {"key": task.key, "error": str(exc), "exit_code": exc.exit_code}
-    except Exception as exc:  # a bug, not a stage failure (compute_entry wraps those)
+    except Exception as exc:  # noqa: BLE001 - a bug, not a stage failure (compute_entry wraps those)
         return {"key": task.key, "error": f"{type(exc).__name__}: {exc}", "exit_code": 1}
     return result
 
@@ -120,7 +118,10 @@ class FramesResult:
         from dagpipe.tables import scalars
 
         frames = self.frame_records()
-        rows = [{"frame": f["name"] or self.graph, "status": f["status"], "ran": f["ran"], "cached": f["cached"], **scalars(f["metrics"])} for f in frames]
+        rows = [
+            {"frame": f["name"] or self.graph, "status": f["status"], "ran": f["ran"], "cached": f["cached"], **scalars(f["metrics"])}
+            for f in frames
+        ]
         return rows, [{"metric": k, **v} for k, v in self.aggregate.items()]
 
     def tables(self, markdown: bool = False) -> tuple[str, str]:
@@ -370,7 +371,7 @@ class DaskExecutor(Executor):
         future = next(self.completed)
         try:
             return [(future, future.result())]
-        except Exception as exc:  # KilledWorker after Dask's own retries, a lost connection...
+        except Exception as exc:  # noqa: BLE001 - KilledWorker after Dask's own retries, a lost connection...
             return [(future, {"key": "", "error": f"the task failed on the cluster: {type(exc).__name__}: {exc}", "exit_code": 1})]
 
     def close(self) -> None:
@@ -416,12 +417,22 @@ def _start_cluster(cluster_type: type, workers: int):
         try:
             # the dashboard binds every interface with ":0"; it shows task names, keys and paths
             return cluster_type(
-                n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                dashboard_address="127.0.0.1:0", silence_logs=logging.CRITICAL,
+                n_workers=workers,
+                threads_per_worker=1,
+                processes=True,
+                host="127.0.0.1",
+                dashboard_address="127.0.0.1:0",
+                silence_logs=logging.CRITICAL,
             )
         except Exception as exc:  # noqa: BLE001 - distributed raises RuntimeError, TimeoutError, OSError...
             failure = exc
-            log.warning("the local Dask cluster failed to start (attempt %d of %d): %s: %s", attempt, CLUSTER_START_ATTEMPTS, type(exc).__name__, exc)
+            log.warning(
+                "the local Dask cluster failed to start (attempt %d of %d): %s: %s",
+                attempt,
+                CLUSTER_START_ATTEMPTS,
+                type(exc).__name__,
+                exc,
+            )
     raise DagpipeError(
         f"cannot start a local Dask cluster of {workers} worker{'s' * (workers != 1)} "
         f"({CLUSTER_START_ATTEMPTS} attempts): {type(failure).__name__}: {str(failure).rstrip('.')}. "
@@ -469,7 +480,9 @@ def run_frames(
     start = time.perf_counter()
 
     def start_executor() -> Executor:
-        started = PoolExecutor(cache, workers or os.cpu_count() or 1) if executor == "processes" else DaskExecutor(cache, workers, scheduler, tls)
+        started = (
+            PoolExecutor(cache, workers or os.cpu_count() or 1) if executor == "processes" else DaskExecutor(cache, workers, scheduler, tls)
+        )
         if on_start is not None:
             on_start(started.dashboard)
         return started

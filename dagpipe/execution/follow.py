@@ -34,11 +34,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from dagpipe.model.dataset import Frame, expand_frames, follow_dataset
 from dagpipe.errors import InputError
+from dagpipe.execution.compute import RunResult, check_out_dir, check_targets
+from dagpipe.model.dataset import Frame, expand_frames, follow_dataset
 from dagpipe.model.graph import Graph
 from dagpipe.model.primitives import file_fields
-from dagpipe.execution.compute import RunResult, check_out_dir, check_targets
 
 __all__ = ["Follower", "Event"]
 
@@ -110,8 +110,10 @@ class _ListingMemo:
     def _state(self, graph: Graph) -> tuple:
         roots = [
             str(getattr(node.config, name))
-            for node in graph.nodes.values() if callable(getattr(node.config, "dataset_frames", None))
-            for name in file_fields(type(node.config)) if getattr(node.config, name)
+            for node in graph.nodes.values()
+            if callable(getattr(node.config, "dataset_frames", None))
+            for name in file_fields(type(node.config))
+            if getattr(node.config, name)
         ]
         state: list[tuple[str, tuple | None]] = []
         seen: set[tuple[int, int]] = set()
@@ -207,9 +209,11 @@ class Follower:
         if early is not None:
             raise InputError(
                 f"frame '{early}' appeared before frames already processed (its name sorts earlier): a flight's frames "
-                "must arrive in the order of their names", field="follow", file=self.directory,
+                "must arrive in the order of their names",
+                field="follow",
+                file=self.directory,
             )
-        pending = frames[after + 1:]
+        pending = frames[after + 1 :]
         states = {}
         for frame in pending:  # every waiting frame's clock starts at the first look that sees its files as they are
             state = files_state(frame)
@@ -238,8 +242,15 @@ class Follower:
         if now - self._progress >= self.quiet_s:  # no silent stall: say where the run stands
             self._progress = now
             last = self.records[-1]["name"] if self.records else None
-            events.append(Event("idle", last or "", f"{len(pending)} frame{'s' * (len(pending) != 1)} listed after "
-                                + (f"frame {last}" if last else "the start") + f", none done for {self.quiet_s:g} s"))
+            events.append(
+                Event(
+                    "idle",
+                    last or "",
+                    f"{len(pending)} frame{'s' * (len(pending) != 1)} listed after "
+                    + (f"frame {last}" if last else "the start")
+                    + f", none done for {self.quiet_s:g} s",
+                )
+            )
         return events
 
     def _cached_event(self) -> list[Event]:
@@ -294,5 +305,7 @@ class Follower:
         from dagpipe.execution.executors import FramesResult
 
         if self.records:
-            FramesResult(self.graph.name, [], "local", time.perf_counter() - self._start, self.out_dir, records=self.records).write(self.out_dir)
+            FramesResult(self.graph.name, [], "local", time.perf_counter() - self._start, self.out_dir, records=self.records).write(
+                self.out_dir
+            )
         self._written, self._unwritten = time.monotonic(), False

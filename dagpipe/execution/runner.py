@@ -66,7 +66,9 @@ def plan(
     return _plan(graph, open_cache(cache), targets, None, set())[0]
 
 
-def plan_frames(frames: Iterable[Any], cache: str | os.PathLike[str] | Cache | None = None, targets: Iterable[str] | None = None) -> list[tuple[str, list[NodeReport]]]:
+def plan_frames(
+    frames: Iterable[Any], cache: str | os.PathLike[str] | Cache | None = None, targets: Iterable[str] | None = None
+) -> list[tuple[str, list[NodeReport]]]:
     """:func:`plan` for each frame of a dataset (:class:`dagpipe.model.dataset.Frame`), in order: a node
     wired to the previous frame is keyed by that frame's entry, or is ``would run?`` when it would run."""
     cache = open_cache(cache)
@@ -93,7 +95,11 @@ def _plan(
         earlier = [ref.node for ref in node.previous.values() if ref.node in before_pending] if before is not None else []
         if unknown or earlier:
             pending.add(node_id)
-            reason = f"depends on '{unknown[0]}', which would run" if unknown else f"depends on '{earlier[0]}' of the previous frame, which would run"
+            reason = (
+                f"depends on '{unknown[0]}', which would run"
+                if unknown
+                else f"depends on '{earlier[0]}' of the previous frame, which would run"
+            )
             reports.append(NodeReport(node_id, node.stage.name, "would run?", reason=reason))
             continue
         parts = execution.key_for(node)

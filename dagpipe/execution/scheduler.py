@@ -31,13 +31,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Collection, Hashable, Iterable, Mapping
 
-from dagpipe.model.dataset import Frame
-from dagpipe.errors import CorruptEntry, DagpipeError, InputError
-from dagpipe.model.graph import Node
-from dagpipe.model.keys import KeyParts
 from dagpipe.cache import Cache
+from dagpipe.errors import CorruptEntry, DagpipeError, InputError
 from dagpipe.execution.compute import Execution, NodeReport, RunResult, compute_entry, finish, prepare
 from dagpipe.fileio import safe_component
+from dagpipe.model.dataset import Frame
+from dagpipe.model.graph import Node
+from dagpipe.model.keys import KeyParts
 
 __all__ = ["Task", "TaskResult", "Executor", "InlineExecutor", "FrameRun", "FrameOutcome", "Scheduler"]
 
@@ -110,7 +110,12 @@ class InlineExecutor(Executor):
             self._done[self._count] = {"key": task.key, "error": str(exc), "exit_code": exc.exit_code, "exception": exc}
         else:
             self._done[self._count] = {
-                "key": task.key, "ran": True, "seconds": timings["compute"], "timings": timings, "info": info, "outputs": outputs,
+                "key": task.key,
+                "ran": True,
+                "seconds": timings["compute"],
+                "timings": timings,
+                "info": info,
+                "outputs": outputs,
             }
         return self._count
 
@@ -240,11 +245,18 @@ class Scheduler:
                     before = frame.before
                     if before is None:  # the run it continues (run_frames(after=...)) does not hold that output
                         missing = next(str(r) for r in node.previous.values())
-                        self.fail(frame, node_id, f"node '{node_id}' takes '{missing}' of the frame before, which the run it continues does not hold", 1)
+                        self.fail(
+                            frame,
+                            node_id,
+                            f"node '{node_id}' takes '{missing}' of the frame before, which the run it continues does not hold",
+                            1,
+                        )
                         return
                     if before.outcome is not None:  # it ended without the output this node takes
                         ref = next(r for r in node.previous.values() if r.node not in before.execution.infos)
-                        self.fail(frame, node_id, f"node '{node_id}' takes '{ref}' of the previous frame '{before.frame.name}', which failed", 1)
+                        self.fail(
+                            frame, node_id, f"node '{node_id}' takes '{ref}' of the previous frame '{before.frame.name}', which failed", 1
+                        )
                         return
                     continue
                 frame.pending.remove(node_id)
@@ -267,7 +279,9 @@ class Scheduler:
                 if parts.key not in self.waiters:
                     inputs = {port: (execution.infos[ref.node].key, ref.output or "") for port, ref in node.inputs.items()}
                     if execution.previous is not None:
-                        inputs.update({port: (execution.previous.infos[ref.node].key, ref.output or "") for port, ref in node.previous.items()})
+                        inputs.update(
+                            {port: (execution.previous.infos[ref.node].key, ref.output or "") for port, ref in node.previous.items()}
+                        )
                     task = Task(parts.key, node, parts, graph.name, graph.file, inputs)
                     self.tasks[parts.key] = (task, execution.inputs_of(node))
                     self.queue.append(parts.key)
@@ -332,7 +346,12 @@ class Scheduler:
             here = "outputs" in result  # computed in this process: its time is the whole node's
             seconds = (time.perf_counter() - frame.started.pop(node_id)) if here else float(result.get("seconds") or 0.0) if ran else 0.0
             frame.execution.completed(
-                node, info, ran=ran, timings=result.get("timings"), outputs=result.get("outputs") if first else None, seconds=seconds,
+                node,
+                info,
+                ran=ran,
+                timings=result.get("timings"),
+                outputs=result.get("outputs") if first else None,
+                seconds=seconds,
             )
             first = False
             self.settle(frame, node, frame.execution.reports[node_id])

@@ -117,11 +117,7 @@ def _plain(obj: Any) -> Any:
 def _project_object(obj: Any, package: str) -> bool:
     obj = _plain(obj)
     module = getattr(obj, "__module__", None)
-    return (
-        isinstance(obj, (types.FunctionType, type))
-        and isinstance(module, str)
-        and _top_package(module) == package
-    )
+    return isinstance(obj, (types.FunctionType, type)) and isinstance(module, str) and _top_package(module) == package
 
 
 def _file_stamp(path: str) -> list[int] | None:
@@ -193,7 +189,9 @@ def _imported_modules(tree: ast.AST, importer: str, package: str, *, local_only:
         for node in ast.walk(scope):
             if isinstance(node, ast.ImportFrom):
                 try:
-                    base = importlib.util.resolve_name("." * node.level + (node.module or ""), importer) if node.level else node.module or ""
+                    base = (
+                        importlib.util.resolve_name("." * node.level + (node.module or ""), importer) if node.level else node.module or ""
+                    )
                 except (ImportError, ValueError):
                     continue
                 if _top_package(base) != package:

@@ -68,7 +68,6 @@ class Data:
         written.append(path)
         return written
 
-
     def summary(self) -> Any:
         return None
 

@@ -30,9 +30,9 @@ from typing import Any, Container, Mapping, Sequence
 from pydantic import ValidationError
 
 from dagpipe.errors import GraphError, InputError, Problem
+from dagpipe.fileio import safe_component
 from dagpipe.model.graph import Graph, Node
 from dagpipe.model.primitives import file_fields
-from dagpipe.fileio import safe_component
 from dagpipe.model.units import resolve_units
 
 FRAME = "{frame}"
@@ -113,14 +113,22 @@ def follow_dataset(graph: Graph, directory: str) -> Graph:
             config = type(node.config).model_validate(values)
         except ValidationError as exc:
             first = exc.errors()[0]
-            raise InputError(f"--follow: {first['msg']}", field=".".join(str(p) for p in first["loc"]) or None, node=node.id, graph=node.file or graph.file) from None
+            raise InputError(
+                f"--follow: {first['msg']}",
+                field=".".join(str(p) for p in first["loc"]) or None,
+                node=node.id,
+                graph=node.file or graph.file,
+            ) from None
         nodes = {**graph.nodes, node.id: dataclasses.replace(node, config=config, declared=None)}
         return dataclasses.replace(graph, nodes=MappingProxyType(resolve_units(nodes, graph.file)))
     sources = ", ".join(f"'{n.id}' ({n.stage.name})" for n in graph.nodes.values() if not n.inputs) or "none"
-    raise GraphError(Problem(
-        f"--follow needs a node that reads its frames from a folder, and no node of this graph can (its sources: {sources}); "
-        "give the source node a stage whose config follows a folder (one that defines dataset_follow)", file=graph.file,
-    ))
+    raise GraphError(
+        Problem(
+            f"--follow needs a node that reads its frames from a folder, and no node of this graph can (its sources: {sources}); "
+            "give the source node a stage whose config follows a folder (one that defines dataset_follow)",
+            file=graph.file,
+        )
+    )
 
 
 def _declared(node: Node) -> Any:

@@ -21,14 +21,25 @@ if TYPE_CHECKING:
 
 from dagpipe.errors import GraphError, InputError, Problem, quote
 from dagpipe.model.data import Data
+from dagpipe.model.edits import apply_overrides, drop_node, insert_after, set_config
 from dagpipe.model.primitives import Config, Stage
+from dagpipe.model.raw import NODE_ID, RawGraph, RawNode, Ref, did_you_mean, outputs_of_type, parse_ref, resolve_output
 from dagpipe.model.units import declared_changes, resolve_units, split_pinned
 
-from dagpipe.model.edits import apply_overrides, drop_node, insert_after, set_config
-from dagpipe.model.raw import NODE_ID, RawGraph, RawNode, Ref, did_you_mean, outputs_of_type, parse_ref, resolve_output
-
-__all__ = ["Ref", "Node", "Graph", "RawNode", "RawGraph", "build_graph", "node_inputs", "node_records", "outputs_of_type", "parse_ref", "resolve_output", "did_you_mean"]
-
+__all__ = [
+    "Ref",
+    "Node",
+    "Graph",
+    "RawNode",
+    "RawGraph",
+    "build_graph",
+    "node_inputs",
+    "node_records",
+    "outputs_of_type",
+    "parse_ref",
+    "resolve_output",
+    "did_you_mean",
+]
 
 
 @dataclass(frozen=True)
@@ -72,19 +83,52 @@ class Node:
 
     def __reduce__(self):
         # a read-only mapping does not pickle; nodes travel to worker processes
-        return (_node, (
-            self.id, self.stage, self.config, dict(self.inputs), self.file, dict(self.sources), dict(self.previous),
-            self.declared, self.pinned, dict(self.scales), self.unresolved, dict(self.provides),
-        ))
+        return (
+            _node,
+            (
+                self.id,
+                self.stage,
+                self.config,
+                dict(self.inputs),
+                self.file,
+                dict(self.sources),
+                dict(self.previous),
+                self.declared,
+                self.pinned,
+                dict(self.scales),
+                self.unresolved,
+                dict(self.provides),
+            ),
+        )
 
 
 def _node(
-    id: str, stage: Stage, config: Config, inputs: dict[str, Ref], file: str | None, sources: dict[str, str], previous: dict[str, Ref],
-    declared: Config | None, pinned: frozenset[str], scales: dict[str, float], unresolved: str | None, provides: dict[str, float],
+    id: str,
+    stage: Stage,
+    config: Config,
+    inputs: dict[str, Ref],
+    file: str | None,
+    sources: dict[str, str],
+    previous: dict[str, Ref],
+    declared: Config | None,
+    pinned: frozenset[str],
+    scales: dict[str, float],
+    unresolved: str | None,
+    provides: dict[str, float],
 ) -> Node:
     return Node(
-        id, stage, config, MappingProxyType(inputs), file, MappingProxyType(sources), MappingProxyType(previous),
-        declared, pinned, MappingProxyType(scales), unresolved, MappingProxyType(provides),
+        id,
+        stage,
+        config,
+        MappingProxyType(inputs),
+        file,
+        MappingProxyType(sources),
+        MappingProxyType(previous),
+        declared,
+        pinned,
+        MappingProxyType(scales),
+        unresolved,
+        MappingProxyType(provides),
     )
 
 
@@ -174,7 +218,10 @@ class Graph:
             if raw.metrics in removed:
                 raw.metrics = None
         return dataclasses.replace(
-            self, nodes=MappingProxyType(kept), outputs=tuple(o for o in self.outputs if o not in removed), raw=raw,
+            self,
+            nodes=MappingProxyType(kept),
+            outputs=tuple(o for o in self.outputs if o not in removed),
+            raw=raw,
             metrics=None if self.metrics in removed else self.metrics,
         )
 
@@ -245,7 +292,9 @@ class Graph:
 
     def __repr__(self) -> str:
         width = max((len(n) for n in self.nodes), default=0)
-        lines = [f"<Graph '{self.name}'{f' from {self.file}' if self.file else ''}: {len(self.nodes)} nodes, outputs {', '.join(self.outputs)}>"]
+        lines = [
+            f"<Graph '{self.name}'{f' from {self.file}' if self.file else ''}: {len(self.nodes)} nodes, outputs {', '.join(self.outputs)}>"
+        ]
         for node in self.nodes.values():
             inputs = ", ".join(f"{p}={r}" for p, r in node.inputs.items())
             lines.append(f"  {node.id:<{width}}  {node.stage.name}({inputs})")
@@ -388,7 +437,9 @@ def _wire(
         produced = source.outputs[output].type
         expected = stage.inputs[port].type
         if not issubclass(produced, expected):
-            others = [s.name for s in alternatives(stage, registry) if s.inputs.get(port) is None or issubclass(produced, s.inputs[port].type)]
+            others = [
+                s.name for s in alternatives(stage, registry) if s.inputs.get(port) is None or issubclass(produced, s.inputs[port].type)
+            ]
             hint = f"; stages that could take its place: {', '.join(others)}: {_replace_hint(node.id, others)}" if others else ""
             problems.append(
                 Problem(
@@ -411,12 +462,16 @@ def build_graph(raw: RawGraph, registry: Mapping[str, Stage]) -> Graph:
     problems: list[Problem] = []
     stages: dict[str, Stage] = {}
     if not raw.nodes:
-        problems.append(Problem("the graph has no nodes: give 'nodes' (or 'extends' a graph file that has some)", file=raw.file, field="nodes"))
+        problems.append(
+            Problem("the graph has no nodes: give 'nodes' (or 'extends' a graph file that has some)", file=raw.file, field="nodes")
+        )
     for node in raw.nodes.values():
         file = node.file or raw.file
         stage_file = node.stage_file or file  # also where a required field the stage needs was not given
         if not NODE_ID.match(node.id):
-            problems.append(Problem("node ids must be identifiers (letters, digits, '_') of at most 64 characters", file=file, node=node.id))
+            problems.append(
+                Problem("node ids must be identifiers (letters, digits, '_') of at most 64 characters", file=file, node=node.id)
+            )
         if node.stage is None:
             problems.append(Problem("no stage given", file=file, node=node.id, field="stage"))
         elif node.stage not in registry:
@@ -440,13 +495,20 @@ def build_graph(raw: RawGraph, registry: Mapping[str, Stage]) -> Graph:
         for port, text in node.previous.items():
             where = f"previous.{port}"
             if stage is not None and port in stage.inputs and not stage.inputs[port].optional:
-                problems.append(Problem(
-                    f"input '{port}' of stage '{stage.name}' is required, but the first frame has no previous frame: "
-                    "only an optional port can take an output of the previous frame", file=file, node=node.id, field=where,
-                ))
+                problems.append(
+                    Problem(
+                        f"input '{port}' of stage '{stage.name}' is required, but the first frame has no previous frame: "
+                        "only an optional port can take an output of the previous frame",
+                        file=file,
+                        node=node.id,
+                        field=where,
+                    )
+                )
                 continue
             if port in node.inputs:
-                problems.append(Problem("this port is wired in 'inputs' too: a port takes one output", file=file, node=node.id, field=where))
+                problems.append(
+                    Problem("this port is wired in 'inputs' too: a port takes one output", file=file, node=node.id, field=where)
+                )
                 continue
             ref = _wire(node, stage, port, text, where, file, raw, stages, registry, problems)
             if ref is not None:
@@ -482,14 +544,21 @@ def build_graph(raw: RawGraph, registry: Mapping[str, Stage]) -> Graph:
             problems.append(Problem(f"unknown node in outputs{did_you_mean(name, raw.nodes)}", file=raw.file, node=name, field="outputs"))
     metrics = raw.metrics if raw.metrics is not None else ("metrics" if "metrics" in raw.nodes else None)
     if metrics is not None and metrics not in raw.nodes:
-        problems.append(Problem(f"'metrics' names an unknown node{did_you_mean(metrics, raw.nodes)}", file=raw.file, node=metrics, field="metrics"))
+        problems.append(
+            Problem(f"'metrics' names an unknown node{did_you_mean(metrics, raw.nodes)}", file=raw.file, node=metrics, field="metrics")
+        )
     elif metrics is not None and raw.metrics is not None and metrics in stages:
         kinds = [p.type for p in stages[metrics].outputs.values()]
         if len(kinds) != 1 or kinds[0].summary is Data.summary:
-            problems.append(Problem(
-                f"'metrics' names node '{metrics}', whose output has no summary (its type defines no summary()): "
-                "name the node whose output summarises a run", file=raw.file, node=metrics, field="metrics",
-            ))
+            problems.append(
+                Problem(
+                    f"'metrics' names node '{metrics}', whose output has no summary (its type defines no summary()): "
+                    "name the node whose output summarises a run",
+                    file=raw.file,
+                    node=metrics,
+                    field="metrics",
+                )
+            )
 
     if problems:
         raise GraphError(problems)

@@ -11,15 +11,15 @@ import errno
 import json
 import re
 from functools import singledispatch
-from stat import S_ISDIR, S_ISREG
 from pathlib import Path
+from stat import S_ISDIR, S_ISREG
 from typing import Any, Mapping
 
 import numpy as np
 import xxhash
 
-from dagpipe.model.data import Data, encode
 from dagpipe.fileio import read_json, write_text
+from dagpipe.model.data import Data, encode
 
 __all__ = [
     "canonical_json",

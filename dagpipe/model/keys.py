@@ -13,8 +13,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
 
-from dagpipe.model.codehash import CodeMemo, code_fingerprint
 from dagpipe.errors import InputError
+from dagpipe.model.codehash import CodeMemo, code_fingerprint
 from dagpipe.model.hashing import FileDigests, digest_json
 from dagpipe.model.primitives import Config, Stage, file_fields
 
@@ -66,9 +66,7 @@ def stage_code(stage: Stage, memo: CodeMemo | None = None) -> str:
     return fingerprint if stage.version is None else f"{fingerprint}+{stage.version}"
 
 
-def key_parts(
-    stage: Stage, config: Config, inputs: Mapping[str, str], files: FileDigests, code_memo: CodeMemo | None = None
-) -> KeyParts:
+def key_parts(stage: Stage, config: Config, inputs: Mapping[str, str], files: FileDigests, code_memo: CodeMemo | None = None) -> KeyParts:
     """The key parts of running ``stage`` with ``config`` on inputs with these digests.
 
     Raises :class:`InputError` (with the field) when a file field names a

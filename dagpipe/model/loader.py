@@ -41,12 +41,12 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from dagpipe.errors import GraphError, Problem, quote, shorten
-from dagpipe.model.yamlsafe import YamlProblem, safe_load
 from dagpipe.model.edits import apply_overrides, drop_node, insert_after, replace_stage, set_config
 from dagpipe.model.graph import Graph, build_graph
+from dagpipe.model.primitives import Stage
 from dagpipe.model.raw import RawGraph, RawNode, did_you_mean, good_name
 from dagpipe.model.registry import registry as default_registry
-from dagpipe.model.primitives import Stage
+from dagpipe.model.yamlsafe import YamlProblem, safe_load
 
 __all__ = ["load_graph", "load_raw", "read_yaml"]
 
@@ -84,7 +84,9 @@ def _parse_yaml(text: str, file: str) -> dict[str, Any]:
     except YamlProblem as exc:
         raise GraphError(Problem(str(exc), file=file)) from None
     if data is None or data == {}:
-        raise GraphError(Problem("the file is empty: a graph needs 'nodes' (or 'extends'), an ablation spec 'base' or 'include'", file=file))
+        raise GraphError(
+            Problem("the file is empty: a graph needs 'nodes' (or 'extends'), an ablation spec 'base' or 'include'", file=file)
+        )
     if not isinstance(data, dict):
         raise GraphError(Problem("a graph file must be a mapping with a 'nodes' key", file=file))
     return data
@@ -133,7 +135,9 @@ def _compose(
             base_path = (base_dir / extends).resolve()
             found = base_path.is_file()
         except OSError as exc:  # a name too long for the file system, a loop of links...
-            raise GraphError(Problem(f"'extends' names no readable file ({exc.strerror}): {shorten(extends)}", file=file, field="extends")) from None
+            raise GraphError(
+                Problem(f"'extends' names no readable file ({exc.strerror}): {shorten(extends)}", file=file, field="extends")
+            ) from None
         if not found:
             raise GraphError(Problem(f"'extends' file not found: {shorten(extends)}", file=file, field="extends"))
         raw, problems_base = _load_raw(base_path, registry, chain)
@@ -143,7 +147,13 @@ def _compose(
     raw.file = file
     name = data.get("name", stem)
     if not good_name(name):
-        problems.append(Problem(f"a graph name is a word of at most 100 characters without '/' (it names the out directory), got {quote(name)}", file=file, field="name"))
+        problems.append(
+            Problem(
+                f"a graph name is a word of at most 100 characters without '/' (it names the out directory), got {quote(name)}",
+                file=file,
+                field="name",
+            )
+        )
         name = stem
     raw.name = str(name)
     raw.description = str(data.get("description", raw.description if extends else "") or "")

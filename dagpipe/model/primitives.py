@@ -125,9 +125,7 @@ class Stage:
             if value is None and port.optional:
                 continue
             if not isinstance(value, port.type):
-                raise TypeError(
-                    f"stage '{self.name}' output '{name}' must be {port.type_label}, got {type(value).__name__}"
-                )
+                raise TypeError(f"stage '{self.name}' output '{name}' must be {port.type_label}, got {type(value).__name__}")
         return dict(result)
 
     @property
@@ -145,10 +143,7 @@ def _port_type(annotation: Any, where: str) -> tuple[type[Data], bool]:
             annotation = args[0]
     if isinstance(annotation, type) and issubclass(annotation, Data):
         return annotation, optional
-    raise TypeError(
-        f"{where} must be annotated with a dagpipe Data type (or 'Type | None' for an optional port), "
-        f"got {annotation!r}"
-    )
+    raise TypeError(f"{where} must be annotated with a dagpipe Data type (or 'Type | None' for an optional port), got {annotation!r}")
 
 
 _REGISTRY: dict[str, Stage] = {}

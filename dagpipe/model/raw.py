@@ -93,4 +93,9 @@ def resolve_output(ref: Ref, stage: Stage) -> str | None:
 
 
 def good_name(name: Any) -> bool:
-    return isinstance(name, (str, int)) and 0 < len(str(name)) <= 100 and not {"/", "\\", "\0"} & set(str(name)) and str(name) not in (".", "..")
+    return (
+        isinstance(name, (str, int))
+        and 0 < len(str(name)) <= 100
+        and not {"/", "\\", "\0"} & set(str(name))
+        and str(name) not in (".", "..")
+    )

@@ -153,10 +153,13 @@ def _unit_scales(nodes: Mapping[str, "Node"], file: str | None) -> tuple[dict[st
         for unit, factor in scales.items():
             earlier = factors.get(unit)
             if earlier is not None and not math.isclose(earlier[0], factor, rel_tol=1e-12):
-                raise GraphError(Problem(
-                    f"nodes '{earlier[1]}' and '{node.id}' convert '{unit}' differently ({earlier[0]:g} and {factor:g} of "
-                    f"the data's {unit} per reference {unit}): one node of a graph gives a unit's scale", file=file,
-                ))
+                raise GraphError(
+                    Problem(
+                        f"nodes '{earlier[1]}' and '{node.id}' convert '{unit}' differently ({earlier[0]:g} and {factor:g} of "
+                        f"the data's {unit} per reference {unit}): one node of a graph gives a unit's scale",
+                        file=file,
+                    )
+                )
             factors[unit] = (float(factor), node.id)
     return {u: f for u, (f, _) in factors.items()}, unknown, {u: n for u, (_, n) in factors.items()}
 
@@ -216,12 +219,22 @@ def resolve_units(nodes: Mapping[str, "Node"], file: str | None) -> dict[str, "N
                     f"converted to this data's {unit} (x{used.get(unit, 1.0):g}), {getattr(declared, name, None)!r} "
                     f"becomes {quote(changes.get(name))}: {error['msg']}; give a value that converts into range, or pin "
                     f"one in the data's own unit (e.g. '{getattr(declared, name, 0)}{unit}')",
-                    field=name, node=node_id, graph=node.source_of(name) or file,
+                    field=name,
+                    node=node_id,
+                    graph=node.source_of(name) or file,
                 ) from None
         kept = declared if config is not declared else None
-        same = (config == node.config and kept == node.declared and used == dict(node.scales) and unresolved == node.unresolved)
-        resolved[node_id] = node if same else dataclasses.replace(
-            node, config=config, declared=kept, scales=MappingProxyType(used), unresolved=unresolved,
+        same = config == node.config and kept == node.declared and used == dict(node.scales) and unresolved == node.unresolved
+        resolved[node_id] = (
+            node
+            if same
+            else dataclasses.replace(
+                node,
+                config=config,
+                declared=kept,
+                scales=MappingProxyType(used),
+                unresolved=unresolved,
+            )
         )
     return resolved
 
@@ -243,7 +256,8 @@ def check_resolved(node: "Node", file: str | None) -> None:
             raise InputError(
                 f"its data changed since the graph was built: the other nodes' fields were converted for {told}, and it "
                 f"now gives {', '.join(f'{u} x{f:g}' for u, f in now.items())}; load the graph again",
-                node=node.id, graph=node.file or file,
+                node=node.id,
+                graph=node.file or file,
             )
 
 

@@ -6,8 +6,8 @@ from typing import Any
 
 from pydantic.fields import FieldInfo
 
-from dagpipe.model.registry import registry
 from dagpipe.model.primitives import Stage, file_fields
+from dagpipe.model.registry import registry
 from dagpipe.model.units import Scaled, scaled_fields
 
 __all__ = ["describe_stages", "graph_schema"]

@@ -57,8 +57,7 @@ from typing import Any, Sequence
 
 from dagpipe._plotting import png_bytes, pyplot
 from dagpipe.errors import DagpipeError, OutputError
-from dagpipe.fileio import read_json
-from dagpipe.fileio import safe_component
+from dagpipe.fileio import read_json, safe_component
 from dagpipe.studies.diff import change_text, relative_change
 from dagpipe.tables import format_cell
 
@@ -103,13 +102,7 @@ def _read_run(path: Path, name: str) -> RunOutputs:
         index = read_json(path / ".dagpipe-outputs.json")
     except (OSError, ValueError):
         index = {}
-    files = [
-        path / f
-        for entry in index.values()
-        if entry.get("type") == "Figures"
-        for f in entry.get("files", [])
-        if (path / f).is_file()
-    ]
+    files = [path / f for entry in index.values() if entry.get("type") == "Figures" for f in entry.get("files", []) if (path / f).is_file()]
     figures = [f for f in files if f.suffix == ".png"]
     views = [f for f in files if f.name.endswith(".plotly.json")]
     return RunOutputs(name, path, summary, figures, views)
@@ -174,8 +167,15 @@ def metric_chart(metric: str, names: Sequence[str], values: Sequence[float]) -> 
             axes.plot([base, value], [row, row], color="#8ab8e6", linewidth=2, solid_capstyle="butt")
         axes.plot([value], [row], "o", color="#1f5f9e" if row == 0 else "#2b7bd0", markersize=4)
         right = value >= (base if base is not None else low)
-        axes.annotate(format_cell(value), (value, row), xytext=(5 if right else -5, 0), textcoords="offset points",
-                      ha="left" if right else "right", va="center", fontsize=7)
+        axes.annotate(
+            format_cell(value),
+            (value, row),
+            xytext=(5 if right else -5, 0),
+            textcoords="offset points",
+            ha="left" if right else "right",
+            va="center",
+            fontsize=7,
+        )
     axes.set_xlim(low - 3 * pad, high + 3 * pad)
     axes.set_ylim(len(names) - 0.5, -0.5)  # the first run on top, as in the table
     axes.set_yticks(rows, list(names), fontsize=7)
@@ -201,7 +201,10 @@ def interval_chart(metric: str, rows: Sequence[dict[str, Any]]) -> bytes:
         mine = {r["variant"]: r for r in rows if r["condition"] == condition and math.isfinite(r["mean"])}
         xs = [i - 0.35 + width * (k + 0.5) for i, v in enumerate(variants) if v in mine]
         means = [mine[v]["mean"] for v in variants if v in mine]
-        errors = [[mine[v]["mean"] - mine[v]["low"] for v in variants if v in mine], [mine[v]["high"] - mine[v]["mean"] for v in variants if v in mine]]
+        errors = [
+            [mine[v]["mean"] - mine[v]["low"] for v in variants if v in mine],
+            [mine[v]["high"] - mine[v]["mean"] for v in variants if v in mine],
+        ]
         colour = "black" if condition == "all" else colours(k % 10)
         axes.errorbar(xs, means, yerr=errors, fmt="o", markersize=3, capsize=2, color=colour, label=condition, linewidth=1)
     axes.set_xticks(range(len(variants)), variants, fontsize=7)
@@ -253,7 +256,7 @@ def box_plots(runs: Sequence[RunOutputs], key: str, name: str) -> bytes:
     rows = -(-len(runs) // columns)
     figure, grid = plt.subplots(rows, columns, figsize=(panel * columns, 2.8 * rows + 0.5), squeeze=False, sharey=True)
     panels = list(grid.flat)
-    for extra in panels[len(runs):]:
+    for extra in panels[len(runs) :]:
         extra.set_axis_off()
     unit = next((u for s, u in _UNITS.items() if name.endswith(s)), "")
     for axes, run in zip(panels, runs):
@@ -289,8 +292,8 @@ def series_fields(runs: Sequence[RunOutputs]) -> list[str]:
         for record in run.metrics.get("branches") or []:
             if isinstance(record, dict) and record.get(SERIES_KEY) is not None:
                 for name in record:
-                    if name.startswith("fused_") and name[len("fused_"):] in record:
-                        found.setdefault(name[len("fused_"):])
+                    if name.startswith("fused_") and name[len("fused_") :] in record:
+                        found.setdefault(name[len("fused_") :])
     return list(found)
 
 
@@ -317,17 +320,22 @@ def series_chart(runs: Sequence[RunOutputs], quantity: str) -> bytes:
     colours = plt.get_cmap("tab10")
     for i, (track, variants) in enumerate(sorted(series.items(), key=lambda item: str(item[0]))):
         colour = colours(i % 10)
-        for variant, style in (("truth", {"linestyle": "--", "linewidth": 1.0}), ("fused", {"linewidth": 1.8}),
-                               ("measured", {"linestyle": "none", "marker": "o", "markersize": 3})):
+        for variant, style in (
+            ("truth", {"linestyle": "--", "linewidth": 1.0}),
+            ("fused", {"linewidth": 1.8}),
+            ("measured", {"linestyle": "none", "marker": "o", "markersize": 3}),
+        ):
             points = sorted(variants.get(variant, []))
             if points:
                 axes.plot(*zip(*points), color=colour, label=f"{SERIES_KEY} {track}" if variant == "fused" else None, **style)
     handles, labels = axes.get_legend_handles_labels()
     from matplotlib.lines import Line2D
 
-    kinds = [Line2D([], [], color="#555555", linestyle="none", marker="o", markersize=3, label="measured"),
-             Line2D([], [], color="#555555", linewidth=1.8, label="fused"),
-             Line2D([], [], color="#555555", linestyle="--", linewidth=1.0, label="truth")]
+    kinds = [
+        Line2D([], [], color="#555555", linestyle="none", marker="o", markersize=3, label="measured"),
+        Line2D([], [], color="#555555", linewidth=1.8, label="fused"),
+        Line2D([], [], color="#555555", linestyle="--", linewidth=1.0, label="truth"),
+    ]
     axes.legend(handles=kinds + handles[:10], fontsize=7, ncol=2, loc="best")
     axes.set_xlabel("time (s)" if timed else "frame", fontsize=8)
     axes.set_ylabel(unit_of(quantity, []) or quantity, fontsize=8)
@@ -367,7 +375,7 @@ def _header(text: str) -> str:
 def _table(header: Sequence[str], rows: Sequence[Sequence[tuple[Any, ...]]]) -> str:
     """A sortable table in a scrolling box; each cell is ``(value, html)`` or ``(value, html, class)``, the
     value what it sorts by."""
-    head = "".join(f"<th scope=\"col\">{_header(h)}</th>" for h in header)
+    head = "".join(f'<th scope="col">{_header(h)}</th>' for h in header)
     body = []
     for row in rows:
         cells = []
@@ -485,25 +493,27 @@ def _views_page(runs: Sequence[RunOutputs], output: Path, title: str) -> Path | 
         return None
     import plotly.offline
 
-    parts = [f"<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\"><title>{html.escape(title)}: 3-D views</title>",
-             f"<style>{_STYLE}</style></head><body><h1>{html.escape(title)}: interactive 3-D views</h1>",
-             f"<script>{plotly.offline.get_plotlyjs()}</script>"]
+    parts = [
+        f'<!DOCTYPE html><html lang="en"><head><meta charset="utf-8"><title>{html.escape(title)}: 3-D views</title>',
+        f"<style>{_STYLE}</style></head><body><h1>{html.escape(title)}: interactive 3-D views</h1>",
+        f"<script>{plotly.offline.get_plotlyjs()}</script>",
+    ]
     seen: dict[str, str] = {}
     by_view: dict[str, list[tuple[RunOutputs, Path]]] = {}
     for run, path in views:
         by_view.setdefault(path.name, []).append((run, path))
     for name, shown in by_view.items():
         parts.append(f"<h2>{html.escape(name.removesuffix('.plotly.json'))}</h2>")
-        for index, (run, path) in enumerate(shown):
+        for run, path in shown:
             text = _script_json(path)
             digest = hashlib.sha256(text.encode()).hexdigest()
             if digest in seen:
-                parts.append(f"<p class=\"same\">{html.escape(run.name)}: same as {html.escape(seen[digest])}</p>")
+                parts.append(f'<p class="same">{html.escape(run.name)}: same as {html.escape(seen[digest])}</p>')
                 continue
             seen[digest] = run.name
             element = anchor("view", name, run.name)
             parts.append(
-                f"<figure><figcaption>{html.escape(run.name)}</figcaption><div id=\"{element}\" class=\"view\"></div></figure>"
+                f'<figure><figcaption>{html.escape(run.name)}</figcaption><div id="{element}" class="view"></div></figure>'
                 f"<script>(function(){{var f={text};"
                 f"Plotly.newPlot('{element}',f.data,f.layout,{{responsive:true}});}})();</script>"
             )
@@ -525,8 +535,13 @@ def _write_page(page: Path, text: str, charts: dict[str, bytes] | None = None) -
     return page
 
 
-def _metric_sections(runs: Sequence[RunOutputs], columns: Sequence[str], metrics: Sequence[str] | None,
-                     charts: dict[str, bytes], sections: list[tuple[str, str, str]]) -> None:
+def _metric_sections(
+    runs: Sequence[RunOutputs],
+    columns: Sequence[str],
+    metrics: Sequence[str] | None,
+    charts: dict[str, bytes],
+    sections: list[tuple[str, str, str]],
+) -> None:
     """One chart per metric that differs between runs, and the metrics equal in every run listed once."""
     if metrics:
         known = sorted({k for r in runs for k in r.scalars()})
@@ -537,7 +552,8 @@ def _metric_sections(runs: Sequence[RunOutputs], columns: Sequence[str], metrics
 
             raise InputError(
                 f"no run reports the metric '{unknown[0]}'{did_you_mean(unknown[0], known)}"
-                + (f" (nor {', '.join(unknown[1:])})" if unknown[1:] else ""), field="metrics",
+                + (f" (nor {', '.join(unknown[1:])})" if unknown[1:] else ""),
+                field="metrics",
             )
     names = [m for m in (list(metrics) if metrics else columns) if any(m in r.scalars() for r in runs)]
     if not names:
@@ -551,9 +567,9 @@ def _metric_sections(runs: Sequence[RunOutputs], columns: Sequence[str], metrics
     images = []
     for metric, values in changing:
         charts[f"report_metric_{safe_component(metric)}.png"] = chart = metric_chart(metric, [r.name for r in runs], values)
-        images.append(f"<figure id=\"{anchor('metric', metric)}\">{_image(chart, metric)}</figure>")
+        images.append(f'<figure id="{anchor("metric", metric)}">{_image(chart, metric)}</figure>')
     same = ", ".join(f"{html.escape(m)} = {html.escape(format_cell(v[0]))}" for m, v in constant)
-    text = f"<div class=\"charts\">{''.join(images)}</div>" if images else ""
+    text = f'<div class="charts">{"".join(images)}</div>' if images else ""
     if same:
         text += f"<p>{'The same in every run' if len(runs) > 1 else 'Values'}: {same}.</p>"
     sections.append(("metrics", "Metrics across runs", text))
@@ -608,9 +624,16 @@ def _tuning_section(root: Path, charts: dict[str, bytes]) -> tuple[str, str, str
     for label, chart in tuning_charts(tuning):
         charts[f"report_tuning_{safe_component(label.replace(' ', '_'))}.png"] = chart
         images.append(f"<figure>{_image(chart, label)}</figure>")
-    tables = [markdown_table(b) for b in re.split(r"\n\s*\n", (root / "tuning.md").read_text(errors="replace"))] if (root / "tuning.md").is_file() else []
-    return ("tuning", "Tuning: best against base, importances and slices",
-            "".join(t for t in tables if t) + f"<div class=\"charts\">{''.join(images)}</div>")
+    tables = (
+        [markdown_table(b) for b in re.split(r"\n\s*\n", (root / "tuning.md").read_text(errors="replace"))]
+        if (root / "tuning.md").is_file()
+        else []
+    )
+    return (
+        "tuning",
+        "Tuning: best against base, importances and slices",
+        "".join(t for t in tables if t) + f'<div class="charts">{"".join(images)}</div>',
+    )
 
 
 def write_report(
@@ -654,11 +677,21 @@ def write_report(
         link = f'<a href="#{first_figure[run.name]}">{label}</a>' if run.name in first_figure else label
         brief = "; ".join(short[:3]) + (f"; … {len(short) - 3} more" if len(short) > 3 else "")
         what = f'<a href="#{anchor("changes", run.name)}">{html.escape(brief)}</a>'
-        rows.append([(run.name, link), (brief, what, "changes"), (run.summary.get("graph", ""), html.escape(str(run.summary.get("graph", "")))),
-                     (ran, str(ran)), (len(stages) - ran, str(len(stages) - ran)), _cell(seconds),
-                     *(_cell(run.scalars().get(c)) for c in columns)])
+        rows.append(
+            [
+                (run.name, link),
+                (brief, what, "changes"),
+                (run.summary.get("graph", ""), html.escape(str(run.summary.get("graph", "")))),
+                (ran, str(ran)),
+                (len(stages) - ran, str(len(stages) - ran)),
+                _cell(seconds),
+                *(_cell(run.scalars().get(c)) for c in columns),
+            ]
+        )
     runs_table = _table(["run", "what changed", "graph", "ran", "cached", "seconds", *columns], rows)
-    sections.append(("runs", "Runs", f"<p>{len(runs)} run{'s' * (len(runs) != 1)}; click a column to sort, a run for its figures.</p>" + runs_table))
+    sections.append(
+        ("runs", "Runs", f"<p>{len(runs)} run{'s' * (len(runs) != 1)}; click a column to sort, a run for its figures.</p>" + runs_table)
+    )
 
     if len(runs) > 1:
         items = []
@@ -671,7 +704,7 @@ def write_report(
                 )
                 moved = f"<details><summary>{len(result.metrics)} metrics moved, {result.unchanged_metrics} unchanged</summary><ul>{lines}</ul></details>"
             listed = "".join(f"<li>{html.escape(p)}</li>" for p in phrases)
-            items.append(f"<h3 id=\"{anchor('changes', run.name)}\">{html.escape(run.name)}</h3><ul class=\"changes\">{listed}</ul>{moved}")
+            items.append(f'<h3 id="{anchor("changes", run.name)}">{html.escape(run.name)}</h3><ul class="changes">{listed}</ul>{moved}')
         sections.append(("changes", f"What changed (against {runs[0].name})", "".join(items)))
 
     skip_ablation_md = (root / "ablation.json").is_file()
@@ -694,20 +727,28 @@ def write_report(
         for metric in benchmark.get("metrics") or []:
             chart = interval_chart(metric, [r for r in benchmark["summary"] if r.get("metric") == metric])
             charts[f"report_interval_{safe_component(metric)}.png"] = chart
-            images.append(f"<figure id=\"{anchor('interval', metric)}\">{_image(chart, f'{metric} intervals')}</figure>")
+            images.append(f'<figure id="{anchor("interval", metric)}">{_image(chart, f"{metric} intervals")}</figure>')
         statistics_md = root / "statistics.md"
-        converted = [markdown_table(b) for b in re.split(r"\n\s*\n", statistics_md.read_text(errors="replace"))] if statistics_md.is_file() else []
-        sections.insert(1, ("statistics", "Benchmark: means and 95 % intervals over scenes",
-                            f"<div class=\"charts\">{''.join(images)}</div>" + "".join(c for c in converted if c)))
+        converted = (
+            [markdown_table(b) for b in re.split(r"\n\s*\n", statistics_md.read_text(errors="replace"))] if statistics_md.is_file() else []
+        )
+        sections.insert(
+            1,
+            (
+                "statistics",
+                "Benchmark: means and 95 % intervals over scenes",
+                f'<div class="charts">{"".join(images)}</div>' + "".join(c for c in converted if c),
+            ),
+        )
     elif dataset:
         # a dataset's frames: its metrics over time, and each track's measured, fused and true values
         _metric_sections(runs, columns, metrics, charts, sections)
         images = []
         for quantity in series_fields(runs):
             charts[f"report_series_{safe_component(quantity)}.png"] = chart = series_chart(runs, quantity)
-            images.append(f"<figure id=\"{anchor('series', quantity)}\">{_image(chart, quantity + ' over the frames')}</figure>")
+            images.append(f'<figure id="{anchor("series", quantity)}">{_image(chart, quantity + " over the frames")}</figure>')
         if images:
-            sections.insert(1, ("series", f"Per {SERIES_KEY} over the frames", f"<div class=\"charts\">{''.join(images)}</div>"))
+            sections.insert(1, ("series", f"Per {SERIES_KEY} over the frames", f'<div class="charts">{"".join(images)}</div>'))
     else:
         _metric_sections(runs, columns, metrics, charts, sections)
         for key, name in box_fields(runs):
@@ -723,26 +764,37 @@ def write_report(
             element = anchor(run.name, Path(name).stem)
             if digest in seen:
                 first = seen[digest]
-                items.append(f"<figure id=\"{element}\" class=\"same\"><figcaption>{html.escape(run.name)}</figcaption>"
-                             f"same as <a href=\"#{anchor(first, Path(name).stem)}\">{html.escape(first)}</a></figure>")
+                items.append(
+                    f'<figure id="{element}" class="same"><figcaption>{html.escape(run.name)}</figcaption>'
+                    f'same as <a href="#{anchor(first, Path(name).stem)}">{html.escape(first)}</a></figure>'
+                )
                 continue
             seen[digest] = run.name
-            items.append(f"<figure id=\"{element}\"><figcaption>{html.escape(run.name)}</figcaption>{_image(data, f'{run.name}: {name}')}</figure>")
-        sections.append((anchor("figure", Path(name).stem), Path(name).stem, f"<div class=\"runs\">{''.join(items)}</div>"))
+            items.append(
+                f'<figure id="{element}"><figcaption>{html.escape(run.name)}</figcaption>{_image(data, f"{run.name}: {name}")}</figure>'
+            )
+        sections.append((anchor("figure", Path(name).stem), Path(name).stem, f'<div class="runs">{"".join(items)}</div>'))
 
     views = _views_page(runs, output, title)
     if views is not None:
         link = os.path.relpath(views, output.parent)
-        sections.append(("views", "Interactive 3-D views",
-                         f"<p>On their own page (plotly.js is 5 MB): <a href=\"{html.escape(link)}\">{html.escape(link)}</a>.</p>"))
+        sections.append(
+            (
+                "views",
+                "Interactive 3-D views",
+                f'<p>On their own page (plotly.js is 5 MB): <a href="{html.escape(link)}">{html.escape(link)}</a>.</p>',
+            )
+        )
 
     return _page(output, title, sections, charts)
 
 
 def _page(output: Path, title: str, sections: list[tuple[str, str, str]], charts: dict[str, bytes]) -> Path:
-    toc = "".join(f"<a href=\"#{sid}\">{html.escape(heading)}</a>" for sid, heading, _ in sections)
-    parts = [f"<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\"><title>{html.escape(title)}</title>",
-             f"<style>{_STYLE}</style></head><body><h1>{html.escape(title)}</h1><nav class=\"toc\">{toc}</nav>"]
-    parts += [f"<section id=\"{sid}\"><h2>{html.escape(heading)}</h2>{body}</section>" for sid, heading, body in sections]
+    toc = "".join(f'<a href="#{sid}">{html.escape(heading)}</a>' for sid, heading, _ in sections)
+    parts = [
+        f'<!DOCTYPE html><html lang="en"><head><meta charset="utf-8"><title>{html.escape(title)}</title>',
+        f'<style>{_STYLE}</style></head><body><h1>{html.escape(title)}</h1><nav class="toc">{toc}</nav>',
+    ]
+    parts += [f'<section id="{sid}"><h2>{html.escape(heading)}</h2>{body}</section>' for sid, heading, body in sections]
     parts.append(f"<script>{_SORT_SCRIPT}</script></body></html>\n")
     return _write_page(output, "".join(parts), charts)

@@ -114,12 +114,18 @@ def draw(graph: Graph, status: Mapping[str, str]) -> bytes:
             middle = (x0 + x1) / 2
             vertices += [(middle, y0), (middle, y1), (x1, y1)]
             codes += [CurvePath.CURVE4] * 3
-        ax.add_patch(FancyArrowPatch(path=CurvePath(vertices, codes), arrowstyle="-|>", mutation_scale=10,
-                                     color="#777777", linewidth=1, shrinkA=0, shrinkB=0))
+        ax.add_patch(
+            FancyArrowPatch(
+                path=CurvePath(vertices, codes), arrowstyle="-|>", mutation_scale=10, color="#777777", linewidth=1, shrinkA=0, shrinkB=0
+            )
+        )
     for node_id, (x, y, w, h) in placed.boxes.items():
         colour = COLOURS.get(status.get(node_id, ""), "#dddddd")
-        ax.add_patch(FancyBboxPatch((x - w / 2, y - h / 2), w, h, boxstyle="round,pad=0,rounding_size=5",
-                                    facecolor=colour, edgecolor="#333333", linewidth=1))
+        ax.add_patch(
+            FancyBboxPatch(
+                (x - w / 2, y - h / 2), w, h, boxstyle="round,pad=0,rounding_size=5", facecolor=colour, edgecolor="#333333", linewidth=1
+            )
+        )
         ax.text(x, y, _label(graph, node_id), ha="center", va="center", fontsize=9, linespacing=1.15)
     ax.text(_MARGIN, 22, graph.name, fontsize=11, fontweight="bold", va="center")
     ax.legend(handles=[Patch(color=c, label=s) for s, c in COLOURS.items()], loc="lower right", fontsize=8, frameon=False, ncol=4)
@@ -160,7 +166,9 @@ def render_text(graph: Graph, status: Mapping[str, str], format: str) -> str:
         return "\n".join(lines) + "\n"
     if format == "dot":
         lines = [f"digraph {_dot(graph.name)} {{", "    rankdir=LR;", '    node [shape=box, style=filled, fillcolor="#dddddd"];']
-        lines += [f'    {_dot(n)} [label={_dot(_label(graph, n, " "))}, fillcolor="{COLOURS.get(status.get(n, ""), "#dddddd")}"];' for n in order]
+        lines += [
+            f'    {_dot(n)} [label={_dot(_label(graph, n, " "))}, fillcolor="{COLOURS.get(status.get(n, ""), "#dddddd")}"];' for n in order
+        ]
         lines += [f"    {_dot(a)} -> {_dot(b)} [label={_dot(port)}];" for a, b, port in edges]
         lines += [f"    {_dot(a)} -> {_dot(b)} [label={_dot(port)}, style=dashed];" for a, b, port in carried]
         return "\n".join([*lines, "}"]) + "\n"

@@ -32,8 +32,14 @@ class AblationResult:
         scalar metrics, what ran."""
 
         return [
-            {"name": r["name"], "changes": r.get("what_changed") or "; ".join(r["changes"]) or "-", **scalars(r["metrics"]),
-             "ran": r["ran"], "cached": r["cached"], "seconds": r["seconds"]}
+            {
+                "name": r["name"],
+                "changes": r.get("what_changed") or "; ".join(r["changes"]) or "-",
+                **scalars(r["metrics"]),
+                "ran": r["ran"],
+                "cached": r["cached"],
+                "seconds": r["seconds"],
+            }
             for r in self.rows
         ]
 
@@ -54,7 +60,6 @@ class AblationResult:
         """``ablation.md`` (of ``columns``), ``ablation.json`` and ``ablation.csv`` (every column) in ``out``."""
         import json
 
-
         try:
             out.mkdir(parents=True, exist_ok=True)
             write_text(out / "ablation.md", self.table(columns)[1] + "\n")
@@ -73,7 +78,6 @@ def run_ablation(variants: list[Variant], store: Any, out: Path, *, on_variant: 
     """
     import time
 
-
     for variant in variants:
         check_files(variant.graph)
     rows = []
@@ -86,10 +90,18 @@ def run_ablation(variants: list[Variant], store: Any, out: Path, *, on_variant: 
         ran = sum(1 for s in result.status.values() if s == "ran")
         assert first is not None
         what = "the first variant" if variant is variants[0] else diff(first, side_of_graph(variant.graph, variant.name)).summary()
-        rows.append({
-            "name": variant.name, "changes": list(variant.changes), "what_changed": what, "metrics": result.metrics, "ran": ran,
-            "cached": len(result.status) - ran, "seconds": round(time.perf_counter() - start, 3), "dir": directory,
-        })
+        rows.append(
+            {
+                "name": variant.name,
+                "changes": list(variant.changes),
+                "what_changed": what,
+                "metrics": result.metrics,
+                "ran": ran,
+                "cached": len(result.status) - ran,
+                "seconds": round(time.perf_counter() - start, 3),
+                "dir": directory,
+            }
+        )
         if on_variant is not None:
             on_variant(rows[-1])
     return AblationResult(rows)

@@ -58,8 +58,19 @@ from dagpipe.model.raw import good_name
 from dagpipe.tables import format_cell, render
 
 __all__ = [
-    "ScenesSpec", "StatisticsSpec", "Endpoint", "scene_edits", "scene_conditions", "scene_seeds", "split_name", "check_pairs",
-    "bootstrap_mean", "paired_tests", "adjust_p", "Statistics", "benchmark_statistics",
+    "ScenesSpec",
+    "StatisticsSpec",
+    "Endpoint",
+    "scene_edits",
+    "scene_conditions",
+    "scene_seeds",
+    "split_name",
+    "check_pairs",
+    "bootstrap_mean",
+    "paired_tests",
+    "adjust_p",
+    "Statistics",
+    "benchmark_statistics",
 ]
 
 
@@ -111,7 +122,13 @@ def parse_scenes(data: Any, file: str, problems: list[Problem]) -> ScenesSpec | 
     if not isinstance(node, str) or not node:
         problems.append(Problem("scenes needs the 'node' whose config makes a scene (e.g. stereo)", file=file, field="scenes.node"))
     seeds = data.get("seeds", 1)
-    if isinstance(seeds, bool) or not (isinstance(seeds, int) and seeds >= 1 or isinstance(seeds, list) and seeds and all(isinstance(s, int) and not isinstance(s, bool) for s in seeds)):
+    if isinstance(seeds, bool) or not (
+        isinstance(seeds, int)
+        and seeds >= 1
+        or isinstance(seeds, list)
+        and seeds
+        and all(isinstance(s, int) and not isinstance(s, bool) for s in seeds)
+    ):
         problems.append(Problem(f"seeds is a count (>= 1) or a list of integers, got {seeds!r}", file=file, field="scenes.seeds"))
         seeds = 1
     conditions = _mapping(data.get("conditions") or {"default": {}}, "scenes.conditions", problems, file)
@@ -121,12 +138,22 @@ def parse_scenes(data: Any, file: str, problems: list[Problem]) -> ScenesSpec | 
             conditions = {k: v for k, v in conditions.items() if k != name}
         # the pooled group is called "all", and a scene's name is CONDITION-sSEED: a name must not be mistaken
         elif str(name) == "all" or "+" in str(name) or not good_name(str(name)):
-            problems.append(Problem(f"a condition's name is a word without '+' or '/', and not 'all', got {name!r}", file=file, field=f"scenes.conditions.{name}"))
+            problems.append(
+                Problem(
+                    f"a condition's name is a word without '+' or '/', and not 'all', got {name!r}",
+                    file=file,
+                    field=f"scenes.conditions.{name}",
+                )
+            )
     unknown = set(data) - {"node", "seeds", "conditions", "set"}
     for key in sorted(unknown):
         problems.append(Problem(f"unknown key '{key}' (node, seeds, set, conditions)", file=file, field=f"scenes.{key}"))
-    return ScenesSpec(str(node), tuple(range(seeds)) if isinstance(seeds, int) else tuple(seeds),
-                      {str(k): dict(v or {}) for k, v in conditions.items()}, dict(_mapping(data.get("set"), "scenes.set", problems, file)))
+    return ScenesSpec(
+        str(node),
+        tuple(range(seeds)) if isinstance(seeds, int) else tuple(seeds),
+        {str(k): dict(v or {}) for k, v in conditions.items()},
+        dict(_mapping(data.get("set"), "scenes.set", problems, file)),
+    )
 
 
 def scene_conditions(scenes: ScenesSpec | None) -> dict[str, str]:
@@ -160,8 +187,15 @@ def check_pairs(spec: StatisticsSpec, names: list[str], scenes: Mapping[str, str
     if missing:
         from dagpipe.model.graph import did_you_mean
 
-        raise GraphError([Problem(f"statistics.pairs names '{m}', which is not a variant{did_you_mean(m, variants)}; the variants: "
-                                  f"{', '.join(variants)}", field="statistics.pairs") for m in dict.fromkeys(missing)])
+        raise GraphError(
+            [
+                Problem(
+                    f"statistics.pairs names '{m}', which is not a variant{did_you_mean(m, variants)}; the variants: {', '.join(variants)}",
+                    field="statistics.pairs",
+                )
+                for m in dict.fromkeys(missing)
+            ]
+        )
 
 
 def scene_edits(scenes: ScenesSpec) -> list[dict[str, Any]]:
@@ -180,7 +214,9 @@ def parse_statistics(data: Any, file: str, problems: list[Problem]) -> Statistic
     data = _mapping(data, "statistics", problems, file)
     metrics = data.get("metrics") or []
     if not isinstance(metrics, list) or not metrics or not all(isinstance(m, str) for m in metrics):
-        problems.append(Problem("statistics.metrics is a list of record fields (FIELD or FIELD@FLAG)", file=file, field="statistics.metrics"))
+        problems.append(
+            Problem("statistics.metrics is a list of record fields (FIELD or FIELD@FLAG)", file=file, field="statistics.metrics")
+        )
         metrics = []
     pairs = data.get("pairs") or []
     if not isinstance(pairs, list) or not all(isinstance(p, list) and len(p) == 2 for p in pairs):
@@ -188,7 +224,9 @@ def parse_statistics(data: Any, file: str, problems: list[Problem]) -> Statistic
         pairs = []
     resamples = data.get("resamples", 2000)
     if not isinstance(resamples, int) or isinstance(resamples, bool) or not 100 <= resamples <= 100_000:
-        problems.append(Problem(f"statistics.resamples is an integer in [100, 100000], got {resamples!r}", file=file, field="statistics.resamples"))
+        problems.append(
+            Problem(f"statistics.resamples is an integer in [100, 100000], got {resamples!r}", file=file, field="statistics.resamples")
+        )
         resamples = 2000
     keys = ("records", "metrics", "pairs", "primary", "adjust", "alpha", "resamples", "seed")
     unknown = set(data) - set(keys)
@@ -205,23 +243,34 @@ def parse_statistics(data: Any, file: str, problems: list[Problem]) -> Statistic
         alpha = 0.05
     records, seed = data.get("records", "branches"), data.get("seed", 0)
     if not isinstance(records, str):
-        problems.append(Problem(f"statistics.records names one list of the metrics, got {records!r}", file=file, field="statistics.records"))
+        problems.append(
+            Problem(f"statistics.records names one list of the metrics, got {records!r}", file=file, field="statistics.records")
+        )
     if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
         problems.append(Problem(f"statistics.seed is a whole number, got {seed!r}", file=file, field="statistics.seed"))
         seed = 0
-    return StatisticsSpec(str(records), tuple(metrics), tuple((str(a), str(b)) for a, b in pairs), resamples, int(seed), primary, adjust, float(alpha))
+    return StatisticsSpec(
+        str(records), tuple(metrics), tuple((str(a), str(b)) for a, b in pairs), resamples, int(seed), primary, adjust, float(alpha)
+    )
 
 
 def _endpoints(data: Any, file: str, problems: list[Problem]) -> tuple[Endpoint, ...]:
     if not isinstance(data, list):
-        problems.append(Problem("statistics.primary is a list of {pair: [FIRST, SECOND], metric: M, expect: decrease|increase, claim: TEXT}",
-                                file=file, field="statistics.primary"))
+        problems.append(
+            Problem(
+                "statistics.primary is a list of {pair: [FIRST, SECOND], metric: M, expect: decrease|increase, claim: TEXT}",
+                file=file,
+                field="statistics.primary",
+            )
+        )
         return ()
     found = []
     for i, item in enumerate(data):
         where = f"statistics.primary.{i}"
         if not isinstance(item, Mapping):
-            problems.append(Problem("an endpoint is {pair: [FIRST, SECOND], metric: M, expect: decrease|increase, claim: TEXT}", file=file, field=where))
+            problems.append(
+                Problem("an endpoint is {pair: [FIRST, SECOND], metric: M, expect: decrease|increase, claim: TEXT}", file=file, field=where)
+            )
             continue
         pair, metric, expect, claim = item.get("pair"), item.get("metric"), item.get("expect"), item.get("claim", "")
         unknown = set(item) - {"pair", "metric", "expect", "claim"}
@@ -232,7 +281,11 @@ def _endpoints(data: Any, file: str, problems: list[Problem]) -> tuple[Endpoint,
         elif not isinstance(metric, str) or not metric:
             problems.append(Problem(f"metric is a record field (FIELD or FIELD@FLAG), got {metric!r}", file=file, field=f"{where}.metric"))
         elif expect not in ("decrease", "increase"):
-            problems.append(Problem(f"expect is decrease or increase (from the first to the second), got {expect!r}", file=file, field=f"{where}.expect"))
+            problems.append(
+                Problem(
+                    f"expect is decrease or increase (from the first to the second), got {expect!r}", file=file, field=f"{where}.expect"
+                )
+            )
         elif not isinstance(claim, str):
             problems.append(Problem("claim is the text of the claim", file=file, field=f"{where}.claim"))
         else:
@@ -318,7 +371,9 @@ class Statistics:
 
     metrics: tuple[str, ...]
     summary: list[dict[str, Any]]  # {"variant", "condition", "metric", "mean", "low", "high", "units", "scenes", "seeds"}
-    pairs: list[dict[str, Any]]  # {"first", "second", "condition", "metric", "mean", "low", "high", "units", "seeds", "wilcoxon_p", "sign_p"}
+    pairs: list[
+        dict[str, Any]
+    ]  # {"first", "second", "condition", "metric", "mean", "low", "high", "units", "seeds", "wilcoxon_p", "sign_p"}
     primary: list[dict[str, Any]] = field(default_factory=list)  # a pooled pair row with "claim", "expect", "p_adjusted", "verdict"
     adjust: str = "holm"
 
@@ -331,11 +386,20 @@ class Statistics:
         sections = []
         if self.primary:
             method = {"holm": "Holm", "bh": "Benjamini-Hochberg"}[self.adjust]
-            rows = [{
-                "claim": e["claim"], "pair": f"{e['first']} → {e['second']}", "metric": e["metric"], "expected": e["expect"],
-                "difference": _interval(e), "seeds": e["seeds"], "p (seeds)": _p(e["wilcoxon_p"]), f"p {method}": _p(e["p_adjusted"]),
-                "verdict": e["verdict"],
-            } for e in self.primary]
+            rows = [
+                {
+                    "claim": e["claim"],
+                    "pair": f"{e['first']} → {e['second']}",
+                    "metric": e["metric"],
+                    "expected": e["expect"],
+                    "difference": _interval(e),
+                    "seeds": e["seeds"],
+                    "p (seeds)": _p(e["wilcoxon_p"]),
+                    f"p {method}": _p(e["p_adjusted"]),
+                    "verdict": e["verdict"],
+                }
+                for e in self.primary
+            ]
             sections.append(render(rows, list(rows[0]))[1])
         pooled = [s for s in self.summary if s["condition"] == "all"]
         rows_by: dict[str, dict[str, Any]] = {}
@@ -346,10 +410,17 @@ class Statistics:
         sections.append(render(list(rows_by.values()), ["variant", "scenes", "seeds", "units", *self.metrics])[1])
         pair_rows = []
         for p in (p for p in self.pairs if p["condition"] == "all"):
-            pair_rows.append({
-                "pair": f"{p['first']} → {p['second']}", "metric": p["metric"], "difference": _interval(p), "units": p["units"],
-                "seeds": p["seeds"], "wilcoxon p (seeds)": _p(p["wilcoxon_p"]), "sign p (seeds)": _p(p["sign_p"]),
-            })
+            pair_rows.append(
+                {
+                    "pair": f"{p['first']} → {p['second']}",
+                    "metric": p["metric"],
+                    "difference": _interval(p),
+                    "units": p["units"],
+                    "seeds": p["seeds"],
+                    "wilcoxon p (seeds)": _p(p["wilcoxon_p"]),
+                    "sign p (seeds)": _p(p["sign_p"]),
+                }
+            )
         if pair_rows:
             sections.append(render(pair_rows, list(pair_rows[0]))[1])
         return sections
@@ -409,8 +480,14 @@ def benchmark_statistics(
         ids = [r["id"] for r in records if "id" in r]
         repeated = sorted({str(i) for i in ids if ids.count(i) > 1})
         if repeated and (spec.pairs or spec.primary):
-            raise GraphError([Problem(f"run '{row['name']}': records {', '.join(repeated)} of '{spec.records}' share an id; "
-                                      "pairs need one record per id", field="statistics.pairs")])
+            raise GraphError(
+                [
+                    Problem(
+                        f"run '{row['name']}': records {', '.join(repeated)} of '{spec.records}' share an id; pairs need one record per id",
+                        field="statistics.pairs",
+                    )
+                ]
+            )
         runs.setdefault(variant, {}).setdefault(condition, {})[scene] = records
     rng = np.random.default_rng(spec.seed)
 
@@ -430,19 +507,32 @@ def benchmark_statistics(
     for variant in runs:
         for condition, scenes_of in groups(variant).items():
             for metric in spec.metrics:
-                per_scene = {scene: [v for r in records if (v := _metric_value(r, metric)) is not None] for scene, records in scenes_of.items()}
+                per_scene = {
+                    scene: [v for r in records if (v := _metric_value(r, metric)) is not None] for scene, records in scenes_of.items()
+                }
                 clusters = by_unit(per_scene)
                 mean, low, high = bootstrap_mean(clusters, spec.resamples, rng)
-                summary.append({"variant": variant, "condition": condition, "metric": metric, "mean": mean, "low": low, "high": high,
-                                "units": sum(len(v) for v in clusters), "scenes": sum(1 for v in per_scene.values() if v),
-                                "seeds": sum(1 for v in clusters if v)})
+                summary.append(
+                    {
+                        "variant": variant,
+                        "condition": condition,
+                        "metric": metric,
+                        "mean": mean,
+                        "low": low,
+                        "high": high,
+                        "units": sum(len(v) for v in clusters),
+                        "scenes": sum(1 for v in per_scene.values() if v),
+                        "seeds": sum(1 for v in clusters if v),
+                    }
+                )
     for metric in spec.metrics:
         if not any(s["units"] for s in summary if s["metric"] == metric):
             fields = sorted({k for v in runs.values() for c in v.values() for recs in c.values() for r in recs for k in r})
             from dagpipe.model.graph import did_you_mean
 
-            logging.getLogger("dagpipe").warning("statistics: no record of '%s' has a value for '%s'%s", spec.records, metric,
-                                                 did_you_mean(metric.split("@")[0], fields))
+            logging.getLogger("dagpipe").warning(
+                "statistics: no record of '%s' has a value for '%s'%s", spec.records, metric, did_you_mean(metric.split("@")[0], fields)
+            )
 
     def compare(first: str, second: str, condition: str, metric: str) -> dict[str, Any]:
         scenes_of, others = groups(first).get(condition, {}), groups(second).get(condition, {})
@@ -462,12 +552,24 @@ def benchmark_statistics(
         # the tests see one value per independent unit: its mean difference
         seed_means = [float(np.mean(c)) for c in clusters if c]
         wilcoxon, sign = paired_tests(seed_means)
-        return {"first": first, "second": second, "condition": condition, "metric": metric, "mean": mean, "low": low, "high": high,
-                "units": sum(len(c) for c in clusters), "seeds": len(seed_means), "seed_median": float(np.median(seed_means)) if seed_means else math.nan,
-                "wilcoxon_p": wilcoxon, "sign_p": sign}
+        return {
+            "first": first,
+            "second": second,
+            "condition": condition,
+            "metric": metric,
+            "mean": mean,
+            "low": low,
+            "high": high,
+            "units": sum(len(c) for c in clusters),
+            "seeds": len(seed_means),
+            "seed_median": float(np.median(seed_means)) if seed_means else math.nan,
+            "wilcoxon_p": wilcoxon,
+            "sign_p": sign,
+        }
 
-    pairs = [compare(first, second, condition, metric)
-             for first, second in spec.pairs for condition in groups(first) for metric in spec.metrics]
+    pairs = [
+        compare(first, second, condition, metric) for first, second in spec.pairs for condition in groups(first) for metric in spec.metrics
+    ]
     primary = [{**compare(e.first, e.second, "all", e.metric), "claim": e.claim, "expect": e.expect} for e in spec.primary]
     for row, adjusted in zip(primary, adjust_p([r["wilcoxon_p"] for r in primary], spec.adjust)):
         row["p_adjusted"] = adjusted

@@ -37,7 +37,10 @@ class Side:
 
 
 def side_of_graph(graph: Graph, label: str | None = None, metrics: Mapping[str, Any] | None = None) -> Side:
-    nodes = {n: {"stage": graph.nodes[n].stage.name, "config": graph.nodes[n].config_json, "inputs": node_inputs(graph, n)} for n in graph.order()}
+    nodes = {
+        n: {"stage": graph.nodes[n].stage.name, "config": graph.nodes[n].config_json, "inputs": node_inputs(graph, n)}
+        for n in graph.order()
+    }
     return Side(label or graph.name, nodes, metrics)
 
 
@@ -55,7 +58,9 @@ def side_of_run(directory: str | os.PathLike[str], summary: Mapping[str, Any] | 
     if problem:
         raise InputError(f"not a run's record: its run.json {problem}", file=str(path / "run.json"))
     stages = summary.get("stages") or []
-    nodes = {s["id"]: {"stage": s.get("stage"), "config": s.get("config") or {}, "inputs": s.get("inputs") or {}} for s in stages if "id" in s}
+    nodes = {
+        s["id"]: {"stage": s.get("stage"), "config": s.get("config") or {}, "inputs": s.get("inputs") or {}} for s in stages if "id" in s
+    }
     known = all("config" in s for s in stages)
     return Side(path.name or str(path), nodes, summary.get("metrics") or {}, configs_known=known)
 
@@ -78,8 +83,8 @@ def _run_record_problem(summary: Any) -> str | None:
 
 def _cached_metrics(graph: Graph, cache: Any) -> Mapping[str, Any] | None:
     """The metrics node's summary when it is in the cache (nothing runs), else None."""
-    from dagpipe.model.dataset import expand_frames
     from dagpipe.execution.runner import plan
+    from dagpipe.model.dataset import expand_frames
 
     if graph.metrics is None or expand_frames(graph) is not None:  # a dataset's metrics are per frame
         return None
@@ -104,8 +109,8 @@ def load_side(reference: str, cache: Any = None, overrides: Mapping[str, Any] | 
         return side_of_run(path)
     spec_file, _, variant = reference.rpartition("@") if "@" in reference and not path.exists() else ("", "", "")
     if spec_file:
-        from dagpipe.studies.spec import expand, is_spec, load_spec
         from dagpipe.model.registry import registry
+        from dagpipe.studies.spec import expand, is_spec, load_spec
 
         if not Path(spec_file).is_file() or not is_spec(spec_file):
             raise InputError("not an ablation spec (SPEC.yaml@VARIANT names a variant of one)", file=spec_file)
@@ -115,7 +120,8 @@ def load_side(reference: str, cache: Any = None, overrides: Mapping[str, Any] | 
 
             raise InputError(
                 f"the spec has no variant '{variant}'{did_you_mean(variant, list(variants))}; its variants: {', '.join(variants)}",
-                file=spec_file, field="variant",
+                file=spec_file,
+                field="variant",
             )
         graph = variants[variant].graph
         return side_of_graph(graph, f"{Path(spec_file).stem}@{variant}", _cached_metrics(graph, open_cache(cache)))
@@ -201,7 +207,8 @@ class GraphDiff:
 
     def as_json(self) -> dict[str, Any]:
         return {
-            "a": self.a, "b": self.b,
+            "a": self.a,
+            "b": self.b,
             "added": [{"node": n, "stage": s} for n, s in self.added],
             "dropped": [{"node": n, "stage": s} for n, s in self.dropped],
             "replaced": [{"node": n, "a": a, "b": b} for n, a, b in self.replaced],
@@ -259,7 +266,9 @@ def diff(a: Side, b: Side) -> GraphDiff:
             result.config += [(node_id, f, old.get(f), new.get(f)) for f in dict.fromkeys([*old, *new]) if old.get(f) != new.get(f)]
         if result.configs_known:
             old_in, new_in = before.get("inputs") or {}, record.get("inputs") or {}
-            result.rewired += [(node_id, p, old_in.get(p), new_in.get(p)) for p in dict.fromkeys([*old_in, *new_in]) if old_in.get(p) != new_in.get(p)]
+            result.rewired += [
+                (node_id, p, old_in.get(p), new_in.get(p)) for p in dict.fromkeys([*old_in, *new_in]) if old_in.get(p) != new_in.get(p)
+            ]
     result.metrics_unknown = [side.label for side in (a, b) if side.metrics is None]
     if result.metrics_unknown:
         return result

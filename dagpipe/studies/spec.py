@@ -76,9 +76,7 @@ def load_spec(path: str | os.PathLike[str]) -> Spec:
     path = Path(path)
     file = str(path)
     data = read_yaml(path)
-    problems = [
-        Problem(f"unknown key '{k}'{did_you_mean(str(k), SPEC_KEYS)}", file=file, field=str(k)) for k in data if k not in SPEC_KEYS
-    ]
+    problems = [Problem(f"unknown key '{k}'{did_you_mean(str(k), SPEC_KEYS)}", file=file, field=str(k)) for k in data if k not in SPEC_KEYS]
 
     def listed(key: str) -> list[Any]:
         value = data.get(key) or []
@@ -91,7 +89,13 @@ def load_spec(path: str | os.PathLike[str]) -> Spec:
     statistics = parse_statistics(data.get("statistics"), file, problems)
     base = data.get("base")
     if not good_name(data.get("name", path.stem)):
-        problems.append(Problem(f"a spec name is a word of at most 100 characters without '/' (it names the out directory), got {quote(data.get('name'))}", file=file, field="name"))
+        problems.append(
+            Problem(
+                f"a spec name is a word of at most 100 characters without '/' (it names the out directory), got {quote(data.get('name'))}",
+                file=file,
+                field="name",
+            )
+        )
     spec = Spec(
         name=str(data.get("name", path.stem)),
         file=file,
@@ -105,14 +109,22 @@ def load_spec(path: str | os.PathLike[str]) -> Spec:
         scenes=scenes,
     )
     if scenes is not None and data.get("across"):
-        problems.append(Problem("scenes multiply every variant already: give the front ends as variants or includes, not 'across'",
-                                file=file, field="across"))
+        problems.append(
+            Problem(
+                "scenes multiply every variant already: give the front ends as variants or includes, not 'across'",
+                file=file,
+                field="across",
+            )
+        )
     for index, edit in enumerate(spec.across):
         if not isinstance(edit, Mapping) or not good_name(edit.get("name")):
-            problems.append(Problem(
-                "an 'across' edit is a mapping with a 'name' (a word without '/'; it is appended to each variant's name)",
-                file=file, field=f"across[{index}]",
-            ))
+            problems.append(
+                Problem(
+                    "an 'across' edit is a mapping with a 'name' (a word without '/'; it is appended to each variant's name)",
+                    file=file,
+                    field=f"across[{index}]",
+                )
+            )
     across_names = [str(e.get("name")) for e in spec.across if isinstance(e, Mapping)]
     for name in sorted({n for n in across_names if across_names.count(n) > 1}):
         problems.append(Problem(f"two 'across' edits are called '{name}'", file=file, field="across"))
@@ -134,7 +146,9 @@ def apply_edits(raw: RawGraph, edits: Mapping[str, Any], registry: Mapping[str, 
             problems.append(Problem(f"unknown key '{key}'{did_you_mean(str(key), VARIANT_KEYS)}", file=where, field=str(key)))
     for node_id, spec in (edits.get("replace") or {}).items():
         if node_id not in raw.nodes:
-            problems.append(Problem(f"cannot replace unknown node{did_you_mean(node_id, raw.nodes)}", file=where, node=node_id, field="replace"))
+            problems.append(
+                Problem(f"cannot replace unknown node{did_you_mean(node_id, raw.nodes)}", file=where, node=node_id, field="replace")
+            )
             continue
         if not isinstance(spec, Mapping) or "stage" not in spec:
             problems.append(Problem("replace needs {stage: NAME, config: {...}}", file=where, node=node_id, field="replace"))
@@ -202,7 +216,9 @@ def expand(
         for edit in spec.across:
             combined, label = raw.copy(), f"{name}+{edit['name']}"
             try:
-                more = apply_edits(combined, {k: v for k, v in edit.items() if k != "name"}, registry, f"{spec.file}: variant '{label}'", base_dir)
+                more = apply_edits(
+                    combined, {k: v for k, v in edit.items() if k != "name"}, registry, f"{spec.file}: variant '{label}'", base_dir
+                )
             except GraphError as exc:
                 problems.extend(exc.problems)
                 continue

@@ -53,11 +53,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator, Literal, Mapping, cast
 
-from dagpipe.studies.benchmark import ScenesSpec, parse_scenes, scene_edits
 from dagpipe.errors import DagpipeError, GraphError, OutputError, Problem
 from dagpipe.model.graph import did_you_mean
 from dagpipe.model.loader import read_yaml
 from dagpipe.model.raw import good_name
+from dagpipe.studies.benchmark import ScenesSpec, parse_scenes, scene_edits
 
 __all__ = ["TuneSpec", "Dimension", "load_tune_spec", "is_tune_spec", "check_space", "tune", "TuningResult"]
 
@@ -105,15 +105,20 @@ class TuneSpec:
     @property
     def digest(self) -> str:
         """What a study must agree on to be resumed: base, space, objective, training scenes."""
-        data = json.dumps([str(self.base), [vars(d) for d in self.space], self.objective, self.direction,
-                           scene_edits(self.scenes), self.skip], sort_keys=True, default=str)
+        data = json.dumps(
+            [str(self.base), [vars(d) for d in self.space], self.objective, self.direction, scene_edits(self.scenes), self.skip],
+            sort_keys=True,
+            default=str,
+        )
         return hashlib.sha256(data.encode()).hexdigest()[:12]
 
 
 def _dimension(name: str, value: Any, file: str, problems: list[Problem]) -> Dimension | None:
     where = f"space.{name}"
     if not isinstance(value, Mapping):
-        problems.append(Problem("a parameter is {low, high[, log, step]}, {choices: [...]} or {drop: [false, true]}", file=file, field=where))
+        problems.append(
+            Problem("a parameter is {low, high[, log, step]}, {choices: [...]} or {drop: [false, true]}", file=file, field=where)
+        )
         return None
     if "drop" in value:
         if "." in name:
@@ -121,14 +126,24 @@ def _dimension(name: str, value: Any, file: str, problems: list[Problem]) -> Dim
         return Dimension(name, "drop", choices=(False, True))
     if "choices" in value:
         for key in sorted(set(value) - {"choices"}):
-            problems.append(Problem(f"'{key}' goes with a range (low, high), not with choices: give one or the other", file=file, field=f"{where}.{key}"))
+            problems.append(
+                Problem(
+                    f"'{key}' goes with a range (low, high), not with choices: give one or the other", file=file, field=f"{where}.{key}"
+                )
+            )
         choices = value["choices"]
         if not isinstance(choices, list) or len(choices) < 2:
             problems.append(Problem("choices is a list of at least two values", file=file, field=where))
             return None
         return Dimension(name, "choice", choices=tuple(choices))
     low, high = value.get("low"), value.get("high")
-    if not isinstance(low, (int, float)) or not isinstance(high, (int, float)) or isinstance(low, bool) or isinstance(high, bool) or not low < high:
+    if (
+        not isinstance(low, (int, float))
+        or not isinstance(high, (int, float))
+        or isinstance(low, bool)
+        or isinstance(high, bool)
+        or not low < high
+    ):
         problems.append(Problem(f"low and high are numbers with low < high, got {low!r} and {high!r}", file=file, field=where))
         return None
     log, step = bool(value.get("log", False)), value.get("step")
@@ -140,8 +155,13 @@ def _dimension(name: str, value: Any, file: str, problems: list[Problem]) -> Dim
         problems.append(Problem(f"step is a positive number, got {step!r}", file=file, field=f"{where}.step"))
         step = None
     if step is not None and step > high - low:
-        problems.append(Problem(f"step {step:g} is larger than the range [{low:g}, {high:g}]: the range would collapse to {low:g}",
-                                file=file, field=f"{where}.step"))
+        problems.append(
+            Problem(
+                f"step {step:g} is larger than the range [{low:g}, {high:g}]: the range would collapse to {low:g}",
+                file=file,
+                field=f"{where}.step",
+            )
+        )
     unknown = set(value) - {"low", "high", "log", "step"}
     for key in sorted(unknown):
         problems.append(Problem(f"unknown key '{key}' (low, high, log, step, choices, drop)", file=file, field=f"{where}.{key}"))
@@ -157,7 +177,9 @@ def load_tune_spec(path: str | os.PathLike[str]) -> TuneSpec:
     problems = [Problem(f"unknown key '{k}'{did_you_mean(str(k), TUNE_KEYS)}", file=file, field=str(k)) for k in data if k not in TUNE_KEYS]
     name = data.get("name", path.stem)
     if not good_name(name):
-        problems.append(Problem(f"a spec name is a word without '/' (it names the study and the out directory), got {name!r}", file=file, field="name"))
+        problems.append(
+            Problem(f"a spec name is a word without '/' (it names the study and the out directory), got {name!r}", file=file, field="name")
+        )
     base = data.get("base")
     if not isinstance(base, str):
         problems.append(Problem("give the 'base' graph file the tuning starts from", file=file, field="base"))
@@ -169,23 +191,38 @@ def load_tune_spec(path: str | os.PathLike[str]) -> TuneSpec:
     dropped = {d.name for d in space if d.kind == "drop"}
     for d in space:  # a trial that drops the node could not set its fields
         if d.kind != "drop" and d.name.split(".", 1)[0] in dropped:
-            problems.append(Problem(f"node '{d.name.split('.', 1)[0]}' may be dropped by the tuning: it cannot also have tuned fields",
-                                    file=file, field=f"space.{d.name}"))
+            problems.append(
+                Problem(
+                    f"node '{d.name.split('.', 1)[0]}' may be dropped by the tuning: it cannot also have tuned fields",
+                    file=file,
+                    field=f"space.{d.name}",
+                )
+            )
     objective_data = data.get("objective")
     direction, objective = "minimize", {}
     if not isinstance(objective_data, Mapping) or len(objective_data) != 1 or next(iter(objective_data)) not in ("minimize", "maximize"):
-        problems.append(Problem("objective is {minimize: METRIC} or {maximize: METRIC}, METRIC a name or {name: weight, ...}", file=file, field="objective"))
+        problems.append(
+            Problem(
+                "objective is {minimize: METRIC} or {maximize: METRIC}, METRIC a name or {name: weight, ...}", file=file, field="objective"
+            )
+        )
     else:
         direction, target = next(iter(objective_data.items()))
         if isinstance(target, str):
             objective = {target: 1.0}
-        elif isinstance(target, Mapping) and target and all(isinstance(w, (int, float)) and not isinstance(w, bool) for w in target.values()):
+        elif (
+            isinstance(target, Mapping) and target and all(isinstance(w, (int, float)) and not isinstance(w, bool) for w in target.values())
+        ):
             objective = {str(k): float(w) for k, w in target.items()}
             for k, w in objective.items():
                 if not math.isfinite(w):
                     problems.append(Problem(f"a weight is a finite number, got {w}", file=file, field=f"objective.{direction}.{k}"))
         else:
-            problems.append(Problem("the objective is a metric's name or a mapping of metric names to weights", file=file, field=f"objective.{direction}"))
+            problems.append(
+                Problem(
+                    "the objective is a metric's name or a mapping of metric names to weights", file=file, field=f"objective.{direction}"
+                )
+            )
     scenes = parse_scenes(data.get("scenes"), file, problems)
     if scenes is None:
         problems.append(Problem("give the training 'scenes' (node, seeds, set, conditions), as a benchmark's", file=file, field="scenes"))
@@ -200,20 +237,37 @@ def load_tune_spec(path: str | os.PathLike[str]) -> TuneSpec:
             seeds = []
         overlap = sorted(set(seeds) & set(scenes.seeds))
         if overlap:
-            problems.append(Problem(f"held-out seeds {overlap} are training seeds too: a held-out scene is one the tuning never saw", file=file, field="held_out.seeds"))
+            problems.append(
+                Problem(
+                    f"held-out seeds {overlap} are training seeds too: a held-out scene is one the tuning never saw",
+                    file=file,
+                    field="held_out.seeds",
+                )
+            )
         if seeds:
-            held_out += [{**e, "name": f"held-{e['name']}"} for e in scene_edits(ScenesSpec(scenes.node, tuple(seeds), scenes.conditions, scenes.common))]
+            held_out += [
+                {**e, "name": f"held-{e['name']}"}
+                for e in scene_edits(ScenesSpec(scenes.node, tuple(seeds), scenes.conditions, scenes.common))
+            ]
         others = held.get("conditions") or {}
         if not isinstance(others, Mapping) or not all(isinstance(v, Mapping) or v is None for v in others.values()):
-            problems.append(Problem("held_out.conditions maps a name to a preset (a mapping of fields)", file=file, field="held_out.conditions"))
+            problems.append(
+                Problem("held_out.conditions maps a name to a preset (a mapping of fields)", file=file, field="held_out.conditions")
+            )
         elif others and not seeds:
             # the training seeds in another light are the training layouts again: not held out
-            problems.append(Problem(
-                "held_out.conditions run on the held-out seeds (a condition of a training seed shares its layout, masks "
-                "and noise); give held_out.seeds too", file=file, field="held_out.conditions",
-            ))
+            problems.append(
+                Problem(
+                    "held_out.conditions run on the held-out seeds (a condition of a training seed shares its layout, masks "
+                    "and noise); give held_out.seeds too",
+                    file=file,
+                    field="held_out.conditions",
+                )
+            )
         elif others:
-            held_out += [{**e, "name": f"other-{e['name']}"} for e in scene_edits(ScenesSpec(scenes.node, tuple(seeds), dict(others), scenes.common))]
+            held_out += [
+                {**e, "name": f"other-{e['name']}"} for e in scene_edits(ScenesSpec(scenes.node, tuple(seeds), dict(others), scenes.common))
+            ]
     skip = data.get("skip") or []
     if not isinstance(skip, list) or not all(isinstance(n, str) for n in skip):
         problems.append(Problem(f"skip is a list of node names, got {skip!r}", file=file, field="skip"))
@@ -228,8 +282,20 @@ def load_tune_spec(path: str | os.PathLike[str]) -> TuneSpec:
     if problems:
         raise GraphError(problems)
     assert isinstance(base, str) and scenes is not None
-    return TuneSpec(str(name), file, path.parent / base, space, objective, cast(Literal["minimize", "maximize"], direction), scenes, held_out,
-                    [str(s) for s in data.get("skip") or []], numbers["trials"], numbers["seed"], numbers["slices"])
+    return TuneSpec(
+        str(name),
+        file,
+        path.parent / base,
+        space,
+        objective,
+        cast(Literal["minimize", "maximize"], direction),
+        scenes,
+        held_out,
+        [str(s) for s in data.get("skip") or []],
+        numbers["trials"],
+        numbers["seed"],
+        numbers["slices"],
+    )
 
 
 @dataclass
@@ -249,14 +315,22 @@ class TuningResult:
 
     def as_json(self) -> dict[str, Any]:
         return {
-            "name": self.spec.name, "direction": self.spec.direction, "objective": self.spec.objective,
-            "trials": self.trials, "best": self.best, "best_value": self.best_value,
+            "name": self.spec.name,
+            "direction": self.spec.direction,
+            "objective": self.spec.objective,
+            "trials": self.trials,
+            "best": self.best,
+            "best_value": self.best_value,
             "train": {"base": self.base_value.get("train"), "tuned": self.tuned_value.get("train")},
-            **{part: {"base": self.base_value.get(part), "tuned": self.tuned_value.get(part)}
-               for part in ("held_out", "held_out_seeds", "other_conditions")},
+            **{
+                part: {"base": self.base_value.get(part), "tuned": self.tuned_value.get(part)}
+                for part in ("held_out", "held_out_seeds", "other_conditions")
+            },
             "importances": self.importances,
             "slices": {k: [{"value": v, "objective": o} for v, o in points] for k, points in self.slices.items()},
-            "stage_runs": self.stage_runs, "stage_runs_cached": self.stage_runs_cached, "study": self.study,
+            "stage_runs": self.stage_runs,
+            "stage_runs_cached": self.stage_runs_cached,
+            "study": self.study,
             "graph_file": None if self.graph_file is None else str(self.graph_file),
         }
 
@@ -264,10 +338,14 @@ class TuningResult:
         from dagpipe.tables import format_cell, render
 
         objective = " + ".join(f"{w:g}·{m}" if w != 1 else m for m, w in self.spec.objective.items())
-        lines = [f"# Tuning {self.spec.name}: {self.spec.direction} {objective}", "",
-                 f"{self.trials} trials; the cache served {self.stage_runs_cached} of {self.stage_runs} stage runs "
-                 f"({_share(self.stage_runs_cached, self.stage_runs)})."
-                 + (f" Best configuration: `{self.graph_file.name}`." if self.graph_file else ""), ""]
+        lines = [
+            f"# Tuning {self.spec.name}: {self.spec.direction} {objective}",
+            "",
+            f"{self.trials} trials; the cache served {self.stage_runs_cached} of {self.stage_runs} stage runs "
+            f"({_share(self.stage_runs_cached, self.stage_runs)})."
+            + (f" Best configuration: `{self.graph_file.name}`." if self.graph_file else ""),
+            "",
+        ]
         parts = [p for p in ("train", "held_out_seeds", "other_conditions", "held_out") if p in self.base_value]
         rows = [{"scenes": part.replace("_", " "), "base": self.base_value[part], "tuned": self.tuned_value[part]} for part in parts]
         lines += [render(rows, ["scenes", "base", "tuned"])[1], ""]
@@ -275,7 +353,10 @@ class TuningResult:
         if self.importances:
             lines += [render([{"parameter": k, "importance": v} for k, v in self.importances.items()], ["parameter", "importance"])[1], ""]
         for name, points in self.slices.items():
-            lines += [f"Slice through the optimum along {name}: " + ", ".join(f"{format_cell(v)} → {format_cell(o)}" for v, o in points), ""]
+            lines += [
+                f"Slice through the optimum along {name}: " + ", ".join(f"{format_cell(v)} → {format_cell(o)}" for v, o in points),
+                "",
+            ]
         return "\n".join(lines)
 
     def write(self, out: Path) -> None:
@@ -305,7 +386,9 @@ def _objective(metrics: Mapping[str, Any] | None, weights: Mapping[str, float], 
             raise EmptyObjective(f"variant '{variant}': the objective's metric '{name}' is null (the run kept nothing to score)")
         if not isinstance(value, (int, float)) or isinstance(value, bool):
             known = [k for k, v in (metrics or {}).items() if isinstance(v, (int, float)) and not isinstance(v, bool)]
-            raise DagpipeError(f"variant '{variant}': the objective's metric '{name}' is not a number in its metrics{did_you_mean(name, known)}")
+            raise DagpipeError(
+                f"variant '{variant}': the objective's metric '{name}' is not a number in its metrics{did_you_mean(name, known)}"
+            )
         if not math.isfinite(float(value)):
             raise DagpipeError(f"variant '{variant}': the objective's metric '{name}' is {value}: a trial's objective must be a number")
         total += weight * float(value)
@@ -323,9 +406,9 @@ class _Evaluator:
         self.runs = self.cached = 0
 
     def __call__(self, params: Mapping[str, Any], scenes: list[dict[str, Any]]) -> float:
-        from dagpipe.studies.spec import apply_edits
-        from dagpipe.model.graph import build_graph
         from dagpipe.execution.runner import run
+        from dagpipe.model.graph import build_graph
+        from dagpipe.studies.spec import apply_edits
 
         values = []
         for scene in scenes:
@@ -396,7 +479,9 @@ def _slice_points(dimension: Dimension, best: Any, count: int) -> list[Any]:
         return list(dimension.choices)
     assert dimension.low is not None and dimension.high is not None
     if dimension.log:
-        points = [math.exp(math.log(dimension.low) + (math.log(dimension.high) - math.log(dimension.low)) * i / (count - 1)) for i in range(count)]
+        points = [
+            math.exp(math.log(dimension.low) + (math.log(dimension.high) - math.log(dimension.low)) * i / (count - 1)) for i in range(count)
+        ]
     else:
         points = [dimension.low + (dimension.high - dimension.low) * i / (count - 1) for i in range(count)]
     if dimension.step:  # on the grid the sampler draws from
@@ -465,7 +550,9 @@ def _lock_file(path: Path) -> Iterator[Any]:
         yield stream
 
 
-def tune(spec: TuneSpec, cache: Any, out: Path, *, trials: int | None = None, on_trial: Callable[[int, float, float], None] | None = None) -> TuningResult:
+def tune(
+    spec: TuneSpec, cache: Any, out: Path, *, trials: int | None = None, on_trial: Callable[[int, float, float], None] | None = None
+) -> TuningResult:
     """Run (or resume) the spec's study, evaluate base and best on the training and held-out scenes."""
     try:
         import optuna
@@ -486,8 +573,7 @@ def tune(spec: TuneSpec, cache: Any, out: Path, *, trials: int | None = None, on
     folder, database = _study_files(cache.root, spec.name)
     storage = f"sqlite:///{database}"
     # the base's content too: a study of an edited base graph is another study, never resumed
-    from dagpipe.model.graph import node_records
-    from dagpipe.model.graph import build_graph
+    from dagpipe.model.graph import build_graph, node_records
     from dagpipe.model.loader import load_raw
 
     base_graph = build_graph(load_raw(spec.base, stages), stages)
@@ -503,7 +589,10 @@ def tune(spec: TuneSpec, cache: Any, out: Path, *, trials: int | None = None, on
         try:
             rdb = optuna.storages.RDBStorage(storage, engine_kwargs={"connect_args": {"timeout": 60}})
             study = optuna.create_study(
-                study_name=name, storage=rdb, load_if_exists=True, direction=spec.direction,
+                study_name=name,
+                storage=rdb,
+                load_if_exists=True,
+                direction=spec.direction,
                 sampler=optuna.samplers.TPESampler(seed=spec.seed),
             )
         except Exception as exc:  # SQLAlchemy's and sqlite3's errors: a database Optuna cannot use
@@ -536,12 +625,19 @@ def tune(spec: TuneSpec, cache: Any, out: Path, *, trials: int | None = None, on
     complete = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
     if not complete:
         pruned = sum(1 for t in study.trials if t.state == optuna.trial.TrialState.PRUNED)
-        why = f"all {pruned} were pruned, their objective null (nothing kept to score)" if pruned else "every trial failed (see the errors above)"
+        why = (
+            f"all {pruned} were pruned, their objective null (nothing kept to score)"
+            if pruned
+            else "every trial failed (see the errors above)"
+        )
         raise DagpipeError(f"the study {name} has no completed trial: {why}")
     best = dict(study.best_params)
     tuned_value = {"train": evaluate(best, train)}
-    groups = {"held_out_seeds": [e for e in spec.held_out if e["name"].startswith("held-")],
-              "other_conditions": [e for e in spec.held_out if e["name"].startswith("other-")]}
+    groups = {
+        "held_out_seeds": [e for e in spec.held_out if e["name"].startswith("held-")],
+        "other_conditions": [e for e in spec.held_out if e["name"].startswith("other-")],
+    }
+
     def scored(params: Mapping[str, Any], scenes: list[dict[str, Any]]) -> float:
         """The objective after the study, NaN (said) where a run kept nothing to score: a result, not a failure."""
         try:
@@ -564,8 +660,19 @@ def tune(spec: TuneSpec, cache: Any, out: Path, *, trials: int | None = None, on
         for dimension in spec.space:
             points = _slice_points(dimension, best[dimension.name], max(spec.slices, 2))
             slices[dimension.name] = [(p, scored({**best, dimension.name: p}, train)) for p in points]
-    result = TuningResult(spec, best, float(study.best_value), len(complete), base_value, tuned_value, importances, slices,
-                          evaluate.runs, evaluate.cached, f"{storage} (study {name})")
+    result = TuningResult(
+        spec,
+        best,
+        float(study.best_value),
+        len(complete),
+        base_value,
+        tuned_value,
+        importances,
+        slices,
+        evaluate.runs,
+        evaluate.cached,
+        f"{storage} (study {name})",
+    )
     result.graph_file = write_best_graph(spec, best, out)
     result.write(out)
     return result
@@ -590,9 +697,9 @@ def check_space(spec: TuneSpec, stages: Mapping[str, Any]) -> None:
 
 
 def _check(spec: TuneSpec, stages: Mapping[str, Any], params: Mapping[str, Any], scene: Mapping[str, Any]) -> None:
-    from dagpipe.studies.spec import apply_edits
     from dagpipe.model.graph import build_graph
     from dagpipe.model.loader import load_raw
+    from dagpipe.studies.spec import apply_edits
 
     raw = load_raw(spec.base, stages)
     apply_params(raw, spec, params, stages, f"{spec.file}: space")

@@ -153,17 +153,13 @@ def adaptive_bilateral(
     scale = math.sqrt(2.0) * sigma_d
     unit = np.full(out.shape, _FAR, dtype=np.float32)
     unit[valid] = (values - np.float32(median)) / np.float32(scale)
-    numerator, denominator = _bilateral_sums(
-        unit, valid, radius, sigma_s, disc=footprint == "disc"
-    )
+    numerator, denominator = _bilateral_sums(unit, valid, radius, sigma_s, disc=footprint == "disc")
     out[valid] = values + np.float32(scale) * (numerator[valid] / denominator[valid])
     return out
 
 
 @lru_cache(maxsize=16)
-def _footprint(
-    radius: int, sigma_s: float, disc: bool
-) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float32]]:
+def _footprint(radius: int, sigma_s: float, disc: bool) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float32]]:
     """One offset of each symmetric pair, by increasing dy, and its spatial weight."""
     dys, dxs = [], []
     for dy in range(radius + 1):
@@ -180,9 +176,7 @@ def _footprint(
     return dy_arr, dx_arr, spatial
 
 
-def _bilateral_sums(
-    unit: FloatImage, valid: BoolImage, radius: int, sigma_s: float, *, disc: bool
-) -> tuple[FloatImage, FloatImage]:
+def _bilateral_sums(unit: FloatImage, valid: BoolImage, radius: int, sigma_s: float, *, disc: bool) -> tuple[FloatImage, FloatImage]:
     r"""Sums :math:`\sum_j w\,(u_j - u_i)` and :math:`\sum_j w` over the footprint.
 
     ``unit`` is depth divided by :math:`\sqrt 2\,\sigma_d`, so the range

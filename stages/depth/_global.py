@@ -34,9 +34,7 @@ __all__ = ["iqr_outliers", "mad_global", "zscore_outliers"]
 _MODIFIED_Z = 0.6745
 
 
-def iqr_outliers(
-    depth: ArrayLike, mask: ArrayLike, *, alpha: float = 1.5, max_rounds: int = 3
-) -> FloatImage:
+def iqr_outliers(depth: ArrayLike, mask: ArrayLike, *, alpha: float = 1.5, max_rounds: int = 3) -> FloatImage:
     r"""V5 phase 1: multi-round interquartile-range outlier removal.
 
     Parameters
@@ -131,9 +129,7 @@ def zscore_outliers(
     return _replace_rounds(depth, mask, detect, 1)
 
 
-def mad_global(
-    depth: ArrayLike, mask: ArrayLike, *, tau_mad: float = 3.5, max_rounds: int = 3
-) -> FloatImage:
+def mad_global(depth: ArrayLike, mask: ArrayLike, *, tau_mad: float = 3.5, max_rounds: int = 3) -> FloatImage:
     r"""V6 stage 1: multi-round global MAD outlier removal.
 
     Parameters
@@ -186,8 +182,6 @@ def mad_global(
         values[flagged] = median
         kept = ordered[~(_MODIFIED_Z * np.abs(ordered - median) > limit)]
         at = int(np.searchsorted(kept, median))
-        ordered = np.concatenate(
-            (kept[:at], np.full(ordered.size - kept.size, median), kept[at:])
-        )
+        ordered = np.concatenate((kept[:at], np.full(ordered.size - kept.size, median), kept[at:]))
     out[valid] = values
     return out

@@ -27,9 +27,7 @@ __all__ = ["guidance_image", "guided_filter"]
 _LUMA = (0.299, 0.587, 0.114)
 
 
-def guidance_image(
-    image: ArrayLike, *, weights: Sequence[float] = (0.4, 0.3, 0.15, 0.15)
-) -> FloatImage:
+def guidance_image(image: ArrayLike, *, weights: Sequence[float] = (0.4, 0.3, 0.15, 0.15)) -> FloatImage:
     r"""Multi-channel guidance for :func:`guided_filter` (V6 stage 4).
 
     Parameters
@@ -62,10 +60,7 @@ def guidance_image(
     except (TypeError, ValueError):
         w = np.full(1, np.nan)
     if w.shape != (4,) or not np.all(np.isfinite(w)) or np.any(w < 0) or not w.sum() > 0:
-        raise ValueError(
-            f"weights must be 4 finite non-negative numbers with a positive sum, "
-            f"got {weights!r}"
-        )
+        raise ValueError(f"weights must be 4 finite non-negative numbers with a positive sum, got {weights!r}")
     rgb = image.astype(np.float32) / np.float32(255)
     lab = cv2.cvtColor(rgb, cv2.COLOR_RGB2Lab)
     w = w / w.sum()
@@ -74,9 +69,7 @@ def guidance_image(
     gray_term = cv2.transform(rgb, (w[0] * np.array([_LUMA])).astype(np.float32))
     lab_term = cv2.transform(
         lab,
-        np.array(
-            [[w[1] / 100, w[2] / 255, w[3] / 255, (w[2] + w[3]) * 128 / 255]], dtype=np.float32
-        ),
+        np.array([[w[1] / 100, w[2] / 255, w[3] / 255, (w[2] + w[3]) * 128 / 255]], dtype=np.float32),
     )
     return cv2.add(gray_term, lab_term)
 
@@ -131,9 +124,7 @@ def guided_filter(
     out, valid = _prepare(depth, mask)
     guide = np.asarray(guidance, dtype=np.float64)
     if guide.shape != out.shape:
-        raise ValueError(
-            f"guidance must have the shape of depth {out.shape}, got {guide.shape}"
-        )
+        raise ValueError(f"guidance must have the shape of depth {out.shape}, got {guide.shape}")
     if not np.all(np.isfinite(guide[valid])):
         raise ValueError("guidance must be finite on the branch's valid pixels")
     if not valid.any():

@@ -28,9 +28,7 @@ from stages.depth._statistics import (
 __all__ = ["local_mad", "local_outliers", "median_smooth", "spatial_consensus"]
 
 
-def local_outliers(
-    depth: ArrayLike, mask: ArrayLike, *, window: int = 7, beta: float = 2.0
-) -> FloatImage:
+def local_outliers(depth: ArrayLike, mask: ArrayLike, *, window: int = 7, beta: float = 2.0) -> FloatImage:
     r"""V5 phase 3: local spatial outliers against the local median.
 
     Parameters
@@ -222,9 +220,7 @@ def spatial_consensus(
 _GATHER_VALUES = 1 << 22
 
 
-def _against(
-    out: FloatImage, valid: BoolImage, window: int, chosen: BoolImage, median: np.ndarray, tolerance: np.ndarray
-) -> np.ndarray:
+def _against(out: FloatImage, valid: BoolImage, window: int, chosen: BoolImage, median: np.ndarray, tolerance: np.ndarray) -> np.ndarray:
     """For the ``chosen`` valid pixels (in ``out[valid]`` order): how many of their window's valid neighbours are
     within ``tolerance`` of the window ``median`` and further than ``tolerance`` from the pixel itself.
 
@@ -250,9 +246,7 @@ def _against(
     return counts
 
 
-def local_mad(
-    depth: ArrayLike, mask: ArrayLike, *, window: int = 7, tau_l: float = 3.0
-) -> FloatImage:
+def local_mad(depth: ArrayLike, mask: ArrayLike, *, window: int = 7, tau_l: float = 3.0) -> FloatImage:
     r"""V6 stage 3: local MAD outlier replacement.
 
     Parameters

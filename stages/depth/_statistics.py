@@ -52,9 +52,7 @@ def _prepare(depth: ArrayLike, mask: ArrayLike) -> tuple[FloatImage, BoolImage]:
     if mask.dtype != np.bool_:
         raise ValueError(f"mask must be a bool array, got dtype {mask.dtype}")
     if mask.shape != depth.shape:
-        raise ValueError(
-            f"mask must have the shape of depth {depth.shape}, got {mask.shape}"
-        )
+        raise ValueError(f"mask must have the shape of depth {depth.shape}, got {mask.shape}")
     out = depth.astype(np.float32, copy=True)
     return out, mask & np.isfinite(out)
 
@@ -94,9 +92,7 @@ def _sorted_median_mad(ordered: NDArray[np.float64]) -> tuple[float, float]:
 _Detector = Callable[[NDArray[np.float64]], tuple[NDArray[np.bool_], float]]
 
 
-def _replace_rounds(
-    depth: ArrayLike, mask: ArrayLike, detect: _Detector, max_rounds: int
-) -> FloatImage:
+def _replace_rounds(depth: ArrayLike, mask: ArrayLike, detect: _Detector, max_rounds: int) -> FloatImage:
     """Replace flagged valid pixels, recomputing the statistics each round.
 
     ``detect`` maps the current valid depths to (flags, replacement value);
@@ -152,9 +148,7 @@ def _local_stats(
     """
     from stages import _kernels  # here: numba is slow to import
 
-    median, mad, count, in_band = _kernels.window_stats(
-        values, valid, window, with_mad=with_mad, band=band
-    )
+    median, mad, count, in_band = _kernels.window_stats(values, valid, window, with_mad=with_mad, band=band)
     return _LocalStats(
         median,
         mad if with_mad else None,
@@ -165,6 +159,4 @@ def _local_stats(
 
 def _box_sum(image: NDArray[np.float64], window: int) -> NDArray[np.float64]:
     """Sum over each pixel's ``window`` x ``window`` square, zero outside."""
-    return cv2.boxFilter(
-        image, -1, (window, window), normalize=False, borderType=cv2.BORDER_CONSTANT
-    )
+    return cv2.boxFilter(image, -1, (window, window), normalize=False, borderType=cv2.BORDER_CONSTANT)

@@ -110,13 +110,17 @@ def _warn_missing_depth(branches: BranchDepths, depth: np.ndarray, share: float)
         cols = np.nonzero(mask)[1] + box.x0
         in_band = int((cols < band).sum())
         if in_band > 0.5 * (pixels - valid):
-            cause = (f"it lies in the left {band} px, where the matcher found no match (a block matcher searching "
-                     "that many disparities cannot match there); lower num_disparities (or give the scene's nearest "
-                     "depth, min_depth_mm), or leave that band out")
+            cause = (
+                f"it lies in the left {band} px, where the matcher found no match (a block matcher searching "
+                "that many disparities cannot match there); lower num_disparities (or give the scene's nearest "
+                "depth, min_depth_mm), or leave that band out"
+            )
         else:
             cause = "the matcher found no match there (occlusion, sky, or a search range the scene does not fit); check the disparity map"
         then = "its statistics and geometry are null" if valid == 0 else f"its statistics rest on {valid} px"
-        log.warning("mask %d: %.0f%% of its %d px have no depth: %s; %s", int(branches.ids[k]), 100 * (1 - valid / pixels), pixels, then, cause)
+        log.warning(
+            "mask %d: %.0f%% of its %d px have no depth: %s; %s", int(branches.ids[k]), 100 * (1 - valid / pixels), pixels, then, cause
+        )
 
 
 @stage("branch_depth", outputs={"branch_depths": BranchDepths})

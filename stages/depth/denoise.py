@@ -27,10 +27,7 @@ log = logging.getLogger(__name__)
 
 def map_branches(branches: BranchDepths, fn: Callable[[np.ndarray, np.ndarray, int], np.ndarray]) -> BranchDepths:
     """Apply ``fn(depth_crop, mask_crop, k)`` to every non-empty branch."""
-    depths = [
-        fn(depth, mask, k) if mask.any() else depth
-        for k, (depth, mask) in enumerate(zip(branches.depths, branches.masks))
-    ]
+    depths = [fn(depth, mask, k) if mask.any() else depth for k, (depth, mask) in enumerate(zip(branches.depths, branches.masks))]
     return branches.with_depths([np.asarray(d, dtype=np.float32) for d in depths])
 
 
@@ -38,7 +35,8 @@ class ReplacingConfig(Config):
     """A stage that replaces outliers: it says when it replaced more of a branch than outliers can be."""
 
     warn_replaced: Fraction = Field(
-        0.3, description="warn when the stage replaces more than this share of a branch's depth pixels: they are not "
+        0.3,
+        description="warn when the stage replaces more than this share of a branch's depth pixels: they are not "
         "outliers then, the branch's depths hold two surfaces",
     )
 
@@ -64,7 +62,13 @@ def replace_outliers(
                 "values; either its depths hold two surfaces (a mask over another object too: V4's colour validation "
                 "removes what is another colour) or the disparity is wrong on much of the branch; check the mask and "
                 "the disparity, or %s",
-                stage, 100 * changed / count, int(branches.ids[k]), changed, count, 100 * config.warn_replaced, fix,
+                stage,
+                100 * changed / count,
+                int(branches.ids[k]),
+                changed,
+                count,
+                100 * config.warn_replaced,
+                fix,
             )
     return result
 
@@ -81,8 +85,11 @@ class IqrConfig(ReplacingConfig):
 def iqr_outliers(config: IqrConfig, branch_depths: BranchDepths) -> BranchDepths:
     """V5 phase 1: multi-round IQR outliers replaced by the branch median."""
     return replace_outliers(
-        config, branch_depths, lambda z, m, k: _global.iqr_outliers(z, m, alpha=config.alpha, max_rounds=config.max_rounds),
-        stage="iqr_outliers", fix="raise alpha or lower max_rounds",
+        config,
+        branch_depths,
+        lambda z, m, k: _global.iqr_outliers(z, m, alpha=config.alpha, max_rounds=config.max_rounds),
+        stage="iqr_outliers",
+        fix="raise alpha or lower max_rounds",
     )
 
 
@@ -95,8 +102,11 @@ class ZscoreConfig(ReplacingConfig):
 def zscore_outliers(config: ZscoreConfig, branch_depths: BranchDepths) -> BranchDepths:
     """V5 phase 2: z = |Z - mean|/sigma > 2 outliers replaced (median by default)."""
     return replace_outliers(
-        config, branch_depths, lambda z, m, k: _global.zscore_outliers(z, m, threshold=config.threshold, replace=config.replace),
-        stage="zscore_outliers", fix="raise threshold",
+        config,
+        branch_depths,
+        lambda z, m, k: _global.zscore_outliers(z, m, threshold=config.threshold, replace=config.replace),
+        stage="zscore_outliers",
+        fix="raise threshold",
     )
 
 
@@ -109,8 +119,11 @@ class LocalOutlierConfig(ReplacingConfig):
 def local_outliers(config: LocalOutlierConfig, branch_depths: BranchDepths) -> BranchDepths:
     """V5 phase 3: local spatial outliers (7x7) replaced by the local median."""
     return replace_outliers(
-        config, branch_depths, lambda z, m, k: _local.local_outliers(z, m, window=config.window, beta=config.beta),
-        stage="local_outliers", fix="raise beta",
+        config,
+        branch_depths,
+        lambda z, m, k: _local.local_outliers(z, m, window=config.window, beta=config.beta),
+        stage="local_outliers",
+        fix="raise beta",
     )
 
 
@@ -136,8 +149,11 @@ class MadGlobalConfig(ReplacingConfig):
 def mad_global(config: MadGlobalConfig, branch_depths: BranchDepths) -> BranchDepths:
     """V6 stage 1: modified z-score > tau_MAD replaced by the branch median, up to T rounds."""
     return replace_outliers(
-        config, branch_depths, lambda z, m, k: _global.mad_global(z, m, tau_mad=config.tau_mad, max_rounds=config.max_rounds),
-        stage="mad_global", fix="raise tau_mad or lower max_rounds (each round's smaller MAD flags more)",
+        config,
+        branch_depths,
+        lambda z, m, k: _global.mad_global(z, m, tau_mad=config.tau_mad, max_rounds=config.max_rounds),
+        stage="mad_global",
+        fix="raise tau_mad or lower max_rounds (each round's smaller MAD flags more)",
     )
 
 
@@ -166,7 +182,8 @@ def spatial_consensus(config: SpatialConsensusConfig, branch_depths: BranchDepth
         lambda z, m, k: _local.spatial_consensus(
             z, m, window=config.window, gamma=config.gamma, min_consensus=config.min_consensus, consensus=config.consensus
         ),
-        stage="spatial_consensus", fix="raise gamma",
+        stage="spatial_consensus",
+        fix="raise gamma",
     )
 
 
@@ -179,8 +196,11 @@ class LocalMadConfig(ReplacingConfig):
 def local_mad(config: LocalMadConfig, branch_depths: BranchDepths) -> BranchDepths:
     """V6 stage 3: local (7x7) MAD outliers replaced by the local median."""
     return replace_outliers(
-        config, branch_depths, lambda z, m, k: _local.local_mad(z, m, window=config.window, tau_l=config.tau_l),
-        stage="local_mad", fix="raise tau_l",
+        config,
+        branch_depths,
+        lambda z, m, k: _local.local_mad(z, m, window=config.window, tau_l=config.tau_l),
+        stage="local_mad",
+        fix="raise tau_l",
     )
 
 
@@ -221,7 +241,9 @@ class AdaptiveBilateralConfig(Config):
         "this stage filters ('input', after stages 1-4)",
     )
     sigma_d_mm: float | None = Field(
-        None, gt=0.0, description="one fixed sigma_d (mm) for every branch instead of the adaptive one, for ablation; "
+        None,
+        gt=0.0,
+        description="one fixed sigma_d (mm) for every branch instead of the adaptive one, for ablation; "
         "sigma_d_from and alpha_d are then unused",
     )
 
@@ -259,11 +281,20 @@ def adaptive_bilateral(config: AdaptiveBilateralConfig, branch_depths: BranchDep
                 "these were denoised from (inputs: {entering: branch_depth})",
                 field="sigma_d_from",
             )
-        sigmas = {k: _bilateral.branch_sigma_d(z, m, alpha_d=config.alpha_d) for k, (z, m) in enumerate(zip(entering.depths, entering.masks)) if m.any()}
+        sigmas = {
+            k: _bilateral.branch_sigma_d(z, m, alpha_d=config.alpha_d)
+            for k, (z, m) in enumerate(zip(entering.depths, entering.masks))
+            if m.any()
+        }
     return map_branches(
         branch_depths,
         lambda z, m, k: _bilateral.adaptive_bilateral(
-            z, m, alpha_d=config.alpha_d, sigma_s=config.sigma_s, radius=config.radius, footprint=config.footprint,
+            z,
+            m,
+            alpha_d=config.alpha_d,
+            sigma_s=config.sigma_s,
+            radius=config.radius,
+            footprint=config.footprint,
             sigma_d=sigmas.get(k),
         ),
     )

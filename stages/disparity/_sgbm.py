@@ -138,8 +138,7 @@ def disparity_warnings(
         share = float(at_top.sum() / valid.sum()) if valid.any() else 0.0
         if share > at_limit_share:
             head = f"{share:.0%} of the matched pixels sit at the top of the search range ({high:g} px)"
-            equalise = ("equalise the views' exposure (the same gain and white balance, or match the right image's "
-                        "histogram to the left's)")
+            equalise = "equalise the views' exposure (the same gain and white balance, or match the right image's histogram to the left's)"
             if _coherent_share(at_top) >= 0.5:
                 also = f"; {mismatch} as well, which makes a matcher comparing raw intensities mismatch: {equalise}" if mismatch else ""
                 messages.append(
@@ -263,13 +262,8 @@ def sgbm_disparity(
        mutual information", IEEE TPAMI 30(2), 2008.
     """
     for name, image in (("left", left), ("right", right)):
-        if image.dtype != np.uint8 or image.ndim not in (2, 3) or (
-            image.ndim == 3 and image.shape[2] not in (1, 3)
-        ):
-            raise ValueError(
-                f"{name} must be an (H, W) or (H, W, 1|3) uint8 array, got "
-                f"{image.dtype} of shape {image.shape}"
-            )
+        if image.dtype != np.uint8 or image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] not in (1, 3)):
+            raise ValueError(f"{name} must be an (H, W) or (H, W, 1|3) uint8 array, got {image.dtype} of shape {image.shape}")
     check_pair(left, right)
     min_disparity = check_int(min_disparity, "min_disparity")
     num_disparities = check_int(num_disparities, "num_disparities", minimum=16)

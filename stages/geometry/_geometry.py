@@ -352,8 +352,14 @@ def _change_point(q: np.ndarray, s: np.ndarray, inside: np.ndarray, window_px: f
 
 
 def silhouette_edges(
-    image: np.ndarray, silhouette: np.ndarray, raw: np.ndarray, path: np.ndarray, normal: np.ndarray,
-    half: np.ndarray, z: np.ndarray, search: EdgeSearch,
+    image: np.ndarray,
+    silhouette: np.ndarray,
+    raw: np.ndarray,
+    path: np.ndarray,
+    normal: np.ndarray,
+    half: np.ndarray,
+    z: np.ndarray,
+    search: EdgeSearch,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The branch's width at each path pixel from its two edges in the image, and whether an edge is occluded.
 
@@ -391,11 +397,17 @@ def silhouette_edges(
     located = np.zeros(len(path), dtype=np.int64)
     for sign in (1.0, -1.0):
         # (n, positions, band) coordinates of the profile on this side
-        coords = path[:, None, None, :] + sign * s[None, :, None, None] * normal[:, None, None, :] + along[None, None, :, None] * tangent[:, None, None, :]
+        coords = (
+            path[:, None, None, :]
+            + sign * s[None, :, None, None] * normal[:, None, None, :]
+            + along[None, None, :, None] * tangent[:, None, None, :]
+        )
         flat = coords.reshape(-1, 2).T
         in_frame = (flat[0] >= -0.5) & (flat[0] <= image.shape[0] - 0.5) & (flat[1] >= -0.5) & (flat[1] <= image.shape[1] - 0.5)
         shape = coords.shape[:3]
-        profile = np.stack([map_coordinates(colour[..., c], flat, order=1, mode="nearest").reshape(shape).mean(axis=2) for c in range(3)], axis=2)
+        profile = np.stack(
+            [map_coordinates(colour[..., c], flat, order=1, mode="nearest").reshape(shape).mean(axis=2) for c in range(3)], axis=2
+        )
         mask_profile = map_coordinates(silhouette.astype(np.float64), flat, order=1, mode="constant").reshape(shape).mean(axis=2)
         outside_frame = ~in_frame.reshape(shape).all(axis=2)
         # the branch's colour on this side's part of it, short of the mask's edge (shading darkens or brightens a
@@ -465,8 +477,15 @@ def _piece_paths(valid: np.ndarray, dt: np.ndarray) -> tuple[np.ndarray, np.ndar
 
 
 def width_diameter(
-    valid: np.ndarray, surface_z: np.ndarray, calibration: Calibration, origin: tuple[int, int] = (0, 0), *,
-    image: np.ndarray | None = None, raw: np.ndarray | None = None, search: EdgeSearch | None = None, max_samples: int = 400,
+    valid: np.ndarray,
+    surface_z: np.ndarray,
+    calibration: Calibration,
+    origin: tuple[int, int] = (0, 0),
+    *,
+    image: np.ndarray | None = None,
+    raw: np.ndarray | None = None,
+    search: EdgeSearch | None = None,
+    max_samples: int = 400,
 ) -> dict[str, Any]:
     """Diameter from the silhouette's two edges across its skeleton and the rays through them.
 
@@ -582,7 +601,14 @@ def axis_angle_deg(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def true_geometry(
-    axis_points: np.ndarray, radii: np.ndarray, instance_mask: np.ndarray, depth_mm: np.ndarray, fx: float, fy: float, cx: float, cy: float,
+    axis_points: np.ndarray,
+    radii: np.ndarray,
+    instance_mask: np.ndarray,
+    depth_mm: np.ndarray,
+    fx: float,
+    fy: float,
+    cx: float,
+    cy: float,
     shown: tuple[np.ndarray, Box] | None = None,
 ) -> dict[str, Any] | None:
     """The ground truth of what a camera sees of one branch.

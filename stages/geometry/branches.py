@@ -23,7 +23,6 @@ from stages.types import (
     StereoPair,
 )
 
-
 log = logging.getLogger(__name__)
 
 
@@ -47,9 +46,13 @@ class BranchGeometryConfig(Config):
     edge_reach: PixelLength = Field(
         10.0, gt=0.0, le=100.0, description="width edges: how far beyond the mask's edge to look (px; background on the outer half)"
     )
-    edge_band: PixelLength = Field(2.0, ge=0.0, le=20.0, description="width edges: half-length along the branch averaged into one profile (px)")
+    edge_band: PixelLength = Field(
+        2.0, ge=0.0, le=20.0, description="width edges: half-length along the branch averaged into one profile (px)"
+    )
     edge_min_contrast: float = Field(
-        20.0, ge=0.0, description="width edges: RGB distance (8-bit levels) of branch and background below which a side keeps the mask's edge"
+        20.0,
+        ge=0.0,
+        description="width edges: RGB distance (8-bit levels) of branch and background below which a side keeps the mask's edge",
     )
     fit_chord_bound: Fraction | None = Field(
         0.25,
@@ -100,16 +103,35 @@ def measure_branch(
         # an occluded silhouette's width is a lower bound: it bounds the radius from below only
         high = config.max_radius_mm if width.get("width_occluded") else 0.5 * chord * (1.0 + config.fit_chord_bound)
         bounds = (0.5 * chord * (1.0 - config.fit_chord_bound), high)
-    fit = geo.cylinder_fit(
-        fit_points, centre, direction, segment_mm=config.segment_mm, tolerance_mm=config.fit_tolerance_mm,
-        max_radius_mm=config.max_radius_mm, min_segment_points=config.min_segment_points, rng=rng, radius_bounds=bounds,
-    ) if fit_points.shape[0] >= config.min_segment_points else {"reason": f"{fit_points.shape[0]} points with a raw depth near the axis"}
-    record.update({k: width.get(k) for k in ("diameter_width_mm", "diameter_width_uncertainty_mm", "width_px", "width_occluded_share", "width_occluded")})
+    fit = (
+        geo.cylinder_fit(
+            fit_points,
+            centre,
+            direction,
+            segment_mm=config.segment_mm,
+            tolerance_mm=config.fit_tolerance_mm,
+            max_radius_mm=config.max_radius_mm,
+            min_segment_points=config.min_segment_points,
+            rng=rng,
+            radius_bounds=bounds,
+        )
+        if fit_points.shape[0] >= config.min_segment_points
+        else {"reason": f"{fit_points.shape[0]} points with a raw depth near the axis"}
+    )
+    record.update(
+        {
+            k: width.get(k)
+            for k in ("diameter_width_mm", "diameter_width_uncertainty_mm", "width_px", "width_occluded_share", "width_occluded")
+        }
+    )
     if width.get("width_occluded") and config.diameter_from == "width":
         log.warning(
             "branch %d: a nearer surface or the frame hides its silhouette along %.0f %% of it: its diameter (%.1f mm) "
             "is a lower bound, reported with an uncertainty of half of it (width_occluded); diameter_from: fit measures "
-            "it from the depth instead", branch_id, 100 * width["width_occluded_share"], width["diameter_width_mm"],
+            "it from the depth instead",
+            branch_id,
+            100 * width["width_occluded_share"],
+            width["diameter_width_mm"],
         )
     record.update({k: fit.get(k) for k in ("diameter_fit_mm", "diameter_fit_uncertainty_mm")})
     record["width_reason"], record["fit_reason"] = width.get("reason"), fit.get("reason")
@@ -206,7 +228,11 @@ def branch_geometry(
             box = Box(max(box.y0 - pad, 0), max(box.x0 - pad, 0), min(box.y1 + pad, height), min(box.x1 + pad, width_px))
             final = branch_depths.on_box(k, box)
             silhouette, surface = geo.width_silhouette(width_masks.masks[m], box, final, depth.values, config.depth_tolerance)
-            edges = {} if config.width_edges == "mask" else {"image": stereo.left[box.slices], "raw": depth.values[box.slices], "search": search}
+            edges = (
+                {}
+                if config.width_edges == "mask"
+                else {"image": stereo.left[box.slices], "raw": depth.values[box.slices], "search": search}
+            )
             width = geo.width_diameter(silhouette, surface, stereo.calibration, (box.y0, box.x0), **edges)
         fit_points = None
         if config.fit_depth == "raw" and len(branch_depths.masks[k]):

@@ -39,9 +39,7 @@ def _middlebury_number(entries: dict[str, str], key: str, path: Path) -> float:
     try:
         return float(entries[key])
     except ValueError:
-        raise InputError(
-            f"'{key}' must be a number, got {entries[key]!r}.", field=key, file=str(path)
-        ) from None
+        raise InputError(f"'{key}' must be a number, got {entries[key]!r}.", field=key, file=str(path)) from None
 
 
 def _middlebury_matrix(entries: dict[str, str], key: str, path: Path) -> np.ndarray:
@@ -52,8 +50,7 @@ def _middlebury_matrix(entries: dict[str, str], key: str, path: Path) -> np.ndar
         matrix = np.empty(0)
     if matrix.shape != (3, 3):
         raise InputError(
-            f"'{key}' must be a 3x3 matrix written '[f 0 cx; 0 f cy; 0 0 1]', "
-            f"got {entries[key]!r}.",
+            f"'{key}' must be a 3x3 matrix written '[f 0 cx; 0 f cy; 0 0 1]', got {entries[key]!r}.",
             field=key,
             file=str(path),
         )
@@ -144,7 +141,9 @@ def _parse_kitti(text: str, path: Path) -> dict[str, float]:
         try:
             calib["width"], calib["height"] = (float(v) for v in size)
         except ValueError:
-            raise InputError(f"'S_rect_02' must be the image width and height, got {entries['S_rect_02']!r}.", field="S_rect_02", file=str(path)) from None
+            raise InputError(
+                f"'S_rect_02' must be the image width and height, got {entries['S_rect_02']!r}.", field="S_rect_02", file=str(path)
+            ) from None
     # KITTI's disparity PNGs hold at most 256 px: the bound a search needs, as Middlebury's ndisp
     calib["ndisp"] = 256.0
     return calib
@@ -161,8 +160,7 @@ def _parse_mapping(text: str, path: Path) -> dict[str, float]:
         ) from None
     if not isinstance(data, dict):
         raise InputError(
-            "the calibration file must hold a mapping with keys "
-            f"{', '.join(CALIBRATION_KEYS)}; got a {type(data).__name__}.",
+            f"the calibration file must hold a mapping with keys {', '.join(CALIBRATION_KEYS)}; got a {type(data).__name__}.",
             file=str(path),
         )
     known = (*CALIBRATION_KEYS, *SIZE_KEYS)
@@ -171,8 +169,7 @@ def _parse_mapping(text: str, path: Path) -> dict[str, float]:
             close = difflib.get_close_matches(str(key), known, n=1)
             hint = f" Did you mean '{close[0]}'?" if close else ""
             raise InputError(
-                f"unknown calibration key '{key}'; the keys are "
-                f"{', '.join(known)}.{hint}",
+                f"unknown calibration key '{key}'; the keys are {', '.join(known)}.{hint}",
                 field=str(key),
                 file=str(path),
             )
@@ -240,8 +237,7 @@ def read_calibration(path: str | os.PathLike[str]) -> dict[str, float]:
         text = path.read_text(encoding="utf-8")
     except UnicodeDecodeError:
         raise InputError(
-            "the calibration file is not UTF-8 text; give a Middlebury calib.txt or "
-            "a YAML/JSON file.",
+            "the calibration file is not UTF-8 text; give a Middlebury calib.txt or a YAML/JSON file.",
             file=str(path),
         ) from None
     if path.suffix.lower() in _MAPPING_SUFFIXES:
@@ -277,9 +273,7 @@ def check_calibration(calib: dict[str, float], *, file: str | None = None) -> No
     for key in (*CALIBRATION_KEYS, *(k for k in (*SIZE_KEYS, "ndisp") if k in calib)):
         value = calib[key]
         if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-            raise InputError(
-                f"'{key}' must be a number, got {value!r}.", field=key, file=file
-            )
+            raise InputError(f"'{key}' must be a number, got {value!r}.", field=key, file=file)
         if not math.isfinite(value):
             raise InputError(f"'{key}' must be finite, got {value!r}.", field=key, file=file)
         if key in ("fx", "fy", "baseline_mm", *SIZE_KEYS, "ndisp") and value <= 0:
@@ -401,6 +395,9 @@ def fit_calibration(
         log.warning(
             "the principal point (%.1f, %.1f) lies far from the centre of the %dx%d images: a calibration made for "
             "other-sized images gives wrong depths; check it (add width and height to the calibration to have it checked)",
-            fitted["cx"], fitted["cy"], width, height,
+            fitted["cx"],
+            fitted["cy"],
+            width,
+            height,
         )
     return fitted

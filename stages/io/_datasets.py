@@ -87,7 +87,12 @@ def _kitti_frames(root: Path, frame_glob: str) -> list[DatasetFrame]:
 
 
 def dataset_frames(
-    dataset: str | os.PathLike[str], left_pattern: str, right_pattern: str, frame_glob: str = "*", *, layouts: bool = True,
+    dataset: str | os.PathLike[str],
+    left_pattern: str,
+    right_pattern: str,
+    frame_glob: str = "*",
+    *,
+    layouts: bool = True,
     arriving: bool = False,
 ) -> list[DatasetFrame]:
     """The frames of a dataset path, in natural order of their names.
@@ -202,5 +207,3 @@ def _listed_pairs(path: Path) -> list[tuple[str, Path, Path]]:
     if not pairs:
         raise InputError("the list file names no image pairs", field="dataset", file=str(path))
     return pairs
-
-

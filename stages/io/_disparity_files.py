@@ -80,7 +80,7 @@ def read_pfm(path: str | os.PathLike[str], *, field: str | None = None) -> np.nd
     width, height = int(width), int(height)
     if scale == 0.0 or not width or not height:
         raise InputError(f"the PFM header is broken (size {width}x{height}, scale {scale_text!r}).", field=field, file=str(path))
-    body = data[match.end():]
+    body = data[match.end() :]
     expected = width * height * 4
     if len(body) < expected:
         raise InputError(
@@ -121,7 +121,10 @@ def _uint16_png(path: Path, values: np.ndarray, scale: float, what: str) -> Path
         log.warning(
             "%s: %d pixels have %s beyond %.6g, more than a 16-bit PNG holds; they are written as 0 (invalid) "
             "there (the .pfm/.npy/.tiff files hold them)",
-            path.name, int(beyond.sum()), what, 65535 / scale,
+            path.name,
+            int(beyond.sum()),
+            what,
+            65535 / scale,
         )
     stored = np.zeros(values.shape, dtype=np.uint16)
     keep = valid & ~beyond
@@ -191,14 +194,15 @@ def read_disparity_file(path: str | os.PathLike[str], *, field: str) -> np.ndarr
             values = np.where(values > 0, values.astype(np.float32) / np.float32(_KITTI_SCALE), np.float32(np.nan))
     else:
         raise InputError(
-            f"unknown disparity file type '{path.suffix}'; use .pfm (Middlebury), a 16-bit .png (KITTI), "
-            "a float .tif/.tiff or .npy.",
+            f"unknown disparity file type '{path.suffix}'; use .pfm (Middlebury), a 16-bit .png (KITTI), a float .tif/.tiff or .npy.",
             field=field,
             file=str(path),
         )
     values = np.asarray(values)
     if values.ndim != 2 or values.dtype.kind not in "uif":
-        raise InputError(f"a disparity map must be one channel of numbers, got {values.dtype} of shape {values.shape}.", field=field, file=str(path))
+        raise InputError(
+            f"a disparity map must be one channel of numbers, got {values.dtype} of shape {values.shape}.", field=field, file=str(path)
+        )
     values = values.astype(np.float32)
     return np.where(np.isfinite(values) & (values > 0), values, np.float32(np.nan))
 

@@ -35,9 +35,7 @@ def _describe(image: np.ndarray) -> str:
     return f"{image.shape[1]}x{image.shape[0]} px with {_channels(image)} channel(s)"
 
 
-def read_image(
-    path: str | os.PathLike[str], *, field: str, allow_gray: bool = False
-) -> np.ndarray:
+def read_image(path: str | os.PathLike[str], *, field: str, allow_gray: bool = False) -> np.ndarray:
     """Read an 8-bit image file as an RGB array.
 
     Parameters
@@ -77,8 +75,7 @@ def read_image(
     image = decode_image(path, field=field)
     if image is None:
         raise InputError(
-            "the file is not an image OpenCV can decode (PNG, JPEG, TIFF, BMP, ...); "
-            "check that it is an image and not truncated.",
+            "the file is not an image OpenCV can decode (PNG, JPEG, TIFF, BMP, ...); check that it is an image and not truncated.",
             field=field,
             file=str(path),
         )
@@ -260,5 +257,3 @@ def check_image_size(path: Path, *, field: str | None) -> None:
             field=field,
             file=str(path),
         )
-
-

@@ -80,9 +80,7 @@ def _check_score_array(scores: np.ndarray, count: int) -> str | None:
 
 def _scores_from(values: Any, count: int, *, file: Path, field: str) -> np.ndarray:
     """Scores read from a file, as float32, or InputError."""
-    if not isinstance(values, (list, np.ndarray)) or any(
-        isinstance(v, (bool, str)) or v is None for v in values
-    ):
+    if not isinstance(values, (list, np.ndarray)) or any(isinstance(v, (bool, str)) or v is None for v in values):
         raise InputError(
             f"scores must be a list of numbers in [0, 1], got {values!r:.80}.",
             field=field,
@@ -95,9 +93,7 @@ def _scores_from(values: Any, count: int, *, file: Path, field: str) -> np.ndarr
     return scores.astype(np.float32)
 
 
-def _check_frame(
-    frame: tuple[int, int], image_shape: tuple[int, int] | None, *, file: Path
-) -> None:
+def _check_frame(frame: tuple[int, int], image_shape: tuple[int, int] | None, *, file: Path) -> None:
     if image_shape is not None and tuple(frame) != tuple(image_shape):
         raise InputError(
             f"the masks are {frame[0]}x{frame[1]} (HxW) but the image is "
@@ -182,11 +178,7 @@ def _decode_rle(segmentation: Any, *, file: Path, field: str) -> np.ndarray:
             file=str(file),
         )
     size, counts = segmentation.get("size"), segmentation.get("counts")
-    if (
-        not isinstance(size, list)
-        or len(size) != 2
-        or not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in size)
-    ):
+    if not isinstance(size, list) or len(size) != 2 or not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in size):
         raise InputError(
             f"'size' must be [height, width] with positive integers, got {size!r}.",
             field=field,
@@ -195,9 +187,7 @@ def _decode_rle(segmentation: Any, *, file: Path, field: str) -> np.ndarray:
     height, width = size
     if isinstance(counts, str):
         runs = _rle_counts(counts)
-    elif isinstance(counts, list) and all(
-        isinstance(v, int) and not isinstance(v, bool) for v in counts
-    ):
+    elif isinstance(counts, list) and all(isinstance(v, int) and not isinstance(v, bool) for v in counts):
         runs = counts
     else:
         runs = None
@@ -240,8 +230,7 @@ def _annotation_ids(annotations: list[dict[str, Any]], *, file: Path) -> np.ndar
     if not all(given):
         missing = given.index(False)
         raise InputError(
-            "some annotations have an 'id' and some do not; give every annotation an id, or none "
-            "(then they are numbered 1, 2, ...).",
+            "some annotations have an 'id' and some do not; give every annotation an id, or none (then they are numbered 1, 2, ...).",
             field=f"annotations[{missing}].id",
             file=str(file),
         )
@@ -265,7 +254,9 @@ def _checked_ids(values: Any, count: int, *, file: Path, field: str) -> np.ndarr
     return ids.astype(np.int32)
 
 
-def _read_coco(path: Path, default_score: float, image_shape: tuple[int, int] | None) -> tuple[list[np.ndarray], list[float], np.ndarray, Any]:
+def _read_coco(
+    path: Path, default_score: float, image_shape: tuple[int, int] | None
+) -> tuple[list[np.ndarray], list[float], np.ndarray, Any]:
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except RecursionError:
@@ -294,8 +285,7 @@ def _read_coco(path: Path, default_score: float, image_shape: tuple[int, int] | 
         annotations = data
     else:
         raise InputError(
-            "the JSON must be a list of COCO annotations or a COCO dict with "
-            "'annotations'; re-export the masks.",
+            "the JSON must be a list of COCO annotations or a COCO dict with 'annotations'; re-export the masks.",
             file=str(path),
         )
     for index, annotation in enumerate(annotations):
@@ -420,7 +410,9 @@ def _check_npz_members(path: Path) -> None:
                         raise InputError(f"the archive's '{member.filename}' is not a .npy array.", file=str(path)) from None
                     header = {(1, 0): npy.read_array_header_1_0, (2, 0): npy.read_array_header_2_0}.get(version)
                     if header is None:  # 3.0 is for structured types' unicode field names: no mask set's
-                        raise InputError(f"the archive's '{member.filename}' is a .npy of format {version}, not a mask array.", file=str(path))
+                        raise InputError(
+                            f"the archive's '{member.filename}' is a .npy of format {version}, not a mask array.", file=str(path)
+                        )
                     shape, _, dtype = header(stream)
                 count = int(np.prod(shape, dtype=np.int64)) if shape else 1
                 total += count * dtype.itemsize
@@ -445,14 +437,12 @@ def _read_npz(path: Path, default_score: float) -> tuple[np.ndarray, Any, np.nda
             arrays = {name: archive[name] for name in archive.files}
     except (OSError, ValueError, EOFError, zipfile.BadZipFile):
         raise InputError(
-            "the file is not a readable .npz archive of plain arrays; re-save it with "
-            "numpy.savez(path, masks=..., scores=...).",
+            "the file is not a readable .npz archive of plain arrays; re-save it with numpy.savez(path, masks=..., scores=...).",
             file=str(path),
         ) from None
     if "masks" not in arrays:
         raise InputError(
-            f"the archive has no 'masks' array (it has {sorted(arrays)}); save the masks "
-            "under the name 'masks'.",
+            f"the archive has no 'masks' array (it has {sorted(arrays)}); save the masks under the name 'masks'.",
             field="masks",
             file=str(path),
         )
@@ -467,8 +457,7 @@ def _read_npz(path: Path, default_score: float) -> tuple[np.ndarray, Any, np.nda
         numeric = np.issubdtype(masks.dtype, np.integer) or np.issubdtype(masks.dtype, np.floating)
         if not numeric or not np.isin(masks, (0, 1)).all():
             raise InputError(
-                f"'masks' must be bool or hold only 0 and 1, got {masks.dtype}; save "
-                "binary masks.",
+                f"'masks' must be bool or hold only 0 and 1, got {masks.dtype}; save binary masks.",
                 field="masks",
                 file=str(path),
             )
@@ -617,11 +606,7 @@ def write_coco_rle(path: str | os.PathLike[str], masks: np.ndarray, scores: np.n
     ids = _check_mask_set(masks, scores, ids)
     count, height, width = masks.shape
     # pycocotools encodes an (H, W, K) Fortran-ordered uint8 stack.
-    encoded = (
-        coco_mask.encode(np.asfortranarray(masks.transpose(1, 2, 0).astype(np.uint8)))
-        if count
-        else []
-    )
+    encoded = coco_mask.encode(np.asfortranarray(masks.transpose(1, 2, 0).astype(np.uint8))) if count else []
     annotations = [
         {
             "id": int(mask_id),

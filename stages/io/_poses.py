@@ -37,7 +37,9 @@ def pose_of(values: list[float], frame: str, *, field: str, file: str | None = N
     refused as numbers in another layout.
     """
     if len(values) not in (7, 8):
-        raise InputError(f"a pose is 7 numbers 'tx ty tz qx qy qz qw' (or 8, a time stamp first), got {len(values)}", field=field, file=file)
+        raise InputError(
+            f"a pose is 7 numbers 'tx ty tz qx qy qz qw' (or 8, a time stamp first), got {len(values)}", field=field, file=file
+        )
     names = (["time"] if len(values) == 8 else []) + ["tx", "ty", "tz", "qx", "qy", "qz", "qw"]
     for name, value in zip(names, values):
         if not math.isfinite(value):
@@ -48,20 +50,26 @@ def pose_of(values: list[float], frame: str, *, field: str, file: str | None = N
     if far is not None:
         raise InputError(
             f"the pose's {far} is {dict(zip(('tx', 'ty', 'tz'), (tx, ty, tz)))[far]:g} m, more than {_MAX_POSITION_M:g} m "
-            "from the world's origin: a pose in metres (TUM's convention), of one flight?", field=field, file=file,
+            "from the world's origin: a pose in metres (TUM's convention), of one flight?",
+            field=field,
+            file=file,
         )
     norm = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
     if not 0.9 <= norm <= 1.1:
         raise InputError(
             f"the quaternion (qx qy qz qw = {qx:g} {qy:g} {qz:g} {qw:g}) has length {norm:.3g}, not 1: are the numbers in "
-            "TUM's order 'tx ty tz qx qy qz qw' (metres)?", field=field, file=file,
+            "TUM's order 'tx ty tz qx qy qz qw' (metres)?",
+            field=field,
+            file=file,
         )
     x, y, z, w = qx / norm, qy / norm, qz / norm, qw / norm
-    rotation = np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
+    rotation = np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
     return CameraPose(time_s, rotation, np.array([tx, ty, tz]) * 1000.0, frame=frame)
 
 
@@ -88,7 +96,9 @@ def read_trajectory(path: str, *, arriving: bool = False) -> np.ndarray:
             return np.zeros((0, 8))
         raise InputError("the trajectory file is not there", field="trajectory", file=path) from None
     except (OSError, ValueError) as exc:  # ValueError: not text (UnicodeDecodeError)
-        raise InputError(f"cannot read the trajectory as text: {getattr(exc, 'strerror', None) or exc}", field="trajectory", file=path) from None
+        raise InputError(
+            f"cannot read the trajectory as text: {getattr(exc, 'strerror', None) or exc}", field="trajectory", file=path
+        ) from None
     lines = text.splitlines()
     if arriving and lines and not text.endswith("\n"):
         lines.pop()
@@ -141,7 +151,8 @@ def trajectory_poses(table: np.ndarray, names: list[str], tolerance_s: float, *,
             raise InputError(
                 f"frame '{name}': a trajectory finds each frame's pose by its time stamp, so frames must be named by it "
                 "(1305031102.175304_left.png); give per-frame pose files instead ('pose' with {frame})",
-                field="trajectory", file=path,
+                field="trajectory",
+                file=path,
             ) from None
         if arriving and (not len(times) or time_s > times[-1]):
             break
@@ -159,7 +170,8 @@ def trajectory_poses(table: np.ndarray, names: list[str], tolerance_s: float, *,
             raise InputError(
                 f"frame '{name}' has no pose within {tolerance_s:g} s in the trajectory"
                 + (f" (the nearest is at {times[nearest]:.6f} s)" if nearest is not None else " (it is empty)"),
-                field="trajectory", file=path,
+                field="trajectory",
+                file=path,
             )
         poses.append([time_s, *(float(v) for v in table[nearest, 1:])])
     return poses

@@ -13,10 +13,9 @@ from __future__ import annotations
 import logging
 import math
 from pathlib import Path
-
-import numpy as np
 from typing import Literal
 
+import numpy as np
 from pydantic import Field, model_validator
 
 from dagpipe import Config, stage
@@ -86,7 +85,9 @@ def _scaled(pair: StereoPair, truth: GroundTruth | None, scale: float) -> tuple[
     )
     if isinstance(truth, SceneTruth):
         proposals = truth.proposals.replace(resize_masks(truth.proposals.masks, shape))
-        return resized, SceneTruth(**fields, proposals=proposals, proposal_instance=truth.proposal_instance, proposal_errors=truth.proposal_errors)
+        return resized, SceneTruth(
+            **fields, proposals=proposals, proposal_instance=truth.proposal_instance, proposal_errors=truth.proposal_errors
+        )
     return resized, GroundTruth(**fields)
 
 
@@ -111,7 +112,9 @@ class SyntheticSceneConfig(Config):
         "sun", description="sun behind the camera; overcast; a low sun from the side; the sun behind the branches (no cast shadows)"
     )
     distance_factor: float = Field(
-        1.0, ge=0.25, le=8.0,
+        1.0,
+        ge=0.25,
+        le=8.0,
         description="the camera moved back along its axis until the branches' median depth is this factor times the "
         "layout's (1: branches at 1-2 m; 2: twice as deep, about 3-3.6 m), the same branches seen smaller",
     )
@@ -119,8 +122,10 @@ class SyntheticSceneConfig(Config):
     n_thin: int = Field(2, ge=0, le=12, description="thin target branches (under 30 px wide at full scale)")
     n_foliage: int = Field(4, ge=0, le=40, description="needle clumps touching target branches")
     min_depth_mm: float | None = Field(
-        None, gt=0, description="the nearest depth the matcher searches for (mm); default 800 mm, moved in proportion to the "
-        "scene's nearest surface with distance_factor"
+        None,
+        gt=0,
+        description="the nearest depth the matcher searches for (mm); default 800 mm, moved in proportion to the "
+        "scene's nearest surface with distance_factor",
     )
     frames: int | None = Field(None, ge=1, le=100_000, description="this many frames, seeds seed, seed+1, ...")
 
@@ -163,9 +168,16 @@ def synthetic_scene(config: SyntheticSceneConfig) -> dict[str, object]:
 
     try:
         scene = render_forest_scene(
-            seed=config.seed, scale=config.scale, supersample=config.supersample, noise_sigma=config.noise_sigma,
-            n_thick=config.n_thick, n_thin=config.n_thin, n_foliage=config.n_foliage, lighting=config.lighting,
-            distance_factor=config.distance_factor, layout=config.layout,
+            seed=config.seed,
+            scale=config.scale,
+            supersample=config.supersample,
+            noise_sigma=config.noise_sigma,
+            n_thick=config.n_thick,
+            n_thin=config.n_thin,
+            n_foliage=config.n_foliage,
+            lighting=config.lighting,
+            distance_factor=config.distance_factor,
+            layout=config.layout,
         )
     except ValueError as exc:
         field = next((f for f in ("supersample", "n_thick", "distance_factor") if f in str(exc)), "scale")
@@ -176,7 +188,9 @@ def synthetic_scene(config: SyntheticSceneConfig) -> dict[str, object]:
         if config.distance_factor != 1.0:  # every depth moves with the camera: the bound in proportion to the nearest
             from stages.samples._scene import camera_shift_mm, forest_layout, nearest_depth_mm
 
-            layout = forest_layout(config.seed, layout=config.layout, n_thick=config.n_thick, n_thin=config.n_thin, n_foliage=config.n_foliage)
+            layout = forest_layout(
+                config.seed, layout=config.layout, n_thick=config.n_thick, n_thin=config.n_thin, n_foliage=config.n_foliage
+            )
             nearest = nearest_depth_mm(layout)
             min_depth *= (nearest + camera_shift_mm(layout, config.distance_factor)) / nearest
     return _scene_outputs(scene, f"synthetic-{config.seed}", min_depth)
@@ -275,7 +289,9 @@ def approach_flight(config: ApproachFlightConfig) -> dict[str, object]:
 
     plan = config.plan
     if config.frame is None or config.frame >= frame_count(plan):
-        raise InputError(f"the flight has {frame_count(plan)} frames (0 to {frame_count(plan) - 1}), got frame {config.frame}", field="frame")
+        raise InputError(
+            f"the flight has {frame_count(plan)} frames (0 to {frame_count(plan) - 1}), got frame {config.frame}", field="frame"
+        )
     counts = dict(n_thick=config.n_thick, n_thin=config.n_thin, n_foliage=config.n_foliage, layout=config.layout)
     try:
         target, _, poses = flight_poses(forest_layout(config.seed, **counts), plan)
@@ -283,8 +299,14 @@ def approach_flight(config: ApproachFlightConfig) -> dict[str, object]:
         raise InputError(str(exc), field="target") from None
     pose = poses[config.frame]
     scene = render_forest_scene(
-        seed=config.seed, scale=config.scale, supersample=config.supersample, noise_sigma=config.noise_sigma,
-        lighting=config.lighting, pose=(pose.rotation, pose.centre), frame=config.frame, **counts,
+        seed=config.seed,
+        scale=config.scale,
+        supersample=config.supersample,
+        noise_sigma=config.noise_sigma,
+        lighting=config.lighting,
+        pose=(pose.rotation, pose.centre),
+        frame=config.frame,
+        **counts,
     )
     for k, branch in enumerate(scene.branches):
         branch["target"] = k == target
@@ -327,7 +349,8 @@ def motorcycle(config: MotorcycleConfig) -> dict[str, object]:
     if sample["left"].shape[:2] != _MOTORCYCLE_SHAPE:
         raise InputError(
             f"scikit-image's Motorcycle pair is {sample['left'].shape[1]}x{sample['left'].shape[0]} px, not the "
-            f"{_MOTORCYCLE_SHAPE[1]}x{_MOTORCYCLE_SHAPE[0]} px its pixel fields were converted for", field="scale",
+            f"{_MOTORCYCLE_SHAPE[1]}x{_MOTORCYCLE_SHAPE[0]} px its pixel fields were converted for",
+            field="scale",
         )
     calib = Calibration(**sample["calibration"])
     disparity = sample["gt_disparity"]
@@ -365,7 +388,8 @@ class StereoFilesConfig(Config):
         False, description="a calibration for other-sized images (its width/height): scale it to these images instead of refusing"
     )
     check_units: bool = Field(
-        True, description="refuse a baseline under 5 mm or a focal length under a tenth of the image width (metres or mm where mm or px are meant)"
+        True,
+        description="refuse a baseline under 5 mm or a focal length under a tenth of the image width (metres or mm where mm or px are meant)",
     )
     scale: float = Scale
     reference_width: int | None = ReferenceWidth
@@ -444,12 +468,16 @@ class StereoFilesConfig(Config):
         if self.pose is not None and (self.trajectory is not None or self.pose_values is not None):
             raise InputError("give a frame's pose once: a 'pose' file, a 'trajectory' or 'pose_values'", field="pose")
         if self.dataset is not None and self.pose_values is not None:
-            raise InputError("'pose_values' is one frame's pose: a dataset's come from a 'trajectory' or 'pose' files with {frame}", field="pose_values")
+            raise InputError(
+                "'pose_values' is one frame's pose: a dataset's come from a 'trajectory' or 'pose' files with {frame}", field="pose_values"
+            )
         if self.dataset is None:
             if self.frames is not None:
                 raise InputError("'frames' caps a 'dataset'; give the dataset", field="frames")
             if self.trajectory is not None:
-                raise InputError("a 'trajectory' holds a dataset's poses; give the dataset (one pair: 'pose' or 'pose_values')", field="trajectory")
+                raise InputError(
+                    "a 'trajectory' holds a dataset's poses; give the dataset (one pair: 'pose' or 'pose_values')", field="trajectory"
+                )
             return None
         from stages.io._datasets import dataset_frames
 
@@ -465,16 +493,25 @@ class StereoFilesConfig(Config):
 
             # each frame's own pose goes into its config: its key is its pose, not the whole (growing) file
             found = trajectory_poses(
-                read_trajectory(self.trajectory, arriving=self.arriving), [f.name for f in frames], self.trajectory_tolerance_s,
-                path=self.trajectory, arriving=self.arriving,
+                read_trajectory(self.trajectory, arriving=self.arriving),
+                [f.name for f in frames],
+                self.trajectory_tolerance_s,
+                path=self.trajectory,
+                arriving=self.arriving,
             )
             frames, poses = frames[: len(found)], list(found)
         result = []
         for frame, pose in zip(frames, poses):
             updates: dict[str, object] = {
-                "dataset": None, "frames": None, "arriving": False, "left": str(frame.left), "right": str(frame.right),
+                "dataset": None,
+                "frames": None,
+                "arriving": False,
+                "left": str(frame.left),
+                "right": str(frame.right),
                 # the per-frame config holds the frame's pose, not how it was found in the file
-                "trajectory": None, "trajectory_tolerance_s": type(self).model_fields["trajectory_tolerance_s"].default, "pose_values": pose,
+                "trajectory": None,
+                "trajectory_tolerance_s": type(self).model_fields["trajectory_tolerance_s"].default,
+                "pose_values": pose,
             }
             for name in ("calibration", "truth_disparity", "truth_nonocc"):
                 found = getattr(frame, name)
@@ -496,11 +533,22 @@ def _file_calibration(config: StereoFilesConfig, image_size: tuple[int, int]) ->
     if config.calibration:
         values = read_calibration(config.calibration)
         values = fit_calibration(
-            values, image_size, rescale=config.scale_calibration, check_units=config.check_units, file=config.calibration, field="calibration"
+            values,
+            image_size,
+            rescale=config.scale_calibration,
+            check_units=config.check_units,
+            file=config.calibration,
+            field="calibration",
         )
     else:
-        values = {"fx": config.fx, "fy": config.fy if config.fy is not None else config.fx, "cx": config.cx,
-                  "cy": config.cy, "baseline_mm": config.baseline_mm, "doffs": config.doffs}
+        values = {
+            "fx": config.fx,
+            "fy": config.fy if config.fy is not None else config.fx,
+            "cx": config.cx,
+            "cy": config.cy,
+            "baseline_mm": config.baseline_mm,
+            "doffs": config.doffs,
+        }
         for key in CALIBRATION_KEYS:
             if values[key] is None:
                 raise InputError(f"give '{key}' (or a 'calibration' file)", field=key)
@@ -512,8 +560,7 @@ def _file_calibration(config: StereoFilesConfig, image_size: tuple[int, int]) ->
 def _check_size(what: np.ndarray, shape: tuple[int, int], *, field: str, file: str) -> None:
     if what.shape[-2:] != tuple(shape):
         raise InputError(
-            f"the file is {what.shape[-1]}x{what.shape[-2]} px but the images are {shape[1]}x{shape[0]} px; "
-            "give the truth of these images",
+            f"the file is {what.shape[-1]}x{what.shape[-2]} px but the images are {shape[1]}x{shape[0]} px; give the truth of these images",
             field=field,
             file=file,
         )
@@ -610,5 +657,11 @@ def stereo_files(config: StereoFilesConfig) -> dict[str, object]:
     from stages.io._poses import pose_of, read_pose
 
     name = Path(config.left).name
-    pose = read_pose(config.pose, name) if config.pose else pose_of(config.pose_values, name, field="pose_values") if config.pose_values else None
+    pose = (
+        read_pose(config.pose, name)
+        if config.pose
+        else pose_of(config.pose_values, name, field="pose_values")
+        if config.pose_values
+        else None
+    )
     return {"pair": pair, "truth": truth, "pose": pose}

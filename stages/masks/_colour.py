@@ -26,10 +26,7 @@ __all__ = ["ColorModel", "color_validate", "core_region", "fit_color_model", "ma
 
 def _check_lab(lab: np.ndarray, shape: tuple[int, ...]) -> None:
     if not isinstance(lab, np.ndarray) or lab.shape != (*shape, 3):
-        raise ValueError(
-            f"lab must be an ndarray of shape {(*shape, 3)} matching the mask, "
-            f"got shape={getattr(lab, 'shape', None)}"
-        )
+        raise ValueError(f"lab must be an ndarray of shape {(*shape, 3)} matching the mask, got shape={getattr(lab, 'shape', None)}")
 
 
 def rgb_to_lab(image: np.ndarray) -> np.ndarray:
@@ -134,10 +131,7 @@ class ColorModel:
         mean = np.array(self.mean, dtype=np.float64)
         cov = np.array(self.covariance, dtype=np.float64)
         if mean.shape != (3,) or cov.shape != (3, 3):
-            raise ValueError(
-                f"mean must have shape (3,) and covariance (3, 3), got {mean.shape} "
-                f"and {cov.shape}"
-            )
+            raise ValueError(f"mean must have shape (3,) and covariance (3, 3), got {mean.shape} and {cov.shape}")
         if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(cov))):
             raise ValueError("mean and covariance must be finite")
         if not np.allclose(cov, cov.T):
@@ -145,9 +139,7 @@ class ColorModel:
         try:
             chol = np.linalg.cholesky(cov)
         except np.linalg.LinAlgError:
-            raise ValueError(
-                f"covariance must be symmetric positive definite, got {cov.tolist()}"
-            ) from None
+            raise ValueError(f"covariance must be symmetric positive definite, got {cov.tolist()}") from None
         whitening = np.linalg.inv(chol)
         for name, value in (("mean", mean), ("covariance", cov), ("whitening", whitening)):
             value.setflags(write=False)
@@ -224,9 +216,7 @@ def mahalanobis(lab: np.ndarray, model: ColorModel) -> np.ndarray:
     if lab.ndim < 1 or lab.shape[-1] != 3:
         raise ValueError(f"lab must have a last axis of length 3, got shape={lab.shape}")
     pixels = _as_float(lab).reshape(-1, 1, 3)
-    return _mahalanobis_image(pixels, np.ones(pixels.shape[:2], dtype=bool), model).reshape(
-        lab.shape[:-1]
-    )
+    return _mahalanobis_image(pixels, np.ones(pixels.shape[:2], dtype=bool), model).reshape(lab.shape[:-1])
 
 
 def _as_float(lab: np.ndarray) -> np.ndarray:

@@ -11,9 +11,7 @@ from stages.masks._crops import mask_bbox
 __all__ = ["component_clean"]
 
 
-def component_clean(
-    mask: np.ndarray, *, min_fraction: float = 0.01, connectivity: int = 8
-) -> np.ndarray:
+def component_clean(mask: np.ndarray, *, min_fraction: float = 0.01, connectivity: int = 8) -> np.ndarray:
     r"""Drop connected components much smaller than the largest (V4 stage 3).
 
     Parameters
@@ -47,9 +45,7 @@ def component_clean(
     if box is None:
         return mask.copy()
     crop = mask[box]
-    _, labels, stats, _ = cv2.connectedComponentsWithStats(
-        crop.view(np.uint8), connectivity=int(connectivity)
-    )
+    _, labels, stats, _ = cv2.connectedComponentsWithStats(crop.view(np.uint8), connectivity=int(connectivity))
     areas = stats[1:, cv2.CC_STAT_AREA]
     clean = mask.copy()
     # Dropped components are small: clear each within its own bounding box.

@@ -90,9 +90,7 @@ def erode(
         return mask.copy(), schedule[-1]
     framed, inner = _framed(mask[box], box, mask.shape, max(schedule) + 1, frame_edge)
     for used in schedule:
-        eroded = cv2.erode(
-            framed, _ellipse(used), borderType=cv2.BORDER_CONSTANT, borderValue=0
-        )[inner]
+        eroded = cv2.erode(framed, _ellipse(used), borderType=cv2.BORDER_CONSTANT, borderValue=0)[inner]
         if eroded.any():
             break
     return _paste(mask.shape, box, eroded.astype(bool)), used

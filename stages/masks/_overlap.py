@@ -44,9 +44,7 @@ def _contested(masks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return rows + r0, cols + c0
 
 
-def overlap_resolve(
-    masks: np.ndarray, lab: np.ndarray, models: Sequence[ColorModel | None]
-) -> np.ndarray:
+def overlap_resolve(masks: np.ndarray, lab: np.ndarray, models: Sequence[ColorModel | None]) -> np.ndarray:
     r"""Give every pixel claimed by several masks to one of them (V4 stage 4).
 
     Parameters
@@ -75,20 +73,15 @@ def overlap_resolve(
     """
     if not isinstance(masks, np.ndarray) or masks.dtype != np.bool_ or masks.ndim != 3:
         raise ValueError(
-            "masks must be a (K, H, W) bool ndarray, got "
-            f"dtype={getattr(masks, 'dtype', None)} shape={getattr(masks, 'shape', None)}"
+            f"masks must be a (K, H, W) bool ndarray, got dtype={getattr(masks, 'dtype', None)} shape={getattr(masks, 'shape', None)}"
         )
     _check_lab(lab, masks.shape[1:])
     models = list(models)
     if len(models) != masks.shape[0]:
-        raise ValueError(
-            f"models must hold one entry per mask ({masks.shape[0]}), got {len(models)}"
-        )
+        raise ValueError(f"models must hold one entry per mask ({masks.shape[0]}), got {len(models)}")
     for k, model in enumerate(models):
         if model is not None and not isinstance(model, ColorModel):
-            raise ValueError(
-                f"models[{k}] must be a ColorModel or None, got {type(model).__name__}"
-            )
+            raise ValueError(f"models[{k}] must be a ColorModel or None, got {type(model).__name__}")
     resolved = masks.copy()
     rows, cols = _contested(masks)
     if rows.size == 0:
@@ -103,9 +96,7 @@ def overlap_resolve(
         claimed = claims[k]
         if not claimed.any():
             continue
-        key[k, claimed] = (
-            np.finfo(np.float64).max if model is None else mahalanobis(colours[claimed], model)
-        )
+        key[k, claimed] = np.finfo(np.float64).max if model is None else mahalanobis(colours[claimed], model)
     winner = np.argmin(key, axis=0)
     resolved[:, rows, cols] = False
     resolved[winner, rows, cols] = True

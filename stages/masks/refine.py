@@ -35,8 +35,7 @@ FrameEdge = Annotated[
 def _check_frame(masks: MaskSet, stereo: StereoPair) -> None:
     if masks.masks.shape[1:] != stereo.shape:
         raise InputError(
-            f"the masks are {masks.masks.shape[2]}x{masks.masks.shape[1]} px but the images are "
-            f"{stereo.shape[1]}x{stereo.shape[0]} px",
+            f"the masks are {masks.masks.shape[2]}x{masks.masks.shape[1]} px but the images are {stereo.shape[1]}x{stereo.shape[0]} px",
             field="masks",
         )
 
@@ -109,10 +108,14 @@ def skeleton_erode(config: SkeletonErodeConfig, masks: MaskSet) -> MaskSet:
     with r_e pinned in the frame's pixels (``radius: 8px``), r_s follows it.
     """
     return _per_mask(
-        masks, lambda m: _erosion.skeleton_erode(
-            m, radius=config.radius, skeleton_radius=config.skeleton_radius, min_skeleton_radius=config.min_skeleton_radius,
+        masks,
+        lambda m: _erosion.skeleton_erode(
+            m,
+            radius=config.radius,
+            skeleton_radius=config.skeleton_radius,
+            min_skeleton_radius=config.min_skeleton_radius,
             frame_edge=config.frame_edge,
-        )
+        ),
     )
 
 
@@ -133,8 +136,8 @@ class ColorValidateConfig(ColorModelConfig):
         "the paper's reading) or the mask being validated ('input', the skeleton-eroded one in V4)",
     )
     warn_rejected: Fraction = Field(
-        0.5, description="warn when colour validation rejects more than this fraction of a mask: its core has "
-        "likely modelled another object",
+        0.5,
+        description="warn when colour validation rejects more than this fraction of a mask: its core has likely modelled another object",
     )
 
 
@@ -170,7 +173,10 @@ def color_validate(config: ColorValidateConfig, masks: MaskSet, stereo: StereoPa
         sources = {int(i): m for i, m in zip(original.ids, original.masks)}
         missing = sorted(set(masks.ids.tolist()) - set(sources))
         if missing:
-            raise InputError(f"the 'original' masks have no mask with id {', '.join(map(str, missing))}: wire the masks these were refined from", field="core_from")
+            raise InputError(
+                f"the 'original' masks have no mask with id {', '.join(map(str, missing))}: wire the masks these were refined from",
+                field="core_from",
+            )
         # refinement only removes pixels: a mask reaching outside its 'original' was not refined from it, and its
         # colour model would come from another object
         outside = [int(i) for i, m in zip(masks.ids, masks.masks) if (m & ~sources[int(i)]).any()]
@@ -180,7 +186,13 @@ def color_validate(config: ColorValidateConfig, masks: MaskSet, stereo: StereoPa
                 "these were refined from (inputs: {original: score_filter}), or set core_from: input",
                 field="core_from",
             )
-    kwargs = dict(core_radius=config.core_radius, min_core_pixels=config.min_core_pixels, tau_m=config.tau_m, eps=config.eps, frame_edge=config.frame_edge)
+    kwargs = dict(
+        core_radius=config.core_radius,
+        min_core_pixels=config.min_core_pixels,
+        tau_m=config.tau_m,
+        eps=config.eps,
+        frame_edge=config.frame_edge,
+    )
     refined = np.zeros_like(masks.masks)
     for k, (branch_id, mask) in enumerate(zip(masks.ids, masks.masks)):
         refined[k] = _colour.color_validate(mask, lab, core_source=sources.get(int(branch_id)), **kwargs)[0]
@@ -191,8 +203,12 @@ def color_validate(config: ColorValidateConfig, masks: MaskSet, stereo: StereoPa
             log.warning(
                 "colour validation rejected %.0f%% of mask %d (%d of %d px): its core (from the '%s' mask) may model "
                 "another object than the branch; check the mask, or try core_from: %s",
-                100 * (1 - refined[k].sum() / before), int(branch_id), before - int(refined[k].sum()), before,
-                config.core_from, "input" if config.core_from == "original" else "original",
+                100 * (1 - refined[k].sum() / before),
+                int(branch_id),
+                before - int(refined[k].sum()),
+                before,
+                config.core_from,
+                "input" if config.core_from == "original" else "original",
             )
     return masks.replace(refined)
 
@@ -205,9 +221,7 @@ class ComponentCleanConfig(Config):
 @stage("component_clean", outputs={"masks": MaskSet})
 def component_clean(config: ComponentCleanConfig, masks: MaskSet) -> MaskSet:
     """V4 stage 3: keep connected components with |R_j| >= 1% of the largest."""
-    return _per_mask(
-        masks, lambda m: _components.component_clean(m, min_fraction=config.min_fraction, connectivity=config.connectivity)
-    )
+    return _per_mask(masks, lambda m: _components.component_clean(m, min_fraction=config.min_fraction, connectivity=config.connectivity))
 
 
 @stage("overlap_resolve", outputs={"masks": MaskSet})
@@ -228,6 +242,8 @@ def overlap_resolve(config: ColorModelConfig, masks: MaskSet, stereo: StereoPair
         if box is None:
             models.append(None)
             continue
-        core = _colour.core_region(mask, core_radius=config.core_radius, min_pixels=config.min_core_pixels, frame_edge=config.frame_edge)[0][box]
+        core = _colour.core_region(mask, core_radius=config.core_radius, min_pixels=config.min_core_pixels, frame_edge=config.frame_edge)[
+            0
+        ][box]
         models.append(_colour.fit_color_model(lab[box], core, eps=config.eps))
     return masks.replace(_overlap.overlap_resolve(masks.masks, lab, models))

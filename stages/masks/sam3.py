@@ -32,13 +32,10 @@ class Sam3SegmentConfig(Config):
         description="local directory of a transformers SAM3 model (config.json, weights, tokenizer files); "
         f"never downloaded; default: ${SAM3_MODEL_ENV}",
     )
-    prompt: str | list[str] = Field(
-        "tree branch", description="text prompt, or several whose masks are merged into one set"
-    )
+    prompt: str | list[str] = Field("tree branch", description="text prompt, or several whose masks are merged into one set")
     score_threshold: Fraction = Field(
         0.7,
-        description="keep masks with s_k above this; at 0.7 the score_filter node keeps them all, "
-        "at 0 filtering is left to score_filter",
+        description="keep masks with s_k above this; at 0.7 the score_filter node keeps them all, at 0 filtering is left to score_filter",
     )
     mask_threshold: Fraction = Field(0.5, description="binarise the mask probability sigmoid(logit) above this")
     device: TorchDevice = "auto"
@@ -96,8 +93,7 @@ def _sam3_model(path: str, device: str):
             raise InputError(f"not a transformers model directory: {exc}", field="model_path", file=path) from None
         if config.model_type not in _MODEL_TYPES:
             raise InputError(
-                f"not a SAM3 model: its config.json has model_type '{config.model_type}', "
-                f"expected one of {', '.join(_MODEL_TYPES)}",
+                f"not a SAM3 model: its config.json has model_type '{config.model_type}', expected one of {', '.join(_MODEL_TYPES)}",
                 field="model_path",
                 file=path,
             )

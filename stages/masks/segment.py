@@ -22,7 +22,8 @@ class MasksFromFileConfig(Config):
     )
     default_score: Fraction = Field(1.0, description="score of masks whose file has none (label PNGs)")
     ignore_labels: list[int] | None = Field(
-        None, description="label PNG values that are not masks; default 0 (background), and an 8-bit image holding 255 beside "
+        None,
+        description="label PNG values that are not masks; default 0 (background), and an 8-bit image holding 255 beside "
         "other labels (Pascal VOC's void, or a mask) is refused until you say: [0, 255] or [0]",
     )
     prompt: str = Field("", description="what the masks show, kept with them")
@@ -40,7 +41,10 @@ def masks_from_file(config: MasksFromFileConfig, stereo: StereoPair) -> MaskSet:
     """
     expected = stereo.source_shape or stereo.shape
     masks, scores, ids = read_masks(
-        config.path, image_shape=tuple(expected), default_score=config.default_score, ignore_labels=None if config.ignore_labels is None else tuple(config.ignore_labels)
+        config.path,
+        image_shape=tuple(expected),
+        default_score=config.default_score,
+        ignore_labels=None if config.ignore_labels is None else tuple(config.ignore_labels),
     )
     if masks.shape[0] == 0 and not config.allow_empty:
         raise InputError("the masks file holds no mask; give the right file or set allow_empty: true", field="path", file=str(config.path))

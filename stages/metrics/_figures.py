@@ -74,7 +74,8 @@ def mask_overlay_figure(left: np.ndarray, masks: MaskSet, alpha: float, *, width
     canvas.title(title or f"{len(masks)} masks, {covered} px")
     canvas.legend(
         [(raster.to_rgb(c), f"{names.label(i)}: {int(m.sum())} px") for i, m, c in zip(masks.ids, masks.masks, colours)],
-        shape[1] - 8, _TITLE + 8,
+        shape[1] - 8,
+        _TITLE + 8,
     )
     return canvas.png()
 
@@ -167,7 +168,9 @@ def depth_histograms_figure(before: BranchDepths, after: BranchDepths, bins: int
             continue
         edges = np.histogram_bin_edges(both, bins=bins)
         counts = [np.histogram(z, bins=edges)[0] for z in (z_before, z_after)]
-        axes = raster.Axes(canvas, box, (float(edges[0]), float(edges[-1])), (0.8, 1.5 * max(int(c.max(initial=0)) for c in counts)), log_y=True)
+        axes = raster.Axes(
+            canvas, box, (float(edges[0]), float(edges[-1])), (0.8, 1.5 * max(int(c.max(initial=0)) for c in counts)), log_y=True
+        )
         legend = []
         if z_before.size:
             axes.bars(edges, counts[0], raster.GREY)
@@ -219,8 +222,15 @@ def _release_renderer() -> None:
 atexit.register(_release_renderer)
 
 
-def _open3d_views(points: np.ndarray, colours: np.ndarray, eyes: list[np.ndarray], centre: np.ndarray,
-                  size: tuple[int, int], point_size: float, fov_deg: float) -> list[np.ndarray]:
+def _open3d_views(
+    points: np.ndarray,
+    colours: np.ndarray,
+    eyes: list[np.ndarray],
+    centre: np.ndarray,
+    size: tuple[int, int],
+    point_size: float,
+    fov_deg: float,
+) -> list[np.ndarray]:
     import open3d as o3d
 
     with _native_stdout_silenced():
@@ -263,8 +273,9 @@ def _nice_length(target: float) -> float:
     return float(max(m * power for m in (1.0, 2.0, 5.0) if m * power <= target))
 
 
-def _view_guides(canvas: raster.Canvas, view: tuple[int, int, int, int], eye: np.ndarray, centre: np.ndarray,
-                 up: np.ndarray, fov_deg: float) -> None:
+def _view_guides(
+    canvas: raster.Canvas, view: tuple[int, int, int, int], eye: np.ndarray, centre: np.ndarray, up: np.ndarray, fov_deg: float
+) -> None:
     """A scale bar (true at the depth of the view's centre) and the camera's X, Y, Z axes as this view sees them."""
     left, top, width, height = view
     forward = (centre - eye) / np.linalg.norm(centre - eye)
@@ -296,8 +307,17 @@ def _view_guides(canvas: raster.Canvas, view: tuple[int, int, int, int], eye: np
         canvas.text(name, *(tip + 7 * (tip - origin) / np.linalg.norm(tip - origin)), scale=0.35, align="centre", middle=True)
 
 
-def cloud_views_figure(clouds: PointClouds, *, renderer: str, size: tuple[int, int], point_size: float,
-                       oblique_deg: float, fov_deg: float = 40.0, title: str = "", names: Names = BY_ID) -> bytes:
+def cloud_views_figure(
+    clouds: PointClouds,
+    *,
+    renderer: str,
+    size: tuple[int, int],
+    point_size: float,
+    oblique_deg: float,
+    fov_deg: float = 40.0,
+    title: str = "",
+    names: Names = BY_ID,
+) -> bytes:
     """Per-branch point clouds coloured by branch, from the camera and from an oblique view (paper Fig. 6/7).
 
     Both views look at the median point; the distance frames the 1st-99th
@@ -332,8 +352,12 @@ def cloud_views_figure(clouds: PointClouds, *, renderer: str, size: tuple[int, i
         else:
             # more points than a quarter of the view's pixels cover nothing more: a seeded subset draws the same picture
             shown = np.random.default_rng(0).permutation(points.shape[0])[: width * height // 4]
-            images = [raster.render_points(points[shown], colours[shown], eye=e, centre=centre, up=up, fov_deg=fov_deg, size=size,
-                                           point_size=point_size) for e in eyes]
+            images = [
+                raster.render_points(
+                    points[shown], colours[shown], eye=e, centre=centre, up=up, fov_deg=fov_deg, size=size, point_size=point_size
+                )
+                for e in eyes
+            ]
         for k, (image, eye) in enumerate(zip(images, eyes)):
             left = k * (width + 10)
             canvas.paste(image[:height, :width], left, _TITLE + 22)
@@ -346,7 +370,9 @@ def cloud_views_figure(clouds: PointClouds, *, renderer: str, size: tuple[int, i
     counts = {int(b): int(n) for b, n in zip(*np.unique(clouds.branch, return_counts=True))}
     canvas.legend(
         [(raster.to_rgb(c), f"{names.label(i)}: {counts.get(int(i), 0)} points") for i, c in zip(clouds.ids, names.colours(clouds.ids))],
-        8, _TITLE + 30, align="left",
+        8,
+        _TITLE + 30,
+        align="left",
     )
     return canvas.png()
 
@@ -375,25 +401,48 @@ def cloud_view_3d(clouds: PointClouds, geometry: BranchGeometry | None, *, max_p
         if points.shape[0] > max_points:
             points = points[np.sort(rng.choice(points.shape[0], max_points, replace=False))]
         group, name = f"branch{int(branch_id)}", names.label(branch_id)
-        traces.append({
-            "type": "scatter3d", "mode": "markers", "name": name, "legendgroup": group,
-            "x": rounded(points[:, 0]), "y": rounded(points[:, 2]), "z": rounded(-points[:, 1]),
-            "marker": {"size": 1.5, "color": hex_colour(colour)},
-        })
+        traces.append(
+            {
+                "type": "scatter3d",
+                "mode": "markers",
+                "name": name,
+                "legendgroup": group,
+                "x": rounded(points[:, 0]),
+                "y": rounded(points[:, 2]),
+                "z": rounded(-points[:, 1]),
+                "marker": {"size": 1.5, "color": hex_colour(colour)},
+            }
+        )
         record = geometry.record(int(branch_id)) if geometry is not None else None
         if record and record.axis_endpoints_mm:
             (x0, y0, z0), (x1, y1, z1) = record.axis_endpoints_mm
             diameter = record.diameter_mm
             label = f"{name} axis" + (f", Ø {diameter:.0f} mm" if diameter else "")
-            traces.append({
-                "type": "scatter3d", "mode": "lines", "name": label, "legendgroup": group, "showlegend": False,
-                "x": [x0, x1], "y": [z0, z1], "z": [-y0, -y1], "line": {"color": "black", "width": 5},
-                "hovertext": label, "hoverinfo": "text",
-            })
+            traces.append(
+                {
+                    "type": "scatter3d",
+                    "mode": "lines",
+                    "name": label,
+                    "legendgroup": group,
+                    "showlegend": False,
+                    "x": [x0, x1],
+                    "y": [z0, z1],
+                    "z": [-y0, -y1],
+                    "line": {"color": "black", "width": 5},
+                    "hovertext": label,
+                    "hoverinfo": "text",
+                }
+            )
     layout = {
         "title": {"text": title or "per-branch point clouds and fitted axes (drag to rotate, scroll to zoom, click a branch to toggle)"},
-        "scene": {"aspectmode": "data", "xaxis": {"title": {"text": "X (mm)"}}, "yaxis": {"title": {"text": "Z (mm)"}},
-                  "zaxis": {"title": {"text": "-Y (mm)"}}},
-        "margin": {"l": 0, "r": 0, "t": 40, "b": 0}, "height": 640, "legend": {"itemsizing": "constant"},
+        "scene": {
+            "aspectmode": "data",
+            "xaxis": {"title": {"text": "X (mm)"}},
+            "yaxis": {"title": {"text": "Z (mm)"}},
+            "zaxis": {"title": {"text": "-Y (mm)"}},
+        },
+        "margin": {"l": 0, "r": 0, "t": 40, "b": 0},
+        "height": 640,
+        "legend": {"itemsizing": "constant"},
     }
     return json.dumps({"data": traces, "layout": layout}, separators=(",", ":"))

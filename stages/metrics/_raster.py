@@ -58,8 +58,18 @@ class Canvas:
     def size(self) -> tuple[int, int]:
         return self.image.shape[1], self.image.shape[0]
 
-    def text(self, text: str, x: float, y: float, *, scale: float = 0.45, colour: Colour = BLACK,
-             align: str = "left", middle: bool = False, bold: bool = False) -> int:
+    def text(
+        self,
+        text: str,
+        x: float,
+        y: float,
+        *,
+        scale: float = 0.45,
+        colour: Colour = BLACK,
+        align: str = "left",
+        middle: bool = False,
+        bold: bool = False,
+    ) -> int:
         """Draw ``text`` with its baseline at ``y`` (its middle with ``middle``); returns its width."""
         thickness = 2 if bold else 1
         (width, height), _ = cv2.getTextSize(text, _FONT, scale, thickness)
@@ -167,8 +177,17 @@ class Axes:
                 self.canvas.rect(self.px(left), self.py(max(height, bottom)), self.px(right), self.py(bottom), colour, alpha=alpha)
 
 
-def render_points(points: np.ndarray, colours: np.ndarray, *, eye: np.ndarray, centre: np.ndarray,
-                  up: np.ndarray, fov_deg: float, size: tuple[int, int], point_size: float) -> np.ndarray:
+def render_points(
+    points: np.ndarray,
+    colours: np.ndarray,
+    *,
+    eye: np.ndarray,
+    centre: np.ndarray,
+    up: np.ndarray,
+    fov_deg: float,
+    size: tuple[int, int],
+    point_size: float,
+) -> np.ndarray:
     """An unlit perspective rendering of coloured points: each a ``point_size`` square, the nearest one visible.
 
     The camera at ``eye`` looks at ``centre`` with ``up`` pointing up the

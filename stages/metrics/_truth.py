@@ -271,7 +271,11 @@ def truth_statistics(
     stats = TruthStatistics(
         truth_id=branch.get("id", instance) if instance >= 0 else None,
         gt_pixels=int(valid.sum()),
-        gt_branch_pixels=None, gt_branch_mae_mm=None, gt_branch_rmse_mm=None, gt_branch_median_error_mm=None, gt_branch_error_sd_mm=None,
+        gt_branch_pixels=None,
+        gt_branch_mae_mm=None,
+        gt_branch_rmse_mm=None,
+        gt_branch_median_error_mm=None,
+        gt_branch_error_sd_mm=None,
         gt_mask_mae_mm=mask_mae,
         gt_mask_rmse_mm=mask_rmse,
         gt_mask_median_error_mm=mask_median,
@@ -340,7 +344,11 @@ def line_distance(point: np.ndarray, ends: Any) -> float:
 
 
 def geometry_errors(
-    record: BranchRecord | None, truth: GroundTruth, instance: int, *, support: tuple[np.ndarray, np.ndarray, Box] | None = None,
+    record: BranchRecord | None,
+    truth: GroundTruth,
+    instance: int,
+    *,
+    support: tuple[np.ndarray, np.ndarray, Box] | None = None,
     shown: tuple[np.ndarray, Box] | None = None,
 ) -> GeometryErrors:
     """Errors of one branch's geometry against the truth (:func:`stages.geometry._geometry.true_geometry`).

@@ -10,8 +10,8 @@ from dagpipe import Config, Figures, stage
 from stages._config import Fraction
 from stages.types import (
     BranchDepths,
-    BranchTracks,
     BranchGeometry,
+    BranchTracks,
     Depth,
     MaskSet,
     PointClouds,

@@ -23,7 +23,6 @@ from stages.metrics._truth import (
 )
 from stages.types import (
     Box,
-    TrackFusion,
     BranchDepths,
     BranchGeometry,
     BranchRecord,
@@ -31,6 +30,7 @@ from stages.types import (
     GroundTruth,
     MaskSet,
     Metrics,
+    TrackFusion,
 )
 
 __all__ = ["BranchMetrics", "MetricsConfig", "metrics"]
@@ -131,7 +131,8 @@ def _check_truth_view(disparity: np.ndarray, truth: np.ndarray) -> None:
             "the truth agrees with this disparity seen from the right camera (mean error %.2f px) far better than "
             "with the left view's (%.2f px): it looks like the right image's disparity (Middlebury's disp1); give "
             "the left view's truth (disp0), or every error against it is wrong",
-            right, left,
+            right,
+            left,
         )
 
 
@@ -210,7 +211,11 @@ def metrics(
             instance = true_instance(truth, branch_id, mask, branch_depths.box(k), segments=segments, min_share=config.min_truth_share)
             box = branch_depths.box(k)
             truth_stats = truth_statistics(depth, mask, box, truth, instance, coverage_tolerance_px=config.coverage_tolerance_px)
-            errors = geometry_errors(record, truth, instance, support=(depth, mask, box), shown=_shown(segments, branch_id, mask, box)) if geometry is not None else None
+            errors = (
+                geometry_errors(record, truth, instance, support=(depth, mask, box), shown=_shown(segments, branch_id, mask, box))
+                if geometry is not None
+                else None
+            )
         branches.append(BranchMetrics(branch_id, branch_statistics(depth, mask), measured, truth_stats, errors))
     if not any(b.depth.pixels > 0 for b in branches):
         log.warning("no branch has valid depth: per-branch metrics are empty")
@@ -224,25 +229,44 @@ def metrics(
     if truth is not None:
         values.update(
             _averages(
-                scored, "gt_branch_mae_mm", "gt_branch_rmse_mm", "gt_branch_median_error_mm", "gt_branch_error_sd_mm",
-                "gt_mask_mae_mm", "gt_mask_rmse_mm", "gt_mask_median_error_mm", "gt_mask_rel_mae", "gt_mask_median_rel_error",
-                "contamination", "recall",
+                scored,
+                "gt_branch_mae_mm",
+                "gt_branch_rmse_mm",
+                "gt_branch_median_error_mm",
+                "gt_branch_error_sd_mm",
+                "gt_mask_mae_mm",
+                "gt_mask_rmse_mm",
+                "gt_mask_median_error_mm",
+                "gt_mask_rel_mae",
+                "gt_mask_median_rel_error",
+                "contamination",
+                "recall",
             ),
             thin_branches=sum(1 for t in scored if t.thin),
             thin_branches_connected=sum(1 for t in scored if t.thin and t.branch_connected),
             thin_masks_connected=sum(1 for t in scored if t.thin and t.mask_connected),
             # detection, which per-branch scores cannot show: a true branch no kept mask shows, a kept mask of nothing
             true_branches=int(sum(bool(m.any()) for m in truth.instance_masks)),
-            true_branches_found=len({b.truth.truth_id for b in branches if b.truth is not None and b.truth.truth_id is not None and b.depth.pixels}),
+            true_branches_found=len(
+                {b.truth.truth_id for b in branches if b.truth is not None and b.truth.truth_id is not None and b.depth.pixels}
+            ),
             false_branches=sum(1 for b in branches if b.truth is not None and b.truth.truth_id is None and b.depth.pixels > 0),
         )
     judged = [b.errors for b in branches if b.errors is not None]
     if truth is not None and geometry is not None:
-        wide = [b.errors for b in branches if b.errors is not None and b.truth is not None and (b.truth.gt_width_px or 0) > config.min_width_px]
+        wide = [
+            b.errors for b in branches if b.errors is not None and b.truth is not None and (b.truth.gt_width_px or 0) > config.min_width_px
+        ]
         values.update(
             _averages(
-                judged, "gt_diameter_error_mm", "gt_support_distance_error_mm", "gt_support_distance_offset_mm",
-                "gt_silhouette_distance_error_mm", "gt_axis_distance_error_mm", "gt_axis_angle_deg", "gt_cut_point_error_mm",
+                judged,
+                "gt_diameter_error_mm",
+                "gt_support_distance_error_mm",
+                "gt_support_distance_offset_mm",
+                "gt_silhouette_distance_error_mm",
+                "gt_axis_distance_error_mm",
+                "gt_axis_angle_deg",
+                "gt_cut_point_error_mm",
             ),
             median_gt_diameter_rel_error=_median([e.gt_diameter_rel_error for e in wide]),
             median_gt_support_distance_rel_error=_median([e.gt_support_distance_rel_error for e in wide]),

@@ -62,9 +62,7 @@ def _bezier(p0: np.ndarray, p1: np.ndarray, p2: np.ndarray, n: int) -> np.ndarra
     return (1 - t) ** 2 * p0 + 2 * t * (1 - t) * p1 + t**2 * p2
 
 
-def _image_widths(
-    points: np.ndarray, radii: np.ndarray, cam: _Camera
-) -> tuple[np.ndarray, np.ndarray]:
+def _image_widths(points: np.ndarray, radii: np.ndarray, cam: _Camera) -> tuple[np.ndarray, np.ndarray]:
     """Image width of a tube at each axis point, and whether it is in frame.
 
     The silhouette at an axis point P passes near ``P +- r n`` with ``n``
@@ -147,7 +145,6 @@ class _Geometry:
     # solid texture is a lattice of world coordinates, so that it stays fixed to the surface
     texture_rotation: np.ndarray | None = None
 
-
     def moved(self, rotation: np.ndarray, centre: np.ndarray, *, near_mm: float) -> "_Geometry":
         """These primitives in the coordinates of a camera at ``centre`` whose axes are ``rotation``'s columns.
 
@@ -198,8 +195,15 @@ class _Geometry:
 
 
 _LOOK_ROWS = {
-    "origin": slice(0, 3), "axis": slice(3, 6), "u": slice(6, 9), "v": slice(9, 12),
-    "s0": 12, "r_ref": 13, "tex": slice(14, 17), "rgb": slice(17, 20), "slope": 20,
+    "origin": slice(0, 3),
+    "axis": slice(3, 6),
+    "u": slice(6, 9),
+    "v": slice(9, 12),
+    "s0": 12,
+    "r_ref": 13,
+    "tex": slice(14, 17),
+    "rgb": slice(17, 20),
+    "slope": 20,
     "q": slice(21, 30),
 }
 
@@ -211,12 +215,8 @@ class _SceneBuilder:
 
     def __init__(self) -> None:
         self.semantic: list[int] = []
-        self._cones: dict[str, list[np.ndarray]] = {
-            k: [] for k in ("p0", "p1", "r0", "r1", "n0", "n1", *self._SURFACE)
-        }
-        self._ellipsoids: dict[str, list[np.ndarray]] = {
-            k: [] for k in ("centre", "rot", "axes", *self._SURFACE)
-        }
+        self._cones: dict[str, list[np.ndarray]] = {k: [] for k in ("p0", "p1", "r0", "r1", "n0", "n1", *self._SURFACE)}
+        self._ellipsoids: dict[str, list[np.ndarray]] = {k: [] for k in ("centre", "rot", "axes", *self._SURFACE)}
 
     def new_object(self, semantic: int) -> int:
         self.semantic.append(semantic)
@@ -253,15 +253,32 @@ class _SceneBuilder:
         frames = _frames(axis, _perpendicular(points[-1:] - points[:1]))
         look = dict(obj=obj, material=_BARK, rgb=rgb, seed=seed, r_ref=radii.mean(), tex=tex)
         self._append(
-            self._cones, len(seg), p0=points[:-1], p1=points[1:], r0=radii[:-1], r1=radii[1:],
-            n0=joint_n[:-1], n1=joint_n[1:], origin=points[:-1], axis=axis,
-            u=frames[:, :, 1], s0=s_cum[:-1], **look,
+            self._cones,
+            len(seg),
+            p0=points[:-1],
+            p1=points[1:],
+            r0=radii[:-1],
+            r1=radii[1:],
+            n0=joint_n[:-1],
+            n1=joint_n[1:],
+            origin=points[:-1],
+            axis=axis,
+            u=frames[:, :, 1],
+            s0=s_cum[:-1],
+            **look,
         )
         ends = frames[[0, -1]]
         self._append(
-            self._ellipsoids, 2, centre=points[[0, -1]], rot=ends,
-            axes=np.repeat(radii[[0, -1], None], 3, axis=1), origin=points[[0, -1]],
-            axis=ends[:, :, 0], u=ends[:, :, 1], s0=s_cum[[0, -1]], **look,
+            self._ellipsoids,
+            2,
+            centre=points[[0, -1]],
+            rot=ends,
+            axes=np.repeat(radii[[0, -1], None], 3, axis=1),
+            origin=points[[0, -1]],
+            axis=ends[:, :, 0],
+            u=ends[:, :, 1],
+            s0=s_cum[[0, -1]],
+            **look,
         )
 
     def add_ellipsoids(
@@ -277,9 +294,21 @@ class _SceneBuilder:
     ) -> None:
         """Solid-textured ellipsoids (semi-axes ``axes`` along ``rots``' columns)."""
         self._append(
-            self._ellipsoids, len(centres), centre=centres, rot=rots, axes=axes, obj=obj,
-            material=_SOLID, rgb=rgb, seed=seed, origin=centres, axis=rots[:, :, 0],
-            u=rots[:, :, 1], s0=0.0, r_ref=1.0, tex=tex,
+            self._ellipsoids,
+            len(centres),
+            centre=centres,
+            rot=rots,
+            axes=axes,
+            obj=obj,
+            material=_SOLID,
+            rgb=rgb,
+            seed=seed,
+            origin=centres,
+            axis=rots[:, :, 0],
+            u=rots[:, :, 1],
+            s0=0.0,
+            r_ref=1.0,
+            tex=tex,
         )
 
     def build(self) -> _Geometry:
@@ -291,10 +320,7 @@ class _SceneBuilder:
         # Points on the mitre ellipses: the frustum is their convex hull.
         basis = _frames(axis, _perpendicular(axis))
         phi = np.linspace(0.0, 2 * np.pi, 16, endpoint=False)
-        ring = (
-            np.cos(phi)[None, :, None] * basis[:, None, :, 1]
-            + np.sin(phi)[None, :, None] * basis[:, None, :, 2]
-        )
+        ring = np.cos(phi)[None, :, None] * basis[:, None, :, 1] + np.sin(phi)[None, :, None] * basis[:, None, :, 2]
         rims = []
         for p, r, n in ((c["p0"], c["r0"], c["n0"]), (c["p1"], c["r1"], c["n1"])):
             lift = -np.sum(ring * n[:, None], axis=2) / np.sum(axis * n, axis=1)[:, None]
@@ -310,9 +336,14 @@ class _SceneBuilder:
         ell_q = np.transpose(rot, (0, 2, 1)) / axes[:, :, None]
         n_cones, n_all = len(length), len(look["obj"])
         rows = {
-            "origin": look["origin"], "axis": look["axis"], "u": look["u"],
-            "v": np.cross(look["axis"], look["u"]), "s0": look["s0"], "r_ref": look["r_ref"],
-            "tex": look["tex"], "rgb": look["rgb"],
+            "origin": look["origin"],
+            "axis": look["axis"],
+            "u": look["u"],
+            "v": np.cross(look["axis"], look["u"]),
+            "s0": look["s0"],
+            "r_ref": look["r_ref"],
+            "tex": look["tex"],
+            "rgb": look["rgb"],
             "slope": np.concatenate([(c["r1"] - c["r0"]) / length, np.zeros(n_all - n_cones)]),
             "q": np.concatenate([np.zeros((n_cones, 9)), ell_q.reshape(-1, 9)]),
         }
@@ -376,9 +407,7 @@ def _room(u: float, v: float, angle: float, cam: _Camera, margin: float) -> floa
     return max(0.0, min(steps))
 
 
-def _pick_joint(
-    rng: np.random.Generator, points: np.ndarray, cam: _Camera, span: tuple[float, float]
-) -> int:
+def _pick_joint(rng: np.random.Generator, points: np.ndarray, cam: _Camera, span: tuple[float, float]) -> int:
     """A random in-frame joint (not the last), preferably within ``span`` of the axis."""
     idx = np.arange(len(points) - 1)
     u, v = cam.project(points[:-1])
@@ -392,9 +421,7 @@ def _pick_joint(
 _Tube = tuple[np.ndarray, np.ndarray, bool]
 
 
-def _trunk_axis(
-    rng: np.random.Generator, cam: _Camera, side: float
-) -> tuple[np.ndarray, np.ndarray]:
+def _trunk_axis(rng: np.random.Generator, cam: _Camera, side: float) -> tuple[np.ndarray, np.ndarray]:
     """A near-vertical trunk 130-150 px wide at 1.75-2 m, on the far side from ``side``."""
     z = rng.uniform(1750.0, 2000.0)
     u = rng.uniform(0.14, 0.26) * cam.width
@@ -403,8 +430,13 @@ def _trunk_axis(
     top = cam.backproject(u + lean, -150.0, z - rng.uniform(0.0, 80.0))
     bottom = cam.backproject(u - lean, cam.height + 150.0, z)
     return _tube_axis(
-        top, (top + bottom) / 2, bottom, cam, taper=(0.92, 1.08),
-        width_px=rng.uniform(130.0, 150.0), fit="mean",
+        top,
+        (top + bottom) / 2,
+        bottom,
+        cam,
+        taper=(0.92, 1.08),
+        width_px=rng.uniform(130.0, 150.0),
+        fit="mean",
     )
 
 
@@ -445,8 +477,13 @@ def _thick_branches(
         span = np.linalg.norm(tip - base)
         sag = span * np.array([0.0, rng.uniform(0.03, 0.08), rng.uniform(-0.03, 0.03)])
         pts, radii = _tube_axis(
-            base, (base + tip) / 2 + sag, tip, cam, taper=(1.3, 0.7),
-            width_px=rng.uniform(50.0, 95.0), fit="mean",
+            base,
+            (base + tip) / 2 + sag,
+            tip,
+            cam,
+            taper=(1.3, 0.7),
+            width_px=rng.uniform(50.0, 95.0),
+            fit="mean",
         )
         if diameters_mm is not None:
             radii = radii * (0.5 * diameters_mm[i] / radii.mean())
@@ -483,8 +520,13 @@ def _thin_branches(
         )
         sag = np.linalg.norm(tip - base) * np.array([0.0, rng.uniform(0.02, 0.06), 0.0])
         pts, radii = _tube_axis(
-            base, (base + tip) / 2 + sag, tip, cam, taper=(1.2, 0.8),
-            width_px=rng.uniform(14.0, 22.0), fit="max",
+            base,
+            (base + tip) / 2 + sag,
+            tip,
+            cam,
+            taper=(1.2, 0.8),
+            width_px=rng.uniform(14.0, 22.0),
+            fit="max",
         )
         if diameters_mm is not None:
             radii = radii * (0.5 * diameters_mm[j] / radii.mean())
@@ -493,8 +535,14 @@ def _thin_branches(
 
 
 def _add_foliage(
-    b: _SceneBuilder, rng: np.random.Generator, cam: _Camera, tubes: list[_Tube], n: int,
-    *, covering: bool = False, needles: tuple[int, int] = (150, 260),
+    b: _SceneBuilder,
+    rng: np.random.Generator,
+    cam: _Camera,
+    tubes: list[_Tube],
+    n: int,
+    *,
+    covering: bool = False,
+    needles: tuple[int, int] = (150, 260),
 ) -> list[tuple[int, int]]:
     """Needle clumps touching target branches; returns (clump object, branch id) pairs.
 
@@ -521,17 +569,42 @@ def _add_foliage(
         touching.append((obj, host))
         core_axes = core_r * np.array([[1.0, rng.uniform(0.65, 0.9), rng.uniform(0.65, 0.9)]])
         b.add_ellipsoids(
-            obj, centre[None], _random_rotations(rng, 1), core_axes,
-            rgb=(58.0, 88.0, 42.0), seed=_seed(rng), tex=(9.0, 9.0, 0.45),
+            obj,
+            centre[None],
+            _random_rotations(rng, 1),
+            core_axes,
+            rgb=(58.0, 88.0, 42.0),
+            seed=_seed(rng),
+            tex=(9.0, 9.0, 0.45),
         )
-        _add_needles(b, rng, obj, centre, core_r, count=needles, start=(0.2, 0.9), spread=0.35, half_mm=(45.0, 75.0),
-                     rgb=([55.0, 100.0, 35.0], [90.0, 140.0, 60.0]))
+        _add_needles(
+            b,
+            rng,
+            obj,
+            centre,
+            core_r,
+            count=needles,
+            start=(0.2, 0.9),
+            spread=0.35,
+            half_mm=(45.0, 75.0),
+            rgb=([55.0, 100.0, 35.0], [90.0, 140.0, 60.0]),
+        )
     return touching
 
 
 def _add_stem(
-    b: _SceneBuilder, rng: np.random.Generator, cam: _Camera, obj: int, u: float, z: float, *, reach_px: float,
-    lean_px: float, width_mm: tuple[float, float], taper: tuple[float, float], rgb: tuple[float, float, float],
+    b: _SceneBuilder,
+    rng: np.random.Generator,
+    cam: _Camera,
+    obj: int,
+    u: float,
+    z: float,
+    *,
+    reach_px: float,
+    lean_px: float,
+    width_mm: tuple[float, float],
+    taper: tuple[float, float],
+    rgb: tuple[float, float, float],
     tex: tuple[float, float, float],
 ) -> None:
     """A near-vertical stem at image column ``u`` and depth ``z`` through the whole frame (``reach_px`` beyond it),
@@ -539,14 +612,29 @@ def _add_stem(
     top = cam.backproject(u, -reach_px, z)
     bottom = cam.backproject(u + rng.uniform(-lean_px, lean_px), cam.height + reach_px, z)
     pts, radii = _tube_axis(
-        top, (top + bottom) / 2, bottom, cam, taper=taper, width_px=rng.uniform(*width_mm) * _FULL_FOCAL_PX / z, fit="mean",
+        top,
+        (top + bottom) / 2,
+        bottom,
+        cam,
+        taper=taper,
+        width_px=rng.uniform(*width_mm) * _FULL_FOCAL_PX / z,
+        fit="mean",
     )
     b.add_tube(obj, pts, radii, rgb=_tint(rng, rgb), seed=_seed(rng), tex=tex)
 
 
 def _add_needles(
-    b: _SceneBuilder, rng: np.random.Generator, obj: int, centre: np.ndarray, core_r: float, *, count: tuple[int, int],
-    start: tuple[float, float], spread: float, half_mm: tuple[float, float], rgb: tuple[list[float], list[float]],
+    b: _SceneBuilder,
+    rng: np.random.Generator,
+    obj: int,
+    centre: np.ndarray,
+    core_r: float,
+    *,
+    count: tuple[int, int],
+    start: tuple[float, float],
+    spread: float,
+    half_mm: tuple[float, float],
+    rgb: tuple[list[float], list[float]],
 ) -> None:
     """Needles (thin ellipsoids 1.5-2.5 mm thick) radiating from a clump's core: each starts at ``start`` times the
     core's radius along a random direction and points along it, ``spread`` off."""
@@ -558,8 +646,13 @@ def _add_needles(
     thick = rng.uniform(1.5, 2.5, m)
     colours = rng.uniform(rgb[0], rgb[1], (m, 3))
     b.add_ellipsoids(
-        obj, starts + 0.9 * half[:, None] * needle, _frames(needle, _perpendicular(needle)),
-        np.stack([half, thick, thick], 1), rgb=colours, seed=_seed(rng), tex=(6.0, 6.0, 0.15),
+        obj,
+        starts + 0.9 * half[:, None] * needle,
+        _frames(needle, _perpendicular(needle)),
+        np.stack([half, thick, thick], 1),
+        rgb=colours,
+        seed=_seed(rng),
+        tex=(6.0, 6.0, 0.15),
     )
 
 
@@ -569,8 +662,20 @@ def _add_far_trees(b: _SceneBuilder, rng: np.random.Generator, cam: _Camera, n: 
         z = rng.uniform(4000.0, 10000.0)
         u = rng.uniform(0.04, 0.96) * cam.width
         obj = b.new_object(_FAR_TREE)
-        _add_stem(b, rng, cam, obj, u, z, reach_px=100.0, lean_px=30.0, width_mm=(220.0, 400.0), taper=(0.9, 1.1),
-                  rgb=(70.0, 62.0, 56.0), tex=(60.0, 15.0, 0.4))
+        _add_stem(
+            b,
+            rng,
+            cam,
+            obj,
+            u,
+            z,
+            reach_px=100.0,
+            lean_px=30.0,
+            width_mm=(220.0, 400.0),
+            taper=(0.9, 1.1),
+            rgb=(70.0, 62.0, 56.0),
+            tex=(60.0, 15.0, 0.4),
+        )
         # The crown spans 140-280 px in the full-scale image.
         crown_r = rng.uniform(70.0, 140.0) * z / _FULL_FOCAL_PX
         crown_v = rng.uniform(0.05, 0.45) * cam.height
@@ -578,9 +683,13 @@ def _add_far_trees(b: _SceneBuilder, rng: np.random.Generator, cam: _Camera, n: 
         m = int(rng.integers(9, 14))
         ball = _unit(rng.normal(size=(m, 3))) * rng.uniform(0.0, 0.6, (m, 1)) ** (1 / 3)
         b.add_ellipsoids(
-            obj, crown + crown_r * ball, _random_rotations(rng, m),
-            crown_r * rng.uniform(0.3, 0.5, (m, 3)), rgb=_tint(rng, (34.0, 52.0, 40.0)),
-            seed=_seed(rng), tex=(60.0, 60.0, 0.45),
+            obj,
+            crown + crown_r * ball,
+            _random_rotations(rng, m),
+            crown_r * rng.uniform(0.3, 0.5, (m, 3)),
+            rgb=_tint(rng, (34.0, 52.0, 40.0)),
+            seed=_seed(rng),
+            tex=(60.0, 60.0, 0.45),
         )
 
 
@@ -591,8 +700,20 @@ def _add_stems(b: _SceneBuilder, rng: np.random.Generator, cam: _Camera, n: int)
         z = rng.uniform(2600.0, 4500.0)
         u = rng.uniform(0.05, 0.95) * cam.width
         obj = b.new_object(_FAR_TREE)
-        _add_stem(b, rng, cam, obj, u, z, reach_px=120.0, lean_px=60.0, width_mm=(150.0, 300.0), taper=(0.95, 1.05),
-                  rgb=(104.0, 96.0, 88.0), tex=(40.0, 8.0, 0.5))
+        _add_stem(
+            b,
+            rng,
+            cam,
+            obj,
+            u,
+            z,
+            reach_px=120.0,
+            lean_px=60.0,
+            width_mm=(150.0, 300.0),
+            taper=(0.95, 1.05),
+            rgb=(104.0, 96.0, 88.0),
+            tex=(40.0, 8.0, 0.5),
+        )
 
 
 def _add_backdrop(b: _SceneBuilder, rng: np.random.Generator, cam: _Camera, n: int) -> None:
@@ -604,8 +725,18 @@ def _add_backdrop(b: _SceneBuilder, rng: np.random.Generator, cam: _Camera, n: i
         core_r = rng.uniform(120.0, 260.0)
         axes = core_r * np.array([[1.0, rng.uniform(0.6, 0.9), rng.uniform(0.6, 0.9)]])
         b.add_ellipsoids(obj, centre[None], _random_rotations(rng, 1), axes, rgb=(50.0, 78.0, 38.0), seed=_seed(rng), tex=(12.0, 12.0, 0.5))
-        _add_needles(b, rng, obj, centre, core_r, count=(300, 450), start=(0.4, 0.95), spread=0.4, half_mm=(50.0, 80.0),
-                     rgb=([50.0, 90.0, 32.0], [85.0, 130.0, 55.0]))
+        _add_needles(
+            b,
+            rng,
+            obj,
+            centre,
+            core_r,
+            count=(300, 450),
+            start=(0.4, 0.95),
+            spread=0.4,
+            half_mm=(50.0, 80.0),
+            rgb=([50.0, 90.0, 32.0], [85.0, 130.0, 55.0]),
+        )
 
 
 #: Full-scale image width below which a branch is thin: V2's erosion by r_e = 15 px deletes it.
@@ -643,9 +774,7 @@ def _pruner_layout(rng: np.random.Generator, *, n_thick: int, n_thin: int, n_fol
     return _Layout(b.build(), np.asarray(b.semantic, dtype=np.uint8), tubes, touching)
 
 
-def _layout(
-    rng: np.random.Generator, *, n_thick: int, n_thin: int, n_foliage: int, n_far_trees: int
-) -> _Layout:
+def _layout(rng: np.random.Generator, *, n_thick: int, n_thin: int, n_foliage: int, n_far_trees: int) -> _Layout:
     """Place the scene in millimetres, planned in the full-scale image.
 
     The trunk stands on one side, the branches reach across the open side.
@@ -661,12 +790,19 @@ def _layout(
     # Targets first, so that their object ids are the branch ids 0..K-1.
     for pts, radii, _ in tubes:
         b.add_tube(
-            b.new_object(_BRANCH), pts, radii, rgb=_tint(rng, (122.0, 104.0, 88.0)),
-            seed=_seed(rng), tex=(16.0, 4.5, 0.42),
+            b.new_object(_BRANCH),
+            pts,
+            radii,
+            rgb=_tint(rng, (122.0, 104.0, 88.0)),
+            seed=_seed(rng),
+            tex=(16.0, 4.5, 0.42),
         )
     b.add_tube(
-        b.new_object(_TRUNK), *trunk, rgb=_tint(rng, (112.0, 104.0, 96.0)),
-        seed=_seed(rng), tex=(40.0, 8.0, 0.5),
+        b.new_object(_TRUNK),
+        *trunk,
+        rgb=_tint(rng, (112.0, 104.0, 96.0)),
+        seed=_seed(rng),
+        tex=(40.0, 8.0, 0.5),
     )
     touching = _add_foliage(b, rng, cam, tubes, n_foliage)
     _add_far_trees(b, rng, cam, n_far_trees)

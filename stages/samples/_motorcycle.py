@@ -201,9 +201,7 @@ def derive_motorcycle_masks(
     labelled: dict[int, tuple[np.ndarray, list[tuple[slice, slice]]]] = {}
     for value in np.unique(layer[core]):
         part = (core & (layer == value)).astype(np.uint8)
-        part = cv2.morphologyEx(
-            cv2.morphologyEx(part, cv2.MORPH_OPEN, clean), cv2.MORPH_CLOSE, clean
-        )
+        part = cv2.morphologyEx(cv2.morphologyEx(part, cv2.MORPH_OPEN, clean), cv2.MORPH_CLOSE, clean)
         labels, count = ndi.label(part, structure=eight)
         areas = np.bincount(labels.ravel(), minlength=count + 1)[1:]
         labelled[int(value)] = (labels, ndi.find_objects(labels))

@@ -183,8 +183,14 @@ def _rectangles(g: _Geometry, cam: _Camera, origin_x: float, s: int) -> np.ndarr
     margin = 1.0
     return np.vstack(
         [
-            (au + 0.5) * s - 0.5, (av + 0.5) * s - 0.5, e[0], e[1],
-            lo_l * s - margin, hi_l * s + margin, lo_m * s - margin, hi_m * s + margin,
+            (au + 0.5) * s - 0.5,
+            (av + 0.5) * s - 0.5,
+            e[0],
+            e[1],
+            lo_l * s - margin,
+            hi_l * s + margin,
+            lo_m * s - margin,
+            hi_m * s + margin,
         ]
     )
 
@@ -243,7 +249,7 @@ def _cast_band(
     zid = np.full((ys1 - ys0) * ws, -1, dtype=np.int32)
     for hit, table, rect, first in kinds:
         ay, ex, ey, l0, l1, m0, m1 = rect[1:]
-        corner_y = [ay + l * ey + m * ex for l in (l0, l1) for m in (m0, m1)]
+        corner_y = [ay + l * ey + m * ex for l in (l0, l1) for m in (m0, m1)]  # noqa: E741 - l, m: the paper's edge parameters
         y0 = np.clip(np.ceil(np.minimum.reduce(corner_y)), ys0, ys1).astype(np.int64)
         y1 = np.clip(np.floor(np.maximum.reduce(corner_y)) + 1, ys0, ys1).astype(np.int64)
         (sel,) = np.nonzero(y1 > y0)
@@ -426,7 +432,13 @@ class _View:
 
 
 def _render_view(
-    g: _Geometry, cam: _Camera, origin_x: float, s: int, sky: np.ndarray, n_targets: int, lighting: Lighting = LIGHTING["sun"],
+    g: _Geometry,
+    cam: _Camera,
+    origin_x: float,
+    s: int,
+    sky: np.ndarray,
+    n_targets: int,
+    lighting: Lighting = LIGHTING["sun"],
     shadow: _ShadowMap | None = None,
 ) -> _View:
     """Ray cast one view with s x s sub-samples per pixel, in row bands.
@@ -471,9 +483,7 @@ def _render_view(
                 g, lighting, kind, origin_x, zid[mine], zbuf[mine], xt[mine % ws], yt[r0 * s + mine // ws], shadow
             )
         # INTER_AREA at an integer factor is the exact s x s block mean.
-        colour[r0:r1] = cv2.resize(
-            sub.reshape(h * s, ws, 3), (width, h), interpolation=cv2.INTER_AREA
-        )
+        colour[r0:r1] = cv2.resize(sub.reshape(h * s, ws, 3), (width, h), interpolation=cv2.INTER_AREA)
         zbuf, zid = zbuf.reshape(h * s, ws), zid.reshape(h * s, ws)
         obj_sub = np.where(zid >= 0, g.obj[zid], -1)
         depth[r0:r1] = zbuf[mid::s, mid::s]

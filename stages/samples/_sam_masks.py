@@ -120,8 +120,18 @@ def _imitate_sam(
     missed: set[int] = set()
     if errors and masks:
         missed = _segmenter_errors(
-            masks, scores, ids, labels, instance_masks, semantic, shadow, thin or [False] * len(instance_masks), tips, px,
-            rng, _Choices(rng, error_rng, len(instance_masks)),
+            masks,
+            scores,
+            ids,
+            labels,
+            instance_masks,
+            semantic,
+            shadow,
+            thin or [False] * len(instance_masks),
+            tips,
+            px,
+            rng,
+            _Choices(rng, error_rng, len(instance_masks)),
         )
     if masks:
         pick = int(rng.integers(len(masks)))
@@ -146,8 +156,11 @@ def _imitate_sam(
     order = rng.permutation(len(masks))
     stack = np.stack(masks)[order] if masks else np.zeros((0, height, width), bool)
     return (
-        stack, np.asarray(scores, np.float32)[order], np.asarray(ids, np.int64)[order],
-        tuple(labels[i] for i in order), missed,
+        stack,
+        np.asarray(scores, np.float32)[order],
+        np.asarray(ids, np.int64)[order],
+        tuple(labels[i] for i in order),
+        missed,
     )
 
 
@@ -192,9 +205,18 @@ class _Choices:
 
 
 def _segmenter_errors(
-    masks: list[np.ndarray], scores: list[float], ids: list[int], labels: list[str], instance_masks: np.ndarray,
-    semantic: np.ndarray, shadow: np.ndarray | None, thin: list[bool], tips: list[tuple[float, float]] | None,
-    px, rng: np.random.Generator, choose: _Choices,
+    masks: list[np.ndarray],
+    scores: list[float],
+    ids: list[int],
+    labels: list[str],
+    instance_masks: np.ndarray,
+    semantic: np.ndarray,
+    shadow: np.ndarray | None,
+    thin: list[bool],
+    tips: list[tuple[float, float]] | None,
+    px,
+    rng: np.random.Generator,
+    choose: _Choices,
 ) -> set[int]:
     """A segmenter's errors in both directions, applied to the branch masks in place; returns the branches missed.
 

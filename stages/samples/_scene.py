@@ -38,7 +38,7 @@ import numpy as np
 
 from stages._validate import check_int, check_real
 from stages.samples._camera import _camera
-from stages.samples._layout import _FAR_TREE, _SKY, _Geometry, _image_widths, _layout, _Layout, _pruner_layout
+from stages.samples._layout import _FAR_TREE, _SKY, _Geometry, _image_widths, _Layout, _layout, _pruner_layout
 from stages.samples._raycast import LIGHTING, _render_view, _shadow_map, _View
 from stages.samples._sam_masks import _imitate_sam
 from stages.samples._textures import _sky
@@ -60,7 +60,10 @@ def forest_layout(
     build = _pruner_layout if layout == "pruner" else _layout
     return build(
         np.random.default_rng(np.random.SeedSequence(seed).spawn(4)[0]),
-        n_thick=n_thick, n_thin=n_thin, n_foliage=n_foliage, n_far_trees=n_far_trees,
+        n_thick=n_thick,
+        n_thin=n_thin,
+        n_foliage=n_foliage,
+        n_far_trees=n_far_trees,
     )
 
 
@@ -371,8 +374,17 @@ def render_forest_scene(
     # frame: the same twig missed, the same pair merged), drawn from the scene's seed; the growth is each frame's
     error_rng = None if frame is None else np.random.default_rng(np.random.SeedSequence([seed, 0x5E6]))
     sam_masks, sam_scores, sam_ids, sam_errors, missed = _imitate_sam(
-        instance, left.obj, semantic, layout.touching, scale=scale, rng=sam_rng, error_rng=error_rng,
-        errors=name == "pruner", shadow=left.shadow, thin=[thin for _, _, thin in tubes], tips=tips,
+        instance,
+        left.obj,
+        semantic,
+        layout.touching,
+        scale=scale,
+        rng=sam_rng,
+        error_rng=error_rng,
+        errors=name == "pruner",
+        shadow=left.shadow,
+        thin=[thin for _, _, thin in tubes],
+        tips=tips,
     )
     branches = []
     for k, (pts, radii, thin) in enumerate(tubes):

@@ -30,9 +30,7 @@ _BARK_OCTAVES = ((0.3, 0.2), (1.0, 0.5), (2.7, 0.3))
 _SOLID_OCTAVES = ((1.0, 0.65), (2.7, 0.35))
 
 
-def _value_noise(
-    coords: list[np.ndarray], seed: np.ndarray, period: np.ndarray | None = None
-) -> np.ndarray:
+def _value_noise(coords: list[np.ndarray], seed: np.ndarray, period: np.ndarray | None = None) -> np.ndarray:
     """Lattice value noise [Ebe03]_ in [0, 1) at points given per axis.
 
     Each integer lattice point gets a pseudo-random value, a 32-bit
@@ -71,9 +69,7 @@ def _albedo(look: np.ndarray, seed: np.ndarray, w: list[np.ndarray], *, bark: bo
     if bark:
         a, u, v = (look[_LOOK_ROWS[k]] for k in ("axis", "u", "v"))
         along = (w[0] * a[0] + w[1] * a[1] + w[2] * a[2] + look[_LOOK_ROWS["s0"]]) / tex[0]
-        turns = np.arctan2(
-            w[0] * v[0] + w[1] * v[1] + w[2] * v[2], w[0] * u[0] + w[1] * u[1] + w[2] * u[2]
-        ) * np.float32(1 / (2 * np.pi))
+        turns = np.arctan2(w[0] * v[0] + w[1] * v[1] + w[2] * v[2], w[0] * u[0] + w[1] * u[1] + w[2] * u[2]) * np.float32(1 / (2 * np.pi))
         turns += turns < 0
         cells_around = np.float32(2 * np.pi) * look[_LOOK_ROWS["r_ref"]] / tex[1]
         for o, (freq, weight) in enumerate(_BARK_OCTAVES):

@@ -56,14 +56,19 @@ class Footprint:
         bottom, right = min(y1, self.r0 + h), min(x1, self.c0 + w)
         common = 0
         if top < bottom and left < right:
-            common = int(np.count_nonzero(
-                self.drawn[top - self.r0 : bottom - self.r0, left - self.c0 : right - self.c0] & mask[top - y0 : bottom - y0, left - x0 : right - x0]
-            ))
+            common = int(
+                np.count_nonzero(
+                    self.drawn[top - self.r0 : bottom - self.r0, left - self.c0 : right - self.c0]
+                    & mask[top - y0 : bottom - y0, left - x0 : right - x0]
+                )
+            )
         union = self.area + int(np.count_nonzero(mask)) - common
         return common / union if union else 0.0
 
 
-def footprint(points_camera: np.ndarray, fx: float, fy: float, cx: float, cy: float, radius_px: int, shape: tuple[int, int]) -> Footprint | None:
+def footprint(
+    points_camera: np.ndarray, fx: float, fy: float, cx: float, cy: float, radius_px: int, shape: tuple[int, int]
+) -> Footprint | None:
     """The projected points (camera coordinates, mm), each a disc of ``radius_px``, within a frame of ``shape``
     (a footprint's part outside the frame cannot meet a mask); None when no point lands in the frame."""
     import cv2

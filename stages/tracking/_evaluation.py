@@ -76,7 +76,8 @@ def fused_fields(records: list[dict[str, Any]], fusion: TrackFusion, truth_branc
         point = None if fused is None else fused.fused_axis_point_mm
         direction = None if fused is None else fused.fused_axis_direction
         record["gt_fused_cut_point_error_mm"] = (
-            None if cut is None or point is None or direction is None
+            None
+            if cut is None or point is None or direction is None
             else line_distance(np.asarray(cut), [point, list(np.asarray(point) + np.asarray(direction))])
         )
         # the smoother's estimates are of an earlier frame: judged there, over the flight (flight_summary)
@@ -92,8 +93,11 @@ def fused_fields(records: list[dict[str, Any]], fusion: TrackFusion, truth_branc
             target_branch=record["id"],
             target_branch_track=record["track"],
             target_gt_distance_mm=record[distance],
-            **{f"target_{kind}_{q}_error_mm": record.get(f"gt_{TRUTH[q]}_error_mm" if kind == "raw" else f"gt_fused_{q}_error_mm")
-               for q in JUDGED for kind in ("raw", "fused")},
+            **{
+                f"target_{kind}_{q}_error_mm": record.get(f"gt_{TRUTH[q]}_error_mm" if kind == "raw" else f"gt_fused_{q}_error_mm")
+                for q in JUDGED
+                for kind in ("raw", "fused")
+            },
         )
     return frame
 

@@ -33,16 +33,21 @@ class TrackFusionConfig(Config):
     )
     gate: float = Field(3.0, gt=0, description="a measurement whose innovation exceeds this many sigma is rejected")
     smoother_lag: int = Field(
-        0, ge=0, le=30,
+        0,
+        ge=0,
+        le=30,
         description="frames of fixed-lag smoothing: each frame also gives the distances of the frame this many before, "
         "smoothed with the measurements since (0: off; the fused values stay the filter's)",
     )
     max_rejections: int = Field(3, ge=1, description="after this many rejections in a row the filter restarts from the measurement")
     frame_interval_s: float = Field(0.1, gt=0, description="time between frames when they have no time stamps (no poses)")
-    target_track: int | None = Field(None, ge=1, description="the target's track; None: the track whose axis passes nearest the image centre, kept while it lives")
+    target_track: int | None = Field(
+        None, ge=1, description="the target's track; None: the track whose axis passes nearest the image centre, kept while it lives"
+    )
     start_speed_mm_s: float = Field(2000.0, gt=0, description="prior std of a new track's closing speed (no poses)")
     max_speed_mm_s: float = Field(
-        50000.0, gt=0,
+        50000.0,
+        gt=0,
         description="a camera faster than this between frames: refused at the first motion (poses in another unit or "
         "convention), later a warning and the filters start again (a relocalisation)",
     )
@@ -55,14 +60,17 @@ def _clock(config: TrackFusionConfig, pose: CameraPose | None, previous: TrackFu
     if previous is not None and stamped != previous.stamped:
         raise InputError(
             "the frames' poses must all have a time stamp or none: the frame before had "
-            + ("one" if previous.stamped else "none") + " and this one " + ("has one" if stamped else "has none"),
+            + ("one" if previous.stamped else "none")
+            + " and this one "
+            + ("has one" if stamped else "has none"),
             field="pose",
         )
     if not stamped:
         if previous is None and "frame_interval_s" not in config.model_fields_set:
             log.warning(
                 "the frames have no time stamps: closing speed and time to contact assume frame_interval_s = %g s; "
-                "set it to the camera's frame interval (or give poses with time stamps)", config.frame_interval_s,
+                "set it to the camera's frame interval (or give poses with time stamps)",
+                config.frame_interval_s,
             )
         time_s = 0.0 if previous is None else (previous.time_s or 0.0) + config.frame_interval_s
         return time_s, config.frame_interval_s
@@ -124,8 +132,11 @@ def track_fusion(
     calib = stereo.calibration
     if tracks.posed != (pose is not None):
         raise InputError(
-            "the tracks were made " + ("with" if tracks.posed else "without") + " camera poses and this node gets "
-            + ("none" if pose is None else "one") + ": wire the same pose (or none) into branch_tracks and track_fusion",
+            "the tracks were made "
+            + ("with" if tracks.posed else "without")
+            + " camera poses and this node gets "
+            + ("none" if pose is None else "one")
+            + ": wire the same pose (or none) into branch_tracks and track_fusion",
             field="pose",
         )
     time_s, dt = _clock(config, pose, previous)
@@ -136,10 +147,14 @@ def track_fusion(
     if previous is not None and pose is not None:
         speed = float(np.linalg.norm(centre - before_centre)) / dt
         if speed > config.max_speed_mm_s:
-            jump = (f"the camera moved {np.linalg.norm(centre - before_centre) / 1000:.3g} m in {dt:.3g} s since the frame before "
-                    f"({speed / 1000:.3g} m/s, more than max_speed_mm_s = {config.max_speed_mm_s / 1000:g} m/s)")
+            jump = (
+                f"the camera moved {np.linalg.norm(centre - before_centre) / 1000:.3g} m in {dt:.3g} s since the frame before "
+                f"({speed / 1000:.3g} m/s, more than max_speed_mm_s = {config.max_speed_mm_s / 1000:g} m/s)"
+            )
             if tracks.frame_index == 1:  # the flight's first motion: poses in another unit or convention
-                raise InputError(f"{jump}: are the poses in metres, world-from-camera (TUM's convention), and the frames in order?", field="pose")
+                raise InputError(
+                    f"{jump}: are the poses in metres, world-from-camera (TUM's convention), and the frames in order?", field="pose"
+                )
             log.warning("%s: a jump of the poses (a relocalisation?); the filters start again from this frame's measurements", jump)
             restart = True
     by_track = {int(t): int(b) for b, t in zip(tracks.branch_ids, tracks.track_ids) if t >= 0}
@@ -158,8 +173,9 @@ def track_fusion(
     return TrackFusion(tracks.frame_index, time_s, tuple(fused), target, ttc, [float(v) for v in centre], stamped)
 
 
-def _distance(config: TrackFusionConfig, state: dict[str, Any], key: str, raw: float | None, raw_sigma: float | None,
-              dt: float, change: float | None) -> tuple[np.ndarray, np.ndarray, bool] | None:
+def _distance(
+    config: TrackFusionConfig, state: dict[str, Any], key: str, raw: float | None, raw_sigma: float | None, dt: float, change: float | None
+) -> tuple[np.ndarray, np.ndarray, bool] | None:
     """Filter one distance of a track (``state[key]``: mean ``[d, v]`` and covariance), this frame's ``raw`` measurement
     in; ``change`` is the camera motion's change of it (None: no poses). Returns the mean, covariance and whether
     the measurement was rejected, or None before the first measurement."""
@@ -195,7 +211,7 @@ def _distance(config: TrackFusionConfig, state: dict[str, Any], key: str, raw: f
     state[key] = {"x": x.tolist(), "P": p.tolist(), "rejections": rejections}
     if config.smoother_lag:
         step = {"x": x.tolist(), "P": p.tolist(), "x_pred": x_pred.tolist(), "P_pred": p_pred.tolist(), "F": f.tolist()}
-        state[key]["window"] = (window + [step])[-(config.smoother_lag + 1):]
+        state[key]["window"] = (window + [step])[-(config.smoother_lag + 1) :]
     return x, p, rejected
 
 
@@ -221,7 +237,9 @@ def _fuse(config, track_id, branch, record, old, dt, calib, rotation, centre, be
         if record.diameter_mm is not None:
             raw_diameter = float(record.diameter_mm)
             raw_diameter_sigma = math.sqrt(
-                (record.diameter_uncertainty_mm or 0.0) ** 2 + (raw_d * config.width_sigma_px / calib.fx) ** 2 + (raw_diameter * sigma_z / raw_d) ** 2
+                (record.diameter_uncertainty_mm or 0.0) ** 2
+                + (raw_d * config.width_sigma_px / calib.fx) ** 2
+                + (raw_diameter * sigma_z / raw_d) ** 2
             )
         if record.axis_direction is not None:
             raw_axis = np.asarray(record.axis_direction, np.float64)
@@ -233,8 +251,29 @@ def _fuse(config, track_id, branch, record, old, dt, calib, rotation, centre, be
         change = 0.0
     surface = _distance(config, state, "surface", raw_d, raw_d_sigma, dt, change)
     if surface is None:  # a track whose branch has no distance yet: nothing to filter
-        return FusedTrack(track_id, branch, 0, False, None, None, math.nan, math.nan, 0.0, None, None, None, None, None, None, None,
-                          None, None, None, None, {})
+        return FusedTrack(
+            track_id,
+            branch,
+            0,
+            False,
+            None,
+            None,
+            math.nan,
+            math.nan,
+            0.0,
+            None,
+            None,
+            None,
+            None,
+            None,
+            None,
+            None,
+            None,
+            None,
+            None,
+            None,
+            {},
+        )
     x, p, rejected = surface
     axis_distance = _distance(config, state, "axis_distance", raw_axis_d, raw_axis_sigma, dt, change)
     state["updates"] = state.get("updates", 0) + (measured and not rejected)
@@ -304,7 +343,9 @@ def _fuse(config, track_id, branch, record, old, dt, calib, rotation, centre, be
     )
 
 
-def _target(config: TrackFusionConfig, fused: list[FusedTrack], geometry: BranchGeometry, calib, previous: TrackFusion | None) -> int | None:
+def _target(
+    config: TrackFusionConfig, fused: list[FusedTrack], geometry: BranchGeometry, calib, previous: TrackFusion | None
+) -> int | None:
     """The target's track: the configured one; else the previous frame's while it lives; else the seen track
     whose axis (its image between the axis end points) passes nearest the image centre."""
     live = {f.track for f in fused if math.isfinite(f.fused_distance_mm)}

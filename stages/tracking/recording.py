@@ -18,7 +18,9 @@ from stages.types import BranchTracks, CameraPose, FusedTrack, RerunLog, StereoP
 
 
 class FlightRecordingConfig(Config):
-    recording_id: str = Field("dagpipe-approach", min_length=1, description="the recording every frame logs into (the viewer merges the frames' files)")
+    recording_id: str = Field(
+        "dagpipe-approach", min_length=1, description="the recording every frame logs into (the viewer merges the frames' files)"
+    )
     max_points: int = Field(2000, ge=10, description="points logged per track and frame (an even subset)")
 
 
@@ -66,7 +68,10 @@ def flight_recording(
     calib = stereo.calibration
     height, width = stereo.shape
     rec.log("world/camera", rr.Transform3D(translation=centre, mat3x3=rotation))
-    rec.log("world/camera/image", rr.Pinhole(focal_length=[calib.fx, calib.fy], principal_point=[calib.cx, calib.cy], width=width, height=height))
+    rec.log(
+        "world/camera/image",
+        rr.Pinhole(focal_length=[calib.fx, calib.fy], principal_point=[calib.cx, calib.cy], width=width, height=height),
+    )
     # JPEG: a frame's image would otherwise be most of its file (1.5 MB at 960x540)
     _, jpeg = cv2.imencode(".jpg", cv2.cvtColor(stereo.left, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 85])
     rec.log("world/camera/image/left", rr.EncodedImage(contents=jpeg.tobytes(), media_type="image/jpeg"))
@@ -76,7 +81,10 @@ def flight_recording(
         colour = track_rgb(track.id)  # as the figures colour it
         points = even_subset(track.points, config.max_points)
         rec.log(f"world/tracks/{track.id}/cloud", rr.Points3D(points, colors=colour, radii=2.0))
-        rec.log(f"world/tracks/{track.id}/axis", rr.LineStrips3D([_fused_axis(track.axis, fusion.track(track.id), rotation)], colors=colour, radii=4.0))
+        rec.log(
+            f"world/tracks/{track.id}/axis",
+            rr.LineStrips3D([_fused_axis(track.axis, fusion.track(track.id), rotation)], colors=colour, radii=4.0),
+        )
     for fused in fusion.tracks:
         if fused.raw_distance_mm is not None:
             rec.log(f"distance/{fused.track}/raw", rr.Scalars(fused.raw_distance_mm))

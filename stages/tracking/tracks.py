@@ -15,7 +15,6 @@ from stages._config import Fraction
 from stages.tracking._association import assign, axis_gap, even_subset, footprint
 from stages.types import Box, BranchGeometry, BranchTracks, CameraPose, MaskSet, PointClouds, StereoPair, Track
 
-
 log = logging.getLogger(__name__)
 
 
@@ -57,8 +56,12 @@ def _cues(config: BranchTracksConfig, live: list[Track], measured: list, stereo:
         for j, (_, crop, box, _, axis, lab, _) in enumerate(measured):
             overlap = 0.0 if seen is None else seen.iou(crop, (box.y0, box.x0, box.y1, box.x1))
             gap, angle = axis_gap(track.axis, axis)
-            colour = float(np.linalg.norm(track.lab - lab)) if np.isfinite(lab).all() and np.isfinite(track.lab).all() else config.colour_scale
-            cost[i, j] = (1.0 - overlap) + gap / config.gate_mm + angle / config.gate_deg + config.colour_weight * colour / config.colour_scale
+            colour = (
+                float(np.linalg.norm(track.lab - lab)) if np.isfinite(lab).all() and np.isfinite(track.lab).all() else config.colour_scale
+            )
+            cost[i, j] = (
+                (1.0 - overlap) + gap / config.gate_mm + angle / config.gate_deg + config.colour_weight * colour / config.colour_scale
+            )
             admissible[i, j] = overlap >= config.min_overlap or (gap <= config.gate_mm and angle <= config.gate_deg)
     return cost, admissible
 
@@ -121,8 +124,13 @@ def branch_tracks(
             continue
         measured.append(
             (
-                branch_id, crop, box, to_world(even_subset(points, config.max_points)),
-                to_world(np.asarray(record.axis_endpoints_mm)), _lab_mean(stereo.left, crop, box), int(crop.sum()),
+                branch_id,
+                crop,
+                box,
+                to_world(even_subset(points, config.max_points)),
+                to_world(np.asarray(record.axis_endpoints_mm)),
+                _lab_mean(stereo.left, crop, box),
+                int(crop.sum()),
             )
         )
     live = list(previous.tracks) if previous is not None else []
@@ -135,7 +143,9 @@ def branch_tracks(
             log.warning(
                 "segmenter_ids: stable, but branch%s %s moved too far since the frame before to be the same branch (no "
                 "footprint overlap, axes beyond gate_mm/gate_deg): if the segmenter's ids are not kept across frames, "
-                "use segmenter_ids: per_frame", "es" if len(jumped) > 1 else "", ", ".join(map(str, jumped)),
+                "use segmenter_ids: per_frame",
+                "es" if len(jumped) > 1 else "",
+                ", ".join(map(str, jumped)),
             )
     else:
         pairs = {j: i for i, j in assign(cost, admissible)}
@@ -152,7 +162,9 @@ def branch_tracks(
             first, hits, event = frame_index, 1, "new"
             next_id = max(next_id, track_id) + 1
         # float64: world coordinates of geo-referenced poses (millions of mm) keep their millimetres
-        updated[track_id] = Track(track_id, first, frame_index, hits, points.astype(np.float64), axis, lab, pixels / max(points.shape[0], 1))
+        updated[track_id] = Track(
+            track_id, first, frame_index, hits, points.astype(np.float64), axis, lab, pixels / max(points.shape[0], 1)
+        )
         branch_track[branch_id] = (track_id, event)
     lost = []
     for track in live:

@@ -5,10 +5,10 @@ from pathlib import Path
 
 import pytest
 
-from dagpipe.studies.spec import expand, load_spec
 from dagpipe.cli import main
 from dagpipe.errors import GraphError
 from dagpipe.model.registry import registry
+from dagpipe.studies.spec import expand, load_spec
 from tests.conftest import write
 from tests.dagpipe.test_graph_files import CHAIN
 
@@ -34,7 +34,16 @@ class TestExpansion:
     def test_variants(self, chain, tmp_path):
         spec = load_spec(write(tmp_path / "spec.yaml", SPEC))
         variants = {v.name: v for v in expand(spec, registry())}
-        assert list(variants) == ["chain", "base", "no_clip", "clip_to_scale", "factor=3,n=16", "factor=3,n=32", "factor=4,n=16", "factor=4,n=32"]
+        assert list(variants) == [
+            "chain",
+            "base",
+            "no_clip",
+            "clip_to_scale",
+            "factor=3,n=16",
+            "factor=3,n=32",
+            "factor=4,n=16",
+            "factor=4,n=32",
+        ]
         dropped = variants["no_clip"].graph
         assert "clip" not in dropped.nodes and str(dropped.nodes["summary"].inputs["numbers"]) == "scale.numbers"
         assert variants["clip_to_scale"].graph.nodes["clip"].stage.name == "toy_scale"

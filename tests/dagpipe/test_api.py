@@ -122,5 +122,6 @@ def test_the_lazy_exports_are_declared_for_type_checkers():
     block = next(n for n in tree.body if isinstance(n, ast.If) and getattr(n.test, "id", "") == "TYPE_CHECKING")
     declared = {(i.module, a.name) for i in block.body if isinstance(i, ast.ImportFrom) for a in i.names}
     assert declared == {(module, name) for name, module in dagpipe._EXPORTS.items()}
+    assert sorted(dagpipe.__all__) == sorted([*dagpipe._EXPORTS, "__version__"])
     for name in dagpipe._EXPORTS:
         assert getattr(dagpipe, name) is not None

@@ -8,6 +8,8 @@ import math
 import numpy as np
 import pytest
 
+from dagpipe.cli import main
+from dagpipe.errors import GraphError
 from dagpipe.studies.benchmark import (
     Endpoint,
     ScenesSpec,
@@ -19,8 +21,6 @@ from dagpipe.studies.benchmark import (
     scene_edits,
     scene_seeds,
 )
-from dagpipe.cli import main
-from dagpipe.errors import GraphError
 from tests.conftest import ROOT, write
 
 
@@ -58,10 +58,16 @@ def test_p_values_adjusted_by_holm_and_by_benjamini_hochberg():
 def test_conditions_of_one_seed_are_one_unit():
     """Two conditions of two seeds: the seeds differ, the conditions of a seed agree; resampling scenes as
     if independent would narrow the interval, resampling seeds does not."""
-    rows = [{"name": f"a+{c}-s{seed}", "metrics": {"branches": [{"id": 1, "z": float(10 * seed + (c == "c2"))}]}}
-            for c in ("c1", "c2") for seed in (0, 1)]
-    rows += [{"name": f"b+{c}-s{seed}", "metrics": {"branches": [{"id": 1, "z": float(10 * seed + (c == "c2") + (1 if seed else 3))}]}}
-             for c in ("c1", "c2") for seed in (0, 1)]
+    rows = [
+        {"name": f"a+{c}-s{seed}", "metrics": {"branches": [{"id": 1, "z": float(10 * seed + (c == "c2"))}]}}
+        for c in ("c1", "c2")
+        for seed in (0, 1)
+    ]
+    rows += [
+        {"name": f"b+{c}-s{seed}", "metrics": {"branches": [{"id": 1, "z": float(10 * seed + (c == "c2") + (1 if seed else 3))}]}}
+        for c in ("c1", "c2")
+        for seed in (0, 1)
+    ]
     scenes = ScenesSpec("make", (0, 1), {"c1": {}, "c2": {}})
     from dagpipe.studies.benchmark import scene_conditions
 
@@ -81,9 +87,17 @@ def test_primary_endpoints_are_adjusted_together_and_judged():
     rows = []
     for seed in range(8):
         rows.append({"name": f"a+c-s{seed}", "metrics": {"branches": [{"id": 1, "z": 10.0, "w": 5.0, "v": 1.0}]}})
-        rows.append({"name": f"b+c-s{seed}", "metrics": {"branches": [{"id": 1, "z": 9.0 - seed / 10, "w": 5.0 + (-1) ** seed * 0.1, "v": 2.0 + seed}]}})
-    primary = (Endpoint("a", "b", "z", "decrease", "b lowers z"), Endpoint("a", "b", "w", "decrease", "b lowers w"),
-               Endpoint("a", "b", "v", "decrease", "b lowers v"))
+        rows.append(
+            {
+                "name": f"b+c-s{seed}",
+                "metrics": {"branches": [{"id": 1, "z": 9.0 - seed / 10, "w": 5.0 + (-1) ** seed * 0.1, "v": 2.0 + seed}]},
+            }
+        )
+    primary = (
+        Endpoint("a", "b", "z", "decrease", "b lowers z"),
+        Endpoint("a", "b", "w", "decrease", "b lowers w"),
+        Endpoint("a", "b", "v", "decrease", "b lowers v"),
+    )
     scenes = {f"c-s{seed}": "c" for seed in range(8)}
     stats = benchmark_statistics(rows, StatisticsSpec("branches", ("z",), (), 500, 0, primary, "holm", 0.05), scenes)
     verdicts = {e["metric"]: e for e in stats.primary}
@@ -99,6 +113,7 @@ def test_primary_endpoints_are_adjusted_together_and_judged():
 def test_a_verdict_needs_the_test_and_the_mean_to_agree():
     """Most seeds a little lower, a few heavy ones a little higher: the test on seed means says lower; when the
     record-weighted mean's interval says higher, neither way is shown."""
+
     def verdict(heavy_records: int) -> dict:
         rows = []
         for seed in range(20):
@@ -119,8 +134,10 @@ def test_a_verdict_needs_the_test_and_the_mean_to_agree():
 
 
 def test_runs_without_scenes_pair_by_id():
-    rows = [{"name": "v5", "metrics": {"branches": [{"id": 1, "z": 3.0}, {"id": 2, "z": 5.0}]}},
-            {"name": "v6", "metrics": {"branches": [{"id": 1, "z": 2.0}, {"id": 2, "z": 4.0}]}}]
+    rows = [
+        {"name": "v5", "metrics": {"branches": [{"id": 1, "z": 3.0}, {"id": 2, "z": 5.0}]}},
+        {"name": "v6", "metrics": {"branches": [{"id": 1, "z": 2.0}, {"id": 2, "z": 4.0}]}},
+    ]
     (pair,) = [p for p in benchmark_statistics(rows, StatisticsSpec("branches", ("z",), (("v5", "v6"),), 500, 0)).pairs]
     assert pair["units"] == 2 and pair["mean"] == -1.0 and pair["seeds"] == 1
 
@@ -198,7 +215,10 @@ statistics:
 def test_small_benchmark_runs_and_reports(tmp_path, capsys):
     spec = write(tmp_path / "bench.yaml", SPEC)
     out = tmp_path / "out"
-    assert main(["ablate", str(spec), "--set", "disparity.num_disparities=32", "--cache", str(tmp_path / "cache"), "--out", str(out), "-q"]) == 0
+    assert (
+        main(["ablate", str(spec), "--set", "disparity.num_disparities=32", "--cache", str(tmp_path / "cache"), "--out", str(out), "-q"])
+        == 0
+    )
     printed = capsys.readouterr().out
     assert "| v5 → v6 | gt_branch_mae_mm |" in printed
     # each run exported its metrics only, not its maps and clouds
@@ -207,7 +227,11 @@ def test_small_benchmark_runs_and_reports(tmp_path, capsys):
     found = json.loads((out / "statistics.json").read_text())
     summary = {(s["variant"], s["condition"], s["metric"]): s for s in found["summary"]}
     # 2 versions x (2 conditions + pooled) x 3 metrics, each over its scenes
-    assert len(summary) == 18 and summary[("v6", "all", "gt_branch_mae_mm")]["scenes"] == 4 and summary[("v6", "far", "gt_branch_mae_mm")]["scenes"] == 2
+    assert (
+        len(summary) == 18
+        and summary[("v6", "all", "gt_branch_mae_mm")]["scenes"] == 4
+        and summary[("v6", "far", "gt_branch_mae_mm")]["scenes"] == 2
+    )
     for s in found["summary"]:
         assert s["low"] <= s["mean"] <= s["high"]
     # the far scenes are the same pictures with half the disparity: their depth errors are larger
@@ -219,8 +243,11 @@ def test_small_benchmark_runs_and_reports(tmp_path, capsys):
 
 
 def test_spec_errors_are_named(tmp_path):
-    spec = write(tmp_path / "bad.yaml", f"include: [{ROOT}/graphs/v6.yaml]\nscenes: {{seeds: 0, conditions: {{all: {{}}, big: 5}}}}\n"
-                 "across: [{name: x}]\nstatistics: {metrics: [], resamples: 5, seed: abc}\n")
+    spec = write(
+        tmp_path / "bad.yaml",
+        f"include: [{ROOT}/graphs/v6.yaml]\nscenes: {{seeds: 0, conditions: {{all: {{}}, big: 5}}}}\n"
+        "across: [{name: x}]\nstatistics: {metrics: [], resamples: 5, seed: abc}\n",
+    )
     with pytest.raises(GraphError) as caught:
         from dagpipe.studies.ablate import load_spec
 
@@ -233,8 +260,10 @@ def test_spec_errors_are_named(tmp_path):
 def test_a_metric_no_record_has_is_said(caplog):
     import logging
 
-    rows = [{"name": "a+c-s0", "metrics": {"branches": [{"id": 1, "sigma_z_mm": 3.0}]}},
-            {"name": "a+c-s1", "metrics": {"branches": [{"id": 1, "sigma_z_mm": 4.0}]}}]
+    rows = [
+        {"name": "a+c-s0", "metrics": {"branches": [{"id": 1, "sigma_z_mm": 3.0}]}},
+        {"name": "a+c-s1", "metrics": {"branches": [{"id": 1, "sigma_z_mm": 4.0}]}},
+    ]
     with caplog.at_level(logging.WARNING, logger="dagpipe"):
         stats = benchmark_statistics(rows, StatisticsSpec("branches", ("sigma_zmm",), (), 500, 0), {"c-s0": "c", "c-s1": "c"})
     assert stats.summary[0]["units"] == 0

@@ -23,7 +23,9 @@ def chain(tmp_path: Path) -> Path:
 
 def cli(*args: str) -> subprocess.Popen:
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    return subprocess.Popen([sys.executable, "-m", "dagpipe", *args], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(
+        [sys.executable, "-m", "dagpipe", *args], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
 
 
 def test_version(capsys):
@@ -79,7 +81,10 @@ class TestShow:
         assert scale["stage"] == "toy_scale" and scale["inputs"] == {"numbers": "make.numbers"} and scale["config"]["factor"] == 3
         assert {n["status"] for n in shown["nodes"]} == {"would run", "would run?"}
 
-    @pytest.mark.parametrize("format, first, edge", [("mermaid", "flowchart LR", "n_make -->|numbers| n_scale"), ("dot", 'digraph "chain" {', '"make" -> "scale"')])
+    @pytest.mark.parametrize(
+        "format, first, edge",
+        [("mermaid", "flowchart LR", "n_make -->|numbers| n_scale"), ("dot", 'digraph "chain" {', '"make" -> "scale"')],
+    )
     def test_text_goes_to_stdout(self, chain, tmp_path, capsys, format, first, edge, monkeypatch):
         monkeypatch.chdir(tmp_path)
         dagpipe.run(dagpipe.load_graph(chain), cache=tmp_path / "c")
@@ -106,9 +111,15 @@ def test_validate_takes_the_readme_glob(capsys):
 
 
 def test_ablate_set_applies_to_every_variant(tmp_path, capsys):
-    write(tmp_path / "base.yaml", "name: base\nnodes:\n  make: {stage: toy_make, config: {n: 16}}\n"
-          "  scale: {stage: toy_scale, inputs: {numbers: make}, config: {factor: 3}}\n  metrics: {stage: toy_summary, inputs: {numbers: scale}}\n")
-    spec = write(tmp_path / "spec.yaml", "name: s\nbase: base.yaml\nvariants:\n  - {name: no_scale, drop: [scale]}\nsweeps:\n  - {scale.factor: [2, 5]}\n")
+    write(
+        tmp_path / "base.yaml",
+        "name: base\nnodes:\n  make: {stage: toy_make, config: {n: 16}}\n"
+        "  scale: {stage: toy_scale, inputs: {numbers: make}, config: {factor: 3}}\n  metrics: {stage: toy_summary, inputs: {numbers: scale}}\n",
+    )
+    spec = write(
+        tmp_path / "spec.yaml",
+        "name: s\nbase: base.yaml\nvariants:\n  - {name: no_scale, drop: [scale]}\nsweeps:\n  - {scale.factor: [2, 5]}\n",
+    )
     args = ["ablate", str(spec), "--cache", str(tmp_path / "c"), "--out", str(tmp_path / "o"), "--json", "-q"]
     assert main([*args, "--set", "make.n=4", "--set", "scale.factor=7"]) == 0
     sums = {r["name"]: r["metrics"]["sum"] for r in json.loads(capsys.readouterr().out)["variants"]}
@@ -116,6 +127,8 @@ def test_ablate_set_applies_to_every_variant(tmp_path, capsys):
     assert counts_ok and all(r["metrics"]["count"] == 4 for r in json.loads(capsys.readouterr().out)["variants"])
     # --set changed the base; the sweep still varies what it set
     assert sums["base"] == pytest.approx(sums["no_scale"] * 7, rel=1e-5)
-    assert sums["factor=2"] == pytest.approx(sums["no_scale"] * 2, rel=1e-5) and sums["factor=5"] == pytest.approx(sums["no_scale"] * 5, rel=1e-5)
+    assert sums["factor=2"] == pytest.approx(sums["no_scale"] * 2, rel=1e-5) and sums["factor=5"] == pytest.approx(
+        sums["no_scale"] * 5, rel=1e-5
+    )
     assert main(["ablate", str(spec), "--cache", str(tmp_path / "c"), "--set", "nosuch.n=4"]) == 2
     assert "node 'nosuch'" in capsys.readouterr().err

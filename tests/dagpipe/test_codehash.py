@@ -33,7 +33,9 @@ def probe(config: C, numbers: Numbers) -> Numbers:
 
 VARIANTS = {
     "base": BASE,
-    "comment": BASE.replace("return kernel(x) * 2", "return kernel(x) * 2  # doubled, see notes").replace('"""Docstring."""', '"""Other words."""\n    # a comment'),
+    "comment": BASE.replace("return kernel(x) * 2", "return kernel(x) * 2  # doubled, see notes").replace(
+        '"""Docstring."""', '"""Other words."""\n    # a comment'
+    ),
     "formatting": BASE.replace("helper(numbers.values) + config.k", "helper( numbers.values )+config.k"),
     "body": BASE.replace("+ config.k", "- config.k"),
     "helper_body": BASE.replace("return kernel(x) * 2", "return kernel(x) * 3"),
@@ -48,8 +50,7 @@ def _stage_code(path: Path, module: str, stage_name: str, *probes: str) -> list[
         f"import {module}\n"
         "from dagpipe.model.primitives import registered_stages\n"
         "from dagpipe.model.keys import stage_code\n"
-        f"print(stage_code(registered_stages()[{stage_name!r}]))\n"
-        + "".join(f"print({probe})\n" for probe in probes)
+        f"print(stage_code(registered_stages()[{stage_name!r}]))\n" + "".join(f"print({probe})\n" for probe in probes)
     )
     root = Path(__file__).resolve().parents[2]
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=root, check=True)
@@ -73,7 +74,7 @@ class TestCodeFingerprint:
         assert prints["jit_kernel_body"] != prints["base"]
 
 
-LAZY_STAGE = '''
+LAZY_STAGE = """
 from dagpipe import Config, stage
 from tests.toy_stages import Numbers
 
@@ -88,7 +89,7 @@ def probe(config: C, numbers: Numbers) -> Numbers:
     from ._more import offset
 
     return Numbers(maths.double(numbers.values) + offset())
-'''
+"""
 
 LAZY_MODULES = {
     "_maths.py": "from ._deep import scale\n\n\ndef double(x):\n    return x * scale()\n",

@@ -90,7 +90,9 @@ def test_missing_side_is_a_clear_error(tmp_path, capsys):
     assert "nothing.yaml" in error and "Traceback" not in error
 
 
-@pytest.mark.parametrize("content", ["[]", '"str"', "null", '{"stages": [1]}', '{"metrics": "x"}', '{"stages": [{"id": "a", "config": 3}]}'])
+@pytest.mark.parametrize(
+    "content", ["[]", '"str"', "null", '{"stages": [1]}', '{"metrics": "x"}', '{"stages": [{"id": "a", "config": 3}]}']
+)
 def test_a_run_json_that_is_not_a_record_is_named(tmp_path, capsys, content):
     for side in ("a", "b"):
         (tmp_path / side).mkdir()

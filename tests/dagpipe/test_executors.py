@@ -7,27 +7,29 @@ runs themselves (``--executor dask --workers 2``).
 from __future__ import annotations
 
 import json
-import time
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
 
 import dagpipe
+from dagpipe.cache import open_cache, open_store
 from dagpipe.cli import main
-from dagpipe.model.dataset import aggregate_metrics, expand_frames
 from dagpipe.errors import GraphError
 from dagpipe.execution.executors import run_frames
-from dagpipe.cache import open_cache
-from dagpipe.cache import open_store
+from dagpipe.model.dataset import aggregate_metrics, expand_frames
 from tests.conftest import ROOT, write
 
 SMALL = [
-    "--set", "stereo.scale=0.25",
-    "--set", "disparity.num_disparities=48",
-    "--set", "figures.cloud_size=[320,240]",
+    "--set",
+    "stereo.scale=0.25",
+    "--set",
+    "disparity.num_disparities=48",
+    "--set",
+    "figures.cloud_size=[320,240]",
 ]
 
 TOY = """
@@ -46,7 +48,11 @@ def toy(tmp_path: Path, step: str = "{stage: toy_clip, inputs: {numbers: scale}}
 
 def run_cli(*args: str, cwd: Path = ROOT, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "dagpipe", *args], capture_output=True, text=True, cwd=cwd, timeout=900,
+        [sys.executable, "-m", "dagpipe", *args],
+        capture_output=True,
+        text=True,
+        cwd=cwd,
+        timeout=900,
         env=None if env is None else {**os.environ, **env},
     )
 
@@ -109,8 +115,13 @@ class TestFrames:
             assert frames["n24"]["status"] == "failed" and frames["n8"]["ran"] == 0
 
     def test_bad_dataset_is_one_clear_error(self, tmp_path):
-        graph = write(tmp_path / "g.yaml", "extends: " + str(ROOT / "graphs" / "v1.yaml") + "\nnodes:\n  stereo: {stage: stereo_files, config: {dataset: frames, fx: 1000, cx: 10, cy: 10, baseline_mm: 60}}\n"
-                                             "  segment: {stage: masks_from_file, config: {path: masks.npz}}\n")
+        graph = write(
+            tmp_path / "g.yaml",
+            "extends: "
+            + str(ROOT / "graphs" / "v1.yaml")
+            + "\nnodes:\n  stereo: {stage: stereo_files, config: {dataset: frames, fx: 1000, cx: 10, cy: 10, baseline_mm: 60}}\n"
+            "  segment: {stage: masks_from_file, config: {path: masks.npz}}\n",
+        )
         (tmp_path / "frames").mkdir()
         (tmp_path / "frames" / "a_left.png").write_bytes(b"")
         proc = run_cli("run", str(graph), "--cache", str(tmp_path / "cache"))
@@ -136,7 +147,10 @@ class TestFaults:
         assert run_cli("run", str(graph), "--cache", str(cache), "-q").returncode == 0
         store = open_store(cache)
         made = next(e for e in store.entries() if e.provenance.get("node") == "make" and e.provenance["config"]["n"] == 16)
-        chunk = max((p for p in (cache / "entries" / made.key[:2] / made.key).rglob("*") if p.is_file() and "c" in p.parts), key=lambda p: p.stat().st_size)
+        chunk = max(
+            (p for p in (cache / "entries" / made.key[:2] / made.key).rglob("*") if p.is_file() and "c" in p.parts),
+            key=lambda p: p.stat().st_size,
+        )
         data = bytearray(chunk.read_bytes())
         data[-1] ^= 0xFF
         chunk.write_bytes(bytes(data))
@@ -177,7 +191,9 @@ class TestCommandLine:
         assert proc.returncode == 2 and message in proc.stderr and "Traceback" not in proc.stderr
 
     def test_unreachable_scheduler(self, tmp_path):
-        proc = run_cli("run", str(toy(tmp_path)), "--cache", str(tmp_path / "cache"), "--executor", "dask", "--scheduler", "tcp://127.0.0.1:9")
+        proc = run_cli(
+            "run", str(toy(tmp_path)), "--cache", str(tmp_path / "cache"), "--executor", "dask", "--scheduler", "tcp://127.0.0.1:9"
+        )
         assert proc.returncode == 1 and "Traceback" not in proc.stderr
         assert "cannot reach the Dask scheduler at tcp://127.0.0.1:9" in proc.stderr
 
@@ -234,8 +250,16 @@ class TestSchedulerAddresses:
         listener, stop = self._server(greeting)
         try:
             start = time.monotonic()
-            proc = run_cli("run", str(toy(tmp_path)), "--cache", str(tmp_path / "cache"), "--executor", "dask",
-                           "--scheduler", f"tcp://127.0.0.1:{listener.getsockname()[1]}")
+            proc = run_cli(
+                "run",
+                str(toy(tmp_path)),
+                "--cache",
+                str(tmp_path / "cache"),
+                "--executor",
+                "dask",
+                "--scheduler",
+                f"tcp://127.0.0.1:{listener.getsockname()[1]}",
+            )
             assert time.monotonic() - start < 60
         finally:
             stop.set()
@@ -245,9 +269,21 @@ class TestSchedulerAddresses:
     def test_a_real_scheduler_passes_the_probe(self, tmp_path):
         from distributed import LocalCluster
 
-        with LocalCluster(n_workers=1, processes=False, threads_per_worker=1, protocol="tcp", host="127.0.0.1", dashboard_address=None) as cluster:
-            proc = run_cli("run", str(toy(tmp_path)), "--cache", str(tmp_path / "cache"), "--executor", "dask",
-                           "--scheduler", cluster.scheduler_address, "--json", "-q")
+        with LocalCluster(
+            n_workers=1, processes=False, threads_per_worker=1, protocol="tcp", host="127.0.0.1", dashboard_address=None
+        ) as cluster:
+            proc = run_cli(
+                "run",
+                str(toy(tmp_path)),
+                "--cache",
+                str(tmp_path / "cache"),
+                "--executor",
+                "dask",
+                "--scheduler",
+                cluster.scheduler_address,
+                "--json",
+                "-q",
+            )
         assert proc.returncode == 0, proc.stderr[-2000:]
         assert all(f["status"] == "ok" for f in json.loads(proc.stdout)["frames"])
 
@@ -257,8 +293,20 @@ class TestDask:
         graph = str(ROOT / "graphs" / "flight_demo.yaml")
         local = run_cli("run", graph, *SMALL, "--cache", str(tmp_path / "c_local"), "--out", str(tmp_path / "local"), "--json")
         assert local.returncode == 0, local.stderr
-        dask = run_cli("run", graph, *SMALL, "--cache", str(tmp_path / "c_dask"), "--out", str(tmp_path / "dask"), "--json",
-                       "--executor", "dask", "--workers", "2")
+        dask = run_cli(
+            "run",
+            graph,
+            *SMALL,
+            "--cache",
+            str(tmp_path / "c_dask"),
+            "--out",
+            str(tmp_path / "dask"),
+            "--json",
+            "--executor",
+            "dask",
+            "--workers",
+            "2",
+        )
         assert dask.returncode == 0, dask.stderr
         assert "Dask dashboard: http" in dask.stderr
         a, b = json.loads(local.stdout), json.loads(dask.stdout)
@@ -268,8 +316,20 @@ class TestDask:
         assert frame_digests(tmp_path / "local") == frame_digests(tmp_path / "dask")
         assert len(frame_digests(tmp_path / "dask")) == 4
         # a re-run is fully cached and starts no cluster
-        again = run_cli("run", graph, *SMALL, "--cache", str(tmp_path / "c_dask"), "--out", str(tmp_path / "dask"), "--json",
-                        "--executor", "dask", "--workers", "2")
+        again = run_cli(
+            "run",
+            graph,
+            *SMALL,
+            "--cache",
+            str(tmp_path / "c_dask"),
+            "--out",
+            str(tmp_path / "dask"),
+            "--json",
+            "--executor",
+            "dask",
+            "--workers",
+            "2",
+        )
         assert again.returncode == 0, again.stderr
         assert all(f["ran"] == 0 for f in json.loads(again.stdout)["frames"]) and "dashboard" not in again.stderr
         # the report reads the frames as runs
@@ -279,8 +339,19 @@ class TestDask:
     def test_worker_killed_mid_task_is_retried(self, tmp_path, executor):
         marker = tmp_path / "attempted"
         graph = toy(tmp_path, f"{{stage: toy_die_once, inputs: {{numbers: scale}}, config: {{marker: '{marker}'}}}}")
-        proc = run_cli("run", str(graph), "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "out"), "--json",
-                       "--executor", executor, "--workers", "2")
+        proc = run_cli(
+            "run",
+            str(graph),
+            "--cache",
+            str(tmp_path / "cache"),
+            "--out",
+            str(tmp_path / "out"),
+            "--json",
+            "--executor",
+            executor,
+            "--workers",
+            "2",
+        )
         assert proc.returncode == 0, proc.stderr
         assert marker.exists(), "the first attempt must have killed its worker"
         # what the libraries say of the dead worker (leaked semaphores, lost keys) is not for the user
@@ -321,16 +392,38 @@ class TestDaskClusterStart:
 
     def test_a_worker_killed_while_the_cluster_starts_is_retried(self, tmp_path):
         marker = tmp_path / "died"
-        proc = run_cli("run", str(toy(tmp_path)), "--cache", str(tmp_path / "cache"), "--json", "-q",
-                       "--executor", "dask", "--workers", "1", env=self.preload_env(tmp_path, marker))
+        proc = run_cli(
+            "run",
+            str(toy(tmp_path)),
+            "--cache",
+            str(tmp_path / "cache"),
+            "--json",
+            "-q",
+            "--executor",
+            "dask",
+            "--workers",
+            "1",
+            env=self.preload_env(tmp_path, marker),
+        )
         assert marker.exists(), "the first start must have lost its worker"
         assert proc.returncode == 0, proc.stderr
         assert "failed to start (attempt 1 of 3)" in proc.stderr
         assert [f["status"] for f in json.loads(proc.stdout)["frames"]] == ["ok"] * 4
 
     def test_a_cluster_that_never_starts_is_a_clear_error(self, tmp_path):
-        proc = run_cli("run", str(toy(tmp_path)), "--cache", str(tmp_path / "cache"), "--json", "-q",
-                       "--executor", "dask", "--workers", "1", env=self.preload_env(tmp_path, None))
+        proc = run_cli(
+            "run",
+            str(toy(tmp_path)),
+            "--cache",
+            str(tmp_path / "cache"),
+            "--json",
+            "-q",
+            "--executor",
+            "dask",
+            "--workers",
+            "1",
+            env=self.preload_env(tmp_path, None),
+        )
         assert proc.returncode == 1, proc.stderr
         assert "internal error" not in proc.stderr and "Traceback" not in proc.stderr
         assert "cannot start a local Dask cluster of 1 worker (3 attempts)" in proc.stderr
@@ -369,21 +462,44 @@ class TestTLS:
             files[name] = tmp_path / f"{name}.pem"
             files[name].write_text(text)
         graph = toy(tmp_path)
-        with LocalCluster(n_workers=1, processes=False, threads_per_worker=1, protocol="tls", security=security,
-                          host="127.0.0.1", dashboard_address=None) as cluster:
+        with LocalCluster(
+            n_workers=1, processes=False, threads_per_worker=1, protocol="tls", security=security, host="127.0.0.1", dashboard_address=None
+        ) as cluster:
             address = cluster.scheduler_address
             assert address.startswith("tls://")
             tls = ["--tls-ca-file", str(files["ca"]), "--tls-cert", str(files["cert"]), "--tls-key", str(files["key"])]
-            proc = run_cli("run", str(graph), "--cache", str(tmp_path / "cache"), "--executor", "dask", "--scheduler", address, *tls,
-                           "--out", str(tmp_path / "out"), "--json", "-q")
+            proc = run_cli(
+                "run",
+                str(graph),
+                "--cache",
+                str(tmp_path / "cache"),
+                "--executor",
+                "dask",
+                "--scheduler",
+                address,
+                *tls,
+                "--out",
+                str(tmp_path / "out"),
+                "--json",
+                "-q",
+            )
             assert proc.returncode == 0, proc.stderr[-2000:]
             assert all(f["status"] == "ok" for f in json.loads(proc.stdout)["frames"])
             # without the certificates: one clear error, nothing run
             bare = run_cli("run", str(graph), "--cache", str(tmp_path / "c2"), "--executor", "dask", "--scheduler", address, "-q")
             assert bare.returncode != 0 and "give --tls-ca-file" in bare.stderr and "Traceback" not in bare.stderr
             # a plain tcp:// client cannot talk to it
-            plain = run_cli("run", str(graph), "--cache", str(tmp_path / "c3"), "--executor", "dask",
-                            "--scheduler", address.replace("tls://", "tcp://"), "-q")
+            plain = run_cli(
+                "run",
+                str(graph),
+                "--cache",
+                str(tmp_path / "c3"),
+                "--executor",
+                "dask",
+                "--scheduler",
+                address.replace("tls://", "tcp://"),
+                "-q",
+            )
             assert plain.returncode != 0 and "Traceback" not in plain.stderr
         incomplete = run_cli("run", str(graph), "--executor", "dask", "--scheduler", "tls://127.0.0.1:9", "--tls-cert", str(files["cert"]))
         assert incomplete.returncode == 2 and "all three" in incomplete.stderr

@@ -180,7 +180,9 @@ drop: [clip]
         graph = load_graph(chain)
         with pytest.raises(TypeError):
             graph.nodes["x"] = None  # type: ignore[index]
-        with pytest.raises(Exception):
+        from pydantic import ValidationError
+
+        with pytest.raises(ValidationError, match="frozen"):
             graph.nodes["scale"].config.factor = 9
 
 
@@ -222,8 +224,11 @@ class TestStageOverrides:
 
     def test_type_mismatch_suggests_only_stages_that_fit(self, tmp_path):
         # no stage gives a Summary from Figures: nothing is suggested (the stereo sources' case is in tests/stages)
-        path = write(tmp_path / "g.yaml", "nodes:\n  make: {stage: toy_make}\n  plot: {stage: toy_plot, inputs: {numbers: make}}\n"
-                     "  summary: {stage: toy_summary, inputs: {numbers: plot}}\n")
+        path = write(
+            tmp_path / "g.yaml",
+            "nodes:\n  make: {stage: toy_make}\n  plot: {stage: toy_plot, inputs: {numbers: make}}\n"
+            "  summary: {stage: toy_summary, inputs: {numbers: plot}}\n",
+        )
         (found,) = problems(path)
         assert "type mismatch" in found and "could take its place" not in found
 

@@ -20,10 +20,7 @@ print(digest_value(a), digest_value(Numbers(a)), digest_json({"b": 1, "a": [1.5,
 
 class TestDigests:
     def test_same_across_processes(self):
-        runs = [
-            subprocess.run([sys.executable, "-c", SNIPPET], capture_output=True, text=True, check=True).stdout
-            for _ in range(2)
-        ]
+        runs = [subprocess.run([sys.executable, "-c", SNIPPET], capture_output=True, text=True, check=True).stdout for _ in range(2)]
         assert runs[0] == runs[1]
         a = np.arange(12, dtype=np.float32).reshape(3, 4)
         assert runs[0].split() == [digest_value(a), digest_value(Numbers(a)), digest_json({"a": [1.5, None], "b": 1})]

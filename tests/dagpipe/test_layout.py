@@ -23,8 +23,9 @@ def _module_name(path: Path, package: Path = PACKAGE) -> str:
 
 def _imports(path: Path, modules: set[str], package: Path = PACKAGE) -> set[str]:
     tree = ast.parse(path.read_text())
-    typing_only = {id(n) for block in ast.walk(tree) if isinstance(block, ast.If) and "TYPE_CHECKING" in ast.dump(block.test)
-                   for n in ast.walk(block)}
+    typing_only = {
+        id(n) for block in ast.walk(tree) if isinstance(block, ast.If) and "TYPE_CHECKING" in ast.dump(block.test) for n in ast.walk(block)
+    }
     name, found, top = _module_name(path, package), set(), package.name
     for node in ast.walk(tree):
         if id(node) in typing_only:
@@ -33,8 +34,11 @@ def _imports(path: Path, modules: set[str], package: Path = PACKAGE) -> set[str]
             if node.level and top == "dagpipe":
                 raise AssertionError(f"{name}: relative import of {node.module}; dagpipe imports absolutely")
             base = name if path.name == "__init__.py" else name.rpartition(".")[0]
-            module = ".".join([*base.split(".")[: len(base.split(".")) - node.level + 1], *([node.module] if node.module else [])]) \
-                if node.level else node.module
+            module = (
+                ".".join([*base.split(".")[: len(base.split(".")) - node.level + 1], *([node.module] if node.module else [])])
+                if node.level
+                else node.module
+            )
             if module and module.split(".")[0] == top:
                 for alias in node.names:
                     sub = f"{module}.{alias.name}"
@@ -71,6 +75,9 @@ def test_no_module_imports_one_that_imports_it_back(package):
 def test_each_layer_imports_only_those_below_it():
     graph = _graph()
     entry = {"dagpipe", "dagpipe.__main__"}  # the lazy facade and `python -m dagpipe` stand above every layer
-    upward = sorted(f"{a} ({LAYERS[_layer(a)]}) imports {b} ({LAYERS[_layer(b)]})"
-                    for a, b in graph.edges if a not in entry and b != "dagpipe" and _layer(b) > _layer(a))
+    upward = sorted(
+        f"{a} ({LAYERS[_layer(a)]}) imports {b} ({LAYERS[_layer(b)]})"
+        for a, b in graph.edges
+        if a not in entry and b != "dagpipe" and _layer(b) > _layer(a)
+    )
     assert upward == []

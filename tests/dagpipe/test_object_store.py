@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 
 from dagpipe.cache.objects import MANIFEST, ObjectStore
+from dagpipe.cache.testing import ConformanceValue, StoreConformance, key
 from dagpipe.cli import main
 from dagpipe.errors import CorruptEntry, InputError
-from dagpipe.cache.testing import ConformanceValue, StoreConformance, key
 from tests.conftest import ROOT, write
 
 
@@ -27,8 +27,12 @@ def s3():
     server = moto_server.ThreadedMotoServer(ip_address="127.0.0.1", port=0)
     server.start()
     host, port = server.get_host_and_port()
-    env = {"AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing", "AWS_DEFAULT_REGION": "us-east-1",
-           "AWS_ENDPOINT_URL": f"http://{host}:{port}"}
+    env = {
+        "AWS_ACCESS_KEY_ID": "testing",
+        "AWS_SECRET_ACCESS_KEY": "testing",
+        "AWS_DEFAULT_REGION": "us-east-1",
+        "AWS_ENDPOINT_URL": f"http://{host}:{port}",
+    }
     saved = {k: os.environ.get(k) for k in env}
     os.environ.update(env)
     import boto3  # moto's own dependency: buckets are made by their owners, not by dagpipe
@@ -194,8 +198,13 @@ def test_runs_through_an_s3_cache_from_fresh_processes(s3, tmp_path):
     again = [s["status"] for s in json.loads(second.stdout)["stages"]]
     assert ran == ["ran"] * 3 and again == ["cached"] * 3
     assert json.loads(first.stdout)["metrics"] == json.loads(second.stdout)["metrics"]
-    listed = subprocess.run([sys.executable, "-m", "dagpipe", "cache", "verify", "--cache", "s3://dagpipe-test/runs", "--json"],
-                            capture_output=True, text=True, cwd=ROOT, env=env)
+    listed = subprocess.run(
+        [sys.executable, "-m", "dagpipe", "cache", "verify", "--cache", "s3://dagpipe-test/runs", "--json"],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        env=env,
+    )
     assert listed.returncode == 0, listed.stderr
     # nothing of the credentials in what the cache holds
     store = ObjectStore("s3://dagpipe-test/runs")
@@ -267,10 +276,25 @@ def test_dask_workers_that_share_only_the_object_store(s3, tmp_path):
             home = tmp_path / f"worker{k}"
             (home / "cwd").mkdir(parents=True)
             env = {**base_env, "DAGPIPE_STATE": str(home / "state"), "DAGPIPE_CACHE": str(home / "never")}
-            workers.append(subprocess.Popen(
-                [sys.executable, "-m", "distributed.cli.dask_worker", cluster.scheduler_address, "--nthreads", "1",
-                 "--no-dashboard", "--name", f"w{k}"], cwd=home / "cwd", env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-            ))
+            workers.append(
+                subprocess.Popen(
+                    [
+                        sys.executable,
+                        "-m",
+                        "distributed.cli.dask_worker",
+                        cluster.scheduler_address,
+                        "--nthreads",
+                        "1",
+                        "--no-dashboard",
+                        "--name",
+                        f"w{k}",
+                    ],
+                    cwd=home / "cwd",
+                    env=env,
+                    stdout=subprocess.DEVNULL,
+                    stderr=subprocess.DEVNULL,
+                )
+            )
         try:
             from distributed import Client
 
@@ -278,9 +302,28 @@ def test_dask_workers_that_share_only_the_object_store(s3, tmp_path):
                 client.wait_for_workers(2, timeout=60)
             driver = {**base_env, "DAGPIPE_STATE": str(tmp_path / "driver-state")}
             proc = subprocess.run(
-                [sys.executable, "-m", "dagpipe", "run", str(graph), "--executor", "dask", "--scheduler", cluster.scheduler_address,
-                 "--cache", "s3://dagpipe-test/shared", "--out", str(tmp_path / "out"), "--json", "-q"],
-                capture_output=True, text=True, cwd=tmp_path, env=driver, timeout=300,
+                [
+                    sys.executable,
+                    "-m",
+                    "dagpipe",
+                    "run",
+                    str(graph),
+                    "--executor",
+                    "dask",
+                    "--scheduler",
+                    cluster.scheduler_address,
+                    "--cache",
+                    "s3://dagpipe-test/shared",
+                    "--out",
+                    str(tmp_path / "out"),
+                    "--json",
+                    "-q",
+                ],
+                capture_output=True,
+                text=True,
+                cwd=tmp_path,
+                env=driver,
+                timeout=300,
             )
         finally:
             for worker in workers:
@@ -295,15 +338,50 @@ def test_dask_workers_that_share_only_the_object_store(s3, tmp_path):
     # a worker reads and writes entries in the object store only: it keeps nothing of its own on disk
     assert not any((tmp_path / f"worker{k}" / "state").exists() for k in range(2))
     # the same outputs, bit for bit, as the local executor's
-    local = subprocess.run([sys.executable, "-m", "dagpipe", "run", str(graph), "--cache", str(tmp_path / "local-cache"), "-q",
-                            "--out", str(tmp_path / "out-local")], capture_output=True, text=True, cwd=tmp_path, env=driver, timeout=300)
+    local = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "dagpipe",
+            "run",
+            str(graph),
+            "--cache",
+            str(tmp_path / "local-cache"),
+            "-q",
+            "--out",
+            str(tmp_path / "out-local"),
+        ],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        env=driver,
+        timeout=300,
+    )
     assert local.returncode == 0, local.stderr
     from tests.dagpipe.test_executors import frame_digests
 
     assert frame_digests(tmp_path / "out") == frame_digests(tmp_path / "out-local") != {}
     # the entries are in the object store, and a local run finds every one of them there
-    again = subprocess.run([sys.executable, "-m", "dagpipe", "run", str(graph), "--cache", "s3://dagpipe-test/shared", "--json", "-q",
-                            "--out", str(tmp_path / "out2")], capture_output=True, text=True, cwd=tmp_path, env=driver, timeout=300)
+    again = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "dagpipe",
+            "run",
+            str(graph),
+            "--cache",
+            "s3://dagpipe-test/shared",
+            "--json",
+            "-q",
+            "--out",
+            str(tmp_path / "out2"),
+        ],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        env=driver,
+        timeout=300,
+    )
     assert again.returncode == 0 and all(f["cached"] == 3 and f["ran"] == 0 for f in json.loads(again.stdout)["frames"])
 
 
@@ -334,14 +412,25 @@ def test_a_writer_killed_mid_entry_on_s3_leaves_nothing_accepted(s3, tmp_path):
     assert all(store.verify(e.key) is None for e in store.entries())  # whatever is visible is whole
     again = subprocess.run([*command, "--json"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert again.returncode == 0, again.stderr
-    assert json.loads(again.stdout)["metrics"]["mean"] == pytest.approx(3 * float(np.random.default_rng(0).standard_normal(10_000_000).astype(np.float32).mean()), rel=1e-3)
+    assert json.loads(again.stdout)["metrics"]["mean"] == pytest.approx(
+        3 * float(np.random.default_rng(0).standard_normal(10_000_000).astype(np.float32).mean()), rel=1e-3
+    )
 
 
 def test_two_concurrent_runs_on_one_remote(s3, tmp_path):
     graph = write(tmp_path / "g.yaml", GRAPH)
     command = [sys.executable, "-m", "dagpipe", "run", str(graph), "--cache", "s3://dagpipe-test/concurrent", "--json", "-q"]
-    procs = [subprocess.Popen([*command, "--out", str(tmp_path / f"out{k}")], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                              text=True, env={**os.environ, **s3, "DAGPIPE_STATE": str(tmp_path / f"state{k}")}) for k in range(2)]
+    procs = [
+        subprocess.Popen(
+            [*command, "--out", str(tmp_path / f"out{k}")],
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env={**os.environ, **s3, "DAGPIPE_STATE": str(tmp_path / f"state{k}")},
+        )
+        for k in range(2)
+    ]
     results = [p.communicate(timeout=300) for p in procs]
     assert [p.returncode for p in procs] == [0, 0], [e for _, e in results]
     metrics = [json.loads(out)["metrics"] for out, _ in results]
@@ -352,9 +441,9 @@ def test_two_concurrent_runs_on_one_remote(s3, tmp_path):
 
 class TestFailuresOfTheStorage:
     def test_a_network_error_is_an_error_to_retry_not_damage(self, tmp_path, monkeypatch):
-        from dagpipe.errors import CacheError
         from dagpipe.cache.layered import LayeredStore
         from dagpipe.cache.local import LocalZarrStore
+        from dagpipe.errors import CacheError
 
         remote = ObjectStore(f"memory://{tmp_path.name}/r")
         remote.save(key("k"), _value(100), {})
@@ -389,7 +478,9 @@ class TestFailuresOfTheStorage:
             chunk.write_bytes(chunk.read_bytes()[:-3])
         again = dagpipe.run(graph, cache=Cache.layered(tmp_path / "local", remote))
         assert again.metrics == first.metrics
-        assert len(list(ObjectStore(remote).entries())) == 3 and all(ObjectStore(remote).verify(e.key) is None for e in ObjectStore(remote).entries())
+        assert len(list(ObjectStore(remote).entries())) == 3 and all(
+            ObjectStore(remote).verify(e.key) is None for e in ObjectStore(remote).entries()
+        )
 
     def test_gc_retires_and_a_reader_that_found_the_entry_still_reads_it(self, tmp_path):
         store = ObjectStore(f"memory://{tmp_path.name}/c")
@@ -420,13 +511,16 @@ class TestFailuresOfTheStorage:
         with pytest.raises(CorruptEntry, match="objects that are missing"):
             store.lookup(key("k"))
 
-    @pytest.mark.parametrize("url, message", [
-        ("file://mycache", "absolute directory"),
-        ("s3://", "no bucket"),
-        ("s3:///nobucket", "no bucket right after s3://"),
-        ("memory://", "no name"),
-        ("s3://bucket/prefix?versionId=1", "without '?'"),
-    ])
+    @pytest.mark.parametrize(
+        "url, message",
+        [
+            ("file://mycache", "absolute directory"),
+            ("s3://", "no bucket"),
+            ("s3:///nobucket", "no bucket right after s3://"),
+            ("memory://", "no name"),
+            ("s3://bucket/prefix?versionId=1", "without '?'"),
+        ],
+    )
     def test_urls_that_would_put_the_cache_elsewhere_are_refused(self, url, message):
         from dagpipe.cache import open_cache
 

@@ -23,8 +23,23 @@ def site(tmp_path_factory) -> Path:
     shutil.copytree(PLUGIN, source)  # setuptools writes build files beside the sources
     target = base / "site"
     subprocess.run(
-        [sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation", "--no-index", "--target", str(target), str(source)],
-        check=True, capture_output=True, text=True, timeout=300,
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "install",
+            "-q",
+            "--no-deps",
+            "--no-build-isolation",
+            "--no-index",
+            "--target",
+            str(target),
+            str(source),
+        ],
+        check=True,
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
     assert list(target.glob("dagpipe_clamp-*.dist-info/entry_points.txt"))
     return target
@@ -66,8 +81,8 @@ def test_an_installed_plugin_is_a_stage_like_any_other(site, tmp_path):
 
 
 def test_a_plugin_that_fails_to_import_fails_every_lookup(monkeypatch):
-    from dagpipe.model import registry as registry_module
     from dagpipe.errors import DagpipeError
+    from dagpipe.model import registry as registry_module
 
     monkeypatch.setattr(registry_module, "_loaded", False)
     monkeypatch.setenv("DAGPIPE_PLUGINS", "tests.toy_stages,tests.no_such_stage_module")

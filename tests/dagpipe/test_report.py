@@ -82,7 +82,7 @@ def parse(path: Path) -> Page:
 def decode_png(image: dict[str, str]) -> np.ndarray:
     prefix = "data:image/png;base64,"
     assert image["src"].startswith(prefix), "images are embedded, never linked"
-    data = base64.b64decode(image["src"][len(prefix):])
+    data = base64.b64decode(image["src"][len(prefix) :])
     assert data[:8] == b"\x89PNG\r\n\x1a\n"
     pixels = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     assert pixels is not None and pixels.shape[0] > 20 and pixels.shape[1] > 20
@@ -95,7 +95,14 @@ class TestReport:
         spec = write(tmp_path / "spec.yaml", SPEC)
         out = tmp_path / "out"
         assert main(["ablate", str(spec), "--cache", str(tmp_path / "cache"), "--out", str(out), "-q"]) == 0
-        assert sorted(p.name for p in out.iterdir()) == ["ablation.csv", "ablation.json", "ablation.md", "base", "factor=2", "factor=5"]  # before the report
+        assert sorted(p.name for p in out.iterdir()) == [
+            "ablation.csv",
+            "ablation.json",
+            "ablation.md",
+            "base",
+            "factor=2",
+            "factor=5",
+        ]  # before the report
         assert (out / "factor=5" / "plot_hist.png").read_bytes()[:4] == b"\x89PNG"
         # ablation.md says what changed as `dagpipe diff` says it
         assert "| scale.factor: 3 -> 2 |" in (out / "ablation.md").read_text()
@@ -119,10 +126,10 @@ class TestReport:
             decode_png(image)
         # the charts are PNG files beside the page too
         prefix = "data:image/png;base64,"
-        assert (out / "report_metric_mean.png").read_bytes() == base64.b64decode(page.images[0]["src"][len(prefix):])
+        assert (out / "report_metric_mean.png").read_bytes() == base64.b64decode(page.images[0]["src"][len(prefix) :])
         assert (out / "report_parts_box.png").read_bytes()[:4] == b"\x89PNG"
         # the embedded figure is the exported file
-        assert base64.b64decode(page.images[-1]["src"][len(prefix):]) == (out / "factor=5" / "plot_hist.png").read_bytes()
+        assert base64.b64decode(page.images[-1]["src"][len(prefix) :]) == (out / "factor=5" / "plot_hist.png").read_bytes()
 
     def test_single_run_and_custom_output(self, tmp_path):
         graph = write(tmp_path / "plotted.yaml", GRAPH)
@@ -147,8 +154,22 @@ class TestReport:
     def test_identical_figures_are_shown_once(self, tmp_path):
         graph = write(tmp_path / "plotted.yaml", GRAPH)
         for name, factor in (("a", 3), ("b", 3), ("c", 4)):
-            assert main(["run", str(graph), "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "out" / name), "-q",
-                         "--set", f"scale.factor={factor}"]) == 0
+            assert (
+                main(
+                    [
+                        "run",
+                        str(graph),
+                        "--cache",
+                        str(tmp_path / "cache"),
+                        "--out",
+                        str(tmp_path / "out" / name),
+                        "-q",
+                        "--set",
+                        f"scale.factor={factor}",
+                    ]
+                )
+                == 0
+            )
         assert main(["report", str(tmp_path / "out")]) == 0
         text = (tmp_path / "out" / "report.html").read_text()
         alts = [i["alt"] for i in parse(tmp_path / "out" / "report.html").images]
@@ -194,7 +215,10 @@ class TestReport:
     def test_an_older_run_json_keeps_its_stage_differences(self, tmp_path):
         import json
 
-        other = GRAPH.replace("  metrics: {stage: toy_boxes, inputs: {numbers: scale}}", "  again: {stage: toy_scale, inputs: {numbers: scale}}\n  metrics: {stage: toy_boxes, inputs: {numbers: again}}")
+        other = GRAPH.replace(
+            "  metrics: {stage: toy_boxes, inputs: {numbers: scale}}",
+            "  again: {stage: toy_scale, inputs: {numbers: scale}}\n  metrics: {stage: toy_boxes, inputs: {numbers: again}}",
+        )
         out = tmp_path / "out"
         for name, text in (("a", GRAPH), ("b", other)):
             graph = write(tmp_path / f"{name}.yaml", text)
@@ -231,9 +255,7 @@ class TestReport:
             target.mkdir()
         if case == "broken":
             (target / "run.json").write_text("{not json")
-        proc = subprocess.run(
-            [sys.executable, "-m", "dagpipe", "report", str(target)], capture_output=True, text=True, cwd=ROOT
-        )
+        proc = subprocess.run([sys.executable, "-m", "dagpipe", "report", str(target)], capture_output=True, text=True, cwd=ROOT)
         assert proc.returncode != 0 and "Traceback" not in proc.stderr
         assert str(target) in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
         assert not (target / "report.html").exists()

@@ -48,9 +48,7 @@ class TestRun:
         run_json(capsys, str(chain), "--cache", str(cache_dir))
         # the values are ~N(0, 3): a larger clip limit leaves them bit-identical
         result = run_json(capsys, str(chain), "--cache", str(cache_dir), "--set", "clip.limit=1000")
-        assert {s["id"]: s["status"] for s in result["stages"]} == {
-            "make": "cached", "scale": "cached", "clip": "ran", "summary": "cached"
-        }
+        assert {s["id"]: s["status"] for s in result["stages"]} == {"make": "cached", "scale": "cached", "clip": "ran", "summary": "cached"}
 
     def test_python_api(self, chain, cache_dir):
         graph = dagpipe.load_graph(chain, overrides={"make.n": 5})
@@ -75,7 +73,10 @@ class TestRun:
         assert (out / "summary.json").exists()
 
     def test_stage_failure_exit_1(self, tmp_path, cache_dir, capsys):
-        path = write(tmp_path / "f.yaml", "nodes:\n  make: {stage: toy_make}\n  fail: {stage: toy_fail, inputs: {numbers: make}, config: {message: kaput}}\n")
+        path = write(
+            tmp_path / "f.yaml",
+            "nodes:\n  make: {stage: toy_make}\n  fail: {stage: toy_fail, inputs: {numbers: make}, config: {message: kaput}}\n",
+        )
         assert main(["run", str(path), "--cache", str(cache_dir), "-q"]) == 1
         err = capsys.readouterr().err
         assert "node 'fail' (stage 'toy_fail') failed: RuntimeError: kaput" in err
@@ -201,12 +202,16 @@ class TestCacheCommands:
 
 def _cli(*args: str, **kwargs) -> subprocess.Popen:
     env = {**os.environ, "DAGPIPE_PLUGINS": "tests.toy_stages", "PYTHONPATH": str(ROOT)}
-    return subprocess.Popen([sys.executable, "-m", "dagpipe", *args], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kwargs)
+    return subprocess.Popen(
+        [sys.executable, "-m", "dagpipe", *args], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kwargs
+    )
 
 
 class TestProcesses:
     def test_concurrent_runs_on_one_cache(self, chain, cache_dir, tmp_path):
-        slow = write(tmp_path / "slow.yaml", f"extends: {chain}\nnodes:\n  scale: {{config: {{delay_s: 0.3}}}}\n  make: {{config: {{n: 200000}}}}\n")
+        slow = write(
+            tmp_path / "slow.yaml", f"extends: {chain}\nnodes:\n  scale: {{config: {{delay_s: 0.3}}}}\n  make: {{config: {{n: 200000}}}}\n"
+        )
         procs = [_cli("run", str(slow), "--cache", str(cache_dir), "--out", str(tmp_path / f"o{i}"), "--json", "-q") for i in range(3)]
         results = [p.communicate(timeout=120) for p in procs]
         assert all(p.returncode == 0 for p in procs), [r[1] for r in results]

@@ -7,10 +7,10 @@ from typing import Any, Callable, Collection, Hashable, Mapping
 import numpy as np
 
 import dagpipe
-from dagpipe.model.dataset import Frame
+from dagpipe.cache import open_cache
 from dagpipe.execution.executors import run_task
 from dagpipe.execution.scheduler import Executor, FrameRun, InlineExecutor, Scheduler, Task, TaskResult
-from dagpipe.cache import open_cache
+from dagpipe.model.dataset import Frame
 from tests.conftest import write
 
 # two branches off one source, so two tasks are ready at once

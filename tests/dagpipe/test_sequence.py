@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from dagpipe import load_graph
-from dagpipe.model.dataset import expand_frames
 from dagpipe.errors import GraphError
 from dagpipe.execution.executors import run_frames
 from dagpipe.execution.runner import plan_frames
+from dagpipe.model.dataset import expand_frames
 
 SEQUENCE = """
 name: sequence
@@ -135,7 +135,9 @@ def test_a_port_wired_twice_is_refused(tmp_path):
 
 
 def test_skipping_a_node_leaves_out_what_takes_its_previous_output(tmp_path):
-    text = SEQUENCE.replace("outputs: [total]", "  after_total: {stage: toy_scale, inputs: {numbers: scale}, previous: {}}\noutputs: [total]")
+    text = SEQUENCE.replace(
+        "outputs: [total]", "  after_total: {stage: toy_scale, inputs: {numbers: scale}, previous: {}}\noutputs: [total]"
+    )
     graph = _graph(tmp_path, text)
     assert "total" not in graph.without(["total"]).nodes
     assert graph.nodes["total"].previous["previous"].node == "total"
@@ -179,4 +181,4 @@ def test_show_draws_the_edge_from_the_previous_frame_dashed(tmp_path):
 
     graph = expand_frames(_graph(tmp_path))[0].graph
     assert "n_total -.->|previous (previous frame)| n_total" in render_text(graph, {}, "mermaid")
-    assert 'style=dashed' in render_text(graph, {}, "dot")
+    assert "style=dashed" in render_text(graph, {}, "dot")

@@ -10,11 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dagpipe.model.hashing import digest_json
 from dagpipe.cache.local import LocalZarrStore
 from dagpipe.cache.memory import MemoryStore
 from dagpipe.cache.store import CorruptEntry, Store
 from dagpipe.cache.testing import StoreConformance
+from dagpipe.model.hashing import digest_json
 from tests.toy_stages import Numbers
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -48,7 +48,9 @@ class TestLocalZarrStore(StoreConformance):
         from tests.toy_stages import Crops
 
         rng = np.random.default_rng(3)
-        crops = Crops(tuple(rng.random((7, 5 + k)) < 0.3 for k in range(9)), tuple(rng.random((3, k + 1)).astype(np.float32) for k in range(9)))
+        crops = Crops(
+            tuple(rng.random((7, 5 + k)) < 0.3 for k in range(9)), tuple(rng.random((3, k + 1)).astype(np.float32) for k in range(9))
+        )
         store = self.make_store(tmp_path)
         info = store.save(key("p"), {"crops": crops}, {})
         table = info.outputs["crops"]["arrays"]
@@ -146,8 +148,8 @@ class TestCache:
     def test_a_graph_runs_on_the_memory_cache_and_writes_nothing(self, tmp_path, monkeypatch):
         import dagpipe
         from dagpipe.cache import Cache
-        from tests.dagpipe.test_graph_files import CHAIN
         from tests.conftest import write
+        from tests.dagpipe.test_graph_files import CHAIN
 
         monkeypatch.chdir(tmp_path)
         graph = dagpipe.load_graph(write(tmp_path / "chain.yaml", CHAIN))
@@ -175,11 +177,11 @@ class TestCache:
     def test_processes_refuse_a_memory_cache(self, tmp_path):
         import dagpipe
         from dagpipe.cache import Cache
-        from dagpipe.model.dataset import Frame
         from dagpipe.errors import DagpipeError
         from dagpipe.execution.executors import run_frames
-        from tests.dagpipe.test_graph_files import CHAIN
+        from dagpipe.model.dataset import Frame
         from tests.conftest import write
+        from tests.dagpipe.test_graph_files import CHAIN
 
         graph = dagpipe.load_graph(write(tmp_path / "chain.yaml", CHAIN))
         with pytest.raises(DagpipeError, match="in this process.s memory"):

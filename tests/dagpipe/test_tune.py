@@ -102,8 +102,14 @@ def test_held_out_scenes_are_never_tuned_on(tmp_path):
 
 def test_spec_problems_are_named(tmp_path):
     with pytest.raises(GraphError) as caught:
-        _spec(tmp_path, **{"held_out: {seeds: [7]}": "held_out: {seeds: [1, 7]}", "{low: 1, high: 9}": "{low: 9, high: 1}",
-                           "{minimize: loss}": "{lower: loss}"})
+        _spec(
+            tmp_path,
+            **{
+                "held_out: {seeds: [7]}": "held_out: {seeds: [1, 7]}",
+                "{low: 1, high: 9}": "{low: 9, high: 1}",
+                "{minimize: loss}": "{lower: loss}",
+            },
+        )
     text = str(caught.value)
     assert "held-out seeds [1] are training seeds too" in text and "space.bowl.width" in text and "objective" in text
     # another condition of the training seeds shares their layouts: it is no held-out scene
@@ -129,8 +135,12 @@ def test_two_processes_share_one_study(tmp_path):
 
     spec = _spec(tmp_path, **{"slices: 3": "slices: 0"})
     command = [sys.executable, "-m", "dagpipe", "tune", spec.file, "--trials", "12", "--json", "-q", "--cache", str(tmp_path / "cache")]
-    procs = [subprocess.Popen([*command, "--out", str(tmp_path / f"out{k}")], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-             for k in range(2)]
+    procs = [
+        subprocess.Popen(
+            [*command, "--out", str(tmp_path / f"out{k}")], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        )
+        for k in range(2)
+    ]
     outputs = [p.communicate(timeout=300) for p in procs]
     assert all(p.returncode == 0 for p in procs), [e[-2000:] for _, e in outputs]
     study = json.loads(outputs[0][0])["study"].split("(study ")[1].rstrip(")")
@@ -145,7 +155,11 @@ def test_a_stage_choice_of_the_nodes_own_stage_keeps_its_config(tmp_path):
     from dagpipe.model.registry import registry
     from dagpipe.studies.tune import apply_params
 
-    spec = _spec(tmp_path, gain=2.0, **{"  bowl.width: {low: 1, high: 9}": "  bowl.width: {low: 1, high: 9}\n  bowl.stage: {choices: [toy_bowl, toy_bowl]}"})
+    spec = _spec(
+        tmp_path,
+        gain=2.0,
+        **{"  bowl.width: {low: 1, high: 9}": "  bowl.width: {low: 1, high: 9}\n  bowl.stage: {choices: [toy_bowl, toy_bowl]}"},
+    )
     raw = load_raw(spec.base, registry())
     # the field is listed before the stage choice: the choice comes first, and the node's own stage changes nothing
     apply_params(raw, spec, {"bowl.x": 1.25, "bowl.stage": "toy_bowl"}, registry(), "test")
@@ -166,9 +180,11 @@ class TestStudyFiles:
 
     @staticmethod
     def _tune(tmp_path, capsys):
-        spec = write(tmp_path / "bowl.yaml", BOWL.replace("GAIN", "0"))
+        write(tmp_path / "bowl.yaml", BOWL.replace("GAIN", "0"))
         write(tmp_path / "tune.yaml", SPEC.replace("slices: 3", "slices: 0"))
-        code = main(["tune", str(tmp_path / "tune.yaml"), "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "out"), "--trials", "2", "-q"])
+        code = main(
+            ["tune", str(tmp_path / "tune.yaml"), "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "out"), "--trials", "2", "-q"]
+        )
         captured = capsys.readouterr()
         assert "Traceback" not in captured.err and "internal error" not in captured.err
         return code, captured.err

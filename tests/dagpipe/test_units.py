@@ -9,8 +9,8 @@ import pytest
 import dagpipe
 from dagpipe import load_graph
 from dagpipe.cli import main
-from dagpipe.model.dataset import expand_frames
 from dagpipe.errors import GraphError, InputError
+from dagpipe.model.dataset import expand_frames
 from dagpipe.model.units import Scaled, convert, split_pinned
 from tests.conftest import write
 from tests.toy_stages import WindowsConfig
@@ -24,7 +24,9 @@ nodes:
 
 
 class TestConvert:
-    @pytest.mark.parametrize("value, factor, expected", [(7, 0.5, 3), (11, 0.5, 5), (5, 0.5, 3), (7, 0.25, 3), (7, 2.0, 15), (6.0 / 0.5, 0.5, 7)])
+    @pytest.mark.parametrize(
+        "value, factor, expected", [(7, 0.5, 3), (11, 0.5, 5), (5, 0.5, 3), (7, 0.25, 3), (7, 2.0, 15), (6.0 / 0.5, 0.5, 7)]
+    )
     def test_odd_windows_stay_odd(self, value, factor, expected):
         assert convert(value, factor, Scaled("px", rounding="odd", minimum=3)) == expected
 
@@ -123,7 +125,9 @@ class TestGraphs:
     def test_a_value_given_below_the_minimum_stays(self, tmp_path):
         """A 1x1 window is below the converted windows' least (3) but the user's to give: not raised."""
         for width in (64, 32):
-            assert load_graph(write(tmp_path / "g.yaml", GRID), {"grid.width": width, "windows.window": 1}).nodes["windows"].config.window == 1
+            assert (
+                load_graph(write(tmp_path / "g.yaml", GRID), {"grid.width": width, "windows.window": 1}).nodes["windows"].config.window == 1
+            )
 
     def test_a_small_frame_converts_to_the_fields_least_value(self, tmp_path):
         node = load_graph(write(tmp_path / "g.yaml", GRID), {"grid.width": 4}).nodes["windows"]

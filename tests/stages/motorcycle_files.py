@@ -44,17 +44,17 @@ def write_motorcycle_files(folder: Path) -> dict[str, Path]:
     height, width = disparity.shape
     masks, scores, truth = derive_motorcycle_masks(disparity, left)
     ids = np.arange(1, len(masks) + 1)
-    files = {name: folder / name for name in ("im0.png", "im1.png", "calib.txt", "disp0.pfm", "masks.json", "truth.json",
-                                               "masks_polygons.json", "masks_palette.png")}
+    files = {
+        name: folder / name
+        for name in ("im0.png", "im1.png", "calib.txt", "disp0.pfm", "masks.json", "truth.json", "masks_polygons.json", "masks_palette.png")
+    }
     cv2.imwrite(str(files["im0.png"]), cv2.cvtColor(left, cv2.COLOR_RGB2BGR))
     cv2.imwrite(str(files["im1.png"]), cv2.cvtColor(right, cv2.COLOR_RGB2BGR))
     files["calib.txt"].write_text(calib_text(MOTORCYCLE_CALIBRATION, width, height, np.ceil(np.nanmax(disparity))))
     write_pfm(files["disp0.pfm"], disparity)
     write_coco_rle(files["masks.json"], masks, scores, ids)
     write_coco_rle(files["truth.json"], truth, np.ones(len(truth), np.float32), ids)
-    annotations = [
-        {"id": int(i), "segmentation": polygons(m), "score": float(s)} for i, m, s in zip(ids, masks, scores)
-    ]
+    annotations = [{"id": int(i), "segmentation": polygons(m), "score": float(s)} for i, m, s in zip(ids, masks, scores)]
     files["masks_polygons.json"].write_text(json.dumps({"images": [{"height": height, "width": width}], "annotations": annotations}))
     labels = np.zeros((height, width), np.uint8)
     for i, m in zip(ids, masks):

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 import dagpipe
-from dagpipe.model.dataset import expand_frames
 from dagpipe.errors import InputError
+from dagpipe.model.dataset import expand_frames
 from stages.io._datasets import dataset_pairs
 from stages.io.sources import StereoFilesConfig, SyntheticSceneConfig
 from tests.conftest import ROOT, write
@@ -49,7 +49,7 @@ class TestDatasetPairs:
         pair(tmp_path, "b/l.png", "b/r.png")
         listing = write(tmp_path / "pairs.txt", "# left right name\na/l.png a/r.png first\n\nb/l.png b/r.png  # no name\n")
         pairs = dataset_pairs(listing, "{frame}_left.png", "{frame}_right.png")
-        assert [(n, l.relative_to(tmp_path).as_posix()) for n, l, _ in pairs] == [("first", "a/l.png"), ("l", "b/l.png")]
+        assert [(n, left.relative_to(tmp_path).as_posix()) for n, left, _ in pairs] == [("first", "a/l.png"), ("l", "b/l.png")]
 
     @pytest.mark.parametrize(
         "case, message, field",
@@ -83,7 +83,11 @@ class TestDatasetPairs:
 class TestStereoFrames:
     def test_synthetic_seeds_and_conflicts(self):
         frames = SyntheticSceneConfig(seed=5, frames=3).dataset_frames()
-        assert frames == [("seed5", {"frames": None, "seed": 5}), ("seed6", {"frames": None, "seed": 6}), ("seed7", {"frames": None, "seed": 7})]
+        assert frames == [
+            ("seed5", {"frames": None, "seed": 5}),
+            ("seed6", {"frames": None, "seed": 6}),
+            ("seed7", {"frames": None, "seed": 7}),
+        ]
         assert SyntheticSceneConfig().dataset_frames() is None
         with pytest.raises(InputError, match="caps a 'dataset'"):
             StereoFilesConfig(frames=2).dataset_frames()
@@ -102,9 +106,24 @@ class TestStereoFrames:
         frames = expand_frames(dagpipe.load_graph(graph))
         assert [f.name for f in frames] == ["0", "1"]  # 'frames' caps the dataset
         proc = subprocess.run(
-            [sys.executable, "-m", "dagpipe", "run", str(graph), "--target", "depth", "--json",
-             "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "out")],
-            capture_output=True, text=True, cwd=ROOT, timeout=300,
+            [
+                sys.executable,
+                "-m",
+                "dagpipe",
+                "run",
+                str(graph),
+                "--target",
+                "depth",
+                "--json",
+                "--cache",
+                str(tmp_path / "cache"),
+                "--out",
+                str(tmp_path / "out"),
+            ],
+            capture_output=True,
+            text=True,
+            cwd=ROOT,
+            timeout=300,
         )
         assert proc.returncode == 0, proc.stderr
         summary = json.loads(proc.stdout)

@@ -139,9 +139,7 @@ class TestCorrelationVolume:
         # reference: the zero-padded, corner-aligned grid_sample reading of each row
         rows, width = volume.shape
         grid = torch.stack([2 * x / (width - 1) - 1, torch.zeros_like(x)], dim=-1)
-        return F.grid_sample(volume.view(rows, 1, 1, width), grid.view(rows, -1, 1, 2), align_corners=True).view(
-            rows, -1
-        )
+        return F.grid_sample(volume.view(rows, 1, 1, width), grid.view(rows, -1, 1, 2), align_corners=True).view(rows, -1)
 
     def test_lookups_match_grid_sample(self):
         gen = torch.Generator().manual_seed(0)
@@ -154,9 +152,7 @@ class TestCorrelationVolume:
         cols = torch.arange(10.0).repeat(3)[:, None]
         d = disp.reshape(30, 1)
         k4, k2 = torch.arange(-4.0, 5.0), torch.arange(-2.0, 3.0)
-        expected = torch.cat(
-            [self._grid_sample_rows(full, cols - d + k4), self._grid_sample_rows(half, (cols - d) / 2 + k4)], dim=1
-        )
+        expected = torch.cat([self._grid_sample_rows(full, cols - d + k4), self._grid_sample_rows(half, (cols - d) / 2 + k4)], dim=1)
         got = vol.displacement(disp).permute(0, 2, 3, 1).reshape(30, -1)
         assert torch.allclose(got, expected, atol=1e-5)
 

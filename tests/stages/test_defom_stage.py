@@ -84,7 +84,16 @@ class TestDefomStage:
         assert not (tmp_path / "cache" / "files").exists()  # nothing was hashed
 
     def test_cpu_half_precision_is_refused(self, weights, tmp_path, capsys):
-        code, _, err = run(capsys, tmp_path / "cache", "--set", f"disparity.checkpoint={weights['a']}", "--set", "disparity.device=cpu", "--set", "disparity.precision=bf16")
+        code, _, err = run(
+            capsys,
+            tmp_path / "cache",
+            "--set",
+            f"disparity.checkpoint={weights['a']}",
+            "--set",
+            "disparity.device=cpu",
+            "--set",
+            "disparity.precision=bf16",
+        )
         assert code == 2 and "field 'precision'" in err
 
 

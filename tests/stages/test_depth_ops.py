@@ -75,9 +75,7 @@ def _with_threads(count: int, func, *args, **kwargs):
         numba.set_num_threads(before)
 
 
-needs_two_threads = pytest.mark.skipif(
-    numba.config.NUMBA_NUM_THREADS < 2, reason="numba has a single thread here"
-)
+needs_two_threads = pytest.mark.skipif(numba.config.NUMBA_NUM_THREADS < 2, reason="numba has a single thread here")
 
 
 DEPTH_FUNCTIONS = {
@@ -93,9 +91,7 @@ DEPTH_FUNCTIONS = {
     "adaptive_bilateral": adaptive_bilateral,
     "adaptive_bilateral_square": lambda d, m: adaptive_bilateral(d, m, footprint="square"),
 }
-all_functions = pytest.mark.parametrize(
-    "func", DEPTH_FUNCTIONS.values(), ids=DEPTH_FUNCTIONS.keys()
-)
+all_functions = pytest.mark.parametrize("func", DEPTH_FUNCTIONS.values(), ids=DEPTH_FUNCTIONS.keys())
 
 
 # --------------------------------------------------------------------------
@@ -140,17 +136,13 @@ class TestInvariants:
         depth, mask = _scene()
         other = depth.copy()
         other[~mask] = np.random.default_rng(9).normal(0, 1e4, (~mask).sum())
-        np.testing.assert_array_equal(
-            _bits(func(depth, mask)[mask]), _bits(func(other, mask)[mask])
-        )
+        np.testing.assert_array_equal(_bits(func(depth, mask)[mask]), _bits(func(other, mask)[mask]))
 
     @all_functions
     def test_in_mask_nan_behaves_as_outside(self, func):
         depth, mask = _scene()
         finite = mask & np.isfinite(depth)
-        np.testing.assert_array_equal(
-            _bits(func(depth, mask)[finite]), _bits(func(depth, finite)[finite])
-        )
+        np.testing.assert_array_equal(_bits(func(depth, mask)[finite]), _bits(func(depth, finite)[finite]))
 
     @all_functions
     def test_empty_mask_returns_input(self, func):
@@ -192,7 +184,6 @@ class TestInvariants:
     def test_bad_arrays(self, func, depth, mask, name):
         with pytest.raises(ValueError, match=name):
             func(depth, mask)
-
 
     @pytest.mark.parametrize(
         "func",
@@ -255,9 +246,7 @@ class TestLocalStats:
             median = np.median(values)
             assert stats.count[n] == values.size
             np.testing.assert_allclose(stats.median[n], median, rtol=1e-7)
-            np.testing.assert_allclose(
-                stats.mad[n], np.median(np.abs(values - median)), rtol=1e-6, atol=1e-4
-            )
+            np.testing.assert_allclose(stats.mad[n], np.median(np.abs(values - median)), rtol=1e-6, atol=1e-4)
 
     @needs_two_threads
     def test_thread_count_does_not_change_the_answer(self):
@@ -583,9 +572,7 @@ class TestGuidanceImage:
 
     def test_weights_are_normalised(self):
         image = np.random.default_rng(8).integers(0, 256, (5, 6, 3), dtype=np.uint8)
-        np.testing.assert_allclose(
-            guidance_image(image, weights=(0.8, 0.6, 0.3, 0.3)), guidance_image(image), rtol=1e-6
-        )
+        np.testing.assert_allclose(guidance_image(image, weights=(0.8, 0.6, 0.3, 0.3)), guidance_image(image), rtol=1e-6)
 
     @pytest.mark.parametrize(
         "weights",

@@ -36,7 +36,7 @@ class TestPfm:
         write_pfm(tmp_path / "d.pfm", np.array([[1, 2], [3, 4]], np.float32))
         data = (tmp_path / "d.pfm").read_bytes()
         assert data.startswith(b"Pf\n2 2\n-1\n")
-        assert np.frombuffer(data[len(b"Pf\n2 2\n-1\n"):], "<f4").tolist() == [3, 4, 1, 2]
+        assert np.frombuffer(data[len(b"Pf\n2 2\n-1\n") :], "<f4").tolist() == [3, 4, 1, 2]
 
     def test_big_endian_file(self, tmp_path: Path) -> None:
         (tmp_path / "d.pfm").write_bytes(b"Pf\n2 1\n1.0\n" + np.array([5, 6], ">f4").tobytes())

@@ -72,8 +72,16 @@ class TestFigureFunctions:
         points = np.array([[0.0, 0.0, 2000.0], [0.0, 0.0, 1000.0]])
         colours = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
         for order in ([0, 1], [1, 0]):
-            image = render_points(points[order], colours[order], eye=np.zeros(3), centre=np.array([0.0, 0.0, 1.0]),
-                                  up=np.array([0.0, -1.0, 0.0]), fov_deg=40, size=(9, 9), point_size=3)
+            image = render_points(
+                points[order],
+                colours[order],
+                eye=np.zeros(3),
+                centre=np.array([0.0, 0.0, 1.0]),
+                up=np.array([0.0, -1.0, 0.0]),
+                fov_deg=40,
+                size=(9, 9),
+                point_size=3,
+            )
             assert image[4, 4].tolist() == [255, 0, 0] and (image == 255).all(axis=2).sum() == 81 - 9
 
 
@@ -106,9 +114,25 @@ class TestFiguresStage:
     def test_json_stdout_stays_clean_when_open3d_renders(self, tmp_path):
         sets = [f"--set={k}={json.dumps(v)}" for k, v in SMALL.items()]
         proc = subprocess.run(
-            [sys.executable, "-m", "dagpipe", "run", "graphs/v6.yaml", *sets, "--target", "figures", "--json",
-             "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "out")],
-            capture_output=True, text=True, cwd=ROOT, timeout=600,
+            [
+                sys.executable,
+                "-m",
+                "dagpipe",
+                "run",
+                "graphs/v6.yaml",
+                *sets,
+                "--target",
+                "figures",
+                "--json",
+                "--cache",
+                str(tmp_path / "cache"),
+                "--out",
+                str(tmp_path / "out"),
+            ],
+            capture_output=True,
+            text=True,
+            cwd=ROOT,
+            timeout=600,
         )
         assert proc.returncode == 0, proc.stderr
         summary = json.loads(proc.stdout)

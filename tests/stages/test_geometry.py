@@ -43,8 +43,9 @@ class TestCylinders:
         line_centre, line_direction, near = geo.ransac_line(points, 100.0, rng)
         assert geo.axis_angle_deg(line_direction, d) < 2.0
         assert near.mean() == pytest.approx(0.9, abs=0.03)  # the outliers, and only they, are out
-        fit = geo.cylinder_fit(points[near], line_centre, line_direction, segment_mm=80, tolerance_mm=3,
-                               max_radius_mm=300, min_segment_points=50, rng=rng)
+        fit = geo.cylinder_fit(
+            points[near], line_centre, line_direction, segment_mm=80, tolerance_mm=3, max_radius_mm=300, min_segment_points=50, rng=rng
+        )
         assert fit["diameter_fit_mm"] == pytest.approx(2 * radius, rel=0.03)
         assert 0 < fit["diameter_fit_uncertainty_mm"] < 0.1 * radius
         # the axis found a radius behind the surface line passes near the true axis
@@ -139,8 +140,13 @@ class TestCylinders:
 
     def test_a_hidden_silhouettes_lower_bound_is_said(self, caplog):
         points, _ = visible_cylinder(30, (1, 0.1, 0), np.array([0.0, 0.0, 1200.0]), 600, noise=0.5, outliers=0.0)
-        hidden = {"diameter_width_mm": 31.0, "diameter_width_uncertainty_mm": 15.5, "width_px": 25.0,
-                  "width_occluded_share": 0.7, "width_occluded": True}
+        hidden = {
+            "diameter_width_mm": 31.0,
+            "diameter_width_uncertainty_mm": 15.5,
+            "width_px": 25.0,
+            "width_occluded_share": 0.7,
+            "width_occluded": True,
+        }
         with caplog.at_level("WARNING"):
             record = measure_branch(BranchGeometryConfig(), 4, points, 1000.0, hidden)
         assert record.width_occluded and record.diameter_mm == 31.0
@@ -174,13 +180,29 @@ class TestTruthErrors:
         mask[90:111, :] = True
         depth = np.where(mask, 990.0, np.nan).astype(np.float32)
         rows, cols = np.nonzero(mask)
-        true_distance = float(np.median(np.linalg.norm(np.column_stack([(cols - 100) * 990 / 1000, (rows - 100) * 990 / 1000, np.full(rows.size, 990.0)]), axis=1)))
-        branch = {"id": 0, "thin": False, "axis_points_mm": np.array([[-150.0, 0, 1000], [0, 0, 1000], [150.0, 0, 1000]]),
-                  "radii_mm": np.array([12.0, 10.0, 8.0]), "width_px": 20.0}
+        true_distance = float(
+            np.median(
+                np.linalg.norm(np.column_stack([(cols - 100) * 990 / 1000, (rows - 100) * 990 / 1000, np.full(rows.size, 990.0)]), axis=1)
+            )
+        )
+        branch = {
+            "id": 0,
+            "thin": False,
+            "axis_points_mm": np.array([[-150.0, 0, 1000], [0, 0, 1000], [150.0, 0, 1000]]),
+            "radii_mm": np.array([12.0, 10.0, 8.0]),
+            "width_px": 20.0,
+        }
         truth = GroundTruth(depth, depth, mask[None], [branch], calibration=calib)
         tilt = math.radians(10)
-        record = BranchRecord(0, 500, diameter_mm=22.0, diameter_fit_mm=18.0, diameter_width_mm=22.0,
-                              distance_mm=true_distance + 5.0, axis_direction=[math.cos(tilt), math.sin(tilt), 0.0])
+        record = BranchRecord(
+            0,
+            500,
+            diameter_mm=22.0,
+            diameter_fit_mm=18.0,
+            diameter_width_mm=22.0,
+            distance_mm=true_distance + 5.0,
+            axis_direction=[math.cos(tilt), math.sin(tilt), 0.0],
+        )
         errors = geometry_errors(record, truth, 0, support=(depth, mask, Box(0, 0, 200, 200)))
         # visible axis: X in [-100, 100] mm (u in [0, 200) px), where the radius runs 11.33 -> 8.67, median 10
         assert errors.gt_diameter_mm == pytest.approx(20.0, abs=0.05)
@@ -198,7 +220,9 @@ class TestTruthErrors:
         part = np.zeros_like(mask)
         part[90:111, :40] = True
         rows, cols = np.nonzero(part)
-        own = float(np.median(np.linalg.norm(np.column_stack([(cols - 100) * 0.99, (rows - 100) * 0.99, np.full(rows.size, 990.0)]), axis=1)))
+        own = float(
+            np.median(np.linalg.norm(np.column_stack([(cols - 100) * 0.99, (rows - 100) * 0.99, np.full(rows.size, 990.0)]), axis=1))
+        )
         kept = BranchRecord(0, 500, distance_mm=own - 2.0, axis_endpoints_mm=[[-100.0, 5.0, 1000.0], [100.0, 5.0, 1000.0]])
         partial = geometry_errors(kept, truth, 0, support=(depth, part, Box(0, 0, 200, 200)))
         assert own > true_distance + 1
@@ -214,7 +238,9 @@ class TestTruthErrors:
         left = mask[:, :100]
         half = geometry_errors(record, truth, 0, shown=(left, Box(0, 0, 200, 100)))
         assert half.gt_diameter_mm == pytest.approx(21.33, abs=0.05)
-        assert geometry_errors(record, truth, 0, shown=(np.zeros((5, 5), bool), Box(0, 0, 5, 5))).gt_diameter_mm == pytest.approx(20.0, abs=0.05)
+        assert geometry_errors(record, truth, 0, shown=(np.zeros((5, 5), bool), Box(0, 0, 5, 5))).gt_diameter_mm == pytest.approx(
+            20.0, abs=0.05
+        )
         # without branch geometry in the truth (Middlebury), every error is null
         bare = GroundTruth(depth, depth, mask[None], [{"id": 0, "thin": False}], calibration=calib)
         assert set(geometry_errors(record, bare, 0).as_json().values()) == {None}
@@ -225,18 +251,24 @@ class TestBranchRecord:
     def test_records_round_trip_and_export_as_before(self, tmp_path):
         import json
 
-        from dagpipe.model.hashing import digest_json
         from dagpipe.cache.memory import MemoryStore
+        from dagpipe.model.hashing import digest_json
         from stages.types import BranchGeometry
 
-        geometry = BranchGeometry((
-            BranchRecord(3, 40, reason="40 points, fewer than min_points = 200"),
-            BranchRecord(5, 900, distance_mm=1200.5, axis_direction=[1.0, 0.0, 0.0], axis_endpoints_mm=[[0.0, 0, 1], [1.0, 0, 1]]),
-        ))
+        geometry = BranchGeometry(
+            (
+                BranchRecord(3, 40, reason="40 points, fewer than min_points = 200"),
+                BranchRecord(5, 900, distance_mm=1200.5, axis_direction=[1.0, 0.0, 0.0], axis_endpoints_mm=[[0.0, 0, 1], [1.0, 0, 1]]),
+            )
+        )
         store = MemoryStore()
         info = store.save(digest_json("g"), {"geometry": geometry}, {})
         back = store.load(info, "geometry")
-        assert back.record(5).as_json() == geometry.record(5).as_json() and back.record(3).reason.startswith("40 points") and back.record(7) is None
+        assert (
+            back.record(5).as_json() == geometry.record(5).as_json()
+            and back.record(3).reason.startswith("40 points")
+            and back.record(7) is None
+        )
         (path,) = geometry.export(tmp_path, "branch_geometry")
         document = json.loads(path.read_text())
         assert document["type"] == "BranchGeometry" and document["fields"]["branches"]["value"] == geometry.summary()

@@ -82,10 +82,7 @@ class TestReadMasks:
         masks = rng.random((6, 64, 45)) < np.linspace(0.001, 0.9, 6)[:, None, None]
         masks[0], masks[-1] = False, True
         encoded = coco_mask.encode(np.asfortranarray(masks.transpose(1, 2, 0).astype(np.uint8)))
-        annotations = [
-            {"segmentation": {"size": r["size"], "counts": r["counts"].decode("ascii")}}
-            for r in encoded
-        ]
+        annotations = [{"segmentation": {"size": r["size"], "counts": r["counts"].decode("ascii")}} for r in encoded]
         read, _, _ = read_masks(_write_json(tmp_path / "m.json", annotations))
         reference = coco_mask.decode(encoded).transpose(2, 0, 1).astype(bool)
         np.testing.assert_array_equal(read, reference)
@@ -380,7 +377,9 @@ class TestIdsPolygonsPalettes:
         image.putpalette([c for k in range(256) for c in (k, 255 - k, (7 * k) % 256)])
         image.save(tmp_path / "p.png")
         # 255 beside other labels of an 8-bit image is Pascal VOC's void as often as a mask: refused until the user says which
-        with pytest.raises(InputError, match=r"label 255 \(1 px\) beside other labels.*ignore_labels: \[0, 255\] to leave it out, or \[0\]"):
+        with pytest.raises(
+            InputError, match=r"label 255 \(1 px\) beside other labels.*ignore_labels: \[0, 255\] to leave it out, or \[0\]"
+        ):
             read_masks(tmp_path / "p.png")
         assert read_masks(tmp_path / "p.png", ignore_labels=(0,))[2].tolist() == [3, 9, 255]
         masks, _, ids = read_masks(tmp_path / "p.png", ignore_labels=(0, 255))

@@ -10,22 +10,16 @@ from skimage.color import rgb2lab
 from skimage.morphology import skeletonize
 
 from stages.masks._colour import ColorModel, color_validate, core_region, fit_color_model, mahalanobis, rgb_to_lab
-
 from stages.masks._components import component_clean
-
 from stages.masks._crops import _squared_distance, mask_bbox
-
 from stages.masks._erosion import _lee_tables, erode, lee_skeleton, skeleton_erode
-
 from stages.masks._overlap import overlap_resolve
 
 # --------------------------------------------------------------------------
 # shared fixtures and checks
 
 
-def _blob(
-    shape: tuple[int, int], seed: int, *, sigma: float = 6.0, level: float = 0.55
-) -> np.ndarray:
+def _blob(shape: tuple[int, int], seed: int, *, sigma: float = 6.0, level: float = 0.55) -> np.ndarray:
     """Irregular mask from thresholded smoothed noise."""
     rng = np.random.default_rng(seed)
     field = ndi.gaussian_filter(rng.random(shape), sigma)
@@ -145,8 +139,7 @@ class TestErode:
 
     @pytest.mark.parametrize(
         ("width", "radius", "used"),
-        [(31, 15, 15), (30, 15, 7), (15, 15, 7), (14, 15, 3), (7, 15, 3), (6, 15, 1),
-         (9, 4, 4), (8, 4, 2), (4, 4, 1), (3, 1, 1)],
+        [(31, 15, 15), (30, 15, 7), (15, 15, 7), (14, 15, 3), (7, 15, 3), (6, 15, 1), (9, 4, 4), (8, 4, 2), (4, 4, 1), (3, 1, 1)],
     )
     def test_default_schedule(self, width, radius, used):
         # A long band of width w survives the (2r+1)-tall ellipse iff w >= 2r + 1.
@@ -183,8 +176,13 @@ class TestErode:
 
     @pytest.mark.parametrize(
         ("kwargs", "name"),
-        [({"radius": -1}, "radius"), ({"radius": 2.5}, "radius"), ({"radius": True}, "radius"),
-         ({"radius": "15"}, "radius"), ({"fallback": (3, -2)}, "fallback")],
+        [
+            ({"radius": -1}, "radius"),
+            ({"radius": 2.5}, "radius"),
+            ({"radius": True}, "radius"),
+            ({"radius": "15"}, "radius"),
+            ({"fallback": (3, -2)}, "fallback"),
+        ],
     )
     def test_bad_parameters(self, kwargs, name):
         with pytest.raises(ValueError, match=name):
@@ -231,9 +229,7 @@ class TestSkeletonErode:
             cv2.circle(canvas, tuple(int(v) for v in points[2]), 12, 1, -1)
             mask = canvas.astype(bool)
         else:
-            mask = ndi.binary_dilation(
-                rng.random(shape) < 0.01, iterations=int(rng.integers(1, 6))
-            )
+            mask = ndi.binary_dilation(rng.random(shape) < 0.01, iterations=int(rng.integers(1, 6)))
         mask[0, :] |= rng.random(shape[1]) < 0.5  # frame contact
         return mask
 
@@ -247,8 +243,14 @@ class TestSkeletonErode:
 
     @pytest.mark.parametrize(
         "mask",
-        [np.ones((1, 1), bool), np.ones((1, 9), bool), np.ones((7, 1), bool),
-         np.eye(12, dtype=bool), np.ones((30, 40), bool), np.zeros((5, 5), bool)],
+        [
+            np.ones((1, 1), bool),
+            np.ones((1, 9), bool),
+            np.ones((7, 1), bool),
+            np.eye(12, dtype=bool),
+            np.ones((30, 40), bool),
+            np.zeros((5, 5), bool),
+        ],
         ids=["pixel", "row", "column", "diagonal", "rectangle", "empty"],
     )
     def test_skeleton_is_skimage_lee_on_simple_shapes(self, mask):
@@ -312,9 +314,7 @@ class TestSkeletonErode:
                 skeleton_erode(mask, radius=radius),
                 skeleton_erode(mask, radius=radius, skeleton_radius=skeleton_radius),
             )
-        assert not np.array_equal(
-            skeleton_erode(mask, radius=15), skeleton_erode(mask, radius=15, skeleton_radius=4)
-        )
+        assert not np.array_equal(skeleton_erode(mask, radius=15), skeleton_erode(mask, radius=15, skeleton_radius=4))
 
     def test_frame_edge_counts_as_background(self):
         mask = _band((60, 120), slice(0, 50), slice(10, 110))
@@ -333,9 +333,12 @@ class TestSkeletonErode:
 
     @pytest.mark.parametrize(
         ("kwargs", "name"),
-        [({"radius": -3}, "radius"), ({"radius": 7.5}, "radius"),
-         ({"skeleton_radius": -1}, "skeleton_radius"),
-         ({"skeleton_radius": 1.2}, "skeleton_radius")],
+        [
+            ({"radius": -3}, "radius"),
+            ({"radius": 7.5}, "radius"),
+            ({"skeleton_radius": -1}, "skeleton_radius"),
+            ({"skeleton_radius": 1.2}, "skeleton_radius"),
+        ],
     )
     def test_bad_parameters(self, kwargs, name):
         with pytest.raises(ValueError, match=name):
@@ -413,8 +416,7 @@ class TestCoreRegion:
 
     @pytest.mark.parametrize(
         ("kwargs", "name"),
-        [({"core_radius": -1}, "core_radius"), ({"core_radius": 2.5}, "core_radius"),
-         ({"min_pixels": 0}, "min_pixels")],
+        [({"core_radius": -1}, "core_radius"), ({"core_radius": 2.5}, "core_radius"), ({"min_pixels": 0}, "min_pixels")],
     )
     def test_bad_parameters(self, kwargs, name):
         with pytest.raises(ValueError, match=name):
@@ -539,8 +541,13 @@ class TestColorValidate:
 
     @pytest.mark.parametrize(
         ("kwargs", "name"),
-        [({"tau_m": 0}, "tau_m"), ({"tau_m": -1.0}, "tau_m"), ({"eps": -1.0}, "eps"),
-         ({"core_radius": -2}, "core_radius"), ({"min_core_pixels": 0}, "min_core_pixels")],
+        [
+            ({"tau_m": 0}, "tau_m"),
+            ({"tau_m": -1.0}, "tau_m"),
+            ({"eps": -1.0}, "eps"),
+            ({"core_radius": -2}, "core_radius"),
+            ({"min_core_pixels": 0}, "min_core_pixels"),
+        ],
     )
     def test_bad_parameters(self, kwargs, name):
         with pytest.raises(ValueError, match=name):
@@ -584,8 +591,7 @@ class TestComponentClean:
 
     @pytest.mark.parametrize(
         ("kwargs", "name"),
-        [({"min_fraction": -0.1}, "min_fraction"), ({"min_fraction": 1.5}, "min_fraction"),
-         ({"connectivity": 6}, "connectivity")],
+        [({"min_fraction": -0.1}, "min_fraction"), ({"min_fraction": 1.5}, "min_fraction"), ({"connectivity": 6}, "connectivity")],
     )
     def test_bad_parameters(self, kwargs, name):
         with pytest.raises(ValueError, match=name):

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import skimage.data
 
+from stages.io._calibration import check_calibration
 from stages.io._mask_files import read_masks
 from stages.samples._motorcycle import (
     MOTORCYCLE_CALIBRATION,
@@ -14,7 +15,6 @@ from stages.samples._motorcycle import (
     read_motorcycle,
     write_motorcycle_masks,
 )
-from stages.io._calibration import check_calibration
 
 
 @pytest.fixture(scope="module")
@@ -81,9 +81,7 @@ class TestDeriveMotorcycleMasks:
         assert np.sum(scores < 0.7) == 1
         assert np.all((scores[scores >= 0.7] >= 0.75) & (scores[scores >= 0.7] <= 0.98))
 
-    def test_every_mask_is_contaminated(
-        self, motorcycle: dict, derived: tuple[np.ndarray, np.ndarray]
-    ) -> None:
+    def test_every_mask_is_contaminated(self, motorcycle: dict, derived: tuple[np.ndarray, np.ndarray]) -> None:
         gt = motorcycle["gt_disparity"]
         for mask in derived[0]:
             values = gt[mask]

@@ -120,7 +120,10 @@ class TestSourcesAreStages:
         assert not (tmp_path / "c" / "entries").exists()
 
     def test_a_graph_file_naming_files_for_the_sample_fails_validation(self, moto, tmp_path, capsys):
-        graph = write(tmp_path / "mine.yaml", f"extends: {GRAPHS / 'v1.yaml'}\nnodes:\n  stereo: {{config: {{left: {moto['im0.png']}, right: {moto['im1.png']}}}}}\n")
+        graph = write(
+            tmp_path / "mine.yaml",
+            f"extends: {GRAPHS / 'v1.yaml'}\nnodes:\n  stereo: {{config: {{left: {moto['im0.png']}, right: {moto['im1.png']}}}}}\n",
+        )
         assert main(["validate", str(graph)]) == 2
         err = capsys.readouterr().err
         assert "mine.yaml: node 'stereo': field 'left'" in err and "'stage: stereo_files' in a graph file" in err
@@ -136,13 +139,22 @@ class TestOneCommand:
 
     @pytest.mark.parametrize("version", [2, 5])
     def test_any_version_runs_from_the_command_line(self, moto, capsys, tmp_path, version):
-        code, out, _ = run_cli(capsys, GRAPHS / f"v{version}.yaml", files(moto), "--json", "-q", "--target", "metrics",
-                               "--cache", str(tmp_path / "c"))
+        code, out, _ = run_cli(
+            capsys, GRAPHS / f"v{version}.yaml", files(moto), "--json", "-q", "--target", "metrics", "--cache", str(tmp_path / "c")
+        )
         assert code == 0 and json.loads(out)["metrics"]["avg_gt_branch_mae_mm"] > 0
 
     def test_the_own_data_template_validates_with_the_files_given(self, moto, capsys):
-        sets = ["--set", f"stereo.left={moto['im0.png']}", "--set", f"stereo.right={moto['im1.png']}",
-                "--set", f"stereo.calibration={moto['calib.txt']}", "--set", f"segment.path={moto['masks.json']}"]
+        sets = [
+            "--set",
+            f"stereo.left={moto['im0.png']}",
+            "--set",
+            f"stereo.right={moto['im1.png']}",
+            "--set",
+            f"stereo.calibration={moto['calib.txt']}",
+            "--set",
+            f"segment.path={moto['masks.json']}",
+        ]
         assert main(["validate", str(GRAPHS / "examples" / "own_data.yaml"), *sets]) == 0
 
 
@@ -150,9 +162,14 @@ class TestScale:
     """3. scale resizes the files' images, calibration, truth and masks together."""
 
     def test_half_scale_from_files_equals_the_sample_at_half_scale(self, moto, tmp_path):
-        own = dagpipe.run(dagpipe.load_graph(GRAPHS / "v4.yaml", files(moto, **{"stereo.scale": 0.5})), cache=tmp_path / "c", targets=["metrics"])
-        sample = dagpipe.run(dagpipe.load_graph(GRAPHS / "v4.yaml", {"stereo.stage": "motorcycle", "stereo.scale": 0.5}),
-                             cache=tmp_path / "c", targets=["metrics"])
+        own = dagpipe.run(
+            dagpipe.load_graph(GRAPHS / "v4.yaml", files(moto, **{"stereo.scale": 0.5})), cache=tmp_path / "c", targets=["metrics"]
+        )
+        sample = dagpipe.run(
+            dagpipe.load_graph(GRAPHS / "v4.yaml", {"stereo.stage": "motorcycle", "stereo.scale": 0.5}),
+            cache=tmp_path / "c",
+            targets=["metrics"],
+        )
         pair = own.output("stereo", "pair")
         assert pair.shape == (250, 370) and pair.source_shape == (500, 741)
         assert pair.calibration.fx == pytest.approx(994.978 * 370 / 741) and pair.calibration.fy == pytest.approx(994.978 / 2)
@@ -170,14 +187,26 @@ class TestCalibrationSize:
         overrides = files(moto, **{"stereo.calibration": full})
         code, _, err = run_cli(capsys, GRAPHS / "v1.yaml", overrides, "-q", "--cache", str(tmp_path / "c"))
         assert code == 2 and "2964x2000 px images but the images are 741x500 px" in err and "scale_calibration: true" in err
-        code, _, _ = run_cli(capsys, GRAPHS / "v1.yaml", {**overrides, "stereo.scale_calibration": "true"}, "-q", "--target", "stereo",
-                             "--cache", str(tmp_path / "c"))
+        code, _, _ = run_cli(
+            capsys,
+            GRAPHS / "v1.yaml",
+            {**overrides, "stereo.scale_calibration": "true"},
+            "-q",
+            "--target",
+            "stereo",
+            "--cache",
+            str(tmp_path / "c"),
+        )
         assert code == 0
 
     def test_yaml_calibration_with_its_size(self, moto, capsys, tmp_path):
-        calib = write(tmp_path / "calib.yaml", "fx: 994.978\nfy: 994.978\ncx: 311.193\ncy: 254.877\nbaseline_mm: 193.001\n"
-                                             "doffs: 31.086\nwidth: 1482\nheight: 1000\n")
-        code, _, err = run_cli(capsys, GRAPHS / "v1.yaml", files(moto, **{"stereo.calibration": calib}), "-q", "--cache", str(tmp_path / "c"))
+        calib = write(
+            tmp_path / "calib.yaml",
+            "fx: 994.978\nfy: 994.978\ncx: 311.193\ncy: 254.877\nbaseline_mm: 193.001\ndoffs: 31.086\nwidth: 1482\nheight: 1000\n",
+        )
+        code, _, err = run_cli(
+            capsys, GRAPHS / "v1.yaml", files(moto, **{"stereo.calibration": calib}), "-q", "--cache", str(tmp_path / "c")
+        )
         assert code == 2 and "1482x1000 px images" in err and "field 'calibration'" in err and "calib.yaml" in err
 
 
@@ -193,7 +222,9 @@ class TestDisparityRange:
     def test_a_range_the_scene_exceeds_warns_with_the_fix_every_time(self, moto, capsys, tmp_path):
         overrides = files(moto, **{"disparity.num_disparities": 32})
         for status in ("ran", "cached"):
-            code, out, err = run_cli(capsys, GRAPHS / "v1.yaml", overrides, "--json", "-q", "--target", "depth", "--cache", str(tmp_path / "c"))
+            code, out, err = run_cli(
+                capsys, GRAPHS / "v1.yaml", overrides, "--json", "-q", "--target", "depth", "--cache", str(tmp_path / "c")
+            )
             stage = next(s for s in json.loads(out)["stages"] if s["id"] == "disparity")
             assert code == 0 and stage["status"] == status
             assert "sit at the top of the search range (32 px)" in err and "raise num_disparities" in err
@@ -212,8 +243,16 @@ class TestSwapped:
         overrides = files(moto, **{"stereo.left": moto["im1.png"], "stereo.right": moto["im0.png"]})
         code, _, err = run_cli(capsys, GRAPHS / "v1.yaml", overrides, "-q", "--cache", str(tmp_path / "c"))
         assert code == 2 and "look swapped" in err and "Exchange 'left' and 'right'" in err and "im1.png" in err
-        code, _, _ = run_cli(capsys, GRAPHS / "v1.yaml", {**overrides, "stereo.check_order": "false"}, "-q", "--target", "stereo",
-                             "--cache", str(tmp_path / "c"))
+        code, _, _ = run_cli(
+            capsys,
+            GRAPHS / "v1.yaml",
+            {**overrides, "stereo.check_order": "false"},
+            "-q",
+            "--target",
+            "stereo",
+            "--cache",
+            str(tmp_path / "c"),
+        )
         assert code == 0
 
 
@@ -228,7 +267,9 @@ class TestMaskIds:
         result = dagpipe.run(graph, cache=tmp_path / "c", out_dir=tmp_path / "out")
         kept = ids[scores > 0.7].tolist()
         assert [b["id"] for b in result.metrics["branches"]] == kept
-        assert sorted(p.name for p in (tmp_path / "out").glob("point_cloud_branch*.ply")) == sorted(f"point_cloud_branch{i}.ply" for i in kept)
+        assert sorted(p.name for p in (tmp_path / "out").glob("point_cloud_branch*.ply")) == sorted(
+            f"point_cloud_branch{i}.ply" for i in kept
+        )
         assert result.output("figures").names  # drawn with the file's ids (colours and titles by id)
 
     def test_polygons_and_palette_png_read_as_the_masks(self, moto):
@@ -255,12 +296,23 @@ class TestDatasets:
 
     def test_a_middlebury_scene_folder(self, moto, versions):
         folder = moto["im0.png"].parent
-        graph = dagpipe.load_graph(GRAPHS / "v1.yaml", {"stereo.stage": "stereo_files", "stereo.dataset": folder,
-                                                        "stereo.truth_masks": moto["truth.json"], "segment.stage": "masks_from_file",
-                                                        "segment.path": moto["masks.json"]})
+        graph = dagpipe.load_graph(
+            GRAPHS / "v1.yaml",
+            {
+                "stereo.stage": "stereo_files",
+                "stereo.dataset": folder,
+                "stereo.truth_masks": moto["truth.json"],
+                "segment.stage": "masks_from_file",
+                "segment.path": moto["masks.json"],
+            },
+        )
         (frame,) = expand_frames(graph)
         config = frame.graph.nodes["stereo"].config
-        assert frame.name == "Motorcycle" and Path(config.calibration) == moto["calib.txt"] and Path(config.truth_disparity) == moto["disp0.pfm"]
+        assert (
+            frame.name == "Motorcycle"
+            and Path(config.calibration) == moto["calib.txt"]
+            and Path(config.truth_disparity) == moto["disp0.pfm"]
+        )
 
     def test_a_folder_of_middlebury_scenes_with_masks_per_frame(self, moto, tmp_path, capsys):
         root = tmp_path / "MiddEval3"
@@ -270,8 +322,12 @@ class TestDatasets:
             for file in ("im0.png", "im1.png", "calib.txt", "masks.json"):
                 (scene / file).write_bytes(moto[file].read_bytes())
             (scene / "disp0GT.pfm").write_bytes(moto["disp0.pfm"].read_bytes())
-        overrides = {"stereo.stage": "stereo_files", "stereo.dataset": root, "segment.stage": "masks_from_file",
-                     "segment.path": str(root / "{frame}" / "masks.json")}
+        overrides = {
+            "stereo.stage": "stereo_files",
+            "stereo.dataset": root,
+            "segment.stage": "masks_from_file",
+            "segment.path": str(root / "{frame}" / "masks.json"),
+        }
         frames = expand_frames(dagpipe.load_graph(GRAPHS / "v1.yaml", overrides))
         assert [f.name for f in frames] == ["Scene2", "Scene10"]
         assert frames[0].graph.nodes["stereo"].config.truth_disparity.endswith("Scene2/disp0GT.pfm")
@@ -296,12 +352,31 @@ class TestDatasets:
         (root / "disp_noc_0" / "000000_10.png").write_bytes((root / "disp_occ_0" / "000000_10.png").read_bytes())
         p2 = [C["fx"], 0, C["cx"], 0.0, 0, C["fy"], C["cy"], 0, 0, 0, 1, 0]
         p3 = [C["fx"], 0, C["cx"] + C["doffs"], -C["fx"] * C["baseline_mm"] / 1000, 0, C["fy"], C["cy"], 0, 0, 0, 1, 0]
-        write(root / "calib_cam_to_cam" / "000000.txt", "calib_time: 09-Jan-2012\n"
-              f"P_rect_02: {' '.join(map(repr, map(float, p2)))}\nP_rect_03: {' '.join(map(repr, map(float, p3)))}\nS_rect_02: 741 500\n")
-        overrides = {"stereo.stage": "stereo_files", "stereo.dataset": tmp_path / "kitti", "stereo.min_depth_mm": 2000,
-                     "segment.stage": "masks_from_file", "segment.path": moto["masks.json"]}
-        code, out, err = run_cli(capsys, GRAPHS / "v1.yaml", overrides, "--json", "-q", "--target", "metrics",
-                                 "--cache", str(tmp_path / "c"), "--out", str(tmp_path / "out"))
+        write(
+            root / "calib_cam_to_cam" / "000000.txt",
+            "calib_time: 09-Jan-2012\n"
+            f"P_rect_02: {' '.join(map(repr, map(float, p2)))}\nP_rect_03: {' '.join(map(repr, map(float, p3)))}\nS_rect_02: 741 500\n",
+        )
+        overrides = {
+            "stereo.stage": "stereo_files",
+            "stereo.dataset": tmp_path / "kitti",
+            "stereo.min_depth_mm": 2000,
+            "segment.stage": "masks_from_file",
+            "segment.path": moto["masks.json"],
+        }
+        code, out, err = run_cli(
+            capsys,
+            GRAPHS / "v1.yaml",
+            overrides,
+            "--json",
+            "-q",
+            "--target",
+            "metrics",
+            "--cache",
+            str(tmp_path / "c"),
+            "--out",
+            str(tmp_path / "out"),
+        )
         assert code == 0, err
         (frame,) = json.loads(out)["frames"]
         metrics = frame["metrics"]
@@ -328,13 +403,27 @@ class TestTruthFromFiles:
 
     def test_a_depth_map_given_as_truth_is_refused_or_loud(self, moto, tmp_path, capsys):
         out = tmp_path / "out"
-        assert run_cli(capsys, GRAPHS / "v1.yaml", files(moto), "-q", "--target", "depth", "--out", str(out), "--cache", str(tmp_path / "c"))[0] == 0
-        code, _, err = run_cli(capsys, GRAPHS / "v1.yaml", files(moto, **{"stereo.truth_disparity": out / "depth.tiff"}), "-q",
-                               "--cache", str(tmp_path / "c"))
+        assert (
+            run_cli(capsys, GRAPHS / "v1.yaml", files(moto), "-q", "--target", "depth", "--out", str(out), "--cache", str(tmp_path / "c"))[
+                0
+            ]
+            == 0
+        )
+        code, _, err = run_cli(
+            capsys, GRAPHS / "v1.yaml", files(moto, **{"stereo.truth_disparity": out / "depth.tiff"}), "-q", "--cache", str(tmp_path / "c")
+        )
         assert code == 2 and "beyond the images' width" in err and "is it a depth map?" in err
         # the 16-bit depth PNG reads as a plausible KITTI disparity: the disagreement is loud
-        code, _, err = run_cli(capsys, GRAPHS / "v1.yaml", files(moto, **{"stereo.truth_disparity": out / "depth.png"}), "-q",
-                               "--target", "metrics", "--cache", str(tmp_path / "c"))
+        code, _, err = run_cli(
+            capsys,
+            GRAPHS / "v1.yaml",
+            files(moto, **{"stereo.truth_disparity": out / "depth.png"}),
+            "-q",
+            "--target",
+            "metrics",
+            "--cache",
+            str(tmp_path / "c"),
+        )
         assert code == 0 and "disagree on most pixels" in err and "not depths" in err
 
     def test_a_branch_without_points_is_a_normal_result(self, moto, tmp_path):

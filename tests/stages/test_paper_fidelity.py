@@ -19,9 +19,9 @@ import dagpipe
 from dagpipe.cli import main
 from dagpipe.errors import InputError
 from stages.depth import _bilateral, _local
-from stages.io._mask_files import read_masks
-from stages.depth.denoise import AdaptiveBilateralConfig, adaptive_bilateral
 from stages.depth.conversion import branch_crops
+from stages.depth.denoise import AdaptiveBilateralConfig, adaptive_bilateral
+from stages.io._mask_files import read_masks
 from stages.masks.refine import ColorValidateConfig, ErodeConfig, color_validate, erode
 from stages.types import MaskSet
 from tests.conftest import ROOT
@@ -39,8 +39,22 @@ class TestColourCore:
         masks = {}
         for core in ("original", "input"):
             out = root / core
-            code = main(["run", str(GRAPHS / "v4.yaml"), *QUARTER, "--set", f"color_validate.core_from={core}",
-                         "--target", "color_validate", "--cache", str(root / "cache"), "--out", str(out), "-q"])
+            code = main(
+                [
+                    "run",
+                    str(GRAPHS / "v4.yaml"),
+                    *QUARTER,
+                    "--set",
+                    f"color_validate.core_from={core}",
+                    "--target",
+                    "color_validate",
+                    "--cache",
+                    str(root / "cache"),
+                    "--out",
+                    str(out),
+                    "-q",
+                ]
+            )
             assert code == 0
             masks[core] = read_masks(out / "color_validate.json")[0]
         return masks, root / "cache"
@@ -72,9 +86,16 @@ class TestColourCore:
         with pytest.raises(InputError, match="outside the 'original' mask"):
             color_validate(ColorValidateConfig(), refined, stereo, other)
         with pytest.raises(InputError, match="px but the masks validated"):
-            color_validate(ColorValidateConfig(), refined, stereo, MaskSet(np.zeros((2, 30, 30), bool), np.ones(2, np.float32), np.array([4, 9], np.int32)))
+            color_validate(
+                ColorValidateConfig(),
+                refined,
+                stereo,
+                MaskSet(np.zeros((2, 30, 30), bool), np.ones(2, np.float32), np.array([4, 9], np.int32)),
+            )
         with pytest.raises(InputError, match="no mask with id 9"):
-            color_validate(ColorValidateConfig(), refined, stereo, MaskSet(segmenter.masks[:1], np.ones(1, np.float32), np.array([4], np.int32)))
+            color_validate(
+                ColorValidateConfig(), refined, stereo, MaskSet(segmenter.masks[:1], np.ones(1, np.float32), np.array([4], np.int32))
+            )
 
     def test_a_mask_mostly_rejected_is_loud(self, caplog):
         refined, segmenter, stereo = _shaded_branches()
@@ -215,8 +236,8 @@ class TestFrontEnds:
         assert json.loads(capsys.readouterr().out)["valid"][0]["variants"] == 24
 
     def test_every_version_gets_every_front_end(self):
-        from dagpipe.studies.ablate import expand, load_spec
         from dagpipe.model.registry import registry
+        from dagpipe.studies.ablate import expand, load_spec
 
         variants = {v.name: v.graph for v in expand(load_spec(self.SPEC), registry())}
         assert sorted(variants) == sorted(f"v{n}+{f}" for n in range(1, 7) for f in ("sgbm", "defom", "sam3", "defom_sam3"))
@@ -250,8 +271,22 @@ class TestFrontEnds:
                 disparity["config"] = {"encoder": "vits", "iters": 2, "scale_iters": 1}
         tiny = tmp_path / "tiny.yaml"
         tiny.write_text(json.dumps(spec))
-        code = main(["ablate", str(tiny), "--set", "stereo.scale=0.1", "--skip", "figures", "--cache", str(tmp_path / "cache"),
-                     "--out", str(tmp_path / "out"), "--json", "-q"])
+        code = main(
+            [
+                "ablate",
+                str(tiny),
+                "--set",
+                "stereo.scale=0.1",
+                "--skip",
+                "figures",
+                "--cache",
+                str(tmp_path / "cache"),
+                "--out",
+                str(tmp_path / "out"),
+                "--json",
+                "-q",
+            ]
+        )
         captured = capsys.readouterr()
         assert code == 0, captured.err
         rows = {r["name"]: r for r in json.loads(captured.out)["variants"]}
@@ -266,8 +301,21 @@ class TestFrontEnds:
     def test_without_weights_the_first_defom_variant_names_itself(self, tmp_path, monkeypatch, capsys):
         monkeypatch.delenv("DAGPIPE_DEFOM_CHECKPOINT", raising=False)
         monkeypatch.delenv("DAGPIPE_SAM3_MODEL", raising=False)
-        code = main(["ablate", str(self.SPEC), "--set", "stereo.scale=0.1", "--skip", "figures", "--cache", str(tmp_path / "c"),
-                     "--out", str(tmp_path / "o"), "-q"])
+        code = main(
+            [
+                "ablate",
+                str(self.SPEC),
+                "--set",
+                "stereo.scale=0.1",
+                "--skip",
+                "figures",
+                "--cache",
+                str(tmp_path / "c"),
+                "--out",
+                str(tmp_path / "o"),
+                "-q",
+            ]
+        )
         err = capsys.readouterr().err
         assert code == 2 and "ablation_front_ends.yaml: variant 'v1+defom', node 'disparity', field 'checkpoint'" in err, err
         assert "DAGPIPE_DEFOM_CHECKPOINT" in err and "Traceback" not in err

@@ -60,8 +60,10 @@ class TestVersions:
 
     def test_filters_act_inside_masks_and_never_spread_nan(self, runs):
         results, _ = runs
-        for v, nodes in {5: ("iqr_outliers", "zscore_outliers", "local_outliers", "median_smooth"),
-                         6: ("mad_global", "spatial_consensus", "local_mad", "guided_filter", "adaptive_bilateral")}.items():
+        for v, nodes in {
+            5: ("iqr_outliers", "zscore_outliers", "local_outliers", "median_smooth"),
+            6: ("mad_global", "spatial_consensus", "local_mad", "guided_filter", "adaptive_bilateral"),
+        }.items():
             base = results[v].output("branch_depth")
             for node in nodes:
                 after = results[v].output(node)
@@ -101,7 +103,12 @@ class TestVersions:
         for v in range(1, 7):
             assert set(results[v].output("figures").names) == names
             for name in names:
-                decode_png({"src": "data:image/png;base64," + __import__("base64").b64encode((out / f"v{v}" / f"figures_{name}.png").read_bytes()).decode()})
+                decode_png(
+                    {
+                        "src": "data:image/png;base64,"
+                        + __import__("base64").b64encode((out / f"v{v}" / f"figures_{name}.png").read_bytes()).decode()
+                    }
+                )
         page = parse(write_report(out))
         captions = [image["alt"] for image in page.images]
         # a chart per metric that differs, the box plots of Fig. 8 on one axis, then the figures: V4-V6 share

@@ -52,11 +52,18 @@ class TestTruthOfTheOtherView:
         scene = render_forest_scene(scale=0.25, supersample=1)
         estimate = sgbm_disparity(scene.left, scene.right, num_disparities=32, block_size=5, mode="sgbm_3way")
         right = (scene.calibration["fx"] * scene.calibration["baseline_mm"] / scene.depth_right_mm).astype(np.float32)
-        empty = branch_crops(scene.depth_mm, MaskSet(np.zeros((0, *scene.depth_mm.shape), bool), np.zeros(0, np.float32), np.zeros(0, np.int32)))
+        empty = branch_crops(
+            scene.depth_mm, MaskSet(np.zeros((0, *scene.depth_mm.shape), bool), np.zeros(0, np.float32), np.zeros(0, np.int32))
+        )
         for truth, wrong in ((scene.disparity, False), (right, True)):
             caplog.clear()
             with caplog.at_level(logging.WARNING):
-                metrics(MetricsConfig(), empty, GroundTruth(scene.depth_mm, truth, np.zeros((0, *truth.shape), bool), []), disparity=Disparity(estimate))
+                metrics(
+                    MetricsConfig(),
+                    empty,
+                    GroundTruth(scene.depth_mm, truth, np.zeros((0, *truth.shape), bool), []),
+                    disparity=Disparity(estimate),
+                )
             assert ("right image's disparity (Middlebury's disp1)" in caplog.text) is wrong
 
     def test_right_view_moves_each_pixel_by_its_disparity_the_nearer_winning(self):
@@ -88,19 +95,40 @@ def test_a_void_border_in_a_label_png_stops_the_run(tmp_path, capsys):
     labels[200:300, 100:800] = 255
     labels[205:295, 105:795] = 1
     cv2.imwrite(str(tmp_path / "voc.png"), labels)
-    argv = ["run", str(ROOT / "graphs" / "v1.yaml"), "--stage", "segment=masks_from_file", "--set", f"segment.path={tmp_path / 'voc.png'}",
-            "--set", "stereo.scale=0.5", "--set", "stereo.supersample=1", "--target", "segment", "--cache", str(tmp_path / "c"), "-q"]
+    argv = [
+        "run",
+        str(ROOT / "graphs" / "v1.yaml"),
+        "--stage",
+        "segment=masks_from_file",
+        "--set",
+        f"segment.path={tmp_path / 'voc.png'}",
+        "--set",
+        "stereo.scale=0.5",
+        "--set",
+        "stereo.supersample=1",
+        "--target",
+        "segment",
+        "--cache",
+        str(tmp_path / "c"),
+        "-q",
+    ]
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert "node 'segment'" in err and "field 'ignore_labels'" in err and "Pascal VOC's void" in err and "Traceback" not in err
     assert main([*argv, "--set", "segment.ignore_labels=[0, 255]"]) == 0
 
 
-@pytest.mark.parametrize("palette, indices", [
-    ([0, 0, 0, 255, 255, 255], np.eye(4, dtype=np.uint8)),  # 1-bit: black, white
-    ([255, 255, 255, 0, 0, 0], 1 - np.eye(4, dtype=np.uint8)),  # white first: the index is not the meaning
-    ([0, 0, 0, 128, 128, 128, 255, 255, 255], np.eye(4, dtype=np.uint8) * 2 + np.fliplr(np.eye(4, dtype=np.uint8))),  # Middlebury's grey levels
-])
+@pytest.mark.parametrize(
+    "palette, indices",
+    [
+        ([0, 0, 0, 255, 255, 255], np.eye(4, dtype=np.uint8)),  # 1-bit: black, white
+        ([255, 255, 255, 0, 0, 0], 1 - np.eye(4, dtype=np.uint8)),  # white first: the index is not the meaning
+        (
+            [0, 0, 0, 128, 128, 128, 255, 255, 255],
+            np.eye(4, dtype=np.uint8) * 2 + np.fliplr(np.eye(4, dtype=np.uint8)),
+        ),  # Middlebury's grey levels
+    ],
+)
 def test_a_palette_nonocc_mask_is_read_by_its_colours(tmp_path, palette, indices):
     from PIL import Image
 

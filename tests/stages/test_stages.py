@@ -12,9 +12,9 @@ import pytest
 from dagpipe.cli import main
 from dagpipe.errors import InputError
 from stages.depth.conversion import branch_crops, disparity_to_depth
-from stages.metrics.scores import MetricsConfig, metrics
 from stages.geometry.pointcloud import PointCloudConfig, back_project, point_cloud
 from stages.masks.segment import ScoreFilterConfig, score_filter
+from stages.metrics.scores import MetricsConfig, metrics
 from stages.types import Calibration, MaskSet, StereoPair
 from tests.conftest import write
 
@@ -75,7 +75,6 @@ class TestMetrics:
         values = metrics(MetricsConfig(), bd).values
         assert values["branches"] == [] and values["avg_sigma_z_mm"] is None and values["total_pixels"] == 0
 
-
     def test_record_groups_appear_with_their_inputs(self):
         from stages.types import BranchGeometry, BranchRecord
 
@@ -91,6 +90,7 @@ class TestMetrics:
         assert list(measured) == statistics + list(BranchRecord.MEASURES) + ["geometry_reason"]
         assert measured["distance_mm"] == 1000.0 and measured["geometry_reason"] is None
         assert unseen["geometry_reason"] == "not measured" and unseen["distance_mm"] is None
+
 
 class TestScoreFilter:
     def test_strictly_above_threshold_and_ids_kept(self):
@@ -111,7 +111,7 @@ def _files_graph(tmp_path: Path, extra: str = "") -> Path:
     return write(
         tmp_path / "files.yaml",
         f"""
-extends: {Path(__file__).resolve().parents[2] / 'graphs' / 'v1.yaml'}
+extends: {Path(__file__).resolve().parents[2] / "graphs" / "v1.yaml"}
 nodes:
   stereo: {{stage: stereo_files, config: {{left: left.png, right: right.png, fx: 500, cx: 30, cy: 20, baseline_mm: 60}}}}
   disparity: {{config: {{num_disparities: 16}}}}
@@ -192,8 +192,12 @@ class TestTruthMetrics:
         masks[1, 5:10, 2:18] = True
         proposals = MaskSet(masks, np.ones(2, np.float32), np.arange(2, dtype=np.int32))
         truth = SceneTruth(
-            depth_mm=gt_depth, disparity=gt_depth, instance_masks=true, branches=[{"id": 0, "thin": True}],
-            proposals=proposals, proposal_instance=np.array([0, 0], np.int32),
+            depth_mm=gt_depth,
+            disparity=gt_depth,
+            instance_masks=true,
+            branches=[{"id": 0, "thin": True}],
+            proposals=proposals,
+            proposal_instance=np.array([0, 0], np.int32),
         )
         return branch_crops(depth, proposals), truth
 
@@ -230,7 +234,11 @@ class TestTruthMetrics:
         branches, truth = self.build()
         cut = np.zeros((1, 20, 20), bool)
         cut[0, 5:10, 2:9] = cut[0, 5:10, 11:18] = True  # a gap of 2 px: more than the coverage tolerance misses
-        values = metrics(MetricsConfig(coverage_tolerance_px=1), branch_crops(np.full((20, 20), 1000.0, np.float32), MaskSet(cut, np.ones(1, np.float32), np.zeros(1, np.int32))), truth).values
+        values = metrics(
+            MetricsConfig(coverage_tolerance_px=1),
+            branch_crops(np.full((20, 20), 1000.0, np.float32), MaskSet(cut, np.ones(1, np.float32), np.zeros(1, np.int32))),
+            truth,
+        ).values
         assert values["branches"][0]["skeleton_coverage"] >= 0.8
         assert values["branches"][0]["branch_connected"] is False and values["branches"][0]["mask_connected"] is False
 
@@ -278,8 +286,12 @@ class TestDisparityErrors:
         from stages.metrics._truth import disparity_errors
 
         errors = disparity_errors(np.ones((2, 2), np.float32), np.full((2, 2), np.nan, np.float32))
-        assert errors == {"pixels": 0, "density": None, **dict.fromkeys(["epe_px", "bad1", "bad2", "bad3", "d1"]),
-                          **dict.fromkeys(["valid_epe_px", "valid_bad1", "valid_bad2", "valid_bad3", "valid_d1"])}
+        assert errors == {
+            "pixels": 0,
+            "density": None,
+            **dict.fromkeys(["epe_px", "bad1", "bad2", "bad3", "d1"]),
+            **dict.fromkeys(["valid_epe_px", "valid_bad1", "valid_bad2", "valid_bad3", "valid_d1"]),
+        }
 
 
 class TestBox:

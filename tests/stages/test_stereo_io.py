@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from dagpipe.errors import InputError
-from stages.samples._motorcycle import read_motorcycle
-from stages.io._calibration import check_calibration, read_calibration
 from stages.disparity._sgbm import sgbm_disparity
+from stages.io._calibration import check_calibration, read_calibration
 from stages.io._images import check_pair, read_image
+from stages.samples._motorcycle import read_motorcycle
 
 MIDDLEBURY_CALIB = """cam0=[3979.911 0 1244.772; 0 3979.911 1019.507; 0 0 1]
 cam1=[3979.911 0 1369.115; 0 3979.911 1019.507; 0 0 1]
@@ -211,9 +211,7 @@ class TestCheckPair:
             check_pair(_rgb(), _rgb()[..., 0])
 
 
-def _shifted_pair(
-    shift: int, *, height: int = 48, width: int = 160
-) -> tuple[np.ndarray, np.ndarray]:
+def _shifted_pair(shift: int, *, height: int = 48, width: int = 160) -> tuple[np.ndarray, np.ndarray]:
     """Textured left image and the right view of a plane at disparity ``shift``."""
     rng = np.random.default_rng(3)
     texture = rng.integers(0, 256, (height, width + shift, 3), dtype=np.uint8)
@@ -331,7 +329,9 @@ class TestCalibrationFormatsAndSizes:
         assert (calib["width"], calib["height"]) == (1242.0, 375.0) and calib["ndisp"] == 256.0  # the most KITTI's PNGs hold
 
     def test_kitti_per_frame_p2_p3(self, tmp_path: Path) -> None:
-        lines = [line.replace("P_rect_02", "P2").replace("P_rect_03", "P3") for line in KITTI_CALIB.splitlines() if line.startswith("P_rect")]
+        lines = [
+            line.replace("P_rect_02", "P2").replace("P_rect_03", "P3") for line in KITTI_CALIB.splitlines() if line.startswith("P_rect")
+        ]
         path = tmp_path / "calib.txt"
         path.write_text("P0: 1 0 0 0 0 1 0 0 0 0 1 0\n" + "\n".join(lines) + "\n")
         calib = read_calibration(path)
@@ -376,7 +376,9 @@ class TestCalibrationFormatsAndSizes:
             fit_calibration(dict(GOOD), size)
         assert "principal point" in caplog.text and f"far from the centre of the {size[0]}x{size[1]} images" in caplog.text
 
-    @pytest.mark.parametrize(("key", "value", "message"), [("baseline_mm", 0.063, "give it in millimetres"), ("fx", 3.6, "give it in pixels")])
+    @pytest.mark.parametrize(
+        ("key", "value", "message"), [("baseline_mm", 0.063, "give it in millimetres"), ("fx", 3.6, "give it in pixels")]
+    )
     def test_unit_mistakes_are_refused(self, key: str, value: float, message: str) -> None:
         from stages.io._calibration import fit_calibration
 
@@ -465,7 +467,9 @@ def test_a_corrupt_png_is_named_with_the_decoders_words_and_nothing_bare_on_stde
         data[i] ^= 0x55
     broken.write_bytes(bytes(data))
     capfd.readouterr()
-    with pytest.raises(InputError, match=r"cannot decode the PNG: it is broken \(broken PNG file \(bad header checksum in b'IDAT'\)\)") as err:
+    with pytest.raises(
+        InputError, match=r"cannot decode the PNG: it is broken \(broken PNG file \(bad header checksum in b'IDAT'\)\)"
+    ) as err:
         read_image(broken, field="left")
     assert err.value.file == str(broken) and err.value.field == "left"
     assert "libpng" not in capfd.readouterr().err  # said in the error, not printed bare

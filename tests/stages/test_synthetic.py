@@ -7,15 +7,21 @@ import numpy as np
 import pytest
 
 from stages.samples._layout import SEMANTIC_CLASSES
-
 from stages.samples._scene import ForestScene, render_forest_scene
 
-SKY, BRANCH, FOLIAGE, FAR_TREE = (
-    SEMANTIC_CLASSES[k] for k in ("sky", "branch", "foliage", "far_tree")
-)
+SKY, BRANCH, FOLIAGE, FAR_TREE = (SEMANTIC_CLASSES[k] for k in ("sky", "branch", "foliage", "far_tree"))
 ARRAYS = (
-    "left", "right", "depth_mm", "disparity", "depth_right_mm", "semantic", "branch_ids",
-    "instance_masks", "sam_masks", "sam_scores", "sam_ids",
+    "left",
+    "right",
+    "depth_mm",
+    "disparity",
+    "depth_right_mm",
+    "semantic",
+    "branch_ids",
+    "instance_masks",
+    "sam_masks",
+    "sam_scores",
+    "sam_ids",
 )
 
 
@@ -101,8 +107,14 @@ class TestRenderForestScene:
         assert clean.sam_masks.shape == (m, h, w) and clean.sam_masks.dtype == bool
         assert clean.sam_scores.dtype == np.float32 and clean.sam_ids.shape == (m,)
         assert clean.calibration == {
-            "fx": 280.0, "fy": 280.0, "cx": 240.0, "cy": 135.0, "baseline_mm": 63.0,
-            "doffs": 0.0, "width": w, "height": h,
+            "fx": 280.0,
+            "fy": 280.0,
+            "cx": 240.0,
+            "cy": 135.0,
+            "baseline_mm": 63.0,
+            "doffs": 0.0,
+            "width": w,
+            "height": h,
         }
         assert [b["id"] for b in clean.branches] == list(range(k))
         assert sum(b["thin"] for b in clean.branches) == 2 and k == 7
@@ -138,9 +150,7 @@ class TestRenderForestScene:
         np.testing.assert_array_equal(np.isnan(clean.depth_mm), sky)
         np.testing.assert_array_equal(np.isnan(clean.disparity), sky)
         c = clean.calibration
-        np.testing.assert_allclose(
-            clean.disparity[~sky], c["fx"] * c["baseline_mm"] / clean.depth_mm[~sky], rtol=1e-6
-        )
+        np.testing.assert_allclose(clean.disparity[~sky], c["fx"] * c["baseline_mm"] / clean.depth_mm[~sky], rtol=1e-6)
         depth = clean.depth_mm[clean.semantic == BRANCH]
         assert 900 < depth.min() and depth.max() < 2100
         far = clean.depth_mm[clean.semantic == FAR_TREE]
@@ -190,9 +200,7 @@ class TestRenderForestScene:
         assert np.median(errors) < 2.5 and np.percentile(errors, 90) < 8.0
         assert np.median(wrong) > 2 * np.median(errors)
 
-    def test_sensor_noise_is_gaussian_and_independent_per_view(
-        self, clean: ForestScene, noisy: ForestScene
-    ) -> None:
+    def test_sensor_noise_is_gaussian_and_independent_per_view(self, clean: ForestScene, noisy: ForestScene) -> None:
         for name in ("depth_mm", "instance_masks", "sam_masks"):
             np.testing.assert_array_equal(getattr(clean, name), getattr(noisy, name))
         inner = (clean.left > 8) & (clean.left < 247)
@@ -281,9 +289,7 @@ class TestRenderForestScene:
             render_forest_scene(**options)
 
     def test_scene_content_options(self) -> None:
-        bare = render_forest_scene(
-            scale=0.1, supersample=1, n_thick=0, n_thin=2, n_foliage=0, n_far_trees=0, layout=CLASSIC
-        )
+        bare = render_forest_scene(scale=0.1, supersample=1, n_thick=0, n_thin=2, n_foliage=0, n_far_trees=0, layout=CLASSIC)
         assert [b["thin"] for b in bare.branches] == [True, True]
         assert not np.any(bare.semantic == FOLIAGE) and not np.any(bare.semantic == FAR_TREE)
         assert -1 not in bare.sam_ids and (bare.sam_scores < 0.7).sum() == 1
@@ -370,7 +376,9 @@ class TestConditions:
             scene = render_forest_scene(scale=0.25, noise_sigma=0.0, lighting=lighting, supersample=1, layout=CLASSIC)
             grey = scene.left.mean(axis=2)
             kept = [grey[m] for m in scene.instance_masks if m.sum() > 50]
-            return float(np.mean([np.percentile(g, 90) / max(np.percentile(g, 10), 1) for g in kept])), float(np.mean([g.mean() for g in kept]))
+            return float(np.mean([np.percentile(g, 90) / max(np.percentile(g, 10), 1) for g in kept])), float(
+                np.mean([g.mean() for g in kept])
+            )
 
         (low_contrast, low_level), (soft_contrast, soft_level) = branches("low_sun"), branches("overcast")
         back_contrast, back_level = branches("backlit")
@@ -456,10 +464,27 @@ class TestPrunerLayout:
 
         b = _SceneBuilder()
         ground, ball = b.new_object(0), b.new_object(1)
-        b.add_ellipsoids(ground, np.array([[0.0, 500.0, 2000.0]]), np.eye(3)[None], np.array([[1000.0, 10.0, 1000.0]]), rgb=(1, 1, 1), seed=1, tex=(1, 1, 0))
-        b.add_ellipsoids(ball, np.array([[0.0, 300.0, 2000.0]]), np.eye(3)[None], np.array([[50.0, 50.0, 50.0]]), rgb=(1, 1, 1), seed=2, tex=(1, 1, 0))
+        b.add_ellipsoids(
+            ground,
+            np.array([[0.0, 500.0, 2000.0]]),
+            np.eye(3)[None],
+            np.array([[1000.0, 10.0, 1000.0]]),
+            rgb=(1, 1, 1),
+            seed=1,
+            tex=(1, 1, 0),
+        )
+        b.add_ellipsoids(
+            ball, np.array([[0.0, 300.0, 2000.0]]), np.eye(3)[None], np.array([[50.0, 50.0, 50.0]]), rgb=(1, 1, 1), seed=2, tex=(1, 1, 0)
+        )
         # a tube far beside them (a scene has cones)
-        b.add_tube(b.new_object(2), np.array([[5000.0, 0.0, 2000.0], [5000.0, 100.0, 2000.0]]), np.array([5.0, 5.0]), rgb=(1, 1, 1), seed=3, tex=(1, 1, 0))
+        b.add_tube(
+            b.new_object(2),
+            np.array([[5000.0, 0.0, 2000.0], [5000.0, 100.0, 2000.0]]),
+            np.array([5.0, 5.0]),
+            rgb=(1, 1, 1),
+            seed=3,
+            tex=(1, 1, 0),
+        )
         g = b.build()
         up = Lighting(np.array([0.0, -1.0, 0.0], np.float32), 0.3, 0.7)  # Y points down: the sun straight above
         shadow = _shadow_map(g, up, np.array([[-1000.0, 280.0, 1000.0], [1000.0, 510.0, 3000.0]]))

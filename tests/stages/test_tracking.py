@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import json
 import math
-from contextlib import contextmanager
 import os
 import shutil
 import signal
 import subprocess
 import sys
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -18,8 +18,8 @@ import pytest
 
 from dagpipe import load_graph
 from dagpipe.errors import InputError
-from dagpipe.model.dataset import expand_frames
 from dagpipe.execution.executors import run_frames
+from dagpipe.model.dataset import expand_frames
 from stages.samples._flight import ApproachPlan, flight_poses, frame_count
 from stages.samples._scene import forest_layout, render_forest_scene
 from stages.tracking._association import assign, footprint
@@ -183,10 +183,28 @@ def _camera_folder(tmp_path: Path, result) -> Path:
 def _files_command(tmp_path: Path, camera: Path, *extra: str) -> list[str]:
     """``dagpipe run`` of the example graph for one's own flight, reading ``camera``."""
     return [
-        sys.executable, "-m", "dagpipe", "run", str(ROOT / "graphs" / "examples" / "approach_files.yaml"),
-        "--cache", str(tmp_path / "cache2"), "--out", str(tmp_path / "live"), "--skip", "figures", "--skip", "recording",
-        "--set", f"stereo.calibration={camera / 'calib.yaml'}", "--set", f"stereo.pose={camera}/{{frame}}_pose.txt",
-        "--set", f"segment.path={camera}/{{frame}}_masks.json", "--set", "stereo.min_depth_mm=480", *extra,
+        sys.executable,
+        "-m",
+        "dagpipe",
+        "run",
+        str(ROOT / "graphs" / "examples" / "approach_files.yaml"),
+        "--cache",
+        str(tmp_path / "cache2"),
+        "--out",
+        str(tmp_path / "live"),
+        "--skip",
+        "figures",
+        "--skip",
+        "recording",
+        "--set",
+        f"stereo.calibration={camera / 'calib.yaml'}",
+        "--set",
+        f"stereo.pose={camera}/{{frame}}_pose.txt",
+        "--set",
+        f"segment.path={camera}/{{frame}}_masks.json",
+        "--set",
+        "stereo.min_depth_mm=480",
+        *extra,
     ]
 
 
@@ -198,8 +216,9 @@ def _interruptible() -> None:
 @contextmanager
 def _live(command: list[str]):
     """A live run (``--follow``) in its own process; killed if the test leaves it running."""
-    process = subprocess.Popen(command, cwd=ROOT, stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"},
-                               preexec_fn=_interruptible)
+    process = subprocess.Popen(
+        command, cwd=ROOT, stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"}, preexec_fn=_interruptible
+    )
     try:
         yield process
     finally:
@@ -252,7 +271,9 @@ def test_follow_runs_frames_as_they_appear_stops_on_ctrl_c_and_resumes(tmp_path,
         batch = json.loads((flight[0] / "out" / name / "track_fusion.json").read_text())
         assert [(t["track"], t["branch"]) for t in live_fusion["tracks"]] == [(t["track"], t["branch"]) for t in batch["tracks"]]
         # the pose went through a quaternion file: equal to rounding
-        assert [t["fused_distance_mm"] for t in live_fusion["tracks"]] == pytest.approx([t["fused_distance_mm"] for t in batch["tracks"]], rel=1e-9)
+        assert [t["fused_distance_mm"] for t in live_fusion["tracks"]] == pytest.approx(
+            [t["fused_distance_mm"] for t in batch["tracks"]], rel=1e-9
+        )
 
 
 def test_follow_waits_for_a_bad_frame_to_be_rewritten(tmp_path, flight):
@@ -281,8 +302,12 @@ def test_a_flight_without_poses_is_tracked_in_the_cameras_frame(tmp_path):
     camera = _camera_folder(tmp_path, result)
     for frame in result.frames:
         _write_frame(camera, frame.name, frame, pose=False)
-    done = subprocess.run(_files_command(tmp_path, camera, "--set", "stereo.pose=null", "--set", f"stereo.dataset={camera}", "-q"),
-                          cwd=ROOT, capture_output=True, text=True)
+    done = subprocess.run(
+        _files_command(tmp_path, camera, "--set", "stereo.pose=null", "--set", f"stereo.dataset={camera}", "-q"),
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+    )
     assert done.returncode == 0, done.stderr
     assert "assume frame_interval_s = 0.1 s" in done.stderr  # no time stamps: the assumed interval is said
     frames = [json.loads((tmp_path / "live" / f.name / "track_fusion.json").read_text()) for f in result.frames]
@@ -300,17 +325,44 @@ def test_a_flight_without_poses_is_tracked_in_the_cameras_frame(tmp_path):
     trend = seen[0]["raw_distance_mm"] - seen[-1]["raw_distance_mm"]
     assert target[2]["closing_speed_mm_s"] * trend > 0
     assert (frames[2]["time_to_contact_s"] is not None) == (target[2]["closing_speed_mm_s"] > 0)
-    told = subprocess.run(_files_command(tmp_path, camera, "--set", "stereo.pose=null", "--set", f"stereo.dataset={camera}", "-q",
-                                         "--set", "track_fusion.frame_interval_s=0.2"), cwd=ROOT, capture_output=True, text=True)
+    told = subprocess.run(
+        _files_command(
+            tmp_path,
+            camera,
+            "--set",
+            "stereo.pose=null",
+            "--set",
+            f"stereo.dataset={camera}",
+            "-q",
+            "--set",
+            "track_fusion.frame_interval_s=0.2",
+        ),
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+    )
     assert told.returncode == 0 and "frame_interval_s" not in told.stderr  # set: nothing to say
 
 
 def test_the_flight_summary_counts_switches_pairs_one_to_one_and_judges_the_target_choice():
     def frame(*records, target_track=None, target_branch=None, target_branch_track=None):
-        branches = [{"id": i, "truth_id": truth, "track": track, "gt_pixels": pixels,
-                     "gt_support_distance_error_mm": raw, "gt_fused_distance_error_mm": fused}
-                    for i, (truth, track, pixels, raw, fused) in enumerate(records)]
-        return {"branches": branches, "target_track": target_track, "target_branch": target_branch, "target_branch_track": target_branch_track}
+        branches = [
+            {
+                "id": i,
+                "truth_id": truth,
+                "track": track,
+                "gt_pixels": pixels,
+                "gt_support_distance_error_mm": raw,
+                "gt_fused_distance_error_mm": fused,
+            }
+            for i, (truth, track, pixels, raw, fused) in enumerate(records)
+        ]
+        return {
+            "branches": branches,
+            "target_track": target_track,
+            "target_branch": target_branch,
+            "target_branch_track": target_branch_track,
+        }
 
     frames = [
         frame((0, 1, 100, 10.0, 8.0), (1, 2, 100, 4.0, 2.0), target_track=1, target_branch=0, target_branch_track=1),
@@ -399,15 +451,26 @@ def test_a_trajectory_file_gives_each_frame_its_pose_by_its_time_stamp(tmp_path,
         _write_pose(tmp_path / "one.txt", pose)
         lines.append((tmp_path / "one.txt").read_text())
     (camera / "trajectory.txt").write_text("# time tx ty tz qx qy qz qw\n" + "\n".join(lines) + "\n")
-    command = _files_command(tmp_path, camera, "--set", "stereo.pose=null", "--set", f"stereo.dataset={camera}",
-                             "--set", f"stereo.trajectory={camera / 'trajectory.txt'}", "-q")
+    command = _files_command(
+        tmp_path,
+        camera,
+        "--set",
+        "stereo.pose=null",
+        "--set",
+        f"stereo.dataset={camera}",
+        "--set",
+        f"stereo.trajectory={camera / 'trajectory.txt'}",
+        "-q",
+    )
     done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
     for frame in result.frames:
         name = f"{frame.result.output('stereo', 'pose').time_s:.6f}"
         fused = json.loads((tmp_path / "live" / name / "track_fusion.json").read_text())
         batch = json.loads((tmp / "out" / frame.name / "track_fusion.json").read_text())
-        assert [t["fused_distance_mm"] for t in fused["tracks"]] == pytest.approx([t["fused_distance_mm"] for t in batch["tracks"]], rel=1e-9)
+        assert [t["fused_distance_mm"] for t in fused["tracks"]] == pytest.approx(
+            [t["fused_distance_mm"] for t in batch["tracks"]], rel=1e-9
+        )
     # a frame the trajectory has no pose for is refused, naming it
     cv2.imwrite(str(camera / "5.000000_left.png"), np.zeros((8, 8, 3), np.uint8))
     cv2.imwrite(str(camera / "5.000000_right.png"), np.zeros((8, 8, 3), np.uint8))
@@ -462,8 +525,13 @@ def test_an_implausible_camera_motion_is_refused_first_and_restarts_the_filters_
     def fuse(k: int, shift_mm: float):
         pose = frames[k].output("stereo", "pose")
         moved = CameraPose(pose.time_s, pose.rotation, pose.centre + [shift_mm, 0, 0], pose.frame)
-        inputs = {"tracks": frames[k].output("branch_tracks"), "geometry": frames[k].output("branch_geometry"),
-                  "stereo": frames[k].output("stereo", "pair"), "pose": moved, "previous": frames[k - 1].output("track_fusion")}
+        inputs = {
+            "tracks": frames[k].output("branch_tracks"),
+            "geometry": frames[k].output("branch_geometry"),
+            "stereo": frames[k].output("stereo", "pair"),
+            "pose": moved,
+            "previous": frames[k - 1].output("track_fusion"),
+        }
         return track_fusion(TrackFusionConfig(), **inputs)
 
     with pytest.raises(InputError, match="are the poses in metres"):
@@ -517,9 +585,17 @@ def test_the_fixed_lag_smoother_gives_the_conditional_mean_of_the_frame_lag_befo
 
 def test_the_flight_summary_judges_smoothed_distances_at_the_frame_they_are_of():
     def record(track, truth, raw, fused, smoothed=None):
-        return {"id": track, "truth_id": 0, "track": track, "gt_pixels": 100, "gt_support_distance_mm": truth,
-                "gt_support_distance_error_mm": raw, "gt_fused_distance_error_mm": fused,
-                "smoothed_distance_mm": smoothed, "smoother_lag": 1}
+        return {
+            "id": track,
+            "truth_id": 0,
+            "track": track,
+            "gt_pixels": 100,
+            "gt_support_distance_mm": truth,
+            "gt_support_distance_error_mm": raw,
+            "gt_fused_distance_error_mm": fused,
+            "smoothed_distance_mm": smoothed,
+            "smoother_lag": 1,
+        }
 
     frames = [
         {"branches": [record(1, 1000.0, 9.0, 8.0)], "target_branch": 1},
@@ -540,8 +616,30 @@ def test_the_fused_axis_line_is_judged_at_the_true_cut_point():
     from stages.types import FusedTrack, TrackFusion
 
     nan = float("nan")
-    fused = FusedTrack(7, 3, 4, False, None, None, nan, nan, 0.0, None, None, None, None, None, None, None, None, None,
-                       [1.0, 0.0, 0.0], None, {}, fused_axis_point_mm=[0.0, 10.0, 1000.0])
+    fused = FusedTrack(
+        7,
+        3,
+        4,
+        False,
+        None,
+        None,
+        nan,
+        nan,
+        0.0,
+        None,
+        None,
+        None,
+        None,
+        None,
+        None,
+        None,
+        None,
+        None,
+        [1.0, 0.0, 0.0],
+        None,
+        {},
+        fused_axis_point_mm=[0.0, 10.0, 1000.0],
+    )
     fusion = TrackFusion(4, 0.4, (fused,), 7, None, [0.0, 0.0, 0.0])
     # the true cut point 5 mm below the fused line (which runs along X through (0, 10, 1000)), 200 mm along it
     records = [{"id": 3, "gt_cut_point_mm": [200.0, 15.0, 1000.0]}, {"id": 4, "gt_cut_point_mm": None}]

@@ -108,10 +108,7 @@ class CorrelationVolume:
     def displacement(self, disp: torch.Tensor) -> torch.Tensor:
         """Windows around ``x - d`` on every level, ``(N, levels (2r+1), H, W)``."""
         target = self._columns - disp.reshape(-1, 1).float()
-        samples = [
-            _sample_rows(volume, self._offsets + target / 2**level)
-            for level, volume in enumerate(self._pyramid)
-        ]
+        samples = [_sample_rows(volume, self._offsets + target / 2**level) for level, volume in enumerate(self._pyramid)]
         return self._to_map(torch.cat(samples, dim=1))
 
     def scaled(self, disp: torch.Tensor) -> torch.Tensor:

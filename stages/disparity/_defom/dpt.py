@@ -57,9 +57,7 @@ class _FusionBlock(nn.Module):
         self.resConfUnit1 = _ResidualConvUnit(features)
         self.resConfUnit2 = _ResidualConvUnit(features)
 
-    def forward(
-        self, coarse: torch.Tensor, lateral: torch.Tensor | None, size: Sequence[int] | None
-    ) -> torch.Tensor:
+    def forward(self, coarse: torch.Tensor, lateral: torch.Tensor | None, size: Sequence[int] | None) -> torch.Tensor:
         x = coarse if lateral is None else coarse + self.resConfUnit1(lateral)
         x = self.resConfUnit2(x)
         if size is not None:
@@ -127,9 +125,7 @@ class DepthHead(_DPTTrunk):
 class FeatureHead(_DPTTrunk):
     """Depth-foundation features for the context and matching encoders."""
 
-    def forward(
-        self, tokens: Sequence[torch.Tensor], gh: int, gw: int, out_size: Sequence[int]
-    ) -> tuple[list[torch.Tensor], torch.Tensor]:
+    def forward(self, tokens: Sequence[torch.Tensor], gh: int, gw: int, out_size: Sequence[int]) -> tuple[list[torch.Tensor], torch.Tensor]:
         """Context features and the fused stride-4 map of every image.
 
         ``tokens`` holds the left images' tokens followed by the right ones'
@@ -138,9 +134,6 @@ class FeatureHead(_DPTTrunk):
         ``2N`` images.
         """
         oh, ow = out_size
-        maps = [
-            resize(x, (oh // 2**level, ow // 2**level))
-            for level, x in enumerate(self.reassemble(tokens, gh, gw))
-        ]
+        maps = [resize(x, (oh // 2**level, ow // 2**level)) for level, x in enumerate(self.reassemble(tokens, gh, gw))]
         n = tokens[0].shape[0] // 2
         return [x[:n] for x in maps[:3]], self.fuse(maps)

@@ -103,9 +103,7 @@ class _ResNetTrunk(nn.Module):
 
     @staticmethod
     def _stage(in_planes: int, planes: int, norm: Norm, stride: int) -> nn.Sequential:
-        return nn.Sequential(
-            _ResidualBlock(in_planes, planes, norm, stride), _ResidualBlock(planes, planes, norm)
-        )
+        return nn.Sequential(_ResidualBlock(in_planes, planes, norm, stride), _ResidualBlock(planes, planes, norm))
 
     def trunk(self, x: torch.Tensor) -> torch.Tensor:
         x = F.relu(self.norm1(self.conv1(x)))
@@ -137,13 +135,11 @@ class ContextEncoder(_ResNetTrunk):
         self.layer5 = self._stage(128, 128, norm, 2)
         self.conv08 = _ConvBlock(depth_dim, 128, norm)
         self.outputs08 = nn.ModuleList(
-            nn.Sequential(_ResidualBlock(128, 128, norm), nn.Conv2d(128, hidden_dim, 3, padding=1))
-            for _ in range(2)
+            nn.Sequential(_ResidualBlock(128, 128, norm), nn.Conv2d(128, hidden_dim, 3, padding=1)) for _ in range(2)
         )
         self.conv16 = _ConvBlock(depth_dim, 128, norm)
         self.outputs16 = nn.ModuleList(
-            nn.Sequential(_ResidualBlock(128, 128, norm), nn.Conv2d(128, hidden_dim, 3, padding=1))
-            for _ in range(2)
+            nn.Sequential(_ResidualBlock(128, 128, norm), nn.Conv2d(128, hidden_dim, 3, padding=1)) for _ in range(2)
         )
         self.conv32 = _ConvBlock(depth_dim, 128, norm)
         self.outputs32 = nn.ModuleList(nn.Conv2d(128, hidden_dim, 3, padding=1) for _ in range(2))

@@ -136,9 +136,7 @@ class DefomStereo(nn.Module):
         self.defomencoder = DefomEncoder(encoder, IDEPTH_SCALE)
         depth_dim = self.defomencoder.out_dim
         self.fnet = FeatureEncoder(depth_dim)
-        self.context_zqr_convs = nn.ModuleList(
-            nn.Conv2d(HIDDEN_DIM, 3 * HIDDEN_DIM, 3, padding=1) for _ in range(3)
-        )
+        self.context_zqr_convs = nn.ModuleList(nn.Conv2d(HIDDEN_DIM, 3 * HIDDEN_DIM, 3, padding=1) for _ in range(3))
         self.update_block = UpdateBlock(CORR_LEVELS * (2 * CORR_RADIUS + 1), HIDDEN_DIM, DOWNSAMPLE)
         self.scale_update_block = UpdateBlock(len(SCALE_LIST) * (2 * SCALE_CORR_RADIUS + 1), HIDDEN_DIM, DOWNSAMPLE)
         self.cnet = ContextEncoder(depth_dim, HIDDEN_DIM, CONTEXT_NORM)
@@ -146,13 +144,9 @@ class DefomStereo(nn.Module):
     def prepare(self, left: torch.Tensor, right: torch.Tensor) -> StereoContext:
         """Pad, normalise and encode a pair of float images ``(N, 3, H, W)`` in 0..255."""
         if left.ndim != 4 or left.shape[1] != 3 or left.shape != right.shape:
-            raise ValueError(
-                f"left and right must both be (N, 3, H, W), got {tuple(left.shape)} and {tuple(right.shape)}"
-            )
+            raise ValueError(f"left and right must both be (N, 3, H, W), got {tuple(left.shape)} and {tuple(right.shape)}")
         padding = _centred_padding(*left.shape[-2:])
-        left, right = (
-            (F.pad(x.float(), padding, mode="replicate") - self.mean) / self.std for x in (left, right)
-        )
+        left, right = ((F.pad(x.float(), padding, mode="replicate") - self.mean) / self.std for x in (left, right))
         grid = (left.shape[2] // DOWNSAMPLE, left.shape[3] // DOWNSAMPLE)
         depth_features, fused, init_disp = self.defomencoder(left, right, grid)
         levels = self.cnet(left, depth_features)
@@ -167,10 +161,7 @@ class DefomStereo(nn.Module):
             scale_radius=SCALE_CORR_RADIUS,
         )
         net = tuple(torch.tanh(hidden) for hidden, _ in levels)
-        context = tuple(
-            tuple(conv(torch.relu(ctx)).chunk(3, dim=1))
-            for (_, ctx), conv in zip(levels, self.context_zqr_convs)
-        )
+        context = tuple(tuple(conv(torch.relu(ctx)).chunk(3, dim=1)) for (_, ctx), conv in zip(levels, self.context_zqr_convs))
         return StereoContext(init_disp.float(), net, context, volume, padding)
 
     def refine(self, ctx: StereoContext, iters: int = 32, scale_iters: int = 8) -> torch.Tensor:
@@ -269,10 +260,7 @@ def defom_disparity(
     check_image(left_uint8_hwc, "left_uint8_hwc")
     check_image(right_uint8_hwc, "right_uint8_hwc")
     if left_uint8_hwc.shape != right_uint8_hwc.shape:
-        raise ValueError(
-            f"right_uint8_hwc must have the shape of left_uint8_hwc {left_uint8_hwc.shape}, "
-            f"got {right_uint8_hwc.shape}"
-        )
+        raise ValueError(f"right_uint8_hwc must have the shape of left_uint8_hwc {left_uint8_hwc.shape}, got {right_uint8_hwc.shape}")
     _check_schedule(iters, scale_iters)
     if precision not in _PRECISIONS:
         raise ValueError(f"precision must be one of {sorted(_PRECISIONS)}, got {precision!r}")
@@ -286,14 +274,9 @@ def defom_disparity(
     height, width = left_uint8_hwc.shape[:2]
     scale = 1.0 if max_size is None else min(1.0, max_size / max(height, width))
     size = (max(1, round(width * scale)), max(1, round(height * scale)))
-    pair = [
-        img if scale == 1.0 else cv2.resize(img, size, interpolation=cv2.INTER_AREA)
-        for img in (left_uint8_hwc, right_uint8_hwc)
-    ]
+    pair = [img if scale == 1.0 else cv2.resize(img, size, interpolation=cv2.INTER_AREA) for img in (left_uint8_hwc, right_uint8_hwc)]
     dtype = _PRECISIONS[precision]
-    autocast = (
-        contextlib.nullcontext() if dtype is None else torch.autocast(device_type=device.type, dtype=dtype)
-    )
+    autocast = contextlib.nullcontext() if dtype is None else torch.autocast(device_type=device.type, dtype=dtype)
     model.eval()
     with torch.inference_mode(), autocast:
         disp = model(*(_to_tensor(img, device) for img in pair), iters=iters, scale_iters=scale_iters)

@@ -82,9 +82,7 @@ def _layout(source: nn.Module | Mapping | str | Path) -> dict[str, tuple[tuple[i
             raise FileNotFoundError(f"manifest not found: {path}")
         source = json.loads(path.read_text())
     if not isinstance(source, Mapping):
-        raise ValueError(
-            f"model_or_manifest must be a module, a manifest mapping or a path, got {type(source).__name__}"
-        )
+        raise ValueError(f"model_or_manifest must be a module, a manifest mapping or a path, got {type(source).__name__}")
     try:
         return {k: (tuple(v["shape"]), str(v["dtype"]).startswith(("float", "bfloat"))) for k, v in source.items()}
     except (KeyError, TypeError) as exc:
