@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import io
+from types import ModuleType
+from typing import Any
 
 
-def pyplot():
+def pyplot() -> ModuleType:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -14,7 +16,7 @@ def pyplot():
     return plt
 
 
-def png_bytes(figure, dpi: int = 100) -> bytes:
+def png_bytes(figure: Any, dpi: int = 100) -> bytes:
     """The figure as PNG, without the Software metadata (so bytes depend on the drawing only); closes it."""
     buffer = io.BytesIO()
     figure.savefig(buffer, format="png", dpi=dpi, metadata={"Software": None})

@@ -14,6 +14,7 @@ import os
 import stat
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 from urllib.parse import urlsplit
 
 from dagpipe.cache.history import RunHistory
@@ -83,7 +84,7 @@ class Cache:
         self.files.flush()
         self.code.flush()
 
-    def __reduce__(self):
+    def __reduce__(self) -> tuple[Any, ...]:
         # a worker reopens the directory: its memos are its own, not copies of this process's
 
         if isinstance(self.store, LayeredStore):

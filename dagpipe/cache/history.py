@@ -44,7 +44,8 @@ class RunHistory:
                     return dict(self._memory[(place, node)])
                 continue
             try:
-                return read_json(self._path(place, node))
+                record: dict[str, Any] | None = read_json(self._path(place, node))
+                return record
             except (OSError, ValueError):
                 continue
         return None

@@ -115,7 +115,7 @@ class ObjectStore(PackedZarrStore):
         except Exception as exc:  # noqa: BLE001 - obstore says ValueError or its own error for a URL it cannot open
             raise InputError(f"cannot open the cache URL: {str(exc).splitlines()[0][:300]}", field="cache", file=self.url) from None
 
-    def __reduce__(self):
+    def __reduce__(self) -> tuple[Any, ...]:
         return (ObjectStore, (self.url,), {"read_only": self.read_only})
 
     def __setstate__(self, state: Mapping[str, Any]) -> None:
@@ -231,7 +231,7 @@ class ObjectStore(PackedZarrStore):
             str(meta["writer"])
         except (ValueError, KeyError, TypeError, AttributeError) as exc:
             raise CorruptEntry(key, f"broken manifest ({exc})") from None
-        return meta
+        return dict(meta)
 
     @staticmethod
     def _info(meta: Mapping[str, Any], created: bool = False) -> EntryInfo:

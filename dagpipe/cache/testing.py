@@ -54,10 +54,10 @@ class StoreConformance:
     def make_store(self, tmp_path: Path, *, read_only: bool = False) -> Store:
         raise NotImplementedError
 
-    def test_miss_is_none(self, tmp_path):
+    def test_miss_is_none(self, tmp_path: Path) -> None:
         assert self.make_store(tmp_path).lookup(key("absent")) is None
 
-    def test_round_trip(self, tmp_path):
+    def test_round_trip(self, tmp_path: Path) -> None:
         store = self.make_store(tmp_path)
         value = ConformanceValue(
             np.arange(10, dtype=np.float32),
@@ -74,45 +74,45 @@ class StoreConformance:
         np.testing.assert_array_equal(loaded.crops[1], np.arange(4))
         assert loaded.meta == {"n": 10, "x": [1, None]}
 
-    def test_stored_values_do_not_follow_the_callers_arrays(self, tmp_path):
+    def test_stored_values_do_not_follow_the_callers_arrays(self, tmp_path: Path) -> None:
         store = self.make_store(tmp_path)
         values = np.zeros(5, np.float32)
         info = store.save(key("copy"), {"v": ConformanceValue(values)}, {})
         values[:] = 7
         assert not store.load(info, "v").values.any()
 
-    def test_empty_arrays(self, tmp_path):
+    def test_empty_arrays(self, tmp_path: Path) -> None:
         store = self.make_store(tmp_path)
         info = store.save(key("e"), {"v": ConformanceValue(np.zeros((0, 4, 5), bool))}, {})
         assert store.load(info, "v").values.shape == (0, 4, 5)
 
-    def test_second_writer_of_a_key_succeeds(self, tmp_path):
+    def test_second_writer_of_a_key_succeeds(self, tmp_path: Path) -> None:
         store = self.make_store(tmp_path)
         first = store.save(key("dup"), {"v": ConformanceValue(np.ones(3, np.float32))}, {})
         second = store.save(key("dup"), {"v": ConformanceValue(np.ones(3, np.float32))}, {})
         assert first.outputs == second.outputs and first.created and not second.created
 
-    def test_delete(self, tmp_path):
+    def test_delete(self, tmp_path: Path) -> None:
         store = self.make_store(tmp_path)
         store.save(key("d"), {"v": ConformanceValue(np.ones(3, np.float32))}, {})
         store.delete(key("d"))
         assert store.lookup(key("d")) is None
         store.delete(key("d"))  # twice is fine
 
-    def test_entries_lists_what_was_saved(self, tmp_path):
+    def test_entries_lists_what_was_saved(self, tmp_path: Path) -> None:
         store = self.make_store(tmp_path)
         for name in ("x", "y"):
             store.save(key(name), {"v": ConformanceValue(np.ones(2, np.float32))}, {"node": name})
         assert sorted(e.provenance["node"] for e in store.entries()) == ["x", "y"]
 
-    def test_keys_must_be_digests(self, tmp_path):
+    def test_keys_must_be_digests(self, tmp_path: Path) -> None:
         import pytest
 
         store = self.make_store(tmp_path)
         with pytest.raises(ValueError):
             store.lookup("../../etc")
 
-    def test_read_only_refuses_writes(self, tmp_path):
+    def test_read_only_refuses_writes(self, tmp_path: Path) -> None:
         import pytest
 
         writable = self.make_store(tmp_path)
@@ -124,7 +124,7 @@ class StoreConformance:
         with pytest.raises(CacheError, match="read-only"):
             store.delete(key("r"))
 
-    def test_pickles_for_workers(self, tmp_path):
+    def test_pickles_for_workers(self, tmp_path: Path) -> None:
         if not self.shared:
             return
         store = self.make_store(tmp_path)

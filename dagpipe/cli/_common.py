@@ -10,7 +10,7 @@ import os
 import re
 import sys
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, NoReturn
 
 from dagpipe.errors import InputError
 
@@ -30,7 +30,7 @@ class Parser(argparse.ArgumentParser):
         kwargs.setdefault("allow_abbrev", False)  # --js is not --json: an option is spelled out
         super().__init__(*args, **kwargs)
 
-    def error(self, message: str):
+    def error(self, message: str) -> NoReturn:  # argparse would print and exit here
         raise UsageError(self, message)
 
 
@@ -58,7 +58,9 @@ def skip_option(p: argparse.ArgumentParser) -> None:
     p.add_argument("--skip", action="append", metavar="NODE", help="leave NODE and what needs it out of the run, e.g. figures (repeatable)")
 
 
-def cache_options(cache_help: str | None = "cache root (default: $DAGPIPE_CACHE or ./cache)", remote_help: str | None = REMOTE_HELP):
+def cache_options(
+    cache_help: str | None = "cache root (default: $DAGPIPE_CACHE or ./cache)", remote_help: str | None = REMOTE_HELP
+) -> Callable[[argparse.ArgumentParser], None]:
     def add(p: argparse.ArgumentParser) -> None:
         p.add_argument("--cache", metavar="DIR", help=cache_help)
         if remote_help is not None:
@@ -67,7 +69,7 @@ def cache_options(cache_help: str | None = "cache root (default: $DAGPIPE_CACHE 
     return add
 
 
-def override_options(where: str = ""):
+def override_options(where: str = "") -> Callable[[argparse.ArgumentParser], None]:
     def add(p: argparse.ArgumentParser) -> None:
         p.add_argument("--set", action="append", metavar="NODE.FIELD=VALUE", help=f"override a config field{where} (repeatable)")
         p.add_argument(

@@ -6,7 +6,7 @@ import argparse
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from dagpipe.cli._common import (
     cache_options,
@@ -26,6 +26,10 @@ from dagpipe.cli._common import (
     write_output,
 )
 
+if TYPE_CHECKING:
+    from dagpipe.model.dataset import Frame
+    from dagpipe.model.graph import Graph
+
 
 def add_commands(sub: Any) -> None:
     graph_command = parent(
@@ -39,7 +43,8 @@ def add_commands(sub: Any) -> None:
     )
 
     def command(name: str, help_text: str, *more: argparse.ArgumentParser) -> argparse.ArgumentParser:
-        return sub.add_parser(name, help=help_text, description=help_text, parents=[graph_command, *more])
+        parser: argparse.ArgumentParser = sub.add_parser(name, help=help_text, description=help_text, parents=[graph_command, *more])
+        return parser
 
     p = command("run", "Run a graph; only stages whose inputs, config or code changed run.", parent(quiet_option))
     p.add_argument("--out", metavar="DIR", help="where final outputs go (default: $DAGPIPE_OUT or out, then /<graph name>)")
@@ -99,7 +104,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     return strict(args, sum(len(w) for w in result.warnings.values()))
 
 
-def _follow(args: argparse.Namespace, graph, out_dir: Path) -> int:
+def _follow(args: argparse.Namespace, graph: Graph, out_dir: Path) -> int:
     """Run the frames of a folder as they arrive (:mod:`dagpipe.execution.follow`) until Ctrl-C; a rerun resumes."""
     import signal
 
@@ -112,7 +117,7 @@ def _follow(args: argparse.Namespace, graph, out_dir: Path) -> int:
     if not args.quiet:
         err(f"{graph.name}: following {args.follow} every {args.poll:g} s (Ctrl-C stops; the same command resumes)")
 
-    def stop(signum, frame):  # a service manager's SIGTERM stops the run as Ctrl-C does
+    def stop(signum: int, frame: Any) -> None:  # a service manager's SIGTERM stops the run as Ctrl-C does
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, stop)
@@ -143,7 +148,7 @@ def _follow(args: argparse.Namespace, graph, out_dir: Path) -> int:
         return strict(args, follower.warnings)
 
 
-def _run_frames(args: argparse.Namespace, graph, frames, out_dir: Path) -> int:
+def _run_frames(args: argparse.Namespace, graph: Graph, frames: list[Frame], out_dir: Path) -> int:
     from dagpipe.execution.executors import run_frames
 
     def started(dashboard: str | None) -> None:

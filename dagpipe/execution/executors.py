@@ -360,7 +360,8 @@ class DaskExecutor(Executor):
 
     @property
     def dashboard(self) -> str | None:
-        return self.client.dashboard_link
+        link = self.client.dashboard_link
+        return None if link is None else str(link)
 
     def submit(self, task: Task, inputs: Callable[[], Mapping[str, Any]]) -> Hashable:
         future = self.client.submit(run_task, self.cache, task, key=f"{task.node.stage.name}-{task.key}", pure=False)
@@ -389,7 +390,7 @@ class TLSFiles:
     cert: str
     key: str
 
-    def security(self):
+    def security(self) -> Any:
         from distributed import Security
 
         for label, path in (("--tls-ca-file", self.ca_file), ("--tls-cert", self.cert), ("--tls-key", self.key)):
@@ -403,7 +404,7 @@ class TLSFiles:
 CLUSTER_START_ATTEMPTS = 3
 
 
-def _start_cluster(cluster_type: type, workers: int):
+def _start_cluster(cluster_type: type, workers: int) -> Any:
     """A LocalCluster of ``workers`` processes, everything it opens bound to loopback.
 
     A worker that dies while the cluster starts (``Nanny failed to

@@ -89,11 +89,11 @@ class _ListingMemo:
 
     def __init__(self) -> None:
         self.frames: list[Frame] | None = None
-        self.state: tuple = ()
+        self.state: tuple[Any, ...] = ()
         self.listed_ns = 0
-        self._subfolders: dict[str, tuple[tuple, list[str]]] = {}
+        self._subfolders: dict[str, tuple[tuple[Any, ...], list[str]]] = {}
 
-    def lookup(self, graph: Graph) -> tuple[list[Frame] | None, tuple]:
+    def lookup(self, graph: Graph) -> tuple[list[Frame] | None, tuple[Any, ...]]:
         """The listing if nothing it read has changed (else None), and the state now.
 
         A dataset node that names no file of its listing (no file field) is listed on every look."""
@@ -104,10 +104,10 @@ class _ListingMemo:
         fresh = self.frames is not None and state == self.state and newest + self.racy_s * 1e9 < self.listed_ns
         return (self.frames if fresh else None), state
 
-    def store(self, frames: list[Frame], state: tuple, listed_ns: int) -> None:
+    def store(self, frames: list[Frame], state: tuple[Any, ...], listed_ns: int) -> None:
         self.frames, self.state, self.listed_ns = frames, state, listed_ns
 
-    def _state(self, graph: Graph) -> tuple:
+    def _state(self, graph: Graph) -> tuple[Any, ...]:
         roots = [
             str(getattr(node.config, name))
             for node in graph.nodes.values()
@@ -115,7 +115,7 @@ class _ListingMemo:
             for name in file_fields(type(node.config))
             if getattr(node.config, name)
         ]
-        state: list[tuple[str, tuple | None]] = []
+        state: list[tuple[str, tuple[Any, ...] | None]] = []
         seen: set[tuple[int, int]] = set()
         while roots:
             path = roots.pop()
@@ -174,8 +174,8 @@ class Follower:
     failing: str | None = None  # the frame that failed and waits for its files to change
     _last: RunResult | None = None
     _done: set[str] = field(default_factory=set)
-    _seen: dict[str, tuple[tuple, float]] = field(default_factory=dict)  # frame -> its files' state, and since when
-    _failed: dict[str, tuple[tuple, float]] = field(default_factory=dict)
+    _seen: dict[str, tuple[tuple[Any, ...], float]] = field(default_factory=dict)  # frame -> its files' state, and since when
+    _failed: dict[str, tuple[tuple[Any, ...], float]] = field(default_factory=dict)
     _said: set[tuple[str, str]] = field(default_factory=set)
     _cached: list[str] = field(default_factory=list)  # frames found done since the last event
     _start: float = field(default_factory=time.perf_counter)
@@ -260,7 +260,7 @@ class Follower:
         self._cached.clear()
         return [Event("cached", last, f"{count} frame{'s' * (count != 1)}")]
 
-    def _try(self, frame: Frame, state: tuple, now: float) -> Event | None:
+    def _try(self, frame: Frame, state: tuple[Any, ...], now: float) -> Event | None:
         """Run ``frame`` if it is ready; None when it is not (yet), or an event."""
         missing = [(node, name, path) for node, name, path, info in state if info is None]
         if missing:

@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Any, Callable, Collection, Hashable, Iterable, Mapping
 
 from dagpipe.cache import Cache
+from dagpipe.cache.store import EntryInfo
 from dagpipe.errors import CorruptEntry, DagpipeError, InputError
 from dagpipe.execution.compute import Execution, NodeReport, RunResult, compute_entry, finish, prepare
 from dagpipe.fileio import safe_component
@@ -357,7 +358,7 @@ class Scheduler:
             self.settle(frame, node, frame.execution.reports[node_id])
             self.to_advance[frame] = None
 
-    def _written(self, key: str):
+    def _written(self, key: str) -> EntryInfo | None:
         try:
             return self.cache.store.lookup(key)
         except CorruptEntry as exc:

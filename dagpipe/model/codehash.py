@@ -158,7 +158,7 @@ class CodeMemo:
             record = read_json(memo)
             if record["name"] == name and all(_file_stamp(f) == stamp for f, stamp in record["files"].items()):
                 _MEMO[key] = record["fingerprint"]
-                return record["fingerprint"]
+                return str(record["fingerprint"])
         except (OSError, ValueError, KeyError, TypeError):
             pass
         digest, files = _fingerprint(fn, extra)

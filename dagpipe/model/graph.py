@@ -81,7 +81,7 @@ class Node:
         """``exc`` located at this node and the source of what it is about (see :meth:`source_of`)."""
         return exc.located(node=self.id, graph=self.source_of(exc.field, exc.file) or graph_file)
 
-    def __reduce__(self):
+    def __reduce__(self) -> tuple[Any, ...]:
         # a read-only mapping does not pickle; nodes travel to worker processes
         return (
             _node,

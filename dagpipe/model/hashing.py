@@ -127,7 +127,7 @@ class FileDigests:
                 record = read_json(memo)
                 if [record.get(k) for k in _MEMO_FIELDS] == list(ident):
                     self._seen[ident] = record["digest"]
-                    return record["digest"]
+                    return str(record["digest"])
             except (OSError, ValueError, KeyError, TypeError):
                 pass
         h = xxhash.xxh3_128()

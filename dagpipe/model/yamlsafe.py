@@ -35,7 +35,7 @@ def _line(node: yaml.Node | None) -> int | None:
     return mark.line + 1 if mark is not None else None
 
 
-class _Loader(yaml.SafeLoader):
+class _Loader(yaml.SafeLoader):  # type: ignore[misc]  # PyYAML ships no types
     def construct_document(self, node: yaml.Node) -> Any:
         _check_size(node)
         return super().construct_document(node)
@@ -51,7 +51,7 @@ class _Loader(yaml.SafeLoader):
             if duplicate:
                 raise YamlProblem(f"duplicate key {key!r:.80}: a mapping must name each key once", _line(key_node))
             seen.add(key)
-        return super().construct_mapping(node, deep=deep)
+        return dict(super().construct_mapping(node, deep=deep))
 
 
 def _check_size(root: yaml.Node) -> None:

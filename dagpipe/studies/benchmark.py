@@ -348,7 +348,7 @@ def adjust_p(p_values: Sequence[float], method: Literal["holm", "bh"]) -> list[f
     else:
         steps = np.minimum.accumulate((ranked * m / np.arange(1, m + 1))[::-1])[::-1]
     adjusted[order] = np.minimum(steps, 1.0)
-    return np.where(np.isfinite(raw), adjusted, math.nan).tolist()
+    return [float(v) for v in np.where(np.isfinite(raw), adjusted, math.nan)]
 
 
 def _metric_value(record: Mapping[str, Any], metric: str) -> float | None:

@@ -135,7 +135,7 @@ def load_side(reference: str, cache: Any = None, overrides: Mapping[str, Any] | 
 
 def _moved(a: Any, b: Any) -> bool:
     if isinstance(a, bool) or isinstance(b, bool) or not isinstance(a, (int, float)) or not isinstance(b, (int, float)):
-        return a != b
+        return bool(a != b)
     if math.isnan(a) or math.isnan(b):  # a number that became NaN moved; NaN on both sides did not
         return math.isnan(a) != math.isnan(b)
     if math.isinf(a) or math.isinf(b):
