@@ -58,6 +58,29 @@ def skip_option(p: argparse.ArgumentParser) -> None:
     p.add_argument("--skip", action="append", metavar="NODE", help="leave NODE and what needs it out of the run, e.g. figures (repeatable)")
 
 
+def executor_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--executor",
+        choices=["local", "processes", "dask"],
+        default="local",
+        help="where cache misses run: in this process, a process pool, or Dask distributed (default: local)",
+    )
+    p.add_argument("--workers", type=positive, metavar="N", help="processes/dask: number of worker processes (dask: a LocalCluster)")
+    p.add_argument(
+        "--scheduler", metavar="ADDRESS", help="dask: an existing cluster's scheduler (tls://host:8786; tcp:// only on a trusted network)"
+    )
+    p.add_argument("--tls-ca-file", metavar="PEM", help="dask, tls:// scheduler: the certificate authority's certificate")
+    p.add_argument("--tls-cert", metavar="PEM", help="dask, tls:// scheduler: this client's certificate")
+    p.add_argument("--tls-key", metavar="PEM", help="dask, tls:// scheduler: this client's private key")
+
+
+def tls_files(args: argparse.Namespace) -> Any:
+    """The TLS files of an existing cluster's ``tls://`` scheduler, when the command line names them."""
+    from dagpipe.execution.executors import TLSFiles
+
+    return TLSFiles(args.tls_ca_file, args.tls_cert, args.tls_key) if args.tls_ca_file or args.tls_cert or args.tls_key else None
+
+
 def cache_options(
     cache_help: str | None = "cache root (default: $DAGPIPE_CACHE or ./cache)", remote_help: str | None = REMOTE_HELP
 ) -> Callable[[argparse.ArgumentParser], None]:

@@ -13,16 +13,17 @@ from dagpipe.cli._common import (
     debug_option,
     emit_json,
     err,
+    executor_options,
     json_option,
     load,
     out_root,
     override_options,
     parent,
-    positive,
     progress,
     quiet_option,
     skip_option,
     strict,
+    tls_files,
     write_output,
 )
 
@@ -46,7 +47,7 @@ def add_commands(sub: Any) -> None:
         parser: argparse.ArgumentParser = sub.add_parser(name, help=help_text, description=help_text, parents=[graph_command, *more])
         return parser
 
-    p = command("run", "Run a graph; only stages whose inputs, config or code changed run.", parent(quiet_option))
+    p = command("run", "Run a graph; only stages whose inputs, config or code changed run.", parent(quiet_option, executor_options))
     p.add_argument("--out", metavar="DIR", help="where final outputs go (default: $DAGPIPE_OUT or out, then /<graph name>)")
     p.add_argument("--strict", action="store_true", help="exit 2 when a stage warned (a suspicious input), after writing the outputs")
     p.add_argument(
@@ -56,19 +57,6 @@ def add_commands(sub: Any) -> None:
         "headline; Ctrl-C stops, the same command resumes",
     )
     p.add_argument("--poll", type=float, default=0.5, metavar="S", help="--follow: seconds between looks at DIR (default 0.5)")
-    p.add_argument(
-        "--executor",
-        choices=["local", "processes", "dask"],
-        default="local",
-        help="where cache misses run: in this process, a process pool, or Dask distributed (default: local)",
-    )
-    p.add_argument("--workers", type=positive, metavar="N", help="processes/dask: number of worker processes (dask: a LocalCluster)")
-    p.add_argument(
-        "--scheduler", metavar="ADDRESS", help="dask: an existing cluster's scheduler (tls://host:8786; tcp:// only on a trusted network)"
-    )
-    p.add_argument("--tls-ca-file", metavar="PEM", help="dask, tls:// scheduler: the certificate authority's certificate")
-    p.add_argument("--tls-cert", metavar="PEM", help="dask, tls:// scheduler: this client's certificate")
-    p.add_argument("--tls-key", metavar="PEM", help="dask, tls:// scheduler: this client's private key")
     p.set_defaults(func=cmd_run)
     command("plan", "Show which stages would run and why, without running anything.").set_defaults(func=cmd_plan)
     p = command("show", "Draw the DAG, coloured by status (ran in the last run, cached, would run).")
@@ -158,9 +146,7 @@ def _run_frames(args: argparse.Namespace, graph: Graph, frames: list[Frame], out
     if not args.quiet:
         workers = f", {args.workers} workers" if args.workers else ""
         err(f"{graph.name}: {len(frames)} frame{'s' * (len(frames) != 1)}, executor {args.executor}{workers}")
-    from dagpipe.execution.executors import TLSFiles
-
-    tls = TLSFiles(args.tls_ca_file, args.tls_cert, args.tls_key) if args.tls_ca_file or args.tls_cert or args.tls_key else None
+    tls = tls_files(args)
     result = run_frames(
         frames,
         args.cache,

@@ -11,6 +11,7 @@ from dagpipe.cli._common import (
     debug_option,
     emit_json,
     err,
+    executor_options,
     json_option,
     out_root,
     override_options,
@@ -20,6 +21,7 @@ from dagpipe.cli._common import (
     progress,
     quiet_option,
     skip_option,
+    tls_files,
     write_output,
 )
 
@@ -44,7 +46,10 @@ def add_commands(sub: Any) -> None:
     help_text = "Expand an ablation spec into variants, validate them all, run them through the cache."
     where = " in the base and every included graph, before the variants' own edits"
     p = sub.add_parser(
-        "ablate", help=help_text, description=help_text, parents=[table_command, parent(skip_option, override_options(where))]
+        "ablate",
+        help=help_text,
+        description=help_text,
+        parents=[table_command, parent(skip_option, override_options(where), executor_options)],
     )
     p.add_argument("spec", metavar="SPEC", help="ablation spec (YAML)")
     p.add_argument(
@@ -139,7 +144,17 @@ def cmd_ablate(args: argparse.Namespace) -> int:
             err(f"{row['name']}: {row['ran']} ran, {row['cached']} cached")
 
     # a benchmark exports each run's metrics only: its hundreds of runs would write gigabytes of maps and clouds
-    result = run_ablation(variants, open_cache(args.cache), out, on_variant=progress, metrics_only=spec.statistics is not None)
+    result = run_ablation(
+        variants,
+        open_cache(args.cache),
+        out,
+        on_variant=progress,
+        metrics_only=spec.statistics is not None,
+        executor=args.executor,
+        workers=args.workers,
+        scheduler=args.scheduler,
+        tls=tls_files(args),
+    )
     columns = args.columns.split(",") if args.columns else None
     result.write(out, columns)
     statistics = None

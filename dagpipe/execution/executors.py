@@ -449,17 +449,20 @@ def run_frames(
     executor: ExecutorName = "local",
     workers: int | None = None,
     scheduler: str | None = None,
-    targets: Iterable[str] | None = None,
+    targets: Iterable[str] | Mapping[str, Iterable[str] | None] | None = None,
     out_dir: str | os.PathLike[str] | None = None,
     progress: bool = True,
     retries: int = 2,
     on_start: Callable[[str | None], None] | None = None,
+    on_frame: Callable[[FrameOutcome], None] | None = None,
     tls: TLSFiles | None = None,
     after: RunResult | None = None,
 ) -> FramesResult:
     """Run every frame; outputs of frame F go to ``out_dir/F``. Failing frames are reported, not raised.
 
-    ``on_start`` is called with the Dask dashboard address once a cluster is up.
+    ``targets``: the nodes to run (and what they need) in every frame, or per frame name (frames of
+    different graphs: an ablation's variants). ``on_frame`` is called with each frame's outcome as
+    it ends, ``on_start`` with the Dask dashboard address once a cluster is up.
     ``after`` is the run of the frame just before ``frames[0]`` (an earlier
     call's), for the nodes wired to the previous frame (``previous:``).
     """
@@ -473,8 +476,10 @@ def run_frames(
     out = Path(out_dir) if out_dir is not None else None
     # a frame's graph is called "<graph>.<frame>"; a graph run as one frame keeps its name
     name = (frames[0].graph.name.removesuffix(f".{frames[0].name}") if frames[0].name else frames[0].graph.name) if frames else ""
-    targets = list(targets) if targets else None
-    runs = [FrameRun(f, cache, targets) for f in frames]  # every frame's files checked before anything runs
+    per_frame = dict(targets) if isinstance(targets, Mapping) else {f.name: targets for f in frames}
+    runs = [
+        FrameRun(f, cache, list(per_frame.get(f.name) or []) or None) for f in frames
+    ]  # every frame's files checked before anything runs
     for run in runs:  # and where its outputs go: never into the cache, not through a link into it
         check_out_dir(frame_dir(out, run.frame), cache)
     bar = Progress(len(frames), sum(len(r.order) for r in runs), progress)
@@ -495,6 +500,8 @@ def run_frames(
     def frame_done(run: FrameRun) -> None:
         assert run.outcome is not None
         bar.frame(run.outcome, remaining=len(run.order) - run.settled)
+        if on_frame is not None:
+            on_frame(run.outcome)
 
     chosen: Executor = InlineExecutor(cache) if executor == "local" else _LazyExecutor(start_executor)
     try:

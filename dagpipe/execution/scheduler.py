@@ -132,6 +132,7 @@ class FrameOutcome:
     exit_code: int = 0
     node: str | None = None
     status: dict[str, str] | None = None  # a failed frame's node statuses up to the failure
+    exception: DagpipeError | None = None  # what failed it, when it failed in this process (a worker's says only its text)
 
     @property
     def ok(self) -> bool:
@@ -379,8 +380,10 @@ class Scheduler:
         status: dict[str, str] = {n: r.status for n, r in execution.reports.items() if r.status in ("ran", "cached")}
         code = error.exit_code if isinstance(error, DagpipeError) else exit_code or 1
         name = frame.frame.name
-        frame.outcome = FrameOutcome(name, error=f"frame '{name}': {error}", exit_code=code, node=node_id, status=status)
         frame.exception = error if isinstance(error, DagpipeError) else None
+        frame.outcome = FrameOutcome(
+            name, error=f"frame '{name}': {error}", exit_code=code, node=node_id, status=status, exception=frame.exception
+        )
         frame.pending.clear()
         if frame.after is not None:
             self.to_advance[frame.after] = None
@@ -403,7 +406,7 @@ class Scheduler:
             result = finish(execution, frame.frame.graph, frame.exports, frame_dir(self.out, frame.frame))
         except DagpipeError as exc:  # its outputs cannot be written: this frame fails, the others go on
             status: dict[str, str] = {n: r.status for n, r in execution.reports.items()}
-            frame.outcome = FrameOutcome(name, error=f"frame '{name}': {exc}", exit_code=exc.exit_code, status=status)
+            frame.outcome = FrameOutcome(name, error=f"frame '{name}': {exc}", exit_code=exc.exit_code, status=status, exception=exc)
             frame.exception = exc
         else:
             frame.outcome = FrameOutcome(name, result=result)

@@ -6,12 +6,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
-from dagpipe.errors import OutputError
+from dagpipe.errors import DagpipeError, OutputError
 from dagpipe.execution.compute import check_files
-from dagpipe.execution.runner import run
+from dagpipe.execution.executors import ExecutorName, TLSFiles, run_frames
+from dagpipe.execution.scheduler import FrameOutcome
 from dagpipe.fileio import safe_component, write_text
+from dagpipe.model.dataset import Frame
 from dagpipe.studies.diff import diff, side_of_graph
 from dagpipe.studies.spec import Spec, Variant, expand, is_spec, load_spec
 from dagpipe.tables import columns_of, csv_text, render, scalars
@@ -69,39 +71,78 @@ class AblationResult:
             raise OutputError(f"cannot write the ablation tables: {exc.strerror or exc}", path=str(out)) from None
 
 
-def run_ablation(variants: list[Variant], store: Any, out: Path, *, on_variant: Any = None, metrics_only: bool = False) -> AblationResult:
+def run_ablation(
+    variants: list[Variant],
+    store: Any,
+    out: Path,
+    *,
+    on_variant: Callable[[dict[str, Any]], None] | None = None,
+    metrics_only: bool = False,
+    executor: ExecutorName = "local",
+    workers: int | None = None,
+    scheduler: str | None = None,
+    tls: TLSFiles | None = None,
+) -> AblationResult:
     """Run every variant through ``store``, its outputs to ``out/<variant>``, after checking every
     variant's files (so a missing file stops the ablation before anything runs).
 
-    ``on_variant(row)`` is called after each variant. With ``metrics_only`` (a benchmark's hundreds of
-    runs) each variant runs what its metrics need and exports only them.
+    The variants are the frames of one run of the scheduler (:func:`dagpipe.execution.executors.run_frames`):
+    on ``executor`` ``processes`` or ``dask`` they run side by side, and a computation several variants
+    share (the same key) runs once, whichever variants need it at the same time. A variant whose graph
+    takes outputs of the previous frame (``previous:``) runs on its own, as the first frame of a flight.
+    ``on_variant(row)`` is called as each variant ends; the rows come back in the variants' order, each
+    variant's ``seconds`` the time its nodes took (keying, lookups, computing, wherever they ran). A
+    variant that fails stops the ablation with its error, once the variants running beside it are done.
+    With ``metrics_only`` (a benchmark's hundreds of runs) each variant runs what its metrics need and
+    exports only them.
     """
-    import time
-
     for variant in variants:
         check_files(variant.graph)
-    rows = []
     first = side_of_graph(variants[0].graph, variants[0].name) if variants else None
-    for variant in variants:
-        start = time.perf_counter()
-        directory = safe_component(variant.name)
-        targets = [variant.graph.metrics] if metrics_only and variant.graph.metrics else None
-        result = run(variant.graph, cache=store, reporter=None, out_dir=out / directory, targets=targets)
+    by_name = {v.name: v for v in variants}
+    rows: dict[str, dict[str, Any]] = {}
+
+    def ended(outcome: FrameOutcome) -> None:
+        if outcome.result is None:
+            return
+        variant, result = by_name[outcome.name], outcome.result
         ran = sum(1 for s in result.status.values() if s == "ran")
         assert first is not None
         what = "the first variant" if variant is variants[0] else diff(first, side_of_graph(variant.graph, variant.name)).summary()
-        rows.append(
-            {
-                "name": variant.name,
-                "changes": list(variant.changes),
-                "what_changed": what,
-                "metrics": result.metrics,
-                "ran": ran,
-                "cached": len(result.status) - ran,
-                "seconds": round(time.perf_counter() - start, 3),
-                "dir": directory,
-            }
-        )
+        rows[variant.name] = {
+            "name": variant.name,
+            "changes": list(variant.changes),
+            "what_changed": what,
+            "metrics": result.metrics,
+            "ran": ran,
+            "cached": len(result.status) - ran,
+            "seconds": round(sum(r.seconds for r in result.reports.values()), 3),
+            "dir": safe_component(variant.name),
+        }
         if on_variant is not None:
-            on_variant(rows[-1])
-    return AblationResult(rows)
+            on_variant(rows[variant.name])
+
+    chained = [[v] for v in variants if any(node.previous for node in v.graph.nodes.values())]
+    together = [v for v in variants if not any(node.previous for node in v.graph.nodes.values())]
+    for group in ([together] if together else []) + chained:
+        targets = {v.name: ([v.graph.metrics] if metrics_only and v.graph.metrics else None) for v in group}
+        done = run_frames(
+            [Frame(v.name, v.graph) for v in group],
+            store,
+            executor=executor,
+            workers=workers,
+            scheduler=scheduler,
+            targets=targets,
+            out_dir=out,
+            progress=False,
+            on_frame=ended,
+            tls=tls,
+        )
+        failed = next((f for f in done.frames if not f.ok), None)
+        if failed is not None:
+            if failed.exception is not None:
+                raise failed.exception
+            error = DagpipeError(failed.error)
+            error.exit_code = failed.exit_code
+            raise error
+    return AblationResult([rows[v.name] for v in variants])

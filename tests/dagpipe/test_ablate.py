@@ -86,6 +86,33 @@ class TestAblateRuns:
         assert main(["ablate", str(spec), "--cache", str(cache), "--out", str(out), "--json", "-q"]) == 0
         assert sum(r["ran"] for r in json.loads(capsys.readouterr().out)["variants"]) == 0
 
+    @pytest.mark.parametrize("executor", ["processes", "dask"])
+    def test_variants_side_by_side_on_workers_as_on_one(self, chain, tmp_path, capsys, executor):
+        """The variants are frames of one scheduler run: on a process pool or a Dask cluster they run side by
+        side, with the same metrics as one after another, and a computation they share still runs once."""
+        if executor == "dask":
+            pytest.importorskip("distributed")
+        spec = write(tmp_path / "spec.yaml", SPEC)
+        assert main(["ablate", str(spec), "--cache", str(tmp_path / "serial"), "--out", str(tmp_path / "a"), "--json", "-q"]) == 0
+        serial = json.loads(capsys.readouterr().out)["variants"]
+        command = ["ablate", str(spec), "--cache", str(tmp_path / "parallel"), "--out", str(tmp_path / "b"), "--json", "-q"]
+        assert main([*command, "--executor", executor, "--workers", "2"]) == 0
+        parallel = json.loads(capsys.readouterr().out)["variants"]
+        assert [r["name"] for r in parallel] == [r["name"] for r in serial]
+        assert [r["metrics"] for r in parallel] == [r["metrics"] for r in serial]
+        assert sum(r["ran"] for r in parallel) == sum(r["ran"] for r in serial)  # each distinct key computed once
+        assert (tmp_path / "b" / "ablation.md").read_text().split("| seconds |")[0] == (tmp_path / "a" / "ablation.md").read_text().split(
+            "| seconds |"
+        )[0]
+
+    def test_a_failing_variant_stops_the_ablation_with_its_error(self, chain, tmp_path, capsys):
+        spec = write(
+            tmp_path / "spec.yaml",
+            "base: chain.yaml\nvariants:\n  - {name: broken, set: {make.n: 3}, replace: {clip: {stage: toy_fail}}}\n",
+        )
+        assert main(["ablate", str(spec), "--cache", str(tmp_path / "c"), "--out", str(tmp_path / "o"), "-q"]) == 1
+        assert "variant 'broken': node 'clip' (stage 'toy_fail') failed: RuntimeError: boom" in capsys.readouterr().err
+
     def test_shipped_specs_expand(self):
         root = Path(__file__).resolve().parents[2] / "graphs"
         names = [v.name for v in expand(load_spec(root / "ablation_v6.yaml"), registry())]
