@@ -356,14 +356,17 @@ class Execution:
                 for k in [k for k in self.values if k[0] == ref.node]:
                     del self.values[k]
 
-    def note(self, node: Node, parts: KeyParts) -> tuple[EntryInfo | None, NodeReport]:
-        """Look the node's key up and start its report; a corrupt entry is discarded (a miss)."""
+    def look_up(self, node: Node, parts: KeyParts, *, discard_corrupt: bool = True) -> tuple[EntryInfo | None, NodeReport]:
+        """Look the node's key up and start its report; a corrupt entry is a miss, discarded unless
+        ``discard_corrupt`` is false (a plan changes nothing)."""
         self.parts[node.id] = parts
+        corrupt = None
         try:
             info = self.cache.store.lookup(parts.key)
         except CorruptEntry as exc:
-            self._corrupt(node, exc)
-            info = None
+            if discard_corrupt:
+                self._corrupt(node, exc)
+            info, corrupt = None, exc
         own = self.cache.history.last_run(self.graph.name, node.id, any_graph=False)
         if own is None or own.get("key") != parts.key:
             self.records[node.id] = parts.as_record()
@@ -371,7 +374,11 @@ class Execution:
         self.reports[node.id] = report
         if info is None:
             report.status = "running"
-            report.reason = explain(parts, own or self.cache.history.last_run(self.graph.name, node.id), self.graph, node)
+            report.reason = (
+                f"its cache entry is corrupt ({corrupt.reason})"
+                if corrupt is not None and not discard_corrupt
+                else explain(parts, own or self.cache.history.last_run(self.graph.name, node.id), self.graph, node)
+            )
         else:
             self.found(node, info)
         return info, report

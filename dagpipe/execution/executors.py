@@ -31,7 +31,7 @@ from typing import Any, Callable, Collection, Hashable, Iterable, Literal, Mappi
 from dagpipe.cache import Cache, open_cache
 from dagpipe.errors import CorruptEntry, DagpipeError
 from dagpipe.execution.compute import NodeReport, RunResult, check_out_dir, compute_entry
-from dagpipe.execution.scheduler import Executor, FrameOutcome, FrameRun, InlineExecutor, Scheduler, Task, TaskResult, frame_dir
+from dagpipe.execution.scheduler import Executor, FrameOutcome, FrameProgress, InlineExecutor, Scheduler, Task, TaskResult, frame_dir
 from dagpipe.model.dataset import Frame, aggregate_metrics
 from dagpipe.model.keys import stage_code
 
@@ -48,16 +48,12 @@ _THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS
 _CACHES: dict[tuple[Any, ...], Cache] = {}  # a worker's caches, by what they are: their memos serve every task
 
 
-def run_task(cache: Cache, task: Task) -> dict[str, Any]:
-    """Compute ``task`` into ``cache`` unless it is there already (runs on a worker).
-
-    Returns ``{"key", "ran", "seconds", "host", "pid"}``, or ``{"key",
-    "error", "exit_code"}`` when the stage fails (errors travel as text, so
-    any executor can carry them).
-    """
+def run_task(cache: Cache, task: Task) -> TaskResult:
+    """Compute ``task`` into ``cache`` unless it is there already (runs on a worker); what became of it,
+    a failure as text (so any executor can carry it)."""
     cache = _CACHES.setdefault((type(cache.store).__name__, str(cache.root), cache.url, cache.store.read_only), cache)
     store = cache.store
-    result: dict[str, Any] = {"key": task.key, "host": platform.node(), "pid": os.getpid(), "ran": False, "seconds": 0.0}
+    result = TaskResult(task.key, host=platform.node(), pid=os.getpid())
     try:
         try:
             found = store.lookup(task.key)
@@ -80,15 +76,15 @@ def run_task(cache: Cache, task: Task) -> dict[str, Any]:
                 values[port] = store.load(info, output)
             _, _, timings = compute_entry(store, task.node, task.parts, values, graph_name=task.graph_name, graph_file=task.graph_file)
             cache.flush_memos()
-            result.update(ran=True, seconds=timings["compute"], timings=timings)
+            result.ran, result.seconds, result.timings = True, timings["compute"], timings
     except CorruptEntry as exc:
         store.delete(exc.key)
         message = f"an input's cache entry {exc.key} was corrupt ({exc.reason}); it is discarded: run again to recompute it"
-        return {"key": task.key, "error": message, "exit_code": 1}
+        return TaskResult.failed(task.key, message)
     except DagpipeError as exc:
-        return {"key": task.key, "error": str(exc), "exit_code": exc.exit_code}
+        return TaskResult(task.key, error=str(exc), exit_code=exc.exit_code)  # as text: it travels back from the worker
     except Exception as exc:  # noqa: BLE001 - a bug, not a stage failure (compute_entry wraps those)
-        return {"key": task.key, "error": f"{type(exc).__name__}: {exc}", "exit_code": 1}
+        return TaskResult.failed(task.key, f"{type(exc).__name__}: {exc}")
     return result
 
 
@@ -373,7 +369,7 @@ class DaskExecutor(Executor):
         try:
             return [(future, future.result())]
         except Exception as exc:  # noqa: BLE001 - KilledWorker after Dask's own retries, a lost connection...
-            return [(future, {"key": "", "error": f"the task failed on the cluster: {type(exc).__name__}: {exc}", "exit_code": 1})]
+            return [(future, TaskResult.failed("", f"the task failed on the cluster: {type(exc).__name__}: {exc}"))]
 
     def close(self) -> None:
         self.client.close()
@@ -478,7 +474,7 @@ def run_frames(
     name = (frames[0].graph.name.removesuffix(f".{frames[0].name}") if frames[0].name else frames[0].graph.name) if frames else ""
     per_frame = dict(targets) if isinstance(targets, Mapping) else {f.name: targets for f in frames}
     runs = [
-        FrameRun(f, cache, list(per_frame.get(f.name) or []) or None) for f in frames
+        FrameProgress(f, cache, list(per_frame.get(f.name) or []) or None) for f in frames
     ]  # every frame's files checked before anything runs
     for run in runs:  # and where its outputs go: never into the cache, not through a link into it
         check_out_dir(frame_dir(out, run.frame), cache)
@@ -493,11 +489,11 @@ def run_frames(
             on_start(started.dashboard)
         return started
 
-    def node_done(run: FrameRun, report: NodeReport) -> None:
+    def node_done(run: FrameProgress, report: NodeReport) -> None:
         if report.status != "running":
             bar.node(report.status)
 
-    def frame_done(run: FrameRun) -> None:
+    def frame_done(run: FrameProgress) -> None:
         assert run.outcome is not None
         bar.frame(run.outcome, remaining=len(run.order) - run.settled)
         if on_frame is not None:

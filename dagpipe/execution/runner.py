@@ -13,9 +13,8 @@ from pathlib import Path
 from typing import Any, Callable, Iterable
 
 from dagpipe.cache import Cache, open_cache
-from dagpipe.errors import CorruptEntry
-from dagpipe.execution.compute import Execution, NodeReport, Reporter, RunResult, Status, check_out_dir, explain, prepare
-from dagpipe.execution.scheduler import FrameRun, InlineExecutor, Scheduler
+from dagpipe.execution.compute import NodeReport, Reporter, RunResult, Status, check_out_dir, explain
+from dagpipe.execution.scheduler import FrameProgress, InlineExecutor, PlanExecutor, Scheduler
 from dagpipe.model.dataset import Frame
 from dagpipe.model.graph import Graph
 
@@ -38,7 +37,7 @@ def run(
     """
     cache = open_cache(cache)
     check_out_dir(out_dir, cache)
-    frame = FrameRun(Frame("", graph), cache, targets)
+    frame = FrameProgress(Frame("", graph), cache, targets)
     Scheduler(cache, InlineExecutor(cache), on_node=_reporting(reporter), out=None if out_dir is None else Path(out_dir)).run([frame])
     if frame.exception is not None:
         raise frame.exception
@@ -63,57 +62,28 @@ def plan(
     upstream output may come out bit-identical); it is reported as
     ``would run?`` with the upstream node named.
     """
-    return _plan(graph, open_cache(cache), targets, None, set())[0]
+    return plan_frames([Frame("", graph)], cache, targets)[0][1]
 
 
 def plan_frames(
-    frames: Iterable[Any], cache: str | os.PathLike[str] | Cache | None = None, targets: Iterable[str] | None = None
+    frames: Iterable[Frame], cache: str | os.PathLike[str] | Cache | None = None, targets: Iterable[str] | None = None
 ) -> list[tuple[str, list[NodeReport]]]:
     """:func:`plan` for each frame of a dataset (:class:`dagpipe.model.dataset.Frame`), in order: a node
-    wired to the previous frame is keyed by that frame's entry, or is ``would run?`` when it would run."""
+    wired to the previous frame is keyed by that frame's entry, or is ``would run?`` when it would run.
+
+    The run's own loop (:class:`~dagpipe.execution.scheduler.Scheduler`) with an executor that computes
+    nothing: a plan keys, looks up and explains exactly as a run would, and changes nothing (a corrupt
+    entry is reported, not discarded; no record is kept). Its reports carry no times.
+    """
     cache = open_cache(cache)
+    progress = [FrameProgress(frame, cache, targets) for frame in frames]
+    Scheduler(cache, PlanExecutor()).run(progress)
     planned = []
-    previous: tuple[Execution | None, set[str]] = (None, set())
-    for frame in frames:
-        reports, execution, pending = _plan(frame.graph, cache, targets, *previous)
-        planned.append((frame.name, reports))
-        previous = (execution, pending)
+    for frame in progress:
+        if frame.exception is not None:
+            raise frame.exception
+        reports = [frame.execution.reports[n] for n in frame.order if n in frame.execution.reports]
+        for report in reports:
+            report.seconds, report.timings = 0.0, {}
+        planned.append((frame.frame.name, reports))
     return planned
-
-
-def _plan(
-    graph: Graph, cache: Cache, targets: Iterable[str] | None, before: Execution | None, before_pending: set[str]
-) -> tuple[list[NodeReport], Execution, set[str]]:
-    order = prepare(graph, targets)
-    execution = Execution(graph, cache, order, keep=set())
-    execution.previous = before
-    reports = []
-    pending: set[str] = set()
-    for node_id in order:
-        node = graph.nodes[node_id]
-        unknown = [ref.node for ref in node.inputs.values() if ref.node in pending]
-        earlier = [ref.node for ref in node.previous.values() if ref.node in before_pending] if before is not None else []
-        if unknown or earlier:
-            pending.add(node_id)
-            reason = (
-                f"depends on '{unknown[0]}', which would run"
-                if unknown
-                else f"depends on '{earlier[0]}' of the previous frame, which would run"
-            )
-            reports.append(NodeReport(node_id, node.stage.name, "would run?", reason=reason))
-            continue
-        parts = execution.key_for(node)
-        try:
-            info = cache.store.lookup(parts.key)
-        except CorruptEntry as exc:
-            info = None
-            reason = f"its cache entry is corrupt ({exc.reason})"
-        else:
-            reason = explain(parts, cache.history.last_run(graph.name, node_id), graph, node)
-        if info is None:
-            pending.add(node_id)
-            reports.append(NodeReport(node_id, node.stage.name, "would run", key=parts.key, reason=reason))
-        else:
-            execution.infos[node_id] = info
-            reports.append(NodeReport(node_id, node.stage.name, "cached", key=parts.key))
-    return reports, execution, pending

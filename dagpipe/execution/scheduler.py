@@ -1,13 +1,17 @@
 """One scheduling loop for every run, and the executors it hands cache misses to.
 
-A run is one or more frames, each a graph. The loop walks every frame's
-nodes in topological order: a node whose inputs are known gets its cache
-key; a hit costs nothing, a miss becomes a :class:`Task` named by its key
-(one task per distinct key, however many frames need it), which an
-:class:`Executor` computes into the cache. When a task finishes, the nodes
-waiting on it learn their outputs' digests and their consumers can be
-keyed; a frame whose nodes are all done is finished (its records committed,
-its outputs exported).
+A run is one or more frames (:class:`dagpipe.model.dataset.Frame`: a name
+and a graph; a dataset's frames, an ablation's variants, or one graph), each
+followed through the loop by its :class:`FrameProgress`. The loop keys every
+frame's ready nodes in topological order (:meth:`Scheduler.key_ready_nodes`):
+a node whose inputs are known gets its cache key; a hit concludes it at once
+(:meth:`~Scheduler.conclude_node`), a miss becomes a :class:`Task` named by
+its key (one task per distinct key, however many frames need it), queued and
+handed to an :class:`Executor` (:meth:`~Scheduler.submit_queued`), which
+computes it into the cache. As tasks finish (:meth:`~Scheduler.take_results`,
+:meth:`~Scheduler.finished`), the nodes waiting on them learn their outputs'
+digests and their consumers can be keyed; a frame whose nodes are all
+concluded is finished (its records committed, its outputs exported).
 
 :class:`InlineExecutor` computes each task in this process as soon as it
 is submitted, on the input values the run holds in memory, so a run on it
@@ -40,7 +44,7 @@ from dagpipe.model.dataset import Frame
 from dagpipe.model.graph import Node
 from dagpipe.model.keys import KeyParts
 
-__all__ = ["Task", "TaskResult", "Executor", "InlineExecutor", "FrameRun", "FrameOutcome", "Scheduler"]
+__all__ = ["Task", "TaskResult", "Executor", "InlineExecutor", "FrameProgress", "FrameOutcome", "Scheduler"]
 
 log = logging.getLogger("dagpipe")
 
@@ -57,10 +61,32 @@ class Task:
     inputs: Mapping[str, tuple[str, str]]  # port -> (entry key, output name)
 
 
-TaskResult = dict[str, Any]
-"""``{"key", "ran", "seconds", "timings", ...}`` when the entry is in the cache, ``{"key", "error",
-"exit_code"}`` when computing it failed. :class:`InlineExecutor` adds the entry (``info``), the
-values (``outputs``) and the error itself (``exception``)."""
+@dataclass
+class TaskResult:
+    """What became of a task: its entry is in the cache (``error`` None; ``ran`` whether this task
+    computed it, in ``seconds`` of the stage and ``timings`` of its parts, on ``host``/``pid``), or
+    computing it failed (``error``, the text any executor can carry, and ``exit_code``). A task computed
+    in this process (:class:`InlineExecutor`) also holds the entry (``info``), the values (``outputs``)
+    and the error itself (``exception``); from a worker they travel as text, the values through the cache."""
+
+    key: str
+    ran: bool = False
+    seconds: float = 0.0
+    timings: dict[str, float] | None = None
+    host: str | None = None
+    pid: int | None = None
+    error: str | None = None
+    exit_code: int = 0
+    info: EntryInfo | None = None
+    outputs: dict[str, Any] | None = None
+    exception: DagpipeError | None = None
+    planned: bool = False  # a plan's: the entry would be computed, its outputs (so its consumers' keys) unknown
+
+    @classmethod
+    def failed(cls, key: str, error: str | DagpipeError, exit_code: int = 1) -> "TaskResult":
+        if isinstance(error, DagpipeError):
+            return cls(key, error=str(error), exit_code=error.exit_code, exception=error)
+        return cls(key, error=error, exit_code=exit_code)
 
 
 class Executor(ABC):
@@ -75,6 +101,7 @@ class Executor(ABC):
     """
 
     synchronous = False  # True: a task is done when submit returns
+    computes = True  # False: a plan's, whose tasks only say they would run
 
     @property
     def dashboard(self) -> str | None:
@@ -108,16 +135,31 @@ class InlineExecutor(Executor):
                 self.cache.store, task.node, task.parts, inputs(), graph_name=task.graph_name, graph_file=task.graph_file
             )
         except DagpipeError as exc:
-            self._done[self._count] = {"key": task.key, "error": str(exc), "exit_code": exc.exit_code, "exception": exc}
+            self._done[self._count] = TaskResult.failed(task.key, exc)
         else:
-            self._done[self._count] = {
-                "key": task.key,
-                "ran": True,
-                "seconds": timings["compute"],
-                "timings": timings,
-                "info": info,
-                "outputs": outputs,
-            }
+            self._done[self._count] = TaskResult(
+                task.key, ran=True, seconds=timings["compute"], timings=timings, info=info, outputs=outputs
+            )
+        return self._count
+
+    def wait(self, handles: Collection[Hashable]) -> list[tuple[Hashable, TaskResult | None]]:
+        return [(h, self._done.pop(h)) for h in list(handles) if h in self._done]
+
+
+class PlanExecutor(Executor):
+    """Computes nothing: every task is a node that would run (:func:`dagpipe.plan`). The loop then
+    changes nothing either: no entry is discarded, no record kept, no output exported."""
+
+    synchronous = True
+    computes = False
+
+    def __init__(self) -> None:
+        self._done: dict[int, TaskResult] = {}
+        self._count = 0
+
+    def submit(self, task: Task, inputs: Callable[[], Mapping[str, Any]]) -> Hashable:
+        self._count += 1
+        self._done[self._count] = TaskResult(task.key, planned=True)
         return self._count
 
     def wait(self, handles: Collection[Hashable]) -> list[tuple[Hashable, TaskResult | None]]:
@@ -152,7 +194,7 @@ class FrameOutcome:
         }
 
 
-class FrameRun:
+class FrameProgress:
     """One frame's part of a run: its nodes still to key, how many wait on tasks, its outcome."""
 
     def __init__(self, frame: Frame, cache: Cache, targets: Iterable[str] | None) -> None:
@@ -167,8 +209,9 @@ class FrameRun:
         self.started: dict[str, float] = {}
         self.outcome: FrameOutcome | None = None
         self.exception: DagpipeError | None = None  # what stopped it, for a caller that raises it
-        self.before: FrameRun | None = None  # the previous frame, where a node takes its outputs ('previous')
-        self.after: FrameRun | None = None
+        self.before: FrameProgress | None = None  # the previous frame, where a node takes its outputs ('previous')
+        self.after: FrameProgress | None = None
+        self.unknown: set[str] = set()  # a plan's nodes that would run, and those whose keys wait on them
 
 
 def frame_dir(out: Path | None, frame: Frame) -> Path | None:
@@ -190,24 +233,24 @@ class Scheduler:
         cache: Cache,
         executor: Executor,
         *,
-        on_node: Callable[[FrameRun, NodeReport], None] | None = None,
-        on_frame: Callable[[FrameRun], None] | None = None,
+        on_node: Callable[[FrameProgress, NodeReport], None] | None = None,
+        on_frame: Callable[[FrameProgress], None] | None = None,
         retries: int = 2,
         out: Path | None = None,
     ) -> None:
         self.cache, self.executor, self.retries, self.out = cache, executor, retries, out
         self.on_node = on_node or (lambda frame, report: None)
         self.on_frame = on_frame or (lambda frame: None)
-        self.waiters: dict[str, list[tuple[FrameRun, str]]] = {}  # task key -> the nodes waiting on it
+        self.waiters: dict[str, list[tuple[FrameProgress, str]]] = {}  # task key -> the nodes waiting on it
         self.tasks: dict[str, tuple[Task, Callable[[], Mapping[str, Any]]]] = {}
         self.queue: deque[str] = deque()  # tasks to submit, in the order they became ready
         self.in_flight: dict[Hashable, str] = {}
         self.attempts: dict[str, int] = {}
         self.suspects: set[str] = set()  # tasks in flight when a worker died
         self.alone: set[str] = set()  # suspects running alone (their death is their own)
-        self.to_advance: dict[FrameRun, None] = {}
+        self.to_key: dict[FrameProgress, None] = {}
 
-    def run(self, frames: list[FrameRun], after: Execution | None = None) -> None:
+    def run(self, frames: list[FrameProgress], after: Execution | None = None) -> None:
         """Run ``frames`` in order; ``after`` is the finished run of the frame before the first (none: it is the first)."""
         if frames and any(node.previous for node in frames[0].frame.graph.nodes.values()):
             frames[0].execution.previous = after
@@ -216,23 +259,23 @@ class Scheduler:
                 later.execution.previous = before.execution
         try:
             for frame in frames:
-                self.advance(frame)
+                self.key_ready_nodes(frame)
             while True:
-                while self.to_advance:
-                    self.advance(next(iter(self.to_advance)))
-                self.pump()
+                while self.to_key:
+                    self.key_ready_nodes(next(iter(self.to_key)))
+                self.submit_queued()
                 if not self.in_flight:
                     break
-                self.collect()
+                self.take_results()
         except BaseException:
             for frame in frames:
                 if frame.outcome is None and frame.execution.reports:
                     frame.execution.commit()  # an interrupted run keeps what its started frames computed
             raise
 
-    def advance(self, frame: FrameRun) -> None:
+    def key_ready_nodes(self, frame: FrameProgress) -> None:
         """Key every node of ``frame`` whose inputs are known, in order; queue the misses."""
-        self.to_advance.pop(frame, None)
+        self.to_key.pop(frame, None)
         execution, graph = frame.execution, frame.frame.graph
         progressed = True
         while progressed and frame.outcome is None:
@@ -241,6 +284,9 @@ class Scheduler:
                 if frame.outcome is not None:
                     return
                 node = graph.nodes[node_id]
+                if self._waits_on_unknown(frame, node):
+                    progressed = True
+                    continue
                 if any(ref.node not in execution.infos for ref in node.inputs.values()):
                     continue
                 if not execution.previous_ready(node):
@@ -266,14 +312,14 @@ class Scheduler:
                 start = time.perf_counter()
                 try:
                     parts = execution.key_for(node)
-                    info, report = execution.note(node, parts)
+                    info, report = execution.look_up(node, parts, discard_corrupt=self.executor.computes)
                 except DagpipeError as exc:  # a file that cannot be hashed, a cache that cannot be read
                     self.fail(frame, node_id, exc)
                     return
                 report.add("key", time.perf_counter() - start)
                 if info is not None:
                     report.seconds = time.perf_counter() - start
-                    self.settle(frame, node, report)
+                    self.conclude_node(frame, node, report)
                     continue
                 frame.started[node_id] = start
                 self.on_node(frame, report)
@@ -289,17 +335,37 @@ class Scheduler:
                     self.queue.append(parts.key)
                 self.waiters.setdefault(parts.key, []).append((frame, node_id))
                 if self.executor.synchronous:  # done now: the next node in order may need it
-                    self.pump()
-                    self.collect()
+                    self.submit_queued()
+                    self.take_results()
         if frame.outcome is None and not frame.pending and frame.waiting == 0:
             self.finish(frame)
 
-    def collect(self) -> None:
+    def _waits_on_unknown(self, frame: FrameProgress, node: Node) -> bool:
+        """A plan's node whose key cannot be known (an input, or one of the frame before, would run):
+        concluded as ``would run?``, naming that input."""
+        unknown = [ref.node for ref in node.inputs.values() if ref.node in frame.unknown]
+        before = frame.before.unknown if frame.before is not None else set()
+        earlier = [ref.node for ref in node.previous.values() if ref.node in before]
+        if not (unknown or earlier):
+            return False
+        frame.pending.remove(node.id)
+        frame.unknown.add(node.id)
+        reason = (
+            f"depends on '{unknown[0]}', which would run"
+            if unknown
+            else f"depends on '{earlier[0]}' of the previous frame, which would run"
+        )
+        report = NodeReport(node.id, node.stage.name, "would run?", reason=reason)
+        frame.execution.reports[node.id] = report
+        self.conclude_node(frame, node, report)
+        return True
+
+    def take_results(self) -> None:
         """Take the results of the tasks that are done (waiting until one is)."""
         for handle, result in self.executor.wait(set(self.in_flight)):
             self.finished(self.in_flight.pop(handle), result)
 
-    def pump(self) -> None:
+    def submit_queued(self) -> None:
         """Submit queued tasks; while a worker death is unexplained, one suspect at a time."""
         while self.queue:
             if self.suspects:
@@ -326,7 +392,7 @@ class Scheduler:
                 self.alone.discard(key)
                 self.queue.appendleft(key)
                 return
-            result = {"key": key, "error": f"the worker died {self.attempts[key]} times computing this node", "exit_code": 1}
+            result = TaskResult.failed(key, f"the worker died {self.attempts[key]} times computing this node")
         self.suspects.discard(key)
         self.alone.discard(key)
         self.tasks.pop(key, None)
@@ -335,29 +401,36 @@ class Scheduler:
             frame.waiting -= 1
             if frame.outcome is not None:
                 continue
-            if "error" in result:
-                self.fail(frame, node_id, result.get("exception") or result["error"], result["exit_code"])
+            if result.error is not None:
+                self.fail(frame, node_id, result.exception or result.error, result.exit_code)
                 continue
-            info = result.get("info") or self._written(key)
+            if result.planned:  # it would run: its consumers cannot be keyed
+                report = frame.execution.reports[node_id]
+                report.status = "would run"
+                frame.unknown.add(node_id)
+                self.conclude_node(frame, frame.frame.graph.nodes[node_id], report)
+                self.to_key[frame] = None
+                continue
+            info = result.info or self._written(key)
             if info is None:
                 self.fail(frame, node_id, f"the worker reported node '{node_id}' done but its entry {key} is not in the cache", 1)
                 continue
             node = frame.frame.graph.nodes[node_id]
             # a computation several frames share ran once: the others read it
-            ran = bool(result.get("ran")) and first
-            here = "outputs" in result  # computed in this process: its time is the whole node's
-            seconds = (time.perf_counter() - frame.started.pop(node_id)) if here else float(result.get("seconds") or 0.0) if ran else 0.0
+            ran = result.ran and first
+            here = result.outputs is not None  # computed in this process: its time is the whole node's
+            seconds = (time.perf_counter() - frame.started.pop(node_id)) if here else result.seconds if ran else 0.0
             frame.execution.completed(
                 node,
                 info,
                 ran=ran,
-                timings=result.get("timings"),
-                outputs=result.get("outputs") if first else None,
+                timings=result.timings,
+                outputs=result.outputs if first else None,
                 seconds=seconds,
             )
             first = False
-            self.settle(frame, node, frame.execution.reports[node_id])
-            self.to_advance[frame] = None
+            self.conclude_node(frame, node, frame.execution.reports[node_id])
+            self.to_key[frame] = None
 
     def _written(self, key: str) -> EntryInfo | None:
         try:
@@ -366,14 +439,14 @@ class Scheduler:
             log.warning("entry %s written by a worker is corrupt: %s", key, exc.reason)
             return None
 
-    def settle(self, frame: FrameRun, node: Node, report: NodeReport) -> None:
+    def conclude_node(self, frame: FrameProgress, node: Node, report: NodeReport) -> None:
         frame.execution.release_inputs(node)
         frame.settled += 1
         self.on_node(frame, report)
         if frame.after is not None:  # a node of the next frame may wait on this one
-            self.to_advance[frame.after] = None
+            self.to_key[frame.after] = None
 
-    def fail(self, frame: FrameRun, node_id: str, error: DagpipeError | str, exit_code: int | None = None) -> None:
+    def fail(self, frame: FrameProgress, node_id: str, error: DagpipeError | str, exit_code: int | None = None) -> None:
         if frame.outcome is not None:
             return
         execution = frame.execution
@@ -386,10 +459,12 @@ class Scheduler:
         )
         frame.pending.clear()
         if frame.after is not None:
-            self.to_advance[frame.after] = None
+            self.to_key[frame.after] = None
         execution.values.clear()  # a failed frame's values serve nothing: the other frames go on without them
         try:
-            if isinstance(error, InputError):
+            if not self.executor.computes:
+                pass  # a plan keeps nothing
+            elif isinstance(error, InputError):
                 execution.roll_back()  # a frame stopped by bad input leaves the cache as it was
             else:
                 execution.commit()  # keep the records of what this frame did compute
@@ -398,10 +473,14 @@ class Scheduler:
         execution.release_previous()
         self.on_frame(frame)
 
-    def finish(self, frame: FrameRun) -> None:
+    def finish(self, frame: FrameProgress) -> None:
         execution = frame.execution
         execution.reports = {n: execution.reports[n] for n in frame.order if n in execution.reports}
         name = frame.frame.name
+        if not self.executor.computes:  # a plan: nothing to commit or export
+            frame.outcome = FrameOutcome(name, status={n: r.status for n, r in execution.reports.items()})
+            self.on_frame(frame)
+            return
         try:
             result = finish(execution, frame.frame.graph, frame.exports, frame_dir(self.out, frame.frame))
         except DagpipeError as exc:  # its outputs cannot be written: this frame fails, the others go on

@@ -186,6 +186,21 @@ class TestPlan:
         assert stages["clip"]["status"] == "would run?"
         assert sorted(p for p in cache_dir.rglob("*") if p.is_file()) == before
 
+    def test_a_plan_is_the_run_s_loop_and_changes_nothing(self, chain, cache_dir):
+        """The plan goes through the scheduler as a run does: the statuses it predicts are the ones the run
+        then has, and a corrupt entry is reported, not discarded (the run discards it)."""
+        first = dagpipe.run(dagpipe.load_graph(chain), cache=cache_dir)
+        edited = dagpipe.load_graph(chain, {"clip.limit": 0.5})
+        metadata = dagpipe.open_store(cache_dir).lookup(first.keys["scale"]).path / "zarr.json"
+        metadata.write_text("{not json")  # scale's entry is damaged
+        files = sorted((p, p.stat().st_size) for p in cache_dir.rglob("*") if p.is_file())
+        planned = {r.id: r for r in dagpipe.plan(edited, cache=cache_dir)}
+        assert sorted((p, p.stat().st_size) for p in cache_dir.rglob("*") if p.is_file()) == files  # nothing written, nothing removed
+        assert planned["scale"].status == "would run" and planned["scale"].reason.startswith("its cache entry is corrupt")
+        assert planned["clip"].status == "would run?" and planned["make"].status == "cached"
+        result = dagpipe.run(edited, cache=cache_dir)
+        assert {n: "ran" if r.status.startswith("would run") else r.status for n, r in planned.items()} == result.status
+
 
 class TestCacheCommands:
     def test_ls_du_gc(self, chain, cache_dir, capsys):

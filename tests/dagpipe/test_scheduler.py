@@ -9,7 +9,7 @@ import numpy as np
 import dagpipe
 from dagpipe.cache import open_cache
 from dagpipe.execution.executors import run_task
-from dagpipe.execution.scheduler import Executor, FrameRun, InlineExecutor, Scheduler, Task, TaskResult
+from dagpipe.execution.scheduler import Executor, FrameProgress, InlineExecutor, Scheduler, Task, TaskResult
 from dagpipe.model.dataset import Frame
 from tests.conftest import write
 
@@ -49,7 +49,7 @@ class ReversedExecutor(Executor):
 
 
 def _frames(graph, store, names=("a", "b")):
-    return [FrameRun(Frame(name, graph), store, None) for name in names]
+    return [FrameProgress(Frame(name, graph), store, None) for name in names]
 
 
 def test_another_executor_gives_the_inline_results(tmp_path):
@@ -90,7 +90,7 @@ def test_inline_runs_the_nodes_in_order(tmp_path):
     graph = dagpipe.load_graph(write(tmp_path / "fork.yaml", FORK))
     store = open_cache(tmp_path / "cache")
     seen: list[tuple[str, str]] = []
-    frame = FrameRun(Frame("", graph), store, None)
+    frame = FrameProgress(Frame("", graph), store, None)
     Scheduler(store, InlineExecutor(store), on_node=lambda f, r: seen.append((r.id, r.status))).run([frame])
     order = ["make", "left", "right", "both", "summary"]
     assert seen == [(n, s) for n in order for s in ("running", "ran")]
@@ -185,7 +185,7 @@ def test_every_frames_out_dir_is_checked_before_anything_runs(tmp_path):
 def test_a_failed_frame_lets_go_of_its_values(tmp_path):
     cache = open_cache(tmp_path / "cache")
     graph = dagpipe.load_graph(write(tmp_path / "chain.yaml", CHAIN_FAILING))
-    frames = [FrameRun(Frame(name, graph), cache, None) for name in ("a", "b")]
+    frames = [FrameProgress(Frame(name, graph), cache, None) for name in ("a", "b")]
     Scheduler(cache, InlineExecutor(cache)).run(frames)
     assert all(not f.outcome.ok for f in frames) and all(not f.execution.values for f in frames)
 
