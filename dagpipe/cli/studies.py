@@ -71,6 +71,7 @@ def add_commands(sub: Any) -> None:
                 json_option,
                 quiet_option,
                 debug_option,
+                executor_options,
             )
         ],
     )
@@ -184,7 +185,17 @@ def cmd_tune(args: argparse.Namespace) -> int:
         if not args.quiet:
             err(f"trial {number}: {value:.6g} (best {best:.6g})")
 
-    result = tune(spec, args.cache, out, trials=args.trials, on_trial=progress)
+    result = tune(
+        spec,
+        args.cache,
+        out,
+        trials=args.trials,
+        on_trial=progress,
+        executor=args.executor,
+        workers=args.workers,
+        scheduler=args.scheduler,
+        tls=tls_files(args),
+    )
     if args.json:
         emit_json(result.as_json())
     else:

@@ -453,12 +453,15 @@ def run_frames(
     on_frame: Callable[[FrameOutcome], None] | None = None,
     tls: TLSFiles | None = None,
     after: RunResult | None = None,
+    pool: Executor | None = None,
 ) -> FramesResult:
     """Run every frame; outputs of frame F go to ``out_dir/F``. Failing frames are reported, not raised.
 
     ``targets``: the nodes to run (and what they need) in every frame, or per frame name (frames of
     different graphs: an ablation's variants). ``on_frame`` is called with each frame's outcome as
-    it ends, ``on_start`` with the Dask dashboard address once a cluster is up.
+    it ends, ``on_start`` with the Dask dashboard address once a cluster is up. ``pool``: an executor
+    already open (:func:`open_executor`) that several calls share, which the caller closes; the
+    executor options are then its own.
     ``after`` is the run of the frame just before ``frames[0]`` (an earlier
     call's), for the nodes wired to the previous frame (``previous:``).
     """
@@ -481,14 +484,6 @@ def run_frames(
     bar = Progress(len(frames), sum(len(r.order) for r in runs), progress)
     start = time.perf_counter()
 
-    def start_executor() -> Executor:
-        started = (
-            PoolExecutor(cache, workers or os.cpu_count() or 1) if executor == "processes" else DaskExecutor(cache, workers, scheduler, tls)
-        )
-        if on_start is not None:
-            on_start(started.dashboard)
-        return started
-
     def node_done(run: FrameProgress, report: NodeReport) -> None:
         if report.status != "running":
             bar.node(report.status)
@@ -499,17 +494,43 @@ def run_frames(
         if on_frame is not None:
             on_frame(run.outcome)
 
-    chosen: Executor = InlineExecutor(cache) if executor == "local" else _LazyExecutor(start_executor)
+    chosen = pool if pool is not None else open_executor(cache, executor, workers=workers, scheduler=scheduler, tls=tls, on_start=on_start)
     try:
         Scheduler(cache, chosen, retries=retries, out=out, on_node=node_done, on_frame=frame_done).run(
             runs, after=None if after is None else after.execution
         )
         dashboard = chosen.dashboard  # read while the client is open: a closed one no longer knows
     finally:
-        chosen.close()
+        if pool is None:
+            chosen.close()
     outcomes = [r.outcome for r in runs]
     assert all(o is not None for o in outcomes), "the scheduler left a frame without an outcome"
     return FramesResult(name, cast("list[FrameOutcome]", outcomes), executor, time.perf_counter() - start, out, dashboard)
+
+
+def open_executor(
+    cache: Cache,
+    executor: ExecutorName = "local",
+    *,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    tls: TLSFiles | None = None,
+    on_start: Callable[[str | None], None] | None = None,
+) -> Executor:
+    """The executor ``executor`` names, for ``cache``: in this process, or a pool or cluster started on the
+    first cache miss (a fully cached run starts nothing). Close it when done."""
+    if executor == "local":
+        return InlineExecutor(cache)
+
+    def start() -> Executor:
+        started = (
+            PoolExecutor(cache, workers or os.cpu_count() or 1) if executor == "processes" else DaskExecutor(cache, workers, scheduler, tls)
+        )
+        if on_start is not None:
+            on_start(started.dashboard)
+        return started
+
+    return _LazyExecutor(start)
 
 
 class _LazyExecutor(Executor):

@@ -54,6 +54,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterator, Literal, Mapping, cast
 
 from dagpipe.errors import DagpipeError, GraphError, OutputError, Problem
+from dagpipe.execution.executors import ExecutorName, TLSFiles, open_executor
 from dagpipe.model.graph import did_you_mean
 from dagpipe.model.loader import read_yaml
 from dagpipe.model.raw import good_name
@@ -398,19 +399,21 @@ def _objective(metrics: Mapping[str, Any] | None, weights: Mapping[str, float], 
 class _Evaluator:
     """Runs a parameter set over scenes through one cache; counts the stage runs the cache saved."""
 
-    def __init__(self, spec: TuneSpec, cache: Any, registry: Mapping[str, Any]) -> None:
+    def __init__(self, spec: TuneSpec, cache: Any, registry: Mapping[str, Any], pool: Any) -> None:
         from dagpipe.model.loader import load_raw
 
-        self.spec, self.cache, self.registry = spec, cache, registry
+        self.spec, self.cache, self.registry, self.pool = spec, cache, registry, pool
         self.base = load_raw(spec.base, registry)
         self.runs = self.cached = 0
 
     def __call__(self, params: Mapping[str, Any], scenes: list[dict[str, Any]]) -> float:
-        from dagpipe.execution.runner import run
+        """The objective over ``scenes``: the frames of one scheduler run, side by side on a pool or cluster."""
+        from dagpipe.execution.executors import run_frames
+        from dagpipe.model.dataset import Frame
         from dagpipe.model.graph import build_graph
         from dagpipe.studies.spec import apply_edits
 
-        values = []
+        frames, targets = [], {}
         for scene in scenes:
             raw = self.base.copy()
             where = f"{self.spec.file}: trial"
@@ -418,11 +421,20 @@ class _Evaluator:
             apply_edits(raw, {k: v for k, v in scene.items() if k != "name"}, self.registry, where, Path(self.spec.file).parent)
             raw.name = f"{self.spec.name}.{scene['name']}"
             graph = build_graph(raw, self.registry).without(self.spec.skip)
-            targets = [graph.metrics] if graph.metrics else None
-            result = run(graph, cache=self.cache, targets=targets, reporter=None)
-            self.runs += len(result.status)
-            self.cached += sum(1 for s in result.status.values() if s == "cached")
-            values.append(_objective(result.metrics, self.spec.objective, raw.name))
+            frames.append(Frame(raw.name, graph))
+            targets[raw.name] = [graph.metrics] if graph.metrics else None
+        done = run_frames(frames, self.cache, targets=targets, progress=False, pool=self.pool)
+        values = []
+        for outcome in done.frames:
+            if outcome.result is None:
+                if outcome.exception is not None:
+                    raise outcome.exception
+                error = DagpipeError(outcome.error)
+                error.exit_code = outcome.exit_code
+                raise error
+            self.runs += len(outcome.result.status)
+            self.cached += sum(1 for s in outcome.result.status.values() if s == "cached")
+            values.append(_objective(outcome.result.metrics, self.spec.objective, outcome.name))
         return sum(values) / len(values)
 
 
@@ -551,21 +563,44 @@ def _lock_file(path: Path) -> Iterator[Any]:
 
 
 def tune(
-    spec: TuneSpec, cache: Any, out: Path, *, trials: int | None = None, on_trial: Callable[[int, float, float], None] | None = None
+    spec: TuneSpec,
+    cache: Any,
+    out: Path,
+    *,
+    trials: int | None = None,
+    on_trial: Callable[[int, float, float], None] | None = None,
+    executor: ExecutorName = "local",
+    workers: int | None = None,
+    scheduler: str | None = None,
+    tls: TLSFiles | None = None,
 ) -> TuningResult:
-    """Run (or resume) the spec's study, evaluate base and best on the training and held-out scenes."""
-    try:
-        import optuna
-    except ImportError as exc:
-        raise DagpipeError(f"dagpipe tune needs Optuna: pip install 'dagpipe[tune]' ({exc})") from None
+    """Run (or resume) the spec's study, evaluate base and best on the training and held-out scenes.
+
+    A trial's scenes run as the frames of one scheduler run, side by side on ``executor``
+    ``processes`` or ``dask`` (one pool or cluster for the whole study)."""
     from dagpipe.cache import open_cache
-    from dagpipe.model.registry import registry
 
     cache = open_cache(cache)
     if cache.root is None:
         raise DagpipeError("dagpipe tune keeps its study in the cache folder: give a cache directory, not a memory cache")
+    pool = open_executor(cache, executor, workers=workers, scheduler=scheduler, tls=tls)
+    try:
+        return _tune(spec, cache, out, trials=trials, on_trial=on_trial, pool=pool)
+    finally:
+        pool.close()
+
+
+def _tune(
+    spec: TuneSpec, cache: Any, out: Path, *, trials: int | None, on_trial: Callable[[int, float, float], None] | None, pool: Any
+) -> TuningResult:
+    try:
+        import optuna
+    except ImportError as exc:
+        raise DagpipeError(f"dagpipe tune needs Optuna: pip install 'dagpipe[tune]' ({exc})") from None
+    from dagpipe.model.registry import registry
+
     stages = registry()
-    evaluate = _Evaluator(spec, cache, stages)
+    evaluate = _Evaluator(spec, cache, stages, pool)
     train = scene_edits(spec.scenes)
     check_space(spec, stages)
     # the base's objective first: a metric the runs do not give fails here, before the study records a trial

@@ -78,6 +78,13 @@ def test_the_same_seed_gives_the_same_tuning(tmp_path):
     assert first.best == second.best
 
 
+def test_a_trials_scenes_side_by_side_on_a_pool_tune_as_one_after_another(tmp_path):
+    local = tune(_spec(tmp_path), tmp_path / "local", tmp_path / "out-local", trials=6)
+    pooled = tune(_spec(tmp_path), tmp_path / "pooled", tmp_path / "out-pooled", trials=6, executor="processes", workers=2)
+    assert pooled.best == local.best and pooled.tuned_value == local.tuned_value and pooled.base_value == local.base_value
+    assert pooled.stage_runs == local.stage_runs and pooled.stage_runs_cached == local.stage_runs_cached
+
+
 def test_a_resumed_study_continues_its_trial_numbers(tmp_path):
     spec = _spec(tmp_path, **{"slices: 3": "slices: 0"})
     numbers = []
