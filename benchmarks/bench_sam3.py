@@ -37,7 +37,7 @@ def main() -> None:
         if args.model_path:
             model, label = args.model_path, f"model at {args.model_path}"
         else:
-            from tests.stages.test_sam3 import _tiny_sam3
+            from tests.stages.masks.test_sam3 import _tiny_sam3
 
             model, label = str(_tiny_sam3(Path(tmp) / "tiny", presence_bias=50.0)), "tiny random SAM3 (hidden 32, 128 px)"
         config = Sam3SegmentConfig(model_path=model)

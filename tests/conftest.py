@@ -29,3 +29,29 @@ def write(path: Path, text: str) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(text)
     return path
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """The tiers a developer picks with ``-m``: ``s3`` (the loopback S3 server), ``dask`` (a cluster),
+    ``browser`` (headless Chromium) marked here by what a test uses; ``slow`` by hand, or here for a test
+    of a fixture that runs a pipeline (``-m "not slow and not s3 and not dask and not browser"`` is the fast
+    tier, CI runs everything)."""
+    import inspect
+
+    # module fixtures that run a pipeline or build a model for the tests that share them: seconds each
+    expensive = {"flight", "moto", "versions", "models"}
+    for item in items:
+        if expensive & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.slow)
+        function = getattr(item, "function", None)
+        try:
+            source = inspect.getsource(function) if function is not None else ""
+        except (OSError, TypeError):
+            source = ""
+        if "s3" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.s3)
+        if "dask" in item.name or "distributed" in source or "LocalCluster" in source or '"dask"' in source:
+            item.add_marker(pytest.mark.dask)
+        module = getattr(item, "module", None)
+        if module is not None and module.__name__.endswith("test_report_browser"):
+            item.add_marker(pytest.mark.browser)

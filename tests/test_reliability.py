@@ -250,6 +250,7 @@ def outputs(graph: Path, cache: Path) -> dict[str, str]:
 
 
 class TestKilledRuns:
+    @pytest.mark.slow
     @pytest.mark.parametrize("delay", [0.15, 0.45, 0.75, 1.0, 1.3])
     def test_sigkill_at_any_moment(self, toy, tmp_path, delay):
         cache = tmp_path / "cache"
@@ -265,6 +266,7 @@ class TestKilledRuns:
 
 
 class TestConcurrentRuns:
+    @pytest.mark.slow
     def test_same_and_overlapping_graphs_on_one_cache(self, toy, tmp_path):
         cache = tmp_path / "cache"
         variant = tmp_path / "variant.yaml"
@@ -276,6 +278,7 @@ class TestConcurrentRuns:
         assert main(["cache", "verify", "--cache", str(cache)]) == 0
         assert outputs(toy, cache) == outputs(toy, tmp_path / "clean")
 
+    @pytest.mark.slow
     def test_stale_partials_never_block(self, toy, tmp_path):
         cache = tmp_path / "cache"
         import dagpipe
@@ -306,6 +309,7 @@ class TestCorruption:
         elif kind == "broken metadata":
             (entry / "zarr.json").write_text('{"attributes": {"dagpipe": ')
 
+    @pytest.mark.slow
     @pytest.mark.parametrize("kind", ["altered chunk", "truncated chunk", "missing array", "broken metadata"])
     def test_detected_reported_recomputed(self, toy, tmp_path, kind, caplog):
         import dagpipe
@@ -363,6 +367,7 @@ def read_only(path: Path):
 
 
 class TestResources:
+    @pytest.mark.slow
     def test_full_disk_is_a_clear_error_and_keeps_what_was_stored(self, toy, tmp_path):
         import resource
 
@@ -381,6 +386,7 @@ class TestResources:
         assert not list((cache / "tmp").glob("*.partial"))
         assert main(["cache", "verify", "--cache", str(cache)]) == 0
 
+    @pytest.mark.slow
     def test_read_only_cache_and_out_dir(self, toy, tmp_path):
         import dagpipe
 
@@ -563,6 +569,7 @@ HOSTILE = {
 class TestHostileInput:
     """Exit 2 with a message naming the file, node and field; no hang, no bomb, the cache unchanged."""
 
+    @pytest.mark.slow
     @pytest.mark.parametrize("case", sorted(HOSTILE))
     def test_hostile_input(self, case, warm, tmp_path):
         folder, cache = fresh_inputs(warm, tmp_path)
@@ -582,6 +589,7 @@ class TestHostileInput:
         assert snapshot(cache) == before
         assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())
 
+    @pytest.mark.slow
     def test_an_out_dir_inside_the_cache_is_refused(self, warm, tmp_path):
         inputs, cache = warm
         before = snapshot(cache)
@@ -590,6 +598,7 @@ class TestHostileInput:
             assert proc.returncode == 2 and "inside the cache" in proc.stderr, proc.stderr
         assert snapshot(cache) == before
 
+    @pytest.mark.slow
     def test_validate_catches_what_a_stage_would_reject(self, capsys):
         """Values the schema took and the stage then refused (exit 1 after the work) now fail validation."""
         cases = {
@@ -628,6 +637,7 @@ class TestHostileInput:
         err = capsys.readouterr().err
         assert err.startswith("error: 1 problem:") and "--set: node 'adaptive_bilateral': field 'alpha_d'" in err, err
 
+    @pytest.mark.slow
     def test_command_line_files_that_cannot_be_written(self, warm, tmp_path):
         inputs, cache = warm
         victim = tmp_path / "victim.png"
@@ -649,6 +659,7 @@ class TestHostileInput:
 class TestHostileCache:
     """The cache is read bounded and never through a link; outputs replace links, never follow them."""
 
+    @pytest.mark.slow
     def test_a_chunk_replaced_by_a_link_to_dev_zero(self, toy, tmp_path):
         cache = tmp_path / "cache"
         small = {"make.n": 200}  # a chunk of ~1 kB: a link's target can be that long
@@ -669,6 +680,7 @@ class TestHostileCache:
         again = dagpipe.run(dagpipe.load_graph(toy, small), cache=cache)
         assert again.status["make"] == "ran"
 
+    @pytest.mark.slow
     @pytest.mark.parametrize("where", ["run record", "file digest memo", "code memo", "entry metadata"])
     @pytest.mark.parametrize("what", ["FIFO", "link to /dev/zero", "deep JSON"])
     def test_files_the_cache_reads_back_are_bounded(self, toy, tmp_path, where, what):
@@ -694,6 +706,7 @@ class TestHostileCache:
             assert proc.returncode in (0, 1) and "internal error" not in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
             assert proc.returncode == 0 or (args[0] == "cache" and where == "entry metadata"), proc.stderr
 
+    @pytest.mark.slow
     def test_links_above_the_files_of_an_entry_are_not_followed(self, toy, tmp_path):
         cache = tmp_path / "cache"
         keys = dagpipe.run(dagpipe.load_graph(toy), cache=cache).keys
@@ -716,6 +729,7 @@ class TestHostileCache:
         again = dagpipe.run(dagpipe.load_graph(toy), cache=cache)
         assert again.status["make"] == "ran" and again.status["scale"] == "ran"
 
+    @pytest.mark.slow
     def test_an_entry_that_is_a_link_is_reported_and_only_the_link_removed(self, toy, tmp_path):
         cache = tmp_path / "cache"
         key = dagpipe.run(dagpipe.load_graph(toy), cache=cache).keys["scale"]
@@ -759,6 +773,7 @@ class TestHostileCache:
         assert main(["run", str(toy), "--cache", str(cache), "--out", str(out), "-q"]) == 0
         assert victim.read_text() == "precious" and not summary.is_symlink() and summary.read_bytes() == expected
 
+    @pytest.mark.slow
     def test_outputs_are_all_or_nothing(self, toy, tmp_path):
         import resource
 
@@ -777,6 +792,7 @@ class TestHostileCache:
         assert proc.returncode == 1 and "cannot write the outputs" in err and "Traceback" not in err, err
         assert {p.name: p.read_bytes() for p in out.iterdir()} == before  # as it was: no half-written out dir
 
+    @pytest.mark.slow
     def test_a_directory_in_the_way_of_an_output_leaves_the_out_dir_as_it_was(self, toy, tmp_path):
         cache, out = tmp_path / "cache", tmp_path / "out"
         toy = tmp_path / "exports.yaml"
@@ -815,6 +831,7 @@ nodes:
         (folder / "v6.yaml").write_text(self.GRAPH6)
         return folder
 
+    @pytest.mark.slow
     @pytest.mark.parametrize("masks", ["all zero", "none", "one vanishes"])
     def test_v6_runs_and_exports_everything(self, folder, warm, tmp_path, masks):
         stack = np.zeros((0 if masks == "none" else 2, 120, 160), bool)

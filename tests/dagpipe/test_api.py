@@ -8,7 +8,7 @@ import pytest
 import dagpipe
 from dagpipe.errors import GraphError
 from tests.conftest import write
-from tests.dagpipe.test_graph_files import CHAIN
+from tests.dagpipe.model.test_graph_files import CHAIN
 
 DATA = {
     "name": "notebook",

@@ -63,6 +63,7 @@ def _layer(module: str) -> int:
     return LAYERS.index(parts[1]) if len(parts) > 2 or parts[-1] in LAYERS else 0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("package", ["dagpipe", "stages"])
 def test_no_module_imports_one_that_imports_it_back(package):
     graph = _graph(ROOT / package)
@@ -72,6 +73,7 @@ def test_no_module_imports_one_that_imports_it_back(package):
     assert cycles == [], "import circles:\n" + "\n".join(" -> ".join(c + [c[0]]) for c in sorted(cycles, key=len)[:20])
 
 
+@pytest.mark.slow
 def test_each_layer_imports_only_those_below_it():
     graph = _graph()
     entry = {"dagpipe", "dagpipe.__main__"}  # the lazy facade and `python -m dagpipe` stand above every layer

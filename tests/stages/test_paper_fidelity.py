@@ -59,6 +59,7 @@ class TestColourCore:
             masks[core] = read_masks(out / "color_validate.json")[0]
         return masks, root / "cache"
 
+    @pytest.mark.slow
     def test_cli_switch_is_honoured(self, both):
         masks, cache = both
         assert masks["original"].shape == masks["input"].shape and (masks["original"] != masks["input"]).any()
@@ -248,6 +249,7 @@ class TestFrontEnds:
             version = dagpipe.load_graph(GRAPHS / f"{name.split('+')[0]}.yaml")
             assert set(graph.nodes) == set(version.nodes) - {"figures"} or set(graph.nodes) == set(version.nodes)
 
+    @pytest.mark.slow
     def test_all_run_on_tiny_models(self, tmp_path, monkeypatch, capsys):
         """The shipped spec's front ends, with a tiny DEFOM and SAM3 given through the environment."""
         torch = pytest.importorskip("torch")
@@ -256,7 +258,7 @@ class TestFrontEnds:
         from dagpipe.model.yamlsafe import safe_load
         from stages.disparity._defom.model import build_defom
         from stages.disparity._defom.weights import generated_state_dict
-        from tests.stages.test_sam3 import _tiny_sam3
+        from tests.stages.masks.test_sam3 import _tiny_sam3
 
         torch.set_num_threads(2)
         weights = tmp_path / "generated_vits.safetensors"
@@ -298,6 +300,7 @@ class TestFrontEnds:
             assert by_front["sam3"]["branches"] != by_front["sgbm"]["branches"]
         assert rows["v6+defom_sam3"]["ran"] > 0 and rows["v1+defom"]["cached"] > 0
 
+    @pytest.mark.slow
     def test_without_weights_the_first_defom_variant_names_itself(self, tmp_path, monkeypatch, capsys):
         monkeypatch.delenv("DAGPIPE_DEFOM_CHECKPOINT", raising=False)
         monkeypatch.delenv("DAGPIPE_SAM3_MODEL", raising=False)

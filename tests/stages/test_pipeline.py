@@ -35,7 +35,9 @@ def masks(result, node):
     return result.output(node)
 
 
+@pytest.mark.slow
 class TestVersions:
+    @pytest.mark.slow
     def test_all_versions_ran_and_shared_stages_ran_once(self, runs):
         results, out = runs
         assert results[1].status["disparity"] == "ran"
@@ -58,6 +60,7 @@ class TestVersions:
         assert (final.sum(axis=0) <= 1).all(), "V4 masks must not overlap"
         assert not (masks(results[2], "erode").masks & ~sam).any()
 
+    @pytest.mark.slow
     def test_filters_act_inside_masks_and_never_spread_nan(self, runs):
         results, _ = runs
         for v, nodes in {
@@ -94,9 +97,10 @@ class TestVersions:
         assert set(again.status.values()) == {"cached"}
         assert again.metrics == results[6].metrics
 
+    @pytest.mark.slow
     def test_figures_and_report(self, runs):
         from dagpipe.presentation.report import write_report
-        from tests.dagpipe.test_report import decode_png, parse
+        from tests.dagpipe.presentation.test_report import decode_png, parse
 
         results, out = runs
         names = {"masks", "depth", "histograms", "clouds"}

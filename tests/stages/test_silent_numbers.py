@@ -86,6 +86,7 @@ class TestMasksWithoutDepth:
         assert "no depth" not in caplog.text
 
 
+@pytest.mark.slow
 def test_a_void_border_in_a_label_png_stops_the_run(tmp_path, capsys):
     """0 background, 255 around the objects (Pascal VOC): not one more branch with exit 0."""
     from dagpipe.cli import main

@@ -1,0 +1,127 @@
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+BASE = '''
+import numba
+import numpy as np
+from dagpipe import Config, stage
+from tests.toy_stages import Numbers
+
+
+@numba.njit
+def kernel(x):
+    return x + 1
+
+
+def helper(x):
+    return kernel(x) * 2
+
+
+class C(Config):
+    k: int = 1
+
+
+@stage("fp_probe", outputs={"numbers": Numbers})
+def probe(config: C, numbers: Numbers) -> Numbers:
+    """Docstring."""
+    return Numbers(helper(numbers.values) + config.k)
+'''
+
+VARIANTS = {
+    "base": BASE,
+    "comment": BASE.replace("return kernel(x) * 2", "return kernel(x) * 2  # doubled, see notes").replace(
+        '"""Docstring."""', '"""Other words."""\n    # a comment'
+    ),
+    "formatting": BASE.replace("helper(numbers.values) + config.k", "helper( numbers.values )+config.k"),
+    "body": BASE.replace("+ config.k", "- config.k"),
+    "helper_body": BASE.replace("return kernel(x) * 2", "return kernel(x) * 3"),
+    "jit_kernel_body": BASE.replace("return x + 1", "return x + 2"),
+}
+
+
+def _stage_code(path: Path, module: str, stage_name: str, *probes: str) -> list[str]:
+    """In a fresh interpreter: import ``module`` from ``path``, print the stage's code fingerprint and ``probes``."""
+    code = (
+        f"import sys; sys.path.insert(0, {str(path)!r})\n"
+        f"import {module}\n"
+        "from dagpipe.model.primitives import registered_stages\n"
+        "from dagpipe.model.keys import stage_code\n"
+        f"print(stage_code(registered_stages()[{stage_name!r}]))\n" + "".join(f"print({probe})\n" for probe in probes)
+    )
+    root = Path(__file__).resolve().parents[3]
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=root, check=True)
+    return out.stdout.split()
+
+
+def _fingerprint(tmp: Path, source: str) -> str:
+    (tmp / "fp_module.py").write_text(textwrap.dedent(source))
+    return _stage_code(tmp, "fp_module", "fp_probe")[0]
+
+
+class TestCodeFingerprint:
+    @pytest.mark.slow
+    def test_comments_and_formatting_do_not_count_code_does(self, tmp_path):
+        prints = {name: _fingerprint(tmp_path, source) for name, source in VARIANTS.items()}
+        assert prints["comment"] == prints["base"]
+        assert prints["formatting"] == prints["base"]
+        assert prints["body"] != prints["base"]
+        # project code the stage calls is part of its fingerprint
+        assert prints["helper_body"] != prints["base"]
+        # including compiled kernels (numba dispatchers are followed to their Python function)
+        assert prints["jit_kernel_body"] != prints["base"]
+
+
+LAZY_STAGE = """
+from dagpipe import Config, stage
+from tests.toy_stages import Numbers
+
+
+class C(Config):
+    pass
+
+
+@stage("fp_lazy_probe", outputs={"numbers": Numbers})
+def probe(config: C, numbers: Numbers) -> Numbers:
+    from . import _maths as maths
+    from ._more import offset
+
+    return Numbers(maths.double(numbers.values) + offset())
+"""
+
+LAZY_MODULES = {
+    "_maths.py": "from ._deep import scale\n\n\ndef double(x):\n    return x * scale()\n",
+    "_more.py": "def offset():\n    return 1\n",
+    "_deep.py": "def scale():\n    return 2\n",
+}
+
+
+def _lazy_fingerprint(tmp: Path, changes: dict[str, str]) -> tuple[str, bool]:
+    package = tmp / "fp_pkg"
+    package.mkdir(parents=True, exist_ok=True)
+    (package / "__init__.py").write_text("")
+    (package / "stage_mod.py").write_text(LAZY_STAGE)
+    for name, text in {**LAZY_MODULES, **changes}.items():
+        (package / name).write_text(text)
+    fingerprint, imported = _stage_code(tmp, "fp_pkg.stage_mod", "fp_lazy_probe", "'fp_pkg._maths' in sys.modules")
+    return fingerprint, imported == "True"
+
+
+class TestLazyImports:
+    @pytest.mark.slow
+    def test_modules_imported_inside_a_stage_count_without_being_imported(self, tmp_path):
+        base, imported = _lazy_fingerprint(tmp_path / "a", {})
+        assert not imported, "fingerprinting must not import the stage's lazy modules"
+        comment = _lazy_fingerprint(tmp_path / "b", {"_more.py": "def offset():\n    # one\n    return 1\n"})[0]
+        assert comment == base
+        for name, text in {
+            "_more.py": "def offset():\n    return 2\n",
+            "_maths.py": LAZY_MODULES["_maths.py"].replace("x * scale()", "x * scale() + 0"),
+            "_deep.py": "def scale():\n    return 3\n",  # imported by a lazily imported module
+        }.items():
+            assert _lazy_fingerprint(tmp_path / name.strip("_.py"), {name: text})[0] != base, name
