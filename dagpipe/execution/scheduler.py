@@ -180,6 +180,14 @@ class FrameOutcome:
     def ok(self) -> bool:
         return self.error is None
 
+    def failure(self) -> DagpipeError:
+        """A failed frame's error, to raise: the one it raised in this process, or one of a worker's text and exit code."""
+        if self.exception is not None:
+            return self.exception
+        error = DagpipeError(self.error)
+        error.exit_code = self.exit_code
+        return error
+
     def as_json(self) -> dict[str, Any]:
         status = self.result.status if self.result is not None else self.status or {}
         ran = sum(1 for s in status.values() if s == "ran")

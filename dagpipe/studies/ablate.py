@@ -8,7 +8,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from dagpipe.errors import DagpipeError, OutputError
+from dagpipe.errors import OutputError
 from dagpipe.execution.compute import check_files
 from dagpipe.execution.executors import ExecutorName, TLSFiles, run_frames
 from dagpipe.execution.scheduler import FrameOutcome
@@ -140,9 +140,5 @@ def run_ablation(
         )
         failed = next((f for f in done.frames if not f.ok), None)
         if failed is not None:
-            if failed.exception is not None:
-                raise failed.exception
-            error = DagpipeError(failed.error)
-            error.exit_code = failed.exit_code
-            raise error
+            raise failed.failure()
     return AblationResult([rows[v.name] for v in variants])

@@ -427,11 +427,7 @@ class _Evaluator:
         values = []
         for outcome in done.frames:
             if outcome.result is None:
-                if outcome.exception is not None:
-                    raise outcome.exception
-                error = DagpipeError(outcome.error)
-                error.exit_code = outcome.exit_code
-                raise error
+                raise outcome.failure()
             self.runs += len(outcome.result.status)
             self.cached += sum(1 for s in outcome.result.status.values() if s == "cached")
             values.append(_objective(outcome.result.metrics, self.spec.objective, outcome.name))

@@ -5,7 +5,7 @@ colour model's core (``core_from``), the adaptive bilateral's sigma_d
 (``sigma_d_from``), the frame edge of erosion (``frame_edge``), and the
 front ends on every version (``graphs/ablation_front_ends.yaml``). The
 spatial consensus tests are with the other V6 operations in
-``test_depth_ops.py``.
+``depth/test_v6_filters.py``.
 """
 
 from __future__ import annotations
