@@ -125,3 +125,22 @@ def test_the_lazy_exports_are_declared_for_type_checkers():
     assert sorted(dagpipe.__all__) == sorted([*dagpipe._EXPORTS, "__version__"])
     for name in dagpipe._EXPORTS:
         assert getattr(dagpipe, name) is not None
+
+
+@pytest.mark.parametrize(
+    "old, new",
+    [
+        ("dagpipe.graph", "dagpipe.model.graph"),
+        ("dagpipe.testing", "dagpipe.cache.testing"),
+        ("dagpipe.runner", "dagpipe.execution.runner"),
+        ("dagpipe.store", "dagpipe.cache.store"),
+    ],
+)
+def test_the_old_module_paths_still_import_with_a_warning(old, new):
+    import importlib
+    import sys
+
+    sys.modules.pop(old, None)
+    with pytest.warns(DeprecationWarning, match=f"{old} is now {new}"):
+        module = importlib.import_module(old)
+    assert module is importlib.import_module(new)
