@@ -6,7 +6,9 @@ import csv
 import io
 from typing import Any, Mapping, Sequence
 
-__all__ = ["format_cell", "scalars", "render", "csv_text", "columns_of"]
+__all__ = ["format_cell", "scalars", "render", "csv_text", "columns_of", "table_json", "TABLE_FORMAT"]
+
+TABLE_FORMAT = "dagpipe-table/1"  # what a JSON table file says it is (``table_json``), for the report to find
 
 
 def format_cell(value: Any) -> str:
@@ -52,3 +54,8 @@ def csv_text(rows: Sequence[Mapping[str, Any]]) -> str:
     writer.writeheader()
     writer.writerows(rows)
     return table.getvalue()
+
+
+def table_json(rows: Sequence[Mapping[str, Any]], columns: Sequence[str], title: str | None = None) -> dict[str, Any]:
+    """A table as the report reads it back: its columns in order and each row's values (not their printed form)."""
+    return {"format": TABLE_FORMAT, "title": title, "columns": list(columns), "rows": [{c: r.get(c) for c in columns} for r in rows]}

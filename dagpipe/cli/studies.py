@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 from typing import Any
 
@@ -40,7 +41,7 @@ def add_commands(sub: Any) -> None:
         "compare", help=help_text, description=help_text, parents=[table_command, parent(skip_option, override_options(" in every graph"))]
     )
     p.add_argument("graphs", nargs="+", metavar="GRAPH")
-    p.add_argument("--markdown", metavar="FILE", help="also write the table as Markdown")
+    p.add_argument("--markdown", metavar="FILE", help="also write the table as Markdown (and as JSON beside it, FILE.json, for the report)")
     p.set_defaults(func=cmd_compare)
 
     help_text = "Expand an ablation spec into variants, validate them all, run them through the cache."
@@ -103,7 +104,7 @@ def add_commands(sub: Any) -> None:
 def cmd_compare(args: argparse.Namespace) -> int:
     from dagpipe.execution.runner import run
     from dagpipe.model.loader import load_graph
-    from dagpipe.tables import columns_of, render, scalars
+    from dagpipe.tables import columns_of, render, scalars, table_json
 
     edits = overrides(args)
     graphs = [load_graph(path, edits).without(args.skip or []) for path in args.graphs]  # validate all before running any
@@ -118,6 +119,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
     text, markdown = render(rows, columns)
     if args.markdown:
         write_output(Path(args.markdown), markdown + "\n", "--markdown")
+        table = table_json(rows, columns, title=Path(args.markdown).name)
+        write_output(Path(args.markdown).with_suffix(".json"), json.dumps(table, indent=1, allow_nan=True) + "\n", "--markdown")
     if args.json:
         emit_json({"rows": rows})
     else:

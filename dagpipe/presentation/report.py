@@ -53,13 +53,14 @@ import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 from dagpipe._plotting import png_bytes, pyplot
 from dagpipe.errors import DagpipeError, OutputError
 from dagpipe.fileio import read_json, safe_component
+from dagpipe.studies.benchmark import Statistics
 from dagpipe.studies.diff import change_text, relative_change
-from dagpipe.tables import format_cell
+from dagpipe.tables import TABLE_FORMAT, format_cell
 
 __all__ = ["RunOutputs", "find_runs", "write_report"]
 
@@ -392,6 +393,25 @@ def _cell(value: Any) -> tuple[Any, str]:
     return value, html.escape(format_cell(value))
 
 
+def rows_table(rows: Sequence[Mapping[str, Any]], columns: Sequence[str]) -> str:
+    """Rows of values (as a run's JSON holds them) as a sortable table, each cell printed as the tables print it."""
+    return _table(columns, [[_cell(row.get(c)) for c in columns] for row in rows])
+
+
+def _json_tables(root: Path) -> dict[str, tuple[str, str]]:
+    """The tables dagpipe wrote as JSON in ``root`` (``compare --markdown FILE`` beside FILE), by file stem:
+    (their heading, their table)."""
+    found = {}
+    for path in sorted(root.glob("*.json")):
+        try:
+            data = read_json(path)
+        except (OSError, ValueError):
+            continue
+        if isinstance(data, dict) and data.get("format") == TABLE_FORMAT and isinstance(data.get("rows"), list):
+            found[path.stem] = (str(data.get("title") or path.name), rows_table(data["rows"], [str(c) for c in data.get("columns") or []]))
+    return found
+
+
 def _script_json(path: Path) -> str:
     """A JSON file's text, safe inside a <script> element (no '</' can end it early)."""
     text = path.read_text()
@@ -624,15 +644,23 @@ def _tuning_section(root: Path, charts: dict[str, bytes]) -> tuple[str, str, str
     for label, chart in tuning_charts(tuning):
         charts[f"report_tuning_{safe_component(label.replace(' ', '_'))}.png"] = chart
         images.append(f"<figure>{_image(chart, label)}</figure>")
-    tables = (
-        [markdown_table(b) for b in re.split(r"\n\s*\n", (root / "tuning.md").read_text(errors="replace"))]
-        if (root / "tuning.md").is_file()
-        else []
-    )
+    parts = [
+        p
+        for p in ("train", "held_out_seeds", "other_conditions", "held_out")
+        if isinstance(tuning.get(p), dict) and tuning[p].get("base") is not None
+    ]
+    tables = [
+        rows_table([{"scenes": p.replace("_", " "), **tuning[p]} for p in parts], ["scenes", "base", "tuned"]),
+        rows_table([{"parameter": k, "best": v} for k, v in (tuning.get("best") or {}).items()], ["parameter", "best"]),
+    ]
+    if tuning.get("importances"):
+        tables.append(
+            rows_table([{"parameter": k, "importance": v} for k, v in tuning["importances"].items()], ["parameter", "importance"])
+        )
     return (
         "tuning",
         "Tuning: best against base, importances and slices",
-        "".join(t for t in tables if t) + f'<div class="charts">{"".join(images)}</div>',
+        "".join(tables) + f'<div class="charts">{"".join(images)}</div>',
     )
 
 
@@ -708,8 +736,12 @@ def write_report(
         sections.append(("changes", f"What changed (against {runs[0].name})", "".join(items)))
 
     skip_ablation_md = (root / "ablation.json").is_file()
+    written = _json_tables(root)  # the tables dagpipe wrote, from their JSON: never its own Markdown read back
+    for stem, (heading, table) in written.items():
+        sections.append((anchor("table", stem), heading, table))
     for path in sorted(root.glob("*.md")):
-        if (skip_ablation_md and path.name == "ablation.md") or path.name == "statistics.md":
+        # a Markdown table of the user's own is shown too; one dagpipe wrote comes from its JSON
+        if (skip_ablation_md and path.name == "ablation.md") or path.name == "statistics.md" or path.stem in written:
             continue
         # a file may hold several tables, blank lines between them
         converted = [markdown_table(block) for block in re.split(r"\n\s*\n", path.read_text(errors="replace"))]
@@ -728,17 +760,13 @@ def write_report(
             chart = interval_chart(metric, [r for r in benchmark["summary"] if r.get("metric") == metric])
             charts[f"report_interval_{safe_component(metric)}.png"] = chart
             images.append(f'<figure id="{anchor("interval", metric)}">{_image(chart, f"{metric} intervals")}</figure>')
-        statistics_md = root / "statistics.md"
-        converted = (
-            [markdown_table(b) for b in re.split(r"\n\s*\n", statistics_md.read_text(errors="replace"))] if statistics_md.is_file() else []
-        )
+        try:
+            tables = "".join(rows_table(rows, columns) for rows, columns in Statistics.from_json(benchmark).table_rows())
+        except (KeyError, TypeError, ValueError):
+            tables = ""  # statistics of another dagpipe: the charts alone
         sections.insert(
             1,
-            (
-                "statistics",
-                "Benchmark: means and 95 % intervals over scenes",
-                f'<div class="charts">{"".join(images)}</div>' + "".join(c for c in converted if c),
-            ),
+            ("statistics", "Benchmark: means and 95 % intervals over scenes", f'<div class="charts">{"".join(images)}</div>' + tables),
         )
     elif dataset:
         # a dataset's frames: its metrics over time, and each track's measured, fused and true values

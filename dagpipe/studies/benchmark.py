@@ -380,10 +380,21 @@ class Statistics:
     def as_json(self) -> dict[str, Any]:
         return {"metrics": list(self.metrics), "summary": self.summary, "pairs": self.pairs, "primary": self.primary, "adjust": self.adjust}
 
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any]) -> "Statistics":
+        """The statistics as :meth:`as_json` wrote them (``statistics.json``)."""
+        return cls(
+            tuple(data["metrics"]), list(data["summary"]), list(data["pairs"]), list(data.get("primary") or []), data.get("adjust", "holm")
+        )
+
     def tables(self) -> list[str]:
         """Markdown: the primary endpoints (when there are), every variant's metrics as mean [95 % interval]
         over all conditions, then the pairs."""
-        sections = []
+        return [render(rows, columns)[1] for rows, columns in self.table_rows()]
+
+    def table_rows(self) -> list[tuple[list[dict[str, Any]], list[str]]]:
+        """The tables of :meth:`tables` as rows and columns (what the report draws)."""
+        sections: list[tuple[list[dict[str, Any]], list[str]]] = []
         if self.primary:
             method = {"holm": "Holm", "bh": "Benjamini-Hochberg"}[self.adjust]
             rows = [
@@ -400,14 +411,14 @@ class Statistics:
                 }
                 for e in self.primary
             ]
-            sections.append(render(rows, list(rows[0]))[1])
+            sections.append((rows, list(rows[0])))
         pooled = [s for s in self.summary if s["condition"] == "all"]
         rows_by: dict[str, dict[str, Any]] = {}
         for s in pooled:
             row = rows_by.setdefault(s["variant"], {"variant": s["variant"], "scenes": s["scenes"], "seeds": s["seeds"]})
             row[s["metric"]] = _interval(s)
             row["units"] = max(row.get("units", 0), s["units"])
-        sections.append(render(list(rows_by.values()), ["variant", "scenes", "seeds", "units", *self.metrics])[1])
+        sections.append((list(rows_by.values()), ["variant", "scenes", "seeds", "units", *self.metrics]))
         pair_rows = []
         for p in (p for p in self.pairs if p["condition"] == "all"):
             pair_rows.append(
@@ -422,7 +433,7 @@ class Statistics:
                 }
             )
         if pair_rows:
-            sections.append(render(pair_rows, list(pair_rows[0]))[1])
+            sections.append((pair_rows, list(pair_rows[0])))
         return sections
 
     def write(self, out: Path) -> None:

@@ -189,6 +189,51 @@ class TestReport:
         assert "<img src=x" not in text and "&lt;img src=x onerror=alert(1)&gt;" in text
         assert '<td data-value="10.0">10</td>' in text and "<td>a | b</td>" in text
 
+    def test_the_tables_dagpipe_wrote_come_from_their_json_not_their_markdown(self, tmp_path, capsys):
+        """compare --markdown writes the table as JSON beside it; the report reads that (the values, printed as the
+        tables print them, sorting by the value), never the Markdown back; statistics and tuning from their JSON."""
+        import json
+
+        from dagpipe.studies.benchmark import Statistics
+
+        graph = write(tmp_path / "plotted.yaml", GRAPH)
+        out = tmp_path / "out"
+        assert main(["run", str(graph), "--cache", str(tmp_path / "cache"), "--out", str(out / "a"), "-q"]) == 0
+        command = [
+            "compare",
+            str(graph),
+            "--cache",
+            str(tmp_path / "cache"),
+            "--markdown",
+            str(out / "table.md"),
+            "--columns",
+            "mean",
+            "-q",
+        ]
+        assert main(command) == 0
+        capsys.readouterr()
+        table = json.loads((out / "table.json").read_text())
+        assert table["format"] == "dagpipe-table/1" and table["columns"] == ["graph", "mean"]
+        (out / "table.md").write_text("| graph | mean |\n|---|---:|\n| edited by hand | 0 |\n")  # not what the report reads
+        row = {
+            "variant": "v1",
+            "condition": "all",
+            "metric": "mean",
+            "mean": 1.5,
+            "low": 1.0,
+            "high": 2.0,
+            "units": 3,
+            "scenes": 3,
+            "seeds": 3,
+        }
+        Statistics(("mean",), [row], []).write(out)
+        (out / "statistics.md").unlink()
+        assert main(["report", str(out)]) == 0
+        text = (out / "report.html").read_text()
+        mean = table["rows"][0]["mean"]
+        assert f'<td data-value="{mean!r}">' in text and "edited by hand" not in text
+        assert "1.5 [1, 2]" in text  # the statistics' table, drawn from statistics.json alone
+
     def test_anchors_never_collide(self):
         from dagpipe.presentation.report import anchor
 
