@@ -13,15 +13,16 @@ import importlib
 import os
 import pkgutil
 from importlib.metadata import entry_points
-from typing import Mapping
+from typing import Any, Mapping
 
 from dagpipe.errors import DagpipeError
 from dagpipe.model.primitives import Stage, registered_stages
 
-__all__ = ["registry", "ENTRY_POINT_GROUP"]
+__all__ = ["registry", "declarations", "ENTRY_POINT_GROUP"]
 
 ENTRY_POINT_GROUP = "dagpipe.stages"
 _loaded = False
+_packages: list[str] = []  # the stage packages and modules named, in order
 
 
 def _import_stage_module(name: str) -> None:
@@ -44,6 +45,14 @@ def registry() -> Mapping[str, Stage]:
         names += [m.strip() for m in os.environ.get("DAGPIPE_PLUGINS", "").split(",") if m.strip()]
         for name in dict.fromkeys(names):
             _import_stage_module(name)
+        _packages[:] = list(dict.fromkeys(names))
         # only now: a module that fails to import fails every call, never leaves a registry half-filled
         _loaded = True
     return registered_stages()
+
+
+def declarations(name: str) -> list[Any]:
+    """What the stage packages declare under ``name`` at their top (``REPORT_SERIES``: what the report draws of
+    their outputs), one per package that does: the framework reads it and knows no pipeline words."""
+    registry()
+    return [getattr(module, name) for module in map(importlib.import_module, _packages) if hasattr(module, name)]

@@ -11,13 +11,16 @@ directory, or ``out/`` after several ``dagpipe run``). The page
   and cached, and every scalar metric; each run links to its figures;
 - what changed, run by run: the graph's differences and the metrics that
   moved;
-- the Markdown tables found in OUT_DIR (``ablation.md`` is left out when
-  ``ablation.json`` is there: the runs table holds the same rows);
+- the tables found in OUT_DIR: those dagpipe wrote from their JSON
+  (``FILE.json`` of ``compare --markdown FILE``, ``statistics.json``,
+  ``tuning.json``), never their Markdown read back; a Markdown table of the
+  user's own as it is (``ablation.md`` is left out when ``ablation.json`` is
+  there: the runs table holds the same rows);
 - one chart per scalar metric that differs between runs (a bar per run,
   the unit on the axis, a line at the first run's value); metrics equal in
   every run are listed once;
 - box plots of every per-item box statistic in the metrics (a list of
-  records, ``metrics["branches"]``, whose records hold a mapping with
+  records whose records hold a mapping with
   matplotlib's ``bxp`` keys ``q1, med, q3, whislo, whishi``): a panel per
   run on one shared axis;
 - the figures each run exported (outputs of type :class:`~dagpipe.model.data.Figures`),
@@ -25,12 +28,10 @@ directory, or ``out/`` after several ``dagpipe run``). The page
   drawn; a figure identical to an earlier run's is shown once ("same as").
 
 For the frames of a dataset (OUT_DIR holds ``dataset.json``), box plots give
-way to series over the frames: every quantity ``q`` whose records in
-``metrics["branches"]`` also hold ``fused_q`` is drawn per ``track`` (a
-record's ``track`` value) against the frames' ``time_s``: measured ``q``
-as dots, ``fused_q`` as a line, ``gt_q`` (the truth) dashed. Only the
-figures of six evenly spaced frames are shown (each frame's folder holds
-its own).
+way to series over the frames, as the stage packages declare them
+(:class:`Series`, their ``REPORT_SERIES``; the report itself knows no
+pipeline words). Only the figures of six evenly spaced frames are shown
+(each frame's folder holds its own).
 
 The charts are also written beside the page as PNGs. Interactive views
 (plotly) go to a second page, ``report_3d.html``, with plotly.js embedded
@@ -282,65 +283,94 @@ def box_plots(runs: Sequence[RunOutputs], key: str, name: str) -> bytes:
     return png_bytes(figure)
 
 
-SERIES_KEY = "track"
-SERIES_VARIANTS = (("", "measured"), ("fused_", "fused"), ("gt_", "truth"))
+@dataclass(frozen=True)
+class Series:
+    """What a stage package declares the report draws over a dataset's frames (its ``REPORT_SERIES``, a list of
+    mappings of these fields): in each frame's summary, the list ``records``; per record, ``key`` names a series (a
+    colour); ``x`` is the summary's field along the frames (their position when a frame lacks it); a quantity ``q``
+    is drawn when a record holds ``marker + q``, each of ``variants`` (field prefix, label, ``points``, ``line``
+    or ``dashed``) one way."""
+
+    records: str
+    key: str
+    x: str
+    marker: str
+    variants: tuple[tuple[str, str, str], ...]
+
+    @classmethod
+    def declared(cls) -> list["Series"]:
+        from dagpipe.model.registry import declarations
+
+        found = []
+        for entry in (e for declared in declarations("REPORT_SERIES") for e in declared):
+            try:
+                found.append(
+                    cls(
+                        str(entry["records"]),
+                        str(entry["key"]),
+                        str(entry["x"]),
+                        str(entry["marker"]),
+                        tuple((str(p), str(label), str(style)) for p, label, style in entry["variants"]),
+                    )
+                )
+            except (KeyError, TypeError, ValueError) as exc:
+                raise DagpipeError(f"a stage package's REPORT_SERIES entry {entry!r} is not one the report can draw ({exc})") from None
+        return found
 
 
-def series_fields(runs: Sequence[RunOutputs]) -> list[str]:
-    """The quantities a dataset's records hold in a fused variant (``q`` beside ``fused_q``), in record order."""
+_STYLES: dict[str, dict[str, Any]] = {
+    "points": {"linestyle": "none", "marker": "o", "markersize": 3},
+    "line": {"linewidth": 1.8},
+    "dashed": {"linestyle": "--", "linewidth": 1.0},
+}
+
+
+def series_fields(runs: Sequence[RunOutputs], series: Series) -> list[str]:
+    """The quantities a dataset's records hold beside their ``marker`` variant (``q`` beside ``fused_q``), in record order."""
     found: dict[str, None] = {}
     for run in runs:
-        for record in run.metrics.get("branches") or []:
-            if isinstance(record, dict) and record.get(SERIES_KEY) is not None:
+        for record in run.metrics.get(series.records) or []:
+            if isinstance(record, dict) and record.get(series.key) is not None:
                 for name in record:
-                    if name.startswith("fused_") and name[len("fused_") :] in record:
-                        found.setdefault(name[len("fused_") :])
+                    if name.startswith(series.marker) and name[len(series.marker) :] in record:
+                        found.setdefault(name[len(series.marker) :])
     return list(found)
 
 
-def series_chart(runs: Sequence[RunOutputs], quantity: str) -> bytes:
-    """A quantity over a dataset's frames, a colour per track: measured (dots), fused (line), truth (dashed).
-
-    The x axis is the frames' ``time_s`` when every frame has one, else the frame's position.
-    """
-    times = [r.metrics.get("time_s") for r in runs]
+def series_chart(runs: Sequence[RunOutputs], series: Series, quantity: str) -> bytes:
+    """A quantity over a dataset's frames, a colour per series, each variant drawn its way."""
+    times = [r.metrics.get(series.x) for r in runs]
     timed = all(isinstance(t, (int, float)) and math.isfinite(t) for t in times)
     xs = [float(t) for t in times if t is not None] if timed else [float(i) for i in range(len(runs))]
-    series: dict[Any, dict[str, list[tuple[float, float]]]] = {}
+    points: dict[Any, dict[str, list[tuple[float, float]]]] = {}
     for x, run in zip(xs, runs):
-        for record in run.metrics.get("branches") or []:
-            track = record.get(SERIES_KEY) if isinstance(record, dict) else None
-            if track is None:
+        for record in run.metrics.get(series.records) or []:
+            name = record.get(series.key) if isinstance(record, dict) else None
+            if name is None:
                 continue
-            for prefix, variant in SERIES_VARIANTS:
+            for prefix, label, _ in series.variants:
                 value = record.get(prefix + quantity)
                 if isinstance(value, (int, float)) and math.isfinite(value):
-                    series.setdefault(track, {}).setdefault(variant, []).append((x, float(value)))
+                    points.setdefault(name, {}).setdefault(label, []).append((x, float(value)))
     plt = pyplot()
     figure, axes = plt.subplots(figsize=(7.0, 3.4))
     colours = plt.get_cmap("tab10")
-    for i, (track, variants) in enumerate(sorted(series.items(), key=lambda item: str(item[0]))):
+    named = next((label for _, label, style in series.variants if style == "line"), series.variants[0][1])
+    for i, (name, variants) in enumerate(sorted(points.items(), key=lambda item: str(item[0]))):
         colour = colours(i % 10)
-        for variant, style in (
-            ("truth", {"linestyle": "--", "linewidth": 1.0}),
-            ("fused", {"linewidth": 1.8}),
-            ("measured", {"linestyle": "none", "marker": "o", "markersize": 3}),
-        ):
-            points = sorted(variants.get(variant, []))
-            if points:
-                axes.plot(*zip(*points), color=colour, label=f"{SERIES_KEY} {track}" if variant == "fused" else None, **style)
+        for _, label, style in series.variants:
+            drawn = sorted(variants.get(label, []))
+            if drawn:
+                axes.plot(*zip(*drawn), color=colour, label=f"{series.key} {name}" if label == named else None, **_STYLES.get(style, {}))
     handles, labels = axes.get_legend_handles_labels()
     from matplotlib.lines import Line2D
 
-    kinds = [
-        Line2D([], [], color="#555555", linestyle="none", marker="o", markersize=3, label="measured"),
-        Line2D([], [], color="#555555", linewidth=1.8, label="fused"),
-        Line2D([], [], color="#555555", linestyle="--", linewidth=1.0, label="truth"),
-    ]
+    kinds = [Line2D([], [], color="#555555", label=label, **_STYLES.get(style, {})) for _, label, style in series.variants]
     axes.legend(handles=kinds + handles[:10], fontsize=7, ncol=2, loc="best")
-    axes.set_xlabel("time (s)" if timed else "frame", fontsize=8)
+    unit = unit_of(series.x, [])
+    axes.set_xlabel(f"{series.x.removesuffix('_' + unit)} ({unit})" if timed and unit else series.x if timed else "frame", fontsize=8)
     axes.set_ylabel(unit_of(quantity, []) or quantity, fontsize=8)
-    axes.set_title(f"{quantity} per {SERIES_KEY} over the frames", fontsize=9)
+    axes.set_title(f"{quantity} per {series.key} over the frames", fontsize=9)
     axes.tick_params(labelsize=7)
     axes.grid(color="#eeeeee", linewidth=0.6)
     figure.tight_layout()
@@ -769,14 +799,17 @@ def write_report(
             ("statistics", "Benchmark: means and 95 % intervals over scenes", f'<div class="charts">{"".join(images)}</div>' + tables),
         )
     elif dataset:
-        # a dataset's frames: its metrics over time, and each track's measured, fused and true values
+        # a dataset's frames: its metrics over time, and the series its stage packages declare
         _metric_sections(runs, columns, metrics, charts, sections)
-        images = []
-        for quantity in series_fields(runs):
-            charts[f"report_series_{safe_component(quantity)}.png"] = chart = series_chart(runs, quantity)
-            images.append(f'<figure id="{anchor("series", quantity)}">{_image(chart, quantity + " over the frames")}</figure>')
-        if images:
-            sections.insert(1, ("series", f"Per {SERIES_KEY} over the frames", f'<div class="charts">{"".join(images)}</div>'))
+        for series in Series.declared():
+            images = []
+            for quantity in series_fields(runs, series):
+                charts[f"report_series_{safe_component(quantity)}.png"] = chart = series_chart(runs, series, quantity)
+                images.append(f'<figure id="{anchor("series", quantity)}">{_image(chart, quantity + " over the frames")}</figure>')
+            if images:
+                sections.insert(
+                    1, (anchor("series", series.key), f"Per {series.key} over the frames", f'<div class="charts">{"".join(images)}</div>')
+                )
     else:
         _metric_sections(runs, columns, metrics, charts, sections)
         for key, name in box_fields(runs):
