@@ -467,51 +467,6 @@ def anchor(*parts: str) -> str:
     return "-".join(encode(p) for p in parts)
 
 
-_STYLE = """
-*{box-sizing:border-box}
-body{font-family:system-ui,sans-serif;margin:0 auto;padding:1.2em 2em;color:#222;max-width:1400px}
-h1{font-size:1.5em}h2{font-size:1.2em;border-bottom:1px solid #ddd;padding-bottom:.2em;margin-top:1.8em}
-h3{font-size:1em}
-nav.toc{background:#f7f7f7;border:1px solid #ddd;padding:.5em 1em;columns:3 14em;font-size:.9em}
-nav.toc a{display:block;padding:.1em 0}
-.scroll{overflow:auto;max-height:75vh;max-width:100%;border:1px solid #ccc;margin:.8em 0}
-table{border-collapse:separate;border-spacing:0;font-size:.8em}
-th,td{border-bottom:1px solid #ddd;border-right:1px solid #eee;padding:.25em .5em;text-align:right;white-space:nowrap}
-thead th{position:sticky;top:0;z-index:1;background:#eef2f6;cursor:pointer;white-space:normal;min-width:5em;max-width:9em;
-  vertical-align:bottom}
-thead th[aria-sort=ascending]::after{content:" \\25B2"}thead th[aria-sort=descending]::after{content:" \\25BC"}
-td:first-child,th:first-child{text-align:left;position:sticky;left:0;background:#fff}
-thead th:first-child{background:#eef2f6;z-index:2}
-td.changes{white-space:normal;text-align:left;min-width:16em;max-width:30em}
-img{max-width:100%;height:auto}
-.runs,.charts{display:flex;flex-wrap:wrap;gap:1em;align-items:flex-start}
-figure{margin:0;max-width:100%}figcaption{font-weight:600;margin:.3em 0}
-.same{color:#555;font-style:italic;border:1px dashed #bbb;padding:.6em 1em}
-ul.changes{margin:.3em 0 1em}details{margin:.2em 0 1em}
-"""
-
-_SORT_SCRIPT = """
-document.querySelectorAll('table.sortable').forEach(function(table){
-  var heads=table.tHead.rows[0].cells;
-  Array.prototype.forEach.call(heads,function(th,column){
-    th.addEventListener('click',function(){
-      var ascending=th.getAttribute('aria-sort')!=='ascending';
-      Array.prototype.forEach.call(heads,function(other){other.removeAttribute('aria-sort');});
-      th.setAttribute('aria-sort',ascending?'ascending':'descending');
-      var body=table.tBodies[0],rows=Array.prototype.slice.call(body.rows);
-      function key(row){var cell=row.cells[column];var v=cell.getAttribute('data-value');
-        if(v!==null)return parseFloat(v);var t=cell.textContent.trim();return t==='-'?null:t;}
-      rows.sort(function(a,b){var x=key(a),y=key(b);
-        if(x===null||y===null)return (x===null)-(y===null);
-        if(typeof x!==typeof y)return typeof x==='number'?-1:1;
-        return (x<y?-1:x>y?1:0)*(ascending?1:-1);});
-      rows.forEach(function(row){body.appendChild(row);});
-    });
-  });
-});
-"""
-
-
 def _changes(runs: Sequence[RunOutputs], root: Path) -> list[tuple[list[str], list[str], Any]]:
     """Per run: what changed against the first run (every phrase, and the few a table cell shows), and
     the diff (None for the first)."""
@@ -542,34 +497,26 @@ def _views_page(runs: Sequence[RunOutputs], output: Path, title: str) -> Path | 
     if not views:
         return None
     import plotly.offline
+    from markupsafe import Markup
 
-    parts = [
-        f'<!DOCTYPE html><html lang="en"><head><meta charset="utf-8"><title>{html.escape(title)}: 3-D views</title>',
-        f"<style>{_STYLE}</style></head><body><h1>{html.escape(title)}: interactive 3-D views</h1>",
-        f"<script>{plotly.offline.get_plotlyjs()}</script>",
-    ]
     seen: dict[str, str] = {}
     by_view: dict[str, list[tuple[RunOutputs, Path]]] = {}
     for run, path in views:
         by_view.setdefault(path.name, []).append((run, path))
+    shown_views: list[dict[str, Any]] = []
     for name, shown in by_view.items():
-        parts.append(f"<h2>{html.escape(name.removesuffix('.plotly.json'))}</h2>")
+        runs_shown: list[dict[str, Any]] = []
         for run, path in shown:
-            text = _script_json(path)
+            text = _script_json(path)  # JSON made safe inside a <script>
             digest = hashlib.sha256(text.encode()).hexdigest()
             if digest in seen:
-                parts.append(f'<p class="same">{html.escape(run.name)}: same as {html.escape(seen[digest])}</p>')
+                runs_shown.append({"run": run.name, "same_as": seen[digest]})
                 continue
             seen[digest] = run.name
-            element = anchor("view", name, run.name)
-            parts.append(
-                f'<figure><figcaption>{html.escape(run.name)}</figcaption><div id="{element}" class="view"></div></figure>'
-                f"<script>(function(){{var f={text};"
-                f"Plotly.newPlot('{element}',f.data,f.layout,{{responsive:true}});}})();</script>"
-            )
-    parts.append("</body></html>\n")
+            runs_shown.append({"run": run.name, "same_as": None, "element": anchor("view", name, run.name), "figure": Markup(text)})
+        shown_views.append({"name": name.removesuffix(".plotly.json"), "runs": runs_shown})
     page = output.parent / f"{output.stem}_3d.html"
-    return _write_page(page, "".join(parts))
+    return _write_page(page, _render("views.html.j2", title=title, plotly_js=Markup(plotly.offline.get_plotlyjs()), views=shown_views))
 
 
 def _write_page(page: Path, text: str, charts: dict[str, bytes] | None = None) -> Path:
@@ -850,12 +797,16 @@ def write_report(
     return _page(output, title, sections, charts)
 
 
+def _render(template: str, **context: Any) -> str:
+    """A page from ``templates/`` (Jinja2, every value escaped unless it is HTML the report built: :class:`Markup`)."""
+    import jinja2
+
+    environment = jinja2.Environment(loader=jinja2.FileSystemLoader(Path(__file__).parent / "templates"), autoescape=True)
+    return environment.get_template(template).render(**context) + "\n"
+
+
 def _page(output: Path, title: str, sections: list[tuple[str, str, str]], charts: dict[str, bytes]) -> Path:
-    toc = "".join(f'<a href="#{sid}">{html.escape(heading)}</a>' for sid, heading, _ in sections)
-    parts = [
-        f'<!DOCTYPE html><html lang="en"><head><meta charset="utf-8"><title>{html.escape(title)}</title>',
-        f'<style>{_STYLE}</style></head><body><h1>{html.escape(title)}</h1><nav class="toc">{toc}</nav>',
-    ]
-    parts += [f'<section id="{sid}"><h2>{html.escape(heading)}</h2>{body}</section>' for sid, heading, body in sections]
-    parts.append(f"<script>{_SORT_SCRIPT}</script></body></html>\n")
-    return _write_page(output, "".join(parts), charts)
+    from markupsafe import Markup
+
+    shown = [{"id": sid, "heading": heading, "body": Markup(body)} for sid, heading, body in sections]
+    return _write_page(output, _render("report.html.j2", title=title, sections=shown), charts)
