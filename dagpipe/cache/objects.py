@@ -92,7 +92,9 @@ def _client(url: str) -> Any:
 
     scheme = urlsplit(url).scheme
     if scheme == "memory":
-        return _MEMORY.setdefault(url, MemoryStore())
+        if url not in _MEMORY:
+            _MEMORY[url] = MemoryStore()
+        return _MEMORY[url]
     options: dict[str, Any] = {"connect_timeout": timedelta(seconds=_ENDPOINT_TIMEOUT_S)}
     endpoint = os.environ.get("AWS_ENDPOINT_URL_S3") or os.environ.get("AWS_ENDPOINT_URL") or ""
     if scheme in ("s3", "s3a") and endpoint.lower().startswith("http://"):

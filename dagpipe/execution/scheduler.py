@@ -260,7 +260,7 @@ class Scheduler:
 
     def run(self, frames: list[FrameProgress], after: Execution | None = None) -> None:
         """Run ``frames`` in order; ``after`` is the finished run of the frame before the first (none: it is the first)."""
-        if frames and any(node.previous for node in frames[0].frame.graph.nodes.values()):
+        if frames and frames[0].frame.graph.takes_previous:
             frames[0].execution.previous = after
             for before, later in zip(frames, frames[1:]):
                 later.before, before.after = before, later

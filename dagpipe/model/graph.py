@@ -176,6 +176,11 @@ class Graph:
                 g.add_edge(ref.node, node.id)
         return g
 
+    @property
+    def takes_previous(self) -> bool:
+        """Whether a node takes outputs of the frame before (``previous:``): its frames form a chain."""
+        return any(node.previous for node in self.nodes.values())
+
     def ancestors(self, node_id: str) -> set[str]:
         """The nodes ``node_id`` needs, in its frame and (through ``previous``) in the frame before."""
         found: set[str] = set()

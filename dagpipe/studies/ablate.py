@@ -122,8 +122,8 @@ def run_ablation(
         if on_variant is not None:
             on_variant(rows[variant.name])
 
-    chained = [[v] for v in variants if any(node.previous for node in v.graph.nodes.values())]
-    together = [v for v in variants if not any(node.previous for node in v.graph.nodes.values())]
+    chained = [[v] for v in variants if v.graph.takes_previous]
+    together = [v for v in variants if not v.graph.takes_previous]
     for group in ([together] if together else []) + chained:
         targets = {v.name: ([v.graph.metrics] if metrics_only and v.graph.metrics else None) for v in group}
         done = run_frames(
