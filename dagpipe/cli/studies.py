@@ -25,6 +25,7 @@ from dagpipe.cli._common import (
     tls_files,
     write_output,
 )
+from dagpipe.errors import InputError
 
 
 def add_commands(sub: Any) -> None:
@@ -106,6 +107,11 @@ def cmd_compare(args: argparse.Namespace) -> int:
     from dagpipe.model.loader import load_graph
     from dagpipe.tables import columns_of, render, scalars, table_json
 
+    if args.markdown and Path(args.markdown).suffix.lower() == ".json":
+        # the table's JSON goes beside the Markdown as FILE.json: the two would be one file, the JSON written over it
+        raise InputError(
+            "--markdown names the Markdown file (table.md); its JSON goes beside it as table.json", field="markdown", file=args.markdown
+        )
     edits = overrides(args)
     graphs = [load_graph(path, edits).without(args.skip or []) for path in args.graphs]  # validate all before running any
     rows = []

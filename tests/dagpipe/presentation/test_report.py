@@ -234,6 +234,12 @@ class TestReport:
         assert f'<td data-value="{mean!r}">' in text and "edited by hand" not in text
         assert "1.5 [1, 2]" in text  # the statistics' table, drawn from statistics.json alone
 
+    def test_a_markdown_file_named_json_is_refused_before_anything_runs(self, tmp_path, capsys):
+        graph = write(tmp_path / "plotted.yaml", GRAPH)
+        assert main(["compare", str(graph), "--cache", str(tmp_path / "cache"), "--markdown", str(tmp_path / "table.json"), "-q"]) == 2
+        assert "its JSON goes beside it as table.json" in capsys.readouterr().err
+        assert not (tmp_path / "cache").exists() and not (tmp_path / "table.json").exists()
+
     def test_anchors_never_collide(self):
         from dagpipe.presentation.report import anchor
 
