@@ -11,17 +11,19 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def ablate_fresh(spec: Path, tmp: Path, seeds: int) -> tuple[Path, float]:
-    """Run ``spec`` with ``seeds`` seeds (its graphs' paths taken from here) into ``tmp``; the out dir and the seconds.
+def ablate_fresh(spec: Path, tmp: Path, seeds: int, *options: str, label: str = "") -> tuple[Path, float]:
+    """Run ``spec`` with ``seeds`` seeds (its graphs' paths taken from here) into ``tmp``, with the command line's
+    ``options`` on a cache of its own (``label`` tells several runs' caches and out dirs apart); the out dir and the
+    seconds.
 
     Exits with ``dagpipe``'s own message when the run fails.
     """
     copy = tmp / spec.name
     copy.write_text(re.sub(r"seeds: \d+", f"seeds: {seeds}", spec.read_text()).replace("../../graphs/", f"{ROOT}/graphs/"))
-    out = tmp / "out"
-    command = [sys.executable, "-m", "dagpipe", "ablate", str(copy), "--cache", str(tmp / "cache"), "--out", str(out), "-q"]
+    out = tmp / f"out{label}"
+    command = [sys.executable, "-m", "dagpipe", "ablate", str(copy), "--cache", str(tmp / f"cache{label}"), "--out", str(out), "-q"]
     start = time.perf_counter()
-    done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True)
+    done = subprocess.run([*command, *options], cwd=ROOT, capture_output=True, text=True)
     if done.returncode:
         sys.exit(done.stderr)
     return out, time.perf_counter() - start

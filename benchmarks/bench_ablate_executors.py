@@ -14,37 +14,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import re
-import subprocess
-import sys
 import tempfile
-import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from _ablate import ROOT, ablate_fresh
+
 SPEC = ROOT / "benchmarks" / "specs" / "table2.yaml"
 
 
-def ablate(spec: Path, work: Path, label: str, *options: str) -> tuple[float, dict]:
-    command = [
-        sys.executable,
-        "-m",
-        "dagpipe",
-        "ablate",
-        str(spec),
-        "--cache",
-        str(work / f"cache-{label}"),
-        "--out",
-        str(work / label),
-        "-q",
-    ]
-    start = time.perf_counter()
-    done = subprocess.run([*command, *options], cwd=ROOT, capture_output=True, text=True)
-    if done.returncode:
-        sys.exit(done.stderr)
-    seconds = time.perf_counter() - start
-    statistics = json.loads((work / label / "statistics.json").read_text())
-    return seconds, statistics
+def statistics_of(out: Path) -> dict:
+    return json.loads((out / "statistics.json").read_text())
 
 
 def main() -> None:
@@ -55,16 +34,16 @@ def main() -> None:
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="bench-ablate-executors-") as tmp:
         work = Path(tmp)
-        spec = work / SPEC.name
-        spec.write_text(re.sub(r"seeds: \d+", f"seeds: {args.seeds}", SPEC.read_text()).replace("../../graphs/", f"{ROOT}/graphs/"))
-        serial, reference = ablate(spec, work, "local")
+        out, serial = ablate_fresh(SPEC, work, args.seeds, label="-local")
+        reference = statistics_of(out)
         print(f"table2.yaml, {args.seeds} seeds, fresh process and cache each")
         print(f"local (one variant after another): {serial:7.1f} s")
         executors = [("processes", ["--executor", "processes", "--workers", str(args.workers)])]
         if args.dask:
             executors.append(("dask", ["--executor", "dask", "--workers", str(args.workers)]))
         for label, options in executors:
-            seconds, statistics = ablate(spec, work, label, *options)
+            out, seconds = ablate_fresh(SPEC, work, args.seeds, *options, label=f"-{label}")
+            statistics = statistics_of(out)
             same = "identical statistics" if statistics == reference else "STATISTICS DIFFER"
             print(f"{label}, {args.workers} workers:            {seconds:7.1f} s  ({serial / seconds:.2f}x faster; {same})")
 
