@@ -37,6 +37,11 @@ The charts are also written beside the page as PNGs. Interactive views
 (plotly) go to a second page, ``report_3d.html``, with plotly.js embedded
 once, so the main page stays small.
 
+The page is drawn by Jinja2 templates (``templates/``): this module turns
+what the runs wrote into sections of typed blocks (tables, charts,
+paragraphs, the changes, the runs' figures), and ``blocks.html.j2`` draws
+each kind, escaping every value.
+
 Units are read from a metric's name: ``_mm``, ``_px``, ``_deg``, ``_s``,
 ``_m`` suffixes; otherwise integers are counts and values within [0, 1]
 fractions. Runs appear in the order of ``ablation.json`` when OUT_DIR has
@@ -47,7 +52,6 @@ from __future__ import annotations
 
 import base64
 import hashlib
-import html
 import json
 import math
 import os
@@ -377,8 +381,12 @@ def series_chart(runs: Sequence[RunOutputs], series: Series, quantity: str) -> b
     return png_bytes(figure)
 
 
-def markdown_table(text: str) -> str | None:
-    """A Markdown pipe table as an HTML table (None when ``text`` is not one)."""
+Block = dict[str, Any]  # a piece of a section, drawn by the macro of its "kind" in templates/blocks.html.j2
+Section = tuple[str, str, list[Block]]  # (element id, heading, blocks)
+
+
+def markdown_table(text: str) -> Block | None:
+    """A Markdown pipe table as a table block (None when ``text`` is not one)."""
     lines = [line.strip() for line in text.strip().splitlines()]
     if len(lines) < 2 or not all(line.startswith("|") and line.endswith("|") for line in lines):
         return None
@@ -395,40 +403,27 @@ def markdown_table(text: str) -> str | None:
         except ValueError:
             return text
 
-    return _table(cells(lines[0]), [[(value(c), html.escape(c)) for c in cells(line)] for line in lines[2:]])
+    return _table(cells(lines[0]), [[_cell(value(c), c) for c in cells(line)] for line in lines[2:]])
 
 
-def _header(text: str) -> str:
-    # long metric names may break after an underscore, so a column is no wider than its values
-    return html.escape(str(text)).replace("_", "_<wbr>")
+def _table(header: Sequence[str], rows: Sequence[Sequence[Block]]) -> Block:
+    """A sortable table in a scrolling box (its cells from :func:`_cell`)."""
+    return {"kind": "table", "header": [str(h) for h in header], "rows": rows}
 
 
-def _table(header: Sequence[str], rows: Sequence[Sequence[tuple[Any, ...]]]) -> str:
-    """A sortable table in a scrolling box; each cell is ``(value, html)`` or ``(value, html, class)``, the
-    value what it sorts by."""
-    head = "".join(f'<th scope="col">{_header(h)}</th>' for h in header)
-    body = []
-    for row in rows:
-        cells = []
-        for value, content, *css in row:
-            number = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-            sort = f' data-value="{value!r}"' if number else ""
-            kind = f' class="{css[0]}"' if css else ""
-            cells.append(f"<td{sort}{kind}>{content}</td>")
-        body.append("<tr>" + "".join(cells) + "</tr>")
-    return f'<div class="scroll"><table class="sortable"><thead><tr>{head}</tr></thead><tbody>{"".join(body)}</tbody></table></div>'
+def _cell(value: Any, text: str | None = None, *, href: str | None = None, css: str | None = None) -> Block:
+    """A table cell: sorted by ``value`` where it is a finite number, showing ``text`` (the value as the
+    tables print it by default), a link to the element ``href`` if given."""
+    number = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    return {"sort": repr(value) if number else None, "text": format_cell(value) if text is None else text, "href": href, "class": css}
 
 
-def _cell(value: Any) -> tuple[Any, str]:
-    return value, html.escape(format_cell(value))
-
-
-def rows_table(rows: Sequence[Mapping[str, Any]], columns: Sequence[str]) -> str:
+def rows_table(rows: Sequence[Mapping[str, Any]], columns: Sequence[str]) -> Block:
     """Rows of values (as a run's JSON holds them) as a sortable table, each cell printed as the tables print it."""
     return _table(columns, [[_cell(row.get(c)) for c in columns] for row in rows])
 
 
-def _json_tables(root: Path) -> dict[str, tuple[str, str]]:
+def _json_tables(root: Path) -> dict[str, tuple[str, Block]]:
     """The tables dagpipe wrote as JSON in ``root`` (``compare --markdown FILE`` beside FILE), by file stem:
     (their heading, their table)."""
     found = {}
@@ -452,9 +447,18 @@ def _script_json(path: Path) -> str:
     return text.replace("</", "<\\/")
 
 
-def _image(data: bytes, alt: str) -> str:
-    encoded = base64.b64encode(data).decode("ascii")
-    return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{encoded}">'
+def _figure(data: bytes, alt: str, element: str | None = None, **more: Any) -> Block:
+    """A PNG shown inline (base64), with its alternative text and element id."""
+    return {"kind": "image", "png": base64.b64encode(data).decode("ascii"), "alt": alt, "id": element, **more}
+
+
+def _charts(figures: Sequence[Block]) -> Block:
+    return {"kind": "charts", "figures": list(figures)}
+
+
+def _paragraph(*parts: str | Block) -> Block:
+    """A paragraph of text, a part ``{"href": ..., "text": ...}`` a link."""
+    return {"kind": "paragraph", "parts": list(parts)}
 
 
 def anchor(*parts: str) -> str:
@@ -537,7 +541,7 @@ def _metric_sections(
     columns: Sequence[str],
     metrics: Sequence[str] | None,
     charts: dict[str, bytes],
-    sections: list[tuple[str, str, str]],
+    sections: list[Section],
 ) -> None:
     """One chart per metric that differs between runs, and the metrics equal in every run listed once."""
     if metrics:
@@ -564,12 +568,12 @@ def _metric_sections(
     images = []
     for metric, values in changing:
         charts[f"report_metric_{safe_component(metric)}.png"] = chart = metric_chart(metric, [r.name for r in runs], values)
-        images.append(f'<figure id="{anchor("metric", metric)}">{_image(chart, metric)}</figure>')
-    same = ", ".join(f"{html.escape(m)} = {html.escape(format_cell(v[0]))}" for m, v in constant)
-    text = f'<div class="charts">{"".join(images)}</div>' if images else ""
+        images.append(_figure(chart, metric, anchor("metric", metric)))
+    same = ", ".join(f"{m} = {format_cell(v[0])}" for m, v in constant)
+    blocks = [_charts(images)] if images else []
     if same:
-        text += f"<p>{'The same in every run' if len(runs) > 1 else 'Values'}: {same}.</p>"
-    sections.append(("metrics", "Metrics across runs", text))
+        blocks.append(_paragraph(f"{'The same in every run' if len(runs) > 1 else 'Values'}: {same}."))
+    sections.append(("metrics", "Metrics across runs", blocks))
 
 
 def tuning_charts(tuning: dict[str, Any]) -> list[tuple[str, bytes]]:
@@ -610,7 +614,7 @@ def tuning_charts(tuning: dict[str, Any]) -> list[tuple[str, bytes]]:
     return charts
 
 
-def _tuning_section(root: Path, charts: dict[str, bytes]) -> tuple[str, str, str] | None:
+def _tuning_section(root: Path, charts: dict[str, bytes]) -> Section | None:
     try:
         tuning = read_json(root / "tuning.json")
     except (OSError, ValueError):
@@ -620,7 +624,7 @@ def _tuning_section(root: Path, charts: dict[str, bytes]) -> tuple[str, str, str
     images = []
     for label, chart in tuning_charts(tuning):
         charts[f"report_tuning_{safe_component(label.replace(' ', '_'))}.png"] = chart
-        images.append(f"<figure>{_image(chart, label)}</figure>")
+        images.append(_figure(chart, label))
     parts = [
         p
         for p in ("train", "held_out_seeds", "other_conditions", "held_out")
@@ -637,7 +641,7 @@ def _tuning_section(root: Path, charts: dict[str, bytes]) -> tuple[str, str, str
     return (
         "tuning",
         "Tuning: best against base, importances and slices",
-        "".join(tables) + f'<div class="charts">{"".join(images)}</div>',
+        [*tables, _charts(images)],
     )
 
 
@@ -652,7 +656,7 @@ def write_report(
     root = Path(root)
     output = Path(output) if output is not None else root / "report.html"
     title = title or f"dagpipe report: {root.resolve().name}"
-    sections: list[tuple[str, str, str]] = []  # (id, heading, html)
+    sections: list[Section] = []
     if (root / "tuning.json").is_file() and not any(p.is_dir() and (p / "run.json").is_file() for p in root.iterdir()):
         found: dict[str, bytes] = {}
         tuning = _tuning_section(root, found)
@@ -678,44 +682,44 @@ def write_report(
         stages = run.summary.get("stages") or []
         ran = sum(1 for s in stages if s.get("status") == "ran")
         seconds = round(sum(float(s.get("seconds") or 0) for s in stages), 3)
-        label = html.escape(run.name)
-        link = f'<a href="#{first_figure[run.name]}">{label}</a>' if run.name in first_figure else label
         brief = "; ".join(short[:3]) + (f"; … {len(short) - 3} more" if len(short) > 3 else "")
-        what = f'<a href="#{anchor("changes", run.name)}">{html.escape(brief)}</a>'
         rows.append(
             [
-                (run.name, link),
-                (brief, what, "changes"),
-                (run.summary.get("graph", ""), html.escape(str(run.summary.get("graph", "")))),
-                (ran, str(ran)),
-                (len(stages) - ran, str(len(stages) - ran)),
+                _cell(run.name, run.name, href=first_figure.get(run.name)),
+                _cell(brief, brief, href=anchor("changes", run.name), css="changes"),
+                _cell(run.summary.get("graph", ""), str(run.summary.get("graph", ""))),
+                _cell(ran, str(ran)),
+                _cell(len(stages) - ran, str(len(stages) - ran)),
                 _cell(seconds),
                 *(_cell(run.scalars().get(c)) for c in columns),
             ]
         )
     runs_table = _table(["run", "what changed", "graph", "ran", "cached", "seconds", *columns], rows)
     sections.append(
-        ("runs", "Runs", f"<p>{len(runs)} run{'s' * (len(runs) != 1)}; click a column to sort, a run for its figures.</p>" + runs_table)
+        (
+            "runs",
+            "Runs",
+            [_paragraph(f"{len(runs)} run{'s' * (len(runs) != 1)}; click a column to sort, a run for its figures."), runs_table],
+        )
     )
 
     if len(runs) > 1:
         items = []
         for run, (phrases, _, result) in zip(runs, changes):
-            moved = ""
+            moved = None
             if result is not None and result.metrics:
-                lines = "".join(
-                    f"<li>{html.escape(m)}: {html.escape(format_cell(a))} → {html.escape(format_cell(b))}{html.escape(change_text(a, b))}</li>"
+                lines = [
+                    f"{m}: {format_cell(a)} → {format_cell(b)}{change_text(a, b)}"
                     for m, a, b in sorted(result.metrics, key=lambda r: -relative_change(r[1], r[2]))
-                )
-                moved = f"<details><summary>{len(result.metrics)} metrics moved, {result.unchanged_metrics} unchanged</summary><ul>{lines}</ul></details>"
-            listed = "".join(f"<li>{html.escape(p)}</li>" for p in phrases)
-            items.append(f'<h3 id="{anchor("changes", run.name)}">{html.escape(run.name)}</h3><ul class="changes">{listed}</ul>{moved}')
-        sections.append(("changes", f"What changed (against {runs[0].name})", "".join(items)))
+                ]
+                moved = {"count": len(result.metrics), "unchanged": result.unchanged_metrics, "lines": lines}
+            items.append({"id": anchor("changes", run.name), "name": run.name, "phrases": phrases, "moved": moved})
+        sections.append(("changes", f"What changed (against {runs[0].name})", [{"kind": "changes", "runs": items}]))
 
     skip_ablation_md = (root / "ablation.json").is_file()
     written = _json_tables(root)  # the tables dagpipe wrote, from their JSON: never its own Markdown read back
     for stem, (heading, table) in written.items():
-        sections.append((anchor("table", stem), heading, table))
+        sections.append((anchor("table", stem), heading, [table]))
     for path in sorted(root.glob("*.md")):
         # a Markdown table of the user's own is shown too; one dagpipe wrote comes from its JSON
         if (skip_ablation_md and path.name == "ablation.md") or path.name == "statistics.md" or path.stem in written:
@@ -723,7 +727,7 @@ def write_report(
         # a file may hold several tables, blank lines between them
         converted = [markdown_table(block) for block in re.split(r"\n\s*\n", path.read_text(errors="replace"))]
         if any(converted):
-            sections.append((anchor("table", path.stem), path.name, "".join(c for c in converted if c)))
+            sections.append((anchor("table", path.stem), path.name, [c for c in converted if c]))
 
     charts: dict[str, bytes] = {}  # the figures across runs, also written beside the page as PNGs
     try:
@@ -736,14 +740,14 @@ def write_report(
         for metric in benchmark.get("metrics") or []:
             chart = interval_chart(metric, [r for r in benchmark["summary"] if r.get("metric") == metric])
             charts[f"report_interval_{safe_component(metric)}.png"] = chart
-            images.append(f'<figure id="{anchor("interval", metric)}">{_image(chart, f"{metric} intervals")}</figure>')
+            images.append(_figure(chart, f"{metric} intervals", anchor("interval", metric)))
         try:
-            tables = "".join(rows_table(rows, columns) for rows, columns in Statistics.from_json(benchmark).table_rows())
+            tables = [rows_table(rows, columns) for rows, columns in Statistics.from_json(benchmark).table_rows()]
         except (KeyError, TypeError, ValueError):
-            tables = ""  # statistics of another dagpipe: the charts alone
+            tables = []  # statistics of another dagpipe: the charts alone
         sections.insert(
             1,
-            ("statistics", "Benchmark: means and 95 % intervals over scenes", f'<div class="charts">{"".join(images)}</div>' + tables),
+            ("statistics", "Benchmark: means and 95 % intervals over scenes", [_charts(images), *tables]),
         )
     elif dataset:
         # a dataset's frames: its metrics over time, and the series its stage packages declare
@@ -752,16 +756,14 @@ def write_report(
             images = []
             for quantity in series_fields(runs, series):
                 charts[f"report_series_{safe_component(quantity)}.png"] = chart = series_chart(runs, series, quantity)
-                images.append(f'<figure id="{anchor("series", quantity)}">{_image(chart, quantity + " over the frames")}</figure>')
+                images.append(_figure(chart, quantity + " over the frames", anchor("series", quantity)))
             if images:
-                sections.insert(
-                    1, (anchor("series", series.key), f"Per {series.key} over the frames", f'<div class="charts">{"".join(images)}</div>')
-                )
+                sections.insert(1, (anchor("series", series.key), f"Per {series.key} over the frames", [_charts(images)]))
     else:
         _metric_sections(runs, columns, metrics, charts, sections)
         for key, name in box_fields(runs):
             charts[f"report_{safe_component(key)}_{safe_component(name)}.png"] = box = box_plots(runs, key, name)
-            sections.append((anchor("box", key, name), box_title(key, name), _image(box, box_title(key, name))))
+            sections.append((anchor("box", key, name), box_title(key, name), [_figure(box, box_title(key, name))]))
 
     for name, shown in by_name.items():
         seen: dict[str, str] = {}
@@ -772,16 +774,11 @@ def write_report(
             element = anchor(run.name, Path(name).stem)
             if digest in seen:
                 first = seen[digest]
-                items.append(
-                    f'<figure id="{element}" class="same"><figcaption>{html.escape(run.name)}</figcaption>'
-                    f'same as <a href="#{anchor(first, Path(name).stem)}">{html.escape(first)}</a></figure>'
-                )
+                items.append({"id": element, "run": run.name, "same_as": {"id": anchor(first, Path(name).stem), "run": first}})
                 continue
             seen[digest] = run.name
-            items.append(
-                f'<figure id="{element}"><figcaption>{html.escape(run.name)}</figcaption>{_image(data, f"{run.name}: {name}")}</figure>'
-            )
-        sections.append((anchor("figure", Path(name).stem), Path(name).stem, f'<div class="runs">{"".join(items)}</div>'))
+            items.append(_figure(data, f"{run.name}: {name}", element, run=run.name, same_as=None))
+        sections.append((anchor("figure", Path(name).stem), Path(name).stem, [{"kind": "run_figures", "figures": items}]))
 
     views = _views_page(runs, output, title)
     if views is not None:
@@ -790,7 +787,7 @@ def write_report(
             (
                 "views",
                 "Interactive 3-D views",
-                f'<p>On their own page (plotly.js is 5 MB): <a href="{html.escape(link)}">{html.escape(link)}</a>.</p>',
+                [_paragraph("On their own page (plotly.js is 5 MB): ", {"href": link, "text": link}, ".")],
             )
         )
 
@@ -798,15 +795,19 @@ def write_report(
 
 
 def _render(template: str, **context: Any) -> str:
-    """A page from ``templates/`` (Jinja2, every value escaped unless it is HTML the report built: :class:`Markup`)."""
+    """A page from ``templates/`` (Jinja2, every value escaped unless it is :class:`Markup`; a name the
+    template uses that the context lacks is an error, not an empty string)."""
     import jinja2
+    from markupsafe import Markup, escape
 
-    environment = jinja2.Environment(loader=jinja2.FileSystemLoader(Path(__file__).parent / "templates"), autoescape=True)
+    environment = jinja2.Environment(
+        loader=jinja2.FileSystemLoader(Path(__file__).parent / "templates"), autoescape=True, undefined=jinja2.StrictUndefined
+    )
+    # long metric names may break after an underscore, so a column is no wider than its values
+    environment.filters["wbr"] = lambda text: escape(str(text)).replace("_", Markup("_<wbr>"))
     return environment.get_template(template).render(**context) + "\n"
 
 
-def _page(output: Path, title: str, sections: list[tuple[str, str, str]], charts: dict[str, bytes]) -> Path:
-    from markupsafe import Markup
-
-    shown = [{"id": sid, "heading": heading, "body": Markup(body)} for sid, heading, body in sections]
+def _page(output: Path, title: str, sections: list[Section], charts: dict[str, bytes]) -> Path:
+    shown = [{"id": sid, "heading": heading, "blocks": blocks} for sid, heading, blocks in sections]
     return _write_page(output, _render("report.html.j2", title=title, sections=shown), charts)

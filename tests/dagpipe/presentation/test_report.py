@@ -189,6 +189,17 @@ class TestReport:
         assert "<img src=x" not in text and "&lt;img src=x onerror=alert(1)&gt;" in text
         assert '<td data-value="10.0">10</td>' in text and "<td>a | b</td>" in text
 
+    def test_a_block_the_templates_do_not_know_is_an_error_not_a_gap(self):
+        """Sections are lists of blocks drawn by templates/blocks.html.j2; a block of another kind (a new
+        section's builder out of step with the templates) must fail the report, not vanish from it."""
+        import jinja2
+
+        from dagpipe.presentation.report import _render
+
+        sections = [{"id": "s", "heading": "S", "blocks": [{"kind": "chart_of_the_future"}]}]
+        with pytest.raises(jinja2.UndefinedError, match="not_a_known_kind"):
+            _render("report.html.j2", title="t", sections=sections)
+
     def test_the_tables_dagpipe_wrote_come_from_their_json_not_their_markdown(self, tmp_path, capsys):
         """compare --markdown writes the table as JSON beside it; the report reads that (the values, printed as the
         tables print them, sorting by the value), never the Markdown back; statistics and tuning from their JSON."""
