@@ -7,5 +7,5 @@ cd "$(dirname "$0")/.."
 EXTRA_PACKAGES=chromium bash scripts/setup.sh
 .venv/bin/ruff check .  # lint ([tool.ruff] in pyproject.toml)
 .venv/bin/ruff format --check .  # the code as the formatter writes it
-.venv/bin/mypy  # the framework's types ([tool.mypy] in pyproject.toml)
+.venv/bin/mypy  # types: strict on dagpipe/, mypy's defaults on stages/ ([tool.mypy] in pyproject.toml)
 .venv/bin/python -m pytest -q -n auto "$@"  # one worker per core (pytest-xdist)

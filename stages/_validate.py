@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import math
 from numbers import Integral, Real
+from typing import Any
 
 import numpy as np
 
 __all__ = ["check_int", "check_real", "check_mask", "check_image"]
 
 
-def check_int(value: object, name: str, *, minimum: int | None = None, odd: bool = False) -> int:
+def check_int(value: Any, name: str, *, minimum: int | None = None, odd: bool = False) -> int:
     """``value`` as an int (>= ``minimum``, odd if asked), or ValueError naming ``name``.
 
     Python and numpy integers only: a bool (True as a radius is almost
@@ -25,7 +26,7 @@ def check_int(value: object, name: str, *, minimum: int | None = None, odd: bool
     return int(value)
 
 
-def check_real(value: object, name: str, *, low: float = -math.inf, high: float = math.inf, low_open: bool = False) -> float:
+def check_real(value: Any, name: str, *, low: float = -math.inf, high: float = math.inf, low_open: bool = False) -> float:
     """``value`` as a finite float in [low, high] (or (low, high]), or ValueError naming ``name``."""
     ok = isinstance(value, Real) and not isinstance(value, bool) and math.isfinite(value)
     if ok:
@@ -49,10 +50,10 @@ def check_mask(mask: object, name: str = "mask") -> None:
         )
 
 
-def check_image(image: object, name: str = "image", *, shape: tuple[int, int] | None = None) -> None:
+def check_image(image: Any, name: str = "image", *, shape: tuple[int, int] | None = None) -> None:
     """ValueError naming ``name`` unless ``image`` is an RGB ``uint8`` ``(H, W, 3)`` ndarray (of ``shape`` (H, W), if given)."""
     ok = isinstance(image, np.ndarray) and image.dtype == np.uint8 and image.ndim == 3 and image.shape[2] == 3
-    if not ok or (shape is not None and image.shape[:2] != tuple(shape)):  # type: ignore[union-attr]
+    if not ok or (shape is not None and image.shape[:2] != tuple(shape)):
         size = "" if shape is None else f" of {shape[0]}x{shape[1]} px (H x W)"
         raise ValueError(
             f"{name} must be an RGB uint8 (H, W, 3) ndarray{size}, got {type(image).__name__} "

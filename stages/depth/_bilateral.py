@@ -182,12 +182,12 @@ def _bilateral_sums(unit: FloatImage, valid: BoolImage, radius: int, sigma_s: fl
     ``unit`` is depth divided by :math:`\sqrt 2\,\sigma_d`, so the range
     weight is :math:`e^{-(u_i - u_j)^2}`; invalid pixels hold ``_FAR``,
     which makes their weight to any valid pixel exactly 0. The compiled
-    kernel (:func:`stages._kernels.bilateral_sums`) visits one offset of each
+    kernel (:func:`stages.depth._kernels.bilateral_sums`) visits one offset of each
     symmetric pair, only between the first and last valid pixel of each row,
     and adds each pair's weight to both ends; the centre's own weight 1
     starts the denominator.
     """
-    from stages import _kernels  # here: numba is slow to import
+    from stages.depth import _kernels  # here: numba is slow to import
 
     numerator = np.zeros(unit.shape, dtype=np.float32)
     denominator = np.ones(unit.shape, dtype=np.float32)

@@ -71,7 +71,7 @@ def guidance_image(image: ArrayLike, *, weights: Sequence[float] = (0.4, 0.3, 0.
         lab,
         np.array([[w[1] / 100, w[2] / 255, w[3] / 255, (w[2] + w[3]) * 128 / 255]], dtype=np.float32),
     )
-    return cv2.add(gray_term, lab_term)
+    return cv2.add(gray_term, lab_term)  # type: ignore[return-value]  # OpenCV's stubs lose the dtype
 
 
 def guided_filter(

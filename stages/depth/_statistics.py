@@ -13,7 +13,7 @@ pixel) the affected pixels are left unchanged rather than divided by zero.
 
 Local medians and MADs of every step come from one exact kernel,
 :func:`_local_stats`. It, the guided filter and the bilateral sums are
-compiled with numba (:mod:`stages._kernels`, imported on first use), work
+compiled with numba (:mod:`stages.depth._kernels`, imported on first use), work
 only on each row's span of valid pixels and run on numba's threads; their
 results do not depend on the number of threads.
 """
@@ -64,7 +64,7 @@ def _sorted_median_mad(ordered: NDArray[np.float64]) -> tuple[float, float]:
     deviations, without sorting again: the h = ceil(n / 2) values nearest
     the median are a run of consecutive sorted values, and the MAD's lower
     middle rank is the largest deviation in the run where the right end's
-    deviation overtakes the left end's (see ``stages._kernels._median_mad``,
+    deviation overtakes the left end's (see ``stages.depth._kernels._median_mad``,
     the same rule per window); an even count also averages in the nearest
     value outside that run.
     """
@@ -116,7 +116,7 @@ class _LocalStats(NamedTuple):
 
     median: NDArray[np.float32]
     mad: NDArray[np.float32] | None
-    count: NDArray[np.intp]
+    count: NDArray[np.intp]  # type: ignore[assignment]  # a field named as tuple.count, the window's count
     in_band: NDArray[np.intp] | None
 
 
@@ -139,14 +139,14 @@ def _local_stats(
     number of entries takes the mean of the two middle ones, as
     ``numpy.median`` does; all arithmetic is float32.
 
-    The compiled kernel (:func:`stages._kernels.window_stats`) sorts every
+    The compiled kernel (:func:`stages.depth._kernels.window_stats`) sorts every
     window with a sorting network, many pixels of a row at once (one per
     SIMD lane), invalid entries sorting last as +inf; the median is then
     read off directly, the MAD comes from a binary search on the sorted
     window and the band count from one comparison per entry. Rows run in
     parallel.
     """
-    from stages import _kernels  # here: numba is slow to import
+    from stages.depth import _kernels  # here: numba is slow to import
 
     median, mad, count, in_band = _kernels.window_stats(values, valid, window, with_mad=with_mad, band=band)
     return _LocalStats(
@@ -159,4 +159,4 @@ def _local_stats(
 
 def _box_sum(image: NDArray[np.float64], window: int) -> NDArray[np.float64]:
     """Sum over each pixel's ``window`` x ``window`` square, zero outside."""
-    return cv2.boxFilter(image, -1, (window, window), normalize=False, borderType=cv2.BORDER_CONSTANT)
+    return cv2.boxFilter(image, -1, (window, window), normalize=False, borderType=cv2.BORDER_CONSTANT)  # type: ignore[return-value]  # OpenCV's stubs lose the dtype

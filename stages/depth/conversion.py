@@ -87,7 +87,7 @@ def branch_crops(depth: np.ndarray, masks: MaskSet) -> BranchDepths:
         boxes=np.asarray(boxes, dtype=np.int32).reshape(-1, 4),
         masks=tuple(crops),
         depths=tuple(depths),
-        shape=tuple(int(s) for s in depth.shape),
+        shape=tuple(int(s) for s in depth.shape),  # type: ignore[arg-type]  # a depth map is 2-D
     )
 
 

@@ -308,7 +308,7 @@ def sgbm_disparity(
             )
             for image in (left, right)
         )
-    matcher = cv2.StereoSGBM_create(
+    matcher = cv2.StereoSGBM_create(  # type: ignore[attr-defined]  # OpenCV's stubs lack the factory
         minDisparity=low,
         numDisparities=count,
         blockSize=block_size,

@@ -10,7 +10,7 @@ from __future__ import annotations
 import logging
 import math
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import Field, field_validator, model_validator
 
@@ -101,7 +101,7 @@ DEFOM_CHECKPOINTS = (
 
 DEFOM_CHECKPOINT_ENV = "DAGPIPE_DEFOM_CHECKPOINT"
 
-_PRECISION = {"fp32": "float32", "fp16": "float16", "bf16": "bfloat16"}
+_PRECISION: dict[str, Literal["float32", "float16", "bfloat16"]] = {"fp32": "float32", "fp16": "float16", "bf16": "bfloat16"}
 
 
 class DefomConfig(Config):
@@ -157,7 +157,7 @@ def checkpoint_format_problem(path: str) -> str | None:
     return f"a checkpoint ends in .pth, .pt or .safetensors, got {path}"
 
 
-_MODELS: dict[tuple[str, int, int, str, str], object] = {}
+_MODELS: dict[tuple[str, int, int, str, str], Any] = {}
 
 
 def _defom_model(config: DefomConfig, device: str):
@@ -167,17 +167,16 @@ def _defom_model(config: DefomConfig, device: str):
     from stages.disparity._defom.model import build_defom
     from stages.disparity._defom.weights import load_checkpoint, load_into
 
-    check_readable_file(Path(config.checkpoint), field="checkpoint", what="checkpoint")
-    stat = os.stat(config.checkpoint)
-    ident = (os.path.realpath(config.checkpoint), stat.st_size, stat.st_mtime_ns, config.encoder, device)
+    checkpoint: str = config.checkpoint  # type: ignore[assignment]  # defom_disparity refuses a missing one first
+    check_readable_file(Path(checkpoint), field="checkpoint", what="checkpoint")
+    stat = os.stat(checkpoint)
+    ident = (os.path.realpath(checkpoint), stat.st_size, stat.st_mtime_ns, config.encoder, device)
     if ident not in _MODELS:
         try:
-            state = load_checkpoint(config.checkpoint)
+            state = load_checkpoint(checkpoint)
             model = load_into(build_defom(config.encoder), state).to(device)
         except (ValueError, OSError) as exc:
-            raise InputError(
-                f"not a DEFOM-Stereo '{config.encoder}' checkpoint: {exc}", field="checkpoint", file=config.checkpoint
-            ) from None
+            raise InputError(f"not a DEFOM-Stereo '{config.encoder}' checkpoint: {exc}", field="checkpoint", file=checkpoint) from None
         _MODELS.clear()  # one large model at a time
         _MODELS[ident] = model.eval()
     return _MODELS[ident]

@@ -228,7 +228,7 @@ def branch_geometry(
             box = Box(max(box.y0 - pad, 0), max(box.x0 - pad, 0), min(box.y1 + pad, height), min(box.x1 + pad, width_px))
             final = branch_depths.on_box(k, box)
             silhouette, surface = geo.width_silhouette(width_masks.masks[m], box, final, depth.values, config.depth_tolerance)
-            edges = (
+            edges: dict[str, Any] = (
                 {}
                 if config.width_edges == "mask"
                 else {"image": stereo.left[box.slices], "raw": depth.values[box.slices], "search": search}

@@ -173,7 +173,7 @@ def read_disparity_file(path: str | os.PathLike[str], *, field: str) -> np.ndarr
     check_readable_file(path, field=field, what="disparity")
     suffix = path.suffix.lower()
     if suffix == ".pfm":
-        values = read_pfm(path, field=field)
+        values: np.ndarray | None = read_pfm(path, field=field)
     elif suffix == ".npy":
         try:
             values = np.load(path, allow_pickle=False)

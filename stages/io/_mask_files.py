@@ -205,7 +205,7 @@ def _decode_rle(segmentation: Any, *, file: Path, field: str) -> np.ndarray:
 
 def _image_frame(image: Any, *, file: Path) -> tuple[int, int]:
     """(H, W) of a COCO ``images`` entry, or InputError."""
-    size = (image.get("height"), image.get("width")) if isinstance(image, dict) else (None, None)
+    size: tuple[Any, Any] = (image.get("height"), image.get("width")) if isinstance(image, dict) else (None, None)
     if not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in size):
         raise InputError(
             f"the image entry must have positive integer 'height' and 'width', got {image!r:.80}.",
@@ -254,15 +254,13 @@ def _checked_ids(values: Any, count: int, *, file: Path, field: str) -> np.ndarr
     return ids.astype(np.int32)
 
 
-def _read_coco(
-    path: Path, default_score: float, image_shape: tuple[int, int] | None
-) -> tuple[list[np.ndarray], list[float], np.ndarray, Any]:
+def _read_coco(path: Path, default_score: float, image_shape: tuple[int, int] | None) -> tuple[list[np.ndarray], Any, np.ndarray, Any]:
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except RecursionError:
         raise InputError("the JSON nests too deeply to be a masks file; re-export the masks.", file=str(path)) from None
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        where = f" at line {exc.lineno} column {exc.colno}" if hasattr(exc, "lineno") else ""
+        where = f" at line {exc.lineno} column {exc.colno}" if isinstance(exc, json.JSONDecodeError) else ""
         raise InputError(
             f"the file is not valid JSON{where}; fix it or re-export the masks.",
             file=str(path),
@@ -347,7 +345,7 @@ def _png_labels(path: Path) -> np.ndarray:
 
 def _read_png(
     path: Path, default_score: float, ignore_labels: tuple[int, ...] | None, labels_field: str
-) -> tuple[np.ndarray, list[float], np.ndarray, tuple[int, int]]:
+) -> tuple[np.ndarray, Any, np.ndarray, tuple[int, ...]]:
     labels = _png_labels(path)
     if ignore_labels is None:
         # beside other labels, 255 of an 8-bit label image is Pascal VOC's void (object borders) as often as a
@@ -552,8 +550,7 @@ def read_masks(
     _check_frame(tuple(frame), image_shape, file=path)
     if masks is None:
         masks = np.zeros((0, *frame), dtype=bool)
-    scores = _scores_from(scores, masks.shape[0], file=path, field="scores")
-    return np.ascontiguousarray(masks), scores, ids
+    return np.ascontiguousarray(masks), _scores_from(scores, masks.shape[0], file=path, field="scores"), ids
 
 
 def _check_mask_set(masks: np.ndarray, scores: np.ndarray | None, ids: np.ndarray | None, *, min_id: int = 0) -> np.ndarray:

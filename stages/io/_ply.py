@@ -30,7 +30,7 @@ def write_ply(path: Path, points: np.ndarray, colors: np.ndarray) -> Path:
         vertices[channel] = colors[:, k]
     header = (
         f"ply\nformat binary_little_endian 1.0\ncomment dagpipe\nelement vertex {points.shape[0]}\n"
-        + "".join(f"property {'double' if name in 'xyz' else 'uchar'} {name}\n" for name in _VERTEX.names)
+        + "".join(f"property {'double' if name in 'xyz' else 'uchar'} {name}\n" for name in _VERTEX.names)  # type: ignore[union-attr]  # a structured dtype has names
         + "end_header\n"
     )
     return write_atomic(path, header.encode("ascii") + vertices.tobytes())

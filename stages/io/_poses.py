@@ -103,11 +103,11 @@ def read_trajectory(path: str, *, arriving: bool = False) -> np.ndarray:
     if arriving and lines and not text.endswith("\n"):
         lines.pop()
     for number, line in enumerate(lines, start=1):
-        text = line.split("#", 1)[0].replace(",", " ").split()
-        if not text:
+        fields = line.split("#", 1)[0].replace(",", " ").split()
+        if not fields:
             continue
         try:
-            values = [float(v) for v in text]
+            values = [float(v) for v in fields]
         except ValueError:
             values = []
         if len(values) != 8:

@@ -13,7 +13,7 @@ from __future__ import annotations
 import logging
 import math
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import Field, model_validator
@@ -292,7 +292,7 @@ def approach_flight(config: ApproachFlightConfig) -> dict[str, object]:
         raise InputError(
             f"the flight has {frame_count(plan)} frames (0 to {frame_count(plan) - 1}), got frame {config.frame}", field="frame"
         )
-    counts = dict(n_thick=config.n_thick, n_thin=config.n_thin, n_foliage=config.n_foliage, layout=config.layout)
+    counts: dict[str, Any] = dict(n_thick=config.n_thick, n_thin=config.n_thin, n_foliage=config.n_foliage, layout=config.layout)
     try:
         target, _, poses = flight_poses(forest_layout(config.seed, **counts), plan)
     except ValueError as exc:
@@ -356,7 +356,7 @@ def motorcycle(config: MotorcycleConfig) -> dict[str, object]:
     disparity = sample["gt_disparity"]
     masks, scores, truth_masks = derive_motorcycle_masks(disparity, sample["left"])
     ids = np.arange(1, len(masks) + 1, dtype=np.int32)
-    truth = SceneTruth(
+    truth: GroundTruth | None = SceneTruth(
         depth_mm=disparity_to_depth(disparity, calib),
         disparity=disparity,
         instance_masks=truth_masks,
@@ -531,7 +531,7 @@ class StereoFilesConfig(Config):
 def _file_calibration(config: StereoFilesConfig, image_size: tuple[int, int]) -> tuple[Calibration, float | None]:
     """The calibration for images of ``image_size`` (W, H), and Middlebury's ndisp when the file has it."""
     if config.calibration:
-        values = read_calibration(config.calibration)
+        values: dict[str, Any] = read_calibration(config.calibration)
         values = fit_calibration(
             values,
             image_size,

@@ -178,7 +178,7 @@ def fit_color_model(lab: np.ndarray, core: np.ndarray, *, eps: float = 1e-3) -> 
     check_mask(core, "core")
     _check_lab(lab, core.shape)
     eps = check_real(eps, "eps", low=0.0)
-    from stages import _kernels  # here: numba is slow to import
+    from stages.masks import _kernels  # here: numba is slow to import
 
     mean = np.empty(3)
     scatter = np.empty((3, 3))
@@ -227,7 +227,7 @@ def _as_float(lab: np.ndarray) -> np.ndarray:
 
 def _mahalanobis_image(lab: np.ndarray, region: np.ndarray, model: ColorModel) -> np.ndarray:
     """:math:`d_M` at the pixels of `region` of an (H, W, 3) image, 0 elsewhere."""
-    from stages import _kernels  # here: numba is slow to import
+    from stages.masks import _kernels  # here: numba is slow to import
 
     out = np.zeros(region.shape)
     _kernels.mahalanobis(lab, region, model.mean, model.whitening, out)
@@ -297,4 +297,4 @@ def color_validate(
     core = core_region(core_source, core_radius=core_radius, min_pixels=min_core_pixels, frame_edge=frame_edge)[0][box]
     model = fit_color_model(lab_crop, core, eps=eps)
     validated = crop & (_mahalanobis_image(_as_float(lab_crop), crop, model) <= tau_m)
-    return _paste(mask.shape, box, validated), model
+    return _paste(mask.shape, box, validated), model  # type: ignore[arg-type]  # an empty mask has returned above

@@ -7,7 +7,7 @@ stays as an empty mask, so versions can be compared branch by branch.
 from __future__ import annotations
 
 import logging
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 from pydantic import Field
@@ -186,7 +186,7 @@ def color_validate(config: ColorValidateConfig, masks: MaskSet, stereo: StereoPa
                 "these were refined from (inputs: {original: score_filter}), or set core_from: input",
                 field="core_from",
             )
-    kwargs = dict(
+    kwargs: dict[str, Any] = dict(
         core_radius=config.core_radius,
         min_core_pixels=config.min_core_pixels,
         tau_m=config.tau_m,
@@ -236,7 +236,7 @@ def overlap_resolve(config: ColorModelConfig, masks: MaskSet, stereo: StereoPair
     if len(masks) < 2:
         return masks
     lab = _lab(stereo.left)
-    models = []
+    models: list[_colour.ColorModel | None] = []
     for mask in masks.masks:
         box = _crops.mask_bbox(mask)
         if box is None:

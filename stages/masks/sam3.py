@@ -17,8 +17,8 @@ from stages.types import MaskSet, StereoPair
 log = logging.getLogger(__name__)
 
 # Sam3ImageProcessor's defaults, used when the directory has no preprocessor config.
-_DEFAULT_MEAN = (0.5, 0.5, 0.5)
-_DEFAULT_STD = (0.5, 0.5, 0.5)
+_DEFAULT_MEAN: tuple[float, ...] = (0.5, 0.5, 0.5)
+_DEFAULT_STD: tuple[float, ...] = (0.5, 0.5, 0.5)
 # Sam3Processor pads every prompt to this many tokens.
 _TEXT_LENGTH = 32
 SAM3_MODEL_ENV = "DAGPIPE_SAM3_MODEL"

@@ -42,7 +42,7 @@ def masks_from_file(config: MasksFromFileConfig, stereo: StereoPair) -> MaskSet:
     expected = stereo.source_shape or stereo.shape
     masks, scores, ids = read_masks(
         config.path,
-        image_shape=tuple(expected),
+        image_shape=tuple(expected),  # type: ignore[arg-type]  # a pair's shape is (H, W)
         default_score=config.default_score,
         ignore_labels=None if config.ignore_labels is None else tuple(config.ignore_labels),
     )

@@ -207,7 +207,7 @@ def _native_stdout_silenced() -> Iterator[None]:
 # Filament (Open3D's renderer) tolerates one renderer per process, released
 # before the interpreter tears its modules down; starting one costs seconds,
 # so it is kept between figures of the same size.
-_RENDERER: dict[str, object] = {}
+_RENDERER: dict[str, Any] = {}
 
 
 def _release_renderer() -> None:

@@ -174,7 +174,7 @@ class Axes:
         bottom = self.y[0]
         for left, right, height in zip(edges[:-1], edges[1:], heights):
             if height > 0:
-                self.canvas.rect(self.px(left), self.py(max(height, bottom)), self.px(right), self.py(bottom), colour, alpha=alpha)
+                self.canvas.rect(self.px(left), self.py(max(height, bottom)), self.px(right), self.py(bottom), colour, alpha=alpha)  # type: ignore[arg-type]  # px and py map a scalar to a scalar
 
 
 def render_points(

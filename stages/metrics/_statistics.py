@@ -59,5 +59,5 @@ def branch_statistics(depth: np.ndarray, mask: np.ndarray) -> DepthStatistics:
     report can draw the paper's box plots (Fig. 8) from the metrics alone.
     """
     z = depth[mask & np.isfinite(depth)].astype(np.float64)
-    spread = (float(z.std()), float(z.max() - z.min()), float(np.median(z))) if z.size else (None, None, None)
-    return DepthStatistics(int(z.size), int(mask.sum()), _components(mask), *spread, depth_box(z))
+    sigma, spread, median = (float(z.std()), float(z.max() - z.min()), float(np.median(z))) if z.size else (None, None, None)
+    return DepthStatistics(int(z.size), int(mask.sum()), _components(mask), sigma, spread, median, depth_box(z))

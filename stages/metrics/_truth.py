@@ -120,11 +120,11 @@ def true_instance(
     """
     where = np.flatnonzero(segments.ids == branch_id) if segments is not None else np.zeros(0, int)
     if where.size:
-        found = segments.box(int(where[0]))
+        found = segments.box(int(where[0]))  # type: ignore[union-attr]  # where is empty without segments
         if found is None:
             return -1
         box = found
-        mask = segments.masks[where[0]][box.slices]
+        mask = segments.masks[where[0]][box.slices]  # type: ignore[union-attr]  # where is empty without segments
     if not mask.any():
         return -1
     if isinstance(truth, SceneTruth):
@@ -401,7 +401,7 @@ def geometry_errors(
         gt_diameter_fit_error_mm=off(record.diameter_fit_mm, true["diameter_mm"]),
         gt_diameter_width_error_mm=off(record.diameter_width_mm, true["diameter_mm"]),
         gt_support_distance_error_mm=supported,
-        gt_support_distance_offset_mm=None if supported is None else float(record.distance_mm) - own,
+        gt_support_distance_offset_mm=None if supported is None else float(record.distance_mm) - own,  # type: ignore[operator,arg-type]  # own is not None where supported is not
         gt_support_distance_rel_error=relative(supported, own),
         gt_silhouette_distance_error_mm=silhouette,
         gt_silhouette_distance_rel_error=relative(silhouette, true["distance_mm"]),

@@ -73,7 +73,7 @@ def figures(
         "clouds": draw.cloud_views_figure(
             clouds,
             renderer=config.cloud_renderer,
-            size=tuple(config.cloud_size),
+            size=tuple(config.cloud_size),  # type: ignore[arg-type]  # the config holds two sizes
             point_size=config.point_size,
             oblique_deg=config.oblique_deg,
             names=names,

@@ -194,7 +194,7 @@ class _Geometry:
         )
 
 
-_LOOK_ROWS = {
+_LOOK_ROWS: dict[str, slice | int] = {
     "origin": slice(0, 3),
     "axis": slice(3, 6),
     "u": slice(6, 9),
@@ -505,7 +505,7 @@ def _thin_branches(
         parent = parents[j % len(parents)]
         k = _pick_joint(rng, parent, cam, (0.35, 0.65))
         base = parent[k]
-        ub, vb = cam.project(base)
+        ub, vb = (float(c) for c in cam.project(base))
         (u0, u1), (v0, v1) = cam.project(parent[k : k + 2])
         heading = math.atan2(v1 - v0, u1 - u0)
         turn = math.radians(rng.uniform(35.0, 65.0)) * (1.0 if rng.random() < 0.5 else -1.0)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -52,7 +53,7 @@ _HIGH_SCORES = (0.75, 0.98)
 _LOW_SCORES = (0.45, 0.65)
 
 
-def read_motorcycle() -> dict[str, object]:
+def read_motorcycle() -> dict[str, Any]:
     """Load the Motorcycle stereo pair, its ground truth and calibration.
 
     Returns

@@ -145,8 +145,8 @@ def _imitate_sam(
         scores.append(rng.uniform(*_SAM_LOW_SCORES))
         ids.append(ids[pick])
         labels.append("duplicate")
-    sizes = [np.count_nonzero(obj == clump) for clump, _ in touching]
-    if sizes and max(sizes):
+    sizes = [int(np.count_nonzero(obj == clump)) for clump, _ in touching]
+    if any(sizes):
         blob = (obj == touching[int(np.argmax(sizes))][0]).astype(np.uint8)
         masks.append(cv2.dilate(blob, np.ones((3, 3), np.uint8)).astype(bool))
         scores.append(rng.uniform(*_SAM_LOW_SCORES))

@@ -331,19 +331,19 @@ def render_forest_scene(
         streams = np.random.SeedSequence([seed, check_int(frame, "frame", minimum=0)]).spawn(3)
     left_rng, right_rng, sam_rng = (np.random.default_rng(s) for s in streams)
     name = layout
-    layout = forest_layout(seed, layout=name, n_thick=n_thick, n_thin=n_thin, n_foliage=n_foliage, n_far_trees=n_far_trees)
+    arrangement = forest_layout(seed, layout=name, n_thick=n_thick, n_thin=n_thin, n_foliage=n_foliage, n_far_trees=n_far_trees)
     shadows = name == "pruner"
-    n_targets = len(layout.tubes)
+    n_targets = len(arrangement.tubes)
     if distance_factor != 1.0:
-        pose = (np.eye(3), np.array([0.0, 0.0, -camera_shift_mm(layout, distance_factor)]))
+        pose = (np.eye(3), np.array([0.0, 0.0, -camera_shift_mm(arrangement, distance_factor)]))
     sky = _sky(cam, {"overcast": "overcast", "backlit": "bright"}.get(lighting, "blue"))
-    geometry, light, tubes = layout.geometry, LIGHTING[lighting], layout.tubes
+    geometry, light, tubes = arrangement.geometry, LIGHTING[lighting], arrangement.tubes
     if pose is not None:
         from stages.samples._flight import seen_from
 
-        geometry, light, tubes = seen_from(layout, light, *pose)
+        geometry, light, tubes = seen_from(arrangement, light, *pose)
 
-    shadow = _shadow_map(geometry, light, _shadow_bounds(geometry, layout.semantic)) if shadows else None
+    shadow = _shadow_map(geometry, light, _shadow_bounds(geometry, arrangement.semantic)) if shadows else None
 
     def sensor(view: _View, rng: np.random.Generator) -> np.ndarray:
         noise = rng.normal(0.0, noise_sigma, view.colour.shape) if noise_sigma else 0.0
@@ -368,8 +368,8 @@ def render_forest_scene(
     depth = nan_for_sky(left.depth)
     assert left.labels is not None
     instance = left.labels[None] == np.arange(n_targets)[:, None, None]
-    semantic = np.where(left.obj >= 0, layout.semantic[left.obj], _SKY).astype(np.uint8)
-    tips = [tuple(float(c) for c in cam.project(pts[-1])) for pts, _, _ in tubes]
+    semantic = np.where(left.obj >= 0, arrangement.semantic[left.obj], _SKY).astype(np.uint8)
+    tips = [(float(u), float(v)) for u, v in (cam.project(pts[-1]) for pts, _, _ in tubes)]
     # in a sequence the segmenter's errors follow the branches (a branch hard to segment stays so from frame to
     # frame: the same twig missed, the same pair merged), drawn from the scene's seed; the growth is each frame's
     error_rng = None if frame is None else np.random.default_rng(np.random.SeedSequence([seed, 0x5E6]))
@@ -377,7 +377,7 @@ def render_forest_scene(
         instance,
         left.obj,
         semantic,
-        layout.touching,
+        arrangement.touching,
         scale=scale,
         rng=sam_rng,
         error_rng=error_rng,

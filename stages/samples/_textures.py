@@ -40,7 +40,7 @@ def _value_noise(coords: list[np.ndarray], seed: np.ndarray, period: np.ndarray 
     coordinate must lie in ``[0, period]`` and its lattice index wraps, so a
     coordinate running once around a tube closes up.
     """
-    from stages._kernels import value_noise
+    from stages.samples._kernels import value_noise  # here: numba is slow to import
 
     shape = np.broadcast_shapes(*(np.shape(x) for x in coords), np.shape(seed))
     points = np.empty((len(coords), int(np.prod(shape))), np.float64)

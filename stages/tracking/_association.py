@@ -85,7 +85,7 @@ def footprint(
     r1, c1 = min(shape[0], int(np.ceil(v.max())) + radius_px + 1), min(shape[1], int(np.ceil(u.max())) + radius_px + 1)
     if r1 <= r0 or c1 <= c0:
         return None
-    drawn = np.zeros((r1 - r0, c1 - c0), np.uint8)
+    drawn: np.ndarray = np.zeros((r1 - r0, c1 - c0), np.uint8)
     rows, cols = np.rint(v - r0).astype(np.int64), np.rint(u - c0).astype(np.int64)
     keep = (rows >= 0) & (rows < r1 - r0) & (cols >= 0) & (cols < c1 - c0)
     drawn[rows[keep], cols[keep]] = 1

@@ -205,7 +205,7 @@ def flight_summary(frames: Iterable[Mapping[str, Any]], *, skip: int = 0) -> dic
         later = smoothed.get(key)
         for q in SMOOTHED if later is not None else ():
             truth, raw, fused = record.get(f"gt_{TRUTH[q]}_mm"), record.get(f"gt_{TRUTH[q]}_error_mm"), record.get(f"gt_fused_{q}_error_mm")
-            value = _error(later.get(f"smoothed_{q}_mm"), truth)
+            value = _error(later.get(f"smoothed_{q}_mm"), truth)  # type: ignore[union-attr]  # the loop runs only with later
             if value is None or raw is None or fused is None:
                 continue
             for table in (lagged, lagged_target) if is_target else (lagged,):

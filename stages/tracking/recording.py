@@ -59,7 +59,7 @@ def flight_recording(
     from stages.tracking._association import even_subset
 
     rec = rr.RecordingStream("dagpipe", recording_id=config.recording_id)
-    stream = rec.binary_stream()
+    stream = rec.binary_stream()  # type: ignore[misc]  # Rerun's stubs
     rec.set_time("frame", sequence=fusion.frame_index)
     if fusion.time_s is not None:
         rec.set_time("flight_time", duration=float(fusion.time_s))

@@ -27,6 +27,7 @@ References
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -96,7 +97,7 @@ class _DPTTrunk(nn.Module):
 
     def fuse(self, maps: Sequence[torch.Tensor]) -> torch.Tensor:
         """Coarse-to-fine fusion; the result has the size of ``maps[0]``."""
-        s = self.scratch
+        s: Any = self.scratch  # its refinenets are added as attributes
         x = s.refinenet4(maps[3], None, maps[2].shape[2:])
         x = s.refinenet3(x, maps[2], maps[1].shape[2:])
         x = s.refinenet2(x, maps[1], maps[0].shape[2:])
@@ -118,8 +119,8 @@ class DepthHead(_DPTTrunk):
 
     def forward(self, tokens: Sequence[torch.Tensor], gh: int, gw: int, out_size: Sequence[int]) -> torch.Tensor:
         x = self.fuse(self.reassemble(tokens, gh, gw))
-        x = resize(self.scratch.output_conv1(x), out_size)
-        return self.scratch.output_conv2(x)
+        x = resize(self.scratch.output_conv1(x), out_size)  # type: ignore[operator]  # submodules added on scratch are modules
+        return self.scratch.output_conv2(x)  # type: ignore[operator]  # submodules added on scratch are modules
 
 
 class FeatureHead(_DPTTrunk):

@@ -64,7 +64,7 @@ CORR_LEVELS = 2
 CORR_RADIUS = 4
 SCALE_LIST = (0.125, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 2.0)
 SCALE_CORR_RADIUS = 2
-CONTEXT_NORM = "batch"
+CONTEXT_NORM: Literal["batch", "instance"] = "batch"
 DOWNSAMPLE = 4
 PAD_MULTIPLE = 32
 
@@ -146,7 +146,7 @@ class DefomStereo(nn.Module):
         if left.ndim != 4 or left.shape[1] != 3 or left.shape != right.shape:
             raise ValueError(f"left and right must both be (N, 3, H, W), got {tuple(left.shape)} and {tuple(right.shape)}")
         padding = _centred_padding(*left.shape[-2:])
-        left, right = ((F.pad(x.float(), padding, mode="replicate") - self.mean) / self.std for x in (left, right))
+        left, right = ((F.pad(x.float(), padding, mode="replicate") - self.mean) / self.std for x in (left, right))  # type: ignore[operator]  # registered buffers are tensors
         grid = (left.shape[2] // DOWNSAMPLE, left.shape[3] // DOWNSAMPLE)
         depth_features, fused, init_disp = self.defomencoder(left, right, grid)
         levels = self.cnet(left, depth_features)

@@ -284,7 +284,7 @@ class TestAdaptiveBilateral:
         np.testing.assert_allclose(out[valid], reference[valid], rtol=0, atol=2e-3)
 
     def test_float32_exponential_is_accurate(self):
-        from stages._kernels import _exp_nonpositive
+        from stages.depth._kernels import _exp_nonpositive
 
         @numba.njit
         def exp_all(t, out):
