@@ -3,7 +3,11 @@
 The fingerprint of a function is the digest of its abstract syntax tree with
 docstrings removed (so comments, docstrings and formatting do not count),
 together with the fingerprints of every function and class of the same
-top-level package that it refers to by name, followed transitively. A
+top-level package that it refers to by name, followed transitively, and the
+module-level statements that define the constants it refers to (``_TABLE =
+...``, where the module's own code or a same-package module it took the name
+from defines it; the names those statements use are followed in turn), so
+that a changed constant moves the key as a changed line of code does. A
 module of the same package imported *inside* a function (stages import
 heavy modules lazily) counts whole: its source's syntax tree, and
 transitively the same-package modules it imports, read from disk without
@@ -16,6 +20,7 @@ provenance, not hashed.
 from __future__ import annotations
 
 import ast
+import importlib.machinery
 import importlib.util
 import inspect
 import json
@@ -35,7 +40,10 @@ __all__ = ["code_fingerprint", "CodeMemo"]
 _MEMO: dict[Any, str] = {}
 _SOURCES: dict[Any, tuple[str, ast.AST] | None] = {}  # parsed functions and classes, once per process
 _MODULES: dict[str, tuple[list[int] | None, str, list[str]]] = {}  # module file -> (stamp, digest, imported modules)
-_SCHEME = "3"  # bump when what a fingerprint covers changes (2: modules imported inside functions; 3: module digests combined sorted)
+_DEFINITIONS: dict[str, tuple[list[int] | None, dict[str, list[ast.stmt]]]] = {}  # module file -> (stamp, name -> top-level statements)
+# bump when what a fingerprint covers changes (2: modules imported inside functions; 3: module digests combined
+# sorted; 4: module-level constants)
+_SCHEME = "4"
 
 
 def _top_package(module_name: str) -> str:
@@ -206,14 +214,31 @@ def _imported_modules(tree: ast.AST, importer: str, package: str, *, local_only:
 
 
 def _module_file(name: str) -> str | None:
-    """The source file of module ``name``, found without importing it (None if there is none)."""
+    """The source file of module ``name``, found without importing it or its parents (None if there is none).
+
+    ``importlib.util.find_spec("a.b.c")`` imports ``a.b``; for ``from a.b import c`` the name ``a.b.c`` may be
+    a function of ``a.b``, and importing ``a.b`` (which may import torch) is what a lazy import avoids.
+    """
     module = sys.modules.get(name)
     origin = getattr(module, "__file__", None) if module is not None else None
     if origin is None:
-        try:
-            spec = importlib.util.find_spec(name)
-        except (ImportError, ValueError, AttributeError):
-            return None
+        top, *parts = name.split(".")
+        package = sys.modules.get(top)
+        locations = getattr(package, "__path__", None)
+        spec = None
+        if locations is None or not parts:
+            try:
+                spec = importlib.util.find_spec(name)
+            except (ImportError, ValueError, AttributeError):
+                return None
+        else:
+            for part in parts:
+                if locations is None:  # a module, not a package: the rest is an attribute of it
+                    return None
+                spec = importlib.machinery.PathFinder.find_spec(part, list(locations))
+                if spec is None:
+                    return None
+                locations = spec.submodule_search_locations
         origin = spec.origin if spec is not None else None
     return origin if origin and origin.endswith(".py") else None
 
@@ -254,12 +279,101 @@ def _module_fingerprints(names: Iterable[str], package: str, h: Any, files: set[
         h.update(f"module {name}\0{digests[name]}\0".encode())
 
 
+def _bound_names(statement: ast.stmt) -> Iterable[str]:
+    """Names a module-level statement binds (its assignment targets, also inside ``if``/``try`` blocks)."""
+    for node in ast.walk(statement):
+        if isinstance(node, (ast.Assign, ast.AnnAssign, ast.AugAssign)):
+            for target in node.targets if isinstance(node, ast.Assign) else [node.target]:
+                for leaf in ast.walk(target):
+                    if isinstance(leaf, ast.Name):
+                        yield leaf.id
+        elif isinstance(node, ast.ImportFrom):
+            for alias in node.names:
+                yield alias.asname or alias.name
+
+
+def _definitions(path: str) -> dict[str, list[ast.stmt]]:
+    """The top-level statements of a module file by the names they bind (parsed once per file version)."""
+    stamp = _file_stamp(path)
+    known = _DEFINITIONS.get(path)
+    if known is not None and known[0] == stamp:
+        return known[1]
+    found: dict[str, list[ast.stmt]] = {}
+    try:
+        tree = ast.parse(Path(path).read_text())
+    except (OSError, SyntaxError, UnicodeDecodeError):
+        tree = ast.Module(body=[], type_ignores=[])
+    for statement in tree.body:
+        if isinstance(statement, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef, ast.Import)):
+            continue  # functions and classes are followed as objects, modules as modules
+        for name in set(_bound_names(statement)):
+            found.setdefault(name, []).append(statement)
+    _DEFINITIONS[path] = (stamp, found)
+    return found
+
+
+def _constant(module: types.ModuleType, name: str, package: str, h: Any, files: set[str], seen: set[str], pending: list[Any]) -> None:
+    """Add the statements that define ``module.name`` (a constant) to ``h``: where the module binds it, or, for a
+    name it imported from a same-package module, where that module does; the names they use are followed."""
+    path = getattr(module, "__file__", None)
+    if not path or not path.endswith(".py") or f"{module.__name__}.{name}" in seen:
+        return
+    seen.add(f"{module.__name__}.{name}")
+    files.add(path)
+    statements = _definitions(path).get(name, [])
+    namespace = vars(module)
+    for statement in statements:
+        if isinstance(statement, ast.ImportFrom):
+            source = (
+                importlib.util.resolve_name(
+                    "." * statement.level + (statement.module or ""),
+                    module.__name__ if hasattr(module, "__path__") else module.__name__.rpartition(".")[0],
+                )
+                if statement.level
+                else statement.module or ""
+            )
+            origin = sys.modules.get(source)
+            for alias in statement.names:
+                if (alias.asname or alias.name) == name and origin is not None and _top_package(source) == package:
+                    _constant(origin, alias.name, package, h, files, seen, pending)
+            continue
+        text = ast.dump(statement, annotate_fields=False, include_attributes=False)
+        h.update(f"constant {module.__name__}.{name}\0{text}\0".encode())
+        for chain in _referenced_names(statement):
+            _follow(chain, module, namespace, package, h, files, seen, pending)
+
+
+def _follow(
+    chain: list[str],
+    module: types.ModuleType | None,
+    namespace: dict[str, Any],
+    package: str,
+    h: Any,
+    files: set[str],
+    seen: set[str],
+    pending: list[Any],
+) -> None:
+    """Queue the project functions and classes ``chain`` reaches, and add the project constants it names."""
+    owner = module
+    for step, target in zip(chain, _resolve(chain, namespace)):
+        if _project_object(target, package):
+            pending.append(target)
+        elif isinstance(target, types.ModuleType):
+            owner = target
+            continue
+        elif owner is not None and _top_package(owner.__name__) == package and not isinstance(target, (types.FunctionType, type)):
+            # a constant, or an object a statement made (a configured decorator such as numba.njit(...))
+            _constant(owner, step, package, h, files, seen, pending)
+        break
+
+
 def _fingerprint(fn: Callable[..., Any], extra: tuple[Any, ...]) -> tuple[str, set[str]]:
     package = _top_package(fn.__module__)
     files: set[str] = set()
     h = xxhash.xxh3_128()
     seen: set[int] = set()
     lazily_imported: set[str] = set()
+    constants: set[str] = set()
     pending: list[Any] = [fn, *extra]
     while pending:
         obj = _plain(pending.pop())
@@ -284,9 +398,7 @@ def _fingerprint(fn: Callable[..., Any], extra: tuple[Any, ...]) -> tuple[str, s
                 except ValueError:  # a cell not yet filled
                     pass
         for chain in _referenced_names(tree):
-            for target in _resolve(chain, namespace):
-                if _project_object(target, package) and id(target) not in seen:
-                    pending.append(target)
+            _follow(chain, module, namespace, package, h, files, constants, pending)
         if module is not None:
             importer = module.__name__ if getattr(module, "__path__", None) else module.__name__.rpartition(".")[0]
             lazily_imported.update(_imported_modules(tree, importer, package, local_only=True))

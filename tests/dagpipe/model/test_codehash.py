@@ -108,7 +108,9 @@ def _lazy_fingerprint(tmp: Path, changes: dict[str, str]) -> tuple[str, bool]:
     (package / "stage_mod.py").write_text(LAZY_STAGE)
     for name, text in {**LAZY_MODULES, **changes}.items():
         (package / name).write_text(text)
-    fingerprint, imported = _stage_code(tmp, "fp_pkg.stage_mod", "fp_lazy_probe", "'fp_pkg._maths' in sys.modules")
+    fingerprint, imported = _stage_code(
+        tmp, "fp_pkg.stage_mod", "fp_lazy_probe", "any(m in sys.modules for m in ('fp_pkg._maths', 'fp_pkg._more', 'fp_pkg._deep'))"
+    )
     return fingerprint, imported == "True"
 
 
@@ -125,3 +127,55 @@ class TestLazyImports:
             "_deep.py": "def scale():\n    return 3\n",  # imported by a lazily imported module
         }.items():
             assert _lazy_fingerprint(tmp_path / name.strip("_.py"), {name: text})[0] != base, name
+
+
+CONSTANT_STAGE = """
+from dagpipe import Config, stage
+from tests.toy_stages import Numbers
+
+from . import _tables
+from ._tables import OFFSETS
+
+STEP = 2
+SCALES = (STEP, STEP * 3)
+
+
+class C(Config):
+    pass
+
+
+@stage("fp_constant_probe", outputs={"numbers": Numbers})
+def probe(config: C, numbers: Numbers) -> Numbers:
+    return Numbers(numbers.values * SCALES[0] + OFFSETS[0] + _tables.BIAS)
+"""
+
+CONSTANT_TABLES = "BASE = 1\nOFFSETS = [BASE, 2]\nBIAS = 0.5\nUNUSED = 7\n"
+
+
+def _constant_fingerprint(tmp: Path, stage: str = CONSTANT_STAGE, tables: str = CONSTANT_TABLES) -> str:
+    package = tmp / "fp_const"
+    package.mkdir(parents=True, exist_ok=True)
+    (package / "__init__.py").write_text("")
+    (package / "stage_mod.py").write_text(stage)
+    (package / "_tables.py").write_text(tables)
+    return _stage_code(tmp, "fp_const.stage_mod", "fp_constant_probe")[0]
+
+
+class TestConstants:
+    @pytest.mark.slow
+    def test_a_changed_constant_moves_the_key_an_unused_one_does_not(self, tmp_path):
+        """A stage's result depends on the module constants it reads as much as on its code: the statements
+        that define them count, where they are bound (this module, a module the name was imported from, a
+        module named by attribute) and the constants those statements read in turn."""
+        base = _constant_fingerprint(tmp_path / "base")
+        assert _constant_fingerprint(tmp_path / "comment", tables=CONSTANT_TABLES.replace("BIAS = 0.5", "BIAS = 0.5  # half")) == base
+        assert _constant_fingerprint(tmp_path / "unused", tables=CONSTANT_TABLES.replace("UNUSED = 7", "UNUSED = 8")) == base
+        changed = {
+            "own constant read through another": dict(stage=CONSTANT_STAGE.replace("STEP = 2", "STEP = 3")),
+            "own constant": dict(stage=CONSTANT_STAGE.replace("SCALES = (STEP, STEP * 3)", "SCALES = (STEP * 2, STEP * 3)")),
+            "imported by name": dict(tables=CONSTANT_TABLES.replace("OFFSETS = [BASE, 2]", "OFFSETS = [BASE, 3]")),
+            "read by the imported one": dict(tables=CONSTANT_TABLES.replace("BASE = 1", "BASE = 4")),
+            "by attribute": dict(tables=CONSTANT_TABLES.replace("BIAS = 0.5", "BIAS = 0.25")),
+        }
+        for what, change in changed.items():
+            assert _constant_fingerprint(tmp_path / what.replace(" ", "_"), **change) != base, what
