@@ -8,10 +8,10 @@ from typing import Any
 
 
 def pyplot() -> ModuleType:
-    import matplotlib
+    import matplotlib  # lazy, for start-up: matplotlib, numpy
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # lazy, for start-up: matplotlib, numpy
 
     return plt
 

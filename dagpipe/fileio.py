@@ -15,7 +15,6 @@ from __future__ import annotations
 import errno
 import json
 import os
-import secrets
 import shutil
 import stat
 from contextlib import contextmanager
@@ -73,7 +72,7 @@ def write_atomic(path: Path, data: bytes) -> Path:
     umask permissions.
     """
     path = Path(path)
-    temporary = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.partial")
+    temporary = path.with_name(f".{path.name}.{os.getpid()}.{os.urandom(4).hex()}.partial")
     try:
         with temporary.open("xb") as stream:
             stream.write(data)
@@ -99,7 +98,7 @@ def staged(directory: Path, *, last: tuple[str, ...] = ()) -> Iterator[Path]:
     through it; the names in ``last`` (an index of the others) move last.
     """
     directory.mkdir(parents=True, exist_ok=True)
-    stage = directory / f".dagpipe-staging.{os.getpid()}.{secrets.token_hex(4)}.partial"
+    stage = directory / f".dagpipe-staging.{os.getpid()}.{os.urandom(4).hex()}.partial"
     stage.mkdir()
     try:
         yield stage
@@ -125,7 +124,7 @@ def safe_component(name: str) -> str:
     a name longer than 100 characters keeps its first 80 and a digest of the whole (file systems take 255 bytes)."""
     safe = "".join(c if c.isascii() and (c.isalnum() or c in "-_.=,+") else "_" for c in name).lstrip(".") or "_"
     if len(safe) > _MAX_COMPONENT:
-        import xxhash
+        import xxhash  # lazy, for start-up: xxhash
 
         safe = f"{safe[:80]}-{xxhash.xxh3_64_hexdigest(name.encode())}"
     return safe

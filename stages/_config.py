@@ -8,6 +8,7 @@ from typing import Annotated, Literal
 from pydantic import AfterValidator, Field
 
 from dagpipe import FileRef, Scaled
+from dagpipe.errors import InputError
 
 
 def _odd(value: int) -> int:
@@ -80,9 +81,7 @@ TorchDevice = Annotated[Literal["auto", "cpu", "cuda"], Field(description="auto:
 
 def torch_device(choice: str) -> str:
     """The torch device a :data:`TorchDevice` choice names here; refuses 'cuda' on a machine without a GPU."""
-    import torch
-
-    from dagpipe.errors import InputError
+    import torch  # lazy, for start-up: torch
 
     device = ("cuda" if torch.cuda.is_available() else "cpu") if choice == "auto" else choice
     if device == "cuda" and not torch.cuda.is_available():

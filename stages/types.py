@@ -122,7 +122,7 @@ class Disparity(Data):
     array_field = "values"
 
     def export(self, directory: Path, name: str) -> list[Path]:
-        from stages.io._disparity_files import write_kitti_png, write_pfm
+        from stages.io._disparity_files import write_kitti_png, write_pfm  # lazy, for start-up: OpenCV, numpy
 
         return [write_pfm(directory / f"{name}.pfm", self.values), write_kitti_png(directory / f"{name}.png", self.values)]
 
@@ -140,7 +140,7 @@ class Depth(Data):
     array_field = "values"
 
     def export(self, directory: Path, name: str) -> list[Path]:
-        from stages.io._disparity_files import (
+        from stages.io._disparity_files import (  # lazy, for start-up: OpenCV, numpy
             write_depth_png,
             write_float_tiff,
             write_npy,
@@ -187,7 +187,7 @@ class MaskSet(Data):
 
     def export(self, directory: Path, name: str) -> list[Path]:
         """``<name>.json`` (COCO RLE with ids and scores) and ``<name>.png`` (label = id; overlaps: the higher id)."""
-        from stages.io._mask_files import write_coco_rle, write_label_png
+        from stages.io._mask_files import write_coco_rle, write_label_png  # lazy, for start-up: OpenCV, numpy
 
         written = [write_coco_rle(directory / f"{name}.json", self.masks, self.scores, self.ids)]
         if self.ids.size == 0 or (self.ids.min() >= 1 and self.ids.max() <= 65535):
@@ -228,7 +228,7 @@ class BranchDepths(Data):
     def export(self, directory: Path, name: str) -> list[Path]:
         """``<name>.npz``: ``ids`` (K,), ``depth`` (K, H, W) float32 mm on the whole frame (NaN off the branch)
         and ``mask`` (K, H, W) bool, branch k's refined mask."""
-        from stages._files import write_npz
+        from stages._files import write_npz  # lazy, for start-up: stages._files
 
         depth = np.stack([self.full(k) for k in range(len(self))]) if len(self) else np.zeros((0, *self.shape), np.float32)
         mask = np.zeros((len(self), *self.shape), dtype=bool)
@@ -259,7 +259,7 @@ class PointClouds(Data):
     ids: np.ndarray  # (K,) int32
 
     def export(self, directory: Path, name: str) -> list[Path]:
-        from stages.io._ply import write_ply
+        from stages.io._ply import write_ply  # lazy, for start-up: stages.io._ply
 
         written = [write_ply(directory / f"{name}.ply", self.points, self.colors)]
         for branch_id in self.ids:
@@ -399,7 +399,7 @@ class BranchGeometry(Data):
 
     def export(self, directory: Path, name: str) -> list[Path]:
         """``<name>.json``: the records, as ``{"type": "BranchGeometry", "fields": {"branches": {"value": [...]}}}``."""
-        from stages._files import write_atomic
+        from stages._files import write_atomic  # lazy, for start-up: stages._files
 
         document = {"type": self.type_name, "fields": {"branches": {"value": self.summary()}}}
         return [write_atomic(directory / f"{name}.json", json.dumps(document, indent=1, allow_nan=True).encode("utf-8"))]
@@ -432,7 +432,7 @@ class CameraPose(Data):
         return {"frame": self.frame, "time_s": self.time_s, "rotation": self.rotation.tolist(), "centre_mm": self.centre.tolist()}
 
     def export(self, directory: Path, name: str) -> list[Path]:
-        from stages._files import write_atomic
+        from stages._files import write_atomic  # lazy, for start-up: stages._files
 
         return [write_atomic(directory / f"{name}.json", json.dumps(self.summary(), indent=1).encode("utf-8"))]
 
@@ -589,7 +589,7 @@ class TrackFusion(Data):
         return f"target track {target.track}: {target.fused_distance_mm:.0f} ± {target.fused_distance_sigma_mm:.0f} mm ({raw}){ttc}"
 
     def export(self, directory: Path, name: str) -> list[Path]:
-        from stages._files import write_atomic
+        from stages._files import write_atomic  # lazy, for start-up: stages._files
 
         return [write_atomic(directory / f"{name}.json", json.dumps(self.summary(), indent=1, allow_nan=True).encode("utf-8"))]
 
@@ -608,6 +608,6 @@ class RerunLog(Data):
     array_field = "rrd"
 
     def export(self, directory: Path, name: str) -> list[Path]:
-        from stages._files import write_atomic
+        from stages._files import write_atomic  # lazy, for start-up: stages._files
 
         return [write_atomic(directory / f"{name}.rrd", self.rrd.tobytes())]

@@ -26,6 +26,8 @@ from dagpipe.cache.store import Store
 from dagpipe.errors import InputError
 from dagpipe.model.codehash import CodeMemo
 from dagpipe.model.hashing import FileDigests
+from urllib.parse import unquote
+import xxhash
 
 __all__ = ["Cache", "cache_location", "is_url", "open_cache", "open_store"]
 
@@ -51,7 +53,6 @@ class Cache:
         """The cache at an object-store URL (``s3://bucket/prefix``, ``memory://name``): its entries
         there, its run history and memos in a local directory of this machine
         (``$DAGPIPE_STATE`` or ``~/.cache/dagpipe``, one per URL)."""
-        import xxhash
 
         store = ObjectStore(url, read_only=read_only)
         base = Path(os.environ.get("DAGPIPE_STATE") or Path.home() / ".cache" / "dagpipe")
@@ -167,7 +168,6 @@ def _check_under_folders(directory: str) -> None:
 
 def local_path(url: str) -> str:
     """The directory of a ``file://`` URL: ``file:///abs/path`` or ``file://localhost/abs/path`` only."""
-    from urllib.parse import unquote
 
     parts = urlsplit(url)
     if parts.username or parts.password:

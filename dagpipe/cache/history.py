@@ -14,6 +14,8 @@ from typing import Any, Mapping
 from dagpipe.errors import CacheError
 from dagpipe.fileio import read_json, write_text
 from dagpipe.model.hashing import canonical_json
+from dagpipe.fileio import safe_component
+from dagpipe.fileio import os_error
 
 __all__ = ["RunHistory"]
 
@@ -30,7 +32,6 @@ class RunHistory:
         self._memory: dict[tuple[str, str], dict[str, Any]] = {}
 
     def _path(self, graph: str, node: str) -> Path:
-        from dagpipe.fileio import safe_component
 
         assert self.root is not None
         return self.root / safe_component(graph) / f"{node}.json"
@@ -51,7 +52,6 @@ class RunHistory:
         return None
 
     def record_run(self, graph: str, node: str, record: Mapping[str, Any], *, any_graph: bool = True) -> None:
-        from dagpipe.fileio import os_error
 
         for place in [graph, *([_ANY_GRAPH] if any_graph else [])]:
             if self.root is None:

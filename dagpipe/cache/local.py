@@ -42,6 +42,7 @@ from dagpipe.fileio import read_json
 from dagpipe.model.hashing import digest_arrays, is_digest
 from dagpipe.cache.store import EntryInfo, Store, check_key
 from dagpipe.fileio import os_error
+from dagpipe.errors import InputError
 
 __all__ = ["FORMAT", "LocalZarrStore", "PackedZarrStore", "is_transient"]
 
@@ -140,7 +141,7 @@ class PackedZarrStore(Store):
         layout = record["layout"]
         arrays: dict[str, np.ndarray] = {}
         if record["arrays"]:  # values without arrays live wholly in the metadata
-            import zarr
+            import zarr  # lazy, for start-up: zarr, numpy
 
             try:
                 packed = np.asarray(zarr.open_array(self._array_store(info, output), mode="r", zarr_format=3)[...])
@@ -157,7 +158,7 @@ class PackedZarrStore(Store):
     @staticmethod
     def _write_outputs(group: Any, outputs: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
         """Each output as one packed array of ``group``; the records the entry's metadata keeps."""
-        from zarr.codecs import BloscCodec
+        from zarr.codecs import BloscCodec  # lazy, for start-up: zarr, numpy
 
         records = {}
         for port, value in outputs.items():
@@ -199,7 +200,6 @@ class LocalZarrStore(PackedZarrStore):
         self.root = Path(root).absolute()
         self.read_only = read_only
         if self.root.exists() and not self.root.is_dir():
-            from dagpipe.errors import InputError
 
             raise InputError("the cache root is not a directory: give a directory (it is created if missing)", field="cache", file=str(root))
 
@@ -268,7 +268,7 @@ class LocalZarrStore(PackedZarrStore):
         return str(self._entry_path(info.key) / output)
 
     def save(self, key: str, outputs: Mapping[str, Any], provenance: Mapping[str, Any]) -> EntryInfo:
-        import zarr
+        import zarr  # lazy, for start-up: zarr, numpy
 
         self._check_writable(f"store entry {key}")
         final = self._entry_path(key)

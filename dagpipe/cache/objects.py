@@ -49,6 +49,7 @@ from dagpipe.cache.local import PackedZarrStore
 from dagpipe.errors import CacheError, CorruptEntry, InputError
 from dagpipe.model.hashing import is_digest
 from dagpipe.cache.store import EntryInfo, check_key
+from datetime import timedelta
 
 __all__ = ["ObjectStore", "check_url"]
 
@@ -86,9 +87,8 @@ _MEMORY: dict[str, Any] = {}  # memory:// stores by URL: one per process, shared
 
 def _client(url: str) -> Any:
     """The obstore store of a cache URL (its prefix the URL's path)."""
-    from datetime import timedelta
 
-    from obstore.store import MemoryStore, from_url
+    from obstore.store import MemoryStore, from_url  # lazy, for start-up: obstore
 
     scheme = urlsplit(url).scheme
     if scheme == "memory":
@@ -127,7 +127,7 @@ class ObjectStore(PackedZarrStore):
         """A storage call; a missing bucket, a network or a service that fails becomes one clear error
         (a missing object stays FileNotFoundError, for the caller to read as a miss; a conditional PUT
         that finds the object, or a service without one, stays as obstore says it)."""
-        from obstore.exceptions import AlreadyExistsError, BaseError, NotSupportedError
+        from obstore.exceptions import AlreadyExistsError, BaseError, NotSupportedError  # lazy, for start-up: obstore
 
         if not self._bucket_checked:
             self._check_bucket()
@@ -139,7 +139,7 @@ class ObjectStore(PackedZarrStore):
             raise self._error(exc, doing) from None
 
     def _check_bucket(self) -> None:
-        import obstore
+        import obstore  # lazy, for start-up: obstore
 
         self._check_endpoint()
         bucket = urlsplit(self.url).netloc
@@ -154,7 +154,7 @@ class ObjectStore(PackedZarrStore):
     def _check_endpoint(self) -> None:
         """An S3 endpoint given by the environment (a MinIO or test server) that does not answer is said at once:
         the client would retry for seconds and then report the bucket missing."""
-        import socket
+        import socket  # lazy, for start-up: socket
 
         endpoint = os.environ.get("AWS_ENDPOINT_URL_S3") or os.environ.get("AWS_ENDPOINT_URL")
         if urlsplit(self.url).scheme.lower() not in ("s3", "s3a") or not endpoint:
@@ -180,22 +180,22 @@ class ObjectStore(PackedZarrStore):
 
     # the few requests the protocol makes, each through _call
     def _get(self, doing: str, path: str) -> bytes:
-        import obstore
+        import obstore  # lazy, for start-up: obstore
 
         return bytes(self._call(doing, lambda: obstore.get(self.store, path).bytes()))
 
     def _put(self, doing: str, path: str, data: bytes, *, create: bool = False) -> None:
-        import obstore
+        import obstore  # lazy, for start-up: obstore
 
         self._call(doing, obstore.put, self.store, path, data, mode="create" if create else "overwrite", use_multipart=False)
 
     def _list(self, doing: str, prefix: str) -> list[dict[str, Any]]:
-        import obstore
+        import obstore  # lazy, for start-up: obstore
 
         return [meta for batch in self._call(doing, obstore.list, self.store, prefix) for meta in batch]
 
     def _remove(self, doing: str, paths: list[str]) -> None:
-        import obstore
+        import obstore  # lazy, for start-up: obstore
 
         if paths:
             self._call(doing, obstore.delete, self.store, paths)
@@ -241,14 +241,14 @@ class ObjectStore(PackedZarrStore):
         return EntryInfo(meta["key"], meta["outputs"], provenance, None, int(sum(meta["files"].values())), created)
 
     def _array_store(self, info: EntryInfo, output: str) -> Any:
-        from zarr.storage import ObjectStore as ZarrObjectStore, StorePath
+        from zarr.storage import ObjectStore as ZarrObjectStore, StorePath  # lazy, for start-up: zarr, numpy
 
         if self._reader is None:
             self._reader = ZarrObjectStore(self.store, read_only=True)
         return StorePath(self._reader, f"{self._entry(info.key)}/{info.provenance['writer']}/{output}")
 
     def save(self, key: str, outputs: Mapping[str, Any], provenance: Mapping[str, Any]) -> EntryInfo:
-        import obstore
+        import obstore  # lazy, for start-up: zarr, obstore
         import zarr
         from obstore.store import MemoryStore
         from zarr.storage import ObjectStore as ZarrObjectStore
@@ -268,7 +268,7 @@ class ObjectStore(PackedZarrStore):
         return self._commit(key, manifest)
 
     def _upload(self, key: str, objects: Mapping[str, bytes]) -> None:
-        from concurrent.futures import ThreadPoolExecutor
+        from concurrent.futures import ThreadPoolExecutor  # lazy, for start-up: concurrent.futures
 
         if len(objects) <= 1:
             for path, data in objects.items():
@@ -280,7 +280,7 @@ class ObjectStore(PackedZarrStore):
 
     def _commit(self, key: str, manifest: dict[str, Any]) -> EntryInfo:
         """Write the manifest: create-if-absent where the service can, else last writer wins."""
-        from obstore.exceptions import AlreadyExistsError, NotSupportedError
+        from obstore.exceptions import AlreadyExistsError, NotSupportedError  # lazy, for start-up: obstore
 
         path, data, doing = f"{self._entry(key)}/{MANIFEST}", json.dumps(manifest).encode(), f"storing entry {key}"
         if self._conditional:

@@ -106,14 +106,14 @@ class StoreConformance:
         assert sorted(e.provenance["node"] for e in store.entries()) == ["x", "y"]
 
     def test_keys_must_be_digests(self, tmp_path: Path) -> None:
-        import pytest
+        import pytest  # lazy, for start-up: pytest
 
         store = self.make_store(tmp_path)
         with pytest.raises(ValueError):
             store.lookup("../../etc")
 
     def test_read_only_refuses_writes(self, tmp_path: Path) -> None:
-        import pytest
+        import pytest  # lazy, for start-up: pytest
 
         writable = self.make_store(tmp_path)
         writable.save(key("r"), {"v": ConformanceValue(np.ones(2, np.float32))}, {})

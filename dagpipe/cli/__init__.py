@@ -17,10 +17,12 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 import traceback
 from typing import Any, Sequence
 
+from dagpipe import __version__
 from dagpipe.cli import cache, describe, run, studies
 from dagpipe.cli._common import Parser, UsageError, emit_json, err
 from dagpipe.errors import CacheError, DagpipeError, GraphError, InputError, OutputError, StageError
@@ -29,7 +31,6 @@ __all__ = ["main"]
 
 
 def _parser() -> argparse.ArgumentParser:
-    from dagpipe import __version__
 
     parser = Parser(prog="dagpipe", description="Declarative, cached, composable graphs of typed stages.")
     parser.add_argument("--version", action="version", version=f"dagpipe {__version__}")
@@ -73,7 +74,6 @@ def _quiet_broken_pipe() -> int:
     What is still buffered for the closed pipe goes to /dev/null, so that
     the interpreter's final flush does not complain either.
     """
-    import os
 
     devnull = os.open(os.devnull, os.O_WRONLY)
     for stream in (sys.stdout, sys.stderr):
@@ -131,7 +131,7 @@ def _check_executor_options(parser: argparse.ArgumentParser, args: argparse.Name
     if getattr(args, "scheduler", None) and args.workers:
         raise UsageError(parser, "give --workers (a new local cluster) or --scheduler (an existing one), not both")
     if getattr(args, "scheduler", None):
-        from dagpipe.execution.executors import check_scheduler_address
+        from dagpipe.execution.executors import check_scheduler_address  # lazy, for start-up: pydantic, numpy
 
         try:
             check_scheduler_address(args.scheduler)
@@ -152,7 +152,7 @@ def _dispatch(args: argparse.Namespace) -> int:
     logger.setLevel(logging.INFO)
     logger.propagate = False
     if getattr(args, "remote", None) and getattr(args, "opens_remote", True):
-        from dagpipe.cache import open_cache
+        from dagpipe.cache import open_cache  # lazy, for start-up: numpy, xxhash
 
         args.cache = open_cache(args.cache, remote=args.remote)  # runs and plans read through the layered cache
     code = int(args.func(args))

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any, Callable, NoReturn
 
 from dagpipe.errors import InputError
+from dagpipe.fileio import write_atomic
 
 REMOTE_HELP = "a remote cache behind --cache (s3://...): reads fall through to it, writes go to both (default: $DAGPIPE_REMOTE)"
 
@@ -76,7 +77,7 @@ def executor_options(p: argparse.ArgumentParser) -> None:
 
 def tls_files(args: argparse.Namespace) -> Any:
     """The TLS files of an existing cluster's ``tls://`` scheduler, when the command line names them."""
-    from dagpipe.execution.executors import TLSFiles
+    from dagpipe.execution.executors import TLSFiles  # lazy, for start-up: pydantic, numpy
 
     return TLSFiles(args.tls_ca_file, args.tls_cert, args.tls_key) if args.tls_ca_file or args.tls_cert or args.tls_key else None
 
@@ -119,13 +120,13 @@ def out_root() -> Path:
 
 
 def overrides(args: argparse.Namespace) -> dict[str, Any]:
-    from dagpipe.model.edits import parse_overrides
+    from dagpipe.model.edits import parse_overrides  # lazy, for start-up: pydantic, numpy
 
     return parse_overrides(args.set or [], args.stage or [])
 
 
 def load(args: argparse.Namespace) -> Any:
-    from dagpipe.model.loader import load_graph
+    from dagpipe.model.loader import load_graph  # lazy, for start-up: pydantic, numpy
 
     return load_graph(args.graph, overrides(args)).without(getattr(args, "skip", None) or [])
 
@@ -162,7 +163,6 @@ def strict(args: argparse.Namespace, warnings: int) -> int:
 
 def write_output(path: Path, data: bytes | str, option: str) -> Path:
     """A file named on the command line, written atomically (a link there is replaced, not written through)."""
-    from dagpipe.fileio import write_atomic
 
     try:
         return write_atomic(path, data.encode("utf-8") if isinstance(data, str) else data)

@@ -38,7 +38,7 @@ def add_commands(sub: Any) -> None:
 
 def _sync(args: argparse.Namespace) -> int:
     """``cache push`` / ``cache pull``: copy the entries a graph needs (or all) between the local and remote caches."""
-    from dagpipe.cache import open_cache
+    from dagpipe.cache import open_cache  # lazy, for start-up: pydantic, numpy
     from dagpipe.cache.layered import copy_entry
     from dagpipe.cache.objects import ObjectStore
     from dagpipe.execution.runner import plan
@@ -53,7 +53,7 @@ def _sync(args: argparse.Namespace) -> int:
     source, target = (local.store, remote) if args.action == "push" else (remote, local.store)
     present = {e.key for e in target.entries()}  # what the target held before: a pull's plan copies as it goes
     if args.graph:
-        from dagpipe.model.loader import load_graph
+        from dagpipe.model.loader import load_graph  # lazy, for start-up: pydantic, numpy
 
         keys = []
         for path in args.graph:
@@ -78,7 +78,7 @@ def _sync(args: argparse.Namespace) -> int:
 
 
 def cmd_cache(args: argparse.Namespace) -> int:
-    from dagpipe.cache import open_store
+    from dagpipe.cache import open_store  # lazy, for start-up: numpy, xxhash
 
     if args.action in ("push", "pull"):
         return _sync(args)

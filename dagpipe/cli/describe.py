@@ -45,7 +45,7 @@ def add_commands(sub: Any) -> None:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from dagpipe.presentation.report import write_report
+    from dagpipe.presentation.report import write_report  # lazy, for start-up: pydantic, numpy
 
     metrics = args.metrics.split(",") if args.metrics else None
     path = write_report(args.out_dir, args.output, metrics=metrics, title=args.title)
@@ -54,7 +54,7 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def cmd_validate(args: argparse.Namespace) -> int:
-    from dagpipe.model.loader import load_graph
+    from dagpipe.model.loader import load_graph  # lazy, for start-up: pydantic, numpy
     from dagpipe.model.registry import registry
     from dagpipe.studies.spec import expand, is_spec, load_spec
     from dagpipe.studies.tune import check_space, is_tune_spec, load_tune_spec
@@ -74,7 +74,7 @@ def cmd_validate(args: argparse.Namespace) -> int:
                 ablation = load_spec(path)
                 variants = expand(ablation, registry(), overrides=edits)
                 if ablation.statistics is not None:
-                    from dagpipe.studies.benchmark import check_pairs, scene_conditions
+                    from dagpipe.studies.benchmark import check_pairs, scene_conditions  # lazy, for start-up: pydantic, numpy
 
                     check_pairs(ablation.statistics, [v.name for v in variants], scene_conditions(ablation.scenes))
                 checked.append({"file": path, "kind": "ablation spec", "variants": len(variants)})
@@ -94,7 +94,7 @@ def cmd_validate(args: argparse.Namespace) -> int:
 
 
 def cmd_stages(args: argparse.Namespace) -> int:
-    from dagpipe.presentation.describe import describe_stages
+    from dagpipe.presentation.describe import describe_stages  # lazy, for start-up: pydantic, numpy
 
     described = describe_stages()
     if args.json:
@@ -115,7 +115,7 @@ def cmd_stages(args: argparse.Namespace) -> int:
 
 
 def cmd_schema(args: argparse.Namespace) -> int:
-    from dagpipe.presentation.describe import graph_schema
+    from dagpipe.presentation.describe import graph_schema  # lazy, for start-up: pydantic, numpy
 
     emit_json(graph_schema())
     return 0

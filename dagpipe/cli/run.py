@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 import time
 from pathlib import Path
@@ -26,6 +27,8 @@ from dagpipe.cli._common import (
     tls_files,
     write_output,
 )
+from dagpipe.errors import InputError
+from dagpipe.fileio import safe_component
 
 if TYPE_CHECKING:
     from dagpipe.model.dataset import Frame
@@ -71,9 +74,8 @@ def add_commands(sub: Any) -> None:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from dagpipe.execution.runner import run
-    from dagpipe.fileio import safe_component
-    from dagpipe.model.dataset import Frame, expand_frames
+    from dagpipe.execution.runner import run  # lazy, for start-up: pydantic, numpy
+    from dagpipe.model.dataset import Frame, expand_frames  # lazy, for start-up: pydantic, numpy
 
     graph = load(args)
     out_dir = Path(args.out) if args.out else out_root() / safe_component(graph.name)
@@ -94,10 +96,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def _follow(args: argparse.Namespace, graph: Graph, out_dir: Path) -> int:
     """Run the frames of a folder as they arrive (:mod:`dagpipe.execution.follow`) until Ctrl-C; a rerun resumes."""
-    import signal
 
-    from dagpipe.errors import InputError
-    from dagpipe.execution.follow import Follower
+    from dagpipe.execution.follow import Follower  # lazy, for start-up: pydantic, numpy
 
     if args.executor != "local":
         raise InputError("--follow runs each frame here as it arrives (--executor local)", field="executor", file="--follow")
@@ -137,7 +137,7 @@ def _follow(args: argparse.Namespace, graph: Graph, out_dir: Path) -> int:
 
 
 def _run_frames(args: argparse.Namespace, graph: Graph, frames: list[Frame], out_dir: Path) -> int:
-    from dagpipe.execution.executors import run_frames
+    from dagpipe.execution.executors import run_frames  # lazy, for start-up: pydantic, numpy
 
     def started(dashboard: str | None) -> None:
         if dashboard and not args.quiet:
@@ -180,7 +180,7 @@ def _run_frames(args: argparse.Namespace, graph: Graph, frames: list[Frame], out
 
 
 def cmd_plan(args: argparse.Namespace) -> int:
-    from dagpipe.execution.runner import plan, plan_frames
+    from dagpipe.execution.runner import plan, plan_frames  # lazy, for start-up: pydantic, numpy
     from dagpipe.model.dataset import expand_frames
 
     graph = load(args)
@@ -205,7 +205,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
 
 
 def cmd_show(args: argparse.Namespace) -> int:
-    from dagpipe.cache import open_cache
+    from dagpipe.cache import open_cache  # lazy, for start-up: pydantic, numpy
     from dagpipe.execution.runner import plan
     from dagpipe.model.dataset import expand_frames
     from dagpipe.presentation.show import draw, render_text

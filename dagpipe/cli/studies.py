@@ -26,6 +26,8 @@ from dagpipe.cli._common import (
     write_output,
 )
 from dagpipe.errors import InputError
+from dagpipe.fileio import safe_component
+from dagpipe.tables import columns_of, render, scalars, table_json
 
 
 def add_commands(sub: Any) -> None:
@@ -103,9 +105,8 @@ def add_commands(sub: Any) -> None:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from dagpipe.execution.runner import run
+    from dagpipe.execution.runner import run  # lazy, for start-up: pydantic, numpy
     from dagpipe.model.loader import load_graph
-    from dagpipe.tables import columns_of, render, scalars, table_json
 
     if args.markdown and Path(args.markdown).suffix.lower() == ".json":
         # the table's JSON goes beside the Markdown as FILE.json: the two would be one file, the JSON written over it
@@ -135,16 +136,15 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 
 def cmd_ablate(args: argparse.Namespace) -> int:
-    from dagpipe.cache import open_cache
-    from dagpipe.fileio import safe_component
-    from dagpipe.model.registry import registry
+    from dagpipe.cache import open_cache  # lazy, for start-up: numpy, xxhash
+    from dagpipe.model.registry import registry  # lazy, for start-up: pydantic, numpy
     from dagpipe.studies.ablate import expand, load_spec, run_ablation
 
     spec = load_spec(args.spec)
     # every variant is valid, and every file it names is there, before anything runs
     variants = expand(spec, registry(), skip=args.skip or [], overrides=overrides(args))
     if spec.statistics is not None:  # the pairs name variants there are, before hundreds of runs
-        from dagpipe.studies.benchmark import check_pairs, scene_conditions
+        from dagpipe.studies.benchmark import check_pairs, scene_conditions  # lazy, for start-up: pydantic, numpy
 
         check_pairs(spec.statistics, [v.name for v in variants], scene_conditions(spec.scenes))
     out = Path(args.out) if args.out else out_root() / safe_component(spec.name)
@@ -169,7 +169,7 @@ def cmd_ablate(args: argparse.Namespace) -> int:
     result.write(out, columns)
     statistics = None
     if spec.statistics is not None:  # a benchmark: the paired statistics over its scenes
-        from dagpipe.studies.benchmark import benchmark_statistics, scene_conditions, scene_seeds
+        from dagpipe.studies.benchmark import benchmark_statistics, scene_conditions, scene_seeds  # lazy, for start-up: pydantic, numpy
 
         statistics = benchmark_statistics(result.rows, spec.statistics, scene_conditions(spec.scenes), scene_seeds(spec.scenes))
         statistics.write(out)
@@ -184,8 +184,7 @@ def cmd_ablate(args: argparse.Namespace) -> int:
 
 
 def cmd_tune(args: argparse.Namespace) -> int:
-    from dagpipe.fileio import safe_component
-    from dagpipe.studies.tune import load_tune_spec, tune
+    from dagpipe.studies.tune import load_tune_spec, tune  # lazy, for start-up: pydantic, numpy
 
     spec = load_tune_spec(args.spec)
     out = Path(args.out) if args.out else out_root() / safe_component(spec.name)
@@ -214,7 +213,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
 
 
 def cmd_diff(args: argparse.Namespace) -> int:
-    from dagpipe.studies.diff import diff, load_side
+    from dagpipe.studies.diff import diff, load_side  # lazy, for start-up: pydantic, numpy
 
     edits = overrides(args)
     result = diff(load_side(args.a, args.cache, edits), load_side(args.b, args.cache, edits))

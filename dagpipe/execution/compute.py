@@ -18,6 +18,7 @@ import warnings
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from functools import lru_cache
+from html import escape
 from importlib import metadata
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, Literal, Mapping
@@ -25,8 +26,11 @@ from typing import Any, Callable, Iterable, Iterator, Literal, Mapping
 from dagpipe.cache import Cache
 from dagpipe.cache.store import EntryInfo, Store
 from dagpipe.errors import CorruptEntry, DagpipeError, GraphError, InputError, OutputError, Problem, StageError, quote
-from dagpipe.model.graph import Graph, Node, node_records
+from dagpipe.fileio import staged
+from dagpipe.model.dataset import expand_frames
+from dagpipe.model.graph import Graph, Node, did_you_mean, node_records
 from dagpipe.model.keys import KeyParts, key_parts
+from dagpipe.model.primitives import file_fields
 from dagpipe.model.units import check_resolved
 
 __all__ = [
@@ -193,7 +197,6 @@ class RunResult:
         return "\n".join(lines)
 
     def _repr_html_(self) -> str:
-        from html import escape
 
         rows = "".join(
             f"<tr><td><b>{escape(r.id)}</b></td><td>{escape(r.stage)}</td><td>{escape(r.status)}</td>"
@@ -527,7 +530,6 @@ def _stage_warnings() -> Iterator[list[str]]:
 
 
 def prepare(graph: Graph, targets: Iterable[str] | None) -> list[str]:
-    from dagpipe.model.dataset import expand_frames
 
     frames = expand_frames(graph)
     if frames is not None:
@@ -549,8 +551,6 @@ def check_targets(graph: Graph, targets: Iterable[str] | None) -> None:
     """Raise GraphError naming each target that is no node of ``graph``."""
     unknown = [t for t in targets or [] if t not in graph.nodes]
     if unknown:
-        from dagpipe.model.graph import did_you_mean
-
         raise GraphError([Problem(f"unknown target node{did_you_mean(t, graph.nodes)}", file="--target", node=t) for t in unknown])
 
 
@@ -561,7 +561,6 @@ def check_files(graph: Graph) -> None:
 
 def _check_files(graph: Graph, order: list[str]) -> None:
     """Fail before anything runs when a config names a file that is not there."""
-    from dagpipe.model.primitives import file_fields
 
     for node_id in order:
         node = graph.nodes[node_id]
@@ -625,7 +624,6 @@ def _write_outputs(execution: Execution, result: "RunResult", names: Iterable[st
     a failing export leaves the out directory as it was, and a link planted
     there is replaced, never written through.
     """
-    from dagpipe.fileio import staged
 
     graph = result.graph
     index_path = out_dir / ".dagpipe-outputs.json"

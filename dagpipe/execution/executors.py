@@ -17,9 +17,13 @@ missing.
 
 from __future__ import annotations
 
+import json
 import logging
+import multiprocessing
 import os
 import platform
+import socket
+import struct
 import sys
 import time
 from concurrent.futures import FIRST_COMPLETED, CancelledError, Future, ProcessPoolExecutor, wait
@@ -27,13 +31,16 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Collection, Hashable, Iterable, Literal, Mapping, cast
+from urllib.parse import urlsplit
 
 from dagpipe.cache import Cache, open_cache
-from dagpipe.errors import CorruptEntry, DagpipeError
+from dagpipe.errors import CorruptEntry, DagpipeError, InputError, OutputError
 from dagpipe.execution.compute import NodeReport, RunResult, check_out_dir, compute_entry
 from dagpipe.execution.scheduler import Executor, FrameOutcome, FrameProgress, InlineExecutor, Scheduler, Task, TaskResult, frame_dir
+from dagpipe.fileio import write_text
 from dagpipe.model.dataset import Frame, aggregate_metrics
 from dagpipe.model.keys import stage_code
+from dagpipe.tables import columns_of, render, scalars
 
 __all__ = ["Task", "run_task", "run_frames", "FramesResult", "FrameOutcome", "PoolExecutor", "DaskExecutor", "TLSFiles"]
 
@@ -111,7 +118,6 @@ class FramesResult:
         return max((f.exit_code for f in self.frames), default=0)
 
     def _rows(self) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
-        from dagpipe.tables import scalars
 
         frames = self.frame_records()
         rows = [
@@ -122,7 +128,6 @@ class FramesResult:
 
     def tables(self, markdown: bool = False) -> tuple[str, str]:
         """The per-frame table and the table of metrics aggregated over frames, as text (or Markdown)."""
-        from dagpipe.tables import columns_of, render
 
         rows, aggregate = self._rows()
         form = 1 if markdown else 0
@@ -130,10 +135,6 @@ class FramesResult:
 
     def write(self, out_dir: Path) -> None:
         """``dataset.json`` and ``frames.md`` in ``out_dir``, for a dataset (a single graph's run writes neither)."""
-        import json
-
-        from dagpipe.errors import OutputError
-        from dagpipe.fileio import write_text
 
         try:
             out_dir.mkdir(parents=True, exist_ok=True)
@@ -208,7 +209,6 @@ class PoolExecutor(Executor):
     """A process pool; a dead worker breaks the pool, which is rebuilt and the tasks in flight resubmitted."""
 
     def __init__(self, cache: Cache, workers: int) -> None:
-        import multiprocessing
 
         self.cache = cache
         self.workers = workers
@@ -259,7 +259,6 @@ def check_scheduler_address(address: str) -> str:
     A user and password in it are refused without being repeated (a scheduler takes certificates, not
     passwords); a web address is taken for the dashboard it probably is.
     """
-    from urllib.parse import urlsplit
 
     scheme, _, rest = address.partition("://")
     if "@" in rest.split("/", 1)[0]:  # before anything else is parsed, so that no message repeats the password
@@ -296,9 +295,6 @@ def probe_scheduler(address: str, timeout_s: float = _PROBE_S) -> None:
     are its length; a web server waits for a request, another service greets otherwise (the length it
     would read could be exabytes). Connects and reads with ``timeout_s`` each, so nothing hangs.
     """
-    import socket
-    import struct
-    from urllib.parse import urlsplit
 
     parts = urlsplit(address)
     try:
@@ -333,7 +329,7 @@ class DaskExecutor(Executor):
 
     def __init__(self, cache: Cache, workers: int | None, scheduler: str | None, tls: "TLSFiles | None" = None) -> None:
         try:
-            from distributed import Client, LocalCluster, as_completed
+            from distributed import Client, LocalCluster, as_completed  # lazy, for start-up: Dask
         except ImportError as exc:
             raise DagpipeError(f"--executor dask needs Dask: pip install 'dagpipe[dask]' ({exc})") from None
         self.cache = cache
@@ -387,12 +383,10 @@ class TLSFiles:
     key: str
 
     def security(self) -> Any:
-        from distributed import Security
+        from distributed import Security  # lazy, for start-up: Dask
 
         for label, path in (("--tls-ca-file", self.ca_file), ("--tls-cert", self.cert), ("--tls-key", self.key)):
             if not Path(path).is_file():
-                from dagpipe.errors import InputError
-
                 raise InputError("file not found", field=label, file=path)
         return Security(tls_ca_file=self.ca_file, tls_client_cert=self.cert, tls_client_key=self.key, require_encryption=True)
 

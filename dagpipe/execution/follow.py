@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from dagpipe.cache import open_cache
 from dagpipe.errors import InputError
 from dagpipe.execution.compute import RunResult, check_out_dir, check_targets
 from dagpipe.model.dataset import Frame, expand_frames, follow_dataset
@@ -185,7 +186,6 @@ class Follower:
     _listing: _ListingMemo = field(default_factory=_ListingMemo)
 
     def __post_init__(self) -> None:
-        from dagpipe.cache import open_cache
 
         if not os.path.isdir(self.directory):
             raise InputError("--follow needs the folder the frames are written to", field="follow", file=self.directory)
@@ -274,7 +274,7 @@ class Follower:
         failed = self._failed.get(frame.name)
         if failed is not None and failed[0] == state and now - failed[1] < self.retry_s:
             return None
-        from dagpipe.execution.executors import run_frames
+        from dagpipe.execution.executors import run_frames  # lazy, for start-up: dagpipe.execution.executors
 
         try:
             result = run_frames([frame], self.cache, targets=self.targets, out_dir=self.out_dir, progress=False, after=self._last)
@@ -302,7 +302,7 @@ class Follower:
 
     def flush(self) -> None:
         """Write ``dataset.json`` and ``frames.md`` of the frames done (at most every ``write_s`` while frames keep coming)."""
-        from dagpipe.execution.executors import FramesResult
+        from dagpipe.execution.executors import FramesResult  # lazy, for start-up: dagpipe.execution.executors
 
         if self.records:
             FramesResult(self.graph.name, [], "local", time.perf_counter() - self._start, self.out_dir, records=self.records).write(

@@ -19,6 +19,8 @@ from typing import Any, ClassVar, Mapping
 
 import numpy as np
 
+from dagpipe._plotting import png_bytes
+
 __all__ = ["Data", "Figures", "data_type", "encode", "decode", "registered_types"]
 
 _TYPES: dict[str, type["Data"]] = {}
@@ -101,7 +103,6 @@ class Figures(Data):
     @classmethod
     def from_matplotlib(cls, figures: Mapping[str, Any], dpi: int = 100, views: Mapping[str, Any] | None = None) -> "Figures":
         """Encode (and close) matplotlib figures, keeping their order; ``views`` are plotly figures."""
-        from dagpipe._plotting import png_bytes
 
         return cls.from_png({name: png_bytes(f, dpi) for name, f in figures.items()}, views)
 

@@ -19,11 +19,15 @@ from pydantic import ValidationError
 if TYPE_CHECKING:
     import networkx
 
+from html import escape
+from pathlib import Path
+
 from dagpipe.errors import GraphError, InputError, Problem, quote
 from dagpipe.model.data import Data
 from dagpipe.model.edits import apply_overrides, drop_node, insert_after, set_config
 from dagpipe.model.primitives import Config, Stage
 from dagpipe.model.raw import NODE_ID, RawGraph, RawNode, Ref, did_you_mean, outputs_of_type, parse_ref, resolve_output
+from dagpipe.model.registry import registry as default_registry
 from dagpipe.model.units import declared_changes, resolve_units, split_pinned
 
 __all__ = [
@@ -167,7 +171,7 @@ class Graph:
 
     def digraph(self) -> "networkx.DiGraph":
         """The graph as a networkx DiGraph (node ids, edges source -> consumer)."""
-        import networkx as nx
+        import networkx as nx  # lazy, for start-up: networkx
 
         g = nx.DiGraph()
         g.add_nodes_from(self.nodes)
@@ -266,7 +270,6 @@ class Graph:
         """The graph with a new node of ``stage`` wired after ``after`` (as ``after:`` in a file): it
         takes that node's output and that node's consumers take its output. ``inputs`` wires its
         other ports (``{"stereo": "stereo.pair"}``), as ``inputs:`` beside ``after:`` in a file."""
-        from pathlib import Path
 
         for value, what in ((node_id, "node_id"), (stage, "stage"), (after, "after")):
             _expect(value, str, "insert", f"{what} as a string")
@@ -288,8 +291,6 @@ class Graph:
         if self.raw is None:
             raise GraphError(Problem("this graph was built without its editable form; load it with dagpipe.load_graph", file=self.file))
         if registry is None:
-            from dagpipe.model.registry import registry as default_registry
-
             registry = default_registry()
         raw = self.raw.copy()
         edit(raw, registry)
@@ -306,7 +307,6 @@ class Graph:
         return "\n".join(lines)
 
     def _repr_html_(self) -> str:
-        from html import escape
 
         rows = "".join(
             f"<tr><td><b>{escape(n.id)}</b></td><td>{escape(n.stage.name)}</td>"

@@ -37,6 +37,7 @@ state and frame ``k``'s own inputs.
 from __future__ import annotations
 
 import os
+import stat
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -59,7 +60,6 @@ MAX_GRAPH_FILE_BYTES = 1 << 20  # a graph file is a page of YAML; anything large
 
 def read_yaml(path: Path, file: str | None = None) -> dict[str, Any]:
     """The mapping a graph or spec file holds; ``file`` is how messages name it (default: the path)."""
-    import stat
 
     file = str(path) if file is None else file
     try:

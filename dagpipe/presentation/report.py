@@ -61,10 +61,12 @@ from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 from dagpipe._plotting import png_bytes, pyplot
-from dagpipe.errors import DagpipeError, OutputError
-from dagpipe.fileio import read_json, safe_component
+from dagpipe.errors import DagpipeError, InputError, OutputError
+from dagpipe.fileio import read_json, safe_component, write_atomic, write_text
+from dagpipe.model.graph import did_you_mean
+from dagpipe.model.registry import declarations
 from dagpipe.studies.benchmark import Statistics
-from dagpipe.studies.diff import change_text, relative_change
+from dagpipe.studies.diff import change_text, diff, relative_change, side_of_run
 from dagpipe.tables import TABLE_FORMAT, format_cell
 
 __all__ = ["RunOutputs", "find_runs", "write_report"]
@@ -154,7 +156,7 @@ def metric_chart(metric: str, names: Sequence[str], values: Sequence[float]) -> 
     """One metric across runs: a dot per run on a line from the first run's value (dashed), the unit on the
     axis. Dots, not bars: an ablation's effects are small against the values, and a bar axis would
     have to start at zero; NaN is written where a run's value is not a number."""
-    from matplotlib.ticker import MaxNLocator
+    from matplotlib.ticker import MaxNLocator  # lazy, for start-up: matplotlib, numpy
 
     plt = pyplot()
     figure, axes = plt.subplots(figsize=(4.2, 0.8 + 0.24 * len(names)))
@@ -303,7 +305,6 @@ class Series:
 
     @classmethod
     def declared(cls) -> list["Series"]:
-        from dagpipe.model.registry import declarations
 
         found = []
         for entry in (e for declared in declarations("REPORT_SERIES") for e in declared):
@@ -367,7 +368,7 @@ def series_chart(runs: Sequence[RunOutputs], series: Series, quantity: str) -> b
             if drawn:
                 axes.plot(*zip(*drawn), color=colour, label=f"{series.key} {name}" if label == named else None, **_STYLES.get(style, {}))
     handles, labels = axes.get_legend_handles_labels()
-    from matplotlib.lines import Line2D
+    from matplotlib.lines import Line2D  # lazy, for start-up: matplotlib, numpy
 
     kinds = [Line2D([], [], color="#555555", label=label, **_STYLES.get(style, {})) for _, label, style in series.variants]
     axes.legend(handles=kinds + handles[:10], fontsize=7, ncol=2, loc="best")
@@ -474,7 +475,6 @@ def anchor(*parts: str) -> str:
 def _changes(runs: Sequence[RunOutputs], root: Path) -> list[tuple[list[str], list[str], Any]]:
     """Per run: what changed against the first run (every phrase, and the few a table cell shows), and
     the diff (None for the first)."""
-    from dagpipe.studies.diff import diff, side_of_run
 
     try:
         spec_changes = {v.get("dir"): v.get("changes") or [] for v in read_json(root / "ablation.json")["variants"]}
@@ -500,7 +500,7 @@ def _views_page(runs: Sequence[RunOutputs], output: Path, title: str) -> Path | 
     views = [(run, path) for run in runs for path in run.views]
     if not views:
         return None
-    import plotly.offline
+    import plotly.offline  # lazy, for start-up: plotly
     from markupsafe import Markup
 
     seen: dict[str, str] = {}
@@ -524,7 +524,6 @@ def _views_page(runs: Sequence[RunOutputs], output: Path, title: str) -> Path | 
 
 
 def _write_page(page: Path, text: str, charts: dict[str, bytes] | None = None) -> Path:
-    from dagpipe.fileio import write_atomic, write_text
 
     try:
         page.parent.mkdir(parents=True, exist_ok=True)
@@ -548,9 +547,6 @@ def _metric_sections(
         known = sorted({k for r in runs for k in r.scalars()})
         unknown = [m for m in metrics if m not in known]
         if unknown:
-            from dagpipe.errors import InputError
-            from dagpipe.model.graph import did_you_mean
-
             raise InputError(
                 f"no run reports the metric '{unknown[0]}'{did_you_mean(unknown[0], known)}"
                 + (f" (nor {', '.join(unknown[1:])})" if unknown[1:] else ""),
@@ -797,7 +793,7 @@ def write_report(
 def _render(template: str, **context: Any) -> str:
     """A page from ``templates/`` (Jinja2, every value escaped unless it is :class:`Markup`; a name the
     template uses that the context lacks is an error, not an empty string)."""
-    import jinja2
+    import jinja2  # lazy, for start-up: jinja2, markupsafe
     from markupsafe import Markup, escape
 
     environment = jinja2.Environment(

@@ -4,6 +4,7 @@ every distinct stage computation runs once across all of them, and their metrics
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
@@ -60,7 +61,6 @@ class AblationResult:
 
     def write(self, out: Path, columns: list[str] | None = None) -> None:
         """``ablation.md`` (of ``columns``), ``ablation.json`` and ``ablation.csv`` (every column) in ``out``."""
-        import json
 
         try:
             out.mkdir(parents=True, exist_ok=True)

@@ -46,6 +46,7 @@ and metric is exploratory: its interval is reported, not judged.
 from __future__ import annotations
 
 import json
+import logging
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -54,6 +55,7 @@ from typing import Any, Literal, Mapping, Sequence
 import numpy as np
 
 from dagpipe.errors import GraphError, OutputError, Problem
+from dagpipe.fileio import write_text
 from dagpipe.model.raw import good_name
 from dagpipe.tables import format_cell, render
 
@@ -185,7 +187,7 @@ def check_pairs(spec: StatisticsSpec, names: list[str], scenes: Mapping[str, str
     named = [*spec.pairs, *((e.first, e.second) for e in spec.primary)]
     missing = [name for pair in named for name in pair if name not in variants]
     if missing:
-        from dagpipe.model.graph import did_you_mean
+        from dagpipe.model.graph import did_you_mean  # lazy, for start-up: PyYAML
 
         raise GraphError(
             [
@@ -320,7 +322,7 @@ def bootstrap_mean(values: Sequence[Sequence[float]], resamples: int, rng: np.ra
 def paired_tests(differences: Sequence[float]) -> tuple[float, float]:
     """Two-sided p-values of the Wilcoxon signed-rank test and of the sign test (zeros left out); NaN without
     a nonzero difference. Give one difference per independent unit."""
-    from scipy import stats
+    from scipy import stats  # lazy, for start-up: scipy, numpy
 
     d = np.asarray(differences, np.float64)
     nonzero = d[d != 0]
@@ -437,7 +439,6 @@ class Statistics:
         return sections
 
     def write(self, out: Path) -> None:
-        from dagpipe.fileio import write_text
 
         try:
             write_text(out / "statistics.json", json.dumps(self.as_json(), indent=1, allow_nan=True))
@@ -478,7 +479,6 @@ def benchmark_statistics(
     condition, :func:`scene_conditions`; ``seeds``: each scene's independent unit, :func:`scene_seeds`, by
     default the scene itself). Means count every record; pairs match records by their ``id`` (a record
     without one is left out of the pairs; two with one id in a run is an error)."""
-    import logging
 
     scenes = dict(scenes or {})
     unit_of = dict(seeds or {})
@@ -539,7 +539,7 @@ def benchmark_statistics(
     for metric in spec.metrics:
         if not any(s["units"] for s in summary if s["metric"] == metric):
             fields = sorted({k for v in runs.values() for c in v.values() for recs in c.values() for r in recs for k in r})
-            from dagpipe.model.graph import did_you_mean
+            from dagpipe.model.graph import did_you_mean  # lazy, for start-up: PyYAML
 
             logging.getLogger("dagpipe").warning(
                 "statistics: no record of '%s' has a value for '%s'%s", spec.records, metric, did_you_mean(metric.split("@")[0], fields)

@@ -17,7 +17,10 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from dagpipe.errors import InputError
-from dagpipe.model.graph import Graph, node_inputs
+from dagpipe.fileio import read_json
+from dagpipe.model.graph import Graph, did_you_mean, node_inputs
+from dagpipe.model.loader import load_graph
+from dagpipe.model.registry import registry
 from dagpipe.tables import format_cell, scalars
 
 __all__ = ["Side", "GraphDiff", "diff", "side_of_graph", "side_of_run", "load_side"]
@@ -48,8 +51,6 @@ def side_of_run(directory: str | os.PathLike[str], summary: Mapping[str, Any] | 
     """A run's out directory (or its ``run.json`` already read, as ``summary``)."""
     path = Path(directory)
     if summary is None:
-        from dagpipe.fileio import read_json
-
         try:
             summary = read_json(path / "run.json")
         except (OSError, ValueError) as exc:
@@ -83,7 +84,7 @@ def _run_record_problem(summary: Any) -> str | None:
 
 def _cached_metrics(graph: Graph, cache: Any) -> Mapping[str, Any] | None:
     """The metrics node's summary when it is in the cache (nothing runs), else None."""
-    from dagpipe.execution.runner import plan
+    from dagpipe.execution.runner import plan  # lazy, for start-up: xxhash
     from dagpipe.model.dataset import expand_frames
 
     if graph.metrics is None or expand_frames(graph) is not None:  # a dataset's metrics are per frame
@@ -102,22 +103,19 @@ def _cached_metrics(graph: Graph, cache: Any) -> Mapping[str, Any] | None:
 
 def load_side(reference: str, cache: Any = None, overrides: Mapping[str, Any] | None = None) -> Side:
     """A side from what the command line names: a run directory, a graph file or ``SPEC.yaml@VARIANT``."""
-    from dagpipe.cache import open_cache
+    from dagpipe.cache import open_cache  # lazy, for start-up: xxhash
 
     path = Path(reference)
     if path.is_dir():
         return side_of_run(path)
     spec_file, _, variant = reference.rpartition("@") if "@" in reference and not path.exists() else ("", "", "")
     if spec_file:
-        from dagpipe.model.registry import registry
-        from dagpipe.studies.spec import expand, is_spec, load_spec
+        from dagpipe.studies.spec import expand, is_spec, load_spec  # lazy, for start-up: dagpipe.studies.spec
 
         if not Path(spec_file).is_file() or not is_spec(spec_file):
             raise InputError("not an ablation spec (SPEC.yaml@VARIANT names a variant of one)", file=spec_file)
         variants = {v.name: v for v in expand(load_spec(spec_file), registry(), overrides=overrides)}
         if variant not in variants:
-            from dagpipe.model.graph import did_you_mean
-
             raise InputError(
                 f"the spec has no variant '{variant}'{did_you_mean(variant, list(variants))}; its variants: {', '.join(variants)}",
                 file=spec_file,
@@ -127,7 +125,6 @@ def load_side(reference: str, cache: Any = None, overrides: Mapping[str, Any] | 
         return side_of_graph(graph, f"{Path(spec_file).stem}@{variant}", _cached_metrics(graph, open_cache(cache)))
     if not path.exists():
         raise InputError("no such graph file, run directory or SPEC.yaml@VARIANT", file=reference)
-    from dagpipe.model.loader import load_graph
 
     graph = load_graph(path, overrides)
     return side_of_graph(graph, path.stem, _cached_metrics(graph, open_cache(cache)))

@@ -48,17 +48,26 @@ import json
 import logging
 import math
 import os
+import stat
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator, Literal, Mapping, cast
 
+import yaml
+
+from dagpipe.cache import open_cache
 from dagpipe.errors import DagpipeError, GraphError, OutputError, Problem
-from dagpipe.execution.executors import ExecutorName, TLSFiles, open_executor
-from dagpipe.model.graph import did_you_mean
-from dagpipe.model.loader import read_yaml
+from dagpipe.execution.executors import ExecutorName, TLSFiles, open_executor, run_frames
+from dagpipe.fileio import open_regular, write_text
+from dagpipe.model.dataset import Frame
+from dagpipe.model.graph import build_graph, did_you_mean, node_records
+from dagpipe.model.loader import load_raw, read_yaml
 from dagpipe.model.raw import good_name
+from dagpipe.model.registry import registry
 from dagpipe.studies.benchmark import ScenesSpec, parse_scenes, scene_edits
+from dagpipe.studies.spec import apply_edits
+from dagpipe.tables import format_cell, render
 
 __all__ = ["TuneSpec", "Dimension", "load_tune_spec", "is_tune_spec", "check_space", "tune", "TuningResult"]
 
@@ -336,7 +345,6 @@ class TuningResult:
         }
 
     def markdown(self) -> str:
-        from dagpipe.tables import format_cell, render
 
         objective = " + ".join(f"{w:g}·{m}" if w != 1 else m for m, w in self.spec.objective.items())
         lines = [
@@ -361,7 +369,6 @@ class TuningResult:
         return "\n".join(lines)
 
     def write(self, out: Path) -> None:
-        from dagpipe.fileio import write_text
 
         try:
             out.mkdir(parents=True, exist_ok=True)
@@ -400,7 +407,6 @@ class _Evaluator:
     """Runs a parameter set over scenes through one cache; counts the stage runs the cache saved."""
 
     def __init__(self, spec: TuneSpec, cache: Any, registry: Mapping[str, Any], pool: Any) -> None:
-        from dagpipe.model.loader import load_raw
 
         self.spec, self.cache, self.registry, self.pool = spec, cache, registry, pool
         self.base = load_raw(spec.base, registry)
@@ -408,10 +414,6 @@ class _Evaluator:
 
     def __call__(self, params: Mapping[str, Any], scenes: list[dict[str, Any]]) -> float:
         """The objective over ``scenes``: the frames of one scheduler run, side by side on a pool or cluster."""
-        from dagpipe.execution.executors import run_frames
-        from dagpipe.model.dataset import Frame
-        from dagpipe.model.graph import build_graph
-        from dagpipe.studies.spec import apply_edits
 
         frames, targets = [], {}
         for scene in scenes:
@@ -438,7 +440,6 @@ def apply_params(raw: Any, spec: TuneSpec, params: Mapping[str, Any], registry: 
     """Edit ``raw`` to a parameter set: stage choices first (a new stage's config starts afresh, so the
     node's fields come after it), a choice of the node's own stage left as it is (as the best graph
     file, which ``extends`` the base, reads it), then drops and fields."""
-    from dagpipe.studies.spec import apply_edits
 
     ordered = sorted(spec.space, key=lambda d: 0 if d.name.endswith(".stage") else 1)
     for dimension in ordered:
@@ -516,7 +517,6 @@ def _study_files(root: Path, name: str) -> tuple[Path, Path]:
     A link at either would send the study's writes outside the cache, a FIFO would hang the run; a file
     that is not SQLite's (corrupt, truncated, something else) is said with its path before Optuna opens it.
     """
-    import stat
 
     folder = root / "tune"
     try:
@@ -546,7 +546,6 @@ def _study_files(root: Path, name: str) -> tuple[Path, Path]:
 @contextmanager
 def _lock_file(path: Path) -> Iterator[Any]:
     """The study's lock file, opened without following a link or blocking on a FIFO, and only if regular."""
-    from dagpipe.fileio import open_regular
 
     try:
         fd = open_regular(path, os.O_RDWR | os.O_CREAT)
@@ -574,7 +573,6 @@ def tune(
 
     A trial's scenes run as the frames of one scheduler run, side by side on ``executor``
     ``processes`` or ``dask`` (one pool or cluster for the whole study)."""
-    from dagpipe.cache import open_cache
 
     cache = open_cache(cache)
     if cache.root is None:
@@ -590,10 +588,9 @@ def _tune(
     spec: TuneSpec, cache: Any, out: Path, *, trials: int | None, on_trial: Callable[[int, float, float], None] | None, pool: Any
 ) -> TuningResult:
     try:
-        import optuna
+        import optuna  # lazy, for start-up: optuna, numpy
     except ImportError as exc:
         raise DagpipeError(f"dagpipe tune needs Optuna: pip install 'dagpipe[tune]' ({exc})") from None
-    from dagpipe.model.registry import registry
 
     stages = registry()
     evaluate = _Evaluator(spec, cache, stages, pool)
@@ -604,14 +601,11 @@ def _tune(
     folder, database = _study_files(cache.root, spec.name)
     storage = f"sqlite:///{database}"
     # the base's content too: a study of an edited base graph is another study, never resumed
-    from dagpipe.model.graph import build_graph, node_records
-    from dagpipe.model.loader import load_raw
-
     base_graph = build_graph(load_raw(spec.base, stages), stages)
     base_content = {n: {"stage": base_graph.nodes[n].stage.name, **r} for n, r in node_records(base_graph).items()}
     name = f"{spec.name}-{spec.digest}-{hashlib.sha256(json.dumps(base_content, sort_keys=True, default=str).encode()).hexdigest()[:8]}"
     optuna.logging.set_verbosity(optuna.logging.ERROR)  # a failed trial is dagpipe's error to report, not Optuna's traceback
-    import fcntl
+    import fcntl  # lazy: POSIX only, so the module imports everywhere
 
     # two processes starting at once would both create the database's tables: one at a time, under a lock;
     # after that SQLite's own locking serialises their writes (waiting up to a minute for each other)
@@ -728,9 +722,6 @@ def check_space(spec: TuneSpec, stages: Mapping[str, Any]) -> None:
 
 
 def _check(spec: TuneSpec, stages: Mapping[str, Any], params: Mapping[str, Any], scene: Mapping[str, Any]) -> None:
-    from dagpipe.model.graph import build_graph
-    from dagpipe.model.loader import load_raw
-    from dagpipe.studies.spec import apply_edits
 
     raw = load_raw(spec.base, stages)
     apply_params(raw, spec, params, stages, f"{spec.file}: space")
@@ -740,9 +731,6 @@ def _check(spec: TuneSpec, stages: Mapping[str, Any], params: Mapping[str, Any],
 
 def write_best_graph(spec: TuneSpec, best: Mapping[str, Any], out: Path) -> Path:
     """``<name>_best.yaml`` in ``out``: the base extended by the best parameters (``dagpipe run`` takes it)."""
-    import yaml
-
-    from dagpipe.fileio import write_text
 
     nodes: dict[str, dict[str, Any]] = {}
     dropped = []

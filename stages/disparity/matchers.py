@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import logging
 import math
+import os
+import stat
 from pathlib import Path
 from typing import Any, Literal
 
@@ -134,8 +136,6 @@ def checkpoint_format_problem(path: str) -> str | None:
     ``.safetensors`` starts with its JSON header's length (8 bytes, little-endian, less than the file)
     and the header's ``{``.
     """
-    import os
-    import stat
 
     try:
         info = os.stat(path)
@@ -162,9 +162,8 @@ _MODELS: dict[tuple[str, int, int, str, str], Any] = {}
 
 def _defom_model(config: DefomConfig, device: str):
     """Build and load the network once per checkpoint file and device in this process."""
-    import os
 
-    from stages.disparity._defom.model import build_defom
+    from stages.disparity._defom.model import build_defom  # lazy, for start-up: torch
     from stages.disparity._defom.weights import load_checkpoint, load_into
 
     checkpoint: str = config.checkpoint  # type: ignore[assignment]  # defom_disparity refuses a missing one first
@@ -198,7 +197,7 @@ def defom(config: DefomConfig, stereo: StereoPair) -> Disparity:
             "graphs that run without weights use the 'sgbm' stage",
             field="checkpoint",
         )
-    import torch
+    import torch  # lazy, for start-up: torch
 
     from stages.disparity._defom.model import defom_disparity
 

@@ -12,6 +12,7 @@ from pydantic import Field
 from dagpipe import Config, stage
 from stages._config import Fraction, PixelLength
 from stages.geometry import _geometry as geo
+from stages.geometry.pointcloud import back_project
 from stages.types import (
     Box,
     BranchDepths,
@@ -211,7 +212,6 @@ def branch_geometry(
     errors combined. A branch with fewer than ``min_points`` points gets
     null fields and a ``reason``.
     """
-    from stages.geometry.pointcloud import back_project
 
     search = geo.EdgeSearch(config.edge_reach, config.edge_band, config.edge_min_contrast, config.depth_tolerance)
     pad = math.ceil(config.edge_reach + config.edge_band) + 4 if config.width_edges == "image" else 0

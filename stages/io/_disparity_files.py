@@ -222,7 +222,7 @@ def read_nonocc(path: str | os.PathLike[str], *, field: str) -> np.ndarray:
     if image is not None and image.ndim == 3:
         # OpenCV expands a palette PNG to colour; its grey palette colours (not its indices: a mask's meaning is
         # its grey level, 255 non-occluded) are what Middlebury's rule reads
-        from PIL import Image, UnidentifiedImageError
+        from PIL import Image, UnidentifiedImageError  # lazy, for start-up: Pillow
 
         try:
             with Image.open(path) as opened:

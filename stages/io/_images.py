@@ -9,6 +9,7 @@ when the programmer passes a bad option.
 from __future__ import annotations
 
 import os
+import stat
 import threading
 from pathlib import Path
 
@@ -116,7 +117,7 @@ def decode_image(path: Path, *, field: str | None) -> np.ndarray | None:
     """
     check_image_size(path, field=field)
     if Path(path).suffix.lower() == ".png":
-        from PIL import Image, UnidentifiedImageError
+        from PIL import Image, UnidentifiedImageError  # lazy, for start-up: Pillow
 
         try:
             with Image.open(path) as image:
@@ -208,7 +209,6 @@ _PILLOW_LIMIT = threading.Lock()
 def image_header_size(path: str | os.PathLike[str]) -> tuple[int, int] | None:
     """``(W, H)`` an image file's header declares, without decoding its pixels (None: not a format whose
     header Pillow reads, or no readable image there)."""
-    import stat
 
     try:
         info = os.stat(path)
@@ -230,7 +230,7 @@ _HEADER_SIZES: dict[tuple[str, int, int, int, int], tuple[int, int] | None] = {}
 
 
 def _read_header_size(path: str | os.PathLike[str]) -> tuple[int, int] | None:
-    from PIL import Image, UnidentifiedImageError
+    from PIL import Image, UnidentifiedImageError  # lazy, for start-up: Pillow
 
     # Pillow's own limit (a warning, then an error at twice it) is lifted while the header is read, under a
     # lock so that two readers do not leave it lifted; callers apply the project's limit

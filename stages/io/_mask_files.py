@@ -51,6 +51,7 @@ from typing import Any
 
 import cv2
 import numpy as np
+from numpy.lib import format as npy
 from pycocotools import mask as coco_mask
 
 from dagpipe.errors import InputError
@@ -317,7 +318,7 @@ def _read_coco(path: Path, default_score: float, image_shape: tuple[int, int] | 
 
 def _png_labels(path: Path) -> np.ndarray:
     """The integer labels of a grayscale or palette PNG (a palette PNG's indices, not its colours)."""
-    from PIL import Image, UnidentifiedImageError
+    from PIL import Image, UnidentifiedImageError  # lazy, for start-up: Pillow
 
     check_image_size(path, field=None)  # from the header, before a pixel is decoded
     try:
@@ -393,7 +394,6 @@ def _check_npz_members(path: Path) -> None:
     A zip member can expand a thousandfold (17 MB to 4 GB); each ``.npy`` member's header states its shape
     and type, read here before any data is.
     """
-    from numpy.lib import format as npy
 
     total = 0
     try:

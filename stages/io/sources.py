@@ -29,13 +29,18 @@ from stages.io._calibration import (
     read_calibration,
     scale_calibration,
 )
+from stages.io._datasets import dataset_frames
+from stages.io._disparity_files import read_disparity_file, read_nonocc
 from stages.io._images import (
+    MAX_IMAGE_PIXELS,
     check_pair,
+    image_header_size,
     read_image,
     resize_image,
     resize_masks,
     scaled_size,
 )
+from stages.io._poses import pose_of, read_pose, read_trajectory, trajectory_poses
 from stages.types import Calibration, CameraPose, GroundTruth, MaskSet, SceneTruth, StereoPair
 
 log = logging.getLogger(__name__)
@@ -72,7 +77,7 @@ def _scaled(pair: StereoPair, truth: GroundTruth | None, scale: float) -> tuple[
     )
     if truth is None:
         return resized, None
-    from stages.depth.conversion import disparity_to_depth
+    from stages.depth.conversion import disparity_to_depth  # lazy, for start-up: stages.depth.conversion
 
     disparity = resize_image(truth.disparity, shape, labels=True) * np.float32(sx)
     fields = dict(
@@ -164,7 +169,7 @@ def synthetic_scene(config: SyntheticSceneConfig) -> dict[str, object]:
     ``truth`` holds depth, disparity, instance masks, branch geometry and
     the scene's SAM-like masks (for the ``scene_masks`` stage).
     """
-    from stages.samples._scene import render_forest_scene
+    from stages.samples._scene import render_forest_scene  # lazy, for start-up: stages.samples._scene
 
     try:
         scene = render_forest_scene(
@@ -186,7 +191,7 @@ def synthetic_scene(config: SyntheticSceneConfig) -> dict[str, object]:
     if min_depth is None:
         min_depth = _DEFAULT_MIN_DEPTH_MM
         if config.distance_factor != 1.0:  # every depth moves with the camera: the bound in proportion to the nearest
-            from stages.samples._scene import camera_shift_mm, forest_layout, nearest_depth_mm
+            from stages.samples._scene import camera_shift_mm, forest_layout, nearest_depth_mm  # lazy, for start-up: stages.samples._scene
 
             layout = forest_layout(
                 config.seed, layout=config.layout, n_thick=config.n_thick, n_thin=config.n_thin, n_foliage=config.n_foliage
@@ -252,7 +257,7 @@ class ApproachFlightConfig(Config):
 
     @property
     def plan(self):
-        from stages.samples._flight import ApproachPlan
+        from stages.samples._flight import ApproachPlan  # lazy, for start-up: stages.samples._flight
 
         return ApproachPlan(
             self.start_mm, self.end_mm, self.speed_mm_s, self.rate_hz, self.jitter_mm, self.jitter_deg, self.target, self.seed
@@ -262,7 +267,7 @@ class ApproachFlightConfig(Config):
         """One frame per camera frame of the flight (``t000``, ``t001``, ...), or None for one ``frame``."""
         if self.frame is not None:
             return None
-        from stages.samples._flight import frame_count
+        from stages.samples._flight import frame_count  # lazy, for start-up: stages.samples._flight
 
         count = frame_count(self.plan)
         width = max(3, len(str(count - 1)))
@@ -284,7 +289,7 @@ def approach_flight(config: ApproachFlightConfig) -> dict[str, object]:
     target), and the camera's pose in the world (the unmoved camera's
     frame of the scene).
     """
-    from stages.samples._flight import flight_poses, frame_count
+    from stages.samples._flight import flight_poses, frame_count  # lazy, for start-up: stages.samples._flight, stages.samples._scene
     from stages.samples._scene import forest_layout, render_forest_scene
 
     plan = config.plan
@@ -342,7 +347,7 @@ def motorcycle(config: MotorcycleConfig) -> dict[str, object]:
     the ground truth's largest (rounded up), as Middlebury's ``ndisp``
     bounds them for its scenes.
     """
-    from stages.depth.conversion import disparity_to_depth
+    from stages.depth.conversion import disparity_to_depth  # lazy, for start-up: scipy, scikit-image
     from stages.samples._motorcycle import derive_motorcycle_masks, read_motorcycle
 
     sample = read_motorcycle()
@@ -444,7 +449,6 @@ class StereoFilesConfig(Config):
             return pixel_scales(None, None)
         if not self.left or self.dataset is not None:
             return None
-        from stages.io._images import MAX_IMAGE_PIXELS, image_header_size
 
         size = image_header_size(self.left)
         if size is None or size[0] * size[1] > MAX_IMAGE_PIXELS:
@@ -479,7 +483,6 @@ class StereoFilesConfig(Config):
                     "a 'trajectory' holds a dataset's poses; give the dataset (one pair: 'pose' or 'pose_values')", field="trajectory"
                 )
             return None
-        from stages.io._datasets import dataset_frames
 
         if self.left or self.right:
             raise InputError("give a 'dataset' or 'left'/'right' images, not both", field="dataset")
@@ -489,8 +492,6 @@ class StereoFilesConfig(Config):
         )[: self.frames]
         poses: list[list[float] | None] = [None] * len(frames)
         if self.trajectory is not None:
-            from stages.io._poses import read_trajectory, trajectory_poses
-
             # each frame's own pose goes into its config: its key is its pose, not the whole (growing) file
             found = trajectory_poses(
                 read_trajectory(self.trajectory, arriving=self.arriving),
@@ -568,9 +569,8 @@ def _check_size(what: np.ndarray, shape: tuple[int, int], *, field: str, file: s
 
 def _file_truth(config: StereoFilesConfig, calib: Calibration, shape: tuple[int, int]) -> GroundTruth | None:
     """The ground truth the config's truth files give, at the images' size (None without any)."""
-    from stages.depth.conversion import disparity_to_depth
-    from stages.io._disparity_files import read_disparity_file, read_nonocc
-    from stages.io._mask_files import read_masks
+    from stages.depth.conversion import disparity_to_depth  # lazy, for start-up: stages.depth.conversion
+    from stages.io._mask_files import read_masks  # lazy, for start-up: pycocotools
 
     if config.truth_disparity is None:
         if config.truth_nonocc is not None:
@@ -654,7 +654,6 @@ def stereo_files(config: StereoFilesConfig) -> dict[str, object]:
     pair, truth = _scaled(pair, truth, config.scale)
     if config.check_order:
         _check_order(pair, config)
-    from stages.io._poses import pose_of, read_pose
 
     name = Path(config.left).name
     pose = (

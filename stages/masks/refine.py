@@ -47,7 +47,7 @@ def _lab(image: np.ndarray) -> np.ndarray:
     """CIELAB of the left image, read-only. Both V4 colour stages of a run convert the same
     image; the conversion (tens of ms at 1080p) is remembered by a digest of the image's
     bytes (about 1 ms), so the memo holds whatever array object carries that content."""
-    import xxhash
+    import xxhash  # lazy, for start-up: xxhash
 
     data = np.ascontiguousarray(image)
     key = f"{data.shape}|{data.dtype.str}|{xxhash.xxh3_128_hexdigest(data.data)}"

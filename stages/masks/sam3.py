@@ -81,7 +81,7 @@ def _preprocessing(path: str, model_config) -> tuple[tuple[int, int], tuple[floa
 
 def _sam3_model(path: str, device: str):
     """Load model, tokenizer and preprocessing once per model directory and device in this process."""
-    from transformers import AutoConfig, AutoTokenizer, Sam3Model
+    from transformers import AutoConfig, AutoTokenizer, Sam3Model  # lazy, for start-up: transformers
 
     if not os.path.isdir(path):
         raise InputError("not a directory: give the local directory of a SAM3 model", field="model_path", file=path)
@@ -115,7 +115,7 @@ def _pixel_values(image: np.ndarray, size: tuple[int, int], mean, std, device: s
     Bilinear resize to the model's square input (no aspect-preserving pad,
     like Sam3ImageProcessor), scaled to [0, 1], then (x - mean) / std.
     """
-    import torch
+    import torch  # lazy, for start-up: torch
     import torch.nn.functional as F
 
     tensor = torch.from_numpy(np.ascontiguousarray(image)).to(device).permute(2, 0, 1)[None].float() / 255.0
@@ -145,7 +145,7 @@ def sam3(config: Sam3SegmentConfig, stereo: StereoPair) -> MaskSet:
             "the 'masks_from_file' stage",
             field="model_path",
         )
-    import torch
+    import torch  # lazy, for start-up: torch
     import torch.nn.functional as F
 
     device = torch_device(config.device)

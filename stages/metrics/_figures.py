@@ -11,6 +11,8 @@ figure. plotly and Open3D are imported here only, when a figure is drawn.
 from __future__ import annotations
 
 import atexit
+import gc
+import json
 import os
 import sys
 from contextlib import contextmanager
@@ -57,7 +59,7 @@ _TITLE = 30  # px above an image for its title
 
 def mask_overlay_figure(left: np.ndarray, masks: MaskSet, alpha: float, *, width: int, title: str = "", names: Names = BY_ID) -> bytes:
     """The left image with each mask blended in its branch colour and outlined (paper Fig. 4), ``width`` px wide."""
-    from stages.io._images import resize_image, resize_masks
+    from stages.io._images import resize_image, resize_masks  # lazy, for start-up: stages.io._images
 
     shape = _shown_size(left.shape[:2], width)
     image = resize_image(left, shape).astype(np.float32)
@@ -89,7 +91,7 @@ def depth_map_figure(depth: np.ndarray, *, width: int, branches: BranchDepths | 
     otherwise take the whole scale and paint every branch one colour.
     Depths beyond the range take its end colours.
     """
-    from stages.io._images import resize_image
+    from stages.io._images import resize_image  # lazy, for start-up: stages.io._images
 
     finite = depth[np.isfinite(depth)]
     of_branches = np.concatenate(_valid_depths(branches)) if branches is not None and len(branches) else np.zeros(0)
@@ -214,7 +216,6 @@ def _release_renderer() -> None:
     renderer = _RENDERER.pop("renderer", None)
     _RENDERER.pop("size", None)
     del renderer
-    import gc
 
     gc.collect()
 
@@ -231,7 +232,7 @@ def _open3d_views(
     point_size: float,
     fov_deg: float,
 ) -> list[np.ndarray]:
-    import open3d as o3d
+    import open3d as o3d  # lazy, for start-up: open3d
 
     with _native_stdout_silenced():
         if _RENDERER.get("size") != size:
@@ -386,7 +387,6 @@ def cloud_view_3d(clouds: PointClouds, geometry: BranchGeometry | None, *, max_p
     Coordinates are the camera's (mm), shown with Y down as the image is.
     The figure is written as plotly.js reads it, without importing plotly.
     """
-    import json
 
     def hex_colour(rgb: np.ndarray) -> str:
         return "#" + "".join(f"{int(round(255 * c)):02x}" for c in rgb)

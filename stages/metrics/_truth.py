@@ -10,6 +10,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from stages.geometry import _geometry as geo
 from stages.types import (
     Box,
     BranchRecord,
@@ -96,7 +97,7 @@ def _pieces(mask: np.ndarray, min_fraction: float = 0.01, *, on: np.ndarray | No
 
 def skeleton_coverage(mask: np.ndarray, true_mask: np.ndarray, *, tolerance_px: int = 2) -> float | None:
     """Fraction of the true mask's Lee skeleton within ``tolerance_px`` of ``mask``."""
-    from stages.masks._erosion import lee_skeleton
+    from stages.masks._erosion import lee_skeleton  # lazy, for start-up: stages.masks._erosion
 
     skeleton = lee_skeleton(true_mask).astype(bool)
     if not skeleton.any():
@@ -373,7 +374,6 @@ def geometry_errors(
     Null where the scene has no branch geometry or the branch was not
     measured.
     """
-    from stages.geometry import _geometry as geo
 
     branch = truth.branches[instance] if instance >= 0 else {}
     if record is None or "axis_points_mm" not in branch or truth.calibration is None:

@@ -21,6 +21,7 @@ from stages.metrics._truth import (
     true_instance,
     truth_statistics,
 )
+from stages.tracking._evaluation import fused_fields
 from stages.types import (
     Box,
     BranchDepths,
@@ -279,7 +280,5 @@ def metrics(
         values.update(_disparity_metrics(disparity, truth))
     values["branches"] = [b.as_json() for b in branches]
     if fusion is not None:
-        from stages.tracking._evaluation import fused_fields
-
         values.update(fused_fields(values["branches"], fusion, truth.branches if truth is not None else None))
     return Metrics(values)

@@ -38,6 +38,7 @@ import numpy as np
 
 from stages._validate import check_int, check_real
 from stages.samples._camera import _camera
+from stages.samples._flight import seen_from
 from stages.samples._layout import _FAR_TREE, _SKY, _Geometry, _image_widths, _Layout, _layout, _pruner_layout
 from stages.samples._raycast import LIGHTING, _render_view, _shadow_map, _View
 from stages.samples._sam_masks import _imitate_sam
@@ -339,8 +340,6 @@ def render_forest_scene(
     sky = _sky(cam, {"overcast": "overcast", "backlit": "bright"}.get(lighting, "blue"))
     geometry, light, tubes = arrangement.geometry, LIGHTING[lighting], arrangement.tubes
     if pose is not None:
-        from stages.samples._flight import seen_from
-
         geometry, light, tubes = seen_from(arrangement, light, *pose)
 
     shadow = _shadow_map(geometry, light, _shadow_bounds(geometry, arrangement.semantic)) if shadows else None
@@ -355,7 +354,7 @@ def render_forest_scene(
 
     # the two views share nothing but read-only geometry, and NumPy releases the GIL in its large
     # loops: rendered side by side, the pair takes little more than one view on two cores
-    from concurrent.futures import ThreadPoolExecutor
+    from concurrent.futures import ThreadPoolExecutor  # lazy, for start-up: concurrent.futures
 
     with ThreadPoolExecutor(2) as pool:
         right_job = pool.submit(view, _BASELINE_MM, 0, right_rng)

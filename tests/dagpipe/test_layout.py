@@ -83,3 +83,39 @@ def test_each_layer_imports_only_those_below_it():
         if a not in entry and b != "dagpipe" and _layer(b) > _layer(a)
     )
     assert upward == []
+
+
+def _lazy_import_runs(tree: ast.AST) -> list[list[ast.stmt]]:
+    """Runs of consecutive import statements inside functions."""
+    runs = []
+    for function in ast.walk(tree):
+        if not isinstance(function, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            continue
+        for block in ast.walk(function):
+            for field in ("body", "orelse", "finalbody"):
+                statements = getattr(block, field, None)
+                if not isinstance(statements, list) or (
+                    block is not function and isinstance(block, (ast.FunctionDef, ast.AsyncFunctionDef))
+                ):
+                    continue
+                run: list[ast.stmt] = []
+                for statement in [*statements, None]:
+                    if isinstance(statement, (ast.Import, ast.ImportFrom)):
+                        run.append(statement)
+                    elif run:
+                        runs.append(run)
+                        run = []
+    return runs
+
+
+@pytest.mark.parametrize("package", ["dagpipe", "stages"])
+def test_every_lazy_import_says_why(package):
+    """An import inside a function is for start-up cost (or a platform) and says which in a comment on one of
+    its run's lines; one that saves nothing belongs at the top of the module."""
+    silent = []
+    for path in sorted((ROOT / package).rglob("*.py")):
+        lines = path.read_text().splitlines()
+        for run in _lazy_import_runs(ast.parse("\n".join(lines))):
+            if not any("#" in lines[i] for statement in run for i in range(statement.lineno - 1, statement.end_lineno or statement.lineno)):
+                silent.append(f"{path.relative_to(ROOT)}:{run[0].lineno}: {lines[run[0].lineno - 1].strip()}")
+    assert silent == [], "lazy imports without a reason:\n" + "\n".join(silent)

@@ -173,7 +173,7 @@ def load_checkpoint(path: str | Path) -> dict[str, torch.Tensor]:
     # UnpicklingError, SafetensorError, EOFError ...): all mean "not a checkpoint"
     try:
         if suffix == ".safetensors":
-            from safetensors.torch import load_file
+            from safetensors.torch import load_file  # lazy, for start-up: safetensors
 
             obj = load_file(str(path), device="cpu")
         else:
