@@ -8,10 +8,10 @@ from typing import Any
 
 
 def pyplot() -> ModuleType:
-    import matplotlib  # lazy, for start-up: matplotlib, numpy
+    import matplotlib  # lazy, for start-up: matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt  # lazy, for start-up: matplotlib, numpy
+    import matplotlib.pyplot as plt  # lazy, for start-up: matplotlib
 
     return plt
 

@@ -122,7 +122,7 @@ class Disparity(Data):
     array_field = "values"
 
     def export(self, directory: Path, name: str) -> list[Path]:
-        from stages.io._disparity_files import write_kitti_png, write_pfm  # lazy, for start-up: OpenCV, numpy
+        from stages.io._disparity_files import write_kitti_png, write_pfm  # lazy, for start-up: OpenCV
 
         return [write_pfm(directory / f"{name}.pfm", self.values), write_kitti_png(directory / f"{name}.png", self.values)]
 
@@ -140,7 +140,7 @@ class Depth(Data):
     array_field = "values"
 
     def export(self, directory: Path, name: str) -> list[Path]:
-        from stages.io._disparity_files import (  # lazy, for start-up: OpenCV, numpy
+        from stages.io._disparity_files import (  # lazy, for start-up: OpenCV
             write_depth_png,
             write_float_tiff,
             write_npy,
@@ -187,7 +187,7 @@ class MaskSet(Data):
 
     def export(self, directory: Path, name: str) -> list[Path]:
         """``<name>.json`` (COCO RLE with ids and scores) and ``<name>.png`` (label = id; overlaps: the higher id)."""
-        from stages.io._mask_files import write_coco_rle, write_label_png  # lazy, for start-up: OpenCV, numpy
+        from stages.io._mask_files import write_coco_rle, write_label_png  # lazy, for start-up: OpenCV, pycocotools
 
         written = [write_coco_rle(directory / f"{name}.json", self.masks, self.scores, self.ids)]
         if self.ids.size == 0 or (self.ids.min() >= 1 and self.ids.max() <= 65535):
@@ -501,7 +501,7 @@ class BranchTracks(Data):
         all frames line up."""
         from stages._files import write_atomic
         from stages.io._ply import write_ply
-        from stages.metrics._colours import track_rgb  # lazy for start-up cost: OpenCV
+        from stages.metrics._colours import track_rgb  # lazy, for start-up: OpenCV
 
         written = [write_atomic(directory / f"{name}.json", json.dumps(self.summary(), indent=1).encode("utf-8"))]
         for track in self.tracks:

@@ -15,7 +15,9 @@ import stat
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
-from urllib.parse import urlsplit
+from urllib.parse import unquote, urlsplit
+
+import xxhash
 
 from dagpipe.cache.history import RunHistory
 from dagpipe.cache.layered import LayeredStore
@@ -26,8 +28,6 @@ from dagpipe.cache.store import Store
 from dagpipe.errors import InputError
 from dagpipe.model.codehash import CodeMemo
 from dagpipe.model.hashing import FileDigests
-from urllib.parse import unquote
-import xxhash
 
 __all__ = ["Cache", "cache_location", "is_url", "open_cache", "open_store"]
 
@@ -53,7 +53,6 @@ class Cache:
         """The cache at an object-store URL (``s3://bucket/prefix``, ``memory://name``): its entries
         there, its run history and memos in a local directory of this machine
         (``$DAGPIPE_STATE`` or ``~/.cache/dagpipe``, one per URL)."""
-
         store = ObjectStore(url, read_only=read_only)
         base = Path(os.environ.get("DAGPIPE_STATE") or Path.home() / ".cache" / "dagpipe")
         local = base / f"remote-{xxhash.xxh3_64_hexdigest(store.url.encode())}"
@@ -65,7 +64,9 @@ class Cache:
         remote and are kept locally, writes go to both."""
         local = cls.local(root, read_only=read_only)
         upstream = ObjectStore(remote, read_only=read_only)
-        return cls(LayeredStore(local.store, upstream, read_only=read_only), local.history, local.files, local.code, local.root, upstream.url)
+        return cls(
+            LayeredStore(local.store, upstream, read_only=read_only), local.history, local.files, local.code, local.root, upstream.url
+        )
 
     @classmethod
     def memory(cls) -> "Cache":
@@ -168,12 +169,14 @@ def _check_under_folders(directory: str) -> None:
 
 def local_path(url: str) -> str:
     """The directory of a ``file://`` URL: ``file:///abs/path`` or ``file://localhost/abs/path`` only."""
-
     parts = urlsplit(url)
     if parts.username or parts.password:
         shown = f"file://***@{parts.hostname or ''}{parts.path}"
-        raise InputError("a cache URL must not hold credentials, and a file:// URL names a local directory: file:///path/to/cache",
-                         field="cache", file=shown)
+        raise InputError(
+            "a cache URL must not hold credentials, and a file:// URL names a local directory: file:///path/to/cache",
+            field="cache",
+            file=shown,
+        )
     if parts.netloc not in ("", "localhost") or not parts.path.startswith("/") or parts.query or parts.fragment:
         raise InputError("a file:// cache URL names an absolute directory: file:///path/to/cache", field="cache", file=url)
     return unquote(parts.path)

@@ -12,10 +12,8 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from dagpipe.errors import CacheError
-from dagpipe.fileio import read_json, write_text
+from dagpipe.fileio import os_error, read_json, safe_component, write_text
 from dagpipe.model.hashing import canonical_json
-from dagpipe.fileio import safe_component
-from dagpipe.fileio import os_error
 
 __all__ = ["RunHistory"]
 

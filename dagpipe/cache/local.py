@@ -36,13 +36,11 @@ from typing import Any, Iterator, Mapping
 
 import numpy as np
 
-from dagpipe.model.data import decode, encode
-from dagpipe.errors import CacheError, CorruptEntry
-from dagpipe.fileio import read_json
-from dagpipe.model.hashing import digest_arrays, is_digest
 from dagpipe.cache.store import EntryInfo, Store, check_key
-from dagpipe.fileio import os_error
-from dagpipe.errors import InputError
+from dagpipe.errors import CacheError, CorruptEntry, InputError
+from dagpipe.fileio import os_error, read_json
+from dagpipe.model.data import decode, encode
+from dagpipe.model.hashing import digest_arrays, is_digest
 
 __all__ = ["FORMAT", "LocalZarrStore", "PackedZarrStore", "is_transient"]
 
@@ -141,12 +139,12 @@ class PackedZarrStore(Store):
         layout = record["layout"]
         arrays: dict[str, np.ndarray] = {}
         if record["arrays"]:  # values without arrays live wholly in the metadata
-            import zarr  # lazy, for start-up: zarr, numpy
+            import zarr  # lazy, for start-up: zarr
 
             try:
                 packed = np.asarray(zarr.open_array(self._array_store(info, output), mode="r", zarr_format=3)[...])
                 arrays = _unpack(packed, record["arrays"])
-            except Exception as exc:  # zarr and codecs raise many kinds on damaged or missing chunks
+            except Exception as exc:  # noqa: BLE001 - zarr and codecs raise many kinds on damaged or missing chunks
                 if is_transient(exc):  # the storage failed to answer: the entry may well be whole
                     raise CacheError(f"reading entry {info.key} failed: {type(exc).__name__}: {exc}; run again") from None
                 raise CorruptEntry(info.key, f"output '{output}' cannot be read ({type(exc).__name__}: {exc})") from None
@@ -158,7 +156,7 @@ class PackedZarrStore(Store):
     @staticmethod
     def _write_outputs(group: Any, outputs: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
         """Each output as one packed array of ``group``; the records the entry's metadata keeps."""
-        from zarr.codecs import BloscCodec  # lazy, for start-up: zarr, numpy
+        from zarr.codecs import BloscCodec  # lazy, for start-up: zarr
 
         records = {}
         for port, value in outputs.items():
@@ -200,8 +198,9 @@ class LocalZarrStore(PackedZarrStore):
         self.root = Path(root).absolute()
         self.read_only = read_only
         if self.root.exists() and not self.root.is_dir():
-
-            raise InputError("the cache root is not a directory: give a directory (it is created if missing)", field="cache", file=str(root))
+            raise InputError(
+                "the cache root is not a directory: give a directory (it is created if missing)", field="cache", file=str(root)
+            )
 
     def _entry_path(self, key: str) -> Path:
         check_key(key)
@@ -268,7 +267,7 @@ class LocalZarrStore(PackedZarrStore):
         return str(self._entry_path(info.key) / output)
 
     def save(self, key: str, outputs: Mapping[str, Any], provenance: Mapping[str, Any]) -> EntryInfo:
-        import zarr  # lazy, for start-up: zarr, numpy
+        import zarr  # lazy, for start-up: zarr
 
         self._check_writable(f"store entry {key}")
         final = self._entry_path(key)
@@ -366,7 +365,9 @@ class LocalZarrStore(PackedZarrStore):
                 continue
         return found
 
-    def gc(self, *, max_age_s: float | None = None, max_bytes: int | None = None, partial_age_s: float = 3600.0) -> tuple[list[EntryInfo], int]:
+    def gc(
+        self, *, max_age_s: float | None = None, max_bytes: int | None = None, partial_age_s: float = 3600.0
+    ) -> tuple[list[EntryInfo], int]:
         """Remove entries unused for ``max_age_s`` and then the least recently used
         until the total fits ``max_bytes``; remove ``.partial`` leftovers older
         than ``partial_age_s``. Never follows symbolic links. Returns the removed

@@ -41,15 +41,14 @@ import json
 import os
 import time
 import uuid
+from datetime import timedelta
 from typing import Any, Iterator, Mapping
 from urllib.parse import urlsplit
 
-
 from dagpipe.cache.local import PackedZarrStore
+from dagpipe.cache.store import EntryInfo, check_key
 from dagpipe.errors import CacheError, CorruptEntry, InputError
 from dagpipe.model.hashing import is_digest
-from dagpipe.cache.store import EntryInfo, check_key
-from datetime import timedelta
 
 __all__ = ["ObjectStore", "check_url"]
 
@@ -67,16 +66,23 @@ def check_url(url: str) -> str:
         raise InputError(
             "a cache URL must not hold credentials: give them the way the storage library reads them "
             "(environment variables, its config file, an instance role)",
-            field="cache", file=shown,
+            field="cache",
+            file=shown,
         )
     if parts.query or parts.fragment:
         raise InputError("a cache URL is scheme://bucket/prefix, without '?' or '#'", field="cache", file=shown)
     if not (parts.netloc or parts.path.strip("/")):
-        raise InputError(f"the cache URL names no {'name' if parts.scheme.lower() == 'memory' else 'bucket'} (an empty variable?)",
-                         field="cache", file=url)
+        raise InputError(
+            f"the cache URL names no {'name' if parts.scheme.lower() == 'memory' else 'bucket'} (an empty variable?)",
+            field="cache",
+            file=url,
+        )
     if not parts.netloc and parts.scheme.lower() != "memory":
-        raise InputError(f"the cache URL has no bucket right after {parts.scheme}:// (a third '/'?): {parts.scheme}://BUCKET/prefix",
-                         field="cache", file=url)
+        raise InputError(
+            f"the cache URL has no bucket right after {parts.scheme}:// (a third '/'?): {parts.scheme}://BUCKET/prefix",
+            field="cache",
+            file=url,
+        )
     return f"{parts.scheme.lower()}://{parts.netloc}{parts.path.rstrip('/')}"
 
 
@@ -87,7 +93,6 @@ _MEMORY: dict[str, Any] = {}  # memory:// stores by URL: one per process, shared
 
 def _client(url: str) -> Any:
     """The obstore store of a cache URL (its prefix the URL's path)."""
-
     from obstore.store import MemoryStore, from_url  # lazy, for start-up: obstore
 
     scheme = urlsplit(url).scheme
@@ -171,7 +176,8 @@ class ObjectStore(PackedZarrStore):
         except OSError as exc:
             raise CacheError(
                 f"the object store's endpoint {parts.scheme}://{parts.hostname}:{port} (AWS_ENDPOINT_URL) does not answer "
-                f"({exc.strerror or exc}): is the service running, and is the address right?", path=self.url,
+                f"({exc.strerror or exc}): is the service running, and is the address right?",
+                path=self.url,
             ) from None
 
     def _error(self, exc: Exception, doing: str) -> CacheError:
@@ -226,10 +232,12 @@ class ObjectStore(PackedZarrStore):
         try:
             meta = json.loads(text)
             if meta.get("format") != FORMAT:
-                raise CorruptEntry(key, f"it is in object-store format {meta.get('format')} of another dagpipe; 'dagpipe cache gc' removes it")
+                raise CorruptEntry(
+                    key, f"it is in object-store format {meta.get('format')} of another dagpipe; 'dagpipe cache gc' removes it"
+                )
             if meta["key"] != key:
                 raise ValueError("key mismatch")
-            meta["outputs"], meta["provenance"], meta["files"]  # noqa: B018 - present, or the manifest is broken
+            meta["outputs"], meta["provenance"], meta["files"]
             str(meta["writer"])
         except (ValueError, KeyError, TypeError, AttributeError) as exc:
             raise CorruptEntry(key, f"broken manifest ({exc})") from None
@@ -241,7 +249,8 @@ class ObjectStore(PackedZarrStore):
         return EntryInfo(meta["key"], meta["outputs"], provenance, None, int(sum(meta["files"].values())), created)
 
     def _array_store(self, info: EntryInfo, output: str) -> Any:
-        from zarr.storage import ObjectStore as ZarrObjectStore, StorePath  # lazy, for start-up: zarr, numpy
+        from zarr.storage import ObjectStore as ZarrObjectStore  # lazy, for start-up: zarr
+        from zarr.storage import StorePath
 
         if self._reader is None:
             self._reader = ZarrObjectStore(self.store, read_only=True)
@@ -263,8 +272,15 @@ class ObjectStore(PackedZarrStore):
         objects = {meta["path"]: bytes(obstore.get(staging, meta["path"]).bytes()) for batch in obstore.list(staging) for meta in batch}
         files = {f"{writer}/{path}": len(data) for path, data in objects.items()}
         self._upload(key, {f"{entry}/{writer}/{path}": data for path, data in objects.items()})
-        manifest = {"format": FORMAT, "key": key, "writer": writer, "outputs": records, "provenance": dict(provenance),
-                    "files": files, "written_at": time.time()}
+        manifest = {
+            "format": FORMAT,
+            "key": key,
+            "writer": writer,
+            "outputs": records,
+            "provenance": dict(provenance),
+            "files": files,
+            "written_at": time.time(),
+        }
         return self._commit(key, manifest)
 
     def _upload(self, key: str, objects: Mapping[str, bytes]) -> None:
@@ -354,7 +370,7 @@ class ObjectStore(PackedZarrStore):
                 except (ValueError, KeyError, TypeError, CacheError):
                     unreadable.add(entry)
             elif name.startswith("retired-") and name.endswith(".json"):
-                writer_dir = f"{entry}/{name[len('retired-'):-len('.json')]}"
+                writer_dir = f"{entry}/{name[len('retired-') : -len('.json')]}"
                 try:
                     retired[writer_dir] = float(json.loads(self._get("listing the cache", meta["path"]))["retired_at"])
                 except (FileNotFoundError, ValueError, KeyError, TypeError, CacheError):
@@ -372,7 +388,9 @@ class ObjectStore(PackedZarrStore):
             newest[place] = max(newest.get(place, 0.0), retired.get(place, stamp), stamp)
         return [path for path, stamp in sorted(newest.items()) if now - stamp >= older_than_s]
 
-    def gc(self, *, max_age_s: float | None = None, max_bytes: int | None = None, partial_age_s: float = _GRACE_S) -> tuple[list[EntryInfo], int]:
+    def gc(
+        self, *, max_age_s: float | None = None, max_bytes: int | None = None, partial_age_s: float = _GRACE_S
+    ) -> tuple[list[EntryInfo], int]:
         """Remove the writes no manifest names once older than ``partial_age_s``, entries written more than
         ``max_age_s`` ago, then the oldest until the total fits ``max_bytes``. An object store keeps no
         time of last use, so age is the time since the entry was written; an entry younger than

@@ -23,10 +23,10 @@ from typing import Any
 
 import numpy as np
 
-from dagpipe.model.data import Data
-from dagpipe.errors import CacheError
-from dagpipe.model.hashing import digest_json
 from dagpipe.cache.store import Store
+from dagpipe.errors import CacheError
+from dagpipe.model.data import Data
+from dagpipe.model.hashing import digest_json
 
 __all__ = ["StoreConformance", "ConformanceValue"]
 

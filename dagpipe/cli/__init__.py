@@ -74,7 +74,6 @@ def _quiet_broken_pipe() -> int:
     What is still buffered for the closed pipe goes to /dev/null, so that
     the interpreter's final flush does not complain either.
     """
-
     devnull = os.open(os.devnull, os.O_WRONLY)
     for stream in (sys.stdout, sys.stderr):
         try:

@@ -163,7 +163,6 @@ def strict(args: argparse.Namespace, warnings: int) -> int:
 
 def write_output(path: Path, data: bytes | str, option: str) -> Path:
     """A file named on the command line, written atomically (a link there is replaced, not written through)."""
-
     try:
         return write_atomic(path, data.encode("utf-8") if isinstance(data, str) else data)
     except OSError as exc:

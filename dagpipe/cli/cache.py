@@ -7,6 +7,7 @@ import os
 from typing import Any
 
 from dagpipe.cli._common import (
+    cache_options,
     debug_option,
     emit_json,
     err,
@@ -23,11 +24,18 @@ def add_commands(sub: Any) -> None:
     p = sub.add_parser(
         "cache",
         help="Inspect and clean the cache; push and pull entries to and from a remote one.",
-        parents=[parent(json_option, debug_option)],
+        parents=[
+            parent(
+                json_option,
+                debug_option,
+                cache_options(
+                    "a cache directory or URL (default: $DAGPIPE_CACHE or ./cache)",
+                    "push, pull: the remote cache (default: $DAGPIPE_REMOTE)",
+                ),
+            )
+        ],
     )
     p.add_argument("action", choices=["ls", "du", "gc", "verify", "push", "pull"])
-    p.add_argument("--cache", metavar="DIR", help="a cache directory or URL (default: $DAGPIPE_CACHE or ./cache)")
-    p.add_argument("--remote", metavar="URL", help="push, pull: the remote cache (default: $DAGPIPE_REMOTE)")
     p.add_argument("--graph", action="append", metavar="GRAPH", help="push, pull: only the entries this graph needs (repeatable)")
     p.add_argument("--target", action="append", metavar="NODE", help="push, pull with --graph: only what NODE needs")
     p.add_argument("--max-age", type=parse_age, metavar="AGE", help="gc: remove entries unused for AGE (e.g. 30d)")

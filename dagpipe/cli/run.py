@@ -96,7 +96,6 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def _follow(args: argparse.Namespace, graph: Graph, out_dir: Path) -> int:
     """Run the frames of a folder as they arrive (:mod:`dagpipe.execution.follow`) until Ctrl-C; a rerun resumes."""
-
     from dagpipe.execution.follow import Follower  # lazy, for start-up: pydantic, numpy
 
     if args.executor != "local":

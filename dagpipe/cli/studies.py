@@ -136,7 +136,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 
 def cmd_ablate(args: argparse.Namespace) -> int:
-    from dagpipe.cache import open_cache  # lazy, for start-up: numpy, xxhash
+    from dagpipe.cache import open_cache  # lazy, for start-up: pydantic, numpy
     from dagpipe.model.registry import registry  # lazy, for start-up: pydantic, numpy
     from dagpipe.studies.ablate import expand, load_spec, run_ablation
 

@@ -561,7 +561,6 @@ def check_files(graph: Graph) -> None:
 
 def _check_files(graph: Graph, order: list[str]) -> None:
     """Fail before anything runs when a config names a file that is not there."""
-
     for node_id in order:
         node = graph.nodes[node_id]
         for name in file_fields(type(node.config)):
@@ -624,7 +623,6 @@ def _write_outputs(execution: Execution, result: "RunResult", names: Iterable[st
     a failing export leaves the out directory as it was, and a link planted
     there is replaced, never written through.
     """
-
     graph = result.graph
     index_path = out_dir / ".dagpipe-outputs.json"
     try:

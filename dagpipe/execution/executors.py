@@ -128,14 +128,12 @@ class FramesResult:
 
     def tables(self, markdown: bool = False) -> tuple[str, str]:
         """The per-frame table and the table of metrics aggregated over frames, as text (or Markdown)."""
-
         rows, aggregate = self._rows()
         form = 1 if markdown else 0
         return render(rows, columns_of(rows))[form], render(aggregate, ["metric", "mean", "median", "min", "max", "frames"])[form]
 
     def write(self, out_dir: Path) -> None:
         """``dataset.json`` and ``frames.md`` in ``out_dir``, for a dataset (a single graph's run writes neither)."""
-
         try:
             out_dir.mkdir(parents=True, exist_ok=True)
             records = self.frame_records()
@@ -259,7 +257,6 @@ def check_scheduler_address(address: str) -> str:
     A user and password in it are refused without being repeated (a scheduler takes certificates, not
     passwords); a web address is taken for the dashboard it probably is.
     """
-
     scheme, _, rest = address.partition("://")
     if "@" in rest.split("/", 1)[0]:  # before anything else is parsed, so that no message repeats the password
         shown = f"{scheme}://***@{rest.split('/', 1)[0].rpartition('@')[2]}"
@@ -295,7 +292,6 @@ def probe_scheduler(address: str, timeout_s: float = _PROBE_S) -> None:
     are its length; a web server waits for a request, another service greets otherwise (the length it
     would read could be exabytes). Connects and reads with ``timeout_s`` each, so nothing hangs.
     """
-
     parts = urlsplit(address)
     try:
         sock = socket.create_connection((parts.hostname, parts.port), timeout=timeout_s)

@@ -29,7 +29,7 @@ import sys
 import textwrap
 import types
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Any, Callable, Iterable, NamedTuple
 
 import xxhash
 
@@ -40,7 +40,7 @@ __all__ = ["code_fingerprint", "CodeMemo"]
 _MEMO: dict[Any, str] = {}
 _SOURCES: dict[Any, tuple[str, ast.AST] | None] = {}  # parsed functions and classes, once per process
 _MODULES: dict[str, tuple[list[int] | None, str, list[str]]] = {}  # module file -> (stamp, digest, imported modules)
-_DEFINITIONS: dict[str, tuple[list[int] | None, dict[str, list[ast.stmt]]]] = {}  # module file -> (stamp, name -> top-level statements)
+_DEFINITIONS: dict[str, tuple[list[int] | None, _Definitions]] = {}  # module file -> (stamp, its defining statements)
 # bump when what a fingerprint covers changes (2: modules imported inside functions; 3: module digests combined
 # sorted; 4: module-level constants)
 _SCHEME = "4"
@@ -279,92 +279,107 @@ def _module_fingerprints(names: Iterable[str], package: str, h: Any, files: set[
         h.update(f"module {name}\0{digests[name]}\0".encode())
 
 
-def _bound_names(statement: ast.stmt) -> Iterable[str]:
-    """Names a module-level statement binds (its assignment targets, also inside ``if``/``try`` blocks)."""
-    for node in ast.walk(statement):
-        if isinstance(node, (ast.Assign, ast.AnnAssign, ast.AugAssign)):
-            for target in node.targets if isinstance(node, ast.Assign) else [node.target]:
-                for leaf in ast.walk(target):
-                    if isinstance(leaf, ast.Name):
-                        yield leaf.id
-        elif isinstance(node, ast.ImportFrom):
-            for alias in node.names:
-                yield alias.asname or alias.name
+class _Definitions(NamedTuple):
+    """A module file's top-level statements that define names: by the name they mention (assigned, imported,
+    mutated: ``TABLE.update(...)``, ``TABLE[k] = v``), and the modules it star-imports."""
+
+    statements: dict[str, list[ast.stmt]]
+    star_imports: list[ast.ImportFrom]
 
 
-def _definitions(path: str) -> dict[str, list[ast.stmt]]:
-    """The top-level statements of a module file by the names they bind (parsed once per file version)."""
+def _definitions(path: str) -> _Definitions:
+    """The defining statements of a module file (parsed once per file version); functions, classes and plain
+    ``import`` statements are left out: functions and classes are followed as objects, modules as modules."""
     stamp = _file_stamp(path)
     known = _DEFINITIONS.get(path)
     if known is not None and known[0] == stamp:
         return known[1]
-    found: dict[str, list[ast.stmt]] = {}
+    found = _Definitions({}, [])
     try:
         tree = ast.parse(Path(path).read_text())
     except (OSError, SyntaxError, UnicodeDecodeError):
         tree = ast.Module(body=[], type_ignores=[])
     for statement in tree.body:
         if isinstance(statement, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef, ast.Import)):
-            continue  # functions and classes are followed as objects, modules as modules
-        for name in set(_bound_names(statement)):
-            found.setdefault(name, []).append(statement)
+            continue
+        names = set()
+        for node in ast.walk(statement):
+            if isinstance(node, ast.Name):
+                names.add(node.id)
+            elif isinstance(node, ast.ImportFrom):
+                if any(alias.name == "*" for alias in node.names):
+                    found.star_imports.append(node)
+                names.update(alias.asname or alias.name for alias in node.names)
+        for name in names:
+            found.statements.setdefault(name, []).append(statement)
     _DEFINITIONS[path] = (stamp, found)
     return found
 
 
-def _constant(module: types.ModuleType, name: str, package: str, h: Any, files: set[str], seen: set[str], pending: list[Any]) -> None:
-    """Add the statements that define ``module.name`` (a constant) to ``h``: where the module binds it, or, for a
-    name it imported from a same-package module, where that module does; the names they use are followed."""
-    path = getattr(module, "__file__", None)
-    if not path or not path.endswith(".py") or f"{module.__name__}.{name}" in seen:
-        return
-    seen.add(f"{module.__name__}.{name}")
-    files.add(path)
-    statements = _definitions(path).get(name, [])
-    namespace = vars(module)
-    for statement in statements:
-        if isinstance(statement, ast.ImportFrom):
-            source = (
-                importlib.util.resolve_name(
-                    "." * statement.level + (statement.module or ""),
-                    module.__name__ if hasattr(module, "__path__") else module.__name__.rpartition(".")[0],
-                )
-                if statement.level
-                else statement.module or ""
-            )
-            origin = sys.modules.get(source)
-            for alias in statement.names:
-                if (alias.asname or alias.name) == name and origin is not None and _top_package(source) == package:
-                    _constant(origin, alias.name, package, h, files, seen, pending)
-            continue
-        text = ast.dump(statement, annotate_fields=False, include_attributes=False)
-        h.update(f"constant {module.__name__}.{name}\0{text}\0".encode())
-        for chain in _referenced_names(statement):
-            _follow(chain, module, namespace, package, h, files, seen, pending)
+def _source_module(statement: ast.ImportFrom, module: types.ModuleType) -> types.ModuleType | None:
+    """The module a ``from ... import`` of ``module`` reads, if it is loaded (None for one that is not)."""
+    spec = getattr(module, "__spec__", None)
+    parent = (spec.parent if spec is not None else None) or getattr(module, "__package__", None) or ""
+    try:
+        name = (
+            importlib.util.resolve_name("." * statement.level + (statement.module or ""), parent) if statement.level else statement.module
+        )
+    except (ImportError, ValueError):
+        return None
+    return sys.modules.get(name or "")
 
 
-def _follow(
-    chain: list[str],
-    module: types.ModuleType | None,
-    namespace: dict[str, Any],
-    package: str,
-    h: Any,
-    files: set[str],
-    seen: set[str],
-    pending: list[Any],
-) -> None:
-    """Queue the project functions and classes ``chain`` reaches, and add the project constants it names."""
-    owner = module
-    for step, target in zip(chain, _resolve(chain, namespace)):
-        if _project_object(target, package):
-            pending.append(target)
-        elif isinstance(target, types.ModuleType):
-            owner = target
-            continue
-        elif owner is not None and _top_package(owner.__name__) == package and not isinstance(target, (types.FunctionType, type)):
-            # a constant, or an object a statement made (a configured decorator such as numba.njit(...))
-            _constant(owner, step, package, h, files, seen, pending)
-        break
+class _Walk:
+    """One fingerprint's traversal: project functions and classes to hash, constants to hash, what was seen."""
+
+    def __init__(self, package: str, h: Any, files: set[str]) -> None:
+        self.package, self.h, self.files = package, h, files
+        self.objects: list[Any] = []
+        self.constants: list[tuple[types.ModuleType, str]] = []
+        self.seen_constants: set[tuple[str, str]] = set()
+
+    def follow(self, chain: list[str], module: types.ModuleType | None, namespace: dict[str, Any]) -> None:
+        """Queue the project function or class ``chain`` reaches, or the project constant it names: any other
+        value a module of the package binds by a statement (a number, a table, ``numba.njit(...)``)."""
+        owner = module
+        for step, target in zip(chain, _resolve(chain, namespace)):
+            if _project_object(target, self.package):
+                self.objects.append(target)
+            elif isinstance(target, types.ModuleType):
+                owner = target
+                continue
+            elif owner is not None and _top_package(owner.__name__) == self.package:
+                self.constants.append((owner, step))
+            break
+
+    def constant(self, module: types.ModuleType, name: str) -> None:
+        """Hash the statements that define ``module.name``; a name imported from (or star-imported from) a
+        module of the package is looked up there, and the names the statements use are followed."""
+        path = getattr(module, "__file__", None)
+        if not path or not path.endswith(".py") or (module.__name__, name) in self.seen_constants:
+            return
+        self.seen_constants.add((module.__name__, name))
+        self.files.add(path)
+        definitions = _definitions(path)
+        statements = definitions.statements.get(name, [])
+        imports = [node for statement in statements for node in ast.walk(statement) if isinstance(node, ast.ImportFrom)]
+        if not statements:
+            imports = definitions.star_imports
+        for node in imports:
+            origin = _source_module(node, module)
+            if origin is None or _top_package(origin.__name__) != self.package:
+                continue
+            for alias in node.names:
+                if alias.name == "*" or (alias.asname or alias.name) == name:
+                    self.constants.append((origin, name if alias.name == "*" else alias.name))
+        namespace = vars(module)
+        for statement in statements:
+            if isinstance(statement, ast.ImportFrom):
+                continue
+            text = ast.dump(statement, annotate_fields=False, include_attributes=False)
+            self.h.update(f"constant {module.__name__}.{name}\0{text}\0".encode())
+            for chain in _referenced_names(statement):
+                self.follow(chain, module, namespace)
 
 
 def _fingerprint(fn: Callable[..., Any], extra: tuple[Any, ...]) -> tuple[str, set[str]]:
@@ -373,10 +388,13 @@ def _fingerprint(fn: Callable[..., Any], extra: tuple[Any, ...]) -> tuple[str, s
     h = xxhash.xxh3_128()
     seen: set[int] = set()
     lazily_imported: set[str] = set()
-    constants: set[str] = set()
-    pending: list[Any] = [fn, *extra]
-    while pending:
-        obj = _plain(pending.pop())
+    walk = _Walk(package, h, files)
+    walk.objects.extend([fn, *extra])
+    while walk.objects or walk.constants:
+        if not walk.objects:
+            walk.constant(*walk.constants.pop())
+            continue
+        obj = _plain(walk.objects.pop())
         if id(obj) in seen:
             continue
         seen.add(id(obj))
@@ -398,7 +416,7 @@ def _fingerprint(fn: Callable[..., Any], extra: tuple[Any, ...]) -> tuple[str, s
                 except ValueError:  # a cell not yet filled
                     pass
         for chain in _referenced_names(tree):
-            _follow(chain, module, namespace, package, h, files, constants, pending)
+            walk.follow(chain, module, namespace)
         if module is not None:
             importer = module.__name__ if getattr(module, "__path__", None) else module.__name__.rpartition(".")[0]
             lazily_imported.update(_imported_modules(tree, importer, package, local_only=True))

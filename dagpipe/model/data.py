@@ -103,7 +103,6 @@ class Figures(Data):
     @classmethod
     def from_matplotlib(cls, figures: Mapping[str, Any], dpi: int = 100, views: Mapping[str, Any] | None = None) -> "Figures":
         """Encode (and close) matplotlib figures, keeping their order; ``views`` are plotly figures."""
-
         return cls.from_png({name: png_bytes(f, dpi) for name, f in figures.items()}, views)
 
     def __getitem__(self, name: str) -> bytes:

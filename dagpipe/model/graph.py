@@ -270,7 +270,6 @@ class Graph:
         """The graph with a new node of ``stage`` wired after ``after`` (as ``after:`` in a file): it
         takes that node's output and that node's consumers take its output. ``inputs`` wires its
         other ports (``{"stereo": "stereo.pair"}``), as ``inputs:`` beside ``after:`` in a file."""
-
         for value, what in ((node_id, "node_id"), (stage, "stage"), (after, "after")):
             _expect(value, str, "insert", f"{what} as a string")
         _expect(config or {}, Mapping, "insert", "config as a mapping of field to value")

@@ -60,7 +60,6 @@ MAX_GRAPH_FILE_BYTES = 1 << 20  # a graph file is a page of YAML; anything large
 
 def read_yaml(path: Path, file: str | None = None) -> dict[str, Any]:
     """The mapping a graph or spec file holds; ``file`` is how messages name it (default: the path)."""
-
     file = str(path) if file is None else file
     try:
         info = path.stat()

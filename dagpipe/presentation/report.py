@@ -156,7 +156,7 @@ def metric_chart(metric: str, names: Sequence[str], values: Sequence[float]) -> 
     """One metric across runs: a dot per run on a line from the first run's value (dashed), the unit on the
     axis. Dots, not bars: an ablation's effects are small against the values, and a bar axis would
     have to start at zero; NaN is written where a run's value is not a number."""
-    from matplotlib.ticker import MaxNLocator  # lazy, for start-up: matplotlib, numpy
+    from matplotlib.ticker import MaxNLocator  # lazy, for start-up: matplotlib
 
     plt = pyplot()
     figure, axes = plt.subplots(figsize=(4.2, 0.8 + 0.24 * len(names)))
@@ -368,7 +368,7 @@ def series_chart(runs: Sequence[RunOutputs], series: Series, quantity: str) -> b
             if drawn:
                 axes.plot(*zip(*drawn), color=colour, label=f"{series.key} {name}" if label == named else None, **_STYLES.get(style, {}))
     handles, labels = axes.get_legend_handles_labels()
-    from matplotlib.lines import Line2D  # lazy, for start-up: matplotlib, numpy
+    from matplotlib.lines import Line2D  # lazy, for start-up: matplotlib
 
     kinds = [Line2D([], [], color="#555555", label=label, **_STYLES.get(style, {})) for _, label, style in series.variants]
     axes.legend(handles=kinds + handles[:10], fontsize=7, ncol=2, loc="best")
@@ -475,7 +475,6 @@ def anchor(*parts: str) -> str:
 def _changes(runs: Sequence[RunOutputs], root: Path) -> list[tuple[list[str], list[str], Any]]:
     """Per run: what changed against the first run (every phrase, and the few a table cell shows), and
     the diff (None for the first)."""
-
     try:
         spec_changes = {v.get("dir"): v.get("changes") or [] for v in read_json(root / "ablation.json")["variants"]}
     except (OSError, ValueError, KeyError, TypeError, AttributeError):
@@ -500,7 +499,7 @@ def _views_page(runs: Sequence[RunOutputs], output: Path, title: str) -> Path | 
     views = [(run, path) for run in runs for path in run.views]
     if not views:
         return None
-    import plotly.offline  # lazy, for start-up: plotly
+    import plotly.offline  # lazy, for start-up: plotly, markupsafe
     from markupsafe import Markup
 
     seen: dict[str, str] = {}

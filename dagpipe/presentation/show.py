@@ -97,7 +97,7 @@ def layout(graph: Graph) -> Layout:
 def draw(graph: Graph, status: Mapping[str, str]) -> bytes:
     """A PNG of ``graph`` laid out in layers (:func:`layout`), nodes coloured by ``status`` (see COLOURS)."""
     plt = pyplot()
-    from matplotlib.patches import FancyArrowPatch, FancyBboxPatch, Patch  # lazy, for start-up: matplotlib, numpy
+    from matplotlib.patches import FancyArrowPatch, FancyBboxPatch, Patch  # lazy, for start-up: matplotlib
     from matplotlib.path import Path as CurvePath
 
     placed = layout(graph)

@@ -61,7 +61,6 @@ class AblationResult:
 
     def write(self, out: Path, columns: list[str] | None = None) -> None:
         """``ablation.md`` (of ``columns``), ``ablation.json`` and ``ablation.csv`` (every column) in ``out``."""
-
         try:
             out.mkdir(parents=True, exist_ok=True)
             write_text(out / "ablation.md", self.table(columns)[1] + "\n")

@@ -322,7 +322,7 @@ def bootstrap_mean(values: Sequence[Sequence[float]], resamples: int, rng: np.ra
 def paired_tests(differences: Sequence[float]) -> tuple[float, float]:
     """Two-sided p-values of the Wilcoxon signed-rank test and of the sign test (zeros left out); NaN without
     a nonzero difference. Give one difference per independent unit."""
-    from scipy import stats  # lazy, for start-up: scipy, numpy
+    from scipy import stats  # lazy, for start-up: scipy
 
     d = np.asarray(differences, np.float64)
     nonzero = d[d != 0]
@@ -479,7 +479,6 @@ def benchmark_statistics(
     condition, :func:`scene_conditions`; ``seeds``: each scene's independent unit, :func:`scene_seeds`, by
     default the scene itself). Means count every record; pairs match records by their ``id`` (a record
     without one is left out of the pairs; two with one id in a run is an error)."""
-
     scenes = dict(scenes or {})
     unit_of = dict(seeds or {})
     check_pairs(spec, [str(r["name"]) for r in rows], scenes)

@@ -414,7 +414,6 @@ class _Evaluator:
 
     def __call__(self, params: Mapping[str, Any], scenes: list[dict[str, Any]]) -> float:
         """The objective over ``scenes``: the frames of one scheduler run, side by side on a pool or cluster."""
-
         frames, targets = [], {}
         for scene in scenes:
             raw = self.base.copy()
@@ -440,7 +439,6 @@ def apply_params(raw: Any, spec: TuneSpec, params: Mapping[str, Any], registry: 
     """Edit ``raw`` to a parameter set: stage choices first (a new stage's config starts afresh, so the
     node's fields come after it), a choice of the node's own stage left as it is (as the best graph
     file, which ``extends`` the base, reads it), then drops and fields."""
-
     ordered = sorted(spec.space, key=lambda d: 0 if d.name.endswith(".stage") else 1)
     for dimension in ordered:
         if dimension.name not in params:
@@ -517,7 +515,6 @@ def _study_files(root: Path, name: str) -> tuple[Path, Path]:
     A link at either would send the study's writes outside the cache, a FIFO would hang the run; a file
     that is not SQLite's (corrupt, truncated, something else) is said with its path before Optuna opens it.
     """
-
     folder = root / "tune"
     try:
         info = folder.lstat()
@@ -546,7 +543,6 @@ def _study_files(root: Path, name: str) -> tuple[Path, Path]:
 @contextmanager
 def _lock_file(path: Path) -> Iterator[Any]:
     """The study's lock file, opened without following a link or blocking on a FIFO, and only if regular."""
-
     try:
         fd = open_regular(path, os.O_RDWR | os.O_CREAT)
     except ValueError as exc:
@@ -573,7 +569,6 @@ def tune(
 
     A trial's scenes run as the frames of one scheduler run, side by side on ``executor``
     ``processes`` or ``dask`` (one pool or cluster for the whole study)."""
-
     cache = open_cache(cache)
     if cache.root is None:
         raise DagpipeError("dagpipe tune keeps its study in the cache folder: give a cache directory, not a memory cache")
@@ -588,7 +583,7 @@ def _tune(
     spec: TuneSpec, cache: Any, out: Path, *, trials: int | None, on_trial: Callable[[int, float, float], None] | None, pool: Any
 ) -> TuningResult:
     try:
-        import optuna  # lazy, for start-up: optuna, numpy
+        import optuna  # lazy, for start-up: optuna
     except ImportError as exc:
         raise DagpipeError(f"dagpipe tune needs Optuna: pip install 'dagpipe[tune]' ({exc})") from None
 
@@ -731,7 +726,6 @@ def _check(spec: TuneSpec, stages: Mapping[str, Any], params: Mapping[str, Any],
 
 def write_best_graph(spec: TuneSpec, best: Mapping[str, Any], out: Path) -> Path:
     """``<name>_best.yaml`` in ``out``: the base extended by the best parameters (``dagpipe run`` takes it)."""
-
     nodes: dict[str, dict[str, Any]] = {}
     dropped = []
     for dimension in spec.space:

@@ -187,7 +187,7 @@ def _bilateral_sums(unit: FloatImage, valid: BoolImage, radius: int, sigma_s: fl
     and adds each pair's weight to both ends; the centre's own weight 1
     starts the denominator.
     """
-    from stages.depth import _kernels  # here: numba is slow to import
+    from stages.depth import _kernels  # lazy, for start-up: numba
 
     numerator = np.zeros(unit.shape, dtype=np.float32)
     denominator = np.ones(unit.shape, dtype=np.float32)

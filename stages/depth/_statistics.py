@@ -146,7 +146,7 @@ def _local_stats(
     window and the band count from one comparison per entry. Rows run in
     parallel.
     """
-    from stages.depth import _kernels  # here: numba is slow to import
+    from stages.depth import _kernels  # lazy, for start-up: numba
 
     median, mad, count, in_band = _kernels.window_stats(values, valid, window, with_mad=with_mad, band=band)
     return _LocalStats(

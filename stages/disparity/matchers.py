@@ -136,7 +136,6 @@ def checkpoint_format_problem(path: str) -> str | None:
     ``.safetensors`` starts with its JSON header's length (8 bytes, little-endian, less than the file)
     and the header's ``{``.
     """
-
     try:
         info = os.stat(path)
     except (OSError, ValueError):
@@ -162,14 +161,13 @@ _MODELS: dict[tuple[str, int, int, str, str], Any] = {}
 
 def _defom_model(config: DefomConfig, device: str):
     """Build and load the network once per checkpoint file and device in this process."""
-
     from stages.disparity._defom.model import build_defom  # lazy, for start-up: torch
     from stages.disparity._defom.weights import load_checkpoint, load_into
 
     checkpoint: str = config.checkpoint  # type: ignore[assignment]  # defom_disparity refuses a missing one first
     check_readable_file(Path(checkpoint), field="checkpoint", what="checkpoint")
-    stat = os.stat(checkpoint)
-    ident = (os.path.realpath(checkpoint), stat.st_size, stat.st_mtime_ns, config.encoder, device)
+    info = os.stat(checkpoint)
+    ident = (os.path.realpath(checkpoint), info.st_size, info.st_mtime_ns, config.encoder, device)
     if ident not in _MODELS:
         try:
             state = load_checkpoint(checkpoint)

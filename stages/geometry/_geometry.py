@@ -246,7 +246,7 @@ def skeleton_main_path(skeleton: np.ndarray) -> np.ndarray:
     passes over the 8-connected pixel graph of the skeleton's largest
     component (its diameter, exact on a tree).
     """
-    from scipy.sparse import coo_matrix  # lazy, for start-up: scipy, numpy
+    from scipy.sparse import coo_matrix  # lazy, for start-up: scipy
     from scipy.sparse.csgraph import connected_components, dijkstra
 
     coords = np.argwhere(skeleton)
@@ -296,7 +296,7 @@ def _path_widths(dt: np.ndarray, path: np.ndarray, normal: np.ndarray) -> np.nda
     side along the path's normal, the tent's peak is (b + c + 1) / 2, so the
     width is b + c, exact for both.
     """
-    from scipy.ndimage import map_coordinates  # lazy, for start-up: scipy, numpy
+    from scipy.ndimage import map_coordinates  # lazy, for start-up: scipy
 
     centre = dt[path[:, 0], path[:, 1]]
     sides = [map_coordinates(dt, (path + sign * normal).T, order=1, mode="constant") for sign in (1.0, -1.0)]
@@ -385,7 +385,7 @@ def silhouette_edges(
     to its edge on the normal's side and on the other (n, 2), whether a side
     is occluded, and how many of its sides the image located.
     """
-    from scipy.ndimage import map_coordinates  # lazy, for start-up: scipy, numpy
+    from scipy.ndimage import map_coordinates  # lazy, for start-up: scipy
 
     reach = float(search.reach_px)
     s = np.arange(0.0, float(half.max()) + reach + _STEP_PX, _STEP_PX)
@@ -448,7 +448,7 @@ def _piece_paths(valid: np.ndarray, dt: np.ndarray) -> tuple[np.ndarray, np.ndar
     points, are left out, and with them pieces too short to have a middle;
     when no piece has one, the largest piece's whole path is the sample.
     """
-    from scipy.ndimage import find_objects, label  # lazy, for start-up: scipy, OpenCV
+    from scipy.ndimage import find_objects, label  # lazy, for start-up: scipy
 
     from stages.masks._erosion import lee_skeleton
 
@@ -515,7 +515,7 @@ def width_diameter(
     """
     if not valid.any():
         return {"reason": "no silhouette pixel with a depth"}
-    from scipy.ndimage import percentile_filter  # lazy, for start-up: scipy, OpenCV
+    from scipy.ndimage import percentile_filter  # lazy, for start-up: scipy
 
     from stages.masks._crops import squared_distance
 
@@ -670,7 +670,7 @@ def width_silhouette(mask: np.ndarray, box: Box, final: np.ndarray, raw: np.ndar
     within a fraction of a pixel), so sky and the background behind a grown
     boundary drop out.
     """
-    import cv2  # lazy, for start-up: OpenCV, numpy
+    import cv2  # lazy, for start-up: OpenCV
 
     crop, raw = mask[box.slices], raw[box.slices]
     known = np.isfinite(final)

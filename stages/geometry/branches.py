@@ -212,7 +212,6 @@ def branch_geometry(
     errors combined. A branch with fewer than ``min_points`` points gets
     null fields and a ``reason``.
     """
-
     search = geo.EdgeSearch(config.edge_reach, config.edge_band, config.edge_min_contrast, config.depth_tolerance)
     pad = math.ceil(config.edge_reach + config.edge_band) + 4 if config.width_edges == "image" else 0
     height, width_px = depth.values.shape

@@ -209,7 +209,6 @@ _PILLOW_LIMIT = threading.Lock()
 def image_header_size(path: str | os.PathLike[str]) -> tuple[int, int] | None:
     """``(W, H)`` an image file's header declares, without decoding its pixels (None: not a format whose
     header Pillow reads, or no readable image there)."""
-
     try:
         info = os.stat(path)
     except (OSError, ValueError):  # missing, unreadable, a NUL in the name: the reader says what is wrong

@@ -394,7 +394,6 @@ def _check_npz_members(path: Path) -> None:
     A zip member can expand a thousandfold (17 MB to 4 GB); each ``.npy`` member's header states its shape
     and type, read here before any data is.
     """
-
     total = 0
     try:
         with zipfile.ZipFile(path) as archive:

@@ -289,7 +289,7 @@ def approach_flight(config: ApproachFlightConfig) -> dict[str, object]:
     target), and the camera's pose in the world (the unmoved camera's
     frame of the scene).
     """
-    from stages.samples._flight import flight_poses, frame_count  # lazy, for start-up: stages.samples._flight, stages.samples._scene
+    from stages.samples._flight import flight_poses, frame_count  # lazy, for start-up: stages.samples._flight
     from stages.samples._scene import forest_layout, render_forest_scene
 
     plan = config.plan
@@ -569,7 +569,7 @@ def _check_size(what: np.ndarray, shape: tuple[int, int], *, field: str, file: s
 
 def _file_truth(config: StereoFilesConfig, calib: Calibration, shape: tuple[int, int]) -> GroundTruth | None:
     """The ground truth the config's truth files give, at the images' size (None without any)."""
-    from stages.depth.conversion import disparity_to_depth  # lazy, for start-up: stages.depth.conversion
+    from stages.depth.conversion import disparity_to_depth  # lazy, for start-up: pycocotools
     from stages.io._mask_files import read_masks  # lazy, for start-up: pycocotools
 
     if config.truth_disparity is None:

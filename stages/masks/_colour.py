@@ -178,7 +178,7 @@ def fit_color_model(lab: np.ndarray, core: np.ndarray, *, eps: float = 1e-3) -> 
     check_mask(core, "core")
     _check_lab(lab, core.shape)
     eps = check_real(eps, "eps", low=0.0)
-    from stages.masks import _kernels  # here: numba is slow to import
+    from stages.masks import _kernels  # lazy, for start-up: numba
 
     mean = np.empty(3)
     scatter = np.empty((3, 3))
@@ -227,7 +227,7 @@ def _as_float(lab: np.ndarray) -> np.ndarray:
 
 def _mahalanobis_image(lab: np.ndarray, region: np.ndarray, model: ColorModel) -> np.ndarray:
     """:math:`d_M` at the pixels of `region` of an (H, W, 3) image, 0 elsewhere."""
-    from stages.masks import _kernels  # here: numba is slow to import
+    from stages.masks import _kernels  # lazy, for start-up: numba
 
     out = np.zeros(region.shape)
     _kernels.mahalanobis(lab, region, model.mean, model.whitening, out)

@@ -173,7 +173,7 @@ def lee_skeleton(crop: np.ndarray) -> np.ndarray:
     The result is that of ``skimage.morphology.skeletonize(np.pad(crop, 1),
     method="lee")[1:-1, 1:-1]``, computed by a compiled 2-D kernel.
     """
-    from stages.masks import _kernels  # here: numba is slow to import
+    from stages.masks import _kernels  # lazy, for start-up: numba
 
     # The background frame lets the kernel read every neighbour unchecked.
     image = np.pad(crop, 1).view(np.uint8)

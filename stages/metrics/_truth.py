@@ -374,7 +374,6 @@ def geometry_errors(
     Null where the scene has no branch geometry or the branch was not
     measured.
     """
-
     branch = truth.branches[instance] if instance >= 0 else {}
     if record is None or "axis_points_mm" not in branch or truth.calibration is None:
         return GeometryErrors()

@@ -63,7 +63,7 @@ def figures(
     ``branch_tracks``), branches are named and coloured by their track, the
     same in every frame.
     """
-    from stages.metrics import _figures as draw  # lazy, for start-up: OpenCV, numpy
+    from stages.metrics import _figures as draw  # lazy, for start-up: OpenCV
 
     names = draw.BY_ID if tracks is None else draw.Names({int(b): int(t) for b, t in zip(tracks.branch_ids, tracks.track_ids) if t >= 0})
     drawn = {

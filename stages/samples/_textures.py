@@ -40,7 +40,7 @@ def _value_noise(coords: list[np.ndarray], seed: np.ndarray, period: np.ndarray 
     coordinate must lie in ``[0, period]`` and its lattice index wraps, so a
     coordinate running once around a tube closes up.
     """
-    from stages.samples._kernels import value_noise  # here: numba is slow to import
+    from stages.samples._kernels import value_noise  # lazy, for start-up: numba
 
     shape = np.broadcast_shapes(*(np.shape(x) for x in coords), np.shape(seed))
     points = np.empty((len(coords), int(np.prod(shape))), np.float64)

@@ -71,7 +71,7 @@ def footprint(
 ) -> Footprint | None:
     """The projected points (camera coordinates, mm), each a disc of ``radius_px``, within a frame of ``shape``
     (a footprint's part outside the frame cannot meet a mask); None when no point lands in the frame."""
-    import cv2  # lazy, for start-up: OpenCV, numpy
+    import cv2  # lazy, for start-up: OpenCV
 
     z = points_camera[:, 2]
     front = z > 1.0
@@ -111,7 +111,7 @@ def axis_gap(axis_a: np.ndarray, axis_b: np.ndarray) -> tuple[float, float]:
 
 def assign(cost: np.ndarray, admissible: np.ndarray) -> list[tuple[int, int]]:
     """Pairs (row, column) of least total cost among admissible ones; rows and columns used at most once."""
-    from scipy.optimize import linear_sum_assignment  # lazy, for start-up: scipy, numpy
+    from scipy.optimize import linear_sum_assignment  # lazy, for start-up: scipy
 
     if cost.size == 0 or not admissible.any():
         return []

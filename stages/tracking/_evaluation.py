@@ -114,7 +114,7 @@ def _percentile(values: list[float], q: float) -> float | None:
 def _identity_consistency(history: Mapping[Any, list[int]]) -> float | None:
     """The share of (frame, true branch) matches whose track is the branch's own, tracks and true branches
     paired one to one so that the most matches agree (IDF1's pairing, [Ris16]_)."""
-    from scipy.optimize import linear_sum_assignment  # lazy, for start-up: scipy, numpy
+    from scipy.optimize import linear_sum_assignment  # lazy, for start-up: scipy
 
     matched = sum(len(t) for t in history.values())
     if not matched:

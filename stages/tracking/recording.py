@@ -51,12 +51,12 @@ def flight_recording(
     Open the frames' files together: ``rerun out/<graph>/*/recording.rrd``.
     """
     try:
-        import rerun as rr  # lazy, for start-up: rerun, numpy
+        import rerun as rr  # lazy, for start-up: rerun
     except ImportError as exc:
         raise DagpipeError(f"stage 'flight_recording' needs the Rerun SDK: pip install 'dagpipe[rerun]' ({exc})") from None
     import cv2
 
-    from stages.metrics._colours import track_rgb  # lazy for start-up cost: OpenCV
+    from stages.metrics._colours import track_rgb  # lazy, for start-up: OpenCV
 
     rec = rr.RecordingStream("dagpipe", recording_id=config.recording_id)
     stream = rec.binary_stream()  # type: ignore[misc]  # Rerun's stubs

@@ -35,7 +35,7 @@ class BranchTracksConfig(Config):
 
 def _lab_mean(left: np.ndarray, mask: np.ndarray, box: Box) -> np.ndarray:
     """Mean CIELAB colour of the mask's pixels (only they are converted)."""
-    import cv2  # lazy, for start-up: OpenCV, numpy
+    import cv2  # lazy, for start-up: OpenCV
 
     pixels = left[box.slices][mask]
     if not pixels.size:

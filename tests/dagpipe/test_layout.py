@@ -108,14 +108,39 @@ def _lazy_import_runs(tree: ast.AST) -> list[list[ast.stmt]]:
     return runs
 
 
+# the names the comments give libraries, by their module
+LIBRARIES = {"OpenCV": "cv2", "Pillow": "PIL", "scikit-image": "skimage", "Dask": "distributed", "PyYAML": "yaml"}
+
+
+def _top_level_imports(tree: ast.Module) -> set[str]:
+    found = set()
+    for statement in tree.body:
+        if isinstance(statement, ast.Import):
+            found |= {a.name for a in statement.names} | {a.name.split(".")[0] for a in statement.names}
+        elif isinstance(statement, ast.ImportFrom) and not statement.level and statement.module:
+            found |= {statement.module, statement.module.split(".")[0]}
+    return found
+
+
 @pytest.mark.parametrize("package", ["dagpipe", "stages"])
 def test_every_lazy_import_says_why(package):
-    """An import inside a function is for start-up cost (or a platform) and says which in a comment on one of
-    its run's lines; one that saves nothing belongs at the top of the module."""
-    silent = []
+    """An import inside a function is there for start-up cost (or a platform) and says which in a ``# lazy``
+    comment on one of its run's lines, naming what it spares loading: never a library the module imports at
+    its top anyway. One that spares nothing belongs at the top of the module."""
+    problems = []
     for path in sorted((ROOT / package).rglob("*.py")):
         lines = path.read_text().splitlines()
-        for run in _lazy_import_runs(ast.parse("\n".join(lines))):
-            if not any("#" in lines[i] for statement in run for i in range(statement.lineno - 1, statement.end_lineno or statement.lineno)):
-                silent.append(f"{path.relative_to(ROOT)}:{run[0].lineno}: {lines[run[0].lineno - 1].strip()}")
-    assert silent == [], "lazy imports without a reason:\n" + "\n".join(silent)
+        tree = ast.parse("\n".join(lines))
+        loaded = _top_level_imports(tree)
+        for run in _lazy_import_runs(tree):
+            where = f"{path.relative_to(ROOT)}:{run[0].lineno}: {lines[run[0].lineno - 1].strip()}"
+            comments = [
+                lines[i].split("#", 1)[1] for st in run for i in range(st.lineno - 1, st.end_lineno or st.lineno) if "#" in lines[i]
+            ]
+            if not any("lazy" in c for c in comments):
+                problems.append(f"{where}: no reason given")
+            for comment in comments:
+                if "for start-up:" in comment:
+                    named = [n.strip() for n in comment.split("for start-up:", 1)[1].split(",")]
+                    problems += [f"{where}: the module imports {n} at its top already" for n in named if LIBRARIES.get(n, n) in loaded]
+    assert problems == [], "lazy imports:\n" + "\n".join(problems)

@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import textwrap
@@ -179,3 +180,46 @@ class TestConstants:
         }
         for what, change in changed.items():
             assert _constant_fingerprint(tmp_path / what.replace(" ", "_"), **change) != base, what
+
+    @pytest.mark.slow
+    def test_constants_however_bound(self, tmp_path):
+        """A star import, an import inside try, a table changed after its assignment, an object a call made
+        (a configured decorator) and a long chain of constants are all followed; a module run with
+        ``python -m`` resolves its relative imports."""
+        stage = CONSTANT_STAGE.replace(
+            "from ._tables import OFFSETS\n",
+            "from ._tables import OFFSETS\nfrom ._star import *\ntry:\n    from ._more import EXTRA\nexcept ImportError:\n    EXTRA = 0\n"
+            "import functools\n_memo = functools.lru_cache(maxsize=8)\nTABLE = {'a': 1}\nTABLE.update(a=2)\n"
+            + "".join(f"C{i} = C{i - 1} + 1\n" if i else "C0 = 1\n" for i in range(600)),
+        ).replace(
+            "return Numbers(numbers.values * SCALES[0] + OFFSETS[0] + _tables.BIAS)",
+            "return Numbers(numbers.values * SCALES[0] + OFFSETS[0] + _tables.BIAS + STAR + EXTRA + TABLE['a'] + C599 + _memo(len)(''))",
+        )
+        extra = {"_star.py": "STAR = 1\n", "_more.py": "EXTRA = 1\n"}
+
+        def fingerprint(name: str, stage_text: str = stage, **changes: str) -> str:
+            package = tmp_path / name / "fp_const"
+            package.mkdir(parents=True)
+            for file, text in {**extra, **changes}.items():
+                (package / file).write_text(text)
+            return _constant_fingerprint(tmp_path / name, stage=stage_text)
+
+        base = fingerprint("base")
+        for what, (stage_text, changes) in {
+            "star": (stage, {"_star.py": "STAR = 2\n"}),
+            "try": (stage, {"_more.py": "EXTRA = 2\n"}),
+            "mutation": (stage.replace("TABLE.update(a=2)", "TABLE.update(a=3)"), {}),
+            "decorator object": (stage.replace("maxsize=8", "maxsize=9"), {}),
+            "chain": (stage.replace("C0 = 1\n", "C0 = 2\n"), {}),
+        }.items():
+            assert fingerprint(what.replace(" ", "_"), stage_text, **changes) != base, what
+        # run as a script of its package: relative imports resolve from its spec
+        root = Path(__file__).resolve().parents[3]
+        main = tmp_path / "base" / "fp_const" / "stage_mod.py"
+        main.write_text(
+            main.read_text()
+            + "\nif __name__ == '__main__':\n    from dagpipe.model.codehash import code_fingerprint\n    print(code_fingerprint(probe.__wrapped__ if hasattr(probe, '__wrapped__') else probe))\n"
+        )
+        env = {**os.environ, "PYTHONPATH": f"{tmp_path / 'base'}{os.pathsep}{root}"}
+        out = subprocess.run([sys.executable, "-m", "fp_const.stage_mod"], capture_output=True, text=True, cwd=root, env=env)
+        assert out.returncode == 0, out.stderr
