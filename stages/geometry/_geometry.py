@@ -351,6 +351,21 @@ def _change_point(q: np.ndarray, s: np.ndarray, inside: np.ndarray, window_px: f
     return s[lo] + area[rows, hi] - area[rows, lo]
 
 
+def _masked_median(values: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    """Per row and channel, the median of ``values`` (n, k, c) over the positions ``keep`` (n, k) marks; NaN
+    where it marks none.
+
+    ``np.nanmedian`` of the values with the others NaN, to the bit (the middle value, or the two middle ones'
+    sum halved), from one sort instead of a masked median per channel.
+    """
+    ordered = np.sort(np.where(keep[..., None], values, np.nan), axis=1)  # NaN sorts last
+    count = keep.sum(axis=1)
+    rows = np.arange(values.shape[0])
+    low, high = np.maximum(count - 1, 0) // 2, np.minimum(count // 2, values.shape[1] - 1)
+    median = (ordered[rows, low] + ordered[rows, high]) / 2
+    return np.where(count[:, None] > 0, median, np.nan)
+
+
 def silhouette_edges(
     image: np.ndarray,
     silhouette: np.ndarray,
@@ -385,13 +400,14 @@ def silhouette_edges(
     to its edge on the normal's side and on the other (n, 2), whether a side
     is occluded, and how many of its sides the image located.
     """
-    from scipy.ndimage import map_coordinates  # lazy, for start-up: scipy
+    from stages.geometry import _kernels  # lazy, for start-up: numba
 
     reach = float(search.reach_px)
     s = np.arange(0.0, float(half.max()) + reach + _STEP_PX, _STEP_PX)
     tangent = np.column_stack([normal[:, 1], -normal[:, 0]])
     along = np.arange(-math.floor(search.band_px), math.floor(search.band_px) + 1, dtype=np.float64)
     colour = image.astype(np.float64)
+    inside = silhouette.astype(np.float64)[..., None]
     edges = np.zeros((len(path), 2))
     occluded = np.zeros(len(path), dtype=bool)
     located = np.zeros(len(path), dtype=np.int64)
@@ -405,19 +421,20 @@ def silhouette_edges(
         flat = coords.reshape(-1, 2).T
         in_frame = (flat[0] >= -0.5) & (flat[0] <= image.shape[0] - 0.5) & (flat[1] >= -0.5) & (flat[1] <= image.shape[1] - 0.5)
         shape = coords.shape[:3]
-        profile = np.stack(
-            [map_coordinates(colour[..., c], flat, order=1, mode="nearest").reshape(shape).mean(axis=2) for c in range(3)], axis=2
-        )
-        mask_profile = map_coordinates(silhouette.astype(np.float64), flat, order=1, mode="constant").reshape(shape).mean(axis=2)
+        sampled = np.empty((4, flat.shape[1]))
+        _kernels.bilinear(colour, flat[0], flat[1], True, sampled[:3])
+        _kernels.bilinear(inside, flat[0], flat[1], False, sampled[3:])
+        profile = np.stack([sampled[c].reshape(shape).mean(axis=2) for c in range(3)], axis=2)
+        mask_profile = sampled[3].reshape(shape).mean(axis=2)
         outside_frame = ~in_frame.reshape(shape).all(axis=2)
         # the branch's colour on this side's part of it, short of the mask's edge (shading darkens or brightens a
         # cylinder towards its silhouette, and the mask may have grown by up to about half the reach)
         inner_high = np.maximum(half - reach, 0.5 * half)
         inner_low = np.minimum(np.maximum(half - 1.5 * reach, 0.0), 0.5 * half)
         inner = (s[None, :] >= inner_low[:, None]) & (s[None, :] <= np.maximum(inner_high, 1.0)[:, None])
-        centre_colour = np.stack([np.nanmedian(np.where(inner, profile[..., c], np.nan), axis=1) for c in range(3)], axis=1)
+        centre_colour = _masked_median(profile, inner)
         outer = (s[None, :] >= (half + 0.5 * reach)[:, None]) & (s[None, :] <= (half + reach)[:, None])
-        background = np.stack([np.nanmedian(np.where(outer, profile[..., c], np.nan), axis=1) for c in range(3)], axis=1)
+        background = _masked_median(profile, outer)
         contrast = background - centre_colour
         norm2 = np.sum(contrast**2, axis=1)
         q = np.einsum("nkc,nc->nk", profile - centre_colour[:, None, :], contrast) / np.maximum(norm2, 1e-12)[:, None]
@@ -457,7 +474,10 @@ def _piece_paths(valid: np.ndarray, dt: np.ndarray) -> tuple[np.ndarray, np.ndar
     paths, normals, whole = [], [], np.zeros((0, 2), dtype=np.int64)
     # each piece on its own bounding box: a silhouette of many small pieces (needles) costs their pixels, not
     # the crop once per piece
+    on_skeleton = np.bincount(pieces[skeleton], minlength=count + 1)
     for piece, box in enumerate(find_objects(pieces), start=1):
+        if on_skeleton[piece] < 3 and on_skeleton[piece] <= whole.shape[0]:
+            continue  # its path, no longer than its skeleton, is too short to measure and to be the longest
         origin = np.array([box[0].start, box[1].start])
         path = skeleton_main_path(skeleton[box] & (pieces[box] == piece)) + origin
         if path.shape[0] > whole.shape[0]:
@@ -692,6 +712,8 @@ def bootstrap_axis(
     by :math:`\\sqrt{m / n}` gives the spread of all ``n`` (both shrink as
     :math:`1/\\sqrt{n}`) at a cost that does not grow with the branch.
     """
+    from stages.geometry import _kernels  # lazy, for start-up: numba
+
     n = points.shape[0]
     if n > subset:
         points = points[rng.choice(n, subset, replace=False)]
@@ -699,7 +721,9 @@ def bootstrap_axis(
     samples = points[rng.integers(0, points.shape[0], (resamples, points.shape[0]))]
     centred = samples - samples.mean(axis=1, keepdims=True)
     # each resample's principal direction: the top eigenvector of its scatter matrix (its first singular vector)
-    principal = np.linalg.eigh(np.einsum("rni,rnj->rij", centred, centred))[1][:, :, -1]
+    scatter = np.empty((centred.shape[0], centred.shape[2], centred.shape[2]))
+    _kernels.scatter_matrices(centred, scatter)
+    principal = np.linalg.eigh(scatter)[1][:, :, -1]
     cosine = np.abs(principal @ direction) / np.linalg.norm(principal, axis=1)
     angles = np.degrees(np.arccos(np.minimum(cosine, 1.0)))
     low, high = np.percentile(centred @ direction, [1, 99], axis=1)

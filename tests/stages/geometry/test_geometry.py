@@ -274,3 +274,47 @@ class TestBranchRecord:
         assert document["type"] == "BranchGeometry" and document["fields"]["branches"]["value"] == geometry.summary()
         assert list(geometry.summary()[1])[:4] == ["id", "points", "reason", "distance_mm"]
         assert set(BranchRecord.MEASURES) < set(geometry.summary()[0])
+
+
+class TestExactHelpers:
+    """The fast paths of the edge profiles compute what the library calls they replace, to the bit."""
+
+    @pytest.mark.parametrize("mode", ["nearest", "constant"])
+    def test_bilinear_sampling_is_map_coordinates(self, mode):
+        from scipy.ndimage import map_coordinates
+
+        from stages.geometry._kernels import bilinear
+
+        rng = np.random.default_rng(3)
+        for h, w in ((1, 1), (2, 7), (37, 53)):
+            image = rng.integers(0, 256, (h, w, 3)).astype(np.float64) + rng.random((h, w, 3))
+            rows = np.concatenate([rng.uniform(-9, h + 8, 4000), np.arange(-2, h + 2, dtype=float), [h - 1.0, 0.0, -0.5, -1.0]])
+            cols = np.concatenate([rng.uniform(-9, w + 8, 4000), np.full(h + 4, w - 1.0), [w - 1.0, -0.0, w - 0.5, 3.0]])
+            out = np.empty((3, rows.size))
+            bilinear(image, rows, cols, mode == "nearest", out)
+            for c in range(3):
+                expected = map_coordinates(image[..., c], np.stack([rows, cols]), order=1, mode=mode)
+                assert np.array_equal(out[c], expected), (h, w, c)
+
+    def test_scatter_matrices_are_einsum(self):
+        from stages.geometry._kernels import scatter_matrices
+
+        rng = np.random.default_rng(5)
+        for resamples, n in ((1, 1), (3, 7), (40, 2000)):
+            centred = rng.normal(0, 30, (resamples, n, 3)) * [1.0, 0.1, 0.01]
+            out = np.empty((resamples, 3, 3))
+            scatter_matrices(centred, out)
+            assert np.array_equal(out, np.einsum("rni,rnj->rij", centred, centred))
+
+    def test_masked_median_is_nanmedian(self):
+        rng = np.random.default_rng(4)
+        for trial in range(60):
+            n, k = rng.integers(1, 40), rng.integers(1, 30)
+            values = rng.normal(0, 80, (n, k, 3))
+            if trial % 2:
+                values = np.round(values)  # ties
+            keep = rng.random((n, k)) < rng.uniform(0, 1)
+            keep[0] = False  # a row with nothing kept
+            with np.errstate(invalid="ignore"), pytest.warns(RuntimeWarning):
+                expected = np.stack([np.nanmedian(np.where(keep, values[..., c], np.nan), axis=1) for c in range(3)], axis=1)
+            assert np.array_equal(geo._masked_median(values, keep), expected, equal_nan=True)
