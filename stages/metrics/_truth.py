@@ -141,18 +141,11 @@ def true_instance(
 
 def _fill_rows(values: np.ndarray) -> np.ndarray:
     """Each run of NaN in a row: the smaller of its two neighbours, or the one it has at a row's end."""
-    height, width = values.shape
-    flat = values.reshape(-1)
-    valid = np.isfinite(flat)
-    size = flat.size
-    # one pass over the flattened frame: numpy accumulates along a row's axis element by element, ten times slower
-    position = np.arange(size, dtype=np.int32 if size < 2**31 - 1 else np.int64)
-    before = np.maximum.accumulate(np.where(valid, position, -1))
-    after = np.minimum.accumulate(np.where(valid, position, size)[::-1])[::-1]
-    row_start = position - position % width
-    left = np.where(before >= row_start, flat[np.maximum(before, 0)], np.nan)
-    right = np.where(after < row_start + width, flat[np.minimum(after, size - 1)], np.nan)
-    return np.where(valid, flat, np.fmin(left, right)).reshape(height, width)  # fmin ignores the side a row's end lacks
+    from stages.metrics import _kernels  # lazy, for start-up: numba
+
+    filled = np.empty(values.shape, dtype=np.float32)
+    _kernels.fill_rows(np.ascontiguousarray(values, dtype=np.float32), filled)
+    return filled
 
 
 def fill_background(disparity: np.ndarray) -> np.ndarray:

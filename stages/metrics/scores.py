@@ -106,14 +106,11 @@ class MetricsConfig(Config):
 def right_view(disparity: np.ndarray) -> np.ndarray:
     """A left-view disparity map seen from the right camera: each pixel moved to ``x - d`` on its row, the
     nearer (larger d) winning where two land on one pixel, NaN where none does (what the left view hides)."""
-    height, width = disparity.shape
-    rows, cols = np.nonzero(np.isfinite(disparity))
-    d = disparity[rows, cols].astype(np.float64)
-    target = np.rint(cols - d).astype(np.int64)
-    inside = (target >= 0) & (target < width)
-    out = np.full(height * width, -np.inf)
-    np.maximum.at(out, rows[inside] * width + target[inside], d[inside])
-    return np.where(np.isfinite(out), out, np.nan).reshape(height, width).astype(np.float32)
+    from stages.metrics import _kernels  # lazy, for start-up: numba
+
+    out = np.full(disparity.shape, -np.inf)
+    _kernels.right_view_max(np.ascontiguousarray(disparity), out)
+    return np.where(np.isfinite(out), out, np.nan).astype(np.float32)
 
 
 def _mean_error(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, int]:
