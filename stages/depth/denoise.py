@@ -221,11 +221,15 @@ class GuidedFilterConfig(Config):
 
 @stage("guided_filter", outputs={"branch_depths": BranchDepths})
 def guided_filter(config: GuidedFilterConfig, branch_depths: BranchDepths, stereo: StereoPair) -> BranchDepths:
-    """V6 stage 4: RGB-guided filter (He et al. 2013) with multi-channel guidance."""
-    guidance = _guided.guidance_image(stereo.left, weights=config.weights)
+    """V6 stage 4: RGB-guided filter (He et al. 2013) with multi-channel guidance.
+
+    The guidance is computed on each branch's crop of the image only (it is a per-pixel map, so the crop's
+    values are the whole image's; the whole 1080p image's took most of the stage's time).
+    """
 
     def apply(z: np.ndarray, m: np.ndarray, k: int) -> np.ndarray:
-        return _guided.guided_filter(z, m, guidance[branch_depths.box(k).slices], radius=config.radius, eps=config.eps)
+        guidance = _guided.guidance_image(stereo.left[branch_depths.box(k).slices], weights=config.weights)
+        return _guided.guided_filter(z, m, guidance, radius=config.radius, eps=config.eps)
 
     return map_branches(branch_depths, apply)
 

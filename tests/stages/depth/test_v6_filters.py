@@ -195,6 +195,17 @@ class TestGuidanceImage:
         image = np.random.default_rng(8).integers(0, 256, (5, 6, 3), dtype=np.uint8)
         np.testing.assert_allclose(guidance_image(image, weights=(0.8, 0.6, 0.3, 0.3)), guidance_image(image), rtol=1e-6)
 
+    def test_a_crops_guidance_is_the_crop_of_the_images(self):
+        """The guided_filter stage computes the guidance on each branch's crop only: a per-pixel map, whatever
+        the crop's position and width (OpenCV's vector paths and their scalar tails agree to the bit)."""
+        rng = np.random.default_rng(9)
+        image = rng.integers(0, 256, (120, 700, 3), dtype=np.uint8)
+        whole = guidance_image(image)
+        for _ in range(200):
+            y0, x0 = rng.integers(0, 119), rng.integers(0, 699)
+            y1, x1 = y0 + rng.integers(1, 40), x0 + rng.integers(1, 300)
+            assert np.array_equal(guidance_image(image[y0:y1, x0:x1]), whole[y0:y1, x0:x1])
+
     @pytest.mark.parametrize(
         "weights",
         [(0.5, 0.5, 0.0), (0.4, 0.3, 0.15, -0.15), (0, 0, 0, 0), (0.4, math.nan, 0.1, 0.1), "abcd"],
