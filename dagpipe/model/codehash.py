@@ -316,13 +316,21 @@ def _definitions(path: str) -> _Definitions:
     return found
 
 
+def _package_of(module: types.ModuleType) -> str:
+    """The package a module's relative imports start from (its spec's parent: right for ``python -m`` too)."""
+    spec = getattr(module, "__spec__", None)
+    if spec is not None and spec.parent is not None:
+        return str(spec.parent)
+    return module.__name__ if getattr(module, "__path__", None) else module.__name__.rpartition(".")[0]
+
+
 def _source_module(statement: ast.ImportFrom, module: types.ModuleType) -> types.ModuleType | None:
     """The module a ``from ... import`` of ``module`` reads, if it is loaded (None for one that is not)."""
-    spec = getattr(module, "__spec__", None)
-    parent = (spec.parent if spec is not None else None) or getattr(module, "__package__", None) or ""
     try:
         name = (
-            importlib.util.resolve_name("." * statement.level + (statement.module or ""), parent) if statement.level else statement.module
+            importlib.util.resolve_name("." * statement.level + (statement.module or ""), _package_of(module))
+            if statement.level
+            else statement.module
         )
     except (ImportError, ValueError):
         return None
@@ -418,8 +426,7 @@ def _fingerprint(fn: Callable[..., Any], extra: tuple[Any, ...]) -> tuple[str, s
         for chain in _referenced_names(tree):
             walk.follow(chain, module, namespace)
         if module is not None:
-            importer = module.__name__ if getattr(module, "__path__", None) else module.__name__.rpartition(".")[0]
-            lazily_imported.update(_imported_modules(tree, importer, package, local_only=True))
+            lazily_imported.update(_imported_modules(tree, _package_of(module), package, local_only=True))
     # sorted: the digest must not depend on the order in which functions were visited
     module_hash = xxhash.xxh3_128()
     _module_fingerprints(sorted(lazily_imported), package, module_hash, files, set())

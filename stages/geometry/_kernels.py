@@ -3,8 +3,7 @@ profiles across a silhouette's edges (set-up and the kernels' contract: :mod:`st
 
 from __future__ import annotations
 
-import math
-
+import numpy as np
 from numba import prange
 
 from stages._numba import jit_parallel
@@ -29,15 +28,17 @@ def bilinear(image, rows, cols, nearest, out):
             for k in range(channels):
                 out[k, p] = 0.0
             continue
-        floor_r, floor_c = math.floor(r), math.floor(c)
+        floor_r, floor_c = np.floor(r), np.floor(c)  # floats: math.floor gives an integer, which overflows
         wr0 = 1.0 - (r - floor_r)
         wc0 = 1.0 - (c - floor_c)
         wr1 = 1.0 - wr0
         wc1 = 1.0 - wc0
-        r0 = min(max(int(floor_r), 0), h - 1)
-        c0 = min(max(int(floor_c), 0), w - 1)
-        r1 = min(max(int(floor_r) + 1, 0), h - 1)
-        c1 = min(max(int(floor_c) + 1, 0), w - 1)
+        # the taps' rows and columns clamped as floats first (a far point's taps are the edge's either way), so
+        # none is beyond int64's range when converted
+        row = int(min(max(floor_r, -1.0), float(h)))
+        col = int(min(max(floor_c, -1.0), float(w)))
+        r0, r1 = min(max(row, 0), h - 1), min(max(row + 1, 0), h - 1)
+        c0, c1 = min(max(col, 0), w - 1), min(max(col + 1, 0), w - 1)
         for k in range(channels):
             t = 0.0
             t += image[r0, c0, k] * wr0 * wc0

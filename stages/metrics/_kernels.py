@@ -50,6 +50,9 @@ def right_view_max(disparity, out):
         for x in range(width):
             d = np.float64(disparity[y, x])
             if math.isfinite(d):
-                target = int(np.rint(x - d))
-                if 0 <= target < width and d > out[y, target]:
-                    out[y, target] = d
+                column = np.rint(x - d)
+                # compared before the conversion: a float beyond int64's range has no integer to convert to
+                if 0 <= column < width:
+                    target = int(column)
+                    if d > out[y, target]:
+                        out[y, target] = d

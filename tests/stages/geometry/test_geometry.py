@@ -288,12 +288,15 @@ class TestExactHelpers:
         rng = np.random.default_rng(3)
         for h, w in ((1, 1), (2, 7), (37, 53)):
             image = rng.integers(0, 256, (h, w, 3)).astype(np.float64) + rng.random((h, w, 3))
-            rows = np.concatenate([rng.uniform(-9, h + 8, 4000), np.arange(-2, h + 2, dtype=float), [h - 1.0, 0.0, -0.5, -1.0]])
-            cols = np.concatenate([rng.uniform(-9, w + 8, 4000), np.full(h + 4, w - 1.0), [w - 1.0, -0.0, w - 0.5, 3.0]])
+            far = [1e30, -1e30, 3e19, 0.5]  # beyond int64's range (where map_coordinates itself overflows): the edge's taps
+            rows = np.concatenate([rng.uniform(-9, h + 8, 4000), np.arange(-2, h + 2, dtype=float), [h - 1.0, 0.0, -0.5, -1.0], far])
+            cols = np.concatenate([rng.uniform(-9, w + 8, 4000), np.full(h + 4, w - 1.0), [w - 1.0, -0.0, w - 0.5, 3.0], far[::-1]])
             out = np.empty((3, rows.size))
             bilinear(image, rows, cols, mode == "nearest", out)
+            # a far point samples as the point just beyond the edge (integral: its taps are the edge's alone)
+            near = np.stack([np.where(np.abs(x) > 1e6, np.clip(x, -1, n), x) for x, n in ((rows, h), (cols, w))])
             for c in range(3):
-                expected = map_coordinates(image[..., c], np.stack([rows, cols]), order=1, mode=mode)
+                expected = map_coordinates(image[..., c], near, order=1, mode=mode)
                 assert np.array_equal(out[c], expected), (h, w, c)
 
     def test_scatter_matrices_are_einsum(self):

@@ -39,6 +39,7 @@ def _maps(rng: np.random.Generator):
         values[rng.random((height, width)) < missing] = np.nan
         values[rng.random((height, width)) < 0.02] = np.inf
         values[: max(1, height // 5)] = np.nan  # whole rows without an estimate
+        values.flat[rng.integers(0, values.size, 3)] = [3e38, -3e38, 1e20]  # finite, far beyond int64's range
         yield np.round(values * 2) / 2 if width % 2 else values  # ties
 
 
