@@ -26,8 +26,9 @@ def _right_view_by_numpy(disparity: np.ndarray) -> np.ndarray:
     height, width = disparity.shape
     rows, cols = np.nonzero(np.isfinite(disparity))
     d = disparity[rows, cols].astype(np.float64)
-    target = np.rint(cols - d).astype(np.int64)
-    inside = (target >= 0) & (target < width)
+    column = np.rint(cols - d)
+    inside = (column >= 0) & (column < width)  # before the cast: a float beyond int64's range has no integer
+    target = np.where(inside, column, 0).astype(np.int64)
     out = np.full(height * width, -np.inf)
     np.maximum.at(out, rows[inside] * width + target[inside], d[inside])
     return np.where(np.isfinite(out), out, np.nan).reshape(height, width).astype(np.float32)
@@ -39,8 +40,10 @@ def _maps(rng: np.random.Generator):
         values[rng.random((height, width)) < missing] = np.nan
         values[rng.random((height, width)) < 0.02] = np.inf
         values[: max(1, height // 5)] = np.nan  # whole rows without an estimate
+        if width % 2:
+            values = np.round(values * 2) / 2  # ties
         values.flat[rng.integers(0, values.size, 3)] = [3e38, -3e38, 1e20]  # finite, far beyond int64's range
-        yield np.round(values * 2) / 2 if width % 2 else values  # ties
+        yield values
 
 
 def test_background_fill_is_the_numpy_definition():
