@@ -66,6 +66,11 @@ class Store(ABC):
     def entries(self) -> Iterator[EntryInfo]:
         """Every entry; a damaged one with ``provenance["corrupt"]`` saying why."""
 
+    def flush(self) -> None:
+        """Return once every entry saved so far is stored (a store that writes behind the run waits for its
+        writer, :class:`~dagpipe.cache.behind.WriteBehindStore`); most stores store on save."""
+        return None
+
     def _check_writable(self, doing: str) -> None:
         if self.read_only:
             raise CacheError(f"the cache was opened read-only; cannot {doing}")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import signal
 import sys
 import time
@@ -60,6 +61,14 @@ def add_commands(sub: Any) -> None:
         "headline; Ctrl-C stops, the same command resumes",
     )
     p.add_argument("--poll", type=float, default=0.5, metavar="S", help="--follow: seconds between looks at DIR (default 0.5)")
+    p.add_argument(
+        "--settle",
+        type=float,
+        default=1.0,
+        metavar="S",
+        help="--follow: seconds a frame's files must stand still before it runs, so that no file is read while it is "
+        "written (default 1); 0 for a camera that moves each finished file into place (a rename)",
+    )
     p.set_defaults(func=cmd_run)
     command("plan", "Show which stages would run and why, without running anything.").set_defaults(func=cmd_plan)
     p = command("show", "Draw the DAG, coloured by status (ran in the last run, cached, would run).")
@@ -100,7 +109,10 @@ def _follow(args: argparse.Namespace, graph: Graph, out_dir: Path) -> int:
 
     if args.executor != "local":
         raise InputError("--follow runs each frame here as it arrives (--executor local)", field="executor", file="--follow")
-    follower = Follower(graph, str(args.follow), args.cache, out_dir, targets=args.target)
+    for field, value, least in (("poll", args.poll, 1e-3), ("settle", args.settle, 0.0)):
+        if not (math.isfinite(value) and value >= least):
+            raise InputError(f"--{field} {value:g}: give a finite number of seconds, at least {least:g}", field=field, file="--follow")
+    follower = Follower(graph, str(args.follow), args.cache, out_dir, targets=args.target, settle_s=args.settle)
     if not args.quiet:
         err(f"{graph.name}: following {args.follow} every {args.poll:g} s (Ctrl-C stops; the same command resumes)")
 
@@ -125,14 +137,16 @@ def _follow(args: argparse.Namespace, graph: Graph, out_dir: Path) -> int:
                     err(f"frame {event.frame} {event.text}")
             time.sleep(args.poll)
     except KeyboardInterrupt:
-        follower.flush()
-        done = len(follower.records)
-        if not args.quiet:
-            err(f"stopped: {done} frame{'s' * (done != 1)} done, outputs in {out_dir}; the same command goes on from here")
-        if follower.failing is not None:
-            err(f"error: stopped while frame '{follower.failing}' fails (see above)")
-            return 1
-        return strict(args, follower.warnings)
+        pass
+    finally:
+        follower.close()
+    done = len(follower.records)
+    if not args.quiet:
+        err(f"stopped: {done} frame{'s' * (done != 1)} done, outputs in {out_dir}; the same command goes on from here")
+    if follower.failing is not None:
+        err(f"error: stopped while frame '{follower.failing}' fails (see above)")
+        return 1
+    return strict(args, follower.warnings)
 
 
 def _run_frames(args: argparse.Namespace, graph: Graph, frames: list[Frame], out_dir: Path) -> int:
@@ -174,6 +188,13 @@ def _run_frames(args: argparse.Namespace, graph: Graph, frames: list[Frame], out
     if not args.quiet:
         failed = sum(not f.ok for f in result.frames)
         err(f"{graph.name}: {len(frames) - failed}/{len(frames)} frames done in {result.seconds:.2f} s; outputs in {out_dir}")
+        timing = result.timing
+        if timing["median_latency_s"] is not None:
+            rate = f", {timing['frames_per_s']:.2f} frames/s" if timing["frames_per_s"] else ""
+            err(
+                f"latency: the first frame {timing['first_latency_s']:.2f} s (imports, compilation); the {len(frames) - 1} "
+                f"after it {timing['median_latency_s']:.2f} s median, {timing['max_latency_s']:.2f} s at most{rate}"
+            )
     warned = sum(len(w) for f in result.frames if f.result is not None for w in f.result.warnings.values())
     return result.exit_code or strict(args, warned)
 

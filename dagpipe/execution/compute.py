@@ -393,6 +393,7 @@ class Execution:
         has no entry: it is not recorded, so the next run explains itself as
         this one would have.
         """
+        self.cache.store.flush()  # records name entries: those a store writes behind the run are stored first
         running = {k for k, r in self.reports.items() if r.status == "running"}
         for node_id, record in self.records.items():
             if node_id not in running:
@@ -654,10 +655,13 @@ def _write_outputs(execution: Execution, result: "RunResult", names: Iterable[st
 
 
 def finish(execution: Execution, graph: Graph, exports: list[str], out_dir: str | os.PathLike[str] | None) -> RunResult:
-    """Commit a finished execution's records, export its outputs and write ``run.json``."""
-    execution.commit()
+    """Export a finished execution's outputs, write ``run.json`` and commit its records (after the outputs:
+    a store writing behind the run may still be writing, :meth:`Execution.commit`; also when the export fails)."""
     out = None if out_dir is None else Path(out_dir)
     result = RunResult(graph, execution.reports, execution, out)
-    if out is not None:
-        _write_outputs(execution, result, exports, out)
+    try:
+        if out is not None:
+            _write_outputs(execution, result, exports, out)
+    finally:
+        execution.commit()
     return result

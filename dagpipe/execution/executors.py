@@ -23,6 +23,7 @@ import multiprocessing
 import os
 import platform
 import socket
+import statistics
 import struct
 import sys
 import time
@@ -114,6 +115,23 @@ class FramesResult:
         return aggregate_metrics([f["metrics"] for f in self.frame_records() if f["status"] == "ok"])
 
     @property
+    def timing(self) -> dict[str, float | int | None]:
+        """The frames' latencies (from the run's first work on a frame to its end), the first frame apart (it
+        pays the imports and compilations), and the throughput after it: frames per second between the first
+        frame's end and the last's."""
+        records = self.frame_records()
+        latencies = [f["latency_s"] for f in records if f.get("latency_s") is not None]
+        ends = sorted(f["finished_s"] for f in records if f.get("finished_s") is not None)
+        span = ends[-1] - ends[0] if len(ends) > 1 else 0.0
+        return {
+            "frames": len(records),
+            "first_latency_s": latencies[0] if latencies else None,
+            "median_latency_s": round(statistics.median(latencies[1:]), 3) if len(latencies) > 1 else None,
+            "max_latency_s": max(latencies[1:]) if len(latencies) > 1 else None,
+            "frames_per_s": round((len(ends) - 1) / span, 3) if span > 0 else None,
+        }
+
+    @property
     def exit_code(self) -> int:
         return max((f.exit_code for f in self.frames), default=0)
 
@@ -151,6 +169,7 @@ class FramesResult:
             "frames": self.frame_records(),
             "aggregate": self.aggregate,
             "seconds": round(self.seconds, 3),
+            "timing": self.timing,
             "out_dir": None if self.out_dir is None else str(self.out_dir),
             "dashboard": self.dashboard,
         }
@@ -209,7 +228,7 @@ class PoolExecutor(Executor):
     def __init__(self, cache: Cache, workers: int) -> None:
 
         self.cache = cache
-        self.workers = workers
+        self.workers = self.capacity = workers
         _quiet_resource_tracker()
         self.context = multiprocessing.get_context("spawn")  # no fork of a process holding threads
         self.pool = ProcessPoolExecutor(workers, mp_context=self.context)
@@ -352,7 +371,8 @@ class DaskExecutor(Executor):
         return None if link is None else str(link)
 
     def submit(self, task: Task, inputs: Callable[[], Mapping[str, Any]]) -> Hashable:
-        future = self.client.submit(run_task, self.cache, task, key=f"{task.node.stage.name}-{task.key}", pure=False)
+        # Dask runs the highest priority first: the earliest frame's tasks
+        future = self.client.submit(run_task, self.cache, task, key=f"{task.node.stage.name}-{task.key}", pure=False, priority=-task.order)
         self.completed.add(future)
         return future
 
@@ -511,24 +531,24 @@ def open_executor(
     first cache miss (a fully cached run starts nothing). Close it when done."""
     if executor == "local":
         return InlineExecutor(cache)
+    processes = workers or os.cpu_count() or 1
 
     def start() -> Executor:
-        started = (
-            PoolExecutor(cache, workers or os.cpu_count() or 1) if executor == "processes" else DaskExecutor(cache, workers, scheduler, tls)
-        )
+        started = PoolExecutor(cache, processes) if executor == "processes" else DaskExecutor(cache, workers, scheduler, tls)
         if on_start is not None:
             on_start(started.dashboard)
         return started
 
-    return _LazyExecutor(start)
+    return _LazyExecutor(start, processes if executor == "processes" else None)
 
 
 class _LazyExecutor(Executor):
     """Starts the pool or cluster on the first cache miss: a fully cached run starts nothing."""
 
-    def __init__(self, start: Callable[[], Executor]) -> None:
+    def __init__(self, start: Callable[[], Executor], capacity: int | None) -> None:
         self._start = start
         self._executor: Executor | None = None
+        self.capacity = capacity
 
     @property
     def dashboard(self) -> str | None:

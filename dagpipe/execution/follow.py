@@ -27,6 +27,7 @@ coming from the cache.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import stat
 import time
@@ -35,6 +36,8 @@ from pathlib import Path
 from typing import Any
 
 from dagpipe.cache import open_cache
+from dagpipe.cache.behind import WriteBehindStore
+from dagpipe.cache.memory import MemoryStore
 from dagpipe.errors import InputError
 from dagpipe.execution.compute import RunResult, check_out_dir, check_targets
 from dagpipe.model.dataset import Frame, expand_frames, follow_dataset
@@ -189,8 +192,10 @@ class Follower:
 
         if not os.path.isdir(self.directory):
             raise InputError("--follow needs the folder the frames are written to", field="follow", file=self.directory)
-        self.cache = open_cache(self.cache)
-        check_out_dir(self.out_dir, self.cache)  # mistakes of the whole run end it, before any frame
+        cache = open_cache(self.cache)
+        check_out_dir(self.out_dir, cache)  # mistakes of the whole run end it, before any frame
+        # the cache's writes are not on a frame's path: a thread writes its entries while the next one runs
+        self.cache = cache if isinstance(cache.store, MemoryStore) else dataclasses.replace(cache, store=WriteBehindStore(cache.store))
         check_targets(self.graph, self.targets)
         self.graph = follow_dataset(self.graph, self.directory)
 
@@ -276,6 +281,7 @@ class Follower:
             return None
         from dagpipe.execution.executors import run_frames  # lazy, for start-up: dagpipe.execution.executors
 
+        still = max((info[1] for _, _, _, info in state if info is not None), default=time.time_ns())
         try:
             result = run_frames([frame], self.cache, targets=self.targets, out_dir=self.out_dir, progress=False, after=self._last)
             outcome = result.frames[0]
@@ -290,7 +296,8 @@ class Follower:
         self._seen.pop(frame.name, None)
         self.failing = None
         run = outcome.result
-        self.records.append(outcome.as_json())
+        # from the last change of its files (their clock, as the writer's) to its outputs written
+        self.records.append({**outcome.as_json(), "since_files_s": round((time.time_ns() - still) / 1e9, 3)})
         self.warnings += sum(len(w) for w in run.warnings.values())
         self._done.add(frame.name)
         self._last = run  # the only run kept: the next frame continues its state
@@ -299,6 +306,14 @@ class Follower:
         if all(s == "cached" for s in run.status.values()):
             return Event("cached", frame.name)
         return Event("done", frame.name, lines=tuple(headlines(run)))
+
+    def close(self) -> None:
+        """Write the summary and the cache entries still being written; what a stop runs."""
+        try:
+            self.flush()
+        finally:
+            if isinstance(self.cache.store, WriteBehindStore):
+                self.cache.store.close()
 
     def flush(self) -> None:
         """Write ``dataset.json`` and ``frames.md`` of the frames done (at most every ``write_s`` while frames keep coming)."""

@@ -27,10 +27,11 @@ that dies alone counts against its ``retries``.
 
 from __future__ import annotations
 
+import heapq
+import itertools
 import logging
 import time
 from abc import ABC, abstractmethod
-from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Collection, Hashable, Iterable, Mapping
@@ -59,6 +60,7 @@ class Task:
     graph_name: str
     graph_file: str | None
     inputs: Mapping[str, tuple[str, str]]  # port -> (entry key, output name)
+    order: int = 0  # the position of the first frame that waits on it: of the tasks ready, the lowest goes first
 
 
 @dataclass
@@ -102,6 +104,10 @@ class Executor(ABC):
 
     synchronous = False  # True: a task is done when submit returns
     computes = True  # False: a plan's, whose tasks only say they would run
+    # How many tasks it runs at once (None: it takes all and orders them itself, by Task.order). The loop
+    # holds the others back, so that a worker that frees up takes the earliest frame's next task, not the
+    # next frame's source: a frame's outputs come out one frame's time after it started, not at the end.
+    capacity: int | None = None
 
     @property
     def dashboard(self) -> str | None:
@@ -175,6 +181,8 @@ class FrameOutcome:
     node: str | None = None
     status: dict[str, str] | None = None  # a failed frame's node statuses up to the failure
     exception: DagpipeError | None = None  # what failed it, when it failed in this process (a worker's says only its text)
+    latency_s: float | None = None  # from the run's first work on it (a task submitted, an entry found) to its end
+    finished_s: float | None = None  # from the start of the run to its end
 
     @property
     def ok(self) -> bool:
@@ -199,6 +207,8 @@ class FrameOutcome:
             "ran": ran,
             "cached": len(status) - ran,
             "metrics": self.result.metrics if self.result is not None else None,
+            "latency_s": None if self.latency_s is None else round(self.latency_s, 3),
+            "finished_s": None if self.finished_s is None else round(self.finished_s, 3),
         }
 
 
@@ -215,6 +225,8 @@ class FrameProgress:
         self.waiting = 0
         self.settled = 0  # nodes with a final status
         self.started: dict[str, float] = {}
+        self.position = 0  # its place in the run: the scheduler serves earlier frames first
+        self.began: float | None = None  # when the run first worked on it
         self.outcome: FrameOutcome | None = None
         self.exception: DagpipeError | None = None  # what stopped it, for a caller that raises it
         self.before: FrameProgress | None = None  # the previous frame, where a node takes its outputs ('previous')
@@ -251,12 +263,15 @@ class Scheduler:
         self.on_frame = on_frame or (lambda frame: None)
         self.waiters: dict[str, list[tuple[FrameProgress, str]]] = {}  # task key -> the nodes waiting on it
         self.tasks: dict[str, tuple[Task, Callable[[], Mapping[str, Any]]]] = {}
-        self.queue: deque[str] = deque()  # tasks to submit, in the order they became ready
+        # tasks to submit, a heap of (order, arrival, key): the earliest frame's first, then first come
+        self.queue: list[tuple[int, int, str]] = []
+        self.arrivals = itertools.count()
         self.in_flight: dict[Hashable, str] = {}
         self.attempts: dict[str, int] = {}
         self.suspects: set[str] = set()  # tasks in flight when a worker died
         self.alone: set[str] = set()  # suspects running alone (their death is their own)
         self.to_key: dict[FrameProgress, None] = {}
+        self.start = time.perf_counter()
 
     def run(self, frames: list[FrameProgress], after: Execution | None = None) -> None:
         """Run ``frames`` in order; ``after`` is the finished run of the frame before the first (none: it is the first)."""
@@ -265,6 +280,9 @@ class Scheduler:
             for before, later in zip(frames, frames[1:]):
                 later.before, before.after = before, later
                 later.execution.previous = before.execution
+        self.start = time.perf_counter()
+        for position, frame in enumerate(frames):
+            frame.position = position
         try:
             for frame in frames:
                 self.key_ready_nodes(frame)
@@ -338,9 +356,9 @@ class Scheduler:
                         inputs.update(
                             {port: (execution.previous.infos[ref.node].key, ref.output or "") for port, ref in node.previous.items()}
                         )
-                    task = Task(parts.key, node, parts, graph.name, graph.file, inputs)
+                    task = Task(parts.key, node, parts, graph.name, graph.file, inputs, order=frame.position)
                     self.tasks[parts.key] = (task, execution.inputs_of(node))
-                    self.queue.append(parts.key)
+                    heapq.heappush(self.queue, (task.order, next(self.arrivals), parts.key))
                 self.waiters.setdefault(parts.key, []).append((frame, node_id))
                 if self.executor.synchronous:  # done now: the next node in order may need it
                     self.submit_queued()
@@ -374,17 +392,24 @@ class Scheduler:
             self.finished(self.in_flight.pop(handle), result)
 
     def submit_queued(self) -> None:
-        """Submit queued tasks; while a worker death is unexplained, one suspect at a time."""
-        while self.queue:
+        """Submit queued tasks, the earliest frame's first, as many as the executor runs at once; while a
+        worker death is unexplained, one suspect at a time."""
+        capacity = self.executor.capacity
+        while self.queue and (capacity is None or len(self.in_flight) < capacity):
             if self.suspects:
                 if self.in_flight:
                     return
-                key = next(k for k in self.queue if k in self.suspects)
-                self.queue.remove(key)
+                entry = min(e for e in self.queue if e[2] in self.suspects)
+                self.queue.remove(entry)
+                heapq.heapify(self.queue)
+                key = entry[2]
                 self.alone.add(key)
             else:
-                key = self.queue.popleft()
+                key = heapq.heappop(self.queue)[2]
             task, inputs = self.tasks[key]
+            now = time.perf_counter()
+            for frame, _ in self.waiters[key]:
+                frame.began = frame.began or now
             self.in_flight[self.executor.submit(task, inputs)] = key
             if self.suspects:
                 return
@@ -398,7 +423,7 @@ class Scheduler:
                 log.warning("a worker died while computing %s; retrying (%d/%d)", key, self.attempts.get(key, 0), self.retries)
                 self.suspects.add(key)
                 self.alone.discard(key)
-                self.queue.appendleft(key)
+                heapq.heappush(self.queue, (-1, next(self.arrivals), key))  # before any other
                 return
             result = TaskResult.failed(key, f"the worker died {self.attempts[key]} times computing this node")
         self.suspects.discard(key)
@@ -448,6 +473,7 @@ class Scheduler:
             return None
 
     def conclude_node(self, frame: FrameProgress, node: Node, report: NodeReport) -> None:
+        frame.began = frame.began or time.perf_counter()
         frame.execution.release_inputs(node)
         frame.settled += 1
         self.on_node(frame, report)
@@ -479,7 +505,7 @@ class Scheduler:
         except DagpipeError as exc:  # the failure reported is the frame's own, not this one
             log.warning("frame '%s': its records could not be kept: %s", name, exc)
         execution.release_previous()
-        self.on_frame(frame)
+        self._ended(frame)
 
     def finish(self, frame: FrameProgress) -> None:
         execution = frame.execution
@@ -487,7 +513,7 @@ class Scheduler:
         name = frame.frame.name
         if not self.executor.computes:  # a plan: nothing to commit or export
             frame.outcome = FrameOutcome(name, status={n: r.status for n, r in execution.reports.items()})
-            self.on_frame(frame)
+            self._ended(frame)
             return
         try:
             result = finish(execution, frame.frame.graph, frame.exports, frame_dir(self.out, frame.frame))
@@ -498,4 +524,11 @@ class Scheduler:
         else:
             frame.outcome = FrameOutcome(name, result=result)
         execution.release_previous()  # exported (a corrupt entry healed on the way): the frame before is no longer needed
+        self._ended(frame)
+
+    def _ended(self, frame: FrameProgress) -> None:
+        assert frame.outcome is not None
+        now = time.perf_counter()
+        frame.outcome.latency_s = now - (frame.began or now)
+        frame.outcome.finished_s = now - self.start
         self.on_frame(frame)

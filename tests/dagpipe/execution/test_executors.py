@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import statistics
 import subprocess
 import sys
 import time
@@ -81,6 +82,21 @@ class TestFrames:
         assert result.aggregate["count"]["mean"] == 20
         again = run_frames(expand_frames(dagpipe.load_graph(toy(tmp_path))), tmp_path / "cache", progress=False)
         assert all(set(f.result.status.values()) == {"cached"} for f in again.frames)
+
+    def test_every_frame_says_its_latency_and_the_run_its_throughput(self, tmp_path, capsys):
+        graph = str(toy(tmp_path))
+        assert main(["run", graph, "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "out")]) == 0
+        said = capsys.readouterr().err
+        assert "latency: the first frame " in said and "the 3 after it " in said and "frames/s" in said
+        record = json.loads((tmp_path / "out" / "dataset.json").read_text())
+        latencies = [f["latency_s"] for f in record["frames"]]
+        ends = [f["finished_s"] for f in record["frames"]]
+        assert ends == sorted(ends) and all(0 < la <= e for la, e in zip(latencies, ends))
+        timing = record["timing"]
+        assert timing["frames"] == 4 and timing["first_latency_s"] == latencies[0]
+        assert timing["median_latency_s"] == round(statistics.median(latencies[1:]), 3)
+        assert timing["max_latency_s"] == max(latencies[1:])
+        assert timing["frames_per_s"] == pytest.approx(3 / (ends[-1] - ends[0]), rel=0.01)
 
     def test_plan_per_frame_and_run_refuses_a_dataset(self, tmp_path, capsys):
         graph = toy(tmp_path)
@@ -302,12 +318,13 @@ class TestDask:
     @pytest.mark.slow
     def test_flight_on_two_workers_equals_local(self, tmp_path):
         graph = str(ROOT / "graphs" / "flight_demo.yaml")
-        local = run_cli("run", graph, *SMALL, "--cache", str(tmp_path / "c_local"), "--out", str(tmp_path / "local"), "--json")
+        four = [*SMALL, "--set", "stereo.frames=4"]
+        local = run_cli("run", graph, *four, "--cache", str(tmp_path / "c_local"), "--out", str(tmp_path / "local"), "--json")
         assert local.returncode == 0, local.stderr
         dask = run_cli(
             "run",
             graph,
-            *SMALL,
+            *four,
             "--cache",
             str(tmp_path / "c_dask"),
             "--out",
@@ -330,7 +347,7 @@ class TestDask:
         again = run_cli(
             "run",
             graph,
-            *SMALL,
+            *four,
             "--cache",
             str(tmp_path / "c_dask"),
             "--out",

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import json
 import os
 import time
 
 import pytest
 
 from dagpipe import load_graph
+from dagpipe.cache.behind import WriteBehindStore
+from dagpipe.cache.local import LocalZarrStore
 from dagpipe.errors import GraphError, InputError
 from dagpipe.execution.follow import Follower
 
@@ -174,3 +177,31 @@ def test_a_listing_younger_than_the_clock_tick_is_not_reused(tmp_path):
     assert _kinds(follower.look()) == [("done", "f1")]
     # the folder changed just now: a file written within the same tick would leave its time as it is
     assert follower._listing.lookup(follower.graph)[0] is None
+
+
+def test_the_cache_is_written_behind_each_frame_and_every_frame_says_how_long_after_its_files(tmp_path):
+    folder, follower = _follower(tmp_path)
+    assert isinstance(follower.cache.store, WriteBehindStore)
+    _write(folder, "f1", "1 2", age_s=5.0)
+    _write(folder, "f2", "10")
+    assert _kinds(follower.look()) == [("done", "f1"), ("done", "f2")]
+    follower.close()  # what a stop runs: every entry stored, the summary written
+    frames = json.loads((tmp_path / "out" / "dataset.json").read_text())["frames"]
+    since = [f["since_files_s"] for f in frames]
+    assert since[0] >= 5.0 and 0 <= since[1] < 5.0  # from the files' last change, not from the look that saw them
+    stored = LocalZarrStore(tmp_path / "cache").entries()
+    assert {e.provenance["node"] for e in stored} == {"source", "total"}
+    again = Follower(load_graph(tmp_path / "live.yaml"), str(folder), tmp_path / "cache", tmp_path / "out2", settle_s=0.0)
+    assert _kinds(again.look()) == [("cached", "f2")]
+
+
+@pytest.mark.parametrize(
+    ("option", "message"), [("--settle=-1", "--settle -1: give a finite number"), ("--poll=0", "--poll 0: give a finite number")]
+)
+def test_the_live_clocks_refuse_what_is_not_a_time(tmp_path, capsys, option, message):
+    from dagpipe.cli import main
+
+    (tmp_path / "live.yaml").write_text(GRAPH)
+    (tmp_path / "camera").mkdir()
+    code = main(["run", str(tmp_path / "live.yaml"), "--follow", str(tmp_path / "camera"), option, "--cache", str(tmp_path / "c")])
+    assert code == 2 and message in capsys.readouterr().err

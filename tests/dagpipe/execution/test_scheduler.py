@@ -196,3 +196,43 @@ nodes:
   make: {stage: toy_make, config: {n: 100000}}
   fail: {stage: toy_fail, inputs: {numbers: make}}
 """
+
+
+# --- a dataset on workers: the earliest frame's next task goes first, and every frame's latency is kept
+
+
+class OneWorker(ReversedExecutor):
+    """One task at a time (``capacity`` 1), computed on ``wait``, in the order it was submitted."""
+
+    capacity = 1
+
+    def wait(self, handles):
+        handle = min(h for h in handles if h in self.held)
+        task = self.held.pop(handle)
+        self.done.append(task.order)
+        return [(handle, run_task(self.cache, task))]
+
+
+def test_a_worker_that_frees_up_takes_the_earliest_frames_next_task(tmp_path):
+    store = open_cache(tmp_path / "cache")
+    frames = [FrameProgress(f, store, None) for f in _dataset(tmp_path)]
+    executor = OneWorker(store)
+    executor.done = []
+    Scheduler(store, executor).run(frames)
+    # frame by frame, as the inline executor goes: not every frame's source before any frame's second node
+    assert executor.done == [0, 0, 0, 1, 1, 1, 2, 2, 2]
+    finished = [f.outcome.finished_s for f in frames]
+    assert finished == sorted(finished) and all(f.outcome.ok for f in frames)
+    assert all(0 < f.outcome.latency_s <= f.outcome.finished_s for f in frames)
+
+
+def test_without_a_capacity_every_ready_task_is_handed_over_with_its_frames_order(tmp_path):
+    store = open_cache(tmp_path / "cache")
+    frames = [FrameProgress(f, store, None) for f in _dataset(tmp_path)]
+    executor = ReversedExecutor(store)
+    orders: list[int] = []
+    submit = executor.submit
+    executor.submit = lambda task, inputs: (orders.append(task.order), submit(task, inputs))[1]
+    Scheduler(store, executor).run(frames)
+    assert orders[:3] == [0, 1, 2]  # every frame's source at once: an executor without a capacity orders them itself
+    assert all(f.outcome.ok for f in frames)
