@@ -406,27 +406,16 @@ def silhouette_edges(
     s = np.arange(0.0, float(half.max()) + reach + _STEP_PX, _STEP_PX)
     tangent = np.column_stack([normal[:, 1], -normal[:, 0]])
     along = np.arange(-math.floor(search.band_px), math.floor(search.band_px) + 1, dtype=np.float64)
-    colour = image.astype(np.float64)
-    inside = silhouette.astype(np.float64)[..., None]
+    inside = silhouette.astype(np.float64)
     edges = np.zeros((len(path), 2))
     occluded = np.zeros(len(path), dtype=bool)
     located = np.zeros(len(path), dtype=np.int64)
     for sign in (1.0, -1.0):
-        # (n, positions, band) coordinates of the profile on this side
-        coords = (
-            path[:, None, None, :]
-            + sign * s[None, :, None, None] * normal[:, None, None, :]
-            + along[None, None, :, None] * tangent[:, None, None, :]
-        )
-        flat = coords.reshape(-1, 2).T
-        in_frame = (flat[0] >= -0.5) & (flat[0] <= image.shape[0] - 0.5) & (flat[1] >= -0.5) & (flat[1] <= image.shape[1] - 0.5)
-        shape = coords.shape[:3]
-        sampled = np.empty((4, flat.shape[1]))
-        _kernels.bilinear(colour, flat[0], flat[1], True, sampled[:3])
-        _kernels.bilinear(inside, flat[0], flat[1], False, sampled[3:])
-        profile = np.stack([sampled[c].reshape(shape).mean(axis=2) for c in range(3)], axis=2)
-        mask_profile = sampled[3].reshape(shape).mean(axis=2)
-        outside_frame = ~in_frame.reshape(shape).all(axis=2)
+        # the profile on this side, each position averaged over the band along the path
+        profile = np.empty((len(path), len(s), image.shape[2]))
+        mask_profile = np.empty((len(path), len(s)))
+        outside_frame = np.empty((len(path), len(s)), dtype=bool)
+        _kernels.edge_profiles(image, inside, path, normal, tangent, s, along, sign, profile, mask_profile, outside_frame)
         # the branch's colour on this side's part of it, short of the mask's edge (shading darkens or brightens a
         # cylinder towards its silhouette, and the mask may have grown by up to about half the reach)
         inner_high = np.maximum(half - reach, 0.5 * half)

@@ -279,25 +279,43 @@ class TestBranchRecord:
 class TestExactHelpers:
     """The fast paths of the edge profiles compute what the library calls they replace, to the bit."""
 
-    @pytest.mark.parametrize("mode", ["nearest", "constant"])
-    def test_bilinear_sampling_is_map_coordinates(self, mode):
+    def test_edge_profiles_are_map_coordinates_averaged_over_the_band(self):
         from scipy.ndimage import map_coordinates
 
-        from stages.geometry._kernels import bilinear
+        from stages.geometry._kernels import edge_profiles
 
         rng = np.random.default_rng(3)
-        for h, w in ((1, 1), (2, 7), (37, 53)):
-            image = rng.integers(0, 256, (h, w, 3)).astype(np.float64) + rng.random((h, w, 3))
-            far = [1e30, -1e30, 3e19, 0.5]  # beyond int64's range (where map_coordinates itself overflows): the edge's taps
-            rows = np.concatenate([rng.uniform(-9, h + 8, 4000), np.arange(-2, h + 2, dtype=float), [h - 1.0, 0.0, -0.5, -1.0], far])
-            cols = np.concatenate([rng.uniform(-9, w + 8, 4000), np.full(h + 4, w - 1.0), [w - 1.0, -0.0, w - 0.5, 3.0], far[::-1]])
-            out = np.empty((3, rows.size))
-            bilinear(image, rows, cols, mode == "nearest", out)
-            # a far point samples as the point just beyond the edge (integral: its taps are the edge's alone)
-            near = np.stack([np.where(np.abs(x) > 1e6, np.clip(x, -1, n), x) for x, n in ((rows, h), (cols, w))])
-            for c in range(3):
-                expected = map_coordinates(image[..., c], near, order=1, mode=mode)
-                assert np.array_equal(out[c], expected), (h, w, c)
+        for (h, w), band in (((1, 1), 0), ((2, 7), 2), ((37, 53), 2), ((37, 53), 4), ((20, 30), 20)):
+            image = rng.integers(0, 256, (h, w, 3)).astype(np.uint8)
+            inside = (rng.random((h, w)) < 0.5).astype(np.float64)
+            n = 60
+            path = np.column_stack([rng.integers(0, h, n), rng.integers(0, w, n)])
+            angle = rng.uniform(0, 2 * np.pi, n)
+            normal = np.column_stack([np.sin(angle), np.cos(angle)])
+            normal[:3] = [[1.0, 0.0], [0.0, -1.0], [1e30, 3e19]]  # along the grid, and far beyond int64's range
+            tangent = np.column_stack([normal[:, 1], -normal[:, 0]])
+            s = np.arange(0.0, 14.0, 0.5)
+            along = np.arange(-band, band + 1, dtype=np.float64)
+            for sign in (1.0, -1.0):
+                profile, mask, outside = np.empty((n, s.size, 3)), np.empty((n, s.size)), np.empty((n, s.size), dtype=bool)
+                edge_profiles(image, inside, path, normal, tangent, s, along, sign, profile, mask, outside)
+                # the definition: every band point's coordinates, map_coordinates per channel, numpy's mean
+                coords = (
+                    path[:, None, None, :]
+                    + sign * s[None, :, None, None] * normal[:, None, None, :]
+                    + along[None, None, :, None] * tangent[:, None, None, :]
+                )
+                flat = coords.reshape(-1, 2).T
+                # a far point samples as the point just beyond the edge (there, map_coordinates itself overflows)
+                near = np.stack([np.where(np.abs(x) > 1e6, np.clip(x, -1, m), x) for x, m in ((flat[0], h), (flat[1], w))])
+                shape = coords.shape[:3]
+                for c in range(3):
+                    expected = map_coordinates(image[..., c].astype(np.float64), near, order=1, mode="nearest")
+                    assert np.array_equal(profile[..., c], expected.reshape(shape).mean(axis=2)), (h, w, band, c)
+                expected = map_coordinates(inside, near, order=1, mode="constant").reshape(shape).mean(axis=2)
+                assert np.array_equal(mask, expected), (h, w, band)
+                in_frame = (flat[0] >= -0.5) & (flat[0] <= h - 0.5) & (flat[1] >= -0.5) & (flat[1] <= w - 0.5)
+                assert np.array_equal(outside, ~in_frame.reshape(shape).all(axis=2))
 
     def test_scatter_matrices_are_einsum(self):
         from stages.geometry._kernels import scatter_matrices
