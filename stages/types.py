@@ -10,6 +10,8 @@ so versions can be compared branch by branch.
 
 from __future__ import annotations
 
+import functools
+
 import json
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -168,13 +170,16 @@ class MaskSet(Data):
     def __len__(self) -> int:
         return int(self.masks.shape[0])
 
-    @property
+    @functools.cached_property
     def boxes(self) -> np.ndarray:
+        # found once per mask set (the stages ask for a branch's box per branch), each mask's columns on its rows only
         boxes = np.full((len(self), 4), -1, dtype=np.int32)
         for k, mask in enumerate(self.masks):
-            rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+            rows = np.flatnonzero(mask.any(axis=1))
             if rows.size:
+                cols = np.flatnonzero(mask[rows[0] : rows[-1] + 1].any(axis=0))
                 boxes[k] = (cols[0], rows[0], cols[-1] + 1, rows[-1] + 1)
+        boxes.flags.writeable = False
         return boxes
 
     def box(self, k: int) -> Box | None:
