@@ -155,6 +155,23 @@ class Depth(Data):
         ]
 
 
+def mask_boxes(masks: np.ndarray) -> np.ndarray:
+    """The bounding boxes (x0, y0, x1, y1; end-exclusive, -1 for an empty mask) of (K, H, W) ``masks``, read-only."""
+    boxes = np.full((masks.shape[0], 4), -1, dtype=np.int32)
+    for k, mask in enumerate(masks):
+        rows = np.flatnonzero(mask.any(axis=1))
+        if rows.size:  # its columns on its rows only
+            cols = np.flatnonzero(mask[rows[0] : rows[-1] + 1].any(axis=0))
+            boxes[k] = (cols[0], rows[0], cols[-1] + 1, rows[-1] + 1)
+    boxes.flags.writeable = False
+    return boxes
+
+
+def _box_of(row: np.ndarray) -> Box | None:
+    x0, y0, x1, y1 = (int(v) for v in row)
+    return None if x0 < 0 else Box(y0, x0, y1, x1)
+
+
 @dataclass(frozen=True, eq=False)
 class MaskSet(Data):
     """K branch masks at full image resolution, with scores and stable ids.
@@ -172,20 +189,12 @@ class MaskSet(Data):
 
     @functools.cached_property
     def boxes(self) -> np.ndarray:
-        # found once per mask set (the stages ask for a branch's box per branch), each mask's columns on its rows only
-        boxes = np.full((len(self), 4), -1, dtype=np.int32)
-        for k, mask in enumerate(self.masks):
-            rows = np.flatnonzero(mask.any(axis=1))
-            if rows.size:
-                cols = np.flatnonzero(mask[rows[0] : rows[-1] + 1].any(axis=0))
-                boxes[k] = (cols[0], rows[0], cols[-1] + 1, rows[-1] + 1)
-        boxes.flags.writeable = False
-        return boxes
+        # found once per mask set: the stages ask for a branch's box per branch
+        return mask_boxes(self.masks)
 
     def box(self, k: int) -> Box | None:
         """Mask k's bounding box (None for an empty mask)."""
-        x0, y0, x1, y1 = (int(v) for v in self.boxes[k])
-        return None if x0 < 0 else Box(y0, x0, y1, x1)
+        return _box_of(self.boxes[k])
 
     def replace(self, masks: np.ndarray) -> "MaskSet":
         return MaskSet(masks, self.scores, self.ids, self.prompt)
@@ -306,6 +315,14 @@ class GroundTruth(Data):
     branches: list[dict[str, Any]]
     calibration: Calibration | None = None
     nonocc: np.ndarray | None = None
+
+    @functools.cached_property
+    def instance_boxes(self) -> np.ndarray:
+        return mask_boxes(self.instance_masks)
+
+    def instance_box(self, i: int) -> Box | None:
+        """Instance i's bounding box (None: it shows no pixel)."""
+        return _box_of(self.instance_boxes[i])
 
 
 @dataclass(frozen=True, eq=False, kw_only=True)

@@ -619,6 +619,7 @@ def true_geometry(
     cx: float,
     cy: float,
     shown: tuple[np.ndarray, Box] | None = None,
+    box: Box | None = None,
 ) -> dict[str, Any] | None:
     """The ground truth of what a camera sees of one branch.
 
@@ -633,7 +634,9 @@ def true_geometry(
     to the nearest of them; ``distance_mm`` is the median distance from the
     camera to the visible surface (true depth at the instance's pixels);
     ``cut_point_mm`` the visible axis point nearest the axis's first point,
-    the branch's base at the trunk, where a pruner cuts.
+    the branch's base at the trunk, where a pruner cuts. ``box``: the
+    instance mask's bounding box, where its pixels are looked for (None: the
+    whole mask).
     """
     axis_points = np.asarray(axis_points, dtype=np.float64)
     radii = np.asarray(radii, dtype=np.float64)
@@ -649,7 +652,9 @@ def true_geometry(
     inside = (samples[:, 2] > 0) & (u >= 0) & (u < width) & (v >= 0) & (v < height)
     visible = np.zeros(samples.shape[0], dtype=bool)
     visible[inside] = instance_mask[v[inside].astype(int), u[inside].astype(int)]
-    rows, cols = np.nonzero(instance_mask & np.isfinite(depth_mm))
+    where = box if box is not None else Box(0, 0, height, width)
+    rows, cols = np.nonzero(instance_mask[where.slices] & np.isfinite(depth_mm[where.slices]))
+    rows, cols = rows + where.y0, cols + where.x0
     if visible.sum() < 2 or rows.size == 0:
         return None
     measured = visible

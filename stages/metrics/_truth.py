@@ -175,7 +175,9 @@ def _disparity_scores(error: np.ndarray, truth: np.ndarray) -> dict[str, float]:
     }
 
 
-def disparity_errors(disparity: np.ndarray, truth: np.ndarray, where: np.ndarray | None = None) -> dict[str, float | int | None]:
+def disparity_errors(
+    disparity: np.ndarray, truth: np.ndarray, where: np.ndarray | None = None, *, filled: np.ndarray | None = None
+) -> dict[str, float | int | None]:
     """The standard disparity errors against a ground truth, over the pixels it knows (within ``where``).
 
     Two ways, as the benchmarks publish them. As KITTI scores a sparse
@@ -188,7 +190,9 @@ def disparity_errors(disparity: np.ndarray, truth: np.ndarray, where: np.ndarray
     matcher estimated (a sparse evaluation, as Middlebury's tables of
     non-dense results), which a matcher that leaves its hard pixels
     unmatched looks better on. ``density`` is the share of the known
-    pixels the matcher did estimate, ``pixels`` their number.
+    pixels the matcher did estimate, ``pixels`` their number. ``filled``:
+    ``fill_background(disparity)``, where the caller scores several regions
+    of one map.
 
     References
     ----------
@@ -202,7 +206,7 @@ def disparity_errors(disparity: np.ndarray, truth: np.ndarray, where: np.ndarray
     pixels = int(known.sum())
     estimated = known & np.isfinite(disparity)
     result: dict[str, float | int | None] = {"pixels": pixels, "density": float(estimated.sum() / pixels) if pixels else None}
-    filled = fill_background(disparity)
+    filled = fill_background(disparity) if filled is None else filled
     scored = known & np.isfinite(filled)
     if not pixels or not scored.any():
         return {**result, **dict.fromkeys(names), **dict.fromkeys(f"valid_{n}" for n in names)}
@@ -287,10 +291,10 @@ def truth_statistics(
     pixels = int(mask.sum())
     coverage = None
     whole = kept = False
-    if true_mask.any():
-        rows, cols = np.flatnonzero(true_mask.any(axis=1)), np.flatnonzero(true_mask.any(axis=0))
-        r0, r1 = min(rows[0], y0), max(rows[-1] + 1, y1)
-        c0, c1 = min(cols[0], x0), max(cols[-1] + 1, x1)
+    own = truth.instance_box(instance) if instance >= 0 else None
+    if own is not None:
+        r0, r1 = min(own.y0, y0), max(own.y1, y1)
+        c0, c1 = min(own.x0, x0), max(own.x1, x1)
         placed = np.zeros((r1 - r0, c1 - c0), bool)
         placed[y0 - r0 : y1 - r0, x0 - c0 : x1 - c0] = mask
         true_crop = true_mask[r0:r1, c0:c1]
@@ -307,7 +311,7 @@ def truth_statistics(
         gt_branch_median_error_mm=branch_median,
         gt_branch_error_sd_mm=branch_sd,
         contamination=float(1.0 - inside.sum() / pixels) if pixels else None,
-        recall=float(inside.sum() / true_mask.sum()) if true_mask.any() else None,
+        recall=float(inside.sum() / true_mask[own.slices].sum()) if own is not None else None,
         skeleton_coverage=coverage,
         branch_connected=bool(kept),
         mask_connected=bool(whole),
@@ -372,7 +376,16 @@ def geometry_errors(
         return GeometryErrors()
     c = truth.calibration
     true = geo.true_geometry(
-        branch["axis_points_mm"], branch["radii_mm"], truth.instance_masks[instance], truth.depth_mm, c.fx, c.fy, c.cx, c.cy, shown=shown
+        branch["axis_points_mm"],
+        branch["radii_mm"],
+        truth.instance_masks[instance],
+        truth.depth_mm,
+        c.fx,
+        c.fy,
+        c.cx,
+        c.cy,
+        shown=shown,
+        box=truth.instance_box(instance),
     )
     if true is None:
         return GeometryErrors()

@@ -17,6 +17,7 @@ from stages.metrics._truth import (
     GeometryErrors,
     TruthStatistics,
     disparity_errors,
+    fill_background,
     geometry_errors,
     true_instance,
     truth_statistics,
@@ -148,10 +149,11 @@ def _disparity_metrics(disparity: Disparity, truth: GroundTruth) -> dict[str, An
             _check_truth_view(disparity.values, truth.disparity)
     values: dict[str, Any] = {}
     regions = {"": None, "_noc": truth.nonocc}
+    filled = fill_background(disparity.values)
     for suffix, where in regions.items():
         if suffix and where is None:
             continue
-        for name, value in disparity_errors(disparity.values, truth.disparity, where).items():
+        for name, value in disparity_errors(disparity.values, truth.disparity, where, filled=filled).items():
             values[f"disparity_{name}{suffix}"] = value
     return values
 
