@@ -11,7 +11,6 @@ so versions can be compared branch by branch.
 from __future__ import annotations
 
 import functools
-
 import json
 from dataclasses import dataclass, fields
 from pathlib import Path
