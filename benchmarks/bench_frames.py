@@ -12,7 +12,10 @@ data, not pipeline, and is not counted. Printed: per stage the median
 seconds over the new frames and its ratio to the same frames' SGBM (the
 ``disparity`` node), then the issue's goals: everything after disparity but
 the ground-truth scoring <= 0.5 x SGBM; ``branch_geometry`` <= 0.1 x SGBM;
-ground-truth scoring (``metrics``) <= 0.2 x SGBM.
+ground-truth scoring (``metrics``) <= 0.2 x SGBM. Stages with torch twins of
+their kernels (a ``device`` field) run on ``--device`` (auto: a GPU when
+torch sees one; there, everything after disparity should take <= 33 ms, video
+rate).
 
 ``live``: ``dagpipe run graphs/examples/own_data.yaml --follow DIR --settle 0``
 in its own process while this one writes ``--live-frames`` frames of the
@@ -50,18 +53,39 @@ ROOT = Path(__file__).resolve().parents[1]
 SOURCE, YARDSTICK, SCORING = "stereo", "disparity", "metrics"
 GOALS = {"after disparity, scoring apart": 0.5, "branch_geometry": 0.1, SCORING: 0.2}
 LIVE_GOAL = 1.5
+GPU_GOAL_MS = 33
 
 
-def _frame_seconds(frames: int, scale: float, graph_file: str) -> list[dict[str, float]]:
+def _device_overrides(graph_file: str, device: str) -> tuple[dict[str, str], str]:
+    """``node.device`` of every node whose stage has torch twins of its kernels (a ``device`` field taking
+    ``cuda``), for ``device`` (auto: cuda when torch sees a GPU), and the device in words."""
+    import torch
+
+    import dagpipe
+
+    chosen = ("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device
+    if chosen == "cuda" and not torch.cuda.is_available():
+        raise SystemExit("--device cuda: torch sees no GPU here")
+    graph = dagpipe.load_graph(graph_file)
+    nodes = [
+        node_id
+        for node_id, node in graph.nodes.items()
+        if "device" in type(node.config).model_fields and "cuda" in str(type(node.config).model_fields["device"].annotation)
+    ]
+    name = torch.cuda.get_device_name() if chosen == "cuda" else "the compiled CPU kernels"
+    return {f"{n}.device": chosen for n in nodes}, f"{', '.join(nodes)} on {chosen} ({name})"
+
+
+def _frame_seconds(frames: int, scale: float, graph_file: str, devices: dict[str, str]) -> list[dict[str, float]]:
     import dagpipe
 
     cache = dagpipe.Cache.memory()
-    graph = dagpipe.load_graph(graph_file, overrides={"stereo.scale": scale, "stereo.seed": 0})
+    graph = dagpipe.load_graph(graph_file, overrides={"stereo.scale": scale, "stereo.seed": 0, **devices})
     targets = [n for n in graph.outputs if n != "figures"]
     dagpipe.run(graph, cache=cache, targets=targets)  # warm-up
     seconds = []
     for seed in range(1, frames + 1):
-        graph = dagpipe.load_graph(graph_file, overrides={"stereo.scale": scale, "stereo.seed": seed})
+        graph = dagpipe.load_graph(graph_file, overrides={"stereo.scale": scale, "stereo.seed": seed, **devices})
         result = dagpipe.run(graph, cache=cache, targets=targets)
         ran = {node: s for node, s in result.seconds.items() if result.status.get(node) == "ran"}
         assert YARDSTICK in ran, f"frame {seed}: the disparity did not run"
@@ -83,7 +107,8 @@ def _fresh(code: list[str]) -> tuple[float, set[str]]:
 
 
 def _warm(args: argparse.Namespace) -> None:
-    frames = _frame_seconds(args.frames, args.scale, args.graph)
+    devices, placed = _device_overrides(args.graph, args.device)
+    frames = _frame_seconds(args.frames, args.scale, args.graph, devices)
     nodes = sorted({n for f in frames for n in f} - {SOURCE}, key=lambda n: -statistics.median(f.get(n, 0.0) for f in frames))
     median = {n: statistics.median(f.get(n, 0.0) for f in frames) for n in nodes}
     sgbm = median[YARDSTICK]
@@ -94,6 +119,7 @@ def _warm(args: argparse.Namespace) -> None:
         SCORING: median.get(SCORING, 0.0),
     }
     print(f"{args.graph} at scale {args.scale}, {args.frames} new frames in one warm process (median seconds, x SGBM)")
+    print(f"kernels: {placed}")
     print(f"{'stage':<24} {'s':>7} {'x SGBM':>7}")
     for node in nodes:
         print(f"{node:<24} {median[node]:7.3f} {median[node] / sgbm:7.2f}")
@@ -102,6 +128,9 @@ def _warm(args: argparse.Namespace) -> None:
     for name, target in GOALS.items():
         ratio = totals[name] / sgbm
         print(f"{name:<32} {totals[name]:7.3f} {ratio:7.2f} {'<= ' + str(target):>7}{'' if ratio <= target else '  (not met)'}")
+    if devices and next(iter(devices.values())) == "cuda":
+        after = totals["after disparity, scoring apart"]
+        print(f"on the GPU: after disparity {1000 * after:.1f} ms a frame (video rate: <= {GPU_GOAL_MS} ms)")
 
 
 def _render_frames(count: int, scale: float, folder: Path) -> tuple[Path, float]:
@@ -237,6 +266,9 @@ def main() -> None:
     parser.add_argument("--scale", type=float, default=1.0, help="warm, live: scene scale (1.0: 1920x1080)")
     parser.add_argument("--flight-scale", type=float, default=0.5, help="flight: scene scale")
     parser.add_argument("--graph", default="graphs/v6.yaml", help="warm: the graph")
+    parser.add_argument(
+        "--device", choices=["auto", "cpu", "cuda"], default="auto", help="warm: where stages with torch kernels run (auto: a GPU if any)"
+    )
     parser.add_argument("--threads", type=int, default=2, help="torch threads (the default threading of a busy box is slow)")
     args = parser.parse_args()
     import torch

@@ -89,6 +89,22 @@ def torch_device(choice: str) -> str:
     return device
 
 
+KernelDevice = Annotated[
+    Literal["cpu", "cuda"],
+    Field(
+        description="where the stage's kernels run: cpu (compiled) or cuda (torch on the GPU the models use); the same "
+        "values to the bit on either (a change still runs the stage again: its key holds every field)"
+    ),
+]
+"""Where a stage with torch twins of its compiled kernels runs them."""
+
+
+def kernel_device(choice: str) -> str | None:
+    """The torch device a :data:`KernelDevice` choice names (None: the compiled kernels, no torch); refuses 'cuda'
+    on a machine without a GPU."""
+    return None if choice == "cpu" else torch_device(choice)
+
+
 def path_from_env(variable: str):
     """A default factory: the absolute path in environment ``variable``, or None when it is unset.
 

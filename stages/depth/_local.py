@@ -114,6 +114,7 @@ def spatial_consensus(
     gamma: float = 2.0,
     min_consensus: float = 0.3,
     consensus: Literal["density", "window", "neighbours"] = "density",
+    device: str | None = None,
 ) -> FloatImage:
     r"""V6 stage 2: spatial density consensus.
 
@@ -132,6 +133,9 @@ def spatial_consensus(
         an isolated outlier, in [0, 1].
     consensus : {"density", "window", "neighbours"}, optional
         Which neighbours count towards :math:`\rho_i` (see Notes).
+    device : str, optional
+        A torch device for the window statistics (None: the compiled
+        kernels; the same values either way).
 
     Returns
     -------
@@ -190,7 +194,7 @@ def spatial_consensus(
     if not valid.any():
         return out
     band = gamma * _MAD_TO_SIGMA
-    stats = _local_stats(out, valid, window, band=band if consensus == "window" else None)
+    stats = _local_stats(out, valid, window, band=band if consensus == "window" else None, device=device)
     assert stats.mad is not None
     values = out[valid]
     tolerance = np.float32(band) * stats.mad
@@ -246,7 +250,7 @@ def _against(out: FloatImage, valid: BoolImage, window: int, chosen: BoolImage, 
     return counts
 
 
-def local_mad(depth: ArrayLike, mask: ArrayLike, *, window: int = 7, tau_l: float = 3.0) -> FloatImage:
+def local_mad(depth: ArrayLike, mask: ArrayLike, *, window: int = 7, tau_l: float = 3.0, device: str | None = None) -> FloatImage:
     r"""V6 stage 3: local MAD outlier replacement.
 
     Parameters
@@ -259,6 +263,9 @@ def local_mad(depth: ArrayLike, mask: ArrayLike, *, window: int = 7, tau_l: floa
         Odd side of the square window (>= 1).
     tau_l : float, optional
         Threshold :math:`\tau_L` in robust standard deviations (> 0).
+    device : str, optional
+        A torch device for the window statistics (None: the compiled
+        kernels; the same values either way).
 
     Returns
     -------
@@ -280,7 +287,7 @@ def local_mad(depth: ArrayLike, mask: ArrayLike, *, window: int = 7, tau_l: floa
     out, valid = _prepare(depth, mask)
     if not valid.any():
         return out
-    stats = _local_stats(out, valid, window)
+    stats = _local_stats(out, valid, window, device=device)
     assert stats.mad is not None
     values = out[valid]
     limit = np.float32(tau_l * _MAD_TO_SIGMA) * stats.mad

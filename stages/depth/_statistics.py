@@ -127,6 +127,7 @@ def _local_stats(
     *,
     with_mad: bool = True,
     band: float | None = None,
+    device: str | None = None,
 ) -> _LocalStats:
     r"""Exact median, MAD and band count over each valid pixel's window.
 
@@ -144,11 +145,18 @@ def _local_stats(
     SIMD lane), invalid entries sorting last as +inf; the median is then
     read off directly, the MAD comes from a binary search on the sorted
     window and the band count from one comparison per entry. Rows run in
-    parallel.
+    parallel. With a torch ``device`` the same values come from torch
+    there (:func:`stages.depth._torch.window_stats`, e.g. on the GPU the
+    models use).
     """
-    from stages.depth import _kernels  # lazy, for start-up: numba
+    if device is not None:
+        from stages.depth import _torch  # lazy, for start-up: torch
 
-    median, mad, count, in_band = _kernels.window_stats(values, valid, window, with_mad=with_mad, band=band)
+        median, mad, count, in_band = _torch.window_stats(values, valid, window, with_mad=with_mad, band=band, device=device)
+    else:
+        from stages.depth import _kernels  # lazy, for start-up: numba
+
+        median, mad, count, in_band = _kernels.window_stats(values, valid, window, with_mad=with_mad, band=band)
     return _LocalStats(
         median,
         mad if with_mad else None,

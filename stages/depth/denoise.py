@@ -18,7 +18,7 @@ from pydantic import Field, field_validator
 
 from dagpipe import Config, stage
 from dagpipe.errors import InputError
-from stages._config import PX_RADIUS, Fraction, PixelLength, PixelRadius, PixelWindow
+from stages._config import PX_RADIUS, Fraction, KernelDevice, PixelLength, PixelRadius, PixelWindow, kernel_device
 from stages.depth import _bilateral, _global, _guided, _local
 from stages.types import BranchDepths, StereoPair
 
@@ -166,6 +166,7 @@ class SpatialConsensusConfig(ReplacingConfig):
         description="which neighbours make rho: consistent with the window and against the centre's depth ('density'), "
         "consistent with the window alone ('window', then rho >= 0.5 always), or with their own windows ('neighbours')",
     )
+    device: KernelDevice = "cpu"
 
 
 @stage("spatial_consensus", outputs={"branch_depths": BranchDepths})
@@ -176,11 +177,12 @@ def spatial_consensus(config: SpatialConsensusConfig, branch_depths: BranchDepth
     not with the pixel (``consensus: density``); the other readings of the
     paper's sentence are switches (see ``stages.depth._local.spatial_consensus``).
     """
+    device = kernel_device(config.device)
     return replace_outliers(
         config,
         branch_depths,
         lambda z, m, k: _local.spatial_consensus(
-            z, m, window=config.window, gamma=config.gamma, min_consensus=config.min_consensus, consensus=config.consensus
+            z, m, window=config.window, gamma=config.gamma, min_consensus=config.min_consensus, consensus=config.consensus, device=device
         ),
         stage="spatial_consensus",
         fix="raise gamma",
@@ -190,15 +192,17 @@ def spatial_consensus(config: SpatialConsensusConfig, branch_depths: BranchDepth
 class LocalMadConfig(ReplacingConfig):
     window: PixelWindow = Field(7, description="side of the window (px)")
     tau_l: float = Field(3.0, gt=0.0, description="tau_L: outlier if |Z - local median| > tau_L * 1.4826 * local MAD")
+    device: KernelDevice = "cpu"
 
 
 @stage("local_mad", outputs={"branch_depths": BranchDepths})
 def local_mad(config: LocalMadConfig, branch_depths: BranchDepths) -> BranchDepths:
     """V6 stage 3: local (7x7) MAD outliers replaced by the local median."""
+    device = kernel_device(config.device)
     return replace_outliers(
         config,
         branch_depths,
-        lambda z, m, k: _local.local_mad(z, m, window=config.window, tau_l=config.tau_l),
+        lambda z, m, k: _local.local_mad(z, m, window=config.window, tau_l=config.tau_l, device=device),
         stage="local_mad",
         fix="raise tau_l",
     )
