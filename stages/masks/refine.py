@@ -196,16 +196,16 @@ def color_validate(config: ColorValidateConfig, masks: MaskSet, stereo: StereoPa
     refined = np.zeros_like(masks.masks)
     for k, (branch_id, mask) in enumerate(zip(masks.ids, masks.masks)):
         refined[k] = _colour.color_validate(mask, lab, core_source=sources.get(int(branch_id)), **kwargs)[0]
-        before = int(mask.sum())
-        if before and 1 - refined[k].sum() / before > config.warn_rejected:
+        before, after = np.count_nonzero(mask), np.count_nonzero(refined[k])
+        if before and 1 - after / before > config.warn_rejected:
             # A mask that is mostly another object (leaves, sky) gives that object's colours to the core,
             # and the branch itself is what gets rejected: the numbers that follow describe the wrong thing.
             log.warning(
                 "colour validation rejected %.0f%% of mask %d (%d of %d px): its core (from the '%s' mask) may model "
                 "another object than the branch; check the mask, or try core_from: %s",
-                100 * (1 - refined[k].sum() / before),
+                100 * (1 - after / before),
                 int(branch_id),
-                before - int(refined[k].sum()),
+                before - after,
                 before,
                 config.core_from,
                 "input" if config.core_from == "original" else "original",
