@@ -47,6 +47,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import typing
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -62,15 +63,17 @@ def _device_overrides(graph_file: str, device: str) -> tuple[dict[str, str], str
     import torch
 
     import dagpipe
+    from stages._config import KernelDevice
 
     chosen = ("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device
     if chosen == "cuda" and not torch.cuda.is_available():
         raise SystemExit("--device cuda: torch sees no GPU here")
     graph = dagpipe.load_graph(graph_file)
+    twins = typing.get_args(KernelDevice)[0]  # the field type of the stages with torch twins (not the models')
     nodes = [
         node_id
         for node_id, node in graph.nodes.items()
-        if "device" in type(node.config).model_fields and "cuda" in str(type(node.config).model_fields["device"].annotation)
+        if "device" in type(node.config).model_fields and type(node.config).model_fields["device"].annotation == twins
     ]
     name = torch.cuda.get_device_name() if chosen == "cuda" else "the compiled CPU kernels"
     return {f"{n}.device": chosen for n in nodes}, f"{', '.join(nodes)} on {chosen} ({name})"

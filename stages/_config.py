@@ -102,7 +102,13 @@ KernelDevice = Annotated[
 def kernel_device(choice: str) -> str | None:
     """The torch device a :data:`KernelDevice` choice names (None: the compiled kernels, no torch); refuses 'cuda'
     on a machine without a GPU."""
-    return None if choice == "cpu" else torch_device(choice)
+    if choice == "cpu":
+        return None
+    import torch  # lazy, for start-up: torch
+
+    if not torch.cuda.is_available():
+        raise InputError("device is 'cuda' but torch sees no GPU here; use 'cpu' (the compiled kernels, the same values)", field="device")
+    return choice
 
 
 def path_from_env(variable: str):

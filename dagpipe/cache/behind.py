@@ -13,8 +13,10 @@ What survives a kill: every entry the writer finished, each complete
 a resumed run computes them again (same keys, same values). A run's
 records (:meth:`~dagpipe.execution.compute.Execution.commit`) wait for
 :meth:`flush`, so the history never names an entry that is not stored.
-A write that fails is said on the next save or flush, never dropped: the
-run fails with the cache's error.
+A write that fails is said once, on the next save or flush, never dropped:
+that frame fails with the cache's error. The entries it could not store
+stay in memory, served, and the next flush tries them again (a disk that
+was full and has room again loses nothing).
 """
 
 from __future__ import annotations
@@ -43,6 +45,7 @@ class WriteBehindStore(Store):
         self._writer: threading.Thread | None = None
         self._failure: DagpipeError | None = None
         self._written: set[str] = set()  # entries that waited here and are now stored below
+        self._pending: set[str] = set()  # waiting entries handed to the writer and not yet back from it
 
     def lookup(self, key: str) -> EntryInfo | None:
         with self._lock:
@@ -62,14 +65,11 @@ class WriteBehindStore(Store):
 
     def save(self, key: str, outputs: Mapping[str, Any], provenance: Mapping[str, Any]) -> EntryInfo:
         self._check_writable(f"store entry {key}")
-        self._raise_failure()
+        self._report_failure()
         with self._lock:
             info = self.waiting.save(key, outputs, provenance)
         if info.created:
-            if self._writer is None:
-                self._writer = threading.Thread(target=self._write, name="dagpipe-write-behind", daemon=True)
-                self._writer.start()
-            self._queue.put(key)
+            self._hand_over([key])
         return info
 
     def delete(self, key: str) -> None:
@@ -79,14 +79,20 @@ class WriteBehindStore(Store):
 
     def entries(self) -> Iterator[EntryInfo]:
         with self._lock:
-            waiting = list(self.waiting.entries())
-        return iter([*waiting, *self.target.entries()])
+            waiting = {info.key: info for info in self.waiting.entries()}
+        return iter([*waiting.values(), *(info for info in self.target.entries() if info.key not in waiting)])
 
     def flush(self) -> None:
-        """Wait until every entry saved so far is in the store below; raise the error of a write that failed."""
+        """Wait until every entry saved so far is in the store below; raise the error of a write that failed.
+
+        Entries still in memory that the writer does not hold (a failed write's, or one saved by a run that
+        was interrupted before it handed the entry over) are handed to it first."""
+        with self._lock:
+            left = [info.key for info in self.waiting.entries() if info.key not in self._pending]
+        self._hand_over(left)
         if self._writer is not None:
             self._queue.join()
-        self._raise_failure()
+        self._report_failure()
 
     def close(self) -> None:
         """Flush, then stop the writer."""
@@ -98,20 +104,35 @@ class WriteBehindStore(Store):
                 self._writer.join()
                 self._writer = None
 
-    def _raise_failure(self) -> None:
-        if self._failure is not None:
-            raise self._failure
+    def _hand_over(self, keys: list[str]) -> None:
+        if not keys:
+            return
+        if self._writer is None:
+            self._writer = threading.Thread(target=self._write, name="dagpipe-write-behind", daemon=True)
+            self._writer.start()
+        for key in keys:
+            with self._lock:
+                self._pending.add(key)
+            self._queue.put(key)
+
+    def _report_failure(self) -> None:
+        """Raise a failed write's error, once: the entries it left in memory are tried again on the next flush."""
+        failure, self._failure = self._failure, None
+        if failure is not None:
+            raise failure
 
     def _write(self) -> None:
         while (key := self._queue.get()) is not None:
             try:
-                if self._failure is None:  # after a failure the entries stay in memory, served, not written
+                if self._failure is None:  # after a failure the entries stay in memory, served, until the next flush
                     self._store(key)
             except DagpipeError as exc:
                 self._failure = exc
             except Exception as exc:  # noqa: BLE001 - said on the next save or flush, in the run's thread
                 self._failure = CacheError(f"writing entry {key} behind the run failed: {type(exc).__name__}: {exc}")
             finally:
+                with self._lock:
+                    self._pending.discard(key)
                 self._queue.task_done()
         self._queue.task_done()
 

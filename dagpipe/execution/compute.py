@@ -25,7 +25,7 @@ from typing import Any, Callable, Iterable, Iterator, Literal, Mapping
 
 from dagpipe.cache import Cache
 from dagpipe.cache.store import EntryInfo, Store
-from dagpipe.errors import CorruptEntry, DagpipeError, GraphError, InputError, OutputError, Problem, StageError, quote
+from dagpipe.errors import CacheError, CorruptEntry, DagpipeError, GraphError, InputError, OutputError, Problem, StageError, quote
 from dagpipe.fileio import staged
 from dagpipe.model.dataset import expand_frames
 from dagpipe.model.graph import Graph, Node, did_you_mean, node_records
@@ -662,6 +662,16 @@ def finish(execution: Execution, graph: Graph, exports: list[str], out_dir: str 
     try:
         if out is not None:
             _write_outputs(execution, result, exports, out)
-    finally:
+    except BaseException:
+        try:
+            execution.commit()
+        except DagpipeError as exc:  # the failure said is the export's
+            log.warning("the records of this run could not be kept either: %s", exc)
+        raise
+    try:
         execution.commit()
+    except CacheError as exc:
+        if out is None:
+            raise
+        raise CacheError(f"the outputs are written to {out}, but the cache could not store this run's entries: {exc}") from None
     return result

@@ -194,7 +194,8 @@ class Follower:
             raise InputError("--follow needs the folder the frames are written to", field="follow", file=self.directory)
         cache = open_cache(self.cache)
         check_out_dir(self.out_dir, cache)  # mistakes of the whole run end it, before any frame
-        # the cache's writes are not on a frame's path: a thread writes its entries while the next one runs
+        # the cache's writes are off most of a frame's path: a thread writes each entry while the frame's later
+        # stages and its export run (its records then wait for the last of them)
         self.cache = cache if isinstance(cache.store, MemoryStore) else dataclasses.replace(cache, store=WriteBehindStore(cache.store))
         check_targets(self.graph, self.targets)
         self.graph = follow_dataset(self.graph, self.directory)
@@ -297,7 +298,13 @@ class Follower:
         self.failing = None
         run = outcome.result
         # from the last change of its files (their clock, as the writer's) to its outputs written
-        self.records.append({**outcome.as_json(), "since_files_s": round((time.time_ns() - still) / 1e9, 3)})
+        self.records.append(
+            {
+                **outcome.as_json(),
+                "since_files_s": round((time.time_ns() - still) / 1e9, 3),
+                "finished_s": round(time.perf_counter() - self._start, 3),  # on the live run's clock, not the frame's
+            }
+        )
         self.warnings += sum(len(w) for w in run.warnings.values())
         self._done.add(frame.name)
         self._last = run  # the only run kept: the next frame continues its state

@@ -27,6 +27,7 @@ that dies alone counts against its ``retries``.
 
 from __future__ import annotations
 
+import dataclasses
 import heapq
 import itertools
 import logging
@@ -263,8 +264,10 @@ class Scheduler:
         self.on_frame = on_frame or (lambda frame: None)
         self.waiters: dict[str, list[tuple[FrameProgress, str]]] = {}  # task key -> the nodes waiting on it
         self.tasks: dict[str, tuple[Task, Callable[[], Mapping[str, Any]]]] = {}
-        # tasks to submit, a heap of (order, arrival, key): the earliest frame's first, then first come
+        # tasks to submit, a heap of (order, arrival, key): the earliest frame's first, then first come; an
+        # entry whose order is no longer the key's (an earlier frame came to share the task) is stale
         self.queue: list[tuple[int, int, str]] = []
+        self.queued: dict[str, int] = {}  # the order of each task still to submit
         self.arrivals = itertools.count()
         self.in_flight: dict[Hashable, str] = {}
         self.attempts: dict[str, int] = {}
@@ -358,7 +361,13 @@ class Scheduler:
                         )
                     task = Task(parts.key, node, parts, graph.name, graph.file, inputs, order=frame.position)
                     self.tasks[parts.key] = (task, execution.inputs_of(node))
-                    heapq.heappush(self.queue, (task.order, next(self.arrivals), parts.key))
+                    self._enqueue(parts.key, frame.position)
+                elif frame.position < self.queued.get(parts.key, -1):  # an earlier frame shares a task still to submit
+                    task, inputs_of = self.tasks[parts.key]
+                    self.tasks[parts.key] = (dataclasses.replace(task, order=frame.position), inputs_of)
+                    self._enqueue(parts.key, frame.position)
+                elif parts.key not in self.queued:  # it shares a task already running: its clock starts now
+                    frame.began = frame.began or time.perf_counter()
                 self.waiters.setdefault(parts.key, []).append((frame, node_id))
                 if self.executor.synchronous:  # done now: the next node in order may need it
                     self.submit_queued()
@@ -395,17 +404,20 @@ class Scheduler:
         """Submit queued tasks, the earliest frame's first, as many as the executor runs at once; while a
         worker death is unexplained, one suspect at a time."""
         capacity = self.executor.capacity
-        while self.queue and (capacity is None or len(self.in_flight) < capacity):
+        while self.queued and (capacity is None or len(self.in_flight) < capacity):
             if self.suspects:
                 if self.in_flight:
                     return
-                entry = min(e for e in self.queue if e[2] in self.suspects)
+                entry = min(e for e in self.queue if e[2] in self.suspects and self.queued.get(e[2]) == e[0])
                 self.queue.remove(entry)
                 heapq.heapify(self.queue)
                 key = entry[2]
                 self.alone.add(key)
             else:
-                key = heapq.heappop(self.queue)[2]
+                order, _, key = heapq.heappop(self.queue)
+                if self.queued.get(key) != order:
+                    continue
+            del self.queued[key]
             task, inputs = self.tasks[key]
             now = time.perf_counter()
             for frame, _ in self.waiters[key]:
@@ -413,6 +425,10 @@ class Scheduler:
             self.in_flight[self.executor.submit(task, inputs)] = key
             if self.suspects:
                 return
+
+    def _enqueue(self, key: str, order: int) -> None:
+        self.queued[key] = order
+        heapq.heappush(self.queue, (order, next(self.arrivals), key))
 
     def finished(self, key: str, result: TaskResult | None) -> None:
         """A task is done (``result``), or its worker died (None: retried while it may be)."""
@@ -423,7 +439,7 @@ class Scheduler:
                 log.warning("a worker died while computing %s; retrying (%d/%d)", key, self.attempts.get(key, 0), self.retries)
                 self.suspects.add(key)
                 self.alone.discard(key)
-                heapq.heappush(self.queue, (-1, next(self.arrivals), key))  # before any other
+                self._enqueue(key, -1)  # before any other
                 return
             result = TaskResult.failed(key, f"the worker died {self.attempts[key]} times computing this node")
         self.suspects.discard(key)

@@ -68,7 +68,7 @@ def test_a_save_returns_before_the_disk_and_the_entry_is_read_from_memory_until_
     store.close()
 
 
-def test_a_failed_write_is_said_on_the_next_save_and_on_flush(tmp_path):
+def test_a_failed_write_is_said_once_and_tried_again_until_the_disk_takes_it(tmp_path):
     disk = Gated(tmp_path / "cache")
     disk.fails = OSError(28, "No space left on device")
     disk.gate.set()
@@ -76,9 +76,30 @@ def test_a_failed_write_is_said_on_the_next_save_and_on_flush(tmp_path):
     info = store.save(key("a"), _value(3), {})
     with pytest.raises(CacheError, match="writing entry .* behind the run failed: OSError.*No space left"):
         store.flush()
-    with pytest.raises(CacheError, match="No space left"):
-        store.save(key("b"), _value(4), {})
+    with pytest.raises(CacheError, match="No space left"):  # tried again, and still full
+        store.flush()
     np.testing.assert_array_equal(store.load(info, "v").values, np.arange(3))  # still served to the run that made it
+    store.save(key("b"), _value(4), {})  # the failure was said: this save goes on, and waits with 'a'
+    with pytest.raises(CacheError, match="No space left"):
+        store.flush()
+    store.save(key("x"), _value(1), {})
+    store._queue.join()  # the writer failed on 'x' ...
+    with pytest.raises(CacheError, match="No space left"):  # ... which the next save says
+        store.save(key("y"), _value(2), {})
+    disk.fails = None  # room again
+    store.save(key("c"), _value(5), {})
+    store.flush()
+    assert {e.key for e in disk.entries()} == {key("a"), key("b"), key("x"), key("c")}  # 'y' was refused
+    store.close()
+
+
+def test_an_entry_saved_but_never_handed_to_the_writer_is_written_by_the_next_flush(tmp_path):
+    disk = LocalZarrStore(tmp_path / "cache")
+    store = WriteBehindStore(disk)
+    store.waiting.save(key("a"), _value(3), {})  # as a save interrupted before its hand-over
+    store.flush()
+    assert disk.lookup(key("a")) is not None and [e.key for e in store.entries()] == [key("a")]
+    store.close()
 
 
 def test_a_runs_records_wait_until_its_entries_are_stored(tmp_path):
@@ -144,3 +165,20 @@ def test_a_kill_loses_only_the_entries_still_waiting_and_every_stored_one_is_who
     again.save(key("4"), _value(2), {})
     again.close()
     assert store.lookup(key("4")) is not None
+
+
+def test_a_run_whose_entries_cannot_be_stored_says_its_outputs_are_written(tmp_path):
+    graph = dagpipe.load_graph(
+        write(
+            tmp_path / "g.yaml",
+            "name: g\nnodes:\n  make: {stage: toy_make, config: {n: 8}}\noutputs: [make]\n",  # its one write fails behind it
+        )
+    )
+    disk = Gated(tmp_path / "cache")
+    disk.fails = OSError(28, "No space left on device")
+    disk.gate.set()
+    behind = WriteBehindStore(disk)
+    cache = dataclasses.replace(dagpipe.open_cache(tmp_path / "cache"), store=behind)
+    with pytest.raises(CacheError, match=r"the outputs are written to .*out, but the cache could not store this run's entries: .*No space"):
+        dagpipe.run(graph, cache=cache, out_dir=tmp_path / "out")
+    assert (tmp_path / "out" / "run.json").is_file() and cache.history.last_statuses("g") == {}

@@ -98,6 +98,17 @@ class TestFrames:
         assert timing["max_latency_s"] == max(latencies[1:])
         assert timing["frames_per_s"] == pytest.approx(3 / (ends[-1] - ends[0]), rel=0.01)
 
+    def test_a_pool_runs_as_many_tasks_as_it_has_workers_and_the_loop_holds_back_the_rest(self, tmp_path):
+        from dagpipe.execution.executors import open_executor
+
+        cache = open_cache(tmp_path / "cache")
+        pool = open_executor(cache, "processes", workers=3)
+        try:
+            assert pool.capacity == 3  # known before the pool starts (it starts on the first miss)
+        finally:
+            pool.close()
+        assert open_executor(cache, "local").capacity is None  # inline: each task is done when submitted
+
     def test_plan_per_frame_and_run_refuses_a_dataset(self, tmp_path, capsys):
         graph = toy(tmp_path)
         assert main(["plan", str(graph), "--cache", str(tmp_path / "cache"), "--json"]) == 0
