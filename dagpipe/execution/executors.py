@@ -364,6 +364,10 @@ class DaskExecutor(Executor):
             self.cluster = _start_cluster(LocalCluster, workers or 1)
             self.client = Client(self.cluster)
         self.completed = as_completed()
+        # As a pool's: a worker that frees up must take the earliest frame's next task, which the loop
+        # submits only once the task before it is done; a worker handed every frame's first task at once
+        # would start the next frame's instead (priorities order only what is queued).
+        self.capacity = sum(self.client.nthreads().values()) or None
 
     @property
     def dashboard(self) -> str | None:
@@ -548,7 +552,11 @@ class _LazyExecutor(Executor):
     def __init__(self, start: Callable[[], Executor], capacity: int | None) -> None:
         self._start = start
         self._executor: Executor | None = None
-        self.capacity = capacity
+        self._capacity = capacity  # a pool's, known before it starts; a cluster's once it is up
+
+    @property
+    def capacity(self) -> int | None:  # type: ignore[override]  # read-only here: the started executor's, or the pool's known one
+        return self._capacity if self._executor is None else self._executor.capacity
 
     @property
     def dashboard(self) -> str | None:

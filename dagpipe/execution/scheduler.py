@@ -403,8 +403,7 @@ class Scheduler:
     def submit_queued(self) -> None:
         """Submit queued tasks, the earliest frame's first, as many as the executor runs at once; while a
         worker death is unexplained, one suspect at a time."""
-        capacity = self.executor.capacity
-        while self.queued and (capacity is None or len(self.in_flight) < capacity):
+        while self.queued and self._has_room():
             if self.suspects:
                 if self.in_flight:
                     return
@@ -425,6 +424,10 @@ class Scheduler:
             self.in_flight[self.executor.submit(task, inputs)] = key
             if self.suspects:
                 return
+
+    def _has_room(self) -> bool:
+        capacity = self.executor.capacity  # read each time: a cluster knows its workers once it is up
+        return capacity is None or len(self.in_flight) < capacity
 
     def _enqueue(self, key: str, order: int) -> None:
         self.queued[key] = order
