@@ -80,7 +80,7 @@ def local_outliers(depth: ArrayLike, mask: ArrayLike, *, window: int = 7, beta: 
     return out
 
 
-def median_smooth(depth: ArrayLike, mask: ArrayLike, *, window: int = 5) -> FloatImage:
+def median_smooth(depth: ArrayLike, mask: ArrayLike, *, window: int = 5, device: str | None = None) -> FloatImage:
     r"""V5 phase 4: median filter restricted to the branch.
 
     Parameters
@@ -91,6 +91,9 @@ def median_smooth(depth: ArrayLike, mask: ArrayLike, *, window: int = 5) -> Floa
         The branch's pixels.
     window : int, optional
         Odd side of the square window (>= 1).
+    device : str, optional
+        A torch device for the window medians (None: the compiled kernels;
+        the same values either way).
 
     Returns
     -------
@@ -102,7 +105,7 @@ def median_smooth(depth: ArrayLike, mask: ArrayLike, *, window: int = 5) -> Floa
     window = check_int(window, "window", minimum=1, odd=True)
     out, valid = _prepare(depth, mask)
     if valid.any():
-        out[valid] = _local_stats(out, valid, window, with_mad=False).median
+        out[valid] = _local_stats(out, valid, window, with_mad=False, device=device).median
     return out
 
 

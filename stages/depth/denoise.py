@@ -129,12 +129,14 @@ def local_outliers(config: LocalOutlierConfig, branch_depths: BranchDepths) -> B
 
 class MedianSmoothConfig(Config):
     window: PixelWindow = Field(5, description="side of the median window (px)")
+    device: KernelDevice = "cpu"
 
 
 @stage("median_smooth", outputs={"branch_depths": BranchDepths})
 def median_smooth(config: MedianSmoothConfig, branch_depths: BranchDepths) -> BranchDepths:
     """V5 phase 4: 5x5 median inside the mask."""
-    return map_branches(branch_depths, lambda z, m, k: _local.median_smooth(z, m, window=config.window))
+    device = kernel_device(config.device)
+    return map_branches(branch_depths, lambda z, m, k: _local.median_smooth(z, m, window=config.window, device=device))
 
 
 # --- V6 ---------------------------------------------------------------------------

@@ -9,7 +9,14 @@ import torch
 
 from dagpipe.errors import InputError
 from stages.depth import _kernels, _local, _torch
-from stages.depth.denoise import LocalMadConfig, SpatialConsensusConfig, local_mad, spatial_consensus
+from stages.depth.denoise import (
+    LocalMadConfig,
+    MedianSmoothConfig,
+    SpatialConsensusConfig,
+    local_mad,
+    median_smooth,
+    spatial_consensus,
+)
 from stages.types import BranchDepths
 from tests.stages.depth._support import _scene
 
@@ -37,13 +44,17 @@ def test_the_filters_give_the_same_depths_on_torch():
     for consensus in ("density", "window", "neighbours"):
         expected = _local.spatial_consensus(depth, mask, consensus=consensus)
         assert np.array_equal(_local.spatial_consensus(depth, mask, consensus=consensus, device="cpu"), expected, equal_nan=True)
+    expected = _local.median_smooth(depth, mask)
+    assert np.array_equal(_local.median_smooth(depth, mask, device="cpu"), expected, equal_nan=True)
     expected = _local.local_mad(depth, mask)
     assert np.array_equal(_local.local_mad(depth, mask, device="cpu"), expected, equal_nan=True)
     assert not np.array_equal(expected, depth, equal_nan=True)  # the scene's spikes were replaced: the test compares work
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has a GPU")
-@pytest.mark.parametrize(("stage", "config"), [(spatial_consensus, SpatialConsensusConfig), (local_mad, LocalMadConfig)])
+@pytest.mark.parametrize(
+    ("stage", "config"), [(spatial_consensus, SpatialConsensusConfig), (local_mad, LocalMadConfig), (median_smooth, MedianSmoothConfig)]
+)
 def test_a_gpu_that_is_not_there_is_a_clear_error(stage, config):
     depth, mask = _scene(0)
     branches = BranchDepths(np.array([1], np.int32), np.array([[0, 0, 60, 40]], np.int32), (mask,), (depth,), mask.shape)
@@ -56,3 +67,4 @@ def test_on_the_gpu_the_depths_are_the_compiled_kernels():
     depth, mask = _scene(3, (300, 400))
     assert np.array_equal(_local.spatial_consensus(depth, mask, device="cuda"), _local.spatial_consensus(depth, mask), equal_nan=True)
     assert np.array_equal(_local.local_mad(depth, mask, device="cuda"), _local.local_mad(depth, mask), equal_nan=True)
+    assert np.array_equal(_local.median_smooth(depth, mask, device="cuda"), _local.median_smooth(depth, mask), equal_nan=True)
