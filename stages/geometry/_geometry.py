@@ -184,7 +184,8 @@ def cylinder_fit(
         e1 = np.cross(local, e2)
         rel = segment - origin
         xy = np.column_stack([rel @ e1, rel @ e2])
-        chord = float(np.percentile(xy[:, 0], 98) - np.percentile(xy[:, 0], 2))
+        near_side, far_side = np.percentile(xy[:, 0], [2, 98])  # one partition for both (the same order statistics)
+        chord = float(far_side - near_side)
         low, high = radius_bounds if radius_bounds is not None else (max(chord / 2.0, 0.5), max_radius_mm)
         fitted = fit_arc(xy, tolerance_mm, low, high, rng)
         if fitted is None:
