@@ -79,13 +79,14 @@ TorchDevice = Annotated[Literal["auto", "cpu", "cuda"], Field(description="auto:
 """Where a torch model runs."""
 
 
-def torch_device(choice: str) -> str:
-    """The torch device a :data:`TorchDevice` choice names here; refuses 'cuda' on a machine without a GPU."""
+def torch_device(choice: str, *, instead: str = "'auto' or 'cpu'") -> str:
+    """The torch device a :data:`TorchDevice` choice names here; refuses 'cuda' on a machine without a GPU,
+    naming the choices to use ``instead``."""
     import torch  # lazy, for start-up: torch
 
     device = ("cuda" if torch.cuda.is_available() else "cpu") if choice == "auto" else choice
     if device == "cuda" and not torch.cuda.is_available():
-        raise InputError("device is 'cuda' but torch sees no GPU here; use 'auto' or 'cpu'", field="device")
+        raise InputError(f"device is 'cuda' but torch sees no GPU here; use {instead}", field="device")
     return device
 
 
@@ -102,13 +103,7 @@ KernelDevice = Annotated[
 def kernel_device(choice: str) -> str | None:
     """The torch device a :data:`KernelDevice` choice names (None: the compiled kernels, no torch); refuses 'cuda'
     on a machine without a GPU."""
-    if choice == "cpu":
-        return None
-    import torch  # lazy, for start-up: torch
-
-    if not torch.cuda.is_available():
-        raise InputError("device is 'cuda' but torch sees no GPU here; use 'cpu' (the compiled kernels, the same values)", field="device")
-    return choice
+    return None if choice == "cpu" else torch_device(choice, instead="'cpu' (the compiled kernels, the same values)")
 
 
 def path_from_env(variable: str):

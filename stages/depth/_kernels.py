@@ -21,6 +21,7 @@ from numba import prange, types
 from numba.extending import intrinsic
 
 from stages._numba import jit, jit_parallel
+from stages.depth._windows import padded_for_windows
 
 __all__ = ["bilateral_sums", "window_stats"]
 
@@ -122,15 +123,14 @@ def window_stats(
     unless `with_mad`, ``in_band`` empty unless `with_mad` and `band` is
     given). See :func:`stages.depth._statistics._local_stats` for the definitions.
     """
-    h, w = valid.shape
+    h = valid.shape[0]
     radius = window // 2
     n = window * window
     lanes = max(8, min(64, (8192 // n) // 8 * 8))
     # Invalid pixels and the outside of the crop hold +inf, which sorts
     # after every valid value; extra columns on the right let the last
     # batch of a row read a full batch.
-    padded = np.full((h + 2 * radius, w + 2 * radius + lanes), np.inf, dtype=np.float32)
-    padded[radius : radius + h, radius : radius + w][valid] = values[valid]
+    padded = padded_for_windows(values, valid, radius, right=lanes)
     row_start = np.zeros(h + 1, dtype=np.int64)
     np.cumsum(np.count_nonzero(valid, axis=1), out=row_start[1:])
     total = int(row_start[-1])

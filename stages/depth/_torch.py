@@ -12,6 +12,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from stages.depth._windows import padded_for_windows
+
 __all__ = ["window_stats"]
 
 # window entries gathered at once: 16 M float32 (64 MB), a few times that while sorting
@@ -34,11 +36,7 @@ def window_stats(
     device: str,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """:func:`stages.depth._kernels.window_stats` on torch ``device``: the same outputs, to the bit."""
-    h, w = valid.shape
-    radius = window // 2
-    padded = np.full((h + 2 * radius, w + 2 * radius), np.inf, dtype=np.float32)
-    padded[radius : radius + h, radius : radius + w][valid] = values[valid]
-    image = torch.from_numpy(padded).to(device)
+    image = torch.from_numpy(padded_for_windows(values, valid, window // 2)).to(device)
     rows, cols = (torch.from_numpy(a).to(device) for a in np.nonzero(valid))
     offsets = torch.arange(window, device=device)
     dy, dx = (a.reshape(-1) for a in torch.meshgrid(offsets, offsets, indexing="ij"))
