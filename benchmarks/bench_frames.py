@@ -21,7 +21,7 @@ rate).
 in its own process while this one writes ``--live-frames`` frames of the
 scene (pairs and masks, each file moved into place by a rename, the right
 image last) into DIR at a steady rate; per frame, from its files standing
-still to its outputs (the geometry) written, against the same frames' SGBM
+still to its outputs (the geometry among them) written, against the same frames' SGBM
 (their ``run.json``). The goal: median <= 1.5 x SGBM.
 
 ``flight``: ``dagpipe run graphs/flight_demo.yaml`` (8 frames) in a fresh
@@ -213,12 +213,13 @@ def _live(args: argparse.Namespace) -> None:
             time.sleep(max(0.0, period - (time.perf_counter() - start)))
         live.send_signal(signal.SIGINT)
         live.communicate(timeout=120)
+        # the writer and the run share this machine's clock: every frame has its since_files_s
         records = json.loads((tmp / "out" / "dataset.json").read_text())["frames"][1:]
-        since = [f["since_files_s"] for f in records]
+        since = [float(f["since_files_s"]) for f in records]
         sgbm = [_compute_seconds(tmp / "out" / f["name"] / "run.json", YARDSTICK) for f in records]
     ratio = statistics.median(s / d for s, d in zip(since, sgbm))
     print(f"live (--follow --settle 0 --poll 0.05), {len(records)} frames at scale {args.scale}, one every ~{period:.1f} s")
-    print(f"{'files still -> geometry written':<32} {statistics.median(since):7.3f} s median, {max(since):.3f} s at most")
+    print(f"{'files still -> outputs written':<32} {statistics.median(since):7.3f} s median, {max(since):.3f} s at most")
     print(f"{'the same frames SGBM':<32} {statistics.median(sgbm):7.3f} s median")
     print(f"{'ratio (median of frames)':<32} {ratio:7.2f}  target <= {LIVE_GOAL}{'' if ratio <= LIVE_GOAL else '  (not met)'}")
 

@@ -118,8 +118,9 @@ class FramesResult:
     def timing(self) -> dict[str, float | int | None]:
         """The frames' latencies (from the run's first work on a frame to its end), the first frame apart (it
         pays the imports and compilations), and the throughput after it: frames per second between the first
-        frame's end and the last's."""
-        records = self.frame_records()
+        frame's end and the last's. Over the frames that succeeded (a failed frame ends early: counted, it would
+        shorten the latencies); ``frames`` is how many."""
+        records = [f for f in self.frame_records() if f["status"] == "ok"]
         latencies = [f["latency_s"] for f in records if f.get("latency_s") is not None]
         ends = sorted(f["finished_s"] for f in records if f.get("finished_s") is not None)
         span = ends[-1] - ends[0] if len(ends) > 1 else 0.0

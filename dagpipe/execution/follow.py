@@ -28,6 +28,7 @@ coming from the cache.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import os
 import stat
 import time
@@ -45,6 +46,8 @@ from dagpipe.model.graph import Graph
 from dagpipe.model.primitives import file_fields
 
 __all__ = ["Follower", "Event"]
+
+log = logging.getLogger("dagpipe")
 
 
 @dataclass(frozen=True)
@@ -301,7 +304,7 @@ class Follower:
         self.records.append(
             {
                 **outcome.as_json(),
-                "since_files_s": round((time.time_ns() - still) / 1e9, 3),
+                "since_files_s": self._since(frame.name, still),
                 "finished_s": round(time.perf_counter() - self._start, 3),  # on the live run's clock, not the frame's
             }
         )
@@ -313,6 +316,20 @@ class Follower:
         if all(s == "cached" for s in run.status.values()):
             return Event("cached", frame.name)
         return Event("done", frame.name, lines=tuple(headlines(run)))
+
+    def _since(self, frame: str, changed_ns: int) -> float | None:
+        """Seconds from the files' last change to now, by their modification times; None when those lie in this
+        machine's future (another machine's clock wrote them: the difference would measure the clocks)."""
+        seconds = (time.time_ns() - changed_ns) / 1e9
+        if seconds >= 0:
+            return round(seconds, 3)
+        log.warning(
+            "frame '%s': its files were modified %.1f s ahead of this machine's clock (written by a machine whose clock "
+            "differs?): its since_files_s is left out; synchronise the clocks (NTP) to measure it",
+            frame,
+            -seconds,
+        )
+        return None
 
     def close(self) -> None:
         """Write the summary and the cache entries still being written; what a stop runs."""

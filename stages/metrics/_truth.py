@@ -206,6 +206,8 @@ def disparity_errors(
     pixels = int(known.sum())
     estimated = known & np.isfinite(disparity)
     result: dict[str, float | int | None] = {"pixels": pixels, "density": float(estimated.sum() / pixels) if pixels else None}
+    if filled is not None and filled.shape != disparity.shape:
+        raise ValueError(f"filled is {filled.shape}, not the disparity's {disparity.shape}: it is another map's")
     filled = fill_background(disparity) if filled is None else filled
     scored = known & np.isfinite(filled)
     if not pixels or not scored.any():

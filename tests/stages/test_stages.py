@@ -282,6 +282,14 @@ class TestDisparityErrors:
         np.testing.assert_array_equal(fill_background(holes), [[5, 5, 5, 5, 9, 9], [1, 1, 3, 3, 3, 3], [1, 1, 3, 3, 3, 3]])
         assert np.isnan(fill_background(np.full((2, 2), np.nan, np.float32))).all()
 
+    def test_a_filled_map_of_another_size_is_refused(self):
+        from stages.metrics._truth import disparity_errors, fill_background
+
+        estimate, truth = np.ones((4, 5), np.float32), np.full((4, 5), 2.0, np.float32)
+        assert disparity_errors(estimate, truth, filled=fill_background(estimate)) == disparity_errors(estimate, truth)
+        with pytest.raises(ValueError, match="another map's"):
+            disparity_errors(estimate, truth, filled=np.ones((5, 4), np.float32))
+
     def test_nothing_known(self):
         from stages.metrics._truth import disparity_errors
 

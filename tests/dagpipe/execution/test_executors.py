@@ -109,6 +109,14 @@ class TestFrames:
             pool.close()
         assert open_executor(cache, "local").capacity is None  # inline: each task is done when submitted
 
+    def test_the_latencies_are_the_frames_that_succeeded(self, tmp_path):
+        graph = toy(tmp_path, "{stage: toy_fail, inputs: {numbers: scale}, config: {only_size: 16}}")
+        result = run_frames(expand_frames(dagpipe.load_graph(graph)), tmp_path / "cache", progress=False)
+        ok = [f for f in result.frame_records() if f["status"] == "ok"]
+        assert len(ok) == 3 and result.timing["frames"] == 3  # the failed frame ended early: not a latency
+        assert result.timing["first_latency_s"] == ok[0]["latency_s"]
+        assert result.timing["max_latency_s"] == max(f["latency_s"] for f in ok[1:])
+
     def test_plan_per_frame_and_run_refuses_a_dataset(self, tmp_path, capsys):
         graph = toy(tmp_path)
         assert main(["plan", str(graph), "--cache", str(tmp_path / "cache"), "--json"]) == 0

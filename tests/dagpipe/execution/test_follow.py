@@ -205,3 +205,11 @@ def test_the_live_clocks_refuse_what_is_not_a_time(tmp_path, capsys, option, mes
     (tmp_path / "camera").mkdir()
     code = main(["run", str(tmp_path / "live.yaml"), "--follow", str(tmp_path / "camera"), option, "--cache", str(tmp_path / "c")])
     assert code == 2 and message in capsys.readouterr().err
+
+
+def test_files_from_a_clock_ahead_of_this_one_leave_since_files_s_out_and_say_so(tmp_path, caplog):
+    folder, follower = _follower(tmp_path)
+    _write(folder, "f1", "1 2", age_s=-3600.0)  # modified an hour from now, by this machine's clock
+    assert _kinds(follower.look()) == [("done", "f1")]
+    assert follower.records[-1]["since_files_s"] is None
+    assert "ahead of this machine's clock" in caplog.text and "since_files_s is left out" in caplog.text
