@@ -192,7 +192,7 @@ def _run_frames(args: argparse.Namespace, graph: Graph, frames: list[Frame], out
         if timing["median_latency_s"] is not None:
             rate = f", {timing['frames_per_s']:.2f} frames/s" if timing["frames_per_s"] else ""
             err(
-                f"latency: the first frame {timing['first_latency_s']:.2f} s (imports, compilation); the {timing['frames'] - 1} "
+                f"latency: the first frame {timing['first_latency_s']:.2f} s (imports, compilation); the {len(frames) - failed - 1} "
                 f"after it {timing['median_latency_s']:.2f} s median, {timing['max_latency_s']:.2f} s at most{rate}"
                 + (" (the failed frames left out)" if failed else "")
             )
