@@ -17,8 +17,6 @@ from typing import TYPE_CHECKING, Any
 
 from dagpipe import _compat
 
-__version__ = "0.1.0"
-
 _EXPORTS = {
     "load_graph": "dagpipe.model.loader",
     "run": "dagpipe.execution.runner",
@@ -48,6 +46,8 @@ if TYPE_CHECKING:  # what the lazy exports are, for type checkers and IDEs
     from dagpipe.model.primitives import Config, FileRef, stage
     from dagpipe.model.units import Scaled
 
+    __version__: str
+
 __all__ = [
     "Cache",
     "Config",
@@ -71,7 +71,21 @@ __all__ = [
 _compat.install()
 
 
+def _version() -> str:
+    """The installed distribution's version: pyproject.toml is its one source."""
+    from importlib import metadata  # lazy, for start-up: importlib.metadata (email, zipfile), read by --version
+
+    try:
+        return metadata.version("dagpipe")
+    except metadata.PackageNotFoundError:  # the source tree on sys.path, never installed
+        return "0+unknown"
+
+
 def __getattr__(name: str) -> Any:
+    if name == "__version__":
+        value: Any = _version()
+        globals()[name] = value
+        return value
     module = _EXPORTS.get(name)
     if module is None:
         raise AttributeError(f"module 'dagpipe' has no attribute {name!r}")

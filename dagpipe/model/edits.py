@@ -62,14 +62,10 @@ def _consumers(raw: RawGraph, node_id: str) -> list[tuple[RawNode, str, Ref]]:
 
 
 def _descendants(raw: RawGraph, node_id: str) -> set[str]:
-    found: set[str] = set()
-    pending = [node_id]
-    while pending:
-        for consumer, _, _ in _consumers(raw, pending.pop()):
-            if consumer.id not in found:
-                found.add(consumer.id)
-                pending.append(consumer.id)
-    return found
+    from dagpipe.model import dag  # lazy, for start-up: networkx
+
+    edges = ((ref.node, node.id) for node in raw.nodes.values() for text in node.inputs.values() if (ref := parse_ref(text)) is not None)
+    return dag.descendants(dag.wiring(raw.nodes, edges), node_id)
 
 
 def _sources_of(raw: RawGraph, registry: Mapping[str, Stage], node_id: str, port: str) -> list[str]:

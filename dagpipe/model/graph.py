@@ -9,7 +9,6 @@ a :class:`Graph`, reporting every problem at once.
 from __future__ import annotations
 
 import dataclasses
-import graphlib
 from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import TYPE_CHECKING, Any, Callable, Iterable, Mapping
@@ -169,16 +168,19 @@ class Graph:
             ],
         }
 
-    def digraph(self) -> "networkx.DiGraph":
-        """The graph as a networkx DiGraph (node ids, edges source -> consumer)."""
-        import networkx as nx  # lazy, for start-up: networkx
+    def digraph(self, *, previous: bool = False) -> "networkx.DiGraph":
+        """The graph's wiring as a networkx DiGraph (node ids, edges source -> consumer); ``previous``: with
+        the edges from the frame before (``previous:``) too, which may close a loop across frames."""
+        from dagpipe.model import dag  # lazy, for start-up: networkx
 
-        g = nx.DiGraph()
-        g.add_nodes_from(self.nodes)
-        for node in self.nodes.values():
-            for ref in node.inputs.values():
-                g.add_edge(ref.node, node.id)
-        return g
+        return dag.wiring(
+            self.nodes,
+            (
+                (ref.node, node.id)
+                for node in self.nodes.values()
+                for ref in (*node.inputs.values(), *(node.previous.values() if previous else ()))
+            ),
+        )
 
     @property
     def takes_previous(self) -> bool:
@@ -187,15 +189,9 @@ class Graph:
 
     def ancestors(self, node_id: str) -> set[str]:
         """The nodes ``node_id`` needs, in its frame and (through ``previous``) in the frame before."""
-        found: set[str] = set()
-        pending = [node_id]
-        while pending:
-            node = self.nodes[pending.pop()]
-            for ref in (*node.inputs.values(), *node.previous.values()):
-                if ref.node not in found:
-                    found.add(ref.node)
-                    pending.append(ref.node)
-        return found
+        from dagpipe.model import dag  # lazy, for start-up: networkx
+
+        return dag.ancestors(self.digraph(previous=True), node_id)
 
     def without(self, nodes: Iterable[str]) -> "Graph":
         """The graph less ``nodes`` and every node that needs them (a run that leaves figures out).
@@ -206,15 +202,10 @@ class Graph:
         unknown = [n for n in nodes if n not in self.nodes]
         if unknown:
             raise GraphError([Problem(f"unknown node to skip{did_you_mean(n, self.nodes)}", file="--skip", node=n) for n in unknown])
-        removed = set(nodes)
-        grew = True
-        while grew:  # to a fixed point: a 'previous' edge may point to a node later in the order
-            grew = False
-            for node_id in self.order():
-                node = self.nodes[node_id]
-                if node_id not in removed and any(ref.node in removed for ref in (*node.inputs.values(), *node.previous.values())):
-                    removed.add(node_id)
-                    grew = True
+        from dagpipe.model import dag  # lazy, for start-up: networkx
+
+        wiring = self.digraph(previous=True)  # a node fed by a removed one from the frame before goes too
+        removed = set(nodes).union(*(dag.descendants(wiring, n) for n in nodes))
         if not removed:
             return self
         kept = {k: v for k, v in self.nodes.items() if k not in removed}
@@ -319,33 +310,21 @@ class Graph:
     def order(self, targets: Iterable[str] | None = None) -> list[str]:
         """Topological order of ``targets`` and what they need (all nodes by default).
 
-        Among nodes ready at the same time, file order decides, so the order
-        is stable from run to run.
+        Of the nodes whose inputs are made, the first in file order comes
+        next, so the order is stable from run to run.
         """
-        needed: set[str] = set(self.nodes)
+        from dagpipe.model import dag  # lazy, for start-up: networkx
+
+        wiring = self.digraph()
         if targets is not None:
-            needed = set()
-            for target in targets:
-                needed |= self.ancestors(target) | {target}
-        return _topological([n for n in self.nodes if n in needed], {n: [r.node for r in self.nodes[n].inputs.values()] for n in needed})
+            needed = set(targets).union(*(self.ancestors(target) for target in targets))
+            wiring = wiring.subgraph(n for n in self.nodes if n in needed)
+        return dag.stable_order(wiring)
 
 
 def _expect(value: Any, kind: type, where: str, what: str) -> None:
     if not isinstance(value, kind):
         raise GraphError(Problem(f"expected {what}, got {type(value).__name__} {quote(value)}", file=where))
-
-
-def _topological(names: list[str], parents: Mapping[str, list[str]]) -> list[str]:
-    """Stable topological order (stdlib graphlib); raises graphlib.CycleError."""
-    position = {name: i for i, name in enumerate(names)}
-    sorter = graphlib.TopologicalSorter({n: parents[n] for n in names})
-    sorter.prepare()
-    order: list[str] = []
-    while sorter.is_active():
-        ready = sorted(sorter.get_ready(), key=position.__getitem__)
-        order.extend(ready)
-        sorter.done(*ready)
-    return order
 
 
 def alternatives(stage: Stage, registry: Mapping[str, Stage]) -> list[Stage]:
@@ -532,10 +511,10 @@ def build_graph(raw: RawGraph, registry: Mapping[str, Stage]) -> Graph:
                     )
         edges[node.id] = wired
 
-    try:
-        _topological(list(raw.nodes), {n: [r.node for r in wired.values()] for n, wired in edges.items()})
-    except graphlib.CycleError as exc:
-        cycle = list(reversed(exc.args[1]))
+    from dagpipe.model import dag  # lazy, for start-up: networkx
+
+    cycle = dag.find_cycle(dag.wiring(raw.nodes, ((ref.node, n) for n, wired in edges.items() for ref in wired.values())))
+    if cycle is not None:
         path = " -> ".join(cycle)
         problems.append(Problem(f"cycle: {path}", file=raw.nodes[cycle[0]].file or raw.file, node=cycle[0], field="inputs"))
 

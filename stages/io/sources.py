@@ -348,7 +348,15 @@ def motorcycle(config: MotorcycleConfig) -> dict[str, object]:
     bounds them for its scenes.
     """
     from stages.depth.conversion import disparity_to_depth  # lazy, for start-up: scipy, scikit-image
-    from stages.samples._motorcycle import derive_motorcycle_masks, read_motorcycle
+
+    try:
+        from stages.samples._motorcycle import derive_motorcycle_masks, read_motorcycle
+    except ModuleNotFoundError as exc:
+        if exc.name is None or exc.name.split(".")[0] != "skimage":
+            raise
+        raise InputError(
+            f"'motorcycle' reads the pair scikit-image ships: pip install 'dagpipe[middlebury]' ({exc})", field="stage"
+        ) from None
 
     sample = read_motorcycle()
     if sample["left"].shape[:2] != _MOTORCYCLE_SHAPE:

@@ -22,6 +22,7 @@ from typing import Any, Iterator, Mapping
 import cv2
 import numpy as np
 
+from dagpipe.errors import InputError
 from stages.metrics import _raster as raster
 from stages.metrics._colours import branch_colours
 from stages.types import BranchDepths, BranchGeometry, MaskSet, PointClouds
@@ -232,7 +233,12 @@ def _open3d_views(
     point_size: float,
     fov_deg: float,
 ) -> list[np.ndarray]:
-    import open3d as o3d  # lazy, for start-up: open3d
+    try:
+        import open3d as o3d  # lazy, for start-up: open3d
+    except ImportError as exc:
+        raise InputError(
+            f"'open3d' needs Open3D: pip install 'dagpipe[render3d]', or draw with 'points' ({exc})", field="cloud_renderer"
+        ) from None
 
     with _native_stdout_silenced():
         if _RENDERER.get("size") != size:
