@@ -25,4 +25,4 @@ python3 -m venv .venv
 # satisfied and pip does not fetch a multi-GB CUDA build; override for a GPU
 # machine, e.g. TORCH_SPEC="torch>=2.4".
 .venv/bin/python -m pip install -q "${TORCH_SPEC:-torch==2.13.0}"
-.venv/bin/python -m pip install -q -e ".[all,defom,sam3,test,bench]"
+.venv/bin/python -m pip install -q -e ".[all,defom,sam3,test,bench,docs]"

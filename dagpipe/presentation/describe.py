@@ -124,3 +124,38 @@ def graph_schema() -> dict[str, Any]:
         },
         "$defs": defs,
     }
+
+
+def _cell(text: Any) -> str:
+    """A value as one Markdown table cell: pipes escaped, lines joined."""
+    return " ".join(str(text).split()).replace("|", "\\|")
+
+
+def stages_markdown(described: list[dict[str, Any]] | None = None) -> str:
+    """The reference page of every registered stage (:func:`describe_stages`): ports, config fields with
+    their types, defaults and bounds, and the docstring, as Markdown."""
+    lines = [
+        "# Stages",
+        "",
+        "Every stage of the registry, generated from the code when the site is built (`dagpipe stages` prints the",
+        "same). A field's type says when its value is in *reference pixels*, scaled with the frame's width.",
+        "",
+    ]
+    for info in described if described is not None else describe_stages():
+        lines += [f"## `{info['name']}`", "", f"`{info['module']}`", ""]
+        ports = [("input", p) for p in info["inputs"]] + [("output", p) for p in info["outputs"]]
+        lines += [
+            "| port | name | type |",
+            "|---|---|---|",
+            *(f"| {kind} | `{p['name']}` | `{_cell(p['type'])}` |" for kind, p in ports),
+            "",
+        ]
+        if info["config"]:
+            lines += ["| field | type | default | bounds | description |", "|---|---|---|---|---|"]
+            for f in info["config"]:
+                default = "*required*" if f["required"] else f"`{_cell(repr(f['default']))}`"
+                lines.append(f"| `{f['name']}` | `{_cell(f['type'])}` | {default} | {_cell(f['bounds'])} | {_cell(f['description'])} |")
+            lines.append("")
+        if info["doc"]:
+            lines += ["```text", info["doc"].strip("\n"), "```", ""]
+    return "\n".join(lines)

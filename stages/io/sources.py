@@ -347,10 +347,10 @@ def motorcycle(config: MotorcycleConfig) -> dict[str, object]:
     the ground truth's largest (rounded up), as Middlebury's ``ndisp``
     bounds them for its scenes.
     """
-    from stages.depth.conversion import disparity_to_depth  # lazy, for start-up: scipy, scikit-image
+    from stages.depth.conversion import disparity_to_depth  # lazy, for start-up: scipy
 
     try:
-        from stages.samples._motorcycle import derive_motorcycle_masks, read_motorcycle
+        from stages.samples._motorcycle import derive_motorcycle_masks, read_motorcycle  # lazy, for start-up: scikit-image
     except ModuleNotFoundError as exc:
         if exc.name is None or exc.name.split(".")[0] != "skimage":
             raise

@@ -1,0 +1,152 @@
+"""The documentation: the site builds with every link and reference resolved, its reference pages hold every
+command and stage, the README fits on a screen, and every console block of the tutorials and how-to pages
+runs as written (a doc that lies fails here)."""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+DOCS = ROOT / "docs"
+BIN = Path(sys.executable).parent
+
+
+def _user_env() -> dict[str, str]:
+    """A user's shell: the project's venv on the path, none of the suite's own settings (its toy stages,
+    its out root)."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("DAGPIPE_")}
+    env.update(PATH=f"{BIN}{os.pathsep}{os.environ['PATH']}", COLUMNS="200", NO_MKDOCS_2_WARNING="1")
+    return env
+
+
+@dataclass(frozen=True)
+class Command:
+    line: str
+    expected: tuple[str, ...]  # the output shown after it ("..." stands for anything)
+
+
+@dataclass(frozen=True)
+class ConsoleBlock:
+    page: str
+    lineno: int
+    commands: tuple[Command, ...]
+
+    def __str__(self) -> str:
+        return f"{self.page}:{self.lineno}"
+
+
+def console_blocks(page: Path) -> list[ConsoleBlock]:
+    """The ```` ```console ```` blocks of a page: ``$ `` starts a command (a line ending in ``\\`` goes on),
+    the lines after it until the next command are its output as shown."""
+    blocks, lines = [], page.read_text().splitlines()
+    i = 0
+    while i < len(lines):
+        if lines[i].strip() != "```console":
+            i += 1
+            continue
+        start, i = i + 1, i + 1
+        commands: list[tuple[str, list[str]]] = []
+        while lines[i].strip() != "```":
+            text = lines[i]
+            if text.startswith("$ "):
+                command = text[2:]
+                while command.endswith("\\"):
+                    i += 1
+                    command = command[:-1] + " " + lines[i].strip()
+                commands.append((command, []))
+            elif commands:
+                commands[-1][1].append(text)
+            i += 1
+        blocks.append(ConsoleBlock(str(page.relative_to(ROOT)), start, tuple(Command(c, tuple(o)) for c, o in commands)))
+        i += 1
+    return blocks
+
+
+def _pages() -> list[Path]:
+    return sorted(p for folder in ("tutorials", "how-to") for p in (DOCS / folder).glob("*.md"))
+
+
+BLOCKS = [block for page in _pages() for block in console_blocks(page)]
+
+
+def _matches(shown: str, line: str) -> bool:
+    pattern = ".*".join(re.escape(part.strip()) for part in shown.split("..."))
+    return re.search(pattern, " ".join(line.split())) is not None
+
+
+def _check_output(command: Command, output: str) -> None:
+    """Every line shown appears in the output, in order (whitespace runs compared as one space)."""
+    lines = output.splitlines()
+    at = 0
+    for shown in (s for s in command.expected if s.strip() and s.strip() != "..."):
+        while at < len(lines) and not _matches(" ".join(shown.split()), lines[at]):
+            at += 1
+        assert at < len(lines), f"$ {command.line}\nshown but not printed: {shown!r}\nprinted:\n{output[-4000:]}"
+        at += 1
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("block", BLOCKS, ids=str)
+def test_a_console_block_runs_as_written(block: ConsoleBlock, tmp_path: Path) -> None:
+    """Its commands run in order in a copy of the project's root (its files linked) with a fresh ``cache/``
+    and ``out/`` of their own, each exiting 0, or non-zero where it shows an error, and printing what the
+    block shows."""
+    project = tmp_path / "project"
+    project.mkdir()
+    for entry in ROOT.iterdir():
+        if entry.name not in ("cache", "out", "site") and not entry.name.startswith("."):
+            (project / entry.name).symlink_to(entry)
+    env = _user_env()
+    for command in block.commands:
+        proc = subprocess.run(
+            ["bash", "-c", command.line], cwd=project, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, timeout=900
+        )
+        output = proc.stdout
+        fails = any(line.startswith("error:") for line in command.expected)
+        assert (proc.returncode != 0) == fails, f"{block}: $ {command.line}\nexit {proc.returncode}\n{output[-4000:]}"
+        _check_output(command, output)
+
+
+def test_the_tutorials_have_console_blocks() -> None:
+    """A tutorial shows what to type and what comes back, so that this file checks it."""
+    bare = [p.name for p in sorted((DOCS / "tutorials").glob("*.md")) if not console_blocks(p)]
+    assert bare == []
+
+
+@pytest.mark.slow
+def test_the_site_builds_strictly_with_every_command_and_stage(tmp_path: Path) -> None:
+    """``mkdocs build --strict``: a broken link, a missing anchor or reference, or a page out of the nav fails.
+    The generated reference holds every command and every registered stage."""
+    proc = subprocess.run(
+        [str(BIN / "mkdocs"), "build", "--strict", "--site-dir", str(tmp_path / "site")],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env=_user_env(),
+    )
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    from dagpipe.cli import _parser
+    from dagpipe.model.registry import registry
+
+    commands = (tmp_path / "site" / "reference" / "commands" / "index.html").read_text()
+    stages = (tmp_path / "site" / "reference" / "stages" / "index.html").read_text()
+    subcommands = next(a for a in _parser()._actions if a.dest == "command").choices
+    assert [c for c in subcommands if f"dagpipe {c}</code>" not in commands] == []
+    builtin = [name for name, stage in registry().items() if stage.module.split(".")[0] == "stages"]  # not the suite's toys
+    assert builtin and [s for s in builtin if f"<code>{s}</code>" not in stages] == []
+
+
+def test_the_readme_fits_on_a_screen_and_its_links_resolve() -> None:
+    readme = (ROOT / "README.md").read_text()
+    assert len(readme.splitlines()) <= 200
+    links = re.findall(r"\]\(([^)#]+)(?:#[^)]*)?\)", readme)
+    missing = [link for link in links if "://" not in link and not (ROOT / link).exists()]
+    assert links and missing == []
