@@ -53,6 +53,7 @@ nav:
       - Running graphs: how-to/running-graphs.md
       - A new variant without Python: how-to/new-variant.md
       - Figures and reports: how-to/figures-and-reports.md
+      - Find, compare and recover past runs: how-to/past-runs.md
   - Reference:
       - Commands: reference/commands.md
       - Stages: reference/stages.md

@@ -56,7 +56,24 @@ def make_inputs(folder: Path) -> Path:
 
 
 def snapshot(cache: Path) -> dict[str, str]:
-    return {str(p.relative_to(cache)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(cache.rglob("*")) if p.is_file()}
+    """Every file of the cache with its digest, the run records apart (a failed run adds its own: see
+    :func:`only_failed_runs_added`)."""
+    return {
+        str(p.relative_to(cache)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(cache.rglob("*"))
+        if p.is_file() and p.relative_to(cache).parts[0] != "runs"
+    }
+
+
+def records(cache: Path) -> dict[str, dict]:
+    return {p.stem: json.loads(p.read_text()) for p in sorted((cache / "runs").glob("*.json"))}
+
+
+def only_failed_runs_added(cache: Path, before: dict[str, dict]) -> None:
+    """The records a refused run left: none, or its own, saying it failed; those there before unchanged."""
+    after = records(cache)
+    assert {k: after[k] for k in before} == before
+    assert all(r["status"] == "failed" and r["error"] for k, r in after.items() if k not in before)
 
 
 @pytest.fixture(scope="module")
@@ -195,7 +212,7 @@ class TestBadInput:
         folder, cache = fresh_inputs(warm, tmp_path)
         mutate, code, expected = BAD[case]
         extra = mutate(folder)
-        before = snapshot(cache)
+        before, runs = snapshot(cache), records(cache)
         status = main(["run", str(folder / "graph.yaml"), "--cache", str(cache), "-q", "--out", str(tmp_path / "out"), *extra])
         err = capsys.readouterr().err
         assert status == code, err
@@ -203,6 +220,7 @@ class TestBadInput:
         for text in expected:
             assert text in err, f"{text!r} not in {err!r}"
         assert snapshot(cache) == before
+        only_failed_runs_added(cache, runs)
 
     def test_debug_shows_a_traceback(self, warm, tmp_path, capsys):
         folder, cache = fresh_inputs(warm, tmp_path)
@@ -575,7 +593,7 @@ class TestHostileInput:
         folder, cache = fresh_inputs(warm, tmp_path)
         make, code, expected = HOSTILE[case]
         args = make(folder)
-        before = snapshot(cache)
+        before, runs = snapshot(cache), records(cache)
         if "--cache" not in args:
             args += ["--cache", str(cache)]
         if "--out" not in args:
@@ -587,6 +605,7 @@ class TestHostileInput:
             assert text in proc.stderr, f"{text!r} not in {proc.stderr!r}"
         assert len(proc.stderr) < 4000, "a message quotes what was given, never an expansion of it"
         assert snapshot(cache) == before
+        only_failed_runs_added(cache, runs)
         assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())
 
     @pytest.mark.slow

@@ -10,6 +10,7 @@ so that they are not recomputed.
 
 from __future__ import annotations
 
+import functools
 import os
 import stat
 from dataclasses import dataclass
@@ -24,6 +25,7 @@ from dagpipe.cache.layered import LayeredStore
 from dagpipe.cache.local import LocalZarrStore
 from dagpipe.cache.memory import MemoryStore
 from dagpipe.cache.objects import ObjectStore
+from dagpipe.cache.runs import RunRecords
 from dagpipe.cache.store import Store
 from dagpipe.errors import InputError
 from dagpipe.model.codehash import CodeMemo
@@ -72,6 +74,16 @@ class Cache:
     def memory(cls) -> "Cache":
         """A cache that lives in this process only (nothing is written to disk)."""
         return cls(MemoryStore(), RunHistory(None), FileDigests(None), CodeMemo(None))
+
+    @functools.cached_property
+    def runs(self) -> RunRecords:
+        """The records of the runs made through this cache (:mod:`dagpipe.cache.runs`): in ``runs/`` of its local
+        directory, and in its object store too when there is one."""
+        store: Any = self.store
+        while hasattr(store, "target"):  # a store writing behind a live run: the store it writes to
+            store = store.target
+        remote = store.remote if isinstance(store, LayeredStore) else store
+        return RunRecords(None if self.root is None else self.root / "runs", remote if isinstance(remote, ObjectStore) else None)
 
     @property
     def shared(self) -> bool:

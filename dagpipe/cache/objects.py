@@ -206,6 +206,18 @@ class ObjectStore(PackedZarrStore):
         if paths:
             self._call(doing, obstore.delete, self.store, paths)
 
+    # objects beside the entries (the run records, :mod:`dagpipe.cache.runs`), under names of their own
+    def put_object(self, doing: str, name: str, data: bytes) -> None:
+        """Create object ``name`` (refused where one of that name exists: such objects are written once)."""
+        self._check_writable(doing)
+        self._put(doing, name, data, create=True)
+
+    def get_object(self, doing: str, name: str) -> bytes:
+        return self._get(doing, name)
+
+    def object_names(self, doing: str, prefix: str) -> list[str]:
+        return [str(meta["path"]) for meta in self._list(doing, prefix)]
+
     def _entry(self, key: str) -> str:
         check_key(key)
         return f"entries/{key[:2]}/{key}"

@@ -23,7 +23,7 @@ import traceback
 from typing import Any, Sequence
 
 from dagpipe import __version__
-from dagpipe.cli import cache, describe, run, studies
+from dagpipe.cli import cache, describe, run, runs, studies
 from dagpipe.cli._common import Parser, UsageError, emit_json, err
 from dagpipe.errors import CacheError, DagpipeError, GraphError, InputError, OutputError, StageError
 
@@ -36,7 +36,7 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"dagpipe {__version__}")
     parser.add_argument("--debug", action="store_true", help="show tracebacks")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for group in (run, studies, describe, cache):
+    for group in (run, studies, runs, describe, cache):
         group.add_commands(sub)
     return parser
 

@@ -3,25 +3,36 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 from typing import Any
 
 from dagpipe.cli._common import (
+    cache_options,
     debug_option,
     emit_json,
     err,
     json_option,
+    out_root,
     override_options,
     overrides,
     parent,
 )
-from dagpipe.errors import GraphError
+from dagpipe.errors import GraphError, InputError
+from dagpipe.fileio import safe_component
 
 
 def add_commands(sub: Any) -> None:
     p = sub.add_parser(
         "report", help="Assemble the figures and tables of runs into one self-contained HTML page.", parents=[parent(debug_option)]
     )
-    p.add_argument("out_dir", metavar="OUT_DIR", help="a run's out directory, or a directory of them (an ablation's out dir)")
+    p.add_argument(
+        "out_dir",
+        metavar="OUT_DIR",
+        nargs="+",
+        help="a run's out directory, or a directory of them (an ablation's out dir); or the ids of recorded runs "
+        "(dagpipe runs ls), whose outputs are exported from the cache first (to out/runs/)",
+    )
+    cache_options("the cache whose runs the ids name (default: $DAGPIPE_CACHE or ./cache)")(p)
     p.add_argument("-o", "--output", metavar="HTML", help="where the page goes (default: OUT_DIR/report.html)")
     p.add_argument("--metrics", metavar="A,B,...", help="scalar metrics to chart (default: all)")
     p.add_argument("--title", help="page title")
@@ -48,9 +59,44 @@ def cmd_report(args: argparse.Namespace) -> int:
     from dagpipe.presentation.report import write_report  # lazy, for start-up: pydantic, numpy
 
     metrics = args.metrics.split(",") if args.metrics else None
-    path = write_report(args.out_dir, args.output, metrics=metrics, title=args.title)
+    path = write_report(_report_root(args), args.output, metrics=metrics, title=args.title)
     err(f"wrote {path}")
     return 0
+
+
+def _report_root(args: argparse.Namespace) -> Path:
+    """The folder to report: the one directory given, or the runs the ids name exported from the cache (one run's
+    folder, or a folder holding several graph runs' folders)."""
+    from dagpipe.cache import open_cache  # lazy, for start-up: xxhash, zarr
+    from dagpipe.cli.runs import export_dir
+    from dagpipe.execution.records import export_run  # lazy, for start-up: pydantic, numpy
+    from dagpipe.studies.diff import recorded_run
+
+    if len(args.out_dir) == 1 and Path(args.out_dir[0]).is_dir():
+        return Path(args.out_dir[0])
+    cache = open_cache(args.cache, remote=args.remote)
+    records = []
+    for reference in args.out_dir:
+        record = None if Path(reference).exists() else recorded_run(reference, cache)
+        if record is None:
+            raise InputError(
+                "neither a run's out directory nor the id of a recorded run (dagpipe runs ls)", file=reference, field="out_dir"
+            )
+        records.append(record)
+    if len(records) == 1:
+        root = export_dir(records[0])
+        export_run(cache, records[0], root)
+        return root
+    several = [r for r in records if r.get("kind") != "run"]
+    if several:
+        raise InputError(
+            f"run {several[0]['id']} is a {several[0].get('kind')} run: report it alone, or with the runs of one graph each",
+            field="out_dir",
+        )
+    root = out_root() / "runs" / f"report-{records[0]['id']}-and-{len(records) - 1}"
+    for record in records:
+        export_run(cache, record, root / f"{safe_component(str(record.get('graph')))}@{record['id']}")
+    return root
 
 
 def cmd_validate(args: argparse.Namespace) -> int:

@@ -96,10 +96,9 @@ def add_commands(sub: Any) -> None:
             )
         ],
     )
-    for name in ("a", "b"):
-        p.add_argument(
-            name, metavar=name.upper(), help="a graph file, a run's out directory, or SPEC.yaml@VARIANT (@base: the spec's base)"
-        )
+    what = "a graph file, a run's out directory, SPEC.yaml@VARIANT (@base: the spec's base) or a run's id (dagpipe runs ls)"
+    p.add_argument("a", metavar="A", help=what)
+    p.add_argument("b", metavar="B", nargs="?", help=what + "; left out, A is a run's id and B the run of its graph before it")
     p.add_argument("--markdown", metavar="FILE", help="also write the difference as Markdown")
     p.set_defaults(func=cmd_diff)
 
@@ -164,6 +163,7 @@ def cmd_ablate(args: argparse.Namespace) -> int:
         workers=args.workers,
         scheduler=args.scheduler,
         tls=tls_files(args),
+        name=spec.name,
     )
     columns = args.columns.split(",") if args.columns else None
     result.write(out, columns)
@@ -213,10 +213,24 @@ def cmd_tune(args: argparse.Namespace) -> int:
 
 
 def cmd_diff(args: argparse.Namespace) -> int:
-    from dagpipe.studies.diff import diff, load_side  # lazy, for start-up: pydantic, numpy
+    from dagpipe.studies.diff import (  # lazy, for start-up: pydantic, numpy  # lazy, for start-up: pydantic, numpy
+        diff,
+        load_side,
+        previous_run,
+        recorded_run,
+        side_of_record,
+    )
 
     edits = overrides(args)
-    result = diff(load_side(args.a, args.cache, edits), load_side(args.b, args.cache, edits))
+    if args.b is None:
+        record = recorded_run(args.a, args.cache)
+        if record is None:
+            raise InputError(
+                f"give two things to compare, or the id of a recorded run as A (not {args.a!r})", field="b", file="dagpipe diff"
+            )
+        result = diff(side_of_record(previous_run(record, args.cache)), side_of_record(record))
+    else:
+        result = diff(load_side(args.a, args.cache, edits), load_side(args.b, args.cache, edits))
     if args.markdown:
         write_output(Path(args.markdown), result.markdown() + "\n", "--markdown")
     if args.json:

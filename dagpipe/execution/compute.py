@@ -56,7 +56,7 @@ _PROVENANCE_PACKAGES = ("dagpipe", "numpy", "scipy", "zarr", "pydantic", "opencv
 
 
 @lru_cache(maxsize=1)
-def _library_versions() -> dict[str, str]:
+def library_versions() -> dict[str, str]:
     versions = {"python": platform.python_version()}
     for name in _PROVENANCE_PACKAGES:
         try:
@@ -127,11 +127,35 @@ def explain(parts: KeyParts, record: Mapping[str, Any] | None, graph: Graph, nod
 class RunResult:
     """The outcome of :func:`run`: per-node status and seconds, and the outputs."""
 
-    def __init__(self, graph: Graph, reports: dict[str, NodeReport], execution: "Execution", out_dir: Path | None) -> None:
+    def __init__(
+        self,
+        graph: Graph,
+        reports: dict[str, NodeReport],
+        execution: "Execution",
+        out_dir: Path | None,
+        exports: Iterable[str] = (),
+        run_id: str | None = None,
+    ) -> None:
         self.graph = graph
         self.reports = reports
         self.out_dir = out_dir
+        self.exports = tuple(exports)  # the nodes whose outputs the run exported (or would have, without an out dir)
+        self.run_id = run_id  # its record in the cache's runs (None: not kept, or not yet)
         self._execution = execution
+
+    def outputs_json(self) -> dict[str, dict[str, str]]:
+        """Each exported output by the name its files take: its node, port, cache key and content digest, which
+        find it in the cache again (``dagpipe runs export``)."""
+        found = {}
+        for node_id in self.exports:
+            info = self._execution.infos.get(node_id)
+            if info is None:
+                continue
+            ports = self.graph.nodes[node_id].stage.outputs
+            for port in ports:
+                name = node_id if len(ports) == 1 else f"{node_id}_{port}"
+                found[name] = {"node": node_id, "port": port, "key": info.key, "digest": info.digest(port)}
+        return found
 
     @property
     def status(self) -> dict[str, str]:
@@ -179,6 +203,7 @@ class RunResult:
         records = node_records(self.graph)
         return {
             "graph": self.graph.name,
+            "run_id": self.run_id,
             "stages": [{**r.as_json(), **records.get(r.id, {})} for r in self.reports.values()],
             "metrics": self.metrics,
             "out_dir": None if self.out_dir is None else str(self.out_dir),
@@ -456,7 +481,7 @@ def compute_entry(
         "inputs": dict(parts.inputs),
         "files": dict(parts.files),
         "code": parts.code,
-        "versions": _library_versions(),
+        "versions": library_versions(),
         "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "seconds": seconds,
         "host": platform.node(),
@@ -654,11 +679,13 @@ def _write_outputs(execution: Execution, result: "RunResult", names: Iterable[st
         ) from None
 
 
-def finish(execution: Execution, graph: Graph, exports: list[str], out_dir: str | os.PathLike[str] | None) -> RunResult:
+def finish(
+    execution: Execution, graph: Graph, exports: list[str], out_dir: str | os.PathLike[str] | None, *, run_id: str | None = None
+) -> RunResult:
     """Export a finished execution's outputs, write ``run.json`` and commit its records (after the outputs:
     a store writing behind the run may still be writing, :meth:`Execution.commit`; also when the export fails)."""
     out = None if out_dir is None else Path(out_dir)
-    result = RunResult(graph, execution.reports, execution, out)
+    result = RunResult(graph, execution.reports, execution, out, exports, run_id)
     try:
         if out is not None:
             _write_outputs(execution, result, exports, out)

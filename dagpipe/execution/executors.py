@@ -35,8 +35,10 @@ from typing import Any, Callable, Collection, Hashable, Iterable, Literal, Mappi
 from urllib.parse import urlsplit
 
 from dagpipe.cache import Cache, open_cache
+from dagpipe.cache.runs import new_run_id
 from dagpipe.errors import CorruptEntry, DagpipeError, InputError, OutputError
 from dagpipe.execution.compute import NodeReport, RunResult, check_out_dir, compute_entry
+from dagpipe.execution.records import capturing, keep_record, record_of_run, run_record
 from dagpipe.execution.scheduler import Executor, FrameOutcome, FrameProgress, InlineExecutor, Scheduler, Task, TaskResult, frame_dir
 from dagpipe.fileio import write_text
 from dagpipe.model.dataset import Frame, aggregate_metrics
@@ -106,6 +108,7 @@ class FramesResult:
     dashboard: str | None = None
     # the frames' JSON records, when they are all that is kept of them (a live run keeps no frame's values)
     records: list[dict[str, Any]] | None = None
+    run_id: str | None = None  # its record in the cache's runs
 
     def frame_records(self) -> list[dict[str, Any]]:
         return self.records if self.records is not None else [f.as_json() for f in self.frames]
@@ -469,6 +472,7 @@ def run_frames(
     tls: TLSFiles | None = None,
     after: RunResult | None = None,
     pool: Executor | None = None,
+    record: bool = True,
 ) -> FramesResult:
     """Run every frame; outputs of frame F go to ``out_dir/F``. Failing frames are reported, not raised.
 
@@ -479,6 +483,8 @@ def run_frames(
     executor options are then its own.
     ``after`` is the run of the frame just before ``frames[0]`` (an earlier
     call's), for the nodes wired to the previous frame (``previous:``).
+    ``record``: keep the run's record in the cache's runs (:mod:`dagpipe.execution.records`); a study that runs
+    many keeps one of its own instead.
     """
     cache = open_cache(cache)
     if executor != "local" and not cache.shared:
@@ -491,8 +497,10 @@ def run_frames(
     # a frame's graph is called "<graph>.<frame>"; a graph run as one frame keeps its name
     name = (frames[0].graph.name.removesuffix(f".{frames[0].name}") if frames[0].name else frames[0].graph.name) if frames else ""
     per_frame = dict(targets) if isinstance(targets, Mapping) else {f.name: targets for f in frames}
+    started = time.time()
+    run_id = new_run_id(started)
     runs = [
-        FrameProgress(f, cache, list(per_frame.get(f.name) or []) or None) for f in frames
+        FrameProgress(f, cache, list(per_frame.get(f.name) or []) or None, run_id) for f in frames
     ]  # every frame's files checked before anything runs
     for run in runs:  # and where its outputs go: never into the cache, not through a link into it
         check_out_dir(frame_dir(out, run.frame), cache)
@@ -511,16 +519,31 @@ def run_frames(
 
     chosen = pool if pool is not None else open_executor(cache, executor, workers=workers, scheduler=scheduler, tls=tls, on_start=on_start)
     try:
-        Scheduler(cache, chosen, retries=retries, out=out, on_node=node_done, on_frame=frame_done).run(
-            runs, after=None if after is None else after.execution
-        )
+        with capturing() as run_log:
+            Scheduler(cache, chosen, retries=retries, out=out, on_node=node_done, on_frame=frame_done).run(
+                runs, after=None if after is None else after.execution
+            )
         dashboard = chosen.dashboard  # read while the client is open: a closed one no longer knows
     finally:
         if pool is None:
             chosen.close()
-    outcomes = [r.outcome for r in runs]
+    outcomes = cast("list[FrameOutcome]", [r.outcome for r in runs])
     assert all(o is not None for o in outcomes), "the scheduler left a frame without an outcome"
-    return FramesResult(name, cast("list[FrameOutcome]", outcomes), executor, time.perf_counter() - start, out, dashboard)
+    result = FramesResult(name, outcomes, executor, time.perf_counter() - start, out, dashboard)
+    if record and frames:
+        body = {
+            "executor": executor,
+            "frames": [{**o.as_json(), **(record_of_run(o.result) if o.result is not None else {})} for o in outcomes],
+            "aggregate": result.aggregate,
+            "timing": result.timing,
+            "out_dir": None if out is None else str(out),
+        }
+        failed = [o.name for o in outcomes if not o.ok]
+        error = f"{len(failed)} of {len(outcomes)} frames failed: {', '.join(failed[:10])}" if failed else None
+        result.run_id = keep_record(
+            cache, run_record(run_id, "frames", name, started, result.seconds, graph=frames[0].graph, error=error, **body), run_log
+        )
+    return result
 
 
 def open_executor(

@@ -9,11 +9,14 @@ discarded and recomputed.
 from __future__ import annotations
 
 import os
+import time
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
 from dagpipe.cache import Cache, open_cache
+from dagpipe.cache.runs import new_run_id
 from dagpipe.execution.compute import NodeReport, Reporter, RunResult, Status, check_out_dir, explain
+from dagpipe.execution.records import capturing, keep_record, record_of_run, run_record
 from dagpipe.execution.scheduler import FrameProgress, InlineExecutor, PlanExecutor, Scheduler
 from dagpipe.model.dataset import Frame
 from dagpipe.model.graph import Graph
@@ -37,12 +40,24 @@ def run(
     """
     cache = open_cache(cache)
     check_out_dir(out_dir, cache)
-    frame = FrameProgress(Frame("", graph), cache, targets)
-    Scheduler(cache, InlineExecutor(cache), on_node=_reporting(reporter), out=None if out_dir is None else Path(out_dir)).run([frame])
+    started, clock = time.time(), time.perf_counter()
+    run_id = new_run_id(started)
+    frame = FrameProgress(Frame("", graph), cache, targets, run_id)
+    with capturing() as run_log:
+        Scheduler(cache, InlineExecutor(cache), on_node=_reporting(reporter), out=None if out_dir is None else Path(out_dir)).run([frame])
+    seconds = time.perf_counter() - clock
     if frame.exception is not None:
+        stages = [r.as_json() for r in frame.execution.reports.values()]
+        keep_record(
+            cache, run_record(run_id, "run", graph.name, started, seconds, graph=graph, error=str(frame.exception), stages=stages), run_log
+        )
         raise frame.exception
     assert frame.outcome is not None and frame.outcome.result is not None
-    return frame.outcome.result
+    result = frame.outcome.result
+    result.run_id = keep_record(
+        cache, run_record(run_id, "run", graph.name, started, seconds, graph=graph, **record_of_run(result)), run_log
+    )
+    return result
 
 
 def _reporting(reporter: Reporter | None) -> Callable[[Any, NodeReport], None] | None:

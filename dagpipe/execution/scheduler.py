@@ -216,8 +216,9 @@ class FrameOutcome:
 class FrameProgress:
     """One frame's part of a run: its nodes still to key, how many wait on tasks, its outcome."""
 
-    def __init__(self, frame: Frame, cache: Cache, targets: Iterable[str] | None) -> None:
+    def __init__(self, frame: Frame, cache: Cache, targets: Iterable[str] | None, run_id: str | None = None) -> None:
         self.frame = frame
+        self.run_id = run_id  # the record of the run it is part of (its run.json names it)
         self.order = prepare(frame.graph, targets)  # its files are checked here, before anything runs
         self.index = {node_id: i for i, node_id in enumerate(self.order, start=1)}
         self.exports = list(targets) if targets else [n for n in frame.graph.outputs if n in self.order]
@@ -535,7 +536,7 @@ class Scheduler:
             self._ended(frame)
             return
         try:
-            result = finish(execution, frame.frame.graph, frame.exports, frame_dir(self.out, frame.frame))
+            result = finish(execution, frame.frame.graph, frame.exports, frame_dir(self.out, frame.frame), run_id=frame.run_id)
         except DagpipeError as exc:  # its outputs cannot be written: this frame fails, the others go on
             status: dict[str, str] = {n: r.status for n, r in execution.reports.items()}
             frame.outcome = FrameOutcome(name, error=f"frame '{name}': {exc}", exit_code=exc.exit_code, status=status, exception=exc)

@@ -5,13 +5,17 @@ every distinct stage computation runs once across all of them, and their metrics
 from __future__ import annotations
 
 import json
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
+from dagpipe.cache import open_cache
+from dagpipe.cache.runs import new_run_id
 from dagpipe.errors import OutputError
 from dagpipe.execution.compute import check_files
 from dagpipe.execution.executors import ExecutorName, TLSFiles, run_frames
+from dagpipe.execution.records import capturing, keep_record, record_of_run, run_record
 from dagpipe.execution.scheduler import FrameOutcome
 from dagpipe.fileio import safe_component, write_text
 from dagpipe.model.dataset import Frame
@@ -29,6 +33,7 @@ class AblationResult:
     ``ran``, ``cached``, ``seconds``, ``dir``)."""
 
     rows: list[dict[str, Any]]
+    run_id: str | None = None  # its record in the cache's runs
 
     def flat(self) -> list[dict[str, Any]]:
         """One table row per variant: what changed against the first (as ``dagpipe diff`` says it), its
@@ -81,6 +86,7 @@ def run_ablation(
     workers: int | None = None,
     scheduler: str | None = None,
     tls: TLSFiles | None = None,
+    name: str = "ablation",
 ) -> AblationResult:
     """Run every variant through ``store``, its outputs to ``out/<variant>``, after checking every
     variant's files (so a missing file stops the ablation before anything runs).
@@ -93,13 +99,18 @@ def run_ablation(
     variant's ``seconds`` the time its nodes took (keying, lookups, computing, wherever they ran). A
     variant that fails stops the ablation with its error, once the variants running beside it are done.
     With ``metrics_only`` (a benchmark's hundreds of runs) each variant runs what its metrics need and
-    exports only them.
+    exports only them. ``name`` (the spec's) names the ablation's record in the cache's runs, which holds
+    each variant's row, stages and outputs.
     """
     for variant in variants:
         check_files(variant.graph)
+    cache = open_cache(store)
+    started, clock = time.time(), time.perf_counter()
+    run_id = new_run_id(started)
     first = side_of_graph(variants[0].graph, variants[0].name) if variants else None
     by_name = {v.name: v for v in variants}
     rows: dict[str, dict[str, Any]] = {}
+    runs: dict[str, dict[str, Any]] = {}  # each variant's stages and outputs, for the record
 
     def ended(outcome: FrameOutcome) -> None:
         if outcome.result is None:
@@ -118,26 +129,38 @@ def run_ablation(
             "seconds": round(sum(r.seconds for r in result.reports.values()), 3),
             "dir": safe_component(variant.name),
         }
+        runs[variant.name] = record_of_run(result)
         if on_variant is not None:
             on_variant(rows[variant.name])
 
+    def record(error: str | None = None) -> dict[str, Any]:
+        variants_run = [{**runs[n], **row} for n, row in rows.items()]
+        return run_record(
+            run_id, "ablation", name, started, time.perf_counter() - clock, error=error, variants=variants_run, out_dir=str(out)
+        )
+
     chained = [[v] for v in variants if v.graph.takes_previous]
     together = [v for v in variants if not v.graph.takes_previous]
-    for group in ([together] if together else []) + chained:
-        targets = {v.name: ([v.graph.metrics] if metrics_only and v.graph.metrics else None) for v in group}
-        done = run_frames(
-            [Frame(v.name, v.graph) for v in group],
-            store,
-            executor=executor,
-            workers=workers,
-            scheduler=scheduler,
-            targets=targets,
-            out_dir=out,
-            progress=False,
-            on_frame=ended,
-            tls=tls,
-        )
-        failed = next((f for f in done.frames if not f.ok), None)
-        if failed is not None:
-            raise failed.failure()
-    return AblationResult([rows[v.name] for v in variants])
+    with capturing() as run_log:
+        for group in ([together] if together else []) + chained:
+            targets = {v.name: ([v.graph.metrics] if metrics_only and v.graph.metrics else None) for v in group}
+            done = run_frames(
+                [Frame(v.name, v.graph) for v in group],
+                cache,
+                executor=executor,
+                workers=workers,
+                scheduler=scheduler,
+                targets=targets,
+                out_dir=out,
+                progress=False,
+                on_frame=ended,
+                tls=tls,
+                record=False,
+            )
+            failed = next((f for f in done.frames if not f.ok), None)
+            if failed is not None:
+                keep_record(cache, record(str(failed.failure())), run_log)
+                raise failed.failure()
+    result = AblationResult([rows[v.name] for v in variants])
+    result.run_id = keep_record(cache, record(), run_log)
+    return result

@@ -12,10 +12,12 @@ from __future__ import annotations
 
 import math
 import os
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
+from dagpipe.cache.runs import LATEST
 from dagpipe.errors import InputError
 from dagpipe.fileio import read_json
 from dagpipe.model.graph import Graph, did_you_mean, node_inputs
@@ -39,6 +41,9 @@ class Side:
     configs_known: bool = True  # False: a run.json from before configs were recorded
 
 
+_RUN_REFERENCE = re.compile(r"^\d{8}(-\d{0,6}(\.\d{0,3}(-[0-9a-f]{0,6})?)?)?$")
+
+
 def side_of_graph(graph: Graph, label: str | None = None, metrics: Mapping[str, Any] | None = None) -> Side:
     nodes = {
         n: {"stage": graph.nodes[n].stage.name, "config": graph.nodes[n].config_json, "inputs": node_inputs(graph, n)}
@@ -47,8 +52,9 @@ def side_of_graph(graph: Graph, label: str | None = None, metrics: Mapping[str, 
     return Side(label or graph.name, nodes, metrics)
 
 
-def side_of_run(directory: str | os.PathLike[str], summary: Mapping[str, Any] | None = None) -> Side:
-    """A run's out directory (or its ``run.json`` already read, as ``summary``)."""
+def side_of_run(directory: str | os.PathLike[str], summary: Mapping[str, Any] | None = None, label: str | None = None) -> Side:
+    """A run's out directory (or its ``run.json`` already read, as ``summary``; ``label``: the side's name, by
+    default the directory's)."""
     path = Path(directory)
     if summary is None:
         try:
@@ -63,7 +69,7 @@ def side_of_run(directory: str | os.PathLike[str], summary: Mapping[str, Any] | 
         s["id"]: {"stage": s.get("stage"), "config": s.get("config") or {}, "inputs": s.get("inputs") or {}} for s in stages if "id" in s
     }
     known = all("config" in s for s in stages)
-    return Side(path.name or str(path), nodes, summary.get("metrics") or {}, configs_known=known)
+    return Side(label or path.name or str(path), nodes, summary.get("metrics") or {}, configs_known=known)
 
 
 def _run_record_problem(summary: Any) -> str | None:
@@ -124,10 +130,50 @@ def load_side(reference: str, cache: Any = None, overrides: Mapping[str, Any] | 
         graph = variants[variant].graph
         return side_of_graph(graph, f"{Path(spec_file).stem}@{variant}", _cached_metrics(graph, open_cache(cache)))
     if not path.exists():
-        raise InputError("no such graph file, run directory or SPEC.yaml@VARIANT", file=reference)
+        record = recorded_run(reference, cache)
+        if record is None:
+            raise InputError("no such graph file, run directory, SPEC.yaml@VARIANT or run id (`dagpipe runs ls`)", file=reference)
+        return side_of_record(record)
 
     graph = load_graph(path, overrides)
     return side_of_graph(graph, path.stem, _cached_metrics(graph, open_cache(cache)))
+
+
+def recorded_run(reference: str, cache: Any = None) -> dict[str, Any] | None:
+    """The record of the run ``reference`` names (an id, or a prefix of exactly one) in the cache's runs; None
+    where no run's id starts so."""
+    from dagpipe.cache import open_cache  # lazy, for start-up: xxhash
+
+    if not (_RUN_REFERENCE.match(reference) or reference == LATEST):
+        return None
+    runs = open_cache(cache).runs
+    if not any(i.startswith(reference) for i in runs.ids()) and not (reference == LATEST and runs.ids()):
+        return None
+    return runs.get(reference)  # one run, or the error that the prefix names several
+
+
+def side_of_record(record: Mapping[str, Any]) -> Side:
+    """One graph run's record (``dagpipe runs``) as a side; a dataset's, an ablation's or a tuning's is refused
+    (their parts are runs of their own: export it, and compare its folders)."""
+    if record.get("kind") != "run" or not record.get("stages"):
+        raise InputError(
+            f"run {record['id']} is a {record.get('kind')} run ({record.get('status')}): diff compares one graph's runs; "
+            f"`dagpipe runs export {record['id']}` writes its parts as run folders to compare",
+            field="run",
+        )
+    return side_of_run(record.get("out_dir") or ".", record, label=f"{record.get('graph')}@{record['id']}")
+
+
+def previous_run(record: Mapping[str, Any], cache: Any = None) -> dict[str, Any]:
+    """The run of the same graph just before ``record``'s (for ``dagpipe diff ID``)."""
+    from dagpipe.cache import open_cache  # lazy, for start-up: xxhash
+
+    before = open_cache(cache).runs.previous(record)
+    if before is None:
+        raise InputError(
+            f"run {record['id']} is the first recorded run of {record.get('graph')}: name the run to compare with", field="run"
+        )
+    return before
 
 
 def _moved(a: Any, b: Any) -> bool:

@@ -49,6 +49,7 @@ import logging
 import math
 import os
 import stat
+import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -57,8 +58,10 @@ from typing import Any, Callable, Iterator, Literal, Mapping, cast
 import yaml
 
 from dagpipe.cache import open_cache
+from dagpipe.cache.runs import new_run_id
 from dagpipe.errors import DagpipeError, GraphError, OutputError, Problem
 from dagpipe.execution.executors import ExecutorName, TLSFiles, open_executor, run_frames
+from dagpipe.execution.records import capturing, keep_record, run_record
 from dagpipe.fileio import open_regular, write_text
 from dagpipe.model.dataset import Frame
 from dagpipe.model.graph import build_graph, did_you_mean, node_records
@@ -322,6 +325,7 @@ class TuningResult:
     stage_runs_cached: int
     study: str
     graph_file: Path | None = None
+    run_id: str | None = None  # its record in the cache's runs
 
     def as_json(self) -> dict[str, Any]:
         return {
@@ -424,7 +428,7 @@ class _Evaluator:
             graph = build_graph(raw, self.registry).without(self.spec.skip)
             frames.append(Frame(raw.name, graph))
             targets[raw.name] = [graph.metrics] if graph.metrics else None
-        done = run_frames(frames, self.cache, targets=targets, progress=False, pool=self.pool)
+        done = run_frames(frames, self.cache, targets=targets, progress=False, pool=self.pool, record=False)
         values = []
         for outcome in done.frames:
             if outcome.result is None:
@@ -573,10 +577,23 @@ def tune(
     if cache.root is None:
         raise DagpipeError("dagpipe tune keeps its study in the cache folder: give a cache directory, not a memory cache")
     pool = open_executor(cache, executor, workers=workers, scheduler=scheduler, tls=tls)
+    started, clock = time.time(), time.perf_counter()
+    run_id = new_run_id(started)
     try:
-        return _tune(spec, cache, out, trials=trials, on_trial=on_trial, pool=pool)
+        with capturing() as run_log:
+            try:
+                result = _tune(spec, cache, out, trials=trials, on_trial=on_trial, pool=pool)
+            except DagpipeError as exc:
+                failed = run_record(run_id, "tuning", spec.name, started, time.perf_counter() - clock, error=str(exc), out_dir=str(out))
+                keep_record(cache, failed, run_log)
+                raise
     finally:
         pool.close()
+    record = run_record(
+        run_id, "tuning", spec.name, started, time.perf_counter() - clock, tuning=result.as_json(), out_dir=str(out), executor=executor
+    )
+    result.run_id = keep_record(cache, record, run_log)
+    return result
 
 
 def _tune(

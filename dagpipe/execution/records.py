@@ -1,0 +1,205 @@
+"""What a run's record holds, and keeping it (the records themselves: :mod:`dagpipe.cache.runs`).
+
+Every run through the library, and so every command that runs, ends with a
+record: its id, start time and seconds, what kind of run it was (one graph,
+the frames of a dataset, an ablation, a tuning), the graph's resolved
+configs and inputs and the fields the command line set, the git commit of
+the code (and whether it had uncommitted changes) for the repositories
+holding the graph file and dagpipe, the library versions, each stage's
+status, seconds, cache key and warnings, the metrics, where the outputs
+went, and each exported output's cache key and digest, which find it again
+after later runs have replaced the out directory. The run's log (what it
+said at INFO and above) is kept beside it. A failed run is recorded too,
+with its error.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import platform
+import socket
+import subprocess
+import time
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any, Iterable, Iterator, Mapping
+
+from dagpipe.cache import Cache
+from dagpipe.errors import CacheError, DagpipeError, InputError
+from dagpipe.execution.compute import RunResult, library_versions
+from dagpipe.fileio import safe_component, staged
+from dagpipe.model.edits import COMMAND_LINE
+from dagpipe.model.graph import Graph, node_records
+from dagpipe.model.registry import registry
+
+__all__ = ["RunLog", "capturing", "code_state", "command_line_fields", "export_run", "keep_record", "record_of_run", "run_record"]
+
+log = logging.getLogger("dagpipe")
+
+_PACKAGE = Path(__file__).resolve().parents[1]
+
+
+def _git(folder: Path, *args: str) -> str | None:
+    try:
+        proc = subprocess.run(["git", *args], cwd=folder, capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):  # no git here, or a hung one
+        return None
+    return proc.stdout.strip() if proc.returncode == 0 else None
+
+
+def code_state(paths: Iterable[str | Path | None]) -> list[dict[str, Any]]:
+    """The git repositories holding ``paths`` and dagpipe itself: each one's top folder, commit and whether its
+    tracked files have changes not committed (``dirty``). A path in no repository adds nothing."""
+    found: dict[str, dict[str, Any]] = {}
+    for path in [*paths, _PACKAGE]:
+        if path is None:
+            continue
+        folder = Path(path).resolve()
+        folder = folder if folder.is_dir() else folder.parent
+        top = _git(folder, "rev-parse", "--show-toplevel")
+        if top is None or top in found:
+            continue
+        commit = _git(folder, "rev-parse", "HEAD")
+        changes = _git(folder, "status", "--porcelain", "--untracked-files=no")
+        found[top] = {"repository": top, "commit": commit, "dirty": None if changes is None else bool(changes)}
+    return list(found.values())
+
+
+def command_line_fields(graph: Graph) -> dict[str, Any]:
+    """The config fields the command line (or a caller's ``overrides``) set, as ``node.field: value``."""
+    return {
+        f"{node_id}.{name}": node.config_json.get(name)
+        for node_id, node in graph.nodes.items()
+        for name, source in sorted(node.sources.items())
+        if source == COMMAND_LINE
+    }
+
+
+def run_record(
+    run_id: str, kind: str, name: str, started: float, seconds: float, *, graph: Graph | None = None, error: str | None = None, **body: Any
+) -> dict[str, Any]:
+    """A record of ``kind`` (``run``, ``frames``, ``ablation``, ``tuning``) named ``name``; ``body`` the kind's
+    own parts (a run's stages and outputs, a dataset's frames, an ablation's variants, a tuning's trials)."""
+    files = [graph.file] if graph is not None and graph.file else []
+    record: dict[str, Any] = {
+        "id": run_id,
+        "kind": kind,
+        "graph": name,
+        "graph_file": graph.file if graph is not None else None,
+        "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(started)),
+        "seconds": round(seconds, 3),
+        "status": "failed" if error else "ok",
+        "error": error,
+        "host": socket.gethostname(),
+        "python": platform.python_version(),
+        "versions": library_versions(),
+        "code": code_state(files),
+    }
+    if graph is not None:
+        record["set"] = command_line_fields(graph)
+        record["nodes"] = node_records(graph)
+    record.update(body)
+    return record
+
+
+def record_of_run(result: RunResult) -> dict[str, Any]:
+    """The parts of a record that one graph's run has: its stages (with their keys), metrics, out directory
+    and exported outputs."""
+    summary = result.as_json()
+    keys = result.keys
+    for stage in summary["stages"]:
+        stage["key"] = keys.get(stage["id"])
+    return {"stages": summary["stages"], "metrics": summary["metrics"], "out_dir": summary["out_dir"], "outputs": result.outputs_json()}
+
+
+def keep_record(cache: Cache, record: Mapping[str, Any], run_log: "RunLog") -> str | None:
+    """Keep ``record`` and the run's log in the cache's records; a cache opened read-only keeps none. A record
+    that cannot be kept is said (the run itself stands), never raised."""
+    if cache.store.read_only:
+        return None
+    try:
+        return cache.runs.add(record, run_log.text())
+    except (DagpipeError, OSError) as exc:
+        log.warning("this run's record could not be kept (its outputs are written): %s", exc)
+        return None
+
+
+class RunLog(logging.Handler):
+    """What the ``dagpipe`` logger says during a run, at INFO and above, one line per message."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.INFO)
+        self.lines: list[str] = []
+        self.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            self.lines.append(self.format(record))
+        except Exception:  # noqa: BLE001  (a message that cannot be formatted is the logging module's to report)
+            self.handleError(record)
+
+    def text(self) -> str:
+        return "\n".join(self.lines) + ("\n" if self.lines else "")
+
+
+@contextmanager
+def capturing() -> Iterator[RunLog]:
+    """A :class:`RunLog` attached to the ``dagpipe`` logger for the block."""
+    handler = RunLog()
+    logger = logging.getLogger("dagpipe")
+    logger.addHandler(handler)
+    try:
+        yield handler
+    finally:
+        logger.removeHandler(handler)
+
+
+def _runs_of(record: Mapping[str, Any]) -> list[tuple[str, Mapping[str, Any]]]:
+    """The graph runs a record holds, each with the folder its outputs take below the export's: a run its own,
+    a dataset's frames and an ablation's variants one folder each."""
+    if record.get("kind") == "run":
+        return [("", record)]
+    parts = record.get("frames") or record.get("variants") or []
+    return [(safe_component(str(p.get("name") or i)), p) for i, p in enumerate(parts)]
+
+
+def export_run(cache: Cache, record: Mapping[str, Any], out_dir: Path) -> list[Path]:
+    """Write the outputs of the run ``record`` describes into ``out_dir`` again, from the cache's entries (each
+    found by the key the record kept), with a ``run.json`` per graph run; returns the folders written.
+
+    Raises :class:`InputError` for a record that holds no outputs (a tuning, a failed run) and :class:`CacheError`
+    for an output whose entry the cache no longer holds (removed by ``cache gc``), naming it."""
+    registry()  # the stage packages define the outputs' types, which reading them back needs
+    runs = [(folder, run) for folder, run in _runs_of(record) if run.get("outputs")]
+    if not runs:
+        raise InputError(f"run {record['id']} ({record.get('kind')}, {record.get('status')}) kept no outputs to export", field="run")
+    written = []
+    for folder, run in runs:
+        target = out_dir / folder if folder else out_dir
+        index: dict[str, Any] = {}
+        with staged(target, last=(".dagpipe-outputs.json", "run.json")) as stage:
+            for name, where in run["outputs"].items():
+                info = cache.store.lookup(where["key"])
+                if info is None or info.digest(where["port"]) != where["digest"]:
+                    raise CacheError(
+                        f"run {record['id']}: output '{name}' (node '{where['node']}') is no longer in the cache "
+                        f"(entry {where['key'][:16]}...); run the graph again to make it",
+                        path=str(cache.root),
+                    )
+                value = cache.store.load(info, where["port"])
+                if hasattr(value, "export"):
+                    files = value.export(stage, name)
+                    index[name] = {"digest": where["digest"], "type": value.type_name, "files": [os.path.relpath(f, stage) for f in files]}
+            summary = {
+                "graph": record.get("graph") if not folder else f"{record.get('graph')}.{folder}",
+                "run_id": record["id"],
+                "stages": run.get("stages") or [],
+                "metrics": run.get("metrics"),
+                "out_dir": str(target),
+            }
+            (stage / ".dagpipe-outputs.json").write_text(json.dumps(index, indent=1))
+            (stage / "run.json").write_text(json.dumps(summary, indent=1, allow_nan=True))
+        written.append(target)
+    return written
