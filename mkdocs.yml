@@ -54,6 +54,7 @@ nav:
       - A new variant without Python: how-to/new-variant.md
       - Figures and reports: how-to/figures-and-reports.md
       - Find, compare and recover past runs: how-to/past-runs.md
+      - Track runs in MLflow, or with a hook: how-to/track-runs.md
   - Reference:
       - Commands: reference/commands.md
       - Stages: reference/stages.md

@@ -26,6 +26,17 @@ def _user_env() -> dict[str, str]:
     return env
 
 
+def _tracked_top_level() -> list[str]:
+    """The project's own top-level files and folders (what git tracks), never what runs left there (a cache,
+    outputs, an MLflow store): a block's commands write into their copy, not into the project."""
+    listed = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True)
+    if listed.returncode == 0 and listed.stdout:
+        names = {line.split("/", 1)[0] for line in listed.stdout.splitlines()}
+    else:  # a copy without git: every entry but the usual leftovers
+        names = {p.name for p in ROOT.iterdir() if not p.name.startswith(".")} - {"cache", "out", "site", "mlruns", "mlflow.db"}
+    return sorted(n for n in names if (ROOT / n).exists() and not n.startswith(".") and n not in ("cache", "out"))
+
+
 @dataclass(frozen=True)
 class Command:
     line: str
@@ -100,9 +111,8 @@ def test_a_console_block_runs_as_written(block: ConsoleBlock, tmp_path: Path) ->
     block shows."""
     project = tmp_path / "project"
     project.mkdir()
-    for entry in ROOT.iterdir():
-        if entry.name not in ("cache", "out", "site") and not entry.name.startswith("."):
-            (project / entry.name).symlink_to(entry)
+    for name in _tracked_top_level():
+        (project / name).symlink_to(ROOT / name)
     env = _user_env()
     for command in block.commands:
         proc = subprocess.run(

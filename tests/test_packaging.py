@@ -23,6 +23,7 @@ IMPORT_NAMES = {
     "open3d-cpu": "open3d",
     "rerun-sdk": "rerun",
     "pillow": "PIL",
+    "mlflow-skinny": "mlflow",
 }
 
 

@@ -32,7 +32,7 @@ import time
 import uuid
 from pathlib import Path
 from stat import S_ISREG
-from typing import Any, Iterator, Mapping
+from typing import Any, Callable, Iterable, Iterator, Mapping
 
 import numpy as np
 
@@ -366,12 +366,18 @@ class LocalZarrStore(PackedZarrStore):
         return found
 
     def gc(
-        self, *, max_age_s: float | None = None, max_bytes: int | None = None, partial_age_s: float = 3600.0
+        self,
+        *,
+        max_age_s: float | None = None,
+        max_bytes: int | None = None,
+        partial_age_s: float = 3600.0,
+        progress: Callable[[list[EntryInfo]], Iterable[EntryInfo]] | None = None,
     ) -> tuple[list[EntryInfo], int]:
         """Remove entries unused for ``max_age_s`` and then the least recently used
         until the total fits ``max_bytes``; remove ``.partial`` leftovers older
         than ``partial_age_s``. Never follows symbolic links. Returns the removed
-        entries and the bytes freed.
+        entries and the bytes freed. ``progress`` wraps the removals (a bar over them: it yields each entry of
+        the list it is given).
         """
         removed: list[EntryInfo] = []
         freed = 0
@@ -394,7 +400,7 @@ class LocalZarrStore(PackedZarrStore):
                 oldest = keep.pop(0)
                 removed.append(oldest)
                 total -= oldest.nbytes
-        for info in removed:
+        for info in removed if progress is None else progress(removed):
             self.delete(info.key)
             freed += info.nbytes
         return removed, freed

@@ -42,7 +42,7 @@ import os
 import time
 import uuid
 from datetime import timedelta
-from typing import Any, Iterator, Mapping
+from typing import Any, Callable, Iterable, Iterator, Mapping
 from urllib.parse import urlsplit
 
 from dagpipe.cache.local import PackedZarrStore
@@ -401,13 +401,18 @@ class ObjectStore(PackedZarrStore):
         return [path for path, stamp in sorted(newest.items()) if now - stamp >= older_than_s]
 
     def gc(
-        self, *, max_age_s: float | None = None, max_bytes: int | None = None, partial_age_s: float = _GRACE_S
+        self,
+        *,
+        max_age_s: float | None = None,
+        max_bytes: int | None = None,
+        partial_age_s: float = _GRACE_S,
+        progress: Callable[[list[EntryInfo]], Iterable[EntryInfo]] | None = None,
     ) -> tuple[list[EntryInfo], int]:
         """Remove the writes no manifest names once older than ``partial_age_s``, entries written more than
         ``max_age_s`` ago, then the oldest until the total fits ``max_bytes``. An object store keeps no
         time of last use, so age is the time since the entry was written; an entry younger than
         ``partial_age_s`` is never removed, so a run that has just written or found it can read it.
-        Returns the removed entries and the bytes freed."""
+        Returns the removed entries and the bytes freed; ``progress`` wraps the removals (a bar over them)."""
         self._check_writable("collect garbage")
         freed = 0
         for path in self.stale_writes(partial_age_s):
@@ -443,7 +448,7 @@ class ObjectStore(PackedZarrStore):
                 keep.remove((written, info))
                 removed.append(info)
                 total -= info.nbytes
-        for info in removed:
+        for info in removed if progress is None else progress(removed):
             self.delete(info.key)  # retired now, its objects collected by a gc after the grace period
             freed += info.nbytes
         return removed, freed

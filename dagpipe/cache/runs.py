@@ -15,6 +15,7 @@ unique prefix names a run, as ``latest`` names the newest.
 from __future__ import annotations
 
 import json
+import logging
 import os
 import re
 import time
@@ -30,6 +31,8 @@ if TYPE_CHECKING:
 __all__ = ["LATEST", "RUN_ID", "RunRecords", "new_run_id"]
 
 RUN_ID = re.compile(r"^\d{8}-\d{6}\.\d{3}-[0-9a-f]{6}$")
+logger = logging.getLogger("dagpipe")
+
 _PREFIX = "runs/"
 LATEST = "latest"
 
@@ -69,8 +72,11 @@ class RunRecords:
         except OSError as exc:
             raise os_error(exc, folder, "keep the run's record") from None
         if self.remote is not None:
-            self.remote.put_object("keep the run's record", f"{_PREFIX}{run_id}.log", log.encode("utf-8"))
-            self.remote.put_object("keep the run's record", f"{_PREFIX}{run_id}.json", data.encode("utf-8"))
+            try:
+                self.remote.put_object("keep the run's record", f"{_PREFIX}{run_id}.log", log.encode("utf-8"))
+                self.remote.put_object("keep the run's record", f"{_PREFIX}{run_id}.json", data.encode("utf-8"))
+            except CacheError as exc:  # kept here all the same: only the other machines do not see it
+                logger.warning("run %s: its record is kept in %s but not in the object store: %s", run_id, folder, exc)
         return run_id
 
     def ids(self) -> list[str]:

@@ -22,19 +22,43 @@ import sys
 import traceback
 from typing import Any, Sequence
 
-from dagpipe import __version__
+import dagpipe
 from dagpipe.cli import cache, describe, run, runs, studies
 from dagpipe.cli._common import Parser, UsageError, emit_json, err
 from dagpipe.errors import CacheError, DagpipeError, GraphError, InputError, OutputError, StageError
 
 __all__ = ["main"]
 
+LOG_LEVELS = ["debug", "info", "warning", "error"]
+
+
+class _Version(argparse.Action):
+    """``--version``: the installed distribution's version, read only when asked (the metadata's look-up costs
+    every other command nothing)."""
+
+    def __init__(self, option_strings: Sequence[str], dest: str = argparse.SUPPRESS, **kwargs: Any) -> None:
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, **kwargs)
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: Any, values: Any, option_string: str | None = None) -> None:
+        print(f"dagpipe {dagpipe.__version__}")
+        parser.exit()
+
 
 def _parser() -> argparse.ArgumentParser:
 
     parser = Parser(prog="dagpipe", description="Declarative, cached, composable graphs of typed stages.")
-    parser.add_argument("--version", action="version", version=f"dagpipe {__version__}")
+    parser.add_argument("--version", action=_Version, help="show the version and exit")
     parser.add_argument("--debug", action="store_true", help="show tracebacks")
+    level = parser.add_mutually_exclusive_group()
+    level.add_argument("-v", "--verbose", action="store_true", help="log debug messages too (the same as --log-level debug)")
+    level.add_argument(
+        "-q", "--quiet", dest="log_quiet", action="store_true", help="log errors only, no warnings (the same as --log-level error)"
+    )
+    level.add_argument(
+        "--log-level",
+        choices=LOG_LEVELS,
+        help="the least serious log messages shown on stderr (default: info); a run's record keeps its log at info and above",
+    )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for group in (run, studies, runs, describe, cache):
         group.add_commands(sub)
@@ -143,12 +167,21 @@ def _check_executor_options(parser: argparse.ArgumentParser, args: argparse.Name
         raise UsageError(parser, "--tls-* files are for an existing cluster's tls:// --scheduler")
 
 
+def _log_level(args: argparse.Namespace) -> int:
+    if getattr(args, "verbose", False):
+        return logging.DEBUG
+    if getattr(args, "log_quiet", False):
+        return logging.ERROR
+    return int(getattr(logging, (getattr(args, "log_level", None) or "info").upper()))
+
+
 def _dispatch(args: argparse.Namespace) -> int:
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(logging.Formatter("dagpipe: %(levelname)s: %(message)s"))
+    handler.setLevel(_log_level(args))
     logger = logging.getLogger("dagpipe")
     logger.handlers[:] = [handler]
-    logger.setLevel(logging.INFO)
+    logger.setLevel(min(handler.level, logging.INFO))  # a run's record keeps INFO and above, whatever stderr shows
     logger.propagate = False
     if getattr(args, "remote", None) and getattr(args, "opens_remote", True):
         from dagpipe.cache import open_cache  # lazy, for start-up: numpy, xxhash

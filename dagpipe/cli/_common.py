@@ -131,26 +131,22 @@ def load(args: argparse.Namespace) -> Any:
     return load_graph(args.graph, overrides(args)).without(getattr(args, "skip", None) or [])
 
 
-def progress(quiet: bool) -> Any:
-    """The reporter a run calls per node: a line per node on stderr (None when ``quiet``)."""
-    if quiet:
-        return None
+def hook_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--hook",
+        action="append",
+        metavar="NAME",
+        help="a hook an installed package registers (entry points 'dagpipe.hooks', e.g. mlflow), told of the run's "
+        "events (repeatable; default: $DAGPIPE_HOOKS, comma-separated)",
+    )
 
-    live = sys.stderr.isatty()
 
-    def report(node_report: Any, index: int, total: int) -> None:
-        if node_report.status == "running":
-            if live:  # a line that the finished line overwrites
-                sys.stderr.write(f"[{index}/{total}] {node_report.id} ({node_report.stage}) running...\r")
-                sys.stderr.flush()
-            return
-        reason = f"  ({node_report.reason})" if node_report.status == "ran" and node_report.reason else ""
-        err(
-            ("\033[K" if live else "") + f"[{index:>{len(str(total))}}/{total}] {node_report.id:<20} {node_report.stage:<20} "
-            f"{node_report.status:<7} {node_report.seconds:8.3f} s{reason}"
-        )
+def plugin_hooks(args: argparse.Namespace) -> list[Any]:
+    """The plugin hooks ``--hook`` (else ``$DAGPIPE_HOOKS``) names, made."""
+    from dagpipe.execution.hooks import load_hooks  # lazy, for start-up: pydantic, numpy
 
-    return report
+    names = getattr(args, "hook", None) or os.environ.get("DAGPIPE_HOOKS", "").split(",")
+    return load_hooks(names)
 
 
 def strict(args: argparse.Namespace, warnings: int) -> int:

@@ -17,6 +17,7 @@ from dagpipe.cli._common import (
     parse_age,
     parse_size,
 )
+from dagpipe.cli.progress import counted
 from dagpipe.errors import DagpipeError, InputError
 
 
@@ -72,7 +73,7 @@ def _sync(args: argparse.Namespace) -> int:
     else:
         keys = [e.key for e in source.entries() if not e.provenance.get("corrupt")]
     copied = skipped = 0
-    for key in dict.fromkeys(keys):
+    for key in counted(dict.fromkeys(keys), len(set(keys)), f"cache {args.action}", shown=not args.json):
         if key in present:
             skipped += 1
         elif target.lookup(key) is not None or copy_entry(source, target, key) is not None:
@@ -137,7 +138,8 @@ def _du(args: argparse.Namespace, store: Any, where: str) -> int:
 
 def _verify(args: argparse.Namespace, store: Any, where: str) -> int:
     checked, bad = 0, []
-    for e in list(store.entries()):
+    entries = list(store.entries())
+    for e in counted(entries, len(entries), "cache verify", shown=not args.json):
         checked += 1
         problem = store.verify(e.key)
         if problem is None:
@@ -158,7 +160,11 @@ def _verify(args: argparse.Namespace, store: Any, where: str) -> int:
 def _gc(args: argparse.Namespace, store: Any, where: str) -> int:
     if args.max_age is None and args.max_size is None:
         raise DagpipeError("cache gc needs --max-age and/or --max-size (for example --max-age 30d --max-size 20G)")
-    removed, freed = store.gc(max_age_s=args.max_age, max_bytes=args.max_size)
+
+    def bar(entries: list[Any]) -> Any:
+        return counted(entries, len(entries), "cache gc", shown=not args.json)
+
+    removed, freed = store.gc(max_age_s=args.max_age, max_bytes=args.max_size, progress=bar)
     if args.json:
         emit_json({"removed": [e.key for e in removed], "bytes_freed": freed})
     else:

@@ -16,18 +16,20 @@ from dagpipe.cli._common import (
     emit_json,
     err,
     executor_options,
+    hook_option,
     json_option,
     load,
     out_root,
     override_options,
     parent,
-    progress,
+    plugin_hooks,
     quiet_option,
     skip_option,
     strict,
     tls_files,
     write_output,
 )
+from dagpipe.cli.progress import FrameLines, LivePrinter, NodeLines
 from dagpipe.errors import InputError
 from dagpipe.fileio import safe_component
 
@@ -51,7 +53,9 @@ def add_commands(sub: Any) -> None:
         parser: argparse.ArgumentParser = sub.add_parser(name, help=help_text, description=help_text, parents=[graph_command, *more])
         return parser
 
-    p = command("run", "Run a graph; only stages whose inputs, config or code changed run.", parent(quiet_option, executor_options))
+    p = command(
+        "run", "Run a graph; only stages whose inputs, config or code changed run.", parent(quiet_option, executor_options, hook_option)
+    )
     p.add_argument("--out", metavar="DIR", help="where final outputs go (default: $DAGPIPE_OUT or out, then /<graph name>)")
     p.add_argument("--strict", action="store_true", help="exit 2 when a stage warned (a suspicious input), after writing the outputs")
     p.add_argument(
@@ -94,7 +98,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     if frames is not None or args.executor != "local":
         return _run_frames(args, graph, frames or [Frame("", graph)], out_dir)
     start = time.perf_counter()
-    result = run(graph, cache=args.cache, targets=args.target, out_dir=out_dir, reporter=progress(args.quiet))
+    hooks = [*([] if args.quiet else [NodeLines()]), *plugin_hooks(args)]
+    result = run(graph, cache=args.cache, targets=args.target, out_dir=out_dir, hooks=hooks)
     ran = sum(1 for s in result.status.values() if s == "ran")
     if not args.quiet:
         err(f"{graph.name}: {ran} ran, {len(result.status) - ran} cached in {time.perf_counter() - start:.2f} s; outputs in {out_dir}")
@@ -112,7 +117,8 @@ def _follow(args: argparse.Namespace, graph: Graph, out_dir: Path) -> int:
     for field, value, least in (("poll", args.poll, 1e-3), ("settle", args.settle, 0.0)):
         if not (math.isfinite(value) and value >= least):
             raise InputError(f"--{field} {value:g}: give a finite number of seconds, at least {least:g}", field=field, file="--follow")
-    follower = Follower(graph, str(args.follow), args.cache, out_dir, targets=args.target, settle_s=args.settle)
+    hooks = [LivePrinter(args.quiet, str(args.follow)), *plugin_hooks(args)]
+    follower = Follower(graph, str(args.follow), args.cache, out_dir, targets=args.target, settle_s=args.settle, hooks=hooks)
     if not args.quiet:
         err(f"{graph.name}: following {args.follow} every {args.poll:g} s (Ctrl-C stops; the same command resumes)")
 
@@ -122,19 +128,7 @@ def _follow(args: argparse.Namespace, graph: Graph, out_dir: Path) -> int:
     signal.signal(signal.SIGTERM, stop)
     try:
         while True:
-            for event in follower.look():
-                if event.kind == "failed":
-                    err(f"error: {event.text} (tried again when its files change; the frames after it wait)")
-                elif args.quiet:
-                    continue
-                elif event.kind == "done":
-                    err(f"frame {event.frame}: " + ("; ".join(event.lines) or "done"))
-                elif event.kind == "cached":
-                    err(f"{event.text} already done (cached), up to frame {event.frame}")
-                elif event.kind == "idle":
-                    err(f"still following {args.follow}: {event.text}")
-                else:
-                    err(f"frame {event.frame} {event.text}")
+            follower.look()  # what it sees is told to the hooks: the live printer says it
             time.sleep(args.poll)
     except KeyboardInterrupt:
         pass
@@ -152,10 +146,6 @@ def _follow(args: argparse.Namespace, graph: Graph, out_dir: Path) -> int:
 def _run_frames(args: argparse.Namespace, graph: Graph, frames: list[Frame], out_dir: Path) -> int:
     from dagpipe.execution.executors import run_frames  # lazy, for start-up: pydantic, numpy
 
-    def started(dashboard: str | None) -> None:
-        if dashboard and not args.quiet:
-            err(f"Dask dashboard: {dashboard}")
-
     if not args.quiet:
         workers = f", {args.workers} workers" if args.workers else ""
         err(f"{graph.name}: {len(frames)} frame{'s' * (len(frames) != 1)}, executor {args.executor}{workers}")
@@ -168,8 +158,7 @@ def _run_frames(args: argparse.Namespace, graph: Graph, frames: list[Frame], out
         scheduler=args.scheduler,
         targets=args.target,
         out_dir=out_dir,
-        progress=not args.quiet,
-        on_start=started,
+        hooks=[*([] if args.quiet else [FrameLines(bar=not args.json)]), *plugin_hooks(args)],
         tls=tls,
     )
     summary = result.as_json()

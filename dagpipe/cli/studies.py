@@ -13,18 +13,20 @@ from dagpipe.cli._common import (
     emit_json,
     err,
     executor_options,
+    hook_option,
     json_option,
     out_root,
     override_options,
     overrides,
     parent,
+    plugin_hooks,
     positive,
-    progress,
     quiet_option,
     skip_option,
     tls_files,
     write_output,
 )
+from dagpipe.cli.progress import NodeLines, TrialLines, VariantLines
 from dagpipe.errors import InputError
 from dagpipe.fileio import safe_component
 from dagpipe.tables import columns_of, render, scalars, table_json
@@ -32,10 +34,11 @@ from dagpipe.tables import columns_of, render, scalars, table_json
 
 def add_commands(sub: Any) -> None:
     table_command = parent(
-        cache_options(cache_help=None),
+        cache_options(),
         lambda p: p.add_argument("--columns", metavar="A,B,...", help="metric columns to show (default: every scalar metric)"),
         json_option,
         quiet_option,
+        hook_option,
         debug_option,
     )
 
@@ -74,6 +77,7 @@ def add_commands(sub: Any) -> None:
                 ),
                 json_option,
                 quiet_option,
+                hook_option,
                 debug_option,
                 executor_options,
             )
@@ -116,7 +120,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     graphs = [load_graph(path, edits).without(args.skip or []) for path in args.graphs]  # validate all before running any
     rows = []
     for graph in graphs:
-        result = run(graph, cache=args.cache, reporter=progress(args.quiet))
+        result = run(graph, cache=args.cache, hooks=[*([] if args.quiet else [NodeLines()]), *plugin_hooks(args)])
         ran = sum(1 for s in result.status.values() if s == "ran")
         rows.append({"graph": graph.name, **scalars(result.metrics), "ran": ran, "cached": len(result.status) - ran})
     columns = args.columns.split(",") if args.columns else columns_of(rows)
@@ -148,16 +152,12 @@ def cmd_ablate(args: argparse.Namespace) -> int:
         check_pairs(spec.statistics, [v.name for v in variants], scene_conditions(spec.scenes))
     out = Path(args.out) if args.out else out_root() / safe_component(spec.name)
 
-    def progress(row: dict[str, Any]) -> None:
-        if not args.quiet:
-            err(f"{row['name']}: {row['ran']} ran, {row['cached']} cached")
-
     # a benchmark exports each run's metrics only: its hundreds of runs would write gigabytes of maps and clouds
     result = run_ablation(
         variants,
         open_cache(args.cache),
         out,
-        on_variant=progress,
+        hooks=[*([] if args.quiet else [VariantLines(bar=not args.json)]), *plugin_hooks(args)],
         metrics_only=spec.statistics is not None,
         executor=args.executor,
         workers=args.workers,
@@ -189,16 +189,12 @@ def cmd_tune(args: argparse.Namespace) -> int:
     spec = load_tune_spec(args.spec)
     out = Path(args.out) if args.out else out_root() / safe_component(spec.name)
 
-    def progress(number: int, value: float, best: float) -> None:
-        if not args.quiet:
-            err(f"trial {number}: {value:.6g} (best {best:.6g})")
-
     result = tune(
         spec,
         args.cache,
         out,
         trials=args.trials,
-        on_trial=progress,
+        hooks=[*([] if args.quiet else [TrialLines(bar=not args.json)]), *plugin_hooks(args)],
         executor=args.executor,
         workers=args.workers,
         scheduler=args.scheduler,

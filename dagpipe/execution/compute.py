@@ -237,9 +237,6 @@ class RunResult:
         )
 
 
-Reporter = Callable[[NodeReport, int, int], None]
-
-
 class Execution:
     """What one run of one graph knows: its nodes' entries and keys, the values it holds in memory
     (until no node needs them), its reports, and the entries and records it wrote."""

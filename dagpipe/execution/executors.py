@@ -37,8 +37,9 @@ from urllib.parse import urlsplit
 from dagpipe.cache import Cache, open_cache
 from dagpipe.cache.runs import new_run_id
 from dagpipe.errors import CorruptEntry, DagpipeError, InputError, OutputError
-from dagpipe.execution.compute import NodeReport, RunResult, check_out_dir, compute_entry
-from dagpipe.execution.records import capturing, keep_record, record_of_run, run_record
+from dagpipe.execution.compute import RunResult, check_out_dir, compute_entry
+from dagpipe.execution.hooks import Hook, Hooks, RunStart, node_events
+from dagpipe.execution.records import capturing, failure_text, keep_record, record_of_run, run_record
 from dagpipe.execution.scheduler import Executor, FrameOutcome, FrameProgress, InlineExecutor, Scheduler, Task, TaskResult, frame_dir
 from dagpipe.fileio import write_text
 from dagpipe.model.dataset import Frame, aggregate_metrics
@@ -177,42 +178,6 @@ class FramesResult:
             "out_dir": None if self.out_dir is None else str(self.out_dir),
             "dashboard": self.dashboard,
         }
-
-
-class Progress:
-    """A bar over frames x stages on stderr (one line per finished frame when not a terminal)."""
-
-    def __init__(self, frames: int, total: int, enabled: bool = True) -> None:
-        self.frames, self.total, self.enabled = frames, total, enabled
-        self.done = self.ran = self.finished = self.failed = 0
-        self.live = enabled and sys.stderr.isatty()
-
-    def node(self, status: str) -> None:
-        self.done += 1
-        self.ran += status == "ran"
-        self._draw()
-
-    def frame(self, outcome: FrameOutcome, remaining: int = 0) -> None:
-        self.done += remaining
-        self.finished += 1
-        self.failed += not outcome.ok
-        if self.enabled and not self.live:
-            state = "ok" if outcome.ok else f"FAILED at node '{outcome.node}'"
-            sys.stderr.write(f"frame {self.finished}/{self.frames} {outcome.name}: {state} ({self.done}/{self.total} stages)\n")
-        self._draw()
-
-    def _draw(self) -> None:
-        if not self.live:
-            return
-        width = 30
-        filled = int(width * self.done / max(self.total, 1))
-        sys.stderr.write(
-            f"\r[{'#' * filled}{'.' * (width - filled)}] {self.done}/{self.total} stages, "
-            f"frames {self.finished}/{self.frames} done ({self.failed} failed), {self.ran} ran\033[K"
-        )
-        if self.finished == self.frames:
-            sys.stderr.write("\n")
-        sys.stderr.flush()
 
 
 # A worker killed mid-task leaves its semaphores to multiprocessing's resource tracker, which removes
@@ -465,10 +430,8 @@ def run_frames(
     scheduler: str | None = None,
     targets: Iterable[str] | Mapping[str, Iterable[str] | None] | None = None,
     out_dir: str | os.PathLike[str] | None = None,
-    progress: bool = True,
     retries: int = 2,
-    on_start: Callable[[str | None], None] | None = None,
-    on_frame: Callable[[FrameOutcome], None] | None = None,
+    hooks: Hook | Iterable[Hook] | None = None,
     tls: TLSFiles | None = None,
     after: RunResult | None = None,
     pool: Executor | None = None,
@@ -477,8 +440,9 @@ def run_frames(
     """Run every frame; outputs of frame F go to ``out_dir/F``. Failing frames are reported, not raised.
 
     ``targets``: the nodes to run (and what they need) in every frame, or per frame name (frames of
-    different graphs: an ablation's variants). ``on_frame`` is called with each frame's outcome as
-    it ends, ``on_start`` with the Dask dashboard address once a cluster is up. ``pool``: an executor
+    different graphs: an ablation's variants). ``hooks`` hear each node, each frame as it ends and the
+    pool or cluster once it is up (:mod:`dagpipe.execution.hooks`), and the run's start and end when it
+    keeps its own record. ``pool``: an executor
     already open (:func:`open_executor`) that several calls share, which the caller closes; the
     executor options are then its own.
     ``after`` is the run of the frame just before ``frames[0]`` (an earlier
@@ -499,50 +463,61 @@ def run_frames(
     per_frame = dict(targets) if isinstance(targets, Mapping) else {f.name: targets for f in frames}
     started = time.time()
     run_id = new_run_id(started)
+    keeps = record and bool(frames) and not cache.store.read_only
     runs = [
-        FrameProgress(f, cache, list(per_frame.get(f.name) or []) or None, run_id) for f in frames
+        FrameProgress(f, cache, list(per_frame.get(f.name) or []) or None, run_id if keeps else None) for f in frames
     ]  # every frame's files checked before anything runs
     for run in runs:  # and where its outputs go: never into the cache, not through a link into it
         check_out_dir(frame_dir(out, run.frame), cache)
-    bar = Progress(len(frames), sum(len(r.order) for r in runs), progress)
+    watch = Hooks.of(hooks)
+    record = record and bool(frames)
+    if record:
+        watch.run_started(RunStart(run_id, "frames", name, len(frames), sum(len(r.order) for r in runs)))
     start = time.perf_counter()
-
-    def node_done(run: FrameProgress, report: NodeReport) -> None:
-        if report.status != "running":
-            bar.node(report.status)
 
     def frame_done(run: FrameProgress) -> None:
         assert run.outcome is not None
-        bar.frame(run.outcome, remaining=len(run.order) - run.settled)
-        if on_frame is not None:
-            on_frame(run.outcome)
+        watch.frame_finished(run.outcome)
 
-    chosen = pool if pool is not None else open_executor(cache, executor, workers=workers, scheduler=scheduler, tls=tls, on_start=on_start)
-    try:
-        with capturing() as run_log:
-            Scheduler(cache, chosen, retries=retries, out=out, on_node=node_done, on_frame=frame_done).run(
-                runs, after=None if after is None else after.execution
+    def made(error: str | None = None, result: FramesResult | None = None) -> dict[str, Any]:
+        outcomes = [r.outcome for r in runs if r.outcome is not None]
+        body: dict[str, Any] = {
+            "executor": executor,
+            "frames": [{**o.as_json(), **(record_of_run(o.result) if o.result is not None else {})} for o in outcomes],
+            "out_dir": None if out is None else str(out),
+        }
+        if result is not None:
+            body.update(aggregate=result.aggregate, timing=result.timing)
+        seconds = time.perf_counter() - start
+        return run_record(run_id, "frames", name, started, seconds, graph=frames[0].graph, error=error, **body)
+
+    with capturing() as run_log:
+        try:
+            chosen = (
+                pool
+                if pool is not None
+                else open_executor(cache, executor, workers=workers, scheduler=scheduler, tls=tls, on_start=watch.executor_started)
             )
-        dashboard = chosen.dashboard  # read while the client is open: a closed one no longer knows
-    finally:
-        if pool is None:
-            chosen.close()
+            try:
+                Scheduler(cache, chosen, retries=retries, out=out, on_node=node_events(watch), on_frame=frame_done).run(
+                    runs, after=None if after is None else after.execution
+                )
+                dashboard = chosen.dashboard  # read while the client is open: a closed one no longer knows
+            finally:
+                if pool is None:
+                    chosen.close()
+        except BaseException as exc:  # the cluster would not start, Ctrl-C: recorded, and the hooks hear the end
+            error_text = failure_text(exc)
+            if record:
+                keep_record(cache, lambda: made(error_text), run_log, watch)
+            raise
     outcomes = cast("list[FrameOutcome]", [r.outcome for r in runs])
     assert all(o is not None for o in outcomes), "the scheduler left a frame without an outcome"
     result = FramesResult(name, outcomes, executor, time.perf_counter() - start, out, dashboard)
-    if record and frames:
-        body = {
-            "executor": executor,
-            "frames": [{**o.as_json(), **(record_of_run(o.result) if o.result is not None else {})} for o in outcomes],
-            "aggregate": result.aggregate,
-            "timing": result.timing,
-            "out_dir": None if out is None else str(out),
-        }
+    if record:
         failed = [o.name for o in outcomes if not o.ok]
         error = f"{len(failed)} of {len(outcomes)} frames failed: {', '.join(failed[:10])}" if failed else None
-        result.run_id = keep_record(
-            cache, run_record(run_id, "frames", name, started, result.seconds, graph=frames[0].graph, error=error, **body), run_log
-        )
+        result.run_id = keep_record(cache, lambda: made(error, result), run_log, watch)
     return result
 
 

@@ -41,6 +41,7 @@ from dagpipe.cache.behind import WriteBehindStore
 from dagpipe.cache.memory import MemoryStore
 from dagpipe.errors import InputError
 from dagpipe.execution.compute import RunResult, check_out_dir, check_targets
+from dagpipe.execution.hooks import Hooks
 from dagpipe.model.dataset import Frame, expand_frames, follow_dataset
 from dagpipe.model.graph import Graph
 from dagpipe.model.primitives import file_fields
@@ -176,6 +177,7 @@ class Follower:
     settle_s: float = 1.0
     write_s: float = 10.0
     quiet_s: float = 60.0
+    hooks: Any = None  # a Hook (dagpipe.execution.hooks): each event of the live run, and each frame's run
     records: list[dict[str, Any]] = field(default_factory=list)  # the done frames', as dataset.json holds them
     warnings: int = 0
     failing: str | None = None  # the frame that failed and waits for its files to change
@@ -202,9 +204,16 @@ class Follower:
         self.cache = cache if isinstance(cache.store, MemoryStore) else dataclasses.replace(cache, store=WriteBehindStore(cache.store))
         check_targets(self.graph, self.targets)
         self.graph = follow_dataset(self.graph, self.directory)
+        self.hooks = Hooks.of(self.hooks)
 
     def look(self) -> list[Event]:
-        """List the folder once and run the frames that are ready, in order."""
+        """List the folder once and run the frames that are ready, in order; each event is also told to the hooks."""
+        events = self._look()
+        for event in events:
+            self.hooks.live(event)
+        return events
+
+    def _look(self) -> list[Event]:
         now = time.monotonic()
         frames, listing_state = self._listing.lookup(self.graph)
         if frames is None:
@@ -287,7 +296,7 @@ class Follower:
 
         still = max((info[1] for _, _, _, info in state if info is not None), default=time.time_ns())
         try:
-            result = run_frames([frame], self.cache, targets=self.targets, out_dir=self.out_dir, progress=False, after=self._last)
+            result = run_frames([frame], self.cache, targets=self.targets, out_dir=self.out_dir, after=self._last, hooks=self.hooks)
             outcome = result.frames[0]
             error = outcome.error
         except InputError as exc:  # a file that went away between the look and the run, an unreadable input

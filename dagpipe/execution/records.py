@@ -15,6 +15,7 @@ with its error.
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import os
@@ -24,17 +25,29 @@ import subprocess
 import time
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Iterable, Iterator, Mapping
+from typing import Any, Callable, Iterable, Iterator, Mapping
 
 from dagpipe.cache import Cache
-from dagpipe.errors import CacheError, DagpipeError, InputError
-from dagpipe.execution.compute import RunResult, library_versions
+from dagpipe.errors import CacheError, DagpipeError, InputError, OutputError
+from dagpipe.execution.compute import RunResult, check_out_dir, library_versions
+from dagpipe.execution.hooks import Hook
 from dagpipe.fileio import safe_component, staged
 from dagpipe.model.edits import COMMAND_LINE
 from dagpipe.model.graph import Graph, node_records
 from dagpipe.model.registry import registry
+from dagpipe.model.units import declared_changes
 
-__all__ = ["RunLog", "capturing", "code_state", "command_line_fields", "export_run", "keep_record", "record_of_run", "run_record"]
+__all__ = [
+    "RunLog",
+    "capturing",
+    "code_state",
+    "command_line_fields",
+    "export_run",
+    "failure_text",
+    "keep_record",
+    "record_of_run",
+    "run_record",
+]
 
 log = logging.getLogger("dagpipe")
 
@@ -46,43 +59,70 @@ def _git(folder: Path, *args: str) -> str | None:
         proc = subprocess.run(["git", *args], cwd=folder, capture_output=True, text=True, timeout=10)
     except (OSError, subprocess.SubprocessError):  # no git here, or a hung one
         return None
-    return proc.stdout.strip() if proc.returncode == 0 else None
+    return proc.stdout if proc.returncode == 0 else None
+
+
+@functools.lru_cache(maxsize=64)
+def _repository(folder: Path) -> str | None:
+    """The top folder of the git repository holding ``folder`` (None: none); a repository does not move
+    while a process runs."""
+    top = _git(folder, "rev-parse", "--show-toplevel")
+    return top.strip() if top else None
 
 
 def code_state(paths: Iterable[str | Path | None]) -> list[dict[str, Any]]:
     """The git repositories holding ``paths`` and dagpipe itself: each one's top folder, commit and whether its
-    tracked files have changes not committed (``dirty``). A path in no repository adds nothing."""
+    tracked files have changes not committed (``dirty``). A path in no repository adds nothing. One ``git
+    status`` per repository and run: the commit and the changes are read anew every run, as they change."""
     found: dict[str, dict[str, Any]] = {}
     for path in [*paths, _PACKAGE]:
         if path is None:
             continue
         folder = Path(path).resolve()
-        folder = folder if folder.is_dir() else folder.parent
-        top = _git(folder, "rev-parse", "--show-toplevel")
+        top = _repository(folder if folder.is_dir() else folder.parent)
         if top is None or top in found:
             continue
-        commit = _git(folder, "rev-parse", "HEAD")
-        changes = _git(folder, "status", "--porcelain", "--untracked-files=no")
-        found[top] = {"repository": top, "commit": commit, "dirty": None if changes is None else bool(changes)}
+        status = _git(Path(top), "status", "--porcelain=v2", "--branch", "--untracked-files=no")
+        lines = [] if status is None else status.splitlines()
+        commit = next((line.split()[2] for line in lines if line.startswith("# branch.oid ")), None)
+        found[top] = {
+            "repository": top,
+            "commit": None if commit in (None, "(initial)") else commit,
+            "dirty": None if status is None else any(not line.startswith("#") for line in lines),
+        }
     return list(found.values())
 
 
 def command_line_fields(graph: Graph) -> dict[str, Any]:
-    """The config fields the command line (or a caller's ``overrides``) set, as ``node.field: value``."""
-    return {
-        f"{node_id}.{name}": node.config_json.get(name)
-        for node_id, node in graph.nodes.items()
-        for name, source in sorted(node.sources.items())
-        if source == COMMAND_LINE
-    }
+    """The config fields the command line (or a caller's ``overrides``) set, as ``node.field: value``, each
+    value as it was written (a pixel field before its conversion to the frame's size: ``nodes`` holds the
+    value the stage got)."""
+    found = {}
+    for node_id, node in graph.nodes.items():
+        written = {**node.config_json, **declared_changes(node)}
+        for name, source in sorted(node.sources.items()):
+            if source == COMMAND_LINE:
+                found[f"{node_id}.{name}"] = written.get(name)
+    return found
 
 
 def run_record(
-    run_id: str, kind: str, name: str, started: float, seconds: float, *, graph: Graph | None = None, error: str | None = None, **body: Any
+    run_id: str,
+    kind: str,
+    name: str,
+    started: float,
+    seconds: float,
+    *,
+    graph: Graph | None = None,
+    files: Iterable[str] = (),
+    error: str | None = None,
+    **body: Any,
 ) -> dict[str, Any]:
-    """A record of ``kind`` (``run``, ``frames``, ``ablation``, ``tuning``) named ``name``; ``body`` the kind's
-    own parts (a run's stages and outputs, a dataset's frames, an ablation's variants, a tuning's trials)."""
-    files = [graph.file] if graph is not None and graph.file else []
+    """A record of ``kind`` (``run``, ``frames``, ``ablation``, ``tuning``) named ``name``; ``graph`` the graph
+    it ran (its nodes' configs, the fields set), ``files`` the spec or graph files whose repositories' code
+    state it records besides the graph's; ``body`` the kind's own parts (a run's stages and outputs, a
+    dataset's frames, an ablation's variants, a tuning's trials)."""
+    files = [*([graph.file] if graph is not None and graph.file else []), *files]
     record: dict[str, Any] = {
         "id": run_id,
         "kind": kind,
@@ -114,20 +154,37 @@ def record_of_run(result: RunResult) -> dict[str, Any]:
     return {"stages": summary["stages"], "metrics": summary["metrics"], "out_dir": summary["out_dir"], "outputs": result.outputs_json()}
 
 
-def keep_record(cache: Cache, record: Mapping[str, Any], run_log: "RunLog") -> str | None:
-    """Keep ``record`` and the run's log in the cache's records; a cache opened read-only keeps none. A record
-    that cannot be kept is said (the run itself stands), never raised."""
-    if cache.store.read_only:
-        return None
+def keep_record(cache: Cache, make: Callable[[], Mapping[str, Any]], run_log: "RunLog", hooks: Hook | None = None) -> str | None:
+    """Make the run's record (``make``), keep it with the run's log in the cache's records (a cache opened
+    read-only keeps none), then tell ``hooks`` the run ended. Nothing here fails the run it records: a record
+    that cannot be made or kept is said, never raised; the hooks then hear what could be made of it."""
     try:
-        return cache.runs.add(record, run_log.text())
-    except (DagpipeError, OSError) as exc:
-        log.warning("this run's record could not be kept (its outputs are written): %s", exc)
+        record: Mapping[str, Any] = make()
+    except Exception as exc:  # noqa: BLE001  (a run's outputs stand whatever its record's trouble)
+        log.warning("this run's record could not be made: %s: %s", type(exc).__name__, exc)
         return None
+    kept = None
+    if not cache.store.read_only:
+        try:
+            kept = cache.runs.add(record, run_log.text())
+        except Exception as exc:  # noqa: BLE001  (as above: a full disk, a value JSON cannot hold)
+            log.warning("this run's record could not be kept (its outputs are written): %s: %s", type(exc).__name__, exc)
+    if hooks is not None:
+        hooks.run_finished(record)
+    return kept
+
+
+def failure_text(exc: BaseException) -> str:
+    """What a record says of the exception that ended its run."""
+    if isinstance(exc, KeyboardInterrupt):
+        return "interrupted"
+    return str(exc) if isinstance(exc, DagpipeError) else f"{type(exc).__name__}: {exc}"
 
 
 class RunLog(logging.Handler):
-    """What the ``dagpipe`` logger says during a run, at INFO and above, one line per message."""
+    """What the ``dagpipe`` logger passes during a run, at INFO and above, one line per message. The command
+    line sets that logger to INFO; from Python it passes what the caller's logging lets through (WARNING by
+    default). Two runs at once in threads of one process each keep the other's lines too."""
 
     def __init__(self) -> None:
         super().__init__(logging.INFO)
@@ -162,7 +219,8 @@ def _runs_of(record: Mapping[str, Any]) -> list[tuple[str, Mapping[str, Any]]]:
     if record.get("kind") == "run":
         return [("", record)]
     parts = record.get("frames") or record.get("variants") or []
-    return [(safe_component(str(p.get("name") or i)), p) for i, p in enumerate(parts)]
+    # a graph run as one frame (name ""), as on a pool: its outputs went to the out directory itself
+    return [(safe_component(str(p["name"])) if p.get("name") else "", p) for p in parts]
 
 
 def export_run(cache: Cache, record: Mapping[str, Any], out_dir: Path) -> list[Path]:
@@ -175,31 +233,40 @@ def export_run(cache: Cache, record: Mapping[str, Any], out_dir: Path) -> list[P
     runs = [(folder, run) for folder, run in _runs_of(record) if run.get("outputs")]
     if not runs:
         raise InputError(f"run {record['id']} ({record.get('kind')}, {record.get('status')}) kept no outputs to export", field="run")
-    written = []
-    for folder, run in runs:
-        target = out_dir / folder if folder else out_dir
-        index: dict[str, Any] = {}
-        with staged(target, last=(".dagpipe-outputs.json", "run.json")) as stage:
-            for name, where in run["outputs"].items():
-                info = cache.store.lookup(where["key"])
-                if info is None or info.digest(where["port"]) != where["digest"]:
-                    raise CacheError(
-                        f"run {record['id']}: output '{name}' (node '{where['node']}') is no longer in the cache "
-                        f"(entry {where['key'][:16]}...); run the graph again to make it",
-                        path=str(cache.root),
-                    )
-                value = cache.store.load(info, where["port"])
-                if hasattr(value, "export"):
-                    files = value.export(stage, name)
-                    index[name] = {"digest": where["digest"], "type": value.type_name, "files": [os.path.relpath(f, stage) for f in files]}
-            summary = {
-                "graph": record.get("graph") if not folder else f"{record.get('graph')}.{folder}",
-                "run_id": record["id"],
-                "stages": run.get("stages") or [],
-                "metrics": run.get("metrics"),
-                "out_dir": str(target),
-            }
-            (stage / ".dagpipe-outputs.json").write_text(json.dumps(index, indent=1))
-            (stage / "run.json").write_text(json.dumps(summary, indent=1, allow_nan=True))
-        written.append(target)
-    return written
+    check_out_dir(out_dir, cache)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise OutputError("not a folder: the outputs of a run go into a folder", path=str(out_dir))
+    try:
+        return [_export_one(cache, record, folder, run, out_dir) for folder, run in runs]
+    except OSError as exc:
+        where = f" ({exc.filename})" if exc.filename else ""
+        raise OutputError(f"cannot write the run's outputs: {exc.strerror or exc}{where}", path=str(out_dir)) from None
+
+
+def _export_one(cache: Cache, record: Mapping[str, Any], folder: str, run: Mapping[str, Any], out_dir: Path) -> Path:
+    """One graph run's outputs and ``run.json`` into ``out_dir/folder``, all or nothing."""
+    target = out_dir / folder if folder else out_dir
+    index: dict[str, Any] = {}
+    with staged(target, last=(".dagpipe-outputs.json", "run.json")) as stage:
+        for name, where in run["outputs"].items():
+            info = cache.store.lookup(where["key"])
+            if info is None or info.digest(where["port"]) != where["digest"]:
+                raise CacheError(
+                    f"run {record['id']}: output '{name}' (node '{where['node']}') is no longer in the cache "
+                    f"(entry {where['key'][:16]}...); run the graph again to make it",
+                    path=str(cache.root),
+                )
+            value = cache.store.load(info, where["port"])
+            if hasattr(value, "export"):
+                files = value.export(stage, name)
+                index[name] = {"digest": where["digest"], "type": value.type_name, "files": [os.path.relpath(f, stage) for f in files]}
+        summary = {
+            "graph": record.get("graph") if not folder else f"{record.get('graph')}.{folder}",
+            "run_id": record["id"],
+            "stages": run.get("stages") or [],
+            "metrics": run.get("metrics"),
+            "out_dir": str(target),
+        }
+        (stage / ".dagpipe-outputs.json").write_text(json.dumps(index, indent=1))
+        (stage / "run.json").write_text(json.dumps(summary, indent=1, allow_nan=True))
+    return target

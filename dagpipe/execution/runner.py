@@ -11,12 +11,13 @@ from __future__ import annotations
 import os
 import time
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Any, Iterable
 
 from dagpipe.cache import Cache, open_cache
 from dagpipe.cache.runs import new_run_id
-from dagpipe.execution.compute import NodeReport, Reporter, RunResult, Status, check_out_dir, explain
-from dagpipe.execution.records import capturing, keep_record, record_of_run, run_record
+from dagpipe.execution.compute import NodeReport, RunResult, Status, check_out_dir, explain
+from dagpipe.execution.hooks import Hook, Hooks, RunStart, node_events
+from dagpipe.execution.records import capturing, failure_text, keep_record, record_of_run, run_record
 from dagpipe.execution.scheduler import FrameProgress, InlineExecutor, PlanExecutor, Scheduler
 from dagpipe.model.dataset import Frame
 from dagpipe.model.graph import Graph
@@ -30,40 +31,46 @@ def run(
     targets: Iterable[str] | None = None,
     *,
     out_dir: str | os.PathLike[str] | None = None,
-    reporter: Reporter | None = None,
+    hooks: Hook | Iterable[Hook] | None = None,
 ) -> RunResult:
     """Run ``graph`` through the cache; only nodes whose keys miss are computed.
 
     ``targets`` restricts the run to those nodes and what they need.
     ``out_dir`` (when given) receives the exported final outputs: the
-    targets, or else the graph's ``outputs``.
+    targets, or else the graph's ``outputs``. ``hooks`` hear the run's
+    events (:mod:`dagpipe.execution.hooks`). The run's record is kept in
+    the cache's runs, and ``RunResult.run_id`` names it.
     """
     cache = open_cache(cache)
     check_out_dir(out_dir, cache)
     started, clock = time.time(), time.perf_counter()
     run_id = new_run_id(started)
-    frame = FrameProgress(Frame("", graph), cache, targets, run_id)
-    with capturing() as run_log:
-        Scheduler(cache, InlineExecutor(cache), on_node=_reporting(reporter), out=None if out_dir is None else Path(out_dir)).run([frame])
-    seconds = time.perf_counter() - clock
-    if frame.exception is not None:
+    frame = FrameProgress(Frame("", graph), cache, targets, None if cache.store.read_only else run_id)
+    watch = Hooks.of(hooks)
+    watch.run_started(RunStart(run_id, "run", graph.name, 1, len(frame.order)))
+
+    def failed(error: str) -> dict[str, Any]:
         stages = [r.as_json() for r in frame.execution.reports.values()]
-        keep_record(
-            cache, run_record(run_id, "run", graph.name, started, seconds, graph=graph, error=str(frame.exception), stages=stages), run_log
-        )
-        raise frame.exception
+        return run_record(run_id, "run", graph.name, started, time.perf_counter() - clock, graph=graph, error=error, stages=stages)
+
+    with capturing() as run_log:
+        try:
+            Scheduler(cache, InlineExecutor(cache), on_node=node_events(watch), out=None if out_dir is None else Path(out_dir)).run([frame])
+        except BaseException as exc:  # interrupted, or a fault: recorded, and the hooks hear the end
+            error_text = failure_text(exc)
+            keep_record(cache, lambda: failed(error_text), run_log, watch)
+            raise
+    if frame.exception is not None:
+        error = frame.exception
+        keep_record(cache, lambda: failed(str(error)), run_log, watch)
+        raise error
     assert frame.outcome is not None and frame.outcome.result is not None
     result = frame.outcome.result
+    seconds = time.perf_counter() - clock
     result.run_id = keep_record(
-        cache, run_record(run_id, "run", graph.name, started, seconds, graph=graph, **record_of_run(result)), run_log
+        cache, lambda: run_record(run_id, "run", graph.name, started, seconds, graph=graph, **record_of_run(result)), run_log, watch
     )
     return result
-
-
-def _reporting(reporter: Reporter | None) -> Callable[[Any, NodeReport], None] | None:
-    if reporter is None:
-        return None
-    return lambda frame, report: reporter(report, frame.index[report.id], len(frame.order))
 
 
 def plan(

@@ -315,11 +315,11 @@ class Graph:
         """
         from dagpipe.model import dag  # lazy, for start-up: networkx
 
-        wiring = self.digraph()
-        if targets is not None:
-            needed = set(targets).union(*(self.ancestors(target) for target in targets))
-            wiring = wiring.subgraph(n for n in self.nodes if n in needed)
-        return dag.stable_order(wiring)
+        if targets is None:
+            return dag.stable_order(self.digraph())
+        needed = set(targets).union(*(self.ancestors(target) for target in targets))
+        kept = [n for n in self.nodes if n in needed]  # in file order: a subgraph view would list a set's order
+        return dag.stable_order(dag.wiring(kept, ((ref.node, n) for n in kept for ref in self.nodes[n].inputs.values())))
 
 
 def _expect(value: Any, kind: type, where: str, what: str) -> None:

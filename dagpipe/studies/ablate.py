@@ -8,14 +8,15 @@ import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterable
 
 from dagpipe.cache import open_cache
 from dagpipe.cache.runs import new_run_id
 from dagpipe.errors import OutputError
 from dagpipe.execution.compute import check_files
 from dagpipe.execution.executors import ExecutorName, TLSFiles, run_frames
-from dagpipe.execution.records import capturing, keep_record, record_of_run, run_record
+from dagpipe.execution.hooks import Hook, Hooks, RunStart
+from dagpipe.execution.records import capturing, failure_text, keep_record, record_of_run, run_record
 from dagpipe.execution.scheduler import FrameOutcome
 from dagpipe.fileio import safe_component, write_text
 from dagpipe.model.dataset import Frame
@@ -75,12 +76,25 @@ class AblationResult:
             raise OutputError(f"cannot write the ablation tables: {exc.strerror or exc}", path=str(out)) from None
 
 
+class _Ablation(Hooks):
+    """The ablation's hooks, and its own bookkeeping as each variant ends (``ended``): that is the ablation's
+    work, not a watcher's, so its errors are the ablation's (never a hook failure said and passed over)."""
+
+    def __init__(self, hooks: Iterable[Hook], ended: Callable[[FrameOutcome], None]) -> None:
+        super().__init__(hooks)
+        self.ended = ended
+
+    def frame_finished(self, outcome: FrameOutcome) -> None:
+        self.ended(outcome)
+        super().frame_finished(outcome)
+
+
 def run_ablation(
     variants: list[Variant],
     store: Any,
     out: Path,
     *,
-    on_variant: Callable[[dict[str, Any]], None] | None = None,
+    hooks: Hook | Iterable[Hook] | None = None,
     metrics_only: bool = False,
     executor: ExecutorName = "local",
     workers: int | None = None,
@@ -95,7 +109,8 @@ def run_ablation(
     on ``executor`` ``processes`` or ``dask`` they run side by side, and a computation several variants
     share (the same key) runs once, whichever variants need it at the same time. A variant whose graph
     takes outputs of the previous frame (``previous:``) runs on its own, as the first frame of a flight.
-    ``on_variant(row)`` is called as each variant ends; the rows come back in the variants' order, each
+    ``hooks`` hear each node and each variant as it ends (:mod:`dagpipe.execution.hooks`); the rows come
+    back in the variants' order, each
     variant's ``seconds`` the time its nodes took (keying, lookups, computing, wherever they ran). A
     variant that fails stops the ablation with its error, once the variants running beside it are done.
     With ``metrics_only`` (a benchmark's hundreds of runs) each variant runs what its metrics need and
@@ -107,6 +122,8 @@ def run_ablation(
     cache = open_cache(store)
     started, clock = time.time(), time.perf_counter()
     run_id = new_run_id(started)
+    watch = _Ablation(Hooks.of(hooks).hooks, lambda outcome: ended(outcome))
+    watch.run_started(RunStart(run_id, "ablation", name, len(variants), sum(len(v.graph.nodes) for v in variants)))
     first = side_of_graph(variants[0].graph, variants[0].name) if variants else None
     by_name = {v.name: v for v in variants}
     rows: dict[str, dict[str, Any]] = {}
@@ -130,37 +147,39 @@ def run_ablation(
             "dir": safe_component(variant.name),
         }
         runs[variant.name] = record_of_run(result)
-        if on_variant is not None:
-            on_variant(rows[variant.name])
+        watch.variant_finished(rows[variant.name])
 
     def record(error: str | None = None) -> dict[str, Any]:
         variants_run = [{**runs[n], **row} for n, row in rows.items()]
-        return run_record(
-            run_id, "ablation", name, started, time.perf_counter() - clock, error=error, variants=variants_run, out_dir=str(out)
-        )
+        files = [variants[0].graph.file] if variants and variants[0].graph.file else []
+        seconds = time.perf_counter() - clock
+        return run_record(run_id, "ablation", name, started, seconds, files=files, error=error, variants=variants_run, out_dir=str(out))
 
     chained = [[v] for v in variants if v.graph.takes_previous]
     together = [v for v in variants if not v.graph.takes_previous]
     with capturing() as run_log:
-        for group in ([together] if together else []) + chained:
-            targets = {v.name: ([v.graph.metrics] if metrics_only and v.graph.metrics else None) for v in group}
-            done = run_frames(
-                [Frame(v.name, v.graph) for v in group],
-                cache,
-                executor=executor,
-                workers=workers,
-                scheduler=scheduler,
-                targets=targets,
-                out_dir=out,
-                progress=False,
-                on_frame=ended,
-                tls=tls,
-                record=False,
-            )
-            failed = next((f for f in done.frames if not f.ok), None)
-            if failed is not None:
-                keep_record(cache, record(str(failed.failure())), run_log)
-                raise failed.failure()
+        try:
+            for group in ([together] if together else []) + chained:
+                targets = {v.name: ([v.graph.metrics] if metrics_only and v.graph.metrics else None) for v in group}
+                done = run_frames(
+                    [Frame(v.name, v.graph) for v in group],
+                    cache,
+                    executor=executor,
+                    workers=workers,
+                    scheduler=scheduler,
+                    targets=targets,
+                    out_dir=out,
+                    hooks=watch,  # the same hooks through every group: one that failed stays left out
+                    tls=tls,
+                    record=False,
+                )
+                failed = next((f for f in done.frames if not f.ok), None)
+                if failed is not None:
+                    raise failed.failure()
+        except BaseException as exc:  # a variant failed, the cluster would not start, Ctrl-C: recorded, and said
+            error_text = failure_text(exc)
+            keep_record(cache, lambda: record(error_text), run_log, watch)
+            raise
     result = AblationResult([rows[v.name] for v in variants])
-    result.run_id = keep_record(cache, record(), run_log)
+    result.run_id = keep_record(cache, record, run_log, watch)
     return result

@@ -53,7 +53,7 @@ import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator, Literal, Mapping, cast
+from typing import Any, Iterable, Iterator, Literal, Mapping, cast
 
 import yaml
 
@@ -61,7 +61,8 @@ from dagpipe.cache import open_cache
 from dagpipe.cache.runs import new_run_id
 from dagpipe.errors import DagpipeError, GraphError, OutputError, Problem
 from dagpipe.execution.executors import ExecutorName, TLSFiles, open_executor, run_frames
-from dagpipe.execution.records import capturing, keep_record, run_record
+from dagpipe.execution.hooks import Hook, Hooks, RunStart, TrialEvent
+from dagpipe.execution.records import capturing, failure_text, keep_record, run_record
 from dagpipe.fileio import open_regular, write_text
 from dagpipe.model.dataset import Frame
 from dagpipe.model.graph import build_graph, did_you_mean, node_records
@@ -428,7 +429,7 @@ class _Evaluator:
             graph = build_graph(raw, self.registry).without(self.spec.skip)
             frames.append(Frame(raw.name, graph))
             targets[raw.name] = [graph.metrics] if graph.metrics else None
-        done = run_frames(frames, self.cache, targets=targets, progress=False, pool=self.pool, record=False)
+        done = run_frames(frames, self.cache, targets=targets, pool=self.pool, record=False)
         values = []
         for outcome in done.frames:
             if outcome.result is None:
@@ -563,7 +564,7 @@ def tune(
     out: Path,
     *,
     trials: int | None = None,
-    on_trial: Callable[[int, float, float], None] | None = None,
+    hooks: Hook | Iterable[Hook] | None = None,
     executor: ExecutorName = "local",
     workers: int | None = None,
     scheduler: str | None = None,
@@ -579,26 +580,31 @@ def tune(
     pool = open_executor(cache, executor, workers=workers, scheduler=scheduler, tls=tls)
     started, clock = time.time(), time.perf_counter()
     run_id = new_run_id(started)
+    watch = Hooks.of(hooks)
+    watch.run_started(RunStart(run_id, "tuning", spec.name, trials or spec.trials, 0))  # its frames: the trials to run
+
+    def record(error: str | None = None, result: TuningResult | None = None) -> dict[str, Any]:
+        seconds = time.perf_counter() - clock
+        body: dict[str, Any] = {"out_dir": str(out), "executor": executor}
+        if result is not None:
+            body["tuning"] = result.as_json()
+        return run_record(run_id, "tuning", spec.name, started, seconds, files=[spec.file], error=error, **body)
+
     try:
         with capturing() as run_log:
             try:
-                result = _tune(spec, cache, out, trials=trials, on_trial=on_trial, pool=pool)
-            except DagpipeError as exc:
-                failed = run_record(run_id, "tuning", spec.name, started, time.perf_counter() - clock, error=str(exc), out_dir=str(out))
-                keep_record(cache, failed, run_log)
+                result = _tune(spec, cache, out, trials=trials, hooks=watch, pool=pool)
+            except BaseException as exc:  # a trial's failure, Optuna's, Ctrl-C: recorded, and the hooks hear the end
+                error_text = failure_text(exc)
+                keep_record(cache, lambda: record(error_text), run_log, watch)
                 raise
     finally:
         pool.close()
-    record = run_record(
-        run_id, "tuning", spec.name, started, time.perf_counter() - clock, tuning=result.as_json(), out_dir=str(out), executor=executor
-    )
-    result.run_id = keep_record(cache, record, run_log)
+    result.run_id = keep_record(cache, lambda: record(result=result), run_log, watch)
     return result
 
 
-def _tune(
-    spec: TuneSpec, cache: Any, out: Path, *, trials: int | None, on_trial: Callable[[int, float, float], None] | None, pool: Any
-) -> TuningResult:
+def _tune(spec: TuneSpec, cache: Any, out: Path, *, trials: int | None, hooks: Hook, pool: Any) -> TuningResult:
     try:
         import optuna  # lazy, for start-up: optuna
     except ImportError as exc:
@@ -650,10 +656,9 @@ def _tune(
             # an empty result is a result: this trial has nothing to score, the study goes on
             logging.getLogger("dagpipe").warning("trial %d is pruned: %s", trial.number, exc)
             raise optuna.TrialPruned(str(exc)) from None
-        if on_trial is not None:
-            done = [t.value for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE and t.value is not None]
-            best_so_far = min([*done, value]) if spec.direction == "minimize" else max([*done, value])
-            on_trial(trial.number, value, best_so_far)
+        done = [t.value for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE and t.value is not None]
+        best_so_far = min([*done, value]) if spec.direction == "minimize" else max([*done, value])
+        hooks.trial_finished(TrialEvent(trial.number, value, best_so_far))
         return value
 
     if remaining:

@@ -186,7 +186,7 @@ class TestCache:
 
         graph = dagpipe.load_graph(write(tmp_path / "chain.yaml", CHAIN))
         with pytest.raises(DagpipeError, match="in this process.s memory"):
-            run_frames([Frame("", graph)], Cache.memory(), executor="processes", progress=False)
+            run_frames([Frame("", graph)], Cache.memory(), executor="processes")
 
 
 class TestCacheLocation:

@@ -21,6 +21,7 @@ from dagpipe.cache import open_cache, open_store
 from dagpipe.cli import main
 from dagpipe.errors import GraphError
 from dagpipe.execution.executors import run_frames
+from dagpipe.execution.hooks import Hook
 from dagpipe.model.dataset import aggregate_metrics, expand_frames
 from tests.conftest import ROOT, write
 
@@ -77,10 +78,10 @@ class TestFrames:
         assert summary == {"a": {"mean": 2.0, "median": 2.0, "min": 1.0, "max": 3.0, "frames": 2}}
 
     def test_local_frames_share_nothing_but_the_cache(self, tmp_path):
-        result = run_frames(expand_frames(dagpipe.load_graph(toy(tmp_path))), tmp_path / "cache", out_dir=tmp_path / "out", progress=False)
+        result = run_frames(expand_frames(dagpipe.load_graph(toy(tmp_path))), tmp_path / "cache", out_dir=tmp_path / "out")
         assert [f.result.metrics["count"] for f in result.frames] == [8, 16, 24, 32]
         assert result.aggregate["count"]["mean"] == 20
-        again = run_frames(expand_frames(dagpipe.load_graph(toy(tmp_path))), tmp_path / "cache", progress=False)
+        again = run_frames(expand_frames(dagpipe.load_graph(toy(tmp_path))), tmp_path / "cache")
         assert all(set(f.result.status.values()) == {"cached"} for f in again.frames)
 
     def test_every_frame_says_its_latency_and_the_run_its_throughput(self, tmp_path, capsys):
@@ -111,7 +112,7 @@ class TestFrames:
 
     def test_the_latencies_are_the_frames_that_succeeded(self, tmp_path):
         graph = toy(tmp_path, "{stage: toy_fail, inputs: {numbers: scale}, config: {only_size: 16}}")
-        result = run_frames(expand_frames(dagpipe.load_graph(graph)), tmp_path / "cache", progress=False)
+        result = run_frames(expand_frames(dagpipe.load_graph(graph)), tmp_path / "cache")
         ok = [f for f in result.frame_records() if f["status"] == "ok"]
         assert len(ok) == 3 and result.timing["frames"] == 3  # the failed frame ended early: not a latency
         assert result.timing["first_latency_s"] == ok[0]["latency_s"]
@@ -410,7 +411,7 @@ class TestDask:
         store = open_store(tmp_path / "cache")
         assert all(store.verify(e.key) is None for e in store.entries())
         # the same results as a clean local run
-        local = run_frames(expand_frames(dagpipe.load_graph(graph)), tmp_path / "clean", out_dir=tmp_path / "local", progress=False)
+        local = run_frames(expand_frames(dagpipe.load_graph(graph)), tmp_path / "clean", out_dir=tmp_path / "local")
         assert all(f.ok for f in local.frames)
         assert frame_digests(tmp_path / "out") == frame_digests(tmp_path / "local")
 
@@ -487,15 +488,16 @@ class TestDaskClusterStart:
 
         listening: list[tuple[int, str]] = []
 
-        def started(dashboard: str | None) -> None:
-            me = psutil.Process()
-            for process in [me, *me.children(recursive=True)]:
-                for connection in process.net_connections(kind="inet"):
-                    if connection.status == psutil.CONN_LISTEN:
-                        listening.append((process.pid, connection.laddr.ip))
+        class Started(Hook):
+            def executor_started(self, dashboard: str | None) -> None:
+                me = psutil.Process()
+                for process in [me, *me.children(recursive=True)]:
+                    for connection in process.net_connections(kind="inet"):
+                        if connection.status == psutil.CONN_LISTEN:
+                            listening.append((process.pid, connection.laddr.ip))
 
         graph = dagpipe.load_graph(toy(tmp_path))
-        result = run_frames(expand_frames(graph), tmp_path / "cache", executor="dask", workers=2, progress=False, on_start=started)
+        result = run_frames(expand_frames(graph), tmp_path / "cache", executor="dask", workers=2, hooks=Started())
         assert all(f.ok for f in result.frames)
         assert result.dashboard and result.dashboard.startswith("http://127.0.0.1:")
         assert len({pid for pid, _ in listening}) >= 3, listening  # the scheduler here, and two workers and their nannies

@@ -191,3 +191,29 @@ def test_with_an_object_store_every_machine_sees_every_run(chain, tmp_path):
     there = dagpipe.Cache.layered(tmp_path / "there", url)
     assert there.runs.ids() == [run_id]
     assert there.runs.get(run_id)["graph"] == "chain" and there.runs.log(run_id) == here.runs.log(run_id)
+
+
+def test_a_read_only_cache_keeps_no_record_and_names_none(chain, cache_dir, tmp_path):
+    dagpipe.run(dagpipe.load_graph(chain), cache=cache_dir)
+    before = dagpipe.open_cache(cache_dir).runs.ids()
+    result = dagpipe.run(dagpipe.load_graph(chain), cache=dagpipe.Cache.local(cache_dir, read_only=True), out_dir=tmp_path / "out")
+    assert result.run_id is None and json.loads((tmp_path / "out" / "run.json").read_text())["run_id"] is None
+    assert dagpipe.open_cache(cache_dir).runs.ids() == before
+
+
+def test_a_record_that_cannot_be_kept_never_fails_the_run(chain, cache_dir, monkeypatch, caplog):
+    def full(self, record, log=""):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(RunRecords, "add", full)
+    result = dagpipe.run(dagpipe.load_graph(chain), cache=cache_dir)
+    assert result.run_id is None and set(result.status.values()) == {"ran"}
+    assert any("could not be kept" in r.getMessage() and "No space left" in r.getMessage() for r in caplog.records)
+
+
+def test_the_fields_set_are_kept_as_written(cache_dir, capsys):
+    graph = dagpipe.load_graph(ROOT / "graphs" / "v6.yaml", overrides={"stereo.scale": 0.25, "guided_filter.radius": 6})
+    from dagpipe.execution.records import command_line_fields
+
+    assert command_line_fields(graph) == {"stereo.scale": 0.25, "guided_filter.radius": 6}
+    assert graph.nodes["guided_filter"].config.radius == 2  # what the stage gets at a quarter of the width

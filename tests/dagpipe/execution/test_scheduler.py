@@ -136,10 +136,10 @@ def test_an_interrupt_keeps_the_records_of_frames_it_never_reached(tmp_path):
     from dagpipe.execution.executors import run_frames
 
     cache = open_cache(tmp_path / "cache")
-    run_frames(_dataset(tmp_path), cache, progress=False)
+    run_frames(_dataset(tmp_path), cache)
     before = cache.history.last_statuses("ds.n24")
     with pytest.raises(KeyboardInterrupt):
-        run_frames(_dataset(tmp_path, **{"intr.at_size": 16, "make.seed": 1}), cache, progress=False)
+        run_frames(_dataset(tmp_path, **{"intr.at_size": 16, "make.seed": 1}), cache)
     assert cache.history.last_statuses("ds.n24") == before  # never started: as it was
     interrupted = cache.history.last_statuses("ds.n16")
     assert interrupted == {"make": "ran"}  # the node that was running is not recorded as if it had run
@@ -153,14 +153,14 @@ def test_a_frame_that_cannot_be_read_or_exported_fails_alone(tmp_path):
     from dagpipe.execution.executors import run_frames
 
     cache = open_cache(tmp_path / "cache")
-    first = run_frames(_dataset(tmp_path), cache, out_dir=tmp_path / "out", progress=False)
+    first = run_frames(_dataset(tmp_path), cache, out_dir=tmp_path / "out")
     made = next(e for e in cache.store.entries() if e.provenance.get("node") == "make" and e.provenance["config"]["n"] == 8)
     (made.path / "zarr.json").unlink()  # a corrupt entry, whose removal then fails: tmp/ is a file
     shutil.rmtree(tmp_path / "cache" / "tmp", ignore_errors=True)
     (tmp_path / "cache" / "tmp").write_text("")
     (tmp_path / "out" / "n16" / "run.json").unlink()
     (tmp_path / "out" / "n16" / "run.json").mkdir()  # frame n16's outputs cannot be written
-    result = run_frames(_dataset(tmp_path), cache, out_dir=tmp_path / "out", progress=False)
+    result = run_frames(_dataset(tmp_path), cache, out_dir=tmp_path / "out")
     outcomes = {f.name: f for f in result.frames}
     assert not outcomes["n8"].ok and "tmp" in outcomes["n8"].error
     assert not outcomes["n16"].ok and outcomes["n16"].status == {"make": "cached", "intr": "cached", "summary": "cached"}
@@ -178,7 +178,7 @@ def test_every_frames_out_dir_is_checked_before_anything_runs(tmp_path):
     (tmp_path / "out").mkdir()
     (tmp_path / "out" / "n8").symlink_to(tmp_path / "cache")
     with pytest.raises(InputError, match="inside the cache"):
-        run_frames(_dataset(tmp_path), cache, out_dir=tmp_path / "out", progress=False)
+        run_frames(_dataset(tmp_path), cache, out_dir=tmp_path / "out")
     assert not list(cache.store.entries())
 
 

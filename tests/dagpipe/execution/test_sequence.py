@@ -32,7 +32,7 @@ def _graph(tmp_path, text=SEQUENCE, name="sequence.yaml", **overrides):
 
 def _totals(graph, cache, **kwargs):
     frames = expand_frames(graph)
-    result = run_frames(frames, cache, progress=False, **kwargs)
+    result = run_frames(frames, cache, **kwargs)
     assert all(f.ok for f in result.frames), [f.error for f in result.frames]
     return result, [v for f in result.frames for v in f.result.output("total").values.tolist()]
 
@@ -89,7 +89,7 @@ def test_a_failed_frame_fails_the_frames_that_take_its_state(tmp_path):
         "  total:", "  boom: {stage: toy_fail, inputs: {numbers: scale}, config: {only_size: 16}}\n  total:"
     )
     graph = _graph(tmp_path, text)
-    result = run_frames(expand_frames(graph), tmp_path / "cache", progress=False)
+    result = run_frames(expand_frames(graph), tmp_path / "cache")
     assert [f.ok for f in result.frames] == [True, False, False]
     assert "takes 'total.numbers' of the previous frame 'n16', which failed" in result.frames[2].error
     assert result.exit_code == 1
@@ -171,7 +171,7 @@ def test_bad_input_late_in_a_frame_keeps_the_state_the_next_frame_takes(tmp_path
     )
     graph = _graph(tmp_path, text)
     frames = expand_frames(graph)
-    result = run_frames(frames, tmp_path / "cache", progress=False)
+    result = run_frames(frames, tmp_path / "cache")
     assert [f.ok for f in result.frames] == [True, False, True]
     assert "refused" in result.frames[1].error
     assert result.frames[2].result.output("total").values.tolist() == pytest.approx(_expected()[4:])

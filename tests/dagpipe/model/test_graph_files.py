@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import pytest
@@ -277,3 +278,34 @@ class TestMetricsKey:
         assert any("must be the id" in p for p in problems(write(tmp_path / "h.yaml", self.GRAPH + "metrics: [summary]\n")))
         # a node whose output has no summary would leave every table without metrics, in silence
         assert any("has no summary" in p for p in problems(write(tmp_path / "m.yaml", self.GRAPH + "metrics: make\n")))
+
+
+class TestOrder:
+    """The order nodes run in: topological, and of the nodes whose inputs are made, the first in the file next;
+    the same in every process (a target's order included: never a set's)."""
+
+    WIDE = (
+        "name: wide\nnodes:\n"
+        + "".join(f"  m{i}: {{stage: toy_make, config: {{seed: {i}}}}}\n" for i in range(12))
+        + ("  s: {stage: toy_add, inputs: {a: m7, b: m3}}\n")
+    )
+
+    def test_the_file_order_decides_among_ready_nodes(self, tmp_path):
+        graph = load_graph(write(tmp_path / "g.yaml", CHAIN.replace("name: chain", "name: g")))
+        assert graph.order() == ["make", "scale", "clip", "summary"]
+        wide = load_graph(write(tmp_path / "wide.yaml", self.WIDE))
+        assert wide.order(["s", "m5"]) == ["m3", "m5", "m7", "s"]
+
+    def test_a_targets_order_is_the_same_in_every_process(self, tmp_path):
+        import subprocess
+        import sys
+
+        path = write(tmp_path / "wide.yaml", self.WIDE)
+        code = f"import dagpipe; print(dagpipe.load_graph({str(path)!r}).order(['s', 'm5', 'm9']))"
+        orders = {
+            subprocess.run(
+                [sys.executable, "-c", code], capture_output=True, text=True, env={**os.environ, "PYTHONHASHSEED": str(seed)}, timeout=120
+            ).stdout.strip()
+            for seed in (1, 2, 3, 4)
+        }
+        assert orders == {"['m3', 'm5', 'm7', 'm9', 's']"}

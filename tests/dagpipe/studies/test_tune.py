@@ -10,6 +10,7 @@ import pytest
 
 from dagpipe.cli import main
 from dagpipe.errors import DagpipeError, GraphError
+from dagpipe.execution.hooks import Hook, TrialEvent
 from dagpipe.studies.tune import load_tune_spec, tune
 from tests.conftest import write
 
@@ -92,8 +93,8 @@ def test_a_trials_scenes_side_by_side_on_a_pool_tune_as_one_after_another(tmp_pa
 def test_a_resumed_study_continues_its_trial_numbers(tmp_path):
     spec = _spec(tmp_path, **{"slices: 3": "slices: 0"})
     numbers = []
-    tune(spec, tmp_path / "cache", tmp_path / "out", trials=5, on_trial=lambda n, v, b: numbers.append(n))
-    again = tune(spec, tmp_path / "cache", tmp_path / "out", trials=8, on_trial=lambda n, v, b: numbers.append(n))
+    tune(spec, tmp_path / "cache", tmp_path / "out", trials=5, hooks=_Trials(numbers))
+    again = tune(spec, tmp_path / "cache", tmp_path / "out", trials=8, hooks=_Trials(numbers))
     assert numbers == list(range(8)) and again.trials == 8
     # a changed space is another study, not a resumed one
     changed = _spec(tmp_path, **{"slices: 3": "slices: 0", "high: 4.0": "high: 5.0"})
@@ -183,9 +184,9 @@ def test_a_stage_choice_of_the_nodes_own_stage_keeps_its_config(tmp_path):
 def test_an_edited_base_is_another_study(tmp_path):
     spec = _spec(tmp_path, **{"slices: 3": "slices: 0"})
     numbers = []
-    tune(spec, tmp_path / "cache", tmp_path / "out", trials=3, on_trial=lambda n, v, b: numbers.append(n))
+    tune(spec, tmp_path / "cache", tmp_path / "out", trials=3, hooks=_Trials(numbers))
     edited = _spec(tmp_path, gain=5.0, **{"slices: 3": "slices: 0"})  # same spec file, the base graph changed
-    tune(edited, tmp_path / "cache", tmp_path / "out", trials=3, on_trial=lambda n, v, b: numbers.append(n))
+    tune(edited, tmp_path / "cache", tmp_path / "out", trials=3, hooks=_Trials(numbers))
     assert numbers == [0, 1, 2, 0, 1, 2]
 
 
@@ -270,3 +271,13 @@ def test_a_trial_with_an_empty_result_is_pruned_and_the_study_goes_on(tmp_path, 
     assert any(math.isnan(v) for v in values) and any(math.isfinite(v) for v in values)
     assert (tmp_path / "out" / "tuning.json").is_file() and result.graph_file.is_file()
     assert any("is pruned" in r.getMessage() and "null" in r.getMessage() for r in caplog.records)
+
+
+class _Trials(Hook):
+    """The trial numbers a tuning reports, in order."""
+
+    def __init__(self, numbers: list[int]) -> None:
+        self.numbers = numbers
+
+    def trial_finished(self, trial: TrialEvent) -> None:
+        self.numbers.append(trial.number)

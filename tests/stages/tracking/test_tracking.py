@@ -36,7 +36,7 @@ def flight(tmp_path_factory):
     """The approach demo at a quarter scale, 3 frames, run once for the tests that read it."""
     tmp = tmp_path_factory.mktemp("flight")
     graph = load_graph(DEMO, SMALL)
-    result = run_frames(expand_frames(graph), tmp / "cache", out_dir=tmp / "out", progress=False)
+    result = run_frames(expand_frames(graph), tmp / "cache", out_dir=tmp / "out")
     assert all(f.ok for f in result.frames), [f.error for f in result.frames]
     result.write(tmp / "out")  # dataset.json, as dagpipe run writes it
     return tmp, result
@@ -95,7 +95,7 @@ def test_tracks_keep_the_target_and_carry_into_metrics(flight):
 def test_a_changed_filter_parameter_reruns_only_what_follows_the_filter(flight):
     tmp, _ = flight
     graph = load_graph(DEMO, {**SMALL, "track_fusion.disparity_sigma_px": 0.5})
-    result = run_frames(expand_frames(graph), tmp / "cache", progress=False)
+    result = run_frames(expand_frames(graph), tmp / "cache")
     for frame in result.frames:
         ran = {k for k, v in frame.result.status.items() if v == "ran"}
         assert ran == {"track_fusion", "metrics", "recording"}
@@ -303,7 +303,7 @@ def test_follow_waits_for_a_bad_frame_to_be_rewritten(tmp_path, flight):
 def test_a_flight_without_poses_is_tracked_in_the_cameras_frame(tmp_path):
     """No pose files: tracking warps by the identity (frames 0.1 s apart), fusion runs its constant-velocity model."""
     graph = load_graph(DEMO, {**SMALL, "stereo.rate_hz": 10.0, "stereo.speed_mm_s": 1000.0, "stereo.end_mm": 2750.0})
-    result = run_frames(expand_frames(graph), tmp_path / "cache", progress=False)
+    result = run_frames(expand_frames(graph), tmp_path / "cache")
     assert len(result.frames) == 3 and all(f.ok for f in result.frames)
     camera = _camera_folder(tmp_path, result)
     for frame in result.frames:
@@ -426,7 +426,7 @@ def test_follow_waits_for_a_frame_still_being_written(tmp_path, flight):
 @pytest.mark.slow
 def test_a_video_segmenters_stable_ids_are_taken_as_the_tracks(tmp_path):
     graph = load_graph(DEMO, {**SMALL, "segment.ids": "video", "branch_tracks.segmenter_ids": "stable"})
-    result = run_frames(expand_frames(graph), tmp_path / "cache", out_dir=tmp_path / "out", progress=False)
+    result = run_frames(expand_frames(graph), tmp_path / "cache", out_dir=tmp_path / "out")
     assert all(f.ok for f in result.frames)
     frames = []
     for frame in result.frames:
@@ -443,7 +443,7 @@ def test_a_video_segmenters_stable_ids_are_taken_as_the_tracks(tmp_path):
 def test_stable_ids_that_are_not_kept_across_frames_are_said(tmp_path):
     # a segmenter run frame by frame (ids shuffled each frame) taken as a video segmenter
     graph = load_graph(DEMO, {**SMALL, "branch_tracks.segmenter_ids": "stable"})
-    result = run_frames(expand_frames(graph), tmp_path / "cache", progress=False)
+    result = run_frames(expand_frames(graph), tmp_path / "cache")
     said = [w for f in result.frames for w in f.result.warnings.get("branch_tracks", ())]
     assert any("moved too far since the frame before" in w and "segmenter_ids: per_frame" in w for w in said)
 
