@@ -30,6 +30,11 @@ def columns_of(rows: Sequence[Mapping[str, Any]]) -> list[str]:
     return list(dict.fromkeys(k for r in rows for k in r))
 
 
+def markdown_cell(text: Any) -> str:
+    """A value as one Markdown table cell: its lines joined, and a pipe inside it escaped (it would end the cell)."""
+    return " ".join(str(text).split()).replace("|", "\\|")
+
+
 def render(rows: Sequence[Mapping[str, Any]], columns: Sequence[str]) -> tuple[str, str]:
     """The rows as an aligned text table and as a Markdown table."""
     cells = [[format_cell(r.get(c)) for c in columns] for r in rows]
@@ -39,8 +44,8 @@ def render(rows: Sequence[Mapping[str, Any]], columns: Sequence[str]) -> tuple[s
         + ["  ".join(v.rjust(w) if i else v.ljust(w) for i, (v, w) in enumerate(zip(row, widths))) for row in cells]
     )
 
-    def escaped(cells: Sequence[str]) -> str:  # a pipe inside a cell would end it
-        return "| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |"
+    def escaped(cells: Sequence[str]) -> str:
+        return "| " + " | ".join(markdown_cell(c) for c in cells) + " |"
 
     markdown = "\n".join(
         [escaped(columns), "|" + "|".join("---" if i == 0 else "---:" for i in range(len(columns))) + "|"] + [escaped(row) for row in cells]

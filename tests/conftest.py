@@ -25,6 +25,17 @@ def cache_dir(tmp_path: Path) -> Path:
     return tmp_path / "cache"
 
 
+def modules_loaded(code: str, names: list[str], timeout: float = 300) -> list[str]:
+    """Which of ``names`` a fresh interpreter has imported after running ``code`` (from the project's root)."""
+    import subprocess
+
+    script = f"{code}\nimport sys\nprint(','.join(m for m in {names!r} if m in sys.modules))\n"
+    proc = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    last = proc.stdout.splitlines()[-1]
+    return last.split(",") if last else []
+
+
 def write(path: Path, text: str) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(text)

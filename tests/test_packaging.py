@@ -12,6 +12,7 @@ from importlib import metadata
 from pathlib import Path
 
 import dagpipe
+from tests.conftest import modules_loaded
 
 ROOT = Path(__file__).resolve().parents[1]
 PYPROJECT = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
@@ -98,17 +99,14 @@ def test_a_library_outside_the_core_is_an_extra_imported_where_it_is_used():
     assert sorted(m for m in imported if m not in core | extras) == []
     optional = sorted(m for m in imported if m not in core)
     code = (
-        "import pkgutil, importlib, sys, dagpipe\n"
+        "import pkgutil, importlib, dagpipe\n"
         "for m in pkgutil.walk_packages(dagpipe.__path__, 'dagpipe.'):\n"
         "    if not m.name.endswith('__main__'):\n"
         "        importlib.import_module(m.name)\n"
         "from dagpipe.model.registry import registry\n"
-        "registry()\n"
-        f"print(','.join(m for m in {optional!r} if m in sys.modules))\n"
+        "registry()"
     )
-    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    assert proc.stdout.splitlines()[-1] == "", f"loaded by the core: {proc.stdout.splitlines()[-1]}"
+    assert modules_loaded(code, optional) == [], "loaded by the core"
 
 
 def _run_without(library: str, *args: str, tmp_path: Path) -> subprocess.CompletedProcess[str]:

@@ -5,11 +5,9 @@ from __future__ import annotations
 
 import argparse
 
+from dagpipe.tables import markdown_cell
+
 __all__ = ["commands_markdown"]
-
-
-def _cell(text: object) -> str:
-    return " ".join(str(text).split()).replace("|", "\\|")
 
 
 def _flags(action: argparse.Action) -> str:
@@ -22,7 +20,7 @@ def _flags(action: argparse.Action) -> str:
 def _default(action: argparse.Action) -> str:
     if action.nargs == 0 or action.default in (None, argparse.SUPPRESS, False) or action.required:
         return ""
-    return f"`{_cell(action.default)}`"
+    return f"`{markdown_cell(action.default)}`"
 
 
 def _command(parser: argparse.ArgumentParser, name: str, summary: str, depth: int) -> list[str]:
@@ -38,7 +36,7 @@ def _command(parser: argparse.ArgumentParser, name: str, summary: str, depth: in
             children += [(f"{name} {sub}", child, helps.get(sub, "")) for sub, child in action.choices.items()]
         elif not isinstance(action, argparse._HelpAction) and action.help != argparse.SUPPRESS:
             choices = f" One of: {', '.join(f'`{c}`' for c in action.choices)}." if action.choices else ""
-            rows.append(f"| {_flags(action)} | {_default(action)} | {_cell(action.help or '')}{choices} |")
+            rows.append(f"| {_flags(action)} | {_default(action)} | {markdown_cell(action.help or '')}{choices} |")
     if rows:
         lines += ["| argument | default | what |", "|---|---|---|", *rows, ""]
     for child_name, child, child_summary in children:

@@ -9,6 +9,7 @@ from pydantic.fields import FieldInfo
 from dagpipe.model.primitives import Stage, file_fields
 from dagpipe.model.registry import registry
 from dagpipe.model.units import Scaled, scaled_fields
+from dagpipe.tables import markdown_cell
 
 __all__ = ["describe_stages", "graph_schema"]
 
@@ -126,11 +127,6 @@ def graph_schema() -> dict[str, Any]:
     }
 
 
-def _cell(text: Any) -> str:
-    """A value as one Markdown table cell: pipes escaped, lines joined."""
-    return " ".join(str(text).split()).replace("|", "\\|")
-
-
 def stages_markdown(described: list[dict[str, Any]] | None = None) -> str:
     """The reference page of every registered stage (:func:`describe_stages`): ports, config fields with
     their types, defaults and bounds, and the docstring, as Markdown."""
@@ -147,14 +143,16 @@ def stages_markdown(described: list[dict[str, Any]] | None = None) -> str:
         lines += [
             "| port | name | type |",
             "|---|---|---|",
-            *(f"| {kind} | `{p['name']}` | `{_cell(p['type'])}` |" for kind, p in ports),
+            *(f"| {kind} | `{p['name']}` | `{markdown_cell(p['type'])}` |" for kind, p in ports),
             "",
         ]
         if info["config"]:
             lines += ["| field | type | default | bounds | description |", "|---|---|---|---|---|"]
             for f in info["config"]:
-                default = "*required*" if f["required"] else f"`{_cell(repr(f['default']))}`"
-                lines.append(f"| `{f['name']}` | `{_cell(f['type'])}` | {default} | {_cell(f['bounds'])} | {_cell(f['description'])} |")
+                default = "*required*" if f["required"] else f"`{markdown_cell(repr(f['default']))}`"
+                lines.append(
+                    f"| `{f['name']}` | `{markdown_cell(f['type'])}` | {default} | {markdown_cell(f['bounds'])} | {markdown_cell(f['description'])} |"
+                )
             lines.append("")
         if info["doc"]:
             lines += ["```text", info["doc"].strip("\n"), "```", ""]

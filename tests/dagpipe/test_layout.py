@@ -152,16 +152,12 @@ HEAVY = ("scipy", "numba", "torch", "skimage", "open3d", "matplotlib", "zarr", "
 def test_a_fresh_process_that_lists_and_plans_loads_no_heavy_library():
     """A process pays only for what it uses: listing every stage and planning V6 import none of the libraries
     that only running a stage needs (numba's set-up, SciPy through it, torch, zarr for the cache's files)."""
-    import subprocess
-    import sys
+    from tests.conftest import modules_loaded
 
     code = (
-        "import sys, dagpipe\n"
+        "import dagpipe\n"
         "from dagpipe.cli import main\n"
         "assert main(['stages']) == 0\n"
-        "dagpipe.plan(dagpipe.load_graph('graphs/v6.yaml'), cache=dagpipe.Cache.memory())\n"
-        f"print(','.join(m for m in {HEAVY!r} if m in sys.modules))\n"
+        "dagpipe.plan(dagpipe.load_graph('graphs/v6.yaml'), cache=dagpipe.Cache.memory())"
     )
-    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    assert proc.stdout.splitlines()[-1] == ""
+    assert modules_loaded(code, list(HEAVY), timeout=120) == []
