@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
-from dagpipe.cli._common import cache_options, debug_option, emit_json, err, json_option, out_root, parent, parse_age
+from dagpipe.cli._common import cache_options, debug_option, emit_json, err, json_option, out_root, parent, parse_age, positive
 from dagpipe.errors import InputError
 from dagpipe.fileio import safe_component
 from dagpipe.tables import render
@@ -45,7 +45,7 @@ def add_commands(sub: Any) -> None:
         help="only runs whose metric compares so (<, <=, >, >=, =, !=; repeatable; a dataset's: its mean over frames)",
     )
     p.add_argument("--metric", action="append", metavar="NAME", help="a metric to show as a column (repeatable)")
-    p.add_argument("--last", type=int, metavar="N", help="only the last N runs")
+    p.add_argument("--last", type=positive, metavar="N", help="only the last N runs")
     p.set_defaults(func=cmd_ls)
 
     p = commands.add_parser("show", help="What one run was: its code, configs set, stages, metrics and outputs.", parents=[common])
@@ -98,18 +98,23 @@ def _condition(text: str) -> tuple[str, Callable[[Any, Any], bool], float]:
 def cmd_ls(args: argparse.Namespace) -> int:
     conditions = [_condition(c) for c in args.where or []]
     since = time.time() - args.since if args.since is not None else None
-    chosen = []
+    listed = []
     for record in _records(args).records():
         if args.graph and record.get("graph") != args.graph or args.kind and record.get("kind") != args.kind:
             continue
         if since is not None and calendar.timegm(time.strptime(record["time"], "%Y-%m-%dT%H:%M:%SZ")) < since:
             continue
+        listed.append(record)
+    _check_metrics(listed, args.metric or [], "metric")
+    _check_metrics(listed, [name for name, _, _ in conditions], "where")
+    chosen = []
+    for record in listed:
         values = [metric_of(record, name) for name, _, _ in conditions]
         if not all(isinstance(v, (int, float)) and compare(v, limit) for v, (_, compare, limit) in zip(values, conditions)):
             continue
         chosen.append(record)
     if args.last is not None:
-        chosen = chosen[-args.last :] if args.last > 0 else []
+        chosen = chosen[-args.last :]
     metrics = list(dict.fromkeys([*(args.metric or []), *(name for name, _, _ in conditions)]))
     rows = [
         {
@@ -130,6 +135,29 @@ def cmd_ls(args: argparse.Namespace) -> int:
     else:
         err("no runs recorded that match")
     return 0
+
+
+def _check_metrics(records: list[Mapping[str, Any]], names: list[str], option: str) -> None:
+    """A metric that none of the runs has is a typo or another graph's: refused, with the names they have (a
+    filter on it would list nothing, and a column would be all blanks, without a word)."""
+    from dagpipe.model.raw import did_you_mean  # lazy, for start-up: pydantic
+
+    known = sorted({name for r in records for name in _metric_names(r)})
+    for name in names:
+        if records and name not in known:
+            raise InputError(
+                f"no run listed has a metric '{name}'{did_you_mean(name, known)}; their metrics: {', '.join(known[:12])}"
+                + (", ..." if len(known) > 12 else ""),
+                field=option,
+            )
+
+
+def _metric_names(record: Mapping[str, Any]) -> list[str]:
+    if record.get("kind") == "frames":
+        return list(record.get("aggregate") or {})
+    if record.get("kind") == "tuning":
+        return [k for k, v in (record.get("tuning") or {}).items() if isinstance(v, (int, float))]
+    return [k for k, v in (record.get("metrics") or {}).items() if isinstance(v, (int, float)) and not isinstance(v, bool)]
 
 
 def _code_line(code: Mapping[str, Any]) -> str:

@@ -12,8 +12,9 @@ it). For each run:
   commit and whether it was dirty;
 - params: every node's resolved config as ``node.field`` (the values as the
   stages got them), and the command line's fields;
-- metrics: the run's scalar metrics; a dataset's mean over its frames, and
-  each frame's value at step = the frame's position; a tuning's best value;
+- metrics: the run's scalar metrics; for a dataset, each frame's value at
+  step = the frame's position, and the mean over frames as ``mean.<name>``;
+  a tuning's best value;
 - artifacts: the record itself (``dagpipe_run.json``) and the HTML report of
   its out directory (``report/report.html``, with its charts) when it has one.
 
@@ -83,7 +84,9 @@ class MlflowTracker(Hook):
             self._params(params_of(record))
             kind = record.get("kind")
             if kind == "frames":
-                mlflow.log_metrics({k: float(v["mean"]) for k, v in (record.get("aggregate") or {}).items() if "mean" in v})
+                # the mean over frames under a name of its own: at step 0 beside the first frame's, it would be one
+                # point of that metric's series, and MLflow's latest value would be the last frame's
+                mlflow.log_metrics({f"mean.{k}": float(v["mean"]) for k, v in (record.get("aggregate") or {}).items() if "mean" in v})
                 for step, frame in enumerate(record.get("frames") or []):
                     mlflow.log_metrics(_metrics(frame.get("metrics")), step=step)
             elif kind == "ablation":

@@ -146,6 +146,13 @@ class TestCommands:
         assert [r["sum"] for r in big] == [max(sums)]
         assert main(["runs", "ls", "--cache", str(cache_dir), "--where", "sum~3"]) == 2
         assert "metric, a comparison and a number" in capsys.readouterr().err
+        # a metric no listed run has: a filter on it would list nothing, a column would be blank, without a word
+        assert main(["runs", "ls", "--cache", str(cache_dir), "--where", "summ>0"]) == 2
+        said = capsys.readouterr().err
+        assert "no run listed has a metric 'summ'" in said and "did you mean 'sum'" in said and "field 'where'" in said
+        assert main(["runs", "ls", "--cache", str(cache_dir), "--metric", "avg_gt_branch_mae_mm"]) == 2
+        assert "field 'metric'" in capsys.readouterr().err
+        assert main(["runs", "ls", "--cache", str(cache_dir), "--last", "0"]) == 2
         assert main(["runs", "show", every[0]["id"], "--cache", str(cache_dir)]) == 0
         shown = capsys.readouterr().out
         assert f"run {every[0]['id']}: run of chain, ok" in shown and "set: scale.factor = 1.0" in shown

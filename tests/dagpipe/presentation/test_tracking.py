@@ -88,3 +88,12 @@ def test_a_folder_store_works_too(tmp_path, cache_dir, monkeypatch):
         assert run.info.status == "FINISHED" and "sum" in run.data.metrics
     finally:
         mlflow.set_tracking_uri(None)
+
+
+def test_a_dataset_logs_each_frame_at_its_step_and_the_mean_apart(tracking, tmp_path, cache_dir):
+    graph = write(tmp_path / "sizes.yaml", CHAIN_METRICS.replace("{n: 16}", "{sizes: [4, 8, 16]}").replace("name: chain", "name: sizes"))
+    assert main(["run", str(graph), "--cache", str(cache_dir), "-q", "--out", str(tmp_path / "out"), "--hook", "mlflow"]) == 0
+    (run,) = _runs(tracking, "sizes")
+    history = tracking.get_metric_history(run.info.run_id, "count")
+    assert sorted((m.step, m.value) for m in history) == [(0, 4.0), (1, 8.0), (2, 16.0)]
+    assert run.data.metrics["mean.count"] == pytest.approx(28 / 3)
