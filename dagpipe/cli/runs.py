@@ -72,14 +72,16 @@ def _records(args: argparse.Namespace) -> Any:
     return open_cache(args.cache, remote=args.remote).runs
 
 
-def metric_of(record: Mapping[str, Any], name: str) -> Any:
-    """A run's metric ``name``: a graph run's own, a dataset's mean over its frames, a tuning's best objective
-    (``best_value``); None where the run has none."""
+def run_metrics(record: Mapping[str, Any]) -> dict[str, float]:
+    """A run's scalar metrics by name: a graph run's own, a dataset's means over its frames, a tuning's numbers
+    (``best_value``, ``trials``)."""
     if record.get("kind") == "frames":
-        return (record.get("aggregate") or {}).get(name, {}).get("mean")
-    if record.get("kind") == "tuning":
-        return (record.get("tuning") or {}).get(name)
-    return (record.get("metrics") or {}).get(name)
+        found = {name: v.get("mean") for name, v in (record.get("aggregate") or {}).items()}
+    elif record.get("kind") == "tuning":
+        found = dict(record.get("tuning") or {})
+    else:
+        found = dict(record.get("metrics") or {})
+    return {k: v for k, v in found.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
 
 
 def _condition(text: str) -> tuple[str, Callable[[Any, Any], bool], float]:
@@ -91,7 +93,7 @@ def _condition(text: str) -> tuple[str, Callable[[Any, Any], bool], float]:
         except ValueError:
             value = None
     if match is None or value is None:
-        raise InputError(f"{text!r}: write a metric, a comparison and a number, e.g. avg_gt_branch_mae_mm<10", field="where")
+        raise InputError(f"{text!r}: write a metric, a comparison and a number, e.g. error_mm<10", field="where")
     return match.group(1), _OPERATORS[match.group(2)], value
 
 
@@ -109,7 +111,7 @@ def cmd_ls(args: argparse.Namespace) -> int:
     _check_metrics(listed, [name for name, _, _ in conditions], "where")
     chosen = []
     for record in listed:
-        values = [metric_of(record, name) for name, _, _ in conditions]
+        values = [run_metrics(record).get(name) for name, _, _ in conditions]
         if not all(isinstance(v, (int, float)) and compare(v, limit) for v, (_, compare, limit) in zip(values, conditions)):
             continue
         chosen.append(record)
@@ -124,7 +126,7 @@ def cmd_ls(args: argparse.Namespace) -> int:
             "graph": r.get("graph"),
             "status": r.get("status"),
             "seconds": r.get("seconds"),
-            **{m: metric_of(r, m) for m in metrics},
+            **{m: run_metrics(r).get(m) for m in metrics},
         }
         for r in chosen
     ]
@@ -142,7 +144,7 @@ def _check_metrics(records: list[Mapping[str, Any]], names: list[str], option: s
     filter on it would list nothing, and a column would be all blanks, without a word)."""
     from dagpipe.model.raw import did_you_mean  # lazy, for start-up: pydantic
 
-    known = sorted({name for r in records for name in _metric_names(r)})
+    known = sorted({name for r in records for name in run_metrics(r)})
     for name in names:
         if records and name not in known:
             raise InputError(
@@ -150,14 +152,6 @@ def _check_metrics(records: list[Mapping[str, Any]], names: list[str], option: s
                 + (", ..." if len(known) > 12 else ""),
                 field=option,
             )
-
-
-def _metric_names(record: Mapping[str, Any]) -> list[str]:
-    if record.get("kind") == "frames":
-        return list(record.get("aggregate") or {})
-    if record.get("kind") == "tuning":
-        return [k for k, v in (record.get("tuning") or {}).items() if isinstance(v, (int, float))]
-    return [k for k, v in (record.get("metrics") or {}).items() if isinstance(v, (int, float)) and not isinstance(v, bool)]
 
 
 def _code_line(code: Mapping[str, Any]) -> str:

@@ -471,8 +471,10 @@ def run_frames(
         check_out_dir(frame_dir(out, run.frame), cache)
     watch = Hooks.of(hooks)
     record = record and bool(frames)
+    # a graph run as its own single frame (on a pool or cluster) is a graph's run, recorded as dagpipe.run records one
+    kind = "run" if len(frames) == 1 and not frames[0].name else "frames"
     if record:
-        watch.run_started(RunStart(run_id, "frames", name, len(frames), sum(len(r.order) for r in runs)))
+        watch.run_started(RunStart(run_id, kind, name, len(frames), sum(len(r.order) for r in runs)))
     start = time.perf_counter()
 
     def frame_done(run: FrameProgress) -> None:
@@ -481,15 +483,16 @@ def run_frames(
 
     def made(error: str | None = None, result: FramesResult | None = None) -> dict[str, Any]:
         outcomes = [r.outcome for r in runs if r.outcome is not None]
-        body: dict[str, Any] = {
-            "executor": executor,
-            "frames": [{**o.as_json(), **(record_of_run(o.result) if o.result is not None else {})} for o in outcomes],
-            "out_dir": None if out is None else str(out),
-        }
-        if result is not None:
-            body.update(aggregate=result.aggregate, timing=result.timing)
+        parts = [{**o.as_json(), **(record_of_run(o.result) if o.result is not None else {})} for o in outcomes]
+        body: dict[str, Any] = {"executor": executor, "out_dir": None if out is None else str(out)}
+        if kind == "run":
+            body.update({k: v for k, v in (parts[0] if parts else {}).items() if k in ("stages", "metrics", "outputs")})
+        else:
+            body["frames"] = parts
+            if result is not None:
+                body.update(aggregate=result.aggregate, timing=result.timing)
         seconds = time.perf_counter() - start
-        return run_record(run_id, "frames", name, started, seconds, graph=frames[0].graph, error=error, **body)
+        return run_record(run_id, kind, name, started, seconds, graph=frames[0].graph, error=error, **body)
 
     with capturing() as run_log:
         try:

@@ -219,8 +219,7 @@ def _runs_of(record: Mapping[str, Any]) -> list[tuple[str, Mapping[str, Any]]]:
     if record.get("kind") == "run":
         return [("", record)]
     parts = record.get("frames") or record.get("variants") or []
-    # a graph run as one frame (name ""), as on a pool: its outputs went to the out directory itself
-    return [(safe_component(str(p["name"])) if p.get("name") else "", p) for p in parts]
+    return [(safe_component(str(p["name"])), p) for p in parts]
 
 
 def export_run(cache: Cache, record: Mapping[str, Any], out_dir: Path) -> list[Path]:

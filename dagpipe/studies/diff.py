@@ -155,10 +155,7 @@ def recorded_run(reference: str, cache: Any = None) -> dict[str, Any] | None:
 def side_of_record(record: Mapping[str, Any]) -> Side:
     """One graph run's record (``dagpipe runs``) as a side; a dataset's, an ablation's or a tuning's is refused
     (their parts are runs of their own: export it, and compare its folders)."""
-    frames = record.get("frames") or []
-    if record.get("kind") == "frames" and len(frames) == 1 and not frames[0].get("name"):
-        record = {**record, **frames[0], "id": record["id"], "graph": record.get("graph")}  # a graph run as one frame (on a pool)
-    elif record.get("kind") != "run" or not record.get("stages"):
+    if record.get("kind") != "run" or not record.get("stages"):
         raise InputError(
             f"run {record['id']} is a {record.get('kind')} run ({record.get('status')}): diff compares one graph's runs; "
             f"`dagpipe runs export {record['id']}` writes its parts as run folders to compare",

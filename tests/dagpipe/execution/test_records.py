@@ -224,3 +224,19 @@ def test_the_fields_set_are_kept_as_written(cache_dir, capsys):
 
     assert command_line_fields(graph) == {"stereo.scale": 0.25, "guided_filter.radius": 6}
     assert graph.nodes["guided_filter"].config.radius == 2  # what the stage gets at a quarter of the width
+
+
+def test_a_graph_run_on_a_pool_is_recorded_as_a_graphs_run(chain, cache_dir, tmp_path, capsys):
+    """One graph on ``--executor processes`` runs as a single frame, and is recorded as any graph's run: its
+    stages and outputs at the top, exported into the folder itself, compared by ``diff``."""
+    out = tmp_path / "out"
+    assert main(["run", str(chain), "--cache", str(cache_dir), "--out", str(out), "-q", "--executor", "processes", "--workers", "1"]) == 0
+    record = dagpipe.open_cache(cache_dir).runs.get("latest")
+    assert record["kind"] == "run" and "frames" not in record
+    assert [s["id"] for s in record["stages"]] == ["make", "scale", "clip", "summary"] and "summary" in record["outputs"]
+    again = tmp_path / "again"
+    assert main(["runs", "export", "latest", "--cache", str(cache_dir), "--out", str(again)]) == 0
+    assert (again / "summary.json").read_bytes() == (out / "summary.json").read_bytes()
+    assert main(["run", str(chain), "--cache", str(cache_dir), "-q", "--set", "scale.factor=5"]) == 0
+    assert main(["diff", "latest", "--cache", str(cache_dir)]) == 0
+    assert "scale.factor: 3 -> 5" in capsys.readouterr().out
