@@ -161,7 +161,7 @@ def hook_plugins() -> dict[str, Any]:
 def load_hooks(names: Iterable[str]) -> list[Hook]:
     """The plugin hooks ``names`` (``--hook NAME``, ``$DAGPIPE_HOOKS``), made; an unknown name or a plugin that
     cannot start is an :class:`~dagpipe.errors.InputError` naming the installed ones."""
-    wanted = [n.strip() for n in names if n.strip()]
+    wanted = list(dict.fromkeys(n.strip() for n in names if n.strip()))  # a name given twice would track every run twice
     if not wanted:
         return []
     found = hook_plugins()

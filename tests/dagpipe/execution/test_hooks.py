@@ -115,6 +115,7 @@ def test_a_plugin_hook_is_chosen_by_name(chain, cache_dir, capsys, monkeypatch):
     with pytest.raises(InputError, match=r"no hook 'nosuch' \(installed: .*mlflow"):
         load_hooks(["nosuch"])
     assert load_hooks(["", " "]) == []
+    assert [type(h).__name__ for h in load_hooks(["mlflow", " mlflow"])] == ["MlflowTracker"]  # once, however often named
     assert main(["run", str(chain), "--cache", str(cache_dir), "-q", "--hook", "nosuch"]) == 2
     assert "no hook 'nosuch'" in capsys.readouterr().err
     monkeypatch.setenv("DAGPIPE_HOOKS", "nosuch")
