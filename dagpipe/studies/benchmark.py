@@ -4,9 +4,9 @@ An ablation spec becomes a benchmark with two keys::
 
     scenes:                       # each variant once per scene: NAME+CONDITION-sSEED
       node: stereo                # the node whose config makes the scene
-      seeds: 10                   # seeds 0..9 (or a list)
+      seeds: 10                   # seeds 0..9 (or a list; null: the node has none, a scene per condition, NAME+CONDITION)
       set: {scale: 0.5}           # fields every scene sets
-      conditions:                 # named presets of that node's fields
+      conditions:                 # named presets of that node's fields (NODE.FIELD: another node's)
         paper: {}
         overcast: {lighting: overcast}
     statistics:
@@ -20,7 +20,7 @@ An ablation spec becomes a benchmark with two keys::
       resamples: 2000
       seed: 0
 
-The independent unit is the *seed*: the conditions of one seed vary one
+The independent unit is the *seed* (without seeds, each scene): the conditions of one seed vary one
 draw (its layout, its masks, its noise), so the scenes of a seed are not
 independent of each other, and the records of one scene (branches sharing
 its light, layout and noise) even less. A metric's value of a variant is
@@ -78,6 +78,10 @@ __all__ = [
 
 @dataclass(frozen=True)
 class ScenesSpec:
+    """Scenes as edits of one node's config: a scene per condition and seed, ``CONDITION-sSEED``; with no
+    ``seeds`` (``seeds: null``: a node without a seed, such as your own frames' files, one per condition),
+    a scene per condition, named by it."""
+
     node: str
     seeds: tuple[int, ...]
     conditions: Mapping[str, Mapping[str, Any]]
@@ -124,14 +128,18 @@ def parse_scenes(data: Any, file: str, problems: list[Problem]) -> ScenesSpec | 
     if not isinstance(node, str) or not node:
         problems.append(Problem("scenes needs the 'node' whose config makes a scene (e.g. stereo)", file=file, field="scenes.node"))
     seeds = data.get("seeds", 1)
-    if isinstance(seeds, bool) or not (
+    if seeds is None:  # frames of one's own: their files are the conditions, and nothing has a seed
+        seeds = []
+    elif isinstance(seeds, bool) or not (
         isinstance(seeds, int)
         and seeds >= 1
         or isinstance(seeds, list)
         and seeds
         and all(isinstance(s, int) and not isinstance(s, bool) for s in seeds)
     ):
-        problems.append(Problem(f"seeds is a count (>= 1) or a list of integers, got {seeds!r}", file=file, field="scenes.seeds"))
+        problems.append(
+            Problem(f"seeds is a count (>= 1), a list of integers or null (no seed), got {seeds!r}", file=file, field="scenes.seeds")
+        )
         seeds = 1
     conditions = _mapping(data.get("conditions") or {"default": {}}, "scenes.conditions", problems, file)
     for name, preset in list(conditions.items()):
@@ -158,18 +166,24 @@ def parse_scenes(data: Any, file: str, problems: list[Problem]) -> ScenesSpec | 
     )
 
 
+def _scenes(scenes: ScenesSpec) -> list[tuple[str, str, int | None]]:
+    """Each scene's name, condition and seed (None: the scenes have none)."""
+    if not scenes.seeds:
+        return [(condition, condition, None) for condition in scenes.conditions]
+    return [(f"{condition}-s{seed}", condition, seed) for condition in scenes.conditions for seed in scenes.seeds]
+
+
 def scene_conditions(scenes: ScenesSpec | None) -> dict[str, str]:
-    """Each scene's name (``CONDITION-sSEED``) and its condition."""
-    if scenes is None:
-        return {}
-    return {f"{condition}-s{seed}": condition for condition in scenes.conditions for seed in scenes.seeds}
+    """Each scene's name (``CONDITION-sSEED``, or ``CONDITION`` without seeds) and its condition."""
+    return {} if scenes is None else {name: condition for name, condition, _ in _scenes(scenes)}
 
 
 def scene_seeds(scenes: ScenesSpec | None) -> dict[str, str]:
-    """Each scene's name and its independent unit, its seed (``sSEED``: every condition of a seed shares it)."""
+    """Each scene's name and its independent unit: its seed (``sSEED``: every condition of a seed shares it), or
+    without seeds the scene itself."""
     if scenes is None:
         return {}
-    return {f"{condition}-s{seed}": f"s{seed}" for condition in scenes.conditions for seed in scenes.seeds}
+    return {name: name if seed is None else f"s{seed}" for name, _, seed in _scenes(scenes)}
 
 
 def split_name(name: str, scenes: Mapping[str, str]) -> tuple[str, str, str]:
@@ -201,12 +215,14 @@ def check_pairs(spec: StatisticsSpec, names: list[str], scenes: Mapping[str, str
 
 
 def scene_edits(scenes: ScenesSpec) -> list[dict[str, Any]]:
-    """The ``across`` edits a scenes spec stands for: one per condition and seed, ``CONDITION-sSEED``."""
+    """The ``across`` edits a scenes spec stands for: one per condition and seed, ``CONDITION-sSEED`` (one per
+    condition, ``CONDITION``, without seeds). A condition's fields are the scenes' node's; ``NODE.FIELD``
+    names another node's."""
     edits = []
-    for condition, preset in scenes.conditions.items():
-        for seed in scenes.seeds:
-            values = {**scenes.common, **preset, "seed": seed}
-            edits.append({"name": f"{condition}-s{seed}", "set": {f"{scenes.node}.{k}": v for k, v in values.items()}})
+    for name, condition, seed in _scenes(scenes):
+        values = {**scenes.common, **scenes.conditions[condition], **({} if seed is None else {"seed": seed})}
+        # a dotted key edits another node: a frame of one's own is its pair and its masks
+        edits.append({"name": name, "set": {k if "." in k else f"{scenes.node}.{k}": v for k, v in values.items()}})
     return edits
 
 

@@ -249,6 +249,15 @@ def load_tune_spec(path: str | os.PathLike[str]) -> TuneSpec:
         if not isinstance(seeds, list) or not all(isinstance(x, int) and not isinstance(x, bool) for x in seeds):
             problems.append(Problem(f"held_out.seeds is a list of integers, got {seeds!r}", file=file, field="held_out.seeds"))
             seeds = []
+        elif seeds and not scenes.seeds:
+            problems.append(
+                Problem(
+                    "the training scenes have no seeds (seeds: null): hold out other frames as held_out.conditions",
+                    file=file,
+                    field="held_out.seeds",
+                )
+            )
+            seeds = []
         overlap = sorted(set(seeds) & set(scenes.seeds))
         if overlap:
             problems.append(
@@ -268,7 +277,7 @@ def load_tune_spec(path: str | os.PathLike[str]) -> TuneSpec:
             problems.append(
                 Problem("held_out.conditions maps a name to a preset (a mapping of fields)", file=file, field="held_out.conditions")
             )
-        elif others and not seeds:
+        elif others and not seeds and scenes.seeds:
             # the training seeds in another light are the training layouts again: not held out
             problems.append(
                 Problem(

@@ -281,3 +281,23 @@ class _Trials(Hook):
 
     def trial_finished(self, trial: TrialEvent) -> None:
         self.numbers.append(trial.number)
+
+
+def test_scenes_without_seeds_are_one_per_condition_and_hold_out_other_frames(tmp_path):
+    from dagpipe.studies.benchmark import scene_edits, scene_seeds
+    from tests.conftest import ROOT
+
+    text = (
+        f"name: t\nbase: {ROOT / 'graphs' / 'examples' / 'own_data.yaml'}\nspace: {{adaptive_bilateral.alpha_d: {{low: 1, high: 2}}}}\n"
+        "objective: {minimize: avg_est_depth_mae_mm}\n"
+        "scenes: {node: stereo, seeds: null, conditions: {a: {left: a.png}, b: {left: b.png, segment.path: b.json}}}\n"
+    )
+    spec = load_tune_spec(write(tmp_path / "t.yaml", text + "held_out: {conditions: {c: {left: c.png}}}\n"))
+    assert scene_edits(spec.scenes) == [
+        {"name": "a", "set": {"stereo.left": "a.png"}},
+        {"name": "b", "set": {"stereo.left": "b.png", "segment.path": "b.json"}},  # another node's field, named in full
+    ]
+    assert scene_seeds(spec.scenes) == {"a": "a", "b": "b"}
+    assert [e["name"] for e in spec.held_out] == ["other-c"]
+    with pytest.raises(GraphError, match="have no seeds"):
+        load_tune_spec(write(tmp_path / "u.yaml", text + "held_out: {seeds: [3]}\n"))
