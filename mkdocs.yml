@@ -54,6 +54,7 @@ nav:
       - A new variant without Python: how-to/new-variant.md
       - Figures and reports: how-to/figures-and-reports.md
       - Find, compare and recover past runs: how-to/past-runs.md
+      - Judge versions without truth: how-to/judge-without-truth.md
       - Track runs in MLflow, or with a hook: how-to/track-runs.md
   - Reference:
       - Commands: reference/commands.md
@@ -66,6 +67,7 @@ nav:
       - Reliability: explanation/reliability.md
       - The paper's readings and results: explanation/paper.md
       - Branch geometry for pruning: explanation/branch-geometry.md
+      - The score without truth: explanation/quality.md
       - Speed: explanation/speed.md
       - The code's layout: explanation/layout.md
   - Changelog: changelog.md

@@ -11,15 +11,20 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def ablate_fresh(spec: Path, tmp: Path, seeds: int, *options: str, label: str = "") -> tuple[Path, float]:
-    """Run ``spec`` with ``seeds`` seeds (its graphs' paths taken from here) into ``tmp``, with the command line's
+def ablate_fresh(spec: Path, tmp: Path, seeds: int | None, *options: str, label: str = "") -> tuple[Path, float]:
+    """Run ``spec`` with ``seeds`` seeds (None: the spec's own; its graphs' paths taken from here) into ``tmp``, with the command line's
     ``options`` on a cache of its own (``label`` tells several runs' caches and out dirs apart); the out dir and the
     seconds.
 
     Exits with ``dagpipe``'s own message when the run fails.
     """
     copy = tmp / spec.name
-    copy.write_text(re.sub(r"seeds: \d+", f"seeds: {seeds}", spec.read_text()).replace("../../graphs/", f"{ROOT}/graphs/"))
+    text = spec.read_text()
+    if seeds is not None:
+        text, count = re.subn(r"seeds: \d+", f"seeds: {seeds}", text)
+        if not count:
+            sys.exit(f"{spec} gives its seeds as a list: it runs as written, without a number of seeds")
+    copy.write_text(text.replace("../../graphs/", f"{ROOT}/graphs/"))
     out = tmp / f"out{label}"
     command = [sys.executable, "-m", "dagpipe", "ablate", str(copy), "--cache", str(tmp / f"cache{label}"), "--out", str(out), "-q"]
     start = time.perf_counter()

@@ -34,9 +34,16 @@ nodes:
       width_masks: score_filter  # the segmenter's masks: widths before any erosion
       depth: depth
       stereo: stereo.pair
+  photometric_depth:  # a reference depth for judging the version without truth: once per frame for every version
+    stage: photometric_depth
+    inputs: {stereo: stereo.pair, masks: score_filter, disparity: disparity}
+  branch_quality:
+    stage: branch_quality
+    inputs: {branch_depths: branch_depth, reference: photometric_depth, disparity: disparity, stereo: stereo.pair}
   metrics:
     stage: metrics
     inputs:
+      quality: branch_quality
       branch_depths: branch_depth
       truth: stereo.truth
       geometry: branch_geometry

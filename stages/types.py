@@ -62,6 +62,8 @@ __all__ = [
     "GroundTruth",
     "SceneTruth",
     "BranchGeometry",
+    "QualityRecord",
+    "BranchQuality",
     "CameraPose",
     "Track",
     "BranchTracks",
@@ -424,6 +426,42 @@ class BranchGeometry(Data):
 
         document = {"type": self.type_name, "fields": {"branches": {"value": self.summary()}}}
         return [write_atomic(directory / f"{name}.json", json.dumps(document, indent=1, allow_nan=True).encode("utf-8"))]
+
+
+@dataclass(frozen=True, eq=False)
+class QualityRecord(JsonRecord, Data):
+    """One branch's depth error estimated without truth, and its parts (see ``branch_quality``).
+
+    The estimates are None where the branch has no score; ``quality_reason`` says why.
+    """
+
+    id: int
+    est_depth_mae_mm: float | None
+    est_photometric_mae_mm: float | None = None
+    est_neighbour_mae_mm: float | None = None
+    est_geometric_mae_mm: float | None = None
+    est_matched_share: float | None = None
+    est_neighbour_share: float | None = None
+    est_confirmed_share: float | None = None
+    est_geometric_gain: float | None = None
+    support: float | None = None
+    quality_reason: str | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class BranchQuality(Data):
+    """Every branch's :class:`QualityRecord`, and the frame's disparity noise ``noise_px`` (px) with where it
+    came from, ``noise_from``: "frame" (measured), "config" (given) or "fallback" (too few matches to measure)."""
+
+    branches: tuple[QualityRecord, ...]
+    noise_px: float
+    noise_from: str
+
+    def summary(self) -> dict[str, Any]:
+        return {"noise_px": self.noise_px, "noise_from": self.noise_from, "branches": [b.as_json() for b in self.branches]}
+
+    def record(self, branch_id: int) -> QualityRecord | None:
+        return next((b for b in self.branches if b.id == branch_id), None)
 
 
 @dataclass(frozen=True, eq=False)

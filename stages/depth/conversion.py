@@ -91,7 +91,7 @@ def branch_crops(depth: np.ndarray, masks: MaskSet) -> BranchDepths:
     )
 
 
-def _left_band(depth: np.ndarray) -> int:
+def unmatched_band(depth: np.ndarray) -> int:
     """Columns at the frame's left without a single depth: where a block matcher's search leaves no match."""
     valid_columns = np.flatnonzero(np.isfinite(depth).any(axis=0))
     return int(valid_columns[0]) if valid_columns.size else depth.shape[1]
@@ -105,7 +105,7 @@ def _warn_missing_depth(branches: BranchDepths, depth: np.ndarray, share: float)
         valid = int(np.isfinite(values[mask]).sum()) if pixels else 0
         if not pixels or 1 - valid / pixels <= share:
             continue
-        band = _left_band(depth) if band is None else band
+        band = unmatched_band(depth) if band is None else band
         box = branches.box(k)
         cols = np.nonzero(mask)[1] + box.x0
         in_band = int((cols < band).sum())

@@ -27,11 +27,13 @@ from stages.types import (
     Box,
     BranchDepths,
     BranchGeometry,
+    BranchQuality,
     BranchRecord,
     Disparity,
     GroundTruth,
     MaskSet,
     Metrics,
+    QualityRecord,
     TrackFusion,
 )
 
@@ -72,7 +74,8 @@ class BranchMetrics:
     ``geometry`` is the branch's record when the graph measures geometry (a
     record without measurements, its reason "not measured", for a branch
     the geometry stage did not see); ``truth`` and ``errors`` its scores
-    against a ground truth, of its depth and of its geometry.
+    against a ground truth, of its depth and of its geometry; ``quality`` its
+    error estimated without truth, when the graph has ``branch_quality``.
     """
 
     id: int
@@ -80,6 +83,7 @@ class BranchMetrics:
     geometry: BranchRecord | None = None
     truth: TruthStatistics | None = None
     errors: GeometryErrors | None = None
+    quality: QualityRecord | None = None
 
     def as_json(self) -> dict[str, Any]:
         """The flat record of ``metrics.json``: id, statistics, measurements and their reason, truth, errors."""
@@ -89,6 +93,8 @@ class BranchMetrics:
         for group in (self.truth, self.errors):
             if group is not None:
                 record.update(group.as_json())
+        if self.quality is not None:
+            record.update({k: v for k, v in self.quality.as_json().items() if k != "id"})
         return record
 
 
@@ -167,6 +173,7 @@ def metrics(
     disparity: Disparity | None = None,
     segments: MaskSet | None = None,
     fusion: TrackFusion | None = None,
+    quality: BranchQuality | None = None,
 ) -> Metrics:
     """Per branch: id, pixels, sigma_z_mm, range_mm, median_z_mm, depth_box_mm, components; and averages.
 
@@ -199,7 +206,13 @@ def metrics(
     ``track_fusion``), each record also has its ``track`` and fused
     distance and diameter (with errors against the truth), and the frame
     its time, target track, time to contact and the truth target's raw and
-    fused errors (:func:`stages.tracking._evaluation.fused_fields`).
+    fused errors (:func:`stages.tracking._evaluation.fused_fields`). With
+    ``quality`` (``branch_quality``), each record also has its error
+    estimated without truth (``est_depth_mae_mm``) and the estimate's parts,
+    and the frame ``avg_est_depth_mae_mm`` and ``avg_est_matched_share``
+    (over the scored branches: an unscored one warns and is left out),
+    ``avg_support`` (over every branch with a mask), the disparity noise
+    ``est_noise_px`` with ``est_noise_from``, and ``unscored_branches``.
     """
     branches = []
     for k, (depth, mask) in enumerate(zip(branch_depths.depths, branch_depths.masks)):
@@ -216,7 +229,8 @@ def metrics(
                 if geometry is not None
                 else None
             )
-        branches.append(BranchMetrics(branch_id, branch_statistics(depth, mask), measured, truth_stats, errors))
+        estimate = None if quality is None else quality.record(branch_id) or QualityRecord(branch_id, None, quality_reason="not scored")
+        branches.append(BranchMetrics(branch_id, branch_statistics(depth, mask), measured, truth_stats, errors, estimate))
     if not any(b.depth.pixels > 0 for b in branches):
         log.warning("no branch has valid depth: per-branch metrics are empty")
     values: dict[str, Any] = {
@@ -274,6 +288,14 @@ def metrics(
             median_gt_diameter_fit_rel_error=_median(
                 [e.gt_diameter_fit_error_mm / e.gt_diameter_mm for e in wide if e.gt_diameter_fit_error_mm is not None and e.gt_diameter_mm]
             ),
+        )
+    if quality is not None:
+        estimates = [b.quality for b in branches if b.quality is not None]
+        values.update(
+            _averages(estimates, "est_depth_mae_mm", "support", "est_matched_share"),
+            est_noise_px=quality.noise_px,
+            est_noise_from=quality.noise_from,
+            unscored_branches=sum(1 for e in estimates if e.est_depth_mae_mm is None),
         )
     if truth is not None and disparity is not None and np.isfinite(truth.disparity).any():
         values.update(_disparity_metrics(disparity, truth))

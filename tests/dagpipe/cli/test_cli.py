@@ -110,7 +110,7 @@ def test_validate_takes_the_readme_glob(capsys):
     paths = sorted(str(p) for p in (ROOT / "graphs").glob("*.yaml"))
     assert main(["validate", *paths]) == 0
     err = capsys.readouterr().err
-    assert "ablation_v6.yaml: ok (ablation spec, 13 variants)" in err and "v6.yaml: ok (19 nodes)" in err
+    assert "ablation_v6.yaml: ok (ablation spec, 13 variants)" in err and "v6.yaml: ok (21 nodes)" in err
 
 
 def test_ablate_set_applies_to_every_variant(tmp_path, capsys):

@@ -1,0 +1,168 @@
+"""Does the score without truth agree with the truth? ``branch_quality`` against the true depth error, σ_Z beside.
+
+``dagpipe ablate benchmarks/specs/quality.yaml`` in a fresh process on a fresh
+cache (V1-V6 on 10 held-out seeds of the paper's scene and of the dense one,
+half size), then, from the runs' ``metrics.json``:
+
+1. Across branches and versions, the rank correlation (Spearman) of each
+   branch's score with its true error on true-branch pixels
+   (``gt_branch_mae_mm``): pooled over every scene's branches, and the median
+   of the scenes' own, each with its 95 % interval from resampling seeds (a
+   seed's two scenes together). The goal is at least 0.7.
+2. Per scene, whether the version with the lowest frame score
+   (``avg_est_depth_mae_mm``) is the version with the lowest true error
+   (``avg_gt_branch_mae_mm``); and how much worse the picked version's true
+   error is than the best's (the regret). The goal is the best in at least
+   80 % of scenes.
+3. The same for σ_Z (``sigma_z_mm``, ``avg_sigma_z_mm``), the paper's
+   measure, and for support (the kept share of the segmenter's mask; higher
+   taken as better), so the score is seen against what a user had.
+
+Run: .venv/bin/python benchmarks/bench_quality.py [--spec benchmarks/specs/quality.yaml]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+from _ablate import ROOT, ablate_fresh
+from scipy.stats import spearmanr
+
+SPEC = ROOT / "benchmarks" / "specs" / "quality.yaml"
+TRUE, TRUE_FRAME = "gt_branch_mae_mm", "avg_gt_branch_mae_mm"
+# (label, per-branch field, frame field, sign: +1 when lower is better)
+MEASURES = (
+    ("score (est_depth_mae_mm)", "est_depth_mae_mm", "avg_est_depth_mae_mm", 1),
+    ("sigma_Z (sigma_z_mm)", "sigma_z_mm", "avg_sigma_z_mm", 1),
+    ("support (higher is better)", "support", "avg_support", -1),
+)
+
+
+def load_runs(out: Path) -> dict[str, dict[str, dict]]:
+    """``{scene: {version: metrics}}`` from an ablation's out dir (``VERSION+SCENE`` per run)."""
+    runs: dict[str, dict[str, dict]] = defaultdict(dict)
+    for path in sorted(out.glob("*+*/metrics.json")):
+        version, scene = path.parent.name.split("+", 1)
+        runs[scene][version] = json.loads(path.read_text())
+    return dict(runs)
+
+
+def seed_of(scene: str) -> str:
+    """A scene's independent unit: its seed (``CONDITION-sSEED``), or the scene itself without seeds."""
+    head, _, seed = scene.rpartition("-s")
+    return f"s{seed}" if head and seed.isdigit() else scene
+
+
+def branch_pairs(runs: dict[str, dict[str, dict]], field: str) -> dict[str, list[tuple[float, float]]]:
+    """Per scene, (measure, true error) of every branch of every version that has both."""
+    pairs: dict[str, list[tuple[float, float]]] = {}
+    for scene, versions in runs.items():
+        pairs[scene] = [
+            (float(b[field]), float(b[TRUE]))
+            for metrics in versions.values()
+            for b in metrics["branches"]
+            if b.get(field) is not None and b.get(TRUE) is not None
+        ]
+    return pairs
+
+
+def correlations(pairs: dict[str, list[tuple[float, float]]], scenes: list[str], sign: int) -> tuple[float, float]:
+    """Spearman pooled over ``scenes``' branches, and the median of the scenes' own."""
+    pooled = [p for s in scenes for p in pairs[s]]
+    rho = float(spearmanr([sign * a for a, _ in pooled], [b for _, b in pooled]).statistic) if len(pooled) > 2 else float("nan")
+    own = [float(spearmanr([sign * a for a, _ in pairs[s]], [b for _, b in pairs[s]]).statistic) for s in scenes if len(pairs[s]) > 2]
+    return rho, float(np.nanmedian(own)) if own else float("nan")
+
+
+def picks(runs: dict[str, dict[str, dict]], frame_field: str, sign: int) -> list[tuple[str, str, str, float]]:
+    """Per scene: the version the measure picks, the truly best, and the picked one's true error over the best's."""
+    out = []
+    for scene, versions in sorted(runs.items()):
+        scored = {v: m[frame_field] for v, m in versions.items() if m.get(frame_field) is not None and m.get(TRUE_FRAME) is not None}
+        if not scored:
+            continue
+        picked = min(scored, key=lambda v: sign * scored[v])
+        best = min(scored, key=lambda v: versions[v][TRUE_FRAME])
+        out.append((scene, picked, best, versions[picked][TRUE_FRAME] / versions[best][TRUE_FRAME]))
+    return out
+
+
+def interval(statistic, units: list[str], rng: np.random.Generator, resamples: int = 2000) -> tuple[float, float]:
+    """95 % interval of ``statistic(units drawn)`` from resampling ``units`` (seeds)."""
+    draws = [statistic([units[i] for i in rng.integers(0, len(units), len(units))]) for _ in range(resamples)]
+    low, high = np.nanpercentile(draws, [2.5, 97.5])
+    return float(low), float(high)
+
+
+def report(runs: dict[str, dict[str, dict]]) -> None:
+    scenes = sorted(runs)
+    seeds = sorted({seed_of(s) for s in scenes})
+    by_seed = {seed: [s for s in scenes if seed_of(s) == seed] for seed in seeds}
+    versions = sorted({v for r in runs.values() for v in r})
+    unscored = sum(m.get("unscored_branches") or 0 for r in runs.values() for m in r.values())
+    branches = sum(len(m["branches"]) for r in runs.values() for m in r.values())
+    print(f"{len(scenes)} scenes ({len(seeds)} seeds), versions {', '.join(versions)}; {unscored} of {branches} branch-versions unscored")
+    print()
+    print(
+        "| measure | Spearman with the true error, pooled [95 %] | median of the scenes' own [95 %] | picks the best version | mean regret | worst regret |"
+    )
+    print("|---|---:|---:|---:|---:|---:|")
+    rng = np.random.default_rng(0)
+    for label, field, frame_field, sign in MEASURES:
+        pairs = branch_pairs(runs, field)
+        rho, own = correlations(pairs, scenes, sign)
+
+        def pooled(drawn: list[str], pairs=pairs, sign=sign) -> float:
+            return correlations(pairs, [s for seed in drawn for s in by_seed[seed]], sign)[0]
+
+        def median_own(drawn: list[str], pairs=pairs, sign=sign) -> float:
+            return correlations(pairs, [s for seed in drawn for s in by_seed[seed]], sign)[1]
+
+        p_low, p_high = interval(pooled, seeds, rng)
+        o_low, o_high = interval(median_own, seeds, rng)
+        chosen = picks(runs, frame_field, sign)
+        hits = sum(p == b for _, p, b, _ in chosen)
+        regret = [r - 1 for *_, r in chosen]
+        print(
+            f"| {label} | {rho:+.3f} [{p_low:+.2f}, {p_high:+.2f}] | {own:+.3f} [{o_low:+.2f}, {o_high:+.2f}] | "
+            f"{hits}/{len(chosen)} ({100 * hits / max(len(chosen), 1):.0f} %) | {100 * np.mean(regret):+.1f} % | {100 * np.max(regret):+.1f} % |"
+        )
+    print()
+    print("Per scene, the frame's true error of each version (score in brackets); * the truly best, > the score's pick:")
+    print()
+    print("| scene | " + " | ".join(versions) + " |")
+    print("|---|" + "---:|" * len(versions))
+    chosen = {scene: (p, b) for scene, p, b, _ in picks(runs, "avg_est_depth_mae_mm", 1)}
+    for scene in scenes:
+        picked, best = chosen.get(scene, (None, None))
+        cells = []
+        for v in versions:
+            m = runs[scene].get(v, {})
+            true, score = m.get(TRUE_FRAME), m.get("avg_est_depth_mae_mm")
+            mark = ("*" if v == best else "") + (">" if v == picked else "")
+            cells.append(f"{mark}{true:.1f} ({score:.1f})" if true is not None and score is not None else "-")
+        print(f"| {scene} | " + " | ".join(cells) + " |")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--spec", type=Path, default=SPEC, help="an ablation spec of versions over scenes with truth")
+    parser.add_argument("--out", type=Path, help="an existing ablation's out dir: report it, run nothing")
+    args = parser.parse_args()
+    if args.out is not None:
+        report(load_runs(args.out))
+        return
+    with tempfile.TemporaryDirectory(prefix="bench-quality-") as tmp:
+        out, seconds = ablate_fresh(args.spec, Path(tmp), None)
+        runs = load_runs(out)
+        print(f"dagpipe ablate {args.spec.name}: {seconds:.0f} s")
+        report(runs)
+
+
+if __name__ == "__main__":
+    main()
