@@ -183,7 +183,7 @@ class BranchQualityConfig(Config):
 
 
 def _untrusted(
-    config: BranchQualityConfig, pixels: int, mask: np.ndarray | None, cols: np.ndarray, band: int, raw: np.ndarray, limit: int
+    config: BranchQualityConfig, pixels: int, mask: np.ndarray | None, cols: np.ndarray, band: int, raw: np.ndarray, limit: int | None
 ) -> str | None:
     """Why a branch's score cannot be trusted (None: it can); ``mask`` is its segmenter mask (None: none)."""
     if mask is None:
@@ -193,7 +193,7 @@ def _untrusted(
     if mask.any() and (cols < band).mean() > config.max_band_share:
         return f"in the unmatched band ({100 * (cols < band).mean():.0f}% of its mask in the left {band} px, where no match exists)"
     known = raw[np.isfinite(raw)]
-    if known.size and (known >= limit - 1).mean() > config.max_limit_share:
+    if limit is not None and known.size and (known >= limit - 1).mean() > config.max_limit_share:
         return (
             f"at the search range's limit ({100 * (known >= limit - 1).mean():.0f}% of its disparities within 1 px of the "
             f"largest searched, {limit} px: the branch may be nearer than the matcher looks)"
@@ -229,8 +229,9 @@ def branch_quality(
     (``noise_from``: "frame"; "config" when ``noise_px`` is set; "fallback", warned, with too few sure
     matches). A branch gets no score (null, with ``quality_reason``, and a warning) without a mask of its
     id in the reference, with fewer than ``min_pixels`` kept pixels, with its segmenter
-    mask mostly in the matcher's unmatched left band, or with its disparities piled at the search's
-    largest (the branch nearer than the search reaches).
+    mask mostly in the matcher's unmatched left band, or with its disparities piled at the source's
+    largest disparity (the branch nearer than the search reaches; a source without that bound, a pair of
+    files without ``min_depth_mm``, is not checked: the matcher's own search is not known here).
     """
     calibration = stereo.calibration
     focal_baseline = calibration.fx * calibration.baseline_mm
@@ -240,7 +241,9 @@ def branch_quality(
         raise InputError("the reference's masks repeat an id: each branch must be judged by its own mask", field="reference")
     raw = disparity.values
     band = unmatched_band(raw)
-    limit = search_limit(stereo, raw)
+    # the source's bound is the search 'auto' reaches; without one the matcher's own search is not known here,
+    # and the frame's largest disparity would flag its nearest branch, not a branch beyond the search
+    limit = None if stereo.max_disparity is None else search_limit(stereo, raw)
     noise_px, noise_from = _noise(config, reference, raw, focal_baseline, calibration.doffs)
     pending: list[tuple[int, PixelErrors | None, float | None, str | None]] = []
     for k in range(len(branch_depths)):

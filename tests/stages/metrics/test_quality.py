@@ -174,6 +174,16 @@ def test_a_branch_at_the_search_range_limit_has_no_score(caplog):
     assert "search range's limit" in caplog.text
 
 
+def test_without_the_sources_bound_the_nearest_branch_is_not_taken_for_one_beyond_the_search():
+    from dataclasses import replace
+
+    pair, masks = _textured_pair()
+    unbounded = replace(pair, max_disparity=None)  # a pair of files without min_depth_mm
+    # the branch is the frame's nearest and flat: every disparity within 1 px of the frame's largest
+    quality = _quality(unbounded, masks, np.full(masks.masks[0].shape, FB / 30.0))
+    assert quality.branches[0].quality_reason is None and quality.branches[0].est_depth_mae_mm is not None
+
+
 def test_a_branch_in_the_unmatched_band_has_no_score():
     pair, masks = _textured_pair()
     disparity = _matched(pair, masks, 30.0)
