@@ -8,7 +8,9 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["check_int", "check_real", "check_mask", "check_image"]
+from dagpipe.errors import InputError
+
+__all__ = ["check_int", "check_real", "check_mask", "check_image", "check_size"]
 
 
 def check_int(value: Any, name: str, *, minimum: int | None = None, odd: bool = False) -> int:
@@ -58,4 +60,14 @@ def check_image(image: Any, name: str = "image", *, shape: tuple[int, int] | Non
         raise ValueError(
             f"{name} must be an RGB uint8 (H, W, 3) ndarray{size}, got {type(image).__name__} "
             f"dtype={getattr(image, 'dtype', None)} shape={getattr(image, 'shape', None)}"
+        )
+
+
+def check_size(shape: tuple[int, ...], expected: tuple[int, ...], *, what: str, against: str, field: str, fix: str = "") -> None:
+    """An input error unless the last two axes of ``shape`` (a map's, a stack of masks') are ``expected``'s:
+    "``what`` WxH px but ``against`` WxH px``fix``" (``what`` and ``against`` name each side and its verb)."""
+    if tuple(shape[-2:]) != tuple(expected[-2:]):
+        raise InputError(
+            f"{what} {shape[-1]}x{shape[-2]} px but {against} {expected[-1]}x{expected[-2]} px{fix}",
+            field=field,
         )

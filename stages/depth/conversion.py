@@ -10,6 +10,7 @@ from pydantic import Field
 from dagpipe import Config, stage
 from dagpipe.errors import InputError
 from stages._config import Fraction
+from stages._validate import check_size
 from stages.masks._crops import mask_bbox
 from stages.types import (
     BranchDepths,
@@ -130,12 +131,14 @@ def branch_depth(config: BranchDepthConfig, depth: Depth, masks: MaskSet) -> Bra
     Warns of every mask with no depth on more than ``warn_no_depth`` of its
     pixels, saying whether they lie in the matcher's unmatched left band.
     """
-    if masks.masks.shape[1:] != depth.values.shape:
-        raise InputError(
-            f"the masks are {masks.masks.shape[2]}x{masks.masks.shape[1]} px but the depth map is "
-            f"{depth.values.shape[1]}x{depth.values.shape[0]} px; masks must be at the image resolution",
-            field="masks",
-        )
+    check_size(
+        masks.masks.shape,
+        depth.values.shape,
+        what="the masks are",
+        against="the depth map is",
+        field="masks",
+        fix="; masks must be at the image resolution",
+    )
     branches = branch_crops(depth.values, masks)
     _warn_missing_depth(branches, depth.values, config.warn_no_depth)
     return branches

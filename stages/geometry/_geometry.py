@@ -30,7 +30,8 @@ def _median_se(values: np.ndarray, n_independent: float) -> float:
     return _MEDIAN_SE * mad / math.sqrt(max(n_independent, 1.0))
 
 
-def _principal_direction(points: np.ndarray) -> np.ndarray:
+def principal_direction(points: np.ndarray) -> np.ndarray:
+    """The points' first principal axis (2-D or 3-D), its sign fixed by :func:`_oriented`."""
     centred = points - points.mean(axis=0)
     _, _, vt = np.linalg.svd(centred, full_matrices=False)
     return _oriented(vt[0])
@@ -69,7 +70,7 @@ def ransac_line(
         top = int(np.argmax(counts))
         best = _line_dist2(points, a[top : top + 1], d[top : top + 1])[:, 0] <= tolerance**2
     centre = points[best].mean(axis=0)
-    direction = _principal_direction(points[best]) if best.sum() >= 2 else _oriented(np.array([1.0, 0.0, 0.0]))
+    direction = principal_direction(points[best]) if best.sum() >= 2 else _oriented(np.array([1.0, 0.0, 0.0]))
     rel = points - centre
     dist = np.linalg.norm(rel - np.outer(rel @ direction, direction), axis=1)
     return centre, direction, dist <= tolerance
@@ -175,7 +176,7 @@ def cylinder_fit(
         # A piece's own principal direction wobbles by degrees (a few hundred points of a half
         # cylinder), and a tilted cut stretches the cross-section: follow it only where the
         # branch really bends, and not where it is noise.
-        local = _principal_direction(segment)
+        local = principal_direction(segment)
         if not bend_deg <= axis_angle_deg(local, direction) <= 45.0:
             local = direction
         e2 = _across(origin, local)
@@ -669,7 +670,7 @@ def true_geometry(
     surface = np.column_stack([(cols - cx) * z / fx, (rows - cy) * z / fy, z])
     return {
         "diameter_mm": float(np.median(2.0 * sample_radii[measured])),
-        "axis_direction": _principal_direction(samples[visible]),
+        "axis_direction": principal_direction(samples[visible]),
         "distance_mm": float(np.median(np.linalg.norm(surface, axis=1))),
         "axis_distance_mm": float(np.linalg.norm(samples[visible], axis=1).min()),
         "cut_point_mm": samples[np.flatnonzero(visible)[0]],

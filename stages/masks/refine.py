@@ -15,6 +15,7 @@ from pydantic import Field
 from dagpipe import Config, stage
 from dagpipe.errors import InputError
 from stages._config import PX_RADIUS, Fraction, PixelArea, PixelRadius
+from stages._validate import check_size
 from stages.masks import _colour, _components, _crops, _erosion, _overlap
 from stages.types import MaskSet, StereoPair
 
@@ -33,11 +34,7 @@ FrameEdge = Annotated[
 
 
 def _check_frame(masks: MaskSet, stereo: StereoPair) -> None:
-    if masks.masks.shape[1:] != stereo.shape:
-        raise InputError(
-            f"the masks are {masks.masks.shape[2]}x{masks.masks.shape[1]} px but the images are {stereo.shape[1]}x{stereo.shape[0]} px",
-            field="masks",
-        )
+    check_size(masks.masks.shape, stereo.shape, what="the masks are", against="the images are", field="masks")
 
 
 _LAB_MEMO: dict[str, np.ndarray] = {}
@@ -164,12 +161,9 @@ def color_validate(config: ColorValidateConfig, masks: MaskSet, stereo: StereoPa
                 "(inputs: {original: score_filter}) or set core_from: input",
                 field="core_from",
             )
-        if original.masks.shape[1:] != masks.masks.shape[1:]:
-            raise InputError(
-                f"the 'original' masks are {original.masks.shape[2]}x{original.masks.shape[1]} px but the masks validated are "
-                f"{masks.masks.shape[2]}x{masks.masks.shape[1]} px",
-                field="core_from",
-            )
+        check_size(
+            original.masks.shape, masks.masks.shape, what="the 'original' masks are", against="the masks validated are", field="core_from"
+        )
         sources = {int(i): m for i, m in zip(original.ids, original.masks)}
         missing = sorted(set(masks.ids.tolist()) - set(sources))
         if missing:

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from stages.depth._statistics import _MAD_TO_SIGMA
+from stages.geometry._geometry import principal_direction
 from stages.types import QualityRecord
 
 __all__ = ["PixelErrors", "axis_profile", "estimate_branch", "frame_gain", "pixel_errors", "robust_spread"]
@@ -30,10 +31,7 @@ def axis_profile(rows: np.ndarray, cols: np.ndarray, z: np.ndarray, bin_px: floa
     centred = points - points.mean(axis=0)
     if len(points) < 2 or not centred.any():
         return np.full(z.shape, float(np.median(z)))
-    _, _, axes = np.linalg.svd(centred, full_matrices=False)
-    # SVD gives the axis either way round; one way, so the pieces fall alike on every LAPACK
-    axis = axes[0] if axes[0][np.argmax(np.abs(axes[0]))] > 0 else -axes[0]
-    along = centred @ axis
+    along = centred @ principal_direction(points)
     piece = np.floor((along - along.min()) / bin_px).astype(np.int64)
     order = np.lexsort((z, piece))
     counts = np.bincount(piece)
@@ -67,12 +65,9 @@ class PixelErrors:
         return np.isfinite(self.neighbour)
 
     def gain(self, min_pixels: int, frame_gain: float) -> float:
-        """Median photometric over median geometric error on the matched pixels (``frame_gain`` with fewer
-        than ``min_pixels`` of them), at least 1."""
+        """The branch's :func:`_gain` on its matched pixels (``frame_gain`` with fewer than ``min_pixels``)."""
         matched = self.matched
-        if matched.sum() < min_pixels:
-            return frame_gain
-        return max(float(np.median(self.photometric[matched]) / np.median(self.geometric[matched])), 1.0)
+        return frame_gain if matched.sum() < min_pixels else _gain(self.photometric[matched], self.geometric[matched])
 
 
 def _nearest(rows: np.ndarray, cols: np.ndarray, known: np.ndarray, values: np.ndarray, reach: float) -> np.ndarray:
@@ -132,14 +127,16 @@ def pixel_errors(
     return PixelErrors(photometric, neighbour, geometric, confirmed)
 
 
+def _gain(photometric: np.ndarray, geometric: np.ndarray) -> float:
+    """Median photometric over median geometric error of the same matched pixels, at least 1 (1 without any)."""
+    return max(float(np.median(photometric) / np.median(geometric)), 1.0) if photometric.size else 1.0
+
+
 def frame_gain(branches: list[PixelErrors]) -> float:
-    """The frame's gain: median photometric over median geometric error on all its matched pixels, at least
-    1 (1 without any)."""
-    photometric = np.concatenate([b.photometric[b.matched] for b in branches]) if branches else np.zeros(0)
-    if not photometric.size:
-        return 1.0
-    geometric = np.concatenate([b.geometric[b.matched] for b in branches])
-    return max(float(np.median(photometric) / np.median(geometric)), 1.0)
+    """The frame's gain: :func:`_gain` over the matched pixels of all its branches."""
+    photometric = [b.photometric[b.matched] for b in branches]
+    geometric = [b.geometric[b.matched] for b in branches]
+    return _gain(np.concatenate(photometric), np.concatenate(geometric)) if branches else 1.0
 
 
 def _mean(values: np.ndarray, where: np.ndarray) -> float | None:

@@ -19,13 +19,16 @@ from pydantic import Field
 from dagpipe import Config, stage
 from dagpipe.errors import InputError
 from stages._config import Fraction, PixelArea, PixelLength, PixelRadius, PixelWindow
-from stages.depth.conversion import branch_crops, unmatched_band
+from stages._validate import check_size
+from stages.depth.conversion import branch_crops, disparity_to_depth, unmatched_band
 from stages.metrics._quality import PixelErrors, axis_profile, estimate_branch, frame_gain, pixel_errors, robust_spread
 from stages.types import Box, BranchDepths, BranchQuality, Disparity, MaskSet, QualityRecord, StereoPair
 
 __all__ = ["BranchQualityConfig", "PhotometricDepthConfig", "branch_quality", "photometric_depth"]
 
 log = logging.getLogger(__name__)
+
+_AT_PAIR = "; give them at the pair's resolution"
 
 
 class PhotometricDepthConfig(Config):
@@ -90,11 +93,11 @@ def photometric_depth(config: PhotometricDepthConfig, stereo: StereoPair, masks:
     """
     from stages.metrics._matching import masked_zncc, peaks  # lazy, for start-up: OpenCV
 
-    _check_shapes(stereo.left.shape[:2], masks=masks.masks.shape[1:], disparity=disparity.values.shape)
+    for name, shape in (("masks", masks.masks.shape), ("disparity", disparity.values.shape)):
+        check_size(shape, stereo.shape, what=f"the {name} are", against="the stereo pair is", field=name, fix=_AT_PAIR)
     grey_left, grey_right = _grey(stereo.left), _grey(stereo.right)
     upper = search_limit(stereo, disparity.values)
     half = config.window // 2
-    calibration = stereo.calibration
     crops = branch_crops(disparity.values, masks)
     side = max(int(round(config.tile)), 1)
     depths = []
@@ -113,16 +116,13 @@ def photometric_depth(config: PhotometricDepthConfig, stereo: StereoPair, masks:
                 low, high = search
                 found = peaks(masked_zncc(grey_left, grey_right, mask, box, tile, half, low, high), low, config.peak_exclusion)
                 sure = (found.score >= config.min_zncc) & (found.gap >= config.min_peak_gap) & found.interior
-                sure &= found.disparity + calibration.doffs > 0
                 rows, cols = np.nonzero(part)
                 out[ty + rows[sure], tx + cols[sure]] = found.disparity[sure]
         rows, cols = np.nonzero(np.isfinite(out))
         found_d = out[rows, cols]
         if found_d.size:
             out[rows, cols] = np.where(_alone(rows, cols, found_d, config.profile_bin, config.max_profile_residual), np.nan, found_d)
-        sure = np.isfinite(out)
-        out[sure] = calibration.fx * calibration.baseline_mm / (out[sure] + calibration.doffs)
-        depths.append(out)
+        depths.append(disparity_to_depth(out, stereo.calibration))
     return crops.with_depths(depths)
 
 
@@ -132,17 +132,6 @@ def _alone(rows: np.ndarray, cols: np.ndarray, disparity: np.ndarray, bin_px: fl
     low, high = np.percentile(disparity, [5, 95])
     off_profile = np.abs(disparity - axis_profile(rows, cols, disparity, bin_px)) > tolerance
     return off_profile | (disparity < low - tolerance) | (disparity > high + tolerance)
-
-
-def _check_shapes(image: tuple[int, ...], **inputs: tuple[int, ...]) -> None:
-    """Every input at the pair's resolution: a mask or map of another size would be read at the wrong pixels."""
-    for name, shape in inputs.items():
-        if tuple(shape) != tuple(image):
-            raise InputError(
-                f"the {name} are {shape[-1]}x{shape[0]} px but the stereo pair is {image[1]}x{image[0]} px; "
-                "give them at the pair's resolution",
-                field=name,
-            )
 
 
 def _grey(image: np.ndarray) -> np.ndarray:
@@ -235,7 +224,8 @@ def branch_quality(
     """
     calibration = stereo.calibration
     focal_baseline = calibration.fx * calibration.baseline_mm
-    _check_shapes(reference.shape, branch_depths=branch_depths.shape, disparity=disparity.values.shape)
+    for name, shape in (("branch_depths", branch_depths.shape), ("disparity", disparity.values.shape)):
+        check_size(shape, reference.shape, what=f"the {name} are", against="the stereo pair is", field=name, fix=_AT_PAIR)
     references = {int(i): k for k, i in enumerate(reference.ids)}
     if len(references) < len(reference):
         raise InputError("the reference's masks repeat an id: each branch must be judged by its own mask", field="reference")
