@@ -4,16 +4,19 @@
 cache (V1-V6 on 10 held-out seeds of the paper's scene and of the dense one,
 half size), then, from the runs' ``metrics.json``:
 
+Against two truths: ``gt_mask_mae_mm``, the true error over the same pixels
+(every kept pixel), and ``gt_branch_mae_mm``, over the true branch's pixels
+only (the issue's goals):
+
 1. Across branches and versions, the rank correlation (Spearman) of each
-   branch's score with its true error on true-branch pixels
-   (``gt_branch_mae_mm``): pooled over every scene's branches, and the median
-   of the scenes' own, each with its 95 % interval from resampling seeds (a
-   seed's two scenes together). The goal is at least 0.7.
+   branch's score with its true error: pooled over every scene's branches,
+   and the median of the scenes' own, each with its 95 % interval from
+   resampling seeds (a seed's two scenes together). The goal is at least 0.7.
 2. Per scene, whether the version with the lowest frame score
-   (``avg_est_depth_mae_mm``) is the version with the lowest true error
-   (``avg_gt_branch_mae_mm``); and how much worse the picked version's true
-   error is than the best's (the regret). The goal is the best in at least
-   80 % of scenes.
+   (``avg_est_mask_mae_mm``) is the version with the lowest true error (the
+   frame's average of the same truth); and how much worse the picked
+   version's true error is than the best's (the regret). The goal is the
+   best in at least 80 % of scenes.
 3. The same for σ_Z (``sigma_z_mm``, ``avg_sigma_z_mm``), the paper's
    measure, and for support (the kept share of the segmenter's mask; higher
    taken as better), so the score is seen against what a user had.
@@ -24,6 +27,7 @@ Run: .venv/bin/python benchmarks/bench_quality.py [--spec benchmarks/specs/quali
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import tempfile
 from collections import defaultdict
@@ -34,10 +38,14 @@ from _ablate import ROOT, ablate_fresh
 from scipy.stats import spearmanr
 
 SPEC = ROOT / "benchmarks" / "specs" / "quality.yaml"
-TRUE, TRUE_FRAME = "gt_branch_mae_mm", "avg_gt_branch_mae_mm"
+# (label, per-branch truth, its frame average): over the score's own pixels, and over the true branch's
+TRUTHS = (
+    ("every kept pixel (gt_mask_mae_mm)", "gt_mask_mae_mm", "avg_gt_mask_mae_mm"),
+    ("true-branch pixels (gt_branch_mae_mm)", "gt_branch_mae_mm", "avg_gt_branch_mae_mm"),
+)
 # (label, per-branch field, frame field, sign: +1 when lower is better)
 MEASURES = (
-    ("score (est_depth_mae_mm)", "est_depth_mae_mm", "avg_est_depth_mae_mm", 1),
+    ("score (est_mask_mae_mm)", "est_mask_mae_mm", "avg_est_mask_mae_mm", 1),
     ("sigma_Z (sigma_z_mm)", "sigma_z_mm", "avg_sigma_z_mm", 1),
     ("support (higher is better)", "support", "avg_support", -1),
 )
@@ -58,15 +66,15 @@ def seed_of(scene: str) -> str:
     return f"s{seed}" if head and seed.isdigit() else scene
 
 
-def branch_pairs(runs: dict[str, dict[str, dict]], field: str) -> dict[str, list[tuple[float, float]]]:
+def branch_pairs(runs: dict[str, dict[str, dict]], field: str, truth: str) -> dict[str, list[tuple[float, float]]]:
     """Per scene, (measure, true error) of every branch of every version that has both."""
     pairs: dict[str, list[tuple[float, float]]] = {}
     for scene, versions in runs.items():
         pairs[scene] = [
-            (float(b[field]), float(b[TRUE]))
+            (float(b[field]), float(b[truth]))
             for metrics in versions.values()
             for b in metrics["branches"]
-            if b.get(field) is not None and b.get(TRUE) is not None
+            if b.get(field) is not None and b.get(truth) is not None
         ]
     return pairs
 
@@ -79,16 +87,17 @@ def correlations(pairs: dict[str, list[tuple[float, float]]], scenes: list[str],
     return rho, float(np.nanmedian(own)) if own else float("nan")
 
 
-def picks(runs: dict[str, dict[str, dict]], frame_field: str, sign: int) -> list[tuple[str, str, str, float]]:
-    """Per scene: the version the measure picks, the truly best, and the picked one's true error over the best's."""
+def picks(runs: dict[str, dict[str, dict]], frame_field: str, sign: int, truth: str) -> list[tuple[str, str, str, float]]:
+    """Per scene: the version the measure picks, the truly best by ``truth`` (a frame average), and the picked
+    one's true error over the best's."""
     out = []
     for scene, versions in sorted(runs.items()):
-        scored = {v: m[frame_field] for v, m in versions.items() if m.get(frame_field) is not None and m.get(TRUE_FRAME) is not None}
+        scored = {v: m[frame_field] for v, m in versions.items() if m.get(frame_field) is not None and m.get(truth) is not None}
         if not scored:
             continue
         picked = min(scored, key=lambda v: sign * scored[v])
-        best = min(scored, key=lambda v: versions[v][TRUE_FRAME])
-        out.append((scene, picked, best, versions[picked][TRUE_FRAME] / versions[best][TRUE_FRAME]))
+        best = min(scored, key=lambda v: versions[v][truth])
+        out.append((scene, picked, best, versions[picked][truth] / versions[best][truth]))
     return out
 
 
@@ -109,12 +118,13 @@ def report(runs: dict[str, dict[str, dict]]) -> None:
     print(f"{len(scenes)} scenes ({len(seeds)} seeds), versions {', '.join(versions)}; {unscored} of {branches} branch-versions unscored")
     print()
     print(
-        "| measure | Spearman with the true error, pooled [95 %] | median of the scenes' own [95 %] | picks the best version | mean regret | worst regret |"
+        "| true error over | measure | Spearman with the true error, pooled [95 %] | median of the scenes' own [95 %] "
+        "| picks the best version | mean regret | worst regret |"
     )
-    print("|---|---:|---:|---:|---:|---:|")
+    print("|---|---|---:|---:|---:|---:|---:|")
     rng = np.random.default_rng(0)
-    for label, field, frame_field, sign in MEASURES:
-        pairs = branch_pairs(runs, field)
+    for (over, truth, truth_frame), (label, field, frame_field, sign) in itertools.product(TRUTHS, MEASURES):
+        pairs = branch_pairs(runs, field, truth)
         rho, own = correlations(pairs, scenes, sign)
 
         def pooled(drawn: list[str], pairs=pairs, sign=sign) -> float:
@@ -125,25 +135,25 @@ def report(runs: dict[str, dict[str, dict]]) -> None:
 
         p_low, p_high = interval(pooled, seeds, rng)
         o_low, o_high = interval(median_own, seeds, rng)
-        chosen = picks(runs, frame_field, sign)
+        chosen = picks(runs, frame_field, sign, truth_frame)
         hits = sum(p == b for _, p, b, _ in chosen)
         regret = [r - 1 for *_, r in chosen]
         print(
-            f"| {label} | {rho:+.3f} [{p_low:+.2f}, {p_high:+.2f}] | {own:+.3f} [{o_low:+.2f}, {o_high:+.2f}] | "
+            f"| {over} | {label} | {rho:+.3f} [{p_low:+.2f}, {p_high:+.2f}] | {own:+.3f} [{o_low:+.2f}, {o_high:+.2f}] | "
             f"{hits}/{len(chosen)} ({100 * hits / max(len(chosen), 1):.0f} %) | {100 * np.mean(regret):+.1f} % | {100 * np.max(regret):+.1f} % |"
         )
     print()
-    print("Per scene, the frame's true error of each version (score in brackets); * the truly best, > the score's pick:")
+    print("Per scene, each version's avg_gt_branch_mae_mm (score in brackets); * the truly best, > the score's pick:")
     print()
     print("| scene | " + " | ".join(versions) + " |")
     print("|---|" + "---:|" * len(versions))
-    chosen = {scene: (p, b) for scene, p, b, _ in picks(runs, "avg_est_depth_mae_mm", 1)}
+    chosen = {scene: (p, b) for scene, p, b, _ in picks(runs, "avg_est_mask_mae_mm", 1, "avg_gt_branch_mae_mm")}
     for scene in scenes:
         picked, best = chosen.get(scene, (None, None))
         cells = []
         for v in versions:
             m = runs[scene].get(v, {})
-            true, score = m.get(TRUE_FRAME), m.get("avg_est_depth_mae_mm")
+            true, score = m.get("avg_gt_branch_mae_mm"), m.get("avg_est_mask_mae_mm")
             mark = ("*" if v == best else "") + (">" if v == picked else "")
             cells.append(f"{mark}{true:.1f} ({score:.1f})" if true is not None and score is not None else "-")
         print(f"| {scene} | " + " | ".join(cells) + " |")

@@ -22,5 +22,5 @@ mkdir -p out
 # the score without truth against the truth (cached: nothing runs again)
 .venv/bin/dagpipe compare graphs/v1.yaml graphs/v2.yaml graphs/v3.yaml graphs/v4.yaml graphs/v5.yaml graphs/v6.yaml "$@" \
   --quiet --markdown out/quality.md \
-  --columns avg_est_depth_mae_mm,avg_gt_branch_mae_mm,avg_sigma_z_mm,avg_support,avg_est_matched_share,unscored_branches,est_noise_px
+  --columns avg_est_mask_mae_mm,avg_gt_branch_mae_mm,avg_sigma_z_mm,avg_support,avg_est_matched_share,unscored_branches,est_noise_px
 .venv/bin/dagpipe report out

@@ -436,7 +436,7 @@ class QualityRecord(JsonRecord, Data):
     """
 
     id: int
-    est_depth_mae_mm: float | None
+    est_mask_mae_mm: float | None
     est_photometric_mae_mm: float | None = None
     est_neighbour_mae_mm: float | None = None
     est_geometric_mae_mm: float | None = None

@@ -2,7 +2,7 @@ name: quality
 description: >
   V1-V6 on 10 seeds of the paper's scene and of the dense one (7 thick and
   5 thin branches) at half size, each branch's depth error estimated
-  without truth (branch_quality's est_depth_mae_mm) beside its true error
+  without truth (branch_quality's est_mask_mae_mm) beside its true error
   on true-branch pixels (gt_branch_mae_mm), and sigma_Z beside both. Seeds
   10-19: the score was designed on seeds 0-9, so these scenes are held
   out. Run: python benchmarks/bench_quality.py

@@ -153,7 +153,7 @@ def estimate_branch(branch_id: int, errors: PixelErrors, gain: float, support: f
     error = np.where(matched, errors.photometric, np.where(near, errors.neighbour, gain * errors.geometric))
     return QualityRecord(
         id=branch_id,
-        est_depth_mae_mm=float(error.mean()),
+        est_mask_mae_mm=float(error.mean()),
         est_photometric_mae_mm=_mean(errors.photometric, matched),
         est_neighbour_mae_mm=_mean(errors.neighbour, near),
         est_geometric_mae_mm=_mean(gain * errors.geometric, far),

@@ -4,8 +4,9 @@ Two stages. ``photometric_depth`` matches each segmenter mask's pixels into the 
 restricted to the mask (:mod:`stages.metrics._matching`), once per frame for every version; where the match
 is sure it gives a reference depth, independent of the version's refinement. ``branch_quality`` compares a
 version's depth with it, and with the branch's own shape where there is no sure match, and estimates each
-branch's mean absolute depth error in mm: ``est_depth_mae_mm``, what ``gt_branch_mae_mm`` measures against a
-truth. How far the estimate agrees with the truth is measured by ``benchmarks/bench_quality.py``.
+branch's mean absolute depth error in mm over every pixel it kept: ``est_mask_mae_mm``, what
+``gt_mask_mae_mm`` measures against a truth over the same pixels. How far the estimate agrees with it, and
+with ``gt_branch_mae_mm`` (the true branch's pixels only), is measured by ``benchmarks/bench_quality.py``.
 """
 
 from __future__ import annotations
@@ -157,7 +158,7 @@ class BranchQualityConfig(Config):
     )
     min_noise_pixels: int = Field(100, ge=10, description="sure matches needed to measure s_d on the frame")
     reference_noise_px: float = Field(
-        0.08, ge=0, description="the sure matches' own disparity noise (px; measured against the truth on the benchmark's scenes)"
+        0.08, gt=0, description="the sure matches' own disparity noise (px; measured against the truth on the benchmark's scenes)"
     )
     min_gain_pixels: int = Field(10, ge=1, description="sure matches a branch needs for its own geometric gain (else the frame's)")
     confirm_px: PixelLength = Field(
@@ -194,7 +195,7 @@ def _untrusted(
 def branch_quality(
     config: BranchQualityConfig, branch_depths: BranchDepths, reference: BranchDepths, disparity: Disparity, stereo: StereoPair
 ) -> BranchQuality:
-    """Each branch's depth error estimated without truth: ``est_depth_mae_mm``, and its parts.
+    """Each branch's depth error over its kept pixels, estimated without truth: ``est_mask_mae_mm``, and its parts.
 
     ``reference`` is ``photometric_depth`` on the segmenter's masks. Per pixel of a branch's kept depth,
     e is the photometric error where the reference has a sure match, the error against the nearest sure
@@ -209,8 +210,8 @@ def branch_quality(
       with one within reach; ``est_confirmed_share``: the share of the matched whose disparity the match
       confirms within ``confirm_px`` (the version's disparity and the mask-restricted match agree);
     - ``est_geometric_gain``;
-    - ``support``: the kept pixels with depth over the segmenter mask's pixels. The score, like the truth's
-      error it estimates, is of the kept pixels: a version that keeps only a branch's easiest pixels scores
+    - ``support``: the kept pixels with depth over the segmenter mask's pixels. The score, like
+      ``gt_mask_mae_mm``, is of the kept pixels: a version that keeps only a branch's easiest pixels scores
       well on them, and its support says how few they are.
 
     The disparity noise s_d of the geometric error is measured on the frame (``noise_px`` null): 1.4826 ·
@@ -220,7 +221,8 @@ def branch_quality(
     id in the reference, with fewer than ``min_pixels`` kept pixels, with its segmenter
     mask mostly in the matcher's unmatched left band, or with its disparities piled at the source's
     largest disparity (the branch nearer than the search reaches; a source without that bound, a pair of
-    files without ``min_depth_mm``, is not checked: the matcher's own search is not known here).
+    files without ``min_depth_mm``, is not checked here: the matcher's own search is not known, and the
+    matcher warns of matches piled at its top).
     """
     calibration = stereo.calibration
     focal_baseline = calibration.fx * calibration.baseline_mm

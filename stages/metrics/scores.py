@@ -208,8 +208,8 @@ def metrics(
     its time, target track, time to contact and the truth target's raw and
     fused errors (:func:`stages.tracking._evaluation.fused_fields`). With
     ``quality`` (``branch_quality``), each record also has its error
-    estimated without truth (``est_depth_mae_mm``) and the estimate's parts,
-    and the frame ``avg_est_depth_mae_mm`` and ``avg_est_matched_share``
+    estimated without truth (``est_mask_mae_mm``) and the estimate's parts,
+    and the frame ``avg_est_mask_mae_mm`` and ``avg_est_matched_share``
     (over the scored branches: an unscored one warns and is left out),
     ``avg_support`` (over every branch with a mask), the disparity noise
     ``est_noise_px`` with ``est_noise_from``, and ``unscored_branches``.
@@ -292,10 +292,10 @@ def metrics(
     if quality is not None:
         estimates = [b.quality for b in branches if b.quality is not None]
         values.update(
-            _averages(estimates, "est_depth_mae_mm", "support", "est_matched_share"),
+            _averages(estimates, "est_mask_mae_mm", "support", "est_matched_share"),
             est_noise_px=quality.noise_px,
             est_noise_from=quality.noise_from,
-            unscored_branches=sum(1 for e in estimates if e.est_depth_mae_mm is None),
+            unscored_branches=sum(1 for e in estimates if e.est_mask_mae_mm is None),
         )
     if truth is not None and disparity is not None and np.isfinite(truth.disparity).any():
         values.update(_disparity_metrics(disparity, truth))

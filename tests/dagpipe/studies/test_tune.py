@@ -289,7 +289,7 @@ def test_scenes_without_seeds_are_one_per_condition_and_hold_out_other_frames(tm
 
     text = (
         f"name: t\nbase: {ROOT / 'graphs' / 'examples' / 'own_data.yaml'}\nspace: {{adaptive_bilateral.alpha_d: {{low: 1, high: 2}}}}\n"
-        "objective: {minimize: avg_est_depth_mae_mm}\n"
+        "objective: {minimize: avg_est_mask_mae_mm}\n"
         "scenes: {node: stereo, seeds: null, conditions: {a: {left: a.png}, b: {left: b.png, segment.path: b.json}}}\n"
     )
     spec = load_tune_spec(write(tmp_path / "t.yaml", text + "held_out: {conditions: {c: {left: c.png}}}\n"))

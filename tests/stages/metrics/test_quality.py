@@ -142,8 +142,8 @@ def test_the_score_sees_a_whole_branch_wrong_by_a_disparity_and_its_outliers():
     # every pixel 1 px of disparity off: smooth, so only the photometric match can tell
     biased = _quality(pair, masks, np.full(masks.masks[0].shape, FB / 31.0)).branches[0]
     per_px = right_depth**2 / FB  # mm of depth per px of disparity
-    assert good.est_depth_mae_mm < 0.1 * per_px and good.est_confirmed_share == 1.0  # the reference_noise_px floor, 0.08 px
-    assert biased.est_depth_mae_mm == pytest.approx(right_depth - FB / 31.0, rel=0.2)
+    assert good.est_mask_mae_mm < 0.1 * per_px and good.est_confirmed_share == 1.0  # the reference_noise_px floor, 0.08 px
+    assert biased.est_mask_mae_mm == pytest.approx(right_depth - FB / 31.0, rel=0.2)
     assert biased.est_confirmed_share == 1.0  # within confirm_px (2 px): confirmed, and still scored by its error
     # a fifth of the pixels far off, where no sure match is (the reference removed): the geometric part sees them
     rng = np.random.default_rng(3)
@@ -154,7 +154,7 @@ def test_the_score_sees_a_whole_branch_wrong_by_a_disparity_and_its_outliers():
     blind = reference.with_depths([np.full_like(reference.depths[0], np.nan)])
     record = branch_quality(config, _branch_depths(masks, np.where(masks.masks[0], wrong, np.nan)), blind, disparity, pair).branches[0]
     outliers = (wrong[masks.masks[0]] > 3000).mean()
-    assert record.est_matched_share == 0.0 and record.est_depth_mae_mm == pytest.approx(outliers * (4000.0 - right_depth), rel=0.1)
+    assert record.est_matched_share == 0.0 and record.est_mask_mae_mm == pytest.approx(outliers * (4000.0 - right_depth), rel=0.1)
 
 
 def test_a_branch_without_enough_pixels_has_no_score_and_says_why(caplog):
@@ -162,7 +162,7 @@ def test_a_branch_without_enough_pixels_has_no_score_and_says_why(caplog):
     with caplog.at_level(logging.WARNING):
         quality = _quality(pair, masks, np.full(masks.masks[0].shape, FB / 30.0), BranchQualityConfig(min_pixels=5000))
     record = quality.branches[0]
-    assert record.est_depth_mae_mm is None and "too few pixels" in record.quality_reason
+    assert record.est_mask_mae_mm is None and "too few pixels" in record.quality_reason
     assert "no score for 1 of 1 branches: mask 1: too few pixels" in caplog.text
 
 
@@ -181,7 +181,7 @@ def test_without_the_sources_bound_the_nearest_branch_is_not_taken_for_one_beyon
     unbounded = replace(pair, max_disparity=None)  # a pair of files without min_depth_mm
     # the branch is the frame's nearest and flat: every disparity within 1 px of the frame's largest
     quality = _quality(unbounded, masks, np.full(masks.masks[0].shape, FB / 30.0))
-    assert quality.branches[0].quality_reason is None and quality.branches[0].est_depth_mae_mm is not None
+    assert quality.branches[0].quality_reason is None and quality.branches[0].est_mask_mae_mm is not None
 
 
 def test_a_branch_in_the_unmatched_band_has_no_score():
@@ -191,7 +191,7 @@ def test_a_branch_in_the_unmatched_band_has_no_score():
     reference = photometric_depth(PhotometricDepthConfig(window=9), pair, masks, disparity)
     depth = np.where(masks.masks[0], FB / 30.0, np.nan)
     record = branch_quality(BranchQualityConfig(min_pixels=50), _branch_depths(masks, depth), reference, disparity, pair).branches[0]
-    assert record.est_depth_mae_mm is None and "unmatched band" in record.quality_reason
+    assert record.est_mask_mae_mm is None and "unmatched band" in record.quality_reason
 
 
 def test_without_sure_matches_the_noise_is_the_fallback_and_that_is_said(caplog):
@@ -217,7 +217,7 @@ def test_inputs_at_another_resolution_or_a_mask_missing_from_the_reference_are_r
     depths = _branch_depths(other, np.where(masks.masks[0], FB / 30.0, np.nan))
     with caplog.at_level(logging.WARNING):
         record = branch_quality(BranchQualityConfig(min_pixels=50), depths, reference, disparity, pair).branches[0]
-    assert record.est_depth_mae_mm is None and record.support is None and "no segmenter mask" in record.quality_reason
+    assert record.est_mask_mae_mm is None and record.support is None and "no segmenter mask" in record.quality_reason
 
 
 def test_the_metrics_carry_the_score_and_leave_unscored_branches_out_of_the_averages():
@@ -231,9 +231,9 @@ def test_the_metrics_carry_the_score_and_leave_unscored_branches_out_of_the_aver
         (QualityRecord(1, 12.0, support=0.5), QualityRecord(2, None, support=0.01, quality_reason="too few")), 0.2, "frame"
     )
     values = metrics(MetricsConfig(), two, quality=quality).values
-    assert values["avg_est_depth_mae_mm"] == 12.0 and values["avg_support"] == pytest.approx(0.255)
+    assert values["avg_est_mask_mae_mm"] == 12.0 and values["avg_support"] == pytest.approx(0.255)
     assert values["unscored_branches"] == 1 and values["est_noise_px"] == 0.2
-    assert values["branches"][1]["quality_reason"] == "too few" and values["branches"][1]["est_depth_mae_mm"] is None
+    assert values["branches"][1]["quality_reason"] == "too few" and values["branches"][1]["est_mask_mae_mm"] is None
 
 
 @pytest.mark.slow
@@ -260,16 +260,25 @@ def test_versions_are_judged_drawn_and_tuned_on_a_frame_without_truth(tmp_path, 
     assert main(["ablate", str(tmp_path / "ablate.yaml"), "--cache", str(tmp_path / "c"), "--out", str(tmp_path / "ab"), "-q"]) == 0
     for run in ("base+motorcycle", "no_guided_filter+motorcycle"):
         values = json.loads((tmp_path / "ab" / run / "metrics.json").read_text())
-        assert values["avg_est_depth_mae_mm"] > 0 and "avg_gt_branch_mae_mm" not in values
+        assert values["avg_est_mask_mae_mm"] > 0 and "avg_gt_branch_mae_mm" not in values
     assert main(["report", str(tmp_path / "ab")]) == 0
-    assert 'alt="avg_est_depth_mae_mm"' in (tmp_path / "ab" / "report.html").read_text()
+    assert 'alt="avg_est_mask_mae_mm"' in (tmp_path / "ab" / "report.html").read_text()
     write(
         tmp_path / "tune.yaml",
         "name: own\nbase: mine.yaml\nskip: [figures]\nspace: {adaptive_bilateral.alpha_d: {low: 0.5, high: 3.0}}\n"
-        "objective: {minimize: avg_est_depth_mae_mm}\ntrials: 3\nslices: 0\n" + scenes,
+        "objective: {minimize: avg_est_mask_mae_mm}\ntrials: 3\nslices: 0\n" + scenes,
     )
     capsys.readouterr()
     assert main(["tune", str(tmp_path / "tune.yaml"), "--cache", str(tmp_path / "c"), "--out", str(tmp_path / "tu"), "-q"]) == 0
     tuning = json.loads((tmp_path / "tu" / "tuning.json").read_text())
     assert tuning["trials"] == 3 and tuning["train"]["tuned"] == pytest.approx(tuning["best_value"])
     assert math.isfinite(tuning["train"]["base"])  # the paper's alpha_d, scored on the same frame
+
+
+def test_a_reference_without_noise_is_refused():
+    """With no noise under the sure matches, a measured spread of 0 would leave a score no floor and its gain
+    infinite."""
+    from pydantic import ValidationError
+
+    with pytest.raises(ValidationError, match="reference_noise_px"):
+        BranchQualityConfig(reference_noise_px=0)
