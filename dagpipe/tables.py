@@ -25,6 +25,11 @@ def scalars(metrics: Mapping[str, Any] | None) -> dict[str, Any]:
     return {k: v for k, v in (metrics or {}).items() if isinstance(v, (int, float, str, type(None)))}
 
 
+def numeric(metrics: Mapping[str, Any] | None) -> dict[str, int | float]:
+    """The entries of a metrics summary that are numbers (a bool is none; NaN and infinities are)."""
+    return {k: v for k, v in (metrics or {}).items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
+
+
 def columns_of(rows: Sequence[Mapping[str, Any]]) -> list[str]:
     """Every key of the rows, in the order they first appear."""
     return list(dict.fromkeys(k for r in rows for k in r))

@@ -109,7 +109,10 @@ class RunRecords:
 
     def get(self, reference: str) -> dict[str, Any]:
         """The record ``reference`` names (:meth:`resolve`)."""
-        run_id = self.resolve(reference)
+        return self._read(self.resolve(reference))
+
+    def _read(self, run_id: str) -> dict[str, Any]:
+        """The record of the run ``run_id`` (a whole id: no listing to resolve it)."""
         if run_id in self._memory:
             copy: dict[str, Any] = json.loads(json.dumps(self._memory[run_id][0]))
             return copy
@@ -140,7 +143,7 @@ class RunRecords:
         """Every record, oldest first (one that cannot be read is skipped)."""
         for run_id in self.ids():
             try:
-                yield self.get(run_id)
+                yield self._read(run_id)
             except CacheError:
                 continue
 
@@ -148,7 +151,7 @@ class RunRecords:
         """The last run of the same graph (and kind) before ``record``, or None."""
         earlier = [i for i in self.ids() if i < record["id"]]
         for run_id in reversed(earlier):
-            other = self.get(run_id)
+            other = self._read(run_id)
             if other.get("graph") == record.get("graph") and other.get("kind") == record.get("kind"):
                 return other
         return None

@@ -15,7 +15,7 @@ from typing import Any, Callable, Mapping
 from dagpipe.cli._common import cache_options, debug_option, emit_json, err, json_option, out_root, parent, parse_age, positive
 from dagpipe.errors import InputError
 from dagpipe.fileio import safe_component
-from dagpipe.tables import render
+from dagpipe.tables import numeric, render
 
 _CONDITION = re.compile(r"^\s*([A-Za-z_][\w.]*)\s*(<=|>=|!=|==|=|<|>)\s*(\S+)\s*$")
 _OPERATORS: dict[str, Callable[[Any, Any], bool]] = {
@@ -81,7 +81,7 @@ def run_metrics(record: Mapping[str, Any]) -> dict[str, float]:
         found = dict(record.get("tuning") or {})
     else:
         found = dict(record.get("metrics") or {})
-    return {k: v for k, v in found.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
+    return numeric(found)
 
 
 def _condition(text: str) -> tuple[str, Callable[[Any, Any], bool], float]:
@@ -184,7 +184,7 @@ def cmd_show(args: argparse.Namespace) -> int:
         lines += [f"    {s['id']:<22} {s.get('stage', ''):<22} {s.get('status', ''):<8} {s.get('seconds', 0):8.3f} s" for s in stages]
     for part in record.get("frames") or record.get("variants") or []:
         lines.append(f"  {part.get('name')}: {part.get('status', 'ok')}, {part.get('ran')} ran, {part.get('cached')} cached")
-    metrics = {k: v for k, v in (record.get("metrics") or {}).items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
+    metrics = numeric(record.get("metrics"))
     if metrics:
         lines.append("  metrics:")
         lines += [f"    {k:<40} {v:.6g}" for k, v in metrics.items()]

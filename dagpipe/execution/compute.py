@@ -32,6 +32,7 @@ from dagpipe.model.graph import Graph, Node, did_you_mean, node_records
 from dagpipe.model.keys import KeyParts, key_parts
 from dagpipe.model.primitives import file_fields
 from dagpipe.model.units import check_resolved
+from dagpipe.tables import numeric
 
 __all__ = [
     "Execution",
@@ -228,7 +229,7 @@ class RunResult:
             f"<td style='text-align:right'>{r.seconds:.3f} s</td><td>{escape('; '.join(r.warnings))}</td></tr>"
             for r in self.reports.values()
         )
-        scalars = {k: v for k, v in (self.metrics or {}).items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
+        scalars = numeric(self.metrics)
         metrics = "".join(f"<tr><td>{escape(k)}</td><td style='text-align:right'>{v:.4g}</td></tr>" for k, v in scalars.items())
         return (
             f"<p><b>Run of '{escape(self.graph.name)}'</b></p>"

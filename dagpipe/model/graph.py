@@ -317,7 +317,8 @@ class Graph:
 
         if targets is None:
             return dag.stable_order(self.digraph())
-        needed = set(targets).union(*(self.ancestors(target) for target in targets))
+        wired = self.digraph(previous=True)  # once for every target, not once each
+        needed = set(targets).union(*(dag.ancestors(wired, target) for target in targets))
         kept = [n for n in self.nodes if n in needed]  # in file order: a subgraph view would list a set's order
         return dag.stable_order(dag.wiring(kept, ((ref.node, n) for n in kept for ref in self.nodes[n].inputs.values())))
 

@@ -67,7 +67,7 @@ from dagpipe.model.graph import did_you_mean
 from dagpipe.model.registry import declarations
 from dagpipe.studies.benchmark import Statistics
 from dagpipe.studies.diff import change_text, diff, relative_change, side_of_run
-from dagpipe.tables import TABLE_FORMAT, format_cell
+from dagpipe.tables import TABLE_FORMAT, format_cell, numeric
 
 __all__ = ["RunOutputs", "find_runs", "write_report"]
 
@@ -94,7 +94,7 @@ class RunOutputs:
 
     def scalars(self) -> dict[str, float]:
         """The numeric metrics (NaN and infinities kept: a metric that went NaN is shown so, not dropped)."""
-        return {k: v for k, v in self.metrics.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
+        return numeric(self.metrics)
 
 
 def _natural(text: str) -> list[Any]:

@@ -32,7 +32,7 @@ from typing import Any, Iterator, Mapping
 
 from dagpipe.errors import InputError
 from dagpipe.execution.hooks import Hook
-from dagpipe.tables import scalars
+from dagpipe.tables import numeric
 
 __all__ = ["MlflowTracker"]
 
@@ -60,7 +60,7 @@ def params_of(record: Mapping[str, Any]) -> dict[str, str]:
 
 
 def _metrics(values: Mapping[str, Any] | None) -> dict[str, float]:
-    return {k: float(v) for k, v in scalars(values or {}).items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
+    return {k: float(v) for k, v in numeric(values).items()}
 
 
 class MlflowTracker(Hook):

@@ -147,7 +147,8 @@ def recorded_run(reference: str, cache: Any = None) -> dict[str, Any] | None:
     if not (_RUN_REFERENCE.match(reference) or reference == LATEST):
         return None
     runs = open_cache(cache).runs
-    if not any(i.startswith(reference) for i in runs.ids()) and not (reference == LATEST and runs.ids()):
+    ids = runs.ids()
+    if not ids or (reference != LATEST and not any(i.startswith(reference) for i in ids)):
         return None
     return runs.get(reference)  # one run, or the error that the prefix names several
 

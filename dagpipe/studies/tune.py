@@ -71,7 +71,7 @@ from dagpipe.model.raw import good_name
 from dagpipe.model.registry import registry
 from dagpipe.studies.benchmark import ScenesSpec, parse_scenes, scene_edits
 from dagpipe.studies.spec import apply_edits
-from dagpipe.tables import format_cell, render
+from dagpipe.tables import format_cell, numeric, render
 
 __all__ = ["TuneSpec", "Dimension", "load_tune_spec", "is_tune_spec", "check_space", "tune", "TuningResult"]
 
@@ -407,7 +407,7 @@ def _objective(metrics: Mapping[str, Any] | None, weights: Mapping[str, float], 
         if value is None and name in (metrics or {}):
             raise EmptyObjective(f"variant '{variant}': the objective's metric '{name}' is null (the run kept nothing to score)")
         if not isinstance(value, (int, float)) or isinstance(value, bool):
-            known = [k for k, v in (metrics or {}).items() if isinstance(v, (int, float)) and not isinstance(v, bool)]
+            known = list(numeric(metrics))
             raise DagpipeError(
                 f"variant '{variant}': the objective's metric '{name}' is not a number in its metrics{did_you_mean(name, known)}"
             )
@@ -665,7 +665,9 @@ def _tune(spec: TuneSpec, cache: Any, out: Path, *, trials: int | None, hooks: H
             # an empty result is a result: this trial has nothing to score, the study goes on
             logging.getLogger("dagpipe").warning("trial %d is pruned: %s", trial.number, exc)
             raise optuna.TrialPruned(str(exc)) from None
-        done = [t.value for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE and t.value is not None]
+        # no deep copy of every trial at every trial: that made a long study quadratic
+        complete = study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
+        done = [t.value for t in complete if t.value is not None]
         best_so_far = min([*done, value]) if spec.direction == "minimize" else max([*done, value])
         hooks.trial_finished(TrialEvent(trial.number, value, best_so_far))
         return value
