@@ -11,6 +11,7 @@ so versions can be compared branch by branch.
 from __future__ import annotations
 
 import functools
+import hashlib
 import json
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -232,6 +233,13 @@ class BranchDepths(Data):
     def with_depths(self, depths: list[np.ndarray]) -> "BranchDepths":
         return BranchDepths(self.ids, self.boxes, self.masks, tuple(depths), self.shape)
 
+    def digest(self) -> str:
+        """A digest of the ids, boxes, masks and depths: two stages can tell they were given the same branches."""
+        h = hashlib.blake2b(digest_size=16)
+        for part in (self.ids, self.boxes, *self.masks, *self.depths):
+            h.update(np.ascontiguousarray(part).tobytes())
+        return h.hexdigest()
+
     def box(self, k: int) -> Box:
         """Where crop k lies in the frame."""
         return Box(*(int(v) for v in self.boxes[k]))
@@ -451,11 +459,13 @@ class QualityRecord(JsonRecord, Data):
 @dataclass(frozen=True, eq=False)
 class BranchQuality(Data):
     """Every branch's :class:`QualityRecord`, and the frame's disparity noise ``noise_px`` (px) with where it
-    came from, ``noise_from``: "frame" (measured), "config" (given) or "fallback" (too few matches to measure)."""
+    came from, ``noise_from``: "frame" (measured), "config" (given) or "fallback" (too few matches to measure);
+    ``depths_digest`` is :meth:`BranchDepths.digest` of the branches scored."""
 
     branches: tuple[QualityRecord, ...]
     noise_px: float
     noise_from: str
+    depths_digest: str = ""
 
     def summary(self) -> dict[str, Any]:
         return {"noise_px": self.noise_px, "noise_from": self.noise_from, "branches": [b.as_json() for b in self.branches]}

@@ -290,7 +290,7 @@ def branch_quality(
             "profile alone, which does not see a depth that is wrong but smooth",
             ", ".join(str(i) for i in blind),
         )
-    return BranchQuality(tuple(records), noise_px, noise_from)
+    return BranchQuality(tuple(records), noise_px, noise_from, branch_depths.digest())
 
 
 def _noise(config: BranchQualityConfig, reference: BranchDepths, raw: np.ndarray, focal_baseline: float, doffs: float) -> tuple[float, str]:

@@ -11,6 +11,7 @@ import numpy as np
 from pydantic import Field
 
 from dagpipe import Config, stage
+from dagpipe.errors import InputError
 from stages._config import PixelLength, PixelRadius
 from stages.metrics._statistics import DepthStatistics, branch_statistics
 from stages.metrics._truth import (
@@ -214,6 +215,12 @@ def metrics(
     ``avg_support`` (over every branch with a mask), the disparity noise
     ``est_noise_px`` with ``est_noise_from``, and ``unscored_branches``.
     """
+    if quality is not None and quality.depths_digest != branch_depths.digest():
+        raise InputError(
+            "the quality input scored other branch depths than these: wire branch_quality.branch_depths to the node "
+            "metrics.branch_depths takes, or each branch gets another depth's score",
+            field="quality",
+        )
     branches = []
     for k, (depth, mask) in enumerate(zip(branch_depths.depths, branch_depths.masks)):
         branch_id = int(branch_depths.ids[k])

@@ -227,9 +227,8 @@ def test_the_metrics_carry_the_score_and_leave_unscored_branches_out_of_the_aver
     pair, masks = _textured_pair()
     depths = _branch_depths(masks, np.where(masks.masks[0], FB / 30.0, np.nan))
     two = BranchDepths(np.array([1, 2], np.int32), np.repeat(depths.boxes, 2, axis=0), depths.masks * 2, depths.depths * 2, depths.shape)
-    quality = BranchQuality(
-        (QualityRecord(1, 12.0, support=0.5), QualityRecord(2, None, support=0.01, quality_reason="too few")), 0.2, "frame"
-    )
+    records = (QualityRecord(1, 12.0, support=0.5), QualityRecord(2, None, support=0.01, quality_reason="too few"))
+    quality = BranchQuality(records, 0.2, "frame", two.digest())
     values = metrics(MetricsConfig(), two, quality=quality).values
     assert values["avg_est_mask_mae_mm"] == 12.0 and values["avg_support"] == pytest.approx(0.255)
     assert values["unscored_branches"] == 1 and values["est_noise_px"] == 0.2
@@ -282,3 +281,17 @@ def test_a_reference_without_noise_is_refused():
 
     with pytest.raises(ValidationError, match="reference_noise_px"):
         BranchQualityConfig(reference_noise_px=0)
+
+
+def test_a_score_of_other_branch_depths_is_refused_by_the_metrics():
+    """metrics' branches and the quality's must be the same depth: else each branch carries another's score."""
+    from dagpipe.errors import InputError
+    from stages.metrics.scores import MetricsConfig, metrics
+
+    pair, masks = _textured_pair()
+    before = _branch_depths(masks, np.where(masks.masks[0], FB / 30.0, np.nan))
+    after = before.with_depths([d + 5.0 for d in before.depths])  # a smoothing later in the chain
+    quality = _quality(pair, masks, np.where(masks.masks[0], FB / 30.0, np.nan))
+    assert metrics(MetricsConfig(), before, quality=quality).values["avg_est_mask_mae_mm"] > 0
+    with pytest.raises(InputError, match="scored other branch depths"):
+        metrics(MetricsConfig(), after, quality=quality)
