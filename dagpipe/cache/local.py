@@ -290,14 +290,7 @@ class LocalZarrStore(PackedZarrStore):
                 "files": manifest,
             }
             final.parent.mkdir(parents=True, exist_ok=True)
-            created = True
-            try:
-                os.rename(tmp, final)
-            except OSError as exc:
-                if exc.errno not in (errno.EEXIST, errno.ENOTEMPTY):
-                    raise
-                created = False
-                shutil.rmtree(tmp, ignore_errors=True)  # another process stored it first
+            created = self._place(key, tmp, final)
         except OSError as exc:
             shutil.rmtree(tmp, ignore_errors=True)
             raise os_error(exc, self.root, f"storing entry {key}") from None
@@ -308,6 +301,27 @@ class LocalZarrStore(PackedZarrStore):
         if info is None:
             raise CacheError(f"entry {key} vanished right after it was stored", path=str(final))
         return dataclasses.replace(info, created=created)
+
+    def _place(self, key: str, tmp: Path, final: Path, attempts: int = 3) -> bool:
+        """Rename the written ``tmp`` to ``final``; True when this process's entry is the one in place. An entry
+        already there that reads whole is kept (another process stored it first); one that does not (damaged,
+        or being discarded by another process) gives way to ours, or the store would report its damage as ours."""
+        for _ in range(attempts):
+            try:
+                os.rename(tmp, final)
+                return True
+            except OSError as exc:
+                if exc.errno not in (errno.EEXIST, errno.ENOTEMPTY):
+                    raise
+            try:
+                whole = self._read_info(key) is not None
+            except CorruptEntry:
+                whole = False
+            if whole:
+                shutil.rmtree(tmp, ignore_errors=True)
+                return False
+            self.delete(key)
+        raise OSError(errno.EEXIST, f"another process keeps replacing entry {key}", str(final))
 
     def delete(self, key: str) -> None:
         self._check_writable(f"delete entry {key}")

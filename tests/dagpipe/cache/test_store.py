@@ -84,6 +84,21 @@ class TestLocalZarrStore(StoreConformance):
         with pytest.raises(CorruptEntry):
             store.lookup(key("t"))
 
+    def test_storing_over_a_damaged_entry_of_the_same_key_puts_the_new_one_in_place(self, tmp_path):
+        """A writer that finds its key taken keeps the entry there only if it reads whole: a damaged one (or one
+        another process is discarding) gives way, where the store used to report its damage as the new entry's."""
+        store = self.make_store(tmp_path)
+        first = store.save(key("d"), {"n": Numbers(np.arange(4, dtype=np.int64))}, {})
+        (first.path / "n" / "zarr.json").unlink()
+        with pytest.raises(CorruptEntry, match="n/zarr.json is missing"):
+            store.lookup(key("d"))
+        again = store.save(key("d"), {"n": Numbers(np.arange(4, dtype=np.int64))}, {})
+        assert again.created
+        assert np.array_equal(store.load(store.lookup(key("d")), "n").values, np.arange(4))
+        whole = store.save(key("d"), {"n": Numbers(np.arange(4, dtype=np.int64))}, {})
+        assert not whole.created  # an entry that reads whole stays: another process stored it first
+        assert not list((tmp_path / "cache" / "tmp").glob("*.partial"))
+
     def test_broken_metadata(self, tmp_path):
         store = self.make_store(tmp_path)
         info = store.save(key("m"), {"n": Numbers(np.ones(3, np.float32))}, {})
