@@ -44,6 +44,7 @@ __all__ = [
     "check_targets",
     "compute_entry",
     "explain",
+    "export_outputs",
     "finish",
     "prepare",
 ]
@@ -639,37 +640,56 @@ def _intact(path: Path) -> bool:
     return path.is_file() and not path.is_symlink()
 
 
-def _write_outputs(execution: Execution, result: "RunResult", names: Iterable[str], out_dir: Path) -> None:
-    """Export the outputs (those whose content changed since the last export here) and ``run.json``, all or nothing.
+def export_outputs(
+    out_dir: Path, outputs: Iterable[tuple[str, str, Callable[[], Any]]], summary: Mapping[str, Any], index: dict[str, Any]
+) -> None:
+    """Export each output, given as (name, digest, a function giving its value), into ``out_dir``, with the index
+    of what was exported and ``run.json`` (``summary``), all or nothing. ``index`` is the last export's there
+    (name: digest, type and files; empty for none): an output it shows with the same digest and its files
+    intact is not written again.
 
     Everything is written into a staging directory and moved into
     ``out_dir`` only once all of it is written (:func:`dagpipe.fileio.staged`):
     a failing export leaves the out directory as it was, and a link planted
     there is replaced, never written through.
     """
+    with staged(out_dir, last=(_EXPORT_INDEX, "run.json")) as stage:
+        for name, digest, value_of in outputs:
+            previous = index.get(name)
+            if previous and previous["digest"] == digest and all(_intact(out_dir / f) for f in previous["files"]):
+                continue
+            value = value_of()
+            if value is None or not hasattr(value, "export"):
+                continue
+            files = value.export(stage, name)
+            index[name] = {"digest": digest, "type": value.type_name, "files": [os.path.relpath(f, stage) for f in files]}
+        (stage / _EXPORT_INDEX).write_text(json.dumps(index, indent=1))
+        (stage / "run.json").write_text(json.dumps(summary, indent=1, allow_nan=True))
+
+
+_EXPORT_INDEX = ".dagpipe-outputs.json"
+
+
+def _write_outputs(execution: Execution, result: "RunResult", names: Iterable[str], out_dir: Path) -> None:
+    """Export the outputs whose content changed since the last export here, and ``run.json``
+    (:func:`export_outputs`); an OSError is said as an :class:`OutputError`."""
     graph = result.graph
-    index_path = out_dir / ".dagpipe-outputs.json"
+    index_path = out_dir / _EXPORT_INDEX
     try:
-        try:
-            index = json.loads(index_path.read_text()) if index_path.is_file() and not index_path.is_symlink() else {}
-        except (OSError, ValueError):
-            index = {}
-        with staged(out_dir, last=(index_path.name, "run.json")) as stage:
-            for node_id in names:
-                node = graph.nodes[node_id]
-                for port in node.stage.outputs:
-                    name = node_id if len(node.stage.outputs) == 1 else f"{node_id}_{port}"
-                    digest = execution.infos[node_id].digest(port)
-                    previous = index.get(name)
-                    if previous and previous["digest"] == digest and all(_intact(out_dir / f) for f in previous["files"]):
-                        continue
-                    value = execution.value(node_id, port)
-                    if value is None or not hasattr(value, "export"):
-                        continue
-                    files = value.export(stage, name)
-                    index[name] = {"digest": digest, "type": value.type_name, "files": [os.path.relpath(f, stage) for f in files]}
-            (stage / index_path.name).write_text(json.dumps(index, indent=1))
-            (stage / "run.json").write_text(json.dumps(result.as_json(), indent=1, allow_nan=True))
+        index = json.loads(index_path.read_text()) if index_path.is_file() and not index_path.is_symlink() else {}
+    except (OSError, ValueError):
+        index = {}
+    outputs = [
+        (
+            node_id if len(graph.nodes[node_id].stage.outputs) == 1 else f"{node_id}_{port}",
+            execution.infos[node_id].digest(port),
+            lambda node_id=node_id, port=port: execution.value(node_id, port),
+        )
+        for node_id in names
+        for port in graph.nodes[node_id].stage.outputs
+    ]
+    try:
+        export_outputs(out_dir, outputs, result.as_json(), index)
     except OSError as exc:
         where = f" ({exc.filename})" if exc.filename else ""
         raise OutputError(

@@ -39,7 +39,7 @@ from dagpipe.cache.runs import new_run_id
 from dagpipe.errors import CorruptEntry, DagpipeError, InputError, OutputError
 from dagpipe.execution.compute import RunResult, check_out_dir, compute_entry
 from dagpipe.execution.hooks import Hook, Hooks, RunStart, node_events
-from dagpipe.execution.records import capturing, failure_text, keep_record, record_of_run, run_record
+from dagpipe.execution.records import keep_record, record_of_run, recording, run_record
 from dagpipe.execution.scheduler import Executor, FrameOutcome, FrameProgress, InlineExecutor, Scheduler, Task, TaskResult, frame_dir
 from dagpipe.fileio import write_text
 from dagpipe.model.dataset import Frame, aggregate_metrics
@@ -494,26 +494,21 @@ def run_frames(
         seconds = time.perf_counter() - start
         return run_record(run_id, kind, name, started, seconds, graph=frames[0].graph, error=error, **body)
 
-    with capturing() as run_log:
+    # the cluster would not start, Ctrl-C: recorded, and the hooks hear the end
+    with recording(cache, made if record else None, watch) as run_log:
+        chosen = (
+            pool
+            if pool is not None
+            else open_executor(cache, executor, workers=workers, scheduler=scheduler, tls=tls, on_start=watch.executor_started)
+        )
         try:
-            chosen = (
-                pool
-                if pool is not None
-                else open_executor(cache, executor, workers=workers, scheduler=scheduler, tls=tls, on_start=watch.executor_started)
+            Scheduler(cache, chosen, retries=retries, out=out, on_node=node_events(watch), on_frame=frame_done).run(
+                runs, after=None if after is None else after.execution
             )
-            try:
-                Scheduler(cache, chosen, retries=retries, out=out, on_node=node_events(watch), on_frame=frame_done).run(
-                    runs, after=None if after is None else after.execution
-                )
-                dashboard = chosen.dashboard  # read while the client is open: a closed one no longer knows
-            finally:
-                if pool is None:
-                    chosen.close()
-        except BaseException as exc:  # the cluster would not start, Ctrl-C: recorded, and the hooks hear the end
-            error_text = failure_text(exc)
-            if record:
-                keep_record(cache, lambda: made(error_text), run_log, watch)
-            raise
+            dashboard = chosen.dashboard  # read while the client is open: a closed one no longer knows
+        finally:
+            if pool is None:
+                chosen.close()
     outcomes = cast("list[FrameOutcome]", [r.outcome for r in runs])
     assert all(o is not None for o in outcomes), "the scheduler left a frame without an outcome"
     result = FramesResult(name, outcomes, executor, time.perf_counter() - start, out, dashboard)

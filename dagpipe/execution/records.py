@@ -16,9 +16,7 @@ with its error.
 from __future__ import annotations
 
 import functools
-import json
 import logging
-import os
 import platform
 import socket
 import subprocess
@@ -29,9 +27,9 @@ from typing import Any, Callable, Iterable, Iterator, Mapping
 
 from dagpipe.cache import Cache
 from dagpipe.errors import CacheError, DagpipeError, InputError, OutputError
-from dagpipe.execution.compute import RunResult, check_out_dir, library_versions
+from dagpipe.execution.compute import RunResult, check_out_dir, export_outputs, library_versions
 from dagpipe.execution.hooks import Hook
-from dagpipe.fileio import safe_component, staged
+from dagpipe.fileio import safe_component
 from dagpipe.model.edits import COMMAND_LINE
 from dagpipe.model.graph import Graph, node_records
 from dagpipe.model.registry import registry
@@ -39,13 +37,13 @@ from dagpipe.model.units import declared_changes
 
 __all__ = [
     "RunLog",
-    "capturing",
     "code_state",
     "command_line_fields",
     "export_run",
     "failure_text",
     "keep_record",
     "record_of_run",
+    "recording",
     "run_record",
 ]
 
@@ -202,13 +200,22 @@ class RunLog(logging.Handler):
 
 
 @contextmanager
-def capturing() -> Iterator[RunLog]:
-    """A :class:`RunLog` attached to the ``dagpipe`` logger for the block."""
+def recording(cache: Cache, failed: Callable[[str], Mapping[str, Any]] | None, hooks: Hook | None = None) -> Iterator[RunLog]:
+    """A :class:`RunLog` attached to the ``dagpipe`` logger for the block. A block that raises (a fault, a
+    refused input, Ctrl-C) first keeps the record ``failed`` makes of its :func:`failure_text`
+    (:func:`keep_record`, which tells ``hooks`` the run ended), then the error goes on: a run that did not end
+    well is recorded too. ``failed`` None keeps none (a caller that records the run itself). The block's
+    success is the caller's to record, with the log yielded."""
     handler = RunLog()
     logger = logging.getLogger("dagpipe")
     logger.addHandler(handler)
     try:
         yield handler
+    except BaseException as exc:
+        if failed is not None:
+            error = failure_text(exc)
+            keep_record(cache, lambda: failed(error), handler, hooks)
+        raise
     finally:
         logger.removeHandler(handler)
 
@@ -245,27 +252,24 @@ def export_run(cache: Cache, record: Mapping[str, Any], out_dir: Path) -> list[P
 def _export_one(cache: Cache, record: Mapping[str, Any], folder: str, run: Mapping[str, Any], out_dir: Path) -> Path:
     """One graph run's outputs and ``run.json`` into ``out_dir/folder``, all or nothing."""
     target = out_dir / folder if folder else out_dir
-    index: dict[str, Any] = {}
-    with staged(target, last=(".dagpipe-outputs.json", "run.json")) as stage:
-        for name, where in run["outputs"].items():
-            info = cache.store.lookup(where["key"])
-            if info is None or info.digest(where["port"]) != where["digest"]:
-                raise CacheError(
-                    f"run {record['id']}: output '{name}' (node '{where['node']}') is no longer in the cache "
-                    f"(entry {where['key'][:16]}...); run the graph again to make it",
-                    path=str(cache.root),
-                )
-            value = cache.store.load(info, where["port"])
-            if hasattr(value, "export"):
-                files = value.export(stage, name)
-                index[name] = {"digest": where["digest"], "type": value.type_name, "files": [os.path.relpath(f, stage) for f in files]}
-        summary = {
-            "graph": record.get("graph") if not folder else f"{record.get('graph')}.{folder}",
-            "run_id": record["id"],
-            "stages": run.get("stages") or [],
-            "metrics": run.get("metrics"),
-            "out_dir": str(target),
-        }
-        (stage / ".dagpipe-outputs.json").write_text(json.dumps(index, indent=1))
-        (stage / "run.json").write_text(json.dumps(summary, indent=1, allow_nan=True))
+
+    def kept(name: str, where: Mapping[str, Any]) -> Any:
+        info = cache.store.lookup(where["key"])
+        if info is None or info.digest(where["port"]) != where["digest"]:
+            raise CacheError(
+                f"run {record['id']}: output '{name}' (node '{where['node']}') is no longer in the cache "
+                f"(entry {where['key'][:16]}...); run the graph again to make it",
+                path=str(cache.root),
+            )
+        return cache.store.load(info, where["port"])
+
+    outputs = [(name, where["digest"], lambda name=name, where=where: kept(name, where)) for name, where in run["outputs"].items()]
+    summary = {
+        "graph": record.get("graph") if not folder else f"{record.get('graph')}.{folder}",
+        "run_id": record["id"],
+        "stages": run.get("stages") or [],
+        "metrics": run.get("metrics"),
+        "out_dir": str(target),
+    }
+    export_outputs(target, outputs, summary, {})
     return target

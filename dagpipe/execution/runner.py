@@ -17,7 +17,7 @@ from dagpipe.cache import Cache, open_cache
 from dagpipe.cache.runs import new_run_id
 from dagpipe.execution.compute import NodeReport, RunResult, Status, check_out_dir, explain
 from dagpipe.execution.hooks import Hook, Hooks, RunStart, node_events
-from dagpipe.execution.records import capturing, failure_text, keep_record, record_of_run, run_record
+from dagpipe.execution.records import keep_record, record_of_run, recording, run_record
 from dagpipe.execution.scheduler import FrameProgress, InlineExecutor, PlanExecutor, Scheduler
 from dagpipe.model.dataset import Frame
 from dagpipe.model.graph import Graph
@@ -53,13 +53,8 @@ def run(
         stages = [r.as_json() for r in frame.execution.reports.values()]
         return run_record(run_id, "run", graph.name, started, time.perf_counter() - clock, graph=graph, error=error, stages=stages)
 
-    with capturing() as run_log:
-        try:
-            Scheduler(cache, InlineExecutor(cache), on_node=node_events(watch), out=None if out_dir is None else Path(out_dir)).run([frame])
-        except BaseException as exc:  # interrupted, or a fault: recorded, and the hooks hear the end
-            error_text = failure_text(exc)
-            keep_record(cache, lambda: failed(error_text), run_log, watch)
-            raise
+    with recording(cache, failed, watch) as run_log:
+        Scheduler(cache, InlineExecutor(cache), on_node=node_events(watch), out=None if out_dir is None else Path(out_dir)).run([frame])
     if frame.exception is not None:
         error = frame.exception
         keep_record(cache, lambda: failed(str(error)), run_log, watch)

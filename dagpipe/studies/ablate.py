@@ -16,7 +16,7 @@ from dagpipe.errors import OutputError
 from dagpipe.execution.compute import check_files
 from dagpipe.execution.executors import ExecutorName, TLSFiles, run_frames
 from dagpipe.execution.hooks import Hook, Hooks, RunStart
-from dagpipe.execution.records import capturing, failure_text, keep_record, record_of_run, run_record
+from dagpipe.execution.records import keep_record, record_of_run, recording, run_record
 from dagpipe.execution.scheduler import FrameOutcome
 from dagpipe.fileio import safe_component, write_text
 from dagpipe.model.dataset import Frame
@@ -157,29 +157,25 @@ def run_ablation(
 
     chained = [[v] for v in variants if v.graph.takes_previous]
     together = [v for v in variants if not v.graph.takes_previous]
-    with capturing() as run_log:
-        try:
-            for group in ([together] if together else []) + chained:
-                targets = {v.name: ([v.graph.metrics] if metrics_only and v.graph.metrics else None) for v in group}
-                done = run_frames(
-                    [Frame(v.name, v.graph) for v in group],
-                    cache,
-                    executor=executor,
-                    workers=workers,
-                    scheduler=scheduler,
-                    targets=targets,
-                    out_dir=out,
-                    hooks=watch,  # the same hooks through every group: one that failed stays left out
-                    tls=tls,
-                    record=False,
-                )
-                failed = next((f for f in done.frames if not f.ok), None)
-                if failed is not None:
-                    raise failed.failure()
-        except BaseException as exc:  # a variant failed, the cluster would not start, Ctrl-C: recorded, and said
-            error_text = failure_text(exc)
-            keep_record(cache, lambda: record(error_text), run_log, watch)
-            raise
+    # a variant failed, the cluster would not start, Ctrl-C: recorded, and said
+    with recording(cache, record, watch) as run_log:
+        for group in ([together] if together else []) + chained:
+            targets = {v.name: ([v.graph.metrics] if metrics_only and v.graph.metrics else None) for v in group}
+            done = run_frames(
+                [Frame(v.name, v.graph) for v in group],
+                cache,
+                executor=executor,
+                workers=workers,
+                scheduler=scheduler,
+                targets=targets,
+                out_dir=out,
+                hooks=watch,  # the same hooks through every group: one that failed stays left out
+                tls=tls,
+                record=False,
+            )
+            failed = next((f for f in done.frames if not f.ok), None)
+            if failed is not None:
+                raise failed.failure()
     result = AblationResult([rows[v.name] for v in variants])
     result.run_id = keep_record(cache, record, run_log, watch)
     return result

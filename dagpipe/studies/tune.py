@@ -62,7 +62,7 @@ from dagpipe.cache.runs import new_run_id
 from dagpipe.errors import DagpipeError, GraphError, OutputError, Problem
 from dagpipe.execution.executors import ExecutorName, TLSFiles, open_executor, run_frames
 from dagpipe.execution.hooks import Hook, Hooks, RunStart, TrialEvent
-from dagpipe.execution.records import capturing, failure_text, keep_record, run_record
+from dagpipe.execution.records import keep_record, recording, run_record
 from dagpipe.fileio import open_regular, write_text
 from dagpipe.model.dataset import Frame
 from dagpipe.model.graph import build_graph, did_you_mean, node_records
@@ -600,13 +600,9 @@ def tune(
         return run_record(run_id, "tuning", spec.name, started, seconds, files=[spec.file], error=error, **body)
 
     try:
-        with capturing() as run_log:
-            try:
-                result = _tune(spec, cache, out, trials=trials, hooks=watch, pool=pool)
-            except BaseException as exc:  # a trial's failure, Optuna's, Ctrl-C: recorded, and the hooks hear the end
-                error_text = failure_text(exc)
-                keep_record(cache, lambda: record(error_text), run_log, watch)
-                raise
+        # a trial's failure, Optuna's, Ctrl-C: recorded, and the hooks hear the end
+        with recording(cache, record, watch) as run_log:
+            result = _tune(spec, cache, out, trials=trials, hooks=watch, pool=pool)
     finally:
         pool.close()
     result.run_id = keep_record(cache, lambda: record(result=result), run_log, watch)
