@@ -1,7 +1,7 @@
 """Does the score without truth agree with the truth? ``branch_quality`` against the true depth error, σ_Z beside.
 
 ``dagpipe ablate benchmarks/specs/quality.yaml`` in a fresh process on a fresh
-cache (V1-V6 on 10 held-out seeds of the paper's scene and of the dense one,
+cache (V1-V6 on 20 held-out seeds of the paper's scene and of the dense one,
 half size), then, from the runs' ``metrics.json``:
 
 Against two truths: ``gt_mask_mae_mm``, the true error over the same pixels
@@ -20,6 +20,12 @@ only (the issue's goals):
 3. The same for σ_Z (``sigma_z_mm``, ``avg_sigma_z_mm``), the paper's
    measure, and for support (the kept share of the segmenter's mask; higher
    taken as better), so the score is seen against what a user had.
+4. Against the true branch's pixels, the same for the truth over every kept
+   pixel (``gt_mask_mae_mm``): a perfect estimate of what the score
+   estimates, so the ceiling of any score of the kept pixels is printed
+   beside it.
+
+Each pick count has its 95 % interval from resampling seeds.
 
 Run: .venv/bin/python benchmarks/bench_quality.py [--spec benchmarks/specs/quality.yaml]
 """
@@ -48,6 +54,8 @@ MEASURES = (
     ("score (est_mask_mae_mm)", "est_mask_mae_mm", "avg_est_mask_mae_mm", 1),
     ("sigma_Z (sigma_z_mm)", "sigma_z_mm", "avg_sigma_z_mm", 1),
     ("support (higher is better)", "support", "avg_support", -1),
+    # a perfect est_mask_mae_mm: against the true branch's pixels, what no score of the kept pixels can beat
+    ("the truth over every kept pixel (gt_mask_mae_mm)", "gt_mask_mae_mm", "avg_gt_mask_mae_mm", 1),
 )
 
 
@@ -79,12 +87,15 @@ def branch_pairs(runs: dict[str, dict[str, dict]], field: str, truth: str) -> di
     return pairs
 
 
-def correlations(pairs: dict[str, list[tuple[float, float]]], scenes: list[str], sign: int) -> tuple[float, float]:
-    """Spearman pooled over ``scenes``' branches, and the median of the scenes' own."""
-    pooled = [p for s in scenes for p in pairs[s]]
-    rho = float(spearmanr([sign * a for a, _ in pooled], [b for _, b in pooled]).statistic) if len(pooled) > 2 else float("nan")
-    own = [float(spearmanr([sign * a for a, _ in pairs[s]], [b for _, b in pairs[s]]).statistic) for s in scenes if len(pairs[s]) > 2]
-    return rho, float(np.nanmedian(own)) if own else float("nan")
+def spearman(pairs: list[tuple[float, float]], sign: int) -> float:
+    """Spearman of (sign · measure, true error) pairs; NaN for fewer than 3."""
+    return float(spearmanr([sign * a for a, _ in pairs], [b for _, b in pairs]).statistic) if len(pairs) > 2 else float("nan")
+
+
+def median_own(own: dict[str, float], scenes: list[str]) -> float:
+    """The median of ``scenes``' own Spearman (``own``: each scene's)."""
+    values = [own[s] for s in scenes if np.isfinite(own[s])]
+    return float(np.median(values)) if values else float("nan")
 
 
 def picks(runs: dict[str, dict[str, dict]], frame_field: str, sign: int, truth: str) -> list[tuple[str, str, str, float]]:
@@ -119,28 +130,39 @@ def report(runs: dict[str, dict[str, dict]]) -> None:
     print()
     print(
         "| true error over | measure | Spearman with the true error, pooled [95 %] | median of the scenes' own [95 %] "
-        "| picks the best version | mean regret | worst regret |"
+        "| picks the best version [95 %] | mean regret | worst regret |"
     )
     print("|---|---|---:|---:|---:|---:|---:|")
     rng = np.random.default_rng(0)
     for (over, truth, truth_frame), (label, field, frame_field, sign) in itertools.product(TRUTHS, MEASURES):
+        if field == truth:
+            continue
         pairs = branch_pairs(runs, field, truth)
-        rho, own = correlations(pairs, scenes, sign)
+        own = {s: spearman(pairs[s], sign) for s in scenes}  # a resample draws scenes whole: each one's own, once
+        rho, own_median = spearman([p for s in scenes for p in pairs[s]], sign), median_own(own, scenes)
 
         def pooled(drawn: list[str], pairs=pairs, sign=sign) -> float:
-            return correlations(pairs, [s for seed in drawn for s in by_seed[seed]], sign)[0]
+            return spearman([p for seed in drawn for s in by_seed[seed] for p in pairs[s]], sign)
 
-        def median_own(drawn: list[str], pairs=pairs, sign=sign) -> float:
-            return correlations(pairs, [s for seed in drawn for s in by_seed[seed]], sign)[1]
+        def drawn_median(drawn: list[str], own=own) -> float:
+            return median_own(own, [s for seed in drawn for s in by_seed[seed]])
 
         p_low, p_high = interval(pooled, seeds, rng)
-        o_low, o_high = interval(median_own, seeds, rng)
+        o_low, o_high = interval(drawn_median, seeds, rng)
         chosen = picks(runs, frame_field, sign, truth_frame)
         hits = sum(p == b for _, p, b, _ in chosen)
         regret = [r - 1 for *_, r in chosen]
+        hit = {scene: p == b for scene, p, b, _ in chosen}
+
+        def share(drawn: list[str], hit=hit) -> float:
+            drawn_scenes = [s for seed in drawn for s in by_seed[seed] if s in hit]
+            return 100 * float(np.mean([hit[s] for s in drawn_scenes])) if drawn_scenes else float("nan")
+
+        h_low, h_high = interval(share, seeds, rng)
         print(
-            f"| {over} | {label} | {rho:+.3f} [{p_low:+.2f}, {p_high:+.2f}] | {own:+.3f} [{o_low:+.2f}, {o_high:+.2f}] | "
-            f"{hits}/{len(chosen)} ({100 * hits / max(len(chosen), 1):.0f} %) | {100 * np.mean(regret):+.1f} % | {100 * np.max(regret):+.1f} % |"
+            f"| {over} | {label} | {rho:+.3f} [{p_low:+.2f}, {p_high:+.2f}] | {own_median:+.3f} [{o_low:+.2f}, {o_high:+.2f}] | "
+            f"{hits}/{len(chosen)} ({100 * hits / max(len(chosen), 1):.0f} % [{h_low:.0f}, {h_high:.0f}]) | "
+            f"{100 * np.mean(regret):+.1f} % | {100 * np.max(regret):+.1f} % |"
         )
     print()
     print("Per scene, each version's avg_gt_branch_mae_mm (score in brackets); * the truly best, > the score's pick:")
