@@ -117,12 +117,19 @@ class StereoPair(Data):
 class Disparity(Data):
     """Left-view disparity in pixels, NaN where invalid.
 
+    ``search`` is the range ``[low, high)`` of disparities the matcher
+    searched, where it had one (a block matcher's; None for a network's,
+    whose disparity has no bound but the image's width): what a disparity at
+    the top of the range means, a branch nearer than the matcher looked,
+    needs it.
+
     Exported as ``<name>.pfm`` (float32, Middlebury's format: invalid is
     +inf, rows bottom to top as PFM stores them) and ``<name>.png`` (KITTI's
     16-bit format: d x 256, 0 invalid or beyond 255.99 px).
     """
 
     values: np.ndarray
+    search: tuple[int, int] | None = None
     array_field = "values"
 
     def export(self, directory: Path, name: str) -> list[Path]:

@@ -85,11 +85,10 @@ def sgbm(config: SgbmConfig, stereo: StereoPair) -> Disparity:
     """
     width = search_width(config, stereo)
     values = sgbm_disparity(stereo.left, stereo.right, **{**config.model_dump(), "num_disparities": width})
-    for message in disparity_warnings(
-        values, search=(config.min_disparity, config.min_disparity + width), left=stereo.left, right=stereo.right
-    ):
+    search = (config.min_disparity, config.min_disparity + width)
+    for message in disparity_warnings(values, search=search, left=stereo.left, right=stereo.right):
         log.warning("%s", message)
-    return Disparity(values)
+    return Disparity(values, search)
 
 
 DEFOM_CHECKPOINTS = (

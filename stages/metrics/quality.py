@@ -219,10 +219,9 @@ def branch_quality(
     (``noise_from``: "frame"; "config" when ``noise_px`` is set; "fallback", warned, with too few sure
     matches). A branch gets no score (null, with ``quality_reason``, and a warning) without a mask of its
     id in the reference, with fewer than ``min_pixels`` kept pixels, with its segmenter
-    mask mostly in the matcher's unmatched left band, or with its disparities piled at the source's
-    largest disparity (the branch nearer than the search reaches; a source without that bound, a pair of
-    files without ``min_depth_mm``, is not checked here: the matcher's own search is not known, and the
-    matcher warns of matches piled at its top).
+    mask mostly in the matcher's unmatched left band, or with its disparities piled at the top of the
+    matcher's search (``Disparity.search``: the branch nearer than the matcher looked; a disparity without
+    a search, a network's, has no top to pile at).
     """
     calibration = stereo.calibration
     focal_baseline = calibration.fx * calibration.baseline_mm
@@ -233,9 +232,9 @@ def branch_quality(
         raise InputError("the reference's masks repeat an id: each branch must be judged by its own mask", field="reference")
     raw = disparity.values
     band = unmatched_band(raw)
-    # the source's bound is the search 'auto' reaches; without one the matcher's own search is not known here,
-    # and the frame's largest disparity would flag its nearest branch, not a branch beyond the search
-    limit = None if stereo.max_disparity is None else search_limit(stereo, raw)
+    # the top of the matcher's own search, not the source's bound: an explicit num_disparities below the bound
+    # clips the nearest branches, and 'auto' rounds the bound up; a network's disparity has no such top
+    limit = None if disparity.search is None else disparity.search[1] - 1
     noise_px, noise_from = _noise(config, reference, raw, focal_baseline, calibration.doffs)
     pending: list[tuple[int, PixelErrors | None, float | None, str | None]] = []
     for k in range(len(branch_depths)):

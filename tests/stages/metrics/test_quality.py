@@ -106,8 +106,8 @@ def _textured_pair(shape=(120, 240), branch_d=30.0, background_d=12.0, seed=0):
     return pair, masks
 
 
-def _matched(pair, masks, d):
-    return Disparity(np.where(masks.masks[0], d, 12.0).astype(np.float32))
+def _matched(pair, masks, d, search=None):
+    return Disparity(np.where(masks.masks[0], d, 12.0).astype(np.float32), search)
 
 
 def test_a_thin_branch_is_matched_on_its_own_pixels_not_the_background_beside_it():
@@ -126,8 +126,8 @@ def _branch_depths(masks: MaskSet, depth: np.ndarray) -> BranchDepths:
     return branch_crops(depth.astype(np.float32), masks)
 
 
-def _quality(pair, masks, depth_on_mask, config=None, matched_d=30.0):
-    disparity = _matched(pair, masks, matched_d)
+def _quality(pair, masks, depth_on_mask, config=None, matched_d=30.0, search=None):
+    disparity = _matched(pair, masks, matched_d, search)
     reference = photometric_depth(PhotometricDepthConfig(window=9), pair, masks, disparity)
     depth = np.where(masks.masks[0], depth_on_mask, np.nan)
     return branch_quality(
@@ -166,21 +166,38 @@ def test_a_branch_without_enough_pixels_has_no_score_and_says_why(caplog):
     assert "no score for 1 of 1 branches: mask 1: too few pixels" in caplog.text
 
 
-def test_a_branch_at_the_search_range_limit_has_no_score(caplog):
+def test_a_branch_at_the_top_of_the_matchers_search_has_no_score(caplog):
     pair, masks = _textured_pair()
+    depth = np.full(masks.masks[0].shape, FB / 30.0)
+    # the matcher searched 0..31, below the source's bound of 48 px: the band's 30 px are at its top
     with caplog.at_level(logging.WARNING):
-        quality = _quality(pair, masks, np.full(masks.masks[0].shape, FB / 48.0), matched_d=48.0)
+        quality = _quality(pair, masks, depth, search=(0, 32))
     assert "at the search range's limit" in quality.branches[0].quality_reason
+    assert "largest searched, 31 px" in quality.branches[0].quality_reason
     assert "search range's limit" in caplog.text
+    # the same disparities from a search that reaches beyond them are trusted
+    assert _quality(pair, masks, depth, search=(0, 64)).branches[0].quality_reason is None
 
 
-def test_without_the_sources_bound_the_nearest_branch_is_not_taken_for_one_beyond_the_search():
-    from dataclasses import replace
+def test_the_real_matchers_search_is_the_one_checked():
+    from stages.disparity.matchers import SgbmConfig, sgbm
 
     pair, masks = _textured_pair()
-    unbounded = replace(pair, max_disparity=None)  # a pair of files without min_depth_mm
-    # the branch is the frame's nearest and flat: every disparity within 1 px of the frame's largest
-    quality = _quality(unbounded, masks, np.full(masks.masks[0].shape, FB / 30.0))
+    config = BranchQualityConfig(min_pixels=50, axis_bin=10.0)
+    depth = _branch_depths(masks, np.where(masks.masks[0], FB / 30.0, np.nan))
+    reasons = {}
+    for width in (32, 64):
+        disparity = sgbm(SgbmConfig(num_disparities=width), pair)
+        assert disparity.search == (0, width)
+        reference = photometric_depth(PhotometricDepthConfig(window=9), pair, masks, disparity)
+        reasons[width] = branch_quality(config, depth, reference, disparity, pair).branches[0].quality_reason
+    assert "at the search range's limit" in reasons[32] and reasons[64] is None
+
+
+def test_a_disparity_without_a_search_has_no_top_to_pile_at():
+    # a network's disparity (DEFOM's): the branch is the frame's nearest, at the source's bound of 48 px
+    pair, masks = _textured_pair()
+    quality = _quality(pair, masks, np.full(masks.masks[0].shape, FB / 48.0), matched_d=48.0)
     assert quality.branches[0].quality_reason is None and quality.branches[0].est_mask_mae_mm is not None
 
 
