@@ -22,8 +22,7 @@ only (the issue's goals):
    taken as better), so the score is seen against what a user had.
 4. Against the true branch's pixels, the same for the truth over every kept
    pixel (``gt_mask_mae_mm``): a perfect estimate of what the score
-   estimates, so the ceiling of any score of the kept pixels is printed
-   beside it.
+   estimates, so what such a score would pick is printed beside it.
 
 Each pick count has its 95 % interval from resampling seeds.
 
@@ -54,7 +53,7 @@ MEASURES = (
     ("score (est_mask_mae_mm)", "est_mask_mae_mm", "avg_est_mask_mae_mm", 1),
     ("sigma_Z (sigma_z_mm)", "sigma_z_mm", "avg_sigma_z_mm", 1),
     ("support (higher is better)", "support", "avg_support", -1),
-    # a perfect est_mask_mae_mm: against the true branch's pixels, what no score of the kept pixels can beat
+    # a perfect est_mask_mae_mm: how well knowing the kept pixels' error exactly picks by the true branch's
     ("the truth over every kept pixel (gt_mask_mae_mm)", "gt_mask_mae_mm", "avg_gt_mask_mae_mm", 1),
 )
 

@@ -117,11 +117,11 @@ class StereoPair(Data):
 class Disparity(Data):
     """Left-view disparity in pixels, NaN where invalid.
 
-    ``search`` is the range ``[low, high)`` of disparities the matcher
-    searched, where it had one (a block matcher's; None for a network's,
-    whose disparity has no bound but the image's width): what a disparity at
-    the top of the range means, a branch nearer than the matcher looked,
-    needs it.
+    ``search`` is the lowest and the highest disparity the matcher can give,
+    where its search has such ends (a block matcher's; None for a network's,
+    whose disparity has no bound but the image's width). A scene nearer than
+    the search piles at the highest: telling such a pile from a near branch
+    needs it. A stage that matches in a bounded range sets it.
 
     Exported as ``<name>.pfm`` (float32, Middlebury's format: invalid is
     +inf, rows bottom to top as PFM stores them) and ``<name>.png`` (KITTI's
@@ -129,7 +129,7 @@ class Disparity(Data):
     """
 
     values: np.ndarray
-    search: tuple[int, int] | None = None
+    search: tuple[float, float] | None = None
     array_field = "values"
 
     def export(self, directory: Path, name: str) -> list[Path]:

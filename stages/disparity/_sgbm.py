@@ -83,6 +83,7 @@ def disparity_warnings(
     disparity: np.ndarray,
     *,
     search: tuple[float, float] | None = None,
+    highest: float | None = None,
     at_limit_share: float = 0.02,
     min_density: float = 0.3,
     left: np.ndarray | None = None,
@@ -96,6 +97,9 @@ def disparity_warnings(
         Disparity in px, NaN where invalid.
     search : (float, float), optional
         The range ``[low, high)`` the matcher searched, when it had one.
+    highest : float, optional
+        The largest disparity the matcher can give (:func:`highest_disparity`);
+        ``high - 1`` by default, a full-resolution search's top candidate.
     at_limit_share : float, optional
         Warn when more than this share of the valid pixels lies within 1 px
         of the top of the range: a scene nearer than the range covers piles
@@ -134,7 +138,7 @@ def disparity_warnings(
                 "scene's real nearest depth, min_depth_mm) if the scene allows"
             )
         columns = slice(min(band, width - 1), width)
-        at_top = valid & (disparity >= high - 1.0)
+        at_top = valid & (disparity >= (high - 1.0 if highest is None else highest))
         share = float(at_top.sum() / valid.sum()) if valid.any() else 0.0
         if share > at_limit_share:
             head = f"{share:.0%} of the matched pixels sit at the top of the search range ({high:g} px)"
@@ -172,6 +176,20 @@ def _matching_range(min_disparity: int, num_disparities: int, scale: int) -> tup
     low = math.floor(min_disparity / scale)
     count = math.ceil((min_disparity + num_disparities) / scale) - low
     return low, 16 * math.ceil(count / 16)
+
+
+def highest_disparity(min_disparity: int, num_disparities: int, downscale: int = 1) -> float:
+    """The largest disparity :func:`sgbm_disparity` can give: where a scene nearer than its search piles.
+
+    OpenCV gives its top candidate, :math:`d_{min}' + n_d' - 1` at the matching resolution, without a
+    sub-pixel step; times the downscale s that is the top, unless it reaches :math:`d_{min} + n_d`, above
+    which every value is NaN: then the top is the largest value below it, :math:`d_{min} + n_d - s/16`.
+    At full resolution that is :math:`d_{min} + n_d - 1`; at 1/2 or 1/4 it is up to s - 1 px lower.
+    """
+    low, count = _matching_range(min_disparity, num_disparities, downscale)
+    top = float((low + count - 1) * downscale)
+    end = min_disparity + num_disparities
+    return top if top < end else end - downscale / 16
 
 
 def sgbm_disparity(

@@ -20,7 +20,7 @@ from dagpipe import Config, stage
 from dagpipe.errors import InputError
 from stages._config import InputFile, TorchDevice, path_from_env, torch_device
 from stages._files import check_readable_file
-from stages.disparity._sgbm import disparity_warnings, sgbm_disparity
+from stages.disparity._sgbm import disparity_warnings, highest_disparity, sgbm_disparity
 from stages.types import Disparity, StereoPair
 
 log = logging.getLogger(__name__)
@@ -85,10 +85,11 @@ def sgbm(config: SgbmConfig, stereo: StereoPair) -> Disparity:
     """
     width = search_width(config, stereo)
     values = sgbm_disparity(stereo.left, stereo.right, **{**config.model_dump(), "num_disparities": width})
+    highest = highest_disparity(config.min_disparity, width, config.downscale)
     search = (config.min_disparity, config.min_disparity + width)
-    for message in disparity_warnings(values, search=search, left=stereo.left, right=stereo.right):
+    for message in disparity_warnings(values, search=search, highest=highest, left=stereo.left, right=stereo.right):
         log.warning("%s", message)
-    return Disparity(values, search)
+    return Disparity(values, (float(config.min_disparity), highest))
 
 
 DEFOM_CHECKPOINTS = (

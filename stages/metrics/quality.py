@@ -173,7 +173,7 @@ class BranchQualityConfig(Config):
 
 
 def _untrusted(
-    config: BranchQualityConfig, pixels: int, mask: np.ndarray | None, cols: np.ndarray, band: int, raw: np.ndarray, limit: int | None
+    config: BranchQualityConfig, pixels: int, mask: np.ndarray | None, cols: np.ndarray, band: int, raw: np.ndarray, limit: float | None
 ) -> str | None:
     """Why a branch's score cannot be trusted (None: it can); ``mask`` is its segmenter mask (None: none)."""
     if mask is None:
@@ -186,7 +186,7 @@ def _untrusted(
     if limit is not None and known.size and (known >= limit - 1).mean() > config.max_limit_share:
         return (
             f"at the search range's limit ({100 * (known >= limit - 1).mean():.0f}% of its disparities within 1 px of the "
-            f"largest searched, {limit} px: the branch may be nearer than the matcher looks)"
+            f"largest the matcher can give, {limit:g} px: the branch may be nearer than the matcher looks)"
         )
     return None
 
@@ -234,7 +234,7 @@ def branch_quality(
     band = unmatched_band(raw)
     # the top of the matcher's own search, not the source's bound: an explicit num_disparities below the bound
     # clips the nearest branches, and 'auto' rounds the bound up; a network's disparity has no such top
-    limit = None if disparity.search is None else disparity.search[1] - 1
+    limit = None if disparity.search is None else disparity.search[1]
     noise_px, noise_from = _noise(config, reference, raw, focal_baseline, calibration.doffs)
     pending: list[tuple[int, PixelErrors | None, float | None, str | None]] = []
     for k in range(len(branch_depths)):

@@ -416,6 +416,30 @@ class TestPairChecks:
         sparse[:5] = 10.0
         assert any("only 10% of the pixels" in m for m in disparity_warnings(sparse))
 
+    def test_the_highest_disparity_is_the_one_the_matcher_gives_at_every_downscale(self) -> None:
+        """A scene nearer than the search piles at the largest value SGBM can give, which is below the search's
+        end at 1/2 and 1/4 resolution; the matcher's warning sees the pile there too."""
+        from stages.disparity._sgbm import disparity_warnings, highest_disparity, sgbm_disparity
+
+        rng = np.random.default_rng(0)
+        texture = cv2.GaussianBlur(rng.uniform(0, 255, (120, 520)).astype(np.uint8), (3, 3), 0)
+        left, right = (np.stack([texture[:, x : x + 320]] * 3, axis=-1) for x in (100, 180))  # 80 px: beyond every search
+        reached = {}
+        for downscale in (1, 2, 4):
+            for width in (48, 64):
+                values = sgbm_disparity(left, right, num_disparities=width, downscale=downscale)
+                highest = highest_disparity(0, width, downscale)
+                assert np.nanmax(values) <= highest
+                reached[downscale, width] = float(np.nanmax(values)) == highest
+        assert reached[1, 48] and reached[2, 48] and reached[4, 48] and reached[4, 64]
+        assert highest_disparity(0, 64, 4) == 60.0 and highest_disparity(0, 48, 2) == 47.875 and highest_disparity(-16, 64) == 47.0
+        piled = np.full((50, 400), 10.0, np.float32)
+        piled[:, :64] = np.nan
+        piled[:, 200:] = 60.0  # a pile at 1/4 resolution's top, 4 px below the search's end
+        assert disparity_warnings(piled, search=(0, 64)) == []
+        (message,) = disparity_warnings(piled, search=(0, 64), highest=60.0)
+        assert "top of the search range" in message
+
     def test_the_advice_to_widen_the_range_is_given_only_where_it_helps(self) -> None:
         """Pixels at the top of the range from a pair whose exposures differ, or scattered ones, are not a near
         object: the warning says what would help instead of a wider range."""

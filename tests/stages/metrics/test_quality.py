@@ -169,14 +169,14 @@ def test_a_branch_without_enough_pixels_has_no_score_and_says_why(caplog):
 def test_a_branch_at_the_top_of_the_matchers_search_has_no_score(caplog):
     pair, masks = _textured_pair()
     depth = np.full(masks.masks[0].shape, FB / 30.0)
-    # the matcher searched 0..31, below the source's bound of 48 px: the band's 30 px are at its top
+    # the matcher gives at most 31 px, below the source's bound of 48 px: the band's 30 px are at its top
     with caplog.at_level(logging.WARNING):
-        quality = _quality(pair, masks, depth, search=(0, 32))
+        quality = _quality(pair, masks, depth, search=(0.0, 31.0))
     assert "at the search range's limit" in quality.branches[0].quality_reason
-    assert "largest searched, 31 px" in quality.branches[0].quality_reason
+    assert "largest the matcher can give, 31 px" in quality.branches[0].quality_reason
     assert "search range's limit" in caplog.text
     # the same disparities from a search that reaches beyond them are trusted
-    assert _quality(pair, masks, depth, search=(0, 64)).branches[0].quality_reason is None
+    assert _quality(pair, masks, depth, search=(0.0, 63.0)).branches[0].quality_reason is None
 
 
 def test_the_real_matchers_search_is_the_one_checked():
@@ -188,7 +188,7 @@ def test_the_real_matchers_search_is_the_one_checked():
     reasons = {}
     for width in (32, 64):
         disparity = sgbm(SgbmConfig(num_disparities=width), pair)
-        assert disparity.search == (0, width)
+        assert disparity.search == (0.0, width - 1.0)
         reference = photometric_depth(PhotometricDepthConfig(window=9), pair, masks, disparity)
         reasons[width] = branch_quality(config, depth, reference, disparity, pair).branches[0].quality_reason
     assert "at the search range's limit" in reasons[32] and reasons[64] is None
