@@ -247,6 +247,16 @@ class TestStudyFiles:
         assert code == 1 and "tune is a symbolic link" in err and not any((tmp_path / "elsewhere").iterdir())
 
 
+def test_a_weighted_objective_is_the_weighted_sum_of_its_metrics(tmp_path):
+    """A metric to keep high, weighted negative beside one to keep low: the trade a score without truth needs
+    with its support (docs: judge versions without truth)."""
+    spec = _spec(tmp_path, **{"{minimize: loss}": "{minimize: {loss: 1.0, mean: -20.0}}"})
+    result = tune(spec, tmp_path / "cache", tmp_path / "out", trials=1)
+    base_loss = 1.5**2 + 0.5**2 + (1 - 3) ** 2 / 10  # x = y = 0, width 1, gain 0
+    expected = np.mean([base_loss - 20.0 * _mean(seed) for seed in (0, 1, 2)])
+    assert result.base_value["train"] == pytest.approx(expected)
+
+
 @pytest.mark.parametrize(
     "old, new, message",
     [
