@@ -180,12 +180,14 @@ def _untrusted(
         return "no segmenter mask with its id in the reference: nothing to judge it by"
     if pixels < config.min_pixels:
         return f"too few pixels ({pixels} kept with depth, min_pixels {config.min_pixels})"
-    if mask.any() and (cols < band).mean() > config.max_band_share:
-        return f"in the unmatched band ({100 * (cols < band).mean():.0f}% of its mask in the left {band} px, where no match exists)"
+    in_band = float((cols < band).mean()) if mask.any() else 0.0
+    if in_band > config.max_band_share:
+        return f"in the unmatched band ({100 * in_band:.0f}% of its mask in the left {band} px, where no match exists)"
     known = raw[np.isfinite(raw)]
-    if limit is not None and known.size and (known >= limit - 1).mean() > config.max_limit_share:
+    at_top = float((known >= limit - 1).mean()) if limit is not None and known.size else 0.0
+    if at_top > config.max_limit_share:
         return (
-            f"at the search range's limit ({100 * (known >= limit - 1).mean():.0f}% of its disparities within 1 px of the "
+            f"at the search range's limit ({100 * at_top:.0f}% of its disparities within 1 px of the "
             f"largest the matcher can give, {limit:g} px: the branch may be nearer than the matcher looks)"
         )
     return None
