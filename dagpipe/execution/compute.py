@@ -641,12 +641,18 @@ def _intact(path: Path) -> bool:
 
 
 def export_outputs(
-    out_dir: Path, outputs: Iterable[tuple[str, str, Callable[[], Any]]], summary: Mapping[str, Any], index: dict[str, Any]
+    out_dir: Path,
+    outputs: Iterable[tuple[str, str, Callable[[], Any]]],
+    summary: Callable[[], Mapping[str, Any]],
+    index: dict[str, Any],
 ) -> None:
     """Export each output, given as (name, digest, a function giving its value), into ``out_dir``, with the index
-    of what was exported and ``run.json`` (``summary``), all or nothing. ``index`` is the last export's there
-    (name: digest, type and files; empty for none): an output it shows with the same digest and its files
-    intact is not written again.
+    of what was exported and ``run.json`` (what ``summary`` gives), all or nothing. ``index`` is the last
+    export's there (name: digest, type and files; empty for none): an output it shows with the same digest and
+    its files intact is not written again.
+
+    ``outputs`` is drawn, and ``summary`` called, as the export goes: reading a value can recompute its node
+    (a corrupt entry), and what comes after (a digest, ``run.json``) must say so.
 
     Everything is written into a staging directory and moved into
     ``out_dir`` only once all of it is written (:func:`dagpipe.fileio.staged`):
@@ -664,7 +670,7 @@ def export_outputs(
             files = value.export(stage, name)
             index[name] = {"digest": digest, "type": value.type_name, "files": [os.path.relpath(f, stage) for f in files]}
         (stage / _EXPORT_INDEX).write_text(json.dumps(index, indent=1))
-        (stage / "run.json").write_text(json.dumps(summary, indent=1, allow_nan=True))
+        (stage / "run.json").write_text(json.dumps(summary(), indent=1, allow_nan=True))
 
 
 _EXPORT_INDEX = ".dagpipe-outputs.json"
@@ -679,7 +685,7 @@ def _write_outputs(execution: Execution, result: "RunResult", names: Iterable[st
         index = json.loads(index_path.read_text()) if index_path.is_file() and not index_path.is_symlink() else {}
     except (OSError, ValueError):
         index = {}
-    outputs = [
+    outputs = (
         (
             node_id if len(graph.nodes[node_id].stage.outputs) == 1 else f"{node_id}_{port}",
             execution.infos[node_id].digest(port),
@@ -687,9 +693,9 @@ def _write_outputs(execution: Execution, result: "RunResult", names: Iterable[st
         )
         for node_id in names
         for port in graph.nodes[node_id].stage.outputs
-    ]
+    )
     try:
-        export_outputs(out_dir, outputs, result.as_json(), index)
+        export_outputs(out_dir, outputs, result.as_json, index)
     except OSError as exc:
         where = f" ({exc.filename})" if exc.filename else ""
         raise OutputError(

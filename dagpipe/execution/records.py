@@ -271,5 +271,5 @@ def _export_one(cache: Cache, record: Mapping[str, Any], folder: str, run: Mappi
         "metrics": run.get("metrics"),
         "out_dir": str(target),
     }
-    export_outputs(target, outputs, summary, {})
+    export_outputs(target, outputs, lambda: summary, {})
     return target

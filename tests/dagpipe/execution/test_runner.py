@@ -25,6 +25,15 @@ def chain(tmp_path: Path) -> Path:
     return write(tmp_path / "chain.yaml", CHAIN)
 
 
+def _damage(cache_dir: Path, key: str) -> None:
+    """Flip a byte in the middle of one chunk of the entry ``key``."""
+    entry = dagpipe.open_store(cache_dir).lookup(key)
+    chunk = next(p for p in entry.path.rglob("c/*") if p.is_file())
+    data = bytearray(chunk.read_bytes())
+    data[len(data) // 2] ^= 0x55
+    chunk.write_bytes(bytes(data))
+
+
 def run_json(capsys, *argv: str) -> dict:
     assert main(["run", *argv, "--json", "-q"]) == 0
     return json.loads(capsys.readouterr().out)
@@ -96,17 +105,25 @@ class TestRun:
     def test_corrupt_entry_is_recomputed(self, chain, cache_dir, capsys):
         first = dagpipe.run(dagpipe.load_graph(chain), cache=cache_dir)
         expected = np.asarray(first.output("clip"))
-        entry = dagpipe.open_store(cache_dir).lookup(first.keys["scale"])
-        chunk = next(p for p in entry.path.rglob("c/*") if p.is_file())
-        data = bytearray(chunk.read_bytes())
-        data[len(data) // 2] ^= 0x55
-        chunk.write_bytes(bytes(data))
+        _damage(cache_dir, first.keys["scale"])
         # scale's output is read only because clip must run again
         result = dagpipe.run(dagpipe.load_graph(chain, {"clip.limit": 2.0}), cache=cache_dir)
         assert result.status["scale"] == "ran"
         assert "corrupt" in result.reports["scale"].reason
         again = dagpipe.run(dagpipe.load_graph(chain), cache=cache_dir)
         np.testing.assert_array_equal(np.asarray(again.output("clip")), expected)
+
+    def test_run_json_says_what_the_export_recomputed(self, tmp_path, chain, cache_dir):
+        """An output first read by the export, its entry corrupt, is recomputed there: run.json says it ran."""
+        out = tmp_path / "out"
+        first = dagpipe.run(dagpipe.load_graph(chain), cache=cache_dir, targets=["clip"], out_dir=out)
+        _damage(cache_dir, first.keys["clip"])
+        (out / ".dagpipe-outputs.json").unlink()  # so that the export reads clip again
+        again = dagpipe.run(dagpipe.load_graph(chain), cache=cache_dir, targets=["clip"], out_dir=out)
+        assert again.status["clip"] == "ran"
+        written = {s["id"]: (s["status"], s.get("reason")) for s in json.loads((out / "run.json").read_text())["stages"]}
+        assert written["clip"] == ("ran", again.reports["clip"].reason)
+        assert "corrupt" in written["clip"][1]
 
 
 class TestStageWarnings:
