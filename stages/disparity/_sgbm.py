@@ -178,18 +178,24 @@ def _matching_range(min_disparity: int, num_disparities: int, scale: int) -> tup
     return low, 16 * math.ceil(count / 16)
 
 
+def searched_range(min_disparity: int, num_disparities: int, downscale: int = 1) -> tuple[int, int]:
+    """The disparities ``[low, high)`` :func:`sgbm_disparity` searches, in px of the full resolution.
+
+    At full resolution that is :math:`[d_{min}, d_{min} + n_d)`. At 1/s it is the matching range of
+    :func:`_matching_range` times s, from :math:`d_{min}` on: OpenCV's candidates come in sixteens, so its end
+    lies above :math:`d_{min} + n_d` wherever the 1/s range is not a multiple of 16 wide.
+    """
+    low, count = _matching_range(min_disparity, num_disparities, downscale)
+    return min_disparity, (low + count) * downscale
+
+
 def highest_disparity(min_disparity: int, num_disparities: int, downscale: int = 1) -> float:
     """The largest disparity :func:`sgbm_disparity` can give: where a scene nearer than its search piles.
 
-    OpenCV gives its top candidate, :math:`d_{min}' + n_d' - 1` at the matching resolution, without a
-    sub-pixel step; times the downscale s that is the top, unless it reaches :math:`d_{min} + n_d`, above
-    which every value is NaN: then the top is the largest value below it, :math:`d_{min} + n_d - s/16`.
-    At full resolution that is :math:`d_{min} + n_d - 1`; at 1/2 or 1/4 it is up to s - 1 px lower.
+    OpenCV gives its top candidate at the matching resolution without a sub-pixel step, so the largest value is
+    that candidate times the downscale s: the end of :func:`searched_range` less s (less 1 px at full resolution).
     """
-    low, count = _matching_range(min_disparity, num_disparities, downscale)
-    top = float((low + count - 1) * downscale)
-    end = min_disparity + num_disparities
-    return top if top < end else end - downscale / 16
+    return float(searched_range(min_disparity, num_disparities, downscale)[1] - downscale)
 
 
 def sgbm_disparity(
@@ -261,14 +267,15 @@ def sgbm_disparity(
     are divided by 16. It marks invalid pixels with :math:`16(d_{min} - 1)`,
     including the left band ``x < d_min + n_d`` (right band ``x >= W +
     d_min`` when :math:`d_{min} < 0`), whose pixels have no candidate in the
-    right image; every value outside :math:`[d_{min}, d_{min} + n_d)` becomes
-    NaN.
+    right image; every value below :math:`d_{min}` becomes NaN.
 
     With ``downscale`` :math:`s > 1` both images are padded by edge
     replication to multiples of :math:`s` and averaged over :math:`s \\times s`
     blocks (``cv2.INTER_AREA``); the search range becomes
     :math:`[\\lfloor d_{min}/s \\rfloor, \\lceil (d_{min}+n_d)/s \\rceil)` widened
-    to a multiple of 16. Each low-resolution disparity is multiplied by
+    to a multiple of 16 (:func:`searched_range`: what the widening adds
+    above :math:`d_{min} + n_d` is searched, and a match there kept, as is the
+    wider left band it leaves unmatched). Each low-resolution disparity is multiplied by
     :math:`s` and copied to its :math:`s \\times s` block (nearest-neighbour
     upsampling, which never mixes valid and invalid pixels, so NaN stays
     exactly where matching failed). Block size and penalties keep their
@@ -343,6 +350,6 @@ def sgbm_disparity(
     if downscale > 1:
         disparity = np.repeat(np.repeat(disparity, downscale, axis=0), downscale, axis=1)
         disparity = disparity[:height, :width]
-    outside = (disparity < min_disparity) | (disparity >= min_disparity + num_disparities)
-    disparity[outside] = np.nan
+    # below d_min: OpenCV's invalid marker, or the 1/s range's start, which lies up to s - 1 px below d_min
+    disparity[disparity < min_disparity] = np.nan
     return np.ascontiguousarray(disparity)

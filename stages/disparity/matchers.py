@@ -20,7 +20,7 @@ from dagpipe import Config, stage
 from dagpipe.errors import InputError
 from stages._config import InputFile, TorchDevice, path_from_env, torch_device
 from stages._files import check_readable_file
-from stages.disparity._sgbm import disparity_warnings, highest_disparity, sgbm_disparity
+from stages.disparity._sgbm import disparity_warnings, highest_disparity, searched_range, sgbm_disparity
 from stages.types import Disparity, StereoPair
 
 log = logging.getLogger(__name__)
@@ -80,13 +80,18 @@ def sgbm(config: SgbmConfig, stereo: StereoPair) -> Disparity:
     The search covers ``[min_disparity, min_disparity + num_disparities)``;
     with ``num_disparities: auto`` it reaches the largest disparity the
     source expects (:attr:`StereoPair.max_disparity`, from its nearest
-    depth). Warns when many matches sit at the top of the range, when the
-    unmatched left band is wide, or when few pixels match.
+    depth). At 1/``downscale`` resolution OpenCV searches whole sixteens of
+    candidates, which can reach beyond that end: what it finds there is
+    kept, and the output's ``search`` is what the matcher searched
+    (:func:`stages.disparity._sgbm.searched_range`), so a scene nearer than
+    the search piles at its top and is seen there. Warns when many matches
+    sit at the top of the range, when the unmatched left band is wide, or
+    when few pixels match.
     """
     width = search_width(config, stereo)
     values = sgbm_disparity(stereo.left, stereo.right, **{**config.model_dump(), "num_disparities": width})
+    search = searched_range(config.min_disparity, width, config.downscale)
     highest = highest_disparity(config.min_disparity, width, config.downscale)
-    search = (config.min_disparity, config.min_disparity + width)
     for message in disparity_warnings(values, search=search, highest=highest, left=stereo.left, right=stereo.right):
         log.warning("%s", message)
     return Disparity(values, (float(config.min_disparity), highest))

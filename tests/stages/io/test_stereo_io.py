@@ -417,22 +417,35 @@ class TestPairChecks:
         assert any("only 10% of the pixels" in m for m in disparity_warnings(sparse))
 
     def test_the_highest_disparity_is_the_one_the_matcher_gives_at_every_downscale(self) -> None:
-        """A scene nearer than the search piles at the largest value SGBM can give, which is below the search's
-        end at 1/2 and 1/4 resolution; the matcher's warning sees the pile there too."""
-        from stages.disparity._sgbm import disparity_warnings, highest_disparity, sgbm_disparity
+        """SGBM gives no disparity above the top of its search, and reaches it where a scene is nearer than
+        the search: below the asked search's end at 1/4 resolution (64 px: the top is 60), above it where
+        OpenCV's sixteens of candidates at 1/2 or 1/4 resolution widen the search (48 px: 62 and 60). What the
+        widened search finds is kept; the matcher's warning sees a pile at the top."""
+        from stages.disparity._sgbm import disparity_warnings, highest_disparity, searched_range, sgbm_disparity
 
         rng = np.random.default_rng(0)
         texture = cv2.GaussianBlur(rng.uniform(0, 255, (120, 520)).astype(np.uint8), (3, 3), 0)
-        left, right = (np.stack([texture[:, x : x + 320]] * 3, axis=-1) for x in (100, 180))  # 80 px: beyond every search
+
+        def pair(shift: int) -> tuple[np.ndarray, np.ndarray]:
+            left, right = (np.stack([texture[:, x : x + 320]] * 3, axis=-1) for x in (100, 100 + shift))
+            return left, right
+
         reached = {}
         for downscale in (1, 2, 4):
             for width in (48, 64):
-                values = sgbm_disparity(left, right, num_disparities=width, downscale=downscale)
+                values = sgbm_disparity(*pair(80), num_disparities=width, downscale=downscale)  # beyond every search
                 highest = highest_disparity(0, width, downscale)
                 assert np.nanmax(values) <= highest
+                assert np.isnan(values[:, : searched_range(0, width, downscale)[1]]).all()  # the band it leaves
                 reached[downscale, width] = float(np.nanmax(values)) == highest
-        assert reached[1, 48] and reached[2, 48] and reached[4, 48] and reached[4, 64]
-        assert highest_disparity(0, 64, 4) == 60.0 and highest_disparity(0, 48, 2) == 47.875 and highest_disparity(-16, 64) == 47.0
+        assert reached[1, 48] and reached[4, 48] and reached[4, 64]
+        assert [highest_disparity(0, 48, s) for s in (1, 2, 4)] == [47.0, 62.0, 60.0]
+        assert highest_disparity(0, 64, 4) == 60.0 and highest_disparity(-16, 64) == 47.0
+        assert searched_range(0, 48, 2) == (0, 64) and searched_range(-16, 64) == (-16, 48)
+        for downscale in (2, 4):  # 56 px: beyond the asked 48, inside the 64 searched at 1/2 and 1/4
+            values = sgbm_disparity(*pair(56), num_disparities=48, downscale=downscale)
+            assert np.mean(np.abs(values[np.isfinite(values)] - 56) < downscale / 2) > 0.99
+            assert np.isfinite(values).mean() > 0.7
         piled = np.full((50, 400), 10.0, np.float32)
         piled[:, :64] = np.nan
         piled[:, 200:] = 60.0  # a pile at 1/4 resolution's top, 4 px below the search's end
