@@ -87,9 +87,27 @@ def _pages() -> list[Path]:
 BLOCKS = [block for page in _pages() for block in console_blocks(page)]
 
 
+_DECIMAL = r"[-+]?(?:\d+\.\d*|\.\d+)(?:[eE][-+]?\d+)?|[-+]?\d+[eE][-+]?\d+"
+# A decimal shown in a doc matches one printed within this relative difference: the libraries a fresh install
+# resolves move results in their last digits, and a difference of two close metrics multiplies that (0.002091
+# shown, 0.002089 printed). Integers, words and the order of it all match exactly.
+_DECIMAL_TOLERANCE = 5e-3
+
+
 def _matches(shown: str, line: str) -> bool:
-    pattern = ".*".join(re.escape(part.strip()) for part in shown.split("..."))
-    return re.search(pattern, " ".join(line.split())) is not None
+    """Whether ``line`` prints what ``shown`` shows: "..." stands for anything, runs of whitespace for one
+    space, and each decimal for a decimal within :data:`_DECIMAL_TOLERANCE` of it."""
+    numbers: list[float] = []
+    parts = []
+    for part in shown.split("..."):
+        pieces = re.split(f"({_DECIMAL})", part.strip())
+        numbers += [float(n) for n in pieces[1::2]]
+        parts.append("".join(re.escape(p) if i % 2 == 0 else f"({_DECIMAL})" for i, p in enumerate(pieces)))
+    found = re.search(".*".join(parts), " ".join(line.split()))
+    if found is None:
+        return False
+    printed = [float(n) for n in found.groups()]
+    return all(abs(a - b) <= _DECIMAL_TOLERANCE * max(abs(a), abs(b)) for a, b in zip(numbers, printed))
 
 
 def _check_output(command: Command, output: str) -> None:
@@ -101,6 +119,17 @@ def _check_output(command: Command, output: str) -> None:
             at += 1
         assert at < len(lines), f"$ {command.line}\nshown but not printed: {shown!r}\nprinted:\n{output[-4000:]}"
         at += 1
+
+
+def test_a_shown_line_matches_what_is_printed_and_nothing_else() -> None:
+    shown = "avg_gt_mask_mae_mm 15.69 -> 15.96 +0.274 (+1.7 %) ... 23 stages"
+    assert _matches(shown, "  avg_gt_mask_mae_mm   15.69 -> 15.96   +0.2741 (+1.7 %) in 23 stages")
+    assert _matches("median -0.002091 (-2.8 %)", "median -0.002089 (-2.8 %)")
+    assert not _matches(shown, "avg_gt_mask_mae_mm 15.69 -> 15.96 +0.29 (+1.7 %) in 23 stages")  # a decimal moved
+    assert not _matches(shown, "avg_gt_mask_mae_mm 15.69 -> 15.96 +0.274 (+1.7 %) in 24 stages")  # an integer
+    assert not _matches(shown, "avg_gt_mask_mae_mm 15.69 -> 15.96 -0.274 (+1.7 %) in 23 stages")  # a sign
+    assert not _matches("v5 -> v6", "v5 -> v7") and not _matches("1.5e-3 px", "1.6e-3 px")
+    assert _matches("frame 1/4 t000: ok", "frame 1/4 t000: ok (23/92 stages)")
 
 
 @pytest.mark.slow
