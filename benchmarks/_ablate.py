@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import json
 import re
 import subprocess
 import sys
 import time
+from collections import defaultdict
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -32,3 +34,12 @@ def ablate_fresh(spec: Path, tmp: Path, seeds: int | None, *options: str, label:
     if done.returncode:
         sys.exit(done.stderr)
     return out, time.perf_counter() - start
+
+
+def load_runs(out: Path) -> dict[str, dict[str, dict]]:
+    """``{scene: {version: metrics}}`` from an ablation's out dir (``VERSION+SCENE`` per run)."""
+    runs: dict[str, dict[str, dict]] = defaultdict(dict)
+    for path in sorted(out.glob("*+*/metrics.json")):
+        version, scene = path.parent.name.split("+", 1)
+        runs[scene][version] = json.loads(path.read_text())
+    return dict(runs)

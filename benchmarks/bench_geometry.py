@@ -25,25 +25,19 @@ Run: .venv/bin/python benchmarks/bench_geometry.py [--seeds N]
 from __future__ import annotations
 
 import argparse
-import json
 import tempfile
 from pathlib import Path
 
 import numpy as np
-from _ablate import ROOT, ablate_fresh
+from _ablate import ROOT, ablate_fresh, load_runs
 
 SPEC = ROOT / "benchmarks" / "specs" / "geometry.yaml"
 WIDE_PX = 20.0
 VERSIONS = {"base": "v6", "v1": "v1", "v2": "v2", "before": "v6 as before", "free": "v6, fit unbounded"}
 
 
-def _branches(out: Path, variant: str, seeds: int) -> list[dict]:
-    records = []
-    for condition in ("paper", "dense"):
-        for seed in range(seeds):
-            metrics = json.loads((out / f"{variant}+{condition}-s{seed}" / "metrics.json").read_text())
-            records += [b for b in metrics["branches"] if b.get("gt_diameter_mm")]
-    return records
+def _branches(runs: dict[str, dict[str, dict]], variant: str) -> list[dict]:
+    return [b for versions in runs.values() for b in versions[variant]["branches"] if b.get("gt_diameter_mm")]
 
 
 def _percentiles(values: list[float], points: tuple[float, ...] = (50, 95)) -> str:
@@ -72,8 +66,9 @@ def main() -> None:
         )
         print("|---|---:|---:|---:|---:|---:|---:|---:|")
         rows = {}
+        runs = load_runs(out)
         for variant, label in VERSIONS.items():
-            records = rows[label] = _branches(out, variant, args.seeds)
+            records = rows[label] = _branches(runs, variant)
             wide = [b for b in records if (b.get("gt_width_px") or 0) >= WIDE_PX]
             thin = [b for b in records if (b.get("gt_width_px") or 0) < WIDE_PX]
             flagged = [b for b in records if b.get("width_occluded")]

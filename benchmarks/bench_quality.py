@@ -33,13 +33,11 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import json
 import tempfile
-from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
-from _ablate import ROOT, ablate_fresh
+from _ablate import ROOT, ablate_fresh, load_runs
 from scipy.stats import spearmanr
 
 SPEC = ROOT / "benchmarks" / "specs" / "quality.yaml"
@@ -56,15 +54,6 @@ MEASURES = (
     # a perfect est_mask_mae_mm: how well knowing the kept pixels' error exactly picks by the true branch's
     ("the truth over every kept pixel (gt_mask_mae_mm)", "gt_mask_mae_mm", "avg_gt_mask_mae_mm", 1),
 )
-
-
-def load_runs(out: Path) -> dict[str, dict[str, dict]]:
-    """``{scene: {version: metrics}}`` from an ablation's out dir (``VERSION+SCENE`` per run)."""
-    runs: dict[str, dict[str, dict]] = defaultdict(dict)
-    for path in sorted(out.glob("*+*/metrics.json")):
-        version, scene = path.parent.name.split("+", 1)
-        runs[scene][version] = json.loads(path.read_text())
-    return dict(runs)
 
 
 def seed_of(scene: str) -> str:

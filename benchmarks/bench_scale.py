@@ -17,19 +17,17 @@ Run: .venv/bin/python benchmarks/bench_scale.py [--seeds N]
 from __future__ import annotations
 
 import argparse
-import json
 import tempfile
 from pathlib import Path
 
 import numpy as np
-from _ablate import ROOT, ablate_fresh
+from _ablate import ROOT, ablate_fresh, load_runs
 
 SPEC = ROOT / "benchmarks" / "specs" / "scale.yaml"
 GOALS = (("v2", "recall", None), ("v6", "branch_connected", "thin"))
 
 
-def _values(out: Path, variant: str, condition: str, seed: int, metric: str, flag: str | None) -> list[float]:
-    metrics = json.loads((out / f"{variant}+{condition}-s{seed}" / "metrics.json").read_text())
+def _values(metrics: dict, metric: str, flag: str | None) -> list[float]:
     return [float(b[metric]) for b in metrics["branches"] if b.get(metric) is not None and (flag is None or b.get(flag))]
 
 
@@ -57,6 +55,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="bench-scale-") as tmp:
         out, seconds = ablate_fresh(SPEC, Path(tmp), args.seeds)
         print(f"dagpipe ablate scale.yaml ({args.seeds} seeds x 6 conditions x V2, V6): {seconds:.0f} s")
+        runs = load_runs(out)
         rng = np.random.default_rng(0)
         print("| version | metric | full size | half, converted (default) | vs full | half, raw pixels | vs full |")
         print("|---|---|---:|---:|---:|---:|---:|")
@@ -65,7 +64,7 @@ def main() -> None:
             per_seed = {}
             for size in ("full", "half", "half_raw_pixels"):
                 per_seed[size] = [
-                    _values(out, variant, size, s, metric, flag) + _values(out, variant, f"{size}_dense", s, metric, flag)
+                    _values(runs[f"{size}-s{s}"][variant], metric, flag) + _values(runs[f"{size}_dense-s{s}"][variant], metric, flag)
                     for s in range(args.seeds)
                 ]
             full = np.concatenate(per_seed["full"])
