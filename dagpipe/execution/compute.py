@@ -696,6 +696,8 @@ def _write_outputs(execution: Execution, result: "RunResult", names: Iterable[st
     )
     try:
         export_outputs(out_dir, outputs, result.as_json, index)
+    except DagpipeError:
+        raise  # said already (a cache that cannot be read), not a failure to write
     except OSError as exc:
         where = f" ({exc.filename})" if exc.filename else ""
         raise OutputError(

@@ -244,6 +244,8 @@ def export_run(cache: Cache, record: Mapping[str, Any], out_dir: Path) -> list[P
         raise OutputError("not a folder: the outputs of a run go into a folder", path=str(out_dir))
     try:
         return [_export_one(cache, record, folder, run, out_dir) for folder, run in runs]
+    except DagpipeError:
+        raise  # said already (an output the cache no longer holds), not a failure to write
     except OSError as exc:
         where = f" ({exc.filename})" if exc.filename else ""
         raise OutputError(f"cannot write the run's outputs: {exc.strerror or exc}{where}", path=str(out_dir)) from None

@@ -171,7 +171,8 @@ class TestCommands:
         for entry in (cache_dir / "entries").iterdir():
             subprocess.run(["rm", "-rf", str(entry)], check=True)
         assert main(["runs", "export", first.run_id, "--cache", str(cache_dir), "--out", str(tmp_path / "gone")]) != 0
-        assert "is no longer in the cache" in capsys.readouterr().err
+        err = capsys.readouterr().err
+        assert "is no longer in the cache" in err and "cannot write" not in err
 
     def test_diff_and_report_take_run_ids(self, chain, cache_dir, tmp_path, capsys):
         a = dagpipe.run(dagpipe.load_graph(chain), cache=cache_dir, out_dir=tmp_path / "out").run_id
