@@ -6,7 +6,3 @@ nodes:
     stage: erode
     after: score_filter
     config: {radius: 15}
-  branch_geometry:
-    inputs: {width_masks: score_filter}  # kept by the insert above: widths before erosion
-  photometric_depth:
-    inputs: {masks: score_filter}  # kept by the insert above: the segmenter's masks, the same for every version

@@ -18,6 +18,4 @@ nodes:
     stage: median_smooth
     after: local_outliers
     config: {window: 5}
-  figures:
-    inputs: {before: branch_depth}  # histograms before the depth stages (kept by the inserts above)
 outputs: [disparity, depth, overlap_resolve, median_smooth, point_cloud, branch_geometry, metrics, figures]

@@ -26,6 +26,4 @@ nodes:
     after: guided_filter
     inputs: {entering: branch_depth}  # sigma_d from MAD_k of the depth entering V6 (Eq. mad)
     config: {alpha_d: 1.5, sigma_s: 7.0, sigma_d_from: entering}
-  figures:
-    inputs: {before: branch_depth}  # histograms before the depth stages (kept by the inserts above)
 outputs: [disparity, depth, overlap_resolve, adaptive_bilateral, point_cloud, branch_geometry, metrics, figures]

@@ -89,6 +89,12 @@ def toy_add(config: EmptyConfig, a: Numbers, b: Numbers | None = None) -> Number
     return Numbers(a.values + (0 if b is None else b.values))
 
 
+@stage("toy_compare", outputs={"numbers": Numbers}, pinned=("baseline",))
+def toy_compare(config: EmptyConfig, numbers: Numbers, baseline: Numbers) -> Numbers:
+    """numbers - baseline, the baseline pinned (an insert after its producer leaves it wired there)."""
+    return Numbers(numbers.values - baseline.values)
+
+
 @stage("toy_summary", outputs={"summary": Summary})
 def toy_summary(config: EmptyConfig, numbers: Numbers) -> Summary:
     """Count, sum and mean."""

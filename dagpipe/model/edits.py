@@ -181,7 +181,8 @@ def insert_after(
     """Wire ``node_id`` after ``anchor``: it takes the anchor's output, the anchor's consumers take its output.
 
     Consumer inputs named in ``keep`` as ``(node, port)`` stay wired to the
-    anchor: a file that writes an input explicitly means that wiring.
+    anchor: a file that writes an input explicitly means that wiring. So do
+    the inputs a stage pins (:attr:`Port.pinned`).
     """
     if anchor not in raw.nodes:
         return [Problem(f"'after' names an unknown node{did_you_mean(anchor, raw.nodes)}", file=file, node=node_id, field="after")]
@@ -203,7 +204,9 @@ def insert_after(
         if consumer.id == node_id or (consumer.id, port) in keep:
             continue
         consumer_stage = registry.get(consumer.stage or "")
-        if consumer_stage is not None and port in consumer_stage.inputs and issubclass(out_type, consumer_stage.inputs[port].type):
+        if consumer_stage is None or port not in consumer_stage.inputs or consumer_stage.inputs[port].pinned:
+            continue
+        if issubclass(out_type, consumer_stage.inputs[port].type):
             output = resolve_output(ref, anchor_stage)
             if output is not None and issubclass(anchor_stage.outputs[output].type, out_type):
                 consumer.inputs[port] = node_id

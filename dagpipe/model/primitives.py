@@ -19,7 +19,7 @@ import inspect
 import types
 import typing
 from dataclasses import dataclass, field
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Iterable, Mapping
 
 from pydantic import BaseModel, ConfigDict, ValidationInfo, field_validator
 
@@ -91,9 +91,13 @@ def file_fields(config_type: type[BaseModel], *, per_frame: bool = False) -> lis
 
 @dataclass(frozen=True, slots=True)
 class Port:
+    """A stage's input or output. ``pinned``: an input the stage measures against as its producer made it,
+    which a node inserted after that producer (``after:``) leaves wired there."""
+
     name: str
     type: type[Data]
     optional: bool = False
+    pinned: bool = False
 
     @property
     def type_label(self) -> str:
@@ -154,13 +158,18 @@ def stage(
     *,
     outputs: Mapping[str, Any] | None = None,
     version: str | None = None,
+    pinned: Iterable[str] = (),
 ) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
     """Register ``fn`` as the stage ``name`` and return ``fn`` unchanged.
 
     ``outputs`` maps output names to types; without it the return
     annotation gives a single output called ``out``. ``version`` is a salt
     for the cache key, for changes the code fingerprint cannot see.
+    ``pinned`` names the inputs the stage measures against as their
+    producer made them (:attr:`Port.pinned`): a variant that inserts a
+    filter after that producer filters the other consumers' data, not these.
     """
+    pinned = frozenset(pinned)
 
     def register(fn: Callable[..., Any]) -> Callable[..., Any]:
         where = f"stage '{name}' ({fn.__module__}.{fn.__qualname__})"
@@ -176,7 +185,9 @@ def stage(
             if param.name not in hints:
                 raise TypeError(f"{where}: input '{param.name}' has no type annotation; add ': SomeDataType'")
             port_type, optional = _port_type(hints[param.name], f"{where} input '{param.name}'")
-            inputs[param.name] = Port(param.name, port_type, optional or param.default is None)
+            inputs[param.name] = Port(param.name, port_type, optional or param.default is None, param.name in pinned)
+        if pinned - inputs.keys():
+            raise TypeError(f"{where}: pinned names no input of it: {sorted(pinned - inputs.keys())}")
         declared = outputs if outputs is not None else {"out": hints.get("return")}
         out_ports = {}
         for out_name, annotation in declared.items():

@@ -42,7 +42,7 @@ def describe_stage(stage: Stage) -> dict[str, Any]:
         "summary": stage.summary,
         "doc": stage.doc,
         "module": stage.module,
-        "inputs": [{"name": p.name, "type": p.type_label} for p in stage.inputs.values()],
+        "inputs": [{"name": p.name, "type": p.type_label + (" (pinned)" if p.pinned else "")} for p in stage.inputs.values()],
         "outputs": [{"name": p.name, "type": p.type_label} for p in stage.outputs.values()],
         "config": [
             {

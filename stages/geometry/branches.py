@@ -157,7 +157,7 @@ def measure_branch(
     return BranchRecord(**record)
 
 
-@stage("branch_geometry", outputs={"geometry": BranchGeometry})
+@stage("branch_geometry", outputs={"geometry": BranchGeometry}, pinned=("width_masks",))
 def branch_geometry(
     config: BranchGeometryConfig,
     clouds: PointClouds,

@@ -32,7 +32,7 @@ class FiguresConfig(Config):
     view_points: int = Field(4000, ge=10, le=1_000_000, description="interactive 3-D view: points per branch at most")
 
 
-@stage("figures", outputs={"figures": Figures})
+@stage("figures", outputs={"figures": Figures}, pinned=("before",))
 def figures(
     config: FiguresConfig,
     stereo: StereoPair,

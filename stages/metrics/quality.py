@@ -43,8 +43,9 @@ class PhotometricDepthConfig(Config):
     min_zncc: float = Field(0.95, gt=0, le=1, description="a sure match: its ZNCC at least this ...")
     min_peak_gap: float = Field(0.05, ge=0, le=2, description="... and this far above the best ZNCC away from it")
     peak_exclusion: PixelRadius = Field(4, ge=1, description="'away': more than this many disparities from the best (px)")
+    # at least 1 px: a piece is a median of pixels, and a finer one only asks for a profile of empty pieces
     profile_bin: PixelLength = Field(
-        20.0, gt=0, description="length of the pieces along a mask its sure matches' profile is a median of (px)"
+        20.0, ge=1, description="length of the pieces along a mask its sure matches' profile is a median of (px)"
     )
     max_profile_residual: PixelLength = Field(
         4.0, gt=0, description="a sure match is kept within this of its mask's profile of sure matches (px of disparity)"
@@ -61,22 +62,27 @@ def _search(disparity: np.ndarray, upper: int, margin: float) -> tuple[int, int]
     return (low, high) if high - low >= 2 else None
 
 
-def search_limit(stereo: StereoPair, disparity: np.ndarray) -> int:
-    """The largest disparity searched: the source's bound, else the matched disparity's largest."""
-    if stereo.max_disparity is not None:
-        return int(math.ceil(stereo.max_disparity))
-    finite = disparity[np.isfinite(disparity)]
-    return int(math.ceil(finite.max())) if finite.size else 0
+def search_limit(stereo: StereoPair, disparity: Disparity, margin: float) -> int:
+    """The largest disparity the reference searches: the larger of the source's bound and the matcher's top,
+    its search's (a block matcher's), else its largest match widened by ``margin`` (a network's, which has no
+    top). Never below the matcher's: a branch it found nearer than the source expected would otherwise be
+    matched against a search cut short, where the best ZNCC is a false match below the true one."""
+    if disparity.search is not None:
+        top = disparity.search[1]
+    else:
+        finite = disparity.values[np.isfinite(disparity.values)]
+        top = float(finite.max()) + margin if finite.size else 0.0
+    return int(math.ceil(max(top, stereo.max_disparity or 0.0)))
 
 
-@stage("photometric_depth", outputs={"reference": BranchDepths})
+@stage("photometric_depth", outputs={"reference": BranchDepths}, pinned=("masks", "disparity"))
 def photometric_depth(config: PhotometricDepthConfig, stereo: StereoPair, masks: MaskSet, disparity: Disparity) -> BranchDepths:
     """Each mask's depth where its pixels match the right image surely, by ZNCC on windows of its own pixels.
 
     For each pixel p of mask M_k, the ZNCC ρ(p, d) of the grey window W(p) ∩ M_k with the right image
     shifted by d (:func:`stages.metrics._matching.masked_zncc`), for d over the mask's search: the
-    5th-95th percentile of the matched ``disparity`` on M_k widened by ``search_margin`` (the whole range
-    up to the source's largest disparity for a mask with almost none). A match is sure where the best ρ is
+    5th-95th percentile of the matched ``disparity`` on M_k widened by ``search_margin``, up to the larger
+    of the source's largest disparity and the matcher's (the whole range for a mask with almost none). A match is sure where the best ρ is
     at least ``min_zncc``, at least ``min_peak_gap`` above the best ρ more than ``peak_exclusion``
     disparities away (no second candidate) and inside the search; its disparity is refined to a sub-pixel
     by a parabola. A false match can be sure by its peak but stands alone: the sure matches of a mask
@@ -97,7 +103,7 @@ def photometric_depth(config: PhotometricDepthConfig, stereo: StereoPair, masks:
     for name, shape in (("masks", masks.masks.shape), ("disparity", disparity.values.shape)):
         check_size(shape, stereo.shape, what=f"the {name} are", against="the stereo pair is", field=name, fix=_AT_PAIR)
     grey_left, grey_right = _grey(stereo.left), _grey(stereo.right)
-    upper = search_limit(stereo, disparity.values)
+    upper = search_limit(stereo, disparity, config.search_margin)
     half = config.window // 2
     crops = branch_crops(disparity.values, masks)
     side = max(int(round(config.tile)), 1)
@@ -147,7 +153,7 @@ class BranchQualityConfig(Config):
     reach: PixelLength = Field(
         96.0, gt=0, description="an unmatched pixel is compared with the nearest sure match of its branch within this distance (px)"
     )
-    axis_bin: PixelLength = Field(20.0, gt=0, description="length of the pieces along a branch its depth profile is a median of (px)")
+    axis_bin: PixelLength = Field(20.0, ge=1, description="length of the pieces along a branch its depth profile is a median of (px)")
     # the noise fields are this frame's pixels, not converted: a match's sub-pixel precision does not grow
     # with the frame; sample sizes (min_noise_pixels, min_gain_pixels) are this frame's pixels at any scale
     noise_px: float | None = Field(
@@ -244,6 +250,12 @@ def branch_quality(
         box = branch_depths.box(k)
         z = branch_depths.depths[k]
         kept = branch_depths.masks[k] & np.isfinite(z)
+        if (z[kept] <= 0).any():
+            raise InputError(
+                f"branch {branch_id}'s depth holds values of 0 mm or less (at or behind the camera), which no depth can "
+                "be: a pixel without a depth is NaN",
+                field="branch_depths",
+            )
         rows, cols = np.nonzero(kept)
         r = references.get(branch_id)
         if r is None:

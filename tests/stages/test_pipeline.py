@@ -19,6 +19,23 @@ SAMPLES = {
 }
 
 
+def test_a_mask_filter_inserted_in_a_variant_leaves_the_judges_on_the_segmenters_masks(tmp_path):
+    """V1 with an erosion inserted after the segmenter's masks, as a user writes a variant: the version's masks
+    are eroded, while the reference of the score without truth, the widths and the histograms' 'before' stay
+    on what they measure against (their inputs are references)."""
+    variant = tmp_path / "v1_eroded.yaml"
+    variant.write_text(f"extends: {GRAPHS / 'v1.yaml'}\nnodes:\n  erode: {{stage: erode, after: score_filter}}\n")
+    graph = dagpipe.load_graph(variant)
+    wired = {(node, port): str(ref) for node, n in graph.nodes.items() for port, ref in n.inputs.items()}
+    assert wired["branch_depth", "masks"] == "erode.masks"
+    assert wired["photometric_depth", "masks"] == wired["branch_geometry", "width_masks"] == "score_filter.masks"
+    assert wired["photometric_depth", "disparity"] == "disparity.disparity"
+    eroded_twice = tmp_path / "v2_denoised.yaml"  # a depth filter after V2's branch depths: 'before' stays
+    eroded_twice.write_text(f"extends: {GRAPHS / 'v2.yaml'}\nnodes:\n  median_smooth: {{stage: median_smooth, after: branch_depth}}\n")
+    wired = {(node, port): str(ref) for node, n in dagpipe.load_graph(eroded_twice).nodes.items() for port, ref in n.inputs.items()}
+    assert wired["figures", "before"] == "branch_depth.branch_depths" and wired["figures", "after"] == "median_smooth.branch_depths"
+
+
 @pytest.fixture(scope="module", params=sorted(SAMPLES))
 def runs(request, tmp_path_factory):
     cache = tmp_path_factory.mktemp("cache")

@@ -6,10 +6,11 @@ from pathlib import Path
 
 import pytest
 
-from dagpipe import load_graph
+from dagpipe import load_graph, stage
 from dagpipe.cli import main
 from dagpipe.errors import GraphError
 from tests.conftest import write
+from tests.toy_stages import toy_add
 
 CHAIN = """
 name: chain
@@ -125,6 +126,21 @@ drop: [clip]
         assert str(graph.nodes["scale"].inputs["numbers"]) == "extra.numbers"
         assert str(graph.nodes["extra"].inputs["numbers"]) == "make.numbers"
         assert str(graph.nodes["summary"].inputs["numbers"]) == "scale.numbers"
+
+    def test_insert_leaves_a_pinned_input_wired_to_its_producer(self, tmp_path):
+        write(
+            tmp_path / "g.yaml",
+            "nodes:\n  make: {stage: toy_make}\n  scale: {stage: toy_scale, inputs: {numbers: make}}\n"
+            "  compare: {stage: toy_compare, inputs: {numbers: make, baseline: make}}\n",
+        )
+        graph = load_graph(write(tmp_path / "v.yaml", "extends: g.yaml\nnodes:\n  clip: {stage: toy_clip, after: make}\n"))
+        assert {port: str(ref) for port, ref in graph.nodes["compare"].inputs.items()} == {
+            "numbers": "clip.numbers",
+            "baseline": "make.numbers",
+        }
+        assert str(graph.nodes["scale"].inputs["numbers"]) == "clip.numbers"
+        with pytest.raises(TypeError, match="pinned names no input of it"):
+            stage("toy_bad_reference", pinned=("nosuch",))(toy_add)
 
     def test_insert_keeps_inputs_the_same_file_writes(self, tmp_path):
         base = write(

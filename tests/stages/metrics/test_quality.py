@@ -201,6 +201,34 @@ def test_a_disparity_without_a_search_has_no_top_to_pile_at():
     assert quality.branches[0].quality_reason is None and quality.branches[0].est_mask_mae_mm is not None
 
 
+def test_the_reference_searches_as_far_as_the_matcher_did_beyond_the_sources_bound():
+    """A branch nearer than the source expects (its bound 20 px; the band is at 30) that the matcher found: the
+    reference's search reaches the matcher's top, not the bound, where the best ZNCC would be a false match."""
+    from dataclasses import replace
+
+    pair, masks = _textured_pair()
+    near = replace(pair, max_disparity=20.0)
+    for disparity in (_matched(pair, masks, 30.0, search=(0.0, 47.0)), _matched(pair, masks, 30.0)):  # SGBM's; a network's
+        reference = photometric_depth(PhotometricDepthConfig(window=9), near, masks, disparity)
+        z = reference.depths[0][reference.masks[0]]
+        assert np.isfinite(z).mean() > 0.8 and np.median(np.abs(FB / z[np.isfinite(z)] - 30.0)) < 0.05
+
+
+def test_a_depth_at_or_behind_the_camera_and_a_bin_below_a_pixel_are_refused():
+    from pydantic import ValidationError
+
+    from dagpipe.errors import InputError
+
+    pair, masks = _textured_pair()
+    depth = np.full(masks.masks[0].shape, FB / 30.0)
+    depth[52, 100] = 0.0
+    with pytest.raises(InputError, match="branch 1's depth holds values of 0 mm or less"):
+        _quality(pair, masks, depth)
+    for config, field in ((BranchQualityConfig, "axis_bin"), (PhotometricDepthConfig, "profile_bin")):
+        with pytest.raises(ValidationError, match=field):
+            config(**{field: 1e-12})
+
+
 def test_a_branch_in_the_unmatched_band_has_no_score():
     pair, masks = _textured_pair()
     disparity = _matched(pair, masks, 30.0)
