@@ -116,6 +116,7 @@ class Stage:
     version: str | None = None
     doc: str = ""
     module: str = field(default="")
+    measures: bool = False  # its config is how a result is judged (a metric, a score), not how it is made
 
     def __call__(self, config: Config, **inputs: Any) -> dict[str, Any]:
         result = self.fn(config, **inputs)
@@ -159,6 +160,7 @@ def stage(
     outputs: Mapping[str, Any] | None = None,
     version: str | None = None,
     pinned: Iterable[str] = (),
+    measures: bool = False,
 ) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
     """Register ``fn`` as the stage ``name`` and return ``fn`` unchanged.
 
@@ -168,6 +170,8 @@ def stage(
     ``pinned`` names the inputs the stage measures against as their
     producer made them (:attr:`Port.pinned`): a variant that inserts a
     filter after that producer filters the other consumers' data, not these.
+    ``measures``: the stage judges a result (a metric, a score), so its
+    config is the ruler, which a tuning must not search.
     """
     pinned = frozenset(pinned)
 
@@ -202,6 +206,7 @@ def stage(
             version=version,
             doc=inspect.getdoc(fn) or "",
             module=fn.__module__,
+            measures=measures,
         )
         existing = _REGISTRY.get(name)
         if existing is not None and (existing.module, existing.fn.__qualname__) != (fn.__module__, fn.__qualname__):

@@ -125,9 +125,9 @@ def find_runs(root: str | os.PathLike[str]) -> list[RunOutputs]:
         return [_read_run(root, root.name)]
     dirs = {p.name: p for p in root.iterdir() if p.is_dir() and (p / "run.json").is_file()}
     order = sorted(dirs, key=_natural)
-    try:
+    try:  # an ablation's variants are those it lists: folders an earlier ablation left here are not part of it
         listed = [v.get("dir") for v in read_json(root / "ablation.json")["variants"]]
-        order = [d for d in listed if d in dirs] + [d for d in order if d not in listed]
+        order = [d for d in listed if d in dirs] or order
     except (OSError, ValueError, KeyError, TypeError, AttributeError):
         pass
     try:  # a dataset's frames are those of its last run: older frames left in the folder are not part of it

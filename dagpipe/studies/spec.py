@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from dagpipe.errors import GraphError, Problem, quote
+from dagpipe.fileio import safe_component
 from dagpipe.model.edits import apply_overrides, drop_node, replace_stage
 from dagpipe.model.graph import Graph, RawGraph, build_graph, did_you_mean
 from dagpipe.model.loader import load_raw, read_yaml
@@ -269,6 +270,19 @@ def expand(
     names = [v.name for v in variants]
     for name in sorted({n for n in names if names.count(n) > 1}):
         problems.append(Problem(f"two variants are called '{name}'", file=spec.file, field="name"))
+    # each variant's outputs go to a folder of its name: names apart that a path cannot hold apart would share one
+    folders = {n: safe_component(n) for n in names}
+    for folder in sorted(set(folders.values())):
+        sharing = sorted(n for n, f in folders.items() if f == folder)
+        if len(sharing) > 1:
+            problems.append(
+                Problem(
+                    f"variants {' and '.join(quote(n) for n in sharing)} would write to one folder, '{folder}': name them apart "
+                    "in letters, digits or -_.=,+",
+                    file=spec.file,
+                    field="name",
+                )
+            )
     if problems:
         raise GraphError(problems)
     return variants

@@ -65,7 +65,7 @@ from dagpipe.execution.hooks import Hook, Hooks, RunStart, TrialEvent
 from dagpipe.execution.records import keep_record, recording, run_record
 from dagpipe.fileio import open_regular, write_text
 from dagpipe.model.dataset import Frame
-from dagpipe.model.graph import build_graph, did_you_mean, node_records
+from dagpipe.model.graph import build_graph, did_you_mean
 from dagpipe.model.loader import load_raw, read_yaml
 from dagpipe.model.raw import good_name
 from dagpipe.model.registry import registry
@@ -327,6 +327,7 @@ class TuningResult:
     best: dict[str, Any]
     best_value: float
     trials: int
+    pruned: int  # trials with nothing to score (their objective null), not counted in ``trials``
     base_value: dict[str, float]  # "train", "held_out" (all held-out scenes), "held_out_seeds", "other_conditions"
     tuned_value: dict[str, float]
     importances: dict[str, float]
@@ -343,6 +344,7 @@ class TuningResult:
             "direction": self.spec.direction,
             "objective": self.spec.objective,
             "trials": self.trials,
+            "pruned": self.pruned,
             "best": self.best,
             "best_value": self.best_value,
             "train": {"base": self.base_value.get("train"), "tuned": self.tuned_value.get("train")},
@@ -364,7 +366,9 @@ class TuningResult:
         lines = [
             f"# Tuning {self.spec.name}: {self.spec.direction} {objective}",
             "",
-            f"{self.trials} trials; the cache served {self.stage_runs_cached} of {self.stage_runs} stage runs "
+            f"{self.trials} trials"
+            + (f" ({self.pruned} more pruned: nothing to score)" if self.pruned else "")
+            + f"; the cache served {self.stage_runs_cached} of {self.stage_runs} stage runs "
             f"({_share(self.stage_runs_cached, self.stage_runs)})."
             + (f" Best configuration: `{self.graph_file.name}`." if self.graph_file else ""),
             "",
@@ -425,6 +429,7 @@ class _Evaluator:
         self.spec, self.cache, self.registry, self.pool = spec, cache, registry, pool
         self.base = load_raw(spec.base, registry)
         self.runs = self.cached = 0
+        self.keys: list[list[tuple[str, str | None]]] = []  # the last call's nodes' keys, one list per scene
 
     def __call__(self, params: Mapping[str, Any], scenes: list[dict[str, Any]]) -> float:
         """The objective over ``scenes``: the frames of one scheduler run, side by side on a pool or cluster."""
@@ -439,10 +444,11 @@ class _Evaluator:
             frames.append(Frame(raw.name, graph))
             targets[raw.name] = [graph.metrics] if graph.metrics else None
         done = run_frames(frames, self.cache, targets=targets, pool=self.pool, record=False)
-        values = []
+        values, self.keys = [], []
         for outcome in done.frames:
             if outcome.result is None:
                 raise outcome.failure()
+            self.keys.append(sorted(outcome.result.keys.items()))
             self.runs += len(outcome.result.status)
             self.cached += sum(1 for s in outcome.result.status.values() if s == "cached")
             values.append(_objective(outcome.result.metrics, self.spec.objective, outcome.name))
@@ -469,6 +475,8 @@ def _each_warning_once() -> Iterator[None]:
     seen: set[str] = set()
 
     def first(record: logging.LogRecord) -> bool:
+        if getattr(record, "each_trial", False):  # about one trial: never the same as another's
+            return True
         message = record.getMessage().split(": ", 1)[-1]  # the same warning of another scene's graph too
         if message in seen:
             return False
@@ -623,10 +631,10 @@ def _tune(spec: TuneSpec, cache: Any, out: Path, *, trials: int | None, hooks: H
     base_value = {"train": evaluate({}, train)}
     folder, database = _study_files(cache.root, spec.name)
     storage = f"sqlite:///{database}"
-    # the base's content too: a study of an edited base graph is another study, never resumed
-    base_graph = build_graph(load_raw(spec.base, stages), stages)
-    base_content = {n: {"stage": base_graph.nodes[n].stage.name, **r} for n, r in node_records(base_graph).items()}
-    name = f"{spec.name}-{spec.digest}-{hashlib.sha256(json.dumps(base_content, sort_keys=True, default=str).encode()).hexdigest()[:8]}"
+    # the base's keys too (each scene's nodes: configs, files' contents, stages' code): a study of an
+    # edited base graph, of frames whose files changed or of changed code is another study, never resumed
+    base_content = hashlib.sha256(json.dumps(evaluate.keys).encode()).hexdigest()[:8]
+    name = f"{spec.name}-{spec.digest}-{base_content}"
     optuna.logging.set_verbosity(optuna.logging.ERROR)  # a failed trial is dagpipe's error to report, not Optuna's traceback
     import fcntl  # lazy: POSIX only, so the module imports everywhere
 
@@ -659,7 +667,7 @@ def _tune(spec: TuneSpec, cache: Any, out: Path, *, trials: int | None, hooks: H
             value = evaluate(params, train)
         except EmptyObjective as exc:
             # an empty result is a result: this trial has nothing to score, the study goes on
-            logging.getLogger("dagpipe").warning("trial %d is pruned: %s", trial.number, exc)
+            logging.getLogger("dagpipe").warning("trial %d is pruned: %s", trial.number, exc, extra={"each_trial": True})
             raise optuna.TrialPruned(str(exc)) from None
         # no deep copy of every trial at every trial: that made a long study quadratic
         complete = study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
@@ -672,8 +680,8 @@ def _tune(spec: TuneSpec, cache: Any, out: Path, *, trials: int | None, hooks: H
         with _each_warning_once():  # a cached stage repeats its warnings in every trial that reads it
             study.optimize(objective, n_trials=remaining, catch=(), callbacks=[enough])
     complete = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
+    pruned = sum(1 for t in study.trials if t.state == optuna.trial.TrialState.PRUNED)
     if not complete:
-        pruned = sum(1 for t in study.trials if t.state == optuna.trial.TrialState.PRUNED)
         why = (
             f"all {pruned} were pruned, their objective null (nothing kept to score)"
             if pruned
@@ -714,6 +722,7 @@ def _tune(spec: TuneSpec, cache: Any, out: Path, *, trials: int | None, hooks: H
         best,
         float(study.best_value),
         len(complete),
+        pruned,
         base_value,
         tuned_value,
         importances,
@@ -735,7 +744,26 @@ def is_tune_spec(path: str | os.PathLike[str]) -> bool:
 
 def check_space(spec: TuneSpec, stages: Mapping[str, Any]) -> None:
     """Build the base with each end of every dimension, on the first training scene and on every held-out
-    one: a typo or a value a stage refuses is an error before any trial runs."""
+    one: a typo or a value a stage refuses is an error before any trial runs. A dimension of a node that
+    measures the results (:attr:`Stage.measures`) is refused: each trial would be judged by another ruler."""
+    base = load_raw(spec.base, stages)
+    problems = []
+    for dimension in spec.space:
+        node_id = dimension.name.split(".", 1)[0]
+        node = base.nodes.get(node_id)
+        stage = stages.get(node.stage or "") if node is not None else None
+        if stage is not None and stage.measures:
+            problems.append(
+                Problem(
+                    f"node '{node_id}' (stage '{stage.name}') measures the results the objective is made of: a trial "
+                    "that changed it would change how the trials are judged, not what they measure; tune the "
+                    "nodes that make the results",
+                    file=spec.file,
+                    field=f"space.{dimension.name}",
+                )
+            )
+    if problems:
+        raise GraphError(problems)
     scenes = scene_edits(spec.scenes)[:1] + spec.held_out
     for dimension in spec.space:
         ends: list[Any] = list(dimension.choices) if dimension.kind in ("drop", "choice") else [dimension.low, dimension.high]

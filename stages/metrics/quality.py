@@ -75,7 +75,7 @@ def search_limit(stereo: StereoPair, disparity: Disparity, margin: float) -> int
     return int(math.ceil(max(top, stereo.max_disparity or 0.0)))
 
 
-@stage("photometric_depth", outputs={"reference": BranchDepths}, pinned=("masks", "disparity"))
+@stage("photometric_depth", outputs={"reference": BranchDepths}, pinned=("masks", "disparity"), measures=True)
 def photometric_depth(config: PhotometricDepthConfig, stereo: StereoPair, masks: MaskSet, disparity: Disparity) -> BranchDepths:
     """Each mask's depth where its pixels match the right image surely, by ZNCC on windows of its own pixels.
 
@@ -199,7 +199,7 @@ def _untrusted(
     return None
 
 
-@stage("branch_quality", outputs={"quality": BranchQuality})
+@stage("branch_quality", outputs={"quality": BranchQuality}, measures=True)
 def branch_quality(
     config: BranchQualityConfig, branch_depths: BranchDepths, reference: BranchDepths, disparity: Disparity, stereo: StereoPair
 ) -> BranchQuality:

@@ -165,7 +165,7 @@ def _disparity_metrics(disparity: Disparity, truth: GroundTruth) -> dict[str, An
     return values
 
 
-@stage("metrics", outputs={"metrics": Metrics}, pinned=("segments",))
+@stage("metrics", outputs={"metrics": Metrics}, pinned=("segments",), measures=True)
 def metrics(
     config: MetricsConfig,
     branch_depths: BranchDepths,

@@ -305,6 +305,17 @@ class TestReport:
         assert box_title("branches", "depth_box_mm") == "depth per branch (mm)"
 
     @pytest.mark.slow
+    def test_an_ablations_report_holds_its_variants_not_folders_left_by_an_earlier_one(self, tmp_path):
+        graph = write(tmp_path / "plotted.yaml", GRAPH)
+        out = tmp_path / "out"
+        assert main(["run", str(graph), "--cache", str(tmp_path / "cache"), "--out", str(out / "leftover"), "-q"]) == 0
+        write(tmp_path / "spec.yaml", SPEC)
+        assert main(["ablate", str(tmp_path / "spec.yaml"), "--cache", str(tmp_path / "cache"), "--out", str(out), "-q"]) == 0
+        from dagpipe.presentation.report import find_runs
+
+        assert [r.name for r in find_runs(out)] == ["base", "factor=2", "factor=5"]
+
+    @pytest.mark.slow
     def test_runs_in_natural_order(self, tmp_path):
         graph = write(tmp_path / "plotted.yaml", GRAPH)
         for name in ("v10", "v2", "v1"):

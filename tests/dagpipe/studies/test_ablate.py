@@ -64,6 +64,16 @@ class TestExpansion:
         assert "variant 'limit=-1'" in err and "field 'limit'" in err
         assert not cache.exists()
 
+    def test_variants_whose_names_would_share_a_folder_are_refused(self, chain, tmp_path, capsys):
+        spec = write(
+            tmp_path / "s.yaml",
+            "base: chain.yaml\nvariants:\n  - {name: 'tau 2.5', set: {scale.factor: 2.5}}\n  - {name: tau_2.5, set: {scale.factor: 5}}\n",
+        )
+        assert main(["ablate", str(spec), "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "out"), "-q"]) == 2
+        err = capsys.readouterr().err
+        assert "variants 'tau 2.5' and 'tau_2.5' would write to one folder, 'tau_2.5'" in err and "field 'name'" in err
+        assert not (tmp_path / "out").exists()
+
     def test_spec_needs_a_base(self, tmp_path):
         with pytest.raises(GraphError, match="base"):
             load_spec(write(tmp_path / "s.yaml", "variants: [{drop: [x]}]\n"))

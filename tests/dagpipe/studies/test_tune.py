@@ -257,6 +257,42 @@ def test_a_weighted_objective_is_the_weighted_sum_of_its_metrics(tmp_path):
     assert result.base_value["train"] == pytest.approx(expected)
 
 
+def test_a_study_of_frames_whose_files_changed_is_another_study(tmp_path):
+    """The same spec and base over files that now hold other frames: the trials of the old frames are not resumed."""
+    frame = write(tmp_path / "frame.txt", " ".join(str(v) for v in np.linspace(-1, 1, 50)))
+    write(
+        tmp_path / "bowl.yaml",
+        BOWL.replace("GAIN", "5.0").replace("{stage: toy_make, config: {n: 50}}", f"{{stage: toy_folder, config: {{path: {frame}}}}}"),
+    )
+    text = SPEC.replace("scenes: {node: make, seeds: [0, 1, 2]}\nheld_out: {seeds: [7]}\n", "").replace("slices: 3", "slices: 0")
+    spec = load_tune_spec(write(tmp_path / "tune.yaml", text + "scenes: {node: make, seeds: null, conditions: {one: {}}}\n"))
+    numbers: list[int] = []
+    tune(spec, tmp_path / "cache", tmp_path / "out", trials=3, hooks=_Trials(numbers))
+    frame.write_text(" ".join(str(v) for v in np.linspace(0, 2, 50)))  # the same path, another frame
+    tune(spec, tmp_path / "cache", tmp_path / "out", trials=3, hooks=_Trials(numbers))
+    assert numbers == [0, 1, 2, 0, 1, 2]
+
+
+def test_a_space_over_what_measures_the_results_is_refused(tmp_path):
+    """Tuning the score's own settings moves the ruler, not the depth: refused before any trial, as is the metrics'."""
+    from dagpipe.model.registry import registry
+    from dagpipe.studies.tune import check_space
+    from tests.conftest import ROOT
+
+    text = (
+        f"name: t\nbase: {ROOT / 'graphs' / 'v6.yaml'}\n"
+        "space: {branch_quality.noise_px: {low: 0.01, high: 2.0}, photometric_depth.min_zncc: {low: 0.9, high: 0.99}, "
+        "adaptive_bilateral.alpha_d: {low: 1, high: 2}}\n"
+        "objective: {minimize: avg_est_mask_mae_mm}\nscenes: {node: stereo, seeds: [0]}\n"
+    )
+    spec = load_tune_spec(write(tmp_path / "t.yaml", text))
+    with pytest.raises(GraphError) as error:
+        check_space(spec, registry())
+    said = str(error.value)
+    assert "node 'branch_quality' (stage 'branch_quality') measures the results" in said and "space.branch_quality.noise_px" in said
+    assert "node 'photometric_depth'" in said and "adaptive_bilateral" not in said
+
+
 @pytest.mark.parametrize(
     "old, new, message",
     [
@@ -280,7 +316,11 @@ def test_a_trial_with_an_empty_result_is_pruned_and_the_study_goes_on(tmp_path, 
     values = [v for _, v in result.slices["bowl.x"]]
     assert any(math.isnan(v) for v in values) and any(math.isfinite(v) for v in values)
     assert (tmp_path / "out" / "tuning.json").is_file() and result.graph_file.is_file()
-    assert any("is pruned" in r.getMessage() and "null" in r.getMessage() for r in caplog.records)
+    said = [r.getMessage() for r in caplog.records if "is pruned" in r.getMessage()]
+    assert said and all("null" in m for m in said)
+    # every pruned trial is said and counted, apart from the completed ones
+    assert len(said) == result.pruned == json.loads((tmp_path / "out" / "tuning.json").read_text())["pruned"]
+    assert f"({result.pruned} more pruned" in (tmp_path / "out" / "tuning.md").read_text()
 
 
 class _Trials(Hook):
