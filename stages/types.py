@@ -10,6 +10,7 @@ so versions can be compared branch by branch.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import hashlib
 import json
@@ -58,6 +59,7 @@ __all__ = [
     "Depth",
     "MaskSet",
     "BranchDepths",
+    "PhotometricReference",
     "PointClouds",
     "Metrics",
     "GroundTruth",
@@ -111,6 +113,14 @@ class StereoPair(Data):
     @property
     def shape(self) -> tuple[int, int]:
         return self.left.shape[:2]
+
+    def digest(self) -> str:
+        """A digest of the two views and the calibration: two stages can tell they were given the same pair."""
+        h = hashlib.blake2b(digest_size=16)
+        for view in (self.left, self.right):
+            h.update(np.ascontiguousarray(view).tobytes())
+        h.update(json.dumps([getattr(self.calibration, f.name) for f in fields(self.calibration)]).encode())
+        return h.hexdigest()
 
 
 @dataclass(frozen=True, eq=False)
@@ -238,7 +248,7 @@ class BranchDepths(Data):
         return int(self.ids.shape[0])
 
     def with_depths(self, depths: list[np.ndarray]) -> "BranchDepths":
-        return BranchDepths(self.ids, self.boxes, self.masks, tuple(depths), self.shape)
+        return dataclasses.replace(self, depths=tuple(depths))  # a subclass's own fields kept
 
     def digest(self) -> str:
         """A digest of the ids, boxes, masks and depths: two stages can tell they were given the same branches."""
@@ -274,6 +284,14 @@ class BranchDepths(Data):
         if r0 < r1 and c0 < c1:
             out[r0 - box.y0 : r1 - box.y0, c0 - box.x0 : c1 - box.x0] = self.depths[k][r0 - own.y0 : r1 - own.y0, c0 - own.x0 : c1 - own.x0]
         return out
+
+
+@dataclass(frozen=True, eq=False)
+class PhotometricReference(BranchDepths):
+    """:class:`BranchDepths` of a reference measured on a pair, and ``pair``, that pair's
+    :meth:`StereoPair.digest`: a stage that judges a depth by it can tell it is of the same frame."""
+
+    pair: str = ""
 
 
 @dataclass(frozen=True, eq=False)

@@ -23,7 +23,7 @@ from stages._config import Fraction, PixelArea, PixelLength, PixelRadius, PixelW
 from stages._validate import check_size
 from stages.depth.conversion import branch_crops, disparity_to_depth, unmatched_band
 from stages.metrics._quality import PixelErrors, axis_profile, estimate_branch, frame_gain, pixel_errors, robust_spread
-from stages.types import Box, BranchDepths, BranchQuality, Disparity, MaskSet, QualityRecord, StereoPair
+from stages.types import Box, BranchDepths, BranchQuality, Disparity, MaskSet, PhotometricReference, QualityRecord, StereoPair
 
 __all__ = ["BranchQualityConfig", "PhotometricDepthConfig", "branch_quality", "photometric_depth"]
 
@@ -75,8 +75,8 @@ def search_limit(stereo: StereoPair, disparity: Disparity, margin: float) -> int
     return int(math.ceil(max(top, stereo.max_disparity or 0.0)))
 
 
-@stage("photometric_depth", outputs={"reference": BranchDepths}, pinned=("masks", "disparity"), measures=True)
-def photometric_depth(config: PhotometricDepthConfig, stereo: StereoPair, masks: MaskSet, disparity: Disparity) -> BranchDepths:
+@stage("photometric_depth", outputs={"reference": PhotometricReference}, pinned=("masks", "disparity"), measures=True)
+def photometric_depth(config: PhotometricDepthConfig, stereo: StereoPair, masks: MaskSet, disparity: Disparity) -> PhotometricReference:
     """Each mask's depth where its pixels match the right image surely, by ZNCC on windows of its own pixels.
 
     For each pixel p of mask M_k, the ZNCC ρ(p, d) of the grey window W(p) ∩ M_k with the right image
@@ -130,7 +130,7 @@ def photometric_depth(config: PhotometricDepthConfig, stereo: StereoPair, masks:
         if found_d.size:
             out[rows, cols] = np.where(_alone(rows, cols, found_d, config.profile_bin, config.max_profile_residual), np.nan, found_d)
         depths.append(disparity_to_depth(out, stereo.calibration))
-    return crops.with_depths(depths)
+    return PhotometricReference(crops.ids, crops.boxes, crops.masks, tuple(depths), crops.shape, stereo.digest())
 
 
 def _alone(rows: np.ndarray, cols: np.ndarray, disparity: np.ndarray, bin_px: float, tolerance: float) -> np.ndarray:
@@ -201,7 +201,7 @@ def _untrusted(
 
 @stage("branch_quality", outputs={"quality": BranchQuality}, measures=True)
 def branch_quality(
-    config: BranchQualityConfig, branch_depths: BranchDepths, reference: BranchDepths, disparity: Disparity, stereo: StereoPair
+    config: BranchQualityConfig, branch_depths: BranchDepths, reference: PhotometricReference, disparity: Disparity, stereo: StereoPair
 ) -> BranchQuality:
     """Each branch's depth error over its kept pixels, estimated without truth: ``est_mask_mae_mm``, and its parts.
 
@@ -235,6 +235,12 @@ def branch_quality(
     focal_baseline = calibration.fx * calibration.baseline_mm
     for name, shape in (("branch_depths", branch_depths.shape), ("disparity", disparity.values.shape)):
         check_size(shape, reference.shape, what=f"the {name} are", against="the stereo pair is", field=name, fix=_AT_PAIR)
+    if reference.pair != stereo.digest():
+        raise InputError(
+            "the reference was matched on another stereo pair than this one (another frame's, or the pair before a "
+            "change): a depth judged by it would be judged by another scene; give photometric_depth the same pair",
+            field="reference",
+        )
     references = {int(i): k for k, i in enumerate(reference.ids)}
     if len(references) < len(reference):
         raise InputError("the reference's masks repeat an id: each branch must be judged by its own mask", field="reference")

@@ -229,6 +229,19 @@ def test_a_depth_at_or_behind_the_camera_and_a_bin_below_a_pixel_are_refused():
             config(**{field: 1e-12})
 
 
+def test_a_reference_matched_on_another_pair_is_refused():
+    """The reference of another frame's pair (a miswired graph) would judge this frame by another scene."""
+    from dagpipe.errors import InputError
+
+    pair, masks = _textured_pair()
+    other, _ = _textured_pair(seed=1)
+    disparity = _matched(pair, masks, 30.0)
+    reference = photometric_depth(PhotometricDepthConfig(window=9), other, masks, disparity)
+    depths = _branch_depths(masks, np.where(masks.masks[0], FB / 30.0, np.nan))
+    with pytest.raises(InputError, match="the reference was matched on another stereo pair"):
+        branch_quality(BranchQualityConfig(min_pixels=50), depths, reference, disparity, pair)
+
+
 def test_a_branch_in_the_unmatched_band_has_no_score():
     pair, masks = _textured_pair()
     disparity = _matched(pair, masks, 30.0)
