@@ -141,6 +141,12 @@ def parse_scenes(data: Any, file: str, problems: list[Problem]) -> ScenesSpec | 
             Problem(f"seeds is a count (>= 1), a list of integers or null (no seed), got {seeds!r}", file=file, field="scenes.seeds")
         )
         seeds = 1
+    if isinstance(seeds, list) and len(set(seeds)) < len(seeds):
+        twice = sorted({s for s in seeds if seeds.count(s) > 1})
+        problems.append(
+            Problem(f"seeds {twice} are listed more than once: a scene counted twice would weigh twice", file=file, field="scenes.seeds")
+        )
+        seeds = sorted(set(seeds), key=seeds.index)
     conditions = _mapping(data.get("conditions") or {"default": {}}, "scenes.conditions", problems, file)
     for name, preset in list(conditions.items()):
         if preset is not None and not isinstance(preset, Mapping):

@@ -189,6 +189,16 @@ def expand(
     variant that sets the same field (a sweep) still varies it.
     """
     problems: list[Problem] = []
+    # a scene's edits come after the command line's: a field both set would silently take the scene's value
+    for key in sorted(set(overrides or {}) & {k for edit in spec.across for k in (edit.get("set") or {})}):
+        problems.append(
+            Problem(
+                f"--set {key} is set by the spec's scenes too, whose value every variant would take instead: change it in "
+                "the spec's scenes (or across)",
+                file=spec.file,
+                field=key,
+            )
+        )
 
     def overridden(raw: RawGraph, label: str) -> bool:
         if not overrides:

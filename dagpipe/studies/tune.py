@@ -229,8 +229,14 @@ def load_tune_spec(path: str | os.PathLike[str]) -> TuneSpec:
         ):
             objective = {str(k): float(w) for k, w in target.items()}
             for k, w in objective.items():
-                if not math.isfinite(w):
-                    problems.append(Problem(f"a weight is a finite number, got {w}", file=file, field=f"objective.{direction}.{k}"))
+                if not math.isfinite(w) or w == 0:
+                    problems.append(
+                        Problem(
+                            f"a weight is a finite number other than 0 (a metric of weight 0 counts for nothing: leave it out), got {w}",
+                            file=file,
+                            field=f"objective.{direction}.{k}",
+                        )
+                    )
         else:
             problems.append(
                 Problem(
@@ -258,6 +264,16 @@ def load_tune_spec(path: str | os.PathLike[str]) -> TuneSpec:
                 )
             )
             seeds = []
+        if len(set(seeds)) < len(seeds):
+            problems.append(
+                Problem(
+                    f"held-out seeds {sorted({x for x in seeds if seeds.count(x) > 1})} are listed more than once: a scene "
+                    "counted twice would weigh twice",
+                    file=file,
+                    field="held_out.seeds",
+                )
+            )
+            seeds = sorted(set(seeds), key=seeds.index)
         overlap = sorted(set(seeds) & set(scenes.seeds))
         if overlap:
             problems.append(
@@ -288,6 +304,19 @@ def load_tune_spec(path: str | os.PathLike[str]) -> TuneSpec:
                 )
             )
         elif others:
+            # without seeds a condition is its frame's files: one a training condition names again is no held-out frame
+            training = {name: {**scenes.common, **(preset or {})} for name, preset in scenes.conditions.items()}
+            for name, preset in others.items():
+                same = [t for t, fields in training.items() if fields == {**scenes.common, **(preset or {})}]
+                if same and not seeds:
+                    problems.append(
+                        Problem(
+                            f"held-out condition '{name}' is the training condition '{same[0]}' again (the same fields): a "
+                            "held-out frame is one the tuning never saw",
+                            file=file,
+                            field=f"held_out.conditions.{name}",
+                        )
+                    )
             held_out += [
                 {**e, "name": f"other-{e['name']}"} for e in scene_edits(ScenesSpec(scenes.node, tuple(seeds), dict(others), scenes.common))
             ]

@@ -74,6 +74,12 @@ class TestExpansion:
         assert "variants 'tau 2.5' and 'tau_2.5' would write to one folder, 'tau_2.5'" in err and "field 'name'" in err
         assert not (tmp_path / "out").exists()
 
+    def test_a_set_that_the_scenes_set_too_is_refused(self, chain, tmp_path, capsys):
+        spec = write(tmp_path / "s.yaml", "base: chain.yaml\nscenes: {node: make, seeds: [0, 1], set: {n: 16}}\n")
+        assert main(["ablate", str(spec), "--cache", str(tmp_path / "cache"), "--set", "make.seed=7", "--set", "scale.factor=3", "-q"]) == 2
+        err = capsys.readouterr().err
+        assert "--set make.seed is set by the spec's scenes too" in err and "scale.factor" not in err
+
     def test_spec_needs_a_base(self, tmp_path):
         with pytest.raises(GraphError, match="base"):
             load_spec(write(tmp_path / "s.yaml", "variants: [{drop: [x]}]\n"))

@@ -298,7 +298,10 @@ def test_a_space_over_what_measures_the_results_is_refused(tmp_path):
     [
         ("bowl.width: {low: 1, high: 9}", "bowl.width: {low: 1, high: 9, step: 100}", "step 100 is larger than the range [1, 9]"),
         ("bowl.width: {low: 1, high: 9}", "bowl.width: {low: 1, high: 9, step: 2, choices: [1, 3]}", "'high' goes with a range"),
-        ("objective: {minimize: loss}", "objective: {minimize: {loss: .nan}}", "a weight is a finite number, got nan"),
+        ("objective: {minimize: loss}", "objective: {minimize: {loss: .nan}}", "a weight is a finite number other than 0"),
+        ("objective: {minimize: loss}", "objective: {minimize: {loss: 0}}", "a metric of weight 0 counts for nothing"),
+        ("seeds: [0, 1, 2]", "seeds: [0, 1, 0]", "seeds [0] are listed more than once"),
+        ("held_out: {seeds: [7]}", "held_out: {seeds: [7, 7]}", "held-out seeds [7] are listed more than once"),
     ],
 )
 def test_a_space_or_objective_that_would_mislead_is_refused(tmp_path, old, new, message):
@@ -351,3 +354,5 @@ def test_scenes_without_seeds_are_one_per_condition_and_hold_out_other_frames(tm
     assert [e["name"] for e in spec.held_out] == ["other-c"]
     with pytest.raises(GraphError, match="have no seeds"):
         load_tune_spec(write(tmp_path / "u.yaml", text + "held_out: {seeds: [3]}\n"))
+    with pytest.raises(GraphError, match="held-out condition 'again' is the training condition 'b' again"):
+        load_tune_spec(write(tmp_path / "v.yaml", text + "held_out: {conditions: {again: {left: b.png, segment.path: b.json}}}\n"))
