@@ -414,7 +414,17 @@ class Statistics:
     def tables(self) -> list[str]:
         """Markdown: the primary endpoints (when there are), every variant's metrics as mean [95 % interval]
         over all conditions, then the pairs."""
-        return [render(rows, columns)[1] for rows, columns in self.table_rows()]
+        tables = [render(rows, columns)[1] for rows, columns in self.table_rows()]
+        pooled = [s for s in self.summary if s["condition"] == "all"]
+        most = {v: max(s["units"] for s in pooled if s["variant"] == v) for v in {s["variant"] for s in pooled}}
+        # the variants' table gives a row's largest count: a metric some units lack (a branch without a score)
+        # rests on fewer, and a difference between variants may then be between different units
+        fewer = [
+            f"{s['metric']} of {s['variant']} on {s['units']} of {most[s['variant']]}" for s in pooled if s["units"] < most[s["variant"]]
+        ]
+        if fewer:
+            tables.append("Units: each row's count is its largest; these rest on fewer: " + "; ".join(fewer) + ".")
+        return tables
 
     def table_rows(self) -> list[tuple[list[dict[str, Any]], list[str]]]:
         """The tables of :meth:`tables` as rows and columns (what the report draws)."""

@@ -163,6 +163,8 @@ def test_statistics_pair_records_by_scene_and_id():
     assert pooled[("a", "z")]["mean"] == 20.0 and pooled[("a", "z")]["units"] == 3 and pooled[("a", "z")]["scenes"] == 2
     assert pooled[("b", "z")]["mean"] == 18.5  # a record without a value does not count
     assert pooled[("a", "ok@thin")]["mean"] == 0.5 and pooled[("b", "ok@thin")]["units"] == 2  # thin records only, booleans as shares
+    # a's count is z's (3); ok@thin rests on fewer, which the tables say
+    assert stats.tables()[-1] == "Units: each row's count is its largest; these rest on fewer: ok@thin of a on 2 of 3."
     pair = next(p for p in stats.pairs if p["metric"] == "z" and p["condition"] == "all")
     # paired by (scene, id): +1 (id 1) and +6 (id 2) in scene 0; scene 1 has no pair
     assert pair["mean"] == 3.5 and pair["units"] == 2
