@@ -144,6 +144,12 @@ def code_fingerprint(fn: Callable[..., Any], *extra: Any) -> str:
     return _MEMO[key]
 
 
+def _source_file(obj: Any) -> str:
+    """The file of the module ``obj`` is defined in ('' for none)."""
+    module = sys.modules.get(getattr(obj, "__module__", "") or "")
+    return str(getattr(module, "__file__", "") or "")
+
+
 class CodeMemo:
     """Fingerprints remembered on disk with the mtime and size of each source file read.
 
@@ -159,8 +165,9 @@ class CodeMemo:
         key = (fn, *extra)
         if key in _MEMO or self._memo_dir is None:
             return code_fingerprint(fn, *extra)
-        # the scheme's version first: a record made by an older way of fingerprinting is not reused
-        name = "|".join([_SCHEME, *(f"{getattr(o, '__module__', '')}.{getattr(o, '__qualname__', o)}" for o in key)])
+        # the scheme's version first: a record made by an older way of fingerprinting is not reused; each object's
+        # file too: another checkout's module of the same name (a cache shared by two) is other code
+        name = "|".join([_SCHEME, *(f"{getattr(o, '__module__', '')}.{getattr(o, '__qualname__', o)}@{_source_file(o)}" for o in key)])
         memo = self._memo_dir / f"{xxhash.xxh3_128_hexdigest(name.encode())}.json"
         try:
             record = read_json(memo)

@@ -65,6 +65,29 @@ def _fingerprint(tmp: Path, source: str) -> str:
     return _stage_code(tmp, "fp_module", "fp_probe")[0]
 
 
+def test_a_remembered_fingerprint_is_of_its_own_checkouts_code(tmp_path):
+    """Two checkouts (one module name, other code) sharing a cache's memo: each gets its own code's fingerprint,
+    never the other's remembered one."""
+    memo = tmp_path / "memo"
+    prints = []
+    for name, source in (("a", VARIANTS["base"]), ("b", VARIANTS["body"])):
+        checkout = tmp_path / name
+        checkout.mkdir()
+        (checkout / "fp_module.py").write_text(textwrap.dedent(source))
+        code = (
+            f"import sys; sys.path.insert(0, {str(checkout)!r})\n"
+            "import fp_module\n"
+            "from dagpipe.model.codehash import CodeMemo\n"
+            f"memo = CodeMemo(__import__('pathlib').Path({str(memo)!r}))\n"
+            "print(memo.fingerprint(fp_module.probe)); memo.flush()\n"
+        )
+        done = subprocess.run(
+            [sys.executable, "-c", code], capture_output=True, text=True, cwd=Path(__file__).resolve().parents[3], check=True
+        )
+        prints.append(done.stdout.strip())
+    assert prints[0] != prints[1] and len(list(memo.iterdir())) == 2
+
+
 class TestCodeFingerprint:
     @pytest.mark.slow
     def test_comments_and_formatting_do_not_count_code_does(self, tmp_path):
