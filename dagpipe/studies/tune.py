@@ -65,7 +65,7 @@ from dagpipe.execution.hooks import Hook, Hooks, RunStart, TrialEvent
 from dagpipe.execution.records import keep_record, recording, run_record
 from dagpipe.fileio import open_regular, write_text
 from dagpipe.model.dataset import Frame
-from dagpipe.model.graph import build_graph, did_you_mean
+from dagpipe.model.graph import Graph, build_graph, did_you_mean
 from dagpipe.model.loader import load_raw, read_yaml
 from dagpipe.model.raw import good_name
 from dagpipe.model.registry import registry
@@ -793,6 +793,7 @@ def check_space(spec: TuneSpec, stages: Mapping[str, Any]) -> None:
             )
     if problems:
         raise GraphError(problems)
+    _warn_of_moving_references(spec, build_graph(base.copy(), stages))
     scenes = scene_edits(spec.scenes)[:1] + spec.held_out
     for dimension in spec.space:
         ends: list[Any] = list(dimension.choices) if dimension.kind in ("drop", "choice") else [dimension.low, dimension.high]
@@ -800,6 +801,30 @@ def check_space(spec: TuneSpec, stages: Mapping[str, Any]) -> None:
             _check(spec, stages, {dimension.name: int(value) if dimension.kind == "int" else value}, scenes[0])
     for scene in scenes[1:]:
         _check(spec, stages, {}, scene)
+
+
+def _warn_of_moving_references(spec: TuneSpec, base: Graph) -> None:
+    """Say which dimensions change what a measuring node measures against (its pinned inputs, made upstream of
+    the tuned node): each trial is then judged against another reference (the matcher's disparity and the
+    masks a score without truth matches on, the segments a truth is judged on)."""
+    for node_id, node in base.nodes.items():
+        if not node.stage.measures:
+            continue
+        for port, ref in node.inputs.items():
+            if not node.stage.inputs[port].pinned:
+                continue
+            upstream = base.ancestors(ref.node) | {ref.node}
+            moved = [d.name for d in spec.space if d.name.split(".", 1)[0] in upstream]
+            if moved:
+                logging.getLogger("dagpipe").warning(
+                    "%s: %s change what '%s' measures against (its input '%s', from '%s'): each trial is judged against "
+                    "another reference, so the objective's differences are not all the tuned result's",
+                    spec.file,
+                    ", ".join(moved),
+                    node_id,
+                    port,
+                    ref.node,
+                )
 
 
 def _check(spec: TuneSpec, stages: Mapping[str, Any], params: Mapping[str, Any], scene: Mapping[str, Any]) -> None:

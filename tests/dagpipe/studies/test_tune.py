@@ -293,6 +293,32 @@ def test_a_space_over_what_measures_the_results_is_refused(tmp_path):
     assert "node 'photometric_depth'" in said and "adaptive_bilateral" not in said
 
 
+def test_a_space_that_moves_what_the_score_measures_against_is_said(tmp_path, caplog):
+    """Tuning the matcher changes the disparity the photometric reference searches by: allowed, and said; tuning
+    a depth stage changes nothing the measuring nodes measure against, and is not."""
+    import logging
+
+    from dagpipe.model.registry import registry
+    from dagpipe.studies.tune import check_space
+    from tests.conftest import ROOT
+
+    text = (
+        f"name: t\nbase: {ROOT / 'graphs' / 'v6.yaml'}\nspace: SPACE\n"
+        "objective: {minimize: avg_est_mask_mae_mm}\nscenes: {node: stereo, seeds: [0]}\n"
+    )
+    for space, said in (
+        ("{disparity.block_size: {low: 3, high: 7, step: 2}}", True),
+        ("{adaptive_bilateral.alpha_d: {low: 1, high: 2}}", False),
+    ):
+        caplog.clear()
+        with caplog.at_level(logging.WARNING):
+            check_space(load_tune_spec(write(tmp_path / "t.yaml", text.replace("SPACE", space))), registry())
+        moved = [r.getMessage() for r in caplog.records if "measures against" in r.getMessage()]
+        assert bool(moved) == said
+        if said:
+            assert any("'photometric_depth' measures against (its input 'disparity', from 'disparity')" in m for m in moved)
+
+
 @pytest.mark.parametrize(
     "old, new, message",
     [
