@@ -305,16 +305,16 @@ def load_tune_spec(path: str | os.PathLike[str]) -> TuneSpec:
             )
         elif others:
             # without seeds a condition is its frame's files: one a training condition names again is no held-out frame
-            training = {name: {**scenes.common, **(preset or {})} for name, preset in scenes.conditions.items()}
-            for name, preset in others.items():
+            training = {c: {**scenes.common, **(preset or {})} for c, preset in scenes.conditions.items()}
+            for other, preset in others.items():
                 same = [t for t, fields in training.items() if fields == {**scenes.common, **(preset or {})}]
                 if same and not seeds:
                     problems.append(
                         Problem(
-                            f"held-out condition '{name}' is the training condition '{same[0]}' again (the same fields): a "
+                            f"held-out condition '{other}' is the training condition '{same[0]}' again (the same fields): a "
                             "held-out frame is one the tuning never saw",
                             file=file,
-                            field=f"held_out.conditions.{name}",
+                            field=f"held_out.conditions.{other}",
                         )
                     )
             held_out += [

@@ -377,7 +377,7 @@ def test_scenes_without_seeds_are_one_per_condition_and_hold_out_other_frames(tm
         {"name": "b", "set": {"stereo.left": "b.png", "segment.path": "b.json"}},  # another node's field, named in full
     ]
     assert scene_seeds(spec.scenes) == {"a": "a", "b": "b"}
-    assert [e["name"] for e in spec.held_out] == ["other-c"]
+    assert [e["name"] for e in spec.held_out] == ["other-c"] and spec.name == "t"
     with pytest.raises(GraphError, match="have no seeds"):
         load_tune_spec(write(tmp_path / "u.yaml", text + "held_out: {seeds: [3]}\n"))
     with pytest.raises(GraphError, match="held-out condition 'again' is the training condition 'b' again"):
