@@ -119,7 +119,7 @@ class StereoPair(Data):
         h = hashlib.blake2b(digest_size=16)
         for view in (self.left, self.right):
             h.update(np.ascontiguousarray(view).tobytes())
-        h.update(json.dumps([getattr(self.calibration, f.name) for f in fields(self.calibration)]).encode())
+        h.update(json.dumps([float(getattr(self.calibration, f.name)) for f in fields(self.calibration)]).encode())
         return h.hexdigest()
 
 

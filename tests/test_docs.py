@@ -103,11 +103,12 @@ def _matches(shown: str, line: str) -> bool:
         pieces = re.split(f"({_DECIMAL})", part.strip())
         numbers += [float(n) for n in pieces[1::2]]
         parts.append("".join(re.escape(p) if i % 2 == 0 else f"({_DECIMAL})" for i, p in enumerate(pieces)))
-    found = re.search(".*".join(parts), " ".join(line.split()))
-    if found is None:
-        return False
-    printed = [float(n) for n in found.groups()]
-    return all(abs(a - b) <= _DECIMAL_TOLERANCE * max(abs(a), abs(b)) for a, b in zip(numbers, printed))
+    # every place the line could show it: the first whose decimals agree
+    for found in re.finditer(".*?".join(parts), " ".join(line.split())):
+        printed = [float(n) for n in found.groups()]
+        if all(abs(a - b) <= _DECIMAL_TOLERANCE * max(abs(a), abs(b)) for a, b in zip(numbers, printed)):
+            return True
+    return False
 
 
 def _check_output(command: Command, output: str) -> None:
@@ -130,6 +131,7 @@ def test_a_shown_line_matches_what_is_printed_and_nothing_else() -> None:
     assert not _matches(shown, "avg_gt_mask_mae_mm 15.69 -> 15.96 -0.274 (+1.7 %) in 23 stages")  # a sign
     assert not _matches("v5 -> v6", "v5 -> v7") and not _matches("1.5e-3 px", "1.6e-3 px")
     assert _matches("frame 1/4 t000: ok", "frame 1/4 t000: ok (23/92 stages)")
+    assert _matches("x 0.5 s", "x 0.9 s, x 0.5 s") and _matches("... 0.5 s", "took 0.5 s, then 0.9 s")
 
 
 @pytest.mark.slow

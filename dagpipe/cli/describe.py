@@ -147,7 +147,7 @@ def cmd_stages(args: argparse.Namespace) -> int:
         emit_json({"stages": described})
         return 0
     for info in described:
-        ins = ", ".join(f"{p['name']}: {p['type']}" for p in info["inputs"]) or "-"
+        ins = ", ".join(f"{p['name']}: {p['type']}" + (" (pinned)" if p["pinned"] else "") for p in info["inputs"]) or "-"
         outs = ", ".join(f"{p['name']}: {p['type']}" for p in info["outputs"])
         print(f"{info['name']}  ({ins}) -> {outs}")
         if info["summary"]:

@@ -642,17 +642,17 @@ def _intact(path: Path) -> bool:
 
 def export_outputs(
     out_dir: Path,
-    outputs: Iterable[tuple[str, str, Callable[[], Any]]],
+    outputs: Iterable[tuple[str, Callable[[], str], Callable[[], Any]]],
     summary: Callable[[], Mapping[str, Any]],
     index: dict[str, Any],
 ) -> None:
-    """Export each output, given as (name, digest, a function giving its value), into ``out_dir``, with the index
-    of what was exported and ``run.json`` (what ``summary`` gives), all or nothing. ``index`` is the last
-    export's there (name: digest, type and files; empty for none): an output it shows with the same digest and
-    its files intact is not written again.
+    """Export each output, given as (name, a function giving its digest, one giving its value), into ``out_dir``,
+    with the index of what was exported and ``run.json`` (what ``summary`` gives), all or nothing. ``index`` is
+    the last export's there (name: digest, type and files; empty for none): an output it shows with the same
+    digest and its files intact is not written again.
 
-    ``outputs`` is drawn, and ``summary`` called, as the export goes: reading a value can recompute its node
-    (a corrupt entry), and what comes after (a digest, ``run.json``) must say so.
+    Digests, values and ``summary`` are asked for as the export goes: reading a value can recompute its node
+    (a corrupt entry), and what is written after it (its digest in the index, ``run.json``) must say so.
 
     Everything is written into a staging directory and moved into
     ``out_dir`` only once all of it is written (:func:`dagpipe.fileio.staged`):
@@ -660,15 +660,15 @@ def export_outputs(
     there is replaced, never written through.
     """
     with staged(out_dir, last=(_EXPORT_INDEX, "run.json")) as stage:
-        for name, digest, value_of in outputs:
+        for name, digest_of, value_of in outputs:
             previous = index.get(name)
-            if previous and previous["digest"] == digest and all(_intact(out_dir / f) for f in previous["files"]):
+            if previous and previous["digest"] == digest_of() and all(_intact(out_dir / f) for f in previous["files"]):
                 continue
             value = value_of()
             if value is None or not hasattr(value, "export"):
                 continue
             files = value.export(stage, name)
-            index[name] = {"digest": digest, "type": value.type_name, "files": [os.path.relpath(f, stage) for f in files]}
+            index[name] = {"digest": digest_of(), "type": value.type_name, "files": [os.path.relpath(f, stage) for f in files]}
         (stage / _EXPORT_INDEX).write_text(json.dumps(index, indent=1))
         (stage / "run.json").write_text(json.dumps(summary(), indent=1, allow_nan=True))
 
@@ -685,15 +685,15 @@ def _write_outputs(execution: Execution, result: "RunResult", names: Iterable[st
         index = json.loads(index_path.read_text()) if index_path.is_file() and not index_path.is_symlink() else {}
     except (OSError, ValueError):
         index = {}
-    outputs = (
+    outputs = [
         (
             node_id if len(graph.nodes[node_id].stage.outputs) == 1 else f"{node_id}_{port}",
-            execution.infos[node_id].digest(port),
+            lambda node_id=node_id, port=port: execution.infos[node_id].digest(port),
             lambda node_id=node_id, port=port: execution.value(node_id, port),
         )
         for node_id in names
         for port in graph.nodes[node_id].stage.outputs
-    )
+    ]
     try:
         export_outputs(out_dir, outputs, result.as_json, index)
     except DagpipeError:

@@ -265,7 +265,10 @@ def _export_one(cache: Cache, record: Mapping[str, Any], folder: str, run: Mappi
             )
         return cache.store.load(info, where["port"])
 
-    outputs = [(name, where["digest"], lambda name=name, where=where: kept(name, where)) for name, where in run["outputs"].items()]
+    outputs = [
+        (name, lambda where=where: str(where["digest"]), lambda name=name, where=where: kept(name, where))
+        for name, where in run["outputs"].items()
+    ]
     summary = {
         "graph": record.get("graph") if not folder else f"{record.get('graph')}.{folder}",
         "run_id": record["id"],

@@ -42,7 +42,7 @@ def describe_stage(stage: Stage) -> dict[str, Any]:
         "summary": stage.summary,
         "doc": stage.doc,
         "module": stage.module,
-        "inputs": [{"name": p.name, "type": p.type_label + (" (pinned)" if p.pinned else "")} for p in stage.inputs.values()],
+        "inputs": [{"name": p.name, "type": p.type_label, "pinned": p.pinned} for p in stage.inputs.values()],
         "outputs": [{"name": p.name, "type": p.type_label} for p in stage.outputs.values()],
         "config": [
             {
@@ -143,7 +143,7 @@ def stages_markdown(described: list[dict[str, Any]] | None = None) -> str:
         lines += [
             "| port | name | type |",
             "|---|---|---|",
-            *(f"| {kind} | `{p['name']}` | `{markdown_cell(p['type'])}` |" for kind, p in ports),
+            *(f"| {kind} | `{p['name']}` | `{markdown_cell(p['type'])}`{' (pinned)' if p.get('pinned') else ''} |" for kind, p in ports),
             "",
         ]
         if info["config"]:

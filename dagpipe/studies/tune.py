@@ -305,9 +305,11 @@ def load_tune_spec(path: str | os.PathLike[str]) -> TuneSpec:
             )
         elif others:
             # without seeds a condition is its frame's files: one a training condition names again is no held-out frame
-            training = {c: {**scenes.common, **(preset or {})} for c, preset in scenes.conditions.items()}
-            for other, preset in others.items():
-                same = [t for t, fields in training.items() if fields == {**scenes.common, **(preset or {})}]
+            # compared as edits (a field of the scenes' node named in full or not is one field)
+            training = {e["name"]: e["set"] for e in scene_edits(scenes)}
+            held = {e["name"]: e["set"] for e in scene_edits(ScenesSpec(scenes.node, (), dict(others), scenes.common))}
+            for other, fields in held.items():
+                same = [t for t, edits in training.items() if edits == fields]
                 if same and not seeds:
                     problems.append(
                         Problem(

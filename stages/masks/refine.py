@@ -138,7 +138,7 @@ class ColorValidateConfig(ColorModelConfig):
     )
 
 
-@stage("color_validate", outputs={"masks": MaskSet})
+@stage("color_validate", outputs={"masks": MaskSet}, pinned=("original",))
 def color_validate(config: ColorValidateConfig, masks: MaskSet, stereo: StereoPair, original: MaskSet | None = None) -> MaskSet:
     """V4 stage 2: LAB Mahalanobis colour validation, d_M > tau_M rejected.
 

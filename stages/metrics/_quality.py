@@ -26,7 +26,10 @@ def axis_profile(rows: np.ndarray, cols: np.ndarray, z: np.ndarray, bin_px: floa
 
     A median per piece follows a curved or oblique branch and ignores a minority of wrong pixels in it;
     what it cannot follow is the branch's cross-section, whose depth changes by at most its radius.
+    A piece is at least 1 px long: a shorter one holds no pixel more, and a frame-wide profile of
+    sub-pixel pieces would be an array of empty ones (a length converted to a small frame can be that short).
     """
+    bin_px = max(float(bin_px), 1.0)
     points = np.column_stack([cols, rows]).astype(np.float64)
     centred = points - points.mean(axis=0)
     if len(points) < 2 or not centred.any():

@@ -43,9 +43,8 @@ class PhotometricDepthConfig(Config):
     min_zncc: float = Field(0.95, gt=0, le=1, description="a sure match: its ZNCC at least this ...")
     min_peak_gap: float = Field(0.05, ge=0, le=2, description="... and this far above the best ZNCC away from it")
     peak_exclusion: PixelRadius = Field(4, ge=1, description="'away': more than this many disparities from the best (px)")
-    # at least 1 px: a piece is a median of pixels, and a finer one only asks for a profile of empty pieces
     profile_bin: PixelLength = Field(
-        20.0, ge=1, description="length of the pieces along a mask its sure matches' profile is a median of (px)"
+        20.0, gt=0, description="length of the pieces along a mask its sure matches' profile is a median of (px; at least 1 px is used)"
     )
     max_profile_residual: PixelLength = Field(
         4.0, gt=0, description="a sure match is kept within this of its mask's profile of sure matches (px of disparity)"
@@ -153,7 +152,9 @@ class BranchQualityConfig(Config):
     reach: PixelLength = Field(
         96.0, gt=0, description="an unmatched pixel is compared with the nearest sure match of its branch within this distance (px)"
     )
-    axis_bin: PixelLength = Field(20.0, ge=1, description="length of the pieces along a branch its depth profile is a median of (px)")
+    axis_bin: PixelLength = Field(
+        20.0, gt=0, description="length of the pieces along a branch its depth profile is a median of (px; at least 1 px is used)"
+    )
     # the noise fields are this frame's pixels, not converted: a match's sub-pixel precision does not grow
     # with the frame; sample sizes (min_noise_pixels, min_gain_pixels) are this frame's pixels at any scale
     noise_px: float | None = Field(

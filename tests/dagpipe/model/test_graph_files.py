@@ -255,7 +255,8 @@ class TestDescribe:
         assert main(["stages", "--json"]) == 0
         stages = {s["name"]: s for s in json.loads(capsys.readouterr().out)["stages"]}
         scale = stages["toy_scale"]
-        assert scale["inputs"] == [{"name": "numbers", "type": "Numbers"}]
+        assert scale["inputs"] == [{"name": "numbers", "type": "Numbers", "pinned": False}]
+        assert stages["toy_compare"]["inputs"][1] == {"name": "baseline", "type": "Numbers", "pinned": True}
         factor = next(f for f in scale["config"] if f["name"] == "factor")
         assert factor["default"] == 2.0 and factor["bounds"] == "> 0"
 

@@ -380,5 +380,6 @@ def test_scenes_without_seeds_are_one_per_condition_and_hold_out_other_frames(tm
     assert [e["name"] for e in spec.held_out] == ["other-c"] and spec.name == "t"
     with pytest.raises(GraphError, match="have no seeds"):
         load_tune_spec(write(tmp_path / "u.yaml", text + "held_out: {seeds: [3]}\n"))
-    with pytest.raises(GraphError, match="held-out condition 'again' is the training condition 'b' again"):
-        load_tune_spec(write(tmp_path / "v.yaml", text + "held_out: {conditions: {again: {left: b.png, segment.path: b.json}}}\n"))
+    for again in ("{left: b.png, segment.path: b.json}", "{stereo.left: b.png, segment.path: b.json}"):  # the node named or not
+        with pytest.raises(GraphError, match="held-out condition 'again' is the training condition 'b' again"):
+            load_tune_spec(write(tmp_path / "v.yaml", text + f"held_out: {{conditions: {{again: {again}}}}}\n"))

@@ -214,19 +214,19 @@ def test_the_reference_searches_as_far_as_the_matcher_did_beyond_the_sources_bou
         assert np.isfinite(z).mean() > 0.8 and np.median(np.abs(FB / z[np.isfinite(z)] - 30.0)) < 0.05
 
 
-def test_a_depth_at_or_behind_the_camera_and_a_bin_below_a_pixel_are_refused():
-    from pydantic import ValidationError
-
+def test_a_depth_at_or_behind_the_camera_is_refused_and_a_bin_below_a_pixel_is_one():
     from dagpipe.errors import InputError
+    from stages.metrics._quality import axis_profile
 
     pair, masks = _textured_pair()
     depth = np.full(masks.masks[0].shape, FB / 30.0)
     depth[52, 100] = 0.0
     with pytest.raises(InputError, match="branch 1's depth holds values of 0 mm or less"):
         _quality(pair, masks, depth)
-    for config, field in ((BranchQualityConfig, "axis_bin"), (PhotometricDepthConfig, "profile_bin")):
-        with pytest.raises(ValidationError, match=field):
-            config(**{field: 1e-12})
+    # a bin of 1e-12 px would be an array of 1e15 pieces: it is 1 px
+    rows, cols = np.nonzero(masks.masks[0])
+    z = np.random.default_rng(0).normal(2000.0, 5.0, rows.size)
+    np.testing.assert_array_equal(axis_profile(rows, cols, z, 1e-12), axis_profile(rows, cols, z, 1.0))
 
 
 def test_a_reference_matched_on_another_pair_is_refused():
