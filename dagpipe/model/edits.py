@@ -200,8 +200,10 @@ def insert_after(
             break
     else:
         return [Problem(f"no input of stage '{stage.name}' takes an output of '{anchor}'", file=file, node=node_id, field="after")]
-    for consumer, port, ref in _consumers(raw, anchor):
-        if consumer.id == node_id or (consumer.id, port) in keep:
+    consumers = [c for c in _consumers(raw, anchor) if c[0].id != node_id]
+    rewired = 0
+    for consumer, port, ref in consumers:
+        if (consumer.id, port) in keep:
             continue
         consumer_stage = registry.get(consumer.stage or "")
         if consumer_stage is None or port not in consumer_stage.inputs or consumer_stage.inputs[port].pinned:
@@ -210,6 +212,18 @@ def insert_after(
             output = resolve_output(ref, anchor_stage)
             if output is not None and issubclass(anchor_stage.outputs[output].type, out_type):
                 consumer.inputs[port] = node_id
+                rewired += 1
+    if consumers and not rewired:
+        # inserted into a chain that takes nothing from it: it would run and change nothing, without a word
+        return [
+            Problem(
+                f"no consumer of '{anchor}' takes this node's output (its inputs from '{anchor}' are pinned, written in "
+                "this file, or of another type): wire the node's consumers explicitly",
+                file=file,
+                node=node_id,
+                field="after",
+            )
+        ]
     return []
 
 

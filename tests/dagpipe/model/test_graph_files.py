@@ -141,6 +141,16 @@ drop: [clip]
         assert str(graph.nodes["scale"].inputs["numbers"]) == "clip.numbers"
         with pytest.raises(TypeError, match="pinned names no input of it"):
             stage("toy_bad_reference", pinned=("nosuch",))(toy_add)
+        # after a node whose only consumer pins it: the insert would change nothing, and says so
+        write(
+            tmp_path / "p.yaml",
+            "nodes:\n  make: {stage: toy_make}\n  compare: {stage: toy_compare, inputs: {numbers: make, baseline: make}}\n",
+        )
+        write(
+            tmp_path / "q.yaml", "extends: p.yaml\nnodes:\n  compare: {inputs: {numbers: make}}\n  clip: {stage: toy_clip, after: make}\n"
+        )
+        with pytest.raises(GraphError, match="no consumer of 'make' takes this node's output"):
+            load_graph(tmp_path / "q.yaml")
 
     def test_insert_keeps_inputs_the_same_file_writes(self, tmp_path):
         base = write(
