@@ -92,6 +92,14 @@ class Calibration(Data):
     doffs: float = 0.0
 
 
+def _digest(*arrays: np.ndarray) -> str:
+    """A digest of the arrays' bytes, in order."""
+    h = hashlib.blake2b(digest_size=16)
+    for part in arrays:
+        h.update(np.ascontiguousarray(part).tobytes())
+    return h.hexdigest()
+
+
 @dataclass(frozen=True, eq=False)
 class StereoPair(Data):
     """A rectified pair and its calibration, as the pipeline sees them.
@@ -116,11 +124,8 @@ class StereoPair(Data):
 
     def digest(self) -> str:
         """A digest of the two views and the calibration: two stages can tell they were given the same pair."""
-        h = hashlib.blake2b(digest_size=16)
-        for view in (self.left, self.right):
-            h.update(np.ascontiguousarray(view).tobytes())
-        h.update(json.dumps([float(getattr(self.calibration, f.name)) for f in fields(self.calibration)]).encode())
-        return h.hexdigest()
+        calibration = np.array([float(getattr(self.calibration, f.name)) for f in fields(self.calibration)])
+        return _digest(self.left, self.right, calibration)
 
 
 @dataclass(frozen=True, eq=False)
@@ -252,10 +257,7 @@ class BranchDepths(Data):
 
     def digest(self) -> str:
         """A digest of the ids, boxes, masks and depths: two stages can tell they were given the same branches."""
-        h = hashlib.blake2b(digest_size=16)
-        for part in (self.ids, self.boxes, *self.masks, *self.depths):
-            h.update(np.ascontiguousarray(part).tobytes())
-        return h.hexdigest()
+        return _digest(self.ids, self.boxes, *self.masks, *self.depths)
 
     def box(self, k: int) -> Box:
         """Where crop k lies in the frame."""

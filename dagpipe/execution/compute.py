@@ -45,6 +45,7 @@ __all__ = [
     "compute_entry",
     "explain",
     "export_outputs",
+    "writing_outputs",
     "finish",
     "prepare",
 ]
@@ -694,15 +695,21 @@ def _write_outputs(execution: Execution, result: "RunResult", names: Iterable[st
         for node_id in names
         for port in graph.nodes[node_id].stage.outputs
     ]
-    try:
+    with writing_outputs(out_dir, "write the outputs, the out directory is as it was"):
         export_outputs(out_dir, outputs, result.as_json, index)
+
+
+@contextmanager
+def writing_outputs(out_dir: Path, doing: str) -> Iterator[None]:
+    """An OSError in the block said as an :class:`OutputError` ("cannot ``doing``: ..."); dagpipe's own errors
+    (a cache that cannot be read, an output it no longer holds) are said already, and go on as they are."""
+    try:
+        yield
     except DagpipeError:
-        raise  # said already (a cache that cannot be read), not a failure to write
+        raise
     except OSError as exc:
         where = f" ({exc.filename})" if exc.filename else ""
-        raise OutputError(
-            f"cannot write the outputs, the out directory is as it was: {exc.strerror or exc}{where}", path=str(out_dir)
-        ) from None
+        raise OutputError(f"cannot {doing}: {exc.strerror or exc}{where}", path=str(out_dir)) from None
 
 
 def finish(

@@ -27,7 +27,7 @@ from typing import Any, Callable, Iterable, Iterator, Mapping
 
 from dagpipe.cache import Cache
 from dagpipe.errors import CacheError, DagpipeError, InputError, OutputError
-from dagpipe.execution.compute import RunResult, check_out_dir, export_outputs, library_versions
+from dagpipe.execution.compute import RunResult, check_out_dir, export_outputs, library_versions, writing_outputs
 from dagpipe.execution.hooks import Hook
 from dagpipe.fileio import safe_component
 from dagpipe.model.edits import COMMAND_LINE
@@ -242,13 +242,8 @@ def export_run(cache: Cache, record: Mapping[str, Any], out_dir: Path) -> list[P
     check_out_dir(out_dir, cache)
     if out_dir.exists() and not out_dir.is_dir():
         raise OutputError("not a folder: the outputs of a run go into a folder", path=str(out_dir))
-    try:
+    with writing_outputs(out_dir, "write the run's outputs"):
         return [_export_one(cache, record, folder, run, out_dir) for folder, run in runs]
-    except DagpipeError:
-        raise  # said already (an output the cache no longer holds), not a failure to write
-    except OSError as exc:
-        where = f" ({exc.filename})" if exc.filename else ""
-        raise OutputError(f"cannot write the run's outputs: {exc.strerror or exc}{where}", path=str(out_dir)) from None
 
 
 def _export_one(cache: Cache, record: Mapping[str, Any], folder: str, run: Mapping[str, Any], out_dir: Path) -> Path:

@@ -141,12 +141,8 @@ def parse_scenes(data: Any, file: str, problems: list[Problem]) -> ScenesSpec | 
             Problem(f"seeds is a count (>= 1), a list of integers or null (no seed), got {seeds!r}", file=file, field="scenes.seeds")
         )
         seeds = 1
-    if isinstance(seeds, list) and len(set(seeds)) < len(seeds):
-        twice = sorted({s for s in seeds if seeds.count(s) > 1})
-        problems.append(
-            Problem(f"seeds {twice} are listed more than once: a scene counted twice would weigh twice", file=file, field="scenes.seeds")
-        )
-        seeds = sorted(set(seeds), key=seeds.index)
+    if isinstance(seeds, list):
+        seeds = seeds_once(seeds, "seeds", file, "scenes.seeds", problems)
     conditions = _mapping(data.get("conditions") or {"default": {}}, "scenes.conditions", problems, file)
     for name, preset in list(conditions.items()):
         if preset is not None and not isinstance(preset, Mapping):
@@ -218,6 +214,16 @@ def check_pairs(spec: StatisticsSpec, names: list[str], scenes: Mapping[str, str
                 for m in dict.fromkeys(missing)
             ]
         )
+
+
+def seeds_once(seeds: list[int], what: str, file: str, field: str, problems: list[Problem]) -> list[int]:
+    """``seeds`` with each once, in order; a seed listed twice is a problem (its scene would weigh twice)."""
+    twice = sorted({s for s in seeds if seeds.count(s) > 1})
+    if twice:
+        problems.append(
+            Problem(f"{what} {twice} are listed more than once: a scene counted twice would weigh twice", file=file, field=field)
+        )
+    return list(dict.fromkeys(seeds))
 
 
 def scene_edits(scenes: ScenesSpec) -> list[dict[str, Any]]:

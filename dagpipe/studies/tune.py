@@ -69,7 +69,7 @@ from dagpipe.model.graph import Graph, build_graph, did_you_mean
 from dagpipe.model.loader import load_raw, read_yaml
 from dagpipe.model.raw import good_name
 from dagpipe.model.registry import registry
-from dagpipe.studies.benchmark import ScenesSpec, parse_scenes, scene_edits
+from dagpipe.studies.benchmark import ScenesSpec, parse_scenes, scene_edits, seeds_once
 from dagpipe.studies.spec import apply_edits
 from dagpipe.tables import format_cell, numeric, render
 
@@ -264,16 +264,7 @@ def load_tune_spec(path: str | os.PathLike[str]) -> TuneSpec:
                 )
             )
             seeds = []
-        if len(set(seeds)) < len(seeds):
-            problems.append(
-                Problem(
-                    f"held-out seeds {sorted({x for x in seeds if seeds.count(x) > 1})} are listed more than once: a scene "
-                    "counted twice would weigh twice",
-                    file=file,
-                    field="held_out.seeds",
-                )
-            )
-            seeds = sorted(set(seeds), key=seeds.index)
+        seeds = seeds_once(seeds, "held-out seeds", file, "held_out.seeds", problems)
         overlap = sorted(set(seeds) & set(scenes.seeds))
         if overlap:
             problems.append(
@@ -304,24 +295,23 @@ def load_tune_spec(path: str | os.PathLike[str]) -> TuneSpec:
                 )
             )
         elif others:
-            # without seeds a condition is its frame's files: one a training condition names again is no held-out frame
-            # compared as edits (a field of the scenes' node named in full or not is one field)
-            training = {e["name"]: e["set"] for e in scene_edits(scenes)}
-            held = {e["name"]: e["set"] for e in scene_edits(ScenesSpec(scenes.node, (), dict(others), scenes.common))}
-            for other, fields in held.items():
-                same = [t for t, edits in training.items() if edits == fields]
-                if same and not seeds:
-                    problems.append(
-                        Problem(
-                            f"held-out condition '{other}' is the training condition '{same[0]}' again (the same fields): a "
-                            "held-out frame is one the tuning never saw",
-                            file=file,
-                            field=f"held_out.conditions.{other}",
+            other_edits = scene_edits(ScenesSpec(scenes.node, tuple(seeds), dict(others), scenes.common))
+            if not seeds:
+                # a condition without seeds is its frame's files: one a training condition names again (compared as
+                # edits: a field named with its node or without is one field) is no held-out frame
+                training = {e["name"]: e["set"] for e in scene_edits(scenes)}
+                for edit in other_edits:
+                    same = [t for t, fields in training.items() if fields == edit["set"]]
+                    if same:
+                        problems.append(
+                            Problem(
+                                f"held-out condition '{edit['name']}' is the training condition '{same[0]}' again (the same "
+                                "fields): a held-out frame is one the tuning never saw",
+                                file=file,
+                                field=f"held_out.conditions.{edit['name']}",
+                            )
                         )
-                    )
-            held_out += [
-                {**e, "name": f"other-{e['name']}"} for e in scene_edits(ScenesSpec(scenes.node, tuple(seeds), dict(others), scenes.common))
-            ]
+            held_out += [{**e, "name": f"other-{e['name']}"} for e in other_edits]
     skip = data.get("skip") or []
     if not isinstance(skip, list) or not all(isinstance(n, str) for n in skip):
         problems.append(Problem(f"skip is a list of node names, got {skip!r}", file=file, field="skip"))
@@ -777,16 +767,15 @@ def check_space(spec: TuneSpec, stages: Mapping[str, Any]) -> None:
     """Build the base with each end of every dimension, on the first training scene and on every held-out
     one: a typo or a value a stage refuses is an error before any trial runs. A dimension of a node that
     measures the results (:attr:`Stage.measures`) is refused: each trial would be judged by another ruler."""
-    base = load_raw(spec.base, stages)
+    base = build_graph(load_raw(spec.base, stages), stages)
     problems = []
     for dimension in spec.space:
         node_id = dimension.name.split(".", 1)[0]
         node = base.nodes.get(node_id)
-        stage = stages.get(node.stage or "") if node is not None else None
-        if stage is not None and stage.measures:
+        if node is not None and node.stage.measures:
             problems.append(
                 Problem(
-                    f"node '{node_id}' (stage '{stage.name}') measures the results the objective is made of: a trial "
+                    f"node '{node_id}' (stage '{node.stage.name}') measures the results the objective is made of: a trial "
                     "that changed it would change how the trials are judged, not what they measure; tune the "
                     "nodes that make the results",
                     file=spec.file,
@@ -795,7 +784,7 @@ def check_space(spec: TuneSpec, stages: Mapping[str, Any]) -> None:
             )
     if problems:
         raise GraphError(problems)
-    _warn_of_moving_references(spec, build_graph(base.copy(), stages))
+    _warn_of_moving_references(spec, base)
     scenes = scene_edits(spec.scenes)[:1] + spec.held_out
     for dimension in spec.space:
         ends: list[Any] = list(dimension.choices) if dimension.kind in ("drop", "choice") else [dimension.low, dimension.high]
@@ -806,9 +795,8 @@ def check_space(spec: TuneSpec, stages: Mapping[str, Any]) -> None:
 
 
 def _warn_of_moving_references(spec: TuneSpec, base: Graph) -> None:
-    """Say which dimensions change what a measuring node measures against (its pinned inputs, made upstream of
-    the tuned node): each trial is then judged against another reference (the matcher's disparity and the
-    masks a score without truth matches on, the segments a truth is judged on)."""
+    """Say which dimensions change what a measuring node measures against (its pinned inputs, made downstream
+    of the tuned node): each trial is then judged against another reference."""
     for node_id, node in base.nodes.items():
         if not node.stage.measures:
             continue

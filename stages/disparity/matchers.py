@@ -82,9 +82,9 @@ def sgbm(config: SgbmConfig, stereo: StereoPair) -> Disparity:
     source expects (:attr:`StereoPair.max_disparity`, from its nearest
     depth). At 1/``downscale`` resolution OpenCV searches whole sixteens of
     candidates, which can reach beyond that end: what it finds there is
-    kept, and the output's ``search`` is what the matcher searched
-    (:func:`stages.disparity._sgbm.searched_range`), so a scene nearer than
-    the search piles at its top and is seen there. Warns when many matches
+    kept, and the output's ``search`` ends at the top of what the matcher
+    searched (:func:`stages.disparity._sgbm.searched_range`), where a scene
+    nearer than the search piles when it piles. Warns when many matches
     sit at the top of the range, when the unmatched left band is wide, or
     when few pixels match.
     """

@@ -235,7 +235,7 @@ def branch_quality(
     calibration = stereo.calibration
     focal_baseline = calibration.fx * calibration.baseline_mm
     for name, shape in (("branch_depths", branch_depths.shape), ("disparity", disparity.values.shape)):
-        check_size(shape, reference.shape, what=f"the {name} are", against="the stereo pair is", field=name, fix=_AT_PAIR)
+        check_size(shape, stereo.shape, what=f"the {name} are", against="the stereo pair is", field=name, fix=_AT_PAIR)
     if reference.pair != stereo.digest():
         raise InputError(
             "the reference was matched on another stereo pair than this one (another frame's, or the pair before a "
